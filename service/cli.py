@@ -1,0 +1,177 @@
+"""The ``microclear`` command.
+
+Research commands work on scenario files and need only the solver::
+
+    microclear clear FILE [--json] [--engine cvxpy]
+    microclear shape FILE --method bisection|theorem2|theorem3 [--json]
+
+Exit codes: 0 success, 2 bad input (one line on stderr naming the problem), 3 the solver
+could not produce an optimal, accurate result.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import solver
+
+EXIT_OK = 0
+EXIT_USAGE = 2
+EXIT_SOLVER = 3
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse with one-line errors and exit code 2."""
+
+    def error(self, message: str) -> None:  # type: ignore[override]
+        sys.stderr.write(f"microclear: error: {message}\n")
+        raise SystemExit(EXIT_USAGE)
+
+
+def _positive_float(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not math.isfinite(v) or v <= 0:
+        raise argparse.ArgumentTypeError(f"must be a positive finite number, got {text!r}")
+    return v
+
+
+def _positive_int(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"must be ≥ 1, got {text!r}")
+    return v
+
+
+def _load(path: str, args: argparse.Namespace) -> solver.Market:
+    market = solver.load_market(path)
+    if getattr(args, "q", None) is not None:
+        market = market.with_uniform_q(args.q)
+    if getattr(args, "price_cap", None) is not None:
+        market = market.with_price_cap(args.price_cap)
+    return market
+
+
+def _print_table(result: solver.ClearingResult) -> None:
+    print(f"{'t':>4} {'price':>14} {'demand':>12} {'supply':>12}  binding")
+    for t, (p, dmd, sup, b) in enumerate(zip(result.prices, result.demand, result.supply, result.binding, strict=True)):
+        print(f"{t:>4} {p:>14.6f} {dmd:>12.6f} {sup:>12.6f}  {'yes' if b else 'no'}")
+    cap = f" (λ† = {result.price_cap:g}, {'within' if result.within_cap else 'ABOVE'} cap)" if result.price_cap else ""
+    eq = result.equilibrium
+    print(
+        f"max price {result.max_price:.6g} at t = {result.argmax_t}{cap}; welfare {result.welfare:.6g}; "
+        f"{result.solver.engine} {result.solver.status} in {result.solver.iterations} iterations, "
+        f"{result.solver.seconds:.3f} s; KKT residual {result.kkt_residual:.2e}, "
+        f"equilibrium gap {eq.best_response_gap:.2e}"
+    )
+
+
+def cmd_clear(args: argparse.Namespace) -> int:
+    market = _load(args.file, args)
+    result = solver.clear(market, engine=args.engine)
+    if args.json:
+        print(json.dumps(result.to_dict(), allow_nan=False))
+    else:
+        _print_table(result)
+    return EXIT_OK
+
+
+def cmd_shape(args: argparse.Namespace) -> int:
+    market = _load(args.file, args)
+    options: dict[str, Any] = {}
+    if args.method == "bisection":
+        options = {"initial_upper": args.initial_upper, "steps": args.steps, "engine": args.engine}
+        if args.tol is not None:
+            options["tol"] = args.tol
+    result = solver.delta_max(market, method=args.method, **options)
+    out = result.to_dict()
+    if args.corner_check:
+        out["corner_check"] = solver.corner_check(market, result.delta_max, samples=args.corner_check)
+    if args.json:
+        print(json.dumps(out, allow_nan=False))
+    else:
+        print(f"δ_max = {result.delta_max:.10g} by {result.method} (λ† = {result.price_cap:g})")
+        if result.method == "bisection":
+            print(f"λ̄*(δ_max) = {result.lambda_bar:.10g}; bracket {result.bracket}; {result.iterations} steps")
+        if "corner_check" in out:
+            cc = out["corner_check"]
+            print(
+                f"corner check: corner {cc['corner_max_price']:.6g}, worst of {cc['points_evaluated']} points "
+                f"{cc['worst_max_price']:.6g}"
+            )
+    return EXIT_OK
+
+
+Command = Callable[[argparse.Namespace], int]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="microclear", description="Competitive-equilibrium market clearing with social shaping.")
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+
+    p = sub.add_parser("clear", help="clear a scenario file: prices λ*_t, schedules, residuals")
+    p.add_argument("file", help="scenario JSON file")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument("--engine", choices=solver.ENGINES, default=None, help="clearing engine")
+    p.add_argument("--q", type=_positive_float, help="override every agent's Q_i = q·I")
+    p.add_argument("--price-cap", type=_positive_float, help="override λ†")
+    p.set_defaults(func=cmd_clear)
+
+    p = sub.add_parser("shape", help="compute the shaping cap δ_max")
+    p.add_argument("file", help="scenario JSON file")
+    p.add_argument("--method", choices=solver.METHODS, default="bisection")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument("--engine", choices=solver.ENGINES, default=None, help="clearing engine for bisection")
+    p.add_argument("--initial-upper", type=_positive_float, default=1.0, help="d_ϱ, doubled until λ̄* > λ†")
+    p.add_argument("--steps", type=_positive_int, default=30, help="bisection steps")
+    p.add_argument("--tol", type=_positive_float, default=None, help="stop when the bracket < tol·d_ϱ")
+    p.add_argument("--price-cap", type=_positive_float, help="override λ†")
+    p.add_argument(
+        "--corner-check",
+        type=_positive_int,
+        nargs="?",
+        const=20,
+        default=0,
+        metavar="SAMPLES",
+        help="also search (0, δ_max]ⁿ for prices above the corner's",
+    )
+    p.set_defaults(func=cmd_shape)
+
+    for register in _EXTRA_COMMANDS:
+        register(sub)
+    return parser
+
+
+#: hooks that add more sub-commands (the service's serve/worker/db/demo)
+_EXTRA_COMMANDS: list[Callable[[Any], None]] = []
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    func: Command = args.func
+    try:
+        return func(args)
+    except solver.InvalidMarketError as exc:
+        sys.stderr.write(f"microclear: error: {exc}\n")
+        return EXIT_USAGE
+    except solver.SolverError as exc:
+        sys.stderr.write(f"microclear: solver error: {exc}\n")
+        return EXIT_SOLVER
+    except KeyboardInterrupt:
+        sys.stderr.write("microclear: interrupted\n")
+        return 130
+
+
+if __name__ == "__main__":  # pragma: no cover
+    raise SystemExit(main())

@@ -1,0 +1,50 @@
+"""microclear's solver: competitive equilibrium and social shaping for dynamic multi-agent markets.
+
+Pure numerics (numpy, scipy, cvxpy, Clarabel) after Salehi, Chen, Ratnam, Petersen and Shi,
+"Competitive Equilibrium for Dynamic Multi-Agent Systems: Social Shaping and Price
+Trajectories".  The public surface is exactly ``__all__``.
+
+Prices: ``ClearingResult.prices[t]`` is λ*_t ≥ 0, the multiplier of the balance constraint
+Σ_i e_i(t) = 0 (equivalently of Σ_i h_i(u_i(t)) ≤ C(t)), in currency per unit of resource.
+"""
+
+from .clearing import ENGINES, clear
+from .errors import InfeasibleError, InvalidMarketError, NumericalError, SolverError
+from .model import Agent, Market
+from .result import (
+    AgentOutcome,
+    CapCheck,
+    ClearingResult,
+    EquilibriumCheck,
+    KKTResiduals,
+    ShapingResult,
+    SolverInfo,
+)
+from .riccati import best_response
+from .scenario import load_market, market_from_dict
+from .shaping import METHODS, check_cap, corner_check, delta_max
+
+__all__ = [
+    "ENGINES",
+    "METHODS",
+    "Agent",
+    "AgentOutcome",
+    "CapCheck",
+    "ClearingResult",
+    "EquilibriumCheck",
+    "InfeasibleError",
+    "InvalidMarketError",
+    "KKTResiduals",
+    "Market",
+    "NumericalError",
+    "ShapingResult",
+    "SolverError",
+    "SolverInfo",
+    "best_response",
+    "check_cap",
+    "clear",
+    "corner_check",
+    "delta_max",
+    "load_market",
+    "market_from_dict",
+]

@@ -1,0 +1,54 @@
+"""``clear(market)``: the competitive equilibrium of a market (Proposition 1).
+
+Engines: ``"cvxpy"`` solves the social-welfare problem with cvxpy + Clarabel
+(:mod:`solver.welfare`), the reference.  Every engine ends in
+:func:`solver.equilibrium.assemble`, so every result carries the same residuals.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+
+from .equilibrium import assemble
+from .errors import InvalidMarketError
+from .lq import LQProblem, build
+from .model import FloatArray, Market
+from .result import ClearingResult, SolverInfo
+from .welfare import solve_welfare
+
+ENGINES = ("cvxpy",)
+DEFAULT_ENGINE = "cvxpy"
+
+
+def solve_lq(problem: LQProblem, *, engine: str | None = None, price_cap: float | None = None) -> ClearingResult:
+    """Clear a canonical LQ problem with the named engine (``None``: the default)."""
+    engine = engine or DEFAULT_ENGINE
+    if engine not in ENGINES:
+        raise InvalidMarketError(
+            f"unknown engine '{engine}'; choose one of {', '.join(ENGINES)}", field="engine", rule="choice"
+        )
+    t0 = time.perf_counter()
+    sol = solve_welfare(problem)
+    info = SolverInfo(
+        engine="cvxpy",
+        status=sol.status,
+        iterations=sol.iterations,
+        seconds=time.perf_counter() - t0,
+        detail={"solver": "CLARABEL", "setup_seconds": sol.setup_seconds},
+    )
+    return assemble(problem, sol.states, sol.inputs, sol.prices, info, price_cap=price_cap)
+
+
+def clear(market: Market, *, engine: str | None = None, terminal: Sequence[FloatArray] | None = None) -> ClearingResult:
+    """The competitive equilibrium (λ*, U*, E*) of a finite-horizon market.
+
+    λ* are the balance-constraint multipliers of eq. ``opt_social_DLD_1``; the result
+    carries the KKT residuals and the equilibrium certificate.  Infinite-horizon markets
+    are cleared by :func:`solver.infinite.clear_infinite`.
+    """
+    if market.infinite:
+        raise InvalidMarketError(
+            "infinite-horizon clearing is not available in this version", field="horizon", rule="finite_horizon"
+        )
+    return solve_lq(build(market, terminal=terminal), engine=engine, price_cap=market.price_cap)

@@ -1,0 +1,50 @@
+"""Exceptions raised by the solver.
+
+Every failure the solver can report is a :class:`SolverError`; no cvxpy or Clarabel
+exception leaves the package.  Input errors also subclass :class:`ValueError` so that
+callers who only know the standard library can still catch them.
+"""
+
+from __future__ import annotations
+
+
+class SolverError(Exception):
+    """Base class of every error raised by :mod:`solver`."""
+
+
+class InvalidMarketError(SolverError, ValueError):
+    """The market violates a modelling rule (shape, symmetry, definiteness, Assumption 1...).
+
+    ``agent`` names the agent (``None`` for market-wide rules), ``field`` the offending
+    field (``"H"``, ``"supply"``, ``"horizon"``...) and ``rule`` a short machine-readable
+    rule name (``"shape"``, ``"finite"``, ``"symmetric"``, ``"positive_definite"``,
+    ``"assumption_1"``...).  ``str(error)`` is a complete one-line sentence.
+    """
+
+    def __init__(
+        self, message: str, *, agent: str | None = None, field: str | None = None, rule: str = "invalid"
+    ) -> None:
+        super().__init__(message)
+        self.agent = agent
+        self.field = field
+        self.rule = rule
+
+
+class InfeasibleError(SolverError):
+    """The problem has no solution (e.g. an infinite-horizon x(0) not shown to be feasible)."""
+
+    def __init__(self, message: str, *, status: str = "infeasible") -> None:
+        super().__init__(message)
+        self.status = status
+
+
+class NumericalError(SolverError):
+    """The numerical method did not reach an optimal, accurate solution.
+
+    ``status`` is the solver's own status string (e.g. ``"optimal_inaccurate"``,
+    ``"iteration_limit"``).
+    """
+
+    def __init__(self, message: str, *, status: str = "numerical_error") -> None:
+        super().__init__(message)
+        self.status = status

@@ -1,0 +1,153 @@
+"""The market in canonical deviation form, with agents grouped by shape (d, m).
+
+For prices λ the social-welfare problem separates into one LQR problem per agent
+(Section IV.B, eq. ``opt_DLTD_2_3``).  With tracking (Section V, "Tracking Problem") the
+change of variables x_e = x − x̄, u_e = u − ū(t), where x̄ = A x̄ + B ū(t) + c(t), gives
+
+    minimise  Σ_t x_eᵀQ x_e + u_eᵀR u_e + x_e(T)ᵀ Q_T x_e(T)
+    s.t.      x_e(t+1) = A x_e(t) + B u_e(t)
+              Σ_i h_i(t) ≤ C(t),   h_i(t) = (u_e + ū)ᵀH(u_e + ū) = u_eᵀH u_e + 2 gᵀu_e + ūᵀHū,
+
+with g(t) = H ū(t).  Without tracking ū = 0 and this is Lemma 5's form of eq.
+``opt_social_DLD_1``.  Q_T is Q_i for a finite horizon and the DARE solution P_i for the
+infinite one.  Agents with the same (d, m) are stacked so that every numerical kernel
+runs once per group, vectorised over agents.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from .errors import InvalidMarketError
+from .model import Agent, FloatArray, Market
+
+IntArray = NDArray[np.int64]
+
+#: largest relative residual accepted for the steady-state input ū(t) of a tracking agent
+STEADY_STATE_TOL = 1e-9
+
+
+@dataclass(frozen=True, eq=False)
+class Group:
+    """Agents of one shape (d, m), stacked along the first axis (k agents)."""
+
+    index: IntArray  # positions of these agents in market.agents
+    A: FloatArray  # (k, d, d)
+    B: FloatArray  # (k, d, m)
+    Q: FloatArray  # (k, d, d)
+    R: FloatArray  # (k, m, m)
+    H: FloatArray  # (k, m, m)
+    QT: FloatArray  # (k, d, d) terminal weight
+    x0: FloatArray  # (k, d) initial deviation x(0) − x̄
+    g: FloatArray  # (k, T, m) linear resource term H ū(t)
+    ubar: FloatArray  # (k, T, m) steady-state input ū(t)
+    xref: FloatArray  # (k, d) reference x̄ (zeros without tracking)
+    c0: FloatArray  # (k, T) constant resource use ūᵀHū
+
+    @property
+    def k(self) -> int:
+        return int(self.A.shape[0])
+
+    @property
+    def d(self) -> int:
+        return int(self.A.shape[1])
+
+    @property
+    def m(self) -> int:
+        return int(self.B.shape[2])
+
+    @property
+    def has_linear(self) -> bool:
+        return bool(np.any(self.g))
+
+
+@dataclass(frozen=True, eq=False)
+class LQProblem:
+    """The canonical problem over T intervals: groups, supply C(t) and per-agent a_i(t)."""
+
+    groups: tuple[Group, ...]
+    T: int
+    supply: FloatArray  # (T,) C(t)
+    agent_supply: FloatArray  # (n, T) a_i(t)
+    names: tuple[str, ...]
+
+    @property
+    def n(self) -> int:
+        return len(self.names)
+
+
+def steady_input(agent: Agent, T: int) -> FloatArray:
+    """ū_i(t) solving x̄ = A x̄ + B ū(t) + c(t) for t < T, as a (T, m) array (zeros if no tracking).
+
+    Raises InvalidMarketError naming the agent when the equation has no exact solution.
+    """
+    if not agent.tracking:
+        return np.zeros((T, agent.m))
+    xref = agent.x_ref if agent.x_ref is not None else np.zeros(agent.d)
+    c = agent.offset_over(T)
+    rhs = (xref - agent.A @ xref)[None, :] - c  # (T, d): B ū(t) = x̄ − A x̄ − c(t)
+    ubar, *_ = np.linalg.lstsq(agent.B, rhs.T, rcond=None)
+    resid = agent.B @ ubar - rhs.T
+    scale = max(1.0, float(np.max(np.abs(rhs))))
+    if float(np.max(np.abs(resid))) > STEADY_STATE_TOL * scale:
+        t = int(np.argmax(np.max(np.abs(resid), axis=0)))
+        raise InvalidMarketError(
+            f"agent '{agent.name}': x_ref is not an equilibrium: x̄ = A x̄ + B ū + c({t}) has no exact "
+            f"solution ū (residual {float(np.max(np.abs(resid))):.3g}); choose x_ref in the reachable "
+            "steady states",
+            agent=agent.name,
+            field="x_ref",
+            rule="steady_state",
+        )
+    return np.asarray(ubar.T)
+
+
+def build(market: Market, T: int | None = None, terminal: Sequence[FloatArray] | None = None) -> LQProblem:
+    """The canonical LQ problem of ``market`` over T intervals (T = N for a finite market).
+
+    ``terminal`` gives Q_T per agent (default Q_i, i.e. φ_i of Assumption 2).
+    """
+    horizon = market.horizon if T is None else T
+    if horizon is None:
+        raise ValueError("an infinite market needs an explicit horizon T")
+    agents = market.agents
+    keys: dict[tuple[int, int], list[int]] = {}
+    for i, a in enumerate(agents):
+        keys.setdefault((a.d, a.m), []).append(i)
+    groups = []
+    for idx in keys.values():
+        ags = [agents[i] for i in idx]
+        ubar = np.array([steady_input(a, horizon) for a in ags])  # (k, T, m)
+        H = np.array([a.H for a in ags])
+        g = np.einsum("kij,ktj->kti", H, ubar)
+        c0 = np.einsum("kti,kti->kt", ubar, g)
+        xref = np.array([a.x_ref if a.x_ref is not None else np.zeros(a.d) for a in ags])
+        QT = np.array([terminal[i] for i in idx]) if terminal is not None else np.array([a.Q for a in ags])
+        groups.append(
+            Group(
+                index=np.array(idx, dtype=np.int64),
+                A=np.array([a.A for a in ags]),
+                B=np.array([a.B for a in ags]),
+                Q=np.array([a.Q for a in ags]),
+                R=np.array([a.R for a in ags]),
+                H=H,
+                QT=QT,
+                x0=np.array([a.x0 for a in ags]) - xref,
+                g=g,
+                ubar=ubar,
+                xref=xref,
+                c0=c0,
+            )
+        )
+    S = market.supply_matrix(horizon)
+    return LQProblem(
+        groups=tuple(groups),
+        T=horizon,
+        supply=S.sum(axis=0),
+        agent_supply=S,
+        names=tuple(a.name for a in agents),
+    )

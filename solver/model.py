@@ -1,0 +1,389 @@
+"""The market model: agents with linear dynamics and quadratic utilities (Assumption 2).
+
+Agent i has dynamics x_i(t+1) = A_i x_i(t) + B_i u_i(t) (+ c_i(t) for tracking), utility
+f_i = -(x - x̄)ᵀQ_i(x - x̄) - (u - ū)ᵀR_i(u - ū), resource use h_i(u) = uᵀH_i u and excess
+supply a_i(t).  A market is a set of agents over a horizon N (``None`` for the infinite
+horizon of Section V) with an affordability threshold λ† (``price_cap``).
+
+Everything is validated once, here, when the dataclasses are built; the numerical code
+downstream may assume well-formed, finite, symmetric positive definite data.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field, replace
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from .errors import InvalidMarketError
+
+FloatArray = NDArray[np.float64]
+
+#: relative tolerance of the symmetry check ‖M − Mᵀ‖ ≤ tol·max(1, ‖M‖)
+SYMMETRY_TOL = 1e-9
+
+
+def _where(agent: str | None, name: str) -> str:
+    return f"agent '{agent}': {name}" if agent is not None else name
+
+
+def _has_bool(value: Any) -> bool:
+    if isinstance(value, (bool, np.bool_)):
+        return True
+    if isinstance(value, (list, tuple)):
+        return any(_has_bool(v) for v in value)
+    return False
+
+
+def as_array(value: Any, *, agent: str | None, name: str, ndim: int) -> FloatArray:
+    """``value`` as a finite float array of dimension ``ndim``, or an InvalidMarketError."""
+    if _has_bool(value):
+        raise InvalidMarketError(
+            f"{_where(agent, name)} must contain numbers, not booleans", agent=agent, field=name, rule="numeric"
+        )
+    try:
+        arr = np.array(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise InvalidMarketError(
+            f"{_where(agent, name)} must be a {'matrix (list of equal-length rows)' if ndim == 2 else 'list'} "
+            "of numbers",
+            agent=agent,
+            field=name,
+            rule="shape",
+        ) from None
+    if arr.ndim != ndim:
+        what = {0: "a number", 1: "a list of numbers", 2: "a matrix (list of equal-length rows)"}[ndim]
+        raise InvalidMarketError(
+            f"{_where(agent, name)} must be {what}, got an array of dimension {arr.ndim}",
+            agent=agent,
+            field=name,
+            rule="shape",
+        )
+    if not np.all(np.isfinite(arr)):
+        raise InvalidMarketError(
+            f"{_where(agent, name)} must be finite (no NaN or Inf)", agent=agent, field=name, rule="finite"
+        )
+    return arr
+
+
+def check_spd(M: FloatArray, *, agent: str | None, name: str) -> None:
+    """Raise unless M is symmetric positive definite; the message reports λ_min(M)."""
+    scale = max(1.0, float(np.max(np.abs(M))))
+    if float(np.max(np.abs(M - M.T))) > SYMMETRY_TOL * scale:
+        raise InvalidMarketError(
+            f"{_where(agent, name)} must be symmetric (max |M - Mᵀ| = {float(np.max(np.abs(M - M.T))):.3g})",
+            agent=agent,
+            field=name,
+            rule="symmetric",
+        )
+    lam_min = float(np.linalg.eigvalsh(0.5 * (M + M.T))[0])
+    if lam_min <= 0.0:
+        raise InvalidMarketError(
+            f"{_where(agent, name)} must be symmetric positive definite (smallest eigenvalue {lam_min:.6g})",
+            agent=agent,
+            field=name,
+            rule="positive_definite",
+        )
+
+
+def _square(value: Any, n: int, *, agent: str, name: str, dims: str) -> FloatArray:
+    M = as_array(value, agent=agent, name=name, ndim=2)
+    if M.shape != (n, n):
+        raise InvalidMarketError(
+            f"agent '{agent}': {name} must be {dims}×{dims} = {n}×{n}, got {M.shape[0]}×{M.shape[1]}",
+            agent=agent,
+            field=name,
+            rule="shape",
+        )
+    return M
+
+
+@dataclass(frozen=True, eq=False)
+class Agent:
+    """One agent (a building) of the market.
+
+    ``Q`` may be a d×d SPD matrix or a positive number q meaning Q = q·I (then ``q`` holds
+    it).  ``supply`` is a_i(t): one value per interval for a finite horizon; for the
+    infinite horizon a single value or a list whose last value holds for ever.
+    ``x_ref`` (x̄_i) and ``offset`` (c_i, a d-vector or one d-vector per interval) make the
+    agent a tracking agent (Section V, "Tracking Problem").
+    """
+
+    name: str
+    A: FloatArray
+    B: FloatArray
+    H: FloatArray
+    R: FloatArray
+    Q: FloatArray
+    x0: FloatArray
+    supply: FloatArray
+    x_ref: FloatArray | None = None
+    offset: FloatArray | None = None
+    q: float | None = field(default=None, init=False)
+
+    def __post_init__(self) -> None:
+        name = self.name
+        if not isinstance(name, str) or not name.strip():
+            raise InvalidMarketError("agent name must be a non-empty string", field="name", rule="required")
+        A = as_array(self.A, agent=name, name="A", ndim=2)
+        if A.shape[0] != A.shape[1] or A.shape[0] == 0:
+            raise InvalidMarketError(
+                f"agent '{name}': A must be square d×d, got {A.shape[0]}×{A.shape[1]}",
+                agent=name,
+                field="A",
+                rule="shape",
+            )
+        d = A.shape[0]
+        B = as_array(self.B, agent=name, name="B", ndim=2)
+        if B.shape[0] != d or B.shape[1] == 0:
+            raise InvalidMarketError(
+                f"agent '{name}': B must be d×m with d = {d} rows, got {B.shape[0]}×{B.shape[1]}",
+                agent=name,
+                field="B",
+                rule="shape",
+            )
+        m = B.shape[1]
+        H = _square(self.H, m, agent=name, name="H", dims="m")
+        R = _square(self.R, m, agent=name, name="R", dims="m")
+        q: float | None = None
+        if np.ndim(self.Q) == 0 and not isinstance(self.Q, (list, tuple)):
+            qv = float(as_array(self.Q, agent=name, name="q", ndim=0))
+            if qv <= 0.0:
+                raise InvalidMarketError(
+                    f"agent '{name}': q must be positive (Q = q·I must be positive definite), got {qv:g}",
+                    agent=name,
+                    field="q",
+                    rule="positive_definite",
+                )
+            q = qv
+            Q = qv * np.eye(d)
+        else:
+            Q = _square(self.Q, d, agent=name, name="Q", dims="d")
+            check_spd(Q, agent=name, name="Q")
+        check_spd(H, agent=name, name="H")
+        check_spd(R, agent=name, name="R")
+        x0 = as_array(self.x0, agent=name, name="x0", ndim=1)
+        if x0.shape != (d,):
+            raise InvalidMarketError(
+                f"agent '{name}': x0 must have d = {d} entries, got {x0.shape[0]}",
+                agent=name,
+                field="x0",
+                rule="shape",
+            )
+        supply = np.atleast_1d(as_array(self.supply, agent=name, name="supply", ndim=int(np.ndim(self.supply))))
+        if supply.ndim != 1 or supply.size == 0:
+            raise InvalidMarketError(
+                f"agent '{name}': supply must be a number or a non-empty list of numbers",
+                agent=name,
+                field="supply",
+                rule="shape",
+            )
+        x_ref = None
+        if self.x_ref is not None:
+            x_ref = as_array(self.x_ref, agent=name, name="x_ref", ndim=1)
+            if x_ref.shape != (d,):
+                raise InvalidMarketError(
+                    f"agent '{name}': x_ref must have d = {d} entries, got {x_ref.shape[0]}",
+                    agent=name,
+                    field="x_ref",
+                    rule="shape",
+                )
+        offset = None
+        if self.offset is not None:
+            offset = as_array(self.offset, agent=name, name="offset", ndim=int(np.ndim(self.offset)))
+            if not (offset.shape == (d,) or (offset.ndim == 2 and offset.shape[1] == d)):
+                raise InvalidMarketError(
+                    f"agent '{name}': offset must be a d-vector (d = {d}) or one d-vector per interval",
+                    agent=name,
+                    field="offset",
+                    rule="shape",
+                )
+        for attr, val in (("A", A), ("B", B), ("H", H), ("R", R), ("Q", Q), ("x0", x0), ("supply", supply)):
+            val.setflags(write=False)
+            object.__setattr__(self, attr, val)
+        object.__setattr__(self, "x_ref", x_ref)
+        object.__setattr__(self, "offset", offset)
+        object.__setattr__(self, "q", q)
+
+    @property
+    def d(self) -> int:
+        """State dimension d_i."""
+        return int(self.A.shape[0])
+
+    @property
+    def m(self) -> int:
+        """Input dimension m_i."""
+        return int(self.B.shape[1])
+
+    @property
+    def tracking(self) -> bool:
+        """True when the agent tracks a reference x̄ or has a known drift c(t)."""
+        return self.x_ref is not None or self.offset is not None
+
+    @property
+    def q_norm(self) -> float:
+        """‖Q_i‖₂, the quantity the shaping cap δ_max bounds."""
+        return float(self.q) if self.q is not None else float(np.linalg.eigvalsh(self.Q)[-1])
+
+    def with_q(self, q: float) -> Agent:
+        """The same agent with Q_i = q·I."""
+        return replace(self, Q=float(q))  # type: ignore[arg-type]
+
+    def with_Q(self, Q: FloatArray | float) -> Agent:
+        """The same agent with another preference matrix (or scalar)."""
+        return replace(self, Q=Q)  # type: ignore[arg-type]
+
+    def supply_over(self, horizon: int) -> FloatArray:
+        """a_i(t) for t = 0..horizon−1, the last value held for ever (infinite horizon)."""
+        s = self.supply
+        if s.size >= horizon:
+            return np.asarray(s[:horizon])
+        return np.concatenate([s, np.full(horizon - s.size, s[-1])])
+
+    def offset_over(self, horizon: int) -> FloatArray:
+        """c_i(t) for t = 0..horizon−1 as a (horizon, d) array (zeros without an offset)."""
+        if self.offset is None:
+            return np.zeros((horizon, self.d))
+        if self.offset.ndim == 1:
+            return np.broadcast_to(self.offset, (horizon, self.d)).copy()
+        c = self.offset
+        if c.shape[0] >= horizon:
+            return np.asarray(c[:horizon])
+        return np.vstack([c, np.repeat(c[-1:], horizon - c.shape[0], axis=0)])
+
+
+@dataclass(frozen=True, eq=False)
+class Market:
+    """A community market: agents, horizon N (``None`` = infinite) and threshold λ†.
+
+    Checks Assumption 1 (C(t) = Σ_i a_i(t) > 0 for every t) for a finite horizon and
+    Assumption 4 (C(t) ≥ C > 0) for the infinite one.
+    """
+
+    agents: tuple[Agent, ...]
+    horizon: int | None
+    price_cap: float | None = None
+
+    def __post_init__(self) -> None:
+        agents = tuple(self.agents)
+        if not agents:
+            raise InvalidMarketError("a market needs at least one agent", field="agents", rule="required")
+        for a in agents:
+            if not isinstance(a, Agent):
+                raise InvalidMarketError("agents must be solver.Agent instances", field="agents", rule="type")
+        names = [a.name for a in agents]
+        dup = sorted({n for n in names if names.count(n) > 1})
+        if dup:
+            raise InvalidMarketError(
+                f"agent names must be unique; repeated: {', '.join(dup)}", field="agents", rule="unique"
+            )
+        N = self.horizon
+        if N is not None:
+            if isinstance(N, bool) or not isinstance(N, (int, np.integer)) or N < 1:
+                raise InvalidMarketError(
+                    f"horizon must be a positive integer or 'infinite', got {N!r}", field="horizon", rule="range"
+                )
+            N = int(N)
+            for a in agents:
+                if a.supply.size != N:
+                    raise InvalidMarketError(
+                        f"agent '{a.name}': supply must have N = {N} values (one per interval), got {a.supply.size}",
+                        agent=a.name,
+                        field="supply",
+                        rule="length",
+                    )
+                if a.offset is not None and a.offset.ndim == 2 and a.offset.shape[0] != N:
+                    raise InvalidMarketError(
+                        f"agent '{a.name}': offset must have N = {N} rows (one d-vector per interval), "
+                        f"got {a.offset.shape[0]}",
+                        agent=a.name,
+                        field="offset",
+                        rule="length",
+                    )
+            C = np.sum([a.supply for a in agents], axis=0)
+            bad = np.flatnonzero(C <= 0.0)
+            if bad.size:
+                t = int(bad[0])
+                raise InvalidMarketError(
+                    f"Assumption 1 fails: total excess supply C(t) = Σ a_i(t) must be > 0 at every "
+                    f"interval; C({t}) = {C[t]:.6g}",
+                    field="supply",
+                    rule="assumption_1",
+                )
+        else:
+            for a in agents:
+                if a.offset is not None and a.offset.ndim != 1:
+                    raise InvalidMarketError(
+                        f"agent '{a.name}': an infinite-horizon offset must be one constant d-vector",
+                        agent=a.name,
+                        field="offset",
+                        rule="shape",
+                    )
+            L = max(a.supply.size for a in agents)
+            C = np.sum([a.supply_over(L) for a in agents], axis=0)
+            bad = np.flatnonzero(C <= 0.0)
+            if bad.size:
+                t = int(bad[0])
+                raise InvalidMarketError(
+                    f"Assumption 4 fails: total excess supply must satisfy C(t) ≥ C > 0 for every t; "
+                    f"C({t}) = {C[t]:.6g}",
+                    field="supply",
+                    rule="assumption_4",
+                )
+        cap = self.price_cap
+        if cap is not None:
+            cap_f = float(cap)
+            if not np.isfinite(cap_f) or cap_f <= 0.0:
+                raise InvalidMarketError(
+                    f"price_cap (λ†) must be a positive finite number, got {cap!r}", field="price_cap", rule="range"
+                )
+            object.__setattr__(self, "price_cap", cap_f)
+        object.__setattr__(self, "agents", agents)
+        object.__setattr__(self, "horizon", N)
+
+    @property
+    def n(self) -> int:
+        """Number of agents n."""
+        return len(self.agents)
+
+    @property
+    def infinite(self) -> bool:
+        """True for the infinite-horizon market of Section V."""
+        return self.horizon is None
+
+    def supply_matrix(self, horizon: int | None = None) -> FloatArray:
+        """a_i(t) as an (n, T) array; T = N, or ``horizon`` for an infinite market."""
+        T = self.horizon if horizon is None else horizon
+        if T is None:
+            raise ValueError("an infinite-horizon market needs an explicit horizon here")
+        return np.array([a.supply_over(T) for a in self.agents])
+
+    def total_supply(self, horizon: int | None = None) -> FloatArray:
+        """C(t) = Σ_i a_i(t) for t = 0..T−1."""
+        return np.asarray(self.supply_matrix(horizon).sum(axis=0))
+
+    def supply_floor(self) -> float:
+        """C of Assumption 4: the infimum of C(t) over all t (infinite horizon)."""
+        L = max(a.supply.size for a in self.agents)
+        return float(np.min(np.sum([a.supply_over(L) for a in self.agents], axis=0)))
+
+    def with_agents(self, agents: Sequence[Agent]) -> Market:
+        """The same market with other agents."""
+        return replace(self, agents=tuple(agents))
+
+    def with_uniform_q(self, q: float) -> Market:
+        """The market with every Q_i = q·I (the corner of (0, δ]ⁿ used by Algorithm 1)."""
+        return self.with_agents([a.with_q(q) for a in self.agents])
+
+    def with_q(self, qs: Sequence[float]) -> Market:
+        """The market with Q_i = q_i·I for the given q_i."""
+        if len(qs) != self.n:
+            raise ValueError("one q per agent")
+        return self.with_agents([a.with_q(q) for a, q in zip(self.agents, qs, strict=True)])
+
+    def with_price_cap(self, price_cap: float | None) -> Market:
+        """The same market with another λ†."""
+        return replace(self, price_cap=price_cap)

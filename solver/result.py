@@ -1,0 +1,247 @@
+"""Results as data: prices, schedules, welfare, solver status, residuals and timings.
+
+Sign convention of prices (written once, used everywhere): ``prices[t]`` is λ*_t ≥ 0, the
+Lagrange multiplier of the balance constraint Σ_i e_i(t) = 0 in the social-welfare
+maximisation (eq. ``opt_social_DLD_1``), equivalently of Σ_i h_i(u_i(t)) ≤ C(t) in
+Lemma 5's form, with the Lagrangian written as  welfare − Σ_t λ_t (Σ_i h_i(t) − C(t)).
+It is the marginal welfare of one more unit of supply at interval t, in currency per unit
+of resource (currency/kWh in the community microgrid).  An agent that sells e_i(t) > 0
+receives λ*_t e_i(t); a buyer (e_i(t) < 0) pays.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from .model import FloatArray
+
+
+@dataclass(frozen=True)
+class KKTResiduals:
+    """Residuals of the KKT conditions of the social-welfare problem at (U*, λ*).
+
+    ``stationarity``: max |∂L/∂u_i(t)| relative to the size of the gradient terms;
+    ``primal``: max_t (Σ h_i(t) − C(t))⁺ relative to max C; ``dual``: max_t (−λ_t)⁺
+    relative to max(1, max λ); ``complementarity``: max_t |λ_t (C(t) − Σ h_i(t))| relative
+    to max(1, max λ)·max C.  ``max`` is the largest of the four.
+    """
+
+    stationarity: float
+    primal: float
+    dual: float
+    complementarity: float
+
+    @property
+    def max(self) -> float:
+        return max(self.stationarity, self.primal, self.dual, self.complementarity)
+
+    def to_dict(self) -> dict[str, float]:
+        return {
+            "stationarity": self.stationarity,
+            "primal": self.primal,
+            "dual": self.dual,
+            "complementarity": self.complementarity,
+            "max": self.max,
+        }
+
+
+@dataclass(frozen=True)
+class EquilibriumCheck:
+    """Competitive-equilibrium certificate (Definition 1, Proposition 1).
+
+    ``best_response_gap``: max over agents and t of |u_i^BR(t) − u_i*(t)| / max(1, max|u*|),
+    where u^BR is agent i's own optimum at the prices λ* (Riccati recursion);
+    ``balance_residual``: max_t |Σ_i e_i(t)|; ``complementarity_residual``: max over t with
+    λ*_t > 0 of |C(t) − Σ_i h_i(u_i*(t))| relative to max C (Proposition 2);
+    ``payoff_gap``: max over agents of (cost_i(U*) − cost_i(U^BR)) / max(1, |cost_i(U*)|) of
+    the agent's own problem at λ* — how much an agent could gain by deviating (≥ 0).
+    """
+
+    best_response_gap: float
+    balance_residual: float
+    complementarity_residual: float
+    payoff_gap: float = 0.0
+
+    def to_dict(self) -> dict[str, float]:
+        return {
+            "best_response_gap": self.best_response_gap,
+            "payoff_gap": self.payoff_gap,
+            "balance_residual": self.balance_residual,
+            "complementarity_residual": self.complementarity_residual,
+        }
+
+
+@dataclass(frozen=True)
+class AgentOutcome:
+    """One agent's part of a clearing, in original (not deviation) variables.
+
+    ``inputs`` u_i(t) (N, m); ``states`` x_i(t) for t = 0..N (N+1, d); ``resource_use``
+    h_i(u_i(t)) (N,); ``trades`` e_i(t) of eq. ``eq_e_3`` (N,), > 0 sells; ``utility`` the
+    sum of f_i over t < N plus φ_i(x_i(N)); ``payoff`` utility + Σ_t λ*_t e_i(t).
+    """
+
+    name: str
+    inputs: FloatArray
+    states: FloatArray
+    resource_use: FloatArray
+    trades: FloatArray
+    supply: FloatArray
+    utility: float
+    payoff: float
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "u": self.inputs.tolist(),
+            "x": self.states.tolist(),
+            "e": self.trades.tolist(),
+            "h": self.resource_use.tolist(),
+            "supply": self.supply.tolist(),
+            "utility": self.utility,
+            "payoff": self.payoff,
+        }
+
+
+@dataclass(frozen=True)
+class SolverInfo:
+    """How the numbers were obtained: engine, status, iterations and wall time."""
+
+    engine: str
+    status: str
+    iterations: int
+    seconds: float
+    detail: dict[str, Any] = field(default_factory=dict)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "engine": self.engine,
+            "status": self.status,
+            "iterations": self.iterations,
+            "seconds": self.seconds,
+            **self.detail,
+        }
+
+
+@dataclass(frozen=True)
+class ClearingResult:
+    """The competitive equilibrium (λ*, U*, E*) of a market over N intervals.
+
+    ``prices``: λ*_t ≥ 0 for t = 0..N−1 (see the module docstring for the sign
+    convention); ``demand`` Σ_i h_i(t); ``supply`` C(t); ``binding`` where the balance
+    binds (λ*_t > 0 or demand = supply).
+    """
+
+    prices: FloatArray
+    agents: tuple[AgentOutcome, ...]
+    welfare: float
+    demand: FloatArray
+    supply: FloatArray
+    binding: NDArray[np.bool_]
+    kkt: KKTResiduals
+    equilibrium: EquilibriumCheck
+    solver: SolverInfo
+    price_cap: float | None = None
+    infinite: dict[str, Any] | None = None
+
+    @property
+    def horizon(self) -> int:
+        return int(self.prices.shape[0])
+
+    @property
+    def max_price(self) -> float:
+        return float(np.max(self.prices))
+
+    @property
+    def argmax_t(self) -> int:
+        return int(np.argmax(self.prices))
+
+    @property
+    def kkt_residual(self) -> float:
+        return self.kkt.max
+
+    def agent(self, name: str) -> AgentOutcome:
+        for a in self.agents:
+            if a.name == name:
+                return a
+        raise KeyError(name)
+
+    @property
+    def within_cap(self) -> bool | None:
+        """max_t λ*_t ≤ λ† up to the solver's accuracy (None without a λ†)."""
+        if self.price_cap is None:
+            return None
+        return self.max_price <= self.price_cap * (1.0 + 1e-4) + 1e-9
+
+    def to_dict(self) -> dict[str, Any]:
+        out: dict[str, Any] = {
+            "prices": self.prices.tolist(),
+            "max_price": self.max_price,
+            "argmax_t": self.argmax_t,
+            "price_cap": self.price_cap,
+            "within_cap": self.within_cap,
+            "demand": self.demand.tolist(),
+            "supply": self.supply.tolist(),
+            "binding": [bool(b) for b in self.binding],
+            "welfare": self.welfare,
+            "agents": {a.name: a.to_dict() for a in self.agents},
+            "equilibrium": self.equilibrium.to_dict(),
+            "kkt": self.kkt.to_dict(),
+            "solver": self.solver.to_dict(),
+        }
+        if self.infinite is not None:
+            out.update(self.infinite)
+        return out
+
+
+@dataclass(frozen=True)
+class ShapingResult:
+    """A shaping cap δ_max on ‖Q_i‖₂ (Theorems 2, 3 or Algorithm 1).
+
+    For ``method == "bisection"``: ``lambda_bar`` is λ̄*(δ_max) of eq. (52), ``bracket`` the
+    final [b_k, d_k], ``trace`` the (L_k, λ_k) pairs; δ_max is b_k, the largest δ verified
+    to give λ̄* ≤ λ†.
+    """
+
+    delta_max: float
+    method: str
+    price_cap: float
+    lambda_bar: float | None = None
+    bracket: tuple[float, float] | None = None
+    trace: tuple[tuple[float, float], ...] = ()
+    initial_upper: float | None = None
+    seconds: float = 0.0
+    iterations: int = 0
+    detail: dict[str, Any] = field(default_factory=dict)
+
+    def to_dict(self) -> dict[str, Any]:
+        out: dict[str, Any] = {
+            "delta_max": self.delta_max,
+            "method": self.method,
+            "price_cap": self.price_cap,
+            "seconds": self.seconds,
+        }
+        if self.method == "bisection":
+            out.update(
+                {
+                    "lambda_bar": self.lambda_bar,
+                    "bracket": list(self.bracket) if self.bracket else None,
+                    "initial_upper": self.initial_upper,
+                    "steps": self.iterations,
+                    "trace": [{"L": L, "lambda": lam} for L, lam in self.trace],
+                }
+            )
+        out.update(self.detail)
+        return out
+
+
+@dataclass(frozen=True)
+class CapCheck:
+    """Whether a submitted preference satisfies the cap: ‖Q_i‖₂ ≤ δ_max."""
+
+    accepted: bool
+    value: float
+    cap: float
+    reason: str

@@ -1,0 +1,130 @@
+"""Backward Riccati recursion for each agent's own problem at given prices (numpy only).
+
+At prices λ agent i solves the LQR problem of eq. ``opt_DLTD_2_3`` (in deviation form,
+see :mod:`solver.lq`):
+
+    minimise Σ_t x(t)ᵀQ x(t) + u(t)ᵀ(R + λ_t H) u(t) + 2 λ_t g(t)ᵀu(t) + x(T)ᵀQ_T x(T)
+    s.t.     x(t+1) = A x(t) + B u(t).
+
+With V_t(x) = xᵀP_t x + 2 p_tᵀx + const, P_T = Q_T, p_T = 0 and
+S_t = R + λ_t H + BᵀP_{t+1}B, the optimal input is u(t) = K_t x(t) + k_t with
+
+    K_t = −S_t⁻¹ BᵀP_{t+1}A,        k_t = −S_t⁻¹ (Bᵀp_{t+1} + λ_t g(t)),
+    P_t = Q + AᵀP_{t+1}A + AᵀP_{t+1}B K_t  (eq. ``eq_p``),   p_t = Aᵀp_{t+1} + AᵀP_{t+1}B k_t.
+
+Every function works on a :class:`solver.lq.Group`, vectorised over its k agents.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .lq import Group, LQProblem
+from .model import FloatArray
+
+
+@dataclass(frozen=True, eq=False)
+class Gains:
+    """Feedback gains of one group: u(t) = K[t] x(t) + k[t]; P, p the value-function terms."""
+
+    K: FloatArray  # (k, T, m, d)
+    kff: FloatArray  # (k, T, m)
+    P: FloatArray  # (k, T+1, d, d)
+    p: FloatArray  # (k, T+1, d)
+    S: FloatArray  # (k, T, m, m) the stage Hessians S_t (SPD)
+
+
+def backward(group: Group, lam: FloatArray) -> Gains:
+    """The gains K_t, k_t and Riccati matrices P_t of eq. ``eq_p`` for prices λ (length T)."""
+    T = lam.shape[0]
+    k, d, m = group.k, group.d, group.m
+    A, B = group.A, group.B
+    At = np.swapaxes(A, 1, 2)
+    Bt = np.swapaxes(B, 1, 2)
+    K = np.empty((k, T, m, d))
+    kff = np.empty((k, T, m))
+    P = np.empty((k, T + 1, d, d))
+    p = np.zeros((k, T + 1, d))
+    S_all = np.empty((k, T, m, m))
+    P[:, T] = group.QT
+    linear = group.has_linear
+    for t in range(T - 1, -1, -1):
+        Pn = P[:, t + 1]
+        BtP = Bt @ Pn  # (k, m, d)
+        S = group.R + lam[t] * group.H + BtP @ B
+        S = 0.5 * (S + np.swapaxes(S, 1, 2))
+        rhs_K = BtP @ A  # (k, m, d)
+        rhs_k = np.einsum("kmd,kd->km", Bt, p[:, t + 1])
+        if linear:
+            rhs_k = rhs_k + lam[t] * group.g[:, t]
+        L = np.linalg.cholesky(S)
+        sol = _chol_solve(L, np.concatenate([rhs_K, rhs_k[:, :, None]], axis=2))
+        K[:, t] = -sol[:, :, :d]
+        kff[:, t] = -sol[:, :, d]
+        AtPB = np.swapaxes(BtP @ A, 1, 2)  # (k, d, m) = AᵀPB
+        Pt = group.Q + At @ Pn @ A + AtPB @ K[:, t]
+        P[:, t] = 0.5 * (Pt + np.swapaxes(Pt, 1, 2))
+        p[:, t] = np.einsum("kij,kj->ki", At, p[:, t + 1]) + np.einsum("kdm,km->kd", AtPB, kff[:, t])
+        S_all[:, t] = S
+    return Gains(K=K, kff=kff, P=P, p=p, S=S_all)
+
+
+def _chol_solve(L: FloatArray, rhs: FloatArray) -> FloatArray:
+    """Solve (L Lᵀ) X = rhs for a stack of lower Cholesky factors L (k, m, m)."""
+    y = np.linalg.solve(L, rhs)
+    return np.asarray(np.linalg.solve(np.swapaxes(L, 1, 2), y))
+
+
+def rollout(group: Group, gains: Gains) -> tuple[FloatArray, FloatArray]:
+    """States x(t), t = 0..T (k, T+1, d) and inputs u(t), t < T (k, T, m) under the gains."""
+    k, d, m = group.k, group.d, group.m
+    T = gains.K.shape[1]
+    X = np.empty((k, T + 1, d))
+    U = np.empty((k, T, m))
+    X[:, 0] = group.x0
+    for t in range(T):
+        U[:, t] = np.einsum("kmd,kd->km", gains.K[:, t], X[:, t]) + gains.kff[:, t]
+        X[:, t + 1] = np.einsum("kij,kj->ki", group.A, X[:, t]) + np.einsum("kim,km->ki", group.B, U[:, t])
+    return X, U
+
+
+def best_response(problem: LQProblem, lam: FloatArray) -> list[tuple[FloatArray, FloatArray]]:
+    """Each agent's optimal (X_i, U_i) at prices λ (Definition 1 (i)), in deviation variables.
+
+    Returned in market order; X_i is (T+1, d_i), U_i is (T, m_i).
+    """
+    out: list[tuple[FloatArray, FloatArray] | None] = [None] * problem.n
+    lam = np.maximum(np.asarray(lam, dtype=np.float64), 0.0)
+    for grp in problem.groups:
+        X, U = rollout(grp, backward(grp, lam))
+        for j, i in enumerate(grp.index):
+            out[int(i)] = (X[j], U[j])
+    return [o for o in out if o is not None]
+
+
+def resource_use(group: Group, U: FloatArray) -> FloatArray:
+    """h_i(t) = (u_e + ū)ᵀH(u_e + ū) for each agent of the group, shape (k, T)."""
+    Uo = U + group.ubar
+    return np.asarray(np.einsum("kti,kij,ktj->kt", Uo, group.H, Uo))
+
+
+def costate_gradient(group: Group, X: FloatArray, U: FloatArray, lam: FloatArray) -> FloatArray:
+    """∂L/∂u(t) of the Lagrangian Σ cost + Σ_t λ_t (h(t) − ·) along (X, U), shape (k, T, m).
+
+    Zero at a KKT point of the social-welfare problem (the stationarity residual).
+    Computed with the adjoint μ_T = 2Q_T x(T), μ_t = 2Q x(t) + Aᵀμ_{t+1}.
+    """
+    T = U.shape[1]
+    At = np.swapaxes(group.A, 1, 2)
+    Bt = np.swapaxes(group.B, 1, 2)
+    mu = 2.0 * np.einsum("kij,kj->ki", group.QT, X[:, T])
+    grad = np.empty_like(U)
+    for t in range(T - 1, -1, -1):
+        Rt = group.R + lam[t] * group.H
+        grad[:, t] = (
+            2.0 * np.einsum("kij,kj->ki", Rt, U[:, t]) + 2.0 * lam[t] * group.g[:, t] + np.einsum("kmd,kd->km", Bt, mu)
+        )
+        mu = 2.0 * np.einsum("kij,kj->ki", group.Q, X[:, t]) + np.einsum("kij,kj->ki", At, mu)
+    return grad

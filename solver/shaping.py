@@ -1,0 +1,261 @@
+"""Social shaping: caps δ_max on ‖Q_i‖₂ that keep λ*_t ≤ λ† (Section IV).
+
+* Theorem 2 (quadratic programming) and Theorem 3 (dynamic programming): closed-form sets
+  of admissible δ_max; both are linear in δ, so δ_max is a minimum of ratios.
+* Algorithm 1: bisection on λ̄*(δ) = max_{q ∈ (0, δ]ⁿ} max_t λ*_t (eq. 52), evaluated as the
+  paper does at the corner q_i = δ.  :func:`corner_check` searches the box for prices above
+  the corner's.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+
+import numpy as np
+
+from .errors import InvalidMarketError, SolverError
+from .model import FloatArray, Market
+from .result import CapCheck, ShapingResult
+
+METHODS = ("bisection", "theorem2", "theorem3")
+
+
+def _constants(market: Market) -> tuple[float, float, float, float]:
+    """(α, β, γ, ρ) of Assumption 3: max‖A_i‖, max‖B_i‖, max‖x_i(0)‖, min λ_min(H_i)."""
+    alpha = max(float(np.linalg.norm(a.A, 2)) for a in market.agents)
+    beta = max(float(np.linalg.norm(a.B, 2)) for a in market.agents)
+    gamma = max(float(np.linalg.norm(a.x0)) for a in market.agents)
+    rho = min(float(np.linalg.eigvalsh(a.H)[0]) for a in market.agents)
+    return alpha, beta, gamma, rho
+
+
+def _require_finite(market: Market, method: str) -> tuple[int, float, FloatArray]:
+    if market.infinite or market.horizon is None:
+        raise InvalidMarketError(
+            f"{method} applies to a finite horizon; this market is infinite", field="horizon", rule="finite_horizon"
+        )
+    if market.price_cap is None:
+        raise InvalidMarketError("shaping needs the price threshold λ† (price_cap)", field="price_cap", rule="required")
+    if any(a.tracking for a in market.agents) and method != "bisection":
+        raise InvalidMarketError(
+            f"{method} is stated for regulation markets (x̄ = 0, no offset); use bisection for tracking agents",
+            field="method",
+            rule="regulation_only",
+        )
+    return market.horizon, market.price_cap, market.total_supply()
+
+
+def theorem2_bound(market: Market) -> ShapingResult:
+    """δ_max from Theorem 2's set S*: the largest δ with, for every k ∈ T,
+
+    δ Σ_{t=k+1}^{N} [γ α^{2t−k−1} + β Σ_{j=0, j≠k}^{t−1} √(C(j)/ρ) α^{2t−j−k−2}] ≤ √(C(k)ρ) λ† / (nβ).
+    """
+    return _closed_form(market, "theorem2")
+
+
+def theorem3_bound(market: Market) -> ShapingResult:
+    """δ_max from Theorem 3's set: for k = 0, δ Σ_{t=1}^{N} γ α^{2t−1} ≤ √(C(0)ρ) λ†/(nβ); for k ≥ 1,
+
+    δ Σ_{t=k+1}^{N} [γ α^{2t−k−1} + β Σ_{j=0}^{k−1} √(C(j)/ρ) α^{2t−j−k−2}] ≤ √(C(k)ρ) λ† / (nβ).
+    """
+    return _closed_form(market, "theorem3")
+
+
+def _closed_form(market: Market, method: str) -> ShapingResult:
+    t0 = time.perf_counter()
+    N, cap, C = _require_finite(market, method)
+    alpha, beta, gamma, rho = _constants(market)
+    n = market.n
+    root = np.sqrt(C / rho)
+    coeff = np.zeros(N)
+    for k in range(N):
+        s = 0.0
+        for t in range(k + 1, N + 1):
+            s += gamma * alpha ** (2 * t - k - 1)
+            js = [j for j in range(t) if j != k] if method == "theorem2" else list(range(min(k, t)))
+            s += beta * sum(root[j] * alpha ** (2 * t - j - k - 2) for j in js)
+        coeff[k] = s
+    rhs = np.sqrt(C * rho) * cap / (n * beta)
+    with np.errstate(divide="ignore"):
+        ratios = np.where(coeff > 0, rhs / np.where(coeff > 0, coeff, 1.0), np.inf)
+    k_star = int(np.argmin(ratios))
+    return ShapingResult(
+        delta_max=float(ratios[k_star]),
+        method=method,
+        price_cap=cap,
+        seconds=time.perf_counter() - t0,
+        detail={
+            "binding_interval": k_star,
+            "constants": {"alpha": alpha, "beta": beta, "gamma": gamma, "rho": rho},
+            "per_interval": ratios.tolist(),
+        },
+    )
+
+
+PriceFn = Callable[[Market], float]
+
+
+def _default_max_price(engine: str | None) -> PriceFn:
+    from .clearing import clear
+
+    def f(m: Market) -> float:
+        return clear(m, engine=engine).max_price
+
+    return f
+
+
+def bisection(
+    market: Market,
+    *,
+    initial_upper: float = 1.0,
+    steps: int = 30,
+    tol: float | None = None,
+    max_doublings: int = 60,
+    engine: str | None = None,
+    progress: Callable[[int, int, float, float, float, float], None] | None = None,
+    max_price: PriceFn | None = None,
+) -> ShapingResult:
+    """Algorithm 1: bisection on λ̄*(δ) (eq. 52) with all q_i = δ.
+
+    Starts from d_ϱ = ``initial_upper``, doubled until λ̄*(d_ϱ) > λ† (at most
+    ``max_doublings`` times), then runs ``steps`` bisection steps (or stops when the bracket
+    is narrower than ``tol``·d_ϱ).  δ_max is the lower end b_k of the final bracket: the
+    largest δ at which λ̄* ≤ λ† was verified.  ``progress(k, K, b, d, L, λ)`` is called after
+    each step.
+    """
+    t0 = time.perf_counter()
+    _, cap, _ = _require_finite(market, "bisection")
+    if not (np.isfinite(initial_upper) and initial_upper > 0):
+        raise InvalidMarketError(
+            f"initial_upper (d_ϱ) must be a positive number, got {initial_upper!r}", field="initial_upper", rule="range"
+        )
+    if steps < 1:
+        raise InvalidMarketError(f"steps must be ≥ 1, got {steps}", field="steps", rule="range")
+    price = max_price or _default_max_price(engine)
+
+    def lam_bar(delta: float) -> float:
+        return price(market.with_uniform_q(delta))
+
+    d = float(initial_upper)
+    top = lam_bar(d)
+    doublings = 0
+    while top <= cap:
+        if doublings >= max_doublings:
+            raise SolverError(
+                f"λ̄*(δ) stays ≤ λ† = {cap:g} up to δ = {d:g}: the price never exceeds the threshold, "
+                "so no finite cap is needed"
+            )
+        d *= 2.0
+        top = lam_bar(d)
+        doublings += 1
+    d0 = d
+    b = 0.0
+    lam_b: float | None = None
+    trace: list[tuple[float, float]] = []
+    k = 0
+    for k in range(1, steps + 1):
+        L = 0.5 * (b + d)
+        lam_k = lam_bar(L)
+        trace.append((L, lam_k))
+        if lam_k > cap:
+            d = L
+        elif lam_k < cap:
+            b, lam_b = L, lam_k
+        else:
+            b = d = L
+            lam_b = lam_k
+        if progress is not None:
+            progress(k, steps, b, d, L, lam_k)
+        if b == d or (tol is not None and (d - b) <= tol * d0):
+            break
+    if lam_b is None:
+        raise SolverError(
+            f"bisection found no δ in (0, {d0:g}) with λ̄*(δ) ≤ λ† = {cap:g} after {k} steps; increase steps"
+        )
+    return ShapingResult(
+        delta_max=b,
+        method="bisection",
+        price_cap=cap,
+        lambda_bar=lam_b,
+        bracket=(b, d),
+        trace=tuple(trace),
+        initial_upper=d0,
+        seconds=time.perf_counter() - t0,
+        iterations=k,
+        detail={"lambda_bar_initial_upper": top, "doublings": doublings},
+    )
+
+
+def delta_max(market: Market, method: str = "bisection", **options: object) -> ShapingResult:
+    """δ_max by ``"bisection"`` (Algorithm 1), ``"theorem2"`` or ``"theorem3"``."""
+    if method == "theorem2":
+        return theorem2_bound(market)
+    if method == "theorem3":
+        return theorem3_bound(market)
+    if method == "bisection":
+        return bisection(market, **options)  # type: ignore[arg-type]
+    raise InvalidMarketError(
+        f"unknown shaping method '{method}'; choose one of {', '.join(METHODS)}", field="method", rule="choice"
+    )
+
+
+def corner_check(
+    market: Market,
+    delta: float,
+    *,
+    samples: int = 20,
+    seed: int = 0,
+    engine: str | None = None,
+) -> dict[str, object]:
+    """Is the corner q = δ·1 the worst case of eq. (52) on (0, δ]ⁿ?
+
+    Evaluates max_t λ*_t at the corner, at each coordinate point (one q_i = δ, the rest
+    small) and at ``samples`` random points of the box, and reports the worst found.
+    """
+    price = _default_max_price(engine)
+    n = market.n
+    rng = np.random.default_rng(seed)
+    corner = price(market.with_uniform_q(delta))
+    points: list[FloatArray] = []
+    for i in range(n):  # coordinate-wise: one agent at the cap, the others at δ/100
+        q = np.full(n, delta / 100.0)
+        q[i] = delta
+        points.append(q)
+        q2 = np.full(n, delta)  # the corner with one agent lowered
+        q2[i] = delta / 100.0
+        points.append(q2)
+    points.extend(rng.uniform(delta * 1e-3, delta, size=(samples, n)))
+    worst_q = np.full(n, delta)
+    worst = corner
+    for q in points:
+        v = price(market.with_q(q.tolist()))
+        if v > worst:
+            worst, worst_q = v, q
+    return {
+        "delta": delta,
+        "corner_max_price": corner,
+        "worst_max_price": worst,
+        "worst_q": worst_q.tolist(),
+        "points_evaluated": len(points) + 1,
+        "corner_is_worst": bool(worst <= corner * (1 + 1e-6)),
+    }
+
+
+def check_cap(delta_max: float, *, q: float | None = None, Q: FloatArray | None = None) -> CapCheck:
+    """Accept or reject a submitted preference against the cap: ‖Q_i‖₂ ≤ δ_max (q for Q = q·I)."""
+    if (q is None) == (Q is None):
+        raise ValueError("give exactly one of q or Q")
+    if q is not None:
+        value = float(q)
+        what = "q"
+    else:
+        value = float(np.linalg.norm(np.asarray(Q, dtype=float), 2))
+        what = "‖Q‖₂"
+    ok = value <= delta_max
+    reason = (
+        f"{what} = {value:.6g} is within the cap δ_max = {delta_max:.6g}"
+        if ok
+        else f"{what} = {value:.6g} exceeds the shaping cap δ_max = {delta_max:.6g}"
+    )
+    return CapCheck(accepted=ok, value=value, cap=float(delta_max), reason=reason)

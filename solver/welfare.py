@@ -1,0 +1,118 @@
+"""The social-welfare problem (eq. ``opt_social_DLD_1``) in cvxpy + Clarabel: the reference path.
+
+By Lemma 5 the trades can be eliminated, and the problem is the convex QCQP
+
+    minimise  Σ_i [ Σ_{t<T} x_iᵀQ_i x_i + u_iᵀR_i u_i + x_i(T)ᵀQ_T,i x_i(T) ]
+    s.t.      x_i(t+1) = A_i x_i(t) + B_i u_i(t),     x_i(0) given,
+              Σ_i ‖L_iᵀ(u_i(t) + ū_i(t))‖² ≤ C(t)      (one second-order cone per t),
+
+in deviation variables (:mod:`solver.lq`), with H_i = L_i L_iᵀ.  λ*_t is the dual value of
+the t-th cone constraint (see :mod:`solver.result` for the sign convention).  All agents
+are stacked into sparse block-diagonal matrices so the build is vectorised.
+"""
+
+from __future__ import annotations
+
+import time
+import warnings
+from dataclasses import dataclass
+
+import cvxpy as cp
+import numpy as np
+import scipy.sparse as sp
+
+from .errors import NumericalError, SolverError
+from .lq import LQProblem
+from .model import FloatArray
+
+
+@dataclass(frozen=True, eq=False)
+class WelfareSolution:
+    """Primal (X_i, U_i per agent, deviation variables), prices and Clarabel's report."""
+
+    states: list[FloatArray]
+    inputs: list[FloatArray]
+    prices: FloatArray
+    status: str
+    iterations: int
+    seconds: float
+    setup_seconds: float
+
+
+def _blocks(problem: LQProblem, attr: str, chol: bool) -> sp.csr_matrix:
+    mats: list[FloatArray] = [np.zeros((0, 0))] * problem.n
+    for g in problem.groups:
+        M = getattr(g, attr)
+        if chol:
+            M = np.linalg.cholesky(M)
+        for j, i in enumerate(g.index):
+            mats[int(i)] = M[j]
+    return sp.block_diag(mats, format="csr")
+
+
+def _stack_rows(problem: LQProblem, attr: str) -> FloatArray:
+    """Concatenate a per-agent (k, ...) attribute over agents in market order along the last axis."""
+    parts: list[FloatArray] = [np.zeros(0)] * problem.n
+    for g in problem.groups:
+        M = getattr(g, attr)
+        for j, i in enumerate(g.index):
+            parts[int(i)] = M[j]
+    return np.concatenate(parts, axis=-1)
+
+
+def solve_welfare(problem: LQProblem, *, verbose: bool = False) -> WelfareSolution:
+    """Solve the social-welfare QCQP with Clarabel; raise NumericalError unless optimal."""
+    t0 = time.perf_counter()
+    T = problem.T
+    A = _blocks(problem, "A", chol=False)
+    B = _blocks(problem, "B", chol=False)
+    LQ = _blocks(problem, "Q", chol=True)
+    LQT = _blocks(problem, "QT", chol=True)
+    LR = _blocks(problem, "R", chol=True)
+    LH = _blocks(problem, "H", chol=True)
+    D, M = A.shape[0], B.shape[1]
+    x0 = _stack_rows(problem, "x0")
+    ubar = _stack_rows(problem, "ubar")  # (T, M)
+    W = ubar @ LH  # constant part of Lᵀ(u + ū), row form
+    X = cp.Variable((T + 1, D))
+    U = cp.Variable((T, M))
+    cons = [X[0] == x0, X[1:] == X[:-1] @ A.T + U @ B.T]
+    balance = [cp.sum_squares(U[t] @ LH + W[t]) <= problem.supply[t] for t in range(T)]
+    objective = cp.sum_squares(X[:-1] @ LQ) + cp.sum_squares(U @ LR) + cp.sum_squares(X[T] @ LQT)
+    prob = cp.Problem(cp.Minimize(objective), cons + balance)
+    setup = time.perf_counter() - t0
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            prob.solve(solver=cp.CLARABEL, verbose=verbose)
+    except cp.error.SolverError as exc:  # pragma: no cover - depends on Clarabel internals
+        raise NumericalError(f"Clarabel failed: {exc}", status="solver_error") from exc
+    except Exception as exc:  # pragma: no cover - never leak foreign exceptions
+        raise SolverError(f"cvxpy failed: {exc}") from exc
+    status = str(prob.status)
+    if status != cp.OPTIMAL:
+        raise NumericalError(
+            f"the social-welfare problem did not solve to optimality: Clarabel status '{status}'", status=status
+        )
+    stats = prob.solver_stats
+    iters = int(stats.num_iters) if stats is not None and stats.num_iters is not None else -1
+    Xv = np.asarray(X.value)
+    Uv = np.asarray(U.value)
+    lam = np.array([float(np.ravel(c.dual_value)[0]) for c in balance])
+    states, inputs = [], []
+    xoff = uoff = 0
+    for i in range(problem.n):
+        g = next(g for g in problem.groups if i in g.index)
+        states.append(Xv[:, xoff : xoff + g.d])
+        inputs.append(Uv[:, uoff : uoff + g.m])
+        xoff += g.d
+        uoff += g.m
+    return WelfareSolution(
+        states=states,
+        inputs=inputs,
+        prices=lam,
+        status=status,
+        iterations=iters,
+        seconds=time.perf_counter() - t0,
+        setup_seconds=setup,
+    )
