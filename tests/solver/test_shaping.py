@@ -1,0 +1,88 @@
+"""Social shaping: closed-form bounds are safe, Algorithm 1 is tight, the cap check decides."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import solver
+from solver.shaping import bisection
+from tests.solver.markets import random_market
+
+
+@pytest.fixture(scope="module")
+def market(paper_finite_path: Path) -> solver.Market:
+    return solver.load_market(paper_finite_path)
+
+
+@pytest.mark.parametrize("method", ["theorem2", "theorem3"])
+def test_delta_max_closed_form_is_safe(market: solver.Market, method: str) -> None:
+    """Theorems 2 and 3: every Q_i with ‖Q_i‖ ≤ δ_max keeps λ*_t ≤ λ†."""
+    r = solver.delta_max(market, method=method)
+    assert r.delta_max > 0
+    assert solver.clear(market.with_uniform_q(r.delta_max)).max_price <= 20.0
+    rng = np.random.default_rng(1)
+    for _ in range(3):
+        assert solver.clear(market.with_q(rng.uniform(0, r.delta_max, 3).tolist())).max_price <= 20.0
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_delta_max_theorem3_bound_holds_on_random_markets(seed: int) -> None:
+    m = random_market(seed, n=3, N=5, price_cap=5.0)
+    for method in ("theorem2", "theorem3"):
+        r = solver.delta_max(m, method=method)
+        assert solver.clear(m.with_uniform_q(r.delta_max)).max_price <= 5.0
+
+
+def test_delta_max_bisection_is_tight(market: solver.Market) -> None:
+    """Theorem 4: λ̄*(δ_max) = λ†; slightly above δ_max the price exceeds λ†."""
+    r = solver.delta_max(market, method="bisection", steps=25)
+    assert r.lambda_bar == pytest.approx(20.0, rel=1e-4)
+    assert solver.clear(market.with_uniform_q(r.delta_max * 1.01)).max_price > 20.0
+    # the trace is monotone in the sense of Lemma 2: larger L never gives a smaller price
+    pts = sorted(r.trace)
+    prices = [lam for _, lam in pts]
+    assert all(b >= a - 1e-6 * max(1.0, a) for a, b in zip(prices, prices[1:], strict=False))
+
+
+def test_delta_max_bisection_grows_initial_upper(market: solver.Market) -> None:
+    r = solver.delta_max(market, method="bisection", initial_upper=0.001, steps=20)
+    assert r.initial_upper is not None and r.initial_upper > 0.024
+    assert r.detail["doublings"] >= 5
+    assert r.delta_max == pytest.approx(0.024, abs=2e-4)
+
+
+def test_delta_max_bisection_errors_when_price_never_exceeds_cap(market: solver.Market) -> None:
+    huge = market.with_price_cap(1e12)
+    with pytest.raises(solver.SolverError, match="never exceeds"):
+        bisection(huge, max_doublings=3)
+
+
+def test_delta_max_rejects_unknown_method(market: solver.Market) -> None:
+    with pytest.raises(solver.InvalidMarketError, match="unknown shaping method"):
+        solver.delta_max(market, method="magic")
+
+
+def test_delta_max_needs_price_cap(market: solver.Market) -> None:
+    with pytest.raises(solver.InvalidMarketError, match="price_cap"):
+        solver.delta_max(market.with_price_cap(None), method="theorem3")
+
+
+def test_corner_check_paper_corner_is_worst(market: solver.Market) -> None:
+    """Eq. (52) at the corner: on the paper's example no point of the box prices higher."""
+    out = solver.corner_check(market, 0.024, samples=8)
+    assert out["corner_is_worst"] is True
+    assert out["worst_max_price"] == pytest.approx(out["corner_max_price"])
+    assert out["points_evaluated"] == 1 + 2 * 3 + 8
+
+
+def test_check_cap_accepts_and_rejects() -> None:
+    ok = solver.check_cap(0.024, q=0.02)
+    assert ok.accepted and ok.value == 0.02
+    bad = solver.check_cap(0.024, q=0.03)
+    assert not bad.accepted and "0.03" in bad.reason and "0.024" in bad.reason
+    Q = np.diag([0.01, 0.05, 0.02])
+    res = solver.check_cap(0.024, Q=Q)
+    assert not res.accepted and res.value == pytest.approx(0.05)
