@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 from pathlib import Path
 
 import numpy as np
@@ -44,7 +45,7 @@ def test_delta_max_bisection_is_tight(market: solver.Market) -> None:
     # the trace is monotone in the sense of Lemma 2: larger L never gives a smaller price
     pts = sorted(r.trace)
     prices = [lam for _, lam in pts]
-    assert all(b >= a - 1e-6 * max(1.0, a) for a, b in zip(prices, prices[1:], strict=False))
+    assert all(b >= a - 1e-6 * max(1.0, a) for a, b in itertools.pairwise(prices))
 
 
 def test_delta_max_bisection_grows_initial_upper(market: solver.Market) -> None:
