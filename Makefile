@@ -18,8 +18,8 @@ demo: $(STAMP)
 	$(BIN)/microclear demo
 
 test: $(STAMP)
-	$(BIN)/ruff check solver service tests bench migrations
-	$(BIN)/ruff format --check solver service tests bench migrations
+	$(BIN)/ruff check .
+	$(BIN)/ruff format --check .
 	$(BIN)/mypy solver service
 	$(BIN)/python -m pytest -q
 
