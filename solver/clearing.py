@@ -48,7 +48,7 @@ def clear(market: Market, *, engine: str | None = None, terminal: Sequence[Float
     are cleared by :func:`solver.infinite.clear_infinite`.
     """
     if market.infinite:
-        raise InvalidMarketError(
-            "infinite-horizon clearing is not available in this version", field="horizon", rule="finite_horizon"
-        )
+        from .infinite import clear_infinite  # infinite.py builds on solve_lq
+
+        return clear_infinite(market, engine=engine)
     return solve_lq(build(market, terminal=terminal), engine=engine, price_cap=market.price_cap)
