@@ -1,0 +1,142 @@
+"""Tracking (Section V, "Tracking Problem"): the change of variables versus the original problem.
+
+The reference here is written by hand in ORIGINAL variables x, u with cvxpy:
+
+    minimise  Σ_t (x − x̄)ᵀQ(x − x̄) + (u − ū(t))ᵀR(u − ū(t)) + (x(T) − x̄)ᵀQ_T(x(T) − x̄)
+    s.t.      x(t+1) = A x(t) + B u(t) + c(t),   Σ_i u_i(t)ᵀH_i u_i(t) ≤ C(t),
+
+and its balance duals must equal the prices the solver finds through x_e = x − x̄, u_e = u − ū.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Sequence
+
+import cvxpy as cp
+import numpy as np
+import pytest
+
+import solver
+from solver.infinite import clear_infinite, lqr_gain
+
+N = 8
+
+
+def _agents(rng: np.random.Generator, *, finite: bool) -> list[solver.Agent]:
+    a1 = solver.Agent(
+        name="room",
+        A=[[0.9]],
+        B=[[-0.4]],
+        H=[[1.0]],
+        R=[[0.2]],
+        Q=2.0,
+        x0=[27.0],
+        supply=[1.0] * N if finite else 3.0,
+        x_ref=[24.0],
+        # c(t) = (1 − a) θ_amb(t): a hot afternoon, or a constant drift for the infinite horizon
+        offset=[[0.1 * (28.0 + 6.0 * np.sin(np.pi * t / N))] for t in range(N)] if finite else [3.0],
+    )
+    A2 = np.array([[0.6, 0.3], [-0.2, 0.8]])
+    B2 = np.array([[1.0, 0.5], [0.2, 1.5]])
+    a2 = solver.Agent(
+        name="plant",
+        A=A2,
+        B=B2,
+        H=[[2.0, 0.5], [0.5, 1.0]],
+        R=np.diag([0.3, 0.5]),
+        Q=[[1.0, 0.2], [0.2, 0.5]],
+        x0=[2.0, -1.0],
+        supply=[0.5 + 0.3 * np.cos(t) for t in range(N)] if finite else 0.8,
+        x_ref=[0.5, 0.3],
+        offset=rng.uniform(-0.1, 0.1, 2).tolist(),
+    )
+    a3 = solver.Agent(
+        name="plain",
+        A=[[1.1, 0.2], [0.0, 0.7]],
+        B=[[1.0], [0.5]],
+        H=[[1.5]],
+        R=[[0.4]],
+        Q=0.5,
+        x0=[1.5, 1.0],
+        supply=[0.3] * N if finite else 0.3,
+    )
+    return [a1, a2, a3]
+
+
+def _reference_prices(market: solver.Market, T: int, terminal: Sequence[np.ndarray]) -> np.ndarray:
+    """The balance duals of the tracking market written directly in original variables."""
+    cost = 0
+    use: list[cp.Expression] = [0] * T  # type: ignore[list-item]
+    cons = []
+    for a, QT in zip(market.agents, terminal, strict=True):
+        xr = a.x_ref if a.x_ref is not None else np.zeros(a.d)
+        c = a.offset_over(T)
+        # ū(t) from x̄ = A x̄ + B ū(t) + c(t), solved here independently of solver.lq
+        ubar = np.array([np.linalg.lstsq(a.B, xr - a.A @ xr - c[t], rcond=None)[0] for t in range(T)])
+        x = cp.Variable((T + 1, a.d))
+        u = cp.Variable((T, a.m))
+        cons.append(x[0] == a.x0)
+        for t in range(T):
+            cons.append(x[t + 1] == a.A @ x[t] + a.B @ u[t] + c[t])
+            cost += cp.quad_form(x[t] - xr, a.Q) + cp.quad_form(u[t] - ubar[t], a.R)
+            use[t] = use[t] + cp.quad_form(u[t], a.H)
+        cost += cp.quad_form(x[T] - xr, QT)
+    C = market.total_supply(T)
+    balance = [use[t] <= C[t] for t in range(T)]
+    prob = cp.Problem(cp.Minimize(cost), cons + balance)
+    prob.solve(solver=cp.CLARABEL)
+    assert prob.status == cp.OPTIMAL
+    return np.array([float(np.ravel(b.dual_value)[0]) for b in balance])
+
+
+def test_tracking_finite_prices_match_original_variables() -> None:
+    market = solver.Market(agents=tuple(_agents(np.random.default_rng(1), finite=True)), horizon=N)
+    r = solver.clear(market)
+    ref = _reference_prices(market, N, [a.Q for a in market.agents])
+    assert r.max_price > 0.1  # the supply binds somewhere
+    np.testing.assert_allclose(r.prices, ref, rtol=1e-4, atol=1e-5 * max(1.0, float(ref.max())))
+    # reported schedules are in original variables: x(t+1) = A x + B u + c
+    room = r.agent("room")
+    c = market.agents[0].offset_over(N)
+    np.testing.assert_allclose(room.states[1:], room.states[:-1] * 0.9 - 0.4 * room.inputs + c, atol=1e-6)
+    np.testing.assert_allclose(room.resource_use, room.inputs[:, 0] ** 2, atol=1e-9)
+    assert r.equilibrium.best_response_gap < 1e-4
+
+
+def test_tracking_infinite_prices_match_original_variables() -> None:
+    market = solver.Market(agents=tuple(_agents(np.random.default_rng(2), finite=False)), horizon=None)
+    r = clear_infinite(market)
+    assert r.infinite is not None and r.infinite["certified"] is True
+    T = int(r.infinite["horizon_used"])
+    ref = _reference_prices(market, T, [lqr_gain(a).P for a in market.agents])
+    assert r.max_price > 0.1
+    np.testing.assert_allclose(r.prices, ref, rtol=1e-4, atol=1e-5 * max(1.0, float(ref.max())))
+    assert r.infinite["invariant_set"]["resource_offset"] > 0
+    # the tail follows u − ū = K(x − x̄)
+    assert r.infinite["feedback_gap"] < 1e-4
+
+
+def test_tracking_infinite_needs_supply_above_steady_use() -> None:
+    room = _agents(np.random.default_rng(3), finite=False)[0]
+    # room: ū = (x̄ − 0.9 x̄ − 3)/(−0.4) = 1.5, ūᵀHū = 2.25 > the supply 2.0
+    market = solver.Market(agents=(dataclasses.replace(room, supply=2.0),), horizon=None)
+    with pytest.raises(solver.InvalidMarketError, match=r"Σ a_i > Σ ū_iᵀH_iū_i") as exc:
+        clear_infinite(market)
+    assert exc.value.rule == "tracking_supply"
+
+
+def test_tracking_unreachable_reference_is_named() -> None:
+    bad = solver.Agent(
+        name="stiff",
+        A=np.eye(2) * 0.5,
+        B=[[1.0], [0.0]],
+        H=[[1.0]],
+        R=[[1.0]],
+        Q=1.0,
+        x0=[0.0, 0.0],
+        supply=[1.0, 1.0],
+        x_ref=[1.0, 1.0],
+    )
+    with pytest.raises(solver.InvalidMarketError, match="agent 'stiff'.*x_ref is not an equilibrium"):
+        solver.clear(solver.Market(agents=(bad,), horizon=2))
