@@ -138,5 +138,5 @@ def test_tracking_unreachable_reference_is_named() -> None:
         supply=[1.0, 1.0],
         x_ref=[1.0, 1.0],
     )
-    with pytest.raises(solver.InvalidMarketError, match="agent 'stiff'.*x_ref is not an equilibrium"):
+    with pytest.raises(solver.InvalidMarketError, match=r"agent 'stiff'.*x_ref is not an equilibrium"):
         solver.clear(solver.Market(agents=(bad,), horizon=2))
