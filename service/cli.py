@@ -12,6 +12,7 @@ could not produce an optimal, accurate result.
 from __future__ import annotations
 
 import argparse
+import csv
 import json
 import math
 import sys
@@ -76,25 +77,87 @@ def _print_table(result: solver.ClearingResult) -> None:
     )
 
 
+def _write_prices_csv(path: str, result: solver.ClearingResult) -> None:
+    with open(path, "w", encoding="utf-8", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["t", "price_per_kwh", "demand_kwh", "supply_kwh", "binding"])
+        for t, (p, dmd, sup, b) in enumerate(
+            zip(result.prices, result.demand, result.supply, result.binding, strict=True)
+        ):
+            w.writerow([t, repr(float(p)), repr(float(dmd)), repr(float(sup)), int(bool(b))])
+
+
+def _plot_format(path: str) -> str:
+    ext = path.rsplit(".", 1)[-1].lower() if "." in path else ""
+    if ext not in ("png", "svg"):
+        raise solver.InvalidMarketError(
+            f"--plot {path}: the file name must end in .png or .svg", field="plot", rule="format"
+        )
+    return ext
+
+
 def cmd_clear(args: argparse.Namespace) -> int:
     market = _load(args.file, args)
+    fmt = _plot_format(args.plot) if args.plot else None
     result = solver.clear(market, engine=args.engine)
     if args.json:
         print(json.dumps(result.to_dict(), allow_nan=False))
     else:
         _print_table(result)
+    if args.csv:
+        _write_prices_csv(args.csv, result)
+    if args.plot and fmt:
+        from . import plots
+
+        fig = plots.price_figure(result.prices, price_cap=result.price_cap, binding=result.binding)
+        with open(args.plot, "wb") as fh:
+            fh.write(plots.render(fig, fmt))
     return EXIT_OK
+
+
+class _Progress:
+    """A tqdm progress bar on a terminal for the bisection steps; nothing otherwise."""
+
+    def __init__(self, enabled: bool, total: int) -> None:
+        self._bar: Any = None
+        if enabled:
+            from tqdm import tqdm
+
+            self._bar = tqdm(total=total, desc="bisection", unit="step", file=sys.stderr, leave=False)
+
+    def __call__(self, k: int, total: int, b: float, d: float, L: float, lam: float) -> None:
+        if self._bar is not None:
+            self._bar.set_postfix_str(f"δ∈[{b:.6g}, {d:.6g}] λ={lam:.4g}")
+            self._bar.update(1)
+
+    def close(self) -> None:
+        if self._bar is not None:
+            self._bar.close()
 
 
 def cmd_shape(args: argparse.Namespace) -> int:
     market = _load(args.file, args)
     options: dict[str, Any] = {}
+    plot_fmt = _plot_format(args.plot) if args.plot else None
+    progress = _Progress(args.method == "bisection" and not args.json and sys.stderr.isatty(), args.steps)
     if args.method == "bisection":
         options = {"initial_upper": args.initial_upper, "steps": args.steps, "engine": args.engine}
         if args.tol is not None:
             options["tol"] = args.tol
-    result = solver.delta_max(market, method=args.method, **options)
+        options["progress"] = progress
+    try:
+        result = solver.delta_max(market, method=args.method, **options)
+    finally:
+        progress.close()
     out = result.to_dict()
+    if args.plot and plot_fmt:
+        if result.method != "bisection":
+            raise solver.InvalidMarketError("--plot needs --method bisection", field="plot", rule="method")
+        from . import plots
+
+        fig = plots.shaping_figure(result.trace, delta_max=result.delta_max, price_cap=result.price_cap)
+        with open(args.plot, "wb") as fh:
+            fh.write(plots.render(fig, plot_fmt))
     if args.corner_check:
         out["corner_check"] = solver.corner_check(market, result.delta_max, samples=args.corner_check)
     if args.json:
@@ -125,6 +188,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--engine", choices=solver.ENGINES, default=None, help="clearing engine")
     p.add_argument("--q", type=_positive_float, help="override every agent's Q_i = q·I")
     p.add_argument("--price-cap", type=_positive_float, help="override λ†")
+    p.add_argument("--plot", metavar="FILE", help="write the price plot to FILE (.png or .svg)")
+    p.add_argument("--csv", metavar="FILE", help="write the prices per interval to FILE as CSV")
     p.set_defaults(func=cmd_clear)
 
     p = sub.add_parser("shape", help="compute the shaping cap δ_max")
@@ -145,6 +210,7 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="SAMPLES",
         help="also search (0, δ_max]ⁿ for prices above the corner's",
     )
+    p.add_argument("--plot", metavar="FILE", help="plot λ̄*(δ) against δ with δ_max marked (.png or .svg)")
     p.set_defaults(func=cmd_shape)
 
     for register in _EXTRA_COMMANDS:

@@ -1,0 +1,156 @@
+"""Plots of clearing results: price trajectories, schedules and the shaping curve λ̄*(δ).
+
+matplotlib with the Agg backend, no global pyplot state (each plot builds its own Figure),
+deterministic output (fixed SVG hash salt, no dates in metadata).  Each ``*_figure``
+function returns the Figure so that tests can read the plotted data; ``render`` turns a
+Figure into SVG or PNG bytes.
+"""
+
+from __future__ import annotations
+
+import io
+from collections.abc import Iterable, Mapping, Sequence
+from datetime import datetime
+from typing import Any
+
+import matplotlib
+
+matplotlib.use("Agg", force=True)
+
+from matplotlib import rcParams
+from matplotlib.figure import Figure
+
+rcParams["svg.hashsalt"] = "microclear"
+rcParams["svg.fonttype"] = "none"
+
+FORMATS = ("svg", "png")
+_MEDIA = {"svg": "image/svg+xml", "png": "image/png"}
+
+
+def media_type(fmt: str) -> str:
+    """The HTTP media type of a plot format."""
+    return _MEDIA[fmt]
+
+
+def render(fig: Figure, fmt: str) -> bytes:
+    """The figure as SVG or PNG bytes, without timestamps (reproducible)."""
+    if fmt not in FORMATS:
+        raise ValueError(f"unknown plot format {fmt!r}; choose svg or png")
+    buf = io.BytesIO()
+    metadata: dict[str, str | None] = {"Date": None} if fmt == "svg" else {"Software": None}
+    fig.savefig(buf, format=fmt, metadata=metadata, dpi=100)
+    return buf.getvalue()
+
+
+def _x(times: Sequence[datetime] | None, n: int) -> tuple[list[Any], str]:
+    """n + 1 interval edges for n intervals (the last edge extrapolated) and the axis label."""
+    if times is None:
+        return list(range(n + 1)), "interval t"
+    edges: list[Any] = list(times[: n + 1])
+    if len(edges) == n and n > 0:
+        step = times[1] - times[0] if n > 1 else None
+        edges.append(times[-1] + step if step is not None else times[-1])
+    tz = times[0].tzname() if times and times[0].tzinfo is not None else None
+    return edges, f"interval start ({tz or 'local time'})"
+
+
+def _steps(values: Iterable[float]) -> list[float]:
+    """Values repeated at the final edge so that a post-step covers the last interval."""
+    vals = [float(v) for v in values]
+    return [*vals, vals[-1]] if vals else vals
+
+
+def price_figure(
+    prices: Sequence[float] | Any,
+    *,
+    price_cap: float | None = None,
+    binding: Sequence[bool] | Any | None = None,
+    times: Sequence[datetime] | None = None,
+    currency: str = "currency",
+    title: str = "Competitive-equilibrium price λ*_t",
+) -> Figure:
+    """λ*_t per interval as steps, λ† as a dashed line, binding intervals shaded."""
+    fig = Figure(figsize=(8, 4))
+    ax = fig.add_subplot()
+    xs, xlabel = _x(times, len(prices))
+    ax.step(xs, _steps(prices), where="post", color="tab:blue", label="price λ*_t", gid="prices")
+    if price_cap is not None:
+        ax.axhline(price_cap, color="tab:red", linestyle="--", label=f"threshold λ† = {price_cap:g}", gid="cap")
+    if binding is not None:
+        first = True
+        for i, b in enumerate(binding):
+            if b:
+                ax.axvspan(xs[i], xs[i + 1], color="tab:orange", alpha=0.15, label="supply binds" if first else None)  # type: ignore[arg-type]
+                first = False
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(f"price ({currency}/kWh)")
+    ax.set_title(title)
+    ax.set_ylim(bottom=0)
+    ax.grid(True, alpha=0.3)
+    ax.legend(loc="best")
+    if times is not None:
+        fig.autofmt_xdate()
+    fig.tight_layout()
+    return fig
+
+
+def schedule_figure(
+    agents: Mapping[str, Mapping[str, Sequence[float]]],
+    *,
+    times: Sequence[datetime] | None = None,
+) -> Figure:
+    """Each agent's energy use h_i(t) (kWh) and trade e_i(t) (kWh, > 0 sells) per interval."""
+    fig = Figure(figsize=(8, 6))
+    ax_h, ax_e = fig.subplots(2, 1, sharex=True)
+    n = len(next(iter(agents.values()))["h"]) if agents else 0
+    xs, xlabel = _x(times, n)
+    for name, data in agents.items():
+        ax_h.step(xs, _steps(data["h"]), where="post", label=name, gid=f"h:{name}")
+        ax_e.step(xs, _steps(data["e"]), where="post", label=name, gid=f"e:{name}")
+    ax_h.set_ylabel("energy use h_i (kWh)")
+    ax_e.set_ylabel("trade e_i (kWh, + sells)")
+    ax_e.axhline(0.0, color="black", linewidth=0.8)
+    ax_e.set_xlabel(xlabel)
+    ax_h.set_title("Schedules at the competitive equilibrium")
+    for ax in (ax_h, ax_e):
+        ax.grid(True, alpha=0.3)
+    if agents:
+        ax_h.legend(loc="best", fontsize="small")
+    fig.tight_layout()
+    return fig
+
+
+def shaping_figure(
+    trace: Sequence[tuple[float, float]],
+    *,
+    delta_max: float,
+    price_cap: float,
+    curve: Sequence[tuple[float, float]] | None = None,
+) -> Figure:
+    """λ̄*(δ) against δ (the bisection points, and an optional curve), λ† and δ_max marked."""
+    fig = Figure(figsize=(7, 4))
+    ax = fig.add_subplot()
+    if curve:
+        cs = sorted(curve)
+        ax.plot([c[0] for c in cs], [c[1] for c in cs], color="tab:blue", label="λ̄*(δ)", gid="curve")
+    pts = sorted(trace)
+    ax.plot(
+        [p[0] for p in pts],
+        [p[1] for p in pts],
+        "o-",
+        color="tab:green",
+        ms=4,
+        lw=1,
+        label="bisection (L_k, λ_k)",
+        gid="trace",
+    )
+    ax.set_xscale("log")
+    ax.axhline(price_cap, color="tab:red", linestyle="--", label=f"λ† = {price_cap:g}", gid="cap")
+    ax.axvline(delta_max, color="tab:purple", linestyle=":", label=f"δ_max = {delta_max:.6g}", gid="delta_max")
+    ax.set_xlabel("δ (cap on q_i)")
+    ax.set_ylabel("λ̄*(δ) = max_t λ*_t (currency/kWh)")
+    ax.set_title("Social shaping: Algorithm 1")
+    ax.grid(True, alpha=0.3)
+    ax.legend(loc="best")
+    fig.tight_layout()
+    return fig
