@@ -18,6 +18,7 @@ demo: $(STAMP)
 	$(BIN)/microclear demo
 
 test: $(STAMP)
+	scripts/ensure-services.sh
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
 	$(BIN)/mypy solver service
