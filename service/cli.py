@@ -222,6 +222,15 @@ def build_parser() -> argparse.ArgumentParser:
 _EXTRA_COMMANDS: list[Callable[[Any], None]] = []
 
 
+def _service_commands(sub: Any) -> None:
+    from service.commands import register
+
+    register(sub)
+
+
+_EXTRA_COMMANDS.append(_service_commands)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)

@@ -1,0 +1,1 @@
+"""Thin routers: parse the request, call the service layer, return its schema."""

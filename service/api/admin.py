@@ -1,0 +1,61 @@
+"""The coordinator's shaping cap: δ_max by bisection (Algorithm 1) or Theorems 2 / 3."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from fastapi import APIRouter, Response
+
+from .. import jobs
+from ..auth import Principal, authenticate
+from ..problems import MEDIA_TYPE, ProblemError
+from ..schemas import DeltaMaxRequest, JobRead, ShapingRead
+from .deps import PrincipalDep, RuntimeDep, SessionDep, TokenDep
+
+router = APIRouter(tags=["admin"])
+
+PROBLEM: dict[str, Any] = {"content": {MEDIA_TYPE: {}}}
+
+
+@router.post(
+    "/admin/communities/{community_id}/delta-max",
+    summary="Compute δ_max (admin); the bisection result becomes the community's cap",
+    responses={202: {"model": JobRead, "description": "queued; poll the Location"}, 409: PROBLEM, 422: PROBLEM},
+)
+async def compute_delta_max(
+    community_id: int, runtime: RuntimeDep, token: TokenDep, response: Response, body: DeltaMaxRequest | None = None
+) -> ShapingRead | JobRead:
+    request = body or DeltaMaxRequest()
+
+    def submit(session: Any) -> tuple[Principal, int]:
+        p = authenticate(session, token, runtime.admin_token)
+        return p, jobs.submit_delta_max(session, p, community_id, request)
+
+    principal, job_id = await runtime.run(submit)
+    runtime.wake_worker()
+    done = await runtime.wait_for_job(job_id) if request.wait else False
+    if not done:
+        response.status_code = 202
+        response.headers["Location"] = f"/jobs/{job_id}"
+        return await runtime.run(lambda s: jobs.read_job(s, principal, job_id))
+    status, shaping, error = await runtime.run(lambda s: jobs.job_outcome(s, job_id))
+    if shaping is None:
+        e = error or {}
+        raise ProblemError(
+            int(e.get("status", 500)),
+            str(e.get("type", "")).rsplit("/", 1)[-1] or "internal",
+            str(e.get("detail", f"the δ_max job {status}")),
+            **{k: v for k, v in e.items() if k not in ("type", "title", "status", "detail")},
+            job_id=job_id,
+        )
+    return shaping
+
+
+@router.get("/admin/communities/{community_id}/delta-max", summary="The latest δ_max (admin)")
+def latest_delta_max(community_id: int, session: SessionDep, p: PrincipalDep) -> ShapingRead:
+    return jobs.latest_delta_max(session, p, community_id)
+
+
+@router.get("/jobs/{job_id}", summary="A solver job (admin)")
+def get_job(job_id: int, session: SessionDep, p: PrincipalDep) -> JobRead:
+    return jobs.read_job(session, p, job_id)

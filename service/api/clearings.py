@@ -1,0 +1,82 @@
+"""POST /clear and the clearing runs."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from fastapi import APIRouter, Response
+from starlette.concurrency import run_in_threadpool
+
+from .. import jobs
+from ..auth import authenticate
+from ..problems import MEDIA_TYPE, ProblemError
+from ..schemas import ClearRequest, ReplayRead, RunRead
+from .deps import PrincipalDep, RuntimeDep, SessionDep, TokenDep
+
+router = APIRouter(tags=["clearing"])
+
+PROBLEM: dict[str, Any] = {"content": {MEDIA_TYPE: {}}}
+
+
+@router.post(
+    "/clear",
+    summary="Clear a community (admin or any of its agents)",
+    responses={
+        202: {"model": RunRead, "description": "queued; poll the Location"},
+        409: PROBLEM,
+        422: PROBLEM,
+        503: PROBLEM,
+    },
+)
+async def clear(body: ClearRequest, runtime: RuntimeDep, token: TokenDep, response: Response) -> RunRead:
+    """Queue a clearing with every agent's latest forecast; by default wait for it (200).
+
+    With ``"wait": false`` (or when the run takes longer than the wait timeout) answer 202
+    with ``Location: /clearings/{id}``.  A run that fails answers with its problem
+    (409 / 422 / 503) and the run's id.
+    """
+
+    def submit(session: Any) -> tuple[Any, int, int]:
+        p = authenticate(session, token, runtime.admin_token)
+        return (p, *jobs.submit_clear(session, p, body.community_id))
+
+    principal, run_id, job_id = await runtime.run(submit)
+    runtime.wake_worker()
+    location = f"/clearings/{run_id}"
+    done = await runtime.wait_for_job(job_id) if body.wait else False
+    run = await runtime.run(lambda s: jobs.read_run(s, principal, run_id))
+    if not done:
+        response.status_code = 202
+        response.headers["Location"] = location
+        return run
+    if run.status == "failed" and run.failure:
+        f = run.failure
+        raise ProblemError(
+            int(f.get("status", 500)),
+            str(f.get("type", "")).rsplit("/", 1)[-1] or "internal",
+            str(f.get("detail", "the clearing failed")),
+            **{k: v for k, v in f.items() if k not in ("type", "title", "status", "detail")},
+            run_id=run_id,
+            location=location,
+        )
+    response.headers["Location"] = location
+    return run
+
+
+@router.get("/clearings/{run_id}", summary="A clearing run (admin or agents of its community)")
+def get_clearing(run_id: int, session: SessionDep, p: PrincipalDep) -> RunRead:
+    return jobs.read_run(session, p, run_id)
+
+
+@router.get("/clearings/{run_id}/snapshot", summary="The exact inputs a run solved (admin)")
+def get_snapshot(run_id: int, session: SessionDep, p: PrincipalDep) -> dict[str, Any]:
+    return jobs.run_snapshot(session, p, run_id)
+
+
+@router.get("/clearings/{run_id}/replay", summary="Re-solve a run from its snapshot alone and compare (admin)")
+async def replay(run_id: int, runtime: RuntimeDep, token: TokenDep) -> ReplayRead:
+    def frozen(session: Any) -> tuple[int, str, dict[str, Any], list[float]]:
+        return jobs.replay_run(session, authenticate(session, token, runtime.admin_token), run_id)
+
+    values = await runtime.run(frozen)
+    return await run_in_threadpool(jobs.replay_read, *values)

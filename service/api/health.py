@@ -1,0 +1,23 @@
+"""Liveness and readiness."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter
+from starlette.concurrency import run_in_threadpool
+
+from ..db import current_revision
+from ..schemas import Health
+from .deps import RuntimeDep
+
+router = APIRouter(tags=["health"])
+
+
+@router.get("/healthz", summary="The service is up and its database answers")
+async def healthz(runtime: RuntimeDep) -> Health:
+    revision = await run_in_threadpool(current_revision, runtime.engine)
+    return Health(
+        status="ok",
+        database=runtime.engine.url.render_as_string(hide_password=True),
+        revision=revision,
+        worker=runtime.worker is not None,
+    )

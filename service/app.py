@@ -1,0 +1,67 @@
+"""The FastAPI application factory.  The engine and the worker are built in the lifespan."""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+
+from fastapi import FastAPI
+
+from .api import admin, clearings, communities, errors, health
+from .config import Settings
+from .db import make_engine, make_session_factory, require_migrated
+from .runtime import JobNotifier, Runtime
+from .worker import Worker
+
+log = logging.getLogger("microclear")
+
+DESCRIPTION = """\
+Competitive-equilibrium market clearing for community microgrids (Salehi et al.).
+
+Authenticate with `Authorization: Bearer <token>`: the coordinator's admin token, an
+agent's token (returned once when it registers) or a community's enrollment key (returned
+once when the community is created; it may only register agents).  Errors are RFC 9457
+`application/problem+json` with a stable `type`.
+"""
+
+
+def create_app(settings: Settings | None = None) -> FastAPI:
+    """The app for ``settings`` (default: from the environment).  Needs an admin token."""
+    settings = settings or Settings()
+    if settings.admin_token is None or not settings.admin_token.get_secret_value():
+        raise ValueError("set MICROCLEAR_ADMIN_TOKEN (microclear serve generates one when it is unset)")
+    admin_token = settings.admin_token.get_secret_value()
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        engine = make_engine(settings.database_url)
+        try:
+            require_migrated(engine)
+            factory = make_session_factory(engine)
+            notifier = JobNotifier(asyncio.get_running_loop())
+            worker = Worker(factory, settings, on_done=notifier.notify) if settings.embedded_worker else None
+            app.state.runtime = Runtime(
+                settings=settings,
+                engine=engine,
+                factory=factory,
+                admin_token=admin_token,
+                notifier=notifier,
+                worker=worker,
+            )
+            if worker is not None:
+                worker.start()
+            try:
+                yield
+            finally:
+                if worker is not None:
+                    worker.stop()
+        finally:
+            engine.dispose()
+
+    app = FastAPI(title="microclear", version="0.1.0", description=DESCRIPTION, lifespan=lifespan)
+    errors.install(app)
+    for module in (health, communities, clearings, admin):
+        app.include_router(module.router)
+    return app

@@ -1,0 +1,111 @@
+"""Bearer tokens: who is calling (admin, an agent, or a community's enrollment key).
+
+Tokens are ``secrets.token_urlsafe(32)``, stored only as SHA-256 hex digests and compared
+with :func:`hmac.compare_digest`.  Never log a token.
+
+Authorization order: no token → 401; a token that is unknown, or of the wrong role or
+community → 403 (checked against the ids in the path before looking them up, so a
+non-admin learns nothing about other communities); then unknown ids → 404.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import hmac
+import secrets
+from dataclasses import dataclass
+from typing import Literal
+
+from sqlalchemy.orm import Session
+
+from . import repository as repo
+from .problems import ProblemError, forbidden
+
+Role = Literal["admin", "agent", "enrollment"]
+
+
+def new_token() -> str:
+    return secrets.token_urlsafe(32)
+
+
+def hash_token(token: str) -> str:
+    return hashlib.sha256(token.encode("utf-8")).hexdigest()
+
+
+@dataclass(frozen=True)
+class Principal:
+    """The caller, as plain values: ``role`` and the community / agent the token belongs to."""
+
+    role: Role
+    community_id: int | None = None
+    agent_id: int | None = None
+
+    @property
+    def label(self) -> str:
+        return "admin" if self.role == "admin" else f"{self.role}:{self.agent_id or self.community_id}"
+
+
+def authenticate(session: Session, token: str | None, admin_token: str) -> Principal:
+    """The principal of a bearer token, or a 401/403 problem."""
+    if not token:
+        raise ProblemError(401, "unauthorized", "send `Authorization: Bearer <token>`")
+    if hmac.compare_digest(token.encode("utf-8"), admin_token.encode("utf-8")):
+        return Principal("admin")
+    digest = hash_token(token)
+    agent = repo.agent_by_token_hash(session, digest)
+    if agent is not None and hmac.compare_digest(agent.token_hash, digest):
+        return Principal("agent", community_id=agent.community_id, agent_id=agent.id)
+    community = repo.community_by_enrollment_hash(session, digest)
+    if community is not None and hmac.compare_digest(community.enrollment_key_hash, digest):
+        return Principal("enrollment", community_id=community.id)
+    raise forbidden("the token is not valid")
+
+
+def require_admin(p: Principal) -> None:
+    if p.role != "admin":
+        raise forbidden("this needs the admin token")
+
+
+def require_member(p: Principal, community_id: int) -> None:
+    """Admin, or an agent of this community."""
+    if p.role == "admin":
+        return
+    if p.role == "agent" and p.community_id == community_id:
+        return
+    raise forbidden(f"this needs the admin token or an agent token of community {community_id}")
+
+
+def require_enroller(p: Principal, community_id: int) -> None:
+    """Admin, or this community's enrollment key."""
+    if p.role == "admin":
+        return
+    if p.role == "enrollment" and p.community_id == community_id:
+        return
+    raise forbidden(f"this needs the admin token or the enrollment key of community {community_id}")
+
+
+def require_self(p: Principal, community_id: int, agent_id: int) -> None:
+    """Admin, or the agent itself."""
+    if p.role == "admin":
+        return
+    if p.role == "agent" and p.community_id == community_id and p.agent_id == agent_id:
+        return
+    raise forbidden(f"this needs the admin token or agent {agent_id}'s own token")
+
+
+def can_see_agent(p: Principal, agent_id: int) -> bool:
+    return p.role == "admin" or (p.role == "agent" and p.agent_id == agent_id)
+
+
+__all__ = [
+    "Principal",
+    "ProblemError",
+    "authenticate",
+    "can_see_agent",
+    "hash_token",
+    "new_token",
+    "require_admin",
+    "require_enroller",
+    "require_member",
+    "require_self",
+]

@@ -1,0 +1,404 @@
+"""The one translator between the database and the solver, and between SolverError and HTTP.
+
+* :func:`freeze_inputs` turns a community's rows into plain JSON values (agents, their
+  latest forecasts, horizon, λ†) with a fingerprint of what the shaping cap depends on.
+* :func:`build_snapshot` adds the cap that applies (agents above it are cleared at it),
+  the solver settings and package versions: the exact input of a clearing run.
+* :func:`market_from_snapshot` / :func:`replay` rebuild the ``solver.Market`` from a
+  snapshot alone, so a run can be re-solved and compared.
+* :func:`problem_from_solver_error`: invalid input → 422, infeasible → 409, numerical
+  failure → 503 with the solver's status.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import platform
+from collections.abc import Callable
+from datetime import datetime, timedelta
+from importlib import metadata
+from typing import Any
+
+import numpy as np
+
+import solver
+
+from . import repository as repo
+from .auth import Principal, can_see_agent
+from .models import Agent, ClearingRun, Community
+from .problems import ProblemError
+from .schemas import AgentSchedule, CapApplied, CappedAgent, IntervalPrice, RunRead
+
+SNAPSHOT_SCHEMA = 1
+PACKAGES = ("microclear", "numpy", "scipy", "cvxpy", "clarabel")
+
+
+# --- errors ----------------------------------------------------------------------------
+
+
+def problem_from_solver_error(exc: solver.SolverError, *, context: str | None = None) -> ProblemError:
+    """The HTTP problem for a solver error (never a bare 500)."""
+    detail = f"{context}: {exc}" if context else str(exc)
+    if isinstance(exc, solver.InvalidMarketError):
+        return ProblemError(422, "invalid-market", detail, rule=exc.rule, field=exc.field, agent=exc.agent)
+    if isinstance(exc, solver.InfeasibleError):
+        return ProblemError(409, "infeasible", detail, solver_status=exc.status)
+    if isinstance(exc, solver.NumericalError):
+        return ProblemError(503, "solver-failure", detail, solver_status=exc.status)
+    return ProblemError(422, "invalid-market", detail, rule="solver")
+
+
+def canonical_json(value: Any) -> str:
+    return json.dumps(value, sort_keys=True, separators=(",", ":"), allow_nan=False)
+
+
+def sha256_of(value: Any) -> str:
+    return hashlib.sha256(canonical_json(value).encode("utf-8")).hexdigest()
+
+
+# --- agents: validation and the cap ----------------------------------------------------
+
+
+def validate_agent(fields: dict[str, Any], *, horizon: int) -> float:
+    """Check an agent's data with the solver's own rules; return ‖Q‖₂.
+
+    ``fields`` has ``name, A, B, H, R, x0`` and one of ``q`` / ``Q``.
+    """
+    try:
+        agent = solver.Agent(
+            name=fields["name"],
+            A=fields["A"],
+            B=fields["B"],
+            H=fields["H"],
+            R=fields["R"],
+            Q=fields["q"] if fields.get("q") is not None else fields["Q"],
+            x0=fields["x0"],
+            supply=np.ones(horizon),
+        )
+    except solver.InvalidMarketError as exc:
+        raise problem_from_solver_error(exc) from None
+    return agent.q_norm
+
+
+def preference_norm(q: float | None, Q: list[Any] | None) -> float:
+    """‖Q‖₂ of a stored preference (q for Q = q·I)."""
+    if q is not None:
+        return float(q)
+    return float(np.linalg.norm(np.asarray(Q, dtype=float), 2))
+
+
+def enforce_cap(community: Community, *, q: float | None, Q: list[Any] | None) -> None:
+    """422 ``cap-exceeded`` when the community has a cap and q (or ‖Q‖₂) is above it."""
+    if community.cap_delta_max is None:
+        return
+    check = (
+        solver.check_cap(community.cap_delta_max, q=q)
+        if q is not None
+        else solver.check_cap(community.cap_delta_max, Q=np.asarray(Q, dtype=float))
+    )
+    if not check.accepted:
+        raise ProblemError(
+            422,
+            "cap-exceeded",
+            f"{check.reason}; submit a value ≤ {check.cap:.6g}",
+            field="q" if q is not None else "Q",
+            value=check.value,
+            cap=check.cap,
+            cap_method=community.cap_method,
+        )
+
+
+# --- freezing rows into values ---------------------------------------------------------
+
+
+def _iso(dt: datetime) -> str:
+    return dt.isoformat().replace("+00:00", "Z")
+
+
+def freeze_inputs(session: Any, community: Community) -> dict[str, Any]:
+    """A community's current inputs as plain JSON values, with the cap fingerprint."""
+    forecasts = repo.latest_forecasts(session, community.id)
+    agents = []
+    for a in repo.list_agents(session, community.id):
+        f = forecasts.get(a.id)
+        agents.append(
+            {
+                "id": a.id,
+                "name": a.name,
+                "A": a.a_matrix,
+                "B": a.b_matrix,
+                "H": a.h_matrix,
+                "R": a.r_matrix,
+                "x0": a.x0,
+                "q": a.q,
+                "Q": a.q_matrix,
+                "forecast": None
+                if f is None
+                else {"id": f.id, "version": f.version, "supply_kwh": f.supply_kwh, "created_at": _iso(f.created_at)},
+            }
+        )
+    inputs = {
+        "community": {
+            "id": community.id,
+            "name": community.name,
+            "horizon": community.horizon,
+            "price_cap": community.price_cap,
+            "interval_minutes": community.interval_minutes,
+            "start": _iso(community.start_at),
+        },
+        "agents": agents,
+    }
+    inputs["fingerprint"] = cap_fingerprint(inputs)
+    return inputs
+
+
+def cap_fingerprint(inputs: dict[str, Any]) -> str:
+    """Hash of what δ_max depends on: horizon, λ†, and each agent's A, B, H, R, x0 and forecast."""
+    return sha256_of(
+        {
+            "horizon": inputs["community"]["horizon"],
+            "price_cap": inputs["community"]["price_cap"],
+            "agents": [
+                {
+                    "id": a["id"],
+                    "A": a["A"],
+                    "B": a["B"],
+                    "H": a["H"],
+                    "R": a["R"],
+                    "x0": a["x0"],
+                    "supply_kwh": a["forecast"]["supply_kwh"] if a["forecast"] else None,
+                }
+                for a in inputs["agents"]
+            ],
+        }
+    )
+
+
+def current_fingerprint(session: Any, community: Community) -> str:
+    return str(freeze_inputs(session, community)["fingerprint"])
+
+
+def require_solvable(inputs: dict[str, Any]) -> None:
+    """409 when there are no agents or an agent has no forecast; 422 for a rule (e.g. C(t) ≤ 0)."""
+    cid = inputs["community"]["id"]
+    if not inputs["agents"]:
+        raise ProblemError(409, "no-agents", f"community {cid} has no agents; register agents first")
+    missing = [a for a in inputs["agents"] if a["forecast"] is None]
+    if missing:
+        names = ", ".join(f"'{a['name']}' (id {a['id']})" for a in missing)
+        verb = "agent {} has" if len(missing) == 1 else "agents {} have"
+        raise ProblemError(
+            409,
+            "missing-forecast",
+            f"{verb.format(names)} no forecast; PUT /communities/{cid}/agents/{{id}}/forecast first",
+            agents=[{"id": a["id"], "name": a["name"]} for a in missing],
+        )
+    try:
+        market_from_inputs(inputs)
+    except solver.InvalidMarketError as exc:
+        raise problem_from_solver_error(exc) from None
+
+
+def _agent(a: dict[str, Any], preference: float | list[Any]) -> solver.Agent:
+    return solver.Agent(
+        name=a["name"],
+        A=a["A"],
+        B=a["B"],
+        H=a["H"],
+        R=a["R"],
+        Q=preference,  # type: ignore[arg-type]
+        x0=a["x0"],
+        supply=a["forecast"]["supply_kwh"],
+    )
+
+
+def market_from_inputs(inputs: dict[str, Any]) -> solver.Market:
+    """The market with every agent's stored preference (no cap applied)."""
+    c = inputs["community"]
+    agents = tuple(_agent(a, a["q"] if a["q"] is not None else a["Q"]) for a in inputs["agents"])
+    return solver.Market(agents=agents, horizon=c["horizon"], price_cap=c["price_cap"])
+
+
+# --- snapshots -------------------------------------------------------------------------
+
+
+def package_versions() -> dict[str, str]:
+    out = {"python": platform.python_version()}
+    for name in PACKAGES:
+        try:
+            out[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            out[name] = "unknown"
+    return out
+
+
+def build_snapshot(inputs: dict[str, Any], cap: dict[str, Any] | None, *, engine: str | None) -> dict[str, Any]:
+    """The exact input of a clearing: ``inputs`` plus the preference each agent is solved with.
+
+    With a cap δ_max, an agent whose q (or ‖Q‖₂) exceeds it is solved at the cap: q = δ_max,
+    or Q scaled to ‖Q‖₂ = δ_max.
+    """
+    agents = []
+    for a in inputs["agents"]:
+        submitted = preference_norm(a["q"], a["Q"])
+        used_q, used_Q, capped = a["q"], a["Q"], False
+        if cap is not None:
+            delta = float(cap["delta_max"])
+            check = solver.check_cap(delta, q=submitted)
+            if not check.accepted:
+                capped = True
+                if a["q"] is not None:
+                    used_q = delta
+                else:
+                    used_Q = (np.asarray(a["Q"], dtype=float) * (delta / submitted)).tolist()
+        agents.append(
+            {
+                **a,
+                "q_submitted": submitted,
+                "q_used": used_q,
+                "Q_used": used_Q if used_q is None else None,
+                "q_norm_used": preference_norm(used_q, used_Q),
+                "capped": capped,
+            }
+        )
+    return {
+        "schema": SNAPSHOT_SCHEMA,
+        "community": inputs["community"],
+        "fingerprint": inputs["fingerprint"],
+        "agents": agents,
+        "cap": cap,
+        "solver": {"function": "solver.clear", "engine": engine},
+        "packages": package_versions(),
+    }
+
+
+def market_from_snapshot(snapshot: dict[str, Any]) -> solver.Market:
+    """The market a snapshot describes, with the preferences it was solved with."""
+    c = snapshot["community"]
+    agents = tuple(_agent(a, a["q_used"] if a["q_used"] is not None else a["Q_used"]) for a in snapshot["agents"])
+    return solver.Market(agents=agents, horizon=c["horizon"], price_cap=c["price_cap"])
+
+
+def solve_snapshot(snapshot: dict[str, Any]) -> solver.ClearingResult:
+    engine = snapshot["solver"].get("engine")
+    if engine is not None and engine not in solver.ENGINES:
+        engine = None
+    return solver.clear(market_from_snapshot(snapshot), engine=engine)
+
+
+def replay(snapshot: dict[str, Any]) -> solver.ClearingResult:
+    """Re-solve a run from its snapshot alone."""
+    return solve_snapshot(snapshot)
+
+
+# --- shaping ---------------------------------------------------------------------------
+
+
+class JobCancelledError(Exception):
+    """The worker is stopping; the job goes back to the queue."""
+
+
+def compute_delta_max(
+    inputs: dict[str, Any],
+    method: str,
+    *,
+    steps: int,
+    initial_upper: float,
+    engine: str | None,
+    should_stop: Callable[[], bool] | None = None,
+) -> solver.ShapingResult:
+    """δ_max of a community's inputs by ``method`` (Algorithm 1 uses the community's λ†)."""
+    market = market_from_inputs(inputs)
+    if method != "bisection":
+        return solver.delta_max(market, method=method)
+
+    def progress(k: int, K: int, b: float, d: float, L: float, lam: float) -> None:
+        if should_stop is not None and should_stop():
+            raise JobCancelledError(f"stopped at bisection step {k}/{K}")
+
+    return solver.delta_max(
+        market, method="bisection", steps=steps, initial_upper=initial_upper, engine=engine, progress=progress
+    )
+
+
+# --- reading runs ----------------------------------------------------------------------
+
+
+def run_read(run: ClearingRun, principal: Principal) -> RunRead:
+    """A run as the caller may see it: an agent sees its own schedule only, the admin all."""
+    out = RunRead(
+        id=run.id,
+        community_id=run.community_id,
+        status=run.status,  # type: ignore[arg-type]
+        created_at=run.created_at,
+        started_at=run.started_at,
+        finished_at=run.finished_at,
+        snapshot_hash=run.snapshot_hash,
+        failure=run.failure,
+    )
+    if run.status != "succeeded" or run.results is None:
+        return out
+    snap, res = run.snapshot, run.results
+    c = snap["community"]
+    start = datetime.fromisoformat(c["start"].replace("Z", "+00:00"))
+    step = timedelta(minutes=c["interval_minutes"])
+    out.prices = res["prices"]
+    out.max_price = res["max_price"]
+    out.argmax_t = res["argmax_t"]
+    out.price_cap = res["price_cap"]
+    out.within_cap = res["within_cap"]
+    out.welfare = res["welfare"]
+    out.equilibrium = res["equilibrium"]
+    out.kkt = res["kkt"]
+    out.solver = res["solver"]
+    out.intervals = [
+        IntervalPrice(t=t, start=start + t * step, price=p, demand_kwh=dm, supply_kwh=sp, binding=b)
+        for t, (p, dm, sp, b) in enumerate(
+            zip(res["prices"], res["demand"], res["supply"], res["binding"], strict=True)
+        )
+    ]
+    schedules = []
+    capped: list[CappedAgent] = []
+    for a in snap["agents"]:
+        if not can_see_agent(principal, a["id"]):
+            continue
+        r = res["agents"][a["name"]]
+        schedules.append(
+            AgentSchedule(
+                agent_id=a["id"],
+                name=a["name"],
+                q_submitted=a["q_submitted"],
+                q_used=a["q_norm_used"],
+                capped=a["capped"],
+                inputs=r["u"],
+                states=r["x"],
+                resource_use=r["h"],
+                trades=r["e"],
+                supply_kwh=r["supply"],
+                utility=r["utility"],
+                payoff=r["payoff"],
+            )
+        )
+        if a["capped"]:
+            capped.append(
+                CappedAgent(agent_id=a["id"], name=a["name"], submitted=a["q_submitted"], used=a["q_norm_used"])
+            )
+    out.agents = schedules
+    if snap["cap"] is not None:
+        out.cap = CapApplied(delta_max=snap["cap"]["delta_max"], method=snap["cap"]["method"], capped_agents=capped)
+    return out
+
+
+def agent_fields(agent: Agent) -> dict[str, Any]:
+    """An agent row as the solver's field names."""
+    return {
+        "name": agent.name,
+        "A": agent.a_matrix,
+        "B": agent.b_matrix,
+        "H": agent.h_matrix,
+        "R": agent.r_matrix,
+        "x0": agent.x0,
+        "q": agent.q,
+        "Q": agent.q_matrix,
+    }

@@ -1,0 +1,253 @@
+"""The service's sub-commands of ``microclear``: serve, worker, db, demo.
+
+Heavy imports (FastAPI, SQLAlchemy, uvicorn) happen inside the commands, so the research
+commands (``clear``, ``shape``) stay fast.
+
+    microclear db upgrade [--revision head]     apply the Alembic migrations
+    microclear db current                       print the database's revision
+    microclear serve [--host --port --migrate --no-worker]
+    microclear worker [--threads N]             a standalone solver worker
+    microclear demo [--host --port]             the README's main job
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shlex
+import signal
+import sys
+import threading
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from .config import Settings
+
+EXIT_OK = 0
+EXIT_USAGE = 2
+
+EXAMPLE = Path(__file__).resolve().parent.parent / "examples" / "paper_finite.json"
+DEMO_COMMUNITY = "paper-finite"
+
+
+def _port(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a port number: {text!r}") from None
+    if not 0 <= v <= 65535:
+        raise argparse.ArgumentTypeError(f"port must be in 0..65535, got {v}")
+    return v
+
+
+def _err(message: str) -> int:
+    sys.stderr.write(f"microclear: error: {message}\n")
+    return EXIT_USAGE
+
+
+def _settings(**overrides: Any) -> Settings:
+    from .config import Settings
+
+    settings = Settings()
+    return settings.model_copy(update=overrides) if overrides else settings
+
+
+def _with_admin_token(settings: Settings) -> tuple[Settings, bool]:
+    """Settings with an admin token: MICROCLEAR_ADMIN_TOKEN, or a new one (True when generated)."""
+    from pydantic import SecretStr
+
+    from .auth import new_token
+
+    if settings.admin_token is not None and settings.admin_token.get_secret_value():
+        return settings, False
+    return settings.model_copy(update={"admin_token": SecretStr(new_token())}), True
+
+
+def _check_database(settings: Settings, *, migrate: bool) -> str | None:
+    """None when the database is at head (migrating it first with ``migrate``); else the error."""
+    from .db import DatabaseNotMigratedError, make_engine, require_migrated, upgrade
+
+    if migrate:
+        upgrade(settings.database_url)
+    engine = make_engine(settings.database_url)
+    try:
+        require_migrated(engine)
+    except DatabaseNotMigratedError as exc:
+        return str(exc)
+    finally:
+        engine.dispose()
+    return None
+
+
+def _serve(settings: Settings, host: str, port: int, log_level: str) -> int:
+    import uvicorn
+
+    from .app import create_app
+
+    uvicorn.run(create_app(settings), host=host, port=port, log_level=log_level)
+    return EXIT_OK
+
+
+def cmd_serve(args: argparse.Namespace) -> int:
+    settings = _settings(embedded_worker=False) if args.no_worker else _settings()
+    problem = _check_database(settings, migrate=args.migrate)
+    if problem:
+        return _err(problem)
+    settings, generated = _with_admin_token(settings)
+    if generated:
+        assert settings.admin_token is not None
+        token = settings.admin_token.get_secret_value()
+        print(f"admin token (generated; set MICROCLEAR_ADMIN_TOKEN to choose one): {token}")
+        sys.stdout.flush()
+    return _serve(settings, args.host, args.port, args.log_level)
+
+
+def cmd_worker(args: argparse.Namespace) -> int:
+    import logging
+
+    from .db import make_engine, make_session_factory
+    from .worker import Worker
+
+    settings = _settings()
+    problem = _check_database(settings, migrate=False)
+    if problem:
+        return _err(problem)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    engine = make_engine(settings.database_url)
+    worker = Worker(make_session_factory(engine), settings, threads=args.threads)
+    stop = threading.Event()
+
+    def on_signal(signum: int, _frame: Any) -> None:
+        stop.set()
+
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
+    worker.start()
+    print(f"worker {worker.id} running {worker.threads} thread(s) on {engine.url.render_as_string(hide_password=True)}")
+    sys.stdout.flush()
+    try:
+        stop.wait()
+    finally:
+        worker.stop()
+        engine.dispose()
+    return EXIT_OK
+
+
+def cmd_db(args: argparse.Namespace) -> int:
+    from .db import current_revision, downgrade, head_revision, make_engine, upgrade
+
+    settings = _settings()
+    url = settings.database_url
+    if args.db_command == "upgrade":
+        upgrade(url, args.revision)
+    elif args.db_command == "downgrade":
+        downgrade(url, args.revision)
+    engine = make_engine(url)
+    try:
+        where = engine.url.render_as_string(hide_password=True)
+        print(f"database {where}: revision {current_revision(engine)} (head {head_revision()})")
+    finally:
+        engine.dispose()
+    return EXIT_OK
+
+
+def load_demo(settings: Settings, example: Path = EXAMPLE) -> tuple[int, dict[str, str]]:
+    """Create the paper's community with its agents and forecasts unless present.
+
+    Returns (community id, agent name → token for newly created agents).
+    """
+    from . import registry
+    from . import repository as repo
+    from .auth import Principal
+    from .db import make_engine, make_session_factory, unit_of_work
+    from .schemas import AgentCreate, CommunityCreate, ForecastPut
+
+    scenario = json.loads(example.read_text(encoding="utf-8"))
+    engine = make_engine(settings.database_url)
+    admin = Principal("admin")
+    tokens: dict[str, str] = {}
+    try:
+        with unit_of_work(make_session_factory(engine)) as session:
+            existing = repo.community_by_name(session, DEMO_COMMUNITY)
+            if existing is not None:
+                return existing.id, tokens
+            community = registry.create_community(
+                session,
+                admin,
+                CommunityCreate(
+                    name=DEMO_COMMUNITY,
+                    horizon=scenario["horizon"],
+                    price_cap=scenario["price_cap"],
+                    interval_minutes=60,
+                ),
+            )
+            for a in scenario["agents"]:
+                created = registry.register_agent(
+                    session,
+                    admin,
+                    community.id,
+                    AgentCreate(**{k: a[k] for k in ("name", "A", "B", "H", "R", "x0", "q")}),
+                )
+                registry.put_forecast(session, admin, community.id, created.id, ForecastPut(supply_kwh=a["supply"]))
+                tokens[created.name] = created.token
+            return community.id, tokens
+    finally:
+        engine.dispose()
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    from .db import upgrade
+
+    settings = _settings()
+    upgrade(settings.database_url)
+    settings, _generated = _with_admin_token(settings)
+    assert settings.admin_token is not None
+    token = settings.admin_token.get_secret_value()
+    community_id, agent_tokens = load_demo(settings)
+    base = f"http://{args.host}:{args.port}"
+    body = json.dumps({"community_id": community_id})
+    print("microclear demo: the paper's community (Salehi et al., Section VI.A: N = 6, λ† = 20, q = 0.024)")
+    print(f"  database:        {settings.database_url}")
+    print(f"  community id:    {community_id}")
+    print(f"  admin token:     {token}")
+    for name, t in agent_tokens.items():
+        print(f"  agent {name} token: {t}")
+    print("clear it (max price ≈ 20 at t = 3):")
+    print(
+        f"  curl -s -X POST {base}/clear -H {shlex.quote('Authorization: Bearer ' + token)} "
+        f"-H 'Content-Type: application/json' -d {shlex.quote(body)}"
+    )
+    print(f"API docs: {base}/docs")
+    sys.stdout.flush()
+    return _serve(settings, args.host, args.port, args.log_level)
+
+
+def register(sub: Any) -> None:
+    """Add the service's sub-commands to the ``microclear`` parser."""
+    p = sub.add_parser("serve", help="run the HTTP API (with an in-process solver worker)")
+    p.add_argument("--host", default="127.0.0.1")
+    p.add_argument("--port", type=_port, default=8000)
+    p.add_argument("--migrate", action="store_true", help="apply database migrations first")
+    p.add_argument("--no-worker", action="store_true", help="do not run jobs here (use `microclear worker`)")
+    p.add_argument("--log-level", default="info", choices=["critical", "error", "warning", "info", "debug"])
+    p.set_defaults(func=cmd_serve)
+
+    p = sub.add_parser("worker", help="run a standalone solver worker on the service database")
+    p.add_argument("--threads", type=int, default=None, help="worker threads (default MICROCLEAR_WORKER_THREADS)")
+    p.set_defaults(func=cmd_worker)
+
+    p = sub.add_parser("db", help="database migrations")
+    dbsub = p.add_subparsers(dest="db_command", required=True, parser_class=type(p))
+    up = dbsub.add_parser("upgrade", help="apply migrations (default: to the latest)")
+    up.add_argument("--revision", default="head")
+    down = dbsub.add_parser("downgrade", help="revert migrations")
+    down.add_argument("revision", help="target revision, e.g. base")
+    dbsub.add_parser("current", help="print the database's revision")
+    p.set_defaults(func=cmd_db)
+
+    p = sub.add_parser("demo", help="the paper's community on a SQLite file, then serve (README main job)")
+    p.add_argument("--host", default="127.0.0.1")
+    p.add_argument("--port", type=_port, default=8000)
+    p.add_argument("--log-level", default="info", choices=["critical", "error", "warning", "info", "debug"])
+    p.set_defaults(func=cmd_demo)

@@ -1,0 +1,174 @@
+"""The ORM: SQLAlchemy 2 typed declarative models.
+
+Tables are singular snake_case, timestamps end in ``_at`` and are stored as UTC.  Matrices,
+forecasts, snapshots and results are JSON.  Secrets (agent tokens, enrollment keys) are
+stored only as SHA-256 hex digests.
+"""
+
+from __future__ import annotations
+
+from datetime import UTC, datetime
+from typing import Any
+
+from sqlalchemy import JSON, DateTime, ForeignKey, Index, MetaData, String, UniqueConstraint
+from sqlalchemy.engine import Dialect
+from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
+from sqlalchemy.types import TypeDecorator
+
+NAMING_CONVENTION = {
+    "ix": "ix_%(column_0_label)s",
+    "uq": "uq_%(table_name)s_%(column_0_N_name)s",
+    "ck": "ck_%(table_name)s_%(constraint_name)s",
+    "fk": "fk_%(table_name)s_%(column_0_name)s_%(referred_table_name)s",
+    "pk": "pk_%(table_name)s",
+}
+
+
+def utcnow() -> datetime:
+    return datetime.now(UTC)
+
+
+class UTCDateTime(TypeDecorator[datetime]):
+    """A timestamp stored as naive UTC and read back as an aware UTC datetime."""
+
+    impl = DateTime
+    cache_ok = True
+
+    def process_bind_param(self, value: datetime | None, dialect: Dialect) -> datetime | None:
+        if value is None:
+            return None
+        if value.tzinfo is None:
+            raise ValueError("timestamps must be timezone-aware")
+        return value.astimezone(UTC).replace(tzinfo=None)
+
+    def process_result_value(self, value: datetime | None, dialect: Dialect) -> datetime | None:
+        return None if value is None else value.replace(tzinfo=UTC)
+
+
+class Base(DeclarativeBase):
+    metadata = MetaData(naming_convention=NAMING_CONVENTION)
+    type_annotation_map = {datetime: UTCDateTime(), dict[str, Any]: JSON(), list[Any]: JSON()}  # noqa: RUF012
+
+
+class Community(Base):
+    """One microgrid market: N intervals of ``interval_minutes`` from ``start_at``, threshold λ†.
+
+    ``cap_*`` is the current shaping cap δ_max (none until the admin computes one);
+    ``cap_fingerprint`` identifies the inputs it was computed from.
+    """
+
+    __tablename__ = "community"
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    name: Mapped[str] = mapped_column(String(200))
+    horizon: Mapped[int]
+    price_cap: Mapped[float]
+    interval_minutes: Mapped[int] = mapped_column(default=60)
+    start_at: Mapped[datetime]
+    enrollment_key_hash: Mapped[str] = mapped_column(String(64), unique=True)
+    cap_delta_max: Mapped[float | None]
+    cap_method: Mapped[str | None] = mapped_column(String(20))
+    cap_fingerprint: Mapped[str | None] = mapped_column(String(64))
+    cap_updated_at: Mapped[datetime | None]
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)
+
+    agents: Mapped[list[Agent]] = relationship(
+        back_populates="community", cascade="all, delete-orphan", passive_deletes=True, order_by="Agent.id"
+    )
+
+
+class Agent(Base):
+    """A building: dynamics (A, B), resource use H, input cost R, preference q or Q, x(0)."""
+
+    __tablename__ = "agent"
+    __table_args__ = (UniqueConstraint("community_id", "name"),)
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    community_id: Mapped[int] = mapped_column(ForeignKey("community.id", ondelete="CASCADE"), index=True)
+    name: Mapped[str] = mapped_column(String(200))
+    a_matrix: Mapped[list[Any]]
+    b_matrix: Mapped[list[Any]]
+    h_matrix: Mapped[list[Any]]
+    r_matrix: Mapped[list[Any]]
+    x0: Mapped[list[Any]]
+    q: Mapped[float | None]
+    q_matrix: Mapped[list[Any] | None]
+    token_hash: Mapped[str] = mapped_column(String(64), unique=True)
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)
+    updated_at: Mapped[datetime] = mapped_column(default=utcnow, onupdate=utcnow)
+
+    community: Mapped[Community] = relationship(back_populates="agents")
+
+
+class Forecast(Base):
+    """One version of an agent's PV excess a_i(t) in kWh per interval; older versions are kept."""
+
+    __tablename__ = "forecast"
+    __table_args__ = (UniqueConstraint("agent_id", "version"),)
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    agent_id: Mapped[int] = mapped_column(ForeignKey("agent.id", ondelete="CASCADE"), index=True)
+    version: Mapped[int]
+    supply_kwh: Mapped[list[Any]]
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)
+
+
+class Job(Base):
+    """A unit of solver work (``clear`` or ``delta_max``) claimed by a worker."""
+
+    __tablename__ = "job"
+    __table_args__ = (Index("ix_job_status_id", "status", "id"),)
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    kind: Mapped[str] = mapped_column(String(20))
+    status: Mapped[str] = mapped_column(String(20), default="queued")
+    community_id: Mapped[int] = mapped_column(ForeignKey("community.id", ondelete="CASCADE"), index=True)
+    payload: Mapped[dict[str, Any]]
+    result: Mapped[dict[str, Any] | None]
+    error: Mapped[dict[str, Any] | None]
+    worker: Mapped[str | None] = mapped_column(String(100))
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)
+    started_at: Mapped[datetime | None]
+    finished_at: Mapped[datetime | None]
+
+
+class ClearingRun(Base):
+    """One clearing: the exact input snapshot it solved, its results or its failure reason."""
+
+    __tablename__ = "clearing_run"
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    community_id: Mapped[int] = mapped_column(ForeignKey("community.id", ondelete="CASCADE"), index=True)
+    job_id: Mapped[int | None] = mapped_column(ForeignKey("job.id", ondelete="SET NULL"))
+    status: Mapped[str] = mapped_column(String(20), default="queued")
+    requested_by: Mapped[str] = mapped_column(String(50))
+    snapshot: Mapped[dict[str, Any]]
+    snapshot_hash: Mapped[str | None] = mapped_column(String(64))
+    results: Mapped[dict[str, Any] | None]
+    max_price: Mapped[float | None]
+    cap_applied: Mapped[float | None]
+    capped_agents: Mapped[list[Any] | None]
+    within_cap: Mapped[bool | None]
+    failure: Mapped[dict[str, Any] | None]
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)
+    started_at: Mapped[datetime | None]
+    finished_at: Mapped[datetime | None]
+
+
+class ShapingResult(Base):
+    """A computed shaping cap δ_max; ``applied`` when it became the community's cap."""
+
+    __tablename__ = "shaping_result"
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    community_id: Mapped[int] = mapped_column(ForeignKey("community.id", ondelete="CASCADE"), index=True)
+    job_id: Mapped[int | None] = mapped_column(ForeignKey("job.id", ondelete="SET NULL"))
+    method: Mapped[str] = mapped_column(String(20))
+    delta_max: Mapped[float]
+    applied: Mapped[bool] = mapped_column(default=False)
+    fingerprint: Mapped[str] = mapped_column(String(64))
+    result: Mapped[dict[str, Any]]
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)
+
+
+__all__ = ["Agent", "Base", "ClearingRun", "Community", "Forecast", "Job", "ShapingResult", "utcnow"]

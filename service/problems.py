@@ -1,0 +1,70 @@
+"""RFC 9457 problem details: the one error shape of the HTTP API.
+
+Every 4xx and 5xx answer is ``application/problem+json`` with a stable ``type`` URI from
+:data:`TYPES`, a ``title`` that depends only on the type, ``status``, a human ``detail``
+and optional extension members (``errors``, ``agent``, ``field``, ``rule``, ``value``,
+``cap``...).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+PROBLEM_BASE = "https://microclear.dev/problems/"
+MEDIA_TYPE = "application/problem+json"
+
+#: slug → title.  The slugs are part of the API: never rename one.
+TYPES: dict[str, str] = {
+    "validation": "Request validation failed",
+    "malformed-json": "Malformed JSON body",
+    "invalid-market": "The market violates a modelling rule",
+    "cap-exceeded": "Preference exceeds the shaping cap",
+    "missing-forecast": "An agent has no forecast",
+    "no-agents": "The community has no agents",
+    "conflict": "Conflict with the current state",
+    "infeasible": "The market has no solution",
+    "solver-failure": "The solver did not reach an accurate solution",
+    "unauthorized": "Missing bearer token",
+    "forbidden": "Token not allowed here",
+    "not-found": "Not found",
+    "method-not-allowed": "Method not allowed",
+    "http-error": "HTTP error",
+    "timeout": "The job did not finish in time",
+    "internal": "Internal server error",
+}
+
+
+def problem_type(slug: str) -> str:
+    """The ``type`` URI of a problem slug."""
+    if slug not in TYPES:
+        raise KeyError(slug)
+    return PROBLEM_BASE + slug
+
+
+class ProblemError(Exception):
+    """An error the API reports as a problem-details body."""
+
+    def __init__(self, status: int, slug: str, detail: str, **extra: Any) -> None:
+        super().__init__(detail)
+        self.status = status
+        self.slug = slug
+        self.detail = detail
+        self.extra = extra
+
+    def to_dict(self) -> dict[str, Any]:
+        return problem_body(self.status, self.slug, self.detail, **self.extra)
+
+
+def problem_body(status: int, slug: str, detail: str, **extra: Any) -> dict[str, Any]:
+    """A problem-details dictionary (JSON-ready)."""
+    body: dict[str, Any] = {"type": problem_type(slug), "title": TYPES[slug], "status": status, "detail": detail}
+    body.update({k: v for k, v in extra.items() if v is not None})
+    return body
+
+
+def not_found(what: str, ident: object) -> ProblemError:
+    return ProblemError(404, "not-found", f"{what} {ident} does not exist", resource=what)
+
+
+def forbidden(detail: str) -> ProblemError:
+    return ProblemError(403, "forbidden", detail)

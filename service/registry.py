@@ -1,0 +1,228 @@
+"""The service layer for communities, agents and forecasts.
+
+Functions take a Session and the caller's :class:`~service.auth.Principal`, check
+authorization, validate against the solver's rules, write through the repository (flush
+only) and return response schemas.  The caller's unit of work commits.
+"""
+
+from __future__ import annotations
+
+from datetime import UTC, datetime
+from typing import Any
+
+from sqlalchemy.orm import Session
+
+from . import clearing
+from . import repository as repo
+from .auth import Principal, hash_token, new_token, require_admin, require_enroller, require_member, require_self
+from .models import Agent, Community
+from .problems import ProblemError, not_found
+from .schemas import (
+    AgentCreate,
+    AgentCreated,
+    AgentRead,
+    AgentUpdate,
+    CapRead,
+    CommunityCreate,
+    CommunityCreated,
+    CommunityRead,
+    ForecastPut,
+    ForecastRead,
+)
+
+# --- communities -----------------------------------------------------------------------
+
+
+def community_read(session: Session, c: Community) -> CommunityRead:
+    cap = None
+    if c.cap_delta_max is not None and c.cap_method is not None:
+        stale = c.cap_fingerprint != clearing.current_fingerprint(session, c)
+        cap = CapRead(delta_max=c.cap_delta_max, method=c.cap_method, computed_at=c.cap_updated_at, stale=stale)
+    return CommunityRead(
+        id=c.id,
+        name=c.name,
+        horizon=c.horizon,
+        price_cap=c.price_cap,
+        interval_minutes=c.interval_minutes,
+        start=c.start_at,
+        created_at=c.created_at,
+        agent_count=repo.count_agents(session, c.id),
+        cap=cap,
+    )
+
+
+def create_community(session: Session, p: Principal, body: CommunityCreate) -> CommunityCreated:
+    require_admin(p)
+    start = body.start.astimezone(UTC) if body.start else datetime.now(UTC).replace(minute=0, second=0, microsecond=0)
+    key = new_token()
+    c = repo.add_community(
+        session,
+        Community(
+            name=body.name,
+            horizon=body.horizon,
+            price_cap=body.price_cap,
+            interval_minutes=body.interval_minutes,
+            start_at=start,
+            enrollment_key_hash=hash_token(key),
+        ),
+    )
+    return CommunityCreated(**community_read(session, c).model_dump(), enrollment_key=key)
+
+
+def _community(session: Session, community_id: int) -> Community:
+    c = repo.get_community(session, community_id)
+    if c is None:
+        raise not_found("community", community_id)
+    return c
+
+
+def get_community(session: Session, p: Principal, community_id: int) -> CommunityRead:
+    require_member(p, community_id)
+    return community_read(session, _community(session, community_id))
+
+
+def list_communities(session: Session, p: Principal) -> list[CommunityRead]:
+    require_admin(p)
+    return [community_read(session, c) for c in repo.list_communities(session)]
+
+
+# --- agents ----------------------------------------------------------------------------
+
+
+def agent_read(session: Session, a: Agent) -> AgentRead:
+    f = repo.latest_forecast(session, a.id)
+    return AgentRead(
+        id=a.id,
+        community_id=a.community_id,
+        name=a.name,
+        A=a.a_matrix,
+        B=a.b_matrix,
+        H=a.h_matrix,
+        R=a.r_matrix,
+        x0=a.x0,
+        q=a.q,
+        Q=a.q_matrix,
+        q_norm=clearing.preference_norm(a.q, a.q_matrix),
+        forecast_version=f.version if f else None,
+        created_at=a.created_at,
+        updated_at=a.updated_at,
+    )
+
+
+def _name_free(session: Session, community_id: int, name: str, exclude_id: int | None = None) -> None:
+    if repo.agent_name_taken(session, community_id, name, exclude_id=exclude_id):
+        raise ProblemError(
+            409, "conflict", f"community {community_id} already has an agent named '{name}'", field="name"
+        )
+
+
+def register_agent(session: Session, p: Principal, community_id: int, body: AgentCreate) -> AgentCreated:
+    require_enroller(p, community_id)
+    c = _community(session, community_id)
+    fields = body.model_dump()
+    clearing.validate_agent(fields, horizon=c.horizon)
+    clearing.enforce_cap(c, q=body.q, Q=body.Q)
+    _name_free(session, community_id, body.name)
+    token = new_token()
+    a = repo.add_agent(
+        session,
+        Agent(
+            community_id=community_id,
+            name=body.name,
+            a_matrix=body.A,
+            b_matrix=body.B,
+            h_matrix=body.H,
+            r_matrix=body.R,
+            x0=body.x0,
+            q=body.q,
+            q_matrix=body.Q,
+            token_hash=hash_token(token),
+        ),
+    )
+    return AgentCreated(**agent_read(session, a).model_dump(), token=token)
+
+
+def _agent(session: Session, community_id: int, agent_id: int) -> Agent:
+    _community(session, community_id)
+    a = repo.get_agent(session, community_id, agent_id)
+    if a is None:
+        raise not_found("agent", agent_id)
+    return a
+
+
+def get_agent(session: Session, p: Principal, community_id: int, agent_id: int) -> AgentRead:
+    require_self(p, community_id, agent_id)
+    return agent_read(session, _agent(session, community_id, agent_id))
+
+
+def list_agents(session: Session, p: Principal, community_id: int) -> list[AgentRead]:
+    require_admin(p)
+    _community(session, community_id)
+    return [agent_read(session, a) for a in repo.list_agents(session, community_id)]
+
+
+def update_agent(session: Session, p: Principal, community_id: int, agent_id: int, body: AgentUpdate) -> AgentRead:
+    require_self(p, community_id, agent_id)
+    a = _agent(session, community_id, agent_id)
+    c = _community(session, community_id)
+    merged: dict[str, Any] = clearing.agent_fields(a)
+    changes = body.model_dump(exclude_unset=True)
+    if "q" in changes:
+        merged["Q"] = None
+    if "Q" in changes:
+        merged["q"] = None
+    merged.update(changes)
+    clearing.validate_agent(merged, horizon=c.horizon)
+    if "q" in changes or "Q" in changes:
+        clearing.enforce_cap(c, q=merged["q"], Q=merged["Q"])
+    if "name" in changes:
+        _name_free(session, community_id, merged["name"], exclude_id=a.id)
+    a.name = merged["name"]
+    a.a_matrix, a.b_matrix, a.h_matrix, a.r_matrix = merged["A"], merged["B"], merged["H"], merged["R"]
+    a.x0, a.q, a.q_matrix = merged["x0"], merged["q"], merged["Q"]
+    repo.flush(session)
+    return agent_read(session, a)
+
+
+def delete_agent(session: Session, p: Principal, community_id: int, agent_id: int) -> None:
+    require_self(p, community_id, agent_id)
+    repo.delete_agent(session, _agent(session, community_id, agent_id))
+
+
+# --- forecasts -------------------------------------------------------------------------
+
+
+def forecast_read(f: Any) -> ForecastRead:
+    return ForecastRead(agent_id=f.agent_id, version=f.version, supply_kwh=f.supply_kwh, created_at=f.created_at)
+
+
+def put_forecast(session: Session, p: Principal, community_id: int, agent_id: int, body: ForecastPut) -> ForecastRead:
+    require_self(p, community_id, agent_id)
+    a = _agent(session, community_id, agent_id)
+    c = _community(session, community_id)
+    n = len(body.supply_kwh)
+    if n != c.horizon:
+        raise ProblemError(
+            422,
+            "invalid-market",
+            f"agent '{a.name}': supply_kwh must have N = {c.horizon} values (one per interval), got {n}",
+            rule="length",
+            field="supply_kwh",
+            agent=a.name,
+        )
+    return forecast_read(repo.add_forecast(session, a.id, body.supply_kwh))
+
+
+def get_forecast(session: Session, p: Principal, community_id: int, agent_id: int) -> ForecastRead:
+    require_self(p, community_id, agent_id)
+    a = _agent(session, community_id, agent_id)
+    f = repo.latest_forecast(session, a.id)
+    if f is None:
+        raise ProblemError(404, "not-found", f"agent {agent_id} has no forecast yet", resource="forecast")
+    return forecast_read(f)
+
+
+def list_forecasts(session: Session, p: Principal, community_id: int, agent_id: int) -> list[ForecastRead]:
+    require_self(p, community_id, agent_id)
+    a = _agent(session, community_id, agent_id)
+    return [forecast_read(f) for f in repo.list_forecasts(session, a.id)]

@@ -1,0 +1,246 @@
+"""Every query of the service.  Functions take a Session, flush when they write, never commit."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from datetime import datetime
+from typing import Any
+
+from sqlalchemy import func, select, update
+from sqlalchemy.orm import Session
+
+from .models import Agent, ClearingRun, Community, Forecast, Job, ShapingResult, utcnow
+
+# --- communities -----------------------------------------------------------------------
+
+
+def add_community(session: Session, community: Community) -> Community:
+    session.add(community)
+    session.flush()
+    return community
+
+
+def get_community(session: Session, community_id: int) -> Community | None:
+    return session.get(Community, community_id)
+
+
+def list_communities(session: Session) -> Sequence[Community]:
+    return session.scalars(select(Community).order_by(Community.id)).all()
+
+
+def community_by_enrollment_hash(session: Session, key_hash: str) -> Community | None:
+    return session.scalars(select(Community).where(Community.enrollment_key_hash == key_hash)).first()
+
+
+def community_by_name(session: Session, name: str) -> Community | None:
+    return session.scalars(select(Community).where(Community.name == name).order_by(Community.id)).first()
+
+
+def set_cap(session: Session, community: Community, *, delta_max: float, method: str, fingerprint: str) -> None:
+    community.cap_delta_max = delta_max
+    community.cap_method = method
+    community.cap_fingerprint = fingerprint
+    community.cap_updated_at = utcnow()
+    session.flush()
+
+
+# --- agents ----------------------------------------------------------------------------
+
+
+def add_agent(session: Session, agent: Agent) -> Agent:
+    session.add(agent)
+    session.flush()
+    return agent
+
+
+def get_agent(session: Session, community_id: int, agent_id: int) -> Agent | None:
+    agent = session.get(Agent, agent_id)
+    return agent if agent is not None and agent.community_id == community_id else None
+
+
+def agent_by_token_hash(session: Session, token_hash: str) -> Agent | None:
+    return session.scalars(select(Agent).where(Agent.token_hash == token_hash)).first()
+
+
+def agent_name_taken(session: Session, community_id: int, name: str, *, exclude_id: int | None = None) -> bool:
+    stmt = select(Agent.id).where(Agent.community_id == community_id, Agent.name == name)
+    if exclude_id is not None:
+        stmt = stmt.where(Agent.id != exclude_id)
+    return session.scalars(stmt).first() is not None
+
+
+def list_agents(session: Session, community_id: int) -> Sequence[Agent]:
+    return session.scalars(select(Agent).where(Agent.community_id == community_id).order_by(Agent.id)).all()
+
+
+def count_agents(session: Session, community_id: int) -> int:
+    return int(session.scalar(select(func.count(Agent.id)).where(Agent.community_id == community_id)) or 0)
+
+
+def delete_agent(session: Session, agent: Agent) -> None:
+    session.delete(agent)
+    session.flush()
+
+
+def flush(session: Session) -> None:
+    session.flush()
+
+
+# --- forecasts -------------------------------------------------------------------------
+
+
+def add_forecast(session: Session, agent_id: int, supply_kwh: list[float]) -> Forecast:
+    latest = session.scalar(select(func.max(Forecast.version)).where(Forecast.agent_id == agent_id))
+    forecast = Forecast(agent_id=agent_id, version=int(latest or 0) + 1, supply_kwh=supply_kwh)
+    session.add(forecast)
+    session.flush()
+    return forecast
+
+
+def latest_forecast(session: Session, agent_id: int) -> Forecast | None:
+    return session.scalars(
+        select(Forecast).where(Forecast.agent_id == agent_id).order_by(Forecast.version.desc()).limit(1)
+    ).first()
+
+
+def latest_forecasts(session: Session, community_id: int) -> dict[int, Forecast]:
+    """agent id → its latest forecast, for the agents of a community that have one."""
+    newest = (
+        select(Forecast.agent_id, func.max(Forecast.version).label("version"))
+        .join(Agent, Agent.id == Forecast.agent_id)
+        .where(Agent.community_id == community_id)
+        .group_by(Forecast.agent_id)
+        .subquery()
+    )
+    rows = session.scalars(
+        select(Forecast).join(newest, (Forecast.agent_id == newest.c.agent_id) & (Forecast.version == newest.c.version))
+    ).all()
+    return {f.agent_id: f for f in rows}
+
+
+def list_forecasts(session: Session, agent_id: int) -> Sequence[Forecast]:
+    return session.scalars(select(Forecast).where(Forecast.agent_id == agent_id).order_by(Forecast.version)).all()
+
+
+# --- jobs ------------------------------------------------------------------------------
+
+
+def add_job(session: Session, *, kind: str, community_id: int, payload: dict[str, Any]) -> Job:
+    job = Job(kind=kind, status="queued", community_id=community_id, payload=payload)
+    session.add(job)
+    session.flush()
+    return job
+
+
+def get_job(session: Session, job_id: int) -> Job | None:
+    return session.get(Job, job_id)
+
+
+def job_status(session: Session, job_id: int) -> str | None:
+    return session.scalar(select(Job.status).where(Job.id == job_id))
+
+
+def claim_next_job(session: Session, worker: str) -> Job | None:
+    """Atomically move the oldest queued job to ``running`` for ``worker`` (None if none is queued)."""
+    for _ in range(5):
+        job_id = session.scalar(select(Job.id).where(Job.status == "queued").order_by(Job.id).limit(1))
+        if job_id is None:
+            return None
+        claimed = session.execute(
+            update(Job)
+            .where(Job.id == job_id, Job.status == "queued")
+            .values(status="running", worker=worker, started_at=utcnow())
+        )
+        if claimed.rowcount == 1:  # type: ignore[attr-defined]
+            session.flush()
+            job = session.get(Job, job_id)
+            if job is not None:
+                session.refresh(job)
+            return job
+    return None
+
+
+def finish_job(
+    session: Session,
+    job: Job,
+    *,
+    status: str,
+    result: dict[str, Any] | None = None,
+    error: dict[str, Any] | None = None,
+) -> None:
+    job.status = status
+    job.result = result
+    job.error = error
+    job.finished_at = utcnow() if status in ("succeeded", "failed") else None
+    if status == "queued":
+        job.started_at = None
+        job.worker = None
+    session.flush()
+
+
+def requeue_running_jobs(session: Session, worker_prefix: str) -> int:
+    """Put back the jobs a stopped worker (whose id starts with ``worker_prefix``) left running."""
+    res = session.execute(
+        update(Job)
+        .where(Job.status == "running", Job.worker.startswith(worker_prefix))
+        .values(status="queued", worker=None, started_at=None)
+    )
+    session.flush()
+    return int(res.rowcount)  # type: ignore[attr-defined]
+
+
+# --- clearing runs and shaping results -------------------------------------------------
+
+
+def add_run(session: Session, run: ClearingRun) -> ClearingRun:
+    session.add(run)
+    session.flush()
+    return run
+
+
+def get_run(session: Session, run_id: int) -> ClearingRun | None:
+    return session.get(ClearingRun, run_id)
+
+
+def run_for_job(session: Session, job_id: int) -> ClearingRun | None:
+    return session.scalars(select(ClearingRun).where(ClearingRun.job_id == job_id)).first()
+
+
+def list_runs(session: Session, community_id: int) -> Sequence[ClearingRun]:
+    return session.scalars(
+        select(ClearingRun).where(ClearingRun.community_id == community_id).order_by(ClearingRun.id)
+    ).all()
+
+
+def add_shaping_result(session: Session, result: ShapingResult) -> ShapingResult:
+    session.add(result)
+    session.flush()
+    return result
+
+
+def latest_shaping_result(session: Session, community_id: int) -> ShapingResult | None:
+    return session.scalars(
+        select(ShapingResult)
+        .where(ShapingResult.community_id == community_id)
+        .order_by(ShapingResult.id.desc())
+        .limit(1)
+    ).first()
+
+
+def shaping_for_job(session: Session, job_id: int) -> ShapingResult | None:
+    return session.scalars(select(ShapingResult).where(ShapingResult.job_id == job_id)).first()
+
+
+def row_counts(session: Session) -> dict[str, int]:
+    """Rows per table (tests assert a failed request wrote nothing)."""
+    out: dict[str, int] = {}
+    for model in (Community, Agent, Forecast, Job, ClearingRun, ShapingResult):
+        out[model.__tablename__] = int(session.scalar(select(func.count()).select_from(model)) or 0)
+    return out
+
+
+def mark_run(session: Session, run: ClearingRun, *, status: str, started_at: datetime | None = None) -> None:
+    run.status = status
+    if started_at is not None:
+        run.started_at = started_at
+    session.flush()

@@ -1,0 +1,93 @@
+"""What a running app holds: settings, engine, session factory, worker and job notifier.
+
+Built in the app's lifespan (never at import) and stored on ``app.state.runtime``.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import TypeVar
+
+from sqlalchemy import Engine
+from sqlalchemy.orm import Session
+from starlette.concurrency import run_in_threadpool
+
+from . import jobs
+from .config import Settings
+from .db import SessionFactory, unit_of_work
+from .worker import Worker
+
+T = TypeVar("T")
+
+
+class JobNotifier:
+    """Wakes coroutines waiting for a job; :meth:`notify` may be called from any thread."""
+
+    def __init__(self, loop: asyncio.AbstractEventLoop) -> None:
+        self._loop = loop
+        self._waiters: dict[int, list[asyncio.Event]] = {}
+
+    def notify(self, job_id: int) -> None:
+        with contextlib.suppress(RuntimeError):  # the loop is closed: nobody is waiting any more
+            self._loop.call_soon_threadsafe(self._set, job_id)
+
+    def _set(self, job_id: int) -> None:
+        for event in self._waiters.pop(job_id, []):
+            event.set()
+
+    def register(self, job_id: int) -> asyncio.Event:
+        event = asyncio.Event()
+        self._waiters.setdefault(job_id, []).append(event)
+        return event
+
+    def unregister(self, job_id: int, event: asyncio.Event) -> None:
+        events = self._waiters.get(job_id, [])
+        if event in events:
+            events.remove(event)
+        if not events:
+            self._waiters.pop(job_id, None)
+
+
+@dataclass
+class Runtime:
+    settings: Settings
+    engine: Engine
+    factory: SessionFactory
+    admin_token: str
+    notifier: JobNotifier
+    worker: Worker | None = None
+    #: how often a waiting request re-reads a job's status (covers a separate worker process)
+    poll_seconds: float = 0.25
+    started_at: float = field(default_factory=time.monotonic)
+
+    def _in_uow(self, fn: Callable[[Session], T]) -> T:
+        with unit_of_work(self.factory) as session:
+            return fn(session)
+
+    async def run(self, fn: Callable[[Session], T]) -> T:
+        """Run ``fn(session)`` in one unit of work on a worker thread (off the event loop)."""
+        return await run_in_threadpool(self._in_uow, fn)
+
+    def wake_worker(self) -> None:
+        if self.worker is not None:
+            self.worker.wake()
+
+    async def wait_for_job(self, job_id: int, timeout: float | None = None) -> bool:
+        """Wait (without blocking the loop) until the job finished; False on timeout."""
+        deadline = time.monotonic() + (timeout if timeout is not None else self.settings.wait_timeout_seconds)
+        event = self.notifier.register(job_id)
+        try:
+            while True:
+                if await self.run(lambda s: jobs.job_done(s, job_id)):
+                    return True
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    return False
+                with contextlib.suppress(TimeoutError):
+                    await asyncio.wait_for(event.wait(), timeout=min(self.poll_seconds, remaining))
+        finally:
+            self.notifier.unregister(job_id, event)

@@ -1,0 +1,263 @@
+"""Request and response bodies (pydantic v2): ``<Thing>Create`` / ``<Thing>Update`` / ``<Thing>Read``.
+
+Requests forbid unknown fields and take numbers strictly: booleans and strings are not
+numbers, NaN and ±Inf are rejected.  Matrices are lists of rows.  Shape, symmetry and
+definiteness are the solver's rules and are checked by building a ``solver.Agent``
+(see :mod:`service.clearing`).
+"""
+
+from __future__ import annotations
+
+from datetime import datetime
+from typing import Annotated, Any, Literal
+
+from pydantic import AwareDatetime, BaseModel, ConfigDict, Field, model_validator
+
+FiniteFloat = Annotated[float, Field(strict=True, allow_inf_nan=False)]
+PositiveFloat = Annotated[float, Field(strict=True, allow_inf_nan=False, gt=0)]
+StrictInt = Annotated[int, Field(strict=True)]
+Matrix = Annotated[list[list[FiniteFloat]], Field(min_length=1)]
+Vector = Annotated[list[FiniteFloat], Field(min_length=1)]
+Name = Annotated[str, Field(min_length=1, max_length=200, pattern=r"\S")]
+
+ShapingMethod = Literal["bisection", "theorem2", "theorem3"]
+RunStatus = Literal["queued", "running", "succeeded", "failed"]
+
+
+class _Request(BaseModel):
+    model_config = ConfigDict(extra="forbid", strict=False)
+
+
+# --- communities -----------------------------------------------------------------------
+
+
+class CommunityCreate(_Request):
+    """One microgrid market: ``horizon`` intervals of ``interval_minutes`` from ``start`` (UTC)."""
+
+    name: Name
+    horizon: Annotated[int, Field(strict=True, ge=1, le=10_000)]
+    price_cap: PositiveFloat = Field(description="λ†, the affordability threshold, currency/kWh")
+    interval_minutes: Annotated[int, Field(strict=True, ge=1, le=24 * 60)] = 60
+    start: AwareDatetime | None = Field(default=None, description="ISO 8601 with offset; default: the current hour")
+
+
+class CapRead(BaseModel):
+    delta_max: float
+    method: str
+    computed_at: datetime | None
+    stale: bool = Field(description="the inputs changed since; recomputed before the next clearing")
+
+
+class CommunityRead(BaseModel):
+    id: int
+    name: str
+    horizon: int
+    price_cap: float
+    interval_minutes: int
+    start: datetime
+    created_at: datetime
+    agent_count: int
+    cap: CapRead | None
+
+
+class CommunityCreated(CommunityRead):
+    enrollment_key: str = Field(description="shown once: lets buildings register themselves")
+
+
+# --- agents ----------------------------------------------------------------------------
+
+
+class AgentCreate(_Request):
+    """A building: x(t+1) = A x(t) + B u(t), resource use uᵀHu, input cost uᵀRu, preference Q = q·I or Q."""
+
+    name: Name
+    A: Matrix
+    B: Matrix
+    H: Matrix
+    R: Matrix
+    x0: Vector
+    q: PositiveFloat | None = None
+    Q: Matrix | None = None
+
+    @model_validator(mode="after")
+    def _one_preference(self) -> AgentCreate:
+        if (self.q is None) == (self.Q is None):
+            raise ValueError("give exactly one of q (Q = q·I) or Q (a d×d matrix)")
+        return self
+
+
+class AgentUpdate(_Request):
+    """Any subset of an agent's fields; ``q`` replaces ``Q`` and vice versa."""
+
+    name: Name | None = None
+    A: Matrix | None = None
+    B: Matrix | None = None
+    H: Matrix | None = None
+    R: Matrix | None = None
+    x0: Vector | None = None
+    q: PositiveFloat | None = None
+    Q: Matrix | None = None
+
+    @model_validator(mode="after")
+    def _no_nulls(self) -> AgentUpdate:
+        for name in self.model_fields_set:
+            if getattr(self, name) is None:
+                raise ValueError(f"{name} may not be null")
+        if self.q is not None and self.Q is not None:
+            raise ValueError("give at most one of q or Q")
+        if not self.model_fields_set:
+            raise ValueError("nothing to update")
+        return self
+
+
+class AgentRead(BaseModel):
+    id: int
+    community_id: int
+    name: str
+    A: list[list[float]]
+    B: list[list[float]]
+    H: list[list[float]]
+    R: list[list[float]]
+    x0: list[float]
+    q: float | None
+    Q: list[list[float]] | None
+    q_norm: float = Field(description="‖Q‖₂, the quantity the shaping cap bounds")
+    forecast_version: int | None
+    created_at: datetime
+    updated_at: datetime
+
+
+class AgentCreated(AgentRead):
+    token: str = Field(description="shown once: the agent's bearer token")
+
+
+# --- forecasts -------------------------------------------------------------------------
+
+
+class ForecastPut(_Request):
+    supply_kwh: Vector = Field(description="PV excess a_i(t), kWh, one value per interval")
+
+
+class ForecastRead(BaseModel):
+    agent_id: int
+    version: int
+    supply_kwh: list[float]
+    created_at: datetime
+
+
+# --- clearing --------------------------------------------------------------------------
+
+
+class ClearRequest(_Request):
+    community_id: StrictInt
+    wait: Annotated[bool, Field(strict=True)] = True
+
+
+class IntervalPrice(BaseModel):
+    t: int
+    start: datetime
+    price: float = Field(description="λ*_t ≥ 0, currency/kWh")
+    demand_kwh: float
+    supply_kwh: float
+    binding: bool
+
+
+class AgentSchedule(BaseModel):
+    agent_id: int
+    name: str
+    q_submitted: float = Field(description="‖Q‖₂ as stored")
+    q_used: float = Field(description="‖Q‖₂ solved with (the cap when capped)")
+    capped: bool
+    inputs: list[list[float]]
+    states: list[list[float]]
+    resource_use: list[float]
+    trades: list[float] = Field(description="e_i(t), kWh; > 0 sells")
+    supply_kwh: list[float]
+    utility: float
+    payoff: float
+
+
+class CappedAgent(BaseModel):
+    agent_id: int
+    name: str
+    submitted: float
+    used: float
+
+
+class CapApplied(BaseModel):
+    delta_max: float
+    method: str
+    capped_agents: list[CappedAgent]
+
+
+class RunRead(BaseModel):
+    id: int
+    community_id: int
+    status: RunStatus
+    created_at: datetime
+    started_at: datetime | None
+    finished_at: datetime | None
+    snapshot_hash: str | None
+    prices: list[float] | None = None
+    max_price: float | None = None
+    argmax_t: int | None = None
+    price_cap: float | None = None
+    within_cap: bool | None = None
+    intervals: list[IntervalPrice] | None = None
+    agents: list[AgentSchedule] | None = None
+    cap: CapApplied | None = None
+    welfare: float | None = None
+    equilibrium: dict[str, float] | None = None
+    kkt: dict[str, float] | None = None
+    solver: dict[str, Any] | None = None
+    failure: dict[str, Any] | None = None
+
+
+class ReplayRead(BaseModel):
+    run_id: int
+    snapshot_hash: str
+    prices: list[float]
+    recorded_prices: list[float]
+    max_abs_difference: float
+    same: bool
+
+
+# --- shaping ---------------------------------------------------------------------------
+
+
+class DeltaMaxRequest(_Request):
+    method: ShapingMethod = "bisection"
+    wait: Annotated[bool, Field(strict=True)] = True
+    apply: Annotated[bool | None, Field(strict=True)] = Field(
+        default=None, description="make the result the community's cap (default: only for bisection)"
+    )
+
+
+class ShapingRead(BaseModel):
+    id: int
+    community_id: int
+    method: str
+    delta_max: float
+    applied: bool
+    price_cap: float
+    created_at: datetime
+    result: dict[str, Any]
+
+
+class JobRead(BaseModel):
+    id: int
+    kind: str
+    status: RunStatus
+    community_id: int
+    created_at: datetime
+    started_at: datetime | None
+    finished_at: datetime | None
+    result: dict[str, Any] | None
+    error: dict[str, Any] | None
+
+
+class Health(BaseModel):
+    status: Literal["ok"]
+    database: str
+    revision: str | None
+    worker: bool
