@@ -1,7 +1,9 @@
 """``clear(market)``: the competitive equilibrium of a market (Proposition 1).
 
-Engines: ``"cvxpy"`` solves the social-welfare problem with cvxpy + Clarabel
-(:mod:`solver.welfare`), the reference.  Every engine ends in
+Engines: ``"newton"`` (the default) maximises the dual by projected Newton with the exact
+Hessian, vectorised Riccati recursions per agent group (:mod:`solver.engine`);
+``"cvxpy"`` solves the social-welfare problem with cvxpy + Clarabel (:mod:`solver.welfare`),
+the reference.  Every engine ends in
 :func:`solver.equilibrium.assemble`, so every result carries the same residuals.
 """
 
@@ -10,6 +12,7 @@ from __future__ import annotations
 import time
 from collections.abc import Sequence
 
+from .engine import solve_dual
 from .equilibrium import assemble
 from .errors import InvalidMarketError
 from .lq import LQProblem, build
@@ -17,18 +20,37 @@ from .model import FloatArray, Market
 from .result import ClearingResult, SolverInfo
 from .welfare import solve_welfare
 
-ENGINES = ("cvxpy",)
-DEFAULT_ENGINE = "cvxpy"
+ENGINES = ("newton", "cvxpy")
+DEFAULT_ENGINE = "newton"
 
 
-def solve_lq(problem: LQProblem, *, engine: str | None = None, price_cap: float | None = None) -> ClearingResult:
-    """Clear a canonical LQ problem with the named engine (``None``: the default)."""
+def solve_lq(
+    problem: LQProblem,
+    *,
+    engine: str | None = None,
+    price_cap: float | None = None,
+    warm_start: FloatArray | None = None,
+) -> ClearingResult:
+    """Clear a canonical LQ problem with the named engine (``None``: the default).
+
+    ``warm_start``: initial prices λ for the ``"newton"`` engine (ignored by ``"cvxpy"``).
+    """
     engine = engine or DEFAULT_ENGINE
     if engine not in ENGINES:
         raise InvalidMarketError(
             f"unknown engine '{engine}'; choose one of {', '.join(ENGINES)}", field="engine", rule="choice"
         )
     t0 = time.perf_counter()
+    if engine == "newton":
+        dual = solve_dual(problem, warm_start=warm_start)
+        info = SolverInfo(
+            engine="newton",
+            status=dual.status,
+            iterations=dual.iterations,
+            seconds=time.perf_counter() - t0,
+            detail={"dual_evaluations": dual.evaluations, "dual_kkt_residual": dual.residual},
+        )
+        return assemble(problem, dual.states, dual.inputs, dual.prices, info, price_cap=price_cap)
     sol = solve_welfare(problem)
     info = SolverInfo(
         engine="cvxpy",
