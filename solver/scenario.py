@@ -5,7 +5,8 @@ Shape (more optional keys are allowed and ignored only where listed)::
     {"horizon": 6 | "infinite", "price_cap": 20.0,
      "agents": [{"name": "b1", "A": [[...]], "B": [[...]], "H": [[...]], "R": [[...]],
                  "q": 0.024 | "Q": [[...]], "x0": [...], "supply": [a(0), ..., a(N-1)],
-                 "x_ref": [...]?, "offset": [...]?}]}
+                 "x_ref": [...]?, "offset": [...]?}
+                | {"name": "h1", "building": {...}}]}   (see solver.microgrid.BUILDING_KEYS)
 
 """
 
@@ -16,9 +17,10 @@ from pathlib import Path
 from typing import Any
 
 from .errors import InvalidMarketError
+from .microgrid import building_from_dict
 from .model import Agent, Market
 
-AGENT_KEYS = {"name", "A", "B", "H", "R", "Q", "q", "x0", "supply", "x_ref", "offset"}
+AGENT_KEYS = {"name", "A", "B", "H", "R", "Q", "q", "x0", "supply", "x_ref", "offset", "building"}
 MARKET_KEYS = {"horizon", "price_cap", "agents", "description", "name", "title", "notes", "interval_minutes", "start"}
 
 
@@ -36,6 +38,16 @@ def agent_from_dict(data: Any, index: int) -> Agent:
         raise InvalidMarketError(
             f"agent '{name}': unknown field(s) {', '.join(unknown)}", agent=name, field=unknown[0], rule="unknown_field"
         )
+    if "building" in data:
+        extra = sorted(set(data) - {"name", "building"})
+        if extra:
+            raise InvalidMarketError(
+                f"agent '{name}': a building agent takes only name and building, not {', '.join(extra)}",
+                agent=name,
+                field=extra[0],
+                rule="unknown_field",
+            )
+        return building_from_dict(name, data["building"])
     has_q, has_Q = "q" in data, "Q" in data
     if has_q == has_Q:
         raise InvalidMarketError(

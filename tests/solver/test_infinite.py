@@ -124,6 +124,14 @@ def test_clear_infinite_scenario2_all_prices_zero_and_u_is_kx(s2: solver.Market,
             x = a.A @ x + a.B @ u
 
 
+def test_clear_infinite_engines_agree(s1: solver.Market, r1: solver.ClearingResult) -> None:
+    """The certificate does not depend on the engine: every engine gives the same prices and N̄."""
+    for engine in solver.ENGINES:
+        r = clear_infinite(s1, engine=engine)
+        assert _info(r)["zero_after"] == 34
+        np.testing.assert_allclose(r.prices, r1.prices, rtol=2e-5, atol=1e-4)
+
+
 def test_clear_infinite_cli_json_fields(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     assert cli_main(["clear", str(EXAMPLES / "paper_infinite_s2.json"), "--json"]) == 0
     out = json.loads(capsys.readouterr().out)
