@@ -97,12 +97,63 @@ PriceFn = Callable[[Market], float]
 
 
 def _default_max_price(engine: str | None) -> PriceFn:
-    from .clearing import clear
+    """max_t λ*_t by clearing; each clearing is warm-started at the previous one's prices.
+
+    (Algorithm 1's successive markets differ only in q, so the previous λ* is a close start
+    for the ``"newton"`` engine; the ``"cvxpy"`` engine ignores it.)
+    """
+    from .clearing import clear, solve_lq
+    from .lq import build
+
+    previous: list[FloatArray] = []
 
     def f(m: Market) -> float:
-        return clear(m, engine=engine).max_price
+        if m.infinite:
+            return clear(m, engine=engine).max_price
+        start = previous[0] if previous else None
+        result = solve_lq(build(m), engine=engine, price_cap=m.price_cap, warm_start=start)
+        previous[:] = [result.prices]
+        return result.max_price
 
     return f
+
+
+def _via_market(market: Market, price: PriceFn) -> Callable[[float], float]:
+    def lam_bar(delta: float) -> float:
+        return price(market.with_uniform_q(delta))
+
+    return lam_bar
+
+
+def _uniform_q_price(market: Market, engine: str | None) -> Callable[[float], float]:
+    """δ ↦ λ̄*(δ) = max_t λ*_t with every Q_i = δ·I (the corner of eq. 52).
+
+    With the ``"newton"`` engine the canonical problem (:mod:`solver.lq`) is built once and
+    only Q_i = Q_T,i = δ·I change between calls; each solve starts from the previous call's
+    prices and is certified by the engine's KKT residual bound.  Other engines clear
+    ``market.with_uniform_q(δ)`` (:func:`_default_max_price`).
+    """
+    from dataclasses import replace
+
+    from .clearing import DEFAULT_ENGINE
+    from .engine import solve_dual
+    from .lq import build
+
+    if (engine or DEFAULT_ENGINE) != "newton":
+        return _via_market(market, _default_max_price(engine))
+    base = build(market)
+    previous: list[FloatArray] = []
+
+    def lam_bar(delta: float) -> float:
+        groups = []
+        for g in base.groups:
+            qI = np.broadcast_to(delta * np.eye(g.d), g.Q.shape)
+            groups.append(replace(g, Q=qI, QT=qI))
+        sol = solve_dual(replace(base, groups=tuple(groups)), warm_start=previous[0] if previous else None)
+        previous[:] = [sol.prices]
+        return float(np.max(sol.prices))
+
+    return lam_bar
 
 
 def bisection(
@@ -132,10 +183,7 @@ def bisection(
         )
     if steps < 1:
         raise InvalidMarketError(f"steps must be ≥ 1, got {steps}", field="steps", rule="range")
-    price = max_price or _default_max_price(engine)
-
-    def lam_bar(delta: float) -> float:
-        return price(market.with_uniform_q(delta))
+    lam_bar = _uniform_q_price(market, engine) if max_price is None else _via_market(market, max_price)
 
     d = float(initial_upper)
     top = lam_bar(d)
