@@ -386,7 +386,12 @@ def run_read(run: ClearingRun, principal: Principal) -> RunRead:
             )
     out.agents = schedules
     if snap["cap"] is not None:
-        out.cap = CapApplied(delta_max=snap["cap"]["delta_max"], method=snap["cap"]["method"], capped_agents=capped)
+        out.cap = CapApplied(
+            delta_max=snap["cap"]["delta_max"],
+            method=snap["cap"]["method"],
+            recomputed=bool(snap["cap"].get("recomputed", False)),
+            capped_agents=capped,
+        )
     return out
 
 

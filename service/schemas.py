@@ -187,6 +187,7 @@ class CappedAgent(BaseModel):
 class CapApplied(BaseModel):
     delta_max: float
     method: str
+    recomputed: bool = Field(description="the inputs had changed, so the worker recomputed δ_max before this run")
     capped_agents: list[CappedAgent]
 
 

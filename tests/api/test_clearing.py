@@ -1,0 +1,205 @@
+"""POST /clear, the runs, the shaping cap and replay, through the in-process app (real solver)."""
+
+from __future__ import annotations
+
+import time
+from datetime import datetime
+from pathlib import Path
+
+import pytest
+
+from .support import AppClient, assert_problem, paper_community, paper_supply, row_counts
+
+
+def test_clear_paper_community_gives_paper_prices(client: AppClient) -> None:
+    c = paper_community(client, start="2025-06-01T00:00:00+02:00")
+    r = client.post("/clear", json={"community_id": c.id})
+    assert r.status_code == 200, r.text
+    run = r.json()
+    assert r.headers["location"] == f"/clearings/{run['id']}"
+    assert run["status"] == "succeeded"
+    assert len(run["prices"]) == 6
+    assert run["argmax_t"] == 3
+    assert run["max_price"] == pytest.approx(20.0, abs=0.05)
+    assert all(p >= 0 for p in run["prices"])
+    assert [i["start"] for i in run["intervals"]][:2] == ["2025-05-31T22:00:00Z", "2025-05-31T23:00:00Z"]
+    assert [i["price"] for i in run["intervals"]] == run["prices"]
+    assert {a["name"] for a in run["agents"]} == {"b1", "b2", "b3"}
+    # balance: Σ_i e_i(t) = 0 for every interval
+    for t in range(6):
+        assert abs(sum(a["trades"][t] for a in run["agents"])) < 1e-6
+    assert run["equilibrium"]["best_response_gap"] < 1e-4
+    assert run["cap"] is None
+    assert len(run["snapshot_hash"]) == 64
+
+
+def test_clear_agent_sees_only_its_own_schedule(client: AppClient) -> None:
+    c = paper_community(client)
+    r = client.post("/clear", json={"community_id": c.id}, token=c.tokens["b2"])
+    assert r.status_code == 200, r.text
+    assert [a["name"] for a in r.json()["agents"]] == ["b2"]
+    run_id = r.json()["id"]
+    for name in ("b1", "b3"):
+        got = client.get(f"/clearings/{run_id}", token=c.tokens[name]).json()
+        assert [a["name"] for a in got["agents"]] == [name]
+        assert got["prices"] == r.json()["prices"]
+    assert len(client.get(f"/clearings/{run_id}").json()["agents"]) == 3
+
+
+def test_clear_without_wait_answers_202_with_location(client: AppClient) -> None:
+    c = paper_community(client)
+    r = client.post("/clear", json={"community_id": c.id, "wait": False})
+    assert r.status_code == 202
+    assert r.headers["location"] == f"/clearings/{r.json()['id']}"
+    assert r.json()["status"] in ("queued", "running", "succeeded")
+    for _ in range(400):
+        got = client.get(r.headers["location"]).json()
+        if got["status"] == "succeeded":
+            break
+        time.sleep(0.05)
+    assert got["status"] == "succeeded"
+    assert got["max_price"] == pytest.approx(20.0, abs=0.05)
+
+
+def test_clear_missing_forecast_is_409_naming_the_agent(client: AppClient, db_path: Path) -> None:
+    c = paper_community(client, forecasts=False)
+    before = row_counts(db_path)
+    body = assert_problem(client.post("/clear", json={"community_id": c.id}), 409, "missing-forecast")
+    assert "'b1'" in body["detail"]
+    assert {a["name"] for a in body["agents"]} == {"b1", "b2", "b3"}
+    assert row_counts(db_path) == before
+
+
+def test_delta_max_bisection_becomes_the_cap_and_patch_above_it_is_rejected(client: AppClient) -> None:
+    c = paper_community(client)
+    assert_problem(client.get(f"/admin/communities/{c.id}/delta-max"), 404, "not-found")
+    r = client.post(f"/admin/communities/{c.id}/delta-max", json={"method": "bisection"})
+    assert r.status_code == 200, r.text
+    assert r.json()["delta_max"] == pytest.approx(0.02401, abs=2e-4)
+    assert r.json()["applied"] is True
+    assert client.get(f"/admin/communities/{c.id}/delta-max").json()["id"] == r.json()["id"]
+    cap = client.get(f"/communities/{c.id}").json()["cap"]
+    assert cap["method"] == "bisection" and cap["stale"] is False
+    aid = c.agents["b1"]
+    bad = assert_problem(
+        client.patch(f"/communities/{c.id}/agents/{aid}", json={"q": 0.03}, token=c.tokens["b1"]), 422, "cap-exceeded"
+    )
+    assert bad["value"] == 0.03 and bad["cap"] == pytest.approx(r.json()["delta_max"])
+    assert "0.03" in bad["detail"] and "0.024" in bad["detail"]
+    ok = client.patch(f"/communities/{c.id}/agents/{aid}", json={"q": 0.02}, token=c.tokens["b1"])
+    assert ok.status_code == 200 and ok.json()["q"] == 0.02
+
+
+def test_theorem_bound_is_stored_but_not_applied_by_default(client: AppClient) -> None:
+    c = paper_community(client)
+    r = client.post(f"/admin/communities/{c.id}/delta-max", json={"method": "theorem3"})
+    assert r.status_code == 200, r.text
+    assert r.json()["method"] == "theorem3" and r.json()["applied"] is False
+    assert 0 < r.json()["delta_max"] < 0.001
+    assert client.get(f"/communities/{c.id}").json()["cap"] is None
+
+
+def test_agent_above_cap_is_cleared_at_the_cap_and_recorded(client: AppClient) -> None:
+    c = paper_community(client)
+    aid = c.agents["b1"]
+    assert client.patch(f"/communities/{c.id}/agents/{aid}", json={"q": 0.05}).status_code == 200  # before any cap
+    cap = client.post(f"/admin/communities/{c.id}/delta-max", json={}).json()["delta_max"]
+    run = client.post("/clear", json={"community_id": c.id}).json()
+    assert run["cap"]["delta_max"] == cap and run["cap"]["recomputed"] is False
+    assert run["cap"]["capped_agents"] == [{"agent_id": aid, "name": "b1", "submitted": 0.05, "used": cap}]
+    b1 = next(a for a in run["agents"] if a["name"] == "b1")
+    assert b1["capped"] is True and b1["q_used"] == cap
+    assert run["within_cap"] is True and run["max_price"] <= 20.0 * (1 + 1e-4)
+
+
+def test_cap_is_recomputed_before_clearing_when_a_forecast_changes(client: AppClient) -> None:
+    c = paper_community(client)
+    first = client.post(f"/admin/communities/{c.id}/delta-max", json={"method": "bisection"}).json()
+    aid = c.agents["b1"]
+    more = [v + 0.5 for v in paper_supply("b1")]
+    assert client.put(f"/communities/{c.id}/agents/{aid}/forecast", json={"supply_kwh": more}).status_code == 200
+    assert client.get(f"/communities/{c.id}").json()["cap"]["stale"] is True
+    run = client.post("/clear", json={"community_id": c.id}).json()
+    assert run["status"] == "succeeded"
+    assert run["cap"]["recomputed"] is True
+    latest = client.get(f"/admin/communities/{c.id}/delta-max").json()
+    assert latest["id"] != first["id"] and latest["method"] == "bisection" and latest["applied"] is True
+    assert run["cap"]["delta_max"] == latest["delta_max"] != first["delta_max"]
+    assert client.get(f"/communities/{c.id}").json()["cap"]["stale"] is False
+    # the run solved the new forecast
+    b1 = next(a for a in run["agents"] if a["name"] == "b1")
+    assert b1["supply_kwh"] == more
+    # a q change alone does not invalidate the cap
+    assert client.patch(f"/communities/{c.id}/agents/{aid}", json={"q": 0.01}).status_code == 200
+    assert client.get(f"/communities/{c.id}").json()["cap"]["stale"] is False
+
+
+def test_forecast_put_keeps_old_versions(client: AppClient) -> None:
+    c = paper_community(client)
+    aid, tok = c.agents["b2"], c.tokens["b2"]
+    url = f"/communities/{c.id}/agents/{aid}/forecast"
+    r = client.put(url, json={"supply_kwh": [1.0] * 6}, token=tok)
+    assert r.json()["version"] == 2
+    assert client.get(url, token=tok).json()["supply_kwh"] == [1.0] * 6
+    versions = client.get(url + "s", token=tok).json()
+    assert [v["version"] for v in versions] == [1, 2]
+    assert versions[0]["supply_kwh"] == paper_supply("b2")
+
+
+def test_run_snapshot_replays_to_the_same_prices(client: AppClient) -> None:
+    c = paper_community(client)
+    run = client.post("/clear", json={"community_id": c.id}).json()
+    snap = client.get(f"/clearings/{run['id']}/snapshot").json()
+    assert {a["name"] for a in snap["agents"]} == {"b1", "b2", "b3"}
+    assert all(a["forecast"]["version"] == 1 and a["q_used"] == 0.024 for a in snap["agents"])
+    assert snap["community"]["horizon"] == 6 and snap["community"]["price_cap"] == 20.0
+    assert {"numpy", "cvxpy", "clarabel", "microclear", "python"} <= set(snap["packages"])
+    assert snap["solver"]["engine"]
+    r = client.get(f"/clearings/{run['id']}/replay")
+    assert r.status_code == 200, r.text
+    assert r.json()["same"] is True
+    assert r.json()["snapshot_hash"] == run["snapshot_hash"]
+    assert r.json()["prices"] == pytest.approx(run["prices"], rel=1e-9, abs=1e-9)
+
+
+def test_clear_assumption_1_failure_names_the_interval(client: AppClient, db_path: Path) -> None:
+    c = paper_community(client, forecasts=False)
+    for name, aid in c.agents.items():
+        supply = [1.0, 1.0, 0.0, 1.0, 1.0, 1.0] if name == "b1" else [0.0] * 6
+        client.put(f"/communities/{c.id}/agents/{aid}/forecast", json={"supply_kwh": supply})
+    before = row_counts(db_path)
+    body = assert_problem(client.post("/clear", json={"community_id": c.id}), 422, "invalid-market")
+    assert body["rule"] == "assumption_1" and "C(2)" in body["detail"]
+    assert row_counts(db_path) == before
+
+
+def test_runs_are_listed_per_community(client: AppClient) -> None:
+    c = paper_community(client)
+    ids = [client.post("/clear", json={"community_id": c.id}).json()["id"] for _ in range(2)]
+    listed = client.get(f"/communities/{c.id}/clearings", token=c.tokens["b3"]).json()
+    assert [r["id"] for r in listed] == ids
+    assert all([a["name"] for a in r["agents"]] == ["b3"] for r in listed)
+
+
+def test_delete_agent_removes_it_from_the_next_clearing(client: AppClient) -> None:
+    c = paper_community(client)
+    assert client.delete(f"/communities/{c.id}/agents/{c.agents['b3']}", token=c.tokens["b3"]).status_code == 204
+    assert_problem(client.get(f"/communities/{c.id}/agents/{c.agents['b3']}"), 404, "not-found")
+    assert_problem(client.get(f"/communities/{c.id}", token=c.tokens["b3"]), 403, "forbidden")  # token gone
+    run = client.post("/clear", json={"community_id": c.id}).json()
+    assert {a["name"] for a in run["agents"]} == {"b1", "b2"}
+
+
+def test_timestamps_are_utc(client: AppClient) -> None:
+    c = paper_community(client, start="2025-01-01T06:00:00-05:00")
+    got = client.get(f"/communities/{c.id}").json()
+    assert datetime.fromisoformat(got["start"]) == datetime.fromisoformat("2025-01-01T11:00:00+00:00")
+
+
+def test_openapi_and_docs_are_served(client: AppClient) -> None:
+    spec = client.get("/openapi.json", token=None).json()
+    for path in ("/communities", "/clear", "/clearings/{run_id}", "/admin/communities/{community_id}/delta-max"):
+        assert path in spec["paths"]
+    assert client.get("/docs", token=None).status_code == 200
+    health = client.get("/healthz", token=None).json()
+    assert health["status"] == "ok" and health["revision"] is not None
