@@ -1,0 +1,214 @@
+"""The structured engine (projected Newton on the dual) against the cvxpy reference and its own invariants."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import solver
+from solver.clearing import solve_lq
+from solver.engine import KKT_TOL, _Dual, kkt_residual, solve_dual
+from solver.lq import LQProblem, build
+from tests.solver.markets import random_market
+
+#: Clarabel's prices at its default tolerances are typically within about 1e-5 of the largest price
+CVXPY_PRICE_TOL = 2e-4
+
+
+def reference_price_error(problem: LQProblem, ref_prices: np.ndarray, binding: np.ndarray) -> float:
+    """How far the reference prices are from λ*, estimated from their own exact imbalance.
+
+    At λ_ref the agents' exact best responses leave an imbalance Σh − C; one Newton step
+    (2M)Δ = Σh − C on the binding set estimates λ* − λ_ref to first order.
+    """
+    dual = _Dual(problem)
+    pt = dual.at(np.maximum(ref_prices, 0.0))
+    grad = dual.primal(pt)
+    M = dual.hessian(pt)
+    step = np.zeros_like(grad)
+    if np.any(binding):
+        step[binding] = np.linalg.solve(2.0 * M[np.ix_(binding, binding)], grad[binding])
+    return float(np.max(np.abs(step)))
+
+
+def tracking_market(
+    seed: int, *, n: int = 4, N: int = 9, shapes: tuple[tuple[int, int], ...] = ((3, 2), (2, 1))
+) -> solver.Market:
+    """A random market whose agents track a reachable x̄ against a time-varying drift c(t)."""
+    base = random_market(seed, n=n, N=N, shapes=shapes)
+    rng = np.random.default_rng(seed + 1000)
+    agents = []
+    for a in base.agents:
+        xr = rng.uniform(-1.0, 1.0, a.d)
+        ub = rng.uniform(-0.5, 0.5, (N, a.m))
+        c = (xr - a.A @ xr)[None, :] - ub @ a.B.T
+        agents.append(replace(a, x_ref=xr, offset=c, Q=a.Q))
+    return base.with_agents(agents)
+
+
+def assert_matches_reference(problem: LQProblem) -> solver.ClearingResult:
+    """The engine's result against the cvxpy + Clarabel reference, and its certificates."""
+    ours = solve_lq(problem, engine="newton")
+    ref = solve_lq(problem, engine="cvxpy")
+    scale = max(1.0, float(np.max(ref.prices)))
+    diff = float(np.max(np.abs(ours.prices - ref.prices)))
+    # within the reference's accuracy: its usual 2e-4, or its own distance from λ* estimated
+    # from the exact imbalance its prices leave (Clarabel's duals are sometimes off by more)
+    reference_error = reference_price_error(problem, ref.prices, ours.prices > 0)
+    assert diff <= CVXPY_PRICE_TOL * scale or diff <= min(2.0 * reference_error + 1e-6 * scale, 1e-3 * scale)
+    assert ours.welfare == pytest.approx(ref.welfare, rel=1e-6, abs=1e-8)
+    assert ours.solver.engine == "newton" and ours.solver.status == "optimal"
+    assert ours.solver.detail["dual_kkt_residual"] <= KKT_TOL
+    # the residuals recomputed by solver.equilibrium from the schedules, independently of the engine
+    assert ours.kkt.primal <= 10 * KKT_TOL
+    assert ours.equilibrium.complementarity_residual <= 10 * KKT_TOL
+    assert ours.equilibrium.best_response_gap < 1e-8
+    assert ours.kkt.stationarity < 1e-8
+    assert np.all(ours.prices >= 0.0)
+    return ours
+
+
+@pytest.fixture(scope="module")
+def paper(paper_finite_path: Path) -> solver.Market:
+    return solver.load_market(paper_finite_path)
+
+
+def test_engine_is_the_default(paper: solver.Market) -> None:
+    assert solver.ENGINES[0] == "newton"
+    assert "cvxpy" in solver.ENGINES
+    assert solver.clear(paper.with_uniform_q(0.024)).solver.engine == "newton"
+
+
+def test_engine_hessian_matches_finite_differences() -> None:
+    """∇d = Σh − C and ∇²d = −2M (exact Hessian) against central differences of d and ∇d."""
+    market = tracking_market(3, n=5, N=7, shapes=((3, 2), (2, 1), (1, 3)))
+    terminal = [2.0 * np.eye(a.d) + 0.1 for a in market.agents]
+    dual = _Dual(build(market, terminal=terminal))
+    T = market.horizon or 0
+    lam = np.random.default_rng(0).uniform(0.1, 2.0, T)
+    pt = dual.at(lam)
+    grad = dual.primal(pt)
+    M = dual.hessian(pt)
+    np.testing.assert_allclose(M, M.T, atol=1e-12)
+    assert np.linalg.eigvalsh(M)[0] > -1e-10
+    e = 1e-6
+    eye = np.eye(T)
+    grad_fd = np.array(
+        [(dual.at(lam + e * eye[s]).value - dual.at(lam - e * eye[s]).value) / (2 * e) for s in range(T)]
+    )
+    np.testing.assert_allclose(grad_fd, grad, atol=1e-6 * max(1.0, float(np.max(np.abs(grad)))))
+    hess_fd = np.array(
+        [(dual.primal(dual.at(lam + e * eye[s])) - dual.primal(dual.at(lam - e * eye[s]))) / (2 * e) for s in range(T)]
+    )
+    np.testing.assert_allclose(hess_fd, -2.0 * M, atol=1e-6 * max(1.0, float(np.max(np.abs(M)))))
+
+
+@pytest.mark.parametrize("q", [0.00018, 0.024, 1.0])
+def test_engine_paper_example_matches_cvxpy(paper: solver.Market, q: float) -> None:
+    assert_matches_reference(build(paper.with_uniform_q(q)))
+
+
+def test_engine_paper_lambda_bar_at_one(paper: solver.Market) -> None:
+    r = solver.clear(paper.with_uniform_q(1.0))
+    assert r.max_price == pytest.approx(835.944, abs=1e-3)
+    assert r.argmax_t == 3
+
+
+def test_engine_delta_max_paper_seven_digits(paper: solver.Market) -> None:
+    """Algorithm 1, d_ϱ = 1, 30 steps: δ_max = 0.02401510 (the exact root of λ̄*(δ) = 20 is 0.0240151040)."""
+    r = solver.delta_max(paper, method="bisection", initial_upper=1.0, steps=30)
+    assert f"{r.delta_max:.7g}" == "0.0240151"
+    assert round(r.delta_max, 8) == 0.02401510
+    b, d = r.bracket or (0.0, 0.0)
+    assert solver.clear(paper.with_uniform_q(b)).max_price <= 20.0 < solver.clear(paper.with_uniform_q(d)).max_price
+    # the root itself, to the engine's accuracy, lies in the final bracket
+    assert b <= 0.0240151040 <= d
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2, 3])
+def test_engine_random_markets_match_cvxpy(seed: int) -> None:
+    market = random_market(seed, n=6, N=10, shapes=((3, 2), (2, 2), (1, 1)), supply_scale=0.3)
+    assert_matches_reference(build(market))
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_engine_tracking_with_terminal_weight_matches_cvxpy(seed: int) -> None:
+    market = tracking_market(seed)
+    assert build(market).groups[0].has_linear
+    terminal = [(3.0 + seed) * np.eye(a.d) for a in market.agents]
+    assert_matches_reference(build(market, terminal=terminal))
+
+
+def test_engine_abundant_supply_gives_zero_prices() -> None:
+    market = random_market(4, n=3, N=6, supply_scale=1e4)
+    r = solve_lq(build(market), engine="newton")
+    assert np.all(r.prices == 0.0)
+    assert r.solver.iterations == 0
+    assert np.all(r.demand <= r.supply)
+    assert r.equilibrium.best_response_gap < 1e-12
+
+
+def test_engine_scarce_supply_prices_positive_everywhere() -> None:
+    market = random_market(5, n=4, N=8, supply_scale=1e-3)
+    r = assert_matches_reference(build(market))
+    assert np.all(r.prices > 0.0)
+    np.testing.assert_allclose(r.demand, r.supply, rtol=0, atol=10 * KKT_TOL * float(np.max(r.supply)))
+
+
+def test_engine_mixed_binding_pattern() -> None:
+    market = tracking_market(6, n=5, N=12)
+    r = assert_matches_reference(build(market))
+    assert np.any(r.prices == 0.0) or np.all(r.prices > 0.0)
+
+
+def test_engine_one_agent() -> None:
+    market = random_market(7, n=1, N=8, supply_scale=0.2)
+    assert_matches_reference(build(market))
+
+
+def test_engine_single_interval() -> None:
+    market = random_market(8, n=4, N=1, shapes=((3, 2), (2, 1)), supply_scale=0.2)
+    r = assert_matches_reference(build(market))
+    assert r.horizon == 1
+
+
+def test_engine_one_agent_one_interval() -> None:
+    market = random_market(9, n=1, N=1, supply_scale=0.1)
+    assert_matches_reference(build(market))
+
+
+def test_engine_warm_start_same_prices_fewer_iterations(paper: solver.Market) -> None:
+    problem = build(paper.with_uniform_q(0.024))
+    cold = solve_dual(problem)
+    near = solve_dual(build(paper.with_uniform_q(0.0241)))
+    warm = solve_dual(problem, warm_start=near.prices)
+    assert warm.iterations < cold.iterations
+    np.testing.assert_allclose(warm.prices, cold.prices, rtol=1e-8, atol=1e-10)
+    # a nonsensical warm start (negative, wrong length) is ignored or projected, never trusted
+    assert np.allclose(solve_dual(problem, warm_start=-np.ones(6)).prices, cold.prices, rtol=1e-8)
+    assert np.allclose(solve_dual(problem, warm_start=np.ones(3)).prices, cold.prices, rtol=1e-8)
+
+
+def test_engine_kkt_residual_definition() -> None:
+    lam = np.array([0.0, 1.0, 0.0, 2.0])
+    imbalance = np.array([-3.0, 1e-3, 2e-3, -4e-3])
+    assert kkt_residual(lam, imbalance) == pytest.approx(4e-3)
+    assert kkt_residual(np.zeros(2), np.array([-1.0, -2.0])) == 0.0
+
+
+def test_engine_iteration_limit_raises_numerical_error(paper: solver.Market) -> None:
+    with pytest.raises(solver.NumericalError) as info:
+        solve_dual(build(paper.with_uniform_q(1.0)), max_iter=1)
+    assert info.value.status == "iteration_limit"
+
+
+def test_engine_infinite_horizon_matches_cvxpy(paper_finite_path: Path) -> None:
+    market = solver.load_market(paper_finite_path.parent / "paper_infinite_s2.json")
+    ours = solver.clear(market, engine="newton")
+    ref = solver.clear(market, engine="cvxpy")
+    scale = max(1.0, float(np.max(ref.prices)))
+    assert np.max(np.abs(ours.prices - ref.prices)) <= CVXPY_PRICE_TOL * scale
+    assert ours.equilibrium.best_response_gap < 1e-8
