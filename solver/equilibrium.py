@@ -17,7 +17,7 @@ import numpy as np
 from .lq import Group, LQProblem
 from .model import FloatArray
 from .result import AgentOutcome, ClearingResult, EquilibriumCheck, KKTResiduals, SolverInfo
-from .riccati import best_response, costate_gradient, resource_use
+from .riccati import best_response, gradient_terms, resource_use
 
 #: a price counts as positive above this fraction of max(1, max λ)
 POSITIVE_PRICE_TOL = 1e-6
@@ -62,13 +62,10 @@ def assemble(
         hg = resource_use(g, U)
         stage = np.einsum("kti,kij,ktj->k", X[:, :T], g.Q, X[:, :T]) + np.einsum("kti,kij,ktj->k", U, g.R, U)
         term = np.einsum("ki,kij,kj->k", X[:, T], g.QT, X[:, T])
-        grad = costate_gradient(g, X, U, lam_pos)
-        dh = 2.0 * (np.einsum("kij,ktj->kti", g.H, U) + g.g)  # ∂h/∂u
-        grad_max = max(grad_max, float(np.max(np.abs(grad))))
+        effort, price, adjoint = gradient_terms(g, X, U, lam_pos)
+        grad_max = max(grad_max, float(np.max(np.abs(effort + price + adjoint))))
         grad_scale = max(
-            grad_scale,
-            float(np.max(np.abs(grad - lam_pos[None, :, None] * dh))),
-            float(np.max(np.abs(lam_pos[None, :, None] * dh))),
+            grad_scale, float(np.max(np.abs(effort))), float(np.max(np.abs(price))), float(np.max(np.abs(adjoint)))
         )
         for j, i in enumerate(g.index):
             i = int(i)

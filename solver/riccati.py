@@ -114,17 +114,27 @@ def costate_gradient(group: Group, X: FloatArray, U: FloatArray, lam: FloatArray
     """∂L/∂u(t) of the Lagrangian Σ cost + Σ_t λ_t (h(t) − ·) along (X, U), shape (k, T, m).
 
     Zero at a KKT point of the social-welfare problem (the stationarity residual).
-    Computed with the adjoint μ_T = 2Q_T x(T), μ_t = 2Q x(t) + Aᵀμ_{t+1}.
+    """
+    effort, price, adjoint = gradient_terms(group, X, U, lam)
+    return effort + price + adjoint
+
+
+def gradient_terms(
+    group: Group, X: FloatArray, U: FloatArray, lam: FloatArray
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """The three parts of ∂L/∂u(t): 2R u(t), λ_t ∂h/∂u = 2λ_t(H u(t) + g(t)) and Bᵀμ_{t+1}.
+
+    μ is the adjoint of the dynamics: μ_T = 2Q_T x(T), μ_t = 2Q x(t) + Aᵀμ_{t+1}.
+    Each has shape (k, T, m).
     """
     T = U.shape[1]
     At = np.swapaxes(group.A, 1, 2)
     Bt = np.swapaxes(group.B, 1, 2)
     mu = 2.0 * np.einsum("kij,kj->ki", group.QT, X[:, T])
-    grad = np.empty_like(U)
+    adjoint = np.empty_like(U)
     for t in range(T - 1, -1, -1):
-        Rt = group.R + lam[t] * group.H
-        grad[:, t] = (
-            2.0 * np.einsum("kij,kj->ki", Rt, U[:, t]) + 2.0 * lam[t] * group.g[:, t] + np.einsum("kmd,kd->km", Bt, mu)
-        )
+        adjoint[:, t] = np.einsum("kmd,kd->km", Bt, mu)
         mu = 2.0 * np.einsum("kij,kj->ki", group.Q, X[:, t]) + np.einsum("kij,kj->ki", At, mu)
-    return grad
+    effort = 2.0 * np.einsum("kij,ktj->kti", group.R, U)
+    price = 2.0 * lam[None, :, None] * (np.einsum("kij,ktj->kti", group.H, U) + group.g)
+    return effort, price, adjoint
