@@ -1,0 +1,85 @@
+"""The README's main job: ``microclear demo`` loads the paper's community and the printed curl clears it."""
+
+from __future__ import annotations
+
+import shlex
+from pathlib import Path
+
+import httpx
+import pytest
+
+from .server import Process, free_port, service_env
+
+
+def _curl_request(line: str) -> tuple[str, dict[str, str], str]:
+    """(url, headers, body) of the printed ``curl -s -X POST URL -H … -H … -d BODY``."""
+    words = shlex.split(line)
+    assert words[:4] == ["curl", "-s", "-X", "POST"]
+    url, headers, body = words[4], {}, ""
+    rest = iter(words[5:])
+    for w in rest:
+        if w == "-H":
+            k, v = next(rest).split(": ", 1)
+            headers[k] = v
+        elif w == "-d":
+            body = next(rest)
+    return url, headers, body
+
+
+def _wait_for_curl(proc: Process, timeout: float = 60) -> str:
+    import time
+
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if proc.proc.poll() is not None:
+            raise RuntimeError(proc.output())
+        out = proc.output()
+        for ln in out.splitlines():
+            if ln.strip().startswith("curl "):
+                return ln.strip()
+        time.sleep(0.1)
+    raise RuntimeError(proc.output())
+
+
+def _serve_until_ready(base: str, proc: Process, timeout: float = 60) -> None:
+    import time
+
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if proc.proc.poll() is not None:
+            raise RuntimeError(proc.output())
+        try:
+            if httpx.get(base + "/healthz", timeout=1).status_code == 200:
+                return
+        except httpx.HTTPError:
+            time.sleep(0.1)
+    raise RuntimeError(proc.output())
+
+
+def test_demo_prints_a_curl_that_clears_the_paper_community(tmp_path: Path) -> None:
+    db = tmp_path / "demo.sqlite3"
+    env = service_env(db, None)
+    for attempt in range(2):  # the second run finds the community already there
+        port = free_port()
+        proc = Process(
+            ["demo", "--port", str(port), "--log-level", "warning"],
+            env=env,
+            cwd=tmp_path,
+            log=tmp_path / f"demo{attempt}.log",
+        )
+        try:
+            line = _wait_for_curl(proc)
+            assert "admin token:" in proc.output()
+            _serve_until_ready(f"http://127.0.0.1:{port}", proc)
+            url, headers, body = _curl_request(line)
+            assert url == f"http://127.0.0.1:{port}/clear"
+            r = httpx.post(url, headers=headers, content=body, timeout=120)
+            assert r.status_code == 200, r.text
+            assert r.json()["argmax_t"] == 3
+            assert r.json()["max_price"] == pytest.approx(20.0, abs=0.05)
+            with httpx.Client(
+                base_url=f"http://127.0.0.1:{port}", headers={"Authorization": headers["Authorization"]}
+            ) as c:
+                assert len(c.get("/communities").json()) == 1
+        finally:
+            proc.stop()
