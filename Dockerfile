@@ -1,0 +1,37 @@
+# microclear: the market-clearing service on SQLite (a volume at /data).
+#   docker build -t microclear .
+#   docker run -p 8000:8000 -v microclear-data:/data -e MICROCLEAR_ADMIN_TOKEN=change-me microclear
+FROM python:3.11-slim
+
+ENV PYTHONDONTWRITEBYTECODE=1 \
+    PYTHONUNBUFFERED=1 \
+    PIP_NO_CACHE_DIR=1 \
+    PIP_DISABLE_PIP_VERSION_CHECK=1 \
+    MICROCLEAR_DATABASE_URL=sqlite:////data/microclear.sqlite3
+
+WORKDIR /app
+
+# dependencies first: this layer is rebuilt only when pyproject.toml changes
+COPY pyproject.toml README.md ./
+RUN mkdir -p solver service \
+    && touch solver/__init__.py service/__init__.py \
+    && pip install . \
+    && pip uninstall -y microclear \
+    && rm -rf solver service build *.egg-info
+
+# then the source (editable, so migrations/ and examples/ next to the packages are found)
+COPY solver ./solver
+COPY service ./service
+COPY migrations ./migrations
+COPY examples ./examples
+COPY alembic.ini ./
+RUN pip install --no-deps -e . \
+    && useradd --system --uid 10001 --home-dir /app --shell /usr/sbin/nologin microclear \
+    && mkdir -p /data \
+    && chown microclear /data
+
+USER microclear
+VOLUME ["/data"]
+EXPOSE 8000
+
+CMD ["sh", "-c", "microclear db upgrade && exec microclear serve --host 0.0.0.0 --port 8000"]
