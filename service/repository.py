@@ -189,6 +189,10 @@ def requeue_running_jobs(session: Session, worker_prefix: str) -> int:
     return int(res.rowcount)  # type: ignore[attr-defined]
 
 
+def running_jobs(session: Session) -> Sequence[Job]:
+    return session.scalars(select(Job).where(Job.status == "running").order_by(Job.id)).all()
+
+
 # --- clearing runs and shaping results -------------------------------------------------
 
 

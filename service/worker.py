@@ -28,6 +28,18 @@ from .problems import ProblemError
 log = logging.getLogger("microclear.worker")
 
 
+def _alive(pid: int) -> bool:
+    if pid == os.getpid():
+        return True
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
 class Worker:
     """``threads`` loops that claim and execute jobs until :meth:`stop`."""
 
@@ -53,6 +65,7 @@ class Worker:
 
     def start(self) -> None:
         self._stop.clear()
+        self.recover_orphans()
         for i in range(self.threads):
             t = threading.Thread(
                 target=self._loop, args=(f"{self.id}/{i}",), name=f"microclear-worker-{i}", daemon=True
@@ -72,6 +85,24 @@ class Worker:
             n = repo.requeue_running_jobs(session, self.id)
         if n:
             log.info("worker %s requeued %d unfinished job(s)", self.id, n)
+
+    def recover_orphans(self) -> int:
+        """Requeue jobs left ``running`` by a worker process of this host that no longer exists."""
+        host = socket.gethostname()
+        n = 0
+        with unit_of_work(self.factory) as session:
+            for job in repo.running_jobs(session):
+                parts = (job.worker or "").split(":")
+                if len(parts) < 3 or parts[0] != host or not parts[1].isdigit() or _alive(int(parts[1])):
+                    continue
+                repo.finish_job(session, job, status="queued")
+                run = repo.run_for_job(session, job.id)
+                if run is not None:
+                    repo.mark_run(session, run, status="queued")
+                n += 1
+        if n:
+            log.warning("requeued %d job(s) left running by a stopped worker", n)
+        return n
 
     def wake(self) -> None:
         """A job was queued: look now instead of at the next poll."""

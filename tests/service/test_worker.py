@@ -123,3 +123,24 @@ def test_worker_stop_requeues_an_interrupted_bisection(factory: db.SessionFactor
         assert repo.job_status(s, job_id) == "queued"
         community = s.get(Community, cid)
         assert community is not None and community.cap_delta_max is None
+
+
+def test_worker_start_requeues_jobs_of_a_dead_worker_process(factory: db.SessionFactory) -> None:
+    import socket
+    import subprocess
+    import sys
+
+    cid = _paper(factory)
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    pid = int(dead.stdout)
+    with db.unit_of_work(factory) as s:
+        run_id, job_id = jobs.submit_clear(s, ADMIN, cid)
+        claimed = repo.claim_next_job(s, f"{socket.gethostname()}:{pid}:deadbeef/0")
+        assert claimed is not None and claimed.id == job_id
+    worker = Worker(factory, _settings())
+    assert worker.recover_orphans() == 1
+    assert worker.run_once() is True
+    with db.unit_of_work(factory) as s:
+        assert repo.job_status(s, job_id) == "succeeded"
+        assert jobs.read_run(s, ADMIN, run_id).status == "succeeded"
+    assert worker.recover_orphans() == 0
