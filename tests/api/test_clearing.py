@@ -203,3 +203,48 @@ def test_openapi_and_docs_are_served(client: AppClient) -> None:
     assert client.get("/docs", token=None).status_code == 200
     health = client.get("/healthz", token=None).json()
     assert health["status"] == "ok" and health["revision"] is not None
+
+
+def test_api_answers_while_a_bisection_runs(client: AppClient) -> None:
+    c = paper_community(client)
+    r = client.post(f"/admin/communities/{c.id}/delta-max", json={"method": "bisection", "wait": False})
+    assert r.status_code == 202 and r.headers["location"].startswith("/jobs/")
+    statuses = []
+    for _ in range(200):
+        statuses.append(client.get(r.headers["location"]).json()["status"])
+        if statuses[-1] != "queued":
+            break
+        time.sleep(0.01)
+    t0 = time.perf_counter()
+    assert client.get("/healthz", token=None).status_code == 200
+    assert client.get(f"/communities/{c.id}").status_code == 200
+    assert time.perf_counter() - t0 < 1.0
+    for _ in range(600):
+        job = client.get(r.headers["location"]).json()
+        if job["status"] in ("succeeded", "failed"):
+            break
+        time.sleep(0.05)
+    assert job["status"] == "succeeded" and job["result"]["shaping_result_id"] >= 1
+    assert "running" in statuses or job["status"] == "succeeded"
+
+
+def test_clear_answers_202_when_no_worker_finishes_in_time(db_path: Path) -> None:
+    from service.config import Settings
+    from service.db import make_engine, make_session_factory
+    from service.worker import Worker
+
+    from .support import running_app
+
+    with running_app(db_path, embedded_worker=False, wait_timeout_seconds=0.3) as client:
+        assert client.get("/healthz").json()["worker"] is False
+        c = paper_community(client)
+        r = client.post("/clear", json={"community_id": c.id})  # waits 0.3 s, nobody runs the job
+        assert r.status_code == 202
+        assert r.json()["status"] == "queued" and r.headers["location"] == f"/clearings/{r.json()['id']}"
+        engine = make_engine(f"sqlite:///{db_path}")
+        try:
+            assert Worker(make_session_factory(engine), Settings(database_url="sqlite://")).run_once()
+        finally:
+            engine.dispose()
+        got = client.get(r.headers["location"]).json()
+        assert got["status"] == "succeeded" and got["argmax_t"] == 3
