@@ -1,0 +1,67 @@
+"""The same schema and service on PostgreSQL (127.0.0.1:5432, trust auth), in a throwaway database.
+
+Skipped when PostgreSQL is not reachable, except under CI=true where that is a failure.
+"""
+
+from __future__ import annotations
+
+import os
+import uuid
+from collections.abc import Iterator
+
+import pytest
+from alembic import command
+from pydantic import SecretStr
+from sqlalchemy import create_engine, text
+
+from service import db
+from service.app import create_app
+from service.config import Settings
+
+from ..api.support import ADMIN_TOKEN, AppClient, paper_community
+
+SERVER = "postgresql+psycopg://postgres@127.0.0.1:5432"
+
+
+@pytest.fixture
+def pg_url() -> Iterator[str]:
+    name = f"microclear_{uuid.uuid4().hex[:12]}"
+    admin = create_engine(f"{SERVER}/postgres", isolation_level="AUTOCOMMIT", connect_args={"connect_timeout": 3})
+    try:
+        with admin.connect() as conn:
+            conn.execute(text(f'CREATE DATABASE "{name}"'))
+    except Exception as exc:  # pragma: no cover - depends on the machine
+        admin.dispose()
+        if os.environ.get("CI") == "true":
+            raise
+        pytest.skip(f"PostgreSQL not reachable: {type(exc).__name__}")
+    try:
+        yield f"{SERVER}/{name}"
+    finally:
+        with admin.connect() as conn:
+            conn.execute(text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
+        admin.dispose()
+
+
+def test_postgres_migrations_upgrade_check_downgrade(pg_url: str) -> None:
+    db.upgrade(pg_url)
+    command.check(db.alembic_config(pg_url))
+    db.downgrade(pg_url, "base")
+    engine = db.make_engine(pg_url)
+    try:
+        assert db.current_revision(engine) is None
+    finally:
+        engine.dispose()
+
+
+def test_postgres_clear_paper_community(pg_url: str) -> None:
+    db.upgrade(pg_url)
+    app = create_app(Settings(database_url=pg_url, admin_token=SecretStr(ADMIN_TOKEN)))
+    with AppClient(app, token=ADMIN_TOKEN) as client:
+        c = paper_community(client)
+        r = client.post("/clear", json={"community_id": c.id})
+        assert r.status_code == 200, r.text
+        assert r.json()["argmax_t"] == 3 and r.json()["max_price"] == pytest.approx(20.0, abs=0.05)
+        assert [
+            a["name"] for a in client.get(f"/clearings/{r.json()['id']}", token=c.tokens["b1"]).json()["agents"]
+        ] == ["b1"]
