@@ -37,10 +37,12 @@ otherwise — it never returns a non-optimal point.
 
 from __future__ import annotations
 
+import itertools
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 import numpy as np
+from numpy.typing import NDArray
 
 from .errors import NumericalError
 from .lq import Group, LQProblem
@@ -221,6 +223,21 @@ def _hessian(D: _Data, G: _Gains, W: FloatArray) -> FloatArray:
 # ----------------------------------------------------------------------------------------
 # the dual problem
 
+#: agents per vectorised block: large enough to amortise numpy's per-call cost, small
+#: enough for one block's per-step arrays to stay in cache (keeps the cost linear in n)
+CHUNK = 1024
+
+
+def _chunks(group: Group, size: int) -> list[Group]:
+    """The group split into consecutive blocks of at most ``size`` agents."""
+    if group.k <= size:
+        return [group]
+    parts = -(-group.k // size)
+    bounds = np.linspace(0, group.k, parts + 1).round().astype(int)
+    return [
+        Group(**{f.name: getattr(group, f.name)[a:b] for f in fields(Group)}) for a, b in itertools.pairwise(bounds)
+    ]
+
 
 @dataclass(eq=False)
 class _Point:
@@ -241,7 +258,7 @@ class _Dual:
 
     def __init__(self, problem: LQProblem) -> None:
         self.problem = problem
-        self.data = [_Data.of(g) for g in problem.groups]
+        self.data = [_Data.of(c) for g in problem.groups for c in _chunks(g, CHUNK)]
         self.C = np.asarray(problem.supply, dtype=np.float64)
         self.c0 = sum((g.c0.sum(axis=0) for g in problem.groups), np.zeros(problem.T))
         self.evaluations = 0
@@ -302,21 +319,20 @@ class NewtonSolution:
 
 
 def _reduced_newton(M: FloatArray, rhs: FloatArray) -> FloatArray:
-    """Solve (2M) D = rhs for a PSD M, regularising if it is (numerically) singular."""
+    """Solve (2M) D = rhs (rhs one column per right-hand side) for a PSD M, regularised if singular."""
     n = M.shape[0]
     if n == 0:
-        return np.zeros(0)
+        return np.zeros_like(rhs)
     Mh = 2.0 * M
     diag = float(np.max(np.diag(Mh)))
     mu = 0.0
-    for _ in range(20):
+    for _ in range(40):
         try:
             L = np.linalg.cholesky(Mh + mu * np.eye(n))
         except np.linalg.LinAlgError:
-            mu = max(2.0 * mu, 1e-12 * max(diag, 1e-300))
+            mu = max(4.0 * mu, 1e-14 * max(diag, 1e-300))
             continue
-        y = np.linalg.solve(L, rhs)
-        return np.asarray(np.linalg.solve(L.T, y))
+        return np.asarray(np.linalg.solve(L.T, np.linalg.solve(L, rhs)))
     raise NumericalError("the dual Hessian is singular on the free set", status="singular_hessian")
 
 
@@ -355,31 +371,14 @@ def solve_dual(
                 status="iteration_limit",
             )
         it += 1
-        lam = pt.lam
-        M = dual.hessian(pt)
-        dM = np.maximum(np.diag(M), 1e-300)
-        scaled = np.maximum(lam + grad / (2.0 * dM), 0.0) - lam
-        eps = min(float(np.max(np.abs(scaled))), 1e-3 * max(1.0, float(np.max(lam))))
-        active = (lam <= eps) & (grad < 0.0)
-        free = ~active
-        D = np.empty(T)
-        D[active] = grad[active] / (2.0 * dM[active])
-        D[free] = _reduced_newton(M[np.ix_(free, free)], grad[free])
-        new = None
-        if TRANSFORM:
-            demand = np.maximum(grad + C, 0.0)
-            r = 2.0 * demand * (np.sqrt(demand / C) - 1.0)
-            D2 = D.copy()
-            D2[free] = _reduced_newton(M[np.ix_(free, free)], r[free])
-            new = _try(dual, pt, grad, D2, free)
-        pt = new if new is not None else _line_search(dual, pt, grad, D, free)
+        pt = _newton_step(dual, pt, grad)
         grad = dual.primal(pt)
     x_parts, u_parts = pt.X, pt.U
     assert x_parts is not None and u_parts is not None
     states: list[FloatArray] = [np.zeros(0)] * problem.n
     inputs: list[FloatArray] = [np.zeros(0)] * problem.n
-    for grp, X, U in zip(problem.groups, x_parts, u_parts, strict=True):
-        for j, i in enumerate(grp.index):
+    for data, X, U in zip(dual.data, x_parts, u_parts, strict=True):
+        for j, i in enumerate(data.group.index):
             states[int(i)] = np.ascontiguousarray(X[:, j])
             inputs[int(i)] = np.ascontiguousarray(U[:, j])
     return NewtonSolution(
@@ -395,39 +394,62 @@ def solve_dual(
     )
 
 
-TRANSFORM = True
+def _newton_step(dual: _Dual, pt: _Point, grad: FloatArray) -> _Point:
+    """One projected Newton iteration from pt (Bertsekas 1982), with the square-root-scaled trial.
 
-
-def _try(dual: _Dual, pt: _Point, grad: FloatArray, D: FloatArray, free: np.ndarray) -> _Point | None:
+    ε-active set A = {t : λ_t ≤ ε, ∂d/∂λ_t < 0} with ε = min(‖λ − [λ + D_g]⁺‖_∞, 1e-3·max(1, λ)),
+    D_g the diagonally scaled gradient; on A a scaled gradient step, on the free set F the
+    Newton step (2M_FF) D_F = (Σh − C)_F.  First tried, at full length: the Newton step for
+    the balance written as (Σ_i h_i(t))^{-1/2} = C(t)^{-1/2}, whose right-hand side is
+    2 Σh (√(Σh / C) − 1) — demand falls roughly like λ⁻² where prices are high, so this
+    form is nearly linear in λ and takes far longer steps from a cold start.  It is kept
+    only if it passes the Armijo test; otherwise the Newton step is searched.
+    """
     lam = pt.lam
-    trial = np.maximum(lam + D, 0.0)
-    step = trial - lam
-    predicted = float(grad[free] @ step[free]) + float(grad[~free] @ step[~free])
-    if predicted <= 0:
-        return None
-    new = dual.at(trial)
-    slack = ROUNDING * max(pt.scale, new.scale)
-    if new.value - pt.value >= ARMIJO * predicted - slack:
-        return new
-    return None
+    C = dual.C
+    M = dual.hessian(pt)
+    dM = np.maximum(np.diag(M), 1e-300)
+    scaled = np.maximum(lam + grad / (2.0 * dM), 0.0) - lam
+    eps = min(float(np.max(np.abs(scaled))), 1e-3 * max(1.0, float(np.max(lam))))
+    active = (lam <= eps) & (grad < 0.0)
+    free = ~active
+    demand = np.maximum(grad + C, 0.0)
+    sqrt_rhs = 2.0 * demand * (np.sqrt(demand / C) - 1.0)
+    sol = _reduced_newton(M[np.ix_(free, free)], np.stack([grad[free], sqrt_rhs[free]], axis=1))
+    direction = np.empty_like(lam)
+    direction[active] = grad[active] / (2.0 * dM[active])
+    direction[free] = sol[:, 1]
+    trial = _armijo(dual, pt, grad, direction, free, halvings=0)
+    if trial is not None:
+        return trial
+    direction[free] = sol[:, 0]
+    trial = _armijo(dual, pt, grad, direction, free, halvings=60)
+    if trial is None:
+        raise NumericalError(
+            "the dual line search found no ascent step (the Hessian or gradient is inaccurate at this λ)",
+            status="line_search_failed",
+        )
+    return trial
 
 
-def _line_search(dual: _Dual, pt: _Point, grad: FloatArray, D: FloatArray, free: np.ndarray) -> _Point:
-    """Armijo search on the projection arc λ(α) = max(0, λ + αD) (Bertsekas 1982)."""
+def _armijo(
+    dual: _Dual, pt: _Point, grad: FloatArray, direction: FloatArray, free: NDArray[np.bool_], *, halvings: int
+) -> _Point | None:
+    """Armijo search on the projection arc λ(α) = max(0, λ + α D), α = 1, ½, … (Bertsekas 1982).
+
+    Accepts d(λ(α)) − d(λ) ≥ σ [α ∇d_F'D_F + ∇d_A'(λ(α) − λ)_A] − (rounding allowance on d).
+    """
     lam = pt.lam
     alpha = 1.0
-    for _ in range(60):
-        trial = np.maximum(lam + alpha * D, 0.0)
+    for _ in range(halvings + 1):
+        trial = np.maximum(lam + alpha * direction, 0.0)
         step = trial - lam
-        if not np.any(step):
-            break
-        predicted = alpha * float(grad[free] @ D[free]) + float(grad[~free] @ step[~free])
+        predicted = alpha * float(grad[free] @ direction[free]) + float(grad[~free] @ step[~free])
+        if not np.any(step) or predicted <= 0.0:
+            return None
         new = dual.at(trial)
         slack = ROUNDING * max(pt.scale, new.scale)
         if new.value - pt.value >= ARMIJO * predicted - slack:
             return new
         alpha *= 0.5
-    raise NumericalError(
-        "the dual line search found no ascent step (the Hessian or gradient is inaccurate at this λ)",
-        status="line_search_failed",
-    )
+    return None

@@ -129,8 +129,10 @@ def _uniform_q_price(market: Market, engine: str | None) -> Callable[[float], fl
     """δ ↦ λ̄*(δ) = max_t λ*_t with every Q_i = δ·I (the corner of eq. 52).
 
     With the ``"newton"`` engine the canonical problem (:mod:`solver.lq`) is built once and
-    only Q_i = Q_T,i = δ·I change between calls; each solve starts from the previous call's
-    prices and is certified by the engine's KKT residual bound.  Other engines clear
+    only Q_i = Q_T,i = δ·I change between calls.  Each solve is warm-started at the prices
+    linearly interpolated (or extrapolated) in δ from the two nearest δ solved so far —
+    λ*(δ) is smooth, so late in the bisection the start is already within the tolerance —
+    and is certified by the engine's KKT residual bound.  Other engines clear
     ``market.with_uniform_q(δ)`` (:func:`_default_max_price`).
     """
     from dataclasses import replace
@@ -142,15 +144,27 @@ def _uniform_q_price(market: Market, engine: str | None) -> Callable[[float], fl
     if (engine or DEFAULT_ENGINE) != "newton":
         return _via_market(market, _default_max_price(engine))
     base = build(market)
-    previous: list[FloatArray] = []
+    solved: dict[float, FloatArray] = {}
+
+    def start(delta: float) -> FloatArray | None:
+        if len(solved) < 2:
+            return next(iter(solved.values()), None)
+        below = [x for x in solved if x < delta]
+        above = [x for x in solved if x > delta]
+        if below and above:
+            x0, x1 = max(below), min(above)
+        else:
+            x0, x1 = sorted(solved, key=lambda x: abs(x - delta))[:2]
+        w = (delta - x0) / (x1 - x0)
+        return np.maximum((1.0 - w) * solved[x0] + w * solved[x1], 0.0)
 
     def lam_bar(delta: float) -> float:
         groups = []
         for g in base.groups:
             qI = np.broadcast_to(delta * np.eye(g.d), g.Q.shape)
             groups.append(replace(g, Q=qI, QT=qI))
-        sol = solve_dual(replace(base, groups=tuple(groups)), warm_start=previous[0] if previous else None)
-        previous[:] = [sol.prices]
+        sol = solve_dual(replace(base, groups=tuple(groups)), warm_start=start(delta))
+        solved[delta] = sol.prices
         return float(np.max(sol.prices))
 
     return lam_bar
