@@ -30,6 +30,7 @@ TYPES: dict[str, str] = {
     "method-not-allowed": "Method not allowed",
     "http-error": "HTTP error",
     "timeout": "The job did not finish in time",
+    "unavailable": "The database is unavailable",
     "internal": "Internal server error",
 }
 

@@ -8,6 +8,7 @@ from typing import Any
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
+from sqlalchemy.exc import IntegrityError, OperationalError
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from ..problems import MEDIA_TYPE, ProblemError, problem_body
@@ -61,6 +62,18 @@ async def _http(request: Request, exc: Exception) -> JSONResponse:
     return problem_response(problem_body(exc.status_code, slug, detail), headers)
 
 
+async def _integrity(request: Request, exc: Exception) -> JSONResponse:
+    # a unique constraint lost a race with a concurrent request (the session was rolled back)
+    return problem_response(problem_body(409, "conflict", "the change conflicts with data written concurrently; retry"))
+
+
+async def _operational(request: Request, exc: Exception) -> JSONResponse:
+    log.warning("database error on %s %s: %s", request.method, request.url.path, type(exc).__name__)
+    return problem_response(
+        problem_body(503, "unavailable", "the database is busy or unreachable; retry"), {"Retry-After": "1"}
+    )
+
+
 async def _internal(request: Request, exc: Exception) -> JSONResponse:
     log.exception("unhandled error on %s %s", request.method, request.url.path, exc_info=exc)
     return problem_response(problem_body(500, "internal", "an unexpected error occurred; it has been logged"))
@@ -70,4 +83,6 @@ def install(app: FastAPI) -> None:
     app.add_exception_handler(ProblemError, _problem)
     app.add_exception_handler(RequestValidationError, _validation)
     app.add_exception_handler(StarletteHTTPException, _http)
+    app.add_exception_handler(IntegrityError, _integrity)
+    app.add_exception_handler(OperationalError, _operational)
     app.add_exception_handler(Exception, _internal)
