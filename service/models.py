@@ -130,6 +130,13 @@ class Job(Base):
     created_at: Mapped[datetime] = mapped_column(default=utcnow)
     started_at: Mapped[datetime | None]
     finished_at: Mapped[datetime | None]
+    #: progress of a running job, e.g. bisection {"step": k, "steps": K, "bracket": [b, d], "lambda": λ_k}
+    progress: Mapped[dict[str, Any] | None]
+    #: lease of the worker that claimed the job: a fencing token and its expiry, renewed by heartbeats
+    lease_token: Mapped[str | None] = mapped_column(String(64))
+    lease_expires_at: Mapped[datetime | None]
+    heartbeat_at: Mapped[datetime | None]
+    attempts: Mapped[int] = mapped_column(default=0, server_default="0")
 
 
 class ClearingRun(Base):
