@@ -76,6 +76,19 @@ def dpp_price(market: solver.Market) -> tuple[Callable[[float], float], float]:
     return price, time.perf_counter() - t0
 
 
+class _Counted:
+    """A price function that counts its calls and its completed calls."""
+
+    def __init__(self, fn: Callable[[float], float]) -> None:
+        self.fn, self.calls, self.done = fn, 0, 0
+
+    def __call__(self, delta: float) -> float:
+        self.calls += 1
+        value = self.fn(delta)
+        self.done += 1
+        return value
+
+
 def algorithm1(lam_bar: Callable[[float], float], cap: float, steps: int) -> tuple[float, int]:
     """Algorithm 1 exactly as solver.shaping.bisection runs it: double d_ϱ, then bisect; (δ_max, solves)."""
     d, solves = 1.0, 1
@@ -118,11 +131,21 @@ def main() -> None:
         )
         t0 = time.perf_counter()
         price, t_compile = dpp_price(market)
-        delta_dpp, solves = algorithm1(price, cap, args.steps)
+        counted = _Counted(price)
+        try:
+            delta_dpp, solves = algorithm1(counted, cap, args.steps)
+            shown = f"{delta_dpp:>14.9f}"
+        except (cp.error.SolverError, RuntimeError) as exc:
+            # Clarabel gave up part-way: extrapolate its time from the solves it finished
+            solves = res.iterations + 1 + int(res.detail.get("doublings", 0))
+            shown = f"{'failed@' + str(counted.calls):>14}"
+            print(f"  ({name}: Clarabel failed at solve {counted.calls}: {exc}; DPP time extrapolated per solve)")
         t_dpp = time.perf_counter() - t0
+        if counted.done < solves:
+            t_dpp = t_compile + (t_dpp - t_compile) * solves / max(counted.done, 1)
         print(
             f"{name:>10} {solves:>6} {t_dpp:>7.2f} {t_compile:>9.2f} {t_ours:>9.3f} {t_dpp / t_ours:>6.1f}x "
-            f"{(t_dpp - t_compile) / t_ours:>16.1f}x {res.delta_max:>14.9f} {delta_dpp:>14.9f}"
+            f"{(t_dpp - t_compile) / t_ours:>16.1f}x {res.delta_max:>14.9f} {shown}"
         )
     print(f"peak RSS {peak_rss_mb():.0f} MiB")
 

@@ -69,23 +69,22 @@ def _mv(M: FloatArray, v: FloatArray) -> FloatArray:
     return np.asarray(np.einsum("kij,kj->ki", M, v))
 
 
+_SIGN2 = np.array([[1.0, -1.0], [-1.0, 1.0]])
+
+
 def _spd_inverse(S: FloatArray) -> FloatArray:
     """Inverse of a stack (k, m, m) of symmetric positive definite matrices.
 
-    Closed form for m ≤ 2 (the batched LAPACK call costs about 1 µs per matrix).
+    Closed form (adjugate over determinant) for m ≤ 2: the batched LAPACK call costs about
+    1 µs per matrix, the closed form a few numpy calls for the whole stack.
     """
     m = S.shape[-1]
     if m == 1:
         return 1.0 / S
     if m == 2:
-        a, b, d = S[:, 0, 0], S[:, 0, 1], S[:, 1, 1]
-        det = a * d - b * b
-        out = np.empty_like(S)
-        out[:, 0, 0] = d / det
-        out[:, 1, 1] = a / det
-        out[:, 0, 1] = out[:, 1, 0] = -b / det
-        return out
-    return np.asarray(np.linalg.inv(S))
+        det = S[:, 0, 0] * S[:, 1, 1] - S[:, 0, 1] * S[:, 1, 0]
+        return np.asarray(S[:, ::-1, ::-1] * (_SIGN2 / det[:, None, None]))
+    return np.asarray(np.linalg.inv(0.5 * (S + S.mT)))
 
 
 @dataclass(frozen=True, eq=False)
@@ -136,34 +135,34 @@ def _backward(D: _Data, lam: FloatArray) -> _Gains:
     grp = D.group
     T = lam.shape[0]
     k, d, m = grp.k, grp.d, grp.m
-    A, B, At, Bt = D.A, D.B, D.At, D.Bt
+    A, B, At, Bt, BA = D.A, D.B, D.At, D.Bt, D.BA
     K = np.empty((T, k, m, d))
     kff = np.empty((T, k, m))
     Sinv = np.empty((T, k, m, m))
     Acl = np.empty((T, k, d, d))
+    Rlam = grp.R[None] + lam[:, None, None, None] * grp.H[None]  # R + λ_t H, (T, k, m, m)
+    glam = lam[:, None, None] * D.g if D.linear else None  # λ_t g(t), (T, k, m)
     P = grp.QT.copy()
     p = np.zeros((k, d))
     r = np.zeros(k)
     for t in range(T - 1, -1, -1):
-        BtP = Bt @ P
-        BtPBA = BtP @ D.BA  # [B'PB, B'PA]
-        S = grp.R + lam[t] * grp.H + BtPBA[:, :, :m]
-        Si = _spd_inverse(0.5 * (S + _t(S)))
-        rhs = _mv(Bt, p)
-        if D.linear:
-            rhs += lam[t] * D.g[t]
+        BtPBA = (Bt @ P) @ BA  # [B'PB, 0, B'PA]
+        Si = _spd_inverse(Rlam[t] + BtPBA[:, :, :m])
+        rhs = np.einsum("kij,kj->ki", Bt, p)
+        if glam is not None:
+            rhs += glam[t]
         BtPBA[:, :, m] = rhs  # reuse the buffer: [rhs, B'PA]
-        sol = -(Si @ BtPBA[:, :, m:])
-        kt = sol[:, :, 0]
-        Kt = sol[:, :, 1:]
-        r += np.einsum("ki,ki->k", kt, rhs)
-        Ac = A + B @ Kt
-        P = grp.Q + At @ (P @ Ac)
-        P = 0.5 * (P + _t(P))
+        sol = Si @ BtPBA[:, :, m:]  # S⁻¹[rhs, B'PA] = −[k_t, K_t]
+        r -= np.einsum("ki,ki->k", sol[:, :, 0], rhs)
+        Kt = np.negative(sol[:, :, 1:], out=K[t])
+        Ac = np.subtract(A, B @ sol[:, :, 1:], out=Acl[t])
+        Y = At @ (P @ Ac)
+        P = grp.Q + 0.5 * (Y + Y.mT)  # Q + A'P(A + BK), symmetrised
         p = np.einsum("kji,kj->ki", Ac, p)
-        if D.linear:
-            p += lam[t] * np.einsum("kji,kj->ki", Kt, D.g[t])
-        K[t], kff[t], Sinv[t], Acl[t] = Kt, kt, Si, Ac
+        if glam is not None:
+            p += np.einsum("kji,kj->ki", Kt, glam[t])
+        np.negative(sol[:, :, 0], out=kff[t])
+        Sinv[t] = Si
     x0 = grp.x0
     value = np.einsum("ki,kij,kj->k", x0, P, x0) + 2.0 * np.einsum("ki,ki->k", p, x0) + r
     return _Gains(K=K, kff=kff, Sinv=Sinv, Acl=Acl, value=value)
@@ -202,6 +201,7 @@ def _hessian(D: _Data, G: _Gains, W: FloatArray) -> FloatArray:
     Qn = np.zeros((k, d, T))
     C = np.einsum("tkji,tkj->tki", G.K, W)  # c_t = K_t'w_t
     Siw = np.einsum("tkij,tkj->tki", G.Sinv, W)  # S_t⁻¹ w_t
+    BSiw = B @ Siw.transpose(1, 2, 0)  # B S_t⁻¹ w_t, (k, d, T)
     M[np.arange(T), np.arange(T)] = np.einsum("tki,tki->t", W, Siw)
     for t in range(T):
         c = C[t]
@@ -210,11 +210,11 @@ def _hessian(D: _Data, G: _Gains, W: FloatArray) -> FloatArray:
             M[:t, t] = c.reshape(-1) @ Qb.reshape(k * d, T)[:, :t]
             np.matmul(Acl, Qb[:, :, :t], out=Qn[:, :, :t])
             Qb, Qn = Qn, Qb
-        Nc = _mv(N, c)
+        Nc = np.einsum("kij,kj->ki", N, c)
         M[t, t] += float(np.vdot(c, Nc))
-        Qb[:, :, t] = _mv(Acl, Nc) + _mv(B, Siw[t])
+        Qb[:, :, t] = np.einsum("kij,kj->ki", Acl, Nc) + BSiw[:, :, t]
         if t + 1 < T:
-            N = Acl @ N @ _t(Acl) + (B @ G.Sinv[t]) @ Bt
+            N = (Acl @ N) @ Acl.mT + (B @ G.Sinv[t]) @ Bt
     iu = np.triu_indices(T, 1)
     M[iu[1], iu[0]] = M[iu]
     return M
