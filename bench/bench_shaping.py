@@ -1,11 +1,13 @@
-"""Algorithm 1 (bisection, d_ϱ = 1, 30 steps), N = 24: the newton engine against Clarabel re-solving one DPP problem.
+"""Algorithm 1 (bisection, 30 steps), N = 24: the newton engine against Clarabel re-solving one DPP problem.
 
-    .venv/bin/python bench/bench_shaping.py [--sizes 100,300] [--horizon 24] [--steps 30]
+    .venv/bin/python bench/bench_shaping.py [--sizes 100,200,300] [--horizon 24] [--steps 30]
 
 The reference compiles the social-welfare problem once with a cvxpy Parameter q ≥ 0
 (Q_i = Q_T,i = q·I, DPP) and re-solves it with Clarabel at every bisection step; both
-sides run the same bracketing (doubling from d_ϱ = 1 until λ̄* > λ†) and the same steps.
-The markets are bench/markets.py's with λ† set to 0.3·λ̄*(1), plus the paper's example.
+sides run the same bracketing (doubling from d_ϱ until λ̄* > λ†) and the same steps.
+The paper's example runs with d_ϱ = 1 as in Section VI.A; the random markets of
+bench/markets.py with d_ϱ = 0.5 and λ† = 0.6·λ̄*(0.5) (at q = 1 Clarabel fails outright
+on the n = 300 market: "Solver 'CLARABEL' failed").
 """
 
 from __future__ import annotations
@@ -72,7 +74,7 @@ def dpp_price(market: solver.Market) -> tuple[Callable[[float], float], float]:
             raise RuntimeError(f"Clarabel: {prob.status}")
         return max(float(np.ravel(c.dual_value)[0]) for c in balance)
 
-    price(1.0)  # the first solve compiles the problem (canonicalisation cached for the re-solves)
+    price(0.5)  # the first solve compiles the problem (canonicalisation cached for the re-solves)
     return price, time.perf_counter() - t0
 
 
@@ -89,9 +91,9 @@ class _Counted:
         return value
 
 
-def algorithm1(lam_bar: Callable[[float], float], cap: float, steps: int) -> tuple[float, int]:
+def algorithm1(lam_bar: Callable[[float], float], cap: float, upper: float, steps: int) -> tuple[float, int]:
     """Algorithm 1 exactly as solver.shaping.bisection runs it: double d_ϱ, then bisect; (δ_max, solves)."""
-    d, solves = 1.0, 1
+    d, solves = upper, 1
     while lam_bar(d) <= cap:
         d *= 2.0
         solves += 1
@@ -108,32 +110,33 @@ def algorithm1(lam_bar: Callable[[float], float], cap: float, steps: int) -> tup
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--sizes", default="100,300")
+    parser.add_argument("--sizes", default="100,200,300")
     parser.add_argument("--horizon", type=int, default=24)
     parser.add_argument("--steps", type=int, default=30)
     parser.add_argument("--repeat", type=int, default=2)
     args = parser.parse_args()
     N = args.horizon
-    print(f"bench_shaping: Algorithm 1, d_ϱ = 1, {args.steps} steps (engine: best of {args.repeat}; DPP: one run)")
+    print(f"bench_shaping: Algorithm 1, {args.steps} steps (engine: best of {args.repeat}; DPP: one run)")
     print(
-        f"{'market':>10} {'solves':>6} {'DPP s':>7} {'compile s':>9} {'newton s':>9} {'ratio':>7} "
+        f"{'market':>10} {'d_ϱ':>4} {'solves':>6} {'DPP s':>7} {'compile s':>9} {'newton s':>9} {'ratio':>7} "
         f"{'ratio w/o compile':>17} {'δ_max newton':>14} {'δ_max DPP':>14}"
     )
-    cases: list[tuple[str, solver.Market]] = [("paper", solver.load_market(PAPER))]
+    cases: list[tuple[str, solver.Market, float]] = [("paper", solver.load_market(PAPER), 1.0)]
     for n in (int(s) for s in args.sizes.split(",")):
         market = random_market(n, N, seed=7 * n, price_cap=None)
-        top = float(np.max(solve_dual(build(market.with_uniform_q(1.0))).prices))
-        cases.append((f"n={n} N={N}", market.with_price_cap(0.3 * top)))
-    for name, market in cases:
+        top = float(np.max(solve_dual(build(market.with_uniform_q(0.5))).prices))
+        cases.append((f"n={n} N={N}", market.with_price_cap(0.6 * top), 0.5))
+    for name, market, upper in cases:
         cap = float(market.price_cap or 0.0)
         t_ours, res = best_of(
-            args.repeat, lambda m=market: solver.delta_max(m, method="bisection", initial_upper=1.0, steps=args.steps)
+            args.repeat,
+            lambda m=market, u=upper: solver.delta_max(m, method="bisection", initial_upper=u, steps=args.steps),
         )
         t0 = time.perf_counter()
         price, t_compile = dpp_price(market)
         counted = _Counted(price)
         try:
-            delta_dpp, solves = algorithm1(counted, cap, args.steps)
+            delta_dpp, solves = algorithm1(counted, cap, upper, args.steps)
             shown = f"{delta_dpp:>14.9f}"
         except (cp.error.SolverError, RuntimeError) as exc:
             # Clarabel gave up part-way: extrapolate its time from the solves it finished
@@ -142,9 +145,12 @@ def main() -> None:
             print(f"  ({name}: Clarabel failed at solve {counted.calls}: {exc}; DPP time extrapolated per solve)")
         t_dpp = time.perf_counter() - t0
         if counted.done < solves:
-            t_dpp = t_compile + (t_dpp - t_compile) * solves / max(counted.done, 1)
+            if counted.done == 0:
+                print(f"{name:>10} {upper:>4} {solves:>6}  Clarabel failed before any bisection solve; no ratio")
+                continue
+            t_dpp = t_compile + (t_dpp - t_compile) * solves / counted.done
         print(
-            f"{name:>10} {solves:>6} {t_dpp:>7.2f} {t_compile:>9.2f} {t_ours:>9.3f} {t_dpp / t_ours:>6.1f}x "
+            f"{name:>10} {upper:>4} {solves:>6} {t_dpp:>7.2f} {t_compile:>9.2f} {t_ours:>9.3f} {t_dpp / t_ours:>6.1f}x "
             f"{(t_dpp - t_compile) / t_ours:>16.1f}x {res.delta_max:>14.9f} {shown}"
         )
     print(f"peak RSS {peak_rss_mb():.0f} MiB")
