@@ -23,11 +23,18 @@ where N_0 = 0, N_{t+1} = A_cl(t) N_t A_cl(t)' + B S_t⁻¹ B' and Φ(t', s) = A_
 One forward sweep per agent group computes it in O(T² d²) per agent, vectorised over
 agents; the Riccati recursion and the rollout are O(T d³).
 
+d(λ) itself comes out of the backward sweep: J_i(λ) = x0'P_0 x0 + 2 p_0'x0 + r_0 with
+r_t = r_{t+1} − k_t'S_t k_t.
+
 **Iteration.**  Bertsekas' projected Newton method: the ε-active set
 A = {t : λ_t ≤ ε, ∂d/∂λ_t < 0} takes a diagonally scaled gradient step, the free set a
 Newton step on the reduced Hessian, and an Armijo search along the projection arc
-λ(α) = max(0, λ + α D) (with an allowance for rounding in d) globalises it.  The method
-stops when the KKT residual
+λ(α) = max(0, λ + α D) (with an allowance for rounding in d) globalises it.  Each
+iteration first tries, at full length, the Newton step for the balance written as
+(Σ_i h_i)^{-1/2} = C^{-1/2} (demand falls roughly like λ⁻² at high prices, so this form
+is nearly linear in λ and halves the iterations from a cold start; see
+:func:`_newton_step`).  ``warm_start`` starts from given prices (Algorithm 1 passes the
+prices interpolated from the δ already solved).  The method stops when the KKT residual
 
     r(λ) = max( max_{λ_t > 0} |Σ_i h_i(t) − C(t)|,  max_{λ_t = 0} (Σ_i h_i(t) − C(t))⁺ )
 
