@@ -9,7 +9,7 @@ from contextlib import asynccontextmanager
 
 from fastapi import FastAPI
 
-from .api import admin, clearings, communities, errors, health
+from .api import admin, clearings, communities, dashboard, errors, health, jobs, plots
 from .config import Settings
 from .db import make_engine, make_session_factory, require_migrated
 from .runtime import JobNotifier, Runtime
@@ -62,6 +62,6 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     app = FastAPI(title="microclear", version="0.1.0", description=DESCRIPTION, lifespan=lifespan)
     errors.install(app)
-    for module in (health, communities, clearings, admin):
+    for module in (health, communities, clearings, admin, jobs, plots, dashboard):
         app.include_router(module.router)
     return app

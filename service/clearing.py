@@ -307,8 +307,12 @@ def compute_delta_max(
     initial_upper: float,
     engine: str | None,
     should_stop: Callable[[], bool] | None = None,
+    on_progress: Callable[[int, int, float, float, float, float], None] | None = None,
 ) -> solver.ShapingResult:
-    """δ_max of a community's inputs by ``method`` (Algorithm 1 uses the community's λ†)."""
+    """δ_max of a community's inputs by ``method`` (Algorithm 1 uses the community's λ†).
+
+    ``on_progress(k, K, b, d, L, λ̄*(L))`` is called after each bisection step.
+    """
     market = market_from_inputs(inputs)
     if method != "bisection":
         return solver.delta_max(market, method=method)
@@ -316,6 +320,8 @@ def compute_delta_max(
     def progress(k: int, K: int, b: float, d: float, L: float, lam: float) -> None:
         if should_stop is not None and should_stop():
             raise JobCancelledError(f"stopped at bisection step {k}/{K}")
+        if on_progress is not None:
+            on_progress(k, K, b, d, L, lam)
 
     return solver.delta_max(
         market, method="bisection", steps=steps, initial_upper=initial_upper, engine=engine, progress=progress

@@ -15,7 +15,7 @@ from . import clearing
 from . import repository as repo
 from .auth import Principal, require_admin, require_member
 from .models import ClearingRun, Community, Job, ShapingResult
-from .problems import ProblemError, not_found
+from .problems import ProblemError, forbidden, not_found
 from .schemas import DeltaMaxRequest, JobRead, ReplayRead, RunRead, ShapingRead
 
 
@@ -174,11 +174,33 @@ def job_read(job: Job) -> JobRead:
         finished_at=job.finished_at,
         result=job.result,
         error=job.error,
+        progress=job.progress,
     )
 
 
+def can_see_job(p: Principal, job: Job) -> bool:
+    """The admin sees every job; an agent sees the clearing jobs of its own community."""
+    return p.role == "admin" or (p.role == "agent" and p.community_id == job.community_id and job.kind == "clear")
+
+
 def read_job(session: Session, p: Principal, job_id: int) -> JobRead:
-    require_admin(p)
+    """A job with its progress: admin, or an agent of the job's community for a clearing job.
+
+    A non-admin gets 403 for a job it may not see and for an unknown id alike (it learns
+    nothing about other communities' jobs).
+    """
+    if p.role != "agent":
+        require_admin(p)
+    job = repo.get_job(session, job_id)
+    if job is None or not can_see_job(p, job):
+        if p.role != "admin":
+            raise forbidden("this needs the admin token, or an agent token of the community of this clearing job")
+        raise not_found("job", job_id)
+    return job_read(job)
+
+
+def read_job_unchecked(session: Session, job_id: int) -> JobRead:
+    """A job already authorised for this caller (the event stream re-reads it)."""
     job = repo.get_job(session, job_id)
     if job is None:
         raise not_found("job", job_id)

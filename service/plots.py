@@ -17,6 +17,7 @@ import matplotlib
 
 matplotlib.use("Agg", force=True)
 
+from matplotlib import dates as mdates
 from matplotlib import rcParams
 from matplotlib.figure import Figure
 
@@ -50,8 +51,20 @@ def _x(times: Sequence[datetime] | None, n: int) -> tuple[list[Any], str]:
     if len(edges) == n and n > 0:
         step = times[1] - times[0] if n > 1 else None
         edges.append(times[-1] + step if step is not None else times[-1])
-    tz = times[0].tzname() if times and times[0].tzinfo is not None else None
-    return edges, f"interval start ({tz or 'local time'})"
+    if not times or times[0].tzinfo is None:
+        return edges, "interval start (local time)"
+    name, key = times[0].tzname() or "", getattr(times[0].tzinfo, "key", None)
+    return edges, f"interval start ({key}, {name})" if key and key != name else f"interval start ({name})"
+
+
+def _time_axis(ax: Any, times: Sequence[datetime] | None) -> None:
+    """Tick labels in the time zone of ``times`` (matplotlib would otherwise print UTC)."""
+    if not times or times[0].tzinfo is None:
+        return
+    tz = times[0].tzinfo
+    locator = mdates.AutoDateLocator(tz=tz)  # type: ignore[no-untyped-call, arg-type]
+    ax.xaxis.set_major_locator(locator)
+    ax.xaxis.set_major_formatter(mdates.ConciseDateFormatter(locator, tz=tz))  # type: ignore[no-untyped-call, arg-type]
 
 
 def _steps(values: Iterable[float]) -> list[float]:
@@ -83,6 +96,7 @@ def price_figure(
                 ax.axvspan(xs[i], xs[i + 1], color="tab:orange", alpha=0.15, label="supply binds" if first else None)  # type: ignore[arg-type]
                 first = False
     ax.set_xlabel(xlabel)
+    _time_axis(ax, times)
     ax.set_ylabel(f"price ({currency}/kWh)")
     ax.set_title(title)
     ax.set_ylim(bottom=0)
@@ -111,6 +125,7 @@ def schedule_figure(
     ax_e.set_ylabel("trade e_i (kWh, + sells)")
     ax_e.axhline(0.0, color="black", linewidth=0.8)
     ax_e.set_xlabel(xlabel)
+    _time_axis(ax_e, times)
     ax_h.set_title("Schedules at the competitive equilibrium")
     for ax in (ax_h, ax_e):
         ax.grid(True, alpha=0.3)

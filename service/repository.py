@@ -193,6 +193,18 @@ def running_jobs(session: Session) -> Sequence[Job]:
     return session.scalars(select(Job).where(Job.status == "running").order_by(Job.id)).all()
 
 
+def unfinished_jobs(session: Session, community_id: int) -> Sequence[Job]:
+    """A community's queued and running jobs, oldest first."""
+    return session.scalars(
+        select(Job).where(Job.community_id == community_id, Job.status.in_(("queued", "running"))).order_by(Job.id)
+    ).all()
+
+
+def set_job_progress(session: Session, job_id: int, progress: dict[str, Any]) -> None:
+    """Record a running job's progress (one UPDATE; a finished job is left alone)."""
+    session.execute(update(Job).where(Job.id == job_id, Job.status == "running").values(progress=progress))
+
+
 # --- clearing runs and shaping results -------------------------------------------------
 
 

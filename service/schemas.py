@@ -245,6 +245,19 @@ class ShapingRead(BaseModel):
     result: dict[str, Any]
 
 
+class JobProgress(BaseModel):
+    """A running bisection (Algorithm 1): step k of K, the bracket [b_k, d_k] and λ̄*(L_k)."""
+
+    phase: str = Field(description="`bisection` (a δ_max job) or `recomputing cap` (a clearing job whose cap is stale)")
+    step: int = Field(description="k, the bisection step just finished (1-based)")
+    steps: int = Field(description="K, the number of steps configured (the bisection may stop earlier)")
+    bracket: list[float] = Field(description="[b_k, d_k]: δ_max lies in this interval (q units, currency/°C²)")
+    delta: float = Field(description="L_k, the δ tried at step k (the midpoint of the previous bracket)")
+    lambda_bar: float = Field(description="λ̄*(L_k) = max_t λ*_t with every q_i = L_k, currency/kWh")
+    price_cap: float | None = Field(description="λ†, currency/kWh")
+    updated_at: datetime
+
+
 class JobRead(BaseModel):
     id: int
     kind: str
@@ -255,6 +268,50 @@ class JobRead(BaseModel):
     finished_at: datetime | None
     result: dict[str, Any] | None
     error: dict[str, Any] | None
+    progress: JobProgress | None = Field(default=None, description="the last recorded step of a bisection, if any")
+
+
+# --- dashboard -------------------------------------------------------------------------
+
+
+class Viewer(BaseModel):
+    """Who the dashboard is shown to."""
+
+    role: Literal["admin", "agent", "enrollment"]
+    agent_id: int | None = Field(description="the agent's id when role is agent")
+
+
+class DashboardAgent(BaseModel):
+    """An agent's preference against the cap, and the forecast a clearing would use now."""
+
+    id: int
+    name: str
+    q_norm: float = Field(description="‖Q‖₂ (q for Q = q·I), the quantity the shaping cap δ_max bounds")
+    above_cap: bool = Field(description="q_norm > δ_max: the agent is cleared at the cap")
+    forecast: ForecastRead | None = Field(description="the latest forecast version (the one in use), if any")
+
+
+class RunSummary(BaseModel):
+    """One clearing run in the dashboard's list of recent runs."""
+
+    id: int
+    status: RunStatus
+    created_at: datetime
+    finished_at: datetime | None
+    max_price: float | None = Field(description="max_t λ*_t, currency/kWh (succeeded runs)")
+    within_cap: bool | None = Field(description="max_t λ*_t ≤ λ†")
+    failure_detail: str | None = Field(description="why a failed run failed")
+
+
+class DashboardRead(BaseModel):
+    """Everything ``GET /communities/{cid}/dashboard`` shows, as the caller may see it."""
+
+    community: CommunityRead
+    viewer: Viewer
+    latest_run: RunRead | None = Field(description="the latest succeeded clearing run (an agent sees its own schedule)")
+    agents: list[DashboardAgent] = Field(description="every agent for the admin; an agent sees itself only")
+    runs: list[RunSummary] = Field(description="the most recent clearing runs, newest first")
+    jobs: list[JobRead] = Field(description="queued and running jobs with their progress (an agent: clearing jobs)")
 
 
 class Health(BaseModel):

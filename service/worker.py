@@ -18,7 +18,7 @@ from typing import Any
 
 import solver
 
-from . import clearing
+from . import clearing, progress
 from . import repository as repo
 from .config import Settings
 from .db import SessionFactory, unit_of_work
@@ -226,7 +226,13 @@ class Worker:
         community_id = int(inputs["community"]["id"])
         try:
             result = clearing.compute_delta_max(
-                inputs, payload["method"], **self._shaping_options(), should_stop=lambda: self.stopping
+                inputs,
+                payload["method"],
+                **self._shaping_options(),
+                should_stop=lambda: self.stopping,
+                on_progress=progress.bisection_recorder(
+                    self.factory, job_id, price_cap=inputs["community"]["price_cap"]
+                ),
             )
         except solver.SolverError as exc:
             self._fail(job_id, clearing.problem_from_solver_error(exc, context="δ_max"), run_id=None)
@@ -265,7 +271,13 @@ class Worker:
             # the inputs the cap was computed from changed: recompute it with the method last used
             try:
                 shaped = clearing.compute_delta_max(
-                    inputs, cap["method"], **self._shaping_options(), should_stop=lambda: self.stopping
+                    inputs,
+                    cap["method"],
+                    **self._shaping_options(),
+                    should_stop=lambda: self.stopping,
+                    on_progress=progress.bisection_recorder(
+                        self.factory, job_id, phase="recomputing cap", price_cap=inputs["community"]["price_cap"]
+                    ),
                 )
             except solver.SolverError as exc:
                 self._fail(

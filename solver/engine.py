@@ -67,10 +67,6 @@ ROUNDING = 1e-13
 # kernels on one group, time-major arrays (T, k, ...) so each time step is contiguous
 
 
-def _t(M: FloatArray) -> FloatArray:
-    return np.swapaxes(M, -1, -2)
-
-
 def _mv(M: FloatArray, v: FloatArray) -> FloatArray:
     """Batched matrix-vector product M @ v for M (k, a, b), v (k, b) (einsum beats matmul here)."""
     return np.asarray(np.einsum("kij,kj->ki", M, v))
@@ -113,8 +109,8 @@ class _Data:
             group=group,
             A=group.A,
             B=group.B,
-            At=np.ascontiguousarray(_t(group.A)),
-            Bt=np.ascontiguousarray(_t(group.B)),
+            At=np.ascontiguousarray(group.A.mT),
+            Bt=np.ascontiguousarray(group.B.mT),
             BA=np.concatenate([group.B, np.zeros((group.k, group.d, 1)), group.A], axis=2),
             g=np.ascontiguousarray(np.swapaxes(group.g, 0, 1)),
             linear=group.has_linear,

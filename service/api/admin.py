@@ -55,7 +55,3 @@ async def compute_delta_max(
 def latest_delta_max(community_id: int, session: SessionDep, p: PrincipalDep) -> ShapingRead:
     return jobs.latest_delta_max(session, p, community_id)
 
-
-@router.get("/jobs/{job_id}", summary="A solver job (admin)")
-def get_job(job_id: int, session: SessionDep, p: PrincipalDep) -> JobRead:
-    return jobs.read_job(session, p, job_id)

@@ -7,6 +7,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 import solver
 from solver.clearing import solve_lq
@@ -212,3 +214,30 @@ def test_engine_infinite_horizon_matches_cvxpy(paper_finite_path: Path) -> None:
     scale = max(1.0, float(np.max(ref.prices)))
     assert np.max(np.abs(ours.prices - ref.prices)) <= CVXPY_PRICE_TOL * scale
     assert ours.equilibrium.best_response_gap < 1e-8
+
+
+@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(
+    seed=st.integers(0, 10_000),
+    n=st.integers(1, 6),
+    N=st.integers(1, 16),
+    shapes=st.lists(st.tuples(st.integers(1, 4), st.integers(1, 3)), min_size=1, max_size=3),
+    log_supply=st.floats(-4.0, 2.0),
+    log_q=st.floats(-4.0, 3.0),
+    tracking=st.booleans(),
+)
+def test_engine_certificate_holds_on_random_markets(
+    seed: int, n: int, N: int, shapes: list[tuple[int, int]], log_supply: float, log_q: float, tracking: bool
+) -> None:
+    """Every solve is certified: KKT residual ≤ 1e-10·max C, equilibrium gap < 1e-8, λ ≥ 0."""
+    if tracking:
+        market = tracking_market(seed, n=n, N=N, shapes=tuple(shapes))
+    else:
+        market = random_market(seed, n=n, N=N, shapes=tuple(shapes), supply_scale=10.0**log_supply)
+    market = market.with_uniform_q(10.0**log_q)
+    r = solve_lq(build(market), engine="newton")
+    assert r.solver.detail["dual_kkt_residual"] <= KKT_TOL
+    assert r.kkt.primal <= 10 * KKT_TOL
+    assert r.equilibrium.complementarity_residual <= 10 * KKT_TOL
+    assert r.equilibrium.best_response_gap < 1e-8
+    assert np.all(r.prices >= 0.0)

@@ -1,0 +1,313 @@
+// microclear community dashboard: vanilla JS, no build step.
+//
+// The token: `#token=…` in the address (a fragment never reaches the server, so it is in
+// no access log) or the sign-in form; kept in sessionStorage (this tab only) and sent as
+// `Authorization: Bearer …`.  The fragment is removed from the address bar at once.
+// Data: GET /communities/{cid}/dashboard/data every few seconds; the price plot is
+// GET /clearings/{id}/prices.svg in the browser's time zone; a running job's progress
+// streams from GET /jobs/{id}/events (fetch + a stream reader: EventSource cannot send
+// an Authorization header).
+"use strict";
+
+(() => {
+  const cid = Number(document.body.dataset.communityId);
+  const KEY = `microclear.token.${cid}`;
+  const REFRESH_MS = 2000;
+  const tz = Intl.DateTimeFormat().resolvedOptions().timeZone || "UTC";
+  const $ = (id) => document.getElementById(id);
+  let token = null;
+  let timer = null;
+  let shownRun = null;
+  let plotUrl = null;
+  const streams = new Map(); // job id → AbortController
+
+  // --- the token ------------------------------------------------------------------------
+
+  function takeTokenFromAddress() {
+    const m = /(?:^#|&)token=([^&]+)/.exec(window.location.hash);
+    if (m) {
+      sessionStorage.setItem(KEY, decodeURIComponent(m[1]));
+      history.replaceState(null, "", window.location.pathname + window.location.search);
+    }
+    return sessionStorage.getItem(KEY);
+  }
+
+  function showLogin(message) {
+    stop();
+    $("board").hidden = true;
+    $("forget").hidden = true;
+    $("login").hidden = false;
+    $("login-error").textContent = message || "";
+    $("summary").textContent = "Sign in to see this community.";
+  }
+
+  function forget() {
+    sessionStorage.removeItem(KEY);
+    token = null;
+    shownRun = null;
+    showLogin("");
+  }
+
+  // --- requests -------------------------------------------------------------------------
+
+  class ApiError extends Error {
+    constructor(status, detail) {
+      super(detail);
+      this.status = status;
+    }
+  }
+
+  async function api(path, options = {}) {
+    const r = await fetch(path, {
+      ...options,
+      cache: "no-store",
+      headers: { Authorization: `Bearer ${token}`, ...(options.headers || {}) },
+    });
+    if (!r.ok) {
+      let detail = r.statusText;
+      try {
+        detail = (await r.json()).detail || detail;
+      } catch (_) {
+        /* not a problem document */
+      }
+      throw new ApiError(r.status, detail);
+    }
+    return r;
+  }
+
+  // --- rendering ------------------------------------------------------------------------
+
+  const fmt = (x, digits = 4) => (x === null || x === undefined ? "–" : Number(x).toFixed(digits));
+  const when = (iso) =>
+    iso
+      ? new Date(iso).toLocaleString(undefined, { timeZone: tz, dateStyle: "short", timeStyle: "short" })
+      : "–";
+
+  function cell(row, text, cls) {
+    const td = document.createElement("td");
+    td.textContent = text;
+    if (cls) td.className = cls;
+    row.appendChild(td);
+    return td;
+  }
+
+  function fill(tbody, items, build) {
+    tbody.replaceChildren();
+    for (const item of items) {
+      const tr = document.createElement("tr");
+      build(tr, item);
+      tbody.appendChild(tr);
+    }
+  }
+
+  async function showPlot(run) {
+    const r = await api(`/clearings/${run.id}/prices.svg?tz=${encodeURIComponent(tz)}`);
+    const url = URL.createObjectURL(await r.blob());
+    const img = $("price-plot");
+    img.src = url;
+    img.hidden = false;
+    if (plotUrl) URL.revokeObjectURL(plotUrl);
+    plotUrl = url;
+  }
+
+  function renderPrices(run) {
+    $("no-run").hidden = run !== null;
+    $("prices-table").hidden = run === null;
+    if (run === null) {
+      $("latest-run").textContent = "";
+      $("price-plot").hidden = true;
+      return;
+    }
+    $("latest-run").textContent = `run ${run.id}, finished ${when(run.finished_at)}; max ${fmt(run.max_price)} at t = ${run.argmax_t}, λ† = ${fmt(run.price_cap, 2)}`;
+    $("latest-run").dataset.runId = String(run.id);
+    const body = $("prices-table").tBodies[0];
+    fill(body, run.intervals, (tr, iv) => {
+      tr.dataset.t = String(iv.t);
+      if (iv.binding) tr.className = "binding";
+      cell(tr, String(iv.t));
+      cell(tr, when(iv.start));
+      cell(tr, fmt(iv.price), "price").dataset.price = String(iv.price);
+      cell(tr, fmt(iv.demand_kwh, 3));
+      cell(tr, fmt(iv.supply_kwh, 3));
+      cell(tr, iv.binding ? "yes" : "no");
+    });
+    if (shownRun !== run.id) {
+      shownRun = run.id;
+      showPlot(run).catch((e) => showError(`price plot: ${e.message}`));
+    }
+  }
+
+  function renderCap(data) {
+    const cap = data.community.cap;
+    $("cap").textContent = cap
+      ? `δ_max = ${cap.delta_max.toPrecision(6)} (${cap.method}, computed ${when(cap.computed_at)})${cap.stale ? "; stale: recomputed before the next clearing" : ""}`
+      : "No shaping cap yet (the admin computes δ_max).";
+    const dmax = cap ? cap.delta_max : null;
+    fill($("agents-table").tBodies[0], data.agents, (tr, a) => {
+      tr.dataset.agent = a.name;
+      cell(tr, a.name);
+      cell(tr, a.q_norm.toPrecision(4));
+      const td = cell(tr, "");
+      if (dmax) {
+        const bar = document.createElement("span");
+        bar.className = a.above_cap ? "bar over" : "bar";
+        bar.title = `q / δ_max = ${(a.q_norm / dmax).toFixed(3)}`;
+        const fillEl = document.createElement("span");
+        fillEl.style.width = `${Math.min(100, (100 * a.q_norm) / dmax).toFixed(1)}%`;
+        bar.appendChild(fillEl);
+        td.appendChild(bar);
+        td.appendChild(document.createTextNode(` ${((100 * a.q_norm) / dmax).toFixed(0)}%${a.above_cap ? " (capped)" : ""}`));
+      } else {
+        td.textContent = "–";
+      }
+      const f = a.forecast;
+      cell(tr, f ? `v${f.version}, ${when(f.created_at)}` : "none");
+      cell(tr, f ? f.supply_kwh.map((x) => fmt(x, 2)).join(" ") : "–");
+    });
+  }
+
+  function renderRuns(runs) {
+    fill($("runs-table").tBodies[0], runs, (tr, r) => {
+      tr.dataset.runId = String(r.id);
+      cell(tr, String(r.id));
+      cell(tr, r.status, `status-${r.status}`).title = r.failure_detail || "";
+      cell(tr, when(r.created_at));
+      cell(tr, when(r.finished_at));
+      cell(tr, fmt(r.max_price));
+      cell(tr, r.within_cap === null ? "–" : r.within_cap ? "yes" : "no");
+    });
+  }
+
+  function progressText(job) {
+    const p = job.progress;
+    if (!p) return job.status === "queued" ? "queued" : "running";
+    return `${p.phase}: step ${p.step} of ${p.steps}, δ ∈ [${p.bracket[0].toPrecision(6)}, ${p.bracket[1].toPrecision(6)}], λ̄*(${p.delta.toPrecision(4)}) = ${p.lambda_bar.toFixed(3)}`;
+  }
+
+  function renderJob(job) {
+    let li = document.querySelector(`#jobs li[data-job-id="${job.id}"]`);
+    if (!li) {
+      li = document.createElement("li");
+      li.dataset.jobId = String(job.id);
+      li.append(document.createElement("b"), " ", document.createElement("progress"), " ", document.createElement("span"));
+      $("jobs").appendChild(li);
+    }
+    const [label, bar, text] = [li.querySelector("b"), li.querySelector("progress"), li.querySelector("span")];
+    label.textContent = `job ${job.id} (${job.kind})`;
+    bar.max = job.progress ? job.progress.steps : 1;
+    if (job.progress) bar.value = job.progress.step;
+    else bar.removeAttribute("value");
+    text.textContent = progressText(job);
+  }
+
+  function renderJobs(jobs) {
+    const ids = new Set(jobs.map((j) => String(j.id)));
+    for (const li of [...$("jobs").children]) if (!ids.has(li.dataset.jobId)) li.remove();
+    for (const job of jobs) {
+      renderJob(job);
+      if (job.status === "running" && !streams.has(job.id)) follow(job.id);
+    }
+    $("no-jobs").hidden = jobs.length > 0;
+  }
+
+  function showError(message) {
+    $("error").textContent = message;
+    $("error").hidden = !message;
+  }
+
+  function render(data) {
+    $("login").hidden = true;
+    $("board").hidden = false;
+    $("forget").hidden = false;
+    const c = data.community;
+    $("community-name").textContent = `${c.name} (community ${c.id})`;
+    const who = data.viewer.role === "admin" ? "admin" : `agent ${data.viewer.agent_id}`;
+    $("summary").textContent = `${c.horizon} intervals of ${c.interval_minutes} min from ${when(c.start)}; threshold λ† = ${c.price_cap}; ${c.agent_count} agents; signed in as ${who}.`;
+    renderPrices(data.latest_run);
+    renderCap(data);
+    renderRuns(data.runs);
+    renderJobs(data.jobs);
+    document.body.dataset.loaded = "true";
+  }
+
+  // --- a job's progress as server-sent events -------------------------------------------
+
+  async function follow(jobId) {
+    const controller = new AbortController();
+    streams.set(jobId, controller);
+    try {
+      const r = await api(`/jobs/${jobId}/events`, { signal: controller.signal });
+      const reader = r.body.pipeThrough(new TextDecoderStream()).getReader();
+      let buffer = "";
+      for (;;) {
+        const { value, done } = await reader.read();
+        if (done) break;
+        buffer += value;
+        let cut;
+        while ((cut = buffer.indexOf("\n\n")) >= 0) {
+          const block = buffer.slice(0, cut);
+          buffer = buffer.slice(cut + 2);
+          const event = /^event: (.*)$/m.exec(block);
+          const data = /^data: (.*)$/m.exec(block);
+          if (!event || !data) continue;
+          const job = JSON.parse(data[1]);
+          if (event[1] === "end") {
+            refresh();
+          } else {
+            renderJob(job);
+          }
+        }
+      }
+    } catch (e) {
+      if (e.name !== "AbortError") console.warn(`job ${jobId}: progress stream closed (${e.message})`);
+    } finally {
+      streams.delete(jobId);
+    }
+  }
+
+  // --- the loop -------------------------------------------------------------------------
+
+  async function refresh() {
+    if (!token) return;
+    try {
+      const data = await (await api(`/communities/${cid}/dashboard/data`)).json();
+      showError("");
+      render(data);
+    } catch (e) {
+      if (e instanceof ApiError && (e.status === 401 || e.status === 403)) {
+        sessionStorage.removeItem(KEY);
+        token = null;
+        showLogin(`The token was refused: ${e.message}`);
+      } else {
+        showError(`Could not load the dashboard: ${e.message}`);
+      }
+    }
+  }
+
+  function stop() {
+    if (timer !== null) clearInterval(timer);
+    timer = null;
+    for (const c of streams.values()) c.abort();
+  }
+
+  function start() {
+    stop();
+    refresh();
+    timer = setInterval(refresh, REFRESH_MS);
+  }
+
+  $("tz").textContent = tz;
+  $("forget").addEventListener("click", forget);
+  $("login-form").addEventListener("submit", (ev) => {
+    ev.preventDefault();
+    const value = $("token-input").value.trim();
+    $("token-input").value = "";
+    if (!value) return;
+    sessionStorage.setItem(KEY, value);
+    token = value;
+    start();
+  });
+  token = takeTokenFromAddress();
+  if (token) start();
+  else showLogin("");
+})();

@@ -1,0 +1,123 @@
+"""What users see: plots of a clearing run and the community dashboard's data.
+
+Functions take a Session and the caller's :class:`~service.auth.Principal` and apply the
+same visibility as ``GET /clearings/{id}``: the admin sees every agent, an agent sees the
+community's prices and its own schedule only.  Rendering is CPU work: routes call these
+from sync handlers (FastAPI runs them on its thread pool), never on the event loop.
+"""
+
+from __future__ import annotations
+
+from datetime import datetime, tzinfo
+from zoneinfo import ZoneInfo, ZoneInfoNotFoundError
+
+from sqlalchemy.orm import Session
+
+from . import clearing, jobs, plots, registry
+from . import repository as repo
+from .auth import Principal, can_see_agent, require_member
+from .problems import ProblemError, not_found
+from .schemas import DashboardAgent, DashboardRead, RunRead, RunSummary, Viewer
+
+#: how many recent runs the dashboard lists
+RECENT_RUNS = 10
+
+
+def time_zone(name: str) -> tzinfo:
+    """An IANA time zone (``Europe/Berlin``, ``UTC``), or a 422 naming the parameter."""
+    try:
+        return ZoneInfo(name)
+    except (ZoneInfoNotFoundError, ValueError):
+        raise ProblemError(
+            422, "validation", f"tz: unknown time zone {name!r}; use an IANA name such as Europe/Berlin or UTC"
+        ) from None
+
+
+def _succeeded(run: RunRead) -> RunRead:
+    if run.status != "succeeded" or run.intervals is None:
+        raise ProblemError(409, "conflict", f"clearing run {run.id} is {run.status}; it has no prices to plot")
+    return run
+
+
+def _times(run: RunRead, tz: tzinfo) -> list[datetime]:
+    assert run.intervals is not None
+    return [i.start.astimezone(tz) for i in run.intervals]
+
+
+def prices_plot(session: Session, p: Principal, run_id: int, fmt: str, tz: str = "UTC") -> bytes:
+    """λ*_t over the interval start times in ``tz``, λ† dashed, binding intervals shaded."""
+    zone = time_zone(tz)
+    run = _succeeded(jobs.read_run(session, p, run_id))
+    assert run.intervals is not None and run.prices is not None
+    fig = plots.price_figure(
+        run.prices,
+        price_cap=run.price_cap,
+        binding=[i.binding for i in run.intervals],
+        times=_times(run, zone),
+        title=f"Clearing run {run.id}: price λ*_t",
+    )
+    return plots.render(fig, fmt)
+
+
+def schedule_plot(session: Session, p: Principal, run_id: int, fmt: str, tz: str = "UTC") -> bytes:
+    """Each visible agent's energy use h_i(t) and trade e_i(t) (an agent sees only its own)."""
+    zone = time_zone(tz)
+    run = _succeeded(jobs.read_run(session, p, run_id))
+    data = {a.name: {"h": a.resource_use, "e": a.trades} for a in run.agents or []}
+    return plots.render(plots.schedule_figure(data, times=_times(run, zone)), fmt)
+
+
+# --- the dashboard ---------------------------------------------------------------------
+
+
+def _run_summary(run: RunRead) -> RunSummary:
+    return RunSummary(
+        id=run.id,
+        status=run.status,
+        created_at=run.created_at,
+        finished_at=run.finished_at,
+        max_price=run.max_price,
+        within_cap=run.within_cap,
+        failure_detail=(run.failure or {}).get("detail"),
+    )
+
+
+def dashboard_data(session: Session, p: Principal, community_id: int) -> DashboardRead:
+    """Everything the dashboard shows, as the caller may see it.
+
+    The latest succeeded run (prices, λ†, intervals, visible schedules), the cap δ_max and
+    each visible agent's q against it, the forecasts in use, the recent runs with their
+    status, and the community's unfinished jobs with their progress (admin: every job; an
+    agent: clearing jobs only, as ``GET /jobs/{id}`` allows).
+    """
+    require_member(p, community_id)
+    c = repo.get_community(session, community_id)
+    if c is None:
+        raise not_found("community", community_id)
+    runs = jobs.list_runs(session, p, community_id)
+    latest = next((r for r in reversed(runs) if r.status == "succeeded"), None)
+    forecasts = repo.latest_forecasts(session, community_id)
+    agents = []
+    for a in repo.list_agents(session, community_id):
+        if not can_see_agent(p, a.id):
+            continue
+        f = forecasts.get(a.id)
+        q_norm = clearing.preference_norm(a.q, a.q_matrix)
+        agents.append(
+            DashboardAgent(
+                id=a.id,
+                name=a.name,
+                q_norm=q_norm,
+                above_cap=c.cap_delta_max is not None and q_norm > c.cap_delta_max,
+                forecast=registry.forecast_read(f) if f is not None else None,
+            )
+        )
+    active = [jobs.job_read(j) for j in repo.unfinished_jobs(session, community_id) if jobs.can_see_job(p, j)]
+    return DashboardRead(
+        community=registry.community_read(session, c),
+        viewer=Viewer(role=p.role, agent_id=p.agent_id),
+        latest_run=latest,
+        agents=agents,
+        runs=[_run_summary(r) for r in reversed(runs[-RECENT_RUNS:])],
+        jobs=active,
+    )

@@ -1,0 +1,127 @@
+"""GET /clearings/{id}/prices.svg|png and schedule.svg: the plotted data, the auth, the time axis."""
+
+from __future__ import annotations
+
+import re
+from datetime import datetime, timedelta
+from pathlib import Path
+from typing import Any
+from zoneinfo import ZoneInfo
+
+import numpy as np
+import pytest
+from matplotlib.figure import Figure
+
+from service import plots
+
+from .support import AppClient, Community, assert_problem, paper_community, running_app
+
+
+@pytest.fixture
+def figures(monkeypatch: pytest.MonkeyPatch) -> list[Figure]:
+    """Every figure the service renders, so that the test reads the data behind the bytes."""
+    seen: list[Figure] = []
+    real = plots.render
+
+    def spy(fig: Figure, fmt: str) -> bytes:
+        seen.append(fig)
+        return real(fig, fmt)
+
+    monkeypatch.setattr(plots, "render", spy)
+    return seen
+
+
+def _cleared(client: AppClient, **extra: Any) -> tuple[Community, dict[str, Any]]:
+    c = paper_community(client, start="2025-06-01T00:00:00+02:00", **extra)
+    r = client.post("/clear", json={"community_id": c.id})
+    assert r.status_code == 200, r.text
+    return c, r.json()
+
+
+def _line(fig: Figure, gid: str, axis: int = 0) -> Any:
+    return next(ln for ln in fig.axes[axis].get_lines() if ln.get_gid() == gid)
+
+
+def test_prices_svg_plots_the_run_prices_cap_and_binding_intervals(client: AppClient, figures: list[Figure]) -> None:
+    _, run = _cleared(client)
+    r = client.get(f"/clearings/{run['id']}/prices.svg")
+    assert r.status_code == 200, r.text
+    assert r.headers["content-type"] == "image/svg+xml"
+    assert r.content.lstrip().startswith(b"<?xml") and b"<svg" in r.content
+    (fig,) = figures
+    ax = fig.axes[0]
+    y = np.asarray(_line(fig, "prices").get_ydata(), dtype=float)
+    assert np.allclose(y[:-1], run["prices"], rtol=0, atol=0)
+    assert set(np.asarray(_line(fig, "cap").get_ydata(), dtype=float)) == {run["price_cap"]}
+    assert len(ax.patches) == sum(i["binding"] for i in run["intervals"])
+    assert "currency/kWh" in ax.get_ylabel()
+    # the x axis is the interval start times (UTC by default), plus the end of the last interval
+    xs = list(_line(fig, "prices").get_xdata())
+    starts = [datetime.fromisoformat(i["start"].replace("Z", "+00:00")) for i in run["intervals"]]
+    assert xs[:-1] == starts and xs[-1] == starts[-1] + timedelta(hours=1)
+    assert "UTC" in ax.get_xlabel()
+    # the text in the SVG is real text (svg.fonttype none): the legend names λ†
+    assert "threshold λ† = 20" in r.text
+
+
+def test_prices_png_is_a_png_of_the_same_plot(client: AppClient, figures: list[Figure]) -> None:
+    _, run = _cleared(client)
+    r = client.get(f"/clearings/{run['id']}/prices.png")
+    assert r.status_code == 200, r.text
+    assert r.headers["content-type"] == "image/png"
+    assert r.content[:8] == b"\x89PNG\r\n\x1a\n"
+    y = np.asarray(_line(figures[0], "prices").get_ydata(), dtype=float)
+    assert np.allclose(y[:-1], run["prices"])
+
+
+def test_prices_plot_in_the_community_local_time_zone(client: AppClient, figures: list[Figure]) -> None:
+    _, run = _cleared(client)
+    r = client.get(f"/clearings/{run['id']}/prices.svg", params={"tz": "Europe/Berlin"})
+    assert r.status_code == 200, r.text
+    ax = figures[0].axes[0]
+    xs = list(_line(figures[0], "prices").get_xdata())
+    berlin = ZoneInfo("Europe/Berlin")
+    assert xs[0] == datetime(2025, 6, 1, 0, 0, tzinfo=berlin) and xs[0].utcoffset() == timedelta(hours=2)
+    assert "Europe/Berlin" in ax.get_xlabel() and "CEST" in ax.get_xlabel()
+    # tick labels are formatted in that zone, not in UTC
+    assert ax.xaxis.get_major_formatter()._tz == berlin  # type: ignore[attr-defined]
+    assert_problem(client.get(f"/clearings/{run['id']}/prices.svg", params={"tz": "Mars/Olympus"}), 422, "validation")
+
+
+def test_schedule_svg_admin_sees_every_agent_an_agent_only_itself(client: AppClient, figures: list[Figure]) -> None:
+    c, run = _cleared(client)
+    r = client.get(f"/clearings/{run['id']}/schedule.svg")
+    assert r.status_code == 200 and r.headers["content-type"] == "image/svg+xml"
+    gids = {ln.get_gid() for ax in figures[0].axes for ln in ax.get_lines()}
+    assert {"h:b1", "e:b1", "h:b2", "e:b2", "h:b3", "e:b3"} <= gids
+    trades = {a["name"]: a["trades"] for a in run["agents"]}
+    e_b2 = np.asarray(_line(figures[0], "e:b2", axis=1).get_ydata(), dtype=float)
+    assert np.allclose(e_b2[:-1], trades["b2"])
+
+    r = client.get(f"/clearings/{run['id']}/schedule.svg", token=c.tokens["b2"])
+    assert r.status_code == 200, r.text
+    gids = {ln.get_gid() for ax in figures[1].axes for ln in ax.get_lines()}
+    assert {g for g in gids if g and re.match(r"[he]:", g)} == {"h:b2", "e:b2"}
+    assert b"b1" not in r.content and b"b3" not in r.content
+    # an agent sees the community's prices too
+    assert client.get(f"/clearings/{run['id']}/prices.svg", token=c.tokens["b1"]).status_code == 200
+
+
+def test_plots_need_the_same_auth_as_the_run(client: AppClient) -> None:
+    c, run = _cleared(client)
+    other = paper_community(client, "other")
+    url = f"/clearings/{run['id']}/prices.svg"
+    assert_problem(client.get(url, token=None), 401, "unauthorized")
+    assert_problem(client.get(url, token=other.tokens["b1"]), 403, "forbidden")
+    assert_problem(client.get(url, token=c.enrollment_key), 403, "forbidden")
+    assert_problem(client.get(f"/clearings/{run['id']}/schedule.svg", token=other.tokens["b1"]), 403, "forbidden")
+    assert_problem(client.get("/clearings/9999/prices.png"), 404, "not-found")
+
+
+def test_plot_of_a_queued_run_is_409(db_path: Path) -> None:
+    with running_app(db_path, embedded_worker=False) as client:  # no worker: the run stays queued
+        c = paper_community(client)
+        r = client.post("/clear", json={"community_id": c.id, "wait": False})
+        assert r.status_code == 202
+        body = assert_problem(client.get(f"/clearings/{r.json()['id']}/prices.svg"), 409, "conflict")
+        assert "queued" in body["detail"] and "no prices" in body["detail"]
