@@ -47,6 +47,7 @@ from __future__ import annotations
 import itertools
 import time
 from dataclasses import dataclass, fields
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -237,8 +238,14 @@ def _chunks(group: Group, size: int) -> list[Group]:
         return [group]
     parts = -(-group.k // size)
     bounds = np.linspace(0, group.k, parts + 1).round().astype(int)
+
+    def part(value: Any, a: int, b: int) -> Any:
+        per_agent = isinstance(value, np.ndarray) and value.ndim >= 1 and value.shape[0] == group.k
+        return value[a:b] if per_agent else value
+
     return [
-        Group(**{f.name: getattr(group, f.name)[a:b] for f in fields(Group)}) for a, b in itertools.pairwise(bounds)
+        Group(**{f.name: part(getattr(group, f.name), a, b) for f in fields(Group)})
+        for a, b in itertools.pairwise(bounds)
     ]
 
 
