@@ -9,9 +9,11 @@ from contextlib import asynccontextmanager
 
 from fastapi import FastAPI
 
-from .api import admin, clearings, communities, dashboard, errors, health, jobs, plots
+from .api import admin, clearings, communities, dashboard, errors, health, jobs, ops, plots
 from .config import Settings
 from .db import make_engine, make_session_factory, require_migrated
+from .metrics import Metrics
+from .middleware import Guard
 from .runtime import JobNotifier, Runtime
 from .worker import Worker
 
@@ -36,12 +38,21 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
-        engine = make_engine(settings.database_url)
+        engine = make_engine(
+            settings.database_url,
+            busy_timeout_ms=settings.sqlite_busy_timeout_ms,
+            pool_size=settings.database_pool_size,
+        )
         try:
             require_migrated(engine)
             factory = make_session_factory(engine)
             notifier = JobNotifier(asyncio.get_running_loop())
-            worker = Worker(factory, settings, on_done=notifier.notify) if settings.embedded_worker else None
+            metrics = Metrics()
+            worker = (
+                Worker(factory, settings, on_done=notifier.notify, observer=metrics)
+                if settings.embedded_worker
+                else None
+            )
             app.state.runtime = Runtime(
                 settings=settings,
                 engine=engine,
@@ -49,6 +60,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                 admin_token=admin_token,
                 notifier=notifier,
                 worker=worker,
+                read_factory=make_session_factory(engine, write=False),
+                metrics=metrics,
             )
             if worker is not None:
                 worker.start()
@@ -62,6 +75,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     app = FastAPI(title="microclear", version="0.1.0", description=DESCRIPTION, lifespan=lifespan)
     errors.install(app)
-    for module in (health, communities, clearings, admin, jobs, plots, dashboard):
+    app.add_middleware(Guard)
+    for module in (health, ops, communities, clearings, admin, jobs, plots, dashboard):
         app.include_router(module.router)
     return app

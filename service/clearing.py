@@ -13,8 +13,10 @@
 from __future__ import annotations
 
 import hashlib
+import inspect
 import json
 import platform
+import time
 from collections.abc import Callable
 from datetime import datetime, timedelta
 from importlib import metadata
@@ -109,6 +111,72 @@ def enforce_cap(community: Community, *, q: float | None, Q: list[Any] | None) -
         )
 
 
+# --- buildings: a physical description instead of matrices ------------------------------
+#
+# A building agent stores its derived A, B, H, R, x0 and q in the usual columns (so the cap,
+# the fingerprint and every reader work unchanged) and, until the agent table has a column
+# for it, its description and tracking terms (x_ref, offset) as a JSON object in the
+# otherwise unused ``q_matrix`` column: ``{"building": {...}, "x_ref": [...], "offset": [...]}``.
+# A real Q is always a list of rows, so the two never mix.  Read it only through
+# :func:`stored_building` and :func:`stored_Q`.
+
+
+def stored_building(agent: Agent) -> dict[str, Any] | None:
+    """The building record of a building agent (description, x_ref, offset), else None."""
+    value: Any = agent.q_matrix
+    return value if isinstance(value, dict) else None
+
+
+def stored_Q(agent: Agent) -> list[Any] | None:
+    """The agent's preference matrix Q, or None (Q = q·I, or a building)."""
+    value: Any = agent.q_matrix
+    return value if isinstance(value, list) else None
+
+
+def _series_length(value: Any, horizon: int, *, name: str, agent: str) -> None:
+    if isinstance(value, list) and len(value) != horizon:
+        raise ProblemError(
+            422,
+            "invalid-market",
+            f"agent '{agent}': building.{name} must be one number or N = {horizon} values (one per interval), "
+            f"got {len(value)}",
+            rule="length",
+            field=name,
+            agent=agent,
+        )
+
+
+def derive_building(name: str, spec: dict[str, Any], *, horizon: int, interval_minutes: int) -> dict[str, Any]:
+    """A building's matrices and tracking terms, built by the solver's own TCL builder.
+
+    ``spec`` is the physical description (``BuildingSpec`` fields; ``pv_excess_kwh`` is not
+    used: the matrices do not depend on it).  Returns ``A, B, H, R, x0, q`` and the record
+    to store: ``{"building": spec without PV, "x_ref": [...], "offset": [...]}``.
+    """
+    for key in ("ambient_c", "pv_excess_kwh"):
+        _series_length(spec.get(key), horizon, name=key, agent=name)
+    desc = {k: v for k, v in spec.items() if v is not None and k != "pv_excess_kwh"}
+    scenario = {
+        "horizon": horizon,
+        # a placeholder PV of 1 kWh keeps Assumption 1 out of the way; the forecast comes separately
+        "agents": [{"name": name, "building": {**desc, "interval_minutes": interval_minutes, "pv_excess_kwh": 1.0}}],
+    }
+    try:
+        agent = solver.market_from_dict(scenario).agents[0]
+    except solver.InvalidMarketError as exc:
+        raise problem_from_solver_error(exc) from None
+    assert agent.x_ref is not None and agent.offset is not None and agent.q is not None
+    return {
+        "A": agent.A.tolist(),
+        "B": agent.B.tolist(),
+        "H": agent.H.tolist(),
+        "R": agent.R.tolist(),
+        "x0": agent.x0.tolist(),
+        "q": float(agent.q),
+        "record": {"building": desc, "x_ref": agent.x_ref.tolist(), "offset": agent.offset.tolist()},
+    }
+
+
 # --- freezing rows into values ---------------------------------------------------------
 
 
@@ -122,22 +190,24 @@ def freeze_inputs(session: Any, community: Community) -> dict[str, Any]:
     agents = []
     for a in repo.list_agents(session, community.id):
         f = forecasts.get(a.id)
-        agents.append(
-            {
-                "id": a.id,
-                "name": a.name,
-                "A": a.a_matrix,
-                "B": a.b_matrix,
-                "H": a.h_matrix,
-                "R": a.r_matrix,
-                "x0": a.x0,
-                "q": a.q,
-                "Q": a.q_matrix,
-                "forecast": None
-                if f is None
-                else {"id": f.id, "version": f.version, "supply_kwh": f.supply_kwh, "created_at": _iso(f.created_at)},
-            }
-        )
+        frozen: dict[str, Any] = {
+            "id": a.id,
+            "name": a.name,
+            "A": a.a_matrix,
+            "B": a.b_matrix,
+            "H": a.h_matrix,
+            "R": a.r_matrix,
+            "x0": a.x0,
+            "q": a.q,
+            "Q": stored_Q(a),
+            "forecast": None
+            if f is None
+            else {"id": f.id, "version": f.version, "supply_kwh": f.supply_kwh, "created_at": _iso(f.created_at)},
+        }
+        building = stored_building(a)
+        if building is not None:  # tracking terms (only building agents carry these keys)
+            frozen.update(building=building["building"], x_ref=building["x_ref"], offset=building["offset"])
+        agents.append(frozen)
     inputs = {
         "community": {
             "id": community.id,
@@ -168,6 +238,7 @@ def cap_fingerprint(inputs: dict[str, Any]) -> str:
                     "R": a["R"],
                     "x0": a["x0"],
                     "supply_kwh": a["forecast"]["supply_kwh"] if a["forecast"] else None,
+                    **({"x_ref": a["x_ref"], "offset": a["offset"]} if "x_ref" in a else {}),
                 }
                 for a in inputs["agents"]
             ],
@@ -210,6 +281,8 @@ def _agent(a: dict[str, Any], preference: float | list[Any]) -> solver.Agent:
         Q=preference,  # type: ignore[arg-type]
         x0=a["x0"],
         supply=a["forecast"]["supply_kwh"],
+        x_ref=a.get("x_ref"),
+        offset=a.get("offset"),
     )
 
 
@@ -280,11 +353,54 @@ def market_from_snapshot(snapshot: dict[str, Any]) -> solver.Market:
     return solver.Market(agents=agents, horizon=c["horizon"], price_cap=c["price_cap"])
 
 
-def solve_snapshot(snapshot: dict[str, Any]) -> solver.ClearingResult:
+def _accepts_time_limit(fn: Callable[..., Any]) -> bool:
+    try:
+        return "time_limit" in inspect.signature(fn).parameters
+    except (TypeError, ValueError):  # pragma: no cover
+        return False
+
+
+def _time_limit_error(what: str, limit: float, elapsed: float) -> solver.NumericalError:
+    return solver.NumericalError(
+        f"{what} took {elapsed:.3g} s, over the solver time limit of {limit:g} s "
+        "(MICROCLEAR_SOLVER_TIME_LIMIT_SECONDS); nothing was stored",
+        status="time_limit",
+    )
+
+
+def require_optimal(result: solver.ClearingResult) -> solver.ClearingResult:
+    """Raise ``NumericalError`` unless the solver reported an optimal, finite result.
+
+    Nothing non-optimal is ever stored as a price.
+    """
+    status = result.solver.status
+    if status != "optimal":
+        raise solver.NumericalError(f"the solver ended with status '{status}', not 'optimal'", status=status)
+    if not np.all(np.isfinite(np.asarray(result.prices, dtype=float))):
+        raise solver.NumericalError("the solver returned non-finite prices", status="non_finite")
+    return result
+
+
+def solve_snapshot(snapshot: dict[str, Any], *, time_limit: float | None = None) -> solver.ClearingResult:
+    """Clear the market a snapshot describes, within ``time_limit`` seconds of wall time.
+
+    Over the limit, or not optimal: ``solver.NumericalError`` with the status
+    (``time_limit``, ``iteration_limit``, …).  The solver enforces the limit itself when
+    its ``clear`` takes ``time_limit``; otherwise the elapsed time is checked afterwards.
+    """
     engine = snapshot["solver"].get("engine")
     if engine is not None and engine not in solver.ENGINES:
         engine = None
-    return solver.clear(market_from_snapshot(snapshot), engine=engine)
+    market = market_from_snapshot(snapshot)
+    started = time.monotonic()
+    if time_limit is not None and _accepts_time_limit(solver.clear):
+        result = solver.clear(market, engine=engine, time_limit=time_limit)  # type: ignore[call-arg]
+    else:
+        result = solver.clear(market, engine=engine)
+    elapsed = time.monotonic() - started
+    if time_limit is not None and elapsed > time_limit:
+        raise _time_limit_error("the clearing", time_limit, elapsed)
+    return require_optimal(result)
 
 
 def replay(snapshot: dict[str, Any]) -> solver.ClearingResult:
@@ -308,11 +424,15 @@ def compute_delta_max(
     engine: str | None,
     should_stop: Callable[[], bool] | None = None,
     on_progress: Callable[[int, int, float, float, float, float], None] | None = None,
+    time_limit: float | None = None,
 ) -> solver.ShapingResult:
     """δ_max of a community's inputs by ``method`` (Algorithm 1 uses the community's λ†).
 
-    ``on_progress(k, K, b, d, L, λ̄*(L))`` is called after each bisection step.
+    ``on_progress(k, K, b, d, L, λ̄*(L))`` is called after each bisection step.  The whole
+    bisection must finish within ``time_limit`` seconds (checked after every step), else
+    ``solver.NumericalError(status="time_limit")``.
     """
+    started = time.monotonic()
     market = market_from_inputs(inputs)
     if method != "bisection":
         return solver.delta_max(market, method=method)
@@ -320,6 +440,8 @@ def compute_delta_max(
     def progress(k: int, K: int, b: float, d: float, L: float, lam: float) -> None:
         if should_stop is not None and should_stop():
             raise JobCancelledError(f"stopped at bisection step {k}/{K}")
+        if time_limit is not None and time.monotonic() - started > time_limit:
+            raise _time_limit_error(f"δ_max bisection (step {k}/{K})", time_limit, time.monotonic() - started)
         if on_progress is not None:
             on_progress(k, K, b, d, L, lam)
 
@@ -411,5 +533,5 @@ def agent_fields(agent: Agent) -> dict[str, Any]:
         "R": agent.r_matrix,
         "x0": agent.x0,
         "q": agent.q,
-        "Q": agent.q_matrix,
+        "Q": stored_Q(agent),
     }

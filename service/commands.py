@@ -83,9 +83,20 @@ def _check_database(settings: Settings, *, migrate: bool) -> str | None:
 def _serve(settings: Settings, host: str, port: int, log_level: str) -> int:
     import uvicorn
 
+    from . import logs
     from .app import create_app
 
-    uvicorn.run(create_app(settings), host=host, port=port, log_level=log_level)
+    # our JSON lines for everything (the Guard middleware writes the access log, with the request id)
+    logs.configure(settings.log_format, log_level)
+    uvicorn.run(
+        create_app(settings),
+        host=host,
+        port=port,
+        log_level=log_level,
+        log_config=None,
+        access_log=False,
+        timeout_graceful_shutdown=10,
+    )
     return EXIT_OK
 
 
@@ -113,8 +124,10 @@ def cmd_worker(args: argparse.Namespace) -> int:
     problem = _check_database(settings, migrate=False)
     if problem:
         return _err(problem)
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    engine = make_engine(settings.database_url)
+    from . import logs
+
+    logs.configure(settings.log_format, logging.INFO)
+    engine = make_engine(settings.database_url, busy_timeout_ms=settings.sqlite_busy_timeout_ms)
     worker = Worker(make_session_factory(engine), settings, threads=args.threads)
     stop = threading.Event()
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Literal
+
 from pydantic import Field, SecretStr
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
@@ -32,3 +34,46 @@ class Settings(BaseSettings):
     #: Algorithm 1 settings used for admin δ_max jobs and automatic cap recomputation
     bisection_steps: int = Field(default=30, ge=1, le=200)
     bisection_initial_upper: float = Field(default=1.0, gt=0)
+
+    # --- the database and the job queue -------------------------------------------------
+    #: how long a SQLite writer waits for the write lock before the request answers 503
+    sqlite_busy_timeout_ms: int = Field(default=5000, ge=0, le=600_000)
+    #: connections per API process on PostgreSQL (and as many again in overflow)
+    database_pool_size: int = Field(default=10, ge=1, le=200)
+    #: a claimed job's lease; a job whose lease expired (its worker died) is claimed again
+    lease_seconds: float = Field(default=30.0, gt=0)
+    #: how often a worker renews the leases of its running jobs and its own heartbeat
+    heartbeat_seconds: float = Field(default=5.0, gt=0)
+    #: a job claimed this many times without finishing (its worker died each time) fails
+    max_attempts: int = Field(default=5, ge=1, le=100)
+    #: at most this many jobs queued; beyond, POST /clear and δ_max answer 503 + Retry-After
+    max_queued_jobs: int = Field(default=1000, ge=1)
+
+    # --- limits ---------------------------------------------------------------------------
+    #: request bodies above this many bytes are refused with 413
+    max_body_bytes: int = Field(default=1_000_000, ge=1024)
+    max_agents_per_community: int = Field(default=1000, ge=1)
+    max_horizon: int = Field(default=10_000, ge=1)
+    #: d, the length of x (rows of A, B)
+    max_state_dim: int = Field(default=64, ge=1)
+    #: m, the length of u (columns of B)
+    max_input_dim: int = Field(default=64, ge=1)
+    #: wall time of one solve (a clearing, or a whole δ_max bisection); None: no limit
+    solver_time_limit_seconds: float | None = Field(default=300.0, gt=0)
+    #: the most bisection steps a δ_max request may ask for
+    max_bisection_steps: int = Field(default=200, ge=1, le=1000)
+    #: requests handled at once per API process; beyond, 503 + Retry-After
+    max_concurrent_requests: int = Field(default=256, ge=1)
+
+    # --- abuse ----------------------------------------------------------------------------
+    #: per-token rate of POST /clear, agent registration and /admin/* (token bucket, per process)
+    rate_limit_per_second: float = Field(default=20.0, gt=0)
+    rate_limit_burst: int = Field(default=40, ge=1)
+    #: an Idempotency-Key is remembered this long
+    idempotency_ttl_seconds: float = Field(default=86_400.0, gt=0)
+    #: a request holding a key this long without finishing (its process died) gives it up
+    idempotency_lock_seconds: float = Field(default=600.0, gt=0)
+
+    # --- operations -----------------------------------------------------------------------
+    #: ``json`` (one object per line, with the request id) or ``text``
+    log_format: Literal["json", "text"] = "json"

@@ -1,6 +1,8 @@
 """Database engine, sessions and the migration state.
 
-SQLite gets WAL journaling, foreign keys and a busy timeout on every connection.  A unit
+SQLite gets WAL journaling, foreign keys and a busy timeout on every connection, and
+writers begin with ``BEGIN IMMEDIATE``: the write lock is taken (or waited for, up to the
+busy timeout, then ``database is locked`` → 503) before anything is read.  A unit
 of work (:func:`unit_of_work`) is one session, committed once at the end and rolled back
 on any error; repositories only flush.
 """
@@ -23,28 +25,55 @@ MIGRATIONS_DIR = Path(__file__).resolve().parent.parent / "migrations"
 SessionFactory = sessionmaker[Session]
 
 
-def _sqlite_pragmas(dbapi_connection: Any, _record: Any) -> None:
-    cursor = dbapi_connection.cursor()
-    try:
-        cursor.execute("PRAGMA journal_mode=WAL")
-        cursor.execute("PRAGMA foreign_keys=ON")
-        cursor.execute("PRAGMA busy_timeout=30000")
-        cursor.execute("PRAGMA synchronous=NORMAL")
-    finally:
-        cursor.close()
+def _sqlite_connect(busy_timeout_ms: int) -> Any:
+    def on_connect(dbapi_connection: Any, _record: Any) -> None:
+        cursor = dbapi_connection.cursor()
+        try:
+            cursor.execute("PRAGMA journal_mode=WAL")
+            cursor.execute("PRAGMA foreign_keys=ON")
+            cursor.execute(f"PRAGMA busy_timeout={int(busy_timeout_ms)}")
+            cursor.execute("PRAGMA synchronous=NORMAL")
+        finally:
+            cursor.close()
+        # SQLAlchemy emits BEGIN itself (see _sqlite_begin): the driver must not
+        dbapi_connection.isolation_level = None
+
+    return on_connect
 
 
-def make_engine(url: str) -> Engine:
-    """An Engine for ``url``; SQLite connections get WAL, foreign keys and a busy timeout."""
+def _sqlite_begin(conn: Any) -> None:
+    """``BEGIN IMMEDIATE`` for writers (take the write lock up front, waiting up to the busy
+    timeout, so two writers never deadlock on a lock upgrade); plain ``BEGIN`` for readers."""
+    mode = conn.get_execution_options().get("sqlite_begin", "DEFERRED")
+    conn.exec_driver_sql("BEGIN IMMEDIATE" if mode == "IMMEDIATE" else "BEGIN")
+
+
+def is_sqlite(engine: Engine) -> bool:
+    return engine.dialect.name == "sqlite"
+
+
+def make_engine(url: str, *, busy_timeout_ms: int = 30000, pool_size: int | None = None) -> Engine:
+    """An Engine for ``url``.
+
+    SQLite connections get WAL, foreign keys and a busy timeout; transactions begin with
+    ``BEGIN`` (readers) or ``BEGIN IMMEDIATE`` (sessions of :func:`make_session_factory`
+    with ``write=True``).  PostgreSQL connections are pinged before use.
+    """
     if url.startswith("sqlite"):
-        engine = create_engine(url, connect_args={"check_same_thread": False, "timeout": 30})
-        event.listen(engine, "connect", _sqlite_pragmas)
+        engine = create_engine(
+            url, connect_args={"check_same_thread": False, "timeout": max(busy_timeout_ms, 1) / 1000.0}
+        )
+        event.listen(engine, "connect", _sqlite_connect(busy_timeout_ms))
+        event.listen(engine, "begin", _sqlite_begin)
         return engine
-    return create_engine(url, pool_pre_ping=True)
+    extra: dict[str, Any] = {} if pool_size is None else {"pool_size": pool_size, "max_overflow": pool_size}
+    return create_engine(url, pool_pre_ping=True, **extra)
 
 
-def make_session_factory(engine: Engine) -> SessionFactory:
-    return sessionmaker(bind=engine, expire_on_commit=False, autoflush=True)
+def make_session_factory(engine: Engine, *, write: bool = True) -> SessionFactory:
+    """Sessions on ``engine``; on SQLite a writer's transaction is ``BEGIN IMMEDIATE``."""
+    bind = engine.execution_options(sqlite_begin="IMMEDIATE") if write and is_sqlite(engine) else engine
+    return sessionmaker(bind=bind, expire_on_commit=False, autoflush=True)
 
 
 @contextmanager

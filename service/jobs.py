@@ -15,7 +15,7 @@ from . import clearing
 from . import repository as repo
 from .auth import Principal, require_admin, require_member
 from .models import ClearingRun, Community, Job, ShapingResult
-from .problems import ProblemError, forbidden, not_found
+from .problems import ProblemError, forbidden, limit_exceeded, not_found
 from .schemas import DeltaMaxRequest, JobRead, ReplayRead, RunRead, ShapingRead
 
 
@@ -29,10 +29,29 @@ def _community(session: Session, community_id: int) -> Community:
 # --- clearing --------------------------------------------------------------------------
 
 
-def submit_clear(session: Session, p: Principal, community_id: int) -> tuple[int, int]:
+def require_queue_room(session: Session, max_queued: int | None) -> None:
+    """503 ``overloaded`` (with Retry-After) when ``max_queued`` jobs are already waiting."""
+    if max_queued is None:
+        return
+    queued = repo.count_queued(session)
+    if queued >= max_queued:
+        raise ProblemError(
+            503,
+            "overloaded",
+            f"{queued} jobs are queued, the limit max_queued_jobs = {max_queued} (MICROCLEAR_MAX_QUEUED_JOBS); "
+            "retry later",
+            limit="max_queued_jobs",
+            retry_after=5,
+        )
+
+
+def submit_clear(
+    session: Session, p: Principal, community_id: int, *, max_queued: int | None = None
+) -> tuple[int, int]:
     """Queue a clearing of the community's current inputs; returns (run id, job id)."""
     require_member(p, community_id)
     c = _community(session, community_id)
+    require_queue_room(session, max_queued)
     inputs = clearing.freeze_inputs(session, c)
     clearing.require_solvable(inputs)
     job = repo.add_job(session, kind="clear", community_id=c.id, payload={})
@@ -114,15 +133,30 @@ def replay_read(run_id: int, snapshot_hash: str, snapshot: dict[str, Any], recor
 # --- shaping ---------------------------------------------------------------------------
 
 
-def submit_delta_max(session: Session, p: Principal, community_id: int, body: DeltaMaxRequest) -> int:
+def submit_delta_max(
+    session: Session,
+    p: Principal,
+    community_id: int,
+    body: DeltaMaxRequest,
+    *,
+    max_queued: int | None = None,
+    max_steps: int | None = None,
+) -> int:
     """Queue a δ_max computation; returns the job id."""
     require_admin(p)
+    steps = getattr(body, "steps", None)
+    if steps is not None and max_steps is not None and steps > max_steps:
+        raise limit_exceeded("max_bisection_steps", steps, max_steps, "steps", field="steps")
     c = _community(session, community_id)
+    require_queue_room(session, max_queued)
     inputs = clearing.freeze_inputs(session, c)
     clearing.require_solvable(inputs)
     apply = body.apply if body.apply is not None else body.method == "bisection"
     job = repo.add_job(
-        session, kind="delta_max", community_id=c.id, payload={"method": body.method, "apply": apply, "inputs": inputs}
+        session,
+        kind="delta_max",
+        community_id=c.id,
+        payload={"method": body.method, "apply": apply, "inputs": inputs, "steps": steps},
     )
     return job.id
 

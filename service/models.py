@@ -10,7 +10,7 @@ from __future__ import annotations
 from datetime import UTC, datetime
 from typing import Any
 
-from sqlalchemy import JSON, DateTime, ForeignKey, Index, MetaData, String, UniqueConstraint
+from sqlalchemy import JSON, DateTime, ForeignKey, Index, MetaData, String, Text, UniqueConstraint
 from sqlalchemy.engine import Dialect
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
 from sqlalchemy.types import TypeDecorator
@@ -146,7 +146,8 @@ class ClearingRun(Base):
 
     id: Mapped[int] = mapped_column(primary_key=True)
     community_id: Mapped[int] = mapped_column(ForeignKey("community.id", ondelete="CASCADE"), index=True)
-    job_id: Mapped[int | None] = mapped_column(ForeignKey("job.id", ondelete="SET NULL"))
+    #: unique: a job yields at most one run
+    job_id: Mapped[int | None] = mapped_column(ForeignKey("job.id", ondelete="SET NULL"), unique=True)
     status: Mapped[str] = mapped_column(String(20), default="queued")
     requested_by: Mapped[str] = mapped_column(String(50))
     snapshot: Mapped[dict[str, Any]]
@@ -169,7 +170,8 @@ class ShapingResult(Base):
 
     id: Mapped[int] = mapped_column(primary_key=True)
     community_id: Mapped[int] = mapped_column(ForeignKey("community.id", ondelete="CASCADE"), index=True)
-    job_id: Mapped[int | None] = mapped_column(ForeignKey("job.id", ondelete="SET NULL"))
+    #: unique: a job (an admin δ_max, or a clearing that recomputed the cap) yields at most one
+    job_id: Mapped[int | None] = mapped_column(ForeignKey("job.id", ondelete="SET NULL"), unique=True)
     method: Mapped[str] = mapped_column(String(20))
     delta_max: Mapped[float]
     applied: Mapped[bool] = mapped_column(default=False)
@@ -178,4 +180,56 @@ class ShapingResult(Base):
     created_at: Mapped[datetime] = mapped_column(default=utcnow)
 
 
-__all__ = ["Agent", "Base", "ClearingRun", "Community", "Forecast", "Job", "ShapingResult", "utcnow"]
+class IdempotencyKey(Base):
+    """A request sent with ``Idempotency-Key``: the first one's response, replayed to repeats.
+
+    ``scope`` is the SHA-256 of the caller's bearer token (never the token), so keys of
+    different callers never collide.  ``state`` is ``in_flight`` until the first request
+    answered (a repeat meanwhile gets 409), then ``done`` with the stored response.
+    """
+
+    __tablename__ = "idempotency_key"
+    __table_args__ = (UniqueConstraint("scope", "key"),)
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    scope: Mapped[str] = mapped_column(String(64))
+    key: Mapped[str] = mapped_column(String(200))
+    method: Mapped[str] = mapped_column(String(10))
+    path: Mapped[str] = mapped_column(String(500))
+    #: SHA-256 of method, path and body: the same key with another request is refused
+    request_hash: Mapped[str] = mapped_column(String(64))
+    state: Mapped[str] = mapped_column(String(20), default="in_flight")
+    #: an in-flight key whose request did not finish by then (its process died) may be retried
+    locked_until: Mapped[datetime]
+    response_status: Mapped[int | None]
+    response_headers: Mapped[dict[str, Any] | None]
+    response_body: Mapped[str | None] = mapped_column(Text)
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)
+    expires_at: Mapped[datetime] = mapped_column(index=True)
+
+
+class WorkerHeartbeat(Base):
+    """A worker process that is (or was) running: renewed every heartbeat; /readyz reads it."""
+
+    __tablename__ = "worker_heartbeat"
+
+    id: Mapped[str] = mapped_column(String(100), primary_key=True)
+    host: Mapped[str] = mapped_column(String(200))
+    pid: Mapped[int]
+    threads: Mapped[int]
+    started_at: Mapped[datetime] = mapped_column(default=utcnow)
+    seen_at: Mapped[datetime] = mapped_column(default=utcnow, index=True)
+
+
+__all__ = [
+    "Agent",
+    "Base",
+    "ClearingRun",
+    "Community",
+    "Forecast",
+    "IdempotencyKey",
+    "Job",
+    "ShapingResult",
+    "WorkerHeartbeat",
+    "utcnow",
+]

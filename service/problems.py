@@ -31,6 +31,15 @@ TYPES: dict[str, str] = {
     "http-error": "HTTP error",
     "timeout": "The job did not finish in time",
     "unavailable": "The database is unavailable",
+    "storage-full": "The database is out of space",
+    "overloaded": "The service is over capacity",
+    "not-ready": "The service is not ready",
+    "worker-lost": "The job's worker kept dying",
+    "limit-exceeded": "A configured limit was exceeded",
+    "payload-too-large": "Request body too large",
+    "rate-limited": "Too many requests",
+    "idempotency-key-reused": "Idempotency-Key reused with another request",
+    "idempotency-in-flight": "A request with this Idempotency-Key is still in flight",
     "internal": "Internal server error",
 }
 
@@ -69,3 +78,19 @@ def not_found(what: str, ident: object) -> ProblemError:
 
 def forbidden(detail: str) -> ProblemError:
     return ProblemError(403, "forbidden", detail)
+
+
+def limit_exceeded(
+    limit: str, value: int | float, maximum: int | float, what: str, *, field: str | None = None
+) -> ProblemError:
+    """422 naming the setting (``limit``: e.g. ``max_agents_per_community``), the value and the maximum."""
+    env = "MICROCLEAR_" + limit.upper()
+    return ProblemError(
+        422,
+        "limit-exceeded",
+        f"{what} is {value}, above the limit {limit} = {maximum} ({env})",
+        limit=limit,
+        value=value,
+        max=maximum,
+        field=field,
+    )

@@ -19,6 +19,7 @@ from starlette.concurrency import run_in_threadpool
 from . import jobs
 from .config import Settings
 from .db import SessionFactory, unit_of_work
+from .metrics import Metrics
 from .worker import Worker
 
 T = TypeVar("T")
@@ -60,6 +61,9 @@ class Runtime:
     admin_token: str
     notifier: JobNotifier
     worker: Worker | None = None
+    #: sessions for reads (on SQLite a plain BEGIN, not BEGIN IMMEDIATE); default: ``factory``
+    read_factory: SessionFactory | None = None
+    metrics: Metrics | None = None
     #: how often a waiting request re-reads a job's status (covers a separate worker process)
     poll_seconds: float = 0.25
     started_at: float = field(default_factory=time.monotonic)
@@ -72,6 +76,14 @@ class Runtime:
         """Run ``fn(session)`` in one unit of work on a worker thread (off the event loop)."""
         return await run_in_threadpool(self._in_uow, fn)
 
+    def _in_read(self, fn: Callable[[Session], T]) -> T:
+        with unit_of_work(self.read_factory or self.factory) as session:
+            return fn(session)
+
+    async def run_read(self, fn: Callable[[Session], T]) -> T:
+        """Like :meth:`run` for reads: on SQLite it does not take the write lock."""
+        return await run_in_threadpool(self._in_read, fn)
+
     def wake_worker(self) -> None:
         if self.worker is not None:
             self.worker.wake()
@@ -82,7 +94,7 @@ class Runtime:
         event = self.notifier.register(job_id)
         try:
             while True:
-                if await self.run(lambda s: jobs.job_done(s, job_id)):
+                if await self.run_read(lambda s: jobs.job_done(s, job_id)):
                     return True
                 remaining = deadline - time.monotonic()
                 if remaining <= 0:

@@ -29,7 +29,14 @@ async def compute_delta_max(
 
     def submit(session: Any) -> tuple[Principal, int]:
         p = authenticate(session, token, runtime.admin_token)
-        return p, jobs.submit_delta_max(session, p, community_id, request)
+        return p, jobs.submit_delta_max(
+            session,
+            p,
+            community_id,
+            request,
+            max_queued=runtime.settings.max_queued_jobs,
+            max_steps=runtime.settings.max_bisection_steps,
+        )
 
     principal, job_id = await runtime.run(submit)
     runtime.wake_worker()
@@ -54,4 +61,3 @@ async def compute_delta_max(
 @router.get("/admin/communities/{community_id}/delta-max", summary="The latest δ_max (admin)")
 def latest_delta_max(community_id: int, session: SessionDep, p: PrincipalDep) -> ShapingRead:
     return jobs.latest_delta_max(session, p, community_id)
-

@@ -38,7 +38,7 @@ async def clear(body: ClearRequest, runtime: RuntimeDep, token: TokenDep, respon
 
     def submit(session: Any) -> tuple[Any, int, int]:
         p = authenticate(session, token, runtime.admin_token)
-        return (p, *jobs.submit_clear(session, p, body.community_id))
+        return (p, *jobs.submit_clear(session, p, body.community_id, max_queued=runtime.settings.max_queued_jobs))
 
     principal, run_id, job_id = await runtime.run(submit)
     runtime.wake_worker()

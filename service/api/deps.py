@@ -23,9 +23,14 @@ def get_runtime(request: Request) -> Runtime:
 RuntimeDep = Annotated[Runtime, Depends(get_runtime)]
 
 
-def get_session(runtime: RuntimeDep) -> Iterator[Session]:
-    """One session per request: committed once after the route returns, rolled back if it raised."""
-    with runtime.factory() as session:
+def get_session(runtime: RuntimeDep, request: Request) -> Iterator[Session]:
+    """One session per request: committed once after the route returns, rolled back if it raised.
+
+    On SQLite a GET reads without the write lock; other methods begin with BEGIN IMMEDIATE.
+    """
+    read_only = request.method in ("GET", "HEAD") and runtime.read_factory is not None
+    factory = runtime.read_factory if read_only and runtime.read_factory is not None else runtime.factory
+    with factory() as session:
         try:
             yield session
             session.commit()

@@ -8,7 +8,7 @@ from typing import Any
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
-from sqlalchemy.exc import IntegrityError, OperationalError
+from sqlalchemy.exc import DBAPIError, IntegrityError, OperationalError
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from ..problems import MEDIA_TYPE, ProblemError, problem_body
@@ -33,8 +33,10 @@ def _clean_errors(errors: Any) -> list[dict[str, Any]]:
 
 async def _problem(request: Request, exc: Exception) -> JSONResponse:
     assert isinstance(exc, ProblemError)
-    headers = {"WWW-Authenticate": "Bearer"} if exc.status == 401 else None
-    return problem_response(exc.to_dict(), headers)
+    headers = {"WWW-Authenticate": "Bearer"} if exc.status == 401 else {}
+    if exc.extra.get("retry_after") is not None:
+        headers["Retry-After"] = str(int(exc.extra["retry_after"]))
+    return problem_response(exc.to_dict(), headers or None)
 
 
 async def _validation(request: Request, exc: Exception) -> JSONResponse:
@@ -67,11 +69,21 @@ async def _integrity(request: Request, exc: Exception) -> JSONResponse:
     return problem_response(problem_body(409, "conflict", "the change conflicts with data written concurrently; retry"))
 
 
+def database_problem(exc: Exception) -> tuple[dict[str, Any], dict[str, str]]:
+    """The problem for a database error: out of space → 507, busy / locked / unreachable → 503."""
+    text = str(getattr(exc, "orig", exc)).lower()
+    if "database or disk is full" in text or "no space left" in text or "disk full" in text:
+        return (
+            problem_body(507, "storage-full", "the database is out of space; nothing was written; retry later"),
+            {"Retry-After": "30"},
+        )
+    return problem_body(503, "unavailable", "the database is busy or unreachable; retry"), {"Retry-After": "1"}
+
+
 async def _operational(request: Request, exc: Exception) -> JSONResponse:
     log.warning("database error on %s %s: %s", request.method, request.url.path, type(exc).__name__)
-    return problem_response(
-        problem_body(503, "unavailable", "the database is busy or unreachable; retry"), {"Retry-After": "1"}
-    )
+    body, headers = database_problem(exc)
+    return problem_response(body, headers)
 
 
 async def _internal(request: Request, exc: Exception) -> JSONResponse:
@@ -85,4 +97,5 @@ def install(app: FastAPI) -> None:
     app.add_exception_handler(StarletteHTTPException, _http)
     app.add_exception_handler(IntegrityError, _integrity)
     app.add_exception_handler(OperationalError, _operational)
+    app.add_exception_handler(DBAPIError, _operational)
     app.add_exception_handler(Exception, _internal)

@@ -11,6 +11,8 @@ from pathlib import Path
 import httpx
 import pytest
 
+from service.db import head_revision as db_head_revision
+
 from .server import ROOT, Process, Server, microclear, service_env
 
 ADMIN = "integration-admin-token"
@@ -33,7 +35,8 @@ def test_db_upgrade_then_serve_prints_a_generated_admin_token(workdir: Path) -> 
     db = workdir / "m.sqlite3"
     up = microclear("db", "upgrade", env=service_env(db, None), cwd=workdir)
     assert up.returncode == 0, up.stderr
-    assert "revision 0001" in up.stdout
+    head = db_head_revision()
+    assert f"revision {head} (head {head})" in up.stdout
     server = Server(db, admin_token=None, cwd=workdir)
     try:
         server.wait_ready()
