@@ -404,35 +404,64 @@ def solve_dual(
     )
 
 
-def _newton_step(dual: _Dual, pt: _Point, grad: FloatArray) -> _Point:
-    """One projected Newton iteration from pt (Bertsekas 1982), with the square-root-scaled trial.
+def _bound_qp(M: FloatArray, rhs: FloatArray, lam: FloatArray, *, max_iter: int = 50) -> FloatArray | None:
+    """The maximiser y ≥ 0 of the Newton model rhs'(y − λ) − (y − λ)'M(y − λ), or None.
 
-    ε-active set A = {t : λ_t ≤ ε, ∂d/∂λ_t < 0} with ε = min(‖λ − [λ + D_g]⁺‖_∞, 1e-3·max(1, λ)),
-    D_g the diagonally scaled gradient; on A a scaled gradient step, on the free set F the
-    Newton step (2M_FF) D_F = (Σh − C)_F.  First tried, at full length: the Newton step for
-    the balance written as (Σ_i h_i(t))^{-1/2} = C(t)^{-1/2}, whose right-hand side is
-    2 Σh (√(Σh / C) − 1) — demand falls roughly like λ⁻² where prices are high, so this
-    form is nearly linear in λ and takes far longer steps from a cold start.  It is kept
-    only if it passes the Armijo test; otherwise the Newton step is searched.
+    Equivalently min ½ y'Hy − b'y s.t. y ≥ 0 with H = 2M, b = rhs + Hλ, solved by the
+    primal-dual active-set method (a semismooth Newton method on its KKT system):
+    F = {t : y_t − μ_t / H_tt > 0}, H_FF y_F = b_F, y_A = 0, μ = Hy − b, until F repeats
+    (then y_F > 0, μ_A ≥ 0: the KKT conditions hold).  None if F has not settled.
+    """
+    H = 2.0 * M
+    b = rhs + H @ lam
+    dH = np.maximum(np.diag(H), 1e-300)
+    free = (lam > 0.0) | (rhs > 0.0)
+    for _ in range(max_iter):
+        y = np.zeros_like(lam)
+        if np.any(free):
+            y[free] = _reduced_newton(M[np.ix_(free, free)], b[free])
+        mu = H @ y - b
+        settled = (y - mu / dH) > 0.0
+        if np.array_equal(settled, free):
+            return np.maximum(y, 0.0)
+        free = settled
+    return None
+
+
+def _newton_step(dual: _Dual, pt: _Point, grad: FloatArray) -> _Point:
+    """One Newton iteration from pt: the exact bound-constrained Newton model, then a safeguard.
+
+    The step goes to the maximiser y ≥ 0 of the quadratic model of d at λ (:func:`_bound_qp`),
+    so the intervals where the balance binds are identified in one iteration, not one at
+    a time.  First tried, at full length: the same model with the right-hand side of the
+    balance written as (Σ_i h_i(t))^{-1/2} = C(t)^{-1/2}, i.e. 2 Σh (√(Σh / C) − 1) in place
+    of Σh − C — demand falls roughly like λ⁻² where prices are high, so this form is nearly
+    linear in λ and takes far longer steps from a cold start.  It is kept only if it passes
+    the Armijo test; otherwise the plain model's step is searched (it is an ascent direction:
+    ∇d'D ≥ D'MD ≥ 0).  If neither yields a step, Bertsekas' projected Newton step with the
+    ε-active set A = {t : λ_t ≤ ε, ∂d/∂λ_t < 0} is searched.
     """
     lam = pt.lam
     C = dual.C
     M = dual.hessian(pt)
+    everywhere = np.ones(lam.shape, dtype=bool)
+    demand = np.maximum(grad + C, 0.0)
+    sqrt_rhs = 2.0 * demand * (np.sqrt(demand / C) - 1.0)
+    for rhs, halvings in ((sqrt_rhs, 0), (grad, 60)):
+        y = _bound_qp(M, rhs, lam)
+        if y is not None:
+            trial = _armijo(dual, pt, grad, y - lam, everywhere, halvings=halvings)
+            if trial is not None:
+                return trial
+    # safeguard: Bertsekas' projected Newton step (1982)
     dM = np.maximum(np.diag(M), 1e-300)
     scaled = np.maximum(lam + grad / (2.0 * dM), 0.0) - lam
     eps = min(float(np.max(np.abs(scaled))), 1e-3 * max(1.0, float(np.max(lam))))
     active = (lam <= eps) & (grad < 0.0)
     free = ~active
-    demand = np.maximum(grad + C, 0.0)
-    sqrt_rhs = 2.0 * demand * (np.sqrt(demand / C) - 1.0)
-    sol = _reduced_newton(M[np.ix_(free, free)], np.stack([grad[free], sqrt_rhs[free]], axis=1))
     direction = np.empty_like(lam)
     direction[active] = grad[active] / (2.0 * dM[active])
-    direction[free] = sol[:, 1]
-    trial = _armijo(dual, pt, grad, direction, free, halvings=0)
-    if trial is not None:
-        return trial
-    direction[free] = sol[:, 0]
+    direction[free] = _reduced_newton(M[np.ix_(free, free)], grad[free])
     trial = _armijo(dual, pt, grad, direction, free, halvings=60)
     if trial is None:
         raise NumericalError(
