@@ -333,6 +333,8 @@ def _reduced_newton(M: FloatArray, rhs: FloatArray) -> FloatArray:
     n = M.shape[0]
     if n == 0:
         return np.zeros_like(rhs)
+    if not (np.all(np.isfinite(M)) and np.all(np.isfinite(rhs))):
+        raise NumericalError("the dual Hessian or gradient is not finite (overflow)", status="non_finite")
     Mh = 2.0 * M
     diag = float(np.max(np.diag(Mh)))
     mu = 0.0
@@ -342,7 +344,10 @@ def _reduced_newton(M: FloatArray, rhs: FloatArray) -> FloatArray:
         except np.linalg.LinAlgError:
             mu = max(4.0 * mu, 1e-14 * max(diag, 1e-300))
             continue
-        return np.asarray(np.linalg.solve(L.T, np.linalg.solve(L, rhs)))
+        try:
+            return np.asarray(np.linalg.solve(L.T, np.linalg.solve(L, rhs)))
+        except np.linalg.LinAlgError:
+            mu = max(4.0 * mu, 1e-14 * max(diag, 1e-300))
     raise NumericalError("the dual Hessian is singular on the free set", status="singular_hessian")
 
 
@@ -371,6 +376,11 @@ def solve_dual(
     grad = dual.primal(pt)
     it = 0
     while True:
+        if not (np.all(np.isfinite(grad)) and np.isfinite(pt.value)):
+            raise NumericalError(
+                "the dual function is not finite at these prices (the problem overflows in double precision)",
+                status="non_finite",
+            )
         res = kkt_residual(pt.lam, grad)
         if res <= target:
             break
