@@ -241,3 +241,11 @@ def test_engine_certificate_holds_on_random_markets(
     assert r.equilibrium.complementarity_residual <= 10 * KKT_TOL
     assert r.equilibrium.best_response_gap < 1e-8
     assert np.all(r.prices >= 0.0)
+
+
+def test_engine_overflowing_problem_raises_numerical_error() -> None:
+    """An unstable agent far out over a long horizon overflows: a NumericalError, never a foreign one."""
+    far = solver.Agent(name="far", A=[[2.0]], B=[[1.0]], H=[[1.0]], R=[[1.0]], Q=1.0, x0=[100.0], supply=[0.01] * 80)
+    with pytest.raises(solver.NumericalError) as info:
+        solve_dual(build(solver.Market(agents=(far,), horizon=80)))
+    assert info.value.status in {"line_search_failed", "non_finite", "singular_hessian", "iteration_limit"}
