@@ -22,6 +22,7 @@ from .schemas import (
     AgentCreated,
     AgentRead,
     AgentUpdate,
+    BuildingSpec,
     CapRead,
     CommunityCreate,
     CommunityCreated,
@@ -91,6 +92,7 @@ def list_communities(session: Session, p: Principal) -> list[CommunityRead]:
 
 def agent_read(session: Session, a: Agent) -> AgentRead:
     f = repo.latest_forecast(session, a.id)
+    building = clearing.stored_building(a)
     return AgentRead(
         id=a.id,
         community_id=a.community_id,
@@ -101,9 +103,10 @@ def agent_read(session: Session, a: Agent) -> AgentRead:
         R=a.r_matrix,
         x0=a.x0,
         q=a.q,
-        Q=a.q_matrix,
-        q_norm=clearing.preference_norm(a.q, a.q_matrix),
+        Q=clearing.stored_Q(a),
+        q_norm=clearing.preference_norm(a.q, clearing.stored_Q(a)),
         forecast_version=f.version if f else None,
+        building=BuildingSpec(**building["building"]) if building is not None else None,
         created_at=a.created_at,
         updated_at=a.updated_at,
     )
@@ -116,9 +119,50 @@ def _name_free(session: Session, community_id: int, name: str, exclude_id: int |
         )
 
 
+def _register_building(session: Session, c: Community, body: AgentCreate) -> AgentCreated:
+    """A building from its physical description; its PV excess, if given, is forecast version 1."""
+    assert body.building is not None
+    spec = body.building.model_dump()
+    derived = clearing.derive_building(body.name, spec, horizon=c.horizon, interval_minutes=c.interval_minutes)
+    pv = spec.get("pv_excess_kwh")
+    supply = None if pv is None else (list(pv) if isinstance(pv, list) else [float(pv)] * c.horizon)
+    if supply is not None and any(v < 0 for v in supply):
+        raise ProblemError(
+            422,
+            "invalid-market",
+            f"agent '{body.name}': building.pv_excess_kwh must be ≥ 0 (energy left after the base load)",
+            rule="range",
+            field="pv_excess_kwh",
+            agent=body.name,
+        )
+    clearing.enforce_cap(c, q=derived["q"], Q=None)
+    _name_free(session, c.id, body.name)
+    token = new_token()
+    a = repo.add_agent(
+        session,
+        Agent(
+            community_id=c.id,
+            name=body.name,
+            a_matrix=derived["A"],
+            b_matrix=derived["B"],
+            h_matrix=derived["H"],
+            r_matrix=derived["R"],
+            x0=derived["x0"],
+            q=derived["q"],
+            q_matrix=derived["record"],  # the building record (see clearing.stored_building)
+            token_hash=hash_token(token),
+        ),
+    )
+    if supply is not None:
+        repo.add_forecast(session, a.id, supply)
+    return AgentCreated(**agent_read(session, a).model_dump(), token=token)
+
+
 def register_agent(session: Session, p: Principal, community_id: int, body: AgentCreate) -> AgentCreated:
     require_enroller(p, community_id)
     c = _community(session, community_id)
+    if body.building is not None:
+        return _register_building(session, c, body)
     fields = body.model_dump()
     clearing.validate_agent(fields, horizon=c.horizon)
     clearing.enforce_cap(c, q=body.q, Q=body.Q)
@@ -129,11 +173,11 @@ def register_agent(session: Session, p: Principal, community_id: int, body: Agen
         Agent(
             community_id=community_id,
             name=body.name,
-            a_matrix=body.A,
-            b_matrix=body.B,
-            h_matrix=body.H,
-            r_matrix=body.R,
-            x0=body.x0,
+            a_matrix=body.A or [],
+            b_matrix=body.B or [],
+            h_matrix=body.H or [],
+            r_matrix=body.R or [],
+            x0=body.x0 or [],
             q=body.q,
             q_matrix=body.Q,
             token_hash=hash_token(token),
@@ -167,6 +211,9 @@ def update_agent(session: Session, p: Principal, community_id: int, agent_id: in
     c = _community(session, community_id)
     merged: dict[str, Any] = clearing.agent_fields(a)
     changes = body.model_dump(exclude_unset=True)
+    building = clearing.stored_building(a)
+    if building is not None:
+        return _update_building(session, c, a, building, changes)
     if "q" in changes:
         merged["Q"] = None
     if "Q" in changes:
@@ -180,6 +227,31 @@ def update_agent(session: Session, p: Principal, community_id: int, agent_id: in
     a.name = merged["name"]
     a.a_matrix, a.b_matrix, a.h_matrix, a.r_matrix = merged["A"], merged["B"], merged["H"], merged["R"]
     a.x0, a.q, a.q_matrix = merged["x0"], merged["q"], merged["Q"]
+    repo.flush(session)
+    return agent_read(session, a)
+
+
+def _update_building(
+    session: Session, c: Community, a: Agent, building: dict[str, Any], changes: dict[str, Any]
+) -> AgentRead:
+    """A building agent may change its name and q (its comfort weight); its dynamics come from
+    its physical description: register it again to change them."""
+    fixed = sorted(set(changes) - {"name", "q"})
+    if fixed:
+        raise ProblemError(
+            422,
+            "validation",
+            f"agent '{a.name}' was registered from a building description: {', '.join(fixed)} cannot be changed; "
+            "delete it and register it again with the new description",
+            field=fixed[0],
+        )
+    if "q" in changes:
+        clearing.enforce_cap(c, q=changes["q"], Q=None)
+        a.q = changes["q"]
+        a.q_matrix = {**building, "building": {**building["building"], "comfort_weight": changes["q"]}}  # type: ignore[assignment]
+    if "name" in changes:
+        _name_free(session, c.id, changes["name"], exclude_id=a.id)
+        a.name = changes["name"]
     repo.flush(session)
     return agent_read(session, a)
 

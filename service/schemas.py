@@ -67,20 +67,64 @@ class CommunityCreated(CommunityRead):
 # --- agents ----------------------------------------------------------------------------
 
 
+class BuildingSpec(_Request):
+    """A building's physical description (first-order TCL with rooftop PV, ``solver/microgrid.py``).
+
+    x(t+1) = a x(t) + (1 − a)(θ_amb(t) − η R_th P(t)), a = exp(−Δt/(R_th C_th)), Δt the
+    community's interval; the input is the cooling energy u = P·Δt (kWh), the reference is
+    the setpoint.  The service derives A, B, H, R, x0, q and the tracking terms x_ref, offset.
+    """
+
+    thermal_resistance_c_per_kw: PositiveFloat = Field(description="R_th, °C/kW")
+    thermal_capacitance_kwh_per_c: PositiveFloat = Field(description="C_th, kWh/°C")
+    cop: PositiveFloat = Field(description="η, cooling efficiency (kW of heat removed per kW of electricity)")
+    setpoint_c: FiniteFloat = Field(description="x̄, the indoor setpoint, °C")
+    ambient_c: FiniteFloat | Vector = Field(
+        description="θ_amb(t), the ambient temperature forecast, °C: one number, or one value per interval"
+    )
+    initial_c: FiniteFloat | None = Field(
+        default=None, description="x(0), the indoor temperature now, °C (default: the setpoint)"
+    )
+    comfort_weight: PositiveFloat = Field(
+        description="q, currency/°C² per interval: the preference the shaping cap bounds"
+    )
+    effort_weight: PositiveFloat = Field(description="R, currency/kWh²: the cost of deviating from the steady cooling")
+    resource_weight: PositiveFloat = Field(default=1.0, description="H, the resource use h(u) = H u², kWh per kWh²")
+    pv_excess_kwh: FiniteFloat | Vector | None = Field(
+        default=None,
+        description="a_i(t), PV energy left after the base load, kWh per interval (≥ 0); when given it becomes "
+        "the agent's first forecast version, otherwise PUT …/forecast before clearing",
+    )
+
+
 class AgentCreate(_Request):
-    """A building: x(t+1) = A x(t) + B u(t), resource use uᵀHu, input cost uᵀRu, preference Q = q·I or Q."""
+    """An agent, in one of two forms.
+
+    Matrices: x(t+1) = A x(t) + B u(t), resource use uᵀHu, input cost uᵀRu, x(0) = ``x0`` and
+    exactly one of q (Q = q·I) or Q.  Or a physical ``building`` description (and nothing
+    else but ``name``): the service derives the matrices and the tracking terms.
+    """
 
     name: Name
-    A: Matrix
-    B: Matrix
-    H: Matrix
-    R: Matrix
-    x0: Vector
+    A: Matrix | None = None
+    B: Matrix | None = None
+    H: Matrix | None = None
+    R: Matrix | None = None
+    x0: Vector | None = None
     q: PositiveFloat | None = None
     Q: Matrix | None = None
+    building: BuildingSpec | None = None
 
     @model_validator(mode="after")
-    def _one_preference(self) -> AgentCreate:
+    def _one_form(self) -> AgentCreate:
+        matrices = [k for k in ("A", "B", "H", "R", "x0", "q", "Q") if getattr(self, k) is not None]
+        if self.building is not None:
+            if matrices:
+                raise ValueError(f"give either building or the matrices, not both (also got {', '.join(matrices)})")
+            return self
+        missing = [k for k in ("A", "B", "H", "R", "x0") if getattr(self, k) is None]
+        if missing:
+            raise ValueError(f"give the matrices A, B, H, R, x0 (missing {', '.join(missing)}) or a building")
         if (self.q is None) == (self.Q is None):
             raise ValueError("give exactly one of q (Q = q·I) or Q (a d×d matrix)")
         return self
@@ -123,6 +167,9 @@ class AgentRead(BaseModel):
     Q: list[list[float]] | None
     q_norm: float = Field(description="‖Q‖₂, the quantity the shaping cap bounds")
     forecast_version: int | None
+    building: BuildingSpec | None = Field(
+        default=None, description="the physical description the matrices were derived from (building agents)"
+    )
     created_at: datetime
     updated_at: datetime
 

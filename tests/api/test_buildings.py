@@ -1,0 +1,146 @@
+"""Agents registered from a physical building description instead of matrices."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+import solver
+
+from .support import ROOT, AppClient, Community, assert_problem, create_community, register, row_counts
+
+MICROGRID = json.loads((ROOT / "examples" / "microgrid.json").read_text(encoding="utf-8"))
+
+
+def _scenario_agent(name: str) -> dict[str, Any]:
+    return dict(next(a for a in MICROGRID["agents"] if a["name"] == name))
+
+
+def _building(name: str, *, with_pv: bool = True) -> dict[str, Any]:
+    b = {k: v for k, v in _scenario_agent(name)["building"].items() if k != "interval_minutes"}
+    if not with_pv:
+        b.pop("pv_excess_kwh")
+    return {"name": name, "building": b}
+
+
+def _microgrid(client: AppClient, name: str = "heatwave") -> Community:
+    return create_community(client, name, horizon=24, price_cap=MICROGRID["price_cap"], start="2026-07-01T00:00:00Z")
+
+
+def test_building_registers_clears_and_matches_solver_clear(client: AppClient) -> None:
+    """Three buildings through HTTP (two with their PV at registration, one with a separate PUT) and the
+    grid supplier as matrices: the prices equal ``solver.clear`` on the same scenario."""
+    c = _microgrid(client)
+    names = ["h01", "h02", "h03"]
+    for n in names[:2]:
+        r = client.post(f"/communities/{c.id}/agents", json=_building(n), token=c.enrollment_key)
+        assert r.status_code == 201, r.text
+        body = r.json()
+        c.agents[n], c.tokens[n] = body["id"], body["token"]
+        assert body["forecast_version"] == 1  # the PV excess became the first forecast
+        assert body["building"]["setpoint_c"] == _scenario_agent(n)["building"]["setpoint_c"]
+        assert body["building"]["pv_excess_kwh"] is None  # kept as a forecast, not in the description
+        assert body["Q"] is None and body["q"] == body["q_norm"] == _scenario_agent(n)["building"]["comfort_weight"]
+        assert len(body["A"]) == 1 and 0 < body["A"][0][0] < 1 and body["B"][0][0] < 0
+    r = client.post(f"/communities/{c.id}/agents", json=_building("h03", with_pv=False), token=c.enrollment_key)
+    assert r.status_code == 201, r.text
+    c.agents["h03"], c.tokens["h03"] = r.json()["id"], r.json()["token"]
+    assert r.json()["forecast_version"] is None
+    assert_problem(client.post("/clear", json={"community_id": c.id}), 409, "missing-forecast")
+    pv = _scenario_agent("h03")["building"]["pv_excess_kwh"]
+    put = client.put(
+        f"/communities/{c.id}/agents/{c.agents['h03']}/forecast", json={"supply_kwh": pv}, token=c.tokens["h03"]
+    )
+    assert put.status_code == 200, put.text
+    grid = _scenario_agent("grid")
+    register(client, c, {k: grid[k] for k in ("name", "A", "B", "H", "R", "x0", "q")}, forecast=grid["supply"])
+
+    r = client.post("/clear", json={"community_id": c.id})
+    assert r.status_code == 200, r.text
+    run = r.json()
+
+    scenario = {
+        "horizon": 24,
+        "price_cap": MICROGRID["price_cap"],
+        "agents": [_scenario_agent(n) for n in [*names, "grid"]],
+    }
+    expected = solver.clear(solver.market_from_dict(scenario))
+    assert np.allclose(run["prices"], expected.prices, rtol=1e-9, atol=1e-12)
+    assert max(run["prices"]) > 0  # the afternoon heat makes the price bind
+    got = {a["name"]: a for a in run["agents"]}
+    for n in names:
+        assert np.allclose(np.ravel(got[n]["states"]), np.ravel(expected.agent(n).states), atol=1e-6)
+    # the snapshot carries the tracking terms, so a replay re-solves the same market
+    snap = client.get(f"/clearings/{run['id']}/snapshot").json()
+    h01 = next(a for a in snap["agents"] if a["name"] == "h01")
+    assert h01["x_ref"] == [_scenario_agent("h01")["building"]["setpoint_c"]] and len(h01["offset"]) == 24
+    assert client.get(f"/clearings/{run['id']}/replay").json()["same"] is True
+    # and the agent reads itself back with its description
+    me = client.get(f"/communities/{c.id}/agents/{c.agents['h01']}", token=c.tokens["h01"]).json()
+    assert (
+        me["building"]["thermal_resistance_c_per_kw"]
+        == _scenario_agent("h01")["building"]["thermal_resistance_c_per_kw"]
+    )
+
+
+def test_building_q_can_change_its_dynamics_cannot(client: AppClient) -> None:
+    c = _microgrid(client)
+    aid = register(client, c, _building("h01"))
+    url = f"/communities/{c.id}/agents/{aid}"
+    r = client.patch(url, json={"q": 0.05}, token=c.tokens["h01"])
+    assert r.status_code == 200, r.text
+    assert r.json()["q"] == 0.05 and r.json()["building"]["comfort_weight"] == 0.05
+    body = assert_problem(client.patch(url, json={"A": [[0.5]]}, token=c.tokens["h01"]), 422, "validation")
+    assert "building description" in body["detail"]
+    assert client.get(url).json()["A"] == r.json()["A"]
+
+
+BAD_BUILDINGS = [
+    # (what to merge into h01's registration, status, problem slug, text the problem contains)
+    ({"A": [[0.5]]}, 422, "validation", "either building or the matrices"),
+    ({"building": {"color": "red"}}, 422, "validation", "color"),
+    ({"building": {"thermal_resistance_c_per_kw": -1.0}}, 422, "validation", "thermal_resistance_c_per_kw"),
+    ({"building": {"ambient_c": [30.0, 31.0]}}, 422, "invalid-market", "N = 24"),
+    ({"building": {"pv_excess_kwh": [-1.0] * 24}}, 422, "invalid-market", "≥ 0"),
+]
+
+
+@pytest.mark.parametrize(("change", "status", "slug", "needle"), BAD_BUILDINGS)
+def test_bad_buildings_are_rejected_and_write_nothing(
+    client: AppClient, db_path: Path, change: dict[str, Any], status: int, slug: str, needle: str
+) -> None:
+    c = _microgrid(client)
+    body = _building("h01")
+    body.update({k: {**body[k], **v} if k == "building" else v for k, v in change.items()})
+    before = row_counts(db_path)
+    r = client.post(f"/communities/{c.id}/agents", json=body, token=c.enrollment_key)
+    problem = assert_problem(r, status, slug)
+    assert needle in json.dumps(problem, ensure_ascii=False), problem
+    assert row_counts(db_path) == before
+
+
+def test_incomplete_building_names_the_missing_field(client: AppClient) -> None:
+    c = _microgrid(client)
+    r = client.post(f"/communities/{c.id}/agents", json={"name": "x", "building": {"cop": 3.0}}, token=c.enrollment_key)
+    assert "thermal_resistance_c_per_kw" in assert_problem(r, 422, "validation")["detail"]
+
+
+def test_building_above_the_cap_is_refused(client: AppClient) -> None:
+    c = _microgrid(client)
+    for n in ("h01", "h02"):
+        register(client, c, _building(n))
+    grid = _scenario_agent("grid")
+    register(client, c, {k: grid[k] for k in ("name", "A", "B", "H", "R", "x0", "q")}, forecast=grid["supply"])
+    r = client.post(f"/admin/communities/{c.id}/delta-max", json={"method": "bisection"})
+    assert r.status_code == 200, r.text
+    cap = r.json()["delta_max"]
+    too_much = _building("h03")
+    too_much["building"]["comfort_weight"] = cap * 2
+    problem = assert_problem(
+        client.post(f"/communities/{c.id}/agents", json=too_much, token=c.enrollment_key), 422, "cap-exceeded"
+    )
+    assert problem["cap"] == pytest.approx(cap)
