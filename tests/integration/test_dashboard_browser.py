@@ -1,0 +1,178 @@
+"""The community dashboard in a real headless Chromium (Debian's package) driven by Playwright.
+
+``microclear serve`` runs as a subprocess; the test clears the paper's community over
+HTTP, opens the dashboard with the admin token in the address fragment and with an agent
+token through the sign-in form, and checks what the page shows: no console errors, the
+prices of the run, an update when a new run finishes.  Screenshots are saved under
+``artifacts/`` (gitignored).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+import httpx
+import pytest
+
+from .server import ROOT, Server
+
+sync_api = pytest.importorskip("playwright.sync_api")
+
+CHROMIUM = os.environ.get("MICROCLEAR_CHROMIUM", "/usr/bin/chromium")
+ADMIN = "dashboard-admin-token"
+PAPER = json.loads((ROOT / "examples" / "paper_finite.json").read_text(encoding="utf-8"))
+ARTIFACTS = ROOT / "artifacts"
+#: Playwright adds --headless and a fresh temporary --user-data-dir itself
+FLAGS = [
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-quic",
+    "--no-first-run",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--disable-dev-shm-usage",
+]
+
+pytestmark = pytest.mark.skipif(shutil.which(CHROMIUM) is None, reason=f"no Chromium at {CHROMIUM}")
+
+
+@pytest.fixture
+def server(tmp_path: Path) -> Iterator[Server]:
+    s = Server(tmp_path / "microclear.sqlite3", admin_token=ADMIN, cwd=tmp_path, extra_args=("--migrate",))
+    try:
+        s.wait_ready()
+        yield s
+    finally:
+        s.stop()
+
+
+@pytest.fixture
+def browser() -> Iterator[Any]:
+    with sync_api.sync_playwright() as pw:
+        b = pw.chromium.launch(executable_path=CHROMIUM, headless=True, args=FLAGS)
+        try:
+            yield b
+        finally:
+            b.close()
+
+
+def _paper(c: httpx.Client) -> tuple[int, dict[str, tuple[int, str]]]:
+    r = c.post(
+        "/communities",
+        json={"name": "paper", "horizon": 6, "price_cap": 20, "start": "2025-06-01T00:00:00Z"},
+    )
+    cid, key = r.json()["id"], r.json()["enrollment_key"]
+    agents = {}
+    for a in PAPER["agents"]:
+        body = {k: a[k] for k in ("name", "A", "B", "H", "R", "x0", "q")}
+        r = c.post(f"/communities/{cid}/agents", json=body, headers={"Authorization": f"Bearer {key}"})
+        assert r.status_code == 201, r.text
+        aid, token = r.json()["id"], r.json()["token"]
+        put = c.put(
+            f"/communities/{cid}/agents/{aid}/forecast",
+            json={"supply_kwh": a["supply"]},
+            headers={"Authorization": f"Bearer {token}"},
+        )
+        assert put.status_code == 200
+        agents[a["name"]] = (aid, token)
+    return cid, agents
+
+
+def _watch(page: Any) -> list[str]:
+    problems: list[str] = []
+    page.on("console", lambda m: problems.append(f"console.{m.type}: {m.text}") if m.type == "error" else None)
+    page.on("pageerror", lambda e: problems.append(f"page error: {e}"))
+    page.on("requestfailed", lambda r: problems.append(f"request failed: {r.url} {r.failure}"))
+    return problems
+
+
+def _until(condition: Callable[[], bool], timeout: float = 20.0) -> None:
+    """Poll from Python (the page's CSP forbids the string evaluation wait_for_function uses)."""
+    deadline = time.monotonic() + timeout
+    while not condition():
+        assert time.monotonic() < deadline, "timed out"
+        time.sleep(0.1)
+
+
+def _shown_prices(page: Any) -> list[float]:
+    cells = page.locator("#prices-table tbody td.price")
+    return [float(cells.nth(i).get_attribute("data-price")) for i in range(cells.count())]
+
+
+def _screenshot(page: Any, name: str) -> Path:
+    ARTIFACTS.mkdir(exist_ok=True)
+    path = ARTIFACTS / name
+    page.screenshot(path=str(path), full_page=True)
+    print(f"dashboard screenshot: {path}")
+    return path
+
+
+def test_dashboard_shows_the_run_and_updates_when_a_new_run_finishes(server: Server, browser: Any) -> None:
+    with server.client(ADMIN) as c:
+        cid, agents = _paper(c)
+        first = c.post("/clear", json={"community_id": cid}).json()
+        assert first["status"] == "succeeded"
+
+        page = browser.new_page(viewport={"width": 1200, "height": 1000})
+        problems = _watch(page)
+        page.goto(f"{server.base_url}/communities/{cid}/dashboard#token={ADMIN}")
+        page.wait_for_selector(f'#latest-run[data-run-id="{first["id"]}"]', timeout=20_000)
+        assert "#token" not in page.url  # the token left the address bar at once
+        assert _shown_prices(page) == first["prices"]
+        assert page.locator("#prices-table tbody tr").count() == 6
+        assert page.locator("#prices-table tbody tr.binding").count() == sum(i["binding"] for i in first["intervals"])
+        _until(lambda: page.locator("#price-plot").evaluate("img => img.naturalWidth") > 0)
+        assert page.locator("#agents-table tbody tr").count() == 3  # the admin sees every agent and forecast
+        assert "signed in as admin" in page.locator("#summary").inner_text()
+
+        # a new run (a different q for b1, so different prices) appears without a reload
+        aid = agents["b1"][0]
+        assert c.patch(f"/communities/{cid}/agents/{aid}", json={"q": 0.05}).status_code == 200
+        second = c.post("/clear", json={"community_id": cid}).json()
+        assert second["prices"] != first["prices"]
+        page.wait_for_selector(f'#latest-run[data-run-id="{second["id"]}"]', timeout=20_000)
+        assert _shown_prices(page) == second["prices"]
+        runs = page.locator("#runs-table tbody tr")
+        assert runs.count() == 2 and runs.first.get_attribute("data-run-id") == str(second["id"])
+
+        # the cap and each agent's q against it, after the admin computes δ_max
+        assert c.post(f"/admin/communities/{cid}/delta-max", json={"method": "bisection"}).status_code == 200
+        _until(lambda: "δ_max =" in page.locator("#cap").inner_text())
+        page.wait_for_selector('#agents-table tr[data-agent="b1"] .bar.over', timeout=20_000)  # q = 0.05 > δ_max
+        _screenshot(page, "dashboard-admin.png")
+        assert problems == []
+
+
+def test_dashboard_for_an_agent_shows_prices_and_only_its_own_data(server: Server, browser: Any) -> None:
+    with server.client(ADMIN) as c:
+        cid, agents = _paper(c)
+        run = c.post("/clear", json={"community_id": cid}).json()
+    page = browser.new_page(viewport={"width": 1200, "height": 900})
+    problems = _watch(page)
+    page.goto(f"{server.base_url}/communities/{cid}/dashboard")
+    page.wait_for_selector("#login:not([hidden])")
+    page.fill("#token-input", agents["b2"][1])
+    page.click("#login-form button[type=submit]")
+    page.wait_for_selector(f'#latest-run[data-run-id="{run["id"]}"]', timeout=20_000)
+    assert _shown_prices(page) == run["prices"]
+    rows = page.locator("#agents-table tbody tr")
+    assert rows.count() == 1 and rows.first.get_attribute("data-agent") == "b2"
+    assert f"signed in as agent {agents['b2'][0]}" in page.locator("#summary").inner_text()
+    # the token is in this tab's session storage, not in the address
+    assert page.evaluate(f"sessionStorage.getItem('microclear.token.{cid}')") == agents["b2"][1]
+    assert agents["b2"][1] not in page.url
+    _screenshot(page, "dashboard-agent.png")
+    # a wrong token shows the sign-in form again (that 403 is the one expected console error)
+    page.click("#forget")
+    page.fill("#token-input", "not-a-token")
+    page.click("#login-form button[type=submit]")
+    page.wait_for_selector("#login:not([hidden])")
+    assert "refused" in page.locator("#login-error").inner_text()
+    assert [p for p in problems if "403" not in p] == []
