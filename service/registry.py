@@ -15,8 +15,9 @@ from sqlalchemy.orm import Session
 from . import clearing
 from . import repository as repo
 from .auth import Principal, hash_token, new_token, require_admin, require_enroller, require_member, require_self
+from .config import Settings
 from .models import Agent, Community
-from .problems import ProblemError, not_found
+from .problems import ProblemError, limit_exceeded, not_found
 from .schemas import (
     AgentCreate,
     AgentCreated,
@@ -52,8 +53,24 @@ def community_read(session: Session, c: Community) -> CommunityRead:
     )
 
 
-def create_community(session: Session, p: Principal, body: CommunityCreate) -> CommunityCreated:
+def check_dimensions(fields: dict[str, Any], limits: Settings | None) -> None:
+    """422 ``limit-exceeded`` when d (len x0, rows of A/B) or m (columns of B) is above its limit."""
+    if limits is None:
+        return
+    d = max(len(fields.get("x0") or []), len(fields.get("A") or []), len(fields.get("B") or []))
+    m = max((len(row) for row in fields.get("B") or []), default=0)
+    if d > limits.max_state_dim:
+        raise limit_exceeded("max_state_dim", d, limits.max_state_dim, "the state dimension d", field="x0")
+    if m > limits.max_input_dim:
+        raise limit_exceeded("max_input_dim", m, limits.max_input_dim, "the input dimension m", field="B")
+
+
+def create_community(
+    session: Session, p: Principal, body: CommunityCreate, *, limits: Settings | None = None
+) -> CommunityCreated:
     require_admin(p)
+    if limits is not None and body.horizon > limits.max_horizon:
+        raise limit_exceeded("max_horizon", body.horizon, limits.max_horizon, "horizon", field="horizon")
     start = body.start.astimezone(UTC) if body.start else datetime.now(UTC).replace(minute=0, second=0, microsecond=0)
     key = new_token()
     c = repo.add_community(
@@ -158,12 +175,24 @@ def _register_building(session: Session, c: Community, body: AgentCreate) -> Age
     return AgentCreated(**agent_read(session, a).model_dump(), token=token)
 
 
-def register_agent(session: Session, p: Principal, community_id: int, body: AgentCreate) -> AgentCreated:
+def register_agent(
+    session: Session, p: Principal, community_id: int, body: AgentCreate, *, limits: Settings | None = None
+) -> AgentCreated:
     require_enroller(p, community_id)
     c = _community(session, community_id)
+    if limits is not None:
+        n = repo.count_agents(session, community_id)
+        if n >= limits.max_agents_per_community:
+            raise limit_exceeded(
+                "max_agents_per_community",
+                n + 1,
+                limits.max_agents_per_community,
+                f"the number of agents of community {community_id}",
+            )
     if body.building is not None:
         return _register_building(session, c, body)
     fields = body.model_dump()
+    check_dimensions(fields, limits)
     clearing.validate_agent(fields, horizon=c.horizon)
     clearing.enforce_cap(c, q=body.q, Q=body.Q)
     _name_free(session, community_id, body.name)
@@ -205,7 +234,15 @@ def list_agents(session: Session, p: Principal, community_id: int) -> list[Agent
     return [agent_read(session, a) for a in repo.list_agents(session, community_id)]
 
 
-def update_agent(session: Session, p: Principal, community_id: int, agent_id: int, body: AgentUpdate) -> AgentRead:
+def update_agent(
+    session: Session,
+    p: Principal,
+    community_id: int,
+    agent_id: int,
+    body: AgentUpdate,
+    *,
+    limits: Settings | None = None,
+) -> AgentRead:
     require_self(p, community_id, agent_id)
     a = _agent(session, community_id, agent_id)
     c = _community(session, community_id)
@@ -219,6 +256,7 @@ def update_agent(session: Session, p: Principal, community_id: int, agent_id: in
     if "Q" in changes:
         merged["q"] = None
     merged.update(changes)
+    check_dimensions(merged, limits)
     clearing.validate_agent(merged, horizon=c.horizon)
     if "q" in changes or "Q" in changes:
         clearing.enforce_cap(c, q=merged["q"], Q=merged["Q"])

@@ -279,6 +279,10 @@ class DeltaMaxRequest(_Request):
     apply: Annotated[bool | None, Field(strict=True)] = Field(
         default=None, description="make the result the community's cap (default: only for bisection)"
     )
+    steps: Annotated[int | None, Field(strict=True, ge=1)] = Field(
+        default=None,
+        description="bisection steps (default MICROCLEAR_BISECTION_STEPS; at most MICROCLEAR_MAX_BISECTION_STEPS)",
+    )
 
 
 class ShapingRead(BaseModel):

@@ -17,14 +17,16 @@ from ..schemas import (
     ForecastRead,
     RunRead,
 )
-from .deps import PrincipalDep, SessionDep
+from .deps import PrincipalDep, RuntimeDep, SessionDep
 
 router = APIRouter(prefix="/communities", tags=["communities"])
 
 
 @router.post("", status_code=201, summary="Create a community (admin)")
-def create_community(body: CommunityCreate, session: SessionDep, p: PrincipalDep) -> CommunityCreated:
-    return registry.create_community(session, p, body)
+def create_community(
+    body: CommunityCreate, session: SessionDep, p: PrincipalDep, runtime: RuntimeDep
+) -> CommunityCreated:
+    return registry.create_community(session, p, body, limits=runtime.settings)
 
 
 @router.get("", summary="List communities (admin)")
@@ -38,8 +40,10 @@ def get_community(community_id: int, session: SessionDep, p: PrincipalDep) -> Co
 
 
 @router.post("/{community_id}/agents", status_code=201, summary="Register an agent (enrollment key or admin)")
-def register_agent(community_id: int, body: AgentCreate, session: SessionDep, p: PrincipalDep) -> AgentCreated:
-    return registry.register_agent(session, p, community_id, body)
+def register_agent(
+    community_id: int, body: AgentCreate, session: SessionDep, p: PrincipalDep, runtime: RuntimeDep
+) -> AgentCreated:
+    return registry.register_agent(session, p, community_id, body, limits=runtime.settings)
 
 
 @router.get("/{community_id}/agents", summary="List agents (admin)")
@@ -54,9 +58,9 @@ def get_agent(community_id: int, agent_id: int, session: SessionDep, p: Principa
 
 @router.patch("/{community_id}/agents/{agent_id}", summary="Update an agent; q above the cap is rejected")
 def update_agent(
-    community_id: int, agent_id: int, body: AgentUpdate, session: SessionDep, p: PrincipalDep
+    community_id: int, agent_id: int, body: AgentUpdate, session: SessionDep, p: PrincipalDep, runtime: RuntimeDep
 ) -> AgentRead:
-    return registry.update_agent(session, p, community_id, agent_id, body)
+    return registry.update_agent(session, p, community_id, agent_id, body, limits=runtime.settings)
 
 
 @router.delete("/{community_id}/agents/{agent_id}", status_code=204, summary="Remove an agent (itself or admin)")

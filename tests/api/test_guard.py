@@ -1,0 +1,380 @@
+"""The guard in front of the routes and the configured limits: request ids, 413, 429, load
+shedding, Idempotency-Key, per-setting limits, a busy or full SQLite database, /readyz, /metrics."""
+
+from __future__ import annotations
+
+import asyncio
+import sqlite3
+from pathlib import Path
+from typing import Any
+
+import httpx
+import pytest
+from sqlalchemy import event
+
+from service import db
+from service import repository as repo
+
+from .support import (
+    AppClient,
+    assert_problem,
+    create_community,
+    paper_agent,
+    paper_community,
+    register,
+    row_counts,
+    running_app,
+    sqlite_url,
+)
+
+TINY = {"name": "tiny", "horizon": 2, "price_cap": 20.0}
+TINY_AGENT = {
+    "name": "t1",
+    "A": [[0.5]],
+    "B": [[1.0]],
+    "H": [[1.0]],
+    "R": [[0.1]],
+    "x0": [1.0],
+    "q": 0.01,
+}
+
+
+def _jobs(path: Path) -> int:
+    return row_counts(path)["job"]
+
+
+# --- request ids, body size --------------------------------------------------------------
+
+
+def test_guard_request_id_is_echoed_or_generated(client: AppClient) -> None:
+    r = client.get("/healthz", headers={"X-Request-ID": "abc-123.x_y"})
+    assert r.headers["x-request-id"] == "abc-123.x_y"
+    generated = client.get("/healthz", headers={"X-Request-ID": "bad id\twith spaces"}).headers["x-request-id"]
+    assert generated != "bad id\twith spaces" and len(generated) == 32
+    assert client.get("/nowhere").headers["x-request-id"]  # errors carry one too
+
+
+def test_guard_body_above_the_limit_is_413_naming_it(db_path: Path) -> None:
+    with running_app(db_path, max_body_bytes=2048) as client:
+        big = {"name": "x" * 5000, "horizon": 6, "price_cap": 20.0}
+        body = assert_problem(client.post("/communities", json=big), 413, "payload-too-large")
+        assert body["limit"] == "max_body_bytes" and body["max"] == 2048
+
+        async def chunked() -> Any:
+            async def gen() -> Any:
+                for _ in range(10):
+                    yield b" " * 1000
+
+            return await client._client.post(
+                "/communities",
+                content=gen(),
+                headers={"Authorization": f"Bearer {client.token}", "Content-Type": "application/json"},
+            )
+
+        assert_problem(client.portal.call(chunked), 413, "payload-too-large")
+        assert row_counts(db_path)["community"] == 0
+
+
+# --- rate limits and load shedding -------------------------------------------------------
+
+
+@pytest.mark.parametrize("route", ["clear", "register", "admin"])
+def test_guard_rate_limit_per_token_is_429_with_retry_after(db_path: Path, route: str) -> None:
+    with running_app(db_path, rate_limit_per_second=0.01, rate_limit_burst=2, embedded_worker=False) as client:
+        c = create_community(client, "limits", horizon=2)
+        a = register(client, c, TINY_AGENT, forecast=[1.0, 1.0])  # 2nd token of the admin's bucket? no: the key's
+        calls = {
+            "clear": lambda tok: client.post("/clear", json={"community_id": c.id, "wait": False}, token=tok),
+            "register": lambda tok: client.post(
+                f"/communities/{c.id}/agents", json={**TINY_AGENT, "name": f"n{id(tok)}"}, token=c.enrollment_key
+            ),
+            "admin": lambda tok: client.post(
+                f"/admin/communities/{c.id}/delta-max", json={"method": "theorem2", "wait": False}, token=tok
+            ),
+        }
+        token = c.tokens["t1"] if route == "clear" else client.token
+        statuses = [calls[route](token).status_code for _ in range(4)]
+        assert 429 in statuses, statuses
+        r = calls[route](token)
+        problem = assert_problem(r, 429, "rate-limited")
+        assert int(r.headers["retry-after"]) >= 1 and problem["limit"] == "rate_limit_per_second"
+        if route == "clear":  # another token has its own bucket
+            assert client.post("/clear", json={"community_id": c.id, "wait": False}).status_code == 202
+        assert a > 0
+        assert client.get(f"/communities/{c.id}").status_code == 200  # reads are not rate-limited
+
+
+def test_guard_full_queue_sheds_clears_with_503(db_path: Path) -> None:
+    with running_app(db_path, max_queued_jobs=2, embedded_worker=False) as client:
+        c = create_community(client, "queue", horizon=2)
+        register(client, c, TINY_AGENT, forecast=[1.0, 1.0])
+        for _ in range(2):
+            assert client.post("/clear", json={"community_id": c.id, "wait": False}).status_code == 202
+        r = client.post("/clear", json={"community_id": c.id, "wait": False})
+        assert_problem(r, 503, "overloaded")
+        assert r.headers["retry-after"]
+        assert _jobs(db_path) == 2
+
+
+# --- Idempotency-Key ---------------------------------------------------------------------
+
+
+def test_idempotency_same_key_same_body_replays_other_body_422(db_path: Path) -> None:
+    with running_app(db_path, embedded_worker=False) as client:
+        c = create_community(client, "idem", horizon=2)
+        key = {"Idempotency-Key": "agent-t1-0001"}
+        first = client.post(f"/communities/{c.id}/agents", json=TINY_AGENT, token=c.enrollment_key, headers=key)
+        assert first.status_code == 201
+        again = client.post(f"/communities/{c.id}/agents", json=TINY_AGENT, token=c.enrollment_key, headers=key)
+        assert again.status_code == 201 and again.json() == first.json()
+        assert again.headers["idempotent-replayed"] == "true"
+        assert row_counts(db_path)["agent"] == 1
+        other = client.post(
+            f"/communities/{c.id}/agents", json={**TINY_AGENT, "q": 0.02}, token=c.enrollment_key, headers=key
+        )
+        assert_problem(other, 422, "idempotency-key-reused")
+        # the same key by another caller is another key
+        admin = client.post(f"/communities/{c.id}/agents", json={**TINY_AGENT, "name": "t2"}, headers=key)
+        assert admin.status_code == 201
+        aid, tok = first.json()["id"], first.json()["token"]
+        put = {"supply_kwh": [1.0, 2.0]}
+        f1 = client.put(f"/communities/{c.id}/agents/{aid}/forecast", json=put, token=tok, headers=key)
+        f2 = client.put(f"/communities/{c.id}/agents/{aid}/forecast", json=put, token=tok, headers=key)
+        assert f1.status_code == f2.status_code == 200 and f1.json() == f2.json() and f1.json()["version"] == 1
+        assert row_counts(db_path)["forecast"] == 1
+        # an error is replayed too (a 4xx is an answer), a different JSON spelling is the same body
+        bad = client.put(
+            f"/communities/{c.id}/agents/{aid}/forecast",
+            json={"supply_kwh": [1.0]},
+            token=tok,
+            headers={"Idempotency-Key": "k2"},
+        )
+        assert bad.status_code == 422
+        again_bad = client.put(
+            f"/communities/{c.id}/agents/{aid}/forecast",
+            content=b'{ "supply_kwh" : [1.0] }',
+            token=tok,
+            headers={"Idempotency-Key": "k2", "Content-Type": "application/json"},
+        )
+        assert again_bad.status_code == 422 and again_bad.json() == bad.json()
+        assert_problem(
+            client.post("/clear", json={"community_id": c.id}, headers={"Idempotency-Key": "bad key"}),
+            422,
+            "validation",
+        )
+
+
+def test_idempotency_50_parallel_identical_clears_make_one_job(db_path: Path) -> None:
+    with running_app(db_path, embedded_worker=False, rate_limit_burst=100) as client:
+        c = create_community(client, "parallel", horizon=2)
+        register(client, c, TINY_AGENT, forecast=[1.0, 1.0])
+        before = _jobs(db_path)
+        headers = {"Authorization": f"Bearer {client.token}", "Idempotency-Key": "clear-once"}
+
+        async def burst() -> list[httpx.Response]:
+            return list(
+                await asyncio.gather(
+                    *(
+                        client._client.post("/clear", json={"community_id": c.id, "wait": False}, headers=headers)
+                        for _ in range(50)
+                    )
+                )
+            )
+
+        responses = client.portal.call(burst)
+        statuses = sorted({r.status_code for r in responses})
+        assert set(statuses) <= {202, 409}, statuses
+        accepted = [r for r in responses if r.status_code == 202]
+        assert accepted and all(r.json() == accepted[0].json() for r in accepted)
+        for r in responses:
+            if r.status_code == 409:
+                assert_problem(r, 409, "idempotency-in-flight")
+        assert _jobs(db_path) == before + 1
+        late = client.post(
+            "/clear", json={"community_id": c.id, "wait": False}, headers={"Idempotency-Key": "clear-once"}
+        )
+        assert late.status_code == 202 and late.json() == accepted[0].json()
+        assert _jobs(db_path) == before + 1
+
+
+def test_idempotency_in_flight_is_409(db_path: Path) -> None:
+    with running_app(db_path, embedded_worker=False, wait_timeout_seconds=1.5) as client:
+        c = create_community(client, "inflight", horizon=2)
+        register(client, c, TINY_AGENT, forecast=[1.0, 1.0])
+        headers = {"Authorization": f"Bearer {client.token}", "Idempotency-Key": "slow"}
+
+        async def both() -> tuple[httpx.Response, httpx.Response]:
+            first = asyncio.create_task(client._client.post("/clear", json={"community_id": c.id}, headers=headers))
+            await asyncio.sleep(0.5)  # the first waits for a worker that is not there
+            second = await client._client.post("/clear", json={"community_id": c.id}, headers=headers)
+            return await first, second
+
+        first, second = client.portal.call(both)
+        assert first.status_code == 202
+        assert_problem(second, 409, "idempotency-in-flight")
+        assert second.headers["retry-after"] == "1"
+
+
+# --- configured limits -------------------------------------------------------------------
+
+
+def test_limits_are_named_in_the_problem(db_path: Path) -> None:
+    with running_app(db_path, max_agents_per_community=1, max_horizon=4, max_state_dim=2, max_input_dim=1) as client:
+        p = assert_problem(client.post("/communities", json={**TINY, "horizon": 5}), 422, "limit-exceeded")
+        assert p["limit"] == "max_horizon" and p["max"] == 4 and p["field"] == "horizon"
+        assert "MICROCLEAR_MAX_HORIZON" in p["detail"]
+        c = create_community(client, "lim", horizon=2)
+        p = assert_problem(client.post(f"/communities/{c.id}/agents", json=paper_agent("b1")), 422, "limit-exceeded")
+        assert p["limit"] == "max_state_dim" and p["value"] == 3
+        two_inputs = {**TINY_AGENT, "B": [[1.0, 1.0]], "H": [[1.0, 0.0], [0.0, 1.0]], "R": [[0.1, 0], [0, 0.1]]}
+        p = assert_problem(client.post(f"/communities/{c.id}/agents", json=two_inputs), 422, "limit-exceeded")
+        assert p["limit"] == "max_input_dim" and p["value"] == 2
+        register(client, c, TINY_AGENT, forecast=[1.0, 1.0])
+        p = assert_problem(
+            client.post(f"/communities/{c.id}/agents", json={**TINY_AGENT, "name": "t2"}), 422, "limit-exceeded"
+        )
+        assert p["limit"] == "max_agents_per_community" and p["max"] == 1
+        aid = c.agents["t1"]
+        p = assert_problem(
+            client.patch(f"/communities/{c.id}/agents/{aid}", json={"A": [[0.1, 0, 0]] * 3, "x0": [1.0] * 3}),
+            422,
+            "limit-exceeded",
+        )
+        assert p["limit"] == "max_state_dim"
+        assert row_counts(db_path)["agent"] == 1
+
+
+def test_limits_bisection_steps(db_path: Path) -> None:
+    with running_app(db_path, max_bisection_steps=8) as client:
+        c = paper_community(client)
+        p = assert_problem(
+            client.post(f"/admin/communities/{c.id}/delta-max", json={"method": "bisection", "steps": 9}),
+            422,
+            "limit-exceeded",
+        )
+        assert p["limit"] == "max_bisection_steps" and p["field"] == "steps"
+        r = client.post(f"/admin/communities/{c.id}/delta-max", json={"method": "bisection", "steps": 8})
+        assert r.status_code == 200, r.text
+        assert r.json()["result"]["options"]["steps"] == 8
+
+
+def test_limits_solver_time_limit_fails_the_run_with_its_status(db_path: Path) -> None:
+    with running_app(db_path, solver_time_limit_seconds=1e-9) as client:
+        c = paper_community(client)
+        r = client.post("/clear", json={"community_id": c.id})
+        p = assert_problem(r, 503, "solver-failure")
+        assert p["solver_status"] == "time_limit" and "time limit" in p["detail"]
+        run = client.get(f"/clearings/{p['run_id']}").json()
+        assert run["status"] == "failed" and run["prices"] is None and run["max_price"] is None
+        assert run["failure"]["solver_status"] == "time_limit"
+        r = client.post(f"/admin/communities/{c.id}/delta-max", json={"method": "bisection"})
+        assert assert_problem(r, 503, "solver-failure")["solver_status"] == "time_limit"
+        assert client.get(f"/communities/{c.id}").json()["cap"] is None
+
+
+# --- a busy or full SQLite database ------------------------------------------------------
+
+
+def test_sqlite_busy_is_503_with_retry_after_never_500(db_path: Path) -> None:
+    with running_app(db_path, sqlite_busy_timeout_ms=100) as client:
+        c = create_community(client, "busy", horizon=2)
+        holder = sqlite3.connect(db_path, isolation_level=None, timeout=5)
+        try:
+            holder.execute("BEGIN IMMEDIATE")  # another writer holds the write lock
+            for method, path, body in (
+                ("POST", "/communities", TINY),
+                ("POST", f"/communities/{c.id}/agents", TINY_AGENT),
+                ("POST", "/clear", {"community_id": c.id}),
+            ):
+                r = client.request(method, path, json=body)
+                assert_problem(r, 503, "unavailable")
+                assert r.headers["retry-after"] == "1"
+            assert client.get(f"/communities/{c.id}").status_code == 200  # readers are not blocked (WAL)
+        finally:
+            holder.execute("ROLLBACK")
+            holder.close()
+        assert client.post("/communities", json=TINY).status_code == 201
+
+
+def test_sqlite_disk_full_is_a_problem_then_normal_service(db_path: Path) -> None:
+    from service.config import Settings
+    from service.worker import Worker
+
+    with running_app(db_path, embedded_worker=False, rate_limit_burst=1000) as client:
+        c = paper_community(client)
+        engine = client.app.state.runtime.engine
+        limit: list[int | None] = [None]
+
+        def cap_pages(dbapi_connection: Any, _record: Any, _proxy: Any) -> None:
+            cur = dbapi_connection.cursor()
+            cur.execute(f"PRAGMA max_page_count = {limit[0] or 2147483646}")
+            cur.close()
+
+        event.listen(engine, "checkout", cap_pages)
+        try:
+            with engine.connect() as conn:
+                limit[0] = int(conn.exec_driver_sql("PRAGMA page_count").scalar() or 0)
+            # no page may be added any more: queue clearings until the database is full
+            for _ in range(500):
+                resp = client.post("/clear", json={"community_id": c.id, "wait": False})
+                if resp.status_code != 202:
+                    break
+            assert_problem(resp, 507, "storage-full")
+            assert resp.headers["retry-after"]
+            before = row_counts(db_path)
+            assert before["job"] == before["clearing_run"] >= 1  # no job without its run, nor the reverse
+            assert_problem(client.post("/clear", json={"community_id": c.id}), 507, "storage-full")
+            assert row_counts(db_path) == before
+            limit[0] = None  # space is back: the queued runs are solved, new requests work
+            worker = Worker(db.make_session_factory(engine), Settings(database_url="sqlite://"))
+            while worker.run_once():
+                pass
+            runs = client.get(f"/communities/{c.id}/clearings").json()
+            assert len(runs) == before["clearing_run"]
+            assert all(r["status"] == "succeeded" and r["prices"] for r in runs)
+            assert client.post("/communities", json=TINY).status_code == 201
+        finally:
+            event.remove(engine, "checkout", cap_pages)
+        check = sqlite3.connect(db_path)
+        try:
+            assert check.execute("PRAGMA integrity_check").fetchone()[0] == "ok"
+        finally:
+            check.close()
+
+
+# --- operations --------------------------------------------------------------------------
+
+
+def test_readyz_checks_database_and_worker(db_path: Path) -> None:
+    with running_app(db_path) as client:
+        r = client.get("/readyz", token=None)
+        assert r.status_code == 200 and r.json()["database"] == "ok", r.text
+        assert r.json()["worker"].startswith("embedded")
+    with running_app(db_path, embedded_worker=False) as client:
+        assert_problem(client.get("/readyz", token=None), 503, "not-ready")
+        engine = db.make_engine(sqlite_url(db_path))
+        try:
+            with db.unit_of_work(db.make_session_factory(engine)) as s:
+                repo.beat(s, "elsewhere:1:abc", host="elsewhere", pid=1, threads=1)
+        finally:
+            engine.dispose()
+        r = client.get("/readyz", token=None)
+        assert r.status_code == 200 and r.json()["worker"].startswith("external"), r.text
+
+
+def test_metrics_are_prometheus_text(client: AppClient) -> None:
+    c = create_community(client, "m", horizon=2)
+    register(client, c, TINY_AGENT, forecast=[1.0, 1.0])
+    assert client.post("/clear", json={"community_id": c.id}).status_code == 200
+    r = client.get("/metrics", token=None)
+    assert r.status_code == 200 and r.headers["content-type"].startswith("text/plain")
+    text = r.text
+    for name in (
+        "microclear_http_request_duration_seconds_bucket",
+        'microclear_jobs{status="queued"}',
+        "microclear_job_duration_seconds_count",
+        "microclear_solver_iterations_bucket",
+    ):
+        assert name in text, name
+    assert 'route="/clear"' in text
+    assert 'microclear_jobs{status="succeeded"} 1.0' in text
