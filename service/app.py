@@ -9,6 +9,7 @@ from contextlib import asynccontextmanager
 
 from fastapi import FastAPI
 
+from . import openapi
 from .api import admin, clearings, communities, dashboard, errors, health, jobs, ops, plots
 from .config import Settings
 from .db import make_engine, make_session_factory, require_migrated
@@ -78,4 +79,5 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.add_middleware(Guard)
     for module in (health, ops, communities, clearings, admin, jobs, plots, dashboard):
         app.include_router(module.router)
+    openapi.install(app)
     return app

@@ -35,32 +35,40 @@ class CommunityCreate(_Request):
     """One microgrid market: ``horizon`` intervals of ``interval_minutes`` from ``start`` (UTC)."""
 
     name: Name
-    horizon: Annotated[int, Field(strict=True, ge=1, le=10_000)]
+    horizon: Annotated[int, Field(strict=True, ge=1, le=10_000)] = Field(description="N, the number of intervals")
     price_cap: PositiveFloat = Field(description="λ†, the affordability threshold, currency/kWh")
-    interval_minutes: Annotated[int, Field(strict=True, ge=1, le=24 * 60)] = 60
+    interval_minutes: Annotated[int, Field(strict=True, ge=1, le=24 * 60)] = Field(
+        default=60, description="length of one interval, minutes"
+    )
     start: AwareDatetime | None = Field(default=None, description="ISO 8601 with offset; default: the current hour")
 
 
 class CapRead(BaseModel):
-    delta_max: float
-    method: str
+    """The community's shaping cap: no agent is cleared with q (or ‖Q‖₂) above ``delta_max``."""
+
+    delta_max: float = Field(description="δ_max, the cap on q = ‖Q‖₂ (the units of q, currency per state unit²)")
+    method: str = Field(description="bisection, theorem2 or theorem3")
     computed_at: datetime | None
     stale: bool = Field(description="the inputs changed since; recomputed before the next clearing")
 
 
 class CommunityRead(BaseModel):
+    """A community: N intervals of ``interval_minutes`` from ``start`` (UTC), threshold λ†, its cap."""
+
     id: int
     name: str
-    horizon: int
-    price_cap: float
-    interval_minutes: int
-    start: datetime
+    horizon: int = Field(description="N, the number of intervals")
+    price_cap: float = Field(description="λ†, the affordability threshold, currency/kWh")
+    interval_minutes: int = Field(description="length of one interval, minutes")
+    start: datetime = Field(description="start of interval 0, UTC")
     created_at: datetime
     agent_count: int
-    cap: CapRead | None
+    cap: CapRead | None = Field(description="the shaping cap, once the admin computed one")
 
 
 class CommunityCreated(CommunityRead):
+    """A new community, with its enrollment key (shown only in this answer)."""
+
     enrollment_key: str = Field(description="shown once: lets buildings register themselves")
 
 
@@ -105,15 +113,15 @@ class AgentCreate(_Request):
     else but ``name``): the service derives the matrices and the tracking terms.
     """
 
-    name: Name
-    A: Matrix | None = None
-    B: Matrix | None = None
-    H: Matrix | None = None
-    R: Matrix | None = None
-    x0: Vector | None = None
-    q: PositiveFloat | None = None
-    Q: Matrix | None = None
-    building: BuildingSpec | None = None
+    name: Name = Field(description="unique within the community")
+    A: Matrix | None = Field(default=None, description="d×d state matrix (rows)")
+    B: Matrix | None = Field(default=None, description="d×m input matrix")
+    H: Matrix | None = Field(default=None, description="m×m SPD resource matrix: h(u) = uᵀHu, kWh")
+    R: Matrix | None = Field(default=None, description="m×m SPD input cost: uᵀRu, currency")
+    x0: Vector | None = Field(default=None, description="x(0), d values")
+    q: PositiveFloat | None = Field(default=None, description="Q = q·I, currency per state unit² (the capped value)")
+    Q: Matrix | None = Field(default=None, description="d×d SPD preference matrix (instead of q)")
+    building: BuildingSpec | None = Field(default=None, description="a physical description instead of the matrices")
 
     @model_validator(mode="after")
     def _one_form(self) -> AgentCreate:
@@ -134,13 +142,13 @@ class AgentUpdate(_Request):
     """Any subset of an agent's fields; ``q`` replaces ``Q`` and vice versa."""
 
     name: Name | None = None
-    A: Matrix | None = None
-    B: Matrix | None = None
-    H: Matrix | None = None
-    R: Matrix | None = None
-    x0: Vector | None = None
-    q: PositiveFloat | None = None
-    Q: Matrix | None = None
+    A: Matrix | None = Field(default=None, description="d×d state matrix")
+    B: Matrix | None = Field(default=None, description="d×m input matrix")
+    H: Matrix | None = Field(default=None, description="m×m SPD resource matrix, kWh")
+    R: Matrix | None = Field(default=None, description="m×m SPD input cost, currency")
+    x0: Vector | None = Field(default=None, description="x(0)")
+    q: PositiveFloat | None = Field(default=None, description="Q = q·I; above the community's cap it is refused")
+    Q: Matrix | None = Field(default=None, description="d×d SPD preference matrix")
 
     @model_validator(mode="after")
     def _no_nulls(self) -> AgentUpdate:
@@ -155,18 +163,20 @@ class AgentUpdate(_Request):
 
 
 class AgentRead(BaseModel):
+    """An agent as stored (matrices derived from its building description when it has one)."""
+
     id: int
     community_id: int
     name: str
-    A: list[list[float]]
-    B: list[list[float]]
-    H: list[list[float]]
-    R: list[list[float]]
-    x0: list[float]
-    q: float | None
-    Q: list[list[float]] | None
+    A: list[list[float]] = Field(description="d×d state matrix")
+    B: list[list[float]] = Field(description="d×m input matrix")
+    H: list[list[float]] = Field(description="m×m resource matrix: h(u) = uᵀHu, kWh")
+    R: list[list[float]] = Field(description="m×m input cost, currency")
+    x0: list[float] = Field(description="x(0)")
+    q: float | None = Field(description="Q = q·I, or null when Q is a matrix")
+    Q: list[list[float]] | None = Field(description="the preference matrix, or null when Q = q·I")
     q_norm: float = Field(description="‖Q‖₂, the quantity the shaping cap bounds")
-    forecast_version: int | None
+    forecast_version: int | None = Field(description="the latest forecast's version (the one a clearing uses)")
     building: BuildingSpec | None = Field(
         default=None, description="the physical description the matrices were derived from (building agents)"
     )
@@ -175,6 +185,8 @@ class AgentRead(BaseModel):
 
 
 class AgentCreated(AgentRead):
+    """A new agent, with its bearer token (shown only in this answer)."""
+
     token: str = Field(description="shown once: the agent's bearer token")
 
 
@@ -182,13 +194,17 @@ class AgentCreated(AgentRead):
 
 
 class ForecastPut(_Request):
+    """A new forecast version of the agent's PV excess."""
+
     supply_kwh: Vector = Field(description="PV excess a_i(t), kWh, one value per interval")
 
 
 class ForecastRead(BaseModel):
+    """One forecast version (older versions are kept)."""
+
     agent_id: int
-    version: int
-    supply_kwh: list[float]
+    version: int = Field(description="1, 2, …: every PUT adds one")
+    supply_kwh: list[float] = Field(description="PV excess a_i(t), kWh per interval")
     created_at: datetime
 
 
@@ -196,86 +212,106 @@ class ForecastRead(BaseModel):
 
 
 class ClearRequest(_Request):
+    """Clear a community with every agent's latest forecast."""
+
     community_id: StrictInt
-    wait: Annotated[bool, Field(strict=True)] = True
+    wait: Annotated[bool, Field(strict=True)] = Field(
+        default=True, description="wait for the run (200), or answer 202 at once with its Location"
+    )
 
 
 class IntervalPrice(BaseModel):
-    t: int
-    start: datetime
+    """One interval of a run: its start time, the price and the energy balance."""
+
+    t: int = Field(description="interval index, 0 … N−1")
+    start: datetime = Field(description="start of the interval, UTC")
     price: float = Field(description="λ*_t ≥ 0, currency/kWh")
-    demand_kwh: float
-    supply_kwh: float
-    binding: bool
+    demand_kwh: float = Field(description="Σ_i h_i(u_i(t)), kWh")
+    supply_kwh: float = Field(description="C(t) = Σ_i a_i(t), kWh")
+    binding: bool = Field(description="demand equals supply (the price may be positive)")
 
 
 class AgentSchedule(BaseModel):
+    """One agent's schedule at the competitive equilibrium."""
+
     agent_id: int
     name: str
     q_submitted: float = Field(description="‖Q‖₂ as stored")
     q_used: float = Field(description="‖Q‖₂ solved with (the cap when capped)")
-    capped: bool
-    inputs: list[list[float]]
-    states: list[list[float]]
-    resource_use: list[float]
+    capped: bool = Field(description="q_submitted was above the cap δ_max")
+    inputs: list[list[float]] = Field(description="u_i(t), one m-vector per interval (a building: cooling kWh)")
+    states: list[list[float]] = Field(description="x_i(t), t = 0 … N (a building: indoor °C)")
+    resource_use: list[float] = Field(description="h_i(u_i(t)), kWh per interval")
     trades: list[float] = Field(description="e_i(t), kWh; > 0 sells")
-    supply_kwh: list[float]
-    utility: float
-    payoff: float
+    supply_kwh: list[float] = Field(description="a_i(t), the forecast used, kWh per interval")
+    utility: float = Field(description="f_i, currency")
+    payoff: float = Field(description="f_i + Σ_t λ*_t e_i(t), currency")
 
 
 class CappedAgent(BaseModel):
+    """An agent solved at the cap instead of its own q."""
+
     agent_id: int
     name: str
-    submitted: float
-    used: float
+    submitted: float = Field(description="its ‖Q‖₂")
+    used: float = Field(description="the cap δ_max it was solved with")
 
 
 class CapApplied(BaseModel):
-    delta_max: float
-    method: str
+    """The cap that applied to a run."""
+
+    delta_max: float = Field(description="δ_max, the cap on ‖Q‖₂")
+    method: str = Field(description="bisection, theorem2 or theorem3")
     recomputed: bool = Field(description="the inputs had changed, so the worker recomputed δ_max before this run")
-    capped_agents: list[CappedAgent]
+    capped_agents: list[CappedAgent] = Field(description="agents solved at the cap")
 
 
 class RunRead(BaseModel):
+    """A clearing run: its status and, once succeeded, the prices and schedules (an agent sees its own)."""
+
     id: int
     community_id: int
     status: RunStatus
     created_at: datetime
     started_at: datetime | None
     finished_at: datetime | None
-    snapshot_hash: str | None
-    prices: list[float] | None = None
-    max_price: float | None = None
-    argmax_t: int | None = None
-    price_cap: float | None = None
-    within_cap: bool | None = None
-    intervals: list[IntervalPrice] | None = None
-    agents: list[AgentSchedule] | None = None
-    cap: CapApplied | None = None
-    welfare: float | None = None
-    equilibrium: dict[str, float] | None = None
-    kkt: dict[str, float] | None = None
-    solver: dict[str, Any] | None = None
-    failure: dict[str, Any] | None = None
+    snapshot_hash: str | None = Field(description="SHA-256 of the exact inputs solved")
+    prices: list[float] | None = Field(default=None, description="λ*_t, currency/kWh, one per interval")
+    max_price: float | None = Field(default=None, description="max_t λ*_t, currency/kWh")
+    argmax_t: int | None = Field(default=None, description="the interval of the highest price")
+    price_cap: float | None = Field(default=None, description="λ†, currency/kWh")
+    within_cap: bool | None = Field(default=None, description="max_t λ*_t ≤ λ†")
+    intervals: list[IntervalPrice] | None = Field(default=None, description="per interval: time, price, balance")
+    agents: list[AgentSchedule] | None = Field(default=None, description="schedules the caller may see")
+    cap: CapApplied | None = Field(default=None, description="the shaping cap that applied, if any")
+    welfare: float | None = Field(default=None, description="Σ_i f_i, currency")
+    equilibrium: dict[str, float] | None = Field(default=None, description="competitive-equilibrium residuals")
+    kkt: dict[str, float] | None = Field(default=None, description="KKT residuals of the social-welfare problem")
+    solver: dict[str, Any] | None = Field(default=None, description="engine, status, iterations, seconds")
+    failure: dict[str, Any] | None = Field(default=None, description="the problem document of a failed run")
 
 
 class ReplayRead(BaseModel):
+    """A run re-solved from its snapshot alone, compared with the recorded prices."""
+
     run_id: int
     snapshot_hash: str
-    prices: list[float]
-    recorded_prices: list[float]
-    max_abs_difference: float
-    same: bool
+    prices: list[float] = Field(description="λ*_t re-solved, currency/kWh")
+    recorded_prices: list[float] = Field(description="λ*_t as recorded, currency/kWh")
+    max_abs_difference: float = Field(description="max_t |re-solved − recorded|, currency/kWh")
+    same: bool = Field(description="the difference is within 1e-9 relative")
 
 
 # --- shaping ---------------------------------------------------------------------------
 
 
 class DeltaMaxRequest(_Request):
-    method: ShapingMethod = "bisection"
-    wait: Annotated[bool, Field(strict=True)] = True
+    """Compute the shaping cap δ_max (Algorithm 1 bisection, or the Theorem 2 / 3 bounds)."""
+
+    method: ShapingMethod = Field(default="bisection", description="bisection, theorem2 or theorem3")
+    wait: Annotated[bool, Field(strict=True)] = Field(
+        default=True, description="wait for the result (200), or answer 202 with the job's Location"
+    )
     apply: Annotated[bool | None, Field(strict=True)] = Field(
         default=None, description="make the result the community's cap (default: only for bisection)"
     )
@@ -286,14 +322,16 @@ class DeltaMaxRequest(_Request):
 
 
 class ShapingRead(BaseModel):
+    """A computed δ_max."""
+
     id: int
     community_id: int
-    method: str
-    delta_max: float
-    applied: bool
-    price_cap: float
+    method: str = Field(description="bisection, theorem2 or theorem3")
+    delta_max: float = Field(description="δ_max, the cap on q = ‖Q‖₂")
+    applied: bool = Field(description="it became the community's cap")
+    price_cap: float = Field(description="λ†, currency/kWh")
     created_at: datetime
-    result: dict[str, Any]
+    result: dict[str, Any] = Field(description="the solver's ShapingResult (bracket, trace, λ̄*, timings)")
 
 
 class JobProgress(BaseModel):
@@ -310,15 +348,17 @@ class JobProgress(BaseModel):
 
 
 class JobRead(BaseModel):
+    """A unit of solver work (``clear`` or ``delta_max``) and its progress."""
+
     id: int
-    kind: str
+    kind: str = Field(description="clear or delta_max")
     status: RunStatus
     community_id: int
     created_at: datetime
     started_at: datetime | None
     finished_at: datetime | None
-    result: dict[str, Any] | None
-    error: dict[str, Any] | None
+    result: dict[str, Any] | None = Field(description="clearing_run_id or shaping_result_id once succeeded")
+    error: dict[str, Any] | None = Field(description="the problem document of a failed job")
     progress: JobProgress | None = Field(default=None, description="the last recorded step of a bisection, if any")
 
 
@@ -366,6 +406,8 @@ class DashboardRead(BaseModel):
 
 
 class Health(BaseModel):
+    """Liveness: the service is up and its database answers."""
+
     status: Literal["ok"]
     database: str
     revision: str | None

@@ -1,0 +1,298 @@
+"""The OpenAPI document: an example on every schema, and errors as RFC 9457 problems.
+
+FastAPI builds the document from the routes and the pydantic schemas (their docstrings
+and field descriptions carry the units); :func:`install` then
+
+* adds ``examples`` to every component schema from :data:`EXAMPLES` (one place, taken
+  from the paper's community: N = 6, λ† = 20 currency/kWh, q = 0.024);
+* adds the ``Problem`` schema and documents every 4xx/5xx answer as
+  ``application/problem+json`` with it, replacing FastAPI's ``HTTPValidationError``
+  (the service never answers with that shape); authenticated routes list 401 and 403.
+
+``tests/api/test_openapi_docs.py`` validates every example against its schema.
+"""
+
+from __future__ import annotations
+
+import copy
+from typing import Any
+
+from fastapi import FastAPI
+from fastapi.openapi.utils import get_openapi
+
+from .problems import MEDIA_TYPE, PROBLEM_BASE, TYPES
+
+T0 = "2025-06-01T00:00:00Z"
+CREATED = "2025-06-01T08:15:02Z"
+PRICES = [9.6408, 18.4011, 12.1172, 19.9874, 5.4817, 2.6755]
+DEMAND = [3.4, 1.9, 0.802, 0.4, 0.802, 1.9]
+BUILDING = {
+    "thermal_resistance_c_per_kw": 3.274,
+    "thermal_capacitance_kwh_per_c": 14.396,
+    "cop": 3.796,
+    "setpoint_c": 23.0,
+    "ambient_c": [25.8, 24.8, 24.2, 24.0, 27.0, 31.6],
+    "initial_c": 26.2,
+    "comfort_weight": 0.0952,
+    "effort_weight": 0.0488,
+    "resource_weight": 1.0,
+    "pv_excess_kwh": [0.0, 0.0, 1.02, 2.6, 3.5, 1.88],
+}
+MATRIX_AGENT = {
+    "name": "b1",
+    "A": [[0.4, -0.1, 0.2], [0.2, 0.3, 0.1], [0.3, -0.1, -0.2]],
+    "B": [[4, 5], [2, 1], [3, 5]],
+    "H": [[2, 3], [3, 6]],
+    "R": [[0.3, 0], [0, 0.3]],
+    "x0": [25, 35, 75],
+    "q": 0.024,
+}
+CAP = {"delta_max": 0.0240151, "method": "bisection", "computed_at": CREATED, "stale": False}
+COMMUNITY = {
+    "id": 1,
+    "name": "Elm Street",
+    "horizon": 6,
+    "price_cap": 20.0,
+    "interval_minutes": 60,
+    "start": T0,
+    "created_at": CREATED,
+    "agent_count": 3,
+    "cap": CAP,
+}
+AGENT = {
+    **{k: v for k, v in MATRIX_AGENT.items() if k != "q"},
+    "A": [[0.4, -0.1, 0.2], [0.2, 0.3, 0.1], [0.3, -0.1, -0.2]],
+    "B": [[4.0, 5.0], [2.0, 1.0], [3.0, 5.0]],
+    "H": [[2.0, 3.0], [3.0, 6.0]],
+    "R": [[0.3, 0.0], [0.0, 0.3]],
+    "x0": [25.0, 35.0, 75.0],
+    "id": 4,
+    "community_id": 1,
+    "q": 0.024,
+    "Q": None,
+    "q_norm": 0.024,
+    "forecast_version": 1,
+    "building": None,
+    "created_at": CREATED,
+    "updated_at": CREATED,
+}
+FORECAST = {"agent_id": 4, "version": 1, "supply_kwh": [1.2, 0.7, 0.334, 0.2, 0.334, 0.7], "created_at": CREATED}
+INTERVAL = {
+    "t": 3,
+    "start": "2025-06-01T03:00:00Z",
+    "price": 19.9874,
+    "demand_kwh": 0.4,
+    "supply_kwh": 0.4,
+    "binding": True,
+}
+SCHEDULE = {
+    "agent_id": 4,
+    "name": "b1",
+    "q_submitted": 0.024,
+    "q_used": 0.024,
+    "capped": False,
+    "inputs": [[-1.29, 0.94]] * 6,
+    "states": [[25.0, 35.0, 75.0]] * 7,
+    "resource_use": [1.2, 0.55, 0.27, 0.13, 0.27, 0.55],
+    "trades": [0.0, 0.15, 0.064, 0.07, 0.064, 0.15],
+    "supply_kwh": [1.2, 0.7, 0.334, 0.2, 0.334, 0.7],
+    "utility": -171.3,
+    "payoff": -164.9,
+}
+CAPPED = {"agent_id": 5, "name": "b2", "submitted": 0.05, "used": 0.0240151}
+CAP_APPLIED = {"delta_max": 0.0240151, "method": "bisection", "recomputed": False, "capped_agents": [CAPPED]}
+RUN = {
+    "id": 7,
+    "community_id": 1,
+    "status": "succeeded",
+    "created_at": CREATED,
+    "started_at": CREATED,
+    "finished_at": "2025-06-01T08:15:03Z",
+    "snapshot_hash": "9f2c4e0b7a1d6c3e5f8a9b0c1d2e3f4a5b6c7d8e9f0a1b2c3d4e5f6a7b8c9d0e",
+    "prices": PRICES,
+    "max_price": 19.9874,
+    "argmax_t": 3,
+    "price_cap": 20.0,
+    "within_cap": True,
+    "intervals": [INTERVAL],
+    "agents": [SCHEDULE],
+    "cap": CAP_APPLIED,
+    "welfare": -512.4,
+    "equilibrium": {"best_response_gap": 2.1e-7, "balance_residual": 1.0e-9},
+    "kkt": {"stationarity": 3.0e-9, "complementarity": 1.0e-10},
+    "solver": {"engine": "newton", "status": "optimal", "iterations": 9, "seconds": 0.004},
+    "failure": None,
+}
+PROGRESS = {
+    "phase": "bisection",
+    "step": 12,
+    "steps": 30,
+    "bracket": [0.0239258, 0.0241699],
+    "delta": 0.0239258,
+    "lambda_bar": 19.94,
+    "price_cap": 20.0,
+    "updated_at": CREATED,
+}
+JOB = {
+    "id": 12,
+    "kind": "delta_max",
+    "status": "running",
+    "community_id": 1,
+    "created_at": CREATED,
+    "started_at": CREATED,
+    "finished_at": None,
+    "result": None,
+    "error": None,
+    "progress": PROGRESS,
+}
+PROBLEM = {
+    "type": PROBLEM_BASE + "cap-exceeded",
+    "title": TYPES["cap-exceeded"],
+    "status": 422,
+    "detail": "q = 0.03 exceeds the shaping cap δ_max = 0.0240151; submit a value ≤ 0.0240151",
+    "field": "q",
+    "value": 0.03,
+    "cap": 0.0240151,
+}
+
+#: component schema name → one example (it must validate against the schema)
+EXAMPLES: dict[str, Any] = {
+    "CommunityCreate": {
+        "name": "Elm Street",
+        "horizon": 6,
+        "price_cap": 20.0,
+        "interval_minutes": 60,
+        "start": "2025-06-01T00:00:00+02:00",
+    },
+    "CapRead": CAP,
+    "CommunityRead": COMMUNITY,
+    "CommunityCreated": {**COMMUNITY, "cap": None, "agent_count": 0, "enrollment_key": "kY3…shown-once"},
+    "BuildingSpec": BUILDING,
+    "AgentCreate": MATRIX_AGENT,
+    "AgentUpdate": {"q": 0.02},
+    "AgentRead": AGENT,
+    "AgentCreated": {**AGENT, "forecast_version": None, "token": "Zk9…shown-once"},
+    "ForecastPut": {"supply_kwh": [1.2, 0.7, 0.334, 0.2, 0.334, 0.7]},
+    "ForecastRead": FORECAST,
+    "ClearRequest": {"community_id": 1, "wait": True},
+    "IntervalPrice": INTERVAL,
+    "AgentSchedule": SCHEDULE,
+    "CappedAgent": CAPPED,
+    "CapApplied": CAP_APPLIED,
+    "RunRead": RUN,
+    "ReplayRead": {
+        "run_id": 7,
+        "snapshot_hash": RUN["snapshot_hash"],
+        "prices": PRICES,
+        "recorded_prices": PRICES,
+        "max_abs_difference": 0.0,
+        "same": True,
+    },
+    "DeltaMaxRequest": {"method": "bisection", "wait": False},
+    "ShapingRead": {
+        "id": 3,
+        "community_id": 1,
+        "method": "bisection",
+        "delta_max": 0.0240151,
+        "applied": True,
+        "price_cap": 20.0,
+        "created_at": CREATED,
+        "result": {"delta_max": 0.0240151, "lambda_bar": 19.9999, "bracket": [0.0240151, 0.0240152], "iterations": 30},
+    },
+    "JobProgress": PROGRESS,
+    "JobRead": JOB,
+    "Viewer": {"role": "agent", "agent_id": 4},
+    "DashboardAgent": {"id": 4, "name": "b1", "q_norm": 0.024, "above_cap": False, "forecast": FORECAST},
+    "RunSummary": {
+        "id": 7,
+        "status": "succeeded",
+        "created_at": CREATED,
+        "finished_at": "2025-06-01T08:15:03Z",
+        "max_price": 19.9874,
+        "within_cap": True,
+        "failure_detail": None,
+    },
+    "DashboardRead": {
+        "community": COMMUNITY,
+        "viewer": {"role": "admin", "agent_id": None},
+        "latest_run": RUN,
+        "agents": [{"id": 4, "name": "b1", "q_norm": 0.024, "above_cap": False, "forecast": FORECAST}],
+        "runs": [
+            {
+                "id": 7,
+                "status": "succeeded",
+                "created_at": CREATED,
+                "finished_at": CREATED,
+                "max_price": 19.9874,
+                "within_cap": True,
+                "failure_detail": None,
+            }
+        ],
+        "jobs": [JOB],
+    },
+    "Health": {"status": "ok", "database": "sqlite:///./microclear.sqlite3", "revision": "0002", "worker": True},
+    "Problem": PROBLEM,
+}
+
+PROBLEM_SCHEMA: dict[str, Any] = {
+    "title": "Problem",
+    "description": "RFC 9457 problem details, the body of every 4xx and 5xx answer (`application/problem+json`). "
+    "Extension members name what went wrong: `errors` (validation: loc, msg, type), `rule`, `field`, "
+    "`agent`, `value` and `cap` (currency/kWh or q units as the field says), `solver_status`, `run_id`.",
+    "type": "object",
+    "required": ["type", "title", "status", "detail"],
+    "properties": {
+        "type": {"type": "string", "format": "uri", "description": f"{PROBLEM_BASE}<slug>, stable"},
+        "title": {"type": "string", "description": "depends only on the type"},
+        "status": {"type": "integer", "description": "the HTTP status code"},
+        "detail": {"type": "string", "description": "what went wrong, naming the agent, field or interval"},
+    },
+    "additionalProperties": True,
+}
+
+_AUTH_ERRORS = {401: "no bearer token", 403: "the token is not allowed here"}
+
+
+def _problem_content() -> dict[str, Any]:
+    return {MEDIA_TYPE: {"schema": {"$ref": "#/components/schemas/Problem"}}}
+
+
+def document(app: FastAPI) -> dict[str, Any]:
+    """The app's OpenAPI document with examples and problem responses."""
+    doc = get_openapi(
+        title=app.title, version=app.version, description=app.description, routes=app.routes, tags=app.openapi_tags
+    )
+    schemas: dict[str, Any] = doc.setdefault("components", {}).setdefault("schemas", {})
+    for name in ("HTTPValidationError", "ValidationError"):
+        schemas.pop(name, None)
+    schemas["Problem"] = copy.deepcopy(PROBLEM_SCHEMA)
+    for name, schema in schemas.items():
+        if name in EXAMPLES:
+            schema["examples"] = [copy.deepcopy(EXAMPLES[name])]
+    for path_item in doc.get("paths", {}).values():
+        for op in path_item.values():
+            responses: dict[str, Any] = op.setdefault("responses", {})
+            if op.get("security"):
+                for status, why in _AUTH_ERRORS.items():
+                    responses.setdefault(str(status), {"description": why})
+            for code, response in responses.items():
+                if code[0] in "45":
+                    response["content"] = _problem_content()
+                    if response.get("description") in (None, "", "Validation Error", "Successful Response"):
+                        response["description"] = "a problem (see the Problem schema and its type)"
+    return doc
+
+
+def install(app: FastAPI) -> None:
+    """Serve :func:`document` at ``/openapi.json`` (built once, on first use)."""
+    cached: dict[str, Any] = {}
+
+    def openapi() -> dict[str, Any]:
+        if not cached:
+            cached.update(document(app))
+        return cached
+
+    app.openapi = openapi  # type: ignore[method-assign]
+
+
+__all__ = ["EXAMPLES", "document", "install"]

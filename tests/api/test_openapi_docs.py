@@ -1,0 +1,137 @@
+"""The OpenAPI document: every schema has a description and an example that validates, with units."""
+
+from __future__ import annotations
+
+import re
+from typing import Any
+
+import jsonschema
+import pytest
+from referencing import Registry, Resource
+from referencing.jsonschema import DRAFT202012
+
+from .support import AppClient
+
+#: a number-valued property needs a description (carrying its unit) unless its name states the unit
+UNIT_SUFFIXES = ("_kwh", "_minutes", "_seconds", "_c", "_c_per_kw", "_kwh_per_c")
+
+
+@pytest.fixture(scope="module")
+def doc(template_db: Any, tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
+    from .support import copy_database, running_app
+
+    db = copy_database(template_db, tmp_path_factory.mktemp("openapi") / "db.sqlite3")
+    with running_app(db) as client:
+        r = client.get("/openapi.json", token=None)
+        assert r.status_code == 200
+        out: dict[str, Any] = r.json()
+        return out
+
+
+def _registry(doc: dict[str, Any]) -> Registry:
+    resource = Resource.from_contents(doc, default_specification=DRAFT202012)
+    return Registry().with_resource("urn:microclear:openapi", resource)
+
+
+def _validator(doc: dict[str, Any], name: str) -> jsonschema.Draft202012Validator:
+    schema = {"$ref": f"urn:microclear:openapi#/components/schemas/{name}"}
+    return jsonschema.Draft202012Validator(
+        schema, registry=_registry(doc), format_checker=jsonschema.Draft202012Validator.FORMAT_CHECKER
+    )
+
+
+def _schema_names(doc: dict[str, Any]) -> list[str]:
+    return sorted(doc["components"]["schemas"])
+
+
+def test_every_schema_has_a_description_and_an_example(doc: dict[str, Any]) -> None:
+    missing = [
+        name
+        for name, schema in doc["components"]["schemas"].items()
+        if not schema.get("description") or not schema.get("examples")
+    ]
+    assert missing == [], f"schemas without a description or an example: {missing}"
+
+
+def test_every_example_validates_against_its_schema(doc: dict[str, Any]) -> None:
+    errors = {}
+    for name in _schema_names(doc):
+        for example in doc["components"]["schemas"][name].get("examples", []):
+            problems = [
+                f"{'/'.join(map(str, e.absolute_path))}: {e.message}"
+                for e in _validator(doc, name).iter_errors(example)
+            ]
+            if problems:
+                errors[name] = problems
+    assert errors == {}
+
+
+def test_an_invalid_example_is_caught(doc: dict[str, Any]) -> None:
+    """The validation is real: a wrong type or a missing field fails."""
+    assert list(_validator(doc, "IntervalPrice").iter_errors({"t": "three"}))
+    assert not list(
+        _validator(doc, "IntervalPrice").iter_errors(doc["components"]["schemas"]["IntervalPrice"]["examples"][0])
+    )
+
+
+def _number_properties(schema: dict[str, Any]) -> dict[str, dict[str, Any]]:
+    def numeric(s: dict[str, Any]) -> bool:
+        if s.get("type") in ("number", "integer") and not s.get("enum"):
+            return True
+        if s.get("type") == "array":
+            return numeric(s.get("items", {}))
+        return any(numeric(x) for x in s.get("anyOf", []))
+
+    return {k: v for k, v in schema.get("properties", {}).items() if numeric(v)}
+
+
+def test_quantities_carry_units(doc: dict[str, Any]) -> None:
+    """Every numeric field either names its unit (supply_kwh, interval_minutes) or describes it."""
+    bare = []
+    for name, schema in doc["components"]["schemas"].items():
+        for prop, sub in _number_properties(schema).items():
+            if prop in ("id", "t", "status") or prop.endswith("_id") or prop.endswith(UNIT_SUFFIXES):
+                continue
+            if prop in ("version", "agent_count", "step", "steps", "argmax_t", "horizon"):
+                continue  # counts and indices: dimensionless
+            if not sub.get("description"):
+                bare.append(f"{name}.{prop}")
+    assert bare == [], f"numeric fields without a unit in the name or a description: {bare}"
+    prices = [
+        f"{n}.{p}"
+        for n, s in doc["components"]["schemas"].items()
+        for p, v in s.get("properties", {}).items()
+        if re.search(r"price", p) and "currency/kWh" not in v.get("description", "")
+    ]
+    assert prices == [], f"prices without currency/kWh: {prices}"
+
+
+def test_errors_are_documented_as_problems(doc: dict[str, Any]) -> None:
+    assert "HTTPValidationError" not in doc["components"]["schemas"]
+    for path, item in doc["paths"].items():
+        for method, op in item.items():
+            for code, response in op["responses"].items():
+                if code[0] in "45":
+                    content = response["content"]
+                    assert list(content) == ["application/problem+json"], (method, path, code)
+                    assert content["application/problem+json"]["schema"]["$ref"].endswith("/Problem")
+            if op.get("security"):
+                assert {"401", "403"} <= set(op["responses"]), (method, path)
+
+
+def test_real_answers_match_the_documented_schemas(client: AppClient, doc: dict[str, Any]) -> None:
+    """What the service sends validates against what it documents (a paper clearing)."""
+    from .support import paper_community
+
+    c = paper_community(client)
+    run = client.post("/clear", json={"community_id": c.id}).json()
+    checks = {
+        "RunRead": run,
+        "CommunityRead": client.get(f"/communities/{c.id}").json(),
+        "AgentRead": client.get(f"/communities/{c.id}/agents/{c.agents['b1']}").json(),
+        "DashboardRead": client.get(f"/communities/{c.id}/dashboard/data").json(),
+        "Problem": client.get("/clearings/999").json(),
+    }
+    for name, body in checks.items():
+        errors = [e.message for e in _validator(doc, name).iter_errors(body)]
+        assert errors == [], (name, errors)
