@@ -22,9 +22,14 @@ def free_port() -> int:
         return int(s.getsockname()[1])
 
 
-def service_env(db_path: Path, admin_token: str | None, **extra: str) -> dict[str, str]:
+def database_url(db: Path | str) -> str:
+    """A SQLite file path, or a database URL as it is."""
+    return db if isinstance(db, str) else f"sqlite:///{db}"
+
+
+def service_env(db_path: Path | str, admin_token: str | None, **extra: str) -> dict[str, str]:
     env = {k: v for k, v in os.environ.items() if not k.startswith("MICROCLEAR_")}
-    env["MICROCLEAR_DATABASE_URL"] = f"sqlite:///{db_path}"
+    env["MICROCLEAR_DATABASE_URL"] = database_url(db_path)
     if admin_token is not None:
         env["MICROCLEAR_ADMIN_TOKEN"] = admin_token
     env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
@@ -49,8 +54,15 @@ class Process:
         )
 
     def output(self) -> str:
-        self._log.flush()
+        if not self._log.closed:
+            self._log.flush()
         return self.log_path.read_text(encoding="utf-8")
+
+    def kill(self) -> None:
+        """kill -9: no shutdown handler runs."""
+        self.proc.kill()
+        self.proc.wait(20)
+        self._log.close()
 
     def stop(self, timeout: float = 20) -> int:
         if self.proc.poll() is None:
@@ -67,12 +79,21 @@ class Process:
 class Server(Process):
     """``microclear serve`` on 127.0.0.1:<free port>, ready when /healthz answers."""
 
-    def __init__(self, db_path: Path, *, admin_token: str | None, cwd: Path, extra_args: tuple[str, ...] = ()) -> None:
+    def __init__(
+        self,
+        db_path: Path | str,
+        *,
+        admin_token: str | None,
+        cwd: Path,
+        extra_args: tuple[str, ...] = (),
+        log_level: str = "warning",
+        **env: str,
+    ) -> None:
         self.port = free_port()
         self.base_url = f"http://127.0.0.1:{self.port}"
         super().__init__(
-            ["serve", "--host", "127.0.0.1", "--port", str(self.port), "--log-level", "warning", *extra_args],
-            env=service_env(db_path, admin_token),
+            ["serve", "--host", "127.0.0.1", "--port", str(self.port), "--log-level", log_level, *extra_args],
+            env=service_env(db_path, admin_token, **env),
             cwd=cwd,
             log=cwd / f"serve-{self.port}.log",
         )

@@ -51,8 +51,8 @@ def test_db_upgrade_then_serve_prints_a_generated_admin_token(workdir: Path) -> 
 
 
 @pytest.fixture
-def server(workdir: Path) -> Iterator[Server]:
-    s = Server(workdir / "microclear.sqlite3", admin_token=ADMIN, cwd=workdir, extra_args=("--migrate",))
+def server(workdir: Path, database: Path | str) -> Iterator[Server]:
+    s = Server(database, admin_token=ADMIN, cwd=workdir, extra_args=("--migrate",))
     try:
         s.wait_ready()
         yield s
@@ -80,7 +80,7 @@ def _setup_paper(c: httpx.Client) -> tuple[int, dict[str, tuple[int, str]]]:
     return cid, agents
 
 
-def test_server_paper_flow_then_restart_keeps_everything(server: Server, workdir: Path) -> None:
+def test_server_paper_flow_then_restart_keeps_everything(server: Server, workdir: Path, database: Path | str) -> None:
     with server.client(ADMIN) as c:
         cid, agents = _setup_paper(c)
         # clear: the paper's prices for Q_i = 0.024·I, max ≈ 20 at t = 3
@@ -123,7 +123,7 @@ def test_server_paper_flow_then_restart_keeps_everything(server: Server, workdir
     assert server.stop() in (0, -signal.SIGTERM)  # uvicorn re-raises SIGTERM after a graceful shutdown
 
     # restart on the same file: communities, agents, forecasts and runs are all still there
-    again = Server(workdir / "microclear.sqlite3", admin_token=ADMIN, cwd=workdir)
+    again = Server(database, admin_token=ADMIN, cwd=workdir)
     try:
         again.wait_ready()
         with again.client(ADMIN) as c:
@@ -150,8 +150,8 @@ def test_server_paper_flow_then_restart_keeps_everything(server: Server, workdir
         again.stop()
 
 
-def test_standalone_worker_process_runs_the_jobs(workdir: Path) -> None:
-    db = workdir / "split.sqlite3"
+def test_standalone_worker_process_runs_the_jobs(workdir: Path, database: Path | str) -> None:
+    db = database
     assert microclear("db", "upgrade", env=service_env(db, None), cwd=workdir).returncode == 0
     api = Server(db, admin_token=ADMIN, cwd=workdir, extra_args=("--no-worker",))
     worker: Process | None = None
