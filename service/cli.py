@@ -17,6 +17,7 @@ import json
 import math
 import sys
 from collections.abc import Callable, Sequence
+from datetime import datetime, timedelta
 from typing import Any
 
 import solver
@@ -63,10 +64,39 @@ def _load(path: str, args: argparse.Namespace) -> solver.Market:
     return market
 
 
-def _print_table(result: solver.ClearingResult) -> None:
-    print(f"{'t':>4} {'price':>14} {'demand':>12} {'supply':>12}  binding")
+def _interval_times(path: str, horizon: int | None) -> list[datetime] | None:
+    """Interval start times from the scenario's ``start`` (ISO 8601 with an offset) and
+    ``interval_minutes`` (default 60), in the offset of ``start``; None without a ``start``."""
+    if horizon is None:
+        return None
+    with open(path, encoding="utf-8") as fh:
+        data = json.load(fh)
+    start, minutes = data.get("start"), data.get("interval_minutes", 60)
+    if start is None:
+        return None
+    try:
+        t0 = datetime.fromisoformat(str(start).replace("Z", "+00:00"))
+    except ValueError:
+        raise solver.InvalidMarketError(
+            f"start must be an ISO 8601 time, got {start!r}", field="start", rule="format"
+        ) from None
+    if t0.tzinfo is None:
+        raise solver.InvalidMarketError(
+            f"start must carry its UTC offset (e.g. {start}+02:00 or {start}Z)", field="start", rule="format"
+        )
+    if isinstance(minutes, bool) or not isinstance(minutes, int) or minutes < 1:
+        raise solver.InvalidMarketError(
+            f"interval_minutes must be a positive integer, got {minutes!r}", field="interval_minutes", rule="range"
+        )
+    return [t0 + timedelta(minutes=minutes * t) for t in range(horizon)]
+
+
+def _print_table(result: solver.ClearingResult, times: list[datetime] | None = None) -> None:
+    time_head = f" {'time':<25}" if times else ""
+    print(f"{'interval':>8}{time_head} {'price':>14} {'demand':>12} {'supply':>12}  binding")
     for t, (p, dmd, sup, b) in enumerate(zip(result.prices, result.demand, result.supply, result.binding, strict=True)):
-        print(f"{t:>4} {p:>14.6f} {dmd:>12.6f} {sup:>12.6f}  {'yes' if b else 'no'}")
+        when = f" {times[t].isoformat(timespec='minutes'):<25}" if times else ""
+        print(f"{t:>8}{when} {p:>14.6f} {dmd:>12.6f} {sup:>12.6f}  {'yes' if b else 'no'}")
     cap = f" (λ† = {result.price_cap:g}, {'within' if result.within_cap else 'ABOVE'} cap)" if result.price_cap else ""
     eq = result.equilibrium
     print(
@@ -77,14 +107,15 @@ def _print_table(result: solver.ClearingResult) -> None:
     )
 
 
-def _write_prices_csv(path: str, result: solver.ClearingResult) -> None:
+def _write_prices_csv(path: str, result: solver.ClearingResult, times: list[datetime] | None = None) -> None:
     with open(path, "w", encoding="utf-8", newline="") as fh:
         w = csv.writer(fh)
-        w.writerow(["t", "price_per_kwh", "demand_kwh", "supply_kwh", "binding"])
+        w.writerow(["t", *(["start"] if times else []), "price_per_kwh", "demand_kwh", "supply_kwh", "binding"])
         for t, (p, dmd, sup, b) in enumerate(
             zip(result.prices, result.demand, result.supply, result.binding, strict=True)
         ):
-            w.writerow([t, repr(float(p)), repr(float(dmd)), repr(float(sup)), int(bool(b))])
+            when = [times[t].isoformat()] if times else []
+            w.writerow([t, *when, repr(float(p)), repr(float(dmd)), repr(float(sup)), int(bool(b))])
 
 
 def _plot_format(path: str) -> str:
@@ -99,17 +130,18 @@ def _plot_format(path: str) -> str:
 def cmd_clear(args: argparse.Namespace) -> int:
     market = _load(args.file, args)
     fmt = _plot_format(args.plot) if args.plot else None
+    times = _interval_times(args.file, market.horizon)
     result = solver.clear(market, engine=args.engine)
     if args.json:
         print(json.dumps(result.to_dict(), allow_nan=False))
     else:
-        _print_table(result)
+        _print_table(result, times)
     if args.csv:
-        _write_prices_csv(args.csv, result)
+        _write_prices_csv(args.csv, result, times)
     if args.plot and fmt:
         from . import plots
 
-        fig = plots.price_figure(result.prices, price_cap=result.price_cap, binding=result.binding)
+        fig = plots.price_figure(result.prices, price_cap=result.price_cap, binding=result.binding, times=times)
         with open(args.plot, "wb") as fh:
             fh.write(plots.render(fig, fmt))
     return EXIT_OK

@@ -144,7 +144,7 @@ def test_cli_clear_table_is_readable() -> None:
     proc = run_cli("clear", str(EXAMPLES / "paper_finite.json"))
     assert proc.returncode == 0, proc.stderr
     lines = proc.stdout.strip().splitlines()
-    assert lines[0].split()[:4] == ["t", "price", "demand", "supply"]
+    assert lines[0].split()[:4] == ["interval", "price", "demand", "supply"]
     assert len(lines) == 1 + 6 + 1
     assert "max price" in lines[-1] and "t = 3" in lines[-1]
 
