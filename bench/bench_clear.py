@@ -16,7 +16,7 @@ import argparse
 import time
 
 import numpy as np
-from common import best_of, peak_rss_mb
+from common import peak_rss_mb, timed
 from markets import random_market
 
 from solver.clearing import solve_lq
@@ -39,22 +39,30 @@ def main() -> None:
         f"{'cvxpy/engine':>12} {'cvxpy/clear':>11} {'max|Δλ|/maxλ':>13} {'KKT resid':>10}"
     )
     print(header)
+    cpu_rows: list[str] = []
     for n in (int(s) for s in args.sizes.split(",")):
         problem = build(random_market(n, N, seed=n))
-        t_engine, sol = best_of(args.repeat, lambda p=problem: solve_dual(p))
-        t_clear, res = best_of(args.repeat, lambda p=problem: solve_lq(p, engine="newton"))
+        t_engine, c_engine, sol = timed(args.repeat, lambda p=problem: solve_dual(p))
+        t_clear, c_clear, res = timed(args.repeat, lambda p=problem: solve_lq(p, engine="newton"))
         assert res.equilibrium.best_response_gap < 1e-8
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         try:
             ref = solve_welfare(problem)
             agree = f"{float(np.max(np.abs(ref.prices - sol.prices))) / float(np.max(sol.prices)):>13.1e}"
         except NumericalError as exc:  # Clarabel does not always reach 'optimal' at these sizes
             agree = f"{exc.status:>13}"
-        t_cvx = time.perf_counter() - t0
+        t_cvx, c_cvx = time.perf_counter() - t0, time.process_time() - c0
         print(
             f"{n:>6} {int(np.sum(sol.prices > 0)):>4}/{N:<3} {t_cvx:>9.2f} {t_engine:>9.3f} {t_clear:>8.3f} "
             f"{sol.iterations:>5} {t_cvx / t_engine:>11.1f}x {t_cvx / t_clear:>10.1f}x {agree} {sol.residual:>10.1e}"
         )
+        cpu_rows.append(
+            f"{n:>6} {c_cvx:>9.2f} {c_engine:>9.3f} {c_clear:>8.3f} "
+            f"{c_cvx / c_engine:>11.1f}x {c_cvx / c_clear:>10.1f}x"
+        )
+    print("the same runs in CPU time of this process (less sensitive to other jobs on the cores):")
+    print(f"{'n':>6} {'cvxpy s':>9} {'engine s':>9} {'clear s':>8} {'cvxpy/engine':>12} {'cvxpy/clear':>11}")
+    print("\n".join(cpu_rows))
     print(f"peak RSS {peak_rss_mb():.0f} MiB")
 
 

@@ -21,7 +21,7 @@ from pathlib import Path
 import cvxpy as cp
 import numpy as np
 import scipy.sparse as sp
-from common import best_of, peak_rss_mb
+from common import peak_rss_mb, timed
 from markets import random_market
 
 import solver
@@ -126,13 +126,14 @@ def main() -> None:
         market = random_market(n, N, seed=7 * n, price_cap=None)
         top = float(np.max(solve_dual(build(market.with_uniform_q(0.5))).prices))
         cases.append((f"n={n} N={N}", market.with_price_cap(0.6 * top), 0.5))
+    cpu_rows: list[str] = []
     for name, market, upper in cases:
         cap = float(market.price_cap or 0.0)
-        t_ours, res = best_of(
+        t_ours, c_ours, res = timed(
             args.repeat,
             lambda m=market, u=upper: solver.delta_max(m, method="bisection", initial_upper=u, steps=args.steps),
         )
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         price, t_compile = dpp_price(market)
         counted = _Counted(price)
         try:
@@ -143,16 +144,21 @@ def main() -> None:
             solves = res.iterations + 1 + int(res.detail.get("doublings", 0))
             shown = f"{'failed@' + str(counted.calls):>14}"
             print(f"  ({name}: Clarabel failed at solve {counted.calls}: {exc}; DPP time extrapolated per solve)")
-        t_dpp = time.perf_counter() - t0
+        t_dpp, c_dpp = time.perf_counter() - t0, time.process_time() - c0
         if counted.done < solves:
             if counted.done == 0:
                 print(f"{name:>10} {upper:>4} {solves:>6}  Clarabel failed before any bisection solve; no ratio")
                 continue
             t_dpp = t_compile + (t_dpp - t_compile) * solves / counted.done
+            c_dpp = c_dpp * solves / counted.done
         print(
             f"{name:>10} {upper:>4} {solves:>6} {t_dpp:>7.2f} {t_compile:>9.2f} {t_ours:>9.3f} {t_dpp / t_ours:>6.1f}x "
             f"{(t_dpp - t_compile) / t_ours:>16.1f}x {res.delta_max:>14.9f} {shown}"
         )
+        cpu_rows.append(f"{name:>10} {c_dpp:>7.2f} {c_ours:>9.3f} {c_dpp / c_ours:>6.1f}x")
+    print("the same runs in CPU time of this process (compile included):")
+    print(f"{'market':>10} {'DPP s':>7} {'newton s':>9} {'ratio':>7}")
+    print("\n".join(cpu_rows))
     print(f"peak RSS {peak_rss_mb():.0f} MiB")
 
 

@@ -25,6 +25,22 @@ def best_of(repeat: int, fn: Callable[[], T]) -> tuple[float, T]:
     return best, value
 
 
+def timed(repeat: int, fn: Callable[[], T]) -> tuple[float, float, T]:
+    """(smallest wall time, smallest CPU time of this process, last value) over ``repeat`` calls.
+
+    Other jobs on the shared cores inflate wall times; the CPU time is far less affected.
+    """
+    wall = cpu = float("inf")
+    value: T | None = None
+    for _ in range(max(1, repeat)):
+        w0, c0 = time.perf_counter(), time.process_time()
+        value = fn()
+        wall = min(wall, time.perf_counter() - w0)
+        cpu = min(cpu, time.process_time() - c0)
+    assert value is not None
+    return wall, cpu, value
+
+
 def peak_rss_mb() -> float:
     """Peak resident set size of this process so far, in MiB (ru_maxrss is KiB on Linux)."""
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
