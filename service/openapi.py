@@ -251,6 +251,17 @@ PROBLEM_SCHEMA: dict[str, Any] = {
 }
 
 _AUTH_ERRORS = {401: "no bearer token", 403: "the token is not allowed here"}
+#: answered on any route by the guard middleware and the exception handlers (service/middleware.py)
+_SERVICE_ERRORS = {
+    400: "malformed JSON or invalid UTF-8",
+    404: "unknown id or route",
+    409: "conflict with the current state, or an Idempotency-Key still in flight",
+    413: "request body above max_body_bytes",
+    422: "validation, a modelling rule or a configured limit",
+    429: "rate limited (Retry-After)",
+    503: "busy, overloaded or not ready (Retry-After)",
+    507: "the database is out of space (Retry-After)",
+}
 
 
 def _problem_content() -> dict[str, Any]:
@@ -275,6 +286,8 @@ def document(app: FastAPI) -> dict[str, Any]:
             if op.get("security"):
                 for status, why in _AUTH_ERRORS.items():
                     responses.setdefault(str(status), {"description": why})
+            for status, why in _SERVICE_ERRORS.items():
+                responses.setdefault(str(status), {"description": why})
             for code, response in responses.items():
                 if code[0] in "45":
                     response["content"] = _problem_content()

@@ -11,7 +11,7 @@ from __future__ import annotations
 from datetime import datetime
 from typing import Annotated, Any, Literal
 
-from pydantic import AwareDatetime, BaseModel, ConfigDict, Field, model_validator
+from pydantic import AwareDatetime, BaseModel, BeforeValidator, ConfigDict, Field, model_validator
 
 FiniteFloat = Annotated[float, Field(strict=True, allow_inf_nan=False)]
 PositiveFloat = Annotated[float, Field(strict=True, allow_inf_nan=False, gt=0)]
@@ -22,6 +22,13 @@ Name = Annotated[str, Field(min_length=1, max_length=200, pattern=r"\S")]
 
 ShapingMethod = Literal["bisection", "theorem2", "theorem3"]
 RunStatus = Literal["queued", "running", "succeeded", "failed"]
+
+
+def _iso_text(value: Any) -> Any:
+    """A timestamp is ISO 8601 text (a number is not a time: pydantic would read it as Unix seconds)."""
+    if not isinstance(value, str | datetime):
+        raise ValueError("must be an ISO 8601 date-time string with an offset, e.g. 2025-06-01T00:00:00Z")
+    return value
 
 
 class _Request(BaseModel):
@@ -40,7 +47,9 @@ class CommunityCreate(_Request):
     interval_minutes: Annotated[int, Field(strict=True, ge=1, le=24 * 60)] = Field(
         default=60, description="length of one interval, minutes"
     )
-    start: AwareDatetime | None = Field(default=None, description="ISO 8601 with offset; default: the current hour")
+    start: Annotated[AwareDatetime, BeforeValidator(_iso_text)] | None = Field(
+        default=None, description="ISO 8601 with offset; default: the current hour"
+    )
 
 
 class CapRead(BaseModel):

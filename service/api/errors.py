@@ -8,14 +8,21 @@ from typing import Any
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
-from sqlalchemy.exc import DBAPIError, IntegrityError, OperationalError
+from sqlalchemy.exc import DataError, DBAPIError, IntegrityError, OperationalError
 from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.routing import Match
 
 from ..problems import MEDIA_TYPE, ProblemError, problem_body
 
 log = logging.getLogger("microclear.api")
 
-_HTTP_SLUGS = {401: "unauthorized", 403: "forbidden", 404: "not-found", 405: "method-not-allowed"}
+_HTTP_SLUGS = {
+    400: "malformed-json",
+    401: "unauthorized",
+    403: "forbidden",
+    404: "not-found",
+    405: "method-not-allowed",
+}
 
 
 def problem_response(body: dict[str, Any], headers: dict[str, str] | None = None) -> JSONResponse:
@@ -52,15 +59,31 @@ async def _validation(request: Request, exc: Exception) -> JSONResponse:
     return problem_response(problem_body(422, "validation", detail, errors=errors))
 
 
+def _allowed_methods(request: Request) -> list[str]:
+    """Every method some route serves on this path (Starlette names only the first route's)."""
+    methods: set[str] = set()
+    for route in request.app.router.routes:
+        match, _ = route.matches({**request.scope, "method": "GET"})
+        route_methods = getattr(route, "methods", None)
+        if match != Match.NONE and route_methods:
+            methods |= set(route_methods)
+        for m in route_methods or ():
+            match, _ = route.matches({**request.scope, "method": m})
+            if match == Match.FULL:
+                methods.add(m)
+    return sorted(methods)
+
+
 async def _http(request: Request, exc: Exception) -> JSONResponse:
     assert isinstance(exc, StarletteHTTPException)
     slug = _HTTP_SLUGS.get(exc.status_code, "http-error")
     detail = exc.detail if isinstance(exc.detail, str) else str(exc.detail)
     if exc.status_code == 404 and detail == "Not Found":
         detail = f"no route {request.method} {request.url.path}"
+    headers = dict(exc.headers) if exc.headers else None
     if exc.status_code == 405:
         detail = f"{request.method} is not allowed on {request.url.path}"
-    headers = dict(exc.headers) if exc.headers else None
+        headers = {**(headers or {}), "Allow": ", ".join(_allowed_methods(request))}
     return problem_response(problem_body(exc.status_code, slug, detail), headers)
 
 
@@ -86,6 +109,13 @@ async def _operational(request: Request, exc: Exception) -> JSONResponse:
     return problem_response(body, headers)
 
 
+async def _out_of_range(request: Request, exc: Exception) -> JSONResponse:
+    # an id beyond the database's integer range (SQLite: OverflowError; PostgreSQL: 22003) names nothing
+    if isinstance(exc, DataError) and getattr(getattr(exc, "orig", None), "sqlstate", None) != "22003":
+        return await _operational(request, exc)
+    return problem_response(problem_body(404, "not-found", f"no such id on {request.url.path} (out of range)"))
+
+
 async def _internal(request: Request, exc: Exception) -> JSONResponse:
     log.exception("unhandled error on %s %s", request.method, request.url.path, exc_info=exc)
     return problem_response(problem_body(500, "internal", "an unexpected error occurred; it has been logged"))
@@ -98,4 +128,6 @@ def install(app: FastAPI) -> None:
     app.add_exception_handler(IntegrityError, _integrity)
     app.add_exception_handler(OperationalError, _operational)
     app.add_exception_handler(DBAPIError, _operational)
+    app.add_exception_handler(DataError, _out_of_range)
+    app.add_exception_handler(OverflowError, _out_of_range)
     app.add_exception_handler(Exception, _internal)
