@@ -28,14 +28,14 @@ def _events(text: str) -> list[tuple[str, dict[str, Any]]]:
 
 @pytest.fixture
 def slow_steps(monkeypatch: pytest.MonkeyPatch) -> None:
-    """Each bisection step takes ≥ 40 ms (the solver is real; only the progress callback waits)."""
+    """Each bisection step takes ≥ 60 ms (the solver is real; only the progress callback waits)."""
     real = progress.bisection_recorder
 
     def recorder(*args: Any, **kwargs: Any) -> Callable[..., None]:
         record = real(*args, **kwargs, min_interval=0.1)
 
         def slow(*step: Any) -> None:
-            time.sleep(0.04)
+            time.sleep(0.06)
             record(*step)
 
         return slow

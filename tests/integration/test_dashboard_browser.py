@@ -173,6 +173,6 @@ def test_dashboard_for_an_agent_shows_prices_and_only_its_own_data(server: Serve
     page.click("#forget")
     page.fill("#token-input", "not-a-token")
     page.click("#login-form button[type=submit]")
-    page.wait_for_selector("#login:not([hidden])")
-    assert "refused" in page.locator("#login-error").inner_text()
+    _until(lambda: "refused" in page.locator("#login-error").inner_text())
+    assert page.locator("#login").is_visible() and not page.locator("#board").is_visible()
     assert [p for p in problems if "403" not in p] == []
