@@ -1,0 +1,116 @@
+"""The job queue: leases, reclaiming an expired lease, fencing a worker that lost it, giving up."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+from pydantic import SecretStr
+
+import solver
+from service import clearing, db, jobs
+from service import repository as repo
+from service.config import Settings
+from service.worker import Lease, Worker
+
+from .test_worker import ADMIN, _paper
+
+
+@pytest.fixture
+def factory(tmp_path: Path) -> Iterator[db.SessionFactory]:
+    url = f"sqlite:///{tmp_path / 'q.sqlite3'}"
+    db.upgrade(url)
+    engine = db.make_engine(url)
+    yield db.make_session_factory(engine)
+    engine.dispose()
+
+
+def _settings(**kw: object) -> Settings:
+    return Settings(database_url="sqlite://", admin_token=SecretStr("x"), worker_threads=1, **kw)  # type: ignore[arg-type]
+
+
+def test_queue_expired_lease_is_reclaimed_and_the_old_owner_is_fenced_out(factory: db.SessionFactory) -> None:
+    cid = _paper(factory)
+    with db.unit_of_work(factory) as s:
+        run_id, job_id = jobs.submit_clear(s, ADMIN, cid)
+    with db.unit_of_work(factory) as s:
+        first = repo.claim_next_job(s, "a", lease_seconds=0.05)
+        assert first is not None and first.id == job_id and first.attempts == 1
+        old = first.lease_token
+        assert old is not None
+    with db.unit_of_work(factory) as s:
+        assert repo.claim_next_job(s, "b", lease_seconds=30) is None  # still leased
+    time.sleep(0.1)
+    with db.unit_of_work(factory) as s:
+        second = repo.claim_next_job(s, "b", lease_seconds=30)
+        assert second is not None and second.id == job_id and second.attempts == 2
+        assert second.lease_token != old
+    # the first worker, back from a pause, may not write its outcome
+    stale = Worker(factory, _settings())
+    with pytest.raises(repo.LeaseLostError):
+        stale._fail(Lease(job_id, old), clearing.problem_from_solver_error(solver.NumericalError("x")), run_id=run_id)
+    with db.unit_of_work(factory) as s:
+        assert repo.job_status(s, job_id) == "running"
+        assert jobs.read_run(s, ADMIN, run_id).status == "queued"
+
+
+def test_queue_worker_that_lost_its_lease_writes_nothing(factory: db.SessionFactory) -> None:
+    cid = _paper(factory)
+    with db.unit_of_work(factory) as s:
+        run_id, job_id = jobs.submit_clear(s, ADMIN, cid)
+        job = repo.claim_next_job(s, "a", lease_seconds=30)
+        assert job is not None and job.lease_token is not None
+        lease = Lease(job_id, job.lease_token)
+    with db.unit_of_work(factory) as s:  # another worker took it over meanwhile
+        j = repo.get_job(s, job_id)
+        assert j is not None
+        j.lease_token = "someone-else"
+    worker = Worker(factory, _settings())
+    with pytest.raises(repo.LeaseLostError):
+        worker.execute_clear(lease, run_id)
+    with db.unit_of_work(factory) as s:
+        run = repo.get_run(s, run_id)
+        assert run is not None and run.results is None and run.status == "queued"
+
+
+def test_queue_a_job_whose_worker_keeps_dying_fails_with_worker_lost(factory: db.SessionFactory) -> None:
+    cid = _paper(factory)
+    with db.unit_of_work(factory) as s:
+        run_id, job_id = jobs.submit_clear(s, ADMIN, cid)
+    for _ in range(2):  # two claims by workers that died (their leases expire at once)
+        with db.unit_of_work(factory) as s:
+            assert repo.claim_next_job(s, "dead", lease_seconds=0.0) is not None
+    time.sleep(0.01)
+    Worker(factory, _settings(max_attempts=2)).run_once()
+    with db.unit_of_work(factory) as s:
+        run = jobs.read_run(s, ADMIN, run_id)
+        assert repo.job_status(s, job_id) == "failed"
+    assert run.status == "failed" and run.failure is not None
+    assert run.failure["type"].endswith("/worker-lost") and run.failure["attempts"] == 2
+
+
+def test_queue_heartbeat_renews_leases_and_records_the_worker(factory: db.SessionFactory) -> None:
+    worker = Worker(factory, _settings(heartbeat_seconds=0.05, lease_seconds=0.2))
+    worker.start()
+    try:
+        time.sleep(0.2)
+        assert worker.alive
+        with factory() as s:
+            assert repo.last_worker_beat(s) is not None
+    finally:
+        worker.stop()
+    with factory() as s:
+        assert repo.last_worker_beat(s) is None  # a stopped worker is forgotten
+
+
+def test_queue_non_optimal_result_is_never_stored_as_a_price(paper_finite_path: Path) -> None:
+    import dataclasses
+
+    result = solver.clear(solver.load_market(str(paper_finite_path)))
+    assert clearing.require_optimal(result) is result
+    inaccurate = dataclasses.replace(result, solver=dataclasses.replace(result.solver, status="optimal_inaccurate"))
+    with pytest.raises(solver.NumericalError) as err:
+        clearing.require_optimal(inaccurate)
+    assert err.value.status == "optimal_inaccurate"
