@@ -30,10 +30,13 @@ def solve_lq(
     engine: str | None = None,
     price_cap: float | None = None,
     warm_start: FloatArray | None = None,
+    time_limit: float | None = None,
 ) -> ClearingResult:
     """Clear a canonical LQ problem with the named engine (``None``: the default).
 
     ``warm_start``: initial prices λ for the ``"newton"`` engine (ignored by ``"cvxpy"``).
+    ``time_limit``: wall-time limit in seconds; exceeding it raises ``NumericalError`` with
+    status ``"time_limit"``.
     """
     engine = engine or DEFAULT_ENGINE
     if engine not in ENGINES:
@@ -42,7 +45,7 @@ def solve_lq(
         )
     t0 = time.perf_counter()
     if engine == "newton":
-        dual = solve_dual(problem, warm_start=warm_start)
+        dual = solve_dual(problem, warm_start=warm_start, time_limit=time_limit)
         info = SolverInfo(
             engine="newton",
             status=dual.status,
@@ -51,7 +54,7 @@ def solve_lq(
             detail={"dual_evaluations": dual.evaluations, "dual_kkt_residual": dual.residual},
         )
         return assemble(problem, dual.states, dual.inputs, dual.prices, info, price_cap=price_cap)
-    sol = solve_welfare(problem)
+    sol = solve_welfare(problem, time_limit=time_limit)
     info = SolverInfo(
         engine="cvxpy",
         status=sol.status,
@@ -62,15 +65,22 @@ def solve_lq(
     return assemble(problem, sol.states, sol.inputs, sol.prices, info, price_cap=price_cap)
 
 
-def clear(market: Market, *, engine: str | None = None, terminal: Sequence[FloatArray] | None = None) -> ClearingResult:
-    """The competitive equilibrium (λ*, U*, E*) of a finite-horizon market.
+def clear(
+    market: Market,
+    *,
+    engine: str | None = None,
+    terminal: Sequence[FloatArray] | None = None,
+    time_limit: float | None = None,
+) -> ClearingResult:
+    """The competitive equilibrium (λ*, U*, E*) of a market.
 
     λ* are the balance-constraint multipliers of eq. ``opt_social_DLD_1``; the result
     carries the KKT residuals and the equilibrium certificate.  Infinite-horizon markets
-    are cleared by :func:`solver.infinite.clear_infinite`.
+    are cleared by :func:`solver.infinite.clear_infinite`.  ``time_limit`` bounds the wall
+    time in seconds (``NumericalError`` with status ``"time_limit"`` beyond it).
     """
     if market.infinite:
         from .infinite import clear_infinite  # infinite.py builds on solve_lq
 
-        return clear_infinite(market, engine=engine)
-    return solve_lq(build(market, terminal=terminal), engine=engine, price_cap=market.price_cap)
+        return clear_infinite(market, engine=engine, time_limit=time_limit)
+    return solve_lq(build(market, terminal=terminal), engine=engine, price_cap=market.price_cap, time_limit=time_limit)

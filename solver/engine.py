@@ -357,12 +357,14 @@ def solve_dual(
     warm_start: FloatArray | None = None,
     tol: float = KKT_TOL,
     max_iter: int = 100,
+    time_limit: float | None = None,
 ) -> NewtonSolution:
     """λ* = argmax_{λ ≥ 0} d(λ) by projected Newton; the schedules U_i(λ*) from the Riccati gains.
 
     ``warm_start`` is an initial λ (e.g. the previous bisection step's prices).  Stops when
     the KKT residual r(λ) ≤ ``tol`` · max_t C(t); raises :class:`NumericalError` with status
-    ``"iteration_limit"``, ``"line_search_failed"`` or ``"singular_hessian"`` otherwise.
+    ``"iteration_limit"``, ``"time_limit"`` (more than ``time_limit`` seconds of wall time),
+    ``"line_search_failed"`` or ``"singular_hessian"`` otherwise.
     """
     t0 = time.perf_counter()
     T = problem.T
@@ -389,6 +391,12 @@ def solve_dual(
                 f"the dual Newton method did not converge in {max_iter} iterations (KKT residual {res:.3g}, "
                 f"target {target:.3g})",
                 status="iteration_limit",
+            )
+        if time_limit is not None and time.perf_counter() - t0 > time_limit:
+            raise NumericalError(
+                f"the dual Newton method hit its time limit of {time_limit:g} s after {it} iterations "
+                f"(KKT residual {res:.3g}, target {target:.3g})",
+                status="time_limit",
             )
         it += 1
         pt = _newton_step(dual, pt, grad)

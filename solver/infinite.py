@@ -38,6 +38,7 @@ was not shown to be feasible.
 from __future__ import annotations
 
 import dataclasses
+import time
 from dataclasses import dataclass
 from typing import Any
 
@@ -256,6 +257,7 @@ def clear_infinite(
     engine: str | None = None,
     initial_horizon: int = INITIAL_HORIZON,
     max_horizon: int = MAX_HORIZON,
+    time_limit: float | None = None,
 ) -> ClearingResult:
     """The exact infinite-horizon competitive equilibrium of ``market`` (CLQR, Theorems 5-9).
 
@@ -265,6 +267,7 @@ def clear_infinite(
     ``horizon_used``, ``certified``, ``zero_after``, ``terminal_level``, ``feedback_gap``
     (max |u_e(t) − K x_e(t)| over t > zero_after), the horizons tried and ``invariant_set``.
     """
+    started = time.perf_counter()
     if not market.infinite:
         raise InvalidMarketError(
             "clear_infinite needs an infinite-horizon market (horizon 'infinite')", field="horizon", rule="infinite"
@@ -284,7 +287,8 @@ def clear_infinite(
     while True:
         problem = build(market, T, terminal=terminal)
         try:
-            result = solve_lq(problem, engine=engine, price_cap=market.price_cap)
+            left = None if time_limit is None else max(time_limit - (time.perf_counter() - started), 1e-3)
+            result = solve_lq(problem, engine=engine, price_cap=market.price_cap, time_limit=left)
         except NumericalError as exc:
             if not tried:
                 raise

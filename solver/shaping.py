@@ -14,7 +14,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from .errors import InvalidMarketError, SolverError
+from .errors import InvalidMarketError, NumericalError, SolverError
 from .model import FloatArray, Market
 from .result import CapCheck, ShapingResult
 
@@ -180,6 +180,7 @@ def bisection(
     engine: str | None = None,
     progress: Callable[[int, int, float, float, float, float], None] | None = None,
     max_price: PriceFn | None = None,
+    time_limit: float | None = None,
 ) -> ShapingResult:
     """Algorithm 1: bisection on λ̄*(δ) (eq. 52) with all q_i = δ.
 
@@ -187,7 +188,8 @@ def bisection(
     ``max_doublings`` times), then runs ``steps`` bisection steps (or stops when the bracket
     is narrower than ``tol``·d_ϱ).  δ_max is the lower end b_k of the final bracket: the
     largest δ at which λ̄* ≤ λ† was verified.  ``progress(k, K, b, d, L, λ)`` is called after
-    each step.
+    each step.  ``time_limit`` bounds the whole bisection's wall time in seconds
+    (``NumericalError`` with status ``"time_limit"``, checked before every evaluation of λ̄*).
     """
     t0 = time.perf_counter()
     _, cap, _ = _require_finite(market, "bisection")
@@ -197,7 +199,18 @@ def bisection(
         )
     if steps < 1:
         raise InvalidMarketError(f"steps must be ≥ 1, got {steps}", field="steps", rule="range")
-    lam_bar = _uniform_q_price(market, engine) if max_price is None else _via_market(market, max_price)
+    evaluate = _uniform_q_price(market, engine) if max_price is None else _via_market(market, max_price)
+    evaluations = 0
+
+    def lam_bar(delta: float) -> float:
+        nonlocal evaluations
+        if time_limit is not None and time.perf_counter() - t0 > time_limit:
+            raise NumericalError(
+                f"δ_max bisection hit its time limit of {time_limit:g} s after {evaluations} evaluations of λ̄*",
+                status="time_limit",
+            )
+        evaluations += 1
+        return evaluate(delta)
 
     d = float(initial_upper)
     top = lam_bar(d)

@@ -60,8 +60,11 @@ def _stack_rows(problem: LQProblem, attr: str) -> FloatArray:
     return np.concatenate(parts, axis=-1)
 
 
-def solve_welfare(problem: LQProblem, *, verbose: bool = False) -> WelfareSolution:
-    """Solve the social-welfare QCQP with Clarabel; raise NumericalError unless optimal."""
+def solve_welfare(problem: LQProblem, *, verbose: bool = False, time_limit: float | None = None) -> WelfareSolution:
+    """Solve the social-welfare QCQP with Clarabel; raise NumericalError unless optimal.
+
+    ``time_limit`` (seconds) is Clarabel's own limit; hitting it is status ``"time_limit"``.
+    """
     t0 = time.perf_counter()
     T = problem.T
     A = _blocks(problem, "A", chol=False)
@@ -84,12 +87,18 @@ def solve_welfare(problem: LQProblem, *, verbose: bool = False) -> WelfareSoluti
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            prob.solve(solver=cp.CLARABEL, verbose=verbose)
+            opts = {} if time_limit is None else {"time_limit": float(time_limit)}
+            prob.solve(solver=cp.CLARABEL, verbose=verbose, **opts)
     except cp.error.SolverError as exc:  # pragma: no cover - depends on Clarabel internals
         raise NumericalError(f"Clarabel failed: {exc}", status="solver_error") from exc
     except Exception as exc:  # pragma: no cover - never leak foreign exceptions
         raise SolverError(f"cvxpy failed: {exc}") from exc
     status = str(prob.status)
+    raw = str(getattr(prob.solver_stats, "extra_stats", None) and prob.solver_stats.extra_stats.status)
+    if time_limit is not None and ("MaxTime" in raw or time.perf_counter() - t0 > time_limit):
+        raise NumericalError(
+            f"Clarabel hit its time limit of {time_limit:g} s (status '{status}')", status="time_limit"
+        )
     if status != cp.OPTIMAL:
         raise NumericalError(
             f"the social-welfare problem did not solve to optimality: Clarabel status '{status}'", status=status

@@ -95,3 +95,12 @@ def test_agents_of_different_shapes_in_one_market() -> None:
     r = solver.clear(market)
     assert [o.inputs.shape for o in r.agents] == [(4, 1), (4, 2), (4, 3)]
     assert [o.states.shape for o in r.agents] == [(5, 1), (5, 3), (5, 2)]
+
+
+@pytest.mark.parametrize("engine", solver.ENGINES)
+def test_clear_time_limit_is_a_numerical_error_never_a_result(engine: str) -> None:
+    market = random_market(11, n=40, N=48)
+    with pytest.raises(solver.NumericalError) as exc:
+        solver.clear(market, engine=engine, time_limit=1e-6)
+    assert exc.value.status == "time_limit"
+    assert solver.clear(market, engine=engine, time_limit=60.0).solver.status == "optimal"

@@ -87,3 +87,9 @@ def test_check_cap_accepts_and_rejects() -> None:
     Q = np.diag([0.01, 0.05, 0.02])
     res = solver.check_cap(0.024, Q=Q)
     assert not res.accepted and res.value == pytest.approx(0.05)
+
+
+def test_delta_max_bisection_time_limit_is_a_numerical_error(market: solver.Market) -> None:
+    with pytest.raises(solver.NumericalError, match="time limit") as exc:
+        solver.delta_max(market, method="bisection", time_limit=1e-9)
+    assert exc.value.status == "time_limit"
