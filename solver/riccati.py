@@ -59,8 +59,7 @@ def backward(group: Group, lam: FloatArray) -> Gains:
         rhs_k = np.einsum("kmd,kd->km", Bt, p[:, t + 1])
         if linear:
             rhs_k = rhs_k + lam[t] * group.g[:, t]
-        L = np.linalg.cholesky(S)
-        sol = _chol_solve(L, np.concatenate([rhs_K, rhs_k[:, :, None]], axis=2))
+        sol = np.linalg.solve(S, np.concatenate([rhs_K, rhs_k[:, :, None]], axis=2))
         K[:, t] = -sol[:, :, :d]
         kff[:, t] = -sol[:, :, d]
         AtPB = np.swapaxes(BtP @ A, 1, 2)  # (k, d, m) = AᵀPB
@@ -69,12 +68,6 @@ def backward(group: Group, lam: FloatArray) -> Gains:
         p[:, t] = np.einsum("kij,kj->ki", At, p[:, t + 1]) + np.einsum("kdm,km->kd", AtPB, kff[:, t])
         S_all[:, t] = S
     return Gains(K=K, kff=kff, P=P, p=p, S=S_all)
-
-
-def _chol_solve(L: FloatArray, rhs: FloatArray) -> FloatArray:
-    """Solve (L Lᵀ) X = rhs for a stack of lower Cholesky factors L (k, m, m)."""
-    y = np.linalg.solve(L, rhs)
-    return np.asarray(np.linalg.solve(np.swapaxes(L, 1, 2), y))
 
 
 def rollout(group: Group, gains: Gains) -> tuple[FloatArray, FloatArray]:
