@@ -102,6 +102,7 @@ def main() -> None:
             "examples/make_microgrid.py."
         ),
         "horizon": N,
+        "start": "2026-01-20T00:00:00+11:00",
         "interval_minutes": 60,
         "price_cap": 0.30,
         "agents": [{"name": f"h{i + 1:02d}", "building": b} for i, b in enumerate(buildings)]
