@@ -114,23 +114,18 @@ def enforce_cap(community: Community, *, q: float | None, Q: list[Any] | None) -
 # --- buildings: a physical description instead of matrices ------------------------------
 #
 # A building agent stores its derived A, B, H, R, x0 and q in the usual columns (so the cap,
-# the fingerprint and every reader work unchanged) and, until the agent table has a column
-# for it, its description and tracking terms (x_ref, offset) as a JSON object in the
-# otherwise unused ``q_matrix`` column: ``{"building": {...}, "x_ref": [...], "offset": [...]}``.
-# A real Q is always a list of rows, so the two never mix.  Read it only through
-# :func:`stored_building` and :func:`stored_Q`.
+# the fingerprint and every reader work unchanged) and its description and tracking terms
+# in ``agent.building``: ``{"building": {...}, "x_ref": [...], "offset": [...]}``.
 
 
 def stored_building(agent: Agent) -> dict[str, Any] | None:
     """The building record of a building agent (description, x_ref, offset), else None."""
-    value: Any = agent.q_matrix
-    return value if isinstance(value, dict) else None
+    return agent.building
 
 
 def stored_Q(agent: Agent) -> list[Any] | None:
     """The agent's preference matrix Q, or None (Q = q·I, or a building)."""
-    value: Any = agent.q_matrix
-    return value if isinstance(value, list) else None
+    return agent.q_matrix
 
 
 def _series_length(value: Any, horizon: int, *, name: str, agent: str) -> None:

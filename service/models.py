@@ -93,6 +93,8 @@ class Agent(Base):
     x0: Mapped[list[Any]]
     q: Mapped[float | None]
     q_matrix: Mapped[list[Any] | None]
+    #: a building agent's physical description and tracking terms {"building", "x_ref", "offset"}
+    building: Mapped[dict[str, Any] | None]
     token_hash: Mapped[str] = mapped_column(String(64), unique=True)
     created_at: Mapped[datetime] = mapped_column(default=utcnow)
     updated_at: Mapped[datetime] = mapped_column(default=utcnow, onupdate=utcnow)

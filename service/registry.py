@@ -166,7 +166,7 @@ def _register_building(session: Session, c: Community, body: AgentCreate) -> Age
             r_matrix=derived["R"],
             x0=derived["x0"],
             q=derived["q"],
-            q_matrix=derived["record"],  # the building record (see clearing.stored_building)
+            building=derived["record"],
             token_hash=hash_token(token),
         ),
     )
@@ -286,7 +286,7 @@ def _update_building(
     if "q" in changes:
         clearing.enforce_cap(c, q=changes["q"], Q=None)
         a.q = changes["q"]
-        a.q_matrix = {**building, "building": {**building["building"], "comfort_weight": changes["q"]}}  # type: ignore[assignment]
+        a.building = {**building, "building": {**building["building"], "comfort_weight": changes["q"]}}
     if "name" in changes:
         _name_free(session, c.id, changes["name"], exclude_id=a.id)
         a.name = changes["name"]

@@ -40,3 +40,41 @@ def test_migrations_sqlite_connections_use_wal_and_foreign_keys(tmp_path: Path) 
             assert conn.exec_driver_sql("PRAGMA busy_timeout").scalar() == 30000
     finally:
         engine.dispose()
+
+
+def test_migration_0004_moves_building_records_out_of_q_matrix(tmp_path: Path) -> None:
+    """Data written by 0003 (building record in q_matrix) reads back through agent.building."""
+    from sqlalchemy import text
+
+    url = f"sqlite:///{tmp_path / 'b.sqlite3'}"
+    engine = db.make_engine(url)
+    try:
+        db.upgrade(url, "0003")
+        record = '{"building": {"cop": 3.0}, "x_ref": [24.0], "offset": [1.2]}'
+        with engine.begin() as conn:
+            conn.execute(
+                text(
+                    "INSERT INTO community (id, name, horizon, price_cap, interval_minutes, start_at, "
+                    "enrollment_key_hash, created_at) VALUES (1, 'c', 2, 1.0, 60, '2026-01-01', 'k', '2026-01-01')"
+                )
+            )
+            for aid, qm in ((1, record), (2, "[[1.0]]")):
+                conn.execute(
+                    text(
+                        "INSERT INTO agent (id, community_id, name, a_matrix, b_matrix, h_matrix, r_matrix, x0, q, "
+                        "q_matrix, token_hash, created_at, updated_at) VALUES (:id, 1, :n, '[[1]]', '[[1]]', "
+                        "'[[1]]', '[[1]]', '[0]', 0.1, :qm, :h, '2026-01-01', '2026-01-01')"
+                    ),
+                    {"id": aid, "n": f"a{aid}", "qm": qm, "h": f"h{aid}"},
+                )
+        db.upgrade(url)
+        with engine.connect() as conn:
+            rows = dict(conn.execute(text("SELECT id, building FROM agent ORDER BY id")).all())
+            qms = dict(conn.execute(text("SELECT id, q_matrix FROM agent ORDER BY id")).all())
+        assert rows[2] is None and qms[2] == "[[1.0]]"
+        assert qms[1] is None and '"cop": 3.0' in rows[1]
+        db.downgrade(url, "0003")
+        with engine.connect() as conn:
+            assert '"cop": 3.0' in conn.execute(text("SELECT q_matrix FROM agent WHERE id = 1")).scalar_one()
+    finally:
+        engine.dispose()
