@@ -13,10 +13,8 @@
 from __future__ import annotations
 
 import hashlib
-import inspect
 import json
 import platform
-import time
 from collections.abc import Callable
 from datetime import datetime, timedelta
 from importlib import metadata
@@ -348,21 +346,6 @@ def market_from_snapshot(snapshot: dict[str, Any]) -> solver.Market:
     return solver.Market(agents=agents, horizon=c["horizon"], price_cap=c["price_cap"])
 
 
-def _accepts_time_limit(fn: Callable[..., Any]) -> bool:
-    try:
-        return "time_limit" in inspect.signature(fn).parameters
-    except (TypeError, ValueError):  # pragma: no cover
-        return False
-
-
-def _time_limit_error(what: str, limit: float, elapsed: float) -> solver.NumericalError:
-    return solver.NumericalError(
-        f"{what} took {elapsed:.3g} s, over the solver time limit of {limit:g} s "
-        "(MICROCLEAR_SOLVER_TIME_LIMIT_SECONDS); nothing was stored",
-        status="time_limit",
-    )
-
-
 def require_optimal(result: solver.ClearingResult) -> solver.ClearingResult:
     """Raise ``NumericalError`` unless the solver reported an optimal, finite result.
 
@@ -380,22 +363,13 @@ def solve_snapshot(snapshot: dict[str, Any], *, time_limit: float | None = None)
     """Clear the market a snapshot describes, within ``time_limit`` seconds of wall time.
 
     Over the limit, or not optimal: ``solver.NumericalError`` with the status
-    (``time_limit``, ``iteration_limit``, …).  The solver enforces the limit itself when
-    its ``clear`` takes ``time_limit``; otherwise the elapsed time is checked afterwards.
+    (``time_limit``, ``iteration_limit``, …); the solver enforces the limit itself.
     """
     engine = snapshot["solver"].get("engine")
     if engine is not None and engine not in solver.ENGINES:
         engine = None
     market = market_from_snapshot(snapshot)
-    started = time.monotonic()
-    if time_limit is not None and _accepts_time_limit(solver.clear):
-        result = solver.clear(market, engine=engine, time_limit=time_limit)  # type: ignore[call-arg]
-    else:
-        result = solver.clear(market, engine=engine)
-    elapsed = time.monotonic() - started
-    if time_limit is not None and elapsed > time_limit:
-        raise _time_limit_error("the clearing", time_limit, elapsed)
-    return require_optimal(result)
+    return require_optimal(solver.clear(market, engine=engine, time_limit=time_limit))
 
 
 def replay(snapshot: dict[str, Any]) -> solver.ClearingResult:
@@ -424,10 +398,9 @@ def compute_delta_max(
     """δ_max of a community's inputs by ``method`` (Algorithm 1 uses the community's λ†).
 
     ``on_progress(k, K, b, d, L, λ̄*(L))`` is called after each bisection step.  The whole
-    bisection must finish within ``time_limit`` seconds (checked after every step), else
-    ``solver.NumericalError(status="time_limit")``.
+    bisection must finish within ``time_limit`` seconds (the solver checks before every
+    evaluation of λ̄*), else ``solver.NumericalError(status="time_limit")``.
     """
-    started = time.monotonic()
     market = market_from_inputs(inputs)
     if method != "bisection":
         return solver.delta_max(market, method=method)
@@ -435,13 +408,17 @@ def compute_delta_max(
     def progress(k: int, K: int, b: float, d: float, L: float, lam: float) -> None:
         if should_stop is not None and should_stop():
             raise JobCancelledError(f"stopped at bisection step {k}/{K}")
-        if time_limit is not None and time.monotonic() - started > time_limit:
-            raise _time_limit_error(f"δ_max bisection (step {k}/{K})", time_limit, time.monotonic() - started)
         if on_progress is not None:
             on_progress(k, K, b, d, L, lam)
 
     return solver.delta_max(
-        market, method="bisection", steps=steps, initial_upper=initial_upper, engine=engine, progress=progress
+        market,
+        method="bisection",
+        steps=steps,
+        initial_upper=initial_upper,
+        engine=engine,
+        progress=progress,
+        time_limit=time_limit,
     )
 
 
