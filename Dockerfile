@@ -15,7 +15,7 @@ WORKDIR /app
 COPY pyproject.toml README.md ./
 RUN mkdir -p solver service \
     && touch solver/__init__.py service/__init__.py \
-    && pip install . \
+    && pip install '.[postgres]' \
     && pip uninstall -y microclear \
     && rm -rf solver service build *.egg-info
 
