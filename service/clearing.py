@@ -12,6 +12,7 @@
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import platform
@@ -289,14 +290,22 @@ def market_from_inputs(inputs: dict[str, Any]) -> solver.Market:
 # --- snapshots -------------------------------------------------------------------------
 
 
-def package_versions() -> dict[str, str]:
-    out = {"python": platform.python_version()}
+@functools.cache
+def _installed_versions() -> tuple[tuple[str, str], ...]:
+    # importlib.metadata scans sys.path on every call (milliseconds under the GIL); the
+    # installed versions do not change while the process runs
+    out = [("python", platform.python_version())]
     for name in PACKAGES:
         try:
-            out[name] = metadata.version(name)
+            out.append((name, metadata.version(name)))
         except metadata.PackageNotFoundError:
-            out[name] = "unknown"
-    return out
+            out.append((name, "unknown"))
+    return tuple(out)
+
+
+def package_versions() -> dict[str, str]:
+    """The Python and package versions a snapshot records (read once per process)."""
+    return dict(_installed_versions())
 
 
 def build_snapshot(inputs: dict[str, Any], cap: dict[str, Any] | None, *, engine: str | None) -> dict[str, Any]:
