@@ -2,13 +2,18 @@
 
 SQLite gets WAL journaling, foreign keys and a busy timeout on every connection, and
 writers begin with ``BEGIN IMMEDIATE``: the write lock is taken (or waited for, up to the
-busy timeout, then ``database is locked`` → 503) before anything is read.  A unit
-of work (:func:`unit_of_work`) is one session, committed once at the end and rolled back
-on any error; repositories only flush.
+busy timeout, then ``database is locked`` → 503) before anything is read.  Writers of one
+process first queue on a lock of their own (:func:`unit_of_work`): SQLite's busy handler
+polls with sleeps of up to 100 ms, so under contention a writer would sleep long after the
+lock was released; queued in-process writers are handed the lock at once, and only writers
+of other processes meet the busy handler.  A unit of work (:func:`unit_of_work`) is one
+session, committed once at the end and rolled back on any error; repositories only flush.
 """
 
 from __future__ import annotations
 
+import threading
+import weakref
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -18,11 +23,31 @@ from alembic.config import Config
 from alembic.runtime.migration import MigrationContext
 from alembic.script import ScriptDirectory
 from sqlalchemy import Engine, create_engine, event
+from sqlalchemy.exc import OperationalError
 from sqlalchemy.orm import Session, sessionmaker
 
 MIGRATIONS_DIR = Path(__file__).resolve().parent.parent / "migrations"
 
 SessionFactory = sessionmaker[Session]
+
+#: the key, in a write session factory's ``info``, of its engine's in-process writer lock
+WRITE_LOCK = "microclear.sqlite_write_lock"
+#: the key of how long a writer waits for that lock (the busy timeout), in seconds
+WRITE_LOCK_TIMEOUT = "microclear.sqlite_write_lock_timeout"
+
+_busy_timeouts: weakref.WeakKeyDictionary[Engine, float] = weakref.WeakKeyDictionary()
+
+# one writer lock per SQLite engine (weak: an engine that is disposed of takes its lock along)
+_writer_locks: weakref.WeakKeyDictionary[Engine, threading.RLock] = weakref.WeakKeyDictionary()
+_writer_locks_guard = threading.Lock()
+
+
+def _writer_lock(engine: Engine) -> threading.RLock:
+    with _writer_locks_guard:
+        lock = _writer_locks.get(engine)
+        if lock is None:
+            lock = _writer_locks[engine] = threading.RLock()
+        return lock
 
 
 def _sqlite_connect(busy_timeout_ms: int) -> Any:
@@ -65,27 +90,44 @@ def make_engine(url: str, *, busy_timeout_ms: int = 30000, pool_size: int | None
         )
         event.listen(engine, "connect", _sqlite_connect(busy_timeout_ms))
         event.listen(engine, "begin", _sqlite_begin)
+        _busy_timeouts[engine] = max(busy_timeout_ms, 1) / 1000.0
         return engine
     extra: dict[str, Any] = {} if pool_size is None else {"pool_size": pool_size, "max_overflow": pool_size}
     return create_engine(url, pool_pre_ping=True, **extra)
 
 
 def make_session_factory(engine: Engine, *, write: bool = True) -> SessionFactory:
-    """Sessions on ``engine``; on SQLite a writer's transaction is ``BEGIN IMMEDIATE``."""
-    bind = engine.execution_options(sqlite_begin="IMMEDIATE") if write and is_sqlite(engine) else engine
-    return sessionmaker(bind=bind, expire_on_commit=False, autoflush=True)
+    """Sessions on ``engine``; on SQLite a writer's transaction is ``BEGIN IMMEDIATE`` and
+    its units of work queue on the engine's in-process writer lock."""
+    if not (write and is_sqlite(engine)):
+        return sessionmaker(bind=engine, expire_on_commit=False, autoflush=True)
+    info = {WRITE_LOCK: _writer_lock(engine), WRITE_LOCK_TIMEOUT: _busy_timeouts.get(engine, 30.0)}
+    bind = engine.execution_options(sqlite_begin="IMMEDIATE")
+    return sessionmaker(bind=bind, expire_on_commit=False, autoflush=True, info=info)
 
 
 @contextmanager
 def unit_of_work(factory: SessionFactory) -> Iterator[Session]:
-    """One session: committed once when the block ends, rolled back if it raises."""
-    with factory() as session:
-        try:
-            yield session
-            session.commit()
-        except BaseException:
-            session.rollback()
-            raise
+    """One session: committed once when the block ends, rolled back if it raises.
+
+    A SQLite writer first takes its engine's in-process writer lock (waiting at most the
+    busy timeout, then ``database is locked`` as SQLite itself would say).
+    """
+    info = factory.kw.get("info") or {}
+    lock: threading.RLock | None = info.get(WRITE_LOCK)
+    if lock is not None and not lock.acquire(timeout=float(info.get(WRITE_LOCK_TIMEOUT, 30.0))):
+        raise OperationalError("BEGIN IMMEDIATE", None, Exception("database is locked (in-process writer queue)"))
+    try:
+        with factory() as session:
+            try:
+                yield session
+                session.commit()
+            except BaseException:
+                session.rollback()
+                raise
+    finally:
+        if lock is not None:
+            lock.release()
 
 
 def alembic_config(url: str) -> Config:
