@@ -78,10 +78,19 @@ def read_run(session: Session, p: Principal, run_id: int) -> RunRead:
     return clearing.run_read(_run(session, p, run_id), p)
 
 
-def list_runs(session: Session, p: Principal, community_id: int) -> list[RunRead]:
+def list_runs(
+    session: Session, p: Principal, community_id: int, *, limit: int | None = None, before: int | None = None
+) -> list[RunRead]:
+    """The community's runs as the caller may see them, newest first (a page of ``limit``
+    runs with ids below ``before``)."""
     require_member(p, community_id)
     _community(session, community_id)
-    return [clearing.run_read(r, p) for r in repo.list_runs(session, community_id)]
+    return [clearing.run_read(r, p) for r in repo.list_runs(session, community_id, limit=limit, before=before)]
+
+
+def latest_succeeded_run(session: Session, p: Principal, community_id: int) -> RunRead | None:
+    run = repo.latest_succeeded_run(session, community_id)
+    return clearing.run_read(run, p) if run is not None else None
 
 
 def run_snapshot(session: Session, p: Principal, run_id: int) -> dict[str, Any]:

@@ -306,10 +306,26 @@ def run_for_job(session: Session, job_id: int) -> ClearingRun | None:
     return session.scalars(select(ClearingRun).where(ClearingRun.job_id == job_id)).first()
 
 
-def list_runs(session: Session, community_id: int) -> Sequence[ClearingRun]:
+def list_runs(
+    session: Session, community_id: int, *, limit: int | None = None, before: int | None = None
+) -> Sequence[ClearingRun]:
+    """The community's runs, newest first: at most ``limit``, only ids below ``before``."""
+    stmt = select(ClearingRun).where(ClearingRun.community_id == community_id)
+    if before is not None:
+        stmt = stmt.where(ClearingRun.id < before)
+    stmt = stmt.order_by(ClearingRun.id.desc())
+    if limit is not None:
+        stmt = stmt.limit(limit)
+    return session.scalars(stmt).all()
+
+
+def latest_succeeded_run(session: Session, community_id: int) -> ClearingRun | None:
     return session.scalars(
-        select(ClearingRun).where(ClearingRun.community_id == community_id).order_by(ClearingRun.id)
-    ).all()
+        select(ClearingRun)
+        .where(ClearingRun.community_id == community_id, ClearingRun.status == "succeeded")
+        .order_by(ClearingRun.id.desc())
+        .limit(1)
+    ).first()
 
 
 def add_shaping_result(session: Session, result: ShapingResult) -> ShapingResult:

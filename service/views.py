@@ -94,8 +94,8 @@ def dashboard_data(session: Session, p: Principal, community_id: int) -> Dashboa
     c = repo.get_community(session, community_id)
     if c is None:
         raise not_found("community", community_id)
-    runs = jobs.list_runs(session, p, community_id)
-    latest = next((r for r in reversed(runs) if r.status == "succeeded"), None)
+    runs = jobs.list_runs(session, p, community_id, limit=RECENT_RUNS)
+    latest = jobs.latest_succeeded_run(session, p, community_id)
     forecasts = repo.latest_forecasts(session, community_id)
     agents = []
     for a in repo.list_agents(session, community_id):
@@ -118,6 +118,6 @@ def dashboard_data(session: Session, p: Principal, community_id: int) -> Dashboa
         viewer=Viewer(role=p.role, agent_id=p.agent_id),
         latest_run=latest,
         agents=agents,
-        runs=[_run_summary(r) for r in reversed(runs[-RECENT_RUNS:])],
+        runs=[_run_summary(r) for r in runs],
         jobs=active,
     )

@@ -10,7 +10,7 @@ from .. import jobs
 from ..auth import Principal, authenticate
 from ..problems import MEDIA_TYPE, ProblemError
 from ..schemas import DeltaMaxRequest, JobRead, ShapingRead
-from .deps import PrincipalDep, RuntimeDep, SessionDep, TokenDep
+from .deps import CallerDep, RuntimeDep, TokenDep
 
 router = APIRouter(tags=["admin"])
 
@@ -44,8 +44,8 @@ async def compute_delta_max(
     if not done:
         response.status_code = 202
         response.headers["Location"] = f"/jobs/{job_id}"
-        return await runtime.run(lambda s: jobs.read_job(s, principal, job_id))
-    status, shaping, error = await runtime.run(lambda s: jobs.job_outcome(s, job_id))
+        return await runtime.run_read(lambda s: jobs.read_job(s, principal, job_id))
+    status, shaping, error = await runtime.run_read(lambda s: jobs.job_outcome(s, job_id))
     if shaping is None:
         e = error or {}
         raise ProblemError(
@@ -59,5 +59,5 @@ async def compute_delta_max(
 
 
 @router.get("/admin/communities/{community_id}/delta-max", summary="The latest δ_max (admin)")
-def latest_delta_max(community_id: int, session: SessionDep, p: PrincipalDep) -> ShapingRead:
-    return jobs.latest_delta_max(session, p, community_id)
+async def latest_delta_max(community_id: int, caller: CallerDep) -> ShapingRead:
+    return await caller.read(lambda s, p: jobs.latest_delta_max(s, p, community_id))

@@ -11,7 +11,7 @@ from .. import jobs
 from ..auth import authenticate
 from ..problems import MEDIA_TYPE, ProblemError
 from ..schemas import ClearRequest, ReplayRead, RunRead
-from .deps import PrincipalDep, RuntimeDep, SessionDep, TokenDep
+from .deps import CallerDep, RuntimeDep, TokenDep
 
 router = APIRouter(tags=["clearing"])
 
@@ -44,7 +44,7 @@ async def clear(body: ClearRequest, runtime: RuntimeDep, token: TokenDep, respon
     runtime.wake_worker()
     location = f"/clearings/{run_id}"
     done = await runtime.wait_for_job(job_id) if body.wait else False
-    run = await runtime.run(lambda s: jobs.read_run(s, principal, run_id))
+    run = await runtime.run_read(lambda s: jobs.read_run(s, principal, run_id))
     if not done:
         response.status_code = 202
         response.headers["Location"] = location
@@ -64,13 +64,13 @@ async def clear(body: ClearRequest, runtime: RuntimeDep, token: TokenDep, respon
 
 
 @router.get("/clearings/{run_id}", summary="A clearing run (admin or agents of its community)")
-def get_clearing(run_id: int, session: SessionDep, p: PrincipalDep) -> RunRead:
-    return jobs.read_run(session, p, run_id)
+async def get_clearing(run_id: int, caller: CallerDep) -> RunRead:
+    return await caller.read(lambda s, p: jobs.read_run(s, p, run_id))
 
 
 @router.get("/clearings/{run_id}/snapshot", summary="The exact inputs a run solved (admin)")
-def get_snapshot(run_id: int, session: SessionDep, p: PrincipalDep) -> dict[str, Any]:
-    return jobs.run_snapshot(session, p, run_id)
+async def get_snapshot(run_id: int, caller: CallerDep) -> dict[str, Any]:
+    return await caller.read(lambda s, p: jobs.run_snapshot(s, p, run_id))
 
 
 @router.get("/clearings/{run_id}/replay", summary="Re-solve a run from its snapshot alone and compare (admin)")
@@ -78,5 +78,5 @@ async def replay(run_id: int, runtime: RuntimeDep, token: TokenDep) -> ReplayRea
     def frozen(session: Any) -> tuple[int, str, dict[str, Any], list[float]]:
         return jobs.replay_run(session, authenticate(session, token, runtime.admin_token), run_id)
 
-    values = await runtime.run(frozen)
+    values = await runtime.run_read(frozen)
     return await run_in_threadpool(jobs.replay_read, *values)

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
-from fastapi import APIRouter, Response
+from typing import Annotated
+
+from fastapi import APIRouter, Query, Response
 
 from .. import jobs, registry
 from ..schemas import (
@@ -17,75 +19,91 @@ from ..schemas import (
     ForecastRead,
     RunRead,
 )
-from .deps import PrincipalDep, RuntimeDep, SessionDep
+from .deps import CallerDep
 
 router = APIRouter(prefix="/communities", tags=["communities"])
 
 
 @router.post("", status_code=201, summary="Create a community (admin)")
-def create_community(
-    body: CommunityCreate, session: SessionDep, p: PrincipalDep, runtime: RuntimeDep
-) -> CommunityCreated:
-    return registry.create_community(session, p, body, limits=runtime.settings)
+async def create_community(body: CommunityCreate, caller: CallerDep) -> CommunityCreated:
+    limits = caller.runtime.settings
+    return await caller.write(lambda s, p: registry.create_community(s, p, body, limits=limits))
 
 
 @router.get("", summary="List communities (admin)")
-def list_communities(session: SessionDep, p: PrincipalDep) -> list[CommunityRead]:
-    return registry.list_communities(session, p)
+async def list_communities(caller: CallerDep) -> list[CommunityRead]:
+    return await caller.read(registry.list_communities)
 
 
 @router.get("/{community_id}", summary="A community (admin or its agents)")
-def get_community(community_id: int, session: SessionDep, p: PrincipalDep) -> CommunityRead:
-    return registry.get_community(session, p, community_id)
+async def get_community(community_id: int, caller: CallerDep) -> CommunityRead:
+    return await caller.read(lambda s, p: registry.get_community(s, p, community_id))
 
 
 @router.post("/{community_id}/agents", status_code=201, summary="Register an agent (enrollment key or admin)")
-def register_agent(
-    community_id: int, body: AgentCreate, session: SessionDep, p: PrincipalDep, runtime: RuntimeDep
-) -> AgentCreated:
-    return registry.register_agent(session, p, community_id, body, limits=runtime.settings)
+async def register_agent(community_id: int, body: AgentCreate, caller: CallerDep) -> AgentCreated:
+    limits = caller.runtime.settings
+    return await caller.write(lambda s, p: registry.register_agent(s, p, community_id, body, limits=limits))
 
 
 @router.get("/{community_id}/agents", summary="List agents (admin)")
-def list_agents(community_id: int, session: SessionDep, p: PrincipalDep) -> list[AgentRead]:
-    return registry.list_agents(session, p, community_id)
+async def list_agents(community_id: int, caller: CallerDep) -> list[AgentRead]:
+    return await caller.read(lambda s, p: registry.list_agents(s, p, community_id))
 
 
 @router.get("/{community_id}/agents/{agent_id}", summary="An agent (itself or admin)")
-def get_agent(community_id: int, agent_id: int, session: SessionDep, p: PrincipalDep) -> AgentRead:
-    return registry.get_agent(session, p, community_id, agent_id)
+async def get_agent(community_id: int, agent_id: int, caller: CallerDep) -> AgentRead:
+    return await caller.read(lambda s, p: registry.get_agent(s, p, community_id, agent_id))
 
 
 @router.patch("/{community_id}/agents/{agent_id}", summary="Update an agent; q above the cap is rejected")
-def update_agent(
-    community_id: int, agent_id: int, body: AgentUpdate, session: SessionDep, p: PrincipalDep, runtime: RuntimeDep
-) -> AgentRead:
-    return registry.update_agent(session, p, community_id, agent_id, body, limits=runtime.settings)
+async def update_agent(community_id: int, agent_id: int, body: AgentUpdate, caller: CallerDep) -> AgentRead:
+    limits = caller.runtime.settings
+    return await caller.write(lambda s, p: registry.update_agent(s, p, community_id, agent_id, body, limits=limits))
 
 
 @router.delete("/{community_id}/agents/{agent_id}", status_code=204, summary="Remove an agent (itself or admin)")
-def delete_agent(community_id: int, agent_id: int, session: SessionDep, p: PrincipalDep) -> Response:
-    registry.delete_agent(session, p, community_id, agent_id)
+async def delete_agent(community_id: int, agent_id: int, caller: CallerDep) -> Response:
+    await caller.write(lambda s, p: registry.delete_agent(s, p, community_id, agent_id))
     return Response(status_code=204)
 
 
 @router.put("/{community_id}/agents/{agent_id}/forecast", summary="Put a new forecast version")
-def put_forecast(
-    community_id: int, agent_id: int, body: ForecastPut, session: SessionDep, p: PrincipalDep
-) -> ForecastRead:
-    return registry.put_forecast(session, p, community_id, agent_id, body)
+async def put_forecast(community_id: int, agent_id: int, body: ForecastPut, caller: CallerDep) -> ForecastRead:
+    return await caller.write(lambda s, p: registry.put_forecast(s, p, community_id, agent_id, body))
 
 
 @router.get("/{community_id}/agents/{agent_id}/forecast", summary="The latest forecast")
-def get_forecast(community_id: int, agent_id: int, session: SessionDep, p: PrincipalDep) -> ForecastRead:
-    return registry.get_forecast(session, p, community_id, agent_id)
+async def get_forecast(community_id: int, agent_id: int, caller: CallerDep) -> ForecastRead:
+    return await caller.read(lambda s, p: registry.get_forecast(s, p, community_id, agent_id))
 
 
 @router.get("/{community_id}/agents/{agent_id}/forecasts", summary="Every forecast version")
-def list_forecasts(community_id: int, agent_id: int, session: SessionDep, p: PrincipalDep) -> list[ForecastRead]:
-    return registry.list_forecasts(session, p, community_id, agent_id)
+async def list_forecasts(community_id: int, agent_id: int, caller: CallerDep) -> list[ForecastRead]:
+    return await caller.read(lambda s, p: registry.list_forecasts(s, p, community_id, agent_id))
 
 
-@router.get("/{community_id}/clearings", summary="The community's clearing runs")
-def list_clearings(community_id: int, session: SessionDep, p: PrincipalDep) -> list[RunRead]:
-    return jobs.list_runs(session, p, community_id)
+RUNS_PAGE = 50
+RUNS_PAGE_MAX = 500
+
+
+@router.get(
+    "/{community_id}/clearings",
+    summary="The community's clearing runs, newest first, a page at a time",
+    responses={200: {"description": 'a page of runs; `Link: <…>; rel="next"` when older runs remain'}},
+)
+async def list_clearings(
+    community_id: int,
+    caller: CallerDep,
+    response: Response,
+    limit: Annotated[int, Query(ge=1, le=RUNS_PAGE_MAX, description="runs per page", examples=[20])] = RUNS_PAGE,
+    before: Annotated[
+        int | None, Query(ge=1, description="only runs with an id below this (the next page's cursor)", examples=[120])
+    ] = None,
+) -> list[RunRead]:
+    """The runs, newest first; follow the ``Link`` header (``rel="next"``) for older ones."""
+    runs = await caller.read(lambda s, p: jobs.list_runs(s, p, community_id, limit=limit, before=before))
+    if len(runs) == limit:
+        nxt = f"/communities/{community_id}/clearings?limit={limit}&before={runs[-1].id}"
+        response.headers["Link"] = f'<{nxt}>; rel="next"'
+    return runs

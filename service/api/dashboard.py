@@ -19,7 +19,7 @@ from fastapi.responses import HTMLResponse
 from .. import views
 from ..problems import MEDIA_TYPE, not_found
 from ..schemas import DashboardRead
-from .deps import PrincipalDep, SessionDep
+from .deps import CallerDep
 
 router = APIRouter(tags=["dashboard"])
 
@@ -72,5 +72,5 @@ def dashboard_asset(name: str) -> Response:
     summary="What the dashboard shows (admin: everything; an agent: the prices and its own data)",
     responses={403: PROBLEM, 404: PROBLEM},
 )
-def dashboard_data(community_id: int, session: SessionDep, p: PrincipalDep) -> DashboardRead:
-    return views.dashboard_data(session, p, community_id)
+async def dashboard_data(community_id: int, caller: CallerDep) -> DashboardRead:
+    return await caller.read(lambda s, p: views.dashboard_data(s, p, community_id))

@@ -1,9 +1,18 @@
-"""Dependencies as aliases: the runtime, the request's session, the bearer token, the caller."""
+"""Dependencies as aliases: the runtime, the bearer token, and the caller's unit of work.
+
+Every route that touches the database does it in exactly one unit of work on one worker
+thread: :meth:`Caller.read` / :meth:`Caller.write` authenticate the token and run the
+route's work in the same session, committed before the thread returns.  (A ``def``
+dependency chain — a session, then the principal, then the endpoint, then the commit —
+would be four thread-pool hops, and on SQLite a writer would hold the write lock across
+all of them while waiting for the event loop.)
+"""
 
 from __future__ import annotations
 
-from collections.abc import Iterator
-from typing import Annotated
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Annotated, TypeVar
 
 from fastapi import Depends, Request
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
@@ -12,10 +21,12 @@ from sqlalchemy.orm import Session
 from ..auth import Principal, authenticate
 from ..runtime import Runtime
 
+T = TypeVar("T")
+
 _bearer = HTTPBearer(auto_error=False, description="admin token, agent token or enrollment key")
 
 
-def get_runtime(request: Request) -> Runtime:
+async def get_runtime(request: Request) -> Runtime:
     runtime: Runtime = request.app.state.runtime
     return runtime
 
@@ -23,35 +34,35 @@ def get_runtime(request: Request) -> Runtime:
 RuntimeDep = Annotated[Runtime, Depends(get_runtime)]
 
 
-def get_session(runtime: RuntimeDep, request: Request) -> Iterator[Session]:
-    """One session per request: committed once after the route returns, rolled back if it raised.
-
-    On SQLite a GET reads without the write lock; other methods begin with BEGIN IMMEDIATE.
-    """
-    read_only = request.method in ("GET", "HEAD") and runtime.read_factory is not None
-    factory = runtime.read_factory if read_only and runtime.read_factory is not None else runtime.factory
-    with factory() as session:
-        try:
-            yield session
-            session.commit()
-        except BaseException:
-            session.rollback()
-            raise
-
-
-# scope="function": commit before the response is sent, so a failed commit is an error response
-SessionDep = Annotated[Session, Depends(get_session, scope="function")]
-
-
-def get_token(credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)]) -> str | None:
+async def get_token(credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)]) -> str | None:
     return credentials.credentials if credentials is not None else None
 
 
 TokenDep = Annotated[str | None, Depends(get_token)]
 
 
-def get_principal(session: SessionDep, token: TokenDep, runtime: RuntimeDep) -> Principal:
-    return authenticate(session, token, runtime.admin_token)
+@dataclass(frozen=True)
+class Caller:
+    """The request's bearer token and the runtime: run the route's work as that caller."""
+
+    runtime: Runtime
+    token: str | None
+
+    def principal(self, session: Session) -> Principal:
+        return authenticate(session, self.token, self.runtime.admin_token)
+
+    async def read(self, fn: Callable[[Session, Principal], T]) -> T:
+        """``fn(session, caller)`` in one read unit of work (on SQLite: no write lock)."""
+        return await self.runtime.run_read(lambda s: fn(s, self.principal(s)))
+
+    async def write(self, fn: Callable[[Session, Principal], T]) -> T:
+        """``fn(session, caller)`` in one writing unit of work (on SQLite: ``BEGIN IMMEDIATE``),
+        committed before it returns, so the write lock is held only while ``fn`` runs."""
+        return await self.runtime.run(lambda s: fn(s, self.principal(s)))
 
 
-PrincipalDep = Annotated[Principal, Depends(get_principal)]
+async def get_caller(runtime: RuntimeDep, token: TokenDep) -> Caller:
+    return Caller(runtime, token)
+
+
+CallerDep = Annotated[Caller, Depends(get_caller)]

@@ -15,7 +15,7 @@ from .. import jobs
 from ..auth import authenticate
 from ..problems import MEDIA_TYPE
 from ..schemas import JobRead
-from .deps import PrincipalDep, RuntimeDep, SessionDep, TokenDep
+from .deps import CallerDep, RuntimeDep, TokenDep
 
 router = APIRouter(tags=["jobs"])
 
@@ -45,11 +45,11 @@ reader (as the dashboard does), or `curl -N -H 'Authorization: Bearer …'`.
     summary="A solver job and its progress (admin; an agent for its community's clearing jobs)",
     responses={403: PROBLEM, 404: PROBLEM},
 )
-def get_job(job_id: int, session: SessionDep, p: PrincipalDep) -> JobRead:
+async def get_job(job_id: int, caller: CallerDep) -> JobRead:
     """``progress`` holds the last recorded bisection step of a δ_max job, or of a clearing
     job that recomputes a stale cap (written at most every 0.5 s, always the first and the
     last step)."""
-    return jobs.read_job(session, p, job_id)
+    return await caller.read(lambda s, p: jobs.read_job(s, p, job_id))
 
 
 def sse(event: str, data: str, event_id: int) -> str:
@@ -84,7 +84,7 @@ async def job_events(request: Request, runtime: Any, job_id: int, first: JobRead
             runtime.notifier.unregister(job_id, done)
         if await request.is_disconnected():
             return
-        job = await runtime.run(lambda s: jobs.read_job_unchecked(s, job_id))
+        job = await runtime.run_read(lambda s: jobs.read_job_unchecked(s, job_id))
 
 
 @router.get(
@@ -100,7 +100,7 @@ async def job_events(request: Request, runtime: Any, job_id: int, first: JobRead
 )
 async def stream_job(job_id: int, request: Request, runtime: RuntimeDep, token: TokenDep) -> StreamingResponse:
     # authorise (401 / 403 / 404 as for GET /jobs/{id}) before the stream starts
-    first = await runtime.run(lambda s: jobs.read_job(s, authenticate(s, token, runtime.admin_token), job_id))
+    first = await runtime.run_read(lambda s: jobs.read_job(s, authenticate(s, token, runtime.admin_token), job_id))
     return StreamingResponse(
         job_events(request, runtime, job_id, first),
         media_type="text/event-stream",

@@ -13,7 +13,7 @@ from fastapi import APIRouter, Query, Response
 
 from .. import plots, views
 from ..problems import MEDIA_TYPE
-from .deps import PrincipalDep, SessionDep
+from .deps import CallerDep
 
 router = APIRouter(tags=["plots"])
 
@@ -50,8 +50,8 @@ _PRICES = "λ*_t (currency/kWh) over the interval start times, λ† dashed, bin
     response_class=Response,
     responses=_image("svg", description=_PRICES),
 )
-def prices_svg(run_id: int, session: SessionDep, p: PrincipalDep, tz: TimeZone = "UTC") -> Response:
-    body = views.prices_plot(session, p, run_id, "svg", tz)
+async def prices_svg(run_id: int, caller: CallerDep, tz: TimeZone = "UTC") -> Response:
+    body = await caller.read(lambda s, p: views.prices_plot(s, p, run_id, "svg", tz))
     return Response(body, media_type=plots.media_type("svg"), headers=CACHE)
 
 
@@ -61,8 +61,8 @@ def prices_svg(run_id: int, session: SessionDep, p: PrincipalDep, tz: TimeZone =
     response_class=Response,
     responses=_image("png", description=_PRICES),
 )
-def prices_png(run_id: int, session: SessionDep, p: PrincipalDep, tz: TimeZone = "UTC") -> Response:
-    body = views.prices_plot(session, p, run_id, "png", tz)
+async def prices_png(run_id: int, caller: CallerDep, tz: TimeZone = "UTC") -> Response:
+    body = await caller.read(lambda s, p: views.prices_plot(s, p, run_id, "png", tz))
     return Response(body, media_type=plots.media_type("png"), headers=CACHE)
 
 
@@ -72,6 +72,6 @@ def prices_png(run_id: int, session: SessionDep, p: PrincipalDep, tz: TimeZone =
     response_class=Response,
     responses=_image("svg", description="h_i(t) and e_i(t), kWh per interval, one line per visible agent"),
 )
-def schedule_svg(run_id: int, session: SessionDep, p: PrincipalDep, tz: TimeZone = "UTC") -> Response:
-    body = views.schedule_plot(session, p, run_id, "svg", tz)
+async def schedule_svg(run_id: int, caller: CallerDep, tz: TimeZone = "UTC") -> Response:
+    body = await caller.read(lambda s, p: views.schedule_plot(s, p, run_id, "svg", tz))
     return Response(body, media_type=plots.media_type("svg"), headers=CACHE)

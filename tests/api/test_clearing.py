@@ -177,8 +177,24 @@ def test_runs_are_listed_per_community(client: AppClient) -> None:
     c = paper_community(client)
     ids = [client.post("/clear", json={"community_id": c.id}).json()["id"] for _ in range(2)]
     listed = client.get(f"/communities/{c.id}/clearings", token=c.tokens["b3"]).json()
-    assert [r["id"] for r in listed] == ids
+    assert [r["id"] for r in listed] == ids[::-1]  # newest first
     assert all([a["name"] for a in r["agents"]] == ["b3"] for r in listed)
+
+
+def test_runs_are_listed_a_page_at_a_time_following_the_link(client: AppClient) -> None:
+    c = paper_community(client)
+    ids = [client.post("/clear", json={"community_id": c.id, "wait": False}).json()["id"] for _ in range(5)]
+    seen, url = [], f"/communities/{c.id}/clearings?limit=2"
+    while url:
+        page = client.get(url, token=c.tokens["b1"])
+        assert page.status_code == 200
+        assert len(page.json()) <= 2
+        seen += [r["id"] for r in page.json()]
+        link = page.headers.get("link")
+        url = link.split(">", 1)[0].lstrip("<") if link else ""
+    assert seen == ids[::-1]
+    assert_problem(client.get(f"/communities/{c.id}/clearings?limit=0"), 422, "validation")
+    assert_problem(client.get(f"/communities/{c.id}/clearings?limit=501"), 422, "validation")
 
 
 def test_delete_agent_removes_it_from_the_next_clearing(client: AppClient) -> None:

@@ -132,7 +132,7 @@ def test_server_paper_flow_then_restart_keeps_everything(server: Server, workdir
             versions = c.get(f"/communities/{cid}/agents/{b2}/forecasts").json()
             assert [v["version"] for v in versions] == [1, 2]
             runs = c.get(f"/communities/{cid}/clearings").json()
-            assert [r["id"] for r in runs] == [run["id"], second]
+            assert [r["id"] for r in runs] == [second, run["id"]]  # newest first
             assert c.get(f"/clearings/{run['id']}").json()["prices"] == run["prices"]
             assert c.get(f"/clearings/{run['id']}/replay").json()["same"] is True
             assert c.get(f"/admin/communities/{cid}/delta-max").json()["method"] == "bisection"
