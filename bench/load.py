@@ -41,7 +41,11 @@ def _free_port() -> int:
         return int(s.getsockname()[1])
 
 
-def start_server(workdir: Path, token: str, extra_env: dict[str, str]) -> tuple[subprocess.Popen[bytes], str]:
+def start_server(
+    workdir: Path, token: str, extra_env: dict[str, str], *, workers: int = 0, log_level: str = "warning"
+) -> tuple[list[subprocess.Popen[bytes]], str]:
+    """``microclear serve`` on a free loopback port; with ``workers`` > 0 it runs ``--no-worker``
+    and that many ``microclear worker`` processes run the jobs."""
     port = _free_port()
     env = {k: v for k, v in os.environ.items() if not k.startswith("MICROCLEAR_")}
     env.update(
@@ -54,18 +58,25 @@ def start_server(workdir: Path, token: str, extra_env: dict[str, str]) -> tuple[
         }
     )
     log = (workdir / "serve.log").open("wb")
-    cmd = [sys.executable, "-m", "service.cli", "serve", "--migrate", "--port", str(port), "--log-level", "warning"]
-    proc = subprocess.Popen(cmd, env=env, cwd=workdir, stdout=log, stderr=subprocess.STDOUT)
+    cmd = [sys.executable, "-m", "service.cli", "serve", "--migrate", "--port", str(port), "--log-level", log_level]
+    if workers:
+        cmd.append("--no-worker")
+    procs = [subprocess.Popen(cmd, env=env, cwd=workdir, stdout=log, stderr=subprocess.STDOUT)]
     url = f"http://127.0.0.1:{port}"
     deadline = time.monotonic() + 60
     while time.monotonic() < deadline:
         try:
             if httpx.get(url + "/healthz", timeout=1).status_code == 200:
-                return proc, url
+                break
         except httpx.HTTPError:
             time.sleep(0.1)
-    proc.kill()
-    raise SystemExit("the server did not start; see " + str(workdir / "serve.log"))
+    else:
+        procs[0].kill()
+        raise SystemExit("the server did not start; see " + str(workdir / "serve.log"))
+    for _ in range(workers):  # after `serve --migrate` created the schema
+        cmd = [sys.executable, "-m", "service.cli", "worker", "--threads", "1"]
+        procs.append(subprocess.Popen(cmd, env=env, cwd=workdir, stdout=log, stderr=subprocess.STDOUT))
+    return procs, url
 
 
 def setup(url: str, token: str, n: int) -> list[dict[str, Any]]:
@@ -212,24 +223,31 @@ def main() -> int:
     p.add_argument("--read-p99-ms", type=float, default=100.0)
     p.add_argument("--no-latency-target", action="store_true", help="do not fail on the read p99 (overload runs)")
     p.add_argument("--max-concurrent", type=int, default=None, help="MICROCLEAR_MAX_CONCURRENT_REQUESTS of the server")
+    p.add_argument(
+        "--workers",
+        type=int,
+        default=0,
+        help="run the API with --no-worker and this many `microclear worker` processes (default: embedded worker)",
+    )
     p.add_argument("--seed", type=int, default=6)
     args = p.parse_args()
     if args.url and not args.url.startswith(("http://127.0.0.1", "http://localhost", "http://[::1]")):
         raise SystemExit("loopback only: --url must be http://127.0.0.1:… or http://localhost:…")
-    proc = None
+    procs: list[subprocess.Popen[bytes]] = []
     with tempfile.TemporaryDirectory() as tmp:
         url = args.url
         if url is None:
             extra = {"MICROCLEAR_RATE_LIMIT_PER_SECOND": "50", "MICROCLEAR_RATE_LIMIT_BURST": "100"}
             if args.max_concurrent:
                 extra["MICROCLEAR_MAX_CONCURRENT_REQUESTS"] = str(args.max_concurrent)
-            proc, url = start_server(Path(tmp), args.admin_token, extra)
+            procs, url = start_server(Path(tmp), args.admin_token, extra, workers=args.workers)
         try:
             communities = setup(url, args.admin_token, args.communities)
             return asyncio.run(run(args, url, communities))
         finally:
-            if proc is not None:
+            for proc in procs:
                 proc.terminate()
+            for proc in procs:
                 try:
                     proc.wait(20)
                 except subprocess.TimeoutExpired:
