@@ -108,6 +108,16 @@ ROUTES: list[tuple[str, str, dict[str, Any] | None, tuple[int, int, int, int, in
     ("POST", "/admin/communities/{c1}/delta-max", {"method": "theorem2"}, (401, 403, 403, 403, 200)),
     ("GET", "/admin/communities/{c1}/delta-max", None, (401, 403, 403, 403, 200)),
     ("GET", "/jobs/{job}", None, (401, 403, 403, 403, 200)),
+    ("GET", "/jobs/{job}/events", None, (401, 403, 403, 403, 200)),
+    ("GET", "/clearings/{run}/prices.svg", None, (401, 403, 200, 200, 200)),
+    ("GET", "/clearings/{run}/prices.png", None, (401, 403, 200, 200, 200)),
+    ("GET", "/clearings/{run}/schedule.svg", None, (401, 403, 200, 200, 200)),
+    ("GET", "/communities/{c1}/dashboard/data", None, (401, 403, 200, 200, 200)),
+    # public by design: the page holds no data (it fetches /dashboard/data with the viewer's
+    # token); readiness and metrics are for the proxy and the scraper (no ids, no tokens)
+    ("GET", "/communities/{c1}/dashboard", None, (200, 200, 200, 200, 200)),
+    ("GET", "/readyz", None, (200, 200, 200, 200, 200)),
+    ("GET", "/metrics", None, (200, 200, 200, 200, 200)),
 ]
 
 
