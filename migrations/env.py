@@ -1,5 +1,9 @@
 """Alembic environment: the ORM metadata of :mod:`service.models`, SQLite in batch mode.
 
+On SQLite, migrations run with foreign keys off: a batch migration rebuilds a table
+(copy, drop, rename), and dropping ``community`` with foreign keys on would cascade-delete
+every agent, forecast and run.  ``PRAGMA foreign_key_check`` must be clean afterwards.
+
 The database URL comes from ``config.attributes["database_url"]`` (set by
 :func:`service.db.alembic_config`), else ``sqlalchemy.url`` in alembic.ini, else
 ``MICROCLEAR_DATABASE_URL`` / the default of :class:`service.config.Settings`.
@@ -31,7 +35,7 @@ def run_migrations_offline() -> None:
 
 
 def run_migrations_online() -> None:
-    engine = make_engine(_url())
+    engine = make_engine(_url(), foreign_keys=False)
     try:
         with engine.connect() as connection:
             context.configure(
@@ -39,6 +43,10 @@ def run_migrations_online() -> None:
             )
             with context.begin_transaction():
                 context.run_migrations()
+                if connection.dialect.name == "sqlite":
+                    broken = connection.exec_driver_sql("PRAGMA foreign_key_check").all()
+                    if broken:
+                        raise RuntimeError(f"the migration left rows that violate foreign keys: {broken[:5]}")
     finally:
         engine.dispose()
 

@@ -50,12 +50,12 @@ def _writer_lock(engine: Engine) -> threading.RLock:
         return lock
 
 
-def _sqlite_connect(busy_timeout_ms: int) -> Any:
+def _sqlite_connect(busy_timeout_ms: int, foreign_keys: bool) -> Any:
     def on_connect(dbapi_connection: Any, _record: Any) -> None:
         cursor = dbapi_connection.cursor()
         try:
             cursor.execute("PRAGMA journal_mode=WAL")
-            cursor.execute("PRAGMA foreign_keys=ON")
+            cursor.execute(f"PRAGMA foreign_keys={'ON' if foreign_keys else 'OFF'}")
             cursor.execute(f"PRAGMA busy_timeout={int(busy_timeout_ms)}")
             cursor.execute("PRAGMA synchronous=NORMAL")
         finally:
@@ -77,10 +77,13 @@ def is_sqlite(engine: Engine) -> bool:
     return engine.dialect.name == "sqlite"
 
 
-def make_engine(url: str, *, busy_timeout_ms: int = 30000, pool_size: int | None = None) -> Engine:
+def make_engine(
+    url: str, *, busy_timeout_ms: int = 30000, pool_size: int | None = None, foreign_keys: bool = True
+) -> Engine:
     """An Engine for ``url``.
 
-    SQLite connections get WAL, foreign keys and a busy timeout; transactions begin with
+    SQLite connections get WAL, foreign keys (``foreign_keys=False``: off, for migrations,
+    whose batch table rebuilds would otherwise cascade deletes) and a busy timeout; transactions begin with
     ``BEGIN`` (readers) or ``BEGIN IMMEDIATE`` (sessions of :func:`make_session_factory`
     with ``write=True``).  PostgreSQL connections are pinged before use.
     """
@@ -88,7 +91,7 @@ def make_engine(url: str, *, busy_timeout_ms: int = 30000, pool_size: int | None
         engine = create_engine(
             url, connect_args={"check_same_thread": False, "timeout": max(busy_timeout_ms, 1) / 1000.0}
         )
-        event.listen(engine, "connect", _sqlite_connect(busy_timeout_ms))
+        event.listen(engine, "connect", _sqlite_connect(busy_timeout_ms, foreign_keys))
         event.listen(engine, "begin", _sqlite_begin)
         _busy_timeouts[engine] = max(busy_timeout_ms, 1) / 1000.0
         return engine

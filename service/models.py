@@ -51,7 +51,8 @@ class Base(DeclarativeBase):
 
 
 class Community(Base):
-    """One microgrid market: N intervals of ``interval_minutes`` from ``start_at``, threshold λ†.
+    """One microgrid market: N intervals of ``interval_minutes`` from ``start_at``, threshold λ†,
+    shown in local time ``timezone``.
 
     ``cap_*`` is the current shaping cap δ_max (none until the admin computes one);
     ``cap_fingerprint`` identifies the inputs it was computed from.
@@ -65,6 +66,8 @@ class Community(Base):
     price_cap: Mapped[float]
     interval_minutes: Mapped[int] = mapped_column(default=60)
     start_at: Mapped[datetime]
+    #: IANA name; plots and the dashboard show times in it (stored times are UTC)
+    timezone: Mapped[str] = mapped_column(String(64), default="UTC", server_default="UTC")
     enrollment_key_hash: Mapped[str] = mapped_column(String(64), unique=True)
     cap_delta_max: Mapped[float | None]
     cap_method: Mapped[str | None] = mapped_column(String(20))

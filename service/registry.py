@@ -47,6 +47,7 @@ def community_read(session: Session, c: Community) -> CommunityRead:
         price_cap=c.price_cap,
         interval_minutes=c.interval_minutes,
         start=c.start_at,
+        timezone=c.timezone,
         created_at=c.created_at,
         agent_count=repo.count_agents(session, c.id),
         cap=cap,
@@ -81,6 +82,7 @@ def create_community(
             price_cap=body.price_cap,
             interval_minutes=body.interval_minutes,
             start_at=start,
+            timezone=body.timezone,
             enrollment_key_hash=hash_token(key),
         ),
     )

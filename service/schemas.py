@@ -10,8 +10,9 @@ from __future__ import annotations
 
 from datetime import datetime
 from typing import Annotated, Any, Literal
+from zoneinfo import ZoneInfo, ZoneInfoNotFoundError
 
-from pydantic import AwareDatetime, BaseModel, BeforeValidator, ConfigDict, Field, model_validator
+from pydantic import AfterValidator, AwareDatetime, BaseModel, BeforeValidator, ConfigDict, Field, model_validator
 
 FiniteFloat = Annotated[float, Field(strict=True, allow_inf_nan=False)]
 PositiveFloat = Annotated[float, Field(strict=True, allow_inf_nan=False, gt=0)]
@@ -29,6 +30,20 @@ def _iso_text(value: Any) -> Any:
     if not isinstance(value, str | datetime):
         raise ValueError("must be an ISO 8601 date-time string with an offset, e.g. 2025-06-01T00:00:00Z")
     return value
+
+
+def _iana_zone(value: Any) -> Any:
+    """An IANA time-zone name that this machine's tz database knows."""
+    if not isinstance(value, str):
+        raise ValueError("must be an IANA time-zone name such as Europe/Berlin or UTC")
+    try:
+        ZoneInfo(value)
+    except (ZoneInfoNotFoundError, ValueError):
+        raise ValueError(f"unknown time zone {value!r}; use an IANA name such as Australia/Sydney or UTC") from None
+    return value
+
+
+TimeZoneName = Annotated[str, Field(min_length=1, max_length=64), AfterValidator(_iana_zone)]
 
 
 class _Request(BaseModel):
@@ -50,6 +65,10 @@ class CommunityCreate(_Request):
     start: Annotated[AwareDatetime, BeforeValidator(_iso_text)] | None = Field(
         default=None, description="ISO 8601 with offset; default: the current hour"
     )
+    timezone: TimeZoneName = Field(
+        default="UTC",
+        description="IANA time zone of the community (e.g. Australia/Sydney): plots and the dashboard show local time",
+    )
 
 
 class CapRead(BaseModel):
@@ -70,6 +89,7 @@ class CommunityRead(BaseModel):
     price_cap: float = Field(description="λ†, the affordability threshold, currency/kWh")
     interval_minutes: int = Field(description="length of one interval, minutes")
     start: datetime = Field(description="start of interval 0, UTC")
+    timezone: str = Field(description="IANA time zone the plots and the dashboard show local time in")
     created_at: datetime
     agent_count: int
     cap: CapRead | None = Field(description="the shaping cap, once the admin computed one")

@@ -2,8 +2,9 @@
 
 Functions take a Session and the caller's :class:`~service.auth.Principal` and apply the
 same visibility as ``GET /clearings/{id}``: the admin sees every agent, an agent sees the
-community's prices and its own schedule only.  Rendering is CPU work: routes call these
-from sync handlers (FastAPI runs them on its thread pool), never on the event loop.
+community's prices and its own schedule only.  Times are shown in the community's time
+zone unless the caller names another.  Rendering is CPU work: routes call these on a
+worker thread (``Caller.read``), never on the event loop.
 """
 
 from __future__ import annotations
@@ -39,15 +40,26 @@ def _succeeded(run: RunRead) -> RunRead:
     return run
 
 
+def _zone_of(session: Session, run: RunRead, tz: str | None) -> tzinfo:
+    """``tz`` when given, else the run's community's time zone."""
+    if tz is not None:
+        return time_zone(tz)
+    c = repo.get_community(session, run.community_id)
+    return time_zone(c.timezone if c is not None else "UTC")
+
+
 def _times(run: RunRead, tz: tzinfo) -> list[datetime]:
     assert run.intervals is not None
     return [i.start.astimezone(tz) for i in run.intervals]
 
 
-def prices_plot(session: Session, p: Principal, run_id: int, fmt: str, tz: str = "UTC") -> bytes:
-    """λ*_t over the interval start times in ``tz``, λ† dashed, binding intervals shaded."""
-    zone = time_zone(tz)
+def prices_plot(session: Session, p: Principal, run_id: int, fmt: str, tz: str | None = None) -> bytes:
+    """λ*_t over the interval start times in ``tz`` (default: the community's time zone), λ†
+    dashed, binding intervals shaded."""
+    if tz is not None:
+        time_zone(tz)  # a bad tz is a 422 before anything else
     run = _succeeded(jobs.read_run(session, p, run_id))
+    zone = _zone_of(session, run, tz)
     assert run.intervals is not None and run.prices is not None
     fig = plots.price_figure(
         run.prices,
@@ -59,10 +71,13 @@ def prices_plot(session: Session, p: Principal, run_id: int, fmt: str, tz: str =
     return plots.render(fig, fmt)
 
 
-def schedule_plot(session: Session, p: Principal, run_id: int, fmt: str, tz: str = "UTC") -> bytes:
-    """Each visible agent's energy use h_i(t) and trade e_i(t) (an agent sees only its own)."""
-    zone = time_zone(tz)
+def schedule_plot(session: Session, p: Principal, run_id: int, fmt: str, tz: str | None = None) -> bytes:
+    """Each visible agent's energy use h_i(t) and trade e_i(t) (an agent sees only its own),
+    over the interval start times in ``tz`` (default: the community's time zone)."""
+    if tz is not None:
+        time_zone(tz)
     run = _succeeded(jobs.read_run(session, p, run_id))
+    zone = _zone_of(session, run, tz)
     data = {a.name: {"h": a.resource_use, "e": a.trades} for a in run.agents or []}
     return plots.render(plots.schedule_figure(data, times=_times(run, zone)), fmt)
 

@@ -22,9 +22,9 @@ PROBLEM: dict[str, Any] = {"content": {MEDIA_TYPE: {}}}
 CACHE = {"Cache-Control": "private, max-age=3600"}
 
 TimeZone = Annotated[
-    str,
+    str | None,
     Query(
-        description="IANA time zone of the time axis, e.g. the community's local `Europe/Berlin` (default UTC)",
+        description="IANA time zone of the time axis, e.g. `Europe/Berlin` (default: the community's time zone)",
         examples=["Europe/Berlin"],
         max_length=64,
     ),
@@ -50,7 +50,7 @@ _PRICES = "λ*_t (currency/kWh) over the interval start times, λ† dashed, bin
     response_class=Response,
     responses=_image("svg", description=_PRICES),
 )
-async def prices_svg(run_id: int, caller: CallerDep, tz: TimeZone = "UTC") -> Response:
+async def prices_svg(run_id: int, caller: CallerDep, tz: TimeZone = None) -> Response:
     body = await caller.read(lambda s, p: views.prices_plot(s, p, run_id, "svg", tz))
     return Response(body, media_type=plots.media_type("svg"), headers=CACHE)
 
@@ -61,7 +61,7 @@ async def prices_svg(run_id: int, caller: CallerDep, tz: TimeZone = "UTC") -> Re
     response_class=Response,
     responses=_image("png", description=_PRICES),
 )
-async def prices_png(run_id: int, caller: CallerDep, tz: TimeZone = "UTC") -> Response:
+async def prices_png(run_id: int, caller: CallerDep, tz: TimeZone = None) -> Response:
     body = await caller.read(lambda s, p: views.prices_plot(s, p, run_id, "png", tz))
     return Response(body, media_type=plots.media_type("png"), headers=CACHE)
 
@@ -72,6 +72,6 @@ async def prices_png(run_id: int, caller: CallerDep, tz: TimeZone = "UTC") -> Re
     response_class=Response,
     responses=_image("svg", description="h_i(t) and e_i(t), kWh per interval, one line per visible agent"),
 )
-async def schedule_svg(run_id: int, caller: CallerDep, tz: TimeZone = "UTC") -> Response:
+async def schedule_svg(run_id: int, caller: CallerDep, tz: TimeZone = None) -> Response:
     body = await caller.read(lambda s, p: views.schedule_plot(s, p, run_id, "svg", tz))
     return Response(body, media_type=plots.media_type("svg"), headers=CACHE)

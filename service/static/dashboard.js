@@ -13,7 +13,8 @@
   const cid = Number(document.body.dataset.communityId);
   const KEY = `microclear.token.${cid}`;
   const REFRESH_MS = 2000;
-  const tz = Intl.DateTimeFormat().resolvedOptions().timeZone || "UTC";
+  // times are shown in the community's time zone once its data has loaded (the viewer's before)
+  let tz = Intl.DateTimeFormat().resolvedOptions().timeZone || "UTC";
   const $ = (id) => document.getElementById(id);
   let token = null;
   let timer = null;
@@ -220,6 +221,11 @@
     $("board").hidden = false;
     $("forget").hidden = false;
     const c = data.community;
+    if (c.timezone && c.timezone !== tz) {
+      tz = c.timezone;
+      $("tz").textContent = tz;
+      shownRun = null; // redraw the plot in the community's zone
+    }
     $("community-name").textContent = `${c.name} (community ${c.id})`;
     const who = data.viewer.role === "admin" ? "admin" : `agent ${data.viewer.agent_id}`;
     $("summary").textContent = `${c.horizon} intervals of ${c.interval_minutes} min from ${when(c.start)}; threshold λ† = ${c.price_cap}; ${c.agent_count} agents; signed in as ${who}.`;

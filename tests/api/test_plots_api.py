@@ -88,6 +88,30 @@ def test_prices_plot_in_the_community_local_time_zone(client: AppClient, figures
     assert_problem(client.get(f"/clearings/{run['id']}/prices.svg", params={"tz": "Mars/Olympus"}), 422, "validation")
 
 
+def test_plots_default_to_the_community_time_zone(client: AppClient, figures: list[Figure]) -> None:
+    c, run = _cleared(client, timezone="Australia/Sydney")
+    assert client.get(f"/communities/{c.id}").json()["timezone"] == "Australia/Sydney"
+    sydney = ZoneInfo("Australia/Sydney")
+    for path in (f"/clearings/{run['id']}/prices.svg", f"/clearings/{run['id']}/schedule.svg"):
+        figures.clear()
+        assert client.get(path, token=c.tokens["b1"]).status_code == 200
+        ax = figures[0].axes[-1]  # the bottom axis carries the time labels
+        assert ax.xaxis.get_major_formatter()._tz == sydney  # type: ignore[attr-defined]
+        assert "Australia/Sydney" in ax.get_xlabel()
+    figures.clear()
+    assert client.get(f"/clearings/{run['id']}/prices.svg", params={"tz": "UTC"}).status_code == 200
+    xs = list(_line(figures[0], "prices").get_xdata())
+    assert xs[0].utcoffset() == timedelta(0) and "UTC" in figures[0].axes[0].get_xlabel()
+
+
+def test_community_time_zone_must_be_an_iana_name(client: AppClient) -> None:
+    base = {"name": "tz", "horizon": 6, "price_cap": 20.0}
+    for bad in ("Mars/Olympus", "", 5, "../../etc/passwd"):
+        problem = assert_problem(client.post("/communities", json={**base, "timezone": bad}), 422, "validation")
+        assert any(e["loc"][-1] == "timezone" or "timezone" in str(e["loc"]) for e in problem["errors"]), problem
+    assert client.post("/communities", json=base).json()["timezone"] == "UTC"
+
+
 def test_schedule_svg_admin_sees_every_agent_an_agent_only_itself(client: AppClient, figures: list[Figure]) -> None:
     c, run = _cleared(client)
     r = client.get(f"/clearings/{run['id']}/schedule.svg")

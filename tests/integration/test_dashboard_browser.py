@@ -66,7 +66,13 @@ def browser() -> Iterator[Any]:
 def _paper(c: httpx.Client) -> tuple[int, dict[str, tuple[int, str]]]:
     r = c.post(
         "/communities",
-        json={"name": "paper", "horizon": 6, "price_cap": 20, "start": "2025-06-01T00:00:00Z"},
+        json={
+            "name": "paper",
+            "horizon": 6,
+            "price_cap": 20,
+            "start": "2025-06-01T00:00:00Z",
+            "timezone": "Australia/Sydney",
+        },
     )
     cid, key = r.json()["id"], r.json()["enrollment_key"]
     agents = {}
@@ -131,6 +137,9 @@ def test_dashboard_shows_the_run_and_updates_when_a_new_run_finishes(server: Ser
         _until(lambda: page.locator("#price-plot").evaluate("img => img.naturalWidth") > 0)
         assert page.locator("#agents-table tbody tr").count() == 3  # the admin sees every agent and forecast
         assert "signed in as admin" in page.locator("#summary").inner_text()
+        # times in the community's zone, whatever the browser's: 00:00 UTC is 10:00 in Sydney
+        assert page.locator("#tz").inner_text() == "Australia/Sydney"
+        assert "10:00" in page.locator("#prices-table tbody tr").first.inner_text()
 
         # a new run (a different q for b1, so different prices) appears without a reload
         aid = agents["b1"][0]

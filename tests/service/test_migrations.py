@@ -78,3 +78,54 @@ def test_migration_0004_moves_building_records_out_of_q_matrix(tmp_path: Path) -
             assert '"cop": 3.0' in conn.execute(text("SELECT q_matrix FROM agent WHERE id = 1")).scalar_one()
     finally:
         engine.dispose()
+
+
+def test_migration_downgrade_and_upgrade_keep_every_child_row(tmp_path: Path) -> None:
+    """Batch rebuilds of community / agent (0005, 0004 downgrades) must not cascade-delete
+    agents and forecasts; an existing community reads back in UTC after 0005."""
+    from sqlalchemy import text
+
+    url = f"sqlite:///{tmp_path / 'k.sqlite3'}"
+    engine = db.make_engine(url)
+    try:
+        db.upgrade(url, "0004")
+        with engine.begin() as conn:
+            conn.execute(
+                text(
+                    "INSERT INTO community (id, name, horizon, price_cap, interval_minutes, start_at, "
+                    "enrollment_key_hash, created_at) VALUES (1, 'c', 2, 1.0, 60, '2026-01-01', 'k', '2026-01-01')"
+                )
+            )
+            conn.execute(
+                text(
+                    "INSERT INTO agent (id, community_id, name, a_matrix, b_matrix, h_matrix, r_matrix, x0, q, "
+                    "token_hash, created_at, updated_at) VALUES (1, 1, 'a', '[[1]]', '[[1]]', '[[1]]', '[[1]]', "
+                    "'[0]', 0.1, 'h', '2026-01-01', '2026-01-01')"
+                )
+            )
+            conn.execute(
+                text(
+                    "INSERT INTO forecast (id, agent_id, version, supply_kwh, created_at) "
+                    "VALUES (1, 1, 1, '[1.0, 2.0]', '2026-01-01')"
+                )
+            )
+
+        def counts() -> tuple[int, int, int]:
+            with engine.connect() as conn:
+                return tuple(  # type: ignore[return-value]
+                    conn.execute(text(f"SELECT count(*) FROM {t}")).scalar_one()
+                    for t in ("community", "agent", "forecast")
+                )
+
+        db.upgrade(url)
+        with engine.connect() as conn:
+            assert conn.execute(text("SELECT timezone FROM community")).scalar_one() == "UTC"
+        assert counts() == (1, 1, 1)
+        db.downgrade(url, "0003")
+        assert counts() == (1, 1, 1)
+        db.upgrade(url)
+        assert counts() == (1, 1, 1)
+        with engine.connect() as conn:
+            assert conn.exec_driver_sql("PRAGMA foreign_keys").scalar() == 1  # the app's connections keep them on
+    finally:
+        engine.dispose()
