@@ -40,10 +40,8 @@ def _succeeded(run: RunRead) -> RunRead:
     return run
 
 
-def _zone_of(session: Session, run: RunRead, tz: str | None) -> tzinfo:
-    """``tz`` when given, else the run's community's time zone."""
-    if tz is not None:
-        return time_zone(tz)
+def _community_zone(session: Session, run: RunRead) -> tzinfo:
+    """The time zone of the run's community."""
     c = repo.get_community(session, run.community_id)
     return time_zone(c.timezone if c is not None else "UTC")
 
@@ -56,10 +54,9 @@ def _times(run: RunRead, tz: tzinfo) -> list[datetime]:
 def prices_plot(session: Session, p: Principal, run_id: int, fmt: str, tz: str | None = None) -> bytes:
     """λ*_t over the interval start times in ``tz`` (default: the community's time zone), λ†
     dashed, binding intervals shaded."""
-    if tz is not None:
-        time_zone(tz)  # a bad tz is a 422 before anything else
+    chosen = time_zone(tz) if tz is not None else None  # a bad tz is a 422 before anything else
     run = _succeeded(jobs.read_run(session, p, run_id))
-    zone = _zone_of(session, run, tz)
+    zone = chosen or _community_zone(session, run)
     assert run.intervals is not None and run.prices is not None
     fig = plots.price_figure(
         run.prices,
@@ -74,10 +71,9 @@ def prices_plot(session: Session, p: Principal, run_id: int, fmt: str, tz: str |
 def schedule_plot(session: Session, p: Principal, run_id: int, fmt: str, tz: str | None = None) -> bytes:
     """Each visible agent's energy use h_i(t) and trade e_i(t) (an agent sees only its own),
     over the interval start times in ``tz`` (default: the community's time zone)."""
-    if tz is not None:
-        time_zone(tz)
+    chosen = time_zone(tz) if tz is not None else None  # a bad tz is a 422 before anything else
     run = _succeeded(jobs.read_run(session, p, run_id))
-    zone = _zone_of(session, run, tz)
+    zone = chosen or _community_zone(session, run)
     data = {a.name: {"h": a.resource_use, "e": a.trades} for a in run.agents or []}
     return plots.render(plots.schedule_figure(data, times=_times(run, zone)), fmt)
 
