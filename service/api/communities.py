@@ -102,8 +102,10 @@ async def list_clearings(
     ] = None,
 ) -> list[RunRead]:
     """The runs, newest first; follow the ``Link`` header (``rel="next"``) for older ones."""
-    runs = await caller.read(lambda s, p: jobs.list_runs(s, p, community_id, limit=limit, before=before))
-    if len(runs) == limit:
+    # one run more than asked for says whether an older page exists
+    runs = await caller.read(lambda s, p: jobs.list_runs(s, p, community_id, limit=limit + 1, before=before))
+    if len(runs) > limit:
+        runs = runs[:limit]
         nxt = f"/communities/{community_id}/clearings?limit={limit}&before={runs[-1].id}"
         response.headers["Link"] = f'<{nxt}>; rel="next"'
     return runs

@@ -193,6 +193,8 @@ def test_runs_are_listed_a_page_at_a_time_following_the_link(client: AppClient) 
         link = page.headers.get("link")
         url = link.split(">", 1)[0].lstrip("<") if link else ""
     assert seen == ids[::-1]
+    last = client.get(f"/communities/{c.id}/clearings?limit=5")
+    assert len(last.json()) == 5 and "link" not in last.headers  # no empty page to follow
     assert_problem(client.get(f"/communities/{c.id}/clearings?limit=0"), 422, "validation")
     assert_problem(client.get(f"/communities/{c.id}/clearings?limit=501"), 422, "validation")
 
