@@ -35,19 +35,9 @@ WRITE_LOCK = "microclear.sqlite_write_lock"
 #: the key of how long a writer waits for that lock (the busy timeout), in seconds
 WRITE_LOCK_TIMEOUT = "microclear.sqlite_write_lock_timeout"
 
-_busy_timeouts: weakref.WeakKeyDictionary[Engine, float] = weakref.WeakKeyDictionary()
-
-# one writer lock per SQLite engine (weak: an engine that is disposed of takes its lock along)
-_writer_locks: weakref.WeakKeyDictionary[Engine, threading.RLock] = weakref.WeakKeyDictionary()
-_writer_locks_guard = threading.Lock()
-
-
-def _writer_lock(engine: Engine) -> threading.RLock:
-    with _writer_locks_guard:
-        lock = _writer_locks.get(engine)
-        if lock is None:
-            lock = _writer_locks[engine] = threading.RLock()
-        return lock
+# each SQLite engine of :func:`make_engine`: its in-process writer lock and busy timeout (s)
+# (weak: an engine that is garbage-collected takes its lock along)
+_writers: weakref.WeakKeyDictionary[Engine, tuple[threading.RLock, float]] = weakref.WeakKeyDictionary()
 
 
 def _sqlite_connect(busy_timeout_ms: int, foreign_keys: bool) -> Any:
@@ -93,7 +83,7 @@ def make_engine(
         )
         event.listen(engine, "connect", _sqlite_connect(busy_timeout_ms, foreign_keys))
         event.listen(engine, "begin", _sqlite_begin)
-        _busy_timeouts[engine] = max(busy_timeout_ms, 1) / 1000.0
+        _writers[engine] = (threading.RLock(), max(busy_timeout_ms, 1) / 1000.0)
         return engine
     extra: dict[str, Any] = {} if pool_size is None else {"pool_size": pool_size, "max_overflow": pool_size}
     return create_engine(url, pool_pre_ping=True, **extra)
@@ -104,7 +94,8 @@ def make_session_factory(engine: Engine, *, write: bool = True) -> SessionFactor
     its units of work queue on the engine's in-process writer lock."""
     if not (write and is_sqlite(engine)):
         return sessionmaker(bind=engine, expire_on_commit=False, autoflush=True)
-    info = {WRITE_LOCK: _writer_lock(engine), WRITE_LOCK_TIMEOUT: _busy_timeouts.get(engine, 30.0)}
+    writer = _writers.get(engine)
+    info = {WRITE_LOCK: writer[0], WRITE_LOCK_TIMEOUT: writer[1]} if writer is not None else {}
     bind = engine.execution_options(sqlite_begin="IMMEDIATE")
     return sessionmaker(bind=bind, expire_on_commit=False, autoflush=True, info=info)
 
