@@ -15,6 +15,7 @@ everything the solve needs is frozen into plain values first.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 import socket
@@ -25,6 +26,8 @@ from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from typing import Any, Protocol
+
+from sqlalchemy.orm import Session
 
 import solver
 
@@ -44,6 +47,14 @@ class JobObserver(Protocol):
     def job_finished(self, kind: str, status: str, seconds: float) -> None: ...
 
     def solver_iterations(self, kind: str, iterations: int) -> None: ...
+
+
+@dataclass(frozen=True)
+class _Opened:
+    """A clearing run marked running: its frozen inputs and the cap in force."""
+
+    inputs: dict[str, Any]
+    cap: dict[str, Any] | None
 
 
 @dataclass
@@ -219,6 +230,12 @@ class Worker:
             assert job.lease_token is not None
             job_id, kind, payload, attempts = job.id, job.kind, dict(job.payload), job.attempts
             lease = Lease(job_id, job.lease_token)
+            opened: _Opened | None = None
+            if kind == "clear" and attempts <= self.settings.max_attempts:
+                # start the run in the claim's transaction: one write fewer per clearing
+                # (a run that is gone fails the job below, through the fenced path)
+                with contextlib.suppress(LookupError):
+                    opened = self._open_run(session, job_id, int(payload["clearing_run_id"]))
         log.info("job %d (%s) claimed by %s (attempt %d)", job_id, kind, name or self.id, attempts)
         with self._held_lock:
             self._held[job_id] = lease
@@ -238,7 +255,7 @@ class Worker:
                     run_id=int(run_id) if run_id is not None else None,
                 )
             elif kind == "clear":
-                outcome = self.execute_clear(lease, int(payload["clearing_run_id"]))
+                outcome = self.execute_clear(lease, int(payload["clearing_run_id"]), opened=opened)
             elif kind == "delta_max":
                 outcome = self.execute_delta_max(lease, payload)
             else:
@@ -387,28 +404,40 @@ class Worker:
         log.info("job %d: δ_max = %.6g by %s", job_id, result.delta_max, result.method)
         return "succeeded"
 
-    def execute_clear(self, lease: Lease, run_id: int) -> str:
-        """Clear a run's frozen inputs; returns the job's outcome (``succeeded`` or ``failed``)."""
+    @staticmethod
+    def _open_run(session: Session, job_id: int, run_id: int) -> _Opened:
+        """Mark the run running; its frozen inputs and the community's current cap."""
+        run = repo.get_run(session, run_id)
+        if run is None:
+            raise LookupError(f"clearing run {run_id} is gone")
+        repo.mark_run(session, run, status="running", started_at=utcnow())
+        inputs = run.snapshot.get("inputs") or run.snapshot
+        community = repo.get_community(session, run.community_id)
+        cap: dict[str, Any] | None = None
+        if community is not None and community.cap_delta_max is not None and community.cap_method is not None:
+            cap = {
+                "delta_max": community.cap_delta_max,
+                "method": community.cap_method,
+                "fingerprint": community.cap_fingerprint,
+                "recomputed": False,
+            }
+        recorded = repo.shaping_for_job(session, job_id)
+        if recorded is not None and cap is not None and recorded.fingerprint == inputs["fingerprint"]:
+            # an earlier attempt of this job already recomputed the cap (its worker died after)
+            cap = {**cap, "recomputed": True}
+        return _Opened(inputs, cap)
+
+    def execute_clear(self, lease: Lease, run_id: int, *, opened: _Opened | None = None) -> str:
+        """Clear a run's frozen inputs; returns the job's outcome (``succeeded`` or ``failed``).
+
+        ``opened``: the run was already started in the transaction that claimed the job
+        (:meth:`run_once`); otherwise it is started here, fenced on the lease.
+        """
         job_id = lease.job_id
-        with self._fenced(lease) as session:
-            run = repo.get_run(session, run_id)
-            if run is None:
-                raise LookupError(f"clearing run {run_id} is gone")
-            repo.mark_run(session, run, status="running", started_at=utcnow())
-            inputs = run.snapshot.get("inputs") or run.snapshot
-            community = repo.get_community(session, run.community_id)
-            cap: dict[str, Any] | None = None
-            if community is not None and community.cap_delta_max is not None and community.cap_method is not None:
-                cap = {
-                    "delta_max": community.cap_delta_max,
-                    "method": community.cap_method,
-                    "fingerprint": community.cap_fingerprint,
-                    "recomputed": False,
-                }
-            recorded = repo.shaping_for_job(session, job_id)
-            if recorded is not None and cap is not None and recorded.fingerprint == inputs["fingerprint"]:
-                # an earlier attempt of this job already recomputed the cap (its worker died after)
-                cap = {**cap, "recomputed": True}
+        if opened is None:
+            with self._fenced(lease) as session:
+                opened = self._open_run(session, job_id, run_id)
+        inputs, cap = opened.inputs, opened.cap
         if cap is not None and cap["fingerprint"] != inputs["fingerprint"]:
             # the inputs the cap was computed from changed: recompute it with the method last used
             try:
