@@ -4,6 +4,7 @@
     .venv/bin/python bench/load.py --clients 20 --duration 60 --communities 4
     .venv/bin/python bench/load.py --url http://127.0.0.1:8000 --admin-token …   # an existing server
     .venv/bin/python bench/load.py --clients 200 --duration 10 --max-concurrent 32   # above capacity
+    .venv/bin/python bench/load.py --workers 1 --database-url postgresql+psycopg://postgres@127.0.0.1/load
 
 Each client loops (bounded by ``--duration`` and ``--max-requests``) over the communities:
 70 % reads (a community, an agent's forecast, the list of runs), 20 % forecast uploads
@@ -42,7 +43,13 @@ def _free_port() -> int:
 
 
 def start_server(
-    workdir: Path, token: str, extra_env: dict[str, str], *, workers: int = 0, log_level: str = "warning"
+    workdir: Path,
+    token: str,
+    extra_env: dict[str, str],
+    *,
+    workers: int = 0,
+    log_level: str = "warning",
+    database_url: str | None = None,
 ) -> tuple[list[subprocess.Popen[bytes]], str]:
     """``microclear serve`` on a free loopback port; with ``workers`` > 0 it runs ``--no-worker``
     and that many ``microclear worker`` processes run the jobs."""
@@ -50,7 +57,7 @@ def start_server(
     env = {k: v for k, v in os.environ.items() if not k.startswith("MICROCLEAR_")}
     env.update(
         {
-            "MICROCLEAR_DATABASE_URL": f"sqlite:///{workdir / 'load.sqlite3'}",
+            "MICROCLEAR_DATABASE_URL": database_url or f"sqlite:///{workdir / 'load.sqlite3'}",
             "MICROCLEAR_ADMIN_TOKEN": token,
             "MICROCLEAR_SOLVER_ENGINE": "newton",
             "PYTHONPATH": str(ROOT),
@@ -229,6 +236,10 @@ def main() -> int:
         default=0,
         help="run the API with --no-worker and this many `microclear worker` processes (default: embedded worker)",
     )
+    p.add_argument(
+        "--database-url",
+        help="the server's database (default: a fresh SQLite file); an empty PostgreSQL database is migrated",
+    )
     p.add_argument("--seed", type=int, default=6)
     args = p.parse_args()
     if args.url and not args.url.startswith(("http://127.0.0.1", "http://localhost", "http://[::1]")):
@@ -240,7 +251,9 @@ def main() -> int:
             extra = {"MICROCLEAR_RATE_LIMIT_PER_SECOND": "50", "MICROCLEAR_RATE_LIMIT_BURST": "100"}
             if args.max_concurrent:
                 extra["MICROCLEAR_MAX_CONCURRENT_REQUESTS"] = str(args.max_concurrent)
-            procs, url = start_server(Path(tmp), args.admin_token, extra, workers=args.workers)
+            procs, url = start_server(
+                Path(tmp), args.admin_token, extra, workers=args.workers, database_url=args.database_url
+            )
         try:
             communities = setup(url, args.admin_token, args.communities)
             return asyncio.run(run(args, url, communities))

@@ -91,6 +91,9 @@ def flush(session: Session) -> None:
 
 
 def add_forecast(session: Session, agent_id: int, supply_kwh: list[float]) -> Forecast:
+    """A new forecast version of the agent: the next version number, allocated under a row
+    lock on the agent (PostgreSQL; SQLite writers are serialised already)."""
+    session.execute(select(Agent.id).where(Agent.id == agent_id).with_for_update())
     latest = session.scalar(select(func.max(Forecast.version)).where(Forecast.agent_id == agent_id))
     forecast = Forecast(agent_id=agent_id, version=int(latest or 0) + 1, supply_kwh=supply_kwh)
     session.add(forecast)

@@ -65,3 +65,24 @@ def test_postgres_clear_paper_community(pg_url: str) -> None:
         assert [
             a["name"] for a in client.get(f"/clearings/{r.json()['id']}", token=c.tokens["b1"]).json()["agents"]
         ] == ["b1"]
+
+
+def test_postgres_concurrent_forecast_uploads_of_one_agent_get_consecutive_versions(pg_url: str) -> None:
+    """On PostgreSQL writers run concurrently: version numbers are allocated under a row lock
+    on the agent, so no upload meets a unique-constraint conflict."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    db.upgrade(pg_url)
+    app = create_app(Settings(database_url=pg_url, admin_token=SecretStr(ADMIN_TOKEN)))
+    with AppClient(app, token=ADMIN_TOKEN) as client:
+        c = paper_community(client)
+        path = f"/communities/{c.id}/agents/{c.agents['b1']}/forecast"
+
+        def put(i: int) -> int:
+            r = client.put(path, json={"supply_kwh": [1.0 + i / 100] * 6}, token=c.tokens["b1"])
+            assert r.status_code == 200, r.text
+            return int(r.json()["version"])
+
+        with ThreadPoolExecutor(max_workers=12) as pool:
+            versions = sorted(pool.map(put, range(24)))
+        assert versions == list(range(2, 26))  # version 1 came with the community
