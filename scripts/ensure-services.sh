@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Make sure the services the test suite talks to are there: PostgreSQL on 127.0.0.1:5432
-# (trust auth, database `test`) and, for the dashboard's browser test, Debian's chromium.
+# (trust auth, database `test`), for the dashboard's browser test Debian's chromium, and for
+# the README tour's test curl and jq.
 # Starts what is installed but stopped; installs from Debian's packages what is missing
 # (only as root). Never fails the build by itself: the tests say what they miss
 # (and fail under CI=true).
@@ -44,4 +45,7 @@ if [ ! -x /usr/bin/chromium ]; then
   log "chromium missing: installing chromium and chromium-driver"
   apt_install chromium chromium-driver || log "could not install chromium"
 fi
+for tool in curl jq; do
+  command -v "$tool" >/dev/null 2>&1 || { log "$tool missing: installing it"; apt_install "$tool" || log "could not install $tool"; }
+done
 exit 0

@@ -1,0 +1,86 @@
+"""The README's five-minute tour and curl tour, run as a user would: every ``sh`` block of
+those sections, in order, with bash, curl and jq, against ``microclear demo`` on a fresh
+database.  The tour promises its commands run as written; this holds it to that."""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import shutil
+import subprocess
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from .server import ROOT, Process, free_port, service_env
+from .test_demo import _serve_until_ready, _wait_for_curl
+
+ADMIN = "tour-admin-token"
+
+
+def _blocks(readme: str, start: str, end: str) -> list[str]:
+    section = readme[readme.index(start) : readme.index(end)]
+    return re.findall(r"```sh\n(.*?)```", section, re.S)
+
+
+def _documents(line: str) -> list[Any]:
+    """The JSON documents on one line of output (curl prints no newline after a body)."""
+    decoder, docs, i = json.JSONDecoder(), [], 0
+    while i < len(line):
+        doc, i = decoder.raw_decode(line, i)
+        docs.append(doc)
+        while i < len(line) and line[i].isspace():
+            i += 1
+    return docs
+
+
+def test_readme_tour_runs_as_written(tmp_path: Path) -> None:
+    missing = [t for t in ("bash", "curl", "jq") if shutil.which(t) is None]
+    if missing:
+        if os.environ.get("CI") == "true":
+            pytest.fail(f"the README tour needs {', '.join(missing)} (scripts/ensure-services.sh installs them)")
+        pytest.skip(f"missing {', '.join(missing)}")
+    readme = (ROOT / "README.md").read_text(encoding="utf-8")
+    tour = _blocks(readme, "### 1. Start", "### Who may see what")
+    api = _blocks(readme, "### API tour (curl)", "### Scaling out")
+    assert "make demo" in tour[0] and len(tour) >= 8 and len(api) == 1
+
+    port = free_port()
+    env = service_env(tmp_path / "microclear.sqlite3", ADMIN)
+    proc = Process(
+        ["demo", "--port", str(port), "--log-level", "warning"], env=env, cwd=tmp_path, log=tmp_path / "d.log"
+    )
+    try:
+        _wait_for_curl(proc)
+        _serve_until_ready(f"http://127.0.0.1:{port}", proc)
+        b1 = re.search(r"agent b1 token: (\S+)", proc.output())
+        assert b1 is not None, proc.output()
+        script = "\n".join(["set -euo pipefail", *tour[1:], f"MICROCLEAR_ADMIN_TOKEN={ADMIN}", *api]).replace(
+            "http://127.0.0.1:8000", f"http://127.0.0.1:{port}"
+        )
+        script = script.replace('B1="Authorization: Bearer …"', f'B1="Authorization: Bearer {b1.group(1)}"')
+        run = subprocess.run(
+            ["bash", "-c", script], cwd=tmp_path, capture_output=True, text=True, timeout=300, env=os.environ.copy()
+        )
+        assert run.returncode == 0, run.stdout + run.stderr
+        out = run.stdout
+    finally:
+        proc.stop()
+
+    # what the README shows, in the order it shows it
+    docs = [doc for ln in out.splitlines() if ln.startswith(("{", "[")) for doc in _documents(ln)]
+    lines = [d for d in docs if isinstance(d, dict)]
+    tour_run = next(x for x in lines if x.get("agents") == ["h02"])
+    assert tour_run["status"] == "succeeded" and tour_run["within_cap"] is True
+    assert tour_run["prices"] == [0.1796, 0.1318, 0.0965, 0.0686, 0.0469, 0.0278]
+    caps = [x for x in lines if x.get("method") == "bisection" and "delta_max" in x]
+    assert caps[0]["delta_max"] == pytest.approx(0.192184716463089, rel=1e-9)
+    assert caps[-1]["delta_max"] == pytest.approx(0.0240151, abs=5e-8)  # the paper's community
+    refused = [x for x in lines if x.get("status") == 422]
+    assert len(refused) == 2 and all(x["type"].endswith("/cap-exceeded") for x in refused)
+    paper = next(x for x in lines if x.get("agents") == ["b1"])
+    assert paper["argmax_t"] == 3 and paper["prices"] == [9.64, 18.4, 12.12, 19.99, 5.48, 2.68]
+    assert {"same": True, "max_abs_difference": 0} in lines
+    assert "200 image/svg+xml" in out and "event: end" in out
