@@ -5,12 +5,13 @@ from __future__ import annotations
 from typing import Any
 
 from fastapi import APIRouter, Response
+from sqlalchemy.orm import Session
 
 from .. import jobs
-from ..auth import Principal, authenticate
+from ..auth import Principal
 from ..problems import MEDIA_TYPE, ProblemError
 from ..schemas import DeltaMaxRequest, JobRead, ShapingRead
-from .deps import CallerDep, RuntimeDep, TokenDep
+from .deps import CallerDep
 
 router = APIRouter(tags=["admin"])
 
@@ -23,12 +24,12 @@ PROBLEM: dict[str, Any] = {"content": {MEDIA_TYPE: {}}}
     responses={202: {"model": JobRead, "description": "queued; poll the Location"}, 409: PROBLEM, 422: PROBLEM},
 )
 async def compute_delta_max(
-    community_id: int, runtime: RuntimeDep, token: TokenDep, response: Response, body: DeltaMaxRequest | None = None
+    community_id: int, caller: CallerDep, response: Response, body: DeltaMaxRequest | None = None
 ) -> ShapingRead | JobRead:
     request = body or DeltaMaxRequest()
+    runtime = caller.runtime
 
-    def submit(session: Any) -> tuple[Principal, int]:
-        p = authenticate(session, token, runtime.admin_token)
+    def submit(session: Session, p: Principal) -> tuple[Principal, int]:
         return p, jobs.submit_delta_max(
             session,
             p,
@@ -38,7 +39,7 @@ async def compute_delta_max(
             max_steps=runtime.settings.max_bisection_steps,
         )
 
-    principal, job_id = await runtime.run(submit)
+    principal, job_id = await caller.write(submit)
     runtime.wake_worker()
     done = await runtime.wait_for_job(job_id) if request.wait else False
     if not done:

@@ -5,13 +5,14 @@ from __future__ import annotations
 from typing import Any
 
 from fastapi import APIRouter, Response
+from sqlalchemy.orm import Session
 from starlette.concurrency import run_in_threadpool
 
 from .. import jobs
-from ..auth import authenticate
+from ..auth import Principal
 from ..problems import MEDIA_TYPE, ProblemError
 from ..schemas import ClearRequest, ReplayRead, RunRead
-from .deps import CallerDep, RuntimeDep, TokenDep
+from .deps import CallerDep
 
 router = APIRouter(tags=["clearing"])
 
@@ -28,7 +29,7 @@ PROBLEM: dict[str, Any] = {"content": {MEDIA_TYPE: {}}}
         503: PROBLEM,
     },
 )
-async def clear(body: ClearRequest, runtime: RuntimeDep, token: TokenDep, response: Response) -> RunRead:
+async def clear(body: ClearRequest, caller: CallerDep, response: Response) -> RunRead:
     """Queue a clearing with every agent's latest forecast; by default wait for it (200).
 
     With ``"wait": false`` (or when the run takes longer than the wait timeout) answer 202
@@ -36,11 +37,12 @@ async def clear(body: ClearRequest, runtime: RuntimeDep, token: TokenDep, respon
     (409 / 422 / 503) and the run's id.
     """
 
-    def submit(session: Any) -> tuple[Any, int, int]:
-        p = authenticate(session, token, runtime.admin_token)
+    runtime = caller.runtime
+
+    def submit(session: Session, p: Principal) -> tuple[Principal, int, int]:
         return (p, *jobs.submit_clear(session, p, body.community_id, max_queued=runtime.settings.max_queued_jobs))
 
-    principal, run_id, job_id = await runtime.run(submit)
+    principal, run_id, job_id = await caller.write(submit)
     runtime.wake_worker()
     location = f"/clearings/{run_id}"
     done = await runtime.wait_for_job(job_id) if body.wait else False
@@ -74,9 +76,6 @@ async def get_snapshot(run_id: int, caller: CallerDep) -> dict[str, Any]:
 
 
 @router.get("/clearings/{run_id}/replay", summary="Re-solve a run from its snapshot alone and compare (admin)")
-async def replay(run_id: int, runtime: RuntimeDep, token: TokenDep) -> ReplayRead:
-    def frozen(session: Any) -> tuple[int, str, dict[str, Any], list[float]]:
-        return jobs.replay_run(session, authenticate(session, token, runtime.admin_token), run_id)
-
-    values = await runtime.run_read(frozen)
+async def replay(run_id: int, caller: CallerDep) -> ReplayRead:
+    values = await caller.read(lambda s, p: jobs.replay_run(s, p, run_id))
     return await run_in_threadpool(jobs.replay_read, *values)

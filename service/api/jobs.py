@@ -12,10 +12,9 @@ from fastapi import APIRouter, Request
 from fastapi.responses import StreamingResponse
 
 from .. import jobs
-from ..auth import authenticate
 from ..problems import MEDIA_TYPE
 from ..schemas import JobRead
-from .deps import CallerDep, RuntimeDep, TokenDep
+from .deps import CallerDep
 
 router = APIRouter(tags=["jobs"])
 
@@ -98,11 +97,11 @@ async def job_events(request: Request, runtime: Any, job_id: int, first: JobRead
         404: PROBLEM,
     },
 )
-async def stream_job(job_id: int, request: Request, runtime: RuntimeDep, token: TokenDep) -> StreamingResponse:
+async def stream_job(job_id: int, request: Request, caller: CallerDep) -> StreamingResponse:
     # authorise (401 / 403 / 404 as for GET /jobs/{id}) before the stream starts
-    first = await runtime.run_read(lambda s: jobs.read_job(s, authenticate(s, token, runtime.admin_token), job_id))
+    first = await caller.read(lambda s, p: jobs.read_job(s, p, job_id))
     return StreamingResponse(
-        job_events(request, runtime, job_id, first),
+        job_events(request, caller.runtime, job_id, first),
         media_type="text/event-stream",
         headers={"Cache-Control": "no-cache", "X-Accel-Buffering": "no"},
     )
