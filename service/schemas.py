@@ -32,10 +32,8 @@ def _iso_text(value: Any) -> Any:
     return value
 
 
-def _iana_zone(value: Any) -> Any:
+def _iana_zone(value: str) -> str:
     """An IANA time-zone name that this machine's tz database knows."""
-    if not isinstance(value, str):
-        raise ValueError("must be an IANA time-zone name such as Europe/Berlin or UTC")
     try:
         ZoneInfo(value)
     except (ZoneInfoNotFoundError, ValueError):
