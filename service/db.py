@@ -31,9 +31,8 @@ MIGRATIONS_DIR = Path(__file__).resolve().parent.parent / "migrations"
 SessionFactory = sessionmaker[Session]
 
 #: the key, in a write session factory's ``info``, of its engine's in-process writer lock
-WRITE_LOCK = "microclear.sqlite_write_lock"
-#: the key of how long a writer waits for that lock (the busy timeout), in seconds
-WRITE_LOCK_TIMEOUT = "microclear.sqlite_write_lock_timeout"
+#: and how long a writer waits for it (the busy timeout, seconds)
+WRITE_LOCK = "microclear.sqlite_writer"
 
 # each SQLite engine of :func:`make_engine`: its in-process writer lock and busy timeout (s)
 # (weak: an engine that is garbage-collected takes its lock along)
@@ -95,7 +94,7 @@ def make_session_factory(engine: Engine, *, write: bool = True) -> SessionFactor
     if not (write and is_sqlite(engine)):
         return sessionmaker(bind=engine, expire_on_commit=False, autoflush=True)
     writer = _writers.get(engine)
-    info = {WRITE_LOCK: writer[0], WRITE_LOCK_TIMEOUT: writer[1]} if writer is not None else {}
+    info = {WRITE_LOCK: writer} if writer is not None else {}
     bind = engine.execution_options(sqlite_begin="IMMEDIATE")
     return sessionmaker(bind=bind, expire_on_commit=False, autoflush=True, info=info)
 
@@ -107,9 +106,9 @@ def unit_of_work(factory: SessionFactory) -> Iterator[Session]:
     A SQLite writer first takes its engine's in-process writer lock (waiting at most the
     busy timeout, then ``database is locked`` as SQLite itself would say).
     """
-    info = factory.kw.get("info") or {}
-    lock: threading.RLock | None = info.get(WRITE_LOCK)
-    if lock is not None and not lock.acquire(timeout=float(info.get(WRITE_LOCK_TIMEOUT, 30.0))):
+    writer: tuple[threading.RLock, float] | None = (factory.kw.get("info") or {}).get(WRITE_LOCK)
+    lock = writer[0] if writer is not None else None
+    if writer is not None and not writer[0].acquire(timeout=writer[1]):
         raise OperationalError("BEGIN IMMEDIATE", None, Exception("database is locked (in-process writer queue)"))
     try:
         with factory() as session:

@@ -10,7 +10,7 @@ worker thread (``Caller.read``), never on the event loop.
 from __future__ import annotations
 
 from datetime import datetime, tzinfo
-from zoneinfo import ZoneInfo, ZoneInfoNotFoundError
+from zoneinfo import ZoneInfo
 
 from sqlalchemy.orm import Session
 
@@ -24,16 +24,6 @@ from .schemas import DashboardAgent, DashboardRead, RunRead, RunSummary, Viewer
 RECENT_RUNS = 10
 
 
-def time_zone(name: str) -> tzinfo:
-    """An IANA time zone (``Europe/Berlin``, ``UTC``), or a 422 naming the parameter."""
-    try:
-        return ZoneInfo(name)
-    except (ZoneInfoNotFoundError, ValueError):
-        raise ProblemError(
-            422, "validation", f"tz: unknown time zone {name!r}; use an IANA name such as Europe/Berlin or UTC"
-        ) from None
-
-
 def _succeeded(run: RunRead) -> RunRead:
     if run.status != "succeeded" or run.intervals is None:
         raise ProblemError(409, "conflict", f"clearing run {run.id} is {run.status}; it has no prices to plot")
@@ -43,7 +33,7 @@ def _succeeded(run: RunRead) -> RunRead:
 def _community_zone(session: Session, run: RunRead) -> tzinfo:
     """The time zone of the run's community."""
     c = repo.get_community(session, run.community_id)
-    return time_zone(c.timezone if c is not None else "UTC")
+    return ZoneInfo(c.timezone if c is not None else "UTC")
 
 
 def _times(run: RunRead, tz: tzinfo) -> list[datetime]:
@@ -54,9 +44,8 @@ def _times(run: RunRead, tz: tzinfo) -> list[datetime]:
 def prices_plot(session: Session, p: Principal, run_id: int, fmt: str, tz: str | None = None) -> bytes:
     """λ*_t over the interval start times in ``tz`` (default: the community's time zone), λ†
     dashed, binding intervals shaded."""
-    chosen = time_zone(tz) if tz is not None else None  # a bad tz is a 422 before anything else
     run = _succeeded(jobs.read_run(session, p, run_id))
-    zone = chosen or _community_zone(session, run)
+    zone = ZoneInfo(tz) if tz is not None else _community_zone(session, run)  # tz: validated at the API
     assert run.intervals is not None and run.prices is not None
     fig = plots.price_figure(
         run.prices,
@@ -71,9 +60,8 @@ def prices_plot(session: Session, p: Principal, run_id: int, fmt: str, tz: str |
 def schedule_plot(session: Session, p: Principal, run_id: int, fmt: str, tz: str | None = None) -> bytes:
     """Each visible agent's energy use h_i(t) and trade e_i(t) (an agent sees only its own),
     over the interval start times in ``tz`` (default: the community's time zone)."""
-    chosen = time_zone(tz) if tz is not None else None  # a bad tz is a 422 before anything else
     run = _succeeded(jobs.read_run(session, p, run_id))
-    zone = chosen or _community_zone(session, run)
+    zone = ZoneInfo(tz) if tz is not None else _community_zone(session, run)  # tz: validated at the API
     data = {a.name: {"h": a.resource_use, "e": a.trades} for a in run.agents or []}
     return plots.render(plots.schedule_figure(data, times=_times(run, zone)), fmt)
 

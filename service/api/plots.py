@@ -13,6 +13,7 @@ from fastapi import APIRouter, Query, Response
 
 from .. import plots, views
 from ..problems import MEDIA_TYPE
+from ..schemas import TimeZoneName
 from .deps import CallerDep
 
 router = APIRouter(tags=["plots"])
@@ -22,11 +23,10 @@ PROBLEM: dict[str, Any] = {"content": {MEDIA_TYPE: {}}}
 CACHE = {"Cache-Control": "private, max-age=3600"}
 
 TimeZone = Annotated[
-    str | None,
+    TimeZoneName | None,
     Query(
         description="IANA time zone of the time axis, e.g. `Europe/Berlin` (default: the community's time zone)",
         examples=["Europe/Berlin"],
-        max_length=64,
     ),
 ]
 

@@ -85,7 +85,10 @@ def test_prices_plot_in_the_community_local_time_zone(client: AppClient, figures
     assert "Europe/Berlin" in ax.get_xlabel() and "CEST" in ax.get_xlabel()
     # tick labels are formatted in that zone, not in UTC
     assert ax.xaxis.get_major_formatter()._tz == berlin  # type: ignore[attr-defined]
-    assert_problem(client.get(f"/clearings/{run['id']}/prices.svg", params={"tz": "Mars/Olympus"}), 422, "validation")
+    bad = assert_problem(
+        client.get(f"/clearings/{run['id']}/prices.svg", params={"tz": "Mars/Olympus"}), 422, "validation"
+    )
+    assert bad["detail"].startswith("query.tz:") and "Mars/Olympus" in bad["detail"]
 
 
 def test_plots_default_to_the_community_time_zone(client: AppClient, figures: list[Figure]) -> None:
