@@ -1,11 +1,11 @@
-"""Alembic environment: the ORM metadata of :mod:`service.models`, SQLite in batch mode.
+"""Alembic environment: the ORM metadata of :mod:`service.store.models`, SQLite in batch mode.
 
 On SQLite, migrations run with foreign keys off: a batch migration rebuilds a table
 (copy, drop, rename), and dropping ``community`` with foreign keys on would cascade-delete
 every agent, forecast and run.  ``PRAGMA foreign_key_check`` must be clean afterwards.
 
 The database URL comes from ``config.attributes["database_url"]`` (set by
-:func:`service.db.alembic_config`), else ``sqlalchemy.url`` in alembic.ini, else
+:func:`service.store.db.alembic_config`), else ``sqlalchemy.url`` in alembic.ini, else
 ``MICROCLEAR_DATABASE_URL`` / the default of :class:`service.config.Settings`.
 """
 
@@ -14,8 +14,8 @@ from __future__ import annotations
 from alembic import context
 
 from service.config import Settings
-from service.db import make_engine
-from service.models import Base
+from service.store.db import make_engine
+from service.store.models import Base
 
 config = context.config
 target_metadata = Base.metadata

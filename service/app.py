@@ -9,14 +9,15 @@ from contextlib import asynccontextmanager
 
 from fastapi import FastAPI
 
-from . import openapi
-from .api import admin, clearings, communities, dashboard, errors, health, jobs, ops, plots
-from .config import Settings
-from .db import make_engine, make_session_factory, require_migrated
-from .metrics import Metrics
-from .middleware import Guard
-from .runtime import JobNotifier, Runtime
-from .worker import Worker
+import service.web.openapi as openapi
+from service.config import Settings
+from service.store.db import make_engine, make_session_factory, require_migrated
+from service.web import errors
+from service.web.metrics import Metrics
+from service.web.middleware import Guard
+from service.web.routes import admin, communities, dashboard, health, jobs, ops, plots, runs
+from service.web.runtime import JobNotifier, Runtime
+from service.worker import Worker
 
 log = logging.getLogger("microclear")
 
@@ -77,7 +78,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app = FastAPI(title="microclear", version="0.1.0", description=DESCRIPTION, lifespan=lifespan)
     errors.install(app)
     app.add_middleware(Guard)
-    for module in (health, ops, communities, clearings, admin, jobs, plots, dashboard):
+    for module in (health, ops, communities, runs, admin, jobs, plots, dashboard):
         app.include_router(module.router)
     openapi.install(app)
     return app

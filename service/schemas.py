@@ -3,7 +3,7 @@
 Requests forbid unknown fields and take numbers strictly: booleans and strings are not
 numbers, NaN and ±Inf are rejected.  Matrices are lists of rows.  Shape, symmetry and
 definiteness are the solver's rules and are checked by building a ``solver.Agent``
-(see :mod:`service.clearing`).
+(see :mod:`service.bridge`).
 """
 
 from __future__ import annotations

@@ -3,12 +3,12 @@
 ``microclear serve`` runs it on threads inside the API process; ``microclear worker``
 runs it on its own; several processes may share one database.
 
-A claim (:func:`service.repository.claim_next_job`: ``FOR UPDATE SKIP LOCKED`` on
+A claim (:func:`service.store.repository.claim_next_job`: ``FOR UPDATE SKIP LOCKED`` on
 PostgreSQL, ``BEGIN IMMEDIATE`` on SQLite) gives the job a lease: a fencing token and an
 expiry that a heartbeat thread renews every ``heartbeat_seconds``.  A worker that dies
 stops renewing; once the lease expires another worker claims the job again.  Every write
 of a job's outcome first checks, in the same transaction, that the token still holds the
-lease (:func:`service.repository.fence`), so a worker that lost its lease writes nothing
+lease (:func:`service.store.repository.fence`), so a worker that lost its lease writes nothing
 and a job yields one result.  Each job uses short units of work around the solve;
 everything the solve needs is frozen into plain values first.
 """
@@ -29,14 +29,14 @@ from typing import Any, Protocol
 
 from sqlalchemy.orm import Session
 
+import service.bridge as clearing
+import service.domain.progress as progress
+import service.store.repository as repo
 import solver
-
-from . import clearing, progress
-from . import repository as repo
-from .config import Settings
-from .db import SessionFactory, unit_of_work
-from .models import ShapingResult, utcnow
-from .problems import ProblemError
+from service.config import Settings
+from service.problems import ProblemError
+from service.store.db import SessionFactory, unit_of_work
+from service.store.models import ShapingResult, utcnow
 
 log = logging.getLogger("microclear.worker")
 

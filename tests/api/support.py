@@ -16,10 +16,10 @@ from anyio.from_thread import BlockingPortal, start_blocking_portal
 from fastapi import FastAPI
 from pydantic import SecretStr
 
-from service import db
-from service import repository as repo
 from service.app import create_app
 from service.config import Settings
+from service.store import db
+from service.store import repository as repo
 
 ROOT = Path(__file__).resolve().parents[2]
 PAPER = json.loads((ROOT / "examples" / "paper_finite.json").read_text(encoding="utf-8"))

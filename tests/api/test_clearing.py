@@ -248,7 +248,7 @@ def test_api_answers_while_a_bisection_runs(client: AppClient) -> None:
 
 def test_clear_answers_202_when_no_worker_finishes_in_time(db_path: Path) -> None:
     from service.config import Settings
-    from service.db import make_engine, make_session_factory
+    from service.store.db import make_engine, make_session_factory
     from service.worker import Worker
 
     from .support import running_app

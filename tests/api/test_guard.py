@@ -12,8 +12,8 @@ import httpx
 import pytest
 from sqlalchemy import event
 
-from service import db
-from service import repository as repo
+from service.store import db
+from service.store import repository as repo
 
 from .support import (
     AppClient,

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 from matplotlib.figure import Figure
 
-from service import plots
+from service.domain import charts as plots
 
 from .support import AppClient, Community, assert_problem, paper_community, running_app
 

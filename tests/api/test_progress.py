@@ -12,7 +12,7 @@ from typing import Any
 
 import pytest
 
-from service import progress
+from service.domain import progress
 
 from .support import AppClient, assert_problem, paper_community, running_app
 

@@ -11,7 +11,7 @@ from typing import Any
 import pytest
 
 import solver
-from service.clearing import problem_from_solver_error
+from service.bridge import problem_from_solver_error
 
 from .support import (
     AppClient,

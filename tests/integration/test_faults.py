@@ -18,10 +18,12 @@ import httpx
 import pytest
 from sqlalchemy import Engine, func, select
 
-from service import db, jobs, registry
-from service.auth import Principal
-from service.models import ClearingRun, Job, WorkerHeartbeat
+from service.domain import communities as registry
+from service.domain import runs as jobs
+from service.domain.auth import Principal
 from service.schemas import AgentCreate, CommunityCreate, ForecastPut
+from service.store import db
+from service.store.models import ClearingRun, Job, WorkerHeartbeat
 
 from .server import Process, Server, database_url, microclear, service_env
 

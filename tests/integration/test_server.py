@@ -11,7 +11,7 @@ from pathlib import Path
 import httpx
 import pytest
 
-from service.db import head_revision as db_head_revision
+from service.store.db import head_revision as db_head_revision
 
 from .server import ROOT, Process, Server, microclear, service_env
 

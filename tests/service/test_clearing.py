@@ -1,4 +1,4 @@
-"""service.clearing: snapshots, the cap applied to preferences, replay, fingerprints (real solver)."""
+"""service.bridge: snapshots, the cap applied to preferences, replay, fingerprints (real solver)."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 import solver
-from service import clearing
+from service import bridge as clearing
 
 ROOT = Path(__file__).resolve().parents[2]
 PAPER = json.loads((ROOT / "examples" / "paper_finite.json").read_text(encoding="utf-8"))

@@ -10,7 +10,7 @@ import pytest
 from sqlalchemy import text
 from sqlalchemy.exc import OperationalError
 
-from service import db
+from service.store import db
 
 
 def _factory(tmp_path: Path, busy_timeout_ms: int) -> tuple[db.SessionFactory, db.SessionFactory]:

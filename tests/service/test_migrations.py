@@ -8,8 +8,8 @@ import pytest
 from alembic import command
 from sqlalchemy import inspect
 
-from service import db
-from service.models import Base
+from service.store import db
+from service.store.models import Base
 
 
 def test_migrations_upgrade_check_downgrade(tmp_path: Path) -> None:

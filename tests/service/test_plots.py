@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 
 import solver
-from service import plots
+from service.domain import charts as plots
 from tests.conftest import EXAMPLES
 
 

@@ -14,9 +14,9 @@ from alembic import command
 from pydantic import SecretStr
 from sqlalchemy import create_engine, text
 
-from service import db
 from service.app import create_app
 from service.config import Settings
+from service.store import db
 
 from ..api.support import ADMIN_TOKEN, AppClient, paper_community
 

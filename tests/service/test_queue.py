@@ -10,9 +10,11 @@ import pytest
 from pydantic import SecretStr
 
 import solver
-from service import clearing, db, jobs
-from service import repository as repo
+from service import bridge as clearing
 from service.config import Settings
+from service.domain import runs as jobs
+from service.store import db
+from service.store import repository as repo
 from service.worker import Lease, Worker
 
 from .test_worker import ADMIN, _paper

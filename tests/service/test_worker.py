@@ -10,12 +10,14 @@ from pathlib import Path
 import pytest
 from pydantic import SecretStr
 
-from service import db, jobs, registry
-from service import repository as repo
-from service.auth import Principal
 from service.config import Settings
-from service.models import Community
+from service.domain import communities as registry
+from service.domain import runs as jobs
+from service.domain.auth import Principal
 from service.schemas import AgentCreate, CommunityCreate, DeltaMaxRequest, ForecastPut
+from service.store import db
+from service.store import repository as repo
+from service.store.models import Community
 from service.worker import Worker
 
 from ..api.support import PAPER, paper_agent

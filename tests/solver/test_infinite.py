@@ -10,7 +10,7 @@ import pytest
 import scipy.linalg as sla
 
 import solver
-from service.cli import main as cli_main
+from service.cli.scenarios import main as cli_main
 from solver.infinite import check_stabilisable, clear_infinite, invariant_sets, lqr_gain, zero_after
 
 EXAMPLES = Path(__file__).resolve().parents[2] / "examples"

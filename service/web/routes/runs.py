@@ -8,11 +8,11 @@ from fastapi import APIRouter, Response
 from sqlalchemy.orm import Session
 from starlette.concurrency import run_in_threadpool
 
-from .. import jobs
-from ..auth import Principal
-from ..problems import MEDIA_TYPE, ProblemError
-from ..schemas import ClearRequest, ReplayRead, RunRead
-from .deps import CallerDep
+import service.domain.runs as jobs
+from service.domain.auth import Principal
+from service.problems import MEDIA_TYPE, ProblemError
+from service.schemas import ClearRequest, ReplayRead, RunRead
+from service.web.deps import CallerDep
 
 router = APIRouter(tags=["clearing"])
 

@@ -7,11 +7,11 @@ from typing import Any
 from fastapi import APIRouter, Response
 from sqlalchemy.orm import Session
 
-from .. import jobs
-from ..auth import Principal
-from ..problems import MEDIA_TYPE, ProblemError
-from ..schemas import DeltaMaxRequest, JobRead, ShapingRead
-from .deps import CallerDep
+import service.domain.runs as jobs
+from service.domain.auth import Principal
+from service.problems import MEDIA_TYPE, ProblemError
+from service.schemas import DeltaMaxRequest, JobRead, ShapingRead
+from service.web.deps import CallerDep
 
 router = APIRouter(tags=["admin"])
 

@@ -12,7 +12,7 @@ from sqlalchemy.exc import DataError, DBAPIError, IntegrityError, OperationalErr
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.routing import Match
 
-from ..problems import MEDIA_TYPE, ProblemError, problem_body
+from service.problems import MEDIA_TYPE, ProblemError, problem_body
 
 log = logging.getLogger("microclear.api")
 

@@ -28,8 +28,8 @@ from typing import Literal
 from sqlalchemy import delete, select
 from sqlalchemy.exc import IntegrityError
 
-from .db import SessionFactory, unit_of_work
-from .models import IdempotencyKey, utcnow
+from service.store.db import SessionFactory, unit_of_work
+from service.store.models import IdempotencyKey, utcnow
 
 KEY_PATTERN = re.compile(r"^[\x21-\x7e]{1,200}$")
 

@@ -16,11 +16,11 @@ from sqlalchemy import Engine
 from sqlalchemy.orm import Session
 from starlette.concurrency import run_in_threadpool
 
-from . import jobs
-from .config import Settings
-from .db import SessionFactory, unit_of_work
-from .metrics import Metrics
-from .worker import Worker
+import service.domain.runs as jobs
+from service.config import Settings
+from service.store.db import SessionFactory, unit_of_work
+from service.web.metrics import Metrics
+from service.worker import Worker
 
 T = TypeVar("T")
 

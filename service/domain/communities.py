@@ -1,6 +1,6 @@
 """The service layer for communities, agents and forecasts.
 
-Functions take a Session and the caller's :class:`~service.auth.Principal`, check
+Functions take a Session and the caller's :class:`~service.domain.auth.Principal`, check
 authorization, validate against the solver's rules, write through the repository (flush
 only) and return response schemas.  The caller's unit of work commits.
 """
@@ -12,13 +12,20 @@ from typing import Any
 
 from sqlalchemy.orm import Session
 
-from . import clearing
-from . import repository as repo
-from .auth import Principal, hash_token, new_token, require_admin, require_enroller, require_member, require_self
-from .config import Settings
-from .models import Agent, Community
-from .problems import ProblemError, limit_exceeded, not_found
-from .schemas import (
+import service.bridge as clearing
+import service.store.repository as repo
+from service.config import Settings
+from service.domain.auth import (
+    Principal,
+    hash_token,
+    new_token,
+    require_admin,
+    require_enroller,
+    require_member,
+    require_self,
+)
+from service.problems import ProblemError, limit_exceeded, not_found
+from service.schemas import (
     AgentCreate,
     AgentCreated,
     AgentRead,
@@ -31,6 +38,7 @@ from .schemas import (
     ForecastPut,
     ForecastRead,
 )
+from service.store.models import Agent, Community
 
 # --- communities -----------------------------------------------------------------------
 

@@ -10,7 +10,7 @@ from typing import Any
 from sqlalchemy import and_, delete, func, or_, select, update
 from sqlalchemy.orm import Session
 
-from .models import Agent, ClearingRun, Community, Forecast, Job, ShapingResult, WorkerHeartbeat, utcnow
+from service.store.models import Agent, ClearingRun, Community, Forecast, Job, ShapingResult, WorkerHeartbeat, utcnow
 
 # --- communities -----------------------------------------------------------------------
 

@@ -16,10 +16,10 @@ from typing import Any
 from fastapi import APIRouter, Response
 from fastapi.responses import HTMLResponse
 
-from .. import views
-from ..problems import MEDIA_TYPE, not_found
-from ..schemas import DashboardRead
-from .deps import CallerDep
+import service.domain.dashboards as views
+from service.problems import MEDIA_TYPE, not_found
+from service.schemas import DashboardRead
+from service.web.deps import CallerDep
 
 router = APIRouter(tags=["dashboard"])
 

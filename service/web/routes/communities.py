@@ -6,8 +6,9 @@ from typing import Annotated
 
 from fastapi import APIRouter, Query, Response
 
-from .. import jobs, registry
-from ..schemas import (
+import service.domain.communities as registry
+import service.domain.runs as jobs
+from service.schemas import (
     AgentCreate,
     AgentCreated,
     AgentRead,
@@ -19,7 +20,7 @@ from ..schemas import (
     ForecastRead,
     RunRead,
 )
-from .deps import CallerDep
+from service.web.deps import CallerDep
 
 router = APIRouter(prefix="/communities", tags=["communities"])
 

@@ -18,8 +18,8 @@ from typing import Literal
 
 from sqlalchemy.orm import Session
 
-from . import repository as repo
-from .problems import ProblemError, forbidden
+import service.store.repository as repo
+from service.problems import ProblemError, forbidden
 
 Role = Literal["admin", "agent", "enrollment"]
 

@@ -8,11 +8,11 @@ from typing import Any
 from fastapi import APIRouter, Response
 from sqlalchemy import text
 
-from .. import repository as repo
-from ..metrics import CONTENT_TYPE
-from ..models import utcnow
-from ..problems import MEDIA_TYPE, ProblemError
-from .deps import RuntimeDep
+import service.store.repository as repo
+from service.problems import MEDIA_TYPE, ProblemError
+from service.store.models import utcnow
+from service.web.deps import RuntimeDep
+from service.web.metrics import CONTENT_TYPE
 
 router = APIRouter(tags=["health"])
 

@@ -139,7 +139,7 @@ def cmd_clear(args: argparse.Namespace) -> int:
     if args.csv:
         _write_prices_csv(args.csv, result, times)
     if args.plot and fmt:
-        from . import plots
+        import service.domain.charts as plots
 
         fig = plots.price_figure(result.prices, price_cap=result.price_cap, binding=result.binding, times=times)
         with open(args.plot, "wb") as fh:
@@ -185,7 +185,7 @@ def cmd_shape(args: argparse.Namespace) -> int:
     if args.plot and plot_fmt:
         if result.method != "bisection":
             raise solver.InvalidMarketError("--plot needs --method bisection", field="plot", rule="method")
-        from . import plots
+        import service.domain.charts as plots
 
         fig = plots.shaping_figure(result.trace, delta_max=result.delta_max, price_cap=result.price_cap)
         with open(args.plot, "wb") as fh:
@@ -255,7 +255,7 @@ _EXTRA_COMMANDS: list[Callable[[Any], None]] = []
 
 
 def _service_commands(sub: Any) -> None:
-    from service.commands import register
+    from service.cli.server import register
 
     register(sub)
 

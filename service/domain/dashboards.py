@@ -1,6 +1,6 @@
 """What users see: plots of a clearing run and the community dashboard's data.
 
-Functions take a Session and the caller's :class:`~service.auth.Principal` and apply the
+Functions take a Session and the caller's :class:`~service.domain.auth.Principal` and apply the
 same visibility as ``GET /clearings/{id}``: the admin sees every agent, an agent sees the
 community's prices and its own schedule only.  Times are shown in the community's time
 zone unless the caller names another.  Rendering is CPU work: routes call these on a
@@ -14,11 +14,14 @@ from zoneinfo import ZoneInfo
 
 from sqlalchemy.orm import Session
 
-from . import clearing, jobs, plots, registry
-from . import repository as repo
-from .auth import Principal, can_see_agent, require_member
-from .problems import ProblemError, not_found
-from .schemas import DashboardAgent, DashboardRead, RunRead, RunSummary, Viewer
+import service.bridge as clearing
+import service.domain.charts as plots
+import service.domain.communities as registry
+import service.domain.runs as jobs
+import service.store.repository as repo
+from service.domain.auth import Principal, can_see_agent, require_member
+from service.problems import ProblemError, not_found
+from service.schemas import DashboardAgent, DashboardRead, RunRead, RunSummary, Viewer
 
 #: how many recent runs the dashboard lists
 RECENT_RUNS = 10

@@ -20,7 +20,7 @@ from typing import Any
 from fastapi import FastAPI
 from fastapi.openapi.utils import get_openapi
 
-from .problems import MEDIA_TYPE, PROBLEM_BASE, TYPES
+from service.problems import MEDIA_TYPE, PROBLEM_BASE, TYPES
 
 T0 = "2025-06-01T00:00:00Z"
 CREATED = "2025-06-01T08:15:02Z"

@@ -11,10 +11,10 @@ from typing import Any
 from fastapi import APIRouter, Request
 from fastapi.responses import StreamingResponse
 
-from .. import jobs
-from ..problems import MEDIA_TYPE
-from ..schemas import JobRead
-from .deps import CallerDep
+import service.domain.runs as jobs
+from service.problems import MEDIA_TYPE
+from service.schemas import JobRead
+from service.web.deps import CallerDep
 
 router = APIRouter(tags=["jobs"])
 

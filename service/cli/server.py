@@ -23,12 +23,12 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
-    from .config import Settings
+    from service.config import Settings
 
 EXIT_OK = 0
 EXIT_USAGE = 2
 
-EXAMPLE = Path(__file__).resolve().parent.parent / "examples" / "paper_finite.json"
+EXAMPLE = Path(__file__).resolve().parents[2] / "examples" / "paper_finite.json"
 DEMO_COMMUNITY = "paper-finite"
 
 
@@ -48,7 +48,7 @@ def _err(message: str) -> int:
 
 
 def _settings(**overrides: Any) -> Settings:
-    from .config import Settings
+    from service.config import Settings
 
     settings = Settings()
     return settings.model_copy(update=overrides) if overrides else settings
@@ -58,7 +58,7 @@ def _with_admin_token(settings: Settings) -> tuple[Settings, bool]:
     """Settings with an admin token: MICROCLEAR_ADMIN_TOKEN, or a new one (True when generated)."""
     from pydantic import SecretStr
 
-    from .auth import new_token
+    from service.domain.auth import new_token
 
     if settings.admin_token is not None and settings.admin_token.get_secret_value():
         return settings, False
@@ -67,7 +67,7 @@ def _with_admin_token(settings: Settings) -> tuple[Settings, bool]:
 
 def _check_database(settings: Settings, *, migrate: bool) -> str | None:
     """None when the database is at head (migrating it first with ``migrate``); else the error."""
-    from .db import DatabaseNotMigratedError, make_engine, require_migrated, upgrade
+    from service.store.db import DatabaseNotMigratedError, make_engine, require_migrated, upgrade
 
     if migrate:
         upgrade(settings.database_url)
@@ -95,8 +95,8 @@ def _freeze_heap() -> None:
 def _serve(settings: Settings, host: str, port: int, log_level: str) -> int:
     import uvicorn
 
-    from . import logs
-    from .app import create_app
+    import service.logs as logs
+    from service.app import create_app
 
     # our JSON lines for everything (the Guard middleware writes the access log, with the request id)
     logs.configure(settings.log_format, log_level)
@@ -131,14 +131,14 @@ def cmd_serve(args: argparse.Namespace) -> int:
 def cmd_worker(args: argparse.Namespace) -> int:
     import logging
 
-    from .db import make_engine, make_session_factory
-    from .worker import Worker
+    from service.store.db import make_engine, make_session_factory
+    from service.worker import Worker
 
     settings = _settings()
     problem = _check_database(settings, migrate=False)
     if problem:
         return _err(problem)
-    from . import logs
+    import service.logs as logs
 
     logs.configure(settings.log_format, logging.INFO)
     engine = make_engine(settings.database_url, busy_timeout_ms=settings.sqlite_busy_timeout_ms)
@@ -163,7 +163,7 @@ def cmd_worker(args: argparse.Namespace) -> int:
 
 
 def cmd_db(args: argparse.Namespace) -> int:
-    from .db import current_revision, downgrade, head_revision, make_engine, upgrade
+    from service.store.db import current_revision, downgrade, head_revision, make_engine, upgrade
 
     settings = _settings()
     url = settings.database_url
@@ -185,11 +185,11 @@ def load_demo(settings: Settings, example: Path = EXAMPLE) -> tuple[int, dict[st
 
     Returns (community id, agent name → token for newly created agents).
     """
-    from . import registry
-    from . import repository as repo
-    from .auth import Principal
-    from .db import make_engine, make_session_factory, unit_of_work
-    from .schemas import AgentCreate, CommunityCreate, ForecastPut
+    import service.domain.communities as registry
+    import service.store.repository as repo
+    from service.domain.auth import Principal
+    from service.schemas import AgentCreate, CommunityCreate, ForecastPut
+    from service.store.db import make_engine, make_session_factory, unit_of_work
 
     scenario = json.loads(example.read_text(encoding="utf-8"))
     engine = make_engine(settings.database_url)
@@ -225,7 +225,7 @@ def load_demo(settings: Settings, example: Path = EXAMPLE) -> tuple[int, dict[st
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
-    from .db import upgrade
+    from service.store.db import upgrade
 
     settings = _settings()
     upgrade(settings.database_url)

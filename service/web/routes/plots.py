@@ -11,10 +11,11 @@ from typing import Annotated, Any
 
 from fastapi import APIRouter, Query, Response
 
-from .. import plots, views
-from ..problems import MEDIA_TYPE
-from ..schemas import TimeZoneName
-from .deps import CallerDep
+import service.domain.charts as plots
+import service.domain.dashboards as views
+from service.problems import MEDIA_TYPE
+from service.schemas import TimeZoneName
+from service.web.deps import CallerDep
 
 router = APIRouter(tags=["plots"])
 

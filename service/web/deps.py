@@ -18,8 +18,8 @@ from fastapi import Depends, Request
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from sqlalchemy.orm import Session
 
-from ..auth import Principal, authenticate
-from ..runtime import Runtime
+from service.domain.auth import Principal, authenticate
+from service.web.runtime import Runtime
 
 T = TypeVar("T")
 

@@ -11,7 +11,7 @@ In order, for each HTTP request:
    from the caller's bucket (``rate_limit_per_second``, ``rate_limit_burst``) → else 429 +
    Retry-After.
 5. ``Idempotency-Key`` on ``POST /clear``, agent registration and forecast upload: see
-   :mod:`service.idempotency`.
+   :mod:`service.web.idempotency`.
 
 Every refusal is a problem+json body.  Nothing here logs a header or a body.
 """
@@ -32,9 +32,9 @@ from anyio import to_thread
 from sqlalchemy.exc import SQLAlchemyError
 from starlette.responses import JSONResponse, Response
 
-from . import idempotency
-from .logs import request_id
-from .problems import MEDIA_TYPE, problem_body
+import service.web.idempotency as idempotency
+from service.logs import request_id
+from service.problems import MEDIA_TYPE, problem_body
 
 Scope = MutableMapping[str, Any]
 Message = MutableMapping[str, Any]
@@ -291,7 +291,7 @@ class Guard:
                 )
             )
         except SQLAlchemyError as exc:
-            from .api.errors import database_problem
+            from service.web.errors import database_problem
 
             problem, headers = database_problem(exc)
             await JSONResponse(problem, status_code=problem["status"], media_type=MEDIA_TYPE, headers=headers)(

@@ -1,6 +1,6 @@
 """Progress of long jobs: Algorithm 1's bisection steps written to ``job.progress``, throttled.
 
-The worker hands :func:`bisection_recorder` to :func:`service.clearing.compute_delta_max`;
+The worker hands :func:`bisection_recorder` to :func:`service.bridge.compute_delta_max`;
 each step calls it with (k, K, b, d, L, λ̄*(L)).  It writes one small UPDATE at most every
 ``min_interval`` seconds (always the first and the last step), in its own short unit of
 work, so a fast bisection does not hammer the database and a slow one is visible at
@@ -17,8 +17,8 @@ from typing import Any
 
 from sqlalchemy.exc import SQLAlchemyError
 
-from . import repository as repo
-from .db import SessionFactory, unit_of_work
+import service.store.repository as repo
+from service.store.db import SessionFactory, unit_of_work
 
 log = logging.getLogger("microclear.progress")
 

@@ -5,9 +5,9 @@ from __future__ import annotations
 from fastapi import APIRouter
 from starlette.concurrency import run_in_threadpool
 
-from ..db import current_revision
-from ..schemas import Health
-from .deps import RuntimeDep
+from service.schemas import Health
+from service.store.db import current_revision
+from service.web.deps import RuntimeDep
 
 router = APIRouter(tags=["health"])
 

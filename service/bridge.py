@@ -23,13 +23,12 @@ from typing import Any
 
 import numpy as np
 
+import service.store.repository as repo
 import solver
-
-from . import repository as repo
-from .auth import Principal, can_see_agent
-from .models import Agent, ClearingRun, Community
-from .problems import ProblemError
-from .schemas import AgentSchedule, CapApplied, CappedAgent, IntervalPrice, RunRead
+from service.domain.auth import Principal, can_see_agent
+from service.problems import ProblemError
+from service.schemas import AgentSchedule, CapApplied, CappedAgent, IntervalPrice, RunRead
+from service.store.models import Agent, ClearingRun, Community
 
 SNAPSHOT_SCHEMA = 1
 PACKAGES = ("microclear", "numpy", "scipy", "cvxpy", "clarabel")

@@ -11,12 +11,12 @@ from typing import Any
 
 from sqlalchemy.orm import Session
 
-from . import clearing
-from . import repository as repo
-from .auth import Principal, require_admin, require_member
-from .models import ClearingRun, Community, Job, ShapingResult
-from .problems import ProblemError, forbidden, limit_exceeded, not_found
-from .schemas import DeltaMaxRequest, JobRead, ReplayRead, RunRead, ShapingRead
+import service.bridge as clearing
+import service.store.repository as repo
+from service.domain.auth import Principal, require_admin, require_member
+from service.problems import ProblemError, forbidden, limit_exceeded, not_found
+from service.schemas import DeltaMaxRequest, JobRead, ReplayRead, RunRead, ShapingRead
+from service.store.models import ClearingRun, Community, Job, ShapingResult
 
 
 def _community(session: Session, community_id: int) -> Community:

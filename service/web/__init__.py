@@ -1,0 +1,1 @@
+"""The web layer: the FastAPI app's routes, dependencies, middleware, problem handlers and OpenAPI."""

@@ -1,0 +1,1 @@
+"""The HTTP routers: parse, call the domain layer, return."""
