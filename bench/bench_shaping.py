@@ -123,12 +123,12 @@ def main() -> None:
     )
     cases: list[tuple[str, solver.Market, float]] = [("paper", solver.load_market(PAPER), 1.0)]
     for n in (int(s) for s in args.sizes.split(",")):
-        market = random_market(n, N, seed=7 * n, price_cap=None)
+        market = random_market(n, N, seed=7 * n, price_threshold=None)
         top = float(np.max(solve_dual(build(market.with_uniform_q(0.5))).prices))
-        cases.append((f"n={n} N={N}", market.with_price_cap(0.6 * top), 0.5))
+        cases.append((f"n={n} N={N}", market.with_price_threshold(0.6 * top), 0.5))
     cpu_rows: list[str] = []
     for name, market, upper in cases:
-        cap = float(market.price_cap or 0.0)
+        cap = float(market.price_threshold or 0.0)
         t_ours, c_ours, res = timed(
             args.repeat,
             lambda m=market, u=upper: solver.delta_max(m, method="bisection", initial_upper=u, steps=args.steps),

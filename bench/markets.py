@@ -28,7 +28,7 @@ def random_market(
     d: int = 3,
     m: int = 2,
     binding: float = 0.8,
-    price_cap: float | None = 20.0,
+    price_threshold: float | None = 20.0,
 ) -> solver.Market:
     """n agents of shape (d, m) over N intervals; the balance binds at about ``binding`` of them."""
     rng = np.random.default_rng(seed)
@@ -57,7 +57,7 @@ def random_market(
 
     def make(supply: np.ndarray) -> solver.Market:
         agents = [solver.Agent(name=f"a{i}", supply=supply[i], **s) for i, s in enumerate(specs)]
-        return solver.Market(agents=tuple(agents), horizon=N, price_cap=price_cap)
+        return solver.Market(agents=tuple(agents), horizon=N, price_threshold=price_threshold)
 
     probe = make(np.ones((n, N)))
     problem = build(probe)

@@ -104,7 +104,7 @@ def main() -> None:
         "horizon": N,
         "start": "2026-01-20T00:00:00+11:00",
         "interval_minutes": 60,
-        "price_cap": 0.30,
+        "price_threshold": 0.30,
         "agents": [{"name": f"h{i + 1:02d}", "building": b} for i, b in enumerate(buildings)]
         + [supplier("grid", np.full(N, GRID_KWH)), supplier("battery", battery)],
     }

@@ -1,13 +1,25 @@
-"""The one translator between the database and the solver, and between SolverError and HTTP.
+"""The seam between the service and the solver: frozen, versioned values, never hand-spelled dicts.
 
-* :func:`freeze_inputs` turns a community's rows into plain JSON values (agents, their
-  latest forecasts, horizon, λ†) with a fingerprint of what the shaping cap depends on.
-* :func:`build_snapshot` adds the cap that applies (agents above it are cleared at it),
-  the solver settings and package versions: the exact input of a clearing run.
-* :func:`market_from_snapshot` / :func:`replay` rebuild the ``solver.Market`` from a
-  snapshot alone, so a run can be re-solved and compared.
-* :func:`problem_from_solver_error`: invalid input → 422, infeasible → 409, numerical
-  failure → 503 with the solver's status.
+Everything a job needs crosses this module as one of these models, and only here do
+service values become ``solver`` objects (and solver errors become HTTP problems):
+
+* :class:`JobInputs` — what both job kinds solve: the community's horizon N and threshold
+  λ†, and each agent's A, B, H, R, x(0), submitted preference (q or Q) and forecast a_i(t).
+  ``to_market()`` is the market with the submitted preferences; ``fingerprint()`` hashes
+  what δ_max depends on (everything but the preferences).
+* :class:`ShapingCap` — the shaping cap δ_max in force for a clearing.
+* :class:`Snapshot` — the exact input of a clearing run: the inputs, the cap, the
+  preference each agent is solved with (at most δ_max), the engine and package versions.
+  A run stores one from submission on (queued, running, failed or succeeded alike), so
+  ``GET /clearings/{id}/snapshot`` has one schema; ``to_market()`` / ``solve()`` replay it.
+* :class:`ClearingOutcome` / :class:`ShapingOutcome` — what a job records, built from the
+  solver's ``ClearingResult`` / ``ShapingResult`` by ``from_result``.
+
+Names: ``price_threshold`` is λ† (currency/kWh); ``delta_max`` and ``shaping_cap`` are
+about δ_max (the units of q); ``q_norm_*`` is always ‖Q_i‖₂ (= q for Q = q·I).
+
+Prices: ``ClearingOutcome.prices[t]`` is λ*_t ≥ 0, the multiplier of Σ_i h_i(u_i(t)) ≤ C(t),
+in currency per kWh (the solver's sign convention, unchanged).
 """
 
 from __future__ import annotations
@@ -17,36 +29,36 @@ import hashlib
 import json
 import platform
 from collections.abc import Callable
-from datetime import datetime, timedelta
 from importlib import metadata
-from typing import Any
+from typing import Any, Final, Literal
 
 import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
 
-import service.store.repository as repo
 import solver
-from service.domain.auth import Principal, can_see_agent
+from service.enums import ShapingMethod
 from service.problems import ProblemError
-from service.schemas import AgentSchedule, CapApplied, CappedAgent, IntervalPrice, RunRead
-from service.store.models import Agent, ClearingRun, Community
+from solver import ClearingResult as SolverClearingResult
 
-SNAPSHOT_SCHEMA = 1
+#: the version of every stored model below; a change of shape is a new version and an
+#: Alembic data migration of the stored rows (never a reader that guesses the shape)
+SCHEMA_VERSION: Final = 2
 PACKAGES = ("microclear", "numpy", "scipy", "cvxpy", "clarabel")
 
+Matrix = list[list[float]]
+#: on_progress(k, K, b_k, d_k, L_k, λ̄*(L_k)) after each bisection step
+ProgressFn = Callable[[int, int, float, float, float, float], None]
 
-# --- errors ----------------------------------------------------------------------------
 
+class _Frozen(BaseModel):
+    model_config = ConfigDict(frozen=True, extra="forbid")
 
-def problem_from_solver_error(exc: solver.SolverError, *, context: str | None = None) -> ProblemError:
-    """The HTTP problem for a solver error (never a bare 500)."""
-    detail = f"{context}: {exc}" if context else str(exc)
-    if isinstance(exc, solver.InvalidMarketError):
-        return ProblemError(422, "invalid-market", detail, rule=exc.rule, field=exc.field, agent=exc.agent)
-    if isinstance(exc, solver.InfeasibleError):
-        return ProblemError(409, "infeasible", detail, solver_status=exc.status)
-    if isinstance(exc, solver.NumericalError):
-        return ProblemError(503, "solver-failure", detail, solver_status=exc.status)
-    return ProblemError(422, "invalid-market", detail, rule="solver")
+    def canonical_json(self) -> str:
+        return canonical_json(self.model_dump(mode="json"))
+
+    def sha256(self) -> str:
+        """SHA-256 of the canonical JSON (sorted keys, no spaces): what a stored hash checks."""
+        return sha256_of(self.model_dump(mode="json"))
 
 
 def canonical_json(value: Any) -> str:
@@ -57,13 +69,427 @@ def sha256_of(value: Any) -> str:
     return hashlib.sha256(canonical_json(value).encode("utf-8")).hexdigest()
 
 
-# --- agents: validation and the cap ----------------------------------------------------
+def q_norm(q: float | None, Q: Matrix | None) -> float:
+    """‖Q‖₂ of a preference: q for Q = q·I, else the spectral norm of Q (what δ_max bounds)."""
+    if q is not None:
+        return float(q)
+    return float(np.linalg.norm(np.asarray(Q, dtype=float), 2))
+
+
+# --- errors ----------------------------------------------------------------------------
+
+
+class JobCancelledError(Exception):
+    """The worker is stopping (or lost the job's lease): the job goes back to the queue."""
+
+
+def problem_from_solver_error(exc: solver.SolverError, *, context: str | None = None) -> ProblemError:
+    """The HTTP problem for a solver error: invalid input 422, infeasible 409, numerical 503."""
+    detail = f"{context}: {exc}" if context else str(exc)
+    if isinstance(exc, solver.InvalidMarketError):
+        return ProblemError(422, "invalid-market", detail, rule=exc.rule, field=exc.field, agent=exc.agent)
+    if isinstance(exc, solver.InfeasibleError):
+        return ProblemError(409, "infeasible", detail, solver_status=exc.status)
+    if isinstance(exc, solver.NumericalError):
+        return ProblemError(503, "solver-failure", detail, solver_status=exc.status)
+    return ProblemError(422, "invalid-market", detail, rule="solver")
+
+
+# --- inputs ----------------------------------------------------------------------------
+
+
+class ForecastUsed(_Frozen):
+    """The forecast version a job uses: a_i(t), kWh per interval."""
+
+    id: int
+    version: int
+    supply_kwh: list[float]
+    created_at: str = Field(description="ISO 8601, UTC")
+
+
+class Tracking(_Frozen):
+    """A building agent's tracking terms: x̄_i (setpoint) and c_i(t) (the ambient's drift)."""
+
+    x_ref: list[float] = Field(description="x̄_i, the reference state (a building: the setpoint, °C)")
+    offset: list[Any] = Field(description="c_i(t) in x(t+1) = A x + B u + c: a d-vector, or one per interval")
+
+
+class AgentInput(_Frozen):
+    """One agent as submitted: dynamics, costs, x(0), preference (q or Q) and forecast."""
+
+    id: int
+    name: str
+    A: Matrix = Field(description="d×d state matrix (rows)")
+    B: Matrix = Field(description="d×m input matrix")
+    H: Matrix = Field(description="m×m resource matrix: h(u) = uᵀHu, kWh")
+    R: Matrix = Field(description="m×m input cost: uᵀRu, currency")
+    x0: list[float] = Field(description="x(0), d values")
+    q: float | None = Field(description="Q = q·I (currency per state unit²), or None when Q is a matrix")
+    Q: Matrix | None = Field(description="d×d preference matrix, or None when Q = q·I")
+    forecast: ForecastUsed | None = Field(description="the latest forecast version, None when there is none")
+    building: dict[str, Any] | None = Field(default=None, description="the physical description, building agents")
+    tracking: Tracking | None = None
+
+    @property
+    def q_norm(self) -> float:
+        """‖Q_i‖₂ as submitted."""
+        return q_norm(self.q, self.Q)
+
+    def to_solver(self, preference: float | Matrix | None = None) -> solver.Agent:
+        """The ``solver.Agent`` with ``preference`` (default: the submitted q or Q)."""
+        if preference is None:
+            preference = self.q if self.q is not None else self.Q
+        assert self.forecast is not None, "to_solver needs a forecast (JobInputs.require_solvable)"
+        return solver.Agent(
+            name=self.name,
+            A=self.A,  # type: ignore[arg-type]
+            B=self.B,  # type: ignore[arg-type]
+            H=self.H,  # type: ignore[arg-type]
+            R=self.R,  # type: ignore[arg-type]
+            Q=preference,  # type: ignore[arg-type]
+            x0=self.x0,  # type: ignore[arg-type]
+            supply=self.forecast.supply_kwh,  # type: ignore[arg-type]
+            x_ref=None if self.tracking is None else self.tracking.x_ref,  # type: ignore[arg-type]
+            offset=None if self.tracking is None else self.tracking.offset,  # type: ignore[arg-type]
+        )
+
+
+class CommunityInput(_Frozen):
+    """The community's grid and threshold when the job was submitted."""
+
+    id: int
+    name: str
+    horizon: int = Field(description="N, the number of intervals")
+    price_threshold: float = Field(description="λ†, currency/kWh")
+    interval_minutes: int
+    start: str = Field(description="start of interval 0, ISO 8601 UTC")
+
+
+class JobInputs(_Frozen):
+    """What a clearing or a δ_max job solves, frozen at submission."""
+
+    community: CommunityInput
+    agents: list[AgentInput]
+
+    def fingerprint(self) -> str:
+        """SHA-256 of what δ_max depends on: N, λ†, and each agent's A, B, H, R, x(0),
+        tracking terms and forecast (not its preference: Algorithm 1 sets every q_i = δ)."""
+        return sha256_of(
+            {
+                "horizon": self.community.horizon,
+                "price_threshold": self.community.price_threshold,
+                "agents": [
+                    {
+                        "id": a.id,
+                        "A": a.A,
+                        "B": a.B,
+                        "H": a.H,
+                        "R": a.R,
+                        "x0": a.x0,
+                        "supply_kwh": a.forecast.supply_kwh if a.forecast else None,
+                        "tracking": a.tracking.model_dump() if a.tracking else None,
+                    }
+                    for a in self.agents
+                ],
+            }
+        )
+
+    def to_market(self) -> solver.Market:
+        """The market with every agent's submitted preference (no cap applied)."""
+        return solver.Market(
+            agents=tuple(a.to_solver() for a in self.agents),
+            horizon=self.community.horizon,
+            price_threshold=self.community.price_threshold,
+        )
+
+    def require_solvable(self) -> None:
+        """409 without agents or with an agent lacking a forecast; 422 for a market rule (e.g. C(t) ≤ 0)."""
+        cid = self.community.id
+        if not self.agents:
+            raise ProblemError(409, "no-agents", f"community {cid} has no agents; register agents first")
+        missing = [a for a in self.agents if a.forecast is None]
+        if missing:
+            names = ", ".join(f"'{a.name}' (id {a.id})" for a in missing)
+            verb = "agent {} has" if len(missing) == 1 else "agents {} have"
+            raise ProblemError(
+                409,
+                "missing-forecast",
+                f"{verb.format(names)} no forecast; PUT /communities/{cid}/agents/{{id}}/forecast first",
+                agents=[{"id": a.id, "name": a.name} for a in missing],
+            )
+        try:
+            self.to_market()
+        except solver.InvalidMarketError as exc:
+            raise problem_from_solver_error(exc) from None
+
+    def delta_max(
+        self,
+        method: ShapingMethod,
+        *,
+        steps: int,
+        initial_upper: float,
+        engine: str | None,
+        should_stop: Callable[[], bool] | None = None,
+        on_progress: ProgressFn | None = None,
+        time_limit: float | None = None,
+    ) -> solver.ShapingResult:
+        """δ_max of these inputs by ``method`` (Algorithm 1 against λ†, or the Theorem 2 / 3 bound).
+
+        ``should_stop`` is asked before each bisection step (True: :class:`JobCancelledError`);
+        the whole bisection must finish within ``time_limit`` seconds, else
+        ``solver.NumericalError(status="time_limit")``.
+        """
+        market = self.to_market()
+        if method != ShapingMethod.BISECTION:
+            return solver.delta_max(market, method=str(method))
+
+        def progress(k: int, K: int, b: float, d: float, L: float, lam: float) -> None:
+            if should_stop is not None and should_stop():
+                raise JobCancelledError(f"stopped at bisection step {k}/{K}")
+            if on_progress is not None:
+                on_progress(k, K, b, d, L, lam)
+
+        return solver.delta_max(
+            market,
+            method="bisection",
+            steps=steps,
+            initial_upper=initial_upper,
+            engine=engine,
+            progress=progress,
+            time_limit=time_limit,
+        )
+
+
+# --- the cap and the snapshot ----------------------------------------------------------
+
+
+class ShapingCap(_Frozen):
+    """The shaping cap δ_max in force: no agent is solved with ‖Q_i‖₂ above ``delta_max``."""
+
+    delta_max: float = Field(description="δ_max, the cap on ‖Q_i‖₂ (the units of q)")
+    method: ShapingMethod
+    fingerprint: str = Field(description="JobInputs.fingerprint() of the inputs δ_max was computed from")
+    recomputed: bool = Field(default=False, description="the worker recomputed it for this run (inputs changed)")
+
+    def is_stale_for(self, inputs: JobInputs) -> bool:
+        return self.fingerprint != inputs.fingerprint()
+
+
+class SolvedPreference(_Frozen):
+    """The preference an agent is solved with: its own, or scaled down to the cap δ_max."""
+
+    agent_id: int
+    name: str
+    q_norm_submitted: float = Field(description="‖Q_i‖₂ as submitted")
+    q_norm_solved: float = Field(description="‖Q_i‖₂ solved with: min(submitted, δ_max)")
+    capped_by_shaping: bool = Field(description="q_norm_submitted > δ_max")
+    q: float | None = Field(description="Q = q·I solved with, or None for a matrix")
+    Q: Matrix | None = Field(description="Q solved with (scaled to ‖Q‖₂ = δ_max when capped)")
+
+    @classmethod
+    def of(cls, agent: AgentInput, cap: ShapingCap | None) -> SolvedPreference:
+        submitted = agent.q_norm
+        q, Q, capped = agent.q, agent.Q, False
+        if cap is not None and not solver.check_cap(cap.delta_max, q=submitted).accepted:
+            capped = True
+            if q is not None:
+                q = cap.delta_max
+            else:
+                Q = (np.asarray(Q, dtype=float) * (cap.delta_max / submitted)).tolist()
+        return cls(
+            agent_id=agent.id,
+            name=agent.name,
+            q_norm_submitted=submitted,
+            q_norm_solved=q_norm(q, Q),
+            capped_by_shaping=capped,
+            q=q,
+            Q=Q if q is None else None,
+        )
+
+
+@functools.cache
+def _installed_versions() -> tuple[tuple[str, str], ...]:
+    # importlib.metadata scans sys.path on every call; the versions do not change while the process runs
+    out = [("python", platform.python_version())]
+    for name in PACKAGES:
+        try:
+            out.append((name, metadata.version(name)))
+        except metadata.PackageNotFoundError:
+            out.append((name, "unknown"))
+    return tuple(out)
+
+
+def package_versions() -> dict[str, str]:
+    """The Python and package versions a snapshot records (read once per process)."""
+    return dict(_installed_versions())
+
+
+class Snapshot(_Frozen):
+    """The exact input of a clearing run: re-solving it alone reproduces the run's prices."""
+
+    schema_version: Literal[2] = Field(default=SCHEMA_VERSION, description="the stored schema's version")
+    inputs: JobInputs
+    shaping_cap: ShapingCap | None = Field(description="the cap δ_max in force, None without one")
+    preferences: list[SolvedPreference] = Field(description="per agent, in the order of inputs.agents")
+    engine: str = Field(description="the solver engine (solver.ENGINES)")
+    packages: dict[str, str]
+
+    @classmethod
+    def build(cls, inputs: JobInputs, cap: ShapingCap | None, *, engine: str | None) -> Snapshot:
+        """``inputs`` with ``cap`` applied: an agent above δ_max is solved at it (q = δ_max,
+        or Q scaled to ‖Q‖₂ = δ_max)."""
+        return cls(
+            inputs=inputs,
+            shaping_cap=cap,
+            preferences=[SolvedPreference.of(a, cap) for a in inputs.agents],
+            engine=engine or solver.ENGINES[0],
+            packages=package_versions(),
+        )
+
+    def with_cap(self, cap: ShapingCap) -> Snapshot:
+        """The same inputs under another cap (a recomputed δ_max)."""
+        return Snapshot.build(self.inputs, cap, engine=self.engine)
+
+    def to_market(self) -> solver.Market:
+        """The market with the preferences solved with."""
+        agents = tuple(
+            a.to_solver(p.q if p.q is not None else p.Q)
+            for a, p in zip(self.inputs.agents, self.preferences, strict=True)
+        )
+        return solver.Market(
+            agents=agents, horizon=self.inputs.community.horizon, price_threshold=self.inputs.community.price_threshold
+        )
+
+    def solve(self, *, time_limit: float | None = None) -> solver.ClearingResult:
+        """Clear the market this snapshot describes, within ``time_limit`` seconds of wall time.
+
+        Over the limit, or not optimal: ``solver.NumericalError`` with the status
+        (``time_limit``, ``iteration_limit``, …); nothing non-optimal becomes a price.
+        """
+        return require_optimal(solver.clear(self.to_market(), engine=self.engine, time_limit=time_limit))
+
+
+def require_optimal(result: solver.ClearingResult) -> solver.ClearingResult:
+    """``result`` if the solver reported an optimal, finite result; else ``NumericalError``."""
+    status = result.solver.status
+    if status != "optimal":
+        raise solver.NumericalError(f"the solver ended with status '{status}', not 'optimal'", status=status)
+    if not np.all(np.isfinite(np.asarray(result.prices, dtype=float))):
+        raise solver.NumericalError("the solver returned non-finite prices", status="non_finite")
+    return result
+
+
+# --- outcomes --------------------------------------------------------------------------
+
+
+class AgentResult(_Frozen):
+    """One agent at the competitive equilibrium (solver.AgentOutcome)."""
+
+    inputs: list[list[float]] = Field(description="u_i(t), one m-vector per interval")
+    states: list[list[float]] = Field(description="x_i(t), t = 0 … N")
+    resource_use: list[float] = Field(description="h_i(u_i(t)), kWh")
+    trades: list[float] = Field(description="e_i(t), kWh; > 0 sells")
+    supply_kwh: list[float] = Field(description="a_i(t), kWh")
+    utility: float = Field(description="f_i, currency")
+    payoff: float = Field(description="f_i + Σ_t λ*_t e_i(t), currency")
+
+
+class SolverReport(_Frozen):
+    """How the numbers were obtained (solver.SolverInfo)."""
+
+    model_config = ConfigDict(frozen=True, extra="allow")
+
+    engine: str
+    status: str
+    iterations: int
+    seconds: float
+
+
+class ClearingOutcome(_Frozen):
+    """A succeeded clearing: prices λ*_t ≥ 0 (currency/kWh), schedules, residuals, solver report."""
+
+    schema_version: Literal[2] = SCHEMA_VERSION
+    prices: list[float]
+    max_price: float
+    argmax_t: int
+    price_threshold: float | None
+    within_threshold: bool | None
+    demand_kwh: list[float]
+    supply_kwh: list[float]
+    binding: list[bool]
+    welfare: float
+    agents: list[AgentResult] = Field(description="in the order of Snapshot.preferences")
+    equilibrium: dict[str, float]
+    kkt: dict[str, float]
+    solver: SolverReport
+
+    @classmethod
+    def from_result(cls, result: SolverClearingResult) -> ClearingOutcome:
+        return cls(
+            prices=result.prices.tolist(),
+            max_price=result.max_price,
+            argmax_t=result.argmax_t,
+            price_threshold=result.price_threshold,
+            within_threshold=result.within_threshold,
+            demand_kwh=result.demand.tolist(),
+            supply_kwh=result.supply.tolist(),
+            binding=[bool(b) for b in result.binding],
+            welfare=result.welfare,
+            agents=[
+                AgentResult(
+                    inputs=a.inputs.tolist(),
+                    states=a.states.tolist(),
+                    resource_use=a.resource_use.tolist(),
+                    trades=a.trades.tolist(),
+                    supply_kwh=a.supply.tolist(),
+                    utility=a.utility,
+                    payoff=a.payoff,
+                )
+                for a in result.agents
+            ],
+            equilibrium=result.equilibrium.to_dict(),
+            kkt=result.kkt.to_dict(),
+            solver=SolverReport(**result.solver.to_dict()),
+        )
+
+
+class BisectionOptions(_Frozen):
+    """The settings Algorithm 1 ran with."""
+
+    steps: int = Field(description="K, the bisection steps configured")
+    initial_upper: float = Field(description="d_0, the first upper bracket on δ (q units)")
+    engine: str | None = Field(description="the solver engine of each λ̄* evaluation (None: the default)")
+
+
+class ShapingOutcome(_Frozen):
+    """A computed δ_max (solver.ShapingResult) and the options it was computed with."""
+
+    model_config = ConfigDict(frozen=True, extra="allow")
+
+    schema_version: Literal[2] = Field(default=SCHEMA_VERSION, description="the stored schema's version")
+    delta_max: float = Field(description="δ_max, the cap on ‖Q_i‖₂ (q units)")
+    method: ShapingMethod
+    price_threshold: float = Field(description="λ†, currency/kWh")
+    seconds: float = Field(description="wall time of the computation, s")
+    lambda_bar: float | None = Field(default=None, description="λ̄*(δ_max), bisection")
+    bracket: list[float] | None = Field(default=None, description="the final [b_k, d_k], bisection")
+    initial_upper: float | None = Field(default=None, description="d_0, the first upper bracket (q units)")
+    steps: int | None = Field(default=None, description="bisection steps taken")
+    trace: list[dict[str, float]] | None = Field(default=None, description="(L_k, λ̄*(L_k)), bisection")
+    options: BisectionOptions | None = Field(default=None, description="the bisection's settings")
+
+    @classmethod
+    def from_result(cls, result: solver.ShapingResult, options: BisectionOptions | None) -> ShapingOutcome:
+        return cls(**result.to_dict(), options=options if result.method == ShapingMethod.BISECTION else None)
+
+
+# --- agents: checks with the solver's own rules ----------------------------------------
 
 
 def validate_agent(fields: dict[str, Any], *, horizon: int) -> float:
-    """Check an agent's data with the solver's own rules; return ‖Q‖₂.
+    """Check an agent's matrices with the solver's rules (shape, symmetry, definiteness); ‖Q‖₂.
 
-    ``fields`` has ``name, A, B, H, R, x0`` and one of ``q`` / ``Q``.
+    ``fields`` has ``name, A, B, H, R, x0`` and one of ``q`` / ``Q``; a 422 names the field.
     """
     try:
         agent = solver.Agent(
@@ -81,437 +507,100 @@ def validate_agent(fields: dict[str, Any], *, horizon: int) -> float:
     return agent.q_norm
 
 
-def preference_norm(q: float | None, Q: list[Any] | None) -> float:
-    """‖Q‖₂ of a stored preference (q for Q = q·I)."""
-    if q is not None:
-        return float(q)
-    return float(np.linalg.norm(np.asarray(Q, dtype=float), 2))
+class DerivedBuilding(_Frozen):
+    """A building's matrices and tracking terms, from ``solver.building_agent``."""
+
+    A: Matrix
+    B: Matrix
+    H: Matrix
+    R: Matrix
+    x0: list[float]
+    q: float
+    tracking: Tracking
 
 
-def enforce_cap(community: Community, *, q: float | None, Q: list[Any] | None) -> None:
-    """422 ``cap-exceeded`` when the community has a cap and q (or ‖Q‖₂) is above it."""
-    if community.cap_delta_max is None:
-        return
-    check = (
-        solver.check_cap(community.cap_delta_max, q=q)
-        if q is not None
-        else solver.check_cap(community.cap_delta_max, Q=np.asarray(Q, dtype=float))
-    )
-    if not check.accepted:
-        raise ProblemError(
-            422,
-            "cap-exceeded",
-            f"{check.reason}; submit a value ≤ {check.cap:.6g}",
-            field="q" if q is not None else "Q",
-            value=check.value,
-            cap=check.cap,
-            cap_method=community.cap_method,
-        )
+def derive_building(name: str, spec: dict[str, Any], *, horizon: int, interval_minutes: int) -> DerivedBuilding:
+    """A building's A, B, H, R, x(0), q and tracking terms (the first-order TCL of
+    ``solver/microgrid.py``) over the community's N intervals of ``interval_minutes``.
 
-
-# --- buildings: a physical description instead of matrices ------------------------------
-#
-# A building agent stores its derived A, B, H, R, x0 and q in the usual columns (so the cap,
-# the fingerprint and every reader work unchanged) and its description and tracking terms
-# in ``agent.building``: ``{"building": {...}, "x_ref": [...], "offset": [...]}``.
-
-
-def stored_building(agent: Agent) -> dict[str, Any] | None:
-    """The building record of a building agent (description, x_ref, offset), else None."""
-    return agent.building
-
-
-def stored_Q(agent: Agent) -> list[Any] | None:
-    """The agent's preference matrix Q, or None (Q = q·I, or a building)."""
-    return agent.q_matrix
-
-
-def _series_length(value: Any, horizon: int, *, name: str, agent: str) -> None:
-    if isinstance(value, list) and len(value) != horizon:
-        raise ProblemError(
-            422,
-            "invalid-market",
-            f"agent '{agent}': building.{name} must be one number or N = {horizon} values (one per interval), "
-            f"got {len(value)}",
-            rule="length",
-            field=name,
-            agent=agent,
-        )
-
-
-def derive_building(name: str, spec: dict[str, Any], *, horizon: int, interval_minutes: int) -> dict[str, Any]:
-    """A building's matrices and tracking terms, built by the solver's own TCL builder.
-
-    ``spec`` is the physical description (``BuildingSpec`` fields; ``pv_excess_kwh`` is not
-    used: the matrices do not depend on it).  Returns ``A, B, H, R, x0, q`` and the record
-    to store: ``{"building": spec without PV, "x_ref": [...], "offset": [...]}``.
+    ``spec`` holds the ``BuildingSpec`` fields; ``pv_excess_kwh`` is checked for its length
+    and sign only (the matrices do not depend on it: it becomes a forecast).
     """
-    for key in ("ambient_c", "pv_excess_kwh"):
-        _series_length(spec.get(key), horizon, name=key, agent=name)
-    desc = {k: v for k, v in spec.items() if v is not None and k != "pv_excess_kwh"}
-    scenario = {
-        "horizon": horizon,
-        # a placeholder PV of 1 kWh keeps Assumption 1 out of the way; the forecast comes separately
-        "agents": [{"name": name, "building": {**desc, "interval_minutes": interval_minutes, "pv_excess_kwh": 1.0}}],
-    }
     try:
-        agent = solver.market_from_dict(scenario).agents[0]
+        agent = solver.building_agent(
+            name,
+            thermal_resistance=spec["thermal_resistance_c_per_kw"],
+            thermal_capacitance=spec["thermal_capacitance_kwh_per_c"],
+            cop=spec["cop"],
+            setpoint=spec["setpoint_c"],
+            ambient=spec["ambient_c"],
+            pv_excess=spec.get("pv_excess_kwh"),
+            comfort_weight=spec["comfort_weight"],
+            effort_weight=spec["effort_weight"],
+            resource_weight=spec.get("resource_weight") or 1.0,
+            initial=spec.get("initial_c"),
+            interval_minutes=interval_minutes,
+            horizon=horizon,
+        )
     except solver.InvalidMarketError as exc:
         raise problem_from_solver_error(exc) from None
     assert agent.x_ref is not None and agent.offset is not None and agent.q is not None
-    return {
-        "A": agent.A.tolist(),
-        "B": agent.B.tolist(),
-        "H": agent.H.tolist(),
-        "R": agent.R.tolist(),
-        "x0": agent.x0.tolist(),
-        "q": float(agent.q),
-        "record": {"building": desc, "x_ref": agent.x_ref.tolist(), "offset": agent.offset.tolist()},
-    }
-
-
-# --- freezing rows into values ---------------------------------------------------------
-
-
-def _iso(dt: datetime) -> str:
-    return dt.isoformat().replace("+00:00", "Z")
-
-
-def freeze_inputs(session: Any, community: Community) -> dict[str, Any]:
-    """A community's current inputs as plain JSON values, with the cap fingerprint."""
-    forecasts = repo.latest_forecasts(session, community.id)
-    agents = []
-    for a in repo.list_agents(session, community.id):
-        f = forecasts.get(a.id)
-        frozen: dict[str, Any] = {
-            "id": a.id,
-            "name": a.name,
-            "A": a.a_matrix,
-            "B": a.b_matrix,
-            "H": a.h_matrix,
-            "R": a.r_matrix,
-            "x0": a.x0,
-            "q": a.q,
-            "Q": stored_Q(a),
-            "forecast": None
-            if f is None
-            else {"id": f.id, "version": f.version, "supply_kwh": f.supply_kwh, "created_at": _iso(f.created_at)},
-        }
-        building = stored_building(a)
-        if building is not None:  # tracking terms (only building agents carry these keys)
-            frozen.update(building=building["building"], x_ref=building["x_ref"], offset=building["offset"])
-        agents.append(frozen)
-    inputs = {
-        "community": {
-            "id": community.id,
-            "name": community.name,
-            "horizon": community.horizon,
-            "price_cap": community.price_cap,
-            "interval_minutes": community.interval_minutes,
-            "start": _iso(community.start_at),
-        },
-        "agents": agents,
-    }
-    inputs["fingerprint"] = cap_fingerprint(inputs)
-    return inputs
-
-
-def cap_fingerprint(inputs: dict[str, Any]) -> str:
-    """Hash of what δ_max depends on: horizon, λ†, and each agent's A, B, H, R, x0 and forecast."""
-    return sha256_of(
-        {
-            "horizon": inputs["community"]["horizon"],
-            "price_cap": inputs["community"]["price_cap"],
-            "agents": [
-                {
-                    "id": a["id"],
-                    "A": a["A"],
-                    "B": a["B"],
-                    "H": a["H"],
-                    "R": a["R"],
-                    "x0": a["x0"],
-                    "supply_kwh": a["forecast"]["supply_kwh"] if a["forecast"] else None,
-                    **({"x_ref": a["x_ref"], "offset": a["offset"]} if "x_ref" in a else {}),
-                }
-                for a in inputs["agents"]
-            ],
-        }
+    return DerivedBuilding(
+        A=agent.A.tolist(),
+        B=agent.B.tolist(),
+        H=agent.H.tolist(),
+        R=agent.R.tolist(),
+        x0=agent.x0.tolist(),
+        q=float(agent.q),
+        tracking=Tracking(x_ref=agent.x_ref.tolist(), offset=agent.offset.tolist()),
     )
 
 
-def current_fingerprint(session: Any, community: Community) -> str:
-    return str(freeze_inputs(session, community)["fingerprint"])
+# --- job payloads ----------------------------------------------------------------------
 
 
-def require_solvable(inputs: dict[str, Any]) -> None:
-    """409 when there are no agents or an agent has no forecast; 422 for a rule (e.g. C(t) ≤ 0)."""
-    cid = inputs["community"]["id"]
-    if not inputs["agents"]:
-        raise ProblemError(409, "no-agents", f"community {cid} has no agents; register agents first")
-    missing = [a for a in inputs["agents"] if a["forecast"] is None]
-    if missing:
-        names = ", ".join(f"'{a['name']}' (id {a['id']})" for a in missing)
-        verb = "agent {} has" if len(missing) == 1 else "agents {} have"
-        raise ProblemError(
-            409,
-            "missing-forecast",
-            f"{verb.format(names)} no forecast; PUT /communities/{cid}/agents/{{id}}/forecast first",
-            agents=[{"id": a["id"], "name": a["name"]} for a in missing],
-        )
-    try:
-        market_from_inputs(inputs)
-    except solver.InvalidMarketError as exc:
-        raise problem_from_solver_error(exc) from None
+class ClearPayload(_Frozen):
+    """A clearing job: its run holds the :class:`Snapshot` it solves."""
+
+    schema_version: Literal[2] = SCHEMA_VERSION
+    clearing_run_id: int
 
 
-def _agent(a: dict[str, Any], preference: float | list[Any]) -> solver.Agent:
-    return solver.Agent(
-        name=a["name"],
-        A=a["A"],
-        B=a["B"],
-        H=a["H"],
-        R=a["R"],
-        Q=preference,  # type: ignore[arg-type]
-        x0=a["x0"],
-        supply=a["forecast"]["supply_kwh"],
-        x_ref=a.get("x_ref"),
-        offset=a.get("offset"),
-    )
+class DeltaMaxPayload(_Frozen):
+    """A δ_max job: the inputs frozen at submission and how to compute the cap."""
+
+    schema_version: Literal[2] = SCHEMA_VERSION
+    inputs: JobInputs
+    method: ShapingMethod
+    apply: bool = Field(description="make the result the community's shaping cap")
+    steps: int | None = Field(description="bisection steps (None: the configured default)")
 
 
-def market_from_inputs(inputs: dict[str, Any]) -> solver.Market:
-    """The market with every agent's stored preference (no cap applied)."""
-    c = inputs["community"]
-    agents = tuple(_agent(a, a["q"] if a["q"] is not None else a["Q"]) for a in inputs["agents"])
-    return solver.Market(agents=agents, horizon=c["horizon"], price_cap=c["price_cap"])
-
-
-# --- snapshots -------------------------------------------------------------------------
-
-
-@functools.cache
-def _installed_versions() -> tuple[tuple[str, str], ...]:
-    # importlib.metadata scans sys.path on every call (milliseconds under the GIL); the
-    # installed versions do not change while the process runs
-    out = [("python", platform.python_version())]
-    for name in PACKAGES:
-        try:
-            out.append((name, metadata.version(name)))
-        except metadata.PackageNotFoundError:
-            out.append((name, "unknown"))
-    return tuple(out)
-
-
-def package_versions() -> dict[str, str]:
-    """The Python and package versions a snapshot records (read once per process)."""
-    return dict(_installed_versions())
-
-
-def build_snapshot(inputs: dict[str, Any], cap: dict[str, Any] | None, *, engine: str | None) -> dict[str, Any]:
-    """The exact input of a clearing: ``inputs`` plus the preference each agent is solved with.
-
-    With a cap δ_max, an agent whose q (or ‖Q‖₂) exceeds it is solved at the cap: q = δ_max,
-    or Q scaled to ‖Q‖₂ = δ_max.
-    """
-    agents = []
-    for a in inputs["agents"]:
-        submitted = preference_norm(a["q"], a["Q"])
-        used_q, used_Q, capped = a["q"], a["Q"], False
-        if cap is not None:
-            delta = float(cap["delta_max"])
-            check = solver.check_cap(delta, q=submitted)
-            if not check.accepted:
-                capped = True
-                if a["q"] is not None:
-                    used_q = delta
-                else:
-                    used_Q = (np.asarray(a["Q"], dtype=float) * (delta / submitted)).tolist()
-        agents.append(
-            {
-                **a,
-                "q_submitted": submitted,
-                "q_used": used_q,
-                "Q_used": used_Q if used_q is None else None,
-                "q_norm_used": preference_norm(used_q, used_Q),
-                "capped": capped,
-            }
-        )
-    return {
-        "schema": SNAPSHOT_SCHEMA,
-        "community": inputs["community"],
-        "fingerprint": inputs["fingerprint"],
-        "agents": agents,
-        "cap": cap,
-        "solver": {"function": "solver.clear", "engine": engine},
-        "packages": package_versions(),
-    }
-
-
-def market_from_snapshot(snapshot: dict[str, Any]) -> solver.Market:
-    """The market a snapshot describes, with the preferences it was solved with."""
-    c = snapshot["community"]
-    agents = tuple(_agent(a, a["q_used"] if a["q_used"] is not None else a["Q_used"]) for a in snapshot["agents"])
-    return solver.Market(agents=agents, horizon=c["horizon"], price_cap=c["price_cap"])
-
-
-def require_optimal(result: solver.ClearingResult) -> solver.ClearingResult:
-    """Raise ``NumericalError`` unless the solver reported an optimal, finite result.
-
-    Nothing non-optimal is ever stored as a price.
-    """
-    status = result.solver.status
-    if status != "optimal":
-        raise solver.NumericalError(f"the solver ended with status '{status}', not 'optimal'", status=status)
-    if not np.all(np.isfinite(np.asarray(result.prices, dtype=float))):
-        raise solver.NumericalError("the solver returned non-finite prices", status="non_finite")
-    return result
-
-
-def solve_snapshot(snapshot: dict[str, Any], *, time_limit: float | None = None) -> solver.ClearingResult:
-    """Clear the market a snapshot describes, within ``time_limit`` seconds of wall time.
-
-    Over the limit, or not optimal: ``solver.NumericalError`` with the status
-    (``time_limit``, ``iteration_limit``, …); the solver enforces the limit itself.
-    """
-    engine = snapshot["solver"].get("engine")
-    if engine is not None and engine not in solver.ENGINES:
-        engine = None
-    market = market_from_snapshot(snapshot)
-    return require_optimal(solver.clear(market, engine=engine, time_limit=time_limit))
-
-
-def replay(snapshot: dict[str, Any]) -> solver.ClearingResult:
-    """Re-solve a run from its snapshot alone."""
-    return solve_snapshot(snapshot)
-
-
-# --- shaping ---------------------------------------------------------------------------
-
-
-class JobCancelledError(Exception):
-    """The worker is stopping; the job goes back to the queue."""
-
-
-def compute_delta_max(
-    inputs: dict[str, Any],
-    method: str,
-    *,
-    steps: int,
-    initial_upper: float,
-    engine: str | None,
-    should_stop: Callable[[], bool] | None = None,
-    on_progress: Callable[[int, int, float, float, float, float], None] | None = None,
-    time_limit: float | None = None,
-) -> solver.ShapingResult:
-    """δ_max of a community's inputs by ``method`` (Algorithm 1 uses the community's λ†).
-
-    ``on_progress(k, K, b, d, L, λ̄*(L))`` is called after each bisection step.  The whole
-    bisection must finish within ``time_limit`` seconds (the solver checks before every
-    evaluation of λ̄*), else ``solver.NumericalError(status="time_limit")``.
-    """
-    market = market_from_inputs(inputs)
-    if method != "bisection":
-        return solver.delta_max(market, method=method)
-
-    def progress(k: int, K: int, b: float, d: float, L: float, lam: float) -> None:
-        if should_stop is not None and should_stop():
-            raise JobCancelledError(f"stopped at bisection step {k}/{K}")
-        if on_progress is not None:
-            on_progress(k, K, b, d, L, lam)
-
-    return solver.delta_max(
-        market,
-        method="bisection",
-        steps=steps,
-        initial_upper=initial_upper,
-        engine=engine,
-        progress=progress,
-        time_limit=time_limit,
-    )
-
-
-# --- reading runs ----------------------------------------------------------------------
-
-
-def run_read(run: ClearingRun, principal: Principal) -> RunRead:
-    """A run as the caller may see it: an agent sees its own schedule only, the admin all."""
-    out = RunRead(
-        id=run.id,
-        community_id=run.community_id,
-        status=run.status,  # type: ignore[arg-type]
-        created_at=run.created_at,
-        started_at=run.started_at,
-        finished_at=run.finished_at,
-        snapshot_hash=run.snapshot_hash,
-        failure=run.failure,
-    )
-    if run.status != "succeeded" or run.results is None:
-        return out
-    snap, res = run.snapshot, run.results
-    c = snap["community"]
-    start = datetime.fromisoformat(c["start"].replace("Z", "+00:00"))
-    step = timedelta(minutes=c["interval_minutes"])
-    out.prices = res["prices"]
-    out.max_price = res["max_price"]
-    out.argmax_t = res["argmax_t"]
-    out.price_cap = res["price_cap"]
-    out.within_cap = res["within_cap"]
-    out.welfare = res["welfare"]
-    out.equilibrium = res["equilibrium"]
-    out.kkt = res["kkt"]
-    out.solver = res["solver"]
-    out.intervals = [
-        IntervalPrice(t=t, start=start + t * step, price=p, demand_kwh=dm, supply_kwh=sp, binding=b)
-        for t, (p, dm, sp, b) in enumerate(
-            zip(res["prices"], res["demand"], res["supply"], res["binding"], strict=True)
-        )
-    ]
-    schedules = []
-    capped: list[CappedAgent] = []
-    for a in snap["agents"]:
-        if not can_see_agent(principal, a["id"]):
-            continue
-        r = res["agents"][a["name"]]
-        schedules.append(
-            AgentSchedule(
-                agent_id=a["id"],
-                name=a["name"],
-                q_submitted=a["q_submitted"],
-                q_used=a["q_norm_used"],
-                capped=a["capped"],
-                inputs=r["u"],
-                states=r["x"],
-                resource_use=r["h"],
-                trades=r["e"],
-                supply_kwh=r["supply"],
-                utility=r["utility"],
-                payoff=r["payoff"],
-            )
-        )
-        if a["capped"]:
-            capped.append(
-                CappedAgent(agent_id=a["id"], name=a["name"], submitted=a["q_submitted"], used=a["q_norm_used"])
-            )
-    out.agents = schedules
-    if snap["cap"] is not None:
-        out.cap = CapApplied(
-            delta_max=snap["cap"]["delta_max"],
-            method=snap["cap"]["method"],
-            recomputed=bool(snap["cap"].get("recomputed", False)),
-            capped_agents=capped,
-        )
-    return out
-
-
-def agent_fields(agent: Agent) -> dict[str, Any]:
-    """An agent row as the solver's field names."""
-    return {
-        "name": agent.name,
-        "A": agent.a_matrix,
-        "B": agent.b_matrix,
-        "H": agent.h_matrix,
-        "R": agent.r_matrix,
-        "x0": agent.x0,
-        "q": agent.q,
-        "Q": stored_Q(agent),
-    }
+__all__ = [
+    "SCHEMA_VERSION",
+    "AgentInput",
+    "AgentResult",
+    "BisectionOptions",
+    "ClearPayload",
+    "ClearingOutcome",
+    "CommunityInput",
+    "DeltaMaxPayload",
+    "DerivedBuilding",
+    "ForecastUsed",
+    "JobCancelledError",
+    "JobInputs",
+    "ShapingCap",
+    "ShapingOutcome",
+    "Snapshot",
+    "SolvedPreference",
+    "SolverReport",
+    "Tracking",
+    "canonical_json",
+    "derive_building",
+    "package_versions",
+    "problem_from_solver_error",
+    "q_norm",
+    "require_optimal",
+    "sha256_of",
+    "validate_agent",
+]

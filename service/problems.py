@@ -18,7 +18,7 @@ TYPES: dict[str, str] = {
     "validation": "Request validation failed",
     "malformed-json": "Malformed JSON body",
     "invalid-market": "The market violates a modelling rule",
-    "cap-exceeded": "Preference exceeds the shaping cap",
+    "shaping-cap-exceeded": "Preference exceeds the shaping cap δ_max",
     "missing-forecast": "An agent has no forecast",
     "no-agents": "The community has no agents",
     "conflict": "Conflict with the current state",

@@ -14,6 +14,9 @@ from zoneinfo import ZoneInfo, ZoneInfoNotFoundError
 
 from pydantic import AfterValidator, AwareDatetime, BaseModel, BeforeValidator, ConfigDict, Field, model_validator
 
+from service.bridge import ShapingOutcome
+from service.enums import JobKind, JobStatus, ShapingMethod
+
 FiniteFloat = Annotated[float, Field(strict=True, allow_inf_nan=False)]
 PositiveFloat = Annotated[float, Field(strict=True, allow_inf_nan=False, gt=0)]
 StrictInt = Annotated[int, Field(strict=True)]
@@ -21,8 +24,7 @@ Matrix = Annotated[list[list[FiniteFloat]], Field(min_length=1)]
 Vector = Annotated[list[FiniteFloat], Field(min_length=1)]
 Name = Annotated[str, Field(min_length=1, max_length=200, pattern=r"\S")]
 
-ShapingMethod = Literal["bisection", "theorem2", "theorem3"]
-RunStatus = Literal["queued", "running", "succeeded", "failed"]
+RunStatus = JobStatus  # a clearing run has its job's statuses
 
 
 def _iso_text(value: Any) -> Any:
@@ -56,7 +58,7 @@ class CommunityCreate(_Request):
 
     name: Name
     horizon: Annotated[int, Field(strict=True, ge=1, le=10_000)] = Field(description="N, the number of intervals")
-    price_cap: PositiveFloat = Field(description="λ†, the affordability threshold, currency/kWh")
+    price_threshold: PositiveFloat = Field(description="λ†, the affordability threshold, currency/kWh")
     interval_minutes: Annotated[int, Field(strict=True, ge=1, le=24 * 60)] = Field(
         default=60, description="length of one interval, minutes"
     )
@@ -69,11 +71,11 @@ class CommunityCreate(_Request):
     )
 
 
-class CapRead(BaseModel):
+class ShapingCapRead(BaseModel):
     """The community's shaping cap: no agent is cleared with q (or ‖Q‖₂) above ``delta_max``."""
 
     delta_max: float = Field(description="δ_max, the cap on q = ‖Q‖₂ (the units of q, currency per state unit²)")
-    method: str = Field(description="bisection, theorem2 or theorem3")
+    method: ShapingMethod = Field(description="bisection, theorem2 or theorem3")
     computed_at: datetime | None
     stale: bool = Field(description="the inputs changed since; recomputed before the next clearing")
 
@@ -84,13 +86,13 @@ class CommunityRead(BaseModel):
     id: int
     name: str
     horizon: int = Field(description="N, the number of intervals")
-    price_cap: float = Field(description="λ†, the affordability threshold, currency/kWh")
+    price_threshold: float = Field(description="λ†, the affordability threshold, currency/kWh")
     interval_minutes: int = Field(description="length of one interval, minutes")
     start: datetime = Field(description="start of interval 0, UTC")
     timezone: str = Field(description="IANA time zone the plots and the dashboard show local time in")
     created_at: datetime
     agent_count: int
-    cap: CapRead | None = Field(description="the shaping cap, once the admin computed one")
+    shaping_cap: ShapingCapRead | None = Field(description="the shaping cap δ_max, once the admin computed one")
 
 
 class CommunityCreated(CommunityRead):
@@ -229,6 +231,8 @@ class ForecastPut(_Request):
 class ForecastRead(BaseModel):
     """One forecast version (older versions are kept)."""
 
+    model_config = ConfigDict(from_attributes=True)
+
     agent_id: int
     version: int = Field(description="1, 2, …: every PUT adds one")
     supply_kwh: list[float] = Field(description="PV excess a_i(t), kWh per interval")
@@ -263,9 +267,9 @@ class AgentSchedule(BaseModel):
 
     agent_id: int
     name: str
-    q_submitted: float = Field(description="‖Q‖₂ as stored")
-    q_used: float = Field(description="‖Q‖₂ solved with (the cap when capped)")
-    capped: bool = Field(description="q_submitted was above the cap δ_max")
+    q_norm_submitted: float = Field(description="‖Q_i‖₂ as submitted (q for Q = q·I)")
+    q_norm_solved: float = Field(description="‖Q_i‖₂ solved with: min(submitted, δ_max)")
+    capped_by_shaping: bool = Field(description="q_norm_submitted was above the shaping cap δ_max")
     inputs: list[list[float]] = Field(description="u_i(t), one m-vector per interval (a building: cooling kWh)")
     states: list[list[float]] = Field(description="x_i(t), t = 0 … N (a building: indoor °C)")
     resource_use: list[float] = Field(description="h_i(u_i(t)), kWh per interval")
@@ -280,15 +284,15 @@ class CappedAgent(BaseModel):
 
     agent_id: int
     name: str
-    submitted: float = Field(description="its ‖Q‖₂")
-    used: float = Field(description="the cap δ_max it was solved with")
+    q_norm_submitted: float = Field(description="its ‖Q_i‖₂")
+    q_norm_solved: float = Field(description="δ_max, the ‖Q_i‖₂ it was solved with")
 
 
-class CapApplied(BaseModel):
-    """The cap that applied to a run."""
+class ShapingCapApplied(BaseModel):
+    """The shaping cap δ_max that applied to a run."""
 
     delta_max: float = Field(description="δ_max, the cap on ‖Q‖₂")
-    method: str = Field(description="bisection, theorem2 or theorem3")
+    method: ShapingMethod = Field(description="bisection, theorem2 or theorem3")
     recomputed: bool = Field(description="the inputs had changed, so the worker recomputed δ_max before this run")
     capped_agents: list[CappedAgent] = Field(description="agents solved at the cap")
 
@@ -306,11 +310,13 @@ class RunRead(BaseModel):
     prices: list[float] | None = Field(default=None, description="λ*_t, currency/kWh, one per interval")
     max_price: float | None = Field(default=None, description="max_t λ*_t, currency/kWh")
     argmax_t: int | None = Field(default=None, description="the interval of the highest price")
-    price_cap: float | None = Field(default=None, description="λ†, currency/kWh")
-    within_cap: bool | None = Field(default=None, description="max_t λ*_t ≤ λ†")
+    price_threshold: float | None = Field(default=None, description="λ†, currency/kWh")
+    within_threshold: bool | None = Field(default=None, description="max_t λ*_t ≤ λ†")
     intervals: list[IntervalPrice] | None = Field(default=None, description="per interval: time, price, balance")
     agents: list[AgentSchedule] | None = Field(default=None, description="schedules the caller may see")
-    cap: CapApplied | None = Field(default=None, description="the shaping cap that applied, if any")
+    shaping_cap: ShapingCapApplied | None = Field(
+        default=None, description="the shaping cap δ_max that applied, if any"
+    )
     welfare: float | None = Field(default=None, description="Σ_i f_i, currency")
     equilibrium: dict[str, float] | None = Field(default=None, description="competitive-equilibrium residuals")
     kkt: dict[str, float] | None = Field(default=None, description="KKT residuals of the social-welfare problem")
@@ -335,7 +341,7 @@ class ReplayRead(BaseModel):
 class DeltaMaxRequest(_Request):
     """Compute the shaping cap δ_max (Algorithm 1 bisection, or the Theorem 2 / 3 bounds)."""
 
-    method: ShapingMethod = Field(default="bisection", description="bisection, theorem2 or theorem3")
+    method: ShapingMethod = Field(default=ShapingMethod.BISECTION, description="bisection, theorem2 or theorem3")
     wait: Annotated[bool, Field(strict=True)] = Field(
         default=True, description="wait for the result (200), or answer 202 with the job's Location"
     )
@@ -353,12 +359,12 @@ class ShapingRead(BaseModel):
 
     id: int
     community_id: int
-    method: str = Field(description="bisection, theorem2 or theorem3")
+    method: ShapingMethod = Field(description="bisection, theorem2 or theorem3")
     delta_max: float = Field(description="δ_max, the cap on q = ‖Q‖₂")
     applied: bool = Field(description="it became the community's cap")
-    price_cap: float = Field(description="λ†, currency/kWh")
+    price_threshold: float = Field(description="λ†, currency/kWh")
     created_at: datetime
-    result: dict[str, Any] = Field(description="the solver's ShapingResult (bracket, trace, λ̄*, timings)")
+    result: ShapingOutcome = Field(description="the solver's ShapingResult (bracket, trace, λ̄*, timings)")
 
 
 class JobProgress(BaseModel):
@@ -370,15 +376,17 @@ class JobProgress(BaseModel):
     bracket: list[float] = Field(description="[b_k, d_k]: δ_max lies in this interval (q units, currency/°C²)")
     delta: float = Field(description="L_k, the δ tried at step k (the midpoint of the previous bracket)")
     lambda_bar: float = Field(description="λ̄*(L_k) = max_t λ*_t with every q_i = L_k, currency/kWh")
-    price_cap: float | None = Field(description="λ†, currency/kWh")
+    price_threshold: float | None = Field(description="λ†, currency/kWh")
     updated_at: datetime
 
 
 class JobRead(BaseModel):
     """A unit of solver work (``clear`` or ``delta_max``) and its progress."""
 
+    model_config = ConfigDict(from_attributes=True)
+
     id: int
-    kind: str = Field(description="clear or delta_max")
+    kind: JobKind = Field(description="clear or delta_max")
     status: RunStatus
     community_id: int
     created_at: datetime
@@ -405,7 +413,7 @@ class DashboardAgent(BaseModel):
     id: int
     name: str
     q_norm: float = Field(description="‖Q‖₂ (q for Q = q·I), the quantity the shaping cap δ_max bounds")
-    above_cap: bool = Field(description="q_norm > δ_max: the agent is cleared at the cap")
+    above_shaping_cap: bool = Field(description="q_norm > δ_max: the agent is cleared at the shaping cap")
     forecast: ForecastRead | None = Field(description="the latest forecast version (the one in use), if any")
 
 
@@ -417,7 +425,7 @@ class RunSummary(BaseModel):
     created_at: datetime
     finished_at: datetime | None
     max_price: float | None = Field(description="max_t λ*_t, currency/kWh (succeeded runs)")
-    within_cap: bool | None = Field(description="max_t λ*_t ≤ λ†")
+    within_threshold: bool | None = Field(description="max_t λ*_t ≤ λ†")
     failure_detail: str | None = Field(description="why a failed run failed")
 
 

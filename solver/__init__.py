@@ -10,6 +10,7 @@ Prices: ``ClearingResult.prices[t]`` is λ*_t ≥ 0, the multiplier of the balan
 
 from .clearing import ENGINES, clear
 from .errors import InfeasibleError, InvalidMarketError, NumericalError, SolverError
+from .microgrid import building_agent
 from .model import Agent, Market
 from .result import (
     AgentOutcome,
@@ -41,6 +42,7 @@ __all__ = [
     "SolverError",
     "SolverInfo",
     "best_response",
+    "building_agent",
     "check_cap",
     "clear",
     "corner_check",

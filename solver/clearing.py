@@ -28,7 +28,7 @@ def solve_lq(
     problem: LQProblem,
     *,
     engine: str | None = None,
-    price_cap: float | None = None,
+    price_threshold: float | None = None,
     warm_start: FloatArray | None = None,
     time_limit: float | None = None,
 ) -> ClearingResult:
@@ -53,7 +53,7 @@ def solve_lq(
             seconds=time.perf_counter() - t0,
             detail={"dual_evaluations": dual.evaluations, "dual_kkt_residual": dual.residual},
         )
-        return assemble(problem, dual.states, dual.inputs, dual.prices, info, price_cap=price_cap)
+        return assemble(problem, dual.states, dual.inputs, dual.prices, info, price_threshold=price_threshold)
     sol = solve_welfare(problem, time_limit=time_limit)
     info = SolverInfo(
         engine="cvxpy",
@@ -62,7 +62,7 @@ def solve_lq(
         seconds=time.perf_counter() - t0,
         detail={"solver": "CLARABEL", "setup_seconds": sol.setup_seconds},
     )
-    return assemble(problem, sol.states, sol.inputs, sol.prices, info, price_cap=price_cap)
+    return assemble(problem, sol.states, sol.inputs, sol.prices, info, price_threshold=price_threshold)
 
 
 def clear(
@@ -83,4 +83,6 @@ def clear(
         from .infinite import clear_infinite  # infinite.py builds on solve_lq
 
         return clear_infinite(market, engine=engine, time_limit=time_limit)
-    return solve_lq(build(market, terminal=terminal), engine=engine, price_cap=market.price_cap, time_limit=time_limit)
+    return solve_lq(
+        build(market, terminal=terminal), engine=engine, price_threshold=market.price_threshold, time_limit=time_limit
+    )

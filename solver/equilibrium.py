@@ -43,7 +43,7 @@ def assemble(
     prices: FloatArray,
     solver: SolverInfo,
     *,
-    price_cap: float | None = None,
+    price_threshold: float | None = None,
     infinite: dict[str, Any] | None = None,
 ) -> ClearingResult:
     """Build the ClearingResult for (X*, U*) in deviation variables and prices λ*."""
@@ -131,6 +131,6 @@ def assemble(
         kkt=kkt,
         equilibrium=eq,
         solver=solver,
-        price_cap=price_cap,
+        price_threshold=price_threshold,
         infinite=infinite,
     )

@@ -288,7 +288,7 @@ def clear_infinite(
         problem = build(market, T, terminal=terminal)
         try:
             left = None if time_limit is None else max(time_limit - (time.perf_counter() - started), 1e-3)
-            result = solve_lq(problem, engine=engine, price_cap=market.price_cap, time_limit=left)
+            result = solve_lq(problem, engine=engine, price_threshold=market.price_threshold, time_limit=left)
         except NumericalError as exc:
             if not tried:
                 raise

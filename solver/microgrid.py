@@ -73,6 +73,20 @@ def _series(value: Any, *, agent: str, name: str) -> FloatArray:
     return np.atleast_1d(as_array(value, agent=agent, name=name, ndim=int(np.ndim(value))))
 
 
+def _over(values: FloatArray, horizon: int, *, agent: str, name: str) -> FloatArray:
+    """One value per interval of the horizon N (one number is held over the N intervals)."""
+    if values.size == 1:
+        return np.full(horizon, float(values[0]))
+    if values.size != horizon:
+        raise InvalidMarketError(
+            f"agent '{agent}': {name} must be one number or N = {horizon} values (one per interval), got {values.size}",
+            agent=agent,
+            field=name,
+            rule="length",
+        )
+    return values
+
+
 def thermal_model(
     *, thermal_resistance: float, thermal_capacitance: float, cop: float, interval_minutes: float = 60.0
 ) -> tuple[float, float]:
@@ -90,12 +104,13 @@ def building_agent(
     cop: float,
     setpoint: float,
     ambient: float | list[float] | FloatArray,
-    pv_excess: float | list[float] | FloatArray,
+    pv_excess: float | list[float] | FloatArray | None = None,
     comfort_weight: float,
     effort_weight: float,
     resource_weight: float = 1.0,
     initial: float | None = None,
     interval_minutes: float = 60.0,
+    horizon: int | None = None,
 ) -> Agent:
     """An Agent for one building (units: °C/kW, kWh/°C, –, °C, °C, kWh, see the module docstring).
 
@@ -103,6 +118,11 @@ def building_agent(
     ``pv_excess`` is a_i(t) (kWh per interval; one number is held over the ambient's
     intervals); ``initial`` the indoor temperature x(0)
     (default the setpoint); ``comfort_weight`` q, ``effort_weight`` R, ``resource_weight`` H.
+
+    With ``horizon`` N, one number for ``ambient`` or ``pv_excess`` is held over the N
+    intervals and a list must have N values; ``pv_excess=None`` gives a_i(t) = 0 (the
+    building's dynamics and tracking terms do not depend on it: a service that receives the
+    PV forecast separately builds the agent this way).
     """
     r_th = _positive(thermal_resistance, agent=name, name="thermal_resistance_c_per_kw")
     c_th = _positive(thermal_capacitance, agent=name, name="thermal_capacitance_kwh_per_c")
@@ -113,7 +133,10 @@ def building_agent(
     h = _positive(resource_weight, agent=name, name="resource_weight")
     sp = float(as_array(setpoint, agent=name, name="setpoint_c", ndim=0))
     theta = _series(ambient, agent=name, name="ambient_c")
-    pv = _series(pv_excess, agent=name, name="pv_excess_kwh")
+    pv = np.zeros(1) if pv_excess is None else _series(pv_excess, agent=name, name="pv_excess_kwh")
+    if horizon is not None:
+        theta = _over(theta, horizon, agent=name, name="ambient_c")
+        pv = _over(pv, horizon, agent=name, name="pv_excess_kwh")
     if np.any(pv < 0.0):
         raise InvalidMarketError(
             f"agent '{name}': pv_excess_kwh must be ≥ 0 (energy left after the base load)",
@@ -134,7 +157,7 @@ def building_agent(
         x0=np.array([x0]),
         supply=np.full(theta.size, pv[0]) if pv.size == 1 and theta.size > 1 else pv,
         x_ref=np.array([sp]),
-        offset=offset[:, None] if np.ndim(ambient) else offset,
+        offset=offset[:, None] if (np.ndim(ambient) or horizon is not None) else offset,
     )
 
 

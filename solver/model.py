@@ -3,7 +3,7 @@
 Agent i has dynamics x_i(t+1) = A_i x_i(t) + B_i u_i(t) (+ c_i(t) for tracking), utility
 f_i = -(x - x̄)ᵀQ_i(x - x̄) - (u - ū)ᵀR_i(u - ū), resource use h_i(u) = uᵀH_i u and excess
 supply a_i(t).  A market is a set of agents over a horizon N (``None`` for the infinite
-horizon of Section V) with an affordability threshold λ† (``price_cap``).
+horizon of Section V) with an affordability threshold λ† (``price_threshold``).
 
 Everything is validated once, here, when the dataclasses are built; the numerical code
 downstream may assume well-formed, finite, symmetric positive definite data.
@@ -265,7 +265,7 @@ class Market:
 
     agents: tuple[Agent, ...]
     horizon: int | None
-    price_cap: float | None = None
+    price_threshold: float | None = None
 
     def __post_init__(self) -> None:
         agents = tuple(self.agents)
@@ -333,14 +333,16 @@ class Market:
                     field="supply",
                     rule="assumption_4",
                 )
-        cap = self.price_cap
+        cap = self.price_threshold
         if cap is not None:
             cap_f = float(cap)
             if not np.isfinite(cap_f) or cap_f <= 0.0:
                 raise InvalidMarketError(
-                    f"price_cap (λ†) must be a positive finite number, got {cap!r}", field="price_cap", rule="range"
+                    f"price_threshold (λ†) must be a positive finite number, got {cap!r}",
+                    field="price_threshold",
+                    rule="range",
                 )
-            object.__setattr__(self, "price_cap", cap_f)
+            object.__setattr__(self, "price_threshold", cap_f)
         object.__setattr__(self, "agents", agents)
         object.__setattr__(self, "horizon", N)
 
@@ -384,6 +386,6 @@ class Market:
             raise ValueError("one q per agent")
         return self.with_agents([a.with_q(q) for a, q in zip(self.agents, qs, strict=True)])
 
-    def with_price_cap(self, price_cap: float | None) -> Market:
+    def with_price_threshold(self, price_threshold: float | None) -> Market:
         """The same market with another λ†."""
-        return replace(self, price_cap=price_cap)
+        return replace(self, price_threshold=price_threshold)

@@ -143,7 +143,7 @@ class ClearingResult:
     kkt: KKTResiduals
     equilibrium: EquilibriumCheck
     solver: SolverInfo
-    price_cap: float | None = None
+    price_threshold: float | None = None
     infinite: dict[str, Any] | None = None
 
     @property
@@ -169,19 +169,19 @@ class ClearingResult:
         raise KeyError(name)
 
     @property
-    def within_cap(self) -> bool | None:
+    def within_threshold(self) -> bool | None:
         """max_t λ*_t ≤ λ† up to the solver's accuracy (None without a λ†)."""
-        if self.price_cap is None:
+        if self.price_threshold is None:
             return None
-        return self.max_price <= self.price_cap * (1.0 + 1e-4) + 1e-9
+        return self.max_price <= self.price_threshold * (1.0 + 1e-4) + 1e-9
 
     def to_dict(self) -> dict[str, Any]:
         out: dict[str, Any] = {
             "prices": self.prices.tolist(),
             "max_price": self.max_price,
             "argmax_t": self.argmax_t,
-            "price_cap": self.price_cap,
-            "within_cap": self.within_cap,
+            "price_threshold": self.price_threshold,
+            "within_threshold": self.within_threshold,
             "demand": self.demand.tolist(),
             "supply": self.supply.tolist(),
             "binding": [bool(b) for b in self.binding],
@@ -207,7 +207,7 @@ class ShapingResult:
 
     delta_max: float
     method: str
-    price_cap: float
+    price_threshold: float
     lambda_bar: float | None = None
     bracket: tuple[float, float] | None = None
     trace: tuple[tuple[float, float], ...] = ()
@@ -220,7 +220,7 @@ class ShapingResult:
         out: dict[str, Any] = {
             "delta_max": self.delta_max,
             "method": self.method,
-            "price_cap": self.price_cap,
+            "price_threshold": self.price_threshold,
             "seconds": self.seconds,
         }
         if self.method == "bisection":

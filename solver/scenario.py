@@ -2,7 +2,7 @@
 
 Shape (more optional keys are allowed and ignored only where listed)::
 
-    {"horizon": 6 | "infinite", "price_cap": 20.0,
+    {"horizon": 6 | "infinite", "price_threshold": 20.0,
      "agents": [{"name": "b1", "A": [[...]], "B": [[...]], "H": [[...]], "R": [[...]],
                  "q": 0.024 | "Q": [[...]], "x0": [...], "supply": [a(0), ..., a(N-1)],
                  "x_ref": [...]?, "offset": [...]?}
@@ -21,7 +21,18 @@ from .microgrid import building_from_dict
 from .model import Agent, Market
 
 AGENT_KEYS = {"name", "A", "B", "H", "R", "Q", "q", "x0", "supply", "x_ref", "offset", "building"}
-MARKET_KEYS = {"horizon", "price_cap", "agents", "description", "name", "title", "notes", "interval_minutes", "start"}
+MARKET_KEYS = {
+    "horizon",
+    "price_threshold",
+    "price_cap",
+    "agents",
+    "description",
+    "name",
+    "title",
+    "notes",
+    "interval_minutes",
+    "start",
+}
 
 
 def agent_from_dict(data: Any, index: int) -> Agent:
@@ -97,13 +108,20 @@ def market_from_dict(data: Any) -> Market:
     agents = data.get("agents")
     if not isinstance(agents, list) or not agents:
         raise InvalidMarketError("agents must be a non-empty list", field="agents", rule="required")
-    cap = data.get("price_cap")
+    if "price_cap" in data and "price_threshold" in data:
+        raise InvalidMarketError(
+            "give price_threshold only (price_cap is its old name, still read from older files)",
+            field="price_cap",
+            rule="unknown_field",
+        )
+    key = "price_cap" if "price_cap" in data else "price_threshold"  # λ†; price_cap before 0.2
+    cap = data.get(key)
     if cap is not None and (isinstance(cap, bool) or not isinstance(cap, (int, float))):
-        raise InvalidMarketError(f"price_cap must be a number, got {cap!r}", field="price_cap", rule="numeric")
+        raise InvalidMarketError(f"{key} must be a number, got {cap!r}", field=key, rule="numeric")
     return Market(
         agents=tuple(agent_from_dict(a, i) for i, a in enumerate(agents)),
         horizon=horizon,
-        price_cap=cap,
+        price_threshold=cap,
     )
 
 

@@ -35,15 +35,17 @@ def _require_finite(market: Market, method: str) -> tuple[int, float, FloatArray
         raise InvalidMarketError(
             f"{method} applies to a finite horizon; this market is infinite", field="horizon", rule="finite_horizon"
         )
-    if market.price_cap is None:
-        raise InvalidMarketError("shaping needs the price threshold λ† (price_cap)", field="price_cap", rule="required")
+    if market.price_threshold is None:
+        raise InvalidMarketError(
+            "shaping needs the price threshold λ† (price_threshold)", field="price_threshold", rule="required"
+        )
     if any(a.tracking for a in market.agents) and method != "bisection":
         raise InvalidMarketError(
             f"{method} is stated for regulation markets (x̄ = 0, no offset); use bisection for tracking agents",
             field="method",
             rule="regulation_only",
         )
-    return market.horizon, market.price_cap, market.total_supply()
+    return market.horizon, market.price_threshold, market.total_supply()
 
 
 def theorem2_bound(market: Market) -> ShapingResult:
@@ -83,7 +85,7 @@ def _closed_form(market: Market, method: str) -> ShapingResult:
     return ShapingResult(
         delta_max=float(ratios[k_star]),
         method=method,
-        price_cap=cap,
+        price_threshold=cap,
         seconds=time.perf_counter() - t0,
         detail={
             "binding_interval": k_star,
@@ -111,7 +113,7 @@ def _default_max_price(engine: str | None) -> PriceFn:
         if m.infinite:
             return clear(m, engine=engine).max_price
         start = previous[0] if previous else None
-        result = solve_lq(build(m), engine=engine, price_cap=m.price_cap, warm_start=start)
+        result = solve_lq(build(m), engine=engine, price_threshold=m.price_threshold, warm_start=start)
         previous[:] = [result.prices]
         return result.max_price
 
@@ -251,7 +253,7 @@ def bisection(
     return ShapingResult(
         delta_max=b,
         method="bisection",
-        price_cap=cap,
+        price_threshold=cap,
         lambda_bar=lam_b,
         bracket=(b, d),
         trace=tuple(trace),

@@ -59,8 +59,8 @@ def _load(path: str, args: argparse.Namespace) -> solver.Market:
     market = solver.load_market(path)
     if getattr(args, "q", None) is not None:
         market = market.with_uniform_q(args.q)
-    if getattr(args, "price_cap", None) is not None:
-        market = market.with_price_cap(args.price_cap)
+    if getattr(args, "price_threshold", None) is not None:
+        market = market.with_price_threshold(args.price_threshold)
     return market
 
 
@@ -97,7 +97,11 @@ def _print_table(result: solver.ClearingResult, times: list[datetime] | None = N
     for t, (p, dmd, sup, b) in enumerate(zip(result.prices, result.demand, result.supply, result.binding, strict=True)):
         when = f" {times[t].isoformat(timespec='minutes'):<25}" if times else ""
         print(f"{t:>8}{when} {p:>14.6f} {dmd:>12.6f} {sup:>12.6f}  {'yes' if b else 'no'}")
-    cap = f" (λ† = {result.price_cap:g}, {'within' if result.within_cap else 'ABOVE'} cap)" if result.price_cap else ""
+    cap = (
+        f" (λ† = {result.price_threshold:g}, {'within' if result.within_threshold else 'ABOVE'} cap)"
+        if result.price_threshold
+        else ""
+    )
     eq = result.equilibrium
     print(
         f"max price {result.max_price:.6g} at t = {result.argmax_t}{cap}; welfare {result.welfare:.6g}; "
@@ -141,7 +145,9 @@ def cmd_clear(args: argparse.Namespace) -> int:
     if args.plot and fmt:
         import service.domain.charts as plots
 
-        fig = plots.price_figure(result.prices, price_cap=result.price_cap, binding=result.binding, times=times)
+        fig = plots.price_figure(
+            result.prices, price_threshold=result.price_threshold, binding=result.binding, times=times
+        )
         with open(args.plot, "wb") as fh:
             fh.write(plots.render(fig, fmt))
     return EXIT_OK
@@ -187,7 +193,7 @@ def cmd_shape(args: argparse.Namespace) -> int:
             raise solver.InvalidMarketError("--plot needs --method bisection", field="plot", rule="method")
         import service.domain.charts as plots
 
-        fig = plots.shaping_figure(result.trace, delta_max=result.delta_max, price_cap=result.price_cap)
+        fig = plots.shaping_figure(result.trace, delta_max=result.delta_max, price_threshold=result.price_threshold)
         with open(args.plot, "wb") as fh:
             fh.write(plots.render(fig, plot_fmt))
     if args.corner_check:
@@ -195,7 +201,7 @@ def cmd_shape(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(out, allow_nan=False))
     else:
-        print(f"δ_max = {result.delta_max:.10g} by {result.method} (λ† = {result.price_cap:g})")
+        print(f"δ_max = {result.delta_max:.10g} by {result.method} (λ† = {result.price_threshold:g})")
         if result.method == "bisection":
             print(f"λ̄*(δ_max) = {result.lambda_bar:.10g}; bracket {result.bracket}; {result.iterations} steps")
         if "corner_check" in out:

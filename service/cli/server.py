@@ -206,7 +206,7 @@ def load_demo(settings: Settings, example: Path = EXAMPLE) -> tuple[int, dict[st
                 CommunityCreate(
                     name=DEMO_COMMUNITY,
                     horizon=scenario["horizon"],
-                    price_cap=scenario["price_cap"],
+                    price_threshold=scenario["price_threshold"],
                     interval_minutes=60,
                 ),
             )

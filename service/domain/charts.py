@@ -76,7 +76,7 @@ def _steps(values: Iterable[float]) -> list[float]:
 def price_figure(
     prices: Sequence[float] | Any,
     *,
-    price_cap: float | None = None,
+    price_threshold: float | None = None,
     binding: Sequence[bool] | Any | None = None,
     times: Sequence[datetime] | None = None,
     currency: str = "currency",
@@ -87,8 +87,10 @@ def price_figure(
     ax = fig.add_subplot()
     xs, xlabel = _x(times, len(prices))
     ax.step(xs, _steps(prices), where="post", color="tab:blue", label="price λ*_t", gid="prices")
-    if price_cap is not None:
-        ax.axhline(price_cap, color="tab:red", linestyle="--", label=f"threshold λ† = {price_cap:g}", gid="cap")
+    if price_threshold is not None:
+        ax.axhline(
+            price_threshold, color="tab:red", linestyle="--", label=f"threshold λ† = {price_threshold:g}", gid="cap"
+        )
     if binding is not None:
         first = True
         for i, b in enumerate(binding):
@@ -139,7 +141,7 @@ def shaping_figure(
     trace: Sequence[tuple[float, float]],
     *,
     delta_max: float,
-    price_cap: float,
+    price_threshold: float,
     curve: Sequence[tuple[float, float]] | None = None,
 ) -> Figure:
     """λ̄*(δ) against δ (the bisection points, and an optional curve), λ† and δ_max marked."""
@@ -160,7 +162,7 @@ def shaping_figure(
         gid="trace",
     )
     ax.set_xscale("log")
-    ax.axhline(price_cap, color="tab:red", linestyle="--", label=f"λ† = {price_cap:g}", gid="cap")
+    ax.axhline(price_threshold, color="tab:red", linestyle="--", label=f"λ† = {price_threshold:g}", gid="cap")
     ax.axvline(delta_max, color="tab:purple", linestyle=":", label=f"δ_max = {delta_max:.6g}", gid="delta_max")
     ax.set_xlabel("δ (cap on q_i)")
     ax.set_ylabel("λ̄*(δ) = max_t λ*_t (currency/kWh)")

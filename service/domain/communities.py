@@ -10,10 +10,12 @@ from __future__ import annotations
 from datetime import UTC, datetime
 from typing import Any
 
+import numpy as np
 from sqlalchemy.orm import Session
 
-import service.bridge as clearing
+import service.bridge as bridge
 import service.store.repository as repo
+import solver
 from service.config import Settings
 from service.domain.auth import (
     Principal,
@@ -24,6 +26,8 @@ from service.domain.auth import (
     require_member,
     require_self,
 )
+from service.domain.inputs import cap_is_stale
+from service.enums import ShapingMethod
 from service.problems import ProblemError, limit_exceeded, not_found
 from service.schemas import (
     AgentCreate,
@@ -31,14 +35,57 @@ from service.schemas import (
     AgentRead,
     AgentUpdate,
     BuildingSpec,
-    CapRead,
     CommunityCreate,
     CommunityCreated,
     CommunityRead,
     ForecastPut,
     ForecastRead,
+    ShapingCapRead,
 )
-from service.store.models import Agent, Community
+from service.store.models import Agent, Community, Forecast
+
+# --- the shaping cap and agents' fields ------------------------------------------------
+
+
+def enforce_cap(community: Community, *, q: float | None, Q: list[Any] | None) -> None:
+    """422 ``shaping-cap-exceeded`` when the community has a shaping cap δ_max and q (or ‖Q‖₂) is above it."""
+    if community.cap_delta_max is None:
+        return
+    check = (
+        solver.check_cap(community.cap_delta_max, q=q)
+        if q is not None
+        else solver.check_cap(community.cap_delta_max, Q=np.asarray(Q, dtype=float))
+    )
+    if not check.accepted:
+        raise ProblemError(
+            422,
+            "shaping-cap-exceeded",
+            f"{check.reason}; submit a value ≤ {check.cap:.6g}",
+            field="q" if q is not None else "Q",
+            value=check.value,
+            delta_max=check.cap,
+            method=community.cap_method,
+        )
+
+
+def agent_fields(agent: Agent) -> dict[str, Any]:
+    """An agent row under the solver's field names."""
+    return {
+        "name": agent.name,
+        "A": agent.a_matrix,
+        "B": agent.b_matrix,
+        "H": agent.h_matrix,
+        "R": agent.r_matrix,
+        "x0": agent.x0,
+        "q": agent.q,
+        "Q": agent.q_matrix,
+    }
+
+
+def building_description(spec: dict[str, Any]) -> dict[str, Any]:
+    """What a building agent keeps of its description (PV is a forecast, not a property)."""
+    return {k: v for k, v in spec.items() if v is not None and k != "pv_excess_kwh"}
+
 
 # --- communities -----------------------------------------------------------------------
 
@@ -46,19 +93,23 @@ from service.store.models import Agent, Community
 def community_read(session: Session, c: Community) -> CommunityRead:
     cap = None
     if c.cap_delta_max is not None and c.cap_method is not None:
-        stale = c.cap_fingerprint != clearing.current_fingerprint(session, c)
-        cap = CapRead(delta_max=c.cap_delta_max, method=c.cap_method, computed_at=c.cap_updated_at, stale=stale)
+        cap = ShapingCapRead(
+            delta_max=c.cap_delta_max,
+            method=ShapingMethod(c.cap_method),
+            computed_at=c.cap_updated_at,
+            stale=cap_is_stale(session, c),
+        )
     return CommunityRead(
         id=c.id,
         name=c.name,
         horizon=c.horizon,
-        price_cap=c.price_cap,
+        price_threshold=c.price_threshold,
         interval_minutes=c.interval_minutes,
         start=c.start_at,
         timezone=c.timezone,
         created_at=c.created_at,
         agent_count=repo.count_agents(session, c.id),
-        cap=cap,
+        shaping_cap=cap,
     )
 
 
@@ -87,7 +138,7 @@ def create_community(
         Community(
             name=body.name,
             horizon=body.horizon,
-            price_cap=body.price_cap,
+            price_threshold=body.price_threshold,
             interval_minutes=body.interval_minutes,
             start_at=start,
             timezone=body.timezone,
@@ -119,7 +170,7 @@ def list_communities(session: Session, p: Principal) -> list[CommunityRead]:
 
 def agent_read(session: Session, a: Agent) -> AgentRead:
     f = repo.latest_forecast(session, a.id)
-    building = clearing.stored_building(a)
+    building = a.building
     return AgentRead(
         id=a.id,
         community_id=a.community_id,
@@ -130,8 +181,8 @@ def agent_read(session: Session, a: Agent) -> AgentRead:
         R=a.r_matrix,
         x0=a.x0,
         q=a.q,
-        Q=clearing.stored_Q(a),
-        q_norm=clearing.preference_norm(a.q, clearing.stored_Q(a)),
+        Q=a.q_matrix,
+        q_norm=bridge.q_norm(a.q, a.q_matrix),
         forecast_version=f.version if f else None,
         building=BuildingSpec(**building["building"]) if building is not None else None,
         created_at=a.created_at,
@@ -150,19 +201,10 @@ def _register_building(session: Session, c: Community, body: AgentCreate) -> Age
     """A building from its physical description; its PV excess, if given, is forecast version 1."""
     assert body.building is not None
     spec = body.building.model_dump()
-    derived = clearing.derive_building(body.name, spec, horizon=c.horizon, interval_minutes=c.interval_minutes)
+    derived = bridge.derive_building(body.name, spec, horizon=c.horizon, interval_minutes=c.interval_minutes)
     pv = spec.get("pv_excess_kwh")
     supply = None if pv is None else (list(pv) if isinstance(pv, list) else [float(pv)] * c.horizon)
-    if supply is not None and any(v < 0 for v in supply):
-        raise ProblemError(
-            422,
-            "invalid-market",
-            f"agent '{body.name}': building.pv_excess_kwh must be ≥ 0 (energy left after the base load)",
-            rule="range",
-            field="pv_excess_kwh",
-            agent=body.name,
-        )
-    clearing.enforce_cap(c, q=derived["q"], Q=None)
+    enforce_cap(c, q=derived.q, Q=None)
     _name_free(session, c.id, body.name)
     token = new_token()
     a = repo.add_agent(
@@ -170,13 +212,13 @@ def _register_building(session: Session, c: Community, body: AgentCreate) -> Age
         Agent(
             community_id=c.id,
             name=body.name,
-            a_matrix=derived["A"],
-            b_matrix=derived["B"],
-            h_matrix=derived["H"],
-            r_matrix=derived["R"],
-            x0=derived["x0"],
-            q=derived["q"],
-            building=derived["record"],
+            a_matrix=derived.A,
+            b_matrix=derived.B,
+            h_matrix=derived.H,
+            r_matrix=derived.R,
+            x0=derived.x0,
+            q=derived.q,
+            building={"building": building_description(spec), **derived.tracking.model_dump()},
             token_hash=hash_token(token),
         ),
     )
@@ -203,8 +245,8 @@ def register_agent(
         return _register_building(session, c, body)
     fields = body.model_dump()
     check_dimensions(fields, limits)
-    clearing.validate_agent(fields, horizon=c.horizon)
-    clearing.enforce_cap(c, q=body.q, Q=body.Q)
+    bridge.validate_agent(fields, horizon=c.horizon)
+    enforce_cap(c, q=body.q, Q=body.Q)
     _name_free(session, community_id, body.name)
     token = new_token()
     a = repo.add_agent(
@@ -256,9 +298,9 @@ def update_agent(
     require_self(p, community_id, agent_id)
     a = _agent(session, community_id, agent_id)
     c = _community(session, community_id)
-    merged: dict[str, Any] = clearing.agent_fields(a)
+    merged: dict[str, Any] = agent_fields(a)
     changes = body.model_dump(exclude_unset=True)
-    building = clearing.stored_building(a)
+    building = a.building
     if building is not None:
         return _update_building(session, c, a, building, changes)
     if "q" in changes:
@@ -267,9 +309,9 @@ def update_agent(
         merged["q"] = None
     merged.update(changes)
     check_dimensions(merged, limits)
-    clearing.validate_agent(merged, horizon=c.horizon)
+    bridge.validate_agent(merged, horizon=c.horizon)
     if "q" in changes or "Q" in changes:
-        clearing.enforce_cap(c, q=merged["q"], Q=merged["Q"])
+        enforce_cap(c, q=merged["q"], Q=merged["Q"])
     if "name" in changes:
         _name_free(session, community_id, merged["name"], exclude_id=a.id)
     a.name = merged["name"]
@@ -294,7 +336,7 @@ def _update_building(
             field=fixed[0],
         )
     if "q" in changes:
-        clearing.enforce_cap(c, q=changes["q"], Q=None)
+        enforce_cap(c, q=changes["q"], Q=None)
         a.q = changes["q"]
         a.building = {**building, "building": {**building["building"], "comfort_weight": changes["q"]}}
     if "name" in changes:
@@ -312,8 +354,8 @@ def delete_agent(session: Session, p: Principal, community_id: int, agent_id: in
 # --- forecasts -------------------------------------------------------------------------
 
 
-def forecast_read(f: Any) -> ForecastRead:
-    return ForecastRead(agent_id=f.agent_id, version=f.version, supply_kwh=f.supply_kwh, created_at=f.created_at)
+def forecast_read(f: Forecast) -> ForecastRead:
+    return ForecastRead.model_validate(f)
 
 
 def put_forecast(session: Session, p: Principal, community_id: int, agent_id: int, body: ForecastPut) -> ForecastRead:

@@ -14,11 +14,12 @@ from zoneinfo import ZoneInfo
 
 from sqlalchemy.orm import Session
 
-import service.bridge as clearing
-import service.domain.charts as plots
-import service.domain.communities as registry
-import service.domain.runs as jobs
+import service.domain.charts as charts
+import service.domain.communities as communities
+import service.domain.jobs as jobs
+import service.domain.runs as runs
 import service.store.repository as repo
+from service.bridge import q_norm
 from service.domain.auth import Principal, can_see_agent, require_member
 from service.problems import ProblemError, not_found
 from service.schemas import DashboardAgent, DashboardRead, RunRead, RunSummary, Viewer
@@ -47,26 +48,26 @@ def _times(run: RunRead, tz: tzinfo) -> list[datetime]:
 def prices_plot(session: Session, p: Principal, run_id: int, fmt: str, tz: str | None = None) -> bytes:
     """λ*_t over the interval start times in ``tz`` (default: the community's time zone), λ†
     dashed, binding intervals shaded."""
-    run = _succeeded(jobs.read_run(session, p, run_id))
+    run = _succeeded(runs.read_run(session, p, run_id))
     zone = ZoneInfo(tz) if tz is not None else _community_zone(session, run)  # tz: validated at the API
     assert run.intervals is not None and run.prices is not None
-    fig = plots.price_figure(
+    fig = charts.price_figure(
         run.prices,
-        price_cap=run.price_cap,
+        price_threshold=run.price_threshold,
         binding=[i.binding for i in run.intervals],
         times=_times(run, zone),
         title=f"Clearing run {run.id}: price λ*_t",
     )
-    return plots.render(fig, fmt)
+    return charts.render(fig, fmt)
 
 
 def schedule_plot(session: Session, p: Principal, run_id: int, fmt: str, tz: str | None = None) -> bytes:
     """Each visible agent's energy use h_i(t) and trade e_i(t) (an agent sees only its own),
     over the interval start times in ``tz`` (default: the community's time zone)."""
-    run = _succeeded(jobs.read_run(session, p, run_id))
+    run = _succeeded(runs.read_run(session, p, run_id))
     zone = ZoneInfo(tz) if tz is not None else _community_zone(session, run)  # tz: validated at the API
     data = {a.name: {"h": a.resource_use, "e": a.trades} for a in run.agents or []}
-    return plots.render(plots.schedule_figure(data, times=_times(run, zone)), fmt)
+    return charts.render(charts.schedule_figure(data, times=_times(run, zone)), fmt)
 
 
 # --- the dashboard ---------------------------------------------------------------------
@@ -79,7 +80,7 @@ def _run_summary(run: RunRead) -> RunSummary:
         created_at=run.created_at,
         finished_at=run.finished_at,
         max_price=run.max_price,
-        within_cap=run.within_cap,
+        within_threshold=run.within_threshold,
         failure_detail=(run.failure or {}).get("detail"),
     )
 
@@ -96,30 +97,30 @@ def dashboard_data(session: Session, p: Principal, community_id: int) -> Dashboa
     c = repo.get_community(session, community_id)
     if c is None:
         raise not_found("community", community_id)
-    runs = jobs.list_runs(session, p, community_id, limit=RECENT_RUNS)
-    latest = jobs.latest_succeeded_run(session, p, community_id)
+    recent = runs.list_runs(session, p, community_id, limit=RECENT_RUNS)
+    latest = runs.latest_succeeded_run(session, p, community_id)
     forecasts = repo.latest_forecasts(session, community_id)
     agents = []
     for a in repo.list_agents(session, community_id):
         if not can_see_agent(p, a.id):
             continue
         f = forecasts.get(a.id)
-        q_norm = clearing.preference_norm(a.q, a.q_matrix)
+        norm = q_norm(a.q, a.q_matrix)
         agents.append(
             DashboardAgent(
                 id=a.id,
                 name=a.name,
-                q_norm=q_norm,
-                above_cap=c.cap_delta_max is not None and q_norm > c.cap_delta_max,
-                forecast=registry.forecast_read(f) if f is not None else None,
+                q_norm=norm,
+                above_shaping_cap=c.cap_delta_max is not None and norm > c.cap_delta_max,
+                forecast=communities.forecast_read(f) if f is not None else None,
             )
         )
-    active = [jobs.job_read(j) for j in repo.unfinished_jobs(session, community_id) if jobs.can_see_job(p, j)]
+    active = jobs.unfinished_jobs(session, p, community_id)
     return DashboardRead(
-        community=registry.community_read(session, c),
+        community=communities.community_read(session, c),
         viewer=Viewer(role=p.role, agent_id=p.agent_id),
         latest_run=latest,
         agents=agents,
-        runs=[_run_summary(r) for r in runs],
+        runs=[_run_summary(r) for r in recent],
         jobs=active,
     )

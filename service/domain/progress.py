@@ -1,6 +1,6 @@
 """Progress of long jobs: Algorithm 1's bisection steps written to ``job.progress``, throttled.
 
-The worker hands :func:`bisection_recorder` to :func:`service.bridge.compute_delta_max`;
+The worker hands a :func:`bisection_recorder` to each job computation (:class:`service.domain.handlers.JobContext`);
 each step calls it with (k, K, b, d, L, λ̄*(L)).  It writes one small UPDATE at most every
 ``min_interval`` seconds (always the first and the last step), in its own short unit of
 work, so a fast bisection does not hammer the database and a slow one is visible at
@@ -17,7 +17,7 @@ from typing import Any
 
 from sqlalchemy.exc import SQLAlchemyError
 
-import service.store.repository as repo
+import service.store.queue as queue
 from service.store.db import SessionFactory, unit_of_work
 
 log = logging.getLogger("microclear.progress")
@@ -29,7 +29,7 @@ ProgressFn = Callable[[int, int, float, float, float, float], None]
 
 
 def bisection_progress(
-    k: int, steps: int, b: float, d: float, L: float, lam: float, *, phase: str, price_cap: float | None
+    k: int, steps: int, b: float, d: float, L: float, lam: float, *, phase: str, price_threshold: float | None
 ) -> dict[str, Any]:
     """The ``job.progress`` document of bisection step k of K (JSON values only)."""
     return {
@@ -39,7 +39,7 @@ def bisection_progress(
         "bracket": [b, d],
         "delta": L,
         "lambda_bar": lam,
-        "price_cap": price_cap,
+        "price_threshold": price_threshold,
         "updated_at": datetime.now(UTC).isoformat().replace("+00:00", "Z"),
     }
 
@@ -49,7 +49,7 @@ def bisection_recorder(
     job_id: int,
     *,
     phase: str = "bisection",
-    price_cap: float | None = None,
+    price_threshold: float | None = None,
     min_interval: float = MIN_INTERVAL,
     clock: Callable[[], float] = time.monotonic,
 ) -> ProgressFn:
@@ -65,10 +65,10 @@ def bisection_recorder(
         if k != 1 and k != steps and b != d and now - last[0] < min_interval:
             return
         last[0] = now
-        doc = bisection_progress(k, steps, b, d, L, lam, phase=phase, price_cap=price_cap)
+        doc = bisection_progress(k, steps, b, d, L, lam, phase=phase, price_threshold=price_threshold)
         try:
             with unit_of_work(factory) as session:
-                repo.set_job_progress(session, job_id, doc)
+                queue.set_progress(session, job_id, doc)
         except SQLAlchemyError as exc:
             log.warning("job %d: progress not recorded (%s)", job_id, type(exc).__name__)
 

@@ -63,7 +63,7 @@ class Community(Base):
     id: Mapped[int] = mapped_column(primary_key=True)
     name: Mapped[str] = mapped_column(String(200))
     horizon: Mapped[int]
-    price_cap: Mapped[float]
+    price_threshold: Mapped[float]
     interval_minutes: Mapped[int] = mapped_column(default=60)
     start_at: Mapped[datetime]
     #: IANA name; plots and the dashboard show times in it (stored times are UTC)
@@ -145,7 +145,8 @@ class Job(Base):
 
 
 class ClearingRun(Base):
-    """One clearing: the exact input snapshot it solved, its results or its failure reason."""
+    """One clearing: the exact input it solves (``service.bridge.Snapshot``, from submission on),
+    its results (``service.bridge.ClearingOutcome``) or its failure (a problem document)."""
 
     __tablename__ = "clearing_run"
 
@@ -158,10 +159,8 @@ class ClearingRun(Base):
     snapshot: Mapped[dict[str, Any]]
     snapshot_hash: Mapped[str | None] = mapped_column(String(64))
     results: Mapped[dict[str, Any] | None]
+    #: max_t λ*_t of a succeeded run (currency/kWh), for listing runs without reading results
     max_price: Mapped[float | None]
-    cap_applied: Mapped[float | None]
-    capped_agents: Mapped[list[Any] | None]
-    within_cap: Mapped[bool | None]
     failure: Mapped[dict[str, Any] | None]
     created_at: Mapped[datetime] = mapped_column(default=utcnow)
     started_at: Mapped[datetime | None]

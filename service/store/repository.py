@@ -1,16 +1,19 @@
-"""Every query of the service.  Functions take a Session, flush when they write, never commit."""
+"""Every query of the service but the job queue's (:mod:`service.store.queue`).
+
+Functions take a Session, flush when they write, never commit.
+"""
 
 from __future__ import annotations
 
-import uuid
 from collections.abc import Sequence
-from datetime import datetime, timedelta
+from datetime import datetime
 from typing import Any
 
-from sqlalchemy import and_, delete, func, or_, select, update
+from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
-from service.store.models import Agent, ClearingRun, Community, Forecast, Job, ShapingResult, WorkerHeartbeat, utcnow
+from service.enums import JobStatus
+from service.store.models import Agent, ClearingRun, Community, Forecast, Job, ShapingResult, utcnow
 
 # --- communities -----------------------------------------------------------------------
 
@@ -126,172 +129,6 @@ def list_forecasts(session: Session, agent_id: int) -> Sequence[Forecast]:
     return session.scalars(select(Forecast).where(Forecast.agent_id == agent_id).order_by(Forecast.version)).all()
 
 
-# --- jobs ------------------------------------------------------------------------------
-
-
-def add_job(session: Session, *, kind: str, community_id: int, payload: dict[str, Any]) -> Job:
-    job = Job(kind=kind, status="queued", community_id=community_id, payload=payload)
-    session.add(job)
-    session.flush()
-    return job
-
-
-def get_job(session: Session, job_id: int) -> Job | None:
-    return session.get(Job, job_id)
-
-
-def job_status(session: Session, job_id: int) -> str | None:
-    return session.scalar(select(Job.status).where(Job.id == job_id))
-
-
-class LeaseLostError(Exception):
-    """The job's lease expired and another worker claimed it: this worker must not write."""
-
-
-def _dialect(session: Session) -> str:
-    bind = session.get_bind()
-    return bind.dialect.name
-
-
-def claim_next_job(session: Session, worker: str, *, lease_seconds: float = 30.0) -> Job | None:
-    """Claim the oldest job that is queued, or running under an expired lease (its worker died).
-
-    The claim sets a new fencing token ``lease_token`` and ``lease_expires_at``; every
-    later write of the job's outcome is fenced on that token (:func:`fence`), so the
-    worker that lost its lease can no longer write.  PostgreSQL: ``SELECT … FOR UPDATE
-    SKIP LOCKED`` (concurrent claimers skip each other's rows); SQLite: the session's
-    ``BEGIN IMMEDIATE`` holds the write lock from the SELECT to the commit.
-    """
-    now = utcnow()
-    claimable = or_(
-        Job.status == "queued",
-        and_(Job.status == "running", or_(Job.lease_expires_at.is_(None), Job.lease_expires_at < now)),
-    )
-    stmt = select(Job).where(claimable).order_by(Job.id).limit(1)
-    if _dialect(session) == "postgresql":
-        stmt = stmt.with_for_update(skip_locked=True)
-    job = session.scalars(stmt).first()
-    if job is None:
-        return None
-    job.status = "running"
-    job.worker = worker
-    job.started_at = now
-    job.lease_token = uuid.uuid4().hex
-    job.lease_expires_at = now + timedelta(seconds=lease_seconds)
-    job.heartbeat_at = now
-    job.attempts = (job.attempts or 0) + 1
-    session.flush()
-    return job
-
-
-def renew_lease(session: Session, job_id: int, lease_token: str, *, lease_seconds: float) -> bool:
-    """Extend a running job's lease if ``lease_token`` still holds it (False: it was lost)."""
-    now = utcnow()
-    res = session.execute(
-        update(Job)
-        .where(Job.id == job_id, Job.lease_token == lease_token, Job.status == "running")
-        .values(lease_expires_at=now + timedelta(seconds=lease_seconds), heartbeat_at=now)
-        .execution_options(synchronize_session=False)
-    )
-    return int(res.rowcount) == 1  # type: ignore[attr-defined]
-
-
-def fence(session: Session, job_id: int, lease_token: str, *, lease_seconds: float) -> Job:
-    """The job, if ``lease_token`` still holds its lease; else :class:`LeaseLostError`.
-
-    Call it first in every unit of work that writes a job's outcome: on PostgreSQL the
-    UPDATE locks the row until the commit, on SQLite the writer holds the database lock,
-    so no claim can slip in between the check and the write.
-    """
-    if not renew_lease(session, job_id, lease_token, lease_seconds=lease_seconds):
-        raise LeaseLostError(f"job {job_id}: the lease {lease_token[:8]}… is no longer held")
-    job = session.get(Job, job_id)
-    if job is None:  # pragma: no cover - deleted with its community
-        raise LeaseLostError(f"job {job_id} is gone")
-    session.refresh(job)
-    return job
-
-
-def queue_depth(session: Session) -> dict[str, int]:
-    """Jobs per status (queued, running, succeeded, failed)."""
-    rows = session.execute(select(Job.status, func.count(Job.id)).group_by(Job.status)).all()
-    out = {"queued": 0, "running": 0, "succeeded": 0, "failed": 0}
-    out.update({str(status): int(n) for status, n in rows})
-    return out
-
-
-def count_queued(session: Session) -> int:
-    return int(session.scalar(select(func.count(Job.id)).where(Job.status == "queued")) or 0)
-
-
-# --- worker heartbeats -----------------------------------------------------------------
-
-
-def beat(session: Session, worker_id: str, *, host: str, pid: int, threads: int) -> None:
-    """Record that a worker process is alive now."""
-    row = session.get(WorkerHeartbeat, worker_id)
-    if row is None:
-        session.add(WorkerHeartbeat(id=worker_id, host=host, pid=pid, threads=threads, seen_at=utcnow()))
-    else:
-        row.seen_at = utcnow()
-    session.flush()
-
-
-def forget_worker(session: Session, worker_id: str) -> None:
-    session.execute(delete(WorkerHeartbeat).where(WorkerHeartbeat.id == worker_id))
-
-
-def last_worker_beat(session: Session) -> datetime | None:
-    return session.scalar(select(func.max(WorkerHeartbeat.seen_at)))
-
-
-def finish_job(
-    session: Session,
-    job: Job,
-    *,
-    status: str,
-    result: dict[str, Any] | None = None,
-    error: dict[str, Any] | None = None,
-) -> None:
-    job.status = status
-    job.result = result
-    job.error = error
-    job.finished_at = utcnow() if status in ("succeeded", "failed") else None
-    job.lease_token = None
-    job.lease_expires_at = None
-    if status == "queued":
-        job.started_at = None
-        job.worker = None
-    session.flush()
-
-
-def requeue_running_jobs(session: Session, worker_prefix: str) -> int:
-    """Put back the jobs a stopped worker (whose id starts with ``worker_prefix``) left running."""
-    res = session.execute(
-        update(Job)
-        .where(Job.status == "running", Job.worker.startswith(worker_prefix))
-        .values(status="queued", worker=None, started_at=None, lease_token=None, lease_expires_at=None)
-    )
-    session.flush()
-    return int(res.rowcount)  # type: ignore[attr-defined]
-
-
-def running_jobs(session: Session) -> Sequence[Job]:
-    return session.scalars(select(Job).where(Job.status == "running").order_by(Job.id)).all()
-
-
-def unfinished_jobs(session: Session, community_id: int) -> Sequence[Job]:
-    """A community's queued and running jobs, oldest first."""
-    return session.scalars(
-        select(Job).where(Job.community_id == community_id, Job.status.in_(("queued", "running"))).order_by(Job.id)
-    ).all()
-
-
-def set_job_progress(session: Session, job_id: int, progress: dict[str, Any]) -> None:
-    """Record a running job's progress (one UPDATE; a finished job is left alone)."""
-    session.execute(update(Job).where(Job.id == job_id, Job.status == "running").values(progress=progress))
-
-
 # --- clearing runs and shaping results -------------------------------------------------
 
 
@@ -358,8 +195,32 @@ def row_counts(session: Session) -> dict[str, int]:
     return out
 
 
-def mark_run(session: Session, run: ClearingRun, *, status: str, started_at: datetime | None = None) -> None:
+def mark_run(session: Session, run: ClearingRun, *, status: JobStatus, started_at: datetime | None = None) -> None:
     run.status = status
     if started_at is not None:
         run.started_at = started_at
+    session.flush()
+
+
+def finish_run(
+    session: Session,
+    run: ClearingRun,
+    *,
+    status: JobStatus,
+    snapshot: dict[str, Any] | None = None,
+    snapshot_hash: str | None = None,
+    results: dict[str, Any] | None = None,
+    max_price: float | None = None,
+    failure: dict[str, Any] | None = None,
+) -> None:
+    """Record a run's outcome: its results (succeeded) or its problem (failed); the snapshot it
+    solved when it differs from the submitted one (a recomputed shaping cap)."""
+    run.status = status
+    run.results = results
+    run.max_price = max_price
+    run.failure = failure
+    run.finished_at = utcnow()
+    if snapshot is not None:
+        run.snapshot = snapshot
+        run.snapshot_hash = snapshot_hash
     session.flush()

@@ -19,8 +19,12 @@ from typing import Any
 
 from fastapi import FastAPI
 from fastapi.openapi.utils import get_openapi
+from pydantic import BaseModel
 
+from service import bridge
+from service.enums import ShapingMethod
 from service.problems import MEDIA_TYPE, PROBLEM_BASE, TYPES
+from service.store.db import head_revision
 
 T0 = "2025-06-01T00:00:00Z"
 CREATED = "2025-06-01T08:15:02Z"
@@ -52,13 +56,13 @@ COMMUNITY = {
     "id": 1,
     "name": "Elm Street",
     "horizon": 6,
-    "price_cap": 20.0,
+    "price_threshold": 20.0,
     "interval_minutes": 60,
     "start": T0,
     "timezone": "Europe/Berlin",
     "created_at": CREATED,
     "agent_count": 3,
-    "cap": CAP,
+    "shaping_cap": CAP,
 }
 AGENT = {
     **{k: v for k, v in MATRIX_AGENT.items() if k != "q"},
@@ -89,9 +93,9 @@ INTERVAL = {
 SCHEDULE = {
     "agent_id": 4,
     "name": "b1",
-    "q_submitted": 0.024,
-    "q_used": 0.024,
-    "capped": False,
+    "q_norm_submitted": 0.024,
+    "q_norm_solved": 0.024,
+    "capped_by_shaping": False,
     "inputs": [[-1.29, 0.94]] * 6,
     "states": [[25.0, 35.0, 75.0]] * 7,
     "resource_use": [1.2, 0.55, 0.27, 0.13, 0.27, 0.55],
@@ -100,7 +104,7 @@ SCHEDULE = {
     "utility": -171.3,
     "payoff": -164.9,
 }
-CAPPED = {"agent_id": 5, "name": "b2", "submitted": 0.05, "used": 0.0240151}
+CAPPED = {"agent_id": 5, "name": "b2", "q_norm_submitted": 0.05, "q_norm_solved": 0.0240151}
 CAP_APPLIED = {"delta_max": 0.0240151, "method": "bisection", "recomputed": False, "capped_agents": [CAPPED]}
 RUN = {
     "id": 7,
@@ -113,11 +117,11 @@ RUN = {
     "prices": PRICES,
     "max_price": 19.9874,
     "argmax_t": 3,
-    "price_cap": 20.0,
-    "within_cap": True,
+    "price_threshold": 20.0,
+    "within_threshold": True,
     "intervals": [INTERVAL],
     "agents": [SCHEDULE],
-    "cap": CAP_APPLIED,
+    "shaping_cap": CAP_APPLIED,
     "welfare": -512.4,
     "equilibrium": {"best_response_gap": 2.1e-7, "balance_residual": 1.0e-9},
     "kkt": {"stationarity": 3.0e-9, "complementarity": 1.0e-10},
@@ -131,7 +135,7 @@ PROGRESS = {
     "bracket": [0.0239258, 0.0241699],
     "delta": 0.0239258,
     "lambda_bar": 19.94,
-    "price_cap": 20.0,
+    "price_threshold": 20.0,
     "updated_at": CREATED,
 }
 JOB = {
@@ -147,28 +151,70 @@ JOB = {
     "progress": PROGRESS,
 }
 PROBLEM = {
-    "type": PROBLEM_BASE + "cap-exceeded",
-    "title": TYPES["cap-exceeded"],
+    "type": PROBLEM_BASE + "shaping-cap-exceeded",
+    "title": TYPES["shaping-cap-exceeded"],
     "status": 422,
     "detail": "q = 0.03 exceeds the shaping cap δ_max = 0.0240151; submit a value ≤ 0.0240151",
     "field": "q",
     "value": 0.03,
-    "cap": 0.0240151,
+    "delta_max": 0.0240151,
+    "method": "bisection",
 }
+
+# --- the solver seam's models, built with the models themselves ------------------------
+
+FORECAST_USED = {"id": 9, "version": 1, "supply_kwh": FORECAST["supply_kwh"], "created_at": CREATED}
+_INPUT_AGENT = bridge.AgentInput(
+    id=4,
+    **{k: v for k, v in AGENT.items() if k in ("name", "A", "B", "H", "R", "x0", "q", "Q")},
+    forecast=bridge.ForecastUsed.model_validate(FORECAST_USED),
+)
+_INPUTS = bridge.JobInputs(
+    community=bridge.CommunityInput(
+        id=1, name="Elm Street", horizon=6, price_threshold=20.0, interval_minutes=60, start=T0
+    ),
+    agents=[_INPUT_AGENT],
+)
+_CAP = bridge.ShapingCap(delta_max=0.0240151, method=ShapingMethod.BISECTION, fingerprint="3b1f…", recomputed=False)
+_SNAPSHOT = bridge.Snapshot(
+    inputs=_INPUTS,
+    shaping_cap=_CAP,
+    preferences=[bridge.SolvedPreference.of(_INPUT_AGENT, _CAP)],
+    engine="newton",
+    packages={"python": "3.11.7", "microclear": "0.2.0", "numpy": "2.2.1"},
+)
+_OPTIONS = bridge.BisectionOptions(steps=30, initial_upper=1.0, engine=None)
+_SHAPING = bridge.ShapingOutcome(
+    delta_max=0.0240151,
+    method=ShapingMethod.BISECTION,
+    price_threshold=20.0,
+    seconds=0.41,
+    lambda_bar=19.9999,
+    bracket=[0.0240151, 0.0240152],
+    initial_upper=1.0,
+    steps=30,
+    trace=[{"L": 0.5, "lambda": 411.2}, {"L": 0.25, "lambda": 205.9}],
+    options=_OPTIONS,
+)
+
+
+def _dump(model: BaseModel) -> Any:
+    return model.model_dump(mode="json")
+
 
 #: component schema name → one example (it must validate against the schema)
 EXAMPLES: dict[str, Any] = {
     "CommunityCreate": {
         "name": "Elm Street",
         "horizon": 6,
-        "price_cap": 20.0,
+        "price_threshold": 20.0,
         "interval_minutes": 60,
         "start": "2025-06-01T00:00:00+02:00",
         "timezone": "Europe/Berlin",
     },
-    "CapRead": CAP,
+    "ShapingCapRead": CAP,
     "CommunityRead": COMMUNITY,
-    "CommunityCreated": {**COMMUNITY, "cap": None, "agent_count": 0, "enrollment_key": "kY3…shown-once"},
+    "CommunityCreated": {**COMMUNITY, "shaping_cap": None, "agent_count": 0, "enrollment_key": "kY3…shown-once"},
     "BuildingSpec": BUILDING,
     "AgentCreate": MATRIX_AGENT,
     "AgentUpdate": {"q": 0.02},
@@ -180,7 +226,7 @@ EXAMPLES: dict[str, Any] = {
     "IntervalPrice": INTERVAL,
     "AgentSchedule": SCHEDULE,
     "CappedAgent": CAPPED,
-    "CapApplied": CAP_APPLIED,
+    "ShapingCapApplied": CAP_APPLIED,
     "RunRead": RUN,
     "ReplayRead": {
         "run_id": 7,
@@ -197,28 +243,28 @@ EXAMPLES: dict[str, Any] = {
         "method": "bisection",
         "delta_max": 0.0240151,
         "applied": True,
-        "price_cap": 20.0,
+        "price_threshold": 20.0,
         "created_at": CREATED,
-        "result": {"delta_max": 0.0240151, "lambda_bar": 19.9999, "bracket": [0.0240151, 0.0240152], "iterations": 30},
+        "result": _dump(_SHAPING),
     },
     "JobProgress": PROGRESS,
     "JobRead": JOB,
     "Viewer": {"role": "agent", "agent_id": 4},
-    "DashboardAgent": {"id": 4, "name": "b1", "q_norm": 0.024, "above_cap": False, "forecast": FORECAST},
+    "DashboardAgent": {"id": 4, "name": "b1", "q_norm": 0.024, "above_shaping_cap": False, "forecast": FORECAST},
     "RunSummary": {
         "id": 7,
         "status": "succeeded",
         "created_at": CREATED,
         "finished_at": "2025-06-01T08:15:03Z",
         "max_price": 19.9874,
-        "within_cap": True,
+        "within_threshold": True,
         "failure_detail": None,
     },
     "DashboardRead": {
         "community": COMMUNITY,
         "viewer": {"role": "admin", "agent_id": None},
         "latest_run": RUN,
-        "agents": [{"id": 4, "name": "b1", "q_norm": 0.024, "above_cap": False, "forecast": FORECAST}],
+        "agents": [{"id": 4, "name": "b1", "q_norm": 0.024, "above_shaping_cap": False, "forecast": FORECAST}],
         "runs": [
             {
                 "id": 7,
@@ -226,21 +272,35 @@ EXAMPLES: dict[str, Any] = {
                 "created_at": CREATED,
                 "finished_at": CREATED,
                 "max_price": 19.9874,
-                "within_cap": True,
+                "within_threshold": True,
                 "failure_detail": None,
             }
         ],
         "jobs": [JOB],
     },
-    "Health": {"status": "ok", "database": "sqlite:///./microclear.sqlite3", "revision": "0002", "worker": True},
+    #: revision: the head migration, filled in by document()
+    "Health": {"status": "ok", "database": "sqlite:///./microclear.sqlite3", "revision": None, "worker": True},
     "Problem": PROBLEM,
+    "Snapshot": _dump(_SNAPSHOT),
+    "JobInputs": _dump(_INPUTS),
+    "AgentInput": _dump(_INPUT_AGENT),
+    "CommunityInput": _dump(_INPUTS.community),
+    "ForecastUsed": FORECAST_USED,
+    "Tracking": {"x_ref": [23.0], "offset": [[1.83], [1.76]]},
+    "ShapingCap": _dump(_CAP),
+    "SolvedPreference": _dump(_SNAPSHOT.preferences[0]),
+    "ShapingOutcome": _dump(_SHAPING),
+    "BisectionOptions": _dump(_OPTIONS),
+    "JobKind": "delta_max",
+    "JobStatus": "running",
+    "ShapingMethod": "bisection",
 }
 
 PROBLEM_SCHEMA: dict[str, Any] = {
     "title": "Problem",
     "description": "RFC 9457 problem details, the body of every 4xx and 5xx answer (`application/problem+json`). "
     "Extension members name what went wrong: `errors` (validation: loc, msg, type), `rule`, `field`, "
-    "`agent`, `value` and `cap` (currency/kWh or q units as the field says), `solver_status`, `run_id`.",
+    "`agent`, `value` and `delta_max` (q units), `limit`, `solver_status`, `run_id`.",
     "type": "object",
     "required": ["type", "title", "status", "detail"],
     "properties": {
@@ -279,9 +339,10 @@ def document(app: FastAPI) -> dict[str, Any]:
     for name in ("HTTPValidationError", "ValidationError"):
         schemas.pop(name, None)
     schemas["Problem"] = copy.deepcopy(PROBLEM_SCHEMA)
+    examples = {**EXAMPLES, "Health": {**EXAMPLES["Health"], "revision": head_revision()}}
     for name, schema in schemas.items():
-        if name in EXAMPLES:
-            schema["examples"] = [copy.deepcopy(EXAMPLES[name])]
+        if name in examples:
+            schema["examples"] = [copy.deepcopy(examples[name])]
     for path_item in doc.get("paths", {}).values():
         for op in path_item.values():
             responses: dict[str, Any] = op.setdefault("responses", {})

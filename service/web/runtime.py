@@ -16,7 +16,7 @@ from sqlalchemy import Engine
 from sqlalchemy.orm import Session
 from starlette.concurrency import run_in_threadpool
 
-import service.domain.runs as jobs
+import service.domain.jobs as jobs
 from service.config import Settings
 from service.store.db import SessionFactory, unit_of_work
 from service.web.metrics import Metrics

@@ -118,7 +118,7 @@ def paper_supply(name: str) -> list[float]:
 
 
 def create_community(client: AppClient, name: str = "paper", **extra: Any) -> Community:
-    body = {"name": name, "horizon": PAPER["horizon"], "price_cap": PAPER["price_cap"], **extra}
+    body = {"name": name, "horizon": PAPER["horizon"], "price_threshold": PAPER["price_threshold"], **extra}
     r = client.post("/communities", json=body)
     assert r.status_code == 201, r.text
     return Community(id=r.json()["id"], enrollment_key=r.json()["enrollment_key"])

@@ -89,7 +89,7 @@ NEW_AGENT = {**paper_agent("b3"), "name": "newcomer"}
 # (method, path template, json body, expected status per principal in PRINCIPALS order)
 ROUTES: list[tuple[str, str, dict[str, Any] | None, tuple[int, int, int, int, int]]] = [
     ("GET", "/healthz", None, (200, 200, 200, 200, 200)),
-    ("POST", "/communities", {"name": "x", "horizon": 6, "price_cap": 20.0}, (401, 403, 403, 403, 201)),
+    ("POST", "/communities", {"name": "x", "horizon": 6, "price_threshold": 20.0}, (401, 403, 403, 403, 201)),
     ("GET", "/communities", None, (401, 403, 403, 403, 200)),
     ("GET", "/communities/{c1}", None, (401, 403, 200, 200, 200)),
     ("POST", "/communities/{c1}/agents", NEW_AGENT, (401, 403, 403, 403, 201)),

@@ -28,7 +28,9 @@ def _building(name: str, *, with_pv: bool = True) -> dict[str, Any]:
 
 
 def _microgrid(client: AppClient, name: str = "heatwave") -> Community:
-    return create_community(client, name, horizon=24, price_cap=MICROGRID["price_cap"], start="2026-07-01T00:00:00Z")
+    return create_community(
+        client, name, horizon=24, price_threshold=MICROGRID["price_threshold"], start="2026-07-01T00:00:00Z"
+    )
 
 
 def test_building_registers_clears_and_matches_solver_clear(client: AppClient) -> None:
@@ -65,7 +67,7 @@ def test_building_registers_clears_and_matches_solver_clear(client: AppClient) -
 
     scenario = {
         "horizon": 24,
-        "price_cap": MICROGRID["price_cap"],
+        "price_threshold": MICROGRID["price_threshold"],
         "agents": [_scenario_agent(n) for n in [*names, "grid"]],
     }
     expected = solver.clear(solver.market_from_dict(scenario))
@@ -76,8 +78,9 @@ def test_building_registers_clears_and_matches_solver_clear(client: AppClient) -
         assert np.allclose(np.ravel(got[n]["states"]), np.ravel(expected.agent(n).states), atol=1e-6)
     # the snapshot carries the tracking terms, so a replay re-solves the same market
     snap = client.get(f"/clearings/{run['id']}/snapshot").json()
-    h01 = next(a for a in snap["agents"] if a["name"] == "h01")
-    assert h01["x_ref"] == [_scenario_agent("h01")["building"]["setpoint_c"]] and len(h01["offset"]) == 24
+    h01 = next(a for a in snap["inputs"]["agents"] if a["name"] == "h01")
+    tracking = h01["tracking"]
+    assert tracking["x_ref"] == [_scenario_agent("h01")["building"]["setpoint_c"]] and len(tracking["offset"]) == 24
     assert client.get(f"/clearings/{run['id']}/replay").json()["same"] is True
     # and the agent reads itself back with its description
     me = client.get(f"/communities/{c.id}/agents/{c.agents['h01']}", token=c.tokens["h01"]).json()
@@ -141,6 +144,6 @@ def test_building_above_the_cap_is_refused(client: AppClient) -> None:
     too_much = _building("h03")
     too_much["building"]["comfort_weight"] = cap * 2
     problem = assert_problem(
-        client.post(f"/communities/{c.id}/agents", json=too_much, token=c.enrollment_key), 422, "cap-exceeded"
+        client.post(f"/communities/{c.id}/agents", json=too_much, token=c.enrollment_key), 422, "shaping-cap-exceeded"
     )
-    assert problem["cap"] == pytest.approx(cap)
+    assert problem["delta_max"] == pytest.approx(cap)

@@ -8,6 +8,8 @@ from pathlib import Path
 
 import pytest
 
+import solver
+
 from .support import AppClient, assert_problem, paper_community, paper_supply, row_counts
 
 
@@ -29,7 +31,7 @@ def test_clear_paper_community_gives_paper_prices(client: AppClient) -> None:
     for t in range(6):
         assert abs(sum(a["trades"][t] for a in run["agents"])) < 1e-6
     assert run["equilibrium"]["best_response_gap"] < 1e-4
-    assert run["cap"] is None
+    assert run["shaping_cap"] is None
     assert len(run["snapshot_hash"]) == 64
 
 
@@ -78,13 +80,15 @@ def test_delta_max_bisection_becomes_the_cap_and_patch_above_it_is_rejected(clie
     assert r.json()["delta_max"] == pytest.approx(0.02401, abs=2e-4)
     assert r.json()["applied"] is True
     assert client.get(f"/admin/communities/{c.id}/delta-max").json()["id"] == r.json()["id"]
-    cap = client.get(f"/communities/{c.id}").json()["cap"]
+    cap = client.get(f"/communities/{c.id}").json()["shaping_cap"]
     assert cap["method"] == "bisection" and cap["stale"] is False
     aid = c.agents["b1"]
     bad = assert_problem(
-        client.patch(f"/communities/{c.id}/agents/{aid}", json={"q": 0.03}, token=c.tokens["b1"]), 422, "cap-exceeded"
+        client.patch(f"/communities/{c.id}/agents/{aid}", json={"q": 0.03}, token=c.tokens["b1"]),
+        422,
+        "shaping-cap-exceeded",
     )
-    assert bad["value"] == 0.03 and bad["cap"] == pytest.approx(r.json()["delta_max"])
+    assert bad["value"] == 0.03 and bad["delta_max"] == pytest.approx(r.json()["delta_max"])
     assert "0.03" in bad["detail"] and "0.024" in bad["detail"]
     ok = client.patch(f"/communities/{c.id}/agents/{aid}", json={"q": 0.02}, token=c.tokens["b1"])
     assert ok.status_code == 200 and ok.json()["q"] == 0.02
@@ -96,7 +100,7 @@ def test_theorem_bound_is_stored_but_not_applied_by_default(client: AppClient) -
     assert r.status_code == 200, r.text
     assert r.json()["method"] == "theorem3" and r.json()["applied"] is False
     assert 0 < r.json()["delta_max"] < 0.001
-    assert client.get(f"/communities/{c.id}").json()["cap"] is None
+    assert client.get(f"/communities/{c.id}").json()["shaping_cap"] is None
 
 
 def test_agent_above_cap_is_cleared_at_the_cap_and_recorded(client: AppClient) -> None:
@@ -105,11 +109,13 @@ def test_agent_above_cap_is_cleared_at_the_cap_and_recorded(client: AppClient) -
     assert client.patch(f"/communities/{c.id}/agents/{aid}", json={"q": 0.05}).status_code == 200  # before any cap
     cap = client.post(f"/admin/communities/{c.id}/delta-max", json={}).json()["delta_max"]
     run = client.post("/clear", json={"community_id": c.id}).json()
-    assert run["cap"]["delta_max"] == cap and run["cap"]["recomputed"] is False
-    assert run["cap"]["capped_agents"] == [{"agent_id": aid, "name": "b1", "submitted": 0.05, "used": cap}]
+    assert run["shaping_cap"]["delta_max"] == cap and run["shaping_cap"]["recomputed"] is False
+    assert run["shaping_cap"]["capped_agents"] == [
+        {"agent_id": aid, "name": "b1", "q_norm_submitted": 0.05, "q_norm_solved": cap}
+    ]
     b1 = next(a for a in run["agents"] if a["name"] == "b1")
-    assert b1["capped"] is True and b1["q_used"] == cap
-    assert run["within_cap"] is True and run["max_price"] <= 20.0 * (1 + 1e-4)
+    assert b1["capped_by_shaping"] is True and b1["q_norm_solved"] == cap
+    assert run["within_threshold"] is True and run["max_price"] <= 20.0 * (1 + 1e-4)
 
 
 def test_cap_is_recomputed_before_clearing_when_a_forecast_changes(client: AppClient) -> None:
@@ -118,20 +124,20 @@ def test_cap_is_recomputed_before_clearing_when_a_forecast_changes(client: AppCl
     aid = c.agents["b1"]
     more = [v + 0.5 for v in paper_supply("b1")]
     assert client.put(f"/communities/{c.id}/agents/{aid}/forecast", json={"supply_kwh": more}).status_code == 200
-    assert client.get(f"/communities/{c.id}").json()["cap"]["stale"] is True
+    assert client.get(f"/communities/{c.id}").json()["shaping_cap"]["stale"] is True
     run = client.post("/clear", json={"community_id": c.id}).json()
     assert run["status"] == "succeeded"
-    assert run["cap"]["recomputed"] is True
+    assert run["shaping_cap"]["recomputed"] is True
     latest = client.get(f"/admin/communities/{c.id}/delta-max").json()
     assert latest["id"] != first["id"] and latest["method"] == "bisection" and latest["applied"] is True
-    assert run["cap"]["delta_max"] == latest["delta_max"] != first["delta_max"]
-    assert client.get(f"/communities/{c.id}").json()["cap"]["stale"] is False
+    assert run["shaping_cap"]["delta_max"] == latest["delta_max"] != first["delta_max"]
+    assert client.get(f"/communities/{c.id}").json()["shaping_cap"]["stale"] is False
     # the run solved the new forecast
     b1 = next(a for a in run["agents"] if a["name"] == "b1")
     assert b1["supply_kwh"] == more
     # a q change alone does not invalidate the cap
     assert client.patch(f"/communities/{c.id}/agents/{aid}", json={"q": 0.01}).status_code == 200
-    assert client.get(f"/communities/{c.id}").json()["cap"]["stale"] is False
+    assert client.get(f"/communities/{c.id}").json()["shaping_cap"]["stale"] is False
 
 
 def test_forecast_put_keeps_old_versions(client: AppClient) -> None:
@@ -150,11 +156,13 @@ def test_run_snapshot_replays_to_the_same_prices(client: AppClient) -> None:
     c = paper_community(client)
     run = client.post("/clear", json={"community_id": c.id}).json()
     snap = client.get(f"/clearings/{run['id']}/snapshot").json()
-    assert {a["name"] for a in snap["agents"]} == {"b1", "b2", "b3"}
-    assert all(a["forecast"]["version"] == 1 and a["q_used"] == 0.024 for a in snap["agents"])
-    assert snap["community"]["horizon"] == 6 and snap["community"]["price_cap"] == 20.0
+    assert {a["name"] for a in snap["inputs"]["agents"]} == {"b1", "b2", "b3"}
+    assert all(a["forecast"]["version"] == 1 for a in snap["inputs"]["agents"])
+    assert all(p["q"] == 0.024 and p["q_norm_solved"] == 0.024 for p in snap["preferences"])
+    community = snap["inputs"]["community"]
+    assert community["horizon"] == 6 and community["price_threshold"] == 20.0
     assert {"numpy", "cvxpy", "clarabel", "microclear", "python"} <= set(snap["packages"])
-    assert snap["solver"]["engine"]
+    assert snap["engine"] in solver.ENGINES
     r = client.get(f"/clearings/{run['id']}/replay")
     assert r.status_code == 200, r.text
     assert r.json()["same"] is True

@@ -12,8 +12,7 @@ import httpx
 import pytest
 from sqlalchemy import event
 
-from service.store import db
-from service.store import repository as repo
+from service.store import db, queue
 
 from .support import (
     AppClient,
@@ -27,7 +26,7 @@ from .support import (
     sqlite_url,
 )
 
-TINY = {"name": "tiny", "horizon": 2, "price_cap": 20.0}
+TINY = {"name": "tiny", "horizon": 2, "price_threshold": 20.0}
 TINY_AGENT = {
     "name": "t1",
     "A": [[0.5]],
@@ -56,7 +55,7 @@ def test_guard_request_id_is_echoed_or_generated(client: AppClient) -> None:
 
 def test_guard_body_above_the_limit_is_413_naming_it(db_path: Path) -> None:
     with running_app(db_path, max_body_bytes=2048) as client:
-        big = {"name": "x" * 5000, "horizon": 6, "price_cap": 20.0}
+        big = {"name": "x" * 5000, "horizon": 6, "price_threshold": 20.0}
         body = assert_problem(client.post("/communities", json=big), 413, "payload-too-large")
         assert body["limit"] == "max_body_bytes" and body["max"] == 2048
 
@@ -269,7 +268,7 @@ def test_limits_solver_time_limit_fails_the_run_with_its_status(db_path: Path) -
         assert run["failure"]["solver_status"] == "time_limit"
         r = client.post(f"/admin/communities/{c.id}/delta-max", json={"method": "bisection"})
         assert assert_problem(r, 503, "solver-failure")["solver_status"] == "time_limit"
-        assert client.get(f"/communities/{c.id}").json()["cap"] is None
+        assert client.get(f"/communities/{c.id}").json()["shaping_cap"] is None
 
 
 # --- a busy or full SQLite database ------------------------------------------------------
@@ -355,7 +354,7 @@ def test_readyz_checks_database_and_worker(db_path: Path) -> None:
         engine = db.make_engine(sqlite_url(db_path))
         try:
             with db.unit_of_work(db.make_session_factory(engine)) as s:
-                repo.beat(s, "elsewhere:1:abc", host="elsewhere", pid=1, threads=1)
+                queue.beat(s, "elsewhere:1:abc", host="elsewhere", pid=1, threads=1)
         finally:
             engine.dispose()
         r = client.get("/readyz", token=None)

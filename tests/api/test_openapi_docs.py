@@ -135,3 +135,28 @@ def test_real_answers_match_the_documented_schemas(client: AppClient, doc: dict[
     for name, body in checks.items():
         errors = [e.message for e in _validator(doc, name).iter_errors(body)]
         assert errors == [], (name, errors)
+
+
+def test_every_example_is_accepted_by_the_model_it_documents() -> None:
+    """The examples are checked against the pydantic models themselves, not only the document
+    built from them: a renamed or retyped field fails here."""
+    from pydantic import BaseModel, TypeAdapter
+
+    from service import bridge, enums, schemas
+    from service.web.openapi import EXAMPLES
+
+    unknown, rejected = [], {}
+    for name, example in EXAMPLES.items():
+        model = next((getattr(m, name) for m in (schemas, bridge, enums) if hasattr(m, name)), None)
+        if model is None:
+            if name != "Problem":  # the RFC 9457 problem is a hand-written schema
+                unknown.append(name)
+            continue
+        try:
+            if isinstance(model, type) and issubclass(model, BaseModel):
+                model.model_validate(example)
+            else:
+                TypeAdapter(model).validate_python(example)
+        except ValueError as exc:
+            rejected[name] = str(exc)
+    assert unknown == [] and rejected == {}

@@ -52,7 +52,7 @@ def test_prices_svg_plots_the_run_prices_cap_and_binding_intervals(client: AppCl
     ax = fig.axes[0]
     y = np.asarray(_line(fig, "prices").get_ydata(), dtype=float)
     assert np.allclose(y[:-1], run["prices"], rtol=0, atol=0)
-    assert set(np.asarray(_line(fig, "cap").get_ydata(), dtype=float)) == {run["price_cap"]}
+    assert set(np.asarray(_line(fig, "cap").get_ydata(), dtype=float)) == {run["price_threshold"]}
     assert len(ax.patches) == sum(i["binding"] for i in run["intervals"])
     assert "currency/kWh" in ax.get_ylabel()
     # the x axis is the interval start times (UTC by default), plus the end of the last interval
@@ -108,7 +108,7 @@ def test_plots_default_to_the_community_time_zone(client: AppClient, figures: li
 
 
 def test_community_time_zone_must_be_an_iana_name(client: AppClient) -> None:
-    base = {"name": "tz", "horizon": 6, "price_cap": 20.0}
+    base = {"name": "tz", "horizon": 6, "price_threshold": 20.0}
     for bad in ("Mars/Olympus", "", 5, "../../etc/passwd"):
         problem = assert_problem(client.post("/communities", json={**base, "timezone": bad}), 422, "validation")
         assert any(e["loc"][-1] == "timezone" or "timezone" in str(e["loc"]) for e in problem["errors"]), problem

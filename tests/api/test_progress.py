@@ -59,7 +59,7 @@ def test_delta_max_job_reports_step_bracket_and_lambda(client: AppClient) -> Non
     shaping = client.get(f"/admin/communities/{c.id}/delta-max").json()
     b, d = p["bracket"]
     assert b == shaping["delta_max"] and b < d
-    assert p["delta"] in (b, d) and p["price_cap"] == 20.0
+    assert p["delta"] in (b, d) and p["price_threshold"] == 20.0
     assert p["lambda_bar"] == pytest.approx(20.0, abs=0.05)  # λ̄*(L_k) closes in on λ†
 
 
@@ -137,7 +137,7 @@ def test_progress_writes_are_throttled(monkeypatch: pytest.MonkeyPatch) -> None:
         yield None
 
     monkeypatch.setattr(progress, "unit_of_work", session)
-    monkeypatch.setattr(progress.repo, "set_job_progress", lambda s, job_id, doc: writes.append(doc["step"]))
+    monkeypatch.setattr(progress.queue, "set_progress", lambda s, job_id, doc: writes.append(doc["step"]))
     clock = iter([0.0, 0.1, 0.2, 0.3, 0.6, 0.7, 1.3, 1.4]).__next__
     record = progress.bisection_recorder(None, 1, min_interval=0.5, clock=clock)  # type: ignore[arg-type]
     for k in range(1, 9):

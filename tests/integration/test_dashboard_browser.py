@@ -69,7 +69,7 @@ def _paper(c: httpx.Client) -> tuple[int, dict[str, tuple[int, str]]]:
         json={
             "name": "paper",
             "horizon": 6,
-            "price_cap": 20,
+            "price_threshold": 20,
             "start": "2025-06-01T00:00:00Z",
             "timezone": "Australia/Sydney",
         },

@@ -58,7 +58,7 @@ def migrated() -> Iterator[Callable[[Path | str], db.SessionFactory]]:
 
 def _tiny_community(factory: db.SessionFactory) -> int:
     with db.unit_of_work(factory) as s:
-        c = registry.create_community(s, ADMIN_P, CommunityCreate(name="tiny", horizon=2, price_cap=20.0))
+        c = registry.create_community(s, ADMIN_P, CommunityCreate(name="tiny", horizon=2, price_threshold=20.0))
         a = registry.register_agent(s, ADMIN_P, c.id, AgentCreate(**TINY_AGENT))  # type: ignore[arg-type]
         registry.put_forecast(s, ADMIN_P, c.id, a.id, ForecastPut(supply_kwh=[1.0, 2.0]))
         return c.id
@@ -192,7 +192,7 @@ def test_faults_kill_9_api_right_after_201_keeps_the_record(
     server = Server(database, admin_token=ADMIN, cwd=tmp_path)
     server.wait_ready()
     with server.client(ADMIN) as c:
-        r = c.post("/communities", json={"name": "durable", "horizon": 2, "price_cap": 20.0})
+        r = c.post("/communities", json={"name": "durable", "horizon": 2, "price_threshold": 20.0})
         assert r.status_code == 201
         cid = r.json()["id"]
         key = r.json()["enrollment_key"]
@@ -225,7 +225,7 @@ def test_logs_are_json_with_request_ids_and_never_contain_a_token(tmp_path: Path
     try:
         server.wait_ready()
         with server.client(ADMIN) as c:
-            r = c.post("/communities", json={"name": "l", "horizon": 2, "price_cap": 20.0})
+            r = c.post("/communities", json={"name": "l", "horizon": 2, "price_threshold": 20.0})
             cid, key = r.json()["id"], r.json()["enrollment_key"]
             secrets.append(key)
             a = c.post(f"/communities/{cid}/agents", json=TINY_AGENT, headers={"Authorization": f"Bearer {key}"})

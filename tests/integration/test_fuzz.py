@@ -49,7 +49,7 @@ def fuzz_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Server]:
     try:
         server.wait_ready()
         with server.client(ADMIN) as c:
-            r = c.post("/communities", json={"name": "paper", "horizon": 6, "price_cap": 20.0})
+            r = c.post("/communities", json={"name": "paper", "horizon": 6, "price_threshold": 20.0})
             cid = r.json()["id"]
             for a in PAPER["agents"]:
                 body = {k: a[k] for k in ("name", "A", "B", "H", "R", "x0", "q")}

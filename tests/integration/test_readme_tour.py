@@ -73,13 +73,13 @@ def test_readme_tour_runs_as_written(tmp_path: Path) -> None:
     docs = [doc for ln in out.splitlines() if ln.startswith(("{", "[")) for doc in _documents(ln)]
     lines = [d for d in docs if isinstance(d, dict)]
     tour_run = next(x for x in lines if x.get("agents") == ["h02"])
-    assert tour_run["status"] == "succeeded" and tour_run["within_cap"] is True
+    assert tour_run["status"] == "succeeded" and tour_run["within_threshold"] is True
     assert tour_run["prices"] == [0.1796, 0.1318, 0.0965, 0.0686, 0.0469, 0.0278]
     caps = [x for x in lines if x.get("method") == "bisection" and "delta_max" in x]
     assert caps[0]["delta_max"] == pytest.approx(0.192184716463089, rel=1e-9)
     assert caps[-1]["delta_max"] == pytest.approx(0.0240151, abs=5e-8)  # the paper's community
     refused = [x for x in lines if x.get("status") == 422]
-    assert len(refused) == 2 and all(x["type"].endswith("/cap-exceeded") for x in refused)
+    assert len(refused) == 2 and all(x["type"].endswith("/shaping-cap-exceeded") for x in refused)
     paper = next(x for x in lines if x.get("agents") == ["b1"])
     assert paper["argmax_t"] == 3 and paper["prices"] == [9.64, 18.4, 12.12, 19.99, 5.48, 2.68]
     assert {"same": True, "max_abs_difference": 0} in lines

@@ -61,7 +61,9 @@ def server(workdir: Path, database: Path | str) -> Iterator[Server]:
 
 
 def _setup_paper(c: httpx.Client) -> tuple[int, dict[str, tuple[int, str]]]:
-    r = c.post("/communities", json={"name": "paper", "horizon": 6, "price_cap": 20.0, "start": "2025-06-01T00:00:00Z"})
+    r = c.post(
+        "/communities", json={"name": "paper", "horizon": 6, "price_threshold": 20.0, "start": "2025-06-01T00:00:00Z"}
+    )
     assert r.status_code == 201, r.text
     cid, key = r.json()["id"], r.json()["enrollment_key"]
     agents: dict[str, tuple[int, str]] = {}
@@ -102,8 +104,8 @@ def test_server_paper_flow_then_restart_keeps_everything(server: Server, workdir
         )
         assert r.status_code == 422
         assert r.headers["content-type"].startswith("application/problem+json")
-        assert r.json()["type"] == "https://microclear.dev/problems/cap-exceeded"
-        assert r.json()["value"] == 0.03 and r.json()["cap"] == delta
+        assert r.json()["type"] == "https://microclear.dev/problems/shaping-cap-exceeded"
+        assert r.json()["value"] == 0.03 and r.json()["delta_max"] == delta
         # the agent sees only its own schedule
         mine = c.get(f"/clearings/{run['id']}", headers={"Authorization": f"Bearer {b1_token}"}).json()
         assert [a["name"] for a in mine["agents"]] == ["b1"]
@@ -119,7 +121,7 @@ def test_server_paper_flow_then_restart_keeps_everything(server: Server, workdir
             time.sleep(0.1)
         second_run = c.get(f"/clearings/{second}").json()
         assert second_run["status"] == "succeeded"
-        assert second_run["cap"]["recomputed"] is True  # b2's forecast changed the cap's inputs
+        assert second_run["shaping_cap"]["recomputed"] is True  # b2's forecast changed the cap's inputs
     assert server.stop() in (0, -signal.SIGTERM)  # uvicorn re-raises SIGTERM after a graceful shutdown
 
     # restart on the same file: communities, agents, forecasts and runs are all still there
@@ -137,8 +139,8 @@ def test_server_paper_flow_then_restart_keeps_everything(server: Server, workdir
             assert c.get(f"/clearings/{run['id']}/replay").json()["same"] is True
             assert c.get(f"/admin/communities/{cid}/delta-max").json()["method"] == "bisection"
             # the old agent tokens still work, the (recomputed) cap still holds
-            cap = c.get(f"/communities/{cid}").json()["cap"]
-            assert cap["delta_max"] == second_run["cap"]["delta_max"] and cap["stale"] is False
+            cap = c.get(f"/communities/{cid}").json()["shaping_cap"]
+            assert cap["delta_max"] == second_run["shaping_cap"]["delta_max"] and cap["stale"] is False
             r = c.patch(
                 f"/communities/{cid}/agents/{b1}",
                 json={"q": 1.5 * cap["delta_max"]},

@@ -22,7 +22,7 @@ def _result() -> solver.ClearingResult:
 
 def test_price_figure_plots_prices_cap_and_binding_intervals() -> None:
     r = _result()
-    fig = plots.price_figure(r.prices, price_cap=20.0, binding=r.binding)
+    fig = plots.price_figure(r.prices, price_threshold=20.0, binding=r.binding)
     ax = fig.axes[0]
     line = next(ln for ln in ax.get_lines() if ln.get_gid() == "prices")
     y = np.asarray(line.get_ydata(), dtype=float)
@@ -46,8 +46,8 @@ def test_price_figure_uses_interval_timestamps() -> None:
 
 def test_render_is_deterministic_and_typed() -> None:
     r = _result()
-    svg1 = plots.render(plots.price_figure(r.prices, price_cap=20.0), "svg")
-    svg2 = plots.render(plots.price_figure(r.prices, price_cap=20.0), "svg")
+    svg1 = plots.render(plots.price_figure(r.prices, price_threshold=20.0), "svg")
+    svg2 = plots.render(plots.price_figure(r.prices, price_threshold=20.0), "svg")
     assert svg1 == svg2 and svg1.lstrip().startswith(b"<?xml")
     png = plots.render(plots.price_figure(r.prices), "png")
     assert png[:8] == b"\x89PNG\r\n\x1a\n"
@@ -65,7 +65,7 @@ def test_schedule_figure_has_one_line_per_agent_and_quantity() -> None:
 
 
 def test_shaping_figure_marks_delta_max() -> None:
-    fig = plots.shaping_figure([(0.5, 400.0), (0.25, 200.0)], delta_max=0.024, price_cap=20.0)
+    fig = plots.shaping_figure([(0.5, 400.0), (0.25, 200.0)], delta_max=0.024, price_threshold=20.0)
     dm = next(ln for ln in fig.axes[0].get_lines() if ln.get_gid() == "delta_max")
     assert set(np.asarray(dm.get_xdata(), dtype=float)) == {0.024}
     tr = next(ln for ln in fig.axes[0].get_lines() if ln.get_gid() == "trace")

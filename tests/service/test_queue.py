@@ -10,10 +10,12 @@ import pytest
 from pydantic import SecretStr
 
 import solver
-from service import bridge as clearing
+from service import bridge
 from service.config import Settings
 from service.domain import runs as jobs
-from service.store import db
+from service.domain.handlers import HANDLERS, PreparedClear
+from service.enums import JobKind
+from service.store import db, queue
 from service.store import repository as repo
 from service.worker import Lease, Worker
 
@@ -38,23 +40,28 @@ def test_queue_expired_lease_is_reclaimed_and_the_old_owner_is_fenced_out(factor
     with db.unit_of_work(factory) as s:
         run_id, job_id = jobs.submit_clear(s, ADMIN, cid)
     with db.unit_of_work(factory) as s:
-        first = repo.claim_next_job(s, "a", lease_seconds=0.05)
+        first = queue.claim(s, "a", lease_seconds=0.05)
         assert first is not None and first.id == job_id and first.attempts == 1
         old = first.lease_token
         assert old is not None
     with db.unit_of_work(factory) as s:
-        assert repo.claim_next_job(s, "b", lease_seconds=30) is None  # still leased
+        assert queue.claim(s, "b", lease_seconds=30) is None  # still leased
     time.sleep(0.1)
     with db.unit_of_work(factory) as s:
-        second = repo.claim_next_job(s, "b", lease_seconds=30)
+        second = queue.claim(s, "b", lease_seconds=30)
         assert second is not None and second.id == job_id and second.attempts == 2
         assert second.lease_token != old
     # the first worker, back from a pause, may not write its outcome
     stale = Worker(factory, _settings())
-    with pytest.raises(repo.LeaseLostError):
-        stale._fail(Lease(job_id, old), clearing.problem_from_solver_error(solver.NumericalError("x")), run_id=run_id)
+    with pytest.raises(queue.LeaseLostError):
+        stale.fail(
+            Lease(job_id, old),
+            HANDLERS[JobKind.CLEAR],
+            None,
+            bridge.problem_from_solver_error(solver.NumericalError("x")),
+        )
     with db.unit_of_work(factory) as s:
-        assert repo.job_status(s, job_id) == "running"
+        assert queue.job_status(s, job_id) == "running"
         assert jobs.read_run(s, ADMIN, run_id).status == "queued"
 
 
@@ -62,16 +69,19 @@ def test_queue_worker_that_lost_its_lease_writes_nothing(factory: db.SessionFact
     cid = _paper(factory)
     with db.unit_of_work(factory) as s:
         run_id, job_id = jobs.submit_clear(s, ADMIN, cid)
-        job = repo.claim_next_job(s, "a", lease_seconds=30)
+        job = queue.claim(s, "a", lease_seconds=30)
         assert job is not None and job.lease_token is not None
         lease = Lease(job_id, job.lease_token)
+        run = repo.get_run(s, run_id)
+        assert run is not None
+        prepared = PreparedClear(run_id, bridge.Snapshot.model_validate(run.snapshot))
     with db.unit_of_work(factory) as s:  # another worker took it over meanwhile
-        j = repo.get_job(s, job_id)
+        j = queue.get_job(s, job_id)
         assert j is not None
         j.lease_token = "someone-else"
     worker = Worker(factory, _settings())
-    with pytest.raises(repo.LeaseLostError):
-        worker.execute_clear(lease, run_id)
+    with pytest.raises(queue.LeaseLostError):
+        worker._execute(lease, HANDLERS[JobKind.CLEAR], prepared)
     with db.unit_of_work(factory) as s:
         run = repo.get_run(s, run_id)
         assert run is not None and run.results is None and run.status == "queued"
@@ -83,12 +93,12 @@ def test_queue_a_job_whose_worker_keeps_dying_fails_with_worker_lost(factory: db
         run_id, job_id = jobs.submit_clear(s, ADMIN, cid)
     for _ in range(2):  # two claims by workers that died (their leases expire at once)
         with db.unit_of_work(factory) as s:
-            assert repo.claim_next_job(s, "dead", lease_seconds=0.0) is not None
+            assert queue.claim(s, "dead", lease_seconds=0.0) is not None
     time.sleep(0.01)
     Worker(factory, _settings(max_attempts=2)).run_once()
     with db.unit_of_work(factory) as s:
         run = jobs.read_run(s, ADMIN, run_id)
-        assert repo.job_status(s, job_id) == "failed"
+        assert queue.job_status(s, job_id) == "failed"
     assert run.status == "failed" and run.failure is not None
     assert run.failure["type"].endswith("/worker-lost") and run.failure["attempts"] == 2
 
@@ -100,19 +110,19 @@ def test_queue_heartbeat_renews_leases_and_records_the_worker(factory: db.Sessio
         time.sleep(0.2)
         assert worker.alive
         with factory() as s:
-            assert repo.last_worker_beat(s) is not None
+            assert queue.last_worker_beat(s) is not None
     finally:
         worker.stop()
     with factory() as s:
-        assert repo.last_worker_beat(s) is None  # a stopped worker is forgotten
+        assert queue.last_worker_beat(s) is None  # a stopped worker is forgotten
 
 
 def test_queue_non_optimal_result_is_never_stored_as_a_price(paper_finite_path: Path) -> None:
     import dataclasses
 
     result = solver.clear(solver.load_market(str(paper_finite_path)))
-    assert clearing.require_optimal(result) is result
+    assert bridge.require_optimal(result) is result
     inaccurate = dataclasses.replace(result, solver=dataclasses.replace(result.solver, status="optimal_inaccurate"))
     with pytest.raises(solver.NumericalError) as err:
-        clearing.require_optimal(inaccurate)
+        bridge.require_optimal(inaccurate)
     assert err.value.status == "optimal_inaccurate"

@@ -13,9 +13,10 @@ from pydantic import SecretStr
 from service.config import Settings
 from service.domain import communities as registry
 from service.domain import runs as jobs
+from service.domain import shaping
 from service.domain.auth import Principal
 from service.schemas import AgentCreate, CommunityCreate, DeltaMaxRequest, ForecastPut
-from service.store import db
+from service.store import db, queue
 from service.store import repository as repo
 from service.store.models import Community
 from service.worker import Worker
@@ -36,7 +37,7 @@ def factory(tmp_path: Path) -> Iterator[db.SessionFactory]:
 
 def _paper(factory: db.SessionFactory, *, forecasts: bool = True) -> int:
     with db.unit_of_work(factory) as s:
-        c = registry.create_community(s, ADMIN, CommunityCreate(name="paper", horizon=6, price_cap=20.0))
+        c = registry.create_community(s, ADMIN, CommunityCreate(name="paper", horizon=6, price_threshold=20.0))
         for a in PAPER["agents"]:
             created = registry.register_agent(s, ADMIN, c.id, AgentCreate(**paper_agent(a["name"])))
             if forecasts:
@@ -59,7 +60,7 @@ def test_worker_runs_a_clear_job_and_records_the_run(factory: db.SessionFactory)
     assert done == [job_id]
     with db.unit_of_work(factory) as s:
         run = jobs.read_run(s, ADMIN, run_id)
-        job = repo.get_job(s, job_id)
+        job = queue.get_job(s, job_id)
         assert job is not None and job.status == "succeeded" and job.finished_at is not None
     assert run.status == "succeeded" and run.argmax_t == 3
     assert run.max_price == pytest.approx(20.0, abs=0.05)
@@ -90,7 +91,7 @@ def test_worker_threads_claim_each_job_once(factory: db.SessionFactory) -> None:
         b.stop()
     assert sorted(finished) == sorted(ids)
     with db.unit_of_work(factory) as s:
-        assert all(repo.job_status(s, j) == "succeeded" for j in ids)
+        assert all(queue.job_status(s, j) == "succeeded" for j in ids)
 
 
 def test_worker_records_a_solver_failure_as_the_runs_problem(factory: db.SessionFactory) -> None:
@@ -107,7 +108,7 @@ def test_worker_records_a_solver_failure_as_the_runs_problem(factory: db.Session
     Worker(factory, _settings()).run_once()
     with db.unit_of_work(factory) as s:
         got = jobs.read_run(s, ADMIN, run_id)
-        job = repo.get_job(s, job_id)
+        job = queue.get_job(s, job_id)
         assert job is not None and job.status == "failed"
     assert got.status == "failed"
     assert got.failure is not None
@@ -117,12 +118,12 @@ def test_worker_records_a_solver_failure_as_the_runs_problem(factory: db.Session
 def test_worker_stop_requeues_an_interrupted_bisection(factory: db.SessionFactory) -> None:
     cid = _paper(factory)
     with db.unit_of_work(factory) as s:
-        job_id = jobs.submit_delta_max(s, ADMIN, cid, DeltaMaxRequest(method="bisection"))
+        job_id = shaping.submit_delta_max(s, ADMIN, cid, DeltaMaxRequest(method="bisection"))
     worker = Worker(factory, _settings())
     worker._stop.set()  # as if stop() was called while the job runs: it stops at the first step
     assert worker.run_once() is True
     with db.unit_of_work(factory) as s:
-        assert repo.job_status(s, job_id) == "queued"
+        assert queue.job_status(s, job_id) == "queued"
         community = s.get(Community, cid)
         assert community is not None and community.cap_delta_max is None
 
@@ -137,12 +138,12 @@ def test_worker_start_requeues_jobs_of_a_dead_worker_process(factory: db.Session
     pid = int(dead.stdout)
     with db.unit_of_work(factory) as s:
         run_id, job_id = jobs.submit_clear(s, ADMIN, cid)
-        claimed = repo.claim_next_job(s, f"{socket.gethostname()}:{pid}:deadbeef/0")
+        claimed = queue.claim(s, f"{socket.gethostname()}:{pid}:deadbeef/0")
         assert claimed is not None and claimed.id == job_id
     worker = Worker(factory, _settings())
     assert worker.recover_orphans() == 1
     assert worker.run_once() is True
     with db.unit_of_work(factory) as s:
-        assert repo.job_status(s, job_id) == "succeeded"
+        assert queue.job_status(s, job_id) == "succeeded"
         assert jobs.read_run(s, ADMIN, run_id).status == "succeeded"
     assert worker.recover_orphans() == 0

@@ -19,7 +19,7 @@ def random_market(
     N: int = 8,
     shapes: tuple[tuple[int, int], ...] = ((3, 2),),
     supply_scale: float = 1.0,
-    price_cap: float | None = 20.0,
+    price_threshold: float | None = 20.0,
 ) -> solver.Market:
     """n agents with random stable-ish dynamics, SPD weights and positive total supply."""
     rng = np.random.default_rng(seed)
@@ -40,4 +40,4 @@ def random_market(
                 supply=supply_scale * rng.uniform(0.0, 1.0, size=N) + 0.05,
             )
         )
-    return solver.Market(agents=tuple(agents), horizon=N, price_cap=price_cap)
+    return solver.Market(agents=tuple(agents), horizon=N, price_threshold=price_threshold)

@@ -131,7 +131,7 @@ def test_microgrid_example_clears_with_certificate(example_result: solver.Cleari
     assert r.equilibrium.balance_residual < 1e-9
     assert r.kkt.primal < 1e-6
     # the warm night start is expensive, the midday PV surplus is free
-    assert r.argmax_t == 0 and r.max_price > r.price_cap  # type: ignore[operator]
+    assert r.argmax_t == 0 and r.max_price > r.price_threshold  # type: ignore[operator]
     assert np.all(r.prices[14:16] <= 1e-9)
     # buildings end close to their setpoints
     for a, agent in zip(r.agents, solver.load_market(EXAMPLE).agents, strict=True):
@@ -149,7 +149,7 @@ def test_microgrid_example_shaping_brings_price_to_cap(example: solver.Market) -
     assert s.lambda_bar is not None and s.lambda_bar <= 0.30 * (1 + 1e-6)
     shaped = solver.clear(example.with_uniform_q(s.delta_max))
     assert shaped.max_price == pytest.approx(0.30, rel=1e-4)
-    assert shaped.within_cap
+    assert shaped.within_threshold
 
 
 def test_microgrid_infinite_horizon_constant_weather() -> None:

@@ -31,7 +31,7 @@ def test_delta_max_closed_form_is_safe(market: solver.Market, method: str) -> No
 
 @pytest.mark.parametrize("seed", range(3))
 def test_delta_max_theorem3_bound_holds_on_random_markets(seed: int) -> None:
-    m = random_market(seed, n=3, N=5, price_cap=5.0)
+    m = random_market(seed, n=3, N=5, price_threshold=5.0)
     for method in ("theorem2", "theorem3"):
         r = solver.delta_max(m, method=method)
         assert solver.clear(m.with_uniform_q(r.delta_max)).max_price <= 5.0
@@ -56,7 +56,7 @@ def test_delta_max_bisection_grows_initial_upper(market: solver.Market) -> None:
 
 
 def test_delta_max_bisection_errors_when_price_never_exceeds_cap(market: solver.Market) -> None:
-    huge = market.with_price_cap(1e12)
+    huge = market.with_price_threshold(1e12)
     with pytest.raises(solver.SolverError, match="never exceeds"):
         bisection(huge, max_doublings=3)
 
@@ -66,9 +66,9 @@ def test_delta_max_rejects_unknown_method(market: solver.Market) -> None:
         solver.delta_max(market, method="magic")
 
 
-def test_delta_max_needs_price_cap(market: solver.Market) -> None:
-    with pytest.raises(solver.InvalidMarketError, match="price_cap"):
-        solver.delta_max(market.with_price_cap(None), method="theorem3")
+def test_delta_max_needs_price_threshold(market: solver.Market) -> None:
+    with pytest.raises(solver.InvalidMarketError, match="price_threshold"):
+        solver.delta_max(market.with_price_threshold(None), method="theorem3")
 
 
 def test_corner_check_paper_corner_is_worst(market: solver.Market) -> None:

@@ -77,7 +77,7 @@ CASES = [
     ("missing field", _delete(["agents", 0, "R"]), ["agent 'b1'", "missing field R"]),
     ("unknown agent field", _set(["agents", 0, "colour"], "red"), ["agent 'b1'", "unknown field", "colour"]),
     ("bad horizon", _set(["horizon"], 0), ["horizon", "positive integer"]),
-    ("bad price cap", _set(["price_cap"], -1), ["price_cap", "positive"]),
+    ("bad price threshold", _set(["price_threshold"], -1), ["price_threshold", "positive"]),
     ("duplicate names", _set(["agents", 1, "name"], "b1"), ["unique", "b1"]),
 ]
 

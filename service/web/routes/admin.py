@@ -7,7 +7,8 @@ from typing import Any
 from fastapi import APIRouter, Response
 from sqlalchemy.orm import Session
 
-import service.domain.runs as jobs
+import service.domain.jobs as jobs
+import service.domain.shaping as shaping
 from service.domain.auth import Principal
 from service.problems import MEDIA_TYPE, ProblemError
 from service.schemas import DeltaMaxRequest, JobRead, ShapingRead
@@ -30,7 +31,7 @@ async def compute_delta_max(
     runtime = caller.runtime
 
     def submit(session: Session, p: Principal) -> tuple[Principal, int]:
-        return p, jobs.submit_delta_max(
+        return p, shaping.submit_delta_max(
             session,
             p,
             community_id,
@@ -46,8 +47,8 @@ async def compute_delta_max(
         response.status_code = 202
         response.headers["Location"] = f"/jobs/{job_id}"
         return await runtime.run_read(lambda s: jobs.read_job(s, principal, job_id))
-    status, shaping, error = await runtime.run_read(lambda s: jobs.job_outcome(s, job_id))
-    if shaping is None:
+    status, outcome, error = await runtime.run_read(lambda s: shaping.job_outcome(s, job_id))
+    if outcome is None:
         e = error or {}
         raise ProblemError(
             int(e.get("status", 500)),
@@ -56,9 +57,9 @@ async def compute_delta_max(
             **{k: v for k, v in e.items() if k not in ("type", "title", "status", "detail")},
             job_id=job_id,
         )
-    return shaping
+    return outcome
 
 
 @router.get("/admin/communities/{community_id}/delta-max", summary="The latest δ_max (admin)")
 async def latest_delta_max(community_id: int, caller: CallerDep) -> ShapingRead:
-    return await caller.read(lambda s, p: jobs.latest_delta_max(s, p, community_id))
+    return await caller.read(lambda s, p: shaping.latest_delta_max(s, p, community_id))

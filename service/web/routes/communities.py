@@ -7,7 +7,7 @@ from typing import Annotated
 from fastapi import APIRouter, Query, Response
 
 import service.domain.communities as registry
-import service.domain.runs as jobs
+import service.domain.runs as runs
 from service.schemas import (
     AgentCreate,
     AgentCreated,
@@ -104,9 +104,9 @@ async def list_clearings(
 ) -> list[RunRead]:
     """The runs, newest first; follow the ``Link`` header (``rel="next"``) for older ones."""
     # one run more than asked for says whether an older page exists
-    runs = await caller.read(lambda s, p: jobs.list_runs(s, p, community_id, limit=limit + 1, before=before))
-    if len(runs) > limit:
-        runs = runs[:limit]
-        nxt = f"/communities/{community_id}/clearings?limit={limit}&before={runs[-1].id}"
+    page = await caller.read(lambda s, p: runs.list_runs(s, p, community_id, limit=limit + 1, before=before))
+    if len(page) > limit:
+        page = page[:limit]
+        nxt = f"/communities/{community_id}/clearings?limit={limit}&before={page[-1].id}"
         response.headers["Link"] = f'<{nxt}>; rel="next"'
-    return runs
+    return page

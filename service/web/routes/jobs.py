@@ -11,7 +11,7 @@ from typing import Any
 from fastapi import APIRouter, Request
 from fastapi.responses import StreamingResponse
 
-import service.domain.runs as jobs
+import service.domain.jobs as jobs
 from service.problems import MEDIA_TYPE
 from service.schemas import JobRead
 from service.web.deps import CallerDep

@@ -8,7 +8,7 @@ from typing import Any
 from fastapi import APIRouter, Response
 from sqlalchemy import text
 
-import service.store.repository as repo
+import service.store.queue as queue
 from service.problems import MEDIA_TYPE, ProblemError
 from service.store.models import utcnow
 from service.web.deps import RuntimeDep
@@ -24,11 +24,11 @@ def _checks(runtime: Any, session: Any) -> dict[str, Any]:
         out["worker"] = "embedded, alive" if runtime.worker.alive else "embedded, not running"
         out["worker_ok"] = runtime.worker.alive
     else:
-        seen = repo.last_worker_beat(session)
+        seen = queue.last_worker_beat(session)
         fresh = seen is not None and utcnow() - seen < timedelta(seconds=3 * runtime.settings.heartbeat_seconds)
         out["worker"] = "external, heartbeat " + (seen.isoformat().replace("+00:00", "Z") if seen else "never")
         out["worker_ok"] = fresh
-    out["queue"] = repo.queue_depth(session)
+    out["queue"] = queue.depth(session)
     return out
 
 
@@ -56,7 +56,7 @@ async def readyz(runtime: RuntimeDep) -> dict[str, Any]:
     responses={200: {"content": {CONTENT_TYPE: {"schema": {"type": "string"}}}}},
 )
 async def metrics(runtime: RuntimeDep) -> Response:
-    depth = await runtime.run_read(repo.queue_depth)
+    depth = await runtime.run_read(queue.depth)
     assert runtime.metrics is not None
     runtime.metrics.set_queue(depth)
     return Response(runtime.metrics.render(), media_type=CONTENT_TYPE)

@@ -8,7 +8,8 @@ from fastapi import APIRouter, Response
 from sqlalchemy.orm import Session
 from starlette.concurrency import run_in_threadpool
 
-import service.domain.runs as jobs
+import service.domain.runs as runs
+from service.bridge import Snapshot
 from service.domain.auth import Principal
 from service.problems import MEDIA_TYPE, ProblemError
 from service.schemas import ClearRequest, ReplayRead, RunRead
@@ -40,13 +41,17 @@ async def clear(body: ClearRequest, caller: CallerDep, response: Response) -> Ru
     runtime = caller.runtime
 
     def submit(session: Session, p: Principal) -> tuple[Principal, int, int]:
-        return (p, *jobs.submit_clear(session, p, body.community_id, max_queued=runtime.settings.max_queued_jobs))
+        settings = runtime.settings
+        ids = runs.submit_clear(
+            session, p, body.community_id, max_queued=settings.max_queued_jobs, engine=settings.solver_engine
+        )
+        return (p, *ids)
 
     principal, run_id, job_id = await caller.write(submit)
     runtime.wake_worker()
     location = f"/clearings/{run_id}"
     done = await runtime.wait_for_job(job_id) if body.wait else False
-    run = await runtime.run_read(lambda s: jobs.read_run(s, principal, run_id))
+    run = await runtime.run_read(lambda s: runs.read_run(s, principal, run_id))
     if not done:
         response.status_code = 202
         response.headers["Location"] = location
@@ -67,15 +72,15 @@ async def clear(body: ClearRequest, caller: CallerDep, response: Response) -> Ru
 
 @router.get("/clearings/{run_id}", summary="A clearing run (admin or agents of its community)")
 async def get_clearing(run_id: int, caller: CallerDep) -> RunRead:
-    return await caller.read(lambda s, p: jobs.read_run(s, p, run_id))
+    return await caller.read(lambda s, p: runs.read_run(s, p, run_id))
 
 
 @router.get("/clearings/{run_id}/snapshot", summary="The exact inputs a run solved (admin)")
-async def get_snapshot(run_id: int, caller: CallerDep) -> dict[str, Any]:
-    return await caller.read(lambda s, p: jobs.run_snapshot(s, p, run_id))
+async def get_snapshot(run_id: int, caller: CallerDep) -> Snapshot:
+    return await caller.read(lambda s, p: runs.run_snapshot(s, p, run_id))
 
 
 @router.get("/clearings/{run_id}/replay", summary="Re-solve a run from its snapshot alone and compare (admin)")
 async def replay(run_id: int, caller: CallerDep) -> ReplayRead:
-    values = await caller.read(lambda s, p: jobs.replay_run(s, p, run_id))
-    return await run_in_threadpool(jobs.replay_read, *values)
+    values = await caller.read(lambda s, p: runs.replay_run(s, p, run_id))
+    return await run_in_threadpool(runs.replay_read, *values)

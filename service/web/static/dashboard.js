@@ -119,7 +119,7 @@
       $("price-plot").hidden = true;
       return;
     }
-    $("latest-run").textContent = `run ${run.id}, finished ${when(run.finished_at)}; max ${fmt(run.max_price)} at t = ${run.argmax_t}, λ† = ${fmt(run.price_cap, 2)}`;
+    $("latest-run").textContent = `run ${run.id}, finished ${when(run.finished_at)}; max ${fmt(run.max_price)} at t = ${run.argmax_t}, λ† = ${fmt(run.price_threshold, 2)}`;
     $("latest-run").dataset.runId = String(run.id);
     const body = $("prices-table").tBodies[0];
     fill(body, run.intervals, (tr, iv) => {
@@ -175,7 +175,7 @@
       cell(tr, when(r.created_at));
       cell(tr, when(r.finished_at));
       cell(tr, fmt(r.max_price));
-      cell(tr, r.within_cap === null ? "–" : r.within_cap ? "yes" : "no");
+      cell(tr, r.within_threshold === null ? "–" : r.within_threshold ? "yes" : "no");
     });
   }
 
@@ -228,7 +228,7 @@
     }
     $("community-name").textContent = `${c.name} (community ${c.id})`;
     const who = data.viewer.role === "admin" ? "admin" : `agent ${data.viewer.agent_id}`;
-    $("summary").textContent = `${c.horizon} intervals of ${c.interval_minutes} min from ${when(c.start)}; threshold λ† = ${c.price_cap}; ${c.agent_count} agents; signed in as ${who}.`;
+    $("summary").textContent = `${c.horizon} intervals of ${c.interval_minutes} min from ${when(c.start)}; threshold λ† = ${c.price_threshold}; ${c.agent_count} agents; signed in as ${who}.`;
     renderPrices(data.latest_run);
     renderCap(data);
     renderRuns(data.runs);

@@ -1,0 +1,302 @@
+"""The job handlers: one per :class:`~service.enums.JobKind`, each in three steps.
+
+``prepare(session, job)``  in the transaction that claimed the job: read plain values (and
+                           mark a clearing run running); no ORM object leaves it.
+``compute(prepared, ctx)`` no session, no ORM: the solve, on plain :mod:`service.bridge`
+                           values; an expected failure (a solver error) is a value.
+``record(session, ...)``   inside the worker's fenced transaction: write the outcome through
+                           the repository and say how the job finished.
+
+:data:`HANDLERS` is the worker's kind → handler table (:mod:`service.worker` knows nothing
+else of clearing or shaping).
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any, Protocol
+
+from sqlalchemy.orm import Session
+
+import service.store.repository as repo
+import solver
+from service.bridge import (
+    BisectionOptions,
+    ClearingOutcome,
+    ClearPayload,
+    DeltaMaxPayload,
+    JobInputs,
+    ProgressFn,
+    ShapingCap,
+    ShapingOutcome,
+    Snapshot,
+    problem_from_solver_error,
+)
+from service.config import Settings
+from service.domain.inputs import shaping_cap
+from service.enums import JobKind, JobStatus, ShapingMethod
+from service.problems import ProblemError
+from service.store.models import Job, ShapingResult, utcnow
+
+log = logging.getLogger("microclear.worker")
+
+
+@dataclass(frozen=True)
+class JobContext:
+    """What the worker lends a computation: its settings, a stop signal and progress."""
+
+    job_id: int
+    settings: Settings
+    #: True when the worker is stopping or lost the job's lease (a bisection then stops)
+    should_stop: Callable[[], bool]
+    #: progress(phase, λ†) → a recorder of bisection steps into ``job.progress``
+    progress: Callable[[str, float | None], ProgressFn]
+    #: iterations(kind, n): solver iterations, for /metrics
+    iterations: Callable[[str, int], None]
+
+
+@dataclass(frozen=True)
+class Finished:
+    """How a job ended: ``succeeded`` with its result, or ``failed`` with its problem document."""
+
+    status: JobStatus
+    result: dict[str, Any] | None = None
+    error: dict[str, Any] | None = None
+
+
+class JobHandler(Protocol):
+    kind: JobKind
+
+    def prepare(self, session: Session, job: Job) -> Any: ...
+
+    def compute(self, prepared: Any, ctx: JobContext) -> Any: ...
+
+    def record(self, session: Session, job_id: int, prepared: Any, computed: Any) -> Finished: ...
+
+    def record_failure(self, session: Session, job_id: int, prepared: Any, problem: dict[str, Any]) -> None: ...
+
+
+# --- shared: computing and recording a shaping cap --------------------------------------
+
+
+def compute_cap(
+    inputs: JobInputs, method: ShapingMethod, ctx: JobContext, *, steps: int | None, phase: str
+) -> ShapingOutcome:
+    """δ_max of ``inputs`` by ``method`` with the worker's settings (SolverError propagates)."""
+    s = ctx.settings
+    options = BisectionOptions(
+        steps=steps or s.bisection_steps, initial_upper=s.bisection_initial_upper, engine=s.solver_engine
+    )
+    result = inputs.delta_max(
+        method,
+        steps=options.steps,
+        initial_upper=options.initial_upper,
+        engine=options.engine,
+        should_stop=ctx.should_stop,
+        on_progress=ctx.progress(phase, inputs.community.price_threshold),
+        time_limit=s.solver_time_limit_seconds,
+    )
+    ctx.iterations("delta_max", result.iterations)
+    return ShapingOutcome.from_result(result, options)
+
+
+def record_cap(
+    session: Session, *, community_id: int, job_id: int, outcome: ShapingOutcome, fingerprint: str, apply: bool
+) -> ShapingResult:
+    """Store a computed δ_max; with ``apply`` it becomes the community's shaping cap."""
+    row = repo.add_shaping_result(
+        session,
+        ShapingResult(
+            community_id=community_id,
+            job_id=job_id,
+            method=outcome.method,
+            delta_max=outcome.delta_max,
+            applied=apply,
+            fingerprint=fingerprint,
+            result=outcome.model_dump(mode="json"),
+        ),
+    )
+    if apply:
+        community = repo.get_community(session, community_id)
+        if community is not None:
+            repo.set_cap(
+                session, community, delta_max=outcome.delta_max, method=outcome.method, fingerprint=fingerprint
+            )
+    return row
+
+
+# --- clear -----------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class PreparedClear:
+    run_id: int
+    snapshot: Snapshot
+
+
+@dataclass(frozen=True)
+class ComputedClear:
+    """The snapshot solved (its cap recomputed when stale), and the outcome or the problem."""
+
+    snapshot: Snapshot
+    recomputed_cap: ShapingOutcome | None
+    outcome: ClearingOutcome | None
+    problem: ProblemError | None
+
+
+class ClearHandler:
+    """A clearing run: solve its snapshot, recomputing a stale shaping cap first."""
+
+    kind = JobKind.CLEAR
+
+    def prepare(self, session: Session, job: Job) -> PreparedClear:
+        payload = ClearPayload.model_validate(job.payload)
+        run = repo.get_run(session, payload.clearing_run_id)
+        if run is None:
+            raise ProblemError(409, "conflict", f"clearing run {payload.clearing_run_id} is gone")
+        repo.mark_run(session, run, status=JobStatus.RUNNING, started_at=utcnow())
+        snapshot = Snapshot.model_validate(run.snapshot)
+        cap = snapshot.shaping_cap
+        if cap is not None and cap.is_stale_for(snapshot.inputs):
+            # a fresh cap may have been computed since submission (by another run, or the admin)
+            community = repo.get_community(session, run.community_id)
+            current = shaping_cap(community) if community is not None else None
+            if current is not None and not current.is_stale_for(snapshot.inputs):
+                snapshot = snapshot.with_cap(current)
+        return PreparedClear(run.id, snapshot)
+
+    def compute(self, prepared: PreparedClear, ctx: JobContext) -> ComputedClear:
+        snapshot, recomputed = prepared.snapshot, None
+        cap = snapshot.shaping_cap
+        if cap is not None and cap.is_stale_for(snapshot.inputs):
+            # the inputs δ_max was computed from changed: recompute it with the method last used
+            try:
+                recomputed = compute_cap(snapshot.inputs, cap.method, ctx, steps=None, phase="recomputing cap")
+            except solver.SolverError as exc:
+                problem = problem_from_solver_error(exc, context="recomputing the shaping cap")
+                return ComputedClear(snapshot, None, None, problem)
+            snapshot = snapshot.with_cap(
+                ShapingCap(
+                    delta_max=recomputed.delta_max,
+                    method=recomputed.method,
+                    fingerprint=snapshot.inputs.fingerprint(),
+                    recomputed=True,
+                )
+            )
+        try:
+            result = snapshot.solve(time_limit=ctx.settings.solver_time_limit_seconds)
+        except solver.SolverError as exc:
+            return ComputedClear(snapshot, recomputed, None, problem_from_solver_error(exc))
+        ctx.iterations("clear", result.solver.iterations)
+        return ComputedClear(snapshot, recomputed, ClearingOutcome.from_result(result), None)
+
+    def record(self, session: Session, job_id: int, prepared: PreparedClear, computed: ComputedClear) -> Finished:
+        snapshot = computed.snapshot
+        if computed.recomputed_cap is not None:
+            record_cap(
+                session,
+                community_id=snapshot.inputs.community.id,
+                job_id=job_id,
+                outcome=computed.recomputed_cap,
+                fingerprint=snapshot.inputs.fingerprint(),
+                apply=True,
+            )
+        if computed.problem is not None:
+            body = computed.problem.to_dict()
+            self._finish_run(session, prepared.run_id, snapshot, failure=body)
+            return Finished(JobStatus.FAILED, error=body)
+        assert computed.outcome is not None
+        self._finish_run(session, prepared.run_id, snapshot, outcome=computed.outcome)
+        log.info("job %d: run %d cleared, max price %.6g", job_id, prepared.run_id, computed.outcome.max_price)
+        return Finished(JobStatus.SUCCEEDED, result={"clearing_run_id": prepared.run_id})
+
+    def record_failure(
+        self, session: Session, job_id: int, prepared: PreparedClear | None, problem: dict[str, Any]
+    ) -> None:
+        run = repo.run_for_job(session, job_id)
+        if run is not None:
+            repo.finish_run(session, run, status=JobStatus.FAILED, failure=problem)
+
+    @staticmethod
+    def _finish_run(
+        session: Session,
+        run_id: int,
+        snapshot: Snapshot,
+        *,
+        outcome: ClearingOutcome | None = None,
+        failure: dict[str, Any] | None = None,
+    ) -> None:
+        run = repo.get_run(session, run_id)
+        if run is None:
+            raise LookupError(f"clearing run {run_id} is gone")
+        repo.finish_run(
+            session,
+            run,
+            status=JobStatus.SUCCEEDED if outcome is not None else JobStatus.FAILED,
+            snapshot=snapshot.model_dump(mode="json"),
+            snapshot_hash=snapshot.sha256(),
+            results=None if outcome is None else outcome.model_dump(mode="json"),
+            max_price=None if outcome is None else outcome.max_price,
+            failure=failure,
+        )
+
+
+# --- delta_max -------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class ComputedShaping:
+    outcome: ShapingOutcome | None
+    problem: ProblemError | None
+
+
+class DeltaMaxHandler:
+    """A shaping cap δ_max (Algorithm 1, or the Theorem 2 / 3 bound) of frozen inputs."""
+
+    kind = JobKind.DELTA_MAX
+
+    def prepare(self, session: Session, job: Job) -> DeltaMaxPayload:
+        return DeltaMaxPayload.model_validate(job.payload)
+
+    def compute(self, prepared: DeltaMaxPayload, ctx: JobContext) -> ComputedShaping:
+        try:
+            outcome = compute_cap(prepared.inputs, prepared.method, ctx, steps=prepared.steps, phase="bisection")
+        except solver.SolverError as exc:
+            return ComputedShaping(None, problem_from_solver_error(exc, context="δ_max"))
+        return ComputedShaping(outcome, None)
+
+    def record(self, session: Session, job_id: int, prepared: DeltaMaxPayload, computed: ComputedShaping) -> Finished:
+        if computed.problem is not None:
+            return Finished(JobStatus.FAILED, error=computed.problem.to_dict())
+        assert computed.outcome is not None
+        row = record_cap(
+            session,
+            community_id=prepared.inputs.community.id,
+            job_id=job_id,
+            outcome=computed.outcome,
+            fingerprint=prepared.inputs.fingerprint(),
+            apply=prepared.apply,
+        )
+        log.info("job %d: δ_max = %.6g by %s", job_id, computed.outcome.delta_max, computed.outcome.method)
+        return Finished(JobStatus.SUCCEEDED, result={"shaping_result_id": row.id})
+
+    def record_failure(
+        self, session: Session, job_id: int, prepared: DeltaMaxPayload | None, problem: dict[str, Any]
+    ) -> None:
+        return None  # the job's error is the whole record
+
+
+HANDLERS: dict[JobKind, JobHandler] = {h.kind: h for h in (ClearHandler(), DeltaMaxHandler())}
+
+__all__ = [
+    "HANDLERS",
+    "ClearHandler",
+    "DeltaMaxHandler",
+    "Finished",
+    "JobContext",
+    "JobHandler",
+    "compute_cap",
+    "record_cap",
+]

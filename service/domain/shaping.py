@@ -1,0 +1,87 @@
+"""Shaping caps: queue a δ_max computation (Algorithm 1, Theorem 2 or 3), read the latest one.
+
+The inputs are frozen at submission into the job's :class:`~service.bridge.DeltaMaxPayload`
+(the same :class:`~service.bridge.JobInputs` a clearing solves); the worker
+(:class:`service.domain.handlers.DeltaMaxHandler`) computes and records δ_max.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from sqlalchemy.orm import Session
+
+import service.store.queue as queue
+import service.store.repository as repo
+from service.bridge import DeltaMaxPayload, ShapingOutcome
+from service.domain.auth import Principal, require_admin
+from service.domain.inputs import freeze_inputs
+from service.domain.runs import community_or_404, require_queue_room
+from service.enums import JobKind, JobStatus, ShapingMethod
+from service.problems import ProblemError, limit_exceeded, not_found
+from service.schemas import DeltaMaxRequest, ShapingRead
+from service.store.models import ShapingResult
+
+
+def submit_delta_max(
+    session: Session,
+    p: Principal,
+    community_id: int,
+    body: DeltaMaxRequest,
+    *,
+    max_queued: int | None = None,
+    max_steps: int | None = None,
+) -> int:
+    """Queue a δ_max computation of the community's current inputs; returns the job id."""
+    require_admin(p)
+    if body.steps is not None and max_steps is not None and body.steps > max_steps:
+        raise limit_exceeded("max_bisection_steps", body.steps, max_steps, "steps", field="steps")
+    c = community_or_404(session, community_id)
+    require_queue_room(session, max_queued)
+    inputs = freeze_inputs(session, c)
+    inputs.require_solvable()
+    method = ShapingMethod(body.method)
+    payload = DeltaMaxPayload(
+        inputs=inputs,
+        method=method,
+        apply=body.apply if body.apply is not None else method == ShapingMethod.BISECTION,
+        steps=body.steps,
+    )
+    return queue.enqueue(session, kind=JobKind.DELTA_MAX, community_id=c.id, payload=payload.model_dump(mode="json")).id
+
+
+def shaping_read(s: ShapingResult) -> ShapingRead:
+    outcome = ShapingOutcome.model_validate(s.result)
+    return ShapingRead(
+        id=s.id,
+        community_id=s.community_id,
+        method=ShapingMethod(s.method),
+        delta_max=s.delta_max,
+        applied=s.applied,
+        price_threshold=outcome.price_threshold,
+        created_at=s.created_at,
+        result=outcome,
+    )
+
+
+def latest_delta_max(session: Session, p: Principal, community_id: int) -> ShapingRead:
+    require_admin(p)
+    community_or_404(session, community_id)
+    s = repo.latest_shaping_result(session, community_id)
+    if s is None:
+        raise ProblemError(
+            404,
+            "not-found",
+            f"no δ_max computed yet for community {community_id}; POST to compute one",
+            resource="delta_max",
+        )
+    return shaping_read(s)
+
+
+def job_outcome(session: Session, job_id: int) -> tuple[JobStatus, ShapingRead | None, dict[str, Any] | None]:
+    """(status, shaping result, error) of a δ_max job."""
+    job = queue.get_job(session, job_id)
+    if job is None:
+        raise not_found("job", job_id)
+    s = repo.shaping_for_job(session, job_id)
+    return JobStatus(job.status), shaping_read(s) if s else None, job.error

@@ -1,0 +1,40 @@
+"""The service's closed vocabularies: job kinds, job and run statuses, shaping methods.
+
+Each is a ``StrEnum``: its members compare equal to their stored and JSON spelling
+(``JobStatus.QUEUED == "queued"``), so the database columns and the API keep plain text.
+"""
+
+from __future__ import annotations
+
+from enum import StrEnum
+
+
+class JobKind(StrEnum):
+    """What a job computes: a clearing run (prices λ*_t) or a shaping cap δ_max."""
+
+    CLEAR = "clear"
+    DELTA_MAX = "delta_max"
+
+
+class JobStatus(StrEnum):
+    """The life of a job and of its clearing run: queued → running → succeeded | failed."""
+
+    QUEUED = "queued"
+    RUNNING = "running"
+    SUCCEEDED = "succeeded"
+    FAILED = "failed"
+
+    @property
+    def finished(self) -> bool:
+        return self in (JobStatus.SUCCEEDED, JobStatus.FAILED)
+
+
+class ShapingMethod(StrEnum):
+    """How δ_max is computed: Algorithm 1 (bisection on λ̄*), or the bound of Theorem 2 or 3."""
+
+    BISECTION = "bisection"
+    THEOREM2 = "theorem2"
+    THEOREM3 = "theorem3"
+
+
+__all__ = ["JobKind", "JobStatus", "ShapingMethod"]

@@ -1,0 +1,119 @@
+"""service.bridge: snapshots, the cap applied to preferences, replay, fingerprints (real solver)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+import solver
+from service import bridge
+from service.bridge import JobInputs, ShapingCap, Snapshot
+from service.enums import ShapingMethod
+from service.problems import ProblemError
+
+ROOT = Path(__file__).resolve().parents[2]
+PAPER = json.loads((ROOT / "examples" / "paper_finite.json").read_text(encoding="utf-8"))
+
+
+def inputs(**agent_changes: dict[str, Any]) -> JobInputs:
+    agents = []
+    for i, a in enumerate(PAPER["agents"], start=1):
+        row = {
+            "id": i,
+            "name": a["name"],
+            "A": a["A"],
+            "B": a["B"],
+            "H": a["H"],
+            "R": a["R"],
+            "x0": a["x0"],
+            "q": a["q"],
+            "Q": None,
+            "forecast": {"id": i, "version": 1, "supply_kwh": a["supply"], "created_at": "2025-01-01T00:00:00Z"},
+        }
+        row.update(agent_changes.get(a["name"], {}))
+        agents.append(row)
+    return JobInputs.model_validate(
+        {
+            "community": {
+                "id": 1,
+                "name": "paper",
+                "horizon": 6,
+                "price_threshold": 20.0,
+                "interval_minutes": 60,
+                "start": "2025-01-01T00:00:00Z",
+            },
+            "agents": agents,
+        }
+    )
+
+
+def test_snapshot_replays_to_the_paper_prices() -> None:
+    snap = Snapshot.build(inputs(), None, engine=None)
+    first = snap.solve()
+    assert first.argmax_t == 3 and first.max_price == pytest.approx(20.0, abs=0.05)
+    stored = json.loads(snap.canonical_json())  # through JSON, as stored
+    again = Snapshot.model_validate(stored)
+    assert again.sha256() == snap.sha256() == bridge.sha256_of(stored)
+    np.testing.assert_allclose(again.solve().prices, first.prices, rtol=1e-9, atol=1e-9)
+
+
+def test_snapshot_caps_q_and_scales_Q_to_the_cap() -> None:
+    Q = (0.05 * np.diag([1.0, 0.5, 0.25])).tolist()
+    cap = ShapingCap(delta_max=0.024, method=ShapingMethod.BISECTION, fingerprint="x")
+    snap = Snapshot.build(inputs(b1={"q": 0.05}, b2={"q": None, "Q": Q}), cap, engine=None)
+    by = {p.name: p for p in snap.preferences}
+    assert by["b1"].capped_by_shaping and by["b1"].q == 0.024 and by["b1"].q_norm_submitted == 0.05
+    assert by["b2"].capped_by_shaping and by["b2"].q is None
+    assert by["b2"].Q is not None and np.linalg.norm(np.array(by["b2"].Q), 2) == pytest.approx(0.024)
+    assert by["b2"].q_norm_solved == pytest.approx(0.024)
+    assert not by["b3"].capped_by_shaping and by["b3"].q == 0.024
+    market = snap.to_market()
+    assert max(a.q_norm for a in market.agents) == pytest.approx(0.024)
+    assert snap.solve().within_threshold
+
+
+def test_fingerprint_tracks_what_the_cap_depends_on() -> None:
+    base = inputs().fingerprint()
+    assert inputs(b1={"q": 0.01}).fingerprint() == base  # q does not enter δ_max
+    forecast = {"id": 9, "version": 2, "supply_kwh": [1.0] * 6, "created_at": "2025-01-02T00:00:00Z"}
+    assert inputs(b1={"forecast": forecast}).fingerprint() != base
+    assert inputs(b2={"x0": [1.0, 2.0, 3.0]}).fingerprint() != base
+    full = inputs()
+    fewer = full.model_copy(update={"agents": full.agents[:-1]})
+    assert fewer.fingerprint() != base
+
+
+def test_require_solvable_reports_missing_forecasts_and_assumption_1() -> None:
+    with pytest.raises(ProblemError) as missing:
+        inputs(b3={"forecast": None}).require_solvable()
+    assert missing.value.status == 409 and missing.value.slug == "missing-forecast"
+    zero = {"id": 1, "version": 1, "supply_kwh": [0.0] * 6, "created_at": "2025-01-01T00:00:00Z"}
+    with pytest.raises(ProblemError) as bad:
+        inputs(b1={"forecast": zero}, b2={"forecast": zero}).require_solvable()
+    assert bad.value.status == 422 and bad.value.extra["rule"] == "assumption_1"
+
+
+def test_delta_max_stops_when_asked() -> None:
+    with pytest.raises(bridge.JobCancelledError):
+        inputs().delta_max(ShapingMethod.BISECTION, steps=30, initial_upper=1.0, engine=None, should_stop=lambda: True)
+    r = inputs().delta_max(ShapingMethod.THEOREM3, steps=30, initial_upper=1.0, engine=None)
+    assert isinstance(r, solver.ShapingResult) and r.method == "theorem3"
+
+
+def test_outcomes_round_trip_the_solver_results() -> None:
+    snap = Snapshot.build(inputs(), None, engine=None)
+    result = snap.solve()
+    outcome = bridge.ClearingOutcome.from_result(result)
+    again = bridge.ClearingOutcome.model_validate(json.loads(outcome.canonical_json()))
+    assert again == outcome
+    assert again.prices == result.prices.tolist() and again.price_threshold == 20.0 and again.within_threshold
+    assert [a.payoff for a in again.agents] == [a.payoff for a in result.agents]
+    shaped = inputs().delta_max(ShapingMethod.BISECTION, steps=12, initial_upper=1.0, engine=None)
+    options = bridge.BisectionOptions(steps=12, initial_upper=1.0, engine=None)
+    s = bridge.ShapingOutcome.from_result(shaped, options)
+    assert s.delta_max == shaped.delta_max and s.steps == shaped.iterations and s.options == options
+    assert bridge.ShapingOutcome.model_validate(json.loads(s.canonical_json())) == s
