@@ -1,10 +1,14 @@
-"""Shared fixtures: paths to the example scenarios."""
+"""Shared fixtures: paths to the example scenarios; a private PostgreSQL server for the session."""
 
 from __future__ import annotations
 
+import os
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
+
+from . import pg
 
 ROOT = Path(__file__).resolve().parent.parent
 EXAMPLES = ROOT / "examples"
@@ -13,3 +17,28 @@ EXAMPLES = ROOT / "examples"
 @pytest.fixture(scope="session")
 def paper_finite_path() -> Path:
     return EXAMPLES / "paper_finite.json"
+
+
+@pytest.fixture(scope="session")
+def postgres_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[pg.PostgresServer]:
+    """One throwaway PostgreSQL server for the whole session (``tests/pg.py``), started on first use.
+
+    Without PostgreSQL's server binaries the tests that need it are skipped, or fail under CI=true.
+    """
+    try:
+        server = pg.start(log_dir=tmp_path_factory.mktemp("postgres"))
+    except pg.PostgresUnavailableError as exc:
+        if os.environ.get("CI") == "true":
+            pytest.fail(f"CI=true and PostgreSQL is needed: {exc}", pytrace=False)
+        pytest.skip(f"PostgreSQL unavailable: {exc}")
+    try:
+        yield server
+    finally:
+        server.stop()
+
+
+@pytest.fixture
+def pg_database(postgres_server: pg.PostgresServer) -> Iterator[str]:
+    """The SQLAlchemy URL of a fresh, empty database on the session's server, dropped afterwards."""
+    with postgres_server.database() as url:
+        yield url

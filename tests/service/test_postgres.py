@@ -1,18 +1,13 @@
-"""The same schema and service on PostgreSQL (127.0.0.1:5432, trust auth), in a throwaway database.
-
-Skipped when PostgreSQL is not reachable, except under CI=true where that is a failure.
+"""The same schema and service on PostgreSQL, in a throwaway database on the session's private
+server (``pg_database`` in ``tests/conftest.py``; skipped without PostgreSQL's binaries, failed
+under CI=true).
 """
 
 from __future__ import annotations
 
-import os
-import uuid
-from collections.abc import Iterator
-
 import pytest
 from alembic import command
 from pydantic import SecretStr
-from sqlalchemy import create_engine, text
 
 from service.app import create_app
 from service.config import Settings
@@ -20,43 +15,21 @@ from service.store import db
 
 from ..api.support import ADMIN_TOKEN, AppClient, paper_community
 
-SERVER = "postgresql+psycopg://postgres@127.0.0.1:5432"
 
-
-@pytest.fixture
-def pg_url() -> Iterator[str]:
-    name = f"microclear_{uuid.uuid4().hex[:12]}"
-    admin = create_engine(f"{SERVER}/postgres", isolation_level="AUTOCOMMIT", connect_args={"connect_timeout": 3})
-    try:
-        with admin.connect() as conn:
-            conn.execute(text(f'CREATE DATABASE "{name}"'))
-    except Exception as exc:  # pragma: no cover - depends on the machine
-        admin.dispose()
-        if os.environ.get("CI") == "true":
-            raise
-        pytest.skip(f"PostgreSQL not reachable: {type(exc).__name__}")
-    try:
-        yield f"{SERVER}/{name}"
-    finally:
-        with admin.connect() as conn:
-            conn.execute(text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
-        admin.dispose()
-
-
-def test_postgres_migrations_upgrade_check_downgrade(pg_url: str) -> None:
-    db.upgrade(pg_url)
-    command.check(db.alembic_config(pg_url))
-    db.downgrade(pg_url, "base")
-    engine = db.make_engine(pg_url)
+def test_postgres_migrations_upgrade_check_downgrade(pg_database: str) -> None:
+    db.upgrade(pg_database)
+    command.check(db.alembic_config(pg_database))
+    db.downgrade(pg_database, "base")
+    engine = db.make_engine(pg_database)
     try:
         assert db.current_revision(engine) is None
     finally:
         engine.dispose()
 
 
-def test_postgres_clear_paper_community(pg_url: str) -> None:
-    db.upgrade(pg_url)
-    app = create_app(Settings(database_url=pg_url, admin_token=SecretStr(ADMIN_TOKEN)))
+def test_postgres_clear_paper_community(pg_database: str) -> None:
+    db.upgrade(pg_database)
+    app = create_app(Settings(database_url=pg_database, admin_token=SecretStr(ADMIN_TOKEN)))
     with AppClient(app, token=ADMIN_TOKEN) as client:
         c = paper_community(client)
         r = client.post("/clear", json={"community_id": c.id})
@@ -67,13 +40,13 @@ def test_postgres_clear_paper_community(pg_url: str) -> None:
         ] == ["b1"]
 
 
-def test_postgres_concurrent_forecast_uploads_of_one_agent_get_consecutive_versions(pg_url: str) -> None:
+def test_postgres_concurrent_forecast_uploads_of_one_agent_get_consecutive_versions(pg_database: str) -> None:
     """On PostgreSQL writers run concurrently: version numbers are allocated under a row lock
     on the agent, so no upload meets a unique-constraint conflict."""
     from concurrent.futures import ThreadPoolExecutor
 
-    db.upgrade(pg_url)
-    app = create_app(Settings(database_url=pg_url, admin_token=SecretStr(ADMIN_TOKEN)))
+    db.upgrade(pg_database)
+    app = create_app(Settings(database_url=pg_database, admin_token=SecretStr(ADMIN_TOKEN)))
     with AppClient(app, token=ADMIN_TOKEN) as client:
         c = paper_community(client)
         path = f"/communities/{c.id}/agents/{c.agents['b1']}/forecast"
