@@ -1,10 +1,10 @@
 #!/usr/bin/env bash
-# Make sure the services the test suite talks to are there: PostgreSQL on 127.0.0.1:5432
-# (trust auth, database `test`), for the dashboard's browser test Debian's chromium, and for
-# the README tour's test curl and jq.
-# Starts what is installed but stopped; installs from Debian's packages what is missing
-# (only as root). Never fails the build by itself: the tests say what they miss
-# (and fail under CI=true).
+# Make sure what the test suite needs is installed: PostgreSQL's server binaries (initdb,
+# pg_ctl, postgres) for the throwaway server the tests start themselves (tests/pg.py), for the
+# dashboard's browser test Debian's chromium, and for the README tour's test curl and jq.
+# Installs from Debian's packages what is missing (only as root) and changes nothing else on the
+# machine: it never configures or starts the system's PostgreSQL cluster.
+# Never fails the build by itself: the tests say what they miss (and fail under CI=true).
 set -u
 log() { printf 'ensure-services: %s\n' "$*" >&2; }
 as_root() { [ "$(id -u)" = 0 ]; }
@@ -15,30 +15,18 @@ apt_install() {
   DEBIAN_FRONTEND=noninteractive apt-get install -y -qq "$@" >/dev/null 2>&1
 }
 
-pg_ready() { pg_isready -q -h 127.0.0.1 -p 5432 2>/dev/null; }
-if ! pg_ready; then
-  if ! command -v pg_ctlcluster >/dev/null 2>&1 && ! ls /etc/postgresql/*/main >/dev/null 2>&1; then
-    log "PostgreSQL missing: installing it"
-    apt_install postgresql || log "could not install postgresql"
-  fi
-  if ls /etc/postgresql/*/main >/dev/null 2>&1; then
-    ver=$(ls /etc/postgresql | sort -V | tail -n 1)
-    conf=/etc/postgresql/$ver/main
-    # trust auth on loopback, as the test suite expects
-    if as_root && [ -f "$conf/pg_hba.conf" ] && ! grep -q '^host all all 127.0.0.1/32 trust' "$conf/pg_hba.conf"; then
-      sed -i '1i host all all 127.0.0.1/32 trust\nhost all all ::1/128 trust\nlocal all all trust' "$conf/pg_hba.conf"
-    fi
-    log "starting PostgreSQL $ver"
-    pg_ctlcluster --skip-systemctl-redirect "$ver" main start >/dev/null 2>&1 || true
-    for _ in $(seq 1 30); do pg_ready && break; sleep 1; done
-  fi
-fi
-if pg_ready; then
-  if ! psql -h 127.0.0.1 -U postgres -lqt 2>/dev/null | cut -d'|' -f1 | grep -qw test; then
-    psql -h 127.0.0.1 -U postgres -c 'CREATE DATABASE test' >/dev/null 2>&1 || log "could not create database test"
-  fi
-else
-  log "PostgreSQL is not reachable on 127.0.0.1:5432"
+# PostgreSQL's server binaries where tests/pg.py looks for them: pg_config --bindir or the
+# newest /usr/lib/postgresql/<ver>/bin. Installing the package is all; its cluster is left alone.
+pg_server_binaries() {
+  local dir
+  for dir in "$(pg_config --bindir 2>/dev/null)" $(ls -d /usr/lib/postgresql/*/bin 2>/dev/null | sort -V -r); do
+    [ -n "$dir" ] && [ -x "$dir/initdb" ] && [ -x "$dir/pg_ctl" ] && [ -x "$dir/postgres" ] && [ -x "$dir/pg_isready" ] && return 0
+  done
+  return 1
+}
+if ! pg_server_binaries; then
+  log "PostgreSQL server binaries missing: installing postgresql"
+  apt_install postgresql || log "could not install postgresql"
 fi
 
 if [ ! -x /usr/bin/chromium ]; then
