@@ -112,7 +112,7 @@ class PostgresServer:
         """Run one of the server's binaries, as ``run_as`` when that is set."""
         cmd = [str(self.bindir / tool), *args]
         if self.run_as is not None:
-            cmd = ["runuser", "-u", self.run_as, "--", *cmd]
+            cmd = [_runuser(), "-u", self.run_as, "--", *cmd]
         return subprocess.run(
             cmd, cwd=self.base, env=_clean_env(), capture_output=True, text=True, check=False, timeout=timeout
         )
@@ -152,6 +152,14 @@ class PostgresServer:
             shutil.rmtree(self.base, ignore_errors=True)
 
 
+def _runuser() -> str:
+    """util-linux's runuser (in /usr/sbin, which a root PATH may lack)."""
+    found = shutil.which("runuser") or shutil.which("runuser", path="/usr/sbin:/sbin")
+    if found is None:
+        raise PostgresUnavailableError("running as root and there is no runuser to drop to the postgres user")
+    return found
+
+
 def _server_user() -> str | None:
     """None when we are not root; else the unprivileged user to run the server as."""
     if os.geteuid() != 0:
@@ -163,6 +171,7 @@ def _server_user() -> str | None:
             f"running as root and there is no {RUN_AS!r} system user to run initdb/postgres as "
             "(it comes with Debian's postgresql package)"
         ) from None
+    _runuser()
     return RUN_AS
 
 
