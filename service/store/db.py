@@ -26,7 +26,11 @@ from sqlalchemy import Engine, create_engine, event
 from sqlalchemy.exc import OperationalError
 from sqlalchemy.orm import Session, sessionmaker
 
-MIGRATIONS_DIR = Path(__file__).resolve().parents[2] / "migrations"
+import migrations
+
+#: the directory of the ``migrations`` package (env.py, script.py.mako, versions/), wherever
+#: it is installed: Alembic reads it from the file system, so it must not be zipped
+MIGRATIONS_DIR = Path(migrations.__file__).resolve().parent
 
 SessionFactory = sessionmaker[Session]
 
