@@ -19,7 +19,8 @@ import shlex
 import signal
 import sys
 import threading
-from pathlib import Path
+from importlib.resources import files
+from importlib.resources.abc import Traversable
 from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
@@ -28,7 +29,9 @@ if TYPE_CHECKING:
 EXIT_OK = 0
 EXIT_USAGE = 2
 
-EXAMPLE = Path(__file__).resolve().parents[2] / "examples" / "paper_finite.json"
+#: the paper's finite-horizon scenario, shipped in the package: a verbatim copy of
+#: examples/paper_finite.json (the source of truth; tests/integration/test_wheel.py checks)
+EXAMPLE: Traversable = files("service.cli") / "paper_finite.json"
 DEMO_COMMUNITY = "paper-finite"
 
 
@@ -180,7 +183,7 @@ def cmd_db(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
-def load_demo(settings: Settings, example: Path = EXAMPLE) -> tuple[int, dict[str, str]]:
+def load_demo(settings: Settings, example: Traversable = EXAMPLE) -> tuple[int, dict[str, str]]:
     """Create the paper's community with its agents and forecasts unless present.
 
     Returns (community id, agent name → token for newly created agents).
