@@ -1,6 +1,21 @@
 # microclear: the market-clearing service on SQLite (a volume at /data).
 #   docker build -t microclear .
 #   docker run -p 8000:8000 -v microclear-data:/data -e MICROCLEAR_ADMIN_TOKEN=change-me microclear
+
+# stage 1: the wheel (the migrations and the demo scenario are package data inside it)
+FROM python:3.11-slim AS build
+
+ENV PIP_NO_CACHE_DIR=1 \
+    PIP_DISABLE_PIP_VERSION_CHECK=1
+
+WORKDIR /src
+COPY pyproject.toml README.md ./
+COPY solver ./solver
+COPY service ./service
+COPY migrations ./migrations
+RUN pip wheel --no-deps --wheel-dir /dist .
+
+# stage 2: the service, installed from the wheel; no source tree in the image
 FROM python:3.11-slim
 
 ENV PYTHONDONTWRITEBYTECODE=1 \
@@ -12,20 +27,18 @@ ENV PYTHONDONTWRITEBYTECODE=1 \
 WORKDIR /app
 
 # dependencies first: this layer is rebuilt only when pyproject.toml changes
-COPY pyproject.toml README.md ./
-RUN mkdir -p solver service \
+COPY pyproject.toml README.md /tmp/deps/
+RUN cd /tmp/deps \
+    && mkdir -p solver service \
     && touch solver/__init__.py service/__init__.py \
     && pip install '.[postgres]' \
     && pip uninstall -y microclear \
-    && rm -rf solver service build *.egg-info
+    && rm -rf /tmp/deps
 
-# then the source (editable, so migrations/ and examples/ next to the packages are found)
-COPY solver ./solver
-COPY service ./service
-COPY migrations ./migrations
-COPY examples ./examples
-COPY alembic.ini ./
-RUN pip install --no-deps -e . \
+# then the wheel with the postgres extra; --no-index: every dependency comes from the layer above
+COPY --from=build /dist /tmp/dist
+RUN pip install --no-index --find-links /tmp/dist 'microclear[postgres]' \
+    && rm -rf /tmp/dist \
     && useradd --system --uid 10001 --home-dir /app --shell /usr/sbin/nologin microclear \
     && mkdir -p /data \
     && chown microclear /data
