@@ -8,6 +8,7 @@ and optional extension members (``errors``, ``agent``, ``field``, ``rule``, ``va
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from typing import Any
 
 PROBLEM_BASE = "https://microclear.dev/problems/"
@@ -63,6 +64,23 @@ class ProblemError(Exception):
 
     def to_dict(self) -> dict[str, Any]:
         return problem_body(self.status, self.slug, self.detail, **self.extra)
+
+    @classmethod
+    def from_dict(cls, body: Mapping[str, Any], *, detail: str, **extra: Any) -> ProblemError:
+        """The problem a stored problem body describes (a failed run's ``failure``, a failed
+        job's ``error``: what :meth:`to_dict` wrote), with ``extra`` members added.
+
+        ``detail`` is used when the body has none; a missing status is 500 and an unknown
+        type is ``internal``.
+        """
+        slug = str(body.get("type", "")).rsplit("/", 1)[-1]
+        members = {k: v for k, v in body.items() if k not in ("type", "title", "status", "detail")}
+        return cls(
+            int(body.get("status", 500)),
+            slug if slug in TYPES else "internal",
+            str(body.get("detail", detail)),
+            **{**members, **extra},
+        )
 
 
 def problem_body(status: int, slug: str, detail: str, **extra: Any) -> dict[str, Any]:

@@ -48,14 +48,7 @@ async def compute_delta_max(
         return await runtime.run_read(lambda s: jobs.read_job(s, principal, job_id))
     status, shaping, error = await runtime.run_read(lambda s: jobs.job_outcome(s, job_id))
     if shaping is None:
-        e = error or {}
-        raise ProblemError(
-            int(e.get("status", 500)),
-            str(e.get("type", "")).rsplit("/", 1)[-1] or "internal",
-            str(e.get("detail", f"the δ_max job {status}")),
-            **{k: v for k, v in e.items() if k not in ("type", "title", "status", "detail")},
-            job_id=job_id,
-        )
+        raise ProblemError.from_dict(error or {}, detail=f"the δ_max job {status}", job_id=job_id)
     return shaping
 
 

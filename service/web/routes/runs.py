@@ -52,15 +52,7 @@ async def clear(body: ClearRequest, caller: CallerDep, response: Response) -> Ru
         response.headers["Location"] = location
         return run
     if run.status == "failed" and run.failure:
-        f = run.failure
-        raise ProblemError(
-            int(f.get("status", 500)),
-            str(f.get("type", "")).rsplit("/", 1)[-1] or "internal",
-            str(f.get("detail", "the clearing failed")),
-            **{k: v for k, v in f.items() if k not in ("type", "title", "status", "detail")},
-            run_id=run_id,
-            location=location,
-        )
+        raise ProblemError.from_dict(run.failure, detail="the clearing failed", run_id=run_id, location=location)
     response.headers["Location"] = location
     return run
 
