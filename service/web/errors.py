@@ -16,6 +16,10 @@ from service.problems import MEDIA_TYPE, ProblemError, problem_body
 
 log = logging.getLogger("microclear.api")
 
+#: a route's OpenAPI ``responses`` entry for an answer that is a problem, e.g. ``{404: PROBLEM}``
+#: (:mod:`service.web.openapi` fills in the Problem schema)
+PROBLEM: dict[str, Any] = {"content": {MEDIA_TYPE: {}}}
+
 _HTTP_SLUGS = {
     400: "malformed-json",
     401: "unauthorized",

@@ -2,20 +2,17 @@
 
 from __future__ import annotations
 
-from typing import Any
-
 from fastapi import APIRouter, Response
 from sqlalchemy.orm import Session
 
 import service.domain.runs as jobs
 from service.domain.auth import Principal
-from service.problems import MEDIA_TYPE, ProblemError
+from service.problems import ProblemError
 from service.schemas import DeltaMaxRequest, JobRead, ShapingRead
 from service.web.deps import CallerDep
+from service.web.errors import PROBLEM
 
 router = APIRouter(tags=["admin"])
-
-PROBLEM: dict[str, Any] = {"content": {MEDIA_TYPE: {}}}
 
 
 @router.post(

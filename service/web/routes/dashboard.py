@@ -11,21 +11,20 @@ from __future__ import annotations
 
 from functools import cache
 from pathlib import Path
-from typing import Any
 
 from fastapi import APIRouter, Response
 from fastapi.responses import HTMLResponse
 
 import service.domain.dashboards as views
-from service.problems import MEDIA_TYPE, not_found
+from service.problems import not_found
 from service.schemas import DashboardRead
 from service.web.deps import CallerDep
+from service.web.errors import PROBLEM
 
 router = APIRouter(tags=["dashboard"])
 
 STATIC = Path(__file__).resolve().parent.parent / "static"
 ASSETS = {"dashboard.js": "text/javascript", "dashboard.css": "text/css"}
-PROBLEM: dict[str, Any] = {"content": {MEDIA_TYPE: {}}}
 
 #: the page loads only its own script, style and the plots it fetches (blob: URLs)
 CSP = (

@@ -12,13 +12,11 @@ from fastapi import APIRouter, Request
 from fastapi.responses import StreamingResponse
 
 import service.domain.runs as jobs
-from service.problems import MEDIA_TYPE
 from service.schemas import JobRead
 from service.web.deps import CallerDep
+from service.web.errors import PROBLEM
 
 router = APIRouter(tags=["jobs"])
-
-PROBLEM: dict[str, Any] = {"content": {MEDIA_TYPE: {}}}
 
 #: how often the stream re-reads the job (a worker in another process writes progress to the database)
 POLL_SECONDS = 0.5

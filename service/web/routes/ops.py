@@ -9,9 +9,10 @@ from fastapi import APIRouter, Response
 from sqlalchemy import text
 
 import service.store.repository as repo
-from service.problems import MEDIA_TYPE, ProblemError
+from service.problems import ProblemError
 from service.store.models import utcnow
 from service.web.deps import RuntimeDep
+from service.web.errors import PROBLEM
 from service.web.metrics import CONTENT_TYPE
 
 router = APIRouter(tags=["health"])
@@ -35,7 +36,7 @@ def _checks(runtime: Any, session: Any) -> dict[str, Any]:
 @router.get(
     "/readyz",
     summary="Ready: the database answers and a worker is alive (embedded, or a recent heartbeat)",
-    responses={503: {"content": {MEDIA_TYPE: {}}, "description": "not ready"}},
+    responses={503: {**PROBLEM, "description": "not ready"}},
 )
 async def readyz(runtime: RuntimeDep) -> dict[str, Any]:
     try:

@@ -13,13 +13,11 @@ from fastapi import APIRouter, Query, Response
 
 import service.domain.charts as plots
 import service.domain.dashboards as views
-from service.problems import MEDIA_TYPE
 from service.schemas import TimeZoneName
 from service.web.deps import CallerDep
+from service.web.errors import PROBLEM
 
 router = APIRouter(tags=["plots"])
-
-PROBLEM: dict[str, Any] = {"content": {MEDIA_TYPE: {}}}
 #: a succeeded run never changes: let the browser keep its plot (private: it depends on the token)
 CACHE = {"Cache-Control": "private, max-age=3600"}
 

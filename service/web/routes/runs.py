@@ -10,13 +10,12 @@ from starlette.concurrency import run_in_threadpool
 
 import service.domain.runs as jobs
 from service.domain.auth import Principal
-from service.problems import MEDIA_TYPE, ProblemError
+from service.problems import ProblemError
 from service.schemas import ClearRequest, ReplayRead, RunRead
 from service.web.deps import CallerDep
+from service.web.errors import PROBLEM
 
 router = APIRouter(tags=["clearing"])
-
-PROBLEM: dict[str, Any] = {"content": {MEDIA_TYPE: {}}}
 
 
 @router.post(
