@@ -1,18 +1,22 @@
 """Plots of a clearing run: the price trajectory (SVG or PNG) and the schedules (SVG).
 
 Same authorization as ``GET /clearings/{id}``: the admin, or an agent of the run's
-community (which sees its own schedule only).  Sync handlers: matplotlib renders on
-FastAPI's thread pool, never on the event loop.
+community (which sees its own schedule only).  Rendering runs in the caller's read unit
+of work on the thread pool, never on the event loop.  One endpoint factory,
+:func:`_add_plot`, registers each ``<plot>.<format>`` route.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Annotated, Any
 
 from fastapi import APIRouter, Query, Response
+from sqlalchemy.orm import Session
 
 import service.domain.charts as plots
 import service.domain.dashboards as views
+from service.domain.auth import Principal
 from service.schemas import TimeZoneName
 from service.web.deps import CallerDep
 from service.web.errors import PROBLEM
@@ -40,37 +44,38 @@ def _image(fmt: str, *, description: str) -> dict[int | str, dict[str, Any]]:
     }
 
 
+Plot = Callable[[Session, Principal, int, str, str | None], bytes]
+
+
+def _add_plot(name: str, fmt: str, plot: Plot, *, summary: str, description: str) -> None:
+    """``GET /clearings/{run_id}/<name>.<fmt>``: ``plot`` of the run as ``fmt`` (svg or png)."""
+
+    async def endpoint(run_id: int, caller: CallerDep, tz: TimeZone = None) -> Response:
+        body = await caller.read(lambda s, p: plot(s, p, run_id, fmt, tz))
+        return Response(body, media_type=plots.media_type(fmt), headers=CACHE)
+
+    router.add_api_route(
+        f"/clearings/{{run_id}}/{name}.{fmt}",
+        endpoint,
+        methods=["GET"],
+        name=f"{name}_{fmt}",
+        summary=summary,
+        response_class=Response,
+        responses=_image(fmt, description=description),
+    )
+
+
 _PRICES = "λ*_t (currency/kWh) over the interval start times, λ† dashed, binding intervals shaded"
-
-
-@router.get(
-    "/clearings/{run_id}/prices.svg",
-    summary="The run's price trajectory as SVG",
-    response_class=Response,
-    responses=_image("svg", description=_PRICES),
-)
-async def prices_svg(run_id: int, caller: CallerDep, tz: TimeZone = None) -> Response:
-    body = await caller.read(lambda s, p: views.prices_plot(s, p, run_id, "svg", tz))
-    return Response(body, media_type=plots.media_type("svg"), headers=CACHE)
-
-
-@router.get(
-    "/clearings/{run_id}/prices.png",
-    summary="The run's price trajectory as PNG",
-    response_class=Response,
-    responses=_image("png", description=_PRICES),
-)
-async def prices_png(run_id: int, caller: CallerDep, tz: TimeZone = None) -> Response:
-    body = await caller.read(lambda s, p: views.prices_plot(s, p, run_id, "png", tz))
-    return Response(body, media_type=plots.media_type("png"), headers=CACHE)
-
-
-@router.get(
-    "/clearings/{run_id}/schedule.svg",
+for _fmt in ("svg", "png"):
+    _add_plot(
+        "prices", _fmt, views.prices_plot, summary=f"The run's price trajectory as {_fmt.upper()}", description=_PRICES
+    )
+_add_plot(
+    "schedule",
+    "svg",
+    views.schedule_plot,
     summary="Each agent's energy use and trade per interval as SVG (an agent sees only its own)",
-    response_class=Response,
-    responses=_image("svg", description="h_i(t) and e_i(t), kWh per interval, one line per visible agent"),
+    description="h_i(t) and e_i(t), kWh per interval, one line per visible agent",
 )
-async def schedule_svg(run_id: int, caller: CallerDep, tz: TimeZone = None) -> Response:
-    body = await caller.read(lambda s, p: views.schedule_plot(s, p, run_id, "svg", tz))
-    return Response(body, media_type=plots.media_type("svg"), headers=CACHE)
+
+__all__ = ["router"]
