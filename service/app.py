@@ -1,4 +1,9 @@
-"""The FastAPI application factory.  The engine and the worker are built in the lifespan."""
+"""The FastAPI application factory.  The engine and the worker are built in the lifespan.
+
+A request passes the middlewares of :data:`service.web.middleware.STACK` (request id and
+access log, metrics, load shedding, body limit), then its route in
+:mod:`service.web.routes`, where the rate limit and ``Idempotency-Key`` are declared.
+"""
 
 from __future__ import annotations
 
@@ -8,13 +13,14 @@ from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 
 from fastapi import FastAPI
+from starlette.middleware import Middleware
 
 import service.web.openapi as openapi
 from service.config import Settings
 from service.store.db import make_engine, make_session_factory, require_migrated
 from service.web import errors
 from service.web.metrics import Metrics
-from service.web.middleware import Guard
+from service.web.middleware import STACK
 from service.web.routes import admin, communities, dashboard, health, jobs, ops, plots, runs
 from service.web.runtime import JobNotifier, Runtime
 from service.worker import Worker
@@ -75,9 +81,14 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         finally:
             engine.dispose()
 
-    app = FastAPI(title="microclear", version="0.1.0", description=DESCRIPTION, lifespan=lifespan)
+    app = FastAPI(
+        title="microclear",
+        version="0.1.0",
+        description=DESCRIPTION,
+        lifespan=lifespan,
+        middleware=[Middleware(cls) for cls in STACK],
+    )
     errors.install(app)
-    app.add_middleware(Guard)
     for module in (health, ops, communities, runs, admin, jobs, plots, dashboard):
         app.include_router(module.router)
     openapi.install(app)

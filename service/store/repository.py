@@ -363,3 +363,94 @@ def mark_run(session: Session, run: ClearingRun, *, status: str, started_at: dat
     if started_at is not None:
         run.started_at = started_at
     session.flush()
+
+
+# --- idempotency keys --------------------------------------------------------------------
+# The rows behind ``Idempotency-Key`` (service/web/idempotency.py): claimed before the
+# route runs, then completed with its response or released, each in its own unit of work.
+# (Imported here so that this section stays apart from the rest of the module.)
+
+from dataclasses import dataclass  # noqa: E402
+from typing import Literal  # noqa: E402
+
+from service.store.models import IdempotencyKey  # noqa: E402
+
+IdempotencyOutcome = Literal["new", "replay", "mismatch", "in_flight"]
+
+
+@dataclass(frozen=True)
+class StoredResponse:
+    """The first answer to a key: what a repeat gets back."""
+
+    status: int
+    headers: dict[str, str]
+    body: bytes
+
+
+def _idempotency_key(session: Session, scope: str, key: str, *, for_update: bool = False) -> IdempotencyKey | None:
+    query = select(IdempotencyKey).where(IdempotencyKey.scope == scope, IdempotencyKey.key == key)
+    return session.scalars(query.with_for_update() if for_update else query).first()
+
+
+def claim_idempotency_key(
+    session: Session,
+    *,
+    scope: str,
+    key: str,
+    method: str,
+    path: str,
+    digest: str,
+    lock_seconds: float,
+    ttl_seconds: float,
+) -> tuple[IdempotencyOutcome, StoredResponse | None]:
+    """Claim ``key`` for this request, or say why not (with the stored response to replay).
+
+    Expired keys are deleted first.  A new key is inserted ``in_flight`` and flushed: under
+    the unique constraint (``scope, key``) a concurrent claim of the same key raises
+    ``IntegrityError`` (then look again, in a new unit of work).
+    """
+    now = utcnow()
+    session.execute(delete(IdempotencyKey).where(IdempotencyKey.expires_at < now))
+    row = _idempotency_key(session, scope, key, for_update=True)
+    if row is None:
+        session.add(
+            IdempotencyKey(
+                scope=scope,
+                key=key,
+                method=method,
+                path=path,
+                request_hash=digest,
+                state="in_flight",
+                locked_until=now + timedelta(seconds=lock_seconds),
+                expires_at=now + timedelta(seconds=ttl_seconds),
+            )
+        )
+        session.flush()
+        return "new", None
+    if row.request_hash != digest:
+        return "mismatch", None
+    if row.state == "done" and row.response_status is not None:
+        body = (row.response_body or "").encode()
+        return "replay", StoredResponse(row.response_status, dict(row.response_headers or {}), body)
+    if row.locked_until < now:  # the first request's process died: take the key over
+        row.locked_until = now + timedelta(seconds=lock_seconds)
+        session.flush()
+        return "new", None
+    return "in_flight", None
+
+
+def complete_idempotency_key(session: Session, *, scope: str, key: str, response: StoredResponse) -> None:
+    """Store the response of the request that owns ``key``."""
+    row = _idempotency_key(session, scope, key)
+    if row is None:
+        return
+    row.state = "done"
+    row.response_status = response.status
+    row.response_headers = response.headers
+    row.response_body = response.body.decode("utf-8", errors="replace")
+    session.flush()
+
+
+def release_idempotency_key(session: Session, *, scope: str, key: str) -> None:
+    """Forget ``key`` (the request failed in a way worth retrying)."""
+    session.execute(delete(IdempotencyKey).where(IdempotencyKey.scope == scope, IdempotencyKey.key == key))

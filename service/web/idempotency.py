@@ -1,46 +1,55 @@
-"""``Idempotency-Key``: the first request's response, stored in the database, replayed to repeats.
+"""``Idempotency-Key``, declared on the route: ``APIRouter(route_class=IdempotentRoute)``.
 
-A key is scoped to the caller (the SHA-256 of its bearer token) and bound to the request
-(method, path and the canonical JSON of the body).  :func:`begin` runs in its own unit
-of work before the route, :func:`complete` or :func:`release` after it:
+A request that carries the header on such a route is answered once; repeats get the
+first response (status, ``Content-Type``, ``Location`` and body) back with
+``Idempotent-Replayed: true``.  A key is scoped to the caller (the SHA-256 of its bearer
+token, :func:`service.web.ratelimit.caller_key`) and bound to the request (method, path
+and the canonical JSON of the body).  :class:`IdempotentRoute` wraps the route's handler:
 
-* new key → the request runs, its response is stored (``done``);
-* same key, same request, done → the stored status, headers and body (no work);
+* new key → the key row is claimed (``in_flight``) in its own unit of work, the route runs
+  (its dependencies too: the rate limit, the bearer token), its response is stored (``done``);
+* same key, same request, done → the stored response (the route does not run);
 * same key, another request → 422 ``idempotency-key-reused``;
-* same key while the first request still runs → 409 ``idempotency-in-flight``.
+* same key while the first request still runs → 409 ``idempotency-in-flight`` + Retry-After.
 
 Because the key row is inserted under a unique constraint (``scope, key``), concurrent
 requests in any number of API processes agree on one owner: 50 identical requests make
-one job.  Responses of 5xx and 429 are not stored (the key is released so the client can
-retry).  An in-flight key whose request never finished (its process died) is taken over
-after ``idempotency_lock_seconds``.
+one job.  Answers of 5xx and 429 are not stored (the key is released so the client can
+retry); other errors (4xx) are answers and are replayed.  An in-flight key whose request
+never finished (its process died) is taken over after ``idempotency_lock_seconds``; keys
+expire after ``idempotency_ttl_seconds``.  The queries are in
+:mod:`service.store.repository` (section "idempotency keys").
+
+The routes: ``POST /clear``, agent registration and ``PUT …/forecast``;
+``tests/api/test_policies.py`` fails when one of them loses the route class.
 """
 
 from __future__ import annotations
 
 import hashlib
+import inspect
 import json
+import logging
 import re
-from dataclasses import dataclass
-from datetime import timedelta
-from typing import Literal
+from collections.abc import Callable, Coroutine
+from typing import Any
 
-from sqlalchemy import delete, select
-from sqlalchemy.exc import IntegrityError
+from fastapi import Request, Response
+from fastapi.routing import APIRoute
+from sqlalchemy.exc import IntegrityError, SQLAlchemyError
 
-from service.store.db import SessionFactory, unit_of_work
-from service.store.models import IdempotencyKey, utcnow
+import service.store.repository as repo
+from service.problems import ProblemError
+from service.web.ratelimit import caller_key
+from service.web.runtime import Runtime
+
+log = logging.getLogger("microclear.http")
 
 KEY_PATTERN = re.compile(r"^[\x21-\x7e]{1,200}$")
+#: the response headers a replay repeats
+KEPT_HEADERS = ("content-type", "location")
 
-Outcome = Literal["new", "replay", "mismatch", "in_flight"]
-
-
-@dataclass(frozen=True)
-class Stored:
-    status: int
-    headers: dict[str, str]
-    body: bytes
+Handler = Callable[[Request], Coroutine[Any, Any, Response]]
 
 
 def request_hash(method: str, path: str, body: bytes) -> str:
@@ -52,76 +61,114 @@ def request_hash(method: str, path: str, body: bytes) -> str:
     return hashlib.sha256(method.encode() + b" " + path.encode() + b"\n" + canonical).hexdigest()
 
 
-def begin(
-    factory: SessionFactory,
-    *,
-    scope: str,
-    key: str,
-    method: str,
-    path: str,
-    digest: str,
-    lock_seconds: float,
-    ttl_seconds: float,
-) -> tuple[Outcome, Stored | None]:
-    """Claim ``key`` for this request, or say why not (with the stored response to replay)."""
+class IdempotentRoute(APIRoute):
+    """A route on which a repeated ``Idempotency-Key`` gets the first answer (see the module)."""
+
+    def get_route_handler(self) -> Handler:
+        handler = super().get_route_handler()
+
+        async def idempotent_handler(request: Request) -> Response:
+            key = request.headers.get("idempotency-key")
+            if key is None:
+                return await handler(request)
+            return await _answer_once(request, key, handler)
+
+        return idempotent_handler
+
+
+async def _answer_once(request: Request, key: str, handler: Handler) -> Response:
+    if not KEY_PATTERN.match(key):
+        raise ProblemError(
+            422,
+            "validation",
+            "Idempotency-Key: 1 to 200 printable ASCII characters",
+            errors=[{"loc": ["header", "Idempotency-Key"], "msg": "invalid key", "type": "value_error"}],
+        )
+    runtime: Runtime = request.app.state.runtime
+    who = caller_key(request.scope)
+    method, path = request.method, request.scope["path"]
+    digest = request_hash(method, path, await request.body())
+    outcome, stored = await _claim(runtime, who, key, method, path, digest)
+    if outcome == "mismatch":
+        raise ProblemError(
+            422,
+            "idempotency-key-reused",
+            f"Idempotency-Key {key!r} was used with another request (method, path or body differ)",
+            field="Idempotency-Key",
+        )
+    if outcome == "in_flight":
+        raise ProblemError(
+            409,
+            "idempotency-in-flight",
+            f"a request with Idempotency-Key {key!r} is still being processed; retry shortly",
+            retry_after=1,
+        )
+    if outcome == "replay" and stored is not None:
+        headers = {**stored.headers, "Idempotent-Replayed": "true"}
+        return Response(stored.body, status_code=stored.status, headers=headers)
+
+    try:
+        response = await handler(request)
+    except BaseException as exc:
+        handled = await _handled(request, exc)
+        if handled is None:  # an unexpected error (500) or a cancelled request: let the client retry
+            await runtime.run(lambda s: repo.release_idempotency_key(s, scope=who, key=key))
+            raise
+        response = handled
+    await _record(runtime, who, key, response)
+    return response
+
+
+async def _claim(
+    runtime: Runtime, who: str, key: str, method: str, path: str, digest: str
+) -> tuple[repo.IdempotencyOutcome, repo.StoredResponse | None]:
+    settings = runtime.settings
+    lock_seconds = max(settings.idempotency_lock_seconds, settings.wait_timeout_seconds + 30)
     for _ in range(3):
         try:
-            with unit_of_work(factory) as session:
-                now = utcnow()
-                session.execute(delete(IdempotencyKey).where(IdempotencyKey.expires_at < now))
-                row = session.scalars(
-                    select(IdempotencyKey)
-                    .where(IdempotencyKey.scope == scope, IdempotencyKey.key == key)
-                    .with_for_update()
-                ).first()
-                if row is None:
-                    session.add(
-                        IdempotencyKey(
-                            scope=scope,
-                            key=key,
-                            method=method,
-                            path=path,
-                            request_hash=digest,
-                            state="in_flight",
-                            locked_until=now + timedelta(seconds=lock_seconds),
-                            expires_at=now + timedelta(seconds=ttl_seconds),
-                        )
-                    )
-                    session.flush()
-                    return "new", None
-                if row.request_hash != digest:
-                    return "mismatch", None
-                if row.state == "done" and row.response_status is not None:
-                    return "replay", Stored(
-                        row.response_status, dict(row.response_headers or {}), (row.response_body or "").encode()
-                    )
-                if row.locked_until < now:  # the first request's process died: take the key over
-                    row.locked_until = now + timedelta(seconds=lock_seconds)
-                    return "new", None
-                return "in_flight", None
+            return await runtime.run(
+                lambda s: repo.claim_idempotency_key(
+                    s,
+                    scope=who,
+                    key=key,
+                    method=method,
+                    path=path,
+                    digest=digest,
+                    lock_seconds=lock_seconds,
+                    ttl_seconds=settings.idempotency_ttl_seconds,
+                )
+            )
         except IntegrityError:  # another request inserted the key first: look again
             continue
     return "in_flight", None
 
 
-def complete(factory: SessionFactory, *, scope: str, key: str, response: Stored) -> None:
-    """Store the response of the request that owns ``key``."""
-    with unit_of_work(factory) as session:
-        row = session.scalars(
-            select(IdempotencyKey).where(IdempotencyKey.scope == scope, IdempotencyKey.key == key)
-        ).first()
-        if row is None:
+async def _handled(request: Request, exc: BaseException) -> Response | None:
+    """The answer the app's exception handlers give for ``exc`` (a problem, a validation
+    error...), or None when only the catch-all would (it logs and answers 500)."""
+    for cls in type(exc).__mro__:
+        if cls in (Exception, BaseException):
+            return None
+        handler = request.app.exception_handlers.get(cls)
+        if handler is not None:
+            response = handler(request, exc)
+            return await response if inspect.isawaitable(response) else response  # type: ignore[no-any-return]
+    return None
+
+
+async def _record(runtime: Runtime, who: str, key: str, response: Response) -> None:
+    """Store the answer for repeats; forget the key after a 5xx or a 429 (worth retrying)."""
+    status = response.status_code
+    body = getattr(response, "body", None)
+    try:
+        if status >= 500 or status == 429 or not isinstance(body, bytes):
+            await runtime.run(lambda s: repo.release_idempotency_key(s, scope=who, key=key))
             return
-        row.state = "done"
-        row.response_status = response.status
-        row.response_headers = response.headers
-        row.response_body = response.body.decode("utf-8", errors="replace")
+        headers = {k: v for k, v in response.headers.items() if k in KEPT_HEADERS}
+        stored = repo.StoredResponse(status, headers, body)
+        await runtime.run(lambda s: repo.complete_idempotency_key(s, scope=who, key=key, response=stored))
+    except SQLAlchemyError:
+        log.warning("Idempotency-Key: the response could not be stored; the key expires after its lock")
 
 
-def release(factory: SessionFactory, *, scope: str, key: str) -> None:
-    """Forget ``key`` (the request failed in a way worth retrying)."""
-    with unit_of_work(factory) as session:
-        session.execute(delete(IdempotencyKey).where(IdempotencyKey.scope == scope, IdempotencyKey.key == key))
-
-
-__all__ = ["KEY_PATTERN", "Stored", "begin", "complete", "release", "request_hash"]
+__all__ = ["KEY_PATTERN", "IdempotentRoute", "request_hash"]

@@ -1,100 +1,46 @@
-"""The ASGI guard in front of every route: request id, access log and latency, load shedding,
-body size, per-token rate limit and ``Idempotency-Key``.
+"""The pure ASGI middlewares in front of every route, each doing one thing.
 
-In order, for each HTTP request:
+:data:`STACK` lists them outermost first, as :func:`service.app.create_app` installs them;
+for each HTTP request:
 
-1. ``X-Request-ID``: the client's (when it is 1–128 of ``[A-Za-z0-9._-]``) or a new one; set
-   in :data:`service.logs.request_id` and echoed in the response.
-2. More than ``max_concurrent_requests`` in this process → 503 ``overloaded`` + Retry-After.
-3. A body above ``max_body_bytes`` (by Content-Length, or counted while reading) → 413.
-4. ``POST /clear``, agent registration, ``POST /communities`` and ``/admin/*`` take a token
-   from the caller's bucket (``rate_limit_per_second``, ``rate_limit_burst``) → else 429 +
-   Retry-After.
-5. ``Idempotency-Key`` on ``POST /clear``, agent registration and forecast upload: see
-   :mod:`service.web.idempotency`.
+1. :class:`RequestId` — ``X-Request-ID``: the client's (when it is 1–128 of
+   ``[A-Za-z0-9._-]``) or a new one; set in :data:`service.logs.request_id`, echoed in the
+   response, and one access-log line when the request ends (method, path, route, status,
+   duration).
+2. :class:`RecordMetrics` — ``microclear_http_requests_in_flight`` and the latency
+   histogram by method, route template and status.
+3. :class:`ShedLoad` — more than ``max_concurrent_requests`` in this process → 503
+   ``overloaded`` + Retry-After (probes, ``/metrics`` and event streams are never shed).
+4. :class:`LimitBody` — a body above ``max_body_bytes`` (by Content-Length, or counted
+   while reading) → 413 ``payload-too-large``.
 
-Every refusal is a problem+json body.  Nothing here logs a header or a body.
+Then FastAPI routes the request.  Per-route policies are declared on the route, not here:
+the rate limit is a dependency (:mod:`service.web.ratelimit`), ``Idempotency-Key`` a route
+class (:mod:`service.web.idempotency`); the exception handlers (:mod:`service.web.errors`)
+turn errors into problems.  Every refusal here is a problem+json body.  Nothing here logs
+a header or a body.
 """
 
 from __future__ import annotations
 
-import hashlib
 import logging
-import math
 import re
 import threading
 import time
 import uuid
-from collections.abc import Awaitable, Callable, MutableMapping
 from typing import Any
 
-from anyio import to_thread
-from sqlalchemy.exc import SQLAlchemyError
-from starlette.responses import JSONResponse, Response
+from starlette.responses import JSONResponse
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-import service.web.idempotency as idempotency
 from service.logs import request_id
 from service.problems import MEDIA_TYPE, problem_body
-
-Scope = MutableMapping[str, Any]
-Message = MutableMapping[str, Any]
-Receive = Callable[[], Awaitable[Message]]
-Send = Callable[[Message], Awaitable[None]]
-ASGIApp = Callable[[Scope, Receive, Send], Awaitable[None]]
 
 log = logging.getLogger("microclear.http")
 
 REQUEST_ID = re.compile(r"^[A-Za-z0-9._-]{1,128}$")
-#: routes that are never shed (probes, metrics) or that stream for long (server-sent events)
-UNGUARDED = re.compile(r"^/(healthz|readyz|metrics)$|/events$")
-RATE_LIMITED = re.compile(r"^(POST /clear|POST /communities|POST /communities/[^/]+/agents|[A-Z]+ /admin/.*)$")
-IDEMPOTENT = re.compile(r"^(POST /clear|POST /communities/[^/]+/agents|PUT /communities/[^/]+/agents/[^/]+/forecast)$")
-
-
-def _problem(status: int, slug: str, detail: str, headers: dict[str, str] | None = None, **extra: Any) -> Response:
-    return JSONResponse(
-        problem_body(status, slug, detail, **extra), status_code=status, media_type=MEDIA_TYPE, headers=headers
-    )
-
-
-class TokenBuckets:
-    """Per-caller token buckets (in this process): ``rate`` tokens a second, at most ``burst``."""
-
-    def __init__(self, rate: float, burst: int) -> None:
-        self.rate = rate
-        self.burst = float(burst)
-        self._buckets: dict[str, tuple[float, float]] = {}
-        self._lock = threading.Lock()
-
-    def take(self, who: str) -> float:
-        """0 when a token was taken; else the seconds until one is available."""
-        now = time.monotonic()
-        with self._lock:
-            tokens, last = self._buckets.get(who, (self.burst, now))
-            tokens = min(self.burst, tokens + (now - last) * self.rate)
-            if tokens >= 1.0:
-                self._buckets[who] = (tokens - 1.0, now)
-                wait = 0.0
-            else:
-                self._buckets[who] = (tokens, now)
-                wait = (1.0 - tokens) / self.rate
-            if len(self._buckets) > 10_000:  # forget callers whose bucket is full again
-                horizon = self.burst / self.rate
-                self._buckets = {k: v for k, v in self._buckets.items() if now - v[1] < horizon}
-        return wait
-
-
-def caller_scope(scope: Scope) -> str:
-    """SHA-256 of the bearer token (the caller), or of the client address without one."""
-    auth = b""
-    for name, value in scope.get("headers", []):
-        if name == b"authorization":
-            auth = value
-            break
-    if auth:
-        return hashlib.sha256(auth).hexdigest()
-    client = scope.get("client") or ("?", 0)
-    return hashlib.sha256(f"anonymous:{client[0]}".encode()).hexdigest()
+#: never shed: the probes and metrics (they must answer under load) and event streams (they last)
+NEVER_SHED = re.compile(r"^/(healthz|readyz|metrics)$|/events$")
 
 
 def _header(scope: Scope, name: bytes) -> str | None:
@@ -104,151 +50,170 @@ def _header(scope: Scope, name: bytes) -> str | None:
     return None
 
 
-class Guard:
-    """The pure ASGI middleware (added once, in :func:`service.app.create_app`)."""
+def _runtime(scope: Scope) -> Any:
+    """The app's :class:`~service.web.runtime.Runtime` (None before the lifespan built it)."""
+    return getattr(scope["app"].state, "runtime", None) if "app" in scope else None
 
+
+def _route_template(scope: Scope) -> str:
+    """The matched route's path template (after the request), e.g. ``/clearings/{run_id}``."""
+    return getattr(scope.get("route"), "path", None) or "unmatched"
+
+
+def _shed(runtime: Any, reason: str) -> None:
+    if runtime.metrics is not None:
+        runtime.metrics.shed.labels(reason).inc()
+
+
+def _refuse(status: int, slug: str, detail: str, headers: dict[str, str] | None = None, **extra: Any) -> JSONResponse:
+    return JSONResponse(
+        problem_body(status, slug, detail, **extra), status_code=status, media_type=MEDIA_TYPE, headers=headers
+    )
+
+
+class _Middleware:
     def __init__(self, app: ASGIApp) -> None:
         self.app = app
-        self._in_flight = 0
-        self._lock = threading.Lock()
-        self._buckets: TokenBuckets | None = None
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        await self.app(scope, receive, send)
+
+
+class RequestId(_Middleware):
+    """``X-Request-ID`` in and out, and the access log line."""
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http":
             await self.app(scope, receive, send)
             return
-        runtime = getattr(scope["app"].state, "runtime", None) if "app" in scope else None
         incoming = _header(scope, b"x-request-id")
         rid = incoming if incoming and REQUEST_ID.match(incoming) else uuid.uuid4().hex
         token = request_id.set(rid)
         started = time.perf_counter()
-        status_box = [500]
+        status = 500
 
         async def send_with_id(message: Message) -> None:
+            nonlocal status
             if message["type"] == "http.response.start":
-                status_box[0] = int(message["status"])
-                message.setdefault("headers", [])
-                message["headers"] = [*message["headers"], (b"x-request-id", rid.encode())]
+                status = int(message["status"])
+                message["headers"] = [*message.get("headers", []), (b"x-request-id", rid.encode())]
             await send(message)
 
-        metrics = getattr(runtime, "metrics", None) if runtime is not None else None
-        if metrics is not None:
-            metrics.in_flight.inc()
         try:
-            if runtime is None:
-                await self.app(scope, receive, send_with_id)
-            else:
-                await self._guarded(runtime, scope, receive, send_with_id)
+            await self.app(scope, receive, send_with_id)
         finally:
-            elapsed = time.perf_counter() - started
-            route = scope.get("route")
-            template = getattr(route, "path", None) or "unmatched"
-            if metrics is not None:
-                metrics.in_flight.dec()
-                metrics.request_seconds.labels(scope["method"], template, str(status_box[0])).observe(elapsed)
+            elapsed_ms = (time.perf_counter() - started) * 1000
+            method, path = scope["method"], scope["path"]
             log.info(
                 "%s %s %d %.1f ms",
-                scope["method"],
-                scope["path"],
-                status_box[0],
-                elapsed * 1000,
+                method,
+                path,
+                status,
+                elapsed_ms,
                 extra={
-                    "method": scope["method"],
-                    "path": scope["path"],
-                    "route": template,
-                    "status": status_box[0],
-                    "duration_ms": round(elapsed * 1000, 2),
+                    "method": method,
+                    "path": path,
+                    "route": _route_template(scope),
+                    "status": status,
+                    "duration_ms": round(elapsed_ms, 2),
                 },
             )
             request_id.reset(token)
 
-    def _shed(self, runtime: Any, reason: str) -> None:
-        if runtime.metrics is not None:
-            runtime.metrics.shed.labels(reason).inc()
 
-    async def _guarded(self, runtime: Any, scope: Scope, receive: Receive, send: Send) -> None:
-        settings = runtime.settings
-        path, method = scope["path"], scope["method"]
-        if UNGUARDED.search(path):
+class RecordMetrics(_Middleware):
+    """Requests in flight and their latency by route template (when the app has metrics)."""
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        runtime = _runtime(scope) if scope["type"] == "http" else None
+        metrics = getattr(runtime, "metrics", None)
+        if metrics is None:
             await self.app(scope, receive, send)
             return
+        started = time.perf_counter()
+        status = 500
+
+        async def send_status(message: Message) -> None:
+            nonlocal status
+            if message["type"] == "http.response.start":
+                status = int(message["status"])
+            await send(message)
+
+        metrics.in_flight.inc()
+        try:
+            await self.app(scope, receive, send_status)
+        finally:
+            metrics.in_flight.dec()
+            labels = (scope["method"], _route_template(scope), str(status))
+            metrics.request_seconds.labels(*labels).observe(time.perf_counter() - started)
+
+
+class ShedLoad(_Middleware):
+    """503 ``overloaded`` beyond ``max_concurrent_requests`` requests at once in this process."""
+
+    def __init__(self, app: ASGIApp) -> None:
+        super().__init__(app)
+        self._in_flight = 0
+        self._lock = threading.Lock()
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        runtime = _runtime(scope) if scope["type"] == "http" else None
+        if runtime is None or NEVER_SHED.search(scope["path"]):
+            await self.app(scope, receive, send)
+            return
+        limit = runtime.settings.max_concurrent_requests
         with self._lock:
-            if self._in_flight >= settings.max_concurrent_requests:
-                busy = True
-            else:
-                busy = False
+            busy = self._in_flight >= limit
+            if not busy:
                 self._in_flight += 1
         if busy:
-            self._shed(runtime, "overloaded")
-            await _problem(
+            _shed(runtime, "overloaded")
+            refusal = _refuse(
                 503,
                 "overloaded",
-                f"more than max_concurrent_requests = {settings.max_concurrent_requests} requests at once; retry",
+                f"more than max_concurrent_requests = {limit} requests at once; retry",
                 {"Retry-After": "1"},
                 limit="max_concurrent_requests",
-            )(scope, receive, send)
+            )
+            await refusal(scope, receive, send)
             return
         try:
-            await self._limited(runtime, scope, receive, send, f"{method} {path}")
+            await self.app(scope, receive, send)
         finally:
             with self._lock:
                 self._in_flight -= 1
 
-    async def _read_body(self, limit: int, receive: Receive) -> bytes | None:
-        chunks: list[bytes] = []
-        size = 0
-        while True:
-            message = await receive()
-            if message["type"] == "http.disconnect":
-                return b"".join(chunks)
-            chunk = message.get("body", b"")
-            size += len(chunk)
-            if size > limit:
-                return None
-            chunks.append(chunk)
-            if not message.get("more_body", False):
-                return b"".join(chunks)
 
-    async def _limited(self, runtime: Any, scope: Scope, receive: Receive, send: Send, route: str) -> None:
-        settings = runtime.settings
-        limit = settings.max_body_bytes
-        too_large = _problem(
-            413,
-            "payload-too-large",
-            f"the request body is larger than max_body_bytes = {limit} bytes (MICROCLEAR_MAX_BODY_BYTES)",
-            limit="max_body_bytes",
-            max=limit,
-        )
-        length = _header(scope, b"content-length")
-        if length is not None and length.isdigit() and int(length) > limit:
-            self._shed(runtime, "too_large")
-            await too_large(scope, receive, send)
+class LimitBody(_Middleware):
+    """413 ``payload-too-large`` for a body above ``max_body_bytes``.
+
+    A declared Content-Length above the limit is refused at once; a POST, PUT or PATCH body
+    is read (and counted) here, then handed on whole to the route.
+    """
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        runtime = _runtime(scope) if scope["type"] == "http" else None
+        if runtime is None:
+            await self.app(scope, receive, send)
             return
-        body = b""
-        if scope["method"] in ("POST", "PUT", "PATCH"):
-            got = await self._read_body(limit, receive)
-            if got is None:
-                self._shed(runtime, "too_large")
-                await too_large(scope, receive, send)
-                return
-            body = got
-        who = caller_scope(scope)
-        if RATE_LIMITED.match(route):
-            if self._buckets is None:
-                self._buckets = TokenBuckets(settings.rate_limit_per_second, settings.rate_limit_burst)
-            wait = self._buckets.take(who)
-            if wait > 0:
-                self._shed(runtime, "rate_limited")
-                await _problem(
-                    429,
-                    "rate-limited",
-                    f"more than {settings.rate_limit_per_second:g} requests a second (burst "
-                    f"{settings.rate_limit_burst}) on this route for this token; retry after {wait:.2f} s",
-                    {"Retry-After": str(max(1, math.ceil(wait)))},
-                    limit="rate_limit_per_second",
-                )(scope, receive, send)
-                return
-
+        limit = runtime.settings.max_body_bytes
+        length = _header(scope, b"content-length")
+        declared_too_large = length is not None and length.isdigit() and int(length) > limit
+        if not declared_too_large and scope["method"] not in ("POST", "PUT", "PATCH"):
+            await self.app(scope, receive, send)
+            return
+        body = None if declared_too_large else await _read_body(limit, receive)
+        if body is None:
+            _shed(runtime, "too_large")
+            refusal = _refuse(
+                413,
+                "payload-too-large",
+                f"the request body is larger than max_body_bytes = {limit} bytes (MICROCLEAR_MAX_BODY_BYTES)",
+                limit="max_body_bytes",
+                max=limit,
+            )
+            await refusal(scope, receive, send)
+            return
         sent = False
 
         async def replay_receive() -> Message:
@@ -258,102 +223,27 @@ class Guard:
                 return {"type": "http.request", "body": body, "more_body": False}
             return await receive()
 
-        key = _header(scope, b"idempotency-key")
-        if key is None or not IDEMPOTENT.match(route):
-            await self.app(scope, replay_receive, send)
-            return
-        await self._idempotent(runtime, scope, replay_receive, send, who, key, body)
-
-    async def _idempotent(
-        self, runtime: Any, scope: Scope, receive: Receive, send: Send, who: str, key: str, body: bytes
-    ) -> None:
-        settings = runtime.settings
-        if not idempotency.KEY_PATTERN.match(key):
-            await _problem(
-                422,
-                "validation",
-                "Idempotency-Key: 1 to 200 printable ASCII characters",
-                errors=[{"loc": ["header", "Idempotency-Key"], "msg": "invalid key", "type": "value_error"}],
-            )(scope, receive, send)
-            return
-        digest = idempotency.request_hash(scope["method"], scope["path"], body)
-        try:
-            outcome, stored = await to_thread.run_sync(
-                lambda: idempotency.begin(
-                    runtime.factory,
-                    scope=who,
-                    key=key,
-                    method=scope["method"],
-                    path=scope["path"],
-                    digest=digest,
-                    lock_seconds=max(settings.idempotency_lock_seconds, settings.wait_timeout_seconds + 30),
-                    ttl_seconds=settings.idempotency_ttl_seconds,
-                )
-            )
-        except SQLAlchemyError as exc:
-            from service.web.errors import database_problem
-
-            problem, headers = database_problem(exc)
-            await JSONResponse(problem, status_code=problem["status"], media_type=MEDIA_TYPE, headers=headers)(
-                scope, receive, send
-            )
-            return
-        if outcome == "mismatch":
-            await _problem(
-                422,
-                "idempotency-key-reused",
-                f"Idempotency-Key {key!r} was used with another request (method, path or body differ)",
-                field="Idempotency-Key",
-            )(scope, receive, send)
-            return
-        if outcome == "in_flight":
-            await _problem(
-                409,
-                "idempotency-in-flight",
-                f"a request with Idempotency-Key {key!r} is still being processed; retry shortly",
-                {"Retry-After": "1"},
-            )(scope, receive, send)
-            return
-        if outcome == "replay" and stored is not None:
-            headers = {**stored.headers, "Idempotent-Replayed": "true"}
-            await Response(stored.body, status_code=stored.status, headers=headers)(scope, receive, send)
-            return
-
-        start: dict[str, Any] = {}
-        chunks: list[bytes] = []
-
-        async def recording_send(message: Message) -> None:
-            if message["type"] == "http.response.start":
-                start.update(message)
-            elif message["type"] == "http.response.body":
-                chunks.append(message.get("body", b""))
-            await send(message)
-
-        try:
-            await self.app(scope, receive, recording_send)
-        except BaseException:
-            await to_thread.run_sync(lambda: idempotency.release(runtime.factory, scope=who, key=key))
-            raise
-        status = int(start.get("status", 500))
-        keep = {"content-type", "location"}
-        headers = {
-            k.decode("latin-1"): v.decode("latin-1")
-            for k, v in start.get("headers", [])
-            if k.decode("latin-1").lower() in keep
-        }
-
-        def finish() -> None:
-            if status >= 500 or status == 429:
-                idempotency.release(runtime.factory, scope=who, key=key)
-            else:
-                idempotency.complete(
-                    runtime.factory, scope=who, key=key, response=idempotency.Stored(status, headers, b"".join(chunks))
-                )
-
-        try:
-            await to_thread.run_sync(finish)
-        except SQLAlchemyError:
-            log.warning("Idempotency-Key: the response could not be stored; the key expires after its lock")
+        await self.app(scope, replay_receive, send)
 
 
-__all__ = ["Guard", "TokenBuckets", "caller_scope"]
+async def _read_body(limit: int, receive: Receive) -> bytes | None:
+    """The whole body, or None as soon as it is longer than ``limit`` bytes."""
+    chunks: list[bytes] = []
+    size = 0
+    while True:
+        message = await receive()
+        if message["type"] == "http.disconnect":
+            return b"".join(chunks)
+        chunk = message.get("body", b"")
+        size += len(chunk)
+        if size > limit:
+            return None
+        chunks.append(chunk)
+        if not message.get("more_body", False):
+            return b"".join(chunks)
+
+
+#: the middlewares, outermost first
+STACK: tuple[type[_Middleware], ...] = (RequestId, RecordMetrics, ShedLoad, LimitBody)
+
+__all__ = ["STACK", "LimitBody", "RecordMetrics", "RequestId", "ShedLoad"]

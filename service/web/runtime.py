@@ -1,4 +1,4 @@
-"""What a running app holds: settings, engine, session factory, worker and job notifier.
+"""What a running app holds: settings, engine, session factory, worker, job notifier and rate limits.
 
 Built in the app's lifespan (never at import) and stored on ``app.state.runtime``.
 """
@@ -20,6 +20,7 @@ import service.domain.runs as jobs
 from service.config import Settings
 from service.store.db import SessionFactory, unit_of_work
 from service.web.metrics import Metrics
+from service.web.ratelimit import TokenBuckets
 from service.worker import Worker
 
 T = TypeVar("T")
@@ -67,6 +68,11 @@ class Runtime:
     #: how often a waiting request re-reads a job's status (covers a separate worker process)
     poll_seconds: float = 0.25
     started_at: float = field(default_factory=time.monotonic)
+    #: the callers' token buckets of :func:`service.web.ratelimit.rate_limit` (in this process)
+    rate_limits: TokenBuckets = field(init=False)
+
+    def __post_init__(self) -> None:
+        self.rate_limits = TokenBuckets(self.settings.rate_limit_per_second, self.settings.rate_limit_burst)
 
     def _in_uow(self, fn: Callable[[Session], T]) -> T:
         with unit_of_work(self.factory) as session:

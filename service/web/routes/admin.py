@@ -1,4 +1,7 @@
-"""The coordinator's shaping cap: δ_max by bisection (Algorithm 1) or Theorems 2 / 3."""
+"""The coordinator's shaping cap: δ_max by bisection (Algorithm 1) or Theorems 2 / 3.
+
+Every route of this router is rate-limited (the router declares the dependency).
+"""
 
 from __future__ import annotations
 
@@ -11,8 +14,9 @@ from service.problems import ProblemError
 from service.schemas import DeltaMaxRequest, JobRead, ShapingRead
 from service.web.deps import CallerDep
 from service.web.errors import PROBLEM
+from service.web.ratelimit import RATE_LIMITED
 
-router = APIRouter(tags=["admin"])
+router = APIRouter(tags=["admin"], dependencies=[RATE_LIMITED])
 
 
 @router.post(

@@ -1,4 +1,9 @@
-"""Communities, their agents (buildings) and the agents' PV forecasts."""
+"""Communities, their agents (buildings) and the agents' PV forecasts.
+
+Creating a community and registering an agent are rate-limited; agent registration and
+forecast uploads are idempotent (declared on :data:`idempotent`, whose routes are
+:class:`~service.web.idempotency.IdempotentRoute`).
+"""
 
 from __future__ import annotations
 
@@ -21,11 +26,15 @@ from service.schemas import (
     RunRead,
 )
 from service.web.deps import CallerDep
+from service.web.idempotency import IdempotentRoute
+from service.web.ratelimit import RATE_LIMITED
 
 router = APIRouter(prefix="/communities", tags=["communities"])
+#: routes on which a repeated Idempotency-Key gets the first answer (included in :data:`router`)
+idempotent = APIRouter(route_class=IdempotentRoute)
 
 
-@router.post("", status_code=201, summary="Create a community (admin)")
+@router.post("", status_code=201, summary="Create a community (admin)", dependencies=[RATE_LIMITED])
 async def create_community(body: CommunityCreate, caller: CallerDep) -> CommunityCreated:
     limits = caller.runtime.settings
     return await caller.write(lambda s, p: registry.create_community(s, p, body, limits=limits))
@@ -41,7 +50,12 @@ async def get_community(community_id: int, caller: CallerDep) -> CommunityRead:
     return await caller.read(lambda s, p: registry.get_community(s, p, community_id))
 
 
-@router.post("/{community_id}/agents", status_code=201, summary="Register an agent (enrollment key or admin)")
+@idempotent.post(
+    "/{community_id}/agents",
+    status_code=201,
+    summary="Register an agent (enrollment key or admin)",
+    dependencies=[RATE_LIMITED],
+)
 async def register_agent(community_id: int, body: AgentCreate, caller: CallerDep) -> AgentCreated:
     limits = caller.runtime.settings
     return await caller.write(lambda s, p: registry.register_agent(s, p, community_id, body, limits=limits))
@@ -69,7 +83,7 @@ async def delete_agent(community_id: int, agent_id: int, caller: CallerDep) -> R
     return Response(status_code=204)
 
 
-@router.put("/{community_id}/agents/{agent_id}/forecast", summary="Put a new forecast version")
+@idempotent.put("/{community_id}/agents/{agent_id}/forecast", summary="Put a new forecast version")
 async def put_forecast(community_id: int, agent_id: int, body: ForecastPut, caller: CallerDep) -> ForecastRead:
     return await caller.write(lambda s, p: registry.put_forecast(s, p, community_id, agent_id, body))
 
@@ -110,3 +124,6 @@ async def list_clearings(
         nxt = f"/communities/{community_id}/clearings?limit={limit}&before={runs[-1].id}"
         response.headers["Link"] = f'<{nxt}>; rel="next"'
     return runs
+
+
+router.include_router(idempotent)

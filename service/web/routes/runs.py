@@ -1,4 +1,8 @@
-"""POST /clear and the clearing runs."""
+"""POST /clear and the clearing runs.
+
+``POST /clear`` is rate-limited and idempotent: it is declared on :data:`idempotent`, whose
+routes are :class:`~service.web.idempotency.IdempotentRoute`.
+"""
 
 from __future__ import annotations
 
@@ -14,13 +18,18 @@ from service.problems import ProblemError
 from service.schemas import ClearRequest, ReplayRead, RunRead
 from service.web.deps import CallerDep
 from service.web.errors import PROBLEM
+from service.web.idempotency import IdempotentRoute
+from service.web.ratelimit import RATE_LIMITED
 
 router = APIRouter(tags=["clearing"])
+#: routes on which a repeated Idempotency-Key gets the first answer (included in :data:`router`)
+idempotent = APIRouter(route_class=IdempotentRoute)
 
 
-@router.post(
+@idempotent.post(
     "/clear",
     summary="Clear a community (admin or any of its agents)",
+    dependencies=[RATE_LIMITED],
     responses={
         202: {"model": RunRead, "description": "queued; poll the Location"},
         409: PROBLEM,
@@ -70,3 +79,6 @@ async def get_snapshot(run_id: int, caller: CallerDep) -> dict[str, Any]:
 async def replay(run_id: int, caller: CallerDep) -> ReplayRead:
     values = await caller.read(lambda s, p: jobs.replay_run(s, p, run_id))
     return await run_in_threadpool(jobs.replay_read, *values)
+
+
+router.include_router(idempotent)

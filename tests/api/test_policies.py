@@ -1,0 +1,61 @@
+"""Per-route policies are declared on the routes: the rate limit (a dependency) and
+Idempotency-Key (a route class).  Renaming, moving or re-declaring a route that needs one
+must not drop it silently: these tests list the routes that need each policy."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import pytest
+from fastapi.routing import APIRoute, iter_route_contexts
+from pydantic import SecretStr
+
+from service.app import create_app
+from service.config import Settings
+from service.web.idempotency import IdempotentRoute
+from service.web.ratelimit import rate_limit
+
+#: (method, path template) of every route that takes a token from the caller's bucket
+RATE_LIMITED = {
+    ("POST", "/clear"),
+    ("POST", "/communities"),
+    ("POST", "/communities/{community_id}/agents"),
+    ("POST", "/admin/communities/{community_id}/delta-max"),
+    ("GET", "/admin/communities/{community_id}/delta-max"),
+}
+#: (method, path template) of every route on which a repeated Idempotency-Key replays the first answer
+IDEMPOTENT = {
+    ("POST", "/clear"),
+    ("POST", "/communities/{community_id}/agents"),
+    ("PUT", "/communities/{community_id}/agents/{agent_id}/forecast"),
+}
+
+
+@pytest.fixture(scope="module")
+def routes() -> dict[tuple[str, str], Any]:
+    """(method, path template) → the route's context, as the app serves it (prefixes included)."""
+    app = create_app(Settings(database_url="sqlite://", admin_token=SecretStr("policy-test")))
+    out: dict[tuple[str, str], Any] = {}
+    for context in iter_route_contexts(app.routes):
+        if isinstance(context.original_route, APIRoute):
+            for method in context.methods or ():
+                out[(method, context.path)] = context
+    return out
+
+
+def _rate_limited(context: Any) -> bool:
+    return any(d.dependency is rate_limit for d in context.dependencies)
+
+
+def test_policies_rate_limit_is_declared_on_exactly_the_routes_that_need_it(routes: dict[tuple[str, str], Any]) -> None:
+    assert set(routes) >= RATE_LIMITED, f"routes not found: {sorted(RATE_LIMITED - set(routes))}"
+    assert {r for r, c in routes.items() if _rate_limited(c)} == RATE_LIMITED
+    # every /admin route, including one added later, is rate-limited
+    assert all(_rate_limited(c) for (_, path), c in routes.items() if path.startswith("/admin/"))
+
+
+def test_policies_idempotency_is_declared_on_exactly_the_routes_that_need_it(
+    routes: dict[tuple[str, str], Any],
+) -> None:
+    assert set(routes) >= IDEMPOTENT, f"routes not found: {sorted(IDEMPOTENT - set(routes))}"
+    assert {r for r, c in routes.items() if isinstance(c.original_route, IdempotentRoute)} == IDEMPOTENT
