@@ -1,6 +1,6 @@
 """Structured logs: one JSON object per line, carrying the request id of the request being served.
 
-:data:`request_id` is a context variable set by :class:`service.web.middleware.Guard` for each
+:data:`request_id` is a context variable set by :class:`service.web.middleware.RequestId` for each
 HTTP request (from ``X-Request-ID`` when the client sent a sane one, else a new one) and
 echoed in the response.  Log records never carry headers or bodies, so a bearer token is
 never written to a log.

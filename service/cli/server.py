@@ -98,7 +98,7 @@ def _serve(settings: Settings, host: str, port: int, log_level: str) -> int:
     import service.logs as logs
     from service.app import create_app
 
-    # our JSON lines for everything (the Guard middleware writes the access log, with the request id)
+    # our JSON lines for everything (the RequestId middleware writes the access log, with the request id)
     logs.configure(settings.log_format, log_level)
     app = create_app(settings)
     _freeze_heap()
