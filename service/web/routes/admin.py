@@ -1,8 +1,9 @@
-"""The coordinator's shaping cap: δ_max by bisection (Algorithm 1) or Theorems 2 / 3."""
+"""The coordinator's shaping cap: δ_max by bisection (Algorithm 1) or Theorems 2 / 3.
+
+Every route of this router is rate-limited (the router declares the dependency).
+"""
 
 from __future__ import annotations
-
-from typing import Any
 
 from fastapi import APIRouter, Response
 from sqlalchemy.orm import Session
@@ -10,13 +11,13 @@ from sqlalchemy.orm import Session
 import service.domain.jobs as jobs
 import service.domain.shaping as shaping
 from service.domain.auth import Principal
-from service.problems import MEDIA_TYPE, ProblemError
+from service.problems import ProblemError
 from service.schemas import DeltaMaxRequest, JobRead, ShapingRead
 from service.web.deps import CallerDep
+from service.web.errors import PROBLEM
+from service.web.ratelimit import RATE_LIMITED
 
-router = APIRouter(tags=["admin"])
-
-PROBLEM: dict[str, Any] = {"content": {MEDIA_TYPE: {}}}
+router = APIRouter(tags=["admin"], dependencies=[RATE_LIMITED])
 
 
 @router.post(
@@ -49,14 +50,7 @@ async def compute_delta_max(
         return await runtime.run_read(lambda s: jobs.read_job(s, principal, job_id))
     status, outcome, error = await runtime.run_read(lambda s: shaping.job_outcome(s, job_id))
     if outcome is None:
-        e = error or {}
-        raise ProblemError(
-            int(e.get("status", 500)),
-            str(e.get("type", "")).rsplit("/", 1)[-1] or "internal",
-            str(e.get("detail", f"the δ_max job {status}")),
-            **{k: v for k, v in e.items() if k not in ("type", "title", "status", "detail")},
-            job_id=job_id,
-        )
+        raise ProblemError.from_dict(error or {}, detail=f"the δ_max job {status}", job_id=job_id)
     return outcome
 
 

@@ -1,8 +1,10 @@
-"""POST /clear and the clearing runs."""
+"""POST /clear and the clearing runs.
+
+``POST /clear`` is rate-limited and idempotent: it is declared on :data:`idempotent`, whose
+routes are :class:`~service.web.idempotency.IdempotentRoute`.
+"""
 
 from __future__ import annotations
-
-from typing import Any
 
 from fastapi import APIRouter, Response
 from sqlalchemy.orm import Session
@@ -11,18 +13,22 @@ from starlette.concurrency import run_in_threadpool
 import service.domain.runs as runs
 from service.bridge import Snapshot
 from service.domain.auth import Principal
-from service.problems import MEDIA_TYPE, ProblemError
+from service.problems import ProblemError
 from service.schemas import ClearRequest, ReplayRead, RunRead
 from service.web.deps import CallerDep
+from service.web.errors import PROBLEM
+from service.web.idempotency import IdempotentRoute
+from service.web.ratelimit import RATE_LIMITED
 
 router = APIRouter(tags=["clearing"])
+#: routes on which a repeated Idempotency-Key gets the first answer (included in :data:`router`)
+idempotent = APIRouter(route_class=IdempotentRoute)
 
-PROBLEM: dict[str, Any] = {"content": {MEDIA_TYPE: {}}}
 
-
-@router.post(
+@idempotent.post(
     "/clear",
     summary="Clear a community (admin or any of its agents)",
+    dependencies=[RATE_LIMITED],
     responses={
         202: {"model": RunRead, "description": "queued; poll the Location"},
         409: PROBLEM,
@@ -57,15 +63,7 @@ async def clear(body: ClearRequest, caller: CallerDep, response: Response) -> Ru
         response.headers["Location"] = location
         return run
     if run.status == "failed" and run.failure:
-        f = run.failure
-        raise ProblemError(
-            int(f.get("status", 500)),
-            str(f.get("type", "")).rsplit("/", 1)[-1] or "internal",
-            str(f.get("detail", "the clearing failed")),
-            **{k: v for k, v in f.items() if k not in ("type", "title", "status", "detail")},
-            run_id=run_id,
-            location=location,
-        )
+        raise ProblemError.from_dict(run.failure, detail="the clearing failed", run_id=run_id, location=location)
     response.headers["Location"] = location
     return run
 
@@ -84,3 +82,6 @@ async def get_snapshot(run_id: int, caller: CallerDep) -> Snapshot:
 async def replay(run_id: int, caller: CallerDep) -> ReplayRead:
     values = await caller.read(lambda s, p: runs.replay_run(s, p, run_id))
     return await run_in_threadpool(runs.replay_read, *values)
+
+
+router.include_router(idempotent)
