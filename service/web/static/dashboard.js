@@ -139,7 +139,7 @@
   }
 
   function renderCap(data) {
-    const cap = data.community.cap;
+    const cap = data.community.shaping_cap;
     $("cap").textContent = cap
       ? `δ_max = ${cap.delta_max.toPrecision(6)} (${cap.method}, computed ${when(cap.computed_at)})${cap.stale ? "; stale: recomputed before the next clearing" : ""}`
       : "No shaping cap yet (the admin computes δ_max).";
@@ -151,13 +151,13 @@
       const td = cell(tr, "");
       if (dmax) {
         const bar = document.createElement("span");
-        bar.className = a.above_cap ? "bar over" : "bar";
+        bar.className = a.above_shaping_cap ? "bar over" : "bar";
         bar.title = `q / δ_max = ${(a.q_norm / dmax).toFixed(3)}`;
         const fillEl = document.createElement("span");
         fillEl.style.width = `${Math.min(100, (100 * a.q_norm) / dmax).toFixed(1)}%`;
         bar.appendChild(fillEl);
         td.appendChild(bar);
-        td.appendChild(document.createTextNode(` ${((100 * a.q_norm) / dmax).toFixed(0)}%${a.above_cap ? " (capped)" : ""}`));
+        td.appendChild(document.createTextNode(` ${((100 * a.q_norm) / dmax).toFixed(0)}%${a.above_shaping_cap ? " (capped)" : ""}`));
       } else {
         td.textContent = "–";
       }
