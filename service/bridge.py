@@ -251,7 +251,7 @@ class JobInputs(_Frozen):
 
         return solver.delta_max(
             market,
-            method="bisection",
+            method=str(ShapingMethod.BISECTION),
             steps=steps,
             initial_upper=initial_upper,
             engine=engine,

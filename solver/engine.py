@@ -26,14 +26,17 @@ agents; the Riccati recursion and the rollout are O(T d³).
 d(λ) itself comes out of the backward sweep: J_i(λ) = x0'P_0 x0 + 2 p_0'x0 + r_0 with
 r_t = r_{t+1} − k_t'S_t k_t.
 
-**Iteration.**  Bertsekas' projected Newton method: the ε-active set
-A = {t : λ_t ≤ ε, ∂d/∂λ_t < 0} takes a diagonally scaled gradient step, the free set a
-Newton step on the reduced Hessian, and an Armijo search along the projection arc
-λ(α) = max(0, λ + α D) (with an allowance for rounding in d) globalises it.  Each
-iteration first tries, at full length, the Newton step for the balance written as
+**Iteration.**  Newton on the bound-constrained model: each iteration steps to the
+maximiser y ≥ 0 of the quadratic model of d at λ (a primal-dual active-set solve,
+:func:`_bound_qp`), so the set of binding intervals is found at once, not one interval at a
+time.  The model is first tried at full length with the balance written as
 (Σ_i h_i)^{-1/2} = C^{-1/2} (demand falls roughly like λ⁻² at high prices, so this form
-is nearly linear in λ and halves the iterations from a cold start; see
-:func:`_newton_step`).  ``warm_start`` starts from given prices (Algorithm 1 passes the
+is nearly linear in λ and halves the iterations from a cold start), then with the plain
+balance under an Armijo search along λ(α) = max(0, λ + α D) (with an allowance for
+rounding in d).  Only when neither gives an ascent step does the safeguard run:
+Bertsekas' projected Newton step, where the ε-active set A = {t : λ_t ≤ ε, ∂d/∂λ_t < 0}
+takes a diagonally scaled gradient step and the free set a Newton step on the reduced
+Hessian (:func:`_newton_step`).  ``warm_start`` starts from given prices (Algorithm 1 passes the
 prices interpolated from the δ already solved).  The method stops when the KKT residual
 
     r(λ) = max( max_{λ_t > 0} |Σ_i h_i(t) − C(t)|,  max_{λ_t = 0} (Σ_i h_i(t) − C(t))⁺ )

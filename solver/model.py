@@ -232,10 +232,6 @@ class Agent:
         """The same agent with Q_i = q·I."""
         return replace(self, Q=float(q))  # type: ignore[arg-type]
 
-    def with_Q(self, Q: FloatArray | float) -> Agent:
-        """The same agent with another preference matrix (or scalar)."""
-        return replace(self, Q=Q)  # type: ignore[arg-type]
-
     def supply_over(self, horizon: int) -> FloatArray:
         """a_i(t) for t = 0..horizon−1, the last value held for ever (infinite horizon)."""
         s = self.supply

@@ -103,15 +103,6 @@ def resource_use(group: Group, U: FloatArray) -> FloatArray:
     return np.asarray(np.einsum("kti,kij,ktj->kt", Uo, group.H, Uo))
 
 
-def costate_gradient(group: Group, X: FloatArray, U: FloatArray, lam: FloatArray) -> FloatArray:
-    """∂L/∂u(t) of the Lagrangian Σ cost + Σ_t λ_t (h(t) − ·) along (X, U), shape (k, T, m).
-
-    Zero at a KKT point of the social-welfare problem (the stationarity residual).
-    """
-    effort, price, adjoint = gradient_terms(group, X, U, lam)
-    return effort + price + adjoint
-
-
 def gradient_terms(
     group: Group, X: FloatArray, U: FloatArray, lam: FloatArray
 ) -> tuple[FloatArray, FloatArray, FloatArray]:

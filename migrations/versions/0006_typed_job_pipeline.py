@@ -289,7 +289,11 @@ def _convert_data(*, up: bool) -> None:
         bind.execute(
             _run.update()
             .where(_run.c.id == run_id)
-            .values(snapshot=new_snap, snapshot_hash=_sha256(new_snap), results=new_results)
+            .values(
+                snapshot=new_snap,
+                snapshot_hash=_sha256(new_snap),
+                results=sa.null() if new_results is None else new_results,
+            )
         )
     for sid, result in bind.execute(sa.select(_shaping.c.id, _shaping.c.result)).all():
         result = _json(result)
@@ -323,7 +327,11 @@ def _convert_data(*, up: bool) -> None:
                     agents.append(row)
                 payload["inputs"] = {"community": c, "agents": agents, "fingerprint": ""}
             progress = _renamed(progress, "price_threshold", "price_cap")
-        bind.execute(_job.update().where(_job.c.id == jid).values(payload=payload, progress=progress))
+        bind.execute(
+            _job.update()
+            .where(_job.c.id == jid)
+            .values(payload=payload, progress=sa.null() if progress is None else progress)
+        )
 
 
 def upgrade() -> None:

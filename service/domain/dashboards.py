@@ -21,6 +21,7 @@ import service.domain.runs as runs
 import service.store.repository as repo
 from service.bridge import q_norm
 from service.domain.auth import Principal, can_see_agent, require_member
+from service.enums import JobStatus
 from service.problems import ProblemError, not_found
 from service.schemas import DashboardAgent, DashboardRead, RunRead, RunSummary, Viewer
 
@@ -29,7 +30,7 @@ RECENT_RUNS = 10
 
 
 def _succeeded(run: RunRead) -> RunRead:
-    if run.status != "succeeded" or run.intervals is None:
+    if run.status != JobStatus.SUCCEEDED or run.intervals is None:
         raise ProblemError(409, "conflict", f"clearing run {run.id} is {run.status}; it has no prices to plot")
     return run
 

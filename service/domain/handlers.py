@@ -38,7 +38,7 @@ from service.config import Settings
 from service.domain.inputs import shaping_cap
 from service.enums import JobKind, JobStatus, ShapingMethod
 from service.problems import ProblemError
-from service.store.models import Job, ShapingResult, utcnow
+from service.store.models import Job, ShapingRecord, utcnow
 
 log = logging.getLogger("microclear.worker")
 
@@ -98,17 +98,17 @@ def compute_cap(
         on_progress=ctx.progress(phase, inputs.community.price_threshold),
         time_limit=s.solver_time_limit_seconds,
     )
-    ctx.iterations("delta_max", result.iterations)
+    ctx.iterations(JobKind.DELTA_MAX, result.iterations)
     return ShapingOutcome.from_result(result, options)
 
 
 def record_cap(
     session: Session, *, community_id: int, job_id: int, outcome: ShapingOutcome, fingerprint: str, apply: bool
-) -> ShapingResult:
+) -> ShapingRecord:
     """Store a computed δ_max; with ``apply`` it becomes the community's shaping cap."""
     row = repo.add_shaping_result(
         session,
-        ShapingResult(
+        ShapingRecord(
             community_id=community_id,
             job_id=job_id,
             method=outcome.method,
@@ -189,7 +189,7 @@ class ClearHandler:
             result = snapshot.solve(time_limit=ctx.settings.solver_time_limit_seconds)
         except solver.SolverError as exc:
             return ComputedClear(snapshot, recomputed, None, problem_from_solver_error(exc))
-        ctx.iterations("clear", result.solver.iterations)
+        ctx.iterations(JobKind.CLEAR, result.solver.iterations)
         return ComputedClear(snapshot, recomputed, ClearingOutcome.from_result(result), None)
 
     def record(self, session: Session, job_id: int, prepared: PreparedClear, computed: ComputedClear) -> Finished:

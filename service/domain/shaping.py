@@ -20,7 +20,7 @@ from service.domain.runs import community_or_404, require_queue_room
 from service.enums import JobKind, JobStatus, ShapingMethod
 from service.problems import ProblemError, limit_exceeded, not_found
 from service.schemas import DeltaMaxRequest, ShapingRead
-from service.store.models import ShapingResult
+from service.store.models import ShapingRecord
 
 
 def submit_delta_max(
@@ -50,7 +50,7 @@ def submit_delta_max(
     return queue.enqueue(session, kind=JobKind.DELTA_MAX, community_id=c.id, payload=payload.model_dump(mode="json")).id
 
 
-def shaping_read(s: ShapingResult) -> ShapingRead:
+def shaping_read(s: ShapingRecord) -> ShapingRead:
     outcome = ShapingOutcome.model_validate(s.result)
     return ShapingRead(
         id=s.id,

@@ -15,6 +15,8 @@ from sqlalchemy.engine import Dialect
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
 from sqlalchemy.types import TypeDecorator
 
+from service.enums import JobStatus
+
 NAMING_CONVENTION = {
     "ix": "ix_%(column_0_label)s",
     "uq": "uq_%(table_name)s_%(column_0_N_name)s",
@@ -126,7 +128,7 @@ class Job(Base):
 
     id: Mapped[int] = mapped_column(primary_key=True)
     kind: Mapped[str] = mapped_column(String(20))
-    status: Mapped[str] = mapped_column(String(20), default="queued")
+    status: Mapped[str] = mapped_column(String(20), default=JobStatus.QUEUED)
     community_id: Mapped[int] = mapped_column(ForeignKey("community.id", ondelete="CASCADE"), index=True)
     payload: Mapped[dict[str, Any]]
     result: Mapped[dict[str, Any] | None]
@@ -154,7 +156,7 @@ class ClearingRun(Base):
     community_id: Mapped[int] = mapped_column(ForeignKey("community.id", ondelete="CASCADE"), index=True)
     #: unique: a job yields at most one run
     job_id: Mapped[int | None] = mapped_column(ForeignKey("job.id", ondelete="SET NULL"), unique=True)
-    status: Mapped[str] = mapped_column(String(20), default="queued")
+    status: Mapped[str] = mapped_column(String(20), default=JobStatus.QUEUED)
     requested_by: Mapped[str] = mapped_column(String(50))
     snapshot: Mapped[dict[str, Any]]
     snapshot_hash: Mapped[str | None] = mapped_column(String(64))
@@ -167,7 +169,7 @@ class ClearingRun(Base):
     finished_at: Mapped[datetime | None]
 
 
-class ShapingResult(Base):
+class ShapingRecord(Base):
     """A computed shaping cap δ_max; ``applied`` when it became the community's cap."""
 
     __tablename__ = "shaping_result"
@@ -233,7 +235,7 @@ __all__ = [
     "Forecast",
     "IdempotencyKey",
     "Job",
-    "ShapingResult",
+    "ShapingRecord",
     "WorkerHeartbeat",
     "utcnow",
 ]

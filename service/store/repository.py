@@ -21,7 +21,7 @@ from service.store.models import (
     Forecast,
     IdempotencyKey,
     Job,
-    ShapingResult,
+    ShapingRecord,
     utcnow,
 )
 
@@ -172,35 +172,35 @@ def list_runs(
 def latest_succeeded_run(session: Session, community_id: int) -> ClearingRun | None:
     return session.scalars(
         select(ClearingRun)
-        .where(ClearingRun.community_id == community_id, ClearingRun.status == "succeeded")
+        .where(ClearingRun.community_id == community_id, ClearingRun.status == JobStatus.SUCCEEDED)
         .order_by(ClearingRun.id.desc())
         .limit(1)
     ).first()
 
 
-def add_shaping_result(session: Session, result: ShapingResult) -> ShapingResult:
+def add_shaping_result(session: Session, result: ShapingRecord) -> ShapingRecord:
     session.add(result)
     session.flush()
     return result
 
 
-def latest_shaping_result(session: Session, community_id: int) -> ShapingResult | None:
+def latest_shaping_result(session: Session, community_id: int) -> ShapingRecord | None:
     return session.scalars(
-        select(ShapingResult)
-        .where(ShapingResult.community_id == community_id)
-        .order_by(ShapingResult.id.desc())
+        select(ShapingRecord)
+        .where(ShapingRecord.community_id == community_id)
+        .order_by(ShapingRecord.id.desc())
         .limit(1)
     ).first()
 
 
-def shaping_for_job(session: Session, job_id: int) -> ShapingResult | None:
-    return session.scalars(select(ShapingResult).where(ShapingResult.job_id == job_id)).first()
+def shaping_for_job(session: Session, job_id: int) -> ShapingRecord | None:
+    return session.scalars(select(ShapingRecord).where(ShapingRecord.job_id == job_id)).first()
 
 
 def row_counts(session: Session) -> dict[str, int]:
     """Rows per table (tests assert a failed request wrote nothing)."""
     out: dict[str, int] = {}
-    for model in (Community, Agent, Forecast, Job, ClearingRun, ShapingResult):
+    for model in (Community, Agent, Forecast, Job, ClearingRun, ShapingRecord):
         out[model.__tablename__] = int(session.scalar(select(func.count()).select_from(model)) or 0)
     return out
 

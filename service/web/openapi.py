@@ -29,7 +29,6 @@ from service.store.db import head_revision
 T0 = "2025-06-01T00:00:00Z"
 CREATED = "2025-06-01T08:15:02Z"
 PRICES = [9.6408, 18.4011, 12.1172, 19.9874, 5.4817, 2.6755]
-DEMAND = [3.4, 1.9, 0.802, 0.4, 0.802, 1.9]
 BUILDING = {
     "thermal_resistance_c_per_kw": 3.274,
     "thermal_capacitance_kwh_per_c": 14.396,

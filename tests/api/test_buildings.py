@@ -147,3 +147,23 @@ def test_building_above_the_cap_is_refused(client: AppClient) -> None:
         client.post(f"/communities/{c.id}/agents", json=too_much, token=c.enrollment_key), 422, "shaping-cap-exceeded"
     )
     assert problem["delta_max"] == pytest.approx(cap)
+
+
+def test_building_with_one_ambient_temperature_and_no_pv_registers_and_clears(client: AppClient) -> None:
+    """One number for ambient_c is held over the N intervals (it was refused with an error about
+    a `supply` the user never sent); the PV comes later as a forecast."""
+    c = _microgrid(client)
+    body = _building("h01", with_pv=False)
+    body["building"]["ambient_c"] = 30.0
+    r = client.post(f"/communities/{c.id}/agents", json=body, token=c.enrollment_key)
+    assert r.status_code == 201, r.text
+    aid = r.json()["id"]
+    assert r.json()["forecast_version"] is None and r.json()["building"]["ambient_c"] == 30.0
+    pv = [0.2] * 8 + [2.0] * 8 + [0.5] * 8
+    put = client.put(f"/communities/{c.id}/agents/{aid}/forecast", json={"supply_kwh": pv}, token=r.json()["token"])
+    assert put.status_code == 200, put.text
+    run = client.post("/clear", json={"community_id": c.id})
+    assert run.status_code == 200, run.text
+    spec = {**body["building"], "pv_excess_kwh": pv}
+    expected = solver.clear(solver.market_from_dict({"horizon": 24, "agents": [{"name": "h01", "building": spec}]}))
+    assert np.allclose(run.json()["prices"], expected.prices, rtol=1e-9, atol=1e-12)

@@ -129,3 +129,97 @@ def test_migration_downgrade_and_upgrade_keep_every_child_row(tmp_path: Path) ->
             assert conn.exec_driver_sql("PRAGMA foreign_keys").scalar() == 1  # the app's connections keep them on
     finally:
         engine.dispose()
+
+
+def test_migration_0006_rewrites_stored_json_to_one_snapshot_schema_and_back(tmp_path: Path) -> None:
+    """Real rows (a capped, succeeded run; a queued run; a δ_max job) survive 0006 down and up:
+    the downgrade writes the version 1 shapes (``price_cap``, ``{"inputs": …}`` for a queued run),
+    the upgrade reads both back into version 2 models with their hashes matching."""
+    import json
+
+    from sqlalchemy import text
+
+    from service.bridge import ClearingOutcome, DeltaMaxPayload, ShapingOutcome, Snapshot, sha256_of
+    from service.domain import runs, shaping
+    from service.schemas import DeltaMaxRequest
+    from service.worker import Worker
+
+    from .conftest import ADMIN, paper_community, worker_settings
+
+    url = f"sqlite:///{tmp_path / 'j.sqlite3'}"
+    db.upgrade(url)
+    engine = db.make_engine(url)
+    factory = db.make_session_factory(engine)
+    try:
+        cid = paper_community(factory)
+        with db.unit_of_work(factory) as s:
+            shaping.submit_delta_max(s, ADMIN, cid, DeltaMaxRequest(method="theorem3", apply=True))
+        Worker(factory, worker_settings()).run_once()
+        with db.unit_of_work(factory) as s:
+            done, _ = runs.submit_clear(s, ADMIN, cid)
+        Worker(factory, worker_settings()).run_once()
+        with db.unit_of_work(factory) as s:
+            queued, _ = runs.submit_clear(s, ADMIN, cid)
+            bisection = shaping.submit_delta_max(s, ADMIN, cid, DeltaMaxRequest(method="bisection"))
+
+        def rows() -> dict[str, list[tuple[object, ...]]]:
+            """Every stored document, parsed (the JSON text's key order is the database's)."""
+
+            def parsed(sql: str) -> list[tuple[object, ...]]:
+                with engine.connect() as conn:
+                    return [
+                        tuple(json.loads(v) if isinstance(v, str) and v[:1] in "{[" else v for v in row)
+                        for row in conn.execute(text(sql))
+                    ]
+
+            return {
+                "runs": parsed("SELECT id, snapshot, snapshot_hash, results FROM clearing_run ORDER BY id"),
+                "jobs": parsed("SELECT id, payload FROM job ORDER BY id"),
+                "shaping": parsed("SELECT result FROM shaping_result ORDER BY id"),
+            }
+
+        before = rows()
+        db.downgrade(url, "0005")
+        with engine.connect() as conn:
+            old = {i: json.loads(snap) for i, snap in conn.execute(text("SELECT id, snapshot FROM clearing_run"))}
+            assert conn.execute(text("SELECT price_cap FROM community")).scalar_one() == 20.0
+            results = json.loads(conn.execute(text(f"SELECT results FROM clearing_run WHERE id = {done}")).scalar_one())
+        assert old[done]["schema"] == 1 and old[done]["community"]["price_cap"] == 20.0
+        assert all(a["capped"] and a["q_used"] == old[done]["cap"]["delta_max"] for a in old[done]["agents"])
+        assert results["within_cap"] is True and set(results["agents"]) == {"b1", "b2", "b3"}
+        # the shape a queued run had before 0006: only the frozen inputs
+        inputs = {
+            "community": old[queued]["community"],
+            "agents": [
+                {k: v for k, v in a.items() if k not in ("q_submitted", "q_used", "Q_used", "q_norm_used", "capped")}
+                for a in old[queued]["agents"]
+            ],
+            "fingerprint": "",
+        }
+        with engine.begin() as conn:
+            conn.execute(
+                text("UPDATE clearing_run SET snapshot = :s WHERE id = :i"),
+                {"s": json.dumps({"inputs": inputs}), "i": queued},
+            )
+        db.upgrade(url)
+        after = rows()
+        # a queued run of version 1 had its frozen inputs only: they come back with the cap in
+        # force and the same preferences; its package versions are not known
+        (q_before,) = [r for r in before["runs"] if r[0] == queued]
+        (q_after,) = [r for r in after["runs"] if r[0] == queued]
+        assert isinstance(q_before[1], dict) and isinstance(q_after[1], dict)
+        for key in ("schema_version", "inputs", "shaping_cap", "preferences", "engine"):
+            assert q_after[1][key] == q_before[1][key], key
+        assert q_after[1]["packages"] == {}
+        # every other stored document is back as it was, hashes included
+        assert [r for r in after["runs"] if r[0] != queued] == [r for r in before["runs"] if r[0] != queued]
+        assert after["jobs"] == before["jobs"] and after["shaping"] == before["shaping"]
+        for _, doc, digest, res in after["runs"]:
+            assert sha256_of(doc) == digest and Snapshot.model_validate(doc).schema_version == 2
+            if res is not None:
+                assert ClearingOutcome.model_validate(res).within_threshold is True
+        payload = dict(after["jobs"])[bisection]  # type: ignore[arg-type]
+        assert DeltaMaxPayload.model_validate(payload).inputs.community.price_threshold == 20.0
+        assert all(ShapingOutcome.model_validate(r) for (r,) in after["shaping"])
+    finally:
+        engine.dispose()

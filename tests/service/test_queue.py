@@ -3,15 +3,12 @@
 from __future__ import annotations
 
 import time
-from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
-from pydantic import SecretStr
 
 import solver
 from service import bridge
-from service.config import Settings
 from service.domain import runs as jobs
 from service.domain.handlers import HANDLERS, PreparedClear
 from service.enums import JobKind
@@ -19,24 +16,11 @@ from service.store import db, queue
 from service.store import repository as repo
 from service.worker import Lease, Worker
 
-from .test_worker import ADMIN, _paper
-
-
-@pytest.fixture
-def factory(tmp_path: Path) -> Iterator[db.SessionFactory]:
-    url = f"sqlite:///{tmp_path / 'q.sqlite3'}"
-    db.upgrade(url)
-    engine = db.make_engine(url)
-    yield db.make_session_factory(engine)
-    engine.dispose()
-
-
-def _settings(**kw: object) -> Settings:
-    return Settings(database_url="sqlite://", admin_token=SecretStr("x"), worker_threads=1, **kw)  # type: ignore[arg-type]
+from .conftest import ADMIN, paper_community, worker_settings
 
 
 def test_queue_expired_lease_is_reclaimed_and_the_old_owner_is_fenced_out(factory: db.SessionFactory) -> None:
-    cid = _paper(factory)
+    cid = paper_community(factory)
     with db.unit_of_work(factory) as s:
         run_id, job_id = jobs.submit_clear(s, ADMIN, cid)
     with db.unit_of_work(factory) as s:
@@ -52,7 +36,7 @@ def test_queue_expired_lease_is_reclaimed_and_the_old_owner_is_fenced_out(factor
         assert second is not None and second.id == job_id and second.attempts == 2
         assert second.lease_token != old
     # the first worker, back from a pause, may not write its outcome
-    stale = Worker(factory, _settings())
+    stale = Worker(factory, worker_settings())
     with pytest.raises(queue.LeaseLostError):
         stale.fail(
             Lease(job_id, old),
@@ -66,7 +50,7 @@ def test_queue_expired_lease_is_reclaimed_and_the_old_owner_is_fenced_out(factor
 
 
 def test_queue_worker_that_lost_its_lease_writes_nothing(factory: db.SessionFactory) -> None:
-    cid = _paper(factory)
+    cid = paper_community(factory)
     with db.unit_of_work(factory) as s:
         run_id, job_id = jobs.submit_clear(s, ADMIN, cid)
         job = queue.claim(s, "a", lease_seconds=30)
@@ -79,7 +63,7 @@ def test_queue_worker_that_lost_its_lease_writes_nothing(factory: db.SessionFact
         j = queue.get_job(s, job_id)
         assert j is not None
         j.lease_token = "someone-else"
-    worker = Worker(factory, _settings())
+    worker = Worker(factory, worker_settings())
     with pytest.raises(queue.LeaseLostError):
         worker._execute(lease, HANDLERS[JobKind.CLEAR], prepared)
     with db.unit_of_work(factory) as s:
@@ -88,14 +72,14 @@ def test_queue_worker_that_lost_its_lease_writes_nothing(factory: db.SessionFact
 
 
 def test_queue_a_job_whose_worker_keeps_dying_fails_with_worker_lost(factory: db.SessionFactory) -> None:
-    cid = _paper(factory)
+    cid = paper_community(factory)
     with db.unit_of_work(factory) as s:
         run_id, job_id = jobs.submit_clear(s, ADMIN, cid)
     for _ in range(2):  # two claims by workers that died (their leases expire at once)
         with db.unit_of_work(factory) as s:
             assert queue.claim(s, "dead", lease_seconds=0.0) is not None
     time.sleep(0.01)
-    Worker(factory, _settings(max_attempts=2)).run_once()
+    Worker(factory, worker_settings(max_attempts=2)).run_once()
     with db.unit_of_work(factory) as s:
         run = jobs.read_run(s, ADMIN, run_id)
         assert queue.job_status(s, job_id) == "failed"
@@ -104,7 +88,7 @@ def test_queue_a_job_whose_worker_keeps_dying_fails_with_worker_lost(factory: db
 
 
 def test_queue_heartbeat_renews_leases_and_records_the_worker(factory: db.SessionFactory) -> None:
-    worker = Worker(factory, _settings(heartbeat_seconds=0.05, lease_seconds=0.2))
+    worker = Worker(factory, worker_settings(heartbeat_seconds=0.05, lease_seconds=0.2))
     worker.start()
     try:
         time.sleep(0.2)

@@ -4,57 +4,26 @@ from __future__ import annotations
 
 import copy
 import threading
-from collections.abc import Iterator
-from pathlib import Path
 
 import pytest
-from pydantic import SecretStr
 
-from service.config import Settings
-from service.domain import communities as registry
 from service.domain import runs as jobs
 from service.domain import shaping
-from service.domain.auth import Principal
-from service.schemas import AgentCreate, CommunityCreate, DeltaMaxRequest, ForecastPut
+from service.schemas import DeltaMaxRequest
 from service.store import db, queue
 from service.store import repository as repo
 from service.store.models import Community
 from service.worker import Worker
 
-from ..api.support import PAPER, paper_agent
-
-ADMIN = Principal("admin")
-
-
-@pytest.fixture
-def factory(tmp_path: Path) -> Iterator[db.SessionFactory]:
-    url = f"sqlite:///{tmp_path / 'w.sqlite3'}"
-    db.upgrade(url)
-    engine = db.make_engine(url)
-    yield db.make_session_factory(engine)
-    engine.dispose()
-
-
-def _paper(factory: db.SessionFactory, *, forecasts: bool = True) -> int:
-    with db.unit_of_work(factory) as s:
-        c = registry.create_community(s, ADMIN, CommunityCreate(name="paper", horizon=6, price_threshold=20.0))
-        for a in PAPER["agents"]:
-            created = registry.register_agent(s, ADMIN, c.id, AgentCreate(**paper_agent(a["name"])))
-            if forecasts:
-                registry.put_forecast(s, ADMIN, c.id, created.id, ForecastPut(supply_kwh=a["supply"]))
-        return c.id
-
-
-def _settings() -> Settings:
-    return Settings(database_url="sqlite://", admin_token=SecretStr("x"), worker_threads=1)
+from .conftest import ADMIN, paper_community, worker_settings
 
 
 def test_worker_runs_a_clear_job_and_records_the_run(factory: db.SessionFactory) -> None:
-    cid = _paper(factory)
+    cid = paper_community(factory)
     with db.unit_of_work(factory) as s:
         run_id, job_id = jobs.submit_clear(s, ADMIN, cid)
     done: list[int] = []
-    worker = Worker(factory, _settings(), on_done=done.append)
+    worker = Worker(factory, worker_settings(), on_done=done.append)
     assert worker.run_once() is True
     assert worker.run_once() is False  # the queue is empty
     assert done == [job_id]
@@ -67,7 +36,7 @@ def test_worker_runs_a_clear_job_and_records_the_run(factory: db.SessionFactory)
 
 
 def test_worker_threads_claim_each_job_once(factory: db.SessionFactory) -> None:
-    cid = _paper(factory)
+    cid = paper_community(factory)
     with db.unit_of_work(factory) as s:
         ids = [jobs.submit_clear(s, ADMIN, cid)[1] for _ in range(4)]
     finished: list[int] = []
@@ -80,8 +49,8 @@ def test_worker_threads_claim_each_job_once(factory: db.SessionFactory) -> None:
             if len(finished) == len(ids):
                 all_done.set()
 
-    a = Worker(factory, _settings(), threads=2, on_done=on_done)
-    b = Worker(factory, _settings(), threads=1, on_done=on_done)
+    a = Worker(factory, worker_settings(), threads=2, on_done=on_done)
+    b = Worker(factory, worker_settings(), threads=1, on_done=on_done)
     a.start()
     b.start()
     try:
@@ -95,7 +64,7 @@ def test_worker_threads_claim_each_job_once(factory: db.SessionFactory) -> None:
 
 
 def test_worker_records_a_solver_failure_as_the_runs_problem(factory: db.SessionFactory) -> None:
-    cid = _paper(factory)
+    cid = paper_community(factory)
     with db.unit_of_work(factory) as s:
         run_id, job_id = jobs.submit_clear(s, ADMIN, cid)
         # after submission the inputs frozen in the run are made invalid (C(t) = 0 everywhere)
@@ -105,7 +74,7 @@ def test_worker_records_a_solver_failure_as_the_runs_problem(factory: db.Session
         for a in snap["inputs"]["agents"]:
             a["forecast"] = {**a["forecast"], "supply_kwh": [0.0] * 6}
         run.snapshot = snap
-    Worker(factory, _settings()).run_once()
+    Worker(factory, worker_settings()).run_once()
     with db.unit_of_work(factory) as s:
         got = jobs.read_run(s, ADMIN, run_id)
         job = queue.get_job(s, job_id)
@@ -116,10 +85,10 @@ def test_worker_records_a_solver_failure_as_the_runs_problem(factory: db.Session
 
 
 def test_worker_stop_requeues_an_interrupted_bisection(factory: db.SessionFactory) -> None:
-    cid = _paper(factory)
+    cid = paper_community(factory)
     with db.unit_of_work(factory) as s:
         job_id = shaping.submit_delta_max(s, ADMIN, cid, DeltaMaxRequest(method="bisection"))
-    worker = Worker(factory, _settings())
+    worker = Worker(factory, worker_settings())
     worker._stop.set()  # as if stop() was called while the job runs: it stops at the first step
     assert worker.run_once() is True
     with db.unit_of_work(factory) as s:
@@ -133,17 +102,57 @@ def test_worker_start_requeues_jobs_of_a_dead_worker_process(factory: db.Session
     import subprocess
     import sys
 
-    cid = _paper(factory)
+    cid = paper_community(factory)
     dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
     pid = int(dead.stdout)
     with db.unit_of_work(factory) as s:
         run_id, job_id = jobs.submit_clear(s, ADMIN, cid)
         claimed = queue.claim(s, f"{socket.gethostname()}:{pid}:deadbeef/0")
         assert claimed is not None and claimed.id == job_id
-    worker = Worker(factory, _settings())
+    worker = Worker(factory, worker_settings())
     assert worker.recover_orphans() == 1
     assert worker.run_once() is True
     with db.unit_of_work(factory) as s:
         assert queue.job_status(s, job_id) == "succeeded"
         assert jobs.read_run(s, ADMIN, run_id).status == "succeeded"
     assert worker.recover_orphans() == 0
+
+
+def _shape(value: object) -> object:
+    """The key structure of a JSON value (lists by their first item): what a schema fixes."""
+    if isinstance(value, dict):
+        return {k: _shape(v) for k, v in sorted(value.items())}
+    if isinstance(value, list):
+        return [_shape(value[0])] if value else []
+    return type(value).__name__ if value is not None else None
+
+
+def test_worker_snapshot_of_a_queued_a_failed_and_a_succeeded_run_has_one_schema(
+    factory: db.SessionFactory,
+) -> None:
+    cid = paper_community(factory)
+    with db.unit_of_work(factory) as s:
+        ok_run, _ = jobs.submit_clear(s, ADMIN, cid)
+        bad_run, _ = jobs.submit_clear(s, ADMIN, cid)
+        run = repo.get_run(s, bad_run)
+        assert run is not None
+        snap = copy.deepcopy(run.snapshot)  # make the frozen inputs unsolvable: C(t) = 0
+        for a in snap["inputs"]["agents"]:
+            a["forecast"]["supply_kwh"] = [0.0] * 6
+        run.snapshot = snap
+        queued_run, _ = jobs.submit_clear(s, ADMIN, cid)
+        queued = jobs.run_snapshot(s, ADMIN, queued_run)
+    worker = Worker(factory, worker_settings())
+    assert worker.run_once() and worker.run_once()  # the first two jobs only
+    with db.unit_of_work(factory) as s:
+        assert jobs.read_run(s, ADMIN, ok_run).status == "succeeded"
+        assert jobs.read_run(s, ADMIN, bad_run).status == "failed"
+        assert jobs.read_run(s, ADMIN, queued_run).status == "queued"
+        snapshots = [jobs.run_snapshot(s, ADMIN, r) for r in (queued_run, bad_run, ok_run)]
+    assert snapshots[0] == queued
+    dumped = [x.model_dump(mode="json") for x in snapshots]
+    assert _shape(dumped[0]) == _shape(dumped[1]) == _shape(dumped[2])
+    assert all(d["schema_version"] == 2 for d in dumped)
+    # the succeeded run solved exactly what was frozen at submission (no cap to recompute), as
+    # the queued one will: the same community state gives the same snapshot
+    assert snapshots[2] == snapshots[0]

@@ -11,6 +11,7 @@ from fastapi import APIRouter, Depends, Request
 from fastapi.sse import EventSourceResponse, ServerSentEvent
 
 import service.domain.jobs as jobs
+from service.enums import JobStatus
 from service.schemas import JobRead
 from service.web.deps import CallerDep, RuntimeDep
 from service.web.errors import PROBLEM
@@ -21,7 +22,7 @@ router = APIRouter(tags=["jobs"])
 POLL_SECONDS = 0.5
 #: how long a browser's EventSource waits before it reconnects (the stream's first field)
 RETRY_MS = 2000
-FINISHED = ("succeeded", "failed")
+FINISHED = (JobStatus.SUCCEEDED, JobStatus.FAILED)
 
 EVENTS_DOC = """\
 `text/event-stream`.  Each event's `data` is the job as in `GET /jobs/{id}` (JSON):

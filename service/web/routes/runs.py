@@ -13,6 +13,7 @@ from starlette.concurrency import run_in_threadpool
 import service.domain.runs as runs
 from service.bridge import Snapshot
 from service.domain.auth import Principal
+from service.enums import JobStatus
 from service.problems import ProblemError
 from service.schemas import ClearRequest, ReplayRead, RunRead
 from service.web.deps import CallerDep
@@ -62,7 +63,7 @@ async def clear(body: ClearRequest, caller: CallerDep, response: Response) -> Ru
         response.status_code = 202
         response.headers["Location"] = location
         return run
-    if run.status == "failed" and run.failure:
+    if run.status == JobStatus.FAILED and run.failure:
         raise ProblemError.from_dict(run.failure, detail="the clearing failed", run_id=run_id, location=location)
     response.headers["Location"] = location
     return run

@@ -1,0 +1,45 @@
+"""Fixtures of the service tests: a migrated SQLite file per test, the paper's community, settings."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+from pydantic import SecretStr
+
+from service.config import Settings
+from service.domain import communities
+from service.domain.auth import Principal
+from service.schemas import AgentCreate, CommunityCreate, ForecastPut
+from service.store import db
+
+from ..api.support import PAPER, paper_agent
+
+ADMIN = Principal("admin")
+
+
+@pytest.fixture
+def factory(tmp_path: Path) -> Iterator[db.SessionFactory]:
+    """Sessions on a fresh, migrated SQLite file."""
+    url = f"sqlite:///{tmp_path / 'service.sqlite3'}"
+    db.upgrade(url)
+    engine = db.make_engine(url)
+    yield db.make_session_factory(engine)
+    engine.dispose()
+
+
+def paper_community(factory: db.SessionFactory, *, forecasts: bool = True) -> int:
+    """The paper's community (b1, b2, b3, N = 6, λ† = 20) with its forecasts; its id."""
+    with db.unit_of_work(factory) as s:
+        c = communities.create_community(s, ADMIN, CommunityCreate(name="paper", horizon=6, price_threshold=20.0))
+        for a in PAPER["agents"]:
+            created = communities.register_agent(s, ADMIN, c.id, AgentCreate(**paper_agent(a["name"])))
+            if forecasts:
+                communities.put_forecast(s, ADMIN, c.id, created.id, ForecastPut(supply_kwh=a["supply"]))
+        return c.id
+
+
+def worker_settings(**kw: object) -> Settings:
+    """Settings of a one-thread worker on the test's database."""
+    return Settings(database_url="sqlite://", admin_token=SecretStr("x"), worker_threads=1, **kw)  # type: ignore[arg-type]
