@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 
 from solver.lq import steady_input
-from solver.microgrid import building_agent
+from solver.microgrid import building_from_dict
 
 N = 24
 N_BUILDINGS = 20
@@ -59,18 +59,9 @@ def main() -> None:
                 "interval_minutes": 60,
             }
         )
+    # the steady cooling depends on the dynamics, not on x(0): each building from its setpoint
     agents = [
-        building_agent(
-            f"h{i + 1:02d}",
-            thermal_resistance=b["thermal_resistance_c_per_kw"],
-            thermal_capacitance=b["thermal_capacitance_kwh_per_c"],
-            cop=b["cop"],
-            setpoint=b["setpoint_c"],
-            ambient=b["ambient_c"],
-            pv_excess=b["pv_excess_kwh"],
-            comfort_weight=b["comfort_weight"],
-            effort_weight=b["effort_weight"],
-        )
+        building_from_dict(f"h{i + 1:02d}", {k: v for k, v in b.items() if k != "initial_c"})
         for i, b in enumerate(buildings)
     ]
     steady_use = sum((steady_input(a, N)[:, 0] ** 2) * a.H[0, 0] for a in agents)

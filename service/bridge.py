@@ -114,16 +114,21 @@ class Tracking(_Frozen):
     offset: list[Any] = Field(description="c_i(t) in x(t+1) = A x + B u + c: a d-vector, or one per interval")
 
 
-class AgentInput(_Frozen):
-    """One agent as submitted: dynamics, costs, x(0), preference (q or Q) and forecast."""
+class Dynamics(_Frozen):
+    """An agent's x(t+1) = A x(t) + B u(t) from x(0), resource use uᵀHu and input cost uᵀRu."""
 
-    id: int
-    name: str
     A: Matrix = Field(description="d×d state matrix (rows)")
     B: Matrix = Field(description="d×m input matrix")
     H: Matrix = Field(description="m×m resource matrix: h(u) = uᵀHu, kWh")
     R: Matrix = Field(description="m×m input cost: uᵀRu, currency")
     x0: list[float] = Field(description="x(0), d values")
+
+
+class AgentInput(Dynamics):
+    """One agent as submitted: dynamics, costs, x(0), preference (q or Q) and forecast."""
+
+    id: int
+    name: str
     q: float | None = Field(description="Q = q·I (currency per state unit²), or None when Q is a matrix")
     Q: Matrix | None = Field(description="d×d preference matrix, or None when Q = q·I")
     forecast: ForecastUsed | None = Field(description="the latest forecast version, None when there is none")
@@ -507,15 +512,10 @@ def validate_agent(fields: dict[str, Any], *, horizon: int) -> float:
     return agent.q_norm
 
 
-class DerivedBuilding(_Frozen):
-    """A building's matrices and tracking terms, from ``solver.building_agent``."""
+class DerivedBuilding(Dynamics):
+    """A building's matrices, comfort weight q and tracking terms, from ``solver.building_from_dict``."""
 
-    A: Matrix
-    B: Matrix
-    H: Matrix
-    R: Matrix
-    x0: list[float]
-    q: float
+    q: float = Field(description="the comfort weight, Q = q·I (currency/°C²)")
     tracking: Tracking
 
 
@@ -526,22 +526,9 @@ def derive_building(name: str, spec: dict[str, Any], *, horizon: int, interval_m
     ``spec`` holds the ``BuildingSpec`` fields; ``pv_excess_kwh`` is checked for its length
     and sign only (the matrices do not depend on it: it becomes a forecast).
     """
+    description = {k: v for k, v in spec.items() if v is not None} | {"interval_minutes": interval_minutes}
     try:
-        agent = solver.building_agent(
-            name,
-            thermal_resistance=spec["thermal_resistance_c_per_kw"],
-            thermal_capacitance=spec["thermal_capacitance_kwh_per_c"],
-            cop=spec["cop"],
-            setpoint=spec["setpoint_c"],
-            ambient=spec["ambient_c"],
-            pv_excess=spec.get("pv_excess_kwh"),
-            comfort_weight=spec["comfort_weight"],
-            effort_weight=spec["effort_weight"],
-            resource_weight=spec.get("resource_weight") or 1.0,
-            initial=spec.get("initial_c"),
-            interval_minutes=interval_minutes,
-            horizon=horizon,
-        )
+        agent = solver.building_from_dict(name, description, horizon=horizon)
     except solver.InvalidMarketError as exc:
         raise problem_from_solver_error(exc) from None
     assert agent.x_ref is not None and agent.offset is not None and agent.q is not None
@@ -586,6 +573,7 @@ __all__ = [
     "CommunityInput",
     "DeltaMaxPayload",
     "DerivedBuilding",
+    "Dynamics",
     "ForecastUsed",
     "JobCancelledError",
     "JobInputs",

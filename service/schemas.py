@@ -14,7 +14,7 @@ from zoneinfo import ZoneInfo, ZoneInfoNotFoundError
 
 from pydantic import AfterValidator, AwareDatetime, BaseModel, BeforeValidator, ConfigDict, Field, model_validator
 
-from service.bridge import ShapingOutcome
+from service.bridge import AgentResult, ShapingOutcome
 from service.enums import JobKind, JobStatus, ShapingMethod
 
 FiniteFloat = Annotated[float, Field(strict=True, allow_inf_nan=False)]
@@ -262,21 +262,14 @@ class IntervalPrice(BaseModel):
     binding: bool = Field(description="demand equals supply (the price may be positive)")
 
 
-class AgentSchedule(BaseModel):
-    """One agent's schedule at the competitive equilibrium."""
+class AgentSchedule(AgentResult):
+    """One agent's schedule at the competitive equilibrium (a building: u is cooling kWh, x indoor °C)."""
 
     agent_id: int
     name: str
     q_norm_submitted: float = Field(description="‖Q_i‖₂ as submitted (q for Q = q·I)")
     q_norm_solved: float = Field(description="‖Q_i‖₂ solved with: min(submitted, δ_max)")
     capped_by_shaping: bool = Field(description="q_norm_submitted was above the shaping cap δ_max")
-    inputs: list[list[float]] = Field(description="u_i(t), one m-vector per interval (a building: cooling kWh)")
-    states: list[list[float]] = Field(description="x_i(t), t = 0 … N (a building: indoor °C)")
-    resource_use: list[float] = Field(description="h_i(u_i(t)), kWh per interval")
-    trades: list[float] = Field(description="e_i(t), kWh; > 0 sells")
-    supply_kwh: list[float] = Field(description="a_i(t), the forecast used, kWh per interval")
-    utility: float = Field(description="f_i, currency")
-    payoff: float = Field(description="f_i + Σ_t λ*_t e_i(t), currency")
 
 
 class CappedAgent(BaseModel):
@@ -299,6 +292,8 @@ class ShapingCapApplied(BaseModel):
 
 class RunRead(BaseModel):
     """A clearing run: its status and, once succeeded, the prices and schedules (an agent sees its own)."""
+
+    model_config = ConfigDict(from_attributes=True)
 
     id: int
     community_id: int

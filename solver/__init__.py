@@ -10,7 +10,7 @@ Prices: ``ClearingResult.prices[t]`` is λ*_t ≥ 0, the multiplier of the balan
 
 from .clearing import ENGINES, clear
 from .errors import InfeasibleError, InvalidMarketError, NumericalError, SolverError
-from .microgrid import building_agent
+from .microgrid import building_agent, building_from_dict
 from .model import Agent, Market
 from .result import (
     AgentOutcome,
@@ -43,6 +43,7 @@ __all__ = [
     "SolverInfo",
     "best_response",
     "building_agent",
+    "building_from_dict",
     "check_cap",
     "clear",
     "corner_check",

@@ -161,8 +161,10 @@ def building_agent(
     )
 
 
-def building_from_dict(name: str, data: Any) -> Agent:
-    """An Agent from a scenario's ``"building": {...}`` object (keys in :data:`BUILDING_KEYS`)."""
+def building_from_dict(name: str, data: Any, *, horizon: int | None = None) -> Agent:
+    """An Agent from a building description ``{...}`` (keys in :data:`BUILDING_KEYS`), as in a
+    scenario's ``"building"`` object; with ``horizon`` N, as :func:`building_agent` (one number
+    held over N intervals; ``pv_excess_kwh`` optional, a_i(t) = 0 without it)."""
     if not isinstance(data, dict):
         raise InvalidMarketError(
             f"agent '{name}': building must be an object", agent=name, field="building", rule="type"
@@ -176,7 +178,7 @@ def building_from_dict(name: str, data: Any) -> Agent:
             rule="unknown_field",
         )
     for key in _REQUIRED:
-        if key not in data:
+        if key not in data and not (key == "pv_excess_kwh" and horizon is not None):
             raise InvalidMarketError(
                 f"agent '{name}': building is missing {key}", agent=name, field=key, rule="required"
             )
@@ -187,10 +189,11 @@ def building_from_dict(name: str, data: Any) -> Agent:
         cop=data["cop"],
         setpoint=data["setpoint_c"],
         ambient=data["ambient_c"],
-        pv_excess=data["pv_excess_kwh"],
+        pv_excess=data.get("pv_excess_kwh"),
         comfort_weight=data["comfort_weight"],
         effort_weight=data["effort_weight"],
         resource_weight=data.get("resource_weight", 1.0),
         initial=data.get("initial_c"),
         interval_minutes=data.get("interval_minutes", 60.0),
+        horizon=horizon,
     )

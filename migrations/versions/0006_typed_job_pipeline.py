@@ -36,29 +36,16 @@ down_revision: str | None = "0005"
 branch_labels: str | Sequence[str] | None = None
 depends_on: str | Sequence[str] | None = None
 
-_community = sa.table(
-    "community",
-    sa.column("id", sa.Integer()),
-    sa.column("cap_delta_max", sa.Float()),
-    sa.column("cap_method", sa.String()),
-    sa.column("cap_fingerprint", sa.String()),
-)
-_run = sa.table(
-    "clearing_run",
-    sa.column("id", sa.Integer()),
-    sa.column("community_id", sa.Integer()),
-    sa.column("snapshot", sa.JSON()),
-    sa.column("snapshot_hash", sa.String()),
-    sa.column("results", sa.JSON()),
-)
-_job = sa.table(
-    "job",
-    sa.column("id", sa.Integer()),
-    sa.column("kind", sa.String()),
-    sa.column("payload", sa.JSON()),
-    sa.column("progress", sa.JSON()),
-)
-_shaping = sa.table("shaping_result", sa.column("id", sa.Integer()), sa.column("result", sa.JSON()))
+
+def _table(name: str, **columns: type[sa.types.TypeEngine[Any]]) -> sa.TableClause:
+    """A lightweight table of ``id`` and the named columns (as this migration sees them)."""
+    return sa.table(name, sa.column("id", sa.Integer()), *(sa.column(c, t()) for c, t in columns.items()))
+
+
+_community = _table("community", cap_delta_max=sa.Float, cap_method=sa.String, cap_fingerprint=sa.String)
+_run = _table("clearing_run", community_id=sa.Integer, snapshot=sa.JSON, snapshot_hash=sa.String, results=sa.JSON)
+_job = _table("job", kind=sa.String, payload=sa.JSON, progress=sa.JSON)
+_shaping = _table("shaping_result", result=sa.JSON)
 
 
 def _json(value: Any) -> Any:

@@ -26,7 +26,7 @@ from service.domain.auth import (
     require_member,
     require_self,
 )
-from service.domain.inputs import cap_is_stale
+from service.domain.inputs import agent_input, cap_is_stale
 from service.enums import ShapingMethod
 from service.problems import ProblemError, limit_exceeded, not_found
 from service.schemas import (
@@ -148,7 +148,8 @@ def create_community(
     return CommunityCreated(**community_read(session, c).model_dump(), enrollment_key=key)
 
 
-def _community(session: Session, community_id: int) -> Community:
+def community_or_404(session: Session, community_id: int) -> Community:
+    """The community, or 404 ``not-found``."""
     c = repo.get_community(session, community_id)
     if c is None:
         raise not_found("community", community_id)
@@ -157,7 +158,7 @@ def _community(session: Session, community_id: int) -> Community:
 
 def get_community(session: Session, p: Principal, community_id: int) -> CommunityRead:
     require_member(p, community_id)
-    return community_read(session, _community(session, community_id))
+    return community_read(session, community_or_404(session, community_id))
 
 
 def list_communities(session: Session, p: Principal) -> list[CommunityRead]:
@@ -169,22 +170,15 @@ def list_communities(session: Session, p: Principal) -> list[CommunityRead]:
 
 
 def agent_read(session: Session, a: Agent) -> AgentRead:
+    """An agent as stored, in the solver's field names (as a job would freeze it)."""
     f = repo.latest_forecast(session, a.id)
-    building = a.building
+    frozen = agent_input(a, f)
     return AgentRead(
-        id=a.id,
+        **frozen.model_dump(include={"id", "name", "A", "B", "H", "R", "x0", "q", "Q"}),
         community_id=a.community_id,
-        name=a.name,
-        A=a.a_matrix,
-        B=a.b_matrix,
-        H=a.h_matrix,
-        R=a.r_matrix,
-        x0=a.x0,
-        q=a.q,
-        Q=a.q_matrix,
-        q_norm=bridge.q_norm(a.q, a.q_matrix),
+        q_norm=frozen.q_norm,
         forecast_version=f.version if f else None,
-        building=BuildingSpec(**building["building"]) if building is not None else None,
+        building=None if frozen.building is None else BuildingSpec(**frozen.building),
         created_at=a.created_at,
         updated_at=a.updated_at,
     )
@@ -231,7 +225,7 @@ def register_agent(
     session: Session, p: Principal, community_id: int, body: AgentCreate, *, limits: Settings | None = None
 ) -> AgentCreated:
     require_enroller(p, community_id)
-    c = _community(session, community_id)
+    c = community_or_404(session, community_id)
     if limits is not None:
         n = repo.count_agents(session, community_id)
         if n >= limits.max_agents_per_community:
@@ -268,7 +262,7 @@ def register_agent(
 
 
 def _agent(session: Session, community_id: int, agent_id: int) -> Agent:
-    _community(session, community_id)
+    community_or_404(session, community_id)
     a = repo.get_agent(session, community_id, agent_id)
     if a is None:
         raise not_found("agent", agent_id)
@@ -282,7 +276,7 @@ def get_agent(session: Session, p: Principal, community_id: int, agent_id: int) 
 
 def list_agents(session: Session, p: Principal, community_id: int) -> list[AgentRead]:
     require_admin(p)
-    _community(session, community_id)
+    community_or_404(session, community_id)
     return [agent_read(session, a) for a in repo.list_agents(session, community_id)]
 
 
@@ -297,7 +291,7 @@ def update_agent(
 ) -> AgentRead:
     require_self(p, community_id, agent_id)
     a = _agent(session, community_id, agent_id)
-    c = _community(session, community_id)
+    c = community_or_404(session, community_id)
     merged: dict[str, Any] = agent_fields(a)
     changes = body.model_dump(exclude_unset=True)
     building = a.building
@@ -361,7 +355,7 @@ def forecast_read(f: Forecast) -> ForecastRead:
 def put_forecast(session: Session, p: Principal, community_id: int, agent_id: int, body: ForecastPut) -> ForecastRead:
     require_self(p, community_id, agent_id)
     a = _agent(session, community_id, agent_id)
-    c = _community(session, community_id)
+    c = community_or_404(session, community_id)
     n = len(body.supply_kwh)
     if n != c.horizon:
         raise ProblemError(

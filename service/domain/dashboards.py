@@ -22,7 +22,7 @@ import service.store.repository as repo
 from service.bridge import q_norm
 from service.domain.auth import Principal, can_see_agent, require_member
 from service.enums import JobStatus
-from service.problems import ProblemError, not_found
+from service.problems import ProblemError
 from service.schemas import DashboardAgent, DashboardRead, RunRead, RunSummary, Viewer
 
 #: how many recent runs the dashboard lists
@@ -75,15 +75,8 @@ def schedule_plot(session: Session, p: Principal, run_id: int, fmt: str, tz: str
 
 
 def _run_summary(run: RunRead) -> RunSummary:
-    return RunSummary(
-        id=run.id,
-        status=run.status,
-        created_at=run.created_at,
-        finished_at=run.finished_at,
-        max_price=run.max_price,
-        within_threshold=run.within_threshold,
-        failure_detail=(run.failure or {}).get("detail"),
-    )
+    shared = run.model_dump(include=set(RunSummary.model_fields) - {"failure_detail"})
+    return RunSummary(**shared, failure_detail=(run.failure or {}).get("detail"))
 
 
 def dashboard_data(session: Session, p: Principal, community_id: int) -> DashboardRead:
@@ -95,9 +88,7 @@ def dashboard_data(session: Session, p: Principal, community_id: int) -> Dashboa
     agent: clearing jobs only, as ``GET /jobs/{id}`` allows).
     """
     require_member(p, community_id)
-    c = repo.get_community(session, community_id)
-    if c is None:
-        raise not_found("community", community_id)
+    c = communities.community_or_404(session, community_id)
     recent = runs.list_runs(session, p, community_id, limit=RECENT_RUNS)
     latest = runs.latest_succeeded_run(session, p, community_id)
     forecasts = repo.latest_forecasts(session, community_id)

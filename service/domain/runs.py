@@ -17,6 +17,7 @@ import service.store.repository as repo
 import solver
 from service.bridge import ClearingOutcome, ClearPayload, Snapshot, problem_from_solver_error
 from service.domain.auth import Principal, can_see_agent, require_admin, require_member
+from service.domain.communities import community_or_404
 from service.domain.inputs import freeze_inputs, shaping_cap
 from service.enums import JobKind, JobStatus
 from service.problems import ProblemError, not_found
@@ -28,14 +29,7 @@ from service.schemas import (
     RunRead,
     ShapingCapApplied,
 )
-from service.store.models import ClearingRun, Community
-
-
-def community_or_404(session: Session, community_id: int) -> Community:
-    c = repo.get_community(session, community_id)
-    if c is None:
-        raise not_found("community", community_id)
-    return c
+from service.store.models import ClearingRun
 
 
 def require_queue_room(session: Session, max_queued: int | None) -> None:
@@ -91,16 +85,7 @@ def _run(session: Session, p: Principal, run_id: int) -> ClearingRun:
 
 def run_read(run: ClearingRun, principal: Principal) -> RunRead:
     """A run as the caller may see it: an agent sees its own schedule only, the admin all."""
-    out = RunRead(
-        id=run.id,
-        community_id=run.community_id,
-        status=JobStatus(run.status),
-        created_at=run.created_at,
-        started_at=run.started_at,
-        finished_at=run.finished_at,
-        snapshot_hash=run.snapshot_hash,
-        failure=run.failure,
-    )
+    out = RunRead.model_validate(run)  # status, times, hash, failure: the row's own columns
     if run.status != JobStatus.SUCCEEDED or run.results is None:
         return out
     snap = Snapshot.model_validate(run.snapshot)

@@ -15,8 +15,9 @@ import service.store.queue as queue
 import service.store.repository as repo
 from service.bridge import DeltaMaxPayload, ShapingOutcome
 from service.domain.auth import Principal, require_admin
+from service.domain.communities import community_or_404
 from service.domain.inputs import freeze_inputs
-from service.domain.runs import community_or_404, require_queue_room
+from service.domain.runs import require_queue_room
 from service.enums import JobKind, JobStatus, ShapingMethod
 from service.problems import ProblemError, limit_exceeded, not_found
 from service.schemas import DeltaMaxRequest, ShapingRead
@@ -52,16 +53,8 @@ def submit_delta_max(
 
 def shaping_read(s: ShapingRecord) -> ShapingRead:
     outcome = ShapingOutcome.model_validate(s.result)
-    return ShapingRead(
-        id=s.id,
-        community_id=s.community_id,
-        method=ShapingMethod(s.method),
-        delta_max=s.delta_max,
-        applied=s.applied,
-        price_threshold=outcome.price_threshold,
-        created_at=s.created_at,
-        result=outcome,
-    )
+    columns = {k: getattr(s, k) for k in ("id", "community_id", "method", "delta_max", "applied", "created_at")}
+    return ShapingRead(**columns, price_threshold=outcome.price_threshold, result=outcome)
 
 
 def latest_delta_max(session: Session, p: Principal, community_id: int) -> ShapingRead:

@@ -71,6 +71,22 @@ def _refuse(status: int, slug: str, detail: str, headers: dict[str, str] | None 
     )
 
 
+class _StatusSend:
+    """A ``send`` that remembers the response status (500 until a response starts) and may add headers."""
+
+    def __init__(self, send: Send, headers: list[tuple[bytes, bytes]] | None = None) -> None:
+        self.status = 500
+        self._send = send
+        self._headers = headers or []
+
+    async def __call__(self, message: Message) -> None:
+        if message["type"] == "http.response.start":
+            self.status = int(message["status"])
+            if self._headers:
+                message["headers"] = [*message.get("headers", []), *self._headers]
+        await self._send(message)
+
+
 class _Middleware:
     def __init__(self, app: ASGIApp) -> None:
         self.app = app
@@ -90,18 +106,11 @@ class RequestId(_Middleware):
         rid = incoming if incoming and REQUEST_ID.match(incoming) else uuid.uuid4().hex
         token = request_id.set(rid)
         started = time.perf_counter()
-        status = 500
-
-        async def send_with_id(message: Message) -> None:
-            nonlocal status
-            if message["type"] == "http.response.start":
-                status = int(message["status"])
-                message["headers"] = [*message.get("headers", []), (b"x-request-id", rid.encode())]
-            await send(message)
-
+        send_with_id = _StatusSend(send, [(b"x-request-id", rid.encode())])
         try:
             await self.app(scope, receive, send_with_id)
         finally:
+            status = send_with_id.status
             elapsed_ms = (time.perf_counter() - started) * 1000
             method, path = scope["method"], scope["path"]
             log.info(
@@ -131,20 +140,13 @@ class RecordMetrics(_Middleware):
             await self.app(scope, receive, send)
             return
         started = time.perf_counter()
-        status = 500
-
-        async def send_status(message: Message) -> None:
-            nonlocal status
-            if message["type"] == "http.response.start":
-                status = int(message["status"])
-            await send(message)
-
+        send_status = _StatusSend(send)
         metrics.in_flight.inc()
         try:
             await self.app(scope, receive, send_status)
         finally:
             metrics.in_flight.dec()
-            labels = (scope["method"], _route_template(scope), str(status))
+            labels = (scope["method"], _route_template(scope), str(send_status.status))
             metrics.request_seconds.labels(*labels).observe(time.perf_counter() - started)
 
 

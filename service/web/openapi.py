@@ -283,6 +283,7 @@ EXAMPLES: dict[str, Any] = {
     "Snapshot": _dump(_SNAPSHOT),
     "JobInputs": _dump(_INPUTS),
     "AgentInput": _dump(_INPUT_AGENT),
+    "Dynamics": {k: AGENT[k] for k in ("A", "B", "H", "R", "x0")},
     "CommunityInput": _dump(_INPUTS.community),
     "ForecastUsed": FORECAST_USED,
     "Tracking": {"x_ref": [23.0], "offset": [[1.83], [1.76]]},

@@ -151,6 +151,19 @@ def row_counts(path: Path) -> dict[str, int]:
         engine.dispose()
 
 
+def fill_ids(value: Any, ids: dict[str, int]) -> Any:
+    """``value`` with ``{name}`` placeholders replaced by ``ids[name]`` (a lone placeholder by the int)."""
+    if isinstance(value, str):
+        for k, v in ids.items():
+            if value == "{" + k + "}":
+                return v
+            value = value.replace("{" + k + "}", str(v))
+        return value
+    if isinstance(value, dict):
+        return {k: fill_ids(v, ids) for k, v in value.items()}
+    return value
+
+
 def assert_problem(r: httpx.Response, status: int, slug: str) -> dict[str, Any]:
     assert r.status_code == status, r.text
     assert r.headers["content-type"].startswith("application/problem+json"), r.headers["content-type"]

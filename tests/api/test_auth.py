@@ -20,6 +20,7 @@ from .support import (
     AppClient,
     assert_problem,
     copy_database,
+    fill_ids,
     paper_agent,
     paper_community,
     paper_supply,
@@ -122,16 +123,7 @@ ROUTES: list[tuple[str, str, dict[str, Any] | None, tuple[int, int, int, int, in
 
 
 def _fill(value: Any, w: World) -> Any:
-    ids = {"c1": w.c1, "a1": w.a1, "run": w.run_id, "job": w.job_id}
-    if isinstance(value, str):
-        for k, v in ids.items():
-            if value == "{" + k + "}":
-                return v
-            value = value.replace("{" + k + "}", str(v))
-        return value
-    if isinstance(value, dict):
-        return {k: _fill(v, w) for k, v in value.items()}
-    return value
+    return fill_ids(value, {"c1": w.c1, "a1": w.a1, "run": w.run_id, "job": w.job_id})
 
 
 CASES = [

@@ -18,6 +18,7 @@ from .support import (
     assert_problem,
     copy_database,
     create_community,
+    fill_ids,
     paper_agent,
     paper_community,
     register,
@@ -438,18 +439,6 @@ def _raw_agent(override: str) -> bytes:
     return (text[:-1] + ", " + override + "}").encode()
 
 
-def _fill(value: Any, ids: dict[str, int]) -> Any:
-    if isinstance(value, str):
-        for k, v in ids.items():
-            if value == "{" + k + "}":
-                return v
-            value = value.replace("{" + k + "}", str(v))
-        return value
-    if isinstance(value, dict):
-        return {k: _fill(v, ids) for k, v in value.items()}
-    return value
-
-
 @pytest.mark.parametrize(
     ("method", "path", "body", "status", "slug", "extra"), [pytest.param(*c[1:], id=c[0]) for c in CASES]
 )
@@ -469,9 +458,9 @@ def test_bad_input_is_a_problem_and_writes_nothing(
         raw = RAW[body]() if body in RAW else body
         kwargs = {"content": raw, "headers": {"Content-Type": "application/json"}}
     elif body is not None:
-        kwargs = {"json": _fill(body, world.ids)}
+        kwargs = {"json": fill_ids(body, world.ids)}
     before = row_counts(db_path)
-    r = client.request(method, _fill(path, world.ids), **kwargs)
+    r = client.request(method, fill_ids(path, world.ids), **kwargs)
     problem = assert_problem(r, status, slug)
     for k, v in extra.items():
         assert problem[k] == v, problem
