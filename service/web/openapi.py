@@ -313,7 +313,7 @@ PROBLEM_SCHEMA: dict[str, Any] = {
 }
 
 _AUTH_ERRORS = {401: "no bearer token", 403: "the token is not allowed here"}
-#: answered on any route by the guard middleware and the exception handlers (service/middleware.py)
+#: answered on any route by the middlewares (service/web/middleware.py) and the exception handlers
 _SERVICE_ERRORS = {
     400: "malformed JSON or invalid UTF-8",
     404: "unknown id or route",
