@@ -27,6 +27,7 @@ from contextlib import contextmanager
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
+from sqlalchemy.exc import SQLAlchemyError
 from sqlalchemy.orm import Session
 
 import service.domain.progress as progress
@@ -243,6 +244,11 @@ class Worker:
                     prepared = handler.prepare(session, job)
                 except ProblemError as exc:
                     problem = exc
+                except SQLAlchemyError:
+                    raise  # a database hiccup: the claim rolls back and the job stays queued
+                except Exception as exc:  # e.g. a payload that does not validate: fail it, never loop on it
+                    log.exception("job %d: could not be prepared", job.id)
+                    problem = ProblemError(500, "internal", f"job {job.id} could not be prepared: {type(exc).__name__}")
             log.info("job %d (%s) claimed by %s (attempt %d)", job.id, kind, name, job.attempts)
             return _Claimed(lease, kind, handler, prepared, problem)
 
@@ -292,7 +298,8 @@ class Worker:
         except JobCancelledError:
             if not lease.lost.is_set():
                 with self.fenced(lease) as session:
-                    queue.release(session, [queue.get_job(session, lease.job_id)])  # type: ignore[list-item]
+                    job = queue.get_job(session, lease.job_id)
+                    queue.release(session, [job] if job is not None else [])
                 log.info("job %d released (worker stopping)", lease.job_id)
             return "released"
         except queue.LeaseLostError:

@@ -9,6 +9,7 @@ import pytest
 
 from service.domain import runs as jobs
 from service.domain import shaping
+from service.enums import JobKind
 from service.schemas import DeltaMaxRequest
 from service.store import db, queue
 from service.store import repository as repo
@@ -156,3 +157,17 @@ def test_worker_snapshot_of_a_queued_a_failed_and_a_succeeded_run_has_one_schema
     # the succeeded run solved exactly what was frozen at submission (no cap to recompute), as
     # the queued one will: the same community state gives the same snapshot
     assert snapshots[2] == snapshots[0]
+
+
+def test_worker_fails_a_job_whose_payload_does_not_validate_instead_of_looping(factory: db.SessionFactory) -> None:
+    cid = paper_community(factory)
+    with db.unit_of_work(factory) as s:
+        job = queue.enqueue(s, kind=JobKind.DELTA_MAX, community_id=cid, payload={"method": "bisection"})
+        job_id = job.id
+    worker = Worker(factory, worker_settings())
+    assert worker.run_once() is True
+    assert worker.run_once() is False  # not claimed again
+    with db.unit_of_work(factory) as s:
+        failed = queue.get_job(s, job_id)
+        assert failed is not None and failed.status == "failed"
+        assert failed.error is not None and failed.error["type"].endswith("/internal")
