@@ -1,0 +1,475 @@
+"""The time grid and the schedule calendar of a community: pure ``datetime`` and ``zoneinfo``.
+
+Time is stored in UTC; a community's zone only says where its local days begin and when its
+day-ahead gate closes. Every datetime given must be timezone-aware (a naive one is a
+:class:`GridError` with rule ``naive`` naming the argument) and every datetime returned is UTC.
+
+A *grid* is an ``origin`` and a ``resolution``: interval k starts at ``origin + k·resolution``,
+counted in UTC, so a DST change never moves it.
+
+**Local wall-clock times** (midnight, a gate closure) resolve to the *first instant at which
+the local clock reads that time or later*: of a time read twice (autumn) the first reading, of a
+time skipped (spring) the instant of the jump. 02:30 on 2026-10-25 in Europe/Berlin is 00:30Z
+(CEST); 02:30 on 2026-03-29 is 01:00Z, the moment the clocks jump to 03:00 CEST.
+"""
+
+from __future__ import annotations
+
+import functools
+import re
+import zoneinfo
+from collections.abc import Callable, Iterable, Mapping
+from dataclasses import dataclass
+from datetime import UTC, date, datetime, time, timedelta
+from enum import StrEnum
+from typing import Protocol, TypeVar
+from zoneinfo import ZoneInfo
+
+import iso4217
+
+__all__ = [
+    "Action",
+    "DayAhead",
+    "Decision",
+    "GridError",
+    "Rolling",
+    "Schedule",
+    "Slot",
+    "check_currency",
+    "check_timezone",
+    "due",
+    "first_off_grid",
+    "floor_to_grid",
+    "format_resolution",
+    "interval_starts",
+    "local_day",
+    "local_day_intervals",
+    "minor_unit",
+    "next_boundary",
+    "on_grid",
+    "parse_resolution",
+    "parse_schedule",
+    "require_on_grid",
+    "resolve_local",
+]
+
+DAY = timedelta(days=1)
+_MINUTE = timedelta(minutes=1)
+_MICROSECOND = timedelta(microseconds=1)
+_T = TypeVar("_T")
+_DURATION = re.compile(r"PT(?:([0-9]{1,6})H)?(?:([0-9]{1,6})M)?", re.ASCII)
+#: Names zoneinfo finds that are not IANA zones to run a community in.
+_NOT_ZONES = frozenset({"localtime", "posixrules", "Factory"})
+
+
+class GridError(ValueError):
+    """A time, duration, currency, zone or schedule refused: ``rule`` is a slug, ``field`` the argument.
+
+    Rules: ``naive``, ``off_grid``, ``resolution``, ``count``, ``currency``, ``timezone``, ``schedule``.
+    """
+
+    def __init__(self, message: str, *, rule: str, field: str) -> None:
+        super().__init__(message)
+        self.rule = rule
+        self.field = field
+
+
+def _iso(value: datetime) -> str:
+    """ISO 8601 as given, with ``Z`` for a zero offset."""
+    text = value.isoformat()
+    return text[:-6] + "Z" if text.endswith("+00:00") else text
+
+
+def _duration(td: timedelta) -> str:
+    """Any positive duration as ISO 8601 hours, minutes and seconds (for messages and formatting)."""
+    hours, rest = divmod(td, timedelta(hours=1))
+    minutes, rest = divmod(rest, _MINUTE)
+    seconds = f"{rest.total_seconds():g}S" if rest else ""
+    text = (f"{hours}H" if hours else "") + (f"{minutes}M" if minutes else "") + seconds
+    return "PT" + (text or "0S")
+
+
+def _utc(value: datetime, field: str) -> datetime:
+    """``value`` in UTC; a naive datetime is refused, naming ``field``."""
+    if value.tzinfo is None or value.utcoffset() is None:
+        raise GridError(
+            f"{field} = {value.isoformat()} has no time zone; give it with an offset, e.g. {value.isoformat()}Z",
+            rule="naive",
+            field=field,
+        )
+    return value.astimezone(UTC)
+
+
+def _positive(td: timedelta, field: str) -> timedelta:
+    if td <= timedelta(0):
+        raise GridError(f"{field} = {td} must be a positive duration", rule="resolution", field=field)
+    return td
+
+
+# --- durations ---------------------------------------------------------------------------------
+
+
+def _parse_minutes(text: str, field: str, *, divides_day: bool) -> timedelta:
+    """A positive whole number of minutes written ``PTnH``, ``PTnM`` or ``PTnHnM``."""
+    match = _DURATION.fullmatch(text)
+    if match is None or match.groups() == (None, None):
+        raise GridError(
+            f"{field} = {text!r} is not an ISO 8601 duration in hours and minutes such as PT15M, PT1H or PT1H30M"
+            " (days and seconds are not accepted: a local day lasts 23 to 25 hours)",
+            rule="resolution",
+            field=field,
+        )
+    hours, minutes = (int(g or 0) for g in match.groups())
+    td = timedelta(hours=hours, minutes=minutes)
+    if not td:
+        raise GridError(
+            f"{field} = {text} is zero; give a positive duration such as PT15M", rule="resolution", field=field
+        )
+    if divides_day and DAY % td:
+        raise GridError(
+            f"{field} = {text} does not divide 24 hours into whole intervals; use e.g. PT5M, PT15M, PT30M or PT1H",
+            rule="resolution",
+            field=field,
+        )
+    return td
+
+
+def parse_resolution(text: str, *, field: str = "resolution") -> timedelta:
+    """The interval length written in ISO 8601 as ``PTnM``, ``PTnH`` or ``PTnHnM``.
+
+    It must be at least one minute, whole minutes, and divide 24 hours (PT7M does not). Day,
+    week and second designators, signs and fractions are refused.
+    """
+    return _parse_minutes(text, field, divides_day=True)
+
+
+def format_resolution(td: timedelta) -> str:
+    """The canonical ISO 8601 text of a resolution (``PT15M``, ``PT1H``, ``PT1H30M``); inverse of `parse_resolution`."""
+    _positive(td, "resolution")
+    if td % _MINUTE or DAY % td:
+        raise GridError(
+            f"resolution = {_duration(td)} is not whole minutes dividing 24 hours",
+            rule="resolution",
+            field="resolution",
+        )
+    return _duration(td)
+
+
+# --- currencies and zones ----------------------------------------------------------------------
+
+
+def check_currency(code: str, *, field: str = "currency") -> str:
+    """``code`` if it is an active ISO 4217 alphabetic currency code in capitals that has a minor unit.
+
+    Fund, metal and testing codes (XAU, XDR, XTS, XXX...) have no minor unit and are refused.
+    """
+    shaped = len(code) == 3 and code.isascii() and code.isalpha()
+    try:
+        currency = iso4217.Currency(code.upper()) if shaped else None
+    except ValueError:
+        currency = None
+    if currency is None:
+        raise GridError(
+            f"{field} = {code!r} is not an ISO 4217 currency code; give three capital letters such as EUR, USD or JPY",
+            rule="currency",
+            field=field,
+        )
+    if code != currency.code:
+        raise GridError(f"{field} = {code!r}: write it in capitals, {currency.code!r}", rule="currency", field=field)
+    if currency.exponent is None:
+        raise GridError(
+            f"{field} = {code!r} ({currency.currency_name}) has no minor unit; it is not a currency to settle in",
+            rule="currency",
+            field=field,
+        )
+    return code
+
+
+def minor_unit(code: str) -> int:
+    """The number of decimals of ``code``'s minor unit (2 for EUR, 0 for JPY, 3 for KWD)."""
+    exponent = iso4217.Currency(check_currency(code)).exponent
+    assert exponent is not None  # check_currency refuses codes without one
+    return exponent
+
+
+@functools.cache
+def _zone_names() -> frozenset[str]:
+    return frozenset(zoneinfo.available_timezones()) - _NOT_ZONES
+
+
+def check_timezone(name: str, *, field: str = "timezone") -> ZoneInfo:
+    """The IANA zone ``name`` (such as ``Europe/Berlin``); unknown names are refused."""
+    if name not in _zone_names():
+        near = sorted(n for n in _zone_names() if n.lower() == name.lower())
+        hint = f"did you mean {near[0]!r}?" if near else "give an IANA name such as 'Europe/Berlin'"
+        raise GridError(f"{field} = {name!r} is not an IANA time zone; {hint}", rule="timezone", field=field)
+    return ZoneInfo(name)
+
+
+# --- grids -------------------------------------------------------------------------------------
+
+
+def floor_to_grid(ts: datetime, origin: datetime, resolution: timedelta) -> datetime:
+    """The start (UTC) of the grid interval that contains ``ts``: the last grid time at or before it."""
+    start, step = _utc(origin, "origin"), _positive(resolution, "resolution")
+    return start + (_utc(ts, "ts") - start) // step * step
+
+
+def on_grid(ts: datetime, origin: datetime, resolution: timedelta) -> bool:
+    """Whether ``ts`` is an interval start ``origin + k·resolution`` (k any integer), compared in UTC."""
+    return floor_to_grid(ts, origin, resolution) == _utc(ts, "ts")
+
+
+def require_on_grid(ts: datetime, origin: datetime, resolution: timedelta, *, field: str) -> datetime:
+    """``ts`` in UTC if it is on the grid; else a `GridError` (rule ``off_grid``) naming the two nearest grid times."""
+    utc = _utc(ts, field)
+    below = floor_to_grid(utc, origin, resolution)
+    if below != utc:
+        zone = ts.tzinfo
+        raise GridError(
+            f"{field} = {_iso(ts)} is not on the grid of {_duration(resolution)} intervals from"
+            f" {_iso(origin)}; the nearest grid times are {_iso(below.astimezone(zone))}"
+            f" and {_iso((below + resolution).astimezone(zone))}",
+            rule="off_grid",
+            field=field,
+        )
+    return utc
+
+
+def first_off_grid(timestamps: Iterable[datetime], origin: datetime, resolution: timedelta) -> int | None:
+    """The index of the first timestamp not on the grid, or None when all are on it."""
+    for i, ts in enumerate(timestamps):
+        if not on_grid(_utc(ts, f"timestamps[{i}]"), origin, resolution):
+            return i
+    return None
+
+
+def interval_starts(start: datetime, count: int, resolution: timedelta) -> list[datetime]:
+    """The ``count`` interval starts ``start + k·resolution`` (k = 0 … count − 1), in UTC."""
+    first, step = _utc(start, "start"), _positive(resolution, "resolution")
+    if count < 0:
+        raise GridError(f"count = {count} must be zero or more", rule="count", field="count")
+    return [first + k * step for k in range(count)]
+
+
+def next_boundary(now: datetime, origin: datetime, resolution: timedelta) -> datetime:
+    """The first grid time *strictly after* ``now`` (UTC); on a boundary it is the one after.
+
+    A loop that sleeps until ``next_boundary(now)`` and handles it never sees a boundary twice;
+    use `on_grid` to ask whether ``now`` itself is one.
+    """
+    return floor_to_grid(_utc(now, "now"), origin, resolution) + resolution
+
+
+# --- local days --------------------------------------------------------------------------------
+
+
+def resolve_local(day: date, wall: time, tz: ZoneInfo) -> datetime:
+    """The first instant (UTC) at which the clock in ``tz`` reads ``wall`` on ``day``, or later.
+
+    A reading that occurs twice gives the first; a skipped one gives the instant of the jump.
+    """
+    if wall.tzinfo is not None:
+        raise GridError(f"wall = {wall} must be a local wall-clock time without tzinfo", rule="timezone", field="wall")
+    wanted = datetime.combine(day, wall)
+    after = wanted.replace(tzinfo=tz).astimezone(UTC)  # fold=0: the first reading, or past a jump
+    if after.astimezone(tz).replace(tzinfo=None) == wanted:
+        return after
+    before = wanted.replace(tzinfo=tz, fold=1).astimezone(UTC)  # in a gap, fold=1 lands before the jump
+    while after - before > _MICROSECOND:  # bisect: the clock reads < wanted at before, >= at after
+        mid = before + (after - before) // 2
+        if mid.astimezone(tz).replace(tzinfo=None) >= wanted:
+            after = mid
+        else:
+            before = mid
+    return after
+
+
+def local_day(day: date, tz: ZoneInfo) -> tuple[datetime, datetime]:
+    """The UTC start and end of the local calendar ``day`` in ``tz``: [its midnight, the next midnight)."""
+    return resolve_local(day, time(0), tz), resolve_local(day + DAY, time(0), tz)
+
+
+def local_day_intervals(day: date, tz: ZoneInfo, resolution: timedelta) -> int:
+    """How many intervals of ``resolution`` the local ``day`` holds: 92 / 96 / 100 quarter-hours in Berlin.
+
+    A day that is not a whole number of intervals (23 h 30 min on Lord Howe Island at PT1H) is refused.
+    """
+    start, end = local_day(day, tz)
+    count, rest = divmod(end - start, _positive(resolution, "resolution"))
+    if rest:
+        raise GridError(
+            f"the local day {day} in {tz.key} lasts {_duration(end - start)}, not a whole number of"
+            f" {_duration(resolution)} intervals",
+            rule="resolution",
+            field="resolution",
+        )
+    return count
+
+
+# --- schedules ---------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Slot:
+    """One scheduled clearing: run it at ``fire_at`` for the window [``window_start``, ``window_end``), all UTC."""
+
+    fire_at: datetime
+    window_start: datetime
+    window_end: datetime
+
+
+class Action(StrEnum):
+    """What to do with a slot that came due: fire on time, fire it late, or skip it."""
+
+    FIRE = "fire"
+    LATE = "late"
+    SKIP = "skip"
+
+
+@dataclass(frozen=True)
+class Decision:
+    slot: Slot
+    action: Action
+
+
+class Schedule(Protocol):
+    @property
+    def max_lead(self) -> timedelta:
+        """An upper bound on ``window_start - fire_at`` over the schedule's slots."""
+        ...
+
+    def slots(self, after: datetime, until: datetime) -> list[Slot]:
+        """The slots whose ``fire_at`` is in (``after``, ``until``], in order."""
+        ...
+
+
+@dataclass(frozen=True)
+class DayAhead:
+    """Fires at the local ``gate_closure`` on each local day D and clears the whole local day D + 1."""
+
+    gate_closure: time
+    tz: ZoneInfo
+
+    def __post_init__(self) -> None:
+        if self.gate_closure.tzinfo is not None:
+            raise GridError(
+                f"gate_closure = {self.gate_closure} must be a local wall-clock time without an offset",
+                rule="timezone",
+                field="gate_closure",
+            )
+
+    @property
+    def max_lead(self) -> timedelta:
+        return 2 * DAY  # at most 24 h plus a DST shift, from a gate at 00:00
+
+    def slot_on(self, day: date) -> Slot:
+        """The slot whose gate closes on local ``day`` (see `resolve_local` for DST days)."""
+        return Slot(resolve_local(day, self.gate_closure, self.tz), *local_day(day + DAY, self.tz))
+
+    def slots(self, after: datetime, until: datetime) -> list[Slot]:
+        """The slots whose ``fire_at`` is in (``after``, ``until``], in order."""
+        first, last = _utc(after, "after"), _utc(until, "until")
+        day, out = first.astimezone(self.tz).date() - DAY, []
+        while day <= last.astimezone(self.tz).date() + DAY:
+            slot = self.slot_on(day)
+            if first < slot.fire_at <= last:
+                out.append(slot)
+            day += DAY
+        return out
+
+
+@dataclass(frozen=True)
+class Rolling:
+    """Fires ``lead`` before each grid time ``origin + k·every`` and clears [that time, that time + ``window``)."""
+
+    every: timedelta
+    lead: timedelta
+    window: timedelta
+    origin: datetime
+
+    def __post_init__(self) -> None:
+        for name in ("every", "lead", "window"):
+            _positive(getattr(self, name), name)
+        object.__setattr__(self, "origin", _utc(self.origin, "origin"))
+
+    @property
+    def max_lead(self) -> timedelta:
+        return self.lead
+
+    def slots(self, after: datetime, until: datetime) -> list[Slot]:
+        """The slots whose ``fire_at`` is in (``after``, ``until``], in order."""
+        first, last = _utc(after, "after"), _utc(until, "until")
+        k, out = (first + self.lead - self.origin) // self.every + 1, []
+        while (start := self.origin + k * self.every) - self.lead <= last:
+            out.append(Slot(start - self.lead, start, start + self.window))
+            k += 1
+        return out
+
+
+def due(
+    schedule: Schedule,
+    last_fired_window_start: datetime | None,
+    now: datetime,
+    created_at: datetime,
+    *,
+    grace: timedelta = _MINUTE,
+) -> list[Decision]:
+    """What to do, at ``now``, with each slot that came due since the last one fired, in order.
+
+    Due slots are those with ``created_at < fire_at <= now`` whose window starts after
+    ``last_fired_window_start`` (all since ``created_at`` when nothing fired yet). A slot whose
+    window has begun (``window_start <= now``) is skipped: a window that started is never
+    cleared. Of the rest only the most recent is fired, ``fire`` when ``now`` is within ``grace``
+    of its ``fire_at``, else ``late`` (after a downtime); older ones are skipped. So one call
+    fires at most one slot, and a call after recording it returns no further fire.
+    """
+    at, created = _utc(now, "now"), _utc(created_at, "created_at")
+    last = None if last_fired_window_start is None else _utc(last_fired_window_start, "last_fired_window_start")
+    after = created if last is None else max(created, last - schedule.max_lead)
+    pending = [s for s in schedule.slots(after, at) if last is None or s.window_start > last]
+    open_ = [s for s in pending if s.window_start > at]
+    chosen = open_[-1] if open_ else None
+    decisions = []
+    for slot in pending:
+        if slot is not chosen:
+            decisions.append(Decision(slot, Action.SKIP))
+        else:
+            decisions.append(Decision(slot, Action.FIRE if at - slot.fire_at <= grace else Action.LATE))
+    return decisions
+
+
+def _field(spec: Mapping[str, object], key: str, parse: Callable[[str], _T], expected: str) -> _T:
+    """``spec[key]`` parsed; a missing or malformed value is a `GridError` naming ``key``."""
+    value = spec.get(key)
+    if isinstance(value, str):
+        try:
+            return parse(value)
+        except GridError:
+            raise
+        except ValueError:
+            pass
+    raise GridError(f"{key} = {value!r} is not {expected}", rule="schedule", field=key)
+
+
+def parse_schedule(spec: Mapping[str, object], *, tz: ZoneInfo) -> DayAhead | Rolling:
+    """A schedule from its API spec, in the community's zone ``tz``.
+
+    ``{"kind": "day_ahead", "gate_closure": "12:00"}`` or ``{"kind": "rolling", "every": "PT15M",
+    "lead": "PT5M", "window": "PT1H", "origin": "2026-01-01T00:00:00Z"}``.
+    """
+    kind = spec.get("kind")
+    if kind == "day_ahead":
+        return DayAhead(_field(spec, "gate_closure", time.fromisoformat, "a local time such as '12:00'"), tz)
+    if kind == "rolling":
+        return Rolling(
+            every=_field(spec, "every", functools.partial(parse_resolution, field="every"), "a resolution"),
+            lead=_field(spec, "lead", lambda t: _parse_minutes(t, "lead", divides_day=False), "a duration"),
+            window=_field(spec, "window", lambda t: _parse_minutes(t, "window", divides_day=False), "a duration"),
+            origin=_field(
+                spec, "origin", datetime.fromisoformat, "an ISO 8601 datetime such as '2026-01-01T00:00:00Z'"
+            ),
+        )
+    raise GridError(
+        f"kind = {kind!r} is not a schedule kind; use 'day_ahead' or 'rolling'", rule="schedule", field="kind"
+    )
