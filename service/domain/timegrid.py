@@ -329,11 +329,15 @@ class Action(StrEnum):
 
 @dataclass(frozen=True)
 class Decision:
+    """What `due` says to do with one ``slot``."""
+
     slot: Slot
     action: Action
 
 
 class Schedule(Protocol):
+    """What `due` needs of a schedule: its slots, and how far ahead of its window a slot fires."""
+
     @property
     def max_lead(self) -> timedelta:
         """An upper bound on ``window_start - fire_at`` over the schedule's slots."""

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import itertools
+import subprocess
+import sys
 from collections.abc import Callable
 from datetime import UTC, date, datetime, time, timedelta, timezone
 from typing import Any
@@ -225,6 +227,20 @@ def test_grid_invariants(ts: datetime, origin: datetime, minutes: int, zone: Any
         assert checked == instant and checked.tzinfo is UTC
     else:
         refused(lambda: require_on_grid(ts, origin, step, field="ts"), "off_grid", "ts")
+
+
+def test_next_boundary_is_strictly_after() -> None:
+    on = datetime(2026, 3, 29, 3, tzinfo=BERLIN)  # 01:00Z, just after the spring jump
+    assert next_boundary(on, ORIGIN, Q) == utc("2026-03-29T01:15Z")
+    assert next_boundary(utc("2026-03-29T01:00:00.000001Z"), ORIGIN, Q) == utc("2026-03-29T01:15Z")
+    assert next_boundary(utc("2026-03-29T00:59:59.999999Z"), ORIGIN, Q) == utc("2026-03-29T01:00Z")
+
+
+def test_timegrid_imports_no_database_web_or_numerics() -> None:
+    heavy = ["fastapi", "numpy", "pydantic", "sqlalchemy", "starlette"]
+    code = f"import sys, service.domain.timegrid; print([m for m in {heavy!r} if m in sys.modules])"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "[]"
 
 
 def test_first_off_grid() -> None:
