@@ -18,10 +18,12 @@ from .result import (
     ClearingResult,
     EquilibriumCheck,
     KKTResiduals,
+    RollingResult,
     ShapingResult,
     SolverInfo,
 )
 from .riccati import best_response
+from .rolling import simulate_rolling
 from .scenario import load_market, market_from_dict
 from .shaping import METHODS, check_cap, corner_check, delta_max
 
@@ -38,6 +40,7 @@ __all__ = [
     "KKTResiduals",
     "Market",
     "NumericalError",
+    "RollingResult",
     "ShapingResult",
     "SolverError",
     "SolverInfo",
@@ -50,4 +53,5 @@ __all__ = [
     "delta_max",
     "load_market",
     "market_from_dict",
+    "simulate_rolling",
 ]

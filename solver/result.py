@@ -245,3 +245,99 @@ class CapCheck:
     value: float
     cap: float
     reason: str
+
+
+@dataclass(frozen=True)
+class RollingResult:
+    """A receding-horizon (rolling) operation over S steps with a window of W intervals.
+
+    Step s clears the market over the intervals s..s+W−1 from the carried state and commits
+    its first interval.  Prices follow the sign convention of the module docstring:
+    ``prices[s]`` is the committed λ_s ≥ 0 (currency/kWh in the community microgrid), the
+    first price of step s's clearing, ``window_prices[s]`` (W,) that clearing's whole λ*.
+
+    ``inputs[name]`` (S, m): the committed u_i(s); ``states[name]`` (S+1, d): x_i(0) and
+    the carried x_i(s+1) (x_i(1) of step s's clearing); ``demand``/``supply`` (S,): Σ_i h_i
+    and C at the committed interval.  Per step: ``status``, ``iterations``, ``kkt_residual``
+    (:attr:`KKTResiduals.max`), ``certificate_residual`` (the largest of the KKT residual, the
+    best-response and payoff gaps, the complementarity residual and the balance residual
+    relative to max_t C(t)) and ``certified`` (status optimal and certificate_residual ≤
+    ``certificate_tol``).
+    """
+
+    prices: FloatArray
+    window_prices: FloatArray
+    inputs: dict[str, FloatArray]
+    states: dict[str, FloatArray]
+    demand: FloatArray
+    supply: FloatArray
+    status: tuple[str, ...]
+    iterations: NDArray[np.int64]
+    kkt_residual: FloatArray
+    certificate_residual: FloatArray
+    certified: NDArray[np.bool_]
+    window: int
+    certificate_tol: float
+    engine: str
+    seconds: float
+    price_threshold: float | None = None
+
+    @property
+    def steps(self) -> int:
+        """S, the number of committed intervals."""
+        return int(self.prices.shape[0])
+
+    @property
+    def max_price(self) -> float:
+        return float(np.max(self.prices))
+
+    @property
+    def argmax_s(self) -> int:
+        return int(np.argmax(self.prices))
+
+    @property
+    def all_certified(self) -> bool:
+        return bool(np.all(self.certified))
+
+    @property
+    def worst_residual(self) -> float:
+        """The largest certificate residual over the steps."""
+        return float(np.max(self.certificate_residual))
+
+    @property
+    def above_threshold(self) -> int | None:
+        """How many committed prices exceed λ† (up to the solver's accuracy); None without a λ†."""
+        if self.price_threshold is None:
+            return None
+        return int(np.count_nonzero(self.prices > self.price_threshold * (1.0 + 1e-4) + 1e-9))
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "prices": self.prices.tolist(),
+            "max_price": self.max_price,
+            "argmax_s": self.argmax_s,
+            "price_threshold": self.price_threshold,
+            "above_threshold": self.above_threshold,
+            "steps": self.steps,
+            "window": self.window,
+            "demand": self.demand.tolist(),
+            "supply": self.supply.tolist(),
+            "window_prices": self.window_prices.tolist(),
+            "agents": {
+                name: {"u": self.inputs[name].tolist(), "x": self.states[name].tolist()} for name in self.inputs
+            },
+            "solver": {
+                "engine": self.engine,
+                "status": list(self.status),
+                "iterations": self.iterations.tolist(),
+                "kkt_residual": self.kkt_residual.tolist(),
+                "seconds": self.seconds,
+            },
+            "certificate": {
+                "tol": self.certificate_tol,
+                "residual": self.certificate_residual.tolist(),
+                "certified": [bool(c) for c in self.certified],
+                "all_certified": self.all_certified,
+                "worst_residual": self.worst_residual,
+            },
+        }
