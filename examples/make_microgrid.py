@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 
 from solver.lq import steady_input
-from solver.microgrid import building_from_dict
+from solver.microgrid import building_from_dict, diurnal_ambient, pv_bell
 
 N = 24
 N_BUILDINGS = 20
@@ -39,11 +39,11 @@ def main() -> None:
     rng = np.random.default_rng(2024)
     hour = np.arange(N)
     # a heatwave day: 24 °C at 03:00, 36 °C at 15:00
-    ambient = np.round(30.0 + 6.0 * np.cos(2.0 * np.pi * (hour - 15) / 24), 2)
+    ambient = np.round(diurnal_ambient(hour.astype(float), mean_c=30.0, swing_c=6.0), 2)
     buildings: list[dict[str, Any]] = []
     for _ in range(N_BUILDINGS):
         kwp = rng.uniform(3.0, 6.0)  # rooftop PV peak power
-        pv = 0.8 * kwp * np.clip(np.sin(np.pi * (hour + 0.5 - 6.0) / 13.0), 0.0, None)  # 06:00-19:00
+        pv = 0.8 * kwp * pv_bell(hour.astype(float))  # 06:00-19:00
         base = rng.uniform(0.3, 0.8)  # the building's own non-cooling load, kWh per hour
         buildings.append(
             {

@@ -10,7 +10,7 @@ Prices: ``ClearingResult.prices[t]`` is λ*_t ≥ 0, the multiplier of the balan
 
 from .clearing import ENGINES, clear
 from .errors import InfeasibleError, InvalidMarketError, NumericalError, SolverError
-from .microgrid import building_agent, building_from_dict
+from .microgrid import SyntheticDays, building_agent, building_from_dict, synthetic_days
 from .model import Agent, Market
 from .result import (
     AgentOutcome,
@@ -44,6 +44,7 @@ __all__ = [
     "ShapingResult",
     "SolverError",
     "SolverInfo",
+    "SyntheticDays",
     "best_response",
     "building_agent",
     "building_from_dict",
@@ -54,4 +55,5 @@ __all__ = [
     "load_market",
     "market_from_dict",
     "simulate_rolling",
+    "synthetic_days",
 ]

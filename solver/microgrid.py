@@ -24,10 +24,16 @@ x̄ = setpoint, and the steady-state input holding it is ū(t) = (θ_amb(t) − 
 currency/kWh²) and the resource use h(u) = H u² (H = 1 by default: the paper's quadratic
 resource model, numerically h = u²).  ``pv_excess`` is a_i(t), the rooftop PV energy left
 after the building's own base load (kWh per interval); prices are then in currency/kWh.
+
+:func:`synthetic_days` generates D days of PV excess and ambient temperature (seeded) for a
+receding-horizon run (:func:`solver.simulate_rolling`): the PV bell and the heatwave's diurnal
+cycle of ``examples/make_microgrid.py`` (:func:`pv_bell`, :func:`diurnal_ambient`), scaled by a
+day's clearness and shifted by a drifting daily mean.
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -196,4 +202,103 @@ def building_from_dict(name: str, data: Any, *, horizon: int | None = None) -> A
         initial=data.get("initial_c"),
         interval_minutes=data.get("interval_minutes", 60.0),
         horizon=horizon,
+    )
+
+
+def pv_bell(hours: FloatArray, *, interval_hours: float = 1.0) -> FloatArray:
+    """Clear-sky PV shape s ∈ [0, 1] of intervals starting at clock hours ``hours`` (0–24).
+
+    s = max(0, sin(π (h + Δt/2 − 6) / 13)), evaluated at the interval's midpoint: production
+    from 06:00 to 19:00, peak at 12:30 (the shape of ``examples/make_microgrid.py``).
+    """
+    return np.asarray(np.clip(np.sin(np.pi * (hours + 0.5 * interval_hours - 6.0) / 13.0), 0.0, None))
+
+
+def diurnal_ambient(hours: FloatArray, *, mean_c: float | FloatArray = 30.0, swing_c: float = 6.0) -> FloatArray:
+    """Ambient θ(h) = mean + swing · cos(2π (h − 15) / 24) (°C): coolest at 03:00, hottest at 15:00.
+
+    The defaults are the heatwave of ``examples/make_microgrid.py`` (24 °C to 36 °C);
+    ``mean_c`` may be one value per hour given (a drifting mean).
+    """
+    return np.asarray(mean_c + swing_c * np.cos(2.0 * np.pi * (hours - 15.0) / 24.0))
+
+
+@dataclass(frozen=True)
+class SyntheticDays:
+    """D days of synthetic weather at Δt = ``interval_minutes``, K = 1440/Δt intervals a day.
+
+    ``clearness`` κ_d (D,) the share of clear-sky PV on day d; ``day_factor`` (D·K,) κ_d at
+    every interval (interval t lies in day t // K); ``ambient_c`` (D·K,) θ(t) in °C;
+    ``pv_excess_kwh`` (n_b, D·K) a_i(t) = ā_i κ_d s(t) in kWh per interval, ā_i the
+    building's clear-day peak.
+    """
+
+    interval_minutes: float
+    clearness: FloatArray
+    day_factor: FloatArray
+    ambient_c: FloatArray
+    pv_excess_kwh: FloatArray
+
+    @property
+    def intervals_per_day(self) -> int:
+        return round(1440.0 / self.interval_minutes)
+
+
+def synthetic_days(
+    days: int,
+    *,
+    pv_peak_kwh: Any,
+    interval_minutes: float = 60.0,
+    start_hour: float = 0.0,
+    mean_c: float = 30.0,
+    swing_c: float = 6.0,
+    drift_c: float = 1.0,
+    min_clearness: float = 0.4,
+    seed: int = 2024,
+) -> SyntheticDays:
+    """D = ``days`` days of PV excess and ambient temperature, deterministic for a ``seed``.
+
+    Interval t (t = 0..D·K−1) starts at clock hour h(t) = (``start_hour`` + t Δt) mod 24.
+
+    * PV: a_i(t) = ā_i κ_d s(h(t)) with ā_i = ``pv_peak_kwh[i]`` (kWh per interval on a clear
+      day), s the bell of :func:`pv_bell` and the day's clearness κ_d ~ U(``min_clearness``, 1)
+      (day-to-day cloud variation), d = t // K.
+    * Ambient: θ(t) = :func:`diurnal_ambient` with swing ``swing_c`` around a daily mean that
+      drifts as a random walk, m_0 = ``mean_c``, m_{d+1} = m_d + N(0, ``drift_c``²), interpolated
+      linearly between the middles of the days (no jump at midnight).
+
+    With ``drift_c = 0`` and every κ_d = 1 (``min_clearness = 1``) each day repeats day 0,
+    which for ``start_hour = 0`` is the day of ``examples/make_microgrid.py`` (before its base load).
+    """
+    if isinstance(days, bool) or not isinstance(days, (int, np.integer)) or days < 1:
+        raise InvalidMarketError(f"days must be a positive integer, got {days!r}", field="days", rule="range")
+    minutes = float(as_array(interval_minutes, agent=None, name="interval_minutes", ndim=0))
+    per_day = 1440.0 / minutes if minutes > 0.0 else 0.0
+    if per_day < 1.0 or abs(per_day - round(per_day)) > 1e-9:
+        raise InvalidMarketError(
+            f"interval_minutes must divide a day (1440 minutes), got {minutes:g}",
+            field="interval_minutes",
+            rule="range",
+        )
+    peaks = np.atleast_1d(as_array(pv_peak_kwh, agent=None, name="pv_peak_kwh", ndim=int(np.ndim(pv_peak_kwh))))
+    if peaks.ndim != 1 or np.any(peaks < 0.0):
+        raise InvalidMarketError("pv_peak_kwh must be one number ≥ 0 per building", field="pv_peak_kwh", rule="range")
+    if not 0.0 < min_clearness <= 1.0:
+        raise InvalidMarketError(
+            f"min_clearness must lie in (0, 1], got {min_clearness!r}", field="min_clearness", rule="range"
+        )
+    D, K, dt = int(days), round(per_day), minutes / 60.0
+    rng = np.random.default_rng(seed)
+    clearness = rng.uniform(min_clearness, 1.0, D)
+    means = mean_c + np.concatenate([[0.0], np.cumsum(rng.normal(0.0, drift_c, D - 1))])
+    elapsed = np.arange(D * K) * dt  # hours since the start
+    hours = np.mod(start_hour + elapsed, 24.0)
+    mean_t = np.interp(elapsed, 24.0 * (np.arange(D) + 0.5), means)
+    day_factor = np.repeat(clearness, K)
+    return SyntheticDays(
+        interval_minutes=minutes,
+        clearness=clearness,
+        day_factor=day_factor,
+        ambient_c=diurnal_ambient(hours, mean_c=mean_t, swing_c=swing_c),
+        pv_excess_kwh=peaks[:, None] * (day_factor * pv_bell(hours, interval_hours=dt))[None, :],
     )

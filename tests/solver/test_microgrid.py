@@ -13,7 +13,7 @@ import pytest
 import solver
 from solver.infinite import clear_infinite
 from solver.lq import steady_input
-from solver.microgrid import building_agent, building_from_dict, thermal_model
+from solver.microgrid import building_agent, building_from_dict, pv_bell, thermal_model
 
 EXAMPLE = Path(__file__).resolve().parents[2] / "examples" / "microgrid.json"
 
@@ -173,3 +173,47 @@ def test_microgrid_infinite_horizon_constant_weather() -> None:
     assert r.infinite["zero_after"] >= 0  # cooling down from 27 °C costs something
     for a in r.agents:
         assert abs(a.states[-1, 0] - 24.0) < 0.05
+
+
+def test_synthetic_days_is_seeded_and_repeats_the_example_day_without_variation() -> None:
+    data = json.loads(EXAMPLE.read_text())
+    day = np.array(data["agents"][0]["building"]["ambient_c"])
+    w = solver.synthetic_days(3, pv_peak_kwh=[1.0, 2.0], drift_c=0.0, min_clearness=1.0)
+    assert w.ambient_c.shape == (72,) and w.pv_excess_kwh.shape == (2, 72) and w.intervals_per_day == 24
+    np.testing.assert_allclose(np.round(w.ambient_c, 2), np.tile(day, 3), rtol=0, atol=1e-12)
+    np.testing.assert_allclose(w.pv_excess_kwh[1], 2.0 * w.pv_excess_kwh[0], rtol=1e-15)
+    np.testing.assert_array_equal(w.pv_excess_kwh[:, :24], w.pv_excess_kwh[:, 24:48])
+    again = solver.synthetic_days(3, pv_peak_kwh=[1.0, 2.0])
+    other = solver.synthetic_days(3, pv_peak_kwh=[1.0, 2.0], seed=7)
+    assert np.array_equal(again.ambient_c, solver.synthetic_days(3, pv_peak_kwh=[1.0, 2.0]).ambient_c)
+    assert not np.array_equal(again.ambient_c, other.ambient_c)
+
+
+def test_synthetic_days_pv_is_a_clouded_bell_and_the_ambient_drifts() -> None:
+    w = solver.synthetic_days(7, pv_peak_kwh=[3.0], interval_minutes=30, min_clearness=0.4, seed=1)
+    K = w.intervals_per_day
+    assert K == 48 and w.ambient_c.shape == (7 * K,)
+    pv = w.pv_excess_kwh[0].reshape(7, K)
+    assert np.all(pv >= 0.0) and np.all(pv[:, :12] == 0.0) and np.all(pv[:, 38:] == 0.0)  # night: 00-06, 19-24
+    np.testing.assert_allclose(pv.max(axis=1), 3.0 * w.clearness * pv_bell(np.array([12.0]), interval_hours=0.5))
+    assert np.all((w.clearness >= 0.4) & (w.clearness <= 1.0)) and np.ptp(w.clearness) > 0.1
+    daily = w.ambient_c.reshape(7, K)
+    swing = (daily.max(axis=1) - daily.min(axis=1)) / 2
+    assert np.all(np.abs(swing - 6.0) < 1.0)  # the diurnal cycle, give or take the drift within a day
+    assert np.ptp(daily.mean(axis=1)) > 0.3  # the daily mean moves
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "field"),
+    [
+        ({"days": 0}, "days"),
+        ({"days": 2, "interval_minutes": 7}, "interval_minutes"),
+        ({"days": 2, "pv_peak_kwh": [-1.0]}, "pv_peak_kwh"),
+        ({"days": 2, "min_clearness": 0.0}, "min_clearness"),
+    ],
+)
+def test_synthetic_days_bad_input_names_the_field(kwargs: dict[str, Any], field: str) -> None:
+    kwargs = {"pv_peak_kwh": [1.0], **kwargs}
+    with pytest.raises(solver.InvalidMarketError) as info:
+        solver.synthetic_days(**kwargs)
+    assert info.value.field == field
