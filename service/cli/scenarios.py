@@ -59,8 +59,8 @@ def _load(path: str, args: argparse.Namespace) -> solver.Market:
     market = solver.load_market(path)
     if getattr(args, "q", None) is not None:
         market = market.with_uniform_q(args.q)
-    if getattr(args, "price_threshold", None) is not None:
-        market = market.with_price_threshold(args.price_threshold)
+    if getattr(args, "price_cap", None) is not None:
+        market = market.with_price_threshold(args.price_cap)
     return market
 
 

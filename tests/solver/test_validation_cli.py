@@ -164,3 +164,10 @@ def test_cli_shape_bisection_json() -> None:
     out = json.loads(proc.stdout)
     assert out["delta_max"] == pytest.approx(0.024, abs=1e-4)
     assert len(out["trace"]) == 20 and out["lambda_bar"] <= 20.0
+
+
+def test_cli_clear_price_cap_overrides_the_threshold() -> None:
+    proc = run_cli("clear", str(EXAMPLES / "paper_finite.json"), "--price-cap", "5", "--json")
+    assert proc.returncode == 0, proc.stderr
+    out = json.loads(proc.stdout)
+    assert out["price_threshold"] == 5.0 and out["within_threshold"] is False
