@@ -4,6 +4,7 @@ Research commands work on scenario files and need only the solver::
 
     microclear clear FILE [--json] [--engine cvxpy]
     microclear shape FILE --method bisection|theorem2|theorem3 [--json]
+    microclear simulate FILE [--days N] [--window W] [--json] [--csv PATH] [--plot PATH]
 
 Exit codes: 0 success, 2 bad input (one line on stderr naming the problem), 3 the solver
 could not produce an optimal, accurate result.
@@ -19,6 +20,8 @@ import sys
 from collections.abc import Callable, Sequence
 from datetime import datetime, timedelta
 from typing import Any
+
+import numpy as np
 
 import solver
 
@@ -213,6 +216,130 @@ def cmd_shape(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def _simulation_inputs(path: str, market: solver.Market, length: int, seed: int) -> dict[str, Any]:
+    """Synthetic series of ``length`` intervals for every agent of a one-day scenario.
+
+    Buildings: PV excess and ambient from :func:`solver.synthetic_days` (each building's clear-day
+    peak is the largest value of its ``pv_excess_kwh``; the diurnal cycle spans the scenario's
+    ambient range; the clock starts at the scenario's ``start``).  Other agents: their ``supply``
+    as a day profile, repeated and scaled by the same day's clearness κ_d (a cloudy day scales
+    the whole community's supply, which keeps C(t) > 0 where the scenario's day has it), and
+    their per-interval ``offset`` repeated.
+    """
+    with open(path, encoding="utf-8") as fh:
+        data = json.load(fh)
+    minutes = data.get("interval_minutes", 60)
+    if isinstance(minutes, bool) or not isinstance(minutes, int) or minutes < 1 or 1440 % minutes:
+        raise solver.InvalidMarketError(
+            f"interval_minutes must be a whole number of minutes dividing a day (1440), got {minutes!r}",
+            field="interval_minutes",
+            rule="range",
+        )
+    per_day = 1440 // minutes
+    if market.horizon != per_day:
+        raise solver.InvalidMarketError(
+            f"simulate repeats the scenario's day: horizon must be one day, 1440 / interval_minutes = "
+            f"{per_day} intervals, got {market.horizon if market.horizon is not None else 'infinite'}",
+            field="horizon",
+            rule="length",
+        )
+    buildings = {a["name"]: a["building"] for a in data["agents"] if "building" in a}
+    ambient_c = [v for b in buildings.values() for v in _as_list(b["ambient_c"])]
+    lo, hi = (min(ambient_c), max(ambient_c)) if ambient_c else (24.0, 36.0)
+    start = _interval_times(path, 1)
+    days = math.ceil(length / per_day)
+    weather = solver.synthetic_days(
+        days,
+        pv_peak_kwh=[max(_as_list(b.get("pv_excess_kwh", 0.0))) for b in buildings.values()],
+        interval_minutes=minutes,
+        start_hour=start[0].hour + start[0].minute / 60 if start else 0.0,
+        mean_c=(lo + hi) / 2,
+        swing_c=(hi - lo) / 2,
+        seed=seed,
+    )
+    row = {name: j for j, name in enumerate(buildings)}
+    supply: dict[str, Any] = {}
+    ambient: dict[str, Any] = {}
+    offset: dict[str, Any] = {}
+    for a in market.agents:
+        if a.name in row:
+            supply[a.name] = weather.pv_excess_kwh[row[a.name], :length]
+            ambient[a.name] = weather.ambient_c[:length]
+            continue
+        supply[a.name] = (np.tile(a.supply, days) * weather.day_factor)[:length]
+        if a.offset is not None and a.offset.ndim == 2:
+            offset[a.name] = np.tile(a.offset, (days, 1))[:length]
+    return {"supply": supply, "ambient": ambient, "offset": offset}
+
+
+def _as_list(value: Any) -> list[float]:
+    return [float(v) for v in value] if isinstance(value, list) else [float(value)]
+
+
+def cmd_simulate(args: argparse.Namespace) -> int:
+    market = _load(args.file, args)
+    fmt = _plot_format(args.plot) if args.plot else None
+    if market.horizon is None:
+        raise solver.InvalidMarketError(
+            "simulate needs a finite-horizon scenario (one day of intervals)", field="horizon", rule="range"
+        )
+    window = args.window or market.horizon
+    steps = args.days * market.horizon
+    series = _simulation_inputs(args.file, market, steps + window - 1, args.seed)
+    times = _interval_times(args.file, steps)
+    result = solver.simulate_rolling(market, window=window, steps=steps, engine=args.engine, **series)
+    if args.json:
+        out = result.to_dict()
+        out.update({"days": args.days, "seed": args.seed})
+        if times:
+            out["times"] = [t.isoformat() for t in times]
+        print(json.dumps(out, allow_nan=False))
+    else:
+        _print_rolling(result, times)
+    if args.csv:
+        with open(args.csv, "w", encoding="utf-8", newline="") as fh:
+            w = csv.writer(fh)
+            w.writerow(["t", *(["start"] if times else []), "price_per_kwh", "demand_kwh", "supply_kwh", "certified"])
+            for t in range(result.steps):
+                when = [times[t].isoformat()] if times else []
+                p, dmd, sup = (float(v[t]) for v in (result.prices, result.demand, result.supply))
+                w.writerow([t, *when, repr(p), repr(dmd), repr(sup), int(bool(result.certified[t]))])
+    if args.plot and fmt:
+        import service.domain.charts as plots
+
+        fig = plots.price_figure(
+            result.prices,
+            price_threshold=result.price_threshold,
+            times=times,
+            title=f"Rolling operation: committed price λ_s (window {result.window})",
+        )
+        with open(args.plot, "wb") as fh:
+            fh.write(plots.render(fig, fmt))
+    return EXIT_OK
+
+
+def _print_rolling(result: solver.RollingResult, times: list[datetime] | None) -> None:
+    time_head = f" {'time':<25}" if times else ""
+    print(f"{'interval':>8}{time_head} {'price':>14} {'demand':>12} {'supply':>12}  certified")
+    for t in range(result.steps):
+        when = f" {times[t].isoformat(timespec='minutes'):<25}" if times else ""
+        print(
+            f"{t:>8}{when} {result.prices[t]:>14.6f} {result.demand[t]:>12.6f} {result.supply[t]:>12.6f}  "
+            f"{'yes' if result.certified[t] else 'NO'}"
+        )
+    cap = ""
+    if result.price_threshold is not None:
+        above = result.above_threshold
+        cap = f" (λ† = {result.price_threshold:g}, {f'above on {above} intervals' if above else 'within'})"
+    when = f", {times[result.argmax_s].isoformat(timespec='minutes')}" if times else ""
+    optimal = sum(st == "optimal" for st in result.status)
+    print(
+        f"max price {result.max_price:.6g} at t = {result.argmax_s}{when}{cap}; {result.steps} steps of window "
+        f"{result.window}, {optimal} optimal, {int(np.count_nonzero(result.certified))} certified; worst "
+        f"certificate residual {result.worst_residual:.2e}; {result.engine} {result.seconds:.2f} s"
+    )
+
+
 Command = Callable[[argparse.Namespace], int]
 
 
@@ -250,6 +377,18 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--plot", metavar="FILE", help="plot λ̄*(δ) against δ with δ_max marked (.png or .svg)")
     p.set_defaults(func=cmd_shape)
+
+    p = sub.add_parser("simulate", help="operate the scenario for days: a rolling (receding-horizon) clearing")
+    p.add_argument("file", help="scenario JSON file (one day: the agents' day profiles)")
+    p.add_argument("--days", type=_positive_int, default=7, help="days to operate (synthetic PV and ambient)")
+    p.add_argument("--window", type=_positive_int, default=None, help="window W in intervals (default: horizon)")
+    p.add_argument("--seed", type=int, default=2024, help="seed of the synthetic days")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument("--engine", choices=solver.ENGINES, default=None, help="clearing engine")
+    p.add_argument("--price-cap", type=_positive_float, help="override λ†")
+    p.add_argument("--csv", metavar="FILE", help="write the committed prices per interval to FILE as CSV")
+    p.add_argument("--plot", metavar="FILE", help="write the committed price plot to FILE (.png or .svg)")
+    p.set_defaults(func=cmd_simulate)
 
     for register in _EXTRA_COMMANDS:
         register(sub)
