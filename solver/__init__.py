@@ -10,7 +10,7 @@ Prices: ``ClearingResult.prices[t]`` is λ*_t ≥ 0, the multiplier of the balan
 
 from .clearing import ENGINES, clear
 from .errors import InfeasibleError, InvalidMarketError, NumericalError, SolverError
-from .microgrid import building_agent, building_from_dict
+from .microgrid import SyntheticDays, building_agent, building_from_dict, synthetic_days
 from .model import Agent, Market
 from .result import (
     AgentOutcome,
@@ -18,10 +18,12 @@ from .result import (
     ClearingResult,
     EquilibriumCheck,
     KKTResiduals,
+    RollingResult,
     ShapingResult,
     SolverInfo,
 )
 from .riccati import best_response
+from .rolling import simulate_rolling
 from .scenario import load_market, market_from_dict
 from .shaping import METHODS, check_cap, corner_check, delta_max
 
@@ -38,9 +40,11 @@ __all__ = [
     "KKTResiduals",
     "Market",
     "NumericalError",
+    "RollingResult",
     "ShapingResult",
     "SolverError",
     "SolverInfo",
+    "SyntheticDays",
     "best_response",
     "building_agent",
     "building_from_dict",
@@ -50,4 +54,6 @@ __all__ = [
     "delta_max",
     "load_market",
     "market_from_dict",
+    "simulate_rolling",
+    "synthetic_days",
 ]
