@@ -99,12 +99,14 @@ def problem_from_solver_error(exc: solver.SolverError, *, context: str | None = 
 
 
 class ForecastUsed(_Frozen):
-    """The forecast version a job uses: a_i(t), kWh per interval."""
+    """The PV excess a job uses, a_i(t) in kWh per interval of its window, and where it came from:
+    ``id``/``version``/``created_at`` of the newest upload that contributed, ``uploads`` all of them."""
 
     id: int
     version: int
     supply_kwh: list[float]
-    created_at: str = Field(description="ISO 8601, UTC")
+    created_at: str = Field(description="when the newest contributing upload was recorded, ISO 8601, UTC")
+    uploads: list[int] = Field(default_factory=list, description="versions of every upload that contributed")
 
 
 class Tracking(_Frozen):
@@ -134,6 +136,14 @@ class AgentInput(Dynamics):
     forecast: ForecastUsed | None = Field(description="the latest forecast version, None when there is none")
     building: dict[str, Any] | None = Field(default=None, description="the physical description, building agents")
     tracking: Tracking | None = None
+    x0_source: Literal["measurement", "previous_run", "registration"] = Field(
+        default="registration",
+        description="where x(0) came from: a measurement at or before the window's start, the state the "
+        "previous run predicted for it, or the registration",
+    )
+    x0_from: str | None = Field(
+        default=None, description="the measurement's time (ISO 8601) or the previous run's id, per x0_source"
+    )
 
     @property
     def q_norm(self) -> float:
@@ -164,10 +174,12 @@ class CommunityInput(_Frozen):
 
     id: int
     name: str
-    horizon: int = Field(description="N, the number of intervals")
+    horizon: int = Field(description="N, the number of intervals of the window")
     price_threshold: float = Field(description="λ†, currency/kWh")
     interval_minutes: int
-    start: str = Field(description="start of interval 0, ISO 8601 UTC")
+    start: str = Field(description="start of the window's interval 0, ISO 8601 UTC")
+    currency: str = Field(default="EUR", description="ISO 4217 code")
+    timezone: str = Field(default="UTC", description="IANA time zone")
 
 
 class JobInputs(_Frozen):
@@ -175,6 +187,10 @@ class JobInputs(_Frozen):
 
     community: CommunityInput
     agents: list[AgentInput]
+    as_of: str | None = Field(
+        default=None,
+        description="the inputs as recorded at this time (ISO 8601 UTC): uploads and states after it are not used",
+    )
 
     def fingerprint(self) -> str:
         """SHA-256 of what δ_max depends on: N, λ†, and each agent's A, B, H, R, x(0),
@@ -208,7 +224,7 @@ class JobInputs(_Frozen):
         )
 
     def require_solvable(self) -> None:
-        """409 without agents or with an agent lacking a forecast; 422 for a market rule (e.g. C(t) ≤ 0)."""
+        """409 without agents; 422 with an agent lacking a forecast or for a market rule (e.g. C(t) ≤ 0)."""
         cid = self.community.id
         if not self.agents:
             raise ProblemError(409, "no-agents", f"community {cid} has no agents; register agents first")
@@ -217,7 +233,7 @@ class JobInputs(_Frozen):
             names = ", ".join(f"'{a.name}' (id {a.id})" for a in missing)
             verb = "agent {} has" if len(missing) == 1 else "agents {} have"
             raise ProblemError(
-                409,
+                422,
                 "missing-forecast",
                 f"{verb.format(names)} no forecast; PUT /communities/{cid}/agents/{{id}}/forecast first",
                 agents=[{"id": a.id, "name": a.name} for a in missing],

@@ -14,13 +14,15 @@ from typing import Any
 PROBLEM_BASE = "https://microclear.dev/problems/"
 MEDIA_TYPE = "application/problem+json"
 
-#: slug → title.  The slugs are part of the API: never rename one.
+#: slug → title.  The slugs are part of the API: a rename is a breaking change, listed in CHANGELOG.md.
 TYPES: dict[str, str] = {
     "validation": "Request validation failed",
     "malformed-json": "Malformed JSON body",
     "invalid-market": "The market violates a modelling rule",
     "shaping-cap-exceeded": "Preference exceeds the shaping cap δ_max",
-    "missing-forecast": "An agent has no forecast",
+    "missing-forecast": "The window lacks an agent's forecast data",
+    "off-grid": "A timestamp is not on the community's time grid",
+    "malformed-csv": "Malformed CSV body",
     "no-agents": "The community has no agents",
     "conflict": "Conflict with the current state",
     "infeasible": "The market has no solution",

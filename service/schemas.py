@@ -14,6 +14,7 @@ from zoneinfo import ZoneInfo, ZoneInfoNotFoundError
 
 from pydantic import AfterValidator, AwareDatetime, BaseModel, BeforeValidator, ConfigDict, Field, model_validator
 
+import service.domain.timegrid as timegrid
 from service.bridge import AgentResult, ShapingOutcome
 from service.enums import JobKind, JobStatus, ShapingMethod
 
@@ -53,22 +54,99 @@ class _Request(BaseModel):
 # --- communities -----------------------------------------------------------------------
 
 
+def _resolution(value: str) -> str:
+    return timegrid.format_resolution(timegrid.parse_resolution(value))
+
+
+def _currency(value: str) -> str:
+    return timegrid.check_currency(value)
+
+
+Resolution = Annotated[
+    str,
+    Field(description="ISO 8601 duration of one interval that divides a day: PT15M, PT30M, PT1H, …"),
+    AfterValidator(_resolution),
+]
+Currency = Annotated[str, Field(description="ISO 4217 code, e.g. EUR, AUD, USD"), AfterValidator(_currency)]
+Timestamp = Annotated[AwareDatetime, BeforeValidator(_iso_text)]
+
+
 class CommunityCreate(_Request):
-    """One microgrid market: ``horizon`` intervals of ``interval_minutes`` from ``start`` (UTC)."""
+    """One microgrid market on a time grid: intervals of ``resolution`` from ``start`` (the grid's
+    origin), a default window of ``horizon`` intervals, threshold λ† in ``currency``/kWh."""
 
     name: Name
-    horizon: Annotated[int, Field(strict=True, ge=1, le=10_000)] = Field(description="N, the number of intervals")
-    price_threshold: PositiveFloat = Field(description="λ†, the affordability threshold, currency/kWh")
-    interval_minutes: Annotated[int, Field(strict=True, ge=1, le=24 * 60)] = Field(
-        default=60, description="length of one interval, minutes"
+    horizon: Annotated[int, Field(strict=True, ge=1, le=10_000)] = Field(
+        description="N, the default window: the number of intervals a clearing covers"
     )
-    start: Annotated[AwareDatetime, BeforeValidator(_iso_text)] | None = Field(
-        default=None, description="ISO 8601 with offset; default: the current hour"
+    price_threshold: PositiveFloat = Field(description="λ†, the affordability threshold, currency/kWh")
+    resolution: Resolution | None = Field(default=None, description="interval length (default PT1H)")
+    interval_minutes: Annotated[int, Field(strict=True, ge=1, le=24 * 60)] | None = Field(
+        default=None, description="the interval length in minutes: an alias of resolution (give one of the two)"
+    )
+    start: Timestamp | None = Field(
+        default=None,
+        description="the grid's origin and the default window's start, ISO 8601 with offset; default: the current hour",
     )
     timezone: TimeZoneName = Field(
         default="UTC",
-        description="IANA time zone of the community (e.g. Australia/Sydney): plots and the dashboard show local time",
+        description="IANA time zone of the community (e.g. Australia/Sydney): its local days, plots and dashboard",
     )
+    currency: Currency = Field(default="EUR", description="ISO 4217 code of the community's money")
+
+    @model_validator(mode="after")
+    def _one_resolution(self) -> CommunityCreate:
+        if self.resolution is not None and self.interval_minutes is not None:
+            minutes = timegrid.parse_resolution(self.resolution).total_seconds() / 60
+            if minutes != self.interval_minutes:
+                raise ValueError(
+                    f"resolution {self.resolution} and interval_minutes {self.interval_minutes} disagree; give one"
+                )
+        if self.interval_minutes is not None:
+            timegrid.parse_resolution(f"PT{self.interval_minutes}M")  # it must divide a day
+        return self
+
+    @property
+    def minutes(self) -> int:
+        """The interval length in minutes."""
+        if self.resolution is not None:
+            return int(timegrid.parse_resolution(self.resolution).total_seconds() // 60)
+        return self.interval_minutes or 60
+
+
+class CommunityUpdate(_Request):
+    """A change of a community's settings: applies to the next clearing and is kept in its history.
+
+    A new λ† makes a shaping cap computed under the old one stale (recomputed before the next
+    clearing)."""
+
+    name: Name | None = None
+    price_threshold: PositiveFloat | None = Field(default=None, description="λ†, currency/kWh")
+    horizon: Annotated[int, Field(strict=True, ge=1, le=10_000)] | None = Field(
+        default=None, description="the default window, intervals"
+    )
+    timezone: TimeZoneName | None = None
+
+    @model_validator(mode="after")
+    def _no_nulls(self) -> CommunityUpdate:
+        for name in self.model_fields_set:
+            if getattr(self, name) is None:
+                raise ValueError(f"{name} may not be null")
+        if not self.model_fields_set:
+            raise ValueError("nothing to update")
+        return self
+
+
+class CommunityChangeRead(BaseModel):
+    """One change of a community's settings."""
+
+    model_config = ConfigDict(from_attributes=True)
+
+    field: str = Field(description="the setting changed (price_threshold, horizon, name, timezone)")
+    old_value: Any = Field(description="its value before (λ† in currency/kWh, horizon in intervals)")
+    new_value: Any = Field(description="its value after (λ† in currency/kWh, horizon in intervals)")
+    changed_by: str
+    changed_at: datetime
 
 
 class ShapingCapRead(BaseModel):
@@ -88,8 +166,10 @@ class CommunityRead(BaseModel):
     horizon: int = Field(description="N, the number of intervals")
     price_threshold: float = Field(description="λ†, the affordability threshold, currency/kWh")
     interval_minutes: int = Field(description="length of one interval, minutes")
-    start: datetime = Field(description="start of interval 0, UTC")
-    timezone: str = Field(description="IANA time zone the plots and the dashboard show local time in")
+    resolution: str = Field(description="length of one interval, ISO 8601 duration")
+    start: datetime = Field(description="the grid's origin and the default window's start, UTC")
+    timezone: str = Field(description="IANA time zone of the community's local days, plots and dashboard")
+    currency: str = Field(description="ISO 4217 code of the community's money")
     created_at: datetime
     agent_count: int
     shaping_cap: ShapingCapRead | None = Field(description="the shaping cap δ_max, once the admin computed one")
@@ -222,33 +302,124 @@ class AgentCreated(AgentRead):
 # --- forecasts -------------------------------------------------------------------------
 
 
+EnergyUnit = Literal["kWh", "Wh", "kW", "W"]
+
+
 class ForecastPut(_Request):
-    """A new forecast version of the agent's PV excess."""
+    """A new forecast of the agent's PV excess a_i(t): a time series, or (the short form) N values
+    from the community's start.
 
-    supply_kwh: Vector = Field(description="PV excess a_i(t), kWh, one value per interval")
+    Series: ``{"start": "2026-10-25T00:00:00+02:00", "resolution": "PT15M", "values": [...],
+    "unit": "kWh"}`` — ``start`` on the community's grid, ``resolution`` the community's; energy
+    per interval in kWh or Wh, or average power in kW or W (converted with the resolution).
+    Uploads may overlap and extend each other: for each interval the latest one recorded wins.
+    """
+
+    supply_kwh: Vector | None = Field(
+        default=None, description="the short form: N values, kWh per interval, from the community's start"
+    )
+    start: Timestamp | None = Field(default=None, description="the first interval's start, ISO 8601 with offset")
+    resolution: Resolution | None = Field(default=None, description="the series' interval (the community's)")
+    values: Vector | None = Field(default=None, description="one value per interval, in unit")
+    unit: EnergyUnit = Field(default="kWh", description="kWh or Wh per interval, or kW or W average power")
+
+    @model_validator(mode="after")
+    def _one_form(self) -> ForecastPut:
+        if (self.supply_kwh is None) == (self.values is None):
+            raise ValueError("give either values (with start) or supply_kwh (N values from the community's start)")
+        if self.values is not None and self.start is None:
+            raise ValueError("a series needs its start (ISO 8601 with offset)")
+        if self.supply_kwh is not None and (self.start is not None or self.unit != "kWh"):
+            raise ValueError("supply_kwh is in kWh from the community's start: use values with start and unit")
+        return self
 
 
-class ForecastRead(BaseModel):
-    """One forecast version (older versions are kept)."""
+class AmbientPut(_Request):
+    """A building's ambient-temperature forecast θ_amb(t) as a series (°C), like ``ForecastPut``."""
+
+    start: Timestamp = Field(description="the first interval's start, ISO 8601 with offset")
+    resolution: Resolution | None = Field(default=None, description="the series' interval (the community's)")
+    values: Vector = Field(description="θ_amb(t), °C, one per interval")
+    unit: Literal["°C", "degC"] = Field(default="°C", description="degrees Celsius")
+
+
+class SeriesRead(BaseModel):
+    """One uploaded series (older uploads are kept): where it sits on the grid and when it was recorded."""
+
+    agent_id: int
+    version: int = Field(description="1, 2, …: every upload of the agent adds one")
+    start: datetime = Field(description="start of its first interval, UTC")
+    end: datetime = Field(description="end of its last interval, UTC")
+    resolution: str = Field(description="ISO 8601 duration of one interval")
+    unit: str = Field(description="the unit it was uploaded in")
+    recorded_at: datetime = Field(description="when the service received it (its belief time)")
+
+
+class ForecastRead(SeriesRead):
+    """One PV forecast upload."""
+
+    supply_kwh: list[float] = Field(description="PV excess a_i(t), kWh per interval")
+
+
+class AmbientRead(SeriesRead):
+    """One ambient-temperature upload of a building."""
+
+    ambient_c: list[float] = Field(description="θ_amb(t), °C per interval")
+
+
+class StatePut(_Request):
+    """A measured state of the agent at a time: ``x`` (d values), or a building's ``indoor_c``."""
+
+    at: Timestamp = Field(description="when it was measured, ISO 8601 with offset")
+    x: Vector | None = Field(default=None, description="x_i, d values in the agent's state units")
+    indoor_c: FiniteFloat | None = Field(default=None, description="a building's indoor temperature, °C")
+
+    @model_validator(mode="after")
+    def _one_form(self) -> StatePut:
+        if (self.x is None) == (self.indoor_c is None):
+            raise ValueError("give exactly one of x (d values) or indoor_c (a building)")
+        return self
+
+
+class StateRead(BaseModel):
+    """A measured state: a clearing whose window starts at T uses the latest one at or before T."""
 
     model_config = ConfigDict(from_attributes=True)
 
     agent_id: int
-    version: int = Field(description="1, 2, …: every PUT adds one")
-    supply_kwh: list[float] = Field(description="PV excess a_i(t), kWh per interval")
-    created_at: datetime
+    at: datetime = Field(description="when it was measured, UTC")
+    x: list[float] = Field(description="x_i, d values (a building: indoor °C)")
+    recorded_at: datetime = Field(description="when the service received it")
 
 
 # --- clearing --------------------------------------------------------------------------
 
 
 class ClearRequest(_Request):
-    """Clear a community with every agent's latest forecast."""
+    """Clear a window of a community with the forecasts and states known now (or ``as_of``).
+
+    The window: ``start`` (on the community's grid; default its start) and ``intervals`` or
+    ``end`` (default the community's ``horizon``)."""
 
     community_id: StrictInt
     wait: Annotated[bool, Field(strict=True)] = Field(
         default=True, description="wait for the run (200), or answer 202 at once with its Location"
     )
+    start: Timestamp | None = Field(default=None, description="the window's first interval, ISO 8601 with offset")
+    intervals: Annotated[int, Field(strict=True, ge=1, le=10_000)] | None = Field(
+        default=None, description="the window's length in intervals (or give end)"
+    )
+    end: Timestamp | None = Field(default=None, description="the window's end (exclusive), on the grid")
+    as_of: Timestamp | None = Field(
+        default=None,
+        description="admin: clear with the data recorded at or before this time (rebuild a past clearing)",
+    )
+
+    @model_validator(mode="after")
+    def _one_length(self) -> ClearRequest:
+        if self.intervals is not None and self.end is not None:
+            raise ValueError("give intervals or end, not both")
+        return self
 
 
 class IntervalPrice(BaseModel):
@@ -256,6 +427,7 @@ class IntervalPrice(BaseModel):
 
     t: int = Field(description="interval index, 0 … N−1")
     start: datetime = Field(description="start of the interval, UTC")
+    end: datetime = Field(description="end of the interval, UTC")
     price: float = Field(description="λ*_t ≥ 0, currency/kWh")
     demand_kwh: float = Field(description="Σ_i h_i(u_i(t)), kWh")
     supply_kwh: float = Field(description="C(t) = Σ_i a_i(t), kWh")
@@ -270,6 +442,8 @@ class AgentSchedule(AgentResult):
     q_norm_submitted: float = Field(description="‖Q_i‖₂ as submitted (q for Q = q·I)")
     q_norm_solved: float = Field(description="‖Q_i‖₂ solved with: min(submitted, δ_max)")
     capped_by_shaping: bool = Field(description="q_norm_submitted was above the shaping cap δ_max")
+    x0_source: str = Field(description="where x(0) came from: measurement, previous_run or registration")
+    x0_from: str | None = Field(description="the measurement's time, or the previous run's id")
 
 
 class CappedAgent(BaseModel):
@@ -290,6 +464,15 @@ class ShapingCapApplied(BaseModel):
     capped_agents: list[CappedAgent] = Field(description="agents solved at the cap")
 
 
+class RunWindow(BaseModel):
+    """The window a run clears: ``interval_count`` intervals of ``resolution``, [start, end)."""
+
+    start: datetime = Field(description="start of the first interval, UTC")
+    end: datetime = Field(description="end of the last interval, UTC")
+    interval_count: int = Field(description="N, the number of intervals")
+    resolution: str = Field(description="ISO 8601 duration of one interval")
+
+
 class RunRead(BaseModel):
     """A clearing run: its status and, once succeeded, the prices and schedules (an agent sees its own)."""
 
@@ -302,6 +485,7 @@ class RunRead(BaseModel):
     started_at: datetime | None
     finished_at: datetime | None
     snapshot_hash: str | None = Field(description="SHA-256 of the exact inputs solved")
+    window: RunWindow | None = Field(default=None, description="the window cleared")
     prices: list[float] | None = Field(default=None, description="λ*_t, currency/kWh, one per interval")
     max_price: float | None = Field(default=None, description="max_t λ*_t, currency/kWh")
     argmax_t: int | None = Field(default=None, description="the interval of the highest price")

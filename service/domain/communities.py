@@ -7,13 +7,15 @@ only) and return response schemas.  The caller's unit of work commits.
 
 from __future__ import annotations
 
-from datetime import UTC, datetime
+from datetime import UTC, datetime, timedelta
 from typing import Any
 
 import numpy as np
 from sqlalchemy.orm import Session
 
 import service.bridge as bridge
+import service.domain.series as series
+import service.domain.timegrid as timegrid
 import service.store.repository as repo
 import solver
 from service.config import Settings
@@ -34,15 +36,21 @@ from service.schemas import (
     AgentCreated,
     AgentRead,
     AgentUpdate,
+    AmbientPut,
+    AmbientRead,
     BuildingSpec,
+    CommunityChangeRead,
     CommunityCreate,
     CommunityCreated,
     CommunityRead,
+    CommunityUpdate,
     ForecastPut,
     ForecastRead,
     ShapingCapRead,
+    StatePut,
+    StateRead,
 )
-from service.store.models import Agent, Community, Forecast
+from service.store.models import Agent, Community, Forecast, utcnow
 
 # --- the shaping cap and agents' fields ------------------------------------------------
 
@@ -105,8 +113,10 @@ def community_read(session: Session, c: Community) -> CommunityRead:
         horizon=c.horizon,
         price_threshold=c.price_threshold,
         interval_minutes=c.interval_minutes,
+        resolution=timegrid.format_resolution(timedelta(minutes=c.interval_minutes)),
         start=c.start_at,
         timezone=c.timezone,
+        currency=c.currency,
         created_at=c.created_at,
         agent_count=repo.count_agents(session, c.id),
         shaping_cap=cap,
@@ -139,13 +149,40 @@ def create_community(
             name=body.name,
             horizon=body.horizon,
             price_threshold=body.price_threshold,
-            interval_minutes=body.interval_minutes,
+            interval_minutes=body.minutes,
             start_at=start,
             timezone=body.timezone,
+            currency=body.currency,
             enrollment_key_hash=hash_token(key),
         ),
     )
     return CommunityCreated(**community_read(session, c).model_dump(), enrollment_key=key)
+
+
+def update_community(
+    session: Session, p: Principal, community_id: int, body: CommunityUpdate, *, limits: Settings | None = None
+) -> CommunityRead:
+    """Change λ†, the default window, the name or the time zone (admin); each change is kept in
+    the community's history and applies to the next clearing (a new λ† makes the cap stale)."""
+    require_admin(p)
+    c = community_or_404(session, community_id)
+    changes = body.model_dump(exclude_unset=True)
+    if "horizon" in changes and limits is not None and changes["horizon"] > limits.max_horizon:
+        raise limit_exceeded("max_horizon", changes["horizon"], limits.max_horizon, "horizon", field="horizon")
+    for field, new in changes.items():
+        old = getattr(c, field)
+        if old != new:
+            repo.add_change(session, c.id, field=field, old=old, new=new, by=p.label)
+            setattr(c, field, new)
+    repo.flush(session)
+    return community_read(session, c)
+
+
+def community_history(session: Session, p: Principal, community_id: int) -> list[CommunityChangeRead]:
+    """Every change of the community's settings, oldest first (admin)."""
+    require_admin(p)
+    community_or_404(session, community_id)
+    return [CommunityChangeRead.model_validate(ch) for ch in repo.list_changes(session, community_id)]
 
 
 def community_or_404(session: Session, community_id: int) -> Community:
@@ -172,7 +209,7 @@ def list_communities(session: Session, p: Principal) -> list[CommunityRead]:
 def agent_read(session: Session, a: Agent) -> AgentRead:
     """An agent as stored, in the solver's field names (as a job would freeze it)."""
     f = repo.latest_forecast(session, a.id)
-    frozen = agent_input(a, f)
+    frozen = agent_input(a)
     return AgentRead(
         **frozen.model_dump(include={"id", "name", "A", "B", "H", "R", "x0", "q", "Q"}),
         community_id=a.community_id,
@@ -198,6 +235,10 @@ def _register_building(session: Session, c: Community, body: AgentCreate) -> Age
     derived = bridge.derive_building(body.name, spec, horizon=c.horizon, interval_minutes=c.interval_minutes)
     pv = spec.get("pv_excess_kwh")
     supply = None if pv is None else (list(pv) if isinstance(pv, list) else [float(pv)] * c.horizon)
+    tracking = derived.tracking.model_dump()
+    ambient = spec["ambient_c"]
+    if not isinstance(ambient, list):  # one temperature: one offset for every window
+        tracking["offset"] = tracking["offset"][0]
     enforce_cap(c, q=derived.q, Q=None)
     _name_free(session, c.id, body.name)
     token = new_token()
@@ -212,12 +253,17 @@ def _register_building(session: Session, c: Community, body: AgentCreate) -> Age
             r_matrix=derived.R,
             x0=derived.x0,
             q=derived.q,
-            building={"building": building_description(spec), **derived.tracking.model_dump()},
+            building={"building": building_description(spec), **tracking},
             token_hash=hash_token(token),
         ),
     )
+    start, minutes = c.start_at, c.interval_minutes
     if supply is not None:
-        repo.add_forecast(session, a.id, supply)
+        repo.add_forecast(session, a.id, supply, start_at=start, resolution_minutes=minutes)
+    if isinstance(ambient, list):  # the ambient forecast from the community's start is an upload too
+        repo.add_forecast(
+            session, a.id, list(ambient), start_at=start, resolution_minutes=minutes, quantity=series.AMBIENT, unit="°C"
+        )
     return AgentCreated(**agent_read(session, a).model_dump(), token=token)
 
 
@@ -345,28 +391,83 @@ def delete_agent(session: Session, p: Principal, community_id: int, agent_id: in
     repo.delete_agent(session, _agent(session, community_id, agent_id))
 
 
-# --- forecasts -------------------------------------------------------------------------
+# --- forecasts, ambient temperatures, measured states ---------------------------------
+
+
+def series_read(f: Forecast) -> ForecastRead | AmbientRead:
+    """An upload as its Read model (PV in kWh, ambient in °C)."""
+    common = {
+        "agent_id": f.agent_id,
+        "version": f.version,
+        "start": f.start_at,
+        "end": f.end_at,
+        "resolution": timegrid.format_resolution(timedelta(minutes=f.resolution_minutes)),
+        "unit": f.unit,
+        "recorded_at": f.recorded_at,
+    }
+    if f.quantity == series.AMBIENT:
+        return AmbientRead(**common, ambient_c=f.supply_kwh)
+    return ForecastRead(**common, supply_kwh=f.supply_kwh)
 
 
 def forecast_read(f: Forecast) -> ForecastRead:
-    return ForecastRead.model_validate(f)
+    out = series_read(f)
+    assert isinstance(out, ForecastRead)
+    return out
 
 
 def put_forecast(session: Session, p: Principal, community_id: int, agent_id: int, body: ForecastPut) -> ForecastRead:
+    """A new PV upload: a series on the grid (converted to kWh per interval), or N values from
+    the community's start (the short form)."""
     require_self(p, community_id, agent_id)
     a = _agent(session, community_id, agent_id)
     c = community_or_404(session, community_id)
-    n = len(body.supply_kwh)
-    if n != c.horizon:
+    if body.supply_kwh is not None:
+        n = len(body.supply_kwh)
+        if n != c.horizon:
+            raise ProblemError(
+                422,
+                "invalid-market",
+                f"agent '{a.name}': supply_kwh must have N = {c.horizon} values (one per interval from the "
+                f"community's start), got {n}; or upload a series with start and values",
+                rule="length",
+                field="supply_kwh",
+                agent=a.name,
+            )
+        start, values, unit = c.start_at, list(body.supply_kwh), "kWh"
+    else:
+        assert body.start is not None and body.values is not None
+        start, step = series.check_series(c, start=body.start, resolution=body.resolution)
+        values, unit = series.to_kwh(body.values, body.unit, step), body.unit
+    f = repo.add_forecast(session, a.id, values, start_at=start, resolution_minutes=c.interval_minutes, unit=unit)
+    return forecast_read(f)
+
+
+def put_ambient(session: Session, p: Principal, community_id: int, agent_id: int, body: AmbientPut) -> AmbientRead:
+    """A building's ambient-temperature forecast θ_amb(t), °C, as a series on the grid."""
+    require_self(p, community_id, agent_id)
+    a = _agent(session, community_id, agent_id)
+    c = community_or_404(session, community_id)
+    if a.building is None:
         raise ProblemError(
             422,
-            "invalid-market",
-            f"agent '{a.name}': supply_kwh must have N = {c.horizon} values (one per interval), got {n}",
-            rule="length",
-            field="supply_kwh",
-            agent=a.name,
+            "validation",
+            f"agent '{a.name}' was registered with matrices: an ambient temperature applies to building agents",
+            field="agent",
         )
-    return forecast_read(repo.add_forecast(session, a.id, body.supply_kwh))
+    start, _ = series.check_series(c, start=body.start, resolution=body.resolution)
+    f = repo.add_forecast(
+        session,
+        a.id,
+        list(body.values),
+        start_at=start,
+        resolution_minutes=c.interval_minutes,
+        quantity=series.AMBIENT,
+        unit="°C",
+    )
+    out = series_read(f)
+    assert isinstance(out, AmbientRead)
+    return out
 
 
 def get_forecast(session: Session, p: Principal, community_id: int, agent_id: int) -> ForecastRead:
@@ -382,3 +483,41 @@ def list_forecasts(session: Session, p: Principal, community_id: int, agent_id: 
     require_self(p, community_id, agent_id)
     a = _agent(session, community_id, agent_id)
     return [forecast_read(f) for f in repo.list_forecasts(session, a.id)]
+
+
+def list_ambient(session: Session, p: Principal, community_id: int, agent_id: int) -> list[AmbientRead]:
+    require_self(p, community_id, agent_id)
+    a = _agent(session, community_id, agent_id)
+    reads = [series_read(f) for f in repo.list_forecasts(session, a.id, series.AMBIENT)]
+    return [r for r in reads if isinstance(r, AmbientRead)]
+
+
+def put_state(session: Session, p: Principal, community_id: int, agent_id: int, body: StatePut) -> StateRead:
+    """A measured state x_i at a time (a building: its indoor temperature); d values, finite."""
+    require_self(p, community_id, agent_id)
+    a = _agent(session, community_id, agent_id)
+    d = len(a.x0)
+    if body.indoor_c is not None:
+        if a.building is None:
+            raise ProblemError(
+                422, "validation", f"agent '{a.name}' is not a building: give x ({d} values)", field="indoor_c"
+            )
+        x = [float(body.indoor_c)]
+    else:
+        assert body.x is not None
+        x = [float(v) for v in body.x]
+        if len(x) != d:
+            raise ProblemError(
+                422, "validation", f"agent '{a.name}': x must have d = {d} values, got {len(x)}", field="x"
+            )
+    return StateRead.model_validate(repo.add_state(session, a.id, at=body.at.astimezone(UTC), x=x))
+
+
+def get_state(session: Session, p: Principal, community_id: int, agent_id: int) -> StateRead:
+    """The agent's latest measured state."""
+    require_self(p, community_id, agent_id)
+    a = _agent(session, community_id, agent_id)
+    state = repo.latest_state(session, a.id, at=datetime.max.replace(tzinfo=UTC), as_of=utcnow())
+    if state is None:
+        raise ProblemError(404, "not-found", f"agent {agent_id} has no measured state yet", resource="state")
+    return StateRead.model_validate(state)

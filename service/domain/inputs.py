@@ -1,19 +1,43 @@
-"""Rows → bridge values: a community's current inputs and shaping cap as frozen models.
+"""Rows → bridge values: a community's inputs over a window, and its shaping cap, as frozen models.
 
 The only place that reads ORM rows into :mod:`service.bridge` models; both job kinds
 freeze their inputs here at submission, so a worker never reads half-changed rows.
+
+For a window of N intervals from T (on the community's grid), as recorded by ``as_of``:
+
+* a_i(t): for each interval the latest PV upload covering it (:func:`service.domain.series.resolve`);
+* a building's tracking offset c_i(t) = (1 − a) θ_amb(t) from its ambient uploads, else from
+  its registration (one temperature: constant; a list: the intervals it covered);
+* x_i(0): the latest measurement at or before T; else the state the latest run clearing T
+  predicted for it; else the registration's x0 — recorded as ``x0_source``.
+
+A window that lacks data for some agent is refused (422 ``missing-forecast``, naming each agent,
+the quantity and the first interval without it); nothing is invented.
 """
 
 from __future__ import annotations
 
-from datetime import datetime
+from dataclasses import dataclass
+from datetime import datetime, timedelta
+from typing import Any
 
 from sqlalchemy.orm import Session
 
 import service.store.repository as repo
-from service.bridge import AgentInput, CommunityInput, ForecastUsed, JobInputs, ShapingCap, Tracking
+from service.bridge import (
+    AgentInput,
+    ClearingOutcome,
+    CommunityInput,
+    ForecastUsed,
+    JobInputs,
+    ShapingCap,
+    Snapshot,
+    Tracking,
+)
+from service.domain.series import AMBIENT, PV, resolve
 from service.enums import ShapingMethod
-from service.store.models import Agent, Community, Forecast
+from service.problems import ProblemError
+from service.store.models import Agent, ClearingRun, Community, utcnow
 
 
 def iso_utc(dt: datetime) -> str:
@@ -21,7 +45,54 @@ def iso_utc(dt: datetime) -> str:
     return dt.isoformat().replace("+00:00", "Z")
 
 
-def agent_input(agent: Agent, forecast: Forecast | None) -> AgentInput:
+@dataclass(frozen=True)
+class Window:
+    """``intervals`` intervals of the community's resolution from ``start`` (UTC, on the grid)."""
+
+    start: datetime
+    intervals: int
+    step: timedelta
+
+    @property
+    def end(self) -> datetime:
+        return self.start + self.intervals * self.step
+
+    def at(self, k: int) -> datetime:
+        return self.start + k * self.step
+
+
+def default_window(community: Community) -> Window:
+    """The community's default window: ``horizon`` intervals from its start."""
+    return Window(community.start_at, community.horizon, timedelta(minutes=community.interval_minutes))
+
+
+def _offset(
+    agent: Agent, community: Community, window: Window, ambient: list[float | None]
+) -> tuple[list[Any] | None, int | None]:
+    """A building's c_i(t) over the window and the first interval without an ambient value."""
+    record = agent.building
+    assert record is not None
+    stored = record["offset"]
+    a = float(agent.a_matrix[0][0])
+    per_interval = bool(stored) and isinstance(stored[0], list)
+    values: list[Any] = []
+    for k, theta in enumerate(ambient):
+        if theta is not None:
+            values.append([(1.0 - a) * theta])
+        elif not per_interval:
+            values.append(list(stored))
+        else:  # the registration's ambient list covers intervals from the community's start
+            j = int((window.at(k) - community.start_at) / window.step)
+            if not 0 <= j < len(stored):
+                return None, k
+            values.append(list(stored[j]))
+    if not per_interval and all(t is None for t in ambient):
+        return list(stored), None  # one temperature: one offset for every interval
+    return values, None
+
+
+def agent_input(agent: Agent) -> AgentInput:
+    """An agent as registered (its x0, no forecast): the window's values are filled in by freezing."""
     record = agent.building
     return AgentInput(
         id=agent.id,
@@ -33,32 +104,100 @@ def agent_input(agent: Agent, forecast: Forecast | None) -> AgentInput:
         x0=agent.x0,
         q=agent.q,
         Q=agent.q_matrix,
-        forecast=None
-        if forecast is None
-        else ForecastUsed(
-            id=forecast.id,
-            version=forecast.version,
-            supply_kwh=forecast.supply_kwh,
-            created_at=iso_utc(forecast.created_at),
-        ),
+        forecast=None,
         building=None if record is None else record["building"],
         tracking=None if record is None else Tracking(x_ref=record["x_ref"], offset=record["offset"]),
     )
 
 
-def freeze_inputs(session: Session, community: Community) -> JobInputs:
-    """The community's current inputs: its grid and λ†, every agent with its latest forecast."""
-    forecasts = repo.latest_forecasts(session, community.id)
+def _x0(session: Session, agent: Agent, window: Window, as_of: datetime) -> tuple[list[float], str, str | None]:
+    """x_i(0) at the window's start and its source (see the module docstring)."""
+    measured = repo.latest_state(session, agent.id, at=window.start, as_of=as_of)
+    if measured is not None:
+        return list(measured.x), "measurement", iso_utc(measured.at)
+    for run in repo.runs_covering(session, agent.community_id, at=window.start, as_of=as_of):
+        predicted = _predicted_state(run, agent.id, window)
+        if predicted is not None:
+            return predicted, "previous_run", str(run.id)
+    return list(agent.x0), "registration", None
+
+
+def _predicted_state(run: ClearingRun, agent_id: int, window: Window) -> list[float] | None:
+    if run.results is None:
+        return None
+    k = int((window.start - run.window_start) / window.step)
+    snapshot = Snapshot.model_validate(run.snapshot)
+    outcome = ClearingOutcome.model_validate(run.results)
+    for pref, result in zip(snapshot.preferences, outcome.agents, strict=True):
+        if pref.agent_id == agent_id and 0 <= k < len(result.states):
+            return list(result.states[k])
+    return None
+
+
+def freeze_inputs(
+    session: Session, community: Community, window: Window | None = None, *, as_of: datetime | None = None
+) -> JobInputs:
+    """The community's inputs over ``window`` (default: its default window) as recorded by
+    ``as_of`` (default: now); 422 ``missing-forecast`` when an agent lacks data for the window."""
+    window = window or default_window(community)
+    as_of = as_of or utcnow()
+    agents = list(repo.list_agents(session, community.id))
+    pv = repo.uploads_overlapping(session, community.id, PV, start=window.start, end=window.end, as_of=as_of)
+    ambient = repo.uploads_overlapping(session, community.id, AMBIENT, start=window.start, end=window.end, as_of=as_of)
+    frozen: list[AgentInput] = []
+    missing: list[dict[str, Any]] = []
+    for a in agents:
+        supply = resolve(pv.get(a.id, []), start=window.start, intervals=window.intervals, step=window.step)
+        gap = supply.first_missing
+        forecast = None
+        if gap is not None:
+            missing.append({"id": a.id, "name": a.name, "quantity": PV, "first_missing": iso_utc(window.at(gap))})
+        else:
+            newest = max(supply.uploads, key=lambda f: f.version)
+            forecast = ForecastUsed(
+                id=newest.id,
+                version=newest.version,
+                supply_kwh=[float(v) for v in supply.values if v is not None],
+                created_at=iso_utc(newest.recorded_at),
+                uploads=[f.version for f in supply.uploads],
+            )
+        tracking = None
+        if a.building is not None:
+            theta = resolve(ambient.get(a.id, []), start=window.start, intervals=window.intervals, step=window.step)
+            offset, first = _offset(a, community, window, theta.values)
+            if offset is None:
+                assert first is not None
+                missing.append(
+                    {"id": a.id, "name": a.name, "quantity": AMBIENT, "first_missing": iso_utc(window.at(first))}
+                )
+            else:
+                tracking = Tracking(x_ref=a.building["x_ref"], offset=offset)
+        x0, source, origin = _x0(session, a, window, as_of)
+        update = {"forecast": forecast, "tracking": tracking, "x0": x0, "x0_source": source, "x0_from": origin}
+        frozen.append(AgentInput.model_validate({**agent_input(a).model_dump(), **update}))
+    if missing:
+        names = "; ".join(
+            f"'{m['name']}' (id {m['id']}): no {m['quantity']} from {m['first_missing']}" for m in missing
+        )
+        raise ProblemError(
+            422,
+            "missing-forecast",
+            f"the window {iso_utc(window.start)} – {iso_utc(window.end)} lacks data: {names}; upload it first",
+            agents=missing,
+        )
     return JobInputs(
         community=CommunityInput(
             id=community.id,
             name=community.name,
-            horizon=community.horizon,
+            horizon=window.intervals,
             price_threshold=community.price_threshold,
             interval_minutes=community.interval_minutes,
-            start=iso_utc(community.start_at),
+            start=iso_utc(window.start),
+            currency=community.currency,
+            timezone=community.timezone,
         ),
-        agents=[agent_input(a, forecasts.get(a.id)) for a in repo.list_agents(session, community.id)],
+        agents=frozen,
+        as_of=iso_utc(as_of),
     )
 
 
@@ -74,8 +213,12 @@ def shaping_cap(community: Community) -> ShapingCap | None:
 
 
 def cap_is_stale(session: Session, community: Community) -> bool:
-    """The inputs δ_max was computed from have changed since (it is recomputed before the next clearing)."""
-    return community.cap_fingerprint != freeze_inputs(session, community).fingerprint()
+    """The inputs δ_max was computed from (the default window, now) have changed since: it is
+    recomputed before the next clearing.  Inputs that cannot be frozen now count as stale."""
+    try:
+        return community.cap_fingerprint != freeze_inputs(session, community).fingerprint()
+    except ProblemError:
+        return True
 
 
-__all__ = ["agent_input", "cap_is_stale", "freeze_inputs", "iso_utc", "shaping_cap"]
+__all__ = ["Window", "agent_input", "cap_is_stale", "default_window", "freeze_inputs", "iso_utc", "shaping_cap"]

@@ -8,28 +8,31 @@ solver's market rules) and queues a ``clear`` job; the worker
 
 from __future__ import annotations
 
-from datetime import datetime, timedelta
+from datetime import UTC, datetime, timedelta
 
 from sqlalchemy.orm import Session
 
+import service.domain.timegrid as timegrid
 import service.store.queue as queue
 import service.store.repository as repo
 import solver
 from service.bridge import ClearingOutcome, ClearPayload, Snapshot, problem_from_solver_error
 from service.domain.auth import Principal, can_see_agent, require_admin, require_member
 from service.domain.communities import community_or_404
-from service.domain.inputs import freeze_inputs, shaping_cap
+from service.domain.inputs import Window, freeze_inputs, iso_utc, shaping_cap
 from service.enums import JobKind, JobStatus
-from service.problems import ProblemError, not_found
+from service.problems import ProblemError, limit_exceeded, not_found
 from service.schemas import (
     AgentSchedule,
     CappedAgent,
+    ClearRequest,
     IntervalPrice,
     ReplayRead,
     RunRead,
+    RunWindow,
     ShapingCapApplied,
 )
-from service.store.models import ClearingRun
+from service.store.models import ClearingRun, Community
 
 
 def require_queue_room(session: Session, max_queued: int | None) -> None:
@@ -48,14 +51,57 @@ def require_queue_room(session: Session, max_queued: int | None) -> None:
         )
 
 
+def clearing_window(
+    c: Community, *, start: datetime | None = None, intervals: int | None = None, end: datetime | None = None
+) -> Window:
+    """The window of a clearing: from ``start`` (default the community's start) for ``intervals``
+    (or up to ``end``; default the community's horizon), on the community's grid (else 422)."""
+    origin, step = c.start_at, timedelta(minutes=c.interval_minutes)
+    first = origin if start is None else _on_grid(start, origin, step, "start")
+    if end is not None:
+        last = _on_grid(end, origin, step, "end")
+        if last <= first:
+            raise ProblemError(
+                422, "validation", f"end {iso_utc(last)} is not after start {iso_utc(first)}", field="end"
+            )
+        intervals = int((last - first) / step)
+    return Window(first, intervals or c.horizon, step)
+
+
+def _on_grid(ts: datetime, origin: datetime, step: timedelta, field: str) -> datetime:
+    try:
+        return timegrid.require_on_grid(ts, origin, step, field=field)
+    except timegrid.GridError as exc:
+        raise ProblemError(422, "off-grid", str(exc), field=field, rule=exc.rule) from None
+
+
 def submit_clear(
-    session: Session, p: Principal, community_id: int, *, max_queued: int | None = None, engine: str | None = None
+    session: Session,
+    p: Principal,
+    community_id: int,
+    *,
+    window: ClearRequest | None = None,
+    max_queued: int | None = None,
+    max_intervals: int | None = None,
+    engine: str | None = None,
 ) -> tuple[int, int]:
-    """Queue a clearing of the community's current inputs under its current cap; (run id, job id)."""
+    """Queue a clearing of a window of the community (default: its default window) with the data
+    recorded now (or, admin, ``as_of``) under its current cap; (run id, job id)."""
     require_member(p, community_id)
     c = community_or_404(session, community_id)
+    w = (
+        clearing_window(c)
+        if window is None
+        else clearing_window(c, start=window.start, intervals=window.intervals, end=window.end)
+    )
+    if max_intervals is not None and w.intervals > max_intervals:
+        raise limit_exceeded("max_horizon", w.intervals, max_intervals, "the window's intervals", field="intervals")
+    as_of = None
+    if window is not None and window.as_of is not None:
+        require_admin(p)
+        as_of = window.as_of.astimezone(UTC)
     require_queue_room(session, max_queued)
-    inputs = freeze_inputs(session, c)
+    inputs = freeze_inputs(session, c, w, as_of=as_of)
     inputs.require_solvable()
     snapshot = Snapshot.build(inputs, shaping_cap(c), engine=engine)
     job = queue.enqueue(session, kind=JobKind.CLEAR, community_id=c.id, payload={})
@@ -66,6 +112,9 @@ def submit_clear(
             job_id=job.id,
             status=JobStatus.QUEUED,
             requested_by=p.label,
+            window_start=w.start,
+            window_end=w.end,
+            window_intervals=w.intervals,
             snapshot=snapshot.model_dump(mode="json"),
             snapshot_hash=snapshot.sha256(),
         ),
@@ -86,13 +135,19 @@ def _run(session: Session, p: Principal, run_id: int) -> ClearingRun:
 def run_read(run: ClearingRun, principal: Principal) -> RunRead:
     """A run as the caller may see it: an agent sees its own schedule only, the admin all."""
     out = RunRead.model_validate(run)  # status, times, hash, failure: the row's own columns
-    if run.status != JobStatus.SUCCEEDED or run.results is None:
-        return out
     snap = Snapshot.model_validate(run.snapshot)
-    res = ClearingOutcome.model_validate(run.results)
     c = snap.inputs.community
     start = datetime.fromisoformat(c.start.replace("Z", "+00:00"))
     step = timedelta(minutes=c.interval_minutes)
+    out.window = RunWindow(
+        start=run.window_start,
+        end=run.window_end,
+        interval_count=run.window_intervals,
+        resolution=timegrid.format_resolution(step),
+    )
+    if run.status != JobStatus.SUCCEEDED or run.results is None:
+        return out
+    res = ClearingOutcome.model_validate(run.results)
     out.prices = res.prices
     out.max_price = res.max_price
     out.argmax_t = res.argmax_t
@@ -103,11 +158,13 @@ def run_read(run: ClearingRun, principal: Principal) -> RunRead:
     out.kkt = res.kkt
     out.solver = res.solver.model_dump()
     out.intervals = [
-        IntervalPrice(t=t, start=start + t * step, price=p, demand_kwh=dm, supply_kwh=sp, binding=b)
+        IntervalPrice(
+            t=t, start=start + t * step, end=start + (t + 1) * step, price=p, demand_kwh=dm, supply_kwh=sp, binding=b
+        )
         for t, (p, dm, sp, b) in enumerate(zip(res.prices, res.demand_kwh, res.supply_kwh, res.binding, strict=True))
     ]
     schedules = []
-    for pref, r in zip(snap.preferences, res.agents, strict=True):
+    for pref, agent, r in zip(snap.preferences, snap.inputs.agents, res.agents, strict=True):
         if can_see_agent(principal, pref.agent_id):
             schedules.append(
                 AgentSchedule(
@@ -116,6 +173,8 @@ def run_read(run: ClearingRun, principal: Principal) -> RunRead:
                     q_norm_submitted=pref.q_norm_submitted,
                     q_norm_solved=pref.q_norm_solved,
                     capped_by_shaping=pref.capped_by_shaping,
+                    x0_source=agent.x0_source,
+                    x0_from=agent.x0_from,
                     **r.model_dump(),
                 )
             )
@@ -144,13 +203,23 @@ def read_run(session: Session, p: Principal, run_id: int) -> RunRead:
 
 
 def list_runs(
-    session: Session, p: Principal, community_id: int, *, limit: int | None = None, before: int | None = None
+    session: Session,
+    p: Principal,
+    community_id: int,
+    *,
+    limit: int | None = None,
+    before: int | None = None,
+    window_from: datetime | None = None,
+    window_to: datetime | None = None,
 ) -> list[RunRead]:
     """The community's runs as the caller may see them, newest first (a page of ``limit``
-    runs with ids below ``before``)."""
+    runs with ids below ``before``; only windows overlapping [window_from, window_to))."""
     require_member(p, community_id)
     community_or_404(session, community_id)
-    return [run_read(r, p) for r in repo.list_runs(session, community_id, limit=limit, before=before)]
+    rows = repo.list_runs(
+        session, community_id, limit=limit, before=before, window_from=window_from, window_to=window_to
+    )
+    return [run_read(r, p) for r in rows]
 
 
 def latest_succeeded_run(session: Session, p: Principal, community_id: int) -> RunRead | None:

@@ -68,8 +68,10 @@ class Community(Base):
     price_threshold: Mapped[float]
     interval_minutes: Mapped[int] = mapped_column(default=60)
     start_at: Mapped[datetime]
-    #: IANA name; plots and the dashboard show times in it (stored times are UTC)
+    #: IANA name; local days, plots and the dashboard use it (stored times are UTC)
     timezone: Mapped[str] = mapped_column(String(64), default="UTC", server_default="UTC")
+    #: ISO 4217 code of the community's money
+    currency: Mapped[str] = mapped_column(String(3), default="EUR", server_default="EUR")
     enrollment_key_hash: Mapped[str] = mapped_column(String(64), unique=True)
     cap_delta_max: Mapped[float | None]
     cap_method: Mapped[str | None] = mapped_column(String(20))
@@ -108,16 +110,58 @@ class Agent(Base):
 
 
 class Forecast(Base):
-    """One version of an agent's PV excess a_i(t) in kWh per interval; older versions are kept."""
+    """One uploaded series of an agent: ``quantity`` per interval from ``start_at`` to ``end_at``
+    at ``resolution_minutes``, recorded at ``recorded_at`` (its belief time).
+
+    ``pv_excess_kwh``: a_i(t), kWh per interval (stored in kWh whatever ``unit`` it came in);
+    ``ambient_c``: θ_amb(t) of a building, °C.  Uploads may overlap: for each interval the latest
+    upload recorded before a clearing's ``as_of`` wins.  ``supply_kwh`` holds the values.
+    """
 
     __tablename__ = "forecast"
-    __table_args__ = (UniqueConstraint("agent_id", "version"),)
+    __table_args__ = (
+        UniqueConstraint("agent_id", "version"),
+        Index("ix_forecast_agent_quantity_end", "agent_id", "quantity", "end_at"),
+    )
 
     id: Mapped[int] = mapped_column(primary_key=True)
     agent_id: Mapped[int] = mapped_column(ForeignKey("agent.id", ondelete="CASCADE"), index=True)
     version: Mapped[int]
+    quantity: Mapped[str] = mapped_column(String(20), default="pv_excess_kwh", server_default="pv_excess_kwh")
+    start_at: Mapped[datetime]
+    end_at: Mapped[datetime]
+    resolution_minutes: Mapped[int]
+    #: the unit the values were uploaded in (kWh, Wh, kW, W; °C)
+    unit: Mapped[str] = mapped_column(String(10), default="kWh", server_default="kWh")
     supply_kwh: Mapped[list[Any]]
-    created_at: Mapped[datetime] = mapped_column(default=utcnow)
+    recorded_at: Mapped[datetime] = mapped_column(default=utcnow)
+
+
+class AgentState(Base):
+    """A measured state x_i at ``at`` (a building: its indoor temperature), recorded at ``recorded_at``."""
+
+    __tablename__ = "agent_state"
+    __table_args__ = (Index("ix_agent_state_agent_at", "agent_id", "at"),)
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    agent_id: Mapped[int] = mapped_column(ForeignKey("agent.id", ondelete="CASCADE"))
+    at: Mapped[datetime]
+    x: Mapped[list[Any]]
+    recorded_at: Mapped[datetime] = mapped_column(default=utcnow)
+
+
+class CommunityChange(Base):
+    """One change of a community's settings (λ†, the default window, …): kept as its history."""
+
+    __tablename__ = "community_change"
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    community_id: Mapped[int] = mapped_column(ForeignKey("community.id", ondelete="CASCADE"), index=True)
+    field: Mapped[str] = mapped_column(String(50))
+    old_value: Mapped[Any] = mapped_column(JSON, nullable=True)
+    new_value: Mapped[Any] = mapped_column(JSON, nullable=True)
+    changed_by: Mapped[str] = mapped_column(String(50))
+    changed_at: Mapped[datetime] = mapped_column(default=utcnow)
 
 
 class Job(Base):
@@ -151,6 +195,7 @@ class ClearingRun(Base):
     its results (``service.bridge.ClearingOutcome``) or its failure (a problem document)."""
 
     __tablename__ = "clearing_run"
+    __table_args__ = (Index("ix_clearing_run_community_window", "community_id", "window_start"),)
 
     id: Mapped[int] = mapped_column(primary_key=True)
     community_id: Mapped[int] = mapped_column(ForeignKey("community.id", ondelete="CASCADE"), index=True)
@@ -158,6 +203,10 @@ class ClearingRun(Base):
     job_id: Mapped[int | None] = mapped_column(ForeignKey("job.id", ondelete="SET NULL"), unique=True)
     status: Mapped[str] = mapped_column(String(20), default=JobStatus.QUEUED)
     requested_by: Mapped[str] = mapped_column(String(50))
+    #: the window cleared: ``window_intervals`` intervals of the community's resolution, [window_start, window_end)
+    window_start: Mapped[datetime]
+    window_end: Mapped[datetime]
+    window_intervals: Mapped[int]
     snapshot: Mapped[dict[str, Any]]
     snapshot_hash: Mapped[str | None] = mapped_column(String(64))
     results: Mapped[dict[str, Any] | None]
@@ -229,9 +278,11 @@ class WorkerHeartbeat(Base):
 
 __all__ = [
     "Agent",
+    "AgentState",
     "Base",
     "ClearingRun",
     "Community",
+    "CommunityChange",
     "Forecast",
     "IdempotencyKey",
     "Job",

@@ -16,8 +16,10 @@ from sqlalchemy.orm import Session
 from service.enums import JobStatus
 from service.store.models import (
     Agent,
+    AgentState,
     ClearingRun,
     Community,
+    CommunityChange,
     Forecast,
     IdempotencyKey,
     Job,
@@ -103,29 +105,51 @@ def flush(session: Session) -> None:
 # --- forecasts -------------------------------------------------------------------------
 
 
-def add_forecast(session: Session, agent_id: int, supply_kwh: list[float]) -> Forecast:
-    """A new forecast version of the agent: the next version number, allocated under a row
-    lock on the agent (PostgreSQL; SQLite writers are serialised already)."""
+def add_forecast(
+    session: Session,
+    agent_id: int,
+    values: list[float],
+    *,
+    start_at: datetime,
+    resolution_minutes: int,
+    quantity: str = "pv_excess_kwh",
+    unit: str = "kWh",
+) -> Forecast:
+    """A new upload of the agent (the next version number, allocated under a row lock on the
+    agent on PostgreSQL; SQLite writers are serialised already)."""
     session.execute(select(Agent.id).where(Agent.id == agent_id).with_for_update())
     latest = session.scalar(select(func.max(Forecast.version)).where(Forecast.agent_id == agent_id))
-    forecast = Forecast(agent_id=agent_id, version=int(latest or 0) + 1, supply_kwh=supply_kwh)
+    forecast = Forecast(
+        agent_id=agent_id,
+        version=int(latest or 0) + 1,
+        quantity=quantity,
+        start_at=start_at,
+        end_at=start_at + timedelta(minutes=resolution_minutes * len(values)),
+        resolution_minutes=resolution_minutes,
+        unit=unit,
+        supply_kwh=values,
+        recorded_at=utcnow(),
+    )
     session.add(forecast)
     session.flush()
     return forecast
 
 
-def latest_forecast(session: Session, agent_id: int) -> Forecast | None:
+def latest_forecast(session: Session, agent_id: int, quantity: str = "pv_excess_kwh") -> Forecast | None:
     return session.scalars(
-        select(Forecast).where(Forecast.agent_id == agent_id).order_by(Forecast.version.desc()).limit(1)
+        select(Forecast)
+        .where(Forecast.agent_id == agent_id, Forecast.quantity == quantity)
+        .order_by(Forecast.version.desc())
+        .limit(1)
     ).first()
 
 
-def latest_forecasts(session: Session, community_id: int) -> dict[int, Forecast]:
-    """agent id → its latest forecast, for the agents of a community that have one."""
+def latest_forecasts(session: Session, community_id: int, quantity: str = "pv_excess_kwh") -> dict[int, Forecast]:
+    """agent id → its latest upload of ``quantity``, for the agents of a community that have one."""
     newest = (
         select(Forecast.agent_id, func.max(Forecast.version).label("version"))
         .join(Agent, Agent.id == Forecast.agent_id)
-        .where(Agent.community_id == community_id)
+        .where(Agent.community_id == community_id, Forecast.quantity == quantity)
         .group_by(Forecast.agent_id)
         .subquery()
     )
@@ -135,8 +159,85 @@ def latest_forecasts(session: Session, community_id: int) -> dict[int, Forecast]
     return {f.agent_id: f for f in rows}
 
 
-def list_forecasts(session: Session, agent_id: int) -> Sequence[Forecast]:
-    return session.scalars(select(Forecast).where(Forecast.agent_id == agent_id).order_by(Forecast.version)).all()
+def list_forecasts(session: Session, agent_id: int, quantity: str = "pv_excess_kwh") -> Sequence[Forecast]:
+    return session.scalars(
+        select(Forecast).where(Forecast.agent_id == agent_id, Forecast.quantity == quantity).order_by(Forecast.version)
+    ).all()
+
+
+def uploads_overlapping(
+    session: Session, community_id: int, quantity: str, *, start: datetime, end: datetime, as_of: datetime
+) -> dict[int, list[Forecast]]:
+    """agent id → the uploads of ``quantity`` that overlap [start, end) and were recorded by ``as_of``."""
+    rows = session.scalars(
+        select(Forecast)
+        .join(Agent, Agent.id == Forecast.agent_id)
+        .where(
+            Agent.community_id == community_id,
+            Forecast.quantity == quantity,
+            Forecast.start_at < end,
+            Forecast.end_at > start,
+            Forecast.recorded_at <= as_of,
+        )
+        .order_by(Forecast.agent_id, Forecast.version)
+    ).all()
+    out: dict[int, list[Forecast]] = {}
+    for f in rows:
+        out.setdefault(f.agent_id, []).append(f)
+    return out
+
+
+# --- measured states -------------------------------------------------------------------
+
+
+def add_state(session: Session, agent_id: int, *, at: datetime, x: list[float]) -> AgentState:
+    state = AgentState(agent_id=agent_id, at=at, x=x, recorded_at=utcnow())
+    session.add(state)
+    session.flush()
+    return state
+
+
+def latest_state(session: Session, agent_id: int, *, at: datetime, as_of: datetime) -> AgentState | None:
+    """The agent's latest measurement at or before ``at``, recorded by ``as_of``."""
+    return session.scalars(
+        select(AgentState)
+        .where(AgentState.agent_id == agent_id, AgentState.at <= at, AgentState.recorded_at <= as_of)
+        .order_by(AgentState.at.desc(), AgentState.id.desc())
+        .limit(1)
+    ).first()
+
+
+def runs_covering(
+    session: Session, community_id: int, *, at: datetime, as_of: datetime, limit: int = 20
+) -> Sequence[ClearingRun]:
+    """The community's succeeded runs whose window began before ``at`` and reaches it, that
+    finished by ``as_of``, latest window first."""
+    return session.scalars(
+        select(ClearingRun)
+        .where(
+            ClearingRun.community_id == community_id,
+            ClearingRun.status == JobStatus.SUCCEEDED,
+            ClearingRun.window_start < at,
+            ClearingRun.window_end >= at,
+            ClearingRun.finished_at <= as_of,
+        )
+        .order_by(ClearingRun.window_start.desc(), ClearingRun.id.desc())
+        .limit(limit)
+    ).all()
+
+
+# --- community history -----------------------------------------------------------------
+
+
+def add_change(session: Session, community_id: int, *, field: str, old: Any, new: Any, by: str) -> None:
+    session.add(CommunityChange(community_id=community_id, field=field, old_value=old, new_value=new, changed_by=by))
+    session.flush()
+
+
+def list_changes(session: Session, community_id: int) -> Sequence[CommunityChange]:
+    return session.scalars(
+        select(CommunityChange).where(CommunityChange.community_id == community_id).order_by(CommunityChange.id)
+    ).all()
 
 
 # --- clearing runs and shaping results -------------------------------------------------
@@ -157,12 +258,23 @@ def run_for_job(session: Session, job_id: int) -> ClearingRun | None:
 
 
 def list_runs(
-    session: Session, community_id: int, *, limit: int | None = None, before: int | None = None
+    session: Session,
+    community_id: int,
+    *,
+    limit: int | None = None,
+    before: int | None = None,
+    window_from: datetime | None = None,
+    window_to: datetime | None = None,
 ) -> Sequence[ClearingRun]:
-    """The community's runs, newest first: at most ``limit``, only ids below ``before``."""
+    """The community's runs, newest first: at most ``limit``, only ids below ``before``, only
+    windows that overlap [window_from, window_to)."""
     stmt = select(ClearingRun).where(ClearingRun.community_id == community_id)
     if before is not None:
         stmt = stmt.where(ClearingRun.id < before)
+    if window_from is not None:
+        stmt = stmt.where(ClearingRun.window_end > window_from)
+    if window_to is not None:
+        stmt = stmt.where(ClearingRun.window_start < window_to)
     stmt = stmt.order_by(ClearingRun.id.desc())
     if limit is not None:
         stmt = stmt.limit(limit)

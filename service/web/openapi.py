@@ -24,6 +24,7 @@ from pydantic import BaseModel
 from service import bridge
 from service.enums import ShapingMethod
 from service.problems import MEDIA_TYPE, PROBLEM_BASE, TYPES
+from service.schemas import AmbientPut, ForecastPut
 from service.store.db import head_revision
 
 T0 = "2025-06-01T00:00:00Z"
@@ -57,8 +58,10 @@ COMMUNITY = {
     "horizon": 6,
     "price_threshold": 20.0,
     "interval_minutes": 60,
+    "resolution": "PT1H",
     "start": T0,
     "timezone": "Europe/Berlin",
+    "currency": "EUR",
     "created_at": CREATED,
     "agent_count": 3,
     "shaping_cap": CAP,
@@ -80,10 +83,20 @@ AGENT = {
     "created_at": CREATED,
     "updated_at": CREATED,
 }
-FORECAST = {"agent_id": 4, "version": 1, "supply_kwh": [1.2, 0.7, 0.334, 0.2, 0.334, 0.7], "created_at": CREATED}
+SERIES = {
+    "agent_id": 4,
+    "version": 1,
+    "start": T0,
+    "end": "2025-06-01T06:00:00Z",
+    "resolution": "PT1H",
+    "unit": "kWh",
+    "recorded_at": CREATED,
+}
+FORECAST = {**SERIES, "supply_kwh": [1.2, 0.7, 0.334, 0.2, 0.334, 0.7]}
 INTERVAL = {
     "t": 3,
     "start": "2025-06-01T03:00:00Z",
+    "end": "2025-06-01T04:00:00Z",
     "price": 19.9874,
     "demand_kwh": 0.4,
     "supply_kwh": 0.4,
@@ -95,6 +108,8 @@ SCHEDULE = {
     "q_norm_submitted": 0.024,
     "q_norm_solved": 0.024,
     "capped_by_shaping": False,
+    "x0_source": "measurement",
+    "x0_from": "2025-06-01T00:00:00Z",
     "inputs": [[-1.29, 0.94]] * 6,
     "states": [[25.0, 35.0, 75.0]] * 7,
     "resource_use": [1.2, 0.55, 0.27, 0.13, 0.27, 0.55],
@@ -113,6 +128,7 @@ RUN = {
     "started_at": CREATED,
     "finished_at": "2025-06-01T08:15:03Z",
     "snapshot_hash": "9f2c4e0b7a1d6c3e5f8a9b0c1d2e3f4a5b6c7d8e9f0a1b2c3d4e5f6a7b8c9d0e",
+    "window": {"start": T0, "end": "2025-06-01T06:00:00Z", "interval_count": 6, "resolution": "PT1H"},
     "prices": PRICES,
     "max_price": 19.9874,
     "argmax_t": 3,
@@ -162,7 +178,7 @@ PROBLEM = {
 
 # --- the solver seam's models, built with the models themselves ------------------------
 
-FORECAST_USED = {"id": 9, "version": 1, "supply_kwh": FORECAST["supply_kwh"], "created_at": CREATED}
+FORECAST_USED = {"id": 9, "version": 1, "supply_kwh": FORECAST["supply_kwh"], "created_at": CREATED, "uploads": [1]}
 _INPUT_AGENT = bridge.AgentInput(
     id=4,
     **{k: v for k, v in AGENT.items() if k in ("name", "A", "B", "H", "R", "x0", "q", "Q")},
@@ -209,8 +225,23 @@ EXAMPLES: dict[str, Any] = {
         "price_threshold": 20.0,
         "interval_minutes": 60,
         "start": "2025-06-01T00:00:00+02:00",
+        "resolution": "PT1H",
         "timezone": "Europe/Berlin",
+        "currency": "EUR",
     },
+    "CommunityUpdate": {"price_threshold": 18.0, "horizon": 24},
+    "CommunityChangeRead": {
+        "field": "price_threshold",
+        "old_value": 20.0,
+        "new_value": 18.0,
+        "changed_by": "admin",
+        "changed_at": CREATED,
+    },
+    "AmbientPut": {"start": "2025-06-01T02:00:00+02:00", "resolution": "PT1H", "values": [25.8, 24.8], "unit": "°C"},
+    "AmbientRead": {**SERIES, "unit": "°C", "end": "2025-06-01T02:00:00Z", "ambient_c": [25.8, 24.8]},
+    "StatePut": {"at": "2025-06-01T02:00:00+02:00", "x": [25.0, 35.0, 75.0]},
+    "StateRead": {"agent_id": 4, "at": T0, "x": [25.0, 35.0, 75.0], "recorded_at": CREATED},
+    "RunWindow": {"start": T0, "end": "2025-06-01T06:00:00Z", "interval_count": 6, "resolution": "PT1H"},
     "ShapingCapRead": CAP,
     "CommunityRead": COMMUNITY,
     "CommunityCreated": {**COMMUNITY, "shaping_cap": None, "agent_count": 0, "enrollment_key": "kY3…shown-once"},
@@ -219,9 +250,15 @@ EXAMPLES: dict[str, Any] = {
     "AgentUpdate": {"q": 0.02},
     "AgentRead": AGENT,
     "AgentCreated": {**AGENT, "forecast_version": None, "token": "Zk9…shown-once"},
-    "ForecastPut": {"supply_kwh": [1.2, 0.7, 0.334, 0.2, 0.334, 0.7]},
+    "ForecastPut": {
+        "start": "2025-06-01T02:00:00+02:00",
+        "resolution": "PT1H",
+        "values": [1200, 700, 334, 200, 334, 700],
+        "unit": "Wh",
+    },
+    "SeriesRead": SERIES,
     "ForecastRead": FORECAST,
-    "ClearRequest": {"community_id": 1, "wait": True},
+    "ClearRequest": {"community_id": 1, "wait": True, "start": "2025-06-01T02:00:00+02:00", "intervals": 6},
     "IntervalPrice": INTERVAL,
     "AgentSchedule": SCHEDULE,
     "CappedAgent": CAPPED,
@@ -326,6 +363,10 @@ _SERVICE_ERRORS = {
 }
 
 
+#: request bodies parsed by the route (``application/json`` or ``text/csv``), documented here
+BODIES_BY_HAND: tuple[type[BaseModel], ...] = (ForecastPut, AmbientPut)
+
+
 def _problem_content() -> dict[str, Any]:
     return {MEDIA_TYPE: {"schema": {"$ref": "#/components/schemas/Problem"}}}
 
@@ -339,6 +380,11 @@ def document(app: FastAPI) -> dict[str, Any]:
     for name in ("HTTPValidationError", "ValidationError"):
         schemas.pop(name, None)
     schemas["Problem"] = copy.deepcopy(PROBLEM_SCHEMA)
+    for model in BODIES_BY_HAND:  # bodies the routes parse themselves (JSON or text/csv)
+        schema = model.model_json_schema(ref_template="#/components/schemas/{model}")
+        for name, sub in schema.pop("$defs", {}).items():
+            schemas.setdefault(name, sub)
+        schemas.setdefault(model.__name__, schema)
     examples = {**EXAMPLES, "Health": {**EXAMPLES["Health"], "revision": head_revision()}}
     for name, schema in schemas.items():
         if name in examples:

@@ -52,7 +52,7 @@ def test_building_registers_clears_and_matches_solver_clear(client: AppClient) -
     assert r.status_code == 201, r.text
     c.agents["h03"], c.tokens["h03"] = r.json()["id"], r.json()["token"]
     assert r.json()["forecast_version"] is None
-    assert_problem(client.post("/clear", json={"community_id": c.id}), 409, "missing-forecast")
+    assert_problem(client.post("/clear", json={"community_id": c.id}), 422, "missing-forecast")
     pv = _scenario_agent("h03")["building"]["pv_excess_kwh"]
     put = client.put(
         f"/communities/{c.id}/agents/{c.agents['h03']}/forecast", json={"supply_kwh": pv}, token=c.tokens["h03"]

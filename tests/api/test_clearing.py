@@ -63,12 +63,14 @@ def test_clear_without_wait_answers_202_with_location(client: AppClient) -> None
     assert got["max_price"] == pytest.approx(20.0, abs=0.05)
 
 
-def test_clear_missing_forecast_is_409_naming_the_agent(client: AppClient, db_path: Path) -> None:
+def test_clear_missing_forecast_is_422_naming_the_agent_and_interval(client: AppClient, db_path: Path) -> None:
     c = paper_community(client, forecasts=False)
     before = row_counts(db_path)
-    body = assert_problem(client.post("/clear", json={"community_id": c.id}), 409, "missing-forecast")
+    body = assert_problem(client.post("/clear", json={"community_id": c.id}), 422, "missing-forecast")
     assert "'b1'" in body["detail"]
     assert {a["name"] for a in body["agents"]} == {"b1", "b2", "b3"}
+    start = client.get(f"/communities/{c.id}").json()["start"]
+    assert {a["first_missing"] for a in body["agents"]} == {start.replace("+00:00", "Z")}
     assert row_counts(db_path) == before
 
 

@@ -20,6 +20,7 @@ RATE_LIMITED = {
     ("POST", "/clear"),
     ("POST", "/communities"),
     ("POST", "/communities/{community_id}/agents"),
+    ("PATCH", "/communities/{community_id}"),
     ("POST", "/admin/communities/{community_id}/delta-max"),
     ("GET", "/admin/communities/{community_id}/delta-max"),
 }
@@ -28,6 +29,8 @@ IDEMPOTENT = {
     ("POST", "/clear"),
     ("POST", "/communities/{community_id}/agents"),
     ("PUT", "/communities/{community_id}/agents/{agent_id}/forecast"),
+    ("PUT", "/communities/{community_id}/agents/{agent_id}/ambient"),
+    ("PUT", "/communities/{community_id}/agents/{agent_id}/state"),
 }
 
 

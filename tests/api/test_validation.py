@@ -374,13 +374,13 @@ CASES: list[tuple[str, str, str, Any, int, str, dict[str, Any]]] = [
         "forecast unknown field",
         "PUT",
         "/communities/{c}/agents/{a}/forecast",
-        {"supply_kwh": [1.0] * 6, "unit": "kWh"},
+        {"supply_kwh": [1.0] * 6, "units": "kWh"},
         422,
         "validation",
         {},
     ),
     # clearing
-    ("clear missing forecast", "POST", "/clear", {"community_id": "{nofc}"}, 409, "missing-forecast", {}),
+    ("clear missing forecast", "POST", "/clear", {"community_id": "{nofc}"}, 422, "missing-forecast", {}),
     ("clear no agents", "POST", "/clear", {"community_id": "{empty}"}, 409, "no-agents", {}),
     ("clear C(t) ≤ 0", "POST", "/clear", {"community_id": "{zero}"}, 422, "invalid-market", {"rule": "assumption_1"}),
     ("clear unknown community", "POST", "/clear", {"community_id": 999}, 404, "not-found", {}),
@@ -401,7 +401,7 @@ CASES: list[tuple[str, str, str, Any, int, str, dict[str, Any]]] = [
         "POST",
         "/admin/communities/{nofc}/delta-max",
         {"method": "bisection"},
-        409,
+        422,
         "missing-forecast",
         {},
     ),
@@ -486,8 +486,9 @@ def test_bad_input_assumption_1_names_the_interval(world: World, fresh: tuple[Ap
 
 def test_bad_input_missing_forecast_names_the_agents(world: World, fresh: tuple[AppClient, Path]) -> None:
     client, _ = fresh
-    problem = assert_problem(client.post("/clear", json={"community_id": world.ids["nofc"]}), 409, "missing-forecast")
+    problem = assert_problem(client.post("/clear", json={"community_id": world.ids["nofc"]}), 422, "missing-forecast")
     assert [a["name"] for a in problem["agents"]] == ["b1", "b2", "b3"]
+    assert all(a["first_missing"] == problem["agents"][0]["first_missing"] for a in problem["agents"])
 
 
 @pytest.mark.parametrize(

@@ -90,7 +90,7 @@ def test_fingerprint_tracks_what_the_cap_depends_on() -> None:
 def test_require_solvable_reports_missing_forecasts_and_assumption_1() -> None:
     with pytest.raises(ProblemError) as missing:
         inputs(b3={"forecast": None}).require_solvable()
-    assert missing.value.status == 409 and missing.value.slug == "missing-forecast"
+    assert missing.value.status == 422 and missing.value.slug == "missing-forecast"
     zero = {"id": 1, "version": 1, "supply_kwh": [0.0] * 6, "created_at": "2025-01-01T00:00:00Z"}
     with pytest.raises(ProblemError) as bad:
         inputs(b1={"forecast": zero}, b2={"forecast": zero}).require_solvable()

@@ -131,6 +131,19 @@ def test_migration_downgrade_and_upgrade_keep_every_child_row(tmp_path: Path) ->
         engine.dispose()
 
 
+#: fields later revisions added to the version 2 documents (0007: windows, belief times, x0 sources)
+_AFTER_0006 = {"as_of", "x0_source", "x0_from", "uploads", "currency", "timezone"}
+
+
+def _as_in_0006(value: object) -> object:
+    """A stored document without the fields added after 0006 (they cannot survive its downgrade)."""
+    if isinstance(value, dict):
+        return {k: _as_in_0006(v) for k, v in value.items() if k not in _AFTER_0006}
+    if isinstance(value, list | tuple):
+        return [_as_in_0006(v) for v in value]
+    return value
+
+
 def test_migration_0006_rewrites_stored_json_to_one_snapshot_schema_and_back(tmp_path: Path) -> None:
     """Real rows (a capped, succeeded run; a queued run; a δ_max job) survive 0006 down and up:
     the downgrade writes the version 1 shapes (``price_cap``, ``{"inputs": …}`` for a queued run),
@@ -209,11 +222,14 @@ def test_migration_0006_rewrites_stored_json_to_one_snapshot_schema_and_back(tmp
         (q_after,) = [r for r in after["runs"] if r[0] == queued]
         assert isinstance(q_before[1], dict) and isinstance(q_after[1], dict)
         for key in ("schema_version", "inputs", "shaping_cap", "preferences", "engine"):
-            assert q_after[1][key] == q_before[1][key], key
+            assert _as_in_0006(q_after[1][key]) == _as_in_0006(q_before[1][key]), key
         assert q_after[1]["packages"] == {}
         # every other stored document is back as it was, hashes included
-        assert [r for r in after["runs"] if r[0] != queued] == [r for r in before["runs"] if r[0] != queued]
-        assert after["jobs"] == before["jobs"] and after["shaping"] == before["shaping"]
+        others = [r for r in after["runs"] if r[0] != queued], [r for r in before["runs"] if r[0] != queued]
+        assert [(i, _as_in_0006(s), res) for i, s, _, res in others[0]] == [
+            (i, _as_in_0006(s), res) for i, s, _, res in others[1]
+        ]
+        assert _as_in_0006(after["jobs"]) == _as_in_0006(before["jobs"]) and after["shaping"] == before["shaping"]
         for _, doc, digest, res in after["runs"]:
             assert sha256_of(doc) == digest and Snapshot.model_validate(doc).schema_version == 2
             if res is not None:

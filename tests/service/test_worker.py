@@ -7,6 +7,7 @@ import threading
 
 import pytest
 
+from service.bridge import Snapshot
 from service.domain import runs as jobs
 from service.domain import shaping
 from service.enums import JobKind
@@ -154,9 +155,13 @@ def test_worker_snapshot_of_a_queued_a_failed_and_a_succeeded_run_has_one_schema
     dumped = [x.model_dump(mode="json") for x in snapshots]
     assert _shape(dumped[0]) == _shape(dumped[1]) == _shape(dumped[2])
     assert all(d["schema_version"] == 2 for d in dumped)
+
     # the succeeded run solved exactly what was frozen at submission (no cap to recompute), as
     # the queued one will: the same community state gives the same snapshot
-    assert snapshots[2] == snapshots[0]
+    def without_time(s: Snapshot) -> Snapshot:
+        return s.model_copy(update={"inputs": s.inputs.model_copy(update={"as_of": None})})
+
+    assert without_time(snapshots[2]) == without_time(snapshots[0])
 
 
 def test_worker_fails_a_job_whose_payload_does_not_validate_instead_of_looping(factory: db.SessionFactory) -> None:

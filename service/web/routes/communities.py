@@ -7,27 +7,40 @@ forecast uploads are idempotent (declared on :data:`idempotent`, whose routes ar
 
 from __future__ import annotations
 
-from typing import Annotated
+from collections.abc import Awaitable, Callable
+from typing import Annotated, Any, TypeVar
+from urllib.parse import urlencode
 
-from fastapi import APIRouter, Query, Response
+from fastapi import APIRouter, Depends, Query, Request, Response
+from fastapi.exceptions import RequestValidationError
+from pydantic import AwareDatetime, BaseModel, ValidationError
 
 import service.domain.communities as registry
 import service.domain.runs as runs
+import service.domain.series as series
 from service.schemas import (
     AgentCreate,
     AgentCreated,
     AgentRead,
     AgentUpdate,
+    AmbientPut,
+    AmbientRead,
+    CommunityChangeRead,
     CommunityCreate,
     CommunityCreated,
     CommunityRead,
+    CommunityUpdate,
     ForecastPut,
     ForecastRead,
     RunRead,
+    StatePut,
+    StateRead,
 )
 from service.web.deps import CallerDep
 from service.web.idempotency import IdempotentRoute
 from service.web.ratelimit import RATE_LIMITED
+
+M = TypeVar("M", bound=BaseModel)
 
 router = APIRouter(prefix="/communities", tags=["communities"])
 #: routes on which a repeated Idempotency-Key gets the first answer (included in :data:`router`)
@@ -48,6 +61,21 @@ async def list_communities(caller: CallerDep) -> list[CommunityRead]:
 @router.get("/{community_id}", summary="A community (admin or its agents)")
 async def get_community(community_id: int, caller: CallerDep) -> CommunityRead:
     return await caller.read(lambda s, p: registry.get_community(s, p, community_id))
+
+
+@router.patch(
+    "/{community_id}",
+    summary="Change λ†, the default window, the name or the time zone (admin); kept in the history",
+    dependencies=[RATE_LIMITED],
+)
+async def update_community(community_id: int, body: CommunityUpdate, caller: CallerDep) -> CommunityRead:
+    limits = caller.runtime.settings
+    return await caller.write(lambda s, p: registry.update_community(s, p, community_id, body, limits=limits))
+
+
+@router.get("/{community_id}/history", summary="Every change of the community's settings, oldest first (admin)")
+async def community_history(community_id: int, caller: CallerDep) -> list[CommunityChangeRead]:
+    return await caller.read(lambda s, p: registry.community_history(s, p, community_id))
 
 
 @idempotent.post(
@@ -83,9 +111,78 @@ async def delete_agent(community_id: int, agent_id: int, caller: CallerDep) -> R
     return Response(status_code=204)
 
 
-@idempotent.put("/{community_id}/agents/{agent_id}/forecast", summary="Put a new forecast version")
-async def put_forecast(community_id: int, agent_id: int, body: ForecastPut, caller: CallerDep) -> ForecastRead:
+def _series_body(model: type[M], quantity: str) -> Callable[[Request], Awaitable[M]]:
+    """A series upload's body: JSON, or ``text/csv`` (a ``start,<unit>`` header, then rows)."""
+
+    async def parse(request: Request) -> M:
+        raw = await request.body()
+        if request.headers.get("content-type", "").split(";")[0].strip().lower() == "text/csv":
+            data: Any = series.parse_csv(raw, quantity=quantity)
+            try:
+                return model.model_validate(data)
+            except ValidationError as exc:
+                raise series.validation_problem(exc) from None
+        try:
+            return model.model_validate_json(raw)
+        except ValidationError as exc:
+            raise RequestValidationError(
+                [{**e, "loc": ("body", *e["loc"])} for e in exc.errors(include_url=False)]
+            ) from None
+
+    return parse
+
+
+def _series_doc(model: type[BaseModel], unit: str) -> dict[str, Any]:
+    csv_example = f"start,{unit}\n2026-10-25T00:00:00+02:00,0.0\n2026-10-25T00:15:00+02:00,0.1\n"
+    return {
+        "requestBody": {
+            "required": True,
+            "content": {
+                "application/json": {"schema": {"$ref": f"#/components/schemas/{model.__name__}"}},
+                "text/csv": {"schema": {"type": "string"}, "example": csv_example},
+            },
+        }
+    }
+
+
+ForecastBody = Annotated[ForecastPut, Depends(_series_body(ForecastPut, series.PV))]
+AmbientBody = Annotated[AmbientPut, Depends(_series_body(AmbientPut, series.AMBIENT))]
+
+
+@idempotent.put(
+    "/{community_id}/agents/{agent_id}/forecast",
+    summary="Upload a PV forecast: a time series (JSON or text/csv), or N values from the community's start",
+    openapi_extra=_series_doc(ForecastPut, "kWh"),
+)
+async def put_forecast(community_id: int, agent_id: int, body: ForecastBody, caller: CallerDep) -> ForecastRead:
     return await caller.write(lambda s, p: registry.put_forecast(s, p, community_id, agent_id, body))
+
+
+@idempotent.put(
+    "/{community_id}/agents/{agent_id}/ambient",
+    summary="Upload a building's ambient-temperature forecast (°C): a time series, JSON or text/csv",
+    openapi_extra=_series_doc(AmbientPut, "°C"),
+)
+async def put_ambient(community_id: int, agent_id: int, body: AmbientBody, caller: CallerDep) -> AmbientRead:
+    return await caller.write(lambda s, p: registry.put_ambient(s, p, community_id, agent_id, body))
+
+
+@router.get("/{community_id}/agents/{agent_id}/ambient", summary="Every ambient-temperature upload of a building")
+async def list_ambient(community_id: int, agent_id: int, caller: CallerDep) -> list[AmbientRead]:
+    return await caller.read(lambda s, p: registry.list_ambient(s, p, community_id, agent_id))
+
+
+@idempotent.put(
+    "/{community_id}/agents/{agent_id}/state",
+    summary="Report a measured state: x at a time (a building: its indoor temperature)",
+)
+async def put_state(community_id: int, agent_id: int, body: StatePut, caller: CallerDep) -> StateRead:
+    return await caller.write(lambda s, p: registry.put_state(s, p, community_id, agent_id, body))
+
+
+@router.get("/{community_id}/agents/{agent_id}/state", summary="The latest measured state")
+async def get_state(community_id: int, agent_id: int, caller: CallerDep) -> StateRead:
+    return await caller.read(lambda s, p: registry.get_state(s, p, community_id, agent_id))
 
 
 @router.get("/{community_id}/agents/{agent_id}/forecast", summary="The latest forecast")
@@ -115,13 +212,30 @@ async def list_clearings(
     before: Annotated[
         int | None, Query(ge=1, description="only runs with an id below this (the next page's cursor)", examples=[120])
     ] = None,
+    window_from: Annotated[
+        AwareDatetime | None,
+        Query(alias="from", description="only runs whose window ends after this (ISO 8601 with offset)"),
+    ] = None,
+    window_to: Annotated[
+        AwareDatetime | None,
+        Query(alias="to", description="only runs whose window starts before this (ISO 8601 with offset)"),
+    ] = None,
 ) -> list[RunRead]:
     """The runs, newest first; follow the ``Link`` header (``rel="next"``) for older ones."""
     # one run more than asked for says whether an older page exists
-    page = await caller.read(lambda s, p: runs.list_runs(s, p, community_id, limit=limit + 1, before=before))
+    page = await caller.read(
+        lambda s, p: runs.list_runs(
+            s, p, community_id, limit=limit + 1, before=before, window_from=window_from, window_to=window_to
+        )
+    )
     if len(page) > limit:
         page = page[:limit]
-        nxt = f"/communities/{community_id}/clearings?limit={limit}&before={page[-1].id}"
+        query = {"limit": limit, "before": page[-1].id}
+        if window_from is not None:
+            query["from"] = window_from.isoformat()  # type: ignore[assignment]
+        if window_to is not None:
+            query["to"] = window_to.isoformat()  # type: ignore[assignment]
+        nxt = f"/communities/{community_id}/clearings?{urlencode(query)}"
         response.headers["Link"] = f'<{nxt}>; rel="next"'
     return page
 

@@ -38,7 +38,8 @@ idempotent = APIRouter(route_class=IdempotentRoute)
     },
 )
 async def clear(body: ClearRequest, caller: CallerDep, response: Response) -> RunRead:
-    """Queue a clearing with every agent's latest forecast; by default wait for it (200).
+    """Queue a clearing of a window (default: the community's) with the data recorded now; by
+    default wait for it (200).
 
     With ``"wait": false`` (or when the run takes longer than the wait timeout) answer 202
     with ``Location: /clearings/{id}``.  A run that fails answers with its problem
@@ -50,7 +51,13 @@ async def clear(body: ClearRequest, caller: CallerDep, response: Response) -> Ru
     def submit(session: Session, p: Principal) -> tuple[Principal, int, int]:
         settings = runtime.settings
         ids = runs.submit_clear(
-            session, p, body.community_id, max_queued=settings.max_queued_jobs, engine=settings.solver_engine
+            session,
+            p,
+            body.community_id,
+            window=body,
+            max_queued=settings.max_queued_jobs,
+            max_intervals=settings.max_horizon,
+            engine=settings.solver_engine,
         )
         return (p, *ids)
 

@@ -1,0 +1,185 @@
+"""Time series in: PV and ambient forecasts, measured states; resolved per interval of a window.
+
+An upload is a series on the community's grid, recorded with the time the service received it
+(its belief time, ``recorded_at``).  Uploads may overlap and extend each other; for each
+interval of a window the latest upload recorded at or before the clearing's ``as_of`` wins, so
+a past clearing can be rebuilt as it was known then (:func:`resolve`).  Units are checked and
+converted, never guessed: energy per interval in kWh or Wh, average power in kW or W (times
+the interval), temperatures in °C.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import itertools
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from datetime import datetime, timedelta
+from typing import Any
+
+from pydantic import ValidationError
+
+import service.domain.timegrid as timegrid
+from service.problems import ProblemError
+from service.store.models import Community, Forecast
+
+PV = "pv_excess_kwh"
+AMBIENT = "ambient_c"
+
+#: factor to kWh per interval of an uploaded unit, for an interval of ``hours``
+_ENERGY: dict[str, float] = {"kWh": 1.0, "Wh": 1e-3}
+_POWER: dict[str, float] = {"kW": 1.0, "W": 1e-3}
+
+
+def to_kwh(values: Sequence[float], unit: str, resolution: timedelta) -> list[float]:
+    """Energy per interval in kWh: kWh and Wh scaled, kW and W (average power) times the interval."""
+    hours = resolution.total_seconds() / 3600.0
+    if unit in _ENERGY:
+        return [v * _ENERGY[unit] for v in values]
+    if unit in _POWER:
+        return [v * _POWER[unit] * hours for v in values]
+    raise ProblemError(422, "validation", f"unit {unit!r} is not kWh, Wh, kW or W", field="unit")
+
+
+@dataclass(frozen=True)
+class Series:
+    """A validated upload: ``values`` (kWh or °C) per interval from ``start`` (UTC)."""
+
+    start: datetime
+    values: list[float]
+    unit: str
+
+
+def grid_of(community: Community) -> tuple[datetime, timedelta]:
+    """The community's grid: its origin and its interval."""
+    return community.start_at, timedelta(minutes=community.interval_minutes)
+
+
+def check_series(
+    community: Community, *, start: datetime, resolution: str | None, field: str = "start"
+) -> tuple[datetime, timedelta]:
+    """The series' start in UTC, on the community's grid and at its resolution (else 422)."""
+    origin, step = grid_of(community)
+    if resolution is not None and timegrid.parse_resolution(resolution) != step:
+        raise ProblemError(
+            422,
+            "validation",
+            f"resolution {resolution} is not the community's ({timegrid.format_resolution(step)}); "
+            "upload at the community's resolution",
+            field="resolution",
+        )
+    try:
+        return timegrid.require_on_grid(start, origin, step, field=field), step
+    except timegrid.GridError as exc:
+        raise ProblemError(422, "off-grid", str(exc), field=field, rule=exc.rule) from None
+
+
+def parse_csv(raw: bytes, *, quantity: str) -> dict[str, Any]:
+    """A ``text/csv`` upload as the JSON body it stands for: a header ``start,<unit>`` then
+    ``<ISO 8601 with offset>,<value>`` rows, one per interval, consecutive on the grid.
+
+    Returns ``{"start", "values", "unit"}`` (plus ``"resolution"`` inferred from the first two
+    rows); 422 ``validation`` naming the row on any error.
+    """
+    try:
+        text = raw.decode("utf-8-sig")
+    except UnicodeDecodeError:
+        raise ProblemError(400, "malformed-csv", "the CSV body is not valid UTF-8") from None
+    rows = [r for r in csv.reader(io.StringIO(text)) if any(c.strip() for c in r)]
+    if len(rows) < 2:
+        raise ProblemError(422, "validation", "a CSV series needs a header (start,<unit>) and at least one row")
+    header = [c.strip() for c in rows[0]]
+    units = ("°C", "degC") if quantity == AMBIENT else (*_ENERGY, *_POWER)
+    if len(header) != 2 or header[0] != "start" or header[1] not in units:
+        raise ProblemError(
+            422,
+            "validation",
+            f"the CSV header must be start,<unit> with unit one of {', '.join(units)}; got {','.join(header)}",
+            field="header",
+        )
+    starts: list[datetime] = []
+    values: list[float] = []
+    for n, row in enumerate(rows[1:], start=2):
+        if len(row) != 2:
+            raise ProblemError(422, "validation", f"row {n}: expected start,value, got {len(row)} fields", row=n)
+        try:
+            ts = datetime.fromisoformat(row[0].strip().replace("Z", "+00:00"))
+            value = float(row[1])
+        except ValueError:
+            raise ProblemError(
+                422, "validation", f"row {n}: {row[0]!r} is not an ISO 8601 time or {row[1]!r} not a number", row=n
+            ) from None
+        if ts.tzinfo is None:
+            raise ProblemError(
+                422, "validation", f"row {n}: {row[0]} has no offset; give e.g. +02:00 or Z", row=n, rule="naive"
+            )
+        if not math.isfinite(value):
+            raise ProblemError(422, "validation", f"row {n}: the value must be finite", row=n)
+        starts.append(ts)
+        values.append(value)
+    body: dict[str, Any] = {"start": starts[0].isoformat(), "values": values, "unit": header[1]}
+    if len(starts) > 1:
+        step = starts[1] - starts[0]
+        for n, (a, b) in enumerate(itertools.pairwise(starts), start=3):
+            if b - a != step or step <= timedelta(0):
+                raise ProblemError(
+                    422,
+                    "validation",
+                    f"row {n}: {b.isoformat()} does not follow {a.isoformat()} by one interval",
+                    row=n,
+                )
+        try:
+            body["resolution"] = timegrid.format_resolution(step)
+        except timegrid.GridError as exc:
+            raise ProblemError(422, "validation", f"the rows are {step} apart: {exc}", field="resolution") from None
+    return body
+
+
+def validation_problem(exc: ValidationError) -> ProblemError:
+    """A body that does not validate, as the 422 every route answers."""
+    first = exc.errors(include_url=False)[0]
+    where = ".".join(str(x) for x in first["loc"]) or "body"
+    return ProblemError(422, "validation", f"{where}: {first['msg']}", field=where)
+
+
+@dataclass(frozen=True)
+class Resolved:
+    """A quantity over a window: ``values[k]`` for interval k (None where nothing covers it) and
+    the uploads that contributed."""
+
+    values: list[float | None]
+    uploads: list[Forecast]
+
+    @property
+    def first_missing(self) -> int | None:
+        return next((k for k, v in enumerate(self.values) if v is None), None)
+
+
+def resolve(uploads: Sequence[Forecast], *, start: datetime, intervals: int, step: timedelta) -> Resolved:
+    """Each interval of the window [start, start + intervals·step): the value of the latest
+    upload (by ``recorded_at``, then version) that covers it.  ``uploads`` are those recorded by
+    the clearing's ``as_of`` (the caller filters)."""
+    values: list[float | None] = [None] * intervals
+    owner: list[Forecast | None] = [None] * intervals
+    for f in sorted(uploads, key=lambda u: (u.recorded_at, u.version)):
+        first = int((f.start_at - start) / step)  # may be negative: the upload starts earlier
+        for k in range(max(first, 0), min(first + len(f.supply_kwh), intervals)):
+            values[k], owner[k] = float(f.supply_kwh[k - first]), f
+    winners = {f.id: f for f in owner if f is not None}
+    return Resolved(values, sorted(winners.values(), key=lambda u: u.version))
+
+
+__all__ = [
+    "AMBIENT",
+    "PV",
+    "Resolved",
+    "Series",
+    "check_series",
+    "grid_of",
+    "parse_csv",
+    "resolve",
+    "to_kwh",
+    "validation_problem",
+]
