@@ -8,9 +8,10 @@ only) and return response schemas.  The caller's unit of work commits.
 from __future__ import annotations
 
 from datetime import UTC, datetime, timedelta
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
+from pydantic import BaseModel, ValidationError
 from sqlalchemy.orm import Session
 
 import service.bridge as bridge
@@ -51,6 +52,9 @@ from service.schemas import (
     StateRead,
 )
 from service.store.models import Agent, Community, Forecast, utcnow
+
+M = TypeVar("M", bound=BaseModel)
+
 
 # --- the shaping cap and agents' fields ------------------------------------------------
 
@@ -416,12 +420,24 @@ def forecast_read(f: Forecast) -> ForecastRead:
     return out
 
 
-def put_forecast(session: Session, p: Principal, community_id: int, agent_id: int, body: ForecastPut) -> ForecastRead:
-    """A new PV upload: a series on the grid (converted to kWh per interval), or N values from
-    the community's start (the short form)."""
+def _from_csv(c: Community, model: type[M], raw: bytes, quantity: str) -> M:
+    data = series.parse_csv(raw, quantity=quantity, step=timedelta(minutes=c.interval_minutes))
+    try:
+        return model.model_validate(data)
+    except ValidationError as exc:
+        raise series.validation_problem(exc) from None
+
+
+def put_forecast(
+    session: Session, p: Principal, community_id: int, agent_id: int, body: ForecastPut | bytes
+) -> ForecastRead:
+    """A new PV upload: a series on the grid (JSON, or ``text/csv`` bytes; converted to kWh per
+    interval), or N values from the community's start (the short form)."""
     require_self(p, community_id, agent_id)
     a = _agent(session, community_id, agent_id)
     c = community_or_404(session, community_id)
+    if isinstance(body, bytes):
+        body = _from_csv(c, ForecastPut, body, series.PV)
     if body.supply_kwh is not None:
         n = len(body.supply_kwh)
         if n != c.horizon:
@@ -443,11 +459,15 @@ def put_forecast(session: Session, p: Principal, community_id: int, agent_id: in
     return forecast_read(f)
 
 
-def put_ambient(session: Session, p: Principal, community_id: int, agent_id: int, body: AmbientPut) -> AmbientRead:
-    """A building's ambient-temperature forecast θ_amb(t), °C, as a series on the grid."""
+def put_ambient(
+    session: Session, p: Principal, community_id: int, agent_id: int, body: AmbientPut | bytes
+) -> AmbientRead:
+    """A building's ambient-temperature forecast θ_amb(t), °C, as a series on the grid (JSON or CSV)."""
     require_self(p, community_id, agent_id)
     a = _agent(session, community_id, agent_id)
     c = community_or_404(session, community_id)
+    if isinstance(body, bytes):
+        body = _from_csv(c, AmbientPut, body, series.AMBIENT)
     if a.building is None:
         raise ProblemError(
             422,

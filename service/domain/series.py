@@ -76,12 +76,11 @@ def check_series(
         raise ProblemError(422, "off-grid", str(exc), field=field, rule=exc.rule) from None
 
 
-def parse_csv(raw: bytes, *, quantity: str) -> dict[str, Any]:
+def parse_csv(raw: bytes, *, quantity: str, step: timedelta) -> dict[str, Any]:
     """A ``text/csv`` upload as the JSON body it stands for: a header ``start,<unit>`` then
-    ``<ISO 8601 with offset>,<value>`` rows, one per interval, consecutive on the grid.
+    ``<ISO 8601 with offset>,<value>`` rows, one per interval of ``step`` (the community's), in order.
 
-    Returns ``{"start", "values", "unit"}`` (plus ``"resolution"`` inferred from the first two
-    rows); 422 ``validation`` naming the row on any error.
+    Returns ``{"start", "values", "unit"}``; 422 ``validation`` naming the row on any error.
     """
     try:
         text = raw.decode("utf-8-sig")
@@ -119,22 +118,16 @@ def parse_csv(raw: bytes, *, quantity: str) -> dict[str, Any]:
             raise ProblemError(422, "validation", f"row {n}: the value must be finite", row=n)
         starts.append(ts)
         values.append(value)
-    body: dict[str, Any] = {"start": starts[0].isoformat(), "values": values, "unit": header[1]}
-    if len(starts) > 1:
-        step = starts[1] - starts[0]
-        for n, (a, b) in enumerate(itertools.pairwise(starts), start=3):
-            if b - a != step or step <= timedelta(0):
-                raise ProblemError(
-                    422,
-                    "validation",
-                    f"row {n}: {b.isoformat()} does not follow {a.isoformat()} by one interval",
-                    row=n,
-                )
-        try:
-            body["resolution"] = timegrid.format_resolution(step)
-        except timegrid.GridError as exc:
-            raise ProblemError(422, "validation", f"the rows are {step} apart: {exc}", field="resolution") from None
-    return body
+    for n, (a, b) in enumerate(itertools.pairwise(starts), start=3):
+        if b - a != step:
+            raise ProblemError(
+                422,
+                "validation",
+                f"row {n}: {b.isoformat()} does not follow {a.isoformat()} by one interval "
+                f"({timegrid.format_resolution(step)})",
+                row=n,
+            )
+    return {"start": starts[0].isoformat(), "values": values, "unit": header[1]}
 
 
 def validation_problem(exc: ValidationError) -> ProblemError:

@@ -17,7 +17,6 @@ from pydantic import AwareDatetime, BaseModel, ValidationError
 
 import service.domain.communities as registry
 import service.domain.runs as runs
-import service.domain.series as series
 from service.schemas import (
     AgentCreate,
     AgentCreated,
@@ -111,17 +110,14 @@ async def delete_agent(community_id: int, agent_id: int, caller: CallerDep) -> R
     return Response(status_code=204)
 
 
-def _series_body(model: type[M], quantity: str) -> Callable[[Request], Awaitable[M]]:
-    """A series upload's body: JSON, or ``text/csv`` (a ``start,<unit>`` header, then rows)."""
+def _series_body(model: type[M]) -> Callable[[Request], Awaitable[M | bytes]]:
+    """A series upload's body: a JSON ``model``, or the raw ``text/csv`` (parsed by the domain
+    layer against the community's resolution)."""
 
-    async def parse(request: Request) -> M:
+    async def parse(request: Request) -> M | bytes:
         raw = await request.body()
         if request.headers.get("content-type", "").split(";")[0].strip().lower() == "text/csv":
-            data: Any = series.parse_csv(raw, quantity=quantity)
-            try:
-                return model.model_validate(data)
-            except ValidationError as exc:
-                raise series.validation_problem(exc) from None
+            return raw
         try:
             return model.model_validate_json(raw)
         except ValidationError as exc:
@@ -145,8 +141,8 @@ def _series_doc(model: type[BaseModel], unit: str) -> dict[str, Any]:
     }
 
 
-ForecastBody = Annotated[ForecastPut, Depends(_series_body(ForecastPut, series.PV))]
-AmbientBody = Annotated[AmbientPut, Depends(_series_body(AmbientPut, series.AMBIENT))]
+ForecastBody = Annotated[ForecastPut | bytes, Depends(_series_body(ForecastPut))]
+AmbientBody = Annotated[AmbientPut | bytes, Depends(_series_body(AmbientPut))]
 
 
 @idempotent.put(

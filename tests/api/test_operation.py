@@ -1,0 +1,356 @@
+"""Operating a community over time: the grid, windows, time-stamped series, measured states,
+the community's changes (real app, real worker, real solver, a fresh SQLite file per test)."""
+
+from __future__ import annotations
+
+from datetime import UTC, datetime, timedelta
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+import solver
+
+from .support import PAPER, AppClient, assert_problem, paper_agent, paper_community, register, row_counts
+
+BERLIN_DAY = "2026-10-25T00:00:00+02:00"  # the October change: 25 hours, 100 quarter-hours
+NEXT_DAY = "2026-10-26T00:00:00+01:00"
+UTC0 = datetime(2026, 10, 24, 22, 0, tzinfo=UTC)
+Q = timedelta(minutes=15)
+N_DAY = 100
+
+
+def _berlin(client: AppClient, **extra: Any) -> dict[str, Any]:
+    body = {
+        "name": "berlin",
+        "horizon": 4,
+        "price_threshold": 20.0,
+        "resolution": "PT15M",
+        "start": BERLIN_DAY,
+        "timezone": "Europe/Berlin",
+        "currency": "EUR",
+        **extra,
+    }
+    r = client.post("/communities", json=body)
+    assert r.status_code == 201, r.text
+    out: dict[str, Any] = r.json()
+    return out
+
+
+def _supply(name: str, n: int = N_DAY) -> list[float]:
+    a = next(x for x in PAPER["agents"] if x["name"] == name)
+    return [float(v) for v in np.resize(np.asarray(a["supply"], dtype=float), n)]
+
+
+def _agents(client: AppClient, c: dict[str, Any]) -> dict[str, tuple[int, str]]:
+    out = {}
+    for name in ("b1", "b2", "b3"):
+        r = client.post(f"/communities/{c['id']}/agents", json=paper_agent(name), token=c["enrollment_key"])
+        assert r.status_code == 201, r.text
+        out[name] = (r.json()["id"], r.json()["token"])
+    return out
+
+
+def _csv(unit: str, start: datetime, values: list[float]) -> bytes:
+    rows = [f"start,{unit}"] + [f"{(start + k * Q).isoformat()},{v}" for k, v in enumerate(values)]
+    return ("\n".join(rows) + "\n").encode()
+
+
+def _expected(supplies: dict[str, list[float]], x0: dict[str, list[float]] | None = None) -> np.ndarray:
+    agents = []
+    for name, s in supplies.items():
+        a = {**paper_agent(name), "supply": s}
+        if x0 and name in x0:
+            a["x0"] = x0[name]
+        agents.append(a)
+    market = solver.market_from_dict({"horizon": len(next(iter(supplies.values()))), "agents": agents})
+    return np.asarray(solver.clear(market).prices)
+
+
+def _day_uploads(client: AppClient, c: dict[str, Any], agents: dict[str, tuple[int, str]]) -> dict[str, list[float]]:
+    """b1 as CSV in Wh, b2 as JSON in kWh, b3 as JSON in kW: the same energies once converted."""
+    cid = c["id"]
+    s = {n: _supply(n) for n in agents}
+    (a1, t1), (a2, t2), (a3, t3) = agents["b1"], agents["b2"], agents["b3"]
+    r = client.put(
+        f"/communities/{cid}/agents/{a1}/forecast",
+        content=_csv("Wh", UTC0, [v * 1000 for v in s["b1"]]),
+        headers={"Content-Type": "text/csv"},
+        token=t1,
+    )
+    assert r.status_code == 200, r.text
+    assert r.json()["unit"] == "Wh" and np.allclose(r.json()["supply_kwh"], s["b1"])
+    r = client.put(
+        f"/communities/{cid}/agents/{a2}/forecast",
+        json={"start": BERLIN_DAY, "resolution": "PT15M", "values": s["b2"], "unit": "kWh"},
+        token=t2,
+    )
+    assert r.status_code == 200, r.text
+    r = client.put(
+        f"/communities/{cid}/agents/{a3}/forecast",
+        json={"start": BERLIN_DAY, "values": [v * 4 for v in s["b3"]], "unit": "kW"},
+        token=t3,
+    )
+    assert r.status_code == 200, r.text
+    assert np.allclose(r.json()["supply_kwh"], s["b3"])
+    assert r.json()["start"] == "2026-10-24T22:00:00Z" and r.json()["end"] == "2026-10-25T23:00:00Z"
+    return s
+
+
+def test_operation_a_dst_day_in_berlin_clears_100_quarter_hours_from_csv_and_json(client: AppClient) -> None:
+    c = _berlin(client)
+    assert c["resolution"] == "PT15M" and c["interval_minutes"] == 15 and c["currency"] == "EUR"
+    agents = _agents(client, c)
+    supplies = _day_uploads(client, c, agents)
+    r = client.post("/clear", json={"community_id": c["id"], "start": BERLIN_DAY, "end": NEXT_DAY})
+    assert r.status_code == 200, r.text
+    run = r.json()
+    assert run["window"] == {
+        "start": "2026-10-24T22:00:00Z",
+        "end": "2026-10-25T23:00:00Z",
+        "interval_count": 100,
+        "resolution": "PT15M",
+    }
+    starts = [datetime.fromisoformat(i["start"]) for i in run["intervals"]]
+    assert starts == [UTC0 + k * Q for k in range(N_DAY)]
+    assert all(datetime.fromisoformat(i["end"]) - datetime.fromisoformat(i["start"]) == Q for i in run["intervals"])
+    np.testing.assert_allclose(run["prices"], _expected(supplies), rtol=1e-9, atol=1e-12)
+    assert {a["x0_source"] for a in run["agents"]} == {"registration"}
+    listed = client.get(
+        f"/communities/{c['id']}/clearings", params={"from": "2026-10-25T12:00:00+01:00", "to": NEXT_DAY}
+    ).json()
+    assert [x["id"] for x in listed] == [run["id"]]
+    assert client.get(f"/communities/{c['id']}/clearings", params={"from": NEXT_DAY}).json() == []
+
+
+def test_operation_overlapping_uploads_resolve_by_recorded_at_and_as_of_rebuilds_a_run(client: AppClient) -> None:
+    c = _berlin(client)
+    agents = _agents(client, c)
+    supplies = _day_uploads(client, c, agents)
+    window = {"community_id": c["id"], "start": BERLIN_DAY, "intervals": 8}
+    first = client.post("/clear", json=window).json()
+    snap = client.get(f"/clearings/{first['id']}/snapshot").json()
+    as_of = snap["inputs"]["as_of"]
+    # a later upload overlaps intervals 4.. of b1 (in kWh): it wins there, the first one elsewhere
+    a1, t1 = agents["b1"]
+    later = [3.0] * 6
+    r = client.put(
+        f"/communities/{c['id']}/agents/{a1}/forecast",
+        json={"start": (UTC0 + 4 * Q).isoformat(), "values": later},
+        token=t1,
+    )
+    assert r.status_code == 200, r.text
+    second = client.post("/clear", json=window).json()
+    now = {n: s[:8] for n, s in supplies.items()}
+    now["b1"] = supplies["b1"][:4] + later[:4]
+    np.testing.assert_allclose(second["prices"], _expected(now), rtol=1e-9, atol=1e-12)
+    used = client.get(f"/clearings/{second['id']}/snapshot").json()["inputs"]["agents"][0]["forecast"]
+    assert used["uploads"] == [1, 2] and used["version"] == 2
+    # as of the first clearing, the later upload did not exist: the same prices, to the bit
+    rebuilt = client.post("/clear", json={**window, "as_of": as_of}).json()
+    assert rebuilt["prices"] == first["prices"]
+    assert rebuilt["prices"] != second["prices"]
+    # only the admin may clear as of the past
+    b2, t2 = agents["b2"]
+    assert_problem(client.post("/clear", json={**window, "as_of": as_of}, token=t2), 403, "forbidden")
+
+
+BAD = [
+    # (what, method, path under the agent, body or CSV, status, slug, text the problem contains)
+    ("naive start", "forecast", {"start": "2026-10-25T00:00:00", "values": [1.0]}, 422, "validation", "start"),
+    (
+        "off-grid start",
+        "forecast",
+        {"start": "2026-10-25T00:07:00+02:00", "values": [1.0]},
+        422,
+        "off-grid",
+        "2026-10-25T00:07:00+02:00",
+    ),
+    (
+        "other resolution",
+        "forecast",
+        {"start": BERLIN_DAY, "resolution": "PT1H", "values": [1.0]},
+        422,
+        "validation",
+        "PT15M",
+    ),
+    ("unknown unit", "forecast", {"start": BERLIN_DAY, "values": [1.0], "unit": "kJ"}, 422, "validation", "unit"),
+    ("no start", "forecast", {"values": [1.0]}, 422, "validation", "start"),
+    (
+        "both forms",
+        "forecast",
+        {"start": BERLIN_DAY, "values": [1.0], "supply_kwh": [1.0] * 4},
+        422,
+        "validation",
+        "either",
+    ),
+    ("csv header", "forecast", b"time,kWh\n2026-10-25T00:00:00+02:00,1\n", 422, "validation", "header"),
+    (
+        "csv gap",
+        "forecast",
+        b"start,kWh\n2026-10-25T00:00:00+02:00,1\n2026-10-25T00:30:00+02:00,1\n2026-10-25T00:45:00+02:00,1\n",
+        422,
+        "validation",
+        "row 3",
+    ),
+    ("csv naive", "forecast", b"start,kWh\n2026-10-25T00:00:00,1\n", 422, "validation", "row 2"),
+    ("ambient of a matrix agent", "ambient", {"start": BERLIN_DAY, "values": [20.0]}, 422, "validation", "building"),
+    ("state of wrong size", "state", {"at": BERLIN_DAY, "x": [1.0, 2.0]}, 422, "validation", "d = 3"),
+    ("naive state time", "state", {"at": "2026-10-25T00:00:00", "x": [1.0, 2.0, 3.0]}, 422, "validation", "at"),
+]
+
+
+@pytest.mark.parametrize(("what", "route", "body", "status", "slug", "needle"), BAD, ids=[b[0] for b in BAD])
+def test_operation_bad_series_are_refused_naming_the_field_and_write_nothing(
+    client: AppClient, db_path: Path, what: str, route: str, body: Any, status: int, slug: str, needle: str
+) -> None:
+    c = _berlin(client)
+    aid, token = _agents(client, c)["b1"]
+    before = row_counts(db_path)
+    url = f"/communities/{c['id']}/agents/{aid}/{route}"
+    if isinstance(body, bytes):
+        r = client.put(url, content=body, headers={"Content-Type": "text/csv"}, token=token)
+    else:
+        r = client.put(url, json=body, token=token)
+    problem = assert_problem(r, status, slug)
+    assert needle in problem["detail"] or needle in str(problem.get("errors", "")), problem
+    assert row_counts(db_path) == before
+
+
+def test_operation_a_window_without_data_names_each_agent_and_its_first_missing_interval(
+    client: AppClient, db_path: Path
+) -> None:
+    c = _berlin(client)
+    agents = _agents(client, c)
+    _day_uploads(client, c, agents)
+    before = row_counts(db_path)
+    late = "2026-10-25T23:00:00+01:00"  # 4 intervals before the uploads end (at 2026-10-25T23:00Z)
+    problem = assert_problem(
+        client.post("/clear", json={"community_id": c["id"], "start": late, "intervals": 8}), 422, "missing-forecast"
+    )
+    assert {(a["name"], a["first_missing"]) for a in problem["agents"]} == {
+        (n, "2026-10-25T23:00:00Z") for n in ("b1", "b2", "b3")
+    }
+    off = assert_problem(
+        client.post("/clear", json={"community_id": c["id"], "start": "2026-10-25T00:05:00+02:00"}), 422, "off-grid"
+    )
+    assert "PT15M" in off["detail"] and off["field"] == "start"
+    assert_problem(
+        client.post("/clear", json={"community_id": c["id"], "start": "2026-10-25T00:00:00"}), 422, "validation"
+    )
+    assert row_counts(db_path) == before
+
+
+def test_operation_x0_comes_from_a_measurement_else_the_previous_run_else_the_registration(
+    client: AppClient,
+) -> None:
+    c = _berlin(client)
+    agents = _agents(client, c)
+    supplies = _day_uploads(client, c, agents)
+    first = client.post("/clear", json={"community_id": c["id"], "start": BERLIN_DAY, "intervals": 8}).json()
+    assert {a["name"]: a["x0_source"] for a in first["agents"]} == dict.fromkeys(("b1", "b2", "b3"), "registration")
+    # b1 measures its state at the next window's start; b2 and b3 do not
+    t2 = UTC0 + 2 * Q
+    a1, tok1 = agents["b1"]
+    measured = [24.0, 36.0, 70.0]
+    r = client.put(f"/communities/{c['id']}/agents/{a1}/state", json={"at": t2.isoformat(), "x": measured}, token=tok1)
+    assert r.status_code == 200, r.text
+    assert client.get(f"/communities/{c['id']}/agents/{a1}/state", token=tok1).json()["x"] == measured
+    second = client.post("/clear", json={"community_id": c["id"], "start": t2.isoformat(), "intervals": 8}).json()
+    by = {a["name"]: a for a in second["agents"]}
+    assert by["b1"]["x0_source"] == "measurement" and by["b1"]["states"][0] == measured
+    assert by["b1"]["x0_from"] == "2026-10-24T22:30:00Z"  # 00:30 in Berlin (+02:00)
+    prev = {a["name"]: a for a in first["agents"]}
+    for name in ("b2", "b3"):
+        assert by[name]["x0_source"] == "previous_run" and by[name]["x0_from"] == str(first["id"])
+        assert by[name]["states"][0] == prev[name]["states"][2]  # what run 1 predicted for t2
+    x0 = {"b1": measured, **{n: prev[n]["states"][2] for n in ("b2", "b3")}}
+    np.testing.assert_allclose(
+        second["prices"], _expected({n: s[2:10] for n, s in supplies.items()}, x0), rtol=1e-9, atol=1e-12
+    )
+
+
+def test_operation_patching_the_threshold_is_kept_in_the_history_and_stales_the_cap(client: AppClient) -> None:
+    c = paper_community(client)
+    r = client.post(f"/admin/communities/{c.id}/delta-max", json={"method": "theorem3", "apply": True})
+    assert r.status_code == 200, r.text
+    assert client.get(f"/communities/{c.id}").json()["shaping_cap"]["stale"] is False
+    r = client.patch(f"/communities/{c.id}", json={"price_threshold": 25.0})
+    assert r.status_code == 200, r.text
+    assert r.json()["price_threshold"] == 25.0 and r.json()["shaping_cap"]["stale"] is True
+    history = client.get(f"/communities/{c.id}/history").json()
+    assert [(h["field"], h["old_value"], h["new_value"], h["changed_by"]) for h in history] == [
+        ("price_threshold", 20.0, 25.0, "admin")
+    ]
+    run = client.post("/clear", json={"community_id": c.id}).json()
+    assert run["price_threshold"] == 25.0 and run["shaping_cap"]["recomputed"] is True
+    assert client.get(f"/communities/{c.id}").json()["shaping_cap"]["stale"] is False
+    # only the admin changes a community; nothing else may be null or unknown
+    assert_problem(
+        client.patch(f"/communities/{c.id}", json={"price_threshold": 1.0}, token=c.tokens["b1"]), 403, "forbidden"
+    )
+    assert_problem(client.patch(f"/communities/{c.id}", json={"price_threshold": None}), 422, "validation")
+    assert_problem(client.patch(f"/communities/{c.id}", json={"start": BERLIN_DAY}), 422, "validation")
+
+
+def test_operation_resolution_and_currency_are_checked(client: AppClient) -> None:
+    base = {"name": "x", "horizon": 4, "price_threshold": 1.0}
+    assert client.post("/communities", json={**base, "interval_minutes": 30}).json()["resolution"] == "PT30M"
+    assert client.post("/communities", json={**base, "resolution": "PT1H"}).json()["interval_minutes"] == 60
+    for bad, needle in (
+        ({"resolution": "PT7M"}, "resolution"),
+        ({"resolution": "P1D"}, "resolution"),
+        ({"resolution": "PT15M", "interval_minutes": 30}, "disagree"),
+        ({"interval_minutes": 7}, "interval"),
+        ({"currency": "EURO"}, "currency"),
+        ({"currency": "eur"}, "EUR"),
+        ({"currency": "XYZ"}, "currency"),
+    ):
+        problem = assert_problem(client.post("/communities", json={**base, **bad}), 422, "validation")
+        assert needle in problem["detail"] or needle in str(problem["errors"]), (bad, problem)
+
+
+def test_operation_a_building_ambient_series_drives_its_offset(client: AppClient) -> None:
+    c = _berlin(client)
+    spec = {
+        "thermal_resistance_c_per_kw": 3.0,
+        "thermal_capacitance_kwh_per_c": 12.0,
+        "cop": 3.5,
+        "setpoint_c": 23.0,
+        "ambient_c": 30.0,
+        "comfort_weight": 0.1,
+        "effort_weight": 0.05,
+    }
+    aid = register(client, client_community(c), {"name": "h1", "building": spec})
+    grid = register(client, client_community(c), paper_agent("b1"))
+    pv = [0.2] * 8
+    for agent in (aid, grid):
+        r = client.put(f"/communities/{c['id']}/agents/{agent}/forecast", json={"start": BERLIN_DAY, "values": pv})
+        assert r.status_code == 200, r.text
+    window = {"community_id": c["id"], "start": BERLIN_DAY, "intervals": 8}
+    flat = client.post("/clear", json=window).json()
+    hot = [30.0, 31.0, 33.0, 35.0, 36.0, 35.0, 33.0, 31.0]
+    r = client.put(f"/communities/{c['id']}/agents/{aid}/ambient", json={"start": BERLIN_DAY, "values": hot})
+    assert r.status_code == 200, r.text
+    assert r.json()["ambient_c"] == hot and r.json()["unit"] == "°C"
+    warm = client.post("/clear", json=window).json()
+    expected = solver.clear(
+        solver.market_from_dict(
+            {
+                "horizon": 8,
+                "agents": [
+                    {"name": "h1", "building": {**spec, "ambient_c": hot, "pv_excess_kwh": pv, "interval_minutes": 15}},
+                    {**paper_agent("b1"), "supply": pv},
+                ],
+            }
+        )
+    )
+    np.testing.assert_allclose(warm["prices"], expected.prices, rtol=1e-9, atol=1e-12)
+    assert warm["prices"] != flat["prices"]
+
+
+def client_community(c: dict[str, Any]) -> Any:
+    from .support import Community
+
+    return Community(id=c["id"], enrollment_key=c["enrollment_key"])
