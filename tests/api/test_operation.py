@@ -152,7 +152,7 @@ def test_operation_overlapping_uploads_resolve_by_recorded_at_and_as_of_rebuilds
     assert rebuilt["prices"] == first["prices"]
     assert rebuilt["prices"] != second["prices"]
     # only the admin may clear as of the past
-    b2, t2 = agents["b2"]
+    _, t2 = agents["b2"]
     assert_problem(client.post("/clear", json={**window, "as_of": as_of}, token=t2), 403, "forbidden")
 
 
