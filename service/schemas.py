@@ -503,6 +503,27 @@ class RunRead(BaseModel):
     failure: dict[str, Any] | None = Field(default=None, description="the problem document of a failed run")
 
 
+class CurvePoint(BaseModel):
+    """One interval of the community's price curve."""
+
+    start: datetime = Field(description="start of the interval, UTC")
+    end: datetime = Field(description="end of the interval, UTC")
+    price: float | None = Field(description="λ*_t, currency/kWh; null when no run cleared it before it began")
+    run_id: int | None = Field(description="the run whose price this is")
+
+
+class PriceCurveRead(BaseModel):
+    """The community's prices over time: for each interval, the price of the latest run that
+    cleared it before the interval began (a committed price never changes afterwards)."""
+
+    community_id: int
+    currency: str = Field(description="ISO 4217 code; prices are currency/kWh")
+    resolution: str = Field(description="ISO 8601 duration of one interval")
+    start: datetime = Field(description="start of the first interval, UTC")
+    end: datetime = Field(description="end of the last interval, UTC")
+    intervals: list[CurvePoint]
+
+
 class ReplayRead(BaseModel):
     """A run re-solved from its snapshot alone, compared with the recorded prices."""
 

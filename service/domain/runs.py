@@ -26,7 +26,9 @@ from service.schemas import (
     AgentSchedule,
     CappedAgent,
     ClearRequest,
+    CurvePoint,
     IntervalPrice,
+    PriceCurveRead,
     ReplayRead,
     RunRead,
     RunWindow,
@@ -263,4 +265,46 @@ def replay_read(run_id: int, snapshot_hash: str, snapshot: Snapshot, recorded: l
         recorded_prices=recorded,
         max_abs_difference=diff,
         same=diff <= 1e-9 * max(1.0, max(abs(x) for x in recorded)),
+    )
+
+
+def price_curve(
+    session: Session, p: Principal, community_id: int, *, start: datetime, end: datetime, max_intervals: int
+) -> PriceCurveRead:
+    """The stitched price curve over [start, end) (on the grid): for each interval the price of
+    the latest run that finished before the interval began, with that run's id.  Runs that
+    finish later never change it: a price is committed when its interval begins."""
+    require_member(p, community_id)
+    c = community_or_404(session, community_id)
+    origin, step = c.start_at, timedelta(minutes=c.interval_minutes)
+    first, last = _on_grid(start, origin, step, "from"), _on_grid(end, origin, step, "to")
+    if last <= first:
+        raise ProblemError(422, "validation", f"to {iso_utc(last)} is not after from {iso_utc(first)}", field="to")
+    n = int((last - first) / step)
+    if n > max_intervals:
+        raise limit_exceeded("max_horizon", n, max_intervals, "the curve's intervals", field="to")
+    curve: list[tuple[float, int] | None] = [None] * n
+    for run in repo.succeeded_runs_overlapping(session, community_id, start=first, end=last):
+        assert run.results is not None and run.finished_at is not None
+        prices = ClearingOutcome.model_validate(run.results).prices
+        offset = int((run.window_start - first) / step)
+        for j, price in enumerate(prices):
+            k = offset + j
+            if 0 <= k < n and run.finished_at <= first + k * step:
+                curve[k] = (price, run.id)  # runs come oldest finish first: the latest wins
+    return PriceCurveRead(
+        community_id=c.id,
+        currency=c.currency,
+        resolution=timegrid.format_resolution(step),
+        start=first,
+        end=last,
+        intervals=[
+            CurvePoint(
+                start=first + k * step,
+                end=first + (k + 1) * step,
+                price=None if v is None else v[0],
+                run_id=None if v is None else v[1],
+            )
+            for k, v in enumerate(curve)
+        ],
     )

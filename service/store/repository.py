@@ -281,6 +281,22 @@ def list_runs(
     return session.scalars(stmt).all()
 
 
+def succeeded_runs_overlapping(
+    session: Session, community_id: int, *, start: datetime, end: datetime
+) -> Sequence[ClearingRun]:
+    """The community's succeeded runs whose window overlaps [start, end), oldest finish first."""
+    return session.scalars(
+        select(ClearingRun)
+        .where(
+            ClearingRun.community_id == community_id,
+            ClearingRun.status == JobStatus.SUCCEEDED,
+            ClearingRun.window_start < end,
+            ClearingRun.window_end > start,
+        )
+        .order_by(ClearingRun.finished_at, ClearingRun.id)
+    ).all()
+
+
 def latest_succeeded_run(session: Session, community_id: int) -> ClearingRun | None:
     return session.scalars(
         select(ClearingRun)

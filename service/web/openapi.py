@@ -241,6 +241,18 @@ EXAMPLES: dict[str, Any] = {
     "AmbientRead": {**SERIES, "unit": "°C", "end": "2025-06-01T02:00:00Z", "ambient_c": [25.8, 24.8]},
     "StatePut": {"at": "2025-06-01T02:00:00+02:00", "x": [25.0, 35.0, 75.0]},
     "StateRead": {"agent_id": 4, "at": T0, "x": [25.0, 35.0, 75.0], "recorded_at": CREATED},
+    "CurvePoint": {"start": T0, "end": "2025-06-01T01:00:00Z", "price": 9.6408, "run_id": 7},
+    "PriceCurveRead": {
+        "community_id": 1,
+        "currency": "EUR",
+        "resolution": "PT1H",
+        "start": T0,
+        "end": "2025-06-01T02:00:00Z",
+        "intervals": [
+            {"start": T0, "end": "2025-06-01T01:00:00Z", "price": 9.6408, "run_id": 7},
+            {"start": "2025-06-01T01:00:00Z", "end": "2025-06-01T02:00:00Z", "price": None, "run_id": None},
+        ],
+    },
     "RunWindow": {"start": T0, "end": "2025-06-01T06:00:00Z", "interval_count": 6, "resolution": "PT1H"},
     "ShapingCapRead": CAP,
     "CommunityRead": COMMUNITY,

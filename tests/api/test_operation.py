@@ -354,3 +354,48 @@ def client_community(c: dict[str, Any]) -> Any:
     from .support import Community
 
     return Community(id=c["id"], enrollment_key=c["enrollment_key"])
+
+
+def test_operation_the_price_curve_stitches_runs_and_never_changes_a_committed_price(client: AppClient) -> None:
+    """For each interval: the price of the latest run that finished before it began."""
+    hour = timedelta(hours=1)
+    now = datetime.now(UTC).replace(minute=0, second=0, microsecond=0)
+    origin = now - 4 * hour  # the grid starts in the past: its first intervals have begun
+    c = paper_community(client, forecasts=False, start=origin.isoformat(), horizon=6)
+    for name in ("b1", "b2", "b3"):
+        r = client.put(
+            f"/communities/{c.id}/agents/{c.agents[name]}/forecast",
+            json={"start": origin.isoformat(), "values": _supply(name, 40)},
+            token=c.tokens[name],
+        )
+        assert r.status_code == 200, r.text
+    # A clears 8 hours from the origin: the 5 that began before A finished (the 5th began at the
+    # current hour) get no price from it
+    a = client.post("/clear", json={"community_id": c.id, "start": origin.isoformat(), "intervals": 8}).json()
+    # B clears from the origin + 6 h with other data: later, so it wins where it is not yet committed
+    b1 = c.agents["b1"]
+    r = client.put(
+        f"/communities/{c.id}/agents/{b1}/forecast",
+        json={"start": (origin + 6 * hour).isoformat(), "values": [2.0] * 8},
+        token=c.tokens["b1"],
+    )
+    assert r.status_code == 200, r.text
+    b = client.post(
+        "/clear", json={"community_id": c.id, "start": (origin + 6 * hour).isoformat(), "intervals": 8}
+    ).json()
+    url = f"/communities/{c.id}/prices"
+    params = {"from": origin.isoformat(), "to": (origin + 14 * hour).isoformat()}
+    curve = client.get(url, params=params).json()
+    assert curve["currency"] == "EUR" and curve["resolution"] == "PT1H" and len(curve["intervals"]) == 14
+    got = [(p["price"], p["run_id"]) for p in curve["intervals"]]
+    assert got[:5] == [(None, None)] * 5  # they had begun before any run finished
+    assert got[5] == (a["prices"][5], a["id"])
+    assert got[6:14] == [(b["prices"][k], b["id"]) for k in range(8)]
+    assert got[6][0] != a["prices"][6]  # B's new data changed a price that was not committed yet
+    # the same as CSV, and an agent may read it
+    text = client.get(url, params={**params, "format": "csv"}, token=c.tokens["b2"]).text.splitlines()
+    assert text[0] == "start,end,price_EUR_per_kWh,run_id" and len(text) == 15
+    assert text[7].split(",")[2:] == [repr(b["prices"][0]), str(b["id"])]
+    assert_problem(
+        client.get(url, params={**params, "from": (origin + timedelta(minutes=5)).isoformat()}), 422, "off-grid"
+    )

@@ -8,7 +8,7 @@ forecast uploads are idempotent (declared on :data:`idempotent`, whose routes ar
 from __future__ import annotations
 
 from collections.abc import Awaitable, Callable
-from typing import Annotated, Any, TypeVar
+from typing import Annotated, Any, Literal, TypeVar
 from urllib.parse import urlencode
 
 from fastapi import APIRouter, Depends, Query, Request, Response
@@ -31,6 +31,7 @@ from service.schemas import (
     CommunityUpdate,
     ForecastPut,
     ForecastRead,
+    PriceCurveRead,
     RunRead,
     StatePut,
     StateRead,
@@ -234,6 +235,32 @@ async def list_clearings(
         nxt = f"/communities/{community_id}/clearings?{urlencode(query)}"
         response.headers["Link"] = f'<{nxt}>; rel="next"'
     return page
+
+
+@router.get(
+    "/{community_id}/prices",
+    summary="The community's price curve: each interval's price from the latest run that cleared it before it began",
+    response_model=PriceCurveRead,
+    responses={200: {"content": {"text/csv": {"schema": {"type": "string"}}}, "description": "JSON, or CSV"}},
+)
+async def price_curve(
+    community_id: int,
+    caller: CallerDep,
+    window_from: Annotated[AwareDatetime, Query(alias="from", description="first interval, ISO 8601 with offset")],
+    window_to: Annotated[AwareDatetime, Query(alias="to", description="end (exclusive), ISO 8601 with offset")],
+    fmt: Annotated[Literal["json", "csv"], Query(alias="format", description="json (default) or csv")] = "json",
+) -> Any:
+    limit = caller.runtime.settings.max_horizon
+    curve = await caller.read(
+        lambda s, p: runs.price_curve(s, p, community_id, start=window_from, end=window_to, max_intervals=limit)
+    )
+    if fmt == "json":
+        return curve
+    lines = [f"start,end,price_{curve.currency}_per_kWh,run_id"] + [
+        f"{i.start.isoformat()},{i.end.isoformat()},{'' if i.price is None else repr(i.price)},{i.run_id or ''}"
+        for i in curve.intervals
+    ]
+    return Response("\n".join(lines) + "\n", media_type="text/csv")
 
 
 router.include_router(idempotent)
