@@ -15,13 +15,15 @@ from contextlib import asynccontextmanager
 from fastapi import FastAPI
 from starlette.middleware import Middleware
 
+import service.clock as clock
+import service.domain.schedules as scheduling
 import service.web.openapi as openapi
 from service.config import Settings
 from service.store.db import make_engine, make_session_factory, require_migrated
 from service.web import errors
 from service.web.metrics import Metrics
 from service.web.middleware import STACK
-from service.web.routes import admin, communities, dashboard, health, jobs, ops, plots, runs
+from service.web.routes import admin, communities, dashboard, health, jobs, ops, plots, runs, schedules
 from service.web.runtime import JobNotifier, Runtime
 from service.worker import Worker
 
@@ -44,6 +46,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         raise ValueError("set MICROCLEAR_ADMIN_TOKEN (microclear serve generates one when it is unset)")
     admin_token = settings.admin_token.get_secret_value()
 
+    if settings.clock != "system":
+        clock.use(clock.from_setting(settings.clock))
+
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         engine = make_engine(
@@ -57,7 +62,13 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             notifier = JobNotifier(asyncio.get_running_loop())
             metrics = Metrics()
             worker = (
-                Worker(factory, settings, on_done=notifier.notify, observer=metrics)
+                Worker(
+                    factory,
+                    settings,
+                    on_done=notifier.notify,
+                    observer=metrics,
+                    periodic=lambda: scheduling.tick(factory, settings),
+                )
                 if settings.embedded_worker
                 else None
             )
@@ -89,7 +100,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         middleware=[Middleware(cls) for cls in STACK],
     )
     errors.install(app)
-    for module in (health, ops, communities, runs, admin, jobs, plots, dashboard):
+    for module in (health, ops, communities, runs, schedules, admin, jobs, plots, dashboard):
         app.include_router(module.router)
     openapi.install(app)
     return app

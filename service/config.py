@@ -29,6 +29,10 @@ class Settings(BaseSettings):
     worker_poll_seconds: float = Field(default=0.5, gt=0, le=60)
     #: how long ``POST /clear`` waits for its run before answering 202 instead
     wait_timeout_seconds: float = Field(default=300.0, gt=0)
+    #: the process's clock: ``system``, or ``file:PATH`` (an ISO 8601 instant in a file; tests)
+    clock: str = Field(default="system", pattern=r"^(system|file:.+)$")
+    #: how often the worker fires the communities' due schedules
+    schedule_tick_seconds: float = Field(default=5.0, gt=0, le=3600)
     #: clearing engine passed to ``solver.clear`` (None: the solver's default)
     solver_engine: str | None = None
     #: Algorithm 1 settings used for admin δ_max jobs and automatic cap recomputation

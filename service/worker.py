@@ -93,6 +93,7 @@ class Worker:
         on_done: Callable[[int], None] | None = None,
         observer: JobObserver | None = None,
         handlers: dict[JobKind, JobHandler] | None = None,
+        periodic: Callable[[], object] | None = None,
     ) -> None:
         self.factory = factory
         self.settings = settings
@@ -100,6 +101,9 @@ class Worker:
         self.on_done = on_done
         self.observer = observer
         self.handlers = HANDLERS if handlers is None else handlers
+        #: run every ``schedule_tick_seconds`` on its own thread (the schedules' firing)
+        self.periodic = periodic
+        self._periodic_thread: threading.Thread | None = None
         self.id = f"{socket.gethostname()}:{os.getpid()}:{uuid.uuid4().hex[:8]}"
         self._stop = threading.Event()
         self._wake = threading.Condition()
@@ -121,6 +125,11 @@ class Worker:
             target=self._heartbeat_loop, name="microclear-worker-heartbeat", daemon=True
         )
         self._heartbeat_thread.start()
+        if self.periodic is not None:
+            self._periodic_thread = threading.Thread(
+                target=self._periodic_loop, name="microclear-worker-periodic", daemon=True
+            )
+            self._periodic_thread.start()
         for i in range(self.threads):
             t = threading.Thread(
                 target=self._loop, args=(f"{self.id}/{i}",), name=f"microclear-worker-{i}", daemon=True
@@ -136,9 +145,10 @@ class Worker:
         for t in self._threads:
             t.join(timeout)
         self._threads.clear()
-        if self._heartbeat_thread is not None:
-            self._heartbeat_thread.join(timeout)
-            self._heartbeat_thread = None
+        for thread in (self._heartbeat_thread, self._periodic_thread):
+            if thread is not None:
+                thread.join(timeout)
+        self._heartbeat_thread = self._periodic_thread = None
         with unit_of_work(self.factory) as session:
             n = queue.release(session, queue.running_jobs(session, worker_prefix=self.id))
             queue.forget_worker(session, self.id)
@@ -188,6 +198,14 @@ class Worker:
                     log.warning("job %d: lease lost (another worker claimed it); abandoning it", lease.job_id)
                     lease.lost.set()
         self.last_beat = time.monotonic()
+
+    def _periodic_loop(self) -> None:
+        assert self.periodic is not None
+        while not self._stop.wait(self.settings.schedule_tick_seconds):
+            try:
+                self.periodic()
+            except Exception:  # the next tick tries again
+                log.exception("worker %s: periodic task failed", self.id)
 
     def _heartbeat_loop(self) -> None:
         while not self._stop.wait(self.settings.heartbeat_seconds):

@@ -145,7 +145,13 @@ def cmd_worker(args: argparse.Namespace) -> int:
 
     logs.configure(settings.log_format, logging.INFO)
     engine = make_engine(settings.database_url, busy_timeout_ms=settings.sqlite_busy_timeout_ms)
-    worker = Worker(make_session_factory(engine), settings, threads=args.threads)
+    import service.clock as clock
+    import service.domain.schedules as schedules
+
+    if settings.clock != "system":
+        clock.use(clock.from_setting(settings.clock))
+    factory = make_session_factory(engine)
+    worker = Worker(factory, settings, threads=args.threads, periodic=lambda: schedules.tick(factory, settings))
     _freeze_heap()
     stop = threading.Event()
 

@@ -145,7 +145,7 @@ def create_community(
     require_admin(p)
     if limits is not None and body.horizon > limits.max_horizon:
         raise limit_exceeded("max_horizon", body.horizon, limits.max_horizon, "horizon", field="horizon")
-    start = body.start.astimezone(UTC) if body.start else datetime.now(UTC).replace(minute=0, second=0, microsecond=0)
+    start = body.start.astimezone(UTC) if body.start else utcnow().replace(minute=0, second=0, microsecond=0)
     key = new_token()
     c = repo.add_community(
         session,

@@ -8,8 +8,9 @@ For a window of N intervals from T (on the community's grid), as recorded by ``a
 * a_i(t): for each interval the latest PV upload covering it (:func:`service.domain.series.resolve`);
 * a building's tracking offset c_i(t) = (1 − a) θ_amb(t) from its ambient uploads, else from
   its registration (one temperature: constant; a list: the intervals it covered);
-* x_i(0): the latest measurement at or before T; else the state the latest run clearing T
-  predicted for it; else the registration's x0 — recorded as ``x0_source``.
+* x_i(0): the latest measurement at or before T if it was taken after the window of the latest
+  run clearing T began; else the state that run predicted for T; else the latest measurement;
+  else the registration's x0 — recorded as ``x0_source``.
 
 A window that lacks data for some agent is refused (422 ``missing-forecast``, naming each agent,
 the quantity and the first interval without it); nothing is invented.
@@ -111,14 +112,19 @@ def agent_input(agent: Agent) -> AgentInput:
 
 
 def _x0(session: Session, agent: Agent, window: Window, as_of: datetime) -> tuple[list[float], str, str | None]:
-    """x_i(0) at the window's start and its source (see the module docstring)."""
+    """x_i(0) at the window's start and its source (see the module docstring): the newest
+    information wins — a measurement taken after the previous run's window began, else that
+    run's prediction (it started from everything measured before), else the registration."""
     measured = repo.latest_state(session, agent.id, at=window.start, as_of=as_of)
-    if measured is not None:
-        return list(measured.x), "measurement", iso_utc(measured.at)
     for run in repo.runs_covering(session, agent.community_id, at=window.start, as_of=as_of):
         predicted = _predicted_state(run, agent.id, window)
-        if predicted is not None:
-            return predicted, "previous_run", str(run.id)
+        if predicted is None:
+            continue
+        if measured is not None and measured.at > run.window_start:
+            break
+        return predicted, "previous_run", str(run.id)
+    if measured is not None:
+        return list(measured.x), "measurement", iso_utc(measured.at)
     return list(agent.x0), "registration", None
 
 

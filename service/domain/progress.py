@@ -12,13 +12,13 @@ from __future__ import annotations
 import logging
 import time
 from collections.abc import Callable
-from datetime import UTC, datetime
 from typing import Any
 
 from sqlalchemy.exc import SQLAlchemyError
 
 import service.store.queue as queue
 from service.store.db import SessionFactory, unit_of_work
+from service.store.models import utcnow
 
 log = logging.getLogger("microclear.progress")
 
@@ -40,7 +40,7 @@ def bisection_progress(
         "delta": L,
         "lambda_bar": lam,
         "price_threshold": price_threshold,
-        "updated_at": datetime.now(UTC).isoformat().replace("+00:00", "Z"),
+        "updated_at": utcnow().isoformat().replace("+00:00", "Z"),
     }
 
 

@@ -10,11 +10,12 @@ from __future__ import annotations
 from datetime import UTC, datetime
 from typing import Any
 
-from sqlalchemy import JSON, DateTime, ForeignKey, Index, MetaData, String, Text, UniqueConstraint
+from sqlalchemy import JSON, DateTime, ForeignKey, Index, MetaData, String, Text, UniqueConstraint, false
 from sqlalchemy.engine import Dialect
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
 from sqlalchemy.types import TypeDecorator
 
+import service.clock as clock
 from service.enums import JobStatus
 
 NAMING_CONVENTION = {
@@ -27,7 +28,8 @@ NAMING_CONVENTION = {
 
 
 def utcnow() -> datetime:
-    return datetime.now(UTC)
+    """Now, UTC, by the process's clock (:mod:`service.clock`)."""
+    return clock.now()
 
 
 class UTCDateTime(TypeDecorator[datetime]):
@@ -235,6 +237,43 @@ class ShapingRecord(Base):
     created_at: Mapped[datetime] = mapped_column(default=utcnow)
 
 
+class Schedule(Base):
+    """A clearing the service fires itself: ``day_ahead`` (at a gate closure, the next local day)
+    or ``rolling`` (every interval, a window ahead); ``spec`` as ``service.domain.timegrid.parse_schedule``
+    reads it, in the community's time zone."""
+
+    __tablename__ = "schedule"
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    community_id: Mapped[int] = mapped_column(ForeignKey("community.id", ondelete="CASCADE"), index=True)
+    kind: Mapped[str] = mapped_column(String(20))
+    spec: Mapped[dict[str, Any]]
+    paused: Mapped[bool] = mapped_column(default=False, server_default=false())
+    created_by: Mapped[str] = mapped_column(String(50))
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)
+    #: the window start of the last slot decided (fired, late, skipped or failed)
+    last_window_start: Mapped[datetime | None]
+
+
+class ScheduleSlot(Base):
+    """One decision of a schedule for one window: unique per (schedule, window start), so a slot
+    is fired once whatever the number of workers."""
+
+    __tablename__ = "schedule_slot"
+    __table_args__ = (UniqueConstraint("schedule_id", "window_start"),)
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    schedule_id: Mapped[int] = mapped_column(ForeignKey("schedule.id", ondelete="CASCADE"))
+    window_start: Mapped[datetime]
+    window_end: Mapped[datetime]
+    fire_at: Mapped[datetime]
+    #: fire (on time), late (after a downtime, before its window began), skip (its window had begun), failed
+    action: Mapped[str] = mapped_column(String(10))
+    run_id: Mapped[int | None] = mapped_column(ForeignKey("clearing_run.id", ondelete="SET NULL"))
+    problem: Mapped[dict[str, Any] | None]
+    decided_at: Mapped[datetime] = mapped_column(default=utcnow)
+
+
 class IdempotencyKey(Base):
     """A request sent with ``Idempotency-Key``: the first one's response, replayed to repeats.
 
@@ -286,6 +325,8 @@ __all__ = [
     "Forecast",
     "IdempotencyKey",
     "Job",
+    "Schedule",
+    "ScheduleSlot",
     "ShapingRecord",
     "WorkerHeartbeat",
     "utcnow",

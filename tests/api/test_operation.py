@@ -399,3 +399,20 @@ def test_operation_the_price_curve_stitches_runs_and_never_changes_a_committed_p
     assert_problem(
         client.get(url, params={**params, "from": (origin + timedelta(minutes=5)).isoformat()}), 422, "off-grid"
     )
+
+
+def test_operation_schedules_are_managed_by_the_admin_over_http(client: AppClient) -> None:
+    c = paper_community(client)
+    url = f"/communities/{c.id}/schedules"
+    r = client.post(url, json={"kind": "rolling", "every": "PT1H", "lead": "PT5M", "window": "PT6H"})
+    assert r.status_code == 201, r.text
+    sid = r.json()["id"]
+    assert r.json()["paused"] is False and r.json()["spec"]["every"] == "PT1H"
+    assert [s["id"] for s in client.get(url).json()] == [sid]
+    assert client.patch(f"{url}/{sid}", json={"paused": True}).json()["paused"] is True
+    assert client.get(f"{url}/{sid}/slots").json() == []
+    assert_problem(client.get(url, token=c.tokens["b1"]), 403, "forbidden")
+    assert_problem(client.post(url, json={"kind": "rolling", "every": "PT1H"}), 422, "validation")
+    assert_problem(client.post(url, json={"kind": "weekly"}), 422, "validation")
+    assert client.delete(f"{url}/{sid}").status_code == 204
+    assert_problem(client.get(f"{url}/{sid}/slots"), 404, "not-found")

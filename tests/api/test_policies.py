@@ -21,6 +21,7 @@ RATE_LIMITED = {
     ("POST", "/communities"),
     ("POST", "/communities/{community_id}/agents"),
     ("PATCH", "/communities/{community_id}"),
+    ("POST", "/communities/{community_id}/schedules"),
     ("POST", "/admin/communities/{community_id}/delta-max"),
     ("GET", "/admin/communities/{community_id}/delta-max"),
 }

@@ -1,0 +1,203 @@
+"""Schedules: clearings the service fires itself, in the community's local time.
+
+``{"kind": "day_ahead", "gate_closure": "12:00"}`` clears the next local day (92, 96 or 100
+quarter-hours) at the gate closure; ``{"kind": "rolling", "every": "PT15M", "lead": "PT5M",
+"window": "PT24H"}`` clears a window starting at each slot, ``lead`` before it (receding
+horizon: a run starts from the state the previous run predicted when no measurement arrived).
+
+:func:`tick` runs in every worker: for each active schedule, :func:`service.domain.timegrid.due`
+says what to do with the slots that came due; each decision is a ``schedule_slot`` row, unique
+per (schedule, window start), written in the same transaction as the clearing it submits — so
+any number of workers fire a slot once.  A slot missed during a downtime is fired once, late,
+if its window has not begun, else skipped; a slot whose window lacks data is recorded as
+``failed`` with the problem (nothing is invented).
+"""
+
+from __future__ import annotations
+
+import logging
+from datetime import datetime
+from zoneinfo import ZoneInfo
+
+from sqlalchemy import select
+from sqlalchemy.exc import IntegrityError
+from sqlalchemy.orm import Session
+
+import service.domain.timegrid as timegrid
+from service.config import Settings
+from service.domain.auth import Principal, require_admin
+from service.domain.communities import community_or_404
+from service.domain.runs import submit_clear
+from service.problems import ProblemError, not_found
+from service.schemas import ClearRequest, ScheduleCreate, ScheduleRead, ScheduleSlotRead, ScheduleUpdate
+from service.store.db import SessionFactory, unit_of_work
+from service.store.models import Community, Schedule, ScheduleSlot, utcnow
+
+log = logging.getLogger("microclear.schedules")
+
+#: the principal scheduled clearings are submitted as
+SCHEDULER = Principal("admin")
+
+
+def _parsed(spec: dict[str, object], community: Community) -> timegrid.DayAhead | timegrid.Rolling:
+    """The schedule of ``spec`` in the community's zone, checked against its grid (else 422)."""
+    try:
+        schedule = timegrid.parse_schedule(
+            {"origin": community.start_at.isoformat(), **spec}, tz=ZoneInfo(community.timezone)
+        )
+    except timegrid.GridError as exc:
+        raise ProblemError(422, "validation", str(exc), field=exc.field, rule=exc.rule) from None
+    step = community.interval_minutes * 60
+    if isinstance(schedule, timegrid.Rolling):
+        for name in ("every", "window"):
+            seconds = getattr(schedule, name).total_seconds()
+            if seconds % step:
+                raise ProblemError(
+                    422,
+                    "validation",
+                    f"{name} = {spec.get(name)} is not a whole number of the community's intervals "
+                    f"(PT{community.interval_minutes}M)",
+                    field=name,
+                )
+    return schedule
+
+
+def schedule_read(s: Schedule) -> ScheduleRead:
+    return ScheduleRead.model_validate(s)
+
+
+def create_schedule(session: Session, p: Principal, community_id: int, body: ScheduleCreate) -> ScheduleRead:
+    """A new schedule of the community (admin); it fires from the next slot after now."""
+    require_admin(p)
+    c = community_or_404(session, community_id)
+    spec = body.model_dump(exclude_none=True)
+    _parsed(spec, c)
+    row = Schedule(community_id=c.id, kind=body.kind, spec=spec, created_by=p.label, created_at=utcnow())
+    session.add(row)
+    session.flush()
+    return schedule_read(row)
+
+
+def _schedule(session: Session, community_id: int, schedule_id: int) -> Schedule:
+    row = session.get(Schedule, schedule_id)
+    if row is None or row.community_id != community_id:
+        raise not_found("schedule", schedule_id)
+    return row
+
+
+def list_schedules(session: Session, p: Principal, community_id: int) -> list[ScheduleRead]:
+    require_admin(p)
+    community_or_404(session, community_id)
+    rows = session.scalars(select(Schedule).where(Schedule.community_id == community_id).order_by(Schedule.id))
+    return [schedule_read(s) for s in rows]
+
+
+def update_schedule(
+    session: Session, p: Principal, community_id: int, schedule_id: int, body: ScheduleUpdate
+) -> ScheduleRead:
+    """Pause or resume a schedule (admin); a resumed schedule skips the slots it missed."""
+    require_admin(p)
+    row = _schedule(session, community_id, schedule_id)
+    if row.paused and not body.paused:  # resuming: what was missed while paused is not fired late
+        row.created_at = utcnow()
+        row.last_window_start = None
+    row.paused = body.paused
+    session.flush()
+    return schedule_read(row)
+
+
+def delete_schedule(session: Session, p: Principal, community_id: int, schedule_id: int) -> None:
+    require_admin(p)
+    session.delete(_schedule(session, community_id, schedule_id))
+    session.flush()
+
+
+def list_slots(session: Session, p: Principal, community_id: int, schedule_id: int) -> list[ScheduleSlotRead]:
+    """The schedule's decisions, oldest window first (admin)."""
+    require_admin(p)
+    _schedule(session, community_id, schedule_id)
+    rows = session.scalars(
+        select(ScheduleSlot).where(ScheduleSlot.schedule_id == schedule_id).order_by(ScheduleSlot.window_start)
+    )
+    return [ScheduleSlotRead.model_validate(s) for s in rows]
+
+
+def tick(factory: SessionFactory, settings: Settings, now: datetime | None = None) -> int:
+    """Decide every due slot of every active schedule at ``now`` (default: the clock); returns
+    how many clearings were submitted.  Safe to run in any number of workers at once."""
+    now = now or utcnow()
+    with unit_of_work(factory) as session:
+        ids = list(session.scalars(select(Schedule.id).where(Schedule.paused.is_(False)).order_by(Schedule.id)))
+    fired = 0
+    for schedule_id in ids:
+        fired += _tick_one(factory, settings, schedule_id, now)
+    return fired
+
+
+def _tick_one(factory: SessionFactory, settings: Settings, schedule_id: int, now: datetime) -> int:
+    with unit_of_work(factory) as session:
+        row = session.get(Schedule, schedule_id)
+        if row is None or row.paused:
+            return 0
+        community = session.get(Community, row.community_id)
+        if community is None:
+            return 0
+        decisions = timegrid.due(_parsed(row.spec, community), row.last_window_start, now, row.created_at)
+    fired = 0
+    for decision in decisions:
+        try:
+            fired += _decide(factory, settings, schedule_id, decision)
+        except IntegrityError:  # another worker decided this slot first
+            log.debug("schedule %d: slot %s decided elsewhere", schedule_id, decision.slot.window_start)
+    return fired
+
+
+def _decide(factory: SessionFactory, settings: Settings, schedule_id: int, decision: timegrid.Decision) -> int:
+    """Record one decision and, to fire, submit its clearing: one transaction (exactly once)."""
+    slot = decision.slot
+    with unit_of_work(factory) as session:
+        row = session.get(Schedule, schedule_id)
+        if row is None:
+            return 0
+        record = ScheduleSlot(
+            schedule_id=schedule_id,
+            window_start=slot.window_start,
+            window_end=slot.window_end,
+            fire_at=slot.fire_at,
+            action=str(decision.action),
+        )
+        session.add(record)
+        session.flush()  # the unique (schedule, window start) claims the slot now
+        row.last_window_start = slot.window_start
+        if decision.action == timegrid.Action.SKIP:
+            return 0
+        window = ClearRequest(community_id=row.community_id, start=slot.window_start, end=slot.window_end)
+        try:
+            with session.begin_nested():
+                run_id, _ = submit_clear(
+                    session,
+                    SCHEDULER,
+                    row.community_id,
+                    window=window,
+                    max_queued=settings.max_queued_jobs,
+                    max_intervals=None,
+                    engine=settings.solver_engine,
+                )
+        except ProblemError as exc:
+            record.action = "failed"
+            record.problem = exc.to_dict()
+            log.warning("schedule %d: the window from %s was not cleared: %s", schedule_id, slot.window_start, exc)
+            return 0
+        record.run_id = run_id
+        log.info("schedule %d: %s the window from %s (run %d)", schedule_id, decision.action, slot.window_start, run_id)
+        return 1
+
+
+__all__ = [
+    "create_schedule",
+    "delete_schedule",
+    "list_schedules",
+    "list_slots",
+    "tick",
+    "update_schedule",
+]

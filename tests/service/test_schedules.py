@@ -1,0 +1,209 @@
+"""Schedules fired by the worker on an injected clock: day-ahead across DST changes, rolling with
+measurements, downtime, two workers (real solver; SQLite and a throwaway PostgreSQL)."""
+
+from __future__ import annotations
+
+import threading
+from collections.abc import Iterator
+from datetime import UTC, datetime, timedelta
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import service.clock as clock
+from service.domain import communities, runs, schedules
+from service.schemas import AgentCreate, CommunityCreate, ForecastPut, ScheduleCreate, ScheduleUpdate, StatePut
+from service.store import db
+from service.worker import Worker
+
+from ..api.support import PAPER, paper_agent
+from .conftest import ADMIN, worker_settings
+
+Q = timedelta(minutes=15)
+
+
+@pytest.fixture(params=["sqlite", "postgresql"])
+def store(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[db.SessionFactory]:
+    url = f"sqlite:///{tmp_path / 's.sqlite3'}" if request.param == "sqlite" else request.getfixturevalue("pg_database")
+    db.upgrade(url)
+    engine = db.make_engine(url)
+    yield db.make_session_factory(engine)
+    engine.dispose()
+
+
+@pytest.fixture
+def fake_now() -> Iterator[clock.ManualClock]:
+    manual = clock.ManualClock(datetime(2026, 10, 23, 7, 0, tzinfo=UTC))
+    previous = clock.use(manual)
+    yield manual
+    clock.use(previous)
+
+
+def _berlin(factory: db.SessionFactory, start: datetime, n: int) -> int:
+    """Berlin, PT15M, the paper's three buildings with n quarter-hours of PV from ``start``."""
+    with db.unit_of_work(factory) as s:
+        c = communities.create_community(
+            s,
+            ADMIN,
+            CommunityCreate(
+                name="berlin",
+                horizon=8,
+                price_threshold=20.0,
+                resolution="PT15M",
+                start=start,
+                timezone="Europe/Berlin",
+            ),
+        )
+        for a in PAPER["agents"]:
+            agent = communities.register_agent(s, ADMIN, c.id, AgentCreate(**paper_agent(a["name"])))
+            supply = [float(v) for v in np.resize(np.asarray(a["supply"], dtype=float), n)]
+            communities.put_forecast(s, ADMIN, c.id, agent.id, ForecastPut(start=start, values=supply))
+        return c.id
+
+
+def _drain(factory: db.SessionFactory) -> None:
+    worker = Worker(factory, worker_settings())
+    while worker.run_once():
+        pass
+
+
+def test_schedules_day_ahead_in_berlin_clears_96_100_96_quarter_hours_across_the_october_change(
+    store: db.SessionFactory, fake_now: clock.ManualClock
+) -> None:
+    start = datetime(2026, 10, 23, 22, 0, tzinfo=UTC)  # local midnight of Saturday 24 October
+    cid = _berlin(store, start, 96 + 100 + 96)
+    with db.unit_of_work(store) as s:
+        sid = schedules.create_schedule(
+            s, ADMIN, cid, ScheduleCreate(kind="day_ahead", gate_closure="12:00", delivery="next_day")
+        ).id
+    settings = worker_settings()
+    gates = [
+        datetime(2026, 10, 23, 10, 0, tzinfo=UTC),
+        datetime(2026, 10, 24, 10, 0, tzinfo=UTC),
+        datetime(2026, 10, 25, 11, 0, tzinfo=UTC),
+    ]  # 12:00 in Berlin: +02:00, +02:00, +01:00
+    for gate in gates:
+        fake_now.current = gate
+        fired: list[int] = []
+
+        def worker_tick(out: list[int] = fired) -> None:
+            out.append(schedules.tick(store, settings))
+
+        threads = [threading.Thread(target=worker_tick) for _ in range(2)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+        assert sorted(fired) == [0, 1]  # two workers, one clearing
+        assert schedules.tick(store, settings) == 0
+        _drain(store)
+    with db.unit_of_work(store) as s:
+        slots = schedules.list_slots(s, ADMIN, cid, sid)
+        done = runs.list_runs(s, ADMIN, cid)
+    assert [x.action for x in slots] == ["fire", "fire", "fire"]
+    by_start = {r.window.start: r for r in done if r.window is not None}
+    expected = [
+        (datetime(2026, 10, 23, 22, 0, tzinfo=UTC), 96),
+        (datetime(2026, 10, 24, 22, 0, tzinfo=UTC), 100),
+        (datetime(2026, 10, 25, 23, 0, tzinfo=UTC), 96),
+    ]
+    for first, n in expected:
+        run = by_start[first]
+        assert run.status == "succeeded" and run.window is not None and run.window.interval_count == n
+        assert run.intervals is not None
+        assert [i.start for i in run.intervals] == [first + k * Q for k in range(n)]
+
+
+def test_schedules_day_ahead_in_march_clears_92_quarter_hours(
+    store: db.SessionFactory, fake_now: clock.ManualClock
+) -> None:
+    start = datetime(2027, 3, 27, 23, 0, tzinfo=UTC)  # local midnight of Sunday 28 March 2027
+    cid = _berlin(store, start, 92)
+    fake_now.current = datetime(2027, 3, 27, 8, 0, tzinfo=UTC)
+    with db.unit_of_work(store) as s:
+        schedules.create_schedule(s, ADMIN, cid, ScheduleCreate(kind="day_ahead", gate_closure="12:00"))
+    fake_now.current = datetime(2027, 3, 27, 11, 0, tzinfo=UTC)
+    assert schedules.tick(store, worker_settings()) == 1
+    _drain(store)
+    with db.unit_of_work(store) as s:
+        (run,) = runs.list_runs(s, ADMIN, cid)
+    assert run.status == "succeeded" and run.window is not None and run.window.interval_count == 92
+    assert run.window.start == start and run.window.end == datetime(2027, 3, 28, 22, 0, tzinfo=UTC)
+
+
+def test_schedules_rolling_carries_the_state_and_commits_each_interval_once(
+    store: db.SessionFactory, fake_now: clock.ManualClock
+) -> None:
+    origin = datetime(2026, 11, 2, 0, 0, tzinfo=UTC)
+    cid = _berlin(store, origin, 40)
+    fake_now.current = origin - timedelta(hours=1)
+    with db.unit_of_work(store) as s:
+        sid = schedules.create_schedule(
+            s, ADMIN, cid, ScheduleCreate(kind="rolling", every="PT15M", lead="PT5M", window="PT2H")
+        ).id
+        agent_ids = [a.id for a in communities.list_agents(s, ADMIN, cid)]
+    settings = worker_settings()
+    measured = {3: [20.0, 30.0, 60.0], 7: [22.0, 31.0, 65.0]}  # b1 reports its state at slots 3 and 7
+    for k in range(12):
+        slot = origin + k * Q
+        if k in measured:
+            with db.unit_of_work(store) as s:
+                communities.put_state(s, ADMIN, cid, agent_ids[0], StatePut(at=slot, x=measured[k]))
+        fake_now.current = slot - timedelta(minutes=5)
+        assert schedules.tick(store, settings) == 1
+        _drain(store)
+    with db.unit_of_work(store) as s:
+        done = sorted(runs.list_runs(s, ADMIN, cid), key=lambda r: r.id)
+        curve = runs.price_curve(s, ADMIN, cid, start=origin, end=origin + 12 * Q, max_intervals=100)
+    assert len(done) == 12 and all(r.status == "succeeded" for r in done)
+    for k, run in enumerate(done):
+        assert run.agents is not None
+        b1 = run.agents[0]
+        want = "registration" if k == 0 else ("measurement" if k in measured else "previous_run")
+        assert b1.x0_source == want, (k, b1.x0_source)
+        if want == "measurement":
+            assert b1.states[0] == measured[k]
+        elif want == "previous_run":
+            previous = done[k - 1].agents
+            assert previous is not None and b1.states[0] == previous[0].states[1]  # receding horizon
+            assert b1.x0_from == str(done[k - 1].id)
+        assert all(a.x0_source in ("registration", "previous_run") for a in run.agents[1:])
+    # each interval's price is the one of the run that cleared it last before it began: run k
+    assert [(p.price, p.run_id) for p in curve.intervals] == [(r.prices[0], r.id) for r in done if r.prices]
+    # a downtime of 3 hours: the missed slots are skipped, at most the newest fires late
+    fake_now.current = origin + 12 * Q - timedelta(minutes=5) + timedelta(hours=3, minutes=3)
+    assert schedules.tick(store, settings) <= 1
+    with db.unit_of_work(store) as s:
+        slots = schedules.list_slots(s, ADMIN, cid, sid)
+    assert [x.action for x in slots if origin <= x.window_start < origin + 12 * Q] == ["fire"] * 12
+    after = [x.action for x in slots if x.window_start >= origin + 12 * Q]
+    assert after.count("late") <= 1 and set(after) <= {"skip", "late", "failed"} and "skip" in after
+    # paused: nothing fires; resumed: what was missed is not fired late
+    with db.unit_of_work(store) as s:
+        schedules.update_schedule(s, ADMIN, cid, sid, ScheduleUpdate(paused=True))
+    fake_now.advance(timedelta(hours=1))
+    assert schedules.tick(store, settings) == 0
+    with db.unit_of_work(store) as s:
+        schedules.update_schedule(s, ADMIN, cid, sid, ScheduleUpdate(paused=False))
+        before = len(schedules.list_slots(s, ADMIN, cid, sid))
+    assert schedules.tick(store, settings) == 0
+    with db.unit_of_work(store) as s:
+        assert len(schedules.list_slots(s, ADMIN, cid, sid)) == before
+
+
+def test_schedules_bad_specs_are_refused_naming_the_field(store: db.SessionFactory) -> None:
+    from service.problems import ProblemError
+
+    cid = _berlin(store, datetime(2026, 11, 2, tzinfo=UTC), 8)
+    for spec, field in (
+        ({"kind": "rolling", "every": "PT10M", "lead": "PT5M", "window": "PT1H"}, "every"),
+        ({"kind": "rolling", "every": "PT15M", "lead": "PT5M", "window": "PT50M"}, "window"),
+        ({"kind": "day_ahead", "gate_closure": "25:00"}, "gate_closure"),
+    ):
+        with pytest.raises(ProblemError) as err, db.unit_of_work(store) as s:
+            schedules.create_schedule(s, ADMIN, cid, ScheduleCreate.model_validate(spec))
+        assert err.value.status == 422 and err.value.extra.get("field") == field, (spec, err.value)
+    for bad in ({"kind": "day_ahead"}, {"kind": "day_ahead", "gate_closure": "12:00", "every": "PT15M"}):
+        with pytest.raises(ValueError):
+            ScheduleCreate.model_validate(bad)
