@@ -84,3 +84,9 @@ def test_readme_tour_runs_as_written(tmp_path: Path) -> None:
     assert paper["argmax_t"] == 3 and paper["prices"] == [9.64, 18.4, 12.12, 19.99, 5.48, 2.68]
     assert {"same": True, "max_abs_difference": 0} in lines
     assert "200 image/svg+xml" in out and "event: end" in out
+    # a community day after day: two local days of 96 quarter-hours, the curve stitched from both runs
+    days = [x for x in lines if isinstance(x.get("window"), dict) and x["window"]["resolution"] == "PT15M"]
+    assert [(d["status"], d["window"]["interval_count"]) for d in days] == [("succeeded", 96), ("succeeded", 96)]
+    assert days[0]["window"]["end"] == days[1]["window"]["start"]
+    curve = out[out.index("start,end,price_AUD_per_kWh,run_id") :].splitlines()[1:5]
+    assert [row.rsplit(",", 1)[1] for row in curve] == [str(days[0]["id"])] * 2 + [str(days[1]["id"])] * 2

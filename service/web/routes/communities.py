@@ -17,6 +17,7 @@ from pydantic import AwareDatetime, BaseModel, ValidationError
 
 import service.domain.communities as registry
 import service.domain.runs as runs
+from service.domain.inputs import iso_utc
 from service.schemas import (
     AgentCreate,
     AgentCreated,
@@ -257,7 +258,7 @@ async def price_curve(
     if fmt == "json":
         return curve
     lines = [f"start,end,price_{curve.currency}_per_kWh,run_id"] + [
-        f"{i.start.isoformat()},{i.end.isoformat()},{'' if i.price is None else repr(i.price)},{i.run_id or ''}"
+        f"{iso_utc(i.start)},{iso_utc(i.end)},{'' if i.price is None else repr(i.price)},{i.run_id or ''}"
         for i in curve.intervals
     ]
     return Response("\n".join(lines) + "\n", media_type="text/csv")
