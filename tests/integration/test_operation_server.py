@@ -188,3 +188,41 @@ def test_operation_server_rolling_with_measurements_commits_each_interval_once(o
             f"/communities/{cid}/prices", params={"from": origin.isoformat(), "to": (origin + 12 * Q).isoformat()}
         ).json()
         assert [(p["price"], p["run_id"]) for p in curve["intervals"]] == [(r["prices"][0], r["id"]) for r in runs]
+
+
+def test_operation_server_overlapping_uploads_as_of_and_bad_series(operated: Server, clock: Clock) -> None:
+    start = datetime(2026, 11, 2, 0, 0, tzinfo=UTC)
+    with operated.client(ADMIN) as c:
+        cid, agents = _community(c, start, 16)
+        window = {"community_id": cid, "start": start.isoformat(), "intervals": 8}
+        first = c.post("/clear", json=window).json()
+        assert first["status"] == "succeeded", first
+        as_of = c.get(f"/clearings/{first['id']}/snapshot").json()["inputs"]["as_of"]
+        clock.set(datetime(2026, 10, 23, 8, 0, tzinfo=UTC))  # an hour later: a new upload overlaps b1's
+        aid, token = agents["b1"]
+        auth = {"Authorization": f"Bearer {token}"}
+        rows = ["start,kWh"] + [f"{(start + (4 + k) * Q).isoformat()},3.0" for k in range(6)]
+        r = c.put(
+            f"/communities/{cid}/agents/{aid}/forecast",
+            content="\n".join(rows).encode(),
+            headers={**auth, "Content-Type": "text/csv"},
+        )
+        assert r.status_code == 200, r.text
+        second = c.post("/clear", json=window).json()
+        assert second["agents"][0]["supply_kwh"][4:8] == [3.0] * 4 != first["agents"][0]["supply_kwh"][4:8]
+        rebuilt = c.post("/clear", json={**window, "as_of": as_of}).json()
+        assert rebuilt["prices"] == first["prices"] != second["prices"]
+        url = f"/communities/{cid}/agents/{aid}/forecast"
+        for body, status, kind in (
+            ({"start": "2026-11-02T00:00:00", "values": [1.0]}, 422, "validation"),  # naive
+            ({"start": "2026-11-02T00:05:00Z", "values": [1.0]}, 422, "off-grid"),
+            ({"start": start.isoformat(), "values": [1.0], "unit": "MWh"}, 422, "validation"),
+        ):
+            r = c.put(url, json=body, headers=auth)
+            assert r.status_code == status and r.json()["type"].endswith(kind), r.text
+        late = c.post("/clear", json={"community_id": cid, "start": (start + 12 * Q).isoformat(), "intervals": 8})
+        assert late.status_code == 422 and late.json()["type"].endswith("missing-forecast"), late.text
+        assert {a["first_missing"] for a in late.json()["agents"]} == {
+            (start + 16 * Q).isoformat().replace("+00:00", "Z")
+        }
+        assert len(c.get(f"/communities/{cid}/agents/{aid}/forecasts", headers=auth).json()) == 2  # nothing written
