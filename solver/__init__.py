@@ -24,7 +24,7 @@ from .result import (
 )
 from .riccati import best_response
 from .rolling import simulate_rolling
-from .scenario import load_market, market_from_dict
+from .scenario import ScenarioGrid, load_market, market_from_dict, resolve_series, scenario_grid
 from .shaping import METHODS, check_cap, corner_check, delta_max
 
 __all__ = [
@@ -41,6 +41,7 @@ __all__ = [
     "Market",
     "NumericalError",
     "RollingResult",
+    "ScenarioGrid",
     "ShapingResult",
     "SolverError",
     "SolverInfo",
@@ -54,6 +55,8 @@ __all__ = [
     "delta_max",
     "load_market",
     "market_from_dict",
+    "resolve_series",
+    "scenario_grid",
     "simulate_rolling",
     "synthetic_days",
 ]

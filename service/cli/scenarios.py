@@ -18,7 +18,7 @@ import json
 import math
 import sys
 from collections.abc import Callable, Sequence
-from datetime import datetime, timedelta
+from datetime import datetime
 from typing import Any
 
 import numpy as np
@@ -67,31 +67,19 @@ def _load(path: str, args: argparse.Namespace) -> solver.Market:
     return market
 
 
+def _read_json(path: str) -> Any:
+    with open(path, encoding="utf-8") as fh:
+        return json.load(fh)
+
+
 def _interval_times(path: str, horizon: int | None) -> list[datetime] | None:
-    """Interval start times from the scenario's ``start`` (ISO 8601 with an offset) and
-    ``interval_minutes`` (default 60), in the offset of ``start``; None without a ``start``."""
+    """Interval start times from the scenario's grid (``start``, ``resolution`` or
+    ``interval_minutes``), shown in its ``timezone`` (else the offset of ``start``); None
+    without a ``start``."""
     if horizon is None:
         return None
-    with open(path, encoding="utf-8") as fh:
-        data = json.load(fh)
-    start, minutes = data.get("start"), data.get("interval_minutes", 60)
-    if start is None:
-        return None
-    try:
-        t0 = datetime.fromisoformat(str(start).replace("Z", "+00:00"))
-    except ValueError:
-        raise solver.InvalidMarketError(
-            f"start must be an ISO 8601 time, got {start!r}", field="start", rule="format"
-        ) from None
-    if t0.tzinfo is None:
-        raise solver.InvalidMarketError(
-            f"start must carry its UTC offset (e.g. {start}+02:00 or {start}Z)", field="start", rule="format"
-        )
-    if isinstance(minutes, bool) or not isinstance(minutes, int) or minutes < 1:
-        raise solver.InvalidMarketError(
-            f"interval_minutes must be a positive integer, got {minutes!r}", field="interval_minutes", rule="range"
-        )
-    return [t0 + timedelta(minutes=minutes * t) for t in range(horizon)]
+    grid = solver.scenario_grid(_read_json(path))
+    return None if grid.start is None else grid.interval_starts(horizon)
 
 
 def _print_table(result: solver.ClearingResult, times: list[datetime] | None = None) -> None:
@@ -226,15 +214,8 @@ def _simulation_inputs(path: str, market: solver.Market, length: int, seed: int)
     the whole community's supply, which keeps C(t) > 0 where the scenario's day has it), and
     their per-interval ``offset`` repeated.
     """
-    with open(path, encoding="utf-8") as fh:
-        data = json.load(fh)
-    minutes = data.get("interval_minutes", 60)
-    if isinstance(minutes, bool) or not isinstance(minutes, int) or minutes < 1 or 1440 % minutes:
-        raise solver.InvalidMarketError(
-            f"interval_minutes must be a whole number of minutes dividing a day (1440), got {minutes!r}",
-            field="interval_minutes",
-            rule="range",
-        )
+    data = solver.resolve_series(_read_json(path))  # series objects as values per interval
+    minutes = solver.scenario_grid(data).interval_minutes
     per_day = 1440 // minutes
     if market.horizon != per_day:
         raise solver.InvalidMarketError(
