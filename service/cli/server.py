@@ -8,6 +8,8 @@ commands (``clear``, ``shape``) stay fast.
     microclear serve [--host --port --migrate --no-worker]
     microclear worker [--threads N]             a standalone solver worker
     microclear demo [--host --port]             the README's main job
+    microclear import FILE --url URL --token ADMIN_TOKEN [--name NAME] [--json]
+                                                a scenario file as a community of a running service
 """
 
 from __future__ import annotations
@@ -27,6 +29,7 @@ if TYPE_CHECKING:
     from service.config import Settings
 
 EXIT_OK = 0
+EXIT_REFUSED = 1  # microclear import: the service refused a request or could not be reached
 EXIT_USAGE = 2
 
 #: the paper's finite-horizon scenario, shipped in the package: a verbatim copy of
@@ -260,6 +263,42 @@ def cmd_demo(args: argparse.Namespace) -> int:
     return _serve(settings, args.host, args.port, args.log_level)
 
 
+def cmd_import(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    import solver
+    from service.cli.importer import ImportFailedError, import_scenario
+
+    path = Path(args.file)
+    solver.load_market(path)  # the file's own errors first: one line, exit 2
+    data = json.loads(path.read_text(encoding="utf-8"))
+    name = args.name or data.get("name") or path.stem
+    try:
+        imported = import_scenario(data, url=args.url, token=args.token, name=name, timeout=args.timeout)
+    except ImportFailedError as exc:
+        sys.stderr.write(f"microclear: error: {exc}\n")
+        return EXIT_REFUSED
+    if args.json:
+        print(json.dumps(imported.to_dict()))
+        return EXIT_OK
+    print(f"community {imported.name!r}: id {imported.id}")
+    print(f"  enrollment key:  {imported.enrollment_key}  (shown once)")
+    for a in imported.agents:
+        print(f"  agent {a.name}: id {a.id}, token {a.token}")
+    print("the tokens are shown only once: keep them")
+    return EXIT_OK
+
+
+def _seconds(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not 0 < v < float("inf"):
+        raise argparse.ArgumentTypeError(f"must be a positive number of seconds, got {text!r}")
+    return v
+
+
 def register(sub: Any) -> None:
     """Add the service's sub-commands to the ``microclear`` parser."""
     p = sub.add_parser("serve", help="run the HTTP API (with an in-process solver worker)")
@@ -288,3 +327,12 @@ def register(sub: Any) -> None:
     p.add_argument("--port", type=_port, default=8000)
     p.add_argument("--log-level", default="info", choices=["critical", "error", "warning", "info", "debug"])
     p.set_defaults(func=cmd_demo)
+
+    p = sub.add_parser("import", help="load a scenario file into a running service as a community")
+    p.add_argument("file", help="scenario JSON file (with a start)")
+    p.add_argument("--url", required=True, help="the service's base URL, e.g. http://127.0.0.1:8000")
+    p.add_argument("--token", required=True, help="the admin token")
+    p.add_argument("--name", help="the community's name (default: the file's name, else its stem)")
+    p.add_argument("--json", action="store_true", help="print one JSON object (ids and the once-shown secrets)")
+    p.add_argument("--timeout", type=_seconds, default=30.0, help="seconds to wait for each answer")
+    p.set_defaults(func=cmd_import)

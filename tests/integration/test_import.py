@@ -1,0 +1,120 @@
+"""``microclear import``: a scenario file into a running ``microclear serve``, then cleared over HTTP
+to the prices the solver gives the file."""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+import solver
+
+from .server import ROOT, Server, microclear, service_env
+
+ADMIN = "import-admin-token"
+PAPER: dict[str, Any] = json.loads((ROOT / "examples" / "paper_finite.json").read_text(encoding="utf-8"))
+BERLIN = "2026-10-25T00:00:00+02:00"
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Server]:
+    workdir = tmp_path_factory.mktemp("import")
+    s = Server(workdir / "microclear.sqlite3", admin_token=ADMIN, cwd=workdir, extra_args=("--migrate",))
+    try:
+        s.wait_ready()
+        yield s
+    finally:
+        s.stop()
+
+
+def _env(tmp_path: Path) -> dict[str, str]:
+    return service_env(tmp_path / "not-used.sqlite3", None)  # import talks HTTP only
+
+
+def _import(server: Server, path: Path, *args: str, token: str = ADMIN) -> Any:
+    return microclear(
+        "import", str(path), "--url", server.base_url, "--token", token, *args, env=_env(path.parent), cwd=path.parent
+    )
+
+
+def _write(tmp_path: Path, data: dict[str, Any], name: str = "scenario.json") -> Path:
+    path = tmp_path / name
+    path.write_text(json.dumps(data), encoding="utf-8")
+    return path
+
+
+def _clear(server: Server, community_id: int) -> dict[str, Any]:
+    with server.client(ADMIN) as c:
+        r = c.post("/clear", json={"community_id": community_id})
+    assert r.status_code == 200, r.text
+    run: dict[str, Any] = r.json()
+    return run
+
+
+def test_import_the_paper_file_clears_to_the_solver_prices(server: Server, tmp_path: Path) -> None:
+    path = _write(tmp_path, {**PAPER, "start": "2026-06-01T00:00:00+02:00"}, "paper_finite.json")
+    done = _import(server, path, "--json")
+    assert done.returncode == 0, done.stderr
+    out = json.loads(done.stdout)
+    assert out["name"] == "paper_finite" and out["enrollment_key"]
+    assert [a["name"] for a in out["agents"]] == ["b1", "b2", "b3"] and all(a["token"] for a in out["agents"])
+    run = _clear(server, out["id"])
+    expected = solver.clear(solver.load_market(path))
+    np.testing.assert_allclose(run["prices"], expected.prices, rtol=0, atol=1e-9)
+    assert run["intervals"][0]["start"].startswith("2026-05-31T22:00:00")  # the file's start, in UTC
+
+
+def test_import_a_timestamped_building_file_in_watts_on_a_berlin_grid(server: Server, tmp_path: Path) -> None:
+    building = {
+        "thermal_resistance_c_per_kw": 3.0,
+        "thermal_capacitance_kwh_per_c": 12.0,
+        "cop": 3.5,
+        "setpoint_c": 23.0,
+        "ambient_c": {"start": BERLIN, "values": [30.0, 31.0, 33.0, 35.0, 36.0, 35.0, 33.0, 31.0], "unit": "°C"},
+        "pv_excess_kwh": {"start": BERLIN, "values": [800.0] * 8, "unit": "W"},  # 0.2 kWh per quarter-hour
+        "comfort_weight": 0.1,
+        "effort_weight": 0.05,
+    }
+    b1 = {**PAPER["agents"][0], "supply": {"start": "2026-10-24T22:00:00Z", "values": [200.0] * 10, "unit": "Wh"}}
+    data = {
+        "name": "berlin-block",
+        "horizon": 8,
+        "price_threshold": 20.0,
+        "start": BERLIN,
+        "resolution": "PT15M",
+        "timezone": "Europe/Berlin",
+        "agents": [{"name": "h1", "building": building}, b1],
+    }
+    path = _write(tmp_path, data)
+    done = _import(server, path)
+    assert done.returncode == 0, done.stderr
+    assert "community 'berlin-block'" in done.stdout and "agent h1: id" in done.stdout
+    cid = int(done.stdout.split("id ", 1)[1].split()[0])
+    with server.client(ADMIN) as c:
+        community = c.get(f"/communities/{cid}").json()
+    assert (community["resolution"], community["timezone"], community["horizon"]) == ("PT15M", "Europe/Berlin", 8)
+    run = _clear(server, cid)
+    np.testing.assert_allclose(run["prices"], solver.clear(solver.load_market(path)).prices, rtol=0, atol=1e-9)
+
+
+def test_import_refusals_are_one_line_without_a_traceback(server: Server, tmp_path: Path) -> None:
+    path = _write(tmp_path, {**PAPER, "start": "2026-06-01T00:00:00Z"})
+    wrong = _import(server, path, token="wrong")
+    assert wrong.returncode == 1 and wrong.stdout == ""
+    assert wrong.stderr.startswith("microclear: error: 403 ") and wrong.stderr.count("\n") == 1, wrong.stderr
+    assert "Traceback" not in wrong.stderr
+
+    no_start = _import(server, _write(tmp_path, PAPER, "no_start.json"))
+    assert no_start.returncode == 1 and no_start.stderr.count("\n") == 1 and '"start"' in no_start.stderr
+
+    long_name = "b" * 201  # the solver takes it, the service's names stop at 200 characters
+    third = {**PAPER, "start": "2026-06-01T00:00:00Z", "name": "half"}
+    third["agents"] = [*PAPER["agents"][:2], {**PAPER["agents"][2], "name": long_name}]
+    half = _import(server, _write(tmp_path, third, "half.json"))
+    assert half.returncode == 1 and half.stderr.count("\n") == 1, half.stderr
+    assert half.stderr.startswith("microclear: error: 422 ") and f"agent '{long_name}'" in half.stderr
+    assert "community" in half.stderr and "was created, agents registered: b1, b2" in half.stderr
