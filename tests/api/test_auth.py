@@ -102,6 +102,18 @@ ROUTES: list[tuple[str, str, dict[str, Any] | None, tuple[int, int, int, int, in
     ("GET", "/communities/{c1}/agents/{a1}/forecast", None, (401, 403, 403, 200, 200)),
     ("GET", "/communities/{c1}/agents/{a1}/forecasts", None, (401, 403, 403, 200, 200)),
     ("GET", "/communities/{c1}/clearings", None, (401, 403, 200, 200, 200)),
+    ("PATCH", "/communities/{c1}", {"name": "renamed"}, (401, 403, 403, 403, 200)),
+    ("GET", "/communities/{c1}/history", None, (401, 403, 403, 403, 200)),
+    (
+        "PUT",
+        "/communities/{c1}/agents/{a1}/state",
+        {"at": "2026-01-01T00:00:00Z", "x": [1.0, 2.0, 3.0]},
+        (401, 403, 403, 200, 200),
+    ),
+    ("GET", "/communities/{c1}/agents/{a1}/state", None, (401, 403, 403, 404, 404)),  # none measured yet
+    ("GET", "/communities/{c1}/agents/{a1}/ambient", None, (401, 403, 403, 200, 200)),
+    ("POST", "/communities/{c1}/schedules", {"kind": "day_ahead", "gate_closure": "12:00"}, (401, 403, 403, 403, 201)),
+    ("GET", "/communities/{c1}/schedules", None, (401, 403, 403, 403, 200)),
     ("POST", "/clear", {"community_id": "{c1}"}, (401, 403, 200, 200, 200)),
     ("GET", "/clearings/{run}", None, (401, 403, 200, 200, 200)),
     ("GET", "/clearings/{run}/snapshot", None, (401, 403, 403, 403, 200)),
