@@ -7,6 +7,8 @@ callers who only know the standard library can still catch them.
 
 from __future__ import annotations
 
+from collections.abc import Iterable
+
 
 class SolverError(Exception):
     """Base class of every error raised by :mod:`solver`."""
@@ -48,3 +50,13 @@ class NumericalError(SolverError):
     def __init__(self, message: str, *, status: str = "numerical_error") -> None:
         super().__init__(message)
         self.status = status
+
+
+def refuse_unknown(keys: Iterable[str], allowed: Iterable[str], *, what: str, agent: str | None = None) -> None:
+    """``InvalidMarketError`` (rule ``unknown_field``) naming the ``what``s in ``keys`` not in ``allowed``."""
+    unknown = sorted(set(keys) - set(allowed))
+    if unknown:
+        prefix = f"agent '{agent}': " if agent is not None else ""
+        raise InvalidMarketError(
+            f"{prefix}unknown {what}(s) {', '.join(unknown)}", agent=agent, field=unknown[0], rule="unknown_field"
+        )

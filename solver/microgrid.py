@@ -38,7 +38,7 @@ from typing import Any
 
 import numpy as np
 
-from .errors import InvalidMarketError
+from .errors import InvalidMarketError, refuse_unknown
 from .model import Agent, FloatArray, as_array
 
 #: keys of a scenario's ``"building": {...}`` object (units in the names)
@@ -175,14 +175,7 @@ def building_from_dict(name: str, data: Any, *, horizon: int | None = None) -> A
         raise InvalidMarketError(
             f"agent '{name}': building must be an object", agent=name, field="building", rule="type"
         )
-    unknown = sorted(set(data) - BUILDING_KEYS)
-    if unknown:
-        raise InvalidMarketError(
-            f"agent '{name}': unknown building field(s) {', '.join(unknown)}",
-            agent=name,
-            field=unknown[0],
-            rule="unknown_field",
-        )
+    refuse_unknown(data, BUILDING_KEYS, what="building field", agent=name)
     for key in _REQUIRED:
         if key not in data and not (key == "pv_excess_kwh" and horizon is not None):
             raise InvalidMarketError(

@@ -33,7 +33,7 @@ from pathlib import Path
 from typing import Any
 from zoneinfo import ZoneInfo, ZoneInfoNotFoundError
 
-from .errors import InvalidMarketError
+from .errors import InvalidMarketError, refuse_unknown
 from .microgrid import building_from_dict
 from .model import Agent, Market
 
@@ -300,11 +300,7 @@ def _horizon(data: dict[str, Any]) -> int | None:
 def _check_top(data: Any) -> dict[str, Any]:
     if not isinstance(data, dict):
         raise InvalidMarketError("a scenario must be a JSON object", field="scenario", rule="type")
-    unknown = sorted(set(data) - MARKET_KEYS)
-    if unknown:
-        raise InvalidMarketError(
-            f"unknown scenario field(s) {', '.join(unknown)}", field=unknown[0], rule="unknown_field"
-        )
+    refuse_unknown(data, MARKET_KEYS, what="scenario field")
     agents = data.get("agents")
     if not isinstance(agents, list) or not agents:
         raise InvalidMarketError("agents must be a non-empty list", field="agents", rule="required")
@@ -368,11 +364,7 @@ def agent_from_dict(data: Any, index: int) -> Agent:
         raise InvalidMarketError(
             f"agents[{index}].name must be a non-empty string", field=f"agents[{index}].name", rule="required"
         )
-    unknown = sorted(set(data) - AGENT_KEYS)
-    if unknown:
-        raise InvalidMarketError(
-            f"agent '{name}': unknown field(s) {', '.join(unknown)}", agent=name, field=unknown[0], rule="unknown_field"
-        )
+    refuse_unknown(data, AGENT_KEYS, what="field", agent=name)
     if "building" in data:
         extra = sorted(set(data) - {"name", "building"})
         if extra:

@@ -38,7 +38,8 @@ class _Parser(argparse.ArgumentParser):
         raise SystemExit(EXIT_USAGE)
 
 
-def _positive_float(text: str) -> float:
+def positive_float(text: str) -> float:
+    """An argparse type: a positive finite number."""
     try:
         v = float(text)
     except ValueError:
@@ -48,7 +49,8 @@ def _positive_float(text: str) -> float:
     return v
 
 
-def _positive_int(text: str) -> int:
+def positive_int(text: str) -> int:
+    """An argparse type: an integer ≥ 1."""
     try:
         v = int(text)
     except ValueError:
@@ -332,8 +334,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("file", help="scenario JSON file")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--engine", choices=solver.ENGINES, default=None, help="clearing engine")
-    p.add_argument("--q", type=_positive_float, help="override every agent's Q_i = q·I")
-    p.add_argument("--price-cap", type=_positive_float, help="override λ†")
+    p.add_argument("--q", type=positive_float, help="override every agent's Q_i = q·I")
+    p.add_argument("--price-cap", type=positive_float, help="override λ†")
     p.add_argument("--plot", metavar="FILE", help="write the price plot to FILE (.png or .svg)")
     p.add_argument("--csv", metavar="FILE", help="write the prices per interval to FILE as CSV")
     p.set_defaults(func=cmd_clear)
@@ -343,13 +345,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--method", choices=solver.METHODS, default="bisection")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--engine", choices=solver.ENGINES, default=None, help="clearing engine for bisection")
-    p.add_argument("--initial-upper", type=_positive_float, default=1.0, help="d_ϱ, doubled until λ̄* > λ†")
-    p.add_argument("--steps", type=_positive_int, default=30, help="bisection steps")
-    p.add_argument("--tol", type=_positive_float, default=None, help="stop when the bracket < tol·d_ϱ")
-    p.add_argument("--price-cap", type=_positive_float, help="override λ†")
+    p.add_argument("--initial-upper", type=positive_float, default=1.0, help="d_ϱ, doubled until λ̄* > λ†")
+    p.add_argument("--steps", type=positive_int, default=30, help="bisection steps")
+    p.add_argument("--tol", type=positive_float, default=None, help="stop when the bracket < tol·d_ϱ")
+    p.add_argument("--price-cap", type=positive_float, help="override λ†")
     p.add_argument(
         "--corner-check",
-        type=_positive_int,
+        type=positive_int,
         nargs="?",
         const=20,
         default=0,
@@ -361,12 +363,12 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("simulate", help="operate the scenario for days: a rolling (receding-horizon) clearing")
     p.add_argument("file", help="scenario JSON file (one day: the agents' day profiles)")
-    p.add_argument("--days", type=_positive_int, default=7, help="days to operate (synthetic PV and ambient)")
-    p.add_argument("--window", type=_positive_int, default=None, help="window W in intervals (default: horizon)")
+    p.add_argument("--days", type=positive_int, default=7, help="days to operate (synthetic PV and ambient)")
+    p.add_argument("--window", type=positive_int, default=None, help="window W in intervals (default: horizon)")
     p.add_argument("--seed", type=int, default=2024, help="seed of the synthetic days")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--engine", choices=solver.ENGINES, default=None, help="clearing engine")
-    p.add_argument("--price-cap", type=_positive_float, help="override λ†")
+    p.add_argument("--price-cap", type=positive_float, help="override λ†")
     p.add_argument("--csv", metavar="FILE", help="write the committed prices per interval to FILE as CSV")
     p.add_argument("--plot", metavar="FILE", help="write the committed price plot to FILE (.png or .svg)")
     p.set_defaults(func=cmd_simulate)

@@ -25,6 +25,8 @@ from importlib.resources import files
 from importlib.resources.abc import Traversable
 from typing import TYPE_CHECKING, Any
 
+from service.cli.scenarios import positive_float
+
 if TYPE_CHECKING:
     from service.config import Settings
 
@@ -289,16 +291,6 @@ def cmd_import(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
-def _seconds(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not 0 < v < float("inf"):
-        raise argparse.ArgumentTypeError(f"must be a positive number of seconds, got {text!r}")
-    return v
-
-
 def register(sub: Any) -> None:
     """Add the service's sub-commands to the ``microclear`` parser."""
     p = sub.add_parser("serve", help="run the HTTP API (with an in-process solver worker)")
@@ -334,5 +326,5 @@ def register(sub: Any) -> None:
     p.add_argument("--token", required=True, help="the admin token")
     p.add_argument("--name", help="the community's name (default: the file's name, else its stem)")
     p.add_argument("--json", action="store_true", help="print one JSON object (ids and the once-shown secrets)")
-    p.add_argument("--timeout", type=_seconds, default=30.0, help="seconds to wait for each answer")
+    p.add_argument("--timeout", type=positive_float, default=30.0, help="seconds to wait for each answer")
     p.set_defaults(func=cmd_import)

@@ -111,17 +111,11 @@ def community_read(session: Session, c: Community) -> CommunityRead:
             computed_at=c.cap_updated_at,
             stale=cap_is_stale(session, c),
         )
+    columns = ("id", "name", "horizon", "price_threshold", "interval_minutes", "timezone", "currency", "created_at")
     return CommunityRead(
-        id=c.id,
-        name=c.name,
-        horizon=c.horizon,
-        price_threshold=c.price_threshold,
-        interval_minutes=c.interval_minutes,
+        **{k: getattr(c, k) for k in columns},
         resolution=timegrid.format_resolution(timedelta(minutes=c.interval_minutes)),
         start=c.start_at,
-        timezone=c.timezone,
-        currency=c.currency,
-        created_at=c.created_at,
         agent_count=repo.count_agents(session, c.id),
         shaping_cap=cap,
     )

@@ -89,7 +89,7 @@ def dashboard_data(session: Session, p: Principal, community_id: int) -> Dashboa
     """
     require_member(p, community_id)
     c = communities.community_or_404(session, community_id)
-    recent = runs.list_runs(session, p, community_id, limit=RECENT_RUNS)
+    recent = runs.list_runs(session, p, community_id, repo.RunQuery(limit=RECENT_RUNS))
     latest = runs.latest_succeeded_run(session, p, community_id)
     forecasts = repo.latest_forecasts(session, community_id)
     agents = []

@@ -208,20 +208,12 @@ def list_runs(
     session: Session,
     p: Principal,
     community_id: int,
-    *,
-    limit: int | None = None,
-    before: int | None = None,
-    window_from: datetime | None = None,
-    window_to: datetime | None = None,
+    query: repo.RunQuery = repo.RunQuery(),  # noqa: B008 - frozen
 ) -> list[RunRead]:
-    """The community's runs as the caller may see them, newest first (a page of ``limit``
-    runs with ids below ``before``; only windows overlapping [window_from, window_to))."""
+    """The community's runs as the caller may see them, newest first, as ``query`` selects them."""
     require_member(p, community_id)
     community_or_404(session, community_id)
-    rows = repo.list_runs(
-        session, community_id, limit=limit, before=before, window_from=window_from, window_to=window_to
-    )
-    return [run_read(r, p) for r in rows]
+    return [run_read(r, p) for r in repo.list_runs(session, community_id, query)]
 
 
 def latest_succeeded_run(session: Session, p: Principal, community_id: int) -> RunRead | None:

@@ -257,27 +257,29 @@ def run_for_job(session: Session, job_id: int) -> ClearingRun | None:
     return session.scalars(select(ClearingRun).where(ClearingRun.job_id == job_id)).first()
 
 
-def list_runs(
-    session: Session,
-    community_id: int,
-    *,
-    limit: int | None = None,
-    before: int | None = None,
-    window_from: datetime | None = None,
-    window_to: datetime | None = None,
-) -> Sequence[ClearingRun]:
-    """The community's runs, newest first: at most ``limit``, only ids below ``before``, only
-    windows that overlap [window_from, window_to)."""
+@dataclass(frozen=True)
+class RunQuery:
+    """Which runs of a community to list: at most ``limit``, ids below ``before`` (the next
+    page), windows overlapping [window_from, window_to)."""
+
+    limit: int | None = None
+    before: int | None = None
+    window_from: datetime | None = None
+    window_to: datetime | None = None
+
+
+def list_runs(session: Session, community_id: int, query: RunQuery = RunQuery()) -> Sequence[ClearingRun]:
+    """The community's runs, newest first, as ``query`` selects them."""
     stmt = select(ClearingRun).where(ClearingRun.community_id == community_id)
-    if before is not None:
-        stmt = stmt.where(ClearingRun.id < before)
-    if window_from is not None:
-        stmt = stmt.where(ClearingRun.window_end > window_from)
-    if window_to is not None:
-        stmt = stmt.where(ClearingRun.window_start < window_to)
+    if query.before is not None:
+        stmt = stmt.where(ClearingRun.id < query.before)
+    if query.window_from is not None:
+        stmt = stmt.where(ClearingRun.window_end > query.window_from)
+    if query.window_to is not None:
+        stmt = stmt.where(ClearingRun.window_start < query.window_to)
     stmt = stmt.order_by(ClearingRun.id.desc())
-    if limit is not None:
-        stmt = stmt.limit(limit)
+    if query.limit is not None:
+        stmt = stmt.limit(query.limit)
     return session.scalars(stmt).all()
 
 

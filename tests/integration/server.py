@@ -2,12 +2,15 @@
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import socket
 import subprocess
 import sys
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import IO, Any
 
@@ -114,3 +117,28 @@ class Server(Process):
     def client(self, token: str | None = None, **kw: Any) -> httpx.Client:
         headers = {"Authorization": f"Bearer {token}"} if token else {}
         return httpx.Client(base_url=self.base_url, headers=headers, timeout=120, **kw)
+
+
+@contextmanager
+def running_server(db_path: Path | str, *, admin_token: str, cwd: Path, **env: str) -> Iterator[Server]:
+    """``microclear serve --migrate`` on ``db_path``, ready, stopped on exit."""
+    server = Server(db_path, admin_token=admin_token, cwd=cwd, extra_args=("--migrate",), **env)
+    try:
+        server.wait_ready()
+        yield server
+    finally:
+        server.stop()
+
+
+PAPER_AGENTS: list[dict[str, Any]] = json.loads((ROOT / "examples" / "paper_finite.json").read_text("utf-8"))["agents"]
+
+
+def register_paper_agents(c: httpx.Client, cid: int, key: str) -> dict[str, tuple[int, str]]:
+    """The paper's b1, b2, b3 registered with the enrollment key ``key``: name → (id, token)."""
+    agents = {}
+    for a in PAPER_AGENTS:
+        body = {k: a[k] for k in ("name", "A", "B", "H", "R", "x0", "q")}
+        r = c.post(f"/communities/{cid}/agents", json=body, headers={"Authorization": f"Bearer {key}"})
+        assert r.status_code == 201, r.text
+        agents[a["name"]] = (int(r.json()["id"]), str(r.json()["token"]))
+    return agents

@@ -20,7 +20,7 @@ from typing import Any
 import httpx
 import pytest
 
-from .server import ROOT, Server
+from .server import ROOT, Server, register_paper_agents, running_server
 
 sync_api = pytest.importorskip("playwright.sync_api")
 
@@ -45,12 +45,8 @@ pytestmark = pytest.mark.skipif(shutil.which(CHROMIUM) is None, reason=f"no Chro
 
 @pytest.fixture
 def server(tmp_path: Path) -> Iterator[Server]:
-    s = Server(tmp_path / "microclear.sqlite3", admin_token=ADMIN, cwd=tmp_path, extra_args=("--migrate",))
-    try:
-        s.wait_ready()
+    with running_server(tmp_path / "microclear.sqlite3", admin_token=ADMIN, cwd=tmp_path) as s:
         yield s
-    finally:
-        s.stop()
 
 
 @pytest.fixture
@@ -75,19 +71,15 @@ def _paper(c: httpx.Client) -> tuple[int, dict[str, tuple[int, str]]]:
         },
     )
     cid, key = r.json()["id"], r.json()["enrollment_key"]
-    agents = {}
+    agents = register_paper_agents(c, cid, key)
     for a in PAPER["agents"]:
-        body = {k: a[k] for k in ("name", "A", "B", "H", "R", "x0", "q")}
-        r = c.post(f"/communities/{cid}/agents", json=body, headers={"Authorization": f"Bearer {key}"})
-        assert r.status_code == 201, r.text
-        aid, token = r.json()["id"], r.json()["token"]
+        aid, token = agents[a["name"]]
         put = c.put(
             f"/communities/{cid}/agents/{aid}/forecast",
             json={"supply_kwh": a["supply"]},
             headers={"Authorization": f"Bearer {token}"},
         )
         assert put.status_code == 200
-        agents[a["name"]] = (aid, token)
     return cid, agents
 
 

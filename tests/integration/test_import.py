@@ -13,7 +13,7 @@ import pytest
 
 import solver
 
-from .server import ROOT, Server, microclear, service_env
+from .server import ROOT, Server, microclear, running_server, service_env
 
 ADMIN = "import-admin-token"
 PAPER: dict[str, Any] = json.loads((ROOT / "examples" / "paper_finite.json").read_text(encoding="utf-8"))
@@ -23,12 +23,8 @@ BERLIN = "2026-10-25T00:00:00+02:00"
 @pytest.fixture(scope="module")
 def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Server]:
     workdir = tmp_path_factory.mktemp("import")
-    s = Server(workdir / "microclear.sqlite3", admin_token=ADMIN, cwd=workdir, extra_args=("--migrate",))
-    try:
-        s.wait_ready()
+    with running_server(workdir / "microclear.sqlite3", admin_token=ADMIN, cwd=workdir) as s:
         yield s
-    finally:
-        s.stop()
 
 
 def _env(tmp_path: Path) -> dict[str, str]:

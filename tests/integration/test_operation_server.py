@@ -15,7 +15,7 @@ import httpx
 import numpy as np
 import pytest
 
-from .server import ROOT, Process, Server, service_env
+from .server import ROOT, Process, Server, register_paper_agents, service_env
 
 ADMIN = "operation-admin-token"
 PAPER = json.loads((ROOT / "examples" / "paper_finite.json").read_text(encoding="utf-8"))
@@ -86,12 +86,9 @@ def _community(c: httpx.Client, start: datetime, n: int) -> tuple[int, dict[str,
     )
     assert r.status_code == 201, r.text
     cid, key = r.json()["id"], r.json()["enrollment_key"]
-    agents = {}
+    agents = register_paper_agents(c, cid, key)
     for a in PAPER["agents"]:
-        body = {k: a[k] for k in ("name", "A", "B", "H", "R", "x0", "q")}
-        r = c.post(f"/communities/{cid}/agents", json=body, headers={"Authorization": f"Bearer {key}"})
-        assert r.status_code == 201, r.text
-        aid, token = r.json()["id"], r.json()["token"]
+        aid, token = agents[a["name"]]
         supply = [float(v) for v in np.resize(np.asarray(a["supply"], dtype=float), n)]
         if a["name"] == "b1":  # one building's EMS speaks CSV in Wh
             rows = ["start,Wh"] + [f"{(start + k * Q).isoformat()},{v * 1000}" for k, v in enumerate(supply)]
@@ -107,7 +104,6 @@ def _community(c: httpx.Client, start: datetime, n: int) -> tuple[int, dict[str,
                 headers={"Authorization": f"Bearer {token}"},
             )
         assert r.status_code == 200, r.text
-        agents[a["name"]] = (aid, token)
     return cid, agents
 
 

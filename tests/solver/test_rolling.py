@@ -14,8 +14,9 @@ from tests.solver.markets import random_market
 TIGHT = 1e-12
 
 
-def small_community(N: int = 6) -> solver.Market:
-    """Two buildings (tracking agents with an ambient-driven drift) and a flat supplier."""
+def community(N: int, ambient: dict[str, Any] | None = None, supply: dict[str, Any] | None = None) -> solver.Market:
+    """Two buildings (tracking agents with an ambient-driven drift) and a supplier; by default
+    a constant 30 °C, 1 kWh of PV per building and 1.5 kWh from the supplier."""
     houses = [
         building_agent(
             f"h{k}",
@@ -23,8 +24,8 @@ def small_community(N: int = 6) -> solver.Market:
             thermal_capacitance=10.0,
             cop=3.0,
             setpoint=24.0,
-            ambient=30.0,
-            pv_excess=1.0,
+            ambient=30.0 if ambient is None else ambient[f"h{k}"],
+            pv_excess=1.0 if supply is None else supply[f"h{k}"],
             comfort_weight=0.2,
             effort_weight=0.05,
             initial=27.0 - k,
@@ -32,8 +33,13 @@ def small_community(N: int = 6) -> solver.Market:
         )
         for k in range(2)
     ]
-    grid = solver.Agent(name="grid", A=[[0.0]], B=[[1.0]], H=[[1.0]], R=[[1.0]], Q=1.0, x0=[0.0], supply=[1.5] * N)  # type: ignore[arg-type]
+    flat = [1.5] * N if supply is None else supply["grid"]
+    grid = solver.Agent(name="grid", A=[[0.0]], B=[[1.0]], H=[[1.0]], R=[[1.0]], Q=1.0, x0=[0.0], supply=flat)  # type: ignore[arg-type]
     return solver.Market(agents=(*houses, grid), horizon=N, price_threshold=0.3)
+
+
+def small_community(N: int = 6) -> solver.Market:
+    return community(N)
 
 
 def series(L: int, seed: int = 0) -> tuple[dict[str, Any], dict[str, Any]]:
@@ -54,23 +60,7 @@ def test_rolling_first_step_equals_single_clearing_over_the_whole_period() -> No
     supply, ambient = series(T)
     base = small_community(T)
     r = solver.simulate_rolling(base, window=T, steps=1, supply=supply, ambient=ambient)
-    houses = [
-        building_agent(
-            f"h{k}",
-            thermal_resistance=2.0 + k,
-            thermal_capacitance=10.0,
-            cop=3.0,
-            setpoint=24.0,
-            ambient=ambient[f"h{k}"],
-            pv_excess=supply[f"h{k}"],
-            comfort_weight=0.2,
-            effort_weight=0.05,
-            initial=27.0 - k,
-        )
-        for k in range(2)
-    ]
-    grid = solver.Agent(name="grid", A=[[0.0]], B=[[1.0]], H=[[1.0]], R=[[1.0]], Q=1.0, x0=[0.0], supply=supply["grid"])  # type: ignore[arg-type]
-    whole = solver.clear(solver.Market(agents=(*houses, grid), horizon=T, price_threshold=0.3))
+    whole = solver.clear(community(T, ambient, supply))
     np.testing.assert_allclose(r.window_prices[0], whole.prices, rtol=0, atol=TIGHT)
     assert r.prices[0] == pytest.approx(whole.prices[0], abs=TIGHT)
     for out in whole.agents:

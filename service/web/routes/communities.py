@@ -17,26 +17,9 @@ from pydantic import AwareDatetime, BaseModel, ValidationError
 
 import service.domain.communities as registry
 import service.domain.runs as runs
+import service.schemas as api
 from service.domain.inputs import iso_utc
-from service.schemas import (
-    AgentCreate,
-    AgentCreated,
-    AgentRead,
-    AgentUpdate,
-    AmbientPut,
-    AmbientRead,
-    CommunityChangeRead,
-    CommunityCreate,
-    CommunityCreated,
-    CommunityRead,
-    CommunityUpdate,
-    ForecastPut,
-    ForecastRead,
-    PriceCurveRead,
-    RunRead,
-    StatePut,
-    StateRead,
-)
+from service.store.repository import RunQuery
 from service.web.deps import CallerDep
 from service.web.idempotency import IdempotentRoute
 from service.web.ratelimit import RATE_LIMITED
@@ -49,18 +32,18 @@ idempotent = APIRouter(route_class=IdempotentRoute)
 
 
 @router.post("", status_code=201, summary="Create a community (admin)", dependencies=[RATE_LIMITED])
-async def create_community(body: CommunityCreate, caller: CallerDep) -> CommunityCreated:
+async def create_community(body: api.CommunityCreate, caller: CallerDep) -> api.CommunityCreated:
     limits = caller.runtime.settings
     return await caller.write(lambda s, p: registry.create_community(s, p, body, limits=limits))
 
 
 @router.get("", summary="List communities (admin)")
-async def list_communities(caller: CallerDep) -> list[CommunityRead]:
+async def list_communities(caller: CallerDep) -> list[api.CommunityRead]:
     return await caller.read(registry.list_communities)
 
 
 @router.get("/{community_id}", summary="A community (admin or its agents)")
-async def get_community(community_id: int, caller: CallerDep) -> CommunityRead:
+async def get_community(community_id: int, caller: CallerDep) -> api.CommunityRead:
     return await caller.read(lambda s, p: registry.get_community(s, p, community_id))
 
 
@@ -69,13 +52,13 @@ async def get_community(community_id: int, caller: CallerDep) -> CommunityRead:
     summary="Change λ†, the default window, the name or the time zone (admin); kept in the history",
     dependencies=[RATE_LIMITED],
 )
-async def update_community(community_id: int, body: CommunityUpdate, caller: CallerDep) -> CommunityRead:
+async def update_community(community_id: int, body: api.CommunityUpdate, caller: CallerDep) -> api.CommunityRead:
     limits = caller.runtime.settings
     return await caller.write(lambda s, p: registry.update_community(s, p, community_id, body, limits=limits))
 
 
 @router.get("/{community_id}/history", summary="Every change of the community's settings, oldest first (admin)")
-async def community_history(community_id: int, caller: CallerDep) -> list[CommunityChangeRead]:
+async def community_history(community_id: int, caller: CallerDep) -> list[api.CommunityChangeRead]:
     return await caller.read(lambda s, p: registry.community_history(s, p, community_id))
 
 
@@ -85,23 +68,23 @@ async def community_history(community_id: int, caller: CallerDep) -> list[Commun
     summary="Register an agent (enrollment key or admin)",
     dependencies=[RATE_LIMITED],
 )
-async def register_agent(community_id: int, body: AgentCreate, caller: CallerDep) -> AgentCreated:
+async def register_agent(community_id: int, body: api.AgentCreate, caller: CallerDep) -> api.AgentCreated:
     limits = caller.runtime.settings
     return await caller.write(lambda s, p: registry.register_agent(s, p, community_id, body, limits=limits))
 
 
 @router.get("/{community_id}/agents", summary="List agents (admin)")
-async def list_agents(community_id: int, caller: CallerDep) -> list[AgentRead]:
+async def list_agents(community_id: int, caller: CallerDep) -> list[api.AgentRead]:
     return await caller.read(lambda s, p: registry.list_agents(s, p, community_id))
 
 
 @router.get("/{community_id}/agents/{agent_id}", summary="An agent (itself or admin)")
-async def get_agent(community_id: int, agent_id: int, caller: CallerDep) -> AgentRead:
+async def get_agent(community_id: int, agent_id: int, caller: CallerDep) -> api.AgentRead:
     return await caller.read(lambda s, p: registry.get_agent(s, p, community_id, agent_id))
 
 
 @router.patch("/{community_id}/agents/{agent_id}", summary="Update an agent; q above the cap is rejected")
-async def update_agent(community_id: int, agent_id: int, body: AgentUpdate, caller: CallerDep) -> AgentRead:
+async def update_agent(community_id: int, agent_id: int, body: api.AgentUpdate, caller: CallerDep) -> api.AgentRead:
     limits = caller.runtime.settings
     return await caller.write(lambda s, p: registry.update_agent(s, p, community_id, agent_id, body, limits=limits))
 
@@ -143,30 +126,30 @@ def _series_doc(model: type[BaseModel], unit: str) -> dict[str, Any]:
     }
 
 
-ForecastBody = Annotated[ForecastPut | bytes, Depends(_series_body(ForecastPut))]
-AmbientBody = Annotated[AmbientPut | bytes, Depends(_series_body(AmbientPut))]
+ForecastBody = Annotated[api.ForecastPut | bytes, Depends(_series_body(api.ForecastPut))]
+AmbientBody = Annotated[api.AmbientPut | bytes, Depends(_series_body(api.AmbientPut))]
 
 
 @idempotent.put(
     "/{community_id}/agents/{agent_id}/forecast",
     summary="Upload a PV forecast: a time series (JSON or text/csv), or N values from the community's start",
-    openapi_extra=_series_doc(ForecastPut, "kWh"),
+    openapi_extra=_series_doc(api.ForecastPut, "kWh"),
 )
-async def put_forecast(community_id: int, agent_id: int, body: ForecastBody, caller: CallerDep) -> ForecastRead:
+async def put_forecast(community_id: int, agent_id: int, body: ForecastBody, caller: CallerDep) -> api.ForecastRead:
     return await caller.write(lambda s, p: registry.put_forecast(s, p, community_id, agent_id, body))
 
 
 @idempotent.put(
     "/{community_id}/agents/{agent_id}/ambient",
     summary="Upload a building's ambient-temperature forecast (°C): a time series, JSON or text/csv",
-    openapi_extra=_series_doc(AmbientPut, "°C"),
+    openapi_extra=_series_doc(api.AmbientPut, "°C"),
 )
-async def put_ambient(community_id: int, agent_id: int, body: AmbientBody, caller: CallerDep) -> AmbientRead:
+async def put_ambient(community_id: int, agent_id: int, body: AmbientBody, caller: CallerDep) -> api.AmbientRead:
     return await caller.write(lambda s, p: registry.put_ambient(s, p, community_id, agent_id, body))
 
 
 @router.get("/{community_id}/agents/{agent_id}/ambient", summary="Every ambient-temperature upload of a building")
-async def list_ambient(community_id: int, agent_id: int, caller: CallerDep) -> list[AmbientRead]:
+async def list_ambient(community_id: int, agent_id: int, caller: CallerDep) -> list[api.AmbientRead]:
     return await caller.read(lambda s, p: registry.list_ambient(s, p, community_id, agent_id))
 
 
@@ -174,22 +157,22 @@ async def list_ambient(community_id: int, agent_id: int, caller: CallerDep) -> l
     "/{community_id}/agents/{agent_id}/state",
     summary="Report a measured state: x at a time (a building: its indoor temperature)",
 )
-async def put_state(community_id: int, agent_id: int, body: StatePut, caller: CallerDep) -> StateRead:
+async def put_state(community_id: int, agent_id: int, body: api.StatePut, caller: CallerDep) -> api.StateRead:
     return await caller.write(lambda s, p: registry.put_state(s, p, community_id, agent_id, body))
 
 
 @router.get("/{community_id}/agents/{agent_id}/state", summary="The latest measured state")
-async def get_state(community_id: int, agent_id: int, caller: CallerDep) -> StateRead:
+async def get_state(community_id: int, agent_id: int, caller: CallerDep) -> api.StateRead:
     return await caller.read(lambda s, p: registry.get_state(s, p, community_id, agent_id))
 
 
 @router.get("/{community_id}/agents/{agent_id}/forecast", summary="The latest forecast")
-async def get_forecast(community_id: int, agent_id: int, caller: CallerDep) -> ForecastRead:
+async def get_forecast(community_id: int, agent_id: int, caller: CallerDep) -> api.ForecastRead:
     return await caller.read(lambda s, p: registry.get_forecast(s, p, community_id, agent_id))
 
 
 @router.get("/{community_id}/agents/{agent_id}/forecasts", summary="Every forecast version")
-async def list_forecasts(community_id: int, agent_id: int, caller: CallerDep) -> list[ForecastRead]:
+async def list_forecasts(community_id: int, agent_id: int, caller: CallerDep) -> list[api.ForecastRead]:
     return await caller.read(lambda s, p: registry.list_forecasts(s, p, community_id, agent_id))
 
 
@@ -218,22 +201,19 @@ async def list_clearings(
         AwareDatetime | None,
         Query(alias="to", description="only runs whose window starts before this (ISO 8601 with offset)"),
     ] = None,
-) -> list[RunRead]:
+) -> list[api.RunRead]:
     """The runs, newest first; follow the ``Link`` header (``rel="next"``) for older ones."""
     # one run more than asked for says whether an older page exists
-    page = await caller.read(
-        lambda s, p: runs.list_runs(
-            s, p, community_id, limit=limit + 1, before=before, window_from=window_from, window_to=window_to
-        )
-    )
+    query = RunQuery(limit=limit + 1, before=before, window_from=window_from, window_to=window_to)
+    page = await caller.read(lambda s, p: runs.list_runs(s, p, community_id, query))
     if len(page) > limit:
         page = page[:limit]
-        query = {"limit": limit, "before": page[-1].id}
+        params: dict[str, str | int] = {"limit": limit, "before": page[-1].id}
         if window_from is not None:
-            query["from"] = window_from.isoformat()  # type: ignore[assignment]
+            params["from"] = window_from.isoformat()
         if window_to is not None:
-            query["to"] = window_to.isoformat()  # type: ignore[assignment]
-        nxt = f"/communities/{community_id}/clearings?{urlencode(query)}"
+            params["to"] = window_to.isoformat()
+        nxt = f"/communities/{community_id}/clearings?{urlencode(params)}"
         response.headers["Link"] = f'<{nxt}>; rel="next"'
     return page
 
@@ -241,7 +221,7 @@ async def list_clearings(
 @router.get(
     "/{community_id}/prices",
     summary="The community's price curve: each interval's price from the latest run that cleared it before it began",
-    response_model=PriceCurveRead,
+    response_model=api.PriceCurveRead,
     responses={200: {"content": {"text/csv": {"schema": {"type": "string"}}}, "description": "JSON, or CSV"}},
 )
 async def price_curve(
