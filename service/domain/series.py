@@ -43,15 +43,6 @@ def to_kwh(values: Sequence[float], unit: str, resolution: timedelta) -> list[fl
     raise ProblemError(422, "validation", f"unit {unit!r} is not kWh, Wh, kW or W", field="unit")
 
 
-@dataclass(frozen=True)
-class Series:
-    """A validated upload: ``values`` (kWh or °C) per interval from ``start`` (UTC)."""
-
-    start: datetime
-    values: list[float]
-    unit: str
-
-
 def grid_of(community: Community) -> tuple[datetime, timedelta]:
     """The community's grid: its origin and its interval."""
     return community.start_at, timedelta(minutes=community.interval_minutes)
@@ -168,7 +159,6 @@ __all__ = [
     "AMBIENT",
     "PV",
     "Resolved",
-    "Series",
     "check_series",
     "grid_of",
     "parse_csv",
