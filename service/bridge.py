@@ -107,6 +107,9 @@ class ForecastUsed(_Frozen):
     supply_kwh: list[float]
     created_at: str = Field(description="when the newest contributing upload was recorded, ISO 8601, UTC")
     uploads: list[int] = Field(default_factory=list, description="versions of every upload that contributed")
+    filled: list[int] = Field(
+        default_factory=list, description="intervals without data, filled with the last value before (hold_last)"
+    )
 
 
 class Tracking(_Frozen):

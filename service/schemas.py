@@ -69,6 +69,11 @@ Resolution = Annotated[
 ]
 Currency = Annotated[str, Field(description="ISO 4217 code, e.g. EUR, AUD, USD"), AfterValidator(_currency)]
 Timestamp = Annotated[AwareDatetime, BeforeValidator(_iso_text)]
+MissingData = Literal["refuse", "hold_last"]
+MISSING_DATA = (
+    "an interval of a window without data: refuse the clearing (422 naming it), or hold_last: the agent's "
+    "last value before it (recorded in the run's snapshot as filled intervals)"
+)
 
 
 class CommunityCreate(_Request):
@@ -93,6 +98,7 @@ class CommunityCreate(_Request):
         description="IANA time zone of the community (e.g. Australia/Sydney): its local days, plots and dashboard",
     )
     currency: Currency = Field(default="EUR", description="ISO 4217 code of the community's money")
+    missing_data: MissingData = Field(default="refuse", description=MISSING_DATA)
 
     @model_validator(mode="after")
     def _one_resolution(self) -> CommunityCreate:
@@ -126,6 +132,7 @@ class CommunityUpdate(_Request):
         default=None, description="the default window, intervals"
     )
     timezone: TimeZoneName | None = None
+    missing_data: MissingData | None = Field(default=None, description=MISSING_DATA)
 
     @model_validator(mode="after")
     def _no_nulls(self) -> CommunityUpdate:
@@ -170,6 +177,7 @@ class CommunityRead(BaseModel):
     start: datetime = Field(description="the grid's origin and the default window's start, UTC")
     timezone: str = Field(description="IANA time zone of the community's local days, plots and dashboard")
     currency: str = Field(description="ISO 4217 code of the community's money")
+    missing_data: MissingData = Field(description=MISSING_DATA)
     created_at: datetime
     agent_count: int
     shaping_cap: ShapingCapRead | None = Field(description="the shaping cap δ_max, once the admin computed one")
@@ -444,6 +452,9 @@ class AgentSchedule(AgentResult):
     capped_by_shaping: bool = Field(description="q_norm_submitted was above the shaping cap δ_max")
     x0_source: str = Field(description="where x(0) came from: measurement, previous_run or registration")
     x0_from: str | None = Field(description="the measurement's time, or the previous run's id")
+    filled_intervals: list[int] = Field(
+        default_factory=list, description="intervals without PV data, held at the last value before (hold_last)"
+    )
 
 
 class CappedAgent(BaseModel):

@@ -4,7 +4,8 @@ Revision ID: 0007
 Revises: 0006
 Create Date: 2026-12-15 08:00:00
 
-* ``community.currency`` (ISO 4217, existing communities: EUR) and ``community_change``
+* ``community.currency`` (ISO 4217, existing communities: EUR), ``community.missing_data`` (what a
+  clearing does with an interval without data: ``refuse``, or ``hold_last``) and ``community_change``
   (every change of a community: field, old and new value, who, when).
 * ``forecast`` becomes a time-stamped series: ``quantity`` (``pv_excess_kwh`` or
   ``ambient_c``), ``start_at`` / ``end_at`` (UTC), ``resolution_minutes``, ``unit`` as uploaded;
@@ -172,6 +173,7 @@ def _each_table(columns: list[tuple[str, str, Any, str | None]]) -> dict[str, li
 def upgrade() -> None:
     with op.batch_alter_table("community", schema=None) as batch_op:
         batch_op.add_column(sa.Column("currency", sa.String(length=3), nullable=False, server_default="EUR"))
+        batch_op.add_column(sa.Column("missing_data", sa.String(length=20), nullable=False, server_default="refuse"))
     with op.batch_alter_table("forecast", schema=None) as batch_op:
         batch_op.alter_column("created_at", new_column_name="recorded_at")
     for table, added in _each_table(_ADDED).items():
@@ -204,4 +206,5 @@ def downgrade() -> None:
     with op.batch_alter_table("forecast", schema=None) as batch_op:
         batch_op.alter_column("recorded_at", new_column_name="created_at")
     with op.batch_alter_table("community", schema=None) as batch_op:
+        batch_op.drop_column("missing_data")
         batch_op.drop_column("currency")

@@ -111,7 +111,17 @@ def community_read(session: Session, c: Community) -> CommunityRead:
             computed_at=c.cap_updated_at,
             stale=cap_is_stale(session, c),
         )
-    columns = ("id", "name", "horizon", "price_threshold", "interval_minutes", "timezone", "currency", "created_at")
+    columns = (
+        "id",
+        "name",
+        "horizon",
+        "price_threshold",
+        "interval_minutes",
+        "timezone",
+        "currency",
+        "missing_data",
+        "created_at",
+    )
     return CommunityRead(
         **{k: getattr(c, k) for k in columns},
         resolution=timegrid.format_resolution(timedelta(minutes=c.interval_minutes)),
@@ -151,6 +161,7 @@ def create_community(
             start_at=start,
             timezone=body.timezone,
             currency=body.currency,
+            missing_data=body.missing_data,
             enrollment_key_hash=hash_token(key),
         ),
     )

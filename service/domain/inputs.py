@@ -35,10 +35,10 @@ from service.bridge import (
     Snapshot,
     Tracking,
 )
-from service.domain.series import AMBIENT, PV, resolve
+from service.domain.series import AMBIENT, PV, hold_last, resolve
 from service.enums import ShapingMethod
 from service.problems import ProblemError
-from service.store.models import Agent, ClearingRun, Community, utcnow
+from service.store.models import Agent, ClearingRun, Community, Forecast, utcnow
 
 
 def iso_utc(dt: datetime) -> str:
@@ -148,33 +148,45 @@ def freeze_inputs(
     window = window or default_window(community)
     as_of = as_of or utcnow()
     agents = list(repo.list_agents(session, community.id))
-    pv = repo.uploads_overlapping(session, community.id, PV, start=window.start, end=window.end, as_of=as_of)
-    ambient = repo.uploads_overlapping(session, community.id, AMBIENT, start=window.start, end=window.end, as_of=as_of)
+    # hold_last looks back up to a day for the last value before the window
+    lead = 0 if community.missing_data == "refuse" else int(timedelta(days=1) / window.step)
+    first, n = window.start - lead * window.step, lead + window.intervals
+    pv = repo.uploads_overlapping(session, community.id, PV, start=first, end=window.end, as_of=as_of)
+    ambient = repo.uploads_overlapping(session, community.id, AMBIENT, start=first, end=window.end, as_of=as_of)
+
+    def over_window(uploads: list[Forecast]) -> tuple[list[float | None], list[int], list[Forecast]]:
+        resolved = resolve(uploads, start=first, intervals=n, step=window.step)
+        if lead == 0:
+            return resolved.values, [], resolved.uploads
+        values, filled = hold_last(resolved.values, lead=lead)
+        return values, filled, resolved.uploads
+
     frozen: list[AgentInput] = []
     missing: list[dict[str, Any]] = []
     for a in agents:
-        supply = resolve(pv.get(a.id, []), start=window.start, intervals=window.intervals, step=window.step)
-        gap = supply.first_missing
+        supply, filled, used = over_window(pv.get(a.id, []))
+        gap = next((k for k, v in enumerate(supply) if v is None), None)
         forecast = None
         if gap is not None:
             missing.append({"id": a.id, "name": a.name, "quantity": PV, "first_missing": iso_utc(window.at(gap))})
         else:
-            newest = max(supply.uploads, key=lambda f: f.version)
+            newest = max(used, key=lambda f: f.version)
             forecast = ForecastUsed(
                 id=newest.id,
                 version=newest.version,
-                supply_kwh=[float(v) for v in supply.values if v is not None],
+                supply_kwh=[float(v) for v in supply if v is not None],
                 created_at=iso_utc(newest.recorded_at),
-                uploads=[f.version for f in supply.uploads],
+                uploads=[f.version for f in used],
+                filled=filled,
             )
         tracking = None
         if a.building is not None:
-            theta = resolve(ambient.get(a.id, []), start=window.start, intervals=window.intervals, step=window.step)
-            offset, first = _offset(a, community, window, theta.values)
+            theta, _, _ = over_window(ambient.get(a.id, []))
+            offset, first_gap = _offset(a, community, window, theta)
             if offset is None:
-                assert first is not None
+                assert first_gap is not None
                 missing.append(
-                    {"id": a.id, "name": a.name, "quantity": AMBIENT, "first_missing": iso_utc(window.at(first))}
+                    {"id": a.id, "name": a.name, "quantity": AMBIENT, "first_missing": iso_utc(window.at(first_gap))}
                 )
             else:
                 tracking = Tracking(x_ref=a.building["x_ref"], offset=offset)

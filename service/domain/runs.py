@@ -177,6 +177,7 @@ def run_read(run: ClearingRun, principal: Principal) -> RunRead:
                     capped_by_shaping=pref.capped_by_shaping,
                     x0_source=agent.x0_source,
                     x0_from=agent.x0_from,
+                    filled_intervals=agent.forecast.filled if agent.forecast else [],
                     **r.model_dump(),
                 )
             )

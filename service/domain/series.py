@@ -141,6 +141,20 @@ class Resolved:
         return next((k for k, v in enumerate(self.values) if v is None), None)
 
 
+def hold_last(values: list[float | None], *, lead: int) -> tuple[list[float | None], list[int]]:
+    """The window's values (those after the first ``lead`` look-back intervals) with each gap
+    filled by the last value before it, and the window's intervals that were filled."""
+    out, filled, last = [], [], None
+    for k, v in enumerate(values):
+        if v is None and last is not None:
+            v = last
+            if k >= lead:
+                filled.append(k - lead)
+        out.append(v)
+        last = v if v is not None else last
+    return out[lead:], filled
+
+
 def resolve(uploads: Sequence[Forecast], *, start: datetime, intervals: int, step: timedelta) -> Resolved:
     """Each interval of the window [start, start + intervals·step): the value of the latest
     upload (by ``recorded_at``, then version) that covers it.  ``uploads`` are those recorded by

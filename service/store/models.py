@@ -74,6 +74,8 @@ class Community(Base):
     timezone: Mapped[str] = mapped_column(String(64), default="UTC", server_default="UTC")
     #: ISO 4217 code of the community's money
     currency: Mapped[str] = mapped_column(String(3), default="EUR", server_default="EUR")
+    #: an interval without data: ``refuse`` the clearing (422), or ``hold_last`` value (recorded in the run)
+    missing_data: Mapped[str] = mapped_column(String(20), default="refuse", server_default="refuse")
     enrollment_key_hash: Mapped[str] = mapped_column(String(64), unique=True)
     cap_delta_max: Mapped[float | None]
     cap_method: Mapped[str | None] = mapped_column(String(20))

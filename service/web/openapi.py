@@ -62,6 +62,7 @@ COMMUNITY = {
     "start": T0,
     "timezone": "Europe/Berlin",
     "currency": "EUR",
+    "missing_data": "refuse",
     "created_at": CREATED,
     "agent_count": 3,
     "shaping_cap": CAP,

@@ -416,3 +416,39 @@ def test_operation_schedules_are_managed_by_the_admin_over_http(client: AppClien
     assert_problem(client.post(url, json={"kind": "weekly"}), 422, "validation")
     assert client.delete(f"{url}/{sid}").status_code == 204
     assert_problem(client.get(f"{url}/{sid}/slots"), 404, "not-found")
+
+
+def test_operation_hold_last_fills_a_gap_with_the_last_value_and_records_it(client: AppClient) -> None:
+    c = _berlin(client, missing_data="hold_last")
+    assert c["missing_data"] == "hold_last"
+    agents = _agents(client, c)
+    first4 = {n: _supply(n, 4) for n in agents}
+    for name, (aid, token) in agents.items():
+        r = client.put(
+            f"/communities/{c['id']}/agents/{aid}/forecast",
+            json={"start": BERLIN_DAY, "values": first4[name]},
+            token=token,
+        )
+        assert r.status_code == 200, r.text
+    run = client.post("/clear", json={"community_id": c["id"], "start": BERLIN_DAY, "intervals": 8}).json()
+    assert run["status"] == "succeeded", run
+    assert {a["name"]: a["filled_intervals"] for a in run["agents"]} == {n: [4, 5, 6, 7] for n in agents}
+    held = {n: s + [s[-1]] * 4 for n, s in first4.items()}
+    np.testing.assert_allclose(run["prices"], _expected(held), rtol=1e-9, atol=1e-12)
+    snap = client.get(f"/clearings/{run['id']}/snapshot").json()
+    assert all(a["forecast"]["filled"] == [4, 5, 6, 7] for a in snap["inputs"]["agents"])
+    # nothing before the window to hold: still refused, naming the interval
+    early = (UTC0 - 4 * Q).isoformat()
+    problem = assert_problem(
+        client.post("/clear", json={"community_id": c["id"], "start": early, "intervals": 4}), 422, "missing-forecast"
+    )
+    assert {a["first_missing"] for a in problem["agents"]} == {"2026-10-24T21:00:00Z"}
+    # the policy is a setting of the community: changed by PATCH, kept in the history
+    r = client.patch(f"/communities/{c['id']}", json={"missing_data": "refuse"})
+    assert r.status_code == 200 and r.json()["missing_data"] == "refuse"
+    assert client.get(f"/communities/{c['id']}/history").json()[-1]["field"] == "missing_data"
+    assert_problem(
+        client.post("/clear", json={"community_id": c["id"], "start": BERLIN_DAY, "intervals": 8}),
+        422,
+        "missing-forecast",
+    )
