@@ -535,6 +535,45 @@ class PriceCurveRead(BaseModel):
     intervals: list[CurvePoint]
 
 
+class StatementRow(BaseModel):
+    """One member in one interval, settled at the interval's firm price."""
+
+    start: datetime = Field(description="start of the interval, UTC")
+    end: datetime = Field(description="end of the interval, UTC")
+    agent_id: int
+    name: str
+    price: float = Field(description="the firm price λ*_t, currency/kWh")
+    trade_kwh: float = Field(description="e_i(t), kWh; > 0: the member sells")
+    payment: str = Field(description="λ*_t · e_i(t), currency, a decimal string at the minor unit; > 0: paid to it")
+    run_id: int = Field(description="the run whose price and trade these are")
+
+
+class StatementTotal(BaseModel):
+    """A member's total over the period: the sum of its rows."""
+
+    agent_id: int
+    name: str
+    trade_kwh: float = Field(description="Σ_t e_i(t), kWh; > 0: sold on balance")
+    payment: str = Field(description="Σ_t λ*_t e_i(t), currency (decimal string): exactly the sum of its rows")
+
+
+class StatementRead(BaseModel):
+    """What each member is paid or pays over a period, at the firm prices (the price curve)."""
+
+    community_id: int
+    currency: str = Field(description="ISO 4217 code; amounts at its minor unit")
+    start: datetime = Field(description="UTC")
+    end: datetime = Field(description="UTC")
+    sign: str = Field(description="the sign convention of trades and payments")
+    unsettled_intervals: int = Field(description="intervals no run cleared before they began (no rows)")
+    rows: list[StatementRow]
+    totals: list[StatementTotal]
+    community_balance: str | None = Field(
+        description="Σ over members and intervals of the payments, currency (admin); the trades balance, so it is "
+        "zero up to the rounding of the rows"
+    )
+
+
 class ReplayRead(BaseModel):
     """A run re-solved from its snapshot alone, compared with the recorded prices."""
 

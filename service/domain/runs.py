@@ -8,6 +8,7 @@ solver's market rules) and queues a ``clear`` job; the worker
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from datetime import UTC, datetime, timedelta
 
 from sqlalchemy.orm import Session
@@ -261,43 +262,81 @@ def replay_read(run_id: int, snapshot_hash: str, snapshot: Snapshot, recorded: l
     )
 
 
-def price_curve(
-    session: Session, p: Principal, community_id: int, *, start: datetime, end: datetime, max_intervals: int
-) -> PriceCurveRead:
-    """The stitched price curve over [start, end) (on the grid): for each interval the price of
-    the latest run that finished before the interval began, with that run's id.  Runs that
-    finish later never change it: a price is committed when its interval begins."""
-    require_member(p, community_id)
-    c = community_or_404(session, community_id)
+@dataclass(frozen=True)
+class Firm:
+    """An interval's firm clearing: the run that cleared it last before it began, and where in
+    that run's window the interval is (``k``)."""
+
+    run: ClearingRun
+    outcome: ClearingOutcome
+    k: int
+
+    @property
+    def price(self) -> float:
+        return self.outcome.prices[self.k]
+
+
+@dataclass(frozen=True)
+class Period:
+    """``n`` intervals of ``step`` from ``first`` (UTC, on the community's grid)."""
+
+    first: datetime
+    n: int
+    step: timedelta
+
+    def at(self, k: int) -> datetime:
+        return self.first + k * self.step
+
+
+def period(c: Community, start: datetime, end: datetime, *, max_intervals: int) -> Period:
+    """[start, end) on the community's grid, checked (422 off-grid, empty or too long)."""
     origin, step = c.start_at, timedelta(minutes=c.interval_minutes)
     first, last = _on_grid(start, origin, step, "from"), _on_grid(end, origin, step, "to")
     if last <= first:
         raise ProblemError(422, "validation", f"to {iso_utc(last)} is not after from {iso_utc(first)}", field="to")
     n = int((last - first) / step)
     if n > max_intervals:
-        raise limit_exceeded("max_horizon", n, max_intervals, "the curve's intervals", field="to")
-    curve: list[tuple[float, int] | None] = [None] * n
-    for run in repo.succeeded_runs_overlapping(session, community_id, start=first, end=last):
+        raise limit_exceeded("max_horizon", n, max_intervals, "the period's intervals", field="to")
+    return Period(first, n, step)
+
+
+def firm_runs(session: Session, community_id: int, span: Period) -> list[Firm | None]:
+    """For each interval of ``span``, the latest run that finished before it began (None: no
+    run did).  A price is committed when its interval begins: later runs never change it."""
+    firm: list[Firm | None] = [None] * span.n
+    end = span.at(span.n)
+    for run in repo.succeeded_runs_overlapping(session, community_id, start=span.first, end=end):
         assert run.results is not None and run.finished_at is not None
-        prices = ClearingOutcome.model_validate(run.results).prices
-        offset = int((run.window_start - first) / step)
-        for j, price in enumerate(prices):
+        outcome = ClearingOutcome.model_validate(run.results)
+        offset = int((run.window_start - span.first) / span.step)
+        for j in range(len(outcome.prices)):
             k = offset + j
-            if 0 <= k < n and run.finished_at <= first + k * step:
-                curve[k] = (price, run.id)  # runs come oldest finish first: the latest wins
+            if 0 <= k < span.n and run.finished_at <= span.at(k):
+                firm[k] = Firm(run, outcome, j)  # runs come oldest finish first: the latest wins
+    return firm
+
+
+def price_curve(
+    session: Session, p: Principal, community_id: int, *, start: datetime, end: datetime, max_intervals: int
+) -> PriceCurveRead:
+    """The stitched price curve over [start, end) (on the grid): for each interval the price of
+    the latest run that finished before the interval began, with that run's id (:func:`firm_runs`)."""
+    require_member(p, community_id)
+    c = community_or_404(session, community_id)
+    span = period(c, start, end, max_intervals=max_intervals)
     return PriceCurveRead(
         community_id=c.id,
         currency=c.currency,
-        resolution=timegrid.format_resolution(step),
-        start=first,
-        end=last,
+        resolution=timegrid.format_resolution(span.step),
+        start=span.first,
+        end=span.at(span.n),
         intervals=[
             CurvePoint(
-                start=first + k * step,
-                end=first + (k + 1) * step,
-                price=None if v is None else v[0],
-                run_id=None if v is None else v[1],
+                start=span.at(k),
+                end=span.at(k + 1),
+                price=None if f is None else f.price,
+                run_id=None if f is None else f.run.id,
             )
-            for k, v in enumerate(curve)
+            for k, f in enumerate(firm_runs(session, community_id, span))
         ],
     )

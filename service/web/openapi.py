@@ -218,6 +218,17 @@ def _dump(model: BaseModel) -> Any:
     return model.model_dump(mode="json")
 
 
+STATEMENT_ROW = {
+    "start": T0,
+    "end": "2025-06-01T01:00:00Z",
+    "agent_id": 4,
+    "name": "b1",
+    "price": 18.4011,
+    "trade_kwh": 0.15,
+    "payment": "2.76",
+    "run_id": 7,
+}
+
 #: component schema name → one example (it must validate against the schema)
 EXAMPLES: dict[str, Any] = {
     "CommunityCreate": {
@@ -274,6 +285,19 @@ EXAMPLES: dict[str, Any] = {
         "run_id": 8,
         "problem": None,
         "decided_at": "2025-06-01T08:55:02Z",
+    },
+    "StatementRow": STATEMENT_ROW,
+    "StatementTotal": {"agent_id": 4, "name": "b1", "trade_kwh": 0.15, "payment": "2.76"},
+    "StatementRead": {
+        "community_id": 1,
+        "currency": "EUR",
+        "start": T0,
+        "end": "2025-06-01T01:00:00Z",
+        "sign": "payment = price × trade; trade > 0: the member sells (kWh), payment > 0: the member is paid",
+        "unsettled_intervals": 0,
+        "rows": [STATEMENT_ROW],
+        "totals": [{"agent_id": 4, "name": "b1", "trade_kwh": 0.15, "payment": "2.76"}],
+        "community_balance": "0.00",
     },
     "RunWindow": {"start": T0, "end": "2025-06-01T06:00:00Z", "interval_count": 6, "resolution": "PT1H"},
     "ShapingCapRead": CAP,

@@ -452,3 +452,51 @@ def test_operation_hold_last_fills_a_gap_with_the_last_value_and_records_it(clie
         422,
         "missing-forecast",
     )
+
+
+def test_operation_a_two_day_statement_sums_exactly_at_the_firm_prices(client: AppClient) -> None:
+    """Rows are λ·e at the firm price, rounded once to the cent; totals are exactly their sums."""
+    from decimal import ROUND_HALF_EVEN, Decimal
+
+    day1 = datetime(2027, 6, 1, 22, 0, tzinfo=UTC)  # 2 June 2027, 00:00 in Berlin (summer)
+    c = _berlin(client, start=day1.isoformat())
+    agents = _agents(client, c)
+    for name, (aid, token) in agents.items():
+        r = client.put(
+            f"/communities/{c['id']}/agents/{aid}/forecast",
+            json={"start": day1.isoformat(), "values": _supply(name, 192)},
+            token=token,
+        )
+        assert r.status_code == 200, r.text
+    runs_ = [
+        client.post(
+            "/clear", json={"community_id": c["id"], "start": (day1 + d * 96 * Q).isoformat(), "intervals": 96}
+        ).json()
+        for d in range(2)
+    ]
+    assert all(r["status"] == "succeeded" for r in runs_)
+    params = {"from": day1.isoformat(), "to": (day1 + 192 * Q).isoformat()}
+    s = client.get(f"/communities/{c['id']}/statements", params=params).json()
+    assert s["currency"] == "EUR" and s["unsettled_intervals"] == 0 and len(s["rows"]) == 3 * 192
+    # independently: each interval's firm run is the one clearing its day (both finished before)
+    cent = Decimal("0.01")
+    expected: dict[str, Decimal] = {}
+    for run in runs_:
+        for a in run["agents"]:
+            for k in range(96):
+                amount = (Decimal(run["prices"][k]) * Decimal(a["trades"][k])).quantize(cent, ROUND_HALF_EVEN)
+                expected[a["name"]] = expected.get(a["name"], Decimal(0)) + amount
+    totals = {t["name"]: Decimal(t["payment"]) for t in s["totals"]}
+    assert totals == expected
+    for t in s["totals"]:  # the rows sum exactly to the totals
+        assert sum(Decimal(r["payment"]) for r in s["rows"] if r["agent_id"] == t["agent_id"]) == Decimal(t["payment"])
+    assert Decimal(s["community_balance"]) == sum(totals.values())
+    assert abs(Decimal(s["community_balance"])) <= cent * len(s["rows"])  # the trades balance: only rounding
+    # an agent sees its own rows and total, and no community balance; CSV has the same rows
+    b1, t1 = agents["b1"]
+    own = client.get(f"/communities/{c['id']}/statements", params=params, token=t1).json()
+    assert {r["agent_id"] for r in own["rows"]} == {b1} and own["community_balance"] is None
+    assert own["totals"] == [t for t in s["totals"] if t["agent_id"] == b1]
+    text = client.get(f"/communities/{c['id']}/statements", params={**params, "format": "csv"}).text.splitlines()
+    assert text[0] == "start,end,agent_id,name,price_EUR_per_kWh,trade_kWh,payment_EUR,run_id"
+    assert len(text) == 1 + 3 * 192 and text[1].split(",")[6] == s["rows"][0]["payment"]

@@ -17,6 +17,7 @@ from pydantic import AwareDatetime, BaseModel, ValidationError
 
 import service.domain.communities as registry
 import service.domain.runs as runs
+import service.domain.settlement as settlement
 import service.schemas as api
 from service.domain.inputs import iso_utc
 from service.store.repository import RunQuery
@@ -242,6 +243,26 @@ async def price_curve(
         for i in curve.intervals
     ]
     return Response("\n".join(lines) + "\n", media_type="text/csv")
+
+
+@router.get(
+    "/{community_id}/statements",
+    summary="What each member is paid or pays over a period at the firm prices (admin: all; an agent: its own)",
+    response_model=api.StatementRead,
+    responses={200: {"content": {"text/csv": {"schema": {"type": "string"}}}, "description": "JSON, or CSV rows"}},
+)
+async def statements(
+    community_id: int,
+    caller: CallerDep,
+    window_from: Annotated[AwareDatetime, Query(alias="from", description="first interval, ISO 8601 with offset")],
+    window_to: Annotated[AwareDatetime, Query(alias="to", description="end (exclusive), ISO 8601 with offset")],
+    fmt: Annotated[Literal["json", "csv"], Query(alias="format", description="json (default) or csv")] = "json",
+) -> Any:
+    limit = caller.runtime.settings.max_horizon
+    s = await caller.read(
+        lambda ses, p: settlement.statement(ses, p, community_id, start=window_from, end=window_to, max_intervals=limit)
+    )
+    return s if fmt == "json" else Response(settlement.statement_csv(s), media_type="text/csv")
 
 
 router.include_router(idempotent)
