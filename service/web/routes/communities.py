@@ -27,6 +27,14 @@ from service.web.ratelimit import RATE_LIMITED
 
 M = TypeVar("M", bound=BaseModel)
 
+#: the period of a price curve or a statement, and its format
+PeriodFrom = Annotated[AwareDatetime, Query(alias="from", description="first interval, ISO 8601 with offset")]
+PeriodTo = Annotated[AwareDatetime, Query(alias="to", description="end (exclusive), ISO 8601 with offset")]
+Format = Annotated[Literal["json", "csv"], Query(alias="format", description="json (default) or csv")]
+JSON_OR_CSV: dict[int | str, dict[str, Any]] = {
+    200: {"content": {"text/csv": {"schema": {"type": "string"}}}, "description": "JSON, or CSV rows (format=csv)"}
+}
+
 router = APIRouter(prefix="/communities", tags=["communities"])
 #: routes on which a repeated Idempotency-Key gets the first answer (included in :data:`router`)
 idempotent = APIRouter(route_class=IdempotentRoute)
@@ -223,14 +231,14 @@ async def list_clearings(
     "/{community_id}/prices",
     summary="The community's price curve: each interval's price from the latest run that cleared it before it began",
     response_model=api.PriceCurveRead,
-    responses={200: {"content": {"text/csv": {"schema": {"type": "string"}}}, "description": "JSON, or CSV"}},
+    responses=JSON_OR_CSV,
 )
 async def price_curve(
     community_id: int,
     caller: CallerDep,
-    window_from: Annotated[AwareDatetime, Query(alias="from", description="first interval, ISO 8601 with offset")],
-    window_to: Annotated[AwareDatetime, Query(alias="to", description="end (exclusive), ISO 8601 with offset")],
-    fmt: Annotated[Literal["json", "csv"], Query(alias="format", description="json (default) or csv")] = "json",
+    window_from: PeriodFrom,
+    window_to: PeriodTo,
+    fmt: Format = "json",
 ) -> Any:
     limit = caller.runtime.settings.max_horizon
     curve = await caller.read(
@@ -249,14 +257,14 @@ async def price_curve(
     "/{community_id}/statements",
     summary="What each member is paid or pays over a period at the firm prices (admin: all; an agent: its own)",
     response_model=api.StatementRead,
-    responses={200: {"content": {"text/csv": {"schema": {"type": "string"}}}, "description": "JSON, or CSV rows"}},
+    responses=JSON_OR_CSV,
 )
 async def statements(
     community_id: int,
     caller: CallerDep,
-    window_from: Annotated[AwareDatetime, Query(alias="from", description="first interval, ISO 8601 with offset")],
-    window_to: Annotated[AwareDatetime, Query(alias="to", description="end (exclusive), ISO 8601 with offset")],
-    fmt: Annotated[Literal["json", "csv"], Query(alias="format", description="json (default) or csv")] = "json",
+    window_from: PeriodFrom,
+    window_to: PeriodTo,
+    fmt: Format = "json",
 ) -> Any:
     limit = caller.runtime.settings.max_horizon
     s = await caller.read(
