@@ -9,6 +9,7 @@ Figure into SVG or PNG bytes.
 from __future__ import annotations
 
 import io
+import math
 from collections.abc import Iterable, Mapping, Sequence
 from datetime import datetime
 from typing import Any
@@ -17,8 +18,9 @@ import matplotlib
 
 matplotlib.use("Agg", force=True)
 
+import numpy as np
+from matplotlib import colormaps, rcParams
 from matplotlib import dates as mdates
-from matplotlib import rcParams
 from matplotlib.figure import Figure
 
 rcParams["svg.hashsalt"] = "microclear"
@@ -110,19 +112,33 @@ def price_figure(
     return fig
 
 
+#: legend entries per column beside the schedule plot
+LEGEND_ROWS = 20
+
+
+def agent_colours(n: int) -> list[tuple[float, float, float, float]]:
+    """``n`` distinguishable colours: the tab10 cycle up to 10 agents, else evenly spaced hues
+    of a perceptual colormap (no colour repeats however many agents)."""
+    if n <= 10:
+        return [colormaps["tab10"](k) for k in range(n)]
+    return [colormaps["turbo"](x) for x in np.linspace(0.05, 0.95, n)]
+
+
 def schedule_figure(
     agents: Mapping[str, Mapping[str, Sequence[float]]],
     *,
     times: Sequence[datetime] | None = None,
 ) -> Figure:
     """Each agent's energy use h_i(t) (kWh) and trade e_i(t) (kWh, > 0 sells) per interval."""
-    fig = Figure(figsize=(8, 6))
+    columns = max(1, math.ceil(len(agents) / LEGEND_ROWS))  # the legend beside the plots, in columns
+    beside = 1.6 * columns if len(agents) > 10 else 0.0  # inches of legend beside the plots
+    fig = Figure(figsize=(8 + beside, 6))
     ax_h, ax_e = fig.subplots(2, 1, sharex=True)
     n = len(next(iter(agents.values()))["h"]) if agents else 0
     xs, xlabel = _x(times, n)
-    for name, data in agents.items():
-        ax_h.step(xs, _steps(data["h"]), where="post", label=name, gid=f"h:{name}")
-        ax_e.step(xs, _steps(data["e"]), where="post", label=name, gid=f"e:{name}")
+    for (name, data), colour in zip(agents.items(), agent_colours(len(agents)), strict=True):
+        ax_h.step(xs, _steps(data["h"]), where="post", label=name, gid=f"h:{name}", color=colour)
+        ax_e.step(xs, _steps(data["e"]), where="post", label=name, gid=f"e:{name}", color=colour)
     ax_h.set_ylabel("energy use h_i (kWh)")
     ax_e.set_ylabel("trade e_i (kWh, + sells)")
     ax_e.axhline(0.0, color="black", linewidth=0.8)
@@ -131,9 +147,13 @@ def schedule_figure(
     ax_h.set_title("Schedules at the competitive equilibrium")
     for ax in (ax_h, ax_e):
         ax.grid(True, alpha=0.3)
-    if agents:
+    right = 1.0 - beside / (8 + beside)
+    if len(agents) > 10:  # many agents: one legend beside both plots, never over the lines
+        handles, labels = ax_h.get_legend_handles_labels()
+        fig.legend(handles, labels, loc="upper left", bbox_to_anchor=(right, 0.98), fontsize="small", ncols=columns)
+    elif agents:
         ax_h.legend(loc="best", fontsize="small")
-    fig.tight_layout()
+    fig.tight_layout(rect=(0.0, 0.0, right, 1.0))
     return fig
 
 

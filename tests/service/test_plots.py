@@ -64,6 +64,26 @@ def test_schedule_figure_has_one_line_per_agent_and_quantity() -> None:
     assert np.allclose(np.asarray(e_b2.get_ydata(), dtype=float)[:-1], r.agent("b2").trades)
 
 
+def test_schedule_figure_with_25_agents_has_distinct_colours_and_a_legend_inside_the_figure() -> None:
+    rng = np.random.default_rng(0)
+    data = {f"h{k:02d}": {"h": rng.uniform(0, 1, 6).tolist(), "e": rng.uniform(-1, 1, 6).tolist()} for k in range(25)}
+    fig = plots.schedule_figure(data)
+    colours = {ln.get_gid(): ln.get_color() for ln in fig.axes[0].get_lines() if str(ln.get_gid()).startswith("h:")}
+    assert len(colours) == 25 and len({tuple(np.round(c, 6)) for c in colours.values()}) == 25  # no colour repeats
+    assert all(
+        ln.get_color() == colours["h:" + str(ln.get_gid())[2:]]
+        for ln in fig.axes[1].get_lines()
+        if str(ln.get_gid()).startswith("e:")
+    )  # an agent has one colour in both panels
+    (legend,) = fig.legends
+    assert [t.get_text() for t in legend.get_texts()] == list(data)
+    fig.canvas.draw()  # lay out, then check the legend sits inside the figure and beside both plots
+    box = legend.get_window_extent()
+    figure_box = fig.bbox
+    assert box.x0 >= figure_box.x0 and box.x1 <= figure_box.x1 + 1 and box.y0 >= figure_box.y0 - 1
+    assert all(box.x0 >= ax.get_window_extent().x1 for ax in fig.axes)
+
+
 def test_shaping_figure_marks_delta_max() -> None:
     fig = plots.shaping_figure([(0.5, 400.0), (0.25, 200.0)], delta_max=0.024, price_threshold=20.0)
     dm = next(ln for ln in fig.axes[0].get_lines() if ln.get_gid() == "delta_max")
