@@ -21,6 +21,7 @@ from service.bridge import ClearingOutcome, ClearPayload, Snapshot, problem_from
 from service.domain.auth import Principal, can_see_agent, require_admin, require_member
 from service.domain.communities import community_or_404
 from service.domain.inputs import Window, freeze_inputs, iso_utc, shaping_cap
+from service.domain.series import csv_text
 from service.enums import JobKind, JobStatus
 from service.problems import ProblemError, limit_exceeded, not_found
 from service.schemas import (
@@ -339,4 +340,15 @@ def price_curve(
             )
             for k, f in enumerate(firm_runs(session, community_id, span))
         ],
+    )
+
+
+def price_curve_csv(curve: PriceCurveRead) -> str:
+    """The curve as CSV (``start,end,price_<CUR>_per_kWh,run_id``; empty price and run where none)."""
+    return csv_text(
+        ["start", "end", f"price_{curve.currency}_per_kWh", "run_id"],
+        (
+            [iso_utc(i.start), iso_utc(i.end), "" if i.price is None else repr(i.price), i.run_id or ""]
+            for i in curve.intervals
+        ),
     )

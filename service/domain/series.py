@@ -14,7 +14,7 @@ import csv
 import io
 import itertools
 import math
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from datetime import datetime, timedelta
 from typing import Any
@@ -121,6 +121,15 @@ def parse_csv(raw: bytes, *, quantity: str, step: timedelta) -> dict[str, Any]:
     return {"start": starts[0].isoformat(), "values": values, "unit": header[1]}
 
 
+def csv_text(header: Sequence[str], rows: Iterable[Sequence[object]]) -> str:
+    """Rows as ``text/csv`` (the service's CSV answers: the price curve, statements)."""
+    out = io.StringIO()
+    writer = csv.writer(out, lineterminator="\n")
+    writer.writerow(header)
+    writer.writerows(rows)
+    return out.getvalue()
+
+
 def validation_problem(exc: ValidationError) -> ProblemError:
     """A body that does not validate, as the 422 every route answers."""
     first = exc.errors(include_url=False)[0]
@@ -174,6 +183,7 @@ __all__ = [
     "PV",
     "Resolved",
     "check_series",
+    "csv_text",
     "grid_of",
     "parse_csv",
     "resolve",

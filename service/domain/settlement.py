@@ -15,8 +15,6 @@ trades balance, so it is zero up to the rounding of the rows).
 
 from __future__ import annotations
 
-import csv
-import io
 from datetime import datetime
 from decimal import ROUND_HALF_EVEN, Decimal
 
@@ -26,7 +24,9 @@ import service.domain.timegrid as timegrid
 from service.bridge import Snapshot
 from service.domain.auth import Principal, can_see_agent, require_member
 from service.domain.communities import community_or_404
+from service.domain.inputs import iso_utc
 from service.domain.runs import firm_runs, period
+from service.domain.series import csv_text
 from service.schemas import StatementRead, StatementRow, StatementTotal
 
 SIGN = "payment = price × trade; trade > 0: the member sells (kWh), payment > 0: the member is paid"
@@ -89,16 +89,24 @@ def statement(
 
 def statement_csv(s: StatementRead) -> str:
     """The statement's rows as CSV (``start,end,agent_id,name,price_<CUR>_per_kWh,trade_kWh,payment_<CUR>,run_id``)."""
-    out = io.StringIO()
-    writer = csv.writer(out, lineterminator="\n")
     cur = s.currency
-    writer.writerow(
-        ["start", "end", "agent_id", "name", f"price_{cur}_per_kWh", "trade_kWh", f"payment_{cur}", "run_id"]
+    header = ["start", "end", "agent_id", "name", f"price_{cur}_per_kWh", "trade_kWh", f"payment_{cur}", "run_id"]
+    return csv_text(
+        header,
+        (
+            [
+                iso_utc(r.start),
+                iso_utc(r.end),
+                r.agent_id,
+                r.name,
+                repr(r.price),
+                repr(r.trade_kwh),
+                r.payment,
+                r.run_id,
+            ]
+            for r in s.rows
+        ),
     )
-    for r in s.rows:
-        start, end = (t.isoformat().replace("+00:00", "Z") for t in (r.start, r.end))
-        writer.writerow([start, end, r.agent_id, r.name, repr(r.price), repr(r.trade_kwh), r.payment, r.run_id])
-    return out.getvalue()
 
 
 __all__ = ["SIGN", "statement", "statement_csv"]

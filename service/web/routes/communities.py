@@ -19,7 +19,6 @@ import service.domain.communities as registry
 import service.domain.runs as runs
 import service.domain.settlement as settlement
 import service.schemas as api
-from service.domain.inputs import iso_utc
 from service.store.repository import RunQuery
 from service.web.deps import CallerDep
 from service.web.idempotency import IdempotentRoute
@@ -244,13 +243,7 @@ async def price_curve(
     curve = await caller.read(
         lambda s, p: runs.price_curve(s, p, community_id, start=window_from, end=window_to, max_intervals=limit)
     )
-    if fmt == "json":
-        return curve
-    lines = [f"start,end,price_{curve.currency}_per_kWh,run_id"] + [
-        f"{iso_utc(i.start)},{iso_utc(i.end)},{'' if i.price is None else repr(i.price)},{i.run_id or ''}"
-        for i in curve.intervals
-    ]
-    return Response("\n".join(lines) + "\n", media_type="text/csv")
+    return curve if fmt == "json" else Response(runs.price_curve_csv(curve), media_type="text/csv")
 
 
 @router.get(
