@@ -196,10 +196,13 @@ class JobInputs(_Frozen):
     )
 
     def fingerprint(self) -> str:
-        """SHA-256 of what δ_max depends on: N, λ†, and each agent's A, B, H, R, x(0),
-        tracking terms and forecast (not its preference: Algorithm 1 sets every q_i = δ)."""
+        """SHA-256 of what δ_max depends on: the window (its start and N), λ†, and each agent's
+        A, B, H, R, x(0), tracking terms and forecast (not its preference: Algorithm 1 sets every
+        q_i = δ).  The window is part of it, so a cap computed for one window is never applied to
+        another: it is recomputed first."""
         return sha256_of(
             {
+                "start": self.community.start,
                 "horizon": self.community.horizon,
                 "price_threshold": self.community.price_threshold,
                 "agents": [
@@ -501,10 +504,19 @@ class ShapingOutcome(_Frozen):
     steps: int | None = Field(default=None, description="bisection steps taken")
     trace: list[dict[str, float]] | None = Field(default=None, description="(L_k, λ̄*(L_k)), bisection")
     options: BisectionOptions | None = Field(default=None, description="the bisection's settings")
+    window_start: str | None = Field(
+        default=None, description="the window δ_max was computed for: its first interval, ISO 8601 UTC"
+    )
+    window_intervals: int | None = Field(default=None, description="the window's number of intervals N")
 
     @classmethod
-    def from_result(cls, result: solver.ShapingResult, options: BisectionOptions | None) -> ShapingOutcome:
-        return cls(**result.to_dict(), options=options if result.method == ShapingMethod.BISECTION else None)
+    def from_result(
+        cls, result: solver.ShapingResult, options: BisectionOptions | None, inputs: JobInputs | None = None
+    ) -> ShapingOutcome:
+        window: dict[str, Any] = {}
+        if inputs is not None:
+            window = {"window_start": inputs.community.start, "window_intervals": inputs.community.horizon}
+        return cls(**result.to_dict(), options=options if result.method == ShapingMethod.BISECTION else None, **window)
 
 
 # --- agents: checks with the solver's own rules ----------------------------------------

@@ -1,8 +1,10 @@
 """The service's clock: what "now" is for belief times, ``as_of``, run times and the scheduler.
 
-One clock per process, chosen by ``MICROCLEAR_CLOCK``: ``system`` (the default), or
+One clock per process, chosen by ``MICROCLEAR_CLOCK``: ``system`` (the default),
 ``file:/path/to/instant`` — the instant is read from that file (ISO 8601 with offset) on
-every call, so a test can run a real server through days of schedules without sleeping.
+every call, so a test can run a real server through days of schedules without sleeping —
+or ``offset:SECONDS`` — the machine's time shifted by SECONDS (processes given the same
+offset agree; a test puts "now" a known distance from the next interval boundary).
 In-process tests install a :class:`ManualClock` with :func:`use`.  Every timestamp the service
 writes comes from :func:`now` (``service.store.models.utcnow``).
 """
@@ -32,11 +34,24 @@ class FileClock:
         self.path = path
 
     def now(self) -> datetime:
-        text = self.path.read_text(encoding="utf-8").strip()
-        value = datetime.fromisoformat(text.replace("Z", "+00:00"))
-        if value.tzinfo is None:
-            raise ValueError(f"{self.path}: the clock's instant {text!r} has no offset")
-        return value.astimezone(UTC)
+        return _instant(self.path.read_text(encoding="utf-8"), str(self.path))
+
+
+class OffsetClock:
+    """The machine's time shifted by a fixed number of seconds (negative: in the past)."""
+
+    def __init__(self, seconds: float) -> None:
+        self.offset = timedelta(seconds=seconds)
+
+    def now(self) -> datetime:
+        return datetime.now(UTC) + self.offset
+
+
+def _instant(text: str, where: str) -> datetime:
+    value = datetime.fromisoformat(text.strip().replace("Z", "+00:00"))
+    if value.tzinfo is None:
+        raise ValueError(f"{where}: the clock's instant {text!r} has no offset")
+    return value.astimezone(UTC)
 
 
 class ManualClock:
@@ -56,12 +71,14 @@ class ManualClock:
 
 
 def from_setting(value: str) -> Clock:
-    """The clock named by ``MICROCLEAR_CLOCK`` (``system`` or ``file:PATH``)."""
+    """The clock named by ``MICROCLEAR_CLOCK`` (``system``, ``file:PATH`` or ``offset:SECONDS``)."""
     if value == "system":
         return SystemClock()
     if value.startswith("file:"):
         return FileClock(Path(value[len("file:") :]))
-    raise ValueError(f"MICROCLEAR_CLOCK must be 'system' or 'file:PATH', got {value!r}")
+    if value.startswith("offset:"):
+        return OffsetClock(float(value[len("offset:") :]))
+    raise ValueError(f"MICROCLEAR_CLOCK must be 'system', 'file:PATH' or 'offset:SECONDS', got {value!r}")
 
 
 _clock: Clock = SystemClock()

@@ -29,8 +29,9 @@ class Settings(BaseSettings):
     worker_poll_seconds: float = Field(default=0.5, gt=0, le=60)
     #: how long ``POST /clear`` waits for its run before answering 202 instead
     wait_timeout_seconds: float = Field(default=300.0, gt=0)
-    #: the process's clock: ``system``, or ``file:PATH`` (an ISO 8601 instant in a file; tests)
-    clock: str = Field(default="system", pattern=r"^(system|file:.+)$")
+    #: the process's clock: ``system``, ``file:PATH`` (an ISO 8601 instant in a file) or
+    #: ``offset:SECONDS`` (the machine's time shifted by SECONDS); the last two are for tests
+    clock: str = Field(default="system", pattern=r"^(system|file:.+|offset:-?[0-9]+(\.[0-9]+)?)$")
     #: how often the worker fires the communities' due schedules
     schedule_tick_seconds: float = Field(default=5.0, gt=0, le=3600)
     #: clearing engine passed to ``solver.clear`` (None: the solver's default)

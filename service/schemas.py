@@ -91,7 +91,8 @@ class CommunityCreate(_Request):
     )
     start: Timestamp | None = Field(
         default=None,
-        description="the grid's origin and the default window's start, ISO 8601 with offset; default: the current hour",
+        description="the grid's origin, ISO 8601 with offset; default: the next interval boundary after now "
+        "(on the grid through the current hour)",
     )
     timezone: TimeZoneName = Field(
         default="UTC",
@@ -162,7 +163,12 @@ class ShapingCapRead(BaseModel):
     delta_max: float = Field(description="δ_max, the cap on q = ‖Q‖₂ (the units of q, currency per state unit²)")
     method: ShapingMethod = Field(description="bisection, theorem2 or theorem3")
     computed_at: datetime | None
-    stale: bool = Field(description="the inputs changed since; recomputed before the next clearing")
+    stale: bool = Field(
+        description="the default window's inputs (window, λ†, agents, forecasts) differ from those δ_max was "
+        "computed for; recomputed before the next clearing"
+    )
+    window_start: datetime | None = Field(default=None, description="the window δ_max was computed for (UTC)")
+    fingerprint: str = Field(description="SHA-256 of the inputs δ_max was computed for (JobInputs.fingerprint)")
 
 
 class CommunityRead(BaseModel):
@@ -174,7 +180,7 @@ class CommunityRead(BaseModel):
     price_threshold: float = Field(description="λ†, the affordability threshold, currency/kWh")
     interval_minutes: int = Field(description="length of one interval, minutes")
     resolution: str = Field(description="length of one interval, ISO 8601 duration")
-    start: datetime = Field(description="the grid's origin and the default window's start, UTC")
+    start: datetime = Field(description="the grid's origin, UTC")
     timezone: str = Field(description="IANA time zone of the community's local days, plots and dashboard")
     currency: str = Field(description="ISO 4217 code of the community's money")
     missing_data: MissingData = Field(description=MISSING_DATA)
@@ -315,7 +321,7 @@ EnergyUnit = Literal["kWh", "Wh", "kW", "W"]
 
 class ForecastPut(_Request):
     """A new forecast of the agent's PV excess a_i(t): a time series, or (the short form) N values
-    from the community's start.
+    for the default window (from the next interval boundary after now).
 
     Series: ``{"start": "2026-10-25T00:00:00+02:00", "resolution": "PT15M", "values": [...],
     "unit": "kWh"}`` — ``start`` on the community's grid, ``resolution`` the community's; energy
@@ -324,7 +330,7 @@ class ForecastPut(_Request):
     """
 
     supply_kwh: Vector | None = Field(
-        default=None, description="the short form: N values, kWh per interval, from the community's start"
+        default=None, description="the short form: N values, kWh per interval, for the default window"
     )
     start: Timestamp | None = Field(default=None, description="the first interval's start, ISO 8601 with offset")
     resolution: Resolution | None = Field(default=None, description="the series' interval (the community's)")
@@ -334,11 +340,11 @@ class ForecastPut(_Request):
     @model_validator(mode="after")
     def _one_form(self) -> ForecastPut:
         if (self.supply_kwh is None) == (self.values is None):
-            raise ValueError("give either values (with start) or supply_kwh (N values from the community's start)")
+            raise ValueError("give either values (with start) or supply_kwh (N values for the default window)")
         if self.values is not None and self.start is None:
             raise ValueError("a series needs its start (ISO 8601 with offset)")
         if self.supply_kwh is not None and (self.start is not None or self.unit != "kWh"):
-            raise ValueError("supply_kwh is in kWh from the community's start: use values with start and unit")
+            raise ValueError("supply_kwh is in kWh over the default window: use values with start and unit")
         return self
 
 
@@ -406,7 +412,8 @@ class StateRead(BaseModel):
 class ClearRequest(_Request):
     """Clear a window of a community with the forecasts and states known now (or ``as_of``).
 
-    The window: ``start`` (on the community's grid; default its start) and ``intervals`` or
+    The window: ``start`` (on the community's grid; default the next interval boundary after now,
+    not before the grid's origin) and ``intervals`` or
     ``end`` (default the community's ``horizon``)."""
 
     community_id: StrictInt
@@ -466,15 +473,6 @@ class CappedAgent(BaseModel):
     q_norm_solved: float = Field(description="δ_max, the ‖Q_i‖₂ it was solved with")
 
 
-class ShapingCapApplied(BaseModel):
-    """The shaping cap δ_max that applied to a run."""
-
-    delta_max: float = Field(description="δ_max, the cap on ‖Q‖₂")
-    method: ShapingMethod = Field(description="bisection, theorem2 or theorem3")
-    recomputed: bool = Field(description="the inputs had changed, so the worker recomputed δ_max before this run")
-    capped_agents: list[CappedAgent] = Field(description="agents solved at the cap")
-
-
 class RunWindow(BaseModel):
     """The window a run clears: ``interval_count`` intervals of ``resolution``, [start, end)."""
 
@@ -482,6 +480,21 @@ class RunWindow(BaseModel):
     end: datetime = Field(description="end of the last interval, UTC")
     interval_count: int = Field(description="N, the number of intervals")
     resolution: str = Field(description="ISO 8601 duration of one interval")
+
+
+class ShapingCapApplied(BaseModel):
+    """The shaping cap δ_max that applied to a run."""
+
+    delta_max: float = Field(description="δ_max, the cap on ‖Q‖₂")
+    method: ShapingMethod = Field(description="bisection, theorem2 or theorem3")
+    recomputed: bool = Field(description="the inputs had changed, so the worker recomputed δ_max before this run")
+    computed_for: RunWindow | None = Field(
+        default=None,
+        description="the window δ_max was computed for: always this run's (a cap computed for other inputs or "
+        "another window is recomputed before it applies); null while the run has not finished",
+    )
+    fingerprint: str = Field(description="SHA-256 of the inputs δ_max was computed for (JobInputs.fingerprint)")
+    capped_agents: list[CappedAgent] = Field(description="agents solved at the cap")
 
 
 class RunRead(BaseModel):
@@ -602,6 +615,21 @@ class DeltaMaxRequest(_Request):
         default=None,
         description="bisection steps (default MICROCLEAR_BISECTION_STEPS; at most MICROCLEAR_MAX_BISECTION_STEPS)",
     )
+    start: Timestamp | None = Field(
+        default=None,
+        description="the window to compute δ_max for (as POST /clear takes it): its first interval, ISO 8601 "
+        "with offset; default the default window",
+    )
+    intervals: Annotated[int, Field(strict=True, ge=1, le=10_000)] | None = Field(
+        default=None, description="the window's length in intervals (or give end)"
+    )
+    end: Timestamp | None = Field(default=None, description="the window's end (exclusive), on the grid")
+
+    @model_validator(mode="after")
+    def _one_length(self) -> DeltaMaxRequest:
+        if self.intervals is not None and self.end is not None:
+            raise ValueError("give intervals or end, not both")
+        return self
 
 
 class ShapingRead(BaseModel):

@@ -8,10 +8,25 @@ from pathlib import Path
 
 import pytest
 
+from service import clock
+
 from . import pg
+from .clocks import hour_start_offset
 
 ROOT = Path(__file__).resolve().parent.parent
 EXAMPLES = ROOT / "examples"
+
+
+@pytest.fixture(scope="session", autouse=True)
+def _clock_at_hour_start() -> Iterator[None]:
+    """The session's service clock starts one second into a whole hour (see ``tests/clocks.py``)
+    and runs at real speed, so the suite (well under 14 minutes) never meets a quarter-hour
+    boundary; a test that needs its own clock installs it with ``service.clock.use`` on top."""
+    previous = clock.use(clock.OffsetClock(hour_start_offset()))
+    try:
+        yield
+    finally:
+        clock.use(previous)
 
 
 @pytest.fixture(scope="session")

@@ -7,7 +7,8 @@ solver first (``solver.market_from_dict``), so an invalid file creates nothing; 
 1. ``POST /communities`` (admin): name, horizon, λ†, resolution, start, time zone;
 2. for each agent ``POST /communities/{id}/agents`` (matrices, or a building with its ambient
    temperature), then ``PUT …/agents/{aid}/forecast``: its supply a_i(t) as a kWh series from
-   the file's start (a building's PV excess; zeros when the file gives none).
+   the file's start (a building's PV excess; zeros when the file gives none), and a building's
+   ambient temperatures as a °C series from the file's start (``PUT …/ambient``).
 
 A refusal stops the import: :class:`ImportFailedError` says what the service answered and,
 once the community exists, its id and the agents already registered.
@@ -189,6 +190,11 @@ def import_scenario(
             step = "uploading the forecast of"
             forecast = {"start": series_start, "resolution": resolution, "values": supply, "unit": "kWh"}
             client.send("PUT", f"/communities/{cid}/agents/{a['id']}/forecast", forecast)
+            ambient = body.get("building", {}).get("ambient_c")
+            if isinstance(ambient, list):  # the file's temperatures sit at the file's start, not the next window
+                step = "uploading the ambient temperatures of"
+                series = {"start": series_start, "resolution": resolution, "values": ambient, "unit": "°C"}
+                client.send("PUT", f"/communities/{cid}/agents/{a['id']}/ambient", series)
         except ImportFailedError as exc:
             registered = [x.name for x in done] + ([body["name"]] if step != "registering" else [])
             raise ImportFailedError(

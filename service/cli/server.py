@@ -56,9 +56,14 @@ def _err(message: str) -> int:
 
 
 def _settings(**overrides: Any) -> Settings:
+    """The settings from the environment; installs the process's clock (MICROCLEAR_CLOCK) first
+    thing, so everything a command writes (a demo's uploads included) carries that clock's time."""
+    import service.clock as clock
     from service.config import Settings
 
     settings = Settings()
+    if settings.clock != "system":
+        clock.use(clock.from_setting(settings.clock))
     return settings.model_copy(update=overrides) if overrides else settings
 
 

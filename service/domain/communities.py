@@ -29,7 +29,7 @@ from service.domain.auth import (
     require_member,
     require_self,
 )
-from service.domain.inputs import agent_input, cap_is_stale
+from service.domain.inputs import agent_input, cap_is_stale, default_start, iso_utc
 from service.enums import ShapingMethod
 from service.problems import ProblemError, limit_exceeded, not_found
 from service.schemas import (
@@ -104,12 +104,16 @@ def building_description(spec: dict[str, Any]) -> dict[str, Any]:
 
 def community_read(session: Session, c: Community) -> CommunityRead:
     cap = None
-    if c.cap_delta_max is not None and c.cap_method is not None:
+    if c.cap_delta_max is not None and c.cap_method is not None and c.cap_fingerprint is not None:
+        record = repo.shaping_record_for(session, c.id, c.cap_fingerprint)
+        window = None if record is None else bridge.ShapingOutcome.model_validate(record.result).window_start
         cap = ShapingCapRead(
             delta_max=c.cap_delta_max,
             method=ShapingMethod(c.cap_method),
             computed_at=c.cap_updated_at,
             stale=cap_is_stale(session, c),
+            window_start=None if window is None else datetime.fromisoformat(window.replace("Z", "+00:00")),
+            fingerprint=c.cap_fingerprint,
         )
     columns = (
         "id",
@@ -149,7 +153,12 @@ def create_community(
     require_admin(p)
     if limits is not None and body.horizon > limits.max_horizon:
         raise limit_exceeded("max_horizon", body.horizon, limits.max_horizon, "horizon", field="horizon")
-    start = body.start.astimezone(UTC) if body.start else utcnow().replace(minute=0, second=0, microsecond=0)
+    if body.start is not None:
+        start = body.start.astimezone(UTC)
+    else:  # the next interval boundary after now, on the grid through the current hour
+        now = utcnow()
+        hour = now.replace(minute=0, second=0, microsecond=0)
+        start = timegrid.next_boundary(now, hour, timedelta(minutes=body.minutes))
     key = new_token()
     c = repo.add_community(
         session,
@@ -248,6 +257,9 @@ def _register_building(session: Session, c: Community, body: AgentCreate) -> Age
     ambient = spec["ambient_c"]
     if not isinstance(ambient, list):  # one temperature: one offset for every window
         tracking["offset"] = tracking["offset"][0]
+    # the short forms (a list of N values) cover the default window as it is now
+    start, minutes = default_start(c), c.interval_minutes
+    tracking["offset_start"] = iso_utc(start)
     enforce_cap(c, q=derived.q, Q=None)
     _name_free(session, c.id, body.name)
     token = new_token()
@@ -266,10 +278,9 @@ def _register_building(session: Session, c: Community, body: AgentCreate) -> Age
             token_hash=hash_token(token),
         ),
     )
-    start, minutes = c.start_at, c.interval_minutes
     if supply is not None:
         repo.add_forecast(session, a.id, supply, start_at=start, resolution_minutes=minutes)
-    if isinstance(ambient, list):  # the ambient forecast from the community's start is an upload too
+    if isinstance(ambient, list):  # the ambient forecast over the default window is an upload too
         repo.add_forecast(
             session, a.id, list(ambient), start_at=start, resolution_minutes=minutes, quantity=series.AMBIENT, unit="°C"
         )
@@ -437,7 +448,7 @@ def put_forecast(
     session: Session, p: Principal, community_id: int, agent_id: int, body: ForecastPut | bytes
 ) -> ForecastRead:
     """A new PV upload: a series on the grid (JSON, or ``text/csv`` bytes; converted to kWh per
-    interval), or N values from the community's start (the short form)."""
+    interval), or N values for the default window (the short form)."""
     require_self(p, community_id, agent_id)
     a = _agent(session, community_id, agent_id)
     c = community_or_404(session, community_id)
@@ -449,13 +460,14 @@ def put_forecast(
             raise ProblemError(
                 422,
                 "invalid-market",
-                f"agent '{a.name}': supply_kwh must have N = {c.horizon} values (one per interval from the "
-                f"community's start), got {n}; or upload a series with start and values",
+                f"agent '{a.name}': supply_kwh must have N = {c.horizon} values (one per interval of the "
+                f"default window, from {iso_utc(default_start(c))}), got {n}; or upload a series with start "
+                "and values",
                 rule="length",
                 field="supply_kwh",
                 agent=a.name,
             )
-        start, values, unit = c.start_at, list(body.supply_kwh), "kWh"
+        start, values, unit = default_start(c), list(body.supply_kwh), "kWh"
     else:
         assert body.start is not None and body.values is not None
         start, step = series.check_series(c, start=body.start, resolution=body.resolution)

@@ -99,7 +99,7 @@ def compute_cap(
         time_limit=s.solver_time_limit_seconds,
     )
     ctx.iterations(JobKind.DELTA_MAX, result.iterations)
-    return ShapingOutcome.from_result(result, options)
+    return ShapingOutcome.from_result(result, options, inputs)
 
 
 def record_cap(

@@ -35,6 +35,7 @@ from service.bridge import (
     Snapshot,
     Tracking,
 )
+from service.domain import timegrid
 from service.domain.series import AMBIENT, PV, hold_last, resolve
 from service.enums import ShapingMethod
 from service.problems import ProblemError
@@ -62,9 +63,18 @@ class Window:
         return self.start + k * self.step
 
 
-def default_window(community: Community) -> Window:
-    """The community's default window: ``horizon`` intervals from its start."""
-    return Window(community.start_at, community.horizon, timedelta(minutes=community.interval_minutes))
+def default_start(community: Community, now: datetime | None = None) -> datetime:
+    """The default window's start: the next interval boundary after ``now`` (default: now) on the
+    community's grid, or the grid's origin while that is still ahead."""
+    now = now or utcnow()
+    step = timedelta(minutes=community.interval_minutes)
+    return max(community.start_at, timegrid.next_boundary(now, community.start_at, step))
+
+
+def default_window(community: Community, now: datetime | None = None) -> Window:
+    """The community's default window: ``horizon`` intervals from :func:`default_start`."""
+    step = timedelta(minutes=community.interval_minutes)
+    return Window(default_start(community, now), community.horizon, step)
 
 
 def _offset(
@@ -82,8 +92,10 @@ def _offset(
             values.append([(1.0 - a) * theta])
         elif not per_interval:
             values.append(list(stored))
-        else:  # the registration's ambient list covers intervals from the community's start
-            j = int((window.at(k) - community.start_at) / window.step)
+        else:  # the registration's ambient list covers the default window as it was then
+            anchor = record.get("offset_start")
+            origin = community.start_at if anchor is None else datetime.fromisoformat(anchor)
+            j = int((window.at(k) - origin) / window.step)
             if not 0 <= j < len(stored):
                 return None, k
             values.append(list(stored[j]))
@@ -239,4 +251,13 @@ def cap_is_stale(session: Session, community: Community) -> bool:
         return True
 
 
-__all__ = ["Window", "agent_input", "cap_is_stale", "default_window", "freeze_inputs", "iso_utc", "shaping_cap"]
+__all__ = [
+    "Window",
+    "agent_input",
+    "cap_is_stale",
+    "default_start",
+    "default_window",
+    "freeze_inputs",
+    "iso_utc",
+    "shaping_cap",
+]

@@ -20,7 +20,7 @@ import solver
 from service.bridge import ClearingOutcome, ClearPayload, Snapshot, problem_from_solver_error
 from service.domain.auth import Principal, can_see_agent, require_admin, require_member
 from service.domain.communities import community_or_404
-from service.domain.inputs import Window, freeze_inputs, iso_utc, shaping_cap
+from service.domain.inputs import Window, default_start, freeze_inputs, iso_utc, shaping_cap
 from service.domain.series import csv_text
 from service.enums import JobKind, JobStatus
 from service.problems import ProblemError, limit_exceeded, not_found
@@ -58,10 +58,11 @@ def require_queue_room(session: Session, max_queued: int | None) -> None:
 def clearing_window(
     c: Community, *, start: datetime | None = None, intervals: int | None = None, end: datetime | None = None
 ) -> Window:
-    """The window of a clearing: from ``start`` (default the community's start) for ``intervals``
-    (or up to ``end``; default the community's horizon), on the community's grid (else 422)."""
+    """The window of a clearing: from ``start`` (default the next interval boundary after now, not
+    before the grid's origin) for ``intervals`` (or up to ``end``; default the community's
+    horizon), on the community's grid (else 422)."""
     origin, step = c.start_at, timedelta(minutes=c.interval_minutes)
-    first = origin if start is None else _on_grid(start, origin, step, "start")
+    first = default_start(c) if start is None else _on_grid(start, origin, step, "start")
     if end is not None:
         last = _on_grid(end, origin, step, "end")
         if last <= first:
@@ -184,11 +185,15 @@ def run_read(run: ClearingRun, principal: Principal) -> RunRead:
                 )
             )
     out.agents = schedules
-    if snap.shaping_cap is not None:
+    cap = snap.shaping_cap
+    if cap is not None:
         out.shaping_cap = ShapingCapApplied(
-            delta_max=snap.shaping_cap.delta_max,
-            method=snap.shaping_cap.method,
-            recomputed=snap.shaping_cap.recomputed,
+            delta_max=cap.delta_max,
+            method=cap.method,
+            recomputed=cap.recomputed,
+            # the worker recomputes a cap whose inputs (window included) are not this run's
+            computed_for=None if cap.is_stale_for(snap.inputs) else out.window,
+            fingerprint=cap.fingerprint,
             capped_agents=[
                 CappedAgent(
                     agent_id=s.agent_id,

@@ -17,7 +17,7 @@ from service.bridge import DeltaMaxPayload, ShapingOutcome
 from service.domain.auth import Principal, require_admin
 from service.domain.communities import community_or_404
 from service.domain.inputs import freeze_inputs
-from service.domain.runs import require_queue_room
+from service.domain.runs import clearing_window, require_queue_room
 from service.enums import JobKind, JobStatus, ShapingMethod
 from service.problems import ProblemError, limit_exceeded, not_found
 from service.schemas import DeltaMaxRequest, ShapingRead
@@ -32,14 +32,21 @@ def submit_delta_max(
     *,
     max_queued: int | None = None,
     max_steps: int | None = None,
+    max_intervals: int | None = None,
 ) -> int:
-    """Queue a δ_max computation of the community's current inputs; returns the job id."""
+    """Queue a δ_max computation of the community's inputs over a window (default: the default
+    window) as recorded now; returns the job id."""
     require_admin(p)
     if body.steps is not None and max_steps is not None and body.steps > max_steps:
         raise limit_exceeded("max_bisection_steps", body.steps, max_steps, "steps", field="steps")
     c = community_or_404(session, community_id)
     require_queue_room(session, max_queued)
-    inputs = freeze_inputs(session, c)
+    window = clearing_window(c, start=body.start, intervals=body.intervals, end=body.end)
+    if max_intervals is not None and window.intervals > max_intervals:
+        raise limit_exceeded(
+            "max_horizon", window.intervals, max_intervals, "the window's intervals", field="intervals"
+        )
+    inputs = freeze_inputs(session, c, window)
     inputs.require_solvable()
     method = ShapingMethod(body.method)
     payload = DeltaMaxPayload(

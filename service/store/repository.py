@@ -323,6 +323,20 @@ def latest_shaping_result(session: Session, community_id: int) -> ShapingRecord 
     ).first()
 
 
+def shaping_record_for(session: Session, community_id: int, fingerprint: str) -> ShapingRecord | None:
+    """The latest applied δ_max of the community computed from inputs with this fingerprint."""
+    return session.scalars(
+        select(ShapingRecord)
+        .where(
+            ShapingRecord.community_id == community_id,
+            ShapingRecord.fingerprint == fingerprint,
+            ShapingRecord.applied.is_(True),
+        )
+        .order_by(ShapingRecord.id.desc())
+        .limit(1)
+    ).first()
+
+
 def shaping_for_job(session: Session, job_id: int) -> ShapingRecord | None:
     return session.scalars(select(ShapingRecord).where(ShapingRecord.job_id == job_id)).first()
 

@@ -51,7 +51,15 @@ MATRIX_AGENT = {
     "x0": [25, 35, 75],
     "q": 0.024,
 }
-CAP = {"delta_max": 0.0240151, "method": "bisection", "computed_at": CREATED, "stale": False}
+FINGERPRINT = "9f2c4e7a1b3d5f60718293a4b5c6d7e8f9a0b1c2d3e4f5a6b7c8d9e0f1a2b3c4"
+CAP = {
+    "delta_max": 0.0240151,
+    "method": "bisection",
+    "computed_at": CREATED,
+    "stale": False,
+    "window_start": T0,
+    "fingerprint": FINGERPRINT,
+}
 COMMUNITY = {
     "id": 1,
     "name": "Elm Street",
@@ -120,7 +128,14 @@ SCHEDULE = {
     "payoff": -164.9,
 }
 CAPPED = {"agent_id": 5, "name": "b2", "q_norm_submitted": 0.05, "q_norm_solved": 0.0240151}
-CAP_APPLIED = {"delta_max": 0.0240151, "method": "bisection", "recomputed": False, "capped_agents": [CAPPED]}
+CAP_APPLIED = {
+    "delta_max": 0.0240151,
+    "method": "bisection",
+    "recomputed": False,
+    "computed_for": {"start": T0, "end": "2025-06-01T06:00:00Z", "interval_count": 6, "resolution": "PT1H"},
+    "fingerprint": FINGERPRINT,
+    "capped_agents": [CAPPED],
+}
 RUN = {
     "id": 7,
     "community_id": 1,
@@ -211,6 +226,8 @@ _SHAPING = bridge.ShapingOutcome(
     steps=30,
     trace=[{"L": 0.5, "lambda": 411.2}, {"L": 0.25, "lambda": 205.9}],
     options=_OPTIONS,
+    window_start=T0,
+    window_intervals=6,
 )
 
 
@@ -330,7 +347,7 @@ EXAMPLES: dict[str, Any] = {
         "max_abs_difference": 0.0,
         "same": True,
     },
-    "DeltaMaxRequest": {"method": "bisection", "wait": False},
+    "DeltaMaxRequest": {"method": "bisection", "wait": False, "start": "2025-06-01T02:00:00+02:00", "intervals": 6},
     "ShapingRead": {
         "id": 3,
         "community_id": 1,

@@ -14,7 +14,7 @@ from .support import AppClient, assert_problem, paper_community, paper_supply, r
 
 
 def test_clear_paper_community_gives_paper_prices(client: AppClient) -> None:
-    c = paper_community(client, start="2025-06-01T00:00:00+02:00")
+    c = paper_community(client, start="2027-06-01T00:00:00+02:00")  # ahead: the default window starts there
     r = client.post("/clear", json={"community_id": c.id})
     assert r.status_code == 200, r.text
     run = r.json()
@@ -24,7 +24,7 @@ def test_clear_paper_community_gives_paper_prices(client: AppClient) -> None:
     assert run["argmax_t"] == 3
     assert run["max_price"] == pytest.approx(20.0, abs=0.05)
     assert all(p >= 0 for p in run["prices"])
-    assert [i["start"] for i in run["intervals"]][:2] == ["2025-05-31T22:00:00Z", "2025-05-31T23:00:00Z"]
+    assert [i["start"] for i in run["intervals"]][:2] == ["2027-05-31T22:00:00Z", "2027-05-31T23:00:00Z"]
     assert [i["price"] for i in run["intervals"]] == run["prices"]
     assert {a["name"] for a in run["agents"]} == {"b1", "b2", "b3"}
     # balance: Σ_i e_i(t) = 0 for every interval

@@ -500,3 +500,65 @@ def test_operation_a_two_day_statement_sums_exactly_at_the_firm_prices(client: A
     text = client.get(f"/communities/{c['id']}/statements", params={**params, "format": "csv"}).text.splitlines()
     assert text[0] == "start,end,agent_id,name,price_EUR_per_kWh,trade_kWh,payment_EUR,run_id"
     assert len(text) == 1 + 3 * 192 and text[1].split(",")[6] == s["rows"][0]["payment"]
+
+
+def test_operation_the_default_window_starts_at_the_next_interval_boundary_after_now(client: AppClient) -> None:
+    from service import clock
+
+    manual = clock.ManualClock(datetime(2026, 10, 24, 21, 52, 30, tzinfo=UTC))
+    previous = clock.use(manual)
+    try:
+        body = {"name": "now", "horizon": 4, "price_threshold": 20.0, "resolution": "PT15M"}
+        c = client.post("/communities", json=body).json()
+        assert c["start"] == "2026-10-24T22:00:00Z"  # the next quarter-hour after 21:52:30
+        agents = _agents(client, c)
+        for name, (aid, tok) in agents.items():  # a day of quarter-hours as series from 22:00
+            r = client.put(
+                f"/communities/{c['id']}/agents/{aid}/forecast",
+                json={"start": "2026-10-24T22:00:00Z", "values": _supply(name), "unit": "kWh"},
+                token=tok,
+            )
+            assert r.status_code == 200, r.text
+        first = client.post("/clear", json={"community_id": c["id"]}).json()
+        assert first["window"]["start"] == "2026-10-24T22:00:00Z"  # the grid's origin, still ahead
+        manual.advance(timedelta(minutes=20))  # 22:12:30: the interval from 22:00 has begun
+        later = client.post("/clear", json={"community_id": c["id"]}).json()
+        assert later["window"]["start"] == "2026-10-24T22:15:00Z" and later["window"]["interval_count"] == 4
+        manual.advance(timedelta(minutes=2, seconds=30))  # exactly 22:15: that interval begins now
+        r = client.post("/clear", json={"community_id": c["id"]})
+        assert r.json()["window"]["start"] == "2026-10-24T22:30:00Z"
+        # the short form of a forecast covers the default window as it is now
+        aid, tok = agents["b1"]
+        f = client.put(f"/communities/{c['id']}/agents/{aid}/forecast", json={"supply_kwh": [1.0] * 4}, token=tok)
+        assert f.json()["start"] == "2026-10-24T22:30:00Z"
+    finally:
+        clock.use(previous)
+
+
+def test_operation_a_cap_is_computed_for_a_window_and_never_applied_to_another(client: AppClient) -> None:
+    c = _berlin(client)
+    agents = _agents(client, c)
+    _day_uploads(client, c, agents)
+    cid = c["id"]
+    first, second = "2026-10-25T00:00:00+02:00", "2026-10-25T01:00:00+02:00"
+    r = client.post(f"/admin/communities/{cid}/delta-max", json={"method": "bisection", "start": first})
+    assert r.status_code == 200, r.text
+    shaping = r.json()
+    assert shaping["result"]["window_start"] == "2026-10-24T22:00:00Z" and shaping["result"]["window_intervals"] == 4
+    cap = client.get(f"/communities/{cid}").json()["shaping_cap"]
+    assert cap["window_start"] == "2026-10-24T22:00:00Z" and cap["delta_max"] == shaping["delta_max"]
+    # the window it was computed for: applied as computed
+    run = client.post("/clear", json={"community_id": cid, "start": first}).json()
+    assert run["shaping_cap"]["recomputed"] is False
+    assert run["shaping_cap"]["computed_for"]["start"] == "2026-10-24T22:00:00Z"
+    assert run["shaping_cap"]["fingerprint"] == cap["fingerprint"]
+    # another window: δ_max is recomputed for it before it applies, and the run says so
+    other = client.post("/clear", json={"community_id": cid, "start": second}).json()
+    assert other["status"] == "succeeded", other
+    assert other["shaping_cap"]["recomputed"] is True
+    assert other["shaping_cap"]["computed_for"]["start"] == "2026-10-24T23:00:00Z"
+    assert other["shaping_cap"]["fingerprint"] != cap["fingerprint"]
+    assert client.get(f"/communities/{cid}").json()["shaping_cap"]["window_start"] == "2026-10-24T23:00:00Z"
+    # a δ_max window off the grid is refused like a clearing's
+    bad = client.post(f"/admin/communities/{cid}/delta-max", json={"start": "2026-10-25T00:07:00+02:00"})
+    assert assert_problem(bad, 422, "off-grid")["field"] == "start"

@@ -32,7 +32,7 @@ def figures(monkeypatch: pytest.MonkeyPatch) -> list[Figure]:
 
 
 def _cleared(client: AppClient, **extra: Any) -> tuple[Community, dict[str, Any]]:
-    c = paper_community(client, start="2025-06-01T00:00:00+02:00", **extra)
+    c = paper_community(client, start="2027-06-01T00:00:00+02:00", **extra)  # ahead: the default window
     r = client.post("/clear", json={"community_id": c.id})
     assert r.status_code == 200, r.text
     return c, r.json()
@@ -81,7 +81,7 @@ def test_prices_plot_in_the_community_local_time_zone(client: AppClient, figures
     ax = figures[0].axes[0]
     xs = list(_line(figures[0], "prices").get_xdata())
     berlin = ZoneInfo("Europe/Berlin")
-    assert xs[0] == datetime(2025, 6, 1, 0, 0, tzinfo=berlin) and xs[0].utcoffset() == timedelta(hours=2)
+    assert xs[0] == datetime(2027, 6, 1, 0, 0, tzinfo=berlin) and xs[0].utcoffset() == timedelta(hours=2)
     assert "Europe/Berlin" in ax.get_xlabel() and "CEST" in ax.get_xlabel()
     # tick labels are formatted in that zone, not in UTC
     assert ax.xaxis.get_major_formatter()._tz == berlin  # type: ignore[attr-defined]
@@ -129,7 +129,11 @@ def test_schedule_svg_admin_sees_every_agent_an_agent_only_itself(client: AppCli
     assert r.status_code == 200, r.text
     gids = {ln.get_gid() for ax in figures[1].axes for ln in ax.get_lines()}
     assert {g for g in gids if g and re.match(r"[he]:", g)} == {"h:b2", "e:b2"}
-    assert b"b1" not in r.content and b"b3" not in r.content
+    # nothing of the others in the SVG: no line (gid) and no text naming them (ids are hashes, so
+    # a bare b"b1" may occur by chance)
+    for other in (b"b1", b"b3"):
+        assert b"h:" + other not in r.content and b"e:" + other not in r.content
+        assert b">" + other + b"<" not in r.content
     # an agent sees the community's prices too
     assert client.get(f"/clearings/{run['id']}/prices.svg", token=c.tokens["b1"]).status_code == 200
 

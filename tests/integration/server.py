@@ -16,6 +16,8 @@ from typing import IO, Any
 
 import httpx
 
+from tests.clocks import hour_start_offset
+
 ROOT = Path(__file__).resolve().parents[2]
 
 
@@ -33,6 +35,8 @@ def database_url(db: Path | str) -> str:
 def service_env(db_path: Path | str, admin_token: str | None, **extra: str) -> dict[str, str]:
     env = {k: v for k, v in os.environ.items() if not k.startswith("MICROCLEAR_")}
     env["MICROCLEAR_DATABASE_URL"] = database_url(db_path)
+    # every process of the session reads the same "now" (tests/clocks.py)
+    env["MICROCLEAR_CLOCK"] = f"offset:{hour_start_offset():.6f}"
     if admin_token is not None:
         env["MICROCLEAR_ADMIN_TOKEN"] = admin_token
     env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")

@@ -66,7 +66,7 @@ def _paper(c: httpx.Client) -> tuple[int, dict[str, tuple[int, str]]]:
             "name": "paper",
             "horizon": 6,
             "price_threshold": 20,
-            "start": "2025-06-01T00:00:00Z",
+            "start": "2027-06-01T00:00:00Z",  # ahead: the default window starts there
             "timezone": "Australia/Sydney",
         },
     )

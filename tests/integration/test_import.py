@@ -44,8 +44,10 @@ def _write(tmp_path: Path, data: dict[str, Any], name: str = "scenario.json") ->
 
 
 def _clear(server: Server, community_id: int) -> dict[str, Any]:
+    """Clear the file's window: from the community's start (in the past: the default window is the next one)."""
     with server.client(ADMIN) as c:
-        r = c.post("/clear", json={"community_id": community_id})
+        start = c.get(f"/communities/{community_id}").json()["start"]
+        r = c.post("/clear", json={"community_id": community_id, "start": start})
     assert r.status_code == 200, r.text
     run: dict[str, Any] = r.json()
     return run

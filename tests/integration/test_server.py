@@ -62,7 +62,7 @@ def server(workdir: Path, database: Path | str) -> Iterator[Server]:
 
 def _setup_paper(c: httpx.Client) -> tuple[int, dict[str, tuple[int, str]]]:
     r = c.post(
-        "/communities", json={"name": "paper", "horizon": 6, "price_threshold": 20.0, "start": "2025-06-01T00:00:00Z"}
+        "/communities", json={"name": "paper", "horizon": 6, "price_threshold": 20.0, "start": "2027-06-01T00:00:00Z"}
     )
     assert r.status_code == 201, r.text
     cid, key = r.json()["id"], r.json()["enrollment_key"]
@@ -91,7 +91,7 @@ def test_server_paper_flow_then_restart_keeps_everything(server: Server, workdir
         run = r.json()
         assert run["status"] == "succeeded"
         assert run["argmax_t"] == 3 and run["max_price"] == pytest.approx(20.0, abs=0.05)
-        assert run["intervals"][3]["start"] == "2025-06-01T03:00:00Z"
+        assert run["intervals"][3]["start"] == "2027-06-01T03:00:00Z"  # the grid origin is ahead: the default window
         # δ_max by bisection through the admin endpoint ≈ 0.024; it becomes the cap
         r = c.post(f"/admin/communities/{cid}/delta-max", json={"method": "bisection"})
         assert r.status_code == 200, r.text

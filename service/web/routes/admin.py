@@ -39,6 +39,7 @@ async def compute_delta_max(
             request,
             max_queued=runtime.settings.max_queued_jobs,
             max_steps=runtime.settings.max_bisection_steps,
+            max_intervals=runtime.settings.max_horizon,
         )
 
     principal, job_id = await caller.write(submit)

@@ -140,7 +140,7 @@ AmbientBody = Annotated[api.AmbientPut | bytes, Depends(_series_body(api.Ambient
 
 @idempotent.put(
     "/{community_id}/agents/{agent_id}/forecast",
-    summary="Upload a PV forecast: a time series (JSON or text/csv), or N values from the community's start",
+    summary="Upload a PV forecast: a time series (JSON or text/csv), or N values for the default window",
     openapi_extra=_series_doc(api.ForecastPut, "kWh"),
 )
 async def put_forecast(community_id: int, agent_id: int, body: ForecastBody, caller: CallerDep) -> api.ForecastRead:
