@@ -23,7 +23,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .errors import InvalidMarketError
-from .model import Agent, FloatArray, Market
+from .model import Agent, FloatArray, GridConnection, Market
 
 IntArray = NDArray[np.int64]
 
@@ -67,13 +67,18 @@ class Group:
 
 @dataclass(frozen=True, eq=False)
 class LQProblem:
-    """The canonical problem over T intervals: groups, supply C(t) and per-agent a_i(t)."""
+    """The canonical problem over T intervals: groups, supply C(t), per-agent a_i(t) and the grid.
+
+    With a ``grid`` the balance is Σ_i h_i(t) ≤ C(t) + g_t − y_t with import g_t ∈ [0, G_t]
+    at π_t and export y_t ∈ [0, E_t] at ρ_t (:class:`solver.model.GridConnection`).
+    """
 
     groups: tuple[Group, ...]
     T: int
     supply: FloatArray  # (T,) C(t)
     agent_supply: FloatArray  # (n, T) a_i(t)
     names: tuple[str, ...]
+    grid: GridConnection | None = None
 
     @property
     def n(self) -> int:
@@ -109,7 +114,8 @@ def steady_input(agent: Agent, T: int) -> FloatArray:
 def build(market: Market, T: int | None = None, terminal: Sequence[FloatArray] | None = None) -> LQProblem:
     """The canonical LQ problem of ``market`` over T intervals (T = N for a finite market).
 
-    ``terminal`` gives Q_T per agent (default Q_i, i.e. φ_i of Assumption 2).
+    ``terminal`` gives Q_T per agent (default Q_i, i.e. φ_i of Assumption 2).  The market's
+    grid connection travels with the problem.
     """
     horizon = market.horizon if T is None else T
     if horizon is None:
@@ -144,10 +150,14 @@ def build(market: Market, T: int | None = None, terminal: Sequence[FloatArray] |
             )
         )
     S = market.supply_matrix(horizon)
+    grid = market.grid
+    if grid is not None and grid.horizon != horizon:
+        raise ValueError(f"the market's grid connection covers {grid.horizon} intervals, not T = {horizon}")
     return LQProblem(
         groups=tuple(groups),
         T=horizon,
         supply=S.sum(axis=0),
         agent_supply=S,
         names=tuple(a.name for a in agents),
+        grid=grid,
     )
