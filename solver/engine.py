@@ -26,23 +26,39 @@ agents; the Riccati recursion and the rollout are O(T d³).
 d(λ) itself comes out of the backward sweep: J_i(λ) = x0'P_0 x0 + 2 p_0'x0 + r_0 with
 r_t = r_{t+1} − k_t'S_t k_t.
 
+**Box bounds (a grid connection).**  Without a grid the feasible prices are λ ≥ 0.  With
+a grid connection of unlimited capacities (docs/grid.md) the dual of the extended problem
+is d(λ) over the box lo ≤ λ ≤ hi with lo_t = max(0, ρ_t) where the export is unlimited
+(else 0) and hi_t = π_t where the import is unlimited (else ∞): minimising the Lagrangian
+over g_t ≥ 0 with cost (π_t − λ_t) g_t is −∞ unless λ_t ≤ π_t, and over y_t ≥ 0 with cost
+(λ_t − ρ_t) y_t unless λ_t ≥ ρ_t.  Everything below works on this box; without a grid it is
+lo = 0, hi = ∞ and every step is the λ ≥ 0 method.  Finite limits add the piecewise-linear
+terms −G_t (λ_t − π_t)⁺ − E_t (ρ_t − λ_t)⁺ to the dual; a zero limit removes its term, a
+limit strictly between 0 and ∞ makes the dual non-smooth and this engine refuses it
+(:func:`solver.clearing.solve_lq` sends such markets to the reference path).
+
 **Iteration.**  Newton on the bound-constrained model: each iteration steps to the
-maximiser y ≥ 0 of the quadratic model of d at λ (a primal-dual active-set solve,
+maximiser lo ≤ y ≤ hi of the quadratic model of d at λ (a primal-dual active-set solve,
 :func:`_bound_qp`), so the set of binding intervals is found at once, not one interval at a
 time.  The model is first tried at full length with the balance written as
 (Σ_i h_i)^{-1/2} = C^{-1/2} (demand falls roughly like λ⁻² at high prices, so this form
 is nearly linear in λ and halves the iterations from a cold start), then with the plain
-balance under an Armijo search along λ(α) = max(0, λ + α D) (with an allowance for
-rounding in d).  Only when neither gives an ascent step does the safeguard run:
-Bertsekas' projected Newton step, where the ε-active set A = {t : λ_t ≤ ε, ∂d/∂λ_t < 0}
+balance under an Armijo search along the projection arc λ(α) = P(λ + α D), P the
+projection onto the box (with an allowance for rounding in d).  Only when neither gives
+an ascent step does the safeguard run: Bertsekas' projected Newton step, where the
+ε-active set A = {t : λ_t ≤ lo_t + ε, ∂d/∂λ_t < 0} ∪ {t : λ_t ≥ hi_t − ε, ∂d/∂λ_t > 0}
 takes a diagonally scaled gradient step and the free set a Newton step on the reduced
 Hessian (:func:`_newton_step`).  ``warm_start`` starts from given prices (Algorithm 1 passes the
-prices interpolated from the δ already solved).  The method stops when the KKT residual
+prices interpolated from the δ already solved).  The method stops when the projected-gradient
+(KKT) residual, with ∂d/∂λ_t = Σ_i h_i(t) − C(t),
 
-    r(λ) = max( max_{λ_t > 0} |Σ_i h_i(t) − C(t)|,  max_{λ_t = 0} (Σ_i h_i(t) − C(t))⁺ )
+    r(λ) = max_t  |∂d/∂λ_t| (lo_t < λ_t < hi_t),  (∂d/∂λ_t)⁺ (λ_t = lo_t),  (−∂d/∂λ_t)⁺ (λ_t = hi_t),
+                  0 (lo_t = hi_t)
 
-is at most ``tol`` · max_t C(t) (default 1e-10), and raises :class:`NumericalError`
-otherwise — it never returns a non-optimal point.
+is at most ``tol`` times an energy scale (default 1e-10): max_t C(t) without a grid; with
+one (C(t) may be 0) max(max_t C(t), the largest finite import limit, the largest demand at
+λ = 0), which is positive.  It raises :class:`NumericalError` otherwise — it never returns
+a non-optimal point.
 """
 
 from __future__ import annotations
@@ -267,14 +283,27 @@ class _Point:
 
 
 class _Dual:
-    """d(λ), its gradient (the imbalance) and its Hessian for one LQ problem."""
+    """d(λ), its gradient (the imbalance) and its Hessian for one LQ problem, on the box lo ≤ λ ≤ hi."""
 
-    def __init__(self, problem: LQProblem) -> None:
+    def __init__(
+        self,
+        problem: LQProblem,
+        lo: FloatArray | None = None,
+        hi: FloatArray | None = None,
+        C: FloatArray | None = None,
+    ) -> None:
         self.problem = problem
+        box = price_box(problem)
+        self.lo = box[0] if lo is None else lo
+        self.hi = box[1] if hi is None else hi
         self.data = [_Data.of(c) for g in problem.groups for c in _chunks(g, CHUNK)]
-        self.C = np.asarray(problem.supply, dtype=np.float64)
+        self.C = np.asarray(problem.supply, dtype=np.float64) if C is None else C
         self.c0 = sum((g.c0.sum(axis=0) for g in problem.groups), np.zeros(problem.T))
         self.evaluations = 0
+
+    def set_box(self, lo: FloatArray, hi: FloatArray, C: FloatArray) -> None:
+        """Another piece of the extended dual: the box lo ≤ λ ≤ hi and the supply C(t) + shift."""
+        self.lo, self.hi, self.C = lo, hi, C
 
     def at(self, lam: FloatArray) -> _Point:
         """d(λ) = Σ_i J_i(λ) + λ'(Σ_i ū'Hū − C) from one backward sweep per group."""
@@ -308,12 +337,134 @@ class _Dual:
         return sum((_hessian(D, G, W) for D, G, W in zip(self.data, pt.gains, pt.W, strict=True)), np.zeros((T, T)))
 
 
-def kkt_residual(lam: FloatArray, imbalance: FloatArray) -> float:
-    """max(|Σh − C| where λ_t > 0, (Σh − C)⁺ where λ_t = 0), absolute."""
-    pos = lam > 0.0
-    r_pos = float(np.max(np.abs(imbalance[pos]))) if np.any(pos) else 0.0
-    r_zero = float(np.max(np.maximum(imbalance[~pos], 0.0))) if np.any(~pos) else 0.0
-    return max(r_pos, r_zero)
+def kkt_residual(
+    lam: FloatArray, imbalance: FloatArray, lo: FloatArray | None = None, hi: FloatArray | None = None
+) -> float:
+    """The projected-gradient residual r(λ) of the module docstring, absolute.
+
+    ``imbalance`` is ∂d/∂λ = Σh − C; the box is lo ≤ λ ≤ hi (default λ ≥ 0): |Σh − C| where
+    λ_t is strictly inside, (Σh − C)⁺ at lo_t, (C − Σh)⁺ at hi_t, 0 where lo_t = hi_t.
+    """
+    at_lo = lam <= (0.0 if lo is None else lo)
+    at_hi = np.zeros_like(at_lo) if hi is None else lam >= hi
+    r = np.abs(imbalance)
+    r = np.where(at_lo, np.maximum(imbalance, 0.0), r)
+    r = np.where(at_hi, np.maximum(-imbalance, 0.0), r)
+    r = np.where(at_lo & at_hi, 0.0, r)
+    return float(np.max(r)) if r.size else 0.0
+
+
+def _project(x: FloatArray, lo: FloatArray, hi: FloatArray) -> FloatArray:
+    """P(x) = min(max(x, lo), hi), the projection onto the box (max(x, 0) without a grid)."""
+    return np.asarray(np.minimum(np.maximum(x, lo), hi))
+
+
+def price_box(problem: LQProblem) -> tuple[FloatArray, FloatArray]:
+    """(lo, hi), the prices the dual allows: (0, ∞) without a grid, the grid's price bounds with one.
+
+    lo_t = max(0, ρ_t) where the export is unlimited, hi_t = π_t where the import is
+    unlimited (:meth:`solver.model.GridConnection.price_bounds`); a finite limit leaves its
+    side open (the price can pass π_t or ρ_t once the limit binds).
+    """
+    T = problem.T
+    grid = problem.grid
+    if grid is None:
+        return np.zeros(T), np.full(T, np.inf)
+    return grid.price_bounds()
+
+
+@dataclass(frozen=True, eq=False)
+class _Pieces:
+    """The extended dual of a grid with finite limits, piece by piece (docs/grid.md).
+
+    Where 0 < G_t < ∞ the dual term −G_t (λ_t − π_t)⁺ has a kink at π_t: below it the
+    interval's dual is d's, above it d's with supply C(t) + G_t (the import at its limit);
+    where 0 < E_t < ∞ and ρ_t > 0, −E_t (ρ_t − λ_t)⁺ has a kink at ρ_t, and below it the
+    supply is C(t) − E_t.  On one piece per interval (``piece`` −1 below ρ, 0 between,
+    +1 above π) the dual is smooth on a box, which the projected Newton method solves.
+    """
+
+    pi: FloatArray
+    rho: FloatArray
+    G: FloatArray
+    E: FloatArray
+    above: NDArray[np.bool_]  # a kink at π_t (0 < G_t < ∞)
+    below: NDArray[np.bool_]  # a kink at ρ_t (0 < E_t < ∞, ρ_t > 0)
+
+    @classmethod
+    def of(cls, problem: LQProblem) -> _Pieces | None:
+        grid = problem.grid
+        if grid is None or grid.box_dual:
+            return None
+        G, E = grid.import_capacity, grid.export_capacity
+        rho = grid.export_price
+        return cls(
+            pi=grid.import_price,
+            rho=rho,
+            G=G,
+            E=E,
+            above=(G > 0.0) & np.isfinite(G),
+            below=(E > 0.0) & np.isfinite(E) & (rho > 0.0),
+        )
+
+    def start(self, lam: FloatArray) -> NDArray[np.int64]:
+        """The piece holding λ (the middle one at a kink; above π where the middle is empty, π_t < 0)."""
+        piece = np.zeros(lam.shape, dtype=np.int64)
+        piece[self.above & ((lam > self.pi) | (self.pi < 0.0))] = 1
+        piece[self.below & (lam < self.rho)] = -1
+        return piece
+
+    def box(self, piece: NDArray[np.int64]) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """(lo, hi, shift) of the pieces: the box and the supply added to C(t) on each."""
+        lo = np.where(self.E > 0.0, np.maximum(self.rho, 0.0), 0.0)
+        hi = np.where(self.G > 0.0, self.pi, np.inf)
+        shift = np.zeros_like(lo)
+        up, down = piece > 0, piece < 0
+        lo = np.where(up, np.maximum(self.pi, 0.0), np.where(down, 0.0, lo))
+        hi = np.where(up, np.inf, np.where(down, self.rho, hi))
+        shift = np.where(up, self.G, np.where(down, -self.E, shift))
+        return lo, hi, shift
+
+    def switch(
+        self, piece: NDArray[np.int64], lam: FloatArray, imbalance: FloatArray, violated: NDArray[np.bool_]
+    ) -> NDArray[np.int64]:
+        """The pieces after moving every violated interval across its kink.
+
+        At λ_t = π_t the interval is optimal iff 0 ≤ Σh − C ≤ G_t (up to y_t): above G_t it
+        moves up, below 0 it moves down; at λ_t = ρ_t likewise with −E_t ≤ Σh − C ≤ 0.
+        """
+        new = piece.copy()
+        at_pi = self.above & (self.pi >= 0.0) & (lam == self.pi)
+        at_rho = self.below & (lam == self.rho)
+        new[violated & at_pi & (piece == 0) & (imbalance > self.G)] = 1
+        new[violated & at_pi & (piece == 1) & (imbalance < 0.0)] = 0
+        new[violated & at_rho & (piece == 0) & (imbalance < -self.E)] = -1
+        new[violated & at_rho & (piece == -1) & (imbalance > 0.0)] = 0
+        return new
+
+
+def grid_residual(lam: FloatArray, imbalance: FloatArray, problem: LQProblem) -> FloatArray:
+    """Per interval, the distance of Σh − C from the imbalances the grid and disposal can take at λ.
+
+    At λ_t the import can be g ∈ {0} (λ < π), [0, G] (λ = π), {G} (λ > π), the export
+    y ∈ {E} (λ < ρ), [0, E] (λ = ρ), {0} (λ > ρ), and disposal w ≥ 0 only at λ_t = 0; λ is
+    optimal iff Σh − C ∈ g − y − w for every t.  Without a grid this is :func:`kkt_residual`.
+    """
+    grid = problem.grid
+    T = problem.T
+    if grid is None:
+        zeros = np.zeros(T)
+        pi, rho, G, E = np.full(T, np.inf), np.full(T, -np.inf), zeros, zeros
+    else:
+        pi, rho = grid.import_price, grid.export_price
+        G, E = grid.import_capacity, grid.export_capacity
+    g_lo = np.where(lam > pi, G, 0.0)
+    g_hi = np.where(lam < pi, 0.0, G)
+    y_lo = np.where(lam < rho, E, 0.0)
+    y_hi = np.where(lam > rho, 0.0, E)
+    low = g_lo - y_hi - np.where(lam <= 0.0, np.inf, 0.0)
+    high = g_hi - y_lo
+    return np.asarray(np.maximum(np.maximum(low - imbalance, imbalance - high), 0.0))
 
 
 @dataclass(frozen=True, eq=False)
@@ -322,13 +473,14 @@ class NewtonSolution:
 
     states: list[FloatArray]  # X_i (T+1, d_i)
     inputs: list[FloatArray]  # U_i (T, m_i)
-    prices: FloatArray  # λ*_t ≥ 0
+    prices: FloatArray  # λ*_t in the box lo ≤ λ ≤ hi (λ ≥ 0 without a grid)
     status: str
     iterations: int
     evaluations: int  # backward sweeps (d(λ) evaluations), line search included
-    residual: float  # KKT residual r(λ*) relative to max C
+    residual: float  # KKT residual r(λ*) relative to the energy scale
     dual_value: float
     seconds: float
+    passes: int = 1  # pieces of the extended dual solved (1 without finite positive grid limits)
 
 
 def _reduced_newton(M: FloatArray, rhs: FloatArray) -> FloatArray:
@@ -362,31 +514,78 @@ def solve_dual(
     max_iter: int = 100,
     time_limit: float | None = None,
 ) -> NewtonSolution:
-    """λ* = argmax_{λ ≥ 0} d(λ) by projected Newton; the schedules U_i(λ*) from the Riccati gains.
+    """λ* = argmax of the dual by projected Newton; the schedules U_i(λ*) from the Riccati gains.
 
-    ``warm_start`` is an initial λ (e.g. the previous bisection step's prices).  Stops when
-    the KKT residual r(λ) ≤ ``tol`` · max_t C(t); raises :class:`NumericalError` with status
-    ``"iteration_limit"``, ``"time_limit"`` (more than ``time_limit`` seconds of wall time),
-    ``"line_search_failed"`` or ``"singular_hessian"`` otherwise.
+    The dual is d(λ) on the box of :func:`price_box` (λ ≥ 0 without a grid).  With finite
+    positive grid limits it is the extended dual d(λ) − Σ_t [G_t (λ_t − π_t)⁺ + E_t (ρ_t −
+    λ_t)⁺], maximised piece by piece (:class:`_Pieces`): each pass solves the smooth dual on
+    one piece per interval, warm-started at the last prices, then moves every interval whose
+    kink condition fails to the next piece; the dual value rises strictly with every move,
+    so no choice of pieces repeats and the passes end.  ``warm_start`` is an initial λ
+    (e.g. the previous bisection step's prices), projected onto the box.  Stops when the
+    KKT residual (:func:`grid_residual`, the projected-gradient residual of the module
+    docstring on a box) is ≤ ``tol`` · scale (max_t C(t) without a grid, see the module
+    docstring); raises :class:`NumericalError` with status ``"iteration_limit"``,
+    ``"time_limit"`` (more than ``time_limit`` seconds of wall time), ``"line_search_failed"``
+    or ``"singular_hessian"`` otherwise.
     """
     t0 = time.perf_counter()
     T = problem.T
-    dual = _Dual(problem)
-    C = dual.C
-    target = tol * float(np.max(np.abs(C)))
-    lam = np.zeros(T) if warm_start is None else np.maximum(np.asarray(warm_start, dtype=np.float64).copy(), 0.0)
+    lo, hi = price_box(problem)
+    pieces = _Pieces.of(problem)
+    C = np.asarray(problem.supply, dtype=np.float64)
+    lam = np.zeros(T) if warm_start is None else np.asarray(warm_start, dtype=np.float64).copy()
     if lam.shape != (T,) or not np.all(np.isfinite(lam)):
         lam = np.zeros(T)
+    lam = _project(lam, lo, hi)
+    piece = None if pieces is None else pieces.start(lam)
+    if pieces is not None and piece is not None:
+        lo, hi, shift = pieces.box(piece)
+        lam = _project(lam, lo, hi)
+    else:
+        shift = np.zeros(T)
+    dual = _Dual(problem, lo, hi, C + shift)
     pt = dual.at(lam)
     grad = dual.primal(pt)
+    scale = float(np.max(np.abs(C)))
+    if problem.grid is not None:
+        zero = pt if not np.any(lam) else dual.at(np.zeros(T))
+        demand0 = dual.primal(zero) + dual.C  # Σ_i h_i(t) at λ = 0
+        limits = problem.grid.import_capacity
+        finite = limits[np.isfinite(limits)]
+        scale = max(scale, float(np.max(finite)) if finite.size else 0.0, float(np.max(demand0)))
+        if not scale > 0.0:
+            scale = 1.0  # nothing to supply, nothing demanded: any residual is rounding
+    target = tol * scale
     it = 0
+    passes = 1
     while True:
         if not (np.all(np.isfinite(grad)) and np.isfinite(pt.value)):
             raise NumericalError(
                 "the dual function is not finite at these prices (the problem overflows in double precision)",
                 status="non_finite",
             )
-        res = kkt_residual(pt.lam, grad)
+        res = kkt_residual(pt.lam, grad, dual.lo, dual.hi)
+        if res <= target and pieces is not None and piece is not None:
+            # the piece's optimum: is it the extended dual's?  (kink conditions at π_t and ρ_t)
+            imbalance = grad + dual.C - C
+            full = grid_residual(pt.lam, imbalance, problem)
+            res = float(np.max(full))
+            if res > target:
+                moved = pieces.switch(piece, pt.lam, imbalance, full > target)
+                if np.array_equal(moved, piece) or passes > 2 * T + 2:
+                    raise NumericalError(
+                        f"the extended dual's pieces did not settle after {passes} passes (KKT residual {res:.3g}, "
+                        f"target {target:.3g})",
+                        status="iteration_limit",
+                    )
+                piece = moved
+                passes += 1
+                lo, hi, shift = pieces.box(piece)
+                dual.set_box(lo, hi, C + shift)
+                pt = dual.at(_project(pt.lam, lo, hi))
+                grad = dual.primal(pt)
+                continue
         if res <= target:
             break
         if it >= max_iter:
@@ -419,66 +618,88 @@ def solve_dual(
         status="optimal",
         iterations=it,
         evaluations=dual.evaluations,
-        residual=res / float(np.max(np.abs(C))),
+        residual=res / scale,
         dual_value=pt.value,
         seconds=time.perf_counter() - t0,
+        passes=passes,
     )
 
 
-def _bound_qp(M: FloatArray, rhs: FloatArray, lam: FloatArray, *, max_iter: int = 50) -> FloatArray | None:
-    """The maximiser y ≥ 0 of the Newton model rhs'(y − λ) − (y − λ)'M(y − λ), or None.
+def _bound_qp(
+    M: FloatArray, rhs: FloatArray, lam: FloatArray, lo: FloatArray, hi: FloatArray, *, max_iter: int = 50
+) -> FloatArray | None:
+    """The maximiser lo ≤ y ≤ hi of the Newton model rhs'(y − λ) − (y − λ)'M(y − λ), or None.
 
-    Equivalently min ½ y'Hy − b'y s.t. y ≥ 0 with H = 2M, b = rhs + Hλ, solved by the
-    primal-dual active-set method (a semismooth Newton method on its KKT system):
-    F = {t : y_t − μ_t / H_tt > 0}, H_FF y_F = b_F, y_A = 0, μ = Hy − b, until F repeats
-    (then y_F > 0, μ_A ≥ 0: the KKT conditions hold).  None if F has not settled.
+    Equivalently min ½ y'Hy − b'y s.t. lo ≤ y ≤ hi with H = 2M, b = rhs + Hλ, solved by the
+    primal-dual active-set method (a semismooth Newton method on its KKT system): with
+    μ = Hy − b and z = y − μ / diag(H), the free set F = {t : lo_t < z_t < hi_t}, the upper set
+    U = {t : z_t ≥ hi_t} and the lower set L (the rest, and every t with lo_t = hi_t);
+    y_L = lo, y_U = hi, H_FF y_F = b_F − H_F,(L∪U) y_(L∪U), until (F, U) repeats (then μ_F = 0,
+    μ_L ≥ 0, μ_U ≤ 0: the KKT conditions hold).  None if the sets have not settled.  With
+    lo = 0, hi = ∞ this is the method for y ≥ 0.
     """
     H = 2.0 * M
     b = rhs + H @ lam
     dH = np.maximum(np.diag(H), 1e-300)
-    free = (lam > 0.0) | (rhs > 0.0)
+    fixed = lo >= hi
+    free = ((lam > lo) | (rhs > 0.0)) & ((lam < hi) | (rhs < 0.0)) & ~fixed
+    upper = ~free & ~fixed & (lam >= hi)
     for _ in range(max_iter):
-        y = np.zeros_like(lam)
+        y = np.where(upper, hi, lo)
         if np.any(free):
-            y[free] = _reduced_newton(M[np.ix_(free, free)], b[free])
+            bF = b[free]
+            bound = ~free & (y != 0.0)
+            if np.any(bound):
+                bF = bF - H[np.ix_(free, bound)] @ y[bound]
+            y[free] = _reduced_newton(M[np.ix_(free, free)], bF)
         mu = H @ y - b
-        settled = (y - mu / dH) > 0.0
-        if np.array_equal(settled, free):
-            return np.maximum(y, 0.0)
-        free = settled
+        z = y - mu / dH
+        settled = (z > lo) & (z < hi) & ~fixed
+        settled_upper = ~settled & ~fixed & (z >= hi)
+        if np.array_equal(settled, free) and np.array_equal(settled_upper, upper):
+            return _project(y, lo, hi)
+        free, upper = settled, settled_upper
     return None
 
 
 def _newton_step(dual: _Dual, pt: _Point, grad: FloatArray) -> _Point:
     """One Newton iteration from pt: the exact bound-constrained Newton model, then a safeguard.
 
-    The step goes to the maximiser y ≥ 0 of the quadratic model of d at λ (:func:`_bound_qp`),
+    The step goes to the maximiser lo ≤ y ≤ hi of the quadratic model of d at λ (:func:`_bound_qp`),
     so the intervals where the balance binds are identified in one iteration, not one at
     a time.  First tried, at full length: the same model with the right-hand side of the
     balance written as (Σ_i h_i(t))^{-1/2} = C(t)^{-1/2}, i.e. 2 Σh (√(Σh / C) − 1) in place
     of Σh − C — demand falls roughly like λ⁻² where prices are high, so this form is nearly
     linear in λ and takes far longer steps from a cold start.  It is kept only if it passes
     the Armijo test; otherwise the plain model's step is searched (it is an ascent direction:
-    ∇d'D ≥ D'MD ≥ 0).  If neither yields a step, Bertsekas' projected Newton step with the
-    ε-active set A = {t : λ_t ≤ ε, ∂d/∂λ_t < 0} is searched.
+    ∇d'D ≥ D'MD ≥ 0).  Where C(t) = 0 (an interval supplied only by the grid) the square-root
+    form is undefined and the plain imbalance is used there.  If neither yields a step,
+    Bertsekas' projected Newton step with the ε-active set
+    A = {t : λ_t ≤ lo_t + ε, ∂d/∂λ_t < 0} ∪ {t : λ_t ≥ hi_t − ε, ∂d/∂λ_t > 0} is searched.
     """
     lam = pt.lam
+    lo, hi = dual.lo, dual.hi
     C = dual.C
     M = dual.hessian(pt)
     everywhere = np.ones(lam.shape, dtype=bool)
     demand = np.maximum(grad + C, 0.0)
-    sqrt_rhs = 2.0 * demand * (np.sqrt(demand / C) - 1.0)
+    supplied = C > 0.0
+    if np.all(supplied):
+        sqrt_rhs = 2.0 * demand * (np.sqrt(demand / C) - 1.0)
+    else:
+        C_safe = np.where(supplied, C, 1.0)
+        sqrt_rhs = np.where(supplied, 2.0 * demand * (np.sqrt(demand / C_safe) - 1.0), grad)
     for rhs, halvings in ((sqrt_rhs, 0), (grad, 60)):
-        y = _bound_qp(M, rhs, lam)
+        y = _bound_qp(M, rhs, lam, lo, hi)
         if y is not None:
             trial = _armijo(dual, pt, grad, y - lam, everywhere, halvings=halvings)
             if trial is not None:
                 return trial
     # safeguard: Bertsekas' projected Newton step (1982)
     dM = np.maximum(np.diag(M), 1e-300)
-    scaled = np.maximum(lam + grad / (2.0 * dM), 0.0) - lam
+    scaled = _project(lam + grad / (2.0 * dM), lo, hi) - lam
     eps = min(float(np.max(np.abs(scaled))), 1e-3 * max(1.0, float(np.max(lam))))
-    active = (lam <= eps) & (grad < 0.0)
+    active = ((lam <= lo + eps) & (grad < 0.0)) | ((lam >= hi - eps) & (grad > 0.0)) | (lo >= hi)
     free = ~active
     direction = np.empty_like(lam)
     direction[active] = grad[active] / (2.0 * dM[active])
@@ -495,14 +716,14 @@ def _newton_step(dual: _Dual, pt: _Point, grad: FloatArray) -> _Point:
 def _armijo(
     dual: _Dual, pt: _Point, grad: FloatArray, direction: FloatArray, free: NDArray[np.bool_], *, halvings: int
 ) -> _Point | None:
-    """Armijo search on the projection arc λ(α) = max(0, λ + α D), α = 1, ½, … (Bertsekas 1982).
+    """Armijo search on the projection arc λ(α) = P(λ + α D) onto the box, α = 1, ½, … (Bertsekas 1982).
 
     Accepts d(λ(α)) − d(λ) ≥ σ [α ∇d_F'D_F + ∇d_A'(λ(α) − λ)_A] − (rounding allowance on d).
     """
     lam = pt.lam
     alpha = 1.0
     for _ in range(halvings + 1):
-        trial = np.maximum(lam + alpha * direction, 0.0)
+        trial = _project(lam + alpha * direction, dual.lo, dual.hi)
         step = trial - lam
         predicted = alpha * float(grad[free] @ direction[free]) + float(grad[~free] @ step[~free])
         if not np.any(step) or predicted <= 0.0:
