@@ -9,6 +9,12 @@ By Lemma 5 the trades can be eliminated, and the problem is the convex QCQP
 in deviation variables (:mod:`solver.lq`), with H_i = L_i L_iᵀ.  λ*_t is the dual value of
 the t-th cone constraint (see :mod:`solver.result` for the sign convention).  All agents
 are stacked into sparse block-diagonal matrices so the build is vectorised.
+
+With a grid connection (docs/grid.md) the same problem gains the import g_t and export
+y_t: the objective adds Σ_t (π_t g_t − ρ_t y_t), the t-th cone becomes
+Σ_i ‖L_iᵀ(u_i(t) + ū_i(t))‖² ≤ C(t) + g_t − y_t, and 0 ≤ g_t ≤ G_t, 0 ≤ y_t ≤ E_t (only the
+finite limits are written).  λ*_t is still the dual value of the t-th cone; g, y are the
+primal values.  This is the path that solves markets with finite grid limits.
 """
 
 from __future__ import annotations
@@ -28,7 +34,7 @@ from .model import FloatArray
 
 @dataclass(frozen=True, eq=False)
 class WelfareSolution:
-    """Primal (X_i, U_i per agent, deviation variables), prices and Clarabel's report."""
+    """Primal (X_i, U_i per agent, deviation variables; g, y with a grid), prices and Clarabel's report."""
 
     states: list[FloatArray]
     inputs: list[FloatArray]
@@ -37,6 +43,8 @@ class WelfareSolution:
     iterations: int
     seconds: float
     setup_seconds: float
+    import_energy: FloatArray | None = None  # g_t (None without a grid)
+    export_energy: FloatArray | None = None  # y_t (None without a grid)
 
 
 def _blocks(problem: LQProblem, attr: str, chol: bool) -> sp.csr_matrix:
@@ -60,10 +68,14 @@ def _stack_rows(problem: LQProblem, attr: str) -> FloatArray:
     return np.concatenate(parts, axis=-1)
 
 
-def solve_welfare(problem: LQProblem, *, verbose: bool = False, time_limit: float | None = None) -> WelfareSolution:
+def solve_welfare(
+    problem: LQProblem, *, verbose: bool = False, time_limit: float | None = None, accuracy: float | None = None
+) -> WelfareSolution:
     """Solve the social-welfare QCQP with Clarabel; raise NumericalError unless optimal.
 
     ``time_limit`` (seconds) is Clarabel's own limit; hitting it is status ``"time_limit"``.
+    ``accuracy`` sets Clarabel's gap and feasibility tolerances (default: its own, 1e-8),
+    e.g. for comparing prices with the Newton engine beyond the default's ~1e-5.
     """
     t0 = time.perf_counter()
     T = problem.T
@@ -80,14 +92,28 @@ def solve_welfare(problem: LQProblem, *, verbose: bool = False, time_limit: floa
     X = cp.Variable((T + 1, D))
     U = cp.Variable((T, M))
     cons = [X[0] == x0, X[1:] == X[:-1] @ A.T + U @ B.T]
-    balance = [cp.sum_squares(U[t] @ LH + W[t]) <= problem.supply[t] for t in range(T)]
     objective = cp.sum_squares(X[:-1] @ LQ) + cp.sum_squares(U @ LR) + cp.sum_squares(X[T] @ LQT)
+    grid = problem.grid
+    g_var = y_var = None
+    available: list[cp.Expression] | FloatArray = problem.supply
+    if grid is not None:
+        g_var = cp.Variable(T, nonneg=True)
+        y_var = cp.Variable(T, nonneg=True)
+        for var, cap in ((g_var, grid.import_capacity), (y_var, grid.export_capacity)):
+            finite = np.flatnonzero(np.isfinite(cap))
+            if finite.size:
+                cons.append(var[finite] <= cap[finite])
+        objective = objective + grid.import_price @ g_var - grid.export_price @ y_var
+        available = [problem.supply[t] + g_var[t] - y_var[t] for t in range(T)]
+    balance = [cp.sum_squares(U[t] @ LH + W[t]) <= available[t] for t in range(T)]
     prob = cp.Problem(cp.Minimize(objective), cons + balance)
     setup = time.perf_counter() - t0
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            opts = {} if time_limit is None else {"time_limit": float(time_limit)}
+            opts: dict[str, float] = {} if time_limit is None else {"time_limit": float(time_limit)}
+            if accuracy is not None:
+                opts.update(tol_gap_abs=accuracy, tol_gap_rel=accuracy, tol_feas=accuracy, tol_ktratio=accuracy)
             prob.solve(solver=cp.CLARABEL, verbose=verbose, **opts)
     except cp.error.SolverError as exc:  # pragma: no cover - depends on Clarabel internals
         raise NumericalError(f"Clarabel failed: {exc}", status="solver_error") from exc
@@ -124,4 +150,6 @@ def solve_welfare(problem: LQProblem, *, verbose: bool = False, time_limit: floa
         iterations=iters,
         seconds=time.perf_counter() - t0,
         setup_seconds=setup,
+        import_energy=None if g_var is None else np.asarray(g_var.value, dtype=np.float64),
+        export_energy=None if y_var is None else np.asarray(y_var.value, dtype=np.float64),
     )
