@@ -5,6 +5,14 @@ Hessian, vectorised Riccati recursions per agent group (:mod:`solver.engine`);
 ``"cvxpy"`` solves the social-welfare problem with cvxpy + Clarabel (:mod:`solver.welfare`),
 the reference.  Every engine ends in
 :func:`solver.equilibrium.assemble`, so every result carries the same residuals.
+
+A grid connection (docs/grid.md) is handled as ``SolverInfo.detail["grid_method"]`` says:
+``"price_bounds"`` — import and export limits each 0 or ∞ (unlimited, or none at that
+interval), whose dual is d(λ) on the box max(0, ρ_t) ≤ λ_t ≤ π_t (a bound dropped where its
+limit is 0), solved by the Newton engine; ``"extended_dual"`` — a limit strictly between 0
+and ∞ somewhere, whose dual gains the non-smooth terms −G_t (λ_t − π_t)⁺ − E_t (ρ_t − λ_t)⁺,
+maximised by the Newton engine piece by piece (:func:`solver.engine.solve_dual`);
+``"reference"`` — the ``"cvxpy"`` engine, which models g and y as variables.
 """
 
 from __future__ import annotations
@@ -44,25 +52,36 @@ def solve_lq(
             f"unknown engine '{engine}'; choose one of {', '.join(ENGINES)}", field="engine", rule="choice"
         )
     t0 = time.perf_counter()
+    grid = problem.grid
     if engine == "newton":
         dual = solve_dual(problem, warm_start=warm_start, time_limit=time_limit)
+        detail: dict[str, object] = {"dual_evaluations": dual.evaluations, "dual_kkt_residual": dual.residual}
+        if grid is not None:
+            detail["grid_method"] = "price_bounds" if grid.box_dual else "extended_dual"
+            detail["dual_pieces"] = dual.passes
         info = SolverInfo(
             engine="newton",
             status=dual.status,
             iterations=dual.iterations,
             seconds=time.perf_counter() - t0,
-            detail={"dual_evaluations": dual.evaluations, "dual_kkt_residual": dual.residual},
+            detail=detail,
         )
         return assemble(problem, dual.states, dual.inputs, dual.prices, info, price_threshold=price_threshold)
     sol = solve_welfare(problem, time_limit=time_limit)
+    detail = {"solver": "CLARABEL", "setup_seconds": sol.setup_seconds}
+    flows = None
+    if grid is not None:
+        detail["grid_method"] = "reference"
+        assert sol.import_energy is not None and sol.export_energy is not None
+        flows = (sol.import_energy, sol.export_energy)
     info = SolverInfo(
         engine="cvxpy",
         status=sol.status,
         iterations=sol.iterations,
         seconds=time.perf_counter() - t0,
-        detail={"solver": "CLARABEL", "setup_seconds": sol.setup_seconds},
+        detail=detail,
     )
-    return assemble(problem, sol.states, sol.inputs, sol.prices, info, price_threshold=price_threshold)
+    return assemble(problem, sol.states, sol.inputs, sol.prices, info, price_threshold=price_threshold, flows=flows)
 
 
 def clear(

@@ -1,10 +1,13 @@
 """From a primal-dual solution to a certified competitive equilibrium (Definition 1).
 
-Given the social-welfare inputs U* and the prices λ*, this module computes trades
-(eq. ``eq_e_3``), utilities and payoffs, the KKT residuals of the welfare problem and the
-competitive-equilibrium certificate: each agent's own best response at λ* (Riccati, see
-:mod:`solver.riccati`), the balance residual max_t |Σ_i e_i(t)| and the complementarity
-residual of Proposition 2 (λ*_t > 0 ⇒ Σ_i h_i(u_i*(t)) = C(t)).  Every engine ends here.
+Given the social-welfare inputs U* and the prices λ*, this module computes the physical
+trades e_i(t) = a_i(t) − h_i(u_i*(t)) and payments λ*_t e_i(t) (sign conventions in
+:mod:`solver.result`), utilities and payoffs, the grid exchange (import g_t, export y_t,
+their cost and the merchandising surplus) when the market has a grid connection, the KKT
+residuals of the welfare problem and the competitive-equilibrium certificate: each agent's
+own best response at λ* (Riccati, see :mod:`solver.riccati`), the balance residual of
+Σ_i e_i(t) + g_t − y_t ≥ 0 (= 0 where λ*_t > 0) and the complementarity residual of
+Proposition 2 (λ*_t > 0 ⇒ Σ_i h_i(u_i*(t)) = C(t) + g_t − y_t).  Every engine ends here.
 """
 
 from __future__ import annotations
@@ -15,8 +18,8 @@ from typing import Any
 import numpy as np
 
 from .lq import Group, LQProblem
-from .model import FloatArray
-from .result import AgentOutcome, ClearingResult, EquilibriumCheck, KKTResiduals, SolverInfo
+from .model import FloatArray, GridConnection
+from .result import AgentOutcome, ClearingResult, EquilibriumCheck, GridExchange, KKTResiduals, SolverInfo
 from .riccati import best_response, gradient_terms, resource_use
 
 #: a price counts as positive above this fraction of max(1, max λ)
@@ -36,6 +39,31 @@ def _stack(problem: LQProblem, per_agent: Sequence[FloatArray]) -> list[FloatArr
     return [np.array([per_agent[int(i)] for i in g.index]) for g in problem.groups]
 
 
+def grid_flows(
+    grid: GridConnection, prices: FloatArray, imbalance: FloatArray, *, tol: float
+) -> tuple[FloatArray, FloatArray]:
+    """The import g_t and export y_t that clear the balance at prices λ (docs/grid.md).
+
+    ``imbalance`` is Σ_i h_i(t) − C(t).  From the minimisation of the Lagrangian over g, y:
+    λ_t > π_t ⇒ g_t = G_t, λ_t < π_t ⇒ g_t = 0, and at λ_t = π_t (within ``tol``) g_t takes
+    the deficit left, up to G_t; λ_t < ρ_t ⇒ y_t = E_t, λ_t > ρ_t ⇒ y_t = 0, and at λ_t = ρ_t
+    with ρ_t > 0 y_t takes the surplus left, up to E_t.  A surplus left at λ_t = 0 is free
+    disposal (exporting it at ρ_t ≤ 0 earns nothing).
+    """
+    pi, rho = grid.import_price, grid.export_price
+    G, E = grid.import_capacity, grid.export_capacity
+    lam = prices
+    g = np.where(lam > pi + tol, G, 0.0)
+    y = np.where(lam < rho - tol, E, 0.0)
+    g = np.where(np.isfinite(g), g, 0.0)  # λ > π with G = ∞ is not an optimum; the dual residual reports it
+    y = np.where(np.isfinite(y), y, 0.0)
+    at_pi = np.abs(lam - pi) <= tol
+    g = np.where(at_pi, np.clip(imbalance + y, 0.0, G), g)
+    at_rho = (np.abs(lam - rho) <= tol) & (rho > 0.0)
+    y = np.where(at_rho, np.clip(-(imbalance - g), 0.0, E), y)
+    return np.asarray(g, dtype=np.float64), np.asarray(y, dtype=np.float64)
+
+
 def assemble(
     problem: LQProblem,
     states: Sequence[FloatArray],
@@ -45,8 +73,15 @@ def assemble(
     *,
     price_threshold: float | None = None,
     infinite: dict[str, Any] | None = None,
+    flows: tuple[FloatArray, FloatArray] | None = None,
 ) -> ClearingResult:
-    """Build the ClearingResult for (X*, U*) in deviation variables and prices λ*."""
+    """Build the ClearingResult for (X*, U*) in deviation variables and prices λ*.
+
+    With a grid connection (``problem.grid``) ``flows`` are the import g and export y of
+    the solver (the reference's primal values), clipped to their bounds; without them they
+    are recovered from the prices and the imbalance by :func:`grid_flows` (the Newton
+    engine).  ``solver.detail["grid_method"]`` names the method in the grid exchange.
+    """
     T, n = problem.T, problem.n
     lam = np.asarray(prices, dtype=np.float64)
     Xs = _stack(problem, states)
@@ -75,16 +110,67 @@ def assemble(
             U_orig[i] = U[j] + g.ubar[j]
     C = problem.supply
     demand = h.sum(axis=0)
-    trades = problem.agent_supply - h + (demand - C)[None, :] / n
-    payoff = util + trades @ lam
-    cmax = float(np.max(np.abs(C)))
+    trades = problem.agent_supply - h  # physical: > 0 delivers to the community
+    payments = trades * lam_pos[None, :]  # > 0 received by the agent
+    payoff = util + payments.sum(axis=1)
     lam_scale = max(1.0, float(np.max(np.abs(lam))))
-    slack = C - demand
+    grid = problem.grid
+    gin = np.zeros(T)
+    yout = np.zeros(T)
+    exchange: GridExchange | None = None
+    dual_res = float(max(0.0, np.max(-lam)))
+    grid_comp = 0.0
+    if grid is not None:
+        G, E = grid.import_capacity, grid.export_capacity
+        pi, rho = grid.import_price, grid.export_price
+        if flows is not None:
+            gin = np.clip(np.asarray(flows[0], dtype=np.float64), 0.0, G)
+            yout = np.clip(np.asarray(flows[1], dtype=np.float64), 0.0, E)
+        else:
+            gin, yout = grid_flows(grid, lam_pos, demand - C, tol=POSITIVE_PRICE_TOL * lam_scale)
+        unlimited_g, unlimited_y = np.isinf(G), np.isinf(E)
+        dual_res = max(
+            dual_res,
+            float(np.max(np.where(unlimited_g, np.maximum(lam_pos - pi, 0.0), 0.0))),
+            float(np.max(np.where(unlimited_y, np.maximum(rho - lam_pos, 0.0), 0.0))),
+        )
+        headroom_g = np.where(unlimited_g, 0.0, G - gin)
+        headroom_y = np.where(unlimited_y, 0.0, E - yout)
+        grid_comp = float(
+            np.max(
+                np.maximum.reduce(
+                    [
+                        gin * np.maximum(pi - lam_pos, 0.0),
+                        headroom_g * np.maximum(lam_pos - pi, 0.0),
+                        yout * np.maximum(lam_pos - rho, 0.0),
+                        headroom_y * np.maximum(rho - lam_pos, 0.0),
+                    ]
+                )
+            )
+        )
+        exchange = GridExchange(
+            import_energy=gin,
+            export_energy=yout,
+            import_price=pi,
+            export_price=rho,
+            cost=pi * gin - rho * yout,
+            merchandising_surplus=gin * (lam_pos - pi) + yout * (rho - lam_pos),
+            method=str(solver.detail.get("grid_method", "price_bounds")),
+        )
+    # the energy scale: max C without a grid (demand ≤ C up to rounding); C(t) may be 0 with one
+    escale = max(float(np.max(np.abs(C))), float(np.max(demand)), float(np.max(gin)), float(np.max(yout)))
+    escale = escale if escale > 0.0 else 1.0
+    net = C + gin - yout - demand  # Σ_i e_i(t) + g_t − y_t: ≥ 0, = 0 where λ_t > 0 (the rest is disposal)
+    pscale = (
+        lam_scale
+        if grid is None
+        else max(lam_scale, float(np.max(np.abs(grid.import_price))), float(np.max(np.abs(grid.export_price))))
+    )
     kkt = KKTResiduals(
         stationarity=grad_max / max(grad_scale, 1e-12),
-        primal=float(max(0.0, np.max(-slack))) / cmax,
-        dual=float(max(0.0, np.max(-lam))) / lam_scale,
-        complementarity=float(np.max(np.abs(lam_pos * slack))) / (lam_scale * cmax),
+        primal=float(max(0.0, np.max(-net))) / escale,
+        dual=dual_res / lam_scale,
+        complementarity=max(float(np.max(np.abs(lam_pos * net))) / (lam_scale * escale), grid_comp / (pscale * escale)),
     )
     # competitive-equilibrium certificate: every agent's own optimum at λ*
     br = best_response(problem, lam_pos)
@@ -100,12 +186,15 @@ def assemble(
         js = _own_objective(g, Xs_g, Us_g, lam_pos)
         payoff_gap = max(payoff_gap, float(np.max((js - jb) / np.maximum(1.0, np.abs(js)))))
     positive = lam > POSITIVE_PRICE_TOL * lam_scale
-    comp = float(np.max(np.abs(slack[positive]))) / cmax if np.any(positive) else 0.0
-    binding = positive | (np.abs(slack) <= 1e-6 * cmax)
+    comp = float(np.max(np.abs(net[positive]))) / escale if np.any(positive) else 0.0
+    binding = positive | (np.abs(net) <= 1e-6 * escale)
+    # the balance identity from the physical trades: Σ e + g − y ≥ 0, with equality where λ > 0
+    balance = trades.sum(axis=0) + gin - yout
+    balance_gap = np.where(positive, np.abs(balance), np.maximum(-balance, 0.0))
     eq = EquilibriumCheck(
         best_response_gap=gap,
         payoff_gap=max(payoff_gap, 0.0),
-        balance_residual=float(np.max(np.abs(trades.sum(axis=0)))),
+        balance_residual=float(np.max(balance_gap)),
         complementarity_residual=comp,
     )
     agents = tuple(
@@ -118,6 +207,7 @@ def assemble(
             supply=problem.agent_supply[i],
             utility=float(util[i]),
             payoff=float(payoff[i]),
+            payments=payments[i],
         )
         for i in range(n)
     )
@@ -133,4 +223,5 @@ def assemble(
         solver=solver,
         price_threshold=price_threshold,
         infinite=infinite,
+        grid=exchange,
     )

@@ -3,10 +3,25 @@
 Sign convention of prices (written once, used everywhere): ``prices[t]`` is λ*_t ≥ 0, the
 Lagrange multiplier of the balance constraint Σ_i e_i(t) = 0 in the social-welfare
 maximisation (eq. ``opt_social_DLD_1``), equivalently of Σ_i h_i(u_i(t)) ≤ C(t) in
-Lemma 5's form, with the Lagrangian written as  welfare − Σ_t λ_t (Σ_i h_i(t) − C(t)).
+Lemma 5's form (Σ_i h_i(u_i(t)) ≤ C(t) + g_t − y_t with a grid connection), with the
+Lagrangian written as  welfare − Σ_t λ_t (Σ_i h_i(t) − C(t) − g_t + y_t).
 It is the marginal welfare of one more unit of supply at interval t, in currency per unit
-of resource (currency/kWh in the community microgrid).  An agent that sells e_i(t) > 0
-receives λ*_t e_i(t); a buyer (e_i(t) < 0) pays.
+of resource (currency/kWh in the community microgrid).
+
+Sign convention of trades and money (written once, used everywhere):
+
+* ``trades`` e_i(t) = a_i(t) − h_i(u_i(t)), the physical trade: > 0 agent i delivers
+  (sells) e_i(t) to the community, < 0 it takes (buys) −e_i(t).  Σ_i e_i(t) + g_t − y_t ≥ 0,
+  with equality where λ*_t > 0; what is left where λ*_t = 0 is free disposal (surplus
+  nobody values).  (The paper's eq. ``eq_e_3`` instead spreads Σ_i h_i − C over the agents
+  so that Σ_i e_i = 0; the payments λ*_t e_i(t) are the same either way, because λ*_t > 0
+  only where the balance binds.)
+* ``payments`` λ*_t e_i(t): > 0 agent i receives money, < 0 it pays.
+* the grid: import g_t ≥ 0 costs π_t g_t, export y_t ≥ 0 earns ρ_t y_t; ``cost`` =
+  π_t g_t − ρ_t y_t is what the community pays the grid (< 0: it earns).
+* the community's balance per interval: the members pay −Σ_i λ*_t e_i(t) in, the grid is
+  paid π_t g_t − ρ_t y_t out; the difference is the merchandising surplus
+  g_t (λ*_t − π_t) + y_t (ρ_t − λ*_t), ≥ 0 and zero unless a grid limit binds.
 """
 
 from __future__ import annotations
@@ -22,12 +37,16 @@ from .model import FloatArray
 
 @dataclass(frozen=True)
 class KKTResiduals:
-    """Residuals of the KKT conditions of the social-welfare problem at (U*, λ*).
+    """Residuals of the KKT conditions of the social-welfare problem at (U*, λ*) (and g, y with a grid).
 
-    ``stationarity``: max |∂L/∂u_i(t)| relative to the size of the gradient terms;
-    ``primal``: max_t (Σ h_i(t) − C(t))⁺ relative to max C; ``dual``: max_t (−λ_t)⁺
-    relative to max(1, max λ); ``complementarity``: max_t |λ_t (C(t) − Σ h_i(t))| relative
-    to max(1, max λ)·max C.  ``max`` is the largest of the four.
+    The energy scale is max(max C, max Σ h_i, max g, max y) (max C without a grid, up to
+    rounding).  ``stationarity``: max |∂L/∂u_i(t)| relative to the size of the gradient
+    terms; ``primal``: max_t (Σ h_i(t) − C(t) − g_t + y_t)⁺ relative to the energy scale;
+    ``dual``: max_t (−λ_t)⁺, and with a grid (λ_t − π_t)⁺ where G_t = ∞ and (ρ_t − λ_t)⁺
+    where E_t = ∞, relative to max(1, max λ); ``complementarity``: max_t |λ_t (C(t) + g_t −
+    y_t − Σ h_i(t))| relative to max(1, max λ)·energy scale, and with a grid the bounds of
+    g and y: g_t (π_t − λ_t)⁺, (G_t − g_t)(λ_t − π_t)⁺, y_t (λ_t − ρ_t)⁺, (E_t − y_t)(ρ_t − λ_t)⁺
+    relative to max(1, max λ, max |π|, max |ρ|)·energy scale.  ``max`` is the largest of the four.
     """
 
     stationarity: float
@@ -55,8 +74,11 @@ class EquilibriumCheck:
 
     ``best_response_gap``: max over agents and t of |u_i^BR(t) − u_i*(t)| / max(1, max|u*|),
     where u^BR is agent i's own optimum at the prices λ* (Riccati recursion);
-    ``balance_residual``: max_t |Σ_i e_i(t)|; ``complementarity_residual``: max over t with
-    λ*_t > 0 of |C(t) − Σ_i h_i(u_i*(t))| relative to max C (Proposition 2);
+    ``balance_residual``: the balance identity Σ_i e_i(t) + g_t − y_t ≥ 0 with equality where
+    λ*_t > 0 (g = y = 0 without a grid), computed from the physical trades: max over t of
+    |Σ_i e_i(t) + g_t − y_t| where λ*_t > 0 and (Σ_i e_i(t) + g_t − y_t)⁻ where λ*_t = 0,
+    absolute; ``complementarity_residual``: max over t with λ*_t > 0 of
+    |C(t) + g_t − y_t − Σ_i h_i(u_i*(t))| relative to the energy scale (Proposition 2);
     ``payoff_gap``: max over agents of (cost_i(U*) − cost_i(U^BR)) / max(1, |cost_i(U*)|) of
     the agent's own problem at λ* — how much an agent could gain by deviating (≥ 0).
     """
@@ -80,8 +102,10 @@ class AgentOutcome:
     """One agent's part of a clearing, in original (not deviation) variables.
 
     ``inputs`` u_i(t) (N, m); ``states`` x_i(t) for t = 0..N (N+1, d); ``resource_use``
-    h_i(u_i(t)) (N,); ``trades`` e_i(t) of eq. ``eq_e_3`` (N,), > 0 sells; ``utility`` the
-    sum of f_i over t < N plus φ_i(x_i(N)); ``payoff`` utility + Σ_t λ*_t e_i(t).
+    h_i(u_i(t)) (N,); ``trades`` e_i(t) = a_i(t) − h_i(u_i(t)) (N,), the physical trade, > 0
+    delivers (sells) to the community; ``payments`` λ*_t e_i(t) (N,), > 0 received by the
+    agent, < 0 paid (see the module docstring); ``utility`` the sum of f_i over t < N plus
+    φ_i(x_i(N)); ``payoff`` utility + Σ_t λ*_t e_i(t).
     """
 
     name: str
@@ -92,6 +116,12 @@ class AgentOutcome:
     supply: FloatArray
     utility: float
     payoff: float
+    payments: FloatArray
+
+    @property
+    def payment_total(self) -> float:
+        """Σ_t λ*_t e_i(t): > 0 the agent receives money over the horizon, < 0 it pays."""
+        return float(np.sum(self.payments))
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -102,6 +132,53 @@ class AgentOutcome:
             "supply": self.supply.tolist(),
             "utility": self.utility,
             "payoff": self.payoff,
+            "payments": self.payments.tolist(),
+            "payment_total": self.payment_total,
+        }
+
+
+@dataclass(frozen=True)
+class GridExchange:
+    """The community's exchange with the grid at the equilibrium (signs: see the module docstring).
+
+    Per interval (N,): ``import_energy`` g_t ≥ 0 and ``export_energy`` y_t ≥ 0 (units of
+    resource, kWh in the community microgrid); ``import_price`` π_t and ``export_price`` ρ_t
+    (currency per unit); ``cost`` π_t g_t − ρ_t y_t, paid by the community to the grid (< 0:
+    earned); ``merchandising_surplus`` g_t (λ*_t − π_t) + y_t (ρ_t − λ*_t), what the members'
+    payments −Σ_i λ*_t e_i(t) leave after paying the grid — zero unless an import or export
+    limit binds (then λ*_t leaves the band [ρ_t, π_t]).  ``method`` says how the grid was
+    handled (``"price_bounds"`` or ``"reference"``, as ``SolverInfo.detail["grid_method"]``).
+    """
+
+    import_energy: FloatArray
+    export_energy: FloatArray
+    import_price: FloatArray
+    export_price: FloatArray
+    cost: FloatArray
+    merchandising_surplus: FloatArray
+    method: str = "price_bounds"
+
+    @property
+    def total_cost(self) -> float:
+        """Σ_t (π_t g_t − ρ_t y_t), paid by the community to the grid over the horizon."""
+        return float(np.sum(self.cost))
+
+    @property
+    def total_merchandising_surplus(self) -> float:
+        """Σ_t of the merchandising surplus."""
+        return float(np.sum(self.merchandising_surplus))
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "import_energy": self.import_energy.tolist(),
+            "export_energy": self.export_energy.tolist(),
+            "import_price": self.import_price.tolist(),
+            "export_price": self.export_price.tolist(),
+            "cost": self.cost.tolist(),
+            "total_cost": self.total_cost,
+            "merchandising_surplus": self.merchandising_surplus.tolist(),
+            "total_merchandising_surplus": self.total_merchandising_surplus,
+            "method": self.method,
         }
 
 
@@ -131,7 +208,8 @@ class ClearingResult:
 
     ``prices``: λ*_t ≥ 0 for t = 0..N−1 (see the module docstring for the sign
     convention); ``demand`` Σ_i h_i(t); ``supply`` C(t); ``binding`` where the balance
-    binds (λ*_t > 0 or demand = supply).
+    binds (λ*_t > 0 or demand = supply + import − export); ``grid`` the exchange with the
+    grid when the market has a grid connection (None otherwise).
     """
 
     prices: FloatArray
@@ -145,6 +223,7 @@ class ClearingResult:
     solver: SolverInfo
     price_threshold: float | None = None
     infinite: dict[str, Any] | None = None
+    grid: GridExchange | None = None
 
     @property
     def horizon(self) -> int:
@@ -191,6 +270,8 @@ class ClearingResult:
             "kkt": self.kkt.to_dict(),
             "solver": self.solver.to_dict(),
         }
+        if self.grid is not None:
+            out["grid"] = self.grid.to_dict()
         if self.infinite is not None:
             out.update(self.infinite)
         return out
@@ -203,6 +284,10 @@ class ShapingResult:
     For ``method == "bisection"``: ``lambda_bar`` is λ̄*(δ_max) of eq. (52), ``bracket`` the
     final [b_k, d_k], ``trace`` the (L_k, λ_k) pairs; δ_max is b_k, the largest δ verified
     to give λ̄* ≤ λ†.
+
+    ``needed`` is False when no cap is needed (unlimited grid import at π_t ≤ λ† bounds every
+    price): then ``delta_max`` is ``math.inf`` and ``detail["reason"]`` says why;
+    :meth:`to_dict` writes ``"delta_max": null`` with ``"needed": false`` (JSON has no ∞).
     """
 
     delta_max: float
@@ -215,10 +300,12 @@ class ShapingResult:
     seconds: float = 0.0
     iterations: int = 0
     detail: dict[str, Any] = field(default_factory=dict)
+    needed: bool = True
 
     def to_dict(self) -> dict[str, Any]:
         out: dict[str, Any] = {
-            "delta_max": self.delta_max,
+            "delta_max": self.delta_max if np.isfinite(self.delta_max) else None,
+            "needed": self.needed,
             "method": self.method,
             "price_threshold": self.price_threshold,
             "seconds": self.seconds,

@@ -29,7 +29,9 @@ def test_clear_random_market_satisfies_lemma1_prop2(seed: int, engine: str) -> N
     # feasibility: demand never exceeds supply
     assert np.all(r.demand <= C * (1 + 1e-6) + 1e-9)
     eq = r.equilibrium
-    assert eq.balance_residual < 1e-9
+    # the balance of the physical trades (Σ e = 0 where λ > 0): exact for the engine, the
+    # reference's feasibility tolerance for Clarabel
+    assert eq.balance_residual < (1e-5 if engine == "cvxpy" else 1e-9) * float(np.max(C))
     assert eq.complementarity_residual < 1e-5
     tol = 1e-5 if engine == "cvxpy" else 1e-8
     assert eq.payoff_gap < tol
@@ -38,18 +40,30 @@ def test_clear_random_market_satisfies_lemma1_prop2(seed: int, engine: str) -> N
     assert r.solver.status == "optimal"
 
 
-def test_trades_follow_eq_e_3_and_payoffs_add_up() -> None:
-    market = random_market(42, n=4, N=7)
-    r = solver.clear(market)
+@pytest.mark.parametrize("engine", solver.ENGINES)
+@pytest.mark.parametrize("seed", [42, 43, 44])
+def test_trades_are_physical_and_pay_as_eq_e_3(seed: int, engine: str) -> None:
+    market = random_market(seed, n=4, N=7)
+    r = solver.clear(market, engine=engine)
     E = np.array([a.trades for a in r.agents])
     h = np.array([a.resource_use for a in r.agents])
     a = market.supply_matrix()
-    # eq. eq_e_3: e_i = a_i - h_i + (Σh - Σa)/n, hence e_i ≤ a_i - h_i and Σ e_i = 0
-    assert np.allclose(E, a - h + (h.sum(0) - a.sum(0)) / market.n)
-    assert np.all(a - h + 1e-9 >= E)
-    assert np.allclose(E.sum(axis=0), 0.0, atol=1e-12)
+    zero = r.prices <= 1e-6 * max(1.0, r.max_price)
+    assert np.any(zero) and not np.all(zero)  # both kinds of interval are covered
+    # physical trades e_i = a_i − h_i; where λ_t = 0 the surplus Σ e_i(t) ≥ 0 is disposed of
+    np.testing.assert_array_equal(E, a - h)
+    assert np.all(E.sum(axis=0) >= -1e-9)
+    # the payments are the ones of the paper's redistributed trades (eq. eq_e_3): where λ_t > 0
+    # the balance binds, so (Σh − Σa)/n vanishes there, and where λ_t = 0 nothing is paid
+    paper = a - h + (h.sum(0) - a.sum(0)) / market.n
+    lam = r.prices
+    P = np.array([o.payments for o in r.agents])
+    np.testing.assert_allclose(P, E * lam, rtol=0, atol=0)
+    np.testing.assert_allclose(P, paper * lam, rtol=0, atol=1e-5 * max(1.0, r.max_price) * float(a.sum(0).max()))
+    assert [o.payment_total for o in r.agents] == pytest.approx(P.sum(axis=1).tolist(), rel=1e-12, abs=1e-15)
     # the payments cancel: total payoff = welfare
-    assert sum(o.payoff for o in r.agents) == pytest.approx(r.welfare, rel=1e-9, abs=1e-9)
+    assert sum(o.payoff for o in r.agents) == pytest.approx(r.welfare, rel=1e-7, abs=1e-7)
+    assert r.equilibrium.balance_residual < (1e-5 if engine == "cvxpy" else 1e-9) * float(a.sum(0).max())
 
 
 def test_abundant_supply_gives_zero_prices() -> None:
