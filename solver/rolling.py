@@ -17,7 +17,9 @@ sign convention of :mod:`solver.result`), in currency per unit of resource — c
 the community microgrid.  A seller (e_i > 0) receives λ_s e_i(s).
 
 Series cover the whole simulated period: index 0 is the first interval of step 0, and every
-series needs at least L = S + W − 1 values (step S−1 reaches interval S+W−2).
+series needs at least L = S + W − 1 values (step S−1 reaches interval S+W−2).  A grid
+connection (docs/grid.md) is such a series too: each step clears with the connection's
+slice for its window (prices and limits of intervals s..s+W−1).
 """
 
 from __future__ import annotations
@@ -31,7 +33,7 @@ import numpy as np
 
 from .clearing import DEFAULT_ENGINE, clear
 from .errors import InvalidMarketError, NumericalError
-from .model import Agent, FloatArray, Market, as_array
+from .model import Agent, FloatArray, GridConnection, Market, as_array
 from .result import ClearingResult, RollingResult
 
 #: default bound on each step's certificate residual (the Newton engine reaches ~1e-12)
@@ -132,6 +134,7 @@ def simulate_rolling(
     offset: Mapping[str, Any] | None = None,
     engine: str | None = None,
     certificate_tol: float = CERTIFICATE_TOL,
+    grid: GridConnection | None = None,
 ) -> RollingResult:
     """Operate ``market`` for S = ``steps`` intervals, clearing a window of W = ``window`` each step.
 
@@ -145,7 +148,9 @@ def simulate_rolling(
     * ``offset``: c_i(t) directly, one d-vector (or, for d = 1, one number) per interval.
 
     An agent with neither keeps its own offset (a constant one, or a per-interval one long
-    enough).  Each step's market is validated as any market (Assumption 1 on the window);
+    enough).  ``grid``: the grid connection over the simulated period (≥ S + W − 1 values;
+    default the market's own, which then must cover the period); step s clears with its
+    slice s..s+W−1.  Each step's market is validated as any market (Assumption 1 on the window);
     an error names the step.  Raises :class:`InvalidMarketError` naming the field for
     ``window``/``steps`` < 1 or a series shorter than S + W − 1, and re-raises a step's
     :class:`NumericalError` with the step in the message.
@@ -165,6 +170,14 @@ def simulate_rolling(
         values = np.atleast_1d(as_array(own, agent=a.name, name="supply", ndim=int(np.ndim(own))))
         A_supply[i] = _long_enough(values, L, agent=a.name, field="supply", window=W, steps=S)
         offsets.append(_offsets(a, L, offset=offset_in, ambient=ambient_in, window=W, steps=S))
+    connection = market.grid if grid is None else grid
+    if connection is not None and connection.horizon < L:
+        raise InvalidMarketError(
+            f"grid.import_price must have at least S + W − 1 = {S} + {W} − 1 = {L} values (one per interval "
+            f"of the simulated period), got {connection.horizon}",
+            field="grid.import_price",
+            rule="length",
+        )
 
     window_prices = np.empty((S, W))
     inputs = {a.name: np.empty((S, a.m)) for a in agents}
@@ -191,6 +204,7 @@ def simulate_rolling(
                 ),
                 horizon=W,
                 price_threshold=market.price_threshold,
+                grid=None if connection is None else connection.window(s, s + W),
             )
             r = clear(step_market, engine=engine)
         except InvalidMarketError as exc:

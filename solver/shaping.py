@@ -5,16 +5,26 @@
 * Algorithm 1: bisection on λ̄*(δ) = max_{q ∈ (0, δ]ⁿ} max_t λ*_t (eq. 52), evaluated as the
   paper does at the corner q_i = δ.  :func:`corner_check` searches the box for prices above
   the corner's.
+
+With a grid connection (docs/grid.md): unlimited import at π_t ≤ λ† at every interval
+bounds every price (λ*_t ≤ π_t), so no cap is needed — :func:`delta_max` returns
+δ_max = ∞ with ``needed`` False, for every method; unlimited export at ρ_t > λ† floors the
+price above λ† (λ*_t ≥ ρ_t) whatever the preferences, so no cap can help — an
+:class:`~solver.errors.InfeasibleError` names the interval.  Otherwise Algorithm 1 runs on
+the extended market (the grid included in every clearing), and the closed forms of
+Theorems 2 and 3 are computed as written, without the grid: with import their sufficiency
+is measured, not proved (the result's ``detail["grid"]`` says so).
 """
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable
 
 import numpy as np
 
-from .errors import InvalidMarketError, NumericalError, SolverError
+from .errors import InfeasibleError, InvalidMarketError, NumericalError, SolverError
 from .model import FloatArray, Market
 from .result import CapCheck, ShapingResult
 
@@ -67,6 +77,15 @@ def theorem3_bound(market: Market) -> ShapingResult:
 def _closed_form(market: Market, method: str) -> ShapingResult:
     t0 = time.perf_counter()
     N, cap, C = _require_finite(market, method)
+    empty = np.flatnonzero(C <= 0.0)
+    if empty.size:
+        t = int(empty[0])
+        raise InvalidMarketError(
+            f"{method} needs C(t) > 0 at every interval (its bound is √(C(k)ρ)·λ† / (nβ·…)); C({t}) = {C[t]:.6g}, "
+            "an interval supplied by the grid only: use bisection",
+            field="supply",
+            rule="assumption_1",
+        )
     alpha, beta, gamma, rho = _constants(market)
     n = market.n
     root = np.sqrt(C / rho)
@@ -82,15 +101,60 @@ def _closed_form(market: Market, method: str) -> ShapingResult:
     with np.errstate(divide="ignore"):
         ratios = np.where(coeff > 0, rhs / np.where(coeff > 0, coeff, 1.0), np.inf)
     k_star = int(np.argmin(ratios))
+    detail: dict[str, object] = {
+        "binding_interval": k_star,
+        "constants": {"alpha": alpha, "beta": beta, "gamma": gamma, "rho": rho},
+        "per_interval": ratios.tolist(),
+    }
+    if market.grid is not None:
+        detail["grid"] = (
+            f"the {method} bound is computed without the grid connection; with grid import its sufficiency "
+            "(λ*_t ≤ λ†) is measured on random markets, not proved (docs/grid.md)"
+        )
     return ShapingResult(
         delta_max=float(ratios[k_star]),
         method=method,
         price_threshold=cap,
         seconds=time.perf_counter() - t0,
+        detail=detail,
+    )
+
+
+def grid_verdict(market: Market, method: str) -> ShapingResult | None:
+    """What the grid connection alone says about the cap, before any shaping method runs.
+
+    * unlimited export at ρ_t > λ† at some t: λ*_t ≥ ρ_t > λ† for every preference, so no
+      cap can help — :class:`InfeasibleError` naming the first such interval;
+    * unlimited import at π_t ≤ λ† at every t: λ*_t ≤ π_t ≤ λ† for every preference, so the
+      cap is not needed — a ShapingResult with δ_max = ∞, ``needed`` False and
+      ``detail["reason"]``;
+    * otherwise None (the method runs).
+    """
+    grid = market.grid
+    if grid is None or market.price_threshold is None:
+        return None
+    cap = market.price_threshold
+    floor = np.isinf(grid.export_capacity) & (grid.export_price > cap)
+    if np.any(floor):
+        t = int(np.flatnonzero(floor)[0])
+        raise InfeasibleError(
+            f"no shaping cap can keep λ*_t ≤ λ† = {cap:g}: at interval {t} the unlimited grid export at "
+            f"ρ = {grid.export_price[t]:g} > λ† floors the price (λ*_t ≥ ρ_t whatever the preferences)",
+            status="export_floor_above_threshold",
+        )
+    capped = np.isinf(grid.import_capacity) & (grid.import_price <= cap)
+    if not np.all(capped):
+        return None
+    return ShapingResult(
+        delta_max=math.inf,
+        method=method,
+        price_threshold=cap,
+        needed=False,
         detail={
-            "binding_interval": k_star,
-            "constants": {"alpha": alpha, "beta": beta, "gamma": gamma, "rho": rho},
-            "per_interval": ratios.tolist(),
+            "reason": (
+                f"no cap is needed: the unlimited grid import at π_t ≤ λ† = {cap:g} (at most "
+                f"{float(np.max(grid.import_price)):g}) bounds every price, λ*_t ≤ π_t, whatever the preferences"
+            )
         },
     )
 
@@ -260,21 +324,35 @@ def bisection(
         initial_upper=d0,
         seconds=time.perf_counter() - t0,
         iterations=k,
-        detail={"lambda_bar_initial_upper": top, "doublings": doublings},
+        detail={
+            "lambda_bar_initial_upper": top,
+            "doublings": doublings,
+            **({"grid": "Algorithm 1 cleared the market with its grid connection"} if market.grid else {}),
+        },
     )
 
 
 def delta_max(market: Market, method: str = "bisection", **options: object) -> ShapingResult:
-    """δ_max by ``"bisection"`` (Algorithm 1), ``"theorem2"`` or ``"theorem3"``."""
+    """δ_max by ``"bisection"`` (Algorithm 1), ``"theorem2"`` or ``"theorem3"``.
+
+    With a grid connection :func:`grid_verdict` speaks first: δ_max = ∞ (``needed`` False)
+    when unlimited import at π_t ≤ λ† bounds every price, an :class:`InfeasibleError` when
+    unlimited export at ρ_t > λ† floors one above λ†.
+    """
+    if method not in METHODS:
+        raise InvalidMarketError(
+            f"unknown shaping method '{method}'; choose one of {', '.join(METHODS)}", field="method", rule="choice"
+        )
+    if market.grid is not None:
+        _require_finite(market, "bisection")
+        verdict = grid_verdict(market, method)
+        if verdict is not None:
+            return verdict
     if method == "theorem2":
         return theorem2_bound(market)
     if method == "theorem3":
         return theorem3_bound(market)
-    if method == "bisection":
-        return bisection(market, **options)  # type: ignore[arg-type]
-    raise InvalidMarketError(
-        f"unknown shaping method '{method}'; choose one of {', '.join(METHODS)}", field="method", rule="choice"
-    )
+    return bisection(market, **options)  # type: ignore[arg-type]
 
 
 def corner_check(
@@ -288,8 +366,15 @@ def corner_check(
     """Is the corner q = δ·1 the worst case of eq. (52) on (0, δ]ⁿ?
 
     Evaluates max_t λ*_t at the corner, at each coordinate point (one q_i = δ, the rest
-    small) and at ``samples`` random points of the box, and reports the worst found.
+    small) and at ``samples`` random points of the box, and reports the worst found.  δ must
+    be finite (δ_max = ∞ means no cap is needed: there is no box to search).
     """
+    if not math.isfinite(delta) or delta <= 0.0:
+        raise InvalidMarketError(
+            f"corner_check needs a positive finite δ, got {delta!r} (δ_max = ∞ means no cap is needed)",
+            field="delta",
+            rule="finite",
+        )
     price = _default_max_price(engine)
     n = market.n
     rng = np.random.default_rng(seed)
@@ -320,7 +405,10 @@ def corner_check(
 
 
 def check_cap(delta_max: float, *, q: float | None = None, Q: FloatArray | None = None) -> CapCheck:
-    """Accept or reject a submitted preference against the cap: ‖Q_i‖₂ ≤ δ_max (q for Q = q·I)."""
+    """Accept or reject a submitted preference against the cap: ‖Q_i‖₂ ≤ δ_max (q for Q = q·I).
+
+    ``delta_max = math.inf`` (no cap needed) accepts every preference.
+    """
     if (q is None) == (Q is None):
         raise ValueError("give exactly one of q or Q")
     if q is not None:
@@ -330,9 +418,10 @@ def check_cap(delta_max: float, *, q: float | None = None, Q: FloatArray | None 
         value = float(np.linalg.norm(np.asarray(Q, dtype=float), 2))
         what = "‖Q‖₂"
     ok = value <= delta_max
-    reason = (
-        f"{what} = {value:.6g} is within the cap δ_max = {delta_max:.6g}"
-        if ok
-        else f"{what} = {value:.6g} exceeds the shaping cap δ_max = {delta_max:.6g}"
-    )
+    if math.isinf(delta_max) and delta_max > 0:
+        reason = f"{what} = {value:.6g} is accepted: no shaping cap is needed (δ_max = ∞)"
+    elif ok:
+        reason = f"{what} = {value:.6g} is within the cap δ_max = {delta_max:.6g}"
+    else:
+        reason = f"{what} = {value:.6g} exceeds the shaping cap δ_max = {delta_max:.6g}"
     return CapCheck(accepted=ok, value=value, cap=float(delta_max), reason=reason)
