@@ -5,18 +5,21 @@ Pure numerics (numpy, scipy, cvxpy, Clarabel) after Salehi, Chen, Ratnam, Peters
 Trajectories".  The public surface is exactly ``__all__``.
 
 Prices: ``ClearingResult.prices[t]`` is λ*_t ≥ 0, the multiplier of the balance constraint
-Σ_i e_i(t) = 0 (equivalently of Σ_i h_i(u_i(t)) ≤ C(t)), in currency per unit of resource.
+Σ_i e_i(t) = 0 (equivalently of Σ_i h_i(u_i(t)) ≤ C(t), or ≤ C(t) + g_t − y_t with a
+:class:`GridConnection`), in currency per unit of resource.  Trades, payments and the grid
+exchange follow the sign conventions written once in :mod:`solver.result`.
 """
 
 from .clearing import ENGINES, clear
 from .errors import InfeasibleError, InvalidMarketError, NumericalError, SolverError
 from .microgrid import SyntheticDays, building_agent, building_from_dict, synthetic_days
-from .model import Agent, Market
+from .model import Agent, GridConnection, Market
 from .result import (
     AgentOutcome,
     CapCheck,
     ClearingResult,
     EquilibriumCheck,
+    GridExchange,
     KKTResiduals,
     RollingResult,
     ShapingResult,
@@ -35,6 +38,8 @@ __all__ = [
     "CapCheck",
     "ClearingResult",
     "EquilibriumCheck",
+    "GridConnection",
+    "GridExchange",
     "InfeasibleError",
     "InvalidMarketError",
     "KKTResiduals",

@@ -21,21 +21,34 @@ be a SERIES ``{"start": ..., "values": [...], "unit": "kWh" | "Wh" | "kW" | "W",
 "resolution": ...?}`` (ambient: unit ``"°C"``): it starts at the scenario's start and covers
 the horizon (values after it are ignored); energy per interval, or average power converted
 with the interval (kWh = kW × hours).  :func:`resolve_series` gives a file's array twin.
+
+A grid connection (docs/grid.md, :class:`solver.GridConnection`)::
+
+    "grid": {"import_price": 0.30, "export_price": [0.08, ...] | SERIES,
+             "import_limit": 50.0? | [...] | SERIES | null, "export_limit": ...?}
+
+each field a number (the same at every interval), a list of N numbers or a SERIES (prices
+with ``"unit": "EUR/kWh" | "EUR/MWh" | "/kWh"``, converted to currency per kWh; limits in the
+energy units above, per interval); an absent or ``null`` limit, or a ``null`` entry, is
+unlimited.  Errors name the field (``grid.import_price``) and the rule.
 """
 
 from __future__ import annotations
 
 import json
+import math
 import re
 from dataclasses import dataclass
 from datetime import datetime, timedelta
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 from zoneinfo import ZoneInfo, ZoneInfoNotFoundError
+
+import numpy as np
 
 from .errors import InvalidMarketError, refuse_unknown
 from .microgrid import building_from_dict
-from .model import Agent, Market
+from .model import Agent, FloatArray, GridConnection, Market
 
 AGENT_KEYS = {"name", "A", "B", "H", "R", "Q", "q", "x0", "supply", "x_ref", "offset", "building"}
 MARKET_KEYS = {
@@ -51,6 +64,7 @@ MARKET_KEYS = {
     "resolution",
     "start",
     "timezone",
+    "grid",
 }
 SERIES_KEYS = {"start", "values", "unit", "resolution"}
 #: energy units of a series: (kWh per unit, True for average power: × the interval in hours)
@@ -61,6 +75,11 @@ ENERGY_UNITS: dict[str, tuple[float, bool]] = {
     "W": (1e-3, True),
 }
 TEMPERATURE_UNITS = {"°C", "degC"}
+#: a price series' unit: a currency (any code, or none) per energy unit; its values become currency/kWh
+_PRICE_UNIT = re.compile(r"[^/\s]*/(kWh|MWh|Wh)")
+PRICE_UNITS = {"kWh": 1.0, "MWh": 1e-3, "Wh": 1e3}
+#: the fields of a scenario's grid connection (solver.GridConnection)
+GRID_KEYS = ("import_price", "export_price", "import_limit", "export_limit")
 _DURATION = re.compile(r"PT(?:([0-9]{1,4})H)?(?:([0-9]{1,4})M)?", re.ASCII)
 _NOT_ZONES = frozenset({"localtime", "posixrules", "Factory"})
 
@@ -189,17 +208,25 @@ def _grid_minutes(data: dict[str, Any]) -> int | None:
 
 
 def _series(
-    value: Any, *, grid: ScenarioGrid, horizon: int | None, agent: str, field: str, temperature: bool = False
+    value: Any,
+    *,
+    grid: ScenarioGrid,
+    horizon: int | None,
+    agent: str | None,
+    field: str,
+    kind: Literal["energy", "temperature", "price"] = "energy",
 ) -> Any:
-    """A series object's values per interval from the grid's start (kWh, or °C); anything else as is."""
+    """A series object's values per interval from the grid's start (kWh, °C, or currency/kWh for
+    a price); anything else as is."""
     if not isinstance(value, dict):
         return value
-    who = f"agent '{agent}': {field}"
+    prefix = f"agent '{agent}': " if agent is not None else ""
+    who = f"{prefix}{field}"
+    temperature = kind == "temperature"
     unknown = sorted(set(value) - SERIES_KEYS)
     if unknown:
         raise InvalidMarketError(
-            f"agent '{agent}': {field}.{unknown[0]} is not a series field (a series has start, values, unit, "
-            "resolution)",
+            f"{prefix}{field}.{unknown[0]} is not a series field (a series has start, values, unit, resolution)",
             agent=agent,
             field=f"{field}.{unknown[0]}",
             rule="unknown_field",
@@ -228,15 +255,26 @@ def _series(
                 field=f"{field}.resolution",
                 rule="resolution",
             )
-    unit = value.get("unit", "°C" if temperature else "kWh")
-    units = sorted(TEMPERATURE_UNITS) if temperature else list(ENERGY_UNITS)
-    if unit not in units:
-        raise InvalidMarketError(
-            f"{who}.unit must be one of {', '.join(units)}, got {unit!r}",
-            agent=agent,
-            field=f"{field}.unit",
-            rule="unit",
-        )
+    unit = value.get("unit", {"temperature": "°C", "energy": "kWh", "price": "/kWh"}[kind])
+    per: re.Match[str] | None = None
+    if kind == "price":
+        per = _PRICE_UNIT.fullmatch(unit) if isinstance(unit, str) else None
+        if per is None:
+            raise InvalidMarketError(
+                f"{who}.unit must be a currency per energy unit such as EUR/kWh, EUR/MWh or /kWh, got {unit!r}",
+                agent=agent,
+                field=f"{field}.unit",
+                rule="unit",
+            )
+    else:
+        units = sorted(TEMPERATURE_UNITS) if temperature else list(ENERGY_UNITS)
+        if unit not in units:
+            raise InvalidMarketError(
+                f"{who}.unit must be one of {', '.join(units)}, got {unit!r}",
+                agent=agent,
+                field=f"{field}.unit",
+                rule="unit",
+            )
     values = value.get("values")
     if (
         not isinstance(values, list)
@@ -270,7 +308,7 @@ def _series(
         when = (grid.start + missing * step).isoformat()
         where = f"{field}.start" if first > 0 else f"{field}.values"
         raise InvalidMarketError(
-            f"agent '{agent}': {where}: no value for interval {missing} ({when}); the series covers intervals "
+            f"{prefix}{where}: no value for interval {missing} ({when}); the series covers intervals "
             f"{first} to {first + len(values) - 1} and the horizon needs 0 to {needed - 1}",
             agent=agent,
             field=where,
@@ -279,6 +317,8 @@ def _series(
     kept = values if horizon is None else values[:horizon]
     if temperature:
         return [float(v) for v in kept]
+    if per is not None:  # a price: currency per kWh
+        return [float(v) * PRICE_UNITS[per.group(1)] for v in kept]
     scale, power = ENERGY_UNITS[unit]
     factor = scale * grid.interval_minutes / 60.0 if power else scale
     return [float(v) * factor for v in kept]
@@ -307,13 +347,92 @@ def _check_top(data: Any) -> dict[str, Any]:
     return data
 
 
+def _connection_values(value: Any, *, name: str, horizon: int, grid: ScenarioGrid) -> list[float | None]:
+    """One field of the grid connection as N values: a number (constant), a list of N numbers
+    or a series; a limit may be ``null`` (unlimited), also per entry."""
+    field = f"grid.{name}"
+    limit = name.endswith("_limit")
+    if value is None:
+        if limit:
+            return [None] * horizon
+        raise InvalidMarketError(f"missing field {field}", field=field, rule="required")
+    if isinstance(value, dict):
+        value = _series(value, grid=grid, horizon=horizon, agent=None, field=field, kind="energy" if limit else "price")
+    if isinstance(value, bool) or not isinstance(value, (int, float, list)):
+        raise InvalidMarketError(
+            f"{field} must be a number, a list of {horizon} numbers or a series, got {value!r}",
+            field=field,
+            rule="type",
+        )
+    if not isinstance(value, list):
+        return [float(value)] * horizon
+    if len(value) != horizon:
+        raise InvalidMarketError(
+            f"{field} must have N = {horizon} values (one per interval), got {len(value)}", field=field, rule="length"
+        )
+    allowed = (int, float, type(None)) if limit else (int, float)
+    for t, v in enumerate(value):
+        if isinstance(v, bool) or not isinstance(v, allowed):
+            what = "a number or null (unlimited)" if limit else "a number"
+            raise InvalidMarketError(f"{field}[{t}] must be {what}, got {v!r}", field=field, rule="numeric")
+    return [None if v is None else float(v) for v in value]
+
+
+def _resolve_connection(data: dict[str, Any], horizon: int | None, grid: ScenarioGrid) -> dict[str, Any] | None:
+    """The scenario's ``grid`` connection with every field as N values (``None`` = unlimited), or None."""
+    raw = data.get("grid")
+    if raw is None:
+        return None
+    if not isinstance(raw, dict):
+        raise InvalidMarketError("grid must be an object with import_price and export_price", field="grid", rule="type")
+    unknown = sorted(set(raw) - set(GRID_KEYS))
+    if unknown:
+        raise InvalidMarketError(
+            f"grid.{unknown[0]} is not a grid connection field (it has {', '.join(GRID_KEYS)})",
+            field=f"grid.{unknown[0]}",
+            rule="unknown_field",
+        )
+    if horizon is None:
+        raise InvalidMarketError(
+            "a grid connection needs a finite horizon (its prices are given per interval)",
+            field="grid",
+            rule="finite_horizon",
+        )
+    for key in ("import_price", "export_price"):
+        if key not in raw:
+            raise InvalidMarketError(f"missing field grid.{key}", field=f"grid.{key}", rule="required")
+    return {key: _connection_values(raw.get(key), name=key, horizon=horizon, grid=grid) for key in GRID_KEYS}
+
+
+def connection_from_dict(resolved: dict[str, Any]) -> GridConnection:
+    """The GridConnection of a resolved ``grid`` (:func:`resolve_series`): ``None`` limits are ∞."""
+
+    def limit(values: list[float | None]) -> FloatArray | None:
+        if all(v is None for v in values):
+            return None
+        return np.array([math.inf if v is None else v for v in values], dtype=np.float64)
+
+    def price(values: list[float | None]) -> FloatArray:
+        return np.array(values, dtype=np.float64)
+
+    return GridConnection(
+        import_price=price(resolved["import_price"]),
+        export_price=price(resolved["export_price"]),
+        import_limit=limit(resolved["import_limit"]),
+        export_limit=limit(resolved["export_limit"]),
+    )
+
+
 def resolve_series(data: Any) -> dict[str, Any]:
     """The scenario's array twin: every series object replaced by its values per interval of
     the horizon from the scenario's start (kWh per interval; ambient in °C), and each building
     without its own ``interval_minutes`` given the grid's when the file states one.
 
     The input is not modified; a file without series comes back equal to itself (the building
-    interval aside).  Errors name the agent and the field (``agents[0].supply.start``).
+    interval aside).  A ``grid`` connection comes back with each of its four fields as N values
+    (a constant repeated, a series resolved, ``None`` for unlimited; prices in currency/kWh,
+    limits in kWh per interval).  Errors name the agent and the field (``agents[0].supply.start``,
+    ``grid.import_price``).
     """
     data = _check_top(data)
     horizon = _horizon(data)
@@ -334,11 +453,13 @@ def resolve_series(data: Any) -> dict[str, Any]:
         if isinstance(b, dict):
             b = dict(b)
             field = f"agents[{i}].building"
-            for key, temperature in (("ambient_c", True), ("pv_excess_kwh", False)):
+            kinds: tuple[tuple[str, Literal["temperature", "energy"]], ...] = (
+                ("ambient_c", "temperature"),
+                ("pv_excess_kwh", "energy"),
+            )
+            for key, kind in kinds:
                 if key in b:
-                    b[key] = _series(
-                        b[key], grid=grid, horizon=horizon, agent=name, field=f"{field}.{key}", temperature=temperature
-                    )
+                    b[key] = _series(b[key], grid=grid, horizon=horizon, agent=name, field=f"{field}.{key}", kind=kind)
             own = b.get("interval_minutes")
             if stated is not None and own is None:
                 b["interval_minutes"] = stated
@@ -352,6 +473,9 @@ def resolve_series(data: Any) -> dict[str, Any]:
             a["building"] = b
         agents.append(a)
     out["agents"] = agents
+    connection = _resolve_connection(data, horizon, grid)
+    if connection is not None:
+        out["grid"] = connection
     return out
 
 
@@ -422,6 +546,7 @@ def market_from_dict(data: Any) -> Market:
         agents=tuple(agent_from_dict(a, i) for i, a in enumerate(agents)),
         horizon=horizon,
         price_threshold=cap,
+        grid=None if data.get("grid") is None else connection_from_dict(data["grid"]),
     )
 
 

@@ -152,8 +152,8 @@ def grid_verdict(market: Market, method: str) -> ShapingResult | None:
         needed=False,
         detail={
             "reason": (
-                f"no cap is needed: the unlimited grid import at π_t ≤ λ† = {cap:g} (at most "
-                f"{float(np.max(grid.import_price)):g}) bounds every price, λ*_t ≤ π_t, whatever the preferences"
+                f"the unlimited grid import at π_t ≤ λ† = {cap:g} (at most {float(np.max(grid.import_price)):g}) "
+                "bounds every price, λ*_t ≤ π_t, whatever the preferences, so no cap is needed"
             )
         },
     )
