@@ -2,7 +2,7 @@
 
 Research commands work on scenario files and need only the solver::
 
-    microclear clear FILE [--json] [--engine cvxpy]
+    microclear clear FILE [--json] [--engine cvxpy] [--csv PATH]
     microclear shape FILE --method bisection|theorem2|theorem3 [--json]
     microclear simulate FILE [--days N] [--window W] [--json] [--csv PATH] [--plot PATH]
 
@@ -115,6 +115,65 @@ def _write_prices_csv(path: str, result: solver.ClearingResult, times: list[date
             w.writerow([t, *when, repr(float(p)), repr(float(dmd)), repr(float(sup)), int(bool(b))])
 
 
+def _print_settlement(result: solver.ClearingResult, times: list[datetime] | None = None) -> None:
+    """Payments per agent and the grid exchange per interval (a market with a grid connection).
+
+    Signs as in :mod:`solver.result`: a payment > 0 is received by the agent; the grid cost
+    π g − ρ y is paid by the community; the merchandising surplus is what the members'
+    payments leave after paying the grid.
+    """
+    grid = result.grid
+    if grid is None:
+        return
+    time_head = f" {'time':<25}" if times else ""
+    print()
+    print(
+        f"{'interval':>8}{time_head} {'import':>12} {'export':>12} {'import price':>13} {'export price':>13} "
+        f"{'grid cost':>12} {'surplus':>12}"
+    )
+    for t in range(result.horizon):
+        when = f" {times[t].isoformat(timespec='minutes'):<25}" if times else ""
+        print(
+            f"{t:>8}{when} {grid.import_energy[t]:>12.6f} {grid.export_energy[t]:>12.6f} "
+            f"{grid.import_price[t]:>13.6f} {grid.export_price[t]:>13.6f} {grid.cost[t]:>12.6f} "
+            f"{grid.merchandising_surplus[t]:>12.6f}"
+        )
+    members = sum(a.payment_total for a in result.agents)
+    print(
+        f"grid: import {float(grid.import_energy.sum()):.6g}, export {float(grid.export_energy.sum()):.6g}, "
+        f"cost {grid.total_cost:.6g} (paid by the community); members pay {-members:.6g}; "
+        f"merchandising surplus {grid.total_merchandising_surplus:.6g} ({grid.method})"
+    )
+    width = max(5, *(len(a.name) for a in result.agents))
+    print()
+    print(f"{'agent':<{width}} {'payment':>14}  (> 0 received, < 0 paid)")
+    for a in result.agents:
+        print(f"{a.name:<{width}} {a.payment_total:>14.6f}")
+
+
+def _write_settlement_csv(path: str, result: solver.ClearingResult, times: list[datetime] | None = None) -> None:
+    """The settlement rows: per interval one row per agent (e_i, λ_t, λ_t e_i), the grid's import
+    (e = g, π_t, π_t g) and export (e = −y, ρ_t, −ρ_t y) rows, and the community's merchandising
+    surplus.  Signs: e > 0 delivers to the community, a payment > 0 is received by the party, so
+    the payments of an interval sum to zero."""
+    grid = result.grid
+    assert grid is not None
+    with open(path, "w", encoding="utf-8", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["t", *(["start"] if times else []), "party", "kind", "e_kwh", "price_per_kwh", "payment"])
+        for t in range(result.horizon):
+            when = [times[t].isoformat()] if times else []
+            lam = float(result.prices[t])
+            for a in result.agents:
+                w.writerow([t, *when, a.name, "agent", repr(float(a.trades[t])), repr(lam), repr(float(a.payments[t]))])
+            g, y = float(grid.import_energy[t]), float(grid.export_energy[t])
+            pi, rho = float(grid.import_price[t]), float(grid.export_price[t])
+            w.writerow([t, *when, "grid", "import", repr(g), repr(pi), repr(pi * g)])
+            w.writerow([t, *when, "grid", "export", repr(0.0 - y), repr(rho), repr(0.0 - rho * y)])
+            surplus = float(grid.merchandising_surplus[t])
+            w.writerow([t, *when, "community", "merchandising_surplus", "", "", repr(surplus)])
+
+
 def _plot_format(path: str) -> str:
     ext = path.rsplit(".", 1)[-1].lower() if "." in path else ""
     if ext not in ("png", "svg"):
@@ -133,8 +192,12 @@ def cmd_clear(args: argparse.Namespace) -> int:
         print(json.dumps(result.to_dict(), allow_nan=False))
     else:
         _print_table(result, times)
+        _print_settlement(result, times)
     if args.csv:
-        _write_prices_csv(args.csv, result, times)
+        if result.grid is not None:
+            _write_settlement_csv(args.csv, result, times)
+        else:
+            _write_prices_csv(args.csv, result, times)
     if args.plot and fmt:
         import service.domain.charts as plots
 
@@ -181,6 +244,16 @@ def cmd_shape(args: argparse.Namespace) -> int:
     finally:
         progress.close()
     out = result.to_dict()
+    if not result.needed:
+        if args.corner_check:
+            out["corner_check"] = None
+        if args.json:
+            print(json.dumps(out, allow_nan=False))
+        else:
+            print(f"δ_max: not needed — {result.detail.get('reason', 'no cap is needed')}")
+        if args.plot:
+            sys.stderr.write("microclear: note: no shaping cap is needed, so there is no bisection to plot\n")
+        return EXIT_OK
     if args.plot and plot_fmt:
         if result.method != "bisection":
             raise solver.InvalidMarketError("--plot needs --method bisection", field="plot", rule="method")
@@ -252,7 +325,20 @@ def _simulation_inputs(path: str, market: solver.Market, length: int, seed: int)
         supply[a.name] = (np.tile(a.supply, days) * weather.day_factor)[:length]
         if a.offset is not None and a.offset.ndim == 2:
             offset[a.name] = np.tile(a.offset, (days, 1))[:length]
-    return {"supply": supply, "ambient": ambient, "offset": offset}
+    out: dict[str, Any] = {"supply": supply, "ambient": ambient, "offset": offset}
+    if market.grid is not None:  # the day's tariffs and limits, every day
+        g = market.grid
+
+        def tile(values: Any) -> Any:
+            return None if values is None else np.tile(values, days)[:length]
+
+        out["grid"] = solver.GridConnection(
+            import_price=tile(g.import_price),
+            export_price=tile(g.export_price),
+            import_limit=tile(g.import_limit),
+            export_limit=tile(g.export_limit),
+        )
+    return out
 
 
 def _as_list(value: Any) -> list[float]:
@@ -337,7 +423,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--q", type=positive_float, help="override every agent's Q_i = q·I")
     p.add_argument("--price-cap", type=positive_float, help="override λ†")
     p.add_argument("--plot", metavar="FILE", help="write the price plot to FILE (.png or .svg)")
-    p.add_argument("--csv", metavar="FILE", help="write the prices per interval to FILE as CSV")
+    p.add_argument(
+        "--csv",
+        metavar="FILE",
+        help="write the prices per interval to FILE as CSV; with a grid connection the settlement rows "
+        "(per interval each agent's e, price and payment, the grid's import and export, the merchandising surplus)",
+    )
     p.set_defaults(func=cmd_clear)
 
     p = sub.add_parser("shape", help="compute the shaping cap δ_max")
