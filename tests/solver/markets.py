@@ -41,3 +41,39 @@ def random_market(
             )
         )
     return solver.Market(agents=tuple(agents), horizon=N, price_threshold=price_threshold)
+
+
+#: the grid connections of :func:`random_grid`: which side, and its limits
+GRID_KINDS = (
+    "import",  # unlimited import, no export
+    "export",  # unlimited export, no import
+    "both",  # unlimited both ways
+    "import_limited",  # finite positive import limits, no export
+    "export_limited",  # finite positive export limits, no import
+    "both_limited",  # finite positive limits both ways
+    "mixed",  # per interval: 0, finite or unlimited, each way
+)
+
+
+def random_grid(seed: int, N: int, price_scale: float, kind: str) -> solver.GridConnection:
+    """A seeded grid connection over N intervals of the given kind (GRID_KINDS).
+
+    π_t ~ U(0.1, 1.5)·price_scale (so the import caps some prices and not others), ρ_t a
+    random fraction of π_t (negative at a few intervals), limits ~ U(0, 1.2) energy units.
+    """
+    rng = np.random.default_rng(10_000 + seed)
+    pi = rng.uniform(0.1, 1.5, N) * price_scale
+    rho = pi * rng.uniform(0.0, 0.9, N)
+    rho[rng.random(N) < 0.2] -= 0.05 * price_scale
+    zeros, unlimited = np.zeros(N), np.full(N, np.inf)
+    finite = rng.uniform(0.02, 1.2, size=(2, N))
+    G, E = {
+        "import": (unlimited, zeros),
+        "export": (zeros, unlimited),
+        "both": (unlimited, unlimited),
+        "import_limited": (finite[0], zeros),
+        "export_limited": (zeros, finite[1]),
+        "both_limited": (finite[0], finite[1]),
+        "mixed": tuple(np.choose(rng.integers(0, 3, N), [zeros, f, unlimited]) for f in finite),
+    }[kind]
+    return solver.GridConnection(import_price=pi, export_price=rho, import_limit=G, export_limit=E)
