@@ -311,7 +311,7 @@ class _Dual:
         gains = [_backward(D, lam) for D in self.data]
         J = sum(float(G.value.sum()) for G in gains)
         lin = float(lam @ (self.c0 - self.C))
-        scale = sum(float(np.abs(G.value).sum()) for G in gains) + float(lam @ (self.c0 + self.C))
+        scale = sum(float(np.abs(G.value).sum()) for G in gains) + float(lam @ (np.abs(self.c0) + np.abs(self.C)))
         return _Point(lam=lam, value=J + lin, scale=scale, gains=gains)
 
     def primal(self, pt: _Point) -> FloatArray:
