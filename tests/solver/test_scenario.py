@@ -156,3 +156,77 @@ def test_scenario_cli_clear_shows_the_local_time_of_a_timestamped_file(tmp_path:
         "2026-10-25T01:15+02:00",
     ]
     assert lines[7].startswith("max price 19.98")
+
+
+def with_connection(connection: Any, base: dict[str, Any] | None = None) -> dict[str, Any]:
+    """The timestamped paper file (6 quarter-hours from START) with a ``grid`` connection."""
+    data = timestamped() if base is None else copy.deepcopy(base)
+    data["grid"] = connection
+    return data
+
+
+def test_scenario_grid_connection_from_constants_lists_series_and_nulls() -> None:
+    data = with_connection(
+        {
+            "import_price": 0.3,
+            "export_price": [0.05, 0.05, 0.1, 0.1, 0.0, -0.02],
+            "import_limit": {"start": START, "values": [4.0, 4.0, 8.0, 8.0, 8.0, 8.0], "unit": "kW"},
+            "export_limit": [None, 1.0, None, 2.0, None, 0.0],
+        }
+    )
+    resolved = solver.resolve_series(data)["grid"]
+    assert resolved["import_price"] == [0.3] * 6
+    assert resolved["import_limit"] == [1.0, 1.0, 2.0, 2.0, 2.0, 2.0]  # kW over a quarter-hour
+    assert resolved["export_limit"] == [None, 1.0, None, 2.0, None, 0.0]
+    json.dumps(resolved, allow_nan=False)  # the array twin stays JSON (None, not inf)
+    grid = solver.market_from_dict(data).grid
+    assert grid is not None
+    np.testing.assert_array_equal(grid.import_price, np.full(6, 0.3))
+    np.testing.assert_array_equal(grid.export_capacity, [np.inf, 1.0, np.inf, 2.0, np.inf, 0.0])
+    assert grid.unlimited_export is False and grid.has_limits
+    # a price series in EUR/MWh is converted to currency per kWh; absent and null limits are unlimited
+    series = {"start": START, "values": [300.0] * 5 + [120.0], "unit": "EUR/MWh"}
+    grid = solver.market_from_dict(
+        with_connection({"import_price": series, "export_price": 0.0, "import_limit": None})
+    ).grid
+    assert grid is not None and grid.unlimited_import and grid.unlimited_export and not grid.has_limits
+    np.testing.assert_allclose(grid.import_price, [0.3] * 5 + [0.12], rtol=1e-15)
+    assert "grid" not in solver.resolve_series(timestamped())  # no grid, no key
+
+
+@pytest.mark.parametrize(
+    ("connection", "field", "rule"),
+    [
+        ({"import_price": 0.3}, "grid.export_price", "required"),
+        ({"import_price": 0.3, "export_price": 0.1, "tariff": 1}, "grid.tariff", "unknown_field"),
+        ({"import_price": [0.3] * 5, "export_price": 0.1}, "grid.import_price", "length"),
+        ({"import_price": "cheap", "export_price": 0.1}, "grid.import_price", "type"),
+        ({"import_price": [0.3] * 5 + [None], "export_price": 0.1}, "grid.import_price", "numeric"),
+        ({"import_price": 0.3, "export_price": 0.4}, "grid.export_price", "export_above_import"),
+        ({"import_price": 0.3, "export_price": 0.1, "import_limit": -1.0}, "grid.import_limit", "negative"),
+        ({"import_price": 0.3, "export_price": 0.1, "export_limit": True}, "grid.export_limit", "type"),
+        (
+            {"import_price": {"start": START, "values": [0.3] * 6, "unit": "kWh"}, "export_price": 0.1},
+            "grid.import_price.unit",
+            "unit",
+        ),
+        (
+            {"import_price": {"start": START, "values": [0.3] * 4}, "export_price": 0.1},
+            "grid.import_price.values",
+            "missing",
+        ),
+        ("cheap", "grid", "type"),
+    ],
+)
+def test_scenario_grid_connection_errors_name_the_field(connection: Any, field: str, rule: str) -> None:
+    with pytest.raises(solver.InvalidMarketError) as info:
+        solver.market_from_dict(with_connection(connection))
+    assert (info.value.field, info.value.rule) == (field, rule), str(info.value)
+    assert info.value.agent is None
+
+
+def test_scenario_grid_connection_needs_a_finite_horizon() -> None:
+    data = json.loads((EXAMPLES / "paper_infinite_s1.json").read_text(encoding="utf-8"))
+    with pytest.raises(solver.InvalidMarketError) as info:
+        solver.market_from_dict(with_connection({"import_price": 0.3, "export_price": 0.1}, data))
+    assert (info.value.field, info.value.rule) == ("grid", "finite_horizon")
