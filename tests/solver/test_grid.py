@@ -418,10 +418,9 @@ def test_grid_rolling_clears_each_window_with_its_slice() -> None:
 def test_grid_import_can_raise_another_interval_s_price() -> None:
     """Adding supply is not monotone over time: cheap import at t = 1 raises λ*_0 (docs/grid.md).
 
-    The agents pre-cool at t = 0 less when they may import at t = 1 … and the other way round:
-    with the dynamics coupling intervals, more input at t = 1 can make input at t = 0 more
-    valuable.  This is why the sufficiency of Theorems 2 and 3 with a grid is measured, not
-    derived from "more supply, lower prices".
+    The dynamics couple the intervals, so cheap input at t = 1 changes what input at t = 0 is
+    worth — here it makes it worth more.  This is why the sufficiency of Theorems 2 and 3 with
+    a grid is measured, not derived from "more supply, lower prices".
     """
     market = random_market(2022, n=4, N=10, shapes=((3, 2), (2, 1)))
     market = market.with_uniform_q(1e6 * solver.delta_max(market, method="theorem2").delta_max)
