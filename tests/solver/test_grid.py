@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 import solver
-from solver.engine import KKT_TOL, _Dual, grid_residual, solve_dual
+from solver.engine import KKT_TOL, _Dual, grid_residual, kkt_residual, solve_dual
 from solver.errors import NumericalError
 from solver.lq import LQProblem, build
 from solver.welfare import solve_welfare
@@ -483,3 +483,32 @@ def test_grid_example_scenario_clears_with_its_feeder_limits() -> None:
     assert r.grid.total_merchandising_surplus > 0.0  # the 15 kWh/h feeder binds at night and at noon
     assert_identities(market, r, 1e-9)
     assert r.equilibrium.best_response_gap < 1e-8
+
+
+def test_grid_kkt_residual_on_a_box_and_with_kinks() -> None:
+    """The projected-gradient residual: |·| inside, (·)⁺ at lo, (−·)⁺ at hi, 0 where lo = hi;
+    with finite limits the distance from the imbalances the grid can take at λ."""
+    lo = np.array([0.0, 0.0, 0.1, 0.2, 0.3])
+    hi = np.array([np.inf, 1.0, 1.0, 1.0, 0.3])
+    lam = np.array([0.5, 1.0, 0.1, 1.0, 0.3])
+    imbalance = np.array([-2e-3, -4e-3, -5.0, 7e-3, 9.0])
+    # inside: 2e-3; at hi with a surplus: 4e-3; at lo with a surplus: 0; at hi with a deficit: 0; lo = hi: 0
+    assert kkt_residual(lam, imbalance, lo, hi) == pytest.approx(4e-3)
+    assert kkt_residual(lam, np.array([0.0, 0.0, 6e-3, 0.0, 0.0]), lo, hi) == pytest.approx(6e-3)
+    market = random_market(1, n=2, N=3)
+    grid = solver.GridConnection(
+        [0.5, 0.5, 0.5], [0.1, 0.1, 0.1], import_limit=[2.0, 2.0, np.inf], export_limit=[1.0, 0.0, 0.0]
+    )
+    problem = build(market.with_grid(grid))
+    lam = np.array([0.5, 0.8, 0.5])
+    # t = 0 at the kink π with 0 ≤ Σh − C = 3 ≤ G = 2 violated by 1; t = 1 above π: Σh − C must be G = 2;
+    # t = 2 at the unlimited import's bound: any deficit is imported
+    r = grid_residual(lam, np.array([3.0, 2.5, 40.0]), problem)
+    np.testing.assert_allclose(r, [1.0, 0.5, 0.0])
+    # at λ = ρ with an export limit: −E ≤ Σh − C ≤ 0
+    r = grid_residual(np.array([0.1, 0.3, 0.3]), np.array([-1.5, 0.0, 0.0]), problem)
+    np.testing.assert_allclose(r, [0.5, 0.0, 0.0])
+    # without a grid it is the λ ≥ 0 residual
+    plain = build(market)
+    lam, imbalance = np.array([0.0, 1.0, 0.0]), np.array([-3.0, 1e-3, 2e-3])
+    assert float(np.max(grid_residual(lam, imbalance, plain))) == kkt_residual(lam, imbalance) == pytest.approx(2e-3)
