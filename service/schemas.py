@@ -8,7 +8,8 @@ definiteness are the solver's rules and are checked by building a ``solver.Agent
 
 from __future__ import annotations
 
-from datetime import datetime
+import unicodedata
+from datetime import UTC, datetime
 from typing import Annotated, Any, Literal
 from zoneinfo import ZoneInfo, ZoneInfoNotFoundError
 
@@ -23,7 +24,21 @@ PositiveFloat = Annotated[float, Field(strict=True, allow_inf_nan=False, gt=0)]
 StrictInt = Annotated[int, Field(strict=True)]
 Matrix = Annotated[list[list[FiniteFloat]], Field(min_length=1)]
 Vector = Annotated[list[FiniteFloat], Field(min_length=1)]
-Name = Annotated[str, Field(min_length=1, max_length=200, pattern=r"\S")]
+
+
+def _plain_name(value: str) -> str:
+    """A name shown to people: no control characters (NUL, newlines, escapes) and no invisible
+    formatting characters (bidirectional overrides and isolates, zero-width marks), which would
+    disguise one name as another or break a plot or a log line."""
+    for ch in value:
+        category = unicodedata.category(ch)
+        if category in ("Cc", "Cf"):
+            what = unicodedata.name(ch, category)
+            raise ValueError(f"must not contain control or formatting characters; found U+{ord(ch):04X} ({what})")
+    return value
+
+
+Name = Annotated[str, Field(min_length=1, max_length=200, pattern=r"\S"), AfterValidator(_plain_name)]
 
 RunStatus = JobStatus  # a clearing run has its job's statuses
 
@@ -68,7 +83,17 @@ Resolution = Annotated[
     AfterValidator(_resolution),
 ]
 Currency = Annotated[str, Field(description="ISO 4217 code, e.g. EUR, AUD, USD"), AfterValidator(_currency)]
-Timestamp = Annotated[AwareDatetime, BeforeValidator(_iso_text)]
+#: the range of times the service accepts: a market clears neither before 1970 nor after 2200
+EARLIEST, LATEST = datetime(1970, 1, 1, tzinfo=UTC), datetime(2200, 1, 1, tzinfo=UTC)
+
+
+def _in_range(value: datetime) -> datetime:
+    if not EARLIEST <= value < LATEST:
+        raise ValueError(f"must be from {EARLIEST.isoformat()} to before {LATEST.isoformat()}, got {value.isoformat()}")
+    return value
+
+
+Timestamp = Annotated[AwareDatetime, BeforeValidator(_iso_text), AfterValidator(_in_range)]
 MissingData = Literal["refuse", "hold_last"]
 MISSING_DATA = (
     "an interval of a window without data: refuse the clearing (422 naming it), or hold_last: the agent's "
@@ -789,6 +814,6 @@ class Health(BaseModel):
     """Liveness: the service is up and its database answers."""
 
     status: Literal["ok"]
-    database: str
+    database: str = Field(description="the database's kind (sqlite, postgresql), never its URL")
     revision: str | None
     worker: bool

@@ -25,6 +25,7 @@ from matplotlib.figure import Figure
 
 rcParams["svg.hashsalt"] = "microclear"
 rcParams["svg.fonttype"] = "none"
+rcParams["text.parse_math"] = False  # names and labels are plain text: "$\\frac{$" is a name, not TeX
 
 FORMATS = ("svg", "png")
 _MEDIA = {"svg": "image/svg+xml", "png": "image/png"}

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from datetime import UTC, datetime, timedelta
+from typing import Any
 
 from sqlalchemy.orm import Session
 
@@ -106,8 +107,11 @@ def submit_clear(
         require_admin(p)
         as_of = window.as_of.astimezone(UTC)
     require_queue_room(session, max_queued)
-    inputs = freeze_inputs(session, c, w, as_of=as_of)
-    inputs.require_solvable()
+    try:
+        inputs = freeze_inputs(session, c, w, as_of=as_of)
+        inputs.require_solvable()
+    except ProblemError as exc:
+        raise for_caller(exc, p) from None
     snapshot = Snapshot.build(inputs, shaping_cap(c), engine=engine)
     job = queue.enqueue(session, kind=JobKind.CLEAR, community_id=c.id, payload={})
     run = repo.add_run(
@@ -127,6 +131,26 @@ def submit_clear(
     job.payload = ClearPayload(clearing_run_id=run.id).model_dump(mode="json")
     repo.flush(session)
     return run.id, job.id
+
+
+def for_caller(problem: ProblemError, p: Principal) -> ProblemError:
+    """``problem`` as ``p`` may read it: an agent learns about its own agent only — the other
+    agents that lack data (or break a market rule) are counted, never named."""
+    extra = dict(problem.extra)
+    listed: list[dict[str, Any]] = extra.pop("agents", None) or []
+    named = extra.pop("agent", None)
+    if p.role == "admin" or (not listed and named is None):
+        return problem
+    own = [a for a in listed if a.get("id") == p.agent_id]
+    others = len(listed) - len(own)
+    if problem.slug == "missing-forecast":
+        parts = [f"your agent has no {a.get('quantity', 'data')} from {a.get('first_missing')}" for a in own]
+        if others:
+            parts.append(f"{others} other agent{'s' if others != 1 else ''} of the community lack data for this window")
+        detail = "; ".join(parts)
+    else:
+        detail = f"an agent of the community breaks a market rule ({problem.slug})"
+    return ProblemError(problem.status, problem.slug, f"{detail}; the admin sees the details", agents=own, **extra)
 
 
 def _run(session: Session, p: Principal, run_id: int) -> ClearingRun:

@@ -390,7 +390,7 @@ EXAMPLES: dict[str, Any] = {
         "jobs": [JOB],
     },
     #: revision: the head migration, filled in by document()
-    "Health": {"status": "ok", "database": "sqlite:///./microclear.sqlite3", "revision": None, "worker": True},
+    "Health": {"status": "ok", "database": "sqlite", "revision": None, "worker": True},
     "Problem": PROBLEM,
     "Snapshot": _dump(_SNAPSHOT),
     "JobInputs": _dump(_INPUTS),

@@ -17,7 +17,7 @@ async def healthz(runtime: RuntimeDep) -> Health:
     revision = await run_in_threadpool(current_revision, runtime.engine)
     return Health(
         status="ok",
-        database=runtime.engine.url.render_as_string(hide_password=True),
+        database=runtime.engine.dialect.name,  # the kind only: a URL names hosts, files and users
         revision=revision,
         worker=runtime.worker is not None,
     )

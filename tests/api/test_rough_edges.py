@@ -1,0 +1,81 @@
+"""Small hostile inputs and leaks (issue 14, "smaller"): each answers a clear 4xx or is rendered
+safely, through the in-process app with the real solver."""
+
+from __future__ import annotations
+
+import pytest
+
+from .support import AppClient, assert_problem, paper_agent, paper_community, paper_supply, register
+
+
+@pytest.mark.parametrize(("path", "allowed"), [("/healthz", "GET, HEAD"), ("/clear", "POST")])
+def test_a_405_names_the_methods_the_path_serves(client: AppClient, path: str, allowed: str) -> None:
+    r = client.request("DELETE", path)
+    assert_problem(r, 405, "method-not-allowed")
+    assert r.headers["allow"] == allowed
+
+
+def test_a_405_on_a_path_with_parameters_lists_every_method_of_it(client: AppClient) -> None:
+    c = paper_community(client, "allow")
+    r = client.request("POST", f"/communities/{c.id}")
+    assert_problem(r, 405, "method-not-allowed")
+    assert {"GET", "HEAD", "PATCH"} <= set(r.headers["allow"].split(", ")) and "POST" not in r.headers["allow"]
+
+
+def test_healthz_names_the_kind_of_database_never_its_url(client: AppClient, db_path: object) -> None:
+    body = client.get("/healthz", token=None).json()
+    assert body["database"] == "sqlite"
+    assert str(db_path) not in client.get("/healthz", token=None).text
+
+
+@pytest.mark.parametrize("bad", ["nul\u0000name", "bidi\u202eeman", "zero\u200bwidth", "line\nbreak", "bell\u0007"])
+def test_names_with_control_or_invisible_formatting_characters_are_refused(client: AppClient, bad: str) -> None:
+    r = client.post("/communities", json={"name": bad, "horizon": 6, "price_threshold": 20.0})
+    problem = assert_problem(r, 422, "validation")
+    assert problem["errors"][0]["loc"][-1] == "name" or "name" in str(problem["errors"][0]["loc"])
+    assert "control or formatting" in problem["detail"]
+    c = paper_community(client, "names")
+    r = client.post(f"/communities/{c.id}/agents", json={**paper_agent("b1"), "name": bad}, token=c.enrollment_key)
+    assert_problem(r, 422, "validation")
+    assert client.get("/communities").json()[-1]["name"] == "names"  # nothing else written
+
+
+@pytest.mark.parametrize("when", ["9999-12-31T00:00:00Z", "1900-01-01T00:00:00Z"])
+def test_times_out_of_range_are_refused_at_the_boundary(client: AppClient, when: str) -> None:
+    r = client.post("/communities", json={"name": "far", "horizon": 6, "price_threshold": 20.0, "start": when})
+    problem = assert_problem(r, 422, "validation")
+    assert "start" in str(problem["errors"][0]["loc"]) and "2200" in problem["detail"]
+
+
+def test_an_agent_named_like_tex_is_drawn_as_plain_text(client: AppClient) -> None:
+    c = paper_community(client, "tex")
+    name = "$\\frac{$"
+    register(client, c, {**paper_agent("b1"), "name": name}, forecast=paper_supply("b1"))
+    run = client.post("/clear", json={"community_id": c.id}).json()
+    assert run["status"] == "succeeded", run
+    r = client.get(f"/clearings/{run['id']}/schedule.svg")
+    assert r.status_code == 200, r.text
+    assert b"$\\frac{$" in r.content  # the label as written (text is kept as text in the SVG)
+
+
+def test_a_refused_clear_tells_an_agent_about_its_own_agent_only(client: AppClient) -> None:
+    c = paper_community(client, "private", forecasts=False)
+    b2 = c.agents["b2"]
+    r = client.put(
+        f"/communities/{c.id}/agents/{b2}/forecast", json={"supply_kwh": paper_supply("b2")}, token=c.tokens["b2"]
+    )
+    assert r.status_code == 200, r.text
+    admin = assert_problem(client.post("/clear", json={"community_id": c.id}), 422, "missing-forecast")
+    assert {a["name"] for a in admin["agents"]} == {"b1", "b3"}  # the admin sees who
+    # b2 has its data: it learns that two others lack theirs, not who they are
+    theirs = assert_problem(
+        client.post("/clear", json={"community_id": c.id}, token=c.tokens["b2"]), 422, "missing-forecast"
+    )
+    assert theirs["agents"] == [] and "2 other agents" in theirs["detail"]
+    # b1 lacks its own: it sees its own entry and one other, unnamed
+    mine = assert_problem(
+        client.post("/clear", json={"community_id": c.id}, token=c.tokens["b1"]), 422, "missing-forecast"
+    )
+    assert [a["id"] for a in mine["agents"]] == [c.agents["b1"]] and "1 other agent of" in mine["detail"]
+    for body in (theirs, mine):
+        assert "b3" not in str(body) and f"'id': {c.agents['b3']}" not in str(body["agents"])
