@@ -268,7 +268,14 @@ class JobInputs(_Frozen):
         """
         market = self.to_market()
         if method != ShapingMethod.BISECTION:
-            return solver.delta_max(market, method=str(method))
+            try:
+                return solver.delta_max(market, method=str(method))
+            except (OverflowError, FloatingPointError) as exc:  # the closed forms' Python floats
+                raise solver.InvalidMarketError(
+                    f"the {method} bound overflows double precision for these agents' matrices ({exc}); use bisection",
+                    field="method",
+                    rule="overflow",
+                ) from None
 
         def progress(k: int, K: int, b: float, d: float, L: float, lam: float) -> None:
             if should_stop is not None and should_stop():
@@ -322,7 +329,14 @@ class SolvedPreference(_Frozen):
             if q is not None:
                 q = cap.delta_max
             else:
-                Q = (np.asarray(Q, dtype=float) * (cap.delta_max / submitted)).tolist()
+                scaled = np.asarray(Q, dtype=float) * (cap.delta_max / submitted)
+                # rounding can leave ‖Q‖₂ an ulp or two above δ_max: step the scale down until it is not
+                factor = 1.0
+                for _ in range(64):
+                    if q_norm(None, (scaled * factor).tolist()) <= cap.delta_max:
+                        break
+                    factor *= 1.0 - 2.0**-52
+                Q = (scaled * factor).tolist()
         return cls(
             agent_id=agent.id,
             name=agent.name,

@@ -79,3 +79,17 @@ def test_a_refused_clear_tells_an_agent_about_its_own_agent_only(client: AppClie
     assert [a["id"] for a in mine["agents"]] == [c.agents["b1"]] and "1 other agent of" in mine["detail"]
     for body in (theirs, mine):
         assert "b3" not in str(body) and f"'id': {c.agents['b3']}" not in str(body["agents"])
+
+
+@pytest.mark.parametrize("method", ["theorem2", "theorem3"])
+def test_a_closed_form_bound_that_overflows_is_a_problem_not_a_500(client: AppClient, method: str) -> None:
+    import numpy as np
+
+    c = paper_community(client, f"huge-{method}")
+    agent = {**paper_agent("b1"), "name": "huge"}
+    agent["A"] = (np.asarray(agent["A"]) * 1e150).tolist()
+    register(client, c, agent, forecast=paper_supply("b1"))
+    r = client.post(f"/admin/communities/{c.id}/delta-max", json={"method": method})
+    assert 400 <= r.status_code < 500, r.text
+    assert r.headers["content-type"].startswith("application/problem+json")
+    assert "overflow" in r.text

@@ -117,3 +117,32 @@ def test_outcomes_round_trip_the_solver_results() -> None:
     s = bridge.ShapingOutcome.from_result(shaped, options)
     assert s.delta_max == shaped.delta_max and s.steps == shaped.iterations and s.options == options
     assert bridge.ShapingOutcome.model_validate(json.loads(s.canonical_json())) == s
+
+
+def test_a_capped_matrix_preference_is_solved_at_most_at_the_cap_never_an_ulp_above() -> None:
+    rng = np.random.default_rng(7)
+    above = 0
+    for _ in range(300):
+        M = rng.normal(size=(3, 3))
+        Q = (M @ M.T + 0.1 * np.eye(3)).tolist()
+        norm = float(np.linalg.norm(np.asarray(Q), 2))
+        delta = float(rng.uniform(0.01, 0.9)) * norm
+        agent = bridge.AgentInput(
+            id=1,
+            name="a",
+            A=[[0.5] * 3] * 3,
+            B=[[1.0]] * 3,
+            H=[[1.0]],
+            R=[[1.0]],
+            x0=[0.0] * 3,
+            q=None,
+            Q=Q,
+            forecast=None,
+        )
+        cap = bridge.ShapingCap(delta_max=delta, method=ShapingMethod.BISECTION, fingerprint="f")
+        solved = bridge.SolvedPreference.of(agent, cap)
+        naive = float(np.linalg.norm(np.asarray(Q) * (delta / norm), 2))
+        above += naive > delta
+        assert solved.capped_by_shaping and solved.q_norm_solved <= delta
+        assert solved.q_norm_solved == pytest.approx(delta, rel=1e-12)
+    assert above > 0  # the plain rescaling does land above the cap for some of these
