@@ -55,8 +55,17 @@ class TokenBuckets:
         return wait
 
 
+def bearer_credentials(value: bytes) -> bytes | None:
+    """The token of an ``Authorization: Bearer <token>`` header, however it is spelled (the
+    scheme is case-insensitive, RFC 9110 §11.1; spaces around the token are not part of it)."""
+    scheme, _, rest = value.strip().partition(b" ")
+    token = rest.strip()
+    return token if scheme.lower() == b"bearer" and token else None
+
+
 def caller_key(scope: MutableMapping[str, Any]) -> str:
-    """SHA-256 of the bearer token (the caller), or of the client address without one.
+    """SHA-256 of the caller's bearer token (one key for every spelling of the header), of any
+    other Authorization value, or of the client address without one.
 
     The caller's rate-limit bucket and the scope of its idempotency keys (never the token itself).
     """
@@ -66,7 +75,8 @@ def caller_key(scope: MutableMapping[str, Any]) -> str:
             auth = value
             break
     if auth:
-        return hashlib.sha256(auth).hexdigest()
+        token = bearer_credentials(auth)
+        return hashlib.sha256(b"bearer:" + token if token is not None else b"other:" + auth.strip()).hexdigest()
     client = scope.get("client") or ("?", 0)
     return hashlib.sha256(f"anonymous:{client[0]}".encode()).hexdigest()
 
@@ -93,4 +103,4 @@ async def rate_limit(request: Request) -> None:
 #: the declaration a rate-limited route carries: ``@router.post(..., dependencies=[RATE_LIMITED])``
 RATE_LIMITED = Depends(rate_limit)
 
-__all__ = ["RATE_LIMITED", "TokenBuckets", "caller_key", "rate_limit"]
+__all__ = ["RATE_LIMITED", "TokenBuckets", "bearer_credentials", "caller_key", "rate_limit"]

@@ -377,3 +377,25 @@ def test_metrics_are_prometheus_text(client: AppClient) -> None:
         assert name in text, name
     assert 'route="/clear"' in text
     assert 'microclear_jobs{status="succeeded"} 1.0' in text
+
+
+SPELLINGS = ("Bearer {}", "bearer {}", "BEARER   {}", "Bearer {}  ", "  bEaReR\t{}".replace("\t", " "))
+
+
+def test_guard_every_spelling_of_one_token_shares_its_bucket_and_its_idempotency_keys(db_path: Path) -> None:
+    with running_app(db_path, rate_limit_per_second=0.01, rate_limit_burst=3, embedded_worker=False) as client:
+        c = create_community(client, "spellings", horizon=2)
+        register(client, c, TINY_AGENT, forecast=[1.0, 1.0])
+        token = c.tokens["t1"]
+
+        def clear(spelling: str, **headers: str) -> httpx.Response:
+            auth = {"Authorization": spelling.format(token), **headers}
+            return client.post("/clear", json={"community_id": c.id, "wait": False}, token=None, headers=auth)
+
+        statuses = [clear(s).status_code for s in SPELLINGS]
+        assert statuses[:3] == [202, 202, 202] and statuses[3:] == [429, 429], statuses
+    with running_app(db_path, embedded_worker=False) as client:
+        replies = [clear(s, **{"Idempotency-Key": "one-clear"}) for s in SPELLINGS[:3]]
+        assert [r.status_code for r in replies] == [202, 202, 202]
+        assert len({r.json()["id"] for r in replies}) == 1  # one run, replayed for the other spellings
+        assert [r.headers.get("idempotent-replayed") for r in replies[1:]] == ["true", "true"]
