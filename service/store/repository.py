@@ -323,6 +323,16 @@ def latest_shaping_result(session: Session, community_id: int) -> ShapingRecord 
     ).first()
 
 
+def set_agent_token_hash(session: Session, agent_id: int, token_hash: str) -> bool:
+    """Replace an agent's token (its hash): the previous token stops working.  False if it is gone."""
+    agent = session.get(Agent, agent_id)
+    if agent is None:
+        return False
+    agent.token_hash = token_hash
+    session.flush()
+    return True
+
+
 def shaping_record_for(session: Session, community_id: int, fingerprint: str) -> ShapingRecord | None:
     """The latest applied δ_max of the community computed from inputs with this fingerprint."""
     return session.scalars(

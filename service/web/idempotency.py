@@ -20,6 +20,10 @@ never finished (its process died) is taken over after ``idempotency_lock_seconds
 expire after ``idempotency_ttl_seconds``.  The queries are in
 :mod:`service.store.repository` (section "idempotency keys").
 
+No usable secret is stored: a registration's answer is stored with its ``token`` set to null,
+and a repeat gets a fresh token for the agent, which revokes the first (whoever repeats the
+request with the same key and token holds the agent anyway; the database never holds a token).
+
 The routes: ``POST /clear``, agent registration and ``PUT …/forecast``;
 ``tests/api/test_policies.py`` fails when one of them loses the route class.
 """
@@ -39,6 +43,7 @@ from fastapi.routing import APIRoute
 from sqlalchemy.exc import IntegrityError, SQLAlchemyError
 
 import service.store.repository as repo
+from service.domain.auth import hash_token, new_token
 from service.problems import ProblemError
 from service.web.ratelimit import caller_key
 from service.web.runtime import Runtime
@@ -104,8 +109,11 @@ async def _answer_once(request: Request, key: str, handler: Handler) -> Response
             retry_after=1,
         )
     if outcome == "replay" and stored is not None:
-        headers = {**stored.headers, "Idempotent-Replayed": "true"}
-        return Response(stored.body, status_code=stored.status, headers=headers)
+        headers = {k: v for k, v in stored.headers.items() if k != REISSUE}
+        body = stored.body
+        if REISSUE in stored.headers:  # the first answer carried a token: never stored, so issue a new one
+            body = await _reissued(runtime, stored)
+        return Response(body, status_code=stored.status, headers={**headers, "Idempotent-Replayed": "true"})
 
     try:
         response = await handler(request)
@@ -156,8 +164,37 @@ async def _handled(request: Request, exc: BaseException) -> Response | None:
     return None
 
 
+#: a stored header (never sent) marking an answer whose agent token was taken out before storing
+REISSUE = "x-microclear-reissue-token"
+
+
+def _without_token(body: bytes) -> bytes | None:
+    """The JSON answer with its secret ``token`` set to null, or None when it carries none."""
+    try:
+        data = json.loads(body)
+    except ValueError:
+        return None
+    if not isinstance(data, dict) or not isinstance(data.get("token"), str) or not isinstance(data.get("id"), int):
+        return None
+    return json.dumps({**data, "token": None}, ensure_ascii=False, separators=(",", ":")).encode()
+
+
+async def _reissued(runtime: Runtime, stored: repo.StoredResponse) -> bytes:
+    """The stored registration answer with a fresh token for its agent; the first token is
+    revoked (no usable secret is ever stored, so a repeat cannot get the first one back)."""
+    data = json.loads(stored.body)
+    token = new_token()
+    found = await runtime.run(lambda s: repo.set_agent_token_hash(s, int(data["id"]), hash_token(token)))
+    if not found:
+        raise ProblemError(
+            409, "conflict", f"the agent this request registered (id {data['id']}) was deleted since", field="token"
+        )
+    return json.dumps({**data, "token": token}, ensure_ascii=False, separators=(",", ":")).encode()
+
+
 async def _record(runtime: Runtime, who: str, key: str, response: Response) -> None:
-    """Store the answer for repeats; forget the key after a 5xx or a 429 (worth retrying)."""
+    """Store the answer for repeats; forget the key after a 5xx or a 429 (worth retrying).  An
+    answer that carries an agent token is stored without it (see :func:`_reissued`)."""
     status = response.status_code
     body = getattr(response, "body", None)
     try:
@@ -165,6 +202,9 @@ async def _record(runtime: Runtime, who: str, key: str, response: Response) -> N
             await runtime.run(lambda s: repo.release_idempotency_key(s, scope=who, key=key))
             return
         headers = {k: v for k, v in response.headers.items() if k in KEPT_HEADERS}
+        redacted = _without_token(body)
+        if redacted is not None:
+            body, headers = redacted, {**headers, REISSUE: "agent"}
         stored = repo.StoredResponse(status, headers, body)
         await runtime.run(lambda s: repo.complete_idempotency_key(s, scope=who, key=key, response=stored))
     except SQLAlchemyError:

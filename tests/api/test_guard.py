@@ -15,6 +15,7 @@ from sqlalchemy import event
 from service.store import db, queue
 
 from .support import (
+    ADMIN_TOKEN,
     AppClient,
     assert_problem,
     create_community,
@@ -125,8 +126,14 @@ def test_idempotency_same_key_same_body_replays_other_body_422(db_path: Path) ->
         first = client.post(f"/communities/{c.id}/agents", json=TINY_AGENT, token=c.enrollment_key, headers=key)
         assert first.status_code == 201
         again = client.post(f"/communities/{c.id}/agents", json=TINY_AGENT, token=c.enrollment_key, headers=key)
-        assert again.status_code == 201 and again.json() == first.json()
-        assert again.headers["idempotent-replayed"] == "true"
+        assert again.status_code == 201 and again.headers["idempotent-replayed"] == "true"
+        # the same agent; its token is issued afresh (no token is stored), and the first one revoked
+        assert {**again.json(), "token": None} == {**first.json(), "token": None}
+        assert again.json()["token"] != first.json()["token"]
+        assert (
+            client.get(f"/communities/{c.id}/agents/{first.json()['id']}", token=first.json()["token"]).status_code
+            == 403
+        )
         assert row_counts(db_path)["agent"] == 1
         other = client.post(
             f"/communities/{c.id}/agents", json={**TINY_AGENT, "q": 0.02}, token=c.enrollment_key, headers=key
@@ -135,7 +142,7 @@ def test_idempotency_same_key_same_body_replays_other_body_422(db_path: Path) ->
         # the same key by another caller is another key
         admin = client.post(f"/communities/{c.id}/agents", json={**TINY_AGENT, "name": "t2"}, headers=key)
         assert admin.status_code == 201
-        aid, tok = first.json()["id"], first.json()["token"]
+        aid, tok = again.json()["id"], again.json()["token"]
         put = {"supply_kwh": [1.0, 2.0]}
         f1 = client.put(f"/communities/{c.id}/agents/{aid}/forecast", json=put, token=tok, headers=key)
         f2 = client.put(f"/communities/{c.id}/agents/{aid}/forecast", json=put, token=tok, headers=key)
@@ -399,3 +406,22 @@ def test_guard_every_spelling_of_one_token_shares_its_bucket_and_its_idempotency
         assert [r.status_code for r in replies] == [202, 202, 202]
         assert len({r.json()["id"] for r in replies}) == 1  # one run, replayed for the other spellings
         assert [r.headers.get("idempotent-replayed") for r in replies[1:]] == ["true", "true"]
+
+
+def test_idempotency_no_usable_token_is_ever_stored(db_path: Path) -> None:
+    """A registration with an Idempotency-Key stores its answer for repeats — without the token."""
+    with running_app(db_path, embedded_worker=False) as client:
+        c = create_community(client, "sealed", horizon=2)
+        key = {"Idempotency-Key": "register-once"}
+        tokens = []
+        for _ in range(3):
+            r = client.post(f"/communities/{c.id}/agents", json=TINY_AGENT, token=c.enrollment_key, headers=key)
+            assert r.status_code == 201, r.text
+            tokens.append(r.json()["token"])
+        assert len(set(tokens)) == 3 and row_counts(db_path)["agent"] == 1
+        aid = r.json()["id"]
+        statuses = [client.get(f"/communities/{c.id}/agents/{aid}", token=t).status_code for t in tokens]
+        assert statuses == [403, 403, 200]  # only the newest works
+    data = b"".join(p.read_bytes() for p in db_path.parent.glob(db_path.name + "*"))
+    for secret in (*tokens, c.enrollment_key, ADMIN_TOKEN):
+        assert secret.encode() not in data
