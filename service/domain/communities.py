@@ -293,6 +293,7 @@ def register_agent(
     require_enroller(p, community_id)
     c = community_or_404(session, community_id)
     if limits is not None:
+        repo.serialize(session, f"agents:{community_id}")  # the count and the insert it allows, atomically
         n = repo.count_agents(session, community_id)
         if n >= limits.max_agents_per_community:
             raise limit_exceeded(

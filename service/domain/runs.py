@@ -44,6 +44,7 @@ def require_queue_room(session: Session, max_queued: int | None) -> None:
     """503 ``overloaded`` (with Retry-After) when ``max_queued`` jobs are already waiting."""
     if max_queued is None:
         return
+    repo.serialize(session, "queue")  # the count and the enqueue it allows, atomically
     queued = queue.count_queued(session)
     if queued >= max_queued:
         raise ProblemError(

@@ -10,7 +10,7 @@ from dataclasses import dataclass
 from datetime import datetime, timedelta
 from typing import Any, Literal
 
-from sqlalchemy import delete, func, select
+from sqlalchemy import delete, func, select, text
 from sqlalchemy.orm import Session
 
 from service.enums import JobStatus
@@ -321,6 +321,14 @@ def latest_shaping_result(session: Session, community_id: int) -> ShapingRecord 
         .order_by(ShapingRecord.id.desc())
         .limit(1)
     ).first()
+
+
+def serialize(session: Session, name: str) -> None:
+    """Hold the lock ``name`` until this unit of work ends, so a count and the insert it allows
+    are atomic among concurrent requests: a transaction-scoped advisory lock on PostgreSQL (its
+    transactions run concurrently); nothing on SQLite, which runs one write transaction at a time."""
+    if session.get_bind().dialect.name == "postgresql":
+        session.execute(text("SELECT pg_advisory_xact_lock(hashtext(:name))"), {"name": name})
 
 
 def set_agent_token_hash(session: Session, agent_id: int, token_hash: str) -> bool:

@@ -1,0 +1,68 @@
+"""Limits under concurrency (issue 14, finding 13): counts hold when many requests race, on
+SQLite and on PostgreSQL (whose transactions run concurrently), against a real server."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import httpx
+import pytest
+
+from .server import PAPER_AGENTS, Server, running_server
+
+ADMIN = "concurrency-admin-token"
+pytestmark = pytest.mark.parametrize("database", ["sqlite", "postgresql"], indirect=True)
+
+
+@pytest.fixture
+def server(database: Path | str, tmp_path: Path) -> Iterator[Server]:
+    limits = {"MICROCLEAR_MAX_AGENTS_PER_COMMUNITY": "5", "MICROCLEAR_MAX_QUEUED_JOBS": "3"}
+    with running_server(database, admin_token=ADMIN, cwd=tmp_path, MICROCLEAR_EMBEDDED_WORKER="false", **limits) as s:
+        yield s
+
+
+def _race(n: int, call: object) -> list[httpx.Response]:
+    with ThreadPoolExecutor(max_workers=n) as pool:
+        return list(pool.map(call, range(n)))  # type: ignore[arg-type]
+
+
+def test_twenty_parallel_registrations_store_at_most_the_limit(server: Server) -> None:
+    with server.client(ADMIN) as c:
+        r = c.post("/communities", json={"name": "race", "horizon": 6, "price_threshold": 20.0})
+        cid, key = r.json()["id"], r.json()["enrollment_key"]
+    body = {k: PAPER_AGENTS[0][k] for k in ("A", "B", "H", "R", "x0", "q")}
+
+    def register(i: int) -> httpx.Response:
+        with httpx.Client(base_url=server.base_url, headers={"Authorization": f"Bearer {key}"}, timeout=60) as c:
+            return c.post(f"/communities/{cid}/agents", json={**body, "name": f"b{i}"})
+
+    replies = _race(20, register)
+    codes = sorted(r.status_code for r in replies)
+    assert codes.count(201) == 5, codes
+    assert all(r.json()["limit"] == "max_agents_per_community" for r in replies if r.status_code != 201)
+    with server.client(ADMIN) as c:
+        assert len(c.get(f"/communities/{cid}/agents").json()) == 5
+
+
+def test_twenty_parallel_clears_queue_at_most_the_limit(server: Server) -> None:
+    with server.client(ADMIN) as c:
+        r = c.post("/communities", json={"name": "queue", "horizon": 6, "price_threshold": 20.0})
+        cid, key = r.json()["id"], r.json()["enrollment_key"]
+        a = PAPER_AGENTS[0]
+        r = c.post(
+            f"/communities/{cid}/agents",
+            json={"name": "b1", **{k: a[k] for k in ("A", "B", "H", "R", "x0", "q")}},
+            headers={"Authorization": f"Bearer {key}"},
+        )
+        c.put(f"/communities/{cid}/agents/{r.json()['id']}/forecast", json={"supply_kwh": a["supply"]})
+
+    def clear(i: int) -> httpx.Response:
+        with httpx.Client(base_url=server.base_url, headers={"Authorization": f"Bearer {ADMIN}"}, timeout=60) as c:
+            return c.post("/clear", json={"community_id": cid, "wait": False})
+
+    replies = _race(20, clear)
+    codes = sorted(r.status_code for r in replies)
+    assert codes.count(202) == 3, codes  # no worker runs: the queue only fills
+    assert all(r.json()["type"].endswith("/overloaded") for r in replies if r.status_code != 202)
