@@ -91,9 +91,13 @@ def submit_clear(
     max_queued: int | None = None,
     max_intervals: int | None = None,
     engine: str | None = None,
+    idempotency: tuple[str, str] | None = None,
 ) -> tuple[int, int]:
     """Queue a clearing of a window of the community (default: its default window) with the data
-    recorded now (or, admin, ``as_of``) under its current cap; (run id, job id)."""
+    recorded now (or, admin, ``as_of``) under its current cap; (run id, job id).
+
+    ``idempotency``: the request's (scope, Idempotency-Key), bound to the run in this unit of
+    work, so a retry after this request's process died answers with this run."""
     require_member(p, community_id)
     c = community_or_404(session, community_id)
     w = (
@@ -131,6 +135,8 @@ def submit_clear(
     )
     job.payload = ClearPayload(clearing_run_id=run.id).model_dump(mode="json")
     repo.flush(session)
+    if idempotency is not None:
+        repo.bind_idempotency_key(session, scope=idempotency[0], key=idempotency[1], run_id=run.id)
     return run.id, job.id
 
 

@@ -402,7 +402,7 @@ def finish_run(
 # The rows behind ``Idempotency-Key`` (service/web/idempotency.py): claimed before the
 # route runs, then completed with its response or released, each in its own unit of work.
 
-IdempotencyOutcome = Literal["new", "replay", "mismatch", "in_flight"]
+IdempotencyOutcome = Literal["new", "replay", "mismatch", "in_flight", "bound"]
 
 
 @dataclass(frozen=True)
@@ -417,6 +417,19 @@ class StoredResponse:
 def _idempotency_key(session: Session, scope: str, key: str, *, for_update: bool = False) -> IdempotencyKey | None:
     query = select(IdempotencyKey).where(IdempotencyKey.scope == scope, IdempotencyKey.key == key)
     return session.scalars(query.with_for_update() if for_update else query).first()
+
+
+#: on an in-flight key: the run its request queued (set in the unit of work that queued it)
+RUN_HEADER = "x-microclear-run"
+
+
+def bind_idempotency_key(session: Session, *, scope: str, key: str, run_id: int) -> None:
+    """Bind an in-flight key to the run its request just queued (same unit of work), so a retry
+    after that request's process died answers with the run instead of queueing another."""
+    row = _idempotency_key(session, scope, key, for_update=True)
+    if row is not None and row.state == "in_flight":
+        row.response_headers = {RUN_HEADER: str(run_id)}
+        session.flush()
 
 
 def claim_idempotency_key(
@@ -459,6 +472,9 @@ def claim_idempotency_key(
     if row.state == "done" and row.response_status is not None:
         body = (row.response_body or "").encode()
         return "replay", StoredResponse(row.response_status, dict(row.response_headers or {}), body)
+    if row.state == "in_flight" and RUN_HEADER in (row.response_headers or {}):
+        # the first request queued its run and then died: its answer is that run's, not a new one
+        return "bound", StoredResponse(0, dict(row.response_headers or {}), b"")
     if row.locked_until < now:  # the first request's process died: take the key over
         row.locked_until = now + timedelta(seconds=lock_seconds)
         session.flush()

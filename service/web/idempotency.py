@@ -10,7 +10,10 @@ and the canonical JSON of the body).  :class:`IdempotentRoute` wraps the route's
   (its dependencies too: the rate limit, the bearer token), its response is stored (``done``);
 * same key, same request, done → the stored response (the route does not run);
 * same key, another request → 422 ``idempotency-key-reused``;
-* same key while the first request still runs → 409 ``idempotency-in-flight`` + Retry-After.
+* same key while the first request still runs → 409 ``idempotency-in-flight`` + Retry-After;
+  except a clearing: its request binds the key to the run it queued (in the same unit of work),
+  so a repeat — even after the first request's process died — answers with that run (200 once
+  it finished, 202 + Location while pending), never queues a second one.
 
 Because the key row is inserted under a unique constraint (``scope, key``), concurrent
 requests in any number of API processes agree on one owner: 50 identical requests make
@@ -41,11 +44,15 @@ from typing import Any
 from fastapi import Request, Response
 from fastapi.routing import APIRoute
 from sqlalchemy.exc import IntegrityError, SQLAlchemyError
+from sqlalchemy.orm import Session
 
+import service.domain.runs as runs
 import service.store.repository as repo
-from service.domain.auth import hash_token, new_token
+from service.domain.auth import authenticate, hash_token, new_token
+from service.enums import JobStatus
 from service.problems import ProblemError
-from service.web.ratelimit import caller_key
+from service.schemas import RunRead
+from service.web.ratelimit import bearer_credentials, caller_key
 from service.web.runtime import Runtime
 
 log = logging.getLogger("microclear.http")
@@ -108,6 +115,8 @@ async def _answer_once(request: Request, key: str, handler: Handler) -> Response
             f"a request with Idempotency-Key {key!r} is still being processed; retry shortly",
             retry_after=1,
         )
+    if outcome == "bound" and stored is not None:
+        return await _run_answer(request, runtime, int(stored.headers[repo.RUN_HEADER]))
     if outcome == "replay" and stored is not None:
         headers = {k: v for k, v in stored.headers.items() if k != REISSUE}
         body = stored.body
@@ -125,6 +134,33 @@ async def _answer_once(request: Request, key: str, handler: Handler) -> Response
         response = handled
     await _record(runtime, who, key, response)
     return response
+
+
+def request_key(request: Request) -> tuple[str, str] | None:
+    """(scope, key) of the request's Idempotency-Key, if it has a valid one (for a route that
+    binds its key to what it created, :func:`service.store.repository.bind_idempotency_key`)."""
+    key = request.headers.get("idempotency-key")
+    if key is None or not KEY_PATTERN.match(key):
+        return None
+    return caller_key(request.scope), key
+
+
+async def _run_answer(request: Request, runtime: Runtime, run_id: int) -> Response:
+    """The answer for a key bound to a clearing run: the run as its caller may see it — 200 once
+    it finished (or its problem if it failed), 202 with its Location while it is pending."""
+    token = bearer_credentials(request.headers.get("authorization", "").encode("latin-1"))
+    secret = None if token is None else token.decode("latin-1")
+
+    def read(session: Session) -> RunRead:
+        return runs.read_run(session, authenticate(session, secret, runtime.admin_token), run_id)
+
+    run = await runtime.run_read(read)
+    location = f"/clearings/{run_id}"
+    if run.status == JobStatus.FAILED and run.failure:
+        raise ProblemError.from_dict(run.failure, detail="the clearing failed", run_id=run_id, location=location)
+    status = 200 if run.status == JobStatus.SUCCEEDED else 202
+    headers = {"Location": location, "Idempotent-Replayed": "true"}
+    return Response(run.model_dump_json(), status_code=status, headers=headers, media_type="application/json")
 
 
 async def _claim(
@@ -211,4 +247,4 @@ async def _record(runtime: Runtime, who: str, key: str, response: Response) -> N
         log.warning("Idempotency-Key: the response could not be stored; the key expires after its lock")
 
 
-__all__ = ["KEY_PATTERN", "IdempotentRoute", "request_hash"]
+__all__ = ["KEY_PATTERN", "IdempotentRoute", "request_hash", "request_key"]

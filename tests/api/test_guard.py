@@ -203,7 +203,7 @@ def test_idempotency_50_parallel_identical_clears_make_one_job(db_path: Path) ->
         assert _jobs(db_path) == before + 1
 
 
-def test_idempotency_in_flight_is_409(db_path: Path) -> None:
+def test_idempotency_a_repeat_while_the_first_clear_waits_gets_its_run(db_path: Path) -> None:
     with running_app(db_path, embedded_worker=False, wait_timeout_seconds=1.5) as client:
         c = create_community(client, "inflight", horizon=2)
         register(client, c, TINY_AGENT, forecast=[1.0, 1.0])
@@ -217,8 +217,10 @@ def test_idempotency_in_flight_is_409(db_path: Path) -> None:
 
         first, second = client.portal.call(both)
         assert first.status_code == 202
-        assert_problem(second, 409, "idempotency-in-flight")
-        assert second.headers["retry-after"] == "1"
+        # the first request bound its key to the run it queued: the repeat gets that run (pending)
+        assert second.status_code == 202 and second.headers["idempotent-replayed"] == "true"
+        assert second.json()["id"] == first.json()["id"] and second.headers["location"] == first.headers["location"]
+        assert row_counts(db_path)["clearing_run"] == 1
 
 
 # --- configured limits -------------------------------------------------------------------

@@ -12,6 +12,7 @@ import re
 import sqlite3
 import time
 from collections.abc import Callable, Iterator
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import httpx
@@ -243,3 +244,54 @@ def test_logs_are_json_with_request_ids_and_never_contain_a_token(tmp_path: Path
     assert "trace-me-42" in out and '"request_id"' in out and '"status": 201' in out
     for secret in secrets:
         assert secret not in out
+
+
+@pytest.mark.parametrize("database", ["sqlite", "postgresql"], indirect=True)
+def test_faults_a_clear_whose_server_died_mid_wait_is_answered_by_its_run_on_retry(
+    database: Path | str, tmp_path: Path, migrated: Callable[[Path | str], db.SessionFactory]
+) -> None:
+    """Idempotency after a crash (issue 14, finding 12): the key is bound to the run its request
+    queued, so a retry gets that run's answer — not 409 for minutes, then a second run."""
+    factory = migrated(database)
+    cid = _tiny_community(factory)
+    key = {"Idempotency-Key": "clear-across-a-crash"}
+    body = {"community_id": cid}  # wait=true: the request holds its key while the run is pending
+    # no worker: the run stays queued while the request waits; the server is killed meanwhile
+    first = Server(database, admin_token=ADMIN, cwd=tmp_path, MICROCLEAR_EMBEDDED_WORKER="false", **WORKER_ENV)
+    first.wait_ready()
+
+    def waiting_clear() -> BaseException | None:
+        try:
+            with first.client(ADMIN) as c:
+                c.post("/clear", json=body, headers=key, timeout=120)
+        except httpx.TransportError as exc:  # the server died under the request
+            return exc
+        return None
+
+    with ThreadPoolExecutor(max_workers=1) as pool:
+        pending = pool.submit(waiting_clear)
+        for _ in range(400):  # until the request has queued its run (and waits for it)
+            with db.unit_of_work(factory) as s:
+                if s.scalar(select(func.count()).select_from(ClearingRun)) == 1:
+                    break
+            time.sleep(0.05)
+        first.kill()
+        assert isinstance(pending.result(timeout=60), httpx.TransportError)
+    second = Server(database, admin_token=ADMIN, cwd=tmp_path, **WORKER_ENV)
+    second.wait_ready()
+    try:
+        with second.client(ADMIN) as c:
+            r = c.post("/clear", json=body, headers=key)
+            assert r.status_code in (200, 202), r.text
+            assert r.headers["idempotent-replayed"] == "true"
+            run_id = r.json()["id"]
+            for _ in range(600):
+                if r.status_code == 200:
+                    break
+                time.sleep(0.05)
+                r = c.post("/clear", json=body, headers=key)
+            assert r.status_code == 200 and r.json()["status"] == "succeeded" and r.json()["id"] == run_id
+        with db.unit_of_work(factory) as s:
+            assert s.scalar(select(func.count()).select_from(ClearingRun)) == 1  # never a second run
+    finally:
+        second.stop()

@@ -6,7 +6,7 @@ routes are :class:`~service.web.idempotency.IdempotentRoute`.
 
 from __future__ import annotations
 
-from fastapi import APIRouter, Response
+from fastapi import APIRouter, Request, Response
 from sqlalchemy.orm import Session
 from starlette.concurrency import run_in_threadpool
 
@@ -18,7 +18,7 @@ from service.problems import ProblemError
 from service.schemas import ClearRequest, ReplayRead, RunRead
 from service.web.deps import CallerDep
 from service.web.errors import PROBLEM
-from service.web.idempotency import IdempotentRoute
+from service.web.idempotency import IdempotentRoute, request_key
 from service.web.ratelimit import RATE_LIMITED
 
 router = APIRouter(tags=["clearing"])
@@ -37,7 +37,7 @@ idempotent = APIRouter(route_class=IdempotentRoute)
         503: PROBLEM,
     },
 )
-async def clear(body: ClearRequest, caller: CallerDep, response: Response) -> RunRead:
+async def clear(body: ClearRequest, caller: CallerDep, request: Request, response: Response) -> RunRead:
     """Queue a clearing of a window (default: the community's) with the data recorded now; by
     default wait for it (200).
 
@@ -47,6 +47,8 @@ async def clear(body: ClearRequest, caller: CallerDep, response: Response) -> Ru
     """
 
     runtime = caller.runtime
+
+    idempotency = request_key(request)
 
     def submit(session: Session, p: Principal) -> tuple[Principal, int, int]:
         settings = runtime.settings
@@ -58,6 +60,7 @@ async def clear(body: ClearRequest, caller: CallerDep, response: Response) -> Ru
             max_queued=settings.max_queued_jobs,
             max_intervals=settings.max_horizon,
             engine=settings.solver_engine,
+            idempotency=idempotency,
         )
         return (p, *ids)
 
