@@ -74,6 +74,9 @@ class Settings(BaseSettings):
     #: per-token rate of POST /clear, agent registration and /admin/* (token bucket, per process)
     rate_limit_per_second: float = Field(default=20.0, gt=0)
     rate_limit_burst: int = Field(default=40, ge=1)
+    #: open job event streams (GET /jobs/{id}/events) per caller, and in all, per API process
+    max_event_streams_per_caller: int = Field(default=4, ge=1)
+    max_event_streams: int = Field(default=200, ge=1)
     #: an Idempotency-Key is remembered this long
     idempotency_ttl_seconds: float = Field(default=86_400.0, gt=0)
     #: a request holding a key this long without finishing (its process died) gives it up

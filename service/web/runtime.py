@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -54,6 +55,37 @@ class JobNotifier:
             self._waiters.pop(job_id, None)
 
 
+class StreamSlots:
+    """Counts of open event streams, per caller and in all (in this process)."""
+
+    def __init__(self, per_caller: int, total: int) -> None:
+        self.per_caller, self.total = per_caller, total
+        self._open: dict[str, int] = {}
+        self._lock = threading.Lock()
+
+    def take(self, who: str) -> str | None:
+        """None when a slot was taken; else which limit is full (``per_caller`` or ``total``)."""
+        with self._lock:
+            if sum(self._open.values()) >= self.total:
+                return "total"
+            if self._open.get(who, 0) >= self.per_caller:
+                return "per_caller"
+            self._open[who] = self._open.get(who, 0) + 1
+            return None
+
+    def give_back(self, who: str) -> None:
+        with self._lock:
+            left = self._open.get(who, 0) - 1
+            if left > 0:
+                self._open[who] = left
+            else:
+                self._open.pop(who, None)
+
+    def count(self) -> int:
+        with self._lock:
+            return sum(self._open.values())
+
+
 @dataclass
 class Runtime:
     settings: Settings
@@ -71,8 +103,12 @@ class Runtime:
     #: the callers' token buckets of :func:`service.web.ratelimit.rate_limit` (in this process)
     rate_limits: TokenBuckets = field(init=False)
 
+    #: open event streams per caller (see :meth:`open_stream`)
+    streams: StreamSlots = field(init=False)
+
     def __post_init__(self) -> None:
         self.rate_limits = TokenBuckets(self.settings.rate_limit_per_second, self.settings.rate_limit_burst)
+        self.streams = StreamSlots(self.settings.max_event_streams_per_caller, self.settings.max_event_streams)
 
     def _in_uow(self, fn: Callable[[Session], T]) -> T:
         with unit_of_work(self.factory) as session:

@@ -3,6 +3,8 @@ SQLite and on PostgreSQL (whose transactions run concurrently), against a real s
 
 from __future__ import annotations
 
+import contextlib
+import time
 from collections.abc import Iterator
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
@@ -13,7 +15,7 @@ import pytest
 from .server import PAPER_AGENTS, Server, running_server
 
 ADMIN = "concurrency-admin-token"
-pytestmark = pytest.mark.parametrize("database", ["sqlite", "postgresql"], indirect=True)
+BOTH = pytest.mark.parametrize("database", ["sqlite", "postgresql"], indirect=True)
 
 
 @pytest.fixture
@@ -28,6 +30,7 @@ def _race(n: int, call: object) -> list[httpx.Response]:
         return list(pool.map(call, range(n)))  # type: ignore[arg-type]
 
 
+@BOTH
 def test_twenty_parallel_registrations_store_at_most_the_limit(server: Server) -> None:
     with server.client(ADMIN) as c:
         r = c.post("/communities", json={"name": "race", "horizon": 6, "price_threshold": 20.0})
@@ -46,6 +49,7 @@ def test_twenty_parallel_registrations_store_at_most_the_limit(server: Server) -
         assert len(c.get(f"/communities/{cid}/agents").json()) == 5
 
 
+@BOTH
 def test_twenty_parallel_clears_queue_at_most_the_limit(server: Server) -> None:
     with server.client(ADMIN) as c:
         r = c.post("/communities", json={"name": "queue", "horizon": 6, "price_threshold": 20.0})
@@ -66,3 +70,34 @@ def test_twenty_parallel_clears_queue_at_most_the_limit(server: Server) -> None:
     codes = sorted(r.status_code for r in replies)
     assert codes.count(202) == 3, codes  # no worker runs: the queue only fills
     assert all(r.json()["type"].endswith("/overloaded") for r in replies if r.status_code != 202)
+
+
+@pytest.mark.parametrize("database", ["sqlite"], indirect=True)
+def test_event_streams_are_counted_per_caller_and_freed_when_they_end(server: Server) -> None:
+    """Event streams (issue 14, finding 8): at most max_event_streams_per_caller open per token."""
+    with server.client(ADMIN) as c:
+        r = c.post("/communities", json={"name": "streams", "horizon": 6, "price_threshold": 20.0})
+        cid, key = r.json()["id"], r.json()["enrollment_key"]
+        a = PAPER_AGENTS[0]
+        r = c.post(
+            f"/communities/{cid}/agents",
+            json={"name": "b1", **{k: a[k] for k in ("A", "B", "H", "R", "x0", "q")}},
+            headers={"Authorization": f"Bearer {key}"},
+        )
+        c.put(f"/communities/{cid}/agents/{r.json()['id']}/forecast", json={"supply_kwh": a["supply"]})
+        job = c.post(f"/admin/communities/{cid}/delta-max", json={"wait": False}).json()  # no worker: stays queued
+    events = f"/jobs/{job['id']}/events"
+    with contextlib.ExitStack() as open_streams, httpx.Client(base_url=server.base_url, timeout=30) as c:
+        auth = {"Authorization": f"Bearer {ADMIN}"}
+        streams = [open_streams.enter_context(c.stream("GET", events, headers=auth)) for _ in range(4)]
+        assert all(s.status_code == 200 for s in streams)
+        refused = c.get(events, headers=auth)
+        assert refused.status_code == 429 and refused.json()["limit"] == "max_event_streams_per_caller"
+        assert c.get(events, headers={"Authorization": f"Bearer {key}"}).status_code == 403  # another caller: its own
+        streams[0].close()
+        for _ in range(100):  # the server notices the closed stream at its next poll (0.5 s)
+            with c.stream("GET", events, headers=auth) as again:
+                if again.status_code == 200:
+                    break
+            time.sleep(0.1)
+        assert again.status_code == 200

@@ -12,9 +12,11 @@ from fastapi.sse import EventSourceResponse, ServerSentEvent
 
 import service.domain.jobs as jobs
 from service.enums import JobStatus
+from service.problems import ProblemError
 from service.schemas import JobRead
 from service.web.deps import CallerDep, RuntimeDep
 from service.web.errors import PROBLEM
+from service.web.ratelimit import caller_key
 
 router = APIRouter(tags=["jobs"])
 
@@ -45,6 +47,38 @@ async def authorised_job(job_id: int, caller: CallerDep) -> JobRead:
 AuthorisedJob = Annotated[JobRead, Depends(authorised_job)]
 
 
+async def stream_slot(request: Request, runtime: RuntimeDep, _job: AuthorisedJob) -> AsyncIterator[None]:
+    """One of the caller's open-stream slots (``max_event_streams_per_caller``, 429 beyond) and
+    of the process's (``max_event_streams``, 503), held until the stream ends."""
+    who = caller_key(request.scope)
+    full = runtime.streams.take(who)
+    settings = runtime.settings
+    if full == "per_caller":
+        raise ProblemError(
+            429,
+            "rate-limited",
+            f"{settings.max_event_streams_per_caller} event streams are open for this token "
+            "(MICROCLEAR_MAX_EVENT_STREAMS_PER_CALLER); close one, or poll GET /jobs/{id}",
+            limit="max_event_streams_per_caller",
+            retry_after=5,
+        )
+    if full == "total":
+        raise ProblemError(
+            503,
+            "overloaded",
+            f"{settings.max_event_streams} event streams are open (MICROCLEAR_MAX_EVENT_STREAMS); retry later",
+            limit="max_event_streams",
+            retry_after=5,
+        )
+    try:
+        yield
+    finally:
+        runtime.streams.give_back(who)
+
+
+StreamSlot = Annotated[None, Depends(stream_slot)]
+
+
 @router.get(
     "/jobs/{job_id}",
     summary="A solver job and its progress (admin; an agent for its community's clearing jobs)",
@@ -66,10 +100,12 @@ async def get_job(job: AuthorisedJob) -> JobRead:
         200: {"content": {"text/event-stream": {"schema": {"type": "string"}}}, "description": "the event stream"},
         403: PROBLEM,
         404: PROBLEM,
+        429: PROBLEM,
+        503: PROBLEM,
     },
 )
 async def stream_job(
-    job_id: int, request: Request, runtime: RuntimeDep, first: AuthorisedJob
+    job_id: int, request: Request, runtime: RuntimeDep, first: AuthorisedJob, _slot: StreamSlot
 ) -> AsyncIterator[ServerSentEvent]:
     """Events until the job finishes or the client goes away; never blocks the event loop
     (database reads run on the thread pool, waits are ``asyncio`` waits).  FastAPI frames
