@@ -22,6 +22,10 @@ class Settings(BaseSettings):
 
     database_url: str = DEFAULT_DATABASE_URL
     admin_token: SecretStr | None = None
+    #: a bearer token for GET /metrics (the admin token works too); without one /metrics is
+    #: public only when ``metrics_public`` (``microclear serve`` sets it for loopback binds)
+    metrics_token: SecretStr | None = None
+    metrics_public: bool = True
     #: run solver jobs on threads inside the API process (``microclear serve``)
     embedded_worker: bool = True
     worker_threads: int = Field(default=2, ge=1, le=16)

@@ -138,7 +138,21 @@ def cmd_serve(args: argparse.Namespace) -> int:
         token = settings.admin_token.get_secret_value()
         print(f"admin token (generated; set MICROCLEAR_ADMIN_TOKEN to choose one): {token}")
         sys.stdout.flush()
+    if settings.metrics_token is None and not _loopback(args.host):
+        settings = settings.model_copy(update={"metrics_public": False})  # the admin token then reads /metrics
     return _serve(settings, args.host, args.port, args.log_level)
+
+
+def _loopback(host: str) -> bool:
+    """Whether ``host`` (a bind address) is this machine only: 127.0.0.0/8, ::1 or localhost."""
+    import ipaddress
+
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
 
 
 def cmd_worker(args: argparse.Namespace) -> int:

@@ -55,6 +55,10 @@ def _runtime(scope: Scope) -> Any:
     return getattr(scope["app"].state, "runtime", None) if "app" in scope else None
 
 
+#: request methods that get their own metrics label; any other (made up) method counts as "other"
+KNOWN_METHODS = frozenset({"GET", "HEAD", "POST", "PUT", "PATCH", "DELETE", "OPTIONS"})
+
+
 def _route_template(scope: Scope) -> str:
     """The matched route's path template (after the request), e.g. ``/clearings/{run_id}``."""
     return getattr(scope.get("route"), "path", None) or "unmatched"
@@ -146,7 +150,8 @@ class RecordMetrics(_Middleware):
             await self.app(scope, receive, send_status)
         finally:
             metrics.in_flight.dec()
-            labels = (scope["method"], _route_template(scope), str(send_status.status))
+            method = scope["method"] if scope["method"] in KNOWN_METHODS else "other"  # a bounded label set
+            labels = (method, _route_template(scope), str(send_status.status))
             metrics.request_seconds.labels(*labels).observe(time.perf_counter() - started)
 
 

@@ -388,6 +388,30 @@ def test_metrics_are_prometheus_text(client: AppClient) -> None:
     assert 'microclear_jobs{status="succeeded"} 1.0' in text
 
 
+def test_metrics_label_made_up_methods_as_one_and_stay_small(client: AppClient) -> None:
+    """/metrics (issue 14, finding 2): 500 requests with made-up methods add one series, not 500."""
+    client.get("/metrics", token=None)
+    before = len(client.get("/metrics", token=None).content)
+    for i in range(500):
+        client.request(f"M{i:03d}X", "/healthz", token=None)
+    text = client.get("/metrics", token=None).text
+    assert 'method="other"' in text and "M000X" not in text and "M499X" not in text
+    assert len(text.encode()) < before + 4000  # the "other" series (its buckets), not 500 of them
+
+
+def test_metrics_need_a_token_unless_public(db_path: Path) -> None:
+    with running_app(db_path, embedded_worker=False, metrics_public=False) as client:
+        c = create_community(client, "m", horizon=2)
+        a = register(client, c, TINY_AGENT, forecast=[1.0, 1.0])
+        assert_problem(client.get("/metrics", token=None), 401, "unauthorized")
+        assert_problem(client.get("/metrics", token=c.tokens["t1"]), 403, "forbidden")
+        assert client.get("/metrics").status_code == 200  # the admin
+        assert a is not None
+    with running_app(db_path, embedded_worker=False, metrics_token="scrape-me-0123456789") as client:
+        assert client.get("/metrics", token="scrape-me-0123456789").status_code == 200
+        assert_problem(client.get("/metrics", token=None), 401, "unauthorized")
+
+
 SPELLINGS = ("Bearer {}", "bearer {}", "BEARER   {}", "Bearer {}  ", "  bEaReR\t{}".replace("\t", " "))
 
 
@@ -427,3 +451,13 @@ def test_idempotency_no_usable_token_is_ever_stored(db_path: Path) -> None:
     data = b"".join(p.read_bytes() for p in db_path.parent.glob(db_path.name + "*"))
     for secret in (*tokens, c.enrollment_key, ADMIN_TOKEN):
         assert secret.encode() not in data
+
+
+@pytest.mark.parametrize(
+    ("host", "loopback"),
+    [("127.0.0.1", True), ("::1", True), ("localhost", True), ("0.0.0.0", False), ("10.1.2.3", False)],
+)
+def test_serve_keeps_metrics_public_only_on_a_loopback_bind(host: str, loopback: bool) -> None:
+    from service.cli.server import _loopback
+
+    assert _loopback(host) is loopback

@@ -2,12 +2,15 @@
 
 from __future__ import annotations
 
+import hmac
 from typing import Any
 
 from fastapi import APIRouter, Response
+from starlette.concurrency import run_in_threadpool
 
 import service.domain.operations as operations
-from service.web.deps import RuntimeDep
+from service.problems import ProblemError
+from service.web.deps import RuntimeDep, TokenDep
 from service.web.errors import PROBLEM
 from service.web.metrics import CONTENT_TYPE
 
@@ -34,8 +37,18 @@ async def readyz(runtime: RuntimeDep) -> dict[str, Any]:
     response_class=Response,
     responses={200: {"content": {CONTENT_TYPE: {"schema": {"type": "string"}}}}},
 )
-async def metrics(runtime: RuntimeDep) -> Response:
+async def metrics(runtime: RuntimeDep, token: TokenDep) -> Response:
+    """Public on a loopback bind; else (or with ``MICROCLEAR_METRICS_TOKEN``) it needs that token
+    or the admin token.  Rendered on the thread pool: a scrape never stalls other requests."""
+    settings = runtime.settings
+    allowed = [t.get_secret_value() for t in (settings.metrics_token,) if t is not None] + [runtime.admin_token]
+    if settings.metrics_token is not None or not settings.metrics_public:
+        if token is None:
+            raise ProblemError(401, "unauthorized", "GET /metrics needs the metrics token or the admin token")
+        if not any(hmac.compare_digest(token, t) for t in allowed):
+            raise ProblemError(403, "forbidden", "this token may not read /metrics")
     depth = await runtime.run_read(operations.queue_depth)
     assert runtime.metrics is not None
     runtime.metrics.set_queue(depth)
-    return Response(runtime.metrics.render(), media_type=CONTENT_TYPE)
+    body = await run_in_threadpool(runtime.metrics.render)
+    return Response(body, media_type=CONTENT_TYPE)
