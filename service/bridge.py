@@ -387,6 +387,13 @@ class Snapshot(_Frozen):
             packages=package_versions(),
         )
 
+    def same_clearing(self) -> str:
+        """SHA-256 of what the clearing solves, without when it was asked (``inputs.as_of``): two
+        requests with equal keys would clear to the same prices, so the second joins the first."""
+        data = self.model_dump(mode="json")
+        data["inputs"].pop("as_of", None)
+        return sha256_of(data)
+
     def with_cap(self, cap: ShapingCap) -> Snapshot:
         """The same inputs under another cap (a recomputed δ_max)."""
         return Snapshot.build(self.inputs, cap, engine=self.engine)

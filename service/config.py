@@ -57,6 +57,8 @@ class Settings(BaseSettings):
     max_attempts: int = Field(default=5, ge=1, le=100)
     #: at most this many jobs queued; beyond, POST /clear and δ_max answer 503 + Retry-After
     max_queued_jobs: int = Field(default=1000, ge=1)
+    #: jobs one community may have queued (its clearings, scheduled ones too, and δ_max)
+    max_queued_per_community: int = Field(default=50, ge=1)
 
     # --- limits ---------------------------------------------------------------------------
     #: request bodies above this many bytes are refused with 413

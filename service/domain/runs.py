@@ -40,6 +40,23 @@ from service.schemas import (
 from service.store.models import ClearingRun, Community
 
 
+def require_community_quota(session: Session, community_id: int, max_queued: int | None) -> None:
+    """503 ``overloaded`` when the community already has ``max_queued`` jobs waiting: one
+    community's backlog never fills the queue for the others."""
+    if max_queued is None:
+        return
+    queued = queue.count_queued(session, community_id=community_id)
+    if queued >= max_queued:
+        raise ProblemError(
+            503,
+            "overloaded",
+            f"community {community_id} has {queued} jobs queued, its quota max_queued_per_community = {max_queued} "
+            "(MICROCLEAR_MAX_QUEUED_PER_COMMUNITY); retry when one has run",
+            limit="max_queued_per_community",
+            retry_after=5,
+        )
+
+
 def require_queue_room(session: Session, max_queued: int | None) -> None:
     """503 ``overloaded`` (with Retry-After) when ``max_queued`` jobs are already waiting."""
     if max_queued is None:
@@ -92,6 +109,7 @@ def submit_clear(
     max_intervals: int | None = None,
     engine: str | None = None,
     idempotency: tuple[str, str] | None = None,
+    max_queued_per_community: int | None = None,
 ) -> tuple[int, int]:
     """Queue a clearing of a window of the community (default: its default window) with the data
     recorded now (or, admin, ``as_of``) under its current cap; (run id, job id).
@@ -111,13 +129,20 @@ def submit_clear(
     if window is not None and window.as_of is not None:
         require_admin(p)
         as_of = window.as_of.astimezone(UTC)
-    require_queue_room(session, max_queued)
     try:
         inputs = freeze_inputs(session, c, w, as_of=as_of)
         inputs.require_solvable()
     except ProblemError as exc:
         raise for_caller(exc, p) from None
     snapshot = Snapshot.build(inputs, shaping_cap(c), engine=engine)
+    same = snapshot.same_clearing()
+    for pending in repo.queued_runs(session, c.id):  # an identical clearing still queued: join it
+        if pending.job_id is not None and Snapshot.model_validate(pending.snapshot).same_clearing() == same:
+            if idempotency is not None:
+                repo.bind_idempotency_key(session, scope=idempotency[0], key=idempotency[1], run_id=pending.id)
+            return pending.id, pending.job_id
+    require_queue_room(session, max_queued)
+    require_community_quota(session, c.id, max_queued_per_community)
     job = queue.enqueue(session, kind=JobKind.CLEAR, community_id=c.id, payload={})
     run = repo.add_run(
         session,

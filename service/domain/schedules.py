@@ -182,6 +182,7 @@ def _decide(factory: SessionFactory, settings: Settings, schedule_id: int, decis
                     max_queued=settings.max_queued_jobs,
                     max_intervals=None,
                     engine=settings.solver_engine,
+                    max_queued_per_community=settings.max_queued_per_community,
                 )
         except ProblemError as exc:
             record.action = "failed"

@@ -17,7 +17,7 @@ from service.bridge import DeltaMaxPayload, ShapingOutcome
 from service.domain.auth import Principal, require_admin
 from service.domain.communities import community_or_404
 from service.domain.inputs import freeze_inputs
-from service.domain.runs import clearing_window, require_queue_room
+from service.domain.runs import clearing_window, require_community_quota, require_queue_room
 from service.enums import JobKind, JobStatus, ShapingMethod
 from service.problems import ProblemError, limit_exceeded, not_found
 from service.schemas import DeltaMaxRequest, ShapingRead
@@ -33,6 +33,7 @@ def submit_delta_max(
     max_queued: int | None = None,
     max_steps: int | None = None,
     max_intervals: int | None = None,
+    max_queued_per_community: int | None = None,
 ) -> int:
     """Queue a δ_max computation of the community's inputs over a window (default: the default
     window) as recorded now; returns the job id."""
@@ -46,6 +47,7 @@ def submit_delta_max(
         raise limit_exceeded(
             "max_horizon", window.intervals, max_intervals, "the window's intervals", field="intervals"
         )
+    require_community_quota(session, c.id, max_queued_per_community)
     inputs = freeze_inputs(session, c, window)
     inputs.require_solvable()
     method = ShapingMethod(body.method)

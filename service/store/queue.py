@@ -19,8 +19,8 @@ from collections.abc import Sequence
 from datetime import datetime, timedelta
 from typing import Any
 
-from sqlalchemy import and_, delete, func, or_, select, update
-from sqlalchemy.orm import Session
+from sqlalchemy import and_, case, delete, func, or_, select, update
+from sqlalchemy.orm import Session, aliased
 
 from service.enums import JobKind, JobStatus
 from service.store.models import ClearingRun, Job, WorkerHeartbeat, utcnow
@@ -47,7 +47,9 @@ def job_status(session: Session, job_id: int) -> JobStatus | None:
 
 
 def claim(session: Session, worker: str, *, lease_seconds: float = 30.0) -> Job | None:
-    """Claim the oldest job that is queued, or running under an expired lease (its worker died).
+    """Claim a job that is queued, or running under an expired lease (its worker died): the
+    oldest of the community served least recently, so communities take turns and one
+    community's backlog never holds back another's clearing.
 
     The claim sets a new fencing token ``lease_token`` and ``lease_expires_at`` and counts
     the attempt.
@@ -57,7 +59,10 @@ def claim(session: Session, worker: str, *, lease_seconds: float = 30.0) -> Job 
         Job.status == JobStatus.QUEUED,
         and_(Job.status == JobStatus.RUNNING, or_(Job.lease_expires_at.is_(None), Job.lease_expires_at < now)),
     )
-    stmt = select(Job).where(claimable).order_by(Job.id).limit(1)
+    served = aliased(Job)
+    last_served = select(func.max(served.started_at)).where(served.community_id == Job.community_id).scalar_subquery()
+    never = case((last_served.is_(None), 0), else_=1)  # a community never served goes first
+    stmt = select(Job).where(claimable).order_by(never, last_served, Job.id).limit(1)
     if session.get_bind().dialect.name == "postgresql":
         stmt = stmt.with_for_update(skip_locked=True)
     job = session.scalars(stmt).first()
@@ -173,8 +178,12 @@ def depth(session: Session) -> dict[str, int]:
     return out
 
 
-def count_queued(session: Session) -> int:
-    return int(session.scalar(select(func.count(Job.id)).where(Job.status == JobStatus.QUEUED)) or 0)
+def count_queued(session: Session, *, community_id: int | None = None) -> int:
+    """Queued jobs, in all or of one community."""
+    stmt = select(func.count(Job.id)).where(Job.status == JobStatus.QUEUED)
+    if community_id is not None:
+        stmt = stmt.where(Job.community_id == community_id)
+    return int(session.scalar(stmt) or 0)
 
 
 # --- worker heartbeats -----------------------------------------------------------------

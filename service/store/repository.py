@@ -207,6 +207,16 @@ def latest_state(session: Session, agent_id: int, *, at: datetime, as_of: dateti
     ).first()
 
 
+def queued_runs(session: Session, community_id: int, limit: int = 100) -> Sequence[ClearingRun]:
+    """The community's clearing runs still waiting for a worker, oldest first."""
+    return session.scalars(
+        select(ClearingRun)
+        .where(ClearingRun.community_id == community_id, ClearingRun.status == JobStatus.QUEUED)
+        .order_by(ClearingRun.id)
+        .limit(limit)
+    ).all()
+
+
 def runs_covering(
     session: Session, community_id: int, *, at: datetime, as_of: datetime, limit: int = 20
 ) -> Sequence[ClearingRun]:

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import asyncio
 import sqlite3
+from datetime import datetime, timedelta
 from pathlib import Path
 from typing import Any
 
@@ -108,9 +109,13 @@ def test_guard_full_queue_sheds_clears_with_503(db_path: Path) -> None:
     with running_app(db_path, max_queued_jobs=2, embedded_worker=False) as client:
         c = create_community(client, "queue", horizon=2)
         register(client, c, TINY_AGENT, forecast=[1.0, 1.0])
-        for _ in range(2):
-            assert client.post("/clear", json={"community_id": c.id, "wait": False}).status_code == 202
-        r = client.post("/clear", json={"community_id": c.id, "wait": False})
+        for n in (1, 2):  # two clearings (identical ones would join, one job)
+            assert client.post("/clear", json={"community_id": c.id, "wait": False, "intervals": n}).status_code == 202
+        r = client.post("/clear", json={"community_id": c.id, "wait": False, "intervals": 2, "as_of": None})
+        assert r.status_code == 202 and _jobs(db_path) == 2  # the same as the second: it joins, needs no room
+        other = create_community(client, "queue2", horizon=2)
+        register(client, other, TINY_AGENT, forecast=[1.0, 1.0])
+        r = client.post("/clear", json={"community_id": other.id, "wait": False})
         assert_problem(r, 503, "overloaded")
         assert r.headers["retry-after"]
         assert _jobs(db_path) == 2
@@ -322,9 +327,12 @@ def test_sqlite_disk_full_is_a_problem_then_normal_service(db_path: Path) -> Non
         try:
             with engine.connect() as conn:
                 limit[0] = int(conn.exec_driver_sql("PRAGMA page_count").scalar() or 0)
-            # no page may be added any more: queue clearings until the database is full
-            for _ in range(500):
-                resp = client.post("/clear", json={"community_id": c.id, "wait": False})
+            # no page may be added any more: queue clearings (of different windows: identical ones
+            # join one job) until the database is full
+            start = datetime.fromisoformat(client.get(f"/communities/{c.id}").json()["start"])
+            for offset, n in [(k, n) for k in range(6) for n in range(1, 7 - k)]:
+                window = {"start": (start + timedelta(hours=offset)).isoformat(), "intervals": n}
+                resp = client.post("/clear", json={"community_id": c.id, "wait": False, **window})
                 if resp.status_code != 202:
                     break
             assert_problem(resp, 507, "storage-full")
@@ -461,3 +469,27 @@ def test_serve_keeps_metrics_public_only_on_a_loopback_bind(host: str, loopback:
     from service.cli.server import _loopback
 
     assert _loopback(host) is loopback
+
+
+def test_guard_identical_pending_clears_join_and_a_community_has_its_own_quota(db_path: Path) -> None:
+    """Queue fairness (issue 14, finding 3): the same clearing asked twice while it waits is one
+    run; one community's backlog is capped by its quota and does not block another's clear."""
+    with running_app(db_path, embedded_worker=False, max_queued_per_community=3, rate_limit_burst=100) as client:
+        a = create_community(client, "busy", horizon=6)
+        register(client, a, TINY_AGENT, forecast=[1.0] * 6)
+        b = create_community(client, "bystander", horizon=2)
+        register(client, b, TINY_AGENT, forecast=[1.0] * 2)
+        first = client.post("/clear", json={"community_id": a.id, "wait": False})
+        again = client.post("/clear", json={"community_id": a.id, "wait": False}, token=a.tokens["t1"])
+        assert first.status_code == again.status_code == 202
+        assert again.json()["id"] == first.json()["id"] and row_counts(db_path)["clearing_run"] == 1
+        # other windows are other clearings: up to the quota of 3 queued jobs
+        start = datetime.fromisoformat(first.json()["window"]["start"])
+        for k in (1, 2):
+            later = (start + timedelta(hours=k)).isoformat()
+            r = client.post("/clear", json={"community_id": a.id, "wait": False, "start": later, "intervals": 1})
+            assert r.status_code == 202, r.text
+        late = (start + timedelta(hours=3)).isoformat()
+        full = client.post("/clear", json={"community_id": a.id, "wait": False, "start": late, "intervals": 1})
+        assert assert_problem(full, 503, "overloaded")["limit"] == "max_queued_per_community"
+        assert client.post("/clear", json={"community_id": b.id, "wait": False}).status_code == 202

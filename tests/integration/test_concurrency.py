@@ -7,6 +7,7 @@ import contextlib
 import time
 from collections.abc import Iterator
 from concurrent.futures import ThreadPoolExecutor
+from datetime import datetime, timedelta
 from pathlib import Path
 
 import httpx
@@ -54,6 +55,7 @@ def test_twenty_parallel_clears_queue_at_most_the_limit(server: Server) -> None:
     with server.client(ADMIN) as c:
         r = c.post("/communities", json={"name": "queue", "horizon": 6, "price_threshold": 20.0})
         cid, key = r.json()["id"], r.json()["enrollment_key"]
+        origin = datetime.fromisoformat(r.json()["start"])
         a = PAPER_AGENTS[0]
         r = c.post(
             f"/communities/{cid}/agents",
@@ -62,9 +64,13 @@ def test_twenty_parallel_clears_queue_at_most_the_limit(server: Server) -> None:
         )
         c.put(f"/communities/{cid}/agents/{r.json()['id']}/forecast", json={"supply_kwh": a["supply"]})
 
+    windows = [(k, n) for k in range(6) for n in range(1, 7 - k)][:20]  # 20 different clearings
+
     def clear(i: int) -> httpx.Response:
+        k, n = windows[i]
+        start = (origin + timedelta(hours=k)).isoformat()
         with httpx.Client(base_url=server.base_url, headers={"Authorization": f"Bearer {ADMIN}"}, timeout=60) as c:
-            return c.post("/clear", json={"community_id": cid, "wait": False})
+            return c.post("/clear", json={"community_id": cid, "wait": False, "start": start, "intervals": n})
 
     replies = _race(20, clear)
     codes = sorted(r.status_code for r in replies)

@@ -11,7 +11,7 @@ import solver
 from service import bridge
 from service.domain import runs as jobs
 from service.domain.handlers import HANDLERS, PreparedClear
-from service.enums import JobKind
+from service.enums import JobKind, JobStatus
 from service.store import db, queue
 from service.store import repository as repo
 from service.worker import Lease, Worker
@@ -110,3 +110,20 @@ def test_queue_non_optimal_result_is_never_stored_as_a_price(paper_finite_path: 
     with pytest.raises(solver.NumericalError) as err:
         bridge.require_optimal(inaccurate)
     assert err.value.status == "optimal_inaccurate"
+
+
+def test_queue_communities_take_turns_so_a_backlog_never_holds_back_another(factory: db.SessionFactory) -> None:
+    """Fair claiming (issue 14, finding 3): with A's backlog of five queued first and one job of B,
+    a single worker serves A, then B, then the rest of A — not all of A before B."""
+    a, b = paper_community(factory), paper_community(factory)
+    with db.unit_of_work(factory) as s:
+        backlog = [queue.enqueue(s, kind=JobKind.DELTA_MAX, community_id=a, payload={}).id for _ in range(5)]
+        other = queue.enqueue(s, kind=JobKind.DELTA_MAX, community_id=b, payload={}).id
+    order = []
+    for _ in range(6):
+        with db.unit_of_work(factory) as s:
+            job = queue.claim(s, "w", lease_seconds=30)
+            assert job is not None and job.lease_token is not None
+            order.append(job.id)
+            queue.finish(s, job, status=JobStatus.SUCCEEDED, result={})
+    assert order == [backlog[0], other, *backlog[1:]]

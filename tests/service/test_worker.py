@@ -7,11 +7,10 @@ import threading
 
 import pytest
 
-from service.bridge import Snapshot
 from service.domain import runs as jobs
 from service.domain import shaping
 from service.enums import JobKind
-from service.schemas import DeltaMaxRequest
+from service.schemas import ClearRequest, DeltaMaxRequest
 from service.store import db, queue
 from service.store import repository as repo
 from service.store.models import Community
@@ -40,7 +39,11 @@ def test_worker_runs_a_clear_job_and_records_the_run(factory: db.SessionFactory)
 def test_worker_threads_claim_each_job_once(factory: db.SessionFactory) -> None:
     cid = paper_community(factory)
     with db.unit_of_work(factory) as s:
-        ids = [jobs.submit_clear(s, ADMIN, cid)[1] for _ in range(4)]
+        # four clearings of different windows (identical ones would join one job)
+        ids = [
+            jobs.submit_clear(s, ADMIN, cid, window=ClearRequest(community_id=cid, intervals=k))[1]
+            for k in (3, 4, 5, 6)
+        ]
     finished: list[int] = []
     lock = threading.Lock()
     all_done = threading.Event()
@@ -135,15 +138,16 @@ def test_worker_snapshot_of_a_queued_a_failed_and_a_succeeded_run_has_one_schema
     cid = paper_community(factory)
     with db.unit_of_work(factory) as s:
         ok_run, _ = jobs.submit_clear(s, ADMIN, cid)
-        bad_run, _ = jobs.submit_clear(s, ADMIN, cid)
+        bad_run, _ = jobs.submit_clear(s, ADMIN, cid, window=ClearRequest(community_id=cid, intervals=5))
         run = repo.get_run(s, bad_run)
         assert run is not None
         snap = copy.deepcopy(run.snapshot)  # make the frozen inputs unsolvable: C(t) = 0
         for a in snap["inputs"]["agents"]:
-            a["forecast"]["supply_kwh"] = [0.0] * 6
+            a["forecast"]["supply_kwh"] = [0.0] * 5
         run.snapshot = snap
-        queued_run, _ = jobs.submit_clear(s, ADMIN, cid)
+        queued_run, _ = jobs.submit_clear(s, ADMIN, cid, window=ClearRequest(community_id=cid, intervals=4))
         queued = jobs.run_snapshot(s, ADMIN, queued_run)
+        frozen = jobs.run_snapshot(s, ADMIN, ok_run)
     worker = Worker(factory, worker_settings())
     assert worker.run_once() and worker.run_once()  # the first two jobs only
     with db.unit_of_work(factory) as s:
@@ -156,12 +160,8 @@ def test_worker_snapshot_of_a_queued_a_failed_and_a_succeeded_run_has_one_schema
     assert _shape(dumped[0]) == _shape(dumped[1]) == _shape(dumped[2])
     assert all(d["schema_version"] == 2 for d in dumped)
 
-    # the succeeded run solved exactly what was frozen at submission (no cap to recompute), as
-    # the queued one will: the same community state gives the same snapshot
-    def without_time(s: Snapshot) -> Snapshot:
-        return s.model_copy(update={"inputs": s.inputs.model_copy(update={"as_of": None})})
-
-    assert without_time(snapshots[2]) == without_time(snapshots[0])
+    # the succeeded run solved exactly what was frozen at submission (no cap to recompute)
+    assert snapshots[2] == frozen
 
 
 def test_worker_fails_a_job_whose_payload_does_not_validate_instead_of_looping(factory: db.SessionFactory) -> None:

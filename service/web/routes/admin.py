@@ -40,6 +40,7 @@ async def compute_delta_max(
             max_queued=runtime.settings.max_queued_jobs,
             max_steps=runtime.settings.max_bisection_steps,
             max_intervals=runtime.settings.max_horizon,
+            max_queued_per_community=runtime.settings.max_queued_per_community,
         )
 
     principal, job_id = await caller.write(submit)

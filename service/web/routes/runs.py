@@ -61,6 +61,7 @@ async def clear(body: ClearRequest, caller: CallerDep, request: Request, respons
             max_intervals=settings.max_horizon,
             engine=settings.solver_engine,
             idempotency=idempotency,
+            max_queued_per_community=settings.max_queued_per_community,
         )
         return (p, *ids)
 
