@@ -412,7 +412,9 @@ class AgentResult(_Frozen):
     inputs: list[list[float]] = Field(description="u_i(t), one m-vector per interval")
     states: list[list[float]] = Field(description="x_i(t), t = 0 … N")
     resource_use: list[float] = Field(description="h_i(u_i(t)), kWh")
-    trades: list[float] = Field(description="e_i(t), kWh; > 0 sells")
+    trades: list[float] = Field(
+        description="e_i(t), kWh per interval; > 0 the building sells to the community, < 0 it buys"
+    )
     supply_kwh: list[float] = Field(description="a_i(t), kWh")
     utility: float = Field(description="f_i, currency")
     payoff: float = Field(description="f_i + Σ_t λ*_t e_i(t), currency")

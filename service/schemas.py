@@ -9,7 +9,7 @@ definiteness are the solver's rules and are checked by building a ``solver.Agent
 from __future__ import annotations
 
 from datetime import datetime
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any, ClassVar, Literal
 from zoneinfo import ZoneInfo, ZoneInfoNotFoundError
 
 from pydantic import AfterValidator, AwareDatetime, BaseModel, BeforeValidator, ConfigDict, Field, model_validator
@@ -69,11 +69,33 @@ Resolution = Annotated[
 ]
 Currency = Annotated[str, Field(description="ISO 4217 code, e.g. EUR, AUD, USD"), AfterValidator(_currency)]
 Timestamp = Annotated[AwareDatetime, BeforeValidator(_iso_text)]
+NonNegativeFloat = Annotated[float, Field(strict=True, allow_inf_nan=False, ge=0)]
 MissingData = Literal["refuse", "hold_last"]
 MISSING_DATA = (
     "an interval of a window without data: refuse the clearing (422 naming it), or hold_last: the agent's "
     "last value before it (recorded in the run's snapshot as filled intervals)"
 )
+
+
+IMBALANCE = (
+    "how a member's deviation from its trade (metered − scheduled, kWh) is settled on statements: "
+    "`shortfall` (it delivered less or drew more than scheduled) and `surplus` (more, or less), each a price in "
+    "currency/kWh, `price` (the interval's firm price λ*_t), or the grid's `import_price` π_t (shortfall) / "
+    "`export_price` ρ_t (surplus), which need a grid connection. null: the default — π_t for shortfall and ρ_t "
+    "for surplus with a grid connection, the firm price λ*_t for both without one"
+)
+
+
+class ImbalancePrice(_Request):
+    """The community's imbalance prices: what a deviation of a member's metered energy from its
+    scheduled trade costs or earns (amount = price × (metered − trade), > 0 paid to the member)."""
+
+    shortfall: NonNegativeFloat | Literal["import_price", "price"] = Field(
+        description="metered < scheduled: currency/kWh, `price` (λ*_t) or `import_price` (π_t, needs a grid)"
+    )
+    surplus: NonNegativeFloat | Literal["export_price", "price"] = Field(
+        description="metered > scheduled: currency/kWh, `price` (λ*_t) or `export_price` (ρ_t, needs a grid)"
+    )
 
 
 class CommunityCreate(_Request):
@@ -99,6 +121,7 @@ class CommunityCreate(_Request):
     )
     currency: Currency = Field(default="EUR", description="ISO 4217 code of the community's money")
     missing_data: MissingData = Field(default="refuse", description=MISSING_DATA)
+    imbalance_price: ImbalancePrice | None = Field(default=None, description=IMBALANCE)
 
     @model_validator(mode="after")
     def _one_resolution(self) -> CommunityCreate:
@@ -133,10 +156,14 @@ class CommunityUpdate(_Request):
     )
     timezone: TimeZoneName | None = None
     missing_data: MissingData | None = Field(default=None, description=MISSING_DATA)
+    imbalance_price: ImbalancePrice | None = Field(default=None, description=IMBALANCE + " (null: back to it)")
+
+    #: settings whose null is a value (the default), not a missing one
+    NULLABLE: ClassVar[frozenset[str]] = frozenset({"imbalance_price"})
 
     @model_validator(mode="after")
     def _no_nulls(self) -> CommunityUpdate:
-        for name in self.model_fields_set:
+        for name in self.model_fields_set - self.NULLABLE:
             if getattr(self, name) is None:
                 raise ValueError(f"{name} may not be null")
         if not self.model_fields_set:
@@ -178,6 +205,7 @@ class CommunityRead(BaseModel):
     timezone: str = Field(description="IANA time zone of the community's local days, plots and dashboard")
     currency: str = Field(description="ISO 4217 code of the community's money")
     missing_data: MissingData = Field(description=MISSING_DATA)
+    imbalance_price: ImbalancePrice | None = Field(description=IMBALANCE)
     created_at: datetime
     agent_count: int
     shaping_cap: ShapingCapRead | None = Field(description="the shaping cap δ_max, once the admin computed one")
@@ -351,6 +379,21 @@ class AmbientPut(_Request):
     unit: Literal["°C", "degC"] = Field(default="°C", description="degrees Celsius")
 
 
+class MeteredPut(_Request):
+    """A building's metered net energy per interval, as a series like ``ForecastPut``: the energy it
+    exported to the community (> 0, the sign of a trade e_i(t)) or drew from it (< 0).
+
+    ``{"start": "2026-10-25T00:00:00+02:00", "resolution": "PT15M", "values": [...], "unit": "kWh"}``
+    (or ``text/csv`` with a ``start,<unit>`` header); only intervals that have ended can be metered.
+    Uploads may overlap and correct each other: for each interval the latest one recorded wins.
+    """
+
+    start: Timestamp = Field(description="the first interval's start, ISO 8601 with offset")
+    resolution: Resolution | None = Field(default=None, description="the series' interval (the community's)")
+    values: Vector = Field(description="one value per interval, in unit; > 0 exported to the community")
+    unit: EnergyUnit = Field(default="kWh", description="kWh or Wh per interval, or kW or W average power")
+
+
 class SeriesRead(BaseModel):
     """One uploaded series (older uploads are kept): where it sits on the grid and when it was recorded."""
 
@@ -373,6 +416,14 @@ class AmbientRead(SeriesRead):
     """One ambient-temperature upload of a building."""
 
     ambient_c: list[float] = Field(description="θ_amb(t), °C per interval")
+
+
+class MeteredRead(SeriesRead):
+    """One upload of a building's metered net energy."""
+
+    metered_kwh: list[float] = Field(
+        description="net energy per interval, kWh; > 0 the building exported to the community (the sign of a trade)"
+    )
 
 
 class StatePut(_Request):
@@ -455,6 +506,11 @@ class AgentSchedule(AgentResult):
     filled_intervals: list[int] = Field(
         default_factory=list, description="intervals without PV data, held at the last value before (hold_last)"
     )
+    payments: list[str] = Field(
+        description="λ*_t · e_i(t) per interval, in the community's currency: a decimal string rounded once to the "
+        "minor unit; > 0 the community pays the building, < 0 the building pays"
+    )
+    payment_total: str = Field(description="Σ_t of payments, currency (decimal string): exactly the sum of them")
 
 
 class CappedAgent(BaseModel):
@@ -473,6 +529,21 @@ class ShapingCapApplied(BaseModel):
     method: ShapingMethod = Field(description="bisection, theorem2 or theorem3")
     recomputed: bool = Field(description="the inputs had changed, so the worker recomputed δ_max before this run")
     capped_agents: list[CappedAgent] = Field(description="agents solved at the cap")
+
+
+class RunSettlement(BaseModel):
+    """What a run settles in money, in the community's currency (decimal strings at its minor unit;
+    every total is exactly the sum of its rows).  Each agent's payments are on its schedule."""
+
+    currency: str = Field(description="ISO 4217 code of every amount")
+    members_total: str | None = Field(
+        description="Σ_i Σ_t λ*_t e_i(t) over every member: > 0 the community pays its members on balance "
+        "(admin; null for an agent)"
+    )
+    community_balance: str | None = Field(
+        description="what the community keeps: −members_total (minus the grid's cost with a grid connection); "
+        "without a grid the trades balance, so only the rounding of the rows (admin; null for an agent)"
+    )
 
 
 class RunWindow(BaseModel):
@@ -506,6 +577,9 @@ class RunRead(BaseModel):
     agents: list[AgentSchedule] | None = Field(default=None, description="schedules the caller may see")
     shaping_cap: ShapingCapApplied | None = Field(
         default=None, description="the shaping cap δ_max that applied, if any"
+    )
+    settlement: RunSettlement | None = Field(
+        default=None, description="the run's money: members' total and the community's balance"
     )
     welfare: float | None = Field(default=None, description="Σ_i f_i, currency")
     equilibrium: dict[str, float] | None = Field(default=None, description="competitive-equilibrium residuals")
@@ -543,35 +617,72 @@ class StatementRow(BaseModel):
     agent_id: int
     name: str
     price: float = Field(description="the firm price λ*_t, currency/kWh")
-    trade_kwh: float = Field(description="e_i(t), kWh; > 0: the member sells")
-    payment: str = Field(description="λ*_t · e_i(t), currency, a decimal string at the minor unit; > 0: paid to it")
+    trade_kwh: float = Field(description="e_i(t), kWh; > 0 the member sells to the community, < 0 it buys")
+    payment: str = Field(
+        description="λ*_t · e_i(t), currency, a decimal string at the minor unit; > 0 the community pays the member"
+    )
     run_id: int = Field(description="the run whose price and trade these are")
 
 
+class ImbalanceRow(BaseModel):
+    """A member's deviation from its trade in one interval, where a metered value exists, settled at
+    the community's imbalance price."""
+
+    start: datetime = Field(description="start of the interval, UTC")
+    end: datetime = Field(description="end of the interval, UTC")
+    agent_id: int
+    name: str
+    metered_kwh: float = Field(description="the metered net energy, kWh; > 0 exported to the community")
+    trade_kwh: float = Field(description="the scheduled trade e_i(t), kWh; > 0 sells")
+    deviation_kwh: float = Field(description="metered − trade, kWh; < 0 a shortfall, > 0 a surplus")
+    side: Literal["shortfall", "surplus"] = Field(description="shortfall (deviation < 0) or surplus (≥ 0)")
+    basis: Literal["fixed", "price", "import_price", "export_price"] = Field(
+        description="where the price came from: the community's number, the firm price λ*_t, π_t or ρ_t"
+    )
+    price: float = Field(description="the imbalance price, currency/kWh")
+    amount: str = Field(
+        description="price × deviation, currency (decimal string, rounded once); > 0 the community pays the member"
+    )
+    run_id: int = Field(description="the run whose trade (and prices) the deviation is measured against")
+
+
 class StatementTotal(BaseModel):
-    """A member's total over the period: the sum of its rows."""
+    """A member's total over the period: the sums of its rows."""
 
     agent_id: int
     name: str
     trade_kwh: float = Field(description="Σ_t e_i(t), kWh; > 0: sold on balance")
     payment: str = Field(description="Σ_t λ*_t e_i(t), currency (decimal string): exactly the sum of its rows")
+    imbalance_kwh: float = Field(description="Σ of its deviations (metered − trade), kWh")
+    imbalance: str = Field(description="Σ of its imbalance amounts, currency: exactly the sum of its imbalance rows")
+    total: str = Field(description="payment + imbalance, currency; > 0 the community pays the member")
+
+
+class StatementCommunity(BaseModel):
+    """The community's side of a statement (admin): what it pays its members and the grid, and keeps."""
+
+    payments: str = Field(description="Σ of every member's payments, currency; > 0 paid to the members")
+    imbalance: str = Field(description="Σ of every member's imbalance amounts, currency; > 0 paid to the members")
+    balance: str = Field(
+        description="what the community keeps: −payments − imbalance; without a grid connection the trades "
+        "balance, so the payments are zero up to the rounding of the rows"
+    )
 
 
 class StatementRead(BaseModel):
-    """What each member is paid or pays over a period, at the firm prices (the price curve)."""
+    """What each member is paid or pays over a period, at the firm prices (the price curve), and
+    the imbalance of its metered energy against its trades."""
 
     community_id: int
     currency: str = Field(description="ISO 4217 code; amounts at its minor unit")
     start: datetime = Field(description="UTC")
     end: datetime = Field(description="UTC")
-    sign: str = Field(description="the sign convention of trades and payments")
+    sign: str = Field(description="the sign convention of trades and amounts")
     unsettled_intervals: int = Field(description="intervals no run cleared before they began (no rows)")
     rows: list[StatementRow]
+    imbalance: list[ImbalanceRow] = Field(description="one per member and interval with a metered value")
     totals: list[StatementTotal]
-    community_balance: str | None = Field(
-        description="Σ over members and intervals of the payments, currency (admin); the trades balance, so it is "
-        "zero up to the rounding of the rows"
-    )
+    community: StatementCommunity | None = Field(description="the community's totals (admin; null for an agent)")
 
 
 class ReplayRead(BaseModel):

@@ -47,6 +47,8 @@ from service.schemas import (
     CommunityUpdate,
     ForecastPut,
     ForecastRead,
+    MeteredPut,
+    MeteredRead,
     ShapingCapRead,
     StatePut,
     StateRead,
@@ -120,6 +122,7 @@ def community_read(session: Session, c: Community) -> CommunityRead:
         "timezone",
         "currency",
         "missing_data",
+        "imbalance_price",
         "created_at",
     )
     return CommunityRead(
@@ -143,12 +146,33 @@ def check_dimensions(fields: dict[str, Any], limits: Settings | None) -> None:
         raise limit_exceeded("max_input_dim", m, limits.max_input_dim, "the input dimension m", field="B")
 
 
+#: the imbalance prices that refer to the grid's tariff (side → name)
+_GRID_PRICES = {"shortfall": "import_price", "surplus": "export_price"}
+
+
+def check_imbalance(imbalance: dict[str, Any] | None, *, has_grid: bool) -> None:
+    """422 when an imbalance price refers to the grid's tariff (π_t, ρ_t) and the community has no
+    grid connection."""
+    for side, name in _GRID_PRICES.items():
+        if imbalance is not None and imbalance[side] == name and not has_grid:
+            raise ProblemError(
+                422,
+                "validation",
+                f"imbalance_price.{side} = {name!r} needs a grid connection, and the community has none; "
+                "give a price in currency/kWh or 'price' (the firm price)",
+                field=f"imbalance_price.{side}",
+                rule="needs-grid",
+            )
+
+
 def create_community(
     session: Session, p: Principal, body: CommunityCreate, *, limits: Settings | None = None
 ) -> CommunityCreated:
     require_admin(p)
     if limits is not None and body.horizon > limits.max_horizon:
         raise limit_exceeded("max_horizon", body.horizon, limits.max_horizon, "horizon", field="horizon")
+    imbalance = None if body.imbalance_price is None else body.imbalance_price.model_dump()
+    check_imbalance(imbalance, has_grid=False)
     start = body.start.astimezone(UTC) if body.start else utcnow().replace(minute=0, second=0, microsecond=0)
     key = new_token()
     c = repo.add_community(
@@ -162,6 +186,7 @@ def create_community(
             timezone=body.timezone,
             currency=body.currency,
             missing_data=body.missing_data,
+            imbalance_price=imbalance,
             enrollment_key_hash=hash_token(key),
         ),
     )
@@ -171,13 +196,16 @@ def create_community(
 def update_community(
     session: Session, p: Principal, community_id: int, body: CommunityUpdate, *, limits: Settings | None = None
 ) -> CommunityRead:
-    """Change λ†, the default window, the name or the time zone (admin); each change is kept in
-    the community's history and applies to the next clearing (a new λ† makes the cap stale)."""
+    """Change λ†, the default window, the name, the time zone, the missing-data policy or the
+    imbalance prices (admin); each change is kept in the community's history and applies to the
+    next clearing or statement (a new λ† makes the cap stale)."""
     require_admin(p)
     c = community_or_404(session, community_id)
     changes = body.model_dump(exclude_unset=True)
     if "horizon" in changes and limits is not None and changes["horizon"] > limits.max_horizon:
         raise limit_exceeded("max_horizon", changes["horizon"], limits.max_horizon, "horizon", field="horizon")
+    if "imbalance_price" in changes:
+        check_imbalance(changes["imbalance_price"], has_grid=False)
     for field, new in changes.items():
         old = getattr(c, field)
         if old != new:
@@ -403,7 +431,7 @@ def delete_agent(session: Session, p: Principal, community_id: int, agent_id: in
 # --- forecasts, ambient temperatures, measured states ---------------------------------
 
 
-def series_read(f: Forecast) -> ForecastRead | AmbientRead:
+def series_read(f: Forecast) -> ForecastRead | AmbientRead | MeteredRead:
     """An upload as its Read model (PV in kWh, ambient in °C)."""
     common = {
         "agent_id": f.agent_id,
@@ -416,6 +444,8 @@ def series_read(f: Forecast) -> ForecastRead | AmbientRead:
     }
     if f.quantity == series.AMBIENT:
         return AmbientRead(**common, ambient_c=f.supply_kwh)
+    if f.quantity == series.METERED:
+        return MeteredRead(**common, metered_kwh=f.supply_kwh)
     return ForecastRead(**common, supply_kwh=f.supply_kwh)
 
 
@@ -493,6 +523,51 @@ def put_ambient(
     out = series_read(f)
     assert isinstance(out, AmbientRead)
     return out
+
+
+def put_metered(
+    session: Session, p: Principal, community_id: int, agent_id: int, body: MeteredPut | bytes
+) -> MeteredRead:
+    """A building's metered net energy (> 0 exported), a series on the grid (JSON or CSV; converted
+    to kWh per interval) of intervals that have ended by now."""
+    require_self(p, community_id, agent_id)
+    a = _agent(session, community_id, agent_id)
+    c = community_or_404(session, community_id)
+    if isinstance(body, bytes):
+        body = _from_csv(c, MeteredPut, body, series.METERED)
+    start, step = series.check_series(c, start=body.start, resolution=body.resolution)
+    now = utcnow()
+    if start + step * len(body.values) > now:
+        first = max(0, (now - start) // step)  # interval k ends at start + (k + 1)·step
+        raise ProblemError(
+            422,
+            "validation",
+            f"values[{first}]: the interval starting {(start + first * step).isoformat()} has not ended "
+            f"(now {now.isoformat()}); only intervals that have ended can be metered",
+            field=f"values[{first}]",
+            rule="not-ended",
+        )
+    values = series.to_kwh(body.values, body.unit, step)
+    f = repo.add_forecast(
+        session,
+        a.id,
+        values,
+        start_at=start,
+        resolution_minutes=c.interval_minutes,
+        quantity=series.METERED,
+        unit=body.unit,
+    )
+    out = series_read(f)
+    assert isinstance(out, MeteredRead)
+    return out
+
+
+def list_metered(session: Session, p: Principal, community_id: int, agent_id: int) -> list[MeteredRead]:
+    """Every metered upload of an agent, oldest first (itself or admin)."""
+    require_self(p, community_id, agent_id)
+    a = _agent(session, community_id, agent_id)
+    reads = [series_read(f) for f in repo.list_forecasts(session, a.id, series.METERED)]
+    return [r for r in reads if isinstance(r, MeteredRead)]
 
 
 def get_forecast(session: Session, p: Principal, community_id: int, agent_id: int) -> ForecastRead:

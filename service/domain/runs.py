@@ -21,6 +21,7 @@ from service.bridge import ClearingOutcome, ClearPayload, Snapshot, problem_from
 from service.domain.auth import Principal, can_see_agent, require_admin, require_member
 from service.domain.communities import community_or_404
 from service.domain.inputs import Window, freeze_inputs, iso_utc, shaping_cap
+from service.domain.money import run_money
 from service.domain.series import csv_text
 from service.enums import JobKind, JobStatus
 from service.problems import ProblemError, limit_exceeded, not_found
@@ -33,6 +34,7 @@ from service.schemas import (
     PriceCurveRead,
     ReplayRead,
     RunRead,
+    RunSettlement,
     RunWindow,
     ShapingCapApplied,
 )
@@ -167,8 +169,15 @@ def run_read(run: ClearingRun, principal: Principal) -> RunRead:
         )
         for t, (p, dm, sp, b) in enumerate(zip(res.prices, res.demand_kwh, res.supply_kwh, res.binding, strict=True))
     ]
+    money = run_money(res, c.currency)
+    admin = principal.role == "admin"
+    out.settlement = RunSettlement(
+        currency=c.currency,
+        members_total=str(money.members_total) if admin else None,
+        community_balance=str(money.balance_total) if admin else None,
+    )
     schedules = []
-    for pref, agent, r in zip(snap.preferences, snap.inputs.agents, res.agents, strict=True):
+    for i, (pref, agent, r) in enumerate(zip(snap.preferences, snap.inputs.agents, res.agents, strict=True)):
         if can_see_agent(principal, pref.agent_id):
             schedules.append(
                 AgentSchedule(
@@ -180,6 +189,8 @@ def run_read(run: ClearingRun, principal: Principal) -> RunRead:
                     x0_source=agent.x0_source,
                     x0_from=agent.x0_from,
                     filled_intervals=agent.forecast.filled if agent.forecast else [],
+                    payments=[str(x) for x in money.payments[i]],
+                    payment_total=str(money.agent_total(i)),
                     **r.model_dump(),
                 )
             )

@@ -27,6 +27,8 @@ from service.store.models import Community, Forecast
 
 PV = "pv_excess_kwh"
 AMBIENT = "ambient_c"
+#: a building's metered net energy per interval, kWh, > 0 exported (the sign of a trade)
+METERED = "metered_kwh"
 
 #: factor to kWh per interval of an uploaded unit, for an interval of ``hours``
 _ENERGY: dict[str, float] = {"kWh": 1.0, "Wh": 1e-3}
@@ -180,6 +182,7 @@ def resolve(uploads: Sequence[Forecast], *, start: datetime, intervals: int, ste
 
 __all__ = [
     "AMBIENT",
+    "METERED",
     "PV",
     "Resolved",
     "check_series",

@@ -2,75 +2,172 @@
 
 Each interval of the period settles at its firm price — the price of the latest run that
 cleared it before it began (:func:`service.domain.runs.firm_runs`, the stitched price curve) —
-and each member's trade in that run:
+and each member's trade in that run (the sign conventions of :mod:`service.domain.money`):
 
-    payment_i(t) = λ*_t · e_i(t)        currency; > 0: the member is paid (it sells, e_i > 0)
+    payment_i(t) = λ*_t · e_i(t)        currency; > 0 the community pays the member (it sells, e_i > 0)
 
-with e_i(t) in kWh (> 0 sells, the solver's sign) and λ*_t ≥ 0 in currency/kWh.  Amounts are
-``Decimal``: each row is the exact product of the two binary floats, rounded once to the
-currency's minor unit (ISO 4217, half to even); totals are the sums of the rows, so the rows
-sum exactly to them.  The community's balance Σ_i payment_i(t) is reported, not dropped (the
-trades balance, so it is zero up to the rounding of the rows).
+Where a member uploaded its metered net energy m_i(t) (> 0 exported), its deviation
+d_i(t) = m_i(t) − e_i(t) is settled on an imbalance line at the community's imbalance price:
+
+    imbalance_i(t) = p · d_i(t)         p = the shortfall price (d < 0) or the surplus price (d ≥ 0)
+
+(``community.imbalance_price``: a number, the firm price λ*_t, or the grid's π_t / ρ_t; by default
+π_t / ρ_t with a grid connection and λ*_t without one).  The community's balance is what it keeps:
+−Σ payments − Σ imbalance.
+
+Amounts are ``Decimal``: each row is the exact product of two binary floats, rounded once to the
+currency's minor unit (ISO 4217, half to even); totals are the sums of the rows, so the rows sum
+exactly to them.
 """
 
 from __future__ import annotations
 
+from collections.abc import Mapping
+from dataclasses import dataclass, field
 from datetime import datetime
-from decimal import ROUND_HALF_EVEN, Decimal
+from decimal import Decimal
+from typing import Any, Literal
 
 from sqlalchemy.orm import Session
 
-import service.domain.timegrid as timegrid
+import service.store.repository as repo
 from service.bridge import Snapshot
 from service.domain.auth import Principal, can_see_agent, require_member
 from service.domain.communities import community_or_404
 from service.domain.inputs import iso_utc
-from service.domain.runs import firm_runs, period
-from service.domain.series import csv_text
-from service.schemas import StatementRead, StatementRow, StatementTotal
+from service.domain.money import ZERO, amount, quantum
+from service.domain.runs import Firm, firm_runs, period
+from service.domain.series import METERED, csv_text, resolve
+from service.schemas import ImbalanceRow, StatementCommunity, StatementRead, StatementRow, StatementTotal
+from service.store.models import utcnow
 
-SIGN = "payment = price × trade; trade > 0: the member sells (kWh), payment > 0: the member is paid"
+SIGN = (
+    "payment = price × trade, imbalance = imbalance price × (metered − trade); trade and metered > 0: the member "
+    "sells (kWh); an amount > 0: the community pays the member"
+)
+
+Side = Literal["shortfall", "surplus"]
+Basis = Literal["fixed", "price", "import_price", "export_price"]
+
+
+def imbalance_price(rule: Mapping[str, Any] | None, firm: Firm, deviation: float) -> tuple[Side, Basis, float]:
+    """(side, basis, price) of a deviation (metered − trade) in the firm run's interval under the
+    community's ``rule`` (None: the default — the firm price λ*_t without a grid connection)."""
+    side: Side = "shortfall" if deviation < 0 else "surplus"
+    chosen = "price" if rule is None else rule[side]
+    if isinstance(chosen, int | float):
+        return side, "fixed", float(chosen)
+    return side, "price", firm.price
+
+
+@dataclass
+class _Member:
+    """A member's running totals over the statement."""
+
+    name: str
+    trade_kwh: float = 0.0
+    payment: Decimal = ZERO
+    imbalance_kwh: float = 0.0
+    imbalance: Decimal = ZERO
+    visible: bool = False
+
+    def total(self, agent_id: int) -> StatementTotal:
+        return StatementTotal(
+            agent_id=agent_id,
+            name=self.name,
+            trade_kwh=self.trade_kwh,
+            payment=str(self.payment),
+            imbalance_kwh=self.imbalance_kwh,
+            imbalance=str(self.imbalance),
+            total=str(self.payment + self.imbalance),
+        )
+
+
+@dataclass
+class _Book:
+    """The statement being written: its rows and every member's totals (visible or not)."""
+
+    unit: Decimal
+    rows: list[StatementRow] = field(default_factory=list)
+    imbalance: list[ImbalanceRow] = field(default_factory=list)
+    members: dict[int, _Member] = field(default_factory=dict)
+
+    def member(self, agent_id: int, name: str) -> _Member:
+        return self.members.setdefault(agent_id, _Member(name))
 
 
 def statement(
     session: Session, p: Principal, community_id: int, *, start: datetime, end: datetime, max_intervals: int
 ) -> StatementRead:
-    """The statement over [start, end): per interval and member its trade and payment at the
-    firm price, the members' totals and the community's balance (admin: every member; an
-    agent: its own rows and total, no community balance)."""
+    """The statement over [start, end): per interval and member its trade and payment at the firm
+    price, its imbalance where metered, the members' totals and the community's (admin: every
+    member and the community; an agent: its own rows and total)."""
     require_member(p, community_id)
     c = community_or_404(session, community_id)
     span = period(c, start, end, max_intervals=max_intervals)
-    unit = Decimal(1).scaleb(-timegrid.minor_unit(c.currency))
-    rows: list[StatementRow] = []
-    totals: dict[int, tuple[str, Decimal, float]] = {}
-    balance, unsettled = Decimal(0), 0
+    book = _Book(quantum(c.currency))
+    uploads = repo.uploads_overlapping(
+        session, community_id, METERED, start=span.first, end=span.at(span.n), as_of=utcnow()
+    )
+    metered = {
+        aid: resolve(us, start=span.first, intervals=span.n, step=span.step).values for aid, us in uploads.items()
+    }
+    unsettled = 0
     snapshots: dict[int, Snapshot] = {}
     for k, firm in enumerate(firm_runs(session, community_id, span)):
         if firm is None:
             unsettled += 1
             continue
         snap = snapshots.setdefault(firm.run.id, Snapshot.model_validate(firm.run.snapshot))
+        t0, t1 = span.at(k), span.at(k + 1)
         for pref, result in zip(snap.preferences, firm.outcome.agents, strict=True):
-            trade = result.trades[firm.k]
-            payment = (Decimal(firm.price) * Decimal(trade)).quantize(unit, rounding=ROUND_HALF_EVEN)
-            balance += payment
-            if not can_see_agent(p, pref.agent_id):
-                continue
-            rows.append(
-                StatementRow(
-                    start=span.at(k),
-                    end=span.at(k + 1),
-                    agent_id=pref.agent_id,
-                    name=pref.name,
-                    price=firm.price,
-                    trade_kwh=trade,
-                    payment=str(payment),
-                    run_id=firm.run.id,
+            aid, trade = pref.agent_id, result.trades[firm.k]
+            member = book.member(aid, pref.name)
+            visible = member.visible = can_see_agent(p, aid)
+            payment = amount(firm.price, trade, book.unit)
+            member.trade_kwh += trade
+            member.payment += payment
+            if visible:
+                book.rows.append(
+                    StatementRow(
+                        start=t0,
+                        end=t1,
+                        agent_id=aid,
+                        name=pref.name,
+                        price=firm.price,
+                        trade_kwh=trade,
+                        payment=str(payment),
+                        run_id=firm.run.id,
+                    )
                 )
-            )
-            name, paid, energy = totals.get(pref.agent_id, (pref.name, Decimal(0), 0.0))
-            totals[pref.agent_id] = (name, paid + payment, energy + trade)
+            m = metered.get(aid, [None] * span.n)[k]
+            if m is None:
+                continue
+            deviation = m - trade
+            side, basis, price = imbalance_price(c.imbalance_price, firm, deviation)
+            charge = amount(price, deviation, book.unit)
+            member.imbalance_kwh += deviation
+            member.imbalance += charge
+            if visible:
+                book.imbalance.append(
+                    ImbalanceRow(
+                        start=t0,
+                        end=t1,
+                        agent_id=aid,
+                        name=pref.name,
+                        metered_kwh=m,
+                        trade_kwh=trade,
+                        deviation_kwh=deviation,
+                        side=side,
+                        basis=basis,
+                        price=price,
+                        amount=str(charge),
+                        run_id=firm.run.id,
+                    )
+                )
+    payments = sum((m.payment for m in book.members.values()), ZERO)
+    imbalance = sum((m.imbalance for m in book.members.values()), ZERO)
+    community = StatementCommunity(payments=str(payments), imbalance=str(imbalance), balance=str(-payments - imbalance))
     return StatementRead(
         community_id=c.id,
         currency=c.currency,
@@ -78,35 +175,38 @@ def statement(
         end=span.at(span.n),
         sign=SIGN,
         unsettled_intervals=unsettled,
-        rows=rows,
-        totals=[
-            StatementTotal(agent_id=aid, name=name, trade_kwh=energy, payment=str(paid))
-            for aid, (name, paid, energy) in sorted(totals.items())
-        ],
-        community_balance=str(balance) if p.role == "admin" else None,
+        rows=book.rows,
+        imbalance=book.imbalance,
+        totals=[m.total(aid) for aid, m in sorted(book.members.items()) if m.visible],
+        community=community if p.role == "admin" else None,
     )
 
 
 def statement_csv(s: StatementRead) -> str:
-    """The statement's rows as CSV (``start,end,agent_id,name,price_<CUR>_per_kWh,trade_kWh,payment_<CUR>,run_id``)."""
+    """The statement's lines as CSV, interval by interval: ``start,end,line,agent_id,name,
+    price_<CUR>_per_kWh,energy_kWh,amount_<CUR>,run_id`` with ``line`` = ``trade`` (energy: the
+    trade) or ``imbalance`` (energy: metered − trade); amount > 0: the community pays the member."""
     cur = s.currency
-    header = ["start", "end", "agent_id", "name", f"price_{cur}_per_kWh", "trade_kWh", f"payment_{cur}", "run_id"]
-    return csv_text(
-        header,
-        (
-            [
-                iso_utc(r.start),
-                iso_utc(r.end),
-                r.agent_id,
-                r.name,
-                repr(r.price),
-                repr(r.trade_kwh),
-                r.payment,
-                r.run_id,
-            ]
-            for r in s.rows
-        ),
-    )
+    header = [
+        "start",
+        "end",
+        "line",
+        "agent_id",
+        "name",
+        f"price_{cur}_per_kWh",
+        "energy_kWh",
+        f"amount_{cur}",
+        "run_id",
+    ]
+    lines: list[tuple[datetime, datetime, int, list[object]]] = []
+    for r in s.rows:
+        fields = ["trade", r.agent_id, r.name, repr(r.price), repr(r.trade_kwh), r.payment, r.run_id]
+        lines.append((r.start, r.end, 0, fields))
+    for b in s.imbalance:
+        fields = ["imbalance", b.agent_id, b.name, repr(b.price), repr(b.deviation_kwh), b.amount, b.run_id]
+        lines.append((b.start, b.end, 1, fields))
+    lines.sort(key=lambda x: (x[0], x[2]))  # stable: members in their order within an interval
+    return csv_text(header, ([iso_utc(t0), iso_utc(t1), *fields] for t0, t1, _, fields in lines))
 
 
-__all__ = ["SIGN", "statement", "statement_csv"]
+__all__ = ["SIGN", "imbalance_price", "statement", "statement_csv"]

@@ -76,6 +76,8 @@ class Community(Base):
     currency: Mapped[str] = mapped_column(String(3), default="EUR", server_default="EUR")
     #: an interval without data: ``refuse`` the clearing (422), or ``hold_last`` value (recorded in the run)
     missing_data: Mapped[str] = mapped_column(String(20), default="refuse", server_default="refuse")
+    #: how statements price a member's metered deviation: {"shortfall": …, "surplus": …}; None: the default
+    imbalance_price: Mapped[dict[str, Any] | None]
     enrollment_key_hash: Mapped[str] = mapped_column(String(64), unique=True)
     cap_delta_max: Mapped[float | None]
     cap_method: Mapped[str | None] = mapped_column(String(20))
@@ -118,8 +120,10 @@ class Forecast(Base):
     at ``resolution_minutes``, recorded at ``recorded_at`` (its belief time).
 
     ``pv_excess_kwh``: a_i(t), kWh per interval (stored in kWh whatever ``unit`` it came in);
-    ``ambient_c``: θ_amb(t) of a building, °C.  Uploads may overlap: for each interval the latest
-    upload recorded before a clearing's ``as_of`` wins.  ``supply_kwh`` holds the values.
+    ``ambient_c``: θ_amb(t) of a building, °C; ``metered_kwh``: the metered net energy, kWh per
+    interval, > 0 exported (statements settle its deviation from the trade).  Uploads may overlap:
+    for each interval the latest upload recorded before a clearing's ``as_of`` (or a statement) wins.
+    ``supply_kwh`` holds the values.
     """
 
     __tablename__ = "forecast"

@@ -24,7 +24,7 @@ from pydantic import BaseModel
 from service import bridge
 from service.enums import ShapingMethod
 from service.problems import MEDIA_TYPE, PROBLEM_BASE, TYPES
-from service.schemas import AmbientPut, ForecastPut
+from service.schemas import AmbientPut, ForecastPut, MeteredPut
 from service.store.db import head_revision
 
 T0 = "2025-06-01T00:00:00Z"
@@ -63,6 +63,7 @@ COMMUNITY = {
     "timezone": "Europe/Berlin",
     "currency": "EUR",
     "missing_data": "refuse",
+    "imbalance_price": None,
     "created_at": CREATED,
     "agent_count": 3,
     "shaping_cap": CAP,
@@ -118,7 +119,10 @@ SCHEDULE = {
     "supply_kwh": [1.2, 0.7, 0.334, 0.2, 0.334, 0.7],
     "utility": -171.3,
     "payoff": -164.9,
+    "payments": ["0.00", "2.76", "0.78", "1.40", "0.35", "0.40"],
+    "payment_total": "5.69",
 }
+SETTLEMENT = {"currency": "EUR", "members_total": "0.00", "community_balance": "0.00"}
 CAPPED = {"agent_id": 5, "name": "b2", "q_norm_submitted": 0.05, "q_norm_solved": 0.0240151}
 CAP_APPLIED = {"delta_max": 0.0240151, "method": "bisection", "recomputed": False, "capped_agents": [CAPPED]}
 RUN = {
@@ -138,6 +142,7 @@ RUN = {
     "intervals": [INTERVAL],
     "agents": [SCHEDULE],
     "shaping_cap": CAP_APPLIED,
+    "settlement": SETTLEMENT,
     "welfare": -512.4,
     "equilibrium": {"best_response_gap": 2.1e-7, "balance_residual": 1.0e-9},
     "kkt": {"stationarity": 3.0e-9, "complementarity": 1.0e-10},
@@ -229,6 +234,30 @@ STATEMENT_ROW = {
     "run_id": 7,
 }
 
+IMBALANCE_ROW = {
+    "start": T0,
+    "end": "2025-06-01T01:00:00Z",
+    "agent_id": 4,
+    "name": "b1",
+    "metered_kwh": 0.12,
+    "trade_kwh": 0.15,
+    "deviation_kwh": -0.03,
+    "side": "shortfall",
+    "basis": "price",
+    "price": 18.4011,
+    "amount": "-0.55",
+    "run_id": 7,
+}
+TOTAL = {
+    "agent_id": 4,
+    "name": "b1",
+    "trade_kwh": 0.15,
+    "payment": "2.76",
+    "imbalance_kwh": -0.03,
+    "imbalance": "-0.55",
+    "total": "2.21",
+}
+
 #: component schema name → one example (it must validate against the schema)
 EXAMPLES: dict[str, Any] = {
     "CommunityCreate": {
@@ -251,6 +280,8 @@ EXAMPLES: dict[str, Any] = {
     },
     "AmbientPut": {"start": "2025-06-01T02:00:00+02:00", "resolution": "PT1H", "values": [25.8, 24.8], "unit": "°C"},
     "AmbientRead": {**SERIES, "unit": "°C", "end": "2025-06-01T02:00:00Z", "ambient_c": [25.8, 24.8]},
+    "MeteredPut": {"start": "2025-06-01T02:00:00+02:00", "resolution": "PT1H", "values": [150, -420], "unit": "Wh"},
+    "MeteredRead": {**SERIES, "end": "2025-06-01T02:00:00Z", "unit": "Wh", "metered_kwh": [0.15, -0.42]},
     "StatePut": {"at": "2025-06-01T02:00:00+02:00", "x": [25.0, 35.0, 75.0]},
     "StateRead": {"agent_id": 4, "at": T0, "x": [25.0, 35.0, 75.0], "recorded_at": CREATED},
     "CurvePoint": {"start": T0, "end": "2025-06-01T01:00:00Z", "price": 9.6408, "run_id": 7},
@@ -287,17 +318,22 @@ EXAMPLES: dict[str, Any] = {
         "decided_at": "2025-06-01T08:55:02Z",
     },
     "StatementRow": STATEMENT_ROW,
-    "StatementTotal": {"agent_id": 4, "name": "b1", "trade_kwh": 0.15, "payment": "2.76"},
+    "ImbalanceRow": IMBALANCE_ROW,
+    "ImbalancePrice": {"shortfall": 0.35, "surplus": "price"},
+    "StatementTotal": TOTAL,
+    "StatementCommunity": {"payments": "2.76", "imbalance": "-0.55", "balance": "-2.21"},
     "StatementRead": {
         "community_id": 1,
         "currency": "EUR",
         "start": T0,
         "end": "2025-06-01T01:00:00Z",
-        "sign": "payment = price × trade; trade > 0: the member sells (kWh), payment > 0: the member is paid",
+        "sign": "payment = price × trade, imbalance = imbalance price × (metered − trade); trade and metered > 0: "
+        "the member sells (kWh); an amount > 0: the community pays the member",
         "unsettled_intervals": 0,
         "rows": [STATEMENT_ROW],
-        "totals": [{"agent_id": 4, "name": "b1", "trade_kwh": 0.15, "payment": "2.76"}],
-        "community_balance": "0.00",
+        "imbalance": [IMBALANCE_ROW],
+        "totals": [TOTAL],
+        "community": {"payments": "2.76", "imbalance": "-0.55", "balance": "-2.21"},
     },
     "RunWindow": {"start": T0, "end": "2025-06-01T06:00:00Z", "interval_count": 6, "resolution": "PT1H"},
     "ShapingCapRead": CAP,
@@ -321,6 +357,7 @@ EXAMPLES: dict[str, Any] = {
     "AgentSchedule": SCHEDULE,
     "CappedAgent": CAPPED,
     "ShapingCapApplied": CAP_APPLIED,
+    "RunSettlement": SETTLEMENT,
     "RunRead": RUN,
     "ReplayRead": {
         "run_id": 7,
@@ -422,7 +459,7 @@ _SERVICE_ERRORS = {
 
 
 #: request bodies parsed by the route (``application/json`` or ``text/csv``), documented here
-BODIES_BY_HAND: tuple[type[BaseModel], ...] = (ForecastPut, AmbientPut)
+BODIES_BY_HAND: tuple[type[BaseModel], ...] = (ForecastPut, AmbientPut, MeteredPut)
 
 
 def _problem_content() -> dict[str, Any]:

@@ -490,13 +490,14 @@ def test_operation_a_two_day_statement_sums_exactly_at_the_firm_prices(client: A
     assert totals == expected
     for t in s["totals"]:  # the rows sum exactly to the totals
         assert sum(Decimal(r["payment"]) for r in s["rows"] if r["agent_id"] == t["agent_id"]) == Decimal(t["payment"])
-    assert Decimal(s["community_balance"]) == sum(totals.values())
-    assert abs(Decimal(s["community_balance"])) <= cent * len(s["rows"])  # the trades balance: only rounding
+    assert Decimal(s["community"]["payments"]) == sum(totals.values())
+    assert Decimal(s["community"]["balance"]) == -sum(totals.values())  # no metering, no grid
+    assert abs(Decimal(s["community"]["balance"])) <= cent * len(s["rows"])  # the trades balance: only rounding
     # an agent sees its own rows and total, and no community balance; CSV has the same rows
     b1, t1 = agents["b1"]
     own = client.get(f"/communities/{c['id']}/statements", params=params, token=t1).json()
-    assert {r["agent_id"] for r in own["rows"]} == {b1} and own["community_balance"] is None
+    assert {r["agent_id"] for r in own["rows"]} == {b1} and own["community"] is None
     assert own["totals"] == [t for t in s["totals"] if t["agent_id"] == b1]
     text = client.get(f"/communities/{c['id']}/statements", params={**params, "format": "csv"}).text.splitlines()
-    assert text[0] == "start,end,agent_id,name,price_EUR_per_kWh,trade_kWh,payment_EUR,run_id"
-    assert len(text) == 1 + 3 * 192 and text[1].split(",")[6] == s["rows"][0]["payment"]
+    assert text[0] == "start,end,line,agent_id,name,price_EUR_per_kWh,energy_kWh,amount_EUR,run_id"
+    assert len(text) == 1 + 3 * 192 and text[1].split(",")[7] == s["rows"][0]["payment"]

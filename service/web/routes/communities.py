@@ -136,6 +136,7 @@ def _series_doc(model: type[BaseModel], unit: str) -> dict[str, Any]:
 
 ForecastBody = Annotated[api.ForecastPut | bytes, Depends(_series_body(api.ForecastPut))]
 AmbientBody = Annotated[api.AmbientPut | bytes, Depends(_series_body(api.AmbientPut))]
+MeteredBody = Annotated[api.MeteredPut | bytes, Depends(_series_body(api.MeteredPut))]
 
 
 @idempotent.put(
@@ -159,6 +160,20 @@ async def put_ambient(community_id: int, agent_id: int, body: AmbientBody, calle
 @router.get("/{community_id}/agents/{agent_id}/ambient", summary="Every ambient-temperature upload of a building")
 async def list_ambient(community_id: int, agent_id: int, caller: CallerDep) -> list[api.AmbientRead]:
     return await caller.read(lambda s, p: registry.list_ambient(s, p, community_id, agent_id))
+
+
+@idempotent.put(
+    "/{community_id}/agents/{agent_id}/metered",
+    summary="Upload a building's metered net energy (> 0 exported), intervals that have ended: JSON or text/csv",
+    openapi_extra=_series_doc(api.MeteredPut, "kWh"),
+)
+async def put_metered(community_id: int, agent_id: int, body: MeteredBody, caller: CallerDep) -> api.MeteredRead:
+    return await caller.write(lambda s, p: registry.put_metered(s, p, community_id, agent_id, body))
+
+
+@router.get("/{community_id}/agents/{agent_id}/metered", summary="Every metered upload of a building, oldest first")
+async def list_metered(community_id: int, agent_id: int, caller: CallerDep) -> list[api.MeteredRead]:
+    return await caller.read(lambda s, p: registry.list_metered(s, p, community_id, agent_id))
 
 
 @idempotent.put(

@@ -1,0 +1,98 @@
+"""Money: amounts in the community's ISO 4217 currency, rounded once, and a run's settlement.
+
+Sign conventions (the API's fields say the same, each on itself):
+
+* trade e_i(t), kWh: > 0 the building sells to the community (it exports), < 0 it buys;
+* payment_i(t) = λ*_t · e_i(t), currency: > 0 the community pays the building, < 0 the building pays;
+* grid cost_t = π_t g_t − ρ_t y_t, currency (g import, y export, kWh ≥ 0): > 0 the community pays the grid;
+* community balance_t = −Σ_i payment_i(t) − cost_t: what the community keeps (the merchandising
+  surplus, zero unless a grid limit binds; without a grid only the rounding of the rows).
+
+So Σ_i payment_i(t) + cost_t + balance_t = 0 (budget balance) holds exactly, in ``Decimal``.
+
+Every amount is the exact product of two binary floats (a price and an energy), rounded once
+to the currency's minor unit, half to even; every total is the sum of its rows, so rows sum
+exactly to totals.  Pure: no session, no ORM (the stored bridge models in, decimals out).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from decimal import ROUND_HALF_EVEN, Decimal
+
+import service.domain.timegrid as timegrid
+from service.bridge import ClearingOutcome
+
+ZERO = Decimal(0)
+
+
+def quantum(currency: str) -> Decimal:
+    """The minor unit of ``currency`` as a Decimal quantum: 0.01 for EUR, 1 for JPY, 0.001 for KWD."""
+    return Decimal(1).scaleb(-timegrid.minor_unit(currency))
+
+
+def amount(price: float, energy: float, unit: Decimal) -> Decimal:
+    """price × energy (currency/kWh × kWh), exact, rounded once to ``unit`` (half to even)."""
+    return (Decimal(price) * Decimal(energy)).quantize(unit, rounding=ROUND_HALF_EVEN)
+
+
+@dataclass(frozen=True)
+class GridMoney:
+    """One interval's grid exchange in money: π_t g_t and ρ_t y_t, each rounded once."""
+
+    import_cost: Decimal
+    export_revenue: Decimal
+
+    @property
+    def cost(self) -> Decimal:
+        """π_t g_t − ρ_t y_t: > 0 the community pays the grid."""
+        return self.import_cost - self.export_revenue
+
+
+@dataclass(frozen=True)
+class RunMoney:
+    """A run's settlement: ``payments[i][t]`` per agent (in the snapshot's order) and interval,
+    and the grid's money per interval (None without a grid connection)."""
+
+    payments: list[list[Decimal]]
+    grid: list[GridMoney] | None
+
+    @property
+    def intervals(self) -> int:
+        return len(self.payments[0]) if self.payments else len(self.grid or [])
+
+    def agent_total(self, i: int) -> Decimal:
+        return sum(self.payments[i], ZERO)
+
+    def members(self, t: int) -> Decimal:
+        """Σ_i payment_i(t): > 0 the community pays its members on balance."""
+        return sum((p[t] for p in self.payments), ZERO)
+
+    def grid_cost(self, t: int) -> Decimal:
+        return ZERO if self.grid is None else self.grid[t].cost
+
+    def balance(self, t: int) -> Decimal:
+        """The community's balance at t: −Σ_i payment_i(t) − cost_t."""
+        return -self.members(t) - self.grid_cost(t)
+
+    @property
+    def members_total(self) -> Decimal:
+        return sum((self.members(t) for t in range(self.intervals)), ZERO)
+
+    @property
+    def grid_cost_total(self) -> Decimal:
+        return sum((self.grid_cost(t) for t in range(self.intervals)), ZERO)
+
+    @property
+    def balance_total(self) -> Decimal:
+        return sum((self.balance(t) for t in range(self.intervals)), ZERO)
+
+
+def run_money(outcome: ClearingOutcome, currency: str) -> RunMoney:
+    """Each agent's payment λ*_t · e_i(t) per interval and the grid's money, rounded once."""
+    unit = quantum(currency)
+    payments = [[amount(p, e, unit) for p, e in zip(outcome.prices, a.trades, strict=True)] for a in outcome.agents]
+    return RunMoney(payments, None)
+
+
+__all__ = ["ZERO", "GridMoney", "RunMoney", "amount", "quantum", "run_money"]

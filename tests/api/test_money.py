@@ -1,0 +1,212 @@
+"""Money through the API: each run's payments, metered energy, imbalance prices and the
+statement's imbalance lines (real app, real worker, real solver, a fresh SQLite file per test;
+the process clock is a manual one, so intervals end without waiting)."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from datetime import UTC, datetime, timedelta
+from decimal import ROUND_HALF_EVEN, Decimal
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+import service.clock as clock
+
+from .support import AppClient, assert_problem, paper_community, row_counts, running_app
+
+T0 = datetime(2027, 3, 1, 8, 0, tzinfo=UTC)  # the community's first interval (hourly, N = 6)
+H = timedelta(hours=1)
+CENT = Decimal("0.01")
+
+
+@pytest.fixture
+def now() -> Iterator[clock.ManualClock]:
+    manual = clock.ManualClock(T0 - 2 * H)  # before the window: a run is firm for all of it
+    previous = clock.use(manual)
+    yield manual
+    clock.use(previous)
+
+
+@pytest.fixture
+def client(db_path: Path, now: clock.ManualClock) -> Iterator[AppClient]:
+    with running_app(db_path) as c:
+        yield c
+
+
+def _cents(price: float, energy: float) -> Decimal:
+    """λ·e as the test computes it: the exact product of the two floats, rounded once to the cent."""
+    return (Decimal(price) * Decimal(energy)).quantize(CENT, rounding=ROUND_HALF_EVEN)
+
+
+def _clear(client: AppClient, cid: int, **body: Any) -> dict[str, Any]:
+    r = client.post("/clear", json={"community_id": cid, **body})
+    assert r.status_code == 200, r.text
+    run: dict[str, Any] = r.json()
+    assert run["status"] == "succeeded"
+    return run
+
+
+def test_money_a_run_carries_each_members_payments_rounded_once(client: AppClient) -> None:
+    c = paper_community(client, start=T0.isoformat())
+    run = _clear(client, c.id)
+    assert run["settlement"]["currency"] == "EUR"
+    total = Decimal(0)
+    for a in run["agents"]:
+        expected = [_cents(p, e) for p, e in zip(run["prices"], a["trades"], strict=True)]
+        assert [Decimal(x) for x in a["payments"]] == expected
+        assert all(x == str(Decimal(x).quantize(CENT)) for x in a["payments"])  # decimal strings at the cent
+        assert Decimal(a["payment_total"]) == sum(expected)
+        total += sum(expected)
+    assert Decimal(run["settlement"]["members_total"]) == total
+    # without a grid connection the trades balance: the community keeps only the rounding
+    assert Decimal(run["settlement"]["community_balance"]) == -total
+    assert abs(total) <= CENT * 3 * 6
+    # an agent sees its own payments and not the community's totals
+    own = client.get(f"/clearings/{run['id']}", token=c.tokens["b2"]).json()
+    assert [a["name"] for a in own["agents"]] == ["b2"]
+    assert own["agents"][0]["payments"] == next(a for a in run["agents"] if a["name"] == "b2")["payments"]
+    assert own["settlement"] == {"currency": "EUR", "members_total": None, "community_balance": None}
+
+
+def test_money_payments_use_the_currencys_minor_unit(client: AppClient) -> None:
+    c = paper_community(client, start=T0.isoformat(), currency="JPY")
+    run = _clear(client, c.id)
+    for a in run["agents"]:
+        assert all("." not in x for x in a["payments"])  # yen have no minor unit
+        assert Decimal(a["payment_total"]) == sum(Decimal(x) for x in a["payments"])
+
+
+def test_money_metered_uploads_json_and_csv_convert_units_and_only_ended_intervals(
+    client: AppClient, db_path: Path, now: clock.ManualClock
+) -> None:
+    c = paper_community(client, start=T0.isoformat())
+    aid, token = c.agents["b1"], c.tokens["b1"]
+    url = f"/communities/{c.id}/agents/{aid}/metered"
+    before = row_counts(db_path)
+    # at T0 − 2h nothing of the window has ended: refused, naming the first interval, nothing written
+    problem = assert_problem(
+        client.put(url, json={"start": T0.isoformat(), "values": [0.1, 0.2]}, token=token), 422, "validation"
+    )
+    assert problem["field"] == "values[0]" and problem["rule"] == "not-ended" and "08:00" in problem["detail"]
+    now.current = T0 + 2 * H + timedelta(minutes=30)  # intervals 0 and 1 have ended, 2 has not
+    problem = assert_problem(
+        client.put(url, json={"start": T0.isoformat(), "values": [0.1, 0.2, 0.3]}, token=token), 422, "validation"
+    )
+    assert problem["field"] == "values[2]"
+    assert row_counts(db_path) == before
+    # JSON in Wh, CSV in kW (average power over the hour): both stored in kWh
+    r = client.put(url, json={"start": T0.isoformat(), "values": [150, -420], "unit": "Wh"}, token=token)
+    assert r.status_code == 200, r.text
+    assert r.json()["metered_kwh"] == [0.15, -0.42] and r.json()["unit"] == "Wh"
+    csv = f"start,kW\n{T0.isoformat()},0.5\n{(T0 + H).isoformat()},-0.25\n".encode()
+    r = client.put(url, content=csv, headers={"Content-Type": "text/csv"}, token=token)
+    assert r.status_code == 200, r.text
+    assert r.json()["metered_kwh"] == [0.5, -0.25] and r.json()["resolution"] == "PT1H"
+    listed = client.get(url, token=token).json()
+    assert [m["metered_kwh"] for m in listed] == [[0.15, -0.42], [0.5, -0.25]]
+    # metering is not a forecast: the forecast in use is unchanged
+    assert client.get(f"/communities/{c.id}/agents/{aid}", token=token).json()["forecast_version"] == 1
+    # another agent may neither upload nor read b1's meter; off-grid starts are refused
+    assert_problem(
+        client.put(url, json={"start": T0.isoformat(), "values": [1.0]}, token=c.tokens["b2"]), 403, "forbidden"
+    )
+    assert_problem(client.get(url, token=c.tokens["b2"]), 403, "forbidden")
+    off = (T0 + timedelta(minutes=10)).isoformat()
+    assert assert_problem(client.put(url, json={"start": off, "values": [1.0]}, token=token), 422, "off-grid")
+
+
+def test_money_imbalance_prices_are_set_at_creation_and_by_patch_and_kept_in_the_history(client: AppClient) -> None:
+    c = paper_community(client, start=T0.isoformat(), imbalance_price={"shortfall": 0.4, "surplus": "price"})
+    read = client.get(f"/communities/{c.id}").json()
+    assert read["imbalance_price"] == {"shortfall": 0.4, "surplus": "price"}
+    r = client.patch(f"/communities/{c.id}", json={"imbalance_price": {"shortfall": "price", "surplus": 0.05}})
+    assert r.status_code == 200 and r.json()["imbalance_price"] == {"shortfall": "price", "surplus": 0.05}
+    r = client.patch(f"/communities/{c.id}", json={"imbalance_price": None})  # back to the default
+    assert r.status_code == 200 and r.json()["imbalance_price"] is None
+    history = [h for h in client.get(f"/communities/{c.id}/history").json() if h["field"] == "imbalance_price"]
+    assert [(h["old_value"], h["new_value"]) for h in history] == [
+        ({"shortfall": 0.4, "surplus": "price"}, {"shortfall": "price", "surplus": 0.05}),
+        ({"shortfall": "price", "surplus": 0.05}, None),
+    ]
+    # the grid's tariffs need a grid connection; a negative or unknown price is refused
+    problem = assert_problem(
+        client.patch(f"/communities/{c.id}", json={"imbalance_price": {"shortfall": "import_price", "surplus": 0}}),
+        422,
+        "validation",
+    )
+    assert problem["field"] == "imbalance_price.shortfall" and problem["rule"] == "needs-grid"
+    for bad in ({"shortfall": -0.1, "surplus": 0}, {"shortfall": "cheap", "surplus": 0}, {"shortfall": 0.1}):
+        assert_problem(client.patch(f"/communities/{c.id}", json={"imbalance_price": bad}), 422, "validation")
+    assert client.get(f"/communities/{c.id}").json()["imbalance_price"] is None
+
+
+def test_money_a_statement_settles_metered_deviations_on_imbalance_lines(
+    client: AppClient, now: clock.ManualClock
+) -> None:
+    """Metered − scheduled at the imbalance price where metered (default λ*_t, then the
+    community's own prices); rows sum exactly to totals, and the community keeps the rest."""
+    c = paper_community(client, start=T0.isoformat())
+    run = _clear(client, c.id)
+    trades = {a["name"]: a["trades"] for a in run["agents"]}
+    now.current = T0 + 6 * H
+    metered = {"b1": [t + 0.05 for t in trades["b1"][:4]], "b2": [t - 0.1 for t in trades["b2"][2:6]]}
+    starts = {"b1": T0, "b2": T0 + 2 * H}
+    for name, values in metered.items():
+        r = client.put(
+            f"/communities/{c.id}/agents/{c.agents[name]}/metered",
+            json={"start": starts[name].isoformat(), "values": values},
+            token=c.tokens[name],
+        )
+        assert r.status_code == 200, r.text
+    params = {"from": T0.isoformat(), "to": (T0 + 6 * H).isoformat()}
+
+    def check(s: dict[str, Any], price_of: Any) -> None:
+        assert s["unsettled_intervals"] == 0 and len(s["rows"]) == 18
+        rows = {(b["name"], b["start"]): b for b in s["imbalance"]}
+        assert len(rows) == 8  # one per member and interval with a metered value
+        expected: dict[str, Decimal] = {"b1": Decimal(0), "b2": Decimal(0), "b3": Decimal(0)}
+        for name, values in metered.items():
+            for j, m in enumerate(values):
+                t = (starts[name] - T0) // H + j
+                row = rows[(name, (T0 + t * H).isoformat().replace("+00:00", "Z"))]
+                deviation = m - trades[name][t]
+                assert row["deviation_kwh"] == pytest.approx(deviation, abs=1e-12)
+                assert row["side"] == ("shortfall" if deviation < 0 else "surplus")
+                price = price_of(row["side"], run["prices"][t])
+                assert row["price"] == price and row["metered_kwh"] == m and row["run_id"] == run["id"]
+                assert Decimal(row["amount"]) == _cents(price, row["deviation_kwh"])
+                expected[name] += Decimal(row["amount"])
+        for total in s["totals"]:
+            own = [r for r in s["imbalance"] if r["agent_id"] == total["agent_id"]]
+            assert Decimal(total["imbalance"]) == sum((Decimal(r["amount"]) for r in own), Decimal(0))
+            assert Decimal(total["imbalance"]) == expected[total["name"]]
+            assert Decimal(total["total"]) == Decimal(total["payment"]) + Decimal(total["imbalance"])
+        community = s["community"]
+        assert Decimal(community["imbalance"]) == sum(expected.values())
+        assert Decimal(community["balance"]) == -Decimal(community["payments"]) - Decimal(community["imbalance"])
+
+    url = f"/communities/{c.id}/statements"
+    s = client.get(url, params=params).json()
+    check(s, lambda side, lam: lam)  # no grid connection: the firm price for both sides
+    assert {r["basis"] for r in s["imbalance"]} == {"price"}
+    client.patch(f"/communities/{c.id}", json={"imbalance_price": {"shortfall": 0.4, "surplus": 0.05}})
+    s = client.get(url, params=params).json()
+    check(s, lambda side, lam: 0.4 if side == "shortfall" else 0.05)
+    assert {(r["name"], r["side"], r["basis"]) for r in s["imbalance"]} == {
+        ("b1", "surplus", "fixed"),
+        ("b2", "shortfall", "fixed"),
+    }
+    # an agent sees its own imbalance lines only; the CSV carries them as lines of their own
+    own = client.get(url, params=params, token=c.tokens["b2"]).json()
+    assert {r["name"] for r in own["imbalance"]} == {"b2"} and own["community"] is None
+    lines = client.get(url, params={**params, "format": "csv"}).text.splitlines()
+    kinds = [ln.split(",")[2] for ln in lines[1:]]
+    assert kinds.count("trade") == 18 and kinds.count("imbalance") == 8
+    first_b2 = next(ln for ln in lines if ",imbalance," in ln and ",b2," in ln).split(",")
+    assert first_b2[0] == "2027-03-01T10:00:00Z" and first_b2[7] == rows_amount(s, "b2", "2027-03-01T10:00:00Z")
+
+
+def rows_amount(s: dict[str, Any], name: str, start: str) -> str:
+    return str(next(r["amount"] for r in s["imbalance"] if r["name"] == name and r["start"] == start))
