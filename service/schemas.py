@@ -857,6 +857,41 @@ class RunSummary(BaseModel):
     failure_detail: str | None = Field(description="why a failed run failed")
 
 
+class BuildingMoney(BaseModel):
+    """A building's money over a run or a day."""
+
+    agent_id: int
+    name: str
+    trade_kwh: float = Field(description="Σ_t e_i(t), kWh; > 0 sold to the community on balance")
+    payment: str = Field(description="Σ_t λ*_t e_i(t), currency (decimal string); > 0 the community pays it")
+    imbalance: str | None = Field(
+        description="its metered deviations settled, currency; > 0 paid to it (a day; null for a run: a run is a "
+        "schedule, metering is settled on statements)"
+    )
+    total: str = Field(description="payment + imbalance, currency")
+
+
+class MoneyPeriod(BaseModel):
+    """The money of a run's window, or of a local day at the firm prices."""
+
+    start: datetime = Field(description="UTC")
+    end: datetime = Field(description="UTC")
+    run_id: int | None = Field(description="the run (the last run's view; null for a day)")
+    unsettled_intervals: int = Field(description="intervals without a firm price (a day: not yet cleared)")
+    buildings: list[BuildingMoney] = Field(description="every building for the admin; an agent its own")
+    community_balance: str | None = Field(
+        description="what the community keeps, currency (admin; null for an agent): −Σ payments − Σ imbalance"
+    )
+
+
+class DashboardMoney(BaseModel):
+    """The dashboard's money view: the last run's payments and the current local day's."""
+
+    currency: str = Field(description="ISO 4217 code of every amount")
+    last_run: MoneyPeriod | None = Field(description="the latest succeeded run's payments, if any")
+    today: MoneyPeriod = Field(description="the community's current local day, settled at the firm prices")
+
+
 class DashboardRead(BaseModel):
     """Everything ``GET /communities/{cid}/dashboard`` shows, as the caller may see it."""
 
@@ -866,6 +901,7 @@ class DashboardRead(BaseModel):
     agents: list[DashboardAgent] = Field(description="every agent for the admin; an agent sees itself only")
     runs: list[RunSummary] = Field(description="the most recent clearing runs, newest first")
     jobs: list[JobRead] = Field(description="queued and running jobs with their progress (an agent: clearing jobs)")
+    money: DashboardMoney = Field(description="trades and payments per building: the last run and today")
 
 
 class Health(BaseModel):

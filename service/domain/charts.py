@@ -124,14 +124,31 @@ def agent_colours(n: int) -> list[tuple[float, float, float, float]]:
     return [colormaps["turbo"](x) for x in np.linspace(0.05, 0.95, n)]
 
 
+def _legend_room(n: int) -> float:
+    """Inches of legend beside the plots for ``n`` entries (0 up to 10: the legend goes inside)."""
+    return 1.6 * max(1, math.ceil(n / LEGEND_ROWS)) if n > 10 else 0.0
+
+
+def _legend(fig: Figure, ax: Any, n: int, beside: float) -> None:
+    """Lay ``fig`` out with one legend: inside ``ax`` up to 10 entries; beyond, beside every plot in
+    columns of :data:`LEGEND_ROWS`, never over the lines."""
+    right = 1.0 - beside / fig.get_figwidth()
+    if n > 10:
+        handles, labels = ax.get_legend_handles_labels()
+        columns = math.ceil(n / LEGEND_ROWS)
+        fig.legend(handles, labels, loc="upper left", bbox_to_anchor=(right, 0.98), fontsize="small", ncols=columns)
+    elif n:
+        ax.legend(loc="best", fontsize="small")
+    fig.tight_layout(rect=(0.0, 0.0, right, 1.0))
+
+
 def schedule_figure(
     agents: Mapping[str, Mapping[str, Sequence[float]]],
     *,
     times: Sequence[datetime] | None = None,
 ) -> Figure:
     """Each agent's energy use h_i(t) (kWh) and trade e_i(t) (kWh, > 0 sells) per interval."""
-    columns = max(1, math.ceil(len(agents) / LEGEND_ROWS))  # the legend beside the plots, in columns
-    beside = 1.6 * columns if len(agents) > 10 else 0.0  # inches of legend beside the plots
+    beside = _legend_room(len(agents))
     fig = Figure(figsize=(8 + beside, 6))
     ax_h, ax_e = fig.subplots(2, 1, sharex=True)
     n = len(next(iter(agents.values()))["h"]) if agents else 0
@@ -147,13 +164,43 @@ def schedule_figure(
     ax_h.set_title("Schedules at the competitive equilibrium")
     for ax in (ax_h, ax_e):
         ax.grid(True, alpha=0.3)
-    right = 1.0 - beside / (8 + beside)
-    if len(agents) > 10:  # many agents: one legend beside both plots, never over the lines
-        handles, labels = ax_h.get_legend_handles_labels()
-        fig.legend(handles, labels, loc="upper left", bbox_to_anchor=(right, 0.98), fontsize="small", ncols=columns)
-    elif agents:
-        ax_h.legend(loc="best", fontsize="small")
-    fig.tight_layout(rect=(0.0, 0.0, right, 1.0))
+    _legend(fig, ax_h, len(agents), beside)
+    return fig
+
+
+def payments_figure(
+    payments: Mapping[str, Sequence[float]],
+    *,
+    times: Sequence[datetime] | None = None,
+    currency: str = "currency",
+    title: str = "Payments per building",
+) -> Figure:
+    """Each building's payment λ*_t e_i(t) per interval (> 0 paid to it) and its total as a bar,
+    one colour per building in both panels (distinct beyond 10, the legend beside)."""
+    beside = _legend_room(len(payments))
+    fig = Figure(figsize=(8 + beside, 6.5))
+    ax_t, ax_b = fig.subplots(2, 1, gridspec_kw={"height_ratios": [3, 2]})
+    n = len(next(iter(payments.values()))) if payments else 0
+    xs, xlabel = _x(times, n)
+    colours = agent_colours(len(payments))
+    for (name, values), colour in zip(payments.items(), colours, strict=True):
+        ax_t.step(xs, _steps(values), where="post", label=name, gid=f"pay:{name}", color=colour)
+    ax_t.axhline(0.0, color="black", linewidth=0.8)
+    ax_t.set_ylabel(f"payment ({currency}, + paid to it)")
+    ax_t.set_xlabel(xlabel)
+    _time_axis(ax_t, times)
+    ax_t.set_title(title)
+    names = list(payments)
+    totals = [float(sum(v)) for v in payments.values()]
+    bars = ax_b.bar(range(len(names)), totals, color=colours, gid="totals")
+    for bar, name in zip(bars, names, strict=True):
+        bar.set_gid(f"total:{name}")
+    ax_b.set_xticks(range(len(names)), names, rotation=90 if len(names) > 10 else 0, fontsize="small")
+    ax_b.axhline(0.0, color="black", linewidth=0.8)
+    ax_b.set_ylabel(f"total ({currency})")
+    for ax in (ax_t, ax_b):
+        ax.grid(True, alpha=0.3)
+    _legend(fig, ax_t, len(payments), beside)
     return fig
 
 

@@ -9,7 +9,7 @@ worker thread (``Caller.read``), never on the event loop.
 
 from __future__ import annotations
 
-from datetime import datetime, tzinfo
+from datetime import datetime, timedelta, tzinfo
 from zoneinfo import ZoneInfo
 
 from sqlalchemy.orm import Session
@@ -18,12 +18,24 @@ import service.domain.charts as charts
 import service.domain.communities as communities
 import service.domain.jobs as jobs
 import service.domain.runs as runs
+import service.domain.settlement as settlement
+import service.domain.timegrid as timegrid
 import service.store.repository as repo
 from service.bridge import q_norm
 from service.domain.auth import Principal, can_see_agent, require_member
 from service.enums import JobStatus
 from service.problems import ProblemError
-from service.schemas import DashboardAgent, DashboardRead, RunRead, RunSummary, Viewer
+from service.schemas import (
+    BuildingMoney,
+    DashboardAgent,
+    DashboardMoney,
+    DashboardRead,
+    MoneyPeriod,
+    RunRead,
+    RunSummary,
+    Viewer,
+)
+from service.store.models import Community, utcnow
 
 #: how many recent runs the dashboard lists
 RECENT_RUNS = 10
@@ -71,7 +83,81 @@ def schedule_plot(session: Session, p: Principal, run_id: int, fmt: str, tz: str
     return charts.render(charts.schedule_figure(data, times=_times(run, zone)), fmt)
 
 
+def payments_plot(session: Session, p: Principal, run_id: int, fmt: str, tz: str | None = None) -> bytes:
+    """Each visible building's payment λ*_t e_i(t) per interval and its total (an agent sees only
+    its own), over the interval start times in ``tz`` (default: the community's time zone)."""
+    run = _succeeded(runs.read_run(session, p, run_id))
+    zone = ZoneInfo(tz) if tz is not None else _community_zone(session, run)  # tz: validated at the API
+    assert run.settlement is not None
+    data = {a.name: [float(x) for x in a.payments] for a in run.agents or []}
+    fig = charts.payments_figure(
+        data, times=_times(run, zone), currency=run.settlement.currency, title=f"Clearing run {run.id}: payments"
+    )
+    return charts.render(fig, fmt)
+
+
 # --- the dashboard ---------------------------------------------------------------------
+
+
+def _today(c: Community) -> tuple[datetime, datetime]:
+    """The community's current local day (by the process's clock) widened to whole grid intervals."""
+    tz = ZoneInfo(c.timezone)
+    start, end = timegrid.local_day(utcnow().astimezone(tz).date(), tz)
+    origin, step = c.start_at, timedelta(minutes=c.interval_minutes)
+    first, last = timegrid.floor_to_grid(start, origin, step), timegrid.floor_to_grid(end, origin, step)
+    return first, last if last == end else last + step
+
+
+def _last_run_money(run: RunRead) -> MoneyPeriod:
+    assert run.window is not None and run.settlement is not None
+    return MoneyPeriod(
+        start=run.window.start,
+        end=run.window.end,
+        run_id=run.id,
+        unsettled_intervals=0,
+        buildings=[
+            BuildingMoney(
+                agent_id=a.agent_id,
+                name=a.name,
+                trade_kwh=sum(a.trades),
+                payment=a.payment_total,
+                imbalance=None,
+                total=a.payment_total,
+            )
+            for a in run.agents or []
+        ],
+        community_balance=run.settlement.community_balance,
+    )
+
+
+def money_view(session: Session, p: Principal, c: Community, latest: RunRead | None) -> DashboardMoney:
+    """Per building its trades and payments in the latest run and in the current local day (at
+    the firm prices, with its metered imbalance), and the community's balance (admin)."""
+    start, end = _today(c)
+    intervals = int((end - start) / timedelta(minutes=c.interval_minutes))
+    day = settlement.statement(session, p, c.id, start=start, end=end, max_intervals=intervals)
+    return DashboardMoney(
+        currency=c.currency,
+        last_run=None if latest is None else _last_run_money(latest),
+        today=MoneyPeriod(
+            start=day.start,
+            end=day.end,
+            run_id=None,
+            unsettled_intervals=day.unsettled_intervals,
+            buildings=[
+                BuildingMoney(
+                    agent_id=t.agent_id,
+                    name=t.name,
+                    trade_kwh=t.trade_kwh,
+                    payment=t.payment,
+                    imbalance=t.imbalance,
+                    total=t.total,
+                )
+                for t in day.totals
+            ],
+            community_balance=None if day.community is None else day.community.balance,
+        ),
+    )
 
 
 def _run_summary(run: RunRead) -> RunSummary:
@@ -109,6 +195,7 @@ def dashboard_data(session: Session, p: Principal, community_id: int) -> Dashboa
         )
     active = jobs.unfinished_jobs(session, p, community_id)
     return DashboardRead(
+        money=money_view(session, p, c, latest),
         community=communities.community_read(session, c),
         viewer=Viewer(role=p.role, agent_id=p.agent_id),
         latest_run=latest,

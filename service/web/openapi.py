@@ -258,6 +258,36 @@ TOTAL = {
     "total": "2.21",
 }
 
+BUILDING_MONEY = {
+    "agent_id": 4,
+    "name": "b1",
+    "trade_kwh": 0.498,
+    "payment": "5.69",
+    "imbalance": None,
+    "total": "5.69",
+}
+MONEY_RUN = {
+    "start": T0,
+    "end": "2025-06-01T06:00:00Z",
+    "run_id": 7,
+    "unsettled_intervals": 0,
+    "buildings": [BUILDING_MONEY],
+    "community_balance": "0.00",
+}
+DASHBOARD_MONEY = {
+    "currency": "EUR",
+    "last_run": MONEY_RUN,
+    "today": {
+        **MONEY_RUN,
+        "end": "2025-06-01T22:00:00Z",
+        "start": "2025-05-31T22:00:00Z",
+        "run_id": None,
+        "unsettled_intervals": 18,
+        "buildings": [{**BUILDING_MONEY, "imbalance": "-0.55", "total": "5.14"}],
+        "community_balance": "-5.14",
+    },
+}
+
 #: component schema name → one example (it must validate against the schema)
 EXAMPLES: dict[str, Any] = {
     "CommunityCreate": {
@@ -391,6 +421,9 @@ EXAMPLES: dict[str, Any] = {
         "within_threshold": True,
         "failure_detail": None,
     },
+    "BuildingMoney": BUILDING_MONEY,
+    "MoneyPeriod": MONEY_RUN,
+    "DashboardMoney": DASHBOARD_MONEY,
     "DashboardRead": {
         "community": COMMUNITY,
         "viewer": {"role": "admin", "agent_id": None},
@@ -408,6 +441,7 @@ EXAMPLES: dict[str, Any] = {
             }
         ],
         "jobs": [JOB],
+        "money": DASHBOARD_MONEY,
     },
     #: revision: the head migration, filled in by document()
     "Health": {"status": "ok", "database": "sqlite:///./microclear.sqlite3", "revision": None, "worker": True},

@@ -210,3 +210,68 @@ def test_money_a_statement_settles_metered_deviations_on_imbalance_lines(
 
 def rows_amount(s: dict[str, Any], name: str, start: str) -> str:
     return str(next(r["amount"] for r in s["imbalance"] if r["name"] == name and r["start"] == start))
+
+
+def test_money_the_dashboard_shows_the_last_run_and_todays_payments_per_building(
+    client: AppClient, now: clock.ManualClock
+) -> None:
+    """Today is the community's local day by the clock: Berlin, 1 March 2027 (23:00 UTC to 23:00 UTC)."""
+    c = paper_community(client, start=T0.isoformat(), timezone="Europe/Berlin")
+    run = _clear(client, c.id)
+    now.current = T0 + 7 * H  # the window has passed; b1 metered its first interval
+    r = client.put(
+        f"/communities/{c.id}/agents/{c.agents['b1']}/metered",
+        json={"start": T0.isoformat(), "values": [run["agents"][0]["trades"][0] + 0.2]},
+        token=c.tokens["b1"],
+    )
+    assert r.status_code == 200, r.text
+    money = client.get(f"/communities/{c.id}/dashboard/data").json()["money"]
+    assert money["currency"] == "EUR"
+    last = money["last_run"]
+    assert last["run_id"] == run["id"] and [b["name"] for b in last["buildings"]] == ["b1", "b2", "b3"]
+    for b, a in zip(last["buildings"], run["agents"], strict=True):
+        assert b["payment"] == a["payment_total"] == b["total"] and b["imbalance"] is None
+        assert b["trade_kwh"] == pytest.approx(sum(a["trades"]), abs=1e-12)
+    assert last["community_balance"] == run["settlement"]["community_balance"]
+    today = money["today"]
+    assert (today["start"], today["end"]) == ("2027-02-28T23:00:00Z", "2027-03-01T23:00:00Z")
+    assert today["unsettled_intervals"] == 24 - 6  # only the run's six hours have firm prices
+    statement = client.get(
+        f"/communities/{c.id}/statements", params={"from": today["start"], "to": today["end"]}
+    ).json()
+    assert [(b["name"], b["payment"], b["imbalance"], b["total"]) for b in today["buildings"]] == [
+        (t["name"], t["payment"], t["imbalance"], t["total"]) for t in statement["totals"]
+    ]
+    b1 = today["buildings"][0]
+    assert Decimal(b1["imbalance"]) == _cents(run["prices"][0], 0.2) != 0
+    assert today["community_balance"] == statement["community"]["balance"]
+    # an agent sees its own building only, and no community balance
+    own = client.get(f"/communities/{c.id}/dashboard/data", token=c.tokens["b3"]).json()["money"]
+    assert [b["name"] for b in own["last_run"]["buildings"]] == ["b3"] == [b["name"] for b in own["today"]["buildings"]]
+    assert own["last_run"]["community_balance"] is None and own["today"]["community_balance"] is None
+
+
+def test_money_payments_svg_plots_each_visible_buildings_payments(
+    client: AppClient, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from matplotlib.figure import Figure
+
+    from service.domain import charts
+
+    seen: list[Figure] = []
+    real = charts.render
+    monkeypatch.setattr(charts, "render", lambda fig, fmt: seen.append(fig) or real(fig, fmt))
+    c = paper_community(client, start=T0.isoformat())
+    run = _clear(client, c.id)
+    r = client.get(f"/clearings/{run['id']}/payments.svg")
+    assert r.status_code == 200 and r.headers["content-type"] == "image/svg+xml"
+    (fig,) = seen
+    for a in run["agents"]:
+        (line,) = [ln for ln in fig.axes[0].get_lines() if ln.get_gid() == f"pay:{a['name']}"]
+        assert list(line.get_ydata())[:-1] == [float(x) for x in a["payments"]]
+    bars = {p.get_gid(): p.get_height() for p in fig.axes[1].patches}
+    assert bars == {f"total:{a['name']}": pytest.approx(float(a["payment_total"])) for a in run["agents"]}
+    assert "EUR" in fig.axes[0].get_ylabel()
+    client.get(f"/clearings/{run['id']}/payments.svg", token=c.tokens["b2"])
+    assert [ln.get_gid() for ln in seen[-1].axes[0].get_lines() if str(ln.get_gid()).startswith("pay:")] == ["pay:b2"]
+    assert_problem(client.get(f"/clearings/{run['id']}/payments.svg", token=c.enrollment_key), 403, "forbidden")

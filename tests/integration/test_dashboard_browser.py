@@ -132,6 +132,17 @@ def test_dashboard_shows_the_run_and_updates_when_a_new_run_finishes(server: Ser
         # times in the community's zone, whatever the browser's: 00:00 UTC is 10:00 in Sydney
         assert page.locator("#tz").inner_text() == "Australia/Sydney"
         assert "10:00" in page.locator("#prices-table tbody tr").first.inner_text()
+        # the money view: each building's payment in the run, and the payments plot
+        page.wait_for_selector(f'#money-run[data-run-id="{first["id"]}"]', timeout=20_000)
+        shown = {
+            a["name"]: page.locator(f'#money-run-table tr[data-agent="{a["name"]}"] td.payment').get_attribute(
+                "data-payment"
+            )
+            for a in first["agents"]
+        }
+        assert shown == {a["name"]: a["payment_total"] for a in first["agents"]}
+        _until(lambda: page.locator("#payments-plot").evaluate("img => img.naturalWidth") > 0)
+        assert "EUR" in page.locator("#money-currency").inner_text()
 
         # a new run (a different q for b1, so different prices) appears without a reload
         aid = agents["b1"][0]

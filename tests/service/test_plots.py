@@ -10,6 +10,7 @@ from datetime import UTC, datetime, timedelta
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 import solver
 from service.domain import charts as plots
@@ -120,3 +121,22 @@ def test_cli_shape_plot_and_no_progress_bar_off_terminal(tmp_path: Path) -> None
     assert proc.returncode == 0, proc.stderr
     assert proc.stderr == ""  # not a terminal: no progress bar
     assert b"<svg" in svg.read_bytes()
+
+
+def test_payments_figure_with_25_buildings_has_distinct_colours_totals_and_a_legend_beside() -> None:
+    rng = np.random.default_rng(1)
+    data = {f"h{k:02d}": rng.uniform(-2, 2, 8).tolist() for k in range(25)}
+    fig = plots.payments_figure(data, currency="AUD")
+    lines = {str(ln.get_gid())[4:]: ln for ln in fig.axes[0].get_lines() if str(ln.get_gid()).startswith("pay:")}
+    assert list(lines) == list(data)
+    assert len({tuple(np.round(ln.get_color(), 6)) for ln in lines.values()}) == 25  # no colour repeats
+    bars = {str(p.get_gid())[6:]: p for p in fig.axes[1].patches}
+    for name, values in data.items():  # each total is the sum of the building's payments, in its colour
+        assert bars[name].get_height() == pytest.approx(sum(values))
+        assert np.allclose(bars[name].get_facecolor(), lines[name].get_color())
+    assert [t.get_text() for t in fig.axes[1].get_xticklabels()] == list(data)
+    (legend,) = fig.legends
+    fig.canvas.draw()
+    box = legend.get_window_extent()
+    assert box.x1 <= fig.bbox.x1 + 1 and all(box.x0 >= ax.get_window_extent().x1 for ax in fig.axes)
+    assert "AUD" in fig.axes[0].get_ylabel()

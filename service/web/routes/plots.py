@@ -1,4 +1,4 @@
-"""Plots of a clearing run: the price trajectory (SVG or PNG) and the schedules (SVG).
+"""Plots of a clearing run: the price trajectory (SVG or PNG), the schedules and the payments (SVG).
 
 Same authorization as ``GET /clearings/{id}``: the admin, or an agent of the run's
 community (which sees its own schedule only).  Rendering runs in the caller's read unit
@@ -76,6 +76,13 @@ _add_plot(
     views.schedule_plot,
     summary="Each agent's energy use and trade per interval as SVG (an agent sees only its own)",
     description="h_i(t) and e_i(t), kWh per interval, one line per visible agent",
+)
+_add_plot(
+    "payments",
+    "svg",
+    views.payments_plot,
+    summary="Each building's payment per interval and its total as SVG (an agent sees only its own)",
+    description="λ*_t·e_i(t) in the community's currency (> 0 paid to the building), one colour per building",
 )
 
 __all__ = ["router"]

@@ -20,6 +20,8 @@
   let timer = null;
   let shownRun = null;
   let plotUrl = null;
+  let shownPayments = null;
+  let paymentsUrl = null;
   const streams = new Map(); // job id → AbortController
 
   // --- the token ------------------------------------------------------------------------
@@ -46,6 +48,7 @@
     sessionStorage.removeItem(KEY);
     token = null;
     shownRun = null;
+    shownPayments = null;
     showLogin("");
   }
 
@@ -138,6 +141,53 @@
     }
   }
 
+  async function showPayments(run) {
+    const r = await api(`/clearings/${run.id}/payments.svg?tz=${encodeURIComponent(tz)}`);
+    const url = URL.createObjectURL(await r.blob());
+    const img = $("payments-plot");
+    img.src = url;
+    img.hidden = false;
+    if (paymentsUrl) URL.revokeObjectURL(paymentsUrl);
+    paymentsUrl = url;
+  }
+
+  function renderMoney(money) {
+    const cur = money.currency;
+    $("money-currency").textContent = `in ${cur}`;
+    const last = money.last_run;
+    $("no-money-run").hidden = last !== null;
+    $("money-run-table").hidden = last === null;
+    if (last === null) {
+      $("money-run").textContent = "";
+      $("payments-plot").hidden = true;
+    } else {
+      $("money-run").textContent = `run ${last.run_id}, ${when(last.start)} – ${when(last.end)}`;
+      $("money-run").dataset.runId = String(last.run_id);
+      fill($("money-run-table").tBodies[0], last.buildings, (tr, b) => {
+        tr.dataset.agent = b.name;
+        cell(tr, b.name);
+        cell(tr, fmt(b.trade_kwh, 3));
+        cell(tr, `${b.payment} ${cur}`, "payment").dataset.payment = b.payment;
+      });
+      if (shownPayments !== last.run_id) {
+        shownPayments = last.run_id;
+        showPayments({ id: last.run_id }).catch((e) => showError(`payments plot: ${e.message}`));
+      }
+    }
+    const day = money.today;
+    $("money-today").textContent = `${when(day.start)} – ${when(day.end)}${day.unsettled_intervals ? `; ${day.unsettled_intervals} intervals not cleared yet` : ""}`;
+    fill($("money-today-table").tBodies[0], day.buildings, (tr, b) => {
+      tr.dataset.agent = b.name;
+      cell(tr, b.name);
+      cell(tr, fmt(b.trade_kwh, 3));
+      cell(tr, `${b.payment} ${cur}`);
+      cell(tr, `${b.imbalance} ${cur}`);
+      cell(tr, `${b.total} ${cur}`, "total").dataset.total = b.total;
+    });
+    $("money-balance").textContent =
+      day.community_balance === null ? "" : `The community keeps ${day.community_balance} ${cur} today (what the members and the grid do not).`;
+  }
+
   function renderCap(data) {
     const cap = data.community.shaping_cap;
     $("cap").textContent = cap
@@ -224,12 +274,14 @@
     if (c.timezone && c.timezone !== tz) {
       tz = c.timezone;
       $("tz").textContent = tz;
-      shownRun = null; // redraw the plot in the community's zone
+      shownRun = null; // redraw the plots in the community's zone
+      shownPayments = null;
     }
     $("community-name").textContent = `${c.name} (community ${c.id})`;
     const who = data.viewer.role === "admin" ? "admin" : `agent ${data.viewer.agent_id}`;
     $("summary").textContent = `${c.horizon} intervals of ${c.interval_minutes} min from ${when(c.start)}; threshold λ† = ${c.price_threshold}; ${c.agent_count} agents; signed in as ${who}.`;
     renderPrices(data.latest_run);
+    renderMoney(data.money);
     renderCap(data);
     renderRuns(data.runs);
     renderJobs(data.jobs);
