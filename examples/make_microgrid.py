@@ -1,14 +1,15 @@
 """Write examples/microgrid.json: 20 buildings with rooftop PV on a hot summer day (24 hours).
 
 Deterministic (seeded).  Every building is described physically (see solver/microgrid.py);
-two supply-only agents complete the community:
+two supply-only agents complete the community.  The buildings' resource weights H are the
+builder's calibrated ones (h in kWh on the operating schedule, solver/microgrid.py):
 
 * ``grid``: a flat 4 kWh per hour import allowance (the feeder contract), so that the
   total supply C(t) is positive at night (Assumption 1);
-* ``battery``: a community battery on a fixed day-ahead schedule.  It charges 12 kWh per
-  hour from the midday PV surplus (10:00-14:00, a negative excess a(t) = −12) and returns
-  90 % of it (43.2 kWh) in the evening, in proportion to the shortfall
-  (1.25 Σ ū_i(t)ᵀH_iū_i(t) − PV − grid)⁺.  The result is C(t) ≥ 1.156 Σ ū_iᵀH_iū_i at
+* ``battery``: a community battery on a fixed day-ahead schedule.  It charges 15 kWh per
+  hour from the midday PV surplus (10:00-14:00, a negative excess a(t) = −15) and returns
+  90 % of it (54 kWh) in the evening, in proportion to the shortfall
+  (1.25 Σ ū_i(t)ᵀH_iū_i(t) − PV − grid)⁺.  The result is C(t) ≥ 1.181 Σ ū_iᵀH_iū_i at
   every hour (printed by the script): the supply always covers what the buildings need to
   hold their setpoints, the paper's condition Σ a_{i,e}(t) > 0 for tracking.
 
@@ -30,7 +31,7 @@ from solver.microgrid import building_from_dict, diurnal_ambient, pv_bell
 N = 24
 N_BUILDINGS = 20
 GRID_KWH = 4.0
-CHARGE_KWH = 12.0
+CHARGE_KWH = 15.0
 ROUND_TRIP = 0.9
 MARGIN = 1.25
 
@@ -42,7 +43,7 @@ def main() -> None:
     ambient = np.round(diurnal_ambient(hour.astype(float), mean_c=30.0, swing_c=6.0), 2)
     buildings: list[dict[str, Any]] = []
     for _ in range(N_BUILDINGS):
-        kwp = rng.uniform(3.0, 6.0)  # rooftop PV peak power
+        kwp = rng.uniform(4.0, 7.5)  # rooftop PV peak power
         pv = 0.8 * kwp * pv_bell(hour.astype(float))  # 06:00-19:00
         base = rng.uniform(0.3, 0.8)  # the building's own non-cooling load, kWh per hour
         buildings.append(

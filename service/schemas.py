@@ -242,7 +242,12 @@ class BuildingSpec(_Request):
         description="q, currency/°C² per interval: the preference the shaping cap bounds"
     )
     effort_weight: PositiveFloat = Field(description="R, currency/kWh²: the cost of deviating from the steady cooling")
-    resource_weight: PositiveFloat = Field(default=1.0, description="H, the resource use h(u) = H u², kWh per kWh²")
+    resource_weight: PositiveFloat | None = Field(
+        default=None,
+        description="H in h(u) = H u², 1/kWh; default Σ|ū(t)|/Σū(t)² with ū(t) = (θ_amb(t) − x̄)Δt/(η R_th) the "
+        "energy that holds the setpoint over the ambient given, so that h adds up to the electricity drawn (kWh "
+        "per interval) on that operating schedule",
+    )
     pv_excess_kwh: FiniteFloat | Vector | None = Field(
         default=None,
         description="a_i(t), PV energy left after the base load, kWh per interval (≥ 0); when given it becomes "
@@ -261,7 +266,11 @@ class AgentCreate(_Request):
     name: Name = Field(description="unique within the community")
     A: Matrix | None = Field(default=None, description="d×d state matrix (rows)")
     B: Matrix | None = Field(default=None, description="d×m input matrix")
-    H: Matrix | None = Field(default=None, description="m×m SPD resource matrix: h(u) = uᵀHu, kWh")
+    H: Matrix | None = Field(
+        default=None,
+        description="m×m SPD resource matrix: h(u) = uᵀHu is the agent's energy use per interval, kWh (the unit of "
+        "its supply a_i(t), which the market balances it against)",
+    )
     R: Matrix | None = Field(default=None, description="m×m SPD input cost: uᵀRu, currency")
     x0: Vector | None = Field(default=None, description="x(0), d values")
     q: PositiveFloat | None = Field(default=None, description="Q = q·I, currency per state unit² (the capped value)")
@@ -289,7 +298,7 @@ class AgentUpdate(_Request):
     name: Name | None = None
     A: Matrix | None = Field(default=None, description="d×d state matrix")
     B: Matrix | None = Field(default=None, description="d×m input matrix")
-    H: Matrix | None = Field(default=None, description="m×m SPD resource matrix, kWh")
+    H: Matrix | None = Field(default=None, description="m×m SPD resource matrix: h(u) = uᵀHu, kWh per interval")
     R: Matrix | None = Field(default=None, description="m×m SPD input cost, currency")
     x0: Vector | None = Field(default=None, description="x(0)")
     q: PositiveFloat | None = Field(default=None, description="Q = q·I; above the community's cap it is refused")
@@ -315,7 +324,10 @@ class AgentRead(BaseModel):
     name: str
     A: list[list[float]] = Field(description="d×d state matrix")
     B: list[list[float]] = Field(description="d×m input matrix")
-    H: list[list[float]] = Field(description="m×m resource matrix: h(u) = uᵀHu, kWh")
+    H: list[list[float]] = Field(
+        description="m×m resource matrix: h(u) = uᵀHu, the energy use per interval, kWh (a building: calibrated so "
+        "that h is the electricity drawn at its operating point)"
+    )
     R: list[list[float]] = Field(description="m×m input cost, currency")
     x0: list[float] = Field(description="x(0)")
     q: float | None = Field(description="Q = q·I, or null when Q is a matrix")

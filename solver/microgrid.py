@@ -21,9 +21,22 @@ u > 0 cools; the linear model also allows u < 0 (heating at the same efficiency)
 only happens when the ambient is below the setpoint.  The reference is the setpoint,
 x̄ = setpoint, and the steady-state input holding it is ū(t) = (θ_amb(t) − x̄)Δt/(η R_th)
 (kWh).  The utility is −q (x − x̄)² − R (u − ū)² (q in currency/°C² per interval, R in
-currency/kWh²) and the resource use h(u) = H u² (H = 1 by default: the paper's quadratic
-resource model, numerically h = u²).  ``pv_excess`` is a_i(t), the rooftop PV energy left
-after the building's own base load (kWh per interval); prices are then in currency/kWh.
+currency/kWh²).  ``pv_excess`` is a_i(t), the rooftop PV energy left after the building's own
+base load (kWh per interval); prices are then in currency/kWh.
+
+The resource use is the paper's quadratic h(u) = H u², compared with a_i(t) in kWh, so it must
+be energy per interval (kWh): the air conditioner's electricity u.  A quadratic equals u at one
+point only, so by default H is calibrated on the building's operating schedule — the energy
+ū(t) = (θ_amb(t) − x̄)Δt/(η R_th) that holds the setpoint over the ambient given —
+
+    H = Σ_t |ū(t)| / Σ_t ū(t)²   (1/kWh),   i.e.  Σ_t h(ū(t)) = Σ_t |ū(t)|,
+
+so that holding the setpoint, the resource use adds up to the electricity drawn (kWh), whatever
+the interval length; each interval's h(ū(t)) = |ū(t)| · |ū(t)|/ū* is exact where ū(t) = ū* =
+Σ ū²/Σ |ū| (the energy-weighted operating point; a constant ambient: h(ū) = ū exactly).  Away from
+it the quadratic counts a change of cooling twice at the margin: the paper's model, not the
+meter's.  ``resource_weight`` overrides H (1/kWh); a building whose ambient never differs from its
+setpoint has no operating point and needs it (docs/infinite-horizon.md, "Units").
 
 :func:`synthetic_days` generates D days of PV excess and ambient temperature (seeded) for a
 receding-horizon run (:func:`solver.simulate_rolling`): the PV bell and the heatwave's diurnal
@@ -102,6 +115,30 @@ def thermal_model(
     return a, -(1.0 - a) * cop * thermal_resistance / dt
 
 
+def operating_energy(
+    *, thermal_resistance: float, cop: float, setpoint: float, ambient: FloatArray, interval_minutes: float
+) -> FloatArray:
+    """ū(t) = (θ_amb(t) − x̄) Δt / (η R_th): the energy per interval (kWh) that holds the setpoint x̄
+    (> 0 cools, < 0 heats), one value per ambient value."""
+    dt = interval_minutes / 60.0
+    return np.asarray((np.asarray(ambient, dtype=float) - setpoint) * dt / (cop * thermal_resistance))
+
+
+def calibrated_resource_weight(name: str, operating_kwh: FloatArray) -> float:
+    """H = Σ|ū| / Σū² (1/kWh): h(u) = H u² then sums to the electricity Σ|ū(t)| (kWh) over the
+    operating schedule ū(t), and equals it at ū(t) = Σū²/Σ|ū|."""
+    square = float(np.sum(np.square(operating_kwh)))
+    if square < 1e-18:
+        raise InvalidMarketError(
+            f"agent '{name}': the ambient equals the setpoint, so the building draws no energy at its operating "
+            "point and h(u) = H u² cannot be calibrated to kWh; give resource_weight (1/kWh)",
+            agent=name,
+            field="resource_weight",
+            rule="operating_point",
+        )
+    return float(np.sum(np.abs(operating_kwh))) / square
+
+
 def building_agent(
     name: str,
     *,
@@ -113,7 +150,7 @@ def building_agent(
     pv_excess: float | list[float] | FloatArray | None = None,
     comfort_weight: float,
     effort_weight: float,
-    resource_weight: float = 1.0,
+    resource_weight: float | None = None,
     initial: float | None = None,
     interval_minutes: float = 60.0,
     horizon: int | None = None,
@@ -123,7 +160,8 @@ def building_agent(
     ``ambient`` is θ_amb(t) (°C), one number held constant or one value per interval;
     ``pv_excess`` is a_i(t) (kWh per interval; one number is held over the ambient's
     intervals); ``initial`` the indoor temperature x(0)
-    (default the setpoint); ``comfort_weight`` q, ``effort_weight`` R, ``resource_weight`` H.
+    (default the setpoint); ``comfort_weight`` q, ``effort_weight`` R, ``resource_weight`` H
+    (1/kWh; default calibrated on the operating schedule, :func:`calibrated_resource_weight`).
 
     With ``horizon`` N, one number for ``ambient`` or ``pv_excess`` is held over the N
     intervals and a list must have N values; ``pv_excess=None`` gives a_i(t) = 0 (the
@@ -136,9 +174,13 @@ def building_agent(
     minutes = _positive(interval_minutes, agent=name, name="interval_minutes")
     q = _positive(comfort_weight, agent=name, name="comfort_weight")
     r = _positive(effort_weight, agent=name, name="effort_weight")
-    h = _positive(resource_weight, agent=name, name="resource_weight")
     sp = float(as_array(setpoint, agent=name, name="setpoint_c", ndim=0))
     theta = _series(ambient, agent=name, name="ambient_c")
+    if resource_weight is None:
+        u0 = operating_energy(thermal_resistance=r_th, cop=eta, setpoint=sp, ambient=theta, interval_minutes=minutes)
+        h = calibrated_resource_weight(name, u0)
+    else:
+        h = _positive(resource_weight, agent=name, name="resource_weight")
     pv = np.zeros(1) if pv_excess is None else _series(pv_excess, agent=name, name="pv_excess_kwh")
     if horizon is not None:
         theta = _over(theta, horizon, agent=name, name="ambient_c")
@@ -191,7 +233,7 @@ def building_from_dict(name: str, data: Any, *, horizon: int | None = None) -> A
         pv_excess=data.get("pv_excess_kwh"),
         comfort_weight=data["comfort_weight"],
         effort_weight=data["effort_weight"],
-        resource_weight=data.get("resource_weight", 1.0),
+        resource_weight=data.get("resource_weight"),
         initial=data.get("initial_c"),
         interval_minutes=data.get("interval_minutes", 60.0),
         horizon=horizon,

@@ -67,6 +67,25 @@ def test_building_steady_input_holds_setpoint() -> None:
     np.testing.assert_array_equal(agent.supply, HOUSE["pv_excess_kwh"])
 
 
+def test_building_resource_use_is_the_electricity_drawn_on_its_operating_schedule() -> None:
+    """h(u) = H u² is kWh: holding the setpoint, Σ_t h(ū(t)) is the electricity Σ_t ū(t) (any
+    interval length), and h(ū) = ū exactly under a constant ambient."""
+    for minutes in (15, 30, 60):
+        agent = building_from_dict("h1", {**HOUSE, "interval_minutes": minutes})
+        ubar = steady_input(agent, 4)[:, 0]
+        assert np.all(ubar > 0)  # it cools
+        h = agent.H[0, 0] * ubar**2
+        assert float(np.sum(h)) == pytest.approx(float(np.sum(ubar)), rel=1e-12)
+    flat = building_from_dict("h1", {**HOUSE, "ambient_c": 31.0, "pv_excess_kwh": 1.0})
+    (u,) = steady_input(flat, 1)[:, 0]
+    assert u == pytest.approx(7.0 * 0.5 / (2.5 * 2.0)) and flat.H[0, 0] * u**2 == pytest.approx(u, rel=1e-12)
+    # a given resource_weight is kept; no operating point to calibrate at is refused, naming the field
+    assert building_from_dict("h1", {**HOUSE, "resource_weight": 1.0}).H[0, 0] == 1.0
+    with pytest.raises(solver.InvalidMarketError, match="resource_weight") as info:
+        building_from_dict("h1", {**HOUSE, "ambient_c": 24.0})
+    assert info.value.field == "resource_weight" and info.value.rule == "operating_point"
+
+
 @pytest.mark.parametrize(
     ("change", "match"),
     [

@@ -28,6 +28,7 @@ def community(N: int, ambient: dict[str, Any] | None = None, supply: dict[str, A
             pv_excess=1.0 if supply is None else supply[f"h{k}"],
             comfort_weight=0.2,
             effort_weight=0.05,
+            resource_weight=1.0,  # fixed: the rolling steps change the ambient, not the building
             initial=27.0 - k,
             horizon=N,
         )
