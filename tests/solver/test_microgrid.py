@@ -147,7 +147,7 @@ def test_microgrid_example_shape_and_supply(example: solver.Market) -> None:
 def test_microgrid_example_clears_with_certificate(example_result: solver.ClearingResult) -> None:
     r = example_result
     assert r.equilibrium.best_response_gap < 1e-5
-    assert r.equilibrium.balance_residual < 1e-9
+    assert r.equilibrium.balance_residual < 1e-10 * float(np.max(r.supply))  # kWh: the engine's KKT tolerance
     assert r.kkt.primal < 1e-6
     # the warm night start is expensive, the midday PV surplus is free
     assert r.argmax_t == 0 and r.max_price > r.price_threshold  # type: ignore[operator]
