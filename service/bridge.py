@@ -27,6 +27,7 @@ from __future__ import annotations
 import functools
 import hashlib
 import json
+import math
 import platform
 from collections.abc import Callable
 from importlib import metadata
@@ -42,7 +43,7 @@ from solver import ClearingResult as SolverClearingResult
 
 #: the version of every stored model below; a change of shape is a new version and an
 #: Alembic data migration of the stored rows (never a reader that guesses the shape)
-SCHEMA_VERSION: Final = 2
+SCHEMA_VERSION: Final = 3
 PACKAGES = ("microclear", "numpy", "scipy", "cvxpy", "clarabel")
 
 Matrix = list[list[float]]
@@ -185,6 +186,37 @@ class CommunityInput(_Frozen):
     timezone: str = Field(default="UTC", description="IANA time zone")
 
 
+def _capacity(limit: list[float | None] | None) -> list[float] | None:
+    """A limit per interval for the solver: None (no limit anywhere) or kWh with ∞ where unlimited."""
+    if limit is None or all(v is None for v in limit):
+        return None
+    return [math.inf if v is None else float(v) for v in limit]
+
+
+class GridInput(_Frozen):
+    """The community's grid connection over the window, one value per interval: import price π_t
+    and export price ρ_t ≤ π_t (currency/kWh), and the import and export limits (kWh per
+    interval; null: unlimited), from its constants and its uploaded series as recorded by ``as_of``."""
+
+    import_price: list[float] = Field(description="π_t, currency/kWh: what importing g_t costs the community")
+    export_price: list[float] = Field(description="ρ_t ≤ π_t, currency/kWh: what exporting y_t earns it")
+    import_limit_kwh: list[float | None] = Field(description="G_t, kWh per interval; null: unlimited")
+    export_limit_kwh: list[float | None] = Field(description="E_t, kWh per interval; null: unlimited")
+    uploads: list[int] = Field(default_factory=list, description="ids of the tariff uploads that contributed")
+
+    def values(self) -> dict[str, Any]:
+        """The tariff and limits (what a clearing depends on), without where they came from."""
+        return self.model_dump(exclude={"uploads"})
+
+    def to_solver(self) -> solver.GridConnection:
+        return solver.GridConnection(
+            import_price=self.import_price,  # type: ignore[arg-type]
+            export_price=self.export_price,  # type: ignore[arg-type]
+            import_limit=_capacity(self.import_limit_kwh),  # type: ignore[arg-type]
+            export_limit=_capacity(self.export_limit_kwh),  # type: ignore[arg-type]
+        )
+
+
 class JobInputs(_Frozen):
     """What a clearing or a δ_max job solves, frozen at submission."""
 
@@ -194,14 +226,17 @@ class JobInputs(_Frozen):
         default=None,
         description="the inputs as recorded at this time (ISO 8601 UTC): uploads and states after it are not used",
     )
+    grid: GridInput | None = Field(description="the community's grid connection over the window, None without one")
 
     def fingerprint(self) -> str:
-        """SHA-256 of what δ_max depends on: N, λ†, and each agent's A, B, H, R, x(0),
-        tracking terms and forecast (not its preference: Algorithm 1 sets every q_i = δ)."""
+        """SHA-256 of what δ_max depends on: N, λ†, the grid connection's tariff and limits, and each
+        agent's A, B, H, R, x(0), tracking terms and forecast (not its preference: Algorithm 1 sets
+        every q_i = δ)."""
         return sha256_of(
             {
                 "horizon": self.community.horizon,
                 "price_threshold": self.community.price_threshold,
+                "grid": None if self.grid is None else self.grid.values(),
                 "agents": [
                     {
                         "id": a.id,
@@ -224,6 +259,7 @@ class JobInputs(_Frozen):
             agents=tuple(a.to_solver() for a in self.agents),
             horizon=self.community.horizon,
             price_threshold=self.community.price_threshold,
+            grid=None if self.grid is None else self.grid.to_solver(),
         )
 
     def require_solvable(self) -> None:
@@ -288,9 +324,10 @@ class JobInputs(_Frozen):
 
 
 class ShapingCap(_Frozen):
-    """The shaping cap δ_max in force: no agent is solved with ‖Q_i‖₂ above ``delta_max``."""
+    """The shaping cap δ_max in force: no agent is solved with ‖Q_i‖₂ above ``delta_max``
+    (None: not needed — the grid's unlimited import at π_t ≤ λ† bounds every price)."""
 
-    delta_max: float = Field(description="δ_max, the cap on ‖Q_i‖₂ (the units of q)")
+    delta_max: float | None = Field(description="δ_max, the cap on ‖Q_i‖₂ (the units of q); None: not needed")
     method: ShapingMethod
     fingerprint: str = Field(description="JobInputs.fingerprint() of the inputs δ_max was computed from")
     recomputed: bool = Field(default=False, description="the worker recomputed it for this run (inputs changed)")
@@ -314,7 +351,7 @@ class SolvedPreference(_Frozen):
     def of(cls, agent: AgentInput, cap: ShapingCap | None) -> SolvedPreference:
         submitted = agent.q_norm
         q, Q, capped = agent.q, agent.Q, False
-        if cap is not None and not solver.check_cap(cap.delta_max, q=submitted).accepted:
+        if cap is not None and cap.delta_max is not None and not solver.check_cap(cap.delta_max, q=submitted).accepted:
             capped = True
             if q is not None:
                 q = cap.delta_max
@@ -351,7 +388,7 @@ def package_versions() -> dict[str, str]:
 class Snapshot(_Frozen):
     """The exact input of a clearing run: re-solving it alone reproduces the run's prices."""
 
-    schema_version: Literal[2] = Field(default=SCHEMA_VERSION, description="the stored schema's version")
+    schema_version: Literal[3] = Field(default=SCHEMA_VERSION, description="the stored schema's version")
     inputs: JobInputs
     shaping_cap: ShapingCap | None = Field(description="the cap δ_max in force, None without one")
     preferences: list[SolvedPreference] = Field(description="per agent, in the order of inputs.agents")
@@ -380,8 +417,12 @@ class Snapshot(_Frozen):
             a.to_solver(p.q if p.q is not None else p.Q)
             for a, p in zip(self.inputs.agents, self.preferences, strict=True)
         )
+        grid = self.inputs.grid
         return solver.Market(
-            agents=agents, horizon=self.inputs.community.horizon, price_threshold=self.inputs.community.price_threshold
+            agents=agents,
+            horizon=self.inputs.community.horizon,
+            price_threshold=self.inputs.community.price_threshold,
+            grid=None if grid is None else grid.to_solver(),
         )
 
     def solve(self, *, time_limit: float | None = None) -> solver.ClearingResult:
@@ -420,6 +461,33 @@ class AgentResult(_Frozen):
     payoff: float = Field(description="f_i + Σ_t λ*_t e_i(t), currency")
 
 
+class GridOutcome(_Frozen):
+    """The community's exchange with the grid at the equilibrium (solver.GridExchange), per interval."""
+
+    import_kwh: list[float] = Field(description="g_t ≥ 0, kWh imported from the grid")
+    export_kwh: list[float] = Field(description="y_t ≥ 0, kWh exported to the grid")
+    import_price: list[float] = Field(description="π_t, currency/kWh")
+    export_price: list[float] = Field(description="ρ_t, currency/kWh")
+    cost: list[float] = Field(description="π_t g_t − ρ_t y_t, currency; > 0 the community pays the grid")
+    merchandising_surplus: list[float] = Field(
+        description="g_t (λ*_t − π_t) + y_t (ρ_t − λ*_t), currency: what the members' payments leave the community "
+        "after the grid (zero unless a limit binds)"
+    )
+    method: str = Field(description="how the solver handled the grid: price_bounds, extended_dual or reference")
+
+    @classmethod
+    def from_exchange(cls, g: solver.GridExchange) -> GridOutcome:
+        return cls(
+            import_kwh=g.import_energy.tolist(),
+            export_kwh=g.export_energy.tolist(),
+            import_price=g.import_price.tolist(),
+            export_price=g.export_price.tolist(),
+            cost=g.cost.tolist(),
+            merchandising_surplus=g.merchandising_surplus.tolist(),
+            method=g.method,
+        )
+
+
 class SolverReport(_Frozen):
     """How the numbers were obtained (solver.SolverInfo)."""
 
@@ -434,7 +502,7 @@ class SolverReport(_Frozen):
 class ClearingOutcome(_Frozen):
     """A succeeded clearing: prices λ*_t ≥ 0 (currency/kWh), schedules, residuals, solver report."""
 
-    schema_version: Literal[2] = SCHEMA_VERSION
+    schema_version: Literal[3] = SCHEMA_VERSION
     prices: list[float]
     max_price: float
     argmax_t: int
@@ -448,6 +516,7 @@ class ClearingOutcome(_Frozen):
     equilibrium: dict[str, float]
     kkt: dict[str, float]
     solver: SolverReport
+    grid: GridOutcome | None = Field(description="the exchange with the grid; None without a grid connection")
 
     @classmethod
     def from_result(cls, result: SolverClearingResult) -> ClearingOutcome:
@@ -476,6 +545,7 @@ class ClearingOutcome(_Frozen):
             equilibrium=result.equilibrium.to_dict(),
             kkt=result.kkt.to_dict(),
             solver=SolverReport(**result.solver.to_dict()),
+            grid=None if result.grid is None else GridOutcome.from_exchange(result.grid),
         )
 
 
@@ -492,11 +562,16 @@ class ShapingOutcome(_Frozen):
 
     model_config = ConfigDict(frozen=True, extra="allow")
 
-    schema_version: Literal[2] = Field(default=SCHEMA_VERSION, description="the stored schema's version")
-    delta_max: float = Field(description="δ_max, the cap on ‖Q_i‖₂ (q units)")
+    schema_version: Literal[3] = Field(default=SCHEMA_VERSION, description="the stored schema's version")
+    delta_max: float | None = Field(description="δ_max, the cap on ‖Q_i‖₂ (q units); None when not needed")
+    needed: bool = Field(
+        description="False when no cap is needed: the grid's unlimited import at π_t ≤ λ† bounds every price "
+        "(the reason says so)"
+    )
     method: ShapingMethod
     price_threshold: float = Field(description="λ†, currency/kWh")
     seconds: float = Field(description="wall time of the computation, s")
+    reason: str | None = Field(default=None, description="why no cap is needed (needed False)")
     lambda_bar: float | None = Field(default=None, description="λ̄*(δ_max), bisection")
     bracket: list[float] | None = Field(default=None, description="the final [b_k, d_k], bisection")
     initial_upper: float | None = Field(default=None, description="d_0, the first upper bracket (q units)")
@@ -570,14 +645,14 @@ def derive_building(name: str, spec: dict[str, Any], *, horizon: int, interval_m
 class ClearPayload(_Frozen):
     """A clearing job: its run holds the :class:`Snapshot` it solves."""
 
-    schema_version: Literal[2] = SCHEMA_VERSION
+    schema_version: Literal[3] = SCHEMA_VERSION
     clearing_run_id: int
 
 
 class DeltaMaxPayload(_Frozen):
     """A δ_max job: the inputs frozen at submission and how to compute the cap."""
 
-    schema_version: Literal[2] = SCHEMA_VERSION
+    schema_version: Literal[3] = SCHEMA_VERSION
     inputs: JobInputs
     method: ShapingMethod
     apply: bool = Field(description="make the result the community's shaping cap")
@@ -596,6 +671,8 @@ __all__ = [
     "DerivedBuilding",
     "Dynamics",
     "ForecastUsed",
+    "GridInput",
+    "GridOutcome",
     "JobCancelledError",
     "JobInputs",
     "ShapingCap",

@@ -21,6 +21,7 @@ TYPES: dict[str, str] = {
     "invalid-market": "The market violates a modelling rule",
     "shaping-cap-exceeded": "Preference exceeds the shaping cap δ_max",
     "missing-forecast": "The window lacks an agent's forecast data",
+    "missing-tariff": "The window lacks the grid connection's tariff",
     "off-grid": "A timestamp is not on the community's time grid",
     "malformed-csv": "Malformed CSV body",
     "no-agents": "The community has no agents",

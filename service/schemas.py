@@ -98,6 +98,40 @@ class ImbalancePrice(_Request):
     )
 
 
+GRID = (
+    "the community's connection to the grid: import price π_t and export price ρ_t ≤ π_t (currency/kWh) and the "
+    "import / export limits (kWh per interval; null: unlimited), as constants here and as time series uploaded to "
+    "PUT /communities/{id}/grid/series/{quantity} (the latest upload covering an interval wins, else the constant; a "
+    "null price must come from its series). null: no grid connection (every kWh is the members')"
+)
+
+
+class GridSettings(_Request):
+    """A grid connection's constants: every interval without an uploaded series value takes them."""
+
+    import_price: FiniteFloat | None = Field(
+        description="π_t, currency/kWh, what importing costs the community; null: from its series only"
+    )
+    export_price: FiniteFloat | None = Field(
+        description="ρ_t ≤ π_t, currency/kWh, what exporting earns it; null: from its series only"
+    )
+    import_limit_kwh: NonNegativeFloat | None = Field(
+        default=None, description="G_t, kWh per interval; null: unlimited"
+    )
+    export_limit_kwh: NonNegativeFloat | None = Field(
+        default=None, description="E_t, kWh per interval; null: unlimited"
+    )
+
+    @model_validator(mode="after")
+    def _export_below_import(self) -> GridSettings:
+        if self.import_price is not None and self.export_price is not None and self.export_price > self.import_price:
+            raise ValueError(
+                f"export_price {self.export_price:g} is above import_price {self.import_price:g}: ρ_t ≤ π_t, else "
+                "importing to export pays without end"
+            )
+        return self
+
+
 class CommunityCreate(_Request):
     """One microgrid market on a time grid: intervals of ``resolution`` from ``start`` (the grid's
     origin), a default window of ``horizon`` intervals, threshold λ† in ``currency``/kWh."""
@@ -122,6 +156,7 @@ class CommunityCreate(_Request):
     currency: Currency = Field(default="EUR", description="ISO 4217 code of the community's money")
     missing_data: MissingData = Field(default="refuse", description=MISSING_DATA)
     imbalance_price: ImbalancePrice | None = Field(default=None, description=IMBALANCE)
+    grid: GridSettings | None = Field(default=None, description=GRID)
 
     @model_validator(mode="after")
     def _one_resolution(self) -> CommunityCreate:
@@ -157,9 +192,10 @@ class CommunityUpdate(_Request):
     timezone: TimeZoneName | None = None
     missing_data: MissingData | None = Field(default=None, description=MISSING_DATA)
     imbalance_price: ImbalancePrice | None = Field(default=None, description=IMBALANCE + " (null: back to it)")
+    grid: GridSettings | None = Field(default=None, description=GRID + "; a new object replaces the constants")
 
-    #: settings whose null is a value (the default), not a missing one
-    NULLABLE: ClassVar[frozenset[str]] = frozenset({"imbalance_price"})
+    #: settings whose null is a value (the default, no grid), not a missing one
+    NULLABLE: ClassVar[frozenset[str]] = frozenset({"imbalance_price", "grid"})
 
     @model_validator(mode="after")
     def _no_nulls(self) -> CommunityUpdate:
@@ -184,9 +220,15 @@ class CommunityChangeRead(BaseModel):
 
 
 class ShapingCapRead(BaseModel):
-    """The community's shaping cap: no agent is cleared with q (or ‖Q‖₂) above ``delta_max``."""
+    """The community's shaping cap: no agent is cleared with q (or ‖Q‖₂) above ``delta_max``; or
+    ``needed`` false: the grid's unlimited import at π_t ≤ λ† bounds every price, and the cap
+    applies to nobody."""
 
-    delta_max: float = Field(description="δ_max, the cap on q = ‖Q‖₂ (the units of q, currency per state unit²)")
+    delta_max: float | None = Field(
+        description="δ_max, the cap on q = ‖Q‖₂ (the units of q, currency per state unit²); null when not needed"
+    )
+    needed: bool = Field(description="false: no cap is needed (reason says why), none applies")
+    reason: str | None = Field(default=None, description="why no cap is needed")
     method: ShapingMethod = Field(description="bisection, theorem2 or theorem3")
     computed_at: datetime | None
     stale: bool = Field(description="the inputs changed since; recomputed before the next clearing")
@@ -206,6 +248,7 @@ class CommunityRead(BaseModel):
     currency: str = Field(description="ISO 4217 code of the community's money")
     missing_data: MissingData = Field(description=MISSING_DATA)
     imbalance_price: ImbalancePrice | None = Field(description=IMBALANCE)
+    grid: GridSettings | None = Field(description=GRID)
     created_at: datetime
     agent_count: int
     shaping_cap: ShapingCapRead | None = Field(description="the shaping cap δ_max, once the admin computed one")
@@ -430,6 +473,38 @@ class AmbientRead(SeriesRead):
     ambient_c: list[float] = Field(description="θ_amb(t), °C per interval")
 
 
+TariffQuantity = Literal["import_price", "export_price", "import_limit_kwh", "export_limit_kwh"]
+
+
+class TariffPut(_Request):
+    """A series of the community's grid connection, like ``ForecastPut``: ``import_price`` or
+    ``export_price`` in ``<currency>/kWh`` or ``<currency>/MWh`` (the community's currency), or
+    ``import_limit_kwh`` / ``export_limit_kwh`` in kWh or Wh per interval (or kW, W average power).
+    Uploads overlap and extend each other: for each interval the latest one recorded wins, else the
+    community's constant."""
+
+    start: Timestamp = Field(description="the first interval's start, ISO 8601 with offset")
+    resolution: Resolution | None = Field(default=None, description="the series' interval (the community's)")
+    values: Vector = Field(description="one value per interval, in unit")
+    unit: str = Field(
+        min_length=1, max_length=10, description="EUR/kWh, EUR/MWh (prices, the community's currency); kWh, Wh, kW, W"
+    )
+
+
+class TariffRead(BaseModel):
+    """One upload of a grid connection's series (older uploads are kept)."""
+
+    community_id: int
+    quantity: TariffQuantity
+    version: int = Field(description="1, 2, …: every tariff upload of the community adds one")
+    start: datetime = Field(description="start of its first interval, UTC")
+    end: datetime = Field(description="end of its last interval, UTC")
+    resolution: str = Field(description="ISO 8601 duration of one interval")
+    unit: str = Field(description="the unit it was uploaded in")
+    values: list[float] = Field(description="per interval: currency/kWh (prices) or kWh per interval (limits)")
+    recorded_at: datetime = Field(description="when the service received it (its belief time)")
+
+
 class MeteredRead(SeriesRead):
     """One upload of a building's metered net energy."""
 
@@ -502,7 +577,25 @@ class IntervalPrice(BaseModel):
     price: float = Field(description="λ*_t ≥ 0, currency/kWh")
     demand_kwh: float = Field(description="Σ_i h_i(u_i(t)), kWh")
     supply_kwh: float = Field(description="C(t) = Σ_i a_i(t), kWh")
-    binding: bool = Field(description="demand equals supply (the price may be positive)")
+    binding: bool = Field(description="demand equals supply plus import minus export (the price may be positive)")
+    import_kwh: float | None = Field(default=None, description="g_t ≥ 0, kWh imported from the grid (null: no grid)")
+    export_kwh: float | None = Field(default=None, description="y_t ≥ 0, kWh exported to the grid (null: no grid)")
+    import_price: float | None = Field(default=None, description="π_t, currency/kWh (null: no grid)")
+    export_price: float | None = Field(default=None, description="ρ_t, currency/kWh (null: no grid)")
+    grid_cost: str | None = Field(
+        default=None,
+        description="π_t g_t − ρ_t y_t, currency (decimal string; each product rounded once); > 0 the community pays "
+        "the grid (admin; null for an agent or without a grid)",
+    )
+    community_balance: str | None = Field(
+        default=None,
+        description="−Σ_i payment_i(t) − grid_cost, currency: what the community keeps in this interval (admin)",
+    )
+    merchandising_surplus: float | None = Field(
+        default=None,
+        description="g_t (λ*_t − π_t) + y_t (ρ_t − λ*_t), currency, as the solver computed it (unrounded; admin, "
+        "with a grid): Σ_i λ*_t e_i(t) + (π_t g_t − ρ_t y_t) + this = 0",
+    )
 
 
 class AgentSchedule(AgentResult):
@@ -535,12 +628,28 @@ class CappedAgent(BaseModel):
 
 
 class ShapingCapApplied(BaseModel):
-    """The shaping cap δ_max that applied to a run."""
+    """The shaping cap δ_max that applied to a run (``needed`` false: none was needed, it capped nobody)."""
 
-    delta_max: float = Field(description="δ_max, the cap on ‖Q‖₂")
+    delta_max: float | None = Field(description="δ_max, the cap on ‖Q‖₂; null when not needed")
+    needed: bool = Field(description="false: the grid's unlimited import at π_t ≤ λ† bounds every price")
     method: ShapingMethod = Field(description="bisection, theorem2 or theorem3")
     recomputed: bool = Field(description="the inputs had changed, so the worker recomputed δ_max before this run")
     capped_agents: list[CappedAgent] = Field(description="agents solved at the cap")
+
+
+class RunGridSettlement(BaseModel):
+    """A run's exchange with the grid, summed over its intervals (the intervals carry each one)."""
+
+    import_kwh: float = Field(description="Σ_t g_t, kWh imported")
+    export_kwh: float = Field(description="Σ_t y_t, kWh exported")
+    cost: str | None = Field(
+        description="Σ_t (π_t g_t − ρ_t y_t), currency (decimal string: the sum of the intervals'); > 0 the community "
+        "pays the grid (admin; null for an agent)"
+    )
+    merchandising_surplus: float | None = Field(
+        description="Σ_t of the solver's merchandising surplus, currency (unrounded; admin): zero unless a limit binds"
+    )
+    method: str = Field(description="how the solver handled the grid: price_bounds, extended_dual or reference")
 
 
 class RunSettlement(BaseModel):
@@ -552,9 +661,10 @@ class RunSettlement(BaseModel):
         description="Σ_i Σ_t λ*_t e_i(t) over every member: > 0 the community pays its members on balance "
         "(admin; null for an agent)"
     )
+    grid: RunGridSettlement | None = Field(description="the exchange with the grid over the run (null: no grid)")
     community_balance: str | None = Field(
-        description="what the community keeps: −members_total (minus the grid's cost with a grid connection); "
-        "without a grid the trades balance, so only the rounding of the rows (admin; null for an agent)"
+        description="what the community keeps: −members_total − the grid's cost (the merchandising surplus, up to "
+        "the rounding of the rows); without a grid only the rounding (admin; null for an agent)"
     )
 
 
@@ -658,6 +768,22 @@ class ImbalanceRow(BaseModel):
     run_id: int = Field(description="the run whose trade (and prices) the deviation is measured against")
 
 
+class GridRow(BaseModel):
+    """The community's exchange with the grid in one interval, as its firm run cleared it, settled at
+    that run's tariff (admin)."""
+
+    start: datetime = Field(description="start of the interval, UTC")
+    end: datetime = Field(description="end of the interval, UTC")
+    import_kwh: float = Field(description="g_t ≥ 0, kWh imported")
+    export_kwh: float = Field(description="y_t ≥ 0, kWh exported")
+    import_price: float = Field(description="π_t, currency/kWh")
+    export_price: float = Field(description="ρ_t, currency/kWh")
+    import_cost: str = Field(description="π_t g_t, currency (decimal string, rounded once): the community pays it")
+    export_revenue: str = Field(description="ρ_t y_t, currency (decimal string, rounded once): the community earns it")
+    cost: str = Field(description="import_cost − export_revenue, currency; > 0 the community pays the grid")
+    run_id: int = Field(description="the run whose exchange and tariff these are")
+
+
 class StatementTotal(BaseModel):
     """A member's total over the period: the sums of its rows."""
 
@@ -675,9 +801,10 @@ class StatementCommunity(BaseModel):
 
     payments: str = Field(description="Σ of every member's payments, currency; > 0 paid to the members")
     imbalance: str = Field(description="Σ of every member's imbalance amounts, currency; > 0 paid to the members")
+    grid_cost: str = Field(description="Σ of the grid lines' cost, currency; > 0 paid to the grid (0 without one)")
     balance: str = Field(
-        description="what the community keeps: −payments − imbalance; without a grid connection the trades "
-        "balance, so the payments are zero up to the rounding of the rows"
+        description="what the community keeps: −payments − imbalance − grid_cost (the merchandising surplus and the "
+        "imbalance settled); without a grid connection or metering only the rounding of the rows"
     )
 
 
@@ -693,6 +820,7 @@ class StatementRead(BaseModel):
     unsettled_intervals: int = Field(description="intervals no run cleared before they began (no rows)")
     rows: list[StatementRow]
     imbalance: list[ImbalanceRow] = Field(description="one per member and interval with a metered value")
+    grid: list[GridRow] = Field(description="one per interval cleared with a grid connection (admin; [] for an agent)")
     totals: list[StatementTotal]
     community: StatementCommunity | None = Field(description="the community's totals (admin; null for an agent)")
 
@@ -733,7 +861,9 @@ class ShapingRead(BaseModel):
     id: int
     community_id: int
     method: ShapingMethod = Field(description="bisection, theorem2 or theorem3")
-    delta_max: float = Field(description="δ_max, the cap on q = ‖Q‖₂")
+    delta_max: float | None = Field(description="δ_max, the cap on q = ‖Q‖₂; null when no cap is needed")
+    needed: bool = Field(description="false: no cap is needed (the grid's unlimited import at π_t ≤ λ†), see reason")
+    reason: str | None = Field(description="why no cap is needed, when it is not")
     applied: bool = Field(description="it became the community's cap")
     price_threshold: float = Field(description="λ†, currency/kWh")
     created_at: datetime

@@ -106,9 +106,12 @@ def building_description(spec: dict[str, Any]) -> dict[str, Any]:
 
 def community_read(session: Session, c: Community) -> CommunityRead:
     cap = None
-    if c.cap_delta_max is not None and c.cap_method is not None:
+    if c.cap_method is not None:
+        record = repo.latest_applied_shaping_result(session, c.id) if c.cap_delta_max is None else None
         cap = ShapingCapRead(
             delta_max=c.cap_delta_max,
+            needed=c.cap_delta_max is not None,
+            reason=None if record is None else record.result.get("reason"),
             method=ShapingMethod(c.cap_method),
             computed_at=c.cap_updated_at,
             stale=cap_is_stale(session, c),
@@ -123,6 +126,7 @@ def community_read(session: Session, c: Community) -> CommunityRead:
         "currency",
         "missing_data",
         "imbalance_price",
+        "grid",
         "created_at",
     )
     return CommunityRead(
@@ -151,15 +155,15 @@ _GRID_PRICES = {"shortfall": "import_price", "surplus": "export_price"}
 
 
 def check_imbalance(imbalance: dict[str, Any] | None, *, has_grid: bool) -> None:
-    """422 when an imbalance price refers to the grid's tariff (π_t, ρ_t) and the community has no
-    grid connection."""
+    """422 when an imbalance price refers to the grid's tariff (π_t, ρ_t) and the community has (or
+    would have) no grid connection."""
     for side, name in _GRID_PRICES.items():
         if imbalance is not None and imbalance[side] == name and not has_grid:
             raise ProblemError(
                 422,
                 "validation",
-                f"imbalance_price.{side} = {name!r} needs a grid connection, and the community has none; "
-                "give a price in currency/kWh or 'price' (the firm price)",
+                f"imbalance_price.{side} = {name!r} needs a grid connection, and the community would have none; "
+                "give a price in currency/kWh or 'price' (the firm price), or keep the grid connection",
                 field=f"imbalance_price.{side}",
                 rule="needs-grid",
             )
@@ -172,7 +176,8 @@ def create_community(
     if limits is not None and body.horizon > limits.max_horizon:
         raise limit_exceeded("max_horizon", body.horizon, limits.max_horizon, "horizon", field="horizon")
     imbalance = None if body.imbalance_price is None else body.imbalance_price.model_dump()
-    check_imbalance(imbalance, has_grid=False)
+    grid = None if body.grid is None else body.grid.model_dump()
+    check_imbalance(imbalance, has_grid=grid is not None)
     start = body.start.astimezone(UTC) if body.start else utcnow().replace(minute=0, second=0, microsecond=0)
     key = new_token()
     c = repo.add_community(
@@ -187,6 +192,7 @@ def create_community(
             currency=body.currency,
             missing_data=body.missing_data,
             imbalance_price=imbalance,
+            grid=grid,
             enrollment_key_hash=hash_token(key),
         ),
     )
@@ -204,8 +210,9 @@ def update_community(
     changes = body.model_dump(exclude_unset=True)
     if "horizon" in changes and limits is not None and changes["horizon"] > limits.max_horizon:
         raise limit_exceeded("max_horizon", changes["horizon"], limits.max_horizon, "horizon", field="horizon")
-    if "imbalance_price" in changes:
-        check_imbalance(changes["imbalance_price"], has_grid=False)
+    if "imbalance_price" in changes or "grid" in changes:
+        grid = changes.get("grid", c.grid)
+        check_imbalance(changes.get("imbalance_price", c.imbalance_price), has_grid=grid is not None)
     for field, new in changes.items():
         old = getattr(c, field)
         if old != new:

@@ -279,7 +279,8 @@ class DeltaMaxHandler:
             fingerprint=prepared.inputs.fingerprint(),
             apply=prepared.apply,
         )
-        log.info("job %d: δ_max = %.6g by %s", job_id, computed.outcome.delta_max, computed.outcome.method)
+        dmax = computed.outcome.delta_max
+        log.info("job %d: δ_max = %s by %s", job_id, "not needed" if dmax is None else f"{dmax:.6g}", prepared.method)
         return Finished(JobStatus.SUCCEEDED, result={"shaping_result_id": row.id})
 
     def record_failure(

@@ -18,6 +18,7 @@ the quantity and the first interval without it); nothing is invented.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from datetime import datetime, timedelta
 from typing import Any
@@ -30,6 +31,7 @@ from service.bridge import (
     ClearingOutcome,
     CommunityInput,
     ForecastUsed,
+    GridInput,
     JobInputs,
     ShapingCap,
     Snapshot,
@@ -38,7 +40,7 @@ from service.bridge import (
 from service.domain.series import AMBIENT, PV, hold_last, resolve
 from service.enums import ShapingMethod
 from service.problems import ProblemError
-from service.store.models import Agent, ClearingRun, Community, Forecast, utcnow
+from service.store.models import Agent, ClearingRun, Community, Forecast, Tariff, utcnow
 
 
 def iso_utc(dt: datetime) -> str:
@@ -203,7 +205,9 @@ def freeze_inputs(
             f"the window {iso_utc(window.start)} – {iso_utc(window.end)} lacks data: {names}; upload it first",
             agents=missing,
         )
+    grid = grid_over(session, community, window, as_of=as_of)
     return JobInputs(
+        grid=grid,
         community=CommunityInput(
             id=community.id,
             name=community.name,
@@ -219,9 +223,86 @@ def freeze_inputs(
     )
 
 
+# --- the grid connection ---------------------------------------------------------------
+
+PRICES = ("import_price", "export_price")
+GRID_QUANTITIES = ("import_price", "export_price", "import_limit_kwh", "export_limit_kwh")
+
+
+def tariff_over(
+    c: Community, uploads: Sequence[Tariff], quantity: str, *, start: datetime, intervals: int
+) -> tuple[list[float | None], list[Tariff]]:
+    """One of the grid connection's quantities per interval: the latest upload covering it, else
+    the community's constant (None: neither), and the uploads that contributed."""
+    assert c.grid is not None
+    got = resolve(uploads, start=start, intervals=intervals, step=timedelta(minutes=c.interval_minutes))
+    constant = c.grid.get(quantity)
+    return [constant if v is None else v for v in got.values], got.uploads
+
+
+def first_export_above_import(pi: list[float | None], rho: list[float | None]) -> int | None:
+    """The first interval where both prices are known and ρ_t > π_t, else None."""
+    for k, (imp, exp) in enumerate(zip(pi, rho, strict=True)):
+        if imp is not None and exp is not None and exp > imp:
+            return k
+    return None
+
+
+def export_above_import(at: datetime, pi: float | None, rho: float | None) -> ProblemError:
+    """422 naming the interval where the export price is above the import price."""
+    return ProblemError(
+        422,
+        "validation",
+        f"the grid's export price ρ = {rho:g} is above its import price π = {pi:g} in the interval starting "
+        f"{iso_utc(at)}: ρ_t ≤ π_t, else importing to export pays without end",
+        field="export_price",
+        rule="export_above_import",
+        interval=iso_utc(at),
+    )
+
+
+def grid_over(session: Session, c: Community, window: Window, *, as_of: datetime) -> GridInput | None:
+    """The grid connection over ``window`` as recorded by ``as_of`` (None without one); 422
+    ``missing-tariff`` naming the first interval without a price, 422 where ρ_t > π_t."""
+    if c.grid is None:
+        return None
+    uploads = repo.tariffs_overlapping(session, c.id, start=window.start, end=window.end, as_of=as_of)
+    values: dict[str, list[float | None]] = {}
+    used: list[Tariff] = []
+    for q in GRID_QUANTITIES:
+        values[q], contributed = tariff_over(c, uploads.get(q, []), q, start=window.start, intervals=window.intervals)
+        used.extend(contributed)
+    missing = []
+    for q in PRICES:
+        gap = next((k for k, v in enumerate(values[q]) if v is None), None)
+        if gap is not None:
+            missing.append({"quantity": q, "first_missing": iso_utc(window.at(gap))})
+    if missing:
+        names = "; ".join(f"no {m['quantity']} from {m['first_missing']}" for m in missing)
+        raise ProblemError(
+            422,
+            "missing-tariff",
+            f"the window {iso_utc(window.start)} – {iso_utc(window.end)} lacks the grid connection's tariff: "
+            f"{names}; upload it (PUT /communities/{c.id}/grid/series/<quantity>) or set a constant",
+            tariffs=missing,
+        )
+    pi, rho = values["import_price"], values["export_price"]
+    k = first_export_above_import(pi, rho)
+    if k is not None:
+        raise export_above_import(window.at(k), pi[k], rho[k])
+    return GridInput(
+        import_price=[float(v) for v in pi if v is not None],
+        export_price=[float(v) for v in rho if v is not None],
+        import_limit_kwh=values["import_limit_kwh"],
+        export_limit_kwh=values["export_limit_kwh"],
+        uploads=sorted(t.id for t in used),
+    )
+
+
 def shaping_cap(community: Community) -> ShapingCap | None:
-    """The community's shaping cap δ_max in force, if the admin computed one."""
-    if community.cap_delta_max is None or community.cap_method is None or community.cap_fingerprint is None:
+    """The community's shaping cap δ_max in force, if the admin computed one (``delta_max`` None:
+    computed and not needed)."""
+    if community.cap_method is None or community.cap_fingerprint is None:
         return None
     return ShapingCap(
         delta_max=community.cap_delta_max,
@@ -239,4 +320,18 @@ def cap_is_stale(session: Session, community: Community) -> bool:
         return True
 
 
-__all__ = ["Window", "agent_input", "cap_is_stale", "default_window", "freeze_inputs", "iso_utc", "shaping_cap"]
+__all__ = [
+    "GRID_QUANTITIES",
+    "PRICES",
+    "Window",
+    "agent_input",
+    "cap_is_stale",
+    "default_window",
+    "export_above_import",
+    "first_export_above_import",
+    "freeze_inputs",
+    "grid_over",
+    "iso_utc",
+    "shaping_cap",
+    "tariff_over",
+]

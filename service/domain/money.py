@@ -88,11 +88,22 @@ class RunMoney:
         return sum((self.balance(t) for t in range(self.intervals)), ZERO)
 
 
+def grid_money(outcome: ClearingOutcome, unit: Decimal) -> list[GridMoney] | None:
+    """Each interval's π_t g_t and ρ_t y_t of a run cleared with a grid connection (else None)."""
+    g = outcome.grid
+    if g is None:
+        return None
+    return [
+        GridMoney(amount(pi, imp, unit), amount(rho, exp, unit))
+        for pi, imp, rho, exp in zip(g.import_price, g.import_kwh, g.export_price, g.export_kwh, strict=True)
+    ]
+
+
 def run_money(outcome: ClearingOutcome, currency: str) -> RunMoney:
     """Each agent's payment λ*_t · e_i(t) per interval and the grid's money, rounded once."""
     unit = quantum(currency)
     payments = [[amount(p, e, unit) for p, e in zip(outcome.prices, a.trades, strict=True)] for a in outcome.agents]
-    return RunMoney(payments, None)
+    return RunMoney(payments, grid_money(outcome, unit))
 
 
-__all__ = ["ZERO", "GridMoney", "RunMoney", "amount", "quantum", "run_money"]
+__all__ = ["ZERO", "GridMoney", "RunMoney", "amount", "grid_money", "quantum", "run_money"]

@@ -33,6 +33,7 @@ from service.schemas import (
     IntervalPrice,
     PriceCurveRead,
     ReplayRead,
+    RunGridSettlement,
     RunRead,
     RunSettlement,
     RunWindow,
@@ -163,17 +164,35 @@ def run_read(run: ClearingRun, principal: Principal) -> RunRead:
     out.equilibrium = res.equilibrium
     out.kkt = res.kkt
     out.solver = res.solver.model_dump()
-    out.intervals = [
-        IntervalPrice(
-            t=t, start=start + t * step, end=start + (t + 1) * step, price=p, demand_kwh=dm, supply_kwh=sp, binding=b
-        )
-        for t, (p, dm, sp, b) in enumerate(zip(res.prices, res.demand_kwh, res.supply_kwh, res.binding, strict=True))
-    ]
     money = run_money(res, c.currency)
     admin = principal.role == "admin"
+    g = res.grid
+    out.intervals = []
+    for t, (p, dm, sp, b) in enumerate(zip(res.prices, res.demand_kwh, res.supply_kwh, res.binding, strict=True)):
+        interval = IntervalPrice(
+            t=t, start=start + t * step, end=start + (t + 1) * step, price=p, demand_kwh=dm, supply_kwh=sp, binding=b
+        )
+        if admin:
+            interval.community_balance = str(money.balance(t))
+        if g is not None:
+            interval.import_kwh, interval.export_kwh = g.import_kwh[t], g.export_kwh[t]
+            interval.import_price, interval.export_price = g.import_price[t], g.export_price[t]
+            if admin:
+                interval.grid_cost = str(money.grid_cost(t))
+                interval.merchandising_surplus = g.merchandising_surplus[t]
+        out.intervals.append(interval)
     out.settlement = RunSettlement(
         currency=c.currency,
         members_total=str(money.members_total) if admin else None,
+        grid=None
+        if g is None
+        else RunGridSettlement(
+            import_kwh=sum(g.import_kwh),
+            export_kwh=sum(g.export_kwh),
+            cost=str(money.grid_cost_total) if admin else None,
+            merchandising_surplus=sum(g.merchandising_surplus) if admin else None,
+            method=g.method,
+        ),
         community_balance=str(money.balance_total) if admin else None,
     )
     schedules = []
@@ -198,6 +217,7 @@ def run_read(run: ClearingRun, principal: Principal) -> RunRead:
     if snap.shaping_cap is not None:
         out.shaping_cap = ShapingCapApplied(
             delta_max=snap.shaping_cap.delta_max,
+            needed=snap.shaping_cap.delta_max is not None,
             method=snap.shaping_cap.method,
             recomputed=snap.shaping_cap.recomputed,
             capped_agents=[

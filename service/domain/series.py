@@ -17,13 +17,13 @@ import math
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from datetime import datetime, timedelta
-from typing import Any
+from typing import Any, Generic, Protocol, TypeVar
 
 from pydantic import ValidationError
 
 import service.domain.timegrid as timegrid
 from service.problems import ProblemError
-from service.store.models import Community, Forecast
+from service.store.models import Community
 
 PV = "pv_excess_kwh"
 AMBIENT = "ambient_c"
@@ -69,9 +69,10 @@ def check_series(
         raise ProblemError(422, "off-grid", str(exc), field=field, rule=exc.rule) from None
 
 
-def parse_csv(raw: bytes, *, quantity: str, step: timedelta) -> dict[str, Any]:
+def parse_csv(raw: bytes, *, quantity: str, step: timedelta, units: Sequence[str] | None = None) -> dict[str, Any]:
     """A ``text/csv`` upload as the JSON body it stands for: a header ``start,<unit>`` then
     ``<ISO 8601 with offset>,<value>`` rows, one per interval of ``step`` (the community's), in order.
+    ``units``: those the header may name (default: °C for ambient temperatures, else energy units).
 
     Returns ``{"start", "values", "unit"}``; 422 ``validation`` naming the row on any error.
     """
@@ -83,7 +84,8 @@ def parse_csv(raw: bytes, *, quantity: str, step: timedelta) -> dict[str, Any]:
     if len(rows) < 2:
         raise ProblemError(422, "validation", "a CSV series needs a header (start,<unit>) and at least one row")
     header = [c.strip() for c in rows[0]]
-    units = ("°C", "degC") if quantity == AMBIENT else (*_ENERGY, *_POWER)
+    if units is None:
+        units = ("°C", "degC") if quantity == AMBIENT else (*_ENERGY, *_POWER)
     if len(header) != 2 or header[0] != "start" or header[1] not in units:
         raise ProblemError(
             422,
@@ -139,13 +141,32 @@ def validation_problem(exc: ValidationError) -> ProblemError:
     return ProblemError(422, "validation", f"{where}: {first['msg']}", field=where)
 
 
+class Upload(Protocol):
+    """An uploaded series (a forecast, a metered series, a tariff): where it starts, its values and
+    when it was recorded."""
+
+    @property
+    def id(self) -> int: ...
+    @property
+    def version(self) -> int: ...
+    @property
+    def start_at(self) -> datetime: ...
+    @property
+    def recorded_at(self) -> datetime: ...
+    @property
+    def values(self) -> list[Any]: ...
+
+
+U = TypeVar("U", bound=Upload)
+
+
 @dataclass(frozen=True)
-class Resolved:
+class Resolved(Generic[U]):
     """A quantity over a window: ``values[k]`` for interval k (None where nothing covers it) and
     the uploads that contributed."""
 
     values: list[float | None]
-    uploads: list[Forecast]
+    uploads: list[U]
 
     @property
     def first_missing(self) -> int | None:
@@ -166,16 +187,16 @@ def hold_last(values: list[float | None], *, lead: int) -> tuple[list[float | No
     return out[lead:], filled
 
 
-def resolve(uploads: Sequence[Forecast], *, start: datetime, intervals: int, step: timedelta) -> Resolved:
+def resolve(uploads: Sequence[U], *, start: datetime, intervals: int, step: timedelta) -> Resolved[U]:
     """Each interval of the window [start, start + intervals·step): the value of the latest
     upload (by ``recorded_at``, then version) that covers it.  ``uploads`` are those recorded by
     the clearing's ``as_of`` (the caller filters)."""
     values: list[float | None] = [None] * intervals
-    owner: list[Forecast | None] = [None] * intervals
+    owner: list[U | None] = [None] * intervals
     for f in sorted(uploads, key=lambda u: (u.recorded_at, u.version)):
         first = int((f.start_at - start) / step)  # may be negative: the upload starts earlier
-        for k in range(max(first, 0), min(first + len(f.supply_kwh), intervals)):
-            values[k], owner[k] = float(f.supply_kwh[k - first]), f
+        for k in range(max(first, 0), min(first + len(f.values), intervals)):
+            values[k], owner[k] = float(f.values[k - first]), f
     winners = {f.id: f for f in owner if f is not None}
     return Resolved(values, sorted(winners.values(), key=lambda u: u.version))
 
@@ -185,6 +206,7 @@ __all__ = [
     "METERED",
     "PV",
     "Resolved",
+    "Upload",
     "check_series",
     "csv_text",
     "grid_of",

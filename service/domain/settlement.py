@@ -38,7 +38,7 @@ from service.domain.inputs import iso_utc
 from service.domain.money import ZERO, amount, quantum
 from service.domain.runs import Firm, firm_runs, period
 from service.domain.series import METERED, csv_text, resolve
-from service.schemas import ImbalanceRow, StatementCommunity, StatementRead, StatementRow, StatementTotal
+from service.schemas import GridRow, ImbalanceRow, StatementCommunity, StatementRead, StatementRow, StatementTotal
 from service.store.models import utcnow
 
 SIGN = (
@@ -52,11 +52,18 @@ Basis = Literal["fixed", "price", "import_price", "export_price"]
 
 def imbalance_price(rule: Mapping[str, Any] | None, firm: Firm, deviation: float) -> tuple[Side, Basis, float]:
     """(side, basis, price) of a deviation (metered − trade) in the firm run's interval under the
-    community's ``rule`` (None: the default — the firm price λ*_t without a grid connection)."""
+    community's ``rule``.  None: the default — π_t for a shortfall and ρ_t for a surplus when the
+    firm run cleared with a grid connection, the firm price λ*_t without one (and for a rule naming
+    the grid's tariff when that run had no grid)."""
     side: Side = "shortfall" if deviation < 0 else "surplus"
-    chosen = "price" if rule is None else rule[side]
+    grid = firm.outcome.grid
+    chosen = ("import_price" if side == "shortfall" else "export_price") if rule is None else rule[side]
     if isinstance(chosen, int | float):
         return side, "fixed", float(chosen)
+    if grid is not None and chosen == "import_price":
+        return side, "import_price", grid.import_price[firm.k]
+    if grid is not None and chosen == "export_price":
+        return side, "export_price", grid.export_price[firm.k]
     return side, "price", firm.price
 
 
@@ -90,6 +97,7 @@ class _Book:
     unit: Decimal
     rows: list[StatementRow] = field(default_factory=list)
     imbalance: list[ImbalanceRow] = field(default_factory=list)
+    grid: list[GridRow] = field(default_factory=list)
     members: dict[int, _Member] = field(default_factory=dict)
 
     def member(self, agent_id: int, name: str) -> _Member:
@@ -120,6 +128,25 @@ def statement(
             continue
         snap = snapshots.setdefault(firm.run.id, Snapshot.model_validate(firm.run.snapshot))
         t0, t1 = span.at(k), span.at(k + 1)
+        g = firm.outcome.grid
+        if g is not None:
+            j = firm.k
+            bought = amount(g.import_price[j], g.import_kwh[j], book.unit)
+            sold = amount(g.export_price[j], g.export_kwh[j], book.unit)
+            book.grid.append(
+                GridRow(
+                    start=t0,
+                    end=t1,
+                    import_kwh=g.import_kwh[j],
+                    export_kwh=g.export_kwh[j],
+                    import_price=g.import_price[j],
+                    export_price=g.export_price[j],
+                    import_cost=str(bought),
+                    export_revenue=str(sold),
+                    cost=str(bought - sold),
+                    run_id=firm.run.id,
+                )
+            )
         for pref, result in zip(snap.preferences, firm.outcome.agents, strict=True):
             aid, trade = pref.agent_id, result.trades[firm.k]
             member = book.member(aid, pref.name)
@@ -167,7 +194,14 @@ def statement(
                 )
     payments = sum((m.payment for m in book.members.values()), ZERO)
     imbalance = sum((m.imbalance for m in book.members.values()), ZERO)
-    community = StatementCommunity(payments=str(payments), imbalance=str(imbalance), balance=str(-payments - imbalance))
+    grid_cost = sum((Decimal(r.cost) for r in book.grid), ZERO.quantize(book.unit))
+    community = StatementCommunity(
+        payments=str(payments),
+        imbalance=str(imbalance),
+        grid_cost=str(grid_cost),
+        balance=str(-payments - imbalance - grid_cost),
+    )
+    admin = p.role == "admin"
     return StatementRead(
         community_id=c.id,
         currency=c.currency,
@@ -177,15 +211,18 @@ def statement(
         unsettled_intervals=unsettled,
         rows=book.rows,
         imbalance=book.imbalance,
+        grid=book.grid if admin else [],
         totals=[m.total(aid) for aid, m in sorted(book.members.items()) if m.visible],
-        community=community if p.role == "admin" else None,
+        community=community if admin else None,
     )
 
 
 def statement_csv(s: StatementRead) -> str:
     """The statement's lines as CSV, interval by interval: ``start,end,line,agent_id,name,
     price_<CUR>_per_kWh,energy_kWh,amount_<CUR>,run_id`` with ``line`` = ``trade`` (energy: the
-    trade) or ``imbalance`` (energy: metered − trade); amount > 0: the community pays the member."""
+    trade) or ``imbalance`` (energy: metered − trade), amount > 0: the community pays the member;
+    or (admin) ``grid_import`` / ``grid_export`` (energy: g_t / y_t), amount > 0: the community
+    receives it (an import's amount is −π_t g_t)."""
     cur = s.currency
     header = [
         "start",
@@ -205,6 +242,18 @@ def statement_csv(s: StatementRead) -> str:
     for b in s.imbalance:
         fields = ["imbalance", b.agent_id, b.name, repr(b.price), repr(b.deviation_kwh), b.amount, b.run_id]
         lines.append((b.start, b.end, 1, fields))
+    for g in s.grid:  # the community's lines: amount > 0 the community receives it
+        bought = [
+            "grid_import",
+            "",
+            "",
+            repr(g.import_price),
+            repr(g.import_kwh),
+            str(-Decimal(g.import_cost)),
+            g.run_id,
+        ]
+        sold = ["grid_export", "", "", repr(g.export_price), repr(g.export_kwh), g.export_revenue, g.run_id]
+        lines += [(g.start, g.end, 2, bought), (g.start, g.end, 3, sold)]
     lines.sort(key=lambda x: (x[0], x[2]))  # stable: members in their order within an interval
     return csv_text(header, ([iso_utc(t0), iso_utc(t1), *fields] for t0, t1, _, fields in lines))
 

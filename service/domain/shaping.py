@@ -54,7 +54,13 @@ def submit_delta_max(
 def shaping_read(s: ShapingRecord) -> ShapingRead:
     outcome = ShapingOutcome.model_validate(s.result)
     columns = {k: getattr(s, k) for k in ("id", "community_id", "method", "delta_max", "applied", "created_at")}
-    return ShapingRead(**columns, price_threshold=outcome.price_threshold, result=outcome)
+    return ShapingRead(
+        **columns,
+        needed=outcome.needed,
+        reason=outcome.reason,
+        price_threshold=outcome.price_threshold,
+        result=outcome,
+    )
 
 
 def latest_delta_max(session: Session, p: Principal, community_id: int) -> ShapingRead:

@@ -78,6 +78,9 @@ class Community(Base):
     missing_data: Mapped[str] = mapped_column(String(20), default="refuse", server_default="refuse")
     #: how statements price a member's metered deviation: {"shortfall": …, "surplus": …}; None: the default
     imbalance_price: Mapped[dict[str, Any] | None]
+    #: the grid connection's constants {"import_price", "export_price", "import_limit_kwh", "export_limit_kwh"}
+    #: (currency/kWh, kWh per interval; null: a price from its series only, a limit unlimited); None: no connection
+    grid: Mapped[dict[str, Any] | None]
     enrollment_key_hash: Mapped[str] = mapped_column(String(64), unique=True)
     cap_delta_max: Mapped[float | None]
     cap_method: Mapped[str | None] = mapped_column(String(20))
@@ -142,6 +145,38 @@ class Forecast(Base):
     #: the unit the values were uploaded in (kWh, Wh, kW, W; °C)
     unit: Mapped[str] = mapped_column(String(10), default="kWh", server_default="kWh")
     supply_kwh: Mapped[list[Any]]
+    recorded_at: Mapped[datetime] = mapped_column(default=utcnow)
+
+    @property
+    def values(self) -> list[Any]:
+        """The upload's values, one per interval (the name every series shares)."""
+        return self.supply_kwh
+
+
+class Tariff(Base):
+    """One uploaded series of a community's grid connection: ``quantity`` (``import_price``,
+    ``export_price`` in currency/kWh; ``import_limit_kwh``, ``export_limit_kwh`` in kWh per interval)
+    per interval from ``start_at`` to ``end_at``, recorded at ``recorded_at`` (its belief time).
+    For each interval of a window the latest upload recorded by the clearing's ``as_of`` wins, else
+    the community's constant."""
+
+    __tablename__ = "tariff"
+    __table_args__ = (
+        UniqueConstraint("community_id", "version"),
+        Index("ix_tariff_community_quantity_end", "community_id", "quantity", "end_at"),
+    )
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    community_id: Mapped[int] = mapped_column(ForeignKey("community.id", ondelete="CASCADE"))
+    version: Mapped[int]
+    quantity: Mapped[str] = mapped_column(String(20))
+    start_at: Mapped[datetime]
+    end_at: Mapped[datetime]
+    resolution_minutes: Mapped[int]
+    #: the unit the values were uploaded in (EUR/kWh, EUR/MWh; kWh, Wh, kW, W)
+    unit: Mapped[str] = mapped_column(String(10))
+    #: in currency/kWh (prices) or kWh per interval (limits), whatever the unit uploaded
+    values: Mapped[list[Any]]
     recorded_at: Mapped[datetime] = mapped_column(default=utcnow)
 
 
@@ -236,7 +271,8 @@ class ShapingRecord(Base):
     #: unique: a job (an admin δ_max, or a clearing that recomputed the cap) yields at most one
     job_id: Mapped[int | None] = mapped_column(ForeignKey("job.id", ondelete="SET NULL"), unique=True)
     method: Mapped[str] = mapped_column(String(20))
-    delta_max: Mapped[float]
+    #: None: no cap is needed (the grid's unlimited import at π_t ≤ λ† bounds every price)
+    delta_max: Mapped[float | None]
     applied: Mapped[bool] = mapped_column(default=False)
     fingerprint: Mapped[str] = mapped_column(String(64))
     result: Mapped[dict[str, Any]]
@@ -334,6 +370,7 @@ __all__ = [
     "Schedule",
     "ScheduleSlot",
     "ShapingRecord",
+    "Tariff",
     "WorkerHeartbeat",
     "utcnow",
 ]

@@ -24,6 +24,7 @@ from service.store.models import (
     IdempotencyKey,
     Job,
     ShapingRecord,
+    Tariff,
     utcnow,
 )
 
@@ -52,7 +53,8 @@ def community_by_name(session: Session, name: str) -> Community | None:
     return session.scalars(select(Community).where(Community.name == name).order_by(Community.id)).first()
 
 
-def set_cap(session: Session, community: Community, *, delta_max: float, method: str, fingerprint: str) -> None:
+def set_cap(session: Session, community: Community, *, delta_max: float | None, method: str, fingerprint: str) -> None:
+    """The community's shaping cap (``delta_max`` None: computed, and not needed)."""
     community.cap_delta_max = delta_max
     community.cap_method = method
     community.cap_fingerprint = fingerprint
@@ -184,6 +186,65 @@ def uploads_overlapping(
     out: dict[int, list[Forecast]] = {}
     for f in rows:
         out.setdefault(f.agent_id, []).append(f)
+    return out
+
+
+# --- the grid connection's tariff series ---------------------------------------------------
+
+
+def add_tariff(
+    session: Session,
+    community_id: int,
+    quantity: str,
+    values: list[float],
+    *,
+    start_at: datetime,
+    resolution_minutes: int,
+    unit: str,
+) -> Tariff:
+    """A new upload of the community's grid connection (the next version, under a row lock on the
+    community on PostgreSQL; SQLite writers are serialised already)."""
+    session.execute(select(Community.id).where(Community.id == community_id).with_for_update())
+    latest = session.scalar(select(func.max(Tariff.version)).where(Tariff.community_id == community_id))
+    tariff = Tariff(
+        community_id=community_id,
+        version=int(latest or 0) + 1,
+        quantity=quantity,
+        start_at=start_at,
+        end_at=start_at + timedelta(minutes=resolution_minutes * len(values)),
+        resolution_minutes=resolution_minutes,
+        unit=unit,
+        values=values,
+        recorded_at=utcnow(),
+    )
+    session.add(tariff)
+    session.flush()
+    return tariff
+
+
+def list_tariffs(session: Session, community_id: int, quantity: str) -> Sequence[Tariff]:
+    return session.scalars(
+        select(Tariff).where(Tariff.community_id == community_id, Tariff.quantity == quantity).order_by(Tariff.version)
+    ).all()
+
+
+def tariffs_overlapping(
+    session: Session, community_id: int, *, start: datetime, end: datetime, as_of: datetime
+) -> dict[str, list[Tariff]]:
+    """quantity → the community's tariff uploads that overlap [start, end), recorded by ``as_of``."""
+    rows = session.scalars(
+        select(Tariff)
+        .where(
+            Tariff.community_id == community_id,
+            Tariff.start_at < end,
+            Tariff.end_at > start,
+            Tariff.recorded_at <= as_of,
+        )
+        .order_by(Tariff.version)
+    ).all()
+    out: dict[str, list[Tariff]] = {}
+    for t in rows:
+        out.setdefault(t.quantity, []).append(t)
     return out
 
 
@@ -323,6 +384,16 @@ def latest_shaping_result(session: Session, community_id: int) -> ShapingRecord 
     ).first()
 
 
+def latest_applied_shaping_result(session: Session, community_id: int) -> ShapingRecord | None:
+    """The latest shaping result that became the community's cap."""
+    return session.scalars(
+        select(ShapingRecord)
+        .where(ShapingRecord.community_id == community_id, ShapingRecord.applied.is_(True))
+        .order_by(ShapingRecord.id.desc())
+        .limit(1)
+    ).first()
+
+
 def shaping_for_job(session: Session, job_id: int) -> ShapingRecord | None:
     return session.scalars(select(ShapingRecord).where(ShapingRecord.job_id == job_id)).first()
 
@@ -330,7 +401,7 @@ def shaping_for_job(session: Session, job_id: int) -> ShapingRecord | None:
 def row_counts(session: Session) -> dict[str, int]:
     """Rows per table (tests assert a failed request wrote nothing)."""
     out: dict[str, int] = {}
-    for model in (Community, Agent, Forecast, Job, ClearingRun, ShapingRecord):
+    for model in (Community, Agent, Forecast, Tariff, Job, ClearingRun, ShapingRecord):
         out[model.__tablename__] = int(session.scalar(select(func.count()).select_from(model)) or 0)
     return out
 

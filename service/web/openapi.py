@@ -24,7 +24,7 @@ from pydantic import BaseModel
 from service import bridge
 from service.enums import ShapingMethod
 from service.problems import MEDIA_TYPE, PROBLEM_BASE, TYPES
-from service.schemas import AmbientPut, ForecastPut, MeteredPut
+from service.schemas import AmbientPut, ForecastPut, MeteredPut, TariffPut
 from service.store.db import head_revision
 
 T0 = "2025-06-01T00:00:00Z"
@@ -51,7 +51,15 @@ MATRIX_AGENT = {
     "x0": [25, 35, 75],
     "q": 0.024,
 }
-CAP = {"delta_max": 0.0240151, "method": "bisection", "computed_at": CREATED, "stale": False}
+CAP = {
+    "delta_max": 0.0240151,
+    "needed": True,
+    "reason": None,
+    "method": "bisection",
+    "computed_at": CREATED,
+    "stale": False,
+}
+GRID = {"import_price": 0.3, "export_price": 0.05, "import_limit_kwh": None, "export_limit_kwh": 20.0}
 COMMUNITY = {
     "id": 1,
     "name": "Elm Street",
@@ -64,6 +72,7 @@ COMMUNITY = {
     "currency": "EUR",
     "missing_data": "refuse",
     "imbalance_price": None,
+    "grid": GRID,
     "created_at": CREATED,
     "agent_count": 3,
     "shaping_cap": CAP,
@@ -103,6 +112,13 @@ INTERVAL = {
     "demand_kwh": 0.4,
     "supply_kwh": 0.4,
     "binding": True,
+    "import_kwh": 0.0,
+    "export_kwh": 0.0,
+    "import_price": 0.3,
+    "export_price": 0.05,
+    "grid_cost": "0.00",
+    "community_balance": "0.00",
+    "merchandising_surplus": 0.0,
 }
 SCHEDULE = {
     "agent_id": 4,
@@ -122,9 +138,22 @@ SCHEDULE = {
     "payments": ["0.00", "2.76", "0.78", "1.40", "0.35", "0.40"],
     "payment_total": "5.69",
 }
-SETTLEMENT = {"currency": "EUR", "members_total": "0.00", "community_balance": "0.00"}
+RUN_GRID = {
+    "import_kwh": 1.8,
+    "export_kwh": 0.4,
+    "cost": "0.52",
+    "merchandising_surplus": 0.0,
+    "method": "price_bounds",
+}
+SETTLEMENT = {"currency": "EUR", "members_total": "-0.52", "grid": RUN_GRID, "community_balance": "0.00"}
 CAPPED = {"agent_id": 5, "name": "b2", "q_norm_submitted": 0.05, "q_norm_solved": 0.0240151}
-CAP_APPLIED = {"delta_max": 0.0240151, "method": "bisection", "recomputed": False, "capped_agents": [CAPPED]}
+CAP_APPLIED = {
+    "delta_max": 0.0240151,
+    "needed": True,
+    "method": "bisection",
+    "recomputed": False,
+    "capped_agents": [CAPPED],
+}
 RUN = {
     "id": 7,
     "community_id": 1,
@@ -190,11 +219,19 @@ _INPUT_AGENT = bridge.AgentInput(
     **{k: v for k, v in AGENT.items() if k in ("name", "A", "B", "H", "R", "x0", "q", "Q")},
     forecast=bridge.ForecastUsed.model_validate(FORECAST_USED),
 )
+_GRID_INPUT = bridge.GridInput(
+    import_price=[0.3] * 6,
+    export_price=[0.05] * 6,
+    import_limit_kwh=[None] * 6,
+    export_limit_kwh=[20.0] * 6,
+    uploads=[3],
+)
 _INPUTS = bridge.JobInputs(
     community=bridge.CommunityInput(
         id=1, name="Elm Street", horizon=6, price_threshold=20.0, interval_minutes=60, start=T0
     ),
     agents=[_INPUT_AGENT],
+    grid=_GRID_INPUT,
 )
 _CAP = bridge.ShapingCap(delta_max=0.0240151, method=ShapingMethod.BISECTION, fingerprint="3b1f…", recomputed=False)
 _SNAPSHOT = bridge.Snapshot(
@@ -207,6 +244,7 @@ _SNAPSHOT = bridge.Snapshot(
 _OPTIONS = bridge.BisectionOptions(steps=30, initial_upper=1.0, engine=None)
 _SHAPING = bridge.ShapingOutcome(
     delta_max=0.0240151,
+    needed=True,
     method=ShapingMethod.BISECTION,
     price_threshold=20.0,
     seconds=0.41,
@@ -288,6 +326,20 @@ DASHBOARD_MONEY = {
     },
 }
 
+GRID_ROW = {
+    "start": T0,
+    "end": "2025-06-01T01:00:00Z",
+    "import_kwh": 0.0,
+    "export_kwh": 0.15,
+    "import_price": 0.3,
+    "export_price": 0.05,
+    "import_cost": "0.00",
+    "export_revenue": "0.01",
+    "cost": "-0.01",
+    "run_id": 7,
+}
+COMMUNITY_SIDE = {"payments": "2.76", "imbalance": "-0.55", "grid_cost": "-0.01", "balance": "-2.20"}
+
 #: component schema name → one example (it must validate against the schema)
 EXAMPLES: dict[str, Any] = {
     "CommunityCreate": {
@@ -351,7 +403,32 @@ EXAMPLES: dict[str, Any] = {
     "ImbalanceRow": IMBALANCE_ROW,
     "ImbalancePrice": {"shortfall": 0.35, "surplus": "price"},
     "StatementTotal": TOTAL,
-    "StatementCommunity": {"payments": "2.76", "imbalance": "-0.55", "balance": "-2.21"},
+    "StatementCommunity": COMMUNITY_SIDE,
+    "GridRow": GRID_ROW,
+    "GridSettings": GRID,
+    "TariffPut": {"start": "2025-06-01T02:00:00+02:00", "resolution": "PT1H", "values": [310, 285], "unit": "EUR/MWh"},
+    "TariffRead": {
+        "community_id": 1,
+        "quantity": "import_price",
+        "version": 3,
+        "start": T0,
+        "end": "2025-06-01T02:00:00Z",
+        "resolution": "PT1H",
+        "unit": "EUR/MWh",
+        "values": [0.31, 0.285],
+        "recorded_at": CREATED,
+    },
+    "RunGridSettlement": RUN_GRID,
+    "GridInput": _dump(_GRID_INPUT),
+    "GridOutcome": {
+        "import_kwh": [1.8, 0.0],
+        "export_kwh": [0.0, 0.4],
+        "import_price": [0.3, 0.3],
+        "export_price": [0.05, 0.05],
+        "cost": [0.54, -0.02],
+        "merchandising_surplus": [0.0, 0.0],
+        "method": "price_bounds",
+    },
     "StatementRead": {
         "community_id": 1,
         "currency": "EUR",
@@ -362,8 +439,9 @@ EXAMPLES: dict[str, Any] = {
         "unsettled_intervals": 0,
         "rows": [STATEMENT_ROW],
         "imbalance": [IMBALANCE_ROW],
+        "grid": [GRID_ROW],
         "totals": [TOTAL],
-        "community": {"payments": "2.76", "imbalance": "-0.55", "balance": "-2.21"},
+        "community": COMMUNITY_SIDE,
     },
     "RunWindow": {"start": T0, "end": "2025-06-01T06:00:00Z", "interval_count": 6, "resolution": "PT1H"},
     "ShapingCapRead": CAP,
@@ -403,6 +481,8 @@ EXAMPLES: dict[str, Any] = {
         "community_id": 1,
         "method": "bisection",
         "delta_max": 0.0240151,
+        "needed": True,
+        "reason": None,
         "applied": True,
         "price_threshold": 20.0,
         "created_at": CREATED,
@@ -493,7 +573,7 @@ _SERVICE_ERRORS = {
 
 
 #: request bodies parsed by the route (``application/json`` or ``text/csv``), documented here
-BODIES_BY_HAND: tuple[type[BaseModel], ...] = (ForecastPut, AmbientPut, MeteredPut)
+BODIES_BY_HAND: tuple[type[BaseModel], ...] = (ForecastPut, AmbientPut, MeteredPut, TariffPut)
 
 
 def _problem_content() -> dict[str, Any]:

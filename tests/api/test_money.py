@@ -67,7 +67,7 @@ def test_money_a_run_carries_each_members_payments_rounded_once(client: AppClien
     own = client.get(f"/clearings/{run['id']}", token=c.tokens["b2"]).json()
     assert [a["name"] for a in own["agents"]] == ["b2"]
     assert own["agents"][0]["payments"] == next(a for a in run["agents"] if a["name"] == "b2")["payments"]
-    assert own["settlement"] == {"currency": "EUR", "members_total": None, "community_balance": None}
+    assert own["settlement"] == {"currency": "EUR", "members_total": None, "grid": None, "community_balance": None}
 
 
 def test_money_payments_use_the_currencys_minor_unit(client: AppClient) -> None:

@@ -32,6 +32,8 @@ IDEMPOTENT = {
     ("PUT", "/communities/{community_id}/agents/{agent_id}/forecast"),
     ("PUT", "/communities/{community_id}/agents/{agent_id}/ambient"),
     ("PUT", "/communities/{community_id}/agents/{agent_id}/state"),
+    ("PUT", "/communities/{community_id}/agents/{agent_id}/metered"),
+    ("PUT", "/communities/{community_id}/grid/series/{quantity}"),
 }
 
 

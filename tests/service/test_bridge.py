@@ -47,6 +47,7 @@ def inputs(**agent_changes: dict[str, Any]) -> JobInputs:
                 "start": "2025-01-01T00:00:00Z",
             },
             "agents": agents,
+            "grid": None,
         }
     )
 

@@ -131,8 +131,9 @@ def test_migration_downgrade_and_upgrade_keep_every_child_row(tmp_path: Path) ->
         engine.dispose()
 
 
-#: fields later revisions added to the version 2 documents (0007: windows, belief times, x0 sources)
-_AFTER_0006 = {"as_of", "x0_source", "x0_from", "uploads", "currency", "timezone"}
+#: fields later revisions added to the version 2 documents (0007: windows, belief times, x0 sources;
+#: 0008: the grid connection, version 3)
+_AFTER_0006 = {"as_of", "x0_source", "x0_from", "uploads", "currency", "timezone", "grid"}
 
 
 def _as_in_0006(value: object) -> object:
@@ -147,12 +148,12 @@ def _as_in_0006(value: object) -> object:
 def test_migration_0006_rewrites_stored_json_to_one_snapshot_schema_and_back(tmp_path: Path) -> None:
     """Real rows (a capped, succeeded run; a queued run; a δ_max job) survive 0006 down and up:
     the downgrade writes the version 1 shapes (``price_cap``, ``{"inputs": …}`` for a queued run),
-    the upgrade reads both back into version 2 models with their hashes matching."""
+    the upgrade reads both back into the current models (through version 2) with their hashes matching."""
     import json
 
     from sqlalchemy import text
 
-    from service.bridge import ClearingOutcome, DeltaMaxPayload, ShapingOutcome, Snapshot, sha256_of
+    from service.bridge import SCHEMA_VERSION, ClearingOutcome, DeltaMaxPayload, ShapingOutcome, Snapshot, sha256_of
     from service.domain import runs, shaping
     from service.schemas import DeltaMaxRequest
     from service.worker import Worker
@@ -231,7 +232,7 @@ def test_migration_0006_rewrites_stored_json_to_one_snapshot_schema_and_back(tmp
         ]
         assert _as_in_0006(after["jobs"]) == _as_in_0006(before["jobs"]) and after["shaping"] == before["shaping"]
         for _, doc, digest, res in after["runs"]:
-            assert sha256_of(doc) == digest and Snapshot.model_validate(doc).schema_version == 2
+            assert sha256_of(doc) == digest and Snapshot.model_validate(doc).schema_version == SCHEMA_VERSION
             if res is not None:
                 assert ClearingOutcome.model_validate(res).within_threshold is True
         payload = dict(after["jobs"])[bisection]  # type: ignore[arg-type]

@@ -7,7 +7,7 @@ import threading
 
 import pytest
 
-from service.bridge import Snapshot
+from service.bridge import SCHEMA_VERSION, Snapshot
 from service.domain import runs as jobs
 from service.domain import shaping
 from service.enums import JobKind
@@ -154,7 +154,7 @@ def test_worker_snapshot_of_a_queued_a_failed_and_a_succeeded_run_has_one_schema
     assert snapshots[0] == queued
     dumped = [x.model_dump(mode="json") for x in snapshots]
     assert _shape(dumped[0]) == _shape(dumped[1]) == _shape(dumped[2])
-    assert all(d["schema_version"] == 2 for d in dumped)
+    assert all(d["schema_version"] == SCHEMA_VERSION for d in dumped)
 
     # the succeeded run solved exactly what was frozen at submission (no cap to recompute), as
     # the queued one will: the same community state gives the same snapshot

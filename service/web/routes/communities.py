@@ -16,6 +16,7 @@ from fastapi.exceptions import RequestValidationError
 from pydantic import AwareDatetime, BaseModel, ValidationError
 
 import service.domain.communities as registry
+import service.domain.grid as grid
 import service.domain.runs as runs
 import service.domain.settlement as settlement
 import service.schemas as api
@@ -57,7 +58,8 @@ async def get_community(community_id: int, caller: CallerDep) -> api.CommunityRe
 
 @router.patch(
     "/{community_id}",
-    summary="Change λ†, the default window, the name or the time zone (admin); kept in the history",
+    summary="Change λ†, the default window, the name, the time zone, the missing-data policy, the imbalance "
+    "prices or the grid connection (admin); kept in the history",
     dependencies=[RATE_LIMITED],
 )
 async def update_community(community_id: int, body: api.CommunityUpdate, caller: CallerDep) -> api.CommunityRead:
@@ -197,6 +199,29 @@ async def get_forecast(community_id: int, agent_id: int, caller: CallerDep) -> a
 @router.get("/{community_id}/agents/{agent_id}/forecasts", summary="Every forecast version")
 async def list_forecasts(community_id: int, agent_id: int, caller: CallerDep) -> list[api.ForecastRead]:
     return await caller.read(lambda s, p: registry.list_forecasts(s, p, community_id, agent_id))
+
+
+TariffBody = Annotated[api.TariffPut | bytes, Depends(_series_body(api.TariffPut))]
+
+
+@idempotent.put(
+    "/{community_id}/grid/series/{quantity}",
+    summary="Upload a series of the grid connection (admin): a price (EUR/kWh, EUR/MWh) or a limit (kWh per "
+    "interval), JSON or text/csv",
+    openapi_extra=_series_doc(api.TariffPut, "EUR/kWh"),
+)
+async def put_tariff(
+    community_id: int, quantity: api.TariffQuantity, body: TariffBody, caller: CallerDep
+) -> api.TariffRead:
+    return await caller.write(lambda s, p: grid.put_tariff(s, p, community_id, quantity, body))
+
+
+@router.get(
+    "/{community_id}/grid/series/{quantity}",
+    summary="Every upload of one of the grid connection's series, oldest first (admin or its agents)",
+)
+async def list_tariffs(community_id: int, quantity: api.TariffQuantity, caller: CallerDep) -> list[api.TariffRead]:
+    return await caller.read(lambda s, p: grid.list_tariffs(s, p, community_id, quantity))
 
 
 RUNS_PAGE = 50
