@@ -240,3 +240,99 @@ def test_migration_0006_rewrites_stored_json_to_one_snapshot_schema_and_back(tmp
         assert all(ShapingOutcome.model_validate(r) for (r,) in after["shaping"])
     finally:
         engine.dispose()
+
+
+def test_migration_0008_converts_stored_json_to_version_3_and_back_and_refuses_to_drop_a_grid(tmp_path: Path) -> None:
+    """Runs, jobs and δ_max results written without a grid go down to 0007's version 2 (eq_e_3
+    trades that sum to zero, no grid keys, valid hashes) and come back exactly; old runs read with
+    their payments; metered uploads are dropped; a community with a grid connection stops the
+    downgrade before anything changes."""
+    import json
+    from datetime import UTC, datetime
+    from decimal import Decimal
+    from typing import Any
+
+    import numpy as np
+    from sqlalchemy import text
+
+    from service.bridge import ClearingOutcome, Snapshot, sha256_of
+    from service.domain import communities, runs, shaping
+    from service.schemas import CommunityUpdate, DeltaMaxRequest, GridSettings, MeteredPut
+    from service.worker import Worker
+
+    from .conftest import ADMIN, paper_community, worker_settings
+
+    url = f"sqlite:///{tmp_path / 'm8.sqlite3'}"
+    db.upgrade(url)
+    engine = db.make_engine(url)
+    factory = db.make_session_factory(engine)
+    try:
+        cid = paper_community(factory)
+        with db.unit_of_work(factory) as s:
+            run_id, _ = runs.submit_clear(s, ADMIN, cid)
+            shaping.submit_delta_max(s, ADMIN, cid, DeltaMaxRequest(method="theorem3"))
+        Worker(factory, worker_settings()).run_once()
+        Worker(factory, worker_settings()).run_once()
+        with db.unit_of_work(factory) as s:
+            queued = shaping.submit_delta_max(s, ADMIN, cid, DeltaMaxRequest(method="bisection"))
+            agent = communities.list_agents(s, ADMIN, cid)[0].id
+            metered = MeteredPut(start=datetime(2020, 1, 1, tzinfo=UTC), values=[0.5, 0.4])
+            communities.put_metered(s, ADMIN, cid, agent, metered)
+
+        def docs() -> dict[str, Any]:
+            with engine.connect() as conn:
+                run = conn.execute(
+                    text(f"SELECT snapshot, snapshot_hash, results FROM clearing_run WHERE id = {run_id}")
+                )
+                snap, digest, results = run.one()
+                payload = conn.execute(text(f"SELECT payload FROM job WHERE id = {queued}")).scalar_one()
+                shaped = conn.execute(text("SELECT result FROM shaping_result")).scalar_one()
+                metered_rows = conn.execute(text("SELECT count(*) FROM forecast WHERE quantity = 'metered_kwh'"))
+                return {
+                    "snapshot": json.loads(snap),
+                    "hash": digest,
+                    "results": json.loads(results),
+                    "payload": json.loads(payload),
+                    "shaping": json.loads(shaped),
+                    "metered": metered_rows.scalar_one(),
+                }
+
+        head = docs()
+        assert head["snapshot"]["inputs"]["grid"] is None and head["results"]["grid"] is None
+        assert head["shaping"]["needed"] is True and head["metered"] == 1
+        db.downgrade(url, "0007")
+        old = docs()
+        assert old["snapshot"]["schema_version"] == 2 and "grid" not in old["snapshot"]["inputs"]
+        assert old["hash"] == sha256_of(old["snapshot"])
+        assert "grid" not in old["results"] and old["results"]["schema_version"] == 2
+        assert "grid" not in old["payload"]["inputs"] and old["payload"]["schema_version"] == 2
+        assert "needed" not in old["shaping"] and old["metered"] == 0
+        trades = np.array([a["trades"] for a in old["results"]["agents"]])
+        assert np.allclose(trades.sum(axis=0), 0.0, atol=1e-12)  # eq_e_3: the trades of version 2 balance
+        with engine.connect() as conn:
+            columns = {c["name"] for c in inspect(conn).get_columns("community")}
+        assert not {"grid", "imbalance_price"} & columns and "tariff" not in inspect(engine).get_table_names()
+        db.upgrade(url)
+        back = docs()
+        for key in ("snapshot", "hash", "results", "payload", "shaping"):
+            assert back[key] == head[key], key
+        # an old run reads through today's models, its payments from its prices and trades
+        with db.unit_of_work(factory) as s:
+            read = runs.read_run(s, ADMIN, run_id)
+        outcome = ClearingOutcome.model_validate(back["results"])
+        assert Snapshot.model_validate(back["snapshot"]).sha256() == back["hash"]
+        assert read.agents is not None and read.settlement is not None
+        for a, r in zip(read.agents, outcome.agents, strict=True):
+            cents = zip(outcome.prices, r.trades, strict=True)
+            expected = [(Decimal(p) * Decimal(e)).quantize(Decimal("0.01")) for p, e in cents]
+            assert [Decimal(x) for x in a.payments] == expected
+        # a grid connection stops the downgrade before it changes anything
+        with db.unit_of_work(factory) as s:
+            grid = GridSettings(import_price=15.0, export_price=2.0)
+            communities.update_community(s, ADMIN, cid, CommunityUpdate(grid=grid))
+        with pytest.raises(RuntimeError, match=f"community {cid}"):
+            db.downgrade(url, "0007")
+        assert db.current_revision(engine) == "0008"
+        assert docs()["results"] == head["results"]
+    finally:
+        engine.dispose()
