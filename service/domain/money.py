@@ -56,20 +56,22 @@ class RunMoney:
 
     payments: list[list[Decimal]]
     grid: list[GridMoney] | None
+    #: 0 at the currency's minor unit ("0.00"), where every sum starts
+    zero: Decimal
 
     @property
     def intervals(self) -> int:
         return len(self.payments[0]) if self.payments else len(self.grid or [])
 
     def agent_total(self, i: int) -> Decimal:
-        return sum(self.payments[i], ZERO)
+        return sum(self.payments[i], self.zero)
 
     def members(self, t: int) -> Decimal:
         """Σ_i payment_i(t): > 0 the community pays its members on balance."""
-        return sum((p[t] for p in self.payments), ZERO)
+        return sum((p[t] for p in self.payments), self.zero)
 
     def grid_cost(self, t: int) -> Decimal:
-        return ZERO if self.grid is None else self.grid[t].cost
+        return self.zero if self.grid is None else self.grid[t].cost
 
     def balance(self, t: int) -> Decimal:
         """The community's balance at t: −Σ_i payment_i(t) − cost_t."""
@@ -77,15 +79,15 @@ class RunMoney:
 
     @property
     def members_total(self) -> Decimal:
-        return sum((self.members(t) for t in range(self.intervals)), ZERO)
+        return sum((self.members(t) for t in range(self.intervals)), self.zero)
 
     @property
     def grid_cost_total(self) -> Decimal:
-        return sum((self.grid_cost(t) for t in range(self.intervals)), ZERO)
+        return sum((self.grid_cost(t) for t in range(self.intervals)), self.zero)
 
     @property
     def balance_total(self) -> Decimal:
-        return sum((self.balance(t) for t in range(self.intervals)), ZERO)
+        return sum((self.balance(t) for t in range(self.intervals)), self.zero)
 
 
 def grid_money(outcome: ClearingOutcome, unit: Decimal) -> list[GridMoney] | None:
@@ -103,7 +105,7 @@ def run_money(outcome: ClearingOutcome, currency: str) -> RunMoney:
     """Each agent's payment λ*_t · e_i(t) per interval and the grid's money, rounded once."""
     unit = quantum(currency)
     payments = [[amount(p, e, unit) for p, e in zip(outcome.prices, a.trades, strict=True)] for a in outcome.agents]
-    return RunMoney(payments, grid_money(outcome, unit))
+    return RunMoney(payments, grid_money(outcome, unit), ZERO.quantize(unit))
 
 
 __all__ = ["ZERO", "GridMoney", "RunMoney", "amount", "grid_money", "quantum", "run_money"]

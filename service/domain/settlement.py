@@ -100,8 +100,13 @@ class _Book:
     grid: list[GridRow] = field(default_factory=list)
     members: dict[int, _Member] = field(default_factory=dict)
 
+    @property
+    def zero(self) -> Decimal:
+        """0 at the currency's minor unit ("0.00"), where every sum starts."""
+        return ZERO.quantize(self.unit)
+
     def member(self, agent_id: int, name: str) -> _Member:
-        return self.members.setdefault(agent_id, _Member(name))
+        return self.members.setdefault(agent_id, _Member(name, payment=self.zero, imbalance=self.zero))
 
 
 def statement(
@@ -192,9 +197,9 @@ def statement(
                         run_id=firm.run.id,
                     )
                 )
-    payments = sum((m.payment for m in book.members.values()), ZERO)
-    imbalance = sum((m.imbalance for m in book.members.values()), ZERO)
-    grid_cost = sum((Decimal(r.cost) for r in book.grid), ZERO.quantize(book.unit))
+    payments = sum((m.payment for m in book.members.values()), book.zero)
+    imbalance = sum((m.imbalance for m in book.members.values()), book.zero)
+    grid_cost = sum((Decimal(r.cost) for r in book.grid), book.zero)
     community = StatementCommunity(
         payments=str(payments),
         imbalance=str(imbalance),

@@ -9,9 +9,11 @@ import os
 import re
 import shutil
 import subprocess
+from decimal import ROUND_HALF_EVEN, Decimal
 from pathlib import Path
 from typing import Any
 
+import httpx
 import pytest
 
 from .server import ROOT, Process, free_port, service_env
@@ -66,6 +68,9 @@ def test_readme_tour_runs_as_written(tmp_path: Path) -> None:
         )
         assert run.returncode == 0, run.stdout + run.stderr
         out = run.stdout
+        statement = json.loads((tmp_path / "statement.json").read_text(encoding="utf-8"))
+        with httpx.Client(base_url=f"http://127.0.0.1:{port}", headers={"Authorization": f"Bearer {ADMIN}"}) as c:
+            day_runs = [c.get(f"/clearings/{r}").json() for r in sorted({row["run_id"] for row in statement["rows"]})]
     finally:
         proc.stop()
 
@@ -74,10 +79,18 @@ def test_readme_tour_runs_as_written(tmp_path: Path) -> None:
     lines = [d for d in docs if isinstance(d, dict)]
     tour_run = next(x for x in lines if x.get("agents") == ["h02"])
     assert tour_run["status"] == "succeeded" and tour_run["within_threshold"] is True
-    assert tour_run["prices"] == [0.1796, 0.1318, 0.0965, 0.0686, 0.0469, 0.0278]
+    assert tour_run["prices"] == [0.223, 0.1724, 0.1348, 0.1049, 0.0824, 0.0664]
+    money = next(x for x in lines if x.get("name") == "h02" and "payments" in x)
+    assert Decimal(money["payment_total"]) == sum(Decimal(p) for p in money["payments"]) < 0  # h02 buys
+    settled = next(x for x in lines if "members_total" in x)
+    assert settled["grid"] is not None and Decimal(settled["members_total"]) + Decimal(
+        settled["grid"]["cost"]
+    ) + Decimal(settled["community_balance"]) == Decimal(0)
     caps = [x for x in lines if x.get("method") == "bisection" and "delta_max" in x]
-    assert caps[0]["delta_max"] == pytest.approx(0.192184716463089, rel=1e-9)
+    assert caps[0]["delta_max"] == pytest.approx(0.1815347597002983, rel=1e-9)
     assert caps[-1]["delta_max"] == pytest.approx(0.0240151, abs=5e-8)  # the paper's community
+    not_needed = next(x for x in lines if x.get("needed") is False)
+    assert not_needed["delta_max"] is None and "no cap is needed" in not_needed["reason"]
     refused = [x for x in lines if x.get("status") == 422]
     assert len(refused) == 2 and all(x["type"].endswith("/shaping-cap-exceeded") for x in refused)
     paper = next(x for x in lines if x.get("agents") == ["b1"])
@@ -90,3 +103,44 @@ def test_readme_tour_runs_as_written(tmp_path: Path) -> None:
     assert days[0]["window"]["end"] == days[1]["window"]["start"]
     curve = out[out.index("start,end,price_AUD_per_kWh,run_id") :].splitlines()[1:5]
     assert [row.rsplit(",", 1)[1] for row in curve] == [str(days[0]["id"])] * 2 + [str(days[1]["id"])] * 2
+    _two_days_settle_exactly(statement, day_runs)
+
+
+def _two_days_settle_exactly(statement: dict[str, Any], day_runs: list[dict[str, Any]]) -> None:
+    """The README community's two-day statement, checked independently of settlement.py: each
+    interval's firm run is the day-ahead run that cleared its day (both finished before either day
+    began), and each row is λ_t·e_i(t) of that run, rounded once to the cent; the totals are the
+    exact sums of the rows; the grid lines are the runs' g_t, y_t at their π_t, ρ_t; the community
+    keeps −payments − grid cost, the runs' merchandising surplus up to the rounding of the rows."""
+    cent = Decimal("0.01")
+
+    def cents(price: float, energy: float) -> Decimal:
+        return (Decimal(price) * Decimal(energy)).quantize(cent, rounding=ROUND_HALF_EVEN)
+
+    assert statement["currency"] == "AUD" and statement["unsettled_intervals"] == 0
+    assert [r["window"]["interval_count"] for r in day_runs] == [96, 96]
+    expected_rows, expected_grid = [], []
+    for run in day_runs:
+        for iv in run["intervals"]:
+            for a in run["agents"]:
+                payment = cents(iv["price"], a["trades"][iv["t"]])
+                expected_rows.append((iv["start"], a["name"], iv["price"], a["trades"][iv["t"]], payment, run["id"]))
+            bought, sold = cents(iv["import_price"], iv["import_kwh"]), cents(iv["export_price"], iv["export_kwh"])
+            expected_grid.append((iv["start"], iv["import_kwh"], iv["export_kwh"], bought - sold, run["id"]))
+    rows = [
+        (r["start"], r["name"], r["price"], r["trade_kwh"], Decimal(r["payment"]), r["run_id"])
+        for r in statement["rows"]
+    ]
+    assert sorted(rows) == sorted(expected_rows) and len(rows) == 2 * 192
+    grid = [(g["start"], g["import_kwh"], g["export_kwh"], Decimal(g["cost"]), g["run_id"]) for g in statement["grid"]]
+    assert grid == expected_grid
+    for total in statement["totals"]:  # the totals are exactly the sums of the rows
+        own = [p for _, name, _, _, p, _ in expected_rows if name == total["name"]]
+        assert Decimal(total["payment"]) == sum(own, Decimal(0)) == Decimal(total["total"])
+    community = statement["community"]
+    payments = sum((p for *_, p, _ in expected_rows), Decimal(0))
+    grid_cost = sum((cost for *_, cost, _ in expected_grid), Decimal(0))
+    assert Decimal(community["payments"]) == payments and Decimal(community["grid_cost"]) == grid_cost
+    assert Decimal(community["balance"]) == -payments - grid_cost
+    surplus = sum(iv["merchandising_surplus"] for run in day_runs for iv in run["intervals"])
+    assert surplus > 0 and abs(Decimal(community["balance"]) - Decimal(surplus)) <= cent * 4 * 192
