@@ -1,0 +1,205 @@
+"""Money through the real server over HTTP, on SQLite and PostgreSQL: the README community's
+two-day statement checked independently, budget balance on seeded random markets with and
+without grid connections and limits, and the grid-capped case where δ_max is not needed."""
+
+from __future__ import annotations
+
+import itertools
+from collections.abc import Iterator
+from datetime import UTC, datetime, timedelta
+from decimal import Decimal
+from pathlib import Path
+from typing import Any
+from zoneinfo import ZoneInfo
+
+import httpx
+import numpy as np
+import pytest
+
+import solver
+from tests.solver.markets import GRID_KINDS, random_grid, random_market
+
+from .server import Server, register_paper_agents, running_server
+from .test_readme_tour import _two_days_settle_exactly
+
+ADMIN = "money-admin-token"
+T0 = datetime(2027, 5, 3, 0, 0, tzinfo=UTC)  # the random markets' hourly grid (in the future: firm prices)
+H = timedelta(hours=1)
+
+
+@pytest.fixture
+def server(tmp_path: Path, database: Path | str) -> Iterator[Server]:
+    # many communities a second from one token: above the default rate limit, which is not under test
+    limits = {"MICROCLEAR_RATE_LIMIT_PER_SECOND": "1000", "MICROCLEAR_RATE_LIMIT_BURST": "1000"}
+    with running_server(database, admin_token=ADMIN, cwd=tmp_path, **limits) as s:
+        yield s
+
+
+def _ok(r: httpx.Response, status: int = 200) -> Any:
+    assert r.status_code == status, r.text
+    return r.json()
+
+
+def test_money_the_readme_communitys_two_day_statement_sums_exactly_to_its_totals(server: Server) -> None:
+    """Banksia Lane as the README builds it (section 7): quarter-hours in Sydney, AUD, a grid
+    connection with a time-of-use import tariff uploaded as a series, two buildings, two days cleared
+    day-ahead; its statement equals λ·e of the runs, computed here, row by row and in total."""
+    tz = ZoneInfo("Australia/Sydney")
+    day1 = datetime.combine((datetime.now(tz) + timedelta(days=1)).date(), datetime.min.time(), tz)
+    days = [day1 + timedelta(days=k) for k in range(3)]
+    hours = [(k % 96) / 4 for k in range(192)]
+    tariff = [0.45 if 16 <= h < 21 else 0.28 if 7 <= h < 16 else 0.22 for h in hours]
+    pv = [0.02 + 0.05 * (1 - ((h - 12) / 6) ** 2) if 6 < h < 18 else 0.01 for h in hours]
+    with server.client(ADMIN) as c:
+        body = {
+            "name": "Banksia Lane",
+            "horizon": 96,
+            "price_threshold": 0.3,
+            "resolution": "PT15M",
+            "start": day1.isoformat(),
+            "timezone": "Australia/Sydney",
+            "currency": "AUD",
+            "grid": {"import_price": None, "export_price": 0.05, "import_limit_kwh": 0.35},
+        }
+        community = _ok(c.post("/communities", json=body), 201)
+        cid = community["id"]
+        series = {"start": day1.isoformat(), "resolution": "PT15M", "unit": "AUD/kWh", "values": tariff}
+        _ok(c.put(f"/communities/{cid}/grid/series/import_price", json=series))
+        building = {
+            "thermal_resistance_c_per_kw": 3.0,
+            "thermal_capacitance_kwh_per_c": 12.0,
+            "cop": 3.5,
+            "setpoint_c": 24.0,
+            "ambient_c": 31.0,
+            "comfort_weight": 0.1,
+            "effort_weight": 0.05,
+        }
+        for name in ("b1", "b2"):
+            key = {"Authorization": f"Bearer {community['enrollment_key']}"}
+            agent = _ok(
+                c.post(f"/communities/{cid}/agents", json={"name": name, "building": building}, headers=key), 201
+            )
+            forecast = {"start": day1.isoformat(), "resolution": "PT15M", "unit": "kWh", "values": pv}
+            own = {"Authorization": f"Bearer {agent['token']}"}
+            _ok(c.put(f"/communities/{cid}/agents/{agent['id']}/forecast", json=forecast, headers=own))
+        for start, end in itertools.pairwise(days):
+            run = _ok(c.post("/clear", json={"community_id": cid, "start": start.isoformat(), "end": end.isoformat()}))
+            assert run["status"] == "succeeded" and run["window"]["interval_count"] == 96
+        period = {"from": days[0].isoformat(), "to": days[2].isoformat()}
+        statement = _ok(c.get(f"/communities/{cid}/statements", params=period))
+        day_runs = [_ok(c.get(f"/clearings/{r}")) for r in sorted({row["run_id"] for row in statement["rows"]})]
+    _two_days_settle_exactly(statement, day_runs)
+
+
+def _community_of(c: httpx.Client, name: str, market: solver.Market, grid: solver.GridConnection | None) -> int:
+    """``market`` (matrix agents) as a community on the hourly grid from T0, with ``grid`` as the
+    grid connection's series (limits: a constant where unlimited or zero everywhere, one-interval
+    uploads where finite); its id."""
+    body: dict[str, Any] = {"name": name, "horizon": market.horizon, "start": T0.isoformat()}
+    body["price_threshold"] = market.price_threshold
+    if grid is not None:
+        constant: dict[str, float | None] = {"import_price": None, "export_price": None}
+        for name, limit in (("import_limit_kwh", grid.import_capacity), ("export_limit_kwh", grid.export_capacity)):
+            constant[name] = 0.0 if np.all(limit == 0) else None
+        body["grid"] = constant
+    community = _ok(c.post("/communities", json=body), 201)
+    cid = community["id"]
+    for a in market.agents:
+        agent = {"name": a.name, "A": a.A.tolist(), "B": a.B.tolist(), "H": a.H.tolist(), "R": a.R.tolist()}
+        agent |= {"x0": a.x0.tolist(), "q": float(a.q)}  # type: ignore[arg-type]
+        created = _ok(c.post(f"/communities/{cid}/agents", json=agent), 201)
+        _ok(c.put(f"/communities/{cid}/agents/{created['id']}/forecast", json={"supply_kwh": a.supply.tolist()}))
+    if grid is not None:
+        for name, values in (("import_price", grid.import_price), ("export_price", grid.export_price)):
+            series = {"start": T0.isoformat(), "values": values.tolist(), "unit": "EUR/kWh"}
+            _ok(c.put(f"/communities/{cid}/grid/series/{name}", json=series))
+        for name, limit in (("import_limit_kwh", grid.import_capacity), ("export_limit_kwh", grid.export_capacity)):
+            if np.all(limit == 0):
+                continue
+            for t in np.flatnonzero(np.isfinite(limit)):
+                one = {"start": (T0 + int(t) * H).isoformat(), "values": [float(limit[t])], "unit": "kWh"}
+                _ok(c.put(f"/communities/{cid}/grid/series/{name}", json=one))
+    return int(cid)
+
+
+def test_money_budget_balances_on_random_markets_through_the_service(server: Server) -> None:
+    """Per run: Σ_i λ_t e_i(t) (paid to the members) + (π_t g_t − ρ_t y_t) (paid to the grid) +
+    the merchandising surplus (kept by the community) = 0, to 1e-9 of the money the run moves,
+    on seeded random markets without a grid and with every kind of grid connection; and in the
+    run's decimal amounts, members + grid cost + community balance = 0 exactly."""
+    cases: list[tuple[solver.Market, solver.GridConnection | None]] = []
+    for seed in range(3):
+        cases.append((random_market(300 + seed, N=8), None))
+    for k, kind in enumerate(GRID_KINDS):
+        for seed in range(2):
+            market = random_market(400 + 10 * k + seed, N=8)
+            scale = float(np.max(solver.clear(market).prices)) or 1.0
+            cases.append((market, random_grid(400 + 10 * k + seed, 8, scale, kind)))
+    surpluses = []
+    with server.client(ADMIN) as c:
+        for k, (market, grid) in enumerate(cases):
+            cid = _community_of(c, f"random {k}", market, grid)
+            run = _ok(c.post("/clear", json={"community_id": cid}))
+            assert run["status"] == "succeeded", run
+            total, gross = 0.0, 0.0
+            for iv in run["intervals"]:
+                payments = [iv["price"] * a["trades"][iv["t"]] for a in run["agents"]]
+                total += sum(payments)
+                gross += sum(abs(x) for x in payments)
+                if grid is not None:
+                    bought, sold = iv["import_price"] * iv["import_kwh"], iv["export_price"] * iv["export_kwh"]
+                    total += bought - sold + iv["merchandising_surplus"]
+                    gross += abs(bought) + abs(sold)
+            assert abs(total) <= 1e-9 * max(gross, 1e-12), (grid, total, gross)
+            s = run["settlement"]
+            cost = Decimal(0) if grid is None else Decimal(s["grid"]["cost"])
+            assert Decimal(s["members_total"]) + cost + Decimal(s["community_balance"]) == 0
+            if grid is not None:  # the tariff the run cleared at is the one uploaded
+                surpluses.append(s["grid"]["merchandising_surplus"])
+                assert [iv["import_price"] for iv in run["intervals"]] == grid.import_price.tolist()
+                assert all(
+                    iv["import_kwh"] <= g * (1 + 1e-9) + 1e-12
+                    for iv, g in zip(run["intervals"], grid.import_capacity, strict=True)
+                )
+    assert max(surpluses) > 0  # some limit binds: the community keeps a merchandising surplus
+
+
+def test_money_with_cheap_unlimited_import_delta_max_is_not_needed_and_no_price_exceeds_it(server: Server) -> None:
+    """The grid-capped case: π_t < λ† at every interval and no import limit. δ_max is reported as
+    not needed (null, needed false, a reason), the community's cap says so, a preference of any
+    size is accepted, and no price exceeds π_t."""
+    tariff = [12.0, 18.0, 9.0, 19.5, 15.0, 6.0]  # the paper's λ† = 20 is above every one
+    with server.client(ADMIN) as c:
+        body = {"name": "paper with a grid", "horizon": 6, "price_threshold": 20.0, "start": T0.isoformat()}
+        body["grid"] = {"import_price": None, "export_price": 1.0}
+        community = _ok(c.post("/communities", json=body), 201)
+        cid = community["id"]
+        _ok(
+            c.put(
+                f"/communities/{cid}/grid/series/import_price",
+                json={"start": T0.isoformat(), "values": tariff, "unit": "EUR/kWh"},
+            )
+        )
+        agents = register_paper_agents(c, cid, community["enrollment_key"])
+        for a in solver.load_market(Path(__file__).resolve().parents[2] / "examples" / "paper_finite.json").agents:
+            aid, token = agents[a.name]
+            headers = {"Authorization": f"Bearer {token}"}
+            _ok(
+                c.put(
+                    f"/communities/{cid}/agents/{aid}/forecast", json={"supply_kwh": a.supply.tolist()}, headers=headers
+                )
+            )
+        shaped = _ok(c.post(f"/admin/communities/{cid}/delta-max", json={"method": "bisection"}))
+        assert shaped["delta_max"] is None and shaped["needed"] is False and "no cap is needed" in shaped["reason"]
+        cap = _ok(c.get(f"/communities/{cid}"))["shaping_cap"]
+        assert cap["needed"] is False and cap["delta_max"] is None and cap["stale"] is False
+        aid, token = agents["b1"]
+        _ok(
+            c.patch(
+                f"/communities/{cid}/agents/{aid}", json={"q": 1000.0}, headers={"Authorization": f"Bearer {token}"}
+            )
+        )
+        run = _ok(c.post("/clear", json={"community_id": cid}))
+        assert run["shaping_cap"]["needed"] is False and run["shaping_cap"]["capped_agents"] == []
+        assert all(p <= pi * (1 + 1e-9) for p, pi in zip(run["prices"], tariff, strict=True))
+        assert run["max_price"] < 20.0 and run["within_threshold"] is True
