@@ -1013,6 +1013,16 @@ class BuildingMoney(BaseModel):
     total: str = Field(description="payment + imbalance, currency")
 
 
+class GridMoney(BaseModel):
+    """The community's exchange with the grid over a run or a day."""
+
+    import_kwh: float = Field(description="Σ_t g_t, kWh imported")
+    export_kwh: float = Field(description="Σ_t y_t, kWh exported")
+    cost: str | None = Field(
+        description="Σ_t (π_t g_t − ρ_t y_t), currency; > 0 the community pays the grid (admin; null for an agent)"
+    )
+
+
 class MoneyPeriod(BaseModel):
     """The money of a run's window, or of a local day at the firm prices."""
 
@@ -1021,6 +1031,7 @@ class MoneyPeriod(BaseModel):
     run_id: int | None = Field(description="the run (the last run's view; null for a day)")
     unsettled_intervals: int = Field(description="intervals without a firm price (a day: not yet cleared)")
     buildings: list[BuildingMoney] = Field(description="every building for the admin; an agent its own")
+    grid: GridMoney | None = Field(description="the exchange with the grid (null: none, or an agent's day)")
     community_balance: str | None = Field(
         description="what the community keeps, currency (admin; null for an agent): −Σ payments − Σ imbalance"
     )

@@ -83,12 +83,22 @@ def price_figure(
     times: Sequence[datetime] | None = None,
     currency: str = "currency",
     title: str = "Competitive-equilibrium price λ*_t",
+    import_price: Sequence[float] | None = None,
+    export_price: Sequence[float] | None = None,
 ) -> Figure:
-    """λ*_t per interval as steps, λ† as a dashed line, binding intervals shaded."""
+    """λ*_t per interval as steps, λ† as a dashed line, binding intervals shaded; with a grid
+    connection its import price π_t and export price ρ_t as thin steps (λ*_t ≤ π_t where the
+    import is free to flow, ≥ ρ_t where the export is)."""
     fig = Figure(figsize=(8, 4))
     ax = fig.add_subplot()
     xs, xlabel = _x(times, len(prices))
     ax.step(xs, _steps(prices), where="post", color="tab:blue", label="price λ*_t", gid="prices")
+    if import_price is not None:
+        ax.step(
+            xs, _steps(import_price), where="post", color="tab:purple", lw=1, label="import price π_t", gid="import"
+        )
+    if export_price is not None:
+        ax.step(xs, _steps(export_price), where="post", color="tab:green", lw=1, label="export price ρ_t", gid="export")
     if price_threshold is not None:
         ax.axhline(
             price_threshold, color="tab:red", linestyle="--", label=f"threshold λ† = {price_threshold:g}", gid="cap"

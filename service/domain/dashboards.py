@@ -30,6 +30,7 @@ from service.schemas import (
     DashboardAgent,
     DashboardMoney,
     DashboardRead,
+    GridMoney,
     MoneyPeriod,
     RunRead,
     RunSummary,
@@ -60,16 +61,22 @@ def _times(run: RunRead, tz: tzinfo) -> list[datetime]:
 
 def prices_plot(session: Session, p: Principal, run_id: int, fmt: str, tz: str | None = None) -> bytes:
     """λ*_t over the interval start times in ``tz`` (default: the community's time zone), λ†
-    dashed, binding intervals shaded."""
+    dashed, binding intervals shaded, and the grid's π_t and ρ_t when the run had a grid connection."""
     run = _succeeded(runs.read_run(session, p, run_id))
     zone = ZoneInfo(tz) if tz is not None else _community_zone(session, run)  # tz: validated at the API
     assert run.intervals is not None and run.prices is not None
+    pi = [i.import_price for i in run.intervals if i.import_price is not None]
+    rho = [i.export_price for i in run.intervals if i.export_price is not None]
+    grid = len(pi) == len(rho) == len(run.intervals)  # the run had a grid connection
     fig = charts.price_figure(
         run.prices,
         price_threshold=run.price_threshold,
         binding=[i.binding for i in run.intervals],
         times=_times(run, zone),
         title=f"Clearing run {run.id}: price λ*_t",
+        import_price=pi if grid else None,
+        export_price=rho if grid else None,
+        currency=run.settlement.currency if run.settlement is not None else "currency",
     )
     return charts.render(fig, fmt)
 
@@ -126,6 +133,9 @@ def _last_run_money(run: RunRead) -> MoneyPeriod:
             )
             for a in run.agents or []
         ],
+        grid=None
+        if (g := run.settlement.grid) is None
+        else GridMoney(import_kwh=g.import_kwh, export_kwh=g.export_kwh, cost=g.cost),
         community_balance=run.settlement.community_balance,
     )
 
@@ -155,6 +165,13 @@ def money_view(session: Session, p: Principal, c: Community, latest: RunRead | N
                 )
                 for t in day.totals
             ],
+            grid=None
+            if not day.grid
+            else GridMoney(
+                import_kwh=sum(r.import_kwh for r in day.grid),
+                export_kwh=sum(r.export_kwh for r in day.grid),
+                cost=None if day.community is None else day.community.grid_cost,
+            ),
             community_balance=None if day.community is None else day.community.balance,
         ),
     )

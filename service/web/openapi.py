@@ -304,12 +304,14 @@ BUILDING_MONEY = {
     "imbalance": None,
     "total": "5.69",
 }
+GRID_MONEY = {"import_kwh": 1.8, "export_kwh": 0.4, "cost": "0.52"}
 MONEY_RUN = {
     "start": T0,
     "end": "2025-06-01T06:00:00Z",
     "run_id": 7,
     "unsettled_intervals": 0,
     "buildings": [BUILDING_MONEY],
+    "grid": GRID_MONEY,
     "community_balance": "0.00",
 }
 DASHBOARD_MONEY = {
@@ -502,6 +504,7 @@ EXAMPLES: dict[str, Any] = {
         "failure_detail": None,
     },
     "BuildingMoney": BUILDING_MONEY,
+    "GridMoney": GRID_MONEY,
     "MoneyPeriod": MONEY_RUN,
     "DashboardMoney": DASHBOARD_MONEY,
     "DashboardRead": {

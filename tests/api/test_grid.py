@@ -274,3 +274,35 @@ def test_grid_statement_settles_the_grid_lines_and_the_imbalance_at_its_tariff(
     first_import = next(ln for ln in lines if ",grid_import," in ln).split(",")
     assert Decimal(first_import[7]) == -Decimal(s["grid"][0]["import_cost"])
     assert np.isclose(float(first_import[6]), s["grid"][0]["import_kwh"])
+
+
+def test_grid_the_dashboard_shows_the_exchange_and_the_price_plot_the_tariff(
+    client: AppClient, now: clock.ManualClock, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from matplotlib.figure import Figure
+
+    from service.domain import charts
+
+    seen: list[Figure] = []
+    real = charts.render
+    monkeypatch.setattr(charts, "render", lambda fig, fmt: seen.append(fig) or real(fig, fmt))
+    c = paper_community(client, start=T0.isoformat(), grid={**GRID, "import_price": 5.0, "import_limit_kwh": 0.05})
+    run = _clear(client, c.id)
+    money = client.get(f"/communities/{c.id}/dashboard/data").json()["money"]
+    g = run["settlement"]["grid"]
+    assert money["last_run"]["grid"] == {
+        "import_kwh": g["import_kwh"],
+        "export_kwh": g["export_kwh"],
+        "cost": g["cost"],
+    }
+    # today (1 March in UTC) holds the run's six hours: the same exchange, settled at the firm prices
+    today = money["today"]["grid"]
+    assert today["import_kwh"] == pytest.approx(g["import_kwh"]) and today["cost"] == g["cost"]
+    own = client.get(f"/communities/{c.id}/dashboard/data", token=c.tokens["b1"]).json()["money"]
+    assert own["last_run"]["grid"]["cost"] is None and own["today"]["grid"] is None
+    # the price plot draws π_t and ρ_t beside λ*_t and λ†
+    assert client.get(f"/clearings/{run['id']}/prices.svg").status_code == 200
+    lines = {ln.get_gid(): ln for ln in seen[-1].axes[0].get_lines()}
+    assert list(lines["import"].get_ydata())[:-1] == [iv["import_price"] for iv in run["intervals"]]
+    assert list(lines["export"].get_ydata())[:-1] == [iv["export_price"] for iv in run["intervals"]]
+    assert {"prices", "cap"} <= set(lines) and "EUR/kWh" in seen[-1].axes[0].get_ylabel()

@@ -54,7 +54,7 @@ def test_prices_svg_plots_the_run_prices_cap_and_binding_intervals(client: AppCl
     assert np.allclose(y[:-1], run["prices"], rtol=0, atol=0)
     assert set(np.asarray(_line(fig, "cap").get_ydata(), dtype=float)) == {run["price_threshold"]}
     assert len(ax.patches) == sum(i["binding"] for i in run["intervals"])
-    assert "currency/kWh" in ax.get_ylabel()
+    assert "EUR/kWh" in ax.get_ylabel()  # the community's currency
     # the x axis is the interval start times (UTC by default), plus the end of the last interval
     xs = list(_line(fig, "prices").get_xdata())
     starts = [datetime.fromisoformat(i["start"].replace("Z", "+00:00")) for i in run["intervals"]]

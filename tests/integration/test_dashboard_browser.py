@@ -188,3 +188,26 @@ def test_dashboard_for_an_agent_shows_prices_and_only_its_own_data(server: Serve
     _until(lambda: "refused" in page.locator("#login-error").inner_text())
     assert page.locator("#login").is_visible() and not page.locator("#board").is_visible()
     assert [p for p in problems if "403" not in p] == []
+
+
+def test_dashboard_with_a_grid_connection_shows_its_exchange_and_a_cap_not_needed(server: Server, browser: Any) -> None:
+    with server.client(ADMIN) as c:
+        cid, _ = _paper(c)
+        grid = {"import_price": 15.0, "export_price": 2.0, "import_limit_kwh": None, "export_limit_kwh": None}
+        assert c.patch(f"/communities/{cid}", json={"grid": grid}).status_code == 200
+        run = c.post("/clear", json={"community_id": cid}).json()
+        assert run["status"] == "succeeded" and run["settlement"]["grid"]["import_kwh"] > 0
+        shaped = c.post(f"/admin/communities/{cid}/delta-max", json={"method": "bisection"}).json()
+        assert shaped["needed"] is False
+    page = browser.new_page(viewport={"width": 1200, "height": 1400})
+    problems = _watch(page)
+    page.goto(f"{server.base_url}/communities/{cid}/dashboard#token={ADMIN}")
+    page.wait_for_selector(f'#money-run[data-run-id="{run["id"]}"]', timeout=20_000)
+    _until(lambda: page.locator("#cap").get_attribute("data-needed") == "false")
+    assert "not needed" in page.locator("#cap").inner_text() and "δ_max =" not in page.locator("#cap").inner_text()
+    assert page.locator("#agents-table tbody tr").first.inner_text().count("not needed") == 1
+    grid_line = page.locator("#money-run-grid").inner_text()
+    assert "kWh imported" in grid_line and f"cost {run['settlement']['grid']['cost']} EUR" in grid_line
+    _until(lambda: page.locator("#price-plot").evaluate("img => img.naturalWidth") > 0)
+    _screenshot(page, "dashboard-grid.png")
+    assert problems == []

@@ -151,12 +151,21 @@
     paymentsUrl = url;
   }
 
+  function gridText(grid, cur) {
+    if (!grid) return "";
+    const cost = grid.cost === null ? "" : `, cost ${grid.cost} ${cur} (> 0: paid to the grid)`;
+    return `Grid: ${fmt(grid.import_kwh, 3)} kWh imported, ${fmt(grid.export_kwh, 3)} kWh exported${cost}.`;
+  }
+
   function renderMoney(money) {
     const cur = money.currency;
     $("money-currency").textContent = `in ${cur}`;
+    $("currency").textContent = cur;
     const last = money.last_run;
     $("no-money-run").hidden = last !== null;
     $("money-run-table").hidden = last === null;
+    $("money-run-grid").textContent = last === null ? "" : gridText(last.grid, cur);
+    $("money-today-grid").textContent = gridText(money.today.grid, cur);
     if (last === null) {
       $("money-run").textContent = "";
       $("payments-plot").hidden = true;
@@ -190,10 +199,14 @@
 
   function renderCap(data) {
     const cap = data.community.shaping_cap;
-    $("cap").textContent = cap
-      ? `δ_max = ${cap.delta_max.toPrecision(6)} (${cap.method}, computed ${when(cap.computed_at)})${cap.stale ? "; stale: recomputed before the next clearing" : ""}`
-      : "No shaping cap yet (the admin computes δ_max).";
-    const dmax = cap ? cap.delta_max : null;
+    const stale = cap && cap.stale ? "; stale: recomputed before the next clearing" : "";
+    $("cap").textContent = !cap
+      ? "No shaping cap yet (the admin computes δ_max)."
+      : cap.needed
+        ? `δ_max = ${cap.delta_max.toPrecision(6)} (${cap.method}, computed ${when(cap.computed_at)})${stale}`
+        : `δ_max: not needed — ${cap.reason || "the grid's unlimited import bounds every price"} (computed ${when(cap.computed_at)})${stale}`;
+    $("cap").dataset.needed = cap ? String(cap.needed) : "";
+    const dmax = cap && cap.needed ? cap.delta_max : null;
     fill($("agents-table").tBodies[0], data.agents, (tr, a) => {
       tr.dataset.agent = a.name;
       cell(tr, a.name);
@@ -209,7 +222,7 @@
         td.appendChild(bar);
         td.appendChild(document.createTextNode(` ${((100 * a.q_norm) / dmax).toFixed(0)}%${a.above_shaping_cap ? " (capped)" : ""}`));
       } else {
-        td.textContent = "–";
+        td.textContent = cap && !cap.needed ? "not needed" : "–";
       }
       const f = a.forecast;
       cell(tr, f ? `v${f.version}, ${when(f.created_at)}` : "none");
