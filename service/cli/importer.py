@@ -4,8 +4,12 @@ Standard library only (``urllib.request``): the command is a client of the publi
 needs neither the database nor the service's settings.  The file is checked in full by the
 solver first (``solver.market_from_dict``), so an invalid file creates nothing; then
 
-1. ``POST /communities`` (admin): name, horizon, λ†, resolution, start, time zone;
-2. for each agent ``POST /communities/{id}/agents`` (matrices, or a building with its ambient
+1. ``POST /communities`` (admin): name, horizon, λ†, resolution, start, time zone, and a grid
+   connection when the file has one (its currency from a price series' unit, else EUR);
+2. the grid connection's prices as series from the file's start (``PUT …/grid/series/import_price``,
+   ``…/export_price``, in currency/kWh) and its finite limits (kWh per interval; an unlimited
+   interval is one no upload covers);
+3. for each agent ``POST /communities/{id}/agents`` (matrices, or a building with its ambient
    temperature), then ``PUT …/agents/{aid}/forecast``: its supply a_i(t) as a kWh series from
    the file's start (a building's PV excess; zeros when the file gives none).
 
@@ -16,10 +20,12 @@ once the community exists, its id and the agents already registered.
 from __future__ import annotations
 
 import json
+import math
 import time
 import urllib.error
 import urllib.request
 from dataclasses import asdict, dataclass
+from datetime import timedelta
 from typing import Any
 
 import solver
@@ -80,7 +86,50 @@ def community_body(data: dict[str, Any], name: str) -> dict[str, Any]:
     }
     if grid.timezone is not None:
         body["timezone"] = grid.timezone
+    if data.get("grid") is not None:
+        body["grid"] = {"import_price": None, "export_price": None, "import_limit_kwh": None, "export_limit_kwh": None}
+        body["currency"] = _currency(data["grid"])
     return body
+
+
+def _currency(grid: dict[str, Any]) -> str:
+    """The currency a file's grid prices are in: the code of a price series' unit (USD/kWh), else EUR."""
+    for name in ("import_price", "export_price"):
+        value = grid.get(name)
+        unit = value.get("unit") if isinstance(value, dict) else None
+        if isinstance(unit, str):
+            code = unit.split("/", 1)[0]
+            if len(code) == 3 and code.isalpha():
+                return code
+    return "EUR"
+
+
+def grid_uploads(data: dict[str, Any], *, currency: str) -> list[tuple[str, dict[str, Any]]]:
+    """The ``PUT …/grid/series/{quantity}`` bodies of a (valid) file's grid connection: both prices
+    over the horizon (currency/kWh), each limit over the horizon where it is finite everywhere, else
+    one upload per finite interval (the others stay unlimited: no upload covers them)."""
+    connection = solver.market_from_dict(data).grid
+    if connection is None:
+        return []
+    grid = solver.scenario_grid(data)
+    origin = grid.start
+    assert origin is not None  # community_body checked the start
+
+    def at(t: int) -> str:
+        return (origin + timedelta(minutes=grid.interval_minutes * t)).isoformat()
+
+    out: list[tuple[str, dict[str, Any]]] = [
+        (name, {"start": at(0), "values": [float(v) for v in values], "unit": f"{currency}/kWh"})
+        for name, values in (("import_price", connection.import_price), ("export_price", connection.export_price))
+    ]
+    limits = (("import_limit_kwh", connection.import_capacity), ("export_limit_kwh", connection.export_capacity))
+    for name, limit in limits:
+        finite = [t for t, v in enumerate(limit) if math.isfinite(v)]
+        if len(finite) == len(limit):
+            out.append((name, {"start": at(0), "values": [float(v) for v in limit], "unit": "kWh"}))
+        else:
+            out += [(name, {"start": at(t), "values": [float(limit[t])], "unit": "kWh"}) for t in finite]
+    return out
 
 
 def agent_bodies(data: dict[str, Any]) -> list[tuple[dict[str, Any], list[float]]]:
@@ -177,9 +226,18 @@ def import_scenario(
     """
     agents = agent_bodies(data)  # validates the whole file before anything is created
     community = community_body(data, name)
+    tariffs = grid_uploads(data, currency=community.get("currency", "EUR"))
     client = _Client(url, token, timeout)
     created = client.send("POST", "/communities", community)
     cid = int(created["id"])
+    for quantity, series in tariffs:
+        try:
+            client.send("PUT", f"/communities/{cid}/grid/series/{quantity}", series)
+        except ImportFailedError as exc:
+            raise ImportFailedError(
+                f"{exc} (uploading the grid connection's {quantity}; community {cid} was created without agents; "
+                "import again with another --name)"
+            ) from None
     done: list[ImportedAgent] = []
     series_start, resolution = community["start"], community["resolution"]
     for body, supply in agents:

@@ -114,3 +114,46 @@ def test_import_refusals_are_one_line_without_a_traceback(server: Server, tmp_pa
     assert half.returncode == 1 and half.stderr.count("\n") == 1, half.stderr
     assert half.stderr.startswith("microclear: error: 422 ") and f"agent '{long_name}'" in half.stderr
     assert "community" in half.stderr and "was created, agents registered: b1, b2" in half.stderr
+
+
+def test_import_a_file_with_a_grid_connection_carries_its_tariff_and_limits(server: Server, tmp_path: Path) -> None:
+    """examples/microgrid_grid.json (a USD time-of-use import tariff as a series, a flat feed-in
+    price, a 15 kWh/h feeder) becomes a USD community with that grid connection, and clears to the
+    solver's prices and grid exchange for the file."""
+    data = json.loads((ROOT / "examples" / "microgrid_grid.json").read_text(encoding="utf-8"))
+    path = _write(tmp_path, data, "microgrid_grid.json")
+    done = _import(server, path, "--json")
+    assert done.returncode == 0, done.stderr
+    cid = json.loads(done.stdout)["id"]
+    with server.client(ADMIN) as c:
+        community = c.get(f"/communities/{cid}").json()
+        tariffs = {q: c.get(f"/communities/{cid}/grid/series/{q}").json() for q in ("import_price", "import_limit_kwh")}
+    assert community["currency"] == "USD" and community["grid"]["import_price"] is None
+    expected = solver.clear(solver.load_market(path))
+    assert expected.grid is not None
+    assert tariffs["import_price"][0]["values"] == expected.grid.import_price.tolist()
+    assert tariffs["import_limit_kwh"][0]["values"] == [15.0] * data["horizon"]
+    run = _clear(server, cid)
+    np.testing.assert_allclose(run["prices"], expected.prices, rtol=1e-9, atol=1e-9)
+    imports = [iv["import_kwh"] for iv in run["intervals"]]
+    np.testing.assert_allclose(imports, expected.grid.import_energy, rtol=1e-7, atol=1e-7)
+    assert run["settlement"]["grid"]["merchandising_surplus"] == pytest.approx(
+        expected.grid.total_merchandising_surplus, rel=1e-7, abs=1e-9
+    )
+
+
+def test_import_grid_uploads_leave_unlimited_intervals_uncovered() -> None:
+    """A limit finite at some intervals only becomes one-interval uploads there (no upload: unlimited)."""
+    from service.cli.importer import community_body, grid_uploads
+
+    grid = {"import_price": [0.3, 0.3, 0.3], "export_price": 0.05, "export_limit": [2.0, None, 0.0]}
+    data = {**PAPER, "horizon": 3, "start": BERLIN, "grid": grid}
+    data["agents"] = [{**a, "supply": a["supply"][:3]} for a in PAPER["agents"]]
+    assert community_body(data, "g")["currency"] == "EUR"  # no price series names a currency
+    uploads = grid_uploads(data, currency="EUR")
+    assert uploads == [
+        ("import_price", {"start": BERLIN, "values": [0.3, 0.3, 0.3], "unit": "EUR/kWh"}),
+        ("export_price", {"start": BERLIN, "values": [0.05, 0.05, 0.05], "unit": "EUR/kWh"}),
+        ("export_limit_kwh", {"start": BERLIN, "values": [2.0], "unit": "kWh"}),
+        ("export_limit_kwh", {"start": "2026-10-25T02:00:00+02:00", "values": [0.0], "unit": "kWh"}),
+    ]
