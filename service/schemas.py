@@ -129,6 +129,11 @@ class GridSettings(_Request):
                 f"export_price {self.export_price:g} is above import_price {self.import_price:g}: ρ_t ≤ π_t, else "
                 "importing to export pays without end"
             )
+        if self.import_price is not None and self.import_price < 0 and self.import_limit_kwh is None:
+            raise ValueError(
+                f"import_price {self.import_price:g} < 0 with an unlimited import: importing without end would pay; "
+                "give import_limit_kwh"
+            )
         return self
 
 

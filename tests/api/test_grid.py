@@ -81,6 +81,7 @@ def test_grid_constants_are_set_at_creation_and_by_patch_and_kept_in_the_history
     for bad, field in (
         ({**GRID, "export_price": 16.0}, "grid"),
         ({**GRID, "import_limit_kwh": -1.0}, "grid.import_limit_kwh"),
+        ({**GRID, "import_price": -0.1, "export_price": -0.2}, "grid"),  # an unlimited import that pays
         ({**GRID, "feeder": 3}, "grid.feeder"),
     ):
         problem = assert_problem(client.patch(f"/communities/{c.id}", json={"grid": bad}), 422, "validation")
