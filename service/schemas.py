@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import unicodedata
 from datetime import UTC, datetime
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any, ClassVar, Literal
 from zoneinfo import ZoneInfo, ZoneInfoNotFoundError
 
 from pydantic import AfterValidator, AwareDatetime, BaseModel, BeforeValidator, ConfigDict, Field, model_validator
@@ -94,11 +94,72 @@ def _in_range(value: datetime) -> datetime:
 
 
 Timestamp = Annotated[AwareDatetime, BeforeValidator(_iso_text), AfterValidator(_in_range)]
+NonNegativeFloat = Annotated[float, Field(strict=True, allow_inf_nan=False, ge=0)]
 MissingData = Literal["refuse", "hold_last"]
 MISSING_DATA = (
     "an interval of a window without data: refuse the clearing (422 naming it), or hold_last: the agent's "
     "last value before it (recorded in the run's snapshot as filled intervals)"
 )
+
+
+IMBALANCE = (
+    "how a member's deviation from its trade (metered − scheduled, kWh) is settled on statements: "
+    "`shortfall` (it delivered less or drew more than scheduled) and `surplus` (more, or less), each a price in "
+    "currency/kWh, `price` (the interval's firm price λ*_t), or the grid's `import_price` π_t (shortfall) / "
+    "`export_price` ρ_t (surplus), which need a grid connection. null: the default — π_t for shortfall and ρ_t "
+    "for surplus with a grid connection, the firm price λ*_t for both without one"
+)
+
+
+class ImbalancePrice(_Request):
+    """The community's imbalance prices: what a deviation of a member's metered energy from its
+    scheduled trade costs or earns (amount = price × (metered − trade), > 0 paid to the member)."""
+
+    shortfall: NonNegativeFloat | Literal["import_price", "price"] = Field(
+        description="metered < scheduled: currency/kWh, `price` (λ*_t) or `import_price` (π_t, needs a grid)"
+    )
+    surplus: NonNegativeFloat | Literal["export_price", "price"] = Field(
+        description="metered > scheduled: currency/kWh, `price` (λ*_t) or `export_price` (ρ_t, needs a grid)"
+    )
+
+
+GRID = (
+    "the community's connection to the grid: import price π_t and export price ρ_t ≤ π_t (currency/kWh) and the "
+    "import / export limits (kWh per interval; null: unlimited), as constants here and as time series uploaded to "
+    "PUT /communities/{id}/grid/series/{quantity} (the latest upload covering an interval wins, else the constant; a "
+    "null price must come from its series). null: no grid connection (every kWh is the members')"
+)
+
+
+class GridSettings(_Request):
+    """A grid connection's constants: every interval without an uploaded series value takes them."""
+
+    import_price: FiniteFloat | None = Field(
+        description="π_t, currency/kWh, what importing costs the community; null: from its series only"
+    )
+    export_price: FiniteFloat | None = Field(
+        description="ρ_t ≤ π_t, currency/kWh, what exporting earns it; null: from its series only"
+    )
+    import_limit_kwh: NonNegativeFloat | None = Field(
+        default=None, description="G_t, kWh per interval; null: unlimited"
+    )
+    export_limit_kwh: NonNegativeFloat | None = Field(
+        default=None, description="E_t, kWh per interval; null: unlimited"
+    )
+
+    @model_validator(mode="after")
+    def _export_below_import(self) -> GridSettings:
+        if self.import_price is not None and self.export_price is not None and self.export_price > self.import_price:
+            raise ValueError(
+                f"export_price {self.export_price:g} is above import_price {self.import_price:g}: ρ_t ≤ π_t, else "
+                "importing to export pays without end"
+            )
+        if self.import_price is not None and self.import_price < 0 and self.import_limit_kwh is None:
+            raise ValueError(
+                f"import_price {self.import_price:g} < 0 with an unlimited import: importing without end would pay; "
+                "give import_limit_kwh"
+            )
+        return self
 
 
 class CommunityCreate(_Request):
@@ -125,6 +186,8 @@ class CommunityCreate(_Request):
     )
     currency: Currency = Field(default="EUR", description="ISO 4217 code of the community's money")
     missing_data: MissingData = Field(default="refuse", description=MISSING_DATA)
+    imbalance_price: ImbalancePrice | None = Field(default=None, description=IMBALANCE)
+    grid: GridSettings | None = Field(default=None, description=GRID)
 
     @model_validator(mode="after")
     def _one_resolution(self) -> CommunityCreate:
@@ -159,10 +222,15 @@ class CommunityUpdate(_Request):
     )
     timezone: TimeZoneName | None = None
     missing_data: MissingData | None = Field(default=None, description=MISSING_DATA)
+    imbalance_price: ImbalancePrice | None = Field(default=None, description=IMBALANCE + " (null: back to it)")
+    grid: GridSettings | None = Field(default=None, description=GRID + "; a new object replaces the constants")
+
+    #: settings whose null is a value (the default, no grid), not a missing one
+    NULLABLE: ClassVar[frozenset[str]] = frozenset({"imbalance_price", "grid"})
 
     @model_validator(mode="after")
     def _no_nulls(self) -> CommunityUpdate:
-        for name in self.model_fields_set:
+        for name in self.model_fields_set - self.NULLABLE:
             if getattr(self, name) is None:
                 raise ValueError(f"{name} may not be null")
         if not self.model_fields_set:
@@ -183,9 +251,15 @@ class CommunityChangeRead(BaseModel):
 
 
 class ShapingCapRead(BaseModel):
-    """The community's shaping cap: no agent is cleared with q (or ‖Q‖₂) above ``delta_max``."""
+    """The community's shaping cap: no agent is cleared with q (or ‖Q‖₂) above ``delta_max``; or
+    ``needed`` false: the grid's unlimited import at π_t ≤ λ† bounds every price, and the cap
+    applies to nobody."""
 
-    delta_max: float = Field(description="δ_max, the cap on q = ‖Q‖₂ (the units of q, currency per state unit²)")
+    delta_max: float | None = Field(
+        description="δ_max, the cap on q = ‖Q‖₂ (the units of q, currency per state unit²); null when not needed"
+    )
+    needed: bool = Field(description="false: no cap is needed (reason says why), none applies")
+    reason: str | None = Field(default=None, description="why no cap is needed")
     method: ShapingMethod = Field(description="bisection, theorem2 or theorem3")
     computed_at: datetime | None
     stale: bool = Field(
@@ -209,6 +283,8 @@ class CommunityRead(BaseModel):
     timezone: str = Field(description="IANA time zone of the community's local days, plots and dashboard")
     currency: str = Field(description="ISO 4217 code of the community's money")
     missing_data: MissingData = Field(description=MISSING_DATA)
+    imbalance_price: ImbalancePrice | None = Field(description=IMBALANCE)
+    grid: GridSettings | None = Field(description=GRID)
     created_at: datetime
     agent_count: int
     shaping_cap: ShapingCapRead | None = Field(description="the shaping cap δ_max, once the admin computed one")
@@ -245,7 +321,12 @@ class BuildingSpec(_Request):
         description="q, currency/°C² per interval: the preference the shaping cap bounds"
     )
     effort_weight: PositiveFloat = Field(description="R, currency/kWh²: the cost of deviating from the steady cooling")
-    resource_weight: PositiveFloat = Field(default=1.0, description="H, the resource use h(u) = H u², kWh per kWh²")
+    resource_weight: PositiveFloat | None = Field(
+        default=None,
+        description="H in h(u) = H u², 1/kWh; default Σ|ū(t)|/Σū(t)² with ū(t) = (θ_amb(t) − x̄)Δt/(η R_th) the "
+        "energy that holds the setpoint over the ambient given, so that h adds up to the electricity drawn (kWh "
+        "per interval) on that operating schedule",
+    )
     pv_excess_kwh: FiniteFloat | Vector | None = Field(
         default=None,
         description="a_i(t), PV energy left after the base load, kWh per interval (≥ 0); when given it becomes "
@@ -264,7 +345,11 @@ class AgentCreate(_Request):
     name: Name = Field(description="unique within the community")
     A: Matrix | None = Field(default=None, description="d×d state matrix (rows)")
     B: Matrix | None = Field(default=None, description="d×m input matrix")
-    H: Matrix | None = Field(default=None, description="m×m SPD resource matrix: h(u) = uᵀHu, kWh")
+    H: Matrix | None = Field(
+        default=None,
+        description="m×m SPD resource matrix: h(u) = uᵀHu is the agent's energy use per interval, kWh (the unit of "
+        "its supply a_i(t), which the market balances it against)",
+    )
     R: Matrix | None = Field(default=None, description="m×m SPD input cost: uᵀRu, currency")
     x0: Vector | None = Field(default=None, description="x(0), d values")
     q: PositiveFloat | None = Field(default=None, description="Q = q·I, currency per state unit² (the capped value)")
@@ -292,7 +377,7 @@ class AgentUpdate(_Request):
     name: Name | None = None
     A: Matrix | None = Field(default=None, description="d×d state matrix")
     B: Matrix | None = Field(default=None, description="d×m input matrix")
-    H: Matrix | None = Field(default=None, description="m×m SPD resource matrix, kWh")
+    H: Matrix | None = Field(default=None, description="m×m SPD resource matrix: h(u) = uᵀHu, kWh per interval")
     R: Matrix | None = Field(default=None, description="m×m SPD input cost, currency")
     x0: Vector | None = Field(default=None, description="x(0)")
     q: PositiveFloat | None = Field(default=None, description="Q = q·I; above the community's cap it is refused")
@@ -318,7 +403,10 @@ class AgentRead(BaseModel):
     name: str
     A: list[list[float]] = Field(description="d×d state matrix")
     B: list[list[float]] = Field(description="d×m input matrix")
-    H: list[list[float]] = Field(description="m×m resource matrix: h(u) = uᵀHu, kWh")
+    H: list[list[float]] = Field(
+        description="m×m resource matrix: h(u) = uᵀHu, the energy use per interval, kWh (a building: calibrated so "
+        "that h is the electricity drawn at its operating point)"
+    )
     R: list[list[float]] = Field(description="m×m input cost, currency")
     x0: list[float] = Field(description="x(0)")
     q: float | None = Field(description="Q = q·I, or null when Q is a matrix")
@@ -382,6 +470,21 @@ class AmbientPut(_Request):
     unit: Literal["°C", "degC"] = Field(default="°C", description="degrees Celsius")
 
 
+class MeteredPut(_Request):
+    """A building's metered net energy per interval, as a series like ``ForecastPut``: the energy it
+    exported to the community (> 0, the sign of a trade e_i(t)) or drew from it (< 0).
+
+    ``{"start": "2026-10-25T00:00:00+02:00", "resolution": "PT15M", "values": [...], "unit": "kWh"}``
+    (or ``text/csv`` with a ``start,<unit>`` header); only intervals that have ended can be metered.
+    Uploads may overlap and correct each other: for each interval the latest one recorded wins.
+    """
+
+    start: Timestamp = Field(description="the first interval's start, ISO 8601 with offset")
+    resolution: Resolution | None = Field(default=None, description="the series' interval (the community's)")
+    values: Vector = Field(description="one value per interval, in unit; > 0 exported to the community")
+    unit: EnergyUnit = Field(default="kWh", description="kWh or Wh per interval, or kW or W average power")
+
+
 class SeriesRead(BaseModel):
     """One uploaded series (older uploads are kept): where it sits on the grid and when it was recorded."""
 
@@ -404,6 +507,46 @@ class AmbientRead(SeriesRead):
     """One ambient-temperature upload of a building."""
 
     ambient_c: list[float] = Field(description="θ_amb(t), °C per interval")
+
+
+TariffQuantity = Literal["import_price", "export_price", "import_limit_kwh", "export_limit_kwh"]
+
+
+class TariffPut(_Request):
+    """A series of the community's grid connection, like ``ForecastPut``: ``import_price`` or
+    ``export_price`` in ``<currency>/kWh`` or ``<currency>/MWh`` (the community's currency), or
+    ``import_limit_kwh`` / ``export_limit_kwh`` in kWh or Wh per interval (or kW, W average power).
+    Uploads overlap and extend each other: for each interval the latest one recorded wins, else the
+    community's constant."""
+
+    start: Timestamp = Field(description="the first interval's start, ISO 8601 with offset")
+    resolution: Resolution | None = Field(default=None, description="the series' interval (the community's)")
+    values: Vector = Field(description="one value per interval, in unit")
+    unit: str = Field(
+        min_length=1, max_length=10, description="EUR/kWh, EUR/MWh (prices, the community's currency); kWh, Wh, kW, W"
+    )
+
+
+class TariffRead(BaseModel):
+    """One upload of a grid connection's series (older uploads are kept)."""
+
+    community_id: int
+    quantity: TariffQuantity
+    version: int = Field(description="1, 2, …: every tariff upload of the community adds one")
+    start: datetime = Field(description="start of its first interval, UTC")
+    end: datetime = Field(description="end of its last interval, UTC")
+    resolution: str = Field(description="ISO 8601 duration of one interval")
+    unit: str = Field(description="the unit it was uploaded in")
+    values: list[float] = Field(description="per interval: currency/kWh (prices) or kWh per interval (limits)")
+    recorded_at: datetime = Field(description="when the service received it (its belief time)")
+
+
+class MeteredRead(SeriesRead):
+    """One upload of a building's metered net energy."""
+
+    metered_kwh: list[float] = Field(
+        description="net energy per interval, kWh; > 0 the building exported to the community (the sign of a trade)"
+    )
 
 
 class StatePut(_Request):
@@ -471,7 +614,25 @@ class IntervalPrice(BaseModel):
     price: float = Field(description="λ*_t ≥ 0, currency/kWh")
     demand_kwh: float = Field(description="Σ_i h_i(u_i(t)), kWh")
     supply_kwh: float = Field(description="C(t) = Σ_i a_i(t), kWh")
-    binding: bool = Field(description="demand equals supply (the price may be positive)")
+    binding: bool = Field(description="demand equals supply plus import minus export (the price may be positive)")
+    import_kwh: float | None = Field(default=None, description="g_t ≥ 0, kWh imported from the grid (null: no grid)")
+    export_kwh: float | None = Field(default=None, description="y_t ≥ 0, kWh exported to the grid (null: no grid)")
+    import_price: float | None = Field(default=None, description="π_t, currency/kWh (null: no grid)")
+    export_price: float | None = Field(default=None, description="ρ_t, currency/kWh (null: no grid)")
+    grid_cost: str | None = Field(
+        default=None,
+        description="π_t g_t − ρ_t y_t, currency (decimal string; each product rounded once); > 0 the community pays "
+        "the grid (admin; null for an agent or without a grid)",
+    )
+    community_balance: str | None = Field(
+        default=None,
+        description="−Σ_i payment_i(t) − grid_cost, currency: what the community keeps in this interval (admin)",
+    )
+    merchandising_surplus: float | None = Field(
+        default=None,
+        description="g_t (λ*_t − π_t) + y_t (ρ_t − λ*_t), currency, as the solver computed it (unrounded; admin, "
+        "with a grid): Σ_i λ*_t e_i(t) + (π_t g_t − ρ_t y_t) + this = 0",
+    )
 
 
 class AgentSchedule(AgentResult):
@@ -487,6 +648,11 @@ class AgentSchedule(AgentResult):
     filled_intervals: list[int] = Field(
         default_factory=list, description="intervals without PV data, held at the last value before (hold_last)"
     )
+    payments: list[str] = Field(
+        description="λ*_t · e_i(t) per interval, in the community's currency: a decimal string rounded once to the "
+        "minor unit; > 0 the community pays the building, < 0 the building pays"
+    )
+    payment_total: str = Field(description="Σ_t of payments, currency (decimal string): exactly the sum of them")
 
 
 class CappedAgent(BaseModel):
@@ -496,6 +662,37 @@ class CappedAgent(BaseModel):
     name: str
     q_norm_submitted: float = Field(description="its ‖Q_i‖₂")
     q_norm_solved: float = Field(description="δ_max, the ‖Q_i‖₂ it was solved with")
+
+
+class RunGridSettlement(BaseModel):
+    """A run's exchange with the grid, summed over its intervals (the intervals carry each one)."""
+
+    import_kwh: float = Field(description="Σ_t g_t, kWh imported")
+    export_kwh: float = Field(description="Σ_t y_t, kWh exported")
+    cost: str | None = Field(
+        description="Σ_t (π_t g_t − ρ_t y_t), currency (decimal string: the sum of the intervals'); > 0 the community "
+        "pays the grid (admin; null for an agent)"
+    )
+    merchandising_surplus: float | None = Field(
+        description="Σ_t of the solver's merchandising surplus, currency (unrounded; admin): zero unless a limit binds"
+    )
+    method: str = Field(description="how the solver handled the grid: price_bounds, extended_dual or reference")
+
+
+class RunSettlement(BaseModel):
+    """What a run settles in money, in the community's currency (decimal strings at its minor unit;
+    every total is exactly the sum of its rows).  Each agent's payments are on its schedule."""
+
+    currency: str = Field(description="ISO 4217 code of every amount")
+    members_total: str | None = Field(
+        description="Σ_i Σ_t λ*_t e_i(t) over every member: > 0 the community pays its members on balance "
+        "(admin; null for an agent)"
+    )
+    grid: RunGridSettlement | None = Field(description="the exchange with the grid over the run (null: no grid)")
+    community_balance: str | None = Field(
+        description="what the community keeps: −members_total − the grid's cost (the merchandising surplus, up to "
+        "the rounding of the rows); without a grid only the rounding (admin; null for an agent)"
+    )
 
 
 class RunWindow(BaseModel):
@@ -508,9 +705,10 @@ class RunWindow(BaseModel):
 
 
 class ShapingCapApplied(BaseModel):
-    """The shaping cap δ_max that applied to a run."""
+    """The shaping cap δ_max that applied to a run (``needed`` false: none was needed, it capped nobody)."""
 
-    delta_max: float = Field(description="δ_max, the cap on ‖Q‖₂")
+    delta_max: float | None = Field(description="δ_max, the cap on ‖Q‖₂; null when not needed")
+    needed: bool = Field(description="false: the grid's unlimited import at π_t ≤ λ† bounds every price")
     method: ShapingMethod = Field(description="bisection, theorem2 or theorem3")
     recomputed: bool = Field(description="the inputs had changed, so the worker recomputed δ_max before this run")
     computed_for: RunWindow | None = Field(
@@ -544,6 +742,9 @@ class RunRead(BaseModel):
     agents: list[AgentSchedule] | None = Field(default=None, description="schedules the caller may see")
     shaping_cap: ShapingCapApplied | None = Field(
         default=None, description="the shaping cap δ_max that applied, if any"
+    )
+    settlement: RunSettlement | None = Field(
+        default=None, description="the run's money: members' total and the community's balance"
     )
     welfare: float | None = Field(default=None, description="Σ_i f_i, currency")
     equilibrium: dict[str, float] | None = Field(default=None, description="competitive-equilibrium residuals")
@@ -581,35 +782,90 @@ class StatementRow(BaseModel):
     agent_id: int
     name: str
     price: float = Field(description="the firm price λ*_t, currency/kWh")
-    trade_kwh: float = Field(description="e_i(t), kWh; > 0: the member sells")
-    payment: str = Field(description="λ*_t · e_i(t), currency, a decimal string at the minor unit; > 0: paid to it")
+    trade_kwh: float = Field(description="e_i(t), kWh; > 0 the member sells to the community, < 0 it buys")
+    payment: str = Field(
+        description="λ*_t · e_i(t), currency, a decimal string at the minor unit; > 0 the community pays the member"
+    )
     run_id: int = Field(description="the run whose price and trade these are")
 
 
+class ImbalanceRow(BaseModel):
+    """A member's deviation from its trade in one interval, where a metered value exists, settled at
+    the community's imbalance price."""
+
+    start: datetime = Field(description="start of the interval, UTC")
+    end: datetime = Field(description="end of the interval, UTC")
+    agent_id: int
+    name: str
+    metered_kwh: float = Field(description="the metered net energy, kWh; > 0 exported to the community")
+    trade_kwh: float = Field(description="the scheduled trade e_i(t), kWh; > 0 sells")
+    deviation_kwh: float = Field(description="metered − trade, kWh; < 0 a shortfall, > 0 a surplus")
+    side: Literal["shortfall", "surplus"] = Field(description="shortfall (deviation < 0) or surplus (≥ 0)")
+    basis: Literal["fixed", "price", "import_price", "export_price"] = Field(
+        description="where the price came from: the community's number, the firm price λ*_t, π_t or ρ_t"
+    )
+    price: float = Field(description="the imbalance price, currency/kWh")
+    amount: str = Field(
+        description="price × deviation, currency (decimal string, rounded once); > 0 the community pays the member"
+    )
+    run_id: int = Field(description="the run whose trade (and prices) the deviation is measured against")
+
+
+class GridRow(BaseModel):
+    """The community's exchange with the grid in one interval, as its firm run cleared it, settled at
+    that run's tariff (admin)."""
+
+    start: datetime = Field(description="start of the interval, UTC")
+    end: datetime = Field(description="end of the interval, UTC")
+    import_kwh: float = Field(description="g_t ≥ 0, kWh imported")
+    export_kwh: float = Field(description="y_t ≥ 0, kWh exported")
+    import_price: float = Field(description="π_t, currency/kWh")
+    export_price: float = Field(description="ρ_t, currency/kWh")
+    import_cost: str = Field(description="π_t g_t, currency (decimal string, rounded once): the community pays it")
+    export_revenue: str = Field(description="ρ_t y_t, currency (decimal string, rounded once): the community earns it")
+    cost: str = Field(description="import_cost − export_revenue, currency; > 0 the community pays the grid")
+    run_id: int = Field(description="the run whose exchange and tariff these are")
+
+
 class StatementTotal(BaseModel):
-    """A member's total over the period: the sum of its rows."""
+    """A member's total over the period: the sums of its rows."""
 
     agent_id: int
     name: str
     trade_kwh: float = Field(description="Σ_t e_i(t), kWh; > 0: sold on balance")
     payment: str = Field(description="Σ_t λ*_t e_i(t), currency (decimal string): exactly the sum of its rows")
+    imbalance_kwh: float = Field(description="Σ of its deviations (metered − trade), kWh")
+    imbalance: str = Field(description="Σ of its imbalance amounts, currency: exactly the sum of its imbalance rows")
+    total: str = Field(description="payment + imbalance, currency; > 0 the community pays the member")
+
+
+class StatementCommunity(BaseModel):
+    """The community's side of a statement (admin): what it pays its members and the grid, and keeps."""
+
+    payments: str = Field(description="Σ of every member's payments, currency; > 0 paid to the members")
+    imbalance: str = Field(description="Σ of every member's imbalance amounts, currency; > 0 paid to the members")
+    grid_cost: str = Field(description="Σ of the grid lines' cost, currency; > 0 paid to the grid (0 without one)")
+    balance: str = Field(
+        description="what the community keeps: −payments − imbalance − grid_cost (the merchandising surplus and the "
+        "imbalance settled); without a grid connection or metering only the rounding of the rows"
+    )
 
 
 class StatementRead(BaseModel):
-    """What each member is paid or pays over a period, at the firm prices (the price curve)."""
+    """What each member is paid or pays over a period, at the firm prices (the price curve), and
+    the imbalance of its metered energy against its trades."""
 
     community_id: int
     currency: str = Field(description="ISO 4217 code; amounts at its minor unit")
     start: datetime = Field(description="UTC")
     end: datetime = Field(description="UTC")
-    sign: str = Field(description="the sign convention of trades and payments")
+    sign: str = Field(description="the sign convention of trades and amounts")
     unsettled_intervals: int = Field(description="intervals no run cleared before they began (no rows)")
     rows: list[StatementRow]
+    imbalance: list[ImbalanceRow] = Field(description="one per member and interval with a metered value")
+    grid: list[GridRow] = Field(description="one per interval cleared with a grid connection (admin; [] for an agent)")
     totals: list[StatementTotal]
-    community_balance: str | None = Field(
-        description="Σ over members and intervals of the payments, currency (admin); the trades balance, so it is "
-        "zero up to the rounding of the rows"
-    )
+    community: StatementCommunity | None = Field(description="the community's totals (admin; null for an agent)")
 
 
 class ReplayRead(BaseModel):
@@ -663,7 +919,9 @@ class ShapingRead(BaseModel):
     id: int
     community_id: int
     method: ShapingMethod = Field(description="bisection, theorem2 or theorem3")
-    delta_max: float = Field(description="δ_max, the cap on q = ‖Q‖₂")
+    delta_max: float | None = Field(description="δ_max, the cap on q = ‖Q‖₂; null when no cap is needed")
+    needed: bool = Field(description="false: no cap is needed (the grid's unlimited import at π_t ≤ λ†), see reason")
+    reason: str | None = Field(description="why no cap is needed, when it is not")
     applied: bool = Field(description="it became the community's cap")
     price_threshold: float = Field(description="λ†, currency/kWh")
     created_at: datetime
@@ -799,6 +1057,52 @@ class RunSummary(BaseModel):
     failure_detail: str | None = Field(description="why a failed run failed")
 
 
+class BuildingMoney(BaseModel):
+    """A building's money over a run or a day."""
+
+    agent_id: int
+    name: str
+    trade_kwh: float = Field(description="Σ_t e_i(t), kWh; > 0 sold to the community on balance")
+    payment: str = Field(description="Σ_t λ*_t e_i(t), currency (decimal string); > 0 the community pays it")
+    imbalance: str | None = Field(
+        description="its metered deviations settled, currency; > 0 paid to it (a day; null for a run: a run is a "
+        "schedule, metering is settled on statements)"
+    )
+    total: str = Field(description="payment + imbalance, currency")
+
+
+class GridMoney(BaseModel):
+    """The community's exchange with the grid over a run or a day."""
+
+    import_kwh: float = Field(description="Σ_t g_t, kWh imported")
+    export_kwh: float = Field(description="Σ_t y_t, kWh exported")
+    cost: str | None = Field(
+        description="Σ_t (π_t g_t − ρ_t y_t), currency; > 0 the community pays the grid (admin; null for an agent)"
+    )
+
+
+class MoneyPeriod(BaseModel):
+    """The money of a run's window, or of a local day at the firm prices."""
+
+    start: datetime = Field(description="UTC")
+    end: datetime = Field(description="UTC")
+    run_id: int | None = Field(description="the run (the last run's view; null for a day)")
+    unsettled_intervals: int = Field(description="intervals without a firm price (a day: not yet cleared)")
+    buildings: list[BuildingMoney] = Field(description="every building for the admin; an agent its own")
+    grid: GridMoney | None = Field(description="the exchange with the grid (null: none, or an agent's day)")
+    community_balance: str | None = Field(
+        description="what the community keeps, currency (admin; null for an agent): −Σ payments − Σ imbalance"
+    )
+
+
+class DashboardMoney(BaseModel):
+    """The dashboard's money view: the last run's payments and the current local day's."""
+
+    currency: str = Field(description="ISO 4217 code of every amount")
+    last_run: MoneyPeriod | None = Field(description="the latest succeeded run's payments, if any")
+    today: MoneyPeriod = Field(description="the community's current local day, settled at the firm prices")
+
+
 class DashboardRead(BaseModel):
     """Everything ``GET /communities/{cid}/dashboard`` shows, as the caller may see it."""
 
@@ -808,6 +1112,7 @@ class DashboardRead(BaseModel):
     agents: list[DashboardAgent] = Field(description="every agent for the admin; an agent sees itself only")
     runs: list[RunSummary] = Field(description="the most recent clearing runs, newest first")
     jobs: list[JobRead] = Field(description="queued and running jobs with their progress (an agent: clearing jobs)")
+    money: DashboardMoney = Field(description="trades and payments per building: the last run and today")
 
 
 class Health(BaseModel):

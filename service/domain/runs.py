@@ -22,6 +22,7 @@ from service.bridge import ClearingOutcome, ClearPayload, Snapshot, problem_from
 from service.domain.auth import Principal, can_see_agent, require_admin, require_member
 from service.domain.communities import community_or_404
 from service.domain.inputs import Window, default_start, freeze_inputs, iso_utc, shaping_cap
+from service.domain.money import run_money
 from service.domain.series import csv_text
 from service.enums import JobKind, JobStatus
 from service.problems import ProblemError, limit_exceeded, not_found
@@ -33,7 +34,9 @@ from service.schemas import (
     IntervalPrice,
     PriceCurveRead,
     ReplayRead,
+    RunGridSettlement,
     RunRead,
+    RunSettlement,
     RunWindow,
     ShapingCapApplied,
 )
@@ -218,14 +221,39 @@ def run_read(run: ClearingRun, principal: Principal) -> RunRead:
     out.equilibrium = res.equilibrium
     out.kkt = res.kkt
     out.solver = res.solver.model_dump()
-    out.intervals = [
-        IntervalPrice(
+    money = run_money(res, c.currency)
+    admin = principal.role == "admin"
+    g = res.grid
+    out.intervals = []
+    for t, (p, dm, sp, b) in enumerate(zip(res.prices, res.demand_kwh, res.supply_kwh, res.binding, strict=True)):
+        interval = IntervalPrice(
             t=t, start=start + t * step, end=start + (t + 1) * step, price=p, demand_kwh=dm, supply_kwh=sp, binding=b
         )
-        for t, (p, dm, sp, b) in enumerate(zip(res.prices, res.demand_kwh, res.supply_kwh, res.binding, strict=True))
-    ]
+        if admin:
+            interval.community_balance = str(money.balance(t))
+        if g is not None:
+            interval.import_kwh, interval.export_kwh = g.import_kwh[t], g.export_kwh[t]
+            interval.import_price, interval.export_price = g.import_price[t], g.export_price[t]
+            if admin:
+                interval.grid_cost = str(money.grid_cost(t))
+                interval.merchandising_surplus = g.merchandising_surplus[t]
+        out.intervals.append(interval)
+    out.settlement = RunSettlement(
+        currency=c.currency,
+        members_total=str(money.members_total) if admin else None,
+        grid=None
+        if g is None
+        else RunGridSettlement(
+            import_kwh=sum(g.import_kwh),
+            export_kwh=sum(g.export_kwh),
+            cost=str(money.grid_cost_total) if admin else None,
+            merchandising_surplus=sum(g.merchandising_surplus) if admin else None,
+            method=g.method,
+        ),
+        community_balance=str(money.balance_total) if admin else None,
+    )
     schedules = []
-    for pref, agent, r in zip(snap.preferences, snap.inputs.agents, res.agents, strict=True):
+    for i, (pref, agent, r) in enumerate(zip(snap.preferences, snap.inputs.agents, res.agents, strict=True)):
         if can_see_agent(principal, pref.agent_id):
             schedules.append(
                 AgentSchedule(
@@ -237,6 +265,8 @@ def run_read(run: ClearingRun, principal: Principal) -> RunRead:
                     x0_source=agent.x0_source,
                     x0_from=agent.x0_from,
                     filled_intervals=agent.forecast.filled if agent.forecast else [],
+                    payments=[str(x) for x in money.payments[i]],
+                    payment_total=str(money.agent_total(i)),
                     **r.model_dump(),
                 )
             )
@@ -245,6 +275,7 @@ def run_read(run: ClearingRun, principal: Principal) -> RunRead:
     if cap is not None:
         out.shaping_cap = ShapingCapApplied(
             delta_max=cap.delta_max,
+            needed=cap.delta_max is not None,
             method=cap.method,
             recomputed=cap.recomputed,
             # the worker recomputes a cap whose inputs (window included) are not this run's

@@ -24,7 +24,7 @@ from pydantic import BaseModel
 from service import bridge
 from service.enums import ShapingMethod
 from service.problems import MEDIA_TYPE, PROBLEM_BASE, TYPES
-from service.schemas import AmbientPut, ForecastPut
+from service.schemas import AmbientPut, ForecastPut, MeteredPut, TariffPut
 from service.store.db import head_revision
 
 T0 = "2025-06-01T00:00:00Z"
@@ -54,12 +54,15 @@ MATRIX_AGENT = {
 FINGERPRINT = "9f2c4e7a1b3d5f60718293a4b5c6d7e8f9a0b1c2d3e4f5a6b7c8d9e0f1a2b3c4"
 CAP = {
     "delta_max": 0.0240151,
+    "needed": True,
+    "reason": None,
     "method": "bisection",
     "computed_at": CREATED,
     "stale": False,
     "window_start": T0,
     "fingerprint": FINGERPRINT,
 }
+GRID = {"import_price": 0.3, "export_price": 0.05, "import_limit_kwh": None, "export_limit_kwh": 20.0}
 COMMUNITY = {
     "id": 1,
     "name": "Elm Street",
@@ -71,6 +74,8 @@ COMMUNITY = {
     "timezone": "Europe/Berlin",
     "currency": "EUR",
     "missing_data": "refuse",
+    "imbalance_price": None,
+    "grid": GRID,
     "created_at": CREATED,
     "agent_count": 3,
     "shaping_cap": CAP,
@@ -110,6 +115,13 @@ INTERVAL = {
     "demand_kwh": 0.4,
     "supply_kwh": 0.4,
     "binding": True,
+    "import_kwh": 0.0,
+    "export_kwh": 0.0,
+    "import_price": 0.3,
+    "export_price": 0.05,
+    "grid_cost": "0.00",
+    "community_balance": "0.00",
+    "merchandising_surplus": 0.0,
 }
 SCHEDULE = {
     "agent_id": 4,
@@ -126,10 +138,21 @@ SCHEDULE = {
     "supply_kwh": [1.2, 0.7, 0.334, 0.2, 0.334, 0.7],
     "utility": -171.3,
     "payoff": -164.9,
+    "payments": ["0.00", "2.76", "0.78", "1.40", "0.35", "0.40"],
+    "payment_total": "5.69",
 }
+RUN_GRID = {
+    "import_kwh": 1.8,
+    "export_kwh": 0.4,
+    "cost": "0.52",
+    "merchandising_surplus": 0.0,
+    "method": "price_bounds",
+}
+SETTLEMENT = {"currency": "EUR", "members_total": "-0.52", "grid": RUN_GRID, "community_balance": "0.00"}
 CAPPED = {"agent_id": 5, "name": "b2", "q_norm_submitted": 0.05, "q_norm_solved": 0.0240151}
 CAP_APPLIED = {
     "delta_max": 0.0240151,
+    "needed": True,
     "method": "bisection",
     "recomputed": False,
     "computed_for": {"start": T0, "end": "2025-06-01T06:00:00Z", "interval_count": 6, "resolution": "PT1H"},
@@ -153,6 +176,7 @@ RUN = {
     "intervals": [INTERVAL],
     "agents": [SCHEDULE],
     "shaping_cap": CAP_APPLIED,
+    "settlement": SETTLEMENT,
     "welfare": -512.4,
     "equilibrium": {"best_response_gap": 2.1e-7, "balance_residual": 1.0e-9},
     "kkt": {"stationarity": 3.0e-9, "complementarity": 1.0e-10},
@@ -200,11 +224,19 @@ _INPUT_AGENT = bridge.AgentInput(
     **{k: v for k, v in AGENT.items() if k in ("name", "A", "B", "H", "R", "x0", "q", "Q")},
     forecast=bridge.ForecastUsed.model_validate(FORECAST_USED),
 )
+_GRID_INPUT = bridge.GridInput(
+    import_price=[0.3] * 6,
+    export_price=[0.05] * 6,
+    import_limit_kwh=[None] * 6,
+    export_limit_kwh=[20.0] * 6,
+    uploads=[3],
+)
 _INPUTS = bridge.JobInputs(
     community=bridge.CommunityInput(
         id=1, name="Elm Street", horizon=6, price_threshold=20.0, interval_minutes=60, start=T0
     ),
     agents=[_INPUT_AGENT],
+    grid=_GRID_INPUT,
 )
 _CAP = bridge.ShapingCap(delta_max=0.0240151, method=ShapingMethod.BISECTION, fingerprint="3b1f…", recomputed=False)
 _SNAPSHOT = bridge.Snapshot(
@@ -217,6 +249,7 @@ _SNAPSHOT = bridge.Snapshot(
 _OPTIONS = bridge.BisectionOptions(steps=30, initial_upper=1.0, engine=None)
 _SHAPING = bridge.ShapingOutcome(
     delta_max=0.0240151,
+    needed=True,
     method=ShapingMethod.BISECTION,
     price_threshold=20.0,
     seconds=0.41,
@@ -246,6 +279,76 @@ STATEMENT_ROW = {
     "run_id": 7,
 }
 
+IMBALANCE_ROW = {
+    "start": T0,
+    "end": "2025-06-01T01:00:00Z",
+    "agent_id": 4,
+    "name": "b1",
+    "metered_kwh": 0.12,
+    "trade_kwh": 0.15,
+    "deviation_kwh": -0.03,
+    "side": "shortfall",
+    "basis": "price",
+    "price": 18.4011,
+    "amount": "-0.55",
+    "run_id": 7,
+}
+TOTAL = {
+    "agent_id": 4,
+    "name": "b1",
+    "trade_kwh": 0.15,
+    "payment": "2.76",
+    "imbalance_kwh": -0.03,
+    "imbalance": "-0.55",
+    "total": "2.21",
+}
+
+BUILDING_MONEY = {
+    "agent_id": 4,
+    "name": "b1",
+    "trade_kwh": 0.498,
+    "payment": "5.69",
+    "imbalance": None,
+    "total": "5.69",
+}
+GRID_MONEY = {"import_kwh": 1.8, "export_kwh": 0.4, "cost": "0.52"}
+MONEY_RUN = {
+    "start": T0,
+    "end": "2025-06-01T06:00:00Z",
+    "run_id": 7,
+    "unsettled_intervals": 0,
+    "buildings": [BUILDING_MONEY],
+    "grid": GRID_MONEY,
+    "community_balance": "0.00",
+}
+DASHBOARD_MONEY = {
+    "currency": "EUR",
+    "last_run": MONEY_RUN,
+    "today": {
+        **MONEY_RUN,
+        "end": "2025-06-01T22:00:00Z",
+        "start": "2025-05-31T22:00:00Z",
+        "run_id": None,
+        "unsettled_intervals": 18,
+        "buildings": [{**BUILDING_MONEY, "imbalance": "-0.55", "total": "5.14"}],
+        "community_balance": "-5.14",
+    },
+}
+
+GRID_ROW = {
+    "start": T0,
+    "end": "2025-06-01T01:00:00Z",
+    "import_kwh": 0.0,
+    "export_kwh": 0.15,
+    "import_price": 0.3,
+    "export_price": 0.05,
+    "import_cost": "0.00",
+    "export_revenue": "0.01",
+    "cost": "-0.01",
+    "run_id": 7,
+}
+COMMUNITY_SIDE = {"payments": "2.76", "imbalance": "-0.55", "grid_cost": "-0.01", "balance": "-2.20"}
+
 #: component schema name → one example (it must validate against the schema)
 EXAMPLES: dict[str, Any] = {
     "CommunityCreate": {
@@ -268,6 +371,8 @@ EXAMPLES: dict[str, Any] = {
     },
     "AmbientPut": {"start": "2025-06-01T02:00:00+02:00", "resolution": "PT1H", "values": [25.8, 24.8], "unit": "°C"},
     "AmbientRead": {**SERIES, "unit": "°C", "end": "2025-06-01T02:00:00Z", "ambient_c": [25.8, 24.8]},
+    "MeteredPut": {"start": "2025-06-01T02:00:00+02:00", "resolution": "PT1H", "values": [150, -420], "unit": "Wh"},
+    "MeteredRead": {**SERIES, "end": "2025-06-01T02:00:00Z", "unit": "Wh", "metered_kwh": [0.15, -0.42]},
     "StatePut": {"at": "2025-06-01T02:00:00+02:00", "x": [25.0, 35.0, 75.0]},
     "StateRead": {"agent_id": 4, "at": T0, "x": [25.0, 35.0, 75.0], "recorded_at": CREATED},
     "CurvePoint": {"start": T0, "end": "2025-06-01T01:00:00Z", "price": 9.6408, "run_id": 7},
@@ -304,17 +409,48 @@ EXAMPLES: dict[str, Any] = {
         "decided_at": "2025-06-01T08:55:02Z",
     },
     "StatementRow": STATEMENT_ROW,
-    "StatementTotal": {"agent_id": 4, "name": "b1", "trade_kwh": 0.15, "payment": "2.76"},
+    "ImbalanceRow": IMBALANCE_ROW,
+    "ImbalancePrice": {"shortfall": 0.35, "surplus": "price"},
+    "StatementTotal": TOTAL,
+    "StatementCommunity": COMMUNITY_SIDE,
+    "GridRow": GRID_ROW,
+    "GridSettings": GRID,
+    "TariffPut": {"start": "2025-06-01T02:00:00+02:00", "resolution": "PT1H", "values": [310, 285], "unit": "EUR/MWh"},
+    "TariffRead": {
+        "community_id": 1,
+        "quantity": "import_price",
+        "version": 3,
+        "start": T0,
+        "end": "2025-06-01T02:00:00Z",
+        "resolution": "PT1H",
+        "unit": "EUR/MWh",
+        "values": [0.31, 0.285],
+        "recorded_at": CREATED,
+    },
+    "RunGridSettlement": RUN_GRID,
+    "GridInput": _dump(_GRID_INPUT),
+    "GridOutcome": {
+        "import_kwh": [1.8, 0.0],
+        "export_kwh": [0.0, 0.4],
+        "import_price": [0.3, 0.3],
+        "export_price": [0.05, 0.05],
+        "cost": [0.54, -0.02],
+        "merchandising_surplus": [0.0, 0.0],
+        "method": "price_bounds",
+    },
     "StatementRead": {
         "community_id": 1,
         "currency": "EUR",
         "start": T0,
         "end": "2025-06-01T01:00:00Z",
-        "sign": "payment = price × trade; trade > 0: the member sells (kWh), payment > 0: the member is paid",
+        "sign": "payment = price × trade, imbalance = imbalance price × (metered − trade); trade and metered > 0: "
+        "the member sells (kWh); an amount > 0: the community pays the member",
         "unsettled_intervals": 0,
         "rows": [STATEMENT_ROW],
-        "totals": [{"agent_id": 4, "name": "b1", "trade_kwh": 0.15, "payment": "2.76"}],
-        "community_balance": "0.00",
+        "imbalance": [IMBALANCE_ROW],
+        "grid": [GRID_ROW],
+        "totals": [TOTAL],
+        "community": COMMUNITY_SIDE,
     },
     "RunWindow": {"start": T0, "end": "2025-06-01T06:00:00Z", "interval_count": 6, "resolution": "PT1H"},
     "ShapingCapRead": CAP,
@@ -338,6 +474,7 @@ EXAMPLES: dict[str, Any] = {
     "AgentSchedule": SCHEDULE,
     "CappedAgent": CAPPED,
     "ShapingCapApplied": CAP_APPLIED,
+    "RunSettlement": SETTLEMENT,
     "RunRead": RUN,
     "ReplayRead": {
         "run_id": 7,
@@ -353,6 +490,8 @@ EXAMPLES: dict[str, Any] = {
         "community_id": 1,
         "method": "bisection",
         "delta_max": 0.0240151,
+        "needed": True,
+        "reason": None,
         "applied": True,
         "price_threshold": 20.0,
         "created_at": CREATED,
@@ -371,6 +510,10 @@ EXAMPLES: dict[str, Any] = {
         "within_threshold": True,
         "failure_detail": None,
     },
+    "BuildingMoney": BUILDING_MONEY,
+    "GridMoney": GRID_MONEY,
+    "MoneyPeriod": MONEY_RUN,
+    "DashboardMoney": DASHBOARD_MONEY,
     "DashboardRead": {
         "community": COMMUNITY,
         "viewer": {"role": "admin", "agent_id": None},
@@ -388,6 +531,7 @@ EXAMPLES: dict[str, Any] = {
             }
         ],
         "jobs": [JOB],
+        "money": DASHBOARD_MONEY,
     },
     #: revision: the head migration, filled in by document()
     "Health": {"status": "ok", "database": "sqlite", "revision": None, "worker": True},
@@ -439,7 +583,7 @@ _SERVICE_ERRORS = {
 
 
 #: request bodies parsed by the route (``application/json`` or ``text/csv``), documented here
-BODIES_BY_HAND: tuple[type[BaseModel], ...] = (ForecastPut, AmbientPut)
+BODIES_BY_HAND: tuple[type[BaseModel], ...] = (ForecastPut, AmbientPut, MeteredPut, TariffPut)
 
 
 def _problem_content() -> dict[str, Any]:

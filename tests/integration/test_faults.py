@@ -7,12 +7,14 @@ the settings, so that many kills and 100 jobs take seconds.
 from __future__ import annotations
 
 import collections
+import itertools
 import random
 import re
 import sqlite3
 import time
 from collections.abc import Callable, Iterator
 from concurrent.futures import ThreadPoolExecutor
+from datetime import timedelta
 from pathlib import Path
 
 import httpx
@@ -22,7 +24,7 @@ from sqlalchemy import Engine, func, select
 from service.domain import communities as registry
 from service.domain import runs as jobs
 from service.domain.auth import Principal
-from service.schemas import AgentCreate, CommunityCreate, ForecastPut
+from service.schemas import AgentCreate, ClearRequest, CommunityCreate, ForecastPut
 from service.store import db
 from service.store.models import ClearingRun, Job, WorkerHeartbeat
 
@@ -57,17 +59,32 @@ def migrated() -> Iterator[Callable[[Path | str], db.SessionFactory]]:
         engine.dispose()
 
 
+#: hours of forecast the tiny community has: each submitted clearing takes its own window of them
+FORECAST_HOURS = 400
+
+
 def _tiny_community(factory: db.SessionFactory) -> int:
     with db.unit_of_work(factory) as s:
         c = registry.create_community(s, ADMIN_P, CommunityCreate(name="tiny", horizon=2, price_threshold=20.0))
         a = registry.register_agent(s, ADMIN_P, c.id, AgentCreate(**TINY_AGENT))  # type: ignore[arg-type]
-        registry.put_forecast(s, ADMIN_P, c.id, a.id, ForecastPut(supply_kwh=[1.0, 2.0]))
+        series = ForecastPut(start=c.start, values=[1.0, 2.0] * (FORECAST_HOURS // 2))
+        registry.put_forecast(s, ADMIN_P, c.id, a.id, series)
         return c.id
 
 
+_next_window = itertools.count()
+
+
 def _submit(factory: db.SessionFactory, community_id: int, n: int) -> list[int]:
+    """n different clearings (windows one hour apart: identical clearings would join one job)."""
     with db.unit_of_work(factory) as s:
-        return [jobs.submit_clear(s, ADMIN_P, community_id)[1] for _ in range(n)]
+        origin = registry.community_or_404(s, community_id).start_at
+        out = []
+        for _ in range(n):
+            start = origin + timedelta(hours=next(_next_window) % (FORECAST_HOURS - 2))
+            window = ClearRequest(community_id=community_id, start=start)
+            out.append(jobs.submit_clear(s, ADMIN_P, community_id, window=window)[1])
+        return out
 
 
 def _worker(database: Path | str, workdir: Path, name: str) -> Process:

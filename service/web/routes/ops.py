@@ -5,14 +5,15 @@ from __future__ import annotations
 import hmac
 from typing import Any
 
-from fastapi import APIRouter, Response
+from fastapi import APIRouter, Request, Response
 from starlette.concurrency import run_in_threadpool
 
 import service.domain.operations as operations
 from service.problems import ProblemError
-from service.web.deps import RuntimeDep, TokenDep
+from service.web.deps import RuntimeDep
 from service.web.errors import PROBLEM
 from service.web.metrics import CONTENT_TYPE
+from service.web.ratelimit import bearer_credentials
 
 router = APIRouter(tags=["health"])
 
@@ -37,9 +38,13 @@ async def readyz(runtime: RuntimeDep) -> dict[str, Any]:
     response_class=Response,
     responses={200: {"content": {CONTENT_TYPE: {"schema": {"type": "string"}}}}},
 )
-async def metrics(runtime: RuntimeDep, token: TokenDep) -> Response:
-    """Public on a loopback bind; else (or with ``MICROCLEAR_METRICS_TOKEN``) it needs that token
-    or the admin token.  Rendered on the thread pool: a scrape never stalls other requests."""
+async def metrics(runtime: RuntimeDep, request: Request) -> Response:
+    """Public on a loopback bind; else (or with ``MICROCLEAR_METRICS_TOKEN``) it needs
+    ``Authorization: Bearer`` with that token or the admin token (read here, not declared as
+    the API's security: whether it is needed is the deployment's choice).  Rendered on the
+    thread pool: a scrape never stalls other requests."""
+    credentials = bearer_credentials(request.headers.get("authorization", "").encode("latin-1"))
+    token = None if credentials is None else credentials.decode("latin-1")
     settings = runtime.settings
     allowed = [t.get_secret_value() for t in (settings.metrics_token,) if t is not None] + [runtime.admin_token]
     if settings.metrics_token is not None or not settings.metrics_public:

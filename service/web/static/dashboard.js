@@ -20,6 +20,8 @@
   let timer = null;
   let shownRun = null;
   let plotUrl = null;
+  let shownPayments = null;
+  let paymentsUrl = null;
   const streams = new Map(); // job id → AbortController
 
   // --- the token ------------------------------------------------------------------------
@@ -46,6 +48,7 @@
     sessionStorage.removeItem(KEY);
     token = null;
     shownRun = null;
+    shownPayments = null;
     showLogin("");
   }
 
@@ -138,12 +141,72 @@
     }
   }
 
+  async function showPayments(run) {
+    const r = await api(`/clearings/${run.id}/payments.svg?tz=${encodeURIComponent(tz)}`);
+    const url = URL.createObjectURL(await r.blob());
+    const img = $("payments-plot");
+    img.src = url;
+    img.hidden = false;
+    if (paymentsUrl) URL.revokeObjectURL(paymentsUrl);
+    paymentsUrl = url;
+  }
+
+  function gridText(grid, cur) {
+    if (!grid) return "";
+    const cost = grid.cost === null ? "" : `, cost ${grid.cost} ${cur} (> 0: paid to the grid)`;
+    return `Grid: ${fmt(grid.import_kwh, 3)} kWh imported, ${fmt(grid.export_kwh, 3)} kWh exported${cost}.`;
+  }
+
+  function renderMoney(money) {
+    const cur = money.currency;
+    $("money-currency").textContent = `in ${cur}`;
+    $("currency").textContent = cur;
+    const last = money.last_run;
+    $("no-money-run").hidden = last !== null;
+    $("money-run-table").hidden = last === null;
+    $("money-run-grid").textContent = last === null ? "" : gridText(last.grid, cur);
+    $("money-today-grid").textContent = gridText(money.today.grid, cur);
+    if (last === null) {
+      $("money-run").textContent = "";
+      $("payments-plot").hidden = true;
+    } else {
+      $("money-run").textContent = `run ${last.run_id}, ${when(last.start)} – ${when(last.end)}`;
+      $("money-run").dataset.runId = String(last.run_id);
+      fill($("money-run-table").tBodies[0], last.buildings, (tr, b) => {
+        tr.dataset.agent = b.name;
+        cell(tr, b.name);
+        cell(tr, fmt(b.trade_kwh, 3));
+        cell(tr, `${b.payment} ${cur}`, "payment").dataset.payment = b.payment;
+      });
+      if (shownPayments !== last.run_id) {
+        shownPayments = last.run_id;
+        showPayments({ id: last.run_id }).catch((e) => showError(`payments plot: ${e.message}`));
+      }
+    }
+    const day = money.today;
+    $("money-today").textContent = `${when(day.start)} – ${when(day.end)}${day.unsettled_intervals ? `; ${day.unsettled_intervals} intervals not cleared yet` : ""}`;
+    fill($("money-today-table").tBodies[0], day.buildings, (tr, b) => {
+      tr.dataset.agent = b.name;
+      cell(tr, b.name);
+      cell(tr, fmt(b.trade_kwh, 3));
+      cell(tr, `${b.payment} ${cur}`);
+      cell(tr, `${b.imbalance} ${cur}`);
+      cell(tr, `${b.total} ${cur}`, "total").dataset.total = b.total;
+    });
+    $("money-balance").textContent =
+      day.community_balance === null ? "" : `The community keeps ${day.community_balance} ${cur} today (what the members and the grid do not).`;
+  }
+
   function renderCap(data) {
     const cap = data.community.shaping_cap;
-    $("cap").textContent = cap
-      ? `δ_max = ${cap.delta_max.toPrecision(6)} (${cap.method}, computed ${when(cap.computed_at)})${cap.stale ? "; stale: recomputed before the next clearing" : ""}`
-      : "No shaping cap yet (the admin computes δ_max).";
-    const dmax = cap ? cap.delta_max : null;
+    const stale = cap && cap.stale ? "; stale: recomputed before the next clearing" : "";
+    $("cap").textContent = !cap
+      ? "No shaping cap yet (the admin computes δ_max)."
+      : cap.needed
+        ? `δ_max = ${cap.delta_max.toPrecision(6)} (${cap.method}, computed ${when(cap.computed_at)})${stale}`
+        : `δ_max: not needed — ${cap.reason || "the grid's unlimited import bounds every price"} (computed ${when(cap.computed_at)})${stale}`;
+    $("cap").dataset.needed = cap ? String(cap.needed) : "";
+    const dmax = cap && cap.needed ? cap.delta_max : null;
     fill($("agents-table").tBodies[0], data.agents, (tr, a) => {
       tr.dataset.agent = a.name;
       cell(tr, a.name);
@@ -159,7 +222,7 @@
         td.appendChild(bar);
         td.appendChild(document.createTextNode(` ${((100 * a.q_norm) / dmax).toFixed(0)}%${a.above_shaping_cap ? " (capped)" : ""}`));
       } else {
-        td.textContent = "–";
+        td.textContent = cap && !cap.needed ? "not needed" : "–";
       }
       const f = a.forecast;
       cell(tr, f ? `v${f.version}, ${when(f.created_at)}` : "none");
@@ -224,12 +287,14 @@
     if (c.timezone && c.timezone !== tz) {
       tz = c.timezone;
       $("tz").textContent = tz;
-      shownRun = null; // redraw the plot in the community's zone
+      shownRun = null; // redraw the plots in the community's zone
+      shownPayments = null;
     }
     $("community-name").textContent = `${c.name} (community ${c.id})`;
     const who = data.viewer.role === "admin" ? "admin" : `agent ${data.viewer.agent_id}`;
     $("summary").textContent = `${c.horizon} intervals of ${c.interval_minutes} min from ${when(c.start)}; threshold λ† = ${c.price_threshold}; ${c.agent_count} agents; signed in as ${who}.`;
     renderPrices(data.latest_run);
+    renderMoney(data.money);
     renderCap(data);
     renderRuns(data.runs);
     renderJobs(data.jobs);
