@@ -10,6 +10,7 @@ Prices: ``ClearingResult.prices[t]`` is λ*_t ≥ 0, the multiplier of the balan
 exchange follow the sign conventions written once in :mod:`solver.result`.
 """
 
+from .certificate import CERT_TOL, Certificate, certify
 from .clearing import ENGINES, clear
 from .errors import InfeasibleError, InvalidMarketError, NumericalError, SolverError
 from .microgrid import SyntheticDays, building_agent, building_from_dict, synthetic_days
@@ -31,11 +32,13 @@ from .scenario import ScenarioGrid, load_market, market_from_dict, resolve_serie
 from .shaping import METHODS, check_cap, corner_check, delta_max
 
 __all__ = [
+    "CERT_TOL",
     "ENGINES",
     "METHODS",
     "Agent",
     "AgentOutcome",
     "CapCheck",
+    "Certificate",
     "ClearingResult",
     "EquilibriumCheck",
     "GridConnection",
@@ -54,6 +57,7 @@ __all__ = [
     "best_response",
     "building_agent",
     "building_from_dict",
+    "certify",
     "check_cap",
     "clear",
     "corner_check",

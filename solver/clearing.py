@@ -3,8 +3,13 @@
 Engines: ``"newton"`` (the default) maximises the dual by projected Newton with the exact
 Hessian, vectorised Riccati recursions per agent group (:mod:`solver.engine`);
 ``"cvxpy"`` solves the social-welfare problem with cvxpy + Clarabel (:mod:`solver.welfare`),
-the reference.  Every engine ends in
-:func:`solver.equilibrium.assemble`, so every result carries the same residuals.
+the reference, at tolerances 1e-10 on a problem scaled per interval (then 1e-12, then
+1e-12 unscaled: :data:`REFERENCE_LADDER`); Clarabel's "optimal" or "optimal_inaccurate"
+answers are both judged by the certificate alone, the first certified one is returned, and
+prices that fail every attempt raise :class:`NumericalError` with status ``"inaccurate"`` — the
+reference never returns uncertified prices.  Every engine ends in
+:func:`solver.equilibrium.assemble`, so every result carries the same residuals and the
+same verdict, ``ClearingResult.certificate`` (:func:`solver.certify`).
 
 A grid connection (docs/grid.md) is handled as ``SolverInfo.detail["grid_method"]`` says:
 ``"price_bounds"`` — import and export limits each 0 or ∞ (unlimited, or none at that
@@ -22,7 +27,7 @@ from collections.abc import Sequence
 
 from .engine import solve_dual
 from .equilibrium import assemble
-from .errors import InvalidMarketError
+from .errors import InvalidMarketError, NumericalError
 from .lq import LQProblem, build
 from .model import FloatArray, Market
 from .result import ClearingResult, SolverInfo
@@ -30,6 +35,9 @@ from .welfare import solve_welfare
 
 ENGINES = ("newton", "cvxpy")
 DEFAULT_ENGINE = "newton"
+#: the reference engine's attempts, in order, until one certifies: (Clarabel's gap and
+#: feasibility tolerances — its default is 1e-8 —, the problem scaled per interval or not)
+REFERENCE_LADDER: tuple[tuple[float, bool], ...] = ((1e-10, True), (1e-12, True), (1e-12, False))
 
 
 def solve_lq(
@@ -67,21 +75,37 @@ def solve_lq(
             detail=detail,
         )
         return assemble(problem, dual.states, dual.inputs, dual.prices, info, price_threshold=price_threshold)
-    sol = solve_welfare(problem, time_limit=time_limit)
-    detail = {"solver": "CLARABEL", "setup_seconds": sol.setup_seconds}
-    flows = None
-    if grid is not None:
-        detail["grid_method"] = "reference"
-        assert sol.import_energy is not None and sol.export_energy is not None
-        flows = (sol.import_energy, sol.export_energy)
-    info = SolverInfo(
-        engine="cvxpy",
-        status=sol.status,
-        iterations=sol.iterations,
-        seconds=time.perf_counter() - t0,
-        detail=detail,
+    best: tuple[ClearingResult, str] | None = None
+    for accuracy, scaled in REFERENCE_LADDER:
+        left = None if time_limit is None else max(time_limit - (time.perf_counter() - t0), 1e-3)
+        sol = solve_welfare(problem, time_limit=left, accuracy=accuracy, accept_inaccurate=True, scaled=scaled)
+        detail = {
+            "solver": "CLARABEL",
+            "clarabel_status": sol.status,
+            "setup_seconds": sol.setup_seconds,
+            "accuracy": accuracy,
+            "scaled": scaled,
+        }
+        flows = None
+        if grid is not None:
+            detail["grid_method"] = "reference"
+            assert sol.import_energy is not None and sol.export_energy is not None
+            flows = (sol.import_energy, sol.export_energy)
+        seconds = time.perf_counter() - t0
+        # the certificate, not Clarabel's status, is the judge: certified prices are "optimal"
+        info = SolverInfo(engine="cvxpy", status="optimal", iterations=sol.iterations, seconds=seconds, detail=detail)
+        result = assemble(
+            problem, sol.states, sol.inputs, sol.prices, info, price_threshold=price_threshold, flows=flows
+        )
+        if result.certificate.certified:
+            return result
+        if best is None or result.certificate.max_residual < best[0].certificate.max_residual:
+            best = (result, sol.status)
+    assert best is not None
+    raise NumericalError(
+        f"the reference engine's prices are inaccurate (Clarabel status '{best[1]}'): {best[0].certificate.summary()}",
+        status="inaccurate",
     )
-    return assemble(problem, sol.states, sol.inputs, sol.prices, info, price_threshold=price_threshold, flows=flows)
 
 
 def clear(

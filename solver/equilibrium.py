@@ -7,7 +7,9 @@ their cost and the merchandising surplus) when the market has a grid connection,
 residuals of the welfare problem and the competitive-equilibrium certificate: each agent's
 own best response at λ* (Riccati, see :mod:`solver.riccati`), the balance residual of
 Σ_i e_i(t) + g_t − y_t ≥ 0 (= 0 where λ*_t > 0) and the complementarity residual of
-Proposition 2 (λ*_t > 0 ⇒ Σ_i h_i(u_i*(t)) = C(t) + g_t − y_t).  Every engine ends here.
+Proposition 2 (λ*_t > 0 ⇒ Σ_i h_i(u_i*(t)) = C(t) + g_t − y_t) as diagnostics, and the
+verdict: :func:`solver.certificate.certify_problem` on λ* (``ClearingResult.certificate``).
+Every engine ends here.
 """
 
 from __future__ import annotations
@@ -17,10 +19,11 @@ from typing import Any
 
 import numpy as np
 
+from .certificate import certify_problem
 from .lq import Group, LQProblem
 from .model import FloatArray, GridConnection
 from .result import AgentOutcome, ClearingResult, EquilibriumCheck, GridExchange, KKTResiduals, SolverInfo
-from .riccati import best_response, gradient_terms, resource_use
+from .riccati import gradient_terms, resource_use
 
 #: a price counts as positive above this fraction of max(1, max λ)
 POSITIVE_PRICE_TOL = 1e-6
@@ -40,15 +43,16 @@ def _stack(problem: LQProblem, per_agent: Sequence[FloatArray]) -> list[FloatArr
 
 
 def grid_flows(
-    grid: GridConnection, prices: FloatArray, imbalance: FloatArray, *, tol: float
+    grid: GridConnection, prices: FloatArray, imbalance: FloatArray, *, tol: float | FloatArray
 ) -> tuple[FloatArray, FloatArray]:
     """The import g_t and export y_t that clear the balance at prices λ (docs/grid.md).
 
     ``imbalance`` is Σ_i h_i(t) − C(t).  From the minimisation of the Lagrangian over g, y:
     λ_t > π_t ⇒ g_t = G_t, λ_t < π_t ⇒ g_t = 0, and at λ_t = π_t (within ``tol``) g_t takes
     the deficit left, up to G_t; λ_t < ρ_t ⇒ y_t = E_t, λ_t > ρ_t ⇒ y_t = 0, and at λ_t = ρ_t
-    with ρ_t > 0 y_t takes the surplus left, up to E_t.  A surplus left at λ_t = 0 is free
-    disposal (exporting it at ρ_t ≤ 0 earns nothing).
+    with ρ_t > 0 y_t takes the surplus left, up to E_t (``tol`` a scalar or one
+    per interval).  A surplus left at λ_t = 0 is free disposal (exporting it at ρ_t ≤ 0 earns
+    nothing).
     """
     pi, rho = grid.import_price, grid.export_price
     G, E = grid.import_capacity, grid.export_capacity
@@ -172,8 +176,8 @@ def assemble(
         dual=dual_res / lam_scale,
         complementarity=max(float(np.max(np.abs(lam_pos * net))) / (lam_scale * escale), grid_comp / (pscale * escale)),
     )
-    # competitive-equilibrium certificate: every agent's own optimum at λ*
-    br = best_response(problem, lam_pos)
+    # the verdict (solver.certificate) and every agent's own optimum at λ* it was computed from
+    certificate, br = certify_problem(problem, lam)
     umax = max(1.0, max(float(np.max(np.abs(u))) for u in inputs))
     gap = max(float(np.max(np.abs(br[i][1] - inputs[i]))) for i in range(n)) / umax
     payoff_gap = 0.0
@@ -220,6 +224,7 @@ def assemble(
         binding=binding,
         kkt=kkt,
         equilibrium=eq,
+        certificate=certificate,
         solver=solver,
         price_threshold=price_threshold,
         infinite=infinite,

@@ -32,6 +32,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from .certificate import Certificate
 from .model import FloatArray
 
 
@@ -70,7 +71,7 @@ class KKTResiduals:
 
 @dataclass(frozen=True)
 class EquilibriumCheck:
-    """Competitive-equilibrium certificate (Definition 1, Proposition 1).
+    """Diagnostics of the competitive equilibrium (Definition 1, Proposition 1); the verdict is :class:`Certificate`.
 
     ``best_response_gap``: max over agents and t of |u_i^BR(t) − u_i*(t)| / max(1, max|u*|),
     where u^BR is agent i's own optimum at the prices λ* (Riccati recursion);
@@ -209,7 +210,10 @@ class ClearingResult:
     ``prices``: λ*_t ≥ 0 for t = 0..N−1 (see the module docstring for the sign
     convention); ``demand`` Σ_i h_i(t); ``supply`` C(t); ``binding`` where the balance
     binds (λ*_t > 0 or demand = supply + import − export); ``grid`` the exchange with the
-    grid when the market has a grid connection (None otherwise).
+    grid when the market has a grid connection (None otherwise).  ``certificate`` is the
+    verdict on the prices (:func:`solver.certify`, per interval, with its tolerances):
+    ``certificate.certified`` is what "certified" means; ``kkt`` and ``equilibrium`` are
+    diagnostics.
     """
 
     prices: FloatArray
@@ -220,6 +224,7 @@ class ClearingResult:
     binding: NDArray[np.bool_]
     kkt: KKTResiduals
     equilibrium: EquilibriumCheck
+    certificate: Certificate
     solver: SolverInfo
     price_threshold: float | None = None
     infinite: dict[str, Any] | None = None
@@ -267,6 +272,7 @@ class ClearingResult:
             "welfare": self.welfare,
             "agents": {a.name: a.to_dict() for a in self.agents},
             "equilibrium": self.equilibrium.to_dict(),
+            "certificate": self.certificate.to_dict(),
             "kkt": self.kkt.to_dict(),
             "solver": self.solver.to_dict(),
         }

@@ -30,6 +30,7 @@ import scipy.sparse as sp
 from .errors import NumericalError, SolverError
 from .lq import LQProblem
 from .model import FloatArray
+from .riccati import best_response, resource_use
 
 
 @dataclass(frozen=True, eq=False)
@@ -68,8 +69,41 @@ def _stack_rows(problem: LQProblem, attr: str) -> FloatArray:
     return np.concatenate(parts, axis=-1)
 
 
+def _scales(problem: LQProblem) -> tuple[float, FloatArray]:
+    """The value scale J₀ and the energy scale e_t of each interval, for scaling the problem.
+
+    At λ = 0 each agent runs its unconstrained optimum: J₀ = Σ_i J_i(0) (its cost, 1 if that
+    is 0) and D⁰_t = Σ_i h_i(t) its demand.  The t-th balance is divided by
+    e_t = max(C(t), D⁰_t) (1 if both are 0) — each interval's constraint is O(1), so the
+    solver's tolerances are relative to that interval and not to max_t C(t) — and the
+    objective by J₀, so its duals are O(1) where they matter; λ_t = J₀ ν_t / e_t from the
+    scaled duals ν_t.
+    """
+    T = problem.T
+    zero = np.zeros(T)
+    responses = best_response(problem, zero)
+    value = 0.0
+    demand = np.zeros(T)
+    for g in problem.groups:
+        X = np.array([responses[int(i)][0] for i in g.index])
+        U = np.array([responses[int(i)][1] for i in g.index])
+        demand += resource_use(g, U).sum(axis=0)
+        value += float(np.einsum("kti,kij,ktj->", X[:, :T], g.Q, X[:, :T]))
+        value += float(np.einsum("kti,kij,ktj->", U, g.R, U))
+        value += float(np.einsum("ki,kij,kj->", X[:, T], g.QT, X[:, T]))
+    energy = np.maximum(np.abs(problem.supply), demand)
+    energy = np.where(energy > 0.0, energy, 1.0)
+    return (value if value > 0.0 else 1.0), energy
+
+
 def solve_welfare(
-    problem: LQProblem, *, verbose: bool = False, time_limit: float | None = None, accuracy: float | None = None
+    problem: LQProblem,
+    *,
+    verbose: bool = False,
+    time_limit: float | None = None,
+    accuracy: float | None = None,
+    accept_inaccurate: bool = False,
+    scaled: bool = True,
 ) -> WelfareSolution:
     """Solve the social-welfare QCQP with Clarabel; raise NumericalError unless optimal.
 
@@ -105,8 +139,9 @@ def solve_welfare(
                 cons.append(var[finite] <= cap[finite])
         objective = objective + grid.import_price @ g_var - grid.export_price @ y_var
         available = [problem.supply[t] + g_var[t] - y_var[t] for t in range(T)]
-    balance = [cp.sum_squares(U[t] @ LH + W[t]) <= available[t] for t in range(T)]
-    prob = cp.Problem(cp.Minimize(objective), cons + balance)
+    value_scale, energy = _scales(problem) if scaled else (1.0, np.ones(T))
+    balance = [cp.sum_squares(U[t] @ LH + W[t]) / energy[t] <= available[t] / energy[t] for t in range(T)]
+    prob = cp.Problem(cp.Minimize(objective / value_scale), cons + balance)
     setup = time.perf_counter() - t0
     try:
         with warnings.catch_warnings():
@@ -125,7 +160,7 @@ def solve_welfare(
         raise NumericalError(
             f"Clarabel hit its time limit of {time_limit:g} s (status '{status}')", status="time_limit"
         )
-    if status != cp.OPTIMAL:
+    if status != cp.OPTIMAL and not (accept_inaccurate and status == cp.OPTIMAL_INACCURATE):
         raise NumericalError(
             f"the social-welfare problem did not solve to optimality: Clarabel status '{status}'", status=status
         )
@@ -133,7 +168,7 @@ def solve_welfare(
     iters = int(stats.num_iters) if stats is not None and stats.num_iters is not None else -1
     Xv = np.asarray(X.value)
     Uv = np.asarray(U.value)
-    lam = np.array([float(np.ravel(c.dual_value)[0]) for c in balance])
+    lam = np.array([float(np.ravel(c.dual_value)[0]) for c in balance]) * value_scale / energy
     states, inputs = [], []
     xoff = uoff = 0
     for i in range(problem.n):
