@@ -1,0 +1,167 @@
+"""solver.certify: forged prices are refused, true prices of the battery are certified.
+
+The forged cases are the audit's (issue 13): λ = 0 on a binding market, 3λ* on a market
+whose prices are all ~1e-7, and λ_t halved at an interval whose C(t) is 1e-11 of the
+largest.  Each passed the old per-result residuals (an absolute price floor, max C as the
+energy scale, a best-response gap that compares two Riccati codes).
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import solver
+from solver.certificate import CERT_TOL
+from solver.engine import KKT_TOL
+from tests.solver.markets import GRID_KINDS, random_grid, random_market
+from tests.solver.test_engine import tracking_market
+
+EXAMPLES = Path(__file__).resolve().parents[2] / "examples"
+
+
+def binding_market(seed: int) -> solver.Market:
+    """A random market whose balance binds at most intervals (supply a tenth of the usual)."""
+    return random_market(seed, n=5, N=10, shapes=((3, 2), (2, 1)), supply_scale=0.1)
+
+
+def money_scaled(market: solver.Market, factor: float) -> solver.Market:
+    """The same market with Q and R in another unit of money: λ* scales by ``factor``."""
+    return market.with_agents([replace(a, Q=a.Q * factor, R=a.R * factor) for a in market.agents])
+
+
+def tiny_interval_market(seed: int, t: int = 3, ratio: float = 1e-11) -> solver.Market:
+    """A market whose total supply C(t) at one interval is ``ratio`` of the largest."""
+    base = binding_market(seed)
+    agents = []
+    for a in base.agents:
+        s = np.array(a.supply, dtype=float)
+        s[t] = ratio * float(np.max(base.total_supply())) / len(base.agents)
+        agents.append(replace(a, supply=s))
+    return base.with_agents(agents)
+
+
+def battery() -> list[tuple[str, solver.Market]]:
+    """The test battery: random shapes and supply scales, tracking, grids of every kind, the paper's examples."""
+    out: list[tuple[str, solver.Market]] = []
+    for seed in range(4):
+        out.append((f"random{seed}", random_market(seed, n=6, N=12, shapes=((3, 2), (2, 1), (1, 1)))))
+        for scale in (1e-3, 0.1, 10.0, 1e3):
+            out.append((f"supply{scale:g}-{seed}", random_market(seed, supply_scale=scale)))
+        out.append((f"tracking{seed}", tracking_market(seed)))
+        out.append((f"tiny{seed}", tiny_interval_market(seed)))
+        out.append((f"money1e-7-{seed}", money_scaled(binding_market(seed), 1e-7)))
+        for kind in GRID_KINDS:
+            out.append((f"{kind}{seed}", random_market(seed, N=10).with_grid(random_grid(seed, 10, 3.0, kind))))
+    paper = solver.load_market(EXAMPLES / "paper_finite.json")
+    out += [(f"paper-q{q:g}", paper.with_uniform_q(q)) for q in (0.00018, 0.024, 1.0)]
+    for name in ("paper_infinite_s1", "paper_infinite_s2", "microgrid", "microgrid_grid"):
+        out.append((name, solver.load_market(EXAMPLES / f"{name}.json")))
+    return out
+
+
+BATTERY = battery()
+
+
+@pytest.mark.parametrize(("name", "market"), BATTERY, ids=[n for n, _ in BATTERY])
+def test_certify_true_prices_of_the_battery(name: str, market: solver.Market) -> None:
+    r = solver.clear(market)
+    assert r.certificate.certified, r.certificate.summary()
+    # the default engine is far inside the tolerance
+    assert r.certificate.max_residual <= 1e3 * KKT_TOL, r.certificate.summary()
+    again = solver.certify(market, r.prices)
+    assert again.certified and again.max_residual == pytest.approx(r.certificate.max_residual, abs=1e-12)
+    assert r.to_dict()["certificate"]["certified"] is True
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_certify_refuses_zero_prices_on_a_binding_market(seed: int) -> None:
+    market = binding_market(seed)
+    r = solver.clear(market)
+    assert np.any(r.prices > 0)
+    c = solver.certify(market, np.zeros(market.horizon or 0))
+    assert not c.certified
+    assert c.rule == "primal"
+    assert c.worst_interval is not None and r.prices[c.worst_interval] > 0
+    assert c.max_residual > 1e3 * CERT_TOL
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_certify_refuses_tripled_prices_of_order_1e_7(seed: int) -> None:
+    market = money_scaled(binding_market(seed), 1e-7)
+    r = solver.clear(market)
+    assert 0 < r.max_price < 1e-5  # every price is below the old absolute floor 1e-6·max(1, max λ)
+    assert r.certificate.certified
+    c = solver.certify(market, 3.0 * r.prices)
+    assert not c.certified
+    assert c.rule in ("complementarity", "primal")  # higher prices leave supply unused (or shift demand)
+    assert c.max_residual > 1e3 * CERT_TOL
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_certify_refuses_a_halved_price_where_supply_is_1e_11_of_the_largest(seed: int) -> None:
+    t = 3
+    market = tiny_interval_market(seed, t=t)
+    C = market.total_supply()
+    assert C[t] <= 1.0001e-11 * float(np.max(C))
+    r = solver.clear(market)
+    assert r.certificate.certified, r.certificate.summary()
+    forged = r.prices.copy()
+    forged[t] *= 0.5
+    c = solver.certify(market, forged)
+    assert not c.certified
+    assert (c.worst_interval, c.rule) == (t, "primal")
+    # relative to max C the violation is invisible — the interval's own scale sees it
+    assert c.primal[t] * c.scale[t] / float(np.max(C)) < 1e-10
+
+
+def test_certify_refuses_negative_and_out_of_box_prices() -> None:
+    market = binding_market(0)
+    r = solver.clear(market)
+    forged = r.prices.copy()
+    slack = int(np.flatnonzero(r.prices == 0)[0]) if np.any(r.prices == 0) else None
+    if slack is not None:
+        forged[slack] = -0.5 * r.max_price
+        c = solver.certify(market, forged)
+        assert not c.certified and c.rule == "sign" and c.worst_interval == slack
+    nonfinite = r.prices.copy()
+    nonfinite[1] = np.nan
+    c = solver.certify(market, nonfinite)
+    assert not c.certified and (c.worst_interval, c.rule) == (1, "non_finite")
+    assert c.to_dict()["max_residual"] is None
+    # unlimited import at π: a price above π is outside the dual's box
+    grid = random_grid(0, 10, 3.0, "import")
+    gm = random_market(0, N=10).with_grid(grid)
+    rg = solver.clear(gm)
+    above = rg.prices.copy()
+    above[2] = 2.0 * grid.import_price[2]
+    cg = solver.certify(gm, above)
+    assert not cg.certified and (cg.worst_interval, cg.rule) == (2, "price_bound")
+
+
+def test_certify_accepts_rounding_level_prices_on_slack_intervals() -> None:
+    """A price of 1e-12 of the market's price unit where supply is left over is zero to first order."""
+    market = random_market(3, supply_scale=10.0)
+    r = solver.clear(market)
+    assert np.all(r.prices == 0)
+    c = solver.certify(market, np.full(market.horizon or 0, 1e-12))
+    assert c.certified, c.summary()
+    c = solver.certify(market, np.full(market.horizon or 0, 1e-2))
+    assert not c.certified and c.rule == "complementarity"
+
+
+def test_certify_infinite_horizon_on_its_truncation() -> None:
+    market = solver.load_market(EXAMPLES / "paper_infinite_s1.json")
+    r = solver.clear(market)
+    assert r.infinite is not None
+    c = solver.certify(market, r.prices)
+    assert c.certified and c.demand.shape == (r.infinite["horizon_used"],)
+    assert not solver.certify(market, 0.5 * r.prices).certified
+
+
+def test_certify_wrong_length_is_invalid() -> None:
+    with pytest.raises(solver.InvalidMarketError):
+        solver.certify(binding_market(0), np.zeros(3))
