@@ -27,6 +27,7 @@ from __future__ import annotations
 import functools
 import hashlib
 import json
+import math
 import platform
 from collections.abc import Callable
 from importlib import metadata
@@ -432,6 +433,39 @@ class SolverReport(_Frozen):
     seconds: float
 
 
+class CertificateVerdict(_Frozen):
+    """solver.certify's verdict on a run's prices (solver.Certificate, without the per-interval arrays)."""
+
+    certified: bool = Field(description="every per-interval residual ≤ tol: the prices are a competitive equilibrium")
+    worst_interval: int | None = Field(description="the interval t of the largest residual")
+    rule: str | None = Field(description="the rule of the largest residual: primal, complementarity, sign, price_bound")
+    max_residual: float | None = Field(description="the largest residual, relative to its interval's own scale")
+    tol: float = Field(description="the certificate's tolerance (solver.CERT_TOL)")
+
+    @classmethod
+    def from_certificate(cls, c: solver.Certificate) -> CertificateVerdict:
+        return cls(
+            certified=c.certified,
+            worst_interval=c.worst_interval,
+            rule=c.rule,
+            max_residual=float(c.max_residual) if math.isfinite(c.max_residual) else None,
+            tol=c.tol,
+        )
+
+
+def problem_uncertified(c: solver.Certificate) -> ProblemError:
+    """The problem of a result whose certificate fails: 503 ``uncertified``, naming the interval and rule."""
+    return ProblemError(
+        503,
+        "uncertified",
+        f"the prices are not a certified competitive equilibrium: {c.summary()}",
+        solver_status="uncertified",
+        interval=c.worst_interval,
+        rule=c.rule,
+        max_residual=float(c.max_residual) if math.isfinite(c.max_residual) else None,
+    )
+
+
 class ClearingOutcome(_Frozen):
     """A succeeded clearing: prices λ*_t ≥ 0 (currency/kWh), schedules, residuals, solver report."""
 
@@ -449,6 +483,9 @@ class ClearingOutcome(_Frozen):
     equilibrium: dict[str, float]
     kkt: dict[str, float]
     solver: SolverReport
+    certificate: CertificateVerdict | None = Field(
+        default=None, description="solver.certify's verdict (absent in runs stored before it existed)"
+    )
 
     @classmethod
     def from_result(cls, result: SolverClearingResult) -> ClearingOutcome:
@@ -477,6 +514,7 @@ class ClearingOutcome(_Frozen):
             equilibrium=result.equilibrium.to_dict(),
             kkt=result.kkt.to_dict(),
             solver=SolverReport(**result.solver.to_dict()),
+            certificate=CertificateVerdict.from_certificate(result.certificate),
         )
 
 

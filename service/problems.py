@@ -27,6 +27,7 @@ TYPES: dict[str, str] = {
     "conflict": "Conflict with the current state",
     "infeasible": "The market has no solution",
     "solver-failure": "The solver did not reach an accurate solution",
+    "uncertified": "The prices failed their competitive-equilibrium certificate",
     "unauthorized": "Missing bearer token",
     "forbidden": "Token not allowed here",
     "not-found": "Not found",

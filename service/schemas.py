@@ -523,6 +523,10 @@ class RunRead(BaseModel):
     welfare: float | None = Field(default=None, description="Σ_i f_i, currency")
     equilibrium: dict[str, float] | None = Field(default=None, description="competitive-equilibrium residuals")
     kkt: dict[str, float] | None = Field(default=None, description="KKT residuals of the social-welfare problem")
+    certificate: dict[str, Any] | None = Field(
+        default=None,
+        description="solver.certify's verdict: certified, worst_interval, rule, max_residual, tol (null for old runs)",
+    )
     solver: dict[str, Any] | None = Field(default=None, description="engine, status, iterations, seconds")
     failure: dict[str, Any] | None = Field(default=None, description="the problem document of a failed run")
 

@@ -33,6 +33,7 @@ from service.bridge import (
     ShapingOutcome,
     Snapshot,
     problem_from_solver_error,
+    problem_uncertified,
 )
 from service.config import Settings
 from service.domain.inputs import shaping_cap
@@ -190,6 +191,8 @@ class ClearHandler:
         except solver.SolverError as exc:
             return ComputedClear(snapshot, recomputed, None, problem_from_solver_error(exc))
         ctx.iterations(JobKind.CLEAR, result.solver.iterations)
+        if not result.certificate.certified:  # never a succeeded run with prices that fail solver.certify
+            return ComputedClear(snapshot, recomputed, None, problem_uncertified(result.certificate))
         return ComputedClear(snapshot, recomputed, ClearingOutcome.from_result(result), None)
 
     def record(self, session: Session, job_id: int, prepared: PreparedClear, computed: ComputedClear) -> Finished:

@@ -161,6 +161,7 @@ def run_read(run: ClearingRun, principal: Principal) -> RunRead:
     out.welfare = res.welfare
     out.equilibrium = res.equilibrium
     out.kkt = res.kkt
+    out.certificate = None if res.certificate is None else res.certificate.model_dump()
     out.solver = res.solver.model_dump()
     out.intervals = [
         IntervalPrice(

@@ -156,6 +156,7 @@ RUN = {
     "welfare": -512.4,
     "equilibrium": {"best_response_gap": 2.1e-7, "balance_residual": 1.0e-9},
     "kkt": {"stationarity": 3.0e-9, "complementarity": 1.0e-10},
+    "certificate": {"certified": True, "worst_interval": 3, "rule": "primal", "max_residual": 4.2e-11, "tol": 1e-5},
     "solver": {"engine": "newton", "status": "optimal", "iterations": 9, "seconds": 0.004},
     "failure": None,
 }

@@ -30,7 +30,9 @@ def test_clear_paper_community_gives_paper_prices(client: AppClient) -> None:
     # balance: Σ_i e_i(t) = 0 for every interval
     for t in range(6):
         assert abs(sum(a["trades"][t] for a in run["agents"])) < 1e-6
-    assert run["equilibrium"]["best_response_gap"] < 1e-4
+    assert run["certificate"]["certified"] is True
+    assert run["certificate"]["max_residual"] <= run["certificate"]["tol"] == solver.CERT_TOL
+    assert run["certificate"]["rule"] in ("primal", "complementarity", "sign", "price_bound")
     assert run["shaping_cap"] is None
     assert len(run["snapshot_hash"]) == 64
 

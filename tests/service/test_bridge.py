@@ -117,3 +117,29 @@ def test_outcomes_round_trip_the_solver_results() -> None:
     s = bridge.ShapingOutcome.from_result(shaped, options)
     assert s.delta_max == shaped.delta_max and s.steps == shaped.iterations and s.options == options
     assert bridge.ShapingOutcome.model_validate(json.loads(s.canonical_json())) == s
+
+
+def test_outcome_stores_the_certificate_and_old_outcomes_still_read() -> None:
+    result = Snapshot.build(inputs(), None, engine=None).solve()
+    outcome = bridge.ClearingOutcome.from_result(result)
+    assert outcome.certificate is not None and outcome.certificate.certified
+    assert outcome.certificate.tol == solver.CERT_TOL
+    assert outcome.certificate.max_residual is not None and outcome.certificate.max_residual <= solver.CERT_TOL
+    stored = json.loads(outcome.canonical_json())
+    del stored["certificate"]  # a run stored before the certificate existed
+    assert bridge.ClearingOutcome.model_validate(stored).certificate is None
+
+
+def test_uncertified_prices_are_a_problem_naming_interval_and_rule() -> None:
+    snap = Snapshot.build(inputs(), None, engine=None)
+    result = snap.solve()
+    forged = result.prices.copy()
+    forged[3] *= 0.5  # the binding peak
+    cert = solver.certify(snap.to_market(), forged)
+    assert not cert.certified
+    body = bridge.problem_uncertified(cert).to_dict()
+    assert body["status"] == 503 and body["type"].endswith("/uncertified")
+    assert body["interval"] == cert.worst_interval and body["rule"] == cert.rule == "primal"
+    assert f"interval {cert.worst_interval}" in body["detail"]
+    verdict = bridge.CertificateVerdict.from_certificate(cert)
+    assert not verdict.certified and verdict.worst_interval == cert.worst_interval
