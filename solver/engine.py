@@ -57,7 +57,10 @@ prices interpolated from the δ already solved).  The method stops when the proj
 
 is at most ``tol`` times an energy scale (default 1e-10): max_t C(t) without a grid; with
 one (C(t) may be 0) max(max_t C(t), the largest finite import limit, the largest demand at
-λ = 0), which is positive.  It raises :class:`NumericalError` otherwise — it never returns
+λ = 0), which is positive — and (without finite grid limits) when each interval's residual
+is at most ``tol`` times that interval's own scale max(C(t), Σ_i h_i(t)), floored at 1e-9
+of the energy scale, so an interval whose C(t) is tiny is solved to its own relative
+accuracy (what :func:`solver.certify` checks).  It raises :class:`NumericalError` otherwise — it never returns
 a non-optimal point.
 """
 
@@ -77,6 +80,8 @@ from .model import FloatArray
 
 #: default stopping tolerance on the KKT residual, relative to max_t C(t)
 KKT_TOL = 1e-10
+#: below this fraction of the energy scale an interval's own scale is floored (the per-interval stop)
+INTERVAL_FLOOR = 1e-9
 #: Armijo sufficient-increase constant
 ARMIJO = 1e-4
 #: relative rounding allowance in comparisons of d(λ)
@@ -345,13 +350,20 @@ def kkt_residual(
     ``imbalance`` is ∂d/∂λ = Σh − C; the box is lo ≤ λ ≤ hi (default λ ≥ 0): |Σh − C| where
     λ_t is strictly inside, (Σh − C)⁺ at lo_t, (C − Σh)⁺ at hi_t, 0 where lo_t = hi_t.
     """
+    r = kkt_residuals(lam, imbalance, lo, hi)
+    return float(np.max(r)) if r.size else 0.0
+
+
+def kkt_residuals(
+    lam: FloatArray, imbalance: FloatArray, lo: FloatArray | None = None, hi: FloatArray | None = None
+) -> FloatArray:
+    """The projected-gradient residual of each interval (:func:`kkt_residual` is their max)."""
     at_lo = lam <= (0.0 if lo is None else lo)
     at_hi = np.zeros_like(at_lo) if hi is None else lam >= hi
     r = np.abs(imbalance)
     r = np.where(at_lo, np.maximum(imbalance, 0.0), r)
     r = np.where(at_hi, np.maximum(-imbalance, 0.0), r)
-    r = np.where(at_lo & at_hi, 0.0, r)
-    return float(np.max(r)) if r.size else 0.0
+    return np.asarray(np.where(at_lo & at_hi, 0.0, r))
 
 
 def _project(x: FloatArray, lo: FloatArray, hi: FloatArray) -> FloatArray:
@@ -587,7 +599,11 @@ def solve_dual(
                 grad = dual.primal(pt)
                 continue
         if res <= target:
-            break
+            # and per interval, relative to its own scale max(C(t), Σh(t)) (floored at
+            # INTERVAL_FLOOR of the energy scale): a tiny C(t) is not judged against max C
+            own = np.maximum(np.maximum(np.abs(dual.C), grad + dual.C), INTERVAL_FLOOR * scale)
+            if pieces is not None or float(np.max(kkt_residuals(pt.lam, grad, dual.lo, dual.hi) / own)) <= tol:
+                break
         if it >= max_iter:
             raise NumericalError(
                 f"the dual Newton method did not converge in {max_iter} iterations (KKT residual {res:.3g}, "

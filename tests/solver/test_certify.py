@@ -165,3 +165,37 @@ def test_certify_infinite_horizon_on_its_truncation() -> None:
 def test_certify_wrong_length_is_invalid() -> None:
     with pytest.raises(solver.InvalidMarketError):
         solver.certify(binding_market(0), np.zeros(3))
+
+
+def spread_supply_market(seed: int, *, slack: bool) -> solver.Market:
+    """Supply per interval spanning 1e-3..1e3 of the demand at λ = 0; ``slack``: most intervals slack."""
+    base = random_market(seed, n=4, N=12, shapes=((2, 1), (3, 2)))
+    rng = np.random.default_rng(500 + seed)
+    free = solver.clear(base.with_agents([replace(a, supply=np.full(12, 1e6)) for a in base.agents]))
+    demand = free.demand  # Σ_i h_i(t) at λ = 0
+    ratio = 10.0 ** rng.uniform(-3.0, 3.0, 12)
+    if slack:
+        ratio[rng.random(12) < 0.7] = 1e3
+    C = ratio * demand
+    share = rng.dirichlet(np.ones(len(base.agents)), 12).T  # (n, N)
+    return base.with_agents([replace(a, supply=share[i] * C) for i, a in enumerate(base.agents)])
+
+
+@pytest.mark.parametrize("slack", [True, False], ids=["slack", "spread"])
+@pytest.mark.parametrize("seed", range(6))
+def test_reference_engine_never_returns_uncertified_prices(seed: int, slack: bool) -> None:
+    """The cvxpy engine on slack and tiny-supply intervals: certified prices near the default's, or 'inaccurate'."""
+    market = spread_supply_market(seed, slack=slack)
+    ours = solver.clear(market)
+    assert ours.certificate.certified, ours.certificate.summary()
+    try:
+        ref = solver.clear(market, engine="cvxpy")
+    except solver.NumericalError as exc:
+        assert exc.status == "inaccurate"
+        return
+    assert ref.certificate.certified and ref.solver.status == "optimal"
+    # certified per interval: on the slack intervals of the default engine, no price of consequence
+    slack_t = ours.prices == 0.0
+    assert np.all(ref.certificate.complementarity[slack_t] <= solver.CERT_TOL)
+    positive = ~slack_t
+    np.testing.assert_allclose(ref.prices[positive], ours.prices[positive], rtol=1e-3)
