@@ -136,6 +136,11 @@ def _snapshot_v2(old: dict[str, Any], community_cap: dict[str, Any] | None) -> d
     }
 
 
+def _certificate(doc: dict[str, Any]) -> dict[str, Any]:
+    """The certificate verdict of a run's results (added after 0006, optional), kept both ways."""
+    return {"certificate": doc["certificate"]} if "certificate" in doc else {}
+
+
 def _results_v2(old: dict[str, Any], names: list[str]) -> dict[str, Any]:
     if old.get("schema_version") == 2:
         return old
@@ -166,6 +171,7 @@ def _results_v2(old: dict[str, Any], names: list[str]) -> dict[str, Any]:
         "equilibrium": old["equilibrium"],
         "kkt": old["kkt"],
         "solver": old["solver"],
+        **_certificate(old),
     }
 
 
@@ -245,6 +251,7 @@ def _results_v1(new: dict[str, Any], names: list[str]) -> dict[str, Any]:
         "equilibrium": new["equilibrium"],
         "kkt": new["kkt"],
         "solver": new["solver"],
+        **_certificate(new),
     }
 
 
