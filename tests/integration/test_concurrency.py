@@ -26,6 +26,18 @@ def server(database: Path | str, tmp_path: Path) -> Iterator[Server]:
         yield s
 
 
+def _one_agent_community(server: Server, name: str) -> tuple[int, datetime, str]:
+    """A community (N = 6) with the paper's b1 and its forecast: (id, grid origin, enrollment key)."""
+    a = PAPER_AGENTS[0]
+    with server.client(ADMIN) as c:
+        r = c.post("/communities", json={"name": name, "horizon": 6, "price_threshold": 20.0})
+        cid, key, origin = r.json()["id"], r.json()["enrollment_key"], datetime.fromisoformat(r.json()["start"])
+        body = {"name": "b1", **{k: a[k] for k in ("A", "B", "H", "R", "x0", "q")}}
+        r = c.post(f"/communities/{cid}/agents", json=body, headers={"Authorization": f"Bearer {key}"})
+        c.put(f"/communities/{cid}/agents/{r.json()['id']}/forecast", json={"supply_kwh": a["supply"]})
+    return cid, origin, key
+
+
 def _race(n: int, call: object) -> list[httpx.Response]:
     with ThreadPoolExecutor(max_workers=n) as pool:
         return list(pool.map(call, range(n)))  # type: ignore[arg-type]
@@ -52,17 +64,7 @@ def test_twenty_parallel_registrations_store_at_most_the_limit(server: Server) -
 
 @BOTH
 def test_twenty_parallel_clears_queue_at_most_the_limit(server: Server) -> None:
-    with server.client(ADMIN) as c:
-        r = c.post("/communities", json={"name": "queue", "horizon": 6, "price_threshold": 20.0})
-        cid, key = r.json()["id"], r.json()["enrollment_key"]
-        origin = datetime.fromisoformat(r.json()["start"])
-        a = PAPER_AGENTS[0]
-        r = c.post(
-            f"/communities/{cid}/agents",
-            json={"name": "b1", **{k: a[k] for k in ("A", "B", "H", "R", "x0", "q")}},
-            headers={"Authorization": f"Bearer {key}"},
-        )
-        c.put(f"/communities/{cid}/agents/{r.json()['id']}/forecast", json={"supply_kwh": a["supply"]})
+    cid, origin, _ = _one_agent_community(server, "queue")
 
     windows = [(k, n) for k in range(6) for n in range(1, 7 - k)][:20]  # 20 different clearings
 
@@ -81,16 +83,8 @@ def test_twenty_parallel_clears_queue_at_most_the_limit(server: Server) -> None:
 @pytest.mark.parametrize("database", ["sqlite"], indirect=True)
 def test_event_streams_are_counted_per_caller_and_freed_when_they_end(server: Server) -> None:
     """Event streams (issue 14, finding 8): at most max_event_streams_per_caller open per token."""
+    cid, _, key = _one_agent_community(server, "streams")
     with server.client(ADMIN) as c:
-        r = c.post("/communities", json={"name": "streams", "horizon": 6, "price_threshold": 20.0})
-        cid, key = r.json()["id"], r.json()["enrollment_key"]
-        a = PAPER_AGENTS[0]
-        r = c.post(
-            f"/communities/{cid}/agents",
-            json={"name": "b1", **{k: a[k] for k in ("A", "B", "H", "R", "x0", "q")}},
-            headers={"Authorization": f"Bearer {key}"},
-        )
-        c.put(f"/communities/{cid}/agents/{r.json()['id']}/forecast", json={"supply_kwh": a["supply"]})
         job = c.post(f"/admin/communities/{cid}/delta-max", json={"wait": False}).json()  # no worker: stays queued
     events = f"/jobs/{job['id']}/events"
     with contextlib.ExitStack() as open_streams, httpx.Client(base_url=server.base_url, timeout=30) as c:
