@@ -63,6 +63,9 @@ class Settings(BaseSettings):
     # --- limits ---------------------------------------------------------------------------
     #: request bodies above this many bytes are refused with 413
     max_body_bytes: int = Field(default=1_000_000, ge=1024)
+    #: a request body must arrive whole within this many seconds (else 408); until it has, the
+    #: request holds none of the max_concurrent_requests slots
+    body_timeout_seconds: float = Field(default=10.0, gt=0)
     max_agents_per_community: int = Field(default=1000, ge=1)
     max_horizon: int = Field(default=10_000, ge=1)
     #: d, the length of x (rows of A, B)

@@ -42,6 +42,7 @@ TYPES: dict[str, str] = {
     "worker-lost": "The job's worker kept dying",
     "limit-exceeded": "A configured limit was exceeded",
     "payload-too-large": "Request body too large",
+    "request-timeout": "Request body too slow",
     "rate-limited": "Too many requests",
     "idempotency-key-reused": "Idempotency-Key reused with another request",
     "idempotency-in-flight": "A request with this Idempotency-Key is still in flight",

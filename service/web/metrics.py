@@ -35,7 +35,7 @@ class Metrics:
         )
         self.shed = Counter(
             "microclear_http_shed_total",
-            "requests refused to protect the service (reason: rate_limited, overloaded, too_large)",
+            "requests refused to protect the service (reason: rate_limited, overloaded, too_large, slow_body)",
             ("reason",),
             registry=self.registry,
         )

@@ -9,10 +9,12 @@ for each HTTP request:
    duration).
 2. :class:`RecordMetrics` — ``microclear_http_requests_in_flight`` and the latency
    histogram by method, route template and status.
-3. :class:`ShedLoad` — more than ``max_concurrent_requests`` in this process → 503
+3. :class:`LimitBody` — a body above ``max_body_bytes`` (by Content-Length, or counted
+   while reading) → 413 ``payload-too-large``; a body not whole within
+   ``body_timeout_seconds`` → 408 ``request-timeout``.  It reads the body before
+   :class:`ShedLoad` counts the request, so a client trickling a body holds no slot.
+4. :class:`ShedLoad` — more than ``max_concurrent_requests`` in this process → 503
    ``overloaded`` + Retry-After (probes, ``/metrics`` and event streams are never shed).
-4. :class:`LimitBody` — a body above ``max_body_bytes`` (by Content-Length, or counted
-   while reading) → 413 ``payload-too-large``.
 
 Then FastAPI routes the request.  Per-route policies are declared on the route, not here:
 the rate limit is a dependency (:mod:`service.web.ratelimit`), ``Idempotency-Key`` a route
@@ -23,6 +25,7 @@ a header or a body.
 
 from __future__ import annotations
 
+import asyncio
 import logging
 import re
 import threading
@@ -209,7 +212,23 @@ class LimitBody(_Middleware):
         if not declared_too_large and scope["method"] not in ("POST", "PUT", "PATCH"):
             await self.app(scope, receive, send)
             return
-        body = None if declared_too_large else await _read_body(limit, receive)
+        try:
+            body = (
+                None if declared_too_large else await _read_body(limit, receive, runtime.settings.body_timeout_seconds)
+            )
+        except TimeoutError:
+            _shed(runtime, "slow_body")
+            timeout = runtime.settings.body_timeout_seconds
+            refusal = _refuse(
+                408,
+                "request-timeout",
+                f"the request body did not arrive within body_timeout_seconds = {timeout:g} s "
+                "(MICROCLEAR_BODY_TIMEOUT_SECONDS)",
+                {"Connection": "close"},
+                limit="body_timeout_seconds",
+            )
+            await refusal(scope, receive, send)
+            return
         if body is None:
             _shed(runtime, "too_large")
             refusal = _refuse(
@@ -233,12 +252,14 @@ class LimitBody(_Middleware):
         await self.app(scope, replay_receive, send)
 
 
-async def _read_body(limit: int, receive: Receive) -> bytes | None:
-    """The whole body, or None as soon as it is longer than ``limit`` bytes."""
+async def _read_body(limit: int, receive: Receive, timeout: float) -> bytes | None:
+    """The whole body, or None as soon as it is longer than ``limit`` bytes; ``TimeoutError``
+    when it has not arrived whole within ``timeout`` seconds (a client trickling bytes)."""
     chunks: list[bytes] = []
     size = 0
+    deadline = time.monotonic() + timeout
     while True:
-        message = await receive()
+        message = await asyncio.wait_for(receive(), timeout=max(0.0, deadline - time.monotonic()))
         if message["type"] == "http.disconnect":
             return b"".join(chunks)
         chunk = message.get("body", b"")
@@ -251,6 +272,7 @@ async def _read_body(limit: int, receive: Receive) -> bytes | None:
 
 
 #: the middlewares, outermost first
-STACK: tuple[type[_Middleware], ...] = (RequestId, RecordMetrics, ShedLoad, LimitBody)
+#: (the body is read before a slot is taken: a client trickling its body holds no slot)
+STACK: tuple[type[_Middleware], ...] = (RequestId, RecordMetrics, LimitBody, ShedLoad)
 
 __all__ = ["STACK", "LimitBody", "RecordMetrics", "RequestId", "ShedLoad"]

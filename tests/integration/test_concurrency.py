@@ -4,6 +4,7 @@ SQLite and on PostgreSQL (whose transactions run concurrently), against a real s
 from __future__ import annotations
 
 import contextlib
+import socket
 import time
 from collections.abc import Iterator
 from concurrent.futures import ThreadPoolExecutor
@@ -101,3 +102,43 @@ def test_event_streams_are_counted_per_caller_and_freed_when_they_end(server: Se
                     break
             time.sleep(0.1)
         assert again.status_code == 200
+
+
+@pytest.mark.parametrize("database", ["sqlite"], indirect=True)
+def test_slow_bodies_hold_no_slot_and_time_out_with_408(database: Path | str, tmp_path: Path) -> None:
+    """Slow bodies (issue 14, finding 1): 16 sockets trickling a body a byte at a time, against
+    16 request slots, leave a bystander's requests answered (all 200, p99 under a generous 2 s)
+    and are refused with 408 once the body timeout passes."""
+    env = {"MICROCLEAR_MAX_CONCURRENT_REQUESTS": "16", "MICROCLEAR_BODY_TIMEOUT_SECONDS": "3"}
+    with running_server(database, admin_token=ADMIN, cwd=tmp_path, **env) as server:
+        host, port = "127.0.0.1", server.port
+        head = (
+            f"POST /communities HTTP/1.1\r\nHost: {host}\r\nContent-Type: application/json\r\n"
+            "Content-Length: 200\r\n\r\n"
+        ).encode()
+        socks = []
+        for _ in range(16):
+            s = socket.create_connection((host, port), timeout=10)
+            s.sendall(head)
+            socks.append(s)
+        latencies, codes = [], []
+        try:
+            with server.client(ADMIN) as c:
+                for _ in range(30):
+                    for s in socks:  # one more byte each, as the attack does
+                        with contextlib.suppress(OSError):
+                            s.sendall(b" ")
+                    t0 = time.perf_counter()
+                    codes.append(c.get("/communities").status_code)
+                    latencies.append(time.perf_counter() - t0)
+                    time.sleep(0.05)
+            assert codes == [200] * 30, codes
+            assert sorted(latencies)[int(0.99 * len(latencies))] < 2.0, latencies
+            answers = []
+            for s in socks:  # the body timeout passes: each trickler gets a 408
+                s.settimeout(10)
+                answers.append(s.recv(4096).split(b"\r\n", 1)[0])
+            assert all(a.startswith(b"HTTP/1.1 408") for a in answers), answers
+        finally:
+            for s in socks:
+                s.close()
