@@ -16,6 +16,7 @@ than ``max_attempts`` times fails ``worker-lost``.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 import socket
@@ -27,7 +28,7 @@ from contextlib import contextmanager
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
-from sqlalchemy.exc import SQLAlchemyError
+from sqlalchemy.exc import DBAPIError, InterfaceError, OperationalError, SQLAlchemyError
 from sqlalchemy.orm import Session
 
 import service.domain.progress as progress
@@ -79,6 +80,17 @@ def _alive(pid: int) -> bool:
     except PermissionError:
         return True
     return True
+
+
+#: writes of a computed outcome tried before the job is released (a lost database connection)
+RECORD_ATTEMPTS = 3
+
+
+def transient(exc: SQLAlchemyError) -> bool:
+    """A database error worth retrying: the connection was lost or the server went away."""
+    if isinstance(exc, DBAPIError) and exc.connection_invalidated:
+        return True
+    return isinstance(exc, OperationalError | InterfaceError)
 
 
 class Worker:
@@ -309,10 +321,33 @@ class Worker:
         )
         try:
             computed = handler.compute(prepared, ctx)
-            with self.fenced(lease) as session:
-                finished = handler.record(session, lease.job_id, prepared, computed)
-                self._finish(session, lease.job_id, finished)
-            return finished.status
+            for attempt in range(RECORD_ATTEMPTS):  # the outcome is in memory: retry its write
+                try:
+                    with self.fenced(lease) as session:
+                        finished = handler.record(session, lease.job_id, prepared, computed)
+                        self._finish(session, lease.job_id, finished)
+                    if finished.summary:  # committed: said once, whatever the retries
+                        log.info("job %d: %s", lease.job_id, finished.summary)
+                    return finished.status
+                except SQLAlchemyError as exc:
+                    if not transient(exc) or attempt == RECORD_ATTEMPTS - 1:
+                        raise
+                    log.warning("job %d: the database connection was lost writing its outcome; retrying", lease.job_id)
+                    time.sleep(0.05 * 2**attempt)
+            raise AssertionError("unreachable")  # pragma: no cover
+        except SQLAlchemyError as exc:
+            if not transient(exc):
+                log.exception("job %d failed unexpectedly", lease.job_id)
+                return self.fail(
+                    lease, handler, prepared, ProblemError(500, "internal", f"the worker failed: {type(exc).__name__}")
+                )
+            # the database went away mid-job: the job goes back to the queue (or, if the database
+            # is still away, its lease expires and it is claimed again), it is never failed for it
+            log.warning("job %d: the database connection was lost (%s); releasing it", lease.job_id, type(exc).__name__)
+            with contextlib.suppress(SQLAlchemyError, queue.LeaseLostError), self.fenced(lease) as session:
+                job = queue.get_job(session, lease.job_id)
+                queue.release(session, [job] if job is not None else [])
+            return "released"
         except JobCancelledError:
             if not lease.lost.is_set():
                 with self.fenced(lease) as session:

@@ -65,6 +65,8 @@ class Finished:
     status: JobStatus
     result: dict[str, Any] | None = None
     error: dict[str, Any] | None = None
+    #: what the worker logs once the outcome is committed (never before: a write may be retried)
+    summary: str = ""
 
 
 class JobHandler(Protocol):
@@ -212,8 +214,8 @@ class ClearHandler:
             return Finished(JobStatus.FAILED, error=body)
         assert computed.outcome is not None
         self._finish_run(session, prepared.run_id, snapshot, outcome=computed.outcome)
-        log.info("job %d: run %d cleared, max price %.6g", job_id, prepared.run_id, computed.outcome.max_price)
-        return Finished(JobStatus.SUCCEEDED, result={"clearing_run_id": prepared.run_id})
+        summary = f"run {prepared.run_id} cleared, max price {computed.outcome.max_price:.6g}"
+        return Finished(JobStatus.SUCCEEDED, result={"clearing_run_id": prepared.run_id}, summary=summary)
 
     def record_failure(
         self, session: Session, job_id: int, prepared: PreparedClear | None, problem: dict[str, Any]
@@ -283,8 +285,8 @@ class DeltaMaxHandler:
             apply=prepared.apply,
         )
         dmax = computed.outcome.delta_max
-        log.info("job %d: δ_max = %s by %s", job_id, "not needed" if dmax is None else f"{dmax:.6g}", prepared.method)
-        return Finished(JobStatus.SUCCEEDED, result={"shaping_result_id": row.id})
+        summary = f"δ_max = {'not needed' if dmax is None else f'{dmax:.6g}'} by {prepared.method}"
+        return Finished(JobStatus.SUCCEEDED, result={"shaping_result_id": row.id}, summary=summary)
 
     def record_failure(
         self, session: Session, job_id: int, prepared: DeltaMaxPayload | None, problem: dict[str, Any]

@@ -312,3 +312,41 @@ def test_faults_a_clear_whose_server_died_mid_wait_is_answered_by_its_run_on_ret
             assert s.scalar(select(func.count()).select_from(ClearingRun)) == 1  # never a second run
     finally:
         second.stop()
+
+
+def test_faults_postgres_connections_killed_under_load_fail_no_job(
+    pg_database: str, tmp_path: Path, migrated: Callable[[Path | str], db.SessionFactory]
+) -> None:
+    """Transient database loss (issue 14, finding 7): while two workers clear 40 jobs, every
+    connection of theirs to PostgreSQL is terminated again and again; no job fails for it (each
+    is retried or released and claimed again) and each run is cleared once."""
+    factory = migrated(pg_database)
+    cid = _tiny_community(factory)
+    job_ids = _submit(factory, cid, 40)
+    workers = [_worker(pg_database, tmp_path, f"w{i}") for i in range(2)]
+    killer = db.make_engine(database_url(pg_database))
+    kills = 0
+    try:
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline:
+            with killer.connect() as conn:
+                kills += int(
+                    conn.exec_driver_sql(
+                        "SELECT count(pg_terminate_backend(pid)) FROM pg_stat_activity WHERE datname = "
+                        "current_database() AND pid <> pg_backend_pid() AND backend_type = 'client backend'"
+                    ).scalar()
+                    or 0
+                )
+            with factory() as s:
+                done = s.scalar(select(func.count(Job.id)).where(Job.status.in_(("succeeded", "failed"))))
+            if done == len(job_ids):
+                break
+            time.sleep(0.15)
+        counts = _wait_done(factory, len(job_ids), timeout=60)
+    finally:
+        killer.dispose()
+        for w in workers:
+            w.stop()
+    assert kills > 0
+    assert counts.get("failed", 0) == 0 and counts.get("succeeded") == len(job_ids), counts
+    _assert_each_job_done_once(factory, job_ids, [w.log_path for w in workers])
