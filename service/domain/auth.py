@@ -14,6 +14,7 @@ import hashlib
 import hmac
 import secrets
 from dataclasses import dataclass
+from datetime import datetime
 from typing import Literal
 
 from sqlalchemy.orm import Session
@@ -39,6 +40,8 @@ class Principal:
     role: Role
     community_id: int | None = None
     agent_id: int | None = None
+    #: when the caller's agent registered: a run made before then solved another agent, whatever its id
+    agent_created_at: datetime | None = None
 
     @property
     def label(self) -> str:
@@ -54,7 +57,7 @@ def authenticate(session: Session, token: str | None, admin_token: str) -> Princ
     digest = hash_token(token)
     agent = repo.agent_by_token_hash(session, digest)
     if agent is not None and hmac.compare_digest(agent.token_hash, digest):
-        return Principal("agent", community_id=agent.community_id, agent_id=agent.id)
+        return Principal("agent", community_id=agent.community_id, agent_id=agent.id, agent_created_at=agent.created_at)
     community = repo.community_by_enrollment_hash(session, digest)
     if community is not None and hmac.compare_digest(community.enrollment_key_hash, digest):
         return Principal("enrollment", community_id=community.id)
@@ -97,11 +100,22 @@ def can_see_agent(p: Principal, agent_id: int) -> bool:
     return p.role == "admin" or (p.role == "agent" and p.agent_id == agent_id)
 
 
+def can_see_solved(p: Principal, agent_id: int, solved_at: datetime) -> bool:
+    """Whether the caller may see agent ``agent_id``'s part of a run created at ``solved_at``: the
+    admin always; an agent its own only, and only if it existed then.  Ids are never reused
+    (migration 0009), but a run older than the caller's registration cannot have solved the
+    caller, so the number alone never decides (issue 14, finding 11)."""
+    if p.role == "admin":
+        return True
+    return can_see_agent(p, agent_id) and (p.agent_created_at is None or p.agent_created_at <= solved_at)
+
+
 __all__ = [
     "Principal",
     "ProblemError",
     "authenticate",
     "can_see_agent",
+    "can_see_solved",
     "hash_token",
     "new_token",
     "require_admin",

@@ -19,7 +19,7 @@ import service.store.queue as queue
 import service.store.repository as repo
 import solver
 from service.bridge import ClearingOutcome, ClearPayload, Snapshot, problem_from_solver_error
-from service.domain.auth import Principal, can_see_agent, require_admin, require_member
+from service.domain.auth import Principal, can_see_solved, require_admin, require_member
 from service.domain.communities import community_or_404
 from service.domain.inputs import Window, default_start, freeze_inputs, iso_utc, shaping_cap
 from service.domain.money import run_money
@@ -255,7 +255,7 @@ def run_read(run: ClearingRun, principal: Principal) -> RunRead:
     )
     schedules = []
     for i, (pref, agent, r) in enumerate(zip(snap.preferences, snap.inputs.agents, res.agents, strict=True)):
-        if can_see_agent(principal, pref.agent_id):
+        if can_see_solved(principal, pref.agent_id, run.created_at):
             schedules.append(
                 AgentSchedule(
                     agent_id=pref.agent_id,

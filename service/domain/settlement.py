@@ -32,7 +32,7 @@ from sqlalchemy.orm import Session
 
 import service.store.repository as repo
 from service.bridge import Snapshot
-from service.domain.auth import Principal, can_see_agent, require_member
+from service.domain.auth import Principal, can_see_solved, require_member
 from service.domain.communities import community_or_404
 from service.domain.inputs import iso_utc
 from service.domain.money import ZERO, amount, quantum
@@ -155,7 +155,7 @@ def statement(
         for pref, result in zip(snap.preferences, firm.outcome.agents, strict=True):
             aid, trade = pref.agent_id, result.trades[firm.k]
             member = book.member(aid, pref.name)
-            visible = member.visible = can_see_agent(p, aid)
+            visible = member.visible = can_see_solved(p, aid, firm.run.created_at)
             payment = amount(firm.price, trade, book.unit)
             member.trade_kwh += trade
             member.payment += payment

@@ -63,6 +63,9 @@ class Community(Base):
     """
 
     __tablename__ = "community"
+    #: SQLite: AUTOINCREMENT, so a deleted community's id is never handed out again (PostgreSQL:
+    #: a sequence never reuses one either)
+    __table_args__ = {"sqlite_autoincrement": True}  # noqa: RUF012
 
     id: Mapped[int] = mapped_column(primary_key=True)
     name: Mapped[str] = mapped_column(String(200))
@@ -97,7 +100,9 @@ class Agent(Base):
     """A building: dynamics (A, B), resource use H, input cost R, preference q or Q, x(0)."""
 
     __tablename__ = "agent"
-    __table_args__ = (UniqueConstraint("community_id", "name"),)
+    #: SQLite: AUTOINCREMENT (migration 0009), so a deleted agent's id is never handed out again and
+    #: a new agent never inherits an old one's schedules (PostgreSQL: sequences never reuse ids)
+    __table_args__ = (UniqueConstraint("community_id", "name"), {"sqlite_autoincrement": True})
 
     id: Mapped[int] = mapped_column(primary_key=True)
     community_id: Mapped[int] = mapped_column(ForeignKey("community.id", ondelete="CASCADE"), index=True)
@@ -211,7 +216,8 @@ class Job(Base):
     """A unit of solver work (``clear`` or ``delta_max``) claimed by a worker."""
 
     __tablename__ = "job"
-    __table_args__ = (Index("ix_job_status_id", "status", "id"),)
+    #: SQLite: AUTOINCREMENT (0009): an Idempotency-Key bound to a job never finds another job by its id
+    __table_args__ = (Index("ix_job_status_id", "status", "id"), {"sqlite_autoincrement": True})
 
     id: Mapped[int] = mapped_column(primary_key=True)
     kind: Mapped[str] = mapped_column(String(20))
@@ -238,7 +244,11 @@ class ClearingRun(Base):
     its results (``service.bridge.ClearingOutcome``) or its failure (a problem document)."""
 
     __tablename__ = "clearing_run"
-    __table_args__ = (Index("ix_clearing_run_community_window", "community_id", "window_start"),)
+    #: SQLite: AUTOINCREMENT (0009): a run's id is never handed out again
+    __table_args__ = (
+        Index("ix_clearing_run_community_window", "community_id", "window_start"),
+        {"sqlite_autoincrement": True},
+    )
 
     id: Mapped[int] = mapped_column(primary_key=True)
     community_id: Mapped[int] = mapped_column(ForeignKey("community.id", ondelete="CASCADE"), index=True)

@@ -201,3 +201,38 @@ def test_auth_admin_gets_404_for_unknown_ids(world_client: AppClient, world: Wor
     other = world.tokens["other_community_agent"]
     assert other is not None
     assert_problem(world_client.get(f"/communities/{world.c2}/agents/{world.a1}", token=ADMIN_TOKEN), 404, "not-found")
+
+
+def test_auth_deleted_agents_id_is_never_reused_nor_its_schedules_seen(client: AppClient, db_path: Path) -> None:
+    """Issue 14, finding 11: delete the newest agent, register another: it gets a new id (SQLite
+    AUTOINCREMENT, migration 0009) and sees no schedule of the old run, nor the old run's
+    statement rows; the admin still sees all three."""
+    c = paper_community(client)
+    run = client.post("/clear", json={"community_id": c.id}).json()
+    assert run["status"] == "succeeded", run
+    old = c.agents["b3"]
+    assert old == max(c.agents.values())
+    assert client.delete(f"/communities/{c.id}/agents/{old}", token=c.tokens["b3"]).status_code == 204
+    new = register(client, c, {**paper_agent("b3"), "name": "newcomer"}, forecast=paper_supply("b3"))
+    assert new > old
+    token = c.tokens["newcomer"]
+    got = client.get(f"/clearings/{run['id']}", token=token)
+    assert got.status_code == 200 and got.json()["agents"] == [] and got.json()["prices"] == run["prices"]
+    listed = client.get(f"/communities/{c.id}/clearings", token=token).json()
+    assert all(r["agents"] == [] for r in listed if r["id"] == run["id"])
+    assert len(client.get(f"/clearings/{run['id']}").json()["agents"]) == 3
+
+
+def test_auth_visibility_of_a_run_follows_the_agent_solved_not_its_number() -> None:
+    """Even with a reused number, an agent registered after a run was made is not the agent it solved."""
+    from datetime import UTC, datetime, timedelta
+
+    from service.domain.auth import Principal, can_see_solved
+
+    made = datetime(2027, 1, 1, tzinfo=UTC)
+    before, after = made - timedelta(seconds=1), made + timedelta(seconds=1)
+    assert can_see_solved(Principal("agent", community_id=1, agent_id=7, agent_created_at=before), 7, made)
+    assert can_see_solved(Principal("agent", community_id=1, agent_id=7, agent_created_at=made), 7, made)
+    assert not can_see_solved(Principal("agent", community_id=1, agent_id=7, agent_created_at=after), 7, made)
+    assert not can_see_solved(Principal("agent", community_id=1, agent_id=8, agent_created_at=before), 7, made)
+    assert can_see_solved(Principal("admin"), 7, made)

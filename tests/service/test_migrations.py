@@ -336,3 +336,64 @@ def test_migration_0008_converts_stored_json_to_version_3_and_back_and_refuses_t
         assert docs()["results"] == head["results"]
     finally:
         engine.dispose()
+
+
+def test_migration_0009_ids_are_never_reused_and_rows_survive_the_rebuild(tmp_path: Path) -> None:
+    """Before 0009 SQLite hands the deleted newest agent's id to the next one (the finding); 0009
+    rebuilds community, agent, job and clearing_run with AUTOINCREMENT keeping every row and id, so
+    the next id is above every id ever used; the downgrade rebuilds them without it, rows kept."""
+    from sqlalchemy import text
+
+    url = f"sqlite:///{tmp_path / 'i.sqlite3'}"
+    engine = db.make_engine(url)
+
+    def insert_agent(conn: object, aid: int | None, name: str) -> int:
+        row = conn.execute(  # type: ignore[attr-defined]
+            text(
+                "INSERT INTO agent (id, community_id, name, a_matrix, b_matrix, h_matrix, r_matrix, x0, q, "
+                "token_hash, created_at, updated_at) VALUES (:id, 1, :n, '[[1]]', '[[1]]', '[[1]]', '[[1]]', "
+                "'[0]', 0.1, :h, '2026-01-01', '2026-01-01') RETURNING id"
+            ),
+            {"id": aid, "n": name, "h": f"h-{name}"},
+        )
+        return int(row.scalar_one())
+
+    def autoincrement(table: str) -> bool:
+        with engine.connect() as conn:
+            sql = conn.execute(text("SELECT sql FROM sqlite_master WHERE name = :t"), {"t": table}).scalar_one()
+        return "AUTOINCREMENT" in sql
+
+    try:
+        db.upgrade(url, "0008")
+        with engine.begin() as conn:
+            conn.execute(
+                text(
+                    "INSERT INTO community (id, name, horizon, price_threshold, interval_minutes, start_at, "
+                    "enrollment_key_hash, created_at) VALUES (1, 'c', 2, 1.0, 60, '2026-01-01', 'k', '2026-01-01')"
+                )
+            )
+            first, newest = insert_agent(conn, None, "a"), insert_agent(conn, None, "b")
+            conn.execute(text("DELETE FROM agent WHERE id = :i"), {"i": newest})
+            assert insert_agent(conn, None, "c") == newest  # 0008: the deleted agent's id comes back
+            conn.execute(
+                text(
+                    "INSERT INTO forecast (agent_id, version, start_at, end_at, resolution_minutes, supply_kwh, "
+                    "recorded_at) VALUES (:a, 1, '2026-01-01', '2026-01-01 02:00', 60, '[1.0, 2.0]', '2026-01-01')"
+                ),
+                {"a": first},
+            )
+        db.upgrade(url, "0009")
+        assert all(autoincrement(t) for t in ("community", "agent", "job", "clearing_run"))
+        with engine.begin() as conn:
+            assert conn.execute(text("SELECT id, name FROM agent ORDER BY id")).all() == [(first, "a"), (newest, "c")]
+            assert conn.execute(text("SELECT count(*) FROM forecast")).scalar_one() == 1
+            conn.execute(text("DELETE FROM agent WHERE id = :i"), {"i": newest})
+            assert insert_agent(conn, None, "d") == newest + 1  # never the deleted one's id again
+        command.check(db.alembic_config(url))
+        db.downgrade(url, "0008")
+        assert not any(autoincrement(t) for t in ("community", "agent", "job", "clearing_run"))
+        with engine.connect() as conn:
+            assert conn.execute(text("SELECT count(*) FROM agent")).scalar_one() == 2
+            assert conn.execute(text("SELECT count(*) FROM forecast")).scalar_one() == 1
+    finally:
+        engine.dispose()

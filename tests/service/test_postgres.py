@@ -13,7 +13,7 @@ from service.app import create_app
 from service.config import Settings
 from service.store import db
 
-from ..api.support import ADMIN_TOKEN, AppClient, paper_community
+from ..api.support import ADMIN_TOKEN, AppClient, paper_agent, paper_community
 
 
 def test_postgres_migrations_upgrade_check_downgrade(pg_database: str) -> None:
@@ -59,3 +59,18 @@ def test_postgres_concurrent_forecast_uploads_of_one_agent_get_consecutive_versi
         with ThreadPoolExecutor(max_workers=12) as pool:
             versions = sorted(pool.map(put, range(24)))
         assert versions == list(range(2, 26))  # version 1 came with the community
+
+
+def test_postgres_deleted_agents_id_is_not_reused(pg_database: str) -> None:
+    """Issue 14, finding 11 on PostgreSQL: a sequence never hands out a deleted agent's id (0009 is a no-op here)."""
+    db.upgrade(pg_database)
+    app = create_app(Settings(database_url=pg_database, admin_token=SecretStr(ADMIN_TOKEN)))
+    with AppClient(app, token=ADMIN_TOKEN) as client:
+        c = paper_community(client)
+        run = client.post("/clear", json={"community_id": c.id}).json()
+        old = c.agents["b3"]
+        assert client.delete(f"/communities/{c.id}/agents/{old}", token=c.tokens["b3"]).status_code == 204
+        r = client.post(f"/communities/{c.id}/agents", json={**paper_agent("b3"), "name": "n"}, token=c.enrollment_key)
+        assert r.status_code == 201 and r.json()["id"] > old
+        got = client.get(f"/clearings/{run['id']}", token=r.json()["token"]).json()
+        assert got["agents"] == []
