@@ -1,4 +1,5 @@
-"""Ids are never reused: AUTOINCREMENT on SQLite for community, agent, job and clearing_run
+"""Ids are never reused (AUTOINCREMENT on SQLite); the cap's staleness without re-freezing
+
 
 Revision ID: 0009
 Revises: 0008
@@ -15,13 +16,21 @@ PostgreSQL needs nothing: a ``SERIAL`` / identity column draws from a sequence, 
 hands out a number twice (deleting rows does not rewind it).  On PostgreSQL this revision does
 nothing, either way.
 
-The downgrade rebuilds the tables without ``AUTOINCREMENT`` (ids may be reused again).
+``community.inputs_version`` counts the writes that can change what δ_max depends on;
+``cap_inputs_version``, ``cap_window_start`` and ``cap_window_intervals`` say which inputs the cap
+was computed from, so ``GET /communities/{cid}`` answers ``stale`` without freezing the community
+(issue 14, finding 6); ``job.inputs_version`` is the count a job's inputs were frozen at.  Caps from
+before this revision have them null and are checked the old way until recomputed.
+
+The downgrade drops those columns and rebuilds the tables without ``AUTOINCREMENT`` (ids may be
+reused again).
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
 
+import sqlalchemy as sa
 from alembic import op
 
 revision: str = "0009"
@@ -42,8 +51,22 @@ def _rebuild(autoincrement: bool) -> None:
 
 
 def upgrade() -> None:
+    with op.batch_alter_table("community", schema=None) as batch_op:
+        batch_op.add_column(sa.Column("inputs_version", sa.Integer(), nullable=False, server_default="0"))
+        batch_op.add_column(sa.Column("cap_inputs_version", sa.Integer(), nullable=True))
+        batch_op.add_column(sa.Column("cap_window_start", sa.DateTime(), nullable=True))
+        batch_op.add_column(sa.Column("cap_window_intervals", sa.Integer(), nullable=True))
+    with op.batch_alter_table("job", schema=None) as batch_op:
+        batch_op.add_column(sa.Column("inputs_version", sa.Integer(), nullable=True))
     _rebuild(True)
 
 
 def downgrade() -> None:
     _rebuild(False)
+    with op.batch_alter_table("job", schema=None) as batch_op:
+        batch_op.drop_column("inputs_version")
+    with op.batch_alter_table("community", schema=None) as batch_op:
+        batch_op.drop_column("cap_window_intervals")
+        batch_op.drop_column("cap_window_start")
+        batch_op.drop_column("cap_inputs_version")
+        batch_op.drop_column("inputs_version")

@@ -222,12 +222,16 @@ def update_community(
     if "imbalance_price" in changes or "grid" in changes:
         grid = changes.get("grid", c.grid)
         check_imbalance(changes.get("imbalance_price", c.imbalance_price), has_grid=grid is not None)
+    changed = False
     for field, new in changes.items():
         old = getattr(c, field)
         if old != new:
             repo.add_change(session, c.id, field=field, old=old, new=new, by=p.label)
             setattr(c, field, new)
+            changed = True
     repo.flush(session)
+    if changed:  # λ†, the window, the grid, the missing-data rule: what δ_max depends on (a name too, harmlessly)
+        repo.touch_inputs(session, c.id)
     return community_read(session, c)
 
 
@@ -410,10 +414,13 @@ def update_agent(
         enforce_cap(c, q=merged["q"], Q=merged["Q"])
     if "name" in changes:
         _name_free(session, community_id, merged["name"], exclude_id=a.id)
+    dynamics = (a.a_matrix, a.b_matrix, a.h_matrix, a.r_matrix, a.x0)
     a.name = merged["name"]
     a.a_matrix, a.b_matrix, a.h_matrix, a.r_matrix = merged["A"], merged["B"], merged["H"], merged["R"]
     a.x0, a.q, a.q_matrix = merged["x0"], merged["q"], merged["Q"]
     repo.flush(session)
+    if dynamics != (a.a_matrix, a.b_matrix, a.h_matrix, a.r_matrix, a.x0):  # δ_max ignores q, Q and the name
+        repo.touch_inputs(session, community_id)
     return agent_read(session, a)
 
 

@@ -16,10 +16,12 @@ from __future__ import annotations
 import logging
 from collections.abc import Callable
 from dataclasses import dataclass
+from datetime import datetime
 from typing import Any, Protocol
 
 from sqlalchemy.orm import Session
 
+import service.store.queue as queue
 import service.store.repository as repo
 import solver
 from service.bridge import (
@@ -36,7 +38,7 @@ from service.bridge import (
     problem_uncertified,
 )
 from service.config import Settings
-from service.domain.inputs import shaping_cap
+from service.domain.inputs import default_start, shaping_cap
 from service.enums import JobKind, JobStatus, ShapingMethod
 from service.problems import ProblemError
 from service.store.models import Job, ShapingRecord, utcnow
@@ -104,9 +106,11 @@ def compute_cap(
 
 
 def record_cap(
-    session: Session, *, community_id: int, job_id: int, outcome: ShapingOutcome, fingerprint: str, apply: bool
+    session: Session, *, job_id: int, outcome: ShapingOutcome, inputs: JobInputs, apply: bool
 ) -> ShapingRecord:
-    """Store a computed δ_max; with ``apply`` it becomes the community's shaping cap."""
+    """Store a computed δ_max of ``inputs``; with ``apply`` it becomes the community's shaping cap,
+    with the inputs count its job froze them at, so reads answer ``stale`` without freezing."""
+    community_id, fingerprint = inputs.community.id, inputs.fingerprint()
     row = repo.add_shaping_result(
         session,
         ShapingRecord(
@@ -122,8 +126,16 @@ def record_cap(
     if apply:
         community = repo.get_community(session, community_id)
         if community is not None:
+            job = queue.get_job(session, job_id)
             repo.set_cap(
-                session, community, delta_max=outcome.delta_max, method=outcome.method, fingerprint=fingerprint
+                session,
+                community,
+                delta_max=outcome.delta_max,
+                method=outcome.method,
+                fingerprint=fingerprint,
+                inputs_version=None if job is None else job.inputs_version,
+                window_start=datetime.fromisoformat(inputs.community.start.replace("Z", "+00:00")),
+                window_intervals=inputs.community.horizon,
             )
     return row
 
@@ -198,14 +210,7 @@ class ClearHandler:
     def record(self, session: Session, job_id: int, prepared: PreparedClear, computed: ComputedClear) -> Finished:
         snapshot = computed.snapshot
         if computed.recomputed_cap is not None:
-            record_cap(
-                session,
-                community_id=snapshot.inputs.community.id,
-                job_id=job_id,
-                outcome=computed.recomputed_cap,
-                fingerprint=snapshot.inputs.fingerprint(),
-                apply=True,
-            )
+            record_cap(session, job_id=job_id, outcome=computed.recomputed_cap, inputs=snapshot.inputs, apply=True)
         if computed.problem is not None:
             body = computed.problem.to_dict()
             self._finish_run(session, prepared.run_id, snapshot, failure=body)
@@ -244,6 +249,11 @@ class ClearHandler:
             max_price=None if outcome is None else outcome.max_price,
             failure=failure,
         )
+        community = repo.get_community(session, run.community_id)
+        # its predicted states become the x(0) of a default window that starts inside it
+        inside = community is not None and run.window_start < default_start(community) <= run.window_end
+        if outcome is not None and community is not None and inside:
+            repo.touch_inputs(session, community.id)
 
 
 # --- delta_max -------------------------------------------------------------------------
@@ -274,14 +284,7 @@ class DeltaMaxHandler:
         if computed.problem is not None:
             return Finished(JobStatus.FAILED, error=computed.problem.to_dict())
         assert computed.outcome is not None
-        row = record_cap(
-            session,
-            community_id=prepared.inputs.community.id,
-            job_id=job_id,
-            outcome=computed.outcome,
-            fingerprint=prepared.inputs.fingerprint(),
-            apply=prepared.apply,
-        )
+        row = record_cap(session, job_id=job_id, outcome=computed.outcome, inputs=prepared.inputs, apply=prepared.apply)
         dmax = computed.outcome.delta_max
         log.info("job %d: δ_max = %s by %s", job_id, "not needed" if dmax is None else f"{dmax:.6g}", prepared.method)
         return Finished(JobStatus.SUCCEEDED, result={"shaping_result_id": row.id})

@@ -323,9 +323,21 @@ def shaping_cap(community: Community) -> ShapingCap | None:
     )
 
 
-def cap_is_stale(session: Session, community: Community) -> bool:
-    """The inputs δ_max was computed from (the default window, now) have changed since: it is
-    recomputed before the next clearing.  Inputs that cannot be frozen now count as stale."""
+def cap_is_stale(session: Session, community: Community, now: datetime | None = None) -> bool:
+    """The inputs δ_max was computed from are not the default window's now: it is recomputed
+    before the next clearing (the worker compares the true fingerprints, this is the display).
+
+    Without freezing the community (issue 14, finding 6): stale when a write that can change
+    δ_max's inputs happened since they were frozen (``inputs_version``), when they were frozen as of
+    an earlier time, or when the default window moved.  A cap from before migration 0009 has no
+    count: its inputs are frozen and fingerprinted once more, and count as stale if they cannot be."""
+    if community.cap_window_start is not None:
+        return (
+            community.cap_inputs_version is None
+            or community.cap_inputs_version != community.inputs_version
+            or community.cap_window_intervals != community.horizon
+            or community.cap_window_start != default_start(community, now)
+        )
     try:
         return community.cap_fingerprint != freeze_inputs(session, community).fingerprint()
     except ProblemError:

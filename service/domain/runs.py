@@ -146,7 +146,8 @@ def submit_clear(
             return pending.id, pending.job_id
     require_queue_room(session, max_queued)
     require_community_quota(session, c.id, max_queued_per_community)
-    job = queue.enqueue(session, kind=JobKind.CLEAR, community_id=c.id, payload={})
+    current = c.inputs_version if as_of is None else None  # as of earlier: not today's inputs
+    job = queue.enqueue(session, kind=JobKind.CLEAR, community_id=c.id, payload={}, inputs_version=current)
     run = repo.add_run(
         session,
         ClearingRun(

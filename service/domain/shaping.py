@@ -57,7 +57,14 @@ def submit_delta_max(
         apply=body.apply if body.apply is not None else method == ShapingMethod.BISECTION,
         steps=body.steps,
     )
-    return queue.enqueue(session, kind=JobKind.DELTA_MAX, community_id=c.id, payload=payload.model_dump(mode="json")).id
+    job = queue.enqueue(
+        session,
+        kind=JobKind.DELTA_MAX,
+        community_id=c.id,
+        payload=payload.model_dump(mode="json"),
+        inputs_version=c.inputs_version,
+    )
+    return job.id
 
 
 def shaping_read(s: ShapingRecord) -> ShapingRead:

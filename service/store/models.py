@@ -89,6 +89,14 @@ class Community(Base):
     cap_method: Mapped[str | None] = mapped_column(String(20))
     cap_fingerprint: Mapped[str | None] = mapped_column(String(64))
     cap_updated_at: Mapped[datetime | None]
+    #: bumped in the same unit of work by every write that can change what δ_max depends on (agents,
+    #: PV and ambient forecasts, measured states, tariffs, settings, a succeeded run's predicted states)
+    inputs_version: Mapped[int] = mapped_column(default=0, server_default="0")
+    #: ``inputs_version`` when the cap's inputs were frozen (None: frozen as of an earlier time, so
+    #: stale) and the window they covered; both None: a cap from before 0009 (stale is computed)
+    cap_inputs_version: Mapped[int | None]
+    cap_window_start: Mapped[datetime | None]
+    cap_window_intervals: Mapped[int | None]
     created_at: Mapped[datetime] = mapped_column(default=utcnow)
 
     agents: Mapped[list[Agent]] = relationship(
@@ -237,6 +245,8 @@ class Job(Base):
     lease_expires_at: Mapped[datetime | None]
     heartbeat_at: Mapped[datetime | None]
     attempts: Mapped[int] = mapped_column(default=0, server_default="0")
+    #: the community's ``inputs_version`` when the job's inputs were frozen (None: as of an earlier time)
+    inputs_version: Mapped[int | None]
 
 
 class ClearingRun(Base):

@@ -30,8 +30,13 @@ class LeaseLostError(Exception):
     """The job's lease expired and another worker claimed it: this worker must not write."""
 
 
-def enqueue(session: Session, *, kind: JobKind, community_id: int, payload: dict[str, Any]) -> Job:
-    job = Job(kind=kind, status=JobStatus.QUEUED, community_id=community_id, payload=payload)
+def enqueue(
+    session: Session, *, kind: JobKind, community_id: int, payload: dict[str, Any], inputs_version: int | None = None
+) -> Job:
+    """A queued job; ``inputs_version``: the community's count its inputs were frozen at (None: as of earlier)."""
+    job = Job(
+        kind=kind, status=JobStatus.QUEUED, community_id=community_id, payload=payload, inputs_version=inputs_version
+    )
     session.add(job)
     session.flush()
     return job

@@ -10,7 +10,7 @@ from dataclasses import dataclass
 from datetime import datetime, timedelta
 from typing import Any, Literal
 
-from sqlalchemy import delete, func, select, text
+from sqlalchemy import delete, func, select, text, update
 from sqlalchemy.orm import Session
 
 from service.enums import JobStatus
@@ -53,13 +53,38 @@ def community_by_name(session: Session, name: str) -> Community | None:
     return session.scalars(select(Community).where(Community.name == name).order_by(Community.id)).first()
 
 
-def set_cap(session: Session, community: Community, *, delta_max: float | None, method: str, fingerprint: str) -> None:
-    """The community's shaping cap (``delta_max`` None: computed, and not needed)."""
+def set_cap(
+    session: Session,
+    community: Community,
+    *,
+    delta_max: float | None,
+    method: str,
+    fingerprint: str,
+    inputs_version: int | None,
+    window_start: datetime,
+    window_intervals: int,
+) -> None:
+    """The community's shaping cap (``delta_max`` None: computed, and not needed), computed from
+    the inputs of ``window_*`` frozen at ``inputs_version`` (None: as of an earlier time)."""
     community.cap_delta_max = delta_max
     community.cap_method = method
     community.cap_fingerprint = fingerprint
     community.cap_updated_at = utcnow()
+    community.cap_inputs_version = inputs_version
+    community.cap_window_start = window_start
+    community.cap_window_intervals = window_intervals
     session.flush()
+
+
+def touch_inputs(session: Session, community_id: int) -> None:
+    """Count a write that can change what δ_max depends on (one UPDATE: no lost count between
+    concurrent writers on PostgreSQL; the session's copy of the row is updated too)."""
+    session.execute(
+        update(Community)
+        .where(Community.id == community_id)
+        .values(inputs_version=Community.inputs_version + 1)
+        .execution_options(synchronize_session="evaluate")
+    )
 
 
 # --- agents ----------------------------------------------------------------------------
@@ -68,6 +93,7 @@ def set_cap(session: Session, community: Community, *, delta_max: float | None, 
 def add_agent(session: Session, agent: Agent) -> Agent:
     session.add(agent)
     session.flush()
+    touch_inputs(session, agent.community_id)
     return agent
 
 
@@ -96,8 +122,10 @@ def count_agents(session: Session, community_id: int) -> int:
 
 
 def delete_agent(session: Session, agent: Agent) -> None:
+    community_id = agent.community_id
     session.delete(agent)
     session.flush()
+    touch_inputs(session, community_id)
 
 
 def flush(session: Session) -> None:
@@ -134,6 +162,10 @@ def add_forecast(
     )
     session.add(forecast)
     session.flush()
+    if quantity != "metered_kwh":  # metered energy settles statements; δ_max never reads it
+        community_id = session.scalar(select(Agent.community_id).where(Agent.id == agent_id))
+        if community_id is not None:
+            touch_inputs(session, community_id)
     return forecast
 
 
@@ -219,6 +251,7 @@ def add_tariff(
     )
     session.add(tariff)
     session.flush()
+    touch_inputs(session, community_id)
     return tariff
 
 
@@ -255,6 +288,9 @@ def add_state(session: Session, agent_id: int, *, at: datetime, x: list[float]) 
     state = AgentState(agent_id=agent_id, at=at, x=x, recorded_at=utcnow())
     session.add(state)
     session.flush()
+    community_id = session.scalar(select(Agent.community_id).where(Agent.id == agent_id))
+    if community_id is not None:
+        touch_inputs(session, community_id)
     return state
 
 
