@@ -69,6 +69,10 @@ class Settings(BaseSettings):
     max_state_dim: int = Field(default=64, ge=1)
     #: m, the length of u (columns of B)
     max_input_dim: int = Field(default=64, ge=1)
+    #: series uploads (PV, ambient, metered) one agent may have stored; beyond, 422 limit-exceeded
+    max_series_versions_per_agent: int = Field(default=10_000, ge=1)
+    #: bytes of stored series values (their JSON text) one agent may have; beyond, 422 limit-exceeded
+    max_series_bytes_per_agent: int = Field(default=10_000_000, ge=1)
     #: wall time of one solve (a clearing, or a whole δ_max bisection); None: no limit
     solver_time_limit_seconds: float | None = Field(default=300.0, gt=0)
     #: the most bisection steps a δ_max request may ask for

@@ -7,6 +7,7 @@ only) and return response schemas.  The caller's unit of work commits.
 
 from __future__ import annotations
 
+import json
 from datetime import UTC, datetime, timedelta
 from typing import Any, TypeVar
 
@@ -489,8 +490,39 @@ def _from_csv(c: Community, model: type[M], raw: bytes, quantity: str) -> M:
         raise series.validation_problem(exc) from None
 
 
+def require_series_room(session: Session, a: Agent, values: list[float], limits: Settings | None) -> None:
+    """422 ``limit-exceeded`` when one more upload of ``values`` would take the agent's stored series
+    past ``max_series_versions_per_agent`` uploads or ``max_series_bytes_per_agent`` bytes."""
+    if limits is None:
+        return
+    count, size = repo.series_usage(session, a.id)
+    if count + 1 > limits.max_series_versions_per_agent:
+        raise limit_exceeded(
+            "max_series_versions_per_agent",
+            count + 1,
+            limits.max_series_versions_per_agent,
+            f"agent '{a.name}''s stored series uploads with this one",
+            field="values",
+        )
+    size += len(json.dumps(values))
+    if size > limits.max_series_bytes_per_agent:
+        raise limit_exceeded(
+            "max_series_bytes_per_agent",
+            size,
+            limits.max_series_bytes_per_agent,
+            f"the bytes of agent '{a.name}''s stored series with this upload",
+            field="values",
+        )
+
+
 def put_forecast(
-    session: Session, p: Principal, community_id: int, agent_id: int, body: ForecastPut | bytes
+    session: Session,
+    p: Principal,
+    community_id: int,
+    agent_id: int,
+    body: ForecastPut | bytes,
+    *,
+    limits: Settings | None = None,
 ) -> ForecastRead:
     """A new PV upload: a series on the grid (JSON, or ``text/csv`` bytes; converted to kWh per
     interval), or N values for the default window (the short form)."""
@@ -517,12 +549,19 @@ def put_forecast(
         assert body.start is not None and body.values is not None
         start, step = series.check_series(c, start=body.start, resolution=body.resolution)
         values, unit = series.to_kwh(body.values, body.unit, step), body.unit
+    require_series_room(session, a, values, limits)
     f = repo.add_forecast(session, a.id, values, start_at=start, resolution_minutes=c.interval_minutes, unit=unit)
     return forecast_read(f)
 
 
 def put_ambient(
-    session: Session, p: Principal, community_id: int, agent_id: int, body: AmbientPut | bytes
+    session: Session,
+    p: Principal,
+    community_id: int,
+    agent_id: int,
+    body: AmbientPut | bytes,
+    *,
+    limits: Settings | None = None,
 ) -> AmbientRead:
     """A building's ambient-temperature forecast θ_amb(t), °C, as a series on the grid (JSON or CSV)."""
     require_self(p, community_id, agent_id)
@@ -538,6 +577,7 @@ def put_ambient(
             field="agent",
         )
     start, _ = series.check_series(c, start=body.start, resolution=body.resolution)
+    require_series_room(session, a, list(body.values), limits)
     f = repo.add_forecast(
         session,
         a.id,
@@ -553,7 +593,13 @@ def put_ambient(
 
 
 def put_metered(
-    session: Session, p: Principal, community_id: int, agent_id: int, body: MeteredPut | bytes
+    session: Session,
+    p: Principal,
+    community_id: int,
+    agent_id: int,
+    body: MeteredPut | bytes,
+    *,
+    limits: Settings | None = None,
 ) -> MeteredRead:
     """A building's metered net energy (> 0 exported), a series on the grid (JSON or CSV; converted
     to kWh per interval) of intervals that have ended by now."""
@@ -575,6 +621,7 @@ def put_metered(
             rule="not-ended",
         )
     values = series.to_kwh(body.values, body.unit, step)
+    require_series_room(session, a, values, limits)
     f = repo.add_forecast(
         session,
         a.id,

@@ -10,7 +10,7 @@ from dataclasses import dataclass
 from datetime import datetime, timedelta
 from typing import Any, Literal
 
-from sqlalchemy import delete, func, select, text, update
+from sqlalchemy import Text, cast, delete, func, select, text, update
 from sqlalchemy.orm import Session
 
 from service.enums import JobStatus
@@ -133,6 +133,19 @@ def flush(session: Session) -> None:
 
 
 # --- forecasts -------------------------------------------------------------------------
+
+
+def series_usage(session: Session, agent_id: int) -> tuple[int, int]:
+    """(uploads, bytes of their stored values' JSON text) the agent has stored, counted under the
+    same row lock on the agent that :func:`add_forecast` takes (PostgreSQL; SQLite writers are
+    serialised already), so concurrent uploads cannot both pass a quota."""
+    session.execute(select(Agent.id).where(Agent.id == agent_id).with_for_update())
+    count, size = session.execute(
+        select(func.count(Forecast.id), func.coalesce(func.sum(func.length(cast(Forecast.supply_kwh, Text))), 0)).where(
+            Forecast.agent_id == agent_id
+        )
+    ).one()
+    return int(count), int(size)
 
 
 def add_forecast(

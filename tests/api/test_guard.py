@@ -79,7 +79,7 @@ def test_guard_body_above_the_limit_is_413_naming_it(db_path: Path) -> None:
 # --- rate limits and load shedding -------------------------------------------------------
 
 
-@pytest.mark.parametrize("route", ["clear", "register", "admin"])
+@pytest.mark.parametrize("route", ["clear", "register", "admin", "upload"])
 def test_guard_rate_limit_per_token_is_429_with_retry_after(db_path: Path, route: str) -> None:
     with running_app(db_path, rate_limit_per_second=0.01, rate_limit_burst=2, embedded_worker=False) as client:
         c = create_community(client, "limits", horizon=2)
@@ -92,8 +92,11 @@ def test_guard_rate_limit_per_token_is_429_with_retry_after(db_path: Path, route
             "admin": lambda tok: client.post(
                 f"/admin/communities/{c.id}/delta-max", json={"method": "theorem2", "wait": False}, token=tok
             ),
+            "upload": lambda tok: client.put(
+                f"/communities/{c.id}/agents/{c.agents['t1']}/forecast", json={"supply_kwh": [1.0, 2.0]}, token=tok
+            ),
         }
-        token = c.tokens["t1"] if route == "clear" else client.token
+        token = c.tokens["t1"] if route in ("clear", "upload") else client.token
         statuses = [calls[route](token).status_code for _ in range(4)]
         assert 429 in statuses, statuses
         r = calls[route](token)
@@ -255,6 +258,32 @@ def test_limits_are_named_in_the_problem(db_path: Path) -> None:
         )
         assert p["limit"] == "max_state_dim"
         assert row_counts(db_path)["agent"] == 1
+
+
+def test_limits_series_storage_per_agent_is_a_quota_named_in_the_problem(db_path: Path) -> None:
+    """Issue 14 (smaller): an agent's stored series are bounded in uploads and bytes; the refused
+    upload stores nothing, and another agent has its own quota."""
+    with running_app(db_path, max_series_versions_per_agent=3, max_series_bytes_per_agent=400) as client:
+        c = create_community(client, "quota", horizon=2)
+        aid = register(client, c, TINY_AGENT, forecast=[1.0, 1.0])  # upload 1
+        other = register(client, c, {**TINY_AGENT, "name": "t2"}, forecast=[1.0, 1.0])
+        url = f"/communities/{c.id}/agents/{aid}/forecast"
+        tok = c.tokens["t1"]
+        for _ in range(2):  # uploads 2 and 3
+            assert client.put(url, json={"supply_kwh": [2.0, 2.0]}, token=tok).status_code == 200
+        p = assert_problem(client.put(url, json={"supply_kwh": [3.0, 3.0]}, token=tok), 422, "limit-exceeded")
+        assert p["limit"] == "max_series_versions_per_agent" and p["value"] == 4 and p["max"] == 3
+        assert p["field"] == "values" and "MICROCLEAR_MAX_SERIES_VERSIONS_PER_AGENT" in p["detail"]
+        assert len(client.get(url + "s", token=tok).json()) == 3
+        # bytes: one long series of the other agent does not fit in 400 bytes of JSON
+        long = {"start": "2026-01-01T00:00:00Z", "values": [1.234567] * 100}
+        p = assert_problem(
+            client.put(f"/communities/{c.id}/agents/{other}/forecast", json=long, token=c.tokens["t2"]),
+            422,
+            "limit-exceeded",
+        )
+        assert p["limit"] == "max_series_bytes_per_agent" and p["max"] == 400 and p["value"] > 400
+        assert row_counts(db_path)["forecast"] == 4
 
 
 def test_limits_bisection_steps(db_path: Path) -> None:
@@ -426,7 +455,11 @@ SPELLINGS = ("Bearer {}", "bearer {}", "BEARER   {}", "Bearer {}  ", "  bEaReR\t
 def test_guard_every_spelling_of_one_token_shares_its_bucket_and_its_idempotency_keys(db_path: Path) -> None:
     with running_app(db_path, rate_limit_per_second=0.01, rate_limit_burst=3, embedded_worker=False) as client:
         c = create_community(client, "spellings", horizon=2)
-        register(client, c, TINY_AGENT, forecast=[1.0, 1.0])
+        aid = register(client, c, TINY_AGENT)
+        # uploaded by the admin: an upload of the agent would take a token of the bucket under test
+        assert (
+            client.put(f"/communities/{c.id}/agents/{aid}/forecast", json={"supply_kwh": [1.0, 1.0]}).status_code == 200
+        )
         token = c.tokens["t1"]
 
         def clear(spelling: str, **headers: str) -> httpx.Response:

@@ -24,6 +24,12 @@ RATE_LIMITED = {
     ("POST", "/communities/{community_id}/schedules"),
     ("POST", "/admin/communities/{community_id}/delta-max"),
     ("GET", "/admin/communities/{community_id}/delta-max"),
+    # uploads (issue 14: one agent wrote 20 MB in 3.6 s)
+    ("PUT", "/communities/{community_id}/agents/{agent_id}/forecast"),
+    ("PUT", "/communities/{community_id}/agents/{agent_id}/ambient"),
+    ("PUT", "/communities/{community_id}/agents/{agent_id}/state"),
+    ("PUT", "/communities/{community_id}/agents/{agent_id}/metered"),
+    ("PUT", "/communities/{community_id}/grid/series/{quantity}"),
 }
 #: (method, path template) of every route on which a repeated Idempotency-Key replays the first answer
 IDEMPOTENT = {

@@ -145,18 +145,22 @@ MeteredBody = Annotated[api.MeteredPut | bytes, Depends(_series_body(api.Metered
     "/{community_id}/agents/{agent_id}/forecast",
     summary="Upload a PV forecast: a time series (JSON or text/csv), or N values for the default window",
     openapi_extra=_series_doc(api.ForecastPut, "kWh"),
+    dependencies=[RATE_LIMITED],
 )
 async def put_forecast(community_id: int, agent_id: int, body: ForecastBody, caller: CallerDep) -> api.ForecastRead:
-    return await caller.write(lambda s, p: registry.put_forecast(s, p, community_id, agent_id, body))
+    limits = caller.runtime.settings
+    return await caller.write(lambda s, p: registry.put_forecast(s, p, community_id, agent_id, body, limits=limits))
 
 
 @idempotent.put(
     "/{community_id}/agents/{agent_id}/ambient",
     summary="Upload a building's ambient-temperature forecast (°C): a time series, JSON or text/csv",
     openapi_extra=_series_doc(api.AmbientPut, "°C"),
+    dependencies=[RATE_LIMITED],
 )
 async def put_ambient(community_id: int, agent_id: int, body: AmbientBody, caller: CallerDep) -> api.AmbientRead:
-    return await caller.write(lambda s, p: registry.put_ambient(s, p, community_id, agent_id, body))
+    limits = caller.runtime.settings
+    return await caller.write(lambda s, p: registry.put_ambient(s, p, community_id, agent_id, body, limits=limits))
 
 
 @router.get("/{community_id}/agents/{agent_id}/ambient", summary="Every ambient-temperature upload of a building")
@@ -168,9 +172,11 @@ async def list_ambient(community_id: int, agent_id: int, caller: CallerDep) -> l
     "/{community_id}/agents/{agent_id}/metered",
     summary="Upload a building's metered net energy (> 0 exported), intervals that have ended: JSON or text/csv",
     openapi_extra=_series_doc(api.MeteredPut, "kWh"),
+    dependencies=[RATE_LIMITED],
 )
 async def put_metered(community_id: int, agent_id: int, body: MeteredBody, caller: CallerDep) -> api.MeteredRead:
-    return await caller.write(lambda s, p: registry.put_metered(s, p, community_id, agent_id, body))
+    limits = caller.runtime.settings
+    return await caller.write(lambda s, p: registry.put_metered(s, p, community_id, agent_id, body, limits=limits))
 
 
 @router.get("/{community_id}/agents/{agent_id}/metered", summary="Every metered upload of a building, oldest first")
@@ -181,6 +187,7 @@ async def list_metered(community_id: int, agent_id: int, caller: CallerDep) -> l
 @idempotent.put(
     "/{community_id}/agents/{agent_id}/state",
     summary="Report a measured state: x at a time (a building: its indoor temperature)",
+    dependencies=[RATE_LIMITED],
 )
 async def put_state(community_id: int, agent_id: int, body: api.StatePut, caller: CallerDep) -> api.StateRead:
     return await caller.write(lambda s, p: registry.put_state(s, p, community_id, agent_id, body))
@@ -209,6 +216,7 @@ TariffBody = Annotated[api.TariffPut | bytes, Depends(_series_body(api.TariffPut
     summary="Upload a series of the grid connection (admin): a price (EUR/kWh, EUR/MWh) or a limit (kWh per "
     "interval), JSON or text/csv",
     openapi_extra=_series_doc(api.TariffPut, "EUR/kWh"),
+    dependencies=[RATE_LIMITED],
 )
 async def put_tariff(
     community_id: int, quantity: api.TariffQuantity, body: TariffBody, caller: CallerDep
