@@ -79,18 +79,33 @@ def _with_admin_token(settings: Settings) -> tuple[Settings, bool]:
 
 
 def _check_database(settings: Settings, *, migrate: bool) -> str | None:
-    """None when the database is at head (migrating it first with ``migrate``); else the error."""
-    from service.store.db import DatabaseNotMigratedError, make_engine, require_migrated, upgrade
+    """None when the database is at head (migrating it first with ``migrate``) and accepts writes;
+    else the error, one line (a read-only file is not a traceback)."""
+    from sqlalchemy.exc import DBAPIError
 
-    if migrate:
-        upgrade(settings.database_url)
-    engine = make_engine(settings.database_url)
+    from service.store.db import (
+        DatabaseNotMigratedError,
+        DatabaseUnusableError,
+        database_problem,
+        make_engine,
+        require_migrated,
+        require_writable,
+        upgrade,
+    )
+
     try:
-        require_migrated(engine)
-    except DatabaseNotMigratedError as exc:
+        if migrate:
+            upgrade(settings.database_url)
+        engine = make_engine(settings.database_url)
+        try:
+            require_migrated(engine)
+            require_writable(engine)
+        finally:
+            engine.dispose()
+    except (DatabaseNotMigratedError, DatabaseUnusableError) as exc:
         return str(exc)
-    finally:
-        engine.dispose()
+    except DBAPIError as exc:
+        return str(database_problem(settings.database_url, exc))
     return None
 
 
@@ -196,20 +211,25 @@ def cmd_worker(args: argparse.Namespace) -> int:
 
 
 def cmd_db(args: argparse.Namespace) -> int:
-    from service.store.db import current_revision, downgrade, head_revision, make_engine, upgrade
+    from sqlalchemy.exc import DBAPIError
+
+    from service.store.db import current_revision, database_problem, downgrade, head_revision, make_engine, upgrade
 
     settings = _settings()
     url = settings.database_url
-    if args.db_command == "upgrade":
-        upgrade(url, args.revision)
-    elif args.db_command == "downgrade":
-        downgrade(url, args.revision)
-    engine = make_engine(url)
     try:
-        where = engine.url.render_as_string(hide_password=True)
-        print(f"database {where}: revision {current_revision(engine)} (head {head_revision()})")
-    finally:
-        engine.dispose()
+        if args.db_command == "upgrade":
+            upgrade(url, args.revision)
+        elif args.db_command == "downgrade":
+            downgrade(url, args.revision)
+        engine = make_engine(url)
+        try:
+            where = engine.url.render_as_string(hide_password=True)
+            print(f"database {where}: revision {current_revision(engine)} (head {head_revision()})")
+        finally:
+            engine.dispose()
+    except DBAPIError as exc:  # a read-only or unreachable database: one line, exit 2
+        return _err(str(database_problem(url, exc)))
     return EXIT_OK
 
 

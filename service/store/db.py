@@ -22,8 +22,8 @@ from typing import Any
 from alembic.config import Config
 from alembic.runtime.migration import MigrationContext
 from alembic.script import ScriptDirectory
-from sqlalchemy import Engine, create_engine, event
-from sqlalchemy.exc import OperationalError
+from sqlalchemy import Engine, create_engine, event, make_url
+from sqlalchemy.exc import DBAPIError, OperationalError
 from sqlalchemy.orm import Session, sessionmaker
 
 import migrations
@@ -157,6 +157,34 @@ def require_migrated(engine: Engine) -> None:
             f"the database {engine.url.render_as_string(hide_password=True)} is {state}; "
             "run `microclear db upgrade` (or start with `microclear serve --migrate`)"
         )
+
+
+class DatabaseUnusableError(RuntimeError):
+    """The database cannot be opened or written (a read-only file or directory, a read-only
+    transaction or replica, a missing directory): one line, naming the database and the cause."""
+
+
+def database_problem(url: str, exc: DBAPIError) -> DatabaseUnusableError:
+    """A :class:`DatabaseUnusableError` of ``exc`` (the driver's own message, first line only)."""
+    where = make_url(url).render_as_string(hide_password=True)
+    cause = str(exc.orig).strip().splitlines()[0] if exc.orig is not None else type(exc).__name__
+    hint = (
+        "; the service needs to write it (and, for SQLite, the directory it is in)"
+        if "readonly" in cause.replace("-", "").replace(" ", "").lower() or "read-only" in cause.lower()
+        else ""
+    )
+    return DatabaseUnusableError(f"the database {where} cannot be used: {cause}{hint}")
+
+
+def require_writable(engine: Engine) -> None:
+    """Raise :class:`DatabaseUnusableError` unless the database accepts a write: an update that
+    changes nothing, rolled back (a read-only SQLite file, or a read-only PostgreSQL, refuses it)."""
+    try:
+        with engine.connect() as conn:
+            conn.exec_driver_sql("UPDATE alembic_version SET version_num = version_num")
+            conn.rollback()
+    except DBAPIError as exc:
+        raise database_problem(engine.url.render_as_string(hide_password=False), exc) from None
 
 
 def upgrade(url: str, revision: str = "head") -> None:

@@ -31,6 +31,42 @@ def test_serve_refuses_an_unmigrated_database(workdir: Path) -> None:
     assert "not migrated" in done.stderr and "microclear db upgrade" in done.stderr
 
 
+def test_serve_and_db_upgrade_on_a_read_only_database_answer_one_line_and_exit_2(workdir: Path) -> None:
+    """Issue 14 (smaller): a read-only SQLite file is a one-line error, not a traceback, for
+    ``db upgrade``, ``serve`` (with and without ``--migrate``) and ``worker``.  Read-only twice over:
+    the file and its directory lose write permission (enough unless root) and the URL opens it
+    with ``mode=ro`` (which binds root too)."""
+    import os
+    import stat
+
+    folder = workdir / "ro"
+    folder.mkdir()
+    db = folder / "ro.sqlite3"
+    assert microclear("db", "upgrade", "--revision", "0008", env=service_env(db, None), cwd=workdir).returncode == 0
+    read_only = f"sqlite:///file:{db}?mode=ro&uri=true"
+
+    def refused(*args: str) -> str:
+        done = microclear(*args, env=service_env(read_only, ADMIN), cwd=workdir)
+        assert done.returncode == 2, (args, done.stdout, done.stderr)
+        lines = done.stderr.strip().splitlines()
+        assert len(lines) == 1 and "Traceback" not in done.stderr, (args, done.stderr)
+        assert lines[0].startswith("microclear: error: the database") and "readonly" in lines[0], lines
+        return lines[0]
+
+    mode = db.stat().st_mode
+    os.chmod(db, stat.S_IRUSR | stat.S_IRGRP | stat.S_IROTH)
+    os.chmod(folder, stat.S_IRUSR | stat.S_IXUSR)
+    try:
+        refused("db", "upgrade")
+        refused("serve", "--port", "0", "--migrate")
+    finally:
+        os.chmod(folder, stat.S_IRWXU)
+        os.chmod(db, mode)
+    assert microclear("db", "upgrade", env=service_env(db, None), cwd=workdir).returncode == 0  # at head now
+    refused("serve", "--port", "0")  # migrated, but it cannot write
+    refused("worker")
+
+
 def test_db_upgrade_then_serve_prints_a_generated_admin_token(workdir: Path) -> None:
     db = workdir / "m.sqlite3"
     up = microclear("db", "upgrade", env=service_env(db, None), cwd=workdir)
