@@ -7,6 +7,7 @@ only) and return response schemas.  The caller's unit of work commits.
 
 from __future__ import annotations
 
+import json
 from datetime import UTC, datetime, timedelta
 from typing import Any, TypeVar
 
@@ -222,12 +223,16 @@ def update_community(
     if "imbalance_price" in changes or "grid" in changes:
         grid = changes.get("grid", c.grid)
         check_imbalance(changes.get("imbalance_price", c.imbalance_price), has_grid=grid is not None)
+    changed = False
     for field, new in changes.items():
         old = getattr(c, field)
         if old != new:
             repo.add_change(session, c.id, field=field, old=old, new=new, by=p.label)
             setattr(c, field, new)
+            changed = True
     repo.flush(session)
+    if changed:  # λ†, the window, the grid, the missing-data rule: what δ_max depends on (a name too, harmlessly)
+        repo.touch_inputs(session, c.id)
     return community_read(session, c)
 
 
@@ -410,10 +415,13 @@ def update_agent(
         enforce_cap(c, q=merged["q"], Q=merged["Q"])
     if "name" in changes:
         _name_free(session, community_id, merged["name"], exclude_id=a.id)
+    dynamics = (a.a_matrix, a.b_matrix, a.h_matrix, a.r_matrix, a.x0)
     a.name = merged["name"]
     a.a_matrix, a.b_matrix, a.h_matrix, a.r_matrix = merged["A"], merged["B"], merged["H"], merged["R"]
     a.x0, a.q, a.q_matrix = merged["x0"], merged["q"], merged["Q"]
     repo.flush(session)
+    if dynamics != (a.a_matrix, a.b_matrix, a.h_matrix, a.r_matrix, a.x0):  # δ_max ignores q, Q and the name
+        repo.touch_inputs(session, community_id)
     return agent_read(session, a)
 
 
@@ -482,8 +490,39 @@ def _from_csv(c: Community, model: type[M], raw: bytes, quantity: str) -> M:
         raise series.validation_problem(exc) from None
 
 
+def require_series_room(session: Session, a: Agent, values: list[float], limits: Settings | None) -> None:
+    """422 ``limit-exceeded`` when one more upload of ``values`` would take the agent's stored series
+    past ``max_series_versions_per_agent`` uploads or ``max_series_bytes_per_agent`` bytes."""
+    if limits is None:
+        return
+    count, size = repo.series_usage(session, a.id)
+    if count + 1 > limits.max_series_versions_per_agent:
+        raise limit_exceeded(
+            "max_series_versions_per_agent",
+            count + 1,
+            limits.max_series_versions_per_agent,
+            f"agent '{a.name}''s stored series uploads with this one",
+            field="values",
+        )
+    size += len(json.dumps(values))
+    if size > limits.max_series_bytes_per_agent:
+        raise limit_exceeded(
+            "max_series_bytes_per_agent",
+            size,
+            limits.max_series_bytes_per_agent,
+            f"the bytes of agent '{a.name}''s stored series with this upload",
+            field="values",
+        )
+
+
 def put_forecast(
-    session: Session, p: Principal, community_id: int, agent_id: int, body: ForecastPut | bytes
+    session: Session,
+    p: Principal,
+    community_id: int,
+    agent_id: int,
+    body: ForecastPut | bytes,
+    *,
+    limits: Settings | None = None,
 ) -> ForecastRead:
     """A new PV upload: a series on the grid (JSON, or ``text/csv`` bytes; converted to kWh per
     interval), or N values for the default window (the short form)."""
@@ -510,12 +549,19 @@ def put_forecast(
         assert body.start is not None and body.values is not None
         start, step = series.check_series(c, start=body.start, resolution=body.resolution)
         values, unit = series.to_kwh(body.values, body.unit, step), body.unit
+    require_series_room(session, a, values, limits)
     f = repo.add_forecast(session, a.id, values, start_at=start, resolution_minutes=c.interval_minutes, unit=unit)
     return forecast_read(f)
 
 
 def put_ambient(
-    session: Session, p: Principal, community_id: int, agent_id: int, body: AmbientPut | bytes
+    session: Session,
+    p: Principal,
+    community_id: int,
+    agent_id: int,
+    body: AmbientPut | bytes,
+    *,
+    limits: Settings | None = None,
 ) -> AmbientRead:
     """A building's ambient-temperature forecast θ_amb(t), °C, as a series on the grid (JSON or CSV)."""
     require_self(p, community_id, agent_id)
@@ -531,6 +577,7 @@ def put_ambient(
             field="agent",
         )
     start, _ = series.check_series(c, start=body.start, resolution=body.resolution)
+    require_series_room(session, a, list(body.values), limits)
     f = repo.add_forecast(
         session,
         a.id,
@@ -546,7 +593,13 @@ def put_ambient(
 
 
 def put_metered(
-    session: Session, p: Principal, community_id: int, agent_id: int, body: MeteredPut | bytes
+    session: Session,
+    p: Principal,
+    community_id: int,
+    agent_id: int,
+    body: MeteredPut | bytes,
+    *,
+    limits: Settings | None = None,
 ) -> MeteredRead:
     """A building's metered net energy (> 0 exported), a series on the grid (JSON or CSV; converted
     to kWh per interval) of intervals that have ended by now."""
@@ -568,6 +621,7 @@ def put_metered(
             rule="not-ended",
         )
     values = series.to_kwh(body.values, body.unit, step)
+    require_series_room(session, a, values, limits)
     f = repo.add_forecast(
         session,
         a.id,

@@ -63,6 +63,9 @@ class Community(Base):
     """
 
     __tablename__ = "community"
+    #: SQLite: AUTOINCREMENT, so a deleted community's id is never handed out again (PostgreSQL:
+    #: a sequence never reuses one either)
+    __table_args__ = {"sqlite_autoincrement": True}  # noqa: RUF012
 
     id: Mapped[int] = mapped_column(primary_key=True)
     name: Mapped[str] = mapped_column(String(200))
@@ -86,6 +89,14 @@ class Community(Base):
     cap_method: Mapped[str | None] = mapped_column(String(20))
     cap_fingerprint: Mapped[str | None] = mapped_column(String(64))
     cap_updated_at: Mapped[datetime | None]
+    #: bumped in the same unit of work by every write that can change what δ_max depends on (agents,
+    #: PV and ambient forecasts, measured states, tariffs, settings, a succeeded run's predicted states)
+    inputs_version: Mapped[int] = mapped_column(default=0, server_default="0")
+    #: ``inputs_version`` when the cap's inputs were frozen (None: frozen as of an earlier time, so
+    #: stale) and the window they covered; both None: a cap from before 0009 (stale is computed)
+    cap_inputs_version: Mapped[int | None]
+    cap_window_start: Mapped[datetime | None]
+    cap_window_intervals: Mapped[int | None]
     created_at: Mapped[datetime] = mapped_column(default=utcnow)
 
     agents: Mapped[list[Agent]] = relationship(
@@ -97,7 +108,9 @@ class Agent(Base):
     """A building: dynamics (A, B), resource use H, input cost R, preference q or Q, x(0)."""
 
     __tablename__ = "agent"
-    __table_args__ = (UniqueConstraint("community_id", "name"),)
+    #: SQLite: AUTOINCREMENT (migration 0009), so a deleted agent's id is never handed out again and
+    #: a new agent never inherits an old one's schedules (PostgreSQL: sequences never reuse ids)
+    __table_args__ = (UniqueConstraint("community_id", "name"), {"sqlite_autoincrement": True})
 
     id: Mapped[int] = mapped_column(primary_key=True)
     community_id: Mapped[int] = mapped_column(ForeignKey("community.id", ondelete="CASCADE"), index=True)
@@ -211,7 +224,8 @@ class Job(Base):
     """A unit of solver work (``clear`` or ``delta_max``) claimed by a worker."""
 
     __tablename__ = "job"
-    __table_args__ = (Index("ix_job_status_id", "status", "id"),)
+    #: SQLite: AUTOINCREMENT (0009): an Idempotency-Key bound to a job never finds another job by its id
+    __table_args__ = (Index("ix_job_status_id", "status", "id"), {"sqlite_autoincrement": True})
 
     id: Mapped[int] = mapped_column(primary_key=True)
     kind: Mapped[str] = mapped_column(String(20))
@@ -231,6 +245,8 @@ class Job(Base):
     lease_expires_at: Mapped[datetime | None]
     heartbeat_at: Mapped[datetime | None]
     attempts: Mapped[int] = mapped_column(default=0, server_default="0")
+    #: the community's ``inputs_version`` when the job's inputs were frozen (None: as of an earlier time)
+    inputs_version: Mapped[int | None]
 
 
 class ClearingRun(Base):
@@ -238,7 +254,11 @@ class ClearingRun(Base):
     its results (``service.bridge.ClearingOutcome``) or its failure (a problem document)."""
 
     __tablename__ = "clearing_run"
-    __table_args__ = (Index("ix_clearing_run_community_window", "community_id", "window_start"),)
+    #: SQLite: AUTOINCREMENT (0009): a run's id is never handed out again
+    __table_args__ = (
+        Index("ix_clearing_run_community_window", "community_id", "window_start"),
+        {"sqlite_autoincrement": True},
+    )
 
     id: Mapped[int] = mapped_column(primary_key=True)
     community_id: Mapped[int] = mapped_column(ForeignKey("community.id", ondelete="CASCADE"), index=True)
