@@ -631,6 +631,11 @@ class ShapingOutcome(_Frozen):
     method: ShapingMethod
     price_threshold: float = Field(description="λ†, currency/kWh")
     seconds: float = Field(description="wall time of the computation, s")
+    unbounded: bool = Field(
+        default=False,
+        description="the closed-form bound (theorem2 / theorem3) is ∞: its condition holds for every δ, so no "
+        "finite cap is implied by the theorem; then delta_max is None and needed False (never an infinite cap)",
+    )
     reason: str | None = Field(default=None, description="why no cap is needed (needed False)")
     lambda_bar: float | None = Field(default=None, description="λ̄*(δ_max), bisection")
     bracket: list[float] | None = Field(default=None, description="the final [b_k, d_k], bisection")

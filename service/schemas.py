@@ -924,7 +924,15 @@ class ShapingRead(BaseModel):
     community_id: int
     method: ShapingMethod = Field(description="bisection, theorem2 or theorem3")
     delta_max: float | None = Field(description="δ_max, the cap on q = ‖Q‖₂; null when no cap is needed")
-    needed: bool = Field(description="false: no cap is needed (the grid's unlimited import at π_t ≤ λ†), see reason")
+    needed: bool = Field(
+        description="false: no cap is needed (the grid's unlimited import at π_t ≤ λ†, or an unbounded "
+        "theorem2 / theorem3 bound), see reason"
+    )
+    unbounded: bool = Field(
+        default=False,
+        description="the theorem's bound is ∞ (its condition holds for every δ): no finite cap is implied by the "
+        "theorem; delta_max is null and no cap applies",
+    )
     reason: str | None = Field(description="why no cap is needed, when it is not")
     applied: bool = Field(description="it became the community's cap")
     price_threshold: float = Field(description="λ†, currency/kWh")

@@ -26,6 +26,7 @@ Sign convention of trades and money (written once, used everywhere):
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -294,6 +295,12 @@ class ShapingResult:
     ``needed`` is False when no cap is needed (unlimited grid import at π_t ≤ λ† bounds every
     price): then ``delta_max`` is ``math.inf`` and ``detail["reason"]`` says why;
     :meth:`to_dict` writes ``"delta_max": null`` with ``"needed": false`` (JSON has no ∞).
+
+    ``unbounded`` is True when a closed-form bound (Theorem 2 or 3) is ∞: its condition holds
+    for every δ (e.g. A_i = 0 for every agent), so no finite cap is implied by the theorem;
+    then ``delta_max`` is ``math.inf``, ``needed`` False and ``detail["reason"]`` says so, and
+    :meth:`to_dict` writes ``"delta_max": null, "unbounded": true`` — the same shape as the
+    grid's "not needed" (``unbounded`` false there).  :meth:`to_dict` never holds ∞ or NaN.
     """
 
     delta_max: float
@@ -307,11 +314,13 @@ class ShapingResult:
     iterations: int = 0
     detail: dict[str, Any] = field(default_factory=dict)
     needed: bool = True
+    unbounded: bool = False
 
     def to_dict(self) -> dict[str, Any]:
         out: dict[str, Any] = {
             "delta_max": self.delta_max if np.isfinite(self.delta_max) else None,
             "needed": self.needed,
+            "unbounded": self.unbounded,
             "method": self.method,
             "price_threshold": self.price_threshold,
             "seconds": self.seconds,
@@ -327,7 +336,19 @@ class ShapingResult:
                 }
             )
         out.update(self.detail)
-        return out
+        safe: dict[str, Any] = _json_safe(out)
+        return safe
+
+
+def _json_safe(value: Any) -> Any:
+    """``value`` with every non-finite float replaced by None (JSON has no ∞ or NaN)."""
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: _json_safe(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_json_safe(v) for v in value]
+    return value
 
 
 @dataclass(frozen=True)

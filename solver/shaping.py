@@ -62,6 +62,10 @@ def theorem2_bound(market: Market) -> ShapingResult:
     """δ_max from Theorem 2's set S*: the largest δ with, for every k ∈ T,
 
     δ Σ_{t=k+1}^{N} [γ α^{2t−k−1} + β Σ_{j=0, j≠k}^{t−1} √(C(j)/ρ) α^{2t−j−k−2}] ≤ √(C(k)ρ) λ† / (nβ).
+
+    When every coefficient is zero (e.g. A_i = 0 for every agent) the condition holds for
+    every δ: δ_max = ∞ with ``unbounded`` True and ``needed`` False — no finite cap is implied
+    by the theorem (``detail["reason"]`` says so; :meth:`ShapingResult.to_dict` writes null).
     """
     return _closed_form(market, "theorem2")
 
@@ -70,6 +74,8 @@ def theorem3_bound(market: Market) -> ShapingResult:
     """δ_max from Theorem 3's set: for k = 0, δ Σ_{t=1}^{N} γ α^{2t−1} ≤ √(C(0)ρ) λ†/(nβ); for k ≥ 1,
 
     δ Σ_{t=k+1}^{N} [γ α^{2t−k−1} + β Σ_{j=0}^{k−1} √(C(j)/ρ) α^{2t−j−k−2}] ≤ √(C(k)ρ) λ† / (nβ).
+
+    Unbounded as in :func:`theorem2_bound` when every coefficient is zero.
     """
     return _closed_form(market, "theorem3")
 
@@ -101,22 +107,31 @@ def _closed_form(market: Market, method: str) -> ShapingResult:
     with np.errstate(divide="ignore"):
         ratios = np.where(coeff > 0, rhs / np.where(coeff > 0, coeff, 1.0), np.inf)
     k_star = int(np.argmin(ratios))
+    unbounded = not math.isfinite(float(ratios[k_star]))
     detail: dict[str, object] = {
-        "binding_interval": k_star,
+        "binding_interval": None if unbounded else k_star,
         "constants": {"alpha": alpha, "beta": beta, "gamma": gamma, "rho": rho},
-        "per_interval": ratios.tolist(),
+        # JSON has no ∞: an interval whose condition holds for every δ is None
+        "per_interval": [float(r) if math.isfinite(r) else None for r in ratios],
     }
+    if unbounded:
+        detail["reason"] = (
+            f"the {method} bound is unbounded: its condition holds for every δ at every interval (each "
+            f"coefficient is zero, α = max‖A_i‖ = {alpha:g}), so no finite cap is implied by the theorem"
+        )
     if market.grid is not None:
         detail["grid"] = (
             f"the {method} bound is computed without the grid connection; with grid import its sufficiency "
             "(λ*_t ≤ λ†) is measured on random markets, not proved (docs/grid.md)"
         )
     return ShapingResult(
-        delta_max=float(ratios[k_star]),
+        delta_max=math.inf if unbounded else float(ratios[k_star]),
         method=method,
         price_threshold=cap,
         seconds=time.perf_counter() - t0,
         detail=detail,
+        needed=not unbounded,
+        unbounded=unbounded,
     )
 
 

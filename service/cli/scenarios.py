@@ -250,7 +250,8 @@ def cmd_shape(args: argparse.Namespace) -> int:
         if args.json:
             print(json.dumps(out, allow_nan=False))
         else:
-            print(f"δ_max: not needed — {result.detail.get('reason', 'no cap is needed')}")
+            what = f"unbounded by {result.method}" if result.unbounded else "not needed"
+            print(f"δ_max: {what} — {result.detail.get('reason', 'no cap is needed')}")
         if args.plot:
             sys.stderr.write("microclear: note: no shaping cap is needed, so there is no bisection to plot\n")
         return EXIT_OK

@@ -66,6 +66,7 @@ def shaping_read(s: ShapingRecord) -> ShapingRead:
     return ShapingRead(
         **columns,
         needed=outcome.needed,
+        unbounded=outcome.unbounded,
         reason=outcome.reason,
         price_threshold=outcome.price_threshold,
         result=outcome,

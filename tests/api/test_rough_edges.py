@@ -5,7 +5,15 @@ from __future__ import annotations
 
 import pytest
 
-from .support import AppClient, assert_problem, paper_agent, paper_community, paper_supply, register
+from .support import (
+    AppClient,
+    assert_problem,
+    create_community,
+    paper_agent,
+    paper_community,
+    paper_supply,
+    register,
+)
 
 
 @pytest.mark.parametrize(("path", "allowed"), [("/healthz", "GET, HEAD"), ("/clear", "POST")])
@@ -93,3 +101,24 @@ def test_a_closed_form_bound_that_overflows_is_a_problem_not_a_500(client: AppCl
     assert 400 <= r.status_code < 500, r.text
     assert r.headers["content-type"].startswith("application/problem+json")
     assert "overflow" in r.text
+
+
+@pytest.mark.parametrize("method", ["theorem2", "theorem3"])
+def test_an_unbounded_closed_form_bound_is_null_and_applies_no_cap(client: AppClient, method: str) -> None:
+    """A = 0 for every agent: the theorem's bound is ∞ — stored and read as null with unbounded true, and the
+    community's cap is 'not needed' (never an infinite number)."""
+    c = create_community(client, f"static-{method}")
+    for name in ("b1", "b2", "b3"):
+        agent = paper_agent(name)
+        agent["A"] = [[0.0 for _ in row] for row in agent["A"]]
+        register(client, c, agent, forecast=paper_supply(name))
+    r = client.post(f"/admin/communities/{c.id}/delta-max", json={"method": method, "apply": True})
+    assert r.status_code == 200, r.text
+    body = r.json()
+    assert body["delta_max"] is None and body["unbounded"] is True and body["needed"] is False
+    assert body["result"]["unbounded"] is True and "no finite cap is implied" in body["reason"]
+    assert client.get(f"/admin/communities/{c.id}/delta-max").json()["unbounded"] is True
+    cap = client.get(f"/communities/{c.id}").json()["shaping_cap"]
+    assert cap["delta_max"] is None and cap["needed"] is False
+    run = client.post("/clear", json={"community_id": c.id}).json()
+    assert run["status"] == "succeeded" and run["shaping_cap"]["capped_agents"] == []

@@ -128,3 +128,22 @@ def test_cli_simulate_repeats_the_day_s_grid_tariffs(tmp_path: Path, capsys: pyt
     path.write_text(json.dumps(data), encoding="utf-8")
     assert cli_main(["simulate", str(path), "--days", "1", "--window", "12", "--json"]) == 2
     assert "Assumption 1" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("method", ["theorem2", "theorem3"])
+def test_cli_shape_an_unbounded_theorem_bound_is_null_in_json(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], method: str
+) -> None:
+    """A = 0 for every agent: the bound is ∞; --json wrote a traceback (JSON has no ∞), now null."""
+    data = copy.deepcopy(PAPER)
+    for a in data["agents"]:
+        a["A"] = [[0.0 for _ in row] for row in a["A"]]
+    path = tmp_path / "static.json"
+    path.write_text(json.dumps(data), encoding="utf-8")
+    assert cli_main(["shape", str(path), "--method", method, "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["delta_max"] is None and out["unbounded"] is True and out["needed"] is False
+    assert None in out["per_interval"] and "no finite cap is implied by the theorem" in out["reason"]
+    assert cli_main(["shape", str(path), "--method", method]) == 0
+    line = capsys.readouterr().out.strip()
+    assert line.startswith(f"δ_max: unbounded by {method}") and "no finite cap" in line

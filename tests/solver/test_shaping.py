@@ -93,3 +93,28 @@ def test_delta_max_bisection_time_limit_is_a_numerical_error(market: solver.Mark
     with pytest.raises(solver.NumericalError, match="time limit") as exc:
         solver.delta_max(market, method="bisection", time_limit=1e-9)
     assert exc.value.status == "time_limit"
+
+
+def _static_market(market: solver.Market) -> solver.Market:
+    """The paper's market with A_i = 0 for every agent: Theorems 2 and 3 hold for every δ."""
+    from dataclasses import replace
+
+    return market.with_agents([replace(a, A=np.zeros_like(a.A)) for a in market.agents])
+
+
+@pytest.mark.parametrize("method", ["theorem2", "theorem3"])
+def test_an_unbounded_closed_form_bound_is_not_needed_and_json_safe(market: solver.Market, method: str) -> None:
+    """A = 0: every coefficient of the bound is zero, δ_max = ∞, and to_dict is strict JSON."""
+    import json
+
+    r = solver.delta_max(_static_market(market), method=method)
+    assert r.delta_max == np.inf and r.unbounded and not r.needed
+    out = r.to_dict()
+    assert out["delta_max"] is None and out["unbounded"] is True and out["needed"] is False
+    assert out["per_interval"] == [None] * market.horizon and out["binding_interval"] is None
+    assert "no finite cap is implied by the theorem" in out["reason"]
+    json.dumps(out, allow_nan=False)  # raised ValueError before: per_interval held ∞
+    assert solver.check_cap(r.delta_max, q=1e9).accepted
+    # a bounded bound says so too
+    bounded = solver.delta_max(market, method=method).to_dict()
+    assert bounded["unbounded"] is False and bounded["needed"] is True and bounded["delta_max"] > 0
