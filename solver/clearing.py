@@ -11,6 +11,11 @@ reference never returns uncertified prices.  Every engine ends in
 :func:`solver.equilibrium.assemble`, so every result carries the same residuals and the
 same verdict, ``ClearingResult.certificate`` (:func:`solver.certify`).
 
+When the Newton engine fails with a status of :data:`FALLBACK_STATUSES` (its line search
+or iteration limit, a singular Hessian), the reference engine is tried before giving up:
+its prices are returned only if certified, with ``SolverInfo.engine == "cvxpy"`` and
+``SolverInfo.detail["fallback"]`` saying why; otherwise the Newton error is raised.
+
 A grid connection (docs/grid.md) is handled as ``SolverInfo.detail["grid_method"]`` says:
 ``"price_bounds"`` — import and export limits each 0 or ∞ (unlimited, or none at that
 interval), whose dual is d(λ) on the box max(0, ρ_t) ≤ λ_t ≤ π_t (a bound dropped where its
@@ -24,6 +29,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Sequence
+from dataclasses import replace
 
 from .engine import solve_dual
 from .equilibrium import assemble
@@ -38,6 +44,9 @@ DEFAULT_ENGINE = "newton"
 #: the reference engine's attempts, in order, until one certifies: (Clarabel's gap and
 #: feasibility tolerances — its default is 1e-8 —, the problem scaled per interval or not)
 REFERENCE_LADDER: tuple[tuple[float, bool], ...] = ((1e-10, True), (1e-12, True), (1e-12, False))
+#: Newton failures after which the reference engine is tried (with its certificate) before
+#: giving up; a time limit or an overflow is raised as it is
+FALLBACK_STATUSES = frozenset({"line_search_failed", "iteration_limit", "singular_hessian"})
 
 
 def solve_lq(
@@ -62,7 +71,12 @@ def solve_lq(
     t0 = time.perf_counter()
     grid = problem.grid
     if engine == "newton":
-        dual = solve_dual(problem, warm_start=warm_start, time_limit=time_limit)
+        try:
+            dual = solve_dual(problem, warm_start=warm_start, time_limit=time_limit)
+        except NumericalError as exc:
+            if exc.status not in FALLBACK_STATUSES:
+                raise
+            return _fallback(problem, exc, price_threshold=price_threshold, time_limit=time_limit, t0=t0)
         detail: dict[str, object] = {"dual_evaluations": dual.evaluations, "dual_kkt_residual": dual.residual}
         if grid is not None:
             detail["grid_method"] = "price_bounds" if grid.box_dual else "extended_dual"
@@ -75,6 +89,42 @@ def solve_lq(
             detail=detail,
         )
         return assemble(problem, dual.states, dual.inputs, dual.prices, info, price_threshold=price_threshold)
+    return _reference(problem, price_threshold=price_threshold, time_limit=time_limit, t0=t0)
+
+
+def _fallback(
+    problem: LQProblem,
+    failure: NumericalError,
+    *,
+    price_threshold: float | None,
+    time_limit: float | None,
+    t0: float,
+) -> ClearingResult:
+    """The reference engine's certified prices after the Newton engine failed with ``failure``.
+
+    The result says so in ``SolverInfo.detail["fallback"]`` (and ``"newton_status"``); if the
+    reference cannot certify its prices either, the Newton engine's error is raised, with the
+    reference's verdict added to its message.
+    """
+    try:
+        result = _reference(problem, price_threshold=price_threshold, time_limit=time_limit, t0=t0)
+    except NumericalError as exc:
+        raise NumericalError(
+            f"{failure} — and the reference engine, tried as a fallback, failed too: {exc}", status=failure.status
+        ) from None
+    note = (
+        f"the newton engine failed ({failure.status}: {failure}); these are the reference engine's prices, "
+        "certified by solver.certify"
+    )
+    info = replace(result.solver, detail={**result.solver.detail, "fallback": note, "newton_status": failure.status})
+    return replace(result, solver=info)
+
+
+def _reference(
+    problem: LQProblem, *, price_threshold: float | None, time_limit: float | None, t0: float
+) -> ClearingResult:
+    """The ``"cvxpy"`` engine: the first certified attempt of :data:`REFERENCE_LADDER`."""
+    grid = problem.grid
     best: tuple[ClearingResult, str] | None = None
     for accuracy, scaled in REFERENCE_LADDER:
         left = None if time_limit is None else max(time_limit - (time.perf_counter() - t0), 1e-3)

@@ -86,6 +86,12 @@ INTERVAL_FLOOR = 1e-9
 ARMIJO = 1e-4
 #: relative rounding allowance in comparisons of d(λ)
 ROUNDING = 1e-13
+#: relative noise level of d(λ): below it the value cannot rank two points (ill-conditioned H
+#: leaves d accurate to ~1e-10 of its terms while the gradient Σh − C is still exact), so a
+#: step is judged on the KKT residual instead (:func:`_armijo`)
+VALUE_NOISE = 1e-9
+#: the residual-based acceptance asks the KKT residual to fall at least by this factor
+RESIDUAL_DECREASE = 0.5
 
 
 # ----------------------------------------------------------------------------------------
@@ -735,9 +741,14 @@ def _armijo(
     """Armijo search on the projection arc λ(α) = P(λ + α D) onto the box, α = 1, ½, … (Bertsekas 1982).
 
     Accepts d(λ(α)) − d(λ) ≥ σ [α ∇d_F'D_F + ∇d_A'(λ(α) − λ)_A] − (rounding allowance on d).
+
+    When the predicted increase is below the noise level of d (``VALUE_NOISE`` of its terms'
+    size) the value cannot decide: the step is then accepted if d did not fall by more than
+    that noise and the KKT residual (exact where d is not) falls by ``RESIDUAL_DECREASE``.
     """
     lam = pt.lam
     alpha = 1.0
+    res = kkt_residual(lam, grad, dual.lo, dual.hi)
     for _ in range(halvings + 1):
         trial = _project(lam + alpha * direction, dual.lo, dual.hi)
         step = trial - lam
@@ -745,8 +756,15 @@ def _armijo(
         if not np.any(step) or predicted <= 0.0:
             return None
         new = dual.at(trial)
-        slack = ROUNDING * max(pt.scale, new.scale)
-        if new.value - pt.value >= ARMIJO * predicted - slack:
+        size = max(pt.scale, new.scale)
+        if new.value - pt.value >= ARMIJO * predicted - ROUNDING * size:
             return new
+        noise = VALUE_NOISE * size
+        if predicted <= noise and new.value - pt.value >= -noise:
+            new_grad = dual.primal(new)
+            if np.all(np.isfinite(new_grad)) and kkt_residual(trial, new_grad, dual.lo, dual.hi) <= (
+                RESIDUAL_DECREASE * res
+            ):
+                return new
         alpha *= 0.5
     return None

@@ -77,3 +77,31 @@ def random_grid(seed: int, N: int, price_scale: float, kind: str) -> solver.Grid
         "mixed": tuple(np.choose(rng.integers(0, 3, N), [zeros, f, unlimited]) for f in finite),
     }[kind]
     return solver.GridConnection(import_price=pi, export_price=rho, import_limit=G, export_limit=E)
+
+
+def ill_conditioned_agent(
+    seed: int, *, N: int = 18, d: int = 3, m: int = 3, cond: float = 8e7, supply_scale: float = 1.0
+) -> solver.Market:
+    """One agent whose H has eigenvalues geometric from 1 to ``cond`` in a random orthogonal basis.
+
+    The audit's class (issue 13, point 3): d(λ) is accurate only to ~1e-10 of its terms while
+    the gradient Σh − C still is, so an Armijo test on d rejects correct Newton steps.
+    """
+    rng = np.random.default_rng(seed)
+    V, _ = np.linalg.qr(rng.standard_normal((m, m)))
+    H = (V * np.geomspace(1.0, cond, m)) @ V.T
+    W, _ = np.linalg.qr(rng.standard_normal((m, m)))
+    R = (W * rng.uniform(0.1, 1.0, m)) @ W.T
+    A = rng.standard_normal((d, d))
+    A *= rng.uniform(0.5, 1.1) / np.max(np.abs(np.linalg.eigvals(A)))
+    agent = solver.Agent(
+        name="ill",
+        A=A,
+        B=rng.standard_normal((d, m)),
+        H=0.5 * (H + H.T),
+        R=0.5 * (R + R.T),
+        Q=float(rng.uniform(0.05, 1)),
+        x0=rng.uniform(-5, 5, d),
+        supply=supply_scale * (rng.uniform(0, 1, N) + 0.05),
+    )
+    return solver.Market(agents=(agent,), horizon=N)

@@ -14,7 +14,7 @@ import solver
 from solver.clearing import solve_lq
 from solver.engine import KKT_TOL, _Dual, kkt_residual, solve_dual
 from solver.lq import LQProblem, build
-from tests.solver.markets import random_market
+from tests.solver.markets import ill_conditioned_agent, random_market
 
 #: Clarabel's prices at its default tolerances are typically within about 1e-5 of the largest price
 CVXPY_PRICE_TOL = 2e-4
@@ -249,3 +249,32 @@ def test_engine_overflowing_problem_raises_numerical_error() -> None:
     with pytest.raises(solver.NumericalError) as info:
         solve_dual(build(solver.Market(agents=(far,), horizon=80)))
     assert info.value.status in {"line_search_failed", "non_finite", "singular_hessian", "iteration_limit"}
+
+
+def test_an_ill_conditioned_single_agent_converges_on_the_kkt_residual() -> None:
+    """1 agent, N = 18, cond(H) = 8e7 (issue 13, point 3): near λ* the dual value is at its noise
+    level and the Armijo test rejected the correct full Newton step (line_search_failed); the
+    residual-based rule accepts it and the Newton engine's own prices are certified."""
+    market = ill_conditioned_agent(5)
+    assert np.linalg.cond(market.agents[0].H) == pytest.approx(8e7, rel=1e-3)
+    r = solver.clear(market)
+    assert r.solver.engine == "newton" and "fallback" not in r.solver.detail
+    assert r.certificate.certified and r.solver.status == "optimal"
+    assert r.solver.detail["dual_kkt_residual"] <= 1e-10
+
+
+def test_a_failed_newton_solve_falls_back_to_the_certified_reference(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Without the residual rule (VALUE_NOISE = 0: the Armijo test alone) the Newton engine fails on
+    the ill-conditioned agent; the reference engine's certified prices are returned, and say so."""
+    import solver.engine
+
+    market = ill_conditioned_agent(5)
+    newton = solver.clear(market)
+    monkeypatch.setattr(solver.engine, "VALUE_NOISE", 0.0)
+    with pytest.raises(solver.NumericalError, match="line search"):
+        solve_dual(build(market))
+    r = solver.clear(market)
+    assert r.solver.engine == "cvxpy" and r.certificate.certified
+    assert r.solver.detail["newton_status"] == "line_search_failed"
+    assert "reference engine's prices, certified by solver.certify" in r.solver.detail["fallback"]
+    np.testing.assert_allclose(r.prices, newton.prices, rtol=1e-5, atol=1e-9 * float(np.max(newton.prices)))
