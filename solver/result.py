@@ -33,7 +33,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from .certificate import Certificate
+from .certificate import CERT_TOL, Certificate
 from .model import FloatArray
 
 
@@ -373,10 +373,10 @@ class RollingResult:
     ``inputs[name]`` (S, m): the committed u_i(s); ``states[name]`` (S+1, d): x_i(0) and
     the carried x_i(s+1) (x_i(1) of step s's clearing); ``demand``/``supply`` (S,): Σ_i h_i
     and C at the committed interval.  Per step: ``status``, ``iterations``, ``kkt_residual``
-    (:attr:`KKTResiduals.max`), ``certificate_residual`` (the largest of the KKT residual, the
-    best-response and payoff gaps, the complementarity residual and the balance residual
-    relative to max_t C(t)) and ``certified`` (status optimal and certificate_residual ≤
-    ``certificate_tol``).
+    (:attr:`KKTResiduals.max`) and ``certificates``: the step's clearing's own verdict
+    (:func:`solver.certify`, ``ClearingResult.certificate``) — ``certified[s]`` and
+    ``certificate_residual[s]`` (its largest per-interval residual) are read from it, and
+    ``certificate_tol`` is its tolerance (:data:`solver.CERT_TOL`).
     """
 
     prices: FloatArray
@@ -388,10 +388,8 @@ class RollingResult:
     status: tuple[str, ...]
     iterations: NDArray[np.int64]
     kkt_residual: FloatArray
-    certificate_residual: FloatArray
-    certified: NDArray[np.bool_]
+    certificates: tuple[Certificate, ...]
     window: int
-    certificate_tol: float
     engine: str
     seconds: float
     price_threshold: float | None = None
@@ -408,6 +406,21 @@ class RollingResult:
     @property
     def argmax_s(self) -> int:
         return int(np.argmax(self.prices))
+
+    @property
+    def certified(self) -> NDArray[np.bool_]:
+        """Per step: its clearing's certificate certified the prices."""
+        return np.array([c.certified for c in self.certificates], dtype=bool)
+
+    @property
+    def certificate_residual(self) -> FloatArray:
+        """Per step: the largest per-interval residual of its clearing's certificate."""
+        return np.array([c.max_residual for c in self.certificates], dtype=np.float64)
+
+    @property
+    def certificate_tol(self) -> float:
+        """The certificates' tolerance (every step's is :data:`solver.CERT_TOL`)."""
+        return max((c.tol for c in self.certificates), default=CERT_TOL)
 
     @property
     def all_certified(self) -> bool:
@@ -453,5 +466,7 @@ class RollingResult:
                 "certified": [bool(c) for c in self.certified],
                 "all_certified": self.all_certified,
                 "worst_residual": self.worst_residual,
+                "worst_interval": [c.worst_interval for c in self.certificates],
+                "rule": [c.rule for c in self.certificates],
             },
         }

@@ -31,13 +31,11 @@ from typing import Any
 
 import numpy as np
 
+from .certificate import Certificate
 from .clearing import DEFAULT_ENGINE, clear
 from .errors import InvalidMarketError, NumericalError
 from .model import Agent, FloatArray, GridConnection, Market, as_array
-from .result import ClearingResult, RollingResult
-
-#: default bound on each step's certificate residual (the Newton engine reaches ~1e-12)
-CERTIFICATE_TOL = 1e-6
+from .result import RollingResult
 
 
 def _count(value: Any, name: str) -> int:
@@ -112,18 +110,6 @@ def _offsets(
     return _long_enough(agent.offset, L, agent=name, field="offset", window=window, steps=steps)
 
 
-def _residual(r: ClearingResult) -> float:
-    eq = r.equilibrium
-    cmax = max(1e-300, float(np.max(np.abs(r.supply))))
-    return max(
-        r.kkt.max,
-        eq.best_response_gap,
-        eq.payoff_gap,
-        eq.complementarity_residual,
-        eq.balance_residual / cmax,
-    )
-
-
 def simulate_rolling(
     market: Market,
     *,
@@ -133,7 +119,6 @@ def simulate_rolling(
     ambient: Mapping[str, Any] | None = None,
     offset: Mapping[str, Any] | None = None,
     engine: str | None = None,
-    certificate_tol: float = CERTIFICATE_TOL,
     grid: GridConnection | None = None,
 ) -> RollingResult:
     """Operate ``market`` for S = ``steps`` intervals, clearing a window of W = ``window`` each step.
@@ -154,6 +139,10 @@ def simulate_rolling(
     an error names the step.  Raises :class:`InvalidMarketError` naming the field for
     ``window``/``steps`` < 1 or a series shorter than S + W − 1, and re-raises a step's
     :class:`NumericalError` with the step in the message.
+
+    Each step's verdict is its clearing's own certificate (:func:`solver.certify`,
+    ``ClearingResult.certificate``): ``certificates[s]``, ``certified[s]`` and
+    ``certificate_residual[s]`` (its largest per-interval residual) — there is no other.
     """
     W = _count(window, "window")
     S = _count(steps, "steps")
@@ -187,7 +176,8 @@ def simulate_rolling(
     demand, supplied = np.empty(S), np.empty(S)
     status: list[str] = []
     iterations = np.empty(S, dtype=np.int64)
-    kkt, resid = np.empty(S), np.empty(S)
+    kkt = np.empty(S)
+    certificates: list[Certificate] = []
     t0 = time.perf_counter()
     for s in range(S):
         where = f"step {s} (intervals {s}..{s + W - 1})"
@@ -218,9 +208,9 @@ def simulate_rolling(
         demand[s], supplied[s] = r.demand[0], r.supply[0]
         status.append(r.solver.status)
         iterations[s] = r.solver.iterations
-        kkt[s], resid[s] = r.kkt.max, _residual(r)
+        kkt[s] = r.kkt.max
+        certificates.append(r.certificate)
     seconds = time.perf_counter() - t0
-    certified = (np.array(status) == "optimal") & (resid <= certificate_tol)
     return RollingResult(
         prices=window_prices[:, 0].copy(),
         window_prices=window_prices,
@@ -231,10 +221,8 @@ def simulate_rolling(
         status=tuple(status),
         iterations=iterations,
         kkt_residual=kkt,
-        certificate_residual=resid,
-        certified=certified,
+        certificates=tuple(certificates),
         window=W,
-        certificate_tol=float(certificate_tol),
         engine=engine or DEFAULT_ENGINE,
         seconds=seconds,
         price_threshold=market.price_threshold,

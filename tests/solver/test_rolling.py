@@ -110,6 +110,12 @@ def test_rolling_step_is_the_clearing_from_the_carried_state() -> None:
     np.testing.assert_allclose(r.window_prices[s], again.prices, rtol=0, atol=1e-10)
     for out in again.agents:
         np.testing.assert_allclose(r.inputs[out.name][s], out.inputs[0], rtol=0, atol=1e-10)
+    # the step's verdict is its clearing's own certificate (solver.certify), not a second one
+    assert r.certificates[s].certified == again.certificate.certified == bool(r.certified[s])
+    assert r.certificates[s].worst_interval == again.certificate.worst_interval
+    assert r.certificate_residual[s] == r.certificates[s].max_residual
+    assert r.certificate_residual[s] == pytest.approx(again.certificate.max_residual, rel=1e-3, abs=1e-14)
+    assert r.certificate_tol == solver.CERT_TOL
 
 
 def test_rolling_every_step_passes_the_equilibrium_certificate() -> None:
