@@ -140,9 +140,13 @@ def lqr_gain(agent: Agent) -> LQRGain:
     """P_i from the DARE P = AᵀPA + Q − AᵀPB(BᵀPB + R)⁻¹BᵀPA and K_i of eq. ``eq_u``.
 
     Checks stabilisability first; the DARE residual and closed-loop stability are verified.
+    The DARE is solved for Q/s, R/s with s = max(‖Q‖₂, ‖R‖₂) (P scales with s, K not at
+    all), so the unit of money does not matter; its residual is checked relative to max |P|.
     """
     check_stabilisable(agent)
-    A, B, Q, R = agent.A, agent.B, agent.Q, agent.R
+    A, B = agent.A, agent.B
+    s = max(float(np.linalg.norm(agent.Q, 2)), float(np.linalg.norm(agent.R, 2)))
+    Q, R = agent.Q / s, agent.R / s
     try:
         P = np.asarray(sla.solve_discrete_are(A, B, Q, R), dtype=np.float64)
     except (np.linalg.LinAlgError, ValueError) as exc:
@@ -153,7 +157,8 @@ def lqr_gain(agent: Agent) -> LQRGain:
     S = R + B.T @ P @ B
     K = np.asarray(-np.linalg.solve(S, B.T @ P @ A), dtype=np.float64)
     resid = A.T @ P @ A + Q - A.T @ P @ B @ np.linalg.solve(S, B.T @ P @ A) - P
-    rel = float(np.max(np.abs(resid))) / max(1.0, float(np.max(np.abs(P))))
+    rel = float(np.max(np.abs(resid))) / max(float(np.max(np.abs(P))), 1e-300)
+    P = s * P
     rho = float(np.max(np.abs(np.linalg.eigvals(A + B @ K))))
     if not (rel <= DARE_TOL and rho < 1.0 and np.all(np.isfinite(P))):
         raise NumericalError(
@@ -245,9 +250,13 @@ def _deviation(problem: LQProblem, result: ClearingResult) -> list[tuple[FloatAr
 
 
 def zero_after(prices: FloatArray) -> int:
-    """Theorem 8's N̄(x(0)): the last t with λ*_t > 0 (relative tolerance of ``binding``), −1 if none."""
+    """Theorem 8's N̄(x(0)): the last t with λ*_t > ``POSITIVE_PRICE_TOL``·max_t |λ*_t|, −1 if none.
+
+    Purely relative (no floor of 1), so it does not depend on the unit of money.
+    """
     lam = np.asarray(prices)
-    pos = np.flatnonzero(lam > POSITIVE_PRICE_TOL * max(1.0, float(np.max(np.abs(lam)))))
+    top = float(np.max(np.abs(lam))) if lam.size else 0.0
+    pos = np.flatnonzero(lam > POSITIVE_PRICE_TOL * top) if top > 0.0 else np.zeros(0, dtype=np.int64)
     return int(pos[-1]) if pos.size else -1
 
 

@@ -232,3 +232,38 @@ def test_clear_infinite_uncertifiable_within_limit_raises_infeasible() -> None:
     with pytest.raises(solver.InfeasibleError, match="not shown to be feasible") as exc:
         clear_infinite(solver.Market(agents=(far,), horizon=None), initial_horizon=10, max_horizon=40)
     assert exc.value.status == "not_certified"
+
+
+def _in_units(market: solver.Market, *, money: float = 1.0, energy: float = 1.0) -> solver.Market:
+    """The same market with Q, R in a money unit ``money`` times smaller (×money), and H, C ×energy."""
+    from dataclasses import replace
+
+    return market.with_agents(
+        [replace(a, Q=a.Q * money, R=a.R * money, H=a.H * energy, supply=a.supply * energy) for a in market.agents]
+    )
+
+
+@pytest.mark.parametrize("example", ["paper_infinite_s1.json", "paper_infinite_s2.json"])
+@pytest.mark.parametrize(("money", "energy"), [(1e-8, 1.0), (1e8, 1.0), (1e-7, 1.0), (1.0, 1e-8), (1.0, 1e8)])
+def test_the_infinite_horizon_does_not_depend_on_units(example: str, money: float, energy: float) -> None:
+    """Q, R ×s scale λ* by s; H, C ×c scale it by 1/c; zero_after, certified, horizon_used stay (issue 13, point 3).
+
+    Before: Q, R ×1e-7 moved zero_after from 34 to 18 (an absolute floor of 1 in its threshold),
+    ×1e-8 made the DARE fail, and H, C ×1e8 gave zero_after −1."""
+    market = solver.load_market(EXAMPLES / example)
+    base = solver.clear(market)
+    r = solver.clear(_in_units(market, money=money, energy=energy))
+    factor = money / energy
+    assert r.prices.shape == base.prices.shape
+    np.testing.assert_allclose(r.prices, factor * base.prices, rtol=0, atol=1e-10 * factor * base.max_price)
+    for key in ("zero_after", "certified", "horizon_used"):
+        assert r.infinite[key] == base.infinite[key], key
+    assert r.certificate.certified == base.certificate.certified is True
+    if example.endswith("s1.json"):  # S1 binds (its prices are positive up to t = 34); S2 never does
+        assert base.infinite["zero_after"] == 34
+
+
+def test_zero_after_is_relative() -> None:
+    lam = np.array([3e-9, 2e-9, 1e-16, 0.0])
+    assert zero_after(lam) == 1 and zero_after(1e9 * lam) == 1
+    assert zero_after(np.zeros(4)) == -1
