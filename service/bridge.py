@@ -302,7 +302,7 @@ class JobInputs(_Frozen):
         ``solver.NumericalError(status="time_limit")``.
         """
         market = self.to_market()
-        if method != ShapingMethod.BISECTION:
+        if method not in (ShapingMethod.BISECTION, ShapingMethod.SAFE):
             try:
                 return solver.delta_max(market, method=str(method))
             except (OverflowError, FloatingPointError) as exc:  # the closed forms' Python floats
@@ -318,6 +318,17 @@ class JobInputs(_Frozen):
             if on_progress is not None:
                 on_progress(k, K, b, d, L, lam)
 
+        if method == ShapingMethod.SAFE:
+            if should_stop is not None and should_stop():
+                raise JobCancelledError("stopped before the safe δ_max search")
+            return solver.delta_max(
+                market,
+                method=str(ShapingMethod.SAFE),
+                steps=steps,
+                initial_upper=initial_upper,
+                engine=engine,
+                time_limit=time_limit,
+            )
         return solver.delta_max(
             market,
             method=str(ShapingMethod.BISECTION),
@@ -655,7 +666,8 @@ class ShapingOutcome(_Frozen):
         window: dict[str, Any] = {}
         if inputs is not None:
             window = {"window_start": inputs.community.start, "window_intervals": inputs.community.horizon}
-        return cls(**result.to_dict(), options=options if result.method == ShapingMethod.BISECTION else None, **window)
+        searched = result.method in (ShapingMethod.BISECTION, ShapingMethod.SAFE)
+        return cls(**result.to_dict(), options=options if searched else None, **window)
 
 
 # --- agents: checks with the solver's own rules ----------------------------------------

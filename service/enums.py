@@ -35,6 +35,9 @@ class ShapingMethod(StrEnum):
     BISECTION = "bisection"
     THEOREM2 = "theorem2"
     THEOREM3 = "theorem3"
+    #: δ_max below the first crossing of λ̄* = λ† found from below (scan, then bisect): safe where
+    #: λ̄* is not monotone (tracking markets), unlike the paper's Algorithm 1
+    SAFE = "safe"
 
 
 __all__ = ["JobKind", "JobStatus", "ShapingMethod"]

@@ -889,7 +889,11 @@ class ReplayRead(BaseModel):
 class DeltaMaxRequest(_Request):
     """Compute the shaping cap δ_max (Algorithm 1 bisection, or the Theorem 2 / 3 bounds)."""
 
-    method: ShapingMethod = Field(default=ShapingMethod.BISECTION, description="bisection, theorem2 or theorem3")
+    method: ShapingMethod = Field(
+        default=ShapingMethod.BISECTION,
+        description="bisection (the paper's Algorithm 1), theorem2, theorem3, or safe (scan λ̄* from below, then "
+        "bisect the first crossing: safe where λ̄* is not monotone)",
+    )
     wait: Annotated[bool, Field(strict=True)] = Field(
         default=True, description="wait for the result (200), or answer 202 with the job's Location"
     )

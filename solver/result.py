@@ -325,7 +325,7 @@ class ShapingResult:
             "price_threshold": self.price_threshold,
             "seconds": self.seconds,
         }
-        if self.method == "bisection":
+        if self.method in ("bisection", "safe"):
             out.update(
                 {
                     "lambda_bar": self.lambda_bar,

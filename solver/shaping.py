@@ -18,6 +18,7 @@ is measured, not proved (the result's ``detail["grid"]`` says so).
 
 from __future__ import annotations
 
+import itertools
 import math
 import time
 from collections.abc import Callable
@@ -28,7 +29,7 @@ from .errors import InfeasibleError, InvalidMarketError, NumericalError, SolverE
 from .model import FloatArray, Market
 from .result import CapCheck, ShapingResult
 
-METHODS = ("bisection", "theorem2", "theorem3")
+METHODS = ("bisection", "theorem2", "theorem3", "safe")
 
 
 def _constants(market: Market) -> tuple[float, float, float, float]:
@@ -49,7 +50,7 @@ def _require_finite(market: Market, method: str) -> tuple[int, float, FloatArray
         raise InvalidMarketError(
             "shaping needs the price threshold λ† (price_threshold)", field="price_threshold", rule="required"
         )
-    if any(a.tracking for a in market.agents) and method != "bisection":
+    if any(a.tracking for a in market.agents) and method not in ("bisection", "safe"):
         raise InvalidMarketError(
             f"{method} is stated for regulation markets (x̄ = 0, no offset); use bisection for tracking agents",
             field="method",
@@ -347,6 +348,109 @@ def bisection(
     )
 
 
+def safe_bisection(
+    market: Market,
+    *,
+    initial_upper: float = 1.0,
+    scan: int = 24,
+    steps: int = 30,
+    tol: float | None = None,
+    max_doublings: int = 60,
+    engine: str | None = None,
+    time_limit: float | None = None,
+) -> ShapingResult:
+    """δ_max below the first crossing of λ̄*(δ) = λ† found from below (issue 13, point 4).
+
+    Algorithm 1 assumes λ̄* grows with δ; in tracking markets it need not, and its bisection
+    can land above a δ whose price exceeds λ†.  Here: bracket as Algorithm 1 does (d_ϱ doubled
+    until λ̄*(d_ϱ) > λ†), then scan λ̄* upwards on ``scan`` points of (0, d_ϱ] — geometric from
+    d_ϱ·2^{−scan/2} to d_ϱ/2, then uniform up to d_ϱ — and bisect only between the last scanned
+    point with λ̄* ≤ λ† and the first with λ̄* > λ† (every scanned point below the returned
+    δ_max was verified ≤ λ†).  ``detail["monotone_on_scan"]`` says whether λ̄* was non-
+    decreasing on the scanned points; ``detail["established_by"]`` names the method.  Safe on
+    the scanned grid and the final bracket, not proved between scanned points.
+    """
+    t0 = time.perf_counter()
+    _, cap, _ = _require_finite(market, "safe")
+    if scan < 2:
+        raise InvalidMarketError(f"scan must be ≥ 2, got {scan}", field="scan", rule="range")
+    evaluate = _uniform_q_price(market, engine)
+    evaluations = 0
+
+    def lam_bar(delta: float) -> float:
+        nonlocal evaluations
+        if time_limit is not None and time.perf_counter() - t0 > time_limit:
+            raise NumericalError(
+                f"safe δ_max search hit its time limit of {time_limit:g} s after {evaluations} evaluations of λ̄*",
+                status="time_limit",
+            )
+        evaluations += 1
+        return evaluate(delta)
+
+    if not (np.isfinite(initial_upper) and initial_upper > 0):
+        raise InvalidMarketError(
+            f"initial_upper (d_ϱ) must be a positive number, got {initial_upper!r}", field="initial_upper", rule="range"
+        )
+    d0 = float(initial_upper)
+    doublings = 0
+    while lam_bar(d0) <= cap:
+        if doublings >= max_doublings:
+            raise SolverError(
+                f"λ̄*(δ) stays ≤ λ† = {cap:g} up to δ = {d0:g}: the price never exceeds the threshold, "
+                "so no finite cap is needed"
+            )
+        d0 *= 2.0
+        doublings += 1
+    half = scan // 2
+    grid = sorted(
+        {*(d0 * 2.0 ** (-k) for k in range(1, half + 1)), *(d0 * k / (scan - half) for k in range(1, scan - half + 1))}
+    )
+    scanned: list[tuple[float, float]] = []
+    b, lam_b, d = 0.0, None, d0
+    for delta in grid:
+        value = lam_bar(delta)
+        scanned.append((delta, value))
+        if value > cap:
+            d = delta
+            break
+        b, lam_b = delta, value
+    values = [v for _, v in scanned]
+    monotone = all(x <= y * (1.0 + 1e-9) for x, y in itertools.pairwise(values))
+    trace: list[tuple[float, float]] = []
+    for _ in range(steps):
+        if tol is not None and (d - b) <= tol * d0:
+            break
+        L = 0.5 * (b + d)
+        lam_k = lam_bar(L)
+        trace.append((L, lam_k))
+        if lam_k > cap:
+            d = L
+        else:
+            b, lam_b = L, lam_k
+    if lam_b is None:
+        raise SolverError(
+            f"the safe search found no δ in (0, {d0:g}) with λ̄*(δ) ≤ λ† = {cap:g} after {len(trace)} steps; "
+            "increase steps"
+        )
+    return ShapingResult(
+        delta_max=b,
+        method="safe",
+        price_threshold=cap,
+        lambda_bar=lam_b,
+        bracket=(b, d),
+        trace=tuple(trace),
+        initial_upper=d0,
+        seconds=time.perf_counter() - t0,
+        iterations=len(trace),
+        detail={
+            "established_by": "scan of λ̄* from below, then bisection of the first crossing",
+            "monotone_on_scan": monotone,
+            "scan": [{"delta": x, "lambda": v} for x, v in scanned],
+            "evaluations": evaluations,
+        },
+    )
+
+
 def delta_max(market: Market, method: str = "bisection", **options: object) -> ShapingResult:
     """δ_max by ``"bisection"`` (Algorithm 1), ``"theorem2"`` or ``"theorem3"``.
 
@@ -367,6 +471,8 @@ def delta_max(market: Market, method: str = "bisection", **options: object) -> S
         return theorem2_bound(market)
     if method == "theorem3":
         return theorem3_bound(market)
+    if method == "safe":
+        return safe_bisection(market, **options)  # type: ignore[arg-type]
     return bisection(market, **options)  # type: ignore[arg-type]
 
 

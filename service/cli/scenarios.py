@@ -234,11 +234,12 @@ def cmd_shape(args: argparse.Namespace) -> int:
     options: dict[str, Any] = {}
     plot_fmt = _plot_format(args.plot) if args.plot else None
     progress = _Progress(args.method == "bisection" and not args.json and sys.stderr.isatty(), args.steps)
-    if args.method == "bisection":
+    if args.method in ("bisection", "safe"):
         options = {"initial_upper": args.initial_upper, "steps": args.steps, "engine": args.engine}
         if args.tol is not None:
             options["tol"] = args.tol
-        options["progress"] = progress
+        if args.method == "bisection":
+            options["progress"] = progress
     try:
         result = solver.delta_max(market, method=args.method, **options)
     finally:

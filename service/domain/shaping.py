@@ -54,7 +54,7 @@ def submit_delta_max(
     payload = DeltaMaxPayload(
         inputs=inputs,
         method=method,
-        apply=body.apply if body.apply is not None else method == ShapingMethod.BISECTION,
+        apply=body.apply if body.apply is not None else method in (ShapingMethod.BISECTION, ShapingMethod.SAFE),
         steps=body.steps,
     )
     return queue.enqueue(session, kind=JobKind.DELTA_MAX, community_id=c.id, payload=payload.model_dump(mode="json")).id

@@ -278,3 +278,16 @@ def test_clear_answers_202_when_no_worker_finishes_in_time(db_path: Path) -> Non
             engine.dispose()
         got = client.get(r.headers["location"]).json()
         assert got["status"] == "succeeded" and got["argmax_t"] == 3
+
+
+def test_the_safe_delta_max_is_applied_by_default_and_says_how_it_was_established(client: AppClient) -> None:
+    c = paper_community(client, "safe")
+    paper = client.post(f"/admin/communities/{c.id}/delta-max", json={"method": "bisection", "apply": False}).json()
+    r = client.post(f"/admin/communities/{c.id}/delta-max", json={"method": "safe"})
+    assert r.status_code == 200, r.text
+    body = r.json()
+    assert body["method"] == "safe" and body["applied"] is True and body["needed"] is True
+    assert body["delta_max"] == pytest.approx(paper["delta_max"], rel=1e-6)
+    assert body["result"]["monotone_on_scan"] is True and body["result"]["established_by"].startswith("scan")
+    cap = client.get(f"/communities/{c.id}").json()["shaping_cap"]
+    assert cap["method"] == "safe" and cap["delta_max"] == body["delta_max"]

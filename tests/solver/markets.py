@@ -105,3 +105,31 @@ def ill_conditioned_agent(
         supply=supply_scale * (rng.uniform(0, 1, N) + 0.05),
     )
     return solver.Market(agents=(agent,), horizon=N)
+
+
+def tracking_market(seed: int, *, n: int = 6, N: int = 8, price_threshold: float = 1.0) -> solver.Market:
+    """n tracking agents (x̄ ≠ 0, offsets making x̄ an equilibrium) on a tight supply: λ̄*(δ) need not be monotone."""
+    rng = np.random.default_rng(seed)
+    agents = []
+    for i in range(n):
+        d, m = 2, 2
+        A = rng.standard_normal((d, d))
+        A *= rng.uniform(0.5, 1.0) / max(1e-9, np.max(np.abs(np.linalg.eigvals(A))))
+        B = rng.standard_normal((d, m))
+        x_ref = rng.uniform(-2, 2, d)
+        u0 = rng.uniform(-1.0, 1.0, m) * 0.4
+        agents.append(
+            solver.Agent(
+                name=f"a{i}",
+                A=A,
+                B=B,
+                H=random_spd(rng, m),
+                R=random_spd(rng, m, 0.1, 1.0),
+                Q=0.1,
+                x0=rng.uniform(-5, 5, d),
+                supply=rng.uniform(0, 1, N) * 0.3 + 0.1,
+                x_ref=x_ref,
+                offset=(np.eye(d) - A) @ x_ref - B @ u0,
+            )
+        )
+    return solver.Market(agents=tuple(agents), horizon=N, price_threshold=price_threshold)

@@ -10,7 +10,7 @@ import pytest
 
 import solver
 from solver.shaping import bisection
-from tests.solver.markets import random_market
+from tests.solver.markets import random_market, tracking_market
 
 
 @pytest.fixture(scope="module")
@@ -118,3 +118,29 @@ def test_an_unbounded_closed_form_bound_is_not_needed_and_json_safe(market: solv
     # a bounded bound says so too
     bounded = solver.delta_max(market, method=method).to_dict()
     assert bounded["unbounded"] is False and bounded["needed"] is True and bounded["delta_max"] > 0
+
+
+def test_safe_delta_max_stays_below_the_first_crossing_where_algorithm_1_does_not() -> None:
+    """A tracking market whose λ̄*(δ) bumps above λ† near δ = 0.002 and dips below it again (issue 13,
+    point 4): Algorithm 1 returns a δ_max above δs whose price exceeds λ†; 'safe' scans from below."""
+    from solver.shaping import _uniform_q_price
+
+    market = tracking_market(16, price_threshold=0.01486)
+    lam_bar = _uniform_q_price(market, None)
+    qs = np.geomspace(1e-5, 0.05, 200)
+    above = {float(q) for q in qs if lam_bar(float(q)) > 0.01486}
+    paper = solver.delta_max(market, method="bisection")
+    assert any(q <= paper.delta_max for q in above)  # Algorithm 1 is unsafe here
+    safe = solver.delta_max(market, method="safe")
+    assert safe.method == "safe" and safe.delta_max < min(above)
+    assert all(lam_bar(float(q)) <= 0.01486 * (1 + 1e-8) for q in qs if q <= safe.delta_max)
+    assert solver.clear(market.with_uniform_q(safe.delta_max)).max_price <= 0.01486 * (1 + 1e-8)  # at the crossing
+    out = safe.to_dict()
+    assert out["established_by"].startswith("scan") and isinstance(out["monotone_on_scan"], bool)
+
+
+def test_safe_delta_max_agrees_with_algorithm_1_on_a_regulation_market(market: solver.Market) -> None:
+    paper = solver.delta_max(market)
+    safe = solver.delta_max(market, method="safe")
+    assert safe.delta_max == pytest.approx(paper.delta_max, rel=1e-6)
+    assert safe.detail["monotone_on_scan"] is True
