@@ -302,7 +302,7 @@ class JobInputs(_Frozen):
         ``solver.NumericalError(status="time_limit")``.
         """
         market = self.to_market()
-        if method != ShapingMethod.BISECTION:
+        if method not in (ShapingMethod.BISECTION, ShapingMethod.SAFE):
             try:
                 return solver.delta_max(market, method=str(method))
             except (OverflowError, FloatingPointError) as exc:  # the closed forms' Python floats
@@ -318,6 +318,17 @@ class JobInputs(_Frozen):
             if on_progress is not None:
                 on_progress(k, K, b, d, L, lam)
 
+        if method == ShapingMethod.SAFE:
+            if should_stop is not None and should_stop():
+                raise JobCancelledError("stopped before the safe δ_max search")
+            return solver.delta_max(
+                market,
+                method=str(ShapingMethod.SAFE),
+                steps=steps,
+                initial_upper=initial_upper,
+                engine=engine,
+                time_limit=time_limit,
+            )
         return solver.delta_max(
             market,
             method=str(ShapingMethod.BISECTION),
@@ -631,6 +642,11 @@ class ShapingOutcome(_Frozen):
     method: ShapingMethod
     price_threshold: float = Field(description="λ†, currency/kWh")
     seconds: float = Field(description="wall time of the computation, s")
+    unbounded: bool = Field(
+        default=False,
+        description="the closed-form bound (theorem2 / theorem3) is ∞: its condition holds for every δ, so no "
+        "finite cap is implied by the theorem; then delta_max is None and needed False (never an infinite cap)",
+    )
     reason: str | None = Field(default=None, description="why no cap is needed (needed False)")
     lambda_bar: float | None = Field(default=None, description="λ̄*(δ_max), bisection")
     bracket: list[float] | None = Field(default=None, description="the final [b_k, d_k], bisection")
@@ -650,7 +666,8 @@ class ShapingOutcome(_Frozen):
         window: dict[str, Any] = {}
         if inputs is not None:
             window = {"window_start": inputs.community.start, "window_intervals": inputs.community.horizon}
-        return cls(**result.to_dict(), options=options if result.method == ShapingMethod.BISECTION else None, **window)
+        searched = result.method in (ShapingMethod.BISECTION, ShapingMethod.SAFE)
+        return cls(**result.to_dict(), options=options if searched else None, **window)
 
 
 # --- agents: checks with the solver's own rules ----------------------------------------

@@ -26,13 +26,14 @@ Sign convention of trades and money (written once, used everywhere):
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
-from .certificate import Certificate
+from .certificate import CERT_TOL, Certificate
 from .model import FloatArray
 
 
@@ -294,6 +295,12 @@ class ShapingResult:
     ``needed`` is False when no cap is needed (unlimited grid import at π_t ≤ λ† bounds every
     price): then ``delta_max`` is ``math.inf`` and ``detail["reason"]`` says why;
     :meth:`to_dict` writes ``"delta_max": null`` with ``"needed": false`` (JSON has no ∞).
+
+    ``unbounded`` is True when a closed-form bound (Theorem 2 or 3) is ∞: its condition holds
+    for every δ (e.g. A_i = 0 for every agent), so no finite cap is implied by the theorem;
+    then ``delta_max`` is ``math.inf``, ``needed`` False and ``detail["reason"]`` says so, and
+    :meth:`to_dict` writes ``"delta_max": null, "unbounded": true`` — the same shape as the
+    grid's "not needed" (``unbounded`` false there).  :meth:`to_dict` never holds ∞ or NaN.
     """
 
     delta_max: float
@@ -307,16 +314,18 @@ class ShapingResult:
     iterations: int = 0
     detail: dict[str, Any] = field(default_factory=dict)
     needed: bool = True
+    unbounded: bool = False
 
     def to_dict(self) -> dict[str, Any]:
         out: dict[str, Any] = {
             "delta_max": self.delta_max if np.isfinite(self.delta_max) else None,
             "needed": self.needed,
+            "unbounded": self.unbounded,
             "method": self.method,
             "price_threshold": self.price_threshold,
             "seconds": self.seconds,
         }
-        if self.method == "bisection":
+        if self.method in ("bisection", "safe"):
             out.update(
                 {
                     "lambda_bar": self.lambda_bar,
@@ -327,7 +336,19 @@ class ShapingResult:
                 }
             )
         out.update(self.detail)
-        return out
+        safe: dict[str, Any] = _json_safe(out)
+        return safe
+
+
+def _json_safe(value: Any) -> Any:
+    """``value`` with every non-finite float replaced by None (JSON has no ∞ or NaN)."""
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: _json_safe(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_json_safe(v) for v in value]
+    return value
 
 
 @dataclass(frozen=True)
@@ -352,10 +373,10 @@ class RollingResult:
     ``inputs[name]`` (S, m): the committed u_i(s); ``states[name]`` (S+1, d): x_i(0) and
     the carried x_i(s+1) (x_i(1) of step s's clearing); ``demand``/``supply`` (S,): Σ_i h_i
     and C at the committed interval.  Per step: ``status``, ``iterations``, ``kkt_residual``
-    (:attr:`KKTResiduals.max`), ``certificate_residual`` (the largest of the KKT residual, the
-    best-response and payoff gaps, the complementarity residual and the balance residual
-    relative to max_t C(t)) and ``certified`` (status optimal and certificate_residual ≤
-    ``certificate_tol``).
+    (:attr:`KKTResiduals.max`) and ``certificates``: the step's clearing's own verdict
+    (:func:`solver.certify`, ``ClearingResult.certificate``) — ``certified[s]`` and
+    ``certificate_residual[s]`` (its largest per-interval residual) are read from it, and
+    ``certificate_tol`` is its tolerance (:data:`solver.CERT_TOL`).
     """
 
     prices: FloatArray
@@ -367,10 +388,8 @@ class RollingResult:
     status: tuple[str, ...]
     iterations: NDArray[np.int64]
     kkt_residual: FloatArray
-    certificate_residual: FloatArray
-    certified: NDArray[np.bool_]
+    certificates: tuple[Certificate, ...]
     window: int
-    certificate_tol: float
     engine: str
     seconds: float
     price_threshold: float | None = None
@@ -387,6 +406,21 @@ class RollingResult:
     @property
     def argmax_s(self) -> int:
         return int(np.argmax(self.prices))
+
+    @property
+    def certified(self) -> NDArray[np.bool_]:
+        """Per step: its clearing's certificate certified the prices."""
+        return np.array([c.certified for c in self.certificates], dtype=bool)
+
+    @property
+    def certificate_residual(self) -> FloatArray:
+        """Per step: the largest per-interval residual of its clearing's certificate."""
+        return np.array([c.max_residual for c in self.certificates], dtype=np.float64)
+
+    @property
+    def certificate_tol(self) -> float:
+        """The certificates' tolerance (every step's is :data:`solver.CERT_TOL`)."""
+        return max((c.tol for c in self.certificates), default=CERT_TOL)
 
     @property
     def all_certified(self) -> bool:
@@ -432,5 +466,7 @@ class RollingResult:
                 "certified": [bool(c) for c in self.certified],
                 "all_certified": self.all_certified,
                 "worst_residual": self.worst_residual,
+                "worst_interval": [c.worst_interval for c in self.certificates],
+                "rule": [c.rule for c in self.certificates],
             },
         }

@@ -234,11 +234,12 @@ def cmd_shape(args: argparse.Namespace) -> int:
     options: dict[str, Any] = {}
     plot_fmt = _plot_format(args.plot) if args.plot else None
     progress = _Progress(args.method == "bisection" and not args.json and sys.stderr.isatty(), args.steps)
-    if args.method == "bisection":
+    if args.method in ("bisection", "safe"):
         options = {"initial_upper": args.initial_upper, "steps": args.steps, "engine": args.engine}
         if args.tol is not None:
             options["tol"] = args.tol
-        options["progress"] = progress
+        if args.method == "bisection":
+            options["progress"] = progress
     try:
         result = solver.delta_max(market, method=args.method, **options)
     finally:
@@ -250,7 +251,8 @@ def cmd_shape(args: argparse.Namespace) -> int:
         if args.json:
             print(json.dumps(out, allow_nan=False))
         else:
-            print(f"δ_max: not needed — {result.detail.get('reason', 'no cap is needed')}")
+            what = f"unbounded by {result.method}" if result.unbounded else "not needed"
+            print(f"δ_max: {what} — {result.detail.get('reason', 'no cap is needed')}")
         if args.plot:
             sys.stderr.write("microclear: note: no shaping cap is needed, so there is no bisection to plot\n")
         return EXIT_OK

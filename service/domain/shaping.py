@@ -54,7 +54,7 @@ def submit_delta_max(
     payload = DeltaMaxPayload(
         inputs=inputs,
         method=method,
-        apply=body.apply if body.apply is not None else method == ShapingMethod.BISECTION,
+        apply=body.apply if body.apply is not None else method in (ShapingMethod.BISECTION, ShapingMethod.SAFE),
         steps=body.steps,
     )
     job = queue.enqueue(
@@ -73,6 +73,7 @@ def shaping_read(s: ShapingRecord) -> ShapingRead:
     return ShapingRead(
         **columns,
         needed=outcome.needed,
+        unbounded=outcome.unbounded,
         reason=outcome.reason,
         price_threshold=outcome.price_threshold,
         result=outcome,
