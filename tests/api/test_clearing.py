@@ -195,7 +195,11 @@ def test_runs_are_listed_per_community(client: AppClient) -> None:
 
 def test_runs_are_listed_a_page_at_a_time_following_the_link(client: AppClient) -> None:
     c = paper_community(client)
-    ids = [client.post("/clear", json={"community_id": c.id, "wait": False}).json()["id"] for _ in range(5)]
+    # five different clearings (an identical one still queued would join the first)
+    ids = [
+        client.post("/clear", json={"community_id": c.id, "wait": False, "intervals": n}).json()["id"]
+        for n in range(2, 7)
+    ]
     seen, url = [], f"/communities/{c.id}/clearings?limit=2"
     while url:
         page = client.get(url, token=c.tokens["b1"])
