@@ -18,6 +18,7 @@ from starlette.middleware import Middleware
 import service.clock as clock
 import service.domain.schedules as scheduling
 import service.web.openapi as openapi
+from service import package_version
 from service.config import Settings
 from service.store.db import make_engine, make_session_factory, require_migrated
 from service.web import errors
@@ -94,7 +95,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     app = FastAPI(
         title="microclear",
-        version="0.1.0",
+        version=package_version(),
         description=DESCRIPTION,
         lifespan=lifespan,
         middleware=[Middleware(cls) for cls in STACK],

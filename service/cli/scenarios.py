@@ -24,6 +24,7 @@ from typing import Any
 import numpy as np
 
 import solver
+from service import package_version
 
 EXIT_OK = 0
 EXIT_USAGE = 2
@@ -416,6 +417,7 @@ Command = Callable[[argparse.Namespace], int]
 
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="microclear", description="Competitive-equilibrium market clearing with social shaping.")
+    parser.add_argument("--version", action="version", version=f"microclear {package_version()}")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
     p = sub.add_parser("clear", help="clear a scenario file: prices λ*_t, schedules, residuals")

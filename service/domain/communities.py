@@ -256,9 +256,12 @@ def get_community(session: Session, p: Principal, community_id: int) -> Communit
     return community_read(session, community_or_404(session, community_id))
 
 
-def list_communities(session: Session, p: Principal) -> list[CommunityRead]:
+def list_communities(
+    session: Session, p: Principal, *, limit: int | None = None, after: int | None = None
+) -> list[CommunityRead]:
+    """Communities by id: at most ``limit``, those with an id above ``after``."""
     require_admin(p)
-    return [community_read(session, c) for c in repo.list_communities(session)]
+    return [community_read(session, c) for c in repo.list_communities(session, limit=limit, after=after)]
 
 
 # --- agents ----------------------------------------------------------------------------

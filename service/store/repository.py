@@ -41,8 +41,11 @@ def get_community(session: Session, community_id: int) -> Community | None:
     return session.get(Community, community_id)
 
 
-def list_communities(session: Session) -> Sequence[Community]:
-    return session.scalars(select(Community).order_by(Community.id)).all()
+def list_communities(session: Session, *, limit: int | None = None, after: int | None = None) -> Sequence[Community]:
+    stmt = select(Community).order_by(Community.id)
+    if after is not None:
+        stmt = stmt.where(Community.id > after)
+    return session.scalars(stmt.limit(limit)).all()
 
 
 def community_by_enrollment_hash(session: Session, key_hash: str) -> Community | None:

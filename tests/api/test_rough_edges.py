@@ -3,6 +3,8 @@ safely, through the in-process app with the real solver."""
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import pytest
 
 from .support import (
@@ -122,3 +124,43 @@ def test_an_unbounded_closed_form_bound_is_null_and_applies_no_cap(client: AppCl
     assert cap["delta_max"] is None and cap["needed"] is False
     run = client.post("/clear", json={"community_id": c.id}).json()
     assert run["status"] == "succeeded" and run["shaping_cap"]["capped_agents"] == []
+
+
+def test_the_front_page_points_to_the_docs_and_the_dashboards(client: AppClient) -> None:
+    r = client.get("/", token=None)
+    assert r.status_code == 200 and r.headers["content-type"].startswith("text/html")
+    for link in ('href="/docs"', 'href="/redoc"', 'href="/openapi.json"', "/communities/{id}/dashboard"):
+        assert link in r.text
+    assert client.get("/docs", token=None).status_code == 200
+
+
+def test_communities_are_listed_a_page_at_a_time(client: AppClient) -> None:
+    ids = [
+        client.post("/communities", json={"name": f"c{k}", "horizon": 2, "price_threshold": 1.0}).json()["id"]
+        for k in range(5)
+    ]
+    seen, url = [], "/communities?limit=2"
+    while url:
+        page = client.get(url)
+        assert page.status_code == 200 and len(page.json()) <= 2
+        seen += [c["id"] for c in page.json()]
+        link = page.headers.get("link")
+        url = link.split(">", 1)[0].lstrip("<") if link else ""
+    assert seen == ids
+    assert (
+        len(client.get("/communities?limit=5").json()) == 5 and "link" not in client.get("/communities?limit=5").headers
+    )
+    assert_problem(client.get("/communities?limit=0"), 422, "validation")
+
+
+def test_the_cli_and_the_api_say_the_installed_version() -> None:
+    import subprocess
+    import sys
+    from importlib.metadata import version
+
+    out = subprocess.run([sys.executable, "-m", "service.cli", "--version"], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0 and out.stdout.strip() == f"microclear {version('microclear')}"
+    from service.app import create_app
+    from tests.api.support import settings_for
+
+    assert create_app(settings_for(Path("unused.sqlite3"))).version == version("microclear")

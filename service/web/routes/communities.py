@@ -46,9 +46,30 @@ async def create_community(body: api.CommunityCreate, caller: CallerDep) -> api.
     return await caller.write(lambda s, p: registry.create_community(s, p, body, limits=limits))
 
 
-@router.get("", summary="List communities (admin)")
-async def list_communities(caller: CallerDep) -> list[api.CommunityRead]:
-    return await caller.read(registry.list_communities)
+COMMUNITIES_PAGE, COMMUNITIES_PAGE_MAX = 100, 500
+
+
+@router.get(
+    "",
+    summary="List communities (admin), oldest first, a page at a time",
+    responses={200: {"description": 'a page of communities; `Link: <…>; rel="next"` when more remain'}},
+)
+async def list_communities(
+    caller: CallerDep,
+    response: Response,
+    limit: Annotated[
+        int, Query(ge=1, le=COMMUNITIES_PAGE_MAX, description="communities per page", examples=[20])
+    ] = COMMUNITIES_PAGE,
+    after: Annotated[
+        int | None, Query(ge=0, description="only communities with an id above this (the next page's cursor)")
+    ] = None,
+) -> list[api.CommunityRead]:
+    """The communities by id; follow the ``Link`` header (``rel="next"``) for the rest."""
+    page = await caller.read(lambda s, p: registry.list_communities(s, p, limit=limit + 1, after=after))
+    if len(page) > limit:  # one more than asked for says whether a next page exists
+        page = page[:limit]
+        response.headers["Link"] = f'</communities?{urlencode({"limit": limit, "after": page[-1].id})}>; rel="next"'
+    return page
 
 
 @router.get("/{community_id}", summary="A community (admin or its agents)")
