@@ -5,12 +5,9 @@ issues the same few statements whatever the number of agents."""
 
 from __future__ import annotations
 
-from collections.abc import Iterator
-from datetime import UTC, datetime, timedelta
 from pathlib import Path
 from typing import Any
 
-import pytest
 from sqlalchemy import event
 from sqlalchemy.engine import Engine
 
@@ -20,24 +17,11 @@ from service.problems import ProblemError
 from service.store import db
 from service.store.models import Community
 
-from .support import AppClient, paper_agent, paper_community, paper_supply, register, running_app, sqlite_url
+from . import clocked
+from .clocked import T0, H
+from .support import AppClient, paper_agent, paper_community, paper_supply, register, sqlite_url
 
-H = timedelta(hours=1)
-T0 = datetime(2027, 3, 1, 8, 0, tzinfo=UTC)  # the paper's community, hourly, N = 6
-
-
-@pytest.fixture
-def now() -> Iterator[clock.ManualClock]:
-    manual = clock.ManualClock(T0 - 2 * H)
-    previous = clock.use(manual)
-    yield manual
-    clock.use(previous)
-
-
-@pytest.fixture
-def client(db_path: Path, now: clock.ManualClock) -> Iterator[AppClient]:
-    with running_app(db_path) as c:
-        yield c
+now, client = clocked.now, clocked.client  # the shared clocked fixtures
 
 
 def _truly_stale(path: Path, cid: int) -> bool:

@@ -3,8 +3,7 @@ the run's and the statement's grid money, and δ_max "not needed" (real app, wor
 
 from __future__ import annotations
 
-from collections.abc import Iterator
-from datetime import UTC, datetime, timedelta
+from datetime import timedelta
 from decimal import Decimal
 from pathlib import Path
 from typing import Any
@@ -14,25 +13,13 @@ import pytest
 
 import service.clock as clock
 
-from .support import AppClient, assert_problem, paper_community, row_counts, running_app
+from . import clocked
+from .clocked import T0, H
+from .support import AppClient, assert_problem, paper_community, row_counts
 
-T0 = datetime(2027, 3, 1, 8, 0, tzinfo=UTC)  # the paper's community, hourly, N = 6, λ† = 20
-H = timedelta(hours=1)
+now, client = clocked.now, clocked.client  # the shared clocked fixtures
+
 GRID = {"import_price": 15.0, "export_price": 2.0, "import_limit_kwh": None, "export_limit_kwh": None}
-
-
-@pytest.fixture
-def now() -> Iterator[clock.ManualClock]:
-    manual = clock.ManualClock(T0 - 2 * H)
-    previous = clock.use(manual)
-    yield manual
-    clock.use(previous)
-
-
-@pytest.fixture
-def client(db_path: Path, now: clock.ManualClock) -> Iterator[AppClient]:
-    with running_app(db_path) as c:
-        yield c
 
 
 def _clear(client: AppClient, cid: int, **body: Any) -> dict[str, Any]:

@@ -4,8 +4,7 @@ the process clock is a manual one, so intervals end without waiting)."""
 
 from __future__ import annotations
 
-from collections.abc import Iterator
-from datetime import UTC, datetime, timedelta
+from datetime import timedelta
 from decimal import ROUND_HALF_EVEN, Decimal
 from pathlib import Path
 from typing import Any
@@ -14,25 +13,13 @@ import pytest
 
 import service.clock as clock
 
-from .support import AppClient, assert_problem, paper_community, row_counts, running_app
+from . import clocked
+from .clocked import T0, H
+from .support import AppClient, assert_problem, paper_community, row_counts
 
-T0 = datetime(2027, 3, 1, 8, 0, tzinfo=UTC)  # the community's first interval (hourly, N = 6)
-H = timedelta(hours=1)
+now, client = clocked.now, clocked.client  # the shared clocked fixtures
+
 CENT = Decimal("0.01")
-
-
-@pytest.fixture
-def now() -> Iterator[clock.ManualClock]:
-    manual = clock.ManualClock(T0 - 2 * H)  # before the window: a run is firm for all of it
-    previous = clock.use(manual)
-    yield manual
-    clock.use(previous)
-
-
-@pytest.fixture
-def client(db_path: Path, now: clock.ManualClock) -> Iterator[AppClient]:
-    with running_app(db_path) as c:
-        yield c
 
 
 def _cents(price: float, energy: float) -> Decimal:
