@@ -6,6 +6,7 @@ from __future__ import annotations
 from collections.abc import Iterator
 from datetime import UTC, datetime, timedelta
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -30,3 +31,12 @@ def now() -> Iterator[clock.ManualClock]:
 def client(db_path: Path, now: clock.ManualClock) -> Iterator[AppClient]:
     with running_app(db_path) as c:
         yield c
+
+
+def cleared(client: AppClient, cid: int, **body: Any) -> dict[str, Any]:
+    """POST /clear of community ``cid`` (and ``body``): the succeeded run."""
+    r = client.post("/clear", json={"community_id": cid, **body})
+    assert r.status_code == 200, r.text
+    run: dict[str, Any] = r.json()
+    assert run["status"] == "succeeded"
+    return run

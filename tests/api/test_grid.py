@@ -15,19 +15,12 @@ import service.clock as clock
 
 from . import clocked
 from .clocked import T0, H
+from .clocked import cleared as _clear
 from .support import AppClient, assert_problem, paper_community, row_counts
 
 now, client = clocked.now, clocked.client  # the shared clocked fixtures
 
 GRID = {"import_price": 15.0, "export_price": 2.0, "import_limit_kwh": None, "export_limit_kwh": None}
-
-
-def _clear(client: AppClient, cid: int, **body: Any) -> dict[str, Any]:
-    r = client.post("/clear", json={"community_id": cid, **body})
-    assert r.status_code == 200, r.text
-    run: dict[str, Any] = r.json()
-    assert run["status"] == "succeeded"
-    return run
 
 
 def _series(client: AppClient, cid: int, quantity: str, values: list[float], **extra: Any) -> Any:

@@ -15,6 +15,7 @@ import service.clock as clock
 
 from . import clocked
 from .clocked import T0, H
+from .clocked import cleared as _clear
 from .support import AppClient, assert_problem, paper_community, row_counts
 
 now, client = clocked.now, clocked.client  # the shared clocked fixtures
@@ -25,14 +26,6 @@ CENT = Decimal("0.01")
 def _cents(price: float, energy: float) -> Decimal:
     """λ·e as the test computes it: the exact product of the two floats, rounded once to the cent."""
     return (Decimal(price) * Decimal(energy)).quantize(CENT, rounding=ROUND_HALF_EVEN)
-
-
-def _clear(client: AppClient, cid: int, **body: Any) -> dict[str, Any]:
-    r = client.post("/clear", json={"community_id": cid, **body})
-    assert r.status_code == 200, r.text
-    run: dict[str, Any] = r.json()
-    assert run["status"] == "succeeded"
-    return run
 
 
 def test_money_a_run_carries_each_members_payments_rounded_once(client: AppClient) -> None:
