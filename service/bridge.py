@@ -327,6 +327,7 @@ class JobInputs(_Frozen):
                 steps=steps,
                 initial_upper=initial_upper,
                 engine=engine,
+                progress=progress,
                 time_limit=time_limit,
             )
         return solver.delta_max(

@@ -890,7 +890,7 @@ class DeltaMaxRequest(_Request):
     """Compute the shaping cap δ_max (Algorithm 1 bisection, or the Theorem 2 / 3 bounds)."""
 
     method: ShapingMethod = Field(
-        default=ShapingMethod.BISECTION,
+        default=ShapingMethod.SAFE,
         description="bisection (the paper's Algorithm 1), theorem2, theorem3, or safe (scan λ̄* from below, then "
         "bisect the first crossing: safe where λ̄* is not monotone)",
     )

@@ -358,6 +358,7 @@ def safe_bisection(
     max_doublings: int = 60,
     engine: str | None = None,
     time_limit: float | None = None,
+    progress: Callable[[int, int, float, float, float, float], None] | None = None,
 ) -> ShapingResult:
     """δ_max below the first crossing of λ̄*(δ) = λ† found from below (issue 13, point 4).
 
@@ -369,6 +370,8 @@ def safe_bisection(
     δ_max was verified ≤ λ†).  ``detail["monotone_on_scan"]`` says whether λ̄* was non-
     decreasing on the scanned points; ``detail["established_by"]`` names the method.  Safe on
     the scanned grid and the final bracket, not proved between scanned points.
+    ``progress(k, K, b, d, L, λ)`` is called after each scanned point and each bisection step,
+    k of K = (scan points) + ``steps`` (a scan that crosses early skips to its last number).
     """
     t0 = time.perf_counter()
     _, cap, _ = _require_finite(market, "safe")
@@ -407,13 +410,18 @@ def safe_bisection(
     )
     scanned: list[tuple[float, float]] = []
     b, lam_b, d = 0.0, None, d0
-    for delta in grid:
+    total = len(grid) + steps
+    for k, delta in enumerate(grid, start=1):
         value = lam_bar(delta)
         scanned.append((delta, value))
         if value > cap:
             d = delta
+        else:
+            b, lam_b = delta, value
+        if progress is not None:
+            progress(len(grid) if value > cap else k, total, b, d, delta, value)
+        if value > cap:
             break
-        b, lam_b = delta, value
     values = [v for _, v in scanned]
     monotone = all(x <= y * (1.0 + 1e-9) for x, y in itertools.pairwise(values))
     trace: list[tuple[float, float]] = []
@@ -427,6 +435,8 @@ def safe_bisection(
             d = L
         else:
             b, lam_b = L, lam_k
+        if progress is not None:
+            progress(len(grid) + len(trace), total, b, d, L, lam_k)
     if lam_b is None:
         raise SolverError(
             f"the safe search found no δ in (0, {d0:g}) with λ̄*(δ) ≤ λ† = {cap:g} after {len(trace)} steps; "

@@ -85,9 +85,14 @@ def test_job_events_stream_progress_until_the_job_ends(client: AppClient, slow_s
     assert events[-1][1]["status"] == "succeeded"
     steps = [e["progress"]["step"] for k, e in events if k == "job" and e["progress"]]
     assert len(steps) >= 3, events  # intermediate steps were streamed while the job ran
-    assert steps == sorted(steps) and steps[-1] == 30
-    mid = next(e for k, e in events if k == "job" and e["progress"] and e["progress"]["step"] < 30)
-    assert mid["status"] == "running" and mid["progress"]["steps"] == 30
+    # the default method is the safe search: its scan points, then 30 bisection steps
+    total = events[-1][1]["progress"]["steps"]
+    assert total > 30 and steps == sorted(steps) and steps[-1] == total
+    mid = next(e for k, e in events if k == "job" and e["progress"] and e["progress"]["step"] < total)
+    assert mid["status"] == "running" and mid["progress"]["steps"] == total
+    shaping = client.get(f"/admin/communities/{c.id}/delta-max").json()
+    assert shaping["method"] == "safe" and shaping["applied"] is True
+    assert shaping["delta_max"] == pytest.approx(0.024, abs=5e-4)  # the paper's δ_max: λ̄* is monotone here
 
 
 def test_job_events_of_a_finished_job_end_at_once(client: AppClient) -> None:
