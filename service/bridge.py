@@ -318,21 +318,9 @@ class JobInputs(_Frozen):
             if on_progress is not None:
                 on_progress(k, K, b, d, L, lam)
 
-        if method == ShapingMethod.SAFE:
-            if should_stop is not None and should_stop():
-                raise JobCancelledError("stopped before the safe δ_max search")
-            return solver.delta_max(
-                market,
-                method=str(ShapingMethod.SAFE),
-                steps=steps,
-                initial_upper=initial_upper,
-                engine=engine,
-                progress=progress,
-                time_limit=time_limit,
-            )
-        return solver.delta_max(
+        return solver.delta_max(  # bisection or safe: both report each step to ``progress``
             market,
-            method=str(ShapingMethod.BISECTION),
+            method=str(method),
             steps=steps,
             initial_upper=initial_upper,
             engine=engine,
