@@ -252,6 +252,49 @@ def _uniform_q_price(market: Market, engine: str | None) -> Callable[[float], fl
     return lam_bar
 
 
+class _TimedPrice:
+    """λ̄*(δ) = ``evaluate(δ)``, counted, refused once ``time_limit`` seconds have passed since
+    the search began (``NumericalError`` with status ``"time_limit"``, checked before each call)."""
+
+    def __init__(self, evaluate: Callable[[float], float], what: str, time_limit: float | None) -> None:
+        self.evaluate, self.what, self.time_limit = evaluate, what, time_limit
+        self.t0 = time.perf_counter()
+        self.evaluations = 0
+
+    def __call__(self, delta: float) -> float:
+        if self.time_limit is not None and time.perf_counter() - self.t0 > self.time_limit:
+            raise NumericalError(
+                f"{self.what} hit its time limit of {self.time_limit:g} s after {self.evaluations} evaluations of λ̄*",
+                status="time_limit",
+            )
+        self.evaluations += 1
+        return self.evaluate(delta)
+
+
+def _upper_bracket(
+    lam_bar: Callable[[float], float], cap: float, initial_upper: float, max_doublings: int
+) -> tuple[float, float, int]:
+    """Algorithm 1's first phase: d_ϱ = ``initial_upper`` doubled until λ̄*(d_ϱ) > λ† (at most
+    ``max_doublings`` times); (d_ϱ, λ̄*(d_ϱ), doublings)."""
+    if not (np.isfinite(initial_upper) and initial_upper > 0):
+        raise InvalidMarketError(
+            f"initial_upper (d_ϱ) must be a positive number, got {initial_upper!r}", field="initial_upper", rule="range"
+        )
+    d = float(initial_upper)
+    top = lam_bar(d)
+    doublings = 0
+    while top <= cap:
+        if doublings >= max_doublings:
+            raise SolverError(
+                f"λ̄*(δ) stays ≤ λ† = {cap:g} up to δ = {d:g}: the price never exceeds the threshold, "
+                "so no finite cap is needed"
+            )
+        d *= 2.0
+        top = lam_bar(d)
+        doublings += 1
+    return d, top, doublings
+
+
 def bisection(
     market: Market,
     *,
@@ -275,37 +318,11 @@ def bisection(
     """
     t0 = time.perf_counter()
     _, cap, _ = _require_finite(market, "bisection")
-    if not (np.isfinite(initial_upper) and initial_upper > 0):
-        raise InvalidMarketError(
-            f"initial_upper (d_ϱ) must be a positive number, got {initial_upper!r}", field="initial_upper", rule="range"
-        )
     if steps < 1:
         raise InvalidMarketError(f"steps must be ≥ 1, got {steps}", field="steps", rule="range")
     evaluate = _uniform_q_price(market, engine) if max_price is None else _via_market(market, max_price)
-    evaluations = 0
-
-    def lam_bar(delta: float) -> float:
-        nonlocal evaluations
-        if time_limit is not None and time.perf_counter() - t0 > time_limit:
-            raise NumericalError(
-                f"δ_max bisection hit its time limit of {time_limit:g} s after {evaluations} evaluations of λ̄*",
-                status="time_limit",
-            )
-        evaluations += 1
-        return evaluate(delta)
-
-    d = float(initial_upper)
-    top = lam_bar(d)
-    doublings = 0
-    while top <= cap:
-        if doublings >= max_doublings:
-            raise SolverError(
-                f"λ̄*(δ) stays ≤ λ† = {cap:g} up to δ = {d:g}: the price never exceeds the threshold, "
-                "so no finite cap is needed"
-            )
-        d *= 2.0
-        top = lam_bar(d)
-        doublings += 1
+    lam_bar = _TimedPrice(evaluate, "δ_max bisection", time_limit)
+    d, top, doublings = _upper_bracket(lam_bar, cap, initial_upper, max_doublings)
     d0 = d
     b = 0.0
     lam_b: float | None = None
@@ -377,33 +394,8 @@ def safe_bisection(
     _, cap, _ = _require_finite(market, "safe")
     if scan < 2:
         raise InvalidMarketError(f"scan must be ≥ 2, got {scan}", field="scan", rule="range")
-    evaluate = _uniform_q_price(market, engine)
-    evaluations = 0
-
-    def lam_bar(delta: float) -> float:
-        nonlocal evaluations
-        if time_limit is not None and time.perf_counter() - t0 > time_limit:
-            raise NumericalError(
-                f"safe δ_max search hit its time limit of {time_limit:g} s after {evaluations} evaluations of λ̄*",
-                status="time_limit",
-            )
-        evaluations += 1
-        return evaluate(delta)
-
-    if not (np.isfinite(initial_upper) and initial_upper > 0):
-        raise InvalidMarketError(
-            f"initial_upper (d_ϱ) must be a positive number, got {initial_upper!r}", field="initial_upper", rule="range"
-        )
-    d0 = float(initial_upper)
-    doublings = 0
-    while lam_bar(d0) <= cap:
-        if doublings >= max_doublings:
-            raise SolverError(
-                f"λ̄*(δ) stays ≤ λ† = {cap:g} up to δ = {d0:g}: the price never exceeds the threshold, "
-                "so no finite cap is needed"
-            )
-        d0 *= 2.0
-        doublings += 1
+    lam_bar = _TimedPrice(_uniform_q_price(market, engine), "safe δ_max search", time_limit)
+    d0, _, _ = _upper_bracket(lam_bar, cap, initial_upper, max_doublings)
     half = scan // 2
     grid = sorted(
         {*(d0 * 2.0 ** (-k) for k in range(1, half + 1)), *(d0 * k / (scan - half) for k in range(1, scan - half + 1))}
@@ -456,7 +448,7 @@ def safe_bisection(
             "established_by": "scan of λ̄* from below, then bisection of the first crossing",
             "monotone_on_scan": monotone,
             "scan": [{"delta": x, "lambda": v} for x, v in scanned],
-            "evaluations": evaluations,
+            "evaluations": lam_bar.evaluations,
         },
     )
 
