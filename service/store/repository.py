@@ -151,6 +151,13 @@ def series_usage(session: Session, agent_id: int) -> tuple[int, int]:
     return int(count), int(size)
 
 
+def _next_version(session: Session, owner: Any, owner_id: int, version: Any, owned_by: Any) -> int:
+    """The next version number of an owner's uploads, allocated under a row lock on the owner
+    (``owner == owner_id``) on PostgreSQL; SQLite writers are serialised already."""
+    session.execute(select(owner).where(owner == owner_id).with_for_update())
+    return int(session.scalar(select(func.max(version)).where(owned_by == owner_id)) or 0) + 1
+
+
 def add_forecast(
     session: Session,
     agent_id: int,
@@ -163,11 +170,9 @@ def add_forecast(
 ) -> Forecast:
     """A new upload of the agent (the next version number, allocated under a row lock on the
     agent on PostgreSQL; SQLite writers are serialised already)."""
-    session.execute(select(Agent.id).where(Agent.id == agent_id).with_for_update())
-    latest = session.scalar(select(func.max(Forecast.version)).where(Forecast.agent_id == agent_id))
     forecast = Forecast(
         agent_id=agent_id,
-        version=int(latest or 0) + 1,
+        version=_next_version(session, Agent.id, agent_id, Forecast.version, Forecast.agent_id),
         quantity=quantity,
         start_at=start_at,
         end_at=start_at + timedelta(minutes=resolution_minutes * len(values)),
@@ -252,11 +257,9 @@ def add_tariff(
 ) -> Tariff:
     """A new upload of the community's grid connection (the next version, under a row lock on the
     community on PostgreSQL; SQLite writers are serialised already)."""
-    session.execute(select(Community.id).where(Community.id == community_id).with_for_update())
-    latest = session.scalar(select(func.max(Tariff.version)).where(Tariff.community_id == community_id))
     tariff = Tariff(
         community_id=community_id,
-        version=int(latest or 0) + 1,
+        version=_next_version(session, Community.id, community_id, Tariff.version, Tariff.community_id),
         quantity=quantity,
         start_at=start_at,
         end_at=start_at + timedelta(minutes=resolution_minutes * len(values)),
