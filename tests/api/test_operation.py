@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 import solver
+from service import clock
 
 from .support import PAPER, AppClient, assert_problem, paper_agent, paper_community, register, row_counts
 
@@ -362,7 +363,7 @@ def client_community(c: dict[str, Any]) -> Any:
 def test_operation_the_price_curve_stitches_runs_and_never_changes_a_committed_price(client: AppClient) -> None:
     """For each interval: the price of the latest run that finished before it began."""
     hour = timedelta(hours=1)
-    now = datetime.now(UTC).replace(minute=0, second=0, microsecond=0)
+    now = clock.now().replace(minute=0, second=0, microsecond=0)  # the service's clock, not the machine's
     origin = now - 4 * hour  # the grid starts in the past: its first intervals have begun
     c = paper_community(client, forecasts=False, start=origin.isoformat(), horizon=6)
     for name in ("b1", "b2", "b3"):
