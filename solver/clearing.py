@@ -4,8 +4,9 @@ Engines: ``"newton"`` (the default) maximises the dual by projected Newton with 
 Hessian, vectorised Riccati recursions per agent group (:mod:`solver.engine`);
 ``"cvxpy"`` solves the social-welfare problem with cvxpy + Clarabel (:mod:`solver.welfare`),
 the reference, at tolerances 1e-10 on a problem scaled per interval (then 1e-12, then
-1e-12 unscaled: :data:`REFERENCE_LADDER`); Clarabel's "optimal" or "optimal_inaccurate"
-answers are both judged by the certificate alone, the first certified one is returned, and
+1e-12 unscaled: :data:`REFERENCE_LADDER`), each answer polished on its own active set
+(:mod:`solver.polish`; ``detail["polish"]`` says "accepted" or why not); Clarabel's "optimal"
+or "optimal_inaccurate" answers are both judged by the certificate alone, the first certified one is returned, and
 prices that fail every attempt raise :class:`NumericalError` with status ``"inaccurate"`` — the
 reference never returns uncertified prices.  Every engine ends in
 :func:`solver.equilibrium.assemble`, so every result carries the same residuals and the
@@ -128,10 +129,13 @@ def _reference(
     best: tuple[ClearingResult, str] | None = None
     for accuracy, scaled in REFERENCE_LADDER:
         left = None if time_limit is None else max(time_limit - (time.perf_counter() - t0), 1e-3)
-        sol = solve_welfare(problem, time_limit=left, accuracy=accuracy, accept_inaccurate=True, scaled=scaled)
+        sol = solve_welfare(
+            problem, time_limit=left, accuracy=accuracy, accept_inaccurate=True, scaled=scaled, polish=True
+        )
         detail = {
             "solver": "CLARABEL",
             "clarabel_status": sol.status,
+            "polish": sol.polish,
             "setup_seconds": sol.setup_seconds,
             "accuracy": accuracy,
             "scaled": scaled,

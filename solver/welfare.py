@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import time
 import warnings
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import cvxpy as cp
 import numpy as np
@@ -30,6 +30,7 @@ import scipy.sparse as sp
 from .errors import NumericalError, SolverError
 from .lq import LQProblem
 from .model import FloatArray
+from .polish import polish as refine
 from .riccati import best_response, resource_use
 
 
@@ -46,6 +47,8 @@ class WelfareSolution:
     setup_seconds: float
     import_energy: FloatArray | None = None  # g_t (None without a grid)
     export_energy: FloatArray | None = None  # y_t (None without a grid)
+    #: "accepted" when :func:`solver.polish.polish` refined this solution, else why not (None: not asked)
+    polish: str | None = None
 
 
 def _blocks(problem: LQProblem, attr: str, chol: bool) -> sp.csr_matrix:
@@ -104,12 +107,16 @@ def solve_welfare(
     accuracy: float | None = None,
     accept_inaccurate: bool = False,
     scaled: bool = True,
+    polish: bool = False,
 ) -> WelfareSolution:
     """Solve the social-welfare QCQP with Clarabel; raise NumericalError unless optimal.
 
     ``time_limit`` (seconds) is Clarabel's own limit; hitting it is status ``"time_limit"``.
     ``accuracy`` sets Clarabel's gap and feasibility tolerances (default: its own, 1e-8),
-    e.g. for comparing prices with the Newton engine beyond the default's ~1e-5.
+    e.g. for comparing prices with the Newton engine beyond the default's ~1e-5.  ``polish``
+    refines Clarabel's answer by Newton on the KKT system of its active set
+    (:func:`solver.polish.polish`; prices then agree with the KKT conditions to ~1e-12), keeping
+    Clarabel's answer, with the reason in ``polish``, when the refinement is not accepted.
     """
     t0 = time.perf_counter()
     T = problem.T
@@ -177,7 +184,7 @@ def solve_welfare(
         inputs.append(Uv[:, uoff : uoff + g.m])
         xoff += g.d
         uoff += g.m
-    return WelfareSolution(
+    solution = WelfareSolution(
         states=states,
         inputs=inputs,
         prices=lam,
@@ -188,3 +195,7 @@ def solve_welfare(
         import_energy=None if g_var is None else np.asarray(g_var.value, dtype=np.float64),
         export_energy=None if y_var is None else np.asarray(y_var.value, dtype=np.float64),
     )
+    if not polish:
+        return solution
+    polished, why = refine(problem, solution)
+    return replace(polished, polish=why or "accepted", seconds=time.perf_counter() - t0)

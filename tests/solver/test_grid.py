@@ -49,65 +49,32 @@ def cleared() -> dict[tuple[int, str | None], tuple[solver.Market, solver.Cleari
 
 
 def reference(problem: LQProblem) -> Any:
-    """The cvxpy reference at tight tolerances (Clarabel's default where it cannot reach them)."""
+    """The cvxpy reference at tight tolerances (Clarabel's default where it cannot reach them), polished."""
     try:
-        return solve_welfare(problem, accuracy=1e-9)
+        return solve_welfare(problem, accuracy=1e-9, polish=True)
     except NumericalError:
-        return solve_welfare(problem)
-
-
-def pieces_of(problem: LQProblem, lam: np.ndarray, tol: float) -> tuple[np.ndarray, np.ndarray]:
-    """(free, shift): where λ* is strictly inside its piece of the dual, and the supply the piece adds."""
-    grid = problem.grid
-    T = problem.T
-    if grid is None:
-        return lam > tol, np.zeros(T)
-    pi, rho = grid.import_price, grid.export_price
-    G, E = grid.import_capacity, grid.export_capacity
-    shift = np.where((lam > pi + tol) & np.isfinite(G), G, 0.0) - np.where((lam < rho - tol) & np.isfinite(E), E, 0.0)
-    free = (lam > tol) & (np.abs(lam - pi) > tol) & (np.abs(lam - rho) > tol)
-    return free, shift
+        return solve_welfare(problem, polish=True)
 
 
 @pytest.mark.parametrize(("seed", "kind"), CASES)
 def test_grid_engine_matches_reference_to_1e_6(seed: int, kind: str | None, cleared: Any) -> None:
-    """Newton and cvxpy agree on λ* to 1e-6·max(1, max λ), where Clarabel's λ is that accurate.
+    """Newton and the cvxpy reference agree on λ* to 1e-6 relative (issue 12's figure).
 
-    Clarabel's duals are often off by 1e-6..1e-5 even at tight tolerances.  Where they differ
-    by more than 1e-6 the difference must be the reference's own error, measured from the
-    reference's own numbers: at an interval where λ* is strictly inside its piece, one Newton
-    step from the reference's prices on its exact imbalance lands within 1e-6 of the engine's;
-    at a kink (λ*_t = π_t or ρ_t exactly) the reference's own import or export there is strictly
-    inside its bounds, so its own KKT conditions pin λ_t at that kink too.
+    Clarabel's duals alone are off by 1e-6..1e-4 (a raw comparison fails on most of these
+    markets); the reference is therefore polished on its own active set (solver.polish: Newton
+    on the primal–dual KKT system, a different algorithm from the engine's dual Newton), and the
+    polish must be accepted on every market.
     """
     market, ours = cleared[seed, kind]
     problem = build(market)
     ref = reference(problem)
-    lam, lam_ref = ours.prices, np.maximum(ref.prices, 0.0)
-    scale = max(1.0, float(np.max(lam)))
-    free, shift = pieces_of(problem, lam, 1e-7 * scale)
-    x = np.where(free, lam_ref, lam)  # the reference's prices, the others at their bound or kink
-    step = np.zeros_like(lam)
-    if np.any(free):
-        dual = _Dual(problem, np.zeros(problem.T), np.full(problem.T, np.inf), problem.supply + shift)
-        pt = dual.at(x)
-        grad = dual.primal(pt)
-        M = dual.hessian(pt)
-        step[free] = np.linalg.solve(2.0 * M[np.ix_(free, free)], grad[free])
-    close = np.abs(lam - lam_ref) <= 1e-6 * scale
-    refined = free & (np.abs(x + step - lam) <= 1e-6 * scale)
-    pinned = np.zeros_like(free)
-    if market.grid is not None:
-        grid = market.grid
-        inside = 1e-7 * max(1.0, float(np.max(problem.supply)))
-
-        def interior(flow: np.ndarray, limit: np.ndarray) -> np.ndarray:
-            return (flow > inside) & (flow < limit - inside)
-
-        pinned = ((lam == grid.import_price) & interior(ref.import_energy, grid.import_capacity)) | (
-            (lam == grid.export_price) & interior(ref.export_energy, grid.export_capacity)
-        )
-    assert np.all(close | refined | pinned), (lam, lam_ref, step)
+    assert ref.polish == "accepted", ref.polish
+    lam, lam_ref = ours.prices, ref.prices
+    scale = float(np.max(lam))
+    assert scale > 0.0  # every case prices something, so the comparison is relative to a real price
+    assert np.max(np.abs(lam - lam_ref)) <= 1e-6 * scale, (lam, lam_ref)
+    # the polished reference's prices are certified on their own, with the schedule they imply
+    assert solver.certify(market, lam_ref).certified
     # and the engine is the better point of the dual: its value is at least the reference's
     if kind is None or market.grid is None:
         return
