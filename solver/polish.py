@@ -37,8 +37,10 @@ from .model import FloatArray
 if TYPE_CHECKING:  # pragma: no cover - typing only
     from .welfare import WelfareSolution
 
-#: an interval binds (or a flow is at a bound) when the reference's slack is within this share of its scale
+#: a flow is at a bound, or a price positive, when the reference's value is beyond this share of its scale
 ACTIVE_TOL = 1e-7
+#: ... and an interval binds when, besides a positive price, its balance is tight to this share
+BIND_TOL = 1e-6
 #: Newton stops when every equation's residual is this small relative to its scale
 POLISH_TOL = 1e-13
 MAX_STEPS = 12
@@ -119,6 +121,10 @@ class _KKT:
         self.rho = np.zeros(T) if grid is None else np.asarray(grid.export_price, dtype=np.float64)
         self.energy = max(float(np.max(np.abs(self.C))), float(np.max(self.use(self.U))), 1e-300)
         self.tol = ACTIVE_TOL * self.energy
+        # an interval is priced by the reference when its price is positive and its balance tight
+        ref_slack = self.C + self.g0 - self.y0 - self.use(self.U)
+        positive = self.lam > ACTIVE_TOL * max(float(np.max(self.lam)), 1e-300)
+        self.priced = positive & (np.abs(ref_slack) <= BIND_TOL * self.energy)
         self.P = np.zeros((T, self.D))  # P[t] = p(t+1) of the reference's states
         self.P[T - 1] = self.X[T] @ self.QT.T
         for t in range(T - 2, -1, -1):
@@ -140,8 +146,7 @@ class _KKT:
                 state[(limit > 0.0) & (flow >= limit - tol)] = AT_LIMIT
                 state[limit <= 0.0] = AT_ZERO
             y_state[(g_state == FREE) & (y_state == FREE)] = AT_ZERO
-        lam_free = (self.lam > ACTIVE_TOL * max(float(np.max(self.lam)), 1e-300)) & (g_state != FREE)
-        lam_free &= y_state != FREE
+        lam_free = self.priced & (g_state != FREE) & (y_state != FREE)
         return g_state, y_state, lam_free
 
     def solve(
@@ -309,7 +314,7 @@ class _KKT:
                 if g_state[t] == FREE and y_state[t] == FREE:
                     y_state[t] = AT_ZERO
             elif was_free:  # a flow left the interior: the interval binds with a free price if the reference priced it
-                lam_free[t] = bool(self.lam[t] > ACTIVE_TOL * max(float(np.max(self.lam)), 1e-300))
+                lam_free[t] = bool(self.priced[t])
 
         return apply
 
