@@ -25,8 +25,17 @@ from .model import FloatArray, GridConnection
 from .result import AgentOutcome, ClearingResult, EquilibriumCheck, GridExchange, KKTResiduals, SolverInfo
 from .riccati import gradient_terms, resource_use
 
-#: a price counts as positive above this fraction of max(1, max λ)
+#: a price counts as positive above this fraction of max λ
 POSITIVE_PRICE_TOL = 1e-6
+
+
+def _unit(scale: float) -> float:
+    """A scale to divide by: ``scale`` itself, or 1 where it is 0 (then what it divides is 0 too).
+
+    Every residual below is relative to a scale of its own quantity (prices, inputs, costs,
+    energy), never to max(1, ·): a residual must not change with the unit of money or energy.
+    """
+    return scale if scale > 0.0 else 1.0
 
 
 def _own_objective(g: Group, X: FloatArray, U: FloatArray, lam: FloatArray) -> FloatArray:
@@ -117,7 +126,7 @@ def assemble(
     trades = problem.agent_supply - h  # physical: > 0 delivers to the community
     payments = trades * lam_pos[None, :]  # > 0 received by the agent
     payoff = util + payments.sum(axis=1)
-    lam_scale = max(1.0, float(np.max(np.abs(lam))))
+    lam_scale = _unit(float(np.max(np.abs(lam))))
     grid = problem.grid
     gin = np.zeros(T)
     yout = np.zeros(T)
@@ -178,17 +187,20 @@ def assemble(
     )
     # the verdict (solver.certificate) and every agent's own optimum at λ* it was computed from
     certificate, br = certify_problem(problem, lam)
-    umax = max(1.0, max(float(np.max(np.abs(u))) for u in inputs))
+    umax = _unit(max(float(np.max(np.abs(u))) for u in inputs))
     gap = max(float(np.max(np.abs(br[i][1] - inputs[i]))) for i in range(n)) / umax
     payoff_gap = 0.0
+    costs: list[tuple[FloatArray, FloatArray]] = []
     for g in problem.groups:
         Ub = np.array([br[int(i)][1] for i in g.index])
         Xb = np.array([br[int(i)][0] for i in g.index])
         Us_g = np.array([inputs[int(i)] for i in g.index])
         Xs_g = np.array([states[int(i)] for i in g.index])
-        jb = _own_objective(g, Xb, Ub, lam_pos)
-        js = _own_objective(g, Xs_g, Us_g, lam_pos)
-        payoff_gap = max(payoff_gap, float(np.max((js - jb) / np.maximum(1.0, np.abs(js)))))
+        costs.append((_own_objective(g, Xs_g, Us_g, lam_pos), _own_objective(g, Xb, Ub, lam_pos)))
+    # each agent's gap relative to its own cost, floored at 1e-12 of the largest (a cost of 0)
+    cost_floor = 1e-12 * _unit(max(float(np.max(np.abs(js))) for js, _ in costs))
+    for js, jb in costs:
+        payoff_gap = max(payoff_gap, float(np.max((js - jb) / np.maximum(cost_floor, np.abs(js)))))
     positive = lam > POSITIVE_PRICE_TOL * lam_scale
     comp = float(np.max(np.abs(net[positive]))) / escale if np.any(positive) else 0.0
     binding = positive | (np.abs(net) <= 1e-6 * escale)

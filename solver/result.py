@@ -45,10 +45,11 @@ class KKTResiduals:
     rounding).  ``stationarity``: max |∂L/∂u_i(t)| relative to the size of the gradient
     terms; ``primal``: max_t (Σ h_i(t) − C(t) − g_t + y_t)⁺ relative to the energy scale;
     ``dual``: max_t (−λ_t)⁺, and with a grid (λ_t − π_t)⁺ where G_t = ∞ and (ρ_t − λ_t)⁺
-    where E_t = ∞, relative to max(1, max λ); ``complementarity``: max_t |λ_t (C(t) + g_t −
-    y_t − Σ h_i(t))| relative to max(1, max λ)·energy scale, and with a grid the bounds of
+    where E_t = ∞, relative to max |λ|; ``complementarity``: max_t |λ_t (C(t) + g_t −
+    y_t − Σ h_i(t))| relative to max |λ|·energy scale, and with a grid the bounds of
     g and y: g_t (π_t − λ_t)⁺, (G_t − g_t)(λ_t − π_t)⁺, y_t (λ_t − ρ_t)⁺, (E_t − y_t)(ρ_t − λ_t)⁺
-    relative to max(1, max λ, max |π|, max |ρ|)·energy scale.  ``max`` is the largest of the four.
+    relative to max(max |λ|, max |π|, max |ρ|)·energy scale.  ``max`` is the largest of the four.
+    Every scale is the quantity's own (1 only where it is 0): no residual depends on the units.
     """
 
     stationarity: float
@@ -74,14 +75,14 @@ class KKTResiduals:
 class EquilibriumCheck:
     """Diagnostics of the competitive equilibrium (Definition 1, Proposition 1); the verdict is :class:`Certificate`.
 
-    ``best_response_gap``: max over agents and t of |u_i^BR(t) − u_i*(t)| / max(1, max|u*|),
+    ``best_response_gap``: max over agents and t of |u_i^BR(t) − u_i*(t)| / max|u*|,
     where u^BR is agent i's own optimum at the prices λ* (Riccati recursion);
     ``balance_residual``: the balance identity Σ_i e_i(t) + g_t − y_t ≥ 0 with equality where
     λ*_t > 0 (g = y = 0 without a grid), computed from the physical trades: max over t of
     |Σ_i e_i(t) + g_t − y_t| where λ*_t > 0 and (Σ_i e_i(t) + g_t − y_t)⁻ where λ*_t = 0,
-    absolute; ``complementarity_residual``: max over t with λ*_t > 0 of
+    absolute (units of resource); ``complementarity_residual``: max over t with λ*_t > 0 of
     |C(t) + g_t − y_t − Σ_i h_i(u_i*(t))| relative to the energy scale (Proposition 2);
-    ``payoff_gap``: max over agents of (cost_i(U*) − cost_i(U^BR)) / max(1, |cost_i(U*)|) of
+    ``payoff_gap``: max over agents of (cost_i(U*) − cost_i(U^BR)) / |cost_i(U*)| (floored at 1e-12 of the largest) of
     the agent's own problem at λ* — how much an agent could gain by deviating (≥ 0).
     """
 

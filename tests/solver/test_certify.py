@@ -17,6 +17,9 @@ import pytest
 import solver
 from solver.certificate import CERT_TOL
 from solver.engine import KKT_TOL
+from solver.equilibrium import assemble
+from solver.lq import build
+from solver.riccati import best_response
 from tests.solver.markets import GRID_KINDS, random_grid, random_market
 from tests.solver.test_engine import tracking_market
 
@@ -199,3 +202,31 @@ def test_reference_engine_never_returns_uncertified_prices(seed: int, slack: boo
     assert np.all(ref.certificate.complementarity[slack_t] <= solver.CERT_TOL)
     positive = ~slack_t
     np.testing.assert_allclose(ref.prices[positive], ours.prices[positive], rtol=1e-3)
+
+
+@pytest.mark.parametrize("factor", [1e-8, 1e8])
+def test_the_residuals_do_not_depend_on_the_unit_of_money(factor: float) -> None:
+    """KKT and equilibrium residuals are relative to their own quantities (issue 13, point 3).
+
+    Prices forged 0.1 % above λ* on one binding market, in its own units and with Q, R in a
+    money unit 1e±8 times the size: λ, the schedules' costs and the forged excess all scale,
+    so every residual must be the same number (they used max(1, ·) scales, which moved them
+    by the factor).
+    """
+    base = binding_market(3)
+    other = money_scaled(base, factor)
+    results = []
+    for market, unit in ((base, 1.0), (other, factor)):
+        problem = build(market)
+        lam = solver.clear(market).prices * 1.001
+        states, inputs = zip(*best_response(problem, lam), strict=True)
+        info = solver.SolverInfo(engine="forged", status="optimal", iterations=0, seconds=0.0)
+        results.append(assemble(problem, list(states), list(inputs), lam, info))
+        assert float(np.max(results[-1].prices)) == pytest.approx(unit * float(np.max(results[0].prices)), rel=1e-6)
+    a, b = results
+    for name in ("primal", "dual", "complementarity"):
+        x, y = getattr(a.kkt, name), getattr(b.kkt, name)
+        assert y == pytest.approx(x, rel=1e-5, abs=1e-13), name
+    assert a.kkt.complementarity > 1e-6  # the forged excess shows, in both units
+    assert b.equilibrium.payoff_gap == pytest.approx(a.equilibrium.payoff_gap, rel=1e-5, abs=1e-13)
+    assert b.equilibrium.best_response_gap == pytest.approx(a.equilibrium.best_response_gap, rel=1e-5, abs=1e-13)
