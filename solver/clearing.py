@@ -4,7 +4,8 @@ Engines: ``"newton"`` (the default) maximises the dual by projected Newton with 
 Hessian, vectorised Riccati recursions per agent group (:mod:`solver.engine`);
 ``"cvxpy"`` solves the social-welfare problem with cvxpy + Clarabel (:mod:`solver.welfare`),
 the reference, at tolerances 1e-10 on a problem scaled per interval (then 1e-12, then
-1e-12 unscaled: :data:`REFERENCE_LADDER`), each answer polished on its own active set
+1e-12 unscaled, then Clarabel's defaults unscaled: :data:`REFERENCE_LADDER`; a rung where
+Clarabel fails goes on to the next), each answer polished on its own active set
 (:mod:`solver.polish`; ``detail["polish"]`` says "accepted" or why not); Clarabel's "optimal"
 or "optimal_inaccurate" answers are both judged by the certificate alone, the first certified one is returned, and
 prices that fail every attempt raise :class:`NumericalError` with status ``"inaccurate"`` — the
@@ -44,7 +45,12 @@ ENGINES = ("newton", "cvxpy")
 DEFAULT_ENGINE = "newton"
 #: the reference engine's attempts, in order, until one certifies: (Clarabel's gap and
 #: feasibility tolerances — its default is 1e-8 —, the problem scaled per interval or not)
-REFERENCE_LADDER: tuple[tuple[float, bool], ...] = ((1e-10, True), (1e-12, True), (1e-12, False))
+REFERENCE_LADDER: tuple[tuple[float | None, bool], ...] = (
+    (1e-10, True),
+    (1e-12, True),
+    (1e-12, False),
+    (None, False),
+)
 #: Newton failures after which the reference engine is tried (with its certificate) before
 #: giving up; a time limit or an overflow is raised as it is
 FALLBACK_STATUSES = frozenset({"line_search_failed", "iteration_limit", "singular_hessian"})
@@ -127,11 +133,18 @@ def _reference(
     """The ``"cvxpy"`` engine: the first certified attempt of :data:`REFERENCE_LADDER`."""
     grid = problem.grid
     best: tuple[ClearingResult, str] | None = None
+    failures: list[str] = []
     for accuracy, scaled in REFERENCE_LADDER:
         left = None if time_limit is None else max(time_limit - (time.perf_counter() - t0), 1e-3)
-        sol = solve_welfare(
-            problem, time_limit=left, accuracy=accuracy, accept_inaccurate=True, scaled=scaled, polish=True
-        )
+        try:
+            sol = solve_welfare(
+                problem, time_limit=left, accuracy=accuracy, accept_inaccurate=True, scaled=scaled, polish=True
+            )
+        except NumericalError as exc:  # Clarabel failed on this rung: the next one may not
+            if exc.status == "time_limit":
+                raise
+            failures.append(f"tolerance {accuracy or 'default'}{'' if scaled else ' unscaled'}: {exc.status}")
+            continue
         detail = {
             "solver": "CLARABEL",
             "clarabel_status": sol.status,
@@ -155,7 +168,10 @@ def _reference(
             return result
         if best is None or result.certificate.max_residual < best[0].certificate.max_residual:
             best = (result, sol.status)
-    assert best is not None
+    if best is None:
+        raise NumericalError(
+            f"the reference engine failed at every attempt ({'; '.join(failures)})", status="inaccurate"
+        )
     raise NumericalError(
         f"the reference engine's prices are inaccurate (Clarabel status '{best[1]}'): {best[0].certificate.summary()}",
         status="inaccurate",

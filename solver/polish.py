@@ -43,7 +43,7 @@ ACTIVE_TOL = 1e-7
 BIND_TOL = 1e-6
 #: Newton stops when every equation's residual is this small relative to its scale
 POLISH_TOL = 1e-13
-MAX_STEPS = 12
+MAX_STEPS = 30
 #: active-set corrections (each corrects every interval that breaks the first failing rule)
 MAX_ROUNDS = 10
 
@@ -119,12 +119,16 @@ class _KKT:
         self.E = np.zeros(T) if grid is None else grid.export_capacity
         self.pi = np.full(T, np.inf) if grid is None else np.asarray(grid.import_price, dtype=np.float64)
         self.rho = np.zeros(T) if grid is None else np.asarray(grid.export_price, dtype=np.float64)
-        self.energy = max(float(np.max(np.abs(self.C))), float(np.max(self.use(self.U))), 1e-300)
-        self.tol = ACTIVE_TOL * self.energy
+        # each interval's own energy scale e_t = max(|C(t)|, Σh(t), g_t, y_t) (floored at 1e-12 of the
+        # largest): every tolerance on an interval is relative to it, as in solver.certify
+        own = np.maximum.reduce([np.abs(self.C), self.use(self.U), np.abs(self.g0), np.abs(self.y0)])
+        self.energy = max(float(np.max(own)), 1e-300)
+        self.scale_t = np.maximum(own, 1e-12 * self.energy)
+        self.tol = ACTIVE_TOL * self.scale_t
         # an interval is priced by the reference when its price is positive and its balance tight
         ref_slack = self.C + self.g0 - self.y0 - self.use(self.U)
         positive = self.lam > ACTIVE_TOL * max(float(np.max(self.lam)), 1e-300)
-        self.priced = positive & (np.abs(ref_slack) <= BIND_TOL * self.energy)
+        self.priced = positive & (np.abs(ref_slack) <= BIND_TOL * self.scale_t)
         self.P = np.zeros((T, self.D))  # P[t] = p(t+1) of the reference's states
         self.P[T - 1] = self.X[T] @ self.QT.T
         for t in range(T - 2, -1, -1):
@@ -226,17 +230,30 @@ class _KKT:
 
         x_scale = max(1.0, float(np.max(np.abs(self.X))))
         u_scale = max(float(np.max(np.abs(self.U @ R.T))), float(np.max(np.abs(self.P @ B))), 1e-300)
-        scales = np.concatenate([np.full(2 * nx, x_scale), np.full(nu, u_scale), np.full(nb, self.energy)])
+        scales = np.concatenate([np.full(2 * nx, x_scale), np.full(nu, u_scale), self.scale_t[bt]])
+
+        def merit(r: FloatArray) -> float:
+            return float(np.linalg.norm(r / scales))
+
         try:
+            r = residual(z)
             for _ in range(MAX_STEPS):
-                r = residual(z)
                 if float(np.max(np.abs(r) / scales, initial=0.0)) <= POLISH_TOL:
                     break
-                z = z - spla.spsolve(jacobian(z), r)
-                if not np.all(np.isfinite(z)):
-                    return "Newton diverged"
+                step = spla.spsolve(jacobian(z), r)
+                if not np.all(np.isfinite(step)):
+                    return "the KKT Jacobian of the active set is singular"
+                # damped: halve the step until the scaled residual decreases (a full step near the answer)
+                alpha, now = 1.0, merit(r)
+                while True:
+                    trial = z - alpha * step
+                    r_trial = residual(trial)
+                    if merit(r_trial) < now or alpha < 1e-4:
+                        break
+                    alpha *= 0.5
+                z, r = trial, r_trial
             else:
-                if float(np.max(np.abs(residual(z)) / scales, initial=0.0)) > 1e3 * POLISH_TOL:
+                if float(np.max(np.abs(r) / scales, initial=0.0)) > 1e3 * POLISH_TOL:
                     return f"Newton did not converge in {MAX_STEPS} steps"
         except (RuntimeError, ValueError, np.linalg.LinAlgError):
             return "the KKT Jacobian of the active set is singular"
@@ -270,7 +287,7 @@ class _KKT:
 
         checks: list[tuple[np.ndarray, str, Callable[[int], None]]] = [
             (lz >= -price_tol, "a price is negative", unbind),
-            (binding | (slack >= -1e-9 * self.energy), "a slack interval is over-used", setter(lam_free, True)),
+            (binding | (slack >= -1e-9 * self.scale_t), "a slack interval is over-used", setter(lam_free, True)),
         ]
         if self.grid is not None:
             G, E, pi, rho = self.G, self.E, self.pi, self.rho
