@@ -103,6 +103,12 @@ def _print_table(result: solver.ClearingResult, times: list[datetime] | None = N
         f"{result.solver.seconds:.3f} s; KKT residual {result.kkt_residual:.2e}, "
         f"equilibrium gap {eq.best_response_gap:.2e}"
     )
+    if (inf := result.infinite) is not None:
+        print(
+            f"infinite horizon: {'certified' if inf['certified'] else 'NOT certified'}; zero_after = "
+            f"{inf['zero_after']} (λ*(t) = 0 for t > {inf['zero_after']}, u = Kx from there); solved over "
+            f"{inf['horizon_used']} intervals with terminal cost P"
+        )
 
 
 def _write_prices_csv(path: str, result: solver.ClearingResult, times: list[datetime] | None = None) -> None:
@@ -202,8 +208,14 @@ def cmd_clear(args: argparse.Namespace) -> int:
     if args.plot and fmt:
         import service.domain.charts as plots
 
+        inf = result.infinite or {}
         fig = plots.price_figure(
-            result.prices, price_threshold=result.price_threshold, binding=result.binding, times=times
+            result.prices,
+            price_threshold=result.price_threshold,
+            binding=result.binding,
+            times=times,
+            zero_after=inf.get("zero_after"),
+            certified=inf.get("certified"),
         )
         with open(args.plot, "wb") as fh:
             fh.write(plots.render(fig, fmt))
@@ -383,7 +395,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
             result.prices,
             price_threshold=result.price_threshold,
             times=times,
-            title=f"Rolling operation: committed price λ_s (window {result.window})",
+            title=f"Rolling operation: committed price λ(s) (window {result.window})",
         )
         with open(args.plot, "wb") as fh:
             fh.write(plots.render(fig, fmt))

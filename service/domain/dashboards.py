@@ -60,8 +60,9 @@ def _times(run: RunRead, tz: tzinfo) -> list[datetime]:
 
 
 def prices_plot(session: Session, p: Principal, run_id: int, fmt: str, tz: str | None = None) -> bytes:
-    """λ*_t over the interval start times in ``tz`` (default: the community's time zone), λ†
-    dashed, binding intervals shaded, and the grid's π_t and ρ_t when the run had a grid connection."""
+    """λ*_t over the interval start times in ``tz`` (default: the community's time zone) as
+    :func:`charts.price_figure` draws it (λ† dashed or noted off the scale, prices above λ† in
+    red, binding intervals shaded), and the grid's π_t and ρ_t when the run had a grid connection."""
     run = _succeeded(runs.read_run(session, p, run_id))
     zone = ZoneInfo(tz) if tz is not None else _community_zone(session, run)  # tz: validated at the API
     assert run.intervals is not None and run.prices is not None
@@ -73,7 +74,7 @@ def prices_plot(session: Session, p: Principal, run_id: int, fmt: str, tz: str |
         price_threshold=run.price_threshold,
         binding=[i.binding for i in run.intervals],
         times=_times(run, zone),
-        title=f"Clearing run {run.id}: price λ*_t",
+        title=f"Clearing run {run.id}: price λ*(t)",
         import_price=pi if grid else None,
         export_price=rho if grid else None,
         currency=run.settlement.currency if run.settlement is not None else "currency",

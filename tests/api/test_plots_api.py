@@ -53,7 +53,9 @@ def test_prices_svg_plots_the_run_prices_cap_and_binding_intervals(client: AppCl
     y = np.asarray(_line(fig, "prices").get_ydata(), dtype=float)
     assert np.allclose(y[:-1], run["prices"], rtol=0, atol=0)
     assert set(np.asarray(_line(fig, "cap").get_ydata(), dtype=float)) == {run["price_threshold"]}
-    assert len(ax.patches) == sum(i["binding"] for i in run["intervals"])
+    assert all(i["binding"] for i in run["intervals"])  # every interval binds: a note, not a plot shaded all over
+    assert len(ax.patches) == 0 and "supply binds in all 6 intervals" in r.text
+    assert ax.get_title() == f"Clearing run {run['id']}: price λ*(t)"
     assert "EUR/kWh" in ax.get_ylabel()  # the community's currency
     # the x axis is the interval start times (UTC by default), plus the end of the last interval
     xs = list(_line(fig, "prices").get_xdata())

@@ -3,11 +3,16 @@
 from __future__ import annotations
 
 import csv
+import itertools
 import json
+import re
 import subprocess
 import sys
 from datetime import UTC, datetime, timedelta
 from pathlib import Path
+from typing import Any
+from xml.etree import ElementTree
+from zoneinfo import ZoneInfo
 
 import numpy as np
 import pytest
@@ -23,7 +28,8 @@ def _result() -> solver.ClearingResult:
 
 def test_price_figure_plots_prices_cap_and_binding_intervals() -> None:
     r = _result()
-    fig = plots.price_figure(r.prices, price_threshold=20.0, binding=r.binding)
+    binding = [True, True, False, True, True, True]  # two runs of binding intervals: two shaded spans
+    fig = plots.price_figure(r.prices, price_threshold=20.0, binding=binding)
     ax = fig.axes[0]
     line = next(ln for ln in ax.get_lines() if ln.get_gid() == "prices")
     y = np.asarray(line.get_ydata(), dtype=float)
@@ -31,8 +37,132 @@ def test_price_figure_plots_prices_cap_and_binding_intervals() -> None:
     assert list(np.asarray(line.get_xdata())) == list(range(7))
     cap = next(ln for ln in ax.get_lines() if ln.get_gid() == "cap")
     assert set(np.asarray(cap.get_ydata(), dtype=float)) == {20.0}
-    assert len(ax.patches) == int(np.sum(r.binding))
+    assert [p.get_gid() for p in ax.patches] == ["binding:0-2", "binding:3-6"]
     assert "currency/kWh" in ax.get_ylabel()
+
+
+def _svg_texts(svg: bytes) -> list[str]:
+    """The text elements of a rendered SVG (real text: ``svg.fonttype`` is none)."""
+    root = ElementTree.fromstring(svg)
+    return ["".join(t.itertext()).strip() for t in root.iter("{http://www.w3.org/2000/svg}text")]
+
+
+def _gids(ax: Any) -> set[str]:
+    return {str(a.get_gid()) for a in [*ax.get_lines(), *ax.patches, *ax.texts] if a.get_gid()}
+
+
+def test_price_plot_text_names_lambda_in_unicode_without_a_literal_underscore() -> None:
+    r = _result()
+    fig = plots.price_figure(r.prices, price_threshold=20.0, binding=r.binding, import_price=[1.0] * 6)
+    texts = _svg_texts(plots.render(fig, "svg"))
+    assert "Competitive-equilibrium price λ*(t)" in texts
+    assert {"price λ*(t)", "import price π(t)", "threshold λ† = 20"} <= set(texts)
+    assert not [t for t in texts if "_" in t or "$" in t]  # no "λ*_t", no unparsed TeX
+    shaping = _svg_texts(plots.render(plots.shaping_figure([(0.5, 400.0)], delta_max=0.024, price_threshold=20), "svg"))
+    schedule = _svg_texts(plots.render(plots.schedule_figure({"b1": {"h": [1.0, 2.0], "e": [0.5, -0.5]}}), "svg"))
+    assert "cap δₘₐₓ = 0.024" in shaping and "energy use hᵢ(t) (kWh)" in schedule
+    assert not [t for t in shaping + schedule if "_" in t or "$" in t]
+
+
+def test_price_axis_is_scaled_to_small_prices_and_names_an_off_scale_threshold() -> None:
+    small = [0.012, 0.004, 0.0, 0.02]  # a sunny day's prices, far below λ† = 0.3
+    fig = plots.price_figure(small, price_threshold=0.3)
+    ax = fig.axes[0]
+    bottom, top = ax.get_ylim()
+    assert bottom == 0.0 and 0.02 < top < 0.03  # the prices fill the axis; λ† does not stretch it
+    assert "cap" not in _gids(ax)
+    (note,) = [t for t in ax.texts if t.get_gid() == "cap-note"]
+    assert "λ† = 0.3 is off the scale (15× the highest price)" in note.get_text()
+    assert note.get_text() in _svg_texts(plots.render(fig, "svg"))
+    # within 3× of the highest price λ† is a dashed line on the axis
+    fig = plots.price_figure([5.0, 9.0, 7.0], price_threshold=20.0)
+    assert "cap" in _gids(fig.axes[0]) and fig.axes[0].get_ylim()[1] >= 20.0
+    assert "cap-note" not in _gids(fig.axes[0])
+    # every price 0: the axis runs up to λ† (there is no data scale to keep)
+    assert plots.price_figure([0.0, 0.0], price_threshold=20.0).axes[0].get_ylim()[1] >= 20.0
+
+
+def test_intervals_above_the_threshold_are_drawn_red_on_the_price_line() -> None:
+    r = solver.clear(solver.load_market(EXAMPLES / "paper_infinite_s1.json"))
+    fig = plots.price_figure(r.prices, price_threshold=20.0, binding=r.binding)
+    ax = fig.axes[0]
+    above = next(ln for ln in ax.get_lines() if ln.get_gid() == "above")
+    y = np.asarray(above.get_ydata(), dtype=float)[:-1]
+    expected = r.prices > 20.0 * (1 + 1e-4) + 1e-9  # the solver's rule for "above λ†"
+    assert 0 < expected.sum() < len(r.prices)
+    assert np.array_equal(~np.isnan(y), expected) and np.allclose(y[expected], r.prices[expected])
+    assert f"above λ† ({int(expected.sum())} of {len(r.prices)} intervals)" in _svg_texts(plots.render(fig, "svg"))
+    # a price shaped to λ† within the solver's accuracy is not marked
+    fig = plots.price_figure([10.0, 20.0 + 1e-6], price_threshold=20.0)
+    assert "above" not in _gids(fig.axes[0])
+
+
+def test_when_every_interval_binds_the_plot_says_so_instead_of_shading_everything() -> None:
+    prices = [30.0, 25.0, 10.0, 5.0]
+    fig = plots.price_figure(prices, price_threshold=20.0, binding=[True] * 4)
+    ax = fig.axes[0]
+    assert len(ax.patches) == 0  # nothing shaded
+    texts = _svg_texts(plots.render(fig, "svg"))
+    assert "supply binds in all 4 intervals" in texts and "above λ† (2 of 4 intervals)" in texts
+
+
+def test_a_one_day_series_is_labelled_with_its_start_date_in_iso_form() -> None:
+    sydney = ZoneInfo("Australia/Sydney")
+    start = datetime(2026, 1, 20, 0, 0, tzinfo=sydney)
+    times = [start + timedelta(hours=h) for h in range(24)]  # 00:00 to 24:00: the last edge is 21 Jan
+    fig = plots.price_figure([0.1] * 24, times=times)
+    ax = fig.axes[0]
+    assert ax.get_xlabel() == "interval start, 2026-01-20 (Australia/Sydney, AEDT)"
+    fig.canvas.draw()
+    ticks = [t.get_text() for t in ax.get_xticklabels() if t.get_text()]
+    assert ticks and all(re.fullmatch(r"\d\d:\d\d|\d\d-\d\d", t) for t in ticks), ticks  # 24-hour, ISO dates
+    assert ax.xaxis.get_offset_text().get_text() == ""  # no corner date (it named the last tick's day)
+    texts = _svg_texts(plots.render(fig, "svg"))
+    assert not [t for t in texts if "2026-01-21" in t or "Jan" in t]
+    # a series over several days names its first and last day
+    days = [start + timedelta(hours=6 * k) for k in range(12)]
+    assert (
+        plots.price_figure([0.1] * 12, times=days)
+        .axes[0]
+        .get_xlabel()
+        .startswith("interval start, 2026-01-20 to 2026-01-22")
+    )
+
+
+@pytest.mark.parametrize(
+    "trace",
+    [
+        [(0.5, 400.0), (0.25, 200.0), (0.125, 100.0), (0.0625, 50.0), (0.03125, 25.0), (0.0234, 19.0), (0.024, 20.0)],
+        [(10.0**k, 10.0 + k) for k in range(-6, 4)],  # nine decades
+        [(0.0240, 19.9), (0.0241, 20.0), (0.0242, 20.1)],  # less than a decade
+    ],
+)
+def test_shaping_plot_log_ticks_are_plain_numbers_that_do_not_overlap(trace: list[tuple[float, float]]) -> None:
+    fig = plots.shaping_figure(trace, delta_max=trace[-1][0], price_threshold=20.0)
+    ax = fig.axes[0]
+    fig.canvas.draw()
+    lo, hi = ax.get_xlim()
+    labels = [t for t in ax.get_xticklabels() if t.get_text() and lo <= t.get_position()[0] <= hi]
+    labels += [t for t in ax.xaxis.get_minorticklabels() if t.get_text() and lo <= t.get_position()[0] <= hi]
+    assert len(labels) >= 2
+    assert all(re.fullmatch(r"[0-9.e+-]+", t.get_text()) for t in labels), [t.get_text() for t in labels]
+    boxes = sorted((t.get_window_extent() for t in labels), key=lambda b: b.x0)
+    assert all(a.x1 + 3 < b.x0 for a, b in itertools.pairwise(boxes))  # no two labels overlap or touch
+
+
+def test_cli_clear_of_an_infinite_horizon_shows_zero_after_and_certified(tmp_path: Path) -> None:
+    expected = solver.clear(solver.load_market(EXAMPLES / "paper_infinite_s1.json")).infinite
+    assert expected is not None and expected["certified"] is True
+    k = expected["zero_after"]
+    svg = tmp_path / "inf.svg"
+    proc = _cli("clear", str(EXAMPLES / "paper_infinite_s1.json"), "--plot", str(svg))
+    assert proc.returncode == 0, proc.stderr
+    summary = proc.stdout.splitlines()[-1]
+    assert summary.startswith(f"infinite horizon: certified; zero_after = {k} (λ*(t) = 0 for t > {k}")
+    assert f"solved over {expected['horizon_used']} intervals" in summary
+    texts = _svg_texts(svg.read_bytes())
+    assert "Competitive-equilibrium price λ*(t) (infinite horizon, certified)" in texts
+    assert f"λ*(t) = 0 after t = {k} (zero_after)" in texts
 
 
 def test_price_figure_uses_interval_timestamps() -> None:

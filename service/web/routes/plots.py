@@ -65,7 +65,10 @@ def _add_plot(name: str, fmt: str, plot: Plot, *, summary: str, description: str
     )
 
 
-_PRICES = "λ*_t (currency/kWh) over the interval start times, λ† dashed, binding intervals shaded"
+_PRICES = (
+    "λ*_t (currency/kWh) over the interval start times; λ† dashed (or named in a note when it is off the scale "
+    "of the prices), intervals priced above λ† drawn red, binding intervals shaded (a note when all bind)"
+)
 for _fmt in ("svg", "png"):
     _add_plot(
         "prices", _fmt, views.prices_plot, summary=f"The run's price trajectory as {_fmt.upper()}", description=_PRICES
