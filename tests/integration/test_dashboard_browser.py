@@ -3,14 +3,18 @@
 ``microclear serve`` runs as a subprocess; the test clears the paper's community over
 HTTP, opens the dashboard with the admin token in the address fragment and with an agent
 token through the sign-in form, and checks what the page shows: no console errors, the
-prices of the run, an update when a new run finishes.  Screenshots are saved under
-``artifacts/`` (gitignored).
+prices of the run, an update when a new run finishes, a placeholder before the first run,
+an error for an unknown community, the prices above λ† highlighted, ISO-like times in the
+community's zone, operator words (the symbols in tooltips) and no sideways scrolling at a
+phone's 390 px.  Screenshots at 390 px and 1280 px, before and after the first run, are saved
+under ``artifacts/`` (gitignored).
 """
 
 from __future__ import annotations
 
 import json
 import os
+import re
 import shutil
 import time
 from collections.abc import Callable, Iterator
@@ -59,13 +63,13 @@ def browser() -> Iterator[Any]:
             b.close()
 
 
-def _paper(c: httpx.Client) -> tuple[int, dict[str, tuple[int, str]]]:
+def _paper(c: httpx.Client, price_threshold: float = 20) -> tuple[int, dict[str, tuple[int, str]]]:
     r = c.post(
         "/communities",
         json={
             "name": "paper",
             "horizon": 6,
-            "price_threshold": 20,
+            "price_threshold": price_threshold,
             "start": "2027-06-01T00:00:00Z",  # ahead: the default window starts there
             "timezone": "Australia/Sydney",
         },
@@ -156,7 +160,8 @@ def test_dashboard_shows_the_run_and_updates_when_a_new_run_finishes(server: Ser
 
         # the cap and each agent's q against it, after the admin computes δ_max
         assert c.post(f"/admin/communities/{cid}/delta-max", json={"method": "bisection"}).status_code == 200
-        _until(lambda: "δ_max =" in page.locator("#cap").inner_text())
+        _until(lambda: page.locator("#cap").get_attribute("data-delta-max") not in (None, ""))
+        assert page.locator("#cap").inner_text().startswith("Shaping cap 0.0240")
         page.wait_for_selector('#agents-table tr[data-agent="b1"] .bar.over', timeout=20_000)  # q = 0.05 > δ_max
         _screenshot(page, "dashboard-admin.png")
         assert problems == []
@@ -204,10 +209,94 @@ def test_dashboard_with_a_grid_connection_shows_its_exchange_and_a_cap_not_neede
     page.goto(f"{server.base_url}/communities/{cid}/dashboard#token={ADMIN}")
     page.wait_for_selector(f'#money-run[data-run-id="{run["id"]}"]', timeout=20_000)
     _until(lambda: page.locator("#cap").get_attribute("data-needed") == "false")
-    assert "not needed" in page.locator("#cap").inner_text() and "δ_max =" not in page.locator("#cap").inner_text()
+    assert page.locator("#cap").inner_text().startswith("Shaping cap: not needed")
     assert page.locator("#agents-table tbody tr").first.inner_text().count("not needed") == 1
     grid_line = page.locator("#money-run-grid").inner_text()
     assert "kWh imported" in grid_line and f"cost {run['settlement']['grid']['cost']} EUR" in grid_line
     _until(lambda: page.locator("#price-plot").evaluate("img => img.naturalWidth") > 0)
     _screenshot(page, "dashboard-grid.png")
     assert problems == []
+
+
+def _no_sideways_scroll(page: Any) -> None:
+    """The page is no wider than the window (a wide table scrolls inside its own box)."""
+    wide, window = page.evaluate("[document.scrollingElement.scrollWidth, window.innerWidth]")
+    assert wide <= window, f"the page scrolls sideways: {wide} px wide in a {window} px window"
+
+
+def _speaks_an_operators_words(page: Any) -> None:
+    """Column heads in words, the paper's symbols in their tooltips; no maths notation on the page."""
+    heads = [h.strip() for h in page.locator("th:visible").all_inner_texts()]
+    assert {"comfort weight", "PV surplus, kWh per interval", "against the shaping cap"} <= set(heads)
+    assert [h for h in heads if any(sym in h for sym in ("‖", "_", "λ", "δ"))] == []
+    assert page.locator("th", has_text="comfort weight").get_attribute("title").startswith("q = ‖Q‖₂")
+    assert page.locator("th", has_text="PV surplus").get_attribute("title").startswith("aᵢ(t)")
+    text = page.locator("body").inner_text()
+    assert "_" not in text and "‖" not in text, text
+
+
+def test_dashboard_before_and_after_the_first_run_at_phone_and_desktop_widths(server: Server, browser: Any) -> None:
+    with server.client(ADMIN) as c:
+        cid, _ = _paper(c, price_threshold=12)  # λ† = 12: some of the paper's prices above it, some not
+        page = browser.new_page(viewport={"width": 1280, "height": 900})
+        problems = _watch(page)
+        page.goto(f"{server.base_url}/communities/{cid}/dashboard#token={ADMIN}")
+        page.wait_for_selector("body[data-loaded=true]", timeout=20_000)
+        # before the first run: a placeholder where the prices will be, and no image (no broken-image icon)
+        assert page.locator("#no-run").is_visible()
+        assert page.locator("#no-run").inner_text().startswith("No runs yet")
+        assert page.locator("#no-runs").is_visible() and not page.locator("#runs-table").is_visible()
+        assert page.locator("img").evaluate_all("imgs => imgs.filter(i => i.offsetParent !== null).length") == 0
+        _speaks_an_operators_words(page)
+        for width in (1280, 390):
+            page.set_viewport_size({"width": width, "height": 900})
+            _no_sideways_scroll(page)
+            _screenshot(page, f"dashboard-{width}px-before-the-first-run.png")
+
+        run = c.post("/clear", json={"community_id": cid}).json()
+        assert run["status"] == "succeeded"
+        page.wait_for_selector(f'#latest-run[data-run-id="{run["id"]}"]', timeout=20_000)
+        _until(lambda: page.locator("#price-plot").evaluate("img => img.naturalWidth") > 0)
+        _until(lambda: page.locator("#payments-plot").evaluate("img => img.naturalWidth") > 0)
+        assert not page.locator("#no-run").is_visible() and page.locator("#runs-table").is_visible()
+        # the prices above λ† are highlighted, and only those (the solver's rule, up to its accuracy)
+        threshold = run["price_threshold"]
+        high = [p for p in run["prices"] if p > threshold * (1 + 1e-4) + 1e-9]
+        assert 0 < len(high) < len(run["prices"])
+        cells = page.locator("#prices-table td.price.above")
+        assert cells.count() == len(high)
+        assert [float(cells.nth(i).get_attribute("data-price")) for i in range(cells.count())] == high
+        assert page.locator("#above-note").inner_text().startswith(f"{len(high)} of 6 intervals priced above")
+        # one date format, ISO-like with a 24-hour clock, in the community's zone (10:00 in Sydney = 00:00 UTC)
+        starts = page.locator("#prices-table tbody td:nth-child(2)").all_inner_texts()
+        assert starts[0] == "2027-06-01 10:00" and starts[-1] == "2027-06-01 15:00"
+        stamps = [*starts, *page.locator("#runs-table tbody td:nth-child(3)").all_inner_texts()]
+        assert all(re.fullmatch(r"\d{4}-\d\d-\d\d \d\d:\d\d", s) for s in stamps), stamps
+        forecast = page.locator('#agents-table tr[data-agent="b1"] td').nth(3).inner_text()
+        assert re.fullmatch(r"v1, recorded \d{4}-\d\d-\d\d \d\d:\d\d", forecast), forecast
+        for width in (1280, 390):
+            page.set_viewport_size({"width": width, "height": 900})
+            if width == 1280:
+                _speaks_an_operators_words(page)
+            _no_sideways_scroll(page)
+            _screenshot(page, f"dashboard-{width}px-after-a-run.png")
+        # on a phone each row is a card: a value beside its column's head, the table no wider than the page
+        first = page.locator("#prices-table tbody tr").first
+        assert first.locator("td.price").get_attribute("data-label") == "price"
+        width = page.evaluate("window.innerWidth")
+        assert page.locator("#prices-table").evaluate("t => t.getBoundingClientRect().right") <= width
+        assert problems == []
+
+
+def test_dashboard_of_an_unknown_community_says_so_instead_of_loading_forever(server: Server, browser: Any) -> None:
+    page = browser.new_page(viewport={"width": 390, "height": 800})
+    problems = _watch(page)
+    page.goto(f"{server.base_url}/communities/9999/dashboard#token={ADMIN}")
+    page.wait_for_selector("#error:not([hidden])", timeout=20_000)
+    assert "community 9999 does not exist" in page.locator("#error").inner_text()
+    assert page.locator("#summary").inner_text() == "There is no community 9999."
+    assert not page.locator("#board").is_visible() and not page.locator("#login").is_visible()
+    assert not page.locator("#units").is_visible()
+    _no_sideways_scroll(page)
+    _screenshot(page, "dashboard-390px-unknown-community.png")
+    assert [p for p in problems if "404" not in p] == []  # the one 404 is the expected console error

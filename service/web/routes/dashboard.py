@@ -52,9 +52,11 @@ def _static(name: str) -> str:
 )
 def dashboard_page(community_id: int) -> HTMLResponse:
     """Open ``/communities/{cid}/dashboard#token=<admin or agent token>`` (or paste the token
-    into the page's form).  The page shows the latest price trajectory against λ†, the cap
-    δ_max and each agent's q against it, the forecasts in use, the recent runs and the
-    progress of a running job, and refreshes itself every 2 s."""
+    into the page's form).  The page shows the latest price trajectory against λ† (the prices
+    above it highlighted), the cap δ_max and each agent's q against it, the forecasts in use,
+    the recent runs and the progress of a running job, in the community's time zone and in an
+    operator's words (the paper's symbols in tooltips), and refreshes itself every 2 s while
+    the tab is visible."""
     html = _static("dashboard.html").replace("{{community_id}}", str(int(community_id)))
     return HTMLResponse(html, headers=SECURITY_HEADERS)
 

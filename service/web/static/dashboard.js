@@ -3,10 +3,13 @@
 // The token: `#token=…` in the address (a fragment never reaches the server, so it is in
 // no access log) or the sign-in form; kept in sessionStorage (this tab only) and sent as
 // `Authorization: Bearer …`.  The fragment is removed from the address bar at once.
-// Data: GET /communities/{cid}/dashboard/data every few seconds; the price plot is
-// GET /clearings/{id}/prices.svg in the browser's time zone; a running job's progress
+// Data: GET /communities/{cid}/dashboard/data every few seconds while the tab is visible (no
+// event stream tells of runs started elsewhere, so the page polls); the price plot is
+// GET /clearings/{id}/prices.svg in the community's time zone; a running job's progress
 // streams from GET /jobs/{id}/events (fetch + a stream reader: EventSource cannot send
-// an Authorization header).
+// an Authorization header).  Times are shown as "YYYY-MM-DD HH:MM" (24-hour clock, the
+// community's zone), as the plots label them; the words are an operator's, the paper's
+// symbols are in the tooltips.
 "use strict";
 
 (() => {
@@ -82,10 +85,22 @@
   // --- rendering ------------------------------------------------------------------------
 
   const fmt = (x, digits = 4) => (x === null || x === undefined ? "–" : Number(x).toFixed(digits));
-  const when = (iso) =>
-    iso
-      ? new Date(iso).toLocaleString(undefined, { timeZone: tz, dateStyle: "short", timeStyle: "short" })
-      : "–";
+  const clocks = new Map(); // time zone → its Intl.DateTimeFormat
+  // "2027-06-01 10:00" in the community's zone (whatever the browser's locale), 24-hour clock
+  function when(iso) {
+    if (!iso) return "–";
+    if (!clocks.has(tz)) {
+      const options = { year: "numeric", month: "2-digit", day: "2-digit", hour: "2-digit", minute: "2-digit" };
+      clocks.set(tz, new Intl.DateTimeFormat("en-GB", { ...options, timeZone: tz, hourCycle: "h23" }));
+    }
+    const part = {};
+    for (const p of clocks.get(tz).formatToParts(new Date(iso))) part[p.type] = p.value;
+    return `${part.year}-${part.month}-${part.day} ${part.hour}:${part.minute}`;
+  }
+  // λ*(t) > λ† up to the solver's accuracy: the solver's own rule (service/domain/charts.py
+  // above_threshold, solver ClearingResult.within_threshold), so the table marks what the plot marks
+  const above = (price, threshold) =>
+    threshold !== null && threshold !== undefined && price > threshold * (1 + 1e-4) + 1e-9;
 
   function cell(row, text, cls) {
     const td = document.createElement("td");
@@ -95,11 +110,17 @@
     return td;
   }
 
+  // rows of a table; each cell carries its column's head as data-label, which a phone's
+  // one-card-per-row layout (dashboard.css) shows beside the value
   function fill(tbody, items, build) {
+    const heads = [...tbody.parentElement.tHead.rows[0].cells].map((th) => th.textContent);
     tbody.replaceChildren();
     for (const item of items) {
       const tr = document.createElement("tr");
       build(tr, item);
+      [...tr.cells].forEach((td, k) => {
+        td.dataset.label = heads[k] || "";
+      });
       tbody.appendChild(tr);
     }
   }
@@ -117,24 +138,37 @@
   function renderPrices(run) {
     $("no-run").hidden = run !== null;
     $("prices-table").hidden = run === null;
+    $("above-note").hidden = true;
     if (run === null) {
       $("latest-run").textContent = "";
       $("price-plot").hidden = true;
       return;
     }
-    $("latest-run").textContent = `run ${run.id}, finished ${when(run.finished_at)}; max ${fmt(run.max_price)} at t = ${run.argmax_t}, λ† = ${fmt(run.price_threshold, 2)}`;
+    const top = run.intervals[run.argmax_t];
+    $("latest-run").textContent = `run ${run.id}, finished ${when(run.finished_at)}; highest price ${fmt(run.max_price)} at ${top ? when(top.start) : `interval ${run.argmax_t}`}; threshold ${fmt(run.price_threshold, 2)}`;
     $("latest-run").dataset.runId = String(run.id);
     const body = $("prices-table").tBodies[0];
+    let high = 0;
     fill(body, run.intervals, (tr, iv) => {
       tr.dataset.t = String(iv.t);
       if (iv.binding) tr.className = "binding";
       cell(tr, String(iv.t));
-      cell(tr, when(iv.start));
-      cell(tr, fmt(iv.price), "price").dataset.price = String(iv.price);
+      cell(tr, when(iv.start), "when");
+      const td = cell(tr, fmt(iv.price), "price");
+      td.dataset.price = String(iv.price);
+      if (above(iv.price, run.price_threshold)) {
+        high += 1;
+        td.classList.add("above");
+        td.title = `above the price threshold ${run.price_threshold} (λ†)`;
+      }
       cell(tr, fmt(iv.demand_kwh, 3));
       cell(tr, fmt(iv.supply_kwh, 3));
       cell(tr, iv.binding ? "yes" : "no");
     });
+    if (high) {
+      $("above-note").textContent = `${high} of ${run.intervals.length} intervals priced above the threshold ${run.price_threshold} (highlighted).`;
+      $("above-note").hidden = false;
+    }
     if (shownRun !== run.id) {
       shownRun = run.id;
       showPlot(run).catch((e) => showError(`price plot: ${e.message}`));
@@ -201,11 +235,13 @@
     const cap = data.community.shaping_cap;
     const stale = cap && cap.stale ? "; stale: recomputed before the next clearing" : "";
     $("cap").textContent = !cap
-      ? "No shaping cap yet (the admin computes δ_max)."
+      ? "No shaping cap yet (the admin computes it)."
       : cap.needed
-        ? `δ_max = ${cap.delta_max.toPrecision(6)} (${cap.method}, computed ${when(cap.computed_at)})${stale}`
-        : `δ_max: not needed — ${cap.reason || "the grid's unlimited import bounds every price"} (computed ${when(cap.computed_at)})${stale}`;
+        ? `Shaping cap ${cap.delta_max.toPrecision(6)}: a comfort weight above it is cleared at the cap, which keeps every price within the threshold (${cap.method}, computed ${when(cap.computed_at)})${stale}`
+        : `Shaping cap: not needed — ${cap.reason || "the grid's unlimited import bounds every price"} (computed ${when(cap.computed_at)})${stale}`;
+    $("cap").title = "δ_max";
     $("cap").dataset.needed = cap ? String(cap.needed) : "";
+    $("cap").dataset.deltaMax = cap && cap.needed ? String(cap.delta_max) : "";
     const dmax = cap && cap.needed ? cap.delta_max : null;
     fill($("agents-table").tBodies[0], data.agents, (tr, a) => {
       tr.dataset.agent = a.name;
@@ -215,7 +251,7 @@
       if (dmax) {
         const bar = document.createElement("span");
         bar.className = a.above_shaping_cap ? "bar over" : "bar";
-        bar.title = `q / δ_max = ${(a.q_norm / dmax).toFixed(3)}`;
+        bar.title = `comfort weight / shaping cap, q / δ_max = ${(a.q_norm / dmax).toFixed(3)}`;
         const fillEl = document.createElement("span");
         fillEl.style.width = `${Math.min(100, (100 * a.q_norm) / dmax).toFixed(1)}%`;
         bar.appendChild(fillEl);
@@ -225,18 +261,20 @@
         td.textContent = cap && !cap.needed ? "not needed" : "–";
       }
       const f = a.forecast;
-      cell(tr, f ? `v${f.version}, ${when(f.created_at)}` : "none");
-      cell(tr, f ? f.supply_kwh.map((x) => fmt(x, 2)).join(" ") : "–");
+      cell(tr, f ? `v${f.version}, recorded ${when(f.recorded_at)}` : "none");
+      cell(tr, f ? f.supply_kwh.map((x) => fmt(x, 2)).join(" ") : "–", "series");
     });
   }
 
   function renderRuns(runs) {
+    $("no-runs").hidden = runs.length > 0;
+    $("runs-table").hidden = runs.length === 0;
     fill($("runs-table").tBodies[0], runs, (tr, r) => {
       tr.dataset.runId = String(r.id);
       cell(tr, String(r.id));
       cell(tr, r.status, `status-${r.status}`).title = r.failure_detail || "";
-      cell(tr, when(r.created_at));
-      cell(tr, when(r.finished_at));
+      cell(tr, when(r.created_at), "when");
+      cell(tr, when(r.finished_at), "when");
       cell(tr, fmt(r.max_price));
       cell(tr, r.within_threshold === null ? "–" : r.within_threshold ? "yes" : "no");
     });
@@ -245,7 +283,7 @@
   function progressText(job) {
     const p = job.progress;
     if (!p) return job.status === "queued" ? "queued" : "running";
-    return `${p.phase}: step ${p.step} of ${p.steps}, δ ∈ [${p.bracket[0].toPrecision(6)}, ${p.bracket[1].toPrecision(6)}], λ̄*(${p.delta.toPrecision(4)}) = ${p.lambda_bar.toFixed(3)}`;
+    return `${p.phase}: step ${p.step} of ${p.steps}, shaping cap between ${p.bracket[0].toPrecision(6)} and ${p.bracket[1].toPrecision(6)}; at ${p.delta.toPrecision(4)} the highest price is ${p.lambda_bar.toFixed(3)}`;
   }
 
   function renderJob(job) {
@@ -292,7 +330,8 @@
     }
     $("community-name").textContent = `${c.name} (community ${c.id})`;
     const who = data.viewer.role === "admin" ? "admin" : `agent ${data.viewer.agent_id}`;
-    $("summary").textContent = `${c.horizon} intervals of ${c.interval_minutes} min from ${when(c.start)}; threshold λ† = ${c.price_threshold}; ${c.agent_count} agents; signed in as ${who}.`;
+    $("summary").textContent = `${c.horizon} intervals of ${c.interval_minutes} min from ${when(c.start)}; price threshold ${c.price_threshold} ${c.currency}/kWh; ${c.agent_count} members; signed in as ${who}.`;
+    $("summary").title = `λ† = ${c.price_threshold}`;
     renderPrices(data.latest_run);
     renderMoney(data.money);
     renderCap(data);
@@ -339,7 +378,7 @@
   // --- the loop -------------------------------------------------------------------------
 
   async function refresh() {
-    if (!token) return;
+    if (!token || document.hidden) return; // a hidden tab asks again when it is shown
     try {
       const data = await (await api(`/communities/${cid}/dashboard/data`)).json();
       showError("");
@@ -349,6 +388,12 @@
         sessionStorage.removeItem(KEY);
         token = null;
         showLogin(`The token was refused: ${e.message}`);
+      } else if (e instanceof ApiError && e.status === 404) {
+        stop(); // nothing will appear at this address: say so once, stop asking
+        $("board").hidden = true;
+        $("units").hidden = true;
+        $("summary").textContent = `There is no community ${cid}.`;
+        showError(`Could not load the dashboard: ${e.message}. Check the address (the number after /communities/).`);
       } else {
         showError(`Could not load the dashboard: ${e.message}`);
       }
@@ -369,6 +414,9 @@
 
   $("tz").textContent = tz;
   $("forget").addEventListener("click", forget);
+  document.addEventListener("visibilitychange", () => {
+    if (!document.hidden && timer !== null) refresh();
+  });
   $("login-form").addEventListener("submit", (ev) => {
     ev.preventDefault();
     const value = $("token-input").value.trim();
