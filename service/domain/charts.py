@@ -130,7 +130,8 @@ def _price_limits(ax: Any, series: Sequence[Sequence[float]], price_threshold: f
     """Scale the price axis to the plotted values; True when λ† lies on that scale.
 
     The axis runs from min(0, lowest value) to the highest value (λ† included when it is at
-    most :data:`THRESHOLD_IN_RANGE` times the highest value, or when every value is 0).
+    most :data:`THRESHOLD_IN_RANGE` times the highest value, or when every value is 0), with
+    room above for the note that names an off-scale λ†.
     """
     vals = [float(v) for s in series for v in s if math.isfinite(float(v))]
     top, bottom = max(vals, default=0.0), min(0.0, min(vals, default=0.0))
@@ -139,7 +140,8 @@ def _price_limits(ax: Any, series: Sequence[Sequence[float]], price_threshold: f
         top = max(top, price_threshold)
     if top <= bottom:
         top = bottom + 1.0
-    ax.set_ylim(bottom, top + 0.06 * (top - bottom))
+    room = 0.06 if on_scale or price_threshold is None else 0.14  # room for the note above the prices
+    ax.set_ylim(bottom, top + room * (top - bottom))
     return on_scale
 
 
