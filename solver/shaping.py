@@ -214,12 +214,14 @@ def _uniform_q_price(market: Market, engine: str | None) -> Callable[[float], fl
     only Q_i = Q_T,i = δ·I change between calls.  Each solve is warm-started at the prices
     linearly interpolated (or extrapolated) in δ from the two nearest δ solved so far —
     λ*(δ) is smooth, so late in the bisection the start is already within the tolerance —
-    and is certified by the engine's KKT residual bound.  Other engines clear
+    and is certified by the engine's KKT residual bound; where the Newton engine fails (a status of
+    :data:`solver.clearing.FALLBACK_STATUSES`) the evaluation falls back to the reference engine's
+    certified prices, as :func:`solver.clear` does.  Other engines clear
     ``market.with_uniform_q(δ)`` (:func:`_default_max_price`).
     """
     from dataclasses import replace
 
-    from .clearing import DEFAULT_ENGINE
+    from .clearing import DEFAULT_ENGINE, FALLBACK_STATUSES, solve_lq
     from .engine import solve_dual
     from .lq import build
 
@@ -245,9 +247,15 @@ def _uniform_q_price(market: Market, engine: str | None) -> Callable[[float], fl
         for g in base.groups:
             qI = np.broadcast_to(delta * np.eye(g.d), g.Q.shape)
             groups.append(replace(g, Q=qI, QT=qI))
-        sol = solve_dual(replace(base, groups=tuple(groups)), warm_start=start(delta))
-        solved[delta] = sol.prices
-        return float(np.max(sol.prices))
+        problem = replace(base, groups=tuple(groups))
+        try:
+            prices = solve_dual(problem, warm_start=start(delta)).prices
+        except NumericalError as exc:  # as solver.clear does: the certified reference before giving up
+            if exc.status not in FALLBACK_STATUSES:
+                raise
+            prices = solve_lq(problem, engine="cvxpy").prices  # raises "inaccurate" unless certified
+        solved[delta] = prices
+        return float(np.max(prices))
 
     return lam_bar
 

@@ -43,3 +43,15 @@ def test_the_engine_returns_only_certified_prices_and_agrees_with_the_reference(
     if ours is not None:
         scale = float(np.max(ours.prices))
         assert np.max(np.abs(ours.prices - ref.prices)) <= 1e-6 * scale
+
+
+def test_an_algorithm_1_evaluation_falls_back_to_the_certified_reference_as_clear_does() -> None:
+    """λ̄*(δ) inside δ_max's search used the Newton engine alone: on this ill-conditioned-R market
+    (cond(R) ~1e7) at δ = 0.5 it hit its iteration limit and the whole search failed, while
+    ``solver.clear`` of the same market falls back to the reference and is certified."""
+    from solver.shaping import _uniform_q_price
+
+    market = audit_market("cond_r", 8)
+    direct = solver.clear(market.with_uniform_q(0.5))
+    assert direct.solver.engine == "cvxpy" and direct.certificate.certified  # clear needed the fallback
+    assert _uniform_q_price(market, None)(0.5) == pytest.approx(direct.max_price, rel=1e-9)
