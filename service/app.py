@@ -24,7 +24,7 @@ from service.store.db import make_engine, make_session_factory, require_migrated
 from service.web import errors
 from service.web.metrics import Metrics
 from service.web.middleware import STACK
-from service.web.routes import admin, communities, dashboard, health, jobs, ops, plots, runs, schedules
+from service.web.routes import admin, communities, dashboard, health, jobs, openadr, ops, plots, runs, schedules
 from service.web.runtime import JobNotifier, Runtime
 from service.worker import Worker
 
@@ -101,7 +101,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         middleware=[Middleware(cls) for cls in STACK],
     )
     errors.install(app)
-    for module in (health, ops, communities, runs, schedules, admin, jobs, plots, dashboard):
+    for module in (health, ops, communities, runs, schedules, admin, jobs, plots, dashboard, openadr):
         app.include_router(module.router)
     openapi.install(app)
     return app

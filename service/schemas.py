@@ -778,6 +778,84 @@ class PriceCurveRead(BaseModel):
     intervals: list[CurvePoint]
 
 
+# --- OpenADR 3: the read-only VTN subset (docs/openadr.md) ------------------------------
+# Field names are the OpenADR 3.0 specification's (camelCase, ``programID``), as aliases.
+
+
+class _OpenADR(BaseModel):
+    model_config = ConfigDict(populate_by_name=True, serialize_by_alias=True)
+
+
+class OpenADRIntervalPeriod(_OpenADR):
+    """OpenADR 3 ``intervalPeriod``: when an interval (or the first of a run of them) starts and how long it lasts."""
+
+    start: datetime = Field(description="start, ISO 8601 with zone (UTC)")
+    duration: str | None = Field(default=None, description="ISO 8601 duration, e.g. PT15M: the community's resolution")
+
+
+class OpenADRValuesMap(_OpenADR):
+    """OpenADR 3 ``valuesMap``: a ``PRICE`` payload holds one value, λ*_t in the descriptor's currency per kWh."""
+
+    type: Literal["PRICE"] = Field(description="the payload type")
+    values: list[float] = Field(description="[λ*_t], currency/kWh (the payloadDescriptor's currency per KWH)")
+
+
+class OpenADRInterval(_OpenADR):
+    """OpenADR 3 ``interval``: one interval of the community's grid with its firm price."""
+
+    id: int = Field(description="the interval's index t in its run's window (0-based); not a sequence number")
+    interval_period: OpenADRIntervalPeriod = Field(alias="intervalPeriod")
+    payloads: list[OpenADRValuesMap]
+
+
+class OpenADRPayloadDescriptor(_OpenADR):
+    """OpenADR 3 ``eventPayloadDescriptor``: PRICE values are in ``currency`` per kWh."""
+
+    object_type: Literal["EVENT_PAYLOAD_DESCRIPTOR"] = Field(default="EVENT_PAYLOAD_DESCRIPTOR", alias="objectType")
+    payload_type: Literal["PRICE"] = Field(default="PRICE", alias="payloadType")
+    units: Literal["KWH"] = Field(default="KWH", description="the price is per kWh")
+    currency: str = Field(description="ISO 4217 code of the community")
+
+
+class OpenADRProgram(_OpenADR):
+    """OpenADR 3 ``program``: one community, whose cleared prices are its PRICE events."""
+
+    id: str = Field(description="programID: the community's id")
+    created_date_time: datetime = Field(alias="createdDateTime")
+    modification_date_time: datetime = Field(alias="modificationDateTime")
+    object_type: Literal["PROGRAM"] = Field(default="PROGRAM", alias="objectType")
+    program_name: str = Field(alias="programName", description="the community's name")
+    program_long_name: str = Field(alias="programLongName")
+    program_type: Literal["PRICING_TARIFF"] = Field(default="PRICING_TARIFF", alias="programType")
+    interval_period: OpenADRIntervalPeriod = Field(
+        alias="intervalPeriod", description="the community's grid: its first interval and its resolution"
+    )
+    binding_events: bool = Field(
+        default=False,
+        alias="bindingEvents",
+        description="false: an interval's price may still change until the interval begins (then it is firm)",
+    )
+    payload_descriptors: list[OpenADRPayloadDescriptor] = Field(alias="payloadDescriptors")
+
+
+class OpenADREvent(_OpenADR):
+    """OpenADR 3 ``event``: the intervals whose firm price (the price curve) comes from one clearing run."""
+
+    id: str = Field(description="eventID: the run's id")
+    created_date_time: datetime = Field(alias="createdDateTime", description="when the run finished")
+    modification_date_time: datetime = Field(
+        alias="modificationDateTime", description="when a later run last took over some of its intervals"
+    )
+    object_type: Literal["EVENT"] = Field(default="EVENT", alias="objectType")
+    program_id: str = Field(alias="programID", description="the community's id")
+    event_name: str = Field(alias="eventName")
+    payload_descriptors: list[OpenADRPayloadDescriptor] = Field(alias="payloadDescriptors")
+    interval_period: OpenADRIntervalPeriod = Field(
+        alias="intervalPeriod", description="the first interval's start and the resolution"
+    )
+    intervals: list[OpenADRInterval]
+
+
 class StatementRow(BaseModel):
     """One member in one interval, settled at the interval's firm price."""
 

@@ -425,6 +425,18 @@ def succeeded_runs_overlapping(
     ).all()
 
 
+def succeeded_runs_span(session: Session, community_id: int) -> tuple[datetime, datetime] | None:
+    """[earliest window start, latest window end) of the community's succeeded runs (None: no run)."""
+    first, last = session.execute(
+        select(func.min(ClearingRun.window_start), func.max(ClearingRun.window_end)).where(
+            ClearingRun.community_id == community_id, ClearingRun.status == JobStatus.SUCCEEDED
+        )
+    ).one()
+    if first is None or last is None:
+        return None
+    return first, last  # min/max keep the column's type: aware UTC
+
+
 def latest_succeeded_run(session: Session, community_id: int) -> ClearingRun | None:
     return session.scalars(
         select(ClearingRun)

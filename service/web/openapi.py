@@ -62,6 +62,7 @@ CAP = {
     "window_start": T0,
     "fingerprint": FINGERPRINT,
 }
+OADR_PRICE = {"objectType": "EVENT_PAYLOAD_DESCRIPTOR", "payloadType": "PRICE", "units": "KWH", "currency": "EUR"}
 GRID = {"import_price": 0.3, "export_price": 0.05, "import_limit_kwh": None, "export_limit_kwh": 20.0}
 COMMUNITY = {
     "id": 1,
@@ -386,6 +387,44 @@ EXAMPLES: dict[str, Any] = {
         "intervals": [
             {"start": T0, "end": "2025-06-01T01:00:00Z", "price": 9.6408, "run_id": 7},
             {"start": "2025-06-01T01:00:00Z", "end": "2025-06-01T02:00:00Z", "price": None, "run_id": None},
+        ],
+    },
+    "OpenADRIntervalPeriod": {"start": T0, "duration": "PT1H"},
+    "OpenADRValuesMap": {"type": "PRICE", "values": [9.6408]},
+    "OpenADRInterval": {
+        "id": 0,
+        "intervalPeriod": {"start": T0, "duration": "PT1H"},
+        "payloads": [{"type": "PRICE", "values": [9.6408]}],
+    },
+    "OpenADRPayloadDescriptor": OADR_PRICE,
+    "OpenADRProgram": {
+        "id": "1",
+        "createdDateTime": CREATED,
+        "modificationDateTime": CREATED,
+        "objectType": "PROGRAM",
+        "programName": "Elm Street",
+        "programLongName": "Elm Street: competitive-equilibrium prices λ*_t, EUR/kWh (microclear)",
+        "programType": "PRICING_TARIFF",
+        "intervalPeriod": {"start": T0, "duration": "PT1H"},
+        "bindingEvents": False,
+        "payloadDescriptors": [OADR_PRICE],
+    },
+    "OpenADREvent": {
+        "id": "7",
+        "createdDateTime": CREATED,
+        "modificationDateTime": CREATED,
+        "objectType": "EVENT",
+        "programID": "1",
+        "eventName": "Elm Street: prices of run 7",
+        "payloadDescriptors": [OADR_PRICE],
+        "intervalPeriod": {"start": T0, "duration": "PT1H"},
+        "intervals": [
+            {
+                "id": k,
+                "intervalPeriod": {"start": f"2025-06-01T0{k}:00:00Z", "duration": "PT1H"},
+                "payloads": [{"type": "PRICE", "values": [price]}],
+            }
+            for k, price in enumerate(PRICES[:2])
         ],
     },
     "ScheduleCreate": {"kind": "day_ahead", "gate_closure": "12:00", "delivery": "next_day"},
