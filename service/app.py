@@ -21,7 +21,7 @@ import service.web.openapi as openapi
 from service import package_version
 from service.config import Settings
 from service.store.db import make_engine, make_session_factory, require_migrated
-from service.web import errors
+from service.web import docs, errors
 from service.web.metrics import Metrics
 from service.web.middleware import STACK
 from service.web.routes import admin, communities, dashboard, health, jobs, openadr, ops, plots, runs, schedules
@@ -99,9 +99,12 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         description=DESCRIPTION,
         lifespan=lifespan,
         middleware=[Middleware(cls) for cls in STACK],
+        docs_url=None,  # /docs and /redoc from packaged assets, not a CDN: service.web.docs
+        redoc_url=None,
     )
     errors.install(app)
     for module in (health, ops, communities, runs, schedules, admin, jobs, plots, dashboard, openadr):
         app.include_router(module.router)
     openapi.install(app)
+    docs.install(app)
     return app

@@ -160,3 +160,19 @@ def test_every_example_is_accepted_by_the_model_it_documents() -> None:
         except ValueError as exc:
             rejected[name] = str(exc)
     assert unknown == [] and rejected == {}
+
+
+def test_the_docs_pages_load_their_assets_from_the_service_only(client: AppClient) -> None:
+    """/docs and /redoc name no CDN: Swagger UI and ReDoc come from the package (served here),
+    and their policy lets the browser load nothing from another origin (the browser test,
+    tests/integration/test_docs_browser.py, runs them with the network cut off)."""
+    import re
+
+    for path, asset in (("/docs", "swagger-ui-bundle.js"), ("/redoc", "redoc.standalone.js")):
+        page = client.get(path, token=None)
+        assert page.status_code == 200, page.text
+        assert re.findall(r"https?://", page.text) == [], path
+        assert "default-src 'self'" in page.headers["content-security-policy"]
+        (src,) = re.findall(r'src="([^"]*' + re.escape(asset) + ')"', page.text)
+        served = client.get(src, token=None)
+        assert served.status_code == 200 and len(served.content) > 100_000, src
