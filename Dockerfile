@@ -1,6 +1,7 @@
-# microclear: the market-clearing service on SQLite (a volume at /data).
+# microclear: the market-clearing service, installed from its wheel.
 #   docker build -t microclear .
 #   docker run -p 8000:8000 -v microclear-data:/data -e MICROCLEAR_ADMIN_TOKEN=change-me microclear
+# On PostgreSQL with several API processes and workers: compose.yaml.
 
 # stage 1: the wheel (the migrations and the demo scenario are package data inside it)
 FROM python:3.11-slim AS build
@@ -18,10 +19,12 @@ RUN pip wheel --no-deps --wheel-dir /dist .
 # stage 2: the service, installed from the wheel; no source tree in the image
 FROM python:3.11-slim
 
+# MPLCONFIGDIR: matplotlib (the plots) writes its cache there; the user's home is not writable
 ENV PYTHONDONTWRITEBYTECODE=1 \
     PYTHONUNBUFFERED=1 \
     PIP_NO_CACHE_DIR=1 \
     PIP_DISABLE_PIP_VERSION_CHECK=1 \
+    MPLCONFIGDIR=/var/cache/microclear/matplotlib \
     MICROCLEAR_DATABASE_URL=sqlite:////data/microclear.sqlite3
 
 WORKDIR /app
@@ -40,11 +43,15 @@ COPY --from=build /dist /tmp/dist
 RUN pip install --no-index --find-links /tmp/dist 'microclear[postgres]' \
     && rm -rf /tmp/dist \
     && useradd --system --uid 10001 --home-dir /app --shell /usr/sbin/nologin microclear \
-    && mkdir -p /data \
-    && chown microclear /data
+    && mkdir -p /data /var/cache/microclear/matplotlib \
+    && chown -R microclear /data /var/cache/microclear
 
 USER microclear
 VOLUME ["/data"]
 EXPOSE 8000
+
+# ready: the database answers and a worker's heartbeat is fresh (GET /readyz answers 200, else 503)
+HEALTHCHECK --interval=15s --timeout=5s --start-period=30s --retries=3 \
+    CMD ["python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8000/readyz', timeout=4)"]
 
 CMD ["sh", "-c", "microclear db upgrade && exec microclear serve --host 0.0.0.0 --port 8000"]
