@@ -39,15 +39,15 @@ from service.store.models import Community
 MAX_LIMIT = 50
 
 
-def _community_id(program_id: str) -> int | None:
-    """The community a programID names (None: not one of ours; ids are decimal)."""
-    return int(program_id) if program_id.isascii() and program_id.isdigit() and len(program_id) <= 18 else None
+def _decimal_id(object_id: str) -> int | None:
+    """The row a programID or eventID names (None: not one of ours; our ids are decimal)."""
+    return int(object_id) if object_id.isascii() and object_id.isdigit() and len(object_id) <= 18 else None
 
 
 def _visible(session: Session, p: Principal, program_id: str) -> Community | None:
     """The program's community if the caller may see it (403 for an agent naming another; None
     for the admin naming none of ours)."""
-    cid = _community_id(program_id)
+    cid = _decimal_id(program_id)
     if p.role != "admin":
         if cid is None or p.community_id != cid:
             raise forbidden(f"this needs the admin token or an agent token of program {program_id}")
@@ -172,7 +172,7 @@ def list_events(session: Session, p: Principal, *, program_id: str | None, skip:
 def get_event(session: Session, p: Principal, event_id: str) -> OpenADREvent:
     """Event ``event_id`` (a run's id) if the caller may see its program; 404 when the run has
     no share of the price curve (failed, unknown, or every interval taken over)."""
-    run_id = _community_id(event_id)  # event ids are decimal too
+    run_id = _decimal_id(event_id)
     run = None if run_id is None else repo.get_run(session, run_id)
     if p.role != "admin" and (run is None or run.community_id != p.community_id):
         # an agent learns nothing of other communities' runs
