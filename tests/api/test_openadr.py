@@ -61,6 +61,10 @@ def test_paging_follows_the_specification_and_bad_values_are_problems_naming_the
     ids = [str(c.id) for c in cs]
     assert [p["id"] for p in client.get(f"{BASE}/programs", params={"skip": 1, "limit": 1}).json()] == ids[1:2]
     assert client.get(f"{BASE}/programs", params={"limit": 0}).json() == []
+    # read-only: the specification's writes are not served
+    r = client.post(f"{BASE}/programs", json={"programName": "x"})
+    assert_problem(r, 405, "method-not-allowed")
+    assert "POST" not in r.headers["allow"]
     for params, name in (({"limit": 51}, "limit"), ({"skip": -1}, "skip"), ({"limit": "many"}, "limit")):
         for path in ("/programs", "/events"):
             body = assert_problem(client.get(BASE + path, params=params), 422, "validation")
