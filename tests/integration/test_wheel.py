@@ -26,6 +26,7 @@ import httpx
 import pytest
 
 import solver
+from tests.clocks import hour_start_offset
 
 from .server import free_port
 
@@ -81,6 +82,8 @@ def installed(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Installed]:
     env = {k: v for k, v in os.environ.items() if not k.startswith(("MICROCLEAR_", "PYTHON"))}
     env["MICROCLEAR_DATABASE_URL"] = f"sqlite:///{work / 'microclear.sqlite3'}"
     env["MICROCLEAR_ADMIN_TOKEN"] = "wheel-admin-token"
+    # the session clock (one second into a whole hour), so the demo's window never straddles an hour
+    env["MICROCLEAR_CLOCK"] = f"offset:{hour_start_offset():.6f}"
     yield Installed(venv=venv, site=site.resolve(), env=env, cwd=work)
 
 
