@@ -1,9 +1,11 @@
 """``certify(market, prices)``: is a price vector a competitive equilibrium?  A verdict that can fail.
 
 The check is of the prices, not of the engine that produced them.  Given any λ (length T),
-each agent's own optimum at λ is recomputed from scratch (Definition 1 (i): the backward
-Riccati recursion of :func:`solver.riccati.best_response`, a different code from the
-engine's), giving the demand D_t = Σ_i h_i(u_i^BR(t)).  With a grid connection the import
+each agent's own optimum at λ is recomputed from scratch (Definition 1 (i)) by this
+module's own backward Riccati recursion — another algebraic form than the engine's
+(explicit Cholesky factors of S_t, the Joseph form of the update, :func:`_respond_group`),
+vectorised over agents with the agents on the last axis — giving the demand
+D_t = Σ_i h_i(u_i^BR(t)).  With a grid connection the import
 g_t and export y_t are those the prices imply (:func:`solver.equilibrium.grid_flows`:
 g_t = G_t above π_t, 0 below, the deficit left (clipped to [0, G_t]) at π_t; y_t likewise at
 ρ_t), so the available supply is S_t = C(t) + g_t − y_t (S_t = C(t) without a grid).  Then,
@@ -49,10 +51,9 @@ from typing import Any
 import numpy as np
 
 from .engine import KKT_TOL
-from .errors import InvalidMarketError
-from .lq import LQProblem, build
+from .errors import InvalidMarketError, NumericalError
+from .lq import Group, LQProblem, build
 from .model import FloatArray, Market
-from .riccati import backward, resource_use, rollout
 
 #: the certificate's tolerance on every per-interval residual: 1e5 × the engine's KKT_TOL
 CERT_TOL = 1e5 * KKT_TOL
@@ -124,35 +125,177 @@ class Certificate:
         }
 
 
-def _respond(problem: LQProblem, lam: FloatArray) -> tuple[list[tuple[FloatArray, FloatArray]], FloatArray, FloatArray]:
-    """Each agent's best response at λ ≥ 0, the demand D_t and its sensitivity |∂D_t/∂λ_t|.
+# ----------------------------------------------------------------------------------------
+# the best response, structure-of-arrays: every array has the group's agents on its last,
+# contiguous axis ((d, d, k), (m, k), ...), so each product below is one einsum whose inner
+# loop runs over agents.  Deliberately another algebraic form than the engine's
+# (:mod:`solver.engine`): explicit Cholesky factors of S_t instead of inverses, the Joseph
+# form of the Riccati update, and the linear term written for arbitrary gains.
 
-    The best response is the backward Riccati recursion and rollout of :mod:`solver.riccati`
-    (gains K_t, S_t = R + λ_t H + BᵀP_{t+1}B).  With w_t = H(u(t) + ū(t)) and c_t = K_tᵀw_t,
-    ∂D_t/∂λ_t = −2 Σ_i (c_tᵀN_t c_t + w_tᵀS_t⁻¹w_t) where N_0 = 0,
-    N_{t+1} = (A + BK_t) N_t (A + BK_t)ᵀ + B S_t⁻¹ Bᵀ (the diagonal of the dual Hessian,
-    module docstring of :mod:`solver.engine`, computed here by one forward sweep).
+
+def _mm(X: FloatArray, Y: FloatArray) -> FloatArray:
+    """XY per agent: (a, b, k) · (b, c, k) → (a, c, k)."""
+    return np.asarray(np.einsum("ijk,jlk->ilk", X, Y))
+
+
+def _tm(X: FloatArray, Y: FloatArray) -> FloatArray:
+    """XᵀY per agent: (b, a, k) · (b, c, k) → (a, c, k)."""
+    return np.asarray(np.einsum("jik,jlk->ilk", X, Y))
+
+
+def _mv(X: FloatArray, v: FloatArray) -> FloatArray:
+    """Xv per agent: (a, b, k) · (b, k) → (a, k)."""
+    return np.asarray(np.einsum("ijk,jk->ik", X, v))
+
+
+def _tv(X: FloatArray, v: FloatArray) -> FloatArray:
+    """Xᵀv per agent: (b, a, k) · (b, k) → (a, k)."""
+    return np.asarray(np.einsum("jik,jk->ik", X, v))
+
+
+def _cholesky(S: FloatArray) -> FloatArray:
+    """The lower Cholesky factor L (S = LLᵀ) of every agent's S (m, m, k), column by column.
+
+    Raises :class:`NumericalError` when a pivot is not positive (S not positive definite in
+    double precision: S_t = R + λ_t H + BᵀP_{t+1}B with R ≻ 0 and P_{t+1} ⪰ 0 always is).
     """
+    m = S.shape[0]
+    L = np.zeros_like(S)
+    for j in range(m):
+        pivot = S[j, j] - np.einsum("ik,ik->k", L[j, :j], L[j, :j])
+        if not np.all(pivot > 0.0):
+            raise NumericalError(
+                "the certificate's stage Hessian S_t = R + λ_t H + BᵀP_{t+1}B is not positive definite in double "
+                "precision",
+                status="not_positive_definite",
+            )
+        L[j, j] = np.sqrt(pivot)
+        for i in range(j + 1, m):
+            L[i, j] = (S[i, j] - np.einsum("ik,ik->k", L[i, :j], L[j, :j])) / L[j, j]
+    return L
+
+
+def _lower_solve(L: FloatArray, Y: FloatArray) -> FloatArray:
+    """Z with LZ = Y by forward substitution, per agent: L (m, m, k), Y (m, ..., k)."""
+    Z = np.empty_like(Y)
+    for i in range(L.shape[0]):
+        acc = Y[i].copy()
+        for j in range(i):
+            acc -= L[i, j] * Z[j]
+        Z[i] = acc / L[i, i]
+    return Z
+
+
+def _upper_solve(L: FloatArray, Z: FloatArray) -> FloatArray:
+    """X with LᵀX = Z by back substitution, per agent: L (m, m, k), Z (m, ..., k)."""
+    m = L.shape[0]
+    X = np.empty_like(Z)
+    for i in range(m - 1, -1, -1):
+        acc = Z[i].copy()
+        for j in range(i + 1, m):
+            acc -= L[j, i] * X[j]
+        X[i] = acc / L[i, i]
+    return X
+
+
+def _soa(M: FloatArray) -> FloatArray:
+    """Agents from the leading axis to the last, contiguous: (k, ...) → (..., k)."""
+    return np.ascontiguousarray(np.moveaxis(M, 0, -1))
+
+
+def _respond_group(grp: Group, lam: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+    """One group's best responses at λ ≥ 0: states (T+1, d, k), inputs (T, m, k), D_t and ∂D_t/∂λ_t sums.
+
+    Backward (t = T−1, …, 0), with R_λ = R + λ_t H, from P_T = Q_T, p_T = 0:
+
+        S_t = R_λ + BᵀP_{t+1}B = L_t L_tᵀ                    (Cholesky, explicit)
+        [K_t, k_t] = −L_t⁻ᵀ L_t⁻¹ [BᵀP_{t+1}A, Bᵀp_{t+1} + λ_t g(t)]
+        A_cl = A + BK_t
+        P_t = Q + K_tᵀR_λ K_t + A_clᵀP_{t+1}A_cl             (Joseph form: PSD for any K_t)
+        p_t = A_clᵀ(p_{t+1} + P_{t+1}B k_t) + K_tᵀ(R_λ k_t + λ_t g(t)).
+
+    Forward from x(0): u(t) = K_t x(t) + k_t, x(t+1) = Ax(t) + Bu(t), w_t = H(u(t) + ū(t)),
+    h(t) = (u(t) + ū(t))ᵀw_t, and with c_t = K_tᵀw_t, G_t = L_t⁻¹Bᵀ, N_0 = 0:
+
+        ∂h(t)/∂λ_t = −2 (c_tᵀN_t c_t + ‖L_t⁻¹w_t‖²),   N_{t+1} = A_cl N_t A_clᵀ + G_tᵀG_t
+
+    (the diagonal of the dual Hessian, module docstring of :mod:`solver.engine`).
+    """
+    T = lam.shape[0]
+    k, d, m = grp.k, grp.d, grp.m
+    A, B, Q, R, H = (_soa(M) for M in (grp.A, grp.B, grp.Q, grp.R, grp.H))
+    g = np.ascontiguousarray(np.transpose(grp.g, (1, 2, 0)))  # (T, m, k)
+    ubar = np.ascontiguousarray(np.transpose(grp.ubar, (1, 2, 0)))
+    linear = grp.has_linear
+    Ks = np.empty((T, m, d, k))
+    kffs = np.empty((T, m, k))
+    Ls = np.empty((T, m, m, k))
+    P = _soa(grp.QT)
+    p = np.zeros((d, k))
+    for t in range(T - 1, -1, -1):
+        Rl = R + lam[t] * H
+        PB = _mm(P, B)
+        S = Rl + _tm(B, PB)
+        L = _cholesky(0.5 * (S + S.transpose(1, 0, 2)))
+        rhs = np.empty((m, d + 1, k))
+        rhs[:, :d] = _tm(PB, A)  # BᵀPA
+        lin = _tv(B, p)
+        glam = lam[t] * g[t] if linear else None
+        if glam is not None:
+            lin += glam
+        rhs[:, d] = lin
+        sol = _upper_solve(L, _lower_solve(L, rhs))
+        K = -sol[:, :d]
+        kff = -sol[:, d]
+        Acl = A + _mm(B, K)
+        RK = _mm(Rl, K)
+        Pn = Q + _tm(K, RK) + _tm(Acl, _mm(P, Acl))
+        Rk = _mv(Rl, kff)
+        if glam is not None:
+            Rk += glam
+        p = _tv(Acl, p + _mv(PB, kff)) + _tv(K, Rk)
+        P = 0.5 * (Pn + Pn.transpose(1, 0, 2))
+        Ks[t], kffs[t], Ls[t] = K, kff, L
+    X = np.empty((T + 1, d, k))
+    U = np.empty((T, m, k))
+    demand = np.zeros(T)
+    sens = np.zeros(T)
+    x = _soa(grp.x0)
+    X[0] = x
+    N = np.zeros((d, d, k))
+    Bt = np.ascontiguousarray(B.transpose(1, 0, 2))
+    for t in range(T):
+        K, L = Ks[t], Ls[t]
+        u = _mv(K, x) + kffs[t]
+        U[t] = u
+        uo = u + ubar[t]
+        w = _mv(H, uo)
+        demand[t] = float(np.einsum("ik,ik->", uo, w))
+        c = _tv(K, w)
+        Liw = _lower_solve(L, w)
+        sens[t] = 2.0 * float(np.einsum("ik,ijk,jk->", c, N, c) + np.einsum("ik,ik->", Liw, Liw))
+        x = _mv(A, x) + _mv(B, u)
+        X[t + 1] = x
+        if t + 1 < T:
+            Acl = A + _mm(B, K)
+            G = _lower_solve(L, Bt)  # L⁻¹Bᵀ, (m, d, k)
+            N = _mm(_mm(Acl, N), Acl.transpose(1, 0, 2)) + _tm(G, G)
+    return X, U, demand, sens
+
+
+def _respond(problem: LQProblem, lam: FloatArray) -> tuple[list[tuple[FloatArray, FloatArray]], FloatArray, FloatArray]:
+    """Each agent's best response at λ ≥ 0 (market order, deviation variables: X_i (T+1, d_i),
+    U_i (T, m_i)), the demand D_t and its sensitivity |∂D_t/∂λ_t| (:func:`_respond_group`)."""
     T = problem.T
     out: list[tuple[FloatArray, FloatArray] | None] = [None] * problem.n
     demand = np.zeros(T)
     sens = np.zeros(T)
     for grp in problem.groups:
-        gains = backward(grp, lam)
-        X, U = rollout(grp, gains)
+        X, U, dg, sg = _respond_group(grp, lam)
+        demand += dg
+        sens += sg
         for j, i in enumerate(grp.index):
-            out[int(i)] = (X[j], U[j])
-        demand += resource_use(grp, U).sum(axis=0)
-        W = np.einsum("kij,ktj->kti", grp.H, U + grp.ubar)  # (k, T, m)
-        N = np.zeros((grp.k, grp.d, grp.d))
-        Bt = np.swapaxes(grp.B, 1, 2)
-        for t in range(T):
-            S = gains.S[:, t]
-            Sw = np.linalg.solve(S, W[:, t, :, None])[..., 0]
-            c = np.einsum("kmd,km->kd", gains.K[:, t], W[:, t])
-            sens[t] += 2.0 * float(np.sum(np.einsum("ki,kij,kj->k", c, N, c) + np.einsum("ki,ki->k", W[:, t], Sw)))
-            Acl = grp.A + grp.B @ gains.K[:, t]
-            N = Acl @ N @ np.swapaxes(Acl, 1, 2) + grp.B @ np.linalg.solve(S, Bt)
+            out[int(i)] = (np.ascontiguousarray(X[:, :, j]), np.ascontiguousarray(U[:, :, j]))
     return [o for o in out if o is not None], demand, sens
 
 
