@@ -302,7 +302,7 @@ class JobInputs(_Frozen):
         ``solver.NumericalError(status="time_limit")``.
         """
         market = self.to_market()
-        if method not in (ShapingMethod.BISECTION, ShapingMethod.SAFE):
+        if not method.searches:
             try:
                 return solver.delta_max(market, method=str(method))
             except (OverflowError, FloatingPointError) as exc:  # the closed forms' Python floats
@@ -318,7 +318,7 @@ class JobInputs(_Frozen):
             if on_progress is not None:
                 on_progress(k, K, b, d, L, lam)
 
-        return solver.delta_max(  # bisection or safe: both report each step to ``progress``
+        return solver.delta_max(  # bisection, safe or regula-falsi: each reports every step to ``progress``
             market,
             method=str(method),
             steps=steps,
@@ -655,7 +655,7 @@ class ShapingOutcome(_Frozen):
         window: dict[str, Any] = {}
         if inputs is not None:
             window = {"window_start": inputs.community.start, "window_intervals": inputs.community.horizon}
-        searched = result.method in (ShapingMethod.BISECTION, ShapingMethod.SAFE)
+        searched = ShapingMethod(result.method).searches
         return cls(**result.to_dict(), options=options if searched else None, **window)
 
 

@@ -30,7 +30,8 @@ class JobStatus(StrEnum):
 
 
 class ShapingMethod(StrEnum):
-    """How δ_max is computed: Algorithm 1 (bisection on λ̄*), or the bound of Theorem 2 or 3."""
+    """How δ_max is computed: Algorithm 1 (bisection on λ̄*), the bound of Theorem 2 or 3, the safe
+    search, or Algorithm 1's δ_max by a root finder."""
 
     BISECTION = "bisection"
     THEOREM2 = "theorem2"
@@ -38,6 +39,15 @@ class ShapingMethod(StrEnum):
     #: δ_max below the first crossing of λ̄* = λ† found from below (scan, then bisect): safe where
     #: λ̄* is not monotone (tracking markets), unlike the paper's Algorithm 1
     SAFE = "safe"
+    #: Algorithm 1's δ_max (the same bracket width) by Illinois regula falsi on λ̄*(δ) − λ†: ~7
+    #: clearings instead of 31
+    REGULA_FALSI = "regula-falsi"
+
+    @property
+    def searches(self) -> bool:
+        """The method clears the market at trial δ (bisection, safe, regula-falsi): it has steps,
+        progress and a trace, and its result is applied as the community's cap by default."""
+        return self in (ShapingMethod.BISECTION, ShapingMethod.SAFE, ShapingMethod.REGULA_FALSI)
 
 
 __all__ = ["JobKind", "JobStatus", "ShapingMethod"]

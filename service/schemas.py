@@ -260,7 +260,7 @@ class ShapingCapRead(BaseModel):
     )
     needed: bool = Field(description="false: no cap is needed (reason says why), none applies")
     reason: str | None = Field(default=None, description="why no cap is needed")
-    method: ShapingMethod = Field(description="bisection, theorem2 or theorem3")
+    method: ShapingMethod = Field(description="bisection, theorem2, theorem3, safe or regula-falsi")
     computed_at: datetime | None
     stale: bool = Field(
         description="the default window's inputs (window, λ†, agents, forecasts) differ from those δ_max was "
@@ -709,7 +709,7 @@ class ShapingCapApplied(BaseModel):
 
     delta_max: float | None = Field(description="δ_max, the cap on ‖Q‖₂; null when not needed")
     needed: bool = Field(description="false: the grid's unlimited import at π_t ≤ λ† bounds every price")
-    method: ShapingMethod = Field(description="bisection, theorem2 or theorem3")
+    method: ShapingMethod = Field(description="bisection, theorem2, theorem3, safe or regula-falsi")
     recomputed: bool = Field(description="the inputs had changed, so the worker recomputed δ_max before this run")
     computed_for: RunWindow | None = Field(
         default=None,
@@ -891,8 +891,9 @@ class DeltaMaxRequest(_Request):
 
     method: ShapingMethod = Field(
         default=ShapingMethod.SAFE,
-        description="bisection (the paper's Algorithm 1), theorem2, theorem3, or safe (scan λ̄* from below, then "
-        "bisect the first crossing: safe where λ̄* is not monotone)",
+        description="bisection (the paper's Algorithm 1), theorem2, theorem3, safe (scan λ̄* from below, then "
+        "narrow the first crossing: safe where λ̄* is not monotone), or regula-falsi (Algorithm 1's δ_max to the "
+        "same bracket width by a root finder, in a third of the clearings)",
     )
     wait: Annotated[bool, Field(strict=True)] = Field(
         default=True, description="wait for the result (200), or answer 202 with the job's Location"
@@ -926,7 +927,7 @@ class ShapingRead(BaseModel):
 
     id: int
     community_id: int
-    method: ShapingMethod = Field(description="bisection, theorem2 or theorem3")
+    method: ShapingMethod = Field(description="bisection, theorem2, theorem3, safe or regula-falsi")
     delta_max: float | None = Field(description="δ_max, the cap on q = ‖Q‖₂; null when no cap is needed")
     needed: bool = Field(
         description="false: no cap is needed (the grid's unlimited import at π_t ≤ λ†, or an unbounded "

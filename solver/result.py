@@ -288,9 +288,11 @@ class ClearingResult:
 class ShapingResult:
     """A shaping cap δ_max on ‖Q_i‖₂ (Theorems 2, 3 or Algorithm 1).
 
-    For ``method == "bisection"``: ``lambda_bar`` is λ̄*(δ_max) of eq. (52), ``bracket`` the
-    final [b_k, d_k], ``trace`` the (L_k, λ_k) pairs; δ_max is b_k, the largest δ verified
-    to give λ̄* ≤ λ†.
+    For the searches (``method`` ``"bisection"``, ``"safe"``, ``"regula-falsi"``): ``lambda_bar``
+    is λ̄*(δ_max) of eq. (52), ``bracket`` the final [b_k, d_k], ``trace`` the (L_k, λ_k)
+    pairs, one per clearing after the bracketing (``detail["evaluations"]`` counts them all
+    for ``"safe"`` and ``"regula-falsi"``); δ_max is b_k, the largest δ verified to give
+    λ̄* ≤ λ†.
 
     ``needed`` is False when no cap is needed (unlimited grid import at π_t ≤ λ† bounds every
     price): then ``delta_max`` is ``math.inf`` and ``detail["reason"]`` says why;
@@ -325,7 +327,7 @@ class ShapingResult:
             "price_threshold": self.price_threshold,
             "seconds": self.seconds,
         }
-        if self.method in ("bisection", "safe"):
+        if self.method in ("bisection", "safe", "regula-falsi"):
             out.update(
                 {
                     "lambda_bar": self.lambda_bar,

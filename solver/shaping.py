@@ -29,7 +29,9 @@ from .errors import InfeasibleError, InvalidMarketError, NumericalError, SolverE
 from .model import FloatArray, Market
 from .result import CapCheck, ShapingResult
 
-METHODS = ("bisection", "theorem2", "theorem3", "safe")
+METHODS = ("bisection", "theorem2", "theorem3", "safe", "regula-falsi")
+#: the methods that search λ̄*(δ) by clearing (the others are closed forms)
+SEARCHES = ("bisection", "safe", "regula-falsi")
 
 
 def _constants(market: Market) -> tuple[float, float, float, float]:
@@ -50,7 +52,7 @@ def _require_finite(market: Market, method: str) -> tuple[int, float, FloatArray
         raise InvalidMarketError(
             "shaping needs the price threshold λ† (price_threshold)", field="price_threshold", rule="required"
         )
-    if any(a.tracking for a in market.agents) and method not in ("bisection", "safe"):
+    if any(a.tracking for a in market.agents) and method not in SEARCHES:
         raise InvalidMarketError(
             f"{method} is stated for regulation markets (x̄ = 0, no offset); use bisection for tracking agents",
             field="method",
@@ -295,6 +297,75 @@ def _upper_bracket(
     return d, top, doublings
 
 
+Step = Callable[[int, float, float, float, float], None]
+
+#: the root finder bisects once this many trials in a row have not halved the bracket
+SAFEGUARD = 3
+
+
+def _root_bracket(
+    lam_bar: Callable[[float], float],
+    cap: float,
+    b: float,
+    lam_b: float | None,
+    d: float,
+    lam_d: float,
+    width: float,
+    max_steps: int,
+    on_step: Step | None = None,
+) -> tuple[float, float | None, float, list[tuple[float, float]]]:
+    """Shrink a bracket of λ̄*(δ) = λ† until d − b ≤ ``width``: Illinois regula falsi, safeguarded.
+
+    The bracket [b, d] has λ̄*(b) ≤ λ† (verified, or b = 0 with ``lam_b`` None) and
+    λ̄*(d) > λ† (verified).  Each trial is the false-position root of f(δ) = λ̄*(δ) − λ† on the
+    bracket — f(b) = −λ† at an unverified b = 0, a lower bound (λ̄* ≥ 0; exact for a
+    regulation market) used only to place the trial — with the Illinois rule (an end kept
+    twice in a row has its f halved), and is kept strictly inside: at least
+    τ = min(width/2, (d − b)/4) from each end, so that once the estimate has converged the
+    next trial straddles the root and closes the bracket.  When :data:`SAFEGUARD` trials in a
+    row have not halved the bracket the next one is the midpoint (so never more than
+    SAFEGUARD + 1 times bisection's count).
+    A trial with λ̄* > λ† becomes d, one with λ̄* ≤ λ† becomes b (λ̄* = λ† exactly: b = d).
+    Returns (b, λ̄*(b) or None, d, trace of (δ, λ̄*(δ))); ``on_step(k, b, d, δ, λ̄*(δ))``
+    after each trial.
+    """
+    fb = (lam_b if lam_b is not None else 0.0) - cap
+    fd = lam_d - cap
+    trace: list[tuple[float, float]] = []
+    kept = 0  # +1: b kept (d moved) in a row, −1: d kept
+    widths = [d - b]
+    bisect = False
+    while d - b > width and len(trace) < max_steps:
+        w = d - b
+        tau = min(0.5 * width, 0.25 * w)
+        if bisect or not (fd > fb):
+            L = 0.5 * (b + d)
+        else:
+            L = b - fb * w / (fd - fb)
+            L = min(max(L, b + tau), d - tau)
+        value = lam_bar(L)
+        trace.append((L, value))
+        f = value - cap
+        if f > 0.0:
+            d, fd = L, f
+            kept = kept + 1 if kept > 0 else 1
+            if kept >= 2:
+                fb *= 0.5
+        elif f < 0.0:
+            b, fb, lam_b = L, f, value
+            kept = kept - 1 if kept < 0 else -1
+            if kept <= -2:
+                fd *= 0.5
+        else:
+            b = d = L
+            lam_b = value
+        if on_step is not None:
+            on_step(len(trace), b, d, L, value)
+        widths.append(d - b)
+        bisect = len(widths) > SAFEGUARD and widths[-1] > 0.5 * widths[-1 - SAFEGUARD]
+    return b, lam_b, d, trace
+
+
 def bisection(
     market: Market,
     *,
@@ -365,6 +436,87 @@ def bisection(
     )
 
 
+def regula_falsi(
+    market: Market,
+    *,
+    initial_upper: float = 1.0,
+    steps: int = 30,
+    tol: float | None = None,
+    max_doublings: int = 60,
+    engine: str | None = None,
+    progress: Callable[[int, int, float, float, float, float], None] | None = None,
+    max_price: PriceFn | None = None,
+    time_limit: float | None = None,
+) -> ShapingResult:
+    """δ_max as Algorithm 1 defines it, with fewer clearings: a bracketed root finder on λ̄*(δ) − λ†.
+
+    The same first phase as :func:`bisection` (d_ϱ = ``initial_upper`` doubled until
+    λ̄*(d_ϱ) > λ†; the δ before the last doubling, if any, is the verified lower end), then
+    :func:`_root_bracket` (Illinois regula falsi, each trial strictly inside the bracket)
+    until the bracket [b, d] is as narrow as the bisection's after ``steps`` steps,
+    d_ϱ·2^{−steps} (or ``tol``·d_ϱ when that is wider).  δ_max is b, the largest δ at which
+    λ̄* ≤ λ† was verified — the same root as the bisection's, to the same bracket width, in
+    about a third of the clearings on smooth λ̄*.  ``trace`` holds every trial (δ, λ̄*(δ));
+    ``detail["evaluations"]`` counts every clearing, the bracketing included.
+    ``progress(k, K, b, d, L, λ)`` after each trial with K = ``steps`` (the last call has
+    k = K: the search ends early); ``time_limit`` as for :func:`bisection`.
+    """
+    t0 = time.perf_counter()
+    _, cap, _ = _require_finite(market, "regula-falsi")
+    if steps < 1:
+        raise InvalidMarketError(f"steps must be ≥ 1, got {steps}", field="steps", rule="range")
+    evaluate = _uniform_q_price(market, engine) if max_price is None else _via_market(market, max_price)
+    lam_bar = _TimedPrice(evaluate, "δ_max root finder", time_limit)
+    b: float = 0.0
+    lam_b: float | None = None
+    below: list[float] = []
+
+    def counted(delta: float) -> float:
+        value = lam_bar(delta)
+        if value <= cap:
+            below.append(value)
+        return value
+
+    d, top, doublings = _upper_bracket(counted, cap, initial_upper, max_doublings)
+    d0 = d
+    if doublings:
+        b, lam_b = 0.5 * d, below[-1]
+    width = d0 * 2.0 ** (-steps)
+    if tol is not None:
+        width = max(width, tol * d0)
+
+    def on_step(k: int, lo: float, hi: float, L: float, value: float) -> None:
+        if progress is not None:
+            done = hi - lo <= width
+            progress(max(k, steps) if done else min(k, steps - 1), max(k, steps), lo, hi, L, value)
+
+    b, lam_b, d, trace = _root_bracket(lam_bar, cap, b, lam_b, d, top, width, (SAFEGUARD + 1) * steps, on_step)
+    if lam_b is None:
+        raise SolverError(
+            f"the root finder found no δ in (0, {d0:g}) with λ̄*(δ) ≤ λ† = {cap:g} after {len(trace)} trials; "
+            "increase steps"
+        )
+    return ShapingResult(
+        delta_max=b,
+        method="regula-falsi",
+        price_threshold=cap,
+        lambda_bar=lam_b,
+        bracket=(b, d),
+        trace=tuple(trace),
+        initial_upper=d0,
+        seconds=time.perf_counter() - t0,
+        iterations=len(trace),
+        detail={
+            "lambda_bar_initial_upper": top,
+            "doublings": doublings,
+            "evaluations": lam_bar.evaluations,
+            "established_by": "Illinois regula falsi on λ̄*(δ) − λ† to the bisection's bracket width",
+            "bracket_width": width,
+            **({"grid": "the root finder cleared the market with its grid connection"} if market.grid else {}),
+        },
+    )
+
+
 def safe_bisection(
     market: Market,
     *,
@@ -376,24 +528,33 @@ def safe_bisection(
     engine: str | None = None,
     time_limit: float | None = None,
     progress: Callable[[int, int, float, float, float, float], None] | None = None,
+    refine: str = "regula-falsi",
 ) -> ShapingResult:
     """δ_max below the first crossing of λ̄*(δ) = λ† found from below (issue 13, point 4).
 
     Algorithm 1 assumes λ̄* grows with δ; in tracking markets it need not, and its bisection
     can land above a δ whose price exceeds λ†.  Here: bracket as Algorithm 1 does (d_ϱ doubled
     until λ̄*(d_ϱ) > λ†), then scan λ̄* upwards on ``scan`` points of (0, d_ϱ] — geometric from
-    d_ϱ·2^{−scan/2} to d_ϱ/2, then uniform up to d_ϱ — and bisect only between the last scanned
-    point with λ̄* ≤ λ† and the first with λ̄* > λ† (every scanned point below the returned
-    δ_max was verified ≤ λ†).  ``detail["monotone_on_scan"]`` says whether λ̄* was non-
-    decreasing on the scanned points; ``detail["established_by"]`` names the method.  Safe on
-    the scanned grid and the final bracket, not proved between scanned points.
-    ``progress(k, K, b, d, L, λ)`` is called after each scanned point and each bisection step,
-    k of K = (scan points) + ``steps`` (a scan that crosses early skips to its last number).
+    d_ϱ·2^{−scan/2} to d_ϱ/2, then uniform up to d_ϱ — and narrow only the bracket between the
+    last scanned point with λ̄* ≤ λ† and the first with λ̄* > λ† (every scanned point below the
+    returned δ_max was verified ≤ λ†).  ``refine`` narrows it: ``"regula-falsi"`` (default,
+    :func:`_root_bracket`, to the width ``steps`` bisection steps would leave) or
+    ``"bisection"`` (``steps`` halvings); both keep a verified λ̄* ≤ λ† at b and > λ† at d, so
+    either returns a δ_max below a crossing inside that bracket.  ``detail["monotone_on_scan"]``
+    says whether λ̄* was non-decreasing on the scanned points; ``detail["established_by"]``
+    names the method.  Safe on the scanned grid and the final bracket, not proved between
+    scanned points.  ``progress(k, K, b, d, L, λ)`` is called after each scanned point and each
+    step of the narrowing, k of K = (scan points) + ``steps`` (a scan that crosses early, or a
+    root finder that closes the bracket early, skips to its last number).
     """
     t0 = time.perf_counter()
     _, cap, _ = _require_finite(market, "safe")
     if scan < 2:
         raise InvalidMarketError(f"scan must be ≥ 2, got {scan}", field="scan", rule="range")
+    if refine not in ("regula-falsi", "bisection"):
+        raise InvalidMarketError(
+            f"refine must be 'regula-falsi' or 'bisection', got {refine!r}", field="refine", rule="choice"
+        )
     lam_bar = _TimedPrice(_uniform_q_price(market, engine), "safe δ_max search", time_limit)
     d0, _, _ = _upper_bracket(lam_bar, cap, initial_upper, max_doublings)
     half = scan // 2
@@ -417,18 +578,33 @@ def safe_bisection(
     values = [v for _, v in scanned]
     monotone = all(x <= y * (1.0 + 1e-9) for x, y in itertools.pairwise(values))
     trace: list[tuple[float, float]] = []
-    for _ in range(steps):
-        if tol is not None and (d - b) <= tol * d0:
-            break
-        L = 0.5 * (b + d)
-        lam_k = lam_bar(L)
-        trace.append((L, lam_k))
-        if lam_k > cap:
-            d = L
-        else:
-            b, lam_b = L, lam_k
-        if progress is not None:
-            progress(len(grid) + len(trace), total, b, d, L, lam_k)
+    if refine == "regula-falsi" and scanned[-1][1] > cap:
+        # the same bracket width as `steps` bisection steps of the crossing's bracket
+        width = (d - b) * 2.0 ** (-steps)
+        if tol is not None:
+            width = max(width, tol * d0)
+
+        def on_step(k: int, lo: float, hi: float, L: float, value: float) -> None:
+            if progress is not None:
+                done = hi - lo <= width or k >= steps
+                progress(total if done else len(grid) + k, total, lo, hi, L, value)
+
+        b, lam_b, d, trace = _root_bracket(
+            lam_bar, cap, b, lam_b, d, scanned[-1][1], width, (SAFEGUARD + 1) * steps, on_step
+        )
+    else:
+        for _ in range(steps):
+            if tol is not None and (d - b) <= tol * d0:
+                break
+            L = 0.5 * (b + d)
+            lam_k = lam_bar(L)
+            trace.append((L, lam_k))
+            if lam_k > cap:
+                d = L
+            else:
+                b, lam_b = L, lam_k
+            if progress is not None:
+                progress(len(grid) + len(trace), total, b, d, L, lam_k)
     if lam_b is None:
         raise SolverError(
             f"the safe search found no δ in (0, {d0:g}) with λ̄*(δ) ≤ λ† = {cap:g} after {len(trace)} steps; "
@@ -445,7 +621,7 @@ def safe_bisection(
         seconds=time.perf_counter() - t0,
         iterations=len(trace),
         detail={
-            "established_by": "scan of λ̄* from below, then bisection of the first crossing",
+            "established_by": f"scan of λ̄* from below, then {refine} on the first crossing",
             "monotone_on_scan": monotone,
             "scan": [{"delta": x, "lambda": v} for x, v in scanned],
             "evaluations": lam_bar.evaluations,
@@ -454,7 +630,9 @@ def safe_bisection(
 
 
 def delta_max(market: Market, method: str = "bisection", **options: object) -> ShapingResult:
-    """δ_max by ``"bisection"`` (Algorithm 1), ``"theorem2"`` or ``"theorem3"``.
+    """δ_max by ``"bisection"`` (Algorithm 1), ``"theorem2"``, ``"theorem3"``, ``"safe"``
+    (:func:`safe_bisection`) or ``"regula-falsi"`` (:func:`regula_falsi`: Algorithm 1's δ_max
+    to the same bracket width in fewer clearings).
 
     With a grid connection :func:`grid_verdict` speaks first: δ_max = ∞ (``needed`` False)
     when unlimited import at π_t ≤ λ† bounds every price, an :class:`InfeasibleError` when
@@ -475,6 +653,8 @@ def delta_max(market: Market, method: str = "bisection", **options: object) -> S
         return theorem3_bound(market)
     if method == "safe":
         return safe_bisection(market, **options)  # type: ignore[arg-type]
+    if method == "regula-falsi":
+        return regula_falsi(market, **options)  # type: ignore[arg-type]
     return bisection(market, **options)  # type: ignore[arg-type]
 
 

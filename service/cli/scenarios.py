@@ -3,7 +3,7 @@
 Research commands work on scenario files and need only the solver::
 
     microclear clear FILE [--json] [--engine cvxpy] [--csv PATH]
-    microclear shape FILE --method bisection|theorem2|theorem3 [--json]
+    microclear shape FILE --method bisection|theorem2|theorem3|safe|regula-falsi [--json]
     microclear simulate FILE [--days N] [--window W] [--json] [--csv PATH] [--plot PATH]
 
 Exit codes: 0 success, 2 bad input (one line on stderr naming the problem), 3 the solver
@@ -234,12 +234,14 @@ def cmd_shape(args: argparse.Namespace) -> int:
     market = _load(args.file, args)
     options: dict[str, Any] = {}
     plot_fmt = _plot_format(args.plot) if args.plot else None
-    progress = _Progress(args.method == "bisection" and not args.json and sys.stderr.isatty(), args.steps)
-    if args.method in ("bisection", "safe"):
+    progress = _Progress(
+        args.method in ("bisection", "regula-falsi") and not args.json and sys.stderr.isatty(), args.steps
+    )
+    if args.method in ("bisection", "safe", "regula-falsi"):
         options = {"initial_upper": args.initial_upper, "steps": args.steps, "engine": args.engine}
         if args.tol is not None:
             options["tol"] = args.tol
-        if args.method == "bisection":
+        if args.method in ("bisection", "regula-falsi"):
             options["progress"] = progress
     try:
         result = solver.delta_max(market, method=args.method, **options)
@@ -271,7 +273,7 @@ def cmd_shape(args: argparse.Namespace) -> int:
         print(json.dumps(out, allow_nan=False))
     else:
         print(f"δ_max = {result.delta_max:.10g} by {result.method} (λ† = {result.price_threshold:g})")
-        if result.method == "bisection":
+        if result.method in ("bisection", "regula-falsi"):
             print(f"λ̄*(δ_max) = {result.lambda_bar:.10g}; bracket {result.bracket}; {result.iterations} steps")
         if "corner_check" in out:
             cc = out["corner_check"]

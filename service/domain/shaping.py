@@ -54,7 +54,7 @@ def submit_delta_max(
     payload = DeltaMaxPayload(
         inputs=inputs,
         method=method,
-        apply=body.apply if body.apply is not None else method in (ShapingMethod.BISECTION, ShapingMethod.SAFE),
+        apply=body.apply if body.apply is not None else method.searches,
         steps=body.steps,
     )
     job = queue.enqueue(

@@ -28,14 +28,15 @@ def _events(text: str) -> list[tuple[str, dict[str, Any]]]:
 
 @pytest.fixture
 def slow_steps(monkeypatch: pytest.MonkeyPatch) -> None:
-    """Each bisection step takes ≥ 60 ms (the solver is real; only the progress callback waits)."""
+    """Each search step takes ≥ 150 ms (the solver is real; only the progress callback waits): the safe
+    search of the paper's example is ~12 steps since its crossing is narrowed by the root finder."""
     real = progress.bisection_recorder
 
     def recorder(*args: Any, **kwargs: Any) -> Callable[..., None]:
         record = real(*args, **kwargs, min_interval=0.1)
 
         def slow(*step: Any) -> None:
-            time.sleep(0.06)
+            time.sleep(0.15)
             record(*step)
 
         return slow
@@ -85,7 +86,7 @@ def test_job_events_stream_progress_until_the_job_ends(client: AppClient, slow_s
     assert events[-1][1]["status"] == "succeeded"
     steps = [e["progress"]["step"] for k, e in events if k == "job" and e["progress"]]
     assert len(steps) >= 3, events  # intermediate steps were streamed while the job ran
-    # the default method is the safe search: its scan points, then 30 bisection steps
+    # the default method is the safe search: its scan points, then the narrowing of the crossing
     total = events[-1][1]["progress"]["steps"]
     assert total > 30 and steps == sorted(steps) and steps[-1] == total
     mid = next(e for k, e in events if k == "job" and e["progress"] and e["progress"]["step"] < total)
