@@ -1,13 +1,20 @@
-"""One clearing, n agents, N = 96: the newton engine against cvxpy + Clarabel, measured in the same run.
+"""One clearing, n agents, N = 96, every market class: the newton engine against cvxpy + Clarabel, same run.
 
     .venv/bin/python bench/bench_clear.py [--sizes 300,1000] [--horizon 96] [--repeat 3]
+                                          [--classes binding,slack-heavy,mixed-shape] [--reference-max 300]
+    .venv/bin/python bench/bench_clear.py --quick
 
-Random well-posed markets (d = 3, m = 2, tracking agents, the balance binding at about 80 %
-of the intervals; bench/markets.py).  The reference is solver.welfare.solve_welfare: the
-vectorised sparse cvxpy build (one second-order cone per interval) and the Clarabel solve.
-"engine" is solver.engine.solve_dual (prices and schedules, KKT residual ≤ 1e-10·max C);
-"clear" adds solver.equilibrium.assemble (trades, payoffs, KKT residuals and the
-independent best-response certificate), as solver.clear does for either engine.
+Random well-posed markets of each class of bench/markets.py (binding at ~80 % of the
+intervals; slack-heavy, ~1/4 binding; mixed shapes d ≤ 6, m ≤ 4).  The reference is
+solver.welfare.solve_welfare: the vectorised sparse cvxpy build (one second-order cone per
+interval) and the Clarabel solve, run once per market for n ≤ ``--reference-max`` (at
+n = 1000 it takes a minute per market).  "engine" is solver.engine.solve_dual (prices and
+schedules, KKT residual ≤ 1e-10·max C); "clear" is solver.clearing.solve_lq, which adds
+solver.equilibrium.assemble (trades, payoffs, KKT residuals and the certificate,
+solver.certify), as solver.clear does.  "cert/it" is the certificate's cost
+(solver.certificate.certify_problem at λ*) in engine Newton iterations (engine time /
+iterations).  Ratios are reported in wall time and in CPU time of this process; the last
+lines give the worst class at each size and the issue-15 targets.
 """
 
 from __future__ import annotations
@@ -17,8 +24,9 @@ import time
 
 import numpy as np
 from common import peak_rss_mb, timed
-from markets import random_market
+from markets import CLASSES, market_of
 
+from solver.certificate import certify_problem
 from solver.clearing import solve_lq
 from solver.engine import solve_dual
 from solver.errors import NumericalError
@@ -31,38 +39,70 @@ def main() -> None:
     parser.add_argument("--sizes", default="300,1000", help="comma-separated numbers of agents")
     parser.add_argument("--horizon", type=int, default=96)
     parser.add_argument("--repeat", type=int, default=3, help="best of this many runs of the engine")
+    parser.add_argument("--classes", default=",".join(CLASSES), help="comma-separated market classes")
+    parser.add_argument("--reference-max", type=int, default=300, help="run cvxpy + Clarabel up to this n")
+    parser.add_argument("--quick", action="store_true", help="n = 50, N = 24, one run: a smoke run")
     args = parser.parse_args()
+    if args.quick:
+        args.sizes, args.horizon, args.repeat = "50", 24, 1
     N = args.horizon
-    print(f"bench_clear: one clearing, N = {N}, d = 3, m = 2 (best of {args.repeat} for the engine, one cvxpy run)")
-    header = (
-        f"{'n':>6} {'binding':>8} {'cvxpy s':>9} {'engine s':>9} {'clear s':>8} {'iters':>5} "
-        f"{'cvxpy/engine':>12} {'cvxpy/clear':>11} {'max|Δλ|/maxλ':>13} {'KKT resid':>10}"
+    classes = args.classes.split(",")
+    print(
+        f"bench_clear: one clearing, N = {N}, classes {', '.join(classes)} "
+        f"(best of {args.repeat} for the engine, one cvxpy run up to n = {args.reference_max})"
     )
-    print(header)
+    print(
+        f"{'class':>11} {'n':>5} {'binding':>7} {'iters':>5} {'evals':>5} {'cvxpy s':>8} {'engine s':>8} "
+        f"{'clear s':>7} {'cert/it':>7} {'cvxpy/engine':>12} {'cvxpy/clear':>11} {'max|Δλ|/maxλ':>13}"
+    )
     cpu_rows: list[str] = []
+    ratios: dict[int, list[tuple[float, float, str]]] = {}
+    clear_cpu: dict[tuple[str, int], float] = {}
     for n in (int(s) for s in args.sizes.split(",")):
-        problem = build(random_market(n, N, seed=n))
-        t_engine, c_engine, sol = timed(args.repeat, lambda p=problem: solve_dual(p))
-        t_clear, c_clear, res = timed(args.repeat, lambda p=problem: solve_lq(p, engine="newton"))
-        assert res.equilibrium.best_response_gap < 1e-8
-        t0, c0 = time.perf_counter(), time.process_time()
-        try:
-            ref = solve_welfare(problem)
-            agree = f"{float(np.max(np.abs(ref.prices - sol.prices))) / float(np.max(sol.prices)):>13.1e}"
-        except NumericalError as exc:  # Clarabel does not always reach 'optimal' at these sizes
-            agree = f"{exc.status:>13}"
-        t_cvx, c_cvx = time.perf_counter() - t0, time.process_time() - c0
-        print(
-            f"{n:>6} {int(np.sum(sol.prices > 0)):>4}/{N:<3} {t_cvx:>9.2f} {t_engine:>9.3f} {t_clear:>8.3f} "
-            f"{sol.iterations:>5} {t_cvx / t_engine:>11.1f}x {t_cvx / t_clear:>10.1f}x {agree} {sol.residual:>10.1e}"
-        )
-        cpu_rows.append(
-            f"{n:>6} {c_cvx:>9.2f} {c_engine:>9.3f} {c_clear:>8.3f} "
-            f"{c_cvx / c_engine:>11.1f}x {c_cvx / c_clear:>10.1f}x"
-        )
+        for kind in classes:
+            problem = build(market_of(kind, n, N, seed=n))
+            t_engine, c_engine, sol = timed(args.repeat, lambda p=problem: solve_dual(p))
+            t_clear, c_clear, res = timed(args.repeat, lambda p=problem: solve_lq(p, engine="newton"))
+            assert res.equilibrium.best_response_gap < 1e-8 and res.certificate.certified
+            _, c_cert, _ = timed(args.repeat, lambda p=problem, lam=sol.prices: certify_problem(p, lam))
+            cert_per_it = c_cert / (c_engine / max(sol.iterations, 1))
+            clear_cpu[(kind, n)] = c_clear
+            t_cvx = c_cvx = float("nan")
+            agree = f"{'-':>13}"
+            if n <= args.reference_max:
+                t0, c0 = time.perf_counter(), time.process_time()
+                try:
+                    ref = solve_welfare(problem)
+                    agree = f"{float(np.max(np.abs(ref.prices - sol.prices))) / float(np.max(sol.prices)):>13.1e}"
+                except NumericalError as exc:  # Clarabel does not always reach 'optimal' at these sizes
+                    agree = f"{exc.status:>13}"
+                t_cvx, c_cvx = time.perf_counter() - t0, time.process_time() - c0
+                ratios.setdefault(n, []).append((t_cvx / t_clear, c_cvx / c_clear, kind))
+            print(
+                f"{kind:>11} {n:>5} {int(np.sum(sol.prices > 0)):>3}/{N:<3} {sol.iterations:>5} {sol.evaluations:>5} "
+                f"{t_cvx:>8.2f} {t_engine:>8.3f} {t_clear:>7.3f} {cert_per_it:>7.2f} "
+                f"{t_cvx / t_engine:>11.1f}x {t_cvx / t_clear:>10.1f}x {agree}"
+            )
+            cpu_rows.append(
+                f"{kind:>11} {n:>5} {c_cvx:>8.2f} {c_engine:>8.3f} {c_clear:>7.3f} {c_cert:>7.3f} "
+                f"{c_cvx / c_engine:>11.1f}x {c_cvx / c_clear:>10.1f}x"
+            )
     print("the same runs in CPU time of this process (less sensitive to other jobs on the cores):")
-    print(f"{'n':>6} {'cvxpy s':>9} {'engine s':>9} {'clear s':>8} {'cvxpy/engine':>12} {'cvxpy/clear':>11}")
+    print(
+        f"{'class':>11} {'n':>5} {'cvxpy s':>8} {'engine s':>8} {'clear s':>7} {'cert s':>7} "
+        f"{'cvxpy/engine':>12} {'cvxpy/clear':>11}"
+    )
     print("\n".join(cpu_rows))
+    for n, rows in ratios.items():
+        wall = min(rows)
+        cpu = min(rows, key=lambda r: r[1])
+        print(
+            f"worst class at n = {n}: cvxpy/clear {wall[0]:.1f}x wall ({wall[2]}), {cpu[1]:.1f}x CPU ({cpu[2]}) "
+            "[issue 15 target: ≥ 50x every class at n = 300, N = 96]"
+        )
+    for (kind, n), c in clear_cpu.items():
+        if kind == "slack-heavy" and n == 1000:
+            print(f"slack-heavy n = 1000: clear {c:.3f} s CPU [issue 15 target: ≤ 0.35 s numpy]")
     print(f"peak RSS {peak_rss_mb():.0f} MiB")
 
 

@@ -1,6 +1,12 @@
-"""Algorithm 1 (bisection, 30 steps), N = 24: the newton engine against Clarabel re-solving one DPP problem.
+"""δ_max, N = 24: Algorithm 1 (30 bisection steps) and the root finder on the newton engine vs Clarabel's DPP loop.
 
     .venv/bin/python bench/bench_shaping.py [--sizes 100,200,300] [--horizon 24] [--steps 30]
+                                            [--classes binding,slack-heavy,mixed-shape]
+    .venv/bin/python bench/bench_shaping.py --quick
+
+The root finder (``solver.delta_max(method="regula-falsi")``) stops at the bisection's
+bracket width; its δ_max is compared with the bisection's in units of that width (≤ 1:
+the same δ_max), and its clearings (bracketing included) with the bisection's.
 
 The reference compiles the social-welfare problem once with a cvxpy Parameter q ≥ 0
 (Q_i = Q_T,i = q·I, DPP) and re-solves it with Clarabel at every bisection step; both
@@ -22,7 +28,7 @@ import cvxpy as cp
 import numpy as np
 import scipy.sparse as sp
 from common import peak_rss_mb, timed
-from markets import random_market
+from markets import CLASSES, market_of
 
 import solver
 from solver.engine import solve_dual
@@ -114,51 +120,79 @@ def main() -> None:
     parser.add_argument("--horizon", type=int, default=24)
     parser.add_argument("--steps", type=int, default=30)
     parser.add_argument("--repeat", type=int, default=2)
+    parser.add_argument("--classes", default=",".join(CLASSES))
+    parser.add_argument("--quick", action="store_true", help="n = 20, N = 12: a smoke run")
     args = parser.parse_args()
+    if args.quick:
+        args.sizes, args.horizon, args.repeat = "20", 12, 1
     N = args.horizon
-    print(f"bench_shaping: Algorithm 1, {args.steps} steps (engine: best of {args.repeat}; DPP: one run)")
     print(
-        f"{'market':>10} {'d_ϱ':>4} {'solves':>6} {'DPP s':>7} {'compile s':>9} {'newton s':>9} {'ratio':>7} "
-        f"{'ratio w/o compile':>17} {'δ_max newton':>14} {'δ_max DPP':>14}"
+        f"bench_shaping: δ_max, {args.steps} bisection steps or the root finder to the same bracket width "
+        f"(newton: best of {args.repeat}; DPP: one run of Algorithm 1)"
+    )
+    print(
+        f"{'market':>22} {'solves':>6} {'rf solves':>9} {'DPP s':>7} {'compile s':>9} {'bisect s':>8} {'rf s':>7} "
+        f"{'DPP/bisect':>10} {'DPP/rf':>7} {'bisect/rf':>9} {'|Δδ|/width':>10} {'δ_max rf':>13} {'δ_max DPP':>13}"
     )
     cases: list[tuple[str, solver.Market, float]] = [("paper", solver.load_market(PAPER), 1.0)]
-    for n in (int(s) for s in args.sizes.split(",")):
-        market = random_market(n, N, seed=7 * n, price_threshold=None)
-        top = float(np.max(solve_dual(build(market.with_uniform_q(0.5))).prices))
-        cases.append((f"n={n} N={N}", market.with_price_threshold(0.6 * top), 0.5))
+    for kind in args.classes.split(","):
+        for n in (int(s) for s in args.sizes.split(",")):
+            market = market_of(kind, n, N, seed=7 * n, price_threshold=None)
+            top = float(np.max(solve_dual(build(market.with_uniform_q(0.5))).prices))
+            cases.append((f"{kind} n={n} N={N}", market.with_price_threshold(0.6 * top), 0.5))
     cpu_rows: list[str] = []
+    worst: tuple[float, float, str] | None = None
     for name, market, upper in cases:
         cap = float(market.price_threshold or 0.0)
         t_ours, c_ours, res = timed(
             args.repeat,
             lambda m=market, u=upper: solver.delta_max(m, method="bisection", initial_upper=u, steps=args.steps),
         )
+        t_rf, c_rf, rf = timed(
+            args.repeat,
+            lambda m=market, u=upper: solver.delta_max(m, method="regula-falsi", initial_upper=u, steps=args.steps),
+        )
+        assert res.bracket is not None
+        width = res.bracket[1] - res.bracket[0]
+        moved = abs(rf.delta_max - res.delta_max) / width
         t0, c0 = time.perf_counter(), time.process_time()
         price, t_compile = dpp_price(market)
         counted = _Counted(price)
         try:
             delta_dpp, solves = algorithm1(counted, cap, upper, args.steps)
-            shown = f"{delta_dpp:>14.9f}"
+            shown = f"{delta_dpp:>13.9f}"
         except (cp.error.SolverError, RuntimeError) as exc:
             # Clarabel gave up part-way: extrapolate its time from the solves it finished
             solves = res.iterations + 1 + int(res.detail.get("doublings", 0))
-            shown = f"{'failed@' + str(counted.calls):>14}"
+            shown = f"{'failed@' + str(counted.calls):>13}"
             print(f"  ({name}: Clarabel failed at solve {counted.calls}: {exc}; DPP time extrapolated per solve)")
         t_dpp, c_dpp = time.perf_counter() - t0, time.process_time() - c0
         if counted.done < solves:
             if counted.done == 0:
-                print(f"{name:>10} {upper:>4} {solves:>6}  Clarabel failed before any bisection solve; no ratio")
+                print(f"{name:>22} {solves:>6}  Clarabel failed before any bisection solve; no ratio")
                 continue
             t_dpp = t_compile + (t_dpp - t_compile) * solves / counted.done
             c_dpp = c_dpp * solves / counted.done
+        rf_solves = int(rf.detail["evaluations"])
         print(
-            f"{name:>10} {upper:>4} {solves:>6} {t_dpp:>7.2f} {t_compile:>9.2f} {t_ours:>9.3f} {t_dpp / t_ours:>6.1f}x "
-            f"{(t_dpp - t_compile) / t_ours:>16.1f}x {res.delta_max:>14.9f} {shown}"
+            f"{name:>22} {solves:>6} {rf_solves:>9} {t_dpp:>7.2f} {t_compile:>9.2f} {t_ours:>8.3f} {t_rf:>7.3f} "
+            f"{t_dpp / t_ours:>9.1f}x {t_dpp / t_rf:>6.1f}x {t_ours / t_rf:>8.1f}x {moved:>10.2f} "
+            f"{rf.delta_max:>13.9f} {shown}"
         )
-        cpu_rows.append(f"{name:>10} {c_dpp:>7.2f} {c_ours:>9.3f} {c_dpp / c_ours:>6.1f}x")
+        cpu_rows.append(
+            f"{name:>22} {c_dpp:>7.2f} {c_ours:>8.3f} {c_rf:>7.3f} {c_dpp / c_ours:>9.1f}x {c_dpp / c_rf:>6.1f}x "
+            f"{c_ours / c_rf:>8.1f}x"
+        )
+        if name != "paper" and (worst is None or t_dpp / t_rf < worst[0]):
+            worst = (t_dpp / t_rf, c_dpp / c_rf, name)
     print("the same runs in CPU time of this process (compile included):")
-    print(f"{'market':>10} {'DPP s':>7} {'newton s':>9} {'ratio':>7}")
+    print(f"{'market':>22} {'DPP s':>7} {'bisect s':>8} {'rf s':>7} {'DPP/bisect':>10} {'DPP/rf':>7} {'bisect/rf':>9}")
     print("\n".join(cpu_rows))
+    if worst is not None:
+        print(
+            f"worst random market for the root finder: DPP/rf {worst[0]:.1f}x wall, {worst[1]:.1f}x CPU ({worst[2]}) "
+            "[issue 15 target: ≥ 40x at n = 100–300, N = 24]"
+        )
     print(f"peak RSS {peak_rss_mb():.0f} MiB")
 
 

@@ -1,9 +1,15 @@
-"""Seeded random well-posed markets for the benchmarks (d = 3, m = 2 by default).
+"""Seeded random well-posed markets for the benchmarks, in three classes (:data:`CLASSES`).
 
 Each agent tracks a reference x̄ against a daily drift c(t) (so it needs resource at every
 interval) from a random initial state.  The supply is set, interval by interval, to a
-fraction of the unconstrained demand (the demand at λ = 0): below one at most intervals so
-that the balance binds there, above one at the others.
+multiple of the unconstrained demand (the demand at λ = 0):
+
+* ``binding``: d = 3, m = 2; 0.6–0.95 of it at about 80 % of the intervals (the balance binds
+  there), 1.05–1.5 elsewhere — λ = 0 is near the answer (issue 5's class);
+* ``slack-heavy``: d = 3, m = 2; 0.01–0.05 of it in the first quarter of the horizon and 10–50×
+  it afterwards, so only about a quarter of the intervals bind (issue 15's class: the first
+  Newton step from λ = 0 prices every interval);
+* ``mixed-shape``: agents of mixed shapes (d, m) with d ≤ 6, m ≤ 4, supplied as ``binding``.
 """
 
 from __future__ import annotations
@@ -29,12 +35,20 @@ def random_market(
     m: int = 2,
     binding: float = 0.8,
     price_threshold: float | None = 20.0,
+    shapes: tuple[tuple[int, int], ...] | None = None,
+    profile: str = "binding",
 ) -> solver.Market:
-    """n agents of shape (d, m) over N intervals; the balance binds at about ``binding`` of them."""
+    """n agents of shape (d, m) (or cycling through ``shapes``) over N intervals.
+
+    ``profile`` ``"binding"``: the balance binds at about ``binding`` of the intervals;
+    ``"slack"``: the slack-heavy supply of the module docstring.
+    """
     rng = np.random.default_rng(seed)
     day = np.sin(2.0 * np.pi * np.arange(N) / max(N, 1))
     specs = []
-    for _ in range(n):
+    for i in range(n):
+        if shapes is not None:
+            d, m = shapes[i % len(shapes)]
         A = rng.standard_normal((d, d))
         A *= rng.uniform(0.5, 1.05) / max(1e-9, float(np.max(np.abs(np.linalg.eigvals(A)))))
         B = rng.standard_normal((d, m))
@@ -65,6 +79,29 @@ def random_market(
     demand = np.zeros(N)
     for g in problem.groups:
         demand += resource_use(g, np.array([br[int(i)][1] for i in g.index])).sum(axis=0)
-    factor = np.where(rng.uniform(size=N) < binding, rng.uniform(0.6, 0.95, size=N), rng.uniform(1.05, 1.5, size=N))
+    if profile == "slack":
+        early = np.arange(N) < max(1, N // 4)
+        factor = np.where(early, rng.uniform(0.01, 0.05, size=N), rng.uniform(10.0, 50.0, size=N))
+    else:
+        factor = np.where(rng.uniform(size=N) < binding, rng.uniform(0.6, 0.95, size=N), rng.uniform(1.05, 1.5, size=N))
     share = rng.dirichlet(np.ones(n), size=N).T  # (n, N), columns sum to one
     return make(share * (factor * demand)[None, :])
+
+
+#: the mixed-shape class's agent shapes (d, m), d ≤ 6, m ≤ 4
+MIXED_SHAPES = ((3, 2), (2, 1), (6, 4), (4, 3), (1, 1), (5, 2), (3, 3), (6, 1))
+
+
+def market_of(kind: str, n: int, N: int, *, seed: int = 0, price_threshold: float | None = 20.0) -> solver.Market:
+    """A market of class ``kind`` (one of :data:`CLASSES`)."""
+    if kind == "binding":
+        return random_market(n, N, seed=seed, price_threshold=price_threshold)
+    if kind == "slack-heavy":
+        return random_market(n, N, seed=seed, price_threshold=price_threshold, profile="slack")
+    if kind == "mixed-shape":
+        return random_market(n, N, seed=seed, price_threshold=price_threshold, shapes=MIXED_SHAPES)
+    raise ValueError(f"unknown market class {kind!r}; choose one of {', '.join(CLASSES)}")
+
+
+#: the market classes every benchmark reports
+CLASSES = ("binding", "slack-heavy", "mixed-shape")

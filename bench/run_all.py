@@ -26,9 +26,9 @@ FULL = [
     ["bench_shaping.py"],
 ]
 QUICK = [
-    ["bench_clear.py", "--sizes", "50", "--horizon", "24"],
-    ["bench_scaling.py", "--sizes", "20,200", "--horizon", "24"],
-    ["bench_shaping.py", "--sizes", "20", "--horizon", "12", "--steps", "10"],
+    ["bench_clear.py", "--quick"],
+    ["bench_scaling.py", "--quick"],
+    ["bench_shaping.py", "--quick"],
 ]
 
 
