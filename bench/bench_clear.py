@@ -78,14 +78,21 @@ def main() -> None:
                     agree = f"{exc.status:>13}"
                 t_cvx, c_cvx = time.perf_counter() - t0, time.process_time() - c0
                 ratios.setdefault(n, []).append((t_cvx / t_clear, c_cvx / c_clear, kind))
+            ran = n <= args.reference_max
+
+            def ratio(a: float, b: float, w: int, ran: bool = ran) -> str:
+                return f"{a / b:>{w - 1}.1f}x" if ran else f"{'-':>{w}}"
+
+            cvx_w = f"{t_cvx:>8.2f}" if ran else f"{'-':>8}"
+            cvx_c = f"{c_cvx:>8.2f}" if ran else f"{'-':>8}"
             print(
                 f"{kind:>11} {n:>5} {int(np.sum(sol.prices > 0)):>3}/{N:<3} {sol.iterations:>5} {sol.evaluations:>5} "
-                f"{t_cvx:>8.2f} {t_engine:>8.3f} {t_clear:>7.3f} {cert_per_it:>7.2f} "
-                f"{t_cvx / t_engine:>11.1f}x {t_cvx / t_clear:>10.1f}x {agree}"
+                f"{cvx_w} {t_engine:>8.3f} {t_clear:>7.3f} {cert_per_it:>7.2f} "
+                f"{ratio(t_cvx, t_engine, 12)} {ratio(t_cvx, t_clear, 11)} {agree}"
             )
             cpu_rows.append(
-                f"{kind:>11} {n:>5} {c_cvx:>8.2f} {c_engine:>8.3f} {c_clear:>7.3f} {c_cert:>7.3f} "
-                f"{c_cvx / c_engine:>11.1f}x {c_cvx / c_clear:>10.1f}x"
+                f"{kind:>11} {n:>5} {cvx_c} {c_engine:>8.3f} {c_clear:>7.3f} {c_cert:>7.3f} "
+                f"{ratio(c_cvx, c_engine, 12)} {ratio(c_cvx, c_clear, 11)}"
             )
     print("the same runs in CPU time of this process (less sensitive to other jobs on the cores):")
     print(

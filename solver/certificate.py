@@ -283,19 +283,83 @@ def _respond_group(grp: Group, lam: FloatArray) -> tuple[FloatArray, FloatArray,
     return X, U, demand, sens
 
 
+#: groups of fewer agents than this are padded into one batch (their per-step numpy calls, not
+#: their arithmetic, are the cost); larger groups run on their own
+SMALL_GROUP = 64
+
+
+def _pad(groups: list[Group]) -> Group:
+    """The groups as one group of shape (D, M) = (max d, max m), each agent padded with zeros.
+
+    A padded state has zero dynamics, weight and initial value; a padded input has R = 1,
+    H = 0 and no effect on the state.  S_t is then block diagonal (the padded block is I), so
+    the padded gains, states and inputs are exactly 0 and the real ones unchanged: the same
+    best response, in one vectorised pass.
+    """
+    D = max(g.d for g in groups)
+    M = max(g.m for g in groups)
+    k = sum(g.k for g in groups)
+    T = groups[0].g.shape[1]
+
+    def square(attr: str, size: int, eye: bool) -> FloatArray:
+        out = np.zeros((k, size, size))
+        if eye:
+            out[:] = np.eye(size)
+        j = 0
+        for g in groups:
+            block = getattr(g, attr)
+            out[j : j + g.k, : block.shape[1], : block.shape[2]] = block
+            j += g.k
+        return out
+
+    def rows(attr: str, shape: tuple[int, ...]) -> FloatArray:
+        out = np.zeros((k, *shape))
+        j = 0
+        for g in groups:
+            block = getattr(g, attr)
+            out[(slice(j, j + g.k), *(slice(0, n) for n in block.shape[1:]))] = block
+            j += g.k
+        return out
+
+    return Group(
+        index=np.concatenate([g.index for g in groups]),
+        A=square("A", D, False),
+        B=rows("B", (D, M)),
+        Q=square("Q", D, False),
+        R=square("R", M, True),
+        H=square("H", M, False),
+        QT=square("QT", D, False),
+        x0=rows("x0", (D,)),
+        g=rows("g", (T, M)),
+        ubar=rows("ubar", (T, M)),
+        xref=rows("xref", (D,)),
+        c0=np.concatenate([g.c0 for g in groups]),
+    )
+
+
 def _respond(problem: LQProblem, lam: FloatArray) -> tuple[list[tuple[FloatArray, FloatArray]], FloatArray, FloatArray]:
     """Each agent's best response at λ ≥ 0 (market order, deviation variables: X_i (T+1, d_i),
-    U_i (T, m_i)), the demand D_t and its sensitivity |∂D_t/∂λ_t| (:func:`_respond_group`)."""
+    U_i (T, m_i)), the demand D_t and its sensitivity |∂D_t/∂λ_t| (:func:`_respond_group`).
+
+    Groups of fewer than :data:`SMALL_GROUP` agents run as one zero-padded batch (:func:`_pad`)."""
     T = problem.T
     out: list[tuple[FloatArray, FloatArray] | None] = [None] * problem.n
     demand = np.zeros(T)
     sens = np.zeros(T)
-    for grp in problem.groups:
+    small = [g for g in problem.groups if g.k < SMALL_GROUP]
+    batches = [g for g in problem.groups if g.k >= SMALL_GROUP]
+    if len(small) > 1:
+        batches.append(_pad(small))
+    else:
+        batches += small
+    shape = {int(i): (g.d, g.m) for g in problem.groups for i in g.index}
+    for grp in batches:
         X, U, dg, sg = _respond_group(grp, lam)
         demand += dg
         sens += sg
         for j, i in enumerate(grp.index):
-            out[int(i)] = (np.ascontiguousarray(X[:, :, j]), np.ascontiguousarray(U[:, :, j]))
+            d, m = shape[int(i)]
+            out[int(i)] = (np.ascontiguousarray(X[:, :d, j]), np.ascontiguousarray(U[:, :m, j]))
     return [o for o in out if o is not None], demand, sens
 
 

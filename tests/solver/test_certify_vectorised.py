@@ -161,3 +161,22 @@ def test_certify_on_a_single_interval_market() -> None:
     r = solver.clear(market)
     assert r.max_price > 0 and r.certificate.certified
     assert not solver.certify(market, 0.5 * r.prices).certified
+
+
+@pytest.mark.parametrize(("name", "problem"), CASES[:4], ids=[n for n, _ in CASES[:4]])
+def test_padding_small_groups_into_one_batch_changes_nothing(
+    name: str, problem: LQProblem, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Small groups run as one zero-padded batch of the largest shape; each group alone gives the same."""
+    import solver.certificate as certificate
+
+    lam = solve_lq(problem).prices
+    padded, demand, sens = _respond(problem, lam)
+    monkeypatch.setattr(certificate, "SMALL_GROUP", 0)
+    alone, demand1, sens1 = _respond(problem, lam)
+    for (X, U), (X1, U1) in zip(padded, alone, strict=True):
+        assert X.shape == X1.shape and U.shape == U1.shape
+        np.testing.assert_allclose(U, U1, rtol=1e-12, atol=1e-13)
+        np.testing.assert_allclose(X, X1, rtol=1e-12, atol=1e-13)
+    np.testing.assert_allclose(demand, demand1, rtol=1e-13)
+    np.testing.assert_allclose(sens, sens1, rtol=1e-12)
