@@ -537,6 +537,8 @@ def safe_bisection(
     time_limit: float | None = None,
     progress: Callable[[int, int, float, float, float, float], None] | None = None,
     refine: str = "regula-falsi",
+    box: int | None = None,
+    box_steps: int = 12,
 ) -> ShapingResult:
     """δ_max below the first crossing of λ̄*(δ) = λ† found from below (issue 13, point 4).
 
@@ -554,6 +556,15 @@ def safe_bisection(
     scanned points.  ``progress(k, K, b, d, L, λ)`` is called after each scanned point and each
     step of the narrowing, k of K = (scan points) + ``steps`` (a scan that crosses early, or a
     root finder that closes the bracket early, skips to its last number).
+
+    Then the box (eq. 52 is a maximum over q ∈ (0, δ]ⁿ, not only its corner): with ``box`` = B > 0
+    the prices are evaluated at δ·u for 2n coordinate points u (one agent at 1 and the rest at
+    1/100, or the reverse) and B seeded random points of (10⁻³, 1]ⁿ (:func:`box_points`); where
+    one exceeds λ†, δ_max is lowered by ``box_steps`` halvings of [0, δ_max] to the largest δ at
+    which the corner and every box point were verified ≤ λ†.  ``box=None`` (the default) checks
+    the box with B = 8 for markets with tracking agents — where λ̄* is not monotone and the
+    corner is not the worst case — and not for regulation markets (the corner was the worst in
+    every one measured; their speed is kept).  ``detail["box_check"]`` reports it.
     """
     t0 = time.perf_counter()
     _, cap, _ = _require_finite(market, "safe")
@@ -618,6 +629,12 @@ def safe_bisection(
             f"the safe search found no δ in (0, {d0:g}) with λ̄*(δ) ≤ λ† = {cap:g} after {len(trace)} steps; "
             "increase steps"
         )
+    samples = (8 if any(a.tracking for a in market.agents) else 0) if box is None else int(box)
+    box_check: dict[str, object] | None = None
+    if samples > 0:
+        b, lam_b, d, box_check = _box_safe(
+            market, cap, b, lam_b, d, samples, box_steps, lam_bar, engine, progress, total
+        )
     return ShapingResult(
         delta_max=b,
         method="safe",
@@ -633,8 +650,81 @@ def safe_bisection(
             "monotone_on_scan": monotone,
             "scan": [{"delta": x, "lambda": v} for x, v in scanned],
             "evaluations": lam_bar.evaluations,
+            "box_check": box_check,
         },
     )
+
+
+def box_points(n: int, samples: int, seed: int = 0) -> FloatArray:
+    """Directions u ∈ (0, 1]ⁿ at which eq. (52)'s box (0, δ]ⁿ is searched, as q = δ·u: for each agent
+    the point with it at 1 and the others at 1/100 and the reverse, then ``samples`` seeded random
+    points of (10⁻³, 1]ⁿ — :func:`corner_check`'s pattern, one row per point."""
+    rows = []
+    for i in range(n):
+        one = np.full(n, 0.01)
+        one[i] = 1.0
+        rest = np.ones(n)
+        rest[i] = 0.01
+        rows += [one, rest]
+    rng = np.random.default_rng(seed)
+    return np.vstack([*rows, *rng.uniform(1e-3, 1.0, size=(samples, n))]) if rows else np.zeros((0, n))
+
+
+def _box_safe(
+    market: Market,
+    cap: float,
+    b: float,
+    lam_b: float,
+    d: float,
+    samples: int,
+    box_steps: int,
+    lam_bar: _TimedPrice,
+    engine: str | None,
+    progress: Callable[[int, int, float, float, float, float], None] | None,
+    total: int,
+) -> tuple[float, float, float, dict[str, object]]:
+    """The safe δ from the corner search lowered until the box points are ≤ λ† too (see :func:`safe_bisection`)."""
+    price = _default_max_price(engine)
+    points = box_points(market.n, samples)
+
+    def worst(delta: float) -> tuple[float, list[float]]:
+        top, at = -math.inf, [delta] * market.n
+        for u in points:
+            if lam_bar.time_limit is not None and time.perf_counter() - lam_bar.t0 > lam_bar.time_limit:
+                raise NumericalError(
+                    f"safe δ_max search hit its time limit of {lam_bar.time_limit:g} s checking the box",
+                    status="time_limit",
+                )
+            lam_bar.evaluations += 1
+            v = price(market.with_q((delta * u).tolist()))
+            if v > top:
+                top, at = v, (delta * u).tolist()
+        if progress is not None:
+            progress(total, total, 0.0, delta, delta, top)
+        return top, at
+
+    found, where = worst(b)
+    report: dict[str, object] = {"points": int(points.shape[0]), "delta": b, "worst_max_price": found, "worst_q": where}
+    if found <= cap:
+        report["passed"] = True
+        return b, lam_b, d, report
+    # lower δ: [lo, hi] with the box and the corner verified ≤ λ† at lo (lo = 0 unverified) and not at hi
+    lo, hi, lam_lo = 0.0, b, None
+    for _ in range(box_steps):
+        mid = 0.5 * (lo + hi)
+        corner = lam_bar(mid)
+        top, _ = worst(mid) if corner <= cap else (corner, [])
+        if max(corner, top) <= cap:
+            lo, lam_lo = mid, corner
+        else:
+            hi = mid
+    if lam_lo is None:
+        raise SolverError(
+            f"the box (0, δ]ⁿ has prices above λ† = {cap:g} at every δ tried down to {hi:g} "
+            f"(at q = {where}); increase box_steps"
+        )
+    report.update(passed=False, lowered_to=lo, lowered_by=f"{box_steps} halvings of [0, {b:g}]")
+    return lo, lam_lo, hi, report
 
 
 def delta_max(market: Market, method: str = "bisection", **options: object) -> ShapingResult:

@@ -144,3 +144,30 @@ def test_safe_delta_max_agrees_with_algorithm_1_on_a_regulation_market(market: s
     safe = solver.delta_max(market, method="safe")
     assert safe.delta_max == pytest.approx(paper.delta_max, rel=1e-6)
     assert safe.detail["monotone_on_scan"] is True
+
+
+@pytest.mark.parametrize("seed", [2, 3])
+def test_safe_checks_the_box_in_tracking_markets_and_lowers_the_cap_below_any_point_above_the_threshold(
+    seed: int,
+) -> None:
+    """eq. (52) maximises over the box q ∈ (0, δ]ⁿ; in these tracking markets a point of the box
+    other than the corner prices above λ† at the δ found on the uniform q (measured: 1.009 and
+    1.001 against λ† = 1), so the safe cap is lowered until every box point is ≤ λ† — and an
+    independent search of the box (other random points) finds none above it either."""
+    market = tracking_market(seed)
+    corner_only = solver.delta_max(market, method="safe", box=0)
+    assert solver.corner_check(market, corner_only.delta_max, samples=8)["worst_max_price"] > market.price_threshold
+    safe = solver.delta_max(market, method="safe")
+    check = safe.detail["box_check"]
+    assert check["passed"] is False and check["lowered_to"] == safe.delta_max
+    assert safe.delta_max < corner_only.delta_max
+    independent = solver.corner_check(market, safe.delta_max, samples=30, seed=5)
+    assert independent["worst_max_price"] <= market.price_threshold
+
+
+def test_safe_keeps_the_speed_of_regulation_markets_no_box_unless_asked(market: solver.Market) -> None:
+    plain = solver.delta_max(market, method="safe")
+    assert plain.detail["box_check"] is None
+    boxed = solver.delta_max(market, method="safe", box=4)
+    assert boxed.detail["box_check"]["passed"] is True and boxed.delta_max == plain.delta_max
+    assert boxed.detail["evaluations"] == plain.detail["evaluations"] + 2 * market.n + 4

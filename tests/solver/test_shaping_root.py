@@ -129,8 +129,9 @@ def test_regula_falsi_time_limit_is_a_numerical_error() -> None:
 def test_safe_search_narrows_its_crossing_with_the_root_finder(seed: int) -> None:
     """The safe search's narrowing by regula falsi lands on the same crossing as its bisection, in fewer solves."""
     market = tracking_market(seed, price_threshold=0.01486)
-    by_root = safe_bisection(market)
-    by_halving = safe_bisection(market, refine="bisection")
+    # the narrowing of the corner's crossing alone (the box check, which may lower δ further, is off)
+    by_root = safe_bisection(market, box=0)
+    by_halving = safe_bisection(market, refine="bisection", box=0)
     assert by_root.bracket is not None and by_halving.bracket is not None
     width = by_halving.bracket[1] - by_halving.bracket[0]
     assert by_root.bracket[1] - by_root.bracket[0] <= width * (1 + 1e-12)
