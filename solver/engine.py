@@ -95,55 +95,62 @@ RESIDUAL_DECREASE = 0.5
 
 
 # ----------------------------------------------------------------------------------------
-# kernels on one group, time-major arrays (T, k, ...) so each time step is contiguous
-
-
-def _mv(M: FloatArray, v: FloatArray) -> FloatArray:
-    """Batched matrix-vector product M @ v for M (k, a, b), v (k, b) (einsum beats matmul here)."""
-    return np.asarray(np.einsum("kij,kj->ki", M, v))
-
-
-_SIGN2 = np.array([[1.0, -1.0], [-1.0, 1.0]])
+# kernels on one group: structure-of-arrays, time-major (T, ..., k) with the k agents on the
+# last, contiguous axis, so every product is an einsum whose inner loop runs over the agents
 
 
 def _spd_inverse(S: FloatArray) -> FloatArray:
-    """Inverse of a stack (k, m, m) of symmetric positive definite matrices.
+    """Inverse of a stack (m, m, k) of symmetric positive definite matrices, agents last.
 
-    Closed form (adjugate over determinant) for m ≤ 2: the batched LAPACK call costs about
-    1 µs per matrix, the closed form a few numpy calls for the whole stack.
+    Closed form (adjugate over determinant) for m ≤ 2, each entry one ufunc over the agents;
+    the batched LAPACK call for larger m (a 3×3 adjugate loses digits where cond(S) is large).
     """
-    m = S.shape[-1]
+    m = S.shape[0]
     if m == 1:
         return 1.0 / S
     if m == 2:
-        det = S[:, 0, 0] * S[:, 1, 1] - S[:, 0, 1] * S[:, 1, 0]
-        return np.asarray(S[:, ::-1, ::-1] * (_SIGN2 / det[:, None, None]))
-    return np.asarray(np.linalg.inv(0.5 * (S + S.mT)))
+        a, b, c = S[0, 0], 0.5 * (S[0, 1] + S[1, 0]), S[1, 1]
+        inv_det = 1.0 / (a * c - b * b)
+        nb = -b * inv_det
+        return np.array([[c * inv_det, nb], [nb, a * inv_det]])
+    Sk = np.moveaxis(S, -1, 0)
+    return np.ascontiguousarray(np.moveaxis(np.linalg.inv(0.5 * (Sk + Sk.mT)), 0, -1))
+
+
+def _soa(x: FloatArray) -> FloatArray:
+    """An agent-leading stack (k, ...) as structure-of-arrays (..., k): the agents last and contiguous."""
+    return np.ascontiguousarray(np.moveaxis(x, 0, -1))
 
 
 @dataclass(frozen=True, eq=False)
 class _Data:
-    """One group's matrices, with the time-varying data time-major."""
+    """One group's matrices as structure-of-arrays: every array has the k agents on its last axis."""
 
     group: Group
-    A: FloatArray  # (k, d, d)
-    B: FloatArray  # (k, d, m)
-    At: FloatArray
-    Bt: FloatArray
-    BA: FloatArray  # (k, d, m + 1 + d): [B, 0, A], so B'P·BA gives B'PB and B'PA in one product
-    g: FloatArray  # (T, k, m)
+    A: FloatArray  # (d, d, k)
+    B: FloatArray  # (d, m, k)
+    Q: FloatArray  # (d, d, k)
+    QT: FloatArray  # (d, d, k)
+    R: FloatArray  # (m, m, k)
+    H: FloatArray  # (m, m, k)
+    x0: FloatArray  # (d, k)
+    g: FloatArray  # (T, m, k)
+    c0: FloatArray  # (T,) Σ over the group of ū'Hū
     linear: bool
 
     @classmethod
     def of(cls, group: Group) -> _Data:
         return cls(
             group=group,
-            A=group.A,
-            B=group.B,
-            At=np.ascontiguousarray(group.A.mT),
-            Bt=np.ascontiguousarray(group.B.mT),
-            BA=np.concatenate([group.B, np.zeros((group.k, group.d, 1)), group.A], axis=2),
-            g=np.ascontiguousarray(np.swapaxes(group.g, 0, 1)),
+            A=_soa(group.A),
+            B=_soa(group.B),
+            Q=_soa(group.Q),
+            QT=_soa(group.QT),
+            R=_soa(group.R),
+            H=_soa(group.H),
+            x0=_soa(group.x0),
+            g=np.ascontiguousarray(np.moveaxis(group.g, 0, -1)),
+            c0=group.c0.sum(axis=0),
             linear=group.has_linear,
         )
 
@@ -152,10 +159,10 @@ class _Data:
 class _Gains:
     """Riccati solution of one group at fixed λ: u(t) = K_t x(t) + k_t, value x0'P0x0 + 2p0'x0 + r0."""
 
-    K: FloatArray  # (T, k, m, d)
-    kff: FloatArray  # (T, k, m)
-    Sinv: FloatArray  # (T, k, m, m) S_t⁻¹
-    Acl: FloatArray  # (T, k, d, d) A + B K_t
+    K: FloatArray  # (T, m, d, k)
+    kff: FloatArray  # (T, m, k)
+    Sinv: FloatArray  # (T, m, m, k) S_t⁻¹
+    Acl: FloatArray  # (T, d, d, k) A + B K_t
     value: FloatArray  # (k,) J_i(λ)
 
 
@@ -165,90 +172,119 @@ def _backward(D: _Data, lam: FloatArray) -> _Gains:
     P_T = Q_T, p_T = 0, r_T = 0; S_t = R + λ_t H + B'P_{t+1}B, K_t = −S_t⁻¹B'P_{t+1}A,
     k_t = −S_t⁻¹(B'p_{t+1} + λ_t g(t)), P_t = Q + A'P_{t+1}(A + BK_t),
     p_t = (A + BK_t)'p_{t+1} + λ_t K_t'g(t), r_t = r_{t+1} − k_t'S_t k_t.
+    Every product is one einsum over the agents' (last, contiguous) axis.
     """
-    grp = D.group
     T = lam.shape[0]
-    k, d, m = grp.k, grp.d, grp.m
-    A, B, At, Bt, BA = D.A, D.B, D.At, D.Bt, D.BA
-    K = np.empty((T, k, m, d))
-    kff = np.empty((T, k, m))
-    Sinv = np.empty((T, k, m, m))
-    Acl = np.empty((T, k, d, d))
-    Rlam = grp.R[None] + lam[:, None, None, None] * grp.H[None]  # R + λ_t H, (T, k, m, m)
-    glam = lam[:, None, None] * D.g if D.linear else None  # λ_t g(t), (T, k, m)
-    P = grp.QT.copy()
-    p = np.zeros((k, d))
+    k, d, m = D.group.k, D.group.d, D.group.m
+    A, B = D.A, D.B
+    K = np.empty((T, m, d, k))
+    kff = np.empty((T, m, k))
+    Sinv = np.empty((T, m, m, k))
+    Acl = np.empty((T, d, d, k))
+    linear = D.linear
+    P = D.QT.copy()
+    p = np.zeros((d, k))
     r = np.zeros(k)
     for t in range(T - 1, -1, -1):
-        BtPBA = (Bt @ P) @ BA  # [B'PB, 0, B'PA]
-        Si = _spd_inverse(Rlam[t] + BtPBA[:, :, :m])
-        rhs = np.einsum("kij,kj->ki", Bt, p)
-        if glam is not None:
-            rhs += glam[t]
-        BtPBA[:, :, m] = rhs  # reuse the buffer: [rhs, B'PA]
-        sol = Si @ BtPBA[:, :, m:]  # S⁻¹[rhs, B'PA] = −[k_t, K_t]
-        r -= np.einsum("ki,ki->k", sol[:, :, 0], rhs)
-        Kt = np.negative(sol[:, :, 1:], out=K[t])
-        Ac = np.subtract(A, B @ sol[:, :, 1:], out=Acl[t])
-        Y = At @ (P @ Ac)
-        P = grp.Q + 0.5 * (Y + Y.mT)  # Q + A'P(A + BK), symmetrised
-        p = np.einsum("kji,kj->ki", Ac, p)
-        if glam is not None:
-            p += np.einsum("kji,kj->ki", Kt, glam[t])
-        np.negative(sol[:, :, 0], out=kff[t])
+        BtP = np.einsum("jik,jlk->ilk", B, P)  # B'P (m, d)
+        Si = _spd_inverse(D.R + lam[t] * D.H + np.einsum("ijk,jlk->ilk", BtP, B))
+        BtPA = np.einsum("ijk,jlk->ilk", BtP, A)
+        rhs = np.einsum("jik,jk->ik", B, p)  # B'p + λ_t g(t)
+        if linear:
+            rhs += lam[t] * D.g[t]
+        kt = np.einsum("ijk,jk->ik", Si, rhs)  # −k_t
+        r -= np.einsum("ik,ik->k", kt, rhs)
+        Kt = np.einsum("ijk,jlk->ilk", Si, BtPA, out=K[t])
+        np.negative(Kt, out=Kt)
+        Ac = np.einsum("ijk,jlk->ilk", B, Kt, out=Acl[t])
+        Ac += A
+        Y = np.einsum("jik,jlk->ilk", A, np.einsum("ijk,jlk->ilk", P, Ac))
+        P = D.Q + 0.5 * (Y + Y.transpose(1, 0, 2))  # Q + A'P(A + BK), symmetrised
+        p = np.einsum("jik,jk->ik", Ac, p)
+        if linear:
+            p += lam[t] * np.einsum("jik,jk->ik", Kt, D.g[t])
+        np.negative(kt, out=kff[t])
         Sinv[t] = Si
-    x0 = grp.x0
-    value = np.einsum("ki,kij,kj->k", x0, P, x0) + 2.0 * np.einsum("ki,ki->k", p, x0) + r
+    x0 = D.x0
+    value = np.einsum("ik,ijk,jk->k", x0, P, x0) + 2.0 * np.einsum("ik,ik->k", p, x0) + r
     return _Gains(K=K, kff=kff, Sinv=Sinv, Acl=Acl, value=value)
 
 
 def _rollout(D: _Data, G: _Gains) -> tuple[FloatArray, FloatArray]:
-    """States X (T+1, k, d) and inputs U (T, k, m) under u(t) = K_t x(t) + k_t."""
-    grp = D.group
+    """States X (T+1, d, k) and inputs U (T, m, k) under u(t) = K_t x(t) + k_t."""
     T = G.K.shape[0]
-    X = np.empty((T + 1, grp.k, grp.d))
-    U = np.empty((T, grp.k, grp.m))
-    X[0] = grp.x0
+    X = np.empty((T + 1, D.group.d, D.group.k))
+    U = np.empty((T, D.group.m, D.group.k))
+    Bk = np.einsum("ijk,tjk->tik", D.B, G.kff)  # B k_t
+    X[0] = x = D.x0
     for t in range(T):
-        U[t] = _mv(G.K[t], X[t]) + G.kff[t]
-        X[t + 1] = _mv(G.Acl[t], X[t]) + _mv(D.B, G.kff[t])
+        np.einsum("ijk,jk->ik", G.K[t], x, out=U[t])
+        x = np.einsum("ijk,jk->ik", G.Acl[t], x, out=X[t + 1])
+        x += Bk[t]
+    U += G.kff
     return X, U
 
 
 def _resource(D: _Data, U: FloatArray) -> tuple[FloatArray, FloatArray]:
-    """Σ over the group's agents of h_i(t) = u'Hu + 2g'u + ū'Hū, and w_t = Hu + g: ((T,), (T, k, m))."""
-    HU = D.group.H @ U.transpose(1, 2, 0)  # (k, m, T)
-    W = HU.transpose(2, 0, 1) + D.g
-    h = np.einsum("tki,tki->t", U, W + D.g) + D.group.c0.sum(axis=0)
-    return np.asarray(h), np.asarray(W)
+    """Σ over the group's agents of h_i(t) = u'Hu + 2g'u + ū'Hū, and w_t = Hu + g: ((T,), (T, m, k))."""
+    W = np.einsum("ijk,tjk->tik", D.H, U)
+    W += D.g
+    h = np.einsum("tik,tik->t", U, W + D.g) + D.c0
+    return np.asarray(h), W
 
 
-def _hessian(D: _Data, G: _Gains, W: FloatArray) -> FloatArray:
-    """Σ over the group's agents of M_i (T×T), with ∇²d = −2 Σ_i M_i (see the module docstring)."""
-    grp = D.group
+#: intervals per block of the time-blocked Hessian (:func:`_hessian`)
+HESSIAN_BLOCK = 12
+
+
+def _hessian(D: _Data, G: _Gains, W: FloatArray, block: int = HESSIAN_BLOCK) -> FloatArray:
+    """Σ over the group's agents of M_i (T×T), with ∇²d = −2 Σ_i M_i (see the module docstring).
+
+    Time-blocked: for a block of L intervals t0 ≤ t < t1, the entries M_st with s < t0 are
+    M_st = (Φ(t, t0)'c_t)·q_s with q_s = Φ(t0, s+1) a_s (summed over agents and states), one
+    GEMM (t0 × kd)·(kd × L) per block; Φ(t, t0) is the product of the forward transition
+    matrices A_cl, carried through the block (no inversion), and the stored q_s move to the
+    next block by Φ(t1, t0) once.  Entries with t0 ≤ s < t inside the block, and the
+    diagonal c_t'N_t c_t + w_t'S_t⁻¹w_t, come from the recursion of the module docstring.
+    """
     T = G.K.shape[0]
-    k, d = grp.k, grp.d
-    B, Bt = D.B, D.Bt
+    k, d = D.group.k, D.group.d
+    B = D.B
     M = np.zeros((T, T))
-    N = np.zeros((k, d, d))
-    Qb = np.zeros((k, d, T))  # column s holds Φ(t, s+1) a_s for s < t
-    Qn = np.zeros((k, d, T))
-    C = np.einsum("tkji,tkj->tki", G.K, W)  # c_t = K_t'w_t
-    Siw = np.einsum("tkij,tkj->tki", G.Sinv, W)  # S_t⁻¹ w_t
-    BSiw = B @ Siw.transpose(1, 2, 0)  # B S_t⁻¹ w_t, (k, d, T)
-    M[np.arange(T), np.arange(T)] = np.einsum("tki,tki->t", W, Siw)
-    for t in range(T):
-        c = C[t]
-        Acl = G.Acl[t]
-        if t > 0:
-            M[:t, t] = c.reshape(-1) @ Qb.reshape(k * d, T)[:, :t]
-            np.matmul(Acl, Qb[:, :, :t], out=Qn[:, :, :t])
-            Qb, Qn = Qn, Qb
-        Nc = np.einsum("kij,kj->ki", N, c)
-        M[t, t] += float(np.vdot(c, Nc))
-        Qb[:, :, t] = np.einsum("kij,kj->ki", Acl, Nc) + BSiw[:, :, t]
-        if t + 1 < T:
-            N = (Acl @ N) @ Acl.mT + (B @ G.Sinv[t]) @ Bt
+    C = np.einsum("tjik,tjk->tik", G.K, W)  # c_t = K_t'w_t, (T, d, k)
+    Siw = np.einsum("tijk,tjk->tik", G.Sinv, W)  # S_t⁻¹ w_t
+    BSiw = np.einsum("ijk,tjk->tik", B, Siw)  # B S_t⁻¹ w_t, (T, d, k)
+    BSiBt = np.einsum("tilk,mlk->timk", np.einsum("ijk,tjlk->tilk", B, G.Sinv), B)  # B S_t⁻¹ B'
+    diag = np.einsum("tik,tik->t", W, Siw)
+    q = np.empty((T, d, k))  # rows s < t0: Φ(t0, s+1) a_s
+    N = np.zeros((d, d, k))
+    eye = np.broadcast_to(np.eye(d)[:, :, None], (d, d, k))
+    for t0 in range(0, T, block):
+        t1 = min(T, t0 + block)
+        F = eye  # Φ(t, t0)
+        E = np.empty((t1 - t0, d, k))  # Φ(t, t0)'c_t
+        loc = q[t0:t1]  # rows t0 ≤ s < t: Φ(t, s+1) a_s
+        for t in range(t0, t1):
+            c = C[t]
+            Acl = G.Acl[t]
+            j = t - t0
+            np.einsum("jik,jk->ik", F, c, out=E[j])
+            if j > 0:
+                M[t0:t, t] = np.einsum("sik,ik->s", loc[:j], c)
+                loc[:j] = np.einsum("ijk,sjk->sik", Acl, loc[:j])
+            Nc = np.einsum("ijk,jk->ik", N, c)
+            diag[t] += float(np.vdot(c, Nc))
+            loc[j] = np.einsum("ijk,jk->ik", Acl, Nc) + BSiw[t]
+            if t + 1 < T:
+                N = np.einsum("ijk,ljk->ilk", np.einsum("ijk,jlk->ilk", Acl, N), Acl) + BSiBt[t]
+            if t + 1 < t1:
+                F = np.einsum("ijk,jlk->ilk", Acl, F)
+        if t0 > 0:
+            M[:t0, t0:t1] = q[:t0].reshape(t0, d * k) @ E.reshape(t1 - t0, d * k).T
+            if t1 < T:
+                F = np.einsum("ijk,jlk->ilk", G.Acl[t1 - 1], F)  # Φ(t1, t0)
+                q[:t0] = np.einsum("ijk,sjk->sik", F, q[:t0])
+    M[np.arange(T), np.arange(T)] = diag
     iu = np.triu_indices(T, 1)
     M[iu[1], iu[0]] = M[iu]
     return M
@@ -631,8 +667,8 @@ def solve_dual(
     inputs: list[FloatArray] = [np.zeros(0)] * problem.n
     for data, X, U in zip(dual.data, x_parts, u_parts, strict=True):
         for j, i in enumerate(data.group.index):
-            states[int(i)] = np.ascontiguousarray(X[:, j])
-            inputs[int(i)] = np.ascontiguousarray(U[:, j])
+            states[int(i)] = np.ascontiguousarray(X[:, :, j])
+            inputs[int(i)] = np.ascontiguousarray(U[:, :, j])
     return NewtonSolution(
         states=states,
         inputs=inputs,

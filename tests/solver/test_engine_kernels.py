@@ -1,0 +1,89 @@
+"""The structure-of-arrays kernels and the time-blocked Hessian of solver.engine against today's
+(issue 15) kernels kept in tests/solver/reference_kernels.py, and against finite differences."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from solver import engine
+from solver.lq import Group, LQProblem, build
+from tests.solver import reference_kernels as ref
+from tests.solver.battery import battery_market
+from tests.solver.markets import random_market
+
+
+def _singular_q(problem: LQProblem) -> LQProblem:
+    """The problem with a rank-one (singular, PSD) Q and Q_T for every agent (the kernels allow it)."""
+    groups = []
+    for g in problem.groups:
+        v = np.ones((g.k, g.d))
+        Q = 0.3 * np.einsum("ki,kj->kij", v, v)
+        groups.append(replace(g, Q=Q, QT=Q.copy()))
+    return replace(problem, groups=tuple(groups))
+
+
+def _markets() -> list[tuple[str, LQProblem]]:
+    shapes = ((3, 2), (2, 1), (1, 3), (4, 3), (2, 4), (5, 1))
+    out: list[tuple[str, LQProblem]] = [
+        ("mixed", build(random_market(0, n=9, N=11, shapes=shapes, supply_scale=0.3))),
+        ("singular_q", _singular_q(build(random_market(1, n=6, N=9, shapes=shapes, supply_scale=0.3)))),
+        ("one_interval", build(random_market(2, n=7, N=1, shapes=shapes, supply_scale=0.3))),
+        ("tracking_mixed", build(battery_market("mixed", 3, n=10, N=20))),
+        ("long", build(battery_market("mixed", 4, n=5, N=288))),
+    ]
+    return out
+
+
+MARKETS = _markets()
+
+
+def _pairs(group: Group) -> tuple[engine._Data, ref.Data]:
+    return engine._Data.of(group), ref.Data.of(group)
+
+
+@pytest.mark.parametrize(("name", "problem"), MARKETS, ids=[n for n, _ in MARKETS])
+def test_engine_kernels_match_the_reference_kernels(name: str, problem: LQProblem) -> None:
+    """Backward sweep, rollout, resource use and Hessian agree with the reference to rounding."""
+    T = problem.T
+    lam = np.random.default_rng(7).uniform(0.0, 2.0, T)
+    lam[::3] = 0.0
+    for group in problem.groups:
+        new, old = _pairs(group)
+        G, Gr = engine._backward(new, lam), ref.backward(old, lam)
+        np.testing.assert_allclose(G.value, Gr.value, rtol=1e-11, atol=1e-11 * float(np.max(np.abs(Gr.value))))
+        np.testing.assert_allclose(np.moveaxis(G.K, -1, 1), Gr.K, rtol=1e-9, atol=1e-11)
+        np.testing.assert_allclose(np.moveaxis(G.Sinv, -1, 1), Gr.Sinv, rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(np.moveaxis(G.Acl, -1, 1), Gr.Acl, rtol=1e-9, atol=1e-11)
+        X, U = engine._rollout(new, G)
+        Xr, Ur = ref.rollout(old, Gr)
+        scale = max(1.0, float(np.max(np.abs(Xr))))
+        np.testing.assert_allclose(np.moveaxis(X, -1, 1), Xr, rtol=0, atol=1e-10 * scale)
+        np.testing.assert_allclose(np.moveaxis(U, -1, 1), Ur, rtol=0, atol=1e-10 * scale)
+        h, W = engine._resource(new, U)
+        hr, Wr = ref.resource(old, Ur)
+        np.testing.assert_allclose(h, hr, rtol=1e-10, atol=1e-12)
+        Mr = ref.hessian(old, Gr, Wr)
+        for block in (1, 5, engine.HESSIAN_BLOCK, T):
+            M = engine._hessian(new, G, W, block=block)
+            np.testing.assert_allclose(M, Mr, rtol=0, atol=1e-11 * float(np.max(np.abs(Mr))))
+            np.testing.assert_array_equal(M, M.T)
+
+
+@pytest.mark.parametrize("N", [1, 5, 30])
+def test_engine_blocked_hessian_matches_finite_differences(N: int) -> None:
+    """∇²d = −2M with the time-blocked M, against central differences of ∇d = Σh − C."""
+    market = battery_market("mixed", 11, n=6, N=N)
+    dual = engine._Dual(build(market))
+    lam = np.random.default_rng(N).uniform(0.1, 2.0, N)
+    pt = dual.at(lam)
+    dual.primal(pt)
+    M = dual.hessian(pt)
+    e = 1e-6
+    eye = np.eye(N)
+    fd = np.array(
+        [(dual.primal(dual.at(lam + e * eye[s])) - dual.primal(dual.at(lam - e * eye[s]))) / (2 * e) for s in range(N)]
+    )
+    np.testing.assert_allclose(fd, -2.0 * M, atol=1e-6 * max(1.0, float(np.max(np.abs(M)))))
