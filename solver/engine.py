@@ -67,12 +67,16 @@ a non-optimal point.
 from __future__ import annotations
 
 import itertools
+import threading
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, fields
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
+from threadpoolctl import ThreadpoolController
 
 from .errors import NumericalError
 from .lq import Group, LQProblem
@@ -560,6 +564,38 @@ def _reduced_newton(M: FloatArray, rhs: FloatArray) -> FloatArray:
     raise NumericalError("the dual Hessian is singular on the free set", status="singular_hessian")
 
 
+_blas_lock = threading.Lock()
+_blas_users = 0
+_blas_restore: Any = None
+_blas_controller: ThreadpoolController | None = None
+
+
+@contextmanager
+def one_blas_thread() -> Iterator[None]:
+    """BLAS limited to one thread while any solve runs in this process (threadpoolctl).
+
+    The engine's BLAS calls (the Hessian's GEMMs, the Cholesky factorisations of
+    :func:`_reduced_newton`) are small: a multi-threaded OpenBLAS spins its threads for far
+    longer than the call takes when the cores are shared.  The limit is process-wide, so it is
+    counted: the first solve to enter sets it, the last to leave restores the previous limits.
+    """
+    global _blas_users, _blas_restore, _blas_controller
+    with _blas_lock:
+        if _blas_users == 0:
+            if _blas_controller is None:
+                _blas_controller = ThreadpoolController()
+            _blas_restore = _blas_controller.limit(limits=1, user_api="blas")
+        _blas_users += 1
+    try:
+        yield
+    finally:
+        with _blas_lock:
+            _blas_users -= 1
+            if _blas_users == 0 and _blas_restore is not None:
+                _blas_restore.restore_original_limits()
+                _blas_restore = None
+
+
 def solve_dual(
     problem: LQProblem,
     *,
@@ -581,8 +617,22 @@ def solve_dual(
     docstring on a box) is ≤ ``tol`` · scale (max_t C(t) without a grid, see the module
     docstring); raises :class:`NumericalError` with status ``"iteration_limit"``,
     ``"time_limit"`` (more than ``time_limit`` seconds of wall time), ``"line_search_failed"``
-    or ``"singular_hessian"`` otherwise.
+    or ``"singular_hessian"`` otherwise.  BLAS runs on one thread throughout
+    (:func:`one_blas_thread`).
     """
+    with one_blas_thread():
+        return _solve_dual(problem, warm_start=warm_start, tol=tol, max_iter=max_iter, time_limit=time_limit)
+
+
+def _solve_dual(
+    problem: LQProblem,
+    *,
+    warm_start: FloatArray | None,
+    tol: float,
+    max_iter: int,
+    time_limit: float | None,
+) -> NewtonSolution:
+    """:func:`solve_dual` inside :func:`one_blas_thread`."""
     t0 = time.perf_counter()
     T = problem.T
     lo, hi = price_box(problem)

@@ -278,3 +278,24 @@ def test_a_failed_newton_solve_falls_back_to_the_certified_reference(monkeypatch
     assert r.solver.detail["newton_status"] == "line_search_failed"
     assert "reference engine's prices, certified by solver.certify" in r.solver.detail["fallback"]
     np.testing.assert_allclose(r.prices, newton.prices, rtol=1e-5, atol=1e-9 * float(np.max(newton.prices)))
+
+
+def test_engine_solves_with_one_blas_thread_and_restores_the_limit() -> None:
+    """Inside a solve BLAS runs on one thread (issue 15, point 4); nested and sequential solves
+    leave the process's BLAS limits as they found them."""
+    from threadpoolctl import threadpool_info
+
+    from solver.engine import one_blas_thread
+
+    def blas_threads() -> set[int]:
+        return {int(i["num_threads"]) for i in threadpool_info() if i["user_api"] == "blas"}
+
+    before = blas_threads()
+    with one_blas_thread():
+        assert blas_threads() <= {1}
+        with one_blas_thread():
+            assert blas_threads() <= {1}
+        assert blas_threads() <= {1}  # the outer solve still runs
+    assert blas_threads() == before
+    solve_dual(build(random_market(3, n=3, N=6, supply_scale=0.3)))
+    assert blas_threads() == before
