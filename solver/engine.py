@@ -780,8 +780,12 @@ def _newton_step(dual: _Dual, pt: _Point, grad: FloatArray) -> _Point:
     of Σh − C — demand falls roughly like λ⁻² where prices are high, so this form is nearly
     linear in λ and takes far longer steps from a cold start.  It is kept only if it passes
     the Armijo test; otherwise the plain model's step is searched (it is an ascent direction:
-    ∇d'D ≥ D'MD ≥ 0).  Where C(t) = 0 (an interval supplied only by the grid) the square-root
-    form is undefined and the plain imbalance is used there.  If neither yields a step,
+    ∇d'D ≥ D'MD ≥ 0).  The square-root form is used only where demand exceeds supply
+    (Σh > C) or the price is already above its lower bound (λ_t > lo_t); at a slack interval
+    at its bound the plain imbalance Σh − C is used (the two agree to first order at Σh = C),
+    so a step from λ = 0 does not price the intervals where supply is far above demand.
+    Where C(t) = 0 (an interval supplied only by the grid) the square-root form is undefined
+    and the plain imbalance is used there too.  If neither yields a step,
     Bertsekas' projected Newton step with the ε-active set
     A = {t : λ_t ≤ lo_t + ε, ∂d/∂λ_t < 0} ∪ {t : λ_t ≥ hi_t − ε, ∂d/∂λ_t > 0} is searched.
     """
@@ -791,12 +795,12 @@ def _newton_step(dual: _Dual, pt: _Point, grad: FloatArray) -> _Point:
     M = dual.hessian(pt)
     everywhere = np.ones(lam.shape, dtype=bool)
     demand = np.maximum(grad + C, 0.0)
-    supplied = C > 0.0
-    if np.all(supplied):
-        sqrt_rhs = 2.0 * demand * (np.sqrt(demand / C) - 1.0)
-    else:
-        C_safe = np.where(supplied, C, 1.0)
-        sqrt_rhs = np.where(supplied, 2.0 * demand * (np.sqrt(demand / C_safe) - 1.0), grad)
+    # the square-root form only where the interval is, or is about to be, priced; elsewhere
+    # (slack: demand below supply at the lower bound) the plain imbalance, which resists
+    # pricing it by the full C − Σh where the square-root form offers only ~2Σh
+    priced = ((grad > 0.0) | (lam > lo)) & (C > 0.0)
+    C_safe = np.where(priced, C, 1.0)
+    sqrt_rhs = np.where(priced, 2.0 * demand * (np.sqrt(demand / C_safe) - 1.0), grad)
     for rhs, halvings in ((sqrt_rhs, 0), (grad, 60)):
         y = _bound_qp(M, rhs, lam, lo, hi)
         if y is not None:

@@ -8,6 +8,9 @@ Classes (``CLASSES``):
 
 * ``slack`` — the slack-heavy class of issue 15: supply a small fraction (5–30 %) of the λ = 0
   demand in the first quarter of the intervals, far above it (3–10×) later;
+* ``slack_stiff`` — the ``slack`` supply over agents with slow dynamics (spectral radius of A
+  0.95–1) and a heavy state weight (Q 10–100): shifting demand in time is costly, so the
+  intervals are strongly coupled;
 * ``bind30``, ``bind80``, ``bind100`` — factor 0.6–0.95 at about 30 / 80 / 100 % of the
   intervals (random), 1.05–1.5 elsewhere (``bind80`` is the bench's class);
 * ``mixed`` — the ``bind80`` supply over agents of shapes (3, 2), (2, 1), (4, 3), (1, 1), (2, 3).
@@ -21,7 +24,7 @@ import solver
 from solver.lq import build
 from solver.riccati import best_response, resource_use
 
-CLASSES = ("slack", "bind30", "bind80", "bind100", "mixed")
+CLASSES = ("slack", "slack_stiff", "bind30", "bind80", "bind100", "mixed")
 
 MIXED_SHAPES = ((3, 2), (2, 1), (4, 3), (1, 1), (2, 3))
 
@@ -33,7 +36,7 @@ def _spd(rng: np.random.Generator, k: int, lo: float, hi: float) -> np.ndarray:
 
 def _factor(rng: np.random.Generator, kind: str, N: int) -> np.ndarray:
     """Supply over λ = 0 demand, per interval, for the class ``kind``."""
-    if kind == "slack":
+    if kind in ("slack", "slack_stiff"):
         early = np.arange(N) < max(1, N // 4)
         return np.where(early, rng.uniform(0.05, 0.3, size=N), rng.uniform(3.0, 10.0, size=N))
     binding = {"bind30": 0.3, "bind80": 0.8, "mixed": 0.8, "bind100": 1.0}[kind]
@@ -46,12 +49,13 @@ def battery_market(
     """A seeded market of class ``kind`` (``CLASSES``): n tracking agents over N intervals."""
     rng = np.random.default_rng(seed)
     shapes = MIXED_SHAPES if kind == "mixed" else ((3, 2),)
+    radius, weight = ((0.95, 1.0), (10.0, 100.0)) if kind == "slack_stiff" else ((0.5, 1.05), (0.05, 1.0))
     day = np.sin(2.0 * np.pi * np.arange(N) / max(N, 1))
     specs = []
     for i in range(n):
         d, m = shapes[i % len(shapes)]
         A = rng.standard_normal((d, d))
-        A *= rng.uniform(0.5, 1.05) / max(1e-9, float(np.max(np.abs(np.linalg.eigvals(A)))))
+        A *= rng.uniform(*radius) / max(1e-9, float(np.max(np.abs(np.linalg.eigvals(A)))))
         B = rng.standard_normal((d, m))
         xr = rng.uniform(-1.0, 1.0, size=d)
         ub = rng.uniform(0.2, 1.0, size=m) * rng.choice([-1.0, 1.0], size=m)
@@ -62,7 +66,7 @@ def battery_market(
                 "B": B,
                 "H": _spd(rng, m, 0.5, 2.0),
                 "R": _spd(rng, m, 0.1, 1.0),
-                "Q": float(rng.uniform(0.05, 1.0)),
+                "Q": float(rng.uniform(*weight)),
                 "x0": xr + rng.uniform(-2.0, 2.0, size=d),
                 "x_ref": xr,
                 "offset": c,
