@@ -33,6 +33,7 @@ from sqlalchemy.orm import Session
 
 import service.domain.progress as progress
 import service.store.queue as queue
+import solver
 from service.bridge import JobCancelledError
 from service.config import Settings
 from service.domain.handlers import HANDLERS, Finished, JobContext, JobHandler
@@ -130,6 +131,9 @@ class Worker:
     # --- lifecycle ---------------------------------------------------------------------
 
     def start(self) -> None:
+        # the engine's compiled kernels (microclear[fast]) load before any job, not on one's clock
+        if solver.warm_kernels():
+            log.info("the engine's compiled kernels are loaded")
         self._stop.clear()
         self.recover_orphans()
         self.heartbeat()

@@ -12,6 +12,7 @@ exchange follow the sign conventions written once in :mod:`solver.result`.
 
 from .certificate import CERT_TOL, Certificate, certify
 from .clearing import ENGINES, clear
+from .engine import warm_kernels
 from .errors import InfeasibleError, InvalidMarketError, NumericalError, SolverError
 from .microgrid import SyntheticDays, building_agent, building_from_dict, synthetic_days
 from .model import Agent, GridConnection, Market
@@ -68,4 +69,5 @@ __all__ = [
     "scenario_grid",
     "simulate_rolling",
     "synthetic_days",
+    "warm_kernels",
 ]

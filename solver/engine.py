@@ -67,11 +67,14 @@ a non-optimal point.
 from __future__ import annotations
 
 import itertools
+import os
 import threading
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, fields
+from functools import cache
+from types import ModuleType
 from typing import Any
 
 import numpy as np
@@ -295,6 +298,128 @@ def _hessian(D: _Data, G: _Gains, W: FloatArray, block: int = HESSIAN_BLOCK) -> 
 
 
 # ----------------------------------------------------------------------------------------
+# the same kernels compiled (solver/_compiled.py, numba: the microclear[fast] extra)
+
+#: which kernels :class:`_Dual` uses for the backward sweep and the rollout: ``"auto"`` (the
+#: compiled ones of :mod:`solver._compiled` when numba is installed, else numpy), ``"numpy"``
+#: or ``"compiled"``; the default comes from the environment variable MICROCLEAR_KERNELS
+KERNELS = os.environ.get("MICROCLEAR_KERNELS", "auto")
+
+
+@cache
+def _compiled_kernels() -> ModuleType | None:
+    """:mod:`solver._compiled` if numba is installed (imported once, on first use), else None."""
+    try:
+        from . import _compiled
+    except ImportError:
+        return None
+    return _compiled
+
+
+def compiled_kernels() -> bool:
+    """Whether solves use the compiled kernels (``KERNELS`` and whether numba is installed)."""
+    if KERNELS == "numpy":
+        return False
+    available = _compiled_kernels() is not None
+    if KERNELS == "compiled" and not available:
+        raise RuntimeError("MICROCLEAR_KERNELS=compiled needs numba (pip install 'microclear[fast]')")
+    return available
+
+
+def warm_kernels() -> bool:
+    """Compile (or load from numba's persistent cache) the compiled kernels now; True if in use.
+
+    Called when a worker starts, so that no request pays for the compilation.
+    """
+    if not compiled_kernels():
+        return False
+    rng = np.random.default_rng(0)
+    for d, m in ((2, 1), (2, 3)):  # the m ≤ 2 closed form and the LAPACK inverse
+        A = 0.5 * np.eye(d)[None].repeat(2, axis=0)
+        group = Group(
+            index=np.arange(2),
+            A=A,
+            B=rng.standard_normal((2, d, m)),
+            Q=np.eye(d)[None].repeat(2, axis=0),
+            R=np.eye(m)[None].repeat(2, axis=0),
+            H=np.eye(m)[None].repeat(2, axis=0),
+            QT=np.eye(d)[None].repeat(2, axis=0),
+            x0=np.ones((2, d)),
+            g=np.ones((2, 3, m)),
+            ubar=np.ones((2, 3, m)),
+            xref=np.zeros((2, d)),
+            c0=np.ones((2, 3)),
+        )
+        D = _Data.of(group)
+        G = _backward_compiled(D, np.ones(3))
+        _, U = _rollout_compiled(D, G)
+        _hessian_compiled(D, G, _resource(D, U)[1], block=2)
+    return True
+
+
+def _backward_compiled(D: _Data, lam: FloatArray) -> _Gains:
+    """:func:`_backward` by the compiled kernel of :mod:`solver._compiled`."""
+    kernels = _compiled_kernels()
+    assert kernels is not None
+    T = lam.shape[0]
+    k, d, m = D.group.k, D.group.d, D.group.m
+    G = _Gains(
+        K=np.empty((T, m, d, k)),
+        kff=np.empty((T, m, k)),
+        Sinv=np.empty((T, m, m, k)),
+        Acl=np.empty((T, d, d, k)),
+        value=np.empty(k),
+    )
+    g = D.g if D.linear else np.zeros((1, m, k))
+    kernels.backward(
+        D.A, D.B, D.Q, D.QT, D.R, D.H, g, D.x0, np.ascontiguousarray(lam, dtype=np.float64), D.linear,
+        G.K, G.kff, G.Sinv, G.Acl, G.value,
+    )  # fmt: skip
+    return G
+
+
+def _hessian_compiled(D: _Data, G: _Gains, W: FloatArray, block: int = HESSIAN_BLOCK) -> FloatArray:
+    """:func:`_hessian` with each block's recursion by the compiled kernels (the GEMMs stay BLAS)."""
+    kernels = _compiled_kernels()
+    assert kernels is not None
+    T = G.K.shape[0]
+    k, d = D.group.k, D.group.d
+    B = D.B
+    M = np.zeros((T, T))
+    C = np.einsum("tjik,tjk->tik", G.K, W)
+    Siw = np.einsum("tijk,tjk->tik", G.Sinv, W)
+    BSiw = np.einsum("ijk,tjk->tik", B, Siw)
+    BSiBt = np.einsum("tilk,mlk->timk", np.einsum("ijk,tjlk->tilk", B, G.Sinv), B)
+    diag = np.einsum("tik,tik->t", W, Siw)
+    q = np.empty((T, d, k))
+    N = np.zeros((d, d, k))
+    F = np.empty((d, d, k))
+    E = np.empty((block, d, k))
+    for t0 in range(0, T, block):
+        t1 = min(T, t0 + block)
+        kernels.hessian_block(t0, t1, C, G.Acl, BSiw, BSiBt, N, q, M, diag, E, F)
+        if t0 > 0:
+            M[:t0, t0:t1] = q[:t0].reshape(t0, d * k) @ E[: t1 - t0].reshape(t1 - t0, d * k).T
+            if t1 < T:
+                kernels.transport(F, q, t0)
+    M[np.arange(T), np.arange(T)] = diag
+    iu = np.triu_indices(T, 1)
+    M[iu[1], iu[0]] = M[iu]
+    return M
+
+
+def _rollout_compiled(D: _Data, G: _Gains) -> tuple[FloatArray, FloatArray]:
+    """:func:`_rollout` by the compiled kernel of :mod:`solver._compiled`."""
+    kernels = _compiled_kernels()
+    assert kernels is not None
+    T = G.K.shape[0]
+    X = np.empty((T + 1, D.group.d, D.group.k))
+    U = np.empty((T, D.group.m, D.group.k))
+    kernels.rollout(D.x0, G.K, G.kff, G.Acl, D.B, X, U)
+    return X, U
+
+
+# ----------------------------------------------------------------------------------------
 # the dual problem
 
 #: agents per vectorised block: large enough to amortise numpy's per-call cost, small
@@ -351,6 +476,16 @@ class _Dual:
         self.C = np.asarray(problem.supply, dtype=np.float64) if C is None else C
         self.c0 = sum((g.c0.sum(axis=0) for g in problem.groups), np.zeros(problem.T))
         self.evaluations = 0
+        # compiled kernels for the groups with m ≤ 2 (the closed-form inverse); with m ≥ 3 the
+        # numpy kernels, whose LAPACK inverse the compiled one would not reproduce bit for bit
+        # (an ill-conditioned H amplifies that rounding into a different Newton path)
+        compiled = compiled_kernels()
+        self.kernels = [
+            (_backward_compiled, _rollout_compiled, _hessian_compiled)
+            if compiled and D.group.m <= 2
+            else (_backward, _rollout, _hessian)
+            for D in self.data
+        ]
 
     def set_box(self, lo: FloatArray, hi: FloatArray, C: FloatArray) -> None:
         """Another piece of the extended dual: the box lo ≤ λ ≤ hi and the supply C(t) + shift."""
@@ -359,7 +494,7 @@ class _Dual:
     def at(self, lam: FloatArray) -> _Point:
         """d(λ) = Σ_i J_i(λ) + λ'(Σ_i ū'Hū − C) from one backward sweep per group."""
         self.evaluations += 1
-        gains = [_backward(D, lam) for D in self.data]
+        gains = [kern[0](D, lam) for D, kern in zip(self.data, self.kernels, strict=True)]
         J = sum(float(G.value.sum()) for G in gains)
         lin = float(lam @ (self.c0 - self.C))
         scale = sum(float(np.abs(G.value).sum()) for G in gains) + float(lam @ (np.abs(self.c0) + np.abs(self.C)))
@@ -371,8 +506,8 @@ class _Dual:
             return pt.grad
         demand = np.zeros_like(self.C)
         pt.X, pt.U, pt.W = [], [], []
-        for D, G in zip(self.data, pt.gains, strict=True):
-            X, U = _rollout(D, G)
+        for D, G, kern in zip(self.data, pt.gains, self.kernels, strict=True):
+            X, U = kern[1](D, G)
             h, W = _resource(D, U)
             demand += h
             pt.X.append(X)
@@ -385,7 +520,8 @@ class _Dual:
         """M = −½ ∇²d(λ) = Σ_i M_i (symmetric positive semidefinite)."""
         assert pt.W is not None
         T = self.problem.T
-        return sum((_hessian(D, G, W) for D, G, W in zip(self.data, pt.gains, pt.W, strict=True)), np.zeros((T, T)))
+        parts = zip(self.data, pt.gains, pt.W, self.kernels, strict=True)
+        return sum((kern[2](D, G, W) for D, G, W, kern in parts), np.zeros((T, T)))
 
 
 def kkt_residual(

@@ -8,7 +8,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from solver import engine
+from solver import engine, warm_kernels
 from solver.lq import Group, LQProblem, build
 from tests.solver import reference_kernels as ref
 from tests.solver.battery import battery_market
@@ -87,3 +87,40 @@ def test_engine_blocked_hessian_matches_finite_differences(N: int) -> None:
         [(dual.primal(dual.at(lam + e * eye[s])) - dual.primal(dual.at(lam - e * eye[s]))) / (2 * e) for s in range(N)]
     )
     np.testing.assert_allclose(fd, -2.0 * M, atol=1e-6 * max(1.0, float(np.max(np.abs(M)))))
+
+
+@pytest.mark.parametrize(("name", "problem"), MARKETS, ids=[n for n, _ in MARKETS])
+def test_engine_compiled_kernels_match_the_numpy_kernels(name: str, problem: LQProblem) -> None:
+    """The numba kernels (microclear[fast]) against the numpy ones, which stay the reference."""
+    pytest.importorskip("numba")
+    lam = np.random.default_rng(3).uniform(0.0, 2.0, problem.T)
+    lam[1::4] = 0.0
+    for group in problem.groups:
+        D = engine._Data.of(group)
+        G, Gc = engine._backward(D, lam), engine._backward_compiled(D, lam)
+        np.testing.assert_allclose(Gc.value, G.value, rtol=1e-12, atol=1e-12 * float(np.max(np.abs(G.value))))
+        for a, b in ((Gc.K, G.K), (Gc.kff, G.kff), (Gc.Sinv, G.Sinv), (Gc.Acl, G.Acl)):
+            np.testing.assert_allclose(a, b, rtol=1e-11, atol=1e-12 * max(1.0, float(np.max(np.abs(b)))))
+        X, U = engine._rollout(D, G)
+        Xc, Uc = engine._rollout_compiled(D, G)
+        np.testing.assert_allclose(Xc, X, rtol=0, atol=1e-12 * max(1.0, float(np.max(np.abs(X)))))
+        np.testing.assert_allclose(Uc, U, rtol=0, atol=1e-12 * max(1.0, float(np.max(np.abs(X)))))
+        _, W = engine._resource(D, U)
+        for block in (1, 5, engine.HESSIAN_BLOCK, problem.T):
+            M = engine._hessian(D, G, W, block=block)
+            Mc = engine._hessian_compiled(D, G, W, block=block)
+            np.testing.assert_allclose(Mc, M, rtol=0, atol=1e-12 * float(np.max(np.abs(M))))
+
+
+@pytest.mark.parametrize("kind", ["slack", "slack_stiff", "mixed"])
+def test_engine_compiled_and_numpy_kernels_give_the_same_prices(kind: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    """solve_dual with either kernels: the same iterations and prices to 1e-12 (issue 15, point 7)."""
+    pytest.importorskip("numba")
+    assert warm_kernels() is True
+    problem = build(battery_market(kind, 5, n=12, N=30))
+    monkeypatch.setattr(engine, "KERNELS", "numpy")
+    ref_sol = engine.solve_dual(problem)
+    monkeypatch.setattr(engine, "KERNELS", "compiled")
+    sol = engine.solve_dual(problem)
+    assert sol.iterations == ref_sol.iterations
+    np.testing.assert_allclose(sol.prices, ref_sol.prices, rtol=0, atol=1e-12 * float(np.max(ref_sol.prices)))

@@ -1,0 +1,261 @@
+"""The engine's structure-of-arrays kernels compiled with numba (the ``microclear[fast]`` extra).
+
+The same recursions as :func:`solver.engine._backward` and :func:`solver.engine._rollout` on the
+same layout (every array has the k agents on its last, contiguous axis), written as explicit
+loops whose innermost runs over the agents so that LLVM vectorises them.  The numpy kernels
+stay the reference (tests compare the two); :mod:`solver.engine` picks these when numba is
+installed (``MICROCLEAR_KERNELS=numpy`` turns them off).  Compiled once into numba's
+persistent cache (``cache=True``) and loaded by :func:`solver.engine.warm_kernels`, which the
+worker calls when it starts.
+"""
+
+# mypy: ignore-errors
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+
+
+@numba.njit(cache=True)
+def backward(A, B, Q, QT, R, H, g, x0, lam, linear, K, kff, Sinv, Acl, value):  # type: ignore[no-untyped-def]
+    """:func:`solver.engine._backward` compiled: the same recursion, inner loops over the agents."""
+    d, _, k = A.shape
+    m = B.shape[1]
+    T = lam.shape[0]
+    P = QT.copy()
+    p = np.zeros((d, k))
+    r = np.zeros(k)
+    BtP = np.empty((m, d, k))
+    S = np.empty((m, m, k))
+    BtPA = np.empty((m, d, k))
+    rhs = np.empty((m, k))
+    PAc = np.empty((d, d, k))
+    Pn = np.empty((d, d, k))
+    pn = np.empty((d, k))
+    for t in range(T - 1, -1, -1):
+        lt = lam[t]
+        Si = Sinv[t]
+        Kt = K[t]
+        Ac = Acl[t]
+        for i in range(m):
+            for b in range(d):
+                for j in range(k):
+                    BtP[i, b, j] = B[0, i, j] * P[0, b, j]
+                for a in range(1, d):
+                    for j in range(k):
+                        BtP[i, b, j] += B[a, i, j] * P[a, b, j]
+        for i in range(m):
+            for l in range(m):
+                for j in range(k):
+                    S[i, l, j] = R[i, l, j] + lt * H[i, l, j]
+                for b in range(d):
+                    for j in range(k):
+                        S[i, l, j] += BtP[i, b, j] * B[b, l, j]
+            for l in range(d):
+                for j in range(k):
+                    BtPA[i, l, j] = 0.0
+                for b in range(d):
+                    for j in range(k):
+                        BtPA[i, l, j] += BtP[i, b, j] * A[b, l, j]
+            for j in range(k):
+                rhs[i, j] = lt * g[t, i, j] if linear else 0.0
+            for a in range(d):
+                for j in range(k):
+                    rhs[i, j] += B[a, i, j] * p[a, j]
+        if m == 1:
+            for j in range(k):
+                Si[0, 0, j] = 1.0 / S[0, 0, j]
+        elif m == 2:
+            for j in range(k):
+                bb = 0.5 * (S[0, 1, j] + S[1, 0, j])
+                idet = 1.0 / (S[0, 0, j] * S[1, 1, j] - bb * bb)
+                Si[0, 0, j] = S[1, 1, j] * idet
+                Si[1, 1, j] = S[0, 0, j] * idet
+                Si[0, 1, j] = -bb * idet
+                Si[1, 0, j] = -bb * idet
+        else:
+            for j in range(k):
+                Si[:, :, j] = np.linalg.inv(0.5 * (S[:, :, j] + S[:, :, j].T))
+        for i in range(m):
+            for j in range(k):
+                kff[t, i, j] = 0.0
+            for l in range(m):
+                for j in range(k):
+                    kff[t, i, j] -= Si[i, l, j] * rhs[l, j]
+            for j in range(k):
+                r[j] += kff[t, i, j] * rhs[i, j]
+            for b in range(d):
+                for j in range(k):
+                    Kt[i, b, j] = 0.0
+                for l in range(m):
+                    for j in range(k):
+                        Kt[i, b, j] -= Si[i, l, j] * BtPA[l, b, j]
+        for a in range(d):
+            for b in range(d):
+                for j in range(k):
+                    Ac[a, b, j] = A[a, b, j]
+                for i in range(m):
+                    for j in range(k):
+                        Ac[a, b, j] += B[a, i, j] * Kt[i, b, j]
+        for a in range(d):
+            for b in range(d):
+                for j in range(k):
+                    PAc[a, b, j] = 0.0
+                for c in range(d):
+                    for j in range(k):
+                        PAc[a, b, j] += P[a, c, j] * Ac[c, b, j]
+        for a in range(d):
+            for b in range(d):
+                for j in range(k):
+                    Pn[a, b, j] = 0.0
+                for c in range(d):
+                    for j in range(k):
+                        Pn[a, b, j] += A[c, a, j] * PAc[c, b, j]
+        for a in range(d):
+            for b in range(d):
+                for j in range(k):
+                    P[a, b, j] = Q[a, b, j] + 0.5 * (Pn[a, b, j] + Pn[b, a, j])
+            for j in range(k):
+                pn[a, j] = 0.0
+            for c in range(d):
+                for j in range(k):
+                    pn[a, j] += Ac[c, a, j] * p[c, j]
+            if linear:
+                for i in range(m):
+                    for j in range(k):
+                        pn[a, j] += lt * Kt[i, a, j] * g[t, i, j]
+        p[:, :] = pn
+    for j in range(k):
+        v = r[j]
+        for a in range(d):
+            v += 2.0 * p[a, j] * x0[a, j]
+            for b in range(d):
+                v += x0[a, j] * P[a, b, j] * x0[b, j]
+        value[j] = v
+
+
+@numba.njit(cache=True)
+def rollout(x0, K, kff, Acl, B, X, U):  # type: ignore[no-untyped-def]
+    """:func:`solver.engine._rollout` compiled: X (T+1, d, k), U (T, m, k) under u = K_t x + k_t."""
+    T, m, d, k = K.shape
+    X[0] = x0
+    for t in range(T):
+        for i in range(m):
+            for j in range(k):
+                U[t, i, j] = kff[t, i, j]
+            for b in range(d):
+                for j in range(k):
+                    U[t, i, j] += K[t, i, b, j] * X[t, b, j]
+        for a in range(d):
+            for j in range(k):
+                X[t + 1, a, j] = 0.0
+            for b in range(d):
+                for j in range(k):
+                    X[t + 1, a, j] += Acl[t, a, b, j] * X[t, b, j]
+            for i in range(m):
+                for j in range(k):
+                    X[t + 1, a, j] += B[a, i, j] * kff[t, i, j]
+
+
+@numba.njit(cache=True)
+def hessian_block(t0, t1, C, Acl, BSiw, BSiBt, N, q, M, diag, E, F):  # type: ignore[no-untyped-def]
+    """One block t0 ≤ t < t1 of :func:`solver.engine._hessian` compiled, without its GEMM.
+
+    In: c_t (C), A_cl(t), B S_t⁻¹ w_t (BSiw), B S_t⁻¹ B' (BSiBt), N_{t0} (N, updated in place).
+    Out: M_st for t0 ≤ s < t < t1, diag[t] += c_t'N_t c_t, the rows q_s = Φ(t1, s+1) a_s for
+    t0 ≤ s < t1, E_t = Φ(t, t0)'c_t and F = Φ(t1, t0).
+    """
+    T, d, k = C.shape
+    tmp = np.empty((d, k))
+    Nc = np.empty((d, k))
+    Fn = np.empty((d, d, k))
+    for a in range(d):
+        for b in range(d):
+            v = 1.0 if a == b else 0.0
+            for j in range(k):
+                F[a, b, j] = v
+    for t in range(t0, t1):
+        e = t - t0
+        for i in range(d):
+            for j in range(k):
+                E[e, i, j] = 0.0
+            for a in range(d):
+                for j in range(k):
+                    E[e, i, j] += F[a, i, j] * C[t, a, j]
+        for s in range(t0, t):
+            acc = 0.0
+            for i in range(d):
+                for j in range(k):
+                    acc += q[s, i, j] * C[t, i, j]
+            M[s, t] = acc
+            for i in range(d):
+                for j in range(k):
+                    tmp[i, j] = 0.0
+                for b in range(d):
+                    for j in range(k):
+                        tmp[i, j] += Acl[t, i, b, j] * q[s, b, j]
+            for i in range(d):
+                for j in range(k):
+                    q[s, i, j] = tmp[i, j]
+        acc = 0.0
+        for i in range(d):
+            for j in range(k):
+                Nc[i, j] = 0.0
+            for b in range(d):
+                for j in range(k):
+                    Nc[i, j] += N[i, b, j] * C[t, b, j]
+            for j in range(k):
+                acc += C[t, i, j] * Nc[i, j]
+        diag[t] += acc
+        for i in range(d):
+            for j in range(k):
+                q[t, i, j] = BSiw[t, i, j]
+            for b in range(d):
+                for j in range(k):
+                    q[t, i, j] += Acl[t, i, b, j] * Nc[b, j]
+        if t + 1 < T:
+            # N ← A_cl N A_cl' + B S⁻¹ B'  (Fn holds A_cl N)
+            for i in range(d):
+                for b in range(d):
+                    for j in range(k):
+                        Fn[i, b, j] = 0.0
+                    for c in range(d):
+                        for j in range(k):
+                            Fn[i, b, j] += Acl[t, i, c, j] * N[c, b, j]
+            for i in range(d):
+                for b in range(d):
+                    for j in range(k):
+                        N[i, b, j] = BSiBt[t, i, b, j]
+                    for c in range(d):
+                        for j in range(k):
+                            N[i, b, j] += Fn[i, c, j] * Acl[t, b, c, j]
+        # F ← A_cl(t) F
+        for i in range(d):
+            for b in range(d):
+                for j in range(k):
+                    Fn[i, b, j] = 0.0
+                for c in range(d):
+                    for j in range(k):
+                        Fn[i, b, j] += Acl[t, i, c, j] * F[c, b, j]
+        for i in range(d):
+            for b in range(d):
+                for j in range(k):
+                    F[i, b, j] = Fn[i, b, j]
+
+
+@numba.njit(cache=True)
+def transport(F, q, t0):  # type: ignore[no-untyped-def]
+    """q_s ← F q_s for s < t0 (the stored rows moved to the next block by F = Φ(t1, t0))."""
+    d, _, k = F.shape
+    tmp = np.empty((d, k))
+    for s in range(t0):
+        for i in range(d):
+            for j in range(k):
+                tmp[i, j] = 0.0
+            for b in range(d):
+                for j in range(k):
+                    tmp[i, j] += F[i, b, j] * q[s, b, j]
+        for i in range(d):
+            for j in range(k):
+                q[s, i, j] = tmp[i, j]
