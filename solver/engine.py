@@ -20,8 +20,12 @@ gives ∇²d = −2 Σ_i M_i with the semiseparable T×T matrix
     M_tt' = a_t' Φ(t', t+1)' c_t'   (t < t'),   a_t = A_cl(t) N_t c_t + B S_t⁻¹ w_t,
 
 where N_0 = 0, N_{t+1} = A_cl(t) N_t A_cl(t)' + B S_t⁻¹ B' and Φ(t', s) = A_cl(t'−1)⋯A_cl(s).
-One forward sweep per agent group computes it in O(T² d²) per agent, vectorised over
-agents; the Riccati recursion and the rollout are O(T d³).
+One forward sweep per agent group computes it, vectorised over agents and blocked in time
+(:func:`_hessian`): with blocks of L intervals the entries across blocks are one GEMM per
+block, O(T² d) per agent in BLAS, plus O(T² d² / L + T L d²) for moving the stored vectors;
+the Riccati recursion and the rollout are O(T d³).  The kernels keep the agents on the last,
+contiguous axis (structure of arrays), so every product is one einsum over all of a group's
+agents; with numba installed they run compiled (:mod:`solver._compiled`).
 
 d(λ) itself comes out of the backward sweep: J_i(λ) = x0'P_0 x0 + 2 p_0'x0 + r_0 with
 r_t = r_{t+1} − k_t'S_t k_t.
