@@ -304,9 +304,10 @@ def _hessian(D: _Data, G: _Gains, W: FloatArray, block: int = HESSIAN_BLOCK) -> 
 # ----------------------------------------------------------------------------------------
 # the same kernels compiled (solver/_compiled.py, numba: the microclear[fast] extra)
 
-#: which kernels :class:`_Dual` uses for the backward sweep and the rollout: ``"auto"`` (the
-#: compiled ones of :mod:`solver._compiled` when numba is installed, else numpy), ``"numpy"``
-#: or ``"compiled"``; the default comes from the environment variable MICROCLEAR_KERNELS
+#: which kernels :class:`_Dual` uses for the backward sweep, the rollout and the Hessian's
+#: recursion: ``"numpy"``, or anything else (default ``"auto"``) for the compiled ones of
+#: :mod:`solver._compiled` when numba is installed (numpy otherwise); the default comes from
+#: the environment variable MICROCLEAR_KERNELS
 KERNELS = os.environ.get("MICROCLEAR_KERNELS", "auto")
 
 
@@ -321,13 +322,8 @@ def _compiled_kernels() -> ModuleType | None:
 
 
 def compiled_kernels() -> bool:
-    """Whether solves use the compiled kernels (``KERNELS`` and whether numba is installed)."""
-    if KERNELS == "numpy":
-        return False
-    available = _compiled_kernels() is not None
-    if KERNELS == "compiled" and not available:
-        raise RuntimeError("MICROCLEAR_KERNELS=compiled needs numba (pip install 'microclear[fast]')")
-    return available
+    """Whether solves use the compiled kernels: numba is installed and ``KERNELS`` is not ``"numpy"``."""
+    return KERNELS != "numpy" and _compiled_kernels() is not None
 
 
 def warm_kernels() -> bool:
