@@ -116,6 +116,7 @@ def test_engine_compiled_kernels_match_the_numpy_kernels(name: str, problem: LQP
 def test_engine_compiled_and_numpy_kernels_give_the_same_prices(kind: str, monkeypatch: pytest.MonkeyPatch) -> None:
     """solve_dual with either kernels: the same iterations and prices to 1e-12 (issue 15, point 7)."""
     pytest.importorskip("numba")
+    monkeypatch.setattr(engine, "KERNELS", "compiled")
     assert warm_kernels() is True
     problem = build(battery_market(kind, 5, n=12, N=30))
     monkeypatch.setattr(engine, "KERNELS", "numpy")
