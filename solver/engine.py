@@ -20,8 +20,12 @@ gives ∇²d = −2 Σ_i M_i with the semiseparable T×T matrix
     M_tt' = a_t' Φ(t', t+1)' c_t'   (t < t'),   a_t = A_cl(t) N_t c_t + B S_t⁻¹ w_t,
 
 where N_0 = 0, N_{t+1} = A_cl(t) N_t A_cl(t)' + B S_t⁻¹ B' and Φ(t', s) = A_cl(t'−1)⋯A_cl(s).
-One forward sweep per agent group computes it in O(T² d²) per agent, vectorised over
-agents; the Riccati recursion and the rollout are O(T d³).
+One forward sweep per agent group computes it, vectorised over agents and blocked in time
+(:func:`_hessian`): with blocks of L intervals the entries across blocks are one GEMM per
+block, O(T² d) per agent in BLAS, plus O(T² d² / L + T L d²) for moving the stored vectors;
+the Riccati recursion and the rollout are O(T d³).  The kernels keep the agents on the last,
+contiguous axis (structure of arrays), so every product is one einsum over all of a group's
+agents; with numba installed they run compiled (:mod:`solver._compiled`).
 
 d(λ) itself comes out of the backward sweep: J_i(λ) = x0'P_0 x0 + 2 p_0'x0 + r_0 with
 r_t = r_{t+1} − k_t'S_t k_t.
@@ -67,12 +71,19 @@ a non-optimal point.
 from __future__ import annotations
 
 import itertools
+import os
+import threading
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, fields
+from functools import cache
+from types import ModuleType
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
+from threadpoolctl import ThreadpoolController
 
 from .errors import NumericalError
 from .lq import Group, LQProblem
@@ -95,55 +106,62 @@ RESIDUAL_DECREASE = 0.5
 
 
 # ----------------------------------------------------------------------------------------
-# kernels on one group, time-major arrays (T, k, ...) so each time step is contiguous
-
-
-def _mv(M: FloatArray, v: FloatArray) -> FloatArray:
-    """Batched matrix-vector product M @ v for M (k, a, b), v (k, b) (einsum beats matmul here)."""
-    return np.asarray(np.einsum("kij,kj->ki", M, v))
-
-
-_SIGN2 = np.array([[1.0, -1.0], [-1.0, 1.0]])
+# kernels on one group: structure-of-arrays, time-major (T, ..., k) with the k agents on the
+# last, contiguous axis, so every product is an einsum whose inner loop runs over the agents
 
 
 def _spd_inverse(S: FloatArray) -> FloatArray:
-    """Inverse of a stack (k, m, m) of symmetric positive definite matrices.
+    """Inverse of a stack (m, m, k) of symmetric positive definite matrices, agents last.
 
-    Closed form (adjugate over determinant) for m ≤ 2: the batched LAPACK call costs about
-    1 µs per matrix, the closed form a few numpy calls for the whole stack.
+    Closed form (adjugate over determinant) for m ≤ 2, each entry one ufunc over the agents;
+    the batched LAPACK call for larger m (a 3×3 adjugate loses digits where cond(S) is large).
     """
-    m = S.shape[-1]
+    m = S.shape[0]
     if m == 1:
         return 1.0 / S
     if m == 2:
-        det = S[:, 0, 0] * S[:, 1, 1] - S[:, 0, 1] * S[:, 1, 0]
-        return np.asarray(S[:, ::-1, ::-1] * (_SIGN2 / det[:, None, None]))
-    return np.asarray(np.linalg.inv(0.5 * (S + S.mT)))
+        a, b, c = S[0, 0], 0.5 * (S[0, 1] + S[1, 0]), S[1, 1]
+        inv_det = 1.0 / (a * c - b * b)
+        nb = -b * inv_det
+        return np.array([[c * inv_det, nb], [nb, a * inv_det]])
+    Sk = np.moveaxis(S, -1, 0)
+    return np.ascontiguousarray(np.moveaxis(np.linalg.inv(0.5 * (Sk + Sk.mT)), 0, -1))
+
+
+def _soa(x: FloatArray) -> FloatArray:
+    """An agent-leading stack (k, ...) as structure-of-arrays (..., k): the agents last and contiguous."""
+    return np.ascontiguousarray(np.moveaxis(x, 0, -1))
 
 
 @dataclass(frozen=True, eq=False)
 class _Data:
-    """One group's matrices, with the time-varying data time-major."""
+    """One group's matrices as structure-of-arrays: every array has the k agents on its last axis."""
 
     group: Group
-    A: FloatArray  # (k, d, d)
-    B: FloatArray  # (k, d, m)
-    At: FloatArray
-    Bt: FloatArray
-    BA: FloatArray  # (k, d, m + 1 + d): [B, 0, A], so B'P·BA gives B'PB and B'PA in one product
-    g: FloatArray  # (T, k, m)
+    A: FloatArray  # (d, d, k)
+    B: FloatArray  # (d, m, k)
+    Q: FloatArray  # (d, d, k)
+    QT: FloatArray  # (d, d, k)
+    R: FloatArray  # (m, m, k)
+    H: FloatArray  # (m, m, k)
+    x0: FloatArray  # (d, k)
+    g: FloatArray  # (T, m, k)
+    c0: FloatArray  # (T,) Σ over the group of ū'Hū
     linear: bool
 
     @classmethod
     def of(cls, group: Group) -> _Data:
         return cls(
             group=group,
-            A=group.A,
-            B=group.B,
-            At=np.ascontiguousarray(group.A.mT),
-            Bt=np.ascontiguousarray(group.B.mT),
-            BA=np.concatenate([group.B, np.zeros((group.k, group.d, 1)), group.A], axis=2),
-            g=np.ascontiguousarray(np.swapaxes(group.g, 0, 1)),
+            A=_soa(group.A),
+            B=_soa(group.B),
+            Q=_soa(group.Q),
+            QT=_soa(group.QT),
+            R=_soa(group.R),
+            H=_soa(group.H),
+            x0=_soa(group.x0),
+            g=np.ascontiguousarray(np.moveaxis(group.g, 0, -1)),
+            c0=group.c0.sum(axis=0),
             linear=group.has_linear,
         )
 
@@ -152,10 +170,10 @@ class _Data:
 class _Gains:
     """Riccati solution of one group at fixed λ: u(t) = K_t x(t) + k_t, value x0'P0x0 + 2p0'x0 + r0."""
 
-    K: FloatArray  # (T, k, m, d)
-    kff: FloatArray  # (T, k, m)
-    Sinv: FloatArray  # (T, k, m, m) S_t⁻¹
-    Acl: FloatArray  # (T, k, d, d) A + B K_t
+    K: FloatArray  # (T, m, d, k)
+    kff: FloatArray  # (T, m, k)
+    Sinv: FloatArray  # (T, m, m, k) S_t⁻¹
+    Acl: FloatArray  # (T, d, d, k) A + B K_t
     value: FloatArray  # (k,) J_i(λ)
 
 
@@ -165,93 +183,240 @@ def _backward(D: _Data, lam: FloatArray) -> _Gains:
     P_T = Q_T, p_T = 0, r_T = 0; S_t = R + λ_t H + B'P_{t+1}B, K_t = −S_t⁻¹B'P_{t+1}A,
     k_t = −S_t⁻¹(B'p_{t+1} + λ_t g(t)), P_t = Q + A'P_{t+1}(A + BK_t),
     p_t = (A + BK_t)'p_{t+1} + λ_t K_t'g(t), r_t = r_{t+1} − k_t'S_t k_t.
+    Every product is one einsum over the agents' (last, contiguous) axis.
     """
-    grp = D.group
     T = lam.shape[0]
-    k, d, m = grp.k, grp.d, grp.m
-    A, B, At, Bt, BA = D.A, D.B, D.At, D.Bt, D.BA
-    K = np.empty((T, k, m, d))
-    kff = np.empty((T, k, m))
-    Sinv = np.empty((T, k, m, m))
-    Acl = np.empty((T, k, d, d))
-    Rlam = grp.R[None] + lam[:, None, None, None] * grp.H[None]  # R + λ_t H, (T, k, m, m)
-    glam = lam[:, None, None] * D.g if D.linear else None  # λ_t g(t), (T, k, m)
-    P = grp.QT.copy()
-    p = np.zeros((k, d))
+    k, d, m = D.group.k, D.group.d, D.group.m
+    A, B = D.A, D.B
+    K = np.empty((T, m, d, k))
+    kff = np.empty((T, m, k))
+    Sinv = np.empty((T, m, m, k))
+    Acl = np.empty((T, d, d, k))
+    linear = D.linear
+    P = D.QT.copy()
+    p = np.zeros((d, k))
     r = np.zeros(k)
     for t in range(T - 1, -1, -1):
-        BtPBA = (Bt @ P) @ BA  # [B'PB, 0, B'PA]
-        Si = _spd_inverse(Rlam[t] + BtPBA[:, :, :m])
-        rhs = np.einsum("kij,kj->ki", Bt, p)
-        if glam is not None:
-            rhs += glam[t]
-        BtPBA[:, :, m] = rhs  # reuse the buffer: [rhs, B'PA]
-        sol = Si @ BtPBA[:, :, m:]  # S⁻¹[rhs, B'PA] = −[k_t, K_t]
-        r -= np.einsum("ki,ki->k", sol[:, :, 0], rhs)
-        Kt = np.negative(sol[:, :, 1:], out=K[t])
-        Ac = np.subtract(A, B @ sol[:, :, 1:], out=Acl[t])
-        Y = At @ (P @ Ac)
-        P = grp.Q + 0.5 * (Y + Y.mT)  # Q + A'P(A + BK), symmetrised
-        p = np.einsum("kji,kj->ki", Ac, p)
-        if glam is not None:
-            p += np.einsum("kji,kj->ki", Kt, glam[t])
-        np.negative(sol[:, :, 0], out=kff[t])
+        BtP = np.einsum("jik,jlk->ilk", B, P)  # B'P (m, d)
+        Si = _spd_inverse(D.R + lam[t] * D.H + np.einsum("ijk,jlk->ilk", BtP, B))
+        BtPA = np.einsum("ijk,jlk->ilk", BtP, A)
+        rhs = np.einsum("jik,jk->ik", B, p)  # B'p + λ_t g(t)
+        if linear:
+            rhs += lam[t] * D.g[t]
+        kt = np.einsum("ijk,jk->ik", Si, rhs)  # −k_t
+        r -= np.einsum("ik,ik->k", kt, rhs)
+        Kt = np.einsum("ijk,jlk->ilk", Si, BtPA, out=K[t])
+        np.negative(Kt, out=Kt)
+        Ac = np.einsum("ijk,jlk->ilk", B, Kt, out=Acl[t])
+        Ac += A
+        Y = np.einsum("jik,jlk->ilk", A, np.einsum("ijk,jlk->ilk", P, Ac))
+        P = D.Q + 0.5 * (Y + Y.transpose(1, 0, 2))  # Q + A'P(A + BK), symmetrised
+        p = np.einsum("jik,jk->ik", Ac, p)
+        if linear:
+            p += lam[t] * np.einsum("jik,jk->ik", Kt, D.g[t])
+        np.negative(kt, out=kff[t])
         Sinv[t] = Si
-    x0 = grp.x0
-    value = np.einsum("ki,kij,kj->k", x0, P, x0) + 2.0 * np.einsum("ki,ki->k", p, x0) + r
+    x0 = D.x0
+    value = np.einsum("ik,ijk,jk->k", x0, P, x0) + 2.0 * np.einsum("ik,ik->k", p, x0) + r
     return _Gains(K=K, kff=kff, Sinv=Sinv, Acl=Acl, value=value)
 
 
 def _rollout(D: _Data, G: _Gains) -> tuple[FloatArray, FloatArray]:
-    """States X (T+1, k, d) and inputs U (T, k, m) under u(t) = K_t x(t) + k_t."""
-    grp = D.group
+    """States X (T+1, d, k) and inputs U (T, m, k) under u(t) = K_t x(t) + k_t."""
     T = G.K.shape[0]
-    X = np.empty((T + 1, grp.k, grp.d))
-    U = np.empty((T, grp.k, grp.m))
-    X[0] = grp.x0
+    X = np.empty((T + 1, D.group.d, D.group.k))
+    U = np.empty((T, D.group.m, D.group.k))
+    Bk = np.einsum("ijk,tjk->tik", D.B, G.kff)  # B k_t
+    X[0] = x = D.x0
     for t in range(T):
-        U[t] = _mv(G.K[t], X[t]) + G.kff[t]
-        X[t + 1] = _mv(G.Acl[t], X[t]) + _mv(D.B, G.kff[t])
+        np.einsum("ijk,jk->ik", G.K[t], x, out=U[t])
+        x = np.einsum("ijk,jk->ik", G.Acl[t], x, out=X[t + 1])
+        x += Bk[t]
+    U += G.kff
     return X, U
 
 
 def _resource(D: _Data, U: FloatArray) -> tuple[FloatArray, FloatArray]:
-    """Σ over the group's agents of h_i(t) = u'Hu + 2g'u + ū'Hū, and w_t = Hu + g: ((T,), (T, k, m))."""
-    HU = D.group.H @ U.transpose(1, 2, 0)  # (k, m, T)
-    W = HU.transpose(2, 0, 1) + D.g
-    h = np.einsum("tki,tki->t", U, W + D.g) + D.group.c0.sum(axis=0)
-    return np.asarray(h), np.asarray(W)
+    """Σ over the group's agents of h_i(t) = u'Hu + 2g'u + ū'Hū, and w_t = Hu + g: ((T,), (T, m, k))."""
+    W = np.einsum("ijk,tjk->tik", D.H, U)
+    W += D.g
+    h = np.einsum("tik,tik->t", U, W + D.g) + D.c0
+    return np.asarray(h), W
 
 
-def _hessian(D: _Data, G: _Gains, W: FloatArray) -> FloatArray:
-    """Σ over the group's agents of M_i (T×T), with ∇²d = −2 Σ_i M_i (see the module docstring)."""
-    grp = D.group
+#: intervals per block of the time-blocked Hessian (:func:`_hessian`)
+HESSIAN_BLOCK = 12
+
+
+def _hessian(D: _Data, G: _Gains, W: FloatArray, block: int = HESSIAN_BLOCK) -> FloatArray:
+    """Σ over the group's agents of M_i (T×T), with ∇²d = −2 Σ_i M_i (see the module docstring).
+
+    Time-blocked: for a block of L intervals t0 ≤ t < t1, the entries M_st with s < t0 are
+    M_st = (Φ(t, t0)'c_t)·q_s with q_s = Φ(t0, s+1) a_s (summed over agents and states), one
+    GEMM (t0 × kd)·(kd × L) per block; Φ(t, t0) is the product of the forward transition
+    matrices A_cl, carried through the block (no inversion), and the stored q_s move to the
+    next block by Φ(t1, t0) once.  Entries with t0 ≤ s < t inside the block, and the
+    diagonal c_t'N_t c_t + w_t'S_t⁻¹w_t, come from the recursion of the module docstring.
+    """
     T = G.K.shape[0]
-    k, d = grp.k, grp.d
-    B, Bt = D.B, D.Bt
+    k, d = D.group.k, D.group.d
+    B = D.B
     M = np.zeros((T, T))
-    N = np.zeros((k, d, d))
-    Qb = np.zeros((k, d, T))  # column s holds Φ(t, s+1) a_s for s < t
-    Qn = np.zeros((k, d, T))
-    C = np.einsum("tkji,tkj->tki", G.K, W)  # c_t = K_t'w_t
-    Siw = np.einsum("tkij,tkj->tki", G.Sinv, W)  # S_t⁻¹ w_t
-    BSiw = B @ Siw.transpose(1, 2, 0)  # B S_t⁻¹ w_t, (k, d, T)
-    M[np.arange(T), np.arange(T)] = np.einsum("tki,tki->t", W, Siw)
-    for t in range(T):
-        c = C[t]
-        Acl = G.Acl[t]
-        if t > 0:
-            M[:t, t] = c.reshape(-1) @ Qb.reshape(k * d, T)[:, :t]
-            np.matmul(Acl, Qb[:, :, :t], out=Qn[:, :, :t])
-            Qb, Qn = Qn, Qb
-        Nc = np.einsum("kij,kj->ki", N, c)
-        M[t, t] += float(np.vdot(c, Nc))
-        Qb[:, :, t] = np.einsum("kij,kj->ki", Acl, Nc) + BSiw[:, :, t]
-        if t + 1 < T:
-            N = (Acl @ N) @ Acl.mT + (B @ G.Sinv[t]) @ Bt
+    C = np.einsum("tjik,tjk->tik", G.K, W)  # c_t = K_t'w_t, (T, d, k)
+    Siw = np.einsum("tijk,tjk->tik", G.Sinv, W)  # S_t⁻¹ w_t
+    BSiw = np.einsum("ijk,tjk->tik", B, Siw)  # B S_t⁻¹ w_t, (T, d, k)
+    BSiBt = np.einsum("tilk,mlk->timk", np.einsum("ijk,tjlk->tilk", B, G.Sinv), B)  # B S_t⁻¹ B'
+    diag = np.einsum("tik,tik->t", W, Siw)
+    q = np.empty((T, d, k))  # rows s < t0: Φ(t0, s+1) a_s
+    N = np.zeros((d, d, k))
+    eye = np.broadcast_to(np.eye(d)[:, :, None], (d, d, k))
+    for t0 in range(0, T, block):
+        t1 = min(T, t0 + block)
+        F = eye  # Φ(t, t0)
+        E = np.empty((t1 - t0, d, k))  # Φ(t, t0)'c_t
+        loc = q[t0:t1]  # rows t0 ≤ s < t: Φ(t, s+1) a_s
+        for t in range(t0, t1):
+            c = C[t]
+            Acl = G.Acl[t]
+            j = t - t0
+            np.einsum("jik,jk->ik", F, c, out=E[j])
+            if j > 0:
+                M[t0:t, t] = np.einsum("sik,ik->s", loc[:j], c)
+                loc[:j] = np.einsum("ijk,sjk->sik", Acl, loc[:j])
+            Nc = np.einsum("ijk,jk->ik", N, c)
+            diag[t] += float(np.vdot(c, Nc))
+            loc[j] = np.einsum("ijk,jk->ik", Acl, Nc) + BSiw[t]
+            if t + 1 < T:
+                N = np.einsum("ijk,ljk->ilk", np.einsum("ijk,jlk->ilk", Acl, N), Acl) + BSiBt[t]
+            if t + 1 < t1:
+                F = np.einsum("ijk,jlk->ilk", Acl, F)
+        if t0 > 0:
+            M[:t0, t0:t1] = q[:t0].reshape(t0, d * k) @ E.reshape(t1 - t0, d * k).T
+            if t1 < T:
+                F = np.einsum("ijk,jlk->ilk", G.Acl[t1 - 1], F)  # Φ(t1, t0)
+                q[:t0] = np.einsum("ijk,sjk->sik", F, q[:t0])
+    M[np.arange(T), np.arange(T)] = diag
     iu = np.triu_indices(T, 1)
     M[iu[1], iu[0]] = M[iu]
     return M
+
+
+# ----------------------------------------------------------------------------------------
+# the same kernels compiled (solver/_compiled.py, numba: the microclear[fast] extra)
+
+#: which kernels :class:`_Dual` uses for the backward sweep, the rollout and the Hessian's
+#: recursion: ``"numpy"``, or anything else (default ``"auto"``) for the compiled ones of
+#: :mod:`solver._compiled` when numba is installed (numpy otherwise); the default comes from
+#: the environment variable MICROCLEAR_KERNELS
+KERNELS = os.environ.get("MICROCLEAR_KERNELS", "auto")
+
+
+@cache
+def _compiled_kernels() -> ModuleType | None:
+    """:mod:`solver._compiled` if numba is installed (imported once, on first use), else None."""
+    try:
+        from . import _compiled
+    except ImportError:
+        return None
+    return _compiled
+
+
+def compiled_kernels() -> bool:
+    """Whether solves use the compiled kernels: numba is installed and ``KERNELS`` is not ``"numpy"``."""
+    return KERNELS != "numpy" and _compiled_kernels() is not None
+
+
+def warm_kernels() -> bool:
+    """Compile (or load from numba's persistent cache) the compiled kernels now; True if in use.
+
+    Called when a worker starts, so that no request pays for the compilation.
+    """
+    if not compiled_kernels():
+        return False
+    rng = np.random.default_rng(0)
+    for d, m in ((2, 1), (2, 3)):  # the m ≤ 2 closed form and the LAPACK inverse
+        A = 0.5 * np.eye(d)[None].repeat(2, axis=0)
+        group = Group(
+            index=np.arange(2),
+            A=A,
+            B=rng.standard_normal((2, d, m)),
+            Q=np.eye(d)[None].repeat(2, axis=0),
+            R=np.eye(m)[None].repeat(2, axis=0),
+            H=np.eye(m)[None].repeat(2, axis=0),
+            QT=np.eye(d)[None].repeat(2, axis=0),
+            x0=np.ones((2, d)),
+            g=np.ones((2, 3, m)),
+            ubar=np.ones((2, 3, m)),
+            xref=np.zeros((2, d)),
+            c0=np.ones((2, 3)),
+        )
+        D = _Data.of(group)
+        G = _backward_compiled(D, np.ones(3))
+        _, U = _rollout_compiled(D, G)
+        _hessian_compiled(D, G, _resource(D, U)[1], block=2)
+    return True
+
+
+def _backward_compiled(D: _Data, lam: FloatArray) -> _Gains:
+    """:func:`_backward` by the compiled kernel of :mod:`solver._compiled`."""
+    kernels = _compiled_kernels()
+    assert kernels is not None
+    T = lam.shape[0]
+    k, d, m = D.group.k, D.group.d, D.group.m
+    G = _Gains(
+        K=np.empty((T, m, d, k)),
+        kff=np.empty((T, m, k)),
+        Sinv=np.empty((T, m, m, k)),
+        Acl=np.empty((T, d, d, k)),
+        value=np.empty(k),
+    )
+    g = D.g if D.linear else np.zeros((1, m, k))
+    kernels.backward(
+        D.A, D.B, D.Q, D.QT, D.R, D.H, g, D.x0, np.ascontiguousarray(lam, dtype=np.float64), D.linear,
+        G.K, G.kff, G.Sinv, G.Acl, G.value,
+    )  # fmt: skip
+    return G
+
+
+def _hessian_compiled(D: _Data, G: _Gains, W: FloatArray, block: int = HESSIAN_BLOCK) -> FloatArray:
+    """:func:`_hessian` with each block's recursion by the compiled kernels (the GEMMs stay BLAS)."""
+    kernels = _compiled_kernels()
+    assert kernels is not None
+    T = G.K.shape[0]
+    k, d = D.group.k, D.group.d
+    B = D.B
+    M = np.zeros((T, T))
+    C = np.einsum("tjik,tjk->tik", G.K, W)
+    Siw = np.einsum("tijk,tjk->tik", G.Sinv, W)
+    BSiw = np.einsum("ijk,tjk->tik", B, Siw)
+    BSiBt = np.einsum("tilk,mlk->timk", np.einsum("ijk,tjlk->tilk", B, G.Sinv), B)
+    diag = np.einsum("tik,tik->t", W, Siw)
+    q = np.empty((T, d, k))
+    N = np.zeros((d, d, k))
+    F = np.empty((d, d, k))
+    E = np.empty((block, d, k))
+    for t0 in range(0, T, block):
+        t1 = min(T, t0 + block)
+        kernels.hessian_block(t0, t1, C, G.Acl, BSiw, BSiBt, N, q, M, diag, E, F)
+        if t0 > 0:
+            M[:t0, t0:t1] = q[:t0].reshape(t0, d * k) @ E[: t1 - t0].reshape(t1 - t0, d * k).T
+            if t1 < T:
+                kernels.transport(F, q, t0)
+    M[np.arange(T), np.arange(T)] = diag
+    iu = np.triu_indices(T, 1)
+    M[iu[1], iu[0]] = M[iu]
+    return M
+
+
+def _rollout_compiled(D: _Data, G: _Gains) -> tuple[FloatArray, FloatArray]:
+    """:func:`_rollout` by the compiled kernel of :mod:`solver._compiled`."""
+    kernels = _compiled_kernels()
+    assert kernels is not None
+    T = G.K.shape[0]
+    X = np.empty((T + 1, D.group.d, D.group.k))
+    U = np.empty((T, D.group.m, D.group.k))
+    kernels.rollout(D.x0, G.K, G.kff, G.Acl, D.B, X, U)
+    return X, U
 
 
 # ----------------------------------------------------------------------------------------
@@ -311,6 +476,16 @@ class _Dual:
         self.C = np.asarray(problem.supply, dtype=np.float64) if C is None else C
         self.c0 = sum((g.c0.sum(axis=0) for g in problem.groups), np.zeros(problem.T))
         self.evaluations = 0
+        # compiled kernels for the groups with m ≤ 2 (the closed-form inverse); with m ≥ 3 the
+        # numpy kernels, whose LAPACK inverse the compiled one would not reproduce bit for bit
+        # (an ill-conditioned H amplifies that rounding into a different Newton path)
+        compiled = compiled_kernels()
+        self.kernels = [
+            (_backward_compiled, _rollout_compiled, _hessian_compiled)
+            if compiled and D.group.m <= 2
+            else (_backward, _rollout, _hessian)
+            for D in self.data
+        ]
 
     def set_box(self, lo: FloatArray, hi: FloatArray, C: FloatArray) -> None:
         """Another piece of the extended dual: the box lo ≤ λ ≤ hi and the supply C(t) + shift."""
@@ -319,7 +494,7 @@ class _Dual:
     def at(self, lam: FloatArray) -> _Point:
         """d(λ) = Σ_i J_i(λ) + λ'(Σ_i ū'Hū − C) from one backward sweep per group."""
         self.evaluations += 1
-        gains = [_backward(D, lam) for D in self.data]
+        gains = [kern[0](D, lam) for D, kern in zip(self.data, self.kernels, strict=True)]
         J = sum(float(G.value.sum()) for G in gains)
         lin = float(lam @ (self.c0 - self.C))
         scale = sum(float(np.abs(G.value).sum()) for G in gains) + float(lam @ (np.abs(self.c0) + np.abs(self.C)))
@@ -331,8 +506,8 @@ class _Dual:
             return pt.grad
         demand = np.zeros_like(self.C)
         pt.X, pt.U, pt.W = [], [], []
-        for D, G in zip(self.data, pt.gains, strict=True):
-            X, U = _rollout(D, G)
+        for D, G, kern in zip(self.data, pt.gains, self.kernels, strict=True):
+            X, U = kern[1](D, G)
             h, W = _resource(D, U)
             demand += h
             pt.X.append(X)
@@ -345,7 +520,8 @@ class _Dual:
         """M = −½ ∇²d(λ) = Σ_i M_i (symmetric positive semidefinite)."""
         assert pt.W is not None
         T = self.problem.T
-        return sum((_hessian(D, G, W) for D, G, W in zip(self.data, pt.gains, pt.W, strict=True)), np.zeros((T, T)))
+        parts = zip(self.data, pt.gains, pt.W, self.kernels, strict=True)
+        return sum((kern[2](D, G, W) for D, G, W, kern in parts), np.zeros((T, T)))
 
 
 def kkt_residual(
@@ -524,6 +700,38 @@ def _reduced_newton(M: FloatArray, rhs: FloatArray) -> FloatArray:
     raise NumericalError("the dual Hessian is singular on the free set", status="singular_hessian")
 
 
+_blas_lock = threading.Lock()
+_blas_users = 0
+_blas_restore: Any = None
+_blas_controller: ThreadpoolController | None = None
+
+
+@contextmanager
+def one_blas_thread() -> Iterator[None]:
+    """BLAS limited to one thread while any solve runs in this process (threadpoolctl).
+
+    The engine's BLAS calls (the Hessian's GEMMs, the Cholesky factorisations of
+    :func:`_reduced_newton`) are small: a multi-threaded OpenBLAS spins its threads for far
+    longer than the call takes when the cores are shared.  The limit is process-wide, so it is
+    counted: the first solve to enter sets it, the last to leave restores the previous limits.
+    """
+    global _blas_users, _blas_restore, _blas_controller
+    with _blas_lock:
+        if _blas_users == 0:
+            if _blas_controller is None:
+                _blas_controller = ThreadpoolController()
+            _blas_restore = _blas_controller.limit(limits=1, user_api="blas")
+        _blas_users += 1
+    try:
+        yield
+    finally:
+        with _blas_lock:
+            _blas_users -= 1
+            if _blas_users == 0 and _blas_restore is not None:
+                _blas_restore.restore_original_limits()
+                _blas_restore = None
+
+
 def solve_dual(
     problem: LQProblem,
     *,
@@ -545,8 +753,22 @@ def solve_dual(
     docstring on a box) is ≤ ``tol`` · scale (max_t C(t) without a grid, see the module
     docstring); raises :class:`NumericalError` with status ``"iteration_limit"``,
     ``"time_limit"`` (more than ``time_limit`` seconds of wall time), ``"line_search_failed"``
-    or ``"singular_hessian"`` otherwise.
+    or ``"singular_hessian"`` otherwise.  BLAS runs on one thread throughout
+    (:func:`one_blas_thread`).
     """
+    with one_blas_thread():
+        return _solve_dual(problem, warm_start=warm_start, tol=tol, max_iter=max_iter, time_limit=time_limit)
+
+
+def _solve_dual(
+    problem: LQProblem,
+    *,
+    warm_start: FloatArray | None,
+    tol: float,
+    max_iter: int,
+    time_limit: float | None,
+) -> NewtonSolution:
+    """:func:`solve_dual` inside :func:`one_blas_thread`."""
     t0 = time.perf_counter()
     T = problem.T
     lo, hi = price_box(problem)
@@ -631,8 +853,8 @@ def solve_dual(
     inputs: list[FloatArray] = [np.zeros(0)] * problem.n
     for data, X, U in zip(dual.data, x_parts, u_parts, strict=True):
         for j, i in enumerate(data.group.index):
-            states[int(i)] = np.ascontiguousarray(X[:, j])
-            inputs[int(i)] = np.ascontiguousarray(U[:, j])
+            states[int(i)] = np.ascontiguousarray(X[:, :, j])
+            inputs[int(i)] = np.ascontiguousarray(U[:, :, j])
     return NewtonSolution(
         states=states,
         inputs=inputs,
@@ -694,8 +916,12 @@ def _newton_step(dual: _Dual, pt: _Point, grad: FloatArray) -> _Point:
     of Σh − C — demand falls roughly like λ⁻² where prices are high, so this form is nearly
     linear in λ and takes far longer steps from a cold start.  It is kept only if it passes
     the Armijo test; otherwise the plain model's step is searched (it is an ascent direction:
-    ∇d'D ≥ D'MD ≥ 0).  Where C(t) = 0 (an interval supplied only by the grid) the square-root
-    form is undefined and the plain imbalance is used there.  If neither yields a step,
+    ∇d'D ≥ D'MD ≥ 0).  The square-root form is used only where demand exceeds supply
+    (Σh > C) or the price is already above its lower bound (λ_t > lo_t); at a slack interval
+    at its bound the plain imbalance Σh − C is used (the two agree to first order at Σh = C),
+    so a step from λ = 0 does not price the intervals where supply is far above demand.
+    Where C(t) = 0 (an interval supplied only by the grid) the square-root form is undefined
+    and the plain imbalance is used there too.  If neither yields a step,
     Bertsekas' projected Newton step with the ε-active set
     A = {t : λ_t ≤ lo_t + ε, ∂d/∂λ_t < 0} ∪ {t : λ_t ≥ hi_t − ε, ∂d/∂λ_t > 0} is searched.
     """
@@ -705,12 +931,12 @@ def _newton_step(dual: _Dual, pt: _Point, grad: FloatArray) -> _Point:
     M = dual.hessian(pt)
     everywhere = np.ones(lam.shape, dtype=bool)
     demand = np.maximum(grad + C, 0.0)
-    supplied = C > 0.0
-    if np.all(supplied):
-        sqrt_rhs = 2.0 * demand * (np.sqrt(demand / C) - 1.0)
-    else:
-        C_safe = np.where(supplied, C, 1.0)
-        sqrt_rhs = np.where(supplied, 2.0 * demand * (np.sqrt(demand / C_safe) - 1.0), grad)
+    # the square-root form only where the interval is, or is about to be, priced; elsewhere
+    # (slack: demand below supply at the lower bound) the plain imbalance, which resists
+    # pricing it by the full C − Σh where the square-root form offers only ~2Σh
+    priced = ((grad > 0.0) | (lam > lo)) & (C > 0.0)
+    C_safe = np.where(priced, C, 1.0)
+    sqrt_rhs = np.where(priced, 2.0 * demand * (np.sqrt(demand / C_safe) - 1.0), grad)
     for rhs, halvings in ((sqrt_rhs, 0), (grad, 60)):
         y = _bound_qp(M, rhs, lam, lo, hi)
         if y is not None:
