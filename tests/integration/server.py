@@ -16,6 +16,7 @@ from typing import IO, Any
 
 import httpx
 
+from service.client import Client
 from tests.clocks import hour_start_offset
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -119,8 +120,13 @@ class Server(Process):
         raise RuntimeError(f"microclear serve did not become ready:\n{self.output()}")
 
     def client(self, token: str | None = None, **kw: Any) -> httpx.Client:
+        """Raw httpx, for tests about the wire (headers, malformed bodies, attacks)."""
         headers = {"Authorization": f"Bearer {token}"} if token else {}
         return httpx.Client(base_url=self.base_url, headers=headers, timeout=120, **kw)
+
+    def api(self, token: str | None = None, **kw: Any) -> Client:
+        """The Python client (``service.client``) as the caller ``token``: how a user drives the API."""
+        return Client(self.base_url, token, **kw)
 
 
 @contextmanager
@@ -145,4 +151,14 @@ def register_paper_agents(c: httpx.Client, cid: int, key: str) -> dict[str, tupl
         r = c.post(f"/communities/{cid}/agents", json=body, headers={"Authorization": f"Bearer {key}"})
         assert r.status_code == 201, r.text
         agents[a["name"]] = (int(r.json()["id"]), str(r.json()["token"]))
+    return agents
+
+
+def enroll_paper_agents(api: Client, cid: int, key: str) -> dict[str, tuple[int, str]]:
+    """:func:`register_paper_agents` through the Python client: name → (id, token)."""
+    enrolled = api.with_token(key)
+    agents = {}
+    for a in PAPER_AGENTS:
+        agent = enrolled.register_agent(cid, {k: a[k] for k in ("name", "A", "B", "H", "R", "x0", "q")})
+        agents[agent.name] = (agent.id, agent.token)
     return agents

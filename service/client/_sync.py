@@ -1,0 +1,423 @@
+"""The synchronous client, :class:`Client`."""
+
+from __future__ import annotations
+
+import time
+import uuid
+from collections.abc import Callable, Iterator
+from datetime import datetime
+from types import TracebackType
+from typing import Any, Literal, TypeVar
+
+import httpx
+
+import service.schemas as api
+from service.bridge import Snapshot
+from service.client._calls import Calls, clear_body, plain_body
+from service.client._core import (
+    Body,
+    Call,
+    EventParser,
+    JobEvent,
+    MicroclearError,
+    RetryPolicy,
+    SeriesBody,
+    job_failure,
+    job_finished,
+    location,
+    retry_after_seconds,
+    retryable_transport,
+    run_finished,
+    run_outcome,
+    should_retry,
+    transport_error,
+    user_agent,
+    wait_timeout,
+)
+
+T = TypeVar("T")
+
+
+class Client:
+    """A client of one microclear service (``base_url``) as one caller (``token``: the admin
+    token, an agent's token or an enrollment key; :meth:`with_token` for another caller on the
+    same connections).
+
+    Every call returns the service's answer as its Read model of :mod:`service.schemas` and
+    raises :class:`MicroclearError` for any error.  A write on an idempotent route carries a
+    fresh ``Idempotency-Key`` (the same for its retries; ``idempotency_keys=False``: none);
+    refusals (429, 503) are retried after ``Retry-After`` under ``retry``.  ``sleep`` and
+    ``clock`` (seconds, monotonic) are what retries and waits use: a test passes its own.
+    """
+
+    def __init__(
+        self,
+        base_url: str,
+        token: str | None = None,
+        *,
+        timeout: float = 120.0,
+        transport: httpx.BaseTransport | None = None,
+        retry: RetryPolicy | None = None,
+        sleep: Callable[[float], None] = time.sleep,
+        clock: Callable[[], float] = time.monotonic,
+        poll_seconds: float = 0.5,
+        idempotency_keys: bool = True,
+        http: httpx.Client | None = None,
+    ) -> None:
+        self._owns_http = http is None
+        self._http = http or httpx.Client(
+            base_url=base_url, timeout=timeout, transport=transport, headers={"User-Agent": user_agent()}
+        )
+        self.token = token
+        self.retry = retry or RetryPolicy()
+        self.sleep = sleep
+        self.clock = clock
+        self.poll_seconds = poll_seconds
+        self.idempotency_keys = idempotency_keys
+        self._calls = Calls((lambda: str(uuid.uuid4())) if idempotency_keys else None)
+
+    def with_token(self, token: str | None) -> Client:
+        """The same client (connections, retry, sleep, clock) as another caller."""
+        return Client(
+            str(self._http.base_url),
+            token,
+            retry=self.retry,
+            sleep=self.sleep,
+            clock=self.clock,
+            poll_seconds=self.poll_seconds,
+            idempotency_keys=self.idempotency_keys,
+            http=self._http,
+        )
+
+    def close(self) -> None:
+        if self._owns_http:
+            self._http.close()
+
+    def __enter__(self) -> Client:
+        return self
+
+    def __exit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        self.close()
+
+    # --- sending ------------------------------------------------------------------------
+
+    def _headers(self, call: Call[Any]) -> dict[str, str]:
+        headers = call.request_headers()
+        if self.token is not None:
+            headers["Authorization"] = f"Bearer {self.token}"
+        return headers
+
+    def send_raw(self, call: Call[Any]) -> httpx.Response:
+        """Send ``call`` (retried as :func:`~service.client._core.should_retry` allows) and
+        return its 2xx answer; any other answer raises :class:`MicroclearError`."""
+        retries = 0
+        while True:
+            try:
+                response = self._http.request(
+                    call.method,
+                    call.path,
+                    params=call.params,
+                    json=call.json,
+                    content=call.content,
+                    headers=self._headers(call),
+                )
+            except httpx.TransportError as exc:
+                if retries + 1 < self.retry.attempts and retryable_transport(call, exc):
+                    self.sleep(self.retry.delay(retries, None))
+                    retries += 1
+                    continue
+                raise transport_error(exc, call) from exc
+            if response.is_success:
+                return response
+            if retries + 1 < self.retry.attempts and should_retry(call, response):
+                self.sleep(self.retry.delay(retries, retry_after_seconds(response)))
+                retries += 1
+                continue
+            raise MicroclearError.from_response(response)
+
+    def send(self, call: Call[T]) -> T:
+        """Send ``call`` and read its answer."""
+        return call.parse(self.send_raw(call))
+
+    # --- the service ------------------------------------------------------------------
+
+    def front_page(self) -> str:
+        """``GET /``: the front page (HTML)."""
+        return self.send(self._calls.front_page())
+
+    def health(self) -> api.Health:
+        """``GET /healthz``."""
+        return self.send(self._calls.health())
+
+    def ready(self) -> dict[str, Any]:
+        """``GET /readyz``: the database and worker checks (503 raises)."""
+        return self.send(self._calls.ready())
+
+    def metrics(self) -> str:
+        """``GET /metrics``: the Prometheus text."""
+        return self.send(self._calls.metrics())
+
+    # --- communities ------------------------------------------------------------------
+
+    def create_community(self, body: Body) -> api.CommunityCreated:
+        """``POST /communities`` (admin): the community with its enrollment key (shown once)."""
+        return self.send(self._calls.create_community(body))
+
+    def list_communities(self, *, limit: int | None = None, after: int | None = None) -> list[api.CommunityRead]:
+        """``GET /communities`` (admin): one page, oldest first (``after``: the last id of the previous page)."""
+        return self.send(self._calls.list_communities(limit, after))
+
+    def get_community(self, community_id: int) -> api.CommunityRead:
+        return self.send(self._calls.get_community(community_id))
+
+    def update_community(self, community_id: int, body: Body) -> api.CommunityRead:
+        """``PATCH /communities/{id}`` (admin): λ†, the window, the grid connection…"""
+        return self.send(self._calls.update_community(community_id, body))
+
+    def community_history(self, community_id: int) -> list[api.CommunityChangeRead]:
+        return self.send(self._calls.community_history(community_id))
+
+    # --- agents -----------------------------------------------------------------------
+
+    def register_agent(self, community_id: int, body: Body) -> api.AgentCreated:
+        """``POST /communities/{id}/agents`` (the enrollment key or the admin): the agent with its token."""
+        return self.send(self._calls.register_agent(community_id, body))
+
+    def list_agents(self, community_id: int) -> list[api.AgentRead]:
+        return self.send(self._calls.list_agents(community_id))
+
+    def get_agent(self, community_id: int, agent_id: int) -> api.AgentRead:
+        return self.send(self._calls.get_agent(community_id, agent_id))
+
+    def update_agent(self, community_id: int, agent_id: int, body: Body) -> api.AgentRead:
+        """``PATCH`` an agent (its name, q or Q); q above the cap δ_max raises ``shaping-cap-exceeded``."""
+        return self.send(self._calls.update_agent(community_id, agent_id, body))
+
+    def delete_agent(self, community_id: int, agent_id: int) -> None:
+        self.send(self._calls.delete_agent(community_id, agent_id))
+
+    def put_forecast(self, community_id: int, agent_id: int, body: SeriesBody) -> api.ForecastRead:
+        """Upload a PV forecast a_i(t): a series (JSON), ``{"supply_kwh": [...]}``, or CSV text; a new version."""
+        return self.send(self._calls.put_forecast(community_id, agent_id, body))
+
+    def get_forecast(self, community_id: int, agent_id: int) -> api.ForecastRead:
+        return self.send(self._calls.get_forecast(community_id, agent_id))
+
+    def list_forecasts(self, community_id: int, agent_id: int) -> list[api.ForecastRead]:
+        return self.send(self._calls.list_forecasts(community_id, agent_id))
+
+    def put_ambient(self, community_id: int, agent_id: int, body: SeriesBody) -> api.AmbientRead:
+        """Upload a building's ambient temperature θ_amb(t) (°C): a series or CSV text."""
+        return self.send(self._calls.put_ambient(community_id, agent_id, body))
+
+    def list_ambient(self, community_id: int, agent_id: int) -> list[api.AmbientRead]:
+        return self.send(self._calls.list_ambient(community_id, agent_id))
+
+    def put_metered(self, community_id: int, agent_id: int, body: SeriesBody) -> api.MeteredRead:
+        """Upload metered net energy (kWh, > 0 exported) for intervals that have ended."""
+        return self.send(self._calls.put_metered(community_id, agent_id, body))
+
+    def list_metered(self, community_id: int, agent_id: int) -> list[api.MeteredRead]:
+        return self.send(self._calls.list_metered(community_id, agent_id))
+
+    def put_state(self, community_id: int, agent_id: int, body: Body) -> api.StateRead:
+        """Report a measured state x at a time (``{"at", "x"}`` or ``{"at", "indoor_c"}``)."""
+        return self.send(self._calls.put_state(community_id, agent_id, body))
+
+    def get_state(self, community_id: int, agent_id: int) -> api.StateRead:
+        return self.send(self._calls.get_state(community_id, agent_id))
+
+    # --- the grid connection's series ---------------------------------------------------
+
+    def put_tariff(self, community_id: int, quantity: api.TariffQuantity, body: SeriesBody) -> api.TariffRead:
+        """Upload a series of the grid connection (admin): π_t, ρ_t (currency/kWh or /MWh) or a limit (kWh)."""
+        return self.send(self._calls.put_tariff(community_id, quantity, body))
+
+    def list_tariffs(self, community_id: int, quantity: api.TariffQuantity) -> list[api.TariffRead]:
+        return self.send(self._calls.list_tariffs(community_id, quantity))
+
+    # --- clearing -----------------------------------------------------------------------
+
+    def clear(
+        self,
+        community_id: int | None = None,
+        *,
+        start: datetime | None = None,
+        end: datetime | None = None,
+        intervals: int | None = None,
+        as_of: datetime | None = None,
+        body: Body | None = None,
+        wait: bool = True,
+        timeout: float = 600.0,
+    ) -> api.RunRead:
+        """``POST /clear``: the run of the community's window (default: its default window).
+
+        ``wait=True``: the finished run — the service's answer, or, when it answered 202, the
+        run its ``Location`` names, polled (after ``Retry-After``, else every ``poll_seconds``)
+        until it finished or ``timeout`` seconds passed (``MicroclearError`` ``timeout``); a
+        failed run raises its problem.  ``wait=False``: the pending run at once.
+        """
+        window = {"start": start, "end": end, "intervals": intervals, "as_of": as_of}
+        call = self._calls.clear(clear_body(body, community_id, wait, window))
+        response = self.send_raw(call)
+        run = call.parse(response)
+        if response.status_code != 202 or not wait:
+            return run
+        return self.wait_for_run(location(response), timeout=timeout, delay=retry_after_seconds(response))
+
+    def wait_for_run(self, run: int | str, *, timeout: float = 600.0, delay: float | None = None) -> api.RunRead:
+        """Poll a run (its id or ``Location``) until it finished; a failed run raises its problem."""
+        call = self._calls.get_run(run) if isinstance(run, int) else self._calls.get_run_at(run)
+        deadline = self.clock() + timeout
+        while True:
+            self.sleep(self.poll_seconds if delay is None else delay)
+            response = self.send_raw(call)
+            found = call.parse(response)
+            if run_finished(found):
+                return run_outcome(found)
+            if self.clock() >= deadline:
+                raise wait_timeout(f"run {found.id}", timeout, run_id=found.id)
+            delay = retry_after_seconds(response)
+
+    def get_run(self, run_id: int) -> api.RunRead:
+        return self.send(self._calls.get_run(run_id))
+
+    def list_runs(
+        self,
+        community_id: int,
+        *,
+        limit: int | None = None,
+        before: int | None = None,
+        start: datetime | None = None,
+        end: datetime | None = None,
+    ) -> list[api.RunRead]:
+        """The community's runs, newest first (``before``: the last id of the previous page;
+        ``start``/``end``: only runs whose window overlaps)."""
+        return self.send(self._calls.list_runs(community_id, limit=limit, before=before, start=start, end=end))
+
+    def snapshot(self, run_id: int) -> Snapshot:
+        """The exact inputs a run solved (admin)."""
+        return self.send(self._calls.snapshot(run_id))
+
+    def replay(self, run_id: int) -> api.ReplayRead:
+        """Re-solve a run from its snapshot alone and compare (admin)."""
+        return self.send(self._calls.replay(run_id))
+
+    def price_curve(self, community_id: int, start: datetime, end: datetime) -> api.PriceCurveRead:
+        """The firm price λ*_t of every interval in [start, end)."""
+        return self.send(self._calls.price_curve(community_id, start, end))
+
+    def price_curve_csv(self, community_id: int, start: datetime, end: datetime) -> str:
+        return self.send(self._calls.price_curve_csv(community_id, start, end))
+
+    def statement(self, community_id: int, start: datetime, end: datetime) -> api.StatementRead:
+        """Payments at the firm prices over [start, end): rows, imbalance, grid lines, totals."""
+        return self.send(self._calls.statement(community_id, start, end))
+
+    def statement_csv(self, community_id: int, start: datetime, end: datetime) -> str:
+        return self.send(self._calls.statement_csv(community_id, start, end))
+
+    # --- plots ----------------------------------------------------------------------------
+
+    def prices_plot(self, run_id: int, fmt: Literal["svg", "png"] = "svg", *, tz: str | None = None) -> bytes:
+        """λ*_t against λ† as SVG or PNG (the community's time zone, or ``tz``)."""
+        return self.send(self._calls.plot(run_id, "prices", fmt, tz))
+
+    def schedule_plot(self, run_id: int, *, tz: str | None = None) -> bytes:
+        """h_i(t) and e_i(t) of the agents the caller may see, SVG."""
+        return self.send(self._calls.plot(run_id, "schedule", "svg", tz))
+
+    def payments_plot(self, run_id: int, *, tz: str | None = None) -> bytes:
+        """λ*_t·e_i(t) per building, SVG."""
+        return self.send(self._calls.plot(run_id, "payments", "svg", tz))
+
+    # --- shaping and jobs -----------------------------------------------------------------
+
+    def delta_max(
+        self, community_id: int, method: str | None = None, *, body: Body | None = None, timeout: float = 600.0
+    ) -> api.ShapingRead:
+        """``POST /admin/communities/{id}/delta-max``: δ_max computed (``method``: safe, bisection,
+        theorem2, theorem3; ``body`` for steps, apply and a window), waited for."""
+        plain = {**plain_body(body), **({"method": method} if method else {}), "wait": True}
+        call = self._calls.delta_max(community_id, plain)
+        response = self.send_raw(call)
+        if response.status_code != 202:
+            return call.parse(response)
+        job = self.wait_for_job(api.JobRead.model_validate_json(response.content).id, timeout=timeout)
+        latest = self.latest_delta_max(community_id)
+        if job.result is not None and job.result.get("shaping_result_id") not in (None, latest.id):
+            raise wait_timeout(f"δ_max job {job.id}", timeout, job_id=job.id)  # a newer one replaced it
+        return latest
+
+    def submit_delta_max(
+        self, community_id: int, method: str | None = None, *, body: Body | None = None
+    ) -> api.JobRead:
+        """Queue a δ_max computation (``"wait": false``): the job; follow it with :meth:`get_job`,
+        :meth:`job_events` or :meth:`wait_for_job`."""
+        plain = {**plain_body(body), **({"method": method} if method else {})}
+        return self.send(self._calls.submit_delta_max(community_id, plain))
+
+    def latest_delta_max(self, community_id: int) -> api.ShapingRead:
+        return self.send(self._calls.latest_delta_max(community_id))
+
+    def get_job(self, job_id: int) -> api.JobRead:
+        return self.send(self._calls.get_job(job_id))
+
+    def wait_for_job(self, job_id: int, *, timeout: float = 600.0) -> api.JobRead:
+        """Poll a job until it finished; a failed job raises its problem."""
+        call = self._calls.get_job(job_id)
+        deadline = self.clock() + timeout
+        delay: float | None = None
+        while True:
+            self.sleep(self.poll_seconds if delay is None else delay)
+            response = self.send_raw(call)
+            job = call.parse(response)
+            if job_finished(job):
+                if str(job.status) == "failed":
+                    raise job_failure(job)
+                return job
+            if self.clock() >= deadline:
+                raise wait_timeout(f"job {job_id}", timeout, job_id=job_id)
+            delay = retry_after_seconds(response)
+
+    def job_events(self, job_id: int) -> Iterator[JobEvent]:
+        """``GET /jobs/{id}/events``: the job's events as they come, until ``end``."""
+        call = self._calls.job_events(job_id)
+        with self._http.stream("GET", call.path, headers=self._headers(call)) as response:
+            if not response.is_success:
+                response.read()
+                raise MicroclearError.from_response(response)
+            parser = EventParser()
+            for line in response.iter_lines():
+                for event in parser.feed(line):
+                    yield event
+                    if event.event == "end":
+                        return
+
+    # --- schedules ----------------------------------------------------------------------------
+
+    def create_schedule(self, community_id: int, body: Body) -> api.ScheduleRead:
+        """A day-ahead (``{"kind": "day_ahead", "gate_closure": "12:00"}``) or rolling schedule (admin)."""
+        return self.send(self._calls.create_schedule(community_id, body))
+
+    def list_schedules(self, community_id: int) -> list[api.ScheduleRead]:
+        return self.send(self._calls.list_schedules(community_id))
+
+    def update_schedule(self, community_id: int, schedule_id: int, body: Body) -> api.ScheduleRead:
+        return self.send(self._calls.update_schedule(community_id, schedule_id, body))
+
+    def delete_schedule(self, community_id: int, schedule_id: int) -> None:
+        self.send(self._calls.delete_schedule(community_id, schedule_id))
+
+    def list_schedule_slots(self, community_id: int, schedule_id: int) -> list[api.ScheduleSlotRead]:
+        return self.send(self._calls.list_schedule_slots(community_id, schedule_id))
+
+    # --- the dashboard ------------------------------------------------------------------------
+
+    def dashboard_page(self, community_id: int) -> str:
+        return self.send(self._calls.dashboard_page(community_id))
+
+    def dashboard_data(self, community_id: int) -> api.DashboardRead:
+        return self.send(self._calls.dashboard_data(community_id))
