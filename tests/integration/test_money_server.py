@@ -1,6 +1,7 @@
 """Money through the real server over HTTP, on SQLite and PostgreSQL: the README community's
 two-day statement checked independently, budget balance on seeded random markets with and
-without grid connections and limits, and the grid-capped case where δ_max is not needed."""
+without grid connections and limits, and the grid-capped case where δ_max is not needed. Driven
+through the Python client (``service.client``); the statement check reads the JSON a user gets."""
 
 from __future__ import annotations
 
@@ -12,14 +13,14 @@ from pathlib import Path
 from typing import Any
 from zoneinfo import ZoneInfo
 
-import httpx
 import numpy as np
 import pytest
 
 import solver
+from service.client import Client
 from tests.solver.markets import GRID_KINDS, random_grid, random_market
 
-from .server import Server, register_paper_agents, running_server
+from .server import Server, enroll_paper_agents, running_server
 from .test_readme_tour import _two_days_settle_exactly
 
 ADMIN = "money-admin-token"
@@ -35,11 +36,6 @@ def server(tmp_path: Path, database: Path | str) -> Iterator[Server]:
         yield s
 
 
-def _ok(r: httpx.Response, status: int = 200) -> Any:
-    assert r.status_code == status, r.text
-    return r.json()
-
-
 def test_money_the_readme_communitys_two_day_statement_sums_exactly_to_its_totals(server: Server) -> None:
     """Banksia Lane as the README builds it (section 7): quarter-hours in Sydney, AUD, a grid
     connection with a time-of-use import tariff uploaded as a series, two buildings, two days cleared
@@ -50,7 +46,7 @@ def test_money_the_readme_communitys_two_day_statement_sums_exactly_to_its_total
     hours = [(k % 96) / 4 for k in range(192)]
     tariff = [0.45 if 16 <= h < 21 else 0.28 if 7 <= h < 16 else 0.22 for h in hours]
     pv = [0.02 + 0.05 * (1 - ((h - 12) / 6) ** 2) if 6 < h < 18 else 0.01 for h in hours]
-    with server.client(ADMIN) as c:
+    with server.api(ADMIN) as c:
         body = {
             "name": "Banksia Lane",
             "horizon": 96,
@@ -61,10 +57,10 @@ def test_money_the_readme_communitys_two_day_statement_sums_exactly_to_its_total
             "currency": "AUD",
             "grid": {"import_price": None, "export_price": 0.05, "import_limit_kwh": 0.35},
         }
-        community = _ok(c.post("/communities", json=body), 201)
-        cid = community["id"]
+        community = c.create_community(body)
+        cid = community.id
         series = {"start": day1.isoformat(), "resolution": "PT15M", "unit": "AUD/kWh", "values": tariff}
-        _ok(c.put(f"/communities/{cid}/grid/series/import_price", json=series))
+        c.put_tariff(cid, "import_price", series)
         building = {
             "thermal_resistance_c_per_kw": 3.0,
             "thermal_capacitance_kwh_per_c": 12.0,
@@ -74,24 +70,21 @@ def test_money_the_readme_communitys_two_day_statement_sums_exactly_to_its_total
             "comfort_weight": 0.1,
             "effort_weight": 0.05,
         }
+        enrolled = c.with_token(community.enrollment_key)
         for name in ("b1", "b2"):
-            key = {"Authorization": f"Bearer {community['enrollment_key']}"}
-            agent = _ok(
-                c.post(f"/communities/{cid}/agents", json={"name": name, "building": building}, headers=key), 201
-            )
+            agent = enrolled.register_agent(cid, {"name": name, "building": building})
             forecast = {"start": day1.isoformat(), "resolution": "PT15M", "unit": "kWh", "values": pv}
-            own = {"Authorization": f"Bearer {agent['token']}"}
-            _ok(c.put(f"/communities/{cid}/agents/{agent['id']}/forecast", json=forecast, headers=own))
+            c.with_token(agent.token).put_forecast(cid, agent.id, forecast)
         for start, end in itertools.pairwise(days):
-            run = _ok(c.post("/clear", json={"community_id": cid, "start": start.isoformat(), "end": end.isoformat()}))
-            assert run["status"] == "succeeded" and run["window"]["interval_count"] == 96
-        period = {"from": days[0].isoformat(), "to": days[2].isoformat()}
-        statement = _ok(c.get(f"/communities/{cid}/statements", params=period))
-        day_runs = [_ok(c.get(f"/clearings/{r}")) for r in sorted({row["run_id"] for row in statement["rows"]})]
-    _two_days_settle_exactly(statement, day_runs)
+            run = c.clear(cid, start=start, end=end)
+            assert run.status == "succeeded" and run.window is not None and run.window.interval_count == 96
+        statement = c.statement(cid, days[0], days[2])
+        day_runs = [c.get_run(r) for r in sorted({row.run_id for row in statement.rows})]
+    # the check reads the documents as a user's JSON (what json.loads of the answer gives)
+    _two_days_settle_exactly(statement.model_dump(mode="json"), [r.model_dump(mode="json") for r in day_runs])
 
 
-def _community_of(c: httpx.Client, name: str, market: solver.Market, grid: solver.GridConnection | None) -> int:
+def _community_of(c: Client, name: str, market: solver.Market, grid: solver.GridConnection | None) -> int:
     """``market`` (matrix agents) as a community on the hourly grid from T0, with ``grid`` as the
     grid connection's series (limits: a constant where unlimited or zero everywhere, one-interval
     uploads where finite); its id."""
@@ -102,24 +95,26 @@ def _community_of(c: httpx.Client, name: str, market: solver.Market, grid: solve
         for name, limit in (("import_limit_kwh", grid.import_capacity), ("export_limit_kwh", grid.export_capacity)):
             constant[name] = 0.0 if np.all(limit == 0) else None
         body["grid"] = constant
-    community = _ok(c.post("/communities", json=body), 201)
-    cid = community["id"]
+    cid = c.create_community(body).id
     for a in market.agents:
         agent = {"name": a.name, "A": a.A.tolist(), "B": a.B.tolist(), "H": a.H.tolist(), "R": a.R.tolist()}
         agent |= {"x0": a.x0.tolist(), "q": float(a.q)}  # type: ignore[arg-type]
-        created = _ok(c.post(f"/communities/{cid}/agents", json=agent), 201)
-        _ok(c.put(f"/communities/{cid}/agents/{created['id']}/forecast", json={"supply_kwh": a.supply.tolist()}))
+        created = c.register_agent(cid, agent)
+        c.put_forecast(cid, created.id, {"supply_kwh": a.supply.tolist()})
     if grid is not None:
-        for name, values in (("import_price", grid.import_price), ("export_price", grid.export_price)):
+        for quantity, values in (("import_price", grid.import_price), ("export_price", grid.export_price)):
             series = {"start": T0.isoformat(), "values": values.tolist(), "unit": "EUR/kWh"}
-            _ok(c.put(f"/communities/{cid}/grid/series/{name}", json=series))
-        for name, limit in (("import_limit_kwh", grid.import_capacity), ("export_limit_kwh", grid.export_capacity)):
+            c.put_tariff(cid, quantity, series)  # type: ignore[arg-type]
+        for quantity, limit in (
+            ("import_limit_kwh", grid.import_capacity),
+            ("export_limit_kwh", grid.export_capacity),
+        ):
             if np.all(limit == 0):
                 continue
             for t in np.flatnonzero(np.isfinite(limit)):
                 one = {"start": (T0 + int(t) * H).isoformat(), "values": [float(limit[t])], "unit": "kWh"}
-                _ok(c.put(f"/communities/{cid}/grid/series/{name}", json=one))
-    return int(cid)
+                c.put_tariff(cid, quantity, one)  # type: ignore[arg-type]
+    return cid
 
 
 def test_money_budget_balances_on_random_markets_through_the_service(server: Server) -> None:
@@ -136,30 +131,30 @@ def test_money_budget_balances_on_random_markets_through_the_service(server: Ser
             scale = float(np.max(solver.clear(market).prices)) or 1.0
             cases.append((market, random_grid(400 + 10 * k + seed, 8, scale, kind)))
     surpluses = []
-    with server.client(ADMIN) as c:
+    with server.api(ADMIN) as c:
         for k, (market, grid) in enumerate(cases):
             cid = _community_of(c, f"random {k}", market, grid)
-            run = _ok(c.post("/clear", json={"community_id": cid}))
-            assert run["status"] == "succeeded", run
+            run = c.clear(cid)
+            assert run.status == "succeeded", run
             total, gross = 0.0, 0.0
-            for iv in run["intervals"]:
-                payments = [iv["price"] * a["trades"][iv["t"]] for a in run["agents"]]
+            for iv in run.intervals:
+                payments = [iv.price * a.trades[iv.t] for a in run.agents]
                 total += sum(payments)
                 gross += sum(abs(x) for x in payments)
                 if grid is not None:
-                    bought, sold = iv["import_price"] * iv["import_kwh"], iv["export_price"] * iv["export_kwh"]
-                    total += bought - sold + iv["merchandising_surplus"]
+                    bought, sold = iv.import_price * iv.import_kwh, iv.export_price * iv.export_kwh
+                    total += bought - sold + iv.merchandising_surplus
                     gross += abs(bought) + abs(sold)
             assert abs(total) <= 1e-9 * max(gross, 1e-12), (grid, total, gross)
-            s = run["settlement"]
-            cost = Decimal(0) if grid is None else Decimal(s["grid"]["cost"])
-            assert Decimal(s["members_total"]) + cost + Decimal(s["community_balance"]) == 0
+            s = run.settlement
+            cost = Decimal(0) if grid is None else Decimal(s.grid.cost)
+            assert Decimal(s.members_total) + cost + Decimal(s.community_balance) == 0
             if grid is not None:  # the tariff the run cleared at is the one uploaded
-                surpluses.append(s["grid"]["merchandising_surplus"])
-                assert [iv["import_price"] for iv in run["intervals"]] == grid.import_price.tolist()
+                surpluses.append(s.grid.merchandising_surplus)
+                assert [iv.import_price for iv in run.intervals] == grid.import_price.tolist()
                 assert all(
-                    iv["import_kwh"] <= g * (1 + 1e-9) + 1e-12
-                    for iv, g in zip(run["intervals"], grid.import_capacity, strict=True)
+                    iv.import_kwh <= g * (1 + 1e-9) + 1e-12
+                    for iv, g in zip(run.intervals, grid.import_capacity, strict=True)
                 )
     assert max(surpluses) > 0  # some limit binds: the community keeps a merchandising surplus
 
@@ -169,37 +164,23 @@ def test_money_with_cheap_unlimited_import_delta_max_is_not_needed_and_no_price_
     not needed (null, needed false, a reason), the community's cap says so, a preference of any
     size is accepted, and no price exceeds π_t."""
     tariff = [12.0, 18.0, 9.0, 19.5, 15.0, 6.0]  # the paper's λ† = 20 is above every one
-    with server.client(ADMIN) as c:
+    with server.api(ADMIN) as c:
         body = {"name": "paper with a grid", "horizon": 6, "price_threshold": 20.0, "start": T0.isoformat()}
         body["grid"] = {"import_price": None, "export_price": 1.0}
-        community = _ok(c.post("/communities", json=body), 201)
-        cid = community["id"]
-        _ok(
-            c.put(
-                f"/communities/{cid}/grid/series/import_price",
-                json={"start": T0.isoformat(), "values": tariff, "unit": "EUR/kWh"},
-            )
-        )
-        agents = register_paper_agents(c, cid, community["enrollment_key"])
+        community = c.create_community(body)
+        cid = community.id
+        c.put_tariff(cid, "import_price", {"start": T0.isoformat(), "values": tariff, "unit": "EUR/kWh"})
+        agents = enroll_paper_agents(c, cid, community.enrollment_key)
         for a in solver.load_market(Path(__file__).resolve().parents[2] / "examples" / "paper_finite.json").agents:
             aid, token = agents[a.name]
-            headers = {"Authorization": f"Bearer {token}"}
-            _ok(
-                c.put(
-                    f"/communities/{cid}/agents/{aid}/forecast", json={"supply_kwh": a.supply.tolist()}, headers=headers
-                )
-            )
-        shaped = _ok(c.post(f"/admin/communities/{cid}/delta-max", json={"method": "bisection"}))
-        assert shaped["delta_max"] is None and shaped["needed"] is False and "no cap is needed" in shaped["reason"]
-        cap = _ok(c.get(f"/communities/{cid}"))["shaping_cap"]
-        assert cap["needed"] is False and cap["delta_max"] is None and cap["stale"] is False
+            c.with_token(token).put_forecast(cid, aid, {"supply_kwh": a.supply.tolist()})
+        shaped = c.delta_max(cid, "bisection")
+        assert shaped.delta_max is None and shaped.needed is False and "no cap is needed" in (shaped.reason or "")
+        cap = c.get_community(cid).shaping_cap
+        assert cap is not None and cap.needed is False and cap.delta_max is None and cap.stale is False
         aid, token = agents["b1"]
-        _ok(
-            c.patch(
-                f"/communities/{cid}/agents/{aid}", json={"q": 1000.0}, headers={"Authorization": f"Bearer {token}"}
-            )
-        )
-        run = _ok(c.post("/clear", json={"community_id": cid}))
-        assert run["shaping_cap"]["needed"] is False and run["shaping_cap"]["capped_agents"] == []
-        assert all(p <= pi * (1 + 1e-9) for p, pi in zip(run["prices"], tariff, strict=True))
-        assert run["max_price"] < 20.0 and run["within_threshold"] is True
+        c.with_token(token).update_agent(cid, aid, {"q": 1000.0})
+        run = c.clear(cid)
+        assert run.shaping_cap.needed is False and run.shaping_cap.capped_agents == []
+        assert all(p <= pi * (1 + 1e-9) for p, pi in zip(run.prices, tariff, strict=True))
+        assert run.max_price < 20.0 and run.within_threshold is True

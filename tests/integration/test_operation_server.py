@@ -1,6 +1,7 @@
 """A community operated for days by real processes over HTTP: `microclear serve` and a second
 `microclear worker` on one database (SQLite and PostgreSQL), their clock a file the test
-advances (MICROCLEAR_CLOCK=file:…) — schedules fire without anyone waiting for the real day."""
+advances (MICROCLEAR_CLOCK=file:…) — schedules fire without anyone waiting for the real day.
+Driven through the Python client (``service.client``), as an operator's script would."""
 
 from __future__ import annotations
 
@@ -11,11 +12,13 @@ from datetime import UTC, datetime, timedelta
 from pathlib import Path
 from typing import Any
 
-import httpx
 import numpy as np
 import pytest
 
-from .server import ROOT, Process, Server, register_paper_agents, service_env
+from service.client import Client, MicroclearError
+from service.schemas import RunRead
+
+from .server import ROOT, Process, Server, enroll_paper_agents, service_env
 
 ADMIN = "operation-admin-token"
 PAPER = json.loads((ROOT / "examples" / "paper_finite.json").read_text(encoding="utf-8"))
@@ -71,10 +74,9 @@ def _until(what: str, check: Callable[[], Any], timeout: float = 60.0) -> Any:
     raise AssertionError(f"timed out waiting for {what}")
 
 
-def _community(c: httpx.Client, start: datetime, n: int) -> tuple[int, dict[str, tuple[int, str]]]:
-    r = c.post(
-        "/communities",
-        json={
+def _community(c: Client, start: datetime, n: int) -> tuple[int, dict[str, tuple[int, str]]]:
+    community = c.create_community(
+        {
             "name": "berlin",
             "horizon": 8,
             "price_threshold": 20.0,
@@ -82,38 +84,28 @@ def _community(c: httpx.Client, start: datetime, n: int) -> tuple[int, dict[str,
             "start": start.isoformat(),
             "timezone": "Europe/Berlin",
             "currency": "EUR",
-        },
+        }
     )
-    assert r.status_code == 201, r.text
-    cid, key = r.json()["id"], r.json()["enrollment_key"]
-    agents = register_paper_agents(c, cid, key)
+    cid = community.id
+    agents = enroll_paper_agents(c, cid, community.enrollment_key)
     for a in PAPER["agents"]:
         aid, token = agents[a["name"]]
         supply = [float(v) for v in np.resize(np.asarray(a["supply"], dtype=float), n)]
+        own = c.with_token(token)
         if a["name"] == "b1":  # one building's EMS speaks CSV in Wh
             rows = ["start,Wh"] + [f"{(start + k * Q).isoformat()},{v * 1000}" for k, v in enumerate(supply)]
-            r = c.put(
-                f"/communities/{cid}/agents/{aid}/forecast",
-                content="\n".join(rows).encode(),
-                headers={"Authorization": f"Bearer {token}", "Content-Type": "text/csv"},
-            )
+            own.put_forecast(cid, aid, "\n".join(rows))
         else:
-            r = c.put(
-                f"/communities/{cid}/agents/{aid}/forecast",
-                json={"start": start.isoformat(), "values": supply, "unit": "kWh"},
-                headers={"Authorization": f"Bearer {token}"},
-            )
-        assert r.status_code == 200, r.text
+            own.put_forecast(cid, aid, {"start": start.isoformat(), "values": supply, "unit": "kWh"})
     return cid, agents
 
 
-def _run_for(c: httpx.Client, cid: int, start: datetime) -> Callable[[], dict[str, Any] | None]:
-    def check() -> dict[str, Any] | None:
-        runs = c.get(f"/communities/{cid}/clearings", params={"from": start.isoformat(), "to": (start + Q).isoformat()})
-        for run in runs.json():
-            if run["window"]["start"] == start.isoformat().replace("+00:00", "Z") and run["status"] == "succeeded":
-                return dict(run)
-            assert run["status"] != "failed", run
+def _run_for(c: Client, cid: int, start: datetime) -> Callable[[], RunRead | None]:
+    def check() -> RunRead | None:
+        for run in c.list_runs(cid, start=start, end=start + Q):
+            if run.window is not None and run.window.start == start and run.status == "succeeded":
+                return run
+            assert run.status != "failed", run
         return None
 
     return check
@@ -121,11 +113,9 @@ def _run_for(c: httpx.Client, cid: int, start: datetime) -> Callable[[], dict[st
 
 def test_operation_server_day_ahead_over_the_october_change_fires_once_per_day(operated: Server, clock: Clock) -> None:
     start = datetime(2026, 10, 23, 22, 0, tzinfo=UTC)  # Saturday 24 October, 00:00 in Berlin
-    with operated.client(ADMIN) as c:
+    with operated.api(ADMIN) as c:
         cid, _ = _community(c, start, 96 + 100 + 96)
-        r = c.post(f"/communities/{cid}/schedules", json={"kind": "day_ahead", "gate_closure": "12:00"})
-        assert r.status_code == 201, r.text
-        sid = r.json()["id"]
+        sid = c.create_schedule(cid, {"kind": "day_ahead", "gate_closure": "12:00"}).id
         days = [
             (datetime(2026, 10, 23, 10, 0, tzinfo=UTC), start, 96),  # gate 12:00 +02:00 → Saturday
             (datetime(2026, 10, 24, 10, 0, tzinfo=UTC), start + 96 * Q, 100),  # → Sunday, the 25-hour day
@@ -135,90 +125,69 @@ def test_operation_server_day_ahead_over_the_october_change_fires_once_per_day(o
         for gate, first, n in days:
             clock.set(gate + timedelta(seconds=20))
             run = _until(f"the run of {first}", _run_for(c, cid, first))
-            assert run["window"]["interval_count"] == n
-            assert [i["start"] for i in run["intervals"]] == [
-                (first + k * Q).isoformat().replace("+00:00", "Z") for k in range(n)
-            ]
+            assert run.window.interval_count == n
+            assert [i.start for i in run.intervals] == [first + k * Q for k in range(n)]
             done.append(run)
-        slots = c.get(f"/communities/{cid}/schedules/{sid}/slots").json()
-        assert [(s["action"], s["run_id"]) for s in slots] == [("fire", r["id"]) for r in done]  # once, two workers
-        assert len(c.get(f"/communities/{cid}/clearings").json()) == 3
-        curve = c.get(
-            f"/communities/{cid}/prices",
-            params={"from": start.isoformat(), "to": (start + 292 * Q).isoformat()},
-        ).json()
-        assert [p["price"] for p in curve["intervals"]] == [p for r in done for p in r["prices"]]
+        slots = c.list_schedule_slots(cid, sid)
+        assert [(s.action, s.run_id) for s in slots] == [("fire", r.id) for r in done]  # once, two workers
+        assert len(c.list_runs(cid)) == 3
+        curve = c.price_curve(cid, start, start + 292 * Q)
+        assert [p.price for p in curve.intervals] == [p for r in done for p in r.prices]
 
 
 def test_operation_server_rolling_with_measurements_commits_each_interval_once(operated: Server, clock: Clock) -> None:
     origin = datetime(2026, 11, 2, 0, 0, tzinfo=UTC)
     clock.set(origin - timedelta(hours=1))
     measured = {3: [20.0, 30.0, 60.0], 7: [22.0, 31.0, 65.0]}
-    with operated.client(ADMIN) as c:
+    with operated.api(ADMIN) as c:
         cid, agents = _community(c, origin, 40)
-        r = c.post(
-            f"/communities/{cid}/schedules",
-            json={"kind": "rolling", "every": "PT15M", "lead": "PT5M", "window": "PT2H"},
-        )
-        assert r.status_code == 201, r.text
+        c.create_schedule(cid, {"kind": "rolling", "every": "PT15M", "lead": "PT5M", "window": "PT2H"})
         aid, token = agents["b1"]
         runs = []
         for k in range(12):
             slot = origin + k * Q
             if k in measured:
-                r = c.put(
-                    f"/communities/{cid}/agents/{aid}/state",
-                    json={"at": slot.isoformat(), "x": measured[k]},
-                    headers={"Authorization": f"Bearer {token}"},
-                )
-                assert r.status_code == 200, r.text
+                c.with_token(token).put_state(cid, aid, {"at": slot.isoformat(), "x": measured[k]})
             clock.set(slot - timedelta(minutes=5))
             runs.append(_until(f"the run of slot {k}", _run_for(c, cid, slot)))
         for k, run in enumerate(runs):
-            b1 = run["agents"][0]
+            b1 = run.agents[0]
             want = "registration" if k == 0 else ("measurement" if k in measured else "previous_run")
-            assert b1["x0_source"] == want, (k, b1)
+            assert b1.x0_source == want, (k, b1)
             if want == "previous_run":
-                assert b1["states"][0] == runs[k - 1]["agents"][0]["states"][1]
-        curve = c.get(
-            f"/communities/{cid}/prices", params={"from": origin.isoformat(), "to": (origin + 12 * Q).isoformat()}
-        ).json()
-        assert [(p["price"], p["run_id"]) for p in curve["intervals"]] == [(r["prices"][0], r["id"]) for r in runs]
+                assert b1.states[0] == runs[k - 1].agents[0].states[1]
+        curve = c.price_curve(cid, origin, origin + 12 * Q)
+        assert [(p.price, p.run_id) for p in curve.intervals] == [(r.prices[0], r.id) for r in runs]
 
 
 def test_operation_server_overlapping_uploads_as_of_and_bad_series(operated: Server, clock: Clock) -> None:
     start = datetime(2026, 11, 2, 0, 0, tzinfo=UTC)
-    with operated.client(ADMIN) as c:
+    with operated.api(ADMIN) as c:
         cid, agents = _community(c, start, 16)
-        window = {"community_id": cid, "start": start.isoformat(), "intervals": 8}
-        first = c.post("/clear", json=window).json()
-        assert first["status"] == "succeeded", first
-        as_of = c.get(f"/clearings/{first['id']}/snapshot").json()["inputs"]["as_of"]
+        first = c.clear(cid, start=start, intervals=8)
+        assert first.status == "succeeded", first
+        as_of = c.snapshot(first.id).inputs.as_of
         clock.set(datetime(2026, 10, 23, 8, 0, tzinfo=UTC))  # an hour later: a new upload overlaps b1's
         aid, token = agents["b1"]
-        auth = {"Authorization": f"Bearer {token}"}
+        b1 = c.with_token(token)
         rows = ["start,kWh"] + [f"{(start + (4 + k) * Q).isoformat()},3.0" for k in range(6)]
-        r = c.put(
-            f"/communities/{cid}/agents/{aid}/forecast",
-            content="\n".join(rows).encode(),
-            headers={**auth, "Content-Type": "text/csv"},
-        )
-        assert r.status_code == 200, r.text
-        second = c.post("/clear", json=window).json()
-        assert second["agents"][0]["supply_kwh"][4:8] == [3.0] * 4 != first["agents"][0]["supply_kwh"][4:8]
-        rebuilt = c.post("/clear", json={**window, "as_of": as_of}).json()
-        assert rebuilt["prices"] == first["prices"] != second["prices"]
-        url = f"/communities/{cid}/agents/{aid}/forecast"
+        b1.put_forecast(cid, aid, "\n".join(rows))
+        second = c.clear(cid, start=start, intervals=8)
+        assert second.agents[0].supply_kwh[4:8] == [3.0] * 4 != first.agents[0].supply_kwh[4:8]
+        rebuilt = c.clear(cid, start=start, intervals=8, as_of=as_of)
+        assert rebuilt.prices == first.prices != second.prices
         for body, status, kind in (
             ({"start": "2026-11-02T00:00:00", "values": [1.0]}, 422, "validation"),  # naive
             ({"start": "2026-11-02T00:05:00Z", "values": [1.0]}, 422, "off-grid"),
             ({"start": start.isoformat(), "values": [1.0], "unit": "MWh"}, 422, "validation"),
         ):
-            r = c.put(url, json=body, headers=auth)
-            assert r.status_code == status and r.json()["type"].endswith(kind), r.text
-        late = c.post("/clear", json={"community_id": cid, "start": (start + 12 * Q).isoformat(), "intervals": 8})
-        assert late.status_code == 422 and late.json()["type"].endswith("missing-forecast"), late.text
-        assert {a["first_missing"] for a in late.json()["agents"]} == {
+            with pytest.raises(MicroclearError) as refused:
+                b1.put_forecast(cid, aid, body)
+            assert refused.value.status == status and refused.value.slug == kind, refused.value
+        with pytest.raises(MicroclearError) as late:
+            c.clear(cid, start=start + 12 * Q, intervals=8)
+        assert late.value.status == 422 and late.value.slug == "missing-forecast", late.value
+        assert {a["first_missing"] for a in late.value.extensions["agents"]} == {
             (start + 16 * Q).isoformat().replace("+00:00", "Z")
         }
-        assert len(c.get(f"/communities/{cid}/agents/{aid}/forecasts", headers=auth).json()) == 2  # nothing written
+        assert len(b1.list_forecasts(cid, aid)) == 2  # nothing written

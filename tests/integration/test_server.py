@@ -1,19 +1,20 @@
-"""The service as a client sees it: ``microclear serve`` in a subprocess, driven over HTTP with httpx."""
+"""The service as a client sees it: ``microclear serve`` in a subprocess, driven over HTTP with the
+Python client (``service.client``)."""
 
 from __future__ import annotations
 
 import json
 import signal
-import time
 from collections.abc import Iterator
+from datetime import UTC, datetime
 from pathlib import Path
 
-import httpx
 import pytest
 
+from service.client import Client, MicroclearError
 from service.store.db import head_revision as db_head_revision
 
-from .server import ROOT, Process, Server, microclear, service_env
+from .server import ROOT, Process, Server, enroll_paper_agents, microclear, service_env
 
 ADMIN = "integration-admin-token"
 PAPER = json.loads((ROOT / "examples" / "paper_finite.json").read_text(encoding="utf-8"))
@@ -78,10 +79,11 @@ def test_db_upgrade_then_serve_prints_a_generated_admin_token(workdir: Path) -> 
         server.wait_ready()
         line = next(ln for ln in server.output().splitlines() if ln.startswith("admin token"))
         token = line.rsplit(" ", 1)[1]
-        with server.client(token) as c:
-            assert c.get("/communities").status_code == 200
-        with server.client("wrong") as c:
-            assert c.get("/communities").status_code == 403
+        with server.api(token) as api:
+            assert api.list_communities() == []
+            with pytest.raises(MicroclearError) as refused:
+                api.with_token("wrong").list_communities()
+            assert refused.value.status == 403
     finally:
         server.stop()
 
@@ -96,94 +98,73 @@ def server(workdir: Path, database: Path | str) -> Iterator[Server]:
         s.stop()
 
 
-def _setup_paper(c: httpx.Client) -> tuple[int, dict[str, tuple[int, str]]]:
-    r = c.post(
-        "/communities", json={"name": "paper", "horizon": 6, "price_threshold": 20.0, "start": "2027-06-01T00:00:00Z"}
+def _setup_paper(api: Client) -> tuple[int, dict[str, tuple[int, str]]]:
+    community = api.create_community(
+        {"name": "paper", "horizon": 6, "price_threshold": 20.0, "start": "2027-06-01T00:00:00Z"}
     )
-    assert r.status_code == 201, r.text
-    cid, key = r.json()["id"], r.json()["enrollment_key"]
-    agents: dict[str, tuple[int, str]] = {}
+    cid = community.id
+    agents = enroll_paper_agents(api, cid, community.enrollment_key)
     for a in PAPER["agents"]:
-        body = {k: a[k] for k in ("name", "A", "B", "H", "R", "x0", "q")}
-        r = c.post(f"/communities/{cid}/agents", json=body, headers={"Authorization": f"Bearer {key}"})
-        assert r.status_code == 201, r.text
-        agents[a["name"]] = (r.json()["id"], r.json()["token"])
         aid, tok = agents[a["name"]]
-        r = c.put(
-            f"/communities/{cid}/agents/{aid}/forecast",
-            json={"supply_kwh": a["supply"]},
-            headers={"Authorization": f"Bearer {tok}"},
-        )
-        assert r.status_code == 200, r.text
+        api.with_token(tok).put_forecast(cid, aid, {"supply_kwh": a["supply"]})
     return cid, agents
 
 
 def test_server_paper_flow_then_restart_keeps_everything(server: Server, workdir: Path, database: Path | str) -> None:
-    with server.client(ADMIN) as c:
-        cid, agents = _setup_paper(c)
+    with server.api(ADMIN) as api:
+        cid, agents = _setup_paper(api)
         # clear: the paper's prices for Q_i = 0.024·I, max ≈ 20 at t = 3
-        r = c.post("/clear", json={"community_id": cid})
-        assert r.status_code == 200, r.text
-        run = r.json()
-        assert run["status"] == "succeeded"
-        assert run["argmax_t"] == 3 and run["max_price"] == pytest.approx(20.0, abs=0.05)
-        assert run["intervals"][3]["start"] == "2027-06-01T03:00:00Z"  # the grid origin is ahead: the default window
+        run = api.clear(cid)
+        assert run.status == "succeeded" and run.intervals is not None and run.prices is not None
+        assert run.argmax_t == 3 and run.max_price == pytest.approx(20.0, abs=0.05)
+        assert run.intervals[3].start == datetime(
+            2027, 6, 1, 3, tzinfo=UTC
+        )  # the grid origin is ahead: the default window
         # δ_max by bisection through the admin endpoint ≈ 0.024; it becomes the cap
-        r = c.post(f"/admin/communities/{cid}/delta-max", json={"method": "bisection"})
-        assert r.status_code == 200, r.text
-        delta = r.json()["delta_max"]
+        delta = api.delta_max(cid, "bisection").delta_max
         assert delta == pytest.approx(0.024, abs=5e-4)
         # a PATCH above the cap is rejected with the value and the cap
         b1, b1_token = agents["b1"]
-        r = c.patch(
-            f"/communities/{cid}/agents/{b1}", json={"q": 0.03}, headers={"Authorization": f"Bearer {b1_token}"}
-        )
-        assert r.status_code == 422
-        assert r.headers["content-type"].startswith("application/problem+json")
-        assert r.json()["type"] == "https://microclear.dev/problems/shaping-cap-exceeded"
-        assert r.json()["value"] == 0.03 and r.json()["delta_max"] == delta
+        as_b1 = api.with_token(b1_token)
+        with pytest.raises(MicroclearError) as refused:
+            as_b1.update_agent(cid, b1, {"q": 0.03})
+        assert refused.value.status == 422
+        assert refused.value.type == "https://microclear.dev/problems/shaping-cap-exceeded"
+        assert refused.value.extensions["value"] == 0.03 and refused.value.extensions["delta_max"] == delta
         # the agent sees only its own schedule
-        mine = c.get(f"/clearings/{run['id']}", headers={"Authorization": f"Bearer {b1_token}"}).json()
-        assert [a["name"] for a in mine["agents"]] == ["b1"]
+        mine = as_b1.get_run(run.id)
+        assert mine.agents is not None and [a.name for a in mine.agents] == ["b1"]
         # a second forecast version for b2, and a run that is not waited for
         b2, b2_token = agents["b2"]
-        c.put(f"/communities/{cid}/agents/{b2}/forecast", json={"supply_kwh": [2.0] * 6})
-        r = c.post("/clear", json={"community_id": cid, "wait": False})
-        assert r.status_code == 202 and r.headers["location"] == f"/clearings/{r.json()['id']}"
-        second = r.json()["id"]
-        for _ in range(600):
-            if c.get(f"/clearings/{second}").json()["status"] in ("succeeded", "failed"):
-                break
-            time.sleep(0.1)
-        second_run = c.get(f"/clearings/{second}").json()
-        assert second_run["status"] == "succeeded"
-        assert second_run["shaping_cap"]["recomputed"] is True  # b2's forecast changed the cap's inputs
+        api.put_forecast(cid, b2, {"supply_kwh": [2.0] * 6})
+        queued = api.clear(cid, wait=False)
+        assert queued.status in ("queued", "running", "succeeded")
+        second = queued.id
+        second_run = api.wait_for_run(second)
+        assert second_run.status == "succeeded" and second_run.shaping_cap is not None
+        assert second_run.shaping_cap.recomputed is True  # b2's forecast changed the cap's inputs
     assert server.stop() in (0, -signal.SIGTERM)  # uvicorn re-raises SIGTERM after a graceful shutdown
 
     # restart on the same file: communities, agents, forecasts and runs are all still there
     again = Server(database, admin_token=ADMIN, cwd=workdir)
     try:
         again.wait_ready()
-        with again.client(ADMIN) as c:
-            assert [x["name"] for x in c.get("/communities").json()] == ["paper"]
-            assert {a["name"] for a in c.get(f"/communities/{cid}/agents").json()} == {"b1", "b2", "b3"}
-            versions = c.get(f"/communities/{cid}/agents/{b2}/forecasts").json()
-            assert [v["version"] for v in versions] == [1, 2]
-            runs = c.get(f"/communities/{cid}/clearings").json()
-            assert [r["id"] for r in runs] == [second, run["id"]]  # newest first
-            assert c.get(f"/clearings/{run['id']}").json()["prices"] == run["prices"]
-            assert c.get(f"/clearings/{run['id']}/replay").json()["same"] is True
-            assert c.get(f"/admin/communities/{cid}/delta-max").json()["method"] == "bisection"
+        with again.api(ADMIN) as api:
+            assert [x.name for x in api.list_communities()] == ["paper"]
+            assert {a.name for a in api.list_agents(cid)} == {"b1", "b2", "b3"}
+            assert [v.version for v in api.list_forecasts(cid, b2)] == [1, 2]
+            assert [r.id for r in api.list_runs(cid)] == [second, run.id]  # newest first
+            assert api.get_run(run.id).prices == run.prices
+            assert api.replay(run.id).same is True
+            assert api.latest_delta_max(cid).method == "bisection"
             # the old agent tokens still work, the (recomputed) cap still holds
-            cap = c.get(f"/communities/{cid}").json()["shaping_cap"]
-            assert cap["delta_max"] == second_run["shaping_cap"]["delta_max"] and cap["stale"] is False
-            r = c.patch(
-                f"/communities/{cid}/agents/{b1}",
-                json={"q": 1.5 * cap["delta_max"]},
-                headers={"Authorization": f"Bearer {b1_token}"},
-            )
-            assert r.status_code == 422
-            assert c.get(f"/communities/{cid}", headers={"Authorization": f"Bearer {b2_token}"}).status_code == 200
+            cap = api.get_community(cid).shaping_cap
+            assert cap is not None and cap.delta_max is not None
+            assert cap.delta_max == second_run.shaping_cap.delta_max and cap.stale is False
+            with pytest.raises(MicroclearError) as refused:
+                api.with_token(b1_token).update_agent(cid, b1, {"q": 1.5 * cap.delta_max})
+            assert refused.value.status == 422
+            assert api.with_token(b2_token).get_community(cid).id == cid
     finally:
         again.stop()
 
@@ -195,20 +176,17 @@ def test_standalone_worker_process_runs_the_jobs(workdir: Path, database: Path |
     worker: Process | None = None
     try:
         api.wait_ready()
-        with api.client(ADMIN) as c:
-            assert c.get("/healthz").json()["worker"] is False
+        with api.api(ADMIN) as c:
+            assert c.health().worker is False
             cid, _ = _setup_paper(c)
-            queued = c.post("/clear", json={"community_id": cid, "wait": False})
-            assert queued.status_code == 202
-            assert c.get(queued.headers["location"]).json()["status"] == "queued"  # nobody runs it yet
+            queued = c.clear(cid, wait=False)
+            assert c.get_run(queued.id).status == "queued"  # nobody runs it yet
             worker = Process(
                 ["worker", "--threads", "1"], env=service_env(db, ADMIN), cwd=workdir, log=workdir / "w.log"
             )
             # a waiting POST /clear is answered once the other process finished the job
-            r = c.post("/clear", json={"community_id": cid})
-            assert r.status_code == 200, r.text
-            assert r.json()["max_price"] == pytest.approx(20.0, abs=0.05)
-            assert c.get(queued.headers["location"]).json()["status"] == "succeeded"
+            assert c.clear(cid).max_price == pytest.approx(20.0, abs=0.05)
+            assert c.get_run(queued.id).status == "succeeded"
     finally:
         api.stop()
         if worker is not None:
