@@ -1,5 +1,5 @@
 """``microclear import``: a scenario file into a running ``microclear serve``, then cleared over HTTP
-to the prices the solver gives the file."""
+(through the Python client) to the prices the solver gives the file."""
 
 from __future__ import annotations
 
@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 import solver
+from service.schemas import RunRead
 
 from .server import ROOT, Server, microclear, running_server, service_env
 
@@ -43,14 +44,10 @@ def _write(tmp_path: Path, data: dict[str, Any], name: str = "scenario.json") ->
     return path
 
 
-def _clear(server: Server, community_id: int) -> dict[str, Any]:
+def _clear(server: Server, community_id: int) -> RunRead:
     """Clear the file's window: from the community's start (in the past: the default window is the next one)."""
-    with server.client(ADMIN) as c:
-        start = c.get(f"/communities/{community_id}").json()["start"]
-        r = c.post("/clear", json={"community_id": community_id, "start": start})
-    assert r.status_code == 200, r.text
-    run: dict[str, Any] = r.json()
-    return run
+    with server.api(ADMIN) as c:
+        return c.clear(community_id, start=c.get_community(community_id).start)
 
 
 def test_import_the_paper_file_clears_to_the_solver_prices(server: Server, tmp_path: Path) -> None:
@@ -62,8 +59,8 @@ def test_import_the_paper_file_clears_to_the_solver_prices(server: Server, tmp_p
     assert [a["name"] for a in out["agents"]] == ["b1", "b2", "b3"] and all(a["token"] for a in out["agents"])
     run = _clear(server, out["id"])
     expected = solver.clear(solver.load_market(path))
-    np.testing.assert_allclose(run["prices"], expected.prices, rtol=0, atol=1e-9)
-    assert run["intervals"][0]["start"].startswith("2026-05-31T22:00:00")  # the file's start, in UTC
+    np.testing.assert_allclose(run.prices, expected.prices, rtol=0, atol=1e-9)
+    assert run.intervals[0].start.isoformat() == "2026-05-31T22:00:00+00:00"  # the file's start, in UTC
 
 
 def test_import_a_timestamped_building_file_in_watts_on_a_berlin_grid(server: Server, tmp_path: Path) -> None:
@@ -92,11 +89,11 @@ def test_import_a_timestamped_building_file_in_watts_on_a_berlin_grid(server: Se
     assert done.returncode == 0, done.stderr
     assert "community 'berlin-block'" in done.stdout and "agent h1: id" in done.stdout
     cid = int(done.stdout.split("id ", 1)[1].split()[0])
-    with server.client(ADMIN) as c:
-        community = c.get(f"/communities/{cid}").json()
-    assert (community["resolution"], community["timezone"], community["horizon"]) == ("PT15M", "Europe/Berlin", 8)
+    with server.api(ADMIN) as c:
+        community = c.get_community(cid)
+    assert (community.resolution, community.timezone, community.horizon) == ("PT15M", "Europe/Berlin", 8)
     run = _clear(server, cid)
-    np.testing.assert_allclose(run["prices"], solver.clear(solver.load_market(path)).prices, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(run.prices, solver.clear(solver.load_market(path)).prices, rtol=0, atol=1e-9)
 
 
 def test_import_refusals_are_one_line_without_a_traceback(server: Server, tmp_path: Path) -> None:
@@ -127,19 +124,19 @@ def test_import_a_file_with_a_grid_connection_carries_its_tariff_and_limits(serv
     done = _import(server, path, "--json")
     assert done.returncode == 0, done.stderr
     cid = json.loads(done.stdout)["id"]
-    with server.client(ADMIN) as c:
-        community = c.get(f"/communities/{cid}").json()
-        tariffs = {q: c.get(f"/communities/{cid}/grid/series/{q}").json() for q in ("import_price", "import_limit_kwh")}
-    assert community["currency"] == "USD" and community["grid"]["import_price"] is None
+    with server.api(ADMIN) as c:
+        community = c.get_community(cid)
+        tariffs = {q: c.list_tariffs(cid, q) for q in ("import_price", "import_limit_kwh")}  # type: ignore[arg-type]
+    assert community.currency == "USD" and community.grid is not None and community.grid.import_price is None
     expected = solver.clear(solver.load_market(path))
     assert expected.grid is not None
-    assert tariffs["import_price"][0]["values"] == expected.grid.import_price.tolist()
-    assert tariffs["import_limit_kwh"][0]["values"] == [15.0] * data["horizon"]
+    assert tariffs["import_price"][0].values == expected.grid.import_price.tolist()
+    assert tariffs["import_limit_kwh"][0].values == [15.0] * data["horizon"]
     run = _clear(server, cid)
-    np.testing.assert_allclose(run["prices"], expected.prices, rtol=1e-9, atol=1e-9)
-    imports = [iv["import_kwh"] for iv in run["intervals"]]
+    np.testing.assert_allclose(run.prices, expected.prices, rtol=1e-9, atol=1e-9)
+    imports = [iv.import_kwh for iv in run.intervals]
     np.testing.assert_allclose(imports, expected.grid.import_energy, rtol=1e-7, atol=1e-7)
-    assert run["settlement"]["grid"]["merchandising_surplus"] == pytest.approx(
+    assert run.settlement.grid.merchandising_surplus == pytest.approx(
         expected.grid.total_merchandising_surplus, rel=1e-7, abs=1e-9
     )
 
