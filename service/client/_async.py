@@ -269,21 +269,27 @@ class AsyncClient:
         run = call.parse(response)
         if response.status_code != 202 or not wait:
             return run
-        return await self.wait_for_run(location(response), timeout=timeout, delay=retry_after_seconds(response))
+        pause = retry_after_seconds(response)
+        return await self.wait_for_run(location(response), timeout=timeout, first_delay=pause or self.poll_seconds)
 
-    async def wait_for_run(self, run: int | str, *, timeout: float = 600.0, delay: float | None = None) -> api.RunRead:
-        """Poll a run (its id or ``Location``) until it finished; a failed run raises its problem."""
+    async def wait_for_run(
+        self, run: int | str, *, timeout: float = 600.0, first_delay: float | None = None
+    ) -> api.RunRead:
+        """Poll a run (its id or ``Location``) until it finished, after ``first_delay`` seconds if
+        given, then after each answer's ``Retry-After`` or every ``poll_seconds``; a failed run
+        raises its problem, and ``timeout`` seconds without an end raise ``timeout``."""
         call = self._calls.get_run(run) if isinstance(run, int) else self._calls.get_run_at(run)
         deadline = self.clock() + timeout
+        if first_delay is not None:
+            await self.sleep(first_delay)
         while True:
-            await self.sleep(self.poll_seconds if delay is None else delay)
             response = await self.send_raw(call)
             found = call.parse(response)
             if run_finished(found):
                 return run_outcome(found)
             if self.clock() >= deadline:
                 raise wait_timeout(f"run {found.id}", timeout, run_id=found.id)
-            delay = retry_after_seconds(response)
+            await self.sleep(retry_after_seconds(response) or self.poll_seconds)
 
     async def get_run(self, run_id: int) -> api.RunRead:
         return await self.send(self._calls.get_run(run_id))
@@ -349,11 +355,10 @@ class AsyncClient:
         response = await self.send_raw(call)
         if response.status_code != 202:
             return call.parse(response)
-        job = await self.wait_for_job(api.JobRead.model_validate_json(response.content).id, timeout=timeout)
-        latest = await self.latest_delta_max(community_id)
-        if job.result is not None and job.result.get("shaping_result_id") not in (None, latest.id):
-            raise wait_timeout(f"δ_max job {job.id}", timeout, job_id=job.id)  # a newer one replaced it
-        return latest
+        queued = api.JobRead.model_validate_json(response.content)
+        pause = retry_after_seconds(response) or self.poll_seconds
+        await self.wait_for_job(queued.id, timeout=timeout, first_delay=pause)
+        return await self.latest_delta_max(community_id)  # the job's result (or a newer one, made since)
 
     async def submit_delta_max(
         self, community_id: int, method: str | None = None, *, body: Body | None = None
@@ -369,13 +374,15 @@ class AsyncClient:
     async def get_job(self, job_id: int) -> api.JobRead:
         return await self.send(self._calls.get_job(job_id))
 
-    async def wait_for_job(self, job_id: int, *, timeout: float = 600.0) -> api.JobRead:
-        """Poll a job until it finished; a failed job raises its problem."""
+    async def wait_for_job(
+        self, job_id: int, *, timeout: float = 600.0, first_delay: float | None = None
+    ) -> api.JobRead:
+        """Poll a job until it finished (as :meth:`wait_for_run`); a failed job raises its problem."""
         call = self._calls.get_job(job_id)
         deadline = self.clock() + timeout
-        delay: float | None = None
+        if first_delay is not None:
+            await self.sleep(first_delay)
         while True:
-            await self.sleep(self.poll_seconds if delay is None else delay)
             response = await self.send_raw(call)
             job = call.parse(response)
             if job_finished(job):
@@ -384,7 +391,7 @@ class AsyncClient:
                 return job
             if self.clock() >= deadline:
                 raise wait_timeout(f"job {job_id}", timeout, job_id=job_id)
-            delay = retry_after_seconds(response)
+            await self.sleep(retry_after_seconds(response) or self.poll_seconds)
 
     async def job_events(self, job_id: int) -> AsyncIterator[JobEvent]:
         """``GET /jobs/{id}/events``: the job's events as they come, until ``end``."""

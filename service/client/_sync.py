@@ -265,21 +265,25 @@ class Client:
         run = call.parse(response)
         if response.status_code != 202 or not wait:
             return run
-        return self.wait_for_run(location(response), timeout=timeout, delay=retry_after_seconds(response))
+        pause = retry_after_seconds(response)
+        return self.wait_for_run(location(response), timeout=timeout, first_delay=pause or self.poll_seconds)
 
-    def wait_for_run(self, run: int | str, *, timeout: float = 600.0, delay: float | None = None) -> api.RunRead:
-        """Poll a run (its id or ``Location``) until it finished; a failed run raises its problem."""
+    def wait_for_run(self, run: int | str, *, timeout: float = 600.0, first_delay: float | None = None) -> api.RunRead:
+        """Poll a run (its id or ``Location``) until it finished, after ``first_delay`` seconds if
+        given, then after each answer's ``Retry-After`` or every ``poll_seconds``; a failed run
+        raises its problem, and ``timeout`` seconds without an end raise ``timeout``."""
         call = self._calls.get_run(run) if isinstance(run, int) else self._calls.get_run_at(run)
         deadline = self.clock() + timeout
+        if first_delay is not None:
+            self.sleep(first_delay)
         while True:
-            self.sleep(self.poll_seconds if delay is None else delay)
             response = self.send_raw(call)
             found = call.parse(response)
             if run_finished(found):
                 return run_outcome(found)
             if self.clock() >= deadline:
                 raise wait_timeout(f"run {found.id}", timeout, run_id=found.id)
-            delay = retry_after_seconds(response)
+            self.sleep(retry_after_seconds(response) or self.poll_seconds)
 
     def get_run(self, run_id: int) -> api.RunRead:
         return self.send(self._calls.get_run(run_id))
@@ -345,11 +349,10 @@ class Client:
         response = self.send_raw(call)
         if response.status_code != 202:
             return call.parse(response)
-        job = self.wait_for_job(api.JobRead.model_validate_json(response.content).id, timeout=timeout)
-        latest = self.latest_delta_max(community_id)
-        if job.result is not None and job.result.get("shaping_result_id") not in (None, latest.id):
-            raise wait_timeout(f"δ_max job {job.id}", timeout, job_id=job.id)  # a newer one replaced it
-        return latest
+        queued = api.JobRead.model_validate_json(response.content)
+        pause = retry_after_seconds(response) or self.poll_seconds
+        self.wait_for_job(queued.id, timeout=timeout, first_delay=pause)
+        return self.latest_delta_max(community_id)  # the job's result (or a newer one, made since)
 
     def submit_delta_max(
         self, community_id: int, method: str | None = None, *, body: Body | None = None
@@ -365,13 +368,13 @@ class Client:
     def get_job(self, job_id: int) -> api.JobRead:
         return self.send(self._calls.get_job(job_id))
 
-    def wait_for_job(self, job_id: int, *, timeout: float = 600.0) -> api.JobRead:
-        """Poll a job until it finished; a failed job raises its problem."""
+    def wait_for_job(self, job_id: int, *, timeout: float = 600.0, first_delay: float | None = None) -> api.JobRead:
+        """Poll a job until it finished (as :meth:`wait_for_run`); a failed job raises its problem."""
         call = self._calls.get_job(job_id)
         deadline = self.clock() + timeout
-        delay: float | None = None
+        if first_delay is not None:
+            self.sleep(first_delay)
         while True:
-            self.sleep(self.poll_seconds if delay is None else delay)
             response = self.send_raw(call)
             job = call.parse(response)
             if job_finished(job):
@@ -380,7 +383,7 @@ class Client:
                 return job
             if self.clock() >= deadline:
                 raise wait_timeout(f"job {job_id}", timeout, job_id=job_id)
-            delay = retry_after_seconds(response)
+            self.sleep(retry_after_seconds(response) or self.poll_seconds)
 
     def job_events(self, job_id: int) -> Iterator[JobEvent]:
         """``GET /jobs/{id}/events``: the job's events as they come, until ``end``."""
