@@ -126,6 +126,36 @@ def test_client_clear_follows_202_and_location_until_the_run_finished(tmp_path: 
             w.stop()
 
 
+def test_client_clear_wait_ends_at_its_timeout_on_the_injected_clock_and_the_run_goes_on(tmp_path: Path) -> None:
+    """No worker at all: the run stays queued.  With a clock that only the injected sleep advances,
+    ``clear(timeout=2)`` polls at 0.5, 1.0, 1.5 and 2.0 s and then raises ``timeout`` naming the
+    run, which is still queued in the service — and no real time was waited for."""
+    db = tmp_path / "stuck.sqlite3"
+    assert microclear("db", "upgrade", env=service_env(db, None), cwd=tmp_path).returncode == 0
+    stuck = Server(
+        db, admin_token=ADMIN, cwd=tmp_path, extra_args=("--no-worker",), MICROCLEAR_WAIT_TIMEOUT_SECONDS="0.05"
+    )
+    now = [0.0]
+    sleeps: list[float] = []
+
+    def sleep(seconds: float) -> None:
+        sleeps.append(seconds)
+        now[0] += seconds
+
+    try:
+        stuck.wait_ready()
+        with stuck.api(ADMIN, sleep=sleep, clock=lambda: now[0]) as api:
+            cid, _ = _paper(api)
+            with pytest.raises(MicroclearError) as caught:
+                api.clear(cid, timeout=2.0)
+            assert caught.value.slug == "timeout" and caught.value.status is None
+            assert sleeps == [0.5, 0.5, 0.5, 0.5] and now[0] == 2.0
+            run_id = caught.value.extensions["run_id"]
+            assert api.get_run(run_id).status == "queued"
+    finally:
+        stuck.stop()
+
+
 def _start(api: Client, cid: int, hours: int) -> Any:
     from datetime import timedelta
 
