@@ -8,7 +8,7 @@ table fails at once.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from datetime import datetime
 from typing import Any, Literal
 
@@ -21,6 +21,7 @@ from service.client._core import (
     Call,
     QueryValue,
     SeriesBody,
+    answer,
     build,
     content,
     json_object,
@@ -39,6 +40,18 @@ class Calls:
 
     def __init__(self, key: Callable[[], str] | None) -> None:
         self.key = key
+
+    def generic(
+        self,
+        method: str,
+        template: str,
+        path: Mapping[str, str | int] | None,
+        params: Mapping[str, QueryValue | None] | None,
+        body: SeriesBody | None,
+        returns: Any,
+    ) -> Call[Any]:
+        """Any route of :data:`~service.client._core.ROUTES` by its method and OpenAPI path."""
+        return build(method, template, answer(returns), key=self.key, path=path, params=params, body=body)
 
     # --- the service ------------------------------------------------------------------
 

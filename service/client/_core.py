@@ -43,9 +43,11 @@ class Route(NamedTuple):
     idempotent: bool = False
 
 
-#: (method, OpenAPI path) → the client's call.  One line per route of the API: a new route is
-#: a new line here and a method on :class:`Client` and :class:`AsyncClient`
-#: (``tests/service/test_client.py`` fails when a route of the OpenAPI document has none).
+#: (method, OpenAPI path) → the client's call.  One line per route of the API
+#: (``tests/service/test_client.py`` fails when a route of the OpenAPI document has none).  A new
+#: route is one line here: ``Route("call")`` reaches it at once through the generic
+#: :meth:`Client.call` (``client.call("GET", "/new/{id}", path={"id": 1}, returns=NewRead)``),
+#: with the same retries and idempotency; a typed method of its own may follow, named in its line.
 ROUTES: dict[tuple[str, str], Route] = {
     ("GET", "/"): Route("front_page"),
     ("GET", "/healthz"): Route("health"),
@@ -274,7 +276,10 @@ class Call(Generic[T]):
 
 def route(method: str, template: str) -> Route:
     """The route table's entry: a call for a route missing from :data:`ROUTES` is a bug here."""
-    return ROUTES[(method, template)]
+    try:
+        return ROUTES[(method, template)]
+    except KeyError:
+        raise KeyError(f"{method} {template} is not a route of service.client.ROUTES") from None
 
 
 def build(
@@ -342,6 +347,23 @@ def model_list(tp: type[T]) -> Callable[[httpx.Response], list[T]]:
 
     def parse(response: httpx.Response) -> list[T]:
         return _adapter(list[tp]).validate_json(response.content)  # type: ignore[valid-type, no-any-return]
+
+    return parse
+
+
+def answer(returns: Any) -> Callable[[httpx.Response], Any]:
+    """Read an answer as ``returns`` (any type pydantic validates: a Read model, ``list[...]``); None:
+    JSON as it is, text for ``text/*``, else the bytes."""
+
+    def parse(response: httpx.Response) -> Any:
+        if returns is not None:
+            return _adapter(returns).validate_json(response.content)
+        kind = response.headers.get("content-type", "")
+        if not response.content:
+            return None
+        if "json" in kind:
+            return response.json()
+        return response.text if kind.startswith("text/") else response.content
 
     return parse
 

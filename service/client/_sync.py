@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import time
 import uuid
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Mapping
 from datetime import datetime
 from types import TracebackType
 from typing import Any, Literal, TypeVar
@@ -20,6 +20,7 @@ from service.client._core import (
     EventParser,
     JobEvent,
     MicroclearError,
+    QueryValue,
     RetryPolicy,
     SeriesBody,
     job_failure,
@@ -140,6 +141,22 @@ class Client:
     def send(self, call: Call[T]) -> T:
         """Send ``call`` and read its answer."""
         return call.parse(self.send_raw(call))
+
+    def call(
+        self,
+        method: str,
+        template: str,
+        *,
+        path: Mapping[str, str | int] | None = None,
+        params: Mapping[str, QueryValue | None] | None = None,
+        body: SeriesBody | None = None,
+        returns: Any = None,
+    ) -> Any:
+        """Any route of the API by its method and OpenAPI path (``"/clearings/{run_id}"``, with
+        ``path={"run_id": 3}``), read as ``returns`` (a Read model, ``list[...]``; None: JSON, text or
+        bytes as it came): for a route without a method of its own yet.  Retried and keyed as
+        :data:`~service.client.ROUTES` says."""
+        return self.send(self._calls.generic(method, template, path, params, body, returns))
 
     # --- the service ------------------------------------------------------------------
 

@@ -16,6 +16,7 @@ import pytest
 
 from service.client import AsyncClient, Client, MicroclearError, RetryPolicy
 from service.problems import PROBLEM_BASE
+from service.schemas import RunRead
 
 from .server import (
     PAPER_AGENTS,
@@ -250,6 +251,13 @@ def test_client_problem_documents_raise_microclear_error_with_their_fields(serve
             api.create_community({"name": "bad", "horizon": 0, "price_threshold": 20.0})
         assert caught.value.status == 422 and caught.value.slug == "validation"
         assert any("horizon" in e["loc"] for e in caught.value.extensions["errors"])
+        # a route by its method and path (the generic call a new route gets first), read as asked
+        first = api.clear(cid)
+        assert api.call("GET", "/clearings/{run_id}", path={"run_id": first.id}, returns=RunRead) == first
+        assert api.call("GET", "/healthz")["status"] == "ok"
+        assert api.call("GET", "/communities/{community_id}/dashboard", path={"community_id": cid}).startswith("<!")
+        with pytest.raises(KeyError, match="not a route"):
+            api.call("GET", "/nowhere")
     sleeps: list[float] = []  # no service at all: a read is retried once, then no answer (status None)
     with Client(f"http://127.0.0.1:{free_port()}", ADMIN, retry=RetryPolicy(attempts=2), sleep=sleeps.append) as api:
         with pytest.raises(MicroclearError) as caught:
