@@ -5,6 +5,8 @@ document, the same idempotency as the server declares, and the same calls sync a
 from __future__ import annotations
 
 import inspect
+import subprocess
+import sys
 from typing import Any
 
 import pytest
@@ -75,3 +77,11 @@ def test_client_async_has_the_sync_clients_calls_with_the_same_parameters() -> N
 def test_client_exports_exactly_its_public_names() -> None:
     public = {n for n in dir(service.client) if not n.startswith("_")} - {"annotations"}
     assert set(service.client.__all__) == public - {n for n in public if inspect.ismodule(getattr(service.client, n))}
+
+
+def test_client_imports_neither_the_web_nor_the_store_layer() -> None:
+    """A script that only talks to a service loads no FastAPI, SQLAlchemy or server layer."""
+    server_side = ["fastapi", "sqlalchemy", "uvicorn", "alembic", "service.web", "service.store", "service.app"]
+    code = f"import sys, service.client; print([m for m in {server_side!r} if m in sys.modules])"
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert done.stdout.strip() == "[]", done.stdout
