@@ -101,8 +101,9 @@ def test_wheel_demo_scenario_is_a_verbatim_copy_of_the_examples_file() -> None:
 
 def test_wheel_imports_from_the_venv_not_the_checkout(installed: Installed) -> None:
     code = (
-        "import json, migrations, service, solver, service.cli.server as s, service.store.db as db; "
-        "print(json.dumps({'service': service.__file__, 'solver': solver.__file__, "
+        "import json, migrations, service, solver, service.cli.server as s, service.store.db as db, "
+        "service.client as client; "
+        "print(json.dumps({'service': service.__file__, 'solver': solver.__file__, 'client': client.__file__, "
         "'migrations': migrations.__file__, 'migrations_dir': str(db.MIGRATIONS_DIR), 'demo': str(s.EXAMPLE), "
         "'head': db.head_revision()}))"
     )
