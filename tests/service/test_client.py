@@ -7,16 +7,23 @@ from __future__ import annotations
 import inspect
 import subprocess
 import sys
+from datetime import UTC, datetime
 from typing import Any
 
+import httpx
 import pytest
 from fastapi.routing import APIRoute, iter_route_contexts
 from pydantic import SecretStr
 
 import service.client
 from service.app import create_app
-from service.client import ROUTES, AsyncClient, Client
+from service.client import ROUTES, AsyncClient, Client, MicroclearError, RetryPolicy
+from service.client._calls import Calls
+from service.client._core import retry_after_seconds, run_outcome, should_retry
 from service.config import Settings
+from service.enums import JobStatus
+from service.problems import PROBLEM_BASE
+from service.schemas import RunRead
 from service.web.idempotency import IdempotentRoute
 
 
@@ -85,3 +92,70 @@ def test_client_imports_neither_the_web_nor_the_store_layer() -> None:
     code = f"import sys, service.client; print([m for m in {server_side!r} if m in sys.modules])"
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert done.stdout.strip() == "[]", done.stdout
+
+
+def _answer(status: int, slug: str | None = None, **extra: Any) -> httpx.Response:
+    headers = {"content-type": "application/problem+json"}
+    body = {"type": PROBLEM_BASE + slug, "title": "t", "status": status, "detail": "d", **extra} if slug else {}
+    return httpx.Response(status, headers=headers, json=body)
+
+
+def test_client_retries_only_refusals_a_repeat_cannot_double() -> None:
+    """Reads and keyed writes: 429, 503 (not a finished run's 503) and 409 idempotency-in-flight;
+    unkeyed writes: only 429 and 503 overloaded (answered before the route ran)."""
+    calls = Calls(lambda: "key-1")
+    read = calls.get_community(1)
+    keyed = calls.clear({"community_id": 1})
+    unkeyed = calls.update_community(1, {"price_threshold": 1.0})
+    assert keyed.idempotency_key == "key-1" and unkeyed.idempotency_key is None and read.idempotency_key is None
+    cases = [
+        (_answer(429, "rate-limited"), True, True, True),
+        (_answer(503, "overloaded"), True, True, True),
+        (_answer(503, "unavailable"), True, True, False),
+        (httpx.Response(503, text="bad gateway"), True, True, False),
+        (_answer(503, "solver-failure", run_id=3), False, False, False),
+        (_answer(409, "idempotency-in-flight"), False, True, False),
+        (_answer(409, "conflict"), False, False, False),
+        (_answer(422, "validation"), False, False, False),
+        (_answer(500, "internal"), False, False, False),
+    ]
+    for response, for_read, for_keyed, for_unkeyed in cases:
+        got = (should_retry(read, response), should_retry(keyed, response), should_retry(unkeyed, response))
+        assert got == (for_read, for_keyed, for_unkeyed), response.text
+    assert Calls(None).clear({"community_id": 1}).idempotency_key is None  # idempotency_keys=False
+
+
+def test_client_retry_after_seconds_or_http_date_and_the_policys_backoff() -> None:
+    assert retry_after_seconds(httpx.Response(429, headers={"Retry-After": "7"})) == 7.0
+    dated = {"Retry-After": "Tue, 15 Dec 2026 12:00:09 GMT", "Date": "Tue, 15 Dec 2026 12:00:00 GMT"}
+    assert retry_after_seconds(httpx.Response(503, headers=dated)) == 9.0
+    assert retry_after_seconds(httpx.Response(503, headers={"Retry-After": "soon"})) is None
+    policy = RetryPolicy(attempts=6, base=0.5, cap=3.0)
+    assert [policy.delay(k, None) for k in range(5)] == [0.5, 1.0, 2.0, 3.0, 3.0]
+    assert policy.delay(0, 120.0) == 3.0 and policy.delay(4, 1.0) == 1.0
+
+
+def test_client_a_failed_run_raises_its_stored_problem() -> None:
+    """What a run polled after 202 ends with: its ``failure`` document as a MicroclearError."""
+    failure = {
+        "type": PROBLEM_BASE + "uncertified",
+        "title": "The prices failed their competitive-equilibrium certificate",
+        "status": 422,
+        "detail": "interval 3: primal residual 2e-3",
+        "interval": 3,
+    }
+    run = RunRead(
+        id=9,
+        community_id=1,
+        status=JobStatus.FAILED,
+        created_at=datetime(2026, 12, 15, tzinfo=UTC),
+        started_at=None,
+        finished_at=None,
+        snapshot_hash=None,
+        failure=failure,
+    )
+    with pytest.raises(MicroclearError) as caught:
+        run_outcome(run)
+    err = caught.value
+    assert (err.status, err.slug, err.title, err.detail) == (422, "uncertified", failure["title"], failure["detail"])
+    assert err.extensions == {"interval": 3, "run_id": 9}
