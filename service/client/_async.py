@@ -442,6 +442,25 @@ class AsyncClient:
     async def list_schedule_slots(self, community_id: int, schedule_id: int) -> list[api.ScheduleSlotRead]:
         return await self.send(self._calls.list_schedule_slots(community_id, schedule_id))
 
+    # --- OpenADR 3: the read-only VTN subset ------------------------------------------------
+
+    async def openadr_programs(self, *, skip: int | None = None, limit: int | None = None) -> list[api.OpenADRProgram]:
+        """The communities the caller may see as OpenADR 3 programs (``docs/openadr.md``)."""
+        return await self.send(self._calls.openadr_programs(skip, limit))
+
+    async def openadr_program(self, program_id: str | int) -> api.OpenADRProgram:
+        return await self.send(self._calls.openadr_program(str(program_id)))
+
+    async def openadr_events(
+        self, program_id: str | int | None = None, *, skip: int | None = None, limit: int | None = None
+    ) -> list[api.OpenADREvent]:
+        """PRICE events (a run's share of the price curve), of one program or of every one the caller may see."""
+        pid = None if program_id is None else str(program_id)
+        return await self.send(self._calls.openadr_events(pid, skip, limit))
+
+    async def openadr_event(self, event_id: str | int) -> api.OpenADREvent:
+        return await self.send(self._calls.openadr_event(str(event_id)))
+
     # --- the dashboard ------------------------------------------------------------------------
 
     async def dashboard_page(self, community_id: int) -> str:

@@ -33,6 +33,7 @@ from service.client._core import (
 
 Plot = Literal["svg", "png"]
 A = "/communities/{community_id}/agents/{agent_id}"
+OPENADR = "/openadr3/3.0.1"
 
 
 class Calls:
@@ -269,6 +270,26 @@ class Calls:
         p = {"community_id": community_id, "schedule_id": schedule_id}
         template = "/communities/{community_id}/schedules/{schedule_id}/slots"
         return build("GET", template, model_list(api.ScheduleSlotRead), key=None, path=p)
+
+    # --- OpenADR 3: the read-only VTN subset ------------------------------------------------
+
+    def openadr_programs(self, skip: int | None, limit: int | None) -> Call[list[api.OpenADRProgram]]:
+        q = {"skip": skip, "limit": limit}
+        return build("GET", OPENADR + "/programs", model_list(api.OpenADRProgram), key=None, params=q)
+
+    def openadr_program(self, program_id: str) -> Call[api.OpenADRProgram]:
+        p = {"programID": program_id}
+        return build("GET", OPENADR + "/programs/{programID}", model(api.OpenADRProgram), key=None, path=p)
+
+    def openadr_events(
+        self, program_id: str | None, skip: int | None, limit: int | None
+    ) -> Call[list[api.OpenADREvent]]:
+        q = {"programID": program_id, "skip": skip, "limit": limit}
+        return build("GET", OPENADR + "/events", model_list(api.OpenADREvent), key=None, params=q)
+
+    def openadr_event(self, event_id: str) -> Call[api.OpenADREvent]:
+        p = {"eventID": event_id}
+        return build("GET", OPENADR + "/events/{eventID}", model(api.OpenADREvent), key=None, path=p)
 
     # --- the dashboard ------------------------------------------------------------------------
 

@@ -96,6 +96,10 @@ ROUTES: dict[tuple[str, str], Route] = {
     ("GET", "/admin/communities/{community_id}/delta-max"): Route("latest_delta_max"),
     ("GET", "/jobs/{job_id}"): Route("get_job"),
     ("GET", "/jobs/{job_id}/events"): Route("job_events"),
+    ("GET", "/openadr3/3.0.1/programs"): Route("openadr_programs"),
+    ("GET", "/openadr3/3.0.1/programs/{programID}"): Route("openadr_program"),
+    ("GET", "/openadr3/3.0.1/events"): Route("openadr_events"),
+    ("GET", "/openadr3/3.0.1/events/{eventID}"): Route("openadr_event"),
 }
 
 #: the statuses after which a retryable call is sent again (after Retry-After, or a backoff)

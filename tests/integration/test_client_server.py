@@ -258,6 +258,14 @@ def test_client_problem_documents_raise_microclear_error_with_their_fields(serve
         assert api.call("GET", "/communities/{community_id}/dashboard", path={"community_id": cid}).startswith("<!")
         with pytest.raises(KeyError, match="not a route"):
             api.call("GET", "/nowhere")
+        # the OpenADR 3 subset: the community as a program, the run's firm prices as one PRICE event
+        assert [p.id for p in api.openadr_programs()] == [str(cid)] and api.openadr_program(cid).id == str(cid)
+        (event,) = api.openadr_events(cid)
+        assert event.id == str(first.id) and api.openadr_event(first.id) == event
+        assert [iv.payloads[0].values[0] for iv in event.intervals] == first.prices
+        with pytest.raises(MicroclearError) as caught:
+            api.openadr_event(first.id + 100)
+        assert caught.value.status == 404
     sleeps: list[float] = []  # no service at all: a read is retried once, then no answer (status None)
     with Client(f"http://127.0.0.1:{free_port()}", ADMIN, retry=RetryPolicy(attempts=2), sleep=sleeps.append) as api:
         with pytest.raises(MicroclearError) as caught:
