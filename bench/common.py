@@ -62,8 +62,13 @@ def machine() -> dict[str, str]:
                     break
     except OSError:
         pass
+    import solver
+
+    # compile (or load from numba's cache) the kernels before anything is timed, as a worker does
+    kernels = "compiled (numba)" if solver.warm_kernels() else "numpy"
     return {
         "date": datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%d %H:%M UTC"),
+        "kernels": kernels,
         "nproc": str(len(os.sched_getaffinity(0))),
         "cpu": cpu,
         "python": platform.python_version(),

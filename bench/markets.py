@@ -20,6 +20,11 @@ import solver
 from solver.lq import build
 from solver.riccati import best_response, resource_use
 
+#: every bench script (and each child process of bench_scaling) imports this module first: the
+#: compiled kernels, when numba is installed, are compiled or loaded from its cache here, as a
+#: worker does when it starts, so no timing includes the compilation
+KERNELS = "compiled (numba)" if solver.warm_kernels() else "numpy"
+
 
 def _spd(rng: np.random.Generator, k: int, lo: float, hi: float) -> np.ndarray:
     Qm, _ = np.linalg.qr(rng.standard_normal((k, k)))
