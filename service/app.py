@@ -17,6 +17,7 @@ from starlette.middleware import Middleware
 
 import service.clock as clock
 import service.domain.schedules as scheduling
+import service.sandbox as sandbox
 import service.web.openapi as openapi
 from service import package_version
 from service.config import Settings
@@ -62,6 +63,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             factory = make_session_factory(engine)
             notifier = JobNotifier(asyncio.get_running_loop())
             metrics = Metrics()
+            # one pool of solve processes: a child per worker thread and one for replays
+            threads = settings.worker_threads if settings.embedded_worker else 0
+            pool = sandbox.pool_for(settings, threads + 1) if settings.isolate_solves else None
             worker = (
                 Worker(
                     factory,
@@ -69,6 +73,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                     on_done=notifier.notify,
                     observer=metrics,
                     periodic=lambda: scheduling.tick(factory, settings),
+                    pool=pool,
                 )
                 if settings.embedded_worker
                 else None
@@ -82,14 +87,17 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                 worker=worker,
                 read_factory=make_session_factory(engine, write=False),
                 metrics=metrics,
+                pool=pool,
             )
             if worker is not None:
-                worker.start()
+                worker.start()  # starts the pool's children (warm) before the first job
             try:
                 yield
             finally:
                 if worker is not None:
                     worker.stop()
+                if pool is not None:
+                    pool.stop()
         finally:
             engine.dispose()
 

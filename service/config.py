@@ -78,6 +78,18 @@ class Settings(BaseSettings):
     max_series_bytes_per_agent: int = Field(default=10_000_000, ge=1)
     #: wall time of one solve (a clearing, or a whole δ_max bisection); None: no limit
     solver_time_limit_seconds: float | None = Field(default=300.0, gt=0)
+    #: run each job's solve (and each replay) in a child process of a warm pool, with the limits
+    #: below (service/sandbox.py); off, it runs on the worker's thread with none of them
+    isolate_solves: bool = True
+    #: address space a solve process may add to what it had when it started (RLIMIT_AS); past it
+    #: the job fails ``resources-exceeded`` (memory) and the process is replaced; None: no limit
+    solve_memory_bytes: int | None = Field(default=8 * 2**30, ge=16 * 2**20)
+    #: CPU time one solve may use (RLIMIT_CPU, all its threads); past it the job fails
+    #: ``resources-exceeded`` (cpu); None: no limit
+    solve_cpu_seconds: float | None = Field(default=1200.0, gt=0)
+    #: a solve still running solver_time_limit_seconds + this many seconds after it started is
+    #: killed (the solver's own check runs only between evaluations): ``solver-failure`` time_limit
+    solve_grace_seconds: float = Field(default=2.0, ge=0)
     #: the most bisection steps a δ_max request may ask for
     max_bisection_steps: int = Field(default=200, ge=1, le=1000)
     #: requests handled at once per API process; beyond, 503 + Retry-After

@@ -35,6 +35,7 @@ TYPES: dict[str, str] = {
     "method-not-allowed": "Method not allowed",
     "http-error": "HTTP error",
     "timeout": "The job did not finish in time",
+    "resources-exceeded": "The job exceeded its memory or CPU-time limit",
     "unavailable": "The database is unavailable",
     "storage-full": "The database is out of space",
     "overloaded": "The service is over capacity",
@@ -70,6 +71,10 @@ class ProblemError(Exception):
     def to_dict(self) -> dict[str, Any]:
         return problem_body(self.status, self.slug, self.detail, **self.extra)
 
+    def __reduce__(self) -> tuple[Any, ...]:
+        """Pickled as its parts (it crosses from a solve process to the worker)."""
+        return (_rebuild, (self.status, self.slug, self.detail, self.extra))
+
     @classmethod
     def from_dict(cls, body: Mapping[str, Any], *, detail: str, **extra: Any) -> ProblemError:
         """The problem a stored problem body describes (a failed run's ``failure``, a failed
@@ -86,6 +91,10 @@ class ProblemError(Exception):
             str(body.get("detail", detail)),
             **{**members, **extra},
         )
+
+
+def _rebuild(status: int, slug: str, detail: str, extra: dict[str, Any]) -> ProblemError:
+    return ProblemError(status, slug, detail, **extra)
 
 
 def problem_body(status: int, slug: str, detail: str, **extra: Any) -> dict[str, Any]:

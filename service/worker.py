@@ -32,10 +32,11 @@ from sqlalchemy.exc import DBAPIError, InterfaceError, OperationalError, SQLAlch
 from sqlalchemy.orm import Session
 
 import service.domain.progress as progress
+import service.sandbox as sandbox
 import service.store.queue as queue
 from service.bridge import JobCancelledError
 from service.config import Settings
-from service.domain.handlers import HANDLERS, Finished, JobContext, JobHandler
+from service.domain.handlers import HANDLERS, Finished, JobContext, JobHandler, compute_in_child, forward_events
 from service.enums import JobKind, JobStatus
 from service.problems import ProblemError
 from service.store.db import SessionFactory, unit_of_work
@@ -106,6 +107,7 @@ class Worker:
         observer: JobObserver | None = None,
         handlers: dict[JobKind, JobHandler] | None = None,
         periodic: Callable[[], object] | None = None,
+        pool: sandbox.SolvePool | None = None,
     ) -> None:
         self.factory = factory
         self.settings = settings
@@ -126,11 +128,19 @@ class Worker:
         self._held_lock = threading.Lock()
         #: monotonic time of the last successful heartbeat (None before the first)
         self.last_beat: float | None = None
+        #: the solve processes (:mod:`service.sandbox`): given, or made by :meth:`start` when
+        #: ``isolate_solves``; without one (``run_once`` before ``start``) compute runs on the thread
+        self.pool = pool
+        self._owns_pool = False
 
     # --- lifecycle ---------------------------------------------------------------------
 
     def start(self) -> None:
         self._stop.clear()
+        if self.pool is None and self.settings.isolate_solves:
+            self.pool, self._owns_pool = sandbox.pool_for(self.settings, self.threads), True
+        if self.pool is not None:
+            self.pool.start()  # warm: the solver's imports are never on a job's clock
         self.recover_orphans()
         self.heartbeat()
         self._heartbeat_thread = threading.Thread(
@@ -161,6 +171,9 @@ class Worker:
             if thread is not None:
                 thread.join(timeout)
         self._heartbeat_thread = self._periodic_thread = None
+        if self._owns_pool and self.pool is not None:
+            self.pool.stop()
+            self.pool, self._owns_pool = None, False
         with unit_of_work(self.factory) as session:
             n = queue.release(session, queue.running_jobs(session, worker_prefix=self.id))
             queue.forget_worker(session, self.id)
@@ -320,7 +333,11 @@ class Worker:
             iterations=self._iterations,
         )
         try:
-            computed = handler.compute(prepared, ctx)
+            try:
+                computed = self._compute(handler, prepared, ctx)
+            except ProblemError as exc:  # the solve process ran out of memory, CPU or wall time
+                log.warning("job %d: %s", lease.job_id, exc.detail)
+                return self.fail(lease, handler, prepared, exc)
             for attempt in range(RECORD_ATTEMPTS):  # the outcome is in memory: retry its write
                 try:
                     with self.fenced(lease) as session:
@@ -362,6 +379,27 @@ class Worker:
             return self.fail(
                 lease, handler, prepared, ProblemError(500, "internal", f"the worker failed: {type(exc).__name__}")
             )
+
+    def _compute(self, handler: JobHandler, prepared: Any, ctx: JobContext) -> Any:
+        """``handler.compute`` in a solve process (with its limits), or on this thread without a pool."""
+        if self.pool is None:
+            return handler.compute(prepared, ctx)
+        try:
+            return self.pool.run(
+                compute_in_child,
+                handler,
+                prepared,
+                ctx.job_id,
+                self.settings,
+                wall_seconds=sandbox.wall_seconds(self.settings),
+                on_event=forward_events(ctx),
+                should_stop=ctx.should_stop,
+            )
+        except sandbox.Stopped:
+            raise JobCancelledError(f"job {ctx.job_id}: stopped") from None
+        except sandbox.SandboxError as exc:
+            what = "the clearing" if handler.kind == JobKind.CLEAR else "δ_max"
+            raise sandbox.problem_of(exc, self.settings, context=what) from None
 
     def fail(self, lease: Lease, handler: JobHandler | None, prepared: Any, problem: ProblemError) -> str:
         """Record that a job failed with ``problem`` (fenced on its lease)."""

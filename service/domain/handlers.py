@@ -13,6 +13,7 @@ else of clearing or shaping).
 
 from __future__ import annotations
 
+import functools
 import logging
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -21,6 +22,7 @@ from typing import Any, Protocol
 
 from sqlalchemy.orm import Session
 
+import service.clock as clock
 import service.store.queue as queue
 import service.store.repository as repo
 import solver
@@ -41,6 +43,7 @@ from service.config import Settings
 from service.domain.inputs import default_start, shaping_cap
 from service.enums import JobKind, JobStatus, ShapingMethod
 from service.problems import ProblemError
+from service.sandbox import Emit
 from service.store.models import Job, ShapingRecord, utcnow
 
 log = logging.getLogger("microclear.worker")
@@ -58,6 +61,40 @@ class JobContext:
     progress: Callable[[str, float | None], ProgressFn]
     #: iterations(kind, n): solver iterations, for /metrics
     iterations: Callable[[str, int], None]
+
+
+def compute_in_child(emit: Emit, handler: JobHandler, prepared: Any, job_id: int, settings: Settings) -> Any:
+    """``handler.compute(prepared, ctx)`` in a solve process (:mod:`service.sandbox`): the
+    context's progress steps and solver iterations go back to the worker as events
+    (:func:`forward_events`); it never stops itself (the worker kills the process instead)."""
+    if settings.clock != "system":
+        clock.use(clock.from_setting(settings.clock))
+    ctx = JobContext(
+        job_id=job_id,
+        settings=settings,
+        should_stop=lambda: False,
+        progress=lambda phase, threshold: functools.partial(emit, "progress", phase, threshold),
+        iterations=lambda kind, n: emit("iterations", kind, n),
+    )
+    return handler.compute(prepared, ctx)
+
+
+def forward_events(ctx: JobContext) -> Callable[[tuple[Any, ...]], None]:
+    """The worker's end of :func:`compute_in_child`: each event to ``ctx`` (one progress
+    recorder per phase, so its throttle holds across the steps)."""
+    recorders: dict[tuple[str, float | None], ProgressFn] = {}
+
+    def on_event(event: tuple[Any, ...]) -> None:
+        if event[0] == "progress":
+            _, phase, threshold, *step = event
+            key = (phase, threshold)
+            if key not in recorders:
+                recorders[key] = ctx.progress(phase, threshold)
+            recorders[key](*step)
+        elif event[0] == "iterations":
+            ctx.iterations(event[1], event[2])
+
+    return on_event
 
 
 @dataclass(frozen=True)
@@ -307,5 +344,7 @@ __all__ = [
     "JobContext",
     "JobHandler",
     "compute_cap",
+    "compute_in_child",
+    "forward_events",
     "record_cap",
 ]

@@ -26,6 +26,7 @@ from service.domain.money import run_money
 from service.domain.series import csv_text
 from service.enums import JobKind, JobStatus
 from service.problems import ProblemError, limit_exceeded, not_found
+from service.sandbox import Emit
 from service.schemas import (
     AgentSchedule,
     CappedAgent,
@@ -339,10 +340,13 @@ def replay_run(session: Session, p: Principal, run_id: int) -> tuple[int, str, S
     return run.id, run.snapshot_hash, snapshot, list(ClearingOutcome.model_validate(run.results).prices)
 
 
-def replay_read(run_id: int, snapshot_hash: str, snapshot: Snapshot, recorded: list[float]) -> ReplayRead:
-    """Re-solve a snapshot and compare with the recorded prices (CPU work: call off the event loop)."""
+def replay_read(
+    run_id: int, snapshot_hash: str, snapshot: Snapshot, recorded: list[float], *, time_limit: float | None = None
+) -> ReplayRead:
+    """Re-solve a snapshot and compare with the recorded prices (CPU work: call off the event loop,
+    in a solve process: :func:`replay_in_child`)."""
     try:
-        result = snapshot.solve()
+        result = snapshot.solve(time_limit=time_limit)
     except solver.SolverError as exc:
         raise problem_from_solver_error(exc, context="replay") from None
     prices = result.prices.tolist()
@@ -355,6 +359,13 @@ def replay_read(run_id: int, snapshot_hash: str, snapshot: Snapshot, recorded: l
         max_abs_difference=diff,
         same=diff <= 1e-9 * max(1.0, max(abs(x) for x in recorded)),
     )
+
+
+def replay_in_child(
+    emit: Emit, run_id: int, snapshot_hash: str, snapshot: Snapshot, recorded: list[float], time_limit: float | None
+) -> ReplayRead:
+    """:func:`replay_read` as a :class:`service.sandbox.SolvePool` call (it reports no events)."""
+    return replay_read(run_id, snapshot_hash, snapshot, recorded, time_limit=time_limit)
 
 
 @dataclass(frozen=True)

@@ -11,13 +11,14 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import TypeVar
+from typing import Any, TypeVar
 
 from sqlalchemy import Engine
 from sqlalchemy.orm import Session
 from starlette.concurrency import run_in_threadpool
 
 import service.domain.jobs as jobs
+import service.sandbox as sandbox
 from service.config import Settings
 from service.store.db import SessionFactory, unit_of_work
 from service.web.metrics import Metrics
@@ -97,6 +98,8 @@ class Runtime:
     #: sessions for reads (on SQLite a plain BEGIN, not BEGIN IMMEDIATE); default: ``factory``
     read_factory: SessionFactory | None = None
     metrics: Metrics | None = None
+    #: the solve processes replays run in (the embedded worker's, one slot more); None: on a thread
+    pool: sandbox.SolvePool | None = None
     #: how often a waiting request re-reads a job's status (covers a separate worker process)
     poll_seconds: float = 0.25
     started_at: float = field(default_factory=time.monotonic)
@@ -125,6 +128,21 @@ class Runtime:
     async def run_read(self, fn: Callable[[Session], T]) -> T:
         """Like :meth:`run` for reads: on SQLite it does not take the write lock."""
         return await run_in_threadpool(self._in_read, fn)
+
+    async def isolated(self, fn: Callable[..., T], *args: Any) -> T:
+        """``fn(emit, *args)`` in a solve process of :attr:`pool` (off the event loop), with its
+        memory, CPU and wall-time limits; a limit hit is the problem :func:`service.sandbox.problem_of` says."""
+        pool = self.pool
+        if pool is None:
+            return await run_in_threadpool(fn, lambda *event: None, *args)
+
+        def call() -> T:
+            try:
+                return pool.run(fn, *args, wall_seconds=sandbox.wall_seconds(self.settings))
+            except sandbox.SandboxError as exc:
+                raise sandbox.problem_of(exc, self.settings, context="replay") from None
+
+        return await run_in_threadpool(call)
 
     def wake_worker(self) -> None:
         if self.worker is not None:

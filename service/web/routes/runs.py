@@ -8,7 +8,6 @@ from __future__ import annotations
 
 from fastapi import APIRouter, Request, Response
 from sqlalchemy.orm import Session
-from starlette.concurrency import run_in_threadpool
 
 import service.domain.runs as runs
 from service.bridge import Snapshot
@@ -93,7 +92,8 @@ async def get_snapshot(run_id: int, caller: CallerDep) -> Snapshot:
 @router.get("/clearings/{run_id}/replay", summary="Re-solve a run from its snapshot alone and compare (admin)")
 async def replay(run_id: int, caller: CallerDep) -> ReplayRead:
     values = await caller.read(lambda s, p: runs.replay_run(s, p, run_id))
-    return await run_in_threadpool(runs.replay_read, *values)
+    runtime = caller.runtime
+    return await runtime.isolated(runs.replay_in_child, *values, runtime.settings.solver_time_limit_seconds)
 
 
 router.include_router(idempotent)
