@@ -30,6 +30,7 @@ import json
 import math
 import platform
 from collections.abc import Callable
+from dataclasses import dataclass
 from importlib import metadata
 from typing import Any, Final, Literal
 
@@ -94,6 +95,54 @@ def problem_from_solver_error(exc: solver.SolverError, *, context: str | None = 
     if isinstance(exc, solver.NumericalError):
         return ProblemError(503, "solver-failure", detail, solver_status=exc.status)
     return ProblemError(422, "invalid-market", detail, rule="solver")
+
+
+# --- budgets ---------------------------------------------------------------------------
+
+
+def _size(n: float) -> str:
+    for unit, scale in (("GiB", 2**30), ("MiB", 2**20), ("KiB", 2**10)):
+        if n >= scale:
+            return f"{n / scale:.1f} {unit}"
+    return f"{n:.0f} B"
+
+
+@dataclass(frozen=True)
+class Budget:
+    """The most one job may cost by :func:`solver.estimate_cost` (``MICROCLEAR_MAX_JOB_MEMORY_BYTES``,
+    ``MICROCLEAR_MAX_JOB_FLOPS``); None: no limit."""
+
+    max_bytes: int | None = None
+    max_flops: float | None = None
+
+    def require(self, estimate: solver.CostEstimate, *, what: str) -> None:
+        """422 ``limit-exceeded`` naming the estimate and the budget when ``estimate`` is over it."""
+        e = estimate
+        dims = f"{e.agents} agents, d ≤ {e.d}, m ≤ {e.m}, N = {e.horizon}" + (
+            f", {e.solves} solves" if e.solves > 1 else ""
+        )
+        if self.max_bytes is not None and e.bytes > self.max_bytes:
+            raise ProblemError(
+                422,
+                "limit-exceeded",
+                f"{what} is estimated to need {_size(e.bytes)} of memory ({dims}), above the budget "
+                f"max_job_memory_bytes = {self.max_bytes} ({_size(self.max_bytes)}, MICROCLEAR_MAX_JOB_MEMORY_BYTES)",
+                limit="max_job_memory_bytes",
+                value=e.bytes,
+                max=self.max_bytes,
+                estimate=e.to_dict(),
+            )
+        if self.max_flops is not None and e.flops > self.max_flops:
+            raise ProblemError(
+                422,
+                "limit-exceeded",
+                f"{what} is estimated to need {e.flops:.3g} floating-point operations ({dims}), above the budget "
+                f"max_job_flops = {self.max_flops:.3g} (MICROCLEAR_MAX_JOB_FLOPS)",
+                limit="max_job_flops",
+                value=e.flops,
+                max=self.max_flops,
+                estimate=e.to_dict(),
+            )
 
 
 # --- inputs ----------------------------------------------------------------------------
@@ -254,6 +303,11 @@ class JobInputs(_Frozen):
                 ],
             }
         )
+
+    def cost(self, solves: int = 1) -> solver.CostEstimate:
+        """:func:`solver.estimate_cost` of ``solves`` clearings of these inputs, from their dimensions alone."""
+        shapes = [(len(a.A), len(a.B[0]) if a.B else 0) for a in self.agents]
+        return solver.estimate_cost(shapes, self.community.horizon, solves=solves)
 
     def to_market(self) -> solver.Market:
         """The market with every agent's submitted preference (no cap applied)."""
@@ -739,6 +793,7 @@ __all__ = [
     "AgentInput",
     "AgentResult",
     "BisectionOptions",
+    "Budget",
     "ClearPayload",
     "ClearingOutcome",
     "CommunityInput",

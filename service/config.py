@@ -90,6 +90,11 @@ class Settings(BaseSettings):
     #: a solve still running solver_time_limit_seconds + this many seconds after it started is
     #: killed (the solver's own check runs only between evaluations): ``solver-failure`` time_limit
     solve_grace_seconds: float = Field(default=2.0, ge=0)
+    #: a job whose estimated peak memory (solver.estimate_cost, from n, d, m and N) is above this
+    #: is refused at submission (POST /clear, δ_max, replay) with 422 limit-exceeded; None: no budget
+    max_job_memory_bytes: int | None = Field(default=4 * 2**30, ge=1)
+    #: likewise for its estimated floating-point work (a δ_max counts each bisection step's solve)
+    max_job_flops: float | None = Field(default=1e13, gt=0)
     #: the most bisection steps a δ_max request may ask for
     max_bisection_steps: int = Field(default=200, ge=1, le=1000)
     #: requests handled at once per API process; beyond, 503 + Retry-After

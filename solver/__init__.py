@@ -12,6 +12,7 @@ exchange follow the sign conventions written once in :mod:`solver.result`.
 
 from .certificate import CERT_TOL, Certificate, certify
 from .clearing import ENGINES, clear
+from .cost import CostEstimate, estimate_cost
 from .errors import InfeasibleError, InvalidMarketError, NumericalError, SolverError
 from .microgrid import SyntheticDays, building_agent, building_from_dict, synthetic_days
 from .model import Agent, GridConnection, Market
@@ -40,6 +41,7 @@ __all__ = [
     "CapCheck",
     "Certificate",
     "ClearingResult",
+    "CostEstimate",
     "EquilibriumCheck",
     "GridConnection",
     "GridExchange",
@@ -62,6 +64,7 @@ __all__ = [
     "clear",
     "corner_check",
     "delta_max",
+    "estimate_cost",
     "load_market",
     "market_from_dict",
     "resolve_series",

@@ -18,7 +18,7 @@ import service.domain.timegrid as timegrid
 import service.store.queue as queue
 import service.store.repository as repo
 import solver
-from service.bridge import ClearingOutcome, ClearPayload, Snapshot, problem_from_solver_error
+from service.bridge import Budget, ClearingOutcome, ClearPayload, Snapshot, problem_from_solver_error
 from service.domain.auth import Principal, can_see_solved, require_admin, require_member
 from service.domain.communities import community_or_404
 from service.domain.inputs import Window, default_start, freeze_inputs, iso_utc, shaping_cap
@@ -103,23 +103,34 @@ def _on_grid(ts: datetime, origin: datetime, step: timedelta, field: str) -> dat
         raise ProblemError(422, "off-grid", str(exc), field=field, rule=exc.rule) from None
 
 
-def submit_clear(
+@dataclass(frozen=True)
+class ClearSubmission:
+    """A clearing frozen and checked in a read (:func:`prepare_clear`), to be queued by a short
+    write (:func:`enqueue_clear`): the window, the snapshot and what the write needs to know."""
+
+    community_id: int
+    window: Window
+    snapshot: Snapshot
+    #: the community's count of input writes the snapshot reflects (None: as of an earlier time)
+    inputs_version: int | None
+    #: an identical clearing still queued when the snapshot was frozen (its run id): joined
+    pending_run_id: int | None
+
+
+def prepare_clear(
     session: Session,
     p: Principal,
     community_id: int,
     *,
     window: ClearRequest | None = None,
-    max_queued: int | None = None,
     max_intervals: int | None = None,
     engine: str | None = None,
-    idempotency: tuple[str, str] | None = None,
-    max_queued_per_community: int | None = None,
-) -> tuple[int, int]:
-    """Queue a clearing of a window of the community (default: its default window) with the data
-    recorded now (or, admin, ``as_of``) under its current cap; (run id, job id).
-
-    ``idempotency``: the request's (scope, Idempotency-Key), bound to the run in this unit of
-    work, so a retry after this request's process died answers with this run."""
+    budget: Budget | None = None,
+) -> ClearSubmission:
+    """Freeze and check a clearing of a window of the community (default: its default window)
+    with the data recorded now (or, admin, ``as_of``) under its current cap: the agents, their
+    forecasts, the solver's market rules and the cost ``budget``.  Reads only, so on SQLite the
+    whole community is frozen and validated outside the write lock."""
     require_member(p, community_id)
     c = community_or_404(session, community_id)
     w = (
@@ -138,17 +149,48 @@ def submit_clear(
         inputs.require_solvable()
     except ProblemError as exc:
         raise for_caller(exc, p) from None
+    if budget is not None:
+        budget.require(inputs.cost(), what="the clearing")
     snapshot = Snapshot.build(inputs, shaping_cap(c), engine=engine)
     same = snapshot.same_clearing()
-    for pending in repo.queued_runs(session, c.id):  # an identical clearing still queued: join it
-        if pending.job_id is not None and Snapshot.model_validate(pending.snapshot).same_clearing() == same:
+    pending_run_id = next(
+        (
+            r.id
+            for r in repo.queued_runs(session, c.id)
+            if r.job_id is not None and Snapshot.model_validate(r.snapshot).same_clearing() == same
+        ),
+        None,
+    )
+    current = c.inputs_version if as_of is None else None  # as of earlier: not today's inputs
+    return ClearSubmission(c.id, w, snapshot, current, pending_run_id)
+
+
+def enqueue_clear(
+    session: Session,
+    p: Principal,
+    sub: ClearSubmission,
+    *,
+    max_queued: int | None = None,
+    idempotency: tuple[str, str] | None = None,
+    max_queued_per_community: int | None = None,
+) -> tuple[int, int]:
+    """Queue a prepared clearing, or join the identical one still queued; (run id, job id).
+
+    A few small writes (the queue's limits, the job, the run): the write lock is held for
+    them only.  ``idempotency``: the request's (scope, Idempotency-Key), bound to the run in
+    this unit of work, so a retry after this request's process died answers with this run."""
+    require_member(p, sub.community_id)
+    c = community_or_404(session, sub.community_id)
+    if sub.pending_run_id is not None:  # an identical clearing still queued: join it
+        pending = repo.get_run(session, sub.pending_run_id)
+        if pending is not None and pending.job_id is not None and pending.status == JobStatus.QUEUED:
             if idempotency is not None:
                 repo.bind_idempotency_key(session, scope=idempotency[0], key=idempotency[1], run_id=pending.id)
             return pending.id, pending.job_id
     require_queue_room(session, max_queued)
     require_community_quota(session, c.id, max_queued_per_community)
-    current = c.inputs_version if as_of is None else None  # as of earlier: not today's inputs
-    job = queue.enqueue(session, kind=JobKind.CLEAR, community_id=c.id, payload={}, inputs_version=current)
+    job = queue.enqueue(session, kind=JobKind.CLEAR, community_id=c.id, payload={}, inputs_version=sub.inputs_version)
+    w, snapshot = sub.window, sub.snapshot
     run = repo.add_run(
         session,
         ClearingRun(
@@ -168,6 +210,34 @@ def submit_clear(
     if idempotency is not None:
         repo.bind_idempotency_key(session, scope=idempotency[0], key=idempotency[1], run_id=run.id)
     return run.id, job.id
+
+
+def submit_clear(
+    session: Session,
+    p: Principal,
+    community_id: int,
+    *,
+    window: ClearRequest | None = None,
+    max_queued: int | None = None,
+    max_intervals: int | None = None,
+    engine: str | None = None,
+    idempotency: tuple[str, str] | None = None,
+    max_queued_per_community: int | None = None,
+    budget: Budget | None = None,
+) -> tuple[int, int]:
+    """:func:`prepare_clear` and :func:`enqueue_clear` in one unit of work (the scheduler, the CLI);
+    ``POST /clear`` runs them in a read and a short write."""
+    sub = prepare_clear(
+        session, p, community_id, window=window, max_intervals=max_intervals, engine=engine, budget=budget
+    )
+    return enqueue_clear(
+        session,
+        p,
+        sub,
+        max_queued=max_queued,
+        idempotency=idempotency,
+        max_queued_per_community=max_queued_per_community,
+    )
 
 
 def for_caller(problem: ProblemError, p: Principal) -> ProblemError:
@@ -325,9 +395,11 @@ def run_snapshot(session: Session, p: Principal, run_id: int) -> Snapshot:
     return Snapshot.model_validate(_run(session, p, run_id).snapshot)
 
 
-def replay_run(session: Session, p: Principal, run_id: int) -> tuple[int, str, Snapshot, list[float]]:
+def replay_run(
+    session: Session, p: Principal, run_id: int, *, budget: Budget | None = None
+) -> tuple[int, str, Snapshot, list[float]]:
     """The frozen values a replay needs (no ORM objects leave the session): a succeeded run's
-    snapshot, checked against its stored hash, and its recorded prices."""
+    snapshot, checked against its stored hash and the cost ``budget``, and its recorded prices."""
     require_admin(p)
     run = _run(session, p, run_id)
     if run.status != JobStatus.SUCCEEDED or run.results is None or run.snapshot_hash is None:
@@ -337,6 +409,8 @@ def replay_run(session: Session, p: Principal, run_id: int) -> tuple[int, str, S
     snapshot = Snapshot.model_validate(run.snapshot)
     if snapshot.sha256() != run.snapshot_hash:
         raise ProblemError(409, "conflict", f"clearing run {run_id}: the stored snapshot does not match its hash")
+    if budget is not None:
+        budget.require(snapshot.inputs.cost(), what="the replay")
     return run.id, run.snapshot_hash, snapshot, list(ClearingOutcome.model_validate(run.results).prices)
 
 

@@ -13,7 +13,7 @@ from sqlalchemy.orm import Session
 
 import service.store.queue as queue
 import service.store.repository as repo
-from service.bridge import DeltaMaxPayload, ShapingOutcome
+from service.bridge import Budget, DeltaMaxPayload, ShapingOutcome
 from service.domain.auth import Principal, require_admin
 from service.domain.communities import community_or_404
 from service.domain.inputs import freeze_inputs
@@ -22,6 +22,72 @@ from service.enums import JobKind, JobStatus, ShapingMethod
 from service.problems import ProblemError, limit_exceeded, not_found
 from service.schemas import DeltaMaxRequest, ShapingRead
 from service.store.models import ShapingRecord
+
+#: solves counted for a searched δ_max beyond its bisection steps (the bracket, the scan)
+SEARCH_SOLVES = 10
+
+
+def prepare_delta_max(
+    session: Session,
+    p: Principal,
+    community_id: int,
+    body: DeltaMaxRequest,
+    *,
+    max_steps: int | None = None,
+    max_intervals: int | None = None,
+    default_steps: int = 30,
+    budget: Budget | None = None,
+) -> tuple[DeltaMaxPayload, int]:
+    """Freeze and check a δ_max computation of the community's inputs over a window (default:
+    the default window) as recorded now, with the cost ``budget``: (payload, inputs version).
+    Reads only (on SQLite: outside the write lock)."""
+    require_admin(p)
+    if body.steps is not None and max_steps is not None and body.steps > max_steps:
+        raise limit_exceeded("max_bisection_steps", body.steps, max_steps, "steps", field="steps")
+    c = community_or_404(session, community_id)
+    window = clearing_window(c, start=body.start, intervals=body.intervals, end=body.end)
+    if max_intervals is not None and window.intervals > max_intervals:
+        raise limit_exceeded(
+            "max_horizon", window.intervals, max_intervals, "the window's intervals", field="intervals"
+        )
+    inputs = freeze_inputs(session, c, window)
+    inputs.require_solvable()
+    method = ShapingMethod(body.method)
+    searched = method in (ShapingMethod.BISECTION, ShapingMethod.SAFE)
+    if budget is not None:
+        solves = (body.steps or default_steps) + SEARCH_SOLVES if searched else 1
+        budget.require(inputs.cost(solves), what=f"the δ_max ({method})")
+    payload = DeltaMaxPayload(
+        inputs=inputs,
+        method=method,
+        apply=body.apply if body.apply is not None else searched,
+        steps=body.steps,
+    )
+    return payload, c.inputs_version
+
+
+def enqueue_delta_max(
+    session: Session,
+    p: Principal,
+    payload: DeltaMaxPayload,
+    inputs_version: int,
+    *,
+    max_queued: int | None = None,
+    max_queued_per_community: int | None = None,
+) -> int:
+    """Queue a prepared δ_max (a short write: the queue's limits and the job); the job id."""
+    require_admin(p)
+    c = community_or_404(session, payload.inputs.community.id)
+    require_queue_room(session, max_queued)
+    require_community_quota(session, c.id, max_queued_per_community)
+    job = queue.enqueue(
+        session,
+        kind=JobKind.DELTA_MAX,
+        community_id=c.id,
+        payload=payload.model_dump(mode="json"),
+        inputs_version=inputs_version,
+    )
+    return job.id
 
 
 def submit_delta_max(
@@ -34,37 +100,15 @@ def submit_delta_max(
     max_steps: int | None = None,
     max_intervals: int | None = None,
     max_queued_per_community: int | None = None,
+    budget: Budget | None = None,
 ) -> int:
-    """Queue a δ_max computation of the community's inputs over a window (default: the default
-    window) as recorded now; returns the job id."""
-    require_admin(p)
-    if body.steps is not None and max_steps is not None and body.steps > max_steps:
-        raise limit_exceeded("max_bisection_steps", body.steps, max_steps, "steps", field="steps")
-    c = community_or_404(session, community_id)
-    require_queue_room(session, max_queued)
-    window = clearing_window(c, start=body.start, intervals=body.intervals, end=body.end)
-    if max_intervals is not None and window.intervals > max_intervals:
-        raise limit_exceeded(
-            "max_horizon", window.intervals, max_intervals, "the window's intervals", field="intervals"
-        )
-    require_community_quota(session, c.id, max_queued_per_community)
-    inputs = freeze_inputs(session, c, window)
-    inputs.require_solvable()
-    method = ShapingMethod(body.method)
-    payload = DeltaMaxPayload(
-        inputs=inputs,
-        method=method,
-        apply=body.apply if body.apply is not None else method in (ShapingMethod.BISECTION, ShapingMethod.SAFE),
-        steps=body.steps,
+    """:func:`prepare_delta_max` and :func:`enqueue_delta_max` in one unit of work; the job id."""
+    payload, version = prepare_delta_max(
+        session, p, community_id, body, max_steps=max_steps, max_intervals=max_intervals, budget=budget
     )
-    job = queue.enqueue(
-        session,
-        kind=JobKind.DELTA_MAX,
-        community_id=c.id,
-        payload=payload.model_dump(mode="json"),
-        inputs_version=c.inputs_version,
+    return enqueue_delta_max(
+        session, p, payload, version, max_queued=max_queued, max_queued_per_community=max_queued_per_community
     )
-    return job.id
 
 
 def shaping_read(s: ShapingRecord) -> ShapingRead:

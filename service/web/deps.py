@@ -18,6 +18,8 @@ from fastapi import Depends, Request
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from sqlalchemy.orm import Session
 
+from service.bridge import Budget
+from service.config import Settings
 from service.domain.auth import Principal, authenticate
 from service.web.runtime import Runtime
 
@@ -66,3 +68,8 @@ async def get_caller(runtime: RuntimeDep, token: TokenDep) -> Caller:
 
 
 CallerDep = Annotated[Caller, Depends(get_caller)]
+
+
+def budget(settings: Settings) -> Budget:
+    """The cost budget of one job (``MICROCLEAR_MAX_JOB_MEMORY_BYTES``, ``MICROCLEAR_MAX_JOB_FLOPS``)."""
+    return Budget(max_bytes=settings.max_job_memory_bytes, max_flops=settings.max_job_flops)

@@ -10,10 +10,11 @@ from sqlalchemy.orm import Session
 
 import service.domain.jobs as jobs
 import service.domain.shaping as shaping
+from service.bridge import DeltaMaxPayload
 from service.domain.auth import Principal
 from service.problems import ProblemError
 from service.schemas import DeltaMaxRequest, JobRead, ShapingRead
-from service.web.deps import CallerDep
+from service.web.deps import CallerDep, budget
 from service.web.errors import PROBLEM
 from service.web.ratelimit import RATE_LIMITED
 
@@ -31,16 +32,31 @@ async def compute_delta_max(
     request = body or DeltaMaxRequest()
     runtime = caller.runtime
 
-    def submit(session: Session, p: Principal) -> tuple[Principal, int]:
-        return p, shaping.submit_delta_max(
+    settings = runtime.settings
+
+    def prepare(session: Session, p: Principal) -> tuple[DeltaMaxPayload, int]:
+        return shaping.prepare_delta_max(
             session,
             p,
             community_id,
             request,
-            max_queued=runtime.settings.max_queued_jobs,
-            max_steps=runtime.settings.max_bisection_steps,
-            max_intervals=runtime.settings.max_horizon,
-            max_queued_per_community=runtime.settings.max_queued_per_community,
+            max_steps=settings.max_bisection_steps,
+            max_intervals=settings.max_horizon,
+            default_steps=settings.bisection_steps,
+            budget=budget(settings),
+        )
+
+    # frozen and validated in a read; the write (on SQLite: the global write lock) only queues it
+    payload, version = await caller.read(prepare)
+
+    def submit(session: Session, p: Principal) -> tuple[Principal, int]:
+        return p, shaping.enqueue_delta_max(
+            session,
+            p,
+            payload,
+            version,
+            max_queued=settings.max_queued_jobs,
+            max_queued_per_community=settings.max_queued_per_community,
         )
 
     principal, job_id = await caller.write(submit)

@@ -15,7 +15,7 @@ from service.domain.auth import Principal
 from service.enums import JobStatus
 from service.problems import ProblemError
 from service.schemas import ClearRequest, ReplayRead, RunRead
-from service.web.deps import CallerDep
+from service.web.deps import CallerDep, budget
 from service.web.errors import PROBLEM
 from service.web.idempotency import IdempotentRoute, request_key
 from service.web.ratelimit import RATE_LIMITED
@@ -49,16 +49,28 @@ async def clear(body: ClearRequest, caller: CallerDep, request: Request, respons
 
     idempotency = request_key(request)
 
-    def submit(session: Session, p: Principal) -> tuple[Principal, int, int]:
-        settings = runtime.settings
-        ids = runs.submit_clear(
+    settings = runtime.settings
+
+    def prepare(session: Session, p: Principal) -> runs.ClearSubmission:
+        return runs.prepare_clear(
             session,
             p,
             body.community_id,
             window=body,
-            max_queued=settings.max_queued_jobs,
             max_intervals=settings.max_horizon,
             engine=settings.solver_engine,
+            budget=budget(settings),
+        )
+
+    # frozen and validated in a read; the write (on SQLite: the global write lock) only queues it
+    submission = await caller.read(prepare)
+
+    def submit(session: Session, p: Principal) -> tuple[Principal, int, int]:
+        ids = runs.enqueue_clear(
+            session,
+            p,
+            submission,
+            max_queued=settings.max_queued_jobs,
             idempotency=idempotency,
             max_queued_per_community=settings.max_queued_per_community,
         )
@@ -91,8 +103,8 @@ async def get_snapshot(run_id: int, caller: CallerDep) -> Snapshot:
 
 @router.get("/clearings/{run_id}/replay", summary="Re-solve a run from its snapshot alone and compare (admin)")
 async def replay(run_id: int, caller: CallerDep) -> ReplayRead:
-    values = await caller.read(lambda s, p: runs.replay_run(s, p, run_id))
     runtime = caller.runtime
+    values = await caller.read(lambda s, p: runs.replay_run(s, p, run_id, budget=budget(runtime.settings)))
     return await runtime.isolated(runs.replay_in_child, *values, runtime.settings.solver_time_limit_seconds)
 
 

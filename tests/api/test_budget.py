@@ -1,0 +1,55 @@
+"""Job budgets (issue 14, finding 4): sizes each within the limits but too big together are
+refused at submission — POST /clear, δ_max and a replay — with 422 naming the estimate
+(solver.estimate_cost, from n, d, m and N) and the budget, before anything is queued or solved."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import solver
+
+from .support import assert_problem, paper_community, row_counts, running_app
+
+
+def _paper_estimate(solves: int = 1) -> solver.CostEstimate:
+    return solver.estimate_cost([(3, 2), (3, 2), (3, 2)], 6, solves=solves)  # the paper's b1, b2, b3, N = 6
+
+
+def test_budget_a_clearing_over_the_memory_budget_is_refused_naming_estimate_and_budget(db_path: Path) -> None:
+    estimate = _paper_estimate()
+    with running_app(db_path, max_job_memory_bytes=estimate.bytes - 1) as client:
+        c = paper_community(client)
+        before = row_counts(db_path)
+        p = assert_problem(client.post("/clear", json={"community_id": c.id}), 422, "limit-exceeded")
+        assert p["limit"] == "max_job_memory_bytes" and p["max"] == estimate.bytes - 1
+        assert p["value"] == estimate.bytes and p["estimate"] == estimate.to_dict()
+        assert "MICROCLEAR_MAX_JOB_MEMORY_BYTES" in p["detail"] and "3 agents" in p["detail"]
+        assert row_counts(db_path) == before  # nothing queued
+    with running_app(db_path, max_job_memory_bytes=estimate.bytes) as client:  # at the budget: accepted
+        assert client.post("/clear", json={"community_id": c.id}).json()["status"] == "succeeded"
+
+
+def test_budget_a_delta_max_counts_every_bisection_step(db_path: Path) -> None:
+    one = _paper_estimate()
+    with running_app(db_path, max_job_flops=10 * one.flops) as client:
+        c = paper_community(client)
+        assert client.post("/clear", json={"community_id": c.id}).status_code == 200  # one solve: within
+        p = assert_problem(
+            client.post(f"/admin/communities/{c.id}/delta-max", json={"method": "bisection", "steps": 20}),
+            422,
+            "limit-exceeded",
+        )
+        assert p["limit"] == "max_job_flops" and p["estimate"]["solves"] == 30  # 20 steps + the bracket
+        assert p["value"] == _paper_estimate(30).flops
+        # a closed-form bound is one evaluation, within the budget
+        assert client.post(f"/admin/communities/{c.id}/delta-max", json={"method": "theorem3"}).status_code == 200
+
+
+def test_budget_a_replay_over_the_budget_is_refused(db_path: Path) -> None:
+    with running_app(db_path) as client:
+        c = paper_community(client)
+        run_id = client.post("/clear", json={"community_id": c.id}).json()["id"]
+        assert client.get(f"/clearings/{run_id}/replay").json()["same"] is True
+    with running_app(db_path, max_job_memory_bytes=1024) as client:  # the budget was lowered since
+        p = assert_problem(client.get(f"/clearings/{run_id}/replay"), 422, "limit-exceeded")
+        assert p["limit"] == "max_job_memory_bytes" and p["value"] == _paper_estimate().bytes
