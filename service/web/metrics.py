@@ -35,7 +35,8 @@ class Metrics:
         )
         self.shed = Counter(
             "microclear_http_shed_total",
-            "requests refused to protect the service (reason: rate_limited, overloaded, too_large, slow_body)",
+            "requests refused to protect the service "
+            "(reason: rate_limited, overloaded, too_large, slow_body, unauthenticated)",
             ("reason",),
             registry=self.registry,
         )

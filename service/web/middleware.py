@@ -9,12 +9,19 @@ for each HTTP request:
    duration).
 2. :class:`RecordMetrics` — ``microclear_http_requests_in_flight`` and the latency
    histogram by method, route template and status.
-3. :class:`LimitBody` — a body above ``max_body_bytes`` (by Content-Length, or counted
+3. :class:`Authenticate` — the caller, from the ``Authorization`` header alone, before any
+   body is read: a POST, PUT or PATCH to a route without a valid bearer token is refused at
+   once (401 ``unauthorized``, 403 ``forbidden``; ``Connection: close``), so nobody without a
+   token can make the service wait for a body.  The principal goes to the scope
+   (:data:`PRINCIPAL`); routes still authorise in their own unit of work.
+4. :class:`LimitBody` — a body above ``max_body_bytes`` (by Content-Length, or counted
    while reading) → 413 ``payload-too-large``; a body not whole within
    ``body_timeout_seconds`` → 408 ``request-timeout``.  It reads the body before
    :class:`ShedLoad` counts the request, so a client trickling a body holds no slot.
-4. :class:`ShedLoad` — more than ``max_concurrent_requests`` in this process → 503
-   ``overloaded`` + Retry-After (probes, ``/metrics`` and event streams are never shed).
+5. :class:`ShedLoad` — more than ``max_concurrent_requests`` authenticated requests in this
+   process → 503 ``overloaded`` + Retry-After.  Only requests :class:`Authenticate` found a
+   principal for are counted: unauthenticated ones are cheap refusals or public pages and
+   never take a caller's slot (probes, ``/metrics`` and event streams are never shed).
 
 Then FastAPI routes the request.  Per-route policies are declared on the route, not here:
 the rate limit is a dependency (:mod:`service.web.ratelimit`), ``Idempotency-Key`` a route
@@ -33,11 +40,16 @@ import time
 import uuid
 from typing import Any
 
+from sqlalchemy.exc import SQLAlchemyError
+from starlette.concurrency import run_in_threadpool
 from starlette.responses import JSONResponse
+from starlette.routing import Match
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from service.logs import request_id
 from service.problems import MEDIA_TYPE, problem_body
+from service.web.errors import database_problem
+from service.web.ratelimit import bearer_credentials
 
 log = logging.getLogger("microclear.http")
 
@@ -158,8 +170,66 @@ class RecordMetrics(_Middleware):
             metrics.request_seconds.labels(*labels).observe(time.perf_counter() - started)
 
 
+#: the scope key of the request's :class:`~service.domain.auth.Principal` (None: no valid token)
+PRINCIPAL = "microclear.principal"
+#: the methods whose body :class:`LimitBody` reads
+BODY_METHODS = frozenset({"POST", "PUT", "PATCH"})
+
+
+def _bearer_token(scope: Scope) -> str | None:
+    """The bearer token of the ``Authorization`` header, however it is spelled (as the rate limit
+    reads it: :func:`service.web.ratelimit.bearer_credentials`)."""
+    value = _header(scope, b"authorization")
+    token = None if value is None else bearer_credentials(value.encode("latin-1"))
+    return None if token is None else token.decode("latin-1")
+
+
+def _routed(scope: Scope) -> bool:
+    """A route of the app matches the path and the method (else the router answers 404 / 405)."""
+    app = scope.get("app")
+    routes = getattr(getattr(app, "router", None), "routes", [])
+    return any(route.matches(scope)[0] == Match.FULL for route in routes)
+
+
+class Authenticate(_Middleware):
+    """The caller from the headers, before the body: 401 / 403 at once for a body without a valid token."""
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        runtime = _runtime(scope) if scope["type"] == "http" else None
+        if runtime is None or NEVER_SHED.search(scope["path"]):
+            await self.app(scope, receive, send)
+            return
+        token = _bearer_token(scope)
+        principal = None
+        if token is not None:
+            try:
+                principal = await run_in_threadpool(runtime.principal_of, token)
+            except SQLAlchemyError as exc:
+                body, headers = database_problem(exc)
+                await JSONResponse(body, status_code=body["status"], media_type=MEDIA_TYPE, headers=headers)(
+                    scope, receive, send
+                )
+                return
+        scope[PRINCIPAL] = principal
+        if principal is None and scope["method"] in BODY_METHODS and _routed(scope):
+            _shed(runtime, "unauthenticated")
+            refusal = (
+                _refuse(
+                    401,
+                    "unauthorized",
+                    "send `Authorization: Bearer <token>`",
+                    {"Connection": "close", "WWW-Authenticate": "Bearer"},
+                )
+                if token is None
+                else _refuse(403, "forbidden", "the token is not valid", {"Connection": "close"})
+            )
+            await refusal(scope, receive, send)
+            return
+        await self.app(scope, receive, send)
+
+
 class ShedLoad(_Middleware):
-    """503 ``overloaded`` beyond ``max_concurrent_requests`` requests at once in this process."""
+    """503 ``overloaded`` beyond ``max_concurrent_requests`` authenticated requests at once in this process."""
 
     def __init__(self, app: ASGIApp) -> None:
         super().__init__(app)
@@ -168,8 +238,8 @@ class ShedLoad(_Middleware):
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         runtime = _runtime(scope) if scope["type"] == "http" else None
-        if runtime is None or NEVER_SHED.search(scope["path"]):
-            await self.app(scope, receive, send)
+        if runtime is None or NEVER_SHED.search(scope["path"]) or scope.get(PRINCIPAL) is None:
+            await self.app(scope, receive, send)  # unauthenticated: a refusal or a public page, no slot
             return
         limit = runtime.settings.max_concurrent_requests
         with self._lock:
@@ -273,6 +343,7 @@ async def _read_body(limit: int, receive: Receive, timeout: float) -> bytes | No
 
 #: the middlewares, outermost first
 #: (the body is read before a slot is taken: a client trickling its body holds no slot)
-STACK: tuple[type[_Middleware], ...] = (RequestId, RecordMetrics, LimitBody, ShedLoad)
+#: (the caller is known from the headers before the body is read: no token, no waiting for a body)
+STACK: tuple[type[_Middleware], ...] = (RequestId, RecordMetrics, Authenticate, LimitBody, ShedLoad)
 
-__all__ = ["STACK", "LimitBody", "RecordMetrics", "RequestId", "ShedLoad"]
+__all__ = ["PRINCIPAL", "STACK", "Authenticate", "LimitBody", "RecordMetrics", "RequestId", "ShedLoad"]

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import hmac
 import threading
 import time
 from collections.abc import Callable
@@ -20,6 +21,8 @@ from starlette.concurrency import run_in_threadpool
 import service.domain.jobs as jobs
 import service.sandbox as sandbox
 from service.config import Settings
+from service.domain.auth import Principal, authenticate
+from service.problems import ProblemError
 from service.store.db import SessionFactory, unit_of_work
 from service.web.metrics import Metrics
 from service.web.ratelimit import TokenBuckets
@@ -128,6 +131,15 @@ class Runtime:
     async def run_read(self, fn: Callable[[Session], T]) -> T:
         """Like :meth:`run` for reads: on SQLite it does not take the write lock."""
         return await run_in_threadpool(self._in_read, fn)
+
+    def principal_of(self, token: str) -> Principal | None:
+        """The caller a bearer token names (one read), None when it names nobody."""
+        if hmac.compare_digest(token.encode("utf-8"), self.admin_token.encode("utf-8")):
+            return Principal("admin")
+        try:
+            return self._in_read(lambda s: authenticate(s, token, self.admin_token))
+        except ProblemError:
+            return None
 
     async def isolated(self, fn: Callable[..., T], *args: Any) -> T:
         """``fn(emit, *args)`` in a solve process of :attr:`pool` (off the event loop), with its

@@ -212,14 +212,17 @@ def test_idempotency_50_parallel_identical_clears_make_one_job(db_path: Path) ->
 
 
 def test_idempotency_a_repeat_while_the_first_clear_waits_gets_its_run(db_path: Path) -> None:
-    with running_app(db_path, embedded_worker=False, wait_timeout_seconds=1.5) as client:
+    with running_app(db_path, embedded_worker=False, wait_timeout_seconds=5) as client:
         c = create_community(client, "inflight", horizon=2)
         register(client, c, TINY_AGENT, forecast=[1.0, 1.0])
         headers = {"Authorization": f"Bearer {client.token}", "Idempotency-Key": "slow"}
 
         async def both() -> tuple[httpx.Response, httpx.Response]:
             first = asyncio.create_task(client._client.post("/clear", json={"community_id": c.id}, headers=headers))
-            await asyncio.sleep(0.5)  # the first waits for a worker that is not there
+            # the first has queued its run (and bound its key) and now waits for a worker that is not there
+            while row_counts(db_path).get("clearing_run", 0) == 0 and not first.done():
+                await asyncio.sleep(0.02)
+            assert not first.done()
             second = await client._client.post("/clear", json={"community_id": c.id}, headers=headers)
             return await first, second
 
@@ -318,20 +321,24 @@ def test_limits_solver_time_limit_fails_the_run_with_its_status(db_path: Path) -
 
 
 def test_sqlite_busy_is_503_with_retry_after_never_500(db_path: Path) -> None:
-    with running_app(db_path, sqlite_busy_timeout_ms=100) as client:
+    with running_app(db_path, sqlite_busy_timeout_ms=100, embedded_worker=False) as client:
         c = create_community(client, "busy", horizon=2)
+        empty = create_community(client, "empty", horizon=2)
+        register(client, c, TINY_AGENT, forecast=[1.0, 1.0])
         holder = sqlite3.connect(db_path, isolation_level=None, timeout=5)
         try:
             holder.execute("BEGIN IMMEDIATE")  # another writer holds the write lock
             for method, path, body in (
                 ("POST", "/communities", TINY),
-                ("POST", f"/communities/{c.id}/agents", TINY_AGENT),
+                ("POST", f"/communities/{c.id}/agents", {**TINY_AGENT, "name": "t2"}),
                 ("POST", "/clear", {"community_id": c.id}),
             ):
                 r = client.request(method, path, json=body)
                 assert_problem(r, 503, "unavailable")
                 assert r.headers["retry-after"] == "1"
             assert client.get(f"/communities/{c.id}").status_code == 200  # readers are not blocked (WAL)
+            # a clearing is frozen and checked in a read: what is wrong with it is said without the lock
+            assert_problem(client.post("/clear", json={"community_id": empty.id}), 409, "no-agents")
         finally:
             holder.execute("ROLLBACK")
             holder.close()

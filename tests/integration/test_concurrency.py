@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import contextlib
 import socket
+import threading
 import time
 from collections.abc import Iterator
 from concurrent.futures import ThreadPoolExecutor
@@ -142,3 +143,112 @@ def test_slow_bodies_hold_no_slot_and_time_out_with_408(database: Path | str, tm
         finally:
             for s in socks:
                 s.close()
+
+
+@pytest.mark.parametrize("database", ["sqlite"], indirect=True)
+def test_a_body_without_a_valid_token_is_refused_before_it_is_read(database: Path | str, tmp_path: Path) -> None:
+    """Authentication from the headers (issue 14, finding 1): 16 sockets that send a POST's
+    headers with no token (or a wrong one) and never their body are answered 401 / 403 at
+    once, not after the body timeout (30 s here); a bystander with a token gets every answer."""
+    env = {"MICROCLEAR_MAX_CONCURRENT_REQUESTS": "16", "MICROCLEAR_BODY_TIMEOUT_SECONDS": "30"}
+    with running_server(database, admin_token=ADMIN, cwd=tmp_path, **env) as server:
+        host, port = "127.0.0.1", server.port
+
+        def head(auth: str) -> bytes:
+            return (
+                f"POST /communities HTTP/1.1\r\nHost: {host}\r\nContent-Type: application/json\r\n{auth}"
+                "Content-Length: 200\r\n\r\n"
+            ).encode()
+
+        started = time.monotonic()
+        socks = []
+        for i in range(16):
+            s = socket.create_connection((host, port), timeout=10)
+            s.sendall(head("" if i % 2 else "Authorization: Bearer not-a-token\r\n"))
+            socks.append(s)
+        try:
+            answers = [s.recv(4096) for s in socks]  # no body was sent: the answers come from the headers
+            waited = time.monotonic() - started
+            statuses = [a.split(b"\r\n", 1)[0] for a in answers]
+            assert statuses.count(b"HTTP/1.1 401 Unauthorized") == 8, statuses
+            assert statuses.count(b"HTTP/1.1 403 Forbidden") == 8, statuses
+            assert all(b"connection: close" in a.lower() for a in answers)
+            assert waited < 10.0, waited  # far from the 30 s body timeout
+            latencies, codes = [], []
+            with server.client(ADMIN) as c:
+                for _ in range(30):
+                    t0 = time.perf_counter()
+                    codes.append(c.get("/communities").status_code)
+                    latencies.append(time.perf_counter() - t0)
+            assert codes == [200] * 30, codes
+            assert sorted(latencies)[int(0.99 * len(latencies))] < 2.0, latencies
+        finally:
+            for s in socks:
+                s.close()
+
+
+def _seed_community(db_path: Path, name: str, agents: int) -> tuple[int, int]:
+    """A community of ``agents`` copies of the paper's b1 (N = 6) with forecasts, written
+    straight into the database (registering 400 agents over HTTP would dominate the test):
+    (community id, one agent's id)."""
+    from service.domain import communities
+    from service.domain.auth import Principal
+    from service.schemas import AgentCreate, CommunityCreate, ForecastPut
+    from service.store import db
+
+    url = f"sqlite:///{db_path}"
+    db.upgrade(url)
+    engine = db.make_engine(url)
+    try:
+        factory, admin, a = db.make_session_factory(engine), Principal("admin"), PAPER_AGENTS[0]
+        with db.unit_of_work(factory) as s:
+            c = communities.create_community(s, admin, CommunityCreate(name=name, horizon=6, price_threshold=20.0))
+            first = 0
+            for i in range(agents):
+                body = AgentCreate(name=f"b{i}", **{k: a[k] for k in ("A", "B", "H", "R", "x0", "q")})
+                created = communities.register_agent(s, admin, c.id, body)
+                communities.put_forecast(s, admin, c.id, created.id, ForecastPut(supply_kwh=a["supply"]))
+                first = first or created.id
+            return c.id, first
+    finally:
+        engine.dispose()
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("database", ["sqlite"], indirect=True)
+def test_freezing_a_large_community_does_not_hold_the_write_lock(database: Path, tmp_path: Path) -> None:
+    """Validation outside the write lock (issue 14, finding 4): while POST /clear freezes and
+    validates a community of 400 agents (seconds), another community's writes (forecast
+    uploads) still answer at once — on SQLite every write takes one global lock, and the
+    clearing holds it only to queue its run."""
+    big, _ = _seed_community(database, "big", 400)
+    small, agent = _seed_community(database, "small", 1)
+    with running_server(database, admin_token=ADMIN, cwd=tmp_path, MICROCLEAR_EMBEDDED_WORKER="false") as server:
+        latencies: list[float] = []
+        codes: list[int] = []
+        with server.client(ADMIN) as c:
+            done = threading.Event()
+
+            def clear_big() -> httpx.Response:
+                try:
+                    return c.post("/clear", json={"community_id": big, "wait": False})
+                finally:
+                    done.set()
+
+            with ThreadPoolExecutor(1) as pool:
+                started = time.perf_counter()
+                future = pool.submit(clear_big)
+                with server.client(ADMIN) as other:
+                    body = {"supply_kwh": PAPER_AGENTS[0]["supply"]}
+                    while not done.is_set() or not latencies:
+                        t0 = time.perf_counter()
+                        codes.append(other.put(f"/communities/{small}/agents/{agent}/forecast", json=body).status_code)
+                        latencies.append(time.perf_counter() - t0)
+                r = future.result()
+                submitted = time.perf_counter() - started
+        assert r.status_code == 202, r.text
+        assert set(codes) == {200}, codes
+        worst = max(latencies)
+        # the other community's write never waited the whole submission (before: it waited all of it;
+        # measured here: submission 2.2 s, worst other write 0.29 s)
+        assert worst < max(1.0, 0.5 * submitted), (worst, submitted, len(latencies))
