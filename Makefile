@@ -1,6 +1,7 @@
 # The two commands of the README:
 #   make demo   set up .venv and run the main job (the service with the paper's community)
-#   make test   set up .venv and run the whole test suite (lint, types, tests)
+#   make test   set up .venv and run the whole test suite (lint, types, tests; the 20 slowest listed)
+#   make test-fast  the same without the tests marked slow (@pytest.mark.slow)
 PYTHON ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
@@ -9,7 +10,7 @@ STAMP := $(VENV)/.installed
 # microclear with its runtime dependencies only (make demo): no playwright, schemathesis, mypy
 DEMO_STAMP := $(VENV)/.installed-demo
 
-.PHONY: demo test lint typecheck pytest bench clean
+.PHONY: demo test test-fast lint typecheck pytest bench clean
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -31,7 +32,14 @@ test: $(STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
 	$(BIN)/mypy solver service
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q --durations=20
+
+test-fast: $(STAMP)
+	scripts/ensure-services.sh
+	$(BIN)/ruff check .
+	$(BIN)/ruff format --check .
+	$(BIN)/mypy solver service
+	$(BIN)/python -m pytest -q -m "not slow" --durations=20
 
 bench: $(STAMP)
 	$(BIN)/python bench/run_all.py

@@ -34,6 +34,9 @@ from schemathesis import checks
 
 from .server import ROOT, Server, microclear, service_env
 
+#: minutes of subprocesses and servers: left out of `make test-fast`
+pytestmark = pytest.mark.slow
+
 ADMIN = "fuzz-admin-token-0123456789abcdef"
 PAPER = json.loads((ROOT / "examples" / "paper_finite.json").read_text(encoding="utf-8"))
 

@@ -97,6 +97,7 @@ def _cli(*args: str) -> subprocess.CompletedProcess[str]:
     return subprocess.run([sys.executable, "-m", "service.cli", *args], capture_output=True, text=True, timeout=120)
 
 
+@pytest.mark.slow  # a `microclear` subprocess
 def test_cli_clear_writes_plot_and_csv(tmp_path: Path) -> None:
     png, csv_path = tmp_path / "prices.png", tmp_path / "prices.csv"
     proc = _cli("clear", str(EXAMPLES / "paper_finite.json"), "--plot", str(png), "--csv", str(csv_path), "--json")
@@ -109,12 +110,14 @@ def test_cli_clear_writes_plot_and_csv(tmp_path: Path) -> None:
     assert [int(r["t"]) for r in rows] == list(range(6))
 
 
+@pytest.mark.slow  # a `microclear` subprocess
 def test_cli_plot_rejects_unknown_extension(tmp_path: Path) -> None:
     proc = _cli("clear", str(EXAMPLES / "paper_finite.json"), "--plot", str(tmp_path / "p.gif"))
     assert proc.returncode == 2 and ".png or .svg" in proc.stderr
     assert not (tmp_path / "p.gif").exists()
 
 
+@pytest.mark.slow  # a `microclear` subprocess
 def test_cli_shape_plot_and_no_progress_bar_off_terminal(tmp_path: Path) -> None:
     svg = tmp_path / "shape.svg"
     proc = _cli("shape", str(EXAMPLES / "paper_finite.json"), "--steps", "8", "--plot", str(svg))

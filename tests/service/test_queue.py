@@ -2,13 +2,14 @@
 
 from __future__ import annotations
 
-import time
+from collections.abc import Iterator
+from datetime import UTC, datetime, timedelta
 from pathlib import Path
 
 import pytest
 
 import solver
-from service import bridge
+from service import bridge, clock
 from service.domain import runs as jobs
 from service.domain.handlers import HANDLERS, PreparedClear
 from service.enums import JobKind, JobStatus
@@ -19,18 +20,30 @@ from service.worker import Lease, Worker
 from .conftest import ADMIN, paper_community, worker_settings
 
 
-def test_queue_expired_lease_is_reclaimed_and_the_old_owner_is_fenced_out(factory: db.SessionFactory) -> None:
+@pytest.fixture
+def manual() -> Iterator[clock.ManualClock]:
+    """The service's clock, advanced by the test: a lease expires when the test says, never by waiting."""
+    now = clock.ManualClock(datetime.now(UTC).replace(microsecond=0))
+    previous = clock.use(now)
+    yield now
+    clock.use(previous)
+
+
+def test_queue_expired_lease_is_reclaimed_and_the_old_owner_is_fenced_out(
+    factory: db.SessionFactory, manual: clock.ManualClock
+) -> None:
     cid = paper_community(factory)
     with db.unit_of_work(factory) as s:
         run_id, job_id = jobs.submit_clear(s, ADMIN, cid)
     with db.unit_of_work(factory) as s:
-        first = queue.claim(s, "a", lease_seconds=0.05)
+        first = queue.claim(s, "a", lease_seconds=30)
         assert first is not None and first.id == job_id and first.attempts == 1
         old = first.lease_token
         assert old is not None
+    manual.advance(timedelta(seconds=29))
     with db.unit_of_work(factory) as s:
         assert queue.claim(s, "b", lease_seconds=30) is None  # still leased
-    time.sleep(0.1)
+    manual.advance(timedelta(seconds=2))  # 31 s after the claim: the lease has expired
     with db.unit_of_work(factory) as s:
         second = queue.claim(s, "b", lease_seconds=30)
         assert second is not None and second.id == job_id and second.attempts == 2
@@ -71,14 +84,16 @@ def test_queue_worker_that_lost_its_lease_writes_nothing(factory: db.SessionFact
         assert run is not None and run.results is None and run.status == "queued"
 
 
-def test_queue_a_job_whose_worker_keeps_dying_fails_with_worker_lost(factory: db.SessionFactory) -> None:
+def test_queue_a_job_whose_worker_keeps_dying_fails_with_worker_lost(
+    factory: db.SessionFactory, manual: clock.ManualClock
+) -> None:
     cid = paper_community(factory)
     with db.unit_of_work(factory) as s:
         run_id, job_id = jobs.submit_clear(s, ADMIN, cid)
-    for _ in range(2):  # two claims by workers that died (their leases expire at once)
+    for _ in range(2):  # two claims by workers that died (their leases expire unrenewed)
         with db.unit_of_work(factory) as s:
-            assert queue.claim(s, "dead", lease_seconds=0.0) is not None
-    time.sleep(0.01)
+            assert queue.claim(s, "dead", lease_seconds=30) is not None
+        manual.advance(timedelta(seconds=31))
     Worker(factory, worker_settings(max_attempts=2)).run_once()
     with db.unit_of_work(factory) as s:
         run = jobs.read_run(s, ADMIN, run_id)
@@ -87,14 +102,32 @@ def test_queue_a_job_whose_worker_keeps_dying_fails_with_worker_lost(factory: db
     assert run.failure["type"].endswith("/worker-lost") and run.failure["attempts"] == 2
 
 
-def test_queue_heartbeat_renews_leases_and_records_the_worker(factory: db.SessionFactory) -> None:
-    worker = Worker(factory, worker_settings(heartbeat_seconds=0.05, lease_seconds=0.2))
-    worker.start()
+def test_queue_heartbeat_renews_leases_and_records_the_worker(
+    factory: db.SessionFactory, manual: clock.ManualClock
+) -> None:
+    cid = paper_community(factory)
+    with db.unit_of_work(factory) as s:
+        _, job_id = jobs.submit_clear(s, ADMIN, cid)
+        job = queue.claim(s, "w", lease_seconds=30)
+        assert job is not None and job.lease_token is not None
+        token, claimed_at = job.lease_token, manual.now()
+    worker = Worker(factory, worker_settings(lease_seconds=30, isolate_solves=False))
+    worker.start()  # its first heartbeat is taken before start returns
     try:
-        time.sleep(0.2)
         assert worker.alive
         with factory() as s:
             assert queue.last_worker_beat(s) is not None
+        worker._held[job_id] = Lease(job_id, token)  # as if one of its threads ran the job
+        manual.advance(timedelta(seconds=25))
+        worker.heartbeat()  # what its heartbeat thread does every heartbeat_seconds
+        with factory() as s:
+            renewed = queue.get_job(s, job_id)
+            assert renewed is not None and renewed.lease_expires_at is not None
+            assert renewed.lease_expires_at == claimed_at + timedelta(seconds=55)  # 30 s from the beat
+        manual.advance(timedelta(seconds=10))  # past the first lease: still held
+        with db.unit_of_work(factory) as s:
+            assert queue.claim(s, "other", lease_seconds=30) is None
+        worker._held.pop(job_id)
     finally:
         worker.stop()
     with factory() as s:

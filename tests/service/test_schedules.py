@@ -68,6 +68,7 @@ def _drain(factory: db.SessionFactory) -> None:
         pass
 
 
+@pytest.mark.slow  # three days of quarter-hours, on both databases
 def test_schedules_day_ahead_in_berlin_clears_96_100_96_quarter_hours_across_the_october_change(
     store: db.SessionFactory, fake_now: clock.ManualClock
 ) -> None:
