@@ -327,6 +327,12 @@ def test_faults_postgres_connections_killed_under_load_fail_no_job(
     cid = _tiny_community(factory)
     job_ids = _submit(factory, cid, 40)
     workers = [_worker(pg_database, tmp_path, f"w{i}") for i in range(2)]
+    for w in workers:  # under load, not at start-up: a worker whose start-up probe is cut off exits (one line)
+        for _ in range(600):
+            if "running" in w.output() or w.proc.poll() is not None:
+                break
+            time.sleep(0.1)
+        assert "running" in w.output(), w.output()
     killer = db.make_engine(database_url(pg_database))
     kills = 0
     try:
