@@ -109,13 +109,14 @@ def test_event_streams_are_counted_per_caller_and_freed_when_they_end(server: Se
 def test_slow_bodies_hold_no_slot_and_time_out_with_408(database: Path | str, tmp_path: Path) -> None:
     """Slow bodies (issue 14, finding 1): 16 sockets trickling a body a byte at a time, against
     16 request slots, leave a bystander's requests answered (all 200, p99 under a generous 2 s)
-    and are refused with 408 once the body timeout passes."""
+    and are refused with 408 once the body timeout passes — even with a valid token (without one
+    they are refused at once: the next test)."""
     env = {"MICROCLEAR_MAX_CONCURRENT_REQUESTS": "16", "MICROCLEAR_BODY_TIMEOUT_SECONDS": "3"}
     with running_server(database, admin_token=ADMIN, cwd=tmp_path, **env) as server:
         host, port = "127.0.0.1", server.port
         head = (
             f"POST /communities HTTP/1.1\r\nHost: {host}\r\nContent-Type: application/json\r\n"
-            "Content-Length: 200\r\n\r\n"
+            f"Authorization: Bearer {ADMIN}\r\nContent-Length: 200\r\n\r\n"
         ).encode()
         socks = []
         for _ in range(16):
