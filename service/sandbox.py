@@ -52,7 +52,7 @@ T = TypeVar("T")
 Emit = Callable[..., None]
 
 #: modules the forkserver imports once, so that no child (and no job) imports them
-PRELOAD = ["service.domain.handlers", "service.sandbox"]
+PRELOAD = ["service.domain.handlers", "service.sandbox", "service.kernels"]
 #: the exit status of a child whose allocation failed under its address-space limit
 EXIT_MEMORY = 86
 #: how often a waiting parent looks at its stop signal, seconds
@@ -123,11 +123,10 @@ def _child_main(conn: Connection, limits: Limits) -> None:
     ``("raised", exc)``, with ``("event", ...)`` messages while ``fn`` runs."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent decides when a child ends
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
-    import solver  # preloaded by the forkserver: no import cost here
+    # the compiled kernels (when numba is installed), loaded in the forkserver and inherited here:
+    # before any call, and before the memory limit counts them
+    import service.kernels  # noqa: F401
 
-    # the compiled kernels (when numba is installed) before any call, and before the memory limit
-    # counts them: a job never pays for loading them from numba's cache
-    solver.warm_kernels()
     if limits.memory_bytes is not None:
         base = _address_space() or 0
         hard = resource.getrlimit(resource.RLIMIT_AS)[1]
