@@ -1,7 +1,10 @@
 # The two commands of the README:
-#   make demo   set up .venv and run the main job (the service with the paper's community)
+#   make demo   set up .venv and run the main job (the service with the paper's community);
+#               make demo PORT=8001 listens on another port
 #   make test   set up .venv and run the whole test suite (lint, types, tests)
 PYTHON ?= python3
+# the demo's TCP port (microclear demo --port)
+PORT ?= 8000
 VENV := .venv
 BIN := $(VENV)/bin
 # microclear with its test extra (make test, make bench)
@@ -24,7 +27,7 @@ $(DEMO_STAMP): pyproject.toml
 	touch $(DEMO_STAMP)
 
 demo: $(DEMO_STAMP)
-	$(BIN)/microclear demo
+	$(BIN)/microclear demo --port $(PORT)
 
 test: $(STAMP)
 	scripts/ensure-services.sh

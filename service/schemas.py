@@ -426,6 +426,21 @@ class AgentCreated(AgentRead):
     token: str = Field(description="shown once: the agent's bearer token")
 
 
+class TokenIssued(BaseModel):
+    """A new bearer token for an agent (the previous one no longer works)."""
+
+    community_id: int
+    agent_id: int
+    token: str = Field(description="shown once: the agent's new bearer token (stored only as its SHA-256)")
+
+
+class EnrollmentKeyIssued(BaseModel):
+    """A new enrollment key for a community (the previous one no longer works)."""
+
+    community_id: int
+    enrollment_key: str = Field(description="shown once: the new key buildings register with")
+
+
 # --- forecasts -------------------------------------------------------------------------
 
 

@@ -78,10 +78,27 @@ def _with_admin_token(settings: Settings) -> tuple[Settings, bool]:
     return settings.model_copy(update={"admin_token": SecretStr(new_token())}), True
 
 
+def _url_problem(url: str, exc: Exception) -> str:
+    """One line for a database URL SQLAlchemy cannot use: unparsable, an unknown dialect, or a
+    driver that is not installed (the password is never printed)."""
+    from sqlalchemy.engine import make_url
+    from sqlalchemy.exc import ArgumentError
+
+    try:
+        where = make_url(url).render_as_string(hide_password=True)
+    except ArgumentError:
+        where = "(not a URL)"
+    cause = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+    return (
+        f"MICROCLEAR_DATABASE_URL {where} is not a database this service can use ({cause}); "
+        "use sqlite:///PATH or postgresql+psycopg://USER:PASSWORD@HOST/DB"
+    )
+
+
 def _check_database(settings: Settings, *, migrate: bool) -> str | None:
     """None when the database is at head (migrating it first with ``migrate``) and accepts writes;
     else the error, one line (a read-only file is not a traceback)."""
-    from sqlalchemy.exc import DBAPIError
+    from sqlalchemy.exc import ArgumentError, DBAPIError
 
     from service.store.db import (
         DatabaseNotMigratedError,
@@ -106,6 +123,37 @@ def _check_database(settings: Settings, *, migrate: bool) -> str | None:
         return str(exc)
     except DBAPIError as exc:
         return str(database_problem(settings.database_url, exc))
+    except (ArgumentError, ImportError) as exc:  # an unknown dialect or a driver not installed
+        return _url_problem(settings.database_url, exc)
+    return None
+
+
+def _port_taken(host: str, port: int) -> str | None:
+    """None when ``host:port`` can be listened on now; else why not, one line.
+
+    Bound the way uvicorn binds (``SO_REUSEADDR``, so a port in TIME_WAIT is free), then
+    released at once; a race with another process is still possible, and uvicorn's own
+    error then follows, but the usual case — a demo already running — is caught before
+    anything is printed."""
+    import errno
+    import socket
+
+    try:
+        infos = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM, flags=socket.AI_PASSIVE)
+    except socket.gaierror as exc:
+        return f"--host {host}: not an address of this machine ({exc.strerror})"
+    family, kind, proto, _name, address = infos[0]
+    with socket.socket(family, kind, proto) as sock:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            sock.bind(address)
+        except OSError as exc:
+            if exc.errno == errno.EADDRINUSE:
+                return (
+                    f"port {port} on {host} is already in use (a demo or server still running?); "
+                    f"stop it or choose another port: --port {port + 1} (make demo PORT={port + 1})"
+                )
+            return f"cannot listen on {host}:{port}: {exc.strerror or exc}"
     return None
 
 
@@ -143,6 +191,9 @@ def _serve(settings: Settings, host: str, port: int, log_level: str) -> int:
 
 
 def cmd_serve(args: argparse.Namespace) -> int:
+    taken = _port_taken(args.host, args.port)
+    if taken:
+        return _err(taken)
     settings = _settings(embedded_worker=False) if args.no_worker else _settings()
     problem = _check_database(settings, migrate=args.migrate)
     if problem:
@@ -211,7 +262,7 @@ def cmd_worker(args: argparse.Namespace) -> int:
 
 
 def cmd_db(args: argparse.Namespace) -> int:
-    from sqlalchemy.exc import DBAPIError
+    from sqlalchemy.exc import ArgumentError, DBAPIError
 
     from service.store.db import current_revision, database_problem, downgrade, head_revision, make_engine, upgrade
 
@@ -230,6 +281,8 @@ def cmd_db(args: argparse.Namespace) -> int:
             engine.dispose()
     except DBAPIError as exc:  # a read-only or unreachable database: one line, exit 2
         return _err(str(database_problem(url, exc)))
+    except (ArgumentError, ImportError) as exc:  # an unknown dialect or a driver not installed
+        return _err(_url_problem(url, exc))
     return EXIT_OK
 
 
@@ -278,11 +331,14 @@ def load_demo(settings: Settings, example: Traversable = EXAMPLE) -> tuple[int, 
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
-    from service.store.db import upgrade
-
+    taken = _port_taken(args.host, args.port)  # before anything is printed or written
+    if taken:
+        return _err(taken)
     settings = _settings()
-    upgrade(settings.database_url)
-    settings, _generated = _with_admin_token(settings)
+    problem = _check_database(settings, migrate=True)
+    if problem:
+        return _err(problem)
+    settings, generated = _with_admin_token(settings)
     assert settings.admin_token is not None
     token = settings.admin_token.get_secret_value()
     community_id, agent_tokens = load_demo(settings)
@@ -292,8 +348,16 @@ def cmd_demo(args: argparse.Namespace) -> int:
     print(f"  database:        {settings.database_url}")
     print(f"  community id:    {community_id}")
     print(f"  admin token:     {token}")
+    if generated:
+        print("                   (new at every start; set MICROCLEAR_ADMIN_TOKEN to keep one)")
     for name, t in agent_tokens.items():
         print(f"  agent {name} token: {t}")
+    print(
+        "  agent tokens are shown once, when an agent is created: the database keeps only their SHA-256 hash,\n"
+        "  so a restart cannot show them again. A new one, as the admin (the old one stops working):\n"
+        f"    POST {base}/communities/{community_id}/agents/{{agent_id}}/token\n"
+        f"    (and a new enrollment key: POST {base}/communities/{community_id}/enrollment-key)"
+    )
     print("clear it (max price ≈ 20 at t = 3):")
     print(
         f"  curl -s -X POST {base}/clear -H {shlex.quote('Authorization: Bearer ' + token)} "
@@ -354,8 +418,8 @@ def register(sub: Any) -> None:
     p.set_defaults(func=cmd_db)
 
     p = sub.add_parser("demo", help="the paper's community on a SQLite file, then serve (README main job)")
-    p.add_argument("--host", default="127.0.0.1")
-    p.add_argument("--port", type=_port, default=8000)
+    p.add_argument("--host", default="127.0.0.1", help="address to listen on")
+    p.add_argument("--port", type=_port, default=8000, help="TCP port to listen on (make demo PORT=…)")
     p.add_argument("--log-level", default="info", choices=["critical", "error", "warning", "info", "debug"])
     p.set_defaults(func=cmd_demo)
 

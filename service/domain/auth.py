@@ -3,9 +3,10 @@
 Tokens are ``secrets.token_urlsafe(32)``, stored only as SHA-256 hex digests and compared
 with :func:`hmac.compare_digest`.  Never log a token.
 
-Authorization order: no token → 401; a token that is unknown, or of the wrong role or
-community → 403 (checked against the ids in the path before looking them up, so a
-non-admin learns nothing about other communities); then unknown ids → 404.
+Authorization order: no token, or one that is unknown (never issued, rotated or of a removed
+agent) → 401 with ``WWW-Authenticate: Bearer``; a valid token of the wrong role or community
+→ 403 (checked against the ids in the path before looking them up, so a non-admin learns
+nothing about other communities); then unknown ids → 404.
 """
 
 from __future__ import annotations
@@ -61,7 +62,12 @@ def authenticate(session: Session, token: str | None, admin_token: str) -> Princ
     community = repo.community_by_enrollment_hash(session, digest)
     if community is not None and hmac.compare_digest(community.enrollment_key_hash, digest):
         return Principal("enrollment", community_id=community.id)
-    raise forbidden("the token is not valid")
+    raise ProblemError(
+        401,
+        "unauthorized",
+        "the bearer token is not valid: unknown, rotated, or of a removed agent (tokens are stored hashed and "
+        "shown once; the admin can issue a new one)",
+    )
 
 
 def require_admin(p: Principal) -> None:

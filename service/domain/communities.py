@@ -46,6 +46,7 @@ from service.schemas import (
     CommunityCreated,
     CommunityRead,
     CommunityUpdate,
+    EnrollmentKeyIssued,
     ForecastPut,
     ForecastRead,
     MeteredPut,
@@ -53,6 +54,7 @@ from service.schemas import (
     ShapingCapRead,
     StatePut,
     StateRead,
+    TokenIssued,
 )
 from service.store.models import Agent, Community, Forecast, utcnow
 
@@ -451,6 +453,28 @@ def _update_building(
         a.name = changes["name"]
     repo.flush(session)
     return agent_read(session, a)
+
+
+def rotate_agent_token(session: Session, p: Principal, community_id: int, agent_id: int) -> TokenIssued:
+    """A new bearer token for an agent (admin): the previous one stops working at once.
+
+    Tokens are stored only as their SHA-256, so a lost one cannot be shown again, only replaced."""
+    require_admin(p)
+    a = _agent(session, community_id, agent_id)
+    token = new_token()
+    repo.set_agent_token_hash(session, a.id, hash_token(token))
+    return TokenIssued(community_id=community_id, agent_id=a.id, token=token)
+
+
+def rotate_enrollment_key(session: Session, p: Principal, community_id: int) -> EnrollmentKeyIssued:
+    """A new enrollment key for a community (admin): the previous one stops working at once;
+    agents already registered keep their tokens."""
+    require_admin(p)
+    c = community_or_404(session, community_id)
+    key = new_token()
+    c.enrollment_key_hash = hash_token(key)
+    session.flush()
+    return EnrollmentKeyIssued(community_id=c.id, enrollment_key=key)
 
 
 def delete_agent(session: Session, p: Principal, community_id: int, agent_id: int) -> None:

@@ -13,7 +13,12 @@ for each HTTP request:
    while reading) → 413 ``payload-too-large``; a body not whole within
    ``body_timeout_seconds`` → 408 ``request-timeout``.  It reads the body before
    :class:`ShedLoad` counts the request, so a client trickling a body holds no slot.
-4. :class:`ShedLoad` — more than ``max_concurrent_requests`` in this process → 503
+4. :class:`RequireMediaType` — a body whose ``Content-Type`` the route does not read (by the
+   route's ``requestBody`` in the OpenAPI document: ``application/json``, and ``text/csv`` on
+   series uploads) → 415 ``unsupported-media-type`` naming the types it accepts (and
+   ``Accept-Post`` / ``Accept-Patch``) with a hint for curl; without it FastAPI answered 422 "Input should be
+   a valid dictionary".  A body with no ``Content-Type`` is refused the same way.
+5. :class:`ShedLoad` — more than ``max_concurrent_requests`` in this process → 503
    ``overloaded`` + Retry-After (probes, ``/metrics`` and event streams are never shed).
 
 Then FastAPI routes the request.  Per-route policies are declared on the route, not here:
@@ -271,8 +276,79 @@ async def _read_body(limit: int, receive: Receive, timeout: float) -> bytes | No
             return b"".join(chunks)
 
 
+def _media_type(value: str) -> str:
+    return value.split(";", 1)[0].strip().lower()
+
+
+def _accepts(accepted: frozenset[str], media_type: str) -> bool:
+    """Whether a route reading ``accepted`` reads a body of ``media_type`` (FastAPI reads any
+    ``application/*+json`` as JSON)."""
+    if media_type in accepted:
+        return True
+    return "application/json" in accepted and media_type.startswith("application/") and media_type.endswith("+json")
+
+
+#: (method, path pattern) → the media types the route's body may have
+_BodyTable = list[tuple[str, re.Pattern[str], frozenset[str]]]
+
+
+def _body_table(openapi: dict[str, Any]) -> _BodyTable:
+    table: _BodyTable = []
+    for template, operations in openapi.get("paths", {}).items():
+        pattern = re.compile("^" + re.sub(r"\\\{[^/]+?\\\}", "[^/]+", re.escape(template)) + "$")
+        for method, op in operations.items():
+            content = (op.get("requestBody") or {}).get("content") if isinstance(op, dict) else None
+            if content:
+                table.append((method.upper(), pattern, frozenset(_media_type(k) for k in content)))
+    return table
+
+
+class RequireMediaType(_Middleware):
+    """415 ``unsupported-media-type`` for a body the route cannot read, naming what it reads."""
+
+    def __init__(self, app: ASGIApp) -> None:
+        super().__init__(app)
+        self._table: _BodyTable | None = None
+
+    def _accepted(self, scope: Scope) -> frozenset[str] | None:
+        if self._table is None:
+            self._table = _body_table(scope["app"].openapi())
+        for method, pattern, accepted in self._table:
+            if method == scope["method"] and pattern.match(scope["path"]):
+                return accepted
+        return None
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http" or scope["method"] not in ("POST", "PUT", "PATCH") or "app" not in scope:
+            await self.app(scope, receive, send)
+            return
+        content_type = _header(scope, b"content-type")
+        length = _header(scope, b"content-length")
+        has_body = _header(scope, b"transfer-encoding") is not None or (length is not None and length != "0")
+        accepted = self._accepted(scope) if has_body else None
+        if accepted is None or (content_type is not None and _accepts(accepted, _media_type(content_type))):
+            await self.app(scope, receive, send)
+            return
+        names = " or ".join(sorted(accepted))
+        sent = "no Content-Type" if content_type is None else repr(_media_type(content_type))
+        refusal = _refuse(
+            415,
+            "unsupported-media-type",
+            f"{scope['method']} {scope['path']} reads a body of Content-Type {names}, not {sent}; "
+            "send e.g. `-H 'Content-Type: application/json'` with curl "
+            "(-d alone sends application/x-www-form-urlencoded)",
+            # Accept-Patch (RFC 5789) and Accept-Post (W3C LDP) name what the route reads; PUT has no such header
+            {f"Accept-{scope['method'].capitalize()}": ", ".join(sorted(accepted))}
+            if scope["method"] != "PUT"
+            else None,
+            field="Content-Type",
+            accepted=sorted(accepted),
+        )
+        await refusal(scope, receive, send)
+
+
 #: the middlewares, outermost first
 #: (the body is read before a slot is taken: a client trickling its body holds no slot)
-STACK: tuple[type[_Middleware], ...] = (RequestId, RecordMetrics, LimitBody, ShedLoad)
+STACK: tuple[type[_Middleware], ...] = (RequestId, RecordMetrics, LimitBody, RequireMediaType, ShedLoad)
 
-__all__ = ["STACK", "LimitBody", "RecordMetrics", "RequestId", "ShedLoad"]
+__all__ = ["STACK", "LimitBody", "RecordMetrics", "RequestId", "RequireMediaType", "ShedLoad"]

@@ -459,6 +459,8 @@ EXAMPLES: dict[str, Any] = {
     "CommunityCreated": {**COMMUNITY, "shaping_cap": None, "agent_count": 0, "enrollment_key": "kY3…shown-once"},
     "BuildingSpec": BUILDING,
     "AgentCreate": MATRIX_AGENT,
+    "TokenIssued": {"community_id": 1, "agent_id": 3, "token": "Qm2…shown-once"},
+    "EnrollmentKeyIssued": {"community_id": 1, "enrollment_key": "Ew8…shown-once"},
     "AgentUpdate": {"q": 0.02},
     "AgentRead": AGENT,
     "AgentCreated": {**AGENT, "forecast_version": None, "token": "Zk9…shown-once"},
@@ -569,7 +571,19 @@ PROBLEM_SCHEMA: dict[str, Any] = {
     "additionalProperties": True,
 }
 
-_AUTH_ERRORS = {401: "no bearer token", 403: "the token is not allowed here"}
+#: schemas documented with several named examples: the schema's ``examples`` list holds them all,
+#: and a request body of that schema gets them by name (Swagger UI offers a choice)
+NAMED_EXAMPLES: dict[str, dict[str, dict[str, Any]]] = {
+    "AgentCreate": {
+        "matrices": {"summary": "the paper's form: A, B, H, R, x(0) and q (Q = q·I)", "value": MATRIX_AGENT},
+        "building": {
+            "summary": "a building described physically: the service derives the matrices",
+            "value": {"name": "house-7", "building": BUILDING},
+        },
+    },
+}
+
+_AUTH_ERRORS = {401: "no bearer token, or an unknown one", 403: "a valid token without the right to this"}
 #: answered on any route by the middlewares (service/web/middleware.py) and the exception handlers
 _SERVICE_ERRORS = {
     400: "malformed JSON or invalid UTF-8",
@@ -607,11 +621,19 @@ def document(app: FastAPI) -> dict[str, Any]:
         schemas.setdefault(model.__name__, schema)
     examples = {**EXAMPLES, "Health": {**EXAMPLES["Health"], "revision": head_revision()}}
     for name, schema in schemas.items():
-        if name in examples:
+        if name in NAMED_EXAMPLES:
+            schema["examples"] = [copy.deepcopy(e["value"]) for e in NAMED_EXAMPLES[name].values()]
+        elif name in examples:
             schema["examples"] = [copy.deepcopy(examples[name])]
     for path_item in doc.get("paths", {}).values():
         for op in path_item.values():
+            body = op.get("requestBody", {}).get("content", {}).get("application/json", {})
+            named = NAMED_EXAMPLES.get(body.get("schema", {}).get("$ref", "").rsplit("/", 1)[-1])
+            if named:
+                body["examples"] = copy.deepcopy(named)
             responses: dict[str, Any] = op.setdefault("responses", {})
+            if "requestBody" in op:
+                responses.setdefault("415", {"description": "a body of a Content-Type the route does not read"})
             if op.get("security"):
                 for status, why in _AUTH_ERRORS.items():
                     responses.setdefault(str(status), {"description": why})
@@ -637,4 +659,4 @@ def install(app: FastAPI) -> None:
     app.openapi = openapi  # type: ignore[method-assign]
 
 
-__all__ = ["EXAMPLES", "document", "install"]
+__all__ = ["EXAMPLES", "NAMED_EXAMPLES", "document", "install"]

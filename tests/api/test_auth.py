@@ -1,7 +1,8 @@
 """The auth matrix: every route × {no token, another community's agent, another agent of the
 same community, the right agent, admin} gives the documented status.
 
-The documented rule: no token → 401; a token of the wrong role or community → 403; the
+The documented rule: no token or an unknown one → 401 (``WWW-Authenticate: Bearer``); a valid
+token of the wrong role or community → 403; the
 right token → the route's success status.  Enrollment keys may only register agents.
 """
 
@@ -174,8 +175,17 @@ def test_auth_enrollment_key_only_registers_agents(world: World, world_client: A
     assert_problem(world_client.post("/clear", json={"community_id": world.c1}, token=key), 403, "forbidden")
 
 
-def test_auth_unknown_token_is_403(world_client: AppClient) -> None:
-    assert_problem(world_client.get("/communities", token="not-a-token"), 403, "forbidden")
+def test_auth_unknown_token_is_401_with_a_bearer_challenge(world: World, world_client: AppClient) -> None:
+    r = world_client.get("/communities", token="not-a-token")
+    assert_problem(r, 401, "unauthorized")
+    assert r.headers["www-authenticate"] == "Bearer" and "not valid" in r.json()["detail"]
+    missing = world_client.get("/communities", token=None)
+    assert_problem(missing, 401, "unauthorized")
+    assert missing.headers["www-authenticate"] == "Bearer"
+    # a valid token without the right is 403 (no challenge: another token would not help this caller)
+    valid = world_client.get("/communities", token=world.tokens["right_agent"])
+    assert_problem(valid, 403, "forbidden")
+    assert "www-authenticate" not in valid.headers and "admin token" in valid.json()["detail"]
     r = world_client.get("/communities", token=None, headers={"Authorization": "Basic dXNlcjpwdw=="})
     assert_problem(r, 401, "unauthorized")
 

@@ -219,7 +219,7 @@ def test_delete_agent_removes_it_from_the_next_clearing(client: AppClient) -> No
     c = paper_community(client)
     assert client.delete(f"/communities/{c.id}/agents/{c.agents['b3']}", token=c.tokens["b3"]).status_code == 204
     assert_problem(client.get(f"/communities/{c.id}/agents/{c.agents['b3']}"), 404, "not-found")
-    assert_problem(client.get(f"/communities/{c.id}", token=c.tokens["b3"]), 403, "forbidden")  # token gone
+    assert_problem(client.get(f"/communities/{c.id}", token=c.tokens["b3"]), 401, "unauthorized")  # token gone
     run = client.post("/clear", json={"community_id": c.id}).json()
     assert {a["name"] for a in run["agents"]} == {"b1", "b2"}
 

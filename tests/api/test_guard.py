@@ -140,7 +140,7 @@ def test_idempotency_same_key_same_body_replays_other_body_422(db_path: Path) ->
         assert again.json()["token"] != first.json()["token"]
         assert (
             client.get(f"/communities/{c.id}/agents/{first.json()['id']}", token=first.json()["token"]).status_code
-            == 403
+            == 401
         )
         assert row_counts(db_path)["agent"] == 1
         other = client.post(
@@ -488,7 +488,7 @@ def test_idempotency_no_usable_token_is_ever_stored(db_path: Path) -> None:
         assert len(set(tokens)) == 3 and row_counts(db_path)["agent"] == 1
         aid = r.json()["id"]
         statuses = [client.get(f"/communities/{c.id}/agents/{aid}", token=t).status_code for t in tokens]
-        assert statuses == [403, 403, 200]  # only the newest works
+        assert statuses == [401, 401, 200]  # only the newest works
     data = b"".join(p.read_bytes() for p in db_path.parent.glob(db_path.name + "*"))
     for secret in (*tokens, c.enrollment_key, ADMIN_TOKEN):
         assert secret.encode() not in data

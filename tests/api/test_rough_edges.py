@@ -1,8 +1,10 @@
-"""Small hostile inputs and leaks (issue 14, "smaller"): each answers a clear 4xx or is rendered
-safely, through the in-process app with the real solver."""
+"""Small hostile inputs and leaks (issue 14, "smaller") and a newcomer's rough edges (issue 16):
+each answers a clear 4xx or is rendered safely, through the in-process app with the real solver."""
 
 from __future__ import annotations
 
+import json
+import re
 from pathlib import Path
 
 import pytest
@@ -164,3 +166,97 @@ def test_the_cli_and_the_api_say_the_installed_version() -> None:
     from tests.api.support import settings_for
 
     assert create_app(settings_for(Path("unused.sqlite3"))).version == version("microclear")
+
+
+def _write_operations(client: AppClient) -> list[tuple[str, str, list[str]]]:
+    """(method, path with ids filled, media types read) of every route of the OpenAPI document with a body."""
+    out = []
+    for template, operations in client.app.openapi()["paths"].items():
+        for method, op in operations.items():
+            if method in ("post", "put", "patch") and "requestBody" in op:
+                path = re.sub(r"\{[^/]+\}", "1", template)
+                out.append((method.upper(), path, sorted(op["requestBody"]["content"])))
+    return out
+
+
+def test_every_write_route_answers_415_for_a_body_of_a_type_it_does_not_read(client: AppClient) -> None:
+    operations = _write_operations(client)
+    writes = {
+        (m.upper(), p) for p, ops in client.app.openapi()["paths"].items() for m in ops if m in ("post", "put", "patch")
+    }
+    # every POST/PUT/PATCH reads a body except the two that issue a secret (they read none)
+    bodiless = {
+        (m, p) for m, p in writes if not any(m == o[0] and re.sub(r"\{[^/]+\}", "1", p) == o[1] for o in operations)
+    }
+    assert {p.rsplit("/", 1)[-1] for _m, p in bodiless} == {"token", "enrollment-key"}
+    assert len(operations) == len(writes) - 2
+    for method, path, accepted in operations:
+        r = client.request(
+            method, path, content=b"name=x", headers={"Content-Type": "application/x-www-form-urlencoded"}
+        )
+        problem = assert_problem(r, 415, "unsupported-media-type")
+        assert problem["accepted"] == accepted and problem["field"] == "Content-Type", (method, path)
+        assert (
+            "application/x-www-form-urlencoded" in problem["detail"]
+            and "Content-Type: application/json" in problem["detail"]
+        )
+        if method != "PUT":
+            assert r.headers[f"accept-{method.lower()}"] == ", ".join(accepted)
+
+
+def test_a_body_without_a_content_type_is_415_and_a_json_suffix_type_is_read(client: AppClient) -> None:
+    body = json.dumps({"name": "untyped", "horizon": 2, "price_threshold": 1.0}).encode()
+    problem = assert_problem(client.post("/communities", content=body), 415, "unsupported-media-type")
+    assert "no Content-Type" in problem["detail"]
+    typed = client.post(
+        "/communities", content=body, headers={"Content-Type": "application/merge-patch+json; charset=utf-8"}
+    )
+    assert typed.status_code == 201, typed.text  # (text/csv series uploads: tests/api/test_operation.py)
+    empty = client.post("/admin/communities/1/delta-max")  # an optional body may be left out
+    assert empty.status_code != 415
+
+
+def test_the_admin_rotates_an_agents_token_and_the_old_one_stops_working(client: AppClient) -> None:
+    c = paper_community(client, "rotate-token")
+    b1, old = c.agents["b1"], c.tokens["b1"]
+    url = f"/communities/{c.id}/agents/{b1}/token"
+    assert_problem(client.post(url, token=old), 403, "forbidden")  # the agent itself may not
+    assert_problem(client.post(url, token=c.enrollment_key), 403, "forbidden")
+    r = client.post(url)
+    assert r.status_code == 200, r.text
+    new = r.json()["token"]
+    assert r.json() == {"community_id": c.id, "agent_id": b1, "token": new} and new != old
+    assert client.get(f"/communities/{c.id}/agents/{b1}", token=new).status_code == 200
+    gone = client.get(f"/communities/{c.id}/agents/{b1}", token=old)
+    assert_problem(gone, 401, "unauthorized")
+    assert gone.headers["www-authenticate"] == "Bearer"
+    assert client.get(f"/communities/{c.id}/agents/{c.agents['b2']}", token=c.tokens["b2"]).status_code == 200
+    assert_problem(client.post(f"/communities/{c.id}/agents/999999/token"), 404, "not-found")
+
+
+def test_the_admin_rotates_the_enrollment_key_and_the_old_one_stops_working(client: AppClient) -> None:
+    c = paper_community(client, "rotate-key")
+    url = f"/communities/{c.id}/enrollment-key"
+    assert_problem(client.post(url, token=c.enrollment_key), 403, "forbidden")
+    assert_problem(client.post(url, token=c.tokens["b1"]), 403, "forbidden")
+    r = client.post(url)
+    assert r.status_code == 200, r.text
+    key = r.json()["enrollment_key"]
+    assert r.json() == {"community_id": c.id, "enrollment_key": key} and key != c.enrollment_key
+    agent = {**paper_agent("b1"), "name": "late"}
+    assert_problem(client.post(f"/communities/{c.id}/agents", json=agent, token=c.enrollment_key), 401, "unauthorized")
+    assert client.post(f"/communities/{c.id}/agents", json=agent, token=key).status_code == 201
+    assert client.get(f"/communities/{c.id}", token=c.tokens["b1"]).status_code == 200  # agents keep their tokens
+
+
+def test_the_agent_create_example_shows_the_matrix_and_the_building_form(client: AppClient) -> None:
+    from service.schemas import AgentCreate
+
+    doc = client.app.openapi()
+    body = doc["paths"]["/communities/{community_id}/agents"]["post"]["requestBody"]["content"]["application/json"]
+    named = body["examples"]
+    assert set(named) == {"matrices", "building"}
+    assert "A" in named["matrices"]["value"] and "building" in named["building"]["value"]
+    for example in named.values():
+        AgentCreate.model_validate(example["value"])
+    assert len(doc["components"]["schemas"]["AgentCreate"]["examples"]) == 2

@@ -181,13 +181,13 @@ def test_dashboard_for_an_agent_shows_prices_and_only_its_own_data(server: Serve
     assert page.evaluate(f"sessionStorage.getItem('microclear.token.{cid}')") == agents["b2"][1]
     assert agents["b2"][1] not in page.url
     _screenshot(page, "dashboard-agent.png")
-    # a wrong token shows the sign-in form again (that 403 is the one expected console error)
+    # a wrong token shows the sign-in form again (that 401 is the one expected console error)
     page.click("#forget")
     page.fill("#token-input", "not-a-token")
     page.click("#login-form button[type=submit]")
     _until(lambda: "refused" in page.locator("#login-error").inner_text())
     assert page.locator("#login").is_visible() and not page.locator("#board").is_visible()
-    assert [p for p in problems if "403" not in p] == []
+    assert [p for p in problems if "401" not in p] == []
 
 
 def test_dashboard_with_a_grid_connection_shows_its_exchange_and_a_cap_not_needed(server: Server, browser: Any) -> None:

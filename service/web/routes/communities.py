@@ -120,6 +120,25 @@ async def update_agent(community_id: int, agent_id: int, body: api.AgentUpdate, 
     return await caller.write(lambda s, p: registry.update_agent(s, p, community_id, agent_id, body, limits=limits))
 
 
+@router.post(
+    "/{community_id}/agents/{agent_id}/token",
+    summary="Issue an agent a new bearer token (admin); the old one stops working. Tokens are stored hashed, "
+    "so a lost one can only be replaced",
+    dependencies=[RATE_LIMITED],
+)
+async def rotate_agent_token(community_id: int, agent_id: int, caller: CallerDep) -> api.TokenIssued:
+    return await caller.write(lambda s, p: registry.rotate_agent_token(s, p, community_id, agent_id))
+
+
+@router.post(
+    "/{community_id}/enrollment-key",
+    summary="Issue the community a new enrollment key (admin); the old one stops working, agents keep their tokens",
+    dependencies=[RATE_LIMITED],
+)
+async def rotate_enrollment_key(community_id: int, caller: CallerDep) -> api.EnrollmentKeyIssued:
+    return await caller.write(lambda s, p: registry.rotate_enrollment_key(s, p, community_id))
+
+
 @router.delete("/{community_id}/agents/{agent_id}", status_code=204, summary="Remove an agent (itself or admin)")
 async def delete_agent(community_id: int, agent_id: int, caller: CallerDep) -> Response:
     await caller.write(lambda s, p: registry.delete_agent(s, p, community_id, agent_id))
