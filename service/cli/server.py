@@ -353,7 +353,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     for name, t in agent_tokens.items():
         print(f"  agent {name} token: {t}")
     print(
-        "  agent tokens are shown once, when an agent is created: the database keeps only their SHA-256 hash,\n"
+        "  agent tokens are shown once, when an agent is created: they are stored only as their SHA-256 hash,\n"
         "  so a restart cannot show them again. A new one, as the admin (the old one stops working):\n"
         f"    POST {base}/communities/{community_id}/agents/{{agent_id}}/token\n"
         f"    (and a new enrollment key: POST {base}/communities/{community_id}/enrollment-key)"

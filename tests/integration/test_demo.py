@@ -8,7 +8,7 @@ from pathlib import Path
 import httpx
 import pytest
 
-from .server import Process, free_port, service_env
+from .server import Process, free_port, microclear, service_env
 
 
 def _curl_request(line: str) -> tuple[str, dict[str, str], str]:
@@ -70,6 +70,10 @@ def test_demo_prints_a_curl_that_clears_the_paper_community(tmp_path: Path) -> N
         try:
             line = _wait_for_curl(proc)
             assert "admin token:" in proc.output()
+            # why agent tokens are not shown again, and how to get new ones
+            out = proc.output()
+            assert "stored" in out and "SHA-256" in out and "/agents/{agent_id}/token" in out
+            assert ("agent b1 token:" in out) == (attempt == 0) and "MICROCLEAR_ADMIN_TOKEN" in out
             _serve_until_ready(f"http://127.0.0.1:{port}", proc)
             url, headers, body = _curl_request(line)
             assert url == f"http://127.0.0.1:{port}/clear"
@@ -83,3 +87,34 @@ def test_demo_prints_a_curl_that_clears_the_paper_community(tmp_path: Path) -> N
                 assert len(c.get("/communities").json()) == 1
         finally:
             proc.stop()
+
+
+@pytest.mark.parametrize("command", ["demo", "serve"])
+def test_a_taken_port_is_one_line_and_exit_2_before_anything_is_printed(tmp_path: Path, command: str) -> None:
+    import socket
+
+    db = tmp_path / "demo.sqlite3"
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        out = microclear(command, "--port", str(port), env=service_env(db, None), cwd=tmp_path)
+    assert out.returncode == 2 and out.stdout == ""
+    assert out.stderr.count("\n") == 1 and "Traceback" not in out.stderr
+    assert f"port {port} on 127.0.0.1 is already in use" in out.stderr and f"PORT={port + 1}" in out.stderr
+    assert not db.exists()  # nothing written either
+
+
+def test_make_demo_passes_its_port_to_the_command() -> None:
+    import subprocess
+
+    root = Path(__file__).resolve().parents[2]
+    plan = subprocess.run(
+        ["make", "-n", "demo", "PORT=8001"],
+        cwd=root,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert plan.returncode == 0, plan.stderr
+    assert ".venv/bin/microclear demo --port 8001" in plan.stdout
