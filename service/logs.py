@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import logging
+import re
 import sys
 from contextvars import ContextVar
 from datetime import UTC, datetime
@@ -18,7 +19,20 @@ from typing import Any
 request_id: ContextVar[str | None] = ContextVar("microclear_request_id", default=None)
 
 #: attributes every LogRecord has; anything else was passed with ``extra=`` and is emitted
-_STANDARD = set(logging.LogRecord("", 0, "", 0, "", (), None).__dict__) | {"message", "asctime", "request_id"}
+#: (but ``color_message``: uvicorn's copy of the message with ANSI colour codes for its own formatter)
+_STANDARD = set(logging.LogRecord("", 0, "", 0, "", (), None).__dict__) | {
+    "message",
+    "asctime",
+    "request_id",
+    "color_message",
+}
+
+#: ANSI escape sequences (CSI … final byte): never written to a log line, terminal or not
+_ANSI = re.compile(r"\x1b\[[0-?]*[ -/]*[@-~]")
+
+
+def _plain(text: str) -> str:
+    return _ANSI.sub("", text)
 
 
 class RequestIdFilter(logging.Filter):
@@ -30,20 +44,23 @@ class RequestIdFilter(logging.Filter):
 
 
 class JsonFormatter(logging.Formatter):
-    """``{"ts", "level", "logger", "msg", "request_id", ...extra, "exc"}`` on one line."""
+    """``{"ts", "level", "logger", "msg", "request_id", ...extra, "exc"}`` on one line, with no
+    ANSI colour codes (uvicorn's ``color_message`` is dropped, escapes in text removed)."""
 
     def format(self, record: logging.LogRecord) -> str:
         out: dict[str, Any] = {
             "ts": datetime.fromtimestamp(record.created, UTC).isoformat(timespec="milliseconds").replace("+00:00", "Z"),
             "level": record.levelname.lower(),
             "logger": record.name,
-            "msg": record.getMessage(),
+            "msg": _plain(record.getMessage()),
         }
         rid = getattr(record, "request_id", None) or request_id.get()
         if rid:
             out["request_id"] = rid
         for key, value in record.__dict__.items():
             if key not in _STANDARD and not key.startswith("_"):
+                if isinstance(value, str):
+                    value = _plain(value)
                 out[key] = value if isinstance(value, str | int | float | bool | type(None)) else repr(value)
         if record.exc_info:
             out["exc"] = self.formatException(record.exc_info)

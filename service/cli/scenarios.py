@@ -16,9 +16,11 @@ import argparse
 import csv
 import json
 import math
+import os
 import sys
 from collections.abc import Callable, Sequence
 from datetime import datetime
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -31,8 +33,27 @@ EXIT_USAGE = 2
 EXIT_SOLVER = 3
 
 
+class _HelpFormatter(argparse.HelpFormatter):
+    """Every option's help ends with its default: ``(default: 30)``, ``(default: off)`` for a
+    flag; an option whose default is None says in its own help what happens without it."""
+
+    def _get_help_string(self, action: argparse.Action) -> str | None:
+        text = action.help or ""
+        if not action.option_strings or action.default is argparse.SUPPRESS or "default" in text:
+            return text
+        if action.nargs == 0:  # a flag
+            return f"{text} (default: off)"
+        if action.default is None:
+            return text
+        return f"{text} (default: %(default)s)"
+
+
 class _Parser(argparse.ArgumentParser):
-    """argparse with one-line errors and exit code 2."""
+    """argparse with one-line errors and exit code 2; every option's help shows its default."""
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        kwargs.setdefault("formatter_class", _HelpFormatter)
+        super().__init__(*args, **kwargs)
 
     def error(self, message: str) -> None:  # type: ignore[override]
         sys.stderr.write(f"microclear: error: {message}\n")
@@ -175,6 +196,30 @@ def _write_settlement_csv(path: str, result: solver.ClearingResult, times: list[
             w.writerow([t, *when, "community", "merchandising_surplus", "", "", repr(surplus)])
 
 
+class OutputPathError(Exception):
+    """An output file (``--csv``, ``--plot``) cannot be written: one line, exit 2."""
+
+
+def _check_output(path: str | None, option: str) -> None:
+    """Before any work: ``path`` names a file that can be written (its directory exists and is
+    writable, and it is not itself a directory)."""
+    if path is None:
+        return
+    target = Path(path)
+    parent = target.parent
+    if target.is_dir():
+        raise OutputPathError(f"{option} {path}: is a directory, not a file")
+    if not parent.is_dir():
+        raise OutputPathError(f"{option} {path}: the directory {str(parent)!r} does not exist")
+    if not os.access(parent, os.W_OK) or (target.exists() and not os.access(target, os.W_OK)):
+        raise OutputPathError(f"{option} {path}: not writable")
+
+
+def _wrote(path: str, what: str) -> None:
+    """One line on stderr saying what was written where (stdout stays the table or the JSON)."""
+    sys.stderr.write(f"microclear: wrote {what} to {path}\n")
+
+
 def _plot_format(path: str) -> str:
     ext = path.rsplit(".", 1)[-1].lower() if "." in path else ""
     if ext not in ("png", "svg"):
@@ -185,6 +230,8 @@ def _plot_format(path: str) -> str:
 
 
 def cmd_clear(args: argparse.Namespace) -> int:
+    _check_output(args.csv, "--csv")
+    _check_output(args.plot, "--plot")
     market = _load(args.file, args)
     fmt = _plot_format(args.plot) if args.plot else None
     times = _interval_times(args.file, market.horizon)
@@ -197,8 +244,10 @@ def cmd_clear(args: argparse.Namespace) -> int:
     if args.csv:
         if result.grid is not None:
             _write_settlement_csv(args.csv, result, times)
+            _wrote(args.csv, f"the settlement rows of {result.horizon} intervals")
         else:
             _write_prices_csv(args.csv, result, times)
+            _wrote(args.csv, f"the prices of {result.horizon} intervals")
     if args.plot and fmt:
         import service.domain.charts as plots
 
@@ -207,6 +256,7 @@ def cmd_clear(args: argparse.Namespace) -> int:
         )
         with open(args.plot, "wb") as fh:
             fh.write(plots.render(fig, fmt))
+        _wrote(args.plot, f"the price plot ({fmt})")
     return EXIT_OK
 
 
@@ -231,6 +281,7 @@ class _Progress:
 
 
 def cmd_shape(args: argparse.Namespace) -> int:
+    _check_output(args.plot, "--plot")
     market = _load(args.file, args)
     options: dict[str, Any] = {}
     plot_fmt = _plot_format(args.plot) if args.plot else None
@@ -265,6 +316,7 @@ def cmd_shape(args: argparse.Namespace) -> int:
         fig = plots.shaping_figure(result.trace, delta_max=result.delta_max, price_threshold=result.price_threshold)
         with open(args.plot, "wb") as fh:
             fh.write(plots.render(fig, plot_fmt))
+        _wrote(args.plot, f"the bisection plot ({plot_fmt})")
     if args.corner_check:
         out["corner_check"] = solver.corner_check(market, result.delta_max, samples=args.corner_check)
     if args.json:
@@ -349,6 +401,8 @@ def _as_list(value: Any) -> list[float]:
 
 
 def cmd_simulate(args: argparse.Namespace) -> int:
+    _check_output(args.csv, "--csv")
+    _check_output(args.plot, "--plot")
     market = _load(args.file, args)
     fmt = _plot_format(args.plot) if args.plot else None
     if market.horizon is None:
@@ -376,6 +430,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
                 when = [times[t].isoformat()] if times else []
                 p, dmd, sup = (float(v[t]) for v in (result.prices, result.demand, result.supply))
                 w.writerow([t, *when, repr(p), repr(dmd), repr(sup), int(bool(result.certified[t]))])
+        _wrote(args.csv, f"the committed prices of {result.steps} intervals")
     if args.plot and fmt:
         import service.domain.charts as plots
 
@@ -387,6 +442,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         )
         with open(args.plot, "wb") as fh:
             fh.write(plots.render(fig, fmt))
+        _wrote(args.plot, f"the committed price plot ({fmt})")
     return EXIT_OK
 
 
@@ -414,6 +470,8 @@ def _print_rolling(result: solver.RollingResult, times: list[datetime] | None) -
 
 Command = Callable[[argparse.Namespace], int]
 
+ENGINE_HELP = "clearing engine (default: newton, the structured solver; cvxpy with Clarabel to cross-check)"
+
 
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="microclear", description="Competitive-equilibrium market clearing with social shaping.")
@@ -423,27 +481,37 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("clear", help="clear a scenario file: prices λ*_t, schedules, residuals")
     p.add_argument("file", help="scenario JSON file")
     p.add_argument("--json", action="store_true", help="print one JSON object")
-    p.add_argument("--engine", choices=solver.ENGINES, default=None, help="clearing engine")
-    p.add_argument("--q", type=positive_float, help="override every agent's Q_i = q·I")
-    p.add_argument("--price-cap", type=positive_float, help="override λ†")
-    p.add_argument("--plot", metavar="FILE", help="write the price plot to FILE (.png or .svg)")
+    p.add_argument("--engine", choices=solver.ENGINES, default=None, help=ENGINE_HELP)
+    p.add_argument("--q", type=positive_float, help="override every agent's Q_i = q·I (default: the file's q or Q)")
+    p.add_argument("--price-cap", type=positive_float, help="override λ† (default: the file's price_threshold)")
+    p.add_argument("--plot", metavar="FILE", help="write the price plot to FILE (.png or .svg; default: no plot)")
     p.add_argument(
         "--csv",
         metavar="FILE",
         help="write the prices per interval to FILE as CSV; with a grid connection the settlement rows "
-        "(per interval each agent's e, price and payment, the grid's import and export, the merchandising surplus)",
+        "(per interval each agent's e, price and payment, the grid's import and export, the merchandising surplus); "
+        "default: no CSV",
     )
     p.set_defaults(func=cmd_clear)
 
     p = sub.add_parser("shape", help="compute the shaping cap δ_max")
     p.add_argument("file", help="scenario JSON file")
-    p.add_argument("--method", choices=solver.METHODS, default="bisection")
+    p.add_argument(
+        "--method",
+        choices=solver.METHODS,
+        default="bisection",
+        help="Algorithm 1 (bisection), its safe variant, or the closed-form bounds of Theorems 2 and 3",
+    )
     p.add_argument("--json", action="store_true", help="print one JSON object")
-    p.add_argument("--engine", choices=solver.ENGINES, default=None, help="clearing engine for bisection")
+    p.add_argument(
+        "--engine", choices=solver.ENGINES, default=None, help=f"clearing engine for the bisection; {ENGINE_HELP}"
+    )
     p.add_argument("--initial-upper", type=positive_float, default=1.0, help="d_ϱ, doubled until λ̄* > λ†")
     p.add_argument("--steps", type=positive_int, default=30, help="bisection steps")
-    p.add_argument("--tol", type=positive_float, default=None, help="stop when the bracket < tol·d_ϱ")
-    p.add_argument("--price-cap", type=positive_float, help="override λ†")
+    p.add_argument(
+        "--tol", type=positive_float, default=None, help="stop when the bracket < tol·d_ϱ (default: run all --steps)"
+    )
+    p.add_argument("--price-cap", type=positive_float, help="override λ† (default: the file's price_threshold)")
     p.add_argument(
         "--corner-check",
         type=positive_int,
@@ -453,7 +521,9 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="SAMPLES",
         help="also search (0, δ_max]ⁿ for prices above the corner's",
     )
-    p.add_argument("--plot", metavar="FILE", help="plot λ̄*(δ) against δ with δ_max marked (.png or .svg)")
+    p.add_argument(
+        "--plot", metavar="FILE", help="plot λ̄*(δ) against δ with δ_max marked (.png or .svg; default: no plot)"
+    )
     p.set_defaults(func=cmd_shape)
 
     p = sub.add_parser("simulate", help="operate the scenario for days: a rolling (receding-horizon) clearing")
@@ -462,10 +532,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--window", type=positive_int, default=None, help="window W in intervals (default: horizon)")
     p.add_argument("--seed", type=int, default=2024, help="seed of the synthetic days")
     p.add_argument("--json", action="store_true", help="print one JSON object")
-    p.add_argument("--engine", choices=solver.ENGINES, default=None, help="clearing engine")
-    p.add_argument("--price-cap", type=positive_float, help="override λ†")
-    p.add_argument("--csv", metavar="FILE", help="write the committed prices per interval to FILE as CSV")
-    p.add_argument("--plot", metavar="FILE", help="write the committed price plot to FILE (.png or .svg)")
+    p.add_argument("--engine", choices=solver.ENGINES, default=None, help=ENGINE_HELP)
+    p.add_argument("--price-cap", type=positive_float, help="override λ† (default: the file's price_threshold)")
+    p.add_argument(
+        "--csv", metavar="FILE", help="write the committed prices per interval to FILE as CSV (default: no CSV)"
+    )
+    p.add_argument(
+        "--plot", metavar="FILE", help="write the committed price plot to FILE (.png or .svg; default: no plot)"
+    )
     p.set_defaults(func=cmd_simulate)
 
     for register in _EXTRA_COMMANDS:
@@ -498,6 +572,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     except solver.SolverError as exc:
         sys.stderr.write(f"microclear: solver error: {exc}\n")
         return EXIT_SOLVER
+    except OutputPathError as exc:
+        sys.stderr.write(f"microclear: error: {exc}\n")
+        return EXIT_USAGE
+    except OSError as exc:  # a write that failed after the checks (disk full, a path that changed)
+        where = f" {exc.filename}" if exc.filename else ""
+        sys.stderr.write(f"microclear: error: cannot write{where}: {exc.strerror or exc}\n")
+        return EXIT_USAGE
     except KeyboardInterrupt:
         sys.stderr.write("microclear: interrupted\n")
         return 130

@@ -38,6 +38,7 @@ EXIT_USAGE = 2
 #: examples/paper_finite.json (the source of truth; tests/integration/test_wheel.py checks)
 EXAMPLE: Traversable = files("service.cli") / "paper_finite.json"
 DEMO_COMMUNITY = "paper-finite"
+LOG_LEVELS = ["critical", "error", "warning", "info", "debug"]
 
 
 def _port(text: str) -> int:
@@ -397,11 +398,11 @@ def cmd_import(args: argparse.Namespace) -> int:
 def register(sub: Any) -> None:
     """Add the service's sub-commands to the ``microclear`` parser."""
     p = sub.add_parser("serve", help="run the HTTP API (with an in-process solver worker)")
-    p.add_argument("--host", default="127.0.0.1")
-    p.add_argument("--port", type=_port, default=8000)
+    p.add_argument("--host", default="127.0.0.1", help="address to listen on (0.0.0.0: every interface)")
+    p.add_argument("--port", type=_port, default=8000, help="TCP port to listen on")
     p.add_argument("--migrate", action="store_true", help="apply database migrations first")
     p.add_argument("--no-worker", action="store_true", help="do not run jobs here (use `microclear worker`)")
-    p.add_argument("--log-level", default="info", choices=["critical", "error", "warning", "info", "debug"])
+    p.add_argument("--log-level", default="info", choices=LOG_LEVELS, help="the least severe log lines written")
     p.set_defaults(func=cmd_serve)
 
     p = sub.add_parser("worker", help="run a standalone solver worker on the service database")
@@ -411,7 +412,7 @@ def register(sub: Any) -> None:
     p = sub.add_parser("db", help="database migrations")
     dbsub = p.add_subparsers(dest="db_command", required=True, parser_class=type(p))
     up = dbsub.add_parser("upgrade", help="apply migrations (default: to the latest)")
-    up.add_argument("--revision", default="head")
+    up.add_argument("--revision", default="head", help="target revision")
     down = dbsub.add_parser("downgrade", help="revert migrations")
     down.add_argument("revision", help="target revision, e.g. base")
     dbsub.add_parser("current", help="print the database's revision")
@@ -420,13 +421,13 @@ def register(sub: Any) -> None:
     p = sub.add_parser("demo", help="the paper's community on a SQLite file, then serve (README main job)")
     p.add_argument("--host", default="127.0.0.1", help="address to listen on")
     p.add_argument("--port", type=_port, default=8000, help="TCP port to listen on (make demo PORT=…)")
-    p.add_argument("--log-level", default="info", choices=["critical", "error", "warning", "info", "debug"])
+    p.add_argument("--log-level", default="info", choices=LOG_LEVELS, help="the least severe log lines written")
     p.set_defaults(func=cmd_demo)
 
     p = sub.add_parser("import", help="load a scenario file into a running service as a community")
     p.add_argument("file", help="scenario JSON file (with a start)")
-    p.add_argument("--url", required=True, help="the service's base URL, e.g. http://127.0.0.1:8000")
-    p.add_argument("--token", required=True, help="the admin token")
+    p.add_argument("--url", required=True, help="the service's base URL, e.g. http://127.0.0.1:8000 (required)")
+    p.add_argument("--token", required=True, help="the admin token (required; no default)")
     p.add_argument("--name", help="the community's name (default: the file's name, else its stem)")
     p.add_argument("--json", action="store_true", help="print one JSON object (ids and the once-shown secrets)")
     p.add_argument("--timeout", type=positive_float, default=30.0, help="seconds to wait for each answer")

@@ -185,6 +185,7 @@ def create_community(
     imbalance = None if body.imbalance_price is None else body.imbalance_price.model_dump()
     grid = None if body.grid is None else body.grid.model_dump()
     check_imbalance(imbalance, has_grid=grid is not None)
+    _community_name_free(session, body.name)
     if body.start is not None:
         start = body.start.astimezone(UTC)
     else:  # the next interval boundary after now, on the grid through the current hour
@@ -225,6 +226,8 @@ def update_community(
     if "imbalance_price" in changes or "grid" in changes:
         grid = changes.get("grid", c.grid)
         check_imbalance(changes.get("imbalance_price", c.imbalance_price), has_grid=grid is not None)
+    if "name" in changes:
+        _community_name_free(session, changes["name"], exclude_id=c.id)
     changed = False
     for field, new in changes.items():
         old = getattr(c, field)
@@ -282,6 +285,14 @@ def agent_read(session: Session, a: Agent) -> AgentRead:
         created_at=a.created_at,
         updated_at=a.updated_at,
     )
+
+
+def _community_name_free(session: Session, name: str, exclude_id: int | None = None) -> None:
+    """409 naming the field when another community has this name (names are unique: migration 0010)."""
+    if repo.community_name_taken(session, name, exclude_id=exclude_id):
+        raise ProblemError(
+            409, "conflict", f"a community named '{name}' already exists; names are unique", field="name", rule="unique"
+        )
 
 
 def _name_free(session: Session, community_id: int, name: str, exclude_id: int | None = None) -> None:

@@ -64,8 +64,8 @@ class Community(Base):
 
     __tablename__ = "community"
     #: SQLite: AUTOINCREMENT, so a deleted community's id is never handed out again (PostgreSQL:
-    #: a sequence never reuses one either)
-    __table_args__ = {"sqlite_autoincrement": True}  # noqa: RUF012
+    #: a sequence never reuses one either); names are unique (migration 0010)
+    __table_args__ = (UniqueConstraint("name"), {"sqlite_autoincrement": True})
 
     id: Mapped[int] = mapped_column(primary_key=True)
     name: Mapped[str] = mapped_column(String(200))

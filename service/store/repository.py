@@ -109,6 +109,13 @@ def agent_by_token_hash(session: Session, token_hash: str) -> Agent | None:
     return session.scalars(select(Agent).where(Agent.token_hash == token_hash)).first()
 
 
+def community_name_taken(session: Session, name: str, *, exclude_id: int | None = None) -> bool:
+    stmt = select(Community.id).where(Community.name == name)
+    if exclude_id is not None:
+        stmt = stmt.where(Community.id != exclude_id)
+    return session.scalars(stmt).first() is not None
+
+
 def agent_name_taken(session: Session, community_id: int, name: str, *, exclude_id: int | None = None) -> bool:
     stmt = select(Agent.id).where(Agent.community_id == community_id, Agent.name == name)
     if exclude_id is not None:

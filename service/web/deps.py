@@ -10,6 +10,7 @@ all of them while waiting for the event loop.)
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Annotated, TypeVar
@@ -19,6 +20,7 @@ from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from sqlalchemy.orm import Session
 
 from service.domain.auth import Principal, authenticate
+from service.web.middleware import ACCESS_LOG_LEVEL
 from service.web.runtime import Runtime
 
 T = TypeVar("T")
@@ -59,6 +61,15 @@ class Caller:
         """``fn(session, caller)`` in one writing unit of work (on SQLite: ``BEGIN IMMEDIATE``),
         committed before it returns, so the write lock is held only while ``fn`` runs."""
         return await self.runtime.run(lambda s: fn(s, self.principal(s)))
+
+
+async def _polled(request: Request) -> None:
+    request.scope[ACCESS_LOG_LEVEL] = logging.DEBUG
+
+
+#: a route a page polls (the dashboard's data, every 2 s): its access lines are written at debug,
+#: so an open dashboard does not fill the log; a refusal (4xx, 5xx) is still logged at info
+POLLED = Depends(_polled)
 
 
 async def get_caller(runtime: RuntimeDep, token: TokenDep) -> Caller:

@@ -6,7 +6,8 @@ for each HTTP request:
 1. :class:`RequestId` — ``X-Request-ID``: the client's (when it is 1–128 of
    ``[A-Za-z0-9._-]``) or a new one; set in :data:`service.logs.request_id`, echoed in the
    response, and one access-log line when the request ends (method, path, route, status,
-   duration).
+   duration) — at debug for a route declared polled (``service.web.deps.POLLED``: the
+   dashboard's data, fetched every 2 s) unless it refused the request.
 2. :class:`RecordMetrics` — ``microclear_http_requests_in_flight`` and the latency
    histogram by method, route template and status.
 3. :class:`LimitBody` — a body above ``max_body_bytes`` (by Content-Length, or counted
@@ -45,6 +46,9 @@ from service.logs import request_id
 from service.problems import MEDIA_TYPE, problem_body
 
 log = logging.getLogger("microclear.http")
+
+#: the scope key a route sets to log its access lines at another level (service.web.deps.POLLED)
+ACCESS_LOG_LEVEL = "microclear.access_log_level"
 
 REQUEST_ID = re.compile(r"^[A-Za-z0-9._-]{1,128}$")
 #: never shed: the probes and metrics (they must answer under load) and event streams (they last)
@@ -125,7 +129,10 @@ class RequestId(_Middleware):
             status = send_with_id.status
             elapsed_ms = (time.perf_counter() - started) * 1000
             method, path = scope["method"], scope["path"]
-            log.info(
+            # a route declared a poll (service.web.deps.POLLED) logs its answers at debug, its refusals as usual
+            level = int(scope.get(ACCESS_LOG_LEVEL, logging.INFO)) if status < 400 else logging.INFO
+            log.log(
+                level,
                 "%s %s %d %.1f ms",
                 method,
                 path,

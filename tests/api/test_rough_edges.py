@@ -260,3 +260,15 @@ def test_the_agent_create_example_shows_the_matrix_and_the_building_form(client:
     for example in named.values():
         AgentCreate.model_validate(example["value"])
     assert len(doc["components"]["schemas"]["AgentCreate"]["examples"]) == 2
+
+
+def test_a_taken_community_name_is_refused_with_409_naming_the_field(client: AppClient) -> None:
+    first = create_community(client, "elm-street")
+    again = client.post("/communities", json={"name": "elm-street", "horizon": 2, "price_threshold": 1.0})
+    problem = assert_problem(again, 409, "conflict")
+    assert problem["field"] == "name" and problem["rule"] == "unique" and "'elm-street'" in problem["detail"]
+    other = create_community(client, "oak-street")
+    renamed = client.patch(f"/communities/{other.id}", json={"name": "elm-street"})
+    assert assert_problem(renamed, 409, "conflict")["field"] == "name"
+    assert client.patch(f"/communities/{first.id}", json={"name": "elm-street"}).status_code == 200  # its own name
+    assert [c["name"] for c in client.get("/communities").json()] == ["elm-street", "oak-street"]

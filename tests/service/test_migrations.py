@@ -389,11 +389,57 @@ def test_migration_0009_ids_are_never_reused_and_rows_survive_the_rebuild(tmp_pa
             assert conn.execute(text("SELECT count(*) FROM forecast")).scalar_one() == 1
             conn.execute(text("DELETE FROM agent WHERE id = :i"), {"i": newest})
             assert insert_agent(conn, None, "d") == newest + 1  # never the deleted one's id again
+        db.upgrade(url)  # (alembic check compares head with the models)
         command.check(db.alembic_config(url))
         db.downgrade(url, "0008")
         assert not any(autoincrement(t) for t in ("community", "agent", "job", "clearing_run"))
         with engine.connect() as conn:
             assert conn.execute(text("SELECT count(*) FROM agent")).scalar_one() == 2
             assert conn.execute(text("SELECT count(*) FROM forecast")).scalar_one() == 1
+    finally:
+        engine.dispose()
+
+
+def test_migration_0010_makes_community_names_unique_renaming_duplicates_with_their_history(tmp_path: Path) -> None:
+    """Duplicates from before 0010 are kept: all but the oldest of a name get ``<name> (id N)``,
+    recorded in the community's history; then a second community of a name is refused by the
+    database itself; the downgrade drops the constraint."""
+    from sqlalchemy import text
+    from sqlalchemy.exc import IntegrityError
+
+    url = f"sqlite:///{tmp_path / 'n.sqlite3'}"
+    engine = db.make_engine(url)
+
+    def insert(conn: object, cid: int, name: str) -> None:
+        conn.execute(  # type: ignore[attr-defined]
+            text(
+                "INSERT INTO community (id, name, horizon, price_threshold, interval_minutes, start_at, "
+                "enrollment_key_hash, created_at) VALUES (:id, :n, 2, 1.0, 60, '2026-01-01', :k, '2026-01-01')"
+            ),
+            {"id": cid, "n": name, "k": f"k{cid}"},
+        )
+
+    try:
+        db.upgrade(url, "0009")
+        with engine.begin() as conn:
+            for cid, name in ((1, "paper"), (2, "paper"), (3, "other"), (4, "paper")):
+                insert(conn, cid, name)
+        db.upgrade(url, "0010")
+        with engine.begin() as conn:
+            names = conn.execute(text("SELECT id, name FROM community ORDER BY id")).all()
+            assert names == [(1, "paper"), (2, "paper (id 2)"), (3, "other"), (4, "paper (id 4)")]
+            history = conn.execute(
+                text("SELECT community_id, field, old_value, new_value, changed_by FROM community_change ORDER BY id")
+            ).all()
+            assert history == [
+                (2, "name", '"paper"', '"paper (id 2)"', "migration 0010"),
+                (4, "name", '"paper"', '"paper (id 4)"', "migration 0010"),
+            ]
+        with pytest.raises(IntegrityError), engine.begin() as conn:
+            insert(conn, 5, "other")
+        command.check(db.alembic_config(url))
+        db.downgrade(url, "0009")
+        with engine.begin() as conn:
+            insert(conn, 5, "other")  # allowed again
     finally:
         engine.dispose()

@@ -18,7 +18,7 @@ from fastapi.responses import HTMLResponse
 import service.domain.dashboards as views
 from service.problems import not_found
 from service.schemas import DashboardRead
-from service.web.deps import CallerDep
+from service.web.deps import POLLED, CallerDep
 from service.web.errors import PROBLEM
 
 router = APIRouter(tags=["dashboard"])
@@ -70,6 +70,7 @@ def dashboard_asset(name: str) -> Response:
     "/communities/{community_id}/dashboard/data",
     summary="What the dashboard shows (admin: everything; an agent: the prices and its own data)",
     responses={403: PROBLEM, 404: PROBLEM},
+    dependencies=[POLLED],
 )
 async def dashboard_data(community_id: int, caller: CallerDep) -> DashboardRead:
     return await caller.read(lambda s, p: views.dashboard_data(s, p, community_id))

@@ -1,0 +1,112 @@
+"""The ``microclear`` command as a newcomer meets it (issue 16): every option says what it does and
+its default, ``--csv``/``--plot`` say what they wrote, and a bad output path or database URL is one
+line and exit 2 — never a traceback."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+from service.cli.scenarios import build_parser, main
+from tests.conftest import EXAMPLES
+
+PAPER = str(EXAMPLES / "paper_finite.json")
+
+
+def _parsers(
+    parser: argparse.ArgumentParser, name: str = "microclear"
+) -> Iterator[tuple[str, argparse.ArgumentParser]]:
+    yield name, parser
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for sub, p in action.choices.items():
+                yield from _parsers(p, f"{name} {sub}")
+
+
+def test_every_option_of_every_command_has_help_that_shows_its_default() -> None:
+    seen, bare = 0, []
+    for name, parser in _parsers(build_parser()):
+        formatter = parser._get_formatter()
+        for action in parser._actions:
+            if not action.option_strings or isinstance(action, argparse._HelpAction | argparse._VersionAction):
+                continue
+            seen += 1
+            shown = formatter._expand_help(action) if action.help else ""
+            if not action.help or not ("default" in shown or (action.required and "required" in shown)):
+                bare.append(f"{name} {action.option_strings[0]}: {shown!r}")
+    assert seen >= 35 and bare == []  # every option of every command (38 today)
+
+
+def test_help_shows_numbers_and_flags_with_their_defaults(capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit):
+        main(["shape", "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    assert "bisection steps (default: 30)" in text and "print one JSON object (default: off)" in text
+    with pytest.raises(SystemExit):
+        main(["demo", "--help"])
+    assert "(default: 8000)" in " ".join(capsys.readouterr().out.split())
+
+
+def test_csv_and_plot_say_on_stderr_what_they_wrote_and_stdout_stays_the_json(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    csv, svg = tmp_path / "p.csv", tmp_path / "p.svg"
+    assert main(["clear", PAPER, "--json", "--csv", str(csv), "--plot", str(svg)]) == 0
+    out, err = capsys.readouterr()
+    json.loads(out)  # stdout is the JSON, nothing else
+    assert err.splitlines() == [
+        f"microclear: wrote the prices of 6 intervals to {csv}",
+        f"microclear: wrote the price plot (svg) to {svg}",
+    ]
+    assert csv.stat().st_size > 0 and svg.read_bytes().startswith(b"<?xml")
+
+
+@pytest.mark.parametrize("command", ["clear", "simulate", "shape"])
+@pytest.mark.parametrize("where", ["missing-dir", "a-directory"])
+def test_a_bad_output_path_is_one_line_and_exit_2_before_any_work(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], command: str, where: str
+) -> None:
+    target = tmp_path / "no" / "such" / "p.svg" if where == "missing-dir" else tmp_path
+    option = "--plot"
+    args = [command, PAPER, option, str(target)]
+    if command == "simulate":
+        args = [command, str(EXAMPLES / "microgrid.json"), "--days", "1", option, str(target)]
+    assert main(args) == 2
+    out, err = capsys.readouterr()
+    assert out == "" and err.count("\n") == 1 and err.startswith(f"microclear: error: {option} {target}: ")
+    assert ("does not exist" if where == "missing-dir" else "is a directory") in err
+
+
+def test_a_csv_into_a_missing_directory_is_one_line_and_exit_2(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    assert main(["clear", PAPER, "--csv", str(tmp_path / "gone" / "p.csv")]) == 2
+    out, err = capsys.readouterr()
+    assert out == "" and err.count("\n") == 1 and "--csv" in err and "does not exist" in err
+
+
+URLS = {
+    "unsupported": ("mysql://user:secret@db.example/x", "not a database this service can use"),
+    "unparsable": ("not a url", "not a database this service can use"),
+    "unreachable": ("postgresql+psycopg://user:secret@127.0.0.1:1/x", "cannot be used"),
+}
+
+
+@pytest.mark.parametrize("kind", sorted(URLS))
+@pytest.mark.parametrize(
+    "command", [["db", "upgrade"], ["db", "current"], ["serve", "--port", "0"], ["worker"], ["demo", "--port", "0"]]
+)
+def test_a_bad_database_url_is_one_line_and_exit_2(
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str], kind: str, command: list[str]
+) -> None:
+    url, says = URLS[kind]
+    monkeypatch.setenv("MICROCLEAR_DATABASE_URL", url)
+    monkeypatch.setenv("MICROCLEAR_ADMIN_TOKEN", "cli-admin-token-0123456789")
+    assert main(command) == 2
+    out, err = capsys.readouterr()
+    assert out == "" and err.count("\n") == 1 and err.startswith("microclear: error: ") and says in err
+    assert "secret" not in err and "Traceback" not in err
