@@ -754,7 +754,10 @@ class RunRead(BaseModel):
     price_threshold: float | None = Field(default=None, description="λ†, currency/kWh")
     within_threshold: bool | None = Field(default=None, description="max_t λ*_t ≤ λ†")
     intervals: list[IntervalPrice] | None = Field(default=None, description="per interval: time, price, balance")
-    agents: list[AgentSchedule] | None = Field(default=None, description="schedules the caller may see")
+    agents: list[AgentSchedule] | None = Field(
+        default=None,
+        description="schedules the caller may see (null in the runs list unless include=schedules)",
+    )
     shaping_cap: ShapingCapApplied | None = Field(
         default=None, description="the shaping cap δ_max that applied, if any"
     )

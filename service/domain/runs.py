@@ -197,8 +197,10 @@ def _run(session: Session, p: Principal, run_id: int) -> ClearingRun:
     return run
 
 
-def run_read(run: ClearingRun, principal: Principal) -> RunRead:
-    """A run as the caller may see it: an agent sees its own schedule only, the admin all."""
+def run_read(run: ClearingRun, principal: Principal, *, schedules: bool = True) -> RunRead:
+    """A run as the caller may see it: an agent sees its own schedule only, the admin all;
+    ``schedules=False``: a summary, without the agents' schedules (``agents`` null; the applied
+    cap still names the agents it capped)."""
     out = RunRead.model_validate(run)  # status, times, hash, failure: the row's own columns
     snap = Snapshot.model_validate(run.snapshot)
     c = snap.inputs.community
@@ -254,10 +256,10 @@ def run_read(run: ClearingRun, principal: Principal) -> RunRead:
         ),
         community_balance=str(money.balance_total) if admin else None,
     )
-    schedules = []
+    seen = []
     for i, (pref, agent, r) in enumerate(zip(snap.preferences, snap.inputs.agents, res.agents, strict=True)):
         if can_see_solved(principal, pref.agent_id, run.created_at):
-            schedules.append(
+            seen.append(
                 AgentSchedule(
                     agent_id=pref.agent_id,
                     name=pref.name,
@@ -272,7 +274,7 @@ def run_read(run: ClearingRun, principal: Principal) -> RunRead:
                     **r.model_dump(),
                 )
             )
-    out.agents = schedules
+    out.agents = seen if schedules else None
     cap = snap.shaping_cap
     if cap is not None:
         out.shaping_cap = ShapingCapApplied(
@@ -290,7 +292,7 @@ def run_read(run: ClearingRun, principal: Principal) -> RunRead:
                     q_norm_submitted=s.q_norm_submitted,
                     q_norm_solved=s.q_norm_solved,
                 )
-                for s in schedules
+                for s in seen
                 if s.capped_by_shaping
             ],
         )
@@ -306,11 +308,14 @@ def list_runs(
     p: Principal,
     community_id: int,
     query: repo.RunQuery = repo.RunQuery(),  # noqa: B008 - frozen
+    *,
+    schedules: bool = False,
 ) -> list[RunRead]:
-    """The community's runs as the caller may see them, newest first, as ``query`` selects them."""
+    """The community's runs as the caller may see them, newest first, as ``query`` selects them:
+    summaries (prices, intervals, money, no schedules) unless ``schedules``."""
     require_member(p, community_id)
     community_or_404(session, community_id)
-    return [run_read(r, p) for r in repo.list_runs(session, community_id, query)]
+    return [run_read(r, p, schedules=schedules) for r in repo.list_runs(session, community_id, query)]
 
 
 def latest_succeeded_run(session: Session, p: Principal, community_id: int) -> RunRead | None:

@@ -194,7 +194,9 @@ def test_auth_agent_never_sees_another_agents_schedule(world: World, world_clien
     for who, name in (("right_agent", "b1"), ("other_agent", "b2")):
         run = world_client.get(f"/clearings/{world.run_id}", token=world.tokens[who]).json()
         assert [a["name"] for a in run["agents"]] == [name]
-        listed = world_client.get(f"/communities/{world.c1}/clearings", token=world.tokens[who]).json()
+        listed = world_client.get(
+            f"/communities/{world.c1}/clearings?include=schedules", token=world.tokens[who]
+        ).json()
         assert all([a["name"] for a in r["agents"]] == [name] for r in listed)
         cleared = world_client.post("/clear", json={"community_id": world.c1}, token=world.tokens[who]).json()
         assert [a["name"] for a in cleared["agents"]] == [name]
@@ -228,7 +230,7 @@ def test_auth_deleted_agents_id_is_never_reused_nor_its_schedules_seen(client: A
     token = c.tokens["newcomer"]
     got = client.get(f"/clearings/{run['id']}", token=token)
     assert got.status_code == 200 and got.json()["agents"] == [] and got.json()["prices"] == run["prices"]
-    listed = client.get(f"/communities/{c.id}/clearings", token=token).json()
+    listed = client.get(f"/communities/{c.id}/clearings?include=schedules", token=token).json()
     assert all(r["agents"] == [] for r in listed if r["id"] == run["id"])
     assert len(client.get(f"/clearings/{run['id']}").json()["agents"]) == 3
 

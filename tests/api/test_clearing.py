@@ -188,9 +188,27 @@ def test_clear_assumption_1_failure_names_the_interval(client: AppClient, db_pat
 def test_runs_are_listed_per_community(client: AppClient) -> None:
     c = paper_community(client)
     ids = [client.post("/clear", json={"community_id": c.id}).json()["id"] for _ in range(2)]
-    listed = client.get(f"/communities/{c.id}/clearings", token=c.tokens["b3"]).json()
+    listed = client.get(f"/communities/{c.id}/clearings?include=schedules", token=c.tokens["b3"]).json()
     assert [r["id"] for r in listed] == ids[::-1]  # newest first
     assert all([a["name"] for a in r["agents"]] == ["b3"] for r in listed)
+
+
+def test_the_runs_list_is_summaries_unless_schedules_are_asked_for(client: AppClient) -> None:
+    """A run in the list carries its prices, intervals and money but not every agent's schedule
+    (52 KB per 22-agent run, 50 a page); ?include=schedules adds them, the run's own GET has them."""
+    c = paper_community(client)
+    for n in (4, 5, 6):  # three distinct windows: three runs
+        assert client.post("/clear", json={"community_id": c.id, "intervals": n}).json()["status"] == "succeeded"
+    summaries = client.get(f"/communities/{c.id}/clearings?limit=2")
+    full = client.get(f"/communities/{c.id}/clearings?limit=2&include=schedules")
+    assert [r["id"] for r in summaries.json()] == [r["id"] for r in full.json()]
+    for short, whole in zip(summaries.json(), full.json(), strict=True):
+        assert short["agents"] is None and len(whole["agents"]) == 3
+        assert short == {**whole, "agents": None}  # the same run but for the schedules
+        assert client.get(f"/clearings/{whole['id']}").json() == whole  # the single run: the full body
+    assert "include=schedules" in full.headers["link"] and "include" not in summaries.headers["link"]
+    assert len(summaries.content) * 2 < len(full.content)  # 3 agents of 6 intervals: 6.2 KB against 13.4 KB
+    assert_problem(client.get(f"/communities/{c.id}/clearings?include=everything"), 422, "validation")
 
 
 def test_runs_are_listed_a_page_at_a_time_following_the_link(client: AppClient) -> None:

@@ -298,7 +298,8 @@ def test_operation_patching_the_threshold_is_kept_in_the_history_and_stales_the_
 def test_operation_resolution_and_currency_are_checked(client: AppClient) -> None:
     base = {"name": "x", "horizon": 4, "price_threshold": 1.0}
     assert client.post("/communities", json={**base, "interval_minutes": 30}).json()["resolution"] == "PT30M"
-    assert client.post("/communities", json={**base, "resolution": "PT1H"}).json()["interval_minutes"] == 60
+    hourly = {**base, "name": "y", "resolution": "PT1H"}  # (names are unique)
+    assert client.post("/communities", json=hourly).json()["interval_minutes"] == 60
     for bad, needle in (
         ({"resolution": "PT7M"}, "resolution"),
         ({"resolution": "P1D"}, "resolution"),

@@ -24,6 +24,9 @@ RATE_LIMITED = {
     ("POST", "/communities/{community_id}/schedules"),
     ("POST", "/admin/communities/{community_id}/delta-max"),
     ("GET", "/admin/communities/{community_id}/delta-max"),
+    # issuing a new secret (issue 16)
+    ("POST", "/communities/{community_id}/agents/{agent_id}/token"),
+    ("POST", "/communities/{community_id}/enrollment-key"),
     # uploads (issue 14: one agent wrote 20 MB in 3.6 s)
     ("PUT", "/communities/{community_id}/agents/{agent_id}/forecast"),
     ("PUT", "/communities/{community_id}/agents/{agent_id}/ambient"),

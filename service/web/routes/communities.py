@@ -278,7 +278,8 @@ RUNS_PAGE_MAX = 500
 
 @router.get(
     "/{community_id}/clearings",
-    summary="The community's clearing runs, newest first, a page at a time",
+    summary="The community's clearing runs, newest first, a page at a time: summaries, or with the schedules "
+    "(include=schedules)",
     responses={200: {"description": 'a page of runs; `Link: <…>; rel="next"` when older runs remain'}},
 )
 async def list_clearings(
@@ -297,14 +298,25 @@ async def list_clearings(
         AwareDatetime | None,
         Query(alias="to", description="only runs whose window starts before this (ISO 8601 with offset)"),
     ] = None,
+    include: Annotated[
+        Literal["schedules"] | None,
+        Query(
+            description="`schedules`: every run with the agents' schedules the caller may see (as GET "
+            "/clearings/{id}); without it each run is a summary, `agents` null"
+        ),
+    ] = None,
 ) -> list[api.RunRead]:
-    """The runs, newest first; follow the ``Link`` header (``rel="next"``) for older ones."""
+    """The runs, newest first, as summaries (prices, intervals, money, the cap; ``agents`` null)
+    unless ``include=schedules``; follow the ``Link`` header (``rel="next"``) for older ones."""
     # one run more than asked for says whether an older page exists
     query = RunQuery(limit=limit + 1, before=before, window_from=window_from, window_to=window_to)
-    page = await caller.read(lambda s, p: runs.list_runs(s, p, community_id, query))
+    with_schedules = include == "schedules"
+    page = await caller.read(lambda s, p: runs.list_runs(s, p, community_id, query, schedules=with_schedules))
     if len(page) > limit:
         page = page[:limit]
         params: dict[str, str | int] = {"limit": limit, "before": page[-1].id}
+        if include is not None:
+            params["include"] = include
         if window_from is not None:
             params["from"] = window_from.isoformat()
         if window_to is not None:
