@@ -126,12 +126,14 @@ class AgentOutcome:
         return float(np.sum(self.payments))
 
     def to_dict(self) -> dict[str, Any]:
+        """The agent as JSON, in the HTTP API's words (``AgentSchedule`` of a run)."""
         return {
-            "u": self.inputs.tolist(),
-            "x": self.states.tolist(),
-            "e": self.trades.tolist(),
-            "h": self.resource_use.tolist(),
-            "supply": self.supply.tolist(),
+            "name": self.name,
+            "inputs": self.inputs.tolist(),
+            "states": self.states.tolist(),
+            "resource_use": self.resource_use.tolist(),
+            "trades": self.trades.tolist(),
+            "supply_kwh": self.supply.tolist(),
             "utility": self.utility,
             "payoff": self.payoff,
             "payments": self.payments.tolist(),
@@ -171,15 +173,13 @@ class GridExchange:
         return float(np.sum(self.merchandising_surplus))
 
     def to_dict(self) -> dict[str, Any]:
+        """The horizon's totals in the HTTP API's words (a run's ``settlement.grid``); the
+        per-interval values are in :meth:`ClearingResult.to_dict`'s ``intervals``."""
         return {
-            "import_energy": self.import_energy.tolist(),
-            "export_energy": self.export_energy.tolist(),
-            "import_price": self.import_price.tolist(),
-            "export_price": self.export_price.tolist(),
-            "cost": self.cost.tolist(),
-            "total_cost": self.total_cost,
-            "merchandising_surplus": self.merchandising_surplus.tolist(),
-            "total_merchandising_surplus": self.total_merchandising_surplus,
+            "import_kwh": float(np.sum(self.import_energy)),
+            "export_kwh": float(np.sum(self.export_energy)),
+            "cost": self.total_cost,
+            "merchandising_surplus": self.total_merchandising_surplus,
             "method": self.method,
         }
 
@@ -261,24 +261,46 @@ class ClearingResult:
         return self.max_price <= self.price_threshold * (1.0 + 1e-4) + 1e-9
 
     def to_dict(self) -> dict[str, Any]:
+        """The clearing as JSON, in the HTTP API's words (``RunRead``): per interval ``t``,
+        ``price``, ``demand_kwh`` Σ_i h_i, ``supply_kwh`` C(t), ``binding`` (and the grid's
+        ``import_kwh``, ``export_kwh``, ``import_price``, ``export_price``, ``grid_cost``,
+        ``merchandising_surplus``); ``agents`` a list; with a grid, ``settlement.grid`` its totals."""
+        g = self.grid
+        intervals = []
+        for t in range(self.horizon):
+            row: dict[str, Any] = {
+                "t": t,
+                "price": float(self.prices[t]),
+                "demand_kwh": float(self.demand[t]),
+                "supply_kwh": float(self.supply[t]),
+                "binding": bool(self.binding[t]),
+            }
+            if g is not None:
+                row.update(
+                    import_kwh=float(g.import_energy[t]),
+                    export_kwh=float(g.export_energy[t]),
+                    import_price=float(g.import_price[t]),
+                    export_price=float(g.export_price[t]),
+                    grid_cost=float(g.cost[t]),
+                    merchandising_surplus=float(g.merchandising_surplus[t]),
+                )
+            intervals.append(row)
         out: dict[str, Any] = {
             "prices": self.prices.tolist(),
             "max_price": self.max_price,
             "argmax_t": self.argmax_t,
             "price_threshold": self.price_threshold,
             "within_threshold": self.within_threshold,
-            "demand": self.demand.tolist(),
-            "supply": self.supply.tolist(),
-            "binding": [bool(b) for b in self.binding],
+            "intervals": intervals,
+            "agents": [a.to_dict() for a in self.agents],
             "welfare": self.welfare,
-            "agents": {a.name: a.to_dict() for a in self.agents},
             "equilibrium": self.equilibrium.to_dict(),
             "certificate": self.certificate.to_dict(),
             "kkt": self.kkt.to_dict(),
             "solver": self.solver.to_dict(),
         }
-        if self.grid is not None:
-            out["grid"] = self.grid.to_dict()
+        if g is not None:
+            out["settlement"] = {"grid": g.to_dict()}
         if self.infinite is not None:
             out.update(self.infinite)
         return out
@@ -447,12 +469,13 @@ class RollingResult:
             "above_threshold": self.above_threshold,
             "steps": self.steps,
             "window": self.window,
-            "demand": self.demand.tolist(),
-            "supply": self.supply.tolist(),
+            "demand_kwh": self.demand.tolist(),
+            "supply_kwh": self.supply.tolist(),
             "window_prices": self.window_prices.tolist(),
-            "agents": {
-                name: {"u": self.inputs[name].tolist(), "x": self.states[name].tolist()} for name in self.inputs
-            },
+            "agents": [
+                {"name": name, "inputs": self.inputs[name].tolist(), "states": self.states[name].tolist()}
+                for name in self.inputs
+            ],
             "solver": {
                 "engine": self.engine,
                 "status": list(self.status),

@@ -19,7 +19,7 @@ import math
 import os
 import sys
 from collections.abc import Callable, Sequence
-from datetime import datetime
+from datetime import datetime, timedelta
 from pathlib import Path
 from typing import Any
 
@@ -229,6 +229,19 @@ def _plot_format(path: str) -> str:
     return ext
 
 
+def _clearing_json(result: solver.ClearingResult, path: str, times: list[datetime] | None) -> dict[str, Any]:
+    """``clear --json``: the result in the HTTP API's words (a run's ``RunRead``: ``intervals``
+    with ``price``, ``demand_kwh``, ``supply_kwh``; ``agents`` a list with ``inputs``, ``states``,
+    ``trades``, ``resource_use``, ``supply_kwh``), each interval with its ``start`` and ``end``
+    when the scenario has a start."""
+    out = result.to_dict()
+    if times:
+        step = timedelta(minutes=solver.scenario_grid(_read_json(path)).interval_minutes)
+        for row, start in zip(out["intervals"], times, strict=True):
+            row["start"], row["end"] = start.isoformat(), (start + step).isoformat()
+    return out
+
+
 def cmd_clear(args: argparse.Namespace) -> int:
     _check_output(args.csv, "--csv")
     _check_output(args.plot, "--plot")
@@ -237,7 +250,7 @@ def cmd_clear(args: argparse.Namespace) -> int:
     times = _interval_times(args.file, market.horizon)
     result = solver.clear(market, engine=args.engine)
     if args.json:
-        print(json.dumps(result.to_dict(), allow_nan=False))
+        print(json.dumps(_clearing_json(result, args.file, times), allow_nan=False))
     else:
         _print_table(result, times)
         _print_settlement(result, times)

@@ -103,7 +103,7 @@ def test_import_refusals_are_one_line_without_a_traceback(server: Server, tmp_pa
     path = _write(tmp_path, {**PAPER, "start": "2026-06-01T00:00:00Z"})
     wrong = _import(server, path, token="wrong")
     assert wrong.returncode == 1 and wrong.stdout == ""
-    assert wrong.stderr.startswith("microclear: error: 403 ") and wrong.stderr.count("\n") == 1, wrong.stderr
+    assert wrong.stderr.startswith("microclear: error: 401 ") and wrong.stderr.count("\n") == 1, wrong.stderr
     assert "Traceback" not in wrong.stderr
 
     no_start = _import(server, _write(tmp_path, PAPER, "no_start.json"))

@@ -81,7 +81,7 @@ def test_db_upgrade_then_serve_prints_a_generated_admin_token(workdir: Path) -> 
         with server.client(token) as c:
             assert c.get("/communities").status_code == 200
         with server.client("wrong") as c:
-            assert c.get("/communities").status_code == 403
+            assert c.get("/communities").status_code == 401  # an unknown token: the challenge again
     finally:
         server.stop()
 

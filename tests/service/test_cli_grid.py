@@ -63,23 +63,24 @@ def test_cli_clear_csv_writes_the_settlement_rows(tmp_path: Path, capsys: pytest
     csv_path = tmp_path / "settlement.csv"
     assert cli_main(["clear", str(GRID_EXAMPLE), "--csv", str(csv_path), "--json"]) == 0
     out = json.loads(capsys.readouterr().out)
-    assert out["grid"]["method"] == "extended_dual" and out["agents"]["h01"]["payment_total"] < 0.0
+    agents = {a["name"]: a for a in out["agents"]}
+    assert out["settlement"]["grid"]["method"] == "extended_dual" and agents["h01"]["payment_total"] < 0.0
     with csv_path.open() as fh:
         rows = list(csv.DictReader(fh))
     assert list(rows[0]) == ["t", "start", "party", "kind", "e_kwh", "price_per_kwh", "payment"]
-    agents = [name for name in out["agents"]]
-    assert len(rows) == 24 * (len(agents) + 3)
+    names = list(agents)
+    assert len(rows) == 24 * (len(names) + 3)
     for t in range(24):
         mine = [r for r in rows if int(r["t"]) == t]
-        assert [r["party"] for r in mine] == [*agents, "grid", "grid", "community"]
+        assert [r["party"] for r in mine] == [*names, "grid", "grid", "community"]
         assert [r["kind"] for r in mine[-3:]] == ["import", "export", "merchandising_surplus"]
         for r in mine[:-1]:  # each payment is its price times its energy
             assert float(r["payment"]) == float(r["price_per_kwh"]) * float(r["e_kwh"])
-        for name, r in zip(agents, mine, strict=False):
-            assert float(r["e_kwh"]) == out["agents"][name]["e"][t]
-            assert float(r["payment"]) == out["agents"][name]["payments"][t]
-        assert float(mine[-3]["e_kwh"]) == out["grid"]["import_energy"][t]
-        assert float(mine[-1]["payment"]) == out["grid"]["merchandising_surplus"][t]
+        for name, r in zip(names, mine, strict=False):
+            assert float(r["e_kwh"]) == agents[name]["trades"][t]
+            assert float(r["payment"]) == agents[name]["payments"][t]
+        assert float(mine[-3]["e_kwh"]) == out["intervals"][t]["import_kwh"]
+        assert float(mine[-1]["payment"]) == out["intervals"][t]["merchandising_surplus"]
         # every party of the interval: the payments sum to zero (budget balance)
         total = sum(Decimal(r["payment"]) for r in mine)
         size = sum(abs(Decimal(r["payment"])) for r in mine)

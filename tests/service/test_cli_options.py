@@ -110,3 +110,38 @@ def test_a_bad_database_url_is_one_line_and_exit_2(
     out, err = capsys.readouterr()
     assert out == "" and err.count("\n") == 1 and err.startswith("microclear: error: ") and says in err
     assert "secret" not in err and "Traceback" not in err
+
+
+def test_clear_json_speaks_the_api_s_words_for_the_run_its_intervals_and_agents(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """One vocabulary: ``microclear clear --json`` and ``GET /clearings/{id}`` of the same market
+    name the same things the same way (``inputs``, ``states``, ``trades``, ``resource_use``,
+    ``demand_kwh``, ``supply_kwh``; agents a list), and agree on the numbers."""
+    from tests.api.support import migrated_template, paper_community, running_app
+
+    scenario = json.loads(Path(PAPER).read_text(encoding="utf-8"))
+    path = tmp_path / "dated.json"
+    path.write_text(json.dumps({**scenario, "start": "2027-06-01T00:00:00Z"}), encoding="utf-8")
+    assert main(["clear", str(path), "--json"]) == 0
+    cli = json.loads(capsys.readouterr().out)
+    with running_app(migrated_template(tmp_path)) as client:
+        c = paper_community(client, "vocabulary")
+        rest = client.post("/clear", json={"community_id": c.id}).json()
+    assert rest["status"] == "succeeded"
+    # what only a service run has: its identity, times, window, cap, money in a currency, failure
+    service_only = {"id", "community_id", "status", "created_at", "started_at", "finished_at", "snapshot_hash"}
+    service_only |= {"window", "shaping_cap", "settlement", "failure"}
+    assert set(cli) == set(rest) - service_only
+    assert set(cli["intervals"][0]) == {k for k, v in rest["intervals"][0].items() if v is not None} - {
+        "community_balance"  # money: the service's, in the community's currency
+    }
+    service_agent = {"agent_id", "q_norm_submitted", "q_norm_solved", "capped_by_shaping", "x0_source", "x0_from"}
+    assert set(cli["agents"][0]) == set(rest["agents"][0]) - service_agent - {"filled_intervals"}
+    assert [a["name"] for a in cli["agents"]] == [a["name"] for a in rest["agents"]] == ["b1", "b2", "b3"]
+    for mine, theirs in zip(cli["agents"], rest["agents"], strict=True):
+        assert mine["trades"] == pytest.approx(theirs["trades"], rel=1e-6, abs=1e-6)
+        assert mine["supply_kwh"] == theirs["supply_kwh"]
+    assert [i["supply_kwh"] for i in cli["intervals"]] == [i["supply_kwh"] for i in rest["intervals"]]
+    assert cli["prices"] == pytest.approx(rest["prices"], rel=1e-6, abs=1e-6)
+    assert cli["intervals"][1]["start"] == "2027-06-01T01:00:00+00:00" == cli["intervals"][0]["end"]

@@ -33,7 +33,8 @@ def test_cli_simulate_json_stitches_one_committed_price_per_interval(tmp_path: P
     assert out["certificate"]["all_certified"] and out["certificate"]["worst_residual"] < 1e-8
     assert out["times"][0] == "2026-01-20T00:00:00+11:00" and out["times"][47] == "2026-01-21T23:00:00+11:00"
     assert max(prices) == out["max_price"] and out["price_threshold"] == 0.3
-    assert len(out["agents"]["h01"]["x"]) == 49 and len(out["agents"]["h01"]["u"]) == 48
+    h01 = next(a for a in out["agents"] if a["name"] == "h01")
+    assert len(h01["states"]) == 49 and len(h01["inputs"]) == 48
     rows = csv_path.read_text().strip().splitlines()
     assert rows[0].startswith("t,start,price_per_kwh") and len(rows) == 49
     assert float(rows[1].split(",")[2]) == prices[0]

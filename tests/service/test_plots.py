@@ -119,7 +119,8 @@ def test_cli_shape_plot_and_no_progress_bar_off_terminal(tmp_path: Path) -> None
     svg = tmp_path / "shape.svg"
     proc = _cli("shape", str(EXAMPLES / "paper_finite.json"), "--steps", "8", "--plot", str(svg))
     assert proc.returncode == 0, proc.stderr
-    assert proc.stderr == ""  # not a terminal: no progress bar
+    # not a terminal: no progress bar, only the line saying what was written
+    assert proc.stderr == f"microclear: wrote the bisection plot (svg) to {svg}\n"
     assert b"<svg" in svg.read_bytes()
 
 

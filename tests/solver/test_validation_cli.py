@@ -132,9 +132,9 @@ def test_cli_clear_json_has_documented_fields() -> None:
     for key in ("prices", "max_price", "argmax_t", "agents", "welfare", "equilibrium", "solver"):
         assert key in out
     assert len(out["prices"]) == 6 and out["argmax_t"] == 3
-    assert set(out["agents"]) == {"b1", "b2", "b3"}
-    b1 = out["agents"]["b1"]
-    assert len(b1["u"]) == 6 and len(b1["x"]) == 7 and len(b1["e"]) == 6
+    assert [a["name"] for a in out["agents"]] == ["b1", "b2", "b3"]
+    b1 = out["agents"][0]
+    assert len(b1["inputs"]) == 6 and len(b1["states"]) == 7 and len(b1["trades"]) == 6
     assert {"best_response_gap", "balance_residual", "complementarity_residual"} <= set(out["equilibrium"])
     assert {"status", "iterations", "seconds"} <= set(out["solver"])
     assert out["solver"]["status"] == "optimal"
