@@ -6,7 +6,7 @@ Shape (more optional keys are allowed and ignored only where listed)::
      "start": "2026-10-25T00:00:00+02:00"?, "resolution": "PT15M"? | "interval_minutes": 15?,
      "timezone": "Europe/Berlin"?,
      "agents": [{"name": "b1", "A": [[...]], "B": [[...]], "H": [[...]], "R": [[...]],
-                 "q": 0.024 | "Q": [[...]], "x0": [...], "supply": [a(0), ..., a(N-1)] | SERIES,
+                 "q": 0.024 | "Q": [[...]], "x0": [...], "supply_kwh": [a(0), ..., a(N-1)] | SERIES,
                  "x_ref": [...]?, "offset": [...]?}
                 | {"name": "h1", "building": {...}}]}   (see solver.microgrid.BUILDING_KEYS)
 
@@ -16,7 +16,9 @@ given must agree), counted in absolute time so a DST change never moves it; ``ti
 (IANA) is where its times are shown.  A building without its own ``interval_minutes`` takes
 the grid's.
 
-With a ``start``, an agent's ``supply`` and a building's ``ambient_c`` / ``pv_excess_kwh`` may
+An agent's PV forecast a_i(t) is ``supply_kwh``, the name the HTTP API and the CLI's JSON use;
+``supply``, its name before 0.3, is still read (every scenario file written so far has it), never
+both.  With a ``start``, an agent's ``supply_kwh`` and a building's ``ambient_c`` / ``pv_excess_kwh`` may
 be a SERIES ``{"start": ..., "values": [...], "unit": "kWh" | "Wh" | "kW" | "W",
 "resolution": ...?}`` (ambient: unit ``"°C"``): it starts at the scenario's start and covers
 the horizon (values after it are ignored); energy per interval, or average power converted
@@ -50,7 +52,7 @@ from .errors import InvalidMarketError, refuse_unknown
 from .microgrid import building_from_dict
 from .model import Agent, FloatArray, GridConnection, Market
 
-AGENT_KEYS = {"name", "A", "B", "H", "R", "Q", "q", "x0", "supply", "x_ref", "offset", "building"}
+AGENT_KEYS = {"name", "A", "B", "H", "R", "Q", "q", "x0", "supply", "supply_kwh", "x_ref", "offset", "building"}
 MARKET_KEYS = {
     "horizon",
     "price_threshold",
@@ -447,6 +449,15 @@ def resolve_series(data: Any) -> dict[str, Any]:
         name = a.get("name", f"agent{i}")
         name = name if isinstance(name, str) else f"agent{i}"
         a = dict(a)
+        if "supply_kwh" in a:  # the API's name; ``supply`` (older files) is the key inside
+            if "supply" in a:
+                raise InvalidMarketError(
+                    f"agent '{name}': give supply_kwh only (supply is its old name, still read from older files)",
+                    agent=name,
+                    field="supply",
+                    rule="unknown_field",
+                )
+            a["supply"] = a.pop("supply_kwh")
         if "supply" in a:
             a["supply"] = _series(a["supply"], grid=grid, horizon=horizon, agent=name, field=f"agents[{i}].supply")
         b = a.get("building")

@@ -230,3 +230,19 @@ def test_scenario_grid_connection_needs_a_finite_horizon() -> None:
     with pytest.raises(solver.InvalidMarketError) as info:
         solver.market_from_dict(with_connection({"import_price": 0.3, "export_price": 0.1}, data))
     assert (info.value.field, info.value.rule) == ("grid", "finite_horizon")
+
+
+def test_an_agents_supply_is_read_as_supply_kwh_the_apis_name_or_supply_the_old_one() -> None:
+    """One name for the PV forecast a_i(t): ``supply_kwh`` (as the HTTP API and ``clear --json``);
+    ``supply`` is still read from older files, and both at once is refused naming the field."""
+    renamed = copy.deepcopy(PAPER)
+    for a in renamed["agents"]:
+        a["supply_kwh"] = a.pop("supply")
+    new, old = solver.clear(solver.market_from_dict(renamed)), solver.clear(solver.market_from_dict(PAPER))
+    np.testing.assert_array_equal(new.prices, old.prices)
+    assert [a.supply.tolist() for a in new.agents] == [a["supply_kwh"] for a in renamed["agents"]]
+    both = copy.deepcopy(PAPER)
+    both["agents"][1]["supply_kwh"] = both["agents"][1]["supply"]
+    with pytest.raises(solver.InvalidMarketError) as info:
+        solver.market_from_dict(both)
+    assert info.value.agent == "b2" and info.value.field == "supply" and "supply_kwh only" in str(info.value)
