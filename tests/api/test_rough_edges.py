@@ -272,3 +272,14 @@ def test_a_taken_community_name_is_refused_with_409_naming_the_field(client: App
     assert assert_problem(renamed, 409, "conflict")["field"] == "name"
     assert client.patch(f"/communities/{first.id}", json={"name": "elm-street"}).status_code == 200  # its own name
     assert [c["name"] for c in client.get("/communities").json()] == ["elm-street", "oak-street"]
+
+
+@pytest.mark.parametrize("name", ["microclear.sqlite3", "microclear.sqlite3-wal", "microclear.sqlite3-shm"])
+def test_the_demo_database_and_its_wal_files_are_ignored_by_git(name: str) -> None:
+    import shutil
+    import subprocess
+
+    root = Path(__file__).resolve().parents[2]
+    if shutil.which("git") is None or not (root / ".git").exists():
+        pytest.skip("not a git checkout")
+    assert subprocess.run(["git", "check-ignore", "-q", name], cwd=root, timeout=30).returncode == 0
