@@ -109,7 +109,8 @@ def _community(c: httpx.Client, start: datetime, n: int) -> tuple[int, dict[str,
 
 def _run_for(c: httpx.Client, cid: int, start: datetime) -> Callable[[], dict[str, Any] | None]:
     def check() -> dict[str, Any] | None:
-        runs = c.get(f"/communities/{cid}/clearings", params={"from": start.isoformat(), "to": (start + Q).isoformat()})
+        window = {"from": start.isoformat(), "to": (start + Q).isoformat(), "include": "schedules"}
+        runs = c.get(f"/communities/{cid}/clearings", params=window)
         for run in runs.json():
             if run["window"]["start"] == start.isoformat().replace("+00:00", "Z") and run["status"] == "succeeded":
                 return dict(run)
