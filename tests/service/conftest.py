@@ -29,10 +29,14 @@ def factory(tmp_path: Path) -> Iterator[db.SessionFactory]:
     engine.dispose()
 
 
-def paper_community(factory: db.SessionFactory, *, forecasts: bool = True) -> int:
-    """The paper's community (b1, b2, b3, N = 6, λ† = 20) with its forecasts; its id."""
+def paper_community(factory: db.SessionFactory, *, forecasts: bool = True, name: str | None = None) -> int:
+    """The paper's community (b1, b2, b3, N = 6, λ† = 20) with its forecasts; its id.  Named
+    ``name``, else ``paper``, ``paper-2``, … (names are unique)."""
     with db.unit_of_work(factory) as s:
-        c = communities.create_community(s, ADMIN, CommunityCreate(name="paper", horizon=6, price_threshold=20.0))
+        if name is None:
+            taken = {c.name for c in communities.list_communities(s, ADMIN, limit=10_000)}
+            name = next(n for n in ("paper", *(f"paper-{k}" for k in range(2, 10_000))) if n not in taken)
+        c = communities.create_community(s, ADMIN, CommunityCreate(name=name, horizon=6, price_threshold=20.0))
         for a in PAPER["agents"]:
             created = communities.register_agent(s, ADMIN, c.id, AgentCreate(**paper_agent(a["name"])))
             if forecasts:

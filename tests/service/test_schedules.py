@@ -154,7 +154,7 @@ def test_schedules_rolling_carries_the_state_and_commits_each_interval_once(
         assert schedules.tick(store, settings) == 1
         _drain(store)
     with db.unit_of_work(store) as s:
-        done = sorted(runs.list_runs(s, ADMIN, cid), key=lambda r: r.id)
+        done = sorted(runs.list_runs(s, ADMIN, cid, schedules=True), key=lambda r: r.id)
         curve = runs.price_curve(s, ADMIN, cid, start=origin, end=origin + 12 * Q, max_intervals=100)
     assert len(done) == 12 and all(r.status == "succeeded" for r in done)
     for k, run in enumerate(done):
