@@ -426,6 +426,21 @@ class AgentCreated(AgentRead):
     token: str = Field(description="shown once: the agent's bearer token")
 
 
+class TokenIssued(BaseModel):
+    """A new bearer token for an agent (the previous one no longer works)."""
+
+    community_id: int
+    agent_id: int
+    token: str = Field(description="shown once: the agent's new bearer token (stored only as its SHA-256)")
+
+
+class EnrollmentKeyIssued(BaseModel):
+    """A new enrollment key for a community (the previous one no longer works)."""
+
+    community_id: int
+    enrollment_key: str = Field(description="shown once: the new key buildings register with")
+
+
 # --- forecasts -------------------------------------------------------------------------
 
 
@@ -739,7 +754,10 @@ class RunRead(BaseModel):
     price_threshold: float | None = Field(default=None, description="λ†, currency/kWh")
     within_threshold: bool | None = Field(default=None, description="max_t λ*_t ≤ λ†")
     intervals: list[IntervalPrice] | None = Field(default=None, description="per interval: time, price, balance")
-    agents: list[AgentSchedule] | None = Field(default=None, description="schedules the caller may see")
+    agents: list[AgentSchedule] | None = Field(
+        default=None,
+        description="schedules the caller may see (null in the runs list unless include=schedules)",
+    )
     shaping_cap: ShapingCapApplied | None = Field(
         default=None, description="the shaping cap δ_max that applied, if any"
     )

@@ -38,6 +38,7 @@ EXIT_USAGE = 2
 #: examples/paper_finite.json (the source of truth; tests/integration/test_wheel.py checks)
 EXAMPLE: Traversable = files("service.cli") / "paper_finite.json"
 DEMO_COMMUNITY = "paper-finite"
+LOG_LEVELS = ["critical", "error", "warning", "info", "debug"]
 
 
 def _port(text: str) -> int:
@@ -78,10 +79,27 @@ def _with_admin_token(settings: Settings) -> tuple[Settings, bool]:
     return settings.model_copy(update={"admin_token": SecretStr(new_token())}), True
 
 
+def _url_problem(url: str, exc: Exception) -> str:
+    """One line for a database URL SQLAlchemy cannot use: unparsable, an unknown dialect, or a
+    driver that is not installed (the password is never printed)."""
+    from sqlalchemy.engine import make_url
+    from sqlalchemy.exc import ArgumentError
+
+    try:
+        where = make_url(url).render_as_string(hide_password=True)
+    except ArgumentError:
+        where = "(not a URL)"
+    cause = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+    return (
+        f"MICROCLEAR_DATABASE_URL {where} is not a database this service can use ({cause}); "
+        "use sqlite:///PATH or postgresql+psycopg://USER:PASSWORD@HOST/DB"
+    )
+
+
 def _check_database(settings: Settings, *, migrate: bool) -> str | None:
     """None when the database is at head (migrating it first with ``migrate``) and accepts writes;
     else the error, one line (a read-only file is not a traceback)."""
-    from sqlalchemy.exc import DBAPIError
+    from sqlalchemy.exc import ArgumentError, DBAPIError
 
     from service.store.db import (
         DatabaseNotMigratedError,
@@ -106,6 +124,37 @@ def _check_database(settings: Settings, *, migrate: bool) -> str | None:
         return str(exc)
     except DBAPIError as exc:
         return str(database_problem(settings.database_url, exc))
+    except (ArgumentError, ImportError) as exc:  # an unknown dialect or a driver not installed
+        return _url_problem(settings.database_url, exc)
+    return None
+
+
+def _port_taken(host: str, port: int) -> str | None:
+    """None when ``host:port`` can be listened on now; else why not, one line.
+
+    Bound the way uvicorn binds (``SO_REUSEADDR``, so a port in TIME_WAIT is free), then
+    released at once; a race with another process is still possible, and uvicorn's own
+    error then follows, but the usual case — a demo already running — is caught before
+    anything is printed."""
+    import errno
+    import socket
+
+    try:
+        infos = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM, flags=socket.AI_PASSIVE)
+    except socket.gaierror as exc:
+        return f"--host {host}: not an address of this machine ({exc.strerror})"
+    family, kind, proto, _name, address = infos[0]
+    with socket.socket(family, kind, proto) as sock:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            sock.bind(address)
+        except OSError as exc:
+            if exc.errno == errno.EADDRINUSE:
+                return (
+                    f"port {port} on {host} is already in use (a demo or server still running?); "
+                    f"stop it or choose another port: --port {port + 1} (make demo PORT={port + 1})"
+                )
+            return f"cannot listen on {host}:{port}: {exc.strerror or exc}"
     return None
 
 
@@ -143,6 +192,9 @@ def _serve(settings: Settings, host: str, port: int, log_level: str) -> int:
 
 
 def cmd_serve(args: argparse.Namespace) -> int:
+    taken = _port_taken(args.host, args.port)
+    if taken:
+        return _err(taken)
     settings = _settings(embedded_worker=False) if args.no_worker else _settings()
     problem = _check_database(settings, migrate=args.migrate)
     if problem:
@@ -211,7 +263,7 @@ def cmd_worker(args: argparse.Namespace) -> int:
 
 
 def cmd_db(args: argparse.Namespace) -> int:
-    from sqlalchemy.exc import DBAPIError
+    from sqlalchemy.exc import ArgumentError, DBAPIError
 
     from service.store.db import current_revision, database_problem, downgrade, head_revision, make_engine, upgrade
 
@@ -230,6 +282,8 @@ def cmd_db(args: argparse.Namespace) -> int:
             engine.dispose()
     except DBAPIError as exc:  # a read-only or unreachable database: one line, exit 2
         return _err(str(database_problem(url, exc)))
+    except (ArgumentError, ImportError) as exc:  # an unknown dialect or a driver not installed
+        return _err(_url_problem(url, exc))
     return EXIT_OK
 
 
@@ -278,11 +332,14 @@ def load_demo(settings: Settings, example: Traversable = EXAMPLE) -> tuple[int, 
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
-    from service.store.db import upgrade
-
+    taken = _port_taken(args.host, args.port)  # before anything is printed or written
+    if taken:
+        return _err(taken)
     settings = _settings()
-    upgrade(settings.database_url)
-    settings, _generated = _with_admin_token(settings)
+    problem = _check_database(settings, migrate=True)
+    if problem:
+        return _err(problem)
+    settings, generated = _with_admin_token(settings)
     assert settings.admin_token is not None
     token = settings.admin_token.get_secret_value()
     community_id, agent_tokens = load_demo(settings)
@@ -292,8 +349,16 @@ def cmd_demo(args: argparse.Namespace) -> int:
     print(f"  database:        {settings.database_url}")
     print(f"  community id:    {community_id}")
     print(f"  admin token:     {token}")
+    if generated:
+        print("                   (new at every start; set MICROCLEAR_ADMIN_TOKEN to keep one)")
     for name, t in agent_tokens.items():
         print(f"  agent {name} token: {t}")
+    print(
+        "  agent tokens are shown once, when an agent is created: they are stored only as their SHA-256 hash,\n"
+        "  so a restart cannot show them again. A new one, as the admin (the old one stops working):\n"
+        f"    POST {base}/communities/{community_id}/agents/{{agent_id}}/token\n"
+        f"    (and a new enrollment key: POST {base}/communities/{community_id}/enrollment-key)"
+    )
     print("clear it (max price ≈ 20 at t = 3):")
     print(
         f"  curl -s -X POST {base}/clear -H {shlex.quote('Authorization: Bearer ' + token)} "
@@ -333,11 +398,11 @@ def cmd_import(args: argparse.Namespace) -> int:
 def register(sub: Any) -> None:
     """Add the service's sub-commands to the ``microclear`` parser."""
     p = sub.add_parser("serve", help="run the HTTP API (with an in-process solver worker)")
-    p.add_argument("--host", default="127.0.0.1")
-    p.add_argument("--port", type=_port, default=8000)
+    p.add_argument("--host", default="127.0.0.1", help="address to listen on (0.0.0.0: every interface)")
+    p.add_argument("--port", type=_port, default=8000, help="TCP port to listen on")
     p.add_argument("--migrate", action="store_true", help="apply database migrations first")
     p.add_argument("--no-worker", action="store_true", help="do not run jobs here (use `microclear worker`)")
-    p.add_argument("--log-level", default="info", choices=["critical", "error", "warning", "info", "debug"])
+    p.add_argument("--log-level", default="info", choices=LOG_LEVELS, help="the least severe log lines written")
     p.set_defaults(func=cmd_serve)
 
     p = sub.add_parser("worker", help="run a standalone solver worker on the service database")
@@ -347,22 +412,22 @@ def register(sub: Any) -> None:
     p = sub.add_parser("db", help="database migrations")
     dbsub = p.add_subparsers(dest="db_command", required=True, parser_class=type(p))
     up = dbsub.add_parser("upgrade", help="apply migrations (default: to the latest)")
-    up.add_argument("--revision", default="head")
+    up.add_argument("--revision", default="head", help="target revision")
     down = dbsub.add_parser("downgrade", help="revert migrations")
     down.add_argument("revision", help="target revision, e.g. base")
     dbsub.add_parser("current", help="print the database's revision")
     p.set_defaults(func=cmd_db)
 
     p = sub.add_parser("demo", help="the paper's community on a SQLite file, then serve (README main job)")
-    p.add_argument("--host", default="127.0.0.1")
-    p.add_argument("--port", type=_port, default=8000)
-    p.add_argument("--log-level", default="info", choices=["critical", "error", "warning", "info", "debug"])
+    p.add_argument("--host", default="127.0.0.1", help="address to listen on")
+    p.add_argument("--port", type=_port, default=8000, help="TCP port to listen on (make demo PORT=…)")
+    p.add_argument("--log-level", default="info", choices=LOG_LEVELS, help="the least severe log lines written")
     p.set_defaults(func=cmd_demo)
 
     p = sub.add_parser("import", help="load a scenario file into a running service as a community")
     p.add_argument("file", help="scenario JSON file (with a start)")
-    p.add_argument("--url", required=True, help="the service's base URL, e.g. http://127.0.0.1:8000")
-    p.add_argument("--token", required=True, help="the admin token")
+    p.add_argument("--url", required=True, help="the service's base URL, e.g. http://127.0.0.1:8000 (required)")
+    p.add_argument("--token", required=True, help="the admin token (required; no default)")
     p.add_argument("--name", help="the community's name (default: the file's name, else its stem)")
     p.add_argument("--json", action="store_true", help="print one JSON object (ids and the once-shown secrets)")
     p.add_argument("--timeout", type=positive_float, default=30.0, help="seconds to wait for each answer")

@@ -219,6 +219,14 @@ class AsyncClient:
     async def delete_agent(self, community_id: int, agent_id: int) -> None:
         await self.send(self._calls.delete_agent(community_id, agent_id))
 
+    async def rotate_agent_token(self, community_id: int, agent_id: int) -> api.TokenIssued:
+        """Issue the agent a new bearer token (admin), shown once; the old one stops working."""
+        return await self.send(self._calls.rotate_agent_token(community_id, agent_id))
+
+    async def rotate_enrollment_key(self, community_id: int) -> api.EnrollmentKeyIssued:
+        """Issue the community a new enrollment key (admin), shown once; agents keep their tokens."""
+        return await self.send(self._calls.rotate_enrollment_key(community_id))
+
     async def put_forecast(self, community_id: int, agent_id: int, body: SeriesBody) -> api.ForecastRead:
         """Upload a PV forecast a_i(t): a series (JSON), ``{"supply_kwh": [...]}``, or CSV text; a new version."""
         return await self.send(self._calls.put_forecast(community_id, agent_id, body))
@@ -319,10 +327,15 @@ class AsyncClient:
         before: int | None = None,
         start: datetime | None = None,
         end: datetime | None = None,
+        schedules: bool = False,
     ) -> list[api.RunRead]:
         """The community's runs, newest first (``before``: the last id of the previous page;
-        ``start``/``end``: only runs whose window overlaps)."""
-        return await self.send(self._calls.list_runs(community_id, limit=limit, before=before, start=start, end=end))
+        ``start``/``end``: only runs whose window overlaps); summaries (``agents`` None) unless
+        ``schedules``, which adds every agent's schedule as ``GET …/clearings?include=schedules``."""
+        call = self._calls.list_runs(
+            community_id, limit=limit, before=before, start=start, end=end, schedules=schedules
+        )
+        return await self.send(call)
 
     async def snapshot(self, run_id: int) -> Snapshot:
         """The exact inputs a run solved (admin)."""

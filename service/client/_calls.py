@@ -113,6 +113,15 @@ class Calls:
         p = {"community_id": community_id, "agent_id": agent_id}
         return build("DELETE", A, nothing, key=self.key, path=p)
 
+    def rotate_agent_token(self, community_id: int, agent_id: int) -> Call[api.TokenIssued]:
+        p = {"community_id": community_id, "agent_id": agent_id}
+        return build("POST", A + "/token", model(api.TokenIssued), key=self.key, path=p)
+
+    def rotate_enrollment_key(self, community_id: int) -> Call[api.EnrollmentKeyIssued]:
+        p = {"community_id": community_id}
+        path = "/communities/{community_id}/enrollment-key"
+        return build("POST", path, model(api.EnrollmentKeyIssued), key=self.key, path=p)
+
     def put_forecast(self, community_id: int, agent_id: int, body: SeriesBody) -> Call[api.ForecastRead]:
         p = {"community_id": community_id, "agent_id": agent_id}
         return build("PUT", A + "/forecast", model(api.ForecastRead), key=self.key, path=p, body=body)
@@ -182,8 +191,11 @@ class Calls:
         before: int | None,
         start: datetime | None,
         end: datetime | None,
+        schedules: bool = False,
     ) -> Call[list[api.RunRead]]:
-        params = {"limit": limit, "before": before, "from": start, "to": end}
+        params: dict[str, int | datetime | str | None] = {"limit": limit, "before": before, "from": start, "to": end}
+        if schedules:
+            params["include"] = "schedules"
         c = {"community_id": community_id}
         parse = model_list(api.RunRead)
         return build("GET", "/communities/{community_id}/clearings", parse, key=None, path=c, params=params)

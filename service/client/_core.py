@@ -63,6 +63,8 @@ ROUTES: dict[tuple[str, str], Route] = {
     ("GET", "/communities/{community_id}/agents/{agent_id}"): Route("get_agent"),
     ("PATCH", "/communities/{community_id}/agents/{agent_id}"): Route("update_agent"),
     ("DELETE", "/communities/{community_id}/agents/{agent_id}"): Route("delete_agent"),
+    ("POST", "/communities/{community_id}/agents/{agent_id}/token"): Route("rotate_agent_token"),
+    ("POST", "/communities/{community_id}/enrollment-key"): Route("rotate_enrollment_key"),
     ("PUT", "/communities/{community_id}/agents/{agent_id}/forecast"): Route("put_forecast", idempotent=True),
     ("GET", "/communities/{community_id}/agents/{agent_id}/forecast"): Route("get_forecast"),
     ("GET", "/communities/{community_id}/agents/{agent_id}/forecasts"): Route("list_forecasts"),

@@ -215,6 +215,14 @@ class Client:
     def delete_agent(self, community_id: int, agent_id: int) -> None:
         self.send(self._calls.delete_agent(community_id, agent_id))
 
+    def rotate_agent_token(self, community_id: int, agent_id: int) -> api.TokenIssued:
+        """Issue the agent a new bearer token (admin), shown once; the old one stops working."""
+        return self.send(self._calls.rotate_agent_token(community_id, agent_id))
+
+    def rotate_enrollment_key(self, community_id: int) -> api.EnrollmentKeyIssued:
+        """Issue the community a new enrollment key (admin), shown once; agents keep their tokens."""
+        return self.send(self._calls.rotate_enrollment_key(community_id))
+
     def put_forecast(self, community_id: int, agent_id: int, body: SeriesBody) -> api.ForecastRead:
         """Upload a PV forecast a_i(t): a series (JSON), ``{"supply_kwh": [...]}``, or CSV text; a new version."""
         return self.send(self._calls.put_forecast(community_id, agent_id, body))
@@ -313,10 +321,15 @@ class Client:
         before: int | None = None,
         start: datetime | None = None,
         end: datetime | None = None,
+        schedules: bool = False,
     ) -> list[api.RunRead]:
         """The community's runs, newest first (``before``: the last id of the previous page;
-        ``start``/``end``: only runs whose window overlaps)."""
-        return self.send(self._calls.list_runs(community_id, limit=limit, before=before, start=start, end=end))
+        ``start``/``end``: only runs whose window overlaps); summaries (``agents`` None) unless
+        ``schedules``, which adds every agent's schedule as ``GET …/clearings?include=schedules``."""
+        call = self._calls.list_runs(
+            community_id, limit=limit, before=before, start=start, end=end, schedules=schedules
+        )
+        return self.send(call)
 
     def snapshot(self, run_id: int) -> Snapshot:
         """The exact inputs a run solved (admin)."""

@@ -46,6 +46,7 @@ from service.schemas import (
     CommunityCreated,
     CommunityRead,
     CommunityUpdate,
+    EnrollmentKeyIssued,
     ForecastPut,
     ForecastRead,
     MeteredPut,
@@ -53,6 +54,7 @@ from service.schemas import (
     ShapingCapRead,
     StatePut,
     StateRead,
+    TokenIssued,
 )
 from service.store.models import Agent, Community, Forecast, utcnow
 
@@ -183,6 +185,7 @@ def create_community(
     imbalance = None if body.imbalance_price is None else body.imbalance_price.model_dump()
     grid = None if body.grid is None else body.grid.model_dump()
     check_imbalance(imbalance, has_grid=grid is not None)
+    _community_name_free(session, body.name)
     if body.start is not None:
         start = body.start.astimezone(UTC)
     else:  # the next interval boundary after now, on the grid through the current hour
@@ -223,6 +226,8 @@ def update_community(
     if "imbalance_price" in changes or "grid" in changes:
         grid = changes.get("grid", c.grid)
         check_imbalance(changes.get("imbalance_price", c.imbalance_price), has_grid=grid is not None)
+    if "name" in changes:
+        _community_name_free(session, changes["name"], exclude_id=c.id)
     changed = False
     for field, new in changes.items():
         old = getattr(c, field)
@@ -280,6 +285,14 @@ def agent_read(session: Session, a: Agent) -> AgentRead:
         created_at=a.created_at,
         updated_at=a.updated_at,
     )
+
+
+def _community_name_free(session: Session, name: str, exclude_id: int | None = None) -> None:
+    """409 naming the field when another community has this name (names are unique: migration 0010)."""
+    if repo.community_name_taken(session, name, exclude_id=exclude_id):
+        raise ProblemError(
+            409, "conflict", f"a community named '{name}' already exists; names are unique", field="name", rule="unique"
+        )
 
 
 def _name_free(session: Session, community_id: int, name: str, exclude_id: int | None = None) -> None:
@@ -451,6 +464,28 @@ def _update_building(
         a.name = changes["name"]
     repo.flush(session)
     return agent_read(session, a)
+
+
+def rotate_agent_token(session: Session, p: Principal, community_id: int, agent_id: int) -> TokenIssued:
+    """A new bearer token for an agent (admin): the previous one stops working at once.
+
+    Tokens are stored only as their SHA-256, so a lost one cannot be shown again, only replaced."""
+    require_admin(p)
+    a = _agent(session, community_id, agent_id)
+    token = new_token()
+    repo.set_agent_token_hash(session, a.id, hash_token(token))
+    return TokenIssued(community_id=community_id, agent_id=a.id, token=token)
+
+
+def rotate_enrollment_key(session: Session, p: Principal, community_id: int) -> EnrollmentKeyIssued:
+    """A new enrollment key for a community (admin): the previous one stops working at once;
+    agents already registered keep their tokens."""
+    require_admin(p)
+    c = community_or_404(session, community_id)
+    key = new_token()
+    c.enrollment_key_hash = hash_token(key)
+    session.flush()
+    return EnrollmentKeyIssued(community_id=c.id, enrollment_key=key)
 
 
 def delete_agent(session: Session, p: Principal, community_id: int, agent_id: int) -> None:

@@ -307,3 +307,25 @@ def test_client_async_clears_waits_and_streams_a_delta_max_job(server: Server) -
             assert caught.value.slug == "shaping-cap-exceeded" and caught.value.extensions["value"] == 1.0
 
     asyncio.run(flow())
+
+
+def test_client_rotates_an_agents_token_and_the_enrollment_key_the_old_ones_stop_working(server: Server) -> None:
+    with server.api(ADMIN) as api:
+        cid, agents = _paper(api, "rotation")
+        aid, old = agents[PAPER_AGENTS[0]["name"]]
+        api.with_token(old).get_agent(cid, aid)  # the first token works
+        issued = api.rotate_agent_token(cid, aid)
+        assert issued.token and issued.token != old
+        with pytest.raises(MicroclearError) as refused:
+            api.with_token(old).get_agent(cid, aid)
+        assert refused.value.status == 401
+        assert api.with_token(issued.token).get_agent(cid, aid).id == aid
+        with pytest.raises(MicroclearError) as forbidden:  # an agent cannot rotate anything
+            api.with_token(issued.token).rotate_enrollment_key(cid)
+        assert forbidden.value.status == 403
+        other = api.create_community({"name": "rotation keys", "horizon": 6, "price_threshold": 20.0})
+        key = api.rotate_enrollment_key(other.id)
+        assert key.enrollment_key and key.enrollment_key != other.enrollment_key
+        with pytest.raises(MicroclearError) as stale:
+            api.with_token(other.enrollment_key).list_agents(other.id)
+        assert stale.value.status == 401

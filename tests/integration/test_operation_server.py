@@ -102,7 +102,7 @@ def _community(c: Client, start: datetime, n: int) -> tuple[int, dict[str, tuple
 
 def _run_for(c: Client, cid: int, start: datetime) -> Callable[[], RunRead | None]:
     def check() -> RunRead | None:
-        for run in c.list_runs(cid, start=start, end=start + Q):
+        for run in c.list_runs(cid, start=start, end=start + Q, schedules=True):
             if run.window is not None and run.window.start == start and run.status == "succeeded":
                 return run
             assert run.status != "failed", run

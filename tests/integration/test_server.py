@@ -83,7 +83,7 @@ def test_db_upgrade_then_serve_prints_a_generated_admin_token(workdir: Path) -> 
             assert api.list_communities() == []
             with pytest.raises(MicroclearError) as refused:
                 api.with_token("wrong").list_communities()
-            assert refused.value.status == 403
+            assert refused.value.status == 401  # an unknown token: the challenge again
     finally:
         server.stop()
 

@@ -120,6 +120,25 @@ async def update_agent(community_id: int, agent_id: int, body: api.AgentUpdate, 
     return await caller.write(lambda s, p: registry.update_agent(s, p, community_id, agent_id, body, limits=limits))
 
 
+@router.post(
+    "/{community_id}/agents/{agent_id}/token",
+    summary="Issue an agent a new bearer token (admin); the old one stops working. Tokens are stored hashed, "
+    "so a lost one can only be replaced",
+    dependencies=[RATE_LIMITED],
+)
+async def rotate_agent_token(community_id: int, agent_id: int, caller: CallerDep) -> api.TokenIssued:
+    return await caller.write(lambda s, p: registry.rotate_agent_token(s, p, community_id, agent_id))
+
+
+@router.post(
+    "/{community_id}/enrollment-key",
+    summary="Issue the community a new enrollment key (admin); the old one stops working, agents keep their tokens",
+    dependencies=[RATE_LIMITED],
+)
+async def rotate_enrollment_key(community_id: int, caller: CallerDep) -> api.EnrollmentKeyIssued:
+    return await caller.write(lambda s, p: registry.rotate_enrollment_key(s, p, community_id))
+
+
 @router.delete("/{community_id}/agents/{agent_id}", status_code=204, summary="Remove an agent (itself or admin)")
 async def delete_agent(community_id: int, agent_id: int, caller: CallerDep) -> Response:
     await caller.write(lambda s, p: registry.delete_agent(s, p, community_id, agent_id))
@@ -259,7 +278,8 @@ RUNS_PAGE_MAX = 500
 
 @router.get(
     "/{community_id}/clearings",
-    summary="The community's clearing runs, newest first, a page at a time",
+    summary="The community's clearing runs, newest first, a page at a time: summaries, or with the schedules "
+    "(include=schedules)",
     responses={200: {"description": 'a page of runs; `Link: <…>; rel="next"` when older runs remain'}},
 )
 async def list_clearings(
@@ -278,14 +298,25 @@ async def list_clearings(
         AwareDatetime | None,
         Query(alias="to", description="only runs whose window starts before this (ISO 8601 with offset)"),
     ] = None,
+    include: Annotated[
+        Literal["schedules"] | None,
+        Query(
+            description="`schedules`: every run with the agents' schedules the caller may see (as GET "
+            "/clearings/{id}); without it each run is a summary, `agents` null"
+        ),
+    ] = None,
 ) -> list[api.RunRead]:
-    """The runs, newest first; follow the ``Link`` header (``rel="next"``) for older ones."""
+    """The runs, newest first, as summaries (prices, intervals, money, the cap; ``agents`` null)
+    unless ``include=schedules``; follow the ``Link`` header (``rel="next"``) for older ones."""
     # one run more than asked for says whether an older page exists
     query = RunQuery(limit=limit + 1, before=before, window_from=window_from, window_to=window_to)
-    page = await caller.read(lambda s, p: runs.list_runs(s, p, community_id, query))
+    with_schedules = include == "schedules"
+    page = await caller.read(lambda s, p: runs.list_runs(s, p, community_id, query, schedules=with_schedules))
     if len(page) > limit:
         page = page[:limit]
         params: dict[str, str | int] = {"limit": limit, "before": page[-1].id}
+        if include is not None:
+            params["include"] = include
         if window_from is not None:
             params["from"] = window_from.isoformat()
         if window_to is not None:
