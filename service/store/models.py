@@ -225,7 +225,13 @@ class Job(Base):
 
     __tablename__ = "job"
     #: SQLite: AUTOINCREMENT (0009): an Idempotency-Key bound to a job never finds another job by its id
-    __table_args__ = (Index("ix_job_status_id", "status", "id"), {"sqlite_autoincrement": True})
+    #: (community_id, started_at) (0011): the fair claim's "when was this community last served",
+    #: max(started_at) over a community's jobs, reads one index entry, not all of its jobs
+    __table_args__ = (
+        Index("ix_job_status_id", "status", "id"),
+        Index("ix_job_community_started", "community_id", "started_at"),
+        {"sqlite_autoincrement": True},
+    )
 
     id: Mapped[int] = mapped_column(primary_key=True)
     kind: Mapped[str] = mapped_column(String(20))

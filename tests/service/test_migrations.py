@@ -437,9 +437,32 @@ def test_migration_0010_makes_community_names_unique_renaming_duplicates_with_th
             ]
         with pytest.raises(IntegrityError), engine.begin() as conn:
             insert(conn, 5, "other")
+        db.upgrade(url)  # to head: then the schema is the models' (alembic check)
         command.check(db.alembic_config(url))
         db.downgrade(url, "0009")
         with engine.begin() as conn:
             insert(conn, 5, "other")  # allowed again
+    finally:
+        engine.dispose()
+
+
+def test_migration_0011_the_fair_claims_last_served_read_is_one_index_lookup(tmp_path: Path) -> None:
+    """The fair claim reads max(started_at) of each community's jobs (service/store/queue.py); before
+    0011 SQLite scanned every job of the community for it (index on community_id only)."""
+    url = f"sqlite:///{tmp_path / 'i.sqlite3'}"
+    db.upgrade(url)
+    engine = db.make_engine(url)
+    try:
+        with engine.connect() as conn:
+            plan = " ".join(
+                str(row[-1])
+                for row in conn.exec_driver_sql(
+                    "EXPLAIN QUERY PLAN SELECT max(started_at) FROM job WHERE community_id = 1"
+                ).all()
+            )
+        assert "ix_job_community_started" in plan, plan
+        db.downgrade(url, "0010")
+        indexes = {ix["name"] for ix in inspect(engine).get_indexes("job")}
+        assert "ix_job_community_started" not in indexes
     finally:
         engine.dispose()
