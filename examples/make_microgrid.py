@@ -56,7 +56,7 @@ def main() -> None:
                 "comfort_weight": round(float(rng.uniform(0.05, 0.3)), 4),
                 "effort_weight": round(float(rng.uniform(0.02, 0.1)), 4),
                 "ambient_c": ambient.tolist(),
-                "pv_excess_kwh": np.round(np.clip(pv - base, 0.0, None), 3).tolist(),
+                "supply_kwh": np.round(np.clip(pv - base, 0.0, None), 3).tolist(),
                 "interval_minutes": 60,
             }
         )
@@ -66,7 +66,7 @@ def main() -> None:
         for i, b in enumerate(buildings)
     ]
     steady_use = sum((steady_input(a, N)[:, 0] ** 2) * a.H[0, 0] for a in agents)
-    pv_total = np.sum([b["pv_excess_kwh"] for b in buildings], axis=0)
+    pv_total = np.sum([b["supply_kwh"] for b in buildings], axis=0)
     charge = np.zeros(N)
     charge[10:14] = CHARGE_KWH
     need = np.clip(MARGIN * steady_use - pv_total - GRID_KWH, 0.0, None)

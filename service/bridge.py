@@ -748,7 +748,7 @@ def derive_building(name: str, spec: dict[str, Any], *, horizon: int, interval_m
     """A building's A, B, H, R, x(0), q and tracking terms (the first-order TCL of
     ``solver/microgrid.py``) over the community's N intervals of ``interval_minutes``.
 
-    ``spec`` holds the ``BuildingSpec`` fields; ``pv_excess_kwh`` is checked for its length
+    ``spec`` holds the ``BuildingSpec`` fields; ``supply_kwh`` is checked for its length
     and sign only (the matrices do not depend on it: it becomes a forecast).
     """
     description = {k: v for k, v in spec.items() if v is not None} | {"interval_minutes": interval_minutes}

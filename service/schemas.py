@@ -13,7 +13,16 @@ from datetime import UTC, datetime
 from typing import Annotated, Any, ClassVar, Literal
 from zoneinfo import ZoneInfo, ZoneInfoNotFoundError
 
-from pydantic import AfterValidator, AwareDatetime, BaseModel, BeforeValidator, ConfigDict, Field, model_validator
+from pydantic import (
+    AfterValidator,
+    AliasChoices,
+    AwareDatetime,
+    BaseModel,
+    BeforeValidator,
+    ConfigDict,
+    Field,
+    model_validator,
+)
 
 import service.domain.timegrid as timegrid
 from service.bridge import AgentResult, ShapingOutcome
@@ -327,11 +336,20 @@ class BuildingSpec(_Request):
         "energy that holds the setpoint over the ambient given, so that h adds up to the electricity drawn (kWh "
         "per interval) on that operating schedule",
     )
-    pv_excess_kwh: FiniteFloat | Vector | None = Field(
+    supply_kwh: FiniteFloat | Vector | None = Field(
         default=None,
-        description="a_i(t), PV energy left after the base load, kWh per interval (≥ 0); when given it becomes "
-        "the agent's first forecast version, otherwise PUT …/forecast before clearing",
+        validation_alias=AliasChoices("supply_kwh", "pv_excess_kwh"),
+        description="a_i(t), PV energy left after the base load, kWh per interval (≥ 0) — the same name as a "
+        "forecast's supply_kwh; when given it becomes the agent's first forecast version, otherwise PUT "
+        "…/forecast before clearing. `pv_excess_kwh` is its old name, still accepted",
     )
+
+    @model_validator(mode="before")
+    @classmethod
+    def _one_name_for_the_supply(cls, data: Any) -> Any:
+        if isinstance(data, dict) and "supply_kwh" in data and "pv_excess_kwh" in data:
+            raise ValueError("give supply_kwh only (pv_excess_kwh is its old name)")
+        return data
 
 
 class AgentCreate(_Request):

@@ -65,7 +65,8 @@ BUILDING_KEYS = {
     "comfort_weight",
     "effort_weight",
     "resource_weight",
-    "pv_excess_kwh",
+    "supply_kwh",
+    "pv_excess_kwh",  # the old name of supply_kwh, still read
     "interval_minutes",
 }
 _REQUIRED = (
@@ -76,7 +77,7 @@ _REQUIRED = (
     "ambient_c",
     "comfort_weight",
     "effort_weight",
-    "pv_excess_kwh",
+    "supply_kwh",
 )
 
 
@@ -181,15 +182,15 @@ def building_agent(
         h = calibrated_resource_weight(name, u0)
     else:
         h = _positive(resource_weight, agent=name, name="resource_weight")
-    pv = np.zeros(1) if pv_excess is None else _series(pv_excess, agent=name, name="pv_excess_kwh")
+    pv = np.zeros(1) if pv_excess is None else _series(pv_excess, agent=name, name="supply_kwh")
     if horizon is not None:
         theta = _over(theta, horizon, agent=name, name="ambient_c")
-        pv = _over(pv, horizon, agent=name, name="pv_excess_kwh")
+        pv = _over(pv, horizon, agent=name, name="supply_kwh")
     if np.any(pv < 0.0):
         raise InvalidMarketError(
-            f"agent '{name}': pv_excess_kwh must be ≥ 0 (energy left after the base load)",
+            f"agent '{name}': supply_kwh must be ≥ 0 (PV energy left after the base load)",
             agent=name,
-            field="pv_excess_kwh",
+            field="supply_kwh",
             rule="range",
         )
     x0 = sp if initial is None else float(as_array(initial, agent=name, name="initial_c", ndim=0))
@@ -209,17 +210,38 @@ def building_agent(
     )
 
 
+def renamed_supply(data: dict[str, Any], *, agent: str) -> dict[str, Any]:
+    """A building description with its PV forecast under ``supply_kwh``: the old name
+    ``pv_excess_kwh`` (files and requests written before the two were one) is moved there;
+    giving both is refused."""
+    if "pv_excess_kwh" not in data:
+        return data
+    if "supply_kwh" in data:
+        raise InvalidMarketError(
+            f"agent '{agent}': give supply_kwh only (pv_excess_kwh is its old name, still read from older files)",
+            agent=agent,
+            field="pv_excess_kwh",
+            rule="unknown_field",
+        )
+    out = dict(data)
+    out["supply_kwh"] = out.pop("pv_excess_kwh")
+    return out
+
+
 def building_from_dict(name: str, data: Any, *, horizon: int | None = None) -> Agent:
     """An Agent from a building description ``{...}`` (keys in :data:`BUILDING_KEYS`), as in a
     scenario's ``"building"`` object; with ``horizon`` N, as :func:`building_agent` (one number
-    held over N intervals; ``pv_excess_kwh`` optional, a_i(t) = 0 without it)."""
+    held over N intervals; ``supply_kwh`` optional, a_i(t) = 0 without it).  ``supply_kwh`` is
+    the PV forecast a_i(t), the name the API and an agent's ``supply_kwh`` use; its old name
+    ``pv_excess_kwh`` is still read (:func:`renamed_supply`)."""
     if not isinstance(data, dict):
         raise InvalidMarketError(
             f"agent '{name}': building must be an object", agent=name, field="building", rule="type"
         )
     refuse_unknown(data, BUILDING_KEYS, what="building field", agent=name)
+    data = renamed_supply(data, agent=name)
     for key in _REQUIRED:
-        if key not in data and not (key == "pv_excess_kwh" and horizon is not None):
+        if key not in data and not (key == "supply_kwh" and horizon is not None):
             raise InvalidMarketError(
                 f"agent '{name}': building is missing {key}", agent=name, field=key, rule="required"
             )
@@ -230,7 +252,7 @@ def building_from_dict(name: str, data: Any, *, horizon: int | None = None) -> A
         cop=data["cop"],
         setpoint=data["setpoint_c"],
         ambient=data["ambient_c"],
-        pv_excess=data.get("pv_excess_kwh"),
+        pv_excess=data.get("supply_kwh"),
         comfort_weight=data["comfort_weight"],
         effort_weight=data["effort_weight"],
         resource_weight=data.get("resource_weight"),

@@ -18,7 +18,7 @@ the grid's.
 
 An agent's PV forecast a_i(t) is ``supply_kwh``, the name the HTTP API and the CLI's JSON use;
 ``supply``, its name before 0.3, is still read (every scenario file written so far has it), never
-both.  With a ``start``, an agent's ``supply_kwh`` and a building's ``ambient_c`` / ``pv_excess_kwh`` may
+both.  With a ``start``, an agent's ``supply_kwh`` and a building's ``ambient_c`` / ``supply_kwh`` may
 be a SERIES ``{"start": ..., "values": [...], "unit": "kWh" | "Wh" | "kW" | "W",
 "resolution": ...?}`` (ambient: unit ``"°C"``): it starts at the scenario's start and covers
 the horizon (values after it are ignored); energy per interval, or average power converted
@@ -49,7 +49,7 @@ from zoneinfo import ZoneInfo, ZoneInfoNotFoundError
 import numpy as np
 
 from .errors import InvalidMarketError, refuse_unknown
-from .microgrid import building_from_dict
+from .microgrid import building_from_dict, renamed_supply
 from .model import Agent, FloatArray, GridConnection, Market
 
 AGENT_KEYS = {"name", "A", "B", "H", "R", "Q", "q", "x0", "supply", "supply_kwh", "x_ref", "offset", "building"}
@@ -462,11 +462,11 @@ def resolve_series(data: Any) -> dict[str, Any]:
             a["supply"] = _series(a["supply"], grid=grid, horizon=horizon, agent=name, field=f"agents[{i}].supply")
         b = a.get("building")
         if isinstance(b, dict):
-            b = dict(b)
+            b = renamed_supply(dict(b), agent=name)
             field = f"agents[{i}].building"
             kinds: tuple[tuple[str, Literal["temperature", "energy"]], ...] = (
                 ("ambient_c", "temperature"),
-                ("pv_excess_kwh", "energy"),
+                ("supply_kwh", "energy"),
             )
             for key, kind in kinds:
                 if key in b:

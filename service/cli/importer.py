@@ -144,7 +144,9 @@ def agent_bodies(data: dict[str, Any]) -> list[tuple[dict[str, Any], list[float]
     for raw, agent in zip(resolved["agents"], market.agents, strict=True):
         supply = [float(v) for v in agent.supply]
         if "building" in raw:
-            spec = {k: v for k, v in raw["building"].items() if k not in ("interval_minutes", "pv_excess_kwh")}
+            spec = {
+                k: v for k, v in raw["building"].items() if k not in ("interval_minutes", "supply_kwh", "pv_excess_kwh")
+            }
             out.append(({"name": agent.name, "building": spec}, supply))
             continue
         extra = sorted(k for k in ("x_ref", "offset") if raw.get(k) is not None)

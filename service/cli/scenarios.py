@@ -365,7 +365,7 @@ def _simulation_inputs(path: str, market: solver.Market, length: int, seed: int)
     """Synthetic series of ``length`` intervals for every agent of a one-day scenario.
 
     Buildings: PV excess and ambient from :func:`solver.synthetic_days` (each building's clear-day
-    peak is the largest value of its ``pv_excess_kwh``; the diurnal cycle spans the scenario's
+    peak is the largest value of its ``supply_kwh``; the diurnal cycle spans the scenario's
     ambient range; the clock starts at the scenario's ``start``).  Other agents: their ``supply``
     as a day profile, repeated and scaled by the same day's clearness κ_d (a cloudy day scales
     the whole community's supply, which keeps C(t) > 0 where the scenario's day has it), and
@@ -388,7 +388,7 @@ def _simulation_inputs(path: str, market: solver.Market, length: int, seed: int)
     days = math.ceil(length / per_day)
     weather = solver.synthetic_days(
         days,
-        pv_peak_kwh=[max(_as_list(b.get("pv_excess_kwh", 0.0))) for b in buildings.values()],
+        pv_peak_kwh=[max(_as_list(b.get("supply_kwh", b.get("pv_excess_kwh", 0.0)))) for b in buildings.values()],
         interval_minutes=minutes,
         start_hour=start[0].hour + start[0].minute / 60 if start else 0.0,
         mean_c=(lo + hi) / 2,

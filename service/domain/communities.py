@@ -101,7 +101,7 @@ def agent_fields(agent: Agent) -> dict[str, Any]:
 
 def building_description(spec: dict[str, Any]) -> dict[str, Any]:
     """What a building agent keeps of its description (PV is a forecast, not a property)."""
-    return {k: v for k, v in spec.items() if v is not None and k != "pv_excess_kwh"}
+    return {k: v for k, v in spec.items() if v is not None and k != "supply_kwh"}
 
 
 # --- communities -----------------------------------------------------------------------
@@ -307,7 +307,7 @@ def _register_building(session: Session, c: Community, body: AgentCreate) -> Age
     assert body.building is not None
     spec = body.building.model_dump()
     derived = bridge.derive_building(body.name, spec, horizon=c.horizon, interval_minutes=c.interval_minutes)
-    pv = spec.get("pv_excess_kwh")
+    pv = spec.get("supply_kwh")
     supply = None if pv is None else (list(pv) if isinstance(pv, list) else [float(pv)] * c.horizon)
     tracking = derived.tracking.model_dump()
     ambient = spec["ambient_c"]

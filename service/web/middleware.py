@@ -225,16 +225,15 @@ class Authenticate(_Middleware):
         scope[PRINCIPAL] = principal
         if principal is None and scope["method"] in BODY_METHODS and _routed(scope):
             _shed(runtime, "unauthenticated")
-            refusal = (
-                _refuse(
-                    401,
-                    "unauthorized",
-                    "send `Authorization: Bearer <token>`",
-                    {"Connection": "close", "WWW-Authenticate": "Bearer"},
-                )
+            # 401 with the challenge for a missing and for an unknown token alike (a valid token without
+            # the right is the route's 403): the same answers as service.domain.auth gives after the body
+            detail = (
+                "send `Authorization: Bearer <token>`"
                 if token is None
-                else _refuse(403, "forbidden", "the token is not valid", {"Connection": "close"})
+                else "the bearer token is not valid: unknown, rotated, or of a removed agent (tokens are stored "
+                "hashed and shown once; the admin can issue a new one)"
             )
+            refusal = _refuse(401, "unauthorized", detail, {"Connection": "close", "WWW-Authenticate": "Bearer"})
             await refusal(scope, receive, send)
             return
         await self.app(scope, receive, send)

@@ -40,7 +40,7 @@ BUILDING = {
     "comfort_weight": 0.0952,
     "effort_weight": 0.0488,
     "resource_weight": 1.0,
-    "pv_excess_kwh": [0.0, 0.0, 1.02, 2.6, 3.5, 1.88],
+    "supply_kwh": [0.0, 0.0, 1.02, 2.6, 3.5, 1.88],
 }
 MATRIX_AGENT = {
     "name": "b1",

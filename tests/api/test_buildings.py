@@ -23,7 +23,7 @@ def _scenario_agent(name: str) -> dict[str, Any]:
 def _building(name: str, *, with_pv: bool = True) -> dict[str, Any]:
     b = {k: v for k, v in _scenario_agent(name)["building"].items() if k != "interval_minutes"}
     if not with_pv:
-        b.pop("pv_excess_kwh")
+        b.pop("supply_kwh")
     return {"name": name, "building": b}
 
 
@@ -45,7 +45,7 @@ def test_building_registers_clears_and_matches_solver_clear(client: AppClient) -
         c.agents[n], c.tokens[n] = body["id"], body["token"]
         assert body["forecast_version"] == 1  # the PV excess became the first forecast
         assert body["building"]["setpoint_c"] == _scenario_agent(n)["building"]["setpoint_c"]
-        assert body["building"]["pv_excess_kwh"] is None  # kept as a forecast, not in the description
+        assert body["building"]["supply_kwh"] is None  # kept as a forecast, not in the description
         assert body["Q"] is None and body["q"] == body["q_norm"] == _scenario_agent(n)["building"]["comfort_weight"]
         assert len(body["A"]) == 1 and 0 < body["A"][0][0] < 1 and body["B"][0][0] < 0
     r = client.post(f"/communities/{c.id}/agents", json=_building("h03", with_pv=False), token=c.enrollment_key)
@@ -53,7 +53,7 @@ def test_building_registers_clears_and_matches_solver_clear(client: AppClient) -
     c.agents["h03"], c.tokens["h03"] = r.json()["id"], r.json()["token"]
     assert r.json()["forecast_version"] is None
     assert_problem(client.post("/clear", json={"community_id": c.id}), 422, "missing-forecast")
-    pv = _scenario_agent("h03")["building"]["pv_excess_kwh"]
+    pv = _scenario_agent("h03")["building"]["supply_kwh"]
     put = client.put(
         f"/communities/{c.id}/agents/{c.agents['h03']}/forecast", json={"supply_kwh": pv}, token=c.tokens["h03"]
     )
@@ -108,7 +108,7 @@ BAD_BUILDINGS = [
     ({"building": {"color": "red"}}, 422, "validation", "color"),
     ({"building": {"thermal_resistance_c_per_kw": -1.0}}, 422, "validation", "thermal_resistance_c_per_kw"),
     ({"building": {"ambient_c": [30.0, 31.0]}}, 422, "invalid-market", "N = 24"),
-    ({"building": {"pv_excess_kwh": [-1.0] * 24}}, 422, "invalid-market", "≥ 0"),
+    ({"building": {"supply_kwh": [-1.0] * 24}}, 422, "invalid-market", "≥ 0"),
 ]
 
 
@@ -164,6 +164,33 @@ def test_building_with_one_ambient_temperature_and_no_pv_registers_and_clears(cl
     assert put.status_code == 200, put.text
     run = client.post("/clear", json={"community_id": c.id})
     assert run.status_code == 200, run.text
-    spec = {**body["building"], "pv_excess_kwh": pv}
+    spec = {**body["building"], "supply_kwh": pv}
     expected = solver.clear(solver.market_from_dict({"horizon": 24, "agents": [{"name": "h01", "building": spec}]}))
     assert np.allclose(run.json()["prices"], expected.prices, rtol=1e-9, atol=1e-12)
+
+
+def test_a_buildings_pv_forecast_is_supply_kwh_like_every_forecast_and_the_old_name_is_still_read(
+    client: AppClient,
+) -> None:
+    """One name for a_i(t) on every surface (issue 16): a building's PV forecast is ``supply_kwh``, as in
+    ``PUT …/forecast`` and a scenario agent's ``supply_kwh``; ``pv_excess_kwh`` (its old name) is still
+    accepted, both at once are refused naming the field."""
+    c = _microgrid(client, "one name")
+    pv = _scenario_agent("h01")["building"]["supply_kwh"]
+    old = _building("h01", with_pv=False)
+    old["building"]["pv_excess_kwh"] = pv
+    r = client.post(f"/communities/{c.id}/agents", json=old, token=c.enrollment_key)
+    assert r.status_code == 201, r.text
+    forecast = client.get(f"/communities/{c.id}/agents/{r.json()['id']}/forecast", token=r.json()["token"])
+    assert forecast.json()["supply_kwh"] == pv  # the old name's values, under the one name
+    both = _building("h02")
+    both["building"]["pv_excess_kwh"] = pv
+    refused = client.post(f"/communities/{c.id}/agents", json=both, token=c.enrollment_key)
+    assert refused.status_code == 422 and "supply_kwh only" in refused.text
+    # and a scenario file says the same: building_from_dict reads both names, refuses both at once
+    spec = {k: v for k, v in _scenario_agent("h01")["building"].items()}
+    np.testing.assert_array_equal(solver.building_from_dict("h", spec).supply, pv)
+    spec_old = {k: v for k, v in spec.items() if k != "supply_kwh"} | {"pv_excess_kwh": pv}
+    np.testing.assert_array_equal(solver.building_from_dict("h", spec_old).supply, pv)
+    with pytest.raises(solver.InvalidMarketError, match="supply_kwh only"):
+        solver.building_from_dict("h", spec | {"pv_excess_kwh": pv})

@@ -339,7 +339,7 @@ def test_operation_a_building_ambient_series_drives_its_offset(client: AppClient
     warm = client.post("/clear", json=window).json()
     # the building's matrices stay those of its registration (H calibrated on its 30 °C); only c(t) follows the upload
     (h,) = client.get(f"/communities/{c['id']}/agents/{aid}").json()["H"][0]
-    described = {**spec, "ambient_c": hot, "pv_excess_kwh": pv, "interval_minutes": 15, "resource_weight": h}
+    described = {**spec, "ambient_c": hot, "supply_kwh": pv, "interval_minutes": 15, "resource_weight": h}
     expected = solver.clear(
         solver.market_from_dict(
             {

@@ -149,7 +149,7 @@ def test_slow_bodies_hold_no_slot_and_time_out_with_408(database: Path | str, tm
 @pytest.mark.parametrize("database", ["sqlite"], indirect=True)
 def test_a_body_without_a_valid_token_is_refused_before_it_is_read(database: Path | str, tmp_path: Path) -> None:
     """Authentication from the headers (issue 14, finding 1): 16 sockets that send a POST's
-    headers with no token (or a wrong one) and never their body are answered 401 / 403 at
+    headers with no token (or a wrong one) and never their body are answered 401 at
     once, not after the body timeout (30 s here); a bystander with a token gets every answer."""
     env = {"MICROCLEAR_MAX_CONCURRENT_REQUESTS": "16", "MICROCLEAR_BODY_TIMEOUT_SECONDS": "30"}
     with running_server(database, admin_token=ADMIN, cwd=tmp_path, **env) as server:
@@ -171,8 +171,9 @@ def test_a_body_without_a_valid_token_is_refused_before_it_is_read(database: Pat
             answers = [s.recv(4096) for s in socks]  # no body was sent: the answers come from the headers
             waited = time.monotonic() - started
             statuses = [a.split(b"\r\n", 1)[0] for a in answers]
-            assert statuses.count(b"HTTP/1.1 401 Unauthorized") == 8, statuses
-            assert statuses.count(b"HTTP/1.1 403 Forbidden") == 8, statuses
+            # no token and an unknown token alike: 401 with the challenge
+            assert statuses.count(b"HTTP/1.1 401 Unauthorized") == 16, statuses
+            assert all(b"www-authenticate: bearer" in a.lower() for a in answers)
             assert all(b"connection: close" in a.lower() for a in answers)
             assert waited < 10.0, waited  # far from the 30 s body timeout
             latencies, codes = [], []

@@ -70,7 +70,7 @@ def test_import_a_timestamped_building_file_in_watts_on_a_berlin_grid(server: Se
         "cop": 3.5,
         "setpoint_c": 23.0,
         "ambient_c": {"start": BERLIN, "values": [30.0, 31.0, 33.0, 35.0, 36.0, 35.0, 33.0, 31.0], "unit": "°C"},
-        "pv_excess_kwh": {"start": BERLIN, "values": [800.0] * 8, "unit": "W"},  # 0.2 kWh per quarter-hour
+        "supply_kwh": {"start": BERLIN, "values": [800.0] * 8, "unit": "W"},  # 0.2 kWh per quarter-hour
         "comfort_weight": 0.1,
         "effort_weight": 0.05,
     }

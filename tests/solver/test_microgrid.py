@@ -26,7 +26,7 @@ HOUSE: dict[str, Any] = {
     "initial_c": 26.0,
     "comfort_weight": 0.2,
     "effort_weight": 0.05,
-    "pv_excess_kwh": [0.5, 2.0, 3.0, 1.0],
+    "supply_kwh": [0.5, 2.0, 3.0, 1.0],
     "interval_minutes": 30,
 }
 
@@ -64,7 +64,7 @@ def test_building_steady_input_holds_setpoint() -> None:
     np.testing.assert_allclose(ubar, (theta - 24.0) * dt / (2.5 * 2.0), rtol=1e-12)
     assert agent.x_ref is not None and agent.x_ref[0] == 24.0
     assert agent.x0[0] == 26.0
-    np.testing.assert_array_equal(agent.supply, HOUSE["pv_excess_kwh"])
+    np.testing.assert_array_equal(agent.supply, HOUSE["supply_kwh"])
 
 
 def test_building_resource_use_is_the_electricity_drawn_on_its_operating_schedule() -> None:
@@ -76,7 +76,7 @@ def test_building_resource_use_is_the_electricity_drawn_on_its_operating_schedul
         assert np.all(ubar > 0)  # it cools
         h = agent.H[0, 0] * ubar**2
         assert float(np.sum(h)) == pytest.approx(float(np.sum(ubar)), rel=1e-12)
-    flat = building_from_dict("h1", {**HOUSE, "ambient_c": 31.0, "pv_excess_kwh": 1.0})
+    flat = building_from_dict("h1", {**HOUSE, "ambient_c": 31.0, "supply_kwh": 1.0})
     (u,) = steady_input(flat, 1)[:, 0]
     assert u == pytest.approx(7.0 * 0.5 / (2.5 * 2.0)) and flat.H[0, 0] * u**2 == pytest.approx(u, rel=1e-12)
     # a given resource_weight is kept; no operating point to calibrate at is refused, naming the field
@@ -91,7 +91,7 @@ def test_building_resource_use_is_the_electricity_drawn_on_its_operating_schedul
     [
         ({"cop": -1.0}, "agent 'h1': cop must be positive"),
         ({"colour": "red"}, "agent 'h1': unknown building field"),
-        ({"pv_excess_kwh": [1.0, -1.0, 0.0, 0.0]}, "agent 'h1': pv_excess_kwh must be ≥ 0"),
+        ({"supply_kwh": [1.0, -1.0, 0.0, 0.0]}, "agent 'h1': supply_kwh must be ≥ 0"),
         ({"thermal_resistance_c_per_kw": True}, "agent 'h1': thermal_resistance_c_per_kw must contain numbers"),
     ],
 )
@@ -134,7 +134,7 @@ def test_microgrid_example_shape_and_supply(example: solver.Market) -> None:
     assert example.horizon == 24
     ambient = np.array(buildings[0]["building"]["ambient_c"])
     assert 12 <= int(np.argmax(ambient)) <= 17 and ambient.max() >= 34.0  # a hot afternoon
-    pv = np.sum([b["building"]["pv_excess_kwh"] for b in buildings], axis=0)
+    pv = np.sum([b["building"]["supply_kwh"] for b in buildings], axis=0)
     assert pv[0] == 0.0 and pv[12] > 0.5 * pv.max()  # no sun at midnight, a PV curve at noon
     # tracking is feasible: the supply covers Σ ū(t)ᵀHū(t) at every hour
     steady = np.zeros(24)

@@ -119,9 +119,9 @@ def test_scenario_building_series_equal_their_arrays_and_take_the_grid_interval(
             b = a["building"]
             b.pop("interval_minutes")  # taken from the grid
             b["ambient_c"] = {"start": stamped["start"], "values": b["ambient_c"], "unit": "°C"}
-            b["pv_excess_kwh"] = {
+            b["supply_kwh"] = {
                 "start": "2026-01-19T13:00:00Z",
-                "values": [v * 1000 for v in b["pv_excess_kwh"]],
+                "values": [v * 1000 for v in b["supply_kwh"]],
                 "unit": "Wh",
             }
         else:
