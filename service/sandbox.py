@@ -118,6 +118,21 @@ def _cpu_used() -> float:
     return r.ru_utime + r.ru_stime
 
 
+def _warm_blas() -> None:
+    """One GEMM and one Cholesky, on all threads and on one (as a solve runs them), before the memory
+    limit: OpenBLAS allocates its work buffers on first use and, if that fails under the limit,
+    calls exit(1) itself — a solve over its allowance must fail in numpy (MemoryError), not there."""
+    import numpy as np
+
+    from solver.engine import one_blas_thread
+
+    a = np.ones((256, 256)) / 256.0
+    spd = a @ a.T + np.eye(256)
+    np.linalg.cholesky(spd)
+    with one_blas_thread():
+        np.linalg.cholesky(a @ a.T + np.eye(256))
+
+
 def _child_main(conn: Connection, limits: Limits) -> None:
     """Serve calls from ``conn`` until it closes: ``(fn, args)`` → ``("done", value)`` or
     ``("raised", exc)``, with ``("event", ...)`` messages while ``fn`` runs."""
@@ -126,6 +141,8 @@ def _child_main(conn: Connection, limits: Limits) -> None:
     # the compiled kernels (when numba is installed), loaded in the forkserver and inherited here:
     # before any call, and before the memory limit counts them
     import service.kernels  # noqa: F401
+
+    _warm_blas()
 
     if limits.memory_bytes is not None:
         base = _address_space() or 0

@@ -246,6 +246,9 @@ def test_freezing_a_large_community_does_not_hold_the_write_lock(database: Path,
                         t0 = time.perf_counter()
                         codes.append(other.put(f"/communities/{small}/agents/{agent}/forecast", json=body).status_code)
                         latencies.append(time.perf_counter() - t0)
+                        # paced under the rate limit (20/s, burst 40): a slow machine's long submission
+                        # must not turn the bystander's writes into 429s
+                        done.wait(0.1)
                 r = future.result()
                 submitted = time.perf_counter() - started
         assert r.status_code == 202, r.text

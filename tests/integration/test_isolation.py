@@ -95,10 +95,11 @@ class Bystander(threading.Thread):
 def test_a_solve_over_its_memory_limit_fails_resources_exceeded_and_the_next_job_succeeds(
     database: Path | str, tmp_path: Path
 ) -> None:
-    """12 agents with d = m = 32 over N = 800 need ~1 GB of Riccati gains; under a 256 MiB
+    """12 agents with d = m = 32 over N = 800 need ~80 MB of Riccati gains alone (the structure-of-arrays
+    engine solves it within 256 MiB; the one before it peaked at 655 MB); under a 48 MiB
     allowance the clearing fails ``resources-exceeded`` (memory), the server answers a
     bystander meanwhile, and the next clearing (the paper's) succeeds in a fresh child."""
-    env = {"MICROCLEAR_SOLVE_MEMORY_BYTES": str(256 * 2**20), "MICROCLEAR_WORKER_THREADS": "1"}
+    env = {"MICROCLEAR_SOLVE_MEMORY_BYTES": str(48 * 2**20), "MICROCLEAR_WORKER_THREADS": "1"}
     with running_server(database, admin_token=ADMIN, cwd=tmp_path, **env) as server, server.client(ADMIN) as c:
         big = _community(c, "big", _big_agents(12, 32, 800), 800)
         small = _paper(c, "small")
