@@ -20,6 +20,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
+import scipy.sparse as sp
 from numpy.typing import NDArray
 
 from .errors import InvalidMarketError
@@ -161,3 +162,26 @@ def build(market: Market, T: int | None = None, terminal: Sequence[FloatArray] |
         names=tuple(a.name for a in agents),
         grid=grid,
     )
+
+
+def block_diagonal(problem: LQProblem, attr: str, *, chol: bool = False) -> sp.csr_matrix:
+    """The sparse block-diagonal matrix of a per-agent (k, r, c) group attribute, agents in market
+    order (its Cholesky factors with ``chol``): the stacked form of the reference and its polish."""
+    mats: list[FloatArray] = [np.zeros((0, 0))] * problem.n
+    for g in problem.groups:
+        M = getattr(g, attr)
+        if chol:
+            M = np.linalg.cholesky(M)
+        for j, i in enumerate(g.index):
+            mats[int(i)] = M[j]
+    return sp.block_diag(mats, format="csr")
+
+
+def stacked_rows(problem: LQProblem, attr: str) -> FloatArray:
+    """A per-agent (k, ..., r) group attribute concatenated over agents in market order along the last axis."""
+    parts: list[FloatArray] = [np.zeros(0)] * problem.n
+    for g in problem.groups:
+        M = getattr(g, attr)
+        for j, i in enumerate(g.index):
+            parts[int(i)] = M[j]
+    return np.concatenate(parts, axis=-1)

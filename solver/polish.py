@@ -31,7 +31,7 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from .lq import LQProblem
+from .lq import LQProblem, block_diagonal, stacked_rows
 from .model import FloatArray
 
 if TYPE_CHECKING:  # pragma: no cover - typing only
@@ -46,26 +46,6 @@ POLISH_TOL = 1e-13
 MAX_STEPS = 30
 #: active-set corrections (each corrects every interval that breaks the first failing rule)
 MAX_ROUNDS = 10
-
-
-def _block(problem: LQProblem, attr: str) -> sp.csr_matrix:
-    """The block-diagonal matrix of a per-agent (k, r, c) attribute, agents in market order."""
-    mats: list[FloatArray] = [np.zeros((0, 0))] * problem.n
-    for g in problem.groups:
-        M = getattr(g, attr)
-        for j, i in enumerate(g.index):
-            mats[int(i)] = M[j]
-    return sp.block_diag(mats, format="csr")
-
-
-def _rows(problem: LQProblem, attr: str) -> FloatArray:
-    """A per-agent (k, ..., r) attribute concatenated over agents in market order along the last axis."""
-    parts: list[FloatArray] = [np.zeros(0)] * problem.n
-    for g in problem.groups:
-        M = getattr(g, attr)
-        for j, i in enumerate(g.index):
-            parts[int(i)] = M[j]
-    return np.concatenate(parts, axis=-1)
 
 
 #: the position of a flow in its bounds
@@ -104,10 +84,12 @@ class _KKT:
     def __init__(self, problem: LQProblem, sol: WelfareSolution) -> None:
         self.problem, self.sol = problem, sol
         T = self.T = problem.T
-        self.A, self.B, self.Q, self.QT, self.R, self.H = (_block(problem, a) for a in ("A", "B", "Q", "QT", "R", "H"))
+        self.A, self.B, self.Q, self.QT, self.R, self.H = (
+            block_diagonal(problem, a) for a in ("A", "B", "Q", "QT", "R", "H")
+        )
         self.D, self.M = self.A.shape[0], self.B.shape[1]
-        self.x0 = _rows(problem, "x0")
-        self.ubar = _rows(problem, "ubar")  # (T, M)
+        self.x0 = stacked_rows(problem, "x0")
+        self.ubar = stacked_rows(problem, "ubar")  # (T, M)
         self.X = np.concatenate(sol.states, axis=1)  # (T+1, D), agents in market order
         self.U = np.concatenate(sol.inputs, axis=1)  # (T, M)
         self.lam = np.maximum(np.asarray(sol.prices, dtype=np.float64), 0.0)

@@ -25,10 +25,9 @@ from dataclasses import dataclass, replace
 
 import cvxpy as cp
 import numpy as np
-import scipy.sparse as sp
 
 from .errors import NumericalError, SolverError
-from .lq import LQProblem
+from .lq import LQProblem, block_diagonal, stacked_rows
 from .model import FloatArray
 from .polish import polish as refine
 from .riccati import best_response, resource_use
@@ -49,27 +48,6 @@ class WelfareSolution:
     export_energy: FloatArray | None = None  # y_t (None without a grid)
     #: "accepted" when :func:`solver.polish.polish` refined this solution, else why not (None: not asked)
     polish: str | None = None
-
-
-def _blocks(problem: LQProblem, attr: str, chol: bool) -> sp.csr_matrix:
-    mats: list[FloatArray] = [np.zeros((0, 0))] * problem.n
-    for g in problem.groups:
-        M = getattr(g, attr)
-        if chol:
-            M = np.linalg.cholesky(M)
-        for j, i in enumerate(g.index):
-            mats[int(i)] = M[j]
-    return sp.block_diag(mats, format="csr")
-
-
-def _stack_rows(problem: LQProblem, attr: str) -> FloatArray:
-    """Concatenate a per-agent (k, ...) attribute over agents in market order along the last axis."""
-    parts: list[FloatArray] = [np.zeros(0)] * problem.n
-    for g in problem.groups:
-        M = getattr(g, attr)
-        for j, i in enumerate(g.index):
-            parts[int(i)] = M[j]
-    return np.concatenate(parts, axis=-1)
 
 
 def _scales(problem: LQProblem) -> tuple[float, FloatArray]:
@@ -120,15 +98,15 @@ def solve_welfare(
     """
     t0 = time.perf_counter()
     T = problem.T
-    A = _blocks(problem, "A", chol=False)
-    B = _blocks(problem, "B", chol=False)
-    LQ = _blocks(problem, "Q", chol=True)
-    LQT = _blocks(problem, "QT", chol=True)
-    LR = _blocks(problem, "R", chol=True)
-    LH = _blocks(problem, "H", chol=True)
+    A = block_diagonal(problem, "A")
+    B = block_diagonal(problem, "B")
+    LQ = block_diagonal(problem, "Q", chol=True)
+    LQT = block_diagonal(problem, "QT", chol=True)
+    LR = block_diagonal(problem, "R", chol=True)
+    LH = block_diagonal(problem, "H", chol=True)
     D, M = A.shape[0], B.shape[1]
-    x0 = _stack_rows(problem, "x0")
-    ubar = _stack_rows(problem, "ubar")  # (T, M)
+    x0 = stacked_rows(problem, "x0")
+    ubar = stacked_rows(problem, "ubar")  # (T, M)
     W = ubar @ LH  # constant part of Lᵀ(u + ū), row form
     X = cp.Variable((T + 1, D))
     U = cp.Variable((T, M))
