@@ -46,6 +46,11 @@ def migrated_template(directory: Path) -> Path:
 
 
 def settings_for(path: Path, **overrides: Any) -> Settings:
+    """The in-process app's settings.  Solves run on the worker's thread, not in the solve pool's
+    child processes (``isolate_solves``): these tests are about the API, and a pool per app made
+    them 2.4× slower; the pool itself is tested in tests/service/test_sandbox.py and, behind real
+    servers (where it is on, the default), in tests/integration (test_isolation.py among them)."""
+    overrides.setdefault("isolate_solves", False)
     return Settings(database_url=sqlite_url(path), admin_token=SecretStr(ADMIN_TOKEN), **overrides)
 
 
