@@ -137,14 +137,16 @@ class Worker:
     # --- lifecycle ---------------------------------------------------------------------
 
     def start(self) -> None:
-        # the engine's compiled kernels (microclear[fast]) load before any job, not on one's clock
-        if solver.warm_kernels():
-            log.info("the engine's compiled kernels are loaded")
         self._stop.clear()
         if self.pool is None and self.settings.isolate_solves:
             self.pool, self._owns_pool = sandbox.pool_for(self.settings, self.threads), True
         if self.pool is not None:
-            self.pool.start()  # warm: the solver's imports are never on a job's clock
+            # the children start (warm: the solver's imports and compiled kernels are loaded in the
+            # forkserver) beside the rest of the start-up, not before it: the process answers its probes
+            # meanwhile, and a job claimed before a child is ready waits for it, never for the imports
+            threading.Thread(target=self._start_pool, name="microclear-solve-pool-start", daemon=True).start()
+        elif solver.warm_kernels():  # compute runs on this process's threads: load the compiled kernels now
+            log.info("the engine's compiled kernels are loaded")
         self.recover_orphans()
         self.heartbeat()
         self._heartbeat_thread = threading.Thread(
@@ -163,6 +165,13 @@ class Worker:
             t.start()
             self._threads.append(t)
         log.info("worker %s started with %d thread(s)", self.id, self.threads)
+
+    def _start_pool(self) -> None:
+        assert self.pool is not None
+        try:
+            self.pool.start()
+        except Exception:  # a child that cannot start is replaced by the next call; say so now
+            log.exception("the solve processes did not all start")
 
     def stop(self, timeout: float = 30.0) -> None:
         """Stop claiming; a running bisection stops at its next step and its job is released."""
