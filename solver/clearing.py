@@ -33,7 +33,7 @@ import time
 from collections.abc import Sequence
 from dataclasses import replace
 
-from .engine import solve_dual
+from .engine import one_blas_thread, solve_dual
 from .equilibrium import assemble
 from .errors import InvalidMarketError, NumericalError
 from .lq import LQProblem, build
@@ -95,7 +95,8 @@ def solve_lq(
             seconds=time.perf_counter() - t0,
             detail=detail,
         )
-        return assemble(problem, dual.states, dual.inputs, dual.prices, info, price_threshold=price_threshold)
+        with one_blas_thread():  # the certificate's small products, as in the engine
+            return assemble(problem, dual.states, dual.inputs, dual.prices, info, price_threshold=price_threshold)
     return _reference(problem, price_threshold=price_threshold, time_limit=time_limit, t0=t0)
 
 

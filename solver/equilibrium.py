@@ -41,8 +41,8 @@ def _unit(scale: float) -> float:
 def _own_objective(g: Group, X: FloatArray, U: FloatArray, lam: FloatArray) -> FloatArray:
     """Agent i's cost at prices λ: Σ x'Qx + u'(R + λH)u + 2λ g'u + x(T)'Q_T x(T) (eq. opt_DLTD_2_3)."""
     T = U.shape[1]
-    stage = np.einsum("kti,kij,ktj->k", X[:, :T], g.Q, X[:, :T]) + np.einsum("kti,kij,ktj->k", U, g.R, U)
-    res = np.einsum("kti,kij,ktj->kt", U, g.H, U) + 2.0 * np.einsum("kti,kti->kt", g.g, U)
+    stage = np.einsum("kti,kti->k", X[:, :T] @ g.Q, X[:, :T]) + np.einsum("kti,kti->k", U @ g.R, U)
+    res = np.einsum("kti,kti->kt", U @ g.H + 2.0 * g.g, U)
     term = np.einsum("ki,kij,kj->k", X[:, T], g.QT, X[:, T])
     return np.asarray(stage + term + res @ lam)
 
@@ -108,19 +108,20 @@ def assemble(
     lam_pos = np.maximum(lam, 0.0)
     for g, X, U in zip(problem.groups, Xs, Us, strict=True):
         hg = resource_use(g, U)
-        stage = np.einsum("kti,kij,ktj->k", X[:, :T], g.Q, X[:, :T]) + np.einsum("kti,kij,ktj->k", U, g.R, U)
+        stage = np.einsum("kti,kti->k", X[:, :T] @ g.Q, X[:, :T]) + np.einsum("kti,kti->k", U @ g.R, U)
         term = np.einsum("ki,kij,kj->k", X[:, T], g.QT, X[:, T])
         effort, price, adjoint = gradient_terms(g, X, U, lam_pos)
         grad_max = max(grad_max, float(np.max(np.abs(effort + price + adjoint))))
         grad_scale = max(
             grad_scale, float(np.max(np.abs(effort))), float(np.max(np.abs(price))), float(np.max(np.abs(adjoint)))
         )
-        for j, i in enumerate(g.index):
-            i = int(i)
-            h[i] = hg[j]
-            util[i] = -(stage[j] + term[j])
-            X_orig[i] = X[j] + g.xref[j]
-            U_orig[i] = U[j] + g.ubar[j]
+        h[g.index] = hg
+        util[g.index] = -(stage + term)
+        Xo = X + g.xref[:, None, :]
+        Uo = U + g.ubar
+        for j, i in enumerate(g.index.tolist()):
+            X_orig[i] = Xo[j]
+            U_orig[i] = Uo[j]
     C = problem.supply
     demand = h.sum(axis=0)
     trades = problem.agent_supply - h  # physical: > 0 delivers to the community
@@ -187,16 +188,15 @@ def assemble(
     )
     # the verdict (solver.certificate) and every agent's own optimum at λ* it was computed from
     certificate, br = certify_problem(problem, lam)
-    umax = _unit(max(float(np.max(np.abs(u))) for u in inputs))
-    gap = max(float(np.max(np.abs(br[i][1] - inputs[i]))) for i in range(n)) / umax
+    umax = _unit(max(float(np.max(np.abs(U))) for U in Us))
+    gap = 0.0
     payoff_gap = 0.0
     costs: list[tuple[FloatArray, FloatArray]] = []
-    for g in problem.groups:
-        Ub = np.array([br[int(i)][1] for i in g.index])
-        Xb = np.array([br[int(i)][0] for i in g.index])
-        Us_g = np.array([inputs[int(i)] for i in g.index])
-        Xs_g = np.array([states[int(i)] for i in g.index])
-        costs.append((_own_objective(g, Xs_g, Us_g, lam_pos), _own_objective(g, Xb, Ub, lam_pos)))
+    for g, X, U in zip(problem.groups, Xs, Us, strict=True):
+        Ub = np.array([br[i][1] for i in g.index.tolist()])
+        Xb = np.array([br[i][0] for i in g.index.tolist()])
+        gap = max(gap, float(np.max(np.abs(Ub - U))) / umax)
+        costs.append((_own_objective(g, X, U, lam_pos), _own_objective(g, Xb, Ub, lam_pos)))
     # each agent's gap relative to its own cost, floored at 1e-12 of the largest (a cost of 0)
     cost_floor = 1e-12 * _unit(max(float(np.max(np.abs(js))) for js, _ in costs))
     for js, jb in costs:

@@ -100,7 +100,7 @@ def best_response(problem: LQProblem, lam: FloatArray) -> list[tuple[FloatArray,
 def resource_use(group: Group, U: FloatArray) -> FloatArray:
     """h_i(t) = (u_e + ū)ᵀH(u_e + ū) for each agent of the group, shape (k, T)."""
     Uo = U + group.ubar
-    return np.asarray(np.einsum("kti,kij,ktj->kt", Uo, group.H, Uo))
+    return np.asarray(np.einsum("kti,kti->kt", Uo @ group.H, Uo))
 
 
 def gradient_terms(
@@ -112,13 +112,15 @@ def gradient_terms(
     Each has shape (k, T, m).
     """
     T = U.shape[1]
-    At = np.swapaxes(group.A, 1, 2)
-    Bt = np.swapaxes(group.B, 1, 2)
+    # 2Qx(t) for every t at once, as rows, then μ_{t+1} by the recursion
+    QX = 2.0 * (X[:, :T] @ group.Q.mT)  # (k, T, d)
+    mus = np.empty((group.k, T, group.d))  # μ_{t+1}
     mu = 2.0 * np.einsum("kij,kj->ki", group.QT, X[:, T])
-    adjoint = np.empty_like(U)
+    A = group.A
     for t in range(T - 1, -1, -1):
-        adjoint[:, t] = np.einsum("kmd,kd->km", Bt, mu)
-        mu = 2.0 * np.einsum("kij,kj->ki", group.Q, X[:, t]) + np.einsum("kij,kj->ki", At, mu)
-    effort = 2.0 * np.einsum("kij,ktj->kti", group.R, U)
-    price = 2.0 * lam[None, :, None] * (np.einsum("kij,ktj->kti", group.H, U) + group.g)
+        mus[:, t] = mu
+        mu = QX[:, t] + np.einsum("kji,kj->ki", A, mu)
+    adjoint = mus @ group.B  # (Bᵀμ_{t+1})ᵀ = μ_{t+1}ᵀB
+    effort = 2.0 * (U @ group.R.mT)
+    price = 2.0 * lam[None, :, None] * (U @ group.H.mT + group.g)
     return effort, price, adjoint
