@@ -18,6 +18,53 @@ import numpy as np
 
 
 @numba.njit(cache=True)
+def spd_inverse(S, out, L, Li):  # type: ignore[no-untyped-def]
+    """S⁻¹ for a stack (m, m, k) of symmetric positive definite S, m ≥ 3, agents last:
+    S⁻¹ = L⁻ᵀL⁻¹ from the Cholesky factor L of the symmetrised S (column by column) and L⁻¹
+    by forward substitution, backward stable (:func:`solver.engine._spd_inverse` uses the
+    batched LAPACK inverse there; they agree to rounding).  L and Li are work arrays."""
+    m, _, k = S.shape
+    acc = np.empty(k)
+    for j in range(m):
+        for a in range(k):
+            acc[a] = S[j, j, a]
+        for c in range(j):
+            for a in range(k):
+                acc[a] -= L[j, c, a] * L[j, c, a]
+        for a in range(k):
+            L[j, j, a] = np.sqrt(acc[a])
+        for i in range(j + 1, m):
+            for a in range(k):
+                acc[a] = 0.5 * (S[i, j, a] + S[j, i, a])
+            for c in range(j):
+                for a in range(k):
+                    acc[a] -= L[i, c, a] * L[j, c, a]
+            for a in range(k):
+                L[i, j, a] = acc[a] / L[j, j, a]
+    for i in range(m):
+        for a in range(k):
+            Li[i, i, a] = 1.0 / L[i, i, a]
+        for j in range(i):
+            for a in range(k):
+                acc[a] = L[i, j, a] * Li[j, j, a]
+            for c in range(j + 1, i):
+                for a in range(k):
+                    acc[a] += L[i, c, a] * Li[c, j, a]
+            for a in range(k):
+                Li[i, j, a] = -acc[a] * Li[i, i, a]
+    for i in range(m):
+        for j in range(i + 1):
+            for a in range(k):
+                acc[a] = Li[i, i, a] * Li[i, j, a]
+            for c in range(i + 1, m):
+                for a in range(k):
+                    acc[a] += Li[c, i, a] * Li[c, j, a]
+            for a in range(k):
+                out[i, j, a] = acc[a]
+                out[j, i, a] = acc[a]
+
+
+@numba.njit(cache=True)
 def backward(A, B, Q, QT, R, H, g, x0, lam, linear, K, kff, Sinv, Acl, value):  # type: ignore[no-untyped-def]
     """:func:`solver.engine._backward` compiled: the same recursion, inner loops over the agents."""
     d, _, k = A.shape
@@ -33,6 +80,8 @@ def backward(A, B, Q, QT, R, H, g, x0, lam, linear, K, kff, Sinv, Acl, value):  
     PAc = np.empty((d, d, k))
     Pn = np.empty((d, d, k))
     pn = np.empty((d, k))
+    Lw = np.zeros((m, m, k))
+    Liw = np.zeros((m, m, k))
     for t in range(T - 1, -1, -1):
         lt = lam[t]
         Si = Sinv[t]
@@ -75,8 +124,7 @@ def backward(A, B, Q, QT, R, H, g, x0, lam, linear, K, kff, Sinv, Acl, value):  
                 Si[0, 1, j] = -bb * idet
                 Si[1, 0, j] = -bb * idet
         else:
-            for j in range(k):
-                Si[:, :, j] = np.linalg.inv(0.5 * (S[:, :, j] + S[:, :, j].T))
+            spd_inverse(S, Si, Lw, Liw)
         for i in range(m):
             for j in range(k):
                 kff[t, i, j] = 0.0
@@ -159,17 +207,22 @@ def rollout(x0, K, kff, Acl, B, X, U):  # type: ignore[no-untyped-def]
 
 
 @numba.njit(cache=True)
-def hessian_block(t0, t1, C, Acl, BSiw, BSiBt, N, q, M, diag, E, F):  # type: ignore[no-untyped-def]
+def hessian_block(t0, t1, K, W, Sinv, B, Acl, N, q, M, diag, E, F):  # type: ignore[no-untyped-def]
     """One block t0 ≤ t < t1 of :func:`solver.engine._hessian` compiled, without its GEMM.
 
-    In: c_t (C), A_cl(t), B S_t⁻¹ w_t (BSiw), B S_t⁻¹ B' (BSiBt), N_{t0} (N, updated in place).
-    Out: M_st for t0 ≤ s < t < t1, diag[t] += c_t'N_t c_t, the rows q_s = Φ(t1, s+1) a_s for
-    t0 ≤ s < t1, E_t = Φ(t, t0)'c_t and F = Φ(t1, t0).
+    In: the gains K_t, S_t⁻¹ (Sinv), A_cl(t), w_t (W) and N_{t0} (N, updated in place); the
+    terms c_t = K_t'w_t, S_t⁻¹w_t and B S_t⁻¹ B' are formed interval by interval.
+    Out: M_st for t0 ≤ s < t < t1, diag[t] = Σ_agents (c_t'N_t c_t + w_t'S_t⁻¹w_t), the rows
+    q_s = Φ(t1, s+1) a_s for t0 ≤ s < t1, E_t = Φ(t, t0)'c_t and F = Φ(t1, t0).
     """
-    T, d, k = C.shape
+    T, m, d, k = K.shape
     tmp = np.empty((d, k))
     Nc = np.empty((d, k))
+    c = np.empty((d, k))
+    Siw = np.empty((m, k))
+    BSi = np.empty((d, m, k))
     Fn = np.empty((d, d, k))
+    part = np.empty(k)
     for a in range(d):
         for b in range(d):
             v = 1.0 if a == b else 0.0
@@ -177,18 +230,35 @@ def hessian_block(t0, t1, C, Acl, BSiw, BSiBt, N, q, M, diag, E, F):  # type: ig
                 F[a, b, j] = v
     for t in range(t0, t1):
         e = t - t0
+        # c_t = K_t'w_t, S_t⁻¹w_t
+        for b in range(d):
+            for j in range(k):
+                c[b, j] = 0.0
+            for i in range(m):
+                for j in range(k):
+                    c[b, j] += K[t, i, b, j] * W[t, i, j]
+        for j in range(k):
+            part[j] = 0.0
+        for i in range(m):
+            for j in range(k):
+                Siw[i, j] = 0.0
+            for l in range(m):
+                for j in range(k):
+                    Siw[i, j] += Sinv[t, i, l, j] * W[t, l, j]
+            for j in range(k):
+                part[j] += W[t, i, j] * Siw[i, j]
         for i in range(d):
             for j in range(k):
                 E[e, i, j] = 0.0
             for a in range(d):
                 for j in range(k):
-                    E[e, i, j] += F[a, i, j] * C[t, a, j]
+                    E[e, i, j] += F[a, i, j] * c[a, j]
         for s in range(t0, t):
             acc = 0.0
             for i in range(d):
                 for j in range(k):
-                    acc += q[s, i, j] * C[t, i, j]
-            M[s, t] = acc
+                    acc += q[s, i, j] * c[i, j]
+            M[s, t] += acc
             for i in range(d):
                 for j in range(k):
                     tmp[i, j] = 0.0
@@ -198,46 +268,61 @@ def hessian_block(t0, t1, C, Acl, BSiw, BSiBt, N, q, M, diag, E, F):  # type: ig
             for i in range(d):
                 for j in range(k):
                     q[s, i, j] = tmp[i, j]
-        acc = 0.0
         for i in range(d):
             for j in range(k):
                 Nc[i, j] = 0.0
             for b in range(d):
                 for j in range(k):
-                    Nc[i, j] += N[i, b, j] * C[t, b, j]
+                    Nc[i, j] += N[i, b, j] * c[b, j]
             for j in range(k):
-                acc += C[t, i, j] * Nc[i, j]
-        diag[t] += acc
+                part[j] += c[i, j] * Nc[i, j]
+        acc = 0.0
+        for j in range(k):
+            acc += part[j]
+        diag[t] = acc
+        # a_t = A_cl N_t c_t + B S_t⁻¹ w_t
         for i in range(d):
             for j in range(k):
-                q[t, i, j] = BSiw[t, i, j]
+                q[t, i, j] = 0.0
+            for l in range(m):
+                for j in range(k):
+                    q[t, i, j] += B[i, l, j] * Siw[l, j]
             for b in range(d):
                 for j in range(k):
                     q[t, i, j] += Acl[t, i, b, j] * Nc[b, j]
         if t + 1 < T:
-            # N ← A_cl N A_cl' + B S⁻¹ B'  (Fn holds A_cl N)
+            # N ← A_cl N A_cl' + B S⁻¹ B'  (Fn holds A_cl N, BSi B S⁻¹)
             for i in range(d):
                 for b in range(d):
                     for j in range(k):
                         Fn[i, b, j] = 0.0
-                    for c in range(d):
+                    for cc in range(d):
                         for j in range(k):
-                            Fn[i, b, j] += Acl[t, i, c, j] * N[c, b, j]
+                            Fn[i, b, j] += Acl[t, i, cc, j] * N[cc, b, j]
+                for l in range(m):
+                    for j in range(k):
+                        BSi[i, l, j] = 0.0
+                    for r in range(m):
+                        for j in range(k):
+                            BSi[i, l, j] += B[i, r, j] * Sinv[t, r, l, j]
             for i in range(d):
                 for b in range(d):
                     for j in range(k):
-                        N[i, b, j] = BSiBt[t, i, b, j]
-                    for c in range(d):
+                        N[i, b, j] = 0.0
+                    for l in range(m):
                         for j in range(k):
-                            N[i, b, j] += Fn[i, c, j] * Acl[t, b, c, j]
+                            N[i, b, j] += BSi[i, l, j] * B[b, l, j]
+                    for cc in range(d):
+                        for j in range(k):
+                            N[i, b, j] += Fn[i, cc, j] * Acl[t, b, cc, j]
         # F ← A_cl(t) F
         for i in range(d):
             for b in range(d):
                 for j in range(k):
                     Fn[i, b, j] = 0.0
-                for c in range(d):
+                for cc in range(d):
                     for j in range(k):
-                        Fn[i, b, j] += Acl[t, i, c, j] * F[c, b, j]
+                        Fn[i, b, j] += Acl[t, i, cc, j] * F[cc, b, j]
         for i in range(d):
             for b in range(d):
                 for j in range(k):

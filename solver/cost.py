@@ -13,8 +13,9 @@ over N intervals (float64, 8 bytes each):
 * the agent's matrices A, B, their transposes and [B, 0, A], g(t): 3d² + 3dm + d + Nm;
 * the outcome: x(t), u(t), h(t), e(t), a(t): (N + 1)d + Nm + 3N.
 
-Per market: the dual Hessian M (N×N) and the Newton model's copies of it (2M, its Cholesky
-factor, free-set blocks and their solves): ``MARKET_MATRICES`` = 8 N×N matrices.
+Per market: the dual Hessian M (N×N) and the Newton model's copies of it (the free-set block,
+its Cholesky factor, and I and M + μI when it is regularised): ``MARKET_MATRICES`` = 5 N×N
+matrices.
 
 Work per λ evaluation (one backward sweep, flops per agent and interval):
 2md² + 2md(m + 1 + d) + 2m³ + 2m²(1 + d) + 2d²m + 4d³; the rollout 4md + 2d² + 4m²; one
@@ -40,7 +41,7 @@ GAIN_SETS = 3
 #: dual points whose rollout is kept
 ROLLOUTS = 2
 #: N×N matrices of the Newton model alive at once
-MARKET_MATRICES = 8
+MARKET_MATRICES = 5
 #: λ evaluations (backward sweeps) counted for one clearing
 EVALUATIONS = 30
 #: Newton iterations (Hessians and model solves) counted for one clearing

@@ -16,6 +16,7 @@ from .markets import random_market
 def test_estimate_bounds_the_measured_peak_of_a_clearing(n: int, N: int, shape: tuple[int, int]) -> None:
     market = random_market(3, n=n, N=N, shapes=(shape,))
     estimate = solver.estimate_cost(market)
+    solver.warm_kernels()  # as a worker does when it starts: loading the compiled kernels is not the solve's
     tracemalloc.start()
     try:
         solver.clear(market)

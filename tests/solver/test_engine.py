@@ -244,10 +244,14 @@ def test_engine_certificate_holds_on_random_markets(
 
 
 def test_engine_overflowing_problem_raises_numerical_error() -> None:
-    """An unstable agent far out over a long horizon overflows: a NumericalError, never a foreign one."""
-    far = solver.Agent(name="far", A=[[2.0]], B=[[1.0]], H=[[1.0]], R=[[1.0]], Q=1.0, x0=[100.0], supply=[0.01] * 80)
+    """An unstable agent far out over a long horizon overflows: a NumericalError, never a foreign one.
+
+    (A = 2 over 80 intervals, this test's market until issue 15, no longer overflows: its prices,
+    ~1e50, are solved and certified since the Newton model is solved by Cholesky and triangular
+    solves; A = 10 over 200 intervals puts 10^200 in the states.)"""
+    far = solver.Agent(name="far", A=[[10.0]], B=[[1.0]], H=[[1.0]], R=[[1.0]], Q=1.0, x0=[100.0], supply=[0.01] * 200)
     with pytest.raises(solver.NumericalError) as info:
-        solve_dual(build(solver.Market(agents=(far,), horizon=80)))
+        solve_dual(build(solver.Market(agents=(far,), horizon=200)))
     assert info.value.status in {"line_search_failed", "non_finite", "singular_hessian", "iteration_limit"}
 
 
@@ -265,17 +269,23 @@ def test_an_ill_conditioned_single_agent_converges_on_the_kkt_residual() -> None
 
 def test_a_failed_newton_solve_falls_back_to_the_certified_reference(monkeypatch: pytest.MonkeyPatch) -> None:
     """Without the residual rule (VALUE_NOISE = 0: the Armijo test alone) the Newton engine fails on
-    the ill-conditioned agent; the reference engine's certified prices are returned, and say so."""
+    the ill-conditioned agent; the reference engine's certified prices are returned, and say so.
+    On the numpy kernels: the compiled ones invert S_t through its Cholesky factor, accurate
+    enough on this agent for the Armijo test alone to pass (no failure to fall back from)."""
     import solver.engine
 
+    monkeypatch.setattr(solver.engine, "KERNELS", "numpy")
     market = ill_conditioned_agent(5)
     newton = solver.clear(market)
     monkeypatch.setattr(solver.engine, "VALUE_NOISE", 0.0)
-    with pytest.raises(solver.NumericalError, match="line search"):
+    with pytest.raises(solver.NumericalError) as info:
         solve_dual(build(market))
+    # the Armijo test alone rejects the correct steps near λ*: the search fails, or the
+    # iterations run out just above the target (since issue 15's first-step rule)
+    assert info.value.status in {"line_search_failed", "iteration_limit"}
     r = solver.clear(market)
     assert r.solver.engine == "cvxpy" and r.certificate.certified
-    assert r.solver.detail["newton_status"] == "line_search_failed"
+    assert r.solver.detail["newton_status"] == info.value.status
     assert "reference engine's prices, certified by solver.certify" in r.solver.detail["fallback"]
     np.testing.assert_allclose(r.prices, newton.prices, rtol=1e-5, atol=1e-9 * float(np.max(newton.prices)))
 
