@@ -50,7 +50,7 @@ from typing import Any
 
 import numpy as np
 
-from .engine import KKT_TOL
+from .engine import KKT_TOL, compiled_kernels
 from .errors import InvalidMarketError, NumericalError
 from .lq import Group, LQProblem, build
 from .model import FloatArray, Market
@@ -153,6 +153,14 @@ def _tv(X: FloatArray, v: FloatArray) -> FloatArray:
     return np.asarray(np.einsum("jik,jk->ik", X, v))
 
 
+def _not_positive_definite() -> NumericalError:
+    """The error of a pivot ≤ 0 (or not a number) in the Cholesky factorisation of some S_t."""
+    return NumericalError(
+        "the certificate's stage Hessian S_t = R + λ_t H + BᵀP_{t+1}B is not positive definite in double precision",
+        status="not_positive_definite",
+    )
+
+
 def _cholesky(S: FloatArray) -> FloatArray:
     """The lower Cholesky factor L (S = LLᵀ) of every agent's S (m, m, k), column by column.
 
@@ -164,11 +172,7 @@ def _cholesky(S: FloatArray) -> FloatArray:
     for j in range(m):
         pivot = S[j, j] - np.einsum("ik,ik->k", L[j, :j], L[j, :j])
         if not np.all(pivot > 0.0):
-            raise NumericalError(
-                "the certificate's stage Hessian S_t = R + λ_t H + BᵀP_{t+1}B is not positive definite in double "
-                "precision",
-                status="not_positive_definite",
-            )
+            raise _not_positive_definite()
         L[j, j] = np.sqrt(pivot)
         for i in range(j + 1, m):
             L[i, j] = (S[i, j] - np.einsum("ik,ik->k", L[i, :j], L[j, :j])) / L[j, j]
@@ -204,6 +208,47 @@ def _soa(M: FloatArray) -> FloatArray:
 
 
 def _respond_group(grp: Group, lam: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+    """One group's best responses at λ ≥ 0: states (T+1, d, k), inputs (T, m, k), D_t and ∂D_t/∂λ_t sums.
+
+    By the compiled kernel (:mod:`solver._compiled_certificate`) when
+    :func:`solver.engine.compiled_kernels` is true, else by :func:`_respond_group_numpy`, the
+    reference: the same recursion either way.
+    """
+    if compiled_kernels():
+        return _respond_group_compiled(grp, lam)
+    return _respond_group_numpy(grp, lam)
+
+
+def _respond_group_compiled(grp: Group, lam: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+    """:func:`_respond_group_numpy` by :func:`solver._compiled_certificate.respond` (same layout, same algebra)."""
+    from . import _compiled_certificate as kernels
+
+    T = lam.shape[0]
+    k, d, m = grp.k, grp.d, grp.m
+    A, B, Q, R, H, QT, x0 = (_soa(M) for M in (grp.A, grp.B, grp.Q, grp.R, grp.H, grp.QT, grp.x0))
+    g = np.ascontiguousarray(np.transpose(grp.g, (1, 2, 0)), dtype=np.float64)  # (T, m, k)
+    ubar = np.ascontiguousarray(np.transpose(grp.ubar, (1, 2, 0)), dtype=np.float64)
+    X = np.empty((T + 1, d, k))
+    U = np.empty((T, m, k))
+    demand = np.zeros(T)
+    sens = np.zeros(T)
+    lam64 = np.ascontiguousarray(lam, dtype=np.float64)
+    if not kernels.respond(A, B, Q, R, H, QT, x0, g, ubar, lam64, grp.has_linear, X, U, demand, sens):
+        raise _not_positive_definite()
+    return X, U, demand, sens
+
+
+def warm_certificate_kernels() -> bool:
+    """Compile (or load from numba's persistent cache) the certificate's compiled kernel now; True if in use."""
+    if not compiled_kernels():
+        return False
+    from . import _compiled_certificate
+
+    _compiled_certificate.warm()
+    return True
+
+
+def _respond_group_numpy(grp: Group, lam: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
     """One group's best responses at λ ≥ 0: states (T+1, d, k), inputs (T, m, k), D_t and ∂D_t/∂λ_t sums.
 
     Backward (t = T−1, …, 0), with R_λ = R + λ_t H, from P_T = Q_T, p_T = 0:
@@ -341,17 +386,22 @@ def _respond(problem: LQProblem, lam: FloatArray) -> tuple[list[tuple[FloatArray
     """Each agent's best response at λ ≥ 0 (market order, deviation variables: X_i (T+1, d_i),
     U_i (T, m_i)), the demand D_t and its sensitivity |∂D_t/∂λ_t| (:func:`_respond_group`).
 
-    Groups of fewer than :data:`SMALL_GROUP` agents run as one zero-padded batch (:func:`_pad`)."""
+    On the numpy path groups of fewer than :data:`SMALL_GROUP` agents run as one zero-padded
+    batch (:func:`_pad`); compiled, every group runs on its own (no call overhead to save, and
+    padding only adds arithmetic)."""
     T = problem.T
     out: list[tuple[FloatArray, FloatArray] | None] = [None] * problem.n
     demand = np.zeros(T)
     sens = np.zeros(T)
-    small = [g for g in problem.groups if g.k < SMALL_GROUP]
-    batches = [g for g in problem.groups if g.k >= SMALL_GROUP]
-    if len(small) > 1:
-        batches.append(_pad(small))
+    if compiled_kernels():
+        batches = list(problem.groups)
     else:
-        batches += small
+        small = [g for g in problem.groups if g.k < SMALL_GROUP]
+        batches = [g for g in problem.groups if g.k >= SMALL_GROUP]
+        if len(small) > 1:
+            batches.append(_pad(small))
+        else:
+            batches += small
     shape = {int(i): (g.d, g.m) for g in problem.groups for i in g.index}
     for grp in batches:
         X, U, dg, sg = _respond_group(grp, lam)
