@@ -219,22 +219,42 @@ def _respond_group(grp: Group, lam: FloatArray) -> tuple[FloatArray, FloatArray,
     return _respond_group_numpy(grp, lam)
 
 
+#: the compiled kernel takes a group's agents this many at a time, so that one time step's
+#: arrays (some 130 rows of agents) stay in the L2 cache (measured, (d, m) = (3, 2), N = 96:
+#: 300 agents 4.5 ms in one call, 3.9 ms in chunks of 128; 1000 agents 16.1 ms → 13.3 ms;
+#: chunks of 64 or 256 in between)
+CHUNK = 128
+
+
 def _respond_group_compiled(grp: Group, lam: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
-    """:func:`_respond_group_numpy` by :func:`solver._compiled_certificate.respond` (same layout, same algebra)."""
+    """:func:`_respond_group_numpy` by :func:`solver._compiled_certificate.respond` (same layout, same
+    algebra), :data:`CHUNK` agents at a time."""
     from . import _compiled_certificate as kernels
 
     T = lam.shape[0]
     k, d, m = grp.k, grp.d, grp.m
-    A, B, Q, R, H, QT, x0 = (_soa(M) for M in (grp.A, grp.B, grp.Q, grp.R, grp.H, grp.QT, grp.x0))
-    g = np.ascontiguousarray(np.transpose(grp.g, (1, 2, 0)), dtype=np.float64)  # (T, m, k)
-    ubar = np.ascontiguousarray(np.transpose(grp.ubar, (1, 2, 0)), dtype=np.float64)
+    lam64 = np.ascontiguousarray(lam, dtype=np.float64)
+    linear = grp.has_linear
     X = np.empty((T + 1, d, k))
     U = np.empty((T, m, k))
     demand = np.zeros(T)
     sens = np.zeros(T)
-    lam64 = np.ascontiguousarray(lam, dtype=np.float64)
-    if not kernels.respond(A, B, Q, R, H, QT, x0, g, ubar, lam64, grp.has_linear, X, U, demand, sens):
-        raise _not_positive_definite()
+    for j0 in range(0, k, CHUNK):
+        j = slice(j0, min(k, j0 + CHUNK))
+        A, B, Q, R, H, QT, x0 = (_soa(M[j]) for M in (grp.A, grp.B, grp.Q, grp.R, grp.H, grp.QT, grp.x0))
+        g = np.ascontiguousarray(np.transpose(grp.g[j], (1, 2, 0)), dtype=np.float64)  # (T, m, kc)
+        ubar = np.ascontiguousarray(np.transpose(grp.ubar[j], (1, 2, 0)), dtype=np.float64)
+        kc = A.shape[-1]
+        Xc = np.empty((T + 1, d, kc))
+        Uc = np.empty((T, m, kc))
+        dc = np.zeros(T)
+        sc = np.zeros(T)
+        if not kernels.respond(A, B, Q, R, H, QT, x0, g, ubar, lam64, linear, Xc, Uc, dc, sc):
+            raise _not_positive_definite()
+        X[:, :, j] = Xc
+        U[:, :, j] = Uc
+        demand += dc
+        sens += sc
     return X, U, demand, sens
 
 

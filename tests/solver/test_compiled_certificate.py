@@ -96,6 +96,18 @@ def test_compiled_certificate_best_response_matches_numpy(name: str, problem: LQ
                 _close(a, b)
 
 
+@pytest.mark.parametrize("chunk", [1, 3, 64])
+def test_compiled_certificate_chunks_change_nothing(chunk: int, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Groups of 101 agents taken CHUNK at a time: one by one, in many chunks or in two, each with a remainder."""
+    problem = build(random_market(4, n=303, N=24, shapes=((3, 2), (4, 3), (2, 1)), supply_scale=0.2))
+    lam = _prices(problem, chunk)[1]
+    monkeypatch.setattr(certificate, "CHUNK", chunk)
+    for group in problem.groups:
+        ref = certificate._respond_group_numpy(group, lam)
+        for a, b in zip(certificate._respond_group_compiled(group, lam), ref, strict=True):
+            _close(a, b)
+
+
 @pytest.mark.parametrize(("name", "problem"), CASES, ids=[n for n, _ in CASES])
 def test_compiled_certificate_respond_matches_numpy(
     name: str, problem: LQProblem, monkeypatch: pytest.MonkeyPatch
