@@ -413,23 +413,34 @@ def _respond(problem: LQProblem, lam: FloatArray) -> tuple[list[tuple[FloatArray
     out: list[tuple[FloatArray, FloatArray] | None] = [None] * problem.n
     demand = np.zeros(T)
     sens = np.zeros(T)
+    # each batch with the groups it holds, in its agent order
+    batches: list[tuple[Group, list[Group]]]
     if compiled_kernels():
-        batches = list(problem.groups)
+        batches = [(g, [g]) for g in problem.groups]
     else:
         small = [g for g in problem.groups if g.k < SMALL_GROUP]
-        batches = [g for g in problem.groups if g.k >= SMALL_GROUP]
+        batches = [(g, [g]) for g in problem.groups if g.k >= SMALL_GROUP]
         if len(small) > 1:
-            batches.append(_pad(small))
+            batches.append((_pad(small), small))
         else:
-            batches += small
-    shape = {int(i): (g.d, g.m) for g in problem.groups for i in g.index}
-    for grp in batches:
+            batches += [(g, [g]) for g in small]
+    for grp, members in batches:
         X, U, dg, sg = _respond_group(grp, lam)
         demand += dg
         sens += sg
-        for j, i in enumerate(grp.index):
-            d, m = shape[int(i)]
-            out[int(i)] = (np.ascontiguousarray(X[:, :d, j]), np.ascontiguousarray(U[:, :m, j]))
+        # agents to the leading axis in one copy; each agent's schedule is then a contiguous row
+        Xk = np.ascontiguousarray(np.moveaxis(X, -1, 0))  # (k, T+1, d)
+        Uk = np.ascontiguousarray(np.moveaxis(U, -1, 0))  # (k, T, m)
+        j0 = 0
+        for g in members:
+            Xg, Ug = Xk[j0 : j0 + g.k, :, : g.d], Uk[j0 : j0 + g.k, :, : g.m]
+            if g.d < grp.d:  # padded states
+                Xg = np.ascontiguousarray(Xg)
+            if g.m < grp.m:  # padded inputs
+                Ug = np.ascontiguousarray(Ug)
+            for j, i in enumerate(g.index.tolist()):
+                out[i] = (Xg[j], Ug[j])
+            j0 += g.k
     return [o for o in out if o is not None], demand, sens
 
 
