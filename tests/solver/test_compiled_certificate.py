@@ -150,7 +150,9 @@ def _certify_both(problem: LQProblem, prices: np.ndarray, monkeypatch: pytest.Mo
     ref, _ = certify_problem(problem, prices)
     monkeypatch.setattr(engine, "KERNELS", "compiled")
     got, _ = certify_problem(problem, prices)
-    assert (got.certified, got.worst_interval, got.rule) == (ref.certified, ref.worst_interval, ref.rule)
+    assert got.certified == ref.certified
+    if ref.max_residual > 1e-9:  # where the largest residual is rounding, its place is too
+        assert (got.worst_interval, got.rule) == (ref.worst_interval, ref.rule)
     assert got.max_residual == pytest.approx(ref.max_residual, rel=1e-12, abs=1e-12)
     for rule in certificate.RULES:
         np.testing.assert_allclose(got.residual(rule), ref.residual(rule), rtol=1e-12, atol=1e-12)
