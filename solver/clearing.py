@@ -96,7 +96,15 @@ def solve_lq(
             detail=detail,
         )
         with one_blas_thread():  # the certificate's small products, as in the engine
-            return assemble(problem, dual.states, dual.inputs, dual.prices, info, price_threshold=price_threshold)
+            return assemble(
+                problem,
+                dual.states,
+                dual.inputs,
+                dual.prices,
+                info,
+                price_threshold=price_threshold,
+                stacked=dual.stacked,
+            )
     return _reference(problem, price_threshold=price_threshold, time_limit=time_limit, t0=t0)
 
 

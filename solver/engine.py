@@ -341,7 +341,8 @@ def compiled_kernels() -> bool:
 
 
 def warm_kernels() -> bool:
-    """Compile (or load from numba's persistent cache) the compiled kernels now; True if in use.
+    """Compile (or load from numba's persistent cache) the compiled kernels now, the engine's and
+    the certificate's (:mod:`solver._compiled_certificate`); True if in use.
 
     Called when a worker starts, so that no request pays for the compilation.
     """
@@ -368,6 +369,9 @@ def warm_kernels() -> bool:
         G = _backward_compiled(D, np.ones(3))
         _, U = _rollout_compiled(D, G)
         _hessian_compiled(D, G, _resource(D, U)[1], block=2)
+    from .certificate import warm_certificate_kernels  # the certificate imports this module
+
+    warm_certificate_kernels()
     return True
 
 
@@ -439,12 +443,17 @@ def _rollout_compiled(D: _Data, G: _Gains) -> tuple[FloatArray, FloatArray]:
 CHUNK = 1024
 
 
+def _chunks_bounds(k: int, size: int) -> list[int]:
+    """Bounds of the consecutive blocks of at most ``size`` of k agents (:func:`_chunks`)."""
+    parts = max(1, -(-k // size))
+    return [int(b) for b in np.linspace(0, k, parts + 1).round()]
+
+
 def _chunks(group: Group, size: int) -> list[Group]:
     """The group split into consecutive blocks of at most ``size`` agents."""
     if group.k <= size:
         return [group]
-    parts = -(-group.k // size)
-    bounds = np.linspace(0, group.k, parts + 1).round().astype(int)
+    bounds = _chunks_bounds(group.k, size)
 
     def part(value: Any, a: int, b: int) -> Any:
         per_agent = isinstance(value, np.ndarray) and value.ndim >= 1 and value.shape[0] == group.k
@@ -687,6 +696,8 @@ class NewtonSolution:
     dual_value: float
     seconds: float
     passes: int = 1  # pieces of the extended dual solved (1 without finite positive grid limits)
+    #: the same schedules stacked per group of the problem, agents first: X (k, T+1, d), U (k, T, m)
+    stacked: tuple[list[FloatArray], list[FloatArray]] | None = None
 
 
 def _reduced_newton(M: FloatArray, rhs: FloatArray) -> FloatArray:
@@ -867,10 +878,21 @@ def _solve_dual(
     assert x_parts is not None and u_parts is not None
     states: list[FloatArray] = [np.zeros(0)] * problem.n
     inputs: list[FloatArray] = [np.zeros(0)] * problem.n
-    for data, X, U in zip(dual.data, x_parts, u_parts, strict=True):
-        for j, i in enumerate(data.group.index):
-            states[int(i)] = np.ascontiguousarray(X[:, :, j])
-            inputs[int(i)] = np.ascontiguousarray(U[:, :, j])
+    # agents first, one copy per chunk; each agent's schedule is a row (a view) of it
+    xs = [np.ascontiguousarray(np.moveaxis(X, -1, 0)) for X in x_parts]
+    us = [np.ascontiguousarray(np.moveaxis(U, -1, 0)) for U in u_parts]
+    for data, Xa, Ua in zip(dual.data, xs, us, strict=True):
+        for j, i in enumerate(data.group.index.tolist()):
+            states[i] = Xa[j]
+            inputs[i] = Ua[j]
+    stacked_x: list[FloatArray] = []
+    stacked_u: list[FloatArray] = []
+    pos = 0
+    for g in problem.groups:  # the chunks of each group, back together
+        parts = len(_chunks_bounds(g.k, CHUNK)) - 1
+        stacked_x.append(xs[pos] if parts == 1 else np.concatenate(xs[pos : pos + parts]))
+        stacked_u.append(us[pos] if parts == 1 else np.concatenate(us[pos : pos + parts]))
+        pos += parts
     return NewtonSolution(
         states=states,
         inputs=inputs,
@@ -882,6 +904,7 @@ def _solve_dual(
         dual_value=pt.value,
         seconds=time.perf_counter() - t0,
         passes=passes,
+        stacked=(stacked_x, stacked_u),
     )
 
 

@@ -87,6 +87,7 @@ def assemble(
     price_threshold: float | None = None,
     infinite: dict[str, Any] | None = None,
     flows: tuple[FloatArray, FloatArray] | None = None,
+    stacked: tuple[Sequence[FloatArray], Sequence[FloatArray]] | None = None,
 ) -> ClearingResult:
     """Build the ClearingResult for (X*, U*) in deviation variables and prices λ*.
 
@@ -94,11 +95,13 @@ def assemble(
     the solver (the reference's primal values), clipped to their bounds; without them they
     are recovered from the prices and the imbalance by :func:`grid_flows` (the Newton
     engine).  ``solver.detail["grid_method"]`` names the method in the grid exchange.
+    ``stacked``: the same states and inputs already stacked per group (agents first), as the
+    Newton engine returns them (:attr:`solver.engine.NewtonSolution.stacked`).
     """
     T, n = problem.T, problem.n
     lam = np.asarray(prices, dtype=np.float64)
-    Xs = _stack(problem, states)
-    Us = _stack(problem, inputs)
+    Xs = list(stacked[0]) if stacked is not None else _stack(problem, states)
+    Us = list(stacked[1]) if stacked is not None else _stack(problem, inputs)
     h = np.zeros((n, T))
     util = np.zeros(n)
     grad_max = 0.0

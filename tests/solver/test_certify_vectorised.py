@@ -167,9 +167,12 @@ def test_certify_on_a_single_interval_market() -> None:
 def test_padding_small_groups_into_one_batch_changes_nothing(
     name: str, problem: LQProblem, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    """Small groups run as one zero-padded batch of the largest shape; each group alone gives the same."""
+    """Small groups run as one zero-padded batch of the largest shape; each group alone gives the same.
+    (On the numpy kernels: the compiled certificate never pads.)"""
     import solver.certificate as certificate
+    import solver.engine
 
+    monkeypatch.setattr(solver.engine, "KERNELS", "numpy")
     lam = solve_lq(problem).prices
     padded, demand, sens = _respond(problem, lam)
     monkeypatch.setattr(certificate, "SMALL_GROUP", 0)
