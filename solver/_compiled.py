@@ -344,3 +344,29 @@ def transport(F, q, t0):  # type: ignore[no-untyped-def]
         for i in range(d):
             for j in range(k):
                 q[s, i, j] = tmp[i, j]
+
+
+@numba.njit(cache=True)
+def hessian_upper(K, W, Sinv, B, Acl, M, block):  # type: ignore[no-untyped-def]
+    """Adds the upper triangle and diagonal of the group's Σ_i M_i to M (:func:`solver.engine._hessian_upper`):
+    :func:`hessian_block` per block of ``block`` intervals, the entries across blocks one GEMM
+    per block (BLAS through numba's np.dot), the stored rows moved on by :func:`transport`."""
+    T, _, d, k = K.shape
+    diag = np.empty(T)
+    q = np.empty((T, d, k))
+    N = np.zeros((d, d, k))
+    F = np.empty((d, d, k))
+    E = np.empty((block, d, k))
+    for t0 in range(0, T, block):
+        t1 = min(T, t0 + block)
+        hessian_block(t0, t1, K, W, Sinv, B, Acl, N, q, M, diag, E, F)
+        if t0 > 0:
+            L = t1 - t0
+            cross = np.dot(q[:t0].reshape(t0, d * k), E[:L].reshape(L, d * k).T)
+            for s in range(t0):
+                for t in range(L):
+                    M[s, t0 + t] += cross[s, t]
+            if t1 < T:
+                transport(F, q, t0)
+    for t in range(T):
+        M[t, t] += diag[t]

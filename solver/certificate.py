@@ -52,7 +52,7 @@ import numpy as np
 
 from .engine import KKT_TOL, compiled_kernels
 from .errors import InvalidMarketError, NumericalError
-from .lq import Group, LQProblem, build
+from .lq import Group, LQProblem, build, pad_groups
 from .model import FloatArray, Market
 
 #: the certificate's tolerance on every per-interval residual: 1e5 × the engine's KKT_TOL
@@ -353,61 +353,12 @@ def _respond_group_numpy(grp: Group, lam: FloatArray) -> tuple[FloatArray, Float
 SMALL_GROUP = 64
 
 
-def _pad(groups: list[Group]) -> Group:
-    """The groups as one group of shape (D, M) = (max d, max m), each agent padded with zeros.
-
-    A padded state has zero dynamics, weight and initial value; a padded input has R = 1,
-    H = 0 and no effect on the state.  S_t is then block diagonal (the padded block is I), so
-    the padded gains, states and inputs are exactly 0 and the real ones unchanged: the same
-    best response, in one vectorised pass.
-    """
-    D = max(g.d for g in groups)
-    M = max(g.m for g in groups)
-    k = sum(g.k for g in groups)
-    T = groups[0].g.shape[1]
-
-    def square(attr: str, size: int, eye: bool) -> FloatArray:
-        out = np.zeros((k, size, size))
-        if eye:
-            out[:] = np.eye(size)
-        j = 0
-        for g in groups:
-            block = getattr(g, attr)
-            out[j : j + g.k, : block.shape[1], : block.shape[2]] = block
-            j += g.k
-        return out
-
-    def rows(attr: str, shape: tuple[int, ...]) -> FloatArray:
-        out = np.zeros((k, *shape))
-        j = 0
-        for g in groups:
-            block = getattr(g, attr)
-            out[(slice(j, j + g.k), *(slice(0, n) for n in block.shape[1:]))] = block
-            j += g.k
-        return out
-
-    return Group(
-        index=np.concatenate([g.index for g in groups]),
-        A=square("A", D, False),
-        B=rows("B", (D, M)),
-        Q=square("Q", D, False),
-        R=square("R", M, True),
-        H=square("H", M, False),
-        QT=square("QT", D, False),
-        x0=rows("x0", (D,)),
-        g=rows("g", (T, M)),
-        ubar=rows("ubar", (T, M)),
-        xref=rows("xref", (D,)),
-        c0=np.concatenate([g.c0 for g in groups]),
-    )
-
-
 def _respond(problem: LQProblem, lam: FloatArray) -> tuple[list[tuple[FloatArray, FloatArray]], FloatArray, FloatArray]:
     """Each agent's best response at λ ≥ 0 (market order, deviation variables: X_i (T+1, d_i),
     U_i (T, m_i)), the demand D_t and its sensitivity |∂D_t/∂λ_t| (:func:`_respond_group`).
 
     On the numpy path groups of fewer than :data:`SMALL_GROUP` agents run as one zero-padded
-    batch (:func:`_pad`); compiled, every group runs on its own (no call overhead to save, and
+    batch (:func:`solver.lq.pad_groups`); compiled, every group runs on its own (no call overhead to save, and
     padding only adds arithmetic)."""
     T = problem.T
     out: list[tuple[FloatArray, FloatArray] | None] = [None] * problem.n
@@ -421,7 +372,7 @@ def _respond(problem: LQProblem, lam: FloatArray) -> tuple[list[tuple[FloatArray
         small = [g for g in problem.groups if g.k < SMALL_GROUP]
         batches = [(g, [g]) for g in problem.groups if g.k >= SMALL_GROUP]
         if len(small) > 1:
-            batches.append((_pad(small), small))
+            batches.append((pad_groups(small), small))
         else:
             batches += [(g, [g]) for g in small]
     for grp, members in batches:

@@ -88,7 +88,7 @@ from scipy.linalg import cho_factor, cho_solve
 from threadpoolctl import ThreadpoolController
 
 from .errors import NumericalError
-from .lq import Group, LQProblem
+from .lq import Group, LQProblem, pad_groups
 from .model import FloatArray
 
 #: default stopping tolerance on the KKT residual, relative to max_t C(t)
@@ -404,24 +404,10 @@ def _hessian_compiled(D: _Data, G: _Gains, W: FloatArray, block: int = HESSIAN_B
 
 
 def _hessian_upper_compiled(D: _Data, G: _Gains, W: FloatArray, M: FloatArray, block: int = HESSIAN_BLOCK) -> None:
-    """:func:`_hessian_upper` with each block's recursion by the compiled kernels (the GEMMs stay BLAS)."""
+    """:func:`_hessian_upper` by one call of the compiled kernel (its GEMMs still BLAS)."""
     kernels = _compiled_kernels()
     assert kernels is not None
-    T = G.K.shape[0]
-    k, d = D.group.k, D.group.d
-    diag = np.empty(T)
-    q = np.empty((T, d, k))
-    N = np.zeros((d, d, k))
-    F = np.empty((d, d, k))
-    E = np.empty((block, d, k))
-    for t0 in range(0, T, block):
-        t1 = min(T, t0 + block)
-        kernels.hessian_block(t0, t1, G.K, W, G.Sinv, D.B, G.Acl, N, q, M, diag, E, F)
-        if t0 > 0:
-            M[:t0, t0:t1] += q[:t0].reshape(t0, d * k) @ E[: t1 - t0].reshape(t1 - t0, d * k).T
-            if t1 < T:
-                kernels.transport(F, q, t0)
-    M[np.arange(T), np.arange(T)] += diag
+    kernels.hessian_upper(G.K, W, G.Sinv, D.B, G.Acl, M, block)
 
 
 def _rollout_compiled(D: _Data, G: _Gains) -> tuple[FloatArray, FloatArray]:
@@ -441,6 +427,49 @@ def _rollout_compiled(D: _Data, G: _Gains) -> tuple[FloatArray, FloatArray]:
 #: agents per vectorised block: large enough to amortise numpy's per-call cost, small
 #: enough for one block's per-step arrays to stay in cache (keeps the cost linear in n)
 CHUNK = 1024
+
+
+#: the numpy kernels' cost of one backward sweep of a group, in ms (N = 96, fitted on this
+#: machine): a fixed per-call part (numpy's per-call overhead, ~30 calls per interval) and a
+#: part per agent growing with the arithmetic d³ + d²m + dm² + m³, more for the LAPACK
+#: inverse of m ≥ 3 — what :func:`_merged` weighs when it pads groups together
+SWEEP_FIXED_MS = 2.5
+SWEEP_UNIT_MS = 0.25e-3
+SWEEP_INVERSE_UNITS = 115
+
+
+def _sweep_cost(d: int, m: int, k: int) -> float:
+    units = d**3 + d * d * m + d * m * m + m**3 + (SWEEP_INVERSE_UNITS if m >= 3 else 0)
+    return SWEEP_FIXED_MS + SWEEP_UNIT_MS * k * units
+
+
+def _merged(groups: tuple[Group, ...]) -> list[tuple[Group, list[Group]]]:
+    """The groups for the numpy kernels: small groups zero-padded together where that is cheaper.
+
+    Each sweep costs per group a fixed part (numpy's per-call overhead) plus arithmetic per
+    agent (:func:`_sweep_cost`); two groups are padded into one of shape (max d, max m)
+    (:func:`solver.lq.pad_groups`: the padded states and inputs are exactly 0, the real ones
+    unchanged) whenever that lowers the estimate, the best pair first, until no pair does.
+    Returns (batch, the groups in it) pairs; a batch of one group is that group itself.
+    """
+    batches: list[list[Group]] = [[g] for g in groups]
+
+    def shape(b: list[Group]) -> tuple[int, int, int]:
+        return max(g.d for g in b), max(g.m for g in b), sum(g.k for g in b)
+
+    while len(batches) > 1:
+        best, pair = 0.0, None
+        for i, j in itertools.combinations(range(len(batches)), 2):
+            gain = _sweep_cost(*shape(batches[i])) + _sweep_cost(*shape(batches[j]))
+            gain -= _sweep_cost(*shape(batches[i] + batches[j]))
+            if gain > best:
+                best, pair = gain, (i, j)
+        if pair is None:
+            break
+        i, j = pair
+        batches[i] = batches[i] + batches[j]
+        del batches[j]
+    return [(b[0] if len(b) == 1 else pad_groups(b), b) for b in batches]
 
 
 def _chunks_bounds(k: int, size: int) -> list[int]:
@@ -493,7 +522,10 @@ class _Dual:
         box = price_box(problem)
         self.lo = box[0] if lo is None else lo
         self.hi = box[1] if hi is None else hi
-        self.data = [_Data.of(c) for g in problem.groups for c in _chunks(g, CHUNK)]
+        compiled = compiled_kernels()
+        # the numpy kernels pay per group and interval: small groups are padded together there
+        self.batches = [(g, [g]) for g in problem.groups] if compiled else _merged(problem.groups)
+        self.data = [_Data.of(c) for g, _ in self.batches for c in _chunks(g, CHUNK)]
         self.C = np.asarray(problem.supply, dtype=np.float64) if C is None else C
         self.c0 = sum((g.c0.sum(axis=0) for g in problem.groups), np.zeros(problem.T))
         self.evaluations = 0
@@ -501,7 +533,7 @@ class _Dual:
         # numpy kernels do: the same operations in the same order, the inverse included)
         kernels = (
             (_backward_compiled, _rollout_compiled, _hessian_upper_compiled)
-            if compiled_kernels()
+            if compiled
             else (_backward, _rollout, _hessian_upper)
         )
         self.kernels = [kernels] * len(self.data)
@@ -878,21 +910,36 @@ def _solve_dual(
     assert x_parts is not None and u_parts is not None
     states: list[FloatArray] = [np.zeros(0)] * problem.n
     inputs: list[FloatArray] = [np.zeros(0)] * problem.n
-    # agents first, one copy per chunk; each agent's schedule is a row (a view) of it
+    # agents first, one copy per chunk, back together per batch: each agent's schedule is a
+    # row (a view) of it, cut to the agent's own (d, m) where its group was padded
     xs = [np.ascontiguousarray(np.moveaxis(X, -1, 0)) for X in x_parts]
     us = [np.ascontiguousarray(np.moveaxis(U, -1, 0)) for U in u_parts]
-    for data, Xa, Ua in zip(dual.data, xs, us, strict=True):
-        for j, i in enumerate(data.group.index.tolist()):
-            states[i] = Xa[j]
-            inputs[i] = Ua[j]
     stacked_x: list[FloatArray] = []
     stacked_u: list[FloatArray] = []
     pos = 0
-    for g in problem.groups:  # the chunks of each group, back together
-        parts = len(_chunks_bounds(g.k, CHUNK)) - 1
-        stacked_x.append(xs[pos] if parts == 1 else np.concatenate(xs[pos : pos + parts]))
-        stacked_u.append(us[pos] if parts == 1 else np.concatenate(us[pos : pos + parts]))
+    for batch, members in dual.batches:
+        parts = len(_chunks_bounds(batch.k, CHUNK)) - 1
+        Xb = xs[pos] if parts == 1 else np.concatenate(xs[pos : pos + parts])
+        Ub = us[pos] if parts == 1 else np.concatenate(us[pos : pos + parts])
         pos += parts
+        if len(members) == 1:
+            stacked_x.append(Xb)
+            stacked_u.append(Ub)
+        else:
+            start = 0
+            for g in members:
+                stacked_x.append(np.ascontiguousarray(Xb[start : start + g.k, :, : g.d]))
+                stacked_u.append(np.ascontiguousarray(Ub[start : start + g.k, :, : g.m]))
+                start += g.k
+    # the batches list the problem's groups in another order when they were merged
+    order = [g for _, members in dual.batches for g in members]
+    by_group = {id(g): (X, U) for g, X, U in zip(order, stacked_x, stacked_u, strict=True)}
+    stacked_x = [by_group[id(g)][0] for g in problem.groups]
+    stacked_u = [by_group[id(g)][1] for g in problem.groups]
+    for g, Xg, Ug in zip(problem.groups, stacked_x, stacked_u, strict=True):
+        for j, i in enumerate(g.index.tolist()):
+            states[i] = Xg[j]
+            inputs[i] = Ug[j]
     return NewtonSolution(
         states=states,
         inputs=inputs,

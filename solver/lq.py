@@ -164,6 +164,55 @@ def build(market: Market, T: int | None = None, terminal: Sequence[FloatArray] |
     )
 
 
+def pad_groups(groups: Sequence[Group]) -> Group:
+    """The groups as one group of shape (D, M) = (max d, max m), each agent padded with zeros.
+
+    A padded state has zero dynamics, weight and initial value; a padded input has R = 1,
+    H = 0 and no effect on the state.  S_t is then block diagonal (the padded block is I), so
+    the padded gains, states and inputs are exactly 0 and the real ones unchanged: the same
+    best response, in one vectorised pass.
+    """
+    D = max(g.d for g in groups)
+    M = max(g.m for g in groups)
+    k = sum(g.k for g in groups)
+    T = groups[0].g.shape[1]
+
+    def square(attr: str, size: int, eye: bool) -> FloatArray:
+        out = np.zeros((k, size, size))
+        if eye:
+            out[:] = np.eye(size)
+        j = 0
+        for g in groups:
+            block = getattr(g, attr)
+            out[j : j + g.k, : block.shape[1], : block.shape[2]] = block
+            j += g.k
+        return out
+
+    def rows(attr: str, shape: tuple[int, ...]) -> FloatArray:
+        out = np.zeros((k, *shape))
+        j = 0
+        for g in groups:
+            block = getattr(g, attr)
+            out[(slice(j, j + g.k), *(slice(0, n) for n in block.shape[1:]))] = block
+            j += g.k
+        return out
+
+    return Group(
+        index=np.concatenate([g.index for g in groups]),
+        A=square("A", D, False),
+        B=rows("B", (D, M)),
+        Q=square("Q", D, False),
+        R=square("R", M, True),
+        H=square("H", M, False),
+        QT=square("QT", D, False),
+        x0=rows("x0", (D,)),
+        g=rows("g", (T, M)),
+        ubar=rows("ubar", (T, M)),
+        xref=rows("xref", (D,)),
+        c0=np.concatenate([g.c0 for g in groups]),
+    )
+
+
 def block_diagonal(problem: LQProblem, attr: str, *, chol: bool = False) -> sp.csr_matrix:
     """The sparse block-diagonal matrix of a per-agent (k, r, c) group attribute, agents in market
     order (its Cholesky factors with ``chol``): the stacked form of the reference and its polish."""
