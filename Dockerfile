@@ -19,12 +19,15 @@ RUN pip wheel --no-deps --wheel-dir /dist .
 # stage 2: the service, installed from the wheel; no source tree in the image
 FROM python:3.11-slim
 
-# MPLCONFIGDIR: matplotlib (the plots) writes its cache there; the user's home is not writable
+# MPLCONFIGDIR: matplotlib (the plots) writes its cache there; the user's home is not writable.
+# NUMBA_CACHE_DIR: the compiled kernels (the fast extra) are cached there, compiled once below
+# and loaded when a worker starts (recompiled there, once, on a CPU unlike the build's)
 ENV PYTHONDONTWRITEBYTECODE=1 \
     PYTHONUNBUFFERED=1 \
     PIP_NO_CACHE_DIR=1 \
     PIP_DISABLE_PIP_VERSION_CHECK=1 \
     MPLCONFIGDIR=/var/cache/microclear/matplotlib \
+    NUMBA_CACHE_DIR=/var/cache/microclear/numba \
     MICROCLEAR_DATABASE_URL=sqlite:////data/microclear.sqlite3
 
 WORKDIR /app
@@ -34,16 +37,18 @@ COPY pyproject.toml README.md /tmp/deps/
 RUN cd /tmp/deps \
     && mkdir -p solver service \
     && touch solver/__init__.py service/__init__.py \
-    && pip install '.[postgres]' \
+    && pip install '.[postgres,fast]' \
     && pip uninstall -y microclear \
     && rm -rf /tmp/deps
 
-# then the wheel with the postgres extra; --no-index: every dependency comes from the layer above
+# then the wheel with the postgres and fast (numba) extras; --no-index: every dependency comes
+# from the layer above; the compiled kernels are compiled into NUMBA_CACHE_DIR here
 COPY --from=build /dist /tmp/dist
-RUN pip install --no-index --find-links /tmp/dist 'microclear[postgres]' \
+RUN pip install --no-index --find-links /tmp/dist 'microclear[postgres,fast]' \
     && rm -rf /tmp/dist \
     && useradd --system --uid 10001 --home-dir /app --shell /usr/sbin/nologin microclear \
-    && mkdir -p /data /var/cache/microclear/matplotlib \
+    && mkdir -p /data /var/cache/microclear/matplotlib /var/cache/microclear/numba \
+    && python -c "import solver; assert solver.warm_kernels()" \
     && chown -R microclear /data /var/cache/microclear
 
 USER microclear

@@ -154,7 +154,26 @@ def test_the_image_is_built_from_the_wheel_and_holds_no_source_tree() -> None:
     assert f"--from={build_name} /dist /tmp/dist" in copies
     assert not any(re.search(r"\b(solver|service|migrations)\b", a) for a in copies), copies
     installs = [a for i, a in runtime if i == "RUN" and "--find-links /tmp/dist" in a]
-    assert len(installs) == 1 and "--no-index" in installs[0] and "microclear[postgres]" in installs[0]
+    assert len(installs) == 1 and "--no-index" in installs[0]
+    (extras,) = re.findall(r"microclear\[([a-z,]+)\]", installs[0])
+    assert {"postgres", "fast"} <= set(extras.split(",")), extras  # PostgreSQL and the compiled kernels
+
+
+def test_the_image_compiles_the_kernels_into_a_cache_its_user_can_read() -> None:
+    """numba's cache (NUMBA_CACHE_DIR) is made, filled by warm_kernels at build time and owned
+    by the image's user, as MPLCONFIGDIR is: a worker loads the kernels instead of compiling them."""
+    runtime = _stages()[-1]
+    user = [a for i, a in runtime if i == "USER"][-1]
+    env = " ".join(a for i, a in runtime if i == "ENV")
+    (cache,) = re.findall(r"NUMBA_CACHE_DIR=(\S+)", env)
+    setup = " ".join(a for i, a in runtime if i == "RUN")
+    assert any(cache in m.split() for m in re.findall(r"mkdir -p ([^&]+)", setup))
+    assert "warm_kernels()" in setup
+    chowned = re.findall(rf"chown (?:-R )?{user} ([^&]+)", setup)
+    assert any(cache.startswith(d.rstrip("/")) for c in chowned for d in c.split()), chowned
+    # the build step runs after the install and before the chown, in one RUN
+    (step,) = [a for i, a in runtime if i == "RUN" and "warm_kernels()" in a]
+    assert step.index("pip install") < step.index("warm_kernels()") < step.index("chown")
 
 
 def test_the_image_runs_as_a_user_with_a_writable_mplconfigdir() -> None:

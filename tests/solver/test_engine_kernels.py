@@ -125,3 +125,35 @@ def test_engine_compiled_and_numpy_kernels_give_the_same_prices(kind: str, monke
     sol = engine.solve_dual(problem)
     assert sol.iterations == ref_sol.iterations
     np.testing.assert_allclose(sol.prices, ref_sol.prices, rtol=0, atol=1e-12 * float(np.max(ref_sol.prices)))
+
+
+def test_the_numpy_engine_pads_small_groups_together_and_the_answer_does_not_change(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """On the numpy kernels, small groups of different shapes are solved as one zero-padded batch
+    (numpy's cost is per call there); prices and every agent's schedule, cut back to its own
+    (d, m), are those of solving each group on its own."""
+    monkeypatch.setattr(engine, "KERNELS", "numpy")
+    shapes = ((3, 2), (2, 1), (1, 1), (4, 3), (3, 3), (2, 4))
+    problem = build(random_market(5, n=18, N=20, shapes=shapes, supply_scale=0.3))
+    batches = engine._merged(problem.groups)
+    assert len(batches) < len(problem.groups)
+    assert sorted(g.k for _, members in batches for g in members) == sorted(g.k for g in problem.groups)
+    padded = engine.solve_dual(problem)
+    monkeypatch.setattr(engine, "_merged", lambda groups: [(g, [g]) for g in groups])
+    alone = engine.solve_dual(problem)
+    scale = float(np.max(alone.prices))
+    np.testing.assert_allclose(padded.prices, alone.prices, rtol=0, atol=1e-10 * scale)
+    for X, U, X1, U1 in zip(padded.states, padded.inputs, alone.states, alone.inputs, strict=True):
+        assert X.shape == X1.shape and U.shape == U1.shape
+        np.testing.assert_allclose(X, X1, rtol=0, atol=1e-9 * max(1.0, float(np.max(np.abs(X1)))))
+        np.testing.assert_allclose(U, U1, rtol=0, atol=1e-9 * max(1.0, float(np.max(np.abs(X1)))))
+    assert padded.stacked is not None
+    for g, Xg, Ug in zip(problem.groups, *padded.stacked, strict=True):
+        assert Xg.shape == (g.k, problem.T + 1, g.d) and Ug.shape == (g.k, problem.T, g.m)
+
+
+def test_large_groups_are_not_padded_together() -> None:
+    """Padding pays only where the per-call cost dominates: two groups of 400 agents stay apart."""
+    problem = build(random_market(6, n=800, N=2, shapes=((6, 4), (1, 1))))
+    assert [len(members) for _, members in engine._merged(problem.groups)] == [1, 1]
