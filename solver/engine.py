@@ -529,8 +529,9 @@ class _Dual:
         self.C = np.asarray(problem.supply, dtype=np.float64) if C is None else C
         self.c0 = sum((g.c0.sum(axis=0) for g in problem.groups), np.zeros(problem.T))
         self.evaluations = 0
-        # the compiled kernels for every group when numba is installed (they round as the
-        # numpy kernels do: the same operations in the same order, the inverse included)
+        # the compiled kernels for every group when numba is installed (the same operations in
+        # the same order as the numpy kernels, except S_t⁻¹ for m ≥ 3: Cholesky there, LAPACK's
+        # inverse here; the tests hold the two to 1e-12)
         kernels = (
             (_backward_compiled, _rollout_compiled, _hessian_upper_compiled)
             if compiled
@@ -914,26 +915,24 @@ def _solve_dual(
     # row (a view) of it, cut to the agent's own (d, m) where its group was padded
     xs = [np.ascontiguousarray(np.moveaxis(X, -1, 0)) for X in x_parts]
     us = [np.ascontiguousarray(np.moveaxis(U, -1, 0)) for U in u_parts]
-    stacked_x: list[FloatArray] = []
-    stacked_u: list[FloatArray] = []
+    by_group: dict[int, tuple[FloatArray, FloatArray]] = {}  # id of a problem group → its (X, U)
     pos = 0
     for batch, members in dual.batches:
         parts = len(_chunks_bounds(batch.k, CHUNK)) - 1
         Xb = xs[pos] if parts == 1 else np.concatenate(xs[pos : pos + parts])
         Ub = us[pos] if parts == 1 else np.concatenate(us[pos : pos + parts])
         pos += parts
-        if len(members) == 1:
-            stacked_x.append(Xb)
-            stacked_u.append(Ub)
-        else:
-            start = 0
-            for g in members:
-                stacked_x.append(np.ascontiguousarray(Xb[start : start + g.k, :, : g.d]))
-                stacked_u.append(np.ascontiguousarray(Ub[start : start + g.k, :, : g.m]))
-                start += g.k
-    # the batches list the problem's groups in another order when they were merged
-    order = [g for _, members in dual.batches for g in members]
-    by_group = {id(g): (X, U) for g, X, U in zip(order, stacked_x, stacked_u, strict=True)}
+        start = 0
+        for g in members:
+            if len(members) == 1:
+                by_group[id(g)] = (Xb, Ub)
+            else:
+                rows = slice(start, start + g.k)
+                by_group[id(g)] = (
+                    np.ascontiguousarray(Xb[rows, :, : g.d]),
+                    np.ascontiguousarray(Ub[rows, :, : g.m]),
+                )
+            start += g.k
     stacked_x = [by_group[id(g)][0] for g in problem.groups]
     stacked_u = [by_group[id(g)][1] for g in problem.groups]
     for g, Xg, Ug in zip(problem.groups, stacked_x, stacked_u, strict=True):
