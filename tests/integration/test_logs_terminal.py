@@ -62,7 +62,8 @@ def test_serve_on_a_terminal_writes_json_lines_without_colour_and_polls_at_debug
             assert httpx.get(f"{base}/communities/{cid}/dashboard/data", headers=auth).status_code == 200
         assert httpx.get(f"{base}/communities/{cid}/dashboard/data").status_code == 401  # a refusal: logged
         assert httpx.get(f"{base}/communities", headers=auth).status_code == 200  # the marker line
-        shown += _read_until(master, b'"path": "/communities", "route"', 30)
+        # the GET's own line (the POST's line has the same path and route, and may come later)
+        shown += _read_until(master, b'"msg": "GET /communities 200 ', 30)
     finally:
         proc.terminate()
         proc.wait(timeout=30)
