@@ -36,7 +36,18 @@ pytestmark = pytest.mark.slow
 ROOT = Path(__file__).resolve().parents[2]
 PAPER = ROOT / "examples" / "paper_finite.json"
 PACKAGED_PAPER = ROOT / "service" / "cli" / "paper_finite.json"
-JUNK = (".git", ".venv", "build", "dist", "*.egg-info", "__pycache__", ".*_cache", "*.sqlite3*", "artifacts")
+JUNK = (
+    ".git",
+    ".venv",
+    "build",
+    "dist",
+    "*.egg-info",
+    "__pycache__",
+    ".*_cache",
+    ".hypothesis",
+    "*.sqlite3*",
+    "artifacts",
+)
 
 
 @dataclass(frozen=True)
