@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+from collections import Counter
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -15,6 +16,20 @@ from .clocks import hour_start_offset
 
 ROOT = Path(__file__).resolve().parent.parent
 EXAMPLES = ROOT / "examples"
+
+
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    """One node id per test. pytest 9 builds a test's id from its original name and its parametrize
+    ids, and schemathesis's items (``tests/integration/test_fuzz.py``, one per API operation) have
+    no parametrize ids: all 51 shared one id, so a failure did not say which operation it was, and
+    pytest-xdist, which schedules by id, ran only one of them. Such an item gets its own name as
+    its id (``...::test_fuzz_no_5xx_and_responses_match_the_schema[GET /communities]``)."""
+    count = Counter(item.nodeid for item in items)
+    for item in items:
+        if count[item.nodeid] > 1 and item.parent is not None and hasattr(item, "_id"):
+            item._id = item.parent.id.child(item.name)
+    ids = [item.nodeid for item in items]
+    assert len(set(ids)) == len(ids), [i for i, n in Counter(ids).items() if n > 1]
 
 
 @pytest.fixture(scope="session", autouse=True)
