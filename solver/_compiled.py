@@ -4,7 +4,9 @@ The same recursions as :func:`solver.engine._backward` and :func:`solver.engine.
 same layout (every array has the k agents on its last, contiguous axis), written as explicit
 loops whose innermost runs over the agents so that LLVM vectorises them.  The numpy kernels
 stay the reference (tests compare the two); :mod:`solver.engine` picks these when numba is
-installed (``MICROCLEAR_KERNELS=numpy`` turns them off).  Compiled once into numba's
+installed (``MICROCLEAR_KERNELS=numpy`` turns them off).  ``error_model="numpy"``: a division by
+zero gives inf or nan as in numpy (the engine then reports ``non_finite``), never a Python
+ZeroDivisionError out of a kernel.  Compiled once into numba's
 persistent cache (``cache=True``) and loaded by :func:`solver.engine.warm_kernels`, which the
 worker calls when it starts.
 """
@@ -17,7 +19,7 @@ import numba
 import numpy as np
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, error_model="numpy")
 def spd_inverse(S, out, L, Li):  # type: ignore[no-untyped-def]
     """S⁻¹ for a stack (m, m, k) of symmetric positive definite S, m ≥ 3, agents last:
     S⁻¹ = L⁻ᵀL⁻¹ from the Cholesky factor L of the symmetrised S (column by column) and L⁻¹
@@ -64,7 +66,7 @@ def spd_inverse(S, out, L, Li):  # type: ignore[no-untyped-def]
                 out[j, i, a] = acc[a]
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, error_model="numpy")
 def backward(A, B, Q, QT, R, H, g, x0, lam, linear, K, kff, Sinv, Acl, value):  # type: ignore[no-untyped-def]
     """:func:`solver.engine._backward` compiled: the same recursion, inner loops over the agents."""
     d, _, k = A.shape
@@ -183,7 +185,7 @@ def backward(A, B, Q, QT, R, H, g, x0, lam, linear, K, kff, Sinv, Acl, value):  
         value[j] = v
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, error_model="numpy")
 def rollout(x0, K, kff, Acl, B, X, U):  # type: ignore[no-untyped-def]
     """:func:`solver.engine._rollout` compiled: X (T+1, d, k), U (T, m, k) under u = K_t x + k_t."""
     T, m, d, k = K.shape
@@ -206,7 +208,7 @@ def rollout(x0, K, kff, Acl, B, X, U):  # type: ignore[no-untyped-def]
                     X[t + 1, a, j] += B[a, i, j] * kff[t, i, j]
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, error_model="numpy")
 def hessian_block(t0, t1, K, W, Sinv, B, Acl, N, q, M, diag, E, F):  # type: ignore[no-untyped-def]
     """One block t0 ≤ t < t1 of :func:`solver.engine._hessian` compiled, without its GEMM.
 
@@ -329,7 +331,7 @@ def hessian_block(t0, t1, K, W, Sinv, B, Acl, N, q, M, diag, E, F):  # type: ign
                     F[i, b, j] = Fn[i, b, j]
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, error_model="numpy")
 def transport(F, q, t0):  # type: ignore[no-untyped-def]
     """q_s ← F q_s for s < t0 (the stored rows moved to the next block by F = Φ(t1, t0))."""
     d, _, k = F.shape
@@ -346,7 +348,7 @@ def transport(F, q, t0):  # type: ignore[no-untyped-def]
                 q[s, i, j] = tmp[i, j]
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, error_model="numpy")
 def hessian_upper(K, W, Sinv, B, Acl, M, block):  # type: ignore[no-untyped-def]
     """Adds the upper triangle and diagonal of the group's Σ_i M_i to M (:func:`solver.engine._hessian_upper`):
     :func:`hessian_block` per block of ``block`` intervals, the entries across blocks one GEMM

@@ -20,7 +20,7 @@ import numba
 import numpy as np
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, error_model="numpy")
 def respond(A, B, Q, R, H, QT, x0, g, ubar, lam, linear, X, U, demand, sens):  # type: ignore[no-untyped-def]
     """One group's best responses at λ ≥ 0 into X (T+1, d, k), U (T, m, k), D_t and ∂D_t/∂λ_t sums.
 

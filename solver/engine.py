@@ -129,7 +129,11 @@ def _spd_inverse(S: FloatArray) -> FloatArray:
         nb = -b * inv_det
         return np.array([[c * inv_det, nb], [nb, a * inv_det]])
     Sk = np.moveaxis(S, -1, 0)
-    return np.ascontiguousarray(np.moveaxis(np.linalg.inv(0.5 * (Sk + Sk.mT)), 0, -1))
+    try:
+        inv = np.linalg.inv(0.5 * (Sk + Sk.mT))
+    except np.linalg.LinAlgError:  # singular in double precision (overflow upstream): nan, as m ≤ 2 gives inf
+        return np.full_like(S, np.nan)
+    return np.ascontiguousarray(np.moveaxis(inv, 0, -1))
 
 
 def _soa(x: FloatArray) -> FloatArray:

@@ -126,15 +126,19 @@ def test_a_solve_over_its_memory_limit_fails_resources_exceeded_and_the_next_job
 
 @pytest.mark.parametrize("database", ["sqlite"], indirect=True)
 def test_a_delta_max_past_its_time_limit_is_stopped_at_the_limit(database: Path | str, tmp_path: Path) -> None:
-    """δ_max over N = 1500 takes ~20 s per λ̄* evaluation here; with a 3 s limit (+ 1 s grace)
-    the bisection's own check (between evaluations) would end it after the first, ≥ 20 s; the
-    worker kills its process at the limit: the job fails ``time_limit`` within limit + 5 s,
-    a bystander keeps its answers, and a clearing after it succeeds."""
+    """δ_max of the paper's agents over N = 1500 takes ≥ 20 s per λ̄* evaluation on the numpy
+    kernels (the demand spans hundreds of orders of magnitude: ~75 Newton iterations each; the
+    compiled kernels give up on it as ``non_finite`` within seconds, so this server runs on
+    numpy); with a 3 s limit (+ 1 s grace) the bisection's own check (between evaluations)
+    would end it after the first, ≥ 20 s; the worker kills its process at the limit: the job
+    fails ``time_limit`` within limit + 5 s, a bystander keeps its answers, and a clearing
+    after it succeeds."""
     limit = 3.0
     env = {
         "MICROCLEAR_SOLVER_TIME_LIMIT_SECONDS": str(limit),
         "MICROCLEAR_SOLVE_GRACE_SECONDS": "1",
         "MICROCLEAR_WORKER_THREADS": "1",
+        "MICROCLEAR_KERNELS": "numpy",
     }
     with running_server(database, admin_token=ADMIN, cwd=tmp_path, **env) as server, server.client(ADMIN) as c:
         slow = _paper(c, "slow", horizon=1500)

@@ -157,3 +157,18 @@ def test_large_groups_are_not_padded_together() -> None:
     """Padding pays only where the per-call cost dominates: two groups of 400 agents stay apart."""
     problem = build(random_market(6, n=800, N=2, shapes=((6, 4), (1, 1))))
     assert [len(members) for _, members in engine._merged(problem.groups)] == [1, 1]
+
+
+@pytest.mark.parametrize("shape", [(2, 1), (3, 2), (3, 3)])
+def test_the_compiled_kernels_divide_by_zero_as_numpy_does(shape: tuple[int, int]) -> None:
+    """A singular S_t (here R = H = 0 and B = 0) gives inf/nan in the gains on both paths, which the
+    engine reports as ``non_finite``; numba's default error model raised ZeroDivisionError out of
+    the kernel instead (the paper's market over N = 1500 reached it)."""
+    pytest.importorskip("numba")
+    (group,) = build(random_market(8, n=3, N=4, shapes=(shape,))).groups
+    zero = replace(group, R=np.zeros_like(group.R), H=np.zeros_like(group.H), B=np.zeros_like(group.B))
+    D = engine._Data.of(zero)
+    lam = np.ones(4)
+    with np.errstate(all="ignore"):
+        compiled, reference = engine._backward_compiled(D, lam), engine._backward(D, lam)
+    assert not np.all(np.isfinite(compiled.Sinv)) and not np.all(np.isfinite(reference.Sinv))
