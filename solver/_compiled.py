@@ -20,6 +20,46 @@ import numpy as np
 
 
 @numba.njit(cache=True, error_model="numpy")
+def matmul(X, Y, out):  # type: ignore[no-untyped-def]
+    """out = XY for every agent: (a, c, k)·(c, b, k) → (a, b, k), summed over c = 0, 1, … in order."""
+    na, nc, k = X.shape
+    nb = Y.shape[1]
+    for a in range(na):
+        for b in range(nb):
+            for j in range(k):
+                out[a, b, j] = 0.0
+            for c in range(nc):
+                for j in range(k):
+                    out[a, b, j] += X[a, c, j] * Y[c, b, j]
+
+
+@numba.njit(cache=True, error_model="numpy")
+def tmatmul(X, Y, out):  # type: ignore[no-untyped-def]
+    """out = XᵀY for every agent: (c, a, k)·(c, b, k) → (a, b, k), summed over c in order."""
+    nc, na, k = X.shape
+    nb = Y.shape[1]
+    for a in range(na):
+        for b in range(nb):
+            for j in range(k):
+                out[a, b, j] = 0.0
+            for c in range(nc):
+                for j in range(k):
+                    out[a, b, j] += X[c, a, j] * Y[c, b, j]
+
+
+@numba.njit(cache=True, error_model="numpy")
+def matvec(X, v, out):  # type: ignore[no-untyped-def]
+    """out = Xv for every agent: (a, c, k)·(c, k) → (a, k), summed over c in order."""
+    na, nc, k = X.shape
+    for a in range(na):
+        for j in range(k):
+            out[a, j] = 0.0
+        for c in range(nc):
+            for j in range(k):
+                out[a, j] += X[a, c, j] * v[c, j]
+
+
+@numba.njit(cache=True, error_model="numpy")
 def spd_inverse(S, out, L, Li):  # type: ignore[no-untyped-def]
     """S⁻¹ for a stack (m, m, k) of symmetric positive definite S, m ≥ 3, agents last:
     S⁻¹ = L⁻ᵀL⁻¹ from the Cholesky factor L of the symmetrised S (column by column) and L⁻¹
@@ -148,20 +188,8 @@ def backward(A, B, Q, QT, R, H, g, x0, lam, linear, K, kff, Sinv, Acl, value):  
                 for i in range(m):
                     for j in range(k):
                         Ac[a, b, j] += B[a, i, j] * Kt[i, b, j]
-        for a in range(d):
-            for b in range(d):
-                for j in range(k):
-                    PAc[a, b, j] = 0.0
-                for c in range(d):
-                    for j in range(k):
-                        PAc[a, b, j] += P[a, c, j] * Ac[c, b, j]
-        for a in range(d):
-            for b in range(d):
-                for j in range(k):
-                    Pn[a, b, j] = 0.0
-                for c in range(d):
-                    for j in range(k):
-                        Pn[a, b, j] += A[c, a, j] * PAc[c, b, j]
+        matmul(P, Ac, PAc)
+        tmatmul(A, PAc, Pn)
         for a in range(d):
             for b in range(d):
                 for j in range(k):
@@ -261,15 +289,8 @@ def hessian_block(t0, t1, K, W, Sinv, B, Acl, N, q, M, diag, E, F):  # type: ign
                 for j in range(k):
                     acc += q[s, i, j] * c[i, j]
             M[s, t] += acc
-            for i in range(d):
-                for j in range(k):
-                    tmp[i, j] = 0.0
-                for b in range(d):
-                    for j in range(k):
-                        tmp[i, j] += Acl[t, i, b, j] * q[s, b, j]
-            for i in range(d):
-                for j in range(k):
-                    q[s, i, j] = tmp[i, j]
+            matvec(Acl[t], q[s], tmp)
+            q[s] = tmp
         for i in range(d):
             for j in range(k):
                 Nc[i, j] = 0.0
@@ -294,13 +315,8 @@ def hessian_block(t0, t1, K, W, Sinv, B, Acl, N, q, M, diag, E, F):  # type: ign
                     q[t, i, j] += Acl[t, i, b, j] * Nc[b, j]
         if t + 1 < T:
             # N ← A_cl N A_cl' + B S⁻¹ B'  (Fn holds A_cl N, BSi B S⁻¹)
+            matmul(Acl[t], N, Fn)
             for i in range(d):
-                for b in range(d):
-                    for j in range(k):
-                        Fn[i, b, j] = 0.0
-                    for cc in range(d):
-                        for j in range(k):
-                            Fn[i, b, j] += Acl[t, i, cc, j] * N[cc, b, j]
                 for l in range(m):
                     for j in range(k):
                         BSi[i, l, j] = 0.0
@@ -318,17 +334,8 @@ def hessian_block(t0, t1, K, W, Sinv, B, Acl, N, q, M, diag, E, F):  # type: ign
                         for j in range(k):
                             N[i, b, j] += Fn[i, cc, j] * Acl[t, b, cc, j]
         # F ← A_cl(t) F
-        for i in range(d):
-            for b in range(d):
-                for j in range(k):
-                    Fn[i, b, j] = 0.0
-                for cc in range(d):
-                    for j in range(k):
-                        Fn[i, b, j] += Acl[t, i, cc, j] * F[cc, b, j]
-        for i in range(d):
-            for b in range(d):
-                for j in range(k):
-                    F[i, b, j] = Fn[i, b, j]
+        matmul(Acl[t], F, Fn)
+        F[:] = Fn
 
 
 @numba.njit(cache=True, error_model="numpy")
@@ -337,15 +344,8 @@ def transport(F, q, t0):  # type: ignore[no-untyped-def]
     d, _, k = F.shape
     tmp = np.empty((d, k))
     for s in range(t0):
-        for i in range(d):
-            for j in range(k):
-                tmp[i, j] = 0.0
-            for b in range(d):
-                for j in range(k):
-                    tmp[i, j] += F[i, b, j] * q[s, b, j]
-        for i in range(d):
-            for j in range(k):
-                q[s, i, j] = tmp[i, j]
+        matvec(F, q[s], tmp)
+        q[s] = tmp
 
 
 @numba.njit(cache=True, error_model="numpy")

@@ -19,6 +19,8 @@ from __future__ import annotations
 import numba
 import numpy as np
 
+from ._compiled import matmul
+
 
 @numba.njit(cache=True, error_model="numpy")
 def respond(A, B, Q, R, H, QT, x0, g, ubar, lam, linear, X, U, demand, sens):  # type: ignore[no-untyped-def]
@@ -172,20 +174,8 @@ def respond(A, B, Q, R, H, QT, x0, g, ubar, lam, linear, X, U, demand, sens):  #
                 for j in range(k):
                     Acl[a, b, j] = A[a, b, j] + Acl[a, b, j]
         # R_λ K_t and P_{t+1}A_cl
-        for i in range(m):
-            for b in range(d):
-                for j in range(k):
-                    RK[i, b, j] = 0.0
-                for l in range(m):
-                    for j in range(k):
-                        RK[i, b, j] += Rl[i, l, j] * K[l, b, j]
-        for a in range(d):
-            for b in range(d):
-                for j in range(k):
-                    PAc[a, b, j] = 0.0
-                for c in range(d):
-                    for j in range(k):
-                        PAc[a, b, j] += P[a, c, j] * Acl[c, b, j]
+        matmul(Rl, K, RK)
+        matmul(P, Acl, PAc)
         # P_t before symmetrising: Q + K_tᵀ(R_λ K_t) + A_clᵀ(P_{t+1}A_cl)
         for a in range(d):
             for b in range(d):
@@ -347,13 +337,7 @@ def respond(A, B, Q, R, H, QT, x0, g, ubar, lam, linear, X, U, demand, sens):  #
                             G[i, b, j] -= L[i, e, j] * G[e, b, j]
                     for j in range(k):
                         G[i, b, j] = G[i, b, j] / L[i, i, j]
-            for a in range(d):
-                for b in range(d):
-                    for j in range(k):
-                        AN[a, b, j] = 0.0
-                    for c in range(d):
-                        for j in range(k):
-                            AN[a, b, j] += Acl[a, c, j] * N[c, b, j]
+            matmul(Acl, N, AN)
             for a in range(d):
                 for b in range(d):
                     for j in range(k):
