@@ -91,25 +91,49 @@ def steady_input(agent: Agent, T: int) -> FloatArray:
 
     Raises InvalidMarketError naming the agent when the equation has no exact solution.
     """
-    if not agent.tracking:
-        return np.zeros((T, agent.m))
-    xref = agent.x_ref if agent.x_ref is not None else np.zeros(agent.d)
-    c = agent.offset_over(T)
-    rhs = (xref - agent.A @ xref)[None, :] - c  # (T, d): B ū(t) = x̄ − A x̄ − c(t)
-    ubar, *_ = np.linalg.lstsq(agent.B, rhs.T, rcond=None)
-    resid = agent.B @ ubar - rhs.T
-    scale = max(1.0, float(np.max(np.abs(rhs))))
-    if float(np.max(np.abs(resid))) > STEADY_STATE_TOL * scale:
-        t = int(np.argmax(np.max(np.abs(resid), axis=0)))
+    return np.asarray(steady_inputs([agent], T)[0])
+
+
+def steady_inputs(agents: Sequence[Agent], T: int) -> FloatArray:
+    """:func:`steady_input` of agents of one shape (d, m), as a (k, T, m) array.
+
+    The least-squares (minimum-norm) ū = B_i⁺(x̄_i − A_i x̄_i − c_i(t)) of every tracking agent
+    (zeros for the others); raises InvalidMarketError naming the first agent for which
+    B_i ū = x̄_i − A_i x̄_i − c_i(t) has no exact solution.
+    """
+    # one batched pseudo-inverse for the group: a least-squares solve per agent was 7.5 of the
+    # 10 ms that building a 300-agent problem took
+    k = len(agents)
+    if k == 0:
+        raise ValueError("steady_inputs needs at least one agent")
+    d, m = agents[0].d, agents[0].m
+    ubar = np.zeros((k, T, m))
+    track = [j for j, a in enumerate(agents) if a.tracking]
+    if not track:
+        return ubar
+    ags = [agents[j] for j in track]
+    A = np.array([a.A for a in ags])
+    B = np.array([a.B for a in ags])
+    xref = np.array([a.x_ref if a.x_ref is not None else np.zeros(d) for a in ags])
+    c = np.array([a.offset_over(T) for a in ags])  # (kt, T, d)
+    rhs = (xref - np.einsum("kij,kj->ki", A, xref))[:, :, None] - c.transpose(0, 2, 1)  # (kt, d, T): B ū = x̄ − A x̄ − c
+    u = np.linalg.pinv(B) @ rhs  # (kt, m, T)
+    resid = np.abs(B @ u - rhs).max(axis=1)  # (kt, T)
+    scale = np.maximum(1.0, np.abs(rhs).max(axis=(1, 2)))
+    bad = np.flatnonzero(resid.max(axis=1) > STEADY_STATE_TOL * scale)
+    if bad.size:
+        j = int(bad[0])
+        t = int(np.argmax(resid[j]))
         raise InvalidMarketError(
-            f"agent '{agent.name}': x_ref is not an equilibrium: x̄ = A x̄ + B ū + c({t}) has no exact "
-            f"solution ū (residual {float(np.max(np.abs(resid))):.3g}); choose x_ref in the reachable "
+            f"agent '{ags[j].name}': x_ref is not an equilibrium: x̄ = A x̄ + B ū + c({t}) has no exact "
+            f"solution ū (residual {float(resid[j].max()):.3g}); choose x_ref in the reachable "
             "steady states",
-            agent=agent.name,
+            agent=ags[j].name,
             field="x_ref",
             rule="steady_state",
         )
-    return np.asarray(ubar.T)
+    ubar[track] = u.transpose(0, 2, 1)
+    return ubar
 
 
 def build(market: Market, T: int | None = None, terminal: Sequence[FloatArray] | None = None) -> LQProblem:
@@ -128,7 +152,7 @@ def build(market: Market, T: int | None = None, terminal: Sequence[FloatArray] |
     groups = []
     for idx in keys.values():
         ags = [agents[i] for i in idx]
-        ubar = np.array([steady_input(a, horizon) for a in ags])  # (k, T, m)
+        ubar = steady_inputs(ags, horizon)  # (k, T, m)
         H = np.array([a.H for a in ags])
         g = np.einsum("kij,ktj->kti", H, ubar)
         c0 = np.einsum("kti,kti->kt", ubar, g)

@@ -140,3 +140,53 @@ def test_tracking_unreachable_reference_is_named() -> None:
     )
     with pytest.raises(solver.InvalidMarketError, match=r"agent 'stiff'.*x_ref is not an equilibrium"):
         solver.clear(solver.Market(agents=(bad,), horizon=2))
+
+
+def test_steady_inputs_of_a_group_are_each_agents_least_squares_solution() -> None:
+    """solver.lq.steady_inputs (one batched pseudo-inverse per group, as build uses it) against
+    each agent's own least-squares solve of B ū(t) = x̄ − A x̄ − c(t), on agents of one shape
+    with and without tracking, a time-varying offset and a constant one; B ū equals the
+    right-hand side exactly (an equilibrium), and the first unreachable x_ref is named."""
+    from solver.lq import steady_inputs
+
+    rng = np.random.default_rng(7)
+    agents = []
+    for j in range(7):
+        A = rng.uniform(-0.5, 0.5, (3, 3))
+        B = rng.standard_normal((3, 2))
+        xr = rng.standard_normal(3)
+        reach = A @ xr - xr + B @ rng.standard_normal(2)  # a c that makes x̄ reachable: x̄ = Ax̄ + Bū + c
+        offset = (xr - A @ xr)[None, :] - (B @ rng.standard_normal((2, N))).T if j % 2 else -reach
+        agents.append(
+            solver.Agent(
+                name=f"a{j}",
+                A=A,
+                B=B,
+                H=np.eye(2),
+                R=np.eye(2),
+                Q=1.0,
+                x0=np.zeros(3),
+                supply=1.0,
+                **({"x_ref": xr, "offset": offset} if j != 3 else {}),
+            )
+        )
+    got = steady_inputs(agents, N)
+    assert got.shape == (7, N, 2)
+    for a, u in zip(agents, got, strict=True):
+        if not a.tracking:
+            assert np.all(u == 0.0)
+            continue
+        rhs = (a.x_ref - a.A @ a.x_ref)[None, :] - a.offset_over(N)
+        ref, *_ = np.linalg.lstsq(a.B, rhs.T, rcond=None)
+        np.testing.assert_allclose(u, ref.T, rtol=1e-10, atol=1e-12)
+        np.testing.assert_allclose(u @ a.B.T, rhs, rtol=1e-10, atol=1e-12)
+    # B of rank 1: x̄ = (1, 1) is reachable for no ū; the first such agent is named
+    stiff = [
+        dataclasses.replace(
+            agents[0], name=f"s{j}", B=np.array([[1.0, 2.0], [0.0, 0.0], [0.0, 0.0]]), offset=None, x_ref=np.ones(3)
+        )
+        for j in range(2)
+    ]
+    with pytest.raises(solver.InvalidMarketError, match=r"agent 's0'.*x_ref is not an equilibrium") as caught:
+        steady_inputs([agents[1], *stiff], N)
+    assert (caught.value.field, caught.value.rule) == ("x_ref", "steady_state")
