@@ -39,7 +39,6 @@ from .errors import InvalidMarketError, NumericalError
 from .lq import LQProblem, build
 from .model import FloatArray, Market
 from .result import ClearingResult, SolverInfo
-from .welfare import solve_welfare
 
 ENGINES = ("newton", "cvxpy")
 DEFAULT_ENGINE = "newton"
@@ -140,6 +139,11 @@ def _reference(
     problem: LQProblem, *, price_threshold: float | None, time_limit: float | None, t0: float
 ) -> ClearingResult:
     """The ``"cvxpy"`` engine: the first certified attempt of :data:`REFERENCE_LADDER`."""
+    # cvxpy on first use: a third of a second of every import of the solver otherwise, paid by
+    # each server and CLI run that never asks for the reference engine (the service's solve
+    # pool preloads it, service.sandbox.PRELOAD)
+    from .welfare import solve_welfare
+
     grid = problem.grid
     best: tuple[ClearingResult, str] | None = None
     failures: list[str] = []

@@ -27,13 +27,10 @@ rcParams["svg.hashsalt"] = "microclear"
 rcParams["svg.fonttype"] = "none"
 rcParams["text.parse_math"] = False  # names and labels are plain text: "$\\frac{$" is a name, not TeX
 
-FORMATS = ("svg", "png")
-_MEDIA = {"svg": "image/svg+xml", "png": "image/png"}
-
-
-def media_type(fmt: str) -> str:
-    """The HTTP media type of a plot format."""
-    return _MEDIA[fmt]
+# the formats and their media types live apart from matplotlib (service.domain.plot_formats),
+# so that the API's routes can be declared without importing it; here for the plot functions' callers
+from service.domain.plot_formats import FORMATS as FORMATS  # noqa: E402
+from service.domain.plot_formats import media_type as media_type  # noqa: E402
 
 
 def render(fig: Figure, fmt: str) -> bytes:

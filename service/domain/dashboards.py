@@ -14,7 +14,6 @@ from zoneinfo import ZoneInfo
 
 from sqlalchemy.orm import Session
 
-import service.domain.charts as charts
 import service.domain.communities as communities
 import service.domain.jobs as jobs
 import service.domain.runs as runs
@@ -63,6 +62,8 @@ def prices_plot(session: Session, p: Principal, run_id: int, fmt: str, tz: str |
     """λ*_t over the interval start times in ``tz`` (default: the community's time zone) as
     :func:`charts.price_figure` draws it (λ† dashed or noted off the scale, prices above λ† in
     red, binding intervals shaded), and the grid's π_t and ρ_t when the run had a grid connection."""
+    import service.domain.charts as charts  # matplotlib on the first plot, not at start-up
+
     run = _succeeded(runs.read_run(session, p, run_id))
     zone = ZoneInfo(tz) if tz is not None else _community_zone(session, run)  # tz: validated at the API
     assert run.intervals is not None and run.prices is not None
@@ -85,6 +86,8 @@ def prices_plot(session: Session, p: Principal, run_id: int, fmt: str, tz: str |
 def schedule_plot(session: Session, p: Principal, run_id: int, fmt: str, tz: str | None = None) -> bytes:
     """Each visible agent's energy use h_i(t) and trade e_i(t) (an agent sees only its own),
     over the interval start times in ``tz`` (default: the community's time zone)."""
+    import service.domain.charts as charts  # matplotlib on the first plot, not at start-up
+
     run = _succeeded(runs.read_run(session, p, run_id))
     zone = ZoneInfo(tz) if tz is not None else _community_zone(session, run)  # tz: validated at the API
     data = {a.name: {"h": a.resource_use, "e": a.trades} for a in run.agents or []}
@@ -94,6 +97,8 @@ def schedule_plot(session: Session, p: Principal, run_id: int, fmt: str, tz: str
 def payments_plot(session: Session, p: Principal, run_id: int, fmt: str, tz: str | None = None) -> bytes:
     """Each visible building's payment λ*_t e_i(t) per interval and its total (an agent sees only
     its own), over the interval start times in ``tz`` (default: the community's time zone)."""
+    import service.domain.charts as charts  # matplotlib on the first plot, not at start-up
+
     run = _succeeded(runs.read_run(session, p, run_id))
     zone = ZoneInfo(tz) if tz is not None else _community_zone(session, run)  # tz: validated at the API
     assert run.settlement is not None

@@ -30,6 +30,12 @@ def block(emit: Emit) -> None:
     threading.Event().wait()
 
 
+def loaded(emit: Emit, names: list[str]) -> list[str]:
+    import sys
+
+    return [name for name in names if name in sys.modules]
+
+
 def refuse(emit: Emit) -> None:
     raise ProblemError(422, "invalid-market", "agent 'b1': H is not SPD", rule="positive_definite", agent="b1")
 
@@ -46,6 +52,13 @@ def test_a_value_and_its_events_come_back(pool: SolvePool) -> None:
     events: list[tuple[object, ...]] = []
     assert pool.run(allocate, 1000, on_event=events.append) == 1000.0
     assert events == [("allocating", 1000)]
+
+
+def test_a_child_starts_with_the_solver_and_cvxpy_imported(pool: SolvePool) -> None:
+    """The solver imports cvxpy only for the reference engine (a fallback of any clearing); the
+    pool's forkserver preloads it, so a job that falls back pays no import and the memory
+    allowance is on top of it."""
+    assert pool.run(loaded, ["solver", "solver.welfare", "cvxpy"]) == ["solver", "solver.welfare", "cvxpy"]
 
 
 def test_a_problem_raised_in_the_child_is_raised_in_the_parent_whole(pool: SolvePool) -> None:
@@ -75,6 +88,7 @@ def test_a_runaway_loop_ends_at_its_cpu_time(pool: SolvePool) -> None:
     assert pool.run(allocate, 10) == 10.0
 
 
+@pytest.mark.serial
 def test_the_wall_clock_limit_kills_a_call_that_never_returns(pool: SolvePool) -> None:
     started = time.monotonic()
     with pytest.raises(WallTimeExceeded) as caught:

@@ -14,8 +14,8 @@ from typing import Annotated, Any
 from fastapi import APIRouter, Query, Response
 from sqlalchemy.orm import Session
 
-import service.domain.charts as plots
 import service.domain.dashboards as views
+import service.domain.plot_formats as plots
 from service.domain.auth import Principal
 from service.schemas import TimeZoneName
 from service.web.deps import CallerDep
