@@ -257,6 +257,7 @@ def test_openapi_and_docs_are_served(client: AppClient) -> None:
     assert health["status"] == "ok" and health["revision"] is not None
 
 
+@pytest.mark.serial
 def test_api_answers_while_a_bisection_runs(client: AppClient) -> None:
     c = paper_community(client)
     r = client.post(f"/admin/communities/{c.id}/delta-max", json={"method": "bisection", "wait": False})

@@ -64,6 +64,7 @@ def test_delta_max_job_reports_step_bracket_and_lambda(client: AppClient) -> Non
     assert p["lambda_bar"] == pytest.approx(20.0, abs=0.05)  # λ̄*(L_k) closes in on λ†
 
 
+@pytest.mark.serial
 def test_job_events_stream_progress_until_the_job_ends(client: AppClient, slow_steps: None) -> None:
     c = paper_community(client)
     job_url = client.post(f"/admin/communities/{c.id}/delta-max", json={"wait": False}).headers["location"]

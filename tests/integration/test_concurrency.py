@@ -105,6 +105,7 @@ def test_event_streams_are_counted_per_caller_and_freed_when_they_end(server: Se
         assert again.status_code == 200
 
 
+@pytest.mark.serial
 @pytest.mark.parametrize("database", ["sqlite"], indirect=True)
 def test_slow_bodies_hold_no_slot_and_time_out_with_408(database: Path | str, tmp_path: Path) -> None:
     """Slow bodies (issue 14, finding 1): 16 sockets trickling a body a byte at a time, against
@@ -146,6 +147,7 @@ def test_slow_bodies_hold_no_slot_and_time_out_with_408(database: Path | str, tm
                 s.close()
 
 
+@pytest.mark.serial
 @pytest.mark.parametrize("database", ["sqlite"], indirect=True)
 def test_a_body_without_a_valid_token_is_refused_before_it_is_read(database: Path | str, tmp_path: Path) -> None:
     """Authentication from the headers (issue 14, finding 1): 16 sockets that send a POST's
@@ -216,6 +218,7 @@ def _seed_community(db_path: Path, name: str, agents: int) -> tuple[int, int]:
         engine.dispose()
 
 
+@pytest.mark.serial
 @pytest.mark.slow
 @pytest.mark.parametrize("database", ["sqlite"], indirect=True)
 def test_freezing_a_large_community_does_not_hold_the_write_lock(database: Path, tmp_path: Path) -> None:

@@ -11,6 +11,7 @@ among them — are not run, and the fresh venv cannot see the checkout.
 
 from __future__ import annotations
 
+import fcntl
 import json
 import os
 import shutil
@@ -78,10 +79,10 @@ def _ok(proc: subprocess.CompletedProcess[str]) -> str:
     return proc.stdout
 
 
-@pytest.fixture(scope="module")
-def installed(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Installed]:
-    tmp = tmp_path_factory.mktemp("wheel")
-    src, dist, venv, work = tmp / "src", tmp / "dist", tmp / "venv", tmp / "work"
+def _build_and_install(tmp: Path) -> tuple[Path, Path]:
+    """The wheel built from a copy of the tree, installed into a fresh venv ``tmp/venv`` and its
+    compiled kernels put into its numba cache: (venv, site-packages)."""
+    src, dist, venv = tmp / "src", tmp / "dist", tmp / "venv"
     shutil.copytree(ROOT, src, ignore=shutil.ignore_patterns(*JUNK))
     pip = (sys.executable, "-m", "pip", "--disable-pip-version-check", "--quiet")
     _run(*pip, "wheel", "--no-deps", "--no-build-isolation", "-w", dist, src)
@@ -92,7 +93,35 @@ def installed(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Installed]:
     site = venv / "lib" / f"python{sys.version_info[0]}.{sys.version_info[1]}" / "site-packages"
     deps = dict.fromkeys(sysconfig.get_paths()[k] for k in ("purelib", "platlib"))
     (site / "_microclear_test_deps.pth").write_text("".join(f"{p}\n" for p in deps), encoding="utf-8")
-    work.mkdir()
+    # the compiled kernels into the installed package's numba cache, as the image's build does
+    # (Dockerfile): compiling them is ~27 s of CPU, which under make test's parallel workers could
+    # run a first `microclear clear` past its 60 s timeout; the tests load them from the cache
+    env = {k: v for k, v in os.environ.items() if not k.startswith(("MICROCLEAR_", "PYTHON"))}
+    warm = [str(venv / "bin" / "python"), "-c", "import solver; assert solver.warm_kernels()"]
+    _ok(subprocess.run(warm, env=env, cwd=tmp, capture_output=True, text=True, timeout=600))
+    return venv, site
+
+
+@pytest.fixture(scope="module")
+def installed(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Installed]:
+    """The installed wheel, and a working directory of this module's own.  Under pytest-xdist the
+    workers that run tests of this module share one build (the first builds it, under a lock, in
+    the session's common temporary directory; it is ~50 s of CPU): only the venv is shared, each
+    worker has its own working directory and databases."""
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        shared = tmp_path_factory.getbasetemp().parent / "wheel"
+        with (tmp_path_factory.getbasetemp().parent / "wheel.lock").open("w") as lock:
+            fcntl.flock(lock, fcntl.LOCK_EX)
+            if not (shared / "installed").exists():
+                shutil.rmtree(shared, ignore_errors=True)  # a build that failed half-way
+                shared.mkdir()
+                _build_and_install(shared)
+                (shared / "installed").touch()
+        venv = shared / "venv"
+        site = venv / "lib" / f"python{sys.version_info[0]}.{sys.version_info[1]}" / "site-packages"
+    else:
+        venv, site = _build_and_install(tmp_path_factory.mktemp("wheel"))
+    work = tmp_path_factory.mktemp("wheel-work")
     env = {k: v for k, v in os.environ.items() if not k.startswith(("MICROCLEAR_", "PYTHON"))}
     env["MICROCLEAR_DATABASE_URL"] = f"sqlite:///{work / 'microclear.sqlite3'}"
     env["MICROCLEAR_ADMIN_TOKEN"] = "wheel-admin-token"

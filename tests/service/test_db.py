@@ -50,6 +50,7 @@ def test_db_concurrent_writers_of_one_process_all_commit_one_at_a_time(tmp_path:
         assert sorted(s.execute(text("SELECT i FROM t")).scalars()) == list(range(16))
 
 
+@pytest.mark.serial
 def test_db_a_writer_waits_at_most_the_busy_timeout_then_database_is_locked(tmp_path: Path) -> None:
     write, read = _factory(tmp_path, busy_timeout_ms=200)
     holding, release = threading.Event(), threading.Event()
