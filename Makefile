@@ -27,8 +27,14 @@ BIN := $(VENV)/bin
 # bytecode even where the environment says not to (PYTHONDONTWRITEBYTECODE=1 on this machine,
 # which kept pytest from keeping that cache; see the target-specific export below); it goes to
 # __pycache__ (git-ignored) and .venv
-WARM_UP := $(BIN)/python -m compileall -q service solver migrations && $(BIN)/python -c "import solver; solver.warm_kernels()" \
-	&& $(BIN)/python -m pytest --collect-only -q >/dev/null
+# numba's compile (~25 s, one core) and the collection (~20 s) run side by side, after the bytecode
+WARM_UP := $(BIN)/python -m compileall -q service solver migrations \
+	&& { $(BIN)/python -c "import solver; solver.warm_kernels()" & kernels=$$!; \
+	     $(BIN)/python -m pytest --collect-only -q >/dev/null; collected=$$?; wait $$kernels && exit $$collected; }
+# the test files with tests marked serial: the serial run collects only these (collecting the
+# whole suite to deselect all but a few of its 1540 tests took 9 s); the parallel run's
+# -m "not serial" leaves out every serial test wherever it is, and a mark.serial is in its file
+SERIAL_FILES := $(shell grep -rl --include='test_*.py' 'mark\.serial' tests)
 # microclear with its test extra (make test, make bench)
 STAMP := $(VENV)/.installed
 # microclear with its runtime dependencies only (make demo): no playwright, schemathesis, mypy
@@ -60,7 +66,7 @@ test: $(STAMP)
 	$(BIN)/ruff format --check .
 	($(WARM_UP)) & warming=$$!; $(BIN)/mypy solver service; typed=$$?; wait $$warming && exit $$typed
 	$(BIN)/python -m pytest -q -n $(PYTEST_WORKERS) --dist worksteal -m "not serial" --durations=20
-	$(BIN)/python -m pytest -q -m serial --durations=20
+	$(BIN)/python -m pytest -q -m serial --durations=20 $(SERIAL_FILES)
 
 test-fast: $(STAMP)
 	scripts/ensure-services.sh
@@ -68,7 +74,7 @@ test-fast: $(STAMP)
 	$(BIN)/ruff format --check .
 	($(WARM_UP)) & warming=$$!; $(BIN)/mypy solver service; typed=$$?; wait $$warming && exit $$typed
 	$(BIN)/python -m pytest -q -n $(PYTEST_WORKERS) --dist worksteal -m "not slow and not serial" --durations=20
-	$(BIN)/python -m pytest -q -m "serial and not slow" --durations=20
+	$(BIN)/python -m pytest -q -m "serial and not slow" --durations=20 $(SERIAL_FILES)
 
 bench: $(STAMP)
 	$(BIN)/python bench/run_all.py
