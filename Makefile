@@ -35,7 +35,10 @@ WARM_UP := $(BIN)/python -m compileall -q service solver migrations \
 # whole suite to deselect all but a few of its 1540 tests took 9 s); the parallel run's
 # -m "not serial" leaves out every serial test wherever it is, and a mark.serial is in its file
 SERIAL_FILES := $(shell grep -rl --include='test_*.py' 'mark\.serial' tests)
-# microclear with its test extra (make test, make bench)
+# microclear with its test extra (make test, make bench), installed without compiling every
+# installed module to bytecode (pip's default: 35 → 14 s in a fresh clone, most of it scipy's,
+# playwright's and the test tools' modules that no test imports): what is imported is compiled
+# and written on first import, as make test and make bench let every process write bytecode
 STAMP := $(VENV)/.installed
 # microclear with its runtime dependencies only (make demo): no playwright, schemathesis, mypy
 DEMO_STAMP := $(VENV)/.installed-demo
@@ -45,7 +48,7 @@ DEMO_STAMP := $(VENV)/.installed-demo
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
-	$(BIN)/python -m pip install --quiet -e '.[test]'
+	$(BIN)/python -m pip install --quiet --no-compile -e '.[test]'
 	touch $(STAMP)
 
 $(DEMO_STAMP): pyproject.toml
@@ -54,8 +57,8 @@ $(DEMO_STAMP): pyproject.toml
 	$(BIN)/python -m pip install --quiet -e .
 	touch $(DEMO_STAMP)
 
-# the tests, their warm-up and every process they start write bytecode (WARM_UP above)
-test test-fast: export PYTHONDONTWRITEBYTECODE =
+# the tests, their warm-up, the benchmarks and every process they start write bytecode (WARM_UP above)
+test test-fast bench: export PYTHONDONTWRITEBYTECODE =
 
 demo: $(DEMO_STAMP)
 	$(BIN)/microclear demo --port $(PORT)
