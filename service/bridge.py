@@ -309,6 +309,11 @@ class JobInputs(_Frozen):
         shapes = [(len(a.A), len(a.B[0]) if a.B else 0) for a in self.agents]
         return solver.estimate_cost(shapes, self.community.horizon, solves=solves)
 
+    def planned_clearings(self, method: ShapingMethod, steps: int) -> int:
+        """:func:`solver.planned_clearings` of a δ_max of these inputs by ``method`` with ``steps``."""
+        tracking = any(a.tracking is not None for a in self.agents)
+        return solver.planned_clearings(str(method), len(self.agents), tracking=tracking, steps=steps)
+
     def to_market(self) -> solver.Market:
         """The market with every agent's submitted preference (no cap applied)."""
         return solver.Market(

@@ -31,7 +31,7 @@ from .result import (
 from .riccati import best_response
 from .rolling import simulate_rolling
 from .scenario import ScenarioGrid, load_market, market_from_dict, resolve_series, scenario_grid
-from .shaping import METHODS, check_cap, corner_check, delta_max
+from .shaping import METHODS, check_cap, corner_check, delta_max, planned_clearings
 
 __all__ = [
     "CERT_TOL",
@@ -68,6 +68,7 @@ __all__ = [
     "estimate_cost",
     "load_market",
     "market_from_dict",
+    "planned_clearings",
     "resolve_series",
     "scenario_grid",
     "simulate_rolling",

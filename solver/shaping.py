@@ -629,7 +629,7 @@ def safe_bisection(
             f"the safe search found no δ in (0, {d0:g}) with λ̄*(δ) ≤ λ† = {cap:g} after {len(trace)} steps; "
             "increase steps"
         )
-    samples = (8 if any(a.tracking for a in market.agents) else 0) if box is None else int(box)
+    samples = (BOX_SAMPLES if any(a.tracking for a in market.agents) else 0) if box is None else int(box)
     box_check: dict[str, object] | None = None
     if samples > 0:
         b, lam_b, d, box_check = _box_safe(
@@ -725,6 +725,36 @@ def _box_safe(
         )
     report.update(passed=False, lowered_to=lo, lowered_by=f"{box_steps} halvings of [0, {b:g}]")
     return lo, lam_lo, hi, report
+
+
+#: random points of the box (0, δ]ⁿ that :func:`safe_bisection` checks by default in tracking markets
+BOX_SAMPLES = 8
+#: clearings allowed for a searched δ_max's bracket in :func:`planned_clearings`: λ̄* at d_ϱ and
+#: after each of up to 9 doublings (d_ϱ = 512 from the default initial upper end 1)
+BRACKET_ALLOWANCE = 10
+
+
+def planned_clearings(method: str, n: int, *, tracking: bool, steps: int = 30, scan: int = 24) -> int:
+    """The clearings a δ_max by ``method`` plans on a market of n agents (``tracking``: some agent
+    tracks a reference), with :func:`delta_max`'s defaults otherwise: what a budget should count.
+
+    ``"bisection"`` and ``"regula-falsi"``: :data:`BRACKET_ALLOWANCE` + ``steps`` (the root finder
+    takes at most as many in the usual case, and stops early).  ``"safe"``: those plus its ``scan``
+    points and, in tracking markets (where it checks the box), the 2n + :data:`BOX_SAMPLES` box
+    points once.  ``"theorem2"`` / ``"theorem3"``: 1.  Not counted, being the exceptions: more
+    doublings than the allowance, the root finder's safeguard steps, and a failed box check's
+    lowering (up to ``box_steps`` × (2n + :data:`BOX_SAMPLES` + 1) more clearings).
+    """
+    if method not in METHODS:
+        raise InvalidMarketError(
+            f"unknown shaping method '{method}'; choose one of {', '.join(METHODS)}", field="method", rule="choice"
+        )
+    if method in ("theorem2", "theorem3"):
+        return 1
+    planned = BRACKET_ALLOWANCE + steps
+    if method == "safe":
+        planned += scan + ((2 * n + BOX_SAMPLES) if tracking else 0)
+    return planned
 
 
 def delta_max(market: Market, method: str = "bisection", **options: object) -> ShapingResult:

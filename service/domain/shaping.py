@@ -23,9 +23,6 @@ from service.problems import ProblemError, limit_exceeded, not_found
 from service.schemas import DeltaMaxRequest, ShapingRead
 from service.store.models import ShapingRecord
 
-#: solves counted for a searched δ_max beyond its bisection steps (the bracket, the scan)
-SEARCH_SOLVES = 10
-
 
 def prepare_delta_max(
     session: Session,
@@ -55,7 +52,9 @@ def prepare_delta_max(
     method = ShapingMethod(body.method)
     searched = method.searches
     if budget is not None:
-        solves = (body.steps or default_steps) + SEARCH_SOLVES if searched else 1
+        # the clearings the method plans (solver.planned_clearings): for the safe search with
+        # tracking agents that includes the 2n + 8 box points, which dwarf the steps for large n
+        solves = inputs.planned_clearings(method, body.steps or default_steps)
         budget.require(inputs.cost(solves), what=f"the δ_max ({method})")
     payload = DeltaMaxPayload(
         inputs=inputs,

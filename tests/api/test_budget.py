@@ -4,11 +4,12 @@ refused at submission — POST /clear, δ_max and a replay — with 422 naming t
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import solver
 
-from .support import assert_problem, paper_community, row_counts, running_app
+from .support import ROOT, assert_problem, create_community, paper_community, register, row_counts, running_app
 
 
 def _paper_estimate(solves: int = 1) -> solver.CostEstimate:
@@ -53,3 +54,38 @@ def test_budget_a_replay_over_the_budget_is_refused(db_path: Path) -> None:
     with running_app(db_path, max_job_memory_bytes=1024) as client:  # the budget was lowered since
         p = assert_problem(client.get(f"/clearings/{run_id}/replay"), 422, "limit-exceeded")
         assert p["limit"] == "max_job_memory_bytes" and p["value"] == _paper_estimate().bytes
+
+
+def test_budget_a_safe_delta_max_with_tracking_buildings_counts_its_box_points(db_path: Path) -> None:
+    """The safe search checks 2n + 8 points of the box (0, δ]ⁿ in markets with tracking agents
+    (buildings track their setpoint): the budget counts them beside the bracket, the scan and the
+    steps (solver.planned_clearings), so a budget that holds the search without them refuses it,
+    naming the count, while a bisection of the same steps still runs."""
+    microgrid = json.loads((ROOT / "examples" / "microgrid.json").read_text(encoding="utf-8"))
+    buildings = [a for a in microgrid["agents"] if "building" in a][:2]
+    steps = 8
+    with running_app(db_path) as client:
+        c = create_community(client, "heatwave", horizon=24, price_threshold=microgrid["price_threshold"])
+        shapes = []
+        for a in buildings:
+            body = {"name": a["name"], "building": {k: v for k, v in a["building"].items() if k != "interval_minutes"}}
+            r = client.post(f"/communities/{c.id}/agents", json=body, token=c.enrollment_key)
+            assert r.status_code == 201, r.text
+            shapes.append((len(r.json()["A"]), len(r.json()["B"][0])))
+        grid = next(a for a in microgrid["agents"] if a["name"] == "grid")  # the night's supply
+        register(client, c, {k: grid[k] for k in ("name", "A", "B", "H", "R", "x0", "q")}, forecast=grid["supply"])
+        shapes.append((len(grid["A"]), len(grid["B"][0])))
+    one = solver.estimate_cost(shapes, 24)
+    without_box = 10 + steps + 24  # the bracket allowance, the steps, the scan
+    with running_app(db_path, max_job_flops=without_box * one.flops) as client:
+        before = row_counts(db_path)
+        p = assert_problem(
+            client.post(f"/admin/communities/{c.id}/delta-max", json={"method": "safe", "steps": steps}),
+            422,
+            "limit-exceeded",
+        )
+        assert p["estimate"]["solves"] == without_box + 2 * len(shapes) + 8  # n = 3 agents
+        assert p["value"] == solver.estimate_cost(shapes, 24, solves=without_box + 14).flops > p["max"]
+        assert row_counts(db_path) == before  # nothing queued
+        r = client.post(f"/admin/communities/{c.id}/delta-max", json={"method": "bisection", "steps": steps})
+        assert r.status_code == 200, r.text

@@ -171,3 +171,29 @@ def test_safe_keeps_the_speed_of_regulation_markets_no_box_unless_asked(market: 
     boxed = solver.delta_max(market, method="safe", box=4)
     assert boxed.detail["box_check"]["passed"] is True and boxed.delta_max == plain.delta_max
     assert boxed.detail["evaluations"] == plain.detail["evaluations"] + 2 * market.n + 4
+
+
+@pytest.mark.parametrize("method", ["bisection", "regula-falsi", "safe"])
+def test_planned_clearings_cover_what_a_search_evaluates(market: solver.Market, method: str) -> None:
+    """solver.planned_clearings (what the service's budget counts for a δ_max job) against the
+    clearings each search reports: at most the plan on the paper's market (its bracket needs few
+    doublings), and the closed forms are one."""
+    result = solver.delta_max(market, method=method, steps=12)
+    planned = solver.planned_clearings(method, market.n, tracking=False, steps=12)
+    detail = result.detail
+    used = detail["evaluations"] if "evaluations" in detail else 1 + detail["doublings"] + result.iterations
+    assert used <= planned
+    assert solver.planned_clearings("theorem3", market.n, tracking=False) == 1
+
+
+def test_planned_clearings_of_the_safe_search_count_the_box_points_it_checks_in_tracking_markets() -> None:
+    """In a tracking market the safe search checks 2n + 8 box points on top of its scan and
+    steps (issue 15's note: the budget used to leave them out, ~290 clearings on 6 agents); the
+    plan counts exactly the points the search evaluated."""
+    market = tracking_market(2)
+    safe = solver.delta_max(market, method="safe", steps=10)
+    with_box = solver.planned_clearings("safe", market.n, tracking=True, steps=10)
+    without = solver.planned_clearings("safe", market.n, tracking=False, steps=10)
+    assert with_box - without == safe.detail["box_check"]["points"] == 2 * market.n + 8
+    with pytest.raises(solver.InvalidMarketError, match="unknown shaping method 'newton'"):
+        solver.planned_clearings("newton", 3, tracking=False)
