@@ -57,8 +57,10 @@ $(DEMO_STAMP): pyproject.toml
 	$(BIN)/python -m pip install --quiet -e .
 	touch $(DEMO_STAMP)
 
-# the tests, their warm-up, the benchmarks and every process they start write bytecode (WARM_UP above)
-test test-fast bench: export PYTHONDONTWRITEBYTECODE =
+# the tests, their warm-up, the benchmarks, the demo and every process they start write bytecode
+# (WARM_UP above; the demo too: in a venv that make test installed without compiling, its server
+# would otherwise compile what it imports anew at every start)
+test test-fast bench demo: export PYTHONDONTWRITEBYTECODE =
 
 demo: $(DEMO_STAMP)
 	$(BIN)/microclear demo --port $(PORT)
