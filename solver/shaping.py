@@ -30,6 +30,13 @@ from .model import FloatArray, Market
 from .result import CapCheck, ShapingResult
 
 METHODS = ("bisection", "theorem2", "theorem3", "safe", "regula-falsi")
+#: points of (0, d_ϱ] on which :func:`safe_bisection` scans λ̄* from below by default
+SCAN_POINTS = 24
+#: random points of the box (0, δ]ⁿ that :func:`safe_bisection` checks by default in tracking markets
+BOX_SAMPLES = 8
+#: clearings allowed for a searched δ_max's bracket in :func:`planned_clearings`: λ̄* at d_ϱ and
+#: after each of up to 9 doublings (d_ϱ = 512 from the default initial upper end 1)
+BRACKET_ALLOWANCE = 10
 #: the methods that search λ̄*(δ) by clearing (the others are closed forms)
 SEARCHES = ("bisection", "safe", "regula-falsi")
 
@@ -529,7 +536,7 @@ def safe_bisection(
     market: Market,
     *,
     initial_upper: float = 1.0,
-    scan: int = 24,
+    scan: int = SCAN_POINTS,
     steps: int = 30,
     tol: float | None = None,
     max_doublings: int = 60,
@@ -727,14 +734,7 @@ def _box_safe(
     return lo, lam_lo, hi, report
 
 
-#: random points of the box (0, δ]ⁿ that :func:`safe_bisection` checks by default in tracking markets
-BOX_SAMPLES = 8
-#: clearings allowed for a searched δ_max's bracket in :func:`planned_clearings`: λ̄* at d_ϱ and
-#: after each of up to 9 doublings (d_ϱ = 512 from the default initial upper end 1)
-BRACKET_ALLOWANCE = 10
-
-
-def planned_clearings(method: str, n: int, *, tracking: bool, steps: int = 30, scan: int = 24) -> int:
+def planned_clearings(method: str, n: int, *, tracking: bool, steps: int = 30, scan: int = SCAN_POINTS) -> int:
     """The clearings a δ_max by ``method`` plans on a market of n agents (``tracking``: some agent
     tracks a reference), with :func:`delta_max`'s defaults otherwise: what a budget should count.
 
@@ -749,7 +749,7 @@ def planned_clearings(method: str, n: int, *, tracking: bool, steps: int = 30, s
         raise InvalidMarketError(
             f"unknown shaping method '{method}'; choose one of {', '.join(METHODS)}", field="method", rule="choice"
         )
-    if method in ("theorem2", "theorem3"):
+    if method not in SEARCHES:  # a closed-form bound
         return 1
     planned = BRACKET_ALLOWANCE + steps
     if method == "safe":
