@@ -79,9 +79,18 @@ def _ok(proc: subprocess.CompletedProcess[str]) -> str:
     return proc.stdout
 
 
-def _build_and_install(tmp: Path) -> tuple[Path, Path]:
+def _site_packages(venv: Path) -> Path:
+    return venv / "lib" / f"python{sys.version_info[0]}.{sys.version_info[1]}" / "site-packages"
+
+
+def _outside_env() -> dict[str, str]:
+    """This process's environment without its MICROCLEAR_ and PYTHON settings."""
+    return {k: v for k, v in os.environ.items() if not k.startswith(("MICROCLEAR_", "PYTHON"))}
+
+
+def _build_and_install(tmp: Path) -> Path:
     """The wheel built from a copy of the tree, installed into a fresh venv ``tmp/venv`` and its
-    compiled kernels put into its numba cache: (venv, site-packages)."""
+    compiled kernels put into its numba cache: the venv."""
     src, dist, venv = tmp / "src", tmp / "dist", tmp / "venv"
     shutil.copytree(ROOT, src, ignore=shutil.ignore_patterns(*JUNK))
     pip = (sys.executable, "-m", "pip", "--disable-pip-version-check", "--quiet")
@@ -90,16 +99,15 @@ def _build_and_install(tmp: Path) -> tuple[Path, Path]:
     _run(sys.executable, "-m", "venv", "--without-pip", venv)
     # into the empty venv first: pip must not see this venv's (editable) microclear through the .pth
     _run(*pip, "--python", venv / "bin" / "python", "install", "--no-deps", "--no-index", wheel)
-    site = venv / "lib" / f"python{sys.version_info[0]}.{sys.version_info[1]}" / "site-packages"
+    site = _site_packages(venv)
     deps = dict.fromkeys(sysconfig.get_paths()[k] for k in ("purelib", "platlib"))
     (site / "_microclear_test_deps.pth").write_text("".join(f"{p}\n" for p in deps), encoding="utf-8")
     # the compiled kernels into the installed package's numba cache, as the image's build does
     # (Dockerfile): compiling them is ~27 s of CPU, which under make test's parallel workers could
     # run a first `microclear clear` past its 60 s timeout; the tests load them from the cache
-    env = {k: v for k, v in os.environ.items() if not k.startswith(("MICROCLEAR_", "PYTHON"))}
     warm = [str(venv / "bin" / "python"), "-c", "import solver; assert solver.warm_kernels()"]
-    _ok(subprocess.run(warm, env=env, cwd=tmp, capture_output=True, text=True, timeout=600))
-    return venv, site
+    _ok(subprocess.run(warm, env=_outside_env(), cwd=tmp, capture_output=True, text=True, timeout=600))
+    return venv
 
 
 @pytest.fixture(scope="module")
@@ -118,16 +126,15 @@ def installed(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Installed]:
                 _build_and_install(shared)
                 (shared / "installed").touch()
         venv = shared / "venv"
-        site = venv / "lib" / f"python{sys.version_info[0]}.{sys.version_info[1]}" / "site-packages"
     else:
-        venv, site = _build_and_install(tmp_path_factory.mktemp("wheel"))
+        venv = _build_and_install(tmp_path_factory.mktemp("wheel"))
     work = tmp_path_factory.mktemp("wheel-work")
-    env = {k: v for k, v in os.environ.items() if not k.startswith(("MICROCLEAR_", "PYTHON"))}
+    env = _outside_env()
     env["MICROCLEAR_DATABASE_URL"] = f"sqlite:///{work / 'microclear.sqlite3'}"
     env["MICROCLEAR_ADMIN_TOKEN"] = "wheel-admin-token"
     # the session clock (one second into a whole hour), so the demo's window never straddles an hour
     env["MICROCLEAR_CLOCK"] = f"offset:{hour_start_offset():.6f}"
-    yield Installed(venv=venv, site=site.resolve(), env=env, cwd=work)
+    yield Installed(venv=venv, site=_site_packages(venv).resolve(), env=env, cwd=work)
 
 
 def _paper_prices() -> list[float]:
