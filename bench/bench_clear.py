@@ -24,7 +24,7 @@ import time
 
 import numpy as np
 from common import peak_rss_mb, timed
-from markets import CLASSES, market_of
+from markets import ALLOCATOR, CLASSES, KERNELS, market_of
 
 from solver.certificate import certify_problem
 from solver.clearing import solve_lq
@@ -49,7 +49,8 @@ def main() -> None:
     classes = args.classes.split(",")
     print(
         f"bench_clear: one clearing, N = {N}, classes {', '.join(classes)} "
-        f"(best of {args.repeat} for the engine, one cvxpy run up to n = {args.reference_max})"
+        f"(best of {args.repeat} for the engine, one cvxpy run up to n = {args.reference_max}; "
+        f"kernels {KERNELS}, malloc {ALLOCATOR})"
     )
     print(
         f"{'class':>11} {'n':>5} {'binding':>7} {'iters':>5} {'evals':>5} {'cvxpy s':>8} {'engine s':>8} "

@@ -22,7 +22,7 @@ import time
 
 import numpy as np
 from common import best_of, peak_rss_mb
-from markets import CLASSES, market_of
+from markets import ALLOCATOR, CLASSES, KERNELS, market_of
 
 from solver.clearing import solve_lq
 from solver.engine import solve_dual
@@ -93,7 +93,10 @@ def main() -> None:
         args.sizes, args.horizon, args.repeat, args.horizon_n, args.horizons = "20,200", 24, 1, 50, "24,72"
     sizes = [int(s) for s in args.sizes.split(",")]
     N = args.horizon
-    print(f"bench_scaling: N = {N}; each class and n in its own process (best of {args.repeat})")
+    print(
+        f"bench_scaling: N = {N}; each class and n in its own process (best of {args.repeat}; "
+        f"kernels {KERNELS}, malloc {ALLOCATOR})"
+    )
     print(
         f"{'class':>11} {'n':>6} {'iters':>5} {'engine s':>9} {'µs/agent':>9} {'clear s':>8} {'µs/agent':>9} "
         f"{'clear CPU s':>11} {'build s':>8} {'peak RSS MiB':>12}"

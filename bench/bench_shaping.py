@@ -28,7 +28,7 @@ import cvxpy as cp
 import numpy as np
 import scipy.sparse as sp
 from common import peak_rss_mb, timed
-from markets import CLASSES, market_of
+from markets import ALLOCATOR, CLASSES, KERNELS, market_of
 
 import solver
 from solver.engine import solve_dual
@@ -128,7 +128,7 @@ def main() -> None:
     N = args.horizon
     print(
         f"bench_shaping: δ_max, {args.steps} bisection steps or the root finder to the same bracket width "
-        f"(newton: best of {args.repeat}; DPP: one run of Algorithm 1)"
+        f"(newton: best of {args.repeat}; DPP: one run of Algorithm 1; kernels {KERNELS}, malloc {ALLOCATOR})"
     )
     print(
         f"{'market':>22} {'solves':>6} {'rf solves':>9} {'DPP s':>7} {'compile s':>9} {'bisect s':>8} {'rf s':>7} "

@@ -21,8 +21,11 @@ from solver.lq import build
 from solver.riccati import best_response, resource_use
 
 #: every bench script (and each child process of bench_scaling) imports this module first: the
-#: compiled kernels, when numba is installed, are compiled or loaded from its cache here, as a
-#: worker does when it starts, so no timing includes the compilation
+#: compiled kernels, when numba is installed, are compiled or loaded from its cache here, and
+#: malloc keeps freed memory for reuse (solver.allocator), as a worker's solve process does
+#: when it starts, so no timing includes the compilation; the cvxpy reference runs in the same
+#: process, under the same allocator
+ALLOCATOR = "freed memory retained" if solver.retain_freed_memory() else "system default"
 KERNELS = "compiled (numba)" if solver.warm_kernels() else "numpy"
 
 

@@ -58,7 +58,7 @@ def main() -> None:
             "",
             f"Latest run: {info['date']} on {info['nproc']} × {info['cpu']} "
             f"(Python {info['python']}, numpy {info['numpy']}, scipy {info['scipy']}, cvxpy {info['cvxpy']}, "
-            f"Clarabel {info['clarabel']}).",
+            f"Clarabel {info['clarabel']}; kernels {info['kernels']}, malloc {info['allocator']}).",
             "",
             "```",
             "\n\n".join(blocks),

@@ -145,6 +145,9 @@ def _child_main(conn: Connection, limits: Limits) -> None:
     import service.kernels  # noqa: F401
 
     _warm_blas()
+    from solver.allocator import retain_freed_memory
+
+    retain_freed_memory()  # each evaluation's arrays reuse the last one's memory (solver.allocator)
 
     if limits.memory_bytes is not None:
         base = _address_space() or 0

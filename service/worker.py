@@ -145,8 +145,10 @@ class Worker:
             # forkserver) beside the rest of the start-up, not before it: the process answers its probes
             # meanwhile, and a job claimed before a child is ready waits for it, never for the imports
             threading.Thread(target=self._start_pool, name="microclear-solve-pool-start", daemon=True).start()
-        elif solver.warm_kernels():  # compute runs on this process's threads: load the compiled kernels now
-            log.info("the engine's compiled kernels are loaded")
+        else:  # compute runs on this process's threads
+            solver.retain_freed_memory()  # the clearings' arrays reuse freed memory (solver.allocator)
+            if solver.warm_kernels():  # load the compiled kernels now
+                log.info("the engine's compiled kernels are loaded")
         self.recover_orphans()
         self.heartbeat()
         self._heartbeat_thread = threading.Thread(

@@ -10,6 +10,7 @@ Prices: ``ClearingResult.prices[t]`` is λ*_t ≥ 0, the multiplier of the balan
 exchange follow the sign conventions written once in :mod:`solver.result`.
 """
 
+from .allocator import retain_freed_memory
 from .certificate import CERT_TOL, Certificate, certify
 from .clearing import ENGINES, clear
 from .cost import CostEstimate, estimate_cost
@@ -70,6 +71,7 @@ __all__ = [
     "market_from_dict",
     "planned_clearings",
     "resolve_series",
+    "retain_freed_memory",
     "scenario_grid",
     "simulate_rolling",
     "synthetic_days",

@@ -591,6 +591,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     func: Command = args.func
+    solver.retain_freed_memory()  # the clearings' arrays reuse freed memory (solver.allocator)
     try:
         return func(args)
     except solver.InvalidMarketError as exc:
