@@ -5,10 +5,11 @@ rollout and the Hessian's rows: a few MiB at n = 300, N = 96) and frees them whe
 step moves on.  By default glibc serves blocks above its mmap threshold (128 KiB, raised
 dynamically up to 32 MiB) with their own mappings, unmaps them on free and trims the heap
 top above its trim threshold, so the next evaluation's arrays are fresh pages again, each
-paying a page fault on its first touch.  Measured on a 300-agent clearing (N = 96): 3000–4700
-page faults per clearing, about 30 % of the compiled kernels' time on the slack-heavy class
-and 10–15 % on the mixed-shape class; the numpy kernels, bound by numpy's per-call cost,
-barely notice.
+paying a page fault on its first touch.  Measured on 300-agent clearings (N = 96) repeated in
+one process: 1600–4700 page faults per clearing, none with :func:`retain_freed_memory`; the
+CPU time saved is within the noise of a shared 2-core machine (up to a fifth of a compiled
+slack-heavy clearing, best of three processes; nothing measurable on the numpy kernels, which
+numpy's per-call cost bounds).
 
 :func:`retain_freed_memory` sets ``M_MMAP_THRESHOLD`` to :data:`MMAP_THRESHOLD` (blocks below
 come from the heap and are reused after a free) and ``M_TRIM_THRESHOLD`` to
