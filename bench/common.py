@@ -62,16 +62,14 @@ def machine() -> dict[str, str]:
                     break
     except OSError:
         pass
-    import solver
+    # the kernels compiled (or loaded from numba's cache) and malloc told to keep freed memory,
+    # as every bench script does first (bench/markets.py)
+    from markets import ALLOCATOR, KERNELS
 
-    # compile (or load from numba's cache) the kernels before anything is timed, and keep freed
-    # memory for reuse, as a worker's solve process does
-    allocator = "freed memory retained" if solver.retain_freed_memory() else "system default"
-    kernels = "compiled (numba)" if solver.warm_kernels() else "numpy"
     return {
         "date": datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%d %H:%M UTC"),
-        "kernels": kernels,
-        "allocator": allocator,
+        "kernels": KERNELS,
+        "allocator": ALLOCATOR,
         "nproc": str(len(os.sched_getaffinity(0))),
         "cpu": cpu,
         "python": platform.python_version(),
