@@ -354,10 +354,35 @@ def respond(A, B, Q, R, H, QT, x0, g, ubar, lam, linear, X, U, demand, sens):  #
     return True
 
 
+@numba.njit(cache=True, error_model="numpy")
+def adjoint(A, QX, mu_T, mus):  # type: ignore[no-untyped-def]
+    """:func:`solver.riccati.adjoint_states` compiled, agent by agent (its layout, agents first):
+    μ_{t+1} into mus (k, T, d) for t = T−1, …, 0 from μ_T (k, d), μ_t = 2Qx(t) + Aᵀμ_{t+1} with
+    2Qx(t) given as QX (k, T, d) and A (k, d, d)."""
+    k, T, d = QX.shape
+    mu = np.empty(d)
+    nxt = np.empty(d)
+    for j in range(k):
+        for a in range(d):
+            mu[a] = mu_T[j, a]
+        for t in range(T - 1, -1, -1):
+            for a in range(d):
+                mus[j, t, a] = mu[a]
+            for a in range(d):
+                v = 0.0
+                for c in range(d):
+                    v += A[j, c, a] * mu[c]
+                nxt[a] = QX[j, t, a] + v
+            for a in range(d):
+                mu[a] = nxt[a]
+
+
 def warm() -> None:
-    """Compile :func:`respond` (or load it from numba's persistent cache) on tiny markets, m = 1, 2, 3."""
+    """Compile :func:`respond` and :func:`adjoint` (or load them from numba's persistent cache) on
+    tiny markets, m = 1, 2, 3."""
     rng = np.random.default_rng(0)
     k, d, T = 2, 2, 3
+    adjoint(np.ones((k, d, d)), np.ones((k, T, d)), np.ones((k, d)), np.empty((k, T, d)))
     for m in (1, 2, 3):
         eye_d = np.ascontiguousarray(np.repeat(np.eye(d)[:, :, None], k, axis=2))
         eye_m = np.ascontiguousarray(np.repeat(np.eye(m)[:, :, None], k, axis=2))

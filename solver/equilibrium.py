@@ -20,10 +20,11 @@ from typing import Any
 import numpy as np
 
 from .certificate import certify_problem
+from .engine import compiled_kernels
 from .lq import Group, LQProblem
 from .model import FloatArray, GridConnection
 from .result import AgentOutcome, ClearingResult, EquilibriumCheck, GridExchange, KKTResiduals, SolverInfo
-from .riccati import gradient_terms, resource_use
+from .riccati import adjoint_sources, adjoint_states, gradient_terms, resource_use
 
 #: a price counts as positive above this fraction of max λ
 POSITIVE_PRICE_TOL = 1e-6
@@ -77,6 +78,20 @@ def grid_flows(
     return np.asarray(g, dtype=np.float64), np.asarray(y, dtype=np.float64)
 
 
+def _adjoint_states(group: Group, X: FloatArray) -> FloatArray:
+    """:func:`solver.riccati.adjoint_states`, by the compiled kernel
+    (:func:`solver._compiled_certificate.adjoint`) when :func:`solver.engine.compiled_kernels` is
+    true: the one recursion over t of the stationarity check, a numpy call per interval otherwise."""
+    if not compiled_kernels():
+        return adjoint_states(group, X)
+    from . import _compiled_certificate as kernels
+
+    QX, mu_T = adjoint_sources(group, X)
+    mus = np.empty(QX.shape)
+    kernels.adjoint(np.ascontiguousarray(group.A), np.ascontiguousarray(QX), np.ascontiguousarray(mu_T), mus)
+    return mus
+
+
 def assemble(
     problem: LQProblem,
     states: Sequence[FloatArray],
@@ -113,7 +128,7 @@ def assemble(
         hg = resource_use(g, U)
         stage = np.einsum("kti,kti->k", X[:, :T] @ g.Q, X[:, :T]) + np.einsum("kti,kti->k", U @ g.R, U)
         term = np.einsum("ki,kij,kj->k", X[:, T], g.QT, X[:, T])
-        effort, price, adjoint = gradient_terms(g, X, U, lam_pos)
+        effort, price, adjoint = gradient_terms(g, X, U, lam_pos, _adjoint_states(g, X))
         grad_max = max(grad_max, float(np.max(np.abs(effort + price + adjoint))))
         grad_scale = max(
             grad_scale, float(np.max(np.abs(effort))), float(np.max(np.abs(price))), float(np.max(np.abs(adjoint)))

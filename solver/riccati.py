@@ -103,23 +103,35 @@ def resource_use(group: Group, U: FloatArray) -> FloatArray:
     return np.asarray(np.einsum("kti,kti->kt", Uo @ group.H, Uo))
 
 
-def gradient_terms(
-    group: Group, X: FloatArray, U: FloatArray, lam: FloatArray
-) -> tuple[FloatArray, FloatArray, FloatArray]:
-    """The three parts of ∂L/∂u(t): 2R u(t), λ_t ∂h/∂u = 2λ_t(H u(t) + g(t)) and Bᵀμ_{t+1}.
+def adjoint_sources(group: Group, X: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """2Q x(t) for t < T, shape (k, T, d), and μ_T = 2Q_T x(T), shape (k, d): what the adjoint
+    recursion of :func:`adjoint_states` starts from and adds at each step."""
+    T = X.shape[1] - 1
+    return 2.0 * (X[:, :T] @ group.Q.mT), 2.0 * np.einsum("kij,kj->ki", group.QT, X[:, T])
 
-    μ is the adjoint of the dynamics: μ_T = 2Q_T x(T), μ_t = 2Q x(t) + Aᵀμ_{t+1}.
-    Each has shape (k, T, m).
-    """
-    T = U.shape[1]
-    # 2Qx(t) for every t at once, as rows, then μ_{t+1} by the recursion
-    QX = 2.0 * (X[:, :T] @ group.Q.mT)  # (k, T, d)
-    mus = np.empty((group.k, T, group.d))  # μ_{t+1}
-    mu = 2.0 * np.einsum("kij,kj->ki", group.QT, X[:, T])
+
+def adjoint_states(group: Group, X: FloatArray) -> FloatArray:
+    """μ_{t+1} for t = 0, …, T−1, shape (k, T, d): the adjoint of the dynamics, μ_T = 2Q_T x(T),
+    μ_t = 2Q x(t) + Aᵀμ_{t+1} (states X of shape (k, T+1, d))."""
+    QX, mu = adjoint_sources(group, X)
+    T = QX.shape[1]
+    mus = np.empty((group.k, T, group.d))
     A = group.A
     for t in range(T - 1, -1, -1):
         mus[:, t] = mu
         mu = QX[:, t] + np.einsum("kji,kj->ki", A, mu)
+    return mus
+
+
+def gradient_terms(
+    group: Group, X: FloatArray, U: FloatArray, lam: FloatArray, mus: FloatArray | None = None
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """The three parts of ∂L/∂u(t): 2R u(t), λ_t ∂h/∂u = 2λ_t(H u(t) + g(t)) and Bᵀμ_{t+1}.
+
+    μ is the adjoint of the dynamics (:func:`adjoint_states`; ``mus`` when given, e.g. by the
+    compiled kernel :func:`solver._compiled_certificate.adjoint`).  Each has shape (k, T, m).
+    """
+    mus = adjoint_states(group, X) if mus is None else mus
     adjoint = mus @ group.B  # (Bᵀμ_{t+1})ᵀ = μ_{t+1}ᵀB
     effort = 2.0 * (U @ group.R.mT)
     price = 2.0 * lam[None, :, None] * (U @ group.H.mT + group.g)

@@ -6,7 +6,8 @@ N = 1 and N = 288, tracking agents (g, ū ≠ 0) and prices with zeros, the comp
 the same schedules, demand D_t and sensitivity ∂D_t/∂λ_t to 1e-12 relative; a stage Hessian S_t
 that is not positive definite raises the same error on both paths; and :func:`certify_problem`
 gives the same verdict and residuals on both paths, on true prices and on the forged prices of
-tests/solver/test_certify.py.
+tests/solver/test_certify.py.  The stationarity check's adjoint recursion, compiled, matches
+numpy's to 1e-12 as well.
 """
 
 from __future__ import annotations
@@ -94,6 +95,23 @@ def test_compiled_certificate_best_response_matches_numpy(name: str, problem: LQ
             for a, b in zip(got, ref, strict=True):
                 assert a.shape == b.shape
                 _close(a, b)
+
+
+@pytest.mark.parametrize(("name", "problem"), CASES, ids=[n for n, _ in CASES])
+def test_compiled_adjoint_matches_numpy(name: str, problem: LQProblem, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The stationarity check's adjoint μ_{t+1} (solver.riccati.adjoint_states), as solver.clear's
+    KKT residuals compute it on the compiled path, against numpy's, on the equilibrium schedules
+    and on random states."""
+    from solver import equilibrium
+    from solver.riccati import adjoint_states
+
+    monkeypatch.setattr(engine, "KERNELS", "compiled")
+    sol = engine.solve_dual(problem)
+    assert sol.stacked is not None
+    rng = np.random.default_rng(len(name))
+    for group, X in zip(problem.groups, sol.stacked[0], strict=True):
+        for states in (X, rng.standard_normal(X.shape)):
+            _close(equilibrium._adjoint_states(group, states), adjoint_states(group, states))
 
 
 @pytest.mark.parametrize("chunk", [1, 3, 64])
