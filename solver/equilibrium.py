@@ -128,7 +128,7 @@ def assemble(
         hg = resource_use(g, U)
         stage = np.einsum("kti,kti->k", X[:, :T] @ g.Q, X[:, :T]) + np.einsum("kti,kti->k", U @ g.R, U)
         term = np.einsum("ki,kij,kj->k", X[:, T], g.QT, X[:, T])
-        effort, price, adjoint = gradient_terms(g, X, U, lam_pos, _adjoint_states(g, X))
+        effort, price, adjoint = gradient_terms(g, U, lam_pos, _adjoint_states(g, X))
         grad_max = max(grad_max, float(np.max(np.abs(effort + price + adjoint))))
         grad_scale = max(
             grad_scale, float(np.max(np.abs(effort))), float(np.max(np.abs(price))), float(np.max(np.abs(adjoint)))

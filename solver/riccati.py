@@ -124,14 +124,13 @@ def adjoint_states(group: Group, X: FloatArray) -> FloatArray:
 
 
 def gradient_terms(
-    group: Group, X: FloatArray, U: FloatArray, lam: FloatArray, mus: FloatArray | None = None
+    group: Group, U: FloatArray, lam: FloatArray, mus: FloatArray
 ) -> tuple[FloatArray, FloatArray, FloatArray]:
     """The three parts of ∂L/∂u(t): 2R u(t), λ_t ∂h/∂u = 2λ_t(H u(t) + g(t)) and Bᵀμ_{t+1}.
 
-    μ is the adjoint of the dynamics (:func:`adjoint_states`; ``mus`` when given, e.g. by the
-    compiled kernel :func:`solver._compiled_certificate.adjoint`).  Each has shape (k, T, m).
+    ``mus`` is μ_{t+1}, the adjoint of the dynamics (:func:`adjoint_states`, or the compiled
+    kernel :func:`solver._compiled_certificate.adjoint`).  Each has shape (k, T, m).
     """
-    mus = adjoint_states(group, X) if mus is None else mus
     adjoint = mus @ group.B  # (Bᵀμ_{t+1})ᵀ = μ_{t+1}ᵀB
     effort = 2.0 * (U @ group.R.mT)
     price = 2.0 * lam[None, :, None] * (U @ group.H.mT + group.g)
