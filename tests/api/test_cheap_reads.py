@@ -5,6 +5,7 @@ issues the same few statements whatever the number of agents."""
 
 from __future__ import annotations
 
+import threading
 from pathlib import Path
 from typing import Any
 
@@ -130,10 +131,13 @@ def test_cheap_reads_stale_flips_exactly_on_writes_that_change_delta_max_inputs(
 
 
 def _statements(client: AppClient, url: str) -> int:
+    """The SQL statements the read of ``url`` executes: the embedded worker's threads (named
+    microclear-…, polling the queue and beating its heartbeat) are left out of the count."""
     seen: list[str] = []
 
     def count(conn: Any, cursor: Any, statement: str, *args: Any) -> None:
-        seen.append(statement)
+        if not threading.current_thread().name.startswith("microclear-"):
+            seen.append(statement)
 
     event.listen(Engine, "before_cursor_execute", count)
     try:
@@ -161,8 +165,7 @@ def test_cheap_reads_a_read_does_not_freeze_the_community(client: AppClient, db_
     )
     assert client.get(f"/communities/{c.id}").json()["shaping_cap"]["stale"] is False
     many = _statements(client, f"/communities/{c.id}"), _statements(client, f"/communities/{c.id}/dashboard/data")
-    # equal but for the embedded worker's polling, which the listener sees too
-    assert many[0] <= few[0] + 3 and many[1] <= few[1] + 3, (few, many)
+    assert many == few
     # the check has teeth: a cap from before 0009 (no count) is checked by freezing, 2+ statements an agent
     engine = db.make_engine(sqlite_url(db_path))
     try:
