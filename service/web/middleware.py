@@ -44,12 +44,14 @@ import re
 import threading
 import time
 import uuid
+from collections.abc import Sequence
 from typing import Any
 
+from fastapi.routing import APIRoute, iter_route_contexts
 from sqlalchemy.exc import SQLAlchemyError
 from starlette.concurrency import run_in_threadpool
 from starlette.responses import JSONResponse
-from starlette.routing import Match
+from starlette.routing import BaseRoute, Match
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from service.logs import request_id
@@ -368,28 +370,36 @@ def _accepts(accepted: frozenset[str], media_type: str) -> bool:
 _BodyTable = list[tuple[str, re.Pattern[str], frozenset[str]]]
 
 
-def _body_table(openapi: dict[str, Any]) -> _BodyTable:
+def body_table(routes: Sequence[BaseRoute]) -> _BodyTable:
+    """The media types each documented route of the app's ``routes`` reads its body in, as its
+    ``requestBody`` in the OpenAPI document names them (FastAPI's: the body parameter's media
+    type, merged with the route's ``openapi_extra``), with the included routers' prefixes (FastAPI's
+    ``iter_route_contexts``, as its OpenAPI document walks them).  :func:`service.app.create_app`
+    keeps it in ``app.state.request_bodies``: building the whole document for it took 0.6 s at
+    an app's first request with a body."""
     table: _BodyTable = []
-    for template, operations in openapi.get("paths", {}).items():
-        pattern = re.compile("^" + re.sub(r"\\\{[^/]+?\\\}", "[^/]+", re.escape(template)) + "$")
-        for method, op in operations.items():
-            content = (op.get("requestBody") or {}).get("content") if isinstance(op, dict) else None
-            if content:
-                table.append((method.upper(), pattern, frozenset(_media_type(k) for k in content)))
+    for route in iter_route_contexts(routes):
+        if not isinstance(route.original_route, APIRoute) or not route.include_in_schema:
+            continue
+        media: set[str] = set()
+        if route.body_field is not None:
+            media.add(_media_type(route.body_field.field_info.media_type))
+        extra = ((route.openapi_extra or {}).get("requestBody") or {}).get("content") or {}
+        media.update(_media_type(k) for k in extra)
+        if media and route.path_format:
+            pattern = re.compile("^" + re.sub(r"\\\{[^/]+?\\\}", "[^/]+", re.escape(route.path_format)) + "$")
+            for method in sorted((route.methods or set()) & {"POST", "PUT", "PATCH"}):
+                table.append((method, pattern, frozenset(media)))
     return table
 
 
 class RequireMediaType(_Middleware):
-    """415 ``unsupported-media-type`` for a body the route cannot read, naming what it reads."""
-
-    def __init__(self, app: ASGIApp) -> None:
-        super().__init__(app)
-        self._table: _BodyTable | None = None
+    """415 ``unsupported-media-type`` for a body the route cannot read, naming what it reads
+    (``app.state.request_bodies``, :func:`body_table`)."""
 
     def _accepted(self, scope: Scope) -> frozenset[str] | None:
-        if self._table is None:
-            self._table = _body_table(scope["app"].openapi())
-        for method, pattern, accepted in self._table:
+        table: _BodyTable = getattr(scope["app"].state, "request_bodies", [])
+        for method, pattern, accepted in table:
             if method == scope["method"] and pattern.match(scope["path"]):
                 return accepted
         return None
