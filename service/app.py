@@ -24,7 +24,7 @@ from service.config import Settings
 from service.store.db import make_engine, make_session_factory, require_migrated
 from service.web import docs, errors
 from service.web.metrics import Metrics
-from service.web.middleware import STACK, body_table
+from service.web.middleware import STACK
 from service.web.routes import admin, communities, dashboard, health, jobs, openadr, ops, plots, runs, schedules
 from service.web.runtime import JobNotifier, Runtime
 from service.worker import Worker
@@ -113,7 +113,6 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     errors.install(app)
     for module in (health, ops, communities, runs, schedules, admin, jobs, plots, dashboard, openadr):
         app.include_router(module.router)
-    app.state.request_bodies = body_table(app.routes)
     openapi.install(app)
     docs.install(app)
     return app

@@ -374,9 +374,8 @@ def body_table(routes: Sequence[BaseRoute]) -> _BodyTable:
     """The media types each documented route of the app's ``routes`` reads its body in, as its
     ``requestBody`` in the OpenAPI document names them (FastAPI's: the body parameter's media
     type, merged with the route's ``openapi_extra``), with the included routers' prefixes (FastAPI's
-    ``iter_route_contexts``, as its OpenAPI document walks them).  :func:`service.app.create_app`
-    keeps it in ``app.state.request_bodies``: building the whole document for it took 0.6 s at
-    an app's first request with a body."""
+    ``iter_route_contexts``, as its OpenAPI document walks them): building the whole document for
+    it took 0.49 s of CPU at an app's first request with a body, this 0.09 s."""
     table: _BodyTable = []
     for route in iter_route_contexts(routes):
         if not isinstance(route.original_route, APIRoute) or not route.include_in_schema:
@@ -395,11 +394,16 @@ def body_table(routes: Sequence[BaseRoute]) -> _BodyTable:
 
 class RequireMediaType(_Middleware):
     """415 ``unsupported-media-type`` for a body the route cannot read, naming what it reads
-    (``app.state.request_bodies``, :func:`body_table`)."""
+    (:func:`body_table`, built at the first request with a body)."""
+
+    def __init__(self, app: ASGIApp) -> None:
+        super().__init__(app)
+        self._table: _BodyTable | None = None
 
     def _accepted(self, scope: Scope) -> frozenset[str] | None:
-        table: _BodyTable = getattr(scope["app"].state, "request_bodies", [])
-        for method, pattern, accepted in table:
+        if self._table is None:
+            self._table = body_table(scope["app"].routes)
+        for method, pattern, accepted in self._table:
             if method == scope["method"] and pattern.match(scope["path"]):
                 return accepted
         return None

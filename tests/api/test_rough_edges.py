@@ -9,6 +9,8 @@ from pathlib import Path
 
 import pytest
 
+from service.web.middleware import body_table
+
 from .support import (
     AppClient,
     assert_problem,
@@ -190,8 +192,8 @@ def test_every_write_route_answers_415_for_a_body_of_a_type_it_does_not_read(cli
     }
     assert {p.rsplit("/", 1)[-1] for _m, p in bodiless} == {"token", "enrollment-key"}
     assert len(operations) == len(writes) - 2
-    # the middleware reads its table off the routers, not the document: the same operations and media types
-    table = client.app.state.request_bodies
+    # the middleware reads its table off the routes, not the document: the same operations and media types
+    table = body_table(client.app.routes)
     assert len(table) == len(operations)
     for method, path, accepted in operations:
         assert [sorted(a) for m, pattern, a in table if m == method and pattern.match(path)][:1] == [accepted]
