@@ -2,13 +2,16 @@
 
     .venv/bin/python bench/bench_clear.py [--sizes 300,1000] [--horizon 96] [--repeat 3]
                                           [--classes binding,slack-heavy,mixed-shape] [--reference-max 300]
+                                          [--reference-repeat 2]
     .venv/bin/python bench/bench_clear.py --quick
 
 Random well-posed markets of each class of bench/markets.py (binding at ~80 % of the
 intervals; slack-heavy, ~1/4 binding; mixed shapes d ≤ 6, m ≤ 4).  The reference is
 solver.welfare.solve_welfare: the vectorised sparse cvxpy build (one second-order cone per
-interval) and the Clarabel solve, run once per market for n ≤ ``--reference-max`` (at
-n = 1000 it takes a minute per market).  "engine" is solver.engine.solve_dual (prices and
+interval) and the Clarabel solve, the best of ``--reference-repeat`` runs (2) per market for
+n ≤ ``--reference-max`` (at n = 1000 it takes a minute per market): timing it once, against
+the engine's best of ``--repeat``, favoured the engine by the reference's run-to-run spread
+(the first run also imported cvxpy).  "engine" is solver.engine.solve_dual (prices and
 schedules, KKT residual ≤ 1e-10·max C); "clear" is solver.clearing.solve_lq, which adds
 solver.equilibrium.assemble (trades, payoffs, KKT residuals and the certificate,
 solver.certify), as solver.clear does.  "cert/it" is the certificate's cost
@@ -41,15 +44,18 @@ def main() -> None:
     parser.add_argument("--repeat", type=int, default=3, help="best of this many runs of the engine")
     parser.add_argument("--classes", default=",".join(CLASSES), help="comma-separated market classes")
     parser.add_argument("--reference-max", type=int, default=300, help="run cvxpy + Clarabel up to this n")
+    parser.add_argument(
+        "--reference-repeat", type=int, default=2, help="best of this many runs of cvxpy + Clarabel (one: a smoke run)"
+    )
     parser.add_argument("--quick", action="store_true", help="n = 50, N = 24, one run: a smoke run")
     args = parser.parse_args()
     if args.quick:
-        args.sizes, args.horizon, args.repeat = "50", 24, 1
+        args.sizes, args.horizon, args.repeat, args.reference_repeat = "50", 24, 1, 1
     N = args.horizon
     classes = args.classes.split(",")
     print(
         f"bench_clear: one clearing, N = {N}, classes {', '.join(classes)} "
-        f"(best of {args.repeat} for the engine, one cvxpy run up to n = {args.reference_max}; "
+        f"(best of {args.repeat} for the engine, of {args.reference_repeat} for cvxpy up to n = {args.reference_max}; "
         f"kernels {KERNELS}, malloc {ALLOCATOR})"
     )
     print(
@@ -71,13 +77,15 @@ def main() -> None:
             t_cvx = c_cvx = float("nan")
             agree = f"{'-':>13}"
             if n <= args.reference_max:
-                t0, c0 = time.perf_counter(), time.process_time()
-                try:
-                    ref = solve_welfare(problem)
-                    agree = f"{float(np.max(np.abs(ref.prices - sol.prices))) / float(np.max(sol.prices)):>13.1e}"
-                except NumericalError as exc:  # Clarabel does not always reach 'optimal' at these sizes
-                    agree = f"{exc.status:>13}"
-                t_cvx, c_cvx = time.perf_counter() - t0, time.process_time() - c0
+                t_cvx = c_cvx = float("inf")
+                for _ in range(max(1, args.reference_repeat)):  # the best of R, as the engine's best of --repeat
+                    t0, c0 = time.perf_counter(), time.process_time()
+                    try:
+                        ref = solve_welfare(problem)
+                        agree = f"{float(np.max(np.abs(ref.prices - sol.prices))) / float(np.max(sol.prices)):>13.1e}"
+                    except NumericalError as exc:  # Clarabel does not always reach 'optimal' at these sizes
+                        agree = f"{exc.status:>13}"
+                    t_cvx, c_cvx = min(t_cvx, time.perf_counter() - t0), min(c_cvx, time.process_time() - c0)
                 ratios.setdefault(n, []).append((t_cvx / t_clear, c_cvx / c_clear, kind))
             ran = n <= args.reference_max
 
