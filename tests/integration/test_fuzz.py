@@ -41,7 +41,10 @@ ADMIN = "fuzz-admin-token-0123456789abcdef"
 PAPER = json.loads((ROOT / "examples" / "paper_finite.json").read_text(encoding="utf-8"))
 
 
-@pytest.fixture(scope="module")
+# session, not module: under pytest-xdist's worksteal a worker that runs other modules between
+# its fuzz cases set a module fixture up again for each return (5 setups of ~10 s of CPU in a
+# run of 4 workers); a session fixture is set up once per worker that fuzzes
+@pytest.fixture(scope="session")
 def fuzz_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Server]:
     workdir = tmp_path_factory.mktemp("fuzz")
     db = workdir / "fuzz.sqlite3"

@@ -21,7 +21,7 @@ PAPER: dict[str, Any] = json.loads((ROOT / "examples" / "paper_finite.json").rea
 BERLIN = "2026-10-25T00:00:00+02:00"
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture(scope="session")  # once per pytest-xdist worker, however its tests interleave (test_fuzz.py)
 def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Server]:
     workdir = tmp_path_factory.mktemp("import")
     with running_server(workdir / "microclear.sqlite3", admin_token=ADMIN, cwd=workdir) as s:
