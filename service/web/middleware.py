@@ -375,7 +375,7 @@ def body_table(routes: Sequence[BaseRoute]) -> _BodyTable:
     ``requestBody`` in the OpenAPI document names them (FastAPI's: the body parameter's media
     type, merged with the route's ``openapi_extra``), with the included routers' prefixes (FastAPI's
     ``iter_route_contexts``, as its OpenAPI document walks them): building the whole document for
-    it took 0.49 s of CPU at an app's first request with a body, this 0.09 s."""
+    it took 0.49 s of CPU at an app's first request with a body, that request now 0.07 s."""
     table: _BodyTable = []
     for route in iter_route_contexts(routes):
         if not isinstance(route.original_route, APIRoute) or not route.include_in_schema:
