@@ -198,6 +198,37 @@ def test_dashboard_for_an_agent_shows_prices_and_only_its_own_data(server: Serve
     assert [p for p in problems if "401" not in p] == []
 
 
+def test_dashboard_forget_while_a_refresh_is_in_flight_keeps_the_sign_in_form(server: Server, browser: Any) -> None:
+    """The answer to a refresh asked for before "Forget token" must not bring the board back.
+
+    The page's clock is Playwright's (installed before the page loads): the refresh timer fires
+    when the test says, and that refresh's request is held in flight until after the click.
+    """
+    with server.client(ADMIN) as c:
+        cid, _ = _paper(c)
+    page = browser.new_page(viewport={"width": 1200, "height": 900})
+    problems = _watch(page)
+    page.clock.install()
+    page.goto(f"{server.base_url}/communities/{cid}/dashboard#token={ADMIN}")
+    page.wait_for_selector('#board:not([hidden])[aria-busy="false"]', timeout=20_000)
+    held: list[Any] = []
+    page.route("**/dashboard/data", lambda route: held.append(route))
+    page.clock.run_for(2_000)  # the page's next refresh
+    deadline = time.monotonic() + 20.0
+    while not held:
+        assert time.monotonic() < deadline, "the refresh never asked for its data"
+        page.wait_for_timeout(20)
+    assert page.locator("#board").get_attribute("aria-busy") == "true"
+    page.click("#forget")
+    assert page.locator("#login").is_visible()
+    held[0].continue_()  # the old token's answer arrives after the click
+    page.wait_for_selector('#board[aria-busy="false"]', state="attached", timeout=20_000)
+    assert page.locator("#login").is_visible() and not page.locator("#board").is_visible()
+    page.fill("#token-input", "not-a-token", timeout=5_000)
+    assert page.evaluate(f"sessionStorage.getItem('microclear.token.{cid}')") is None
+    assert problems == []
+
+
 def test_dashboard_with_a_grid_connection_shows_its_exchange_and_a_cap_not_needed(server: Server, browser: Any) -> None:
     with server.client(ADMIN) as c:
         cid, _ = _paper(c)

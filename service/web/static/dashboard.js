@@ -21,6 +21,10 @@
   const $ = (id) => document.getElementById(id);
   let token = null;
   let timer = null;
+  // bumped by stop() (sign-in, forget, a refused token): a refresh still in flight from before
+  // is for another viewer, or none, and its answer is dropped (forget must not be undone by it)
+  let session = 0;
+  let inflight = 0; // refreshes awaiting their answer: #board is aria-busy while any is
   let shownRun = null;
   let plotUrl = null;
   let shownPayments = null;
@@ -379,11 +383,16 @@
 
   async function refresh() {
     if (!token || document.hidden) return; // a hidden tab asks again when it is shown
+    const mine = session;
+    inflight += 1;
+    $("board").setAttribute("aria-busy", "true");
     try {
       const data = await (await api(`/communities/${cid}/dashboard/data`)).json();
+      if (mine !== session) return; // asked for before a sign-in or forget: not this viewer's
       showError("");
       render(data);
     } catch (e) {
+      if (mine !== session) return;
       if (e instanceof ApiError && (e.status === 401 || e.status === 403)) {
         sessionStorage.removeItem(KEY);
         token = null;
@@ -397,10 +406,14 @@
       } else {
         showError(`Could not load the dashboard: ${e.message}`);
       }
+    } finally {
+      inflight -= 1;
+      if (inflight === 0) $("board").setAttribute("aria-busy", "false");
     }
   }
 
   function stop() {
+    session += 1;
     if (timer !== null) clearInterval(timer);
     timer = null;
     for (const c of streams.values()) c.abort();
