@@ -224,6 +224,25 @@ def _respond_group(grp: Group, lam: FloatArray) -> tuple[FloatArray, FloatArray,
 #: 300 agents 4.5 ms in one call, 3.9 ms in chunks of 128; 1000 agents 16.1 ms → 13.3 ms;
 #: chunks of 64 or 256 in between)
 CHUNK = 128
+#: and hands it a multiple of this many agents where that adds at most an eighth to its work,
+#: appending agents with no dynamics, weight, state or resource use (A = B = Q = Q_T = H = 0,
+#: R = I: their response and D_t terms are exactly 0), so its loops over the agents run at full
+#: vector width (as :data:`solver.engine.LANES`)
+LANES = 8
+
+
+def _with_lanes(M: FloatArray, eye: bool = False) -> FloatArray:
+    """A structure-of-arrays stack (..., k) extended by zero agents (identities if ``eye``) to a
+    multiple of :data:`LANES`, if that adds at most k/8 of them (else M itself)."""
+    k = M.shape[-1]
+    extra = -k % LANES
+    if extra == 0 or 8 * extra > k:
+        return M
+    tail = np.zeros((*M.shape[:-1], extra))
+    if eye:
+        for i in range(M.shape[0]):
+            tail[i, i] = 1.0
+    return np.concatenate([M, tail], axis=-1)
 
 
 def _respond_group_compiled(grp: Group, lam: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
@@ -241,18 +260,19 @@ def _respond_group_compiled(grp: Group, lam: FloatArray) -> tuple[FloatArray, Fl
     sens = np.zeros(T)
     for j0 in range(0, k, CHUNK):
         j = slice(j0, min(k, j0 + CHUNK))
-        A, B, Q, R, H, QT, x0 = (_soa(M[j]) for M in (grp.A, grp.B, grp.Q, grp.R, grp.H, grp.QT, grp.x0))
-        g = np.ascontiguousarray(np.transpose(grp.g[j], (1, 2, 0)), dtype=np.float64)  # (T, m, kc)
-        ubar = np.ascontiguousarray(np.transpose(grp.ubar[j], (1, 2, 0)), dtype=np.float64)
-        kc = A.shape[-1]
-        Xc = np.empty((T + 1, d, kc))
-        Uc = np.empty((T, m, kc))
+        A, B, Q, H, QT, x0 = (_with_lanes(_soa(M[j])) for M in (grp.A, grp.B, grp.Q, grp.H, grp.QT, grp.x0))
+        R = _with_lanes(_soa(grp.R[j]), eye=True)
+        g = _with_lanes(np.ascontiguousarray(np.transpose(grp.g[j], (1, 2, 0)), dtype=np.float64))  # (T, m, kc)
+        ubar = _with_lanes(np.ascontiguousarray(np.transpose(grp.ubar[j], (1, 2, 0)), dtype=np.float64))
+        kc = j.stop - j.start
+        Xc = np.empty((T + 1, d, A.shape[-1]))
+        Uc = np.empty((T, m, A.shape[-1]))
         dc = np.zeros(T)
         sc = np.zeros(T)
         if not kernels.respond(A, B, Q, R, H, QT, x0, g, ubar, lam64, linear, Xc, Uc, dc, sc):
             raise _not_positive_definite()
-        X[:, :, j] = Xc
-        U[:, :, j] = Uc
+        X[:, :, j] = Xc[:, :, :kc]
+        U[:, :, j] = Uc[:, :, :kc]
         demand += dc
         sens += sc
     return X, U, demand, sens

@@ -432,6 +432,12 @@ def _rollout_compiled(D: _Data, G: _Gains) -> tuple[FloatArray, FloatArray]:
 #: agents per vectorised block: large enough to amortise numpy's per-call cost, small
 #: enough for one block's per-step arrays to stay in cache (keeps the cost linear in n)
 CHUNK = 1024
+#: the compiled kernels' blocks hold a multiple of this many agents where that adds at most an
+#: eighth to their work (:func:`_with_lanes`): their loops over the agents run at full vector
+#: width only then (measured on a (6, 6, k) product: ~1.6–1.7 GFMA/s at k = 36–38 against
+#: ~2.5–2.7 at k = 32, 40, 48; the bench's mixed-shape market, groups of 37–38 agents, sweeps
+#: 23 % and builds its Hessian 28 % faster padded to 40)
+LANES = 8
 
 
 #: the numpy kernels' cost of one backward sweep of a group, in ms (N = 96, fitted on this
@@ -483,6 +489,33 @@ def _chunks_bounds(k: int, size: int) -> list[int]:
     return [int(b) for b in np.linspace(0, k, parts + 1).round()]
 
 
+def _with_lanes(group: Group, lanes: int) -> Group:
+    """The group with agents appended until k is a multiple of ``lanes``, if that adds at most k/8
+    of them (else the group itself: a small group would only multiply its work).
+
+    Each added agent has no dynamics, weight or initial state (A = B = Q = Q_T = 0, x0 = 0),
+    R = I, H = 0 and no linear or constant resource term: its S_t is I, its gains, states,
+    inputs, w_t, J_i(λ) and h_i(t) are exactly 0, so every sum over the group's agents (d(λ),
+    the imbalance, the Hessian) is the real agents' (up to the order of summation).  Its index
+    is −1; the real agents keep the first k positions.
+    """
+    extra = -group.k % lanes
+    if extra == 0 or 8 * extra > group.k:
+        return group
+
+    def grow(value: Any, fill: FloatArray | None = None) -> Any:
+        if not (isinstance(value, np.ndarray) and value.ndim >= 1 and value.shape[0] == group.k):
+            return value
+        tail = np.zeros((extra, *value.shape[1:]), dtype=value.dtype) if fill is None else fill
+        return np.concatenate([value, tail])
+
+    eye = np.broadcast_to(np.eye(group.m), (extra, group.m, group.m))
+    grown = {f.name: grow(getattr(group, f.name)) for f in fields(Group)}
+    grown["R"] = grow(group.R, eye)
+    grown["index"] = np.concatenate([group.index, np.full(extra, -1, dtype=group.index.dtype)])
+    return Group(**grown)
+
+
 def _chunks(group: Group, size: int) -> list[Group]:
     """The group split into consecutive blocks of at most ``size`` agents."""
     if group.k <= size:
@@ -530,7 +563,11 @@ class _Dual:
         compiled = compiled_kernels()
         # the numpy kernels pay per group and interval: small groups are padded together there
         self.batches = [(g, [g]) for g in problem.groups] if compiled else _merged(problem.groups)
-        self.data = [_Data.of(c) for g, _ in self.batches for c in _chunks(g, CHUNK)]
+        blocks = [c for g, _ in self.batches for c in _chunks(g, CHUNK)]
+        #: the real agents of each block: the first ones of its data (the compiled kernels' blocks are
+        #: padded to whole vector lanes, :func:`_with_lanes`)
+        self.agents = [c.k for c in blocks]
+        self.data = [_Data.of(_with_lanes(c, LANES) if compiled else c) for c in blocks]
         self.C = np.asarray(problem.supply, dtype=np.float64) if C is None else C
         self.c0 = sum((g.c0.sum(axis=0) for g in problem.groups), np.zeros(problem.T))
         self.evaluations = 0
@@ -918,8 +955,8 @@ def _solve_dual(
     inputs: list[FloatArray] = [np.zeros(0)] * problem.n
     # agents first, one copy per chunk, back together per batch: each agent's schedule is a
     # row (a view) of it, cut to the agent's own (d, m) where its group was padded
-    xs = [np.ascontiguousarray(np.moveaxis(X, -1, 0)) for X in x_parts]
-    us = [np.ascontiguousarray(np.moveaxis(U, -1, 0)) for U in u_parts]
+    xs = [np.ascontiguousarray(np.moveaxis(X, -1, 0)[:k]) for X, k in zip(x_parts, dual.agents, strict=True)]
+    us = [np.ascontiguousarray(np.moveaxis(U, -1, 0)[:k]) for U, k in zip(u_parts, dual.agents, strict=True)]
     by_group: dict[int, tuple[FloatArray, FloatArray]] = {}  # id of a problem group → its (X, U)
     pos = 0
     for batch, members in dual.batches:

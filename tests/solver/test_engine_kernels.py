@@ -172,3 +172,50 @@ def test_the_compiled_kernels_divide_by_zero_as_numpy_does(shape: tuple[int, int
     with np.errstate(all="ignore"):
         compiled, reference = engine._backward_compiled(D, lam), engine._backward(D, lam)
     assert not np.all(np.isfinite(compiled.Sinv)) and not np.all(np.isfinite(reference.Sinv))
+
+
+def test_compiled_blocks_padded_to_whole_lanes_change_nothing(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The compiled kernels' blocks of 37 agents run as 40 (engine.LANES): the 3 added agents have
+    exactly zero gains, states, inputs, value and resource use, and the prices, iterations and every
+    real agent's schedule are those of the unpadded blocks (to rounding: sums run in another order)."""
+    pytest.importorskip("numba")
+    monkeypatch.setattr(engine, "KERNELS", "compiled")
+    assert warm_kernels() is True
+    problem = build(random_market(8, n=111, N=30, shapes=((6, 4), (3, 2), (2, 1)), supply_scale=0.3))
+    assert [g.k for g in problem.groups] == [37, 37, 37]
+    dual = engine._Dual(problem)
+    assert [D.group.k for D in dual.data] == [40, 40, 40] and dual.agents == [37, 37, 37]
+    padded = engine.solve_dual(problem)
+    assert padded.stacked is not None  # what solver.equilibrium.assemble reads: the real agents only
+    for g, Xg, Ug in zip(problem.groups, *padded.stacked, strict=True):
+        assert Xg.shape == (g.k, problem.T + 1, g.d) and Ug.shape == (g.k, problem.T, g.m)
+    pt = dual.at(padded.prices)
+    dual.primal(pt)
+    assert pt.X is not None and pt.U is not None and pt.W is not None
+    for G, X, U, W in zip(pt.gains, pt.X, pt.U, pt.W, strict=True):
+        for part in (G.K, G.kff, G.value, X, U, W):
+            assert not np.any(part[..., 37:])
+    monkeypatch.setattr(engine, "LANES", 1)
+    assert [D.group.k for D in engine._Dual(problem).data] == [37, 37, 37]
+    alone = engine.solve_dual(problem)
+    assert padded.iterations == alone.iterations
+    scale = float(np.max(alone.prices))
+    np.testing.assert_allclose(padded.prices, alone.prices, rtol=0, atol=1e-12 * scale)
+    for X, U, X1, U1 in zip(padded.states, padded.inputs, alone.states, alone.inputs, strict=True):
+        assert X.shape == X1.shape and U.shape == U1.shape
+        np.testing.assert_allclose(X, X1, rtol=0, atol=1e-12 * max(1.0, float(np.max(np.abs(X1)))))
+        np.testing.assert_allclose(U, U1, rtol=0, atol=1e-12 * max(1.0, float(np.max(np.abs(U1)))))
+
+
+@pytest.mark.parametrize(("k", "padded"), [(1, 1), (7, 7), (8, 8), (15, 16), (33, 33), (37, 40), (300, 304)])
+def test_blocks_are_padded_only_where_that_adds_at_most_an_eighth(k: int, padded: int) -> None:
+    """A block of k agents grows to a multiple of 8 only if that adds at most k/8 agents (a small
+    block would multiply its work); the added agents come last, with index −1 and R = I."""
+    group = build(random_market(3, n=k, N=4)).groups[0]
+    grown = engine._with_lanes(group, 8)
+    assert grown.k == padded
+    np.testing.assert_array_equal(grown.index[:k], group.index)
+    assert np.all(grown.index[k:] == -1)
+    np.testing.assert_array_equal(grown.R[k:], np.broadcast_to(np.eye(group.m), (padded - k, group.m, group.m)))
+    for name in ("A", "B", "Q", "QT", "H", "x0", "g", "ubar", "c0"):
+        assert not np.any(getattr(grown, name)[k:])
