@@ -127,6 +127,19 @@ def test_engine_compiled_and_numpy_kernels_give_the_same_prices(kind: str, monke
     np.testing.assert_allclose(sol.prices, ref_sol.prices, rtol=0, atol=1e-12 * float(np.max(ref_sol.prices)))
 
 
+def _assert_same_solution(
+    got: engine.NewtonSolution, want: engine.NewtonSolution, *, prices: float, schedules: float
+) -> None:
+    """The same prices (to ``prices`` of the largest) and every agent's states and inputs, shape and
+    values (to ``schedules`` of its largest state, or 1)."""
+    np.testing.assert_allclose(got.prices, want.prices, rtol=0, atol=prices * float(np.max(want.prices)))
+    for X, U, X1, U1 in zip(got.states, got.inputs, want.states, want.inputs, strict=True):
+        assert X.shape == X1.shape and U.shape == U1.shape
+        scale = max(1.0, float(np.max(np.abs(X1))))
+        np.testing.assert_allclose(X, X1, rtol=0, atol=schedules * scale)
+        np.testing.assert_allclose(U, U1, rtol=0, atol=schedules * scale)
+
+
 def test_the_numpy_engine_pads_small_groups_together_and_the_answer_does_not_change(
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
@@ -142,12 +155,7 @@ def test_the_numpy_engine_pads_small_groups_together_and_the_answer_does_not_cha
     padded = engine.solve_dual(problem)
     monkeypatch.setattr(engine, "_merged", lambda groups: [(g, [g]) for g in groups])
     alone = engine.solve_dual(problem)
-    scale = float(np.max(alone.prices))
-    np.testing.assert_allclose(padded.prices, alone.prices, rtol=0, atol=1e-10 * scale)
-    for X, U, X1, U1 in zip(padded.states, padded.inputs, alone.states, alone.inputs, strict=True):
-        assert X.shape == X1.shape and U.shape == U1.shape
-        np.testing.assert_allclose(X, X1, rtol=0, atol=1e-9 * max(1.0, float(np.max(np.abs(X1)))))
-        np.testing.assert_allclose(U, U1, rtol=0, atol=1e-9 * max(1.0, float(np.max(np.abs(X1)))))
+    _assert_same_solution(padded, alone, prices=1e-10, schedules=1e-9)
     assert padded.stacked is not None
     for g, Xg, Ug in zip(problem.groups, *padded.stacked, strict=True):
         assert Xg.shape == (g.k, problem.T + 1, g.d) and Ug.shape == (g.k, problem.T, g.m)
@@ -199,12 +207,7 @@ def test_compiled_blocks_padded_to_whole_lanes_change_nothing(monkeypatch: pytes
     assert [D.group.k for D in engine._Dual(problem).data] == [37, 37, 37]
     alone = engine.solve_dual(problem)
     assert padded.iterations == alone.iterations
-    scale = float(np.max(alone.prices))
-    np.testing.assert_allclose(padded.prices, alone.prices, rtol=0, atol=1e-12 * scale)
-    for X, U, X1, U1 in zip(padded.states, padded.inputs, alone.states, alone.inputs, strict=True):
-        assert X.shape == X1.shape and U.shape == U1.shape
-        np.testing.assert_allclose(X, X1, rtol=0, atol=1e-12 * max(1.0, float(np.max(np.abs(X1)))))
-        np.testing.assert_allclose(U, U1, rtol=0, atol=1e-12 * max(1.0, float(np.max(np.abs(U1)))))
+    _assert_same_solution(padded, alone, prices=1e-12, schedules=1e-12)
 
 
 @pytest.mark.parametrize(("k", "padded"), [(1, 1), (7, 7), (8, 8), (15, 16), (33, 33), (37, 40), (300, 304)])
