@@ -50,7 +50,7 @@ from typing import Any
 
 import numpy as np
 
-from .engine import KKT_TOL, compiled_kernels
+from .engine import KKT_TOL, compiled_kernels, lane_padding
 from .errors import InvalidMarketError, NumericalError
 from .lq import Group, LQProblem, build, pad_groups
 from .model import FloatArray, Market
@@ -224,19 +224,15 @@ def _respond_group(grp: Group, lam: FloatArray) -> tuple[FloatArray, FloatArray,
 #: 300 agents 4.5 ms in one call, 3.9 ms in chunks of 128; 1000 agents 16.1 ms → 13.3 ms;
 #: chunks of 64 or 256 in between)
 CHUNK = 128
-#: and hands it a multiple of this many agents where that adds at most an eighth to its work,
-#: appending agents with no dynamics, weight, state or resource use (A = B = Q = Q_T = H = 0,
-#: R = I: their response and D_t terms are exactly 0), so its loops over the agents run at full
-#: vector width (as :data:`solver.engine.LANES`)
-LANES = 8
 
 
 def _with_lanes(M: FloatArray, eye: bool = False) -> FloatArray:
-    """A structure-of-arrays stack (..., k) extended by zero agents (identities if ``eye``) to a
-    multiple of :data:`LANES`, if that adds at most k/8 of them (else M itself)."""
-    k = M.shape[-1]
-    extra = -k % LANES
-    if extra == 0 or 8 * extra > k:
+    """A structure-of-arrays stack (..., k) extended by :func:`solver.engine.lane_padding` zero
+    agents (identities if ``eye``), as the engine pads its compiled blocks: with A = B = Q = Q_T =
+    H = 0 and R = I their response and D_t terms are exactly 0, and the compiled loops over the
+    agents run at full vector width."""
+    extra = lane_padding(M.shape[-1])
+    if extra == 0:
         return M
     tail = np.zeros((*M.shape[:-1], extra))
     if eye:

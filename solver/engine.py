@@ -489,9 +489,15 @@ def _chunks_bounds(k: int, size: int) -> list[int]:
     return [int(b) for b in np.linspace(0, k, parts + 1).round()]
 
 
+def lane_padding(k: int, lanes: int | None = None) -> int:
+    """How many agents a compiled block of k gets appended: up to a multiple of ``lanes`` (default
+    :data:`LANES`) if that adds at most k/8 of them, else none (a small block would only multiply its work)."""
+    extra = -k % (LANES if lanes is None else lanes)
+    return 0 if 8 * extra > k else extra
+
+
 def _with_lanes(group: Group, lanes: int) -> Group:
-    """The group with agents appended until k is a multiple of ``lanes``, if that adds at most k/8
-    of them (else the group itself: a small group would only multiply its work).
+    """The group with :func:`lane_padding` agents appended (the group itself if none).
 
     Each added agent has no dynamics, weight or initial state (A = B = Q = Q_T = 0, x0 = 0),
     R = I, H = 0 and no linear or constant resource term: its S_t is I, its gains, states,
@@ -499,8 +505,8 @@ def _with_lanes(group: Group, lanes: int) -> Group:
     the imbalance, the Hessian) is the real agents' (up to the order of summation).  Its index
     is −1; the real agents keep the first k positions.
     """
-    extra = -group.k % lanes
-    if extra == 0 or 8 * extra > group.k:
+    extra = lane_padding(group.k, lanes)
+    if extra == 0:
         return group
 
     def grow(value: Any, fill: FloatArray | None = None) -> Any:
