@@ -84,6 +84,8 @@ def solve_lq(
                 raise
             return _fallback(problem, exc, price_threshold=price_threshold, time_limit=time_limit, t0=t0)
         detail: dict[str, object] = {"dual_evaluations": dual.evaluations, "dual_kkt_residual": dual.residual}
+        if dual.rounding_floor:
+            detail["dual_rounding_floor"] = True
         if grid is not None:
             detail["grid_method"] = "price_bounds" if grid.box_dual else "extended_dual"
             detail["dual_pieces"] = dual.passes

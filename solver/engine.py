@@ -65,8 +65,16 @@ one (C(t) may be 0) max(max_t C(t), the largest finite import limit, the largest
 λ = 0), which is positive — and (without finite grid limits) when each interval's residual
 is at most ``tol`` times that interval's own scale max(C(t), Σ_i h_i(t)), floored at 1e-9
 of the energy scale, so an interval whose C(t) is tiny is solved to its own relative
-accuracy (what :func:`solver.certify` checks).  It raises :class:`NumericalError` otherwise — it never returns
-a non-optimal point.
+accuracy (what :func:`solver.certify` checks).  Where rounding keeps the residual above that
+target (an ill-conditioned H leaves Σ_i h_i(t) itself accurate only to ~1e-10–1e-8 of max C)
+the method stops at its **rounding floor**: after :data:`FLOOR_ITERATIONS` iterations whose
+residuals all lie within :data:`FLOOR_FACTOR` of the target (overall and per interval) without
+one falling below half the best before them, or when the line search or the iteration limit
+gives up inside that band, it returns the band's iterate of the lowest residual and says so
+(``NewtonSolution.rounding_floor``; ``detail["dual_rounding_floor"]`` of the result), with that
+residual reported.  A run still converging at 0.87 or faster per iteration is never stopped
+there, and Newton's quadratic convergence crosses the band in one or two iterations.  It raises
+:class:`NumericalError` otherwise — it never returns a point outside that band.
 """
 
 from __future__ import annotations
@@ -105,6 +113,15 @@ ROUNDING = 1e-13
 VALUE_NOISE = 1e-9
 #: the residual-based acceptance asks the KKT residual to fall at least by this factor
 RESIDUAL_DECREASE = 0.5
+#: the rounding floor's band: an iterate whose KKT residual (overall and per interval) is within
+#: this factor of the target has converged as far as double precision lets it when the
+#: iterations stop improving it (:data:`FLOOR_ITERATIONS`); an ill-conditioned H (cond 8e7)
+#: leaves Σ_i h_i(t) itself accurate only to ~1e-10–5e-9 of max C, above the default target
+FLOOR_FACTOR = 1000.0
+#: iterations in the band without a new best residual (smaller by ``1 / RESIDUAL_DECREASE``)
+#: after which the engine stops at its best iterate (the rounding floor; any method that still
+#: converges at a rate of 0.87 or faster per iteration makes such a new best within them)
+FLOOR_ITERATIONS = 5
 
 
 # ----------------------------------------------------------------------------------------
@@ -779,6 +796,9 @@ class NewtonSolution:
     passes: int = 1  # pieces of the extended dual solved (1 without finite positive grid limits)
     #: the same schedules stacked per group of the problem, agents first: X (k, T+1, d), U (k, T, m)
     stacked: tuple[list[FloatArray], list[FloatArray]] | None = None
+    #: stopped at the rounding floor (:class:`_Floor`): ``residual`` is above the target but within
+    #: FLOOR_FACTOR of it, and no iteration could lower it further
+    rounding_floor: bool = False
 
 
 def _reduced_newton(M: FloatArray, rhs: FloatArray) -> FloatArray:
@@ -859,7 +879,8 @@ def solve_dual(
     (e.g. the previous bisection step's prices), projected onto the box.  Stops when the
     KKT residual (:func:`grid_residual`, the projected-gradient residual of the module
     docstring on a box) is ≤ ``tol`` · scale (max_t C(t) without a grid, see the module
-    docstring); raises :class:`NumericalError` with status ``"iteration_limit"``,
+    docstring), or at the rounding floor within FLOOR_FACTOR of it (module docstring,
+    ``rounding_floor`` of the solution); raises :class:`NumericalError` with status ``"iteration_limit"``,
     ``"time_limit"`` (more than ``time_limit`` seconds of wall time), ``"line_search_failed"``
     or ``"singular_hessian"`` otherwise.  BLAS runs on one thread throughout
     (:func:`one_blas_thread`).
@@ -907,6 +928,7 @@ def _solve_dual(
     target = tol * scale
     it = 0
     passes = 1
+    floor = _Floor(FLOOR_FACTOR * target, FLOOR_FACTOR * tol)
     while True:
         if not (np.all(np.isfinite(grad)) and np.isfinite(pt.value)):
             raise NumericalError(
@@ -934,13 +956,19 @@ def _solve_dual(
                 pt = dual.at(_project(pt.lam, lo, hi))
                 grad = dual.primal(pt)
                 continue
-        if res <= target:
-            # and per interval, relative to its own scale max(C(t), Σh(t)) (floored at
-            # INTERVAL_FLOOR of the energy scale): a tiny C(t) is not judged against max C
-            own = np.maximum(np.maximum(np.abs(dual.C), grad + dual.C), INTERVAL_FLOOR * scale)
-            if pieces is not None or float(np.max(kkt_residuals(pt.lam, grad, dual.lo, dual.hi) / own)) <= tol:
-                break
+        # per interval, relative to its own scale max(C(t), Σh(t)) (floored at INTERVAL_FLOOR of
+        # the energy scale): a tiny C(t) is not judged against max C
+        own = np.maximum(np.maximum(np.abs(dual.C), grad + dual.C), INTERVAL_FLOOR * scale)
+        relative = float(np.max(kkt_residuals(pt.lam, grad, dual.lo, dual.hi) / own))
+        if res <= target and (pieces is not None or relative <= tol):
+            break
+        if pieces is None and floor.stalled(pt, grad, res, relative):
+            pt, grad, res = floor.best()
+            break
         if it >= max_iter:
+            if floor.reached:
+                pt, grad, res = floor.best()
+                break
             raise NumericalError(
                 f"the dual Newton method did not converge in {max_iter} iterations (KKT residual {res:.3g}, "
                 f"target {target:.3g})",
@@ -953,7 +981,14 @@ def _solve_dual(
                 status="time_limit",
             )
         it += 1
-        pt = _newton_step(dual, pt, grad)
+        try:
+            pt = _newton_step(dual, pt, grad)
+        except NumericalError as exc:
+            # no ascent step from an iterate in the band: rounding, not the method, stops it
+            if exc.status != "line_search_failed" or not floor.reached:
+                raise
+            pt, grad, res = floor.best()
+            break
         grad = dual.primal(pt)
     x_parts, u_parts = pt.X, pt.U
     assert x_parts is not None and u_parts is not None
@@ -999,7 +1034,49 @@ def _solve_dual(
         seconds=time.perf_counter() - t0,
         passes=passes,
         stacked=(stacked_x, stacked_u),
+        rounding_floor=floor.reached and res > target,
     )
+
+
+class _Floor:
+    """The iterates of a Newton run inside the rounding floor's band (:data:`FLOOR_FACTOR`).
+
+    An iterate is in the band when its KKT residual is at most ``band`` (FLOOR_FACTOR × the
+    target) and at most ``relative_band`` of each interval's own scale.  The run has stalled
+    there when :data:`FLOOR_ITERATIONS` consecutive iterates in the band brought no residual
+    below RESIDUAL_DECREASE × the best so far; it then stops at the best iterate of the band
+    (the lowest residual), which is what double precision allows.  Leaving the band forgets it.
+    """
+
+    def __init__(self, band: float, relative_band: float) -> None:
+        self.band = band
+        self.relative_band = relative_band
+        self._best: tuple[_Point, FloatArray, float] | None = None
+        self._mark = np.inf  # the residual a new best must beat by 1 / RESIDUAL_DECREASE
+        self._since = 0
+
+    @property
+    def reached(self) -> bool:
+        """Whether the latest iterate is in the band (and so there is a best one)."""
+        return self._best is not None
+
+    def stalled(self, pt: _Point, grad: FloatArray, res: float, relative: float) -> bool:
+        """Record the iterate; True when the run has stalled in the band."""
+        if not (res <= self.band and relative <= self.relative_band):
+            self._best, self._mark, self._since = None, np.inf, 0
+            return False
+        if self._best is None or res < self._best[2]:
+            self._best = (pt, grad, res)
+        if res <= RESIDUAL_DECREASE * self._mark:
+            self._mark, self._since = res, 0
+            return False
+        self._since += 1
+        return self._since >= FLOOR_ITERATIONS
+
+    def best(self) -> tuple[_Point, FloatArray, float]:
+        """The band's iterate of the lowest KKT residual: (point, gradient, residual)."""
+        assert self._best is not None
+        return self._best
 
 
 def _bound_qp(

@@ -4,8 +4,9 @@ What must hold on every market, whatever its class: a price vector the engine re
 certified (solver.certify), the reference engine (Clarabel, polished on its own active set)
 either returns certified prices or fails with status ``inaccurate`` — it never returns wrong
 prices — and where both return, they agree to 1e-6 of the largest price (measured: ≤ 5e-10).
-The one market of the battery the engine cannot clear (an R with condition number ~1e8,
-where the reference fails too) must fail with a status, not with wrong numbers.
+A market the engine cannot clear must fail with a status, not with wrong numbers (none of these
+cases does; the cond(R) ~1e8 market where the reference fails, ``cond_r`` seed 3, the engine now
+clears at its rounding floor: tests/solver/test_engine.py).
 """
 
 from __future__ import annotations
@@ -45,12 +46,18 @@ def test_the_engine_returns_only_certified_prices_and_agrees_with_the_reference(
         assert np.max(np.abs(ours.prices - ref.prices)) <= 1e-6 * scale
 
 
-def test_an_algorithm_1_evaluation_falls_back_to_the_certified_reference_as_clear_does() -> None:
+def test_an_algorithm_1_evaluation_falls_back_to_the_certified_reference_as_clear_does(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
     """λ̄*(δ) inside δ_max's search used the Newton engine alone: on this ill-conditioned-R market
     (cond(R) ~1e7) at δ = 0.5 it hit its iteration limit and the whole search failed, while
-    ``solver.clear`` of the same market falls back to the reference and is certified."""
+    ``solver.clear`` of the same market falls back to the reference and is certified.  The Newton
+    engine now stops at its rounding floor there (solver.engine.FLOOR_FACTOR); without that band
+    it fails as it did, which is the failure this test needs."""
+    import solver.engine
     from solver.shaping import _uniform_q_price
 
+    monkeypatch.setattr(solver.engine, "FLOOR_FACTOR", 0.0)
     market = audit_market("cond_r", 8)
     direct = solver.clear(market.with_uniform_q(0.5))
     assert direct.solver.engine == "cvxpy" and direct.certificate.certified  # clear needed the fallback

@@ -267,9 +267,83 @@ def test_an_ill_conditioned_single_agent_converges_on_the_kkt_residual() -> None
     assert r.solver.detail["dual_kkt_residual"] <= 1e-10
 
 
+#: the ill-conditioned class's seeds: before the rounding floor's band (solver.engine.FLOOR_FACTOR)
+#: 18 of the first 40 failed on the numpy kernels and 20 on the compiled ones (line_search_failed or
+#: iteration_limit, every one after reaching a residual of 1e-10–1e-8 of max C) and fell back
+ILL_SEEDS = range(24)
+
+
+@pytest.mark.parametrize("kernels", ["numpy", "compiled"])
+def test_ill_conditioned_agents_clear_on_newton_down_to_their_rounding_floor(
+    kernels: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """cond(H) = 8e7 leaves Σ_i h_i(t) accurate only to ~1e-10–1e-8 of max C, so for many seeds the
+    default target 1e-10 is below what double precision resolves: the residual wanders there (the
+    steps no longer move λ by more than its rounding) until the line search or the iteration limit
+    gives up.  Every seed is now cleared by the Newton engine itself and certified; where it
+    stopped at the floor the result says so and its residual is within FLOOR_FACTOR of the target."""
+    import solver.engine
+
+    if kernels == "compiled":
+        pytest.importorskip("numba")
+    monkeypatch.setattr(solver.engine, "KERNELS", "numpy" if kernels == "numpy" else "auto")
+    at_floor = 0
+    for seed in ILL_SEEDS:
+        r = solver.clear(ill_conditioned_agent(seed))
+        assert r.solver.engine == "newton" and "fallback" not in r.solver.detail, (seed, r.solver.detail)
+        assert r.certificate.certified, (seed, r.certificate.summary())
+        residual = r.solver.detail["dual_kkt_residual"]
+        assert isinstance(residual, float)
+        if r.solver.detail.get("dual_rounding_floor"):
+            at_floor += 1
+            assert KKT_TOL < residual <= solver.engine.FLOOR_FACTOR * KKT_TOL, seed
+        else:
+            assert residual <= KKT_TOL, seed
+    assert at_floor >= 4  # the class's point: its floor is above the default target
+
+
+def test_the_audit_market_neither_engine_could_clear_is_cleared_at_its_rounding_floor() -> None:
+    """The audit's cond(R) ~1e8 market (issue 13): the Newton engine hit its iteration limit and
+    the reference failed the certificate (``inaccurate``), so clearing it raised.  Now the Newton
+    engine stops at its rounding floor with a certified price; the reference still fails."""
+    from tests.solver.audit import audit_market
+
+    market = audit_market("cond_r", 3)
+    r = solver.clear(market)
+    assert r.solver.engine == "newton" and r.solver.detail.get("dual_rounding_floor") is True
+    assert r.certificate.certified, r.certificate.summary()
+    with pytest.raises(solver.NumericalError) as info:
+        solver.clear(market, engine="cvxpy")
+    assert info.value.status == "inaccurate"
+
+
+def test_the_rounding_floor_never_stops_a_run_that_still_converges() -> None:
+    """:class:`solver.engine._Floor` on residual sequences: a run that converges at 0.8 per
+    iteration inside the band is never stopped (it makes a 2× better residual every 3–4 iterations);
+    one that wanders at the floor stops after FLOOR_ITERATIONS iterations without one, at its best
+    iterate; leaving the band forgets the band's iterates."""
+    from solver.engine import FLOOR_ITERATIONS, _Floor, _Point
+
+    def point(lam: float) -> _Point:
+        return _Point(lam=np.array([lam]), value=0.0, scale=1.0, gains=[])
+
+    floor = _Floor(band=1e-7, relative_band=1e-7)
+    for j in range(60):
+        assert not floor.stalled(point(j), np.zeros(1), 1e-7 * 0.8**j, 1e-7 * 0.8**j)
+    wander = [3e-9, 1e-9, 2e-9, 1.5e-9, 0.7e-9, 2.5e-9, 1.2e-9]
+    floor = _Floor(band=1e-7, relative_band=1e-7)
+    stops = [floor.stalled(point(j), np.zeros(1), r, r) for j, r in enumerate(wander)]
+    assert stops == [False, False, False, False, False, False, True]  # the 2× mark is 1e-9 from j = 1
+    assert floor.best()[2] == 0.7e-9 and float(floor.best()[0].lam[0]) == 4
+    assert FLOOR_ITERATIONS == 5
+    assert not floor.stalled(point(9), np.zeros(1), 1e-6, 1e-6) and not floor.reached
+    assert not floor.stalled(point(10), np.zeros(1), 1e-9, 1e-6) and not floor.reached  # per interval out
+
+
 def test_a_failed_newton_solve_falls_back_to_the_certified_reference(monkeypatch: pytest.MonkeyPatch) -> None:
-    """Without the residual rule (VALUE_NOISE = 0: the Armijo test alone) the Newton engine fails on
-    the ill-conditioned agent; the reference engine's certified prices are returned, and say so.
+    """Without the residual rule (VALUE_NOISE = 0: the Armijo test alone) and the rounding floor's
+    band (FLOOR_FACTOR = 0) the Newton engine fails on the ill-conditioned agent; the reference
+    engine's certified prices are returned, and say so.
     On the numpy kernels: the compiled ones invert S_t through its Cholesky factor, accurate
     enough on this agent for the Armijo test alone to pass (no failure to fall back from)."""
     import solver.engine
@@ -278,6 +352,7 @@ def test_a_failed_newton_solve_falls_back_to_the_certified_reference(monkeypatch
     market = ill_conditioned_agent(5)
     newton = solver.clear(market)
     monkeypatch.setattr(solver.engine, "VALUE_NOISE", 0.0)
+    monkeypatch.setattr(solver.engine, "FLOOR_FACTOR", 0.0)
     with pytest.raises(solver.NumericalError) as info:
         solve_dual(build(market))
     # the Armijo test alone rejects the correct steps near λ*: the search fails, or the
