@@ -14,7 +14,9 @@ reference never returns uncertified prices.  Every engine ends in
 same verdict, ``ClearingResult.certificate`` (:func:`solver.certify`).
 
 When the Newton engine fails with a status of :data:`FALLBACK_STATUSES` (its line search
-or iteration limit, a singular Hessian), the reference engine is tried before giving up:
+or iteration limit, a singular Hessian), or stops at its rounding floor
+(:data:`solver.engine.FLOOR_FACTOR`) with prices the certificate refuses (status
+``"not_certified"``), the reference engine is tried before giving up:
 its prices are returned only if certified, with ``SolverInfo.engine == "cvxpy"`` and
 ``SolverInfo.detail["fallback"]`` saying why; otherwise the Newton error is raised.
 
@@ -97,7 +99,7 @@ def solve_lq(
             detail=detail,
         )
         with one_blas_thread():  # the certificate's small products, as in the engine
-            return assemble(
+            result = assemble(
                 problem,
                 dual.states,
                 dual.inputs,
@@ -106,6 +108,15 @@ def solve_lq(
                 price_threshold=price_threshold,
                 stacked=dual.stacked,
             )
+        if dual.rounding_floor and not result.certificate.certified:
+            # a stop at the rounding floor is only as good as its certificate
+            failure = NumericalError(
+                f"the Newton engine stopped at its rounding floor (KKT residual {dual.residual:.3g} of the "
+                f"energy scale) with prices the certificate refuses: {result.certificate.summary()}",
+                status="not_certified",
+            )
+            return _fallback(problem, failure, price_threshold=price_threshold, time_limit=time_limit, t0=t0)
+        return result
     return _reference(problem, price_threshold=price_threshold, time_limit=time_limit, t0=t0)
 
 

@@ -72,7 +72,8 @@ residuals all lie within :data:`FLOOR_FACTOR` of the target (overall and per int
 one falling below half the best before them, or when the line search or the iteration limit
 gives up inside that band, it returns the band's iterate of the lowest residual and says so
 (``NewtonSolution.rounding_floor``; ``detail["dual_rounding_floor"]`` of the result), with that
-residual reported.  A run still converging at 0.87 or faster per iteration is never stopped
+residual reported; the certificate judges such a stop (:func:`solver.clearing.solve_lq` falls
+back to the reference if it refuses).  A run still converging at 0.87 or faster per iteration is never stopped
 there, and Newton's quadratic convergence crosses the band in one or two iterations.  It raises
 :class:`NumericalError` otherwise — it never returns a point outside that band.
 """
@@ -115,8 +116,10 @@ VALUE_NOISE = 1e-9
 RESIDUAL_DECREASE = 0.5
 #: the rounding floor's band: an iterate whose KKT residual (overall and per interval) is within
 #: this factor of the target has converged as far as double precision lets it when the
-#: iterations stop improving it (:data:`FLOOR_ITERATIONS`); an ill-conditioned H (cond 8e7)
-#: leaves Σ_i h_i(t) itself accurate only to ~1e-10–5e-9 of max C, above the default target
+#: iterations stop improving it (:data:`FLOOR_ITERATIONS`); an ill-conditioned H (cond 8e7) or
+#: R (1e8) leaves Σ_i h_i(t) itself accurate only to ~1e-10–1e-8 of max C, above the default
+#: target.  The certificate judges such a stop (:func:`solver.clearing.solve_lq` falls back to
+#: the reference if it refuses)
 FLOOR_FACTOR = 1000.0
 #: iterations in the band without a new best residual (smaller by ``1 / RESIDUAL_DECREASE``)
 #: after which the engine stops at its best iterate (the rounding floor; any method that still
@@ -796,8 +799,8 @@ class NewtonSolution:
     passes: int = 1  # pieces of the extended dual solved (1 without finite positive grid limits)
     #: the same schedules stacked per group of the problem, agents first: X (k, T+1, d), U (k, T, m)
     stacked: tuple[list[FloatArray], list[FloatArray]] | None = None
-    #: stopped at the rounding floor (:class:`_Floor`): ``residual`` is above the target but within
-    #: FLOOR_FACTOR of it, and no iteration could lower it further
+    #: stopped at the rounding floor (:class:`_Floor`): ``residual`` (and each interval's) is within
+    #: FLOOR_FACTOR of the target but not below it everywhere, and the iterations stopped lowering it
     rounding_floor: bool = False
 
 
@@ -1034,7 +1037,7 @@ def _solve_dual(
         seconds=time.perf_counter() - t0,
         passes=passes,
         stacked=(stacked_x, stacked_u),
-        rounding_floor=floor.reached and res > target,
+        rounding_floor=floor.stopped,
     )
 
 
@@ -1051,6 +1054,8 @@ class _Floor:
     def __init__(self, band: float, relative_band: float) -> None:
         self.band = band
         self.relative_band = relative_band
+        #: whether the run was stopped here (set by :func:`_solve_dual`)
+        self.stopped = False
         self._best: tuple[_Point, FloatArray, float] | None = None
         self._mark = np.inf  # the residual a new best must beat by 1 / RESIDUAL_DECREASE
         self._since = 0
@@ -1074,8 +1079,9 @@ class _Floor:
         return self._since >= FLOOR_ITERATIONS
 
     def best(self) -> tuple[_Point, FloatArray, float]:
-        """The band's iterate of the lowest KKT residual: (point, gradient, residual)."""
+        """The band's iterate of the lowest KKT residual, where the run stops: (point, gradient, residual)."""
         assert self._best is not None
+        self.stopped = True
         return self._best
 
 

@@ -223,13 +223,16 @@ def _uniform_q_price(market: Market, engine: str | None) -> Callable[[float], fl
     only Q_i = Q_T,i = δ·I change between calls.  Each solve is warm-started at the prices
     linearly interpolated (or extrapolated) in δ from the two nearest δ solved so far —
     λ*(δ) is smooth, so late in the bisection the start is already within the tolerance —
-    and is certified by the engine's KKT residual bound; where the Newton engine fails (a status of
-    :data:`solver.clearing.FALLBACK_STATUSES`) the evaluation falls back to the reference engine's
-    certified prices, as :func:`solver.clear` does.  Other engines clear
+    and is certified by the engine's KKT residual bound (a stop at the rounding floor,
+    :data:`solver.engine.FLOOR_FACTOR`, by :func:`solver.certify` instead); where the Newton engine
+    fails (a status of :data:`solver.clearing.FALLBACK_STATUSES`, or a floor stop the certificate
+    refuses) the evaluation falls back to the reference engine's certified prices, as
+    :func:`solver.clear` does.  Other engines clear
     ``market.with_uniform_q(δ)`` (:func:`_default_max_price`).
     """
     from dataclasses import replace
 
+    from .certificate import certify_problem
     from .clearing import DEFAULT_ENGINE, FALLBACK_STATUSES, solve_lq
     from .engine import solve_dual
     from .lq import build
@@ -258,9 +261,13 @@ def _uniform_q_price(market: Market, engine: str | None) -> Callable[[float], fl
             groups.append(replace(g, Q=qI, QT=qI))
         problem = replace(base, groups=tuple(groups))
         try:
-            prices = solve_dual(problem, warm_start=start(delta)).prices
+            sol = solve_dual(problem, warm_start=start(delta))
+            # a stop at the rounding floor is only as good as its certificate (as in solver.clear)
+            if sol.rounding_floor and not certify_problem(problem, sol.prices)[0].certified:
+                raise NumericalError("stopped at the rounding floor, not certified", status="not_certified")
+            prices = sol.prices
         except NumericalError as exc:  # as solver.clear does: the certified reference before giving up
-            if exc.status not in FALLBACK_STATUSES:
+            if exc.status not in FALLBACK_STATUSES and exc.status != "not_certified":
                 raise
             prices = solve_lq(problem, engine="cvxpy").prices  # raises "inaccurate" unless certified
         solved[delta] = prices

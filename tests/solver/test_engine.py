@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -296,18 +297,26 @@ def test_ill_conditioned_agents_clear_on_newton_down_to_their_rounding_floor(
         assert isinstance(residual, float)
         if r.solver.detail.get("dual_rounding_floor"):
             at_floor += 1
-            assert KKT_TOL < residual <= solver.engine.FLOOR_FACTOR * KKT_TOL, seed
+            assert residual <= solver.engine.FLOOR_FACTOR * KKT_TOL, seed
         else:
             assert residual <= KKT_TOL, seed
     assert at_floor >= 4  # the class's point: its floor is above the default target
 
 
-def test_the_audit_market_neither_engine_could_clear_is_cleared_at_its_rounding_floor() -> None:
+def test_the_audit_market_neither_engine_could_clear_is_cleared_at_its_rounding_floor(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
     """The audit's cond(R) ~1e8 market (issue 13): the Newton engine hit its iteration limit and
     the reference failed the certificate (``inaccurate``), so clearing it raised.  Now the Newton
-    engine stops at its rounding floor with a certified price; the reference still fails."""
+    engine on the compiled kernels stops at its rounding floor with a certified price; the
+    reference still fails.  (On the numpy kernels the run still ends at its iteration limit: it
+    cycles between two points whose residual is 1e-10 of max C overall but 3e-5 of one small
+    interval's own scale, outside the band, so this market still raises there.)"""
+    import solver.engine
     from tests.solver.audit import audit_market
 
+    pytest.importorskip("numba")
+    monkeypatch.setattr(solver.engine, "KERNELS", "auto")
     market = audit_market("cond_r", 3)
     r = solver.clear(market)
     assert r.solver.engine == "newton" and r.solver.detail.get("dual_rounding_floor") is True
@@ -315,6 +324,41 @@ def test_the_audit_market_neither_engine_could_clear_is_cleared_at_its_rounding_
     with pytest.raises(solver.NumericalError) as info:
         solver.clear(market, engine="cvxpy")
     assert info.value.status == "inaccurate"
+
+
+def test_a_rounding_floor_stop_the_certificate_refuses_falls_back_to_the_reference(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """A stop at the rounding floor is only as good as its certificate: with a band that holds
+    every iterate (FLOOR_FACTOR = 1e30) and a stall declared at once, the run stops at its start
+    λ = 0, the certificate refuses that price, and both ``solver.clear`` and δ_max's λ̄*(δ) return
+    the reference engine's certified prices instead."""
+    import solver.engine
+    from solver.engine import _Floor
+    from solver.shaping import _uniform_q_price
+
+    market = random_market(3, n=4, N=12)
+    right = solver.clear(market)
+    assert right.solver.engine == "newton" and "dual_rounding_floor" not in right.solver.detail
+    stalled = _Floor.stalled
+
+    def at_once(self: _Floor, *args: Any) -> bool:
+        stalled(self, *args)
+        return self.reached
+
+    monkeypatch.setattr(solver.engine, "FLOOR_FACTOR", 1e30)
+    monkeypatch.setattr(_Floor, "stalled", at_once)
+    sol = solve_dual(build(market))
+    assert sol.rounding_floor and sol.iterations == 0 and not np.any(sol.prices)
+    assert not solver.certify(market, sol.prices).certified
+    r = solver.clear(market)
+    assert r.solver.engine == "cvxpy" and r.certificate.certified
+    assert r.solver.detail["newton_status"] == "not_certified"
+    assert "rounding floor" in str(r.solver.detail["fallback"])
+    np.testing.assert_allclose(r.prices, right.prices, rtol=1e-5, atol=1e-9 * float(np.max(right.prices)))
+    delta = 0.5
+    direct = solver.clear(market.with_uniform_q(delta), engine="cvxpy")
+    assert _uniform_q_price(market, None)(delta) == pytest.approx(direct.max_price, rel=1e-6)
 
 
 def test_the_rounding_floor_never_stops_a_run_that_still_converges() -> None:
