@@ -265,7 +265,10 @@ def test_an_ill_conditioned_single_agent_converges_on_the_kkt_residual() -> None
     r = solver.clear(market)
     assert r.solver.engine == "newton" and "fallback" not in r.solver.detail
     assert r.certificate.certified and r.solver.status == "optimal"
-    assert r.solver.detail["dual_kkt_residual"] <= 1e-10
+    # 1e-10 on this seed; on another rounding the run may end at its rounding floor instead
+    # (test_ill_conditioned_agents_clear_on_newton_down_to_their_rounding_floor)
+    bound = solver.engine.FLOOR_FACTOR * KKT_TOL if r.solver.detail.get("dual_rounding_floor") else KKT_TOL
+    assert r.solver.detail["dual_kkt_residual"] <= bound
 
 
 #: the ill-conditioned class's seeds: before the rounding floor's band (solver.engine.FLOOR_FACTOR)
