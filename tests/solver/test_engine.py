@@ -329,6 +329,25 @@ def test_the_audit_market_neither_engine_could_clear_is_cleared_at_its_rounding_
     assert info.value.status == "inaccurate"
 
 
+@pytest.mark.parametrize("kernels", ["numpy", "compiled"])
+@pytest.mark.parametrize("seed", [17, 22])
+def test_more_audit_markets_neither_engine_could_clear_are_cleared_on_either_kernels(
+    seed: int, kernels: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Two more cond(R) ~1e8 markets of the audit's class (seeds 17 and 22 of the first 40; seeds 0–1
+    are the audit battery's) raised on both kernels: Newton ran out of iterations at its floor and
+    the reference failed the certificate.  Both now clear on Newton, certified."""
+    import solver.engine
+    from tests.solver.audit import audit_market
+
+    if kernels == "compiled":
+        pytest.importorskip("numba")
+    monkeypatch.setattr(solver.engine, "KERNELS", "numpy" if kernels == "numpy" else "auto")
+    r = solver.clear(audit_market("cond_r", seed))
+    assert r.solver.engine == "newton" and r.solver.detail.get("dual_rounding_floor") is True
+    assert r.certificate.certified, r.certificate.summary()
+
+
 def test_a_rounding_floor_stop_the_certificate_refuses_falls_back_to_the_reference(
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
