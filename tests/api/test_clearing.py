@@ -9,8 +9,9 @@ from pathlib import Path
 import pytest
 
 import solver
+from tests.solver.markets import ill_conditioned_agent
 
-from .support import AppClient, assert_problem, paper_community, paper_supply, row_counts
+from .support import AppClient, assert_problem, create_community, paper_community, paper_supply, register, row_counts
 
 
 def test_clear_paper_community_gives_paper_prices(client: AppClient) -> None:
@@ -314,3 +315,32 @@ def test_the_safe_delta_max_is_applied_by_default_and_says_how_it_was_establishe
     assert body["result"]["monotone_on_scan"] is True and body["result"]["established_by"].startswith("scan")
     cap = client.get(f"/communities/{c.id}").json()["shaping_cap"]
     assert cap["method"] == "safe" and cap["delta_max"] == body["delta_max"]
+
+
+def test_a_clearing_that_ends_at_the_engines_rounding_floor_says_so_in_its_run(client: AppClient) -> None:
+    """A building whose H has condition number 8e7 (tests/solver/markets.py, seed 3): the default
+    target 1e-10 is below what double precision resolves, the Newton engine stops at its rounding
+    floor with certified prices (solver.engine.FLOOR_FACTOR), and the run records that beside
+    the residual it reached, so the coordinator sees how the price was obtained."""
+    market = ill_conditioned_agent(3)
+    agent = market.agents[0]
+    c = create_community(client, "stiff", horizon=market.horizon, start="2027-06-01T00:00:00+02:00")
+    body = {
+        "name": "stiff",
+        "A": agent.A.tolist(),
+        "B": agent.B.tolist(),
+        "H": agent.H.tolist(),
+        "R": agent.R.tolist(),
+        "x0": agent.x0.tolist(),
+        "q": float(agent.Q[0, 0]),
+    }
+    register(client, c, body, forecast=[float(v) for v in agent.supply])
+    r = client.post("/clear", json={"community_id": c.id})
+    assert r.status_code == 200, r.text
+    run = r.json()
+    assert run["status"] == "succeeded" and run["certificate"]["certified"] is True
+    assert run["solver"]["engine"] == "newton" and "fallback" not in run["solver"]
+    assert run["solver"]["dual_rounding_floor"] is True
+    assert 0.0 < run["solver"]["dual_kkt_residual"] <= 1e3 * 1e-10
+    direct = solver.clear(market)
+    assert run["prices"] == pytest.approx(list(direct.prices), rel=1e-6, abs=1e-9 * direct.max_price)
