@@ -50,7 +50,7 @@ from typing import Any
 
 import numpy as np
 
-from .engine import KKT_TOL, compiled_kernels, lane_padding
+from .engine import KKT_TOL, compiled_kernels, kernel_array, lane_padding
 from .errors import InvalidMarketError, NumericalError
 from .lq import Group, LQProblem, build, pad_groups
 from .model import FloatArray, Market
@@ -203,8 +203,9 @@ def _upper_solve(L: FloatArray, Z: FloatArray) -> FloatArray:
 
 
 def _soa(M: FloatArray) -> FloatArray:
-    """Agents from the leading axis to the last, contiguous: (k, ...) → (..., k)."""
-    return np.ascontiguousarray(np.moveaxis(M, 0, -1))
+    """Agents from the leading axis to the last, contiguous (and writeable,
+    :func:`solver.engine.kernel_array`): (k, ...) → (..., k)."""
+    return kernel_array(np.moveaxis(M, 0, -1))
 
 
 def _respond_group(grp: Group, lam: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
@@ -248,7 +249,7 @@ def _respond_group_compiled(grp: Group, lam: FloatArray) -> tuple[FloatArray, Fl
 
     T = lam.shape[0]
     k, d, m = grp.k, grp.d, grp.m
-    lam64 = np.ascontiguousarray(lam, dtype=np.float64)
+    lam64 = kernel_array(lam)
     linear = grp.has_linear
     X = np.empty((T + 1, d, k))
     U = np.empty((T, m, k))
@@ -258,8 +259,8 @@ def _respond_group_compiled(grp: Group, lam: FloatArray) -> tuple[FloatArray, Fl
         j = slice(j0, min(k, j0 + CHUNK))
         A, B, Q, H, QT, x0 = (_with_lanes(_soa(M[j])) for M in (grp.A, grp.B, grp.Q, grp.H, grp.QT, grp.x0))
         R = _with_lanes(_soa(grp.R[j]), eye=True)
-        g = _with_lanes(np.ascontiguousarray(np.transpose(grp.g[j], (1, 2, 0)), dtype=np.float64))  # (T, m, kc)
-        ubar = _with_lanes(np.ascontiguousarray(np.transpose(grp.ubar[j], (1, 2, 0)), dtype=np.float64))
+        g = _with_lanes(kernel_array(np.transpose(grp.g[j], (1, 2, 0))))  # (T, m, kc)
+        ubar = _with_lanes(kernel_array(np.transpose(grp.ubar[j], (1, 2, 0))))
         kc = j.stop - j.start
         Xc = np.empty((T + 1, d, A.shape[-1]))
         Uc = np.empty((T, m, A.shape[-1]))

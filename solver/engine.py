@@ -157,9 +157,18 @@ def _spd_inverse(S: FloatArray) -> FloatArray:
     return np.ascontiguousarray(inv.transpose(1, 2, 0))
 
 
+def kernel_array(x: Any) -> FloatArray:
+    """``x`` as every array the compiled kernels are given: float64, C-contiguous and writeable (a copy
+    only where it is not already).  numba types a read-only array apart from a writeable one, so a
+    read-only argument (an agent's own arrays are frozen; ``np.broadcast_to`` views are read-only)
+    would compile a new signature on the caller's clock (~25 s) instead of using the warmed ones."""
+    return np.require(x, dtype=np.float64, requirements=["C", "W"])
+
+
 def _soa(x: FloatArray) -> FloatArray:
-    """An agent-leading stack (k, ...) as structure-of-arrays (..., k): the agents last and contiguous."""
-    return np.ascontiguousarray(np.moveaxis(x, 0, -1))
+    """An agent-leading stack (k, ...) as structure-of-arrays (..., k): the agents last and contiguous
+    (and writeable: :func:`kernel_array`)."""
+    return kernel_array(np.moveaxis(x, 0, -1))
 
 
 @dataclass(frozen=True, eq=False)
@@ -189,7 +198,7 @@ class _Data:
             R=_soa(group.R),
             H=_soa(group.H),
             x0=_soa(group.x0),
-            g=np.ascontiguousarray(np.moveaxis(group.g, 0, -1)),
+            g=kernel_array(np.moveaxis(group.g, 0, -1)),
             c0=group.c0.sum(axis=0),
             linear=group.has_linear,
         )
@@ -415,7 +424,7 @@ def _backward_compiled(D: _Data, lam: FloatArray) -> _Gains:
     )
     g = D.g if D.linear else np.zeros((1, m, k))
     kernels.backward(
-        D.A, D.B, D.Q, D.QT, D.R, D.H, g, D.x0, np.ascontiguousarray(lam, dtype=np.float64), D.linear,
+        D.A, D.B, D.Q, D.QT, D.R, D.H, g, D.x0, kernel_array(lam), D.linear,
         G.K, G.kff, G.Sinv, G.Acl, G.value,
     )  # fmt: skip
     return G

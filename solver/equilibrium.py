@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 
 from .certificate import certify_problem
-from .engine import compiled_kernels
+from .engine import compiled_kernels, kernel_array
 from .lq import Group, LQProblem
 from .model import FloatArray, GridConnection
 from .result import AgentOutcome, ClearingResult, EquilibriumCheck, GridExchange, KKTResiduals, SolverInfo
@@ -88,7 +88,7 @@ def _adjoint_states(group: Group, X: FloatArray) -> FloatArray:
 
     QX, mu_T = adjoint_sources(group, X)
     mus = np.empty(QX.shape)
-    kernels.adjoint(np.ascontiguousarray(group.A), np.ascontiguousarray(QX), np.ascontiguousarray(mu_T), mus)
+    kernels.adjoint(kernel_array(group.A), kernel_array(QX), kernel_array(mu_T), mus)
     return mus
 
 

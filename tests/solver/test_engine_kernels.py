@@ -222,3 +222,46 @@ def test_blocks_are_padded_only_where_that_adds_at_most_an_eighth(k: int, padded
     np.testing.assert_array_equal(grown.R[k:], np.broadcast_to(np.eye(group.m), (padded - k, group.m, group.m)))
     for name in ("A", "B", "Q", "QT", "H", "x0", "g", "ubar", "c0"):
         assert not np.any(getattr(grown, name)[k:])
+
+
+def _compiled_signatures() -> dict[str, int]:
+    """How many signatures each numba dispatcher of the engine's and the certificate's kernels holds."""
+    from solver import _compiled, _compiled_certificate
+
+    return {
+        f"{module.__name__}.{name}": len(fn.signatures)
+        for module in (_compiled, _compiled_certificate)
+        for name, fn in vars(module).items()
+        if hasattr(fn, "signatures") and hasattr(fn, "py_func")
+    }
+
+
+def test_no_clearing_compiles_a_kernel_signature_the_warm_up_did_not(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The compiled kernels are warmed when a worker starts and never compiled on a request's clock
+    (issue 15, point 7).  numba types a read-only array apart from a writeable one: δ_max on a
+    market with a one-agent group passed its Q_i = δ·I as a read-only broadcast view, and each
+    fresh install compiled backward and respond anew (~25 s) inside the first δ_max.  Every path
+    here (clear, both δ_max searches, certify with frozen prices; one-agent groups, m ≤ 2 and m ≥ 3)
+    runs on the warmed signatures."""
+    import solver
+    from solver.shaping import _uniform_q_price
+    from tests.solver.markets import ill_conditioned_agent
+
+    pytest.importorskip("numba")
+    monkeypatch.setattr(engine, "KERNELS", "auto")
+    assert warm_kernels()
+    warmed = _compiled_signatures()
+    single = ill_conditioned_agent(0)  # one agent, m = 3
+    mixed = random_market(2, n=3, N=8, shapes=((3, 2), (2, 1), (4, 3)))  # three one-agent groups
+    for market in (single, mixed):
+        result = solver.clear(market)
+        frozen = np.array(result.prices)
+        frozen.setflags(write=False)
+        assert solver.certify(market, frozen).certified
+        lam_bar = _uniform_q_price(market, None)
+        for delta in (0.3, 0.6):
+            assert lam_bar(delta) >= 0.0
+        capped = replace(market, price_threshold=0.5 * result.max_price)
+        for method in ("bisection", "regula-falsi"):
+            solver.delta_max(capped, method=method)
+    assert _compiled_signatures() == warmed
