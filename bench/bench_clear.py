@@ -109,16 +109,20 @@ def main() -> None:
         f"{'cvxpy/engine':>12} {'cvxpy/clear':>11}"
     )
     print("\n".join(cpu_rows))
+    # the targets of issue 15 for the kernels this run used (markets.KERNELS)
+    compiled = KERNELS != "numpy"
+    ratio_target = "≥ 150x every class with the compiled kernels" if compiled else "≥ 50x every class (numpy)"
+    time_target = "≤ 0.15 s with the compiled kernels" if compiled else "≤ 0.35 s numpy"
     for n, rows in ratios.items():
         wall = min(rows)
         cpu = min(rows, key=lambda r: r[1])
         print(
             f"worst class at n = {n}: cvxpy/clear {wall[0]:.1f}x wall ({wall[2]}), {cpu[1]:.1f}x CPU ({cpu[2]}) "
-            "[issue 15 target: ≥ 50x every class at n = 300, N = 96]"
+            f"[issue 15 target: {ratio_target} at n = 300, N = 96]"
         )
     for (kind, n), c in clear_cpu.items():
         if kind == "slack-heavy" and n == 1000:
-            print(f"slack-heavy n = 1000: clear {c:.3f} s CPU [issue 15 target: ≤ 0.35 s numpy]")
+            print(f"slack-heavy n = 1000: clear {c:.3f} s CPU [issue 15 target: {time_target}]")
     print(f"peak RSS {peak_rss_mb():.0f} MiB")
 
 
