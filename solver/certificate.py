@@ -50,7 +50,7 @@ from typing import Any
 
 import numpy as np
 
-from .engine import KKT_TOL, compiled_kernels, kernel_array, lane_padding
+from .engine import KKT_TOL, compiled_kernels, kernel_array, lane_padding, soa
 from .errors import InvalidMarketError, NumericalError
 from .lq import Group, LQProblem, build, pad_groups
 from .model import FloatArray, Market
@@ -202,12 +202,6 @@ def _upper_solve(L: FloatArray, Z: FloatArray) -> FloatArray:
     return X
 
 
-def _soa(M: FloatArray) -> FloatArray:
-    """Agents from the leading axis to the last, contiguous (and writeable,
-    :func:`solver.engine.kernel_array`): (k, ...) → (..., k)."""
-    return kernel_array(np.moveaxis(M, 0, -1))
-
-
 def _respond_group(grp: Group, lam: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
     """One group's best responses at λ ≥ 0: states (T+1, d, k), inputs (T, m, k), D_t and ∂D_t/∂λ_t sums.
 
@@ -257,8 +251,8 @@ def _respond_group_compiled(grp: Group, lam: FloatArray) -> tuple[FloatArray, Fl
     sens = np.zeros(T)
     for j0 in range(0, k, CHUNK):
         j = slice(j0, min(k, j0 + CHUNK))
-        A, B, Q, H, QT, x0 = (_with_lanes(_soa(M[j])) for M in (grp.A, grp.B, grp.Q, grp.H, grp.QT, grp.x0))
-        R = _with_lanes(_soa(grp.R[j]), eye=True)
+        A, B, Q, H, QT, x0 = (_with_lanes(soa(M[j])) for M in (grp.A, grp.B, grp.Q, grp.H, grp.QT, grp.x0))
+        R = _with_lanes(soa(grp.R[j]), eye=True)
         g = _with_lanes(kernel_array(np.transpose(grp.g[j], (1, 2, 0))))  # (T, m, kc)
         ubar = _with_lanes(kernel_array(np.transpose(grp.ubar[j], (1, 2, 0))))
         kc = j.stop - j.start
@@ -305,14 +299,14 @@ def _respond_group_numpy(grp: Group, lam: FloatArray) -> tuple[FloatArray, Float
     """
     T = lam.shape[0]
     k, d, m = grp.k, grp.d, grp.m
-    A, B, Q, R, H = (_soa(M) for M in (grp.A, grp.B, grp.Q, grp.R, grp.H))
+    A, B, Q, R, H = (soa(M) for M in (grp.A, grp.B, grp.Q, grp.R, grp.H))
     g = np.ascontiguousarray(np.transpose(grp.g, (1, 2, 0)))  # (T, m, k)
     ubar = np.ascontiguousarray(np.transpose(grp.ubar, (1, 2, 0)))
     linear = grp.has_linear
     Ks = np.empty((T, m, d, k))
     kffs = np.empty((T, m, k))
     Ls = np.empty((T, m, m, k))
-    P = _soa(grp.QT)
+    P = soa(grp.QT)
     p = np.zeros((d, k))
     for t in range(T - 1, -1, -1):
         Rl = R + lam[t] * H
@@ -342,7 +336,7 @@ def _respond_group_numpy(grp: Group, lam: FloatArray) -> tuple[FloatArray, Float
     U = np.empty((T, m, k))
     demand = np.zeros(T)
     sens = np.zeros(T)
-    x = _soa(grp.x0)
+    x = soa(grp.x0)
     X[0] = x
     N = np.zeros((d, d, k))
     Bt = np.ascontiguousarray(B.transpose(1, 0, 2))

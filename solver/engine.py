@@ -165,9 +165,9 @@ def kernel_array(x: Any) -> FloatArray:
     return np.require(x, dtype=np.float64, requirements=["C", "W"])
 
 
-def _soa(x: FloatArray) -> FloatArray:
+def soa(x: FloatArray) -> FloatArray:
     """An agent-leading stack (k, ...) as structure-of-arrays (..., k): the agents last and contiguous
-    (and writeable: :func:`kernel_array`)."""
+    (and writeable: :func:`kernel_array`); the certificate's kernels take the same layout."""
     return kernel_array(np.moveaxis(x, 0, -1))
 
 
@@ -191,13 +191,13 @@ class _Data:
     def of(cls, group: Group) -> _Data:
         return cls(
             group=group,
-            A=_soa(group.A),
-            B=_soa(group.B),
-            Q=_soa(group.Q),
-            QT=_soa(group.QT),
-            R=_soa(group.R),
-            H=_soa(group.H),
-            x0=_soa(group.x0),
+            A=soa(group.A),
+            B=soa(group.B),
+            Q=soa(group.Q),
+            QT=soa(group.QT),
+            R=soa(group.R),
+            H=soa(group.H),
+            x0=soa(group.x0),
             g=kernel_array(np.moveaxis(group.g, 0, -1)),
             c0=group.c0.sum(axis=0),
             linear=group.has_linear,
