@@ -118,9 +118,11 @@ def _print_table(result: solver.ClearingResult, times: list[datetime] | None = N
         else ""
     )
     eq = result.equilibrium
+    # a stop at the engine's rounding floor (solver.engine.FLOOR_FACTOR) is said where it happened
+    floor = " at its rounding floor" if result.solver.detail.get("dual_rounding_floor") else ""
     print(
         f"max price {result.max_price:.6g} at t = {result.argmax_t}{cap}; welfare {result.welfare:.6g}; "
-        f"{result.solver.engine} {result.solver.status} in {result.solver.iterations} iterations, "
+        f"{result.solver.engine} {result.solver.status} in {result.solver.iterations} iterations{floor}, "
         f"{result.solver.seconds:.3f} s; KKT residual {result.kkt_residual:.2e}, "
         f"equilibrium gap {eq.best_response_gap:.2e}"
     )

@@ -145,3 +145,39 @@ def test_clear_json_speaks_the_api_s_words_for_the_run_its_intervals_and_agents(
     assert [i["supply_kwh"] for i in cli["intervals"]] == [i["supply_kwh"] for i in rest["intervals"]]
     assert cli["prices"] == pytest.approx(rest["prices"], rel=1e-6, abs=1e-6)
     assert cli["intervals"][1]["start"] == "2027-06-01T01:00:00+00:00" == cli["intervals"][0]["end"]
+
+
+def test_clear_says_when_the_engine_stopped_at_its_rounding_floor(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """A researcher's scenario with a building whose H has condition number 8e7: the summary line
+    says the Newton engine stopped at its rounding floor (solver.engine.FLOOR_FACTOR), and
+    ``--json`` carries ``dual_rounding_floor`` with the residual it reached; the paper's market
+    does not say it."""
+    from tests.solver.markets import ill_conditioned_agent
+
+    agent = ill_conditioned_agent(3).agents[0]
+    scenario = {
+        "horizon": int(agent.supply.shape[0]),
+        "agents": [
+            {
+                "name": "stiff",
+                "A": agent.A.tolist(),
+                "B": agent.B.tolist(),
+                "H": agent.H.tolist(),
+                "R": agent.R.tolist(),
+                "q": float(agent.Q[0, 0]),
+                "x0": agent.x0.tolist(),
+                "supply": agent.supply.tolist(),
+            }
+        ],
+    }
+    path = tmp_path / "stiff.json"
+    path.write_text(json.dumps(scenario), encoding="utf-8")
+    assert main(["clear", str(path)]) == 0
+    assert "newton optimal in " in (out := capsys.readouterr().out) and " iterations at its rounding floor, " in out
+    assert main(["clear", str(path), "--json"]) == 0
+    solver_report = json.loads(capsys.readouterr().out)["solver"]
+    assert solver_report["dual_rounding_floor"] is True and solver_report["dual_kkt_residual"] <= 1e-7
+    assert main(["clear", PAPER]) == 0
+    assert "rounding floor" not in capsys.readouterr().out
