@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 import solver
-from tests.solver.markets import ill_conditioned_agent
+from tests.solver.markets import agent_json, ill_conditioned_agent
 
 from .support import AppClient, assert_problem, create_community, paper_community, paper_supply, register, row_counts
 
@@ -325,16 +325,10 @@ def test_a_clearing_that_ends_at_the_engines_rounding_floor_says_so_in_its_run(c
     market = ill_conditioned_agent(3)
     agent = market.agents[0]
     c = create_community(client, "stiff", horizon=market.horizon, start="2027-06-01T00:00:00+02:00")
-    body = {
-        "name": "stiff",
-        "A": agent.A.tolist(),
-        "B": agent.B.tolist(),
-        "H": agent.H.tolist(),
-        "R": agent.R.tolist(),
-        "x0": agent.x0.tolist(),
-        "q": float(agent.Q[0, 0]),
-    }
-    register(client, c, body, forecast=[float(v) for v in agent.supply])
+    body = agent_json(agent)
+    forecast = body.pop("supply")
+    assert isinstance(forecast, list)
+    register(client, c, body, forecast=forecast)
     r = client.post("/clear", json={"community_id": c.id})
     assert r.status_code == 200, r.text
     run = r.json()

@@ -154,24 +154,10 @@ def test_clear_says_when_the_engine_stopped_at_its_rounding_floor(
     says the Newton engine stopped at its rounding floor (solver.engine.FLOOR_FACTOR), and
     ``--json`` carries ``dual_rounding_floor`` with the residual it reached; the paper's market
     does not say it."""
-    from tests.solver.markets import ill_conditioned_agent
+    from tests.solver.markets import agent_json, ill_conditioned_agent
 
-    agent = ill_conditioned_agent(3).agents[0]
-    scenario = {
-        "horizon": int(agent.supply.shape[0]),
-        "agents": [
-            {
-                "name": "stiff",
-                "A": agent.A.tolist(),
-                "B": agent.B.tolist(),
-                "H": agent.H.tolist(),
-                "R": agent.R.tolist(),
-                "q": float(agent.Q[0, 0]),
-                "x0": agent.x0.tolist(),
-                "supply": agent.supply.tolist(),
-            }
-        ],
-    }
+    market = ill_conditioned_agent(3)
+    scenario = {"horizon": market.horizon, "agents": [agent_json(a) for a in market.agents]}
     path = tmp_path / "stiff.json"
     path.write_text(json.dumps(scenario), encoding="utf-8")
     assert main(["clear", str(path)]) == 0

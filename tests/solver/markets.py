@@ -107,6 +107,21 @@ def ill_conditioned_agent(
     return solver.Market(agents=(agent,), horizon=N)
 
 
+def agent_json(agent: solver.Agent) -> dict[str, object]:
+    """An agent with Q = q·I as the JSON of a scenario file or an API registration: name, A, B, H, R,
+    q, x0 and its supply (the API takes the supply as a forecast instead)."""
+    return {
+        "name": agent.name,
+        "A": agent.A.tolist(),
+        "B": agent.B.tolist(),
+        "H": agent.H.tolist(),
+        "R": agent.R.tolist(),
+        "q": float(agent.Q[0, 0]),
+        "x0": agent.x0.tolist(),
+        "supply": agent.supply.tolist(),
+    }
+
+
 def tracking_market(seed: int, *, n: int = 6, N: int = 8, price_threshold: float = 1.0) -> solver.Market:
     """n tracking agents (x̄ ≠ 0, offsets making x̄ an equilibrium) on a tight supply: λ̄*(δ) need not be monotone."""
     rng = np.random.default_rng(seed)
