@@ -50,7 +50,7 @@ from typing import Any
 
 import numpy as np
 
-from .engine import KKT_TOL, compiled_kernels, kernel_array, lane_padding, soa
+from .engine import KKT_TOL, compiled_kernels, einsum, kernel_array, lane_padding, soa
 from .errors import InvalidMarketError, NumericalError
 from .lq import Group, LQProblem, build, pad_groups
 from .model import FloatArray, Market
@@ -135,22 +135,22 @@ class Certificate:
 
 def _mm(X: FloatArray, Y: FloatArray) -> FloatArray:
     """XY per agent: (a, b, k) · (b, c, k) → (a, c, k)."""
-    return np.asarray(np.einsum("ijk,jlk->ilk", X, Y))
+    return np.asarray(einsum("ijk,jlk->ilk", X, Y))
 
 
 def _tm(X: FloatArray, Y: FloatArray) -> FloatArray:
     """XᵀY per agent: (b, a, k) · (b, c, k) → (a, c, k)."""
-    return np.asarray(np.einsum("jik,jlk->ilk", X, Y))
+    return np.asarray(einsum("jik,jlk->ilk", X, Y))
 
 
 def _mv(X: FloatArray, v: FloatArray) -> FloatArray:
     """Xv per agent: (a, b, k) · (b, k) → (a, k)."""
-    return np.asarray(np.einsum("ijk,jk->ik", X, v))
+    return np.asarray(einsum("ijk,jk->ik", X, v))
 
 
 def _tv(X: FloatArray, v: FloatArray) -> FloatArray:
     """Xᵀv per agent: (b, a, k) · (b, k) → (a, k)."""
-    return np.asarray(np.einsum("jik,jk->ik", X, v))
+    return np.asarray(einsum("jik,jk->ik", X, v))
 
 
 def _not_positive_definite() -> NumericalError:
@@ -170,12 +170,12 @@ def _cholesky(S: FloatArray) -> FloatArray:
     m = S.shape[0]
     L = np.zeros_like(S)
     for j in range(m):
-        pivot = S[j, j] - np.einsum("ik,ik->k", L[j, :j], L[j, :j])
+        pivot = S[j, j] - einsum("ik,ik->k", L[j, :j], L[j, :j])
         if not np.all(pivot > 0.0):
             raise _not_positive_definite()
         L[j, j] = np.sqrt(pivot)
         for i in range(j + 1, m):
-            L[i, j] = (S[i, j] - np.einsum("ik,ik->k", L[i, :j], L[j, :j])) / L[j, j]
+            L[i, j] = (S[i, j] - einsum("ik,ik->k", L[i, :j], L[j, :j])) / L[j, j]
     return L
 
 
@@ -346,10 +346,10 @@ def _respond_group_numpy(grp: Group, lam: FloatArray) -> tuple[FloatArray, Float
         U[t] = u
         uo = u + ubar[t]
         w = _mv(H, uo)
-        demand[t] = float(np.einsum("ik,ik->", uo, w))
+        demand[t] = float(einsum("ik,ik->", uo, w))
         c = _tv(K, w)
         Liw = _lower_solve(L, w)
-        sens[t] = 2.0 * float(np.einsum("ik,ijk,jk->", c, N, c) + np.einsum("ik,ik->", Liw, Liw))
+        sens[t] = 2.0 * float(einsum("ik,ijk,jk->", c, N, c) + einsum("ik,ik->", Liw, Liw))
         x = _mv(A, x) + _mv(B, u)
         X[t + 1] = x
         if t + 1 < T:

@@ -100,6 +100,16 @@ from .errors import NumericalError
 from .lq import Group, LQProblem, pad_groups
 from .model import FloatArray
 
+try:  # numpy ≥ 2
+    from numpy._core.multiarray import c_einsum
+except ImportError:  # pragma: no cover - numpy 1.26
+    from numpy.core.multiarray import c_einsum  # type: ignore[no-redef]
+
+#: ``np.einsum`` without its Python wrapper: with ``optimize=False`` (its default) np.einsum only
+#: hands its arguments on to this, its C implementation, so the results are the same bit for bit.
+#: The numpy kernels make ~40 000 such small products per clearing of the bench's mixed-shape
+#: market, and the wrapper's dispatch was 13 % of that clearing's engine time
+einsum: Any = c_einsum
 #: default stopping tolerance on the KKT residual, relative to max_t C(t)
 KKT_TOL = 1e-10
 #: below this fraction of the energy scale an interval's own scale is floored (the per-interval stop)
@@ -235,27 +245,27 @@ def _backward(D: _Data, lam: FloatArray) -> _Gains:
     p = np.zeros((d, k))
     r = np.zeros(k)
     for t in range(T - 1, -1, -1):
-        BtP = np.einsum("jik,jlk->ilk", B, P)  # B'P (m, d)
-        Si = _spd_inverse(D.R + lam[t] * D.H + np.einsum("ijk,jlk->ilk", BtP, B))
-        BtPA = np.einsum("ijk,jlk->ilk", BtP, A)
-        rhs = np.einsum("jik,jk->ik", B, p)  # B'p + λ_t g(t)
+        BtP = einsum("jik,jlk->ilk", B, P)  # B'P (m, d)
+        Si = _spd_inverse(D.R + lam[t] * D.H + einsum("ijk,jlk->ilk", BtP, B))
+        BtPA = einsum("ijk,jlk->ilk", BtP, A)
+        rhs = einsum("jik,jk->ik", B, p)  # B'p + λ_t g(t)
         if linear:
             rhs += lam[t] * D.g[t]
-        kt = np.einsum("ijk,jk->ik", Si, rhs)  # −k_t
-        r -= np.einsum("ik,ik->k", kt, rhs)
-        Kt = np.einsum("ijk,jlk->ilk", Si, BtPA, out=K[t])
+        kt = einsum("ijk,jk->ik", Si, rhs)  # −k_t
+        r -= einsum("ik,ik->k", kt, rhs)
+        Kt = einsum("ijk,jlk->ilk", Si, BtPA, out=K[t])
         np.negative(Kt, out=Kt)
-        Ac = np.einsum("ijk,jlk->ilk", B, Kt, out=Acl[t])
+        Ac = einsum("ijk,jlk->ilk", B, Kt, out=Acl[t])
         Ac += A
-        Y = np.einsum("jik,jlk->ilk", A, np.einsum("ijk,jlk->ilk", P, Ac))
+        Y = einsum("jik,jlk->ilk", A, einsum("ijk,jlk->ilk", P, Ac))
         P = D.Q + 0.5 * (Y + Y.transpose(1, 0, 2))  # Q + A'P(A + BK), symmetrised
-        p = np.einsum("jik,jk->ik", Ac, p)
+        p = einsum("jik,jk->ik", Ac, p)
         if linear:
-            p += lam[t] * np.einsum("jik,jk->ik", Kt, D.g[t])
+            p += lam[t] * einsum("jik,jk->ik", Kt, D.g[t])
         np.negative(kt, out=kff[t])
         Sinv[t] = Si
     x0 = D.x0
-    value = np.einsum("ik,ijk,jk->k", x0, P, x0) + 2.0 * np.einsum("ik,ik->k", p, x0) + r
+    value = einsum("ik,ijk,jk->k", x0, P, x0) + 2.0 * einsum("ik,ik->k", p, x0) + r
     return _Gains(K=K, kff=kff, Sinv=Sinv, Acl=Acl, value=value)
 
 
@@ -264,11 +274,11 @@ def _rollout(D: _Data, G: _Gains) -> tuple[FloatArray, FloatArray]:
     T = G.K.shape[0]
     X = np.empty((T + 1, D.group.d, D.group.k))
     U = np.empty((T, D.group.m, D.group.k))
-    Bk = np.einsum("ijk,tjk->tik", D.B, G.kff)  # B k_t
+    Bk = einsum("ijk,tjk->tik", D.B, G.kff)  # B k_t
     X[0] = x = D.x0
     for t in range(T):
-        np.einsum("ijk,jk->ik", G.K[t], x, out=U[t])
-        x = np.einsum("ijk,jk->ik", G.Acl[t], x, out=X[t + 1])
+        einsum("ijk,jk->ik", G.K[t], x, out=U[t])
+        x = einsum("ijk,jk->ik", G.Acl[t], x, out=X[t + 1])
         x += Bk[t]
     U += G.kff
     return X, U
@@ -276,9 +286,9 @@ def _rollout(D: _Data, G: _Gains) -> tuple[FloatArray, FloatArray]:
 
 def _resource(D: _Data, U: FloatArray) -> tuple[FloatArray, FloatArray]:
     """Σ over the group's agents of h_i(t) = u'Hu + 2g'u + ū'Hū, and w_t = Hu + g: ((T,), (T, m, k))."""
-    W = np.einsum("ijk,tjk->tik", D.H, U)
+    W = einsum("ijk,tjk->tik", D.H, U)
     W += D.g
-    h = np.einsum("tik,tik->t", U, W + D.g) + D.c0
+    h = einsum("tik,tik->t", U, W + D.g) + D.c0
     return np.asarray(h), W
 
 
@@ -313,11 +323,11 @@ def _hessian_upper(D: _Data, G: _Gains, W: FloatArray, M: FloatArray, block: int
     T = G.K.shape[0]
     k, d = D.group.k, D.group.d
     B = D.B
-    C = np.einsum("tjik,tjk->tik", G.K, W)  # c_t = K_t'w_t, (T, d, k)
-    Siw = np.einsum("tijk,tjk->tik", G.Sinv, W)  # S_t⁻¹ w_t
-    BSiw = np.einsum("ijk,tjk->tik", B, Siw)  # B S_t⁻¹ w_t, (T, d, k)
-    BSiBt = np.einsum("tilk,mlk->timk", np.einsum("ijk,tjlk->tilk", B, G.Sinv), B)  # B S_t⁻¹ B'
-    diag = np.einsum("tik,tik->t", W, Siw)
+    C = einsum("tjik,tjk->tik", G.K, W)  # c_t = K_t'w_t, (T, d, k)
+    Siw = einsum("tijk,tjk->tik", G.Sinv, W)  # S_t⁻¹ w_t
+    BSiw = einsum("ijk,tjk->tik", B, Siw)  # B S_t⁻¹ w_t, (T, d, k)
+    BSiBt = einsum("tilk,mlk->timk", einsum("ijk,tjlk->tilk", B, G.Sinv), B)  # B S_t⁻¹ B'
+    diag = einsum("tik,tik->t", W, Siw)
     q = np.empty((T, d, k))  # rows s < t0: Φ(t0, s+1) a_s
     N = np.zeros((d, d, k))
     eye = np.broadcast_to(np.eye(d)[:, :, None], (d, d, k))
@@ -330,22 +340,22 @@ def _hessian_upper(D: _Data, G: _Gains, W: FloatArray, M: FloatArray, block: int
             c = C[t]
             Acl = G.Acl[t]
             j = t - t0
-            np.einsum("jik,jk->ik", F, c, out=E[j])
+            einsum("jik,jk->ik", F, c, out=E[j])
             if j > 0:
-                M[t0:t, t] += np.einsum("sik,ik->s", loc[:j], c)
-                loc[:j] = np.einsum("ijk,sjk->sik", Acl, loc[:j])
-            Nc = np.einsum("ijk,jk->ik", N, c)
+                M[t0:t, t] += einsum("sik,ik->s", loc[:j], c)
+                loc[:j] = einsum("ijk,sjk->sik", Acl, loc[:j])
+            Nc = einsum("ijk,jk->ik", N, c)
             diag[t] += float(np.vdot(c, Nc))
-            loc[j] = np.einsum("ijk,jk->ik", Acl, Nc) + BSiw[t]
+            loc[j] = einsum("ijk,jk->ik", Acl, Nc) + BSiw[t]
             if t + 1 < T:
-                N = np.einsum("ijk,ljk->ilk", np.einsum("ijk,jlk->ilk", Acl, N), Acl) + BSiBt[t]
+                N = einsum("ijk,ljk->ilk", einsum("ijk,jlk->ilk", Acl, N), Acl) + BSiBt[t]
             if t + 1 < t1:
-                F = np.einsum("ijk,jlk->ilk", Acl, F)
+                F = einsum("ijk,jlk->ilk", Acl, F)
         if t0 > 0:
             M[:t0, t0:t1] += q[:t0].reshape(t0, d * k) @ E.reshape(t1 - t0, d * k).T
             if t1 < T:
-                F = np.einsum("ijk,jlk->ilk", G.Acl[t1 - 1], F)  # Φ(t1, t0)
-                q[:t0] = np.einsum("ijk,sjk->sik", F, q[:t0])
+                F = einsum("ijk,jlk->ilk", G.Acl[t1 - 1], F)  # Φ(t1, t0)
+                q[:t0] = einsum("ijk,sjk->sik", F, q[:t0])
     M[np.arange(T), np.arange(T)] += diag
 
 

@@ -265,3 +265,26 @@ def test_no_clearing_compiles_a_kernel_signature_the_warm_up_did_not(monkeypatch
         for method in ("bisection", "regula-falsi"):
             solver.delta_max(capped, method=method)
     assert _compiled_signatures() == warmed
+
+
+@pytest.mark.parametrize(
+    "subscripts, shapes",
+    [
+        ("jik,jlk->ilk", ((3, 2, 37), (3, 3, 37))),  # B'P
+        ("ijk,jlk->ilk", ((4, 4, 5), (4, 6, 5))),
+        ("ijk,jk->ik", ((2, 2, 113), (2, 113))),
+        ("ik,ik->k", ((6, 40), (6, 40))),
+        ("tjik,tjk->tik", ((7, 2, 3, 9), (7, 2, 9))),
+        ("ik,ijk,jk->k", ((3, 11), (3, 3, 11), (3, 11))),
+    ],
+)
+def test_the_kernels_einsum_is_numpys_bit_for_bit(subscripts: str, shapes: tuple[tuple[int, ...], ...]) -> None:
+    """engine.einsum (numpy's C einsum, without np.einsum's wrapper) gives np.einsum's results exactly,
+    into a fresh array and into ``out=`` (a strided view included), on the kernels' subscripts."""
+    rng = np.random.default_rng(len(subscripts))
+    operands = [rng.standard_normal(s) for s in shapes]
+    expected = np.einsum(subscripts, *operands)
+    assert np.array_equal(engine.einsum(subscripts, *operands), expected)
+    out = np.empty((*expected.shape, 2))[..., 0]  # a strided, non-contiguous target
+    engine.einsum(subscripts, *operands, out=out)
+    assert np.array_equal(out, expected)
