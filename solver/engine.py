@@ -67,10 +67,11 @@ is at most ``tol`` times that interval's own scale max(C(t), Σ_i h_i(t)), floor
 of the energy scale, so an interval whose C(t) is tiny is solved to its own relative
 accuracy (what :func:`solver.certify` checks).  Where rounding keeps the residual above that
 target (an ill-conditioned H leaves Σ_i h_i(t) itself accurate only to ~1e-10–1e-8 of max C)
-the method stops at its **rounding floor**: after :data:`FLOOR_ITERATIONS` iterations whose
-residuals all lie within :data:`FLOOR_FACTOR` of the target (overall and per interval) without
-one falling below half the best before them, or when the line search or the iteration limit
-gives up inside that band, it returns the band's iterate of the lowest residual and says so
+the method stops at its **rounding floor**: once an iterate's residual lies within
+:data:`FLOOR_FACTOR` of the target (overall and per interval), after :data:`FLOOR_ITERATIONS`
+iterations without one in that band below half the best before them (an iterate the run wanders
+to outside the band counts as such an iteration), or when the line search or the iteration limit
+gives up after the band was reached, it returns the band's iterate of the lowest residual and says so
 (``NewtonSolution.rounding_floor``; ``detail["dual_rounding_floor"]`` of the result), with that
 residual reported; the certificate judges such a stop (:func:`solver.clearing.solve_lq` falls
 back to the reference if it refuses).  A run still converging at 0.87 or faster per iteration is never stopped
@@ -131,7 +132,7 @@ RESIDUAL_DECREASE = 0.5
 #: target.  The certificate judges such a stop (:func:`solver.clearing.solve_lq` falls back to
 #: the reference if it refuses)
 FLOOR_FACTOR = 1000.0
-#: iterations in the band without a new best residual (smaller by ``1 / RESIDUAL_DECREASE``)
+#: iterations, once the band is reached, without a new best residual in it (smaller by ``1 / RESIDUAL_DECREASE``)
 #: after which the engine stops at its best iterate (the rounding floor; any method that still
 #: converges at a rate of 0.87 or faster per iteration makes such a new best within them)
 FLOOR_ITERATIONS = 5
@@ -616,6 +617,11 @@ class _Dual:
         self.C = np.asarray(problem.supply, dtype=np.float64) if C is None else C
         self.c0 = sum((g.c0.sum(axis=0) for g in problem.groups), np.zeros(problem.T))
         self.evaluations = 0
+        #: the stopping test's targets (:meth:`distance`), set by :func:`_solve_dual`: the KKT
+        #: residual's (tol × the energy scale), and each interval's relative one (None: not tested)
+        self.target: float | None = None
+        self.tol: float | None = None
+        self.scale = 1.0
         # the compiled kernels for every group when numba is installed (the same operations in
         # the same order as the numpy kernels, except S_t⁻¹ for m ≥ 3: Cholesky there, LAPACK's
         # inverse here; the tests hold the two to 1e-12)
@@ -625,6 +631,23 @@ class _Dual:
             else (_backward, _rollout, _hessian_upper)
         )
         self.kernels = [kernels] * len(self.data)
+
+    def residuals(self, lam: FloatArray, grad: FloatArray) -> tuple[float, float]:
+        """The KKT residual r(λ) (absolute) and the largest of the intervals' residuals relative to
+        their own scale max(C(t), Σ_i h_i(t)), floored at INTERVAL_FLOOR of the energy scale."""
+        r = kkt_residuals(lam, grad, self.lo, self.hi)
+        if not r.size:
+            return 0.0, 0.0
+        own = np.maximum(np.maximum(np.abs(self.C), grad + self.C), INTERVAL_FLOOR * self.scale)
+        return float(np.max(r)), float(np.max(r / own))
+
+    def distance(self, lam: FloatArray, grad: FloatArray) -> float:
+        """How far λ is from passing the stopping test, in units of its two targets:
+        max(r(λ) / target, relative residual / tol) (the first alone where the per-interval test
+        does not apply, with finite grid limits)."""
+        assert self.target is not None, "the stopping test is set by _solve_dual"
+        res, relative = self.residuals(lam, grad)
+        return max(res / self.target, 0.0 if self.tol is None else relative / self.tol)
 
     def set_box(self, lo: FloatArray, hi: FloatArray, C: FloatArray) -> None:
         """Another piece of the extended dual: the box lo ≤ λ ≤ hi and the supply C(t) + shift."""
@@ -948,6 +971,7 @@ def _solve_dual(
         if not scale > 0.0:
             scale = 1.0  # nothing to supply, nothing demanded: any residual is rounding
     target = tol * scale
+    dual.target, dual.tol, dual.scale = target, (tol if pieces is None else None), scale
     it = 0
     passes = 1
     floor = _Floor(FLOOR_FACTOR * target, FLOOR_FACTOR * tol)
@@ -980,8 +1004,7 @@ def _solve_dual(
                 continue
         # per interval, relative to its own scale max(C(t), Σh(t)) (floored at INTERVAL_FLOOR of
         # the energy scale): a tiny C(t) is not judged against max C
-        own = np.maximum(np.maximum(np.abs(dual.C), grad + dual.C), INTERVAL_FLOOR * scale)
-        relative = float(np.max(kkt_residuals(pt.lam, grad, dual.lo, dual.hi) / own))
+        relative = dual.residuals(pt.lam, grad)[1]
         if res <= target and (pieces is not None or relative <= tol):
             break
         if pieces is None and floor.stalled(pt, grad, res, relative):
@@ -1065,9 +1088,14 @@ class _Floor:
 
     An iterate is in the band when its KKT residual is at most ``band`` (FLOOR_FACTOR × the
     target) and at most ``relative_band`` of each interval's own scale.  The run has stalled
-    there when :data:`FLOOR_ITERATIONS` consecutive iterates in the band brought no residual
-    below RESIDUAL_DECREASE × the best so far; it then stops at the best iterate of the band
-    (the lowest residual), which is what double precision allows.  Leaving the band forgets it.
+    there when :data:`FLOOR_ITERATIONS` consecutive iterates since it entered the band brought no
+    residual in the band below RESIDUAL_DECREASE × the best so far; it then stops at the best
+    iterate of the band (the lowest residual), which is what double precision allows.  An iterate
+    the run wanders to outside the band (a step accepted within the noise of d) counts as one more
+    without a new best, and the band's best is kept: forgetting the band there let runs wander in
+    and out of it for long (ill-conditioned agents of tests/solver/markets.py, seeds 40 and 60:
+    247 and 313 evaluations on the numpy kernels, 67 and 170 now; the audit's classes and those
+    agents, 800 markets: 2 % fewer evaluations in all).
     """
 
     def __init__(self, band: float, relative_band: float) -> None:
@@ -1081,18 +1109,18 @@ class _Floor:
 
     @property
     def reached(self) -> bool:
-        """Whether the latest iterate is in the band (and so there is a best one)."""
+        """Whether an iterate was in the band (and so there is a best one)."""
         return self._best is not None
 
     def stalled(self, pt: _Point, grad: FloatArray, res: float, relative: float) -> bool:
         """Record the iterate; True when the run has stalled in the band."""
-        if not (res <= self.band and relative <= self.relative_band):
-            self._best, self._mark, self._since = None, np.inf, 0
-            return False
-        if self._best is None or res < self._best[2]:
-            self._best = (pt, grad, res)
-        if res <= RESIDUAL_DECREASE * self._mark:
-            self._mark, self._since = res, 0
+        if res <= self.band and relative <= self.relative_band:
+            if self._best is None or res < self._best[2]:
+                self._best = (pt, grad, res)
+            if res <= RESIDUAL_DECREASE * self._mark:
+                self._mark, self._since = res, 0
+                return False
+        elif self._best is None:
             return False
         self._since += 1
         return self._since >= FLOOR_ITERATIONS
@@ -1211,11 +1239,17 @@ def _armijo(
 
     When the predicted increase is below the noise level of d (``VALUE_NOISE`` of its terms'
     size) the value cannot decide: the step is then accepted if d did not fall by more than
-    that noise and the KKT residual (exact where d is not) falls by ``RESIDUAL_DECREASE``.
+    that noise and the iterate comes nearer the stopping test — its KKT residual (exact where d
+    is not) falls by ``RESIDUAL_DECREASE``, or its distance from the test (:meth:`_Dual.distance`,
+    each interval's relative residual included) does.  (Without the second, the audit's cond(R)
+    ~1e8 market, seed 3, stayed on the numpy kernels at 1e-10 of max C overall but 3e-5 of one
+    small interval's own scale: the full Newton step that brought that interval to 5e-10 raised
+    the overall residual to 1.5e-10, and was refused.)
     """
     lam = pt.lam
     alpha = 1.0
     res = kkt_residual(lam, grad, dual.lo, dual.hi)
+    distance = dual.distance(lam, grad)
     for _ in range(halvings + 1):
         trial = _project(lam + alpha * direction, dual.lo, dual.hi)
         step = trial - lam
@@ -1229,8 +1263,9 @@ def _armijo(
         noise = VALUE_NOISE * size
         if predicted <= noise and new.value - pt.value >= -noise:
             new_grad = dual.primal(new)
-            if np.all(np.isfinite(new_grad)) and kkt_residual(trial, new_grad, dual.lo, dual.hi) <= (
-                RESIDUAL_DECREASE * res
+            if np.all(np.isfinite(new_grad)) and (
+                kkt_residual(trial, new_grad, dual.lo, dual.hi) <= RESIDUAL_DECREASE * res
+                or dual.distance(trial, new_grad) <= RESIDUAL_DECREASE * distance
             ):
                 return new
         alpha *= 0.5

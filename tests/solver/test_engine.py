@@ -306,20 +306,24 @@ def test_ill_conditioned_agents_clear_on_newton_down_to_their_rounding_floor(
     assert at_floor >= 4  # the class's point: its floor is above the default target
 
 
+@pytest.mark.parametrize("kernels", ["numpy", "compiled"])
 def test_the_audit_market_neither_engine_could_clear_is_cleared_at_its_rounding_floor(
-    monkeypatch: pytest.MonkeyPatch,
+    kernels: str, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     """The audit's cond(R) ~1e8 market (issue 13): the Newton engine hit its iteration limit and
     the reference failed the certificate (``inaccurate``), so clearing it raised.  Now the Newton
-    engine on the compiled kernels stops at its rounding floor with a certified price; the
-    reference still fails.  (On the numpy kernels the run still ends at its iteration limit: it
-    cycles between two points whose residual is 1e-10 of max C overall but 3e-5 of one small
-    interval's own scale, outside the band, so this market still raises there.)"""
+    engine stops at its rounding floor with a certified price; the reference still fails.  On the
+    numpy kernels the run stayed at 1e-10 of max C overall but 3e-5 of one small interval's own
+    scale (outside the band) for 95 iterations: the line search refused the full Newton step that
+    took that interval to 5e-10 and the overall residual to 1.5e-10 (no 2× lower KKT residual),
+    and now takes it, as a step nearer the stopping test by its per-interval part
+    (``_Dual.distance``)."""
     import solver.engine
     from tests.solver.audit import audit_market
 
-    pytest.importorskip("numba")
-    monkeypatch.setattr(solver.engine, "KERNELS", "auto")
+    if kernels == "compiled":
+        pytest.importorskip("numba")
+    monkeypatch.setattr(solver.engine, "KERNELS", "numpy" if kernels == "numpy" else "auto")
     market = audit_market("cond_r", 3)
     r = solver.clear(market)
     assert r.solver.engine == "newton" and r.solver.detail.get("dual_rounding_floor") is True
@@ -387,7 +391,8 @@ def test_the_rounding_floor_never_stops_a_run_that_still_converges() -> None:
     """:class:`solver.engine._Floor` on residual sequences: a run that converges at 0.8 per
     iteration inside the band is never stopped (it makes a 2× better residual every 3–4 iterations);
     one that wanders at the floor stops after FLOOR_ITERATIONS iterations without one, at its best
-    iterate; leaving the band forgets the band's iterates."""
+    iterate; iterates outside the band are never the best but count as iterations without one (a
+    run wandering in and out of it), and before the band is reached nothing stops."""
     from solver.engine import FLOOR_ITERATIONS, _Floor, _Point
 
     def point(lam: float) -> _Point:
@@ -402,8 +407,20 @@ def test_the_rounding_floor_never_stops_a_run_that_still_converges() -> None:
     assert stops == [False, False, False, False, False, False, True]  # the 2× mark is 1e-9 from j = 1
     assert floor.best()[2] == 0.7e-9 and float(floor.best()[0].lam[0]) == 4
     assert FLOOR_ITERATIONS == 5
-    assert not floor.stalled(point(9), np.zeros(1), 1e-6, 1e-6) and not floor.reached
-    assert not floor.stalled(point(10), np.zeros(1), 1e-9, 1e-6) and not floor.reached  # per interval out
+    floor = _Floor(band=1e-7, relative_band=1e-7)
+    outside = [(1e-6, 1e-6), (1e-9, 1e-6)] * 30  # overall, or one interval's relative residual, out
+    assert not any(floor.stalled(point(j), np.zeros(1), r, q) for j, (r, q) in enumerate(outside))
+    assert not floor.reached
+    # in the band 5 times, no 2× better one after the first, then out of it
+    cycle = [(1.5e-10, 5e-10)] * 5 + [(1.1e-10, 3e-5)]
+    stops = [floor.stalled(point(100 + j), np.zeros(1), r, q) for j, (r, q) in enumerate(cycle)]
+    assert stops == [False] * 5 + [True] and floor.reached
+    assert floor.best()[2] == 1.5e-10 and float(floor.best()[0].lam[0]) == 100  # the band's, not the last
+    floor = _Floor(band=1e-7, relative_band=1e-7)
+    back = [(5e-8, 5e-8), (1e-6, 1e-6), (1e-6, 1e-6), (2e-8, 2e-8)] + [(3e-8, 3e-8)] * 5
+    stops = [floor.stalled(point(j), np.zeros(1), r, q) for j, (r, q) in enumerate(back)]
+    assert stops == [False] * 8 + [True]  # the 2× better 2e-8 after the excursion set a new mark
+    assert floor.best()[2] == 2e-8
 
 
 def test_a_failed_newton_solve_falls_back_to_the_certified_reference(monkeypatch: pytest.MonkeyPatch) -> None:
