@@ -6,7 +6,7 @@ either returns certified prices or fails with status ``inaccurate`` — it never
 prices — and where both return, they agree to 1e-6 of the largest price (measured: ≤ 5e-10).
 A market the engine cannot clear must fail with a status, not with wrong numbers (none of these
 cases does; the cond(R) ~1e8 market where the reference fails, ``cond_r`` seed 3, the engine now
-clears at its rounding floor on the compiled kernels: tests/solver/test_engine.py).
+clears at its rounding floor on either kernels: tests/solver/test_engine.py).
 """
 
 from __future__ import annotations
