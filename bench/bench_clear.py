@@ -2,7 +2,7 @@
 
     .venv/bin/python bench/bench_clear.py [--sizes 300,1000] [--horizon 96] [--repeat 3]
                                           [--classes binding,slack-heavy,mixed-shape] [--reference-max 300]
-                                          [--reference-repeat 2]
+                                          [--reference-repeat 2] [--processes 1]
     .venv/bin/python bench/bench_clear.py --quick
 
 Random well-posed markets of each class of bench/markets.py (binding at ~80 % of the
@@ -17,12 +17,19 @@ solver.equilibrium.assemble (trades, payoffs, KKT residuals and the certificate,
 solver.certify), as solver.clear does.  "cert/it" is the certificate's cost
 (solver.certificate.certify_problem at λ*) in engine Newton iterations (engine time /
 iterations).  Ratios are reported in wall time and in CPU time of this process; the last
-lines give the worst class at each size and the issue-15 targets.
+lines give the worst class at each size and the issue-15 targets.  With ``--processes P`` the
+engine and the clear are timed in this process and in P − 1 fresh ones (``make bench``: 3), and
+the median of their best times is reported, with the spread: the same code runs up to ~40 %
+apart from one process to the next on these cores, which one process cannot average out.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import statistics
+import subprocess
+import sys
 import time
 
 import numpy as np
@@ -37,6 +44,29 @@ from solver.lq import build
 from solver.welfare import solve_welfare
 
 
+def _timings(kind: str, n: int, N: int, repeat: int) -> dict[str, list[float]]:
+    """The engine's and the clear's best (wall, CPU) of ``repeat`` on the class's market of n agents."""
+    problem = build(market_of(kind, n, N, seed=n))
+    t_engine, c_engine, _ = timed(repeat, lambda: solve_dual(problem))
+    t_clear, c_clear, _ = timed(repeat, lambda: solve_lq(problem, engine="newton"))
+    return {"engine": [t_engine, c_engine], "clear": [t_clear, c_clear]}
+
+
+def _in_fresh_processes(kind: str, n: int, N: int, repeat: int, count: int) -> list[dict[str, list[float]]]:
+    """:func:`_timings` in ``count`` fresh processes, one after another (each loads the kernels, as a
+    worker's solve process does when it starts, before it times anything)."""
+    out = []
+    for _ in range(count):
+        done = subprocess.run(
+            [sys.executable, __file__, "--child", f"{kind},{n},{N},{repeat}"],
+            capture_output=True,
+            text=True,
+            check=True,
+        )
+        out.append(json.loads(done.stdout.strip().splitlines()[-1]))
+    return out
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--sizes", default="300,1000", help="comma-separated numbers of agents")
@@ -47,8 +77,20 @@ def main() -> None:
     parser.add_argument(
         "--reference-repeat", type=int, default=2, help="best of this many runs of cvxpy + Clarabel (one: a smoke run)"
     )
+    parser.add_argument(
+        "--processes",
+        type=int,
+        default=1,
+        help="time the engine and the clear in this many processes, this one and fresh ones, and report "
+        "the median of their best times (the same code runs up to ~40 %% apart from one process to the next)",
+    )
     parser.add_argument("--quick", action="store_true", help="n = 50, N = 24, one run: a smoke run")
+    parser.add_argument("--child", help=argparse.SUPPRESS)  # kind,n,N,repeat: one process's timings, as JSON
     args = parser.parse_args()
+    if args.child:
+        kind, n_s, N_s, repeat_s = args.child.split(",")
+        print(json.dumps(_timings(kind, int(n_s), int(N_s), int(repeat_s))))
+        return
     if args.quick:
         args.sizes, args.horizon, args.repeat, args.reference_repeat = "50", 24, 1, 1
     N = args.horizon
@@ -57,6 +99,7 @@ def main() -> None:
         f"bench_clear: one clearing, N = {N}, classes {', '.join(classes)} "
         f"(best of {args.repeat} for the engine, of {args.reference_repeat} for cvxpy up to n = {args.reference_max}; "
         f"kernels {KERNELS}, malloc {ALLOCATOR})"
+        + (f"; engine and clear: the median of {args.processes} processes' best" if args.processes > 1 else "")
     )
     print(
         f"{'class':>11} {'n':>5} {'binding':>7} {'iters':>5} {'evals':>5} {'cvxpy s':>8} {'engine s':>8} "
@@ -65,12 +108,20 @@ def main() -> None:
     cpu_rows: list[str] = []
     ratios: dict[int, list[tuple[float, float, str]]] = {}
     clear_cpu: dict[tuple[str, int], float] = {}
+    spread: dict[tuple[str, int], tuple[float, float]] = {}  # the processes' clear CPU s, lowest and highest
     for n in (int(s) for s in args.sizes.split(",")):
         for kind in classes:
             problem = build(market_of(kind, n, N, seed=n))
             t_engine, c_engine, sol = timed(args.repeat, lambda p=problem: solve_dual(p))
             t_clear, c_clear, res = timed(args.repeat, lambda p=problem: solve_lq(p, engine="newton"))
             assert res.equilibrium.best_response_gap < 1e-8 and res.certificate.certified
+            if args.processes > 1:
+                runs = [{"engine": [t_engine, c_engine], "clear": [t_clear, c_clear]}]
+                runs += _in_fresh_processes(kind, n, N, args.repeat, args.processes - 1)
+                t_engine, c_engine, t_clear, c_clear = (
+                    statistics.median(r[part][i] for r in runs) for part in ("engine", "clear") for i in (0, 1)
+                )
+                spread[(kind, n)] = (min(r["clear"][1] for r in runs), max(r["clear"][1] for r in runs))
             _, c_cert, _ = timed(args.repeat, lambda p=problem, lam=sol.prices: certify_problem(p, lam))
             cert_per_it = c_cert / (c_engine / max(sol.iterations, 1))
             clear_cpu[(kind, n)] = c_clear
@@ -103,12 +154,22 @@ def main() -> None:
                 f"{kind:>11} {n:>5} {cvx_c} {c_engine:>8.3f} {c_clear:>7.3f} {c_cert:>7.3f} "
                 f"{ratio(c_cvx, c_engine, 12)} {ratio(c_cvx, c_clear, 11)}"
             )
-    print("the same runs in CPU time of this process (less sensitive to other jobs on the cores):")
+    print(
+        "the same runs in CPU time of this process (less sensitive to other jobs on the cores):"
+        if args.processes <= 1
+        else f"the same runs in CPU time of each process (less sensitive to other jobs on the cores; "
+        f"engine and clear: the median of {args.processes} processes):"
+    )
     print(
         f"{'class':>11} {'n':>5} {'cvxpy s':>8} {'engine s':>8} {'clear s':>7} {'cert s':>7} "
         f"{'cvxpy/engine':>12} {'cvxpy/clear':>11}"
     )
     print("\n".join(cpu_rows))
+    if spread:
+        print(
+            f"clear CPU s, lowest–highest of the {args.processes} processes: "
+            + ", ".join(f"{kind} n = {n} {lo:.3f}–{hi:.3f}" for (kind, n), (lo, hi) in spread.items())
+        )
     # the targets of issue 15 for the kernels this run used (markets.KERNELS)
     compiled = KERNELS != "numpy"
     ratio_target = "≥ 150x every class with the compiled kernels" if compiled else "≥ 50x every class (numpy)"

@@ -21,12 +21,12 @@ HERE = Path(__file__).resolve().parent
 BEGIN, END = "<!-- results -->", "<!-- /results -->"
 
 FULL = [
-    ["bench_clear.py"],
+    ["bench_clear.py", "--processes", "3"],
     ["bench_scaling.py"],
     ["bench_shaping.py"],
 ]
 QUICK = [
-    ["bench_clear.py", "--quick"],
+    ["bench_clear.py", "--quick", "--processes", "2"],
     ["bench_scaling.py", "--quick"],
     ["bench_shaping.py", "--quick"],
 ]
