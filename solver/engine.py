@@ -111,6 +111,7 @@ except ImportError:  # pragma: no cover - numpy 1.26
 #: The numpy kernels make ~40 000 such small products per clearing of the bench's mixed-shape
 #: market, and the wrapper's dispatch was 13 % of that clearing's engine time
 einsum: Any = c_einsum
+
 #: default stopping tolerance on the KKT residual, relative to max_t C(t)
 KKT_TOL = 1e-10
 #: below this fraction of the energy scale an interval's own scale is floored (the per-interval stop)
@@ -641,12 +642,11 @@ class _Dual:
         own = np.maximum(np.maximum(np.abs(self.C), grad + self.C), INTERVAL_FLOOR * self.scale)
         return float(np.max(r)), float(np.max(r / own))
 
-    def distance(self, lam: FloatArray, grad: FloatArray) -> float:
-        """How far λ is from passing the stopping test, in units of its two targets:
-        max(r(λ) / target, relative residual / tol) (the first alone where the per-interval test
-        does not apply, with finite grid limits)."""
+    def distance(self, res: float, relative: float) -> float:
+        """How far an iterate with these :meth:`residuals` is from passing the stopping test, in units
+        of its two targets: max(r(λ) / target, relative / tol) (the first alone where the
+        per-interval test does not apply, with finite grid limits)."""
         assert self.target is not None, "the stopping test is set by _solve_dual"
-        res, relative = self.residuals(lam, grad)
         return max(res / self.target, 0.0 if self.tol is None else relative / self.tol)
 
     def set_box(self, lo: FloatArray, hi: FloatArray, C: FloatArray) -> None:
@@ -981,7 +981,9 @@ def _solve_dual(
                 "the dual function is not finite at these prices (the problem overflows in double precision)",
                 status="non_finite",
             )
-        res = kkt_residual(pt.lam, grad, dual.lo, dual.hi)
+        # relative: per interval, to its own scale max(C(t), Σh(t)) (floored at INTERVAL_FLOOR of
+        # the energy scale), so a tiny C(t) is not judged against max C
+        res, relative = dual.residuals(pt.lam, grad)
         if res <= target and pieces is not None and piece is not None:
             # the piece's optimum: is it the extended dual's?  (kink conditions at π_t and ρ_t)
             imbalance = grad + dual.C - C
@@ -1002,9 +1004,6 @@ def _solve_dual(
                 pt = dual.at(_project(pt.lam, lo, hi))
                 grad = dual.primal(pt)
                 continue
-        # per interval, relative to its own scale max(C(t), Σh(t)) (floored at INTERVAL_FLOOR of
-        # the energy scale): a tiny C(t) is not judged against max C
-        relative = dual.residuals(pt.lam, grad)[1]
         if res <= target and (pieces is not None or relative <= tol):
             break
         if pieces is None and floor.stalled(pt, grad, res, relative):
@@ -1248,8 +1247,8 @@ def _armijo(
     """
     lam = pt.lam
     alpha = 1.0
-    res = kkt_residual(lam, grad, dual.lo, dual.hi)
-    distance = dual.distance(lam, grad)
+    res, relative = dual.residuals(lam, grad)
+    distance = dual.distance(res, relative)
     for _ in range(halvings + 1):
         trial = _project(lam + alpha * direction, dual.lo, dual.hi)
         step = trial - lam
@@ -1263,10 +1262,11 @@ def _armijo(
         noise = VALUE_NOISE * size
         if predicted <= noise and new.value - pt.value >= -noise:
             new_grad = dual.primal(new)
-            if np.all(np.isfinite(new_grad)) and (
-                kkt_residual(trial, new_grad, dual.lo, dual.hi) <= RESIDUAL_DECREASE * res
-                or dual.distance(trial, new_grad) <= RESIDUAL_DECREASE * distance
-            ):
-                return new
+            if np.all(np.isfinite(new_grad)):
+                new_res, new_relative = dual.residuals(trial, new_grad)
+                if new_res <= RESIDUAL_DECREASE * res or (
+                    dual.distance(new_res, new_relative) <= RESIDUAL_DECREASE * distance
+                ):
+                    return new
         alpha *= 0.5
     return None
