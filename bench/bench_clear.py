@@ -38,18 +38,18 @@ from markets import ALLOCATOR, CLASSES, KERNELS, market_of
 
 from solver.certificate import certify_problem
 from solver.clearing import solve_lq
-from solver.engine import solve_dual
+from solver.engine import NewtonSolution, solve_dual
 from solver.errors import NumericalError
-from solver.lq import build
+from solver.lq import LQProblem, build
+from solver.result import ClearingResult
 from solver.welfare import solve_welfare
 
 
-def _timings(kind: str, n: int, N: int, repeat: int) -> dict[str, list[float]]:
-    """The engine's and the clear's best (wall, CPU) of ``repeat`` on the class's market of n agents."""
-    problem = build(market_of(kind, n, N, seed=n))
-    t_engine, c_engine, _ = timed(repeat, lambda: solve_dual(problem))
-    t_clear, c_clear, _ = timed(repeat, lambda: solve_lq(problem, engine="newton"))
-    return {"engine": [t_engine, c_engine], "clear": [t_clear, c_clear]}
+def _timings(problem: LQProblem, repeat: int) -> tuple[dict[str, list[float]], NewtonSolution, ClearingResult]:
+    """The engine's and the clear's best (wall, CPU) of ``repeat`` on ``problem``, and their last results."""
+    t_engine, c_engine, sol = timed(repeat, lambda: solve_dual(problem))
+    t_clear, c_clear, res = timed(repeat, lambda: solve_lq(problem, engine="newton"))
+    return {"engine": [t_engine, c_engine], "clear": [t_clear, c_clear]}, sol, res
 
 
 def _in_fresh_processes(kind: str, n: int, N: int, repeat: int, count: int) -> list[dict[str, list[float]]]:
@@ -89,7 +89,7 @@ def main() -> None:
     args = parser.parse_args()
     if args.child:
         kind, n_s, N_s, repeat_s = args.child.split(",")
-        print(json.dumps(_timings(kind, int(n_s), int(N_s), int(repeat_s))))
+        print(json.dumps(_timings(build(market_of(kind, int(n_s), int(N_s), seed=int(n_s))), int(repeat_s))[0]))
         return
     if args.quick:
         args.sizes, args.horizon, args.repeat, args.reference_repeat = "50", 24, 1, 1
@@ -112,15 +112,13 @@ def main() -> None:
     for n in (int(s) for s in args.sizes.split(",")):
         for kind in classes:
             problem = build(market_of(kind, n, N, seed=n))
-            t_engine, c_engine, sol = timed(args.repeat, lambda p=problem: solve_dual(p))
-            t_clear, c_clear, res = timed(args.repeat, lambda p=problem: solve_lq(p, engine="newton"))
+            own, sol, res = _timings(problem, args.repeat)
             assert res.equilibrium.best_response_gap < 1e-8 and res.certificate.certified
-            if args.processes > 1:
-                runs = [{"engine": [t_engine, c_engine], "clear": [t_clear, c_clear]}]
-                runs += _in_fresh_processes(kind, n, N, args.repeat, args.processes - 1)
-                t_engine, c_engine, t_clear, c_clear = (
-                    statistics.median(r[part][i] for r in runs) for part in ("engine", "clear") for i in (0, 1)
-                )
+            runs = [own, *_in_fresh_processes(kind, n, N, args.repeat, args.processes - 1)]
+            t_engine, c_engine, t_clear, c_clear = (
+                statistics.median(r[part][i] for r in runs) for part in ("engine", "clear") for i in (0, 1)
+            )
+            if len(runs) > 1:
                 spread[(kind, n)] = (min(r["clear"][1] for r in runs), max(r["clear"][1] for r in runs))
             _, c_cert, _ = timed(args.repeat, lambda p=problem, lam=sol.prices: certify_problem(p, lam))
             cert_per_it = c_cert / (c_engine / max(sol.iterations, 1))
