@@ -14,9 +14,9 @@ reference never returns uncertified prices.  Every engine ends in
 same verdict, ``ClearingResult.certificate`` (:func:`solver.certify`).
 
 When the Newton engine fails with a status of :data:`FALLBACK_STATUSES` (its line search
-or iteration limit, a singular Hessian), or stops at its rounding floor
-(:data:`solver.engine.FLOOR_FACTOR`) with prices the certificate refuses (status
-``"not_certified"``), the reference engine is tried before giving up:
+or iteration limit, a singular Hessian; or ``"not_certified"``: it stopped at its rounding
+floor, :data:`solver.engine.FLOOR_FACTOR`, with prices the certificate refuses), the
+reference engine is tried before giving up:
 its prices are returned only if certified, with ``SolverInfo.engine == "cvxpy"`` and
 ``SolverInfo.detail["fallback"]`` saying why; otherwise the Newton error is raised.
 
@@ -53,8 +53,9 @@ REFERENCE_LADDER: tuple[tuple[float | None, bool], ...] = (
     (None, False),
 )
 #: Newton failures after which the reference engine is tried (with its certificate) before
-#: giving up; a time limit or an overflow is raised as it is
-FALLBACK_STATUSES = frozenset({"line_search_failed", "iteration_limit", "singular_hessian"})
+#: giving up; a time limit or an overflow is raised as it is.  ``"not_certified"`` is a stop at
+#: the rounding floor whose prices the certificate refuses (here and in δ_max's λ̄*(δ))
+FALLBACK_STATUSES = frozenset({"line_search_failed", "iteration_limit", "singular_hessian", "not_certified"})
 
 
 def solve_lq(

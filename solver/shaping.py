@@ -225,8 +225,8 @@ def _uniform_q_price(market: Market, engine: str | None) -> Callable[[float], fl
     λ*(δ) is smooth, so late in the bisection the start is already within the tolerance —
     and is certified by the engine's KKT residual bound (a stop at the rounding floor,
     :data:`solver.engine.FLOOR_FACTOR`, by :func:`solver.certify` instead); where the Newton engine
-    fails (a status of :data:`solver.clearing.FALLBACK_STATUSES`, or a floor stop the certificate
-    refuses) the evaluation falls back to the reference engine's certified prices, as
+    fails (a status of :data:`solver.clearing.FALLBACK_STATUSES`, a floor stop the certificate
+    refuses included) the evaluation falls back to the reference engine's certified prices, as
     :func:`solver.clear` does.  Other engines clear
     ``market.with_uniform_q(δ)`` (:func:`_default_max_price`).
     """
@@ -267,7 +267,7 @@ def _uniform_q_price(market: Market, engine: str | None) -> Callable[[float], fl
                 raise NumericalError("stopped at the rounding floor, not certified", status="not_certified")
             prices = sol.prices
         except NumericalError as exc:  # as solver.clear does: the certified reference before giving up
-            if exc.status not in FALLBACK_STATUSES and exc.status != "not_certified":
+            if exc.status not in FALLBACK_STATUSES:
                 raise
             prices = solve_lq(problem, engine="cvxpy").prices  # raises "inaccurate" unless certified
         solved[delta] = prices
