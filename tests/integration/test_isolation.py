@@ -133,7 +133,9 @@ def test_a_delta_max_past_its_time_limit_is_stopped_at_the_limit(database: Path 
     numpy); with a 3 s limit (+ 1 s grace) the bisection's own check (between evaluations)
     would end it after the first, ≥ 20 s; the worker kills its process at the limit: the job
     fails ``time_limit`` within limit + 5 s, a bystander keeps its answers, and a clearing
-    after it succeeds."""
+    after it succeeds.  The time runs from a warm worker: a clearing first waits for the solve
+    process to start (a job claimed before then waits for it; 5.5 s on a slow machine, which
+    failed this test at 8.2 s)."""
     limit = 3.0
     env = {
         "MICROCLEAR_SOLVER_TIME_LIMIT_SECONDS": str(limit),
@@ -144,6 +146,8 @@ def test_a_delta_max_past_its_time_limit_is_stopped_at_the_limit(database: Path 
     with running_server(database, admin_token=ADMIN, cwd=tmp_path, **env) as server, server.client(ADMIN) as c:
         slow = _paper(c, "slow", horizon=1500)
         small = _paper(c, "small")
+        warm = c.post("/clear", json={"community_id": small})
+        assert warm.status_code == 200 and warm.json()["status"] == "succeeded", warm.text
         bystander = Bystander(server, f"/communities/{small}")
         bystander.start()
         started = time.monotonic()
