@@ -591,6 +591,8 @@ class _Point:
     X: list[FloatArray] | None = None
     U: list[FloatArray] | None = None
     W: list[FloatArray] | None = None
+    #: (r(λ), the largest relative interval residual) once :meth:`_Dual.residuals` computed them
+    residual: tuple[float, float] | None = None
 
 
 class _Dual:
@@ -633,14 +635,19 @@ class _Dual:
         )
         self.kernels = [kernels] * len(self.data)
 
-    def residuals(self, lam: FloatArray, grad: FloatArray) -> tuple[float, float]:
-        """The KKT residual r(λ) (absolute) and the largest of the intervals' residuals relative to
-        their own scale max(C(t), Σ_i h_i(t)), floored at INTERVAL_FLOOR of the energy scale."""
-        r = kkt_residuals(lam, grad, self.lo, self.hi)
-        if not r.size:
-            return 0.0, 0.0
-        own = np.maximum(np.maximum(np.abs(self.C), grad + self.C), INTERVAL_FLOOR * self.scale)
-        return float(np.max(r)), float(np.max(r / own))
+    def residuals(self, pt: _Point) -> tuple[float, float]:
+        """At a point whose imbalance is known (:meth:`primal`): the KKT residual r(λ) (absolute) and
+        the largest of the intervals' residuals relative to their own scale max(C(t), Σ_i h_i(t)),
+        floored at INTERVAL_FLOOR of the energy scale; computed once per point."""
+        if pt.residual is None:
+            assert pt.grad is not None, "the residuals need the imbalance (primal)"
+            r = kkt_residuals(pt.lam, pt.grad, self.lo, self.hi)
+            if not r.size:
+                pt.residual = (0.0, 0.0)
+            else:
+                own = np.maximum(np.maximum(np.abs(self.C), pt.grad + self.C), INTERVAL_FLOOR * self.scale)
+                pt.residual = (float(np.max(r)), float(np.max(r / own)))
+        return pt.residual
 
     def distance(self, res: float, relative: float) -> float:
         """How far an iterate with these :meth:`residuals` is from passing the stopping test, in units
@@ -983,7 +990,7 @@ def _solve_dual(
             )
         # relative: per interval, to its own scale max(C(t), Σh(t)) (floored at INTERVAL_FLOOR of
         # the energy scale), so a tiny C(t) is not judged against max C
-        res, relative = dual.residuals(pt.lam, grad)
+        res, relative = dual.residuals(pt)
         if res <= target and pieces is not None and piece is not None:
             # the piece's optimum: is it the extended dual's?  (kink conditions at π_t and ρ_t)
             imbalance = grad + dual.C - C
@@ -1247,7 +1254,7 @@ def _armijo(
     """
     lam = pt.lam
     alpha = 1.0
-    res, relative = dual.residuals(lam, grad)
+    res, relative = dual.residuals(pt)
     distance = dual.distance(res, relative)
     for _ in range(halvings + 1):
         trial = _project(lam + alpha * direction, dual.lo, dual.hi)
@@ -1263,7 +1270,7 @@ def _armijo(
         if predicted <= noise and new.value - pt.value >= -noise:
             new_grad = dual.primal(new)
             if np.all(np.isfinite(new_grad)):
-                new_res, new_relative = dual.residuals(trial, new_grad)
+                new_res, new_relative = dual.residuals(new)
                 if new_res <= RESIDUAL_DECREASE * res or (
                     dual.distance(new_res, new_relative) <= RESIDUAL_DECREASE * distance
                 ):
