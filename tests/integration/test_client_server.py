@@ -118,7 +118,9 @@ def test_client_clear_follows_202_and_location_until_the_run_finished(tmp_path: 
             assert run.status == "succeeded" and run.id == pending.id + 1 and run.window is not None
             assert run.window.start == _start(api, cid, 1) and run.window.interval_count == 5
             assert sleeps and set(sleeps) == {0.25}  # polled at poll_seconds: the 202 carried no Retry-After
-            first = api.get_run(pending.id)  # the worker ran the queued one too: the paper's max ≈ 20 at t = 3
+            # the worker clears the queued one too, on its other thread (worker_threads = 2), so it
+            # may end after the later, shorter window: the paper's max ≈ 20 at t = 3
+            first = api.wait_for_run(pending.id, timeout=120)
             assert first.status == "succeeded" and first.argmax_t == 3
             assert first.max_price == pytest.approx(20.0, abs=0.05)
     finally:

@@ -333,12 +333,16 @@ def test_faults_postgres_connections_killed_under_load_fail_no_job(
                 break
             time.sleep(0.1)
         assert "running" in w.output(), w.output()
+    # the killer observes on its own connection, the one backend it spares: any other of this
+    # process's connections (the factory's pool) is a client backend it terminates, and a pool's
+    # pre-ping can pass just before the terminated backend is gone
     killer = db.make_engine(database_url(pg_database))
     kills = 0
+    finished = select(func.count(Job.id)).where(Job.status.in_(("succeeded", "failed")))
     try:
         deadline = time.monotonic() + 120
-        while time.monotonic() < deadline:
-            with killer.connect() as conn:
+        with killer.connect() as conn:
+            while time.monotonic() < deadline:
                 kills += int(
                     conn.exec_driver_sql(
                         "SELECT count(pg_terminate_backend(pid)) FROM pg_stat_activity WHERE datname = "
@@ -346,11 +350,12 @@ def test_faults_postgres_connections_killed_under_load_fail_no_job(
                     ).scalar()
                     or 0
                 )
-            with factory() as s:
-                done = s.scalar(select(func.count(Job.id)).where(Job.status.in_(("succeeded", "failed"))))
-            if done == len(job_ids):
-                break
-            time.sleep(0.15)
+                done = conn.execute(finished).scalar()
+                conn.rollback()  # each look a fresh snapshot
+                if done == len(job_ids):
+                    break
+                time.sleep(0.15)
+        factory.kw["bind"].dispose()  # the pool's connections were terminated: open new ones
         counts = _wait_done(factory, len(job_ids), timeout=60)
     finally:
         killer.dispose()

@@ -271,6 +271,49 @@ def test_an_ill_conditioned_single_agent_converges_on_the_kkt_residual() -> None
     assert r.solver.detail["dual_kkt_residual"] <= bound
 
 
+def assert_certified_near_the_target(r: solver.ClearingResult) -> None:
+    """A Newton clearing of an ill-conditioned market, as promised on any CPU: the engine's own
+    prices, certified, its KKT residual at the target or (a stop at the rounding floor, which
+    rounding on another CPU may or may not need) within FLOOR_FACTOR of it."""
+    import solver.engine
+
+    assert r.solver.engine == "newton" and "fallback" not in r.solver.detail, r.solver.detail
+    assert r.certificate.certified, r.certificate.summary()
+    floor = r.solver.detail.get("dual_rounding_floor") is True
+    bound = solver.engine.FLOOR_FACTOR * KKT_TOL if floor else KKT_TOL
+    residual = r.solver.detail["dual_kkt_residual"]
+    assert isinstance(residual, float) and residual <= bound
+
+
+def assert_reference_certified_or_inaccurate(market: solver.Market, ours: solver.ClearingResult) -> None:
+    """The cvxpy + Clarabel reference on a hard market: certified prices that agree with ours, or
+    an honest refusal (``inaccurate``) — never wrong prices.  Which of the two depends on the CPU
+    and its BLAS (on the AMD EPYC machines it certifies cond_r seed 3, on Intel it refused it)."""
+    try:
+        ref = solver.clear(market, engine="cvxpy")
+    except solver.NumericalError as exc:
+        assert exc.status == "inaccurate", exc.status
+        return
+    assert ref.certificate.certified, ref.certificate.summary()
+    np.testing.assert_allclose(ref.prices, ours.prices, rtol=1e-5, atol=1e-6 * float(np.max(ours.prices)))
+
+
+def force_newton_iteration_limit(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Every Newton solve of :func:`solver.clear` and of δ_max's λ̄*(δ) gets one iteration, so a
+    market that is not priced at λ = 0 fails with ``iteration_limit`` on any CPU: the real engine,
+    failing for a reason that does not depend on rounding."""
+    import solver.clearing
+    import solver.engine
+
+    real = solver.engine.solve_dual
+
+    def one_iteration(problem: Any, **kwargs: Any) -> Any:
+        return real(problem, **{**kwargs, "max_iter": 1})
+
+    monkeypatch.setattr(solver.engine, "solve_dual", one_iteration)
+    monkeypatch.setattr(solver.clearing, "solve_dual", one_iteration)
+
+
 #: the ill-conditioned class's seeds: before the rounding floor's band (solver.engine.FLOOR_FACTOR)
 #: 18 of the first 40 failed on the numpy kernels and 20 on the compiled ones (line_search_failed or
 #: iteration_limit, every one after reaching a residual of 1e-10–1e-8 of max C) and fell back
@@ -291,19 +334,9 @@ def test_ill_conditioned_agents_clear_on_newton_down_to_their_rounding_floor(
     if kernels == "compiled":
         pytest.importorskip("numba")
     monkeypatch.setattr(solver.engine, "KERNELS", "numpy" if kernels == "numpy" else "auto")
-    at_floor = 0
+    # how many seeds stop at the floor depends on the CPU's rounding, so that is not asserted
     for seed in ILL_SEEDS:
-        r = solver.clear(ill_conditioned_agent(seed))
-        assert r.solver.engine == "newton" and "fallback" not in r.solver.detail, (seed, r.solver.detail)
-        assert r.certificate.certified, (seed, r.certificate.summary())
-        residual = r.solver.detail["dual_kkt_residual"]
-        assert isinstance(residual, float)
-        if r.solver.detail.get("dual_rounding_floor"):
-            at_floor += 1
-            assert residual <= solver.engine.FLOOR_FACTOR * KKT_TOL, seed
-        else:
-            assert residual <= KKT_TOL, seed
-    assert at_floor >= 4  # the class's point: its floor is above the default target
+        assert_certified_near_the_target(solver.clear(ill_conditioned_agent(seed)))
 
 
 @pytest.mark.parametrize("kernels", ["numpy", "compiled"])
@@ -311,13 +344,14 @@ def test_the_audit_market_neither_engine_could_clear_is_cleared_at_its_rounding_
     kernels: str, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     """The audit's cond(R) ~1e8 market (issue 13): the Newton engine hit its iteration limit and
-    the reference failed the certificate (``inaccurate``), so clearing it raised.  Now the Newton
-    engine stops at its rounding floor with a certified price; the reference still fails.  On the
-    numpy kernels the run stayed at 1e-10 of max C overall but 3e-5 of one small interval's own
-    scale (outside the band) for 95 iterations: the line search refused the full Newton step that
-    took that interval to 5e-10 and the overall residual to 1.5e-10 (no 2× lower KKT residual),
-    and now takes it, as a step nearer the stopping test by its per-interval part
-    (``_Dual.distance``)."""
+    the reference failed the certificate (``inaccurate``) on the machine of the audit, so clearing
+    it raised.  Now the Newton engine clears it, certified, at its target or its rounding floor
+    (the last run of double precision), on either kernels; the reference is certified or refuses
+    honestly, depending on the CPU.  On the numpy kernels the run once stayed at 1e-10 of max C
+    overall but 3e-5 of one small interval's own scale (outside the band) for 95 iterations: the
+    line search refused the full Newton step that took that interval to 5e-10 and the overall
+    residual to 1.5e-10 (no 2× lower KKT residual), and now takes it, as a step nearer the
+    stopping test by its per-interval part (``_Dual.distance``)."""
     import solver.engine
     from tests.solver.audit import audit_market
 
@@ -326,11 +360,8 @@ def test_the_audit_market_neither_engine_could_clear_is_cleared_at_its_rounding_
     monkeypatch.setattr(solver.engine, "KERNELS", "numpy" if kernels == "numpy" else "auto")
     market = audit_market("cond_r", 3)
     r = solver.clear(market)
-    assert r.solver.engine == "newton" and r.solver.detail.get("dual_rounding_floor") is True
-    assert r.certificate.certified, r.certificate.summary()
-    with pytest.raises(solver.NumericalError) as info:
-        solver.clear(market, engine="cvxpy")
-    assert info.value.status == "inaccurate"
+    assert_certified_near_the_target(r)
+    assert_reference_certified_or_inaccurate(market, r)
 
 
 @pytest.mark.parametrize("kernels", ["numpy", "compiled"])
@@ -347,9 +378,7 @@ def test_more_audit_markets_neither_engine_could_clear_are_cleared_on_either_ker
     if kernels == "compiled":
         pytest.importorskip("numba")
     monkeypatch.setattr(solver.engine, "KERNELS", "numpy" if kernels == "numpy" else "auto")
-    r = solver.clear(audit_market("cond_r", seed))
-    assert r.solver.engine == "newton" and r.solver.detail.get("dual_rounding_floor") is True
-    assert r.certificate.certified, r.certificate.summary()
+    assert_certified_near_the_target(solver.clear(audit_market("cond_r", seed)))
 
 
 def test_a_rounding_floor_stop_the_certificate_refuses_falls_back_to_the_reference(
@@ -424,11 +453,25 @@ def test_the_rounding_floor_never_stops_a_run_that_still_converges() -> None:
 
 
 def test_a_failed_newton_solve_falls_back_to_the_certified_reference(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A Newton solve that fails with a fallback status (here its iteration limit, forced: one
+    iteration) returns the reference engine's certified prices, and says so."""
+    market = ill_conditioned_agent(5)
+    newton = solver.clear(market)
+    force_newton_iteration_limit(monkeypatch)
+    r = solver.clear(market)
+    assert r.solver.engine == "cvxpy" and r.certificate.certified
+    assert r.solver.detail["newton_status"] == "iteration_limit"
+    assert "reference engine's prices, certified by solver.certify" in r.solver.detail["fallback"]
+    np.testing.assert_allclose(r.prices, newton.prices, rtol=1e-5, atol=1e-9 * float(np.max(newton.prices)))
+
+
+def test_without_its_residual_rule_the_engine_fails_or_is_right_never_wrong(monkeypatch: pytest.MonkeyPatch) -> None:
     """Without the residual rule (VALUE_NOISE = 0: the Armijo test alone) and the rounding floor's
-    band (FLOOR_FACTOR = 0) the Newton engine fails on the ill-conditioned agent; the reference
-    engine's certified prices are returned, and say so.
-    On the numpy kernels: the compiled ones invert S_t through its Cholesky factor, accurate
-    enough on this agent for the Armijo test alone to pass (no failure to fall back from)."""
+    band (FLOOR_FACTOR = 0), the Armijo test rejected the correct full Newton steps near λ* of the
+    ill-conditioned agent on the numpy kernels of the machine it was found on (``line_search_failed``,
+    or the iterations ran out just above the target).  Whether it does depends on the CPU's
+    rounding; what holds on every CPU is that the engine then either fails with a status that
+    :func:`solver.clear` falls back from, or returns the right prices."""
     import solver.engine
 
     monkeypatch.setattr(solver.engine, "KERNELS", "numpy")
@@ -436,16 +479,16 @@ def test_a_failed_newton_solve_falls_back_to_the_certified_reference(monkeypatch
     newton = solver.clear(market)
     monkeypatch.setattr(solver.engine, "VALUE_NOISE", 0.0)
     monkeypatch.setattr(solver.engine, "FLOOR_FACTOR", 0.0)
-    with pytest.raises(solver.NumericalError) as info:
-        solve_dual(build(market))
-    # the Armijo test alone rejects the correct steps near λ*: the search fails, or the
-    # iterations run out just above the target (since issue 15's first-step rule)
-    assert info.value.status in {"line_search_failed", "iteration_limit"}
-    r = solver.clear(market)
-    assert r.solver.engine == "cvxpy" and r.certificate.certified
-    assert r.solver.detail["newton_status"] == info.value.status
-    assert "reference engine's prices, certified by solver.certify" in r.solver.detail["fallback"]
-    np.testing.assert_allclose(r.prices, newton.prices, rtol=1e-5, atol=1e-9 * float(np.max(newton.prices)))
+    try:
+        sol = solve_dual(build(market))
+    except solver.NumericalError as exc:
+        assert exc.status in {"line_search_failed", "iteration_limit"}
+        r = solver.clear(market)
+        assert r.solver.engine == "cvxpy" and r.solver.detail["newton_status"] == exc.status
+        assert r.certificate.certified
+        return
+    assert solver.certify(market, sol.prices).certified
+    np.testing.assert_allclose(sol.prices, newton.prices, rtol=1e-6, atol=1e-9 * float(np.max(newton.prices)))
 
 
 def test_engine_solves_with_one_blas_thread_and_restores_the_limit() -> None:
