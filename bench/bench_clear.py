@@ -16,7 +16,10 @@ schedules, KKT residual ≤ 1e-10·max C); "clear" is solver.clearing.solve_lq, 
 solver.equilibrium.assemble (trades, payoffs, KKT residuals and the certificate,
 solver.certify), as solver.clear does.  "cert/it" is the certificate's cost
 (solver.certificate.certify_problem at λ*) in engine Newton iterations (engine time /
-iterations).  Ratios are reported in wall time and in CPU time of this process; the last
+iterations); "cert %" its share of the clear's CPU time, and "cert+Z %" the same share when
+every unpriced interval carries a rounding-level price (10⁻¹² of the largest), so the
+certificate's exact complementarity test makes its one extra evaluation (its worst case; the
+Newton engine's zeros never need it).  Ratios are reported in wall time and in CPU time of this process; the last
 lines give the worst class at each size and the issue-15 targets.  With ``--processes P`` the
 engine and the clear are timed in this process and in P − 1 fresh ones (``make bench``: 3), and
 the median of their best times is reported, with the spread: the same code runs up to ~40 %
@@ -109,6 +112,7 @@ def main() -> None:
     ratios: dict[int, list[tuple[float, float, str]]] = {}
     clear_cpu: dict[tuple[str, int], float] = {}
     spread: dict[tuple[str, int], tuple[float, float]] = {}  # the processes' clear CPU s, lowest and highest
+    shares: list[tuple[float, float, str, int]] = []  # the certificate's share of a clear: at λ*, with Z
     for n in (int(s) for s in args.sizes.split(",")):
         for kind in classes:
             problem = build(market_of(kind, n, N, seed=n))
@@ -122,6 +126,11 @@ def main() -> None:
                 spread[(kind, n)] = (min(r["clear"][1] for r in runs), max(r["clear"][1] for r in runs))
             _, c_cert, _ = timed(args.repeat, lambda p=problem, lam=sol.prices: certify_problem(p, lam))
             cert_per_it = c_cert / (c_engine / max(sol.iterations, 1))
+            rounding = np.where(sol.prices > 0.0, sol.prices, 1e-12 * float(np.max(sol.prices)))
+            _, c_cert_z, (cert_z, _) = timed(args.repeat, lambda p=problem, lam=rounding: certify_problem(p, lam))
+            assert cert_z.certified, cert_z.summary()
+            share = (c_cert / c_clear, c_cert_z / (c_clear - c_cert + c_cert_z))
+            shares.append((*share, kind, n))
             clear_cpu[(kind, n)] = c_clear
             t_cvx = c_cvx = float("nan")
             agree = f"{'-':>13}"
@@ -150,6 +159,7 @@ def main() -> None:
             )
             cpu_rows.append(
                 f"{kind:>11} {n:>5} {cvx_c} {c_engine:>8.3f} {c_clear:>7.3f} {c_cert:>7.3f} "
+                f"{100 * share[0]:>6.1f} {100 * share[1]:>8.1f} "
                 f"{ratio(c_cvx, c_engine, 12)} {ratio(c_cvx, c_clear, 11)}"
             )
     print(
@@ -160,7 +170,7 @@ def main() -> None:
     )
     print(
         f"{'class':>11} {'n':>5} {'cvxpy s':>8} {'engine s':>8} {'clear s':>7} {'cert s':>7} "
-        f"{'cvxpy/engine':>12} {'cvxpy/clear':>11}"
+        f"{'cert %':>6} {'cert+Z %':>8} {'cvxpy/engine':>12} {'cvxpy/clear':>11}"
     )
     print("\n".join(cpu_rows))
     if spread:
@@ -179,6 +189,11 @@ def main() -> None:
             f"worst class at n = {n}: cvxpy/clear {wall[0]:.1f}x wall ({wall[2]}), {cpu[1]:.1f}x CPU ({cpu[2]}) "
             f"[issue 15 target: {ratio_target} at n = 300, N = 96]"
         )
+    at, z = max(shares), max(shares, key=lambda r: r[1])
+    print(
+        f"certificate's share of a clear (CPU), worst class: {100 * at[0]:.1f} % at λ* ({at[2]} n = {at[3]}), "
+        f"{100 * z[1]:.1f} % with the exact test's extra evaluation ({z[2]} n = {z[3]}) [issue 29 target: ≤ 25 %]"
+    )
     for (kind, n), c in clear_cpu.items():
         if kind == "slack-heavy" and n == 1000:
             print(f"slack-heavy n = 1000: clear {c:.3f} s CPU [issue 15 target: {time_target}]")

@@ -23,8 +23,9 @@ from ._compiled import matmul
 
 
 @numba.njit(cache=True, error_model="numpy")
-def respond(A, B, Q, R, H, QT, x0, g, ubar, lam, linear, X, U, demand, sens):  # type: ignore[no-untyped-def]
-    """One group's best responses at λ ≥ 0 into X (T+1, d, k), U (T, m, k), D_t and ∂D_t/∂λ_t sums.
+def respond(A, B, Q, R, H, QT, x0, g, ubar, lam, linear, sensitivity, X, U, demand, sens):  # type: ignore[no-untyped-def]
+    """One group's best responses at λ ≥ 0 into X (T+1, d, k), U (T, m, k), D_t and ∂D_t/∂λ_t sums
+    (the latter only if ``sensitivity``; sens is left untouched otherwise).
 
     In: A (d, d, k), B (d, m, k), Q, Q_T (d, d, k), R, H (m, m, k), x(0) (d, k), g(t) and ū(t)
     (T, m, k), λ (T,), ``linear`` (whether g ≠ 0).  Backward (t = T−1, …, 0), with
@@ -267,6 +268,26 @@ def respond(A, B, Q, R, H, QT, x0, g, ubar, lam, linear, X, U, demand, sens):  #
         for i in range(m):
             for j in range(k):
                 dem[j] += uo[i, j] * w[i, j]
+        dsum = 0.0
+        for j in range(k):
+            dsum += dem[j]
+        demand[t] = dsum
+        # x(t+1) = Ax(t) + Bu(t)
+        xn = X[t + 1]
+        for a in range(d):
+            for j in range(k):
+                s1[j] = 0.0
+                s2[j] = 0.0
+            for b in range(d):
+                for j in range(k):
+                    s1[j] += A[a, b, j] * x[b, j]
+            for i in range(m):
+                for j in range(k):
+                    s2[j] += B[a, i, j] * u[i, j]
+            for j in range(k):
+                xn[a, j] = s1[j] + s2[j]
+        if not sensitivity:
+            continue
         # c_t = K_tᵀw_t, L_t⁻¹w_t
         for b in range(d):
             for j in range(k):
@@ -296,27 +317,10 @@ def respond(A, B, Q, R, H, QT, x0, g, ubar, lam, linear, X, U, demand, sens):  #
         for i in range(m):
             for j in range(k):
                 sen[j] += Liw[i, j] * Liw[i, j]
-        dsum = 0.0
         ssum = 0.0
         for j in range(k):
-            dsum += dem[j]
             ssum += sen[j]
-        demand[t] = dsum
         sens[t] = 2.0 * ssum
-        # x(t+1) = Ax(t) + Bu(t)
-        xn = X[t + 1]
-        for a in range(d):
-            for j in range(k):
-                s1[j] = 0.0
-                s2[j] = 0.0
-            for b in range(d):
-                for j in range(k):
-                    s1[j] += A[a, b, j] * x[b, j]
-            for i in range(m):
-                for j in range(k):
-                    s2[j] += B[a, i, j] * u[i, j]
-            for j in range(k):
-                xn[a, j] = s1[j] + s2[j]
         if t + 1 < T:
             # N_{t+1} = A_cl N_t A_clᵀ + G_tᵀG_t with G_t = L_t⁻¹Bᵀ
             for a in range(d):
@@ -388,6 +392,6 @@ def warm() -> None:
         eye_m = np.ascontiguousarray(np.repeat(np.eye(m)[:, :, None], k, axis=2))
         respond(
             0.5 * eye_d, rng.standard_normal((d, m, k)), eye_d, eye_m, eye_m, eye_d.copy(), np.ones((d, k)),
-            np.ones((T, m, k)), np.ones((T, m, k)), np.ones(T), True,
+            np.ones((T, m, k)), np.ones((T, m, k)), np.ones(T), True, True,
             np.empty((T + 1, d, k)), np.empty((T, m, k)), np.zeros(T), np.zeros(T),
         )  # fmt: skip

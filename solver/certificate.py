@@ -16,15 +16,24 @@ at every interval t and relative to that interval's own scale
 the certificate computes (Proposition 1, Lemma 5, Proposition 2):
 
 * ``primal``          (D_t − S_t)⁺ / s_t — the balance Σ_i h_i(t) ≤ C(t) + g_t − y_t;
-* ``complementarity`` min((S_t − D_t)⁺, λ_t |∂D_t/∂λ_t|) / s_t — the complementarity of
-  Proposition 2 in the units of the balance: unused supply is allowed only where the price
-  is zero to first order, i.e. where setting λ_t to 0 would move the demand D_t by at most
-  the tolerance (|∂D_t/∂λ_t| = 2 Σ_i M_i,tt, the diagonal of the dual Hessian, recomputed
-  here).  This is relative to the interval and free of the unit of money: a market whose
-  prices are all 1e-7 is checked like one whose prices are 1 (no absolute floor), and a
-  rounding-level price on a slack interval is not mistaken for a positive one.  Where no
-  demand responds at all (∂D_t/∂λ_t = 0, e.g. every agent at rest) the price counts as
-  positive from τ = :data:`PRICE_TOL` of the largest |λ_s| on;
+* ``complementarity`` min((S_t − D_t)⁺, E_t) / s_t — the complementarity of Proposition 2 in
+  the units of the balance: unused supply is allowed only where the price is zero in effect,
+  i.e. where setting λ_t to 0 would move the demand D_t by at most the tolerance.  E_t is that
+  move, computed exactly: on Z = {t : λ_t > 0, (S_t − D_t)⁺ > tol · s_t} (the intervals whose
+  verdict depends on it) every price is lowered to 0 at once, λ⁰ = λ with λ⁰_Z = 0, the best
+  responses are recomputed at λ⁰ (one more batched evaluation, linear in the agents) and
+  E_t = max(|D_t(λ⁰) − D_t(λ)|, λ_t |∂D_t/∂λ_t|); off Z, E_t = λ_t |∂D_t/∂λ_t| (its first-order
+  estimate, |∂D_t/∂λ_t| = 2 Σ_i M_i,tt the diagonal of the dual Hessian, recomputed here).  The
+  first-order estimate alone is not enough: far above the clearing price D_t → 0 and
+  λ_t |∂D_t/∂λ_t| ≈ 2 D_t → 0 while the unused supply is ~100 %, so λ*·10⁴ would pass.  Lowering
+  all of Z together cannot hide a forged price behind another interval's: the dual function is
+  concave, so Σ_{t∈Z} λ_t (D_t(λ⁰) − D_t(λ)) = ∫₀¹ λ_Zᵀ M(λ − sλ_Z) λ_Z ds ≥ 0 (M ⪰ 0 the dual
+  Hessian), and it vanishes only where M λ_Z = 0 along the way, i.e. where the prices on Z
+  move no one's demand anywhere.  This is relative to the interval and free of the unit of
+  money: a market whose prices are all 1e-7 is checked like one whose prices are 1 (no absolute
+  floor), and a rounding-level price on a slack interval is not mistaken for a positive one.
+  Where no demand responds at all (∂D_t/∂λ_t = 0, e.g. every agent at rest) the price counts
+  as positive from τ = :data:`PRICE_TOL` of the largest |λ_s| on;
 * ``sign``            min(1, λ_t⁻ |∂D_t/∂λ_t| / s_t) (the same first-order effect; λ_t⁻/(τ max|λ|)
   where nothing responds) — λ ≥ 0;
 * ``price_bound``     with unlimited import (G_t = ∞) (λ_t − π_t)⁺ / max(|π_t|, |λ_t|), with
@@ -78,8 +87,10 @@ class Certificate:
     its value — reported whether or not certified (``rule`` names the largest even when it
     passes; None for an empty horizon).  Per interval (T,): ``primal``, ``complementarity``,
     ``sign``, ``price_bound`` (dimensionless), ``scale`` s_t and ``demand`` D_t (units of
-    resource), ``available`` S_t = C(t) + g_t − y_t.  ``tol`` and ``price_tol`` (τ) are the
-    tolerances used.
+    resource), ``available`` S_t = C(t) + g_t − y_t, and ``demand_at_zero`` D⁰_t, the demand with
+    λ_t lowered to 0 on every interval of the exact complementarity test (Z in the module
+    docstring; D⁰ = D when Z is empty, or when another residual already refused λ and the test was
+    not needed).  ``tol`` and ``price_tol`` (τ) are the tolerances used.
     """
 
     certified: bool
@@ -95,6 +106,7 @@ class Certificate:
     available: FloatArray
     tol: float = CERT_TOL
     price_tol: float = PRICE_TOL
+    demand_at_zero: FloatArray | None = None
 
     def residual(self, rule: str) -> FloatArray:
         """The per-interval residual array of one rule."""
@@ -202,16 +214,19 @@ def _upper_solve(L: FloatArray, Z: FloatArray) -> FloatArray:
     return X
 
 
-def _respond_group(grp: Group, lam: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
-    """One group's best responses at λ ≥ 0: states (T+1, d, k), inputs (T, m, k), D_t and ∂D_t/∂λ_t sums.
+def _respond_group(
+    grp: Group, lam: FloatArray, sensitivity: bool = True
+) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+    """One group's best responses at λ ≥ 0: states (T+1, d, k), inputs (T, m, k), D_t and ∂D_t/∂λ_t sums
+    (the sums of ∂D_t/∂λ_t are zeros unless ``sensitivity``).
 
     By the compiled kernel (:mod:`solver._compiled_certificate`) when
     :func:`solver.engine.compiled_kernels` is true, else by :func:`_respond_group_numpy`, the
     reference: the same recursion either way.
     """
     if compiled_kernels():
-        return _respond_group_compiled(grp, lam)
-    return _respond_group_numpy(grp, lam)
+        return _respond_group_compiled(grp, lam, sensitivity)
+    return _respond_group_numpy(grp, lam, sensitivity)
 
 
 #: the compiled kernel takes a group's agents this many at a time, so that one time step's
@@ -236,7 +251,9 @@ def _with_lanes(M: FloatArray, eye: bool = False) -> FloatArray:
     return np.concatenate([M, tail], axis=-1)
 
 
-def _respond_group_compiled(grp: Group, lam: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+def _respond_group_compiled(
+    grp: Group, lam: FloatArray, sensitivity: bool = True
+) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
     """:func:`_respond_group_numpy` by :func:`solver._compiled_certificate.respond` (same layout, same
     algebra), :data:`CHUNK` agents at a time."""
     from . import _compiled_certificate as kernels
@@ -260,7 +277,7 @@ def _respond_group_compiled(grp: Group, lam: FloatArray) -> tuple[FloatArray, Fl
         Uc = np.empty((T, m, A.shape[-1]))
         dc = np.zeros(T)
         sc = np.zeros(T)
-        if not kernels.respond(A, B, Q, R, H, QT, x0, g, ubar, lam64, linear, Xc, Uc, dc, sc):
+        if not kernels.respond(A, B, Q, R, H, QT, x0, g, ubar, lam64, linear, sensitivity, Xc, Uc, dc, sc):
             raise _not_positive_definite()
         X[:, :, j] = Xc[:, :, :kc]
         U[:, :, j] = Uc[:, :, :kc]
@@ -279,8 +296,11 @@ def warm_certificate_kernels() -> bool:
     return True
 
 
-def _respond_group_numpy(grp: Group, lam: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
-    """One group's best responses at λ ≥ 0: states (T+1, d, k), inputs (T, m, k), D_t and ∂D_t/∂λ_t sums.
+def _respond_group_numpy(
+    grp: Group, lam: FloatArray, sensitivity: bool = True
+) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+    """One group's best responses at λ ≥ 0: states (T+1, d, k), inputs (T, m, k), D_t and ∂D_t/∂λ_t sums
+    (the latter zeros unless ``sensitivity``).
 
     Backward (t = T−1, …, 0), with R_λ = R + λ_t H, from P_T = Q_T, p_T = 0:
 
@@ -347,12 +367,13 @@ def _respond_group_numpy(grp: Group, lam: FloatArray) -> tuple[FloatArray, Float
         uo = u + ubar[t]
         w = _mv(H, uo)
         demand[t] = float(einsum("ik,ik->", uo, w))
-        c = _tv(K, w)
-        Liw = _lower_solve(L, w)
-        sens[t] = 2.0 * float(einsum("ik,ijk,jk->", c, N, c) + einsum("ik,ik->", Liw, Liw))
+        if sensitivity:
+            c = _tv(K, w)
+            Liw = _lower_solve(L, w)
+            sens[t] = 2.0 * float(einsum("ik,ijk,jk->", c, N, c) + einsum("ik,ik->", Liw, Liw))
         x = _mv(A, x) + _mv(B, u)
         X[t + 1] = x
-        if t + 1 < T:
+        if sensitivity and t + 1 < T:
             Acl = A + _mm(B, K)
             G = _lower_solve(L, Bt)  # L⁻¹Bᵀ, (m, d, k)
             N = _mm(_mm(Acl, N), Acl.transpose(1, 0, 2)) + _tm(G, G)
@@ -364,9 +385,12 @@ def _respond_group_numpy(grp: Group, lam: FloatArray) -> tuple[FloatArray, Float
 SMALL_GROUP = 64
 
 
-def _respond(problem: LQProblem, lam: FloatArray) -> tuple[list[tuple[FloatArray, FloatArray]], FloatArray, FloatArray]:
+def _respond(
+    problem: LQProblem, lam: FloatArray, *, sensitivity: bool = True
+) -> tuple[list[tuple[FloatArray, FloatArray]], FloatArray, FloatArray]:
     """Each agent's best response at λ ≥ 0 (market order, deviation variables: X_i (T+1, d_i),
-    U_i (T, m_i)), the demand D_t and its sensitivity |∂D_t/∂λ_t| (:func:`_respond_group`).
+    U_i (T, m_i)), the demand D_t and its sensitivity |∂D_t/∂λ_t| (:func:`_respond_group`; zeros
+    unless ``sensitivity``).
 
     On the numpy path groups of fewer than :data:`SMALL_GROUP` agents run as one zero-padded
     batch (:func:`solver.lq.pad_groups`); compiled, every group runs on its own (no call overhead to save, and
@@ -387,7 +411,7 @@ def _respond(problem: LQProblem, lam: FloatArray) -> tuple[list[tuple[FloatArray
         else:
             batches += [(g, [g]) for g in small]
     for grp, members in batches:
-        X, U, dg, sg = _respond_group(grp, lam)
+        X, U, dg, sg = _respond_group(grp, lam, sensitivity)
         demand += dg
         sens += sg
         # agents to the leading axis in one copy; each agent's schedule is then a contiguous row
@@ -475,9 +499,19 @@ def certify_problem(
             return moved
         return np.asarray(np.where(sens > 0.0, moved, price / (price_tol * lam_abs)))
 
-    complementarity = np.minimum(np.maximum(available - demand, 0.0) / scale, effect(lam_pos))
+    unused = np.maximum(available - demand, 0.0) / scale
+    moved = effect(lam_pos)
     sign = np.minimum(1.0, effect(np.maximum(-lam, 0.0)))
-    table = np.vstack([primal, complementarity, sign, bound])
+    table = np.vstack([primal, np.minimum(unused, moved), sign, bound])
+    # the exact test (module docstring): every priced interval with unused supply lowered to
+    # λ_t = 0 at once; it can only raise residuals, so a verdict already refused skips it
+    lowered = (lam_pos > 0.0) & (unused > tol)
+    demand_at_zero = demand
+    if np.any(lowered) and not np.max(table) > tol:
+        _, demand_at_zero, _ = _respond(problem, np.where(lowered, 0.0, lam_pos), sensitivity=False)
+        moved = np.where(lowered, np.maximum(moved, np.abs(demand_at_zero - demand) / scale), moved)
+        table[1] = np.minimum(unused, moved)
+    complementarity = table[1]
     worst: int | None = None
     rule: str | None = None
     largest = 0.0
@@ -498,6 +532,7 @@ def certify_problem(
         available=available,
         tol=tol,
         price_tol=price_tol,
+        demand_at_zero=demand_at_zero,
     )
     return cert, br
 

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 import solver
-from solver.certificate import CERT_TOL
+from solver.certificate import CERT_TOL, _respond
 from solver.engine import KKT_TOL
 from solver.equilibrium import assemble
 from solver.lq import build
@@ -142,7 +142,8 @@ def test_certify_refuses_negative_and_out_of_box_prices() -> None:
     above = rg.prices.copy()
     above[2] = 2.0 * grid.import_price[2]
     cg = solver.certify(gm, above)
-    assert not cg.certified and (cg.worst_interval, cg.rule) == (2, "price_bound")
+    # outside the box; and with demand cut far below the unlimited supply, its complementarity fails too
+    assert not cg.certified and cg.worst_interval == 2 and cg.price_bound[2] == pytest.approx(0.5)
 
 
 def test_certify_accepts_rounding_level_prices_on_slack_intervals() -> None:
@@ -230,3 +231,89 @@ def test_the_residuals_do_not_depend_on_the_unit_of_money(factor: float) -> None
     assert a.kkt.complementarity > 1e-6  # the forged excess shows, in both units
     assert b.equilibrium.payoff_gap == pytest.approx(a.equilibrium.payoff_gap, rel=1e-5, abs=1e-13)
     assert b.equilibrium.best_response_gap == pytest.approx(a.equilibrium.best_response_gap, rel=1e-5, abs=1e-13)
+
+
+# --- upward forgeries on slack intervals (issue 29): the exact complementarity test ----------
+
+
+def _first_order_price_scale(market: solver.Market, prices: np.ndarray) -> np.ndarray:
+    """D_t / |∂D_t/∂λ_t| at λ: the price rise that, to first order, would take D_t to 0."""
+    _, demand, sens = _respond(build(market), np.maximum(prices, 0.0))
+    return np.where(sens > 0.0, demand / np.maximum(sens, 1e-300), 1.0)
+
+
+@pytest.mark.parametrize("forged", ["x2000", "x1e4", "flat1e5"])
+def test_certify_refuses_the_paper_markets_prices_scaled_up(forged: str) -> None:
+    """λ*·s on the paper's finite market was certified for every s ≥ 2000 (and a flat 10⁵): the
+    demand is ~5e-8 of the supply there, and its first-order effect λ_t|∂D_t/∂λ_t| ≈ 2D_t → 0."""
+    market = solver.load_market(EXAMPLES / "paper_finite.json")
+    r = solver.clear(market)
+    assert r.certificate.certified and np.all(r.prices > 0)
+    lam = np.full(r.prices.shape, 1e5) if forged == "flat1e5" else r.prices * float(forged[1:])
+    c = solver.certify(market, lam)
+    assert not c.certified and c.rule == "complementarity", c.summary()
+    assert c.max_residual > 0.5  # nearly all the supply is unused
+    assert c.demand_at_zero is not None and np.all(c.demand_at_zero > c.demand)
+
+
+def test_certify_refuses_a_price_far_above_halving_demand_where_the_true_prices_are_zero() -> None:
+    """A slack market whose true prices are all 0, forged at t = 0 to 10⁴× the price that halves
+    D_0 (the audit's forgery, 10³× on its market): the first-order residual alone is below the
+    tolerance there, which is how it was certified; the exact test, which lowers λ_0 back to 0,
+    sees the demand come back."""
+    market = random_market(1, supply_scale=10.0)
+    r = solver.clear(market)
+    assert np.all(r.prices == 0.0) and r.certificate.certified
+    T = market.horizon or 0
+
+    def demand0(price: float) -> float:
+        lam = np.zeros(T)
+        lam[0] = price
+        return float(_respond(build(market), lam)[1][0])
+
+    lo, hi = 0.0, 1.0
+    while demand0(hi) > 0.5 * demand0(0.0):
+        hi *= 2.0
+    for _ in range(60):  # the price that halves D_0
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if demand0(mid) > 0.5 * demand0(0.0) else (lo, mid)
+    forged = np.zeros(T)
+    forged[0] = 1e4 * hi
+    _, demand, sens = _respond(build(market), forged)
+    c = solver.certify(market, forged)
+    assert forged[0] * sens[0] / c.scale[0] <= CERT_TOL  # the first-order test alone would pass
+    assert not c.certified and (c.worst_interval, c.rule) == (0, "complementarity"), c.summary()
+    assert c.demand_at_zero is not None and c.demand_at_zero[0] > 1e4 * demand[0]
+
+
+def _forgery_markets() -> list[tuple[str, solver.Market]]:
+    """Every audit class (two seeds) and two slack markets whose true prices are all 0."""
+    from tests.solver.audit import CLASSES, audit_market
+
+    out = [(f"{kind}{seed}", audit_market(kind, seed)) for kind in CLASSES for seed in range(2)]
+    return out + [(f"abundant{seed}", random_market(seed, supply_scale=10.0)) for seed in range(2)]
+
+
+FORGERY_MARKETS = _forgery_markets()
+
+
+@pytest.mark.parametrize(("name", "market"), FORGERY_MARKETS, ids=[n for n, _ in FORGERY_MARKETS])
+def test_certify_refuses_upward_forgeries_on_slack_intervals(name: str, market: solver.Market) -> None:
+    """On the slack intervals of a certified result (the first, or all at once; where every
+    interval binds, the highest-priced one, which the forgery leaves slack, or all), λ_t raised by
+    10 … 10⁶ times its first-order price scale D_t/|∂D_t/∂λ_t| is refused; the true prices stay
+    certified."""
+    r = solver.clear(market)
+    assert r.certificate.certified, r.certificate.summary()
+    cert = r.certificate
+    slack = np.flatnonzero((cert.available - cert.demand) / cert.scale > 1e-3)
+    if slack.size == 0:
+        slack = np.array([int(np.argmax(r.prices))])
+    scale = _first_order_price_scale(market, r.prices)
+    everywhere = np.arange(r.prices.size)
+    for factor in (10.0, 1e2, 1e4, 1e6):
+        for where in (slack[:1], slack, everywhere):
+            lam = r.prices.copy()
+            lam[where] += factor * scale[where]
+            c = solver.certify(market, lam)
+            assert not c.certified, (factor, where.tolist(), c.summary())

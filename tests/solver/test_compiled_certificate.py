@@ -145,6 +145,24 @@ def test_compiled_certificate_respond_matches_numpy(
     _close(sensc, sens)
 
 
+@pytest.mark.parametrize("kernels", ["numpy", "compiled"])
+@pytest.mark.parametrize(("name", "problem"), CASES, ids=[n for n, _ in CASES])
+def test_certificate_respond_without_sensitivity_is_the_same_response(
+    name: str, problem: LQProblem, kernels: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The exact complementarity test's evaluation (``sensitivity=False``, no ∂D_t/∂λ_t recursion)
+    gives the same schedules and D_t as the full one, bit for bit, on either kernels."""
+    lam = _prices(problem, 1)[1]
+    monkeypatch.setattr(engine, "KERNELS", kernels)
+    br, demand, _ = certificate._respond(problem, lam)
+    lean, demand_lean, sens_lean = certificate._respond(problem, lam, sensitivity=False)
+    for (X, U), (Xl, Ul) in zip(br, lean, strict=True):
+        np.testing.assert_array_equal(Xl, X)
+        np.testing.assert_array_equal(Ul, U)
+    np.testing.assert_array_equal(demand_lean, demand)
+    assert not np.any(sens_lean)
+
+
 @pytest.mark.parametrize("m", [1, 2, 3, 4])
 def test_compiled_certificate_not_positive_definite_raises_on_both_paths(m: int) -> None:
     """A stage Hessian S_t with a negative last pivot (R's last diagonal −10³): the same NumericalError."""
