@@ -309,10 +309,20 @@ class JobInputs(_Frozen):
         shapes = [(len(a.A), len(a.B[0]) if a.B else 0) for a in self.agents]
         return solver.estimate_cost(shapes, self.community.horizon, solves=solves)
 
-    def planned_clearings(self, method: ShapingMethod, steps: int) -> int:
-        """:func:`solver.planned_clearings` of a δ_max of these inputs by ``method`` with ``steps``."""
+    def planned_clearings(
+        self, method: ShapingMethod, steps: int, *, scan: int | None = None, box: int | None = None
+    ) -> int:
+        """:func:`solver.planned_clearings` of a δ_max of these inputs by ``method`` with ``steps``
+        (and, for the safe search, ``scan`` and ``box``; None: the solver's defaults)."""
         tracking = any(a.tracking is not None for a in self.agents)
-        return solver.planned_clearings(str(method), len(self.agents), tracking=tracking, steps=steps)
+        return solver.planned_clearings(
+            str(method),
+            len(self.agents),
+            tracking=tracking,
+            steps=steps,
+            scan=solver.SCAN_POINTS if scan is None else scan,
+            box=box,
+        )
 
     def to_market(self) -> solver.Market:
         """The market with every agent's submitted preference (no cap applied)."""
@@ -353,9 +363,14 @@ class JobInputs(_Frozen):
         should_stop: Callable[[], bool] | None = None,
         on_progress: ProgressFn | None = None,
         time_limit: float | None = None,
+        scan: int | None = None,
+        box: int | None = None,
     ) -> solver.ShapingResult:
-        """δ_max of these inputs by ``method`` (Algorithm 1 against λ†, or the Theorem 2 / 3 bound).
+        """δ_max of these inputs by ``method`` (the safe search, Algorithm 1 or its root finder
+        against λ†, or the Theorem 2 / 3 bound).
 
+        ``scan`` and ``box`` are the safe search's (None: the solver's defaults; ignored by the
+        other methods, which the request's validation already refused them for).
         ``should_stop`` is asked before each bisection step (True: :class:`JobCancelledError`);
         the whole bisection must finish within ``time_limit`` seconds, else
         ``solver.NumericalError(status="time_limit")``.
@@ -377,6 +392,9 @@ class JobInputs(_Frozen):
             if on_progress is not None:
                 on_progress(k, K, b, d, L, lam)
 
+        options: dict[str, Any] = {}
+        if method is ShapingMethod.SAFE:
+            options = {k: v for k, v in (("scan", scan), ("box", box)) if v is not None}
         return solver.delta_max(  # bisection, safe or regula-falsi: each reports every step to ``progress``
             market,
             method=str(method),
@@ -385,6 +403,7 @@ class JobInputs(_Frozen):
             engine=engine,
             progress=progress,
             time_limit=time_limit,
+            **options,
         )
 
 
@@ -669,11 +688,54 @@ class ClearingOutcome(_Frozen):
 
 
 class BisectionOptions(_Frozen):
-    """The settings Algorithm 1 ran with."""
+    """The settings the search (safe, Algorithm 1 or its root finder) ran with."""
 
     steps: int = Field(description="K, the bisection steps configured")
     initial_upper: float = Field(description="d_0, the first upper bracket on δ (q units)")
     engine: str | None = Field(description="the solver engine of each λ̄* evaluation (None: the default)")
+    scan: int | None = Field(
+        default=None, description="safe: the scan points asked for (None: the solver's default, 24)"
+    )
+    box: int | None = Field(
+        default=None,
+        description="safe: the random box points asked for (None: the solver's default, 8 with tracking agents "
+        "and 0 without)",
+    )
+
+
+class VerifiedPoints(_Frozen):
+    """Where δ_max was checked against λ† (solver.VerifiedOn), counted from what the search did."""
+
+    scan_points: int = Field(
+        description="corner points q = δ·1 of the safe search's scan, δ ≤ δ_max, with λ̄*(δ) ≤ λ† (0 without a scan)"
+    )
+    box_points: int = Field(
+        description="points q = δ·u of the box (0, δ]ⁿ, δ ≤ δ_max, with max_t λ*_t ≤ λ† (0: the box not checked)"
+    )
+    box_steps: int = Field(description="halvings of [0, δ] by which the box check lowered δ_max (0: none)")
+    bracket: list[float] | None = Field(
+        description="[b, d] with λ̄*(b) ≤ λ† < λ̄*(d), both evaluated (q units); None for a closed form or the "
+        "grid's verdict"
+    )
+
+
+class ShapingVerification(_Frozen):
+    """How a δ_max was verified against λ† (solver.Verification), and what it assumes."""
+
+    verified: bool = Field(
+        description="λ̄* ≤ λ† was checked at points below δ_max placed to find a crossing (the safe search's scan "
+        "and box), not only at the bracket's lower end"
+    )
+    assumes_monotone: bool = Field(
+        description="the cap holds only if λ̄*(δ) is non-decreasing (bisection, regula-falsi: a crossing below "
+        "the bracket is assumed absent); false for safe"
+    )
+    basis: Literal["search", "theorem", "grid"] = Field(
+        description="search: λ̄* evaluated by clearing; theorem: a closed-form sufficient bound, not evaluated; "
+        "grid: unlimited import at π_t ≤ λ† bounds every price, nothing to evaluate"
+    )
+    verified_on: VerifiedPoints
+    statement: str = Field(description="all of it in one line")
 
 
 class ShapingOutcome(_Frozen):
@@ -706,6 +768,10 @@ class ShapingOutcome(_Frozen):
         default=None, description="the window δ_max was computed for: its first interval, ISO 8601 UTC"
     )
     window_intervals: int | None = Field(default=None, description="the window's number of intervals N")
+    verification: ShapingVerification | None = Field(
+        default=None,
+        description="how δ_max was verified against λ† and what it assumes (null in results stored before it existed)",
+    )
 
     @classmethod
     def from_result(
@@ -791,6 +857,8 @@ class DeltaMaxPayload(_Frozen):
     method: ShapingMethod
     apply: bool = Field(description="make the result the community's shaping cap")
     steps: int | None = Field(description="bisection steps (None: the configured default)")
+    scan: int | None = Field(default=None, description="safe: scan points (None: the solver's default)")
+    box: int | None = Field(default=None, description="safe: random box points (None: the solver's default)")
 
 
 __all__ = [
@@ -812,10 +880,12 @@ __all__ = [
     "JobInputs",
     "ShapingCap",
     "ShapingOutcome",
+    "ShapingVerification",
     "Snapshot",
     "SolvedPreference",
     "SolverReport",
     "Tracking",
+    "VerifiedPoints",
     "canonical_json",
     "derive_building",
     "package_versions",

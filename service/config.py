@@ -97,6 +97,10 @@ class Settings(BaseSettings):
     max_job_flops: float | None = Field(default=1e13, gt=0)
     #: the most bisection steps a δ_max request may ask for
     max_bisection_steps: int = Field(default=200, ge=1, le=1000)
+    #: the most scan points a safe δ_max request may ask for (``"scan"``; the solver's default is 24)
+    max_scan_points: int = Field(default=200, ge=2, le=10_000)
+    #: the most random box points a safe δ_max request may ask for (``"box"``; the default is 8 with tracking agents)
+    max_box_samples: int = Field(default=200, ge=0, le=10_000)
     #: requests handled at once per API process; beyond, 503 + Retry-After
     max_concurrent_requests: int = Field(default=256, ge=1)
 

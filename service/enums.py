@@ -30,8 +30,9 @@ class JobStatus(StrEnum):
 
 
 class ShapingMethod(StrEnum):
-    """How δ_max is computed: Algorithm 1 (bisection on λ̄*), the bound of Theorem 2 or 3, the safe
-    search, or Algorithm 1's δ_max by a root finder."""
+    """How δ_max is computed: the safe search (the default of the API, the CLI and
+    ``solver.delta_max``), Algorithm 1 (bisection on λ̄*, the paper's), the bound of Theorem 2
+    or 3, or Algorithm 1's δ_max by a root finder."""
 
     BISECTION = "bisection"
     THEOREM2 = "theorem2"

@@ -21,6 +21,8 @@ from pydantic import (
     BeforeValidator,
     ConfigDict,
     Field,
+    ValidationInfo,
+    field_validator,
     model_validator,
 )
 
@@ -1001,7 +1003,8 @@ class ReplayRead(BaseModel):
 
 
 class DeltaMaxRequest(_Request):
-    """Compute the shaping cap δ_max (Algorithm 1 bisection, or the Theorem 2 / 3 bounds)."""
+    """Compute the shaping cap δ_max: the safe search (the default), the paper's Algorithm 1
+    (bisection) or its root finder, or the Theorem 2 / 3 bounds."""
 
     method: ShapingMethod = Field(
         default=ShapingMethod.SAFE,
@@ -1013,11 +1016,23 @@ class DeltaMaxRequest(_Request):
         default=True, description="wait for the result (200), or answer 202 with the job's Location"
     )
     apply: Annotated[bool | None, Field(strict=True)] = Field(
-        default=None, description="make the result the community's cap (default: only for bisection)"
+        default=None,
+        description="make the result the community's cap (default: true for the searches — safe, bisection, "
+        "regula-falsi —, false for the theorem2 / theorem3 bounds, which are stored only)",
     )
     steps: Annotated[int | None, Field(strict=True, ge=1)] = Field(
         default=None,
         description="bisection steps (default MICROCLEAR_BISECTION_STEPS; at most MICROCLEAR_MAX_BISECTION_STEPS)",
+    )
+    scan: Annotated[int | None, Field(strict=True, ge=2, le=10_000)] = Field(
+        default=None,
+        description="method safe only: the points of (0, d_ϱ] on which λ̄* is scanned from below, a denser check "
+        "with more (default 24; at most MICROCLEAR_MAX_SCAN_POINTS)",
+    )
+    box: Annotated[int | None, Field(strict=True, ge=0, le=10_000)] = Field(
+        default=None,
+        description="method safe only: random points of the box (0, δ]ⁿ checked besides its 2n coordinate points; "
+        "0 checks no box (default 8 with tracking agents, 0 without; at most MICROCLEAR_MAX_BOX_SAMPLES)",
     )
     start: Timestamp | None = Field(
         default=None,
@@ -1028,6 +1043,14 @@ class DeltaMaxRequest(_Request):
         default=None, description="the window's length in intervals (or give end)"
     )
     end: Timestamp | None = Field(default=None, description="the window's end (exclusive), on the grid")
+
+    @field_validator("scan", "box")
+    @classmethod
+    def _safe_only(cls, value: int | None, info: ValidationInfo) -> int | None:
+        method = info.data.get("method")  # absent when the method itself was invalid
+        if value is not None and method is not None and method != ShapingMethod.SAFE:
+            raise ValueError(f"{info.field_name} applies to method safe only, not {method}")
+        return value
 
     @model_validator(mode="after")
     def _one_length(self) -> DeltaMaxRequest:
@@ -1056,7 +1079,9 @@ class ShapingRead(BaseModel):
     applied: bool = Field(description="it became the community's cap")
     price_threshold: float = Field(description="λ†, currency/kWh")
     created_at: datetime
-    result: ShapingOutcome = Field(description="the solver's ShapingResult (bracket, trace, λ̄*, timings)")
+    result: ShapingOutcome = Field(
+        description="the solver's ShapingResult (bracket, trace, λ̄*, timings, and how δ_max was verified)"
+    )
 
 
 class JobProgress(BaseModel):

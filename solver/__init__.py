@@ -28,16 +28,20 @@ from .result import (
     RollingResult,
     ShapingResult,
     SolverInfo,
+    Verification,
+    VerifiedOn,
 )
 from .riccati import best_response
 from .rolling import simulate_rolling
 from .scenario import ScenarioGrid, load_market, market_from_dict, resolve_series, scenario_grid
-from .shaping import METHODS, check_cap, corner_check, delta_max, planned_clearings
+from .shaping import BOX_SAMPLES, METHODS, SCAN_POINTS, check_cap, corner_check, delta_max, planned_clearings
 
 __all__ = [
+    "BOX_SAMPLES",
     "CERT_TOL",
     "ENGINES",
     "METHODS",
+    "SCAN_POINTS",
     "Agent",
     "AgentOutcome",
     "CapCheck",
@@ -58,6 +62,8 @@ __all__ = [
     "SolverError",
     "SolverInfo",
     "SyntheticDays",
+    "Verification",
+    "VerifiedOn",
     "best_response",
     "building_agent",
     "building_from_dict",

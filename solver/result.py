@@ -308,6 +308,61 @@ class ClearingResult:
 
 
 @dataclass(frozen=True)
+class VerifiedOn:
+    """Where a δ_max was checked against λ†: what was evaluated, counted from what the search did.
+
+    ``scan_points``: corner points q = δ·1 of the safe search's scan from below, δ ≤ δ_max, with
+    λ̄*(δ) ≤ λ† (0 without a scan); ``box_points``: points q = δ·u of the box (0, δ]ⁿ, δ ≤ δ_max,
+    with max_t λ*_t ≤ λ† (0 when the box was not checked); ``box_steps``: the halvings of [0, δ]
+    by which the box check lowered δ_max (0 when it passed or did not run); ``bracket``: the final
+    [b, d] with λ̄*(b) ≤ λ† < λ̄*(d), both evaluated (None for a closed form or the grid's verdict).
+    """
+
+    scan_points: int = 0
+    box_points: int = 0
+    box_steps: int = 0
+    bracket: tuple[float, float] | None = None
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "scan_points": self.scan_points,
+            "box_points": self.box_points,
+            "box_steps": self.box_steps,
+            "bracket": list(self.bracket) if self.bracket is not None else None,
+        }
+
+
+@dataclass(frozen=True)
+class Verification:
+    """How a δ_max was verified against λ†, and what it assumes.
+
+    ``verified``: λ̄* ≤ λ† was checked at points below δ_max placed to find a crossing of λ† (the
+    safe search's scan from below, and its box points), not only at the bracket's lower end
+    b = δ_max.  ``assumes_monotone``: the cap holds only if λ̄*(δ) is non-decreasing on (0, δ_max]
+    (Algorithm 1 and the root finder: a crossing of λ† below b is assumed absent, not searched
+    for).  ``basis``: ``"search"`` (λ̄* evaluated by clearing), ``"theorem"`` (a closed-form
+    sufficient bound of Theorem 2 or 3, nothing evaluated) or ``"grid"`` (unlimited grid import at
+    π_t ≤ λ† bounds every price: no cap is needed, nothing to evaluate).  ``verified_on``: the
+    points (:class:`VerifiedOn`); ``statement``: all of it in one line.
+    """
+
+    verified: bool
+    assumes_monotone: bool
+    basis: str
+    statement: str
+    verified_on: VerifiedOn = field(default_factory=VerifiedOn)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "verified": self.verified,
+            "assumes_monotone": self.assumes_monotone,
+            "basis": self.basis,
+            "verified_on": self.verified_on.to_dict(),
+            "statement": self.statement,
+        }
+
+
+@dataclass(frozen=True)
 class ShapingResult:
     """A shaping cap δ_max on ‖Q_i‖₂ (Theorems 2, 3 or Algorithm 1).
 
@@ -326,6 +381,10 @@ class ShapingResult:
     then ``delta_max`` is ``math.inf``, ``needed`` False and ``detail["reason"]`` says so, and
     :meth:`to_dict` writes ``"delta_max": null, "unbounded": true`` — the same shape as the
     grid's "not needed" (``unbounded`` false there).  :meth:`to_dict` never holds ∞ or NaN.
+
+    ``verification`` says how δ_max was verified against λ† (:class:`Verification`: evaluated by a
+    search, or a theorem's bound, or the grid's verdict; what it assumes) — ``"verification"`` in
+    :meth:`to_dict`.
     """
 
     delta_max: float
@@ -340,6 +399,7 @@ class ShapingResult:
     detail: dict[str, Any] = field(default_factory=dict)
     needed: bool = True
     unbounded: bool = False
+    verification: Verification | None = None
 
     def to_dict(self) -> dict[str, Any]:
         out: dict[str, Any] = {
@@ -349,6 +409,7 @@ class ShapingResult:
             "method": self.method,
             "price_threshold": self.price_threshold,
             "seconds": self.seconds,
+            "verification": None if self.verification is None else self.verification.to_dict(),
         }
         if self.method in ("bisection", "safe", "regula-falsi"):
             out.update(

@@ -5,6 +5,12 @@
 * Algorithm 1: bisection on λ̄*(δ) = max_{q ∈ (0, δ]ⁿ} max_t λ*_t (eq. 52), evaluated as the
   paper does at the corner q_i = δ.  :func:`corner_check` searches the box for prices above
   the corner's.
+* The safe search (:func:`safe_bisection`, :func:`delta_max`'s default): λ̄* scanned from below
+  and only its first crossing of λ† narrowed, the box checked in tracking markets — Algorithm 1
+  assumes λ̄* non-decreasing, which tracking markets need not be.
+
+Every result says how δ_max was verified (:class:`~solver.result.Verification`): on which
+points λ̄* ≤ λ† was evaluated, and whether it assumes λ̄* monotone.
 
 With a grid connection (docs/grid.md): unlimited import at π_t ≤ λ† at every interval
 bounds every price (λ*_t ≤ π_t), so no cap is needed — :func:`delta_max` returns
@@ -27,7 +33,7 @@ import numpy as np
 
 from .errors import InfeasibleError, InvalidMarketError, NumericalError, SolverError
 from .model import FloatArray, Market
-from .result import CapCheck, ShapingResult
+from .result import CapCheck, ShapingResult, Verification, VerifiedOn
 
 METHODS = ("bisection", "theorem2", "theorem3", "safe", "regula-falsi")
 #: points of (0, d_ϱ] on which :func:`safe_bisection` scans λ̄* from below by default
@@ -134,6 +140,15 @@ def _closed_form(market: Market, method: str) -> ShapingResult:
             f"the {method} bound is computed without the grid connection; with grid import its sufficiency "
             "(λ*_t ≤ λ†) is measured on random markets, not proved (docs/grid.md)"
         )
+    theorem = "Theorem 2" if method == "theorem2" else "Theorem 3"
+    if unbounded:
+        statement = (
+            f"{theorem}'s condition holds for every δ: no finite cap is implied (regulation markets), not evaluated"
+        )
+    else:
+        statement = f"a sufficient bound by {theorem} (regulation markets), not evaluated"
+    if market.grid is not None:
+        statement += "; computed without the grid connection (with import its sufficiency is measured, not proved)"
     return ShapingResult(
         delta_max=math.inf if unbounded else float(ratios[k_star]),
         method=method,
@@ -142,6 +157,7 @@ def _closed_form(market: Market, method: str) -> ShapingResult:
         detail=detail,
         needed=not unbounded,
         unbounded=unbounded,
+        verification=Verification(verified=False, assumes_monotone=False, basis="theorem", statement=statement),
     )
 
 
@@ -181,6 +197,15 @@ def grid_verdict(market: Market, method: str) -> ShapingResult | None:
                 "bounds every price, λ*_t ≤ π_t, whatever the preferences, so no cap is needed"
             )
         },
+        verification=Verification(
+            verified=False,
+            assumes_monotone=False,
+            basis="grid",
+            statement=(
+                "no cap is needed: the unlimited grid import at π_t ≤ λ† bounds every price (λ*_t ≤ π_t) "
+                "whatever the preferences, so there is nothing to evaluate"
+            ),
+        ),
     )
 
 
@@ -455,6 +480,21 @@ def bisection(
             "doublings": doublings,
             **({"grid": "Algorithm 1 cleared the market with its grid connection"} if market.grid else {}),
         },
+        verification=_monotone_verification("Algorithm 1", cap, b, lam_b, d),
+    )
+
+
+def _monotone_verification(what: str, cap: float, b: float, lam_b: float, d: float) -> Verification:
+    """What a search that assumes λ̄* non-decreasing verified: λ̄*(b) ≤ λ† < λ̄*(d) on its bracket."""
+    return Verification(
+        verified=False,
+        assumes_monotone=True,
+        basis="search",
+        statement=(
+            f"assumes λ̄*(δ) non-decreasing ({what}); verified only at the bracket's lower end b = {b:.10g} "
+            f"(λ̄* = {lam_b:.10g} ≤ λ† = {cap:g}) and above λ† at d = {d:.10g}; not checked for a crossing below b"
+        ),
+        verified_on=VerifiedOn(bracket=(b, d)),
     )
 
 
@@ -536,6 +576,7 @@ def regula_falsi(
             "bracket_width": width,
             **({"grid": "the root finder cleared the market with its grid connection"} if market.grid else {}),
         },
+        verification=_monotone_verification("Algorithm 1's δ_max by a root finder", cap, b, lam_b, d),
     )
 
 
@@ -579,11 +620,17 @@ def safe_bisection(
     the box with B = 8 for markets with tracking agents — where λ̄* is not monotone and the
     corner is not the worst case — and not for regulation markets (the corner was the worst in
     every one measured; their speed is kept).  ``detail["box_check"]`` reports it.
+
+    ``verification`` counts the points at which λ† was checked: the scanned corner points
+    δ ≤ δ_max with λ̄*(δ) ≤ λ†, the box points q = δ·u (δ ≤ δ_max) with max_t λ*_t ≤ λ†, and the
+    box halvings; a denser check is a larger ``scan`` (≥ 2) or ``box`` (≥ 0).
     """
     t0 = time.perf_counter()
     _, cap, _ = _require_finite(market, "safe")
     if scan < 2:
         raise InvalidMarketError(f"scan must be ≥ 2, got {scan}", field="scan", rule="range")
+    if box is not None and box < 0:
+        raise InvalidMarketError(f"box must be ≥ 0, got {box}", field="box", rule="range")
     if refine not in ("regula-falsi", "bisection"):
         raise InvalidMarketError(
             f"refine must be 'regula-falsi' or 'bisection', got {refine!r}", field="refine", rule="choice"
@@ -643,12 +690,30 @@ def safe_bisection(
             f"the safe search found no δ in (0, {d0:g}) with λ̄*(δ) ≤ λ† = {cap:g} after {len(trace)} steps; "
             "increase steps"
         )
-    samples = (BOX_SAMPLES if any(a.tracking for a in market.agents) else 0) if box is None else int(box)
+    tracking = any(a.tracking for a in market.agents)
+    samples = (BOX_SAMPLES if tracking else 0) if box is None else int(box)
     box_check: dict[str, object] | None = None
+    box_ok, halvings = 0, 0
     if samples > 0:
-        b, lam_b, d, box_check = _box_safe(
+        b, lam_b, d, box_check, box_ok, halvings = _box_safe(
             market, cap, b, lam_b, d, samples, box_steps, lam_bar, engine, progress, total
         )
+    scan_ok = sum(1 for x, v in scanned if v <= cap and x <= b)
+    checked = f"{scan_ok} scan point{'' if scan_ok == 1 else 's'}" + (f" and {box_ok} box points" if box_ok else "")
+    lowered = f" (lowered by {halvings} box halvings)" if halvings else ""
+    unboxed = ""
+    if samples == 0:
+        unboxed = "; the box (0, δ_max]ⁿ not checked (" + ("a regulation market" if box is None else "box = 0") + ")"
+    verification = Verification(
+        verified=scan_ok + box_ok > 0,
+        assumes_monotone=False,
+        basis="search",
+        statement=(
+            f"verified max_t λ*_t ≤ λ† = {cap:g} at δ_max = {b:.10g} and on {checked} below it{lowered}"
+            f"{unboxed}; not proved between the points"
+        ),
+        verified_on=VerifiedOn(scan_points=scan_ok, box_points=box_ok, box_steps=halvings, bracket=(b, d)),
+    )
     return ShapingResult(
         delta_max=b,
         method="safe",
@@ -665,7 +730,9 @@ def safe_bisection(
             "scan": [{"delta": x, "lambda": v} for x, v in scanned],
             "evaluations": lam_bar.evaluations,
             "box_check": box_check,
+            **({"grid": "the safe search cleared the market with its grid connection"} if market.grid else {}),
         },
+        verification=verification,
     )
 
 
@@ -696,13 +763,16 @@ def _box_safe(
     engine: str | None,
     progress: Callable[[int, int, float, float, float, float], None] | None,
     total: int,
-) -> tuple[float, float, float, dict[str, object]]:
-    """The safe δ from the corner search lowered until the box points are ≤ λ† too (see :func:`safe_bisection`)."""
+) -> tuple[float, float, float, dict[str, object], int, int]:
+    """The safe δ from the corner search lowered until the box points are ≤ λ† too (see
+    :func:`safe_bisection`): (b, λ̄*(b), d, report, box points verified ≤ λ† at δ ≤ b, halvings)."""
     price = _default_max_price(engine)
     points = box_points(market.n, samples)
+    #: per δ at which the box was evaluated: the points found ≤ λ† there
+    below: list[tuple[float, int]] = []
 
     def worst(delta: float) -> tuple[float, list[float]]:
-        top, at = -math.inf, [delta] * market.n
+        top, at, ok = -math.inf, [delta] * market.n, 0
         for u in points:
             if lam_bar.time_limit is not None and time.perf_counter() - lam_bar.t0 > lam_bar.time_limit:
                 raise NumericalError(
@@ -711,8 +781,10 @@ def _box_safe(
                 )
             lam_bar.evaluations += 1
             v = price(market.with_q((delta * u).tolist()))
+            ok += int(v <= cap)
             if v > top:
                 top, at = v, (delta * u).tolist()
+        below.append((delta, ok))
         if progress is not None:
             progress(total, total, 0.0, delta, delta, top)
         return top, at
@@ -721,7 +793,7 @@ def _box_safe(
     report: dict[str, object] = {"points": int(points.shape[0]), "delta": b, "worst_max_price": found, "worst_q": where}
     if found <= cap:
         report["passed"] = True
-        return b, lam_b, d, report
+        return b, lam_b, d, report, int(points.shape[0]), 0
     # lower δ: [lo, hi] with the box and the corner verified ≤ λ† at lo (lo = 0 unverified) and not at hi
     lo, hi, lam_lo = 0.0, b, None
     for _ in range(box_steps):
@@ -738,19 +810,23 @@ def _box_safe(
             f"(at q = {where}); increase box_steps"
         )
     report.update(passed=False, lowered_to=lo, lowered_by=f"{box_steps} halvings of [0, {b:g}]")
-    return lo, lam_lo, hi, report
+    return lo, lam_lo, hi, report, sum(ok for delta, ok in below if delta <= lo), box_steps
 
 
-def planned_clearings(method: str, n: int, *, tracking: bool, steps: int = 30, scan: int = SCAN_POINTS) -> int:
+def planned_clearings(
+    method: str, n: int, *, tracking: bool, steps: int = 30, scan: int = SCAN_POINTS, box: int | None = None
+) -> int:
     """The clearings a δ_max by ``method`` plans on a market of n agents (``tracking``: some agent
-    tracks a reference), with :func:`delta_max`'s defaults otherwise: what a budget should count.
+    tracks a reference), with ``steps``, ``scan`` and ``box`` as given to :func:`delta_max`: what
+    a budget should count.
 
     ``"bisection"`` and ``"regula-falsi"``: :data:`BRACKET_ALLOWANCE` + ``steps`` (the root finder
     takes at most as many in the usual case, and stops early).  ``"safe"``: those plus its ``scan``
-    points and, in tracking markets (where it checks the box), the 2n + :data:`BOX_SAMPLES` box
-    points once.  ``"theorem2"`` / ``"theorem3"``: 1.  Not counted, being the exceptions: more
-    doublings than the allowance, the root finder's safeguard steps, and a failed box check's
-    lowering (up to ``box_steps`` × (2n + :data:`BOX_SAMPLES` + 1) more clearings).
+    points and, where it checks the box, the 2n + B box points once — B = ``box``, or with
+    ``box=None`` :data:`BOX_SAMPLES` in tracking markets and none in regulation markets (as
+    :func:`safe_bisection` decides).  ``"theorem2"`` / ``"theorem3"``: 1.  Not counted, being the
+    exceptions: more doublings than the allowance, the root finder's safeguard steps, and a failed
+    box check's lowering (up to ``box_steps`` × (2n + B + 1) more clearings).
     """
     if method not in METHODS:
         raise InvalidMarketError(
@@ -760,14 +836,18 @@ def planned_clearings(method: str, n: int, *, tracking: bool, steps: int = 30, s
         return 1
     planned = BRACKET_ALLOWANCE + steps
     if method == "safe":
-        planned += scan + ((2 * n + BOX_SAMPLES) if tracking else 0)
+        samples = (BOX_SAMPLES if tracking else 0) if box is None else box
+        planned += scan + ((2 * n + samples) if samples > 0 else 0)
     return planned
 
 
-def delta_max(market: Market, method: str = "bisection", **options: object) -> ShapingResult:
-    """δ_max by ``"bisection"`` (Algorithm 1), ``"theorem2"``, ``"theorem3"``, ``"safe"``
-    (:func:`safe_bisection`) or ``"regula-falsi"`` (:func:`regula_falsi`: Algorithm 1's δ_max
-    to the same bracket width in fewer clearings).
+def delta_max(market: Market, method: str = "safe", **options: object) -> ShapingResult:
+    """δ_max by ``"safe"`` (the default, :func:`safe_bisection`: λ̄* scanned from below, safe where
+    λ̄* is not monotone), ``"bisection"`` (the paper's Algorithm 1 as written, which assumes λ̄*
+    non-decreasing: ask for it by name to reproduce the paper's figures), ``"theorem2"``,
+    ``"theorem3"`` or ``"regula-falsi"`` (:func:`regula_falsi`: Algorithm 1's δ_max to the same
+    bracket width in fewer clearings).  ``options`` go to the method (``scan`` and ``box`` to the
+    safe search only).  ``result.verification`` says how δ_max was verified.
 
     With a grid connection :func:`grid_verdict` speaks first: δ_max = ∞ (``needed`` False)
     when unlimited import at π_t ≤ λ† bounds every price, an :class:`InfeasibleError` when

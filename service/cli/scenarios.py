@@ -3,7 +3,7 @@
 Research commands work on scenario files and need only the solver::
 
     microclear clear FILE [--json] [--engine cvxpy] [--csv PATH]
-    microclear shape FILE --method bisection|theorem2|theorem3|safe|regula-falsi [--json]
+    microclear shape FILE [--method safe|bisection|theorem2|theorem3|regula-falsi] [--scan N --box B] [--json]
     microclear simulate FILE [--days N] [--window W] [--json] [--csv PATH] [--plot PATH]
 
 Exit codes: 0 success, 2 bad input (one line on stderr naming the problem), 3 the solver
@@ -71,15 +71,22 @@ def positive_float(text: str) -> float:
     return v
 
 
-def positive_int(text: str) -> int:
-    """An argparse type: an integer ≥ 1."""
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"must be ≥ 1, got {text!r}")
-    return v
+def int_at_least(low: int) -> Callable[[str], int]:
+    """An argparse type: an integer ≥ ``low``."""
+
+    def parse(text: str) -> int:
+        try:
+            v = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+        if v < low:
+            raise argparse.ArgumentTypeError(f"must be ≥ {low}, got {text!r}")
+        return v
+
+    return parse
+
+
+positive_int = int_at_least(1)
 
 
 def _load(path: str, args: argparse.Namespace) -> solver.Market:
@@ -288,44 +295,69 @@ def cmd_clear(args: argparse.Namespace) -> int:
 
 
 class _Progress:
-    """A tqdm progress bar on a terminal for the bisection steps; nothing otherwise."""
+    """A tqdm progress bar on a terminal for a search's steps (k of K as the search counts them); nothing otherwise."""
 
-    def __init__(self, enabled: bool, total: int) -> None:
+    def __init__(self, enabled: bool, total: int, desc: str) -> None:
         self._bar: Any = None
         if enabled:
             from tqdm import tqdm
 
-            self._bar = tqdm(total=total, desc="bisection", unit="step", file=sys.stderr, leave=False)
+            self._bar = tqdm(total=total, desc=desc, unit="step", file=sys.stderr, leave=False)
 
     def __call__(self, k: int, total: int, b: float, d: float, L: float, lam: float) -> None:
         if self._bar is not None:
-            self._bar.set_postfix_str(f"δ∈[{b:.6g}, {d:.6g}] λ={lam:.4g}")
-            self._bar.update(1)
+            self._bar.set_postfix_str(f"δ∈[{b:.6g}, {d:.6g}] λ={lam:.4g}", refresh=False)
+            self._bar.total = total
+            self._bar.n = min(k, total)
+            self._bar.refresh()
 
     def close(self) -> None:
         if self._bar is not None:
             self._bar.close()
 
 
+#: what ``shape --plot`` calls each search's plot
+_PLOTTED = {"bisection": "bisection", "safe": "safe search", "regula-falsi": "root finder"}
+
+
+def _shape_options(args: argparse.Namespace) -> dict[str, Any]:
+    """The search's options from the command line; ``--scan`` / ``--box`` only with ``--method safe``."""
+    for option, value in (("--scan", args.scan), ("--box", args.box)):
+        if value is not None and args.method != "safe":
+            raise solver.InvalidMarketError(
+                f"{option} applies to --method safe only (the scan and box of the safe search), not {args.method}",
+                field=option[2:],
+                rule="method",
+            )
+    if args.method not in _PLOTTED:  # a closed-form bound
+        return {}
+    options: dict[str, Any] = {"initial_upper": args.initial_upper, "steps": args.steps, "engine": args.engine}
+    if args.tol is not None:
+        options["tol"] = args.tol
+    if args.scan is not None:
+        options["scan"] = args.scan
+    if args.box is not None:
+        options["box"] = args.box
+    return options
+
+
 def cmd_shape(args: argparse.Namespace) -> int:
     _check_output(args.plot, "--plot")
+    options = _shape_options(args)
     market = _load(args.file, args)
-    options: dict[str, Any] = {}
     plot_fmt = _plot_format(args.plot) if args.plot else None
-    progress = _Progress(
-        args.method in ("bisection", "regula-falsi") and not args.json and sys.stderr.isatty(), args.steps
-    )
-    if args.method in ("bisection", "safe", "regula-falsi"):
-        options = {"initial_upper": args.initial_upper, "steps": args.steps, "engine": args.engine}
-        if args.tol is not None:
-            options["tol"] = args.tol
-        if args.method in ("bisection", "regula-falsi"):
-            options["progress"] = progress
+    searched = args.method in _PLOTTED
+    total = args.steps + ((args.scan or solver.SCAN_POINTS) if args.method == "safe" else 0)
+    progress = _Progress(searched and not args.json and sys.stderr.isatty(), total, _PLOTTED.get(args.method, ""))
+    if searched:
+        options["progress"] = progress
     try:
         result = solver.delta_max(market, method=args.method, **options)
     finally:
         progress.close()
     out = result.to_dict()
+    verification = result.verification
+    checked = f"verification: {verification.statement}" if verification is not None else None
     if not result.needed:
         if args.corner_check:
             out["corner_check"] = None
@@ -334,26 +366,38 @@ def cmd_shape(args: argparse.Namespace) -> int:
         else:
             what = f"unbounded by {result.method}" if result.unbounded else "not needed"
             print(f"δ_max: {what} — {result.detail.get('reason', 'no cap is needed')}")
+            if checked:
+                print(checked)
         if args.plot:
-            sys.stderr.write("microclear: note: no shaping cap is needed, so there is no bisection to plot\n")
+            sys.stderr.write("microclear: note: no shaping cap is needed, so there is no search to plot\n")
         return EXIT_OK
     if args.plot and plot_fmt:
-        if result.method != "bisection":
-            raise solver.InvalidMarketError("--plot needs --method bisection", field="plot", rule="method")
+        if not searched:
+            raise solver.InvalidMarketError(
+                "--plot needs a search (--method safe, bisection or regula-falsi)", field="plot", rule="method"
+            )
         import service.domain.charts as plots
 
-        fig = plots.shaping_figure(result.trace, delta_max=result.delta_max, price_threshold=result.price_threshold)
+        scanned = [(p["delta"], p["lambda"]) for p in result.detail.get("scan", [])]
+        fig = plots.shaping_figure(
+            [*scanned, *result.trace],
+            delta_max=result.delta_max,
+            price_threshold=result.price_threshold,
+            method=result.method,
+        )
         with open(args.plot, "wb") as fh:
             fh.write(plots.render(fig, plot_fmt))
-        _wrote(args.plot, f"the bisection plot ({plot_fmt})")
+        _wrote(args.plot, f"the {_PLOTTED[result.method]} plot ({plot_fmt})")
     if args.corner_check:
         out["corner_check"] = solver.corner_check(market, result.delta_max, samples=args.corner_check)
     if args.json:
         print(json.dumps(out, allow_nan=False))
     else:
         print(f"δ_max = {result.delta_max:.10g} by {result.method} (λ† = {result.price_threshold:g})")
-        if result.method in ("bisection", "regula-falsi"):
+        if searched:
             print(f"λ̄*(δ_max) = {result.lambda_bar:.10g}; bracket {result.bracket}; {result.iterations} steps")
+        if checked:
+            print(checked)
         if "corner_check" in out:
             cc = out["corner_check"]
             print(
@@ -528,8 +572,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--method",
         choices=solver.METHODS,
-        default="bisection",
-        help="Algorithm 1 (bisection), its safe variant, or the closed-form bounds of Theorems 2 and 3",
+        default="safe",
+        help="safe (λ̄* scanned from below: safe where it is not monotone), bisection (the paper's Algorithm 1, "
+        "which assumes λ̄* non-decreasing: the paper's figures), regula-falsi (Algorithm 1's δ_max in fewer "
+        "clearings), or the closed-form bounds of Theorems 2 and 3",
     )
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument(
@@ -539,6 +585,22 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--steps", type=positive_int, default=30, help="bisection steps")
     p.add_argument(
         "--tol", type=positive_float, default=None, help="stop when the bracket < tol·d_ϱ (default: run all --steps)"
+    )
+    p.add_argument(
+        "--scan",
+        type=int_at_least(2),
+        default=None,
+        metavar="N",
+        help=f"--method safe: points of (0, d_ϱ] on which λ̄* is scanned from below, ≥ 2 "
+        f"(default: {solver.SCAN_POINTS})",
+    )
+    p.add_argument(
+        "--box",
+        type=int_at_least(0),
+        default=None,
+        metavar="B",
+        help="--method safe: random points of the box (0, δ]ⁿ checked besides its 2n coordinate points, ≥ 0; "
+        f"0 checks no box (default: {solver.BOX_SAMPLES} with tracking agents, 0 without)",
     )
     p.add_argument("--price-cap", type=positive_float, help="override λ† (default: the file's price_threshold)")
     p.add_argument(

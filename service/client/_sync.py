@@ -373,7 +373,8 @@ class Client:
         self, community_id: int, method: str | None = None, *, body: Body | None = None, timeout: float = 600.0
     ) -> api.ShapingRead:
         """``POST /admin/communities/{id}/delta-max``: δ_max computed (``method``: safe, bisection,
-        theorem2, theorem3; ``body`` for steps, apply and a window), waited for."""
+        theorem2, theorem3, regula-falsi; ``body`` for steps, apply, a window and the safe search's
+        scan and box), waited for."""
         plain = {**plain_body(body), **({"method": method} if method else {}), "wait": True}
         call = self._calls.delta_max(community_id, plain)
         response = self.send_raw(call)

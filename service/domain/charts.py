@@ -358,15 +358,26 @@ def _log_ticks(axis: Any, limits: tuple[float, float]) -> None:
     axis.set_minor_formatter(ticker.NullFormatter())
 
 
+#: per search: the legend of its points and the figure's title
+_SEARCH_LABELS = {
+    "bisection": ("bisection steps (Lₖ, λₖ)", "Social shaping: Algorithm 1"),
+    "regula-falsi": ("root finder trials (δ, λ̄*(δ))", "Social shaping: Algorithm 1's δ_max by a root finder"),
+    "safe": ("scan and narrowing (δ, λ̄*(δ))", "Social shaping: the safe search"),
+}
+
+
 def shaping_figure(
     trace: Sequence[tuple[float, float]],
     *,
     delta_max: float,
     price_threshold: float,
     curve: Sequence[tuple[float, float]] | None = None,
+    method: str = "bisection",
 ) -> Figure:
-    """λ̄*(δ) = max_t λ*_t(δ) against δ on a log axis (the bisection points, and an optional
-    curve), λ† and δ_max marked; the δ ticks are plain numbers, few enough not to overlap."""
+    """λ̄*(δ) = max_t λ*_t(δ) against δ on a log axis (the points the search ``method`` evaluated
+    at the corner q_i = δ, and an optional curve), λ† and δ_max marked; the δ ticks are plain
+    numbers, few enough not to overlap."""
+    label, title = _SEARCH_LABELS.get(method, _SEARCH_LABELS["bisection"])
     fig = Figure(figsize=(7, 4))
     ax = fig.add_subplot()
     if curve:
@@ -380,7 +391,7 @@ def shaping_figure(
         color="tab:green",
         ms=4,
         lw=1,
-        label="bisection steps (Lₖ, λₖ)",
+        label=label,
         gid="trace",
     )
     ax.set_xscale("log")
@@ -389,7 +400,7 @@ def shaping_figure(
     ax.axvline(delta_max, color="tab:purple", linestyle=":", label=f"cap δₘₐₓ = {delta_max:.6g}", gid="delta_max")
     ax.set_xlabel("δ, cap on each comfort weight qᵢ (log scale)")
     ax.set_ylabel("highest price λ̄*(δ) (currency/kWh)")
-    ax.set_title("Social shaping: Algorithm 1")
+    ax.set_title(title)
     ax.grid(True, alpha=0.3)
     ax.legend(loc="best")
     fig.tight_layout()

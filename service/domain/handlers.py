@@ -124,12 +124,24 @@ class JobHandler(Protocol):
 
 
 def compute_cap(
-    inputs: JobInputs, method: ShapingMethod, ctx: JobContext, *, steps: int | None, phase: str
+    inputs: JobInputs,
+    method: ShapingMethod,
+    ctx: JobContext,
+    *,
+    steps: int | None,
+    phase: str,
+    scan: int | None = None,
+    box: int | None = None,
 ) -> ShapingOutcome:
-    """δ_max of ``inputs`` by ``method`` with the worker's settings (SolverError propagates)."""
+    """δ_max of ``inputs`` by ``method`` with the worker's settings, and the safe search's ``scan``
+    and ``box`` (None: the solver's defaults); SolverError propagates."""
     s = ctx.settings
     options = BisectionOptions(
-        steps=steps or s.bisection_steps, initial_upper=s.bisection_initial_upper, engine=s.solver_engine
+        steps=steps or s.bisection_steps,
+        initial_upper=s.bisection_initial_upper,
+        engine=s.solver_engine,
+        scan=scan,
+        box=box,
     )
     result = inputs.delta_max(
         method,
@@ -139,6 +151,8 @@ def compute_cap(
         should_stop=ctx.should_stop,
         on_progress=ctx.progress(phase, inputs.community.price_threshold),
         time_limit=s.solver_time_limit_seconds,
+        scan=scan,
+        box=box,
     )
     ctx.iterations(JobKind.DELTA_MAX, result.iterations)
     return ShapingOutcome.from_result(result, options, inputs)
@@ -314,7 +328,15 @@ class DeltaMaxHandler:
 
     def compute(self, prepared: DeltaMaxPayload, ctx: JobContext) -> ComputedShaping:
         try:
-            outcome = compute_cap(prepared.inputs, prepared.method, ctx, steps=prepared.steps, phase="bisection")
+            outcome = compute_cap(
+                prepared.inputs,
+                prepared.method,
+                ctx,
+                steps=prepared.steps,
+                phase="bisection",
+                scan=prepared.scan,
+                box=prepared.box,
+            )
         except solver.SolverError as exc:
             return ComputedShaping(None, problem_from_solver_error(exc, context="δ_max"))
         return ComputedShaping(outcome, None)

@@ -1,4 +1,4 @@
-"""Shaping caps: queue a δ_max computation (Algorithm 1, Theorem 2 or 3), read the latest one.
+"""Shaping caps: queue a δ_max computation (the safe search, Algorithm 1, Theorem 2 or 3), read the latest one.
 
 The inputs are frozen at submission into the job's :class:`~service.bridge.DeltaMaxPayload`
 (the same :class:`~service.bridge.JobInputs` a clearing solves); the worker
@@ -34,13 +34,23 @@ def prepare_delta_max(
     max_intervals: int | None = None,
     default_steps: int = 30,
     budget: Budget | None = None,
+    max_scan: int | None = None,
+    max_box: int | None = None,
 ) -> tuple[DeltaMaxPayload, int]:
     """Freeze and check a δ_max computation of the community's inputs over a window (default:
     the default window) as recorded now, with the cost ``budget``: (payload, inputs version).
+    ``steps``, ``scan`` and ``box`` are bounded by ``max_steps``, ``max_scan`` and ``max_box``
+    (the settings); the budget counts the clearings they plan.  The result is applied as the
+    community's cap unless ``apply`` says otherwise — by default for the searches (safe, the
+    default method, bisection and regula-falsi), not for the theorem2 / theorem3 bounds.
     Reads only (on SQLite: outside the write lock)."""
     require_admin(p)
     if body.steps is not None and max_steps is not None and body.steps > max_steps:
         raise limit_exceeded("max_bisection_steps", body.steps, max_steps, "steps", field="steps")
+    if body.scan is not None and max_scan is not None and body.scan > max_scan:
+        raise limit_exceeded("max_scan_points", body.scan, max_scan, "scan", field="scan")
+    if body.box is not None and max_box is not None and body.box > max_box:
+        raise limit_exceeded("max_box_samples", body.box, max_box, "box", field="box")
     c = community_or_404(session, community_id)
     window = clearing_window(c, start=body.start, intervals=body.intervals, end=body.end)
     if max_intervals is not None and window.intervals > max_intervals:
@@ -52,15 +62,18 @@ def prepare_delta_max(
     method = ShapingMethod(body.method)
     searched = method.searches
     if budget is not None:
-        # the clearings the method plans (solver.planned_clearings): for the safe search with
-        # tracking agents that includes the 2n + 8 box points, which dwarf the steps for large n
-        solves = inputs.planned_clearings(method, body.steps or default_steps)
+        # the clearings the method plans (solver.planned_clearings): for the safe search its scan
+        # and, with tracking agents (or a box asked for), the 2n + B box points, which dwarf the
+        # steps for large n
+        solves = inputs.planned_clearings(method, body.steps or default_steps, scan=body.scan, box=body.box)
         budget.require(inputs.cost(solves), what=f"the δ_max ({method})")
     payload = DeltaMaxPayload(
         inputs=inputs,
         method=method,
         apply=body.apply if body.apply is not None else searched,
         steps=body.steps,
+        scan=body.scan,
+        box=body.box,
     )
     return payload, c.inputs_version
 
@@ -100,10 +113,20 @@ def submit_delta_max(
     max_intervals: int | None = None,
     max_queued_per_community: int | None = None,
     budget: Budget | None = None,
+    max_scan: int | None = None,
+    max_box: int | None = None,
 ) -> int:
     """:func:`prepare_delta_max` and :func:`enqueue_delta_max` in one unit of work; the job id."""
     payload, version = prepare_delta_max(
-        session, p, community_id, body, max_steps=max_steps, max_intervals=max_intervals, budget=budget
+        session,
+        p,
+        community_id,
+        body,
+        max_steps=max_steps,
+        max_intervals=max_intervals,
+        budget=budget,
+        max_scan=max_scan,
+        max_box=max_box,
     )
     return enqueue_delta_max(
         session, p, payload, version, max_queued=max_queued, max_queued_per_community=max_queued_per_community

@@ -249,6 +249,15 @@ _SNAPSHOT = bridge.Snapshot(
     packages={"python": "3.11.7", "microclear": "0.2.0", "numpy": "2.2.1"},
 )
 _OPTIONS = bridge.BisectionOptions(steps=30, initial_upper=1.0, engine=None)
+_VERIFIED_ON = bridge.VerifiedPoints(scan_points=0, box_points=0, box_steps=0, bracket=[0.0240151, 0.0240152])
+_VERIFICATION = bridge.ShapingVerification(
+    verified=False,
+    assumes_monotone=True,
+    basis="search",
+    verified_on=_VERIFIED_ON,
+    statement="assumes λ̄*(δ) non-decreasing (Algorithm 1); verified only at the bracket's lower end b = 0.0240151 "
+    "(λ̄* = 19.9999 ≤ λ† = 20) and above λ† at d = 0.0240152; not checked for a crossing below b",
+)
 _SHAPING = bridge.ShapingOutcome(
     delta_max=0.0240151,
     needed=True,
@@ -263,6 +272,7 @@ _SHAPING = bridge.ShapingOutcome(
     options=_OPTIONS,
     window_start=T0,
     window_intervals=6,
+    verification=_VERIFICATION,
 )
 
 
@@ -526,7 +536,13 @@ EXAMPLES: dict[str, Any] = {
         "max_abs_difference": 0.0,
         "same": True,
     },
-    "DeltaMaxRequest": {"method": "bisection", "wait": False, "start": "2025-06-01T02:00:00+02:00", "intervals": 6},
+    "DeltaMaxRequest": {
+        "method": "safe",
+        "scan": 48,
+        "wait": False,
+        "start": "2025-06-01T02:00:00+02:00",
+        "intervals": 6,
+    },
     "ShapingRead": {
         "id": 3,
         "community_id": 1,
@@ -589,6 +605,8 @@ EXAMPLES: dict[str, Any] = {
     "SolvedPreference": _dump(_SNAPSHOT.preferences[0]),
     "ShapingOutcome": _dump(_SHAPING),
     "BisectionOptions": _dump(_OPTIONS),
+    "ShapingVerification": _dump(_VERIFICATION),
+    "VerifiedPoints": _dump(_VERIFIED_ON),
     "JobKind": "delta_max",
     "JobStatus": "running",
     "ShapingMethod": "bisection",

@@ -173,3 +173,30 @@ def test_uncertified_prices_are_a_problem_naming_interval_and_rule() -> None:
     assert f"interval {cert.worst_interval}" in body["detail"]
     verdict = bridge.CertificateVerdict.from_certificate(cert)
     assert not verdict.certified and verdict.worst_interval == cert.worst_interval
+
+
+def test_a_shaping_outcome_carries_a_typed_verification_and_older_stored_values_still_read() -> None:
+    """The verification is a declared field (not an extra), built from the solver's record; a
+    δ_max payload, options or outcome stored before scan, box and verification existed reads
+    with them None."""
+    shaped = inputs().delta_max(ShapingMethod.SAFE, steps=12, initial_upper=1.0, engine=None, scan=48, box=2)
+    options = bridge.BisectionOptions(steps=12, initial_upper=1.0, engine=None, scan=48, box=2)
+    s = bridge.ShapingOutcome.from_result(shaped, options)
+    assert "verification" in bridge.ShapingOutcome.model_fields and isinstance(
+        s.verification, bridge.ShapingVerification
+    )
+    assert shaped.verification is not None and s.verification.model_dump() == shaped.verification.to_dict()
+    assert s.verification.verified_on.box_points == 2 * 3 + 2 and s.verification.verified_on.scan_points > 7
+    assert bridge.ShapingOutcome.model_validate(json.loads(s.canonical_json())) == s
+    # what was stored before (schema_version 3 without the new fields)
+    old = json.loads(s.canonical_json())
+    del old["verification"], old["options"]["scan"], old["options"]["box"]
+    read = bridge.ShapingOutcome.model_validate(old)
+    assert read.verification is None and read.options is not None and read.options.scan is None
+    payload = bridge.DeltaMaxPayload(inputs=inputs(), method=ShapingMethod.SAFE, apply=True, steps=None, scan=48)
+    stored = payload.model_dump(mode="json")
+    del stored["scan"], stored["box"]
+    assert bridge.DeltaMaxPayload.model_validate(stored).scan is None
+    # the plan counts a given scan and box: 2n + 2 box points on top of 48 scan points
+    plain = inputs().planned_clearings(ShapingMethod.SAFE, 12)
+    assert inputs().planned_clearings(ShapingMethod.SAFE, 12, scan=48, box=2) == plain + (48 - 24) + 2 * 3 + 2

@@ -250,7 +250,9 @@ def test_cli_plot_rejects_unknown_extension(tmp_path: Path) -> None:
 @pytest.mark.slow  # a `microclear` subprocess
 def test_cli_shape_plot_and_no_progress_bar_off_terminal(tmp_path: Path) -> None:
     svg = tmp_path / "shape.svg"
-    proc = _cli("shape", str(EXAMPLES / "paper_finite.json"), "--steps", "8", "--plot", str(svg))
+    proc = _cli(
+        "shape", str(EXAMPLES / "paper_finite.json"), "--method", "bisection", "--steps", "8", "--plot", str(svg)
+    )
     assert proc.returncode == 0, proc.stderr
     # not a terminal: no progress bar, only the line saying what was written
     assert proc.stderr == f"microclear: wrote the bisection plot (svg) to {svg}\n"

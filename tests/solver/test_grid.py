@@ -235,6 +235,8 @@ def test_grid_capped_case_needs_no_cap_and_no_price_exceeds_pi() -> None:
         assert "no cap is needed" in result.detail["reason"]
         out = result.to_dict()
         assert out["delta_max"] is None and out["needed"] is False
+        assert out["verification"]["basis"] == "grid" and not out["verification"]["assumes_monotone"]
+        assert "nothing to evaluate" in out["verification"]["statement"]
         json.dumps(out, allow_nan=False)
     assert solver.delta_max(market).needed is True  # without the grid the cap is needed
     check = solver.check_cap(math.inf, q=1e9)
@@ -255,11 +257,15 @@ def test_grid_limited_import_runs_algorithm_1_on_the_extended_market() -> None:
     assert cap is not None
     pi = np.full(8, 0.5 * cap)
     limited = market.with_grid(solver.GridConnection(pi, np.zeros(8), np.full(8, 0.3), None))
-    result = solver.delta_max(limited, steps=20)
+    result = solver.delta_max(limited, method="bisection", steps=20)
     assert result.needed is True and math.isfinite(result.delta_max) and "grid" in result.detail
     at_cap = solver.clear(limited.with_uniform_q(result.delta_max))
     assert at_cap.max_price <= cap * (1 + 1e-9)
-    assert result.delta_max > solver.delta_max(market, steps=20).delta_max  # the import helps here
+    assert result.delta_max > solver.delta_max(market, method="bisection", steps=20).delta_max  # the import helps
+    # the default, the safe search, clears the extended market too, and says so
+    safe = solver.delta_max(limited, steps=20)
+    assert safe.method == "safe" and "grid" in safe.detail
+    assert solver.clear(limited.with_uniform_q(safe.delta_max)).max_price <= cap * (1 + 1e-9)
 
 
 def test_grid_export_floor_above_threshold_refuses_shaping() -> None:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import itertools
+import json
 from pathlib import Path
 
 import numpy as np
@@ -10,7 +11,13 @@ import pytest
 
 import solver
 from solver.shaping import bisection
+from tests.solver.audit import audit_market
 from tests.solver.markets import random_market, tracking_market
+
+#: the audit's tracking market (tests/solver/audit.py, seed 3) with λ† between the dip and the bump
+#: of its λ̄*(δ): it crosses λ† near δ = 0.003, stays above it at δ = 0.024 (0.13969), falls back
+#: under it and crosses again near δ = 0.16 — where Algorithm 1's bisection from d_ϱ = 1 lands
+AUDIT_TRACKING_THRESHOLD = 0.139
 
 
 @pytest.fixture(scope="module")
@@ -113,6 +120,7 @@ def test_an_unbounded_closed_form_bound_is_not_needed_and_json_safe(market: solv
     assert out["delta_max"] is None and out["unbounded"] is True and out["needed"] is False
     assert out["per_interval"] == [None] * market.horizon and out["binding_interval"] is None
     assert "no finite cap is implied by the theorem" in out["reason"]
+    assert out["verification"]["basis"] == "theorem" and "no finite cap is implied" in out["verification"]["statement"]
     json.dumps(out, allow_nan=False)  # raised ValueError before: per_interval held ∞
     assert solver.check_cap(r.delta_max, q=1e9).accepted
     # a bounded bound says so too
@@ -140,7 +148,7 @@ def test_safe_delta_max_stays_below_the_first_crossing_where_algorithm_1_does_no
 
 
 def test_safe_delta_max_agrees_with_algorithm_1_on_a_regulation_market(market: solver.Market) -> None:
-    paper = solver.delta_max(market)
+    paper = solver.delta_max(market, method="bisection")
     safe = solver.delta_max(market, method="safe")
     assert safe.delta_max == pytest.approx(paper.delta_max, rel=1e-6)
     assert safe.detail["monotone_on_scan"] is True
@@ -161,6 +169,12 @@ def test_safe_checks_the_box_in_tracking_markets_and_lowers_the_cap_below_any_po
     check = safe.detail["box_check"]
     assert check["passed"] is False and check["lowered_to"] == safe.delta_max
     assert safe.delta_max < corner_only.delta_max
+    # the verification counts the box points found ≤ λ† at the δ it kept (whole sets of 2n + 8), and the halvings
+    assert safe.verification is not None
+    on = safe.verification.verified_on
+    assert on.box_steps == 12 and on.box_points >= check["points"] and on.box_points % check["points"] == 0
+    assert corner_only.verification is not None and corner_only.verification.verified_on.box_points == 0
+    assert "box = 0" in corner_only.verification.statement
     independent = solver.corner_check(market, safe.delta_max, samples=30, seed=5)
     assert independent["worst_max_price"] <= market.price_threshold
 
@@ -186,6 +200,19 @@ def test_planned_clearings_cover_what_a_search_evaluates(market: solver.Market, 
     assert solver.planned_clearings("theorem3", market.n, tracking=False) == 1
 
 
+def test_planned_clearings_count_the_scan_and_box_a_safe_search_is_given(market: solver.Market) -> None:
+    """A denser check asked for (``scan``, ``box``) is planned as such, so a budget stays honest."""
+    result = solver.delta_max(market, scan=48, box=4, steps=12)
+    planned = solver.planned_clearings("safe", market.n, tracking=False, steps=12, scan=48, box=4)
+    assert result.detail["evaluations"] <= planned
+    default = solver.planned_clearings("safe", market.n, tracking=False, steps=12)
+    assert planned - default == (48 - solver.SCAN_POINTS) + 2 * market.n + 4
+    # box=0 in a tracking market checks no box, and plans none
+    assert solver.planned_clearings("safe", 3, tracking=True, box=0) == solver.planned_clearings(
+        "safe", 3, tracking=False
+    )
+
+
 def test_planned_clearings_of_the_safe_search_count_the_box_points_it_checks_in_tracking_markets() -> None:
     """In a tracking market the safe search checks 2n + 8 box points on top of its scan and
     steps (issue 15's note: the budget used to leave them out, ~290 clearings on 6 agents); the
@@ -197,3 +224,67 @@ def test_planned_clearings_of_the_safe_search_count_the_box_points_it_checks_in_
     assert with_box - without == safe.detail["box_check"]["points"] == 2 * market.n + 8
     with pytest.raises(solver.InvalidMarketError, match="unknown shaping method 'newton'"):
         solver.planned_clearings("newton", 3, tracking=False)
+
+
+def test_delta_max_defaults_to_the_safe_search_which_stays_affordable_where_algorithm_1_does_not() -> None:
+    """Safe by default (issue 29): on the audit's tracking market λ̄*(δ) is not monotone, and
+    Algorithm 1's bisection returns a cap ≈ 0.1594 that accepts q = 0.024, whose clearing prices
+    above λ† — an unaffordable cap.  The default, the safe search, returns a cap whose clearing
+    (corner and box) stays ≤ λ†, and each result says how it was verified."""
+    cap = AUDIT_TRACKING_THRESHOLD
+    market = audit_market("tracking", 3).with_price_threshold(cap)
+    safe = solver.delta_max(market)
+    assert safe.method == "safe"
+    assert solver.clear(market.with_uniform_q(safe.delta_max)).max_price <= cap * (1 + 1e-8)
+    assert solver.corner_check(market, safe.delta_max, samples=30, seed=5)["worst_max_price"] <= cap * (1 + 1e-8)
+    assert safe.verification is not None
+    assert safe.verification.verified and not safe.verification.assumes_monotone
+    assert safe.verification.verified_on.scan_points >= 1 and safe.verification.verified_on.box_points >= 1
+
+    paper = solver.delta_max(market, method="bisection")
+    assert paper.delta_max == pytest.approx(0.1594148, rel=1e-4)
+    v = paper.verification
+    assert v is not None and v.assumes_monotone and not v.verified
+    assert v.verified_on.bracket == paper.bracket and v.verified_on.scan_points == v.verified_on.box_points == 0
+    assert "non-decreasing" in v.statement and "not checked" in v.statement
+    # why the default changed: Algorithm 1's cap accepts q = 0.024, which clears above λ†; the safe cap refuses it
+    assert solver.check_cap(paper.delta_max, q=0.024).accepted
+    assert solver.clear(market.with_uniform_q(0.024)).max_price > cap
+    assert not solver.check_cap(safe.delta_max, q=0.024).accepted
+
+
+@pytest.mark.parametrize("method", solver.METHODS)
+def test_every_delta_max_says_how_it_was_verified(market: solver.Market, method: str) -> None:
+    """The verification record, in to_dict() as JSON: a search's points (counted from what it
+    evaluated), a theorem's bound not evaluated, and what each assumes."""
+    result = solver.delta_max(market, method=method)
+    out = result.to_dict()
+    json.dumps(out, allow_nan=False)
+    v = out["verification"]
+    assert set(v) == {"verified", "assumes_monotone", "basis", "verified_on", "statement"}
+    assert set(v["verified_on"]) == {"scan_points", "box_points", "box_steps", "bracket"}
+    assert v["assumes_monotone"] is (method in ("bisection", "regula-falsi"))
+    assert v["verified"] is (method == "safe")
+    if method.startswith("theorem"):
+        assert v["basis"] == "theorem" and v["verified_on"]["bracket"] is None
+        assert f"Theorem {method[-1]}" in v["statement"] and "not evaluated" in v["statement"]
+        return
+    assert v["basis"] == "search" and v["verified_on"]["bracket"] == out["bracket"]
+    if method == "safe":
+        below = [p for p in out["scan"] if p["delta"] <= result.delta_max and p["lambda"] <= 20.0]
+        assert v["verified_on"]["scan_points"] == len(below) > 0
+        assert v["verified_on"]["box_points"] == 0 and "regulation market" in v["statement"]
+        assert f"{len(below)} scan points" in v["statement"]
+
+
+def test_a_denser_safe_check_is_asked_for_with_scan_and_box(market: solver.Market) -> None:
+    plain = solver.delta_max(market)
+    dense = solver.delta_max(market, scan=48, box=4)
+    assert plain.verification is not None and dense.verification is not None
+    assert dense.verification.verified_on.scan_points > plain.verification.verified_on.scan_points
+    assert dense.verification.verified_on.box_points == 2 * market.n + 4  # the box passed at δ_max
+    assert dense.delta_max == pytest.approx(plain.delta_max, rel=1e-6)
+    for bad, field in (({"scan": 1}, "scan"), ({"box": -1}, "box")):
+        with pytest.raises(solver.InvalidMarketError) as info:
+            solver.delta_max(market, **bad)
+        assert info.value.field == field

@@ -1,4 +1,4 @@
-"""The coordinator's shaping cap: δ_max by bisection (Algorithm 1) or Theorems 2 / 3.
+"""The coordinator's shaping cap: δ_max by the safe search (the default), bisection (Algorithm 1) or Theorems 2 / 3.
 
 Every route of this router is rate-limited (the router declares the dependency).
 """
@@ -23,7 +23,7 @@ router = APIRouter(tags=["admin"], dependencies=[RATE_LIMITED])
 
 @router.post(
     "/admin/communities/{community_id}/delta-max",
-    summary="Compute δ_max (admin); the bisection result becomes the community's cap",
+    summary="Compute δ_max (admin); a search's result (safe by default) becomes the community's cap",
     responses={202: {"model": JobRead, "description": "queued; poll the Location"}, 409: PROBLEM, 422: PROBLEM},
 )
 async def compute_delta_max(
@@ -44,6 +44,8 @@ async def compute_delta_max(
             max_intervals=settings.max_horizon,
             default_steps=settings.bisection_steps,
             budget=budget(settings),
+            max_scan=settings.max_scan_points,
+            max_box=settings.max_box_samples,
         )
 
     # frozen and validated in a read; the write (on SQLite: the global write lock) only queues it
