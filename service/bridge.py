@@ -189,13 +189,26 @@ class AgentInput(Dynamics):
     forecast: ForecastUsed | None = Field(description="the latest forecast version, None when there is none")
     building: dict[str, Any] | None = Field(default=None, description="the physical description, building agents")
     tracking: Tracking | None = None
-    x0_source: Literal["measurement", "previous_run", "registration"] = Field(
+    x0_source: Literal["measurement", "measurement_predicted", "previous_run", "registration"] = Field(
         default="registration",
-        description="where x(0) came from: a measurement at or before the window's start, the state the "
-        "previous run predicted for it, or the registration",
+        description="where x(0) came from: a measurement used as it is (taken at the window's start, or no firm "
+        "schedule carries it there), a measurement carried to the window's start along the firm schedule, the state "
+        "a run that began after the newest measurement predicted for it, or the registration",
     )
     x0_from: str | None = Field(
         default=None, description="the measurement's time (ISO 8601) or the previous run's id, per x0_source"
+    )
+    x0_carried_by: str | None = Field(
+        default=None, description="measurement_predicted: the id of the run whose firm schedule carried it"
+    )
+    x0_age: str | None = Field(default=None, description="a measurement's age at the window's start, ISO 8601 duration")
+    x0_stale: bool = Field(
+        default=False, description="a measurement older than the community's max_state_age, used as it is"
+    )
+    x0_deviation: list[float] | None = Field(
+        default=None,
+        description="measurement_predicted: the measurement minus the firm schedule's state at the interval "
+        "boundary at or before it",
     )
 
     @property

@@ -9,7 +9,7 @@ definiteness are the solver's rules and are checked by building a ``solver.Agent
 from __future__ import annotations
 
 import unicodedata
-from datetime import UTC, datetime
+from datetime import UTC, datetime, timedelta
 from typing import Annotated, Any, ClassVar, Literal
 from zoneinfo import ZoneInfo, ZoneInfoNotFoundError
 
@@ -113,6 +113,20 @@ MISSING_DATA = (
 )
 
 
+#: the longest max_state_age a community may set
+MAX_STATE_AGE_LIMIT = timedelta(days=30)
+MAX_STATE_AGE = (
+    "ISO 8601 hours and minutes (PT6H, PT90M): a measured state older than this at a window's start that no firm "
+    "schedule carries forward is used as x(0) as it is, and the run marks it stale (x0_stale); at most PT720H"
+)
+
+
+def _state_age(value: str) -> str:
+    return timegrid.format_duration(timegrid.parse_duration(value, field="max_state_age", at_most=MAX_STATE_AGE_LIMIT))
+
+
+StateAge = Annotated[str, Field(max_length=16), AfterValidator(_state_age)]
+
 IMBALANCE = (
     "how a member's deviation from its trade (metered − scheduled, kWh) is settled on statements: "
     "`shortfall` (it delivered less or drew more than scheduled) and `surplus` (more, or less), each a price in "
@@ -197,6 +211,7 @@ class CommunityCreate(_Request):
     )
     currency: Currency = Field(default="EUR", description="ISO 4217 code of the community's money")
     missing_data: MissingData = Field(default="refuse", description=MISSING_DATA)
+    max_state_age: StateAge = Field(default="PT6H", description=MAX_STATE_AGE)
     imbalance_price: ImbalancePrice | None = Field(default=None, description=IMBALANCE)
     grid: GridSettings | None = Field(default=None, description=GRID)
 
@@ -233,6 +248,7 @@ class CommunityUpdate(_Request):
     )
     timezone: TimeZoneName | None = None
     missing_data: MissingData | None = Field(default=None, description=MISSING_DATA)
+    max_state_age: StateAge | None = Field(default=None, description=MAX_STATE_AGE)
     imbalance_price: ImbalancePrice | None = Field(default=None, description=IMBALANCE + " (null: back to it)")
     grid: GridSettings | None = Field(default=None, description=GRID + "; a new object replaces the constants")
 
@@ -294,6 +310,7 @@ class CommunityRead(BaseModel):
     timezone: str = Field(description="IANA time zone of the community's local days, plots and dashboard")
     currency: str = Field(description="ISO 4217 code of the community's money")
     missing_data: MissingData = Field(description=MISSING_DATA)
+    max_state_age: str = Field(description=MAX_STATE_AGE)
     imbalance_price: ImbalancePrice | None = Field(description=IMBALANCE)
     grid: GridSettings | None = Field(description=GRID)
     created_at: datetime
@@ -678,8 +695,27 @@ class AgentSchedule(AgentResult):
     q_norm_submitted: float = Field(description="‖Q_i‖₂ as submitted (q for Q = q·I)")
     q_norm_solved: float = Field(description="‖Q_i‖₂ solved with: min(submitted, δ_max)")
     capped_by_shaping: bool = Field(description="q_norm_submitted was above the shaping cap δ_max")
-    x0_source: str = Field(description="where x(0) came from: measurement, previous_run or registration")
+    x0_source: str = Field(
+        description="where x(0) came from: measurement (taken at the window's start, or the newest there is when no "
+        "firm schedule carries it), measurement_predicted (a measurement carried to the window's start along the "
+        "firm schedule), previous_run (the state a run that began after the newest measurement predicted) or "
+        "registration"
+    )
     x0_from: str | None = Field(description="the measurement's time, or the previous run's id")
+    x0_carried_by: str | None = Field(
+        default=None, description="measurement_predicted: the id of the run whose firm schedule carried it"
+    )
+    x0_age: str | None = Field(
+        default=None, description="a measurement's age at the window's start, ISO 8601 duration (PT18H)"
+    )
+    x0_stale: bool = Field(
+        default=False, description="a measurement older than the community's max_state_age, used as it is"
+    )
+    x0_deviation: list[float] | None = Field(
+        default=None,
+        description="measurement_predicted: the measurement minus the state the firm schedule predicted for the "
+        "interval boundary at or before it (how far the model had drifted)",
+    )
     filled_intervals: list[int] = Field(
         default_factory=list, description="intervals without PV data, held at the last value before (hold_last)"
     )

@@ -8,9 +8,11 @@ For a window of N intervals from T (on the community's grid), as recorded by ``a
 * a_i(t): for each interval the latest PV upload covering it (:func:`service.domain.series.resolve`);
 * a building's tracking offset c_i(t) = (1 − a) θ_amb(t) from its ambient uploads, else from
   its registration (one temperature: constant; a list: the intervals it covered);
-* x_i(0): the latest measurement at or before T if it was taken after the window of the latest
-  run clearing T began; else the state that run predicted for T; else the latest measurement;
-  else the registration's x0 — recorded as ``x0_source``.
+* x_i(0): the newest information carried to T (:func:`_x0`) — the latest measurement at or
+  before T carried forward along the firm schedule of the latest run clearing T if it was taken
+  after that run's window began; else the state that run predicted for T; else the latest
+  measurement as it is (stale past the community's ``max_state_age``); else the registration's
+  x0 — recorded as ``x0_source`` with the measurement's time and age.
 
 A window that lacks data for some agent is refused (422 ``missing-forecast``, naming each agent,
 the quantity and the first interval without it); nothing is invented.
@@ -23,11 +25,13 @@ from dataclasses import dataclass
 from datetime import datetime, timedelta
 from typing import Any
 
+import numpy as np
 from sqlalchemy.orm import Session
 
 import service.store.repository as repo
 from service.bridge import (
     AgentInput,
+    AgentResult,
     ClearingOutcome,
     CommunityInput,
     ForecastUsed,
@@ -125,33 +129,86 @@ def agent_input(agent: Agent) -> AgentInput:
     )
 
 
-def _x0(session: Session, agent: Agent, window: Window, as_of: datetime) -> tuple[list[float], str, str | None]:
-    """x_i(0) at the window's start and its source (see the module docstring): the newest
-    information wins — a measurement taken after the previous run's window began, else that
-    run's prediction (it started from everything measured before), else the registration."""
-    measured = repo.latest_state(session, agent.id, at=window.start, as_of=as_of)
-    for run in repo.runs_covering(session, agent.community_id, at=window.start, as_of=as_of):
-        predicted = _predicted_state(run, agent.id, window)
-        if predicted is None:
+class _FirmRuns:
+    """The succeeded runs whose window began before T and reaches it (latest window first), each
+    read once however many agents ask: a run's snapshot and outcome hold every agent, so reading
+    them per agent made a window's inputs O(n²) in the community's size."""
+
+    def __init__(self, session: Session, community_id: int, *, at: datetime, as_of: datetime) -> None:
+        self.runs = list(repo.runs_covering(session, community_id, at=at, as_of=as_of))
+        self._read: dict[int, dict[int, tuple[AgentInput, AgentResult]]] = {}
+
+    def agent(self, run: ClearingRun, agent_id: int) -> tuple[AgentInput, AgentResult] | None:
+        """The agent as the run solved it and its schedule there, or None (not in that run)."""
+        if run.id not in self._read:
+            found: dict[int, tuple[AgentInput, AgentResult]] = {}
+            if run.results is not None:
+                snapshot = Snapshot.model_validate(run.snapshot)
+                outcome = ClearingOutcome.model_validate(run.results)
+                found = {a.id: (a, r) for a, r in zip(snapshot.inputs.agents, outcome.agents, strict=True)}
+            self._read[run.id] = found
+        return self._read[run.id].get(agent_id)
+
+
+def carry(agent: AgentInput, schedule: AgentResult, x: Sequence[float], first: int, last: int) -> list[float]:
+    """x(last) from x(first) = ``x`` along the run's firm inputs: x(k+1) = A x(k) + B u(k) + c(k)
+    for k = first … last − 1 (intervals of the run's window; c(k) the tracking offset, 0 without)."""
+    A, B = np.asarray(agent.A, dtype=float), np.asarray(agent.B, dtype=float)
+    state = np.asarray(x, dtype=float)
+    offset = [] if agent.tracking is None else agent.tracking.offset
+    per_interval = bool(offset) and isinstance(offset[0], list)
+    for k in range(first, last):
+        state = A @ state + B @ np.asarray(schedule.inputs[k], dtype=float)
+        if offset:
+            state = state + np.asarray(offset[k] if per_interval else offset, dtype=float)
+    return [float(v) for v in state]
+
+
+def _x0(
+    session: Session, agent: Agent, community: Community, window: Window, as_of: datetime, firm: _FirmRuns
+) -> dict[str, Any]:
+    """x_i(0) at the window's start T and where it came from (``AgentInput``'s ``x0_*`` fields): the
+    newest information, carried to T.
+
+    Let m be the latest measurement at or before T and R the latest-window run covering T in which
+    the agent was solved.  Taken after R's window began, m is carried from the interval boundary at
+    or before it to T along R's firm schedule (``measurement_predicted``; at T itself it is used as
+    it is); taken before, R's own prediction for T already started from it (``previous_run``).
+    With no such run, m is used as it is, marked stale when older than the community's
+    ``max_state_age``; with no measurement either, the registration's x0."""
+    start, step = window.start, window.step
+    measured = repo.latest_state(session, agent.id, at=start, as_of=as_of)
+    for run in firm.runs:
+        found = firm.agent(run, agent.id)
+        if found is None:
             continue
-        if measured is not None and measured.at > run.window_start:
+        solved, schedule = found
+        k_start = int((start - run.window_start) / step)
+        if measured is None or measured.at <= run.window_start:
+            return {"x0": list(schedule.states[k_start]), "x0_source": "previous_run", "x0_from": str(run.id)}
+        age = timegrid.format_duration(start - measured.at)
+        k_measured = int((timegrid.floor_to_grid(measured.at, community.start_at, step) - run.window_start) / step)
+        if k_measured == k_start:  # measured at T
             break
-        return predicted, "previous_run", str(run.id)
+        deviation = np.asarray(measured.x, dtype=float) - np.asarray(schedule.states[k_measured], dtype=float)
+        return {
+            "x0": carry(solved, schedule, measured.x, k_measured, k_start),
+            "x0_source": "measurement_predicted",
+            "x0_from": iso_utc(measured.at),
+            "x0_carried_by": str(run.id),
+            "x0_age": age,
+            "x0_deviation": [float(v) for v in deviation],
+        }
     if measured is not None:
-        return list(measured.x), "measurement", iso_utc(measured.at)
-    return list(agent.x0), "registration", None
-
-
-def _predicted_state(run: ClearingRun, agent_id: int, window: Window) -> list[float] | None:
-    if run.results is None:
-        return None
-    k = int((window.start - run.window_start) / window.step)
-    snapshot = Snapshot.model_validate(run.snapshot)
-    outcome = ClearingOutcome.model_validate(run.results)
-    for pref, result in zip(snapshot.preferences, outcome.agents, strict=True):
-        if pref.agent_id == agent_id and 0 <= k < len(result.states):
-            return list(result.states[k])
-    return None
+        max_age = timegrid.parse_duration(community.max_state_age, field="max_state_age", at_most=timedelta.max)
+        return {
+            "x0": list(measured.x),
+            "x0_source": "measurement",
+            "x0_from": iso_utc(measured.at),
+            "x0_age": timegrid.format_duration(start - measured.at),
+            "x0_stale": start - measured.at > max_age,
+        }
+    return {"x0": list(agent.x0), "x0_source": "registration"}
 
 
 def freeze_inputs(
@@ -177,6 +234,7 @@ def freeze_inputs(
 
     frozen: list[AgentInput] = []
     missing: list[dict[str, Any]] = []
+    firm = _FirmRuns(session, community.id, at=window.start, as_of=as_of)
     for a in agents:
         supply, filled, used = over_window(pv.get(a.id, []))
         gap = next((k for k, v in enumerate(supply) if v is None), None)
@@ -204,8 +262,7 @@ def freeze_inputs(
                 )
             else:
                 tracking = Tracking(x_ref=a.building["x_ref"], offset=offset)
-        x0, source, origin = _x0(session, a, window, as_of)
-        update = {"forecast": forecast, "tracking": tracking, "x0": x0, "x0_source": source, "x0_from": origin}
+        update = {"forecast": forecast, "tracking": tracking, **_x0(session, a, community, window, as_of, firm)}
         frozen.append(AgentInput.model_validate({**agent_input(a).model_dump(), **update}))
     if missing:
         names = "; ".join(

@@ -40,6 +40,7 @@ __all__ = [
     "due",
     "first_off_grid",
     "floor_to_grid",
+    "format_duration",
     "format_resolution",
     "interval_starts",
     "local_day",
@@ -47,6 +48,7 @@ __all__ = [
     "minor_unit",
     "next_boundary",
     "on_grid",
+    "parse_duration",
     "parse_resolution",
     "parse_schedule",
     "require_on_grid",
@@ -65,7 +67,8 @@ _NOT_ZONES = frozenset({"localtime", "posixrules", "Factory"})
 class GridError(ValueError):
     """A time, duration, currency, zone or schedule refused: ``rule`` is a slug, ``field`` the argument.
 
-    Rules: ``naive``, ``off_grid``, ``resolution``, ``count``, ``currency``, ``timezone``, ``schedule``.
+    Rules: ``naive``, ``off_grid``, ``resolution``, ``range``, ``count``, ``currency``, ``timezone``,
+    ``schedule``.
     """
 
     def __init__(self, message: str, *, rule: str, field: str) -> None:
@@ -141,6 +144,24 @@ def parse_resolution(text: str, *, field: str = "resolution") -> timedelta:
     week and second designators, signs and fractions are refused.
     """
     return _parse_minutes(text, field, divides_day=True)
+
+
+def parse_duration(text: str, *, field: str, at_most: timedelta) -> timedelta:
+    """A positive duration written in ISO 8601 hours and minutes (``PT6H``, ``PT90M``, ``PT1H30M``),
+    at most ``at_most``; days, seconds, signs and fractions are refused, naming ``field``."""
+    td = _parse_minutes(text, field, divides_day=False)
+    if td > at_most:
+        raise GridError(
+            f"{field} = {text} is longer than {_duration(at_most)}, the most it may be", rule="range", field=field
+        )
+    return td
+
+
+def format_duration(td: timedelta) -> str:
+    """A non-negative duration as ISO 8601 hours, minutes and seconds (``PT18H``, ``PT45M``, ``PT0S``)."""
+    if td < timedelta(0):
+        raise GridError(f"duration {td} is negative", rule="range", field="duration")
+    return _duration(td)
 
 
 def format_resolution(td: timedelta) -> str:

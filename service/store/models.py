@@ -79,6 +79,9 @@ class Community(Base):
     currency: Mapped[str] = mapped_column(String(3), default="EUR", server_default="EUR")
     #: an interval without data: ``refuse`` the clearing (422), or ``hold_last`` value (recorded in the run)
     missing_data: Mapped[str] = mapped_column(String(20), default="refuse", server_default="refuse")
+    #: ISO 8601 hours and minutes: a measured state older than this at a window's start, with no
+    #: firm schedule to carry it forward, is used as x(0) but marked stale
+    max_state_age: Mapped[str] = mapped_column(String(16), default="PT6H", server_default="PT6H")
     #: how statements price a member's metered deviation: {"shortfall": …, "surplus": …}; None: the default
     imbalance_price: Mapped[dict[str, Any] | None]
     #: the grid connection's constants {"import_price", "export_price", "import_limit_kwh", "export_limit_kwh"}

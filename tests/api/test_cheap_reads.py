@@ -166,11 +166,12 @@ def test_cheap_reads_a_read_does_not_freeze_the_community(client: AppClient, db_
     assert client.get(f"/communities/{c.id}").json()["shaping_cap"]["stale"] is False
     many = _statements(client, f"/communities/{c.id}"), _statements(client, f"/communities/{c.id}/dashboard/data")
     assert many == few
-    # the check has teeth: a cap from before 0009 (no count) is checked by freezing, 2+ statements an agent
+    # the check has teeth: a cap from before 0009 (no count) is checked by freezing, a statement an agent
+    # (its latest measured state; the runs that carry states forward are read once for all agents)
     engine = db.make_engine(sqlite_url(db_path))
     try:
         with engine.begin() as conn:
             conn.exec_driver_sql("UPDATE community SET cap_window_start = NULL")
     finally:
         engine.dispose()
-    assert _statements(client, f"/communities/{c.id}") > few[0] + 2 * 33
+    assert _statements(client, f"/communities/{c.id}") > few[0] + 33

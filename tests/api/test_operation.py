@@ -272,6 +272,138 @@ def test_operation_x0_comes_from_a_measurement_else_the_previous_run_else_the_re
     )
 
 
+def _carried(agent: dict[str, Any], schedule: dict[str, Any], x: list[float], first: int, last: int) -> np.ndarray:
+    """x(last) from x(first) = x along a run's inputs, x(k+1) = A x(k) + B u(k) (the paper's agents
+    track nothing: no offset)."""
+    A, B = np.asarray(agent["A"], dtype=float), np.asarray(agent["B"], dtype=float)
+    state = np.asarray(x, dtype=float)
+    for k in range(first, last):
+        state = A @ state + B @ np.asarray(schedule["inputs"][k], dtype=float)
+    return state
+
+
+def test_operation_a_measurement_is_carried_to_the_window_start_along_the_firm_schedule(client: AppClient) -> None:
+    """x(0) is the newest information carried to T (issue 30): on the DST day in Berlin, b1 measures
+    its state at 00:20 local, inside the first run's window; the next window, from 00:45, starts
+    from that measurement predicted along run 1's inputs from the boundary 00:15 (two intervals),
+    not from the measurement as it is (18 h stale in the day-ahead case) nor from run 1's own
+    prediction.  b2 measured before run 1 began: run 1's prediction already started from it."""
+    c = _berlin(client)
+    agents = _agents(client, c)
+    supplies = _day_uploads(client, c, agents)
+    (a1, tok1), (a2, tok2) = agents["b1"], agents["b2"]
+    early = [0.5, -0.5, 1.0]
+    r = client.put(
+        f"/communities/{c['id']}/agents/{a2}/state", json={"at": (UTC0 - Q).isoformat(), "x": early}, token=tok2
+    )
+    assert r.status_code == 200, r.text
+    first = client.post("/clear", json={"community_id": c["id"], "start": BERLIN_DAY, "intervals": 8}).json()
+    by1 = {a["name"]: a for a in first["agents"]}
+    assert by1["b2"]["x0_source"] == "measurement" and by1["b2"]["states"][0] == early
+    assert by1["b2"]["x0_age"] == "PT15M" and by1["b2"]["x0_stale"] is False
+    measured_at = UTC0 + Q + timedelta(minutes=5)  # 00:20 in Berlin (+02:00), between two boundaries
+    measured = [1.0, 2.0, -1.0]
+    r = client.put(
+        f"/communities/{c['id']}/agents/{a1}/state", json={"at": measured_at.isoformat(), "x": measured}, token=tok1
+    )
+    assert r.status_code == 200, r.text
+    t3 = UTC0 + 3 * Q
+    second = client.post("/clear", json={"community_id": c["id"], "start": t3.isoformat(), "intervals": 8}).json()
+    by2 = {a["name"]: a for a in second["agents"]}
+    b1 = by2["b1"]
+    assert b1["x0_source"] == "measurement_predicted" and b1["x0_carried_by"] == str(first["id"])
+    assert b1["x0_from"] == "2026-10-24T22:20:00Z" and b1["x0_age"] == "PT25M" and b1["x0_stale"] is False
+    agent = paper_agent("b1")
+    expected = _carried(agent, by1["b1"], measured, 1, 3)
+    np.testing.assert_allclose(b1["states"][0], expected, rtol=1e-12, atol=1e-12)
+    assert not np.allclose(b1["states"][0], by1["b1"]["states"][3])  # not run 1's own prediction
+    np.testing.assert_allclose(b1["x0_deviation"], np.subtract(measured, by1["b1"]["states"][1]), atol=1e-12)
+    # carrying a run's own x(0) along its inputs gives its own predicted states: the same model
+    np.testing.assert_allclose(
+        _carried(agent, by1["b1"], by1["b1"]["states"][0], 0, 3), by1["b1"]["states"][3], rtol=1e-12, atol=1e-12
+    )
+    assert by2["b2"]["x0_source"] == "previous_run" and by2["b2"]["x0_from"] == str(first["id"])
+    assert by2["b2"]["states"][0] == by1["b2"]["states"][3]
+    x0 = {"b1": list(expected), **{n: by1[n]["states"][3] for n in ("b2", "b3")}}
+    np.testing.assert_allclose(
+        second["prices"], _expected({n: s[3:11] for n, s in supplies.items()}, x0), rtol=1e-8, atol=1e-12
+    )
+
+
+def test_operation_a_measurement_no_schedule_carries_is_used_as_it_is_and_marked_stale_past_max_state_age(
+    client: AppClient, db_path: Path
+) -> None:
+    """With no run to carry it, the newest measurement is x(0) as it is; older than the community's
+    max_state_age (PT6H by default, an ISO 8601 duration the admin may change, kept in the
+    history) the run says it is stale."""
+    c = _berlin(client)
+    assert c["max_state_age"] == "PT6H"
+    agents = _agents(client, c)
+    _day_uploads(client, c, agents)
+    a1, tok1 = agents["b1"]
+    r = client.put(
+        f"/communities/{c['id']}/agents/{a1}/state",
+        json={"at": (UTC0 - timedelta(hours=7)).isoformat(), "x": [1.0, 1.0, 1.0]},
+        token=tok1,
+    )
+    assert r.status_code == 200, r.text
+    body = {"community_id": c["id"], "start": BERLIN_DAY, "intervals": 4}
+    b1 = next(a for a in client.post("/clear", json=body).json()["agents"] if a["name"] == "b1")
+    assert (b1["x0_source"], b1["x0_age"], b1["x0_stale"]) == ("measurement", "PT7H", True)
+    assert b1["states"][0] == [1.0, 1.0, 1.0]
+    body["start"] = (UTC0 + Q).isoformat()  # run 1 began after the measurement: its prediction wins
+    b1 = next(a for a in client.post("/clear", json=body).json()["agents"] if a["name"] == "b1")
+    assert b1["x0_source"] == "previous_run" and b1["x0_age"] is None and b1["x0_stale"] is False
+    r = client.patch(f"/communities/{c['id']}", json={"max_state_age": "PT540M"})
+    assert r.status_code == 200 and r.json()["max_state_age"] == "PT9H", r.text
+    history = client.get(f"/communities/{c['id']}/history").json()
+    assert any(h["field"] == "max_state_age" and h["new_value"] == "PT9H" for h in history)
+    body["start"] = (UTC0 + 6 * Q).isoformat()  # no run reaches 01:30: the measurement as it is, 8½ h old
+    b1 = next(a for a in client.post("/clear", json=body).json()["agents"] if a["name"] == "b1")
+    assert (b1["x0_source"], b1["x0_age"], b1["x0_stale"]) == ("measurement", "PT8H30M", False)
+    before = row_counts(db_path)
+    for bad in ("6h", "PT0M", "P1D", "PT721H", "-PT1H"):
+        r = client.patch(f"/communities/{c['id']}", json={"max_state_age": bad})
+        problem = assert_problem(r, 422, "validation")
+        assert "max_state_age" in problem["detail"], (bad, problem)
+    assert row_counts(db_path) == before
+    assert client.get(f"/communities/{c['id']}").json()["max_state_age"] == "PT9H"
+
+
+def test_operation_the_next_window_reads_the_previous_run_once_whatever_the_number_of_agents(
+    client: AppClient, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Carrying x(0) from the previous run reads its snapshot and outcome once per window, not once
+    per agent (each holds every agent: per agent it was O(n²), 53 s at 300 buildings): the second
+    window of a 33-agent community validates as many stored documents as that of a 3-agent one."""
+    from service.bridge import ClearingOutcome, Snapshot
+
+    reads: list[str] = []
+    for model in (Snapshot, ClearingOutcome):
+        real = model.model_validate
+
+        def counting(obj: Any, *args: Any, _real: Any = real, _name: str = model.__name__, **kwargs: Any) -> Any:
+            reads.append(_name)
+            return _real(obj, *args, **kwargs)
+
+        monkeypatch.setattr(model, "model_validate", counting)
+
+    def second_window_reads(name: str, extra: int) -> int:
+        c = paper_community(client, name)
+        for i in range(extra):
+            register(client, c, {**paper_agent("b1"), "name": f"x{i}"}, forecast=_supply("b1", PAPER["horizon"]))
+        first = client.post("/clear", json={"community_id": c.id}).json()
+        start = datetime.fromisoformat(first["window"]["start"].replace("Z", "+00:00")) + timedelta(hours=1)
+        reads.clear()
+        second = client.post("/clear", json={"community_id": c.id, "start": start.isoformat(), "intervals": 4})
+        assert second.status_code == 200, second.text
+        assert {a["x0_source"] for a in second.json()["agents"]} == {"previous_run"}
+        return len(reads)
+
+    few = second_window_reads("three", 0)
+    assert second_window_reads("thirty-three", 30) == few
+
+
 def test_operation_patching_the_threshold_is_kept_in_the_history_and_stales_the_cap(client: AppClient) -> None:
     c = paper_community(client)
     r = client.post(f"/admin/communities/{c.id}/delta-max", json={"method": "theorem3", "apply": True})

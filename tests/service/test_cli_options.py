@@ -137,6 +137,7 @@ def test_clear_json_speaks_the_api_s_words_for_the_run_its_intervals_and_agents(
         "community_balance"  # money: the service's, in the community's currency
     }
     service_agent = {"agent_id", "q_norm_submitted", "q_norm_solved", "capped_by_shaping", "x0_source", "x0_from"}
+    service_agent |= {"x0_carried_by", "x0_age", "x0_stale", "x0_deviation"}
     assert set(cli["agents"][0]) == set(rest["agents"][0]) - service_agent - {"filled_intervals"}
     assert [a["name"] for a in cli["agents"]] == [a["name"] for a in rest["agents"]] == ["b1", "b2", "b3"]
     for mine, theirs in zip(cli["agents"], rest["agents"], strict=True):

@@ -132,8 +132,20 @@ def test_migration_downgrade_and_upgrade_keep_every_child_row(tmp_path: Path) ->
 
 
 #: fields later revisions added to the version 2 documents (0007: windows, belief times, x0 sources;
-#: 0008: the grid connection, version 3)
-_AFTER_0006 = {"as_of", "x0_source", "x0_from", "uploads", "currency", "timezone", "grid"}
+#: 0008: the grid connection, version 3; 0012: how x0 was carried to the window's start)
+_AFTER_0006 = {
+    "as_of",
+    "x0_source",
+    "x0_from",
+    "x0_carried_by",
+    "x0_age",
+    "x0_stale",
+    "x0_deviation",
+    "uploads",
+    "currency",
+    "timezone",
+    "grid",
+}
 
 
 def _as_in_0006(value: object) -> object:
