@@ -31,6 +31,7 @@ import math
 import platform
 from collections.abc import Callable
 from dataclasses import dataclass
+from datetime import datetime, timedelta
 from importlib import metadata
 from typing import Any, Final, Literal
 
@@ -85,9 +86,29 @@ class JobCancelledError(Exception):
     """The worker is stopping (or lost the job's lease): the job goes back to the queue."""
 
 
-def problem_from_solver_error(exc: solver.SolverError, *, context: str | None = None) -> ProblemError:
-    """The HTTP problem for a solver error: invalid input 422, infeasible 409, numerical 503."""
+def problem_from_solver_error(
+    exc: solver.SolverError, *, context: str | None = None, window: tuple[str, int] | None = None
+) -> ProblemError:
+    """The HTTP problem for a solver error: invalid input 422, infeasible 409, numerical 503; a λ†
+    no cap reaches 422 ``threshold-unreachable`` with the cause and the first interval (its start
+    time too, given the ``window``'s start, ISO 8601, and interval minutes)."""
     detail = f"{context}: {exc}" if context else str(exc)
+    if isinstance(exc, solver.ThresholdUnreachableError):
+        over = [o.to_dict() for o in exc.over]
+        if window is not None:
+            start = datetime.fromisoformat(window[0].replace("Z", "+00:00"))
+            for o in over:
+                o["start"] = (start + o["t"] * timedelta(minutes=window[1])).isoformat().replace("+00:00", "Z")
+        first = over[0] if over else {}
+        return ProblemError(
+            422,
+            "threshold-unreachable",
+            detail,
+            cause=first.get("cause"),
+            interval=first.get("t"),
+            interval_start=first.get("start"),
+            intervals=over,
+        )
     if isinstance(exc, solver.InvalidMarketError):
         return ProblemError(422, "invalid-market", detail, rule=exc.rule, field=exc.field, agent=exc.agent)
     if isinstance(exc, solver.InfeasibleError):
@@ -646,6 +667,18 @@ def problem_uncertified(c: solver.Certificate) -> ProblemError:
     )
 
 
+class OverThresholdInterval(_Frozen):
+    """An interval priced above λ† and why (:mod:`solver.affordability`)."""
+
+    t: int = Field(description="interval index of the window")
+    price: float = Field(description="λ*_t, currency/kWh")
+    cause: Literal["tariff", "feeder_limit", "tracking", "supply"] = Field(
+        description="tariff: the grid's tariff sets the price (no cap lowers it while the community imports); "
+        "feeder_limit: the import is at its limit and the price above the tariff; tracking: the agents' references "
+        "alone use more than the supply; supply: the supply is short of the agents' demand (a smaller q lowers it)"
+    )
+
+
 class ClearingOutcome(_Frozen):
     """A succeeded clearing: prices λ*_t ≥ 0 (currency/kWh), schedules, residuals, solver report."""
 
@@ -666,6 +699,9 @@ class ClearingOutcome(_Frozen):
     grid: GridOutcome | None = Field(description="the exchange with the grid; None without a grid connection")
     certificate: CertificateVerdict | None = Field(
         default=None, description="solver.certify's verdict (absent in runs stored before it existed)"
+    )
+    over_threshold: list[OverThresholdInterval] | None = Field(
+        default=None, description="every interval priced above λ†, with its cause (absent in runs stored before it)"
     )
 
     @classmethod
@@ -697,6 +733,10 @@ class ClearingOutcome(_Frozen):
             solver=SolverReport(**result.solver.to_dict()),
             grid=None if result.grid is None else GridOutcome.from_exchange(result.grid),
             certificate=CertificateVerdict.from_certificate(result.certificate),
+            over_threshold=[
+                OverThresholdInterval(t=o.t, price=o.price, cause=o.cause)  # type: ignore[arg-type]
+                for o in result.over_threshold
+            ],
         )
 
 
@@ -891,6 +931,7 @@ __all__ = [
     "GridOutcome",
     "JobCancelledError",
     "JobInputs",
+    "OverThresholdInterval",
     "ShapingCap",
     "ShapingOutcome",
     "ShapingVerification",

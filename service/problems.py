@@ -29,6 +29,7 @@ TYPES: dict[str, str] = {
     "infeasible": "The market has no solution",
     "solver-failure": "The solver did not reach an accurate solution",
     "uncertified": "The prices failed their competitive-equilibrium certificate",
+    "threshold-unreachable": "No shaping cap keeps the price at or below λ†",
     "unauthorized": "Missing or unknown bearer token",
     "forbidden": "Token not allowed here",
     "not-found": "Not found",

@@ -791,6 +791,20 @@ class ShapingCapApplied(BaseModel):
     capped_agents: list[CappedAgent] = Field(description="agents solved at the cap")
 
 
+class OverThresholdRead(BaseModel):
+    """An interval of a run priced above λ†, and why."""
+
+    t: int = Field(description="interval index, 0 … N−1")
+    start: datetime = Field(description="start of the interval, UTC")
+    price: float = Field(description="λ*_t, currency/kWh")
+    cause: str = Field(
+        description="tariff (the grid's tariff sets the price: no cap lowers it while the community imports), "
+        "feeder_limit (the import is at its limit and the price above the tariff), tracking (the agents' "
+        "references alone use more than the supply) or supply (the supply is short of the agents' demand: a "
+        "smaller cap lowers it)"
+    )
+
+
 class RunRead(BaseModel):
     """A clearing run: its status and, once succeeded, the prices and schedules (an agent sees its own)."""
 
@@ -809,6 +823,10 @@ class RunRead(BaseModel):
     argmax_t: int | None = Field(default=None, description="the interval of the highest price")
     price_threshold: float | None = Field(default=None, description="λ†, currency/kWh")
     within_threshold: bool | None = Field(default=None, description="max_t λ*_t ≤ λ†")
+    over_threshold: list[OverThresholdRead] | None = Field(
+        default=None,
+        description="every interval priced above λ†, with its cause (null for runs stored before it was computed)",
+    )
     intervals: list[IntervalPrice] | None = Field(default=None, description="per interval: time, price, balance")
     agents: list[AgentSchedule] | None = Field(
         default=None,

@@ -10,12 +10,13 @@ Prices: ``ClearingResult.prices[t]`` is λ*_t ≥ 0, the multiplier of the balan
 exchange follow the sign conventions written once in :mod:`solver.result`.
 """
 
+from .affordability import CAUSES, OverThreshold
 from .allocator import retain_freed_memory
 from .certificate import CERT_TOL, Certificate, certify
 from .clearing import ENGINES, clear
 from .cost import CostEstimate, estimate_cost
 from .engine import warm_kernels
-from .errors import InfeasibleError, InvalidMarketError, NumericalError, SolverError
+from .errors import InfeasibleError, InvalidMarketError, NumericalError, SolverError, ThresholdUnreachableError
 from .microgrid import SyntheticDays, building_agent, building_from_dict, synthetic_days
 from .model import Agent, GridConnection, Market
 from .result import (
@@ -38,6 +39,7 @@ from .shaping import BOX_SAMPLES, METHODS, SCAN_POINTS, check_cap, corner_check,
 
 __all__ = [
     "BOX_SAMPLES",
+    "CAUSES",
     "CERT_TOL",
     "ENGINES",
     "METHODS",
@@ -56,12 +58,14 @@ __all__ = [
     "KKTResiduals",
     "Market",
     "NumericalError",
+    "OverThreshold",
     "RollingResult",
     "ScenarioGrid",
     "ShapingResult",
     "SolverError",
     "SolverInfo",
     "SyntheticDays",
+    "ThresholdUnreachableError",
     "Verification",
     "VerifiedOn",
     "best_response",

@@ -19,6 +19,7 @@ from typing import Any
 
 import numpy as np
 
+from .affordability import over_threshold
 from .certificate import certify_problem
 from .engine import compiled_kernels, kernel_array
 from .lq import Group, LQProblem
@@ -259,4 +260,5 @@ def assemble(
         price_threshold=price_threshold,
         infinite=infinite,
         grid=exchange,
+        over_threshold=() if price_threshold is None else over_threshold(problem, lam_pos, price_threshold),
     )

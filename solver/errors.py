@@ -8,6 +8,7 @@ callers who only know the standard library can still catch them.
 from __future__ import annotations
 
 from collections.abc import Iterable
+from typing import Any
 
 
 class SolverError(Exception):
@@ -38,6 +39,27 @@ class InfeasibleError(SolverError):
     def __init__(self, message: str, *, status: str = "infeasible") -> None:
         super().__init__(message)
         self.status = status
+
+
+class ThresholdUnreachableError(InfeasibleError):
+    """No cap on q keeps λ*_t ≤ λ†: even as q → 0 some price stays above λ†.
+
+    ``over`` lists those intervals at q → 0 with their causes
+    (:class:`solver.affordability.OverThreshold`: ``tariff``, ``feeder_limit``, ``tracking`` or
+    ``supply``), in time order; the message names the first.
+    """
+
+    def __init__(self, message: str, *, over: tuple[Any, ...] = ()) -> None:
+        super().__init__(message, status="threshold_unreachable")
+        self.over = tuple(over)
+
+    def __reduce__(self) -> tuple[Any, ...]:
+        """Pickled with its intervals (it may cross from a solve process)."""
+        return (_unreachable, (str(self), self.over))
+
+
+def _unreachable(message: str, over: tuple[Any, ...]) -> ThresholdUnreachableError:
+    return ThresholdUnreachableError(message, over=over)
 
 
 class NumericalError(SolverError):

@@ -33,6 +33,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from .affordability import OverThreshold
 from .certificate import CERT_TOL, Certificate
 from .model import FloatArray
 
@@ -215,7 +216,8 @@ class ClearingResult:
     grid when the market has a grid connection (None otherwise).  ``certificate`` is the
     verdict on the prices (:func:`solver.certify`, per interval, with its tolerances):
     ``certificate.certified`` is what "certified" means; ``kkt`` and ``equilibrium`` are
-    diagnostics.
+    diagnostics.  ``over_threshold``: every interval priced above λ† with its cause
+    (:mod:`solver.affordability`: ``tariff``, ``feeder_limit``, ``tracking``, ``supply``).
     """
 
     prices: FloatArray
@@ -231,6 +233,7 @@ class ClearingResult:
     price_threshold: float | None = None
     infinite: dict[str, Any] | None = None
     grid: GridExchange | None = None
+    over_threshold: tuple[OverThreshold, ...] = ()
 
     @property
     def horizon(self) -> int:
@@ -292,6 +295,7 @@ class ClearingResult:
             "argmax_t": self.argmax_t,
             "price_threshold": self.price_threshold,
             "within_threshold": self.within_threshold,
+            "over_threshold": [o.to_dict() for o in self.over_threshold],
             "intervals": intervals,
             "agents": [a.to_dict() for a in self.agents],
             "welfare": self.welfare,

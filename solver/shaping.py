@@ -31,9 +31,11 @@ from collections.abc import Callable
 
 import numpy as np
 
-from .errors import InfeasibleError, InvalidMarketError, NumericalError, SolverError
+from .affordability import over_threshold
+from .errors import InfeasibleError, InvalidMarketError, NumericalError, SolverError, ThresholdUnreachableError
+from .lq import build
 from .model import FloatArray, Market
-from .result import CapCheck, ShapingResult, Verification, VerifiedOn
+from .result import CapCheck, ClearingResult, ShapingResult, Verification, VerifiedOn
 
 METHODS = ("bisection", "theorem2", "theorem3", "safe", "regula-falsi")
 #: points of (0, d_ϱ] on which :func:`safe_bisection` scans λ̄* from below by default
@@ -45,6 +47,8 @@ BOX_SAMPLES = 8
 BRACKET_ALLOWANCE = 10
 #: the methods that search λ̄*(δ) by clearing (the others are closed forms)
 SEARCHES = ("bisection", "safe", "regula-falsi")
+#: q → 0 in :func:`require_reachable`: the corner δ = FLOOR_FRACTION · d_0 (d_0 the initial upper end)
+FLOOR_FRACTION = 1e-9
 
 
 def _constants(market: Market) -> tuple[float, float, float, float]:
@@ -219,7 +223,6 @@ def _default_max_price(engine: str | None) -> PriceFn:
     for the ``"newton"`` engine; the ``"cvxpy"`` engine ignores it.)
     """
     from .clearing import clear, solve_lq
-    from .lq import build
 
     previous: list[FloatArray] = []
 
@@ -260,7 +263,6 @@ def _uniform_q_price(market: Market, engine: str | None) -> Callable[[float], fl
     from .certificate import certify_problem
     from .clearing import DEFAULT_ENGINE, FALLBACK_STATUSES, solve_lq
     from .engine import solve_dual
-    from .lq import build
 
     if (engine or DEFAULT_ENGINE) != "newton":
         return _via_market(market, _default_max_price(engine))
@@ -820,7 +822,8 @@ def planned_clearings(
     tracks a reference), with ``steps``, ``scan`` and ``box`` as given to :func:`delta_max`: what
     a budget should count.
 
-    ``"bisection"`` and ``"regula-falsi"``: :data:`BRACKET_ALLOWANCE` + ``steps`` (the root finder
+    ``"bisection"`` and ``"regula-falsi"``: one clearing at q → 0 (:func:`require_reachable`), then
+    :data:`BRACKET_ALLOWANCE` + ``steps`` (the root finder
     takes at most as many in the usual case, and stops early).  ``"safe"``: those plus its ``scan``
     points and, where it checks the box, the 2n + B box points once — B = ``box``, or with
     ``box=None`` :data:`BOX_SAMPLES` in tracking markets and none in regulation markets (as
@@ -834,7 +837,7 @@ def planned_clearings(
         )
     if method not in SEARCHES:  # a closed-form bound
         return 1
-    planned = BRACKET_ALLOWANCE + steps
+    planned = BRACKET_ALLOWANCE + steps + 1  # + 1: the clearing at q → 0 (require_reachable)
     if method == "safe":
         samples = (BOX_SAMPLES if tracking else 0) if box is None else box
         planned += scan + ((2 * n + samples) if samples > 0 else 0)
@@ -866,11 +869,53 @@ def delta_max(market: Market, method: str = "safe", **options: object) -> Shapin
         return theorem2_bound(market)
     if method == "theorem3":
         return theorem3_bound(market)
+    require_reachable(
+        market,
+        engine=options.get("engine"),  # type: ignore[arg-type]
+        initial_upper=float(options.get("initial_upper", 1.0)),  # type: ignore[arg-type]
+        time_limit=options.get("time_limit"),  # type: ignore[arg-type]
+    )
     if method == "safe":
         return safe_bisection(market, **options)  # type: ignore[arg-type]
     if method == "regula-falsi":
         return regula_falsi(market, **options)  # type: ignore[arg-type]
     return bisection(market, **options)  # type: ignore[arg-type]
+
+
+def require_reachable(
+    market: Market, *, engine: str | None = None, initial_upper: float = 1.0, time_limit: float | None = None
+) -> ClearingResult:
+    """The clearing at q → 0 (every Q_i = δ·I with δ = :data:`FLOOR_FRACTION` · ``initial_upper``),
+    if its prices are all ≤ λ†; else :class:`ThresholdUnreachableError` with the intervals above λ†
+    and their causes (:mod:`solver.affordability`).
+
+    A cap δ_max promises λ*_t ≤ λ† for every q ≤ δ_max, small q included; where the price at
+    q → 0 is above λ† no cap keeps that promise (eq. 52's maximum over (0, δ]ⁿ is at least it).  In
+    a regulation market the demand vanishes with q and so does the price; in a tracking market the
+    effort weight R_i still pulls u_i towards the steady input ū_i that holds x̄_i, and where
+    Σ_i h_i(ū_i(t)) exceeds what the community can get the price stays positive (``tracking``), at
+    the tariff (``tariff``) or above it (``feeder_limit``).
+    """
+    from .clearing import clear
+
+    _, cap, _ = _require_finite(market, "safe")
+    floor = clear(market.with_uniform_q(FLOOR_FRACTION * initial_upper), engine=engine, time_limit=time_limit)
+    over = over_threshold(build(market), floor.prices, cap)
+    if over:
+        first = over[0]
+        why = {
+            "tariff": "the grid's tariff sets the price there",
+            "feeder_limit": "the import is at its limit (the feeder binds) and the price is above the tariff",
+            "tracking": "the agents' references alone use more than the supply there",
+            "supply": "the supply is short of the agents' demand there",
+        }[first.cause]
+        raise ThresholdUnreachableError(
+            f"no shaping cap reaches λ† = {cap:g}: even as q → 0 the price stays above it at {len(over)} "
+            f"interval{'s' if len(over) != 1 else ''}, first t = {first.t} (λ = {first.price:.6g}, "
+            f"cause '{first.cause}': {why})",
+            over=over,
+        )
+    return floor
 
 
 def corner_check(

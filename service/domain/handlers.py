@@ -241,7 +241,8 @@ class ClearHandler:
             try:
                 recomputed = compute_cap(snapshot.inputs, cap.method, ctx, steps=None, phase="recomputing cap")
             except solver.SolverError as exc:
-                problem = problem_from_solver_error(exc, context="recomputing the shaping cap")
+                window = (snapshot.inputs.community.start, snapshot.inputs.community.interval_minutes)
+                problem = problem_from_solver_error(exc, context="recomputing the shaping cap", window=window)
                 return ComputedClear(snapshot, None, None, problem)
             snapshot = snapshot.with_cap(
                 ShapingCap(
@@ -338,7 +339,8 @@ class DeltaMaxHandler:
                 box=prepared.box,
             )
         except solver.SolverError as exc:
-            return ComputedShaping(None, problem_from_solver_error(exc, context="δ_max"))
+            window = (prepared.inputs.community.start, prepared.inputs.community.interval_minutes)
+            return ComputedShaping(None, problem_from_solver_error(exc, context="δ_max", window=window))
         return ComputedShaping(outcome, None)
 
     def record(self, session: Session, job_id: int, prepared: DeltaMaxPayload, computed: ComputedShaping) -> Finished:

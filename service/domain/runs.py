@@ -33,6 +33,7 @@ from service.schemas import (
     ClearRequest,
     CurvePoint,
     IntervalPrice,
+    OverThresholdRead,
     PriceCurveRead,
     ReplayRead,
     RunGridSettlement,
@@ -291,6 +292,10 @@ def run_read(run: ClearingRun, principal: Principal, *, schedules: bool = True) 
     out.argmax_t = res.argmax_t
     out.price_threshold = res.price_threshold
     out.within_threshold = res.within_threshold
+    if res.over_threshold is not None:
+        out.over_threshold = [
+            OverThresholdRead(t=o.t, start=start + o.t * step, price=o.price, cause=o.cause) for o in res.over_threshold
+        ]
     out.welfare = res.welfare
     out.equilibrium = res.equilibrium
     out.kkt = res.kkt

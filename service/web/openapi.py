@@ -528,6 +528,7 @@ EXAMPLES: dict[str, Any] = {
     "ForecastRead": FORECAST,
     "ClearRequest": {"community_id": 1, "wait": True, "start": "2025-06-01T02:00:00+02:00", "intervals": 6},
     "IntervalPrice": INTERVAL,
+    "OverThresholdRead": {"t": 18, "start": "2025-06-01T18:00:00Z", "price": 0.39, "cause": "tariff"},
     "AgentSchedule": SCHEDULE,
     "CappedAgent": CAPPED,
     "ShapingCapApplied": CAP_APPLIED,

@@ -40,8 +40,9 @@ def test_budget_a_delta_max_counts_every_bisection_step(db_path: Path) -> None:
             422,
             "limit-exceeded",
         )
-        assert p["limit"] == "max_job_flops" and p["estimate"]["solves"] == 30  # 20 steps + the bracket
-        assert p["value"] == _paper_estimate(30).flops
+        # 20 steps, the bracket and the clearing at q → 0 (solver.shaping.require_reachable)
+        assert p["limit"] == "max_job_flops" and p["estimate"]["solves"] == 31
+        assert p["value"] == _paper_estimate(31).flops
         # a closed-form bound is one evaluation, within the budget
         assert client.post(f"/admin/communities/{c.id}/delta-max", json={"method": "theorem3"}).status_code == 200
 
@@ -76,7 +77,7 @@ def test_budget_a_safe_delta_max_with_tracking_buildings_counts_its_box_points(d
         register(client, c, {k: grid[k] for k in ("name", "A", "B", "H", "R", "x0", "q")}, forecast=grid["supply"])
         shapes.append((len(grid["A"]), len(grid["B"][0])))
     one = solver.estimate_cost(shapes, 24)
-    without_box = 10 + steps + 24  # the bracket allowance, the steps, the scan
+    without_box = 1 + 10 + steps + 24  # the clearing at q → 0, the bracket allowance, the steps, the scan
     with running_app(db_path, max_job_flops=without_box * one.flops) as client:
         before = row_counts(db_path)
         p = assert_problem(

@@ -128,3 +128,17 @@ def test_cli_shape_plots_the_default_safe_search(tmp_path: Path, capsys: pytest.
     assert main(["shape", PAPER, "--plot", str(svg)]) == 0
     assert capsys.readouterr().err == f"microclear: wrote the safe search plot (svg) to {svg}\n"
     assert b"<svg" in svg.read_bytes() and b"the safe search" in svg.read_bytes()
+
+
+def test_shape_a_threshold_no_cap_reaches_is_one_line_naming_the_cause(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """The example microgrid with its grid connection imports at 0.18 at night: with λ† = 0.09 no cap
+    reaches it (the tariff sets the price), said in one line with the first interval, exit 3."""
+    scenario = json.loads((EXAMPLES / "microgrid_grid.json").read_text(encoding="utf-8"))
+    scenario["price_threshold"] = 0.09
+    path = tmp_path / "low.json"
+    path.write_text(json.dumps(scenario))
+    assert main(["shape", str(path)]) == 3
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and "no shaping cap reaches λ† = 0.09" in err and "'tariff'" in err and "first t = 0" in err

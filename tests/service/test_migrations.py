@@ -132,7 +132,8 @@ def test_migration_downgrade_and_upgrade_keep_every_child_row(tmp_path: Path) ->
 
 
 #: fields later revisions added to the version 2 documents (0007: windows, belief times, x0 sources;
-#: 0008: the grid connection, version 3; 0012: how x0 was carried to the window's start)
+#: 0008: the grid connection, version 3; 0012: how x0 was carried to the window's start, and the
+#: intervals above λ† with their causes)
 _AFTER_0006 = {
     "as_of",
     "x0_source",
@@ -141,6 +142,7 @@ _AFTER_0006 = {
     "x0_age",
     "x0_stale",
     "x0_deviation",
+    "over_threshold",
     "uploads",
     "currency",
     "timezone",
@@ -239,8 +241,8 @@ def test_migration_0006_rewrites_stored_json_to_one_snapshot_schema_and_back(tmp
         assert q_after[1]["packages"] == {}
         # every other stored document is back as it was, hashes included
         others = [r for r in after["runs"] if r[0] != queued], [r for r in before["runs"] if r[0] != queued]
-        assert [(i, _as_in_0006(s), res) for i, s, _, res in others[0]] == [
-            (i, _as_in_0006(s), res) for i, s, _, res in others[1]
+        assert [(i, _as_in_0006(s), _as_in_0006(res)) for i, s, _, res in others[0]] == [
+            (i, _as_in_0006(s), _as_in_0006(res)) for i, s, _, res in others[1]
         ]
         assert _as_in_0006(after["jobs"]) == _as_in_0006(before["jobs"]) and after["shaping"] == before["shaping"]
         for _, doc, digest, res in after["runs"]:

@@ -1,0 +1,70 @@
+"""λ† that cannot be met says why (issue 30): a run lists each interval priced above λ† with its
+cause, and a δ_max that no cap can reach is a 422 ``threshold-unreachable`` naming the cause and
+the first interval — before any search, never "increase steps" (real app, worker and solver)."""
+
+from __future__ import annotations
+
+import json
+from datetime import datetime, timedelta
+from pathlib import Path
+from typing import Any
+
+import solver
+
+from .support import AppClient, assert_problem, create_community, register
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def _short_microgrid(client: AppClient, price_threshold: float) -> Any:
+    """Three of the example's air-conditioned buildings and its night supply, with a tenth of the
+    PV: holding their setpoints alone then needs more than the supply in the afternoon."""
+    microgrid = json.loads((ROOT / "examples" / "microgrid.json").read_text(encoding="utf-8"))
+    c = create_community(
+        client, "short", horizon=24, price_threshold=price_threshold, start="2027-01-20T00:00:00+11:00"
+    )
+    for a in [a for a in microgrid["agents"] if "building" in a][:3]:
+        spec = {k: v for k, v in a["building"].items() if k != "interval_minutes"}
+        spec["supply_kwh"] = [0.1 * v for v in spec["supply_kwh"]]
+        r = client.post(
+            f"/communities/{c.id}/agents", json={"name": a["name"], "building": spec}, token=c.enrollment_key
+        )
+        assert r.status_code == 201, r.text
+    night = next(a for a in microgrid["agents"] if a["name"] == "grid")
+    body = {k: night[k] for k in ("name", "A", "B", "H", "R", "x0", "q")}
+    register(client, c, body, forecast=[0.1 * v for v in night["supply"]])
+    return c
+
+
+def test_a_run_lists_every_interval_above_the_threshold_with_its_cause(client: AppClient) -> None:
+    c = _short_microgrid(client, price_threshold=0.01)
+    run = client.post("/clear", json={"community_id": c.id}).json()
+    assert run["status"] == "succeeded" and run["within_threshold"] is False
+    over = run["over_threshold"]
+    prices = run["prices"]
+    assert [o["t"] for o in over] == [t for t, p in enumerate(prices) if p > 0.01 * (1 + 1e-4) + 1e-9]
+    by_t = {i["t"]: i for i in run["intervals"]}
+    for o in over:
+        assert o["price"] == prices[o["t"]] and o["cause"] in solver.CAUSES
+        assert o["start"] == by_t[o["t"]]["start"]
+    assert {o["cause"] for o in over} <= {"tracking", "supply"}  # no grid connection: the balance sets them
+    assert "tracking" in {o["cause"] for o in over}
+
+
+def test_a_threshold_no_cap_reaches_is_refused_with_its_cause_and_first_interval(client: AppClient) -> None:
+    c = _short_microgrid(client, price_threshold=0.01)
+    r = client.post(f"/admin/communities/{c.id}/delta-max", json={})
+    p = assert_problem(r, 422, "threshold-unreachable")
+    assert p["cause"] == "tracking" and isinstance(p["interval"], int)
+    first = p["intervals"][0]
+    assert (first["t"], first["cause"]) == (p["interval"], p["cause"]) and first["start"] == p["interval_start"]
+    start = datetime.fromisoformat(p["interval_start"].replace("Z", "+00:00"))
+    assert start == datetime.fromisoformat("2027-01-20T00:00:00+11:00") + timedelta(hours=p["interval"])
+    assert "no shaping cap reaches λ† = 0.01" in p["detail"] and "increase steps" not in p["detail"]
+    assert client.get(f"/communities/{c.id}").json()["shaping_cap"] is None  # nothing applied
+    # the same community with a λ† above its price at q → 0: a cap, applied
+    ok = client.patch(f"/communities/{c.id}", json={"price_threshold": 5.0})
+    assert ok.status_code == 200, ok.text
+    r = client.post(f"/admin/communities/{c.id}/delta-max", json={})
+    assert r.status_code == 200, r.text
+    assert r.json()["applied"] is True and r.json()["delta_max"] > 0
