@@ -25,7 +25,19 @@ from service.store.db import make_engine, make_session_factory, require_migrated
 from service.web import docs, errors
 from service.web.metrics import Metrics
 from service.web.middleware import STACK
-from service.web.routes import admin, communities, dashboard, health, jobs, openadr, ops, plots, runs, schedules
+from service.web.routes import (
+    admin,
+    alerts,
+    communities,
+    dashboard,
+    health,
+    jobs,
+    openadr,
+    ops,
+    plots,
+    runs,
+    schedules,
+)
 from service.web.runtime import JobNotifier, Runtime
 from service.worker import Worker
 
@@ -111,7 +123,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         redoc_url=None,
     )
     errors.install(app)
-    for module in (health, ops, communities, runs, schedules, admin, jobs, plots, dashboard, openadr):
+    for module in (health, ops, communities, runs, schedules, alerts, admin, jobs, plots, dashboard, openadr):
         app.include_router(module.router)
     openapi.install(app)
     docs.install(app)

@@ -1235,6 +1235,32 @@ class ScheduleSlotRead(BaseModel):
     decided_at: datetime
 
 
+# --- alerts ----------------------------------------------------------------------------
+
+AlertKind = Literal["price_above_threshold", "stale_state", "run_failed", "slot_late", "slot_skipped", "slot_failed"]
+
+
+class AlertRead(BaseModel):
+    """Something the coordinator should know (``service.domain.alerts``): ``price_above_threshold``
+    (a run priced intervals above λ†; ``data.cause``: tariff, feeder_limit, tracking or supply, and
+    ``data.intervals``), ``stale_state`` (a run started from measurements older than max_state_age),
+    ``run_failed`` (``data.problem``), ``slot_late`` / ``slot_skipped`` / ``slot_failed`` (a
+    schedule's slot)."""
+
+    model_config = ConfigDict(from_attributes=True)
+
+    id: int
+    community_id: int
+    kind: AlertKind
+    at: datetime = Field(description="when it concerns: the first interval above λ†, a window's start, UTC")
+    detail: str = Field(description="one sentence saying what happened and why")
+    data: dict[str, Any] = Field(description="the facts behind it (the kind says which)")
+    run_id: int | None = Field(description="the clearing run it is about, if any")
+    created_at: datetime
+    acknowledged_at: datetime | None = Field(description="when the admin acknowledged it (null: not yet)")
+    acknowledged_by: str | None
+
+
 # --- dashboard -------------------------------------------------------------------------
 
 

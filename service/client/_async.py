@@ -456,6 +456,28 @@ class AsyncClient:
     async def list_schedule_slots(self, community_id: int, schedule_id: int) -> list[api.ScheduleSlotRead]:
         return await self.send(self._calls.list_schedule_slots(community_id, schedule_id))
 
+    # --- alerts ----------------------------------------------------------------------------
+
+    async def list_alerts(
+        self,
+        community_id: int,
+        *,
+        kinds: list[str] | None = None,
+        since: datetime | None = None,
+        until: datetime | None = None,
+        acknowledged: bool | None = None,
+        limit: int | None = None,
+        before: int | None = None,
+    ) -> list[api.AlertRead]:
+        """The community's alerts, newest first (admin): of ``kinds``, at in [since, until), acknowledged or not."""
+        call = self._calls.list_alerts(
+            community_id, kinds=kinds, since=since, until=until, acknowledged=acknowledged, limit=limit, before=before
+        )
+        return await self.send(call)
+
+    async def acknowledge_alert(self, community_id: int, alert_id: int) -> api.AlertRead:
+        return await self.send(self._calls.acknowledge_alert(community_id, alert_id))
+
     # --- OpenADR 3: the read-only VTN subset ------------------------------------------------
 
     async def openadr_programs(self, *, skip: int | None = None, limit: int | None = None) -> list[api.OpenADRProgram]:

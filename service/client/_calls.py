@@ -283,6 +283,31 @@ class Calls:
         template = "/communities/{community_id}/schedules/{schedule_id}/slots"
         return build("GET", template, model_list(api.ScheduleSlotRead), key=None, path=p)
 
+    # --- alerts ----------------------------------------------------------------------------
+
+    def list_alerts(
+        self,
+        community_id: int,
+        *,
+        kinds: list[str] | None,
+        since: datetime | None,
+        until: datetime | None,
+        acknowledged: bool | None,
+        limit: int | None,
+        before: int | None,
+    ) -> Call[list[api.AlertRead]]:
+        params: dict[str, Any] = {"kind": kinds, "since": since, "until": until, "limit": limit, "before": before}
+        if acknowledged is not None:
+            params["acknowledged"] = "true" if acknowledged else "false"
+        c = {"community_id": community_id}
+        parse = model_list(api.AlertRead)
+        return build("GET", "/communities/{community_id}/alerts", parse, key=None, path=c, params=params)
+
+    def acknowledge_alert(self, community_id: int, alert_id: int) -> Call[api.AlertRead]:
+        p = {"community_id": community_id, "alert_id": alert_id}
+        template = "/communities/{community_id}/alerts/{alert_id}/acknowledge"
+        return build("POST", template, model(api.AlertRead), key=self.key, path=p)
+
     # --- OpenADR 3: the read-only VTN subset ------------------------------------------------
 
     def openadr_programs(self, skip: int | None, limit: int | None) -> Call[list[api.OpenADRProgram]]:

@@ -32,7 +32,7 @@ Body = BaseModel | Mapping[str, Any]
 #: a series upload: JSON (a model or a mapping) or CSV text (``start,<unit>`` header)
 SeriesBody = BaseModel | Mapping[str, Any] | str | bytes
 #: a query value
-QueryValue = str | int | float | datetime
+QueryValue = str | int | float | datetime | list[str]
 
 
 class Route(NamedTuple):
@@ -84,6 +84,8 @@ ROUTES: dict[tuple[str, str], Route] = {
     ("PATCH", "/communities/{community_id}/schedules/{schedule_id}"): Route("update_schedule"),
     ("DELETE", "/communities/{community_id}/schedules/{schedule_id}"): Route("delete_schedule"),
     ("GET", "/communities/{community_id}/schedules/{schedule_id}/slots"): Route("list_schedule_slots"),
+    ("GET", "/communities/{community_id}/alerts"): Route("list_alerts"),
+    ("POST", "/communities/{community_id}/alerts/{alert_id}/acknowledge"): Route("acknowledge_alert"),
     ("GET", "/communities/{community_id}/dashboard"): Route("dashboard_page"),
     ("GET", "/communities/{community_id}/dashboard/data"): Route("dashboard_data"),
     ("POST", "/clear"): Route("clear", idempotent=True),
@@ -266,7 +268,7 @@ class Call(Generic[T]):
     method: str
     path: str
     parse: Callable[[httpx.Response], T]
-    params: Mapping[str, str] | None = None
+    params: Mapping[str, str | list[str]] | None = None
     json: Any = None
     content: bytes | None = None
     headers: Mapping[str, str] = field(default_factory=dict)
@@ -330,7 +332,10 @@ def build(
     )
 
 
-def _query(value: QueryValue) -> str:
+def _query(value: QueryValue) -> str | list[str]:
+    """A query value as sent: ISO 8601 for a datetime, a list repeated (``kind=a&kind=b``)."""
+    if isinstance(value, list):
+        return [str(v) for v in value]
     return value.isoformat() if isinstance(value, datetime) else str(value)
 
 

@@ -448,6 +448,28 @@ class Client:
     def list_schedule_slots(self, community_id: int, schedule_id: int) -> list[api.ScheduleSlotRead]:
         return self.send(self._calls.list_schedule_slots(community_id, schedule_id))
 
+    # --- alerts ----------------------------------------------------------------------------
+
+    def list_alerts(
+        self,
+        community_id: int,
+        *,
+        kinds: list[str] | None = None,
+        since: datetime | None = None,
+        until: datetime | None = None,
+        acknowledged: bool | None = None,
+        limit: int | None = None,
+        before: int | None = None,
+    ) -> list[api.AlertRead]:
+        """The community's alerts, newest first (admin): of ``kinds``, at in [since, until), acknowledged or not."""
+        call = self._calls.list_alerts(
+            community_id, kinds=kinds, since=since, until=until, acknowledged=acknowledged, limit=limit, before=before
+        )
+        return self.send(call)
+
+    def acknowledge_alert(self, community_id: int, alert_id: int) -> api.AlertRead:
+        return self.send(self._calls.acknowledge_alert(community_id, alert_id))
+
     # --- OpenADR 3: the read-only VTN subset ------------------------------------------------
 
     def openadr_programs(self, *, skip: int | None = None, limit: int | None = None) -> list[api.OpenADRProgram]:

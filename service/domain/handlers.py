@@ -40,11 +40,12 @@ from service.bridge import (
     problem_uncertified,
 )
 from service.config import Settings
+from service.domain import alerts
 from service.domain.inputs import default_start, shaping_cap
 from service.enums import JobKind, JobStatus, ShapingMethod
 from service.problems import ProblemError
 from service.sandbox import Emit
-from service.store.models import Job, ShapingRecord, utcnow
+from service.store.models import ClearingRun, Job, ShapingRecord, utcnow
 
 log = logging.getLogger("microclear.worker")
 
@@ -267,10 +268,12 @@ class ClearHandler:
             record_cap(session, job_id=job_id, outcome=computed.recomputed_cap, inputs=snapshot.inputs, apply=True)
         if computed.problem is not None:
             body = computed.problem.to_dict()
-            self._finish_run(session, prepared.run_id, snapshot, failure=body)
+            run = self._finish_run(session, prepared.run_id, snapshot, failure=body)
+            alerts.for_failed_run(session, run, body)
             return Finished(JobStatus.FAILED, error=body)
         assert computed.outcome is not None
-        self._finish_run(session, prepared.run_id, snapshot, outcome=computed.outcome)
+        run = self._finish_run(session, prepared.run_id, snapshot, outcome=computed.outcome)
+        alerts.for_run(session, run, snapshot, computed.outcome)
         summary = f"run {prepared.run_id} cleared, max price {computed.outcome.max_price:.6g}"
         return Finished(JobStatus.SUCCEEDED, result={"clearing_run_id": prepared.run_id}, summary=summary)
 
@@ -280,6 +283,7 @@ class ClearHandler:
         run = repo.run_for_job(session, job_id)
         if run is not None:
             repo.finish_run(session, run, status=JobStatus.FAILED, failure=problem)
+            alerts.for_failed_run(session, run, problem)
 
     @staticmethod
     def _finish_run(
@@ -289,7 +293,7 @@ class ClearHandler:
         *,
         outcome: ClearingOutcome | None = None,
         failure: dict[str, Any] | None = None,
-    ) -> None:
+    ) -> ClearingRun:
         run = repo.get_run(session, run_id)
         if run is None:
             raise LookupError(f"clearing run {run_id} is gone")
@@ -308,6 +312,7 @@ class ClearHandler:
         inside = community is not None and run.window_start < default_start(community) <= run.window_end
         if outcome is not None and community is not None and inside:
             repo.touch_inputs(session, community.id)
+        return run
 
 
 # --- delta_max -------------------------------------------------------------------------

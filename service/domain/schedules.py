@@ -25,6 +25,7 @@ from sqlalchemy.orm import Session
 
 import service.domain.timegrid as timegrid
 from service.config import Settings
+from service.domain import alerts
 from service.domain.auth import Principal, require_admin
 from service.domain.communities import community_or_404
 from service.domain.runs import submit_clear
@@ -170,6 +171,7 @@ def _decide(factory: SessionFactory, settings: Settings, schedule_id: int, decis
         session.flush()  # the unique (schedule, window start) claims the slot now
         row.last_window_start = slot.window_start
         if decision.action == timegrid.Action.SKIP:
+            alerts.for_slot(session, row.community_id, record)
             return 0
         window = ClearRequest(community_id=row.community_id, start=slot.window_start, end=slot.window_end)
         try:
@@ -187,9 +189,11 @@ def _decide(factory: SessionFactory, settings: Settings, schedule_id: int, decis
         except ProblemError as exc:
             record.action = "failed"
             record.problem = exc.to_dict()
+            alerts.for_slot(session, row.community_id, record)
             log.warning("schedule %d: the window from %s was not cleared: %s", schedule_id, slot.window_start, exc)
             return 0
         record.run_id = run_id
+        alerts.for_slot(session, row.community_id, record)  # a late one says so
         log.info("schedule %d: %s the window from %s (run %d)", schedule_id, decision.action, slot.window_start, run_id)
         return 1
 

@@ -345,6 +345,26 @@ class ScheduleSlot(Base):
     decided_at: Mapped[datetime] = mapped_column(default=utcnow)
 
 
+class Alert(Base):
+    """Something the coordinator should know about a community (``service.domain.alerts``): a
+    price above λ† with its cause, a stale state, a failed run, a schedule slot fired late,
+    skipped or failed.  ``at`` is when it concerns (an interval's start, a window's start)."""
+
+    __tablename__ = "alert"
+    __table_args__ = (Index("ix_alert_community_created", "community_id", "created_at"),)
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    community_id: Mapped[int] = mapped_column(ForeignKey("community.id", ondelete="CASCADE"))
+    kind: Mapped[str] = mapped_column(String(32))
+    at: Mapped[datetime]
+    detail: Mapped[str] = mapped_column(Text)
+    data: Mapped[dict[str, Any]]
+    run_id: Mapped[int | None] = mapped_column(ForeignKey("clearing_run.id", ondelete="SET NULL"))
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)
+    acknowledged_at: Mapped[datetime | None]
+    acknowledged_by: Mapped[str | None] = mapped_column(String(50))
+
+
 class IdempotencyKey(Base):
     """A request sent with ``Idempotency-Key``: the first one's response, replayed to repeats.
 
@@ -389,6 +409,7 @@ class WorkerHeartbeat(Base):
 __all__ = [
     "Agent",
     "AgentState",
+    "Alert",
     "Base",
     "ClearingRun",
     "Community",

@@ -17,6 +17,7 @@ from service.enums import JobStatus
 from service.store.models import (
     Agent,
     AgentState,
+    Alert,
     ClearingRun,
     Community,
     CommunityChange,
@@ -357,6 +358,52 @@ def runs_covering(
         .order_by(ClearingRun.window_start.desc(), ClearingRun.id.desc())
         .limit(limit)
     ).all()
+
+
+# --- alerts ----------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class AlertQuery:
+    """Which alerts of a community to list: of ``kinds`` (None: all), with ``at`` in [since, until),
+    acknowledged or not (None: both), at most ``limit`` with ids below ``before`` (the next page)."""
+
+    kinds: tuple[str, ...] | None = None
+    since: datetime | None = None
+    until: datetime | None = None
+    acknowledged: bool | None = None
+    limit: int | None = None
+    before: int | None = None
+
+
+def add_alert(session: Session, alert: Alert) -> Alert:
+    session.add(alert)
+    session.flush()
+    return alert
+
+
+def get_alert(session: Session, community_id: int, alert_id: int) -> Alert | None:
+    alert = session.get(Alert, alert_id)
+    return alert if alert is not None and alert.community_id == community_id else None
+
+
+def list_alerts(session: Session, community_id: int, query: AlertQuery = AlertQuery()) -> Sequence[Alert]:
+    """The community's alerts, newest first, as ``query`` selects them."""
+    stmt = select(Alert).where(Alert.community_id == community_id)
+    if query.kinds is not None:
+        stmt = stmt.where(Alert.kind.in_(query.kinds))
+    if query.since is not None:
+        stmt = stmt.where(Alert.at >= query.since)
+    if query.until is not None:
+        stmt = stmt.where(Alert.at < query.until)
+    if query.acknowledged is not None:
+        stmt = stmt.where(Alert.acknowledged_at.is_not(None) if query.acknowledged else Alert.acknowledged_at.is_(None))
+    if query.before is not None:
+        stmt = stmt.where(Alert.id < query.before)
+    stmt = stmt.order_by(Alert.id.desc())
+    if query.limit is not None:
+        stmt = stmt.limit(query.limit)
+    return session.scalars(stmt).all()
 
 
 # --- community history -----------------------------------------------------------------

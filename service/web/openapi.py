@@ -529,6 +529,23 @@ EXAMPLES: dict[str, Any] = {
     "ClearRequest": {"community_id": 1, "wait": True, "start": "2025-06-01T02:00:00+02:00", "intervals": 6},
     "IntervalPrice": INTERVAL,
     "OverThresholdRead": {"t": 18, "start": "2025-06-01T18:00:00Z", "price": 0.39, "cause": "tariff"},
+    "AlertRead": {
+        "id": 7,
+        "community_id": 1,
+        "kind": "price_above_threshold",
+        "at": "2025-06-01T18:00:00Z",
+        "detail": "run 41: 3 intervals above λ† = 0.35 from 2025-06-01T18:00:00Z (highest 0.39): the grid's tariff "
+        "sets the price (no cap lowers it while the community imports)",
+        "data": {
+            "cause": "tariff",
+            "price_threshold": 0.35,
+            "intervals": [{"t": 18, "start": "2025-06-01T18:00:00Z", "price": 0.39}],
+        },
+        "run_id": 41,
+        "created_at": "2025-05-31T12:00:03Z",
+        "acknowledged_at": None,
+        "acknowledged_by": None,
+    },
     "AgentSchedule": SCHEDULE,
     "CappedAgent": CAPPED,
     "ShapingCapApplied": CAP_APPLIED,

@@ -280,6 +280,8 @@ def test_client_async_clears_waits_and_streams_a_delta_max_job(server: Server) -
     job followed over its event stream to ``end``, a problem as MicroclearError, plots as bytes."""
     with server.api(ADMIN) as setup:
         cid, agents = _paper(setup)
+        low, _ = _paper(setup, "paper-at-10")  # no cap: its prices go above λ† = 10
+        setup.update_community(low, {"price_threshold": 10.0})
 
     async def flow() -> None:
         sleeps: list[float] = []
@@ -307,6 +309,16 @@ def test_client_async_clears_waits_and_streams_a_delta_max_job(server: Server) -
             with pytest.raises(MicroclearError) as caught:
                 await api.with_token(b1_token).update_agent(cid, b1, {"q": 1.0})
             assert caught.value.slug == "shaping-cap-exceeded" and caught.value.extensions["value"] == 1.0
+            # λ† below the paper's prices and no cap: the run is above it, and says why (alerts)
+            above = await api.clear(low)
+            assert above.over_threshold and {o.cause for o in above.over_threshold} == {"supply"}
+            said = await api.list_alerts(low, kinds=["price_above_threshold", "run_failed"])
+            assert [(a.kind, a.run_id, a.data["cause"]) for a in said] == [
+                ("price_above_threshold", above.id, "supply")
+            ]
+            done = await api.acknowledge_alert(low, said[0].id)
+            assert done.acknowledged_at is not None
+            assert await api.list_alerts(low, acknowledged=False) == []
 
     asyncio.run(flow())
 

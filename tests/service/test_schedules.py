@@ -12,7 +12,8 @@ import numpy as np
 import pytest
 
 import service.clock as clock
-from service.domain import communities, runs, schedules
+import service.store.repository as repo
+from service.domain import alerts, communities, runs, schedules
 from service.schemas import AgentCreate, CommunityCreate, ForecastPut, ScheduleCreate, ScheduleUpdate, StatePut
 from service.store import db
 from service.worker import Worker
@@ -180,6 +181,13 @@ def test_schedules_rolling_carries_the_state_and_commits_each_interval_once(
     assert [x.action for x in slots if origin <= x.window_start < origin + 12 * Q] == ["fire"] * 12
     after = [x.action for x in slots if x.window_start >= origin + 12 * Q]
     assert after.count("late") <= 1 and set(after) <= {"skip", "late", "failed"} and "skip" in after
+    # each slot not fired on time is an alert, at its window's start (issue 30)
+    with db.unit_of_work(store) as s:
+        said = alerts.list_alerts(s, ADMIN, cid, repo.AlertQuery(kinds=("slot_late", "slot_skipped", "slot_failed")))
+    kinds = {"late": "slot_late", "skip": "slot_skipped", "failed": "slot_failed"}
+    missed = [x for x in slots if x.action != "fire"]
+    assert sorted((a.at, a.kind) for a in said) == sorted((x.window_start, kinds[x.action]) for x in missed)
+    assert all(a.data["schedule_id"] == sid and a.acknowledged_at is None for a in said)
     # paused: nothing fires; resumed: what was missed is not fired late
     with db.unit_of_work(store) as s:
         schedules.update_schedule(s, ADMIN, cid, sid, ScheduleUpdate(paused=True))

@@ -1,0 +1,85 @@
+"""Alerts (issue 30): a promise not kept is said when it happens, with its cause — a price above λ†,
+a stale state, a failed run — listed by kind, time and acknowledgement, acknowledged by the admin
+(real app, worker and solver; a fresh SQLite file per test)."""
+
+from __future__ import annotations
+
+from datetime import datetime, timedelta
+from typing import Any
+
+from .support import AppClient, assert_problem
+from .test_affordability import _short_microgrid
+
+
+def _alerts(client: AppClient, cid: int, **params: Any) -> list[dict[str, Any]]:
+    r = client.get(f"/communities/{cid}/alerts", params=params)
+    assert r.status_code == 200, r.text
+    out: list[dict[str, Any]] = r.json()
+    return out
+
+
+def test_alerts_a_price_above_the_threshold_is_an_alert_per_cause_with_its_intervals(client: AppClient) -> None:
+    c = _short_microgrid(client, price_threshold=0.01)
+    assert _alerts(client, c.id) == []
+    run = client.post("/clear", json={"community_id": c.id}).json()
+    assert run["status"] == "succeeded" and run["over_threshold"]
+    said = _alerts(client, c.id, kind="price_above_threshold")
+    by_cause: dict[str, list[dict[str, Any]]] = {}
+    for o in run["over_threshold"]:
+        by_cause.setdefault(o["cause"], []).append({"t": o["t"], "start": o["start"], "price": o["price"]})
+    assert {a["data"]["cause"]: a["data"]["intervals"] for a in said} == by_cause
+    for a in said:
+        assert a["run_id"] == run["id"] and a["at"] == a["data"]["intervals"][0]["start"]
+        assert a["data"]["price_threshold"] == 0.01 and "above λ† = 0.01" in a["detail"]
+        assert a["acknowledged_at"] is None
+    # filtered by time: only the alerts whose first interval is at or after `since`
+    last = max(a["at"] for a in said)
+    assert [a["at"] for a in _alerts(client, c.id, since=last)] == [last]
+    assert _alerts(client, c.id, until=min(a["at"] for a in said)) == []
+
+
+def test_alerts_are_acknowledged_once_by_the_admin_and_filtered_by_it(client: AppClient) -> None:
+    c = _short_microgrid(client, price_threshold=0.01)
+    client.post("/clear", json={"community_id": c.id})
+    first, *rest = _alerts(client, c.id)
+    r = client.post(f"/communities/{c.id}/alerts/{first['id']}/acknowledge")
+    assert r.status_code == 200, r.text
+    done = r.json()
+    assert done["acknowledged_at"] is not None and done["acknowledged_by"] == "admin"
+    again = client.post(f"/communities/{c.id}/alerts/{first['id']}/acknowledge").json()
+    assert again["acknowledged_at"] == done["acknowledged_at"]  # the first acknowledgement stands
+    assert [a["id"] for a in _alerts(client, c.id, acknowledged="true")] == [first["id"]]
+    assert [a["id"] for a in _alerts(client, c.id, acknowledged="false")] == [a["id"] for a in rest]
+    # what is refused: another community's alert, an unknown kind, an agent's token
+    assert_problem(client.post(f"/communities/{c.id}/alerts/999/acknowledge"), 404, "not-found")
+    assert_problem(client.get(f"/communities/{c.id}/alerts", params={"kind": "weather"}), 422, "validation")
+    token = next(iter(c.tokens.values()))
+    assert_problem(client.get(f"/communities/{c.id}/alerts", token=token), 403, "forbidden")
+    assert_problem(client.get("/communities/999/alerts"), 404, "not-found")
+
+
+def test_alerts_a_stale_state_and_a_failed_run_say_so(client: AppClient) -> None:
+    c = _short_microgrid(client, price_threshold=5.0)
+    aid, token = c.agents["grid"], c.tokens["grid"]  # the night supply, registered with its matrices
+    start = datetime.fromisoformat("2027-01-20T00:00:00+11:00")
+    r = client.put(
+        f"/communities/{c.id}/agents/{aid}/state",
+        json={"at": (start - timedelta(hours=9)).isoformat(), "x": [0.0]},
+        token=token,
+    )
+    assert r.status_code == 200, r.text
+    run = client.post("/clear", json={"community_id": c.id}).json()
+    assert run["status"] == "succeeded"
+    (stale,) = _alerts(client, c.id, kind="stale_state")
+    assert stale["run_id"] == run["id"] and stale["data"]["agents"][0]["agent_id"] == aid
+    assert stale["data"]["agents"][0]["age"] == "PT9H" and "stale" in stale["detail"]
+    # a cap for λ† = 5, then λ† lowered below the price at q → 0: the next clearing recomputes the
+    # stale cap, no cap reaches the new λ†, and the failed run is an alert with its problem
+    assert client.post(f"/admin/communities/{c.id}/delta-max", json={}).status_code == 200
+    assert client.patch(f"/communities/{c.id}", json={"price_threshold": 0.01}).status_code == 200
+    later = {"community_id": c.id, "start": (start + timedelta(hours=1)).isoformat(), "intervals": 23}
+    problem = assert_problem(client.post("/clear", json=later), 422, "threshold-unreachable")
+    assert client.get(f"/clearings/{problem['run_id']}").json()["status"] == "failed"
+    (alert,) = _alerts(client, c.id, kind="run_failed")
+    assert alert["run_id"] == problem["run_id"] and alert["data"]["problem"]["type"].endswith("threshold-unreachable")
+    assert alert["data"]["problem"]["cause"] == "tracking" and "no shaping cap reaches" in alert["detail"]
