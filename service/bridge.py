@@ -672,7 +672,7 @@ class OverThresholdInterval(_Frozen):
 
     t: int = Field(description="interval index of the window")
     price: float = Field(description="λ*_t, currency/kWh")
-    cause: Literal["tariff", "feeder_limit", "tracking", "supply"] = Field(
+    cause: Literal["tariff", "feeder_limit", "tracking", "supply", "terminal"] = Field(
         description="tariff: the grid's tariff sets the price (no cap lowers it while the community imports); "
         "feeder_limit: the import is at its limit and the price above the tariff; tracking: the agents' references "
         "alone use more than the supply; supply: the supply is short of the agents' demand (a smaller q lowers it)"

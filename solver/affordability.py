@@ -15,7 +15,10 @@ cannot lower a price that something other than the agents' preferences sets.  Fo
   effort weight R_i pulls u_i towards ū_i whatever q_i, so as q → 0 the demand tends to
   Σ_i h_i(ū_i) (not to 0): where that exceeds C(t) the price stays positive at every cap;
 * ``supply``: otherwise: the community's own supply C(t) is short of what the agents want at
-  that interval (their transient from x(0)), which a smaller q does lower.
+  that interval (their transient from x(0)), which a smaller q does lower;
+* ``terminal`` (at q → 0 only, :func:`solver.shaping.require_reachable`): with a terminal
+  cost-to-go (:mod:`solver.terminal`) an agent whose A is unstable is stabilised beyond the
+  window whatever q — P_i(λ̄) does not vanish as Q_i → 0 — so its effort, and the price, stay.
 
 The sign convention is the solver's (:mod:`solver.result`): λ*_t ≥ 0 in currency per unit of
 resource (kWh), paid by buyers.
@@ -32,7 +35,7 @@ from .lq import LQProblem
 from .model import FloatArray
 
 #: the causes, in the order of the module docstring
-CAUSES = ("tariff", "feeder_limit", "tracking", "supply")
+CAUSES = ("tariff", "feeder_limit", "tracking", "supply", "terminal")
 #: a price counts as above λ† beyond this relative margin (the accuracy of a certified price,
 #: as ``ClearingResult.within_threshold`` judges it)
 THRESHOLD_RTOL = 1e-4

@@ -25,6 +25,7 @@ from numpy.typing import NDArray
 
 from .errors import InvalidMarketError
 from .model import Agent, FloatArray, GridConnection, Market
+from .terminal import cost_to_go
 
 IntArray = NDArray[np.int64]
 
@@ -139,8 +140,9 @@ def steady_inputs(agents: Sequence[Agent], T: int) -> FloatArray:
 def build(market: Market, T: int | None = None, terminal: Sequence[FloatArray] | None = None) -> LQProblem:
     """The canonical LQ problem of ``market`` over T intervals (T = N for a finite market).
 
-    ``terminal`` gives Q_T per agent (default Q_i, i.e. φ_i of Assumption 2).  The market's
-    grid connection travels with the problem.
+    ``terminal`` gives Q_T per agent; without it Q_T is the cost-to-go P_i(λ̄) when the market has
+    a ``terminal_price`` λ̄ (:func:`solver.terminal.cost_to_go`), else Q_i (φ_i of Assumption 2).
+    The market's grid connection travels with the problem.
     """
     horizon = market.horizon if T is None else T
     if horizon is None:
@@ -157,14 +159,20 @@ def build(market: Market, T: int | None = None, terminal: Sequence[FloatArray] |
         g = np.einsum("kij,ktj->kti", H, ubar)
         c0 = np.einsum("kti,kti->kt", ubar, g)
         xref = np.array([a.x_ref if a.x_ref is not None else np.zeros(a.d) for a in ags])
-        QT = np.array([terminal[i] for i in idx]) if terminal is not None else np.array([a.Q for a in ags])
+        A, B, Q, R = (np.array([getattr(a, M) for a in ags]) for M in ("A", "B", "Q", "R"))
+        if terminal is not None:
+            QT = np.array([terminal[i] for i in idx])
+        elif market.terminal_price is not None:
+            QT = cost_to_go(A, B, Q, R, H, market.terminal_price, names=tuple(a.name for a in ags))
+        else:
+            QT = Q.copy()
         groups.append(
             Group(
                 index=np.array(idx, dtype=np.int64),
-                A=np.array([a.A for a in ags]),
-                B=np.array([a.B for a in ags]),
-                Q=np.array([a.Q for a in ags]),
-                R=np.array([a.R for a in ags]),
+                A=A,
+                B=B,
+                Q=Q,
+                R=R,
                 H=H,
                 QT=QT,
                 x0=np.array([a.x0 for a in ags]) - xref,

@@ -411,7 +411,8 @@ class GridConnection:
 
 @dataclass(frozen=True, eq=False)
 class Market:
-    """A community market: agents, horizon N (``None`` = infinite), threshold λ† and grid connection.
+    """A community market: agents, horizon N (``None`` = infinite), threshold λ†, grid connection and
+    the price λ̄ of its terminal cost-to-go (``terminal_price``; None: the stage weight).
 
     Checks Assumption 1 (C(t) = Σ_i a_i(t) > 0 for every t) for a finite horizon and
     Assumption 4 (C(t) ≥ C > 0) for the infinite one.  With a ``grid`` (finite horizons
@@ -424,6 +425,9 @@ class Market:
     horizon: int | None
     price_threshold: float | None = None
     grid: GridConnection | None = None
+    #: λ̄ ≥ 0: every agent's terminal weight is its cost-to-go P_i(λ̄) (:mod:`solver.terminal`);
+    #: None: the stage weight Q_i (φ_i of Assumption 2)
+    terminal_price: float | None = None
 
     def __post_init__(self) -> None:
         agents = tuple(self.agents)
@@ -512,6 +516,21 @@ class Market:
                     rule="range",
                 )
             object.__setattr__(self, "price_threshold", cap_f)
+        if self.terminal_price is not None:
+            lam_bar = float(self.terminal_price)
+            if not np.isfinite(lam_bar) or lam_bar < 0.0:
+                raise InvalidMarketError(
+                    f"terminal_price (λ̄) must be a finite number ≥ 0, got {self.terminal_price!r}",
+                    field="terminal_price",
+                    rule="range",
+                )
+            if N is None:
+                raise InvalidMarketError(
+                    "terminal_price is for a finite horizon; an infinite-horizon market's tail is its DARE already",
+                    field="terminal_price",
+                    rule="finite_horizon",
+                )
+            object.__setattr__(self, "terminal_price", lam_bar)
         object.__setattr__(self, "agents", agents)
         object.__setattr__(self, "horizon", N)
 
@@ -562,6 +581,10 @@ class Market:
     def with_grid(self, grid: GridConnection | None) -> Market:
         """The same market with another grid connection (``None``: none)."""
         return replace(self, grid=grid)
+
+    def with_terminal_price(self, price: float | None) -> Market:
+        """The same market with every terminal weight the cost-to-go at λ̄ = ``price`` (None: Q_i)."""
+        return replace(self, terminal_price=price)
 
 
 def _check_grid(grid: GridConnection, N: int, C: FloatArray) -> None:

@@ -24,6 +24,9 @@ be a SERIES ``{"start": ..., "values": [...], "unit": "kWh" | "Wh" | "kW" | "W",
 the horizon (values after it are ignored); energy per interval, or average power converted
 with the interval (kWh = kW × hours).  :func:`resolve_series` gives a file's array twin.
 
+``"terminal_price": λ̄`` (a number ≥ 0, finite horizons) makes every agent's terminal weight its
+infinite-horizon cost-to-go at that price (:mod:`solver.terminal`); without it, the stage weight Q_i.
+
 A grid connection (docs/grid.md, :class:`solver.GridConnection`)::
 
     "grid": {"import_price": 0.30, "export_price": [0.08, ...] | SERIES,
@@ -67,6 +70,7 @@ MARKET_KEYS = {
     "start",
     "timezone",
     "grid",
+    "terminal_price",
 }
 SERIES_KEYS = {"start", "values", "unit", "resolution"}
 #: energy units of a series: (kWh per unit, True for average power: × the interval in hours)
@@ -553,11 +557,17 @@ def market_from_dict(data: Any) -> Market:
     cap = data.get(key)
     if cap is not None and (isinstance(cap, bool) or not isinstance(cap, (int, float))):
         raise InvalidMarketError(f"{key} must be a number, got {cap!r}", field=key, rule="numeric")
+    lam_bar = data.get("terminal_price")
+    if lam_bar is not None and (isinstance(lam_bar, bool) or not isinstance(lam_bar, (int, float))):
+        raise InvalidMarketError(
+            f"terminal_price must be a number, got {lam_bar!r}", field="terminal_price", rule="numeric"
+        )
     return Market(
         agents=tuple(agent_from_dict(a, i) for i, a in enumerate(agents)),
         horizon=horizon,
         price_threshold=cap,
         grid=None if data.get("grid") is None else connection_from_dict(data["grid"]),
+        terminal_price=lam_bar,
     )
 
 

@@ -28,6 +28,7 @@ import itertools
 import math
 import time
 from collections.abc import Callable
+from dataclasses import replace
 
 import numpy as np
 
@@ -36,6 +37,7 @@ from .errors import InfeasibleError, InvalidMarketError, NumericalError, SolverE
 from .lq import build
 from .model import FloatArray, Market
 from .result import CapCheck, ClearingResult, ShapingResult, Verification, VerifiedOn
+from .terminal import cost_to_go
 
 METHODS = ("bisection", "theorem2", "theorem3", "safe", "regula-falsi")
 #: points of (0, d_ϱ] on which :func:`safe_bisection` scans λ̄* from below by default
@@ -102,6 +104,13 @@ def theorem3_bound(market: Market) -> ShapingResult:
 
 def _closed_form(market: Market, method: str) -> ShapingResult:
     t0 = time.perf_counter()
+    if market.terminal_price is not None:
+        raise InvalidMarketError(
+            f"{method} is stated for the stage terminal weight φ_i = Q_i (Assumption 2); this market's terminal is "
+            "the cost-to-go at λ̄ (terminal_price): use safe or bisection",
+            field="method",
+            rule="terminal",
+        )
     N, cap, C = _require_finite(market, method)
     empty = np.flatnonzero(C <= 0.0)
     if empty.size:
@@ -258,7 +267,6 @@ def _uniform_q_price(market: Market, engine: str | None) -> Callable[[float], fl
     :func:`solver.clear` does.  Other engines clear
     ``market.with_uniform_q(δ)`` (:func:`_default_max_price`).
     """
-    from dataclasses import replace
 
     from .certificate import certify_problem
     from .clearing import DEFAULT_ENGINE, FALLBACK_STATUSES, solve_lq
@@ -281,11 +289,15 @@ def _uniform_q_price(market: Market, engine: str | None) -> Callable[[float], fl
         w = (delta - x0) / (x1 - x0)
         return np.maximum((1.0 - w) * solved[x0] + w * solved[x1], 0.0)
 
+    lam_T = market.terminal_price
+
     def lam_bar(delta: float) -> float:
         groups = []
         for g in base.groups:
             qI = np.broadcast_to(delta * np.eye(g.d), g.Q.shape)
-            groups.append(replace(g, Q=qI, QT=qI))
+            # the terminal weight as build() makes it for Q_i = δ·I: δ·I, or the cost-to-go P_i(λ̄) at δ·I
+            QT = qI if lam_T is None else cost_to_go(g.A, g.B, np.ascontiguousarray(qI), g.R, g.H, lam_T)
+            groups.append(replace(g, Q=qI, QT=QT))
         problem = replace(base, groups=tuple(groups))
         try:
             sol = solve_dual(problem, warm_start=start(delta))
@@ -901,6 +913,9 @@ def require_reachable(
     _, cap, _ = _require_finite(market, "safe")
     floor = clear(market.with_uniform_q(FLOOR_FRACTION * initial_upper), engine=engine, time_limit=time_limit)
     over = over_threshold(build(market), floor.prices, cap)
+    if market.terminal_price is not None:
+        # at q → 0 a demand the balance prices is the terminal cost-to-go's (solver.affordability)
+        over = tuple(replace(o, cause="terminal") if o.cause == "supply" else o for o in over)
     if over:
         first = over[0]
         why = {
@@ -908,6 +923,7 @@ def require_reachable(
             "feeder_limit": "the import is at its limit (the feeder binds) and the price is above the tariff",
             "tracking": "the agents' references alone use more than the supply there",
             "supply": "the supply is short of the agents' demand there",
+            "terminal": "the terminal cost-to-go stabilises an unstable agent beyond the window whatever q",
         }[first.cause]
         raise ThresholdUnreachableError(
             f"no shaping cap reaches λ† = {cap:g}: even as q → 0 the price stays above it at {len(over)} "

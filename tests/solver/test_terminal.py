@@ -1,0 +1,114 @@
+"""The terminal cost-to-go (solver.terminal, Market.terminal_price): P_i(λ̄) solves the priced
+DARE, and a window that ends with it acts as if the world went on at λ̄ (the principle of
+optimality); markets with it clear, certify and agree with the reference; δ_max evaluates the
+same markets it caps."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+import scipy.linalg as sla
+
+import solver
+from solver.lq import build
+from solver.riccati import best_response
+from solver.terminal import cost_to_go
+from tests.solver.markets import random_market
+
+
+@pytest.mark.parametrize("price", [0.0, 0.5, 10.0])
+def test_cost_to_go_solves_the_priced_dare_for_every_agent(price: float) -> None:
+    problem = build(random_market(7, n=40, N=3, shapes=((3, 2), (2, 1), (4, 3))))
+    for g in problem.groups:
+        P = cost_to_go(g.A, g.B, g.Q, g.R, g.H, price)
+        for j in range(g.k):
+            A, B, Q, R = g.A[j], g.B[j], g.Q[j], g.R[j] + price * g.H[j]
+            S = R + B.T @ P[j] @ B
+            residual = A.T @ P[j] @ A + Q - A.T @ P[j] @ B @ np.linalg.solve(S, B.T @ P[j] @ A) - P[j]
+            assert np.max(np.abs(residual)) <= 1e-9 * np.max(np.abs(P[j]))
+            K = -np.linalg.solve(S, B.T @ P[j] @ A)
+            assert np.max(np.abs(np.linalg.eigvals(A + B @ K))) < 1.0  # the stabilising solution
+            np.testing.assert_allclose(P[j], sla.solve_discrete_are(A, B, Q, R), rtol=1e-8, atol=0.0)
+            np.testing.assert_allclose(P[j], P[j].T)
+
+
+def test_cost_to_go_does_not_depend_on_the_unit_of_money() -> None:
+    g = build(random_market(8, n=10, N=2)).groups[0]
+    base = cost_to_go(g.A, g.B, g.Q, g.R, g.H, 0.3)
+    for f in (1e-6, 1e6):  # Q, R and λ̄ in a unit of money f times as large: P scales by f
+        np.testing.assert_allclose(cost_to_go(g.A, g.B, f * g.Q, f * g.R, g.H, f * 0.3), f * base, rtol=1e-9)
+
+
+@pytest.mark.parametrize("price", [0.0, 0.8])
+def test_a_window_ending_in_its_cost_to_go_acts_as_if_the_world_went_on_at_that_price(price: float) -> None:
+    """At prices λ̄ for ever, the best response over N = 8 with terminal P(λ̄) is the first 8
+    intervals of the best response over N = 400 (the principle of optimality), to 1e-9; with the
+    stage terminal Q it is not: the last interval's input is off (the window's end cuts the effort)."""
+    base = random_market(3, n=5, N=8, shapes=((3, 2), (2, 1)))
+    long = solver.Market(agents=tuple(replace(a, supply=np.resize(a.supply, 400)) for a in base.agents), horizon=400)
+    far = best_response(build(long), np.full(400, price))
+    carried = best_response(build(base.with_terminal_price(price)), np.full(8, price))
+    stage = best_response(build(base), np.full(8, price))
+    for (Xf, Uf), (Xc, Uc), (_, Us) in zip(far, carried, stage, strict=True):
+        scale = float(np.max(np.abs(Uf[:8])))
+        np.testing.assert_allclose(Uc, Uf[:8], rtol=0.0, atol=1e-9 * scale)
+        np.testing.assert_allclose(Xc, Xf[:9], rtol=0.0, atol=1e-9 * float(np.max(np.abs(Xf[:9]))))
+        assert np.max(np.abs(Us[-1] - Uf[7])) > 1e-5 * scale  # ≥ 10⁴ times the match above, at the end
+
+
+def test_a_market_with_a_terminal_cost_to_go_clears_certified_and_agrees_with_the_reference() -> None:
+    market = random_market(5, n=6, N=12, shapes=((3, 2), (2, 1)), supply_scale=0.1).with_terminal_price(0.4)
+    ours = solver.clear(market)
+    assert ours.certificate.certified and ours.solver.engine == "newton"
+    ref = solver.clear(market, engine="cvxpy")
+    assert ref.certificate.certified
+    np.testing.assert_allclose(ours.prices, ref.prices, rtol=1e-5, atol=1e-6 * ours.max_price)
+    stage = solver.clear(replace(market, terminal_price=None))
+    assert not np.allclose(stage.prices, ours.prices)  # the terminal weight is in the problem solved
+
+
+def test_delta_max_evaluates_the_market_it_caps_with_its_terminal_cost_to_go() -> None:
+    """λ̄*(δ) inside the search (the Newton engine on the built problem, Q_i = δ·I) uses the cost-to-go
+    at δ·I, as ``solver.clear`` of the market with q = δ does; Theorems 2 and 3 are stated for the
+    stage terminal weight and refuse the market."""
+    from solver.shaping import _uniform_q_price
+
+    paper = solver.load_market("examples/paper_finite.json").with_terminal_price(2.0)
+    # b3's A is unstable (spectral radius 1.076): its cost-to-go stabilises it at every q, so at q → 0
+    # the price stays ~20.7 > λ† = 20: no cap reaches λ†, and the cause says it is the terminal cost
+    with pytest.raises(solver.ThresholdUnreachableError) as unreachable:
+        solver.delta_max(paper)
+    assert {o.cause for o in unreachable.value.over} == {"terminal"}
+    assert solver.delta_max(replace(paper, terminal_price=None), method="bisection").delta_max > 0  # the stage weight
+    market = paper.with_price_threshold(40.0)
+    for delta in (0.01, 0.05):
+        direct = solver.clear(market.with_uniform_q(delta)).max_price
+        assert _uniform_q_price(market, None)(delta) == pytest.approx(direct, rel=1e-9)
+    result = solver.delta_max(market)
+    assert solver.clear(market.with_uniform_q(result.delta_max)).max_price <= market.price_threshold * (1 + 1e-6)  # type: ignore[operator]
+    for method in ("theorem2", "theorem3"):
+        with pytest.raises(solver.InvalidMarketError, match="stage terminal weight") as info:
+            solver.delta_max(market, method=method)
+        assert info.value.field == "method" and info.value.rule == "terminal"
+
+
+def test_terminal_price_is_checked_at_the_boundary_and_read_from_scenario_files() -> None:
+    market = random_market(1, n=2, N=4)
+    for bad in (-0.1, float("nan"), float("inf")):
+        with pytest.raises(solver.InvalidMarketError) as info:
+            market.with_terminal_price(bad)
+        assert info.value.field == "terminal_price" and info.value.rule == "range"
+    infinite = solver.load_market("examples/paper_infinite_s1.json")
+    with pytest.raises(solver.InvalidMarketError) as info:
+        infinite.with_terminal_price(0.5)
+    assert info.value.rule == "finite_horizon"
+    import json
+
+    data = json.loads(Path("examples/paper_finite.json").read_text(encoding="utf-8"))
+    assert solver.market_from_dict({**data, "terminal_price": 1.5}).terminal_price == 1.5
+    with pytest.raises(solver.InvalidMarketError) as info:
+        solver.market_from_dict({**data, "terminal_price": "high"})
+    assert info.value.field == "terminal_price"
