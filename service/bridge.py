@@ -267,6 +267,18 @@ class CommunityInput(_Frozen):
     start: str = Field(description="start of the window's interval 0, ISO 8601 UTC")
     currency: str = Field(default="EUR", description="ISO 4217 code")
     timezone: str = Field(default="UTC", description="IANA time zone")
+    terminal: Literal["stage", "cost_to_go"] = Field(default="stage", description="the window's terminal cost")
+    terminal_price: float | None = Field(
+        default=None, description="λ̄ of the cost-to-go terminal, currency/kWh (None with the stage terminal)"
+    )
+    terminal_run_id: int | None = Field(
+        default=None, description="the run whose mean firm price λ̄ is (None: no run before the window, λ̄ = 0)"
+    )
+
+    @property
+    def solver_terminal_price(self) -> float | None:
+        """``Market.terminal_price``: λ̄ for the cost-to-go terminal, None for the stage weight."""
+        return (self.terminal_price or 0.0) if self.terminal == "cost_to_go" else None
 
 
 def _capacity(limit: list[float | None] | None) -> list[float] | None:
@@ -365,6 +377,7 @@ class JobInputs(_Frozen):
             horizon=self.community.horizon,
             price_threshold=self.community.price_threshold,
             grid=None if self.grid is None else self.grid.to_solver(),
+            terminal_price=self.community.solver_terminal_price,
         )
 
     def require_solvable(self) -> None:
@@ -558,6 +571,7 @@ class Snapshot(_Frozen):
             horizon=self.inputs.community.horizon,
             price_threshold=self.inputs.community.price_threshold,
             grid=None if grid is None else grid.to_solver(),
+            terminal_price=self.inputs.community.solver_terminal_price,
         )
 
     def solve(self, *, time_limit: float | None = None) -> solver.ClearingResult:

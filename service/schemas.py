@@ -126,6 +126,12 @@ def _state_age(value: str) -> str:
 
 
 StateAge = Annotated[str, Field(max_length=16), AfterValidator(_state_age)]
+Terminal = Literal["stage", "cost_to_go"]
+TERMINAL = (
+    "a window's terminal cost: stage (φ_i = Q_i, the paper's finite horizon: the window ends the world) or "
+    "cost_to_go (each agent's infinite-horizon cost-to-go at λ̄, the mean firm price of the run before the "
+    "window, 0 without one; recorded in each run; docs/terminal-cost.md)"
+)
 
 IMBALANCE = (
     "how a member's deviation from its trade (metered − scheduled, kWh) is settled on statements: "
@@ -212,6 +218,7 @@ class CommunityCreate(_Request):
     currency: Currency = Field(default="EUR", description="ISO 4217 code of the community's money")
     missing_data: MissingData = Field(default="refuse", description=MISSING_DATA)
     max_state_age: StateAge = Field(default="PT6H", description=MAX_STATE_AGE)
+    terminal: Terminal = Field(default="stage", description=TERMINAL)
     imbalance_price: ImbalancePrice | None = Field(default=None, description=IMBALANCE)
     grid: GridSettings | None = Field(default=None, description=GRID)
 
@@ -249,6 +256,7 @@ class CommunityUpdate(_Request):
     timezone: TimeZoneName | None = None
     missing_data: MissingData | None = Field(default=None, description=MISSING_DATA)
     max_state_age: StateAge | None = Field(default=None, description=MAX_STATE_AGE)
+    terminal: Terminal | None = Field(default=None, description=TERMINAL)
     imbalance_price: ImbalancePrice | None = Field(default=None, description=IMBALANCE + " (null: back to it)")
     grid: GridSettings | None = Field(default=None, description=GRID + "; a new object replaces the constants")
 
@@ -311,6 +319,7 @@ class CommunityRead(BaseModel):
     currency: str = Field(description="ISO 4217 code of the community's money")
     missing_data: MissingData = Field(description=MISSING_DATA)
     max_state_age: str = Field(description=MAX_STATE_AGE)
+    terminal: Terminal = Field(description=TERMINAL)
     imbalance_price: ImbalancePrice | None = Field(description=IMBALANCE)
     grid: GridSettings | None = Field(description=GRID)
     created_at: datetime
@@ -766,6 +775,14 @@ class RunSettlement(BaseModel):
     )
 
 
+class RunTerminal(BaseModel):
+    """The terminal cost a run's window ended in (docs/terminal-cost.md)."""
+
+    kind: Terminal
+    price: float | None = Field(description="λ̄ of the cost-to-go, currency/kWh (null: stage)")
+    from_run: int | None = Field(description="the run whose mean firm price λ̄ is (null: none, λ̄ = 0)")
+
+
 class RunWindow(BaseModel):
     """The window a run clears: ``interval_count`` intervals of ``resolution``, [start, end)."""
 
@@ -818,6 +835,7 @@ class RunRead(BaseModel):
     finished_at: datetime | None
     snapshot_hash: str | None = Field(description="SHA-256 of the exact inputs solved")
     window: RunWindow | None = Field(default=None, description="the window cleared")
+    terminal: RunTerminal | None = Field(default=None, description="the terminal cost the window ended in")
     prices: list[float] | None = Field(default=None, description="λ*_t, currency/kWh, one per interval")
     max_price: float | None = Field(default=None, description="max_t λ*_t, currency/kWh")
     argmax_t: int | None = Field(default=None, description="the interval of the highest price")

@@ -12,7 +12,9 @@ For a window of N intervals from T (on the community's grid), as recorded by ``a
   before T carried forward along the firm schedule of the latest run clearing T if it was taken
   after that run's window began; else the state that run predicted for T; else the latest
   measurement as it is (stale past the community's ``max_state_age``); else the registration's
-  x0 — recorded as ``x0_source`` with the measurement's time and age.
+  x0 — recorded as ``x0_source`` with the measurement's time and age;
+* with the community's ``terminal`` ``cost_to_go``, λ̄ = the time-mean firm price of that same
+  run (0 without one), recorded with its id (docs/terminal-cost.md).
 
 A window that lacks data for some agent is refused (422 ``missing-forecast``, naming each agent,
 the quantity and the first interval without it); nothing is invented.
@@ -136,18 +138,33 @@ class _FirmRuns:
 
     def __init__(self, session: Session, community_id: int, *, at: datetime, as_of: datetime) -> None:
         self.runs = list(repo.runs_covering(session, community_id, at=at, as_of=as_of))
-        self._read: dict[int, dict[int, tuple[AgentInput, AgentResult]]] = {}
+        self._read: dict[int, tuple[list[float], dict[int, tuple[AgentInput, AgentResult]]]] = {}
 
-    def agent(self, run: ClearingRun, agent_id: int) -> tuple[AgentInput, AgentResult] | None:
-        """The agent as the run solved it and its schedule there, or None (not in that run)."""
+    def _of(self, run: ClearingRun) -> tuple[list[float], dict[int, tuple[AgentInput, AgentResult]]]:
+        """The run's prices and, by agent id, each agent as solved and its schedule (read once)."""
         if run.id not in self._read:
+            prices: list[float] = []
             found: dict[int, tuple[AgentInput, AgentResult]] = {}
             if run.results is not None:
                 snapshot = Snapshot.model_validate(run.snapshot)
                 outcome = ClearingOutcome.model_validate(run.results)
+                prices = outcome.prices
                 found = {a.id: (a, r) for a, r in zip(snapshot.inputs.agents, outcome.agents, strict=True)}
-            self._read[run.id] = found
-        return self._read[run.id].get(agent_id)
+            self._read[run.id] = (prices, found)
+        return self._read[run.id]
+
+    def agent(self, run: ClearingRun, agent_id: int) -> tuple[AgentInput, AgentResult] | None:
+        """The agent as the run solved it and its schedule there, or None (not in that run)."""
+        return self._of(run)[1].get(agent_id)
+
+    def expected_price(self) -> tuple[float, int | None]:
+        """λ̄ for a cost-to-go terminal: the time-mean firm price of the latest run covering T
+        (the run before the window), and its id; (0, None) without one."""
+        for run in self.runs:
+            prices = self._of(run)[0]
+            if prices:
+                return float(np.mean(prices)), run.id
+        return 0.0, None
 
 
 def carry(agent: AgentInput, schedule: AgentResult, x: Sequence[float], first: int, last: int) -> list[float]:
@@ -275,6 +292,9 @@ def freeze_inputs(
             agents=missing,
         )
     grid = grid_over(session, community, window, as_of=as_of)
+    terminal: dict[str, Any] = {"terminal": community.terminal}
+    if community.terminal == "cost_to_go":
+        terminal["terminal_price"], terminal["terminal_run_id"] = firm.expected_price()
     return JobInputs(
         grid=grid,
         community=CommunityInput(
@@ -286,6 +306,7 @@ def freeze_inputs(
             start=iso_utc(window.start),
             currency=community.currency,
             timezone=community.timezone,
+            **terminal,
         ),
         agents=frozen,
         as_of=iso_utc(as_of),

@@ -39,6 +39,7 @@ from service.schemas import (
     RunGridSettlement,
     RunRead,
     RunSettlement,
+    RunTerminal,
     RunWindow,
     ShapingCapApplied,
 )
@@ -283,6 +284,11 @@ def run_read(run: ClearingRun, principal: Principal, *, schedules: bool = True) 
         end=run.window_end,
         interval_count=run.window_intervals,
         resolution=timegrid.format_resolution(step),
+    )
+    out.terminal = RunTerminal(
+        kind=c.terminal,
+        price=c.solver_terminal_price,
+        from_run=c.terminal_run_id if c.terminal == "cost_to_go" else None,
     )
     if run.status != JobStatus.SUCCEEDED or run.results is None:
         return out

@@ -82,6 +82,8 @@ class Community(Base):
     #: ISO 8601 hours and minutes: a measured state older than this at a window's start, with no
     #: firm schedule to carry it forward, is used as x(0) but marked stale
     max_state_age: Mapped[str] = mapped_column(String(16), default="PT6H", server_default="PT6H")
+    #: a window's terminal cost: "stage" (φ_i = Q_i) or "cost_to_go" (at the price λ̄ expected beyond it)
+    terminal: Mapped[str] = mapped_column(String(16), default="stage", server_default="stage")
     #: how statements price a member's metered deviation: {"shortfall": …, "surplus": …}; None: the default
     imbalance_price: Mapped[dict[str, Any] | None]
     #: the grid connection's constants {"import_price", "export_price", "import_limit_kwh", "export_limit_kwh"}

@@ -76,6 +76,7 @@ COMMUNITY = {
     "currency": "EUR",
     "missing_data": "refuse",
     "max_state_age": "PT6H",
+    "terminal": "stage",
     "imbalance_price": None,
     "grid": GRID,
     "created_at": CREATED,
@@ -174,6 +175,7 @@ RUN = {
     "finished_at": "2025-06-01T08:15:03Z",
     "snapshot_hash": "9f2c4e0b7a1d6c3e5f8a9b0c1d2e3f4a5b6c7d8e9f0a1b2c3d4e5f6a7b8c9d0e",
     "window": {"start": T0, "end": "2025-06-01T06:00:00Z", "interval_count": 6, "resolution": "PT1H"},
+    "terminal": {"kind": "stage", "price": None, "from_run": None},
     "prices": PRICES,
     "max_price": 19.9874,
     "argmax_t": 3,
@@ -528,6 +530,7 @@ EXAMPLES: dict[str, Any] = {
     "ForecastRead": FORECAST,
     "ClearRequest": {"community_id": 1, "wait": True, "start": "2025-06-01T02:00:00+02:00", "intervals": 6},
     "IntervalPrice": INTERVAL,
+    "RunTerminal": {"kind": "cost_to_go", "price": 0.29, "from_run": 40},
     "OverThresholdRead": {"t": 18, "start": "2025-06-01T18:00:00Z", "price": 0.39, "cause": "tariff"},
     "AlertRead": {
         "id": 7,

@@ -700,3 +700,35 @@ def test_operation_a_cap_is_computed_for_a_window_and_never_applied_to_another(c
     # a δ_max window off the grid is refused like a clearing's
     bad = client.post(f"/admin/communities/{cid}/delta-max", json={"start": "2026-10-25T00:07:00+02:00"})
     assert assert_problem(bad, 422, "off-grid")["field"] == "start"
+
+
+def test_operation_a_window_ends_in_its_cost_to_go_at_the_previous_runs_mean_price(client: AppClient) -> None:
+    """``terminal: cost_to_go`` (issue 30): the first window has no run before it and ends in the
+    zero-price cost-to-go; the next ends in the cost-to-go at the time-mean firm price of the run
+    before it, recorded in the run and in its snapshot (the replay solves the same market).  A stage
+    community clears the same inputs to other prices."""
+    c = _berlin(client, terminal="cost_to_go")
+    assert c["terminal"] == "cost_to_go"
+    agents = _agents(client, c)
+    supplies = _day_uploads(client, c, agents)
+    first = client.post("/clear", json={"community_id": c["id"], "start": BERLIN_DAY, "intervals": 8}).json()
+    assert first["terminal"] == {"kind": "cost_to_go", "price": 0.0, "from_run": None}
+    t2 = UTC0 + 2 * Q
+    second = client.post("/clear", json={"community_id": c["id"], "start": t2.isoformat(), "intervals": 8}).json()
+    lam_bar = float(np.mean(first["prices"]))
+    assert second["terminal"] == {
+        "kind": "cost_to_go",
+        "price": pytest.approx(lam_bar, rel=1e-12),
+        "from_run": first["id"],
+    }
+    replay = client.get(f"/clearings/{second['id']}/replay").json()
+    assert replay["same"] is True
+    x0 = {a["name"]: a["states"][0] for a in second["agents"]}
+    agents_json = [{**paper_agent(n), "supply": s[2:10], "x0": x0[n]} for n, s in supplies.items()]
+    market = solver.market_from_dict({"horizon": 8, "agents": agents_json, "terminal_price": lam_bar})
+    np.testing.assert_allclose(second["prices"], solver.clear(market).prices, rtol=1e-9, atol=1e-12)
+    stage = solver.clear(market.with_terminal_price(None)).prices
+    assert not np.allclose(second["prices"], stage, rtol=1e-6)
+    r = client.patch(f"/communities/{c['id']}", json={"terminal": "stage"})
+    assert r.status_code == 200 and r.json()["terminal"] == "stage"
+    assert_problem(client.patch(f"/communities/{c['id']}", json={"terminal": "forever"}), 422, "validation")

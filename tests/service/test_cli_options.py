@@ -131,7 +131,7 @@ def test_clear_json_speaks_the_api_s_words_for_the_run_its_intervals_and_agents(
     assert rest["status"] == "succeeded"
     # what only a service run has: its identity, times, window, cap, money in a currency, failure
     service_only = {"id", "community_id", "status", "created_at", "started_at", "finished_at", "snapshot_hash"}
-    service_only |= {"window", "shaping_cap", "settlement", "failure"}
+    service_only |= {"window", "shaping_cap", "settlement", "failure", "terminal"}
     assert set(cli) == set(rest) - service_only
     assert set(cli["intervals"][0]) == {k for k, v in rest["intervals"][0].items() if v is not None} - {
         "community_balance"  # money: the service's, in the community's currency
