@@ -107,6 +107,14 @@ def test_readme_tour_runs_as_written(tmp_path: Path) -> None:
     curve = out[out.index("start,end,price_AUD_per_kWh,run_id") :].splitlines()[1:5]
     assert [row.rsplit(",", 1)[1] for row in curve] == [str(days[0]["id"])] * 2 + [str(days[1]["id"])] * 2
     _two_days_settle_exactly(statement, day_runs)
+    # why: an alert per run and cause — the tariff's 20 evening quarter-hours (16:00–21:00, π = 0.45 > λ†)
+    # on both days, and the feeder's limit on the second
+    said = {(x["run_id"], x["cause"]): x["intervals"] for x in lines if "cause" in x and "run_id" in x}
+    first, second = days[0]["id"], days[1]["id"]
+    assert said[(first, "tariff")] == said[(second, "tariff")] == 20
+    assert said.get((second, "feeder_limit"), 0) > 0 and set(said) <= {
+        (r, c) for r in (first, second) for c in ("tariff", "feeder_limit")
+    }
 
 
 def _two_days_settle_exactly(statement: dict[str, Any], day_runs: list[dict[str, Any]]) -> None:
