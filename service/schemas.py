@@ -127,6 +127,16 @@ def _state_age(value: str) -> str:
 
 StateAge = Annotated[str, Field(max_length=16), AfterValidator(_state_age)]
 Terminal = Literal["stage", "cost_to_go"]
+FEEDER_ALERT_SHARE = (
+    "a run whose grid import is at its limit in more than this share of its intervals raises a feeder_binding "
+    "alert (0 … 1, default 0.5)"
+)
+MAX_STATE_DEVIATION = (
+    "a measured state farther than this (in the state's units, the largest component: °C for a building) from "
+    "the state the firm schedule predicted for it raises a state_contradiction alert; null: never"
+)
+Share = Annotated[float, Field(strict=True, ge=0.0, le=1.0, allow_inf_nan=False)]
+Deviation = Annotated[float, Field(strict=True, gt=0.0, allow_inf_nan=False)]
 TERMINAL = (
     "a window's terminal cost: stage (φ_i = Q_i, the paper's finite horizon: the window ends the world) or "
     "cost_to_go (each agent's infinite-horizon cost-to-go at λ̄, the mean firm price of the run before the "
@@ -219,6 +229,8 @@ class CommunityCreate(_Request):
     missing_data: MissingData = Field(default="refuse", description=MISSING_DATA)
     max_state_age: StateAge = Field(default="PT6H", description=MAX_STATE_AGE)
     terminal: Terminal = Field(default="stage", description=TERMINAL)
+    feeder_alert_share: Share = Field(default=0.5, description=FEEDER_ALERT_SHARE)
+    max_state_deviation: Deviation | None = Field(default=None, description=MAX_STATE_DEVIATION)
     imbalance_price: ImbalancePrice | None = Field(default=None, description=IMBALANCE)
     grid: GridSettings | None = Field(default=None, description=GRID)
 
@@ -257,11 +269,13 @@ class CommunityUpdate(_Request):
     missing_data: MissingData | None = Field(default=None, description=MISSING_DATA)
     max_state_age: StateAge | None = Field(default=None, description=MAX_STATE_AGE)
     terminal: Terminal | None = Field(default=None, description=TERMINAL)
+    feeder_alert_share: Share | None = Field(default=None, description=FEEDER_ALERT_SHARE)
+    max_state_deviation: Deviation | None = Field(default=None, description=MAX_STATE_DEVIATION + " (null: off)")
     imbalance_price: ImbalancePrice | None = Field(default=None, description=IMBALANCE + " (null: back to it)")
     grid: GridSettings | None = Field(default=None, description=GRID + "; a new object replaces the constants")
 
     #: settings whose null is a value (the default, no grid), not a missing one
-    NULLABLE: ClassVar[frozenset[str]] = frozenset({"imbalance_price", "grid"})
+    NULLABLE: ClassVar[frozenset[str]] = frozenset({"imbalance_price", "grid", "max_state_deviation"})
 
     @model_validator(mode="after")
     def _no_nulls(self) -> CommunityUpdate:
@@ -320,6 +334,8 @@ class CommunityRead(BaseModel):
     missing_data: MissingData = Field(description=MISSING_DATA)
     max_state_age: str = Field(description=MAX_STATE_AGE)
     terminal: Terminal = Field(description=TERMINAL)
+    feeder_alert_share: float = Field(description=FEEDER_ALERT_SHARE)
+    max_state_deviation: float | None = Field(description=MAX_STATE_DEVIATION)
     imbalance_price: ImbalancePrice | None = Field(description=IMBALANCE)
     grid: GridSettings | None = Field(description=GRID)
     created_at: datetime
@@ -1255,13 +1271,24 @@ class ScheduleSlotRead(BaseModel):
 
 # --- alerts ----------------------------------------------------------------------------
 
-AlertKind = Literal["price_above_threshold", "stale_state", "run_failed", "slot_late", "slot_skipped", "slot_failed"]
+AlertKind = Literal[
+    "price_above_threshold",
+    "feeder_binding",
+    "stale_state",
+    "state_contradiction",
+    "run_failed",
+    "slot_late",
+    "slot_skipped",
+    "slot_failed",
+]
 
 
 class AlertRead(BaseModel):
     """Something the coordinator should know (``service.domain.alerts``): ``price_above_threshold``
     (a run priced intervals above λ†; ``data.cause``: tariff, feeder_limit, tracking or supply, and
-    ``data.intervals``), ``stale_state`` (a run started from measurements older than max_state_age),
+    ``data.intervals``), ``feeder_binding`` (the import at its limit in more than feeder_alert_share
+    of a run's intervals), ``stale_state`` (a run started from measurements older than max_state_age),
+    ``state_contradiction`` (a measurement farther than max_state_deviation from the firm schedule),
     ``run_failed`` (``data.problem``), ``slot_late`` / ``slot_skipped`` / ``slot_failed`` (a
     schedule's slot)."""
 

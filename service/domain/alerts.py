@@ -7,8 +7,13 @@ run's result, a schedule's decision — so an alert exists exactly when its caus
 * ``price_above_threshold``: a succeeded run priced intervals above λ†; one alert per cause
   (:mod:`solver.affordability`: ``tariff``, ``feeder_limit``, ``tracking``, ``supply``) with its
   intervals, ``at`` the first of them;
+* ``feeder_binding``: a run's grid import is at its limit G_t in more than the community's
+  ``feeder_alert_share`` of its intervals (``at`` the first);
 * ``stale_state``: a run started agents from measurements older than the community's
   ``max_state_age`` that no firm schedule carried forward (``x0_stale``);
+* ``state_contradiction``: a measurement that was carried to a window's start lay farther than
+  the community's ``max_state_deviation`` (∞-norm, the state's units) from the state the firm
+  schedule had predicted for it (``x0_deviation``): the model and the building disagree;
 * ``run_failed``: a clearing run failed, with its problem (``at`` its window's start);
 * ``slot_late``, ``slot_skipped``, ``slot_failed``: a schedule slot fired after a downtime, was
   skipped (its window had begun) or could not be cleared (``at`` the slot's window start).
@@ -29,9 +34,20 @@ from service.bridge import ClearingOutcome, Snapshot
 from service.domain.auth import Principal, require_admin
 from service.problems import not_found
 from service.schemas import AlertRead
-from service.store.models import Alert, ClearingRun, ScheduleSlot, utcnow
+from service.store.models import Alert, ClearingRun, Community, ScheduleSlot, utcnow
 
-KINDS = ("price_above_threshold", "stale_state", "run_failed", "slot_late", "slot_skipped", "slot_failed")
+KINDS = (
+    "price_above_threshold",
+    "feeder_binding",
+    "stale_state",
+    "state_contradiction",
+    "run_failed",
+    "slot_late",
+    "slot_skipped",
+    "slot_failed",
+)
+#: a limit counts as binding within this relative margin
+BINDING_RTOL = 1e-9
 
 #: what each cause of a price above λ† means for the coordinator
 CAUSE_TEXT = {
@@ -57,9 +73,14 @@ def _add(
     repo.add_alert(session, Alert(community_id=community_id, kind=kind, at=at, detail=detail, data=data, **kw))
 
 
-def for_run(session: Session, run: ClearingRun, snapshot: Snapshot, outcome: ClearingOutcome) -> None:
-    """The alerts of a succeeded run: its intervals above λ† by cause, its stale states."""
+def for_run(
+    session: Session, run: ClearingRun, snapshot: Snapshot, outcome: ClearingOutcome, community: Community
+) -> None:
+    """The alerts of a succeeded run: its intervals above λ† by cause, a feeder binding too often,
+    its stale and contradicted states (by the community's bounds)."""
     start, step = _window(snapshot)
+    _feeder(session, run, snapshot, outcome, community, start, step)
+    _contradicted(session, run, snapshot, community, start)
     by_cause: dict[str, list[dict[str, Any]]] = {}
     for o in outcome.over_threshold or []:
         by_cause.setdefault(o.cause, []).append({"t": o.t, "start": _iso(start + o.t * step), "price": o.price})
@@ -90,6 +111,65 @@ def for_run(session: Session, run: ClearingRun, snapshot: Snapshot, outcome: Cle
             start,
             f"run {run.id} started from stale measurements, used as they are: {names}",
             {"agents": stale},
+            run_id=run.id,
+        )
+
+
+def _feeder(
+    session: Session,
+    run: ClearingRun,
+    snapshot: Snapshot,
+    outcome: ClearingOutcome,
+    community: Community,
+    start: datetime,
+    step: timedelta,
+) -> None:
+    grid, exchange = snapshot.inputs.grid, outcome.grid
+    if grid is None or exchange is None:
+        return
+    binding = [
+        t
+        for t, (g, limit) in enumerate(zip(exchange.import_kwh, grid.import_limit_kwh, strict=True))
+        if limit is not None and g >= limit * (1.0 - BINDING_RTOL)
+    ]
+    share = len(binding) / max(len(exchange.import_kwh), 1)
+    if not binding or share <= community.feeder_alert_share:
+        return
+    _add(
+        session,
+        run.community_id,
+        "feeder_binding",
+        start + binding[0] * step,
+        f"run {run.id}: the feeder's import limit binds in {len(binding)} of {len(exchange.import_kwh)} intervals "
+        f"({100 * share:.0f} % > {100 * community.feeder_alert_share:.0f} %), from {_iso(start + binding[0] * step)}",
+        {"share": share, "intervals": [_iso(start + t * step) for t in binding]},
+        run_id=run.id,
+    )
+
+
+def _contradicted(
+    session: Session, run: ClearingRun, snapshot: Snapshot, community: Community, start: datetime
+) -> None:
+    bound = community.max_state_deviation
+    if bound is None:
+        return
+    off = [
+        (a, max(abs(v) for v in a.x0_deviation))
+        for a in snapshot.inputs.agents
+        if a.x0_deviation is not None and max(abs(v) for v in a.x0_deviation) > bound
+    ]
+    if off:
+        names = ", ".join(f"'{a.name}' (by {size:.3g})" for a, size in off)
+        agents = [
+            {"agent_id": a.id, "name": a.name, "measured_at": a.x0_from, "deviation": a.x0_deviation} for a, _ in off
+        ]
+        _add(
+            session,
+            run.community_id,
+            "state_contradiction",
+            start,
+            f"run {run.id}: measurements disagree with the firm schedule's states by more than {bound:g}: {names}",
+            {"max_state_deviation": bound, "agents": agents},
             run_id=run.id,
         )
 

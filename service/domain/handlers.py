@@ -273,7 +273,9 @@ class ClearHandler:
             return Finished(JobStatus.FAILED, error=body)
         assert computed.outcome is not None
         run = self._finish_run(session, prepared.run_id, snapshot, outcome=computed.outcome)
-        alerts.for_run(session, run, snapshot, computed.outcome)
+        community = repo.get_community(session, run.community_id)
+        if community is not None:
+            alerts.for_run(session, run, snapshot, computed.outcome, community)
         summary = f"run {prepared.run_id} cleared, max price {computed.outcome.max_price:.6g}"
         return Finished(JobStatus.SUCCEEDED, result={"clearing_run_id": prepared.run_id}, summary=summary)
 

@@ -84,6 +84,10 @@ class Community(Base):
     max_state_age: Mapped[str] = mapped_column(String(16), default="PT6H", server_default="PT6H")
     #: a window's terminal cost: "stage" (φ_i = Q_i) or "cost_to_go" (at the price λ̄ expected beyond it)
     terminal: Mapped[str] = mapped_column(String(16), default="stage", server_default="stage")
+    #: a run whose import is at its limit in more than this share of its intervals is an alert
+    feeder_alert_share: Mapped[float] = mapped_column(default=0.5, server_default="0.5")
+    #: a measurement farther than this (state units, ∞-norm) from the firm schedule's state is an alert; None: never
+    max_state_deviation: Mapped[float | None]
     #: how statements price a member's metered deviation: {"shortfall": …, "surplus": …}; None: the default
     imbalance_price: Mapped[dict[str, Any] | None]
     #: the grid connection's constants {"import_price", "export_price", "import_limit_kwh", "export_limit_kwh"}

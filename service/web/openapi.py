@@ -77,6 +77,8 @@ COMMUNITY = {
     "missing_data": "refuse",
     "max_state_age": "PT6H",
     "terminal": "stage",
+    "feeder_alert_share": 0.5,
+    "max_state_deviation": None,
     "imbalance_price": None,
     "grid": GRID,
     "created_at": CREATED,

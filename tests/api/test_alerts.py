@@ -83,3 +83,27 @@ def test_alerts_a_stale_state_and_a_failed_run_say_so(client: AppClient) -> None
     (alert,) = _alerts(client, c.id, kind="run_failed")
     assert alert["run_id"] == problem["run_id"] and alert["data"]["problem"]["type"].endswith("threshold-unreachable")
     assert alert["data"]["problem"]["cause"] == "tracking" and "no shaping cap reaches" in alert["detail"]
+
+
+def test_alerts_a_feeder_binding_in_more_than_its_share_of_a_run(client: AppClient) -> None:
+    """The paper's community behind a 0.05 kWh feeder at π = 1 (its prices are ~20): the import is at
+    its limit in every interval, above the default share 0.5; at share 1 the same run is no alert."""
+    from .support import paper_community
+
+    grid = {"import_price": 1.0, "export_price": 0.0, "import_limit_kwh": 0.05}
+    c = paper_community(client, "feeder", grid=grid)
+    assert client.get(f"/communities/{c.id}").json()["feeder_alert_share"] == 0.5
+    run = client.post("/clear", json={"community_id": c.id}).json()
+    assert run["status"] == "succeeded"
+    assert all(i["import_kwh"] == 0.05 for i in run["intervals"])
+    (alert,) = _alerts(client, c.id, kind="feeder_binding")
+    assert alert["run_id"] == run["id"] and alert["data"]["share"] == 1.0
+    assert alert["data"]["intervals"] == [i["start"].replace("+00:00", "Z") for i in run["intervals"]]
+    assert alert["at"] == alert["data"]["intervals"][0]
+    assert client.patch(f"/communities/{c.id}", json={"feeder_alert_share": 1.0}).status_code == 200
+    later = client.post("/clear", json={"community_id": c.id, "intervals": 5}).json()
+    assert later["status"] == "succeeded"
+    assert [a["run_id"] for a in _alerts(client, c.id, kind="feeder_binding")] == [run["id"]]
+    for bad in (1.5, -0.1, "half", True):
+        r = client.patch(f"/communities/{c.id}", json={"feeder_alert_share": bad})
+        assert_problem(r, 422, "validation")

@@ -288,7 +288,7 @@ def test_operation_a_measurement_is_carried_to_the_window_start_along_the_firm_s
     from that measurement predicted along run 1's inputs from the boundary 00:15 (two intervals),
     not from the measurement as it is (18 h stale in the day-ahead case) nor from run 1's own
     prediction.  b2 measured before run 1 began: run 1's prediction already started from it."""
-    c = _berlin(client)
+    c = _berlin(client, max_state_deviation=0.5)
     agents = _agents(client, c)
     supplies = _day_uploads(client, c, agents)
     (a1, tok1), (a2, tok2) = agents["b1"], agents["b2"]
@@ -318,6 +318,10 @@ def test_operation_a_measurement_is_carried_to_the_window_start_along_the_firm_s
     np.testing.assert_allclose(b1["states"][0], expected, rtol=1e-12, atol=1e-12)
     assert not np.allclose(b1["states"][0], by1["b1"]["states"][3])  # not run 1's own prediction
     np.testing.assert_allclose(b1["x0_deviation"], np.subtract(measured, by1["b1"]["states"][1]), atol=1e-12)
+    # farther than the community's max_state_deviation (0.5) from the model: an alert names b1
+    assert max(abs(v) for v in b1["x0_deviation"]) > 0.5
+    said = client.get(f"/communities/{c['id']}/alerts", params={"kind": "state_contradiction"}).json()
+    assert [(a["run_id"], [x["name"] for x in a["data"]["agents"]]) for a in said] == [(second["id"], ["b1"])]
     # carrying a run's own x(0) along its inputs gives its own predicted states: the same model
     np.testing.assert_allclose(
         _carried(agent, by1["b1"], by1["b1"]["states"][0], 0, 3), by1["b1"]["states"][3], rtol=1e-12, atol=1e-12
