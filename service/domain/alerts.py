@@ -25,7 +25,7 @@ acknowledgement) and acknowledges them (``POST …/alerts/{id}/acknowledge``).
 from __future__ import annotations
 
 from datetime import datetime, timedelta
-from typing import Any
+from typing import Any, get_args
 
 from sqlalchemy.orm import Session
 
@@ -33,19 +33,11 @@ import service.store.repository as repo
 from service.bridge import ClearingOutcome, Snapshot
 from service.domain.auth import Principal, require_admin
 from service.problems import not_found
-from service.schemas import AlertRead
+from service.schemas import AlertKind, AlertRead
 from service.store.models import Alert, ClearingRun, Community, ScheduleSlot, utcnow
 
-KINDS = (
-    "price_above_threshold",
-    "feeder_binding",
-    "stale_state",
-    "state_contradiction",
-    "run_failed",
-    "slot_late",
-    "slot_skipped",
-    "slot_failed",
-)
+#: every kind of alert, as the API names them (service.schemas.AlertKind)
+KINDS: tuple[str, ...] = get_args(AlertKind)
 #: a limit counts as binding within this relative margin
 BINDING_RTOL = 1e-9
 
@@ -55,6 +47,7 @@ CAUSE_TEXT = {
     "feeder_limit": "the import is at the feeder's limit and the price above the tariff",
     "tracking": "the buildings' setpoints alone need more than the supply (no cap lowers it)",
     "supply": "the supply is short of the buildings' demand (a smaller shaping cap lowers it)",
+    "terminal": "the terminal cost-to-go stabilises an unstable agent beyond the window (no cap lowers it)",
 }
 
 
