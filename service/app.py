@@ -17,6 +17,7 @@ from starlette.middleware import Middleware
 
 import service.clock as clock
 import service.domain.schedules as scheduling
+import service.domain.webhooks as delivery
 import service.sandbox as sandbox
 import service.web.openapi as openapi
 from service import package_version
@@ -37,6 +38,7 @@ from service.web.routes import (
     plots,
     runs,
     schedules,
+    webhooks,
 )
 from service.web.runtime import JobNotifier, Runtime
 from service.worker import Worker
@@ -84,7 +86,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                     settings,
                     on_done=notifier.notify,
                     observer=metrics,
-                    periodic=lambda: scheduling.tick(factory, settings),
+                    periodic=lambda: (scheduling.tick(factory, settings), delivery.deliver_due(factory)),
                     pool=pool,
                 )
                 if settings.embedded_worker
@@ -123,7 +125,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         redoc_url=None,
     )
     errors.install(app)
-    for module in (health, ops, communities, runs, schedules, alerts, admin, jobs, plots, dashboard, openadr):
+    for module in (health, ops, communities, runs, schedules, alerts, webhooks, admin, jobs, plots, dashboard, openadr):
         app.include_router(module.router)
     openapi.install(app)
     docs.install(app)

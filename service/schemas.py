@@ -16,11 +16,13 @@ from zoneinfo import ZoneInfo, ZoneInfoNotFoundError
 from pydantic import (
     AfterValidator,
     AliasChoices,
+    AnyHttpUrl,
     AwareDatetime,
     BaseModel,
     BeforeValidator,
     ConfigDict,
     Field,
+    UrlConstraints,
     ValidationInfo,
     field_validator,
     model_validator,
@@ -1304,6 +1306,46 @@ class AlertRead(BaseModel):
     created_at: datetime
     acknowledged_at: datetime | None = Field(description="when the admin acknowledged it (null: not yet)")
     acknowledged_by: str | None
+
+
+class WebhookCreate(_Request):
+    """An endpoint for the community's new alerts: each is POSTed as JSON with
+    ``X-Microclear-Signature: sha256=<HMAC-SHA256 of the body under secret>`` (docs/service.md)."""
+
+    url: Annotated[AnyHttpUrl, UrlConstraints(max_length=2000, allowed_schemes=["http", "https"])] = Field(
+        description="where to POST, http:// or https://"
+    )
+    secret: Annotated[str, Field(min_length=16, max_length=200)] = Field(
+        description="the HMAC key, 16 to 200 characters; kept to sign with, never shown again"
+    )
+
+
+class WebhookRead(BaseModel):
+    """A registered webhook (its secret is never shown)."""
+
+    model_config = ConfigDict(from_attributes=True)
+
+    id: int
+    community_id: int
+    url: str
+    created_at: datetime
+
+
+class DeliveryRead(BaseModel):
+    """One alert sent to one webhook: ``pending`` (retried with backoff), ``delivered`` (a 2xx
+    answer) or ``failed`` (out of attempts)."""
+
+    model_config = ConfigDict(from_attributes=True)
+
+    id: int
+    alert_id: int
+    webhook_id: int
+    status: Literal["pending", "delivered", "failed"]
+    attempts: int = Field(description="attempts made so far")
+    next_attempt_at: datetime = Field(description="when a pending one is tried next, UTC")
+    last_error: str | None = Field(description="why the last attempt failed (an HTTP status, a connection error)")
+    delivered_at: datetime | None
+    created_at: datetime
 
 
 # --- dashboard -------------------------------------------------------------------------

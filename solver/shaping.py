@@ -881,12 +881,16 @@ def delta_max(market: Market, method: str = "safe", **options: object) -> Shapin
         return theorem2_bound(market)
     if method == "theorem3":
         return theorem3_bound(market)
+    t0 = time.perf_counter()
+    limit = options.get("time_limit")
     require_reachable(
         market,
         engine=options.get("engine"),  # type: ignore[arg-type]
         initial_upper=float(options.get("initial_upper", 1.0)),  # type: ignore[arg-type]
-        time_limit=options.get("time_limit"),  # type: ignore[arg-type]
+        time_limit=limit,  # type: ignore[arg-type]
     )
+    if limit is not None:  # the search has what the clearing at q → 0 left of the limit
+        options["time_limit"] = max(float(limit) - (time.perf_counter() - t0), 0.0)  # type: ignore[arg-type]
     if method == "safe":
         return safe_bisection(market, **options)  # type: ignore[arg-type]
     if method == "regula-falsi":

@@ -238,11 +238,17 @@ def cmd_worker(args: argparse.Namespace) -> int:
     engine = make_engine(settings.database_url, busy_timeout_ms=settings.sqlite_busy_timeout_ms)
     import service.clock as clock
     import service.domain.schedules as schedules
+    import service.domain.webhooks as webhooks
 
     if settings.clock != "system":
         clock.use(clock.from_setting(settings.clock))
     factory = make_session_factory(engine)
-    worker = Worker(factory, settings, threads=args.threads, periodic=lambda: schedules.tick(factory, settings))
+    worker = Worker(
+        factory,
+        settings,
+        threads=args.threads,
+        periodic=lambda: (schedules.tick(factory, settings), webhooks.deliver_due(factory)),
+    )
     _freeze_heap()
     stop = threading.Event()
 

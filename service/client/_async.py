@@ -478,6 +478,19 @@ class AsyncClient:
     async def acknowledge_alert(self, community_id: int, alert_id: int) -> api.AlertRead:
         return await self.send(self._calls.acknowledge_alert(community_id, alert_id))
 
+    async def create_webhook(self, community_id: int, body: Body) -> api.WebhookRead:
+        """Register ``{"url", "secret"}`` for the community's new alerts (admin)."""
+        return await self.send(self._calls.create_webhook(community_id, body))
+
+    async def list_webhooks(self, community_id: int) -> list[api.WebhookRead]:
+        return await self.send(self._calls.list_webhooks(community_id))
+
+    async def delete_webhook(self, community_id: int, webhook_id: int) -> None:
+        await self.send(self._calls.delete_webhook(community_id, webhook_id))
+
+    async def list_webhook_deliveries(self, community_id: int, webhook_id: int) -> list[api.DeliveryRead]:
+        return await self.send(self._calls.list_webhook_deliveries(community_id, webhook_id))
+
     # --- OpenADR 3: the read-only VTN subset ------------------------------------------------
 
     async def openadr_programs(self, *, skip: int | None = None, limit: int | None = None) -> list[api.OpenADRProgram]:

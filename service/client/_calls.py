@@ -308,6 +308,25 @@ class Calls:
         template = "/communities/{community_id}/alerts/{alert_id}/acknowledge"
         return build("POST", template, model(api.AlertRead), key=self.key, path=p)
 
+    def create_webhook(self, community_id: int, body: Body) -> Call[api.WebhookRead]:
+        c = {"community_id": community_id}
+        return build(
+            "POST", "/communities/{community_id}/webhooks", model(api.WebhookRead), key=self.key, path=c, body=body
+        )
+
+    def list_webhooks(self, community_id: int) -> Call[list[api.WebhookRead]]:
+        c = {"community_id": community_id}
+        return build("GET", "/communities/{community_id}/webhooks", model_list(api.WebhookRead), key=None, path=c)
+
+    def delete_webhook(self, community_id: int, webhook_id: int) -> Call[None]:
+        p = {"community_id": community_id, "webhook_id": webhook_id}
+        return build("DELETE", "/communities/{community_id}/webhooks/{webhook_id}", nothing, key=self.key, path=p)
+
+    def list_webhook_deliveries(self, community_id: int, webhook_id: int) -> Call[list[api.DeliveryRead]]:
+        p = {"community_id": community_id, "webhook_id": webhook_id}
+        template = "/communities/{community_id}/webhooks/{webhook_id}/deliveries"
+        return build("GET", template, model_list(api.DeliveryRead), key=None, path=p)
+
     # --- OpenADR 3: the read-only VTN subset ------------------------------------------------
 
     def openadr_programs(self, skip: int | None, limit: int | None) -> Call[list[api.OpenADRProgram]]:

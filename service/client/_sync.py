@@ -470,6 +470,19 @@ class Client:
     def acknowledge_alert(self, community_id: int, alert_id: int) -> api.AlertRead:
         return self.send(self._calls.acknowledge_alert(community_id, alert_id))
 
+    def create_webhook(self, community_id: int, body: Body) -> api.WebhookRead:
+        """Register ``{"url", "secret"}`` for the community's new alerts (admin)."""
+        return self.send(self._calls.create_webhook(community_id, body))
+
+    def list_webhooks(self, community_id: int) -> list[api.WebhookRead]:
+        return self.send(self._calls.list_webhooks(community_id))
+
+    def delete_webhook(self, community_id: int, webhook_id: int) -> None:
+        self.send(self._calls.delete_webhook(community_id, webhook_id))
+
+    def list_webhook_deliveries(self, community_id: int, webhook_id: int) -> list[api.DeliveryRead]:
+        return self.send(self._calls.list_webhook_deliveries(community_id, webhook_id))
+
     # --- OpenADR 3: the read-only VTN subset ------------------------------------------------
 
     def openadr_programs(self, *, skip: int | None = None, limit: int | None = None) -> list[api.OpenADRProgram]:

@@ -31,6 +31,7 @@ from sqlalchemy.orm import Session
 
 import service.store.repository as repo
 from service.bridge import ClearingOutcome, Snapshot
+from service.domain import webhooks
 from service.domain.auth import Principal, require_admin
 from service.problems import not_found
 from service.schemas import AlertKind, AlertRead
@@ -63,7 +64,9 @@ def _window(snapshot: Snapshot) -> tuple[datetime, timedelta]:
 def _add(
     session: Session, community_id: int, kind: str, at: datetime, detail: str, data: dict[str, Any], **kw: Any
 ) -> None:
-    repo.add_alert(session, Alert(community_id=community_id, kind=kind, at=at, detail=detail, data=data, **kw))
+    """Record an alert, and its deliveries to the community's webhooks (:mod:`service.domain.webhooks`)."""
+    alert = repo.add_alert(session, Alert(community_id=community_id, kind=kind, at=at, detail=detail, data=data, **kw))
+    webhooks.enqueue(session, alert)
 
 
 def for_run(

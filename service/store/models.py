@@ -371,6 +371,37 @@ class Alert(Base):
     acknowledged_by: Mapped[str | None] = mapped_column(String(50))
 
 
+class Webhook(Base):
+    """An admin's HTTP(S) endpoint that receives every new alert of a community, signed with
+    HMAC-SHA256 under ``secret`` (kept to sign with; never shown again after it is set)."""
+
+    __tablename__ = "webhook"
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    community_id: Mapped[int] = mapped_column(ForeignKey("community.id", ondelete="CASCADE"), index=True)
+    url: Mapped[str] = mapped_column(String(2000))
+    secret: Mapped[str] = mapped_column(String(200))
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)
+
+
+class AlertDelivery(Base):
+    """One alert sent to one webhook, at least once: ``pending`` (next try at ``next_attempt_at``),
+    ``delivered`` (a 2xx answer) or ``failed`` (out of attempts)."""
+
+    __tablename__ = "alert_delivery"
+    __table_args__ = (Index("ix_alert_delivery_due", "status", "next_attempt_at"),)
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    alert_id: Mapped[int] = mapped_column(ForeignKey("alert.id", ondelete="CASCADE"), index=True)
+    webhook_id: Mapped[int] = mapped_column(ForeignKey("webhook.id", ondelete="CASCADE"), index=True)
+    status: Mapped[str] = mapped_column(String(16), default="pending")
+    attempts: Mapped[int] = mapped_column(default=0)
+    next_attempt_at: Mapped[datetime] = mapped_column(default=utcnow)
+    last_error: Mapped[str | None] = mapped_column(Text)
+    delivered_at: Mapped[datetime | None]
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)
+
+
 class IdempotencyKey(Base):
     """A request sent with ``Idempotency-Key``: the first one's response, replayed to repeats.
 
@@ -427,6 +458,7 @@ __all__ = [
     "ScheduleSlot",
     "ShapingRecord",
     "Tariff",
+    "Webhook",
     "WorkerHeartbeat",
     "utcnow",
 ]

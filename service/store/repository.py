@@ -18,6 +18,7 @@ from service.store.models import (
     Agent,
     AgentState,
     Alert,
+    AlertDelivery,
     ClearingRun,
     Community,
     CommunityChange,
@@ -26,6 +27,7 @@ from service.store.models import (
     Job,
     ShapingRecord,
     Tariff,
+    Webhook,
     utcnow,
 )
 
@@ -403,6 +405,41 @@ def list_alerts(session: Session, community_id: int, query: AlertQuery = AlertQu
     stmt = stmt.order_by(Alert.id.desc())
     if query.limit is not None:
         stmt = stmt.limit(query.limit)
+    return session.scalars(stmt).all()
+
+
+# --- webhooks and deliveries ---------------------------------------------------------------
+
+
+def add_webhook(session: Session, webhook: Webhook) -> Webhook:
+    session.add(webhook)
+    session.flush()
+    return webhook
+
+
+def list_webhooks(session: Session, community_id: int) -> Sequence[Webhook]:
+    return session.scalars(select(Webhook).where(Webhook.community_id == community_id).order_by(Webhook.id)).all()
+
+
+def get_webhook(session: Session, community_id: int, webhook_id: int) -> Webhook | None:
+    hook = session.get(Webhook, webhook_id)
+    return hook if hook is not None and hook.community_id == community_id else None
+
+
+def list_deliveries(session: Session, webhook_id: int, *, limit: int = 100) -> Sequence[AlertDelivery]:
+    """A webhook's deliveries, newest first."""
+    stmt = select(AlertDelivery).where(AlertDelivery.webhook_id == webhook_id).order_by(AlertDelivery.id.desc())
+    return session.scalars(stmt.limit(limit)).all()
+
+
+def due_deliveries(session: Session, now: datetime, *, limit: int) -> Sequence[AlertDelivery]:
+    """Pending deliveries whose next attempt is due, oldest first."""
+    stmt = (
+        select(AlertDelivery)
+        .where(AlertDelivery.status == "pending", AlertDelivery.next_attempt_at <= now)
+        .order_by(AlertDelivery.next_attempt_at, AlertDelivery.id)
+        .limit(limit)
+    )
     return session.scalars(stmt).all()
 
 

@@ -107,3 +107,33 @@ def test_alerts_a_feeder_binding_in_more_than_its_share_of_a_run(client: AppClie
     for bad in (1.5, -0.1, "half", True):
         r = client.patch(f"/communities/{c.id}", json={"feeder_alert_share": bad})
         assert_problem(r, 422, "validation")
+
+
+def test_alerts_webhooks_are_registered_listed_without_their_secret_and_deleted(client: AppClient) -> None:
+    """``POST /communities/{cid}/webhooks``: an http(s) URL and a secret of 16+ characters; the secret
+    is never shown again; each new alert gets a pending delivery to it (sent by the worker's
+    periodic task: tests/service/test_webhooks.py); deleting the webhook takes its deliveries."""
+    c = _short_microgrid(client, price_threshold=0.01)
+    secret = "s3cret-s3cret-s3cret"
+    r = client.post(f"/communities/{c.id}/webhooks", json={"url": "https://127.0.0.1:9/hook", "secret": secret})
+    assert r.status_code == 201, r.text
+    hook = r.json()
+    assert set(hook) == {"id", "community_id", "url", "created_at"} and secret not in r.text
+    listed = client.get(f"/communities/{c.id}/webhooks")
+    assert [h["id"] for h in listed.json()] == [hook["id"]] and secret not in listed.text
+    for bad in (
+        {"url": "ftp://x/hook", "secret": secret},
+        {"url": "not a url", "secret": secret},
+        {"url": "http://x", "secret": "short"},
+    ):
+        assert_problem(client.post(f"/communities/{c.id}/webhooks", json=bad), 422, "validation")
+    client.post("/clear", json={"community_id": c.id})
+    said = _alerts(client, c.id)
+    deliveries = client.get(f"/communities/{c.id}/webhooks/{hook['id']}/deliveries").json()
+    assert sorted(d["alert_id"] for d in deliveries) == sorted(a["id"] for a in said)
+    assert all(d["status"] == "pending" and d["attempts"] == 0 for d in deliveries)
+    token = next(iter(c.tokens.values()))
+    assert_problem(client.get(f"/communities/{c.id}/webhooks", token=token), 403, "forbidden")
+    assert client.delete(f"/communities/{c.id}/webhooks/{hook['id']}").status_code == 204
+    assert client.get(f"/communities/{c.id}/webhooks").json() == []
+    assert_problem(client.get(f"/communities/{c.id}/webhooks/{hook['id']}/deliveries"), 404, "not-found")

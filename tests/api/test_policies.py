@@ -22,6 +22,8 @@ RATE_LIMITED = {
     ("POST", "/communities/{community_id}/agents"),
     ("PATCH", "/communities/{community_id}"),
     ("POST", "/communities/{community_id}/schedules"),
+    # a webhook makes the service send requests out (issue 30)
+    ("POST", "/communities/{community_id}/webhooks"),
     ("POST", "/admin/communities/{community_id}/delta-max"),
     ("GET", "/admin/communities/{community_id}/delta-max"),
     # issuing a new secret (issue 16)

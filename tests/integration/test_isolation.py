@@ -156,7 +156,10 @@ def test_a_delta_max_past_its_time_limit_is_stopped_at_the_limit(database: Path 
         codes, p99 = bystander.stop()
         assert r.status_code == 503, r.text
         problem = r.json()
-        assert problem["solver_status"] == "time_limit" and problem["limit"] == "solver_time_limit_seconds"
+        # stopped by the worker's kill at the limit, or by the solver's own check inside the first
+        # clearing (δ_max's clearing at q → 0, one Newton solve, checks its limit between iterations)
+        assert problem["solver_status"] == "time_limit"
+        assert problem.get("limit", "solver_time_limit_seconds") == "solver_time_limit_seconds"
         assert elapsed < limit + 5.0, f"the δ_max ran {elapsed:.1f} s against a {limit:g} s limit"
         job = c.get(f"/jobs/{problem['job_id']}").json()
         assert job["status"] == "failed" and job["error"]["solver_status"] == "time_limit"
