@@ -47,3 +47,13 @@ def paper_community(factory: db.SessionFactory, *, forecasts: bool = True, name:
 def worker_settings(**kw: object) -> Settings:
     """Settings of a one-thread worker on the test's database."""
     return Settings(database_url="sqlite://", admin_token=SecretStr("x"), worker_threads=1, **kw)  # type: ignore[arg-type]
+
+
+@pytest.fixture(params=["sqlite", "postgresql"])
+def store(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[db.SessionFactory]:
+    """Sessions on a fresh, migrated database: a SQLite file, then the session's throwaway PostgreSQL."""
+    url = f"sqlite:///{tmp_path / 's.sqlite3'}" if request.param == "sqlite" else request.getfixturevalue("pg_database")
+    db.upgrade(url)
+    engine = db.make_engine(url)
+    yield db.make_session_factory(engine)
+    engine.dispose()

@@ -6,7 +6,6 @@ from __future__ import annotations
 import threading
 from collections.abc import Iterator
 from datetime import UTC, datetime, timedelta
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -22,15 +21,6 @@ from ..api.support import PAPER, paper_agent
 from .conftest import ADMIN, worker_settings
 
 Q = timedelta(minutes=15)
-
-
-@pytest.fixture(params=["sqlite", "postgresql"])
-def store(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[db.SessionFactory]:
-    url = f"sqlite:///{tmp_path / 's.sqlite3'}" if request.param == "sqlite" else request.getfixturevalue("pg_database")
-    db.upgrade(url)
-    engine = db.make_engine(url)
-    yield db.make_session_factory(engine)
-    engine.dispose()
 
 
 @pytest.fixture
