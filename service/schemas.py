@@ -137,6 +137,13 @@ MAX_STATE_DEVIATION = (
     "a measured state farther than this (in the state's units, the largest component: °C for a building) from "
     "the state the firm schedule predicted for it raises a state_contradiction alert; null: never"
 )
+Surplus = Literal["keep", "return_by_consumption", "return_equally"]
+SURPLUS = (
+    "what statements do with each interval's community balance (what the members' payments, the imbalance and the "
+    "grid leave it: the merchandising surplus of a binding feeder): keep it, or return it to the interval's members "
+    "as return lines, in proportion to what each bought (return_by_consumption; equally if none bought) or equally "
+    "(return_equally), so that the community keeps 0 exactly"
+)
 Share = Annotated[float, Field(strict=True, ge=0.0, le=1.0, allow_inf_nan=False)]
 Deviation = Annotated[float, Field(strict=True, gt=0.0, allow_inf_nan=False)]
 TERMINAL = (
@@ -233,6 +240,7 @@ class CommunityCreate(_Request):
     terminal: Terminal = Field(default="stage", description=TERMINAL)
     feeder_alert_share: Share = Field(default=0.5, description=FEEDER_ALERT_SHARE)
     max_state_deviation: Deviation | None = Field(default=None, description=MAX_STATE_DEVIATION)
+    surplus: Surplus = Field(default="keep", description=SURPLUS)
     imbalance_price: ImbalancePrice | None = Field(default=None, description=IMBALANCE)
     grid: GridSettings | None = Field(default=None, description=GRID)
 
@@ -273,6 +281,7 @@ class CommunityUpdate(_Request):
     terminal: Terminal | None = Field(default=None, description=TERMINAL)
     feeder_alert_share: Share | None = Field(default=None, description=FEEDER_ALERT_SHARE)
     max_state_deviation: Deviation | None = Field(default=None, description=MAX_STATE_DEVIATION + " (null: off)")
+    surplus: Surplus | None = Field(default=None, description=SURPLUS)
     imbalance_price: ImbalancePrice | None = Field(default=None, description=IMBALANCE + " (null: back to it)")
     grid: GridSettings | None = Field(default=None, description=GRID + "; a new object replaces the constants")
 
@@ -338,6 +347,7 @@ class CommunityRead(BaseModel):
     terminal: Terminal = Field(description=TERMINAL)
     feeder_alert_share: float = Field(description=FEEDER_ALERT_SHARE)
     max_state_deviation: float | None = Field(description=MAX_STATE_DEVIATION)
+    surplus: Surplus = Field(description=SURPLUS)
     imbalance_price: ImbalancePrice | None = Field(description=IMBALANCE)
     grid: GridSettings | None = Field(description=GRID)
     created_at: datetime
@@ -1046,7 +1056,10 @@ class StatementTotal(BaseModel):
     payment: str = Field(description="Σ_t λ*_t e_i(t), currency (decimal string): exactly the sum of its rows")
     imbalance_kwh: float = Field(description="Σ of its deviations (metered − trade), kWh")
     imbalance: str = Field(description="Σ of its imbalance amounts, currency: exactly the sum of its imbalance rows")
-    total: str = Field(description="payment + imbalance, currency; > 0 the community pays the member")
+    returned: str = Field(
+        default="0", description="Σ of its surplus-return lines, currency: exactly their sum (0 with surplus keep)"
+    )
+    total: str = Field(description="payment + imbalance + returned, currency; > 0 the community pays the member")
 
 
 class StatementCommunity(BaseModel):
@@ -1055,10 +1068,35 @@ class StatementCommunity(BaseModel):
     payments: str = Field(description="Σ of every member's payments, currency; > 0 paid to the members")
     imbalance: str = Field(description="Σ of every member's imbalance amounts, currency; > 0 paid to the members")
     grid_cost: str = Field(description="Σ of the grid lines' cost, currency; > 0 paid to the grid (0 without one)")
-    balance: str = Field(
-        description="what the community keeps: −payments − imbalance − grid_cost (the merchandising surplus and the "
-        "imbalance settled); without a grid connection or metering only the rounding of the rows"
+    returned: str = Field(
+        default="0", description="Σ of every member's surplus-return lines, currency (surplus return_*)"
     )
+    return_rounding: str = Field(
+        default="0",
+        description="Σ over the return lines of |exact share − rounded share|, currency: what rounding each line to "
+        "the minor unit moved between members (the interval's lines still sum exactly to its balance)",
+    )
+    surplus: str = Field(default="keep", description="the community's surplus rule the statement applied")
+    balance: str = Field(
+        description="what the community keeps: −payments − imbalance − grid_cost − returned (the merchandising "
+        "surplus and the imbalance settled; exactly 0 with a return rule); without a grid connection or metering "
+        "only the rounding of the rows"
+    )
+
+
+class ReturnRow(BaseModel):
+    """A member's share of an interval's community balance, returned to it (surplus return_*)."""
+
+    start: datetime = Field(description="start of the interval, UTC")
+    end: datetime = Field(description="end of the interval, UTC")
+    agent_id: int
+    name: str
+    weight: float = Field(description="its share's weight: kWh bought in the interval, or 1 (equally)")
+    amount: str = Field(
+        description="currency (decimal string): its share of the interval's balance, rounded to the minor unit so that "
+        "the interval's shares sum exactly to it (largest remainder); > 0 the community pays the member"
+    )
+    run_id: int = Field(description="the firm run of the interval")
 
 
 class StatementRead(BaseModel):
@@ -1075,6 +1113,9 @@ class StatementRead(BaseModel):
     imbalance: list[ImbalanceRow] = Field(description="one per member and interval with a metered value")
     grid: list[GridRow] = Field(description="one per interval cleared with a grid connection (admin; [] for an agent)")
     totals: list[StatementTotal]
+    returns: list[ReturnRow] = Field(
+        default_factory=list, description="the surplus returned to the members, per interval (surplus return_*)"
+    )
     community: StatementCommunity | None = Field(description="the community's totals (admin; null for an agent)")
 
 

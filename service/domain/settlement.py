@@ -18,14 +18,26 @@ d_i(t) = m_i(t) − e_i(t) is settled on an imbalance line at the community's im
 Amounts are ``Decimal``: each row is the exact product of two binary floats, rounded once to the
 currency's minor unit (ISO 4217, half to even); totals are the sums of the rows, so the rows sum
 exactly to them.
+
+With a grid connection the grid lines' cost counts too.  The community's ``surplus`` rule says
+what becomes of each interval's balance b_t = −Σ_i payment_i(t) − Σ_i imbalance_i(t) − grid_cost(t)
+(a binding feeder's merchandising surplus g_t(λ*_t − π_t), the imbalance settled, the rows'
+rounding): ``keep`` it, or return it to the interval's members as return lines, in proportion to
+w_i = what each bought, max(−e_i(t), 0) (``return_by_consumption``; equally where nobody bought) or
+w_i = 1 (``return_equally``).  Each share is b_t·w_i/Σw rounded to the minor unit by the largest
+remainder, so the interval's lines sum exactly to b_t and the community keeps 0 exactly: members'
+payments + imbalance + returns + grid cost = 0, to the cent; the rounding moved between members
+is reported (``return_rounding``).
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from datetime import datetime
 from decimal import Decimal
+from fractions import Fraction
 from typing import Any, Literal
 
 from sqlalchemy.orm import Session
@@ -38,7 +50,15 @@ from service.domain.inputs import iso_utc
 from service.domain.money import ZERO, amount, quantum
 from service.domain.runs import Firm, firm_runs, period
 from service.domain.series import METERED, csv_text, resolve
-from service.schemas import GridRow, ImbalanceRow, StatementCommunity, StatementRead, StatementRow, StatementTotal
+from service.schemas import (
+    GridRow,
+    ImbalanceRow,
+    ReturnRow,
+    StatementCommunity,
+    StatementRead,
+    StatementRow,
+    StatementTotal,
+)
 from service.store.models import utcnow
 
 SIGN = (
@@ -67,6 +87,23 @@ def imbalance_price(rule: Mapping[str, Any] | None, firm: Firm, deviation: float
     return side, "price", firm.price
 
 
+def split(total: Decimal, weights: list[float], unit: Decimal) -> tuple[list[Decimal], Decimal]:
+    """``total`` (a multiple of ``unit``) in shares proportional to ``weights`` (all equal where they
+    sum to 0), each a multiple of ``unit`` and summing exactly to ``total`` (largest remainder, ties
+    to the first); and Σ |exact share − share|."""
+    n = len(weights)
+    if n == 0:
+        return [], ZERO
+    w = [Fraction(x) for x in weights] if sum(weights) > 0 else [Fraction(1)] * n
+    units = int(total / unit)
+    exact = [Fraction(units) * wi / sum(w) for wi in w]
+    shares = [math.floor(e) for e in exact]
+    for i in sorted(range(n), key=lambda i: (-(exact[i] - shares[i]), i))[: units - sum(shares)]:
+        shares[i] += 1
+    moved = sum((abs(e - s) for e, s in zip(exact, shares, strict=True)), Fraction(0))
+    return [unit * s for s in shares], unit * Decimal(moved.numerator) / Decimal(moved.denominator)
+
+
 @dataclass
 class _Member:
     """A member's running totals over the statement."""
@@ -76,6 +113,7 @@ class _Member:
     payment: Decimal = ZERO
     imbalance_kwh: float = 0.0
     imbalance: Decimal = ZERO
+    returned: Decimal = ZERO
     visible: bool = False
 
     def total(self, agent_id: int) -> StatementTotal:
@@ -86,7 +124,8 @@ class _Member:
             payment=str(self.payment),
             imbalance_kwh=self.imbalance_kwh,
             imbalance=str(self.imbalance),
-            total=str(self.payment + self.imbalance),
+            returned=str(self.returned),
+            total=str(self.payment + self.imbalance + self.returned),
         )
 
 
@@ -98,7 +137,9 @@ class _Book:
     rows: list[StatementRow] = field(default_factory=list)
     imbalance: list[ImbalanceRow] = field(default_factory=list)
     grid: list[GridRow] = field(default_factory=list)
+    returns: list[ReturnRow] = field(default_factory=list)
     members: dict[int, _Member] = field(default_factory=dict)
+    return_rounding: Decimal = ZERO
 
     @property
     def zero(self) -> Decimal:
@@ -106,7 +147,8 @@ class _Book:
         return ZERO.quantize(self.unit)
 
     def member(self, agent_id: int, name: str) -> _Member:
-        return self.members.setdefault(agent_id, _Member(name, payment=self.zero, imbalance=self.zero))
+        zero = self.zero
+        return self.members.setdefault(agent_id, _Member(name, payment=zero, imbalance=zero, returned=zero))
 
 
 def statement(
@@ -134,6 +176,7 @@ def statement(
         snap = snapshots.setdefault(firm.run.id, Snapshot.model_validate(firm.run.snapshot))
         t0, t1 = span.at(k), span.at(k + 1)
         g = firm.outcome.grid
+        balance = book.zero  # b_t: what this interval leaves the community
         if g is not None:
             j = firm.k
             bought = amount(g.import_price[j], g.import_kwh[j], book.unit)
@@ -152,6 +195,8 @@ def statement(
                     run_id=firm.run.id,
                 )
             )
+            balance -= bought - sold
+        interval: list[tuple[int, str, float, bool]] = []  # (agent id, name, trade, visible)
         for pref, result in zip(snap.preferences, firm.outcome.agents, strict=True):
             aid, trade = pref.agent_id, result.trades[firm.k]
             member = book.member(aid, pref.name)
@@ -159,6 +204,8 @@ def statement(
             payment = amount(firm.price, trade, book.unit)
             member.trade_kwh += trade
             member.payment += payment
+            balance -= payment
+            interval.append((aid, pref.name, trade, visible))
             if visible:
                 book.rows.append(
                     StatementRow(
@@ -180,6 +227,7 @@ def statement(
             charge = amount(price, deviation, book.unit)
             member.imbalance_kwh += deviation
             member.imbalance += charge
+            balance -= charge
             if visible:
                 book.imbalance.append(
                     ImbalanceRow(
@@ -197,14 +245,20 @@ def statement(
                         run_id=firm.run.id,
                     )
                 )
+        if c.surplus != "keep":
+            _return(book, c.surplus, balance, interval, t0, t1, firm.run.id)
     payments = sum((m.payment for m in book.members.values()), book.zero)
     imbalance = sum((m.imbalance for m in book.members.values()), book.zero)
+    returned = sum((m.returned for m in book.members.values()), book.zero)
     grid_cost = sum((Decimal(r.cost) for r in book.grid), book.zero)
     community = StatementCommunity(
         payments=str(payments),
         imbalance=str(imbalance),
         grid_cost=str(grid_cost),
-        balance=str(-payments - imbalance - grid_cost),
+        returned=str(returned),
+        return_rounding=str(book.return_rounding.quantize(book.unit / 100)),
+        surplus=c.surplus,
+        balance=str(-payments - imbalance - grid_cost - returned),
     )
     admin = p.role == "admin"
     return StatementRead(
@@ -218,14 +272,39 @@ def statement(
         imbalance=book.imbalance,
         grid=book.grid if admin else [],
         totals=[m.total(aid) for aid, m in sorted(book.members.items()) if m.visible],
+        returns=book.returns,
         community=community if admin else None,
     )
+
+
+def _return(
+    book: _Book,
+    rule: str,
+    balance: Decimal,
+    interval: list[tuple[int, str, float, bool]],
+    t0: datetime,
+    t1: datetime,
+    run_id: int,
+) -> None:
+    """The interval's balance b_t returned to its members by ``rule`` (module docstring)."""
+    weights = [max(-trade, 0.0) if rule == "return_by_consumption" else 1.0 for _, _, trade, _ in interval]
+    if sum(weights) <= 0.0:
+        weights = [1.0] * len(interval)
+    shares, moved = split(balance, weights, book.unit)
+    book.return_rounding += moved
+    for (aid, name, _, visible), weight, share in zip(interval, weights, shares, strict=True):
+        book.members[aid].returned += share
+        if visible:
+            book.returns.append(
+                ReturnRow(start=t0, end=t1, agent_id=aid, name=name, weight=weight, amount=str(share), run_id=run_id)
+            )
 
 
 def statement_csv(s: StatementRead) -> str:
     """The statement's lines as CSV, interval by interval: ``start,end,line,agent_id,name,
     price_<CUR>_per_kWh,energy_kWh,amount_<CUR>,run_id`` with ``line`` = ``trade`` (energy: the
-    trade) or ``imbalance`` (energy: metered − trade), amount > 0: the community pays the member;
+    trade) or ``imbalance`` (energy: metered − trade) or ``surplus_return`` (energy: its weight, kWh
+    bought or 1), amount > 0: the community pays the member;
     or (admin) ``grid_import`` / ``grid_export`` (energy: g_t / y_t), amount > 0: the community
     receives it (an import's amount is −π_t g_t)."""
     cur = s.currency
@@ -247,6 +326,9 @@ def statement_csv(s: StatementRead) -> str:
     for b in s.imbalance:
         fields = ["imbalance", b.agent_id, b.name, repr(b.price), repr(b.deviation_kwh), b.amount, b.run_id]
         lines.append((b.start, b.end, 1, fields))
+    for ret in s.returns:
+        fields = ["surplus_return", ret.agent_id, ret.name, "", repr(ret.weight), ret.amount, ret.run_id]
+        lines.append((ret.start, ret.end, 2, fields))
     for g in s.grid:  # the community's lines: amount > 0 the community receives it
         bought = [
             "grid_import",
@@ -258,9 +340,9 @@ def statement_csv(s: StatementRead) -> str:
             g.run_id,
         ]
         sold = ["grid_export", "", "", repr(g.export_price), repr(g.export_kwh), g.export_revenue, g.run_id]
-        lines += [(g.start, g.end, 2, bought), (g.start, g.end, 3, sold)]
+        lines += [(g.start, g.end, 3, bought), (g.start, g.end, 4, sold)]
     lines.sort(key=lambda x: (x[0], x[2]))  # stable: members in their order within an interval
     return csv_text(header, ([iso_utc(t0), iso_utc(t1), *fields] for t0, t1, _, fields in lines))
 
 
-__all__ = ["SIGN", "imbalance_price", "statement", "statement_csv"]
+__all__ = ["SIGN", "imbalance_price", "split", "statement", "statement_csv"]

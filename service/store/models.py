@@ -88,6 +88,8 @@ class Community(Base):
     feeder_alert_share: Mapped[float] = mapped_column(default=0.5, server_default="0.5")
     #: a measurement farther than this (state units, ∞-norm) from the firm schedule's state is an alert; None: never
     max_state_deviation: Mapped[float | None]
+    #: statements: "keep" the community's balance, or return it to the members (by consumption, equally)
+    surplus: Mapped[str] = mapped_column(String(24), default="keep", server_default="keep")
     #: how statements price a member's metered deviation: {"shortfall": …, "surplus": …}; None: the default
     imbalance_price: Mapped[dict[str, Any] | None]
     #: the grid connection's constants {"import_price", "export_price", "import_limit_kwh", "export_limit_kwh"}

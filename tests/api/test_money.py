@@ -255,3 +255,54 @@ def test_money_payments_svg_plots_each_visible_buildings_payments(
     client.get(f"/clearings/{run['id']}/payments.svg", token=c.tokens["b2"])
     assert [ln.get_gid() for ln in seen[-1].axes[0].get_lines() if str(ln.get_gid()).startswith("pay:")] == ["pay:b2"]
     assert_problem(client.get(f"/clearings/{run['id']}/payments.svg", token=c.enrollment_key), 403, "forbidden")
+
+
+def test_money_a_surplus_rule_returns_each_intervals_balance_so_the_community_keeps_zero(client: AppClient) -> None:
+    """Behind a 0.05 kWh feeder at π = 1 the paper's prices are ~20: the feeder's congestion rent
+    g_t(λ*_t − π_t) stays with the community (surplus keep).  With a return rule each interval's
+    balance goes back to its members as lines that sum exactly to it, so payments + returns + grid
+    cost = 0 to the cent; by consumption each share follows what the member bought, equally each is
+    within a cent of the others; an agent sees its own lines; the CSV carries them."""
+    grid = {"import_price": 1.0, "export_price": 0.0, "import_limit_kwh": 0.05}
+    c = paper_community(client, start=T0.isoformat(), grid=grid)
+    run = _clear(client, c.id)
+    params = {"from": run["window"]["start"], "to": run["window"]["end"]}
+    url = f"/communities/{c.id}/statements"
+    kept = client.get(url, params=params).json()
+    assert kept["returns"] == [] and Decimal(kept["community"]["balance"]) > 1  # the congestion rent
+    trades = {(r["start"], r["name"]): r["trade_kwh"] for r in kept["rows"]}
+    for rule in ("return_by_consumption", "return_equally"):
+        assert client.patch(f"/communities/{c.id}", json={"surplus": rule}).status_code == 200
+        s = client.get(url, params=params).json()
+        community = s["community"]
+        assert community["surplus"] == rule and Decimal(community["balance"]) == 0
+        assert Decimal(community["payments"]) + Decimal(community["returned"]) + Decimal(community["grid_cost"]) == 0
+        by_interval: dict[str, list[dict[str, Any]]] = {}
+        for r in s["returns"]:
+            by_interval.setdefault(r["start"], []).append(r)
+        for start, lines in by_interval.items():
+            paid = sum(Decimal(r["payment"]) for r in s["rows"] if r["start"] == start)
+            cost = sum(Decimal(g["cost"]) for g in s["grid"] if g["start"] == start)
+            assert sum(Decimal(r["amount"]) for r in lines) == -paid - cost  # the interval's balance, exactly
+            for r in lines:
+                bought = max(-trades[(start, r["name"])], 0.0)
+                assert r["weight"] == (bought if rule == "return_by_consumption" else 1.0)
+            if rule == "return_equally":
+                amounts = [Decimal(r["amount"]) for r in lines]
+                assert max(amounts) - min(amounts) <= CENT
+            else:  # proportional to what each bought, to the cent
+                total = sum(Decimal(r["amount"]) for r in lines)
+                weights = sum(r["weight"] for r in lines)
+                for r in lines:
+                    exact = total * Decimal(r["weight"]) / Decimal(weights)
+                    assert abs(Decimal(r["amount"]) - exact) < CENT
+        for t in s["totals"]:
+            own = sum((Decimal(r["amount"]) for r in s["returns"] if r["agent_id"] == t["agent_id"]), Decimal(0))
+            assert Decimal(t["returned"]) == own
+            assert Decimal(t["total"]) == Decimal(t["payment"]) + Decimal(t["imbalance"]) + own
+        assert Decimal(community["return_rounding"]) < CENT * len(s["returns"])
+    mine = client.get(url, params=params, token=c.tokens["b1"]).json()
+    assert {r["name"] for r in mine["returns"]} == {"b1"} and mine["community"] is None
+    kinds = [ln.split(",")[2] for ln in client.get(url, params={**params, "format": "csv"}).text.splitlines()[1:]]
+    assert kinds.count("surplus_return") == len(s["returns"]) == 3 * 6
+    assert_problem(client.patch(f"/communities/{c.id}", json={"surplus": "give_away"}), 422, "validation")
