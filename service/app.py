@@ -86,7 +86,10 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                     settings,
                     on_done=notifier.notify,
                     observer=metrics,
-                    periodic=lambda: (scheduling.tick(factory, settings), delivery.deliver_due(factory)),
+                    periodic=lambda: (
+                        scheduling.tick(factory, settings),
+                        delivery.deliver_due(factory, hosts=settings.webhook_hosts),
+                    ),
                     pool=pool,
                 )
                 if settings.embedded_worker

@@ -104,6 +104,10 @@ class Settings(BaseSettings):
     #: requests handled at once per API process; beyond, 503 + Retry-After
     max_concurrent_requests: int = Field(default=256, ge=1)
 
+    #: the hosts a webhook may point at, comma-separated (``127.0.0.1,localhost``); unset: any.
+    #: Checked when one is registered and again before every delivery
+    webhook_hosts: str | None = Field(default=None, max_length=2000)
+
     # --- abuse ----------------------------------------------------------------------------
     #: per-token rate of POST /clear, agent registration and /admin/* (token bucket, per process)
     rate_limit_per_second: float = Field(default=20.0, gt=0)

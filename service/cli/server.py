@@ -247,7 +247,10 @@ def cmd_worker(args: argparse.Namespace) -> int:
         factory,
         settings,
         threads=args.threads,
-        periodic=lambda: (schedules.tick(factory, settings), webhooks.deliver_due(factory)),
+        periodic=lambda: (
+            schedules.tick(factory, settings),
+            webhooks.deliver_due(factory, hosts=settings.webhook_hosts),
+        ),
     )
     _freeze_heap()
     stop = threading.Event()

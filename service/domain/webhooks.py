@@ -33,7 +33,7 @@ from sqlalchemy.orm import Session
 import service.store.repository as repo
 from service.domain.auth import Principal, require_admin
 from service.domain.communities import community_or_404
-from service.problems import not_found
+from service.problems import ProblemError, not_found
 from service.schemas import AlertRead, DeliveryRead, WebhookCreate, WebhookRead
 from service.store.db import SessionFactory, unit_of_work
 from service.store.models import Alert, AlertDelivery, Webhook, utcnow
@@ -75,6 +75,14 @@ def _post(url: str, body: bytes, headers: dict[str, str]) -> int:
         return client.post(url, content=body, headers=headers).status_code
 
 
+def allowed(url: str, hosts: str | None) -> bool:
+    """Whether ``url``'s host is one of ``hosts`` (comma-separated; None: any)."""
+    if hosts is None:
+        return True
+    host = (httpx.URL(url).host or "").strip("[]").lower()
+    return host in {h.strip().strip("[]").lower() for h in hosts.split(",") if h.strip()}
+
+
 def enqueue(session: Session, alert: Alert) -> None:
     """One pending delivery of ``alert`` per webhook of its community, due now."""
     for hook in repo.list_webhooks(session, alert.community_id):
@@ -82,9 +90,17 @@ def enqueue(session: Session, alert: Alert) -> None:
     session.flush()
 
 
-def deliver_due(factory: SessionFactory, *, post: Post = _post, monotonic: Callable[[], float] = time.monotonic) -> int:
+def deliver_due(
+    factory: SessionFactory,
+    *,
+    hosts: str | None = None,
+    post: Post = _post,
+    monotonic: Callable[[], float] = time.monotonic,
+) -> int:
     """Send the due deliveries (at most :data:`BATCH`, for at most :data:`TICK_BUDGET_SECONDS` of
-    ``monotonic``) once each; returns how many were delivered."""
+    ``monotonic``) once each, to webhooks whose host is in ``hosts`` (None: any; one outside them
+    fails without a request: ``MICROCLEAR_WEBHOOK_HOSTS`` was narrowed since it was registered);
+    returns how many were delivered."""
     started = monotonic()
     now = utcnow()
     with unit_of_work(factory) as session:
@@ -108,12 +124,15 @@ def deliver_due(factory: SessionFactory, *, post: Post = _post, monotonic: Calla
             _release(factory, [c[0] for c in claimed[k:]])
             break
         error: str | None = None
-        try:
-            status = post(url, body, headers)
-            if not 200 <= status < 300:
-                error = f"HTTP {status}"
-        except httpx.HTTPError as exc:
-            error = f"{type(exc).__name__}: {exc}"
+        if not allowed(url, hosts):
+            error = "the webhook's host is not in MICROCLEAR_WEBHOOK_HOSTS"
+        else:
+            try:
+                status = post(url, body, headers)
+                if not 200 <= status < 300:
+                    error = f"HTTP {status}"
+            except httpx.HTTPError as exc:
+                error = f"{type(exc).__name__}: {exc}"
         with unit_of_work(factory) as session:
             sent = session.get(AlertDelivery, delivery_id)
             if sent is None:  # the webhook was deleted meanwhile
@@ -139,10 +158,21 @@ def _release(factory: SessionFactory, delivery_ids: list[int]) -> None:
                 d.next_attempt_at = utcnow()
 
 
-def create_webhook(session: Session, p: Principal, community_id: int, body: WebhookCreate) -> WebhookRead:
-    """Register an endpoint for the community's new alerts (admin)."""
+def create_webhook(
+    session: Session, p: Principal, community_id: int, body: WebhookCreate, *, hosts: str | None = None
+) -> WebhookRead:
+    """Register an endpoint for the community's new alerts (admin); 422 naming ``url`` when its host
+    is not one of ``hosts`` (``MICROCLEAR_WEBHOOK_HOSTS``; None: any)."""
     require_admin(p)
     community_or_404(session, community_id)
+    if not allowed(str(body.url), hosts):
+        raise ProblemError(
+            422,
+            "validation",
+            f"url: the host of {body.url} is not one this service may send to (MICROCLEAR_WEBHOOK_HOSTS = {hosts})",
+            field="url",
+            rule="host",
+        )
     hook = repo.add_webhook(session, Webhook(community_id=community_id, url=str(body.url), secret=body.secret))
     return WebhookRead.model_validate(hook)
 
@@ -177,6 +207,7 @@ def list_deliveries(session: Session, p: Principal, community_id: int, webhook_i
 
 __all__ = [
     "MAX_ATTEMPTS",
+    "allowed",
     "backoff",
     "create_webhook",
     "delete_webhook",

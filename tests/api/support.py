@@ -51,6 +51,7 @@ def settings_for(path: Path, **overrides: Any) -> Settings:
     them 2.4× slower; the pool itself is tested in tests/service/test_sandbox.py and, behind real
     servers (where it is on, the default), in tests/integration (test_isolation.py among them)."""
     overrides.setdefault("isolate_solves", False)
+    overrides.setdefault("webhook_hosts", "127.0.0.1,localhost,::1")  # webhooks to this machine only
     return Settings(database_url=sqlite_url(path), admin_token=SecretStr(ADMIN_TOKEN), **overrides)
 
 

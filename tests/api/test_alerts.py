@@ -124,9 +124,13 @@ def test_alerts_webhooks_are_registered_listed_without_their_secret_and_deleted(
     for bad in (
         {"url": "ftp://x/hook", "secret": secret},
         {"url": "not a url", "secret": secret},
-        {"url": "http://x", "secret": "short"},
+        {"url": "http://127.0.0.1/hook", "secret": "short"},
     ):
         assert_problem(client.post(f"/communities/{c.id}/webhooks", json=bad), 422, "validation")
+    # a host outside MICROCLEAR_WEBHOOK_HOSTS (these tests' apps: this machine only) is refused, naming url
+    far = client.post(f"/communities/{c.id}/webhooks", json={"url": "https://example.com/hook", "secret": secret})
+    problem = assert_problem(far, 422, "validation")
+    assert problem["field"] == "url" and problem["rule"] == "host"
     client.post("/clear", json={"community_id": c.id})
     said = _alerts(client, c.id)
     deliveries = client.get(f"/communities/{c.id}/webhooks/{hook['id']}/deliveries").json()

@@ -33,6 +33,10 @@ def database_url(db: Path | str) -> str:
     return db if isinstance(db, str) else f"sqlite:///{db}"
 
 
+#: the hosts a test server may send webhooks to
+LOOPBACK_HOSTS = "127.0.0.1,localhost,::1"
+
+
 def service_env(db_path: Path | str, admin_token: str | None, **extra: str) -> dict[str, str]:
     env = {k: v for k, v in os.environ.items() if not k.startswith("MICROCLEAR_")}
     env["MICROCLEAR_DATABASE_URL"] = database_url(db_path)
@@ -41,6 +45,8 @@ def service_env(db_path: Path | str, admin_token: str | None, **extra: str) -> d
     if admin_token is not None:
         env["MICROCLEAR_ADMIN_TOKEN"] = admin_token
     env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
+    # a test server sends webhooks to this machine only (the fuzzer registers webhooks at random hosts)
+    env["MICROCLEAR_WEBHOOK_HOSTS"] = LOOPBACK_HOSTS
     env.update(extra)
     return env
 

@@ -176,3 +176,27 @@ def test_webhooks_a_tick_sends_for_at_most_its_budget_and_releases_the_rest(
     assert webhooks.deliver_due(store, post=post, monotonic=lambda: next(ticks)) == 1 and len(sent) == 1
     assert webhooks.deliver_due(store, post=post) == 2  # the released two, at the next tick, same instant
     assert sorted(sent) == [f"http://127.0.0.1:9/{k}" for k in range(3)]
+
+
+def test_webhooks_a_host_outside_the_allowed_ones_gets_no_request(
+    store: db.SessionFactory, now: clock.ManualClock
+) -> None:
+    """A webhook registered before MICROCLEAR_WEBHOOK_HOSTS was narrowed: its deliveries fail
+    without a request being made (the hosts are checked before every delivery, not only at registration)."""
+    cid = _berlin(store, datetime(2026, 11, 2, tzinfo=UTC), 4)
+    with db.unit_of_work(store) as s:
+        hook = webhooks.create_webhook(s, ADMIN, cid, WebhookCreate(url="http://192.0.2.1/hook", secret=SECRET))  # type: ignore[arg-type]
+    _failed_slot_alert(store, cid, now)
+    requests: list[str] = []
+
+    def post(url: str, body: bytes, headers: dict[str, str]) -> int:
+        requests.append(url)
+        return 200
+
+    assert webhooks.deliver_due(store, hosts="127.0.0.1,localhost", post=post) == 0 and requests == []
+    with db.unit_of_work(store) as s:
+        (d,) = webhooks.list_deliveries(s, ADMIN, cid, hook.id)
+    assert d.status == "pending" and d.attempts == 1 and "MICROCLEAR_WEBHOOK_HOSTS" in (d.last_error or "")
+    assert webhooks.allowed("http://[::1]:8080/x", "127.0.0.1,::1") and not webhooks.allowed(
+        "http://LOCALHOST.evil/x", "localhost"
+    )

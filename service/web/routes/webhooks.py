@@ -19,7 +19,8 @@ router = APIRouter(prefix="/communities/{community_id}/webhooks", tags=["alerts"
     dependencies=[RATE_LIMITED],
 )
 async def create_webhook(community_id: int, body: WebhookCreate, caller: CallerDep) -> WebhookRead:
-    return await caller.write(lambda s, p: webhooks.create_webhook(s, p, community_id, body))
+    hosts = caller.runtime.settings.webhook_hosts
+    return await caller.write(lambda s, p: webhooks.create_webhook(s, p, community_id, body, hosts=hosts))
 
 
 @router.get("", summary="The community's webhooks, without their secrets (admin)")
