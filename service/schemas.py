@@ -1477,6 +1477,11 @@ class DashboardRead(BaseModel):
     runs: list[RunSummary] = Field(description="the most recent clearing runs, newest first")
     jobs: list[JobRead] = Field(description="queued and running jobs with their progress (an agent: clearing jobs)")
     money: DashboardMoney = Field(description="trades and payments per building: the last run and today")
+    alerts: list[AlertRead] = Field(
+        default_factory=list,
+        description="the newest alerts not yet acknowledged (admin; [] for an agent): prices above λ† with their "
+        "cause, stale or contradicted states, failed runs and schedule slots",
+    )
 
 
 class Health(BaseModel):

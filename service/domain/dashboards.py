@@ -14,6 +14,7 @@ from zoneinfo import ZoneInfo
 
 from sqlalchemy.orm import Session
 
+import service.domain.alerts as alerts
 import service.domain.communities as communities
 import service.domain.jobs as jobs
 import service.domain.runs as runs
@@ -39,6 +40,8 @@ from service.store.models import Community, utcnow
 
 #: how many recent runs the dashboard lists
 RECENT_RUNS = 10
+#: the newest open alerts the dashboard shows
+DASHBOARD_ALERTS = 20
 
 
 def _succeeded(run: RunRead) -> RunRead:
@@ -193,8 +196,9 @@ def dashboard_data(session: Session, p: Principal, community_id: int) -> Dashboa
 
     The latest succeeded run (prices, λ†, intervals, visible schedules), the cap δ_max and
     each visible agent's q against it, the forecasts in use, the recent runs with their
-    status, and the community's unfinished jobs with their progress (admin: every job; an
-    agent: clearing jobs only, as ``GET /jobs/{id}`` allows).
+    status, the community's unfinished jobs with their progress (admin: every job; an
+    agent: clearing jobs only, as ``GET /jobs/{id}`` allows), and the admin's open alerts
+    (the newest :data:`DASHBOARD_ALERTS`).
     """
     require_member(p, community_id)
     c = communities.community_or_404(session, community_id)
@@ -217,6 +221,11 @@ def dashboard_data(session: Session, p: Principal, community_id: int) -> Dashboa
             )
         )
     active = jobs.unfinished_jobs(session, p, community_id)
+    open_alerts = (
+        alerts.list_alerts(session, p, community_id, repo.AlertQuery(acknowledged=False, limit=DASHBOARD_ALERTS))
+        if p.role == "admin"
+        else []
+    )
     return DashboardRead(
         money=money_view(session, p, c, latest),
         community=communities.community_read(session, c),
@@ -225,4 +234,5 @@ def dashboard_data(session: Session, p: Principal, community_id: int) -> Dashboa
         agents=agents,
         runs=[_run_summary(r) for r in recent],
         jobs=active,
+        alerts=open_alerts,
     )

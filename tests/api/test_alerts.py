@@ -141,3 +141,16 @@ def test_alerts_webhooks_are_registered_listed_without_their_secret_and_deleted(
     assert client.delete(f"/communities/{c.id}/webhooks/{hook['id']}").status_code == 204
     assert client.get(f"/communities/{c.id}/webhooks").json() == []
     assert_problem(client.get(f"/communities/{c.id}/webhooks/{hook['id']}/deliveries"), 404, "not-found")
+
+
+def test_alerts_the_dashboard_shows_the_admin_its_open_alerts(client: AppClient) -> None:
+    c = _short_microgrid(client, price_threshold=0.01)
+    client.post("/clear", json={"community_id": c.id})
+    said = _alerts(client, c.id, acknowledged="false")
+    data = client.get(f"/communities/{c.id}/dashboard/data").json()
+    assert [a["id"] for a in data["alerts"]] == [a["id"] for a in said] and said
+    client.post(f"/communities/{c.id}/alerts/{said[0]['id']}/acknowledge")
+    data = client.get(f"/communities/{c.id}/dashboard/data").json()
+    assert [a["id"] for a in data["alerts"]] == [a["id"] for a in said[1:]]  # acknowledged: off the dashboard
+    mine = client.get(f"/communities/{c.id}/dashboard/data", token=next(iter(c.tokens.values()))).json()
+    assert mine["alerts"] == []  # the community's alerts are the admin's

@@ -131,6 +131,7 @@ def test_dashboard_shows_the_run_and_updates_when_a_new_run_finishes(server: Ser
         page.wait_for_selector(f'#latest-run[data-run-id="{first["id"]}"]', timeout=20_000)
         assert "#token" not in page.url  # the token left the address bar at once
         assert _shown_prices(page) == first["prices"]
+        assert page.locator("#no-alerts").is_visible()  # the paper's run is within λ† = 20
         assert page.locator("#prices-table tbody tr").count() == 6
         assert page.locator("#prices-table tbody tr.binding").count() == sum(i["binding"] for i in first["intervals"])
         _until(lambda: page.locator("#price-plot").evaluate("img => img.naturalWidth") > 0)
@@ -160,6 +161,12 @@ def test_dashboard_shows_the_run_and_updates_when_a_new_run_finishes(server: Ser
         assert _shown_prices(page) == second["prices"]
         runs = page.locator("#runs-table tbody tr")
         assert runs.count() == 2 and runs.first.get_attribute("data-run-id") == str(second["id"])
+        # b1 now cares more, so the new run prices above λ† = 20: its alert says why, on the dashboard
+        assert second["within_threshold"] is False
+        alert = page.wait_for_selector("#alerts li.alert-price_above_threshold", timeout=20_000)
+        assert (
+            alert is not None and "above λ† = 20" in alert.inner_text() and not page.locator("#no-alerts").is_visible()
+        )
 
         # the cap and each agent's q against it, after the admin computes δ_max
         assert c.post(f"/admin/communities/{cid}/delta-max", json={"method": "bisection"}).status_code == 200
@@ -185,6 +192,7 @@ def test_dashboard_for_an_agent_shows_prices_and_only_its_own_data(server: Serve
     rows = page.locator("#agents-table tbody tr")
     assert rows.count() == 1 and rows.first.get_attribute("data-agent") == "b2"
     assert f"signed in as agent {agents['b2'][0]}" in page.locator("#summary").inner_text()
+    assert not page.locator("#alerts-section").is_visible()  # the community's alerts are the admin's
     # the token is in this tab's session storage, not in the address
     assert page.evaluate(f"sessionStorage.getItem('microclear.token.{cid}')") == agents["b2"][1]
     assert agents["b2"][1] not in page.url

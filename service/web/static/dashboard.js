@@ -270,6 +270,20 @@
     });
   }
 
+  function renderAlerts(alerts, admin) {
+    $("alerts-section").hidden = !admin;
+    $("no-alerts").hidden = alerts.length > 0;
+    $("alerts").replaceChildren(
+      ...alerts.map((a) => {
+        const li = document.createElement("li");
+        li.dataset.alertId = String(a.id);
+        li.className = `alert-${a.kind}`;
+        li.textContent = `${when(a.at)}: ${a.detail}`;
+        return li;
+      }),
+    );
+  }
+
   function renderRuns(runs) {
     $("no-runs").hidden = runs.length > 0;
     $("runs-table").hidden = runs.length === 0;
@@ -341,6 +355,7 @@
     renderCap(data);
     renderRuns(data.runs);
     renderJobs(data.jobs);
+    renderAlerts(data.alerts, data.viewer.role === "admin");
     document.body.dataset.loaded = "true";
   }
 
