@@ -182,7 +182,13 @@ def carry(agent: AgentInput, schedule: AgentResult, x: Sequence[float], first: i
 
 
 def _x0(
-    session: Session, agent: Agent, community: Community, window: Window, as_of: datetime, firm: _FirmRuns
+    session: Session,
+    agent: Agent,
+    community: Community,
+    window: Window,
+    as_of: datetime,
+    firm: _FirmRuns,
+    max_age: timedelta,
 ) -> dict[str, Any]:
     """x_i(0) at the window's start T and where it came from (``AgentInput``'s ``x0_*`` fields): the
     newest information, carried to T.
@@ -191,8 +197,8 @@ def _x0(
     the agent was solved.  Taken after R's window began, m is carried from the interval boundary at
     or before it to T along R's firm schedule (``measurement_predicted``; at T itself it is used as
     it is); taken before, R's own prediction for T already started from it (``previous_run``).
-    With no such run, m is used as it is, marked stale when older than the community's
-    ``max_state_age``; with no measurement either, the registration's x0."""
+    With no such run, m is used as it is, marked stale when older than ``max_age`` (the
+    community's ``max_state_age``); with no measurement either, the registration's x0."""
     start, step = window.start, window.step
     measured = repo.latest_state(session, agent.id, at=start, as_of=as_of)
     for run in firm.runs:
@@ -217,7 +223,6 @@ def _x0(
             "x0_deviation": [float(v) for v in deviation],
         }
     if measured is not None:
-        max_age = timegrid.parse_duration(community.max_state_age, field="max_state_age", at_most=timedelta.max)
         return {
             "x0": list(measured.x),
             "x0_source": "measurement",
@@ -252,6 +257,7 @@ def freeze_inputs(
     frozen: list[AgentInput] = []
     missing: list[dict[str, Any]] = []
     firm = _FirmRuns(session, community.id, at=window.start, as_of=as_of)
+    max_age = timegrid.parse_duration(community.max_state_age, field="max_state_age", at_most=timedelta.max)
     for a in agents:
         supply, filled, used = over_window(pv.get(a.id, []))
         gap = next((k for k, v in enumerate(supply) if v is None), None)
@@ -279,7 +285,11 @@ def freeze_inputs(
                 )
             else:
                 tracking = Tracking(x_ref=a.building["x_ref"], offset=offset)
-        update = {"forecast": forecast, "tracking": tracking, **_x0(session, a, community, window, as_of, firm)}
+        update = {
+            "forecast": forecast,
+            "tracking": tracking,
+            **_x0(session, a, community, window, as_of, firm, max_age),
+        }
         frozen.append(AgentInput.model_validate({**agent_input(a).model_dump(), **update}))
     if missing:
         names = "; ".join(

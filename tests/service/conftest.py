@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 from collections.abc import Iterator
+from datetime import datetime
 from pathlib import Path
 
 import pytest
 from pydantic import SecretStr
 
+import service.clock as clock
 from service.config import Settings
 from service.domain import communities
 from service.domain.auth import Principal
@@ -57,3 +59,11 @@ def store(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[db.Session
     engine = db.make_engine(url)
     yield db.make_session_factory(engine)
     engine.dispose()
+
+
+def manual_clock(start: datetime) -> Iterator[clock.ManualClock]:
+    """The process clock set to ``start`` for a fixture's test (``yield from`` it), then restored."""
+    manual = clock.ManualClock(start)
+    previous = clock.use(manual)
+    yield manual
+    clock.use(previous)

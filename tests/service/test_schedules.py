@@ -18,17 +18,14 @@ from service.store import db
 from service.worker import Worker
 
 from ..api.support import PAPER, paper_agent
-from .conftest import ADMIN, worker_settings
+from .conftest import ADMIN, manual_clock, worker_settings
 
 Q = timedelta(minutes=15)
 
 
 @pytest.fixture
 def fake_now() -> Iterator[clock.ManualClock]:
-    manual = clock.ManualClock(datetime(2026, 10, 23, 7, 0, tzinfo=UTC))
-    previous = clock.use(manual)
-    yield manual
-    clock.use(previous)
+    yield from manual_clock(datetime(2026, 10, 23, 7, 0, tzinfo=UTC))
 
 
 def _berlin(factory: db.SessionFactory, start: datetime, n: int) -> int:

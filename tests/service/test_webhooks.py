@@ -22,7 +22,7 @@ from service.schemas import ScheduleCreate, WebhookCreate
 from service.store import db
 from service.store import repository as repo
 
-from .conftest import ADMIN, worker_settings
+from .conftest import ADMIN, manual_clock, worker_settings
 from .test_schedules import _berlin
 
 SECRET = "a-long-shared-secret-for-tests"
@@ -49,10 +49,8 @@ class Receiver:
                 pass
 
         self._handler = Handler
-        self._server = ThreadingHTTPServer(("127.0.0.1", port), Handler)
-        self.port = self._server.server_address[1]
-        self._thread = threading.Thread(target=self._server.serve_forever, daemon=True)
-        self._thread.start()
+        self.port = port
+        self.start()
 
     @property
     def url(self) -> str:
@@ -63,17 +61,16 @@ class Receiver:
         self._server.server_close()
 
     def start(self) -> None:
+        """Serve on ``port`` (0 at first: a free one, kept for every restart)."""
         self._server = ThreadingHTTPServer(("127.0.0.1", self.port), self._handler)
+        self.port = self._server.server_address[1]
         self._thread = threading.Thread(target=self._server.serve_forever, daemon=True)
         self._thread.start()
 
 
 @pytest.fixture
 def now() -> Iterator[clock.ManualClock]:
-    manual = clock.ManualClock(datetime(2026, 11, 1, 23, 55, tzinfo=UTC))
-    previous = clock.use(manual)
-    yield manual
-    clock.use(previous)
+    yield from manual_clock(datetime(2026, 11, 1, 23, 55, tzinfo=UTC))
 
 
 @pytest.fixture
