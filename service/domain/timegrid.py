@@ -292,7 +292,7 @@ def resolve_local(day: date, wall: time, tz: ZoneInfo) -> datetime:
     """
     if wall.tzinfo is not None:
         raise GridError(f"wall = {wall} must be a local wall-clock time without tzinfo", rule="timezone", field="wall")
-    wanted = datetime.combine(day, wall)
+    wanted = datetime.combine(day, wall.replace(fold=0))  # a reading, not one of its two instants
     after = wanted.replace(tzinfo=tz).astimezone(UTC)  # fold=0: the first reading, or past a jump
     if after.astimezone(tz).replace(tzinfo=None) == wanted:
         return after

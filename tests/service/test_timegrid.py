@@ -332,6 +332,15 @@ def test_resolve_local_is_the_first_instant_reading_wall_or_later(day: date, wal
     assert (at - timedelta(microseconds=1)).astimezone(zone).replace(tzinfo=None) < wanted
 
 
+def test_resolve_local_ignores_the_fold_of_the_wall_time() -> None:
+    """Found by the property above: Santiago skips 00:00–01:00 on 3 September 2028; a wall time with
+    fold=1 landed an hour before the jump, on the day before."""
+    santiago = ZoneInfo("America/Santiago")
+    jump = utc("2028-09-03T04:00Z")
+    assert resolve_local(date(2028, 9, 3), time(0, fold=1), santiago) == jump
+    assert resolve_local(date(2028, 9, 3), time(0), santiago) == jump
+
+
 def test_resolve_local_on_berlin_dst_days() -> None:
     assert resolve_local(date(2026, 3, 29), time(2, 30), BERLIN) == utc("2026-03-29T01:00Z")  # skipped: the jump
     assert resolve_local(date(2026, 10, 25), time(2, 30), BERLIN) == utc("2026-10-25T00:30Z")  # twice: the first
