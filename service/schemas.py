@@ -128,6 +128,24 @@ def _state_age(value: str) -> str:
 
 
 StateAge = Annotated[str, Field(max_length=16), AfterValidator(_state_age)]
+
+#: the longest lookahead a community, a schedule or a clearing may ask for
+MAX_LOOKAHEAD = timedelta(days=7)
+LOOKAHEAD = (
+    "ISO 8601 hours and minutes (PT12H), or PT0S for none: a window is solved over its delivery plus this much "
+    "more; only the delivery's prices are firm (the price curve, statements, OpenADR), the lookahead's are "
+    "advisory (in the run, marked) and its forecasts must be there (or the missing-data policy applies); a whole "
+    "number of the community's intervals, at most PT168H"
+)
+
+
+def _lookahead(value: str) -> str:
+    if value in ("PT0S", "PT0M", "PT0H"):
+        return "PT0S"
+    return timegrid.format_duration(timegrid.parse_duration(value, field="lookahead", at_most=MAX_LOOKAHEAD))
+
+
+Lookahead = Annotated[str, Field(max_length=16), AfterValidator(_lookahead)]
 Terminal = Literal["stage", "cost_to_go"]
 FEEDER_ALERT_SHARE = (
     "a run whose grid import is at its limit in more than this share of its intervals raises a feeder_binding "
@@ -237,6 +255,7 @@ class CommunityCreate(_Request):
     currency: Currency = Field(default="EUR", description="ISO 4217 code of the community's money")
     missing_data: MissingData = Field(default="refuse", description=MISSING_DATA)
     max_state_age: StateAge = Field(default="PT6H", description=MAX_STATE_AGE)
+    lookahead: Lookahead = Field(default="PT0S", description=LOOKAHEAD)
     terminal: Terminal = Field(default="stage", description=TERMINAL)
     feeder_alert_share: Share = Field(default=0.5, description=FEEDER_ALERT_SHARE)
     max_state_deviation: Deviation | None = Field(default=None, description=MAX_STATE_DEVIATION)
@@ -278,6 +297,7 @@ class CommunityUpdate(_Request):
     timezone: TimeZoneName | None = None
     missing_data: MissingData | None = Field(default=None, description=MISSING_DATA)
     max_state_age: StateAge | None = Field(default=None, description=MAX_STATE_AGE)
+    lookahead: Lookahead | None = Field(default=None, description=LOOKAHEAD)
     terminal: Terminal | None = Field(default=None, description=TERMINAL)
     feeder_alert_share: Share | None = Field(default=None, description=FEEDER_ALERT_SHARE)
     max_state_deviation: Deviation | None = Field(default=None, description=MAX_STATE_DEVIATION + " (null: off)")
@@ -344,6 +364,7 @@ class CommunityRead(BaseModel):
     currency: str = Field(description="ISO 4217 code of the community's money")
     missing_data: MissingData = Field(description=MISSING_DATA)
     max_state_age: str = Field(description=MAX_STATE_AGE)
+    lookahead: str = Field(description=LOOKAHEAD)
     terminal: Terminal = Field(description=TERMINAL)
     feeder_alert_share: float = Field(description=FEEDER_ALERT_SHARE)
     max_state_deviation: float | None = Field(description=MAX_STATE_DEVIATION)
@@ -669,9 +690,10 @@ class StateRead(BaseModel):
 class ClearRequest(_Request):
     """Clear a window of a community with the forecasts and states known now (or ``as_of``).
 
-    The window: ``start`` (on the community's grid; default the next interval boundary after now,
-    not before the grid's origin) and ``intervals`` or
-    ``end`` (default the community's ``horizon``)."""
+    The window's delivery: ``start`` (on the community's grid; default the next interval boundary
+    after now, not before the grid's origin) and ``intervals`` or ``end`` (default the community's
+    ``horizon``); it is solved with ``lookahead`` more (default the community's), whose prices are
+    advisory."""
 
     community_id: StrictInt
     wait: Annotated[bool, Field(strict=True)] = Field(
@@ -682,6 +704,11 @@ class ClearRequest(_Request):
         default=None, description="the window's length in intervals (or give end)"
     )
     end: Timestamp | None = Field(default=None, description="the window's end (exclusive), on the grid")
+    lookahead: Lookahead | None = Field(
+        default=None,
+        description="solve this much past the window's end (advisory prices; default the community's lookahead): "
+        + LOOKAHEAD,
+    )
     as_of: Timestamp | None = Field(
         default=None,
         description="admin: clear with the data recorded at or before this time (rebuild a past clearing)",
@@ -704,6 +731,11 @@ class IntervalPrice(BaseModel):
     demand_kwh: float = Field(description="Σ_i h_i(u_i(t)), kWh")
     supply_kwh: float = Field(description="C(t) = Σ_i a_i(t), kWh")
     binding: bool = Field(description="demand equals supply plus import minus export (the price may be positive)")
+    advisory: bool = Field(
+        default=False,
+        description="in the window's lookahead, past its delivery: the price is advisory, never firm (not in the "
+        "price curve, statements or OpenADR events, and not in the run's settlement totals)",
+    )
     import_kwh: float | None = Field(default=None, description="g_t ≥ 0, kWh imported from the grid (null: no grid)")
     export_kwh: float | None = Field(default=None, description="y_t ≥ 0, kWh exported to the grid (null: no grid)")
     import_price: float | None = Field(default=None, description="π_t, currency/kWh (null: no grid)")
@@ -789,7 +821,8 @@ class RunGridSettlement(BaseModel):
 
 class RunSettlement(BaseModel):
     """What a run settles in money, in the community's currency (decimal strings at its minor unit;
-    every total is exactly the sum of its rows).  Each agent's payments are on its schedule."""
+    every total is exactly the sum of its rows).  Each agent's payments are on its schedule; the
+    totals are over the delivery only (a lookahead's payments are advisory, like its prices)."""
 
     currency: str = Field(description="ISO 4217 code of every amount")
     members_total: str | None = Field(
@@ -812,12 +845,18 @@ class RunTerminal(BaseModel):
 
 
 class RunWindow(BaseModel):
-    """The window a run clears: ``interval_count`` intervals of ``resolution``, [start, end)."""
+    """The window a run clears: ``interval_count`` intervals of ``resolution``, [start, end): its
+    delivery [start, delivery_end), firm, then its lookahead [delivery_end, end), advisory."""
 
     start: datetime = Field(description="start of the first interval, UTC")
-    end: datetime = Field(description="end of the last interval, UTC")
-    interval_count: int = Field(description="N, the number of intervals")
+    end: datetime = Field(description="end of the last interval solved (the lookahead's end), UTC")
+    interval_count: int = Field(description="N, the number of intervals solved (delivery and lookahead)")
     resolution: str = Field(description="ISO 8601 duration of one interval")
+    delivery_end: datetime | None = Field(
+        default=None, description="end of the delivery (the firm part), UTC; = end without a lookahead"
+    )
+    delivery_intervals: int | None = Field(default=None, description="the delivery's number of intervals")
+    lookahead: str | None = Field(default=None, description="the lookahead solved past the delivery (PT0S: none)")
 
 
 class ShapingCapApplied(BaseModel):
@@ -1174,6 +1213,11 @@ class DeltaMaxRequest(_Request):
         default=None, description="the window's length in intervals (or give end)"
     )
     end: Timestamp | None = Field(default=None, description="the window's end (exclusive), on the grid")
+    lookahead: Lookahead | None = Field(
+        default=None,
+        description="the window's lookahead, as POST /clear takes it (default the community's): δ_max keeps every "
+        "price of the window solved, lookahead included, at or below λ†",
+    )
 
     @field_validator("scan", "box")
     @classmethod
@@ -1261,6 +1305,9 @@ class ScheduleCreate(_Request):
     every: Resolution | None = Field(default=None, description="rolling: the slot interval, e.g. PT15M")
     lead: str | None = Field(default=None, description="rolling: how long before a slot it fires, e.g. PT5M")
     window: str | None = Field(default=None, description="rolling: the window cleared from each slot, e.g. PT24H")
+    lookahead: Lookahead | None = Field(
+        default=None, description="each window's lookahead (default: the community's at each firing): " + LOOKAHEAD
+    )
 
     @model_validator(mode="after")
     def _fields_of_the_kind(self) -> ScheduleCreate:

@@ -272,19 +272,21 @@ class Client:
         start: datetime | str | None = None,
         end: datetime | str | None = None,
         intervals: int | None = None,
+        lookahead: str | None = None,
         as_of: datetime | str | None = None,
         body: Body | None = None,
         wait: bool = True,
         timeout: float = 600.0,
     ) -> api.RunRead:
-        """``POST /clear``: the run of the community's window (default: its default window).
+        """``POST /clear``: the run of the community's window (default: its default window),
+        solved ``lookahead`` (ISO 8601, e.g. ``"PT12H"``; default the community's) past its end.
 
         ``wait=True``: the finished run — the service's answer, or, when it answered 202, the
         run its ``Location`` names, polled (after ``Retry-After``, else every ``poll_seconds``)
         until it finished or ``timeout`` seconds passed (``MicroclearError`` ``timeout``); a
         failed run raises its problem.  ``wait=False``: the pending run at once.
         """
-        window = {"start": start, "end": end, "intervals": intervals, "as_of": as_of}
+        window = {"start": start, "end": end, "intervals": intervals, "lookahead": lookahead, "as_of": as_of}
         call = self._calls.clear(clear_body(body, community_id, wait, window))
         response = self.send_raw(call)
         run = call.parse(response)

@@ -72,13 +72,14 @@ def _add(
 def for_run(
     session: Session, run: ClearingRun, snapshot: Snapshot, outcome: ClearingOutcome, community: Community
 ) -> None:
-    """The alerts of a succeeded run: its intervals above λ† by cause, a feeder binding too often,
-    its stale and contradicted states (by the community's bounds)."""
+    """The alerts of a succeeded run: its delivery's intervals above λ† by cause, a feeder binding
+    too often in its delivery, its stale and contradicted states (by the community's bounds).  A
+    lookahead's intervals are advisory: their alerts come with the run that delivers them."""
     start, step = _window(snapshot)
     _feeder(session, run, snapshot, outcome, community, start, step)
     _contradicted(session, run, snapshot, community, start)
     by_cause: dict[str, list[dict[str, Any]]] = {}
-    for o in outcome.over_threshold or []:
+    for o in (o for o in outcome.over_threshold or [] if o.t < run.firm_intervals):
         by_cause.setdefault(o.cause, []).append({"t": o.t, "start": _iso(start + o.t * step), "price": o.price})
     for cause, intervals in by_cause.items():
         first = intervals[0]
@@ -123,12 +124,14 @@ def _feeder(
     grid, exchange = snapshot.inputs.grid, outcome.grid
     if grid is None or exchange is None:
         return
+    firm = run.firm_intervals
+    flows = exchange.import_kwh[:firm]
     binding = [
         t
-        for t, (g, limit) in enumerate(zip(exchange.import_kwh, grid.import_limit_kwh, strict=True))
+        for t, (g, limit) in enumerate(zip(flows, grid.import_limit_kwh[:firm], strict=True))
         if limit is not None and g >= limit * (1.0 - BINDING_RTOL)
     ]
-    share = len(binding) / max(len(exchange.import_kwh), 1)
+    share = len(binding) / max(len(flows), 1)
     if not binding or share <= community.feeder_alert_share:
         return
     _add(
@@ -136,7 +139,7 @@ def _feeder(
         run.community_id,
         "feeder_binding",
         start + binding[0] * step,
-        f"run {run.id}: the feeder's import limit binds in {len(binding)} of {len(exchange.import_kwh)} intervals "
+        f"run {run.id}: the feeder's import limit binds in {len(binding)} of {len(flows)} intervals "
         f"({100 * share:.0f} % > {100 * community.feeder_alert_share:.0f} %), from {_iso(start + binding[0] * step)}",
         {"share": share, "intervals": [_iso(start + t * step) for t in binding]},
         run_id=run.id,

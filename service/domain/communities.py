@@ -30,7 +30,7 @@ from service.domain.auth import (
     require_member,
     require_self,
 )
-from service.domain.inputs import agent_input, cap_is_stale, default_start, iso_utc
+from service.domain.inputs import agent_input, cap_is_stale, default_start, iso_utc, lookahead_intervals
 from service.enums import ShapingMethod
 from service.problems import ProblemError, limit_exceeded, not_found
 from service.schemas import (
@@ -133,6 +133,7 @@ def community_read(session: Session, c: Community) -> CommunityRead:
         "currency",
         "missing_data",
         "max_state_age",
+        "lookahead",
         "terminal",
         "feeder_alert_share",
         "max_state_deviation",
@@ -191,6 +192,7 @@ def create_community(
     grid = None if body.grid is None else body.grid.model_dump()
     check_imbalance(imbalance, has_grid=grid is not None)
     _community_name_free(session, body.name)
+    lookahead_intervals(body.lookahead, body.minutes)
     if body.start is not None:
         start = body.start.astimezone(UTC)
     else:  # the next interval boundary after now, on the grid through the current hour
@@ -210,6 +212,7 @@ def create_community(
             currency=body.currency,
             missing_data=body.missing_data,
             max_state_age=body.max_state_age,
+            lookahead=body.lookahead,
             terminal=body.terminal,
             feeder_alert_share=body.feeder_alert_share,
             max_state_deviation=body.max_state_deviation,
@@ -238,6 +241,8 @@ def update_community(
         check_imbalance(changes.get("imbalance_price", c.imbalance_price), has_grid=grid is not None)
     if "name" in changes:
         _community_name_free(session, changes["name"], exclude_id=c.id)
+    if changes.get("lookahead") is not None:
+        lookahead_intervals(changes["lookahead"], c.interval_minutes)
     changed = False
     for field, new in changes.items():
         old = getattr(c, field)

@@ -57,15 +57,26 @@ def iso_utc(dt: datetime) -> str:
 
 @dataclass(frozen=True)
 class Window:
-    """``intervals`` intervals of the community's resolution from ``start`` (UTC, on the grid)."""
+    """``intervals`` intervals of the community's resolution from ``start`` (UTC, on the grid): the
+    first ``delivery`` of them are the delivery (firm), the rest the lookahead (advisory)."""
 
     start: datetime
     intervals: int
     step: timedelta
+    #: the delivery's length in intervals (None: the whole window, no lookahead)
+    delivery: int | None = None
 
     @property
     def end(self) -> datetime:
         return self.start + self.intervals * self.step
+
+    @property
+    def delivery_intervals(self) -> int:
+        return self.intervals if self.delivery is None else self.delivery
+
+    @property
+    def delivery_end(self) -> datetime:
+        return self.at(self.delivery_intervals)
 
     def at(self, k: int) -> datetime:
         return self.start + k * self.step
@@ -79,10 +90,29 @@ def default_start(community: Community, now: datetime | None = None) -> datetime
     return max(community.start_at, timegrid.next_boundary(now, community.start_at, step))
 
 
+def lookahead_intervals(lookahead: str, interval_minutes: int) -> int:
+    """The number of intervals of a ``lookahead`` (canonical ISO 8601, ``PT0S`` none) on a grid of
+    ``interval_minutes``; 422 naming ``lookahead`` when it is not a whole number of them."""
+    if lookahead == "PT0S":
+        return 0
+    minutes = timegrid.parse_duration(lookahead, field="lookahead", at_most=timedelta.max).total_seconds() / 60
+    if minutes % interval_minutes:
+        raise ProblemError(
+            422,
+            "validation",
+            f"lookahead = {lookahead} is not a whole number of the community's intervals (PT{interval_minutes}M)",
+            field="lookahead",
+            rule="whole-intervals",
+        )
+    return int(minutes // interval_minutes)
+
+
 def default_window(community: Community, now: datetime | None = None) -> Window:
-    """The community's default window: ``horizon`` intervals from :func:`default_start`."""
+    """The community's default window: a delivery of ``horizon`` intervals from
+    :func:`default_start`, then the community's ``lookahead``."""
     step = timedelta(minutes=community.interval_minutes)
-    return Window(default_start(community, now), community.horizon, step)
+    extra = lookahead_intervals(community.lookahead, community.interval_minutes)
+    return Window(default_start(community, now), community.horizon + extra, step, community.horizon)
 
 
 def _offset(
@@ -158,10 +188,11 @@ class _FirmRuns:
         return self._of(run)[1].get(agent_id)
 
     def expected_price(self) -> tuple[float, int | None]:
-        """λ̄ for a cost-to-go terminal: the time-mean firm price of the latest run covering T
-        (the run before the window), and its id; (0, None) without one."""
+        """λ̄ for a cost-to-go terminal: the time-mean price of the latest run covering T (the run
+        before the window) over its delivery (its lookahead is advisory), and its id; (0, None)
+        without one."""
         for run in self.runs:
-            prices = self._of(run)[0]
+            prices = self._of(run)[0][: run.firm_intervals]
             if prices:
                 return float(np.mean(prices)), run.id
         return 0.0, None
@@ -423,7 +454,7 @@ def cap_is_stale(session: Session, community: Community, now: datetime | None = 
         return (
             community.cap_inputs_version is None
             or community.cap_inputs_version != community.inputs_version
-            or community.cap_window_intervals != community.horizon
+            or community.cap_window_intervals != default_window(community, now).intervals
             or community.cap_window_start != default_start(community, now)
         )
     try:
@@ -445,6 +476,7 @@ __all__ = [
     "freeze_inputs",
     "grid_over",
     "iso_utc",
+    "lookahead_intervals",
     "shaping_cap",
     "tariff_over",
 ]

@@ -58,13 +58,16 @@ class RunMoney:
     grid: list[GridMoney] | None
     #: 0 at the currency's minor unit ("0.00"), where every sum starts
     zero: Decimal
+    #: the totals' intervals: the delivery (None: every interval; a lookahead's money is advisory)
+    firm: int | None = None
 
     @property
     def intervals(self) -> int:
-        return len(self.payments[0]) if self.payments else len(self.grid or [])
+        every = len(self.payments[0]) if self.payments else len(self.grid or [])
+        return every if self.firm is None else min(self.firm, every)
 
     def agent_total(self, i: int) -> Decimal:
-        return sum(self.payments[i], self.zero)
+        return sum(self.payments[i][: self.intervals], self.zero)
 
     def members(self, t: int) -> Decimal:
         """Σ_i payment_i(t): > 0 the community pays its members on balance."""
@@ -101,11 +104,12 @@ def grid_money(outcome: ClearingOutcome, unit: Decimal) -> list[GridMoney] | Non
     ]
 
 
-def run_money(outcome: ClearingOutcome, currency: str) -> RunMoney:
-    """Each agent's payment λ*_t · e_i(t) per interval and the grid's money, rounded once."""
+def run_money(outcome: ClearingOutcome, currency: str, *, firm: int | None = None) -> RunMoney:
+    """Each agent's payment λ*_t · e_i(t) per interval and the grid's money, rounded once; the
+    totals over the first ``firm`` intervals (the delivery; None: all)."""
     unit = quantum(currency)
     payments = [[amount(p, e, unit) for p, e in zip(outcome.prices, a.trades, strict=True)] for a in outcome.agents]
-    return RunMoney(payments, grid_money(outcome, unit), ZERO.quantize(unit))
+    return RunMoney(payments, grid_money(outcome, unit), ZERO.quantize(unit), firm)
 
 
 __all__ = ["ZERO", "GridMoney", "RunMoney", "amount", "grid_money", "quantum", "run_money"]

@@ -122,7 +122,7 @@ def program_events(session: Session, c: Community) -> list[OpenADREvent]:
         if own is None or run.finished_at is None:
             continue
         offset = int((run.window_start - period.first) / step)
-        for k in range(max(offset, 0), min(offset + run.window_intervals, period.n)):
+        for k in range(max(offset, 0), min(offset + run.firm_intervals, period.n)):
             f = firm[k]
             if f is not None and f.run.id != run.id and run.finished_at <= period.at(k) and f.run.finished_at:
                 own.modified = max(own.modified, f.run.finished_at)

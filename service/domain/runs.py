@@ -21,7 +21,7 @@ import solver
 from service.bridge import Budget, ClearingOutcome, ClearPayload, Snapshot, problem_from_solver_error
 from service.domain.auth import Principal, can_see_solved, require_admin, require_member
 from service.domain.communities import community_or_404
-from service.domain.inputs import Window, default_start, freeze_inputs, iso_utc, shaping_cap
+from service.domain.inputs import Window, default_start, freeze_inputs, iso_utc, lookahead_intervals, shaping_cap
 from service.domain.money import run_money
 from service.domain.series import csv_text
 from service.enums import JobKind, JobStatus
@@ -81,12 +81,19 @@ def require_queue_room(session: Session, max_queued: int | None) -> None:
 
 
 def clearing_window(
-    c: Community, *, start: datetime | None = None, intervals: int | None = None, end: datetime | None = None
+    c: Community,
+    *,
+    start: datetime | None = None,
+    intervals: int | None = None,
+    end: datetime | None = None,
+    lookahead: str | None = None,
 ) -> Window:
-    """The window of a clearing: from ``start`` (default the next interval boundary after now, not
-    before the grid's origin) for ``intervals`` (or up to ``end``; default the community's
-    horizon), on the community's grid (else 422)."""
+    """The window of a clearing: its delivery from ``start`` (default the next interval boundary
+    after now, not before the grid's origin) for ``intervals`` (or up to ``end``; default the
+    community's horizon), on the community's grid (else 422), solved with ``lookahead`` more
+    (default the community's)."""
     origin, step = c.start_at, timedelta(minutes=c.interval_minutes)
+    extra = lookahead_intervals(c.lookahead if lookahead is None else lookahead, c.interval_minutes)
     first = default_start(c) if start is None else _on_grid(start, origin, step, "start")
     if end is not None:
         last = _on_grid(end, origin, step, "end")
@@ -95,7 +102,8 @@ def clearing_window(
                 422, "validation", f"end {iso_utc(last)} is not after start {iso_utc(first)}", field="end"
             )
         intervals = int((last - first) / step)
-    return Window(first, intervals or c.horizon, step)
+    delivery = intervals or c.horizon
+    return Window(first, delivery + extra, step, delivery)
 
 
 def _on_grid(ts: datetime, origin: datetime, step: timedelta, field: str) -> datetime:
@@ -138,7 +146,9 @@ def prepare_clear(
     w = (
         clearing_window(c)
         if window is None
-        else clearing_window(c, start=window.start, intervals=window.intervals, end=window.end)
+        else clearing_window(
+            c, start=window.start, intervals=window.intervals, end=window.end, lookahead=window.lookahead
+        )
     )
     if max_intervals is not None and w.intervals > max_intervals:
         raise limit_exceeded("max_horizon", w.intervals, max_intervals, "the window's intervals", field="intervals")
@@ -159,7 +169,9 @@ def prepare_clear(
         (
             r.id
             for r in repo.queued_runs(session, c.id)
-            if r.job_id is not None and Snapshot.model_validate(r.snapshot).same_clearing() == same
+            if r.job_id is not None
+            and r.delivery_intervals == w.delivery_intervals
+            and Snapshot.model_validate(r.snapshot).same_clearing() == same
         ),
         None,
     )
@@ -203,6 +215,7 @@ def enqueue_clear(
             window_start=w.start,
             window_end=w.end,
             window_intervals=w.intervals,
+            delivery_intervals=w.delivery_intervals,
             snapshot=snapshot.model_dump(mode="json"),
             snapshot_hash=snapshot.sha256(),
         ),
@@ -279,11 +292,15 @@ def run_read(run: ClearingRun, principal: Principal, *, schedules: bool = True) 
     c = snap.inputs.community
     start = datetime.fromisoformat(c.start.replace("Z", "+00:00"))
     step = timedelta(minutes=c.interval_minutes)
+    firm = run.firm_intervals
     out.window = RunWindow(
         start=run.window_start,
         end=run.window_end,
         interval_count=run.window_intervals,
         resolution=timegrid.format_resolution(step),
+        delivery_end=run.window_start + firm * step,
+        delivery_intervals=firm,
+        lookahead=timegrid.format_duration((run.window_intervals - firm) * step),
     )
     out.terminal = RunTerminal(
         kind=c.terminal,
@@ -307,13 +324,20 @@ def run_read(run: ClearingRun, principal: Principal, *, schedules: bool = True) 
     out.kkt = res.kkt
     out.certificate = None if res.certificate is None else res.certificate.model_dump()
     out.solver = res.solver.model_dump()
-    money = run_money(res, c.currency)
+    money = run_money(res, c.currency, firm=firm)
     admin = principal.role == "admin"
     g = res.grid
     out.intervals = []
     for t, (p, dm, sp, b) in enumerate(zip(res.prices, res.demand_kwh, res.supply_kwh, res.binding, strict=True)):
         interval = IntervalPrice(
-            t=t, start=start + t * step, end=start + (t + 1) * step, price=p, demand_kwh=dm, supply_kwh=sp, binding=b
+            t=t,
+            start=start + t * step,
+            end=start + (t + 1) * step,
+            price=p,
+            demand_kwh=dm,
+            supply_kwh=sp,
+            binding=b,
+            advisory=t >= firm,
         )
         if admin:
             interval.community_balance = str(money.balance(t))
@@ -330,10 +354,10 @@ def run_read(run: ClearingRun, principal: Principal, *, schedules: bool = True) 
         grid=None
         if g is None
         else RunGridSettlement(
-            import_kwh=sum(g.import_kwh),
-            export_kwh=sum(g.export_kwh),
+            import_kwh=sum(g.import_kwh[:firm]),
+            export_kwh=sum(g.export_kwh[:firm]),
             cost=str(money.grid_cost_total) if admin else None,
-            merchandising_surplus=sum(g.merchandising_surplus) if admin else None,
+            merchandising_surplus=sum(g.merchandising_surplus[:firm]) if admin else None,
             method=g.method,
         ),
         community_balance=str(money.balance_total) if admin else None,
@@ -501,15 +525,16 @@ def period(c: Community, start: datetime, end: datetime, *, max_intervals: int) 
 
 
 def firm_runs(session: Session, community_id: int, span: Period) -> list[Firm | None]:
-    """For each interval of ``span``, the latest run that finished before it began (None: no
-    run did).  A price is committed when its interval begins: later runs never change it."""
+    """For each interval of ``span``, the latest run that finished before it began and delivers it
+    (None: no run did; a run's lookahead is advisory, never firm).  A price is committed when its
+    interval begins: later runs never change it."""
     firm: list[Firm | None] = [None] * span.n
     end = span.at(span.n)
     for run in repo.succeeded_runs_overlapping(session, community_id, start=span.first, end=end):
         assert run.results is not None and run.finished_at is not None
         outcome = ClearingOutcome.model_validate(run.results)
         offset = int((run.window_start - span.first) / span.step)
-        for j in range(len(outcome.prices)):
+        for j in range(min(len(outcome.prices), run.firm_intervals)):  # a lookahead is never firm
             k = offset + j
             if 0 <= k < span.n and run.finished_at <= span.at(k):
                 firm[k] = Firm(run, outcome, j)  # runs come oldest finish first: the latest wins

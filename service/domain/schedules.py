@@ -4,6 +4,8 @@
 quarter-hours) at the gate closure; ``{"kind": "rolling", "every": "PT15M", "lead": "PT5M",
 "window": "PT24H"}`` clears a window starting at each slot, ``lead`` before it (receding
 horizon: a run starts from the state the previous run predicted when no measurement arrived).
+Either may add ``"lookahead": "PT12H"`` (default: the community's lookahead when it fires): the
+window is solved that much further, and only the slot's own window is firm.
 
 :func:`tick` runs in every worker: for each active schedule, :func:`service.domain.timegrid.due`
 says what to do with the slots that came due; each decision is a ``schedule_slot`` row, unique
@@ -28,6 +30,7 @@ from service.config import Settings
 from service.domain import alerts
 from service.domain.auth import Principal, require_admin
 from service.domain.communities import community_or_404
+from service.domain.inputs import lookahead_intervals
 from service.domain.runs import submit_clear
 from service.problems import ProblemError, not_found
 from service.schemas import ClearRequest, ScheduleCreate, ScheduleRead, ScheduleSlotRead, ScheduleUpdate
@@ -73,6 +76,8 @@ def create_schedule(session: Session, p: Principal, community_id: int, body: Sch
     c = community_or_404(session, community_id)
     spec = body.model_dump(exclude_none=True)
     _parsed(spec, c)
+    if body.lookahead is not None:
+        lookahead_intervals(body.lookahead, c.interval_minutes)
     row = Schedule(community_id=c.id, kind=body.kind, spec=spec, created_by=p.label, created_at=utcnow())
     session.add(row)
     session.flush()
@@ -173,7 +178,12 @@ def _decide(factory: SessionFactory, settings: Settings, schedule_id: int, decis
         if decision.action == timegrid.Action.SKIP:
             alerts.for_slot(session, row.community_id, record)
             return 0
-        window = ClearRequest(community_id=row.community_id, start=slot.window_start, end=slot.window_end)
+        window = ClearRequest(
+            community_id=row.community_id,
+            start=slot.window_start,
+            end=slot.window_end,
+            lookahead=row.spec.get("lookahead"),  # None: the community's at this firing
+        )
         try:
             with session.begin_nested():
                 run_id, _ = submit_clear(

@@ -52,7 +52,7 @@ def prepare_delta_max(
     if body.box is not None and max_box is not None and body.box > max_box:
         raise limit_exceeded("max_box_samples", body.box, max_box, "box", field="box")
     c = community_or_404(session, community_id)
-    window = clearing_window(c, start=body.start, intervals=body.intervals, end=body.end)
+    window = clearing_window(c, start=body.start, intervals=body.intervals, end=body.end, lookahead=body.lookahead)
     if max_intervals is not None and window.intervals > max_intervals:
         raise limit_exceeded(
             "max_horizon", window.intervals, max_intervals, "the window's intervals", field="intervals"

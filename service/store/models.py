@@ -82,6 +82,8 @@ class Community(Base):
     #: ISO 8601 hours and minutes: a measured state older than this at a window's start, with no
     #: firm schedule to carry it forward, is used as x(0) but marked stale
     max_state_age: Mapped[str] = mapped_column(String(16), default="PT6H", server_default="PT6H")
+    #: solved past each window's delivery (advisory prices): ISO 8601, "PT0S" none
+    lookahead: Mapped[str] = mapped_column(String(16), default="PT0S", server_default="PT0S")
     #: a window's terminal cost: "stage" (φ_i = Q_i) or "cost_to_go" (at the price λ̄ expected beyond it)
     terminal: Mapped[str] = mapped_column(String(16), default="stage", server_default="stage")
     #: a run whose import is at its limit in more than this share of its intervals is an alert
@@ -287,6 +289,8 @@ class ClearingRun(Base):
     window_start: Mapped[datetime]
     window_end: Mapped[datetime]
     window_intervals: Mapped[int]
+    #: the firm part: the first ``delivery_intervals`` of the window (None: all of it, no lookahead)
+    delivery_intervals: Mapped[int | None]
     snapshot: Mapped[dict[str, Any]]
     snapshot_hash: Mapped[str | None] = mapped_column(String(64))
     results: Mapped[dict[str, Any] | None]
@@ -296,6 +300,11 @@ class ClearingRun(Base):
     created_at: Mapped[datetime] = mapped_column(default=utcnow)
     started_at: Mapped[datetime | None]
     finished_at: Mapped[datetime | None]
+
+    @property
+    def firm_intervals(self) -> int:
+        """The delivery's length: the intervals of the window whose prices can become firm."""
+        return self.window_intervals if self.delivery_intervals is None else self.delivery_intervals
 
 
 class ShapingRecord(Base):

@@ -112,6 +112,9 @@ def test_operation_a_dst_day_in_berlin_clears_100_quarter_hours_from_csv_and_jso
         "end": "2026-10-25T23:00:00Z",
         "interval_count": 100,
         "resolution": "PT15M",
+        "delivery_end": "2026-10-25T23:00:00Z",
+        "delivery_intervals": 100,
+        "lookahead": "PT0S",
     }
     starts = [datetime.fromisoformat(i["start"]) for i in run["intervals"]]
     assert starts == [UTC0 + k * Q for k in range(N_DAY)]

@@ -134,7 +134,8 @@ def test_clear_json_speaks_the_api_s_words_for_the_run_its_intervals_and_agents(
     service_only |= {"window", "shaping_cap", "settlement", "failure", "terminal"}
     assert set(cli) == set(rest) - service_only
     assert set(cli["intervals"][0]) == {k for k, v in rest["intervals"][0].items() if v is not None} - {
-        "community_balance"  # money: the service's, in the community's currency
+        "community_balance",  # money: the service's, in the community's currency
+        "advisory",  # a lookahead: the service's windows (a scenario is one window, all of it firm)
     }
     service_agent = {"agent_id", "q_norm_submitted", "q_norm_solved", "capped_by_shaping", "x0_source", "x0_from"}
     service_agent |= {"x0_carried_by", "x0_age", "x0_stale", "x0_deviation"}

@@ -203,3 +203,30 @@ def test_schedules_bad_specs_are_refused_naming_the_field(store: db.SessionFacto
     for bad in ({"kind": "day_ahead"}, {"kind": "day_ahead", "gate_closure": "12:00", "every": "PT15M"}):
         with pytest.raises(ValueError):
             ScheduleCreate.model_validate(bad)
+
+
+def test_schedules_day_ahead_with_a_lookahead_solves_past_the_day_and_delivers_only_the_day(
+    store: db.SessionFactory, fake_now: clock.ManualClock
+) -> None:
+    """Issue 30: a day-ahead schedule with ``lookahead: PT6H`` clears the 92 quarter-hours of the
+    March change plus 24 more; only the day is firm (the price curve stops at its end)."""
+    start = datetime(2027, 3, 27, 23, 0, tzinfo=UTC)  # local midnight of Sunday 28 March 2027
+    cid = _berlin(store, start, 92 + 24)
+    fake_now.current = datetime(2027, 3, 27, 8, 0, tzinfo=UTC)
+    with db.unit_of_work(store) as s:
+        made = schedules.create_schedule(
+            s, ADMIN, cid, ScheduleCreate(kind="day_ahead", gate_closure="12:00", lookahead="PT6H")
+        )
+    assert made.spec["lookahead"] == "PT6H"
+    fake_now.current = datetime(2027, 3, 27, 11, 0, tzinfo=UTC)
+    assert schedules.tick(store, worker_settings()) == 1
+    _drain(store)
+    end = datetime(2027, 3, 28, 22, 0, tzinfo=UTC)
+    with db.unit_of_work(store) as s:
+        (run,) = runs.list_runs(s, ADMIN, cid)
+        curve = runs.price_curve(s, ADMIN, cid, start=start, end=end + 24 * Q, max_intervals=200)
+    assert run.status == "succeeded" and run.window is not None and run.prices is not None
+    assert (run.window.interval_count, run.window.delivery_intervals) == (116, 92)
+    assert (run.window.delivery_end, run.window.end, run.window.lookahead) == (end, end + 24 * Q, "PT6H")
+    assert [p.run_id for p in curve.intervals] == [run.id] * 92 + [None] * 24
+    assert [p.price for p in curve.intervals[:92]] == run.prices[:92]
