@@ -17,6 +17,7 @@ from starlette.middleware import Middleware
 
 import service.clock as clock
 import service.domain.schedules as scheduling
+import service.domain.settlement as settlement
 import service.domain.webhooks as delivery
 import service.sandbox as sandbox
 import service.web.openapi as openapi
@@ -89,6 +90,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                     periodic=lambda: (
                         scheduling.tick(factory, settings),
                         delivery.deliver_due(factory, hosts=settings.webhook_hosts),
+                        settlement.settle_all(factory),
                     ),
                     pool=pool,
                 )

@@ -146,6 +146,21 @@ def _lookahead(value: str) -> str:
 
 
 Lookahead = Annotated[str, Field(max_length=16), AfterValidator(_lookahead)]
+
+#: the longest settle_after a community may set
+MAX_SETTLE_AFTER = timedelta(days=90)
+SETTLE_AFTER = (
+    "ISO 8601 hours and minutes (PT48H): a local day's statement becomes final this long after the day ends (its "
+    "meter window closes): its lines are then stored and never recomputed, and meters for it are refused (409); at "
+    "most PT2160H"
+)
+
+
+def _settle_after(value: str) -> str:
+    return timegrid.format_duration(timegrid.parse_duration(value, field="settle_after", at_most=MAX_SETTLE_AFTER))
+
+
+SettleAfter = Annotated[str, Field(max_length=16), AfterValidator(_settle_after)]
 Terminal = Literal["stage", "cost_to_go"]
 FEEDER_ALERT_SHARE = (
     "a run whose grid import is at its limit in more than this share of its intervals raises a feeder_binding "
@@ -256,6 +271,7 @@ class CommunityCreate(_Request):
     missing_data: MissingData = Field(default="refuse", description=MISSING_DATA)
     max_state_age: StateAge = Field(default="PT6H", description=MAX_STATE_AGE)
     lookahead: Lookahead = Field(default="PT0S", description=LOOKAHEAD)
+    settle_after: SettleAfter = Field(default="PT48H", description=SETTLE_AFTER)
     terminal: Terminal = Field(default="stage", description=TERMINAL)
     feeder_alert_share: Share = Field(default=0.5, description=FEEDER_ALERT_SHARE)
     max_state_deviation: Deviation | None = Field(default=None, description=MAX_STATE_DEVIATION)
@@ -298,6 +314,7 @@ class CommunityUpdate(_Request):
     missing_data: MissingData | None = Field(default=None, description=MISSING_DATA)
     max_state_age: StateAge | None = Field(default=None, description=MAX_STATE_AGE)
     lookahead: Lookahead | None = Field(default=None, description=LOOKAHEAD)
+    settle_after: SettleAfter | None = Field(default=None, description=SETTLE_AFTER)
     terminal: Terminal | None = Field(default=None, description=TERMINAL)
     feeder_alert_share: Share | None = Field(default=None, description=FEEDER_ALERT_SHARE)
     max_state_deviation: Deviation | None = Field(default=None, description=MAX_STATE_DEVIATION + " (null: off)")
@@ -365,6 +382,7 @@ class CommunityRead(BaseModel):
     missing_data: MissingData = Field(description=MISSING_DATA)
     max_state_age: str = Field(description=MAX_STATE_AGE)
     lookahead: str = Field(description=LOOKAHEAD)
+    settle_after: str = Field(description=SETTLE_AFTER)
     terminal: Terminal = Field(description=TERMINAL)
     feeder_alert_share: float = Field(description=FEEDER_ALERT_SHARE)
     max_state_deviation: float | None = Field(description=MAX_STATE_DEVIATION)
@@ -1115,7 +1133,11 @@ class StatementCommunity(BaseModel):
         description="Σ over the return lines of |exact share − rounded share|, currency: what rounding each line to "
         "the minor unit moved between members (the interval's lines still sum exactly to its balance)",
     )
-    surplus: str = Field(default="keep", description="the community's surplus rule the statement applied")
+    surplus: str = Field(
+        default="keep",
+        description="the community's surplus rule the statement's lines applied (a final day's: the rule then); "
+        "mixed where its days applied different ones",
+    )
     balance: str = Field(
         description="what the community keeps: −payments − imbalance − grid_cost − returned (the merchandising "
         "surplus and the imbalance settled; exactly 0 with a return rule); without a grid connection or metering "
@@ -1148,6 +1170,15 @@ class StatementRead(BaseModel):
     end: datetime = Field(description="UTC")
     sign: str = Field(description="the sign convention of trades and amounts")
     unsettled_intervals: int = Field(description="intervals no run cleared before they began (no rows)")
+    final_until: datetime = Field(
+        description="UTC: every line of an interval that ends at or before it is final — its local day's meter "
+        "window closed (the community's settle_after), and it was stored then and is never recomputed (deleting or "
+        "editing a building, a new rule or a late meter cannot change it); later lines may still change"
+    )
+    final_intervals: int = Field(description="the period's intervals that are final")
+    unmetered: int = Field(
+        description="member-intervals of the period that ended without a metered value (settled at their trade only)"
+    )
     rows: list[StatementRow]
     imbalance: list[ImbalanceRow] = Field(description="one per member and interval with a metered value")
     grid: list[GridRow] = Field(description="one per interval cleared with a grid connection (admin; [] for an agent)")
@@ -1370,6 +1401,7 @@ AlertKind = Literal[
     "slot_late",
     "slot_skipped",
     "slot_failed",
+    "meters_missing",
 ]
 
 
@@ -1380,7 +1412,8 @@ class AlertRead(BaseModel):
     of a run's intervals), ``stale_state`` (a run started from measurements older than max_state_age),
     ``state_contradiction`` (a measurement farther than max_state_deviation from the firm schedule),
     ``run_failed`` (``data.problem``), ``slot_late`` / ``slot_skipped`` / ``slot_failed`` (a
-    schedule's slot)."""
+    schedule's slot), ``meters_missing`` (a day became final while members that report meters lacked
+    some; ``data.day``, ``data.agents``)."""
 
     model_config = ConfigDict(from_attributes=True)
 

@@ -238,6 +238,7 @@ def cmd_worker(args: argparse.Namespace) -> int:
     engine = make_engine(settings.database_url, busy_timeout_ms=settings.sqlite_busy_timeout_ms)
     import service.clock as clock
     import service.domain.schedules as schedules
+    import service.domain.settlement as settlement
     import service.domain.webhooks as webhooks
 
     if settings.clock != "system":
@@ -250,6 +251,7 @@ def cmd_worker(args: argparse.Namespace) -> int:
         periodic=lambda: (
             schedules.tick(factory, settings),
             webhooks.deliver_due(factory, hosts=settings.webhook_hosts),
+            settlement.settle_all(factory),
         ),
     )
     _freeze_heap()

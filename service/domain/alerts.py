@@ -16,7 +16,9 @@ run's result, a schedule's decision — so an alert exists exactly when its caus
   schedule had predicted for it (``x0_deviation``): the model and the building disagree;
 * ``run_failed``: a clearing run failed, with its problem (``at`` its window's start);
 * ``slot_late``, ``slot_skipped``, ``slot_failed``: a schedule slot fired after a downtime, was
-  skipped (its window had begun) or could not be cleared (``at`` the slot's window start).
+  skipped (its window had begun) or could not be cleared (``at`` the slot's window start);
+* ``meters_missing``: a local day's statement became final (``settle_after`` after it ended) while
+  members that report meters lacked some of its intervals (``at`` the day's start).
 
 The admin lists them (``GET /communities/{cid}/alerts``, filtered by kind, time and
 acknowledgement) and acknowledges them (``POST …/alerts/{id}/acknowledge``).
@@ -184,6 +186,22 @@ def for_failed_run(session: Session, run: ClearingRun, problem: dict[str, Any]) 
         f"run {run.id} (window from {_iso(run.window_start)}) failed: {detail}",
         {"problem": problem},
         run_id=run.id,
+    )
+
+
+def meters_missing(
+    session: Session, community_id: int, day: str, at: datetime, missing: dict[int, tuple[str, int]]
+) -> None:
+    """The alert of a day that became final while members that report meters lacked some of its
+    ended intervals (agent id → (name, intervals missing)): they were settled at their trade only."""
+    names = ", ".join(f"'{name}' ({n})" for name, n in missing.values())
+    _add(
+        session,
+        community_id,
+        "meters_missing",
+        at,
+        f"the statement of {day} became final without meters for some intervals, settled at the trade only: {names}",
+        {"day": day, "agents": [{"agent_id": a, "name": name, "intervals": n} for a, (name, n) in missing.items()]},
     )
 
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 from datetime import UTC, datetime, timedelta
 from typing import Any, TypeVar
+from zoneinfo import ZoneInfo
 
 import numpy as np
 from pydantic import BaseModel, ValidationError
@@ -134,6 +135,7 @@ def community_read(session: Session, c: Community) -> CommunityRead:
         "missing_data",
         "max_state_age",
         "lookahead",
+        "settle_after",
         "terminal",
         "feeder_alert_share",
         "max_state_deviation",
@@ -213,6 +215,7 @@ def create_community(
             missing_data=body.missing_data,
             max_state_age=body.max_state_age,
             lookahead=body.lookahead,
+            settle_after=body.settle_after,
             terminal=body.terminal,
             feeder_alert_share=body.feeder_alert_share,
             max_state_deviation=body.max_state_deviation,
@@ -672,6 +675,18 @@ def put_metered(
             f"(now {now.isoformat()}); only intervals that have ended can be metered",
             field=f"values[{first}]",
             rule="not-ended",
+        )
+    settle = timegrid.parse_duration(c.settle_after, field="settle_after", at_most=timedelta.max)
+    closed = timegrid.final_until(now, settle, ZoneInfo(c.timezone))
+    if start < closed:
+        raise ProblemError(
+            409,
+            "conflict",
+            f"the interval starting {start.isoformat()} is final: its day's meter window closed (settle_after = "
+            f"{c.settle_after} after the day ended; every interval before {closed.isoformat()} is final), and its "
+            "statement is stored as it was",
+            field="start",
+            rule="meter-window-closed",
         )
     values = series.to_kwh(body.values, body.unit, step)
     require_series_room(session, a, values, limits)

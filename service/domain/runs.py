@@ -43,7 +43,7 @@ from service.schemas import (
     RunWindow,
     ShapingCapApplied,
 )
-from service.store.models import ClearingRun, Community
+from service.store.models import ClearingRun, Community, utcnow
 
 
 def require_community_quota(session: Session, community_id: int, max_queued: int | None) -> None:
@@ -113,6 +113,28 @@ def _on_grid(ts: datetime, origin: datetime, step: timedelta, field: str) -> dat
         raise ProblemError(422, "off-grid", str(exc), field=field, rule=exc.rule) from None
 
 
+def require_not_begun(session: Session, c: Community, w: Window, now: datetime | None = None) -> None:
+    """409 when the delivery of ``w`` has begun and a run made the price of a begun interval firm:
+    a committed price is never cleared again (an admin rebuilds a past clearing with ``as_of``, or
+    replays a run)."""
+    now = now or utcnow()
+    if w.start > now:
+        return
+    begun = Period(w.start, min(w.delivery_intervals, int((now - w.start) / w.step) + 1), w.step)
+    for k, f in enumerate(firm_runs(session, c.id, begun)):
+        if f is not None:
+            raise ProblemError(
+                409,
+                "conflict",
+                f"the delivery from {iso_utc(w.start)} has begun, and run {f.run.id} made the price of the interval "
+                f"starting {iso_utc(begun.at(k))} firm; a begun delivery is not cleared again (clear from the next "
+                "interval, rebuild a past clearing with as_of, or replay the run: GET /clearings/{id}/replay)",
+                rule="delivery-begun",
+                run_id=f.run.id,
+                interval=iso_utc(begun.at(k)),
+            )
+
+
 @dataclass(frozen=True)
 class ClearSubmission:
     """A clearing frozen and checked in a read (:func:`prepare_clear`), to be queued by a short
@@ -156,6 +178,8 @@ def prepare_clear(
     if window is not None and window.as_of is not None:
         require_admin(p)
         as_of = window.as_of.astimezone(UTC)
+    else:
+        require_not_begun(session, c, w)
     try:
         inputs = freeze_inputs(session, c, w, as_of=as_of)
         inputs.require_solvable()

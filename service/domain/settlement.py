@@ -28,27 +28,36 @@ w_i = 1 (``return_equally``).  Each share is b_t·w_i/Σw rounded to the minor u
 remainder, so the interval's lines sum exactly to b_t and the community keeps 0 exactly: members'
 payments + imbalance + returns + grid cost = 0, to the cent; the rounding moved between members
 is reported (``return_rounding``).
+
+Statements become final: a local day's lines are stored (``settled_day``) once its meter window
+closed, ``settle_after`` after the day ended (:func:`settle_due`, from the worker's tick and before
+each statement), and read from then on — never recomputed, so deleting or editing a building, a
+new imbalance or surplus rule or a late meter (refused: 409) never changes a final day.
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Mapping
-from dataclasses import dataclass, field
-from datetime import datetime
+from dataclasses import dataclass
+from datetime import date, datetime, timedelta
 from decimal import Decimal
 from fractions import Fraction
 from typing import Any, Literal
+from zoneinfo import ZoneInfo
 
+from pydantic import BaseModel
 from sqlalchemy.orm import Session
 
+import service.domain.timegrid as timegrid
 import service.store.repository as repo
 from service.bridge import Snapshot
+from service.domain import alerts
 from service.domain.auth import Principal, can_see_solved, require_member
 from service.domain.communities import community_or_404
 from service.domain.inputs import iso_utc
 from service.domain.money import ZERO, amount, quantum
-from service.domain.runs import Firm, firm_runs, period
+from service.domain.runs import Firm, Period, firm_runs, period
 from service.domain.series import METERED, csv_text, resolve
 from service.schemas import (
     GridRow,
@@ -59,7 +68,8 @@ from service.schemas import (
     StatementRow,
     StatementTotal,
 )
-from service.store.models import utcnow
+from service.store.db import SessionFactory, unit_of_work
+from service.store.models import Community, SettledDay, utcnow
 
 SIGN = (
     "payment = price × trade, imbalance = imbalance price × (metered − trade); trade and metered > 0: the member "
@@ -104,6 +114,26 @@ def split(total: Decimal, weights: list[float], unit: Decimal) -> tuple[list[Dec
     return [unit * s for s in shares], unit * Decimal(moved.numerator) / Decimal(moved.denominator)
 
 
+class _Interval(BaseModel):
+    """One interval's lines for every member (visible or not), as computed or as stored final."""
+
+    start: datetime
+    end: datetime
+    run_id: int | None = None
+    #: when the firm run was created: who may see a member's lines (``can_see_solved``)
+    run_created_at: datetime | None = None
+    rows: list[StatementRow] = []
+    imbalance: list[ImbalanceRow] = []
+    grid: GridRow | None = None
+    returns: list[ReturnRow] = []
+    #: Σ |exact share − share| of the return lines, currency
+    moved: str = "0"
+    #: members of the firm run without a metered value for this (ended) interval
+    unmetered: list[int] = []
+    #: the community's surplus rule these lines applied
+    surplus: str = "keep"
+
+
 @dataclass
 class _Member:
     """A member's running totals over the statement."""
@@ -129,136 +159,295 @@ class _Member:
         )
 
 
-@dataclass
-class _Book:
-    """The statement being written: its rows and every member's totals (visible or not)."""
-
-    unit: Decimal
-    rows: list[StatementRow] = field(default_factory=list)
-    imbalance: list[ImbalanceRow] = field(default_factory=list)
-    grid: list[GridRow] = field(default_factory=list)
-    returns: list[ReturnRow] = field(default_factory=list)
-    members: dict[int, _Member] = field(default_factory=dict)
-    return_rounding: Decimal = ZERO
-
-    @property
-    def zero(self) -> Decimal:
-        """0 at the currency's minor unit ("0.00"), where every sum starts."""
-        return ZERO.quantize(self.unit)
-
-    def member(self, agent_id: int, name: str) -> _Member:
-        zero = self.zero
-        return self.members.setdefault(agent_id, _Member(name, payment=zero, imbalance=zero, returned=zero))
+def settle_after(c: Community) -> timedelta:
+    """The community's meter window: how long after a local day ends its statement becomes final."""
+    return timegrid.parse_duration(c.settle_after, field="settle_after", at_most=timedelta.max)
 
 
-def statement(
-    session: Session, p: Principal, community_id: int, *, start: datetime, end: datetime, max_intervals: int
-) -> StatementRead:
-    """The statement over [start, end): per interval and member its trade and payment at the firm
-    price, its imbalance where metered, the members' totals and the community's (admin: every
-    member and the community; an agent: its own rows and total)."""
-    require_member(p, community_id)
-    c = community_or_404(session, community_id)
-    span = period(c, start, end, max_intervals=max_intervals)
-    book = _Book(quantum(c.currency))
-    uploads = repo.uploads_overlapping(
-        session, community_id, METERED, start=span.first, end=span.at(span.n), as_of=utcnow()
-    )
+def final_until(c: Community, now: datetime) -> datetime:
+    """The start of the first local day that is not final at ``now``: every day that ended at or
+    before ``now − settle_after`` is final (UTC)."""
+    return timegrid.final_until(now, settle_after(c), ZoneInfo(c.timezone))
+
+
+def _intervals(session: Session, c: Community, span: Period, now: datetime) -> list[_Interval]:
+    """The lines of every interval of ``span`` for every member, computed from the firm runs, the
+    meters recorded by ``now`` and the community's rules as they are now."""
+    unit = quantum(c.currency)
+    uploads = repo.uploads_overlapping(session, c.id, METERED, start=span.first, end=span.at(span.n), as_of=now)
     metered = {
         aid: resolve(us, start=span.first, intervals=span.n, step=span.step).values for aid, us in uploads.items()
     }
-    unsettled = 0
+    out: list[_Interval] = []
     snapshots: dict[int, Snapshot] = {}
-    for k, firm in enumerate(firm_runs(session, community_id, span)):
+    for k, firm in enumerate(firm_runs(session, c.id, span)):
+        t0, t1 = span.at(k), span.at(k + 1)
         if firm is None:
-            unsettled += 1
+            out.append(_Interval(start=t0, end=t1))
             continue
         snap = snapshots.setdefault(firm.run.id, Snapshot.model_validate(firm.run.snapshot))
-        t0, t1 = span.at(k), span.at(k + 1)
+        block = _Interval(start=t0, end=t1, run_id=firm.run.id, run_created_at=firm.run.created_at, surplus=c.surplus)
         g = firm.outcome.grid
-        balance = book.zero  # b_t: what this interval leaves the community
+        balance = ZERO.quantize(unit)  # b_t: what this interval leaves the community
         if g is not None:
             j = firm.k
-            bought = amount(g.import_price[j], g.import_kwh[j], book.unit)
-            sold = amount(g.export_price[j], g.export_kwh[j], book.unit)
-            book.grid.append(
-                GridRow(
+            bought = amount(g.import_price[j], g.import_kwh[j], unit)
+            sold = amount(g.export_price[j], g.export_kwh[j], unit)
+            block.grid = GridRow(
+                start=t0,
+                end=t1,
+                import_kwh=g.import_kwh[j],
+                export_kwh=g.export_kwh[j],
+                import_price=g.import_price[j],
+                export_price=g.export_price[j],
+                import_cost=str(bought),
+                export_revenue=str(sold),
+                cost=str(bought - sold),
+                run_id=firm.run.id,
+            )
+            balance -= bought - sold
+        for pref, result in zip(snap.preferences, firm.outcome.agents, strict=True):
+            aid, trade = pref.agent_id, result.trades[firm.k]
+            payment = amount(firm.price, trade, unit)
+            balance -= payment
+            block.rows.append(
+                StatementRow(
                     start=t0,
                     end=t1,
-                    import_kwh=g.import_kwh[j],
-                    export_kwh=g.export_kwh[j],
-                    import_price=g.import_price[j],
-                    export_price=g.export_price[j],
-                    import_cost=str(bought),
-                    export_revenue=str(sold),
-                    cost=str(bought - sold),
+                    agent_id=aid,
+                    name=pref.name,
+                    price=firm.price,
+                    trade_kwh=trade,
+                    payment=str(payment),
                     run_id=firm.run.id,
                 )
             )
-            balance -= bought - sold
-        interval: list[tuple[int, str, float, bool]] = []  # (agent id, name, trade, visible)
-        for pref, result in zip(snap.preferences, firm.outcome.agents, strict=True):
-            aid, trade = pref.agent_id, result.trades[firm.k]
-            member = book.member(aid, pref.name)
-            visible = member.visible = can_see_solved(p, aid, firm.run.created_at)
-            payment = amount(firm.price, trade, book.unit)
-            member.trade_kwh += trade
-            member.payment += payment
-            balance -= payment
-            interval.append((aid, pref.name, trade, visible))
-            if visible:
-                book.rows.append(
-                    StatementRow(
-                        start=t0,
-                        end=t1,
-                        agent_id=aid,
-                        name=pref.name,
-                        price=firm.price,
-                        trade_kwh=trade,
-                        payment=str(payment),
-                        run_id=firm.run.id,
-                    )
-                )
             m = metered.get(aid, [None] * span.n)[k]
             if m is None:
+                if t1 <= now:
+                    block.unmetered.append(aid)
                 continue
             deviation = m - trade
             side, basis, price = imbalance_price(c.imbalance_price, firm, deviation)
-            charge = amount(price, deviation, book.unit)
-            member.imbalance_kwh += deviation
-            member.imbalance += charge
+            charge = amount(price, deviation, unit)
             balance -= charge
-            if visible:
-                book.imbalance.append(
-                    ImbalanceRow(
-                        start=t0,
-                        end=t1,
-                        agent_id=aid,
-                        name=pref.name,
-                        metered_kwh=m,
-                        trade_kwh=trade,
-                        deviation_kwh=deviation,
-                        side=side,
-                        basis=basis,
-                        price=price,
-                        amount=str(charge),
-                        run_id=firm.run.id,
-                    )
+            block.imbalance.append(
+                ImbalanceRow(
+                    start=t0,
+                    end=t1,
+                    agent_id=aid,
+                    name=pref.name,
+                    metered_kwh=m,
+                    trade_kwh=trade,
+                    deviation_kwh=deviation,
+                    side=side,
+                    basis=basis,
+                    price=price,
+                    amount=str(charge),
+                    run_id=firm.run.id,
                 )
+            )
         if c.surplus != "keep":
-            _return(book, c.surplus, balance, interval, t0, t1, firm.run.id)
-    payments = sum((m.payment for m in book.members.values()), book.zero)
-    imbalance = sum((m.imbalance for m in book.members.values()), book.zero)
-    returned = sum((m.returned for m in book.members.values()), book.zero)
-    grid_cost = sum((Decimal(r.cost) for r in book.grid), book.zero)
+            _return(block, c.surplus, balance, unit)
+        out.append(block)
+    return out
+
+
+def _return(block: _Interval, rule: str, balance: Decimal, unit: Decimal) -> None:
+    """The interval's balance b_t returned to its members by ``rule`` (module docstring)."""
+    trades = [(r.agent_id, r.name, r.trade_kwh) for r in block.rows]
+    weights = [max(-trade, 0.0) if rule == "return_by_consumption" else 1.0 for _, _, trade in trades]
+    if sum(weights) <= 0.0:
+        weights = [1.0] * len(trades)
+    shares, moved = split(balance, weights, unit)
+    block.moved = str(moved)
+    for (aid, name, _), weight, share in zip(trades, weights, shares, strict=True):
+        block.returns.append(
+            ReturnRow(
+                start=block.start,
+                end=block.end,
+                agent_id=aid,
+                name=name,
+                weight=weight,
+                amount=str(share),
+                run_id=block.run_id or 0,
+            )
+        )
+
+
+def _days(c: Community, first: datetime, last: datetime) -> list[tuple[date, datetime, datetime]]:
+    """The community's local days that overlap [first, last): (date, start, end), UTC."""
+    tz = ZoneInfo(c.timezone)
+    day, out = first.astimezone(tz).date(), list[tuple[date, datetime, datetime]]()
+    while True:
+        start, end = timegrid.local_day(day, tz)
+        if start >= last:
+            return out
+        if end > first:
+            out.append((day, start, end))
+        day += timedelta(days=1)
+
+
+def _day_period(c: Community, start: datetime, end: datetime) -> Period:
+    """The grid's intervals that start in [start, end)."""
+    step = timedelta(minutes=c.interval_minutes)
+    first = timegrid.next_boundary(start - timedelta(microseconds=1), c.start_at, step)
+    return Period(first, max(0, -((first - end) // step)), step)
+
+
+def settle_due(session: Session, c: Community, now: datetime | None = None, *, max_days: int = 400) -> int:
+    """Store the lines of every local day of ``c`` that is final at ``now`` and not stored yet, from
+    the day of its first firm run (at most ``max_days`` per call, oldest first), and raise a
+    ``meters_missing`` alert for each day whose metered members lack meters; the days stored."""
+    now = now or utcnow()
+    until = final_until(c, now)
+    latest = repo.latest_settled_day(session, c.id)
+    if latest is not None:
+        begin = latest.end_at
+    else:
+        span = repo.succeeded_runs_span(session, c.id)
+        if span is None:
+            return 0
+        tz = ZoneInfo(c.timezone)
+        begin = timegrid.local_day(span[0].astimezone(tz).date(), tz)[0]  # the first run's local day
+    if begin >= until:
+        return 0
+    metering = repo.agents_with_uploads(session, c.id, METERED)
+    stored = 0
+    for day, start, end in _days(c, begin, until)[:max_days]:
+        if start < begin or end > until:
+            continue  # a day the last stored one overlaps (a grid off local midnight), or not final
+        lines = _intervals(session, c, _day_period(c, start, end), now)
+        repo.add_settled_day(
+            session,
+            SettledDay(
+                community_id=c.id,
+                day=day.isoformat(),
+                start_at=start,
+                end_at=end,
+                lines={"intervals": [i.model_dump(mode="json") for i in lines]},
+                settled_at=now,
+            ),
+        )
+        stored += 1
+        missing: dict[int, int] = {}
+        for i in lines:
+            for aid in i.unmetered:
+                if aid in metering:
+                    missing[aid] = missing.get(aid, 0) + 1
+        if missing:
+            names = {r.agent_id: r.name for i in lines for r in i.rows}
+            alerts.meters_missing(session, c.id, day.isoformat(), start, {a: (names[a], n) for a, n in missing.items()})
+    return stored
+
+
+def settle_all(factory: SessionFactory, now: datetime | None = None) -> int:
+    """:func:`settle_due` for every community, each in its own unit of work (the worker's tick)."""
+    with unit_of_work(factory) as session:
+        ids = [c.id for c in repo.list_communities(session)]
+    stored = 0
+    for cid in ids:
+        with unit_of_work(factory) as session:
+            c = repo.get_community(session, cid)
+            if c is not None:
+                stored += settle_due(session, c, now)
+    return stored
+
+
+def settle_community(session: Session, p: Principal, community_id: int, now: datetime | None = None) -> int:
+    """:func:`settle_due` for a community a caller may read (before its statement is read)."""
+    require_member(p, community_id)
+    return settle_due(session, community_or_404(session, community_id), now)
+
+
+def _lines(session: Session, c: Community, span: Period, now: datetime) -> tuple[list[_Interval], int]:
+    """The period's lines: stored ones for its final days, computed ones elsewhere; and how many of
+    its intervals are final."""
+    until = final_until(c, now)
+    blocks = {i.start: i for i in _intervals(session, c, span, now)}
+    if span.first < until:
+        for day in repo.settled_days(session, c.id, start=span.first, end=min(span.at(span.n), until)):
+            for raw in day.lines["intervals"]:
+                block = _Interval.model_validate(raw)
+                if block.start in blocks:
+                    blocks[block.start] = block
+    final = sum(1 for k in range(span.n) if span.at(k + 1) <= until)
+    return [blocks[span.at(k)] for k in range(span.n)], final
+
+
+def statement(
+    session: Session,
+    p: Principal,
+    community_id: int,
+    *,
+    start: datetime,
+    end: datetime,
+    max_intervals: int,
+    now: datetime | None = None,
+) -> StatementRead:
+    """The statement over [start, end): per interval and member its trade and payment at the firm
+    price, its imbalance where metered, its surplus return, the members' totals and the community's
+    (admin: every member and the community; an agent: its own rows and total).  A final day's lines
+    are the ones stored when it became final."""
+    require_member(p, community_id)
+    c = community_or_404(session, community_id)
+    now = now or utcnow()
+    span = period(c, start, end, max_intervals=max_intervals)
+    unit = quantum(c.currency)
+    zero = ZERO.quantize(unit)
+    blocks, final = _lines(session, c, span, now)
+    members: dict[int, _Member] = {}
+    rows: list[StatementRow] = []
+    imbalance: list[ImbalanceRow] = []
+    returns: list[ReturnRow] = []
+    grid: list[GridRow] = []
+    moved, unsettled, unmetered = ZERO, 0, 0
+    rules = set()
+    for block in blocks:
+        if block.run_id is None:
+            unsettled += 1
+            continue
+        rules.add(block.surplus)
+        assert block.run_created_at is not None
+        unmetered += len(block.unmetered)
+        moved += Decimal(block.moved)
+        if block.grid is not None:
+            grid.append(block.grid)
+
+        def seen(aid: int, name: str, created: datetime = block.run_created_at) -> _Member:
+            m = members.setdefault(aid, _Member(name, payment=zero, imbalance=zero, returned=zero))
+            m.visible = m.visible or can_see_solved(p, aid, created)
+            return m
+
+        for r in block.rows:
+            m = seen(r.agent_id, r.name)
+            m.trade_kwh += r.trade_kwh
+            m.payment += Decimal(r.payment)
+            if can_see_solved(p, r.agent_id, block.run_created_at):
+                rows.append(r)
+        for b in block.imbalance:
+            m = seen(b.agent_id, b.name)
+            m.imbalance_kwh += b.deviation_kwh
+            m.imbalance += Decimal(b.amount)
+            if can_see_solved(p, b.agent_id, block.run_created_at):
+                imbalance.append(b)
+        for ret in block.returns:
+            m = seen(ret.agent_id, ret.name)
+            m.returned += Decimal(ret.amount)
+            if can_see_solved(p, ret.agent_id, block.run_created_at):
+                returns.append(ret)
+    payments = sum((m.payment for m in members.values()), zero)
+    imbalanced = sum((m.imbalance for m in members.values()), zero)
+    returned = sum((m.returned for m in members.values()), zero)
+    grid_cost = sum((Decimal(r.cost) for r in grid), zero)
     community = StatementCommunity(
         payments=str(payments),
-        imbalance=str(imbalance),
+        imbalance=str(imbalanced),
         grid_cost=str(grid_cost),
         returned=str(returned),
-        return_rounding=str(book.return_rounding.quantize(book.unit / 100)),
-        surplus=c.surplus,
-        balance=str(-payments - imbalance - grid_cost - returned),
+        return_rounding=str(moved.quantize(unit / 100)),
+        surplus=rules.pop() if len(rules) == 1 else ("mixed" if rules else c.surplus),
+        balance=str(-payments - imbalanced - grid_cost - returned),
     )
     admin = p.role == "admin"
     return StatementRead(
@@ -268,36 +457,16 @@ def statement(
         end=span.at(span.n),
         sign=SIGN,
         unsettled_intervals=unsettled,
-        rows=book.rows,
-        imbalance=book.imbalance,
-        grid=book.grid if admin else [],
-        totals=[m.total(aid) for aid, m in sorted(book.members.items()) if m.visible],
-        returns=book.returns,
+        final_until=final_until(c, now),
+        final_intervals=final,
+        unmetered=unmetered,
+        rows=rows,
+        imbalance=imbalance,
+        grid=grid if admin else [],
+        totals=[m.total(aid) for aid, m in sorted(members.items()) if m.visible],
+        returns=returns,
         community=community if admin else None,
     )
-
-
-def _return(
-    book: _Book,
-    rule: str,
-    balance: Decimal,
-    interval: list[tuple[int, str, float, bool]],
-    t0: datetime,
-    t1: datetime,
-    run_id: int,
-) -> None:
-    """The interval's balance b_t returned to its members by ``rule`` (module docstring)."""
-    weights = [max(-trade, 0.0) if rule == "return_by_consumption" else 1.0 for _, _, trade, _ in interval]
-    if sum(weights) <= 0.0:
-        weights = [1.0] * len(interval)
-    shares, moved = split(balance, weights, book.unit)
-    book.return_rounding += moved
-    for (aid, name, _, visible), weight, share in zip(interval, weights, shares, strict=True):
-        book.members[aid].returned += share
-        if visible:
-            book.returns.append(
-                ReturnRow(start=t0, end=t1, agent_id=aid, name=name, weight=weight, amount=str(share), run_id=run_id)
-            )
 
 
 def statement_csv(s: StatementRead) -> str:
@@ -345,4 +514,15 @@ def statement_csv(s: StatementRead) -> str:
     return csv_text(header, ([iso_utc(t0), iso_utc(t1), *fields] for t0, t1, _, fields in lines))
 
 
-__all__ = ["SIGN", "imbalance_price", "split", "statement", "statement_csv"]
+__all__ = [
+    "SIGN",
+    "final_until",
+    "imbalance_price",
+    "settle_after",
+    "settle_all",
+    "settle_community",
+    "settle_due",
+    "split",
+    "statement",
+    "statement_csv",
+]

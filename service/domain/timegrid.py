@@ -38,6 +38,7 @@ __all__ = [
     "check_currency",
     "check_timezone",
     "due",
+    "final_until",
     "first_off_grid",
     "floor_to_grid",
     "format_duration",
@@ -304,6 +305,13 @@ def resolve_local(day: date, wall: time, tz: ZoneInfo) -> datetime:
         else:
             before = mid
     return after
+
+
+def final_until(now: datetime, settle_after: timedelta, tz: ZoneInfo) -> datetime:
+    """The start of the first local day in ``tz`` that is not final at ``now``: a day is final once
+    ``settle_after`` has passed since it ended (UTC)."""
+    cutoff = _utc(now, "now") - settle_after
+    return local_day(cutoff.astimezone(tz).date(), tz)[0]  # the day holding the cutoff is not final
 
 
 def local_day(day: date, tz: ZoneInfo) -> tuple[datetime, datetime]:

@@ -83,6 +83,8 @@ class Community(Base):
     #: firm schedule to carry it forward, is used as x(0) but marked stale
     max_state_age: Mapped[str] = mapped_column(String(16), default="PT6H", server_default="PT6H")
     #: solved past each window's delivery (advisory prices): ISO 8601, "PT0S" none
+    #: a local day's statement is final this long after the day ends (its meter window): ISO 8601
+    settle_after: Mapped[str] = mapped_column(String(16), default="PT48H", server_default="PT48H")
     lookahead: Mapped[str] = mapped_column(String(16), default="PT0S", server_default="PT0S")
     #: a window's terminal cost: "stage" (φ_i = Q_i) or "cost_to_go" (at the price λ̄ expected beyond it)
     terminal: Mapped[str] = mapped_column(String(16), default="stage", server_default="stage")
@@ -380,6 +382,24 @@ class Alert(Base):
     created_at: Mapped[datetime] = mapped_column(default=utcnow)
     acknowledged_at: Mapped[datetime | None]
     acknowledged_by: Mapped[str | None] = mapped_column(String(50))
+
+
+class SettledDay(Base):
+    """A community's final statement lines of one local day [start_at, end_at), stored once its
+    meter window closed (``community.settle_after`` after the day's end) and never recomputed:
+    ``lines`` holds every interval's lines for every member (``service.domain.settlement``)."""
+
+    __tablename__ = "settled_day"
+    __table_args__ = (UniqueConstraint("community_id", "start_at"),)
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    community_id: Mapped[int] = mapped_column(ForeignKey("community.id", ondelete="CASCADE"), index=True)
+    #: the local date, ISO 8601 (YYYY-MM-DD) in the community's time zone
+    day: Mapped[str] = mapped_column(String(10))
+    start_at: Mapped[datetime]
+    end_at: Mapped[datetime]
+    lines: Mapped[dict[str, Any]]
+    settled_at: Mapped[datetime] = mapped_column(default=utcnow)
 
 
 class Webhook(Base):

@@ -25,6 +25,7 @@ from service.store.models import (
     Forecast,
     IdempotencyKey,
     Job,
+    SettledDay,
     ShapingRecord,
     Tariff,
     Webhook,
@@ -736,3 +737,40 @@ def complete_idempotency_key(session: Session, *, scope: str, key: str, response
 def release_idempotency_key(session: Session, *, scope: str, key: str) -> None:
     """Forget ``key`` (the request failed in a way worth retrying)."""
     session.execute(delete(IdempotencyKey).where(IdempotencyKey.scope == scope, IdempotencyKey.key == key))
+
+
+# --- final statements ------------------------------------------------------------------
+
+
+def latest_settled_day(session: Session, community_id: int) -> SettledDay | None:
+    """The community's last final day stored (None: none yet)."""
+    return session.scalars(
+        select(SettledDay).where(SettledDay.community_id == community_id).order_by(SettledDay.start_at.desc()).limit(1)
+    ).first()
+
+
+def settled_days(session: Session, community_id: int, *, start: datetime, end: datetime) -> Sequence[SettledDay]:
+    """The community's final days stored that overlap [start, end), oldest first."""
+    return session.scalars(
+        select(SettledDay)
+        .where(SettledDay.community_id == community_id, SettledDay.start_at < end, SettledDay.end_at > start)
+        .order_by(SettledDay.start_at)
+    ).all()
+
+
+def add_settled_day(session: Session, day: SettledDay) -> SettledDay:
+    session.add(day)
+    session.flush()
+    return day
+
+
+def agents_with_uploads(session: Session, community_id: int, quantity: str) -> set[int]:
+    """The ids of the community's agents that ever uploaded ``quantity`` (e.g. meters)."""
+    return set(
+        session.scalars(
+            select(Forecast.agent_id)
+            .join(Agent, Agent.id == Forecast.agent_id)
+            .where(Agent.community_id == community_id, Forecast.quantity == quantity)
+            .distinct()
+        ).all()
+    )

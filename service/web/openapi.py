@@ -77,6 +77,7 @@ COMMUNITY = {
     "missing_data": "refuse",
     "max_state_age": "PT6H",
     "lookahead": "PT0S",
+    "settle_after": "PT48H",
     "terminal": "stage",
     "feeder_alert_share": 0.5,
     "max_state_deviation": None,
@@ -516,6 +517,9 @@ EXAMPLES: dict[str, Any] = {
         "sign": "payment = price × trade, imbalance = imbalance price × (metered − trade); trade and metered > 0: "
         "the member sells (kWh); an amount > 0: the community pays the member",
         "unsettled_intervals": 0,
+        "final_until": "2025-06-01T00:00:00Z",
+        "final_intervals": 0,
+        "unmetered": 0,
         "rows": [STATEMENT_ROW],
         "imbalance": [IMBALANCE_ROW],
         "grid": [GRID_ROW],

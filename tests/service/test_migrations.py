@@ -262,7 +262,7 @@ def test_migration_0008_converts_stored_json_to_version_3_and_back_and_refuses_t
     their payments; metered uploads are dropped; a community with a grid connection stops the
     downgrade before anything changes."""
     import json
-    from datetime import UTC, datetime
+    from datetime import UTC, datetime, timedelta
     from decimal import Decimal
     from typing import Any
 
@@ -290,7 +290,8 @@ def test_migration_0008_converts_stored_json_to_version_3_and_back_and_refuses_t
         with db.unit_of_work(factory) as s:
             queued = shaping.submit_delta_max(s, ADMIN, cid, DeltaMaxRequest(method="bisection"))
             agent = communities.list_agents(s, ADMIN, cid)[0].id
-            metered = MeteredPut(start=datetime(2020, 1, 1, tzinfo=UTC), values=[0.5, 0.4])
+            hour = datetime.now(UTC).replace(minute=0, second=0, microsecond=0)
+            metered = MeteredPut(start=hour - 3 * timedelta(hours=1), values=[0.5, 0.4])  # ended, not yet final
             communities.put_metered(s, ADMIN, cid, agent, metered)
 
         def docs() -> dict[str, Any]:

@@ -141,7 +141,11 @@ async def rotate_enrollment_key(community_id: int, caller: CallerDep) -> api.Enr
 
 @router.delete("/{community_id}/agents/{agent_id}", status_code=204, summary="Remove an agent (itself or admin)")
 async def delete_agent(community_id: int, agent_id: int, caller: CallerDep) -> Response:
-    await caller.write(lambda s, p: registry.delete_agent(s, p, community_id, agent_id))
+    def delete(s: Any, p: Any) -> None:
+        settlement.settle_community(s, p, community_id)  # a final day keeps the lines it had
+        registry.delete_agent(s, p, community_id, agent_id)
+
+    await caller.write(delete)
     return Response(status_code=204)
 
 
@@ -360,6 +364,7 @@ async def statements(
     fmt: Format = "json",
 ) -> Any:
     limit = caller.runtime.settings.max_horizon
+    await caller.write(lambda ses, p: settlement.settle_community(ses, p, community_id))  # days now final: stored
     s = await caller.read(
         lambda ses, p: settlement.statement(ses, p, community_id, start=window_from, end=window_to, max_intervals=limit)
     )
