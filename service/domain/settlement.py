@@ -47,6 +47,7 @@ from typing import Any, Literal
 from zoneinfo import ZoneInfo
 
 from pydantic import BaseModel
+from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 import service.domain.timegrid as timegrid
@@ -318,26 +319,31 @@ def settle_due(session: Session, c: Community, now: datetime | None = None, *, m
         if start < begin or end > until:
             continue  # a day the last stored one overlaps (a grid off local midnight), or not final
         lines = _intervals(session, c, _day_period(c, start, end), now)
-        repo.add_settled_day(
-            session,
-            SettledDay(
-                community_id=c.id,
-                day=day.isoformat(),
-                start_at=start,
-                end_at=end,
-                lines={"intervals": [i.model_dump(mode="json") for i in lines]},
-                settled_at=now,
-            ),
-        )
-        stored += 1
         missing: dict[int, int] = {}
         for i in lines:
             for aid in i.unmetered:
                 if aid in metering:
                     missing[aid] = missing.get(aid, 0) + 1
-        if missing:
-            names = {r.agent_id: r.name for i in lines for r in i.rows}
-            alerts.meters_missing(session, c.id, day.isoformat(), start, {a: (names[a], n) for a, n in missing.items()})
+        names = {r.agent_id: r.name for i in lines for r in i.rows}
+        try:
+            with session.begin_nested():  # another worker may store the same day first: it is final
+                repo.add_settled_day(
+                    session,
+                    SettledDay(
+                        community_id=c.id,
+                        day=day.isoformat(),
+                        start_at=start,
+                        end_at=end,
+                        lines={"intervals": [i.model_dump(mode="json") for i in lines]},
+                        settled_at=now,
+                    ),
+                )
+                if missing:
+                    gaps = {a: (names[a], n) for a, n in missing.items()}
+                    alerts.meters_missing(session, c.id, day.isoformat(), start, gaps)
+        except IntegrityError:
+            return stored
+        stored += 1
     return stored
 
 
