@@ -390,6 +390,9 @@ class CommunityRead(BaseModel):
     imbalance_price: ImbalancePrice | None = Field(description=IMBALANCE)
     grid: GridSettings | None = Field(description=GRID)
     created_at: datetime
+    archived_at: datetime | None = Field(
+        default=None, description="when it was archived (null: active): its data kept, its tokens revoked, no clearing"
+    )
     agent_count: int
     shaping_cap: ShapingCapRead | None = Field(description="the shaping cap δ_max, once the admin computed one")
 
@@ -447,6 +450,33 @@ class BuildingSpec(_Request):
         return data
 
 
+class BuildingUpdate(_Request):
+    """A change of a building's physical description: any of its fields but its PV (a forecast).
+    The service derives A, B, H, R, q and the tracking terms again; windows cleared after the change
+    use them (a run keeps the snapshot it solved), and each changed field is kept in the agent's
+    history."""
+
+    thermal_resistance_c_per_kw: PositiveFloat | None = Field(default=None, description="R_th, °C/kW")
+    thermal_capacitance_kwh_per_c: PositiveFloat | None = Field(default=None, description="C_th, kWh/°C")
+    cop: PositiveFloat | None = Field(default=None, description="η, cooling efficiency")
+    setpoint_c: FiniteFloat | None = Field(default=None, description="x̄, the indoor setpoint, °C")
+    ambient_c: FiniteFloat | None = Field(
+        default=None, description="θ_amb, one ambient temperature for every window, °C (a series: PUT …/ambient)"
+    )
+    comfort_weight: PositiveFloat | None = Field(default=None, description="q, currency/°C² per interval")
+    effort_weight: PositiveFloat | None = Field(default=None, description="R, currency/kWh²")
+    resource_weight: PositiveFloat | None = Field(default=None, description="H in h(u) = H u², 1/kWh")
+
+    @model_validator(mode="after")
+    def _something(self) -> BuildingUpdate:
+        for name in self.model_fields_set:
+            if getattr(self, name) is None:
+                raise ValueError(f"building.{name} may not be null")
+        if not self.model_fields_set:
+            raise ValueError("nothing to update in building")
+        return self
+
+
 class AgentCreate(_Request):
     """An agent, in one of two forms.
 
@@ -495,6 +525,9 @@ class AgentUpdate(_Request):
     x0: Vector | None = Field(default=None, description="x(0)")
     q: PositiveFloat | None = Field(default=None, description="Q = q·I; above the community's cap it is refused")
     Q: Matrix | None = Field(default=None, description="d×d SPD preference matrix")
+    building: BuildingUpdate | None = Field(
+        default=None, description="a building agent: a change of its physical description (kept in its history)"
+    )
 
     @model_validator(mode="after")
     def _no_nulls(self) -> AgentUpdate:
@@ -506,6 +539,18 @@ class AgentUpdate(_Request):
         if not self.model_fields_set:
             raise ValueError("nothing to update")
         return self
+
+
+class AgentChangeRead(BaseModel):
+    """One change of an agent's description (a building's physical parameters), oldest first."""
+
+    model_config = ConfigDict(from_attributes=True)
+
+    field: str = Field(description="what changed: building.<field> (e.g. building.cop), q, or name")
+    old_value: Any = Field(description="its value before")
+    new_value: Any = Field(description="its value after")
+    changed_by: str
+    changed_at: datetime = Field(description="UTC: windows frozen after it use the new value")
 
 
 class AgentRead(BaseModel):

@@ -219,6 +219,14 @@ class AsyncClient:
     async def delete_agent(self, community_id: int, agent_id: int) -> None:
         await self.send(self._calls.delete_agent(community_id, agent_id))
 
+    async def agent_history(self, community_id: int, agent_id: int) -> list[api.AgentChangeRead]:
+        """Every change of the agent's description (a building's physical parameters), oldest first."""
+        return await self.send(self._calls.agent_history(community_id, agent_id))
+
+    async def archive_community(self, community_id: int) -> api.CommunityRead:
+        """Archive the community (admin): its data kept, its tokens revoked, its schedules stopped."""
+        return await self.send(self._calls.archive_community(community_id))
+
     async def rotate_agent_token(self, community_id: int, agent_id: int) -> api.TokenIssued:
         """Issue the agent a new bearer token (admin), shown once; the old one stops working."""
         return await self.send(self._calls.rotate_agent_token(community_id, agent_id))

@@ -90,6 +90,10 @@ class Calls:
         parse = model_list(api.CommunityChangeRead)
         return build("GET", "/communities/{community_id}/history", parse, key=None, path=c)
 
+    def archive_community(self, community_id: int) -> Call[api.CommunityRead]:
+        c = {"community_id": community_id}
+        return build("POST", "/communities/{community_id}/archive", model(api.CommunityRead), key=self.key, path=c)
+
     # --- agents -----------------------------------------------------------------------
 
     def register_agent(self, community_id: int, body: Body) -> Call[api.AgentCreated]:
@@ -112,6 +116,10 @@ class Calls:
     def delete_agent(self, community_id: int, agent_id: int) -> Call[None]:
         p = {"community_id": community_id, "agent_id": agent_id}
         return build("DELETE", A, nothing, key=self.key, path=p)
+
+    def agent_history(self, community_id: int, agent_id: int) -> Call[list[api.AgentChangeRead]]:
+        p = {"community_id": community_id, "agent_id": agent_id}
+        return build("GET", A + "/history", model_list(api.AgentChangeRead), key=None, path=p)
 
     def rotate_agent_token(self, community_id: int, agent_id: int) -> Call[api.TokenIssued]:
         p = {"community_id": community_id, "agent_id": agent_id}

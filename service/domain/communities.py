@@ -35,6 +35,7 @@ from service.domain.inputs import agent_input, cap_is_stale, default_start, iso_
 from service.enums import ShapingMethod
 from service.problems import ProblemError, limit_exceeded, not_found
 from service.schemas import (
+    AgentChangeRead,
     AgentCreate,
     AgentCreated,
     AgentRead,
@@ -143,6 +144,7 @@ def community_read(session: Session, c: Community) -> CommunityRead:
         "imbalance_price",
         "grid",
         "created_at",
+        "archived_at",
     )
     return CommunityRead(
         **{k: getattr(c, k) for k in columns},
@@ -235,7 +237,7 @@ def update_community(
     imbalance prices (admin); each change is kept in the community's history and applies to the
     next clearing or statement (a new λ† makes the cap stale)."""
     require_admin(p)
-    c = community_or_404(session, community_id)
+    c = active_community_or_404(session, community_id)
     changes = body.model_dump(exclude_unset=True)
     if "horizon" in changes and limits is not None and changes["horizon"] > limits.max_horizon:
         raise limit_exceeded("max_horizon", changes["horizon"], limits.max_horizon, "horizon", field="horizon")
@@ -274,6 +276,41 @@ def community_or_404(session: Session, community_id: int) -> Community:
     return c
 
 
+def require_active(c: Community) -> None:
+    """409 ``conflict`` when the community is archived: its data is kept, nothing new happens."""
+    if c.archived_at is not None:
+        raise ProblemError(
+            409,
+            "conflict",
+            f"community {c.id} ('{c.name}') was archived at {iso_utc(c.archived_at)}: its data is kept and can be "
+            "read, but it is not cleared, changed or joined any more",
+            rule="archived",
+        )
+
+
+def active_community_or_404(session: Session, community_id: int) -> Community:
+    """The community, or 404; 409 when it is archived."""
+    c = community_or_404(session, community_id)
+    require_active(c)
+    return c
+
+
+def archive_community(session: Session, p: Principal, community_id: int) -> CommunityRead:
+    """Archive a community (admin): its data is kept; its enrollment key and every agent's token
+    are revoked, its schedules paused, and it is cleared, changed or joined no more (409)."""
+    require_admin(p)
+    c = active_community_or_404(session, community_id)
+    now = utcnow()
+    c.archived_at = now
+    c.enrollment_key_hash = hash_token(new_token())  # a key nobody holds
+    for a in repo.list_agents(session, c.id):
+        a.token_hash = hash_token(new_token())
+    repo.pause_schedules(session, c.id)
+    repo.add_change(session, c.id, field="archived_at", old=None, new=iso_utc(now), by=p.label)
+    repo.flush(session)
+    return community_read(session, c)
+
+
 def get_community(session: Session, p: Principal, community_id: int) -> CommunityRead:
     require_member(p, community_id)
     return community_read(session, community_or_404(session, community_id))
@@ -303,6 +340,13 @@ def agent_read(session: Session, a: Agent) -> AgentRead:
         created_at=a.created_at,
         updated_at=a.updated_at,
     )
+
+
+def agent_history(session: Session, p: Principal, community_id: int, agent_id: int) -> list[AgentChangeRead]:
+    """Every change of an agent's description, oldest first (itself or admin)."""
+    require_self(p, community_id, agent_id)
+    a = _agent(session, community_id, agent_id)
+    return [AgentChangeRead.model_validate(ch) for ch in repo.list_agent_changes(session, a.id)]
 
 
 def _community_name_free(session: Session, name: str, exclude_id: int | None = None) -> None:
@@ -365,7 +409,7 @@ def register_agent(
     session: Session, p: Principal, community_id: int, body: AgentCreate, *, limits: Settings | None = None
 ) -> AgentCreated:
     require_enroller(p, community_id)
-    c = community_or_404(session, community_id)
+    c = active_community_or_404(session, community_id)
     if limits is not None:
         repo.serialize(session, f"agents:{community_id}")  # the count and the insert it allows, atomically
         n = repo.count_agents(session, community_id)
@@ -436,8 +480,15 @@ def update_agent(
     merged: dict[str, Any] = agent_fields(a)
     changes = body.model_dump(exclude_unset=True)
     building = a.building
+    if "building" in changes and building is None:
+        raise ProblemError(
+            422,
+            "validation",
+            f"agent '{a.name}' was registered with matrices, not a building description: give A, B, H, R",
+            field="building",
+        )
     if building is not None:
-        return _update_building(session, c, a, building, changes)
+        return _update_building(session, p, c, a, building, changes)
     if "q" in changes:
         merged["Q"] = None
     if "Q" in changes:
@@ -460,25 +511,46 @@ def update_agent(
 
 
 def _update_building(
-    session: Session, c: Community, a: Agent, building: dict[str, Any], changes: dict[str, Any]
+    session: Session, p: Principal, c: Community, a: Agent, building: dict[str, Any], changes: dict[str, Any]
 ) -> AgentRead:
-    """A building agent may change its name and q (its comfort weight); its dynamics come from
-    its physical description: register it again to change them."""
-    fixed = sorted(set(changes) - {"name", "q"})
+    """A building agent may change its name, its q (its comfort weight) and its physical
+    description (``building``): its A, B, H, R, q and tracking terms are derived again, for the
+    windows frozen from now on; each changed field is kept in its history.  Its matrices are not
+    given directly."""
+    fixed = sorted(set(changes) - {"name", "q", "building"})
     if fixed:
         raise ProblemError(
             422,
             "validation",
-            f"agent '{a.name}' was registered from a building description: {', '.join(fixed)} cannot be changed; "
-            "delete it and register it again with the new description",
+            f"agent '{a.name}' was registered from a building description: {', '.join(fixed)} cannot be changed "
+            "directly; change its physical description (building) instead",
             field=fixed[0],
         )
+    patch = dict(changes.get("building") or {})
     if "q" in changes:
-        enforce_cap(c, q=changes["q"], Q=None)
-        a.q = changes["q"]
-        a.building = {**building, "building": {**building["building"], "comfort_weight": changes["q"]}}
-    if "name" in changes:
+        patch["comfort_weight"] = changes.pop("q")
+    old = dict(building["building"])
+    if patch:
+        spec = {**old, **patch}
+        ambient = spec["ambient_c"]
+        horizon = len(ambient) if isinstance(ambient, list) else c.horizon
+        derived = bridge.derive_building(a.name, spec, horizon=horizon, interval_minutes=c.interval_minutes)
+        enforce_cap(c, q=derived.q, Q=None)
+        tracking: dict[str, Any] = derived.tracking.model_dump() | {"offset_start": building.get("offset_start")}
+        if not isinstance(ambient, list):  # one temperature: one offset for every window
+            tracking["offset"] = tracking["offset"][0]
+        a.a_matrix, a.b_matrix, a.h_matrix, a.r_matrix = derived.A, derived.B, derived.H, derived.R
+        a.q = derived.q
+        a.building = {**building, "building": building_description(spec), **tracking}
+        for key in sorted(patch):
+            if old.get(key) != spec[key]:
+                repo.add_agent_change(
+                    session, a.id, field=f"building.{key}", old=old.get(key), new=spec[key], by=p.label
+                )
+        repo.touch_inputs(session, c.id)
+    if "name" in changes and changes["name"] != a.name:
         _name_free(session, c.id, changes["name"], exclude_id=a.id)
+        repo.add_agent_change(session, a.id, field="name", old=a.name, new=changes["name"], by=p.label)
         a.name = changes["name"]
     repo.flush(session)
     return agent_read(session, a)

@@ -20,7 +20,7 @@ import service.store.repository as repo
 import solver
 from service.bridge import Budget, ClearingOutcome, ClearPayload, Snapshot, problem_from_solver_error
 from service.domain.auth import Principal, can_see_solved, require_admin, require_member
-from service.domain.communities import community_or_404
+from service.domain.communities import active_community_or_404, community_or_404
 from service.domain.inputs import Window, default_start, freeze_inputs, iso_utc, lookahead_intervals, shaping_cap
 from service.domain.money import run_money
 from service.domain.series import csv_text
@@ -164,7 +164,7 @@ def prepare_clear(
     forecasts, the solver's market rules and the cost ``budget``.  Reads only, so on SQLite the
     whole community is frozen and validated outside the write lock."""
     require_member(p, community_id)
-    c = community_or_404(session, community_id)
+    c = active_community_or_404(session, community_id)
     w = (
         clearing_window(c)
         if window is None

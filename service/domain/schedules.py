@@ -29,7 +29,7 @@ import service.domain.timegrid as timegrid
 from service.config import Settings
 from service.domain import alerts
 from service.domain.auth import Principal, require_admin
-from service.domain.communities import community_or_404
+from service.domain.communities import active_community_or_404, community_or_404
 from service.domain.inputs import lookahead_intervals
 from service.domain.runs import submit_clear
 from service.problems import ProblemError, not_found
@@ -73,7 +73,7 @@ def schedule_read(s: Schedule) -> ScheduleRead:
 def create_schedule(session: Session, p: Principal, community_id: int, body: ScheduleCreate) -> ScheduleRead:
     """A new schedule of the community (admin); it fires from the next slot after now."""
     require_admin(p)
-    c = community_or_404(session, community_id)
+    c = active_community_or_404(session, community_id)
     spec = body.model_dump(exclude_none=True)
     _parsed(spec, c)
     if body.lookahead is not None:
@@ -105,6 +105,7 @@ def update_schedule(
     require_admin(p)
     row = _schedule(session, community_id, schedule_id)
     if row.paused and not body.paused:  # resuming: what was missed while paused is not fired late
+        active_community_or_404(session, community_id)  # an archived community's schedules stay stopped
         row.created_at = utcnow()
         row.last_window_start = None
     row.paused = body.paused

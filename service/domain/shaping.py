@@ -15,7 +15,7 @@ import service.store.queue as queue
 import service.store.repository as repo
 from service.bridge import Budget, DeltaMaxPayload, ShapingOutcome
 from service.domain.auth import Principal, require_admin
-from service.domain.communities import community_or_404
+from service.domain.communities import active_community_or_404, community_or_404
 from service.domain.inputs import freeze_inputs
 from service.domain.runs import clearing_window, require_community_quota, require_queue_room
 from service.enums import JobKind, JobStatus, ShapingMethod
@@ -51,7 +51,7 @@ def prepare_delta_max(
         raise limit_exceeded("max_scan_points", body.scan, max_scan, "scan", field="scan")
     if body.box is not None and max_box is not None and body.box > max_box:
         raise limit_exceeded("max_box_samples", body.box, max_box, "box", field="box")
-    c = community_or_404(session, community_id)
+    c = active_community_or_404(session, community_id)
     window = clearing_window(c, start=body.start, intervals=body.intervals, end=body.end, lookahead=body.lookahead)
     if max_intervals is not None and window.intervals > max_intervals:
         raise limit_exceeded(

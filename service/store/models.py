@@ -85,6 +85,8 @@ class Community(Base):
     #: solved past each window's delivery (advisory prices): ISO 8601, "PT0S" none
     #: a local day's statement is final this long after the day ends (its meter window): ISO 8601
     settle_after: Mapped[str] = mapped_column(String(16), default="PT48H", server_default="PT48H")
+    #: archived: its data kept, its tokens revoked, its schedules stopped, no more clearings
+    archived_at: Mapped[datetime | None]
     lookahead: Mapped[str] = mapped_column(String(16), default="PT0S", server_default="PT0S")
     #: a window's terminal cost: "stage" (φ_i = Q_i) or "cost_to_go" (at the price λ̄ expected beyond it)
     terminal: Mapped[str] = mapped_column(String(16), default="stage", server_default="stage")
@@ -228,6 +230,20 @@ class CommunityChange(Base):
 
     id: Mapped[int] = mapped_column(primary_key=True)
     community_id: Mapped[int] = mapped_column(ForeignKey("community.id", ondelete="CASCADE"), index=True)
+    field: Mapped[str] = mapped_column(String(50))
+    old_value: Mapped[Any] = mapped_column(JSON, nullable=True)
+    new_value: Mapped[Any] = mapped_column(JSON, nullable=True)
+    changed_by: Mapped[str] = mapped_column(String(50))
+    changed_at: Mapped[datetime] = mapped_column(default=utcnow)
+
+
+class AgentChange(Base):
+    """One change of an agent's description (a building's physical parameters, its q or name)."""
+
+    __tablename__ = "agent_change"
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    agent_id: Mapped[int] = mapped_column(ForeignKey("agent.id", ondelete="CASCADE"), index=True)
     field: Mapped[str] = mapped_column(String(50))
     old_value: Mapped[Any] = mapped_column(JSON, nullable=True)
     new_value: Mapped[Any] = mapped_column(JSON, nullable=True)

@@ -16,6 +16,7 @@ from sqlalchemy.orm import Session
 from service.enums import JobStatus
 from service.store.models import (
     Agent,
+    AgentChange,
     AgentState,
     Alert,
     AlertDelivery,
@@ -25,6 +26,7 @@ from service.store.models import (
     Forecast,
     IdempotencyKey,
     Job,
+    Schedule,
     SettledDay,
     ShapingRecord,
     Tariff,
@@ -450,6 +452,22 @@ def due_deliveries(session: Session, now: datetime, *, limit: int) -> Sequence[A
 def add_change(session: Session, community_id: int, *, field: str, old: Any, new: Any, by: str) -> None:
     session.add(CommunityChange(community_id=community_id, field=field, old_value=old, new_value=new, changed_by=by))
     session.flush()
+
+
+def pause_schedules(session: Session, community_id: int) -> None:
+    """Pause every schedule of the community."""
+    for row in session.scalars(select(Schedule).where(Schedule.community_id == community_id)):
+        row.paused = True
+    session.flush()
+
+
+def add_agent_change(session: Session, agent_id: int, *, field: str, old: Any, new: Any, by: str) -> None:
+    session.add(AgentChange(agent_id=agent_id, field=field, old_value=old, new_value=new, changed_by=by))
+    session.flush()
+
+
+def list_agent_changes(session: Session, agent_id: int) -> Sequence[AgentChange]:
+    return session.scalars(select(AgentChange).where(AgentChange.agent_id == agent_id).order_by(AgentChange.id)).all()
 
 
 def list_changes(session: Session, community_id: int) -> Sequence[CommunityChange]:

@@ -194,3 +194,44 @@ def test_a_buildings_pv_forecast_is_supply_kwh_like_every_forecast_and_the_old_n
     np.testing.assert_array_equal(solver.building_from_dict("h", spec_old).supply, pv)
     with pytest.raises(solver.InvalidMarketError, match="supply_kwh only"):
         solver.building_from_dict("h", spec | {"pv_excess_kwh": pv})
+
+
+def test_a_buildings_physical_parameters_change_for_later_windows_and_are_kept_in_its_history(
+    client: AppClient,
+) -> None:
+    """Issue 30: PATCH ``building`` derives the matrices again; the windows cleared after it use them,
+    a run before it keeps its snapshot, and each changed field is in the agent's history."""
+    c = _microgrid(client)
+    body = _building("h01", with_pv=False)
+    body["building"]["ambient_c"] = 30.0
+    aid = register(client, c, body)
+    pv = [0.2] * 8 + [2.0] * 8 + [0.5] * 8
+    url = f"/communities/{c.id}/agents/{aid}"
+    assert client.put(f"{url}/forecast", json={"supply_kwh": pv}, token=c.tokens["h01"]).status_code == 200
+    before = client.post("/clear", json={"community_id": c.id}).json()
+    old = client.get(url).json()
+    r = client.patch(url, json={"building": {"cop": 4.5, "setpoint_c": 24.5}}, token=c.tokens["h01"])
+    assert r.status_code == 200, r.text
+    new = r.json()
+    assert (new["building"]["cop"], new["building"]["setpoint_c"]) == (4.5, 24.5)
+    assert new["A"] == old["A"] and new["B"] != old["B"]  # a = exp(−Δt/(R C)) stays, B scales with 1/η
+    history = client.get(f"{url}/history", token=c.tokens["h01"]).json()
+    assert [(h["field"], h["old_value"], h["new_value"]) for h in history] == [
+        ("building.cop", body["building"]["cop"], 4.5),
+        ("building.setpoint_c", body["building"]["setpoint_c"], 24.5),
+    ]
+    after = client.post("/clear", json={"community_id": c.id}).json()
+    spec = {**body["building"], "cop": 4.5, "setpoint_c": 24.5, "supply_kwh": pv}
+    expected = solver.clear(solver.market_from_dict({"horizon": 24, "agents": [{"name": "h01", "building": spec}]}))
+    np.testing.assert_allclose(after["prices"], expected.prices, rtol=1e-9, atol=1e-12)
+    assert not np.allclose(after["prices"], before["prices"], rtol=1e-6)
+    assert client.get(f"/clearings/{before['id']}/replay").json()["same"] is True  # its snapshot is its own
+    # bad changes name the field; a matrix agent has no building to change
+    for bad in ({"cop": -1.0}, {}, {"supply_kwh": [1.0] * 24}, {"cop": None}):
+        assert_problem(client.patch(url, json={"building": bad}, token=c.tokens["h01"]), 422, "validation")
+    grid = register(client, c, {k: _scenario_agent("grid")[k] for k in ("A", "B", "H", "R", "x0", "q")} | {"name": "g"})
+    got = assert_problem(
+        client.patch(f"/communities/{c.id}/agents/{grid}", json={"building": {"cop": 3.0}}), 422, "validation"
+    )
+    assert got["field"] == "building"
+    assert len(client.get(f"{url}/history").json()) == 2  # nothing refused was kept

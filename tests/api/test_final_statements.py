@@ -97,3 +97,40 @@ def test_a_delivery_that_has_begun_is_not_cleared_again(client: AppClient, now: 
     assert later["window"]["start"] == "2027-03-01T10:00:00Z"
     rebuilt = _clear(client, c.id, start=T0.isoformat(), as_of=(T0 - H).isoformat())
     assert rebuilt["prices"] == first["prices"]  # the data as it was: the same clearing
+
+
+def test_an_archived_community_keeps_its_data_and_does_nothing_new(client: AppClient, now: clock.ManualClock) -> None:
+    c = paper_community(client, start=T0.isoformat())
+    run = _clear(client, c.id)
+    schedule = {"kind": "rolling", "every": "PT1H", "lead": "PT5M", "window": "PT6H"}
+    sid = client.post(f"/communities/{c.id}/schedules", json=schedule).json()["id"]
+    r = client.post(f"/communities/{c.id}/archive")
+    assert r.status_code == 200, r.text
+    assert r.json()["archived_at"] == (T0 - 2 * H).isoformat().replace("+00:00", "Z")
+    # its tokens are revoked: the enrollment key and the agents' tokens open nothing
+    b1 = c.agents["b1"]
+    assert_problem(client.get(f"/communities/{c.id}/agents/{b1}", token=c.tokens["b1"]), 401, "unauthorized")
+    join = {"name": "late", "A": [[1.0]], "B": [[1.0]], "H": [[1.0]], "R": [[1.0]], "x0": [0.0], "q": 0.01}
+    assert_problem(client.post(f"/communities/{c.id}/agents", json=join, token=c.enrollment_key), 401, "unauthorized")
+    # nothing new happens: no clearing, change, join or schedule; its schedules are stopped
+    for r in (
+        client.post("/clear", json={"community_id": c.id}),
+        client.post(f"/admin/communities/{c.id}/delta-max", json={}),
+        client.patch(f"/communities/{c.id}", json={"price_threshold": 30.0}),
+        client.post(f"/communities/{c.id}/agents", json=join),
+        client.post(f"/communities/{c.id}/schedules", json=schedule),
+        client.patch(f"/communities/{c.id}/schedules/{sid}", json={"paused": False}),
+        client.post(f"/communities/{c.id}/archive"),
+    ):
+        assert assert_problem(r, 409, "conflict")["rule"] == "archived"
+    assert [s["paused"] for s in client.get(f"/communities/{c.id}/schedules").json()] == [True]
+    # its data is kept and read as before
+    assert client.get(f"/clearings/{run['id']}").json()["prices"] == run["prices"]
+    assert (
+        client.get(
+            f"/communities/{c.id}/statements", params={"from": T0.isoformat(), "to": (T0 + 6 * H).isoformat()}
+        ).status_code
+        == 200
+    )
+    history = client.get(f"/communities/{c.id}/history").json()
+    assert [h["field"] for h in history] == ["archived_at"]

@@ -186,13 +186,13 @@ def test_every_write_route_answers_415_for_a_body_of_a_type_it_does_not_read(cli
     writes = {
         (m.upper(), p) for p, ops in client.app.openapi()["paths"].items() for m in ops if m in ("post", "put", "patch")
     }
-    # every POST/PUT/PATCH reads a body except the two that issue a secret and an alert's
-    # acknowledgement (they read none)
+    # every POST/PUT/PATCH reads a body except the two that issue a secret, an alert's
+    # acknowledgement and a community's archiving (they read none)
     bodiless = {
         (m, p) for m, p in writes if not any(m == o[0] and re.sub(r"\{[^/]+\}", "1", p) == o[1] for o in operations)
     }
-    assert {p.rsplit("/", 1)[-1] for _m, p in bodiless} == {"token", "enrollment-key", "acknowledge"}
-    assert len(operations) == len(writes) - 3
+    assert {p.rsplit("/", 1)[-1] for _m, p in bodiless} == {"token", "enrollment-key", "acknowledge", "archive"}
+    assert len(operations) == len(writes) - 4
     # the middleware reads its table off the routes, not the document: the same operations and media types
     table = body_table(client.app.routes)
     assert len(table) == len(operations)

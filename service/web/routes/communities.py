@@ -88,6 +88,14 @@ async def update_community(community_id: int, body: api.CommunityUpdate, caller:
     return await caller.write(lambda s, p: registry.update_community(s, p, community_id, body, limits=limits))
 
 
+@router.post(
+    "/{community_id}/archive",
+    summary="Archive a community (admin): its data kept, its tokens revoked, its schedules stopped, no more clearing",
+)
+async def archive_community(community_id: int, caller: CallerDep) -> api.CommunityRead:
+    return await caller.write(lambda s, p: registry.archive_community(s, p, community_id))
+
+
 @router.get("/{community_id}/history", summary="Every change of the community's settings, oldest first (admin)")
 async def community_history(community_id: int, caller: CallerDep) -> list[api.CommunityChangeRead]:
     return await caller.read(lambda s, p: registry.community_history(s, p, community_id))
@@ -118,6 +126,14 @@ async def get_agent(community_id: int, agent_id: int, caller: CallerDep) -> api.
 async def update_agent(community_id: int, agent_id: int, body: api.AgentUpdate, caller: CallerDep) -> api.AgentRead:
     limits = caller.runtime.settings
     return await caller.write(lambda s, p: registry.update_agent(s, p, community_id, agent_id, body, limits=limits))
+
+
+@router.get(
+    "/{community_id}/agents/{agent_id}/history",
+    summary="Every change of an agent's description (a building's physical parameters), oldest first",
+)
+async def agent_history(community_id: int, agent_id: int, caller: CallerDep) -> list[api.AgentChangeRead]:
+    return await caller.read(lambda s, p: registry.agent_history(s, p, community_id, agent_id))
 
 
 @router.post(
