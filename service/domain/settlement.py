@@ -98,10 +98,10 @@ def imbalance_price(rule: Mapping[str, Any] | None, firm: Firm, deviation: float
     return side, "price", firm.price
 
 
-def split(total: Decimal, weights: list[float], unit: Decimal) -> tuple[list[Decimal], Decimal]:
+def split(total: Decimal, weights: list[float], unit: Decimal, *, first: int = 0) -> tuple[list[Decimal], Decimal]:
     """``total`` (a multiple of ``unit``) in shares proportional to ``weights`` (all equal where they
     sum to 0), each a multiple of ``unit`` and summing exactly to ``total`` (largest remainder, ties
-    to the first); and Σ |exact share − share|."""
+    to the member ``first`` and those after it, cyclically); and Σ |exact share − share|."""
     n = len(weights)
     if n == 0:
         return [], ZERO
@@ -109,7 +109,7 @@ def split(total: Decimal, weights: list[float], unit: Decimal) -> tuple[list[Dec
     units = int(total / unit)
     exact = [Fraction(units) * wi / sum(w) for wi in w]
     shares = [math.floor(e) for e in exact]
-    for i in sorted(range(n), key=lambda i: (-(exact[i] - shares[i]), i))[: units - sum(shares)]:
+    for i in sorted(range(n), key=lambda i: (-(exact[i] - shares[i]), (i - first) % n))[: units - sum(shares)]:
         shares[i] += 1
     moved = sum((abs(e - s) for e, s in zip(exact, shares, strict=True)), Fraction(0))
     return [unit * s for s in shares], unit * Decimal(moved.numerator) / Decimal(moved.denominator)
@@ -249,18 +249,20 @@ def _intervals(session: Session, c: Community, span: Period, now: datetime) -> l
                 )
             )
         if c.surplus != "keep":
-            _return(block, c.surplus, balance, unit)
+            _return(block, c.surplus, balance, unit, c.start_at)
         out.append(block)
     return out
 
 
-def _return(block: _Interval, rule: str, balance: Decimal, unit: Decimal) -> None:
+def _return(block: _Interval, rule: str, balance: Decimal, unit: Decimal, origin: datetime) -> None:
     """The interval's balance b_t returned to its members by ``rule`` (module docstring)."""
     trades = [(r.agent_id, r.name, r.trade_kwh) for r in block.rows]
     weights = [max(-trade, 0.0) if rule == "return_by_consumption" else 1.0 for _, _, trade in trades]
     if sum(weights) <= 0.0:
         weights = [1.0] * len(trades)
-    shares, moved = split(balance, weights, unit)
+    # ties go round the members interval by interval: equal members get the odd cent in turn
+    k = int((block.start - origin) / (block.end - block.start))
+    shares, moved = split(balance, weights, unit, first=k % max(len(weights), 1))
     block.moved = str(moved)
     for (aid, name, _), weight, share in zip(trades, weights, shares, strict=True):
         block.returns.append(

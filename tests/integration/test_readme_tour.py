@@ -100,15 +100,20 @@ def test_readme_tour_runs_as_written(tmp_path: Path) -> None:
     assert paper["argmax_t"] == 3 and paper["prices"] == [9.64, 18.4, 12.12, 19.99, 5.48, 2.68]
     assert {"same": True, "max_abs_difference": 0} in lines
     assert "200 image/svg+xml" in out and "event: end" in out
-    # a community day after day: two local days of 96 quarter-hours, the curve stitched from both runs
-    days = [x for x in lines if isinstance(x.get("window"), dict) and x["window"]["resolution"] == "PT15M"]
-    assert [(d["status"], d["window"]["interval_count"]) for d in days] == [("succeeded", 96), ("succeeded", 96)]
-    assert days[0]["window"]["end"] == days[1]["window"]["start"]
+    # a community day after day: two local days, each solved with 12 h (48 quarter-hours) of advisory
+    # lookahead and ended in its cost-to-go at the previous day's mean price; the curve stitched from both
+    days = [x for x in lines if isinstance(x.get("window"), dict) and "delivery_end" in x["window"]]
+    assert [(d["status"], d["window"]["lookahead"], d["advisory"]) for d in days] == [("succeeded", "PT12H", 48)] * 2
+    assert days[0]["window"]["delivery_end"] == days[1]["window"]["start"]
+    assert [d["terminal"]["from_run"] for d in days] == [None, days[0]["id"]]
+    assert days[1]["terminal"]["price"] == pytest.approx(
+        sum(i["price"] for i in day_runs[0]["intervals"][:96]) / 96, rel=1e-12
+    )
     curve = out[out.index("start,end,price_AUD_per_kWh,run_id") :].splitlines()[1:5]
     assert [row.rsplit(",", 1)[1] for row in curve] == [str(days[0]["id"])] * 2 + [str(days[1]["id"])] * 2
     _two_days_settle_exactly(statement, day_runs)
     # why: an alert per run and cause — the tariff's 20 evening quarter-hours (16:00–21:00, π = 0.45 > λ†)
-    # on both days, and the feeder's limit on the second
+    # on both days, and the feeder's limit on the second; none for a lookahead's advisory prices
     said = {(x["run_id"], x["cause"]): x["intervals"] for x in lines if "cause" in x and "run_id" in x}
     first, second = days[0]["id"], days[1]["id"]
     assert said[(first, "tariff")] == said[(second, "tariff")] == 20
@@ -119,20 +124,22 @@ def test_readme_tour_runs_as_written(tmp_path: Path) -> None:
 
 def _two_days_settle_exactly(statement: dict[str, Any], day_runs: list[dict[str, Any]]) -> None:
     """The README community's two-day statement, checked independently of settlement.py: each
-    interval's firm run is the day-ahead run that cleared its day (both finished before either day
-    began), and each row is λ_t·e_i(t) of that run, rounded once to the cent; the totals are the
-    exact sums of the rows; the grid lines are the runs' g_t, y_t at their π_t, ρ_t; the community
-    keeps −payments − grid cost, the runs' merchandising surplus up to the rounding of the rows."""
+    interval's firm run is the day-ahead run that delivered its day (both finished before either day
+    began; a lookahead is never firm), and each row is λ_t·e_i(t) of that run, rounded once to the
+    cent; the totals are the exact sums of the rows; the grid lines are the runs' g_t, y_t at their
+    π_t, ρ_t; what payments and the grid leave — the runs' merchandising surplus up to the rounding
+    of the rows — is returned to the members (return_by_consumption): the community keeps 0."""
     cent = Decimal("0.01")
 
     def cents(price: float, energy: float) -> Decimal:
         return (Decimal(price) * Decimal(energy)).quantize(cent, rounding=ROUND_HALF_EVEN)
 
     assert statement["currency"] == "AUD" and statement["unsettled_intervals"] == 0
-    assert [r["window"]["interval_count"] for r in day_runs] == [96, 96]
+    assert [(r["window"]["interval_count"], r["window"]["delivery_intervals"]) for r in day_runs] == [(144, 96)] * 2
     expected_rows, expected_grid = [], []
     for run in day_runs:
-        for iv in run["intervals"]:
+        for iv in run["intervals"][:96]:
+            assert iv["advisory"] is False
             for a in run["agents"]:
                 payment = cents(iv["price"], a["trades"][iv["t"]])
                 expected_rows.append((iv["start"], a["name"], iv["price"], a["trades"][iv["t"]], payment, run["id"]))
@@ -147,11 +154,15 @@ def _two_days_settle_exactly(statement: dict[str, Any], day_runs: list[dict[str,
     assert grid == expected_grid
     for total in statement["totals"]:  # the totals are exactly the sums of the rows
         own = [p for _, name, _, _, p, _ in expected_rows if name == total["name"]]
-        assert Decimal(total["payment"]) == sum(own, Decimal(0)) == Decimal(total["total"])
+        returned = sum((Decimal(r["amount"]) for r in statement["returns"] if r["name"] == total["name"]), Decimal(0))
+        assert Decimal(total["payment"]) == sum(own, Decimal(0))
+        assert (
+            Decimal(total["returned"]) == returned and Decimal(total["total"]) == Decimal(total["payment"]) + returned
+        )
     community = statement["community"]
     payments = sum((p for *_, p, _ in expected_rows), Decimal(0))
     grid_cost = sum((cost for *_, cost, _ in expected_grid), Decimal(0))
     assert Decimal(community["payments"]) == payments and Decimal(community["grid_cost"]) == grid_cost
-    assert Decimal(community["balance"]) == -payments - grid_cost
-    surplus = sum(iv["merchandising_surplus"] for run in day_runs for iv in run["intervals"])
-    assert surplus > 0 and abs(Decimal(community["balance"]) - Decimal(surplus)) <= cent * 4 * 192
+    assert Decimal(community["returned"]) == -payments - grid_cost and Decimal(community["balance"]) == 0
+    surplus = sum(iv["merchandising_surplus"] for run in day_runs for iv in run["intervals"][:96])
+    assert surplus > 0 and abs(Decimal(community["returned"]) - Decimal(surplus)) <= cent * 4 * 192
