@@ -64,6 +64,13 @@ class _Frozen(BaseModel):
         return sha256_of(self.model_dump(mode="json"))
 
 
+Unreachable = Literal["refuse", "exempt"]
+UNREACHABLE = (
+    "where λ† cannot be met even as q → 0 (a tariff above it, a binding feeder, the references' own use): refuse "
+    "(422 threshold-unreachable, naming the cause), or exempt those intervals and cap the rest (λ† holds on them)"
+)
+
+
 def canonical_json(value: Any) -> str:
     return json.dumps(value, sort_keys=True, separators=(",", ":"), allow_nan=False)
 
@@ -103,7 +110,7 @@ def problem_from_solver_error(
         return ProblemError(
             422,
             "threshold-unreachable",
-            detail,
+            detail + '; to cap the other intervals, ask for δ_max with "unreachable": "exempt"',
             cause=first.get("cause"),
             interval=first.get("t"),
             interval_start=first.get("start"),
@@ -412,6 +419,7 @@ class JobInputs(_Frozen):
         time_limit: float | None = None,
         scan: int | None = None,
         box: int | None = None,
+        unreachable: str = "refuse",
     ) -> solver.ShapingResult:
         """δ_max of these inputs by ``method`` (the safe search, Algorithm 1 or its root finder
         against λ†, or the Theorem 2 / 3 bound).
@@ -450,6 +458,7 @@ class JobInputs(_Frozen):
             engine=engine,
             progress=progress,
             time_limit=time_limit,
+            unreachable=unreachable,
             **options,
         )
 
@@ -465,6 +474,7 @@ class ShapingCap(_Frozen):
     method: ShapingMethod
     fingerprint: str = Field(description="JobInputs.fingerprint() of the inputs δ_max was computed from")
     recomputed: bool = Field(default=False, description="the worker recomputed it for this run (inputs changed)")
+    unreachable: Unreachable = Field(default="refuse", description=UNREACHABLE)
 
     def is_stale_for(self, inputs: JobInputs) -> bool:
         return self.fingerprint != inputs.fingerprint()
@@ -768,6 +778,7 @@ class BisectionOptions(_Frozen):
         description="safe: the random box points asked for (None: the solver's default, 8 with tracking agents "
         "and 0 without)",
     )
+    unreachable: Unreachable = Field(default="refuse", description=UNREACHABLE)
 
 
 class VerifiedPoints(_Frozen):
@@ -838,6 +849,11 @@ class ShapingOutcome(_Frozen):
     verification: ShapingVerification | None = Field(
         default=None,
         description="how δ_max was verified against λ† and what it assumes (null in results stored before it existed)",
+    )
+    exempt: list[dict[str, Any]] | None = Field(
+        default=None,
+        description="unreachable exempt: the intervals above λ† even as q → 0 that δ_max leaves out of its promise, "
+        "each {t, price, cause}; λ† holds on the others",
     )
 
     @classmethod
@@ -926,6 +942,7 @@ class DeltaMaxPayload(_Frozen):
     steps: int | None = Field(description="bisection steps (None: the configured default)")
     scan: int | None = Field(default=None, description="safe: scan points (None: the solver's default)")
     box: int | None = Field(default=None, description="safe: random box points (None: the solver's default)")
+    unreachable: Unreachable = Field(default="refuse", description=UNREACHABLE)
 
 
 __all__ = [

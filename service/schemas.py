@@ -1294,6 +1294,12 @@ class DeltaMaxRequest(_Request):
         description="the window's lookahead, as POST /clear takes it (default the community's): δ_max keeps every "
         "price of the window solved, lookahead included, at or below λ†",
     )
+    unreachable: Literal["refuse", "exempt"] = Field(
+        default="refuse",
+        description="where λ† cannot be met even as q → 0 (cause tariff, feeder_limit, tracking or terminal): refuse "
+        "(422 threshold-unreachable naming the cause and the first interval) or exempt: cap the rest, the result "
+        "listing the exempt intervals with their causes (result.exempt); a recomputed cap does the same",
+    )
 
     @field_validator("scan", "box")
     @classmethod

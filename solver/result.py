@@ -404,6 +404,9 @@ class ShapingResult:
     needed: bool = True
     unbounded: bool = False
     verification: Verification | None = None
+    #: the intervals left out of the promise (``unreachable="exempt"``): above λ† even as q → 0,
+    #: each with its cause (:class:`solver.affordability.OverThreshold`); λ† holds on the others
+    exempt: tuple[Any, ...] = ()
 
     def to_dict(self) -> dict[str, Any]:
         out: dict[str, Any] = {
@@ -415,6 +418,8 @@ class ShapingResult:
             "seconds": self.seconds,
             "verification": None if self.verification is None else self.verification.to_dict(),
         }
+        if self.exempt:
+            out["exempt"] = [o.to_dict() for o in self.exempt]
         if self.method in ("bisection", "safe", "regula-falsi"):
             out.update(
                 {

@@ -32,7 +32,7 @@ from dataclasses import replace
 
 import numpy as np
 
-from .affordability import over_threshold
+from .affordability import OverThreshold, over_threshold
 from .errors import InfeasibleError, InvalidMarketError, NumericalError, SolverError, ThresholdUnreachableError
 from .lq import build
 from .model import FloatArray, Market
@@ -225,8 +225,19 @@ def grid_verdict(market: Market, method: str) -> ShapingResult | None:
 PriceFn = Callable[[Market], float]
 
 
-def _default_max_price(engine: str | None) -> PriceFn:
-    """max_t λ*_t by clearing; each clearing is warm-started at the previous one's prices.
+def _max_over(prices: FloatArray, exempt: frozenset[int]) -> float:
+    """max_t λ*_t over the intervals not ``exempt`` (0 where every one is)."""
+    lam = np.asarray(prices, dtype=np.float64)
+    if not exempt:
+        return float(np.max(lam))
+    keep = np.ones(lam.shape[0], dtype=bool)
+    keep[[t for t in exempt if t < lam.shape[0]]] = False
+    return float(np.max(lam[keep])) if keep.any() else 0.0
+
+
+def _default_max_price(engine: str | None, exempt: frozenset[int] = frozenset()) -> PriceFn:
+    """max_t λ*_t (over the intervals not ``exempt``) by clearing; each clearing is warm-started at
+    the previous one's prices.
 
     (Algorithm 1's successive markets differ only in q, so the previous λ* is a close start
     for the ``"newton"`` engine; the ``"cvxpy"`` engine ignores it.)
@@ -237,11 +248,11 @@ def _default_max_price(engine: str | None) -> PriceFn:
 
     def f(m: Market) -> float:
         if m.infinite:
-            return clear(m, engine=engine).max_price
+            return _max_over(clear(m, engine=engine).prices, exempt)
         start = previous[0] if previous else None
         result = solve_lq(build(m), engine=engine, price_threshold=m.price_threshold, warm_start=start)
         previous[:] = [result.prices]
-        return result.max_price
+        return _max_over(result.prices, exempt)
 
     return f
 
@@ -253,8 +264,11 @@ def _via_market(market: Market, price: PriceFn) -> Callable[[float], float]:
     return lam_bar
 
 
-def _uniform_q_price(market: Market, engine: str | None) -> Callable[[float], float]:
-    """δ ↦ λ̄*(δ) = max_t λ*_t with every Q_i = δ·I (the corner of eq. 52).
+def _uniform_q_price(
+    market: Market, engine: str | None, exempt: frozenset[int] = frozenset()
+) -> Callable[[float], float]:
+    """δ ↦ λ̄*(δ) = max_t λ*_t with every Q_i = δ·I (the corner of eq. 52), t over the intervals
+    not ``exempt``.
 
     With the ``"newton"`` engine the canonical problem (:mod:`solver.lq`) is built once and
     only Q_i = Q_T,i = δ·I change between calls.  Each solve is warm-started at the prices
@@ -273,7 +287,7 @@ def _uniform_q_price(market: Market, engine: str | None) -> Callable[[float], fl
     from .engine import solve_dual
 
     if (engine or DEFAULT_ENGINE) != "newton":
-        return _via_market(market, _default_max_price(engine))
+        return _via_market(market, _default_max_price(engine, exempt))
     base = build(market)
     solved: dict[float, FloatArray] = {}
 
@@ -310,7 +324,7 @@ def _uniform_q_price(market: Market, engine: str | None) -> Callable[[float], fl
                 raise
             prices = solve_lq(problem, engine="cvxpy").prices  # raises "inaccurate" unless certified
         solved[delta] = prices
-        return float(np.max(prices))
+        return _max_over(prices, exempt)
 
     return lam_bar
 
@@ -438,6 +452,7 @@ def bisection(
     progress: Callable[[int, int, float, float, float, float], None] | None = None,
     max_price: PriceFn | None = None,
     time_limit: float | None = None,
+    exempt: frozenset[int] = frozenset(),
 ) -> ShapingResult:
     """Algorithm 1: bisection on λ̄*(δ) (eq. 52) with all q_i = δ.
 
@@ -452,7 +467,7 @@ def bisection(
     _, cap, _ = _require_finite(market, "bisection")
     if steps < 1:
         raise InvalidMarketError(f"steps must be ≥ 1, got {steps}", field="steps", rule="range")
-    evaluate = _uniform_q_price(market, engine) if max_price is None else _via_market(market, max_price)
+    evaluate = _uniform_q_price(market, engine, exempt) if max_price is None else _via_market(market, max_price)
     lam_bar = _TimedPrice(evaluate, "δ_max bisection", time_limit)
     d, top, doublings = _upper_bracket(lam_bar, cap, initial_upper, max_doublings)
     d0 = d
@@ -523,6 +538,7 @@ def regula_falsi(
     progress: Callable[[int, int, float, float, float, float], None] | None = None,
     max_price: PriceFn | None = None,
     time_limit: float | None = None,
+    exempt: frozenset[int] = frozenset(),
 ) -> ShapingResult:
     """δ_max as Algorithm 1 defines it, with fewer clearings: a bracketed root finder on λ̄*(δ) − λ†.
 
@@ -541,7 +557,7 @@ def regula_falsi(
     _, cap, _ = _require_finite(market, "regula-falsi")
     if steps < 1:
         raise InvalidMarketError(f"steps must be ≥ 1, got {steps}", field="steps", rule="range")
-    evaluate = _uniform_q_price(market, engine) if max_price is None else _via_market(market, max_price)
+    evaluate = _uniform_q_price(market, engine, exempt) if max_price is None else _via_market(market, max_price)
     lam_bar = _TimedPrice(evaluate, "δ_max root finder", time_limit)
     b: float = 0.0
     lam_b: float | None = None
@@ -608,6 +624,7 @@ def safe_bisection(
     refine: str = "regula-falsi",
     box: int | None = None,
     box_steps: int = 12,
+    exempt: frozenset[int] = frozenset(),
 ) -> ShapingResult:
     """δ_max below the first crossing of λ̄*(δ) = λ† found from below (issue 13, point 4).
 
@@ -649,7 +666,7 @@ def safe_bisection(
         raise InvalidMarketError(
             f"refine must be 'regula-falsi' or 'bisection', got {refine!r}", field="refine", rule="choice"
         )
-    lam_bar = _TimedPrice(_uniform_q_price(market, engine), "safe δ_max search", time_limit)
+    lam_bar = _TimedPrice(_uniform_q_price(market, engine, exempt), "safe δ_max search", time_limit)
     d0, _, _ = _upper_bracket(lam_bar, cap, initial_upper, max_doublings)
     half = scan // 2
     grid = sorted(
@@ -710,7 +727,7 @@ def safe_bisection(
     box_ok, halvings = 0, 0
     if samples > 0:
         b, lam_b, d, box_check, box_ok, halvings = _box_safe(
-            market, cap, b, lam_b, d, samples, box_steps, lam_bar, engine, progress, total
+            market, cap, b, lam_b, d, samples, box_steps, lam_bar, engine, progress, total, exempt
         )
     scan_ok = sum(1 for x, v in scanned if v <= cap and x <= b)
     checked = f"{scan_ok} scan point{'' if scan_ok == 1 else 's'}" + (f" and {box_ok} box points" if box_ok else "")
@@ -777,10 +794,11 @@ def _box_safe(
     engine: str | None,
     progress: Callable[[int, int, float, float, float, float], None] | None,
     total: int,
+    exempt: frozenset[int] = frozenset(),
 ) -> tuple[float, float, float, dict[str, object], int, int]:
     """The safe δ from the corner search lowered until the box points are ≤ λ† too (see
     :func:`safe_bisection`): (b, λ̄*(b), d, report, box points verified ≤ λ† at δ ≤ b, halvings)."""
-    price = _default_max_price(engine)
+    price = _default_max_price(engine, exempt)
     points = box_points(market.n, samples)
     #: per δ at which the box was evaluated: the points found ≤ λ† there
     below: list[tuple[float, int]] = []
@@ -883,19 +901,55 @@ def delta_max(market: Market, method: str = "safe", **options: object) -> Shapin
         return theorem3_bound(market)
     t0 = time.perf_counter()
     limit = options.get("time_limit")
-    require_reachable(
-        market,
-        engine=options.get("engine"),  # type: ignore[arg-type]
-        initial_upper=float(options.get("initial_upper", 1.0)),  # type: ignore[arg-type]
-        time_limit=limit,  # type: ignore[arg-type]
-    )
+    unreachable = options.pop("unreachable", "refuse")
+    if unreachable not in UNREACHABLE:
+        raise InvalidMarketError(
+            f"unreachable must be one of {', '.join(UNREACHABLE)}, got {unreachable!r}",
+            field="unreachable",
+            rule="choice",
+        )
+    over: tuple[OverThreshold, ...] = ()
+    try:
+        require_reachable(
+            market,
+            engine=options.get("engine"),  # type: ignore[arg-type]
+            initial_upper=float(options.get("initial_upper", 1.0)),  # type: ignore[arg-type]
+            time_limit=limit,  # type: ignore[arg-type]
+        )
+    except ThresholdUnreachableError as exc:
+        if unreachable == "refuse" or len(exc.over) >= build(market).T:
+            raise
+        over = exc.over  # the cap promises λ† on the other intervals (module docstring)
+        options["exempt"] = frozenset(o.t for o in over)
     if limit is not None:  # the search has what the clearing at q → 0 left of the limit
         options["time_limit"] = max(float(limit) - (time.perf_counter() - t0), 0.0)  # type: ignore[arg-type]
     if method == "safe":
-        return safe_bisection(market, **options)  # type: ignore[arg-type]
-    if method == "regula-falsi":
-        return regula_falsi(market, **options)  # type: ignore[arg-type]
-    return bisection(market, **options)  # type: ignore[arg-type]
+        result = safe_bisection(market, **options)  # type: ignore[arg-type]
+    elif method == "regula-falsi":
+        result = regula_falsi(market, **options)  # type: ignore[arg-type]
+    else:
+        result = bisection(market, **options)  # type: ignore[arg-type]
+    return result if not over else _with_exempt(result, over)
+
+
+def _with_exempt(result: ShapingResult, over: tuple[OverThreshold, ...]) -> ShapingResult:
+    """``result`` of a search that left out the intervals ``over`` (above λ† at q → 0): recorded in
+    ``exempt``, and said in its verification's statement."""
+    first = over[0]
+    causes = sorted({o.cause for o in over})
+    note = (
+        f" Exempt: {len(over)} interval{'s' if len(over) != 1 else ''} above λ† even as q → 0 (first t = "
+        f"{first.t}, cause {', '.join(causes)}), where no cap can keep the promise; λ† holds on the others."
+    )
+    verification = result.verification
+    if verification is not None:
+        verification = replace(verification, statement=verification.statement + note)
+    return replace(result, exempt=over, verification=verification)
+
+
+#: what δ_max does where λ† cannot be met even as q → 0: refuse (ThresholdUnreachableError), or
+#: exempt those intervals and cap the rest
+UNREACHABLE = ("refuse", "exempt")
 
 
 def require_reachable(

@@ -36,6 +36,7 @@ from service.bridge import (
     ShapingCap,
     ShapingOutcome,
     Snapshot,
+    Unreachable,
     problem_from_solver_error,
     problem_uncertified,
 )
@@ -133,6 +134,7 @@ def compute_cap(
     phase: str,
     scan: int | None = None,
     box: int | None = None,
+    unreachable: Unreachable = "refuse",
 ) -> ShapingOutcome:
     """δ_max of ``inputs`` by ``method`` with the worker's settings, and the safe search's ``scan``
     and ``box`` (None: the solver's defaults); SolverError propagates."""
@@ -143,6 +145,7 @@ def compute_cap(
         engine=s.solver_engine,
         scan=scan,
         box=box,
+        unreachable=unreachable,
     )
     result = inputs.delta_max(
         method,
@@ -154,6 +157,7 @@ def compute_cap(
         time_limit=s.solver_time_limit_seconds,
         scan=scan,
         box=box,
+        unreachable=unreachable,
     )
     ctx.iterations(JobKind.DELTA_MAX, result.iterations)
     return ShapingOutcome.from_result(result, options, inputs)
@@ -190,6 +194,7 @@ def record_cap(
                 inputs_version=None if job is None else job.inputs_version,
                 window_start=datetime.fromisoformat(inputs.community.start.replace("Z", "+00:00")),
                 window_intervals=inputs.community.horizon,
+                unreachable=outcome.options.unreachable if outcome.options is not None else "refuse",
             )
     return row
 
@@ -240,7 +245,9 @@ class ClearHandler:
         if cap is not None and cap.is_stale_for(snapshot.inputs):
             # the inputs δ_max was computed from changed: recompute it with the method last used
             try:
-                recomputed = compute_cap(snapshot.inputs, cap.method, ctx, steps=None, phase="recomputing cap")
+                recomputed = compute_cap(
+                    snapshot.inputs, cap.method, ctx, steps=None, phase="recomputing cap", unreachable=cap.unreachable
+                )
             except solver.SolverError as exc:
                 window = (snapshot.inputs.community.start, snapshot.inputs.community.interval_minutes)
                 problem = problem_from_solver_error(exc, context="recomputing the shaping cap", window=window)
@@ -251,6 +258,7 @@ class ClearHandler:
                     method=recomputed.method,
                     fingerprint=snapshot.inputs.fingerprint(),
                     recomputed=True,
+                    unreachable=cap.unreachable,
                 )
             )
         try:
@@ -344,6 +352,7 @@ class DeltaMaxHandler:
                 phase="bisection",
                 scan=prepared.scan,
                 box=prepared.box,
+                unreachable=prepared.unreachable,
             )
         except solver.SolverError as exc:
             window = (prepared.inputs.community.start, prepared.inputs.community.interval_minutes)

@@ -439,6 +439,7 @@ def shaping_cap(community: Community) -> ShapingCap | None:
         delta_max=community.cap_delta_max,
         method=ShapingMethod(community.cap_method),
         fingerprint=community.cap_fingerprint,
+        unreachable="exempt" if community.cap_unreachable == "exempt" else "refuse",
     )
 
 

@@ -18,7 +18,7 @@ import service.domain.timegrid as timegrid
 import service.store.queue as queue
 import service.store.repository as repo
 import solver
-from service.bridge import Budget, ClearingOutcome, ClearPayload, Snapshot, problem_from_solver_error
+from service.bridge import Budget, ClearingOutcome, ClearPayload, Snapshot, problem_from_solver_error, sha256_of
 from service.domain.auth import Principal, can_see_solved, require_admin, require_member
 from service.domain.communities import active_community_or_404, community_or_404
 from service.domain.inputs import Window, default_start, freeze_inputs, iso_utc, lookahead_intervals, shaping_cap
@@ -474,9 +474,11 @@ def replay_run(
         raise ProblemError(
             409, "conflict", f"clearing run {run_id} is {run.status}; only a succeeded run can be replayed"
         )
-    snapshot = Snapshot.model_validate(run.snapshot)
-    if snapshot.sha256() != run.snapshot_hash:
+    # the document as stored is what was hashed: a field added to the models since (with its
+    # default, which is what that run did) must not make an older run unreplayable
+    if sha256_of(run.snapshot) != run.snapshot_hash:
         raise ProblemError(409, "conflict", f"clearing run {run_id}: the stored snapshot does not match its hash")
+    snapshot = Snapshot.model_validate(run.snapshot)
     if budget is not None:
         budget.require(snapshot.inputs.cost(), what="the replay")
     return run.id, run.snapshot_hash, snapshot, list(ClearingOutcome.model_validate(run.results).prices)

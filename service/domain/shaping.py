@@ -74,6 +74,7 @@ def prepare_delta_max(
         steps=body.steps,
         scan=body.scan,
         box=body.box,
+        unreachable=body.unreachable,
     )
     return payload, c.inputs_version
 

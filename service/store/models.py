@@ -114,6 +114,8 @@ class Community(Base):
     cap_inputs_version: Mapped[int | None]
     cap_window_start: Mapped[datetime | None]
     cap_window_intervals: Mapped[int | None]
+    #: what the cap's δ_max did where λ† cannot be met as q → 0: "refuse" or "exempt" (recomputed alike)
+    cap_unreachable: Mapped[str] = mapped_column(String(8), default="refuse", server_default="refuse")
     created_at: Mapped[datetime] = mapped_column(default=utcnow)
 
     agents: Mapped[list[Agent]] = relationship(

@@ -72,6 +72,7 @@ def set_cap(
     inputs_version: int | None,
     window_start: datetime,
     window_intervals: int,
+    unreachable: str = "refuse",
 ) -> None:
     """The community's shaping cap (``delta_max`` None: computed, and not needed), computed from
     the inputs of ``window_*`` frozen at ``inputs_version`` (None: as of an earlier time)."""
@@ -82,6 +83,7 @@ def set_cap(
     community.cap_inputs_version = inputs_version
     community.cap_window_start = window_start
     community.cap_window_intervals = window_intervals
+    community.cap_unreachable = unreachable
     session.flush()
 
 

@@ -68,3 +68,30 @@ def test_a_threshold_no_cap_reaches_is_refused_with_its_cause_and_first_interval
     r = client.post(f"/admin/communities/{c.id}/delta-max", json={})
     assert r.status_code == 200, r.text
     assert r.json()["applied"] is True and r.json()["delta_max"] > 0
+
+
+def test_a_delta_max_may_exempt_what_no_cap_reaches_and_a_recomputed_cap_does_the_same(client: AppClient) -> None:
+    """``"unreachable": "exempt"`` (issue 30): the intervals where λ† is out of reach even as q → 0
+    are listed with their cause and left out; the cap keeps λ† on the others, in the run it applies
+    to and in the next window's, whose stale cap the worker recomputes the same way."""
+    c = _short_microgrid(client, price_threshold=0.01)
+    r = client.post(f"/admin/communities/{c.id}/delta-max", json={"unreachable": "exempt"})
+    assert r.status_code == 200, r.text
+    result = r.json()
+    exempt = {o["t"] for o in result["result"]["exempt"]}
+    assert exempt and {o["cause"] for o in result["result"]["exempt"]} == {"tracking"}
+    assert result["applied"] is True and result["delta_max"] > 0
+    assert result["result"]["options"]["unreachable"] == "exempt"
+    run = client.post("/clear", json={"community_id": c.id}).json()
+    assert run["status"] == "succeeded" and run["shaping_cap"]["recomputed"] is False
+    assert run["over_threshold"] and {o["t"] for o in run["over_threshold"]} <= exempt
+    # a new λ† makes the cap stale: the worker recomputes it, exempting again what is out of reach
+    assert client.patch(f"/communities/{c.id}", json={"price_threshold": 0.012}).status_code == 200
+    again = client.post("/clear", json={"community_id": c.id}).json()
+    assert again["status"] == "succeeded" and again["shaping_cap"]["recomputed"] is True
+    latest = client.get(f"/admin/communities/{c.id}/delta-max").json()
+    own = {o["t"] for o in latest["result"]["exempt"]}
+    assert own and latest["result"]["options"]["unreachable"] == "exempt"
+    assert {o["t"] for o in again["over_threshold"]} <= own
+    refused = client.post(f"/admin/communities/{c.id}/delta-max", json={"unreachable": "maybe"})
+    assert_problem(refused, 422, "validation")

@@ -147,6 +147,7 @@ _AFTER_0006 = {
     "currency",
     "timezone",
     "grid",
+    "unreachable",
 }
 
 

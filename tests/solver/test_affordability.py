@@ -111,3 +111,30 @@ def test_the_refusal_crosses_process_boundaries_whole() -> None:
     again = pickle.loads(pickle.dumps(info.value))
     assert isinstance(again, solver.ThresholdUnreachableError) and again.over == info.value.over
     assert str(again) == str(info.value)
+
+
+@pytest.mark.parametrize("method", ["safe", "bisection"])
+def test_delta_max_can_exempt_what_no_cap_reaches_and_keeps_its_promise_on_the_rest(method: str) -> None:
+    """The example microgrid behind its feeder with λ† = 0.15 below its night tariff π = 0.18: at
+    q → 0 the night's 7 hours still import at π_t (cause ``tariff``), so no cap reaches λ† there.
+    ``unreachable="exempt"`` leaves exactly those out and caps the rest: at δ_max every other
+    interval is ≤ λ†, and the cap binds (above its bracket an other interval exceeds λ†)."""
+    market = solver.load_market(EXAMPLES / "microgrid_grid.json").with_price_threshold(0.15)
+    with pytest.raises(solver.ThresholdUnreachableError) as info:
+        solver.delta_max(market, method=method)
+    unreachable = info.value.over
+    assert {o.cause for o in unreachable} == {"tariff"}
+    result = solver.delta_max(market, method=method, unreachable="exempt")
+    assert result.exempt == unreachable and np.isfinite(result.delta_max) and result.delta_max > 0
+    exempt = {o.t for o in result.exempt}
+    rest = [t for t in range(market.horizon) if t not in exempt]
+    at_cap = solver.clear(market.with_uniform_q(result.delta_max))
+    assert max(at_cap.prices[t] for t in rest) <= 0.15 * (1 + 1e-6)
+    assert result.bracket is not None
+    beyond = solver.clear(market.with_uniform_q(result.bracket[1]))
+    assert max(beyond.prices[t] for t in rest) > 0.15
+    out = result.to_dict()
+    assert out["exempt"] == [o.to_dict() for o in unreachable]
+    assert "Exempt: 7 intervals" in out["verification"]["statement"]
+    with pytest.raises(solver.InvalidMarketError):
+        solver.delta_max(market, method=method, unreachable="ignore")
