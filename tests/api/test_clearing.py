@@ -175,6 +175,39 @@ def test_run_snapshot_replays_to_the_same_prices(client: AppClient) -> None:
     assert r.json()["prices"] == pytest.approx(run["prices"], rel=1e-9, abs=1e-9)
 
 
+def test_a_run_stored_before_a_field_existed_still_replays_and_a_tampered_one_does_not(
+    client: AppClient, db_path: Path
+) -> None:
+    """The stored document is what its hash covers: a run written before a snapshot field existed
+    (here the cost-to-go's ``terminal_run_id``) replays with the field's default, as it cleared; a
+    stored snapshot changed after the fact is refused (409)."""
+    import json
+    import sqlite3
+
+    from service.bridge import sha256_of
+
+    c = paper_community(client)
+    run = client.post("/clear", json={"community_id": c.id}).json()
+    with sqlite3.connect(db_path) as conn:
+        (raw,) = conn.execute("SELECT snapshot FROM clearing_run WHERE id = ?", (run["id"],)).fetchone()
+        doc = json.loads(raw)
+        del doc["inputs"]["community"]["terminal_run_id"]  # as a version before it wrote it
+        conn.execute(
+            "UPDATE clearing_run SET snapshot = ?, snapshot_hash = ? WHERE id = ?",
+            (json.dumps(doc), sha256_of(doc), run["id"]),
+        )
+    r = client.get(f"/clearings/{run['id']}/replay")
+    assert r.status_code == 200, r.text
+    assert r.json()["same"] is True
+    doc["inputs"]["community"]["price_threshold"] = 25.0  # changed, its hash not
+    with sqlite3.connect(db_path) as conn:
+        conn.execute("UPDATE clearing_run SET snapshot = ? WHERE id = ?", (json.dumps(doc), run["id"]))
+    assert (
+        "does not match its hash"
+        in assert_problem(client.get(f"/clearings/{run['id']}/replay"), 409, "conflict")["detail"]
+    )
+
+
 def test_clear_assumption_1_failure_names_the_interval(client: AppClient, db_path: Path) -> None:
     c = paper_community(client, forecasts=False)
     for name, aid in c.agents.items():
