@@ -43,7 +43,7 @@ STAMP := $(VENV)/.installed
 # microclear with its runtime dependencies only (make demo): no playwright, schemathesis, mypy
 DEMO_STAMP := $(VENV)/.installed-demo
 
-.PHONY: demo test test-fast lint typecheck pytest bench clean
+.PHONY: demo test test-fast lint typecheck pytest bench bench-closed-loop clean
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -83,6 +83,11 @@ test-fast: $(STAMP)
 
 bench: $(STAMP)
 	$(BIN)/python bench/run_all.py
+
+# issue 30's closed loop: a plant simulator against the service's day-ahead schedule for 7 days on a
+# file clock, compared with the perfect-foresight optimum (about 2 minutes; bench/README.md)
+bench-closed-loop: $(STAMP)
+	$(BIN)/python bench/closed_loop.py
 
 clean:
 	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache
