@@ -39,11 +39,12 @@ def server(tmp_path: Path, database: Path | str) -> Iterator[Server]:
 def test_money_the_readme_communitys_two_day_statement_sums_exactly_to_its_totals(server: Server) -> None:
     """Banksia Lane as the README builds it (section 7): quarter-hours in Sydney, AUD, a grid
     connection with a time-of-use import tariff uploaded as a series, two buildings, two days cleared
-    day-ahead; its statement equals λ·e of the runs, computed here, row by row and in total."""
+    day-ahead with 12 h of lookahead, the feeder's rent returned; its statement equals λ·e of the
+    runs' deliveries, computed here, row by row and in total."""
     tz = ZoneInfo("Australia/Sydney")
     day1 = datetime.combine((datetime.now(tz) + timedelta(days=1)).date(), datetime.min.time(), tz)
     days = [day1 + timedelta(days=k) for k in range(3)]
-    hours = [(k % 96) / 4 for k in range(192)]
+    hours = [(k % 96) / 4 for k in range(240)]  # two days and the second one's lookahead
     tariff = [0.45 if 16 <= h < 21 else 0.28 if 7 <= h < 16 else 0.22 for h in hours]
     pv = [0.02 + 0.05 * (1 - ((h - 12) / 6) ** 2) if 6 < h < 18 else 0.01 for h in hours]
     with server.api(ADMIN) as c:
@@ -55,6 +56,9 @@ def test_money_the_readme_communitys_two_day_statement_sums_exactly_to_its_total
             "start": day1.isoformat(),
             "timezone": "Australia/Sydney",
             "currency": "AUD",
+            "lookahead": "PT12H",
+            "terminal": "cost_to_go",
+            "surplus": "return_by_consumption",
             "grid": {"import_price": None, "export_price": 0.05, "import_limit_kwh": 0.35},
         }
         community = c.create_community(body)
@@ -77,7 +81,8 @@ def test_money_the_readme_communitys_two_day_statement_sums_exactly_to_its_total
             c.with_token(agent.token).put_forecast(cid, agent.id, forecast)
         for start, end in itertools.pairwise(days):
             run = c.clear(cid, start=start, end=end)
-            assert run.status == "succeeded" and run.window is not None and run.window.interval_count == 96
+            assert run.status == "succeeded" and run.window is not None
+            assert (run.window.interval_count, run.window.delivery_intervals) == (144, 96)
         statement = c.statement(cid, days[0], days[2])
         day_runs = [c.get_run(r) for r in sorted({row.run_id for row in statement.rows})]
     # the check reads the documents as a user's JSON (what json.loads of the answer gives)
