@@ -91,7 +91,9 @@ def setup(url: str, token: str, n: int) -> list[dict[str, Any]]:
     out = []
     with httpx.Client(base_url=url, headers={"Authorization": f"Bearer {token}"}, timeout=60) as c:
         for i in range(n):
-            r = c.post("/communities", json={"name": f"load-{i}", "horizon": 6, "price_threshold": 20.0})
+            r = c.post(
+                "/communities", json={"name": f"load-{i}", "horizon": 6, "price_threshold": 20.0, "terminal": "stage"}
+            )
             r.raise_for_status()
             cid = r.json()["id"]
             agents = []

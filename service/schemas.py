@@ -272,7 +272,10 @@ class CommunityCreate(_Request):
     max_state_age: StateAge = Field(default="PT6H", description=MAX_STATE_AGE)
     lookahead: Lookahead = Field(default="PT0S", description=LOOKAHEAD)
     settle_after: SettleAfter = Field(default="PT48H", description=SETTLE_AFTER)
-    terminal: Terminal = Field(default="stage", description=TERMINAL)
+    terminal: Terminal = Field(
+        default="cost_to_go",
+        description=TERMINAL + "; a new community's default is cost_to_go (stage reproduces the paper's windows)",
+    )
     feeder_alert_share: Share = Field(default=0.5, description=FEEDER_ALERT_SHARE)
     max_state_deviation: Deviation | None = Field(default=None, description=MAX_STATE_DEVIATION)
     surplus: Surplus = Field(default="keep", description=SURPLUS)

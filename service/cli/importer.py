@@ -78,12 +78,18 @@ def community_body(data: dict[str, Any], name: str) -> dict[str, Any]:
     threshold = data.get("price_threshold", data.get("price_cap"))
     if threshold is None:
         raise ImportFailedError('a community needs λ†: add "price_threshold" to the scenario')
+    if data.get("terminal_price") is not None:
+        raise ImportFailedError(
+            'a community takes λ̄ from its previous run, not a fixed "terminal_price": remove it (the community '
+            "then ends each window in its cost-to-go at that λ̄) or clear the file with `microclear clear`"
+        )
     body: dict[str, Any] = {
         "name": name,
         "horizon": data["horizon"],
         "price_threshold": threshold,
         "resolution": grid.resolution,
         "start": data["start"],
+        "terminal": "stage",  # the file's own window: φ_i = Q_i, as `microclear clear` solves it
     }
     if grid.timezone is not None:
         body["timezone"] = grid.timezone

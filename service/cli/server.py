@@ -326,6 +326,7 @@ def load_demo(settings: Settings, example: Traversable = EXAMPLE) -> tuple[int, 
                     horizon=scenario["horizon"],
                     price_threshold=scenario["price_threshold"],
                     interval_minutes=60,
+                    terminal="stage",  # the paper's finite horizon (Assumption 2): its figures
                 ),
             )
             for a in scenario["agents"]:

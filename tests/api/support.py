@@ -124,7 +124,15 @@ def paper_supply(name: str) -> list[float]:
 
 
 def create_community(client: AppClient, name: str = "paper", **extra: Any) -> Community:
-    body = {"name": name, "horizon": PAPER["horizon"], "price_threshold": PAPER["price_threshold"], **extra}
+    # the paper's finite horizon (Assumption 2: φ_i = Q_i), whose prices the tests compare with
+    # solver.clear's; a new community's own default is the cost-to-go (tests say so where they mean it)
+    body = {
+        "name": name,
+        "horizon": PAPER["horizon"],
+        "price_threshold": PAPER["price_threshold"],
+        "terminal": "stage",
+        **extra,
+    }
     r = client.post("/communities", json=body)
     assert r.status_code == 201, r.text
     return Community(id=r.json()["id"], enrollment_key=r.json()["enrollment_key"])

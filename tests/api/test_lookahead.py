@@ -41,7 +41,14 @@ def _supply(name: str, n: int) -> list[float]:
 
 def _community(client: AppClient, n: int, **extra: Any) -> tuple[int, dict[str, tuple[int, str]]]:
     """A PT15M community of the paper's buildings with ``n`` quarter-hours of PV from T0."""
-    body = {"name": "ahead", "horizon": 4, "price_threshold": 20.0, "resolution": "PT15M", "start": T0.isoformat()}
+    body = {
+        "name": "ahead",
+        "horizon": 4,
+        "price_threshold": 20.0,
+        "resolution": "PT15M",
+        "start": T0.isoformat(),
+        "terminal": "stage",  # the paper's finite horizon, which _market solves
+    }
     r = client.post("/communities", json={**body, **extra})
     assert r.status_code == 201, r.text
     c = r.json()
@@ -162,6 +169,9 @@ def test_a_lookahead_is_set_per_request_per_community_or_per_schedule_and_checke
         422,
         "validation",
     )
+    # a new community's window ends in its agents' cost-to-go unless it says otherwise
+    made = client.post("/communities", json={"name": "defaults", "horizon": 4, "price_threshold": 1.0})
+    assert made.status_code == 201 and made.json()["terminal"] == "cost_to_go" and made.json()["lookahead"] == "PT0S"
     schedule = {"kind": "rolling", "every": "PT15M", "lead": "PT5M", "window": "PT1H"}
     r = client.post(f"/communities/{cid}/schedules", json={**schedule, "lookahead": "PT45M"})
     assert r.status_code == 201 and r.json()["spec"]["lookahead"] == "PT45M"

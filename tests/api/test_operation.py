@@ -31,6 +31,7 @@ def _berlin(client: AppClient, **extra: Any) -> dict[str, Any]:
         "start": BERLIN_DAY,
         "timezone": "Europe/Berlin",
         "currency": "EUR",
+        "terminal": "stage",  # the paper's finite horizon, which _expected solves
         **extra,
     }
     r = client.post("/communities", json=body)
@@ -653,7 +654,7 @@ def test_operation_the_default_window_starts_at_the_next_interval_boundary_after
     manual = clock.ManualClock(datetime(2026, 10, 24, 21, 52, 30, tzinfo=UTC))
     previous = clock.use(manual)
     try:
-        body = {"name": "now", "horizon": 4, "price_threshold": 20.0, "resolution": "PT15M"}
+        body = {"name": "now", "horizon": 4, "price_threshold": 20.0, "resolution": "PT15M", "terminal": "stage"}
         c = client.post("/communities", json=body).json()
         assert c["start"] == "2026-10-24T22:00:00Z"  # the next quarter-hour after 21:52:30
         agents = _agents(client, c)

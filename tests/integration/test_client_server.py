@@ -41,7 +41,7 @@ def server(tmp_path: Path) -> Iterator[Server]:
 def _paper(api: Client, name: str = "paper") -> tuple[int, dict[str, tuple[int, str]]]:
     """The paper's community (N = 6, λ† = 20, q = 0.024) with its forecasts: id, name → (id, token)."""
     community = api.create_community(
-        {"name": name, "horizon": 6, "price_threshold": 20.0, "start": "2027-06-01T00:00:00Z"}
+        {"name": name, "horizon": 6, "price_threshold": 20.0, "start": "2027-06-01T00:00:00Z", "terminal": "stage"}
     )
     agents = enroll_paper_agents(api, community.id, community.enrollment_key)
     for a in PAPER_AGENTS:

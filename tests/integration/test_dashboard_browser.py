@@ -75,6 +75,7 @@ def _paper(c: httpx.Client, price_threshold: float = 20) -> tuple[int, dict[str,
             "price_threshold": price_threshold,
             "start": "2027-06-01T00:00:00Z",  # ahead: the default window starts there
             "timezone": "Australia/Sydney",
+            "terminal": "stage",  # the paper's finite horizon
         },
     )
     cid, key = r.json()["id"], r.json()["enrollment_key"]

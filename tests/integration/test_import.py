@@ -156,3 +156,15 @@ def test_import_grid_uploads_leave_unlimited_intervals_uncovered() -> None:
         ("export_limit_kwh", {"start": BERLIN, "values": [2.0], "unit": "kWh"}),
         ("export_limit_kwh", {"start": "2026-10-25T02:00:00+02:00", "values": [0.0], "unit": "kWh"}),
     ]
+
+
+def test_import_keeps_the_files_own_window_end_and_refuses_a_fixed_terminal_price() -> None:
+    """A scenario is solved with φ_i = Q_i (no terminal_price): its community says terminal stage,
+    so the service clears it to the file's prices whatever a new community's default; a file with a
+    fixed λ̄ has no community equivalent (a community takes λ̄ from its previous run) and is refused."""
+    from service.cli.importer import ImportFailedError, community_body
+
+    data = {**PAPER, "start": BERLIN}
+    assert community_body(data, "p")["terminal"] == "stage"
+    with pytest.raises(ImportFailedError, match="terminal_price"):
+        community_body({**data, "terminal_price": 2.0}, "p")

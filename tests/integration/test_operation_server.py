@@ -84,6 +84,7 @@ def _community(c: Client, start: datetime, n: int) -> tuple[int, dict[str, tuple
             "start": start.isoformat(),
             "timezone": "Europe/Berlin",
             "currency": "EUR",
+            "terminal": "stage",  # the paper's agents, the paper's finite horizon
         }
     )
     cid = community.id

@@ -100,7 +100,7 @@ def server(workdir: Path, database: Path | str) -> Iterator[Server]:
 
 def _setup_paper(api: Client) -> tuple[int, dict[str, tuple[int, str]]]:
     community = api.create_community(
-        {"name": "paper", "horizon": 6, "price_threshold": 20.0, "start": "2027-06-01T00:00:00Z"}
+        {"name": "paper", "horizon": 6, "price_threshold": 20.0, "start": "2027-06-01T00:00:00Z", "terminal": "stage"}
     )
     cid = community.id
     agents = enroll_paper_agents(api, cid, community.enrollment_key)

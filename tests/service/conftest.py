@@ -38,7 +38,9 @@ def paper_community(factory: db.SessionFactory, *, forecasts: bool = True, name:
         if name is None:
             taken = {c.name for c in communities.list_communities(s, ADMIN, limit=10_000)}
             name = next(n for n in ("paper", *(f"paper-{k}" for k in range(2, 10_000))) if n not in taken)
-        c = communities.create_community(s, ADMIN, CommunityCreate(name=name, horizon=6, price_threshold=20.0))
+        c = communities.create_community(
+            s, ADMIN, CommunityCreate(name=name, horizon=6, price_threshold=20.0, terminal="stage")
+        )
         for a in PAPER["agents"]:
             created = communities.register_agent(s, ADMIN, c.id, AgentCreate(**paper_agent(a["name"])))
             if forecasts:

@@ -41,6 +41,7 @@ def _berlin(factory: db.SessionFactory, start: datetime, n: int) -> int:
                 resolution="PT15M",
                 start=start,
                 timezone="Europe/Berlin",
+                terminal="stage",  # the paper's agents, the paper's finite horizon
             ),
         )
         for a in PAPER["agents"]:
