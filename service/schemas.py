@@ -194,14 +194,20 @@ IMBALANCE = (
 )
 
 
+#: a price's physical range, currency/kWh, and a grid limit's, kWh per interval (service.domain.series)
+Price = Annotated[float, Field(strict=True, allow_inf_nan=False, ge=-1e4, le=1e4)]
+NonNegativePrice = Annotated[float, Field(strict=True, allow_inf_nan=False, ge=0, le=1e4)]
+Limit = Annotated[float, Field(strict=True, allow_inf_nan=False, ge=0, le=1e7)]
+
+
 class ImbalancePrice(_Request):
     """The community's imbalance prices: what a deviation of a member's metered energy from its
     scheduled trade costs or earns (amount = price × (metered − trade), > 0 paid to the member)."""
 
-    shortfall: NonNegativeFloat | Literal["import_price", "price"] = Field(
+    shortfall: NonNegativePrice | Literal["import_price", "price"] = Field(
         description="metered < scheduled: currency/kWh, `price` (λ*_t) or `import_price` (π_t, needs a grid)"
     )
-    surplus: NonNegativeFloat | Literal["export_price", "price"] = Field(
+    surplus: NonNegativePrice | Literal["export_price", "price"] = Field(
         description="metered > scheduled: currency/kWh, `price` (λ*_t) or `export_price` (ρ_t, needs a grid)"
     )
 
@@ -217,18 +223,14 @@ GRID = (
 class GridSettings(_Request):
     """A grid connection's constants: every interval without an uploaded series value takes them."""
 
-    import_price: FiniteFloat | None = Field(
-        description="π_t, currency/kWh, what importing costs the community; null: from its series only"
+    import_price: Price | None = Field(
+        description="π_t, currency/kWh (|π| ≤ 10⁴), what importing costs the community; null: from its series only"
     )
-    export_price: FiniteFloat | None = Field(
-        description="ρ_t ≤ π_t, currency/kWh, what exporting earns it; null: from its series only"
+    export_price: Price | None = Field(
+        description="ρ_t ≤ π_t, currency/kWh (|ρ| ≤ 10⁴), what exporting earns it; null: from its series only"
     )
-    import_limit_kwh: NonNegativeFloat | None = Field(
-        default=None, description="G_t, kWh per interval; null: unlimited"
-    )
-    export_limit_kwh: NonNegativeFloat | None = Field(
-        default=None, description="E_t, kWh per interval; null: unlimited"
-    )
+    import_limit_kwh: Limit | None = Field(default=None, description="G_t, kWh per interval (≤ 10⁷); null: unlimited")
+    export_limit_kwh: Limit | None = Field(default=None, description="E_t, kWh per interval (≤ 10⁷); null: unlimited")
 
     @model_validator(mode="after")
     def _export_below_import(self) -> GridSettings:
@@ -1456,6 +1458,7 @@ AlertKind = Literal[
     "slot_skipped",
     "slot_failed",
     "meters_missing",
+    "schedule_failed",
 ]
 
 
@@ -1467,7 +1470,8 @@ class AlertRead(BaseModel):
     ``state_contradiction`` (a measurement farther than max_state_deviation from the firm schedule),
     ``run_failed`` (``data.problem``), ``slot_late`` / ``slot_skipped`` / ``slot_failed`` (a
     schedule's slot), ``meters_missing`` (a day became final while members that report meters lacked
-    some; ``data.day``, ``data.agents``)."""
+    some; ``data.day``, ``data.agents``), ``schedule_failed`` (a schedule paused because deciding its
+    slots raised; ``data.error``)."""
 
     model_config = ConfigDict(from_attributes=True)
 

@@ -17,6 +17,7 @@ run's result, a schedule's decision — so an alert exists exactly when its caus
 * ``run_failed``: a clearing run failed, with its problem (``at`` its window's start);
 * ``slot_late``, ``slot_skipped``, ``slot_failed``: a schedule slot fired after a downtime, was
   skipped (its window had begun) or could not be cleared (``at`` the slot's window start);
+* ``schedule_failed``: deciding a schedule's slots raised; the schedule was paused (``at`` then);
 * ``meters_missing``: a local day's statement became final (``settle_after`` after it ended) while
   members that report meters lacked some of its intervals (``at`` the day's start).
 
@@ -186,6 +187,19 @@ def for_failed_run(session: Session, run: ClearingRun, problem: dict[str, Any]) 
         f"run {run.id} (window from {_iso(run.window_start)}) failed: {detail}",
         {"problem": problem},
         run_id=run.id,
+    )
+
+
+def for_broken_schedule(session: Session, community_id: int, schedule_id: int, error: str) -> None:
+    """The alert of a schedule paused because deciding its slots raised (``error``, one line)."""
+    first = error.splitlines()[0][:500] if error else "an error"
+    _add(
+        session,
+        community_id,
+        "schedule_failed",
+        utcnow(),
+        f"schedule {schedule_id} was paused: deciding its slots failed ({first}); fix it and resume it, or delete it",
+        {"schedule_id": schedule_id, "error": first},
     )
 
 

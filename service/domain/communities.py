@@ -364,15 +364,29 @@ def _name_free(session: Session, community_id: int, name: str, exclude_id: int |
         )
 
 
+def _require_physical(spec: dict[str, Any]) -> None:
+    """422 where a building's PV or ambient temperature is outside its physical range."""
+    pv, ambient = spec.get("supply_kwh"), spec.get("ambient_c")
+    if pv is not None:
+        kwh = pv if isinstance(pv, list) else [pv]
+        what = "a building's PV per interval"
+        series.require_within(kwh, series.MAX_BUILDING_KWH, what=what, unit="kWh", field="building.supply_kwh")
+    if ambient is not None:
+        temps = ambient if isinstance(ambient, list) else [ambient]
+        what = "an ambient temperature"
+        series.require_within(temps, series.MAX_AMBIENT_C, what=what, unit="°C", field="building.ambient_c")
+
+
 def _register_building(session: Session, c: Community, body: AgentCreate) -> AgentCreated:
     """A building from its physical description; its PV excess, if given, is forecast version 1."""
     assert body.building is not None
     spec = body.building.model_dump()
+    _require_physical(spec)
     derived = bridge.derive_building(body.name, spec, horizon=c.horizon, interval_minutes=c.interval_minutes)
     pv = spec.get("supply_kwh")
     supply = None if pv is None else (list(pv) if isinstance(pv, list) else [float(pv)] * c.horizon)
-    tracking = derived.tracking.model_dump()
     ambient = spec["ambient_c"]
+    tracking = derived.tracking.model_dump()
     if not isinstance(ambient, list):  # one temperature: one offset for every window
         tracking["offset"] = tracking["offset"][0]
     # the short forms (a list of N values) cover the default window as it is now
@@ -532,6 +546,7 @@ def _update_building(
     old = dict(building["building"])
     if patch:
         spec = {**old, **patch}
+        _require_physical({"ambient_c": patch.get("ambient_c")})
         ambient = spec["ambient_c"]
         horizon = len(ambient) if isinstance(ambient, list) else c.horizon
         derived = bridge.derive_building(a.name, spec, horizon=horizon, interval_minutes=c.interval_minutes)
@@ -677,6 +692,8 @@ def put_forecast(
         assert body.start is not None and body.values is not None
         start, step = series.check_series(c, start=body.start, resolution=body.resolution)
         values, unit = series.to_kwh(body.values, body.unit, step), body.unit
+    field = "supply_kwh" if body.supply_kwh is not None else "values"
+    series.require_within(values, series.MAX_BUILDING_KWH, what="a building's PV per interval", unit="kWh", field=field)
     require_series_room(session, a, values, limits)
     f = repo.add_forecast(session, a.id, values, start_at=start, resolution_minutes=c.interval_minutes, unit=unit)
     return forecast_read(f)
@@ -705,6 +722,7 @@ def put_ambient(
             field="agent",
         )
     start, _ = series.check_series(c, start=body.start, resolution=body.resolution)
+    series.require_within(body.values, series.MAX_AMBIENT_C, what="an ambient temperature", unit="°C")
     require_series_room(session, a, list(body.values), limits)
     f = repo.add_forecast(
         session,
@@ -761,6 +779,7 @@ def put_metered(
             rule="meter-window-closed",
         )
     values = series.to_kwh(body.values, body.unit, step)
+    series.require_within(values, series.MAX_BUILDING_KWH, what="a building's metered energy per interval", unit="kWh")
     require_series_room(session, a, values, limits)
     f = repo.add_forecast(
         session,
@@ -824,6 +843,11 @@ def put_state(session: Session, p: Principal, community_id: int, agent_id: int, 
             raise ProblemError(
                 422, "validation", f"agent '{a.name}': x must have d = {d} values, got {len(x)}", field="x"
             )
+    if body.indoor_c is not None:
+        what = "an indoor temperature"
+        series.require_within(x, series.MAX_AMBIENT_C, what=what, unit="°C", field="indoor_c")
+    else:
+        series.require_within(x, series.MAX_STATE, what="a state component", unit="(the state's units)", field="x")
     return StateRead.model_validate(repo.add_state(session, a.id, at=body.at.astimezone(UTC), x=x))
 
 

@@ -95,8 +95,10 @@ def put_tariff(session: Session, p: Principal, community_id: int, quantity: str,
     if quantity in PRICES:
         factor = price_factor(body.unit, c.currency)
         values = [v * factor for v in body.values]
+        series.require_within(values, series.MAX_PRICE, what="a price", unit=f"{c.currency}/kWh")
     else:
         values = series.to_kwh(body.values, body.unit, step)
+        series.require_within(values, series.MAX_LIMIT_KWH, what="a grid limit per interval", unit="kWh")
         negative = next((k for k, v in enumerate(values) if v < 0), None)
         if negative is not None:
             raise ProblemError(

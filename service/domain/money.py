@@ -18,12 +18,17 @@ exactly to totals.  Pure: no session, no ORM (the stored bridge models in, decim
 from __future__ import annotations
 
 from dataclasses import dataclass
-from decimal import ROUND_HALF_EVEN, Decimal
+from decimal import MAX_EMAX, MIN_EMIN, ROUND_HALF_EVEN, Context, Decimal
 
 import service.domain.timegrid as timegrid
 from service.bridge import ClearingOutcome
 
 ZERO = Decimal(0)
+
+#: a context in which λ·e rounded to a minor unit is exact for any two finite binary floats: their
+#: product has at most 2 × 17 significant digits and a magnitude below 10⁶¹⁷, so 700 digits hold it
+#: to 10⁻³ (an upload's physical ranges keep real amounts far smaller: service.domain.series)
+EXACT = Context(prec=700, Emax=MAX_EMAX, Emin=MIN_EMIN, rounding=ROUND_HALF_EVEN)
 
 
 def quantum(currency: str) -> Decimal:
@@ -33,7 +38,7 @@ def quantum(currency: str) -> Decimal:
 
 def amount(price: float, energy: float, unit: Decimal) -> Decimal:
     """price × energy (currency/kWh × kWh), exact, rounded once to ``unit`` (half to even)."""
-    return (Decimal(price) * Decimal(energy)).quantize(unit, rounding=ROUND_HALF_EVEN)
+    return EXACT.multiply(Decimal(price), Decimal(energy)).quantize(unit, rounding=ROUND_HALF_EVEN, context=EXACT)
 
 
 @dataclass(frozen=True)

@@ -18,11 +18,11 @@ if its window has not begun, else skipped; a slot whose window lacks data is rec
 from __future__ import annotations
 
 import logging
-from datetime import datetime
+from datetime import datetime, timedelta
 from zoneinfo import ZoneInfo
 
 from sqlalchemy import select
-from sqlalchemy.exc import IntegrityError
+from sqlalchemy.exc import IntegrityError, SQLAlchemyError
 from sqlalchemy.orm import Session
 
 import service.domain.timegrid as timegrid
@@ -32,7 +32,7 @@ from service.domain.auth import Principal, require_admin
 from service.domain.communities import active_community_or_404, community_or_404
 from service.domain.inputs import lookahead_intervals
 from service.domain.runs import submit_clear
-from service.problems import ProblemError, not_found
+from service.problems import ProblemError, limit_exceeded, not_found
 from service.schemas import ClearRequest, ScheduleCreate, ScheduleRead, ScheduleSlotRead, ScheduleUpdate
 from service.store.db import SessionFactory, unit_of_work
 from service.store.models import Community, Schedule, ScheduleSlot, utcnow
@@ -70,14 +70,39 @@ def schedule_read(s: Schedule) -> ScheduleRead:
     return ScheduleRead.model_validate(s)
 
 
-def create_schedule(session: Session, p: Principal, community_id: int, body: ScheduleCreate) -> ScheduleRead:
-    """A new schedule of the community (admin); it fires from the next slot after now."""
+#: the longest a rolling schedule may fire ahead of its slot
+MAX_LEAD = timedelta(days=7)
+
+
+def create_schedule(
+    session: Session, p: Principal, community_id: int, body: ScheduleCreate, *, max_intervals: int | None = None
+) -> ScheduleRead:
+    """A new schedule of the community (admin); it fires from the next slot after now.  Its windows
+    are checked against the bounds a clearing has: at most ``max_intervals`` intervals (the
+    window and its lookahead; ``MICROCLEAR_MAX_HORIZON``), a lead of at most :data:`MAX_LEAD`."""
     require_admin(p)
     c = active_community_or_404(session, community_id)
     spec = body.model_dump(exclude_none=True)
-    _parsed(spec, c)
-    if body.lookahead is not None:
-        lookahead_intervals(body.lookahead, c.interval_minutes)
+    parsed = _parsed(spec, c)
+    extra = lookahead_intervals(body.lookahead if body.lookahead is not None else c.lookahead, c.interval_minutes)
+    step = timedelta(minutes=c.interval_minutes)
+    if isinstance(parsed, timegrid.Rolling):
+        if parsed.lead > MAX_LEAD:
+            raise ProblemError(
+                422,
+                "validation",
+                f"lead = {spec.get('lead')} is longer than {timegrid.format_duration(MAX_LEAD)}: a rolling schedule "
+                "fires at most a week before its slot",
+                field="lead",
+                rule="range",
+            )
+        longest = int(parsed.window / step)
+    else:
+        longest = int(timedelta(hours=25) / step)  # a local day: 92, 96 or 100 quarter-hours
+    if max_intervals is not None and longest + extra > max_intervals:
+        raise limit_exceeded(
+            "max_horizon", longest + extra, max_intervals, "a window's intervals, lookahead included", field="window"
+        )
     row = Schedule(community_id=c.id, kind=body.kind, spec=spec, created_by=p.label, created_at=utcnow())
     session.add(row)
     session.flush()
@@ -136,9 +161,25 @@ def tick(factory: SessionFactory, settings: Settings, now: datetime | None = Non
     with unit_of_work(factory) as session:
         ids = list(session.scalars(select(Schedule.id).where(Schedule.paused.is_(False)).order_by(Schedule.id)))
     fired = 0
-    for schedule_id in ids:
-        fired += _tick_one(factory, settings, schedule_id, now)
+    for schedule_id in ids:  # each on its own: one schedule's failure never stops another's
+        try:
+            fired += _tick_one(factory, settings, schedule_id, now)
+        except SQLAlchemyError:  # the database is away: the next tick tries again
+            log.exception("schedule %d: the tick could not reach the database", schedule_id)
+        except Exception as exc:  # a schedule that cannot be decided: paused, and said to its community
+            log.exception("schedule %d: paused after an error", schedule_id)
+            _pause_broken(factory, schedule_id, exc)
     return fired
+
+
+def _pause_broken(factory: SessionFactory, schedule_id: int, exc: Exception) -> None:
+    """Pause a schedule whose tick raised, with a ``schedule_failed`` alert naming the error."""
+    with unit_of_work(factory) as session:
+        row = session.get(Schedule, schedule_id)
+        if row is None or row.paused:
+            return
+        row.paused = True
+        alerts.for_broken_schedule(session, row.community_id, schedule_id, f"{type(exc).__name__}: {exc}")
 
 
 def _tick_one(factory: SessionFactory, settings: Settings, schedule_id: int, now: datetime) -> int:

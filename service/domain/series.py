@@ -35,6 +35,32 @@ _ENERGY: dict[str, float] = {"kWh": 1.0, "Wh": 1e-3}
 _POWER: dict[str, float] = {"kW": 1.0, "W": 1e-3}
 
 
+#: the physical ranges of what reaches money (issue 31): a building's energy per interval (PV,
+#: metered), kWh; a grid connection's limit per interval, kWh; a price, currency/kWh; an ambient
+#: temperature, °C.  Far above any real value, and small enough that every amount and every sum of
+#: a statement is exact in a 28-digit Decimal (|λ·e| ≤ 10⁹ per row before the solver's own prices)
+MAX_BUILDING_KWH = 1e5
+MAX_LIMIT_KWH = 1e7
+MAX_PRICE = 1e4
+MAX_AMBIENT_C = 100.0
+#: a measured state component of a matrix agent, its own units
+MAX_STATE = 1e9
+
+
+def require_within(values: Sequence[float], bound: float, *, what: str, unit: str, field: str = "values") -> None:
+    """422 naming the first value with |v| > ``bound`` (``what``, in ``unit``) and the bound."""
+    k = next((k for k, v in enumerate(values) if not abs(v) <= bound), None)
+    if k is not None:
+        raise ProblemError(
+            422,
+            "validation",
+            f"{field}[{k}] = {values[k]:g} {unit}: {what} is at most {bound:g} {unit} in magnitude",
+            field=f"{field}[{k}]",
+            rule="range",
+            bound=bound,
+        )
+
+
 def to_kwh(values: Sequence[float], unit: str, resolution: timedelta) -> list[float]:
     """Energy per interval in kWh: kWh and Wh scaled, kW and W (average power) times the interval."""
     hours = resolution.total_seconds() / 3600.0

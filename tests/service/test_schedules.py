@@ -13,8 +13,10 @@ import pytest
 import service.clock as clock
 import service.store.repository as repo
 from service.domain import alerts, communities, runs, schedules
+from service.problems import ProblemError
 from service.schemas import AgentCreate, CommunityCreate, ForecastPut, ScheduleCreate, ScheduleUpdate, StatePut
 from service.store import db
+from service.store.models import Schedule
 from service.worker import Worker
 
 from ..api.support import PAPER, paper_agent
@@ -231,3 +233,63 @@ def test_schedules_day_ahead_with_a_lookahead_solves_past_the_day_and_delivers_o
     assert (run.window.delivery_end, run.window.end, run.window.lookahead) == (end, end + 24 * Q, "PT6H")
     assert [p.run_id for p in curve.intervals] == [run.id] * 92 + [None] * 24
     assert [p.price for p in curve.intervals[:92]] == run.prices[:92]
+
+
+def test_schedules_a_schedule_that_cannot_be_decided_is_paused_and_never_stops_another(
+    store: db.SessionFactory, fake_now: clock.ManualClock
+) -> None:
+    """Issue 31, finding 3: one schedule whose slots cannot be decided (here a stored spec whose
+    window no clearing accepts, as the API let through before it checked) made every tick raise,
+    and the schedules after it never fired.  It is now paused with a ``schedule_failed`` alert for
+    its own community, and the other community's schedule fires on time."""
+    origin = datetime(2026, 11, 2, 0, 0, tzinfo=UTC)
+    first, second = _berlin(store, origin, 40), None
+    with db.unit_of_work(store) as s:
+        c = communities.create_community(
+            s, ADMIN, CommunityCreate(name="other", horizon=8, price_threshold=20.0, resolution="PT15M", start=origin)
+        )
+        second = c.id
+        for a in PAPER["agents"]:
+            agent = communities.register_agent(s, ADMIN, second, AgentCreate(**paper_agent(a["name"])))
+            supply = [float(v) for v in np.resize(np.asarray(a["supply"], dtype=float), 40)]
+            communities.put_forecast(s, ADMIN, second, agent.id, ForecastPut(start=origin, values=supply))
+    fake_now.current = origin - timedelta(hours=1)
+    rolling = ScheduleCreate(kind="rolling", every="PT15M", lead="PT5M", window="PT2H")
+    with db.unit_of_work(store) as s:
+        bad = schedules.create_schedule(s, ADMIN, first, rolling).id
+        good = schedules.create_schedule(s, ADMIN, second, rolling).id
+        row = s.get(Schedule, bad)
+        assert row is not None and good > bad
+        row.spec = {**row.spec, "window": "PT1999999H"}  # ends after 2200: what the API let through
+    fake_now.current = origin - timedelta(minutes=5)
+    assert schedules.tick(store, worker_settings()) == 1  # the good one fired
+    assert schedules.tick(store, worker_settings()) == 0
+    with db.unit_of_work(store) as s:
+        fired = [x for x in schedules.list_slots(s, ADMIN, second, good) if x.action == "fire"]
+        assert [x.window_start for x in fired] == [origin]  # on time (the earlier slots had begun)
+        paused = {x.id: x.paused for x in schedules.list_schedules(s, ADMIN, first)}
+        said = alerts.list_alerts(s, ADMIN, first, repo.AlertQuery(kinds=("schedule_failed",)))
+        other = alerts.list_alerts(s, ADMIN, second, repo.AlertQuery(kinds=("schedule_failed",)))
+    assert paused == {bad: True} and other == []
+    (alert,) = said
+    assert alert.data["schedule_id"] == bad and "paused" in alert.detail
+
+
+def test_schedules_windows_are_checked_against_a_clearings_bounds_at_creation(store: db.SessionFactory) -> None:
+    origin = datetime(2026, 11, 2, 0, 0, tzinfo=UTC)
+    cid = _berlin(store, origin, 8)
+    cases = [
+        (ScheduleCreate(kind="rolling", every="PT15M", lead="PT999999H999999M", window="PT1H"), "validation", "lead"),
+        (ScheduleCreate(kind="rolling", every="PT15M", lead="PT5M", window="PT999999H"), "limit-exceeded", "window"),
+        (
+            ScheduleCreate(kind="rolling", every="PT15M", lead="PT5M", window="PT24H", lookahead="PT168H"),
+            "limit-exceeded",
+            "window",
+        ),
+    ]
+    for spec, slug, field in cases:
+        with db.unit_of_work(store) as s, pytest.raises(ProblemError) as info:
+            schedules.create_schedule(s, ADMIN, cid, spec, max_intervals=500)
+        assert (info.value.slug, info.value.extra.get("field")) == (slug, field), info.value
+    with db.unit_of_work(store) as s:
+        assert schedules.list_schedules(s, ADMIN, cid) == []

@@ -14,7 +14,8 @@ router = APIRouter(prefix="/communities/{community_id}/schedules", tags=["schedu
 
 @router.post("", status_code=201, summary="Add a day-ahead or rolling schedule (admin)", dependencies=[RATE_LIMITED])
 async def create_schedule(community_id: int, body: ScheduleCreate, caller: CallerDep) -> ScheduleRead:
-    return await caller.write(lambda s, p: schedules.create_schedule(s, p, community_id, body))
+    limit = caller.runtime.settings.max_horizon
+    return await caller.write(lambda s, p: schedules.create_schedule(s, p, community_id, body, max_intervals=limit))
 
 
 @router.get("", summary="The community's schedules (admin)")
