@@ -52,6 +52,7 @@ __all__ = [
     "parse_duration",
     "parse_resolution",
     "parse_schedule",
+    "parse_wall_time",
     "require_on_grid",
     "resolve_local",
 ]
@@ -485,6 +486,18 @@ def _field(spec: Mapping[str, object], key: str, parse: Callable[[str], _T], exp
     raise GridError(f"{key} = {value!r} is not {expected}", rule="schedule", field=key)
 
 
+_WALL = re.compile(r"([01][0-9]|2[0-3]):([0-5][0-9])")
+
+
+def parse_wall_time(text: str) -> time:
+    """A local wall-clock time written exactly ``HH:MM`` (00:00 … 23:59); anything else (``1200``,
+    ``T12:00``, seconds, fractions, offsets) is a ``ValueError``."""
+    match = _WALL.fullmatch(text)
+    if match is None:
+        raise ValueError(f"{text!r} is not HH:MM")
+    return time(int(match.group(1)), int(match.group(2)))
+
+
 def parse_schedule(spec: Mapping[str, object], *, tz: ZoneInfo) -> DayAhead | Rolling:
     """A schedule from its API spec, in the community's zone ``tz``.
 
@@ -493,7 +506,7 @@ def parse_schedule(spec: Mapping[str, object], *, tz: ZoneInfo) -> DayAhead | Ro
     """
     kind = spec.get("kind")
     if kind == "day_ahead":
-        return DayAhead(_field(spec, "gate_closure", time.fromisoformat, "a local time such as '12:00'"), tz)
+        return DayAhead(_field(spec, "gate_closure", parse_wall_time, "a local time HH:MM such as '12:00'"), tz)
     if kind == "rolling":
         return Rolling(
             every=_field(spec, "every", functools.partial(parse_resolution, field="every"), "a resolution"),

@@ -1,6 +1,6 @@
-"""Issue 31's findings 1 and 3, reproduced against a real ``microclear serve`` (SQLite and
+"""Issue 31's findings 1, 3 and 6, reproduced against a real ``microclear serve`` (SQLite and
 PostgreSQL) as the adversarial round found them: a building's absurd meters, an absurd imbalance
-price, and a schedule whose window or lead no clearing can hold — each refused with a 422 naming
+price, a schedule whose window or lead no clearing can hold, a gate closure that is not HH:MM — each refused with a 422 naming
 the value, and every statement, the dashboard and the other schedules unharmed."""
 
 from __future__ import annotations
@@ -82,3 +82,7 @@ def test_absurd_meters_prices_and_schedules_are_refused_and_break_nothing(server
         r = http.post(url, json=window, headers=admin)
         assert r.status_code == 422 and r.json()["type"].endswith("/limit-exceeded") and r.json()["field"] == "window"
         assert http.post(url, json={**window, "window": "PT6H"}, headers=admin).status_code == 201
+        # a gate closure is exactly HH:MM (finding 6)
+        for gate in ("1200", "T12:00", "12:00:00.5", "23:59:59.999999"):
+            r = http.post(url, json={"kind": "day_ahead", "gate_closure": gate}, headers=admin)
+            assert r.status_code == 422 and r.json()["field"] == "gate_closure", (gate, r.text)

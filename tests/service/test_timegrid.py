@@ -466,9 +466,13 @@ def test_parse_schedule() -> None:
     refused(
         lambda: parse_schedule({"kind": "day_ahead", "gate_closure": "25:00"}, tz=BERLIN), "schedule", "gate_closure"
     )
-    refused(
-        lambda: parse_schedule({"kind": "day_ahead", "gate_closure": "12:00+01:00"}, tz=BERLIN),
-        "timezone",
-        "gate_closure",
-    )
+    # exactly HH:MM, as documented (issue 31, finding 6): an offset, seconds, fractions, a missing
+    # colon or a leading T were accepted before
+    for lenient in ("12:00+01:00", "1200", "T12:00", "12:00:00", "12:00:00.5", "23:59:59.999999", "7:30", "24:00"):
+        refused(
+            lambda text=lenient: parse_schedule({"kind": "day_ahead", "gate_closure": text}, tz=BERLIN),
+            "schedule",
+            "gate_closure",
+        )
+    assert parse_schedule({"kind": "day_ahead", "gate_closure": "23:59"}, tz=BERLIN).gate_closure == time(23, 59)
     refused(lambda: parse_schedule({"kind": "weekly"}, tz=BERLIN), "schedule", "kind")
