@@ -1,7 +1,8 @@
 """Issue 31's findings 1, 3 and 6, reproduced against a real ``microclear serve`` (SQLite and
 PostgreSQL) as the adversarial round found them: a building's absurd meters, an absurd imbalance
-price, a schedule whose window or lead no clearing can hold, a gate closure that is not HH:MM — each refused with a 422 naming
-the value, and every statement, the dashboard and the other schedules unharmed."""
+price, a schedule whose window or lead no clearing can hold, a gate closure that is not HH:MM —
+each refused with a 422 naming the value, and every statement, the dashboard and the other
+schedules unharmed."""
 
 from __future__ import annotations
 
