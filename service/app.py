@@ -13,6 +13,7 @@ from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 
 from fastapi import FastAPI
+from prometheus_client.registry import Collector
 from starlette.middleware import Middleware
 
 import service.clock as clock
@@ -56,8 +57,10 @@ once when the community is created; it may only register agents).  Errors are RF
 """
 
 
-def create_app(settings: Settings | None = None) -> FastAPI:
-    """The app for ``settings`` (default: from the environment).  Needs an admin token."""
+def create_app(settings: Settings | None = None, *, connections: Collector | None = None) -> FastAPI:
+    """The app for ``settings`` (default: from the environment).  Needs an admin token.
+    ``connections``: the server's connection guard (:mod:`service.web.connguard`), whose counts
+    ``/metrics`` reports."""
     settings = settings or Settings()
     if settings.admin_token is None or not settings.admin_token.get_secret_value():
         raise ValueError("set MICROCLEAR_ADMIN_TOKEN (microclear serve generates one when it is unset)")
@@ -78,6 +81,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             factory = make_session_factory(engine)
             notifier = JobNotifier(asyncio.get_running_loop())
             metrics = Metrics()
+            if connections is not None:
+                metrics.registry.register(connections)
             # one pool of solve processes: a child per worker thread and one for replays
             threads = settings.worker_threads if settings.embedded_worker else 0
             pool = sandbox.pool_for(settings, threads + 1) if settings.isolate_solves else None

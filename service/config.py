@@ -66,6 +66,15 @@ class Settings(BaseSettings):
     #: a request body must arrive whole within this many seconds (else 408); until it has, the
     #: request holds none of the max_concurrent_requests slots
     body_timeout_seconds: float = Field(default=10.0, gt=0)
+    #: a request head (line and headers) must arrive whole within this many seconds of the
+    #: connection (or of its first byte after a response), else 408 and closed (microclear serve)
+    head_timeout_seconds: float = Field(default=5.0, gt=0)
+    #: connections one peer address may hold open at once; a new one beyond is refused (503, closed)
+    max_connections_per_peer: int = Field(default=64, ge=1)
+    #: connections the process holds open at once; a new one beyond is refused (503, closed)
+    max_connections: int = Field(default=1024, ge=1)
+    #: seconds an idle keep-alive connection stays open after a response
+    keep_alive_seconds: int = Field(default=5, ge=1)
     max_agents_per_community: int = Field(default=1000, ge=1)
     max_horizon: int = Field(default=10_000, ge=1)
     #: d, the length of x (rows of A, B)

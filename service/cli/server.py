@@ -174,10 +174,16 @@ def _serve(settings: Settings, host: str, port: int, log_level: str) -> int:
 
     import service.logs as logs
     from service.app import create_app
+    from service.web.connguard import ConnectionGuard
 
     # our JSON lines for everything (the RequestId middleware writes the access log, with the request id)
     logs.configure(settings.log_format, log_level)
-    app = create_app(settings)
+    guard = ConnectionGuard(
+        head_timeout=settings.head_timeout_seconds,
+        max_per_peer=settings.max_connections_per_peer,
+        max_total=settings.max_connections,
+    )
+    app = create_app(settings, connections=guard)
     _freeze_heap()
     uvicorn.run(
         app,
@@ -187,6 +193,8 @@ def _serve(settings: Settings, host: str, port: int, log_level: str) -> int:
         log_config=None,
         access_log=False,
         timeout_graceful_shutdown=10,
+        http=guard.protocol(),
+        timeout_keep_alive=settings.keep_alive_seconds,
     )
     return EXIT_OK
 
