@@ -23,9 +23,12 @@ never finished (its process died) is taken over after ``idempotency_lock_seconds
 expire after ``idempotency_ttl_seconds``.  The queries are in
 :mod:`service.store.repository` (section "idempotency keys").
 
-No usable secret is stored: a registration's answer is stored with its ``token`` set to null,
-and a repeat gets a fresh token for the agent, which revokes the first (whoever repeats the
-request with the same key and token holds the agent anyway; the database never holds a token).
+No usable secret is stored: a registration's answer is stored with its ``token`` set to null.
+The admin's repeat gets a fresh token for the agent, which revokes the first; a repeat by the
+enrollment key — which every building of the community holds — gets 409 ``registration-replayed``
+(the token was shown once; the admin issues a new one), and the enrollment key's registration keys
+are bound to the body too, so another body under someone's key is a new request, not a 422 that
+says the key exists (issue 31, finding 5).
 
 The routes: ``POST /clear``, agent registration and ``PUT …/forecast``;
 ``tests/api/test_policies.py`` fails when one of them loses the route class.
@@ -34,6 +37,7 @@ The routes: ``POST /clear``, agent registration and ``PUT …/forecast``;
 from __future__ import annotations
 
 import hashlib
+import hmac
 import inspect
 import json
 import logging
@@ -100,6 +104,11 @@ async def _answer_once(request: Request, key: str, handler: Handler) -> Response
     who = caller_key(request.scope)
     method, path = request.method, request.scope["path"]
     digest = request_hash(method, path, await request.body())
+    admin = _is_admin(request, runtime)
+    if not admin and method == "POST" and REGISTRATION.match(path):
+        # every building holds the enrollment key: its keys are also bound to the body, so another
+        # body under someone's key is a new request, not a 422 that says the key exists
+        who = hashlib.sha256(f"{who}:{digest}".encode()).hexdigest()  # 64 characters, as every scope
     outcome, stored = await _claim(runtime, who, key, method, path, digest)
     if outcome == "mismatch":
         raise ProblemError(
@@ -120,7 +129,9 @@ async def _answer_once(request: Request, key: str, handler: Handler) -> Response
     if outcome == "replay" and stored is not None:
         headers = {k: v for k, v in stored.headers.items() if k != REISSUE}
         body = stored.body
-        if REISSUE in stored.headers:  # the first answer carried a token: never stored, so issue a new one
+        if REISSUE in stored.headers:  # the first answer carried a token, never stored
+            if not admin:  # the enrollment key is shared: a repeat never mints a building's token
+                raise _registered_already(stored)
             body = await _reissued(runtime, stored)
         return Response(body, status_code=stored.status, headers={**headers, "Idempotent-Replayed": "true"})
 
@@ -202,6 +213,26 @@ async def _handled(request: Request, exc: BaseException) -> Response | None:
 
 #: a stored header (never sent) marking an answer whose agent token was taken out before storing
 REISSUE = "x-microclear-reissue-token"
+#: the registration route, whose callers (the enrollment key) are every building of a community
+REGISTRATION = re.compile(r"^/communities/[^/]+/agents$")
+
+
+def _is_admin(request: Request, runtime: Runtime) -> bool:
+    token = bearer_credentials(request.headers.get("authorization", "").encode("latin-1"))
+    return token is not None and hmac.compare_digest(token.decode("latin-1"), runtime.admin_token)
+
+
+def _registered_already(stored: repo.StoredResponse) -> ProblemError:
+    """409 for a repeated registration by a non-admin: the token was shown once, to the first."""
+    agent = json.loads(stored.body).get("id")
+    return ProblemError(
+        409,
+        "conflict",
+        f"this registration was already made (agent {agent}); its token was shown once, in the first answer, and "
+        f"is not issued again to the enrollment key: the admin issues a new one (POST …/agents/{agent}/token)",
+        rule="registration-replayed",
+        agent_id=agent,
+    )
 
 
 def _without_token(body: bytes) -> bytes | None:

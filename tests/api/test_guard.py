@@ -133,23 +133,32 @@ def test_idempotency_same_key_same_body_replays_other_body_422(db_path: Path) ->
         key = {"Idempotency-Key": "agent-t1-0001"}
         first = client.post(f"/communities/{c.id}/agents", json=TINY_AGENT, token=c.enrollment_key, headers=key)
         assert first.status_code == 201
+        # every building holds the enrollment key: a repeat never mints the first one's token again
+        # (issue 31, finding 5): 409 naming the agent, and the first token keeps working
         again = client.post(f"/communities/{c.id}/agents", json=TINY_AGENT, token=c.enrollment_key, headers=key)
-        assert again.status_code == 201 and again.headers["idempotent-replayed"] == "true"
-        # the same agent; its token is issued afresh (no token is stored), and the first one revoked
-        assert {**again.json(), "token": None} == {**first.json(), "token": None}
-        assert again.json()["token"] != first.json()["token"]
-        assert (
-            client.get(f"/communities/{c.id}/agents/{first.json()['id']}", token=first.json()["token"]).status_code
-            == 401
-        )
+        got = assert_problem(again, 409, "conflict")
+        assert (got["rule"], got["agent_id"]) == ("registration-replayed", first.json()["id"])
+        assert "token" not in again.text.replace("/token", "").replace("its token", "").replace("issued", "")
+        url = f"/communities/{c.id}/agents/{first.json()['id']}"
+        assert client.get(url, token=first.json()["token"]).status_code == 200
         assert row_counts(db_path)["agent"] == 1
+        # another body under the same key is another request (no 422 telling it the key exists)
         other = client.post(
             f"/communities/{c.id}/agents", json={**TINY_AGENT, "q": 0.02}, token=c.enrollment_key, headers=key
         )
-        assert_problem(other, 422, "idempotency-key-reused")
-        # the same key by another caller is another key
-        admin = client.post(f"/communities/{c.id}/agents", json={**TINY_AGENT, "name": "t2"}, headers=key)
-        assert admin.status_code == 201
+        assert "already has an agent named" in assert_problem(other, 409, "conflict")["detail"]
+        # the admin's repeat of its own registration issues the agent a fresh token, revoking the first
+        mine = client.post(f"/communities/{c.id}/agents", json={**TINY_AGENT, "name": "t2"}, headers=key)
+        assert mine.status_code == 201
+        again = client.post(f"/communities/{c.id}/agents", json={**TINY_AGENT, "name": "t2"}, headers=key)
+        assert again.status_code == 201 and again.headers["idempotent-replayed"] == "true"
+        assert {**again.json(), "token": None} == {**mine.json(), "token": None}
+        assert again.json()["token"] != mine.json()["token"]
+        assert (
+            client.get(f"/communities/{c.id}/agents/{mine.json()['id']}", token=mine.json()["token"]).status_code == 401
+        )
+        other_admin = client.post(f"/communities/{c.id}/agents", json={**TINY_AGENT, "name": "t3"}, headers=key)
+        assert_problem(other_admin, 422, "idempotency-key-reused")
         aid, tok = again.json()["id"], again.json()["token"]
         put = {"supply_kwh": [1.0, 2.0]}
         f1 = client.put(f"/communities/{c.id}/agents/{aid}/forecast", json=put, token=tok, headers=key)
@@ -488,14 +497,24 @@ def test_idempotency_no_usable_token_is_ever_stored(db_path: Path) -> None:
         c = create_community(client, "sealed", horizon=2)
         key = {"Idempotency-Key": "register-once"}
         tokens = []
-        for _ in range(3):
-            r = client.post(f"/communities/{c.id}/agents", json=TINY_AGENT, token=c.enrollment_key, headers=key)
+        for _ in range(3):  # the admin's repeats: each issues the agent a fresh token
+            r = client.post(f"/communities/{c.id}/agents", json=TINY_AGENT, headers=key)
             assert r.status_code == 201, r.text
             tokens.append(r.json()["token"])
         assert len(set(tokens)) == 3 and row_counts(db_path)["agent"] == 1
+        by_key = client.post(f"/communities/{c.id}/agents", json={**TINY_AGENT, "name": "t9"}, token=c.enrollment_key,
+                             headers=key)  # fmt: skip
+        assert (
+            by_key.status_code == 201
+            and client.post(
+                f"/communities/{c.id}/agents", json={**TINY_AGENT, "name": "t9"}, token=c.enrollment_key, headers=key
+            ).status_code
+            == 409
+        )  # the enrollment key's repeat: no token at all
+        tokens.append(by_key.json()["token"])
         aid = r.json()["id"]
         statuses = [client.get(f"/communities/{c.id}/agents/{aid}", token=t).status_code for t in tokens]
-        assert statuses == [401, 401, 200]  # only the newest works
+        assert statuses == [401, 401, 200, 403]  # only the newest works (t9's token is another agent's)
     data = b"".join(p.read_bytes() for p in db_path.parent.glob(db_path.name + "*"))
     for secret in (*tokens, c.enrollment_key, ADMIN_TOKEN):
         assert secret.encode() not in data

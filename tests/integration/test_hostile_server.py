@@ -87,3 +87,25 @@ def test_absurd_meters_prices_and_schedules_are_refused_and_break_nothing(server
         for gate in ("1200", "T12:00", "12:00:00.5", "23:59:59.999999"):
             r = http.post(url, json={"kind": "day_ahead", "gate_closure": gate}, headers=admin)
             assert r.status_code == 422 and r.json()["field"] == "gate_closure", (gate, r.text)
+
+
+def test_a_building_cannot_take_over_anothers_registration_by_replaying_it(server: Server) -> None:
+    """Finding 5: every building holds the enrollment key, so a building that learns another's
+    Idempotency-Key and body could replay the registration and be issued that building's token,
+    locking its owner out.  A repeat by the enrollment key is a 409 naming the agent (no token);
+    another body under the key is simply another request; the owner's token keeps working."""
+    with server.api(ADMIN) as c:
+        community = c.create_community({"name": "shared key", "horizon": 6, "price_threshold": 20.0})
+    cid, key = community.id, community.enrollment_key
+    body = {"name": "b1", "A": [[1.0]], "B": [[1.0]], "H": [[1.0]], "R": [[1.0]], "x0": [0.0], "q": 0.01}
+    enroll = {"Authorization": f"Bearer {key}", "Idempotency-Key": "b1-registration"}
+    with httpx.Client(base_url=server.base_url, timeout=30) as http:
+        first = http.post(f"/communities/{cid}/agents", json=body, headers=enroll)
+        assert first.status_code == 201, first.text
+        owner = {"Authorization": f"Bearer {first.json()['token']}"}
+        replay = http.post(f"/communities/{cid}/agents", json=body, headers=enroll)  # the other building
+        assert replay.status_code == 409 and replay.json()["rule"] == "registration-replayed", replay.text
+        assert "token" not in replay.json() and first.json()["token"] not in replay.text
+        probe = http.post(f"/communities/{cid}/agents", json={**body, "q": 0.02}, headers=enroll)
+        assert probe.status_code == 409 and "already has an agent named" in probe.json()["detail"]
+        assert http.get(f"/communities/{cid}/agents/{first.json()['id']}", headers=owner).status_code == 200
