@@ -190,6 +190,31 @@ def for_failed_run(session: Session, run: ClearingRun, problem: dict[str, Any]) 
     )
 
 
+def for_skipped_slots(session: Session, community_id: int, schedule_id: int, slots: list[ScheduleSlot]) -> None:
+    """One alert for the slots of a schedule skipped at once (their windows had begun: a
+    downtime), at the first window's start, with their count and range."""
+    if len(slots) == 1:
+        for_slot(session, community_id, slots[0])
+        return
+    first, last = slots[0], slots[-1]
+    _add(
+        session,
+        community_id,
+        "slot_skipped",
+        first.window_start,
+        f"schedule {schedule_id}: {len(slots)} windows from {_iso(first.window_start)} to {_iso(last.window_start)} "
+        "were skipped: they had begun (a downtime)",
+        {
+            "schedule_id": schedule_id,
+            "count": len(slots),
+            "first": _iso(first.window_start),
+            "last": _iso(last.window_start),
+            "window_end": _iso(last.window_end),
+            "problem": None,
+        },
+    )
+
+
 def for_broken_schedule(session: Session, community_id: int, schedule_id: int, error: str) -> None:
     """The alert of a schedule paused because deciding its slots raised (``error``, one line)."""
     first = error.splitlines()[0][:500] if error else "an error"

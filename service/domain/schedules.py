@@ -191,13 +191,47 @@ def _tick_one(factory: SessionFactory, settings: Settings, schedule_id: int, now
         if community is None:
             return 0
         decisions = timegrid.due(_parsed(row.spec, community), row.last_window_start, now, row.created_at)
+    skips = [d for d in decisions if d.action == timegrid.Action.SKIP]
+    if skips:  # a downtime's skipped slots: one transaction and one alert, however many
+        try:
+            _skip_all(factory, schedule_id, [d.slot for d in skips])
+        except IntegrityError:  # another worker recorded them first
+            log.debug("schedule %d: skipped slots recorded elsewhere", schedule_id)
     fired = 0
     for decision in decisions:
+        if decision.action == timegrid.Action.SKIP:
+            continue
         try:
             fired += _decide(factory, settings, schedule_id, decision)
         except IntegrityError:  # another worker decided this slot first
             log.debug("schedule %d: slot %s decided elsewhere", schedule_id, decision.slot.window_start)
     return fired
+
+
+def _skip_all(factory: SessionFactory, schedule_id: int, slots: list[timegrid.Slot]) -> None:
+    """Record ``slots`` (due, their windows begun) as skipped, in one transaction with one
+    ``slot_skipped`` alert for the range (a seven-month downtime of an hourly schedule is 5000
+    slots: one row each, but not one transaction and one alert each)."""
+    with unit_of_work(factory) as session:
+        row = session.get(Schedule, schedule_id)
+        if row is None:
+            return
+        records = [
+            ScheduleSlot(
+                schedule_id=schedule_id,
+                window_start=slot.window_start,
+                window_end=slot.window_end,
+                fire_at=slot.fire_at,
+                action=str(timegrid.Action.SKIP),
+            )
+            for slot in slots
+        ]
+        session.add_all(records)
+        session.flush()  # the unique (schedule, window start) claims them all now
+        newest = max(slot.window_start for slot in slots)
+        if row.last_window_start is None or row.last_window_start < newest:
+            row.last_window_start = newest
+        alerts.for_skipped_slots(session, row.community_id, schedule_id, records)
 
 
 def _decide(factory: SessionFactory, settings: Settings, schedule_id: int, decision: timegrid.Decision) -> int:

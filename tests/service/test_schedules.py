@@ -171,12 +171,20 @@ def test_schedules_rolling_carries_the_state_and_commits_each_interval_once(
     assert [x.action for x in slots if origin <= x.window_start < origin + 12 * Q] == ["fire"] * 12
     after = [x.action for x in slots if x.window_start >= origin + 12 * Q]
     assert after.count("late") <= 1 and set(after) <= {"skip", "late", "failed"} and "skip" in after
-    # each slot not fired on time is an alert, at its window's start (issue 30)
+    # each slot not fired on time is said (issue 30): one alert for the downtime's skipped slots,
+    # at the first one's window and with their count (issue 31, finding 4), one for the late one
     with db.unit_of_work(store) as s:
         said = alerts.list_alerts(s, ADMIN, cid, repo.AlertQuery(kinds=("slot_late", "slot_skipped", "slot_failed")))
-    kinds = {"late": "slot_late", "skip": "slot_skipped", "failed": "slot_failed"}
-    missed = [x for x in slots if x.action != "fire"]
-    assert sorted((a.at, a.kind) for a in said) == sorted((x.window_start, kinds[x.action]) for x in missed)
+    skipped = [x for x in slots if x.action == "skip"]
+    late = [x for x in slots if x.action in ("late", "failed")]
+    kinds = {"late": "slot_late", "failed": "slot_failed"}
+    assert sorted((a.at, a.kind) for a in said if a.kind != "slot_skipped") == sorted(
+        (x.window_start, kinds[x.action]) for x in late
+    )
+    summaries = [a for a in said if a.kind == "slot_skipped"]  # one per tick that skipped
+    assert sum(a.data.get("count", 1) for a in summaries) == len(skipped)
+    downtime = [x for x in skipped if x.window_start >= origin + 12 * Q]
+    assert len(downtime) > 1 and any(a.data.get("count") == len(downtime) for a in summaries)
     assert all(a.data["schedule_id"] == sid and a.acknowledged_at is None for a in said)
     # paused: nothing fires; resumed: what was missed is not fired late
     with db.unit_of_work(store) as s:
@@ -293,3 +301,29 @@ def test_schedules_windows_are_checked_against_a_clearings_bounds_at_creation(st
         assert (info.value.slug, info.value.extra.get("field")) == (slug, field), info.value
     with db.unit_of_work(store) as s:
         assert schedules.list_schedules(s, ADMIN, cid) == []
+
+
+def test_schedules_a_long_downtime_is_recorded_at_once_and_what_is_due_still_fires(
+    store: db.SessionFactory, fake_now: clock.ManualClock
+) -> None:
+    """Issue 31, finding 4: after seven months away an hourly rolling schedule has ~5000 slots to
+    skip. They are written in one transaction with one alert; the slot that is due fires in the
+    same tick, and so does another community's day-ahead schedule."""
+    origin = datetime(2026, 11, 2, 0, 0, tzinfo=UTC)
+    cid = _berlin(store, origin, 8)
+    fake_now.current = origin - timedelta(hours=1)
+    with db.unit_of_work(store) as s:
+        hourly = schedules.create_schedule(
+            s, ADMIN, cid, ScheduleCreate(kind="rolling", every="PT1H", lead="PT5M", window="PT2H")
+        ).id
+    back = datetime(2027, 6, 2, 23, 55, tzinfo=UTC)  # seven months later, 5 minutes before a slot
+    fake_now.current = back
+    assert schedules.tick(store, worker_settings()) == 0  # its window lacks data: recorded failed
+    with db.unit_of_work(store) as s:
+        slots = schedules.list_slots(s, ADMIN, cid, hourly)
+        said = alerts.list_alerts(s, ADMIN, cid, repo.AlertQuery(kinds=("slot_skipped",), limit=100))
+    actions = [x.action for x in slots]
+    assert actions[-1] == "failed" and slots[-1].window_start == back + timedelta(minutes=5)
+    assert set(actions[:-1]) == {"skip"} and len(actions) > 5000
+    (summary,) = said
+    assert summary.data["count"] == len(actions) - 1 and summary.at == slots[0].window_start
