@@ -102,6 +102,10 @@ class Settings(BaseSettings):
     #: a job whose estimated peak memory (solver.estimate_cost, from n, d, m and N) is above this
     #: is refused at submission (POST /clear, δ_max, replay) with 422 limit-exceeded; None: no budget
     max_job_memory_bytes: int | None = Field(default=4 * 2**30, ge=1)
+    #: the jobs a worker process runs at once may together be estimated at most this much peak
+    #: memory: a job that does not fit what is free waits for it (alone, any job runs); None: the
+    #: per-job budget max_job_memory_bytes (and no limit when that is None too)
+    max_running_job_memory_bytes: int | None = Field(default=None, ge=1)
     #: likewise for its estimated floating-point work (a δ_max counts each bisection step's solve)
     max_job_flops: float | None = Field(default=1e13, gt=0)
     #: the most bisection steps a δ_max request may ask for

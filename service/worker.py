@@ -95,6 +95,54 @@ def transient(exc: SQLAlchemyError) -> bool:
     return isinstance(exc, OperationalError | InterfaceError)
 
 
+class MemoryBudget:
+    """The estimated peak memory of the jobs running at once, at most ``capacity`` bytes: a job
+    waits until its estimate fits what is free, or until it would run alone (issue 31, finding 8:
+    two jobs just under the per-job budget must not run together past the machine)."""
+
+    def __init__(self, capacity: int | None) -> None:
+        self.capacity = capacity
+        self.used = 0
+        #: how many reservations had to wait, and the most reserved at once (for tests and logs)
+        self.waited = 0
+        self.peak = 0
+        self._free = threading.Condition()
+
+    def acquire(
+        self,
+        n: int,
+        *,
+        should_stop: Callable[[], bool] = lambda: False,
+        timeout: float | None = None,
+        on_wait: Callable[[], None] | None = None,
+    ) -> bool:
+        """Reserve ``n`` bytes once they fit (``on_wait`` is called once if they do not at first);
+        False if ``timeout`` seconds passed first.  Raises :class:`JobCancelledError` when
+        ``should_stop`` says so while waiting."""
+        deadline = None if timeout is None else time.monotonic() + timeout
+        with self._free:
+            waiting = False
+            while self.capacity is not None and self.used > 0 and self.used + n > self.capacity:
+                if not waiting:
+                    self.waited, waiting = self.waited + 1, True
+                    if on_wait is not None:
+                        on_wait()
+                if should_stop():
+                    raise JobCancelledError("stopped while waiting for memory")
+                left = None if deadline is None else deadline - time.monotonic()
+                if left is not None and left <= 0:
+                    return False
+                self._free.wait(0.1 if left is None else min(0.1, left))
+            self.used += n
+            self.peak = max(self.peak, self.used)
+            return True
+
+    def release(self, n: int) -> None:
+        with self._free:
+            self.used -= n
+            self._free.notify_all()
+
+
 class Worker:
     """``threads`` loops that claim and execute jobs until :meth:`stop`."""
 
@@ -116,6 +164,8 @@ class Worker:
         self.on_done = on_done
         self.observer = observer
         self.handlers = HANDLERS if handlers is None else handlers
+        running = settings.max_running_job_memory_bytes
+        self.memory = MemoryBudget(running if running is not None else settings.max_job_memory_bytes)
         #: run every ``schedule_tick_seconds`` on its own thread (the schedules' firing)
         self.periodic = periodic
         self._periodic_thread: threading.Thread | None = None
@@ -348,11 +398,21 @@ class Worker:
             iterations=self._iterations,
         )
         try:
+            need = handler.memory(prepared)
+
+            def waits() -> None:
+                used, capacity = self.memory.used, self.memory.capacity
+                log.info("job %d waits for memory: it needs %d bytes, %d of %s are in use", lease.job_id, need, used,
+                         capacity)  # fmt: skip
+
+            self.memory.acquire(need, should_stop=ctx.should_stop, on_wait=waits)
             try:
                 computed = self._compute(handler, prepared, ctx)
             except ProblemError as exc:  # the solve process ran out of memory, CPU or wall time
                 log.warning("job %d: %s", lease.job_id, exc.detail)
                 return self.fail(lease, handler, prepared, exc)
+            finally:
+                self.memory.release(need)
             for attempt in range(RECORD_ATTEMPTS):  # the outcome is in memory: retry its write
                 try:
                     with self.fenced(lease) as session:

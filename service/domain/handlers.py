@@ -121,6 +121,10 @@ class JobHandler(Protocol):
 
     def record_failure(self, session: Session, job_id: int, prepared: Any, problem: dict[str, Any]) -> None: ...
 
+    def memory(self, prepared: Any) -> int:
+        """The estimated peak memory of computing ``prepared``, bytes (solver.estimate_cost)."""
+        ...
+
 
 # --- shared: computing and recording a shaping cap --------------------------------------
 
@@ -239,6 +243,9 @@ class ClearHandler:
                 snapshot = snapshot.with_cap(current)
         return PreparedClear(run.id, snapshot)
 
+    def memory(self, prepared: PreparedClear) -> int:
+        return prepared.snapshot.inputs.cost().bytes
+
     def compute(self, prepared: PreparedClear, ctx: JobContext) -> ComputedClear:
         snapshot, recomputed = prepared.snapshot, None
         cap = snapshot.shaping_cap
@@ -341,6 +348,9 @@ class DeltaMaxHandler:
 
     def prepare(self, session: Session, job: Job) -> DeltaMaxPayload:
         return DeltaMaxPayload.model_validate(job.payload)
+
+    def memory(self, prepared: DeltaMaxPayload) -> int:
+        return prepared.inputs.cost().bytes  # its clearings run one after another
 
     def compute(self, prepared: DeltaMaxPayload, ctx: JobContext) -> ComputedShaping:
         try:

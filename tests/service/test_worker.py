@@ -7,7 +7,7 @@ import threading
 
 import pytest
 
-from service.bridge import SCHEMA_VERSION
+from service.bridge import SCHEMA_VERSION, JobCancelledError, Snapshot
 from service.domain import runs as jobs
 from service.domain import shaping
 from service.enums import JobKind
@@ -177,3 +177,60 @@ def test_worker_fails_a_job_whose_payload_does_not_validate_instead_of_looping(f
         failed = queue.get_job(s, job_id)
         assert failed is not None and failed.status == "failed"
         assert failed.error is not None and failed.error["type"].endswith("/internal")
+
+
+def test_memory_budget_admits_what_fits_and_wakes_a_waiter_when_memory_frees() -> None:
+    """The admission rule of issue 31, finding 8, on its own: a reservation waits while the running
+    ones leave too little, runs alone whatever its size, and a waiter proceeds when one releases."""
+    from service.worker import MemoryBudget
+
+    budget = MemoryBudget(100)
+    assert budget.acquire(60)
+    assert budget.acquire(60, timeout=0) is False and budget.waited == 1  # 60 + 60 > 100: it waits
+    assert budget.acquire(40, timeout=0)  # 60 + 40 fits
+    budget.release(40)
+    got = threading.Event()
+    waiter = threading.Thread(target=lambda: budget.acquire(60) and got.set())
+    waiter.start()
+    assert not got.wait(0.2)  # still 60 in use
+    budget.release(60)
+    waiter.join(5)
+    assert got.is_set() and budget.used == 60 and budget.peak == 100
+    budget.release(60)
+    assert budget.acquire(1000) and budget.used == 1000  # alone, a job larger than the budget runs
+    budget.release(1000)
+    stopping = MemoryBudget(10)
+    stopping.acquire(10)
+    with pytest.raises(JobCancelledError):
+        stopping.acquire(5, should_stop=lambda: True)
+
+
+def test_worker_runs_two_jobs_that_do_not_fit_together_one_after_the_other(factory: db.SessionFactory) -> None:
+    """Two clearings whose estimates together exceed the running budget, on a worker with two
+    threads: both succeed, nothing is killed, and the memory reserved at once never exceeded the
+    budget (so they never ran together); with room for both they may."""
+    ids = []
+    for name in ("one", "two"):
+        cid = paper_community(factory, name=name)
+        with db.unit_of_work(factory) as s:
+            ids.append(jobs.submit_clear(s, ADMIN, cid)[1])
+        with db.unit_of_work(factory) as s:
+            estimate = Snapshot.model_validate(repo.run_for_job(s, ids[-1]).snapshot).inputs.cost().bytes
+    done = threading.Event()
+    finished: list[int] = []
+
+    def on_done(job_id: int) -> None:
+        finished.append(job_id)
+        if len(finished) == 2:
+            done.set()
+
+    worker = Worker(factory, worker_settings(max_running_job_memory_bytes=int(1.5 * estimate)), threads=2,
+                    on_done=on_done)  # fmt: skip
+    worker.start()
+    try:
+        assert done.wait(60)
+    finally:
+        worker.stop()
+    with db.unit_of_work(factory) as s:
+        assert [queue.job_status(s, j) for j in ids] == ["succeeded", "succeeded"]
+    assert worker.memory.peak == estimate and worker.memory.used == 0
