@@ -29,6 +29,15 @@ from service.store.db import head_revision
 
 T0 = "2025-06-01T00:00:00Z"
 CREATED = "2025-06-01T08:15:02Z"
+WINDOW = {
+    "start": T0,
+    "end": "2025-06-01T06:00:00Z",
+    "interval_count": 6,
+    "resolution": "PT1H",
+    "delivery_end": "2025-06-01T06:00:00Z",
+    "delivery_intervals": 6,
+    "lookahead": "PT0S",
+}
 PRICES = [9.6408, 18.4011, 12.1172, 19.9874, 5.4817, 2.6755]
 BUILDING = {
     "thermal_resistance_c_per_kw": 3.274,
@@ -181,15 +190,7 @@ RUN = {
     "started_at": CREATED,
     "finished_at": "2025-06-01T08:15:03Z",
     "snapshot_hash": "9f2c4e0b7a1d6c3e5f8a9b0c1d2e3f4a5b6c7d8e9f0a1b2c3d4e5f6a7b8c9d0e",
-    "window": {
-        "start": T0,
-        "end": "2025-06-01T06:00:00Z",
-        "interval_count": 6,
-        "resolution": "PT1H",
-        "delivery_end": "2025-06-01T06:00:00Z",
-        "delivery_intervals": 6,
-        "lookahead": "PT0S",
-    },
+    "window": WINDOW,
     "terminal": {"kind": "stage", "price": None, "from_run": None},
     "prices": PRICES,
     "max_price": 19.9874,
@@ -535,15 +536,7 @@ EXAMPLES: dict[str, Any] = {
         "totals": [TOTAL],
         "community": COMMUNITY_SIDE,
     },
-    "RunWindow": {
-        "start": T0,
-        "end": "2025-06-01T06:00:00Z",
-        "interval_count": 6,
-        "resolution": "PT1H",
-        "delivery_end": "2025-06-01T06:00:00Z",
-        "delivery_intervals": 6,
-        "lookahead": "PT0S",
-    },
+    "RunWindow": WINDOW,
     "ShapingCapRead": CAP,
     "CommunityRead": COMMUNITY,
     "CommunityCreated": {**COMMUNITY, "shaping_cap": None, "agent_count": 0, "enrollment_key": "kY3…shown-once"},

@@ -11,6 +11,7 @@ import sys
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
+from datetime import datetime
 from pathlib import Path
 from typing import IO, Any
 
@@ -168,3 +169,17 @@ def enroll_paper_agents(api: Client, cid: int, key: str) -> dict[str, tuple[int,
         agent = enrolled.register_agent(cid, {k: a[k] for k in ("name", "A", "B", "H", "R", "x0", "q")})
         agents[agent.name] = (agent.id, agent.token)
     return agents
+
+
+class Clock:
+    """The servers' clock: an instant in a file (``MICROCLEAR_CLOCK=file:…``), replaced atomically,
+    so a reader never sees half a time."""
+
+    def __init__(self, path: Path, start: datetime) -> None:
+        self.path = path
+        self.set(start)
+
+    def set(self, at: datetime) -> None:
+        tmp = self.path.with_suffix(".tmp")
+        tmp.write_text(at.isoformat(), encoding="utf-8")
+        tmp.replace(self.path)

@@ -32,7 +32,7 @@ from solver.lq import build
 from solver.shaping import FLOOR_FRACTION
 
 from ..service.test_webhooks import SECRET, Receiver
-from .server import Server
+from .server import Clock, Server
 
 pytestmark = pytest.mark.slow  # three days of quarter-hours, on both databases
 
@@ -42,19 +42,6 @@ D1 = datetime(2027, 6, 13, 22, 0, tzinfo=UTC)  # Monday 14 June 2027, 00:00 in B
 DAY = timedelta(days=1)
 N = 96 * 3 + 48  # three days and the last one's lookahead
 LAMBDA = 0.35
-
-
-class Clock:
-    """The servers' clock: an instant in a file, replaced atomically."""
-
-    def __init__(self, path: Path, start: datetime) -> None:
-        self.path = path
-        self.set(start)
-
-    def set(self, at: datetime) -> None:
-        tmp = self.path.with_suffix(".tmp")
-        tmp.write_text(at.isoformat(), encoding="utf-8")
-        tmp.replace(self.path)
 
 
 def _until(what: str, check: Callable[[], Any], timeout: float = 120.0) -> Any:

@@ -13,8 +13,7 @@ from pathlib import Path
 import httpx
 import pytest
 
-from .server import Server, enroll_paper_agents
-from .test_days_server import Clock
+from .server import Clock, Server, enroll_paper_agents
 
 ADMIN = "hostile-admin-token"
 T0 = datetime(2027, 3, 1, 8, 0, tzinfo=UTC)

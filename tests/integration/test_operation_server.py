@@ -18,24 +18,11 @@ import pytest
 from service.client import Client, MicroclearError
 from service.schemas import RunRead
 
-from .server import ROOT, Process, Server, enroll_paper_agents, service_env
+from .server import ROOT, Clock, Process, Server, enroll_paper_agents, service_env
 
 ADMIN = "operation-admin-token"
 PAPER = json.loads((ROOT / "examples" / "paper_finite.json").read_text(encoding="utf-8"))
 Q = timedelta(minutes=15)
-
-
-class Clock:
-    """The servers' clock: an instant in a file."""
-
-    def __init__(self, path: Path, start: datetime) -> None:
-        self.path = path
-        self.set(start)
-
-    def set(self, at: datetime) -> None:
-        tmp = self.path.with_suffix(".tmp")
-        tmp.write_text(at.isoformat(), encoding="utf-8")
-        tmp.replace(self.path)  # atomic: a reader never sees half a time
 
 
 @pytest.fixture
