@@ -369,18 +369,21 @@ def settle_community(session: Session, p: Principal, community_id: int, now: dat
 
 
 def _lines(session: Session, c: Community, span: Period, now: datetime) -> tuple[list[_Interval], int]:
-    """The period's lines: stored ones for its final days, computed ones elsewhere; and how many of
-    its intervals are final."""
+    """The period's lines: stored ones for its final days, computed ones after them (a final day
+    not stored yet is computed too); and how many of its intervals are final."""
     until = final_until(c, now)
-    blocks = {i.start: i for i in _intervals(session, c, span, now)}
+    stored: dict[datetime, _Interval] = {}
     if span.first < until:
         for day in repo.settled_days(session, c.id, start=span.first, end=min(span.at(span.n), until)):
             for raw in day.lines["intervals"]:
                 block = _Interval.model_validate(raw)
-                if block.start in blocks:
-                    blocks[block.start] = block
-    final = sum(1 for k in range(span.n) if span.at(k + 1) <= until)
-    return [blocks[span.at(k)] for k in range(span.n)], final
+                stored[block.start] = block
+    k = 0  # the stored days are a prefix of the period (final days are): compute from the first gap
+    while k < span.n and span.at(k) in stored:
+        k += 1
+    live = {i.start: i for i in _intervals(session, c, Period(span.at(k), span.n - k, span.step), now)}
+    final = sum(1 for j in range(span.n) if span.at(j + 1) <= until)
+    return [stored[t] if (t := span.at(j)) in stored else live[t] for j in range(span.n)], final
 
 
 def statement(
