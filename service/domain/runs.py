@@ -128,7 +128,7 @@ def require_not_begun(session: Session, c: Community, w: Window, now: datetime |
                 "conflict",
                 f"the delivery from {iso_utc(w.start)} has begun, and run {f.run.id} made the price of the interval "
                 f"starting {iso_utc(begun.at(k))} firm; a begun delivery is not cleared again (clear from the next "
-                "interval, rebuild a past clearing with as_of, or replay the run: GET /clearings/{id}/replay)",
+                f"interval, rebuild a past clearing with as_of, or replay the run: GET /clearings/{f.run.id}/replay)",
                 rule="delivery-begun",
                 run_id=f.run.id,
                 interval=iso_utc(begun.at(k)),

@@ -93,6 +93,7 @@ def test_a_delivery_that_has_begun_is_not_cleared_again(client: AppClient, now: 
     now.current = T0 + H + timedelta(minutes=30)  # the run's second interval is under way
     got = assert_problem(client.post("/clear", json={"community_id": c.id, "start": T0.isoformat()}), 409, "conflict")
     assert (got["rule"], got["run_id"], got["interval"]) == ("delivery-begun", first["id"], "2027-03-01T08:00:00Z")
+    assert f"GET /clearings/{first['id']}/replay" in got["detail"]
     later = _clear(client, c.id, start=(T0 + 2 * H).isoformat(), intervals=4)
     assert later["window"]["start"] == "2027-03-01T10:00:00Z"
     rebuilt = _clear(client, c.id, start=T0.isoformat(), as_of=(T0 - H).isoformat())
