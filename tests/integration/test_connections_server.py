@@ -14,7 +14,7 @@ from pathlib import Path
 import httpx
 import pytest
 
-from .server import Server
+from .server import Server, running_server
 
 ADMIN = "connections-admin-token"
 IDLE = 300  # above the per-peer cap, and above the 256 file descriptors the finding ran with
@@ -29,12 +29,8 @@ def server(tmp_path: Path) -> Iterator[Server]:
         "MICROCLEAR_MAX_CONNECTIONS_PER_PEER": str(PER_PEER),
         "MICROCLEAR_MAX_CONNECTIONS": "100",
     }
-    s = Server(tmp_path / "microclear.sqlite3", admin_token=ADMIN, cwd=tmp_path, extra_args=("--migrate",), **env)
-    try:
-        s.wait_ready()
+    with running_server(tmp_path / "microclear.sqlite3", admin_token=ADMIN, cwd=tmp_path, **env) as s:
         yield s
-    finally:
-        s.stop()
 
 
 def _answer(sock: socket.socket, timeout: float) -> bytes:

@@ -15,12 +15,10 @@ from __future__ import annotations
 import hashlib
 import hmac
 import json
-import time
 from collections.abc import Callable, Iterator
 from datetime import UTC, datetime, timedelta
 from decimal import Decimal
 from pathlib import Path
-from typing import Any
 
 import pytest
 
@@ -32,7 +30,7 @@ from solver.lq import build
 from solver.shaping import FLOOR_FRACTION
 
 from ..service.test_webhooks import SECRET, Receiver
-from .server import Clock, Server
+from .server import Clock, Server, running_server, until
 
 pytestmark = pytest.mark.slow  # three days of quarter-hours, on both databases
 
@@ -42,17 +40,6 @@ D1 = datetime(2027, 6, 13, 22, 0, tzinfo=UTC)  # Monday 14 June 2027, 00:00 in B
 DAY = timedelta(days=1)
 N = 96 * 3 + 48  # three days and the last one's lookahead
 LAMBDA = 0.35
-
-
-def _until(what: str, check: Callable[[], Any], timeout: float = 120.0) -> Any:
-    """Poll ``check`` until it returns something truthy (the server's worker works meanwhile)."""
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        value = check()
-        if value:
-            return value
-        time.sleep(0.05)
-    raise AssertionError(f"timed out waiting for {what}")
 
 
 @pytest.fixture
@@ -70,12 +57,8 @@ def clock(tmp_path: Path) -> Clock:
 @pytest.fixture
 def server(tmp_path: Path, database: Path | str, clock: Clock) -> Iterator[Server]:
     env = {"MICROCLEAR_CLOCK": f"file:{clock.path}", "MICROCLEAR_SCHEDULE_TICK_SECONDS": "0.05"}
-    s = Server(database, admin_token=ADMIN, cwd=tmp_path, extra_args=("--migrate",), **env)
-    try:
-        s.wait_ready()
+    with running_server(database, admin_token=ADMIN, cwd=tmp_path, **env) as s:
         yield s
-    finally:
-        s.stop()
 
 
 def _tariff(k: int) -> float:
@@ -155,7 +138,7 @@ def test_three_days_on_schedule_keep_their_promise_and_say_why_when_they_cannot(
         def day_ahead(day: int) -> None:  # 12:00 local the day before: the schedule's gate
             start = D1 + day * DAY
             clock.set(start - timedelta(hours=12) + timedelta(seconds=20))
-            runs.append(_until(f"the run of day {day + 1}", _day_run(c, cid, start)))
+            runs.append(until(f"the run of day {day + 1}", _day_run(c, cid, start), timeout=120))
 
         day_ahead(0)
         for day in range(3):
@@ -204,7 +187,7 @@ def test_three_days_on_schedule_keep_their_promise_and_say_why_when_they_cannot(
         assert any(a.data["cause"] == "tariff" for a in alerts)  # the evening tariff 0.39 > λ†
         # every alert reached the webhook, signed with the shared secret
         every = c.list_alerts(cid)
-        bodies = _until("every alert delivered", lambda: receiver.seen if len(receiver.seen) >= len(every) else None)
+        bodies = until("every alert delivered", lambda: receiver.seen if len(receiver.seen) >= len(every) else None)
         for headers, body in bodies:
             expected = "sha256=" + hmac.new(SECRET.encode(), body, hashlib.sha256).hexdigest()
             assert hmac.compare_digest(headers["x-microclear-signature"], expected)

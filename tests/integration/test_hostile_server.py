@@ -13,7 +13,7 @@ from pathlib import Path
 import httpx
 import pytest
 
-from .server import Clock, Server, enroll_paper_agents
+from .server import Clock, Server, enroll_paper_agents, running_server
 
 ADMIN = "hostile-admin-token"
 T0 = datetime(2027, 3, 1, 8, 0, tzinfo=UTC)
@@ -27,14 +27,8 @@ def clock(tmp_path: Path) -> Clock:
 
 @pytest.fixture
 def server(tmp_path: Path, database: Path | str, clock: Clock) -> Iterator[Server]:
-    s = Server(
-        database, admin_token=ADMIN, cwd=tmp_path, extra_args=("--migrate",), MICROCLEAR_CLOCK=f"file:{clock.path}"
-    )
-    try:
-        s.wait_ready()
+    with running_server(database, admin_token=ADMIN, cwd=tmp_path, MICROCLEAR_CLOCK=f"file:{clock.path}") as s:
         yield s
-    finally:
-        s.stop()
 
 
 def test_absurd_meters_prices_and_schedules_are_refused_and_break_nothing(server: Server, clock: Clock) -> None:

@@ -6,11 +6,9 @@ Driven through the Python client (``service.client``), as an operator's script w
 from __future__ import annotations
 
 import json
-import time
 from collections.abc import Callable, Iterator
 from datetime import UTC, datetime, timedelta
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import pytest
@@ -18,7 +16,7 @@ import pytest
 from service.client import Client, MicroclearError
 from service.schemas import RunRead
 
-from .server import ROOT, Clock, Process, Server, enroll_paper_agents, service_env
+from .server import ROOT, Clock, Process, Server, enroll_paper_agents, service_env, until
 
 ADMIN = "operation-admin-token"
 PAPER = json.loads((ROOT / "examples" / "paper_finite.json").read_text(encoding="utf-8"))
@@ -48,17 +46,6 @@ def operated(tmp_path: Path, database: Path | str, clock: Clock) -> Iterator[Ser
         if worker is not None:
             worker.stop()
         server.stop()
-
-
-def _until(what: str, check: Callable[[], Any], timeout: float = 60.0) -> Any:
-    """Poll ``check`` until it returns something truthy (bounded; the processes work meanwhile)."""
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        value = check()
-        if value:
-            return value
-        time.sleep(0.05)
-    raise AssertionError(f"timed out waiting for {what}")
 
 
 def _community(c: Client, start: datetime, n: int) -> tuple[int, dict[str, tuple[int, str]]]:
@@ -112,7 +99,7 @@ def test_operation_server_day_ahead_over_the_october_change_fires_once_per_day(o
         done = []
         for gate, first, n in days:
             clock.set(gate + timedelta(seconds=20))
-            run = _until(f"the run of {first}", _run_for(c, cid, first))
+            run = until(f"the run of {first}", _run_for(c, cid, first))
             assert run.window.interval_count == n
             assert [i.start for i in run.intervals] == [first + k * Q for k in range(n)]
             done.append(run)
@@ -137,7 +124,7 @@ def test_operation_server_rolling_with_measurements_commits_each_interval_once(o
             if k in measured:
                 c.with_token(token).put_state(cid, aid, {"at": slot.isoformat(), "x": measured[k]})
             clock.set(slot - timedelta(minutes=5))
-            runs.append(_until(f"the run of slot {k}", _run_for(c, cid, slot)))
+            runs.append(until(f"the run of slot {k}", _run_for(c, cid, slot)))
         for k, run in enumerate(runs):
             b1 = run.agents[0]
             want = "registration" if k == 0 else ("measurement" if k in measured else "previous_run")
