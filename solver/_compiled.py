@@ -107,13 +107,13 @@ def spd_inverse(S, out, L, Li):  # type: ignore[no-untyped-def]
 
 
 @numba.njit(cache=True, error_model="numpy")
-def backward(A, B, Q, QT, R, H, g, x0, lam, linear, K, kff, Sinv, Acl, value):  # type: ignore[no-untyped-def]
+def backward(A, B, Q, QT, qT, R, H, g, x0, lam, linear, K, kff, Sinv, Acl, value):  # type: ignore[no-untyped-def]
     """:func:`solver.engine._backward` compiled: the same recursion, inner loops over the agents."""
     d, _, k = A.shape
     m = B.shape[1]
     T = lam.shape[0]
     P = QT.copy()
-    p = np.zeros((d, k))
+    p = qT.copy()
     r = np.zeros(k)
     BtP = np.empty((m, d, k))
     S = np.empty((m, m, k))

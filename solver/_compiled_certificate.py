@@ -23,13 +23,13 @@ from ._compiled import matmul
 
 
 @numba.njit(cache=True, error_model="numpy")
-def respond(A, B, Q, R, H, QT, x0, g, ubar, lam, linear, sensitivity, X, U, demand, sens):  # type: ignore[no-untyped-def]
+def respond(A, B, Q, R, H, QT, qT, x0, g, ubar, lam, linear, sensitivity, X, U, demand, sens):  # type: ignore[no-untyped-def]
     """One group's best responses at λ ≥ 0 into X (T+1, d, k), U (T, m, k), D_t and ∂D_t/∂λ_t sums
     (the latter only if ``sensitivity``; sens is left untouched otherwise).
 
-    In: A (d, d, k), B (d, m, k), Q, Q_T (d, d, k), R, H (m, m, k), x(0) (d, k), g(t) and ū(t)
+    In: A (d, d, k), B (d, m, k), Q, Q_T (d, d, k), q_T (d, k), R, H (m, m, k), x(0) (d, k), g(t) and ū(t)
     (T, m, k), λ (T,), ``linear`` (whether g ≠ 0).  Backward (t = T−1, …, 0), with
-    R_λ = R + λ_t H, from P_T = Q_T, p_T = 0:
+    R_λ = R + λ_t H, from P_T = Q_T, p_T = q_T:
 
         S_t = R_λ + BᵀP_{t+1}B = L_t L_tᵀ                    (Cholesky, column by column)
         [K_t, k_t] = −L_t⁻ᵀ L_t⁻¹ [BᵀP_{t+1}A, Bᵀp_{t+1} + λ_t g(t)]
@@ -52,7 +52,7 @@ def respond(A, B, Q, R, H, QT, x0, g, ubar, lam, linear, sensitivity, X, U, dema
     kffs = np.empty((T, m, k))
     Ls = np.zeros((T, m, m, k))
     P = QT.copy()
-    p = np.zeros((d, k))
+    p = qT.copy()
     Rl = np.empty((m, m, k))
     PB = np.empty((d, m, k))
     S = np.empty((m, m, k))
@@ -392,6 +392,6 @@ def warm() -> None:
         eye_m = np.ascontiguousarray(np.repeat(np.eye(m)[:, :, None], k, axis=2))
         respond(
             0.5 * eye_d, rng.standard_normal((d, m, k)), eye_d, eye_m, eye_m, eye_d.copy(), np.ones((d, k)),
-            np.ones((T, m, k)), np.ones((T, m, k)), np.ones(T), True, True,
+            np.ones((d, k)), np.ones((T, m, k)), np.ones((T, m, k)), np.ones(T), True, True,
             np.empty((T + 1, d, k)), np.empty((T, m, k)), np.zeros(T), np.zeros(T),
         )  # fmt: skip

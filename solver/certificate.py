@@ -268,7 +268,7 @@ def _respond_group_compiled(
     sens = np.zeros(T)
     for j0 in range(0, k, CHUNK):
         j = slice(j0, min(k, j0 + CHUNK))
-        A, B, Q, H, QT, x0 = (_with_lanes(soa(M[j])) for M in (grp.A, grp.B, grp.Q, grp.H, grp.QT, grp.x0))
+        A, B, Q, H, QT, qT, x0 = (_with_lanes(soa(M[j])) for M in (grp.A, grp.B, grp.Q, grp.H, grp.QT, grp.qT, grp.x0))
         R = _with_lanes(soa(grp.R[j]), eye=True)
         g = _with_lanes(kernel_array(np.transpose(grp.g[j], (1, 2, 0))))  # (T, m, kc)
         ubar = _with_lanes(kernel_array(np.transpose(grp.ubar[j], (1, 2, 0))))
@@ -277,7 +277,7 @@ def _respond_group_compiled(
         Uc = np.empty((T, m, A.shape[-1]))
         dc = np.zeros(T)
         sc = np.zeros(T)
-        if not kernels.respond(A, B, Q, R, H, QT, x0, g, ubar, lam64, linear, sensitivity, Xc, Uc, dc, sc):
+        if not kernels.respond(A, B, Q, R, H, QT, qT, x0, g, ubar, lam64, linear, sensitivity, Xc, Uc, dc, sc):
             raise _not_positive_definite()
         X[:, :, j] = Xc[:, :, :kc]
         U[:, :, j] = Uc[:, :, :kc]
@@ -302,7 +302,7 @@ def _respond_group_numpy(
     """One group's best responses at λ ≥ 0: states (T+1, d, k), inputs (T, m, k), D_t and ∂D_t/∂λ_t sums
     (the latter zeros unless ``sensitivity``).
 
-    Backward (t = T−1, …, 0), with R_λ = R + λ_t H, from P_T = Q_T, p_T = 0:
+    Backward (t = T−1, …, 0), with R_λ = R + λ_t H, from P_T = Q_T, p_T = q_T:
 
         S_t = R_λ + BᵀP_{t+1}B = L_t L_tᵀ                    (Cholesky, explicit)
         [K_t, k_t] = −L_t⁻ᵀ L_t⁻¹ [BᵀP_{t+1}A, Bᵀp_{t+1} + λ_t g(t)]
@@ -327,7 +327,7 @@ def _respond_group_numpy(
     kffs = np.empty((T, m, k))
     Ls = np.empty((T, m, m, k))
     P = soa(grp.QT)
-    p = np.zeros((d, k))
+    p = soa(grp.qT)
     for t in range(T - 1, -1, -1):
         Rl = R + lam[t] * H
         PB = _mm(P, B)

@@ -192,6 +192,7 @@ class _Data:
     B: FloatArray  # (d, m, k)
     Q: FloatArray  # (d, d, k)
     QT: FloatArray  # (d, d, k)
+    qT: FloatArray  # (d, k)
     R: FloatArray  # (m, m, k)
     H: FloatArray  # (m, m, k)
     x0: FloatArray  # (d, k)
@@ -207,6 +208,7 @@ class _Data:
             B=soa(group.B),
             Q=soa(group.Q),
             QT=soa(group.QT),
+            qT=soa(group.qT),
             R=soa(group.R),
             H=soa(group.H),
             x0=soa(group.x0),
@@ -230,7 +232,7 @@ class _Gains:
 def _backward(D: _Data, lam: FloatArray) -> _Gains:
     """Backward Riccati recursion (eq. ``eq_p``) with the linear term λ_t g(t), and J_i(λ).
 
-    P_T = Q_T, p_T = 0, r_T = 0; S_t = R + λ_t H + B'P_{t+1}B, K_t = −S_t⁻¹B'P_{t+1}A,
+    P_T = Q_T, p_T = q_T, r_T = 0; S_t = R + λ_t H + B'P_{t+1}B, K_t = −S_t⁻¹B'P_{t+1}A,
     k_t = −S_t⁻¹(B'p_{t+1} + λ_t g(t)), P_t = Q + A'P_{t+1}(A + BK_t),
     p_t = (A + BK_t)'p_{t+1} + λ_t K_t'g(t), r_t = r_{t+1} − k_t'S_t k_t.
     Every product is one einsum over the agents' (last, contiguous) axis.
@@ -244,7 +246,7 @@ def _backward(D: _Data, lam: FloatArray) -> _Gains:
     Acl = np.empty((T, d, d, k))
     linear = D.linear
     P = D.QT.copy()
-    p = np.zeros((d, k))
+    p = D.qT.copy()
     r = np.zeros(k)
     for t in range(T - 1, -1, -1):
         BtP = einsum("jik,jlk->ilk", B, P)  # B'P (m, d)
@@ -405,6 +407,7 @@ def warm_kernels() -> bool:
             R=np.eye(m)[None].repeat(2, axis=0),
             H=np.eye(m)[None].repeat(2, axis=0),
             QT=np.eye(d)[None].repeat(2, axis=0),
+            qT=np.ones((2, d)),
             x0=np.ones((2, d)),
             g=np.ones((2, 3, m)),
             ubar=np.ones((2, 3, m)),
@@ -436,7 +439,7 @@ def _backward_compiled(D: _Data, lam: FloatArray) -> _Gains:
     )
     g = D.g if D.linear else np.zeros((1, m, k))
     kernels.backward(
-        D.A, D.B, D.Q, D.QT, D.R, D.H, g, D.x0, kernel_array(lam), D.linear,
+        D.A, D.B, D.Q, D.QT, D.qT, D.R, D.H, g, D.x0, kernel_array(lam), D.linear,
         G.K, G.kff, G.Sinv, G.Acl, G.value,
     )  # fmt: skip
     return G

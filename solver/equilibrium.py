@@ -41,11 +41,11 @@ def _unit(scale: float) -> float:
 
 
 def _own_objective(g: Group, X: FloatArray, U: FloatArray, lam: FloatArray) -> FloatArray:
-    """Agent i's cost at prices λ: Σ x'Qx + u'(R + λH)u + 2λ g'u + x(T)'Q_T x(T) (eq. opt_DLTD_2_3)."""
+    """Agent i's cost at prices λ: Σ x'Qx + u'(R + λH)u + 2λ g'u + x(T)'Q_T x(T) + 2q_T'x(T) (eq. opt_DLTD_2_3)."""
     T = U.shape[1]
     stage = np.einsum("kti,kti->k", X[:, :T] @ g.Q, X[:, :T]) + np.einsum("kti,kti->k", U @ g.R, U)
     res = np.einsum("kti,kti->kt", U @ g.H + 2.0 * g.g, U)
-    term = np.einsum("ki,kij,kj->k", X[:, T], g.QT, X[:, T])
+    term = np.einsum("ki,kij,kj->k", X[:, T], g.QT, X[:, T]) + 2.0 * np.einsum("ki,ki->k", g.qT, X[:, T])
     return np.asarray(stage + term + res @ lam)
 
 
@@ -128,7 +128,7 @@ def assemble(
     for g, X, U in zip(problem.groups, Xs, Us, strict=True):
         hg = resource_use(g, U)
         stage = np.einsum("kti,kti->k", X[:, :T] @ g.Q, X[:, :T]) + np.einsum("kti,kti->k", U @ g.R, U)
-        term = np.einsum("ki,kij,kj->k", X[:, T], g.QT, X[:, T])
+        term = np.einsum("ki,kij,kj->k", X[:, T], g.QT, X[:, T]) + 2.0 * np.einsum("ki,ki->k", g.qT, X[:, T])
         effort, price, adjoint = gradient_terms(g, U, lam_pos, _adjoint_states(g, X))
         grad_max = max(grad_max, float(np.max(np.abs(effort + price + adjoint))))
         grad_scale = max(

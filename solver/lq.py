@@ -4,13 +4,14 @@ For prices λ the social-welfare problem separates into one LQR problem per agen
 (Section IV.B, eq. ``opt_DLTD_2_3``).  With tracking (Section V, "Tracking Problem") the
 change of variables x_e = x − x̄, u_e = u − ū(t), where x̄ = A x̄ + B ū(t) + c(t), gives
 
-    minimise  Σ_t x_eᵀQ x_e + u_eᵀR u_e + x_e(T)ᵀ Q_T x_e(T)
+    minimise  Σ_t x_eᵀQ x_e + u_eᵀR u_e + x_e(T)ᵀ Q_T x_e(T) + 2 q_Tᵀ x_e(T)
     s.t.      x_e(t+1) = A x_e(t) + B u_e(t)
               Σ_i h_i(t) ≤ C(t),   h_i(t) = (u_e + ū)ᵀH(u_e + ū) = u_eᵀH u_e + 2 gᵀu_e + ūᵀHū,
 
 with g(t) = H ū(t).  Without tracking ū = 0 and this is Lemma 5's form of eq.
 ``opt_social_DLD_1``.  Q_T is Q_i for a finite horizon and the DARE solution P_i for the
-infinite one.  Agents with the same (d, m) are stacked so that every numerical kernel
+infinite one; q_T is 0 but for a tracking agent's terminal cost-to-go
+(:func:`solver.terminal.linear_term`).  Agents with the same (d, m) are stacked so that every numerical kernel
 runs once per group, vectorised over agents.
 """
 
@@ -25,7 +26,7 @@ from numpy.typing import NDArray
 
 from .errors import InvalidMarketError
 from .model import Agent, FloatArray, GridConnection, Market
-from .terminal import cost_to_go
+from .terminal import cost_to_go, linear_term
 
 IntArray = NDArray[np.int64]
 
@@ -44,6 +45,7 @@ class Group:
     R: FloatArray  # (k, m, m)
     H: FloatArray  # (k, m, m)
     QT: FloatArray  # (k, d, d) terminal weight
+    qT: FloatArray  # (k, d) linear terminal term: φ_i(x_e) = x_eᵀQ_T x_e + 2q_Tᵀx_e
     x0: FloatArray  # (k, d) initial deviation x(0) − x̄
     g: FloatArray  # (k, T, m) linear resource term H ū(t)
     ubar: FloatArray  # (k, T, m) steady-state input ū(t)
@@ -140,8 +142,10 @@ def steady_inputs(agents: Sequence[Agent], T: int) -> FloatArray:
 def build(market: Market, T: int | None = None, terminal: Sequence[FloatArray] | None = None) -> LQProblem:
     """The canonical LQ problem of ``market`` over T intervals (T = N for a finite market).
 
-    ``terminal`` gives Q_T per agent; without it Q_T is the cost-to-go P_i(λ̄) when the market has
-    a ``terminal_price`` λ̄ (:func:`solver.terminal.cost_to_go`), else Q_i (φ_i of Assumption 2).
+    ``terminal`` gives Q_T per agent (q_T = 0); without it the terminal cost is the cost-to-go
+    xᵀP_i(λ̄)x + 2q_iᵀx when the market has a ``terminal_price`` λ̄ (:func:`solver.terminal.cost_to_go`,
+    :func:`solver.terminal.linear_term` with ū(T−1): q_i = 0 without tracking), else xᵀQ_i x (φ_i of
+    Assumption 2).
     The market's grid connection travels with the problem.
     """
     horizon = market.horizon if T is None else T
@@ -160,10 +164,13 @@ def build(market: Market, T: int | None = None, terminal: Sequence[FloatArray] |
         c0 = np.einsum("kti,kti->kt", ubar, g)
         xref = np.array([a.x_ref if a.x_ref is not None else np.zeros(a.d) for a in ags])
         A, B, Q, R = (np.array([getattr(a, M) for a in ags]) for M in ("A", "B", "Q", "R"))
+        qT = np.zeros((len(ags), A.shape[1]))
         if terminal is not None:
             QT = np.array([terminal[i] for i in idx])
         elif market.terminal_price is not None:
             QT = cost_to_go(A, B, Q, R, H, market.terminal_price, names=tuple(a.name for a in ags))
+            if np.any(g):
+                qT = linear_term(A, B, R, H, QT, g[:, -1], market.terminal_price)
         else:
             QT = Q.copy()
         groups.append(
@@ -175,6 +182,7 @@ def build(market: Market, T: int | None = None, terminal: Sequence[FloatArray] |
                 R=R,
                 H=H,
                 QT=QT,
+                qT=qT,
                 x0=np.array([a.x0 for a in ags]) - xref,
                 g=g,
                 ubar=ubar,
@@ -237,6 +245,7 @@ def pad_groups(groups: Sequence[Group]) -> Group:
         R=square("R", M, True),
         H=square("H", M, False),
         QT=square("QT", D, False),
+        qT=rows("qT", (D,)),
         x0=rows("x0", (D,)),
         g=rows("g", (T, M)),
         ubar=rows("ubar", (T, M)),

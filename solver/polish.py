@@ -10,7 +10,7 @@ square nonlinear system in every agent's states, inputs and costates, the bindin
 the interior flows:
 
     x_i(t+1) = A_i x_i(t) + B_i u_i(t)                                   (dynamics)
-    p_i(T) = Q_T,i x_i(T),   p_i(t) = Q_i x_i(t) + A_iᵀ p_i(t+1)           (costates, 1 ≤ t < T)
+    p_i(T) = Q_T,i x_i(T) + q_T,i,   p_i(t) = Q_i x_i(t) + A_iᵀ p_i(t+1)           (costates, 1 ≤ t < T)
     R_i u_i(t) + B_iᵀ p_i(t+1) + λ_t H_i (u_i(t) + ū_i(t)) = 0             (stationarity)
     Σ_i (u_i + ū_i)ᵀ H_i (u_i + ū_i)(t) = C(t) + g_t − y_t   at binding t  (balance)
 
@@ -89,6 +89,7 @@ class _KKT:
         )
         self.D, self.M = self.A.shape[0], self.B.shape[1]
         self.x0 = stacked_rows(problem, "x0")
+        self.qT = stacked_rows(problem, "qT")  # (D,) the linear terminal term
         self.ubar = stacked_rows(problem, "ubar")  # (T, M)
         self.X = np.concatenate(sol.states, axis=1)  # (T+1, D), agents in market order
         self.U = np.concatenate(sol.inputs, axis=1)  # (T, M)
@@ -112,7 +113,7 @@ class _KKT:
         positive = self.lam > ACTIVE_TOL * max(float(np.max(self.lam)), 1e-300)
         self.priced = positive & (np.abs(ref_slack) <= BIND_TOL * self.scale_t)
         self.P = np.zeros((T, self.D))  # P[t] = p(t+1) of the reference's states
-        self.P[T - 1] = self.X[T] @ self.QT.T
+        self.P[T - 1] = self.X[T] @ self.QT.T + self.qT
         for t in range(T - 2, -1, -1):
             self.P[t] = self.X[t + 1] @ self.Q.T + self.P[t + 1] @ self.A
 
@@ -179,7 +180,7 @@ class _KKT:
             Xz, Uz, Pz, lz, gz, yz = unpack(z)
             r_dyn = Xz - np.vstack([self.x0[None, :], Xz[:-1]]) @ A.T - Uz @ B.T
             r_cost = Pz - Xz @ Q.T - np.vstack([Pz[1:], np.zeros((1, D))]) @ A
-            r_cost[T - 1] = Pz[T - 1] - Xz[T - 1] @ QT.T
+            r_cost[T - 1] = Pz[T - 1] - Xz[T - 1] @ QT.T - self.qT
             r_stat = Uz @ R.T + Pz @ B + lz[:, None] * ((Uz + self.ubar) @ H.T)
             r_bal = (self.use(Uz) - self.C - gz + yz)[bt]
             return np.concatenate([r_dyn.ravel(), r_cost.ravel(), r_stat.ravel(), r_bal])

@@ -49,6 +49,7 @@ def backward(group: Group, lam: FloatArray) -> Gains:
     p = np.zeros((k, T + 1, d))
     S_all = np.empty((k, T, m, m))
     P[:, T] = group.QT
+    p[:, T] = group.qT
     linear = group.has_linear
     for t in range(T - 1, -1, -1):
         Pn = P[:, t + 1]
@@ -104,14 +105,14 @@ def resource_use(group: Group, U: FloatArray) -> FloatArray:
 
 
 def adjoint_sources(group: Group, X: FloatArray) -> tuple[FloatArray, FloatArray]:
-    """2Q x(t) for t < T, shape (k, T, d), and μ_T = 2Q_T x(T), shape (k, d): what the adjoint
-    recursion of :func:`adjoint_states` starts from and adds at each step."""
+    """2Q x(t) for t < T, shape (k, T, d), and μ_T = 2(Q_T x(T) + q_T), shape (k, d): what the
+    adjoint recursion of :func:`adjoint_states` starts from and adds at each step."""
     T = X.shape[1] - 1
-    return 2.0 * (X[:, :T] @ group.Q.mT), 2.0 * np.einsum("kij,kj->ki", group.QT, X[:, T])
+    return 2.0 * (X[:, :T] @ group.Q.mT), 2.0 * (np.einsum("kij,kj->ki", group.QT, X[:, T]) + group.qT)
 
 
 def adjoint_states(group: Group, X: FloatArray) -> FloatArray:
-    """μ_{t+1} for t = 0, …, T−1, shape (k, T, d): the adjoint of the dynamics, μ_T = 2Q_T x(T),
+    """μ_{t+1} for t = 0, …, T−1, shape (k, T, d): the adjoint of the dynamics, μ_T = 2(Q_T x(T) + q_T),
     μ_t = 2Q x(t) + Aᵀμ_{t+1} (states X of shape (k, T+1, d))."""
     QX, mu = adjoint_sources(group, X)
     T = QX.shape[1]

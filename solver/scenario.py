@@ -25,7 +25,8 @@ the horizon (values after it are ignored); energy per interval, or average power
 with the interval (kWh = kW × hours).  :func:`resolve_series` gives a file's array twin.
 
 ``"terminal_price": λ̄`` (a number ≥ 0, finite horizons) makes every agent's terminal weight its
-infinite-horizon cost-to-go at that price (:mod:`solver.terminal`); without it, the stage weight Q_i.
+infinite-horizon cost-to-go at that price, with its linear term for a tracking agent
+(:mod:`solver.terminal`); without it, the stage weight Q_i.
 
 A grid connection (docs/grid.md, :class:`solver.GridConnection`)::
 

@@ -37,7 +37,7 @@ from .errors import InfeasibleError, InvalidMarketError, NumericalError, SolverE
 from .lq import build
 from .model import FloatArray, Market
 from .result import CapCheck, ClearingResult, ShapingResult, Verification, VerifiedOn
-from .terminal import cost_to_go
+from .terminal import cost_to_go, linear_term
 
 METHODS = ("bisection", "theorem2", "theorem3", "safe", "regula-falsi")
 #: points of (0, d_ϱ] on which :func:`safe_bisection` scans λ̄* from below by default
@@ -310,8 +310,12 @@ def _uniform_q_price(
         for g in base.groups:
             qI = np.broadcast_to(delta * np.eye(g.d), g.Q.shape)
             # the terminal weight as build() makes it for Q_i = δ·I: δ·I, or the cost-to-go P_i(λ̄) at δ·I
-            QT = qI if lam_T is None else cost_to_go(g.A, g.B, np.ascontiguousarray(qI), g.R, g.H, lam_T)
-            groups.append(replace(g, Q=qI, QT=QT))
+            QT, qT = qI, np.zeros_like(g.qT)
+            if lam_T is not None:
+                QT = cost_to_go(g.A, g.B, np.ascontiguousarray(qI), g.R, g.H, lam_T)
+                if g.has_linear:
+                    qT = linear_term(g.A, g.B, g.R, g.H, QT, g.g[:, -1], lam_T)
+            groups.append(replace(g, Q=qI, QT=QT, qT=qT))
         problem = replace(base, groups=tuple(groups))
         try:
             sol = solve_dual(problem, warm_start=start(delta))

@@ -14,11 +14,13 @@ once.  ``Market.terminal_price`` = λ̄ makes it every agent's terminal weight Q
 stage weight Q_i).  λ̄ = 0 is the zero-price cost-to-go (effort costs R_i only); at λ̄ > 0 the
 effort costs R_i + λ̄H_i, as it will.
 
-Exact for regulation agents (h_i = uᵀH_i u).  For a tracking agent (deviation variables of
-:mod:`solver.lq`, h_i = (u_e + ū)ᵀH_i(u_e + ū)) it is the quadratic part of the cost-to-go: the
-linear term 2λ̄ ūᵀH_i u_e of the priced stage cost, which moves the agent's steady state off its
-reference x̄_i, is not carried, so the terminal cost pulls x_e(N) towards the reference at the
-priced effort.  The certificate checks the prices of whatever terminal weight the market has.
+For a tracking agent (deviation variables of :mod:`solver.lq`, h_i = (u_e + ū)ᵀH_i(u_e + ū)) the
+priced stage cost has the linear term 2λ̄ ūᵀH_i u_e, which moves the agent's steady state off its
+reference x̄_i (at a positive price a building holds a little less than its setpoint).  Its
+cost-to-go is then V_i(x) = xᵀP_i x + 2q_iᵀx (up to a constant, the average cost per interval),
+with P_i(λ̄) as above and the linear term of :func:`linear_term`, ū taken at the window's last
+interval.  Regulation agents have q_i = 0.  The certificate checks the prices of whatever
+terminal cost the market has.
 """
 
 from __future__ import annotations
@@ -134,4 +136,26 @@ def cost_to_go(
     return np.asarray(s * P, dtype=np.float64)
 
 
-__all__ = ["DARE_TOL", "cost_to_go"]
+def linear_term(
+    A: FloatArray, B: FloatArray, R: FloatArray, H: FloatArray, P: FloatArray, g: FloatArray, price: float
+) -> FloatArray:
+    """q_i (k, d): the linear term of the cost-to-go V_i(x) = xᵀP_i x + 2q_iᵀx at the price λ̄ of a
+    tracking agent whose stage cost has the linear term 2λ̄ g_iᵀu_e (g_i = H_i ū_i, ū_i its steady
+    input beyond the window), for k agents of one shape with P_i = P_i(λ̄) of :func:`cost_to_go`.
+
+    The Bellman equation's linear part, p = (A + BK)ᵀp + λ̄Kᵀg with K = −S⁻¹BᵀPA and
+    S = R + λ̄H + BᵀPB (the stationary form of the backward recursion's p_t), gives
+
+        q_i = (I − A_cl,iᵀ)⁻¹ λ̄ K_iᵀ g_i,   A_cl,i = A_i + B_i K_i  (stable, so I − A_clᵀ is regular).
+    """
+    lam = float(price)
+    Bt = B.transpose(0, 2, 1)
+    S = R + lam * H + Bt @ P @ B
+    K = -np.linalg.solve(0.5 * (S + S.transpose(0, 2, 1)), Bt @ P @ A)
+    Acl = A + B @ K
+    d = A.shape[1]
+    rhs = lam * np.einsum("kmd,km->kd", K, g)
+    return np.asarray(np.linalg.solve(np.eye(d)[None] - Acl.transpose(0, 2, 1), rhs[:, :, None])[:, :, 0])
+
+
+__all__ = ["DARE_TOL", "cost_to_go", "linear_term"]

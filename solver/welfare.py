@@ -2,7 +2,7 @@
 
 By Lemma 5 the trades can be eliminated, and the problem is the convex QCQP
 
-    minimise  Σ_i [ Σ_{t<T} x_iᵀQ_i x_i + u_iᵀR_i u_i + x_i(T)ᵀQ_T,i x_i(T) ]
+    minimise  Σ_i [ Σ_{t<T} x_iᵀQ_i x_i + u_iᵀR_i u_i + x_i(T)ᵀQ_T,i x_i(T) + 2q_T,iᵀx_i(T) ]
     s.t.      x_i(t+1) = A_i x_i(t) + B_i u_i(t),     x_i(0) given,
               Σ_i ‖L_iᵀ(u_i(t) + ū_i(t))‖² ≤ C(t)      (one second-order cone per t),
 
@@ -72,6 +72,7 @@ def _scales(problem: LQProblem) -> tuple[float, FloatArray]:
         value += float(np.einsum("kti,kij,ktj->", X[:, :T], g.Q, X[:, :T]))
         value += float(np.einsum("kti,kij,ktj->", U, g.R, U))
         value += float(np.einsum("ki,kij,kj->", X[:, T], g.QT, X[:, T]))
+        value += 2.0 * float(np.einsum("ki,ki->", g.qT, X[:, T]))
     energy = np.maximum(np.abs(problem.supply), demand)
     energy = np.where(energy > 0.0, energy, 1.0)
     return (value if value > 0.0 else 1.0), energy
@@ -112,6 +113,9 @@ def solve_welfare(
     U = cp.Variable((T, M))
     cons = [X[0] == x0, X[1:] == X[:-1] @ A.T + U @ B.T]
     objective = cp.sum_squares(X[:-1] @ LQ) + cp.sum_squares(U @ LR) + cp.sum_squares(X[T] @ LQT)
+    qT = stacked_rows(problem, "qT")  # the linear terminal term 2q_Tᵀx(T)
+    if np.any(qT):
+        objective = objective + 2.0 * (qT @ X[T])
     grid = problem.grid
     g_var = y_var = None
     available: list[cp.Expression] | FloatArray = problem.supply

@@ -79,7 +79,7 @@ class Gains:
 def backward(D: Data, lam: FloatArray) -> Gains:
     """Backward Riccati recursion (eq. ``eq_p``) with the linear term λ_t g(t), and J_i(λ).
 
-    P_T = Q_T, p_T = 0, r_T = 0; S_t = R + λ_t H + B'P_{t+1}B, K_t = −S_t⁻¹B'P_{t+1}A,
+    P_T = Q_T, p_T = q_T, r_T = 0; S_t = R + λ_t H + B'P_{t+1}B, K_t = −S_t⁻¹B'P_{t+1}A,
     k_t = −S_t⁻¹(B'p_{t+1} + λ_t g(t)), P_t = Q + A'P_{t+1}(A + BK_t),
     p_t = (A + BK_t)'p_{t+1} + λ_t K_t'g(t), r_t = r_{t+1} − k_t'S_t k_t.
     """
@@ -94,7 +94,7 @@ def backward(D: Data, lam: FloatArray) -> Gains:
     Rlam = grp.R[None] + lam[:, None, None, None] * grp.H[None]  # R + λ_t H, (T, k, m, m)
     glam = lam[:, None, None] * D.g if D.linear else None  # λ_t g(t), (T, k, m)
     P = grp.QT.copy()
-    p = np.zeros((k, d))
+    p = grp.qT.copy()
     r = np.zeros(k)
     for t in range(T - 1, -1, -1):
         BtPBA = (Bt @ P) @ BA  # [B'PB, 0, B'PA]

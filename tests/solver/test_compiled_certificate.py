@@ -62,6 +62,7 @@ def _cases() -> list[tuple[str, LQProblem]]:
         out.append((f"linear{seed}", _linear_term(base, seed)))
     out.append(("N1", build(random_market(7, n=8, N=1, shapes=((4, 3), (2, 1), (1, 4)), supply_scale=0.2))))
     out.append(("tracking", build(battery_market("mixed", 3, n=10, N=20))))
+    out.append(("tracking_cost_to_go", build(battery_market("mixed", 3, n=10, N=20).with_terminal_price(0.6))))
     out.append(("N288", build(battery_market("mixed", 4, n=6, N=288))))
     out.append(("N288-mixed", _linear_term(build(random_market(5, n=9, N=288, shapes=MIXED, supply_scale=0.2)), 5)))
     return out

@@ -32,6 +32,8 @@ def _markets() -> list[tuple[str, LQProblem]]:
         ("singular_q", _singular_q(build(random_market(1, n=6, N=9, shapes=shapes, supply_scale=0.3)))),
         ("one_interval", build(random_market(2, n=7, N=1, shapes=shapes, supply_scale=0.3))),
         ("tracking_mixed", build(battery_market("mixed", 3, n=10, N=20))),
+        # a tracking agent's terminal cost-to-go has a linear term q_T ≠ 0 (p_T = q_T)
+        ("tracking_cost_to_go", build(battery_market("mixed", 3, n=10, N=20).with_terminal_price(0.6))),
         ("long", build(battery_market("mixed", 4, n=5, N=288))),
     ]
     return out

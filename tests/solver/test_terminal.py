@@ -16,7 +16,7 @@ import solver
 from solver.lq import build
 from solver.riccati import best_response
 from solver.terminal import cost_to_go
-from tests.solver.markets import random_market
+from tests.solver.markets import random_market, tracking_market
 
 
 @pytest.mark.parametrize("price", [0.0, 0.5, 10.0])
@@ -57,6 +57,47 @@ def test_a_window_ending_in_its_cost_to_go_acts_as_if_the_world_went_on_at_that_
         np.testing.assert_allclose(Uc, Uf[:8], rtol=0.0, atol=1e-9 * scale)
         np.testing.assert_allclose(Xc, Xf[:9], rtol=0.0, atol=1e-9 * float(np.max(np.abs(Xf[:9]))))
         assert np.max(np.abs(Us[-1] - Uf[7])) > 1e-5 * scale  # ≥ 10⁴ times the match above, at the end
+
+
+@pytest.mark.parametrize("price", [0.3, 2.0])
+def test_a_tracking_agent_ending_in_its_cost_to_go_acts_as_if_the_world_went_on_at_that_price(price: float) -> None:
+    """Tracking agents (x̄ ≠ 0, constant ū): with the terminal cost xᵀP(λ̄)x + 2qᵀx the best response
+    over N = 8 at prices λ̄ is the first 8 intervals of the one over N = 400, to 1e-9; without the
+    linear term q (the quadratic part alone) the end of the window is off."""
+    base = tracking_market(4, n=5, N=8)
+    long = solver.Market(agents=tuple(replace(a, supply=np.resize(a.supply, 400)) for a in base.agents), horizon=400)
+    far = best_response(build(long), np.full(400, price))
+    problem = build(base.with_terminal_price(price))
+    assert all(np.any(g.qT) for g in problem.groups)
+    carried = best_response(problem, np.full(8, price))
+    quadratic = replace(problem, groups=tuple(replace(g, qT=np.zeros_like(g.qT)) for g in problem.groups))
+    without = best_response(quadratic, np.full(8, price))
+    for (Xf, Uf), (Xc, Uc), (_, Uq) in zip(far, carried, without, strict=True):
+        scale = float(np.max(np.abs(Uf[:8])))
+        np.testing.assert_allclose(Uc, Uf[:8], rtol=0.0, atol=1e-9 * scale)
+        np.testing.assert_allclose(Xc, Xf[:9], rtol=0.0, atol=1e-9 * float(np.max(np.abs(Xf[:9]))))
+        assert np.max(np.abs(Uq - Uf[:8])) > 1e-5 * scale
+
+
+def test_a_tracking_market_with_its_cost_to_go_clears_certified_and_agrees_with_the_reference() -> None:
+    """The linear terminal term is in every path: the Newton engine (certified), the cvxpy + Clarabel
+    reference and its KKT polish agree on the prices; dropping the term changes them."""
+    market = tracking_market(6, n=6, N=10).with_terminal_price(0.8)
+    ours = solver.clear(market)
+    assert ours.certificate.certified and ours.solver.engine == "newton"
+    ref = solver.clear(market, engine="cvxpy")  # Clarabel, then its KKT polish
+    assert ref.certificate.certified
+    np.testing.assert_allclose(ours.prices, ref.prices, rtol=1e-6, atol=1e-7 * ours.max_price)
+    problem = build(market)
+    quadratic = replace(problem, groups=tuple(replace(g, qT=np.zeros_like(g.qT)) for g in problem.groups))
+    from solver.engine import solve_dual
+
+    assert np.max(np.abs(solve_dual(quadratic).prices - ours.prices)) > 1e-4 * ours.max_price
+    from solver.shaping import _uniform_q_price
+
+    for delta in (0.05, 0.4):  # δ_max's λ̄*(δ) rebuilds P_i and q_i at Q_i = δ·I as build() does
+        direct = solver.clear(market.with_uniform_q(delta)).max_price
+        assert _uniform_q_price(market, None)(delta) == pytest.approx(direct, rel=1e-8)
 
 
 def test_a_market_with_a_terminal_cost_to_go_clears_certified_and_agrees_with_the_reference() -> None:
