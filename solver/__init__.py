@@ -13,7 +13,7 @@ exchange follow the sign conventions written once in :mod:`solver.result`.
 from .affordability import CAUSES, OverThreshold
 from .allocator import retain_freed_memory
 from .certificate import CERT_TOL, Certificate, certify
-from .clearing import ENGINES, clear
+from .clearing import ENGINES, aligned_prices, clear
 from .cost import CostEstimate, estimate_cost
 from .engine import warm_kernels
 from .errors import InfeasibleError, InvalidMarketError, NumericalError, SolverError, ThresholdUnreachableError
@@ -68,6 +68,7 @@ __all__ = [
     "ThresholdUnreachableError",
     "Verification",
     "VerifiedOn",
+    "aligned_prices",
     "best_response",
     "building_agent",
     "building_from_dict",

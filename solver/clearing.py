@@ -35,6 +35,9 @@ import time
 from collections.abc import Sequence
 from dataclasses import replace
 
+import numpy as np
+from numpy.typing import ArrayLike
+
 from .engine import one_blas_thread, solve_dual
 from .equilibrium import assemble
 from .errors import InvalidMarketError, NumericalError
@@ -211,6 +214,7 @@ def clear(
     engine: str | None = None,
     terminal: Sequence[FloatArray] | None = None,
     time_limit: float | None = None,
+    initial_prices: ArrayLike | None = None,
 ) -> ClearingResult:
     """The competitive equilibrium (λ*, U*, E*) of a market.
 
@@ -218,11 +222,66 @@ def clear(
     carries the KKT residuals and the equilibrium certificate.  Infinite-horizon markets
     are cleared by :func:`solver.infinite.clear_infinite`.  ``time_limit`` bounds the wall
     time in seconds (``NumericalError`` with status ``"time_limit"`` beyond it).
+
+    ``initial_prices``: a first iterate λ⁰ for the Newton engine (N values ≥ 0, currency per unit;
+    e.g. the previous window's prices for the same intervals, :func:`aligned_prices`).  Only where
+    the dual's ascent starts: the answer is the same equilibrium to the engine's tolerance, and its
+    certificate judges it as any other.  The reference engine ignores it.  A hint of the wrong
+    length, or with a negative or non-finite value, raises :class:`InvalidMarketError` naming
+    ``initial_prices``.
     """
     if market.infinite:
+        if initial_prices is not None:
+            raise InvalidMarketError(
+                "initial_prices is for a finite horizon; an infinite-horizon market is cleared in closed form",
+                field="initial_prices",
+                rule="finite_horizon",
+            )
         from .infinite import clear_infinite  # infinite.py builds on solve_lq
 
         return clear_infinite(market, engine=engine, time_limit=time_limit)
+    start = None if initial_prices is None else _initial_prices(initial_prices, market.horizon or 0)
     return solve_lq(
-        build(market, terminal=terminal), engine=engine, price_threshold=market.price_threshold, time_limit=time_limit
+        build(market, terminal=terminal),
+        engine=engine,
+        price_threshold=market.price_threshold,
+        time_limit=time_limit,
+        warm_start=start,
     )
+
+
+def _initial_prices(values: ArrayLike, horizon: int) -> FloatArray:
+    """``initial_prices`` checked at the boundary: N finite values ≥ 0."""
+    try:
+        lam = np.asarray(values, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise InvalidMarketError(
+            "initial_prices must be a list of numbers, one per interval", field="initial_prices", rule="numeric"
+        ) from None
+    if lam.shape != (horizon,):
+        raise InvalidMarketError(
+            f"initial_prices must have one value per interval (N = {horizon}), got shape {lam.shape}",
+            field="initial_prices",
+            rule="length",
+        )
+    if not np.all(np.isfinite(lam)) or np.any(lam < 0.0):
+        raise InvalidMarketError(
+            "initial_prices must be finite and ≥ 0 (currency per unit)", field="initial_prices", rule="range"
+        )
+    return lam
+
+
+def aligned_prices(previous: ArrayLike, shift: int, horizon: int) -> FloatArray:
+    """λ⁰ for a window that starts ``shift`` intervals after a window priced ``previous``: the
+    previous prices of the same intervals, λ⁰_t = previous[t + shift], and for the intervals it did
+    not price the last price it gave (held), 0 where it priced none of them.  The receding-horizon
+    warm start of :func:`clear`'s ``initial_prices``."""
+    prev = np.asarray(previous, dtype=np.float64)
+    out = np.zeros(horizon)
+    if shift < 0:
+        raise ValueError("shift must be ≥ 0")
+    common = max(0, min(horizon, prev.shape[0] - shift))
+    out[:common] = np.maximum(prev[shift : shift + common], 0.0)
+    if 0 < common < horizon:
+        out[common:] = out[common - 1]
+    return out

@@ -32,7 +32,7 @@ from typing import Any
 import numpy as np
 
 from .certificate import Certificate
-from .clearing import DEFAULT_ENGINE, clear
+from .clearing import DEFAULT_ENGINE, aligned_prices, clear
 from .errors import InvalidMarketError, NumericalError
 from .model import Agent, FloatArray, GridConnection, Market, as_array
 from .result import RollingResult
@@ -120,6 +120,7 @@ def simulate_rolling(
     offset: Mapping[str, Any] | None = None,
     engine: str | None = None,
     grid: GridConnection | None = None,
+    warm_start: bool = True,
 ) -> RollingResult:
     """Operate ``market`` for S = ``steps`` intervals, clearing a window of W = ``window`` each step.
 
@@ -139,6 +140,11 @@ def simulate_rolling(
     an error names the step.  Raises :class:`InvalidMarketError` naming the field for
     ``window``/``steps`` < 1 or a series shorter than S + W − 1, and re-raises a step's
     :class:`NumericalError` with the step in the message.
+
+    With ``warm_start`` step s ≥ 1 starts the Newton engine from step s−1's prices of the same
+    intervals (:func:`solver.clearing.aligned_prices`: its window shifted by one, its last price
+    held for the new interval); without, every step starts cold (λ⁰ = 0).  Either way each step
+    is the same equilibrium to the engine's tolerance; ``iterations`` says what it cost.
 
     Each step's verdict is its clearing's own certificate (:func:`solver.certify`,
     ``ClearingResult.certificate``): ``certificates[s]``, ``certified[s]`` and
@@ -196,7 +202,8 @@ def simulate_rolling(
                 price_threshold=market.price_threshold,
                 grid=None if connection is None else connection.window(s, s + W),
             )
-            r = clear(step_market, engine=engine)
+            hint = aligned_prices(window_prices[s - 1], 1, W) if warm_start and s > 0 else None
+            r = clear(step_market, engine=engine, initial_prices=hint)
         except InvalidMarketError as exc:
             raise InvalidMarketError(f"{where}: {exc}", agent=exc.agent, field=exc.field, rule=exc.rule) from exc
         except NumericalError as exc:
