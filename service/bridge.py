@@ -329,6 +329,13 @@ class JobInputs(_Frozen):
         description="the inputs as recorded at this time (ISO 8601 UTC): uploads and states after it are not used",
     )
     grid: GridInput | None = Field(description="the community's grid connection over the window, None without one")
+    initial_prices: list[float] | None = Field(
+        default=None,
+        description="λ⁰ (currency/kWh), where the Newton engine starts: the latest earlier run's prices for the same "
+        "intervals, "
+        "its last one held beyond it (solver.aligned_prices); None: a cold start. It moves where the solve starts, "
+        "not its answer (the certificate judges the prices)",
+    )
 
     def fingerprint(self) -> str:
         """SHA-256 of what δ_max depends on: the window (its start and N), λ†, the grid
@@ -563,6 +570,7 @@ class Snapshot(_Frozen):
         requests with equal keys would clear to the same prices, so the second joins the first."""
         data = self.model_dump(mode="json")
         data["inputs"].pop("as_of", None)
+        data["inputs"].pop("initial_prices", None)  # where the solve starts, not what it solves
         return sha256_of(data)
 
     def with_cap(self, cap: ShapingCap) -> Snapshot:
@@ -590,7 +598,9 @@ class Snapshot(_Frozen):
         Over the limit, or not optimal: ``solver.NumericalError`` with the status
         (``time_limit``, ``iteration_limit``, …); nothing non-optimal becomes a price.
         """
-        return require_optimal(solver.clear(self.to_market(), engine=self.engine, time_limit=time_limit))
+        hint = self.inputs.initial_prices
+        market = self.to_market()
+        return require_optimal(solver.clear(market, engine=self.engine, time_limit=time_limit, initial_prices=hint))
 
 
 def require_optimal(result: solver.ClearingResult) -> solver.ClearingResult:

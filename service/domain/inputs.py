@@ -31,6 +31,7 @@ import numpy as np
 from sqlalchemy.orm import Session
 
 import service.store.repository as repo
+import solver
 from service.bridge import (
     AgentInput,
     AgentResult,
@@ -197,6 +198,20 @@ class _FirmRuns:
                 return float(np.mean(prices)), run.id
         return 0.0, None
 
+    def aligned_prices(self, window: Window) -> list[float] | None:
+        """λ⁰ for the window: the latest run covering its start, its prices (delivery and lookahead)
+        of the same UTC intervals, its last price held beyond its end (:func:`solver.aligned_prices`);
+        None without such a run or a run on another grid."""
+        for run in self.runs:
+            prices = self._of(run)[0]
+            if not prices:
+                continue
+            shift, rest = divmod(window.start - run.window_start, window.step)
+            if rest or shift < 0:
+                return None
+            return [float(v) for v in solver.aligned_prices(prices, int(shift), window.intervals)]
+        return None
+
 
 def carry(agent: AgentInput, schedule: AgentResult, x: Sequence[float], first: int, last: int) -> list[float]:
     """x(last) from x(first) = ``x`` along the run's firm inputs: x(k+1) = A x(k) + B u(k) + c(k)
@@ -351,6 +366,7 @@ def freeze_inputs(
         ),
         agents=frozen,
         as_of=iso_utc(as_of),
+        initial_prices=firm.aligned_prices(window),
     )
 
 

@@ -178,3 +178,21 @@ def test_a_lookahead_is_set_per_request_per_community_or_per_schedule_and_checke
     assert_problem(
         client.post(f"/communities/{cid}/schedules", json={**schedule, "lookahead": "PT5M"}), 422, "validation"
     )
+
+
+def test_a_window_that_follows_a_run_starts_from_its_prices_of_the_same_intervals(client: AppClient) -> None:
+    """Warm starts that line up (issue 32): a window one interval after a run starts the Newton engine
+    from that run's prices of the same UTC intervals (its lookahead's too), the last one held; the
+    hint is in the snapshot, so a replay solves the same, and the prices are the cold start's."""
+    cid, _ = _community(client, 16, lookahead="PT1H")
+    first = _clear(client, cid, start=T0.isoformat())
+    snap = client.get(f"/clearings/{first['id']}/snapshot").json()
+    assert snap["inputs"]["initial_prices"] is None  # nothing before it: a cold start
+    nxt = _clear(client, cid, start=(T0 + Q).isoformat())
+    snap = client.get(f"/clearings/{nxt['id']}/snapshot").json()
+    assert snap["inputs"]["initial_prices"] == first["prices"][1:] + first["prices"][-1:]
+    x0 = {a["name"]: a["states"][0] for a in nxt["agents"]}
+    cold = solver.clear(_market(1, 8, x0))
+    np.testing.assert_allclose(nxt["prices"], cold.prices, rtol=0.0, atol=1e-6 * cold.max_price)
+    assert nxt["certificate"]["certified"] is True
+    assert client.get(f"/clearings/{nxt['id']}/replay").json()["same"] is True

@@ -136,6 +136,7 @@ def test_migration_downgrade_and_upgrade_keep_every_child_row(tmp_path: Path) ->
 #: intervals above λ† with their causes)
 _AFTER_0006 = {
     "as_of",
+    "initial_prices",
     "x0_source",
     "x0_from",
     "x0_carried_by",
