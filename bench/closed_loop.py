@@ -328,11 +328,13 @@ class Trajectory:
     seconds: float = 0.0
 
 
-def clear_true(s: Scenario, x0: FloatArray, lo: int, hi: int) -> Trajectory:
-    """One clearing of the true data over the intervals lo … hi − 1 from the states x0 (stage terminal)."""
+def clear_true(s: Scenario, x0: FloatArray, lo: int, hi: int, *, forecast: bool = False) -> Trajectory:
+    """One clearing of the true data (the forecasts with ``forecast``) over the intervals lo … hi − 1
+    from the states x0 (stage terminal)."""
     T = hi - lo
     agents = []
-    for b, p, pv, start in zip(s.buildings, s.plants, s.pv_true, x0, strict=True):
+    ambient = s.ambient_forecast if forecast else s.ambient_true
+    for b, p, pv, start in zip(s.buildings, s.plants, s.pv_forecast if forecast else s.pv_true, x0, strict=True):
         agents.append(
             solver.Agent(
                 name=b.name,
@@ -344,7 +346,7 @@ def clear_true(s: Scenario, x0: FloatArray, lo: int, hi: int) -> Trajectory:
                 x0=np.array([start]),
                 supply=pv[lo:hi],
                 x_ref=np.array([p.setpoint]),
-                offset=((1.0 - p.a) * s.ambient_true[lo:hi])[:, None],
+                offset=((1.0 - p.a) * ambient[lo:hi])[:, None],
             )
         )
     grid = None
@@ -694,6 +696,26 @@ def _check_firm(api: Api, cid: int, s: Scenario, runs: list[RunInfo], curve: dic
 # --- the metrics and the report -------------------------------------------------------------------
 
 
+def forecast_week_gap(s: Scenario, opt: Trajectory) -> float:
+    """The welfare gap (end state valued, as :func:`metrics`) of a schedule that knew the whole
+    week's forecasts and nothing else: one clearing of the forecast ambient and PV over the days and
+    EXTRA_DAYS more from the true x(0), applied open-loop to the true plant.  What the forecast
+    errors cost a schedule that is never corrected within its horizon."""
+    end = s.index(s.starts[s.days + EXTRA_DAYS])
+    T = s.compared
+    plan = clear_true(s, np.array([b.initial for b in s.buildings]), 0, end, forecast=True)
+    a = np.array([p.a for p in s.plants])
+    b = np.array([p.b for p in s.plants])
+    x = np.empty((s.n, T + 1))
+    x[:, 0] = [bd.initial for bd in s.buildings]
+    for k in range(T):
+        x[:, k + 1] = a * x[:, k] + b * plan.u[:, k] + (1.0 - a) * s.ambient_true[k]
+    tail = clear_true(s, x[:, T], T, end)
+    w = welfare(s, plan.u[:, :T], x) + welfare(s, tail.u, tail.x, T, end)
+    w_opt = welfare(s, opt.u, opt.x, 0, end)
+    return (w_opt - w) / abs(welfare(s, opt.u, opt.x))
+
+
 def costs(s: Scenario, u: FloatArray, x: FloatArray, lo: int = 0, hi: int | None = None) -> FloatArray:
     """(Σ_i Σ_t q_i (x − x̄)², Σ_i Σ_t R_i (u − ū_true)², Σ_t π_t g_t − ρ_t y_t) over the intervals
     lo … hi − 1 (default: the days compared) of a trajectory that starts at lo, g_t and y_t the import
@@ -733,6 +755,8 @@ class Metrics:
     cost_difference: FloatArray  # closed loop − optimum over the days: comfort, effort, grid cost (EUR)
     max_closed: float
     max_optimum: float
+    max_day: int  # the delivery day of the closed loop's highest price
+    max_day_optimum: float  # the optimum's highest price on that day
     rms_relative: float
     last_hour: float  # the worst day's relative deviation of the last hour's demand
     last_hour_day: int
@@ -779,6 +803,8 @@ def metrics(s: Scenario, loop: Loop, opt: Trajectory) -> Metrics:
         dev = e_cl / e_opt - 1.0
         if abs(dev) >= abs(worst):
             worst, worst_day = dev, day
+    k_max = int(np.nanargmax(lam_cl))
+    max_day = next(day for day in range(1, s.days + 1) if s.day_slice(day).start <= k_max < s.day_slice(day).stop)
     first, errors, ideals = [0.0], [], []
     sources: dict[str, int] = {}
     for info in loop.runs:
@@ -821,6 +847,8 @@ def metrics(s: Scenario, loop: Loop, opt: Trajectory) -> Metrics:
         cost_difference=costs(s, cl.u, cl.x) - costs(s, opt.u, opt.x),
         max_closed=float(np.nanmax(lam_cl)),
         max_optimum=float(np.max(lam_opt)),
+        max_day=max_day,
+        max_day_optimum=float(np.max(lam_opt[s.day_slice(max_day)])),
         rms_relative=rms,
         last_hour=worst,
         last_hour_day=worst_day,
@@ -874,6 +902,7 @@ ROWS: list[tuple[str, str, Callable[[Metrics], str]]] = [
     ("", "  Δ cost: comfort / effort / grid (EUR)", lambda m: " / ".join(f"{v:+.0f}" for v in m.cost_difference)),
     ("max", "max price: closed loop − optimum", lambda m: f"{100 * m.max_gap:+.1f} %"),
     ("", "  max price closed loop / optimum", lambda m: f"{m.max_closed:.3f} / {m.max_optimum:.3f}"),
+    ("", "  on the loop's max day: optimum's max", lambda m: f"d{m.max_day}: {m.max_day_optimum:.3f}"),
     ("rms", "rms price difference / optimum rms", lambda m: f"{m.rms_relative:.3f}"),
     ("last", "last-hour demand vs optimum, worst day", lambda m: f"{100 * m.last_hour:+.1f} % (d{m.last_hour_day})"),
     ("x0", "x(0) error, rms / max (°C)", lambda m: f"{m.x0_rms:.3f} / {m.x0_max:.3f}"),
@@ -1016,6 +1045,11 @@ def main() -> int:
             title = f"community ({com}): {n} buildings, {grid}, {what}"
             targets = targets_a(disturbed) if com == "a" else []
             report += ["", *table(title, cases, results, targets)]
+            if disturbed:
+                report.append(
+                    "  a schedule that knew the week's forecasts, never corrected (one clearing of the forecasts over "
+                    f"{days + EXTRA_DAYS} days, open loop): welfare gap {100 * forecast_week_gap(s, opt):+.2f} %"
+                )
             report += [f"  note: {note}" for note in notes]
             for case in cases:
                 m = results[case]

@@ -1,0 +1,147 @@
+"""Which terminal cost carries a day-ahead window's future best: the closed loop of
+bench/closed_loop.py replayed offline (no service, no disturbances), one terminal at a time.
+
+    .venv/bin/python bench/terminal_variants.py [--seeds 0,1,2]
+
+Each community of bench/closed_loop.py (its scenario, seeded) is cleared day by day as the
+service's day-ahead schedule does without disturbances: a window of the delivery day plus a
+lookahead, from the state the previous window left, its delivery committed.  The window ends in
+
+* ``stage`` — φ_i = Q_i, no lookahead (the paper's finite horizon: the `before` case);
+* ``quadratic`` — x_eᵀP_i(λ̄)x_e, the priced DARE alone (before the linear term);
+* ``exact`` — x_eᵀP_i(λ̄)x_e + 2q_iᵀx_e, the cost-to-go at λ̄ with its linear term (what the
+  service does, docs/terminal-cost.md);
+* ``periodic`` — the cost-to-go of the previous delivery's prices repeated day after day (a
+  periodic Riccati recursion to convergence, aligned to the time of day at the window's end),
+
+with λ̄ the previous delivery's mean price (0 for the first window).  Printed: the rms price
+difference to the perfect-foresight optimum (relative to its rms), the ratio stage / variant,
+and the max price against the optimum's.  With the ``exact`` terminal the numbers are the
+service's own (bench/closed_loop.py) to the printed digits.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+from dataclasses import replace
+
+import closed_loop as cl
+import numpy as np
+
+import solver
+from solver.clearing import solve_lq
+from solver.lq import LQProblem, build
+from solver.riccati import backward
+from solver.terminal import cost_to_go, linear_term
+
+PER_DAY = 96
+VARIANTS = ("quadratic", "exact", "periodic")
+
+
+def market(s: cl.Scenario, x0: np.ndarray, lo: int, hi: int) -> solver.Market:
+    """The window lo … hi − 1 of the scenario's forecasts (= the truth without disturbances), from x0."""
+    T = hi - lo
+    agents = tuple(
+        solver.Agent(
+            name=b.name,
+            A=np.array([[p.a]]),
+            B=np.array([[p.b]]),
+            H=np.array([[p.H]]),
+            R=np.array([[p.R]]),
+            Q=p.q,  # type: ignore[arg-type]
+            x0=np.array([start]),
+            supply=pv[lo:hi],
+            x_ref=np.array([p.setpoint]),
+            offset=((1.0 - p.a) * s.ambient_forecast[lo:hi])[:, None],
+        )
+        for b, p, pv, start in zip(s.buildings, s.plants, s.pv_forecast, x0, strict=True)
+    )
+    grid = None
+    if s.import_price is not None:
+        grid = solver.GridConnection(
+            import_price=s.import_price[lo:hi],
+            export_price=np.full(T, cl.EXPORT_PRICE),
+            import_limit=np.full(T, s.feeder_limit),
+        )
+    return solver.Market(agents=agents, horizon=T, price_threshold=cl.LAMBDA_DAGGER, grid=grid)
+
+
+def with_terminal(problem: LQProblem, variant: str, previous: np.ndarray | None, end: int) -> LQProblem:
+    """The problem with each agent's terminal cost of ``variant`` (module docstring)."""
+    if variant == "stage":
+        return problem
+    lam = 0.0 if previous is None else float(np.mean(previous))
+    groups = []
+    for g in problem.groups:
+        P = cost_to_go(g.A, g.B, g.Q, g.R, g.H, lam)
+        q = np.zeros_like(g.qT)
+        if variant == "exact" or (variant == "periodic" and previous is None):
+            q = linear_term(g.A, g.B, g.R, g.H, P, g.g[:, -1], lam)
+        elif variant == "periodic":
+            assert previous is not None
+            k = end % PER_DAY
+            prices = np.concatenate([previous[k:], previous[:k]])
+            steady = replace(
+                g,
+                g=np.repeat(g.g[:, -1:, :], PER_DAY, axis=1),
+                ubar=np.repeat(g.ubar[:, -1:, :], PER_DAY, axis=1),
+                c0=np.zeros((g.k, PER_DAY)),
+            )
+            for _ in range(200):
+                gains = backward(replace(steady, QT=P, qT=q), prices)
+                P_next, q_next = gains.P[:, 0], gains.p[:, 0]
+                moved = max(
+                    float(np.max(np.abs(P_next - P))) / float(np.max(np.abs(P_next))),
+                    float(np.max(np.abs(q_next - q))) / max(float(np.max(np.abs(q_next))), 1e-300),
+                )
+                P, q = P_next, q_next
+                if moved <= 1e-11:
+                    break
+        groups.append(replace(g, QT=P, qT=q))
+    return replace(problem, groups=tuple(groups))
+
+
+def loop(s: cl.Scenario, variant: str, lookahead: int) -> np.ndarray:
+    """The firm prices of the 7 days, each window cleared with ``variant`` and ``lookahead`` intervals."""
+    x = np.array([b.initial for b in s.buildings], dtype=float)
+    firm, previous = [], None
+    for day in range(1, s.days + 1):
+        lo = s.index(s.starts[day - 1])
+        D = s.index(s.starts[day]) - lo
+        problem = with_terminal(build(market(s, x, lo, lo + D + lookahead)), variant, previous, D + lookahead)
+        r = solve_lq(problem, price_threshold=cl.LAMBDA_DAGGER)
+        assert r.certificate.certified, f"day {day}: not certified"
+        previous = np.asarray(r.prices[:D])
+        firm.append(previous)
+        x = np.array([o.states[D, 0] for o in r.agents])
+    return np.concatenate(firm)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seeds", default="0,1,2")
+    parser.add_argument("--lookahead", default="PT12H,PT24H")
+    args = parser.parse_args()
+    lookaheads = [(t, cl.lookahead_intervals(t)) for t in args.lookahead.split(",")]
+    for seed in (int(v) for v in args.seeds.split(",")):
+        for com, n in (("a", 20), ("b", 6)):
+            s = cl.make_scenario(com, n, 7, seed, disturbed=False)
+            opt = cl.optimum(s).prices[: s.compared]
+
+            def rms(p: np.ndarray, opt: np.ndarray = opt) -> float:
+                return math.sqrt(float(np.mean((p - opt) ** 2))) / math.sqrt(float(np.mean(opt**2)))
+
+            stage = rms(loop(s, "stage", 0))
+            print(f"seed {seed}, community ({com}): stage {stage:.3f}")
+            for text, L in lookaheads:
+                cells = []
+                for v in VARIANTS:
+                    p = loop(s, v, L)
+                    peak = 100 * (p.max() / opt.max() - 1)
+                    cells.append(f"{v} {rms(p):.3f} ({stage / rms(p):.2f}×, max {peak:+.1f} %)")
+                print(f"  {text}: " + "; ".join(cells), flush=True)
+
+
+if __name__ == "__main__":
+    main()
