@@ -339,11 +339,17 @@ class JobInputs(_Frozen):
 
     def fingerprint(self) -> str:
         """SHA-256 of what δ_max depends on: the window (its start and N), λ†, the grid
-        connection's tariff and limits, and each agent's A, B, H, R, x(0), tracking terms and
-        forecast (not its preference: Algorithm 1 sets every q_i = δ).  The window is part of it,
-        so a cap computed for one window is never applied to another: it is recomputed first."""
+        connection's tariff and limits, the window's terminal cost (with cost_to_go, its λ̄), and
+        each agent's A, B, H, R, x(0), tracking terms and forecast (not its preference: Algorithm 1
+        sets every q_i = δ).  The window is part of it, so a cap computed for one window is never
+        applied to another, nor one computed under another terminal cost: it is recomputed first.
+        (A stage terminal adds nothing, so caps computed before the terminal was hashed stay valid.)"""
+        terminal: dict[str, Any] = {}
+        if self.community.terminal != "stage":
+            terminal = {"terminal": self.community.terminal, "terminal_price": self.community.solver_terminal_price}
         return sha256_of(
             {
+                **terminal,
                 "start": self.community.start,
                 "horizon": self.community.horizon,
                 "price_threshold": self.community.price_threshold,

@@ -95,3 +95,24 @@ def test_a_delta_max_may_exempt_what_no_cap_reaches_and_a_recomputed_cap_does_th
     assert {o["t"] for o in again["over_threshold"]} <= own
     refused = client.post(f"/admin/communities/{c.id}/delta-max", json={"unreachable": "maybe"})
     assert_problem(refused, 422, "validation")
+
+
+def test_a_cap_computed_under_another_terminal_cost_is_recomputed_before_it_is_applied(client: AppClient) -> None:
+    """δ_max holds for the market it was computed on, terminal cost included: after the community's
+    ``terminal`` changes from stage to cost_to_go, the next clearing recomputes the cap rather than
+    applying the stage market's, and its prices keep λ†."""
+    c = _short_microgrid(client, price_threshold=0.05)
+    r = client.post(f"/admin/communities/{c.id}/delta-max", json={"unreachable": "exempt"})
+    assert r.status_code == 200, r.text
+    stage_cap = r.json()["delta_max"]
+    run = client.post("/clear", json={"community_id": c.id}).json()
+    assert run["status"] == "succeeded" and run["shaping_cap"]["recomputed"] is False
+    assert client.patch(f"/communities/{c.id}", json={"terminal": "cost_to_go"}).status_code == 200
+    again = client.post("/clear", json={"community_id": c.id}).json()
+    assert again["status"] == "succeeded", again
+    assert again["terminal"]["kind"] == "cost_to_go"
+    assert again["shaping_cap"]["recomputed"] is True
+    latest = client.get(f"/admin/communities/{c.id}/delta-max").json()
+    assert latest["delta_max"] != stage_cap
+    exempt = {o["t"] for o in latest["result"]["exempt"]}
+    assert {o["t"] for o in again["over_threshold"]} <= exempt
