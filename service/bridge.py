@@ -39,6 +39,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 import solver
+from service.bulk import acyclic
 from service.enums import ShapingMethod
 from service.problems import ProblemError
 from solver import ClearingResult as SolverClearingResult
@@ -54,7 +55,8 @@ ProgressFn = Callable[[int, int, float, float, float, float], None]
 
 
 class _Frozen(BaseModel):
-    model_config = ConfigDict(frozen=True, extra="forbid")
+    # as JSON text, ±∞ and NaN are written as json.dumps writes them (Infinity, NaN), not as null
+    model_config = ConfigDict(frozen=True, extra="forbid", ser_json_inf_nan="constants")
 
     def canonical_json(self) -> str:
         return canonical_json(self.model_dump(mode="json"))
@@ -746,6 +748,13 @@ class ClearingOutcome(_Frozen):
 
     @classmethod
     def from_result(cls, result: SolverClearingResult) -> ClearingOutcome:
+        """The solver's result as stored.  Each agent's arrays are the solver's own float64 arrays as
+        lists, built without a second validation (megabytes for a large community)."""
+        with acyclic():
+            return cls._from_result(result)
+
+    @classmethod
+    def _from_result(cls, result: SolverClearingResult) -> ClearingOutcome:
         return cls(
             prices=result.prices.tolist(),
             max_price=result.max_price,
@@ -757,14 +766,14 @@ class ClearingOutcome(_Frozen):
             binding=[bool(b) for b in result.binding],
             welfare=result.welfare,
             agents=[
-                AgentResult(
-                    inputs=a.inputs.tolist(),
-                    states=a.states.tolist(),
-                    resource_use=a.resource_use.tolist(),
-                    trades=a.trades.tolist(),
-                    supply_kwh=a.supply.tolist(),
-                    utility=a.utility,
-                    payoff=a.payoff,
+                AgentResult.model_construct(
+                    inputs=np.asarray(a.inputs, dtype=np.float64).tolist(),
+                    states=np.asarray(a.states, dtype=np.float64).tolist(),
+                    resource_use=np.asarray(a.resource_use, dtype=np.float64).tolist(),
+                    trades=np.asarray(a.trades, dtype=np.float64).tolist(),
+                    supply_kwh=np.asarray(a.supply, dtype=np.float64).tolist(),
+                    utility=float(a.utility),
+                    payoff=float(a.payoff),
                 )
                 for a in result.agents
             ],

@@ -40,6 +40,7 @@ from dataclasses import dataclass
 from multiprocessing.connection import Connection, wait
 from typing import TYPE_CHECKING, Any, TypeVar
 
+from service.bulk import acyclic
 from service.problems import ProblemError
 
 if TYPE_CHECKING:
@@ -345,7 +346,8 @@ class SolvePool:
             ready = wait([child.conn, child.process.sentinel], timeout)
             if child.conn in ready:
                 try:
-                    tag, value = child.conn.recv()
+                    with acyclic():  # a result unpickled is megabytes of lists for a large community
+                        tag, value = child.conn.recv()
                 except (EOFError, OSError):
                     raise self._death(child) from None
                 if tag == "event":

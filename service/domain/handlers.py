@@ -46,6 +46,7 @@ from service.domain.inputs import default_start, shaping_cap
 from service.enums import JobKind, JobStatus, ShapingMethod
 from service.problems import ProblemError
 from service.sandbox import Emit
+from service.store.db import EncodedJSON
 from service.store.models import ClearingRun, Job, ShapingRecord, utcnow
 
 log = logging.getLogger("microclear.worker")
@@ -314,13 +315,17 @@ class ClearHandler:
         run = repo.get_run(session, run_id)
         if run is None:
             raise LookupError(f"clearing run {run_id} is gone")
+        # only the shaping cap (and the preferences it caps) can differ from the submitted snapshot:
+        # with the same cap the stored document and its hash are already the ones solved
+        cap = None if snapshot.shaping_cap is None else snapshot.shaping_cap.model_dump(mode="json")
+        changed = run.snapshot.get("shaping_cap") != cap
         repo.finish_run(
             session,
             run,
             status=JobStatus.SUCCEEDED if outcome is not None else JobStatus.FAILED,
-            snapshot=snapshot.model_dump(mode="json"),
-            snapshot_hash=snapshot.sha256(),
-            results=None if outcome is None else outcome.model_dump(mode="json"),
+            snapshot=snapshot.model_dump(mode="json") if changed else None,
+            snapshot_hash=snapshot.sha256() if changed else None,
+            results=None if outcome is None else EncodedJSON(outcome.model_dump_json()),
             max_price=None if outcome is None else outcome.max_price,
             failure=failure,
         )

@@ -28,27 +28,26 @@ from datetime import datetime, timedelta
 from typing import Any
 
 import numpy as np
+from pydantic_core import from_json
 from sqlalchemy.orm import Session
 
 import service.store.repository as repo
 import solver
 from service.bridge import (
     AgentInput,
-    AgentResult,
-    ClearingOutcome,
     CommunityInput,
     ForecastUsed,
     GridInput,
     JobInputs,
     ShapingCap,
-    Snapshot,
     Tracking,
 )
+from service.bulk import acyclic
 from service.domain import timegrid
 from service.domain.series import AMBIENT, PV, hold_last, resolve
 from service.enums import ShapingMethod
 from service.problems import ProblemError
-from service.store.models import Agent, ClearingRun, Community, Forecast, Tariff, utcnow
+from service.store.models import Agent, AgentState, ClearingRun, Community, Forecast, Tariff, utcnow
 
 
 def iso_utc(dt: datetime) -> str:
@@ -162,30 +161,50 @@ def agent_input(agent: Agent) -> AgentInput:
     )
 
 
+@dataclass(frozen=True)
+class Solved:
+    """One agent of a stored run: its A, B and tracking offset c(t) as solved (``AgentInput``) and
+    its schedule there (``AgentResult``'s inputs u(t) and states x(t)), read from the run's stored
+    documents as they are (they were validated when the run was stored)."""
+
+    A: list[list[float]]
+    B: list[list[float]]
+    offset: list[Any] | None
+    inputs: list[list[float]]
+    states: list[list[float]]
+
+
 class _FirmRuns:
     """The succeeded runs whose window began before T and reaches it (latest window first), each
-    read once however many agents ask: a run's snapshot and outcome hold every agent, so reading
-    them per agent made a window's inputs O(n²) in the community's size."""
+    read once however many agents ask, and only when asked: a run's snapshot and outcome hold
+    every agent (megabytes for a large community), so reading them per agent made a window's
+    inputs O(n²) in the community's size, and reading every covering run's made it grow with the
+    community's history."""
 
     def __init__(self, session: Session, community_id: int, *, at: datetime, as_of: datetime) -> None:
+        self._session = session
         self.runs = list(repo.runs_covering(session, community_id, at=at, as_of=as_of))
-        self._read: dict[int, tuple[list[float], dict[int, tuple[AgentInput, AgentResult]]]] = {}
+        self._read: dict[int, tuple[list[float], dict[int, Solved]]] = {}
 
-    def _of(self, run: ClearingRun) -> tuple[list[float], dict[int, tuple[AgentInput, AgentResult]]]:
-        """The run's prices and, by agent id, each agent as solved and its schedule (read once)."""
+    def _of(self, run: ClearingRun) -> tuple[list[float], dict[int, Solved]]:
+        """The run's prices and, by agent id, each agent as solved with its schedule (read once)."""
         if run.id not in self._read:
             prices: list[float] = []
-            found: dict[int, tuple[AgentInput, AgentResult]] = {}
-            if run.results is not None:
-                snapshot = Snapshot.model_validate(run.snapshot)
-                outcome = ClearingOutcome.model_validate(run.results)
-                prices = outcome.prices
-                found = {a.id: (a, r) for a, r in zip(snapshot.inputs.agents, outcome.agents, strict=True)}
+            found: dict[int, Solved] = {}
+            snapshot_text, results_text = repo.run_documents_text(self._session, run.id)
+            if results_text is not None:
+                with acyclic():
+                    snapshot, results = from_json(snapshot_text), from_json(results_text)
+                prices = results["prices"]
+                for a, r in zip(snapshot["inputs"]["agents"], results["agents"], strict=True):
+                    tracking = a.get("tracking")
+                    offset = None if tracking is None else tracking["offset"]
+                    found[a["id"]] = Solved(a["A"], a["B"], offset, r["inputs"], r["states"])
             self._read[run.id] = (prices, found)
         return self._read[run.id]
 
-    def agent(self, run: ClearingRun, agent_id: int) -> tuple[AgentInput, AgentResult] | None:
-        """The agent as the run solved it and its schedule there, or None (not in that run)."""
+    def agent(self, run: ClearingRun, agent_id: int) -> Solved | None:
+        """The agent as the run solved it, with its schedule there, or None (not in that run)."""
         return self._of(run)[1].get(agent_id)
 
     def expected_price(self) -> tuple[float, int | None]:
@@ -213,55 +232,53 @@ class _FirmRuns:
         return None
 
 
-def carry(agent: AgentInput, schedule: AgentResult, x: Sequence[float], first: int, last: int) -> list[float]:
+def carry(agent: Solved, x: Sequence[float], first: int, last: int) -> list[float]:
     """x(last) from x(first) = ``x`` along the run's firm inputs: x(k+1) = A x(k) + B u(k) + c(k)
     for k = first … last − 1 (intervals of the run's window; c(k) the tracking offset, 0 without)."""
     A, B = np.asarray(agent.A, dtype=float), np.asarray(agent.B, dtype=float)
     state = np.asarray(x, dtype=float)
-    offset = [] if agent.tracking is None else agent.tracking.offset
+    offset = agent.offset or []
     per_interval = bool(offset) and isinstance(offset[0], list)
     for k in range(first, last):
-        state = A @ state + B @ np.asarray(schedule.inputs[k], dtype=float)
+        state = A @ state + B @ np.asarray(agent.inputs[k], dtype=float)
         if offset:
             state = state + np.asarray(offset[k] if per_interval else offset, dtype=float)
     return [float(v) for v in state]
 
 
 def _x0(
-    session: Session,
     agent: Agent,
+    measured: AgentState | None,
     community: Community,
     window: Window,
-    as_of: datetime,
     firm: _FirmRuns,
     max_age: timedelta,
 ) -> dict[str, Any]:
     """x_i(0) at the window's start T and where it came from (``AgentInput``'s ``x0_*`` fields): the
     newest information, carried to T.
 
-    Let m be the latest measurement at or before T and R the latest-window run covering T in which
-    the agent was solved.  Taken after R's window began, m is carried from the interval boundary at
-    or before it to T along R's firm schedule (``measurement_predicted``; at T itself it is used as
-    it is); taken before, R's own prediction for T already started from it (``previous_run``).
-    With no such run, m is used as it is, marked stale when older than ``max_age`` (the
-    community's ``max_state_age``); with no measurement either, the registration's x0."""
+    Let m be the latest measurement at or before T (``measured``, as recorded by the freeze's
+    ``as_of``) and R the latest-window run covering T in which the agent was solved.  Taken after
+    R's window began, m is carried from the interval boundary at or before it to T along R's firm
+    schedule (``measurement_predicted``; at T itself it is used as it is); taken before, R's own
+    prediction for T already started from it (``previous_run``).  With no such run, m is used as
+    it is, marked stale when older than ``max_age`` (the community's ``max_state_age``); with no
+    measurement either, the registration's x0."""
     start, step = window.start, window.step
-    measured = repo.latest_state(session, agent.id, at=start, as_of=as_of)
     for run in firm.runs:
-        found = firm.agent(run, agent.id)
-        if found is None:
+        solved = firm.agent(run, agent.id)
+        if solved is None:
             continue
-        solved, schedule = found
         k_start = int((start - run.window_start) / step)
         if measured is None or measured.at <= run.window_start:
-            return {"x0": list(schedule.states[k_start]), "x0_source": "previous_run", "x0_from": str(run.id)}
+            return {"x0": list(solved.states[k_start]), "x0_source": "previous_run", "x0_from": str(run.id)}
         age = timegrid.format_duration(start - measured.at)
         k_measured = int((timegrid.floor_to_grid(measured.at, community.start_at, step) - run.window_start) / step)
         if k_measured == k_start:  # measured at T
             break
-        deviation = np.asarray(measured.x, dtype=float) - np.asarray(schedule.states[k_measured], dtype=float)
+        deviation = np.asarray(measured.x, dtype=float) - np.asarray(solved.states[k_measured], dtype=float)
         return {
-            "x0": carry(solved, schedule, measured.x, k_measured, k_start),
+            "x0": carry(solved, measured.x, k_measured, k_start),
             "x0_source": "measurement_predicted",
             "x0_from": iso_utc(measured.at),
             "x0_carried_by": str(run.id),
@@ -304,6 +321,7 @@ def freeze_inputs(
     missing: list[dict[str, Any]] = []
     firm = _FirmRuns(session, community.id, at=window.start, as_of=as_of)
     max_age = timegrid.parse_duration(community.max_state_age, field="max_state_age", at_most=timedelta.max)
+    measured = repo.latest_states(session, [a.id for a in agents], at=window.start, as_of=as_of)
     for a in agents:
         supply, filled, used = over_window(pv.get(a.id, []))
         gap = next((k for k, v in enumerate(supply) if v is None), None)
@@ -334,7 +352,7 @@ def freeze_inputs(
         update = {
             "forecast": forecast,
             "tracking": tracking,
-            **_x0(session, a, community, window, as_of, firm, max_age),
+            **_x0(a, measured.get(a.id), community, window, firm, max_age),
         }
         frozen.append(AgentInput.model_validate({**agent_input(a).model_dump(), **update}))
     if missing:

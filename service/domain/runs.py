@@ -18,11 +18,21 @@ import service.domain.timegrid as timegrid
 import service.store.queue as queue
 import service.store.repository as repo
 import solver
-from service.bridge import Budget, ClearingOutcome, ClearPayload, Snapshot, problem_from_solver_error, sha256_of
+from service.bridge import (
+    AgentResult,
+    Budget,
+    ClearingOutcome,
+    ClearPayload,
+    Snapshot,
+    problem_from_solver_error,
+    sha256_of,
+)
+from service.bulk import acyclic
 from service.domain.auth import Principal, can_see_solved, require_admin, require_member
 from service.domain.communities import active_community_or_404, community_or_404
 from service.domain.inputs import Window, default_start, freeze_inputs, iso_utc, lookahead_intervals, shaping_cap
 from service.domain.money import run_money
+from service.domain.outcomes import outcome_of
 from service.domain.series import csv_text
 from service.enums import JobKind, JobStatus
 from service.problems import ProblemError, limit_exceeded, not_found
@@ -300,14 +310,15 @@ def for_caller(problem: ProblemError, p: Principal) -> ProblemError:
 
 
 def _run(session: Session, p: Principal, run_id: int) -> ClearingRun:
-    run = repo.get_run(session, run_id)
+    """The run the caller may read, its results unread (:func:`service.domain.outcomes.outcome_of`)."""
+    run = repo.get_run(session, run_id, results=False)
     if run is None:
         raise not_found("clearing run", run_id)
     require_member(p, run.community_id)
     return run
 
 
-def run_read(run: ClearingRun, principal: Principal, *, schedules: bool = True) -> RunRead:
+def run_read(session: Session, run: ClearingRun, principal: Principal, *, schedules: bool = True) -> RunRead:
     """A run as the caller may see it: an agent sees its own schedule only, the admin all;
     ``schedules=False``: a summary, without the agents' schedules (``agents`` null; the applied
     cap still names the agents it capped)."""
@@ -331,9 +342,9 @@ def run_read(run: ClearingRun, principal: Principal, *, schedules: bool = True) 
         price=c.solver_terminal_price,
         from_run=c.terminal_run_id if c.terminal == "cost_to_go" else None,
     )
-    if run.status != JobStatus.SUCCEEDED or run.results is None:
+    res = outcome_of(session, run)
+    if res is None:
         return out
-    res = ClearingOutcome.model_validate(run.results)
     out.prices = res.prices
     out.max_price = res.max_price
     out.argmax_t = res.argmax_t
@@ -348,6 +359,18 @@ def run_read(run: ClearingRun, principal: Principal, *, schedules: bool = True) 
     out.kkt = res.kkt
     out.certificate = None if res.certificate is None else res.certificate.model_dump()
     out.solver = res.solver.model_dump()
+    with acyclic():
+        return _succeeded_read(out, snap, run, res, principal, schedules=schedules)
+
+
+def _succeeded_read(
+    out: RunRead, snap: Snapshot, run: ClearingRun, res: ClearingOutcome, principal: Principal, *, schedules: bool
+) -> RunRead:
+    """:func:`run_read` of a succeeded run: ``out`` with its prices, intervals, money and schedules."""
+    c = snap.inputs.community
+    start = datetime.fromisoformat(c.start.replace("Z", "+00:00"))
+    step = timedelta(minutes=c.interval_minutes)
+    firm = run.firm_intervals
     money = run_money(res, c.currency, firm=firm)
     admin = principal.role == "admin"
     g = res.grid
@@ -389,8 +412,10 @@ def run_read(run: ClearingRun, principal: Principal, *, schedules: bool = True) 
     seen = []
     for i, (pref, agent, r) in enumerate(zip(snap.preferences, snap.inputs.agents, res.agents, strict=True)):
         if can_see_solved(principal, pref.agent_id, run.created_at):
+            # every field comes from validated models (the stored outcome and snapshot): built as
+            # they are, not validated a second time (a large run's schedules are megabytes)
             seen.append(
-                AgentSchedule(
+                AgentSchedule.model_construct(
                     agent_id=pref.agent_id,
                     name=pref.name,
                     q_norm_submitted=pref.q_norm_submitted,
@@ -405,7 +430,7 @@ def run_read(run: ClearingRun, principal: Principal, *, schedules: bool = True) 
                     filled_intervals=agent.forecast.filled if agent.forecast else [],
                     payments=[str(x) for x in money.payments[i]],
                     payment_total=str(money.agent_total(i)),
-                    **r.model_dump(),
+                    **{name: getattr(r, name) for name in AgentResult.model_fields},
                 )
             )
     out.agents = seen if schedules else None
@@ -434,7 +459,7 @@ def run_read(run: ClearingRun, principal: Principal, *, schedules: bool = True) 
 
 
 def read_run(session: Session, p: Principal, run_id: int) -> RunRead:
-    return run_read(_run(session, p, run_id), p)
+    return run_read(session, _run(session, p, run_id), p)
 
 
 def list_runs(
@@ -449,12 +474,12 @@ def list_runs(
     summaries (prices, intervals, money, no schedules) unless ``schedules``."""
     require_member(p, community_id)
     community_or_404(session, community_id)
-    return [run_read(r, p, schedules=schedules) for r in repo.list_runs(session, community_id, query)]
+    return [run_read(session, r, p, schedules=schedules) for r in repo.list_runs(session, community_id, query)]
 
 
 def latest_succeeded_run(session: Session, p: Principal, community_id: int) -> RunRead | None:
     run = repo.latest_succeeded_run(session, community_id)
-    return run_read(run, p) if run is not None else None
+    return run_read(session, run, p) if run is not None else None
 
 
 def run_snapshot(session: Session, p: Principal, run_id: int) -> Snapshot:
@@ -470,7 +495,8 @@ def replay_run(
     snapshot, checked against its stored hash and the cost ``budget``, and its recorded prices."""
     require_admin(p)
     run = _run(session, p, run_id)
-    if run.status != JobStatus.SUCCEEDED or run.results is None or run.snapshot_hash is None:
+    outcome = outcome_of(session, run)
+    if outcome is None or run.snapshot_hash is None:
         raise ProblemError(
             409, "conflict", f"clearing run {run_id} is {run.status}; only a succeeded run can be replayed"
         )
@@ -481,7 +507,7 @@ def replay_run(
     snapshot = Snapshot.model_validate(run.snapshot)
     if budget is not None:
         budget.require(snapshot.inputs.cost(), what="the replay")
-    return run.id, run.snapshot_hash, snapshot, list(ClearingOutcome.model_validate(run.results).prices)
+    return run.id, run.snapshot_hash, snapshot, list(outcome.prices)
 
 
 def replay_read(
@@ -557,8 +583,8 @@ def firm_runs(session: Session, community_id: int, span: Period) -> list[Firm | 
     firm: list[Firm | None] = [None] * span.n
     end = span.at(span.n)
     for run in repo.succeeded_runs_overlapping(session, community_id, start=span.first, end=end):
-        assert run.results is not None and run.finished_at is not None
-        outcome = ClearingOutcome.model_validate(run.results)
+        outcome = outcome_of(session, run)
+        assert outcome is not None and run.finished_at is not None
         offset = int((run.window_start - span.first) / span.step)
         for j in range(min(len(outcome.prices), run.firm_intervals)):  # a lookahead is never firm
             k = offset + j

@@ -12,6 +12,7 @@ session, committed once at the end and rolled back on any error; repositories on
 
 from __future__ import annotations
 
+import json
 import threading
 import weakref
 from collections.abc import Iterator
@@ -66,6 +67,17 @@ def _sqlite_begin(conn: Any) -> None:
     conn.exec_driver_sql("BEGIN IMMEDIATE" if mode == "IMMEDIATE" else "BEGIN")
 
 
+class EncodedJSON(str):
+    """A JSON column's value already encoded as JSON text (e.g. by pydantic's ``model_dump_json``,
+    which is several times faster than building Python objects for ``json.dumps``): stored as it
+    is.  Read back, the column gives the decoded document as usual."""
+
+
+def _json_dumps(value: Any) -> str:
+    """The JSON columns' serializer: ``json.dumps`` (SQLAlchemy's default), EncodedJSON as it is."""
+    return value if isinstance(value, EncodedJSON) else json.dumps(value)
+
+
 def is_sqlite(engine: Engine) -> bool:
     return engine.dialect.name == "sqlite"
 
@@ -82,14 +94,16 @@ def make_engine(
     """
     if url.startswith("sqlite"):
         engine = create_engine(
-            url, connect_args={"check_same_thread": False, "timeout": max(busy_timeout_ms, 1) / 1000.0}
+            url,
+            connect_args={"check_same_thread": False, "timeout": max(busy_timeout_ms, 1) / 1000.0},
+            json_serializer=_json_dumps,
         )
         event.listen(engine, "connect", _sqlite_connect(busy_timeout_ms, foreign_keys))
         event.listen(engine, "begin", _sqlite_begin)
         _writers[engine] = (threading.RLock(), max(busy_timeout_ms, 1) / 1000.0)
         return engine
     extra: dict[str, Any] = {} if pool_size is None else {"pool_size": pool_size, "max_overflow": pool_size}
-    return create_engine(url, pool_pre_ping=True, **extra)
+    return create_engine(url, pool_pre_ping=True, json_serializer=_json_dumps, **extra)
 
 
 def make_session_factory(engine: Engine, *, write: bool = True) -> SessionFactory:

@@ -11,9 +11,10 @@ from datetime import datetime, timedelta
 from typing import Any, Literal
 
 from sqlalchemy import Text, cast, delete, func, select, text, update
-from sqlalchemy.orm import Session
+from sqlalchemy.orm import Session, defer
 
 from service.enums import JobStatus
+from service.store.db import EncodedJSON
 from service.store.models import (
     Agent,
     AgentChange,
@@ -338,6 +339,22 @@ def latest_state(session: Session, agent_id: int, *, at: datetime, as_of: dateti
     ).first()
 
 
+def latest_states(
+    session: Session, agent_ids: Sequence[int], *, at: datetime, as_of: datetime
+) -> dict[int, AgentState]:
+    """:func:`latest_state` of each of ``agent_ids`` in one query, by agent id (absent: none)."""
+    if not agent_ids:
+        return {}
+    order = (AgentState.at.desc(), AgentState.id.desc())
+    ranked = (
+        select(AgentState.id, func.row_number().over(partition_by=AgentState.agent_id, order_by=order).label("rank"))
+        .where(AgentState.agent_id.in_(agent_ids), AgentState.at <= at, AgentState.recorded_at <= as_of)
+        .subquery()
+    )
+    rows = session.scalars(select(AgentState).join(ranked, AgentState.id == ranked.c.id).where(ranked.c.rank == 1))
+    return {row.agent_id: row for row in rows}
+
+
 def queued_runs(session: Session, community_id: int, limit: int = 100) -> Sequence[ClearingRun]:
     """The community's clearing runs still waiting for a worker, oldest first."""
     return session.scalars(
@@ -352,9 +369,11 @@ def runs_covering(
     session: Session, community_id: int, *, at: datetime, as_of: datetime, limit: int = 20
 ) -> Sequence[ClearingRun]:
     """The community's succeeded runs whose window began before ``at`` and reaches it, that
-    finished by ``as_of``, latest window first."""
+    finished by ``as_of``, latest window first.  Their snapshots and results (megabytes each for
+    a large community) are read only when used: usually only the latest run's are."""
     return session.scalars(
         select(ClearingRun)
+        .options(defer(ClearingRun.snapshot), defer(ClearingRun.results))
         .where(
             ClearingRun.community_id == community_id,
             ClearingRun.status == JobStatus.SUCCEEDED,
@@ -487,8 +506,22 @@ def add_run(session: Session, run: ClearingRun) -> ClearingRun:
     return run
 
 
-def get_run(session: Session, run_id: int) -> ClearingRun | None:
-    return session.get(ClearingRun, run_id)
+def get_run(session: Session, run_id: int, *, results: bool = True) -> ClearingRun | None:
+    """The run; without ``results`` its results document is left unread (:func:`run_results_text`)."""
+    return session.get(ClearingRun, run_id, options=() if results else (defer(ClearingRun.results),))
+
+
+def run_results_text(session: Session, run_id: int) -> str | None:
+    """The run's stored results document as JSON text, unparsed (None: none stored)."""
+    return session.scalar(select(cast(ClearingRun.results, Text)).where(ClearingRun.id == run_id))
+
+
+def run_documents_text(session: Session, run_id: int) -> tuple[str, str | None]:
+    """The run's stored snapshot and results documents as JSON text, unparsed."""
+    row = session.execute(
+        select(cast(ClearingRun.snapshot, Text), cast(ClearingRun.results, Text)).where(ClearingRun.id == run_id)
+    ).one()
+    return row[0], row[1]
 
 
 def run_for_job(session: Session, job_id: int) -> ClearingRun | None:
@@ -507,8 +540,9 @@ class RunQuery:
 
 
 def list_runs(session: Session, community_id: int, query: RunQuery = RunQuery()) -> Sequence[ClearingRun]:
-    """The community's runs, newest first, as ``query`` selects them."""
-    stmt = select(ClearingRun).where(ClearingRun.community_id == community_id)
+    """The community's runs, newest first, as ``query`` selects them (their results unread:
+    :func:`run_results_text`)."""
+    stmt = select(ClearingRun).options(defer(ClearingRun.results)).where(ClearingRun.community_id == community_id)
     if query.before is not None:
         stmt = stmt.where(ClearingRun.id < query.before)
     if query.window_from is not None:
@@ -524,9 +558,11 @@ def list_runs(session: Session, community_id: int, query: RunQuery = RunQuery())
 def succeeded_runs_overlapping(
     session: Session, community_id: int, *, start: datetime, end: datetime
 ) -> Sequence[ClearingRun]:
-    """The community's succeeded runs whose window overlaps [start, end), oldest finish first."""
+    """The community's succeeded runs whose window overlaps [start, end), oldest finish first (their
+    snapshots and results unread: :func:`run_results_text`)."""
     return session.scalars(
         select(ClearingRun)
+        .options(defer(ClearingRun.snapshot), defer(ClearingRun.results))
         .where(
             ClearingRun.community_id == community_id,
             ClearingRun.status == JobStatus.SUCCEEDED,
@@ -550,8 +586,10 @@ def succeeded_runs_span(session: Session, community_id: int) -> tuple[datetime, 
 
 
 def latest_succeeded_run(session: Session, community_id: int) -> ClearingRun | None:
+    """The community's latest succeeded run (its results unread: :func:`run_results_text`)."""
     return session.scalars(
         select(ClearingRun)
+        .options(defer(ClearingRun.results))
         .where(ClearingRun.community_id == community_id, ClearingRun.status == JobStatus.SUCCEEDED)
         .order_by(ClearingRun.id.desc())
         .limit(1)
@@ -641,14 +679,14 @@ def finish_run(
     status: JobStatus,
     snapshot: dict[str, Any] | None = None,
     snapshot_hash: str | None = None,
-    results: dict[str, Any] | None = None,
+    results: dict[str, Any] | EncodedJSON | None = None,
     max_price: float | None = None,
     failure: dict[str, Any] | None = None,
 ) -> None:
     """Record a run's outcome: its results (succeeded) or its problem (failed); the snapshot it
     solved when it differs from the submitted one (a recomputed shaping cap)."""
     run.status = status
-    run.results = results
+    run.results = results  # type: ignore[assignment]  # EncodedJSON: stored as the JSON text it is
     run.max_price = max_price
     run.failure = failure
     run.finished_at = utcnow()
@@ -656,6 +694,8 @@ def finish_run(
         run.snapshot = snapshot
         run.snapshot_hash = snapshot_hash
     session.flush()
+    if isinstance(results, EncodedJSON):
+        session.expire(run, ["results"])  # read back as the document, not the text
 
 
 # --- idempotency keys --------------------------------------------------------------------

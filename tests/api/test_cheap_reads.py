@@ -13,7 +13,8 @@ from sqlalchemy import event
 from sqlalchemy.engine import Engine
 
 import service.clock as clock
-from service.domain.inputs import freeze_inputs
+from service.bridge import JobInputs
+from service.domain.inputs import Window, freeze_inputs
 from service.problems import ProblemError
 from service.store import db
 from service.store.models import Community
@@ -166,12 +167,60 @@ def test_cheap_reads_a_read_does_not_freeze_the_community(client: AppClient, db_
     assert client.get(f"/communities/{c.id}").json()["shaping_cap"]["stale"] is False
     many = _statements(client, f"/communities/{c.id}"), _statements(client, f"/communities/{c.id}/dashboard/data")
     assert many == few
-    # the check has teeth: a cap from before 0009 (no count) is checked by freezing, a statement an agent
-    # (its latest measured state; the runs that carry states forward are read once for all agents)
+    # the check has teeth: a cap from before 0009 (no count) is checked by freezing, which reads the
+    # agents' series, their latest states (one query for all) and the runs that carry states forward
     engine = db.make_engine(sqlite_url(db_path))
     try:
         with engine.begin() as conn:
             conn.exec_driver_sql("UPDATE community SET cap_window_start = NULL")
     finally:
         engine.dispose()
-    assert _statements(client, f"/communities/{c.id}") > few[0] + 33
+    assert _statements(client, f"/communities/{c.id}") > few[0]
+
+
+def _freeze_statements(path: Path, cid: int, window: Window) -> tuple[int, JobInputs]:
+    """The SQL statements freezing ``window`` of the community executes, and what it froze."""
+    engine = db.make_engine(sqlite_url(path))
+    seen: list[str] = []
+
+    def count(conn: Any, cursor: Any, statement: str, *args: Any) -> None:
+        seen.append(statement)
+
+    try:
+        with db.make_session_factory(engine)() as s:
+            c = s.get(Community, cid)
+            assert c is not None
+            event.listen(engine, "before_cursor_execute", count)
+            try:
+                frozen = freeze_inputs(s, c, window)
+            finally:
+                event.remove(engine, "before_cursor_execute", count)
+    finally:
+        engine.dispose()
+    return len(seen), frozen
+
+
+def test_freezing_a_window_reads_as_much_for_33_agents_as_for_3(client: AppClient, db_path: Path) -> None:
+    """Nothing per clearing grows with the agents in statements (issue 32): freezing a window that
+    follows a run, each agent with a measurement carried along that run's schedule, reads the same
+    at 3 and at 33 agents (their series, latest states and the covering runs, one query each)."""
+    c = paper_community(client, start=T0.isoformat())
+    window = Window(start=T0 + 2 * H, intervals=4, step=H)
+
+    def measured_and_cleared() -> None:
+        run = clocked.cleared(client, c.id, start=T0.isoformat())
+        for a in run["agents"]:
+            x = [v + 0.5 for v in a["states"][1]]
+            body = {"at": (T0 + H).isoformat(), "x": x}
+            r = client.put(f"/communities/{c.id}/agents/{a['agent_id']}/state", json=body)
+            assert r.status_code == 200, r.text
+
+    measured_and_cleared()
+    few, frozen = _freeze_statements(db_path, c.id, window)
+    assert {a.x0_source for a in frozen.agents} == {"measurement_predicted"}
+    for i in range(30):
+        register(client, c, {**paper_agent("b1"), "name": f"x{i}"}, forecast=paper_supply("b1"))
+    measured_and_cleared()
+    many, frozen = _freeze_statements(db_path, c.id, window)
+    assert len(frozen.agents) == 33 and {a.x0_source for a in frozen.agents} == {"measurement_predicted"}
+    assert many == few
