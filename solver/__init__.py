@@ -12,16 +12,18 @@ exchange follow the sign conventions written once in :mod:`solver.result`.
 
 from .affordability import CAUSES, OverThreshold
 from .allocator import retain_freed_memory
-from .certificate import CERT_TOL, Certificate, certify
-from .clearing import ENGINES, aligned_prices, clear
+from .certificate import certify, warm_kernels
+from .clearing import ENGINES, aligned_prices
 from .cost import CostEstimate, estimate_cost
-from .engine import warm_kernels
+from .dispatch import clear
 from .errors import InfeasibleError, InvalidMarketError, NumericalError, SolverError, ThresholdUnreachableError
 from .microgrid import SyntheticDays, building_agent, building_from_dict, synthetic_days
 from .model import Agent, GridConnection, Market
 from .result import (
+    CERT_TOL,
     AgentOutcome,
     CapCheck,
+    Certificate,
     ClearingResult,
     EquilibriumCheck,
     GridExchange,

@@ -7,7 +7,7 @@ stay the reference (tests compare the two); :mod:`solver.engine` picks these whe
 installed (``MICROCLEAR_KERNELS=numpy`` turns them off).  ``error_model="numpy"``: a division by
 zero gives inf or nan as in numpy (the engine then reports ``non_finite``), never a Python
 ZeroDivisionError out of a kernel.  Compiled once into numba's
-persistent cache (``cache=True``) and loaded by :func:`solver.engine.warm_kernels`, which the
+persistent cache (``cache=True``) and loaded by :func:`solver.certificate.warm_kernels`, which the
 worker calls when it starts.
 """
 

@@ -26,31 +26,17 @@ resource (kWh), paid by buyers.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from typing import Any
-
 import numpy as np
 
 from .lq import LQProblem
 from .model import FloatArray
+from .result import PRICE_TOL, OverThreshold
 
 #: the causes, in the order of the module docstring
 CAUSES = ("tariff", "feeder_limit", "tracking", "supply", "terminal")
 #: a price counts as above λ† beyond this relative margin (the accuracy of a certified price,
 #: as ``ClearingResult.within_threshold`` judges it)
 THRESHOLD_RTOL = 1e-4
-
-
-@dataclass(frozen=True)
-class OverThreshold:
-    """One interval t priced above λ†: ``price`` λ*_t (currency/kWh) and its ``cause`` (:data:`CAUSES`)."""
-
-    t: int
-    price: float
-    cause: str
-
-    def to_dict(self) -> dict[str, Any]:
-        return {"t": self.t, "price": self.price, "cause": self.cause}
 
 
 def reference_use(problem: LQProblem) -> FloatArray:
@@ -68,8 +54,6 @@ def above(price: float, threshold: float) -> bool:
 
 def over_threshold(problem: LQProblem, prices: FloatArray, threshold: float) -> tuple[OverThreshold, ...]:
     """Every interval with λ*_t above λ† and its cause (module docstring), in time order."""
-    from .certificate import PRICE_TOL
-
     lam = np.asarray(prices, dtype=np.float64)
     out: list[OverThreshold] = []
     hot = [t for t in range(problem.T) if above(float(lam[t]), threshold)]

@@ -6,7 +6,7 @@ module's own backward Riccati recursion — another algebraic form than the engi
 (explicit Cholesky factors of S_t, the Joseph form of the update, :func:`_respond_group`),
 vectorised over agents with the agents on the last axis — giving the demand
 D_t = Σ_i h_i(u_i^BR(t)).  With a grid connection the import
-g_t and export y_t are those the prices imply (:func:`solver.equilibrium.grid_flows`:
+g_t and export y_t are those the prices imply (:func:`solver.lq.grid_flows`:
 g_t = G_t above π_t, 0 below, the deficit left (clipped to [0, G_t]) at π_t; y_t likewise at
 ρ_t), so the available supply is S_t = C(t) + g_t − y_t (S_t = C(t) without a grid).  Then,
 at every interval t and relative to that interval's own scale
@@ -54,88 +54,14 @@ own interval's scale and is refused.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from typing import Any
-
 import numpy as np
 
-from .engine import KKT_TOL, compiled_kernels, einsum, kernel_array, lane_padding, soa
+from .engine import compiled_kernels, einsum, kernel_array, lane_padding, soa, warm_engine_kernels
 from .errors import InvalidMarketError, NumericalError
-from .lq import Group, LQProblem, build, pad_groups
+from .lq import Group, LQProblem, build, grid_flows, pad_groups
 from .model import FloatArray, Market
-
-#: the certificate's tolerance on every per-interval residual: 1e5 × the engine's KKT_TOL
-CERT_TOL = 1e5 * KKT_TOL
-#: band around π_t, ρ_t; and where no demand responds, the fraction of max |λ| from which a price counts
-PRICE_TOL = 1e-6
-
-#: the rules, in the order they are reported
-RULES = ("primal", "complementarity", "sign", "price_bound")
-
-
-def _json_list(a: FloatArray) -> list[float | None]:
-    return [float(v) if np.isfinite(v) else None for v in a]
-
-
-@dataclass(frozen=True, eq=False)
-class Certificate:
-    """The verdict of :func:`certify` on prices λ (see the module docstring for each residual).
-
-    ``certified``: every residual ≤ ``tol`` at every interval (and λ finite).
-    ``worst_interval`` t and ``rule`` (one of ``"primal"``, ``"complementarity"``, ``"sign"``,
-    ``"price_bound"``, or ``"non_finite"``) where the largest residual is, ``max_residual``
-    its value — reported whether or not certified (``rule`` names the largest even when it
-    passes; None for an empty horizon).  Per interval (T,): ``primal``, ``complementarity``,
-    ``sign``, ``price_bound`` (dimensionless), ``scale`` s_t and ``demand`` D_t (units of
-    resource), ``available`` S_t = C(t) + g_t − y_t, and ``demand_at_zero`` D⁰_t, the demand with
-    λ_t lowered to 0 on every interval of the exact complementarity test (Z in the module
-    docstring; D⁰ = D when Z is empty, or when another residual already refused λ and the test was
-    not needed).  ``tol`` and ``price_tol`` (τ) are the tolerances used.
-    """
-
-    certified: bool
-    worst_interval: int | None
-    rule: str | None
-    max_residual: float
-    primal: FloatArray
-    complementarity: FloatArray
-    sign: FloatArray
-    price_bound: FloatArray
-    scale: FloatArray
-    demand: FloatArray
-    available: FloatArray
-    tol: float = CERT_TOL
-    price_tol: float = PRICE_TOL
-    demand_at_zero: FloatArray | None = None
-
-    def residual(self, rule: str) -> FloatArray:
-        """The per-interval residual array of one rule."""
-        if rule not in RULES:
-            raise KeyError(rule)
-        out: FloatArray = getattr(self, rule)
-        return out
-
-    def summary(self) -> str:
-        """One line: certified, or which interval broke which rule by how much."""
-        if self.certified:
-            return f"certified (largest residual {self.max_residual:.3g} ≤ {self.tol:g})"
-        return (
-            f"not certified: interval {self.worst_interval} breaks '{self.rule}' "
-            f"(residual {self.max_residual:.3g} > {self.tol:g})"
-        )
-
-    def to_dict(self) -> dict[str, Any]:
-        return {
-            "certified": self.certified,
-            "worst_interval": self.worst_interval,
-            "rule": self.rule,
-            "max_residual": float(self.max_residual) if np.isfinite(self.max_residual) else None,
-            "tol": self.tol,
-            "price_tol": self.price_tol,
-            "residuals": {rule: _json_list(self.residual(rule)) for rule in RULES},
-            "scale": _json_list(self.scale),
-        }
-
+from .result import CERT_TOL, PRICE_TOL, RULES, Certificate
+from .riccati import lqr_gain
 
 # ----------------------------------------------------------------------------------------
 # the best response, structure-of-arrays: every array has the group's agents on its last,
@@ -284,6 +210,19 @@ def _respond_group_compiled(
         demand += dc
         sens += sc
     return X, U, demand, sens
+
+
+def warm_kernels() -> bool:
+    """Compile (or load from numba's persistent cache) the compiled kernels now, the engine's
+    (:func:`solver.engine.warm_engine_kernels`) and the certificate's
+    (:mod:`solver._compiled_certificate`); True if in use.
+
+    Called when a worker starts, so that no request pays for the compilation.
+    """
+    if not warm_engine_kernels():
+        return False
+    warm_certificate_kernels()
+    return True
 
 
 def warm_certificate_kernels() -> bool:
@@ -442,8 +381,6 @@ def certify_problem(
     Also returns the agents' best responses at max(λ, 0) (market order, deviation
     variables) that the verdict was computed from — never the engine's schedules.
     """
-    from .equilibrium import grid_flows  # equilibrium builds its results with this module
-
     T = problem.T
     lam = np.asarray(prices, dtype=np.float64).reshape(-1)
     if lam.shape != (T,):
@@ -548,9 +485,19 @@ def certify(market: Market, prices: FloatArray, *, tol: float = CERT_TOL) -> Cer
     """
     lam = np.asarray(prices, dtype=np.float64).reshape(-1)
     if market.infinite:
-        from .infinite import lqr_gain
-
         problem = build(market, lam.size, terminal=[lqr_gain(a).P for a in market.agents])
     else:
         problem = build(market)
     return certify_problem(problem, lam, tol=tol)[0]
+
+
+__all__ = [
+    "CERT_TOL",
+    "PRICE_TOL",
+    "RULES",
+    "Certificate",
+    "certify",
+    "certify_problem",
+    "warm_certificate_kernels",
+    "warm_kernels",
+]

@@ -1,4 +1,5 @@
-"""``clear(market)``: the competitive equilibrium of a market (Proposition 1).
+"""The competitive equilibrium of a finite-horizon market's LQ problem (Proposition 1):
+:func:`solve_lq`, which :func:`solver.clear` (:mod:`solver.dispatch`) calls.
 
 Engines: ``"newton"`` (the default) maximises the dual by projected Newton with the exact
 Hessian, vectorised Riccati recursions per agent group (:mod:`solver.engine`);
@@ -32,7 +33,6 @@ maximised by the Newton engine piece by piece (:func:`solver.engine.solve_dual`)
 from __future__ import annotations
 
 import time
-from collections.abc import Sequence
 from dataclasses import replace
 
 import numpy as np
@@ -41,8 +41,8 @@ from numpy.typing import ArrayLike
 from .engine import one_blas_thread, solve_dual
 from .equilibrium import assemble
 from .errors import InvalidMarketError, NumericalError
-from .lq import LQProblem, build
-from .model import FloatArray, Market
+from .lq import LQProblem
+from .model import FloatArray
 from .result import ClearingResult, SolverInfo
 
 ENGINES = ("newton", "cvxpy")
@@ -208,49 +208,7 @@ def _reference(
     )
 
 
-def clear(
-    market: Market,
-    *,
-    engine: str | None = None,
-    terminal: Sequence[FloatArray] | None = None,
-    time_limit: float | None = None,
-    initial_prices: ArrayLike | None = None,
-) -> ClearingResult:
-    """The competitive equilibrium (λ*, U*, E*) of a market.
-
-    λ* are the balance-constraint multipliers of eq. ``opt_social_DLD_1``; the result
-    carries the KKT residuals and the equilibrium certificate.  Infinite-horizon markets
-    are cleared by :func:`solver.infinite.clear_infinite`.  ``time_limit`` bounds the wall
-    time in seconds (``NumericalError`` with status ``"time_limit"`` beyond it).
-
-    ``initial_prices``: a first iterate λ⁰ for the Newton engine (N values ≥ 0, currency per unit;
-    e.g. the previous window's prices for the same intervals, :func:`aligned_prices`).  Only where
-    the dual's ascent starts: the answer is the same equilibrium to the engine's tolerance, and its
-    certificate judges it as any other.  The reference engine ignores it.  A hint of the wrong
-    length, or with a negative or non-finite value, raises :class:`InvalidMarketError` naming
-    ``initial_prices``.
-    """
-    if market.infinite:
-        if initial_prices is not None:
-            raise InvalidMarketError(
-                "initial_prices is for a finite horizon; an infinite-horizon market is cleared in closed form",
-                field="initial_prices",
-                rule="finite_horizon",
-            )
-        from .infinite import clear_infinite  # infinite.py builds on solve_lq
-
-        return clear_infinite(market, engine=engine, time_limit=time_limit)
-    start = None if initial_prices is None else _initial_prices(initial_prices, market.horizon or 0)
-    return solve_lq(
-        build(market, terminal=terminal),
-        engine=engine,
-        price_threshold=market.price_threshold,
-        time_limit=time_limit,
-        warm_start=start,
-    )
-
-
-def _initial_prices(values: ArrayLike, horizon: int) -> FloatArray:
+def checked_initial_prices(values: ArrayLike, horizon: int) -> FloatArray:
     """``initial_prices`` checked at the boundary: N finite values ≥ 0."""
     try:
         lam = np.asarray(values, dtype=np.float64)

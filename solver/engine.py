@@ -388,12 +388,9 @@ def compiled_kernels() -> bool:
     return KERNELS != "numpy" and _compiled_kernels() is not None
 
 
-def warm_kernels() -> bool:
-    """Compile (or load from numba's persistent cache) the compiled kernels now, the engine's and
-    the certificate's (:mod:`solver._compiled_certificate`); True if in use.
-
-    Called when a worker starts, so that no request pays for the compilation.
-    """
+def warm_engine_kernels() -> bool:
+    """Compile (or load from numba's persistent cache) the engine's compiled kernels now; True if
+    in use (:func:`solver.certificate.warm_kernels` warms the certificate's too)."""
     if not compiled_kernels():
         return False
     rng = np.random.default_rng(0)
@@ -418,9 +415,6 @@ def warm_kernels() -> bool:
         G = _backward_compiled(D, np.ones(3))
         _, U = _rollout_compiled(D, G)
         _hessian_compiled(D, G, _resource(D, U)[1], block=2)
-    from .certificate import warm_certificate_kernels  # the certificate imports this module
-
-    warm_certificate_kernels()
     return True
 
 

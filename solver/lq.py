@@ -204,6 +204,32 @@ def build(market: Market, T: int | None = None, terminal: Sequence[FloatArray] |
     )
 
 
+def grid_flows(
+    grid: GridConnection, prices: FloatArray, imbalance: FloatArray, *, tol: float | FloatArray
+) -> tuple[FloatArray, FloatArray]:
+    """The import g_t and export y_t that clear the balance at prices λ (docs/grid.md).
+
+    ``imbalance`` is Σ_i h_i(t) − C(t).  From the minimisation of the Lagrangian over g, y:
+    λ_t > π_t ⇒ g_t = G_t, λ_t < π_t ⇒ g_t = 0, and at λ_t = π_t (within ``tol``) g_t takes
+    the deficit left, up to G_t; λ_t < ρ_t ⇒ y_t = E_t, λ_t > ρ_t ⇒ y_t = 0, and at λ_t = ρ_t
+    with ρ_t > 0 y_t takes the surplus left, up to E_t (``tol`` a scalar or one
+    per interval).  A surplus left at λ_t = 0 is free disposal (exporting it at ρ_t ≤ 0 earns
+    nothing).
+    """
+    pi, rho = grid.import_price, grid.export_price
+    G, E = grid.import_capacity, grid.export_capacity
+    lam = prices
+    g = np.where(lam > pi + tol, G, 0.0)
+    y = np.where(lam < rho - tol, E, 0.0)
+    g = np.where(np.isfinite(g), g, 0.0)  # λ > π with G = ∞ is not an optimum; the dual residual reports it
+    y = np.where(np.isfinite(y), y, 0.0)
+    at_pi = np.abs(lam - pi) <= tol
+    g = np.where(at_pi, np.clip(imbalance + y, 0.0, G), g)
+    at_rho = (np.abs(lam - rho) <= tol) & (rho > 0.0)
+    y = np.where(at_rho, np.clip(-(imbalance - g), 0.0, E), y)
+    return np.asarray(g, dtype=np.float64), np.asarray(y, dtype=np.float64)
+
+
 def pad_groups(groups: Sequence[Group]) -> Group:
     """The groups as one group of shape (D, M) = (max d, max m), each agent padded with zeros.
 

@@ -33,9 +33,93 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from .affordability import OverThreshold
-from .certificate import CERT_TOL, Certificate
+from .engine import KKT_TOL
 from .model import FloatArray
+
+#: the certificate's tolerance on every per-interval residual: 1e5 × the engine's KKT_TOL
+CERT_TOL = 1e5 * KKT_TOL
+#: band around π_t, ρ_t; and where no demand responds, the fraction of max |λ| from which a price counts
+PRICE_TOL = 1e-6
+
+#: the rules, in the order they are reported
+RULES = ("primal", "complementarity", "sign", "price_bound")
+
+
+def _json_list(a: FloatArray) -> list[float | None]:
+    return [float(v) if np.isfinite(v) else None for v in a]
+
+
+@dataclass(frozen=True, eq=False)
+class Certificate:
+    """The verdict of :func:`certify` on prices λ (see the module docstring for each residual).
+
+    ``certified``: every residual ≤ ``tol`` at every interval (and λ finite).
+    ``worst_interval`` t and ``rule`` (one of ``"primal"``, ``"complementarity"``, ``"sign"``,
+    ``"price_bound"``, or ``"non_finite"``) where the largest residual is, ``max_residual``
+    its value — reported whether or not certified (``rule`` names the largest even when it
+    passes; None for an empty horizon).  Per interval (T,): ``primal``, ``complementarity``,
+    ``sign``, ``price_bound`` (dimensionless), ``scale`` s_t and ``demand`` D_t (units of
+    resource), ``available`` S_t = C(t) + g_t − y_t, and ``demand_at_zero`` D⁰_t, the demand with
+    λ_t lowered to 0 on every interval of the exact complementarity test (Z in the module
+    docstring; D⁰ = D when Z is empty, or when another residual already refused λ and the test was
+    not needed).  ``tol`` and ``price_tol`` (τ) are the tolerances used.
+    """
+
+    certified: bool
+    worst_interval: int | None
+    rule: str | None
+    max_residual: float
+    primal: FloatArray
+    complementarity: FloatArray
+    sign: FloatArray
+    price_bound: FloatArray
+    scale: FloatArray
+    demand: FloatArray
+    available: FloatArray
+    tol: float = CERT_TOL
+    price_tol: float = PRICE_TOL
+    demand_at_zero: FloatArray | None = None
+
+    def residual(self, rule: str) -> FloatArray:
+        """The per-interval residual array of one rule."""
+        if rule not in RULES:
+            raise KeyError(rule)
+        out: FloatArray = getattr(self, rule)
+        return out
+
+    def summary(self) -> str:
+        """One line: certified, or which interval broke which rule by how much."""
+        if self.certified:
+            return f"certified (largest residual {self.max_residual:.3g} ≤ {self.tol:g})"
+        return (
+            f"not certified: interval {self.worst_interval} breaks '{self.rule}' "
+            f"(residual {self.max_residual:.3g} > {self.tol:g})"
+        )
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "certified": self.certified,
+            "worst_interval": self.worst_interval,
+            "rule": self.rule,
+            "max_residual": float(self.max_residual) if np.isfinite(self.max_residual) else None,
+            "tol": self.tol,
+            "price_tol": self.price_tol,
+            "residuals": {rule: _json_list(self.residual(rule)) for rule in RULES},
+            "scale": _json_list(self.scale),
+        }
+
+
+@dataclass(frozen=True)
+class OverThreshold:
+    """One interval t priced above λ†: ``price`` λ*_t (currency/kWh) and its ``cause`` (one of
+    :data:`solver.affordability.CAUSES`)."""
+
+    t: int
+    price: float
+    cause: str
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"t": self.t, "price": self.price, "cause": self.cause}
 
 
 @dataclass(frozen=True)

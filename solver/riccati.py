@@ -3,16 +3,17 @@
 At prices λ agent i solves the LQR problem of eq. ``opt_DLTD_2_3`` (in deviation form,
 see :mod:`solver.lq`):
 
-    minimise Σ_t x(t)ᵀQ x(t) + u(t)ᵀ(R + λ_t H) u(t) + 2 λ_t g(t)ᵀu(t) + x(T)ᵀQ_T x(T)
+    minimise Σ_t x(t)ᵀQ x(t) + u(t)ᵀ(R + λ_t H) u(t) + 2 λ_t g(t)ᵀu(t) + x(T)ᵀQ_T x(T) + 2q_Tᵀx(T)
     s.t.     x(t+1) = A x(t) + B u(t).
 
-With V_t(x) = xᵀP_t x + 2 p_tᵀx + const, P_T = Q_T, p_T = 0 and
+With V_t(x) = xᵀP_t x + 2 p_tᵀx + const, P_T = Q_T, p_T = q_T and
 S_t = R + λ_t H + BᵀP_{t+1}B, the optimal input is u(t) = K_t x(t) + k_t with
 
     K_t = −S_t⁻¹ BᵀP_{t+1}A,        k_t = −S_t⁻¹ (Bᵀp_{t+1} + λ_t g(t)),
     P_t = Q + AᵀP_{t+1}A + AᵀP_{t+1}B K_t  (eq. ``eq_p``),   p_t = Aᵀp_{t+1} + AᵀP_{t+1}B k_t.
 
-Every function works on a :class:`solver.lq.Group`, vectorised over its k agents.
+Every function works on a :class:`solver.lq.Group`, vectorised over its k agents.  Below them,
+the infinite horizon's per-agent DARE (:func:`lqr_gain`, with its PBH stabilisability test).
 """
 
 from __future__ import annotations
@@ -20,9 +21,16 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+import scipy.linalg as sla
 
+from .errors import InvalidMarketError, NumericalError
 from .lq import Group, LQProblem
-from .model import FloatArray
+from .model import Agent, FloatArray
+
+#: relative tolerance of the PBH rank test and of the |z| ≥ 1 test on eigenvalues
+PBH_TOL = 1e-9
+#: largest relative DARE residual accepted
+DARE_TOL = 1e-8
 
 
 @dataclass(frozen=True, eq=False)
@@ -136,3 +144,73 @@ def gradient_terms(
     effort = 2.0 * (U @ group.R.mT)
     price = 2.0 * lam[None, :, None] * (U @ group.H.mT + group.g)
     return effort, price, adjoint
+
+
+# --- the infinite horizon's DARE (Section V, eq. ``eq_u``) -----------------------------------
+
+
+@dataclass(frozen=True, eq=False)
+class LQRGain:
+    """One agent's DARE solution P_i and gain K_i (u = K_i x in deviation variables)."""
+
+    name: str
+    P: FloatArray
+    K: FloatArray
+    spectral_radius: float  # of A_i + B_i K_i, < 1
+
+
+def check_stabilisable(agent: Agent) -> None:
+    """PBH test: rank [A − zI, B] = d for every eigenvalue z of A with |z| ≥ 1.
+
+    Raises InvalidMarketError naming the agent and the first unstabilisable mode.
+    """
+    A, B = agent.A, agent.B
+    d = agent.d
+    scale = max(1.0, float(np.linalg.norm(np.hstack([A, B]), 2)))
+    for z in np.linalg.eigvals(A):
+        if abs(z) < 1.0 - PBH_TOL:
+            continue
+        M = np.hstack([A - z * np.eye(d), B.astype(np.complex128)])
+        smin = float(np.linalg.svd(M, compute_uv=False)[-1])
+        if smin <= PBH_TOL * scale:
+            raise InvalidMarketError(
+                f"agent '{agent.name}': (A, B) is not stabilisable: the mode z = {complex(z):.6g} "
+                f"(|z| = {abs(z):.6g} ≥ 1) is uncontrollable (PBH: σ_min[A − zI, B] = {smin:.3g}); "
+                "the infinite horizon needs every unstable mode reachable by u",
+                agent=agent.name,
+                field="A",
+                rule="stabilisable",
+            )
+
+
+def lqr_gain(agent: Agent) -> LQRGain:
+    """P_i from the DARE P = AᵀPA + Q − AᵀPB(BᵀPB + R)⁻¹BᵀPA and K_i of eq. ``eq_u``.
+
+    Checks stabilisability first; the DARE residual and closed-loop stability are verified.
+    The DARE is solved for Q/s, R/s with s = max(‖Q‖₂, ‖R‖₂) (P scales with s, K not at
+    all), so the unit of money does not matter; its residual is checked relative to max |P|.
+    """
+    check_stabilisable(agent)
+    A, B = agent.A, agent.B
+    s = max(float(np.linalg.norm(agent.Q, 2)), float(np.linalg.norm(agent.R, 2)))
+    Q, R = agent.Q / s, agent.R / s
+    try:
+        P = np.asarray(sla.solve_discrete_are(A, B, Q, R), dtype=np.float64)
+    except (np.linalg.LinAlgError, ValueError) as exc:
+        raise NumericalError(
+            f"agent '{agent.name}': the discrete algebraic Riccati equation failed: {exc}", status="dare_failed"
+        ) from None
+    P = 0.5 * (P + P.T)
+    S = R + B.T @ P @ B
+    K = np.asarray(-np.linalg.solve(S, B.T @ P @ A), dtype=np.float64)
+    resid = A.T @ P @ A + Q - A.T @ P @ B @ np.linalg.solve(S, B.T @ P @ A) - P
+    rel = float(np.max(np.abs(resid))) / max(float(np.max(np.abs(P))), 1e-300)
+    P = s * P
+    rho = float(np.max(np.abs(np.linalg.eigvals(A + B @ K))))
+    if not (rel <= DARE_TOL and rho < 1.0 and np.all(np.isfinite(P))):
+        raise NumericalError(
+            f"agent '{agent.name}': the DARE solution is not accurate (relative residual {rel:.3g}, "
+            f"closed-loop spectral radius {rho:.6g})",
+            status="dare_inaccurate",
+        )
+    return LQRGain(name=agent.name, P=P, K=K, spectral_radius=rho)

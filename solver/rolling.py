@@ -31,11 +31,11 @@ from typing import Any
 
 import numpy as np
 
-from .certificate import Certificate
-from .clearing import DEFAULT_ENGINE, aligned_prices, clear
+from .clearing import DEFAULT_ENGINE, aligned_prices
+from .dispatch import clear
 from .errors import InvalidMarketError, NumericalError
 from .model import Agent, FloatArray, GridConnection, Market, as_array
-from .result import RollingResult
+from .result import Certificate, RollingResult
 
 
 def _count(value: Any, name: str) -> int:

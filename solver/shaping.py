@@ -33,6 +33,10 @@ from dataclasses import replace
 import numpy as np
 
 from .affordability import OverThreshold, over_threshold
+from .certificate import certify_problem
+from .clearing import DEFAULT_ENGINE, FALLBACK_STATUSES, solve_lq
+from .dispatch import clear
+from .engine import solve_dual
 from .errors import InfeasibleError, InvalidMarketError, NumericalError, SolverError, ThresholdUnreachableError
 from .lq import build
 from .model import FloatArray, Market
@@ -242,8 +246,6 @@ def _default_max_price(engine: str | None, exempt: frozenset[int] = frozenset())
     (Algorithm 1's successive markets differ only in q, so the previous λ* is a close start
     for the ``"newton"`` engine; the ``"cvxpy"`` engine ignores it.)
     """
-    from .clearing import clear, solve_lq
-
     previous: list[FloatArray] = []
 
     def f(m: Market) -> float:
@@ -281,11 +283,6 @@ def _uniform_q_price(
     :func:`solver.clear` does.  Other engines clear
     ``market.with_uniform_q(δ)`` (:func:`_default_max_price`).
     """
-
-    from .certificate import certify_problem
-    from .clearing import DEFAULT_ENGINE, FALLBACK_STATUSES, solve_lq
-    from .engine import solve_dual
-
     if (engine or DEFAULT_ENGINE) != "newton":
         return _via_market(market, _default_max_price(engine, exempt))
     base = build(market)
@@ -970,8 +967,6 @@ def require_reachable(
     Σ_i h_i(ū_i(t)) exceeds what the community can get the price stays positive (``tracking``), at
     the tariff (``tariff``) or above it (``feeder_limit``).
     """
-    from .clearing import clear
-
     _, cap, _ = _require_finite(market, "safe")
     floor = clear(market.with_uniform_q(FLOOR_FRACTION * initial_upper), engine=engine, time_limit=time_limit)
     over = over_threshold(build(market), floor.prices, cap)

@@ -31,7 +31,7 @@ import scipy.linalg as sla
 from .errors import InvalidMarketError, NumericalError
 from .model import FloatArray
 
-#: largest relative DARE residual accepted (as :data:`solver.infinite.DARE_TOL`)
+#: largest relative DARE residual accepted (as :data:`solver.riccati.DARE_TOL`)
 DARE_TOL = 1e-8
 #: doubling steps before an agent is handed to scipy's Schur-method solver
 DOUBLING_STEPS = 60

@@ -11,7 +11,8 @@ import scipy.linalg as sla
 
 import solver
 from service.cli.scenarios import main as cli_main
-from solver.infinite import check_stabilisable, clear_infinite, invariant_sets, lqr_gain, zero_after
+from solver.infinite import clear_infinite, invariant_sets, zero_after
+from solver.riccati import check_stabilisable, lqr_gain
 
 EXAMPLES = Path(__file__).resolve().parents[2] / "examples"
 

@@ -18,7 +18,8 @@ import numpy as np
 import pytest
 
 import solver
-from solver.infinite import clear_infinite, lqr_gain
+from solver.infinite import clear_infinite
+from solver.riccati import lqr_gain
 
 N = 8
 
