@@ -99,7 +99,7 @@ def test_regula_falsi_needs_a_third_of_the_bisections_solves_over_the_battery() 
 
 def test_regula_falsi_on_the_paper_example_reproduces_algorithm_1() -> None:
     r = solver.delta_max(PAPER, method="regula-falsi")
-    assert r.delta_max == pytest.approx(0.0240151040, abs=1e-9)  # the root of λ̄*(δ) = 20 (README)
+    assert r.delta_max == pytest.approx(0.0240151040, abs=1e-9)  # the root of λ̄*(δ) = 20 (docs/paper-figures.md)
     assert r.detail["lambda_bar_initial_upper"] == pytest.approx(835.94, abs=0.01)
     out = r.to_dict()
     assert out["method"] == "regula-falsi" and out["steps"] == len(out["trace"]) and out["evaluations"] >= 2
