@@ -28,7 +28,7 @@ from pydantic import (
     model_validator,
 )
 
-import service.domain.timegrid as timegrid
+import service.timegrid as timegrid
 from service.bridge import AgentResult, ShapingOutcome
 from service.enums import JobKind, JobStatus, ShapingMethod
 

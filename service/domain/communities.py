@@ -18,8 +18,8 @@ from sqlalchemy.orm import Session
 
 import service.bridge as bridge
 import service.domain.series as series
-import service.domain.timegrid as timegrid
 import service.store.repository as repo
+import service.timegrid as timegrid
 import solver
 from service.config import Settings
 from service.domain.auth import (

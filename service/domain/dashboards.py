@@ -19,8 +19,8 @@ import service.domain.communities as communities
 import service.domain.jobs as jobs
 import service.domain.runs as runs
 import service.domain.settlement as settlement
-import service.domain.timegrid as timegrid
 import service.store.repository as repo
+import service.timegrid as timegrid
 from service.bridge import q_norm
 from service.domain.auth import Principal, can_see_agent, require_member
 from service.enums import JobStatus

@@ -19,8 +19,8 @@ from pydantic import ValidationError
 from sqlalchemy.orm import Session
 
 import service.domain.series as series
-import service.domain.timegrid as timegrid
 import service.store.repository as repo
+import service.timegrid as timegrid
 from service.domain.auth import Principal, require_admin, require_member
 from service.domain.communities import community_or_404
 from service.domain.inputs import PRICES, export_above_import, first_export_above_import, tariff_over

@@ -33,6 +33,7 @@ from sqlalchemy.orm import Session
 
 import service.store.repository as repo
 import solver
+from service import timegrid
 from service.bridge import (
     AgentInput,
     CommunityInput,
@@ -43,7 +44,6 @@ from service.bridge import (
     Tracking,
 )
 from service.bulk import acyclic
-from service.domain import timegrid
 from service.domain.series import AMBIENT, PV, hold_last, resolve
 from service.enums import ShapingMethod
 from service.problems import ProblemError

@@ -20,7 +20,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from decimal import MAX_EMAX, MIN_EMIN, ROUND_HALF_EVEN, Context, Decimal
 
-import service.domain.timegrid as timegrid
+import service.timegrid as timegrid
 from service.bridge import ClearingOutcome
 
 ZERO = Decimal(0)

@@ -19,8 +19,8 @@ from datetime import datetime, timedelta
 
 from sqlalchemy.orm import Session
 
-import service.domain.timegrid as timegrid
 import service.store.repository as repo
+import service.timegrid as timegrid
 from service.domain.auth import Principal, require_member
 from service.domain.communities import community_or_404
 from service.domain.runs import Period, firm_runs

@@ -14,9 +14,9 @@ from typing import Any
 
 from sqlalchemy.orm import Session
 
-import service.domain.timegrid as timegrid
 import service.store.queue as queue
 import service.store.repository as repo
+import service.timegrid as timegrid
 import solver
 from service.bridge import (
     AgentResult,

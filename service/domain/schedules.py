@@ -7,7 +7,7 @@ horizon: a run starts from the state the previous run predicted when no measurem
 Either may add ``"lookahead": "PT12H"`` (default: the community's lookahead when it fires): the
 window is solved that much further, and only the slot's own window is firm.
 
-:func:`tick` runs in every worker: for each active schedule, :func:`service.domain.timegrid.due`
+:func:`tick` runs in every worker: for each active schedule, :func:`service.timegrid.due`
 says what to do with the slots that came due; each decision is a ``schedule_slot`` row, unique
 per (schedule, window start), written in the same transaction as the clearing it submits — so
 any number of workers fire a slot once.  A slot missed during a downtime is fired once, late,
@@ -25,7 +25,7 @@ from sqlalchemy import select
 from sqlalchemy.exc import IntegrityError, SQLAlchemyError
 from sqlalchemy.orm import Session
 
-import service.domain.timegrid as timegrid
+import service.timegrid as timegrid
 from service.config import Settings
 from service.domain import alerts
 from service.domain.auth import Principal, require_admin

@@ -21,7 +21,7 @@ from typing import Any, Generic, Protocol, TypeVar
 
 from pydantic import ValidationError
 
-import service.domain.timegrid as timegrid
+import service.timegrid as timegrid
 from service.problems import ProblemError
 from service.store.models import Community
 

@@ -50,8 +50,8 @@ from pydantic import BaseModel
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
-import service.domain.timegrid as timegrid
 import service.store.repository as repo
+import service.timegrid as timegrid
 from service.bridge import Snapshot
 from service.domain import alerts
 from service.domain.auth import Principal, can_see_solved, require_member

@@ -347,7 +347,7 @@ class ShapingRecord(Base):
 
 class Schedule(Base):
     """A clearing the service fires itself: ``day_ahead`` (at a gate closure, the next local day)
-    or ``rolling`` (every interval, a window ahead); ``spec`` as ``service.domain.timegrid.parse_schedule``
+    or ``rolling`` (every interval, a window ahead); ``spec`` as ``service.timegrid.parse_schedule``
     reads it, in the community's time zone."""
 
     __tablename__ = "schedule"

@@ -1,4 +1,4 @@
-"""service.domain.timegrid against independent libraries: isodate, pycountry, dateutil, and brute force."""
+"""service.timegrid against independent libraries: isodate, pycountry, dateutil, and brute force."""
 
 from __future__ import annotations
 
@@ -17,8 +17,8 @@ from dateutil import tz as dtz
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from service.domain import timegrid
-from service.domain.timegrid import (
+from service import timegrid
+from service.timegrid import (
     Action,
     DayAhead,
     GridError,
@@ -238,7 +238,7 @@ def test_next_boundary_is_strictly_after() -> None:
 
 def test_timegrid_imports_no_database_web_or_numerics() -> None:
     heavy = ["fastapi", "numpy", "pydantic", "sqlalchemy", "starlette"]
-    code = f"import sys, service.domain.timegrid; print([m for m in {heavy!r} if m in sys.modules])"
+    code = f"import sys, service.timegrid; print([m for m in {heavy!r} if m in sys.modules])"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert out.strip() == "[]"
 
