@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Make sure what the test suite needs is installed: PostgreSQL's server binaries (initdb,
 # pg_ctl, postgres) for the throwaway server the tests start themselves (tests/pg.py), for the
-# dashboard's browser test Debian's chromium, and for the README tour's test curl and jq.
+# dashboard's browser test Debian's chromium, and for the tours' test curl and jq.
 # Installs from Debian's packages what is missing (only as root) and changes nothing else on the
 # machine: it never configures or starts the system's PostgreSQL cluster.
 # Never fails the build by itself: the tests say what they miss (and fail under CI=true).

@@ -1,4 +1,4 @@
-"""Money through the real server over HTTP, on SQLite and PostgreSQL: the README community's
+"""Money through the real server over HTTP, on SQLite and PostgreSQL: docs/operating.md's community's
 two-day statement checked independently, budget balance on seeded random markets with and
 without grid connections and limits, and the grid-capped case where δ_max is not needed. Driven
 through the Python client (``service.client``); the statement check reads the JSON a user gets."""
@@ -36,8 +36,8 @@ def server(tmp_path: Path, database: Path | str) -> Iterator[Server]:
         yield s
 
 
-def test_money_the_readme_communitys_two_day_statement_sums_exactly_to_its_totals(server: Server) -> None:
-    """Banksia Lane as the README builds it (section 7): quarter-hours in Sydney, AUD, a grid
+def test_money_banksia_lanes_two_day_statement_sums_exactly_to_its_totals(server: Server) -> None:
+    """Banksia Lane as docs/operating.md builds it: quarter-hours in Sydney, AUD, a grid
     connection with a time-of-use import tariff uploaded as a series, two buildings, two days cleared
     day-ahead with 12 h of lookahead, the feeder's rent returned; its statement equals λ·e of the
     runs' deliveries, computed here, row by row and in total."""

@@ -1,6 +1,8 @@
-"""The README's five-minute tour and curl tour, run as a user would: every ``sh`` block of
-those sections, in order, with bash, curl and jq, against ``microclear demo`` on a fresh
-database.  The tour promises its commands run as written; this holds it to that."""
+"""The tours, run as a user would: every ``sh`` block of docs/tour.md (the five-minute tour),
+docs/operating.md (a community day after day) and the curl tour of docs/api-tour.md, in order,
+with bash, curl and jq, against ``microclear demo`` on a fresh database.  The docs promise their
+commands run as written and print what they show; this holds them to that, reading the blocks
+from the files themselves."""
 
 from __future__ import annotations
 
@@ -25,8 +27,12 @@ pytestmark = pytest.mark.slow
 ADMIN = "tour-admin-token"
 
 
-def _blocks(readme: str, start: str, end: str) -> list[str]:
-    section = readme[readme.index(start) : readme.index(end)]
+def _blocks(path: str, start: str | None = None, end: str | None = None) -> list[str]:
+    """The ``sh`` blocks of the file at ``path`` (relative to the repository), from the heading
+    ``start`` to the heading ``end`` (or the whole file, or to its end)."""
+    text = (ROOT / path).read_text(encoding="utf-8")
+    begin = 0 if start is None else text.index(f"\n{start}\n")
+    section = text[begin : len(text) if end is None else text.index(f"\n{end}\n", begin)]
     return re.findall(r"```sh\n(.*?)```", section, re.S)
 
 
@@ -41,16 +47,20 @@ def _documents(line: str) -> list[Any]:
     return docs
 
 
-def test_readme_tour_runs_as_written(tmp_path: Path) -> None:
+def _need_bash_curl_jq() -> None:
     missing = [t for t in ("bash", "curl", "jq") if shutil.which(t) is None]
     if missing:
         if os.environ.get("CI") == "true":
-            pytest.fail(f"the README tour needs {', '.join(missing)} (scripts/ensure-services.sh installs them)")
+            pytest.fail(f"the tours need {', '.join(missing)} (scripts/ensure-services.sh installs them)")
         pytest.skip(f"missing {', '.join(missing)}")
-    readme = (ROOT / "README.md").read_text(encoding="utf-8")
-    tour = _blocks(readme, "### 1. Start", "### Who may see what")
-    api = _blocks(readme, "### API tour (curl)", "### Scaling out")
-    assert "make demo" in tour[0] and len(tour) >= 8 and len(api) == 1
+
+
+def test_docs_tours_run_as_written(tmp_path: Path) -> None:
+    _need_bash_curl_jq()
+    tour = _blocks("docs/tour.md", "## 1. Start", "## Who may see what (plots, dashboard, jobs)")
+    days = _blocks("docs/operating.md")  # continues the tour in the same shell
+    api = _blocks("docs/api-tour.md", "## API tour (curl)", "## The same tour in Python")
+    assert "make demo" in tour[0] and len(tour) >= 7 and len(days) == 2 and len(api) == 1
 
     port = free_port()
     env = service_env(tmp_path / "microclear.sqlite3", ADMIN)
@@ -62,7 +72,7 @@ def test_readme_tour_runs_as_written(tmp_path: Path) -> None:
         _serve_until_ready(f"http://127.0.0.1:{port}", proc)
         b1 = re.search(r"agent b1 token: (\S+)", proc.output())
         assert b1 is not None, proc.output()
-        script = "\n".join(["set -euo pipefail", *tour[1:], f"MICROCLEAR_ADMIN_TOKEN={ADMIN}", *api]).replace(
+        script = "\n".join(["set -euo pipefail", *tour[1:], *days, f"MICROCLEAR_ADMIN_TOKEN={ADMIN}", *api]).replace(
             "http://127.0.0.1:8000", f"http://127.0.0.1:{port}"
         )
         script = script.replace('B1="Authorization: Bearer …"', f'B1="Authorization: Bearer {b1.group(1)}"')
@@ -77,7 +87,7 @@ def test_readme_tour_runs_as_written(tmp_path: Path) -> None:
     finally:
         proc.stop()
 
-    # what the README shows, in the order it shows it
+    # what the docs show, in the order they show it
     docs = [doc for ln in out.splitlines() if ln.startswith(("{", "[")) for doc in _documents(ln)]
     lines = [d for d in docs if isinstance(d, dict)]
     tour_run = next(x for x in lines if x.get("agents") == ["h02"])
@@ -123,7 +133,7 @@ def test_readme_tour_runs_as_written(tmp_path: Path) -> None:
 
 
 def _two_days_settle_exactly(statement: dict[str, Any], day_runs: list[dict[str, Any]]) -> None:
-    """The README community's two-day statement, checked independently of settlement.py: each
+    """docs/operating.md's community's two-day statement, checked independently of settlement.py: each
     interval's firm run is the day-ahead run that delivered its day (both finished before either day
     began; a lookahead is never firm), and each row is λ_t·e_i(t) of that run, rounded once to the
     cent; the totals are the exact sums of the rows; the grid lines are the runs' g_t, y_t at their

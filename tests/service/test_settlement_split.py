@@ -32,7 +32,7 @@ def test_split_sums_exactly_and_each_share_is_within_a_cent_of_its_exact_share(
 
 def test_equal_members_get_the_odd_cent_in_turn() -> None:
     """Two identical buildings and a 1-cent balance each interval: with ties always to the first,
-    the first got every cent (the README's Banksia Lane: 0.97 against 0.17 AUD over two days)."""
+    the first got every cent (docs/operating.md's Banksia Lane: 0.97 against 0.17 AUD over two days)."""
     totals = [Decimal(0), Decimal(0), Decimal(0)]
     for k in range(300):
         shares, _ = split(CENT, [1.0, 1.0, 1.0], CENT, first=k % 3)
