@@ -1,8 +1,9 @@
 """The tours, run as a user would: every ``sh`` block of docs/tour.md (the five-minute tour),
 docs/operating.md (a community day after day) and the curl tour of docs/api-tour.md, in order,
-with bash, curl and jq, against ``microclear demo`` on a fresh database.  The docs promise their
-commands run as written and print what they show; this holds them to that, reading the blocks
-from the files themselves."""
+with bash, curl and jq, against ``microclear demo`` on a fresh database; and the README's taste
+of the API, taken from the tour, on its own fresh database.  The docs promise their commands run
+as written and print what they show; this holds them to that, reading the blocks from the files
+themselves."""
 
 from __future__ import annotations
 
@@ -53,6 +54,50 @@ def _need_bash_curl_jq() -> None:
         if os.environ.get("CI") == "true":
             pytest.fail(f"the tours need {', '.join(missing)} (scripts/ensure-services.sh installs them)")
         pytest.skip(f"missing {', '.join(missing)}")
+
+
+def _close(got: Any, shown: Any) -> bool:
+    """``got`` is what the docs show: the same keys, strings and booleans, numbers to 1e-9 relative
+    (a printed float's last digits may differ between CPUs)."""
+    if isinstance(shown, dict):
+        return isinstance(got, dict) and got.keys() == shown.keys() and all(_close(got[k], shown[k]) for k in shown)
+    if isinstance(shown, list):
+        return isinstance(got, list) and len(got) == len(shown) and all(map(_close, got, shown))
+    if isinstance(shown, float) and not isinstance(got, bool) and isinstance(got, int | float):
+        return got == pytest.approx(shown, rel=1e-9)
+    return type(got) is type(shown) and got == shown
+
+
+def test_readme_taste_of_the_api_runs_as_written_and_prints_what_it_shows(tmp_path: Path) -> None:
+    """The README's "A taste of the API": its ``sh`` block, with ``MICROCLEAR_ADMIN_TOKEN`` set as
+    it asks, against ``make demo``'s ``microclear demo`` on a fresh database, prints exactly the
+    answers it shows under its commands (``# {…}``)."""
+    _need_bash_curl_jq()
+    (block,) = _blocks("README.md", "## A taste of the API", "## Where to go next")
+    shown = [json.loads(ln[2:]) for ln in block.splitlines() if ln.startswith(("# {", "# ["))]
+    assert len(shown) >= 3 and "/clear" in block
+    port = free_port()
+    env = service_env(tmp_path / "microclear.sqlite3", ADMIN)
+    proc = Process(
+        ["demo", "--port", str(port), "--log-level", "warning"], env=env, cwd=tmp_path, log=tmp_path / "d.log"
+    )
+    try:
+        _wait_for_curl(proc)
+        _serve_until_ready(f"http://127.0.0.1:{port}", proc)
+        script = "set -euo pipefail\n" + block.replace("http://127.0.0.1:8000", f"http://127.0.0.1:{port}")
+        run = subprocess.run(
+            ["bash", "-c", script],
+            cwd=tmp_path,
+            capture_output=True,
+            text=True,
+            timeout=300,
+            env={**os.environ, "MICROCLEAR_ADMIN_TOKEN": ADMIN},
+        )
+    finally:
+        proc.stop()
+    assert run.returncode == 0 and run.stderr == "", run.stdout + run.stderr
+    got = [json.loads(ln) for ln in run.stdout.splitlines()]
+    assert len(got) == len(shown) and all(map(_close, got, shown)), run.stdout
 
 
 def test_docs_tours_run_as_written(tmp_path: Path) -> None:
