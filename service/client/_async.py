@@ -1,4 +1,5 @@
-"""The asynchronous client, :class:`AsyncClient`: :class:`~service.client.Client`'s calls, awaited."""
+# The source of _sync.py: scripts/unasync.py writes it from this file (edit here, then run the script).
+"""The asynchronous client, :class:`AsyncClient`: every call of the API, on ``httpx.AsyncClient``."""
 
 from __future__ import annotations
 
@@ -41,12 +42,9 @@ T = TypeVar("T")
 
 
 class AsyncClient:
-    """:class:`~service.client.Client` on ``httpx.AsyncClient``: the same calls, each a coroutine
-    (``sleep`` is awaited).
-
-    A client of one microclear service (``base_url``) as one caller (``token``: the admin
-    token, an agent's token or an enrollment key; :meth:`with_token` for another caller on the
-    same connections).
+    """The asynchronous client of one microclear service (``base_url``), on ``httpx.AsyncClient``,
+    as one caller (``token``: the admin token, an agent's token or an enrollment key;
+    :meth:`with_token` for another caller on the same connections).
 
     Every call returns the service's answer as its Read model of :mod:`service.schemas` and
     raises :class:`MicroclearError` for any error.  A write on an idempotent route carries a
@@ -95,6 +93,8 @@ class AsyncClient:
         )
 
     async def aclose(self) -> None:
+        """Close the client's connections, unless it was given them (``http``: their owner closes them);
+        ``async with`` closes them on exit."""
         if self._owns_http:
             await self._http.aclose()
 
@@ -191,6 +191,8 @@ class AsyncClient:
         return await self.send(self._calls.list_communities(limit, after))
 
     async def get_community(self, community_id: int) -> api.CommunityRead:
+        """``GET /communities/{id}`` (admin or the community's agents): its settings; 404 ``not-found``
+        if there is no such community."""
         return await self.send(self._calls.get_community(community_id))
 
     async def update_community(self, community_id: int, body: Body) -> api.CommunityRead:
@@ -198,6 +200,7 @@ class AsyncClient:
         return await self.send(self._calls.update_community(community_id, body))
 
     async def community_history(self, community_id: int) -> list[api.CommunityChangeRead]:
+        """``GET /communities/{id}/history`` (admin): every change of the community's settings, oldest first."""
         return await self.send(self._calls.community_history(community_id))
 
     # --- agents -----------------------------------------------------------------------
@@ -207,9 +210,12 @@ class AsyncClient:
         return await self.send(self._calls.register_agent(community_id, body))
 
     async def list_agents(self, community_id: int) -> list[api.AgentRead]:
+        """``GET /communities/{id}/agents`` (admin): the community's agents."""
         return await self.send(self._calls.list_agents(community_id))
 
     async def get_agent(self, community_id: int, agent_id: int) -> api.AgentRead:
+        """``GET /communities/{id}/agents/{agent_id}`` (the agent itself or the admin): its description; 404
+        ``not-found`` if the community has no such agent, 403 ``forbidden`` for another agent."""
         return await self.send(self._calls.get_agent(community_id, agent_id))
 
     async def update_agent(self, community_id: int, agent_id: int, body: Body) -> api.AgentRead:
@@ -217,6 +223,8 @@ class AsyncClient:
         return await self.send(self._calls.update_agent(community_id, agent_id, body))
 
     async def delete_agent(self, community_id: int, agent_id: int) -> None:
+        """``DELETE /communities/{id}/agents/{agent_id}`` (the agent itself or the admin): remove the agent
+        (the service answers 204; the call returns None)."""
         await self.send(self._calls.delete_agent(community_id, agent_id))
 
     async def agent_history(self, community_id: int, agent_id: int) -> list[api.AgentChangeRead]:
@@ -240,9 +248,13 @@ class AsyncClient:
         return await self.send(self._calls.put_forecast(community_id, agent_id, body))
 
     async def get_forecast(self, community_id: int, agent_id: int) -> api.ForecastRead:
+        """``GET …/agents/{agent_id}/forecast`` (the agent itself or the admin): its latest PV forecast; 404
+        ``not-found`` before its first upload."""
         return await self.send(self._calls.get_forecast(community_id, agent_id))
 
     async def list_forecasts(self, community_id: int, agent_id: int) -> list[api.ForecastRead]:
+        """``GET …/agents/{agent_id}/forecasts`` (the agent itself or the admin): every version of its PV
+        forecast, oldest first."""
         return await self.send(self._calls.list_forecasts(community_id, agent_id))
 
     async def put_ambient(self, community_id: int, agent_id: int, body: SeriesBody) -> api.AmbientRead:
@@ -250,6 +262,8 @@ class AsyncClient:
         return await self.send(self._calls.put_ambient(community_id, agent_id, body))
 
     async def list_ambient(self, community_id: int, agent_id: int) -> list[api.AmbientRead]:
+        """``GET …/agents/{agent_id}/ambient`` (the agent itself or the admin): every ambient-temperature
+        upload of the building, oldest first."""
         return await self.send(self._calls.list_ambient(community_id, agent_id))
 
     async def put_metered(self, community_id: int, agent_id: int, body: SeriesBody) -> api.MeteredRead:
@@ -257,6 +271,8 @@ class AsyncClient:
         return await self.send(self._calls.put_metered(community_id, agent_id, body))
 
     async def list_metered(self, community_id: int, agent_id: int) -> list[api.MeteredRead]:
+        """``GET …/agents/{agent_id}/metered`` (the agent itself or the admin): every metered upload of the
+        building, oldest first."""
         return await self.send(self._calls.list_metered(community_id, agent_id))
 
     async def put_state(self, community_id: int, agent_id: int, body: Body) -> api.StateRead:
@@ -264,6 +280,8 @@ class AsyncClient:
         return await self.send(self._calls.put_state(community_id, agent_id, body))
 
     async def get_state(self, community_id: int, agent_id: int) -> api.StateRead:
+        """``GET …/agents/{agent_id}/state`` (the agent itself or the admin): its latest measured state; 404
+        ``not-found`` before its first report."""
         return await self.send(self._calls.get_state(community_id, agent_id))
 
     # --- the grid connection's series ---------------------------------------------------
@@ -273,6 +291,8 @@ class AsyncClient:
         return await self.send(self._calls.put_tariff(community_id, quantity, body))
 
     async def list_tariffs(self, community_id: int, quantity: api.TariffQuantity) -> list[api.TariffRead]:
+        """``GET /communities/{id}/grid/series/{quantity}`` (admin or the community's agents): every upload
+        of that series of the grid connection, oldest first."""
         return await self.send(self._calls.list_tariffs(community_id, quantity))
 
     # --- clearing -----------------------------------------------------------------------
@@ -308,7 +328,11 @@ class AsyncClient:
         return await self.wait_for_run(location(response), timeout=timeout, first_delay=pause or self.poll_seconds)
 
     async def wait_for_run(
-        self, run: int | str, *, timeout: float = 600.0, first_delay: float | None = None
+        self,
+        run: int | str,
+        *,
+        timeout: float = 600.0,
+        first_delay: float | None = None,
     ) -> api.RunRead:
         """Poll a run (its id or ``Location``) until it finished, after ``first_delay`` seconds if
         given, then after each answer's ``Retry-After`` or every ``poll_seconds``; a failed run
@@ -327,6 +351,9 @@ class AsyncClient:
             await self.sleep(retry_after_seconds(response) or self.poll_seconds)
 
     async def get_run(self, run_id: int) -> api.RunRead:
+        """``GET /clearings/{run_id}`` (admin or the agents of its community): the run as it is now, queued,
+        running or finished (a failed run is returned, not raised: :meth:`wait_for_run` raises it); 404
+        ``not-found`` if there is no such run."""
         return await self.send(self._calls.get_run(run_id))
 
     async def list_runs(
@@ -360,6 +387,8 @@ class AsyncClient:
         return await self.send(self._calls.price_curve(community_id, start, end))
 
     async def price_curve_csv(self, community_id: int, start: datetime, end: datetime) -> str:
+        """``GET /communities/{id}/prices?format=csv``: :meth:`price_curve` as CSV text
+        (``start,end,price_<CUR>_per_kWh,run_id``; price and run empty where no run cleared the interval)."""
         return await self.send(self._calls.price_curve_csv(community_id, start, end))
 
     async def statement(self, community_id: int, start: datetime, end: datetime) -> api.StatementRead:
@@ -367,6 +396,8 @@ class AsyncClient:
         return await self.send(self._calls.statement(community_id, start, end))
 
     async def statement_csv(self, community_id: int, start: datetime, end: datetime) -> str:
+        """``GET /communities/{id}/statements?format=csv``: :meth:`statement`'s lines as CSV text, interval
+        by interval (``start,end,line,agent_id,name,price_<CUR>_per_kWh,energy_kWh,amount_<CUR>,run_id``)."""
         return await self.send(self._calls.statement_csv(community_id, start, end))
 
     # --- plots ----------------------------------------------------------------------------
@@ -410,13 +441,21 @@ class AsyncClient:
         return await self.send(self._calls.submit_delta_max(community_id, plain))
 
     async def latest_delta_max(self, community_id: int) -> api.ShapingRead:
+        """``GET /admin/communities/{id}/delta-max`` (admin): the latest δ_max computed; 404 ``not-found``
+        before the first."""
         return await self.send(self._calls.latest_delta_max(community_id))
 
     async def get_job(self, job_id: int) -> api.JobRead:
+        """``GET /jobs/{job_id}`` (admin; an agent for its community's clearing jobs): the job and its
+        progress as they are now (a failed job is returned, not raised: :meth:`wait_for_job` raises it)."""
         return await self.send(self._calls.get_job(job_id))
 
     async def wait_for_job(
-        self, job_id: int, *, timeout: float = 600.0, first_delay: float | None = None
+        self,
+        job_id: int,
+        *,
+        timeout: float = 600.0,
+        first_delay: float | None = None,
     ) -> api.JobRead:
         """Poll a job until it finished (as :meth:`wait_for_run`); a failed job raises its problem."""
         call = self._calls.get_job(job_id)
@@ -455,15 +494,22 @@ class AsyncClient:
         return await self.send(self._calls.create_schedule(community_id, body))
 
     async def list_schedules(self, community_id: int) -> list[api.ScheduleRead]:
+        """``GET /communities/{id}/schedules`` (admin): the community's schedules."""
         return await self.send(self._calls.list_schedules(community_id))
 
     async def update_schedule(self, community_id: int, schedule_id: int, body: Body) -> api.ScheduleRead:
+        """``PATCH /communities/{id}/schedules/{schedule_id}`` (admin): pause or resume the schedule
+        (``{"paused": true}``; a resumed schedule does not fire the slots it missed)."""
         return await self.send(self._calls.update_schedule(community_id, schedule_id, body))
 
     async def delete_schedule(self, community_id: int, schedule_id: int) -> None:
+        """``DELETE /communities/{id}/schedules/{schedule_id}`` (admin): delete the schedule (the service
+        answers 204; the call returns None)."""
         await self.send(self._calls.delete_schedule(community_id, schedule_id))
 
     async def list_schedule_slots(self, community_id: int, schedule_id: int) -> list[api.ScheduleSlotRead]:
+        """``GET …/schedules/{schedule_id}/slots`` (admin): what the schedule did with each window (fire,
+        late, skip, failed), oldest window first."""
         return await self.send(self._calls.list_schedule_slots(community_id, schedule_id))
 
     # --- alerts ----------------------------------------------------------------------------
@@ -486,6 +532,8 @@ class AsyncClient:
         return await self.send(call)
 
     async def acknowledge_alert(self, community_id: int, alert_id: int) -> api.AlertRead:
+        """``POST …/alerts/{alert_id}/acknowledge`` (admin): the alert, marked seen; acknowledging it
+        again keeps the first acknowledgement."""
         return await self.send(self._calls.acknowledge_alert(community_id, alert_id))
 
     async def create_webhook(self, community_id: int, body: Body) -> api.WebhookRead:
@@ -493,12 +541,17 @@ class AsyncClient:
         return await self.send(self._calls.create_webhook(community_id, body))
 
     async def list_webhooks(self, community_id: int) -> list[api.WebhookRead]:
+        """``GET /communities/{id}/webhooks`` (admin): the community's webhooks, without their secrets."""
         return await self.send(self._calls.list_webhooks(community_id))
 
     async def delete_webhook(self, community_id: int, webhook_id: int) -> None:
+        """``DELETE /communities/{id}/webhooks/{webhook_id}`` (admin): stop sending to the webhook; its
+        pending deliveries go with it (the service answers 204; the call returns None)."""
         await self.send(self._calls.delete_webhook(community_id, webhook_id))
 
     async def list_webhook_deliveries(self, community_id: int, webhook_id: int) -> list[api.DeliveryRead]:
+        """``GET …/webhooks/{webhook_id}/deliveries`` (admin): what was sent to the webhook and how it
+        went, newest first."""
         return await self.send(self._calls.list_webhook_deliveries(community_id, webhook_id))
 
     # --- OpenADR 3: the read-only VTN subset ------------------------------------------------
@@ -508,6 +561,8 @@ class AsyncClient:
         return await self.send(self._calls.openadr_programs(skip, limit))
 
     async def openadr_program(self, program_id: str | int) -> api.OpenADRProgram:
+        """``GET /openadr3/3.0.1/programs/{programID}``: one community as an OpenADR 3 program; 404
+        ``not-found`` if the caller may see no such program."""
         return await self.send(self._calls.openadr_program(str(program_id)))
 
     async def openadr_events(
@@ -518,12 +573,18 @@ class AsyncClient:
         return await self.send(self._calls.openadr_events(pid, skip, limit))
 
     async def openadr_event(self, event_id: str | int) -> api.OpenADREvent:
+        """``GET /openadr3/3.0.1/events/{eventID}``: one PRICE event (a run's share of its community's price
+        curve); 404 ``not-found`` when the run has none, 403 ``forbidden`` for another community's run."""
         return await self.send(self._calls.openadr_event(str(event_id)))
 
     # --- the dashboard ------------------------------------------------------------------------
 
     async def dashboard_page(self, community_id: int) -> str:
+        """``GET /communities/{id}/dashboard``: the community dashboard, an HTML page (it takes no token:
+        the page signs in with one)."""
         return await self.send(self._calls.dashboard_page(community_id))
 
     async def dashboard_data(self, community_id: int) -> api.DashboardRead:
+        """``GET /communities/{id}/dashboard/data``: what the dashboard shows (admin: everything; an agent:
+        the prices and its own data)."""
         return await self.send(self._calls.dashboard_data(community_id))

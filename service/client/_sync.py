@@ -1,4 +1,5 @@
-"""The synchronous client, :class:`Client`."""
+# Generated from _async.py by scripts/unasync.py — do not edit
+"""The synchronous client, :class:`Client`: every call of the API, on ``httpx.Client``."""
 
 from __future__ import annotations
 
@@ -40,9 +41,9 @@ T = TypeVar("T")
 
 
 class Client:
-    """A client of one microclear service (``base_url``) as one caller (``token``: the admin
-    token, an agent's token or an enrollment key; :meth:`with_token` for another caller on the
-    same connections).
+    """The synchronous client of one microclear service (``base_url``), on ``httpx.Client``,
+    as one caller (``token``: the admin token, an agent's token or an enrollment key;
+    :meth:`with_token` for another caller on the same connections).
 
     Every call returns the service's answer as its Read model of :mod:`service.schemas` and
     raises :class:`MicroclearError` for any error.  A write on an idempotent route carries a
@@ -91,6 +92,8 @@ class Client:
         )
 
     def close(self) -> None:
+        """Close the client's connections, unless it was given them (``http``: their owner closes them);
+        ``with`` closes them on exit."""
         if self._owns_http:
             self._http.close()
 
@@ -187,6 +190,8 @@ class Client:
         return self.send(self._calls.list_communities(limit, after))
 
     def get_community(self, community_id: int) -> api.CommunityRead:
+        """``GET /communities/{id}`` (admin or the community's agents): its settings; 404 ``not-found``
+        if there is no such community."""
         return self.send(self._calls.get_community(community_id))
 
     def update_community(self, community_id: int, body: Body) -> api.CommunityRead:
@@ -194,6 +199,7 @@ class Client:
         return self.send(self._calls.update_community(community_id, body))
 
     def community_history(self, community_id: int) -> list[api.CommunityChangeRead]:
+        """``GET /communities/{id}/history`` (admin): every change of the community's settings, oldest first."""
         return self.send(self._calls.community_history(community_id))
 
     # --- agents -----------------------------------------------------------------------
@@ -203,9 +209,12 @@ class Client:
         return self.send(self._calls.register_agent(community_id, body))
 
     def list_agents(self, community_id: int) -> list[api.AgentRead]:
+        """``GET /communities/{id}/agents`` (admin): the community's agents."""
         return self.send(self._calls.list_agents(community_id))
 
     def get_agent(self, community_id: int, agent_id: int) -> api.AgentRead:
+        """``GET /communities/{id}/agents/{agent_id}`` (the agent itself or the admin): its description; 404
+        ``not-found`` if the community has no such agent, 403 ``forbidden`` for another agent."""
         return self.send(self._calls.get_agent(community_id, agent_id))
 
     def update_agent(self, community_id: int, agent_id: int, body: Body) -> api.AgentRead:
@@ -213,6 +222,8 @@ class Client:
         return self.send(self._calls.update_agent(community_id, agent_id, body))
 
     def delete_agent(self, community_id: int, agent_id: int) -> None:
+        """``DELETE /communities/{id}/agents/{agent_id}`` (the agent itself or the admin): remove the agent
+        (the service answers 204; the call returns None)."""
         self.send(self._calls.delete_agent(community_id, agent_id))
 
     def agent_history(self, community_id: int, agent_id: int) -> list[api.AgentChangeRead]:
@@ -236,9 +247,13 @@ class Client:
         return self.send(self._calls.put_forecast(community_id, agent_id, body))
 
     def get_forecast(self, community_id: int, agent_id: int) -> api.ForecastRead:
+        """``GET …/agents/{agent_id}/forecast`` (the agent itself or the admin): its latest PV forecast; 404
+        ``not-found`` before its first upload."""
         return self.send(self._calls.get_forecast(community_id, agent_id))
 
     def list_forecasts(self, community_id: int, agent_id: int) -> list[api.ForecastRead]:
+        """``GET …/agents/{agent_id}/forecasts`` (the agent itself or the admin): every version of its PV
+        forecast, oldest first."""
         return self.send(self._calls.list_forecasts(community_id, agent_id))
 
     def put_ambient(self, community_id: int, agent_id: int, body: SeriesBody) -> api.AmbientRead:
@@ -246,6 +261,8 @@ class Client:
         return self.send(self._calls.put_ambient(community_id, agent_id, body))
 
     def list_ambient(self, community_id: int, agent_id: int) -> list[api.AmbientRead]:
+        """``GET …/agents/{agent_id}/ambient`` (the agent itself or the admin): every ambient-temperature
+        upload of the building, oldest first."""
         return self.send(self._calls.list_ambient(community_id, agent_id))
 
     def put_metered(self, community_id: int, agent_id: int, body: SeriesBody) -> api.MeteredRead:
@@ -253,6 +270,8 @@ class Client:
         return self.send(self._calls.put_metered(community_id, agent_id, body))
 
     def list_metered(self, community_id: int, agent_id: int) -> list[api.MeteredRead]:
+        """``GET …/agents/{agent_id}/metered`` (the agent itself or the admin): every metered upload of the
+        building, oldest first."""
         return self.send(self._calls.list_metered(community_id, agent_id))
 
     def put_state(self, community_id: int, agent_id: int, body: Body) -> api.StateRead:
@@ -260,6 +279,8 @@ class Client:
         return self.send(self._calls.put_state(community_id, agent_id, body))
 
     def get_state(self, community_id: int, agent_id: int) -> api.StateRead:
+        """``GET …/agents/{agent_id}/state`` (the agent itself or the admin): its latest measured state; 404
+        ``not-found`` before its first report."""
         return self.send(self._calls.get_state(community_id, agent_id))
 
     # --- the grid connection's series ---------------------------------------------------
@@ -269,6 +290,8 @@ class Client:
         return self.send(self._calls.put_tariff(community_id, quantity, body))
 
     def list_tariffs(self, community_id: int, quantity: api.TariffQuantity) -> list[api.TariffRead]:
+        """``GET /communities/{id}/grid/series/{quantity}`` (admin or the community's agents): every upload
+        of that series of the grid connection, oldest first."""
         return self.send(self._calls.list_tariffs(community_id, quantity))
 
     # --- clearing -----------------------------------------------------------------------
@@ -303,7 +326,13 @@ class Client:
         pause = retry_after_seconds(response)
         return self.wait_for_run(location(response), timeout=timeout, first_delay=pause or self.poll_seconds)
 
-    def wait_for_run(self, run: int | str, *, timeout: float = 600.0, first_delay: float | None = None) -> api.RunRead:
+    def wait_for_run(
+        self,
+        run: int | str,
+        *,
+        timeout: float = 600.0,
+        first_delay: float | None = None,
+    ) -> api.RunRead:
         """Poll a run (its id or ``Location``) until it finished, after ``first_delay`` seconds if
         given, then after each answer's ``Retry-After`` or every ``poll_seconds``; a failed run
         raises its problem, and ``timeout`` seconds without an end raise ``timeout``."""
@@ -321,6 +350,9 @@ class Client:
             self.sleep(retry_after_seconds(response) or self.poll_seconds)
 
     def get_run(self, run_id: int) -> api.RunRead:
+        """``GET /clearings/{run_id}`` (admin or the agents of its community): the run as it is now, queued,
+        running or finished (a failed run is returned, not raised: :meth:`wait_for_run` raises it); 404
+        ``not-found`` if there is no such run."""
         return self.send(self._calls.get_run(run_id))
 
     def list_runs(
@@ -354,6 +386,8 @@ class Client:
         return self.send(self._calls.price_curve(community_id, start, end))
 
     def price_curve_csv(self, community_id: int, start: datetime, end: datetime) -> str:
+        """``GET /communities/{id}/prices?format=csv``: :meth:`price_curve` as CSV text
+        (``start,end,price_<CUR>_per_kWh,run_id``; price and run empty where no run cleared the interval)."""
         return self.send(self._calls.price_curve_csv(community_id, start, end))
 
     def statement(self, community_id: int, start: datetime, end: datetime) -> api.StatementRead:
@@ -361,6 +395,8 @@ class Client:
         return self.send(self._calls.statement(community_id, start, end))
 
     def statement_csv(self, community_id: int, start: datetime, end: datetime) -> str:
+        """``GET /communities/{id}/statements?format=csv``: :meth:`statement`'s lines as CSV text, interval
+        by interval (``start,end,line,agent_id,name,price_<CUR>_per_kWh,energy_kWh,amount_<CUR>,run_id``)."""
         return self.send(self._calls.statement_csv(community_id, start, end))
 
     # --- plots ----------------------------------------------------------------------------
@@ -404,12 +440,22 @@ class Client:
         return self.send(self._calls.submit_delta_max(community_id, plain))
 
     def latest_delta_max(self, community_id: int) -> api.ShapingRead:
+        """``GET /admin/communities/{id}/delta-max`` (admin): the latest δ_max computed; 404 ``not-found``
+        before the first."""
         return self.send(self._calls.latest_delta_max(community_id))
 
     def get_job(self, job_id: int) -> api.JobRead:
+        """``GET /jobs/{job_id}`` (admin; an agent for its community's clearing jobs): the job and its
+        progress as they are now (a failed job is returned, not raised: :meth:`wait_for_job` raises it)."""
         return self.send(self._calls.get_job(job_id))
 
-    def wait_for_job(self, job_id: int, *, timeout: float = 600.0, first_delay: float | None = None) -> api.JobRead:
+    def wait_for_job(
+        self,
+        job_id: int,
+        *,
+        timeout: float = 600.0,
+        first_delay: float | None = None,
+    ) -> api.JobRead:
         """Poll a job until it finished (as :meth:`wait_for_run`); a failed job raises its problem."""
         call = self._calls.get_job(job_id)
         deadline = self.clock() + timeout
@@ -447,15 +493,22 @@ class Client:
         return self.send(self._calls.create_schedule(community_id, body))
 
     def list_schedules(self, community_id: int) -> list[api.ScheduleRead]:
+        """``GET /communities/{id}/schedules`` (admin): the community's schedules."""
         return self.send(self._calls.list_schedules(community_id))
 
     def update_schedule(self, community_id: int, schedule_id: int, body: Body) -> api.ScheduleRead:
+        """``PATCH /communities/{id}/schedules/{schedule_id}`` (admin): pause or resume the schedule
+        (``{"paused": true}``; a resumed schedule does not fire the slots it missed)."""
         return self.send(self._calls.update_schedule(community_id, schedule_id, body))
 
     def delete_schedule(self, community_id: int, schedule_id: int) -> None:
+        """``DELETE /communities/{id}/schedules/{schedule_id}`` (admin): delete the schedule (the service
+        answers 204; the call returns None)."""
         self.send(self._calls.delete_schedule(community_id, schedule_id))
 
     def list_schedule_slots(self, community_id: int, schedule_id: int) -> list[api.ScheduleSlotRead]:
+        """``GET …/schedules/{schedule_id}/slots`` (admin): what the schedule did with each window (fire,
+        late, skip, failed), oldest window first."""
         return self.send(self._calls.list_schedule_slots(community_id, schedule_id))
 
     # --- alerts ----------------------------------------------------------------------------
@@ -478,6 +531,8 @@ class Client:
         return self.send(call)
 
     def acknowledge_alert(self, community_id: int, alert_id: int) -> api.AlertRead:
+        """``POST …/alerts/{alert_id}/acknowledge`` (admin): the alert, marked seen; acknowledging it
+        again keeps the first acknowledgement."""
         return self.send(self._calls.acknowledge_alert(community_id, alert_id))
 
     def create_webhook(self, community_id: int, body: Body) -> api.WebhookRead:
@@ -485,12 +540,17 @@ class Client:
         return self.send(self._calls.create_webhook(community_id, body))
 
     def list_webhooks(self, community_id: int) -> list[api.WebhookRead]:
+        """``GET /communities/{id}/webhooks`` (admin): the community's webhooks, without their secrets."""
         return self.send(self._calls.list_webhooks(community_id))
 
     def delete_webhook(self, community_id: int, webhook_id: int) -> None:
+        """``DELETE /communities/{id}/webhooks/{webhook_id}`` (admin): stop sending to the webhook; its
+        pending deliveries go with it (the service answers 204; the call returns None)."""
         self.send(self._calls.delete_webhook(community_id, webhook_id))
 
     def list_webhook_deliveries(self, community_id: int, webhook_id: int) -> list[api.DeliveryRead]:
+        """``GET …/webhooks/{webhook_id}/deliveries`` (admin): what was sent to the webhook and how it
+        went, newest first."""
         return self.send(self._calls.list_webhook_deliveries(community_id, webhook_id))
 
     # --- OpenADR 3: the read-only VTN subset ------------------------------------------------
@@ -500,6 +560,8 @@ class Client:
         return self.send(self._calls.openadr_programs(skip, limit))
 
     def openadr_program(self, program_id: str | int) -> api.OpenADRProgram:
+        """``GET /openadr3/3.0.1/programs/{programID}``: one community as an OpenADR 3 program; 404
+        ``not-found`` if the caller may see no such program."""
         return self.send(self._calls.openadr_program(str(program_id)))
 
     def openadr_events(
@@ -510,12 +572,18 @@ class Client:
         return self.send(self._calls.openadr_events(pid, skip, limit))
 
     def openadr_event(self, event_id: str | int) -> api.OpenADREvent:
+        """``GET /openadr3/3.0.1/events/{eventID}``: one PRICE event (a run's share of its community's price
+        curve); 404 ``not-found`` when the run has none, 403 ``forbidden`` for another community's run."""
         return self.send(self._calls.openadr_event(str(event_id)))
 
     # --- the dashboard ------------------------------------------------------------------------
 
     def dashboard_page(self, community_id: int) -> str:
+        """``GET /communities/{id}/dashboard``: the community dashboard, an HTML page (it takes no token:
+        the page signs in with one)."""
         return self.send(self._calls.dashboard_page(community_id))
 
     def dashboard_data(self, community_id: int) -> api.DashboardRead:
+        """``GET /communities/{id}/dashboard/data``: what the dashboard shows (admin: everything; an agent:
+        the prices and its own data)."""
         return self.send(self._calls.dashboard_data(community_id))
