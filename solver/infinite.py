@@ -51,7 +51,7 @@ from .errors import InfeasibleError, InvalidMarketError, NumericalError
 from .lq import LQProblem, build, steady_input
 from .model import Agent, FloatArray, Market
 from .result import ClearingResult
-from .riccati import LQRGain, lqr_gain
+from .riccati import DARE_TOL, PBH_TOL, LQRGain, check_stabilisable, lqr_gain
 
 #: first horizon tried (raised to the length of the longest supply list)
 INITIAL_HORIZON = 20
@@ -269,3 +269,20 @@ def clear_infinite(
         "closed_loop_spectral_radius": {g.name: g.spectral_radius for g in gains},
     }
     return dataclasses.replace(result, infinite=info)
+
+
+#: the per-agent DARE lives in solver.riccati; its names stay importable from here
+__all__ = [
+    "DARE_TOL",
+    "INITIAL_HORIZON",
+    "MAX_HORIZON",
+    "PBH_TOL",
+    "InvariantSets",
+    "LQRGain",
+    "check_stabilisable",
+    "clear_infinite",
+    "ellipsoid_level",
+    "invariant_sets",
+    "lqr_gain",
+    "zero_after",
+]
