@@ -311,7 +311,9 @@ def load_demo(settings: Settings, example: Traversable = EXAMPLE) -> tuple[int, 
 
     Returns (community id, agent name → token for newly created agents).
     """
-    import service.domain.communities as registry
+    import service.domain.agents as agents
+    import service.domain.communities as communities
+    import service.domain.uploads as uploads
     import service.store.repository as repo
     from service.domain.auth import Principal
     from service.schemas import AgentCreate, CommunityCreate, ForecastPut
@@ -326,7 +328,7 @@ def load_demo(settings: Settings, example: Traversable = EXAMPLE) -> tuple[int, 
             existing = repo.community_by_name(session, DEMO_COMMUNITY)
             if existing is not None:
                 return existing.id, tokens
-            community = registry.create_community(
+            community = communities.create_community(
                 session,
                 admin,
                 CommunityCreate(
@@ -338,13 +340,13 @@ def load_demo(settings: Settings, example: Traversable = EXAMPLE) -> tuple[int, 
                 ),
             )
             for a in scenario["agents"]:
-                created = registry.register_agent(
+                created = agents.register_agent(
                     session,
                     admin,
                     community.id,
                     AgentCreate(**{k: a[k] for k in ("name", "A", "B", "H", "R", "x0", "q")}),
                 )
-                registry.put_forecast(session, admin, community.id, created.id, ForecastPut(supply_kwh=a["supply"]))
+                uploads.put_forecast(session, admin, community.id, created.id, ForecastPut(supply_kwh=a["supply"]))
                 tokens[created.name] = created.token
             return community.id, tokens
     finally:

@@ -19,6 +19,7 @@ import service.domain.communities as communities
 import service.domain.jobs as jobs
 import service.domain.runs as runs
 import service.domain.settlement as settlement
+import service.domain.uploads as uploads
 import service.store.repository as repo
 import service.timegrid as timegrid
 from service.bridge import q_norm
@@ -217,7 +218,7 @@ def dashboard_data(session: Session, p: Principal, community_id: int) -> Dashboa
                 name=a.name,
                 q_norm=norm,
                 above_shaping_cap=c.cap_delta_max is not None and norm > c.cap_delta_max,
-                forecast=communities.forecast_read(f) if f is not None else None,
+                forecast=uploads.forecast_read(f) if f is not None else None,
             )
         )
     active = jobs.unfinished_jobs(session, p, community_id)

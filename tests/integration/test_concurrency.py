@@ -195,7 +195,8 @@ def _seed_community(db_path: Path, name: str, agents: int) -> tuple[int, int]:
     """A community of ``agents`` copies of the paper's b1 (N = 6) with forecasts, written
     straight into the database (registering 400 agents over HTTP would dominate the test):
     (community id, one agent's id)."""
-    from service.domain import communities
+    from service.domain import communities, uploads
+    from service.domain.agents import register_agent
     from service.domain.auth import Principal
     from service.schemas import AgentCreate, CommunityCreate, ForecastPut
     from service.store import db
@@ -210,8 +211,8 @@ def _seed_community(db_path: Path, name: str, agents: int) -> tuple[int, int]:
             first = 0
             for i in range(agents):
                 body = AgentCreate(name=f"b{i}", **{k: a[k] for k in ("A", "B", "H", "R", "x0", "q")})
-                created = communities.register_agent(s, admin, c.id, body)
-                communities.put_forecast(s, admin, c.id, created.id, ForecastPut(supply_kwh=a["supply"]))
+                created = register_agent(s, admin, c.id, body)
+                uploads.put_forecast(s, admin, c.id, created.id, ForecastPut(supply_kwh=a["supply"]))
                 first = first or created.id
             return c.id, first
     finally:

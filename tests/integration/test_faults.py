@@ -21,7 +21,7 @@ import httpx
 import pytest
 from sqlalchemy import Engine, func, select
 
-from service.domain import communities as registry
+from service.domain import agents, communities, uploads
 from service.domain import runs as jobs
 from service.domain.auth import Principal
 from service.schemas import AgentCreate, ClearRequest, CommunityCreate, ForecastPut
@@ -68,10 +68,10 @@ FORECAST_HOURS = 400
 
 def _tiny_community(factory: db.SessionFactory) -> int:
     with db.unit_of_work(factory) as s:
-        c = registry.create_community(s, ADMIN_P, CommunityCreate(name="tiny", horizon=2, price_threshold=20.0))
-        a = registry.register_agent(s, ADMIN_P, c.id, AgentCreate(**TINY_AGENT))  # type: ignore[arg-type]
+        c = communities.create_community(s, ADMIN_P, CommunityCreate(name="tiny", horizon=2, price_threshold=20.0))
+        a = agents.register_agent(s, ADMIN_P, c.id, AgentCreate(**TINY_AGENT))  # type: ignore[arg-type]
         series = ForecastPut(start=c.start, values=[1.0, 2.0] * (FORECAST_HOURS // 2))
-        registry.put_forecast(s, ADMIN_P, c.id, a.id, series)
+        uploads.put_forecast(s, ADMIN_P, c.id, a.id, series)
         return c.id
 
 
@@ -81,7 +81,7 @@ _next_window = itertools.count()
 def _submit(factory: db.SessionFactory, community_id: int, n: int) -> list[int]:
     """n different clearings (windows one hour apart: identical clearings would join one job)."""
     with db.unit_of_work(factory) as s:
-        origin = registry.community_or_404(s, community_id).start_at
+        origin = communities.community_or_404(s, community_id).start_at
         out = []
         for _ in range(n):
             start = origin + timedelta(hours=next(_next_window) % (FORECAST_HOURS - 2))

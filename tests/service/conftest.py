@@ -11,7 +11,7 @@ from pydantic import SecretStr
 
 import service.clock as clock
 from service.config import Settings
-from service.domain import communities
+from service.domain import agents, communities, uploads
 from service.domain.auth import Principal
 from service.schemas import AgentCreate, CommunityCreate, ForecastPut
 from service.store import db
@@ -42,9 +42,9 @@ def paper_community(factory: db.SessionFactory, *, forecasts: bool = True, name:
             s, ADMIN, CommunityCreate(name=name, horizon=6, price_threshold=20.0, terminal="stage")
         )
         for a in PAPER["agents"]:
-            created = communities.register_agent(s, ADMIN, c.id, AgentCreate(**paper_agent(a["name"])))
+            created = agents.register_agent(s, ADMIN, c.id, AgentCreate(**paper_agent(a["name"])))
             if forecasts:
-                communities.put_forecast(s, ADMIN, c.id, created.id, ForecastPut(supply_kwh=a["supply"]))
+                uploads.put_forecast(s, ADMIN, c.id, created.id, ForecastPut(supply_kwh=a["supply"]))
         return c.id
 
 

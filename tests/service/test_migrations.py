@@ -272,7 +272,7 @@ def test_migration_0008_converts_stored_json_to_version_3_and_back_and_refuses_t
     from sqlalchemy import text
 
     from service.bridge import ClearingOutcome, Snapshot, sha256_of
-    from service.domain import communities, runs, shaping
+    from service.domain import agents, communities, runs, shaping, uploads
     from service.schemas import CommunityUpdate, DeltaMaxRequest, GridSettings, MeteredPut
     from service.worker import Worker
 
@@ -291,10 +291,10 @@ def test_migration_0008_converts_stored_json_to_version_3_and_back_and_refuses_t
         Worker(factory, worker_settings()).run_once()
         with db.unit_of_work(factory) as s:
             queued = shaping.submit_delta_max(s, ADMIN, cid, DeltaMaxRequest(method="bisection"))
-            agent = communities.list_agents(s, ADMIN, cid)[0].id
+            agent = agents.list_agents(s, ADMIN, cid)[0].id
             hour = datetime.now(UTC).replace(minute=0, second=0, microsecond=0)
             metered = MeteredPut(start=hour - 3 * timedelta(hours=1), values=[0.5, 0.4])  # ended, not yet final
-            communities.put_metered(s, ADMIN, cid, agent, metered)
+            uploads.put_metered(s, ADMIN, cid, agent, metered)
 
         def docs() -> dict[str, Any]:
             with engine.connect() as conn:

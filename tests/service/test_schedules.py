@@ -12,7 +12,7 @@ import pytest
 
 import service.clock as clock
 import service.store.repository as repo
-from service.domain import alerts, communities, runs, schedules
+from service.domain import agents, alerts, communities, runs, schedules, uploads
 from service.problems import ProblemError
 from service.schemas import AgentCreate, CommunityCreate, ForecastPut, ScheduleCreate, ScheduleUpdate, StatePut
 from service.store import db
@@ -47,9 +47,9 @@ def _berlin(factory: db.SessionFactory, start: datetime, n: int) -> int:
             ),
         )
         for a in PAPER["agents"]:
-            agent = communities.register_agent(s, ADMIN, c.id, AgentCreate(**paper_agent(a["name"])))
+            agent = agents.register_agent(s, ADMIN, c.id, AgentCreate(**paper_agent(a["name"])))
             supply = [float(v) for v in np.resize(np.asarray(a["supply"], dtype=float), n)]
-            communities.put_forecast(s, ADMIN, c.id, agent.id, ForecastPut(start=start, values=supply))
+            uploads.put_forecast(s, ADMIN, c.id, agent.id, ForecastPut(start=start, values=supply))
         return c.id
 
 
@@ -134,14 +134,14 @@ def test_schedules_rolling_carries_the_state_and_commits_each_interval_once(
         sid = schedules.create_schedule(
             s, ADMIN, cid, ScheduleCreate(kind="rolling", every="PT15M", lead="PT5M", window="PT2H")
         ).id
-        agent_ids = [a.id for a in communities.list_agents(s, ADMIN, cid)]
+        agent_ids = [a.id for a in agents.list_agents(s, ADMIN, cid)]
     settings = worker_settings()
     measured = {3: [20.0, 30.0, 60.0], 7: [22.0, 31.0, 65.0]}  # b1 reports its state at slots 3 and 7
     for k in range(12):
         slot = origin + k * Q
         if k in measured:
             with db.unit_of_work(store) as s:
-                communities.put_state(s, ADMIN, cid, agent_ids[0], StatePut(at=slot, x=measured[k]))
+                uploads.put_state(s, ADMIN, cid, agent_ids[0], StatePut(at=slot, x=measured[k]))
         fake_now.current = slot - timedelta(minutes=5)
         assert schedules.tick(store, settings) == 1
         _drain(store)
@@ -258,9 +258,9 @@ def test_schedules_a_schedule_that_cannot_be_decided_is_paused_and_never_stops_a
         )
         second = c.id
         for a in PAPER["agents"]:
-            agent = communities.register_agent(s, ADMIN, second, AgentCreate(**paper_agent(a["name"])))
+            agent = agents.register_agent(s, ADMIN, second, AgentCreate(**paper_agent(a["name"])))
             supply = [float(v) for v in np.resize(np.asarray(a["supply"], dtype=float), 40)]
-            communities.put_forecast(s, ADMIN, second, agent.id, ForecastPut(start=origin, values=supply))
+            uploads.put_forecast(s, ADMIN, second, agent.id, ForecastPut(start=origin, values=supply))
     fake_now.current = origin - timedelta(hours=1)
     rolling = ScheduleCreate(kind="rolling", every="PT15M", lead="PT5M", window="PT2H")
     with db.unit_of_work(store) as s:

@@ -12,7 +12,7 @@ import pytest
 from sqlalchemy import func, select
 
 import service.clock as clock
-from service.domain import communities, runs, settlement
+from service.domain import agents, communities, runs, settlement, uploads
 from service.schemas import AgentCreate, CommunityCreate, ForecastPut, MeteredPut
 from service.store import db
 from service.store.models import Alert, SettledDay
@@ -47,9 +47,9 @@ def test_a_dst_day_is_stored_once_when_its_meter_window_closes(
         cid = communities.create_community(s, ADMIN, body).id
         ids = []
         for a in PAPER["agents"]:
-            agent = communities.register_agent(s, ADMIN, cid, AgentCreate(**paper_agent(a["name"])))
+            agent = agents.register_agent(s, ADMIN, cid, AgentCreate(**paper_agent(a["name"])))
             supply = [float(v) for v in np.resize(np.asarray(a["supply"], dtype=float), 100)]
-            communities.put_forecast(s, ADMIN, cid, agent.id, ForecastPut(start=DAY, values=supply))
+            uploads.put_forecast(s, ADMIN, cid, agent.id, ForecastPut(start=DAY, values=supply))
             ids.append(agent.id)
         runs.submit_clear(s, ADMIN, cid, window=None)
     worker = Worker(store, worker_settings())
@@ -57,7 +57,7 @@ def test_a_dst_day_is_stored_once_when_its_meter_window_closes(
         pass
     fake_now.current = NEXT + timedelta(hours=1)
     with db.unit_of_work(store) as s:  # the first building meters all but the last hour
-        communities.put_metered(s, ADMIN, cid, ids[0], MeteredPut(start=DAY, values=[0.1] * 96))
+        uploads.put_metered(s, ADMIN, cid, ids[0], MeteredPut(start=DAY, values=[0.1] * 96))
     assert settlement.settle_all(store) == 0  # the meter window is open until 05:00 UTC
     fake_now.current = NEXT + timedelta(hours=6)
     done: list[int] = []

@@ -15,10 +15,12 @@ from fastapi import APIRouter, Depends, Query, Request, Response
 from fastapi.exceptions import RequestValidationError
 from pydantic import AwareDatetime, BaseModel, ValidationError
 
-import service.domain.communities as registry
+import service.domain.agents as agents
+import service.domain.communities as communities
 import service.domain.grid as grid
 import service.domain.runs as runs
 import service.domain.settlement as settlement
+import service.domain.uploads as uploads
 import service.schemas as api
 from service.store.repository import RunQuery
 from service.web.deps import CallerDep
@@ -43,7 +45,7 @@ idempotent = APIRouter(route_class=IdempotentRoute)
 @router.post("", status_code=201, summary="Create a community (admin)", dependencies=[RATE_LIMITED])
 async def create_community(body: api.CommunityCreate, caller: CallerDep) -> api.CommunityCreated:
     limits = caller.runtime.settings
-    return await caller.write(lambda s, p: registry.create_community(s, p, body, limits=limits))
+    return await caller.write(lambda s, p: communities.create_community(s, p, body, limits=limits))
 
 
 COMMUNITIES_PAGE, COMMUNITIES_PAGE_MAX = 100, 500
@@ -65,7 +67,7 @@ async def list_communities(
     ] = None,
 ) -> list[api.CommunityRead]:
     """The communities by id; follow the ``Link`` header (``rel="next"``) for the rest."""
-    page = await caller.read(lambda s, p: registry.list_communities(s, p, limit=limit + 1, after=after))
+    page = await caller.read(lambda s, p: communities.list_communities(s, p, limit=limit + 1, after=after))
     if len(page) > limit:  # one more than asked for says whether a next page exists
         page = page[:limit]
         response.headers["Link"] = f'</communities?{urlencode({"limit": limit, "after": page[-1].id})}>; rel="next"'
@@ -74,7 +76,7 @@ async def list_communities(
 
 @router.get("/{community_id}", summary="A community (admin or its agents)")
 async def get_community(community_id: int, caller: CallerDep) -> api.CommunityRead:
-    return await caller.read(lambda s, p: registry.get_community(s, p, community_id))
+    return await caller.read(lambda s, p: communities.get_community(s, p, community_id))
 
 
 @router.patch(
@@ -85,7 +87,7 @@ async def get_community(community_id: int, caller: CallerDep) -> api.CommunityRe
 )
 async def update_community(community_id: int, body: api.CommunityUpdate, caller: CallerDep) -> api.CommunityRead:
     limits = caller.runtime.settings
-    return await caller.write(lambda s, p: registry.update_community(s, p, community_id, body, limits=limits))
+    return await caller.write(lambda s, p: communities.update_community(s, p, community_id, body, limits=limits))
 
 
 @router.post(
@@ -93,12 +95,12 @@ async def update_community(community_id: int, body: api.CommunityUpdate, caller:
     summary="Archive a community (admin): its data kept, its tokens revoked, its schedules stopped, no more clearing",
 )
 async def archive_community(community_id: int, caller: CallerDep) -> api.CommunityRead:
-    return await caller.write(lambda s, p: registry.archive_community(s, p, community_id))
+    return await caller.write(lambda s, p: communities.archive_community(s, p, community_id))
 
 
 @router.get("/{community_id}/history", summary="Every change of the community's settings, oldest first (admin)")
 async def community_history(community_id: int, caller: CallerDep) -> list[api.CommunityChangeRead]:
-    return await caller.read(lambda s, p: registry.community_history(s, p, community_id))
+    return await caller.read(lambda s, p: communities.community_history(s, p, community_id))
 
 
 @idempotent.post(
@@ -109,23 +111,23 @@ async def community_history(community_id: int, caller: CallerDep) -> list[api.Co
 )
 async def register_agent(community_id: int, body: api.AgentCreate, caller: CallerDep) -> api.AgentCreated:
     limits = caller.runtime.settings
-    return await caller.write(lambda s, p: registry.register_agent(s, p, community_id, body, limits=limits))
+    return await caller.write(lambda s, p: agents.register_agent(s, p, community_id, body, limits=limits))
 
 
 @router.get("/{community_id}/agents", summary="List agents (admin)")
 async def list_agents(community_id: int, caller: CallerDep) -> list[api.AgentRead]:
-    return await caller.read(lambda s, p: registry.list_agents(s, p, community_id))
+    return await caller.read(lambda s, p: agents.list_agents(s, p, community_id))
 
 
 @router.get("/{community_id}/agents/{agent_id}", summary="An agent (itself or admin)")
 async def get_agent(community_id: int, agent_id: int, caller: CallerDep) -> api.AgentRead:
-    return await caller.read(lambda s, p: registry.get_agent(s, p, community_id, agent_id))
+    return await caller.read(lambda s, p: agents.get_agent(s, p, community_id, agent_id))
 
 
 @router.patch("/{community_id}/agents/{agent_id}", summary="Update an agent; q above the cap is rejected")
 async def update_agent(community_id: int, agent_id: int, body: api.AgentUpdate, caller: CallerDep) -> api.AgentRead:
     limits = caller.runtime.settings
-    return await caller.write(lambda s, p: registry.update_agent(s, p, community_id, agent_id, body, limits=limits))
+    return await caller.write(lambda s, p: agents.update_agent(s, p, community_id, agent_id, body, limits=limits))
 
 
 @router.get(
@@ -133,7 +135,7 @@ async def update_agent(community_id: int, agent_id: int, body: api.AgentUpdate, 
     summary="Every change of an agent's description (a building's physical parameters), oldest first",
 )
 async def agent_history(community_id: int, agent_id: int, caller: CallerDep) -> list[api.AgentChangeRead]:
-    return await caller.read(lambda s, p: registry.agent_history(s, p, community_id, agent_id))
+    return await caller.read(lambda s, p: agents.agent_history(s, p, community_id, agent_id))
 
 
 @router.post(
@@ -143,7 +145,7 @@ async def agent_history(community_id: int, agent_id: int, caller: CallerDep) -> 
     dependencies=[RATE_LIMITED],
 )
 async def rotate_agent_token(community_id: int, agent_id: int, caller: CallerDep) -> api.TokenIssued:
-    return await caller.write(lambda s, p: registry.rotate_agent_token(s, p, community_id, agent_id))
+    return await caller.write(lambda s, p: agents.rotate_agent_token(s, p, community_id, agent_id))
 
 
 @router.post(
@@ -152,14 +154,14 @@ async def rotate_agent_token(community_id: int, agent_id: int, caller: CallerDep
     dependencies=[RATE_LIMITED],
 )
 async def rotate_enrollment_key(community_id: int, caller: CallerDep) -> api.EnrollmentKeyIssued:
-    return await caller.write(lambda s, p: registry.rotate_enrollment_key(s, p, community_id))
+    return await caller.write(lambda s, p: communities.rotate_enrollment_key(s, p, community_id))
 
 
 @router.delete("/{community_id}/agents/{agent_id}", status_code=204, summary="Remove an agent (itself or admin)")
 async def delete_agent(community_id: int, agent_id: int, caller: CallerDep) -> Response:
     def delete(s: Any, p: Any) -> None:
         settlement.settle_community(s, p, community_id)  # a final day keeps the lines it had
-        registry.delete_agent(s, p, community_id, agent_id)
+        agents.delete_agent(s, p, community_id, agent_id)
 
     await caller.write(delete)
     return Response(status_code=204)
@@ -209,7 +211,7 @@ MeteredBody = Annotated[api.MeteredPut | bytes, Depends(_series_body(api.Metered
 )
 async def put_forecast(community_id: int, agent_id: int, body: ForecastBody, caller: CallerDep) -> api.ForecastRead:
     limits = caller.runtime.settings
-    return await caller.write(lambda s, p: registry.put_forecast(s, p, community_id, agent_id, body, limits=limits))
+    return await caller.write(lambda s, p: uploads.put_forecast(s, p, community_id, agent_id, body, limits=limits))
 
 
 @idempotent.put(
@@ -220,12 +222,12 @@ async def put_forecast(community_id: int, agent_id: int, body: ForecastBody, cal
 )
 async def put_ambient(community_id: int, agent_id: int, body: AmbientBody, caller: CallerDep) -> api.AmbientRead:
     limits = caller.runtime.settings
-    return await caller.write(lambda s, p: registry.put_ambient(s, p, community_id, agent_id, body, limits=limits))
+    return await caller.write(lambda s, p: uploads.put_ambient(s, p, community_id, agent_id, body, limits=limits))
 
 
 @router.get("/{community_id}/agents/{agent_id}/ambient", summary="Every ambient-temperature upload of a building")
 async def list_ambient(community_id: int, agent_id: int, caller: CallerDep) -> list[api.AmbientRead]:
-    return await caller.read(lambda s, p: registry.list_ambient(s, p, community_id, agent_id))
+    return await caller.read(lambda s, p: uploads.list_ambient(s, p, community_id, agent_id))
 
 
 @idempotent.put(
@@ -236,12 +238,12 @@ async def list_ambient(community_id: int, agent_id: int, caller: CallerDep) -> l
 )
 async def put_metered(community_id: int, agent_id: int, body: MeteredBody, caller: CallerDep) -> api.MeteredRead:
     limits = caller.runtime.settings
-    return await caller.write(lambda s, p: registry.put_metered(s, p, community_id, agent_id, body, limits=limits))
+    return await caller.write(lambda s, p: uploads.put_metered(s, p, community_id, agent_id, body, limits=limits))
 
 
 @router.get("/{community_id}/agents/{agent_id}/metered", summary="Every metered upload of a building, oldest first")
 async def list_metered(community_id: int, agent_id: int, caller: CallerDep) -> list[api.MeteredRead]:
-    return await caller.read(lambda s, p: registry.list_metered(s, p, community_id, agent_id))
+    return await caller.read(lambda s, p: uploads.list_metered(s, p, community_id, agent_id))
 
 
 @idempotent.put(
@@ -250,22 +252,22 @@ async def list_metered(community_id: int, agent_id: int, caller: CallerDep) -> l
     dependencies=[RATE_LIMITED],
 )
 async def put_state(community_id: int, agent_id: int, body: api.StatePut, caller: CallerDep) -> api.StateRead:
-    return await caller.write(lambda s, p: registry.put_state(s, p, community_id, agent_id, body))
+    return await caller.write(lambda s, p: uploads.put_state(s, p, community_id, agent_id, body))
 
 
 @router.get("/{community_id}/agents/{agent_id}/state", summary="The latest measured state")
 async def get_state(community_id: int, agent_id: int, caller: CallerDep) -> api.StateRead:
-    return await caller.read(lambda s, p: registry.get_state(s, p, community_id, agent_id))
+    return await caller.read(lambda s, p: uploads.get_state(s, p, community_id, agent_id))
 
 
 @router.get("/{community_id}/agents/{agent_id}/forecast", summary="The latest forecast")
 async def get_forecast(community_id: int, agent_id: int, caller: CallerDep) -> api.ForecastRead:
-    return await caller.read(lambda s, p: registry.get_forecast(s, p, community_id, agent_id))
+    return await caller.read(lambda s, p: uploads.get_forecast(s, p, community_id, agent_id))
 
 
 @router.get("/{community_id}/agents/{agent_id}/forecasts", summary="Every forecast version")
 async def list_forecasts(community_id: int, agent_id: int, caller: CallerDep) -> list[api.ForecastRead]:
-    return await caller.read(lambda s, p: registry.list_forecasts(s, p, community_id, agent_id))
+    return await caller.read(lambda s, p: uploads.list_forecasts(s, p, community_id, agent_id))
 
 
 TariffBody = Annotated[api.TariffPut | bytes, Depends(_series_body(api.TariffPut))]

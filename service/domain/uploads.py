@@ -1,0 +1,300 @@
+"""The service layer for an agent's uploads: PV forecasts, ambient temperatures, metered energy
+(series on the community's grid, JSON or CSV) and measured states.
+
+Functions take a Session and the caller's :class:`~service.domain.auth.Principal`, check
+authorization, validate against the solver's rules, write through the repository (flush
+only) and return response schemas.  The caller's unit of work commits.
+"""
+
+from __future__ import annotations
+
+import json
+from datetime import UTC, datetime, timedelta
+from typing import TypeVar
+from zoneinfo import ZoneInfo
+
+from pydantic import BaseModel, ValidationError
+from sqlalchemy.orm import Session
+
+import service.domain.series as series
+import service.store.repository as repo
+import service.timegrid as timegrid
+from service.config import Settings
+from service.domain.agents import agent_or_404
+from service.domain.auth import Principal, require_self
+from service.domain.communities import community_or_404
+from service.domain.inputs import default_start, iso_utc
+from service.problems import ProblemError, limit_exceeded
+from service.schemas import (
+    AmbientPut,
+    AmbientRead,
+    ForecastPut,
+    ForecastRead,
+    MeteredPut,
+    MeteredRead,
+    StatePut,
+    StateRead,
+)
+from service.store.models import Agent, Community, Forecast, utcnow
+
+M = TypeVar("M", bound=BaseModel)
+
+
+def series_read(f: Forecast) -> ForecastRead | AmbientRead | MeteredRead:
+    """An upload as its Read model (PV in kWh, ambient in °C)."""
+    common = {
+        "agent_id": f.agent_id,
+        "version": f.version,
+        "start": f.start_at,
+        "end": f.end_at,
+        "resolution": timegrid.format_resolution(timedelta(minutes=f.resolution_minutes)),
+        "unit": f.unit,
+        "recorded_at": f.recorded_at,
+    }
+    if f.quantity == series.AMBIENT:
+        return AmbientRead(**common, ambient_c=f.supply_kwh)
+    if f.quantity == series.METERED:
+        return MeteredRead(**common, metered_kwh=f.supply_kwh)
+    return ForecastRead(**common, supply_kwh=f.supply_kwh)
+
+
+def forecast_read(f: Forecast) -> ForecastRead:
+    out = series_read(f)
+    assert isinstance(out, ForecastRead)
+    return out
+
+
+def _from_csv(c: Community, model: type[M], raw: bytes, quantity: str) -> M:
+    data = series.parse_csv(raw, quantity=quantity, step=timedelta(minutes=c.interval_minutes))
+    try:
+        return model.model_validate(data)
+    except ValidationError as exc:
+        raise series.validation_problem(exc) from None
+
+
+def require_series_room(session: Session, a: Agent, values: list[float], limits: Settings | None) -> None:
+    """422 ``limit-exceeded`` when one more upload of ``values`` would take the agent's stored series
+    past ``max_series_versions_per_agent`` uploads or ``max_series_bytes_per_agent`` bytes."""
+    if limits is None:
+        return
+    count, size = repo.series_usage(session, a.id)
+    if count + 1 > limits.max_series_versions_per_agent:
+        raise limit_exceeded(
+            "max_series_versions_per_agent",
+            count + 1,
+            limits.max_series_versions_per_agent,
+            f"agent '{a.name}''s stored series uploads with this one",
+            field="values",
+        )
+    size += len(json.dumps(values))
+    if size > limits.max_series_bytes_per_agent:
+        raise limit_exceeded(
+            "max_series_bytes_per_agent",
+            size,
+            limits.max_series_bytes_per_agent,
+            f"the bytes of agent '{a.name}''s stored series with this upload",
+            field="values",
+        )
+
+
+def put_forecast(
+    session: Session,
+    p: Principal,
+    community_id: int,
+    agent_id: int,
+    body: ForecastPut | bytes,
+    *,
+    limits: Settings | None = None,
+) -> ForecastRead:
+    """A new PV upload: a series on the grid (JSON, or ``text/csv`` bytes; converted to kWh per
+    interval), or N values for the default window (the short form)."""
+    require_self(p, community_id, agent_id)
+    a = agent_or_404(session, community_id, agent_id)
+    c = community_or_404(session, community_id)
+    if isinstance(body, bytes):
+        body = _from_csv(c, ForecastPut, body, series.PV)
+    if body.supply_kwh is not None:
+        n = len(body.supply_kwh)
+        if n != c.horizon:
+            raise ProblemError(
+                422,
+                "invalid-market",
+                f"agent '{a.name}': supply_kwh must have N = {c.horizon} values (one per interval of the "
+                f"default window, from {iso_utc(default_start(c))}), got {n}; or upload a series with start "
+                "and values",
+                rule="length",
+                field="supply_kwh",
+                agent=a.name,
+            )
+        start, values, unit = default_start(c), list(body.supply_kwh), "kWh"
+    else:
+        assert body.start is not None and body.values is not None
+        start, step = series.check_series(c, start=body.start, resolution=body.resolution)
+        values, unit = series.to_kwh(body.values, body.unit, step), body.unit
+    field = "supply_kwh" if body.supply_kwh is not None else "values"
+    series.require_within(values, series.MAX_BUILDING_KWH, what="a building's PV per interval", unit="kWh", field=field)
+    require_series_room(session, a, values, limits)
+    f = repo.add_forecast(session, a.id, values, start_at=start, resolution_minutes=c.interval_minutes, unit=unit)
+    return forecast_read(f)
+
+
+def put_ambient(
+    session: Session,
+    p: Principal,
+    community_id: int,
+    agent_id: int,
+    body: AmbientPut | bytes,
+    *,
+    limits: Settings | None = None,
+) -> AmbientRead:
+    """A building's ambient-temperature forecast θ_amb(t), °C, as a series on the grid (JSON or CSV)."""
+    require_self(p, community_id, agent_id)
+    a = agent_or_404(session, community_id, agent_id)
+    c = community_or_404(session, community_id)
+    if isinstance(body, bytes):
+        body = _from_csv(c, AmbientPut, body, series.AMBIENT)
+    if a.building is None:
+        raise ProblemError(
+            422,
+            "validation",
+            f"agent '{a.name}' was registered with matrices: an ambient temperature applies to building agents",
+            field="agent",
+        )
+    start, _ = series.check_series(c, start=body.start, resolution=body.resolution)
+    series.require_within(body.values, series.MAX_AMBIENT_C, what="an ambient temperature", unit="°C")
+    require_series_room(session, a, list(body.values), limits)
+    f = repo.add_forecast(
+        session,
+        a.id,
+        list(body.values),
+        start_at=start,
+        resolution_minutes=c.interval_minutes,
+        quantity=series.AMBIENT,
+        unit="°C",
+    )
+    out = series_read(f)
+    assert isinstance(out, AmbientRead)
+    return out
+
+
+def put_metered(
+    session: Session,
+    p: Principal,
+    community_id: int,
+    agent_id: int,
+    body: MeteredPut | bytes,
+    *,
+    limits: Settings | None = None,
+) -> MeteredRead:
+    """A building's metered net energy (> 0 exported), a series on the grid (JSON or CSV; converted
+    to kWh per interval) of intervals that have ended by now."""
+    require_self(p, community_id, agent_id)
+    a = agent_or_404(session, community_id, agent_id)
+    c = community_or_404(session, community_id)
+    if isinstance(body, bytes):
+        body = _from_csv(c, MeteredPut, body, series.METERED)
+    start, step = series.check_series(c, start=body.start, resolution=body.resolution)
+    now = utcnow()
+    if start + step * len(body.values) > now:
+        first = max(0, (now - start) // step)  # interval k ends at start + (k + 1)·step
+        raise ProblemError(
+            422,
+            "validation",
+            f"values[{first}]: the interval starting {(start + first * step).isoformat()} has not ended "
+            f"(now {now.isoformat()}); only intervals that have ended can be metered",
+            field=f"values[{first}]",
+            rule="not-ended",
+        )
+    settle = timegrid.parse_duration(c.settle_after, field="settle_after", at_most=timedelta.max)
+    closed = timegrid.final_until(now, settle, ZoneInfo(c.timezone))
+    if start < closed:
+        raise ProblemError(
+            409,
+            "conflict",
+            f"the interval starting {start.isoformat()} is final: its day's meter window closed (settle_after = "
+            f"{c.settle_after} after the day ended; every interval before {closed.isoformat()} is final), and its "
+            "statement is stored as it was",
+            field="start",
+            rule="meter-window-closed",
+        )
+    values = series.to_kwh(body.values, body.unit, step)
+    series.require_within(values, series.MAX_BUILDING_KWH, what="a building's metered energy per interval", unit="kWh")
+    require_series_room(session, a, values, limits)
+    f = repo.add_forecast(
+        session,
+        a.id,
+        values,
+        start_at=start,
+        resolution_minutes=c.interval_minutes,
+        quantity=series.METERED,
+        unit=body.unit,
+    )
+    out = series_read(f)
+    assert isinstance(out, MeteredRead)
+    return out
+
+
+def list_metered(session: Session, p: Principal, community_id: int, agent_id: int) -> list[MeteredRead]:
+    """Every metered upload of an agent, oldest first (itself or admin)."""
+    require_self(p, community_id, agent_id)
+    a = agent_or_404(session, community_id, agent_id)
+    reads = [series_read(f) for f in repo.list_forecasts(session, a.id, series.METERED)]
+    return [r for r in reads if isinstance(r, MeteredRead)]
+
+
+def get_forecast(session: Session, p: Principal, community_id: int, agent_id: int) -> ForecastRead:
+    require_self(p, community_id, agent_id)
+    a = agent_or_404(session, community_id, agent_id)
+    f = repo.latest_forecast(session, a.id)
+    if f is None:
+        raise ProblemError(404, "not-found", f"agent {agent_id} has no forecast yet", resource="forecast")
+    return forecast_read(f)
+
+
+def list_forecasts(session: Session, p: Principal, community_id: int, agent_id: int) -> list[ForecastRead]:
+    require_self(p, community_id, agent_id)
+    a = agent_or_404(session, community_id, agent_id)
+    return [forecast_read(f) for f in repo.list_forecasts(session, a.id)]
+
+
+def list_ambient(session: Session, p: Principal, community_id: int, agent_id: int) -> list[AmbientRead]:
+    require_self(p, community_id, agent_id)
+    a = agent_or_404(session, community_id, agent_id)
+    reads = [series_read(f) for f in repo.list_forecasts(session, a.id, series.AMBIENT)]
+    return [r for r in reads if isinstance(r, AmbientRead)]
+
+
+def put_state(session: Session, p: Principal, community_id: int, agent_id: int, body: StatePut) -> StateRead:
+    """A measured state x_i at a time (a building: its indoor temperature); d values, finite."""
+    require_self(p, community_id, agent_id)
+    a = agent_or_404(session, community_id, agent_id)
+    d = len(a.x0)
+    if body.indoor_c is not None:
+        if a.building is None:
+            raise ProblemError(
+                422, "validation", f"agent '{a.name}' is not a building: give x ({d} values)", field="indoor_c"
+            )
+        x = [float(body.indoor_c)]
+    else:
+        assert body.x is not None
+        x = [float(v) for v in body.x]
+        if len(x) != d:
+            raise ProblemError(
+                422, "validation", f"agent '{a.name}': x must have d = {d} values, got {len(x)}", field="x"
+            )
+    if body.indoor_c is not None:
+        what = "an indoor temperature"
+        series.require_within(x, series.MAX_AMBIENT_C, what=what, unit="°C", field="indoor_c")
+    else:
+        series.require_within(x, series.MAX_STATE, what="a state component", unit="(the state's units)", field="x")
+    return StateRead.model_validate(repo.add_state(session, a.id, at=body.at.astimezone(UTC), x=x))
+
+
+def get_state(session: Session, p: Principal, community_id: int, agent_id: int) -> StateRead:
+    """The agent's latest measured state."""
+    require_self(p, community_id, agent_id)
+    a = agent_or_404(session, community_id, agent_id)
+    state = repo.latest_state(session, a.id, at=datetime.max.replace(tzinfo=UTC), as_of=utcnow())
+    if state is None:
+        raise ProblemError(404, "not-found", f"agent {agent_id} has no measured state yet", resource="state")
+    return StateRead.model_validate(state)
