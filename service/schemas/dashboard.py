@@ -1,0 +1,116 @@
+"""The dashboard's view (agents, runs, money), and the health check."""
+
+from __future__ import annotations
+
+from datetime import datetime
+from typing import Literal
+
+from pydantic import BaseModel, Field
+
+from service.schemas._common import RunStatus
+from service.schemas.alerts import AlertRead
+from service.schemas.clearing import RunRead
+from service.schemas.communities import CommunityRead
+from service.schemas.forecasts import ForecastRead
+from service.schemas.shaping import JobRead
+
+
+class Viewer(BaseModel):
+    """Who the dashboard is shown to."""
+
+    role: Literal["admin", "agent", "enrollment"]
+    agent_id: int | None = Field(description="the agent's id when role is agent")
+
+
+class DashboardAgent(BaseModel):
+    """An agent's preference against the cap, and the forecast a clearing would use now."""
+
+    id: int
+    name: str
+    q_norm: float = Field(description="‖Q‖₂ (q for Q = q·I), the quantity the shaping cap δ_max bounds")
+    above_shaping_cap: bool = Field(description="q_norm > δ_max: the agent is cleared at the shaping cap")
+    forecast: ForecastRead | None = Field(description="the latest forecast version (the one in use), if any")
+
+
+class RunSummary(BaseModel):
+    """One clearing run in the dashboard's list of recent runs."""
+
+    id: int
+    status: RunStatus
+    created_at: datetime
+    finished_at: datetime | None
+    max_price: float | None = Field(description="max_t λ*_t, currency/kWh (succeeded runs)")
+    within_threshold: bool | None = Field(description="max_t λ*_t ≤ λ†")
+    failure_detail: str | None = Field(description="why a failed run failed")
+
+
+class BuildingMoney(BaseModel):
+    """A building's money over a run or a day."""
+
+    agent_id: int
+    name: str
+    trade_kwh: float = Field(description="Σ_t e_i(t), kWh; > 0 sold to the community on balance")
+    payment: str = Field(description="Σ_t λ*_t e_i(t), currency (decimal string); > 0 the community pays it")
+    imbalance: str | None = Field(
+        description="its metered deviations settled, currency; > 0 paid to it (a day; null for a run: a run is a "
+        "schedule, metering is settled on statements)"
+    )
+    total: str = Field(description="payment + imbalance, currency")
+
+
+class GridMoney(BaseModel):
+    """The community's exchange with the grid over a run or a day."""
+
+    import_kwh: float = Field(description="Σ_t g_t, kWh imported")
+    export_kwh: float = Field(description="Σ_t y_t, kWh exported")
+    cost: str | None = Field(
+        description="Σ_t (π_t g_t − ρ_t y_t), currency; > 0 the community pays the grid (admin; null for an agent)"
+    )
+
+
+class MoneyPeriod(BaseModel):
+    """The money of a run's window, or of a local day at the firm prices."""
+
+    start: datetime = Field(description="UTC")
+    end: datetime = Field(description="UTC")
+    run_id: int | None = Field(description="the run (the last run's view; null for a day)")
+    unsettled_intervals: int = Field(description="intervals without a firm price (a day: not yet cleared)")
+    buildings: list[BuildingMoney] = Field(description="every building for the admin; an agent its own")
+    grid: GridMoney | None = Field(description="the exchange with the grid (null: none, or an agent's day)")
+    community_balance: str | None = Field(
+        description="what the community keeps, currency (admin; null for an agent): −Σ payments − Σ imbalance"
+    )
+
+
+class DashboardMoney(BaseModel):
+    """The dashboard's money view: the last run's payments and the current local day's."""
+
+    currency: str = Field(description="ISO 4217 code of every amount")
+    last_run: MoneyPeriod | None = Field(description="the latest succeeded run's payments, if any")
+    today: MoneyPeriod = Field(description="the community's current local day, settled at the firm prices")
+
+
+class DashboardRead(BaseModel):
+    """Everything ``GET /communities/{cid}/dashboard`` shows, as the caller may see it."""
+
+    community: CommunityRead
+    viewer: Viewer
+    latest_run: RunRead | None = Field(description="the latest succeeded clearing run (an agent sees its own schedule)")
+    agents: list[DashboardAgent] = Field(description="every agent for the admin; an agent sees itself only")
+    runs: list[RunSummary] = Field(description="the most recent clearing runs, newest first")
+    jobs: list[JobRead] = Field(description="queued and running jobs with their progress (an agent: clearing jobs)")
+    money: DashboardMoney = Field(description="trades and payments per building: the last run and today")
+    alerts: list[AlertRead] = Field(
+        default_factory=list,
+        description="the newest alerts not yet acknowledged (admin; [] for an agent): prices above λ† with their "
+        "cause, stale or contradicted states, failed runs and schedule slots",
+    )
+
+
+class Health(BaseModel):
+    """Liveness: the service is up and its database answers."""
+
+    status: Literal["ok"]
+    database: str = Field(description="the database's kind (sqlite, postgresql), never its URL")
+    revision: str | None
+    worker: bool

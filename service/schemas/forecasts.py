@@ -1,0 +1,155 @@
+"""Uploaded series (PV forecasts, ambient temperatures, meters, grid tariffs) and measured states."""
+
+from __future__ import annotations
+
+from datetime import datetime
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+from service.schemas._common import FiniteFloat, Vector, _Request
+from service.schemas.communities import Resolution, Timestamp
+
+EnergyUnit = Literal["kWh", "Wh", "kW", "W"]
+
+
+class ForecastPut(_Request):
+    """A new forecast of the agent's PV excess a_i(t): a time series, or (the short form) N values
+    for the default window (from the next interval boundary after now).
+
+    Series: ``{"start": "2026-10-25T00:00:00+02:00", "resolution": "PT15M", "values": [...],
+    "unit": "kWh"}`` — ``start`` on the community's grid, ``resolution`` the community's; energy
+    per interval in kWh or Wh, or average power in kW or W (converted with the resolution).
+    Uploads may overlap and extend each other: for each interval the latest one recorded wins.
+    """
+
+    supply_kwh: Vector | None = Field(
+        default=None, description="the short form: N values, kWh per interval, for the default window"
+    )
+    start: Timestamp | None = Field(default=None, description="the first interval's start, ISO 8601 with offset")
+    resolution: Resolution | None = Field(default=None, description="the series' interval (the community's)")
+    values: Vector | None = Field(default=None, description="one value per interval, in unit")
+    unit: EnergyUnit = Field(default="kWh", description="kWh or Wh per interval, or kW or W average power")
+
+    @model_validator(mode="after")
+    def _one_form(self) -> ForecastPut:
+        if (self.supply_kwh is None) == (self.values is None):
+            raise ValueError("give either values (with start) or supply_kwh (N values for the default window)")
+        if self.values is not None and self.start is None:
+            raise ValueError("a series needs its start (ISO 8601 with offset)")
+        if self.supply_kwh is not None and (self.start is not None or self.unit != "kWh"):
+            raise ValueError("supply_kwh is in kWh over the default window: use values with start and unit")
+        return self
+
+
+class AmbientPut(_Request):
+    """A building's ambient-temperature forecast θ_amb(t) as a series (°C), like ``ForecastPut``."""
+
+    start: Timestamp = Field(description="the first interval's start, ISO 8601 with offset")
+    resolution: Resolution | None = Field(default=None, description="the series' interval (the community's)")
+    values: Vector = Field(description="θ_amb(t), °C, one per interval")
+    unit: Literal["°C", "degC"] = Field(default="°C", description="degrees Celsius")
+
+
+class MeteredPut(_Request):
+    """A building's metered net energy per interval, as a series like ``ForecastPut``: the energy it
+    exported to the community (> 0, the sign of a trade e_i(t)) or drew from it (< 0).
+
+    ``{"start": "2026-10-25T00:00:00+02:00", "resolution": "PT15M", "values": [...], "unit": "kWh"}``
+    (or ``text/csv`` with a ``start,<unit>`` header); only intervals that have ended can be metered.
+    Uploads may overlap and correct each other: for each interval the latest one recorded wins.
+    """
+
+    start: Timestamp = Field(description="the first interval's start, ISO 8601 with offset")
+    resolution: Resolution | None = Field(default=None, description="the series' interval (the community's)")
+    values: Vector = Field(description="one value per interval, in unit; > 0 exported to the community")
+    unit: EnergyUnit = Field(default="kWh", description="kWh or Wh per interval, or kW or W average power")
+
+
+class SeriesRead(BaseModel):
+    """One uploaded series (older uploads are kept): where it sits on the grid and when it was recorded."""
+
+    agent_id: int
+    version: int = Field(description="1, 2, …: every upload of the agent adds one")
+    start: datetime = Field(description="start of its first interval, UTC")
+    end: datetime = Field(description="end of its last interval, UTC")
+    resolution: str = Field(description="ISO 8601 duration of one interval")
+    unit: str = Field(description="the unit it was uploaded in")
+    recorded_at: datetime = Field(description="when the service received it (its belief time)")
+
+
+class ForecastRead(SeriesRead):
+    """One PV forecast upload."""
+
+    supply_kwh: list[float] = Field(description="PV excess a_i(t), kWh per interval")
+
+
+class AmbientRead(SeriesRead):
+    """One ambient-temperature upload of a building."""
+
+    ambient_c: list[float] = Field(description="θ_amb(t), °C per interval")
+
+
+TariffQuantity = Literal["import_price", "export_price", "import_limit_kwh", "export_limit_kwh"]
+
+
+class TariffPut(_Request):
+    """A series of the community's grid connection, like ``ForecastPut``: ``import_price`` or
+    ``export_price`` in ``<currency>/kWh`` or ``<currency>/MWh`` (the community's currency), or
+    ``import_limit_kwh`` / ``export_limit_kwh`` in kWh or Wh per interval (or kW, W average power).
+    Uploads overlap and extend each other: for each interval the latest one recorded wins, else the
+    community's constant."""
+
+    start: Timestamp = Field(description="the first interval's start, ISO 8601 with offset")
+    resolution: Resolution | None = Field(default=None, description="the series' interval (the community's)")
+    values: Vector = Field(description="one value per interval, in unit")
+    unit: str = Field(
+        min_length=1, max_length=10, description="EUR/kWh, EUR/MWh (prices, the community's currency); kWh, Wh, kW, W"
+    )
+
+
+class TariffRead(BaseModel):
+    """One upload of a grid connection's series (older uploads are kept)."""
+
+    community_id: int
+    quantity: TariffQuantity
+    version: int = Field(description="1, 2, …: every tariff upload of the community adds one")
+    start: datetime = Field(description="start of its first interval, UTC")
+    end: datetime = Field(description="end of its last interval, UTC")
+    resolution: str = Field(description="ISO 8601 duration of one interval")
+    unit: str = Field(description="the unit it was uploaded in")
+    values: list[float] = Field(description="per interval: currency/kWh (prices) or kWh per interval (limits)")
+    recorded_at: datetime = Field(description="when the service received it (its belief time)")
+
+
+class MeteredRead(SeriesRead):
+    """One upload of a building's metered net energy."""
+
+    metered_kwh: list[float] = Field(
+        description="net energy per interval, kWh; > 0 the building exported to the community (the sign of a trade)"
+    )
+
+
+class StatePut(_Request):
+    """A measured state of the agent at a time: ``x`` (d values), or a building's ``indoor_c``."""
+
+    at: Timestamp = Field(description="when it was measured, ISO 8601 with offset")
+    x: Vector | None = Field(default=None, description="x_i, d values in the agent's state units")
+    indoor_c: FiniteFloat | None = Field(default=None, description="a building's indoor temperature, °C")
+
+    @model_validator(mode="after")
+    def _one_form(self) -> StatePut:
+        if (self.x is None) == (self.indoor_c is None):
+            raise ValueError("give exactly one of x (d values) or indoor_c (a building)")
+        return self
+
+
+class StateRead(BaseModel):
+    """A measured state: a clearing whose window starts at T uses the latest one at or before T."""
+
+    model_config = ConfigDict(from_attributes=True)
+
+    agent_id: int
+    at: datetime = Field(description="when it was measured, UTC")
+    x: list[float] = Field(description="x_i, d values (a building: indoor °C)")
+    recorded_at: datetime = Field(description="when the service received it")
