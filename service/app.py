@@ -102,6 +102,8 @@ def create_app(settings: Settings | None = None, *, connections: Collector | Non
                 if settings.embedded_worker
                 else None
             )
+            if worker is not None:
+                metrics.registry.register(worker.memory)  # the memory budget's reservations and waits
             app.state.runtime = Runtime(
                 settings=settings,
                 engine=engine,

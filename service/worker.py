@@ -28,6 +28,7 @@ from contextlib import contextmanager
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
+from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily
 from sqlalchemy.exc import DBAPIError, InterfaceError, OperationalError, SQLAlchemyError
 from sqlalchemy.orm import Session
 
@@ -141,6 +142,26 @@ class MemoryBudget:
         with self._free:
             self.used -= n
             self._free.notify_all()
+
+    def collect(self) -> Iterator[Any]:
+        """The budget as Prometheus metrics (``/metrics``: a collector of the app's registry)."""
+        with self._free:
+            used, waited, peak = self.used, self.waited, self.peak
+        yield GaugeMetricFamily(
+            "microclear_job_memory_reserved_bytes", "estimated peak memory of the jobs running now", value=used
+        )
+        yield GaugeMetricFamily(
+            "microclear_job_memory_reserved_peak_bytes", "the most estimated memory reserved at once", value=peak
+        )
+        yield CounterMetricFamily(
+            "microclear_job_memory_waits", "jobs that waited for memory before they ran", value=waited
+        )
+        if self.capacity is not None:
+            yield GaugeMetricFamily(
+                "microclear_job_memory_budget_bytes",
+                "the running jobs' memory budget (MICROCLEAR_MAX_RUNNING_JOB_MEMORY_BYTES)",
+                value=self.capacity,
+            )
 
 
 class Worker:
