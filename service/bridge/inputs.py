@@ -1,0 +1,315 @@
+"""What a job solves, frozen at submission: the community, its agents and forecasts, the grid."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from typing import Any, Literal
+
+from pydantic import Field
+
+import solver
+from service.bridge._common import Matrix, ProgressFn, _Frozen, q_norm, sha256_of
+from service.bridge.errors import JobCancelledError, problem_from_solver_error
+from service.enums import ShapingMethod
+from service.problems import ProblemError
+
+
+class ForecastUsed(_Frozen):
+    """The PV excess a job uses, a_i(t) in kWh per interval of its window, and where it came from:
+    ``id``/``version``/``created_at`` of the newest upload that contributed, ``uploads`` all of them."""
+
+    id: int
+    version: int
+    supply_kwh: list[float]
+    created_at: str = Field(description="when the newest contributing upload was recorded, ISO 8601, UTC")
+    uploads: list[int] = Field(default_factory=list, description="versions of every upload that contributed")
+    filled: list[int] = Field(
+        default_factory=list, description="intervals without data, filled with the last value before (hold_last)"
+    )
+
+
+class Tracking(_Frozen):
+    """A building agent's tracking terms: x̄_i (setpoint) and c_i(t) (the ambient's drift)."""
+
+    x_ref: list[float] = Field(description="x̄_i, the reference state (a building: the setpoint, °C)")
+    offset: list[Any] = Field(description="c_i(t) in x(t+1) = A x + B u + c: a d-vector, or one per interval")
+
+
+class Dynamics(_Frozen):
+    """An agent's x(t+1) = A x(t) + B u(t) from x(0), resource use uᵀHu and input cost uᵀRu."""
+
+    A: Matrix = Field(description="d×d state matrix (rows)")
+    B: Matrix = Field(description="d×m input matrix")
+    H: Matrix = Field(description="m×m resource matrix: h(u) = uᵀHu, kWh")
+    R: Matrix = Field(description="m×m input cost: uᵀRu, currency")
+    x0: list[float] = Field(description="x(0), d values")
+
+
+class AgentInput(Dynamics):
+    """One agent as submitted: dynamics, costs, x(0), preference (q or Q) and forecast."""
+
+    id: int
+    name: str
+    q: float | None = Field(description="Q = q·I (currency per state unit²), or None when Q is a matrix")
+    Q: Matrix | None = Field(description="d×d preference matrix, or None when Q = q·I")
+    forecast: ForecastUsed | None = Field(description="the latest forecast version, None when there is none")
+    building: dict[str, Any] | None = Field(default=None, description="the physical description, building agents")
+    tracking: Tracking | None = None
+    x0_source: Literal["measurement", "measurement_predicted", "previous_run", "registration"] = Field(
+        default="registration",
+        description="where x(0) came from: a measurement used as it is (taken at the window's start, or no firm "
+        "schedule carries it there), a measurement carried to the window's start along the firm schedule, the state "
+        "a run that began after the newest measurement predicted for it, or the registration",
+    )
+    x0_from: str | None = Field(
+        default=None, description="the measurement's time (ISO 8601) or the previous run's id, per x0_source"
+    )
+    x0_carried_by: str | None = Field(
+        default=None, description="measurement_predicted: the id of the run whose firm schedule carried it"
+    )
+    x0_age: str | None = Field(default=None, description="a measurement's age at the window's start, ISO 8601 duration")
+    x0_stale: bool = Field(
+        default=False, description="a measurement older than the community's max_state_age, used as it is"
+    )
+    x0_deviation: list[float] | None = Field(
+        default=None,
+        description="measurement_predicted: the measurement minus the firm schedule's state at the interval "
+        "boundary at or before it",
+    )
+
+    @property
+    def q_norm(self) -> float:
+        """‖Q_i‖₂ as submitted."""
+        return q_norm(self.q, self.Q)
+
+    def to_solver(self, preference: float | Matrix | None = None) -> solver.Agent:
+        """The ``solver.Agent`` with ``preference`` (default: the submitted q or Q)."""
+        if preference is None:
+            preference = self.q if self.q is not None else self.Q
+        assert self.forecast is not None, "to_solver needs a forecast (JobInputs.require_solvable)"
+        return solver.Agent(
+            name=self.name,
+            A=self.A,  # type: ignore[arg-type]
+            B=self.B,  # type: ignore[arg-type]
+            H=self.H,  # type: ignore[arg-type]
+            R=self.R,  # type: ignore[arg-type]
+            Q=preference,  # type: ignore[arg-type]
+            x0=self.x0,  # type: ignore[arg-type]
+            supply=self.forecast.supply_kwh,  # type: ignore[arg-type]
+            x_ref=None if self.tracking is None else self.tracking.x_ref,  # type: ignore[arg-type]
+            offset=None if self.tracking is None else self.tracking.offset,  # type: ignore[arg-type]
+        )
+
+
+class CommunityInput(_Frozen):
+    """The community's grid and threshold when the job was submitted."""
+
+    id: int
+    name: str
+    horizon: int = Field(description="N, the number of intervals of the window")
+    price_threshold: float = Field(description="λ†, currency/kWh")
+    interval_minutes: int
+    start: str = Field(description="start of the window's interval 0, ISO 8601 UTC")
+    currency: str = Field(default="EUR", description="ISO 4217 code")
+    timezone: str = Field(default="UTC", description="IANA time zone")
+    terminal: Literal["stage", "cost_to_go"] = Field(default="stage", description="the window's terminal cost")
+    terminal_price: float | None = Field(
+        default=None, description="λ̄ of the cost-to-go terminal, currency/kWh (None with the stage terminal)"
+    )
+    terminal_run_id: int | None = Field(
+        default=None, description="the run whose mean firm price λ̄ is (None: no run before the window, λ̄ = 0)"
+    )
+
+    @property
+    def solver_terminal_price(self) -> float | None:
+        """``Market.terminal_price``: λ̄ for the cost-to-go terminal, None for the stage weight."""
+        return (self.terminal_price or 0.0) if self.terminal == "cost_to_go" else None
+
+
+def _capacity(limit: list[float | None] | None) -> list[float] | None:
+    """A limit per interval for the solver: None (no limit anywhere) or kWh with ∞ where unlimited."""
+    if limit is None or all(v is None for v in limit):
+        return None
+    return [math.inf if v is None else float(v) for v in limit]
+
+
+class GridInput(_Frozen):
+    """The community's grid connection over the window, one value per interval: import price π_t
+    and export price ρ_t ≤ π_t (currency/kWh), and the import and export limits (kWh per
+    interval; null: unlimited), from its constants and its uploaded series as recorded by ``as_of``."""
+
+    import_price: list[float] = Field(description="π_t, currency/kWh: what importing g_t costs the community")
+    export_price: list[float] = Field(description="ρ_t ≤ π_t, currency/kWh: what exporting y_t earns it")
+    import_limit_kwh: list[float | None] = Field(description="G_t, kWh per interval; null: unlimited")
+    export_limit_kwh: list[float | None] = Field(description="E_t, kWh per interval; null: unlimited")
+    uploads: list[int] = Field(default_factory=list, description="ids of the tariff uploads that contributed")
+
+    def values(self) -> dict[str, Any]:
+        """The tariff and limits (what a clearing depends on), without where they came from."""
+        return self.model_dump(exclude={"uploads"})
+
+    def to_solver(self) -> solver.GridConnection:
+        return solver.GridConnection(
+            import_price=self.import_price,  # type: ignore[arg-type]
+            export_price=self.export_price,  # type: ignore[arg-type]
+            import_limit=_capacity(self.import_limit_kwh),  # type: ignore[arg-type]
+            export_limit=_capacity(self.export_limit_kwh),  # type: ignore[arg-type]
+        )
+
+
+class JobInputs(_Frozen):
+    """What a clearing or a δ_max job solves, frozen at submission."""
+
+    community: CommunityInput
+    agents: list[AgentInput]
+    as_of: str | None = Field(
+        default=None,
+        description="the inputs as recorded at this time (ISO 8601 UTC): uploads and states after it are not used",
+    )
+    grid: GridInput | None = Field(description="the community's grid connection over the window, None without one")
+    initial_prices: list[float] | None = Field(
+        default=None,
+        description="λ⁰ (currency/kWh), where the Newton engine starts: the latest earlier run's prices for the same "
+        "intervals, "
+        "its last one held beyond it (solver.aligned_prices); None: a cold start. It moves where the solve starts, "
+        "not its answer (the certificate judges the prices)",
+    )
+
+    def fingerprint(self) -> str:
+        """SHA-256 of what δ_max depends on: the window (its start and N), λ†, the grid
+        connection's tariff and limits, the window's terminal cost (with cost_to_go, its λ̄), and
+        each agent's A, B, H, R, x(0), tracking terms and forecast (not its preference: Algorithm 1
+        sets every q_i = δ).  The window is part of it, so a cap computed for one window is never
+        applied to another, nor one computed under another terminal cost: it is recomputed first.
+        (A stage terminal adds nothing, so caps computed before the terminal was hashed stay valid.)"""
+        terminal: dict[str, Any] = {}
+        if self.community.terminal != "stage":
+            terminal = {"terminal": self.community.terminal, "terminal_price": self.community.solver_terminal_price}
+        return sha256_of(
+            {
+                **terminal,
+                "start": self.community.start,
+                "horizon": self.community.horizon,
+                "price_threshold": self.community.price_threshold,
+                "grid": None if self.grid is None else self.grid.values(),
+                "agents": [
+                    {
+                        "id": a.id,
+                        "A": a.A,
+                        "B": a.B,
+                        "H": a.H,
+                        "R": a.R,
+                        "x0": a.x0,
+                        "supply_kwh": a.forecast.supply_kwh if a.forecast else None,
+                        "tracking": a.tracking.model_dump() if a.tracking else None,
+                    }
+                    for a in self.agents
+                ],
+            }
+        )
+
+    def cost(self, solves: int = 1) -> solver.CostEstimate:
+        """:func:`solver.estimate_cost` of ``solves`` clearings of these inputs, from their dimensions alone."""
+        shapes = [(len(a.A), len(a.B[0]) if a.B else 0) for a in self.agents]
+        return solver.estimate_cost(shapes, self.community.horizon, solves=solves)
+
+    def planned_clearings(
+        self, method: ShapingMethod, steps: int, *, scan: int | None = None, box: int | None = None
+    ) -> int:
+        """:func:`solver.planned_clearings` of a δ_max of these inputs by ``method`` with ``steps``
+        (and, for the safe search, ``scan`` and ``box``; None: the solver's defaults)."""
+        tracking = any(a.tracking is not None for a in self.agents)
+        return solver.planned_clearings(
+            str(method),
+            len(self.agents),
+            tracking=tracking,
+            steps=steps,
+            scan=solver.SCAN_POINTS if scan is None else scan,
+            box=box,
+        )
+
+    def to_market(self) -> solver.Market:
+        """The market with every agent's submitted preference (no cap applied)."""
+        return solver.Market(
+            agents=tuple(a.to_solver() for a in self.agents),
+            horizon=self.community.horizon,
+            price_threshold=self.community.price_threshold,
+            grid=None if self.grid is None else self.grid.to_solver(),
+            terminal_price=self.community.solver_terminal_price,
+        )
+
+    def require_solvable(self) -> None:
+        """409 without agents; 422 with an agent lacking a forecast or for a market rule (e.g. C(t) ≤ 0)."""
+        cid = self.community.id
+        if not self.agents:
+            raise ProblemError(409, "no-agents", f"community {cid} has no agents; register agents first")
+        missing = [a for a in self.agents if a.forecast is None]
+        if missing:
+            names = ", ".join(f"'{a.name}' (id {a.id})" for a in missing)
+            verb = "agent {} has" if len(missing) == 1 else "agents {} have"
+            raise ProblemError(
+                422,
+                "missing-forecast",
+                f"{verb.format(names)} no forecast; PUT /communities/{cid}/agents/{{id}}/forecast first",
+                agents=[{"id": a.id, "name": a.name} for a in missing],
+            )
+        try:
+            self.to_market()
+        except solver.InvalidMarketError as exc:
+            raise problem_from_solver_error(exc) from None
+
+    def delta_max(
+        self,
+        method: ShapingMethod,
+        *,
+        steps: int,
+        initial_upper: float,
+        engine: str | None,
+        should_stop: Callable[[], bool] | None = None,
+        on_progress: ProgressFn | None = None,
+        time_limit: float | None = None,
+        scan: int | None = None,
+        box: int | None = None,
+        unreachable: str = "refuse",
+    ) -> solver.ShapingResult:
+        """δ_max of these inputs by ``method`` (the safe search, Algorithm 1 or its root finder
+        against λ†, or the Theorem 2 / 3 bound).
+
+        ``scan`` and ``box`` are the safe search's (None: the solver's defaults; ignored by the
+        other methods, which the request's validation already refused them for).
+        ``should_stop`` is asked before each bisection step (True: :class:`JobCancelledError`);
+        the whole bisection must finish within ``time_limit`` seconds, else
+        ``solver.NumericalError(status="time_limit")``.
+        """
+        market = self.to_market()
+        if not method.searches:
+            try:
+                return solver.delta_max(market, method=str(method))
+            except (OverflowError, FloatingPointError) as exc:  # the closed forms' Python floats
+                raise solver.InvalidMarketError(
+                    f"the {method} bound overflows double precision for these agents' matrices ({exc}); use bisection",
+                    field="method",
+                    rule="overflow",
+                ) from None
+
+        def progress(k: int, K: int, b: float, d: float, L: float, lam: float) -> None:
+            if should_stop is not None and should_stop():
+                raise JobCancelledError(f"stopped at bisection step {k}/{K}")
+            if on_progress is not None:
+                on_progress(k, K, b, d, L, lam)
+
+        options: dict[str, Any] = {}
+        if method is ShapingMethod.SAFE:
+            options = {k: v for k, v in (("scan", scan), ("box", box)) if v is not None}
+        return solver.delta_max(  # bisection, safe or regula-falsi: each reports every step to ``progress``
+            market,
+            method=str(method),
+            steps=steps,
+            initial_upper=initial_upper,
+            engine=engine,
+            progress=progress,
+            time_limit=time_limit,
+            unreachable=unreachable,
+            **options,
+        )
