@@ -1,4 +1,5 @@
-"""Rows → bridge values: a community's inputs over a window, and its shaping cap, as frozen models.
+"""Rows → bridge values: a community's inputs over a window, and its shaping cap, as frozen models;
+the window a request names (:func:`clearing_window`, the rule clear and δ_max share).
 
 The only place that reads ORM rows into :mod:`service.bridge` models; both job kinds
 freeze their inputs here at submission, so a worker never reads half-changed rows.
@@ -113,6 +114,40 @@ def default_window(community: Community, now: datetime | None = None) -> Window:
     step = timedelta(minutes=community.interval_minutes)
     extra = lookahead_intervals(community.lookahead, community.interval_minutes)
     return Window(default_start(community, now), community.horizon + extra, step, community.horizon)
+
+
+def clearing_window(
+    c: Community,
+    *,
+    start: datetime | None = None,
+    intervals: int | None = None,
+    end: datetime | None = None,
+    lookahead: str | None = None,
+) -> Window:
+    """The window of a clearing: its delivery from ``start`` (default the next interval boundary
+    after now, not before the grid's origin) for ``intervals`` (or up to ``end``; default the
+    community's horizon), on the community's grid (else 422), solved with ``lookahead`` more
+    (default the community's)."""
+    origin, step = c.start_at, timedelta(minutes=c.interval_minutes)
+    extra = lookahead_intervals(c.lookahead if lookahead is None else lookahead, c.interval_minutes)
+    first = default_start(c) if start is None else on_grid(start, origin, step, "start")
+    if end is not None:
+        last = on_grid(end, origin, step, "end")
+        if last <= first:
+            raise ProblemError(
+                422, "validation", f"end {iso_utc(last)} is not after start {iso_utc(first)}", field="end"
+            )
+        intervals = int((last - first) / step)
+    delivery = intervals or c.horizon
+    return Window(first, delivery + extra, step, delivery)
+
+
+def on_grid(ts: datetime, origin: datetime, step: timedelta, field: str) -> datetime:
+    """``ts`` on the grid of ``step`` from ``origin``, else 422 ``off-grid`` naming ``field``."""
+    try:
+        return timegrid.require_on_grid(ts, origin, step, field=field)
+    except timegrid.GridError as exc:
+        raise ProblemError(422, "off-grid", str(exc), field=field, rule=exc.rule) from None
 
 
 def _offset(
@@ -504,6 +539,7 @@ __all__ = [
     "Window",
     "agent_input",
     "cap_is_stale",
+    "clearing_window",
     "default_start",
     "default_window",
     "export_above_import",
@@ -512,6 +548,7 @@ __all__ = [
     "grid_over",
     "iso_utc",
     "lookahead_intervals",
+    "on_grid",
     "shaping_cap",
     "tariff_over",
 ]

@@ -1,13 +1,17 @@
-"""Jobs as their callers see them: status, progress, result or problem (``GET /jobs/{id}``)."""
+"""Jobs as their callers see them: status, progress, result or problem (``GET /jobs/{id}``); and
+the queue's admission, the limits every job kind is queued within (:func:`require_queue_room`,
+:func:`require_community_quota`).
+"""
 
 from __future__ import annotations
 
 from sqlalchemy.orm import Session
 
 import service.store.queue as queue
+import service.store.repository as repo
 from service.domain.auth import Principal, require_admin
 from service.enums import JobKind
-from service.problems import forbidden, not_found
+from service.problems import ProblemError, forbidden, not_found
 from service.schemas import JobRead
 from service.store.models import Job
 
@@ -53,3 +57,40 @@ def job_done(session: Session, job_id: int) -> bool:
 def unfinished_jobs(session: Session, p: Principal, community_id: int) -> list[JobRead]:
     """A community's queued and running jobs that the caller may see, oldest first."""
     return [job_read(j) for j in queue.unfinished_jobs(session, community_id) if can_see_job(p, j)]
+
+
+# --- the queue's admission -------------------------------------------------------------
+
+
+def require_community_quota(session: Session, community_id: int, max_queued: int | None) -> None:
+    """503 ``overloaded`` when the community already has ``max_queued`` jobs waiting: one
+    community's backlog never fills the queue for the others."""
+    if max_queued is None:
+        return
+    queued = queue.count_queued(session, community_id=community_id)
+    if queued >= max_queued:
+        raise ProblemError(
+            503,
+            "overloaded",
+            f"community {community_id} has {queued} jobs queued, its quota max_queued_per_community = {max_queued} "
+            "(MICROCLEAR_MAX_QUEUED_PER_COMMUNITY); retry when one has run",
+            limit="max_queued_per_community",
+            retry_after=5,
+        )
+
+
+def require_queue_room(session: Session, max_queued: int | None) -> None:
+    """503 ``overloaded`` (with Retry-After) when ``max_queued`` jobs are already waiting."""
+    if max_queued is None:
+        return
+    repo.serialize(session, "queue")  # the count and the enqueue it allows, atomically
+    queued = queue.count_queued(session)
+    if queued >= max_queued:
+        raise ProblemError(
+            503,
+            "overloaded",
+            f"{queued} jobs are queued, the limit max_queued_jobs = {max_queued} (MICROCLEAR_MAX_QUEUED_JOBS); "
+            "retry later",
+            limit="max_queued_jobs",
+            retry_after=5,
+        )

@@ -30,7 +30,8 @@ from service.bridge import (
 from service.bulk import acyclic
 from service.domain.auth import Principal, can_see_solved, require_admin, require_member
 from service.domain.communities import active_community_or_404, community_or_404
-from service.domain.inputs import Window, default_start, freeze_inputs, iso_utc, lookahead_intervals, shaping_cap
+from service.domain.inputs import Window, clearing_window, freeze_inputs, iso_utc, on_grid, shaping_cap
+from service.domain.jobs import require_community_quota, require_queue_room
 from service.domain.money import run_money
 from service.domain.outcomes import outcome_of
 from service.domain.series import csv_text
@@ -54,73 +55,6 @@ from service.schemas import (
     ShapingCapApplied,
 )
 from service.store.models import ClearingRun, Community, utcnow
-
-
-def require_community_quota(session: Session, community_id: int, max_queued: int | None) -> None:
-    """503 ``overloaded`` when the community already has ``max_queued`` jobs waiting: one
-    community's backlog never fills the queue for the others."""
-    if max_queued is None:
-        return
-    queued = queue.count_queued(session, community_id=community_id)
-    if queued >= max_queued:
-        raise ProblemError(
-            503,
-            "overloaded",
-            f"community {community_id} has {queued} jobs queued, its quota max_queued_per_community = {max_queued} "
-            "(MICROCLEAR_MAX_QUEUED_PER_COMMUNITY); retry when one has run",
-            limit="max_queued_per_community",
-            retry_after=5,
-        )
-
-
-def require_queue_room(session: Session, max_queued: int | None) -> None:
-    """503 ``overloaded`` (with Retry-After) when ``max_queued`` jobs are already waiting."""
-    if max_queued is None:
-        return
-    repo.serialize(session, "queue")  # the count and the enqueue it allows, atomically
-    queued = queue.count_queued(session)
-    if queued >= max_queued:
-        raise ProblemError(
-            503,
-            "overloaded",
-            f"{queued} jobs are queued, the limit max_queued_jobs = {max_queued} (MICROCLEAR_MAX_QUEUED_JOBS); "
-            "retry later",
-            limit="max_queued_jobs",
-            retry_after=5,
-        )
-
-
-def clearing_window(
-    c: Community,
-    *,
-    start: datetime | None = None,
-    intervals: int | None = None,
-    end: datetime | None = None,
-    lookahead: str | None = None,
-) -> Window:
-    """The window of a clearing: its delivery from ``start`` (default the next interval boundary
-    after now, not before the grid's origin) for ``intervals`` (or up to ``end``; default the
-    community's horizon), on the community's grid (else 422), solved with ``lookahead`` more
-    (default the community's)."""
-    origin, step = c.start_at, timedelta(minutes=c.interval_minutes)
-    extra = lookahead_intervals(c.lookahead if lookahead is None else lookahead, c.interval_minutes)
-    first = default_start(c) if start is None else _on_grid(start, origin, step, "start")
-    if end is not None:
-        last = _on_grid(end, origin, step, "end")
-        if last <= first:
-            raise ProblemError(
-                422, "validation", f"end {iso_utc(last)} is not after start {iso_utc(first)}", field="end"
-            )
-        intervals = int((last - first) / step)
-    delivery = intervals or c.horizon
-    return Window(first, delivery + extra, step, delivery)
-
-
-def _on_grid(ts: datetime, origin: datetime, step: timedelta, field: str) -> datetime:
-    try:
-        return timegrid.require_on_grid(ts, origin, step, field=field)
-    except timegrid.GridError as exc:
-        raise ProblemError(422, "off-grid", str(exc), field=field, rule=exc.rule) from None
 
 
 def require_not_begun(session: Session, c: Community, w: Window, now: datetime | None = None) -> None:
@@ -567,7 +501,7 @@ class Period:
 def period(c: Community, start: datetime, end: datetime, *, max_intervals: int) -> Period:
     """[start, end) on the community's grid, checked (422 off-grid, empty or too long)."""
     origin, step = c.start_at, timedelta(minutes=c.interval_minutes)
-    first, last = _on_grid(start, origin, step, "from"), _on_grid(end, origin, step, "to")
+    first, last = on_grid(start, origin, step, "from"), on_grid(end, origin, step, "to")
     if last <= first:
         raise ProblemError(422, "validation", f"to {iso_utc(last)} is not after from {iso_utc(first)}", field="to")
     n = int((last - first) / step)
