@@ -6,7 +6,25 @@ definiteness are the solver's rules and are checked by building a ``solver.Agent
 (see :mod:`service.bridge`).
 """
 
-from service.schemas._common import FiniteFloat, Matrix, Name, PositiveFloat, RunStatus, StrictInt, TimeZoneName, Vector
+from service.schemas._common import (
+    EARLIEST,
+    LATEST,
+    LOOKAHEAD,
+    MAX_LOOKAHEAD,
+    TERMINAL,
+    FiniteFloat,
+    Lookahead,
+    Matrix,
+    Name,
+    PositiveFloat,
+    Resolution,
+    RunStatus,
+    StrictInt,
+    Terminal,
+    Timestamp,
+    TimeZoneName,
+    Vector,
+)
 from service.schemas.agents import (
     AgentChangeRead,
     AgentCreate,
@@ -35,13 +53,9 @@ from service.schemas.clearing import (
     ShapingCapApplied,
 )
 from service.schemas.communities import (
-    EARLIEST,
     FEEDER_ALERT_SHARE,
     GRID,
     IMBALANCE,
-    LATEST,
-    LOOKAHEAD,
-    MAX_LOOKAHEAD,
     MAX_SETTLE_AFTER,
     MAX_STATE_AGE,
     MAX_STATE_AGE_LIMIT,
@@ -49,7 +63,6 @@ from service.schemas.communities import (
     MISSING_DATA,
     SETTLE_AFTER,
     SURPLUS,
-    TERMINAL,
     CommunityChangeRead,
     CommunityCreate,
     CommunityCreated,
@@ -60,19 +73,15 @@ from service.schemas.communities import (
     GridSettings,
     ImbalancePrice,
     Limit,
-    Lookahead,
     MissingData,
     NonNegativeFloat,
     NonNegativePrice,
     Price,
-    Resolution,
     SettleAfter,
     ShapingCapRead,
     Share,
     StateAge,
     Surplus,
-    Terminal,
-    Timestamp,
 )
 from service.schemas.dashboard import (
     BuildingMoney,
@@ -101,14 +110,18 @@ from service.schemas.forecasts import (
     TariffRead,
 )
 from service.schemas.openadr import (
-    GridRow,
-    ImbalanceRow,
     OpenADREvent,
     OpenADRInterval,
     OpenADRIntervalPeriod,
     OpenADRPayloadDescriptor,
     OpenADRProgram,
     OpenADRValuesMap,
+)
+from service.schemas.schedules import ScheduleCreate, ScheduleRead, ScheduleSlotRead, ScheduleUpdate
+from service.schemas.shaping import DeltaMaxRequest, JobProgress, JobRead, ShapingRead
+from service.schemas.statements import (
+    GridRow,
+    ImbalanceRow,
     ReplayRead,
     ReturnRow,
     StatementCommunity,
@@ -116,8 +129,6 @@ from service.schemas.openadr import (
     StatementRow,
     StatementTotal,
 )
-from service.schemas.schedules import ScheduleCreate, ScheduleRead, ScheduleSlotRead, ScheduleUpdate
-from service.schemas.shaping import DeltaMaxRequest, JobProgress, JobRead, ShapingRead
 
 __all__ = [
     "EARLIEST",

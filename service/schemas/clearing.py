@@ -9,8 +9,7 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from service.bridge import AgentResult
 from service.enums import ShapingMethod
-from service.schemas._common import RunStatus, StrictInt, _Request
-from service.schemas.communities import LOOKAHEAD, Lookahead, Terminal, Timestamp
+from service.schemas._common import LOOKAHEAD, Lookahead, RunStatus, StrictInt, Terminal, Timestamp, _Request
 
 
 class ClearRequest(_Request):

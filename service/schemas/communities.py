@@ -2,41 +2,32 @@
 
 from __future__ import annotations
 
-from datetime import UTC, datetime, timedelta
+from datetime import datetime, timedelta
 from typing import Annotated, Any, ClassVar, Literal
 
-from pydantic import AfterValidator, AwareDatetime, BaseModel, BeforeValidator, ConfigDict, Field, model_validator
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, model_validator
 
 import service.timegrid as timegrid
 from service.enums import ShapingMethod
-from service.schemas._common import Name, PositiveFloat, TimeZoneName, _iso_text, _Request
-
-
-def _resolution(value: str) -> str:
-    return timegrid.format_resolution(timegrid.parse_resolution(value))
+from service.schemas._common import (
+    LOOKAHEAD,
+    TERMINAL,
+    Lookahead,
+    Name,
+    PositiveFloat,
+    Resolution,
+    Terminal,
+    Timestamp,
+    TimeZoneName,
+    _Request,
+)
 
 
 def _currency(value: str) -> str:
     return timegrid.check_currency(value)
 
 
-Resolution = Annotated[
-    str,
-    Field(description="ISO 8601 duration of one interval that divides a day: PT15M, PT30M, PT1H, …"),
-    AfterValidator(_resolution),
-]
 Currency = Annotated[str, Field(description="ISO 4217 code, e.g. EUR, AUD, USD"), AfterValidator(_currency)]
-#: the range of times the service accepts: a market clears neither before 1970 nor after 2200
-EARLIEST, LATEST = datetime(1970, 1, 1, tzinfo=UTC), datetime(2200, 1, 1, tzinfo=UTC)
-
-
-def _in_range(value: datetime) -> datetime:
-    if not EARLIEST <= value < LATEST:
-        raise ValueError(f"must be from {EARLIEST.isoformat()} to before {LATEST.isoformat()}, got {value.isoformat()}")
-    return value
-
-
-Timestamp = Annotated[AwareDatetime, BeforeValidator(_iso_text), AfterValidator(_in_range)]
 NonNegativeFloat = Annotated[float, Field(strict=True, allow_inf_nan=False, ge=0)]
 MissingData = Literal["refuse", "hold_last"]
 MISSING_DATA = (
@@ -59,24 +50,6 @@ def _state_age(value: str) -> str:
 
 StateAge = Annotated[str, Field(max_length=16), AfterValidator(_state_age)]
 
-#: the longest lookahead a community, a schedule or a clearing may ask for
-MAX_LOOKAHEAD = timedelta(days=7)
-LOOKAHEAD = (
-    "ISO 8601 hours and minutes (PT12H), or PT0S for none: a window is solved over its delivery plus this much "
-    "more; only the delivery's prices are firm (the price curve, statements, OpenADR), the lookahead's are "
-    "advisory (in the run, marked) and its forecasts must be there (or the missing-data policy applies); a whole "
-    "number of the community's intervals, at most PT168H"
-)
-
-
-def _lookahead(value: str) -> str:
-    if value in ("PT0S", "PT0M", "PT0H"):
-        return "PT0S"
-    return timegrid.format_duration(timegrid.parse_duration(value, field="lookahead", at_most=MAX_LOOKAHEAD))
-
-
-Lookahead = Annotated[str, Field(max_length=16), AfterValidator(_lookahead)]
-
 #: the longest settle_after a community may set
 MAX_SETTLE_AFTER = timedelta(days=90)
 SETTLE_AFTER = (
@@ -91,7 +64,6 @@ def _settle_after(value: str) -> str:
 
 
 SettleAfter = Annotated[str, Field(max_length=16), AfterValidator(_settle_after)]
-Terminal = Literal["stage", "cost_to_go"]
 FEEDER_ALERT_SHARE = (
     "a run whose grid import is at its limit in more than this share of its intervals raises a feeder_binding "
     "alert (0 … 1, default 0.5)"
@@ -109,12 +81,6 @@ SURPLUS = (
 )
 Share = Annotated[float, Field(strict=True, ge=0.0, le=1.0, allow_inf_nan=False)]
 Deviation = Annotated[float, Field(strict=True, gt=0.0, allow_inf_nan=False)]
-TERMINAL = (
-    "a window's terminal cost: stage (φ_i = Q_i, the paper's finite horizon: the window ends the world) or "
-    "cost_to_go (each agent's infinite-horizon cost-to-go at λ̄, the mean firm price of the run before the "
-    "window, 0 without one; recorded in each run; docs/terminal-cost.md)"
-)
-
 IMBALANCE = (
     "how a member's deviation from its trade (metered − scheduled, kWh) is settled on statements: "
     "`shortfall` (it delivered less or drew more than scheduled) and `surplus` (more, or less), each a price in "

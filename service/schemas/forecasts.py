@@ -7,8 +7,7 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from service.schemas._common import FiniteFloat, Vector, _Request
-from service.schemas.communities import Resolution, Timestamp
+from service.schemas._common import FiniteFloat, Resolution, Timestamp, Vector, _Request
 
 EnergyUnit = Literal["kWh", "Wh", "kW", "W"]
 

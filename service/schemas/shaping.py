@@ -9,8 +9,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validat
 
 from service.bridge import ShapingOutcome
 from service.enums import JobKind, ShapingMethod
-from service.schemas._common import RunStatus, _Request
-from service.schemas.communities import Lookahead, Timestamp
+from service.schemas._common import Lookahead, RunStatus, Timestamp, _Request
 
 
 class DeltaMaxRequest(_Request):

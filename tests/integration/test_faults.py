@@ -21,8 +21,7 @@ import httpx
 import pytest
 from sqlalchemy import Engine, func, select
 
-from service.domain import agents, communities, uploads
-from service.domain import runs as jobs
+from service.domain import agents, communities, runs, uploads
 from service.domain.auth import Principal
 from service.schemas import AgentCreate, ClearRequest, CommunityCreate, ForecastPut
 from service.store import db
@@ -86,7 +85,7 @@ def _submit(factory: db.SessionFactory, community_id: int, n: int) -> list[int]:
         for _ in range(n):
             start = origin + timedelta(hours=next(_next_window) % (FORECAST_HOURS - 2))
             window = ClearRequest(community_id=community_id, start=start)
-            out.append(jobs.submit_clear(s, ADMIN_P, community_id, window=window)[1])
+            out.append(runs.submit_clear(s, ADMIN_P, community_id, window=window)[1])
         return out
 
 
@@ -127,9 +126,9 @@ def _assert_each_job_done_once(factory: db.SessionFactory, job_ids: list[int], l
         assert all(r.status == "succeeded" and r.lease_token is None for r in rows), [
             r for r in rows if r.status != "succeeded"
         ]
-        runs = s.execute(select(ClearingRun.job_id, ClearingRun.status, ClearingRun.results)).all()
-        assert sorted(r.job_id for r in runs) == sorted(job_ids)  # one run per job, none lost
-        assert all(r.status == "succeeded" and r.results and r.results["prices"] for r in runs)
+        cleared = s.execute(select(ClearingRun.job_id, ClearingRun.status, ClearingRun.results)).all()
+        assert sorted(r.job_id for r in cleared) == sorted(job_ids)  # one run per job, none lost
+        assert all(r.status == "succeeded" and r.results and r.results["prices"] for r in cleared)
     outcomes = _outcomes(logs)
     assert max(outcomes.values(), default=0) == 1, {j: n for j, n in outcomes.items() if n > 1}  # never twice
 
