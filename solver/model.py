@@ -506,16 +506,16 @@ class Market:
                     field="supply",
                     rule="assumption_4",
                 )
-        cap = self.price_threshold
-        if cap is not None:
-            cap_f = float(cap)
-            if not np.isfinite(cap_f) or cap_f <= 0.0:
+        threshold = self.price_threshold
+        if threshold is not None:
+            threshold_value = float(threshold)
+            if not np.isfinite(threshold_value) or threshold_value <= 0.0:
                 raise InvalidMarketError(
-                    f"price_threshold (λ†) must be a positive finite number, got {cap!r}",
+                    f"price_threshold (λ†) must be a positive finite number, got {threshold!r}",
                     field="price_threshold",
                     rule="range",
                 )
-            object.__setattr__(self, "price_threshold", cap_f)
+            object.__setattr__(self, "price_threshold", threshold_value)
         if self.terminal_price is not None:
             lam_bar = float(self.terminal_price)
             if not np.isfinite(lam_bar) or lam_bar < 0.0:

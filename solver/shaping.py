@@ -115,7 +115,7 @@ def _closed_form(market: Market, method: str) -> ShapingResult:
             field="method",
             rule="terminal",
         )
-    N, cap, C = _require_finite(market, method)
+    N, threshold, C = _require_finite(market, method)
     empty = np.flatnonzero(C <= 0.0)
     if empty.size:
         t = int(empty[0])
@@ -136,7 +136,7 @@ def _closed_form(market: Market, method: str) -> ShapingResult:
             js = [j for j in range(t) if j != k] if method == "theorem2" else list(range(min(k, t)))
             s += beta * sum(root[j] * alpha ** (2 * t - j - k - 2) for j in js)
         coeff[k] = s
-    rhs = np.sqrt(C * rho) * cap / (n * beta)
+    rhs = np.sqrt(C * rho) * threshold / (n * beta)
     with np.errstate(divide="ignore"):
         ratios = np.where(coeff > 0, rhs / np.where(coeff > 0, coeff, 1.0), np.inf)
     k_star = int(np.argmin(ratios))
@@ -169,7 +169,7 @@ def _closed_form(market: Market, method: str) -> ShapingResult:
     return ShapingResult(
         delta_max=math.inf if unbounded else float(ratios[k_star]),
         method=method,
-        price_threshold=cap,
+        price_threshold=threshold,
         seconds=time.perf_counter() - t0,
         detail=detail,
         needed=not unbounded,
@@ -191,26 +191,26 @@ def grid_verdict(market: Market, method: str) -> ShapingResult | None:
     grid = market.grid
     if grid is None or market.price_threshold is None:
         return None
-    cap = market.price_threshold
-    floor = np.isinf(grid.export_capacity) & (grid.export_price > cap)
+    threshold = market.price_threshold
+    floor = np.isinf(grid.export_capacity) & (grid.export_price > threshold)
     if np.any(floor):
         t = int(np.flatnonzero(floor)[0])
         raise InfeasibleError(
-            f"no shaping cap can keep λ*_t ≤ λ† = {cap:g}: at interval {t} the unlimited grid export at "
+            f"no shaping cap can keep λ*_t ≤ λ† = {threshold:g}: at interval {t} the unlimited grid export at "
             f"ρ = {grid.export_price[t]:g} > λ† floors the price (λ*_t ≥ ρ_t whatever the preferences)",
             status="export_floor_above_threshold",
         )
-    capped = np.isinf(grid.import_capacity) & (grid.import_price <= cap)
+    capped = np.isinf(grid.import_capacity) & (grid.import_price <= threshold)
     if not np.all(capped):
         return None
     return ShapingResult(
         delta_max=math.inf,
         method=method,
-        price_threshold=cap,
+        price_threshold=threshold,
         needed=False,
         detail={
             "reason": (
-                f"the unlimited grid import at π_t ≤ λ† = {cap:g} (at most {float(np.max(grid.import_price)):g}) "
+                f"the unlimited grid import at π_t ≤ λ† = {threshold:g} (at most {float(np.max(grid.import_price)):g}) "
                 "bounds every price, λ*_t ≤ π_t, whatever the preferences, so no cap is needed"
             )
         },
@@ -350,7 +350,7 @@ class _TimedPrice:
 
 
 def _upper_bracket(
-    lam_bar: Callable[[float], float], cap: float, initial_upper: float, max_doublings: int
+    lam_bar: Callable[[float], float], threshold: float, initial_upper: float, max_doublings: int
 ) -> tuple[float, float, int]:
     """Algorithm 1's first phase: d_ϱ = ``initial_upper`` doubled until λ̄*(d_ϱ) > λ† (at most
     ``max_doublings`` times); (d_ϱ, λ̄*(d_ϱ), doublings)."""
@@ -361,10 +361,10 @@ def _upper_bracket(
     d = float(initial_upper)
     top = lam_bar(d)
     doublings = 0
-    while top <= cap:
+    while top <= threshold:
         if doublings >= max_doublings:
             raise SolverError(
-                f"λ̄*(δ) stays ≤ λ† = {cap:g} up to δ = {d:g}: the price never exceeds the threshold, "
+                f"λ̄*(δ) stays ≤ λ† = {threshold:g} up to δ = {d:g}: the price never exceeds the threshold, "
                 "so no finite cap is needed"
             )
         d *= 2.0
@@ -381,7 +381,7 @@ SAFEGUARD = 3
 
 def _root_bracket(
     lam_bar: Callable[[float], float],
-    cap: float,
+    threshold: float,
     b: float,
     lam_b: float | None,
     d: float,
@@ -405,8 +405,8 @@ def _root_bracket(
     Returns (b, λ̄*(b) or None, d, trace of (δ, λ̄*(δ))); ``on_step(k, b, d, δ, λ̄*(δ))``
     after each trial.
     """
-    fb = (lam_b if lam_b is not None else 0.0) - cap
-    fd = lam_d - cap
+    fb = (lam_b if lam_b is not None else 0.0) - threshold
+    fd = lam_d - threshold
     trace: list[tuple[float, float]] = []
     kept = 0  # +1: b kept (d moved) in a row, −1: d kept
     widths = [d - b]
@@ -421,7 +421,7 @@ def _root_bracket(
             L = min(max(L, b + tau), d - tau)
         value = lam_bar(L)
         trace.append((L, value))
-        f = value - cap
+        f = value - threshold
         if f > 0.0:
             d, fd = L, f
             kept = kept + 1 if kept > 0 else 1
@@ -465,12 +465,12 @@ def bisection(
     (``NumericalError`` with status ``"time_limit"``, checked before every evaluation of λ̄*).
     """
     t0 = time.perf_counter()
-    _, cap, _ = _require_finite(market, "bisection")
+    _, threshold, _ = _require_finite(market, "bisection")
     if steps < 1:
         raise InvalidMarketError(f"steps must be ≥ 1, got {steps}", field="steps", rule="range")
     evaluate = _uniform_q_price(market, engine, exempt) if max_price is None else _via_market(market, max_price)
     lam_bar = _TimedPrice(evaluate, "δ_max bisection", time_limit)
-    d, top, doublings = _upper_bracket(lam_bar, cap, initial_upper, max_doublings)
+    d, top, doublings = _upper_bracket(lam_bar, threshold, initial_upper, max_doublings)
     d0 = d
     b = 0.0
     lam_b: float | None = None
@@ -480,9 +480,9 @@ def bisection(
         L = 0.5 * (b + d)
         lam_k = lam_bar(L)
         trace.append((L, lam_k))
-        if lam_k > cap:
+        if lam_k > threshold:
             d = L
-        elif lam_k < cap:
+        elif lam_k < threshold:
             b, lam_b = L, lam_k
         else:
             b = d = L
@@ -493,12 +493,12 @@ def bisection(
             break
     if lam_b is None:
         raise SolverError(
-            f"bisection found no δ in (0, {d0:g}) with λ̄*(δ) ≤ λ† = {cap:g} after {k} steps; increase steps"
+            f"bisection found no δ in (0, {d0:g}) with λ̄*(δ) ≤ λ† = {threshold:g} after {k} steps; increase steps"
         )
     return ShapingResult(
         delta_max=b,
         method="bisection",
-        price_threshold=cap,
+        price_threshold=threshold,
         lambda_bar=lam_b,
         bracket=(b, d),
         trace=tuple(trace),
@@ -510,11 +510,11 @@ def bisection(
             "doublings": doublings,
             **({"grid": "Algorithm 1 cleared the market with its grid connection"} if market.grid else {}),
         },
-        verification=_monotone_verification("Algorithm 1", cap, b, lam_b, d),
+        verification=_monotone_verification("Algorithm 1", threshold, b, lam_b, d),
     )
 
 
-def _monotone_verification(what: str, cap: float, b: float, lam_b: float, d: float) -> Verification:
+def _monotone_verification(what: str, threshold: float, b: float, lam_b: float, d: float) -> Verification:
     """What a search that assumes λ̄* non-decreasing verified: λ̄*(b) ≤ λ† < λ̄*(d) on its bracket."""
     return Verification(
         verified=False,
@@ -522,7 +522,7 @@ def _monotone_verification(what: str, cap: float, b: float, lam_b: float, d: flo
         basis="search",
         statement=(
             f"assumes λ̄*(δ) non-decreasing ({what}); verified only at the bracket's lower end b = {b:.10g} "
-            f"(λ̄* = {lam_b:.10g} ≤ λ† = {cap:g}) and above λ† at d = {d:.10g}; not checked for a crossing below b"
+            f"(λ̄* = {lam_b:.10g} ≤ λ† = {threshold:g}) and above λ† at d = {d:.10g}; not checked for a crossing below b"
         ),
         verified_on=VerifiedOn(bracket=(b, d)),
     )
@@ -555,7 +555,7 @@ def regula_falsi(
     k = K: the search ends early); ``time_limit`` as for :func:`bisection`.
     """
     t0 = time.perf_counter()
-    _, cap, _ = _require_finite(market, "regula-falsi")
+    _, threshold, _ = _require_finite(market, "regula-falsi")
     if steps < 1:
         raise InvalidMarketError(f"steps must be ≥ 1, got {steps}", field="steps", rule="range")
     evaluate = _uniform_q_price(market, engine, exempt) if max_price is None else _via_market(market, max_price)
@@ -566,11 +566,11 @@ def regula_falsi(
 
     def counted(delta: float) -> float:
         value = lam_bar(delta)
-        if value <= cap:
+        if value <= threshold:
             below.append(value)
         return value
 
-    d, top, doublings = _upper_bracket(counted, cap, initial_upper, max_doublings)
+    d, top, doublings = _upper_bracket(counted, threshold, initial_upper, max_doublings)
     d0 = d
     if doublings:
         b, lam_b = 0.5 * d, below[-1]
@@ -583,16 +583,16 @@ def regula_falsi(
             done = hi - lo <= width
             progress(max(k, steps) if done else min(k, steps - 1), max(k, steps), lo, hi, L, value)
 
-    b, lam_b, d, trace = _root_bracket(lam_bar, cap, b, lam_b, d, top, width, (SAFEGUARD + 1) * steps, on_step)
+    b, lam_b, d, trace = _root_bracket(lam_bar, threshold, b, lam_b, d, top, width, (SAFEGUARD + 1) * steps, on_step)
     if lam_b is None:
         raise SolverError(
-            f"the root finder found no δ in (0, {d0:g}) with λ̄*(δ) ≤ λ† = {cap:g} after {len(trace)} trials; "
+            f"the root finder found no δ in (0, {d0:g}) with λ̄*(δ) ≤ λ† = {threshold:g} after {len(trace)} trials; "
             "increase steps"
         )
     return ShapingResult(
         delta_max=b,
         method="regula-falsi",
-        price_threshold=cap,
+        price_threshold=threshold,
         lambda_bar=lam_b,
         bracket=(b, d),
         trace=tuple(trace),
@@ -607,7 +607,7 @@ def regula_falsi(
             "bracket_width": width,
             **({"grid": "the root finder cleared the market with its grid connection"} if market.grid else {}),
         },
-        verification=_monotone_verification("Algorithm 1's δ_max by a root finder", cap, b, lam_b, d),
+        verification=_monotone_verification("Algorithm 1's δ_max by a root finder", threshold, b, lam_b, d),
     )
 
 
@@ -658,7 +658,7 @@ def safe_bisection(
     box halvings; a denser check is a larger ``scan`` (≥ 2) or ``box`` (≥ 0).
     """
     t0 = time.perf_counter()
-    _, cap, _ = _require_finite(market, "safe")
+    _, threshold, _ = _require_finite(market, "safe")
     if scan < 2:
         raise InvalidMarketError(f"scan must be ≥ 2, got {scan}", field="scan", rule="range")
     if box is not None and box < 0:
@@ -668,7 +668,7 @@ def safe_bisection(
             f"refine must be 'regula-falsi' or 'bisection', got {refine!r}", field="refine", rule="choice"
         )
     lam_bar = _TimedPrice(_uniform_q_price(market, engine, exempt), "safe δ_max search", time_limit)
-    d0, _, _ = _upper_bracket(lam_bar, cap, initial_upper, max_doublings)
+    d0, _, _ = _upper_bracket(lam_bar, threshold, initial_upper, max_doublings)
     half = scan // 2
     grid = sorted(
         {*(d0 * 2.0 ** (-k) for k in range(1, half + 1)), *(d0 * k / (scan - half) for k in range(1, scan - half + 1))}
@@ -679,18 +679,18 @@ def safe_bisection(
     for k, delta in enumerate(grid, start=1):
         value = lam_bar(delta)
         scanned.append((delta, value))
-        if value > cap:
+        if value > threshold:
             d = delta
         else:
             b, lam_b = delta, value
         if progress is not None:
-            progress(len(grid) if value > cap else k, total, b, d, delta, value)
-        if value > cap:
+            progress(len(grid) if value > threshold else k, total, b, d, delta, value)
+        if value > threshold:
             break
     values = [v for _, v in scanned]
     monotone = all(x <= y * (1.0 + 1e-9) for x, y in itertools.pairwise(values))
     trace: list[tuple[float, float]] = []
-    if refine == "regula-falsi" and scanned[-1][1] > cap:
+    if refine == "regula-falsi" and scanned[-1][1] > threshold:
         # the same bracket width as `steps` bisection steps of the crossing's bracket
         width = (d - b) * 2.0 ** (-steps)
         if tol is not None:
@@ -702,7 +702,7 @@ def safe_bisection(
                 progress(total if done else len(grid) + k, total, lo, hi, L, value)
 
         b, lam_b, d, trace = _root_bracket(
-            lam_bar, cap, b, lam_b, d, scanned[-1][1], width, (SAFEGUARD + 1) * steps, on_step
+            lam_bar, threshold, b, lam_b, d, scanned[-1][1], width, (SAFEGUARD + 1) * steps, on_step
         )
     else:
         for _ in range(steps):
@@ -711,7 +711,7 @@ def safe_bisection(
             L = 0.5 * (b + d)
             lam_k = lam_bar(L)
             trace.append((L, lam_k))
-            if lam_k > cap:
+            if lam_k > threshold:
                 d = L
             else:
                 b, lam_b = L, lam_k
@@ -719,7 +719,7 @@ def safe_bisection(
                 progress(len(grid) + len(trace), total, b, d, L, lam_k)
     if lam_b is None:
         raise SolverError(
-            f"the safe search found no δ in (0, {d0:g}) with λ̄*(δ) ≤ λ† = {cap:g} after {len(trace)} steps; "
+            f"the safe search found no δ in (0, {d0:g}) with λ̄*(δ) ≤ λ† = {threshold:g} after {len(trace)} steps; "
             "increase steps"
         )
     tracking = any(a.tracking for a in market.agents)
@@ -728,9 +728,9 @@ def safe_bisection(
     box_ok, halvings = 0, 0
     if samples > 0:
         b, lam_b, d, box_check, box_ok, halvings = _box_safe(
-            market, cap, b, lam_b, d, samples, box_steps, lam_bar, engine, progress, total, exempt
+            market, threshold, b, lam_b, d, samples, box_steps, lam_bar, engine, progress, total, exempt
         )
-    scan_ok = sum(1 for x, v in scanned if v <= cap and x <= b)
+    scan_ok = sum(1 for x, v in scanned if v <= threshold and x <= b)
     checked = f"{scan_ok} scan point{'' if scan_ok == 1 else 's'}" + (f" and {box_ok} box points" if box_ok else "")
     lowered = f" (lowered by {halvings} box halvings)" if halvings else ""
     unboxed = ""
@@ -741,7 +741,7 @@ def safe_bisection(
         assumes_monotone=False,
         basis="search",
         statement=(
-            f"verified max_t λ*_t ≤ λ† = {cap:g} at δ_max = {b:.10g} and on {checked} below it{lowered}"
+            f"verified max_t λ*_t ≤ λ† = {threshold:g} at δ_max = {b:.10g} and on {checked} below it{lowered}"
             f"{unboxed}; not proved between the points"
         ),
         verified_on=VerifiedOn(scan_points=scan_ok, box_points=box_ok, box_steps=halvings, bracket=(b, d)),
@@ -749,7 +749,7 @@ def safe_bisection(
     return ShapingResult(
         delta_max=b,
         method="safe",
-        price_threshold=cap,
+        price_threshold=threshold,
         lambda_bar=lam_b,
         bracket=(b, d),
         trace=tuple(trace),
@@ -785,7 +785,7 @@ def box_points(n: int, samples: int, seed: int = 0) -> FloatArray:
 
 def _box_safe(
     market: Market,
-    cap: float,
+    threshold: float,
     b: float,
     lam_b: float,
     d: float,
@@ -814,7 +814,7 @@ def _box_safe(
                 )
             lam_bar.evaluations += 1
             v = price(market.with_q((delta * u).tolist()))
-            ok += int(v <= cap)
+            ok += int(v <= threshold)
             if v > top:
                 top, at = v, (delta * u).tolist()
         below.append((delta, ok))
@@ -824,7 +824,7 @@ def _box_safe(
 
     found, where = worst(b)
     report: dict[str, object] = {"points": int(points.shape[0]), "delta": b, "worst_max_price": found, "worst_q": where}
-    if found <= cap:
+    if found <= threshold:
         report["passed"] = True
         return b, lam_b, d, report, int(points.shape[0]), 0
     # lower δ: [lo, hi] with the box and the corner verified ≤ λ† at lo (lo = 0 unverified) and not at hi
@@ -832,14 +832,14 @@ def _box_safe(
     for _ in range(box_steps):
         mid = 0.5 * (lo + hi)
         corner = lam_bar(mid)
-        top, _ = worst(mid) if corner <= cap else (corner, [])
-        if max(corner, top) <= cap:
+        top, _ = worst(mid) if corner <= threshold else (corner, [])
+        if max(corner, top) <= threshold:
             lo, lam_lo = mid, corner
         else:
             hi = mid
     if lam_lo is None:
         raise SolverError(
-            f"the box (0, δ]ⁿ has prices above λ† = {cap:g} at every δ tried down to {hi:g} "
+            f"the box (0, δ]ⁿ has prices above λ† = {threshold:g} at every δ tried down to {hi:g} "
             f"(at q = {where}); increase box_steps"
         )
     report.update(passed=False, lowered_to=lo, lowered_by=f"{box_steps} halvings of [0, {b:g}]")
@@ -967,9 +967,9 @@ def require_reachable(
     Σ_i h_i(ū_i(t)) exceeds what the community can get the price stays positive (``tracking``), at
     the tariff (``tariff``) or above it (``feeder_limit``).
     """
-    _, cap, _ = _require_finite(market, "safe")
+    _, threshold, _ = _require_finite(market, "safe")
     floor = clear(market.with_uniform_q(FLOOR_FRACTION * initial_upper), engine=engine, time_limit=time_limit)
-    over = over_threshold(build(market), floor.prices, cap)
+    over = over_threshold(build(market), floor.prices, threshold)
     if market.terminal_price is not None:
         # at q → 0 a demand the balance prices is the terminal cost-to-go's (solver.affordability)
         over = tuple(replace(o, cause="terminal") if o.cause == "supply" else o for o in over)
@@ -983,7 +983,7 @@ def require_reachable(
             "terminal": "the terminal cost-to-go stabilises an unstable agent beyond the window whatever q",
         }[first.cause]
         raise ThresholdUnreachableError(
-            f"no shaping cap reaches λ† = {cap:g}: even as q → 0 the price stays above it at {len(over)} "
+            f"no shaping cap reaches λ† = {threshold:g}: even as q → 0 the price stays above it at {len(over)} "
             f"interval{'s' if len(over) != 1 else ''}, first t = {first.t} (λ = {first.price:.6g}, "
             f"cause '{first.cause}': {why})",
             over=over,
