@@ -328,9 +328,9 @@ class Trajectory:
     seconds: float = 0.0
 
 
-def clear_true(s: Scenario, x0: FloatArray, lo: int, hi: int, *, forecast: bool = False) -> Trajectory:
-    """One clearing of the true data (the forecasts with ``forecast``) over the intervals lo … hi − 1
-    from the states x0 (stage terminal)."""
+def true_market(s: Scenario, x0: FloatArray, lo: int, hi: int, *, forecast: bool = False) -> solver.Market:
+    """The market of the true data (the forecasts with ``forecast``) over the intervals lo … hi − 1
+    from the states x0, with the plants' own matrices (stage terminal)."""
     T = hi - lo
     agents = []
     ambient = s.ambient_forecast if forecast else s.ambient_true
@@ -356,7 +356,12 @@ def clear_true(s: Scenario, x0: FloatArray, lo: int, hi: int, *, forecast: bool 
             export_price=np.full(T, EXPORT_PRICE),
             import_limit=np.full(T, s.feeder_limit),
         )
-    market = solver.Market(agents=tuple(agents), horizon=T, price_threshold=LAMBDA_DAGGER, grid=grid)
+    return solver.Market(agents=tuple(agents), horizon=T, price_threshold=LAMBDA_DAGGER, grid=grid)
+
+
+def clear_true(s: Scenario, x0: FloatArray, lo: int, hi: int, *, forecast: bool = False) -> Trajectory:
+    """One clearing of :func:`true_market`."""
+    market = true_market(s, x0, lo, hi, forecast=forecast)
     t0 = time.perf_counter()
     result = solver.clear(market)
     seconds = time.perf_counter() - t0

@@ -29,7 +29,6 @@ from dataclasses import replace
 import closed_loop as cl
 import numpy as np
 
-import solver
 from solver.clearing import solve_lq
 from solver.lq import LQProblem, build
 from solver.riccati import backward
@@ -37,34 +36,6 @@ from solver.terminal import cost_to_go, linear_term
 
 PER_DAY = 96
 VARIANTS = ("quadratic", "exact", "periodic")
-
-
-def market(s: cl.Scenario, x0: np.ndarray, lo: int, hi: int) -> solver.Market:
-    """The window lo … hi − 1 of the scenario's forecasts (= the truth without disturbances), from x0."""
-    T = hi - lo
-    agents = tuple(
-        solver.Agent(
-            name=b.name,
-            A=np.array([[p.a]]),
-            B=np.array([[p.b]]),
-            H=np.array([[p.H]]),
-            R=np.array([[p.R]]),
-            Q=p.q,  # type: ignore[arg-type]
-            x0=np.array([start]),
-            supply=pv[lo:hi],
-            x_ref=np.array([p.setpoint]),
-            offset=((1.0 - p.a) * s.ambient_forecast[lo:hi])[:, None],
-        )
-        for b, p, pv, start in zip(s.buildings, s.plants, s.pv_forecast, x0, strict=True)
-    )
-    grid = None
-    if s.import_price is not None:
-        grid = solver.GridConnection(
-            import_price=s.import_price[lo:hi],
-            export_price=np.full(T, cl.EXPORT_PRICE),
-            import_limit=np.full(T, s.feeder_limit),
-        )
-    return solver.Market(agents=agents, horizon=T, price_threshold=cl.LAMBDA_DAGGER, grid=grid)
 
 
 def with_terminal(problem: LQProblem, variant: str, previous: np.ndarray | None, end: int) -> LQProblem:
@@ -109,7 +80,8 @@ def loop(s: cl.Scenario, variant: str, lookahead: int) -> np.ndarray:
     for day in range(1, s.days + 1):
         lo = s.index(s.starts[day - 1])
         D = s.index(s.starts[day]) - lo
-        problem = with_terminal(build(market(s, x, lo, lo + D + lookahead)), variant, previous, D + lookahead)
+        market = cl.true_market(s, x, lo, lo + D + lookahead, forecast=True)  # = the truth: no disturbances
+        problem = with_terminal(build(market), variant, previous, D + lookahead)
         r = solve_lq(problem, price_threshold=cl.LAMBDA_DAGGER)
         assert r.certificate.certified, f"day {day}: not certified"
         previous = np.asarray(r.prices[:D])
