@@ -175,10 +175,7 @@ class ClearingOutcome(_Frozen):
             solver=SolverReport(**result.solver.to_dict()),
             grid=None if result.grid is None else GridOutcome.from_exchange(result.grid),
             certificate=CertificateVerdict.from_certificate(result.certificate),
-            over_threshold=[
-                OverThresholdInterval(t=o.t, price=o.price, cause=o.cause)  # type: ignore[arg-type]
-                for o in result.over_threshold
-            ],
+            over_threshold=[OverThresholdInterval(t=o.t, price=o.price, cause=o.cause) for o in result.over_threshold],
         )
 
 

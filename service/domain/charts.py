@@ -94,10 +94,10 @@ def _time_axis(ax: Any, times: Sequence[datetime] | None) -> None:
     if not times or times[0].tzinfo is None:
         return
     tz = times[0].tzinfo
-    locator = mdates.AutoDateLocator(tz=tz)  # type: ignore[no-untyped-call, arg-type]
+    locator = mdates.AutoDateLocator(tz=tz)  # type: ignore[no-untyped-call]
     formatter = mdates.ConciseDateFormatter(  # type: ignore[no-untyped-call]
         locator,
-        tz=tz,  # type: ignore[arg-type]
+        tz=tz,
         formats=_DATE_FORMATS,
         zero_formats=_ZERO_FORMATS,
         show_offset=False,

@@ -58,7 +58,7 @@ def _quantity(quantity: str) -> str:
 def tariff_read(t: Tariff) -> TariffRead:
     return TariffRead(
         community_id=t.community_id,
-        quantity=t.quantity,  # type: ignore[arg-type]
+        quantity=t.quantity,
         version=t.version,
         start=t.start_at,
         end=t.end_at,
