@@ -12,10 +12,12 @@ from __future__ import annotations
 from dataclasses import replace
 
 import numpy as np
+from numpy.typing import NDArray
 
 import solver
 from solver.lq import build
 from solver.riccati import best_response, resource_use
+from tests.solver.fields import as_field
 from tests.solver.markets import random_grid, random_spd
 
 CLASSES = (
@@ -39,7 +41,8 @@ CLASSES = (
 )
 
 
-def _spd_cond(rng: np.random.Generator, k: int, cond: float) -> np.ndarray:
+def _spd_cond(rng: np.random.Generator, k: int, cond: float) -> NDArray[np.float64]:
+    V: NDArray[np.float64]  # numpy types qr's factors of a float matrix as arrays of any dtype
     V, _ = np.linalg.qr(rng.standard_normal((k, k)))
     M = (V * np.geomspace(1.0, cond, k)) @ V.T
     return 0.5 * (M + M.T)
@@ -76,7 +79,7 @@ def _agent(
         B=B,
         H=H,
         R=R,
-        Q=float(rng.uniform(0.05, 1.0)),
+        Q=as_field(float(rng.uniform(0.05, 1.0))),
         x0=rng.uniform(-5, 5, d),
         supply=np.ones(N),
         **extra,
@@ -103,6 +106,7 @@ def _with_supply(market: solver.Market, total: np.ndarray) -> solver.Market:
 def audit_market(kind: str, seed: int) -> solver.Market:
     """A seeded market of class ``kind`` (:data:`CLASSES`)."""
     rng = np.random.default_rng(hash((kind, seed)) % 2**32 if False else 7919 * seed + CLASSES.index(kind))
+    shapes: tuple[tuple[int, int], ...]
     n, N, shapes = 4, 12, ((3, 2),)
     opts: dict[str, object] = {}
     share = rng.uniform(0.4, 0.9, N)  # supply as a share of the λ = 0 demand

@@ -19,6 +19,7 @@ Classes (``CLASSES``):
 from __future__ import annotations
 
 import numpy as np
+from numpy.typing import NDArray
 
 import solver
 from solver.lq import build
@@ -29,7 +30,8 @@ CLASSES = ("slack", "slack_stiff", "bind30", "bind80", "bind100", "mixed")
 MIXED_SHAPES = ((3, 2), (2, 1), (4, 3), (1, 1), (2, 3))
 
 
-def _spd(rng: np.random.Generator, k: int, lo: float, hi: float) -> np.ndarray:
+def _spd(rng: np.random.Generator, k: int, lo: float, hi: float) -> NDArray[np.float64]:
+    Qm: NDArray[np.float64]  # numpy types qr's factors of a float matrix as arrays of any dtype
     Qm, _ = np.linalg.qr(rng.standard_normal((k, k)))
     return (Qm * rng.uniform(lo, hi, size=k)) @ Qm.T
 

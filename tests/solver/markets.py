@@ -3,11 +3,14 @@
 from __future__ import annotations
 
 import numpy as np
+from numpy.typing import NDArray
 
 import solver
+from tests.solver.fields import as_field
 
 
-def random_spd(rng: np.random.Generator, k: int, lo: float = 0.5, hi: float = 3.0) -> np.ndarray:
+def random_spd(rng: np.random.Generator, k: int, lo: float = 0.5, hi: float = 3.0) -> NDArray[np.float64]:
+    Qm: NDArray[np.float64]  # numpy types qr's factors of a float matrix as arrays of any dtype
     Qm, _ = np.linalg.qr(rng.standard_normal((k, k)))
     return (Qm * rng.uniform(lo, hi, size=k)) @ Qm.T
 
@@ -35,7 +38,7 @@ def random_market(
                 B=rng.standard_normal((d, m)),
                 H=random_spd(rng, m),
                 R=random_spd(rng, m, 0.1, 1.0),
-                Q=float(rng.uniform(0.05, 1.0)),
+                Q=as_field(float(rng.uniform(0.05, 1.0))),
                 x0=rng.uniform(-5, 5, size=d),
                 supply=supply_scale * rng.uniform(0.0, 1.0, size=N) + 0.05,
             )
@@ -100,7 +103,7 @@ def ill_conditioned_agent(
         B=rng.standard_normal((d, m)),
         H=0.5 * (H + H.T),
         R=0.5 * (R + R.T),
-        Q=float(rng.uniform(0.05, 1)),
+        Q=as_field(float(rng.uniform(0.05, 1))),
         x0=rng.uniform(-5, 5, d),
         supply=supply_scale * (rng.uniform(0, 1, N) + 0.05),
     )
@@ -140,7 +143,7 @@ def tracking_market(seed: int, *, n: int = 6, N: int = 8, price_threshold: float
                 B=B,
                 H=random_spd(rng, m),
                 R=random_spd(rng, m, 0.1, 1.0),
-                Q=0.1,
+                Q=as_field(0.1),
                 x0=rng.uniform(-5, 5, d),
                 supply=rng.uniform(0, 1, N) * 0.3 + 0.1,
                 x_ref=x_ref,

@@ -127,6 +127,7 @@ def test_delta_max_can_exempt_what_no_cap_reaches_and_keeps_its_promise_on_the_r
     result = solver.delta_max(market, method=method, unreachable="exempt")
     assert result.exempt == unreachable and np.isfinite(result.delta_max) and result.delta_max > 0
     exempt = {o.t for o in result.exempt}
+    assert market.horizon is not None
     rest = [t for t in range(market.horizon) if t not in exempt]
     at_cap = solver.clear(market.with_uniform_q(result.delta_max))
     assert max(at_cap.prices[t] for t in rest) <= 0.15 * (1 + 1e-6)

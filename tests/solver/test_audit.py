@@ -35,6 +35,7 @@ def test_the_engine_returns_only_certified_prices_and_agrees_with_the_reference(
         ours = None
     else:
         assert (kind, seed) not in UNSOLVED
+        assert ours is not None  # the try assigned it; mypy does not carry that into else
         assert ours.certificate.certified, ours.certificate.summary()
     try:
         ref = solver.clear(market, engine="cvxpy")

@@ -15,6 +15,7 @@ import solver
 from solver.clearing import solve_lq
 from solver.engine import KKT_TOL, _Dual, kkt_residual, solve_dual
 from solver.lq import LQProblem, build
+from tests.solver.fields import as_field
 from tests.solver.markets import ill_conditioned_agent, random_market
 
 #: Clarabel's prices at its default tolerances are typically within about 1e-5 of the largest price
@@ -250,7 +251,16 @@ def test_engine_overflowing_problem_raises_numerical_error() -> None:
     (A = 2 over 80 intervals, this test's market until issue 15, no longer overflows: its prices,
     ~1e50, are solved and certified since the Newton model is solved by Cholesky and triangular
     solves; A = 10 over 200 intervals puts 10^200 in the states.)"""
-    far = solver.Agent(name="far", A=[[10.0]], B=[[1.0]], H=[[1.0]], R=[[1.0]], Q=1.0, x0=[100.0], supply=[0.01] * 200)
+    far = solver.Agent(
+        name="far",
+        A=as_field([[10.0]]),
+        B=as_field([[1.0]]),
+        H=as_field([[1.0]]),
+        R=as_field([[1.0]]),
+        Q=as_field(1.0),
+        x0=as_field([100.0]),
+        supply=as_field([0.01] * 200),
+    )
     with pytest.raises(solver.NumericalError) as info:
         solve_dual(build(solver.Market(agents=(far,), horizon=200)))
     assert info.value.status in {"line_search_failed", "non_finite", "singular_hessian", "iteration_limit"}

@@ -22,6 +22,7 @@ from solver.errors import NumericalError
 from solver.lq import LQProblem, build
 from solver.welfare import solve_welfare
 from tests.conftest import EXAMPLES
+from tests.solver.fields import as_field
 from tests.solver.markets import GRID_KINDS, random_grid, random_market
 
 #: (seed, kind): 8 markets without a grid and 8 of each grid kind, 64 in all
@@ -195,7 +196,14 @@ def test_grid_identities_hold_for_the_reference(seed: int, kind: str | None) -> 
 def single_agent(supply: list[float], *, x0: float = 4.0) -> solver.Market:
     """One scalar agent: x(t+1) = 0.9 x + u, h = u², R = 0.1, Q = 1, supply a(t)."""
     agent = solver.Agent(
-        name="a", A=[[0.9]], B=[[1.0]], H=[[1.0]], R=[[0.1]], Q=1.0, x0=[x0], supply=np.array(supply, dtype=float)
+        name="a",
+        A=as_field([[0.9]]),
+        B=as_field([[1.0]]),
+        H=as_field([[1.0]]),
+        R=as_field([[0.1]]),
+        Q=as_field(1.0),
+        x0=as_field([x0]),
+        supply=np.array(supply, dtype=float),
     )
     return solver.Market(agents=(agent,), horizon=len(supply), price_threshold=1.0)
 
@@ -350,17 +358,17 @@ def test_grid_connection_validation_names_the_field() -> None:
     refused("numeric", "grid.import_price", import_price=[True, 0.3])
     refused("unbounded", "grid.import_price", import_price=[-0.1, 0.3], export_price=[-0.2, 0.1])
     # a negative import price is fine where the import is limited
-    solver.GridConnection([-0.1, 0.3], [-0.2, 0.1], import_limit=[1.0, math.inf])
+    solver.GridConnection(as_field([-0.1, 0.3]), as_field([-0.2, 0.1]), import_limit=as_field([1.0, math.inf]))
     market = random_market(1, n=2, N=3)
     with pytest.raises(solver.InvalidMarketError) as info:
-        market.with_grid(solver.GridConnection([0.3, 0.3], [0.1, 0.1]))
+        market.with_grid(solver.GridConnection(as_field([0.3, 0.3]), as_field([0.1, 0.1])))
     assert (info.value.field, info.value.rule) == ("grid.import_price", "length")
     with pytest.raises(solver.InvalidMarketError) as info:
         market.with_grid({"import_price": [0.3] * 3})  # type: ignore[arg-type]
     assert info.value.rule == "type"
     infinite = solver.load_market(EXAMPLES / "paper_infinite_s1.json")
     with pytest.raises(solver.InvalidMarketError) as info:
-        infinite.with_grid(solver.GridConnection([0.3], [0.1]))
+        infinite.with_grid(solver.GridConnection(as_field([0.3]), as_field([0.1])))
     assert (info.value.field, info.value.rule) == ("grid", "finite_horizon")
 
 
@@ -470,7 +478,10 @@ def test_grid_kkt_residual_on_a_box_and_with_kinks() -> None:
     assert kkt_residual(lam, np.array([0.0, 0.0, 6e-3, 0.0, 0.0]), lo, hi) == pytest.approx(6e-3)
     market = random_market(1, n=2, N=3)
     grid = solver.GridConnection(
-        [0.5, 0.5, 0.5], [0.1, 0.1, 0.1], import_limit=[2.0, 2.0, np.inf], export_limit=[1.0, 0.0, 0.0]
+        as_field([0.5, 0.5, 0.5]),
+        as_field([0.1, 0.1, 0.1]),
+        import_limit=as_field([2.0, 2.0, np.inf]),
+        export_limit=as_field([1.0, 0.0, 0.0]),
     )
     problem = build(market.with_grid(grid))
     lam = np.array([0.5, 0.8, 0.5])

@@ -13,6 +13,7 @@ import solver
 from service.cli.scenarios import main as cli_main
 from solver.infinite import clear_infinite, invariant_sets, zero_after
 from solver.riccati import check_stabilisable, lqr_gain
+from tests.solver.fields import as_field
 
 EXAMPLES = Path(__file__).resolve().parents[2] / "examples"
 
@@ -165,9 +166,9 @@ def _random_market(rng: np.random.Generator, n: int) -> solver.Market:
                 B=B,
                 H=H,
                 R=np.eye(m) * rng.uniform(0.1, 1.0),
-                Q=float(rng.uniform(0.01, 1.0)),
+                Q=as_field(float(rng.uniform(0.01, 1.0))),
                 x0=rng.standard_normal(d) * rng.uniform(0.5, 5.0),
-                supply=float(rng.uniform(0.0, 1.0)),
+                supply=as_field(float(rng.uniform(0.0, 1.0))),
             )
         )
     return solver.Market(agents=tuple(agents), horizon=None)
@@ -194,11 +195,11 @@ def test_clear_infinite_names_unstabilisable_agent(s1: solver.Market) -> None:
         name="stuck",
         A=np.diag([1.5, 0.5]),
         B=np.array([[0.0], [1.0]]),
-        H=[[1.0]],
-        R=[[1.0]],
-        Q=1.0,
-        x0=[0.1, 0.1],
-        supply=1.0,
+        H=as_field([[1.0]]),
+        R=as_field([[1.0]]),
+        Q=as_field(1.0),
+        x0=as_field([0.1, 0.1]),
+        supply=as_field(1.0),
     )
     with pytest.raises(solver.InvalidMarketError, match=r"agent 'stuck'.*not stabilisable") as exc:
         check_stabilisable(bad)
@@ -209,7 +210,14 @@ def test_clear_infinite_names_unstabilisable_agent(s1: solver.Market) -> None:
 
 def test_clear_infinite_unstabilisable_but_stable_mode_is_fine() -> None:
     ok = solver.Agent(
-        name="ok", A=np.diag([0.5, 1.2]), B=[[0.0], [1.0]], H=[[1.0]], R=[[1.0]], Q=1.0, x0=[1.0, 1.0], supply=1.0
+        name="ok",
+        A=np.diag([0.5, 1.2]),
+        B=as_field([[0.0], [1.0]]),
+        H=as_field([[1.0]]),
+        R=as_field([[1.0]]),
+        Q=as_field(1.0),
+        x0=as_field([1.0, 1.0]),
+        supply=as_field(1.0),
     )
     check_stabilisable(ok)
     r = clear_infinite(solver.Market(agents=(ok,), horizon=None))
@@ -218,7 +226,16 @@ def test_clear_infinite_unstabilisable_but_stable_mode_is_fine() -> None:
 
 def test_clear_infinite_uncertifiable_raises_infeasible() -> None:
     """An unstable agent far from the origin with little supply cannot be steered back."""
-    far = solver.Agent(name="far", A=[[2.0]], B=[[1.0]], H=[[1.0]], R=[[1.0]], Q=1.0, x0=[100.0], supply=0.01)
+    far = solver.Agent(
+        name="far",
+        A=as_field([[2.0]]),
+        B=as_field([[1.0]]),
+        H=as_field([[1.0]]),
+        R=as_field([[1.0]]),
+        Q=as_field(1.0),
+        x0=as_field([100.0]),
+        supply=as_field(0.01),
+    )
     with pytest.raises(solver.InfeasibleError, match="not shown to be feasible"):
         clear_infinite(solver.Market(agents=(far,), horizon=None), initial_horizon=5, max_horizon=80)
 
@@ -229,7 +246,16 @@ def test_zero_after_conventions() -> None:
 
 
 def test_clear_infinite_uncertifiable_within_limit_raises_infeasible() -> None:
-    far = solver.Agent(name="far", A=[[1.2]], B=[[1.0]], H=[[1.0]], R=[[1.0]], Q=1.0, x0=[50.0], supply=0.01)
+    far = solver.Agent(
+        name="far",
+        A=as_field([[1.2]]),
+        B=as_field([[1.0]]),
+        H=as_field([[1.0]]),
+        R=as_field([[1.0]]),
+        Q=as_field(1.0),
+        x0=as_field([50.0]),
+        supply=as_field(0.01),
+    )
     with pytest.raises(solver.InfeasibleError, match="not shown to be feasible") as exc:
         clear_infinite(solver.Market(agents=(far,), horizon=None), initial_horizon=10, max_horizon=40)
     assert exc.value.status == "not_certified"
@@ -257,6 +283,7 @@ def test_the_infinite_horizon_does_not_depend_on_units(example: str, money: floa
     factor = money / energy
     assert r.prices.shape == base.prices.shape
     np.testing.assert_allclose(r.prices, factor * base.prices, rtol=0, atol=1e-10 * factor * base.max_price)
+    assert r.infinite is not None and base.infinite is not None
     for key in ("zero_after", "certified", "horizon_used"):
         assert r.infinite[key] == base.infinite[key], key
     assert r.certificate.certified == base.certificate.certified is True

@@ -108,7 +108,10 @@ def test_building_missing_field_is_named() -> None:
 
 
 def test_scenario_building_agents_load_and_reject_mixed_fields() -> None:
-    scen = {"horizon": 4, "agents": [{"name": "h1", "building": HOUSE}, {"name": "h2", "building": HOUSE}]}
+    scen: dict[str, Any] = {
+        "horizon": 4,
+        "agents": [{"name": "h1", "building": HOUSE}, {"name": "h2", "building": HOUSE}],
+    }
     market = solver.market_from_dict(scen)
     assert market.n == 2 and all(a.tracking for a in market.agents)
     bad = copy.deepcopy(scen)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import itertools
 import json
 from pathlib import Path
+from typing import TypedDict, cast
 
 import numpy as np
 import pytest
@@ -18,6 +19,18 @@ from tests.solver.markets import random_market, tracking_market
 #: of its λ̄*(δ): it crosses λ† near δ = 0.003, stays above it at δ = 0.024 (0.13969), falls back
 #: under it and crosses again near δ = 0.16 — where Algorithm 1's bisection from d_ϱ = 1 lands
 AUDIT_TRACKING_THRESHOLD = 0.139
+
+
+class _SafeOptions(TypedDict, total=False):
+    """The safe search's options as ``delta_max(market, **options)`` takes them (never its ``method``)."""
+
+    scan: int
+    box: int
+
+
+def _worst(check: dict[str, object]) -> float:
+    """The worst max price a corner_check found (its report is typed ``dict[str, object]``)."""
+    return cast(float, check["worst_max_price"])
 
 
 @pytest.fixture(scope="module")
@@ -117,6 +130,7 @@ def test_an_unbounded_closed_form_bound_is_not_needed_and_json_safe(market: solv
     r = solver.delta_max(_static_market(market), method=method)
     assert r.delta_max == np.inf and r.unbounded and not r.needed
     out = r.to_dict()
+    assert market.horizon is not None
     assert out["delta_max"] is None and out["unbounded"] is True and out["needed"] is False
     assert out["per_interval"] == [None] * market.horizon and out["binding_interval"] is None
     assert "no finite cap is implied by the theorem" in out["reason"]
@@ -163,8 +177,9 @@ def test_safe_checks_the_box_in_tracking_markets_and_lowers_the_cap_below_any_po
     1.001 against λ† = 1), so the safe cap is lowered until every box point is ≤ λ† — and an
     independent search of the box (other random points) finds none above it either."""
     market = tracking_market(seed)
+    assert market.price_threshold is not None
     corner_only = solver.delta_max(market, method="safe", box=0)
-    assert solver.corner_check(market, corner_only.delta_max, samples=8)["worst_max_price"] > market.price_threshold
+    assert _worst(solver.corner_check(market, corner_only.delta_max, samples=8)) > market.price_threshold
     safe = solver.delta_max(market, method="safe")
     check = safe.detail["box_check"]
     assert check["passed"] is False and check["lowered_to"] == safe.delta_max
@@ -176,7 +191,7 @@ def test_safe_checks_the_box_in_tracking_markets_and_lowers_the_cap_below_any_po
     assert corner_only.verification is not None and corner_only.verification.verified_on.box_points == 0
     assert "box = 0" in corner_only.verification.statement
     independent = solver.corner_check(market, safe.delta_max, samples=30, seed=5)
-    assert independent["worst_max_price"] <= market.price_threshold
+    assert _worst(independent) <= market.price_threshold
 
 
 def test_safe_keeps_the_speed_of_regulation_markets_no_box_unless_asked(market: solver.Market) -> None:
@@ -236,7 +251,7 @@ def test_delta_max_defaults_to_the_safe_search_which_stays_affordable_where_algo
     safe = solver.delta_max(market)
     assert safe.method == "safe"
     assert solver.clear(market.with_uniform_q(safe.delta_max)).max_price <= cap * (1 + 1e-8)
-    assert solver.corner_check(market, safe.delta_max, samples=30, seed=5)["worst_max_price"] <= cap * (1 + 1e-8)
+    assert _worst(solver.corner_check(market, safe.delta_max, samples=30, seed=5)) <= cap * (1 + 1e-8)
     assert safe.verification is not None
     assert safe.verification.verified and not safe.verification.assumes_monotone
     assert safe.verification.verified_on.scan_points >= 1 and safe.verification.verified_on.box_points >= 1
@@ -284,7 +299,8 @@ def test_a_denser_safe_check_is_asked_for_with_scan_and_box(market: solver.Marke
     assert dense.verification.verified_on.scan_points > plain.verification.verified_on.scan_points
     assert dense.verification.verified_on.box_points == 2 * market.n + 4  # the box passed at δ_max
     assert dense.delta_max == pytest.approx(plain.delta_max, rel=1e-6)
-    for bad, field in (({"scan": 1}, "scan"), ({"box": -1}, "box")):
+    cases: tuple[tuple[_SafeOptions, str], ...] = (({"scan": 1}, "scan"), ({"box": -1}, "box"))
+    for bad, field in cases:
         with pytest.raises(solver.InvalidMarketError) as info:
             solver.delta_max(market, **bad)
         assert info.value.field == field

@@ -74,6 +74,7 @@ def test_regula_falsi_gives_the_bisections_delta_max_within_its_bracket_width(na
     root = solver.delta_max(market, method="regula-falsi")
     assert root.method == "regula-falsi" and root.initial_upper == paper.initial_upper
     assert paper.bracket is not None and root.bracket is not None
+    assert paper.initial_upper is not None and market.price_threshold is not None
     width = paper.bracket[1] - paper.bracket[0]
     assert width == pytest.approx(paper.initial_upper * 2.0**-30)
     assert root.bracket[1] - root.bracket[0] <= width * (1 + 1e-12)

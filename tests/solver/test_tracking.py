@@ -20,6 +20,7 @@ import pytest
 import solver
 from solver.infinite import clear_infinite
 from solver.riccati import lqr_gain
+from tests.solver.fields import as_field
 
 N = 8
 
@@ -27,16 +28,16 @@ N = 8
 def _agents(rng: np.random.Generator, *, finite: bool) -> list[solver.Agent]:
     a1 = solver.Agent(
         name="room",
-        A=[[0.9]],
-        B=[[-0.4]],
-        H=[[1.0]],
-        R=[[0.2]],
-        Q=2.0,
-        x0=[27.0],
-        supply=[1.0] * N if finite else 3.0,
-        x_ref=[24.0],
+        A=as_field([[0.9]]),
+        B=as_field([[-0.4]]),
+        H=as_field([[1.0]]),
+        R=as_field([[0.2]]),
+        Q=as_field(2.0),
+        x0=as_field([27.0]),
+        supply=as_field([1.0] * N if finite else 3.0),
+        x_ref=as_field([24.0]),
         # c(t) = (1 − a) θ_amb(t): a hot afternoon, or a constant drift for the infinite horizon
-        offset=[[0.1 * (28.0 + 6.0 * np.sin(np.pi * t / N))] for t in range(N)] if finite else [3.0],
+        offset=as_field([[0.1 * (28.0 + 6.0 * np.sin(np.pi * t / N))] for t in range(N)] if finite else [3.0]),
     )
     A2 = np.array([[0.6, 0.3], [-0.2, 0.8]])
     B2 = np.array([[1.0, 0.5], [0.2, 1.5]])
@@ -44,23 +45,23 @@ def _agents(rng: np.random.Generator, *, finite: bool) -> list[solver.Agent]:
         name="plant",
         A=A2,
         B=B2,
-        H=[[2.0, 0.5], [0.5, 1.0]],
+        H=as_field([[2.0, 0.5], [0.5, 1.0]]),
         R=np.diag([0.3, 0.5]),
-        Q=[[1.0, 0.2], [0.2, 0.5]],
-        x0=[2.0, -1.0],
-        supply=[0.5 + 0.3 * np.cos(t) for t in range(N)] if finite else 0.8,
-        x_ref=[0.5, 0.3],
-        offset=rng.uniform(-0.1, 0.1, 2).tolist(),
+        Q=as_field([[1.0, 0.2], [0.2, 0.5]]),
+        x0=as_field([2.0, -1.0]),
+        supply=as_field([0.5 + 0.3 * np.cos(t) for t in range(N)] if finite else 0.8),
+        x_ref=as_field([0.5, 0.3]),
+        offset=as_field(rng.uniform(-0.1, 0.1, 2).tolist()),
     )
     a3 = solver.Agent(
         name="plain",
-        A=[[1.1, 0.2], [0.0, 0.7]],
-        B=[[1.0], [0.5]],
-        H=[[1.5]],
-        R=[[0.4]],
-        Q=0.5,
-        x0=[1.5, 1.0],
-        supply=[0.3] * N if finite else 0.3,
+        A=as_field([[1.1, 0.2], [0.0, 0.7]]),
+        B=as_field([[1.0], [0.5]]),
+        H=as_field([[1.5]]),
+        R=as_field([[0.4]]),
+        Q=as_field(0.5),
+        x0=as_field([1.5, 1.0]),
+        supply=as_field([0.3] * N if finite else 0.3),
     )
     return [a1, a2, a3]
 
@@ -68,7 +69,7 @@ def _agents(rng: np.random.Generator, *, finite: bool) -> list[solver.Agent]:
 def _reference_prices(market: solver.Market, T: int, terminal: Sequence[np.ndarray]) -> np.ndarray:
     """The balance duals of the tracking market written directly in original variables."""
     cost = 0
-    use: list[cp.Expression] = [0] * T  # type: ignore[list-item]
+    use: list[cp.Expression] = [0] * T
     cons = []
     for a, QT in zip(market.agents, terminal, strict=True):
         xr = a.x_ref if a.x_ref is not None else np.zeros(a.d)
@@ -121,7 +122,7 @@ def test_tracking_infinite_prices_match_original_variables() -> None:
 def test_tracking_infinite_needs_supply_above_steady_use() -> None:
     room = _agents(np.random.default_rng(3), finite=False)[0]
     # room: ū = (x̄ − 0.9 x̄ − 3)/(−0.4) = 1.5, ūᵀHū = 2.25 > the supply 2.0
-    market = solver.Market(agents=(dataclasses.replace(room, supply=2.0),), horizon=None)
+    market = solver.Market(agents=(dataclasses.replace(room, supply=as_field(2.0)),), horizon=None)
     with pytest.raises(solver.InvalidMarketError, match=r"Σ a_i > Σ ū_iᵀH_iū_i") as exc:
         clear_infinite(market)
     assert exc.value.rule == "tracking_supply"
@@ -131,13 +132,13 @@ def test_tracking_unreachable_reference_is_named() -> None:
     bad = solver.Agent(
         name="stiff",
         A=np.eye(2) * 0.5,
-        B=[[1.0], [0.0]],
-        H=[[1.0]],
-        R=[[1.0]],
-        Q=1.0,
-        x0=[0.0, 0.0],
-        supply=[1.0, 1.0],
-        x_ref=[1.0, 1.0],
+        B=as_field([[1.0], [0.0]]),
+        H=as_field([[1.0]]),
+        R=as_field([[1.0]]),
+        Q=as_field(1.0),
+        x0=as_field([0.0, 0.0]),
+        supply=as_field([1.0, 1.0]),
+        x_ref=as_field([1.0, 1.0]),
     )
     with pytest.raises(solver.InvalidMarketError, match=r"agent 'stiff'.*x_ref is not an equilibrium"):
         solver.clear(solver.Market(agents=(bad,), horizon=2))
@@ -165,9 +166,9 @@ def test_steady_inputs_of_a_group_are_each_agents_least_squares_solution() -> No
                 B=B,
                 H=np.eye(2),
                 R=np.eye(2),
-                Q=1.0,
+                Q=as_field(1.0),
                 x0=np.zeros(3),
-                supply=1.0,
+                supply=as_field(1.0),
                 **({"x_ref": xr, "offset": offset} if j != 3 else {}),
             )
         )
@@ -177,6 +178,7 @@ def test_steady_inputs_of_a_group_are_each_agents_least_squares_solution() -> No
         if not a.tracking:
             assert np.all(u == 0.0)
             continue
+        assert a.x_ref is not None  # every tracking agent here has an x_ref (j != 3)
         rhs = (a.x_ref - a.A @ a.x_ref)[None, :] - a.offset_over(N)
         ref, *_ = np.linalg.lstsq(a.B, rhs.T, rcond=None)
         np.testing.assert_allclose(u, ref.T, rtol=1e-10, atol=1e-12)
