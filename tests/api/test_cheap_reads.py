@@ -6,9 +6,11 @@ issues the same few statements whatever the number of agents."""
 from __future__ import annotations
 
 import threading
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+import httpx
 from sqlalchemy import event
 from sqlalchemy.engine import Engine
 
@@ -111,7 +113,7 @@ def test_cheap_reads_stale_flips_exactly_on_writes_that_change_delta_max_inputs(
     assert client.get(base).json()["shaping_cap"]["stale"] is True and not _truly_stale(db_path, c.id)
     fresh_cap()
     # writes δ_max does not read leave the cap fresh
-    for what, write in [
+    unread: list[tuple[str, Callable[[], httpx.Response]]] = [
         ("q", lambda: client.patch(f"{base}/agents/{b1}", json={"q": 0.0001}, token=tok)),
         ("name", lambda: client.patch(f"{base}/agents/{b1}", json={"name": "renamed"}, token=tok)),
         (
@@ -120,7 +122,8 @@ def test_cheap_reads_stale_flips_exactly_on_writes_that_change_delta_max_inputs(
                 f"{base}/agents/{b1}/metered", json={"start": (T0 - 3 * H).isoformat(), "values": [0.1]}, token=tok
             ),
         ),
-    ]:
+    ]
+    for what, write in unread:
         result = write()
         assert result.status_code == 200, (what, result.text)
         assert stale() is False, what

@@ -3,10 +3,11 @@ the run's and the statement's grid money, and δ_max "not needed" (real app, wor
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from datetime import timedelta
 from decimal import Decimal
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 import pytest
@@ -266,7 +267,12 @@ def test_grid_the_dashboard_shows_the_exchange_and_the_price_plot_the_tariff(
 
     seen: list[Figure] = []
     real = charts.render
-    monkeypatch.setattr(charts, "render", lambda fig, fmt: seen.append(fig) or real(fig, fmt))
+
+    def render(fig: Figure, fmt: str) -> bytes:
+        seen.append(fig)
+        return real(fig, fmt)
+
+    monkeypatch.setattr(charts, "render", render)
     c = paper_community(client, start=T0.isoformat(), grid={**GRID, "import_price": 5.0, "import_limit_kwh": 0.05})
     run = _clear(client, c.id)
     money = client.get(f"/communities/{c.id}/dashboard/data").json()["money"]
@@ -284,6 +290,10 @@ def test_grid_the_dashboard_shows_the_exchange_and_the_price_plot_the_tariff(
     # the price plot draws π_t and ρ_t beside λ*_t and λ†
     assert client.get(f"/clearings/{run['id']}/prices.svg").status_code == 200
     lines = {ln.get_gid(): ln for ln in seen[-1].axes[0].get_lines()}
-    assert list(lines["import"].get_ydata())[:-1] == [iv["import_price"] for iv in run["intervals"]]
-    assert list(lines["export"].get_ydata())[:-1] == [iv["export_price"] for iv in run["intervals"]]
+    assert list(cast("Iterable[float]", lines["import"].get_ydata()))[:-1] == [
+        iv["import_price"] for iv in run["intervals"]
+    ]
+    assert list(cast("Iterable[float]", lines["export"].get_ydata()))[:-1] == [
+        iv["export_price"] for iv in run["intervals"]
+    ]
     assert {"prices", "cap"} <= set(lines) and "EUR/kWh" in seen[-1].axes[0].get_ylabel()

@@ -4,10 +4,11 @@ the process clock is a manual one, so intervals end without waiting)."""
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from datetime import timedelta
 from decimal import ROUND_HALF_EVEN, Decimal
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import pytest
 
@@ -235,12 +236,18 @@ def test_money_payments_svg_plots_each_visible_buildings_payments(
     client: AppClient, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     from matplotlib.figure import Figure
+    from matplotlib.patches import Rectangle
 
     from service.domain import charts
 
     seen: list[Figure] = []
     real = charts.render
-    monkeypatch.setattr(charts, "render", lambda fig, fmt: seen.append(fig) or real(fig, fmt))
+
+    def render(fig: Figure, fmt: str) -> bytes:
+        seen.append(fig)
+        return real(fig, fmt)
+
+    monkeypatch.setattr(charts, "render", render)
     c = paper_community(client, start=T0.isoformat())
     run = _clear(client, c.id)
     r = client.get(f"/clearings/{run['id']}/payments.svg")
@@ -248,8 +255,8 @@ def test_money_payments_svg_plots_each_visible_buildings_payments(
     (fig,) = seen
     for a in run["agents"]:
         (line,) = [ln for ln in fig.axes[0].get_lines() if ln.get_gid() == f"pay:{a['name']}"]
-        assert list(line.get_ydata())[:-1] == [float(x) for x in a["payments"]]
-    bars = {p.get_gid(): p.get_height() for p in fig.axes[1].patches}
+        assert list(cast("Iterable[float]", line.get_ydata()))[:-1] == [float(x) for x in a["payments"]]
+    bars = {p.get_gid(): cast(Rectangle, p).get_height() for p in fig.axes[1].patches}  # the bars of the totals
     assert bars == {f"total:{a['name']}": pytest.approx(float(a["payment_total"])) for a in run["agents"]}
     assert "EUR" in fig.axes[0].get_ylabel()
     client.get(f"/clearings/{run['id']}/payments.svg", token=c.tokens["b2"])

@@ -30,7 +30,8 @@ def doc(template_db: Any, tmp_path_factory: pytest.TempPathFactory) -> dict[str,
 
 def _registry(doc: dict[str, Any]) -> Registry:
     resource = Resource.from_contents(doc, default_specification=DRAFT202012)
-    return Registry().with_resource("urn:microclear:openapi", resource)
+    registry: Registry = Registry().with_resource("urn:microclear:openapi", resource)  # referencing leaves it untyped
+    return registry
 
 
 def _validator(doc: dict[str, Any], name: str) -> jsonschema.Draft202012Validator:

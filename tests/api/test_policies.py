@@ -55,6 +55,7 @@ def routes() -> dict[tuple[str, str], Any]:
     out: dict[tuple[str, str], Any] = {}
     for context in iter_route_contexts(app.routes):
         if isinstance(context.original_route, APIRoute):
+            assert context.path is not None, context  # an APIRoute has its path
             for method in context.methods or ():
                 out[(method, context.path)] = context
     return out

@@ -13,6 +13,7 @@ from typing import Any
 import pytest
 
 from service.domain import progress
+from service.store import queue
 
 from .support import AppClient, assert_problem, paper_community, running_app
 
@@ -144,7 +145,7 @@ def test_progress_writes_are_throttled(monkeypatch: pytest.MonkeyPatch) -> None:
         yield None
 
     monkeypatch.setattr(progress, "unit_of_work", session)
-    monkeypatch.setattr(progress.queue, "set_progress", lambda s, job_id, doc: writes.append(doc["step"]))
+    monkeypatch.setattr(queue, "set_progress", lambda s, job_id, doc: writes.append(doc["step"]))
     clock = iter([0.0, 0.1, 0.2, 0.3, 0.6, 0.7, 1.3, 1.4]).__next__
     record = progress.bisection_recorder(None, 1, min_interval=0.5, clock=clock)  # type: ignore[arg-type]
     for k in range(1, 9):

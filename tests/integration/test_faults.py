@@ -16,6 +16,7 @@ from collections.abc import Callable, Iterator
 from concurrent.futures import ThreadPoolExecutor
 from datetime import timedelta
 from pathlib import Path
+from typing import TypedDict
 
 import httpx
 import pytest
@@ -35,7 +36,20 @@ pytestmark = pytest.mark.slow
 ADMIN = "faults-admin-token-0123456789"
 ADMIN_P = Principal("admin")
 TINY_AGENT = {"name": "t1", "A": [[0.5]], "B": [[1.0]], "H": [[1.0]], "R": [[0.1]], "x0": [1.0], "q": 0.01}
-WORKER_ENV = {
+
+
+class WorkerEnv(TypedDict):
+    """The settings of short leases and heartbeats (typed by key: ``Server(**WORKER_ENV)`` unpacks into
+    its ``**env``, not its other keyword arguments)."""
+
+    MICROCLEAR_LEASE_SECONDS: str
+    MICROCLEAR_HEARTBEAT_SECONDS: str
+    MICROCLEAR_WORKER_POLL_SECONDS: str
+    MICROCLEAR_SOLVER_ENGINE: str
+    MICROCLEAR_MAX_ATTEMPTS: str
+
+
+WORKER_ENV: WorkerEnv = {
     "MICROCLEAR_LEASE_SECONDS": "1.0",
     "MICROCLEAR_HEARTBEAT_SECONDS": "0.2",
     "MICROCLEAR_WORKER_POLL_SECONDS": "0.05",
@@ -68,7 +82,7 @@ FORECAST_HOURS = 400
 def _tiny_community(factory: db.SessionFactory) -> int:
     with db.unit_of_work(factory) as s:
         c = communities.create_community(s, ADMIN_P, CommunityCreate(name="tiny", horizon=2, price_threshold=20.0))
-        a = agents.register_agent(s, ADMIN_P, c.id, AgentCreate(**TINY_AGENT))  # type: ignore[arg-type]
+        a = agents.register_agent(s, ADMIN_P, c.id, AgentCreate(**TINY_AGENT))
         series = ForecastPut(start=c.start, values=[1.0, 2.0] * (FORECAST_HOURS // 2))
         uploads.put_forecast(s, ADMIN_P, c.id, a.id, series)
         return c.id

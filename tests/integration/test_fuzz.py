@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import json
 from collections.abc import Iterator
+from typing import TYPE_CHECKING
 
 import httpx
 import pytest
@@ -33,6 +34,9 @@ from hypothesis import HealthCheck, settings
 from schemathesis import checks
 
 from .server import ROOT, Server, microclear, service_env
+
+if TYPE_CHECKING:  # schemathesis names the Case of an OpenAPI operation for type checkers only
+    from schemathesis.specs.openapi.schemas import OpenApiCase
 
 #: minutes of subprocesses and servers: left out of `make test-fast`
 pytestmark = pytest.mark.slow
@@ -94,7 +98,7 @@ EXCLUDED = [
     suppress_health_check=[HealthCheck.too_slow, HealthCheck.filter_too_much, HealthCheck.function_scoped_fixture],
     derandomize=True,
 )
-def test_fuzz_no_5xx_and_responses_match_the_schema(case: schemathesis.Case, fuzz_server: Server) -> None:
+def test_fuzz_no_5xx_and_responses_match_the_schema(case: OpenApiCase, fuzz_server: Server) -> None:
     case.call_and_validate(
         base_url=fuzz_server.base_url,
         headers={"Authorization": f"Bearer {ADMIN}"},

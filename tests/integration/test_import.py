@@ -58,6 +58,7 @@ def test_import_the_paper_file_clears_to_the_solver_prices(server: Server, tmp_p
     assert out["name"] == "paper_finite" and out["enrollment_key"]
     assert [a["name"] for a in out["agents"]] == ["b1", "b2", "b3"] and all(a["token"] for a in out["agents"])
     run = _clear(server, out["id"])
+    assert run.prices is not None and run.intervals is not None
     expected = solver.clear(solver.load_market(path))
     np.testing.assert_allclose(run.prices, expected.prices, rtol=0, atol=1e-9)
     assert run.intervals[0].start.isoformat() == "2026-05-31T22:00:00+00:00"  # the file's start, in UTC
@@ -93,6 +94,7 @@ def test_import_a_timestamped_building_file_in_watts_on_a_berlin_grid(server: Se
         community = c.get_community(cid)
     assert (community.resolution, community.timezone, community.horizon) == ("PT15M", "Europe/Berlin", 8)
     run = _clear(server, cid)
+    assert run.prices is not None
     np.testing.assert_allclose(run.prices, solver.clear(solver.load_market(path)).prices, rtol=0, atol=1e-9)
 
 
@@ -126,15 +128,20 @@ def test_import_a_file_with_a_grid_connection_carries_its_tariff_and_limits(serv
     cid = json.loads(done.stdout)["id"]
     with server.api(ADMIN) as c:
         community = c.get_community(cid)
-        tariffs = {q: c.list_tariffs(cid, q) for q in ("import_price", "import_limit_kwh")}  # type: ignore[arg-type]
+        tariffs = {q: c.list_tariffs(cid, q) for q in ("import_price", "import_limit_kwh")}
     assert community.currency == "USD" and community.grid is not None and community.grid.import_price is None
     expected = solver.clear(solver.load_market(path))
     assert expected.grid is not None
     assert tariffs["import_price"][0].values == expected.grid.import_price.tolist()
     assert tariffs["import_limit_kwh"][0].values == [15.0] * data["horizon"]
     run = _clear(server, cid)
+    assert run.prices is not None and run.intervals is not None
+    assert run.settlement is not None and run.settlement.grid is not None
     np.testing.assert_allclose(run.prices, expected.prices, rtol=1e-9, atol=1e-9)
-    imports = [iv.import_kwh for iv in run.intervals]
+    imports: list[float] = []
+    for iv in run.intervals:  # every interval of a run with a grid carries its import
+        assert iv.import_kwh is not None, iv
+        imports.append(iv.import_kwh)
     np.testing.assert_allclose(imports, expected.grid.import_energy, rtol=1e-7, atol=1e-7)
     assert run.settlement.grid.merchandising_surplus == pytest.approx(
         expected.grid.total_merchandising_surplus, rel=1e-7, abs=1e-9

@@ -141,20 +141,30 @@ def test_money_budget_balances_on_random_markets_through_the_service(server: Ser
             cid = _community_of(c, f"random {k}", market, grid)
             run = c.clear(cid)
             assert run.status == "succeeded", run
+            assert run.intervals is not None and run.agents is not None and run.settlement is not None
             total, gross = 0.0, 0.0
             for iv in run.intervals:
                 payments = [iv.price * a.trades[iv.t] for a in run.agents]
                 total += sum(payments)
                 gross += sum(abs(x) for x in payments)
                 if grid is not None:
+                    assert iv.import_price is not None and iv.import_kwh is not None
+                    assert iv.export_price is not None and iv.export_kwh is not None
+                    assert iv.merchandising_surplus is not None
                     bought, sold = iv.import_price * iv.import_kwh, iv.export_price * iv.export_kwh
                     total += bought - sold + iv.merchandising_surplus
                     gross += abs(bought) + abs(sold)
             assert abs(total) <= 1e-9 * max(gross, 1e-12), (grid, total, gross)
             s = run.settlement
-            cost = Decimal(0) if grid is None else Decimal(s.grid.cost)
+            assert s.members_total is not None and s.community_balance is not None
+            if grid is None:
+                cost = Decimal(0)
+            else:
+                assert s.grid is not None and s.grid.cost is not None
+                cost = Decimal(s.grid.cost)
             assert Decimal(s.members_total) + cost + Decimal(s.community_balance) == 0
             if grid is not None:  # the tariff the run cleared at is the one uploaded
+                assert s.grid is not None and s.grid.merchandising_surplus is not None
                 surpluses.append(s.grid.merchandising_surplus)
                 assert [iv.import_price for iv in run.intervals] == grid.import_price.tolist()
                 assert all(
@@ -186,6 +196,7 @@ def test_money_with_cheap_unlimited_import_delta_max_is_not_needed_and_no_price_
         aid, token = agents["b1"]
         c.with_token(token).update_agent(cid, aid, {"q": 1000.0})
         run = c.clear(cid)
+        assert run.shaping_cap is not None and run.prices is not None and run.max_price is not None
         assert run.shaping_cap.needed is False and run.shaping_cap.capped_agents == []
         assert all(p <= pi * (1 + 1e-9) for p, pi in zip(run.prices, tariff, strict=True))
         assert run.max_price < 20.0 and run.within_threshold is True

@@ -12,6 +12,7 @@ from typing import Any
 import httpx
 import pytest
 from openadr3 import Event, OpenADRClient, Program
+from openadr3.entities.models import EventPayloadDescriptor, ReportPayloadDescriptor
 
 from service.web.routes.openadr import BASE
 
@@ -88,7 +89,14 @@ def _community(c: httpx.Client, name: str, resolution: str, currency: str) -> tu
 def _clear(c: httpx.Client, cid: int, start: datetime, end: datetime) -> dict[str, Any]:
     run = _ok(c.post("/clear", json={"community_id": cid, "start": start.isoformat(), "end": end.isoformat()}))
     assert run["status"] == "succeeded"
-    return _ok(c.get(f"/clearings/{run['id']}"))
+    out: dict[str, Any] = _ok(c.get(f"/clearings/{run['id']}"))
+    return out
+
+
+def _event(d: EventPayloadDescriptor | ReportPayloadDescriptor) -> EventPayloadDescriptor:
+    """A program's payload descriptor: an event's (a price has a currency), never a report's."""
+    assert isinstance(d, EventPayloadDescriptor), d
+    return d
 
 
 def _at(text: str) -> datetime:
@@ -126,7 +134,7 @@ def test_an_openadr3_client_reads_the_communities_as_programs_and_their_prices_a
         assert all(isinstance(p, Program) for p in programs)
         assert [(p.id, p.program_name) for p in programs] == [(str(elm), "Elm Street"), (str(oak), "Oak Lane")]
         descriptors = {
-            p.id: [(d.payload_type, d.units, d.currency) for d in p.payload_descriptors or []] for p in programs
+            p.id: [(d.payload_type, d.units, _event(d).currency) for d in p.payload_descriptors or []] for p in programs
         }
         assert descriptors == {str(elm): [("PRICE", "KWH", "EUR")], str(oak): [("PRICE", "KWH", "AUD")]}
         assert vtn.program(str(oak)).interval_period.duration.as_timedelta() == q  # type: ignore[union-attr]

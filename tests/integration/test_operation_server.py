@@ -148,6 +148,7 @@ def test_operation_server_overlapping_uploads_as_of_and_bad_series(operated: Ser
         rows = ["start,kWh"] + [f"{(start + (4 + k) * Q).isoformat()},3.0" for k in range(6)]
         b1.put_forecast(cid, aid, "\n".join(rows))
         second = c.clear(cid, start=start, intervals=8)
+        assert first.agents is not None and second.agents is not None
         assert second.agents[0].supply_kwh[4:8] == [3.0] * 4 != first.agents[0].supply_kwh[4:8]
         rebuilt = c.clear(cid, start=start, intervals=8, as_of=as_of)
         assert rebuilt.prices == first.prices != second.prices

@@ -103,9 +103,9 @@ def test_readme_taste_of_the_api_runs_as_written_and_prints_what_it_shows(tmp_pa
 def test_docs_tours_run_as_written(tmp_path: Path) -> None:
     _need_bash_curl_jq()
     tour = _blocks("docs/tour.md", "## 1. Start", "## Who may see what (plots, dashboard, jobs)")
-    days = _blocks("docs/operating.md")  # continues the tour in the same shell
+    operating = _blocks("docs/operating.md")  # continues the tour in the same shell
     api = _blocks("docs/api-tour.md", "## API tour (curl)", "## The same tour in Python")
-    assert "make demo" in tour[0] and len(tour) >= 7 and len(days) == 2 and len(api) == 1
+    assert "make demo" in tour[0] and len(tour) >= 7 and len(operating) == 2 and len(api) == 1
 
     port = free_port()
     env = service_env(tmp_path / "microclear.sqlite3", ADMIN)
@@ -117,9 +117,9 @@ def test_docs_tours_run_as_written(tmp_path: Path) -> None:
         _serve_until_ready(f"http://127.0.0.1:{port}", proc)
         b1 = re.search(r"agent b1 token: (\S+)", proc.output())
         assert b1 is not None, proc.output()
-        script = "\n".join(["set -euo pipefail", *tour[1:], *days, f"MICROCLEAR_ADMIN_TOKEN={ADMIN}", *api]).replace(
-            "http://127.0.0.1:8000", f"http://127.0.0.1:{port}"
-        )
+        script = "\n".join(
+            ["set -euo pipefail", *tour[1:], *operating, f"MICROCLEAR_ADMIN_TOKEN={ADMIN}", *api]
+        ).replace("http://127.0.0.1:8000", f"http://127.0.0.1:{port}")
         script = script.replace('B1="Authorization: Bearer …"', f'B1="Authorization: Bearer {b1.group(1)}"')
         run = subprocess.run(
             ["bash", "-c", script], cwd=tmp_path, capture_output=True, text=True, timeout=300, env=os.environ.copy()

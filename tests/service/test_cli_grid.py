@@ -82,8 +82,8 @@ def test_cli_clear_csv_writes_the_settlement_rows(tmp_path: Path, capsys: pytest
         assert float(mine[-3]["e_kwh"]) == out["intervals"][t]["import_kwh"]
         assert float(mine[-1]["payment"]) == out["intervals"][t]["merchandising_surplus"]
         # every party of the interval: the payments sum to zero (budget balance)
-        total = sum(Decimal(r["payment"]) for r in mine)
-        size = sum(abs(Decimal(r["payment"])) for r in mine)
+        total = sum((Decimal(r["payment"]) for r in mine), Decimal(0))
+        size = sum((abs(Decimal(r["payment"])) for r in mine), Decimal(0))
         assert abs(total) <= Decimal("1e-9") * max(size, Decimal(1))
 
 

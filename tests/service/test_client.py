@@ -55,6 +55,7 @@ def test_client_sends_idempotency_keys_exactly_where_the_server_replays_them(app
     served: dict[tuple[str, str], bool] = {}
     for context in iter_route_contexts(app.routes):
         if isinstance(context.original_route, APIRoute):
+            assert context.path is not None, context  # an APIRoute has its path
             for method in context.methods or ():
                 served[(method, context.path)] = isinstance(context.original_route, IdempotentRoute)
     for key, route in ROUTES.items():

@@ -69,10 +69,10 @@ def test_migration_0004_moves_building_records_out_of_q_matrix(tmp_path: Path) -
                 )
         db.upgrade(url)
         with engine.connect() as conn:
-            rows = dict(conn.execute(text("SELECT id, building FROM agent ORDER BY id")).all())
-            qms = dict(conn.execute(text("SELECT id, q_matrix FROM agent ORDER BY id")).all())
+            rows: dict[int, str | None] = dict(conn.execute(text("SELECT id, building FROM agent ORDER BY id")).all())
+            qms: dict[int, str | None] = dict(conn.execute(text("SELECT id, q_matrix FROM agent ORDER BY id")).all())
         assert rows[2] is None and qms[2] == "[[1.0]]"
-        assert qms[1] is None and '"cop": 3.0' in rows[1]
+        assert qms[1] is None and rows[1] is not None and '"cop": 3.0' in rows[1]
         db.downgrade(url, "0003")
         with engine.connect() as conn:
             assert '"cop": 3.0' in conn.execute(text("SELECT q_matrix FROM agent WHERE id = 1")).scalar_one()
@@ -112,7 +112,7 @@ def test_migration_downgrade_and_upgrade_keep_every_child_row(tmp_path: Path) ->
 
         def counts() -> tuple[int, int, int]:
             with engine.connect() as conn:
-                return tuple(  # type: ignore[return-value]
+                return tuple(
                     conn.execute(text(f"SELECT count(*) FROM {t}")).scalar_one()
                     for t in ("community", "agent", "forecast")
                 )
@@ -251,7 +251,7 @@ def test_migration_0006_rewrites_stored_json_to_one_snapshot_schema_and_back(tmp
             assert sha256_of(doc) == digest and Snapshot.model_validate(doc).schema_version == SCHEMA_VERSION
             if res is not None:
                 assert ClearingOutcome.model_validate(res).within_threshold is True
-        payload = dict(after["jobs"])[bisection]  # type: ignore[arg-type]
+        payload = {i: p for i, p in after["jobs"]}[bisection]
         assert DeltaMaxPayload.model_validate(payload).inputs.community.price_threshold == 20.0
         assert all(ShapingOutcome.model_validate(r) for (r,) in after["shaping"])
     finally:

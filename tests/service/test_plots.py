@@ -8,18 +8,23 @@ import json
 import re
 import subprocess
 import sys
+from collections.abc import Iterable
 from datetime import UTC, datetime, timedelta
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 from xml.etree import ElementTree
 from zoneinfo import ZoneInfo
 
 import numpy as np
 import pytest
+from matplotlib.patches import Rectangle
 
 import solver
 from service.domain import charts as plots
 from tests.conftest import EXAMPLES
+
+#: a line's colour as charts.agent_colours gives it (matplotlib types get_color() as any ColorType)
+RGBA = tuple[float, float, float, float]
 
 
 def _result() -> solver.ClearingResult:
@@ -170,7 +175,7 @@ def test_price_figure_uses_interval_timestamps() -> None:
     times = [start + timedelta(minutes=30 * t) for t in range(4)]
     fig = plots.price_figure([1.0, 2.0, 0.0, 3.0], times=times)
     line = fig.axes[0].get_lines()[0]
-    xs = list(line.get_xdata())
+    xs = list(cast("Iterable[datetime]", line.get_xdata()))  # the x data as given: matplotlib types it ArrayLike
     assert xs[0] == times[0] and xs[-1] == times[-1] + timedelta(minutes=30)
     assert "UTC" in fig.axes[0].get_xlabel()
 
@@ -200,7 +205,8 @@ def test_schedule_figure_with_25_agents_has_distinct_colours_and_a_legend_inside
     data = {f"h{k:02d}": {"h": rng.uniform(0, 1, 6).tolist(), "e": rng.uniform(-1, 1, 6).tolist()} for k in range(25)}
     fig = plots.schedule_figure(data)
     colours = {ln.get_gid(): ln.get_color() for ln in fig.axes[0].get_lines() if str(ln.get_gid()).startswith("h:")}
-    assert len(colours) == 25 and len({tuple(np.round(c, 6)) for c in colours.values()}) == 25  # no colour repeats
+    assert len(colours) == 25
+    assert len({tuple(np.round(cast(RGBA, c), 6)) for c in colours.values()}) == 25  # no colour repeats
     assert all(
         ln.get_color() == colours["h:" + str(ln.get_gid())[2:]]
         for ln in fig.axes[1].get_lines()
@@ -265,11 +271,12 @@ def test_payments_figure_with_25_buildings_has_distinct_colours_totals_and_a_leg
     fig = plots.payments_figure(data, currency="AUD")
     lines = {str(ln.get_gid())[4:]: ln for ln in fig.axes[0].get_lines() if str(ln.get_gid()).startswith("pay:")}
     assert list(lines) == list(data)
-    assert len({tuple(np.round(ln.get_color(), 6)) for ln in lines.values()}) == 25  # no colour repeats
+    assert len({tuple(np.round(cast(RGBA, ln.get_color()), 6)) for ln in lines.values()}) == 25  # no colour repeats
     bars = {str(p.get_gid())[6:]: p for p in fig.axes[1].patches}
     for name, values in data.items():  # each total is the sum of the building's payments, in its colour
-        assert bars[name].get_height() == pytest.approx(sum(values))
-        assert np.allclose(bars[name].get_facecolor(), lines[name].get_color())
+        bar = bars[name]
+        assert isinstance(bar, Rectangle) and bar.get_height() == pytest.approx(sum(values))
+        assert np.allclose(bar.get_facecolor(), lines[name].get_color())
     assert [t.get_text() for t in fig.axes[1].get_xticklabels()] == list(data)
     (legend,) = fig.legends
     fig.canvas.draw()

@@ -7,6 +7,7 @@ import subprocess
 import sys
 from collections.abc import Callable
 from datetime import UTC, date, datetime, time, timedelta, timezone
+from functools import partial
 from typing import Any
 from zoneinfo import ZoneInfo
 
@@ -138,7 +139,7 @@ def test_check_currency_accepts_every_pycountry_currency_with_a_minor_unit() -> 
     for currency in pycountry.currencies:
         code = currency.alpha_3
         if code in NO_MINOR_UNIT:
-            refused(lambda c=code: check_currency(c), "currency", "currency")
+            refused(partial(check_currency, code), "currency", "currency")
         else:
             assert check_currency(code) == code
 
@@ -157,7 +158,7 @@ def test_check_timezone() -> None:
     assert check_timezone("Europe/Berlin") is BERLIN
     assert "'Europe/Berlin'" in str(refused(lambda: check_timezone("europe/berlin"), "timezone", "timezone"))
     for name in ("Mars/Olympus_Mons", "", "../../etc/passwd", "localtime", "Europe"):
-        assert repr(name) in str(refused(lambda n=name: check_timezone(n), "timezone", "timezone"))
+        assert repr(name) in str(refused(partial(check_timezone, name), "timezone", "timezone"))
 
 
 # --- naive datetimes ---------------------------------------------------------------------------
@@ -388,7 +389,7 @@ def test_rolling_twelve_slots() -> None:
 
 @pytest.mark.parametrize("field", ["every", "lead", "window"])
 def test_rolling_refuses_non_positive_durations(field: str) -> None:
-    values = {"every": Q, "lead": Q, "window": Q, "origin": ORIGIN, field: timedelta(0)}
+    values: dict[str, Any] = {"every": Q, "lead": Q, "window": Q, "origin": ORIGIN, field: timedelta(0)}
     refused(lambda: Rolling(**values), "resolution", field)
 
 
@@ -470,9 +471,10 @@ def test_parse_schedule() -> None:
     # colon or a leading T were accepted before
     for lenient in ("12:00+01:00", "1200", "T12:00", "12:00:00", "12:00:00.5", "23:59:59.999999", "7:30", "24:00"):
         refused(
-            lambda text=lenient: parse_schedule({"kind": "day_ahead", "gate_closure": text}, tz=BERLIN),
+            partial(parse_schedule, {"kind": "day_ahead", "gate_closure": lenient}, tz=BERLIN),
             "schedule",
             "gate_closure",
         )
-    assert parse_schedule({"kind": "day_ahead", "gate_closure": "23:59"}, tz=BERLIN).gate_closure == time(23, 59)
+    day_ahead = parse_schedule({"kind": "day_ahead", "gate_closure": "23:59"}, tz=BERLIN)
+    assert isinstance(day_ahead, DayAhead) and day_ahead.gate_closure == time(23, 59)
     refused(lambda: parse_schedule({"kind": "weekly"}, tz=BERLIN), "schedule", "kind")

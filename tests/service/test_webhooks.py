@@ -97,7 +97,7 @@ def test_webhooks_an_alert_reaches_the_receiver_signed_after_it_was_down_and_onl
 ) -> None:
     cid = _berlin(store, datetime(2026, 11, 2, tzinfo=UTC), 4)
     with db.unit_of_work(store) as s:
-        hook = webhooks.create_webhook(s, ADMIN, cid, WebhookCreate(url=receiver.url, secret=SECRET))  # type: ignore[arg-type]
+        hook = webhooks.create_webhook(s, ADMIN, cid, WebhookCreate(url=receiver.url, secret=SECRET))
     receiver.stop()  # down when the alert happens
     _failed_slot_alert(store, cid, now)
     with db.unit_of_work(store) as s:
@@ -135,7 +135,7 @@ def test_webhooks_a_receiver_that_keeps_failing_is_given_up_on_after_its_attempt
     receiver.status = 500
     cid = _berlin(store, datetime(2026, 11, 2, tzinfo=UTC), 4)
     with db.unit_of_work(store) as s:
-        hook = webhooks.create_webhook(s, ADMIN, cid, WebhookCreate(url=receiver.url, secret=SECRET))  # type: ignore[arg-type]
+        hook = webhooks.create_webhook(s, ADMIN, cid, WebhookCreate(url=receiver.url, secret=SECRET))
     _failed_slot_alert(store, cid, now)
     for k in range(1, 4):
         assert webhooks.deliver_due(store) == 0
@@ -161,7 +161,7 @@ def test_webhooks_a_tick_sends_for_at_most_its_budget_and_releases_the_rest(
     cid = _berlin(store, datetime(2026, 11, 2, tzinfo=UTC), 4)
     with db.unit_of_work(store) as s:
         for k in range(3):
-            webhooks.create_webhook(s, ADMIN, cid, WebhookCreate(url=f"http://127.0.0.1:9/{k}", secret=SECRET))  # type: ignore[arg-type]
+            webhooks.create_webhook(s, ADMIN, cid, WebhookCreate(url=f"http://127.0.0.1:9/{k}", secret=SECRET))
     _failed_slot_alert(store, cid, now)
     sent: list[str] = []
     ticks = iter([0.0, 0.0, 10.0])  # the start, the first send, the second: past the budget
@@ -182,7 +182,7 @@ def test_webhooks_a_host_outside_the_allowed_ones_gets_no_request(
     without a request being made (the hosts are checked before every delivery, not only at registration)."""
     cid = _berlin(store, datetime(2026, 11, 2, tzinfo=UTC), 4)
     with db.unit_of_work(store) as s:
-        hook = webhooks.create_webhook(s, ADMIN, cid, WebhookCreate(url="http://192.0.2.1/hook", secret=SECRET))  # type: ignore[arg-type]
+        hook = webhooks.create_webhook(s, ADMIN, cid, WebhookCreate(url="http://192.0.2.1/hook", secret=SECRET))
     _failed_slot_alert(store, cid, now)
     requests: list[str] = []
 

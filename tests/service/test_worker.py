@@ -190,7 +190,12 @@ def test_memory_budget_admits_what_fits_and_wakes_a_waiter_when_memory_frees() -
     assert budget.acquire(40, timeout=0)  # 60 + 40 fits
     budget.release(40)
     got = threading.Event()
-    waiter = threading.Thread(target=lambda: budget.acquire(60) and got.set())
+
+    def acquire_then_set() -> None:
+        if budget.acquire(60):
+            got.set()
+
+    waiter = threading.Thread(target=acquire_then_set)
     waiter.start()
     assert not got.wait(0.2)  # still 60 in use
     budget.release(60)
@@ -215,7 +220,9 @@ def test_worker_runs_two_jobs_that_do_not_fit_together_one_after_the_other(facto
         with db.unit_of_work(factory) as s:
             ids.append(jobs.submit_clear(s, ADMIN, cid)[1])
         with db.unit_of_work(factory) as s:
-            estimate = Snapshot.model_validate(repo.run_for_job(s, ids[-1]).snapshot).inputs.cost().bytes
+            run = repo.run_for_job(s, ids[-1])
+            assert run is not None
+            estimate = Snapshot.model_validate(run.snapshot).inputs.cost().bytes
     done = threading.Event()
     finished: list[int] = []
 
