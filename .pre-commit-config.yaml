@@ -14,8 +14,8 @@ repos:
         language: system
         types: [python]
       - id: mypy
-        name: mypy solver service
-        entry: .venv/bin/mypy solver service
+        name: mypy solver service tests
+        entry: .venv/bin/mypy solver service tests
         language: system
         pass_filenames: false
         types: [python]
