@@ -25,7 +25,7 @@ from importlib.resources import files
 from importlib.resources.abc import Traversable
 from typing import TYPE_CHECKING, Any
 
-from service.cli.scenarios import positive_float
+from service.cli.scenarios import _HelpFormatter, positive_float
 
 if TYPE_CHECKING:
     from service.config import Settings
@@ -150,12 +150,41 @@ def _port_taken(host: str, port: int) -> str | None:
             sock.bind(address)
         except OSError as exc:
             if exc.errno == errno.EADDRINUSE:
-                return (
-                    f"port {port} on {host} is already in use (a demo or server still running?); "
-                    f"stop it or choose another port: --port {port + 1} (make demo PORT={port + 1})"
-                )
+                free = next((p for p in range(port + 1, min(port + 21, 65536)) if _can_listen(address, p)), None)
+                if free is None:
+                    hint = "choose a free port with --port"
+                else:
+                    hint = f"choose another port: --port {free} (make demo PORT={free}), free now"
+                return f"port {port} on {host} is already in use (a demo or server still running?); stop it or {hint}"
             return f"cannot listen on {host}:{port}: {exc.strerror or exc}"
     return None
+
+
+def _can_listen(address: tuple[Any, ...], port: int) -> bool:
+    """Whether ``address`` (a ``getaddrinfo`` socket address) can be listened on at ``port`` now."""
+    import socket
+
+    family = socket.AF_INET6 if len(address) == 4 else socket.AF_INET
+    with socket.socket(family, socket.SOCK_STREAM) as sock:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            sock.bind((address[0], port, *address[2:]))
+        except OSError:
+            return False
+    return True
+
+
+#: what ``serve``, ``worker`` and ``demo`` read from the environment, shown by their --help
+SETTINGS_HELP = """settings (environment variables; every one with its default: docs/service.md):
+  MICROCLEAR_DATABASE_URL     the database (default: sqlite:///./microclear.sqlite3; PostgreSQL:
+                              postgresql+psycopg://user:password@host/db)
+  MICROCLEAR_ADMIN_TOKEN      the coordinator's bearer token (serve and demo print a new one when unset)
+  MICROCLEAR_CLOCK            system (default), file:PATH (an ISO 8601 instant in a file) or offset:SECONDS
+  MICROCLEAR_WORKER_THREADS   solver jobs run at once by a worker (default 2)
+  MICROCLEAR_LOG_FORMAT       json (default) or text
+  MICROCLEAR_SOLVER_TIME_LIMIT_SECONDS, MICROCLEAR_MAX_JOB_MEMORY_BYTES,
+  MICROCLEAR_MAX_RUNNING_JOB_MEMORY_BYTES, MICROCLEAR_MAX_CONNECTIONS, MICROCLEAR_HEAD_TIMEOUT_SECONDS
+                              the limits (docs/service.md, "Reliability, limits and operations")"""
 
 
 def _freeze_heap() -> None:
@@ -419,7 +448,8 @@ def cmd_import(args: argparse.Namespace) -> int:
 
 def register(sub: Any) -> None:
     """Add the service's sub-commands to the ``microclear`` parser."""
-    p = sub.add_parser("serve", help="run the HTTP API (with an in-process solver worker)")
+    raw = {"epilog": SETTINGS_HELP, "formatter_class": _SettingsHelpFormatter}
+    p = sub.add_parser("serve", help="run the HTTP API (with an in-process solver worker)", **raw)
     p.add_argument("--host", default="127.0.0.1", help="address to listen on (0.0.0.0: every interface)")
     p.add_argument("--port", type=_port, default=8000, help="TCP port to listen on")
     p.add_argument("--migrate", action="store_true", help="apply database migrations first")
@@ -427,7 +457,7 @@ def register(sub: Any) -> None:
     p.add_argument("--log-level", default="info", choices=LOG_LEVELS, help="the least severe log lines written")
     p.set_defaults(func=cmd_serve)
 
-    p = sub.add_parser("worker", help="run a standalone solver worker on the service database")
+    p = sub.add_parser("worker", help="run a standalone solver worker on the service database", **raw)
     p.add_argument("--threads", type=int, default=None, help="worker threads (default MICROCLEAR_WORKER_THREADS)")
     p.set_defaults(func=cmd_worker)
 
@@ -440,7 +470,7 @@ def register(sub: Any) -> None:
     dbsub.add_parser("current", help="print the database's revision")
     p.set_defaults(func=cmd_db)
 
-    p = sub.add_parser("demo", help="the paper's community on a SQLite file, then serve (README main job)")
+    p = sub.add_parser("demo", help="the paper's community on a SQLite file, then serve (README main job)", **raw)
     p.add_argument("--host", default="127.0.0.1", help="address to listen on")
     p.add_argument("--port", type=_port, default=8000, help="TCP port to listen on (make demo PORT=…)")
     p.add_argument("--log-level", default="info", choices=LOG_LEVELS, help="the least severe log lines written")
@@ -454,3 +484,10 @@ def register(sub: Any) -> None:
     p.add_argument("--json", action="store_true", help="print one JSON object (ids and the once-shown secrets)")
     p.add_argument("--timeout", type=positive_float, default=30.0, help="seconds to wait for each answer")
     p.set_defaults(func=cmd_import)
+
+
+class _SettingsHelpFormatter(_HelpFormatter):
+    """The sub-commands' help, its settings epilog (:data:`SETTINGS_HELP`) laid out as written."""
+
+    def _fill_text(self, text: str, width: int, indent: str) -> str:
+        return "".join(indent + line for line in text.splitlines(keepends=True))

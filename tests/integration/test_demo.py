@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 import shlex
 from pathlib import Path
 
@@ -102,9 +103,16 @@ def test_a_taken_port_is_one_line_and_exit_2_before_anything_is_printed(tmp_path
         taken.listen()
         port = taken.getsockname()[1]
         out = microclear(command, "--port", str(port), env=service_env(db, None), cwd=tmp_path)
-    assert out.returncode == 2 and out.stdout == ""
-    assert out.stderr.count("\n") == 1 and "Traceback" not in out.stderr
-    assert f"port {port} on 127.0.0.1 is already in use" in out.stderr and f"PORT={port + 1}" in out.stderr
+        assert out.returncode == 2 and out.stdout == ""
+        assert out.stderr.count("\n") == 1 and "Traceback" not in out.stderr
+        assert f"port {port} on 127.0.0.1 is already in use" in out.stderr
+        # the port it suggests was free when it said so (the taken one is still held here)
+        suggested = re.search(r"--port (\d+) \(make demo PORT=\1\), free now", out.stderr)
+        assert suggested is not None, out.stderr
+        free = int(suggested.group(1))
+        assert free > port
+        with socket.socket() as probe:
+            probe.bind(("127.0.0.1", free))
     assert not db.exists()  # nothing written either
 
 

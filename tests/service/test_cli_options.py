@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import re
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -49,6 +50,23 @@ def test_help_shows_numbers_and_flags_with_their_defaults(capsys: pytest.Capture
     with pytest.raises(SystemExit):
         main(["demo", "--help"])
     assert "(default: 8000)" in " ".join(capsys.readouterr().out.split())
+
+
+@pytest.mark.parametrize("command", ["serve", "worker", "demo"])
+def test_the_service_commands_help_names_the_settings_they_read(
+    command: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """``serve --help`` (issue 35) names the environment it reads, each a real setting."""
+    from service.config import Settings
+
+    with pytest.raises(SystemExit):
+        main([command, "--help"])
+    text = capsys.readouterr().out
+    named = set(re.findall(r"MICROCLEAR_[A-Z_]+", text))
+    assert {"MICROCLEAR_DATABASE_URL", "MICROCLEAR_ADMIN_TOKEN", "MICROCLEAR_CLOCK"} <= named
+    fields = {f"MICROCLEAR_{name.upper()}" for name in Settings.model_fields}
+    assert named <= fields, named - fields
+    assert "docs/service.md" in text
 
 
 def test_csv_and_plot_say_on_stderr_what_they_wrote_and_stdout_stays_the_json(
