@@ -11,6 +11,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from datetime import UTC, datetime, timedelta
 from typing import Any
+from zoneinfo import ZoneInfo
 
 from sqlalchemy.orm import Session
 
@@ -538,6 +539,7 @@ def price_curve(
     return PriceCurveRead(
         community_id=c.id,
         currency=c.currency,
+        timezone=c.timezone,
         resolution=timegrid.format_resolution(span.step),
         start=span.first,
         end=span.at(span.n),
@@ -554,11 +556,19 @@ def price_curve(
 
 
 def price_curve_csv(curve: PriceCurveRead) -> str:
-    """The curve as CSV (``start,end,price_<CUR>_per_kWh,run_id``; empty price and run where none)."""
+    """The curve as CSV (``start,end,price_<CUR>_per_kWh,run_id,local_start``; empty price and run
+    where none; ``local_start`` the start in the community's time zone, with its UTC offset)."""
+    zone = ZoneInfo(curve.timezone)
     return csv_text(
-        ["start", "end", f"price_{curve.currency}_per_kWh", "run_id"],
+        ["start", "end", f"price_{curve.currency}_per_kWh", "run_id", "local_start"],
         (
-            [iso_utc(i.start), iso_utc(i.end), "" if i.price is None else repr(i.price), i.run_id or ""]
+            [
+                iso_utc(i.start),
+                iso_utc(i.end),
+                "" if i.price is None else repr(i.price),
+                i.run_id or "",
+                i.start.astimezone(zone).isoformat(),
+            ]
             for i in curve.intervals
         ),
     )

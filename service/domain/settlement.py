@@ -464,6 +464,7 @@ def statement(
     return StatementRead(
         community_id=c.id,
         currency=c.currency,
+        timezone=c.timezone,
         start=span.first,
         end=span.at(span.n),
         sign=SIGN,
@@ -482,12 +483,15 @@ def statement(
 
 def statement_csv(s: StatementRead) -> str:
     """The statement's lines as CSV, interval by interval: ``start,end,line,agent_id,name,
-    price_<CUR>_per_kWh,energy_kWh,amount_<CUR>,run_id`` with ``line`` = ``trade`` (energy: the
-    trade) or ``imbalance`` (energy: metered − trade) or ``surplus_return`` (energy: its weight, kWh
-    bought or 1), amount > 0: the community pays the member;
-    or (admin) ``grid_import`` / ``grid_export`` (energy: g_t / y_t), amount > 0: the community
-    receives it (an import's amount is −π_t g_t)."""
+    price_<CUR>_per_kWh,energy_kWh,amount_<CUR>,run_id,local_start`` with ``line`` = ``trade``
+    (energy: the trade) or ``imbalance`` (energy: metered − trade) or ``surplus_return`` (energy: its
+    weight, kWh bought or 1); or (admin) ``grid_import`` / ``grid_export`` (energy: g_t / y_t).  One
+    sign for every line, as the JSON's: an amount > 0 the community pays the line's party (the
+    member; the grid: an import's amount is π_t g_t, its JSON ``import_cost``, an export's −ρ_t y_t),
+    so the amounts sum to −balance.  ``local_start`` is the start in the community's time zone with
+    its UTC offset (two lines of a DST fold differ by it)."""
     cur = s.currency
+    zone = ZoneInfo(s.timezone)
     header = [
         "start",
         "end",
@@ -498,6 +502,7 @@ def statement_csv(s: StatementRead) -> str:
         "energy_kWh",
         f"amount_{cur}",
         "run_id",
+        "local_start",
     ]
     lines: list[tuple[datetime, datetime, int, list[object]]] = []
     for r in s.rows:
@@ -509,20 +514,23 @@ def statement_csv(s: StatementRead) -> str:
     for ret in s.returns:
         fields = ["surplus_return", ret.agent_id, ret.name, "", repr(ret.weight), ret.amount, ret.run_id]
         lines.append((ret.start, ret.end, 2, fields))
-    for g in s.grid:  # the community's lines: amount > 0 the community receives it
-        bought = [
-            "grid_import",
+    for g in s.grid:  # the grid's lines: amount > 0 the community pays the grid, as for a member
+        bought = ["grid_import", "", "", repr(g.import_price), repr(g.import_kwh), g.import_cost, g.run_id]
+        sold = [
+            "grid_export",
             "",
             "",
-            repr(g.import_price),
-            repr(g.import_kwh),
-            str(-Decimal(g.import_cost)),
+            repr(g.export_price),
+            repr(g.export_kwh),
+            str(-Decimal(g.export_revenue)),
             g.run_id,
         ]
-        sold = ["grid_export", "", "", repr(g.export_price), repr(g.export_kwh), g.export_revenue, g.run_id]
         lines += [(g.start, g.end, 3, bought), (g.start, g.end, 4, sold)]
     lines.sort(key=lambda x: (x[0], x[2]))  # stable: members in their order within an interval
-    return csv_text(header, ([iso_utc(t0), iso_utc(t1), *fields] for t0, t1, _, fields in lines))
+    return csv_text(
+        header,
+        ([iso_utc(t0), iso_utc(t1), *fields, t0.astimezone(zone).isoformat()] for t0, t1, _, fields in lines),
+    )
 
 
 __all__ = [

@@ -274,6 +274,7 @@ class PriceCurveRead(BaseModel):
 
     community_id: int
     currency: str = Field(description="ISO 4217 code; prices are currency/kWh")
+    timezone: str = Field(description="the community's IANA time zone (the CSV's local_start column)")
     resolution: str = Field(description="ISO 8601 duration of one interval")
     start: datetime = Field(description="start of the first interval, UTC")
     end: datetime = Field(description="end of the last interval, UTC")

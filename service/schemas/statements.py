@@ -123,6 +123,7 @@ class StatementRead(BaseModel):
 
     community_id: int
     currency: str = Field(description="ISO 4217 code; amounts at its minor unit")
+    timezone: str = Field(description="the community's IANA time zone (the CSV's local_start column)")
     start: datetime = Field(description="UTC")
     end: datetime = Field(description="UTC")
     sign: str = Field(description="the sign convention of trades and amounts")

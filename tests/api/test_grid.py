@@ -254,8 +254,11 @@ def test_grid_statement_settles_the_grid_lines_and_the_imbalance_at_its_tariff(
     kinds = [ln.split(",")[2] for ln in lines[1:]]
     assert kinds.count("grid_import") == 6 == kinds.count("grid_export") and kinds.count("imbalance") == 2
     first_import = next(ln for ln in lines if ",grid_import," in ln).split(",")
-    assert Decimal(first_import[7]) == -Decimal(s["grid"][0]["import_cost"])
+    assert Decimal(first_import[7]) == Decimal(s["grid"][0]["import_cost"])  # > 0: the community pays the grid
     assert np.isclose(float(first_import[6]), s["grid"][0]["import_kwh"])
+    # one sign on every line, as the JSON's: the amounts sum to −(the community's balance)
+    amounts = sum((Decimal(ln.split(",")[7]) for ln in lines[1:]), Decimal(0))
+    assert amounts == -Decimal(community["balance"])
 
 
 def test_grid_the_dashboard_shows_the_exchange_and_the_price_plot_the_tariff(

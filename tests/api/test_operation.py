@@ -9,6 +9,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+from dateutil.parser import isoparse
 
 import solver
 from service import clock
@@ -127,6 +128,20 @@ def test_operation_a_dst_day_in_berlin_clears_100_quarter_hours_from_csv_and_jso
     ).json()
     assert [x["id"] for x in listed] == [run["id"]]
     assert client.get(f"/communities/{c['id']}/clearings", params={"from": NEXT_DAY}).json() == []
+    # the CSV price curve says each interval's local start with its offset: the fold's hour twice
+    csv = client.get(
+        f"/communities/{c['id']}/prices", params={"from": BERLIN_DAY, "to": NEXT_DAY, "format": "csv"}
+    ).text.splitlines()
+    assert csv[0] == "start,end,price_EUR_per_kWh,run_id,local_start" and len(csv) == 1 + N_DAY
+    rows = [line.split(",") for line in csv[1:]]
+    local = [isoparse(row[4]) for row in rows]  # an independent ISO 8601 parser (python-dateutil)
+    assert all(lt == isoparse(row[0]) for lt, row in zip(local, rows, strict=True))  # the same instants
+    walls = [lt.strftime("%H:%M") for lt in local]
+    assert walls.count("02:00") == 2 and walls[0] == "00:00" and walls[-1] == "23:45"
+    assert {lt.utcoffset() for lt in local if lt.strftime("%H:%M") == "02:30"} == {
+        timedelta(hours=2),
+        timedelta(hours=1),
+    }
 
 
 def test_operation_overlapping_uploads_resolve_by_recorded_at_and_as_of_rebuilds_a_run(client: AppClient) -> None:
@@ -539,8 +554,8 @@ def test_operation_the_price_curve_stitches_runs_and_never_changes_a_committed_p
     assert got[6][0] != a["prices"][6]  # B's new data changed a price that was not committed yet
     # the same as CSV, and an agent may read it
     text = client.get(url, params={**params, "format": "csv"}, token=c.tokens["b2"]).text.splitlines()
-    assert text[0] == "start,end,price_EUR_per_kWh,run_id" and len(text) == 15
-    assert text[7].split(",")[2:] == [repr(b["prices"][0]), str(b["id"])]
+    assert text[0] == "start,end,price_EUR_per_kWh,run_id,local_start" and len(text) == 15
+    assert text[7].split(",")[2:4] == [repr(b["prices"][0]), str(b["id"])]
     assert_problem(
         client.get(url, params={**params, "from": (origin + timedelta(minutes=5)).isoformat()}), 422, "off-grid"
     )
@@ -644,7 +659,7 @@ def test_operation_a_two_day_statement_sums_exactly_at_the_firm_prices(client: A
     assert {r["agent_id"] for r in own["rows"]} == {b1} and own["community"] is None
     assert own["totals"] == [t for t in s["totals"] if t["agent_id"] == b1]
     text = client.get(f"/communities/{c['id']}/statements", params={**params, "format": "csv"}).text.splitlines()
-    assert text[0] == "start,end,line,agent_id,name,price_EUR_per_kWh,energy_kWh,amount_EUR,run_id"
+    assert text[0] == "start,end,line,agent_id,name,price_EUR_per_kWh,energy_kWh,amount_EUR,run_id,local_start"
     assert len(text) == 1 + 3 * 192 and text[1].split(",")[7] == s["rows"][0]["payment"]
 
 

@@ -18,6 +18,7 @@ from typing import Any
 
 import httpx
 import pytest
+from dateutil.parser import isoparse
 
 from .server import ROOT, Process, free_port, service_env
 from .test_demo import _serve_until_ready, _wait_for_curl
@@ -164,8 +165,11 @@ def test_docs_tours_run_as_written(tmp_path: Path) -> None:
     assert days[1]["terminal"]["price"] == pytest.approx(
         sum(i["price"] for i in day_runs[0]["intervals"][:96]) / 96, rel=1e-12
     )
-    curve = out[out.index("start,end,price_AUD_per_kWh,run_id") :].splitlines()[1:5]
-    assert [row.rsplit(",", 1)[1] for row in curve] == [str(days[0]["id"])] * 2 + [str(days[1]["id"])] * 2
+    curve = out[out.index("start,end,price_AUD_per_kWh,run_id,local_start") :].splitlines()[1:5]
+    assert [row.split(",")[3] for row in curve] == [str(days[0]["id"])] * 2 + [str(days[1]["id"])] * 2
+    # local_start: the same instant in Sydney (+11:00 in December)
+    assert all(isoparse(row.split(",")[4]) == isoparse(row.split(",")[0]) for row in curve)
+    assert all(row.split(",")[4].endswith("+11:00") for row in curve)
     _two_days_settle_exactly(statement, day_runs)
     # why: an alert per run and cause — the tariff's 20 evening quarter-hours (16:00–21:00, π = 0.45 > λ†)
     # on both days, and the feeder's limit on the second; none for a lookahead's advisory prices
