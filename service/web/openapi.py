@@ -422,6 +422,7 @@ EXAMPLES: dict[str, Any] = {
     "PriceCurveRead": {
         "community_id": 1,
         "currency": "EUR",
+        "timezone": "Europe/Berlin",
         "resolution": "PT1H",
         "start": T0,
         "end": "2025-06-01T02:00:00Z",
@@ -522,6 +523,7 @@ EXAMPLES: dict[str, Any] = {
     "StatementRead": {
         "community_id": 1,
         "currency": "EUR",
+        "timezone": "Europe/Berlin",
         "start": T0,
         "end": "2025-06-01T01:00:00Z",
         "sign": "payment = price × trade, imbalance = imbalance price × (metered − trade); trade and metered > 0: "
