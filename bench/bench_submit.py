@@ -21,7 +21,7 @@ from datetime import UTC, datetime, timedelta
 from pathlib import Path
 
 import httpx
-from load import PAPER, start_server
+from load import PAPER, start_server, stop_servers
 
 TOKEN = "bench-submit-admin"
 START = datetime(2027, 6, 1, tzinfo=UTC)
@@ -105,8 +105,7 @@ def main() -> None:
                 busy = [_submit(c, small, args.submissions + 1 + k, 6, 60) for k in range(args.submissions)]
                 stop.set()
         finally:
-            for p in procs:
-                p.terminate()
+            stop_servers(procs)
     for name, xs in (("worker idle (baseline)", idle), ("two large solves running", busy)):
         print(f"{name:28s} p50 {1000 * statistics.median(xs):7.1f} ms   p99 {1000 * _p(xs, 0.99):7.1f} ms")
     ratio = _p(busy, 0.99) / _p(idle, 0.99)

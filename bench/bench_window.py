@@ -25,7 +25,7 @@ from datetime import UTC, datetime, timedelta
 from pathlib import Path
 
 import httpx
-from load import PAPER, start_server
+from load import PAPER, start_server, stop_servers
 
 TOKEN = "bench-window-admin"
 
@@ -90,9 +90,7 @@ def main() -> None:
                     ]
                     rows.append((n, times[0], times[1], times[-1]))
         finally:
-            for p in procs:
-                p.terminate()
-                p.wait(timeout=30)
+            stop_servers(procs)
     n0, f0, s0, _ = rows[0]
     K = max(2, args.windows)
     print(f"bench_window: POST /clear wall time, N = {args.horizon}, terminal {args.terminal}, loopback, SQLite")

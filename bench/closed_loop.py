@@ -53,7 +53,6 @@ import json
 import math
 import os
 import platform
-import subprocess
 import tempfile
 import time
 from collections.abc import Callable, Sequence
@@ -65,7 +64,7 @@ from zoneinfo import ZoneInfo
 
 import httpx
 import numpy as np
-from load import start_server
+from load import start_server, stop_servers
 from numpy.typing import NDArray
 
 import solver
@@ -633,13 +632,7 @@ def closed_loop(s: Scenario, case: Case, workdir: Path, source: Path | None = No
         return Loop(case, trajectory, runs, notes, wall, statement["community"], alerts)
     finally:
         api.close()
-        for proc in procs:
-            proc.terminate()
-        for proc in procs:
-            try:
-                proc.wait(20)
-            except subprocess.TimeoutExpired:
-                proc.kill()
+        stop_servers(procs)
 
 
 def _await_day(api: Api, cid: int, sid: int, s: Scenario, day: int, ids: list[int]) -> RunInfo:

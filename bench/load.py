@@ -42,6 +42,17 @@ def _free_port() -> int:
         return int(s.getsockname()[1])
 
 
+def stop_servers(procs: list[subprocess.Popen[bytes]], timeout: float = 20.0) -> None:
+    """Terminate the processes :func:`start_server` started, and kill any that outlives ``timeout``."""
+    for proc in procs:
+        proc.terminate()
+    for proc in procs:
+        try:
+            proc.wait(timeout)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+
+
 def start_server(
     workdir: Path,
     token: str,
@@ -260,13 +271,7 @@ def main() -> int:
             communities = setup(url, args.admin_token, args.communities)
             return asyncio.run(run(args, url, communities))
         finally:
-            for proc in procs:
-                proc.terminate()
-            for proc in procs:
-                try:
-                    proc.wait(20)
-                except subprocess.TimeoutExpired:
-                    proc.kill()
+            stop_servers(procs)
 
 
 if __name__ == "__main__":
