@@ -603,7 +603,7 @@ def closed_loop(s: Scenario, case: Case, workdir: Path, source: Path | None = No
             sl = s.day_slice(d + 1)
             n_day = sl.stop - sl.start
             if info.status == "succeeded" and info.run_id is not None:
-                run = api.call("GET", f"/clearings/{info.run_id}")
+                run = api.call("GET", f"/clearings/{info.run_id}?include=schedules")
                 u[:, sl] = _schedule_of(run, ids, n_day)
                 by_id = {r["agent_id"]: r for r in run["agents"]}
                 info.predicted = np.array([[v[0] for v in by_id[aid]["states"][: n_day + 1]] for aid in ids])
@@ -654,7 +654,7 @@ def _await_day(api: Api, cid: int, sid: int, s: Scenario, day: int, ids: list[in
     run_id = int(decided["run_id"])
 
     def finished() -> dict[str, Any] | None:
-        run = api.call("GET", f"/clearings/{run_id}")
+        run = api.call("GET", f"/clearings/{run_id}?include=schedules")
         return dict(run) if run["status"] in ("succeeded", "failed") else None
 
     run = _until(f"run {run_id}", finished)
@@ -683,7 +683,7 @@ def _check_firm(api: Api, cid: int, s: Scenario, runs: list[RunInfo], curve: dic
         if info.day > s.days or info.run_id is None or info.status != "succeeded":
             continue
         sl = s.day_slice(info.day)
-        run = api.call("GET", f"/clearings/{info.run_id}")
+        run = api.call("GET", f"/clearings/{info.run_id}?include=schedules")
         day_points = points[sl]
         if any(p["run_id"] != info.run_id for p in day_points):
             notes.append(f"day {info.day}: the price curve is not all run {info.run_id}'s")

@@ -180,16 +180,18 @@ class Calls:
 
     # --- runs, prices and statements ----------------------------------------------------
 
-    def clear(self, body: Body) -> Call[api.RunRead]:
-        return build("POST", "/clear", model(api.RunRead), key=self.key, body=body)
+    def clear(self, body: Body, *, schedules: bool = False) -> Call[api.RunRead]:
+        params = {"include": "schedules" if schedules else None}
+        return build("POST", "/clear", model(api.RunRead), key=self.key, body=body, params=params)
 
-    def get_run(self, run_id: int) -> Call[api.RunRead]:
-        return build("GET", "/clearings/{run_id}", model(api.RunRead), key=None, path={"run_id": run_id})
+    def get_run(self, run_id: int, *, schedules: bool = False) -> Call[api.RunRead]:
+        params = {"include": "schedules" if schedules else None}
+        return build("GET", "/clearings/{run_id}", model(api.RunRead), key=None, path={"run_id": run_id}, params=params)
 
-    def get_run_at(self, location: str) -> Call[api.RunRead]:
+    def get_run_at(self, location: str, *, schedules: bool = False) -> Call[api.RunRead]:
         """``GET`` a run's ``Location`` (as a 202 named it)."""
-        call = self.get_run(0)
-        return Call(method="GET", path=location, parse=call.parse)
+        call = self.get_run(0, schedules=schedules)
+        return Call(method="GET", path=location, parse=call.parse, params=call.params)
 
     def list_runs(
         self,

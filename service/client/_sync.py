@@ -308,9 +308,11 @@ class Client:
         body: Body | None = None,
         wait: bool = True,
         timeout: float = 600.0,
+        schedules: bool = False,
     ) -> api.RunRead:
         """``POST /clear``: the run of the community's window (default: its default window),
-        solved ``lookahead`` (ISO 8601, e.g. ``"PT12H"``; default the community's) past its end.
+        solved ``lookahead`` (ISO 8601, e.g. ``"PT12H"``; default the community's) past its end:
+        its summary (``agents`` None), or with the schedules the caller may see (``schedules``).
 
         ``wait=True``: the finished run — the service's answer, or, when it answered 202, the
         run its ``Location`` names, polled (after ``Retry-After``, else every ``poll_seconds``)
@@ -318,13 +320,14 @@ class Client:
         failed run raises its problem.  ``wait=False``: the pending run at once.
         """
         window = {"start": start, "end": end, "intervals": intervals, "lookahead": lookahead, "as_of": as_of}
-        call = self._calls.clear(clear_body(body, community_id, wait, window))
+        call = self._calls.clear(clear_body(body, community_id, wait, window), schedules=schedules)
         response = self.send_raw(call)
         run = call.parse(response)
         if response.status_code != 202 or not wait:
             return run
         pause = retry_after_seconds(response)
-        return self.wait_for_run(location(response), timeout=timeout, first_delay=pause or self.poll_seconds)
+        first = pause or self.poll_seconds
+        return self.wait_for_run(location(response), timeout=timeout, first_delay=first, schedules=schedules)
 
     def wait_for_run(
         self,
@@ -332,11 +335,18 @@ class Client:
         *,
         timeout: float = 600.0,
         first_delay: float | None = None,
+        schedules: bool = False,
     ) -> api.RunRead:
         """Poll a run (its id or ``Location``) until it finished, after ``first_delay`` seconds if
         given, then after each answer's ``Retry-After`` or every ``poll_seconds``; a failed run
-        raises its problem, and ``timeout`` seconds without an end raise ``timeout``."""
-        call = self._calls.get_run(run) if isinstance(run, int) else self._calls.get_run_at(run)
+        raises its problem, and ``timeout`` seconds without an end raise ``timeout``.  The run's
+        summary, or with the schedules the caller may see (``schedules``)."""
+        calls = self._calls
+        call = (
+            calls.get_run(run, schedules=schedules)
+            if isinstance(run, int)
+            else calls.get_run_at(run, schedules=schedules)
+        )
         deadline = self.clock() + timeout
         if first_delay is not None:
             self.sleep(first_delay)
@@ -349,11 +359,12 @@ class Client:
                 raise wait_timeout(f"run {found.id}", timeout, run_id=found.id)
             self.sleep(retry_after_seconds(response) or self.poll_seconds)
 
-    def get_run(self, run_id: int) -> api.RunRead:
+    def get_run(self, run_id: int, *, schedules: bool = False) -> api.RunRead:
         """``GET /clearings/{run_id}`` (admin or the agents of its community): the run as it is now, queued,
         running or finished (a failed run is returned, not raised: :meth:`wait_for_run` raises it); 404
-        ``not-found`` if there is no such run."""
-        return self.send(self._calls.get_run(run_id))
+        ``not-found`` if there is no such run.  Its summary, or with the schedules the caller may see
+        (``schedules``)."""
+        return self.send(self._calls.get_run(run_id, schedules=schedules))
 
     def list_runs(
         self,

@@ -393,8 +393,9 @@ def _succeeded_read(
     return out
 
 
-def read_run(session: Session, p: Principal, run_id: int) -> RunRead:
-    return run_read(session, _run(session, p, run_id), p)
+def read_run(session: Session, p: Principal, run_id: int, *, schedules: bool = True) -> RunRead:
+    """Run ``run_id`` as the caller may see it (:func:`run_read`); ``schedules=False``: its summary."""
+    return run_read(session, _run(session, p, run_id), p, schedules=schedules)
 
 
 def list_runs(

@@ -240,7 +240,7 @@ class RunRead(BaseModel):
     intervals: list[IntervalPrice] | None = Field(default=None, description="per interval: time, price, balance")
     agents: list[AgentSchedule] | None = Field(
         default=None,
-        description="schedules the caller may see (null in the runs list unless include=schedules)",
+        description="schedules the caller may see (null unless include=schedules: the answer is the run's summary)",
     )
     shaping_cap: ShapingCapApplied | None = Field(
         default=None, description="the shaping cap δ_max that applied, if any"

@@ -8,7 +8,9 @@ and the canonical JSON of the body).  :class:`IdempotentRoute` wraps the route's
 
 * new key → the key row is claimed (``in_flight``) in its own unit of work, the route runs
   (its dependencies too: the rate limit, the bearer token), its response is stored (``done``);
-* same key, same request, done → the stored response (the route does not run);
+* same key, same request, done → the stored response (the route does not run); a clearing's
+  stored 200 or 202 → its run as it is now, summary or schedules as the repeat asks
+  (``?include=schedules``);
 * same key, another request → 422 ``idempotency-key-reused``;
 * same key while the first request still runs → 409 ``idempotency-in-flight`` + Retry-After;
   except a clearing: its request binds the key to the run it queued (in the same unit of work),
@@ -62,6 +64,7 @@ from service.web.runtime import Runtime
 log = logging.getLogger("microclear.http")
 
 KEY_PATTERN = re.compile(r"^[\x21-\x7e]{1,200}$")
+RUN_LOCATION = re.compile(r"/clearings/(\d+)")
 #: the response headers a replay repeats
 KEPT_HEADERS = ("content-type", "location")
 
@@ -126,6 +129,8 @@ async def _answer_once(request: Request, key: str, handler: Handler) -> Response
         )
     if outcome == "bound" and stored is not None:
         return await _run_answer(request, runtime, int(stored.headers[repo.RUN_HEADER]))
+    if outcome == "replay" and stored is not None and (run_id := _answered_run(path, stored)) is not None:
+        return await _run_answer(request, runtime, run_id)
     if outcome == "replay" and stored is not None:
         headers = {k: v for k, v in stored.headers.items() if k != REISSUE}
         body = stored.body
@@ -156,14 +161,26 @@ def request_key(request: Request) -> tuple[str, str] | None:
     return caller_key(request.scope), key
 
 
+def _answered_run(path: str, stored: repo.StoredResponse) -> int | None:
+    """The run a stored ``POST /clear`` answer (200 or 202) named in its Location (None: another
+    route, or a problem)."""
+    if path != "/clear" or stored.status not in (200, 202):
+        return None
+    found = RUN_LOCATION.fullmatch(stored.headers.get("location", ""))
+    return None if found is None else int(found.group(1))
+
+
 async def _run_answer(request: Request, runtime: Runtime, run_id: int) -> Response:
     """The answer for a key bound to a clearing run: the run as its caller may see it — 200 once
     it finished (or its problem if it failed), 202 with its Location while it is pending."""
     token = bearer_credentials(request.headers.get("authorization", "").encode("latin-1"))
     secret = None if token is None else token.decode("latin-1")
 
+    schedules = request.query_params.get("include") == "schedules"
+
     def read(session: Session) -> RunRead:
-        return runs.read_run(session, authenticate(session, secret, runtime.admin_token), run_id)
+        p = authenticate(session, secret, runtime.admin_token)
+        return runs.read_run(session, p, run_id, schedules=schedules)
 
     run = await runtime.run_read(read)
     location = f"/clearings/{run_id}"

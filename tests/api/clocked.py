@@ -35,7 +35,7 @@ def client(db_path: Path, now: clock.ManualClock) -> Iterator[AppClient]:
 
 def cleared(client: AppClient, cid: int, **body: Any) -> dict[str, Any]:
     """POST /clear of community ``cid`` (and ``body``): the succeeded run."""
-    r = client.post("/clear", json={"community_id": cid, **body})
+    r = client.post("/clear?include=schedules", json={"community_id": cid, **body})
     assert r.status_code == 200, r.text
     run: dict[str, Any] = r.json()
     assert run["status"] == "succeeded"

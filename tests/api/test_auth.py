@@ -54,7 +54,7 @@ def world(template_db: Path, tmp_path_factory: pytest.TempPathFactory) -> World:
         c1 = paper_community(client, "one")
         c2 = paper_community(client, "two", forecasts=False)
         register(client, c2, {**paper_agent("b1"), "name": "z1"}, forecast=paper_supply("b1"))
-        run = client.post("/clear", json={"community_id": c1.id}).json()
+        run = client.post("/clear?include=schedules", json={"community_id": c1.id}).json()
         client.post(f"/admin/communities/{c1.id}/delta-max", json={"method": "theorem3"})
         job = client.post(f"/admin/communities/{c1.id}/delta-max", json={"method": "theorem2", "wait": False})
         assert job.status_code == 202
@@ -192,15 +192,17 @@ def test_auth_unknown_token_is_401_with_a_bearer_challenge(world: World, world_c
 
 def test_auth_agent_never_sees_another_agents_schedule(world: World, world_client: AppClient) -> None:
     for who, name in (("right_agent", "b1"), ("other_agent", "b2")):
-        run = world_client.get(f"/clearings/{world.run_id}", token=world.tokens[who]).json()
+        run = world_client.get(f"/clearings/{world.run_id}?include=schedules", token=world.tokens[who]).json()
         assert [a["name"] for a in run["agents"]] == [name]
         listed = world_client.get(
             f"/communities/{world.c1}/clearings?include=schedules", token=world.tokens[who]
         ).json()
         assert all([a["name"] for a in r["agents"]] == [name] for r in listed)
-        cleared = world_client.post("/clear", json={"community_id": world.c1}, token=world.tokens[who]).json()
+        cleared = world_client.post(
+            "/clear?include=schedules", json={"community_id": world.c1}, token=world.tokens[who]
+        ).json()
         assert [a["name"] for a in cleared["agents"]] == [name]
-    admin = world_client.get(f"/clearings/{world.run_id}", token=ADMIN_TOKEN).json()
+    admin = world_client.get(f"/clearings/{world.run_id}?include=schedules", token=ADMIN_TOKEN).json()
     assert len(admin["agents"]) == 3
 
 
@@ -220,7 +222,7 @@ def test_auth_deleted_agents_id_is_never_reused_nor_its_schedules_seen(client: A
     AUTOINCREMENT, migration 0009) and sees no schedule of the old run, nor the old run's
     statement rows; the admin still sees all three."""
     c = paper_community(client)
-    run = client.post("/clear", json={"community_id": c.id}).json()
+    run = client.post("/clear?include=schedules", json={"community_id": c.id}).json()
     assert run["status"] == "succeeded", run
     old = c.agents["b3"]
     assert old == max(c.agents.values())
@@ -228,11 +230,11 @@ def test_auth_deleted_agents_id_is_never_reused_nor_its_schedules_seen(client: A
     new = register(client, c, {**paper_agent("b3"), "name": "newcomer"}, forecast=paper_supply("b3"))
     assert new > old
     token = c.tokens["newcomer"]
-    got = client.get(f"/clearings/{run['id']}", token=token)
+    got = client.get(f"/clearings/{run['id']}?include=schedules", token=token)
     assert got.status_code == 200 and got.json()["agents"] == [] and got.json()["prices"] == run["prices"]
     listed = client.get(f"/communities/{c.id}/clearings?include=schedules", token=token).json()
     assert all(r["agents"] == [] for r in listed if r["id"] == run["id"])
-    assert len(client.get(f"/clearings/{run['id']}").json()["agents"]) == 3
+    assert len(client.get(f"/clearings/{run['id']}?include=schedules").json()["agents"]) == 3
 
 
 def test_auth_visibility_of_a_run_follows_the_agent_solved_not_its_number() -> None:

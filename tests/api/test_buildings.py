@@ -61,7 +61,7 @@ def test_building_registers_clears_and_matches_solver_clear(client: AppClient) -
     grid = _scenario_agent("grid")
     register(client, c, {k: grid[k] for k in ("name", "A", "B", "H", "R", "x0", "q")}, forecast=grid["supply"])
 
-    r = client.post("/clear", json={"community_id": c.id})
+    r = client.post("/clear?include=schedules", json={"community_id": c.id})
     assert r.status_code == 200, r.text
     run = r.json()
 
@@ -162,7 +162,7 @@ def test_building_with_one_ambient_temperature_and_no_pv_registers_and_clears(cl
     pv = [0.2] * 8 + [2.0] * 8 + [0.5] * 8
     put = client.put(f"/communities/{c.id}/agents/{aid}/forecast", json={"supply_kwh": pv}, token=r.json()["token"])
     assert put.status_code == 200, put.text
-    run = client.post("/clear", json={"community_id": c.id})
+    run = client.post("/clear?include=schedules", json={"community_id": c.id})
     assert run.status_code == 200, run.text
     spec = {**body["building"], "supply_kwh": pv}
     expected = solver.clear(solver.market_from_dict({"horizon": 24, "agents": [{"name": "h01", "building": spec}]}))
@@ -208,7 +208,7 @@ def test_a_buildings_physical_parameters_change_for_later_windows_and_are_kept_i
     pv = [0.2] * 8 + [2.0] * 8 + [0.5] * 8
     url = f"/communities/{c.id}/agents/{aid}"
     assert client.put(f"{url}/forecast", json={"supply_kwh": pv}, token=c.tokens["h01"]).status_code == 200
-    before = client.post("/clear", json={"community_id": c.id}).json()
+    before = client.post("/clear?include=schedules", json={"community_id": c.id}).json()
     old = client.get(url).json()
     r = client.patch(url, json={"building": {"cop": 4.5, "setpoint_c": 24.5}}, token=c.tokens["h01"])
     assert r.status_code == 200, r.text
@@ -220,7 +220,7 @@ def test_a_buildings_physical_parameters_change_for_later_windows_and_are_kept_i
         ("building.cop", body["building"]["cop"], 4.5),
         ("building.setpoint_c", body["building"]["setpoint_c"], 24.5),
     ]
-    after = client.post("/clear", json={"community_id": c.id}).json()
+    after = client.post("/clear?include=schedules", json={"community_id": c.id}).json()
     spec = {**body["building"], "cop": 4.5, "setpoint_c": 24.5, "supply_kwh": pv}
     expected = solver.clear(solver.market_from_dict({"horizon": 24, "agents": [{"name": "h01", "building": spec}]}))
     np.testing.assert_allclose(after["prices"], expected.prices, rtol=1e-9, atol=1e-12)

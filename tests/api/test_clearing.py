@@ -16,7 +16,7 @@ from .support import AppClient, assert_problem, create_community, paper_communit
 
 def test_clear_paper_community_gives_paper_prices(client: AppClient) -> None:
     c = paper_community(client, start="2027-06-01T00:00:00+02:00")  # ahead: the default window starts there
-    r = client.post("/clear", json={"community_id": c.id})
+    r = client.post("/clear?include=schedules", json={"community_id": c.id})
     assert r.status_code == 200, r.text
     run = r.json()
     assert r.headers["location"] == f"/clearings/{run['id']}"
@@ -40,20 +40,20 @@ def test_clear_paper_community_gives_paper_prices(client: AppClient) -> None:
 
 def test_clear_agent_sees_only_its_own_schedule(client: AppClient) -> None:
     c = paper_community(client)
-    r = client.post("/clear", json={"community_id": c.id}, token=c.tokens["b2"])
+    r = client.post("/clear?include=schedules", json={"community_id": c.id}, token=c.tokens["b2"])
     assert r.status_code == 200, r.text
     assert [a["name"] for a in r.json()["agents"]] == ["b2"]
     run_id = r.json()["id"]
     for name in ("b1", "b3"):
-        got = client.get(f"/clearings/{run_id}", token=c.tokens[name]).json()
+        got = client.get(f"/clearings/{run_id}?include=schedules", token=c.tokens[name]).json()
         assert [a["name"] for a in got["agents"]] == [name]
         assert got["prices"] == r.json()["prices"]
-    assert len(client.get(f"/clearings/{run_id}").json()["agents"]) == 3
+    assert len(client.get(f"/clearings/{run_id}?include=schedules").json()["agents"]) == 3
 
 
 def test_clear_without_wait_answers_202_with_location(client: AppClient) -> None:
     c = paper_community(client)
-    r = client.post("/clear", json={"community_id": c.id, "wait": False})
+    r = client.post("/clear?include=schedules", json={"community_id": c.id, "wait": False})
     assert r.status_code == 202
     assert r.headers["location"] == f"/clearings/{r.json()['id']}"
     assert r.json()["status"] in ("queued", "running", "succeeded")
@@ -113,7 +113,7 @@ def test_agent_above_cap_is_cleared_at_the_cap_and_recorded(client: AppClient) -
     aid = c.agents["b1"]
     assert client.patch(f"/communities/{c.id}/agents/{aid}", json={"q": 0.05}).status_code == 200  # before any cap
     cap = client.post(f"/admin/communities/{c.id}/delta-max", json={}).json()["delta_max"]
-    run = client.post("/clear", json={"community_id": c.id}).json()
+    run = client.post("/clear?include=schedules", json={"community_id": c.id}).json()
     assert run["shaping_cap"]["delta_max"] == cap and run["shaping_cap"]["recomputed"] is False
     assert run["shaping_cap"]["capped_agents"] == [
         {"agent_id": aid, "name": "b1", "q_norm_submitted": 0.05, "q_norm_solved": cap}
@@ -130,7 +130,7 @@ def test_cap_is_recomputed_before_clearing_when_a_forecast_changes(client: AppCl
     more = [v + 0.5 for v in paper_supply("b1")]
     assert client.put(f"/communities/{c.id}/agents/{aid}/forecast", json={"supply_kwh": more}).status_code == 200
     assert client.get(f"/communities/{c.id}").json()["shaping_cap"]["stale"] is True
-    run = client.post("/clear", json={"community_id": c.id}).json()
+    run = client.post("/clear?include=schedules", json={"community_id": c.id}).json()
     assert run["status"] == "succeeded"
     assert run["shaping_cap"]["recomputed"] is True
     latest = client.get(f"/admin/communities/{c.id}/delta-max").json()
@@ -159,7 +159,7 @@ def test_forecast_put_keeps_old_versions(client: AppClient) -> None:
 
 def test_run_snapshot_replays_to_the_same_prices(client: AppClient) -> None:
     c = paper_community(client)
-    run = client.post("/clear", json={"community_id": c.id}).json()
+    run = client.post("/clear?include=schedules", json={"community_id": c.id}).json()
     snap = client.get(f"/clearings/{run['id']}/snapshot").json()
     assert {a["name"] for a in snap["inputs"]["agents"]} == {"b1", "b2", "b3"}
     assert all(a["forecast"]["version"] == 1 for a in snap["inputs"]["agents"])
@@ -187,7 +187,7 @@ def test_a_run_stored_before_a_field_existed_still_replays_and_a_tampered_one_do
     from service.bridge import sha256_of
 
     c = paper_community(client)
-    run = client.post("/clear", json={"community_id": c.id}).json()
+    run = client.post("/clear?include=schedules", json={"community_id": c.id}).json()
     with sqlite3.connect(db_path) as conn:
         (raw,) = conn.execute("SELECT snapshot FROM clearing_run WHERE id = ?", (run["id"],)).fetchone()
         doc = json.loads(raw)
@@ -221,7 +221,7 @@ def test_clear_assumption_1_failure_names_the_interval(client: AppClient, db_pat
 
 def test_runs_are_listed_per_community(client: AppClient) -> None:
     c = paper_community(client)
-    ids = [client.post("/clear", json={"community_id": c.id}).json()["id"] for _ in range(2)]
+    ids = [client.post("/clear?include=schedules", json={"community_id": c.id}).json()["id"] for _ in range(2)]
     listed = client.get(f"/communities/{c.id}/clearings?include=schedules", token=c.tokens["b3"]).json()
     assert [r["id"] for r in listed] == ids[::-1]  # newest first
     assert all([a["name"] for a in r["agents"]] == ["b3"] for r in listed)
@@ -229,17 +229,20 @@ def test_runs_are_listed_per_community(client: AppClient) -> None:
 
 def test_the_runs_list_is_summaries_unless_schedules_are_asked_for(client: AppClient) -> None:
     """A run in the list carries its prices, intervals and money but not every agent's schedule
-    (52 KB per 22-agent run, 50 a page); ?include=schedules adds them, the run's own GET has them."""
+    (52 KB per 22-agent run, 50 a page); ?include=schedules adds them, in the list as in the run's own
+    GET and in POST /clear, whose default answer is the same summary."""
     c = paper_community(client)
-    for n in (4, 5, 6):  # three distinct windows: three runs
-        assert client.post("/clear", json={"community_id": c.id, "intervals": n}).json()["status"] == "succeeded"
+    answers = [client.post("/clear", json={"community_id": c.id, "intervals": n}).json() for n in (4, 5, 6)]
+    assert [a["status"] for a in answers] == ["succeeded"] * 3 and all(a["agents"] is None for a in answers)
     summaries = client.get(f"/communities/{c.id}/clearings?limit=2")
     full = client.get(f"/communities/{c.id}/clearings?limit=2&include=schedules")
     assert [r["id"] for r in summaries.json()] == [r["id"] for r in full.json()]
     for short, whole in zip(summaries.json(), full.json(), strict=True):
         assert short["agents"] is None and len(whole["agents"]) == 3
         assert short == {**whole, "agents": None}  # the same run but for the schedules
-        assert client.get(f"/clearings/{whole['id']}").json() == whole  # the single run: the full body
+        assert client.get(f"/clearings/{whole['id']}?include=schedules").json() == whole  # the run's full body
+        assert client.get(f"/clearings/{whole['id']}").json() == short  # and by default its summary
+        assert next(a for a in answers if a["id"] == short["id"]) == short  # POST /clear answered the same
     assert "include=schedules" in full.headers["link"] and "include" not in summaries.headers["link"]
     assert len(summaries.content) * 2 < len(full.content)  # 3 agents of 6 intervals: 6.2 KB against 13.4 KB
     assert_problem(client.get(f"/communities/{c.id}/clearings?include=everything"), 422, "validation")
@@ -249,7 +252,7 @@ def test_runs_are_listed_a_page_at_a_time_following_the_link(client: AppClient) 
     c = paper_community(client)
     # five different clearings (an identical one still queued would join the first)
     ids = [
-        client.post("/clear", json={"community_id": c.id, "wait": False, "intervals": n}).json()["id"]
+        client.post("/clear?include=schedules", json={"community_id": c.id, "wait": False, "intervals": n}).json()["id"]
         for n in range(2, 7)
     ]
     seen, url = [], f"/communities/{c.id}/clearings?limit=2"
@@ -272,7 +275,7 @@ def test_delete_agent_removes_it_from_the_next_clearing(client: AppClient) -> No
     assert client.delete(f"/communities/{c.id}/agents/{c.agents['b3']}", token=c.tokens["b3"]).status_code == 204
     assert_problem(client.get(f"/communities/{c.id}/agents/{c.agents['b3']}"), 404, "not-found")
     assert_problem(client.get(f"/communities/{c.id}", token=c.tokens["b3"]), 401, "unauthorized")  # token gone
-    run = client.post("/clear", json={"community_id": c.id}).json()
+    run = client.post("/clear?include=schedules", json={"community_id": c.id}).json()
     assert {a["name"] for a in run["agents"]} == {"b1", "b2"}
 
 
@@ -325,7 +328,7 @@ def test_clear_answers_202_when_no_worker_finishes_in_time(db_path: Path) -> Non
     with running_app(db_path, embedded_worker=False, wait_timeout_seconds=0.3) as client:
         assert client.get("/healthz").json()["worker"] is False
         c = paper_community(client)
-        r = client.post("/clear", json={"community_id": c.id})  # waits 0.3 s, nobody runs the job
+        r = client.post("/clear?include=schedules", json={"community_id": c.id})  # waits 0.3 s, nobody runs the job
         assert r.status_code == 202
         assert r.json()["status"] == "queued" and r.headers["location"] == f"/clearings/{r.json()['id']}"
         engine = make_engine(f"sqlite:///{db_path}")
@@ -362,7 +365,7 @@ def test_a_clearing_that_ends_at_the_engines_rounding_floor_says_so_in_its_run(c
     forecast = body.pop("supply")
     assert isinstance(forecast, list)
     register(client, c, body, forecast=forecast)
-    r = client.post("/clear", json={"community_id": c.id})
+    r = client.post("/clear?include=schedules", json={"community_id": c.id})
     assert r.status_code == 200, r.text
     run = r.json()
     assert run["status"] == "succeeded" and run["certificate"]["certified"] is True
@@ -371,3 +374,17 @@ def test_a_clearing_that_ends_at_the_engines_rounding_floor_says_so_in_its_run(c
     assert 0.0 < run["solver"]["dual_kkt_residual"] <= 1e3 * 1e-10
     direct = solver.clear(market)
     assert run["prices"] == pytest.approx(list(direct.prices), rel=1e-6, abs=1e-9 * direct.max_price)
+
+
+def test_a_repeated_clear_answers_its_run_as_the_repeat_asks(client: AppClient) -> None:
+    """An Idempotency-Key binds POST /clear to its run, not to the answer's shape: a repeat with
+    ?include=schedules gets the same run with the schedules, one without it the summary."""
+    c = paper_community(client)
+    key = {"Idempotency-Key": "clear-the-day"}
+    first = client.post("/clear", json={"community_id": c.id}, headers=key)
+    again = client.post("/clear?include=schedules", json={"community_id": c.id}, headers=key)
+    third = client.post("/clear", json={"community_id": c.id}, headers=key)
+    assert first.status_code == again.status_code == third.status_code == 200
+    assert again.headers["idempotent-replayed"] == "true"
+    assert first.json()["agents"] is None and [a["name"] for a in again.json()["agents"]] == ["b1", "b2", "b3"]
+    assert {**again.json(), "agents": None} == first.json() == third.json()

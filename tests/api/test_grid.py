@@ -155,7 +155,7 @@ def test_grid_a_run_carries_the_exchange_its_cost_and_the_community_balance(clie
     assert snap["inputs"]["grid"]["import_price"] == pi and snap["inputs"]["grid"]["import_limit_kwh"] == [None] * 6
     assert client.get(f"/clearings/{run['id']}/replay").json()["same"] is True
     # an agent sees the exchange, not the money
-    own = client.get(f"/clearings/{run['id']}", token=c.tokens["b1"]).json()
+    own = client.get(f"/clearings/{run['id']}?include=schedules", token=c.tokens["b1"]).json()
     assert own["intervals"][0]["import_kwh"] == run["intervals"][0]["import_kwh"]
     assert own["intervals"][0]["grid_cost"] is None and own["settlement"]["grid"]["cost"] is None
 

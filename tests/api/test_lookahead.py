@@ -64,7 +64,7 @@ def _community(client: AppClient, n: int, **extra: Any) -> tuple[int, dict[str, 
 
 
 def _clear(client: AppClient, cid: int, **body: Any) -> dict[str, Any]:
-    r = client.post("/clear", json={"community_id": cid, **body})
+    r = client.post("/clear?include=schedules", json={"community_id": cid, **body})
     assert r.status_code == 200, r.text
     run: dict[str, Any] = r.json()
     assert run["status"] == "succeeded", run
@@ -139,7 +139,9 @@ def test_a_lookahead_is_set_per_request_per_community_or_per_schedule_and_checke
     assert run["window"]["interval_count"] == 4 and not any(i["advisory"] for i in run["intervals"])
     # the lookahead's forecasts must be there: refused naming the first interval without them
     body = assert_problem(
-        client.post("/clear", json={"community_id": cid, "start": T0.isoformat(), "lookahead": "PT45M"}),
+        client.post(
+            "/clear?include=schedules", json={"community_id": cid, "start": T0.isoformat(), "lookahead": "PT45M"}
+        ),
         422,
         "missing-forecast",
     )
@@ -149,7 +151,9 @@ def test_a_lookahead_is_set_per_request_per_community_or_per_schedule_and_checke
     # a whole number of intervals, at most a week, ISO 8601
     for bad, rule in (("PT10M", "whole-intervals"), ("PT200H", None), ("P1D", None), ("-PT1H", None)):
         got = assert_problem(
-            client.post("/clear", json={"community_id": cid, "start": T0.isoformat(), "lookahead": bad}),
+            client.post(
+                "/clear?include=schedules", json={"community_id": cid, "start": T0.isoformat(), "lookahead": bad}
+            ),
             422,
             "validation",
         )

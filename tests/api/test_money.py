@@ -45,7 +45,7 @@ def test_money_a_run_carries_each_members_payments_rounded_once(client: AppClien
     assert Decimal(run["settlement"]["community_balance"]) == -total
     assert abs(total) <= CENT * 3 * 6
     # an agent sees its own payments and not the community's totals
-    own = client.get(f"/clearings/{run['id']}", token=c.tokens["b2"]).json()
+    own = client.get(f"/clearings/{run['id']}?include=schedules", token=c.tokens["b2"]).json()
     assert [a["name"] for a in own["agents"]] == ["b2"]
     assert own["agents"][0]["payments"] == next(a for a in run["agents"] if a["name"] == "b2")["payments"]
     assert own["settlement"] == {"currency": "EUR", "members_total": None, "grid": None, "community_balance": None}

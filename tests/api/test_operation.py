@@ -106,7 +106,7 @@ def test_operation_a_dst_day_in_berlin_clears_100_quarter_hours_from_csv_and_jso
     assert c["resolution"] == "PT15M" and c["interval_minutes"] == 15 and c["currency"] == "EUR"
     agents = _agents(client, c)
     supplies = _day_uploads(client, c, agents)
-    r = client.post("/clear", json={"community_id": c["id"], "start": BERLIN_DAY, "end": NEXT_DAY})
+    r = client.post("/clear?include=schedules", json={"community_id": c["id"], "start": BERLIN_DAY, "end": NEXT_DAY})
     assert r.status_code == 200, r.text
     run = r.json()
     assert run["window"] == {
@@ -149,7 +149,7 @@ def test_operation_overlapping_uploads_resolve_by_recorded_at_and_as_of_rebuilds
     agents = _agents(client, c)
     supplies = _day_uploads(client, c, agents)
     window = {"community_id": c["id"], "start": BERLIN_DAY, "intervals": 8}
-    first = client.post("/clear", json=window).json()
+    first = client.post("/clear?include=schedules", json=window).json()
     snap = client.get(f"/clearings/{first['id']}/snapshot").json()
     as_of = snap["inputs"]["as_of"]
     # a later upload overlaps intervals 4.. of b1 (in kWh): it wins there, the first one elsewhere
@@ -161,14 +161,14 @@ def test_operation_overlapping_uploads_resolve_by_recorded_at_and_as_of_rebuilds
         token=t1,
     )
     assert r.status_code == 200, r.text
-    second = client.post("/clear", json=window).json()
+    second = client.post("/clear?include=schedules", json=window).json()
     now = {n: s[:8] for n, s in supplies.items()}
     now["b1"] = supplies["b1"][:4] + later[:4]
     np.testing.assert_allclose(second["prices"], _expected(now), rtol=1e-9, atol=1e-12)
     used = client.get(f"/clearings/{second['id']}/snapshot").json()["inputs"]["agents"][0]["forecast"]
     assert used["uploads"] == [1, 2] and used["version"] == 2
     # as of the first clearing, the later upload did not exist: the same prices, to the bit
-    rebuilt = client.post("/clear", json={**window, "as_of": as_of}).json()
+    rebuilt = client.post("/clear?include=schedules", json={**window, "as_of": as_of}).json()
     assert rebuilt["prices"] == first["prices"]
     assert rebuilt["prices"] != second["prices"]
     # only the admin may clear as of the past
@@ -247,17 +247,23 @@ def test_operation_a_window_without_data_names_each_agent_and_its_first_missing_
     before = row_counts(db_path)
     late = "2026-10-25T23:00:00+01:00"  # 4 intervals before the uploads end (at 2026-10-25T23:00Z)
     problem = assert_problem(
-        client.post("/clear", json={"community_id": c["id"], "start": late, "intervals": 8}), 422, "missing-forecast"
+        client.post("/clear?include=schedules", json={"community_id": c["id"], "start": late, "intervals": 8}),
+        422,
+        "missing-forecast",
     )
     assert {(a["name"], a["first_missing"]) for a in problem["agents"]} == {
         (n, "2026-10-25T23:00:00Z") for n in ("b1", "b2", "b3")
     }
     off = assert_problem(
-        client.post("/clear", json={"community_id": c["id"], "start": "2026-10-25T00:05:00+02:00"}), 422, "off-grid"
+        client.post("/clear?include=schedules", json={"community_id": c["id"], "start": "2026-10-25T00:05:00+02:00"}),
+        422,
+        "off-grid",
     )
     assert "PT15M" in off["detail"] and off["field"] == "start"
     assert_problem(
-        client.post("/clear", json={"community_id": c["id"], "start": "2026-10-25T00:00:00"}), 422, "validation"
+        client.post("/clear?include=schedules", json={"community_id": c["id"], "start": "2026-10-25T00:00:00"}),
+        422,
+        "validation",
     )
     assert row_counts(db_path) == before
 
@@ -268,7 +274,9 @@ def test_operation_x0_comes_from_a_measurement_else_the_previous_run_else_the_re
     c = _berlin(client)
     agents = _agents(client, c)
     supplies = _day_uploads(client, c, agents)
-    first = client.post("/clear", json={"community_id": c["id"], "start": BERLIN_DAY, "intervals": 8}).json()
+    first = client.post(
+        "/clear?include=schedules", json={"community_id": c["id"], "start": BERLIN_DAY, "intervals": 8}
+    ).json()
     assert {a["name"]: a["x0_source"] for a in first["agents"]} == dict.fromkeys(("b1", "b2", "b3"), "registration")
     # b1 measures its state at the next window's start; b2 and b3 do not
     t2 = UTC0 + 2 * Q
@@ -277,7 +285,9 @@ def test_operation_x0_comes_from_a_measurement_else_the_previous_run_else_the_re
     r = client.put(f"/communities/{c['id']}/agents/{a1}/state", json={"at": t2.isoformat(), "x": measured}, token=tok1)
     assert r.status_code == 200, r.text
     assert client.get(f"/communities/{c['id']}/agents/{a1}/state", token=tok1).json()["x"] == measured
-    second = client.post("/clear", json={"community_id": c["id"], "start": t2.isoformat(), "intervals": 8}).json()
+    second = client.post(
+        "/clear?include=schedules", json={"community_id": c["id"], "start": t2.isoformat(), "intervals": 8}
+    ).json()
     by = {a["name"]: a for a in second["agents"]}
     assert by["b1"]["x0_source"] == "measurement" and by["b1"]["states"][0] == measured
     assert by["b1"]["x0_from"] == "2026-10-24T22:30:00Z"  # 00:30 in Berlin (+02:00)
@@ -316,7 +326,9 @@ def test_operation_a_measurement_is_carried_to_the_window_start_along_the_firm_s
         f"/communities/{c['id']}/agents/{a2}/state", json={"at": (UTC0 - Q).isoformat(), "x": early}, token=tok2
     )
     assert r.status_code == 200, r.text
-    first = client.post("/clear", json={"community_id": c["id"], "start": BERLIN_DAY, "intervals": 8}).json()
+    first = client.post(
+        "/clear?include=schedules", json={"community_id": c["id"], "start": BERLIN_DAY, "intervals": 8}
+    ).json()
     by1 = {a["name"]: a for a in first["agents"]}
     assert by1["b2"]["x0_source"] == "measurement" and by1["b2"]["states"][0] == early
     assert by1["b2"]["x0_age"] == "PT15M" and by1["b2"]["x0_stale"] is False
@@ -327,7 +339,9 @@ def test_operation_a_measurement_is_carried_to_the_window_start_along_the_firm_s
     )
     assert r.status_code == 200, r.text
     t3 = UTC0 + 3 * Q
-    second = client.post("/clear", json={"community_id": c["id"], "start": t3.isoformat(), "intervals": 8}).json()
+    second = client.post(
+        "/clear?include=schedules", json={"community_id": c["id"], "start": t3.isoformat(), "intervals": 8}
+    ).json()
     by2 = {a["name"]: a for a in second["agents"]}
     b1 = by2["b1"]
     assert b1["x0_source"] == "measurement_predicted" and b1["x0_carried_by"] == str(first["id"])
@@ -371,18 +385,18 @@ def test_operation_a_measurement_no_schedule_carries_is_used_as_it_is_and_marked
     )
     assert r.status_code == 200, r.text
     body = {"community_id": c["id"], "start": BERLIN_DAY, "intervals": 4}
-    b1 = next(a for a in client.post("/clear", json=body).json()["agents"] if a["name"] == "b1")
+    b1 = next(a for a in client.post("/clear?include=schedules", json=body).json()["agents"] if a["name"] == "b1")
     assert (b1["x0_source"], b1["x0_age"], b1["x0_stale"]) == ("measurement", "PT7H", True)
     assert b1["states"][0] == [1.0, 1.0, 1.0]
     body["start"] = (UTC0 + Q).isoformat()  # run 1 began after the measurement: its prediction wins
-    b1 = next(a for a in client.post("/clear", json=body).json()["agents"] if a["name"] == "b1")
+    b1 = next(a for a in client.post("/clear?include=schedules", json=body).json()["agents"] if a["name"] == "b1")
     assert b1["x0_source"] == "previous_run" and b1["x0_age"] is None and b1["x0_stale"] is False
     r = client.patch(f"/communities/{c['id']}", json={"max_state_age": "PT540M"})
     assert r.status_code == 200 and r.json()["max_state_age"] == "PT9H", r.text
     history = client.get(f"/communities/{c['id']}/history").json()
     assert any(h["field"] == "max_state_age" and h["new_value"] == "PT9H" for h in history)
     body["start"] = (UTC0 + 6 * Q).isoformat()  # no run reaches 01:30: the measurement as it is, 8½ h old
-    b1 = next(a for a in client.post("/clear", json=body).json()["agents"] if a["name"] == "b1")
+    b1 = next(a for a in client.post("/clear?include=schedules", json=body).json()["agents"] if a["name"] == "b1")
     assert (b1["x0_source"], b1["x0_age"], b1["x0_stale"]) == ("measurement", "PT8H30M", False)
     before = row_counts(db_path)
     for bad in ("6h", "PT0M", "P1D", "PT721H", "-PT1H"):
@@ -415,10 +429,12 @@ def test_operation_the_next_window_reads_the_previous_run_once_whatever_the_numb
         c = paper_community(client, name)
         for i in range(extra):
             register(client, c, {**paper_agent("b1"), "name": f"x{i}"}, forecast=_supply("b1", PAPER["horizon"]))
-        first = client.post("/clear", json={"community_id": c.id}).json()
+        first = client.post("/clear?include=schedules", json={"community_id": c.id}).json()
         start = datetime.fromisoformat(first["window"]["start"].replace("Z", "+00:00")) + timedelta(hours=1)
         reads.clear()
-        second = client.post("/clear", json={"community_id": c.id, "start": start.isoformat(), "intervals": 4})
+        second = client.post(
+            "/clear?include=schedules", json={"community_id": c.id, "start": start.isoformat(), "intervals": 4}
+        )
         assert second.status_code == 200, second.text
         assert {a["x0_source"] for a in second.json()["agents"]} == {"previous_run"}
         return len(reads)
@@ -439,7 +455,7 @@ def test_operation_patching_the_threshold_is_kept_in_the_history_and_stales_the_
     assert [(h["field"], h["old_value"], h["new_value"], h["changed_by"]) for h in history] == [
         ("price_threshold", 20.0, 25.0, "admin")
     ]
-    run = client.post("/clear", json={"community_id": c.id}).json()
+    run = client.post("/clear?include=schedules", json={"community_id": c.id}).json()
     assert run["price_threshold"] == 25.0 and run["shaping_cap"]["recomputed"] is True
     assert client.get(f"/communities/{c.id}").json()["shaping_cap"]["stale"] is False
     # only the admin changes a community; nothing else may be null or unknown
@@ -486,12 +502,12 @@ def test_operation_a_building_ambient_series_drives_its_offset(client: AppClient
         r = client.put(f"/communities/{c['id']}/agents/{agent}/forecast", json={"start": BERLIN_DAY, "values": pv})
         assert r.status_code == 200, r.text
     window = {"community_id": c["id"], "start": BERLIN_DAY, "intervals": 8}
-    flat = client.post("/clear", json=window).json()
+    flat = client.post("/clear?include=schedules", json=window).json()
     hot = [30.0, 31.0, 33.0, 35.0, 36.0, 35.0, 33.0, 31.0]
     r = client.put(f"/communities/{c['id']}/agents/{aid}/ambient", json={"start": BERLIN_DAY, "values": hot})
     assert r.status_code == 200, r.text
     assert r.json()["ambient_c"] == hot and r.json()["unit"] == "°C"
-    warm = client.post("/clear", json=window).json()
+    warm = client.post("/clear?include=schedules", json=window).json()
     # the building's matrices stay those of its registration (H calibrated on its 30 °C); only c(t) follows the upload
     (h,) = client.get(f"/communities/{c['id']}/agents/{aid}").json()["H"][0]
     described = {**spec, "ambient_c": hot, "supply_kwh": pv, "interval_minutes": 15, "resource_weight": h}
@@ -531,7 +547,9 @@ def test_operation_the_price_curve_stitches_runs_and_never_changes_a_committed_p
         assert r.status_code == 200, r.text
     # A clears 8 hours from the origin: the 5 that began before A finished (the 5th began at the
     # current hour) get no price from it
-    a = client.post("/clear", json={"community_id": c.id, "start": origin.isoformat(), "intervals": 8}).json()
+    a = client.post(
+        "/clear?include=schedules", json={"community_id": c.id, "start": origin.isoformat(), "intervals": 8}
+    ).json()
     # B clears from the origin + 6 h with other data: later, so it wins where it is not yet committed
     b1 = c.agents["b1"]
     r = client.put(
@@ -541,7 +559,8 @@ def test_operation_the_price_curve_stitches_runs_and_never_changes_a_committed_p
     )
     assert r.status_code == 200, r.text
     b = client.post(
-        "/clear", json={"community_id": c.id, "start": (origin + 6 * hour).isoformat(), "intervals": 8}
+        "/clear?include=schedules",
+        json={"community_id": c.id, "start": (origin + 6 * hour).isoformat(), "intervals": 8},
     ).json()
     url = f"/communities/{c.id}/prices"
     params = {"from": origin.isoformat(), "to": (origin + 14 * hour).isoformat()}
@@ -590,7 +609,9 @@ def test_operation_hold_last_fills_a_gap_with_the_last_value_and_records_it(clie
             token=token,
         )
         assert r.status_code == 200, r.text
-    run = client.post("/clear", json={"community_id": c["id"], "start": BERLIN_DAY, "intervals": 8}).json()
+    run = client.post(
+        "/clear?include=schedules", json={"community_id": c["id"], "start": BERLIN_DAY, "intervals": 8}
+    ).json()
     assert run["status"] == "succeeded", run
     assert {a["name"]: a["filled_intervals"] for a in run["agents"]} == {n: [4, 5, 6, 7] for n in agents}
     held = {n: s + [s[-1]] * 4 for n, s in first4.items()}
@@ -600,7 +621,9 @@ def test_operation_hold_last_fills_a_gap_with_the_last_value_and_records_it(clie
     # nothing before the window to hold: still refused, naming the interval
     early = (UTC0 - 4 * Q).isoformat()
     problem = assert_problem(
-        client.post("/clear", json={"community_id": c["id"], "start": early, "intervals": 4}), 422, "missing-forecast"
+        client.post("/clear?include=schedules", json={"community_id": c["id"], "start": early, "intervals": 4}),
+        422,
+        "missing-forecast",
     )
     assert {a["first_missing"] for a in problem["agents"]} == {"2026-10-24T21:00:00Z"}
     # the policy is a setting of the community: changed by PATCH, kept in the history
@@ -608,7 +631,7 @@ def test_operation_hold_last_fills_a_gap_with_the_last_value_and_records_it(clie
     assert r.status_code == 200 and r.json()["missing_data"] == "refuse"
     assert client.get(f"/communities/{c['id']}/history").json()[-1]["field"] == "missing_data"
     assert_problem(
-        client.post("/clear", json={"community_id": c["id"], "start": BERLIN_DAY, "intervals": 8}),
+        client.post("/clear?include=schedules", json={"community_id": c["id"], "start": BERLIN_DAY, "intervals": 8}),
         422,
         "missing-forecast",
     )
@@ -630,7 +653,8 @@ def test_operation_a_two_day_statement_sums_exactly_at_the_firm_prices(client: A
         assert r.status_code == 200, r.text
     runs_ = [
         client.post(
-            "/clear", json={"community_id": c["id"], "start": (day1 + d * 96 * Q).isoformat(), "intervals": 96}
+            "/clear?include=schedules",
+            json={"community_id": c["id"], "start": (day1 + d * 96 * Q).isoformat(), "intervals": 96},
         ).json()
         for d in range(2)
     ]
@@ -680,13 +704,13 @@ def test_operation_the_default_window_starts_at_the_next_interval_boundary_after
                 token=tok,
             )
             assert r.status_code == 200, r.text
-        first = client.post("/clear", json={"community_id": c["id"]}).json()
+        first = client.post("/clear?include=schedules", json={"community_id": c["id"]}).json()
         assert first["window"]["start"] == "2026-10-24T22:00:00Z"  # the grid's origin, still ahead
         manual.advance(timedelta(minutes=20))  # 22:12:30: the interval from 22:00 has begun
-        later = client.post("/clear", json={"community_id": c["id"]}).json()
+        later = client.post("/clear?include=schedules", json={"community_id": c["id"]}).json()
         assert later["window"]["start"] == "2026-10-24T22:15:00Z" and later["window"]["interval_count"] == 4
         manual.advance(timedelta(minutes=2, seconds=30))  # exactly 22:15: that interval begins now
-        r = client.post("/clear", json={"community_id": c["id"]})
+        r = client.post("/clear?include=schedules", json={"community_id": c["id"]})
         assert r.json()["window"]["start"] == "2026-10-24T22:30:00Z"
         # the short form of a forecast covers the default window as it is now
         aid, tok = agents["b1"]
@@ -709,12 +733,12 @@ def test_operation_a_cap_is_computed_for_a_window_and_never_applied_to_another(c
     cap = client.get(f"/communities/{cid}").json()["shaping_cap"]
     assert cap["window_start"] == "2026-10-24T22:00:00Z" and cap["delta_max"] == shaping["delta_max"]
     # the window it was computed for: applied as computed
-    run = client.post("/clear", json={"community_id": cid, "start": first}).json()
+    run = client.post("/clear?include=schedules", json={"community_id": cid, "start": first}).json()
     assert run["shaping_cap"]["recomputed"] is False
     assert run["shaping_cap"]["computed_for"]["start"] == "2026-10-24T22:00:00Z"
     assert run["shaping_cap"]["fingerprint"] == cap["fingerprint"]
     # another window: δ_max is recomputed for it before it applies, and the run says so
-    other = client.post("/clear", json={"community_id": cid, "start": second}).json()
+    other = client.post("/clear?include=schedules", json={"community_id": cid, "start": second}).json()
     assert other["status"] == "succeeded", other
     assert other["shaping_cap"]["recomputed"] is True
     assert other["shaping_cap"]["computed_for"]["start"] == "2026-10-24T23:00:00Z"
@@ -734,10 +758,14 @@ def test_operation_a_window_ends_in_its_cost_to_go_at_the_previous_runs_mean_pri
     assert c["terminal"] == "cost_to_go"
     agents = _agents(client, c)
     supplies = _day_uploads(client, c, agents)
-    first = client.post("/clear", json={"community_id": c["id"], "start": BERLIN_DAY, "intervals": 8}).json()
+    first = client.post(
+        "/clear?include=schedules", json={"community_id": c["id"], "start": BERLIN_DAY, "intervals": 8}
+    ).json()
     assert first["terminal"] == {"kind": "cost_to_go", "price": 0.0, "from_run": None}
     t2 = UTC0 + 2 * Q
-    second = client.post("/clear", json={"community_id": c["id"], "start": t2.isoformat(), "intervals": 8}).json()
+    second = client.post(
+        "/clear?include=schedules", json={"community_id": c["id"], "start": t2.isoformat(), "intervals": 8}
+    ).json()
     lam_bar = float(np.mean(first["prices"]))
     assert second["terminal"] == {
         "kind": "cost_to_go",

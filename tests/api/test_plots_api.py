@@ -33,7 +33,7 @@ def figures(monkeypatch: pytest.MonkeyPatch) -> list[Figure]:
 
 def _cleared(client: AppClient, **extra: Any) -> tuple[Community, dict[str, Any]]:
     c = paper_community(client, start="2027-06-01T00:00:00+02:00", **extra)  # ahead: the default window
-    r = client.post("/clear", json={"community_id": c.id})
+    r = client.post("/clear?include=schedules", json={"community_id": c.id})
     assert r.status_code == 200, r.text
     return c, r.json()
 
@@ -154,7 +154,7 @@ def test_plots_need_the_same_auth_as_the_run(client: AppClient) -> None:
 def test_plot_of_a_queued_run_is_409(db_path: Path) -> None:
     with running_app(db_path, embedded_worker=False) as client:  # no worker: the run stays queued
         c = paper_community(client)
-        r = client.post("/clear", json={"community_id": c.id, "wait": False})
+        r = client.post("/clear?include=schedules", json={"community_id": c.id, "wait": False})
         assert r.status_code == 202
         body = assert_problem(client.get(f"/clearings/{r.json()['id']}/prices.svg"), 409, "conflict")
         assert "queued" in body["detail"] and "no prices" in body["detail"]

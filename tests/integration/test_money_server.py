@@ -84,7 +84,7 @@ def test_money_banksia_lanes_two_day_statement_sums_exactly_to_its_totals(server
             assert run.status == "succeeded" and run.window is not None
             assert (run.window.interval_count, run.window.delivery_intervals) == (144, 96)
         statement = c.statement(cid, days[0], days[2])
-        day_runs = [c.get_run(r) for r in sorted({row.run_id for row in statement.rows})]
+        day_runs = [c.get_run(r, schedules=True) for r in sorted({row.run_id for row in statement.rows})]
     # the check reads the documents as a user's JSON (what json.loads of the answer gives)
     _two_days_settle_exactly(statement.model_dump(mode="json"), [r.model_dump(mode="json") for r in day_runs])
 
@@ -139,7 +139,7 @@ def test_money_budget_balances_on_random_markets_through_the_service(server: Ser
     with server.api(ADMIN) as c:
         for k, (market, grid) in enumerate(cases):
             cid = _community_of(c, f"random {k}", market, grid)
-            run = c.clear(cid)
+            run = c.clear(cid, schedules=True)
             assert run.status == "succeeded", run
             assert run.intervals is not None and run.agents is not None and run.settlement is not None
             total, gross = 0.0, 0.0

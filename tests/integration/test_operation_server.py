@@ -139,7 +139,7 @@ def test_operation_server_overlapping_uploads_as_of_and_bad_series(operated: Ser
     start = datetime(2026, 11, 2, 0, 0, tzinfo=UTC)
     with operated.api(ADMIN) as c:
         cid, agents = _community(c, start, 16)
-        first = c.clear(cid, start=start, intervals=8)
+        first = c.clear(cid, start=start, intervals=8, schedules=True)
         assert first.status == "succeeded", first
         as_of = c.snapshot(first.id).inputs.as_of
         clock.set(datetime(2026, 10, 23, 8, 0, tzinfo=UTC))  # an hour later: a new upload overlaps b1's
@@ -147,7 +147,7 @@ def test_operation_server_overlapping_uploads_as_of_and_bad_series(operated: Ser
         b1 = c.with_token(token)
         rows = ["start,kWh"] + [f"{(start + (4 + k) * Q).isoformat()},3.0" for k in range(6)]
         b1.put_forecast(cid, aid, "\n".join(rows))
-        second = c.clear(cid, start=start, intervals=8)
+        second = c.clear(cid, start=start, intervals=8, schedules=True)
         assert first.agents is not None and second.agents is not None
         assert second.agents[0].supply_kwh[4:8] == [3.0] * 4 != first.agents[0].supply_kwh[4:8]
         rebuilt = c.clear(cid, start=start, intervals=8, as_of=as_of)

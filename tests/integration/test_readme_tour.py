@@ -129,7 +129,10 @@ def test_docs_tours_run_as_written(tmp_path: Path) -> None:
         out = run.stdout
         statement = json.loads((tmp_path / "statement.json").read_text(encoding="utf-8"))
         with httpx.Client(base_url=f"http://127.0.0.1:{port}", headers={"Authorization": f"Bearer {ADMIN}"}) as c:
-            day_runs = [c.get(f"/clearings/{r}").json() for r in sorted({row["run_id"] for row in statement["rows"]})]
+            day_runs = [
+                c.get(f"/clearings/{r}?include=schedules").json()
+                for r in sorted({row["run_id"] for row in statement["rows"]})
+            ]
     finally:
         proc.stop()
 

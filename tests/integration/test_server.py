@@ -132,7 +132,7 @@ def test_server_paper_flow_then_restart_keeps_everything(server: Server, workdir
         assert refused.value.type == "https://microclear.dev/problems/shaping-cap-exceeded"
         assert refused.value.extensions["value"] == 0.03 and refused.value.extensions["delta_max"] == delta
         # the agent sees only its own schedule
-        mine = as_b1.get_run(run.id)
+        mine = as_b1.get_run(run.id, schedules=True)
         assert mine.agents is not None and [a.name for a in mine.agents] == ["b1"]
         # a second forecast version for b2, and a run that is not waited for
         b2, b2_token = agents["b2"]

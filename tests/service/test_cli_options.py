@@ -145,7 +145,7 @@ def test_clear_json_speaks_the_api_s_words_for_the_run_its_intervals_and_agents(
     cli = json.loads(capsys.readouterr().out)
     with running_app(migrated_template(tmp_path)) as client:
         c = paper_community(client, "vocabulary")
-        rest = client.post("/clear", json={"community_id": c.id}).json()
+        rest = client.post("/clear?include=schedules", json={"community_id": c.id}).json()
     assert rest["status"] == "succeeded"
     # what only a service run has: its identity, times, window, cap, money in a currency, failure
     service_only = {"id", "community_id", "status", "created_at", "started_at", "finished_at", "snapshot_hash"}

@@ -32,11 +32,12 @@ def test_postgres_clear_paper_community(pg_database: str) -> None:
     app = create_app(Settings(database_url=pg_database, admin_token=SecretStr(ADMIN_TOKEN)))
     with AppClient(app, token=ADMIN_TOKEN) as client:
         c = paper_community(client)
-        r = client.post("/clear", json={"community_id": c.id})
+        r = client.post("/clear?include=schedules", json={"community_id": c.id})
         assert r.status_code == 200, r.text
         assert r.json()["argmax_t"] == 3 and r.json()["max_price"] == pytest.approx(20.0, abs=0.05)
         assert [
-            a["name"] for a in client.get(f"/clearings/{r.json()['id']}", token=c.tokens["b1"]).json()["agents"]
+            a["name"]
+            for a in client.get(f"/clearings/{r.json()['id']}?include=schedules", token=c.tokens["b1"]).json()["agents"]
         ] == ["b1"]
 
 
@@ -67,10 +68,10 @@ def test_postgres_deleted_agents_id_is_not_reused(pg_database: str) -> None:
     app = create_app(Settings(database_url=pg_database, admin_token=SecretStr(ADMIN_TOKEN)))
     with AppClient(app, token=ADMIN_TOKEN) as client:
         c = paper_community(client)
-        run = client.post("/clear", json={"community_id": c.id}).json()
+        run = client.post("/clear?include=schedules", json={"community_id": c.id}).json()
         old = c.agents["b3"]
         assert client.delete(f"/communities/{c.id}/agents/{old}", token=c.tokens["b3"]).status_code == 204
         r = client.post(f"/communities/{c.id}/agents", json={**paper_agent("b3"), "name": "n"}, token=c.enrollment_key)
         assert r.status_code == 201 and r.json()["id"] > old
-        got = client.get(f"/clearings/{run['id']}", token=r.json()["token"]).json()
+        got = client.get(f"/clearings/{run['id']}?include=schedules", token=r.json()["token"]).json()
         assert got["agents"] == []

@@ -6,7 +6,9 @@ routes are :class:`~service.web.idempotency.IdempotentRoute`.
 
 from __future__ import annotations
 
-from fastapi import APIRouter, Request, Response
+from typing import Annotated, Literal
+
+from fastapi import APIRouter, Query, Request, Response
 from sqlalchemy.orm import Session
 
 import service.domain.runs as runs
@@ -24,6 +26,15 @@ router = APIRouter(tags=["clearing"])
 #: routes on which a repeated Idempotency-Key gets the first answer (included in :data:`router`)
 idempotent = APIRouter(route_class=IdempotentRoute)
 
+#: ``?include=schedules``: a run with the agents' schedules; without it, its summary
+Include = Annotated[
+    Literal["schedules"] | None,
+    Query(
+        description="`schedules`: the run with the schedules of the agents the caller may see (`agents`); "
+        "without it the run's summary (window, prices, intervals, verdicts, money, the cap; `agents` null)"
+    ),
+]
+
 
 @idempotent.post(
     "/clear",
@@ -36,7 +47,9 @@ idempotent = APIRouter(route_class=IdempotentRoute)
         503: PROBLEM,
     },
 )
-async def clear(body: ClearRequest, caller: CallerDep, request: Request, response: Response) -> RunRead:
+async def clear(
+    body: ClearRequest, caller: CallerDep, request: Request, response: Response, include: Include = None
+) -> RunRead:
     """Queue a clearing of a window (default: the community's) with the data recorded now; by
     default wait for it (200).
 
@@ -80,7 +93,8 @@ async def clear(body: ClearRequest, caller: CallerDep, request: Request, respons
     runtime.wake_worker()
     location = f"/clearings/{run_id}"
     done = await runtime.wait_for_job(job_id) if body.wait else False
-    run = await runtime.run_read(lambda s: runs.read_run(s, principal, run_id))
+    schedules = include == "schedules"
+    run = await runtime.run_read(lambda s: runs.read_run(s, principal, run_id, schedules=schedules))
     if not done:
         response.status_code = 202
         response.headers["Location"] = location
@@ -92,8 +106,11 @@ async def clear(body: ClearRequest, caller: CallerDep, request: Request, respons
 
 
 @router.get("/clearings/{run_id}", summary="A clearing run (admin or agents of its community)")
-async def get_clearing(run_id: int, caller: CallerDep) -> RunRead:
-    return await caller.read(lambda s, p: runs.read_run(s, p, run_id))
+async def get_clearing(run_id: int, caller: CallerDep, include: Include = None) -> RunRead:
+    """The run as it is now (queued, running or finished): its summary, or with the schedules the
+    caller may see (``include=schedules``: an agent sees its own, the admin every agent's)."""
+    schedules = include == "schedules"
+    return await caller.read(lambda s, p: runs.read_run(s, p, run_id, schedules=schedules))
 
 
 @router.get("/clearings/{run_id}/snapshot", summary="The exact inputs a run solved (admin)")
