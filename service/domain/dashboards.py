@@ -68,7 +68,7 @@ def prices_plot(session: Session, p: Principal, run_id: int, fmt: str, tz: str |
     red, binding intervals shaded), and the grid's π_t and ρ_t when the run had a grid connection."""
     import service.domain.charts as charts  # matplotlib on the first plot, not at start-up
 
-    run = _succeeded(runs.read_run(session, p, run_id))
+    run = _succeeded(runs.read_run(session, p, run_id, schedules=False))
     zone = ZoneInfo(tz) if tz is not None else _community_zone(session, run)  # tz: validated at the API
     assert run.intervals is not None and run.prices is not None
     pi = [i.import_price for i in run.intervals if i.import_price is not None]

@@ -41,7 +41,7 @@ from service.bridge import (
     problem_uncertified,
 )
 from service.config import Settings
-from service.domain import alerts
+from service.domain import alerts, runs
 from service.domain.inputs import default_start, shaping_cap
 from service.enums import JobKind, JobStatus, ShapingMethod
 from service.problems import ProblemError
@@ -328,6 +328,7 @@ class ClearHandler:
             results=None if outcome is None else EncodedJSON(outcome.model_dump_json()),
             max_price=None if outcome is None else outcome.max_price,
             failure=failure,
+            summary=None if outcome is None else runs.summary_document(run, snapshot, outcome),
         )
         community = repo.get_community(session, run.community_id)
         # its predicted states become the x(0) of a default window that starts inside it

@@ -33,7 +33,7 @@ from service.domain.auth import Principal, can_see_solved, require_admin, requir
 from service.domain.communities import active_community_or_404, community_or_404
 from service.domain.inputs import Window, clearing_window, freeze_inputs, iso_utc, on_grid, shaping_cap
 from service.domain.jobs import require_community_quota, require_queue_room
-from service.domain.money import run_money
+from service.domain.money import RunMoney, run_money
 from service.domain.outcomes import outcome_of
 from service.domain.series import csv_text
 from service.enums import JobKind, JobStatus
@@ -253,12 +253,63 @@ def _run(session: Session, p: Principal, run_id: int) -> ClearingRun:
     return run
 
 
+#: RunRead's fields read from the run's row; the rest of a finished run's summary is stored (:func:`summary_document`)
+ROW_FIELDS = ("id", "community_id", "status", "created_at", "started_at", "finished_at", "snapshot_hash", "failure")
+#: the principal a member's summary is built for: an agent that sees no other agent's part
+_MEMBER = Principal(role="agent")
+_ADMIN = Principal(role="admin")
+
+
 def run_read(session: Session, run: ClearingRun, principal: Principal, *, schedules: bool = True) -> RunRead:
     """A run as the caller may see it: an agent sees its own schedule only, the admin all;
     ``schedules=False``: a summary, without the agents' schedules (``agents`` null; the applied
-    cap still names the agents it capped)."""
-    out = RunRead.model_validate(run)  # status, times, hash, failure: the row's own columns
+    cap still names the agents it capped), read from the run's stored summary when it has one."""
+    if not schedules and run.summary is not None:
+        return _stored_summary(run, principal)
     snap = Snapshot.model_validate(run.snapshot)
+    return _read(run, snap, outcome_of(session, run), principal, schedules=schedules)
+
+
+def summary_document(run: ClearingRun, snap: Snapshot, res: ClearingOutcome) -> dict[str, Any]:
+    """A succeeded run's summary (:func:`run_read` with ``schedules=False``) without the row's own
+    fields (:data:`ROW_FIELDS`), as the admin sees it (``admin``) and as a member does (``member``:
+    no admin-only money; its capped agents are the admin's, filtered per reader): computed once
+    when the run finishes, so a summary never reads the snapshot or the schedules again."""
+    c = snap.inputs.community
+    money = run_money(res, c.currency, firm=run.firm_intervals)
+    docs = {}
+    for name, p in (("admin", _ADMIN), ("member", _MEMBER)):
+        read = _read(run, snap, res, p, schedules=False, money=money)
+        docs[name] = read.model_dump(mode="json", exclude=set(ROW_FIELDS))
+    return docs
+
+
+def _stored_summary(run: ClearingRun, p: Principal) -> RunRead:
+    """:func:`run_read`'s summary from the run's stored :func:`summary_document`."""
+    assert run.summary is not None
+    admin = p.role == "admin"
+    out = RunRead.model_validate(
+        {**{f: getattr(run, f) for f in ROW_FIELDS}, **run.summary["admin" if admin else "member"]}
+    )
+    if not admin and out.shaping_cap is not None:
+        capped = run.summary["admin"]["shaping_cap"]["capped_agents"]
+        out.shaping_cap.capped_agents = [
+            CappedAgent.model_validate(a) for a in capped if can_see_solved(p, a["agent_id"], run.created_at)
+        ]
+    return out
+
+
+def _read(
+    run: ClearingRun,
+    snap: Snapshot,
+    res: ClearingOutcome | None,
+    principal: Principal,
+    *,
+    schedules: bool,
+    money: RunMoney | None = None,
+) -> RunRead:
+    """:func:`run_read` of ``run`` with its snapshot and outcome (None: not succeeded) read."""
+    out = RunRead.model_validate(run)  # status, times, hash, failure: the row's own columns
     c = snap.inputs.community
     start = datetime.fromisoformat(c.start.replace("Z", "+00:00"))
     step = timedelta(minutes=c.interval_minutes)
@@ -277,7 +328,6 @@ def run_read(session: Session, run: ClearingRun, principal: Principal, *, schedu
         price=c.solver_terminal_price,
         from_run=c.terminal_run_id if c.terminal == "cost_to_go" else None,
     )
-    res = outcome_of(session, run)
     if res is None:
         return out
     out.prices = res.prices
@@ -295,18 +345,25 @@ def run_read(session: Session, run: ClearingRun, principal: Principal, *, schedu
     out.certificate = None if res.certificate is None else res.certificate.model_dump()
     out.solver = res.solver.model_dump()
     with acyclic():
-        return _succeeded_read(out, snap, run, res, principal, schedules=schedules)
+        return _succeeded_read(out, snap, run, res, principal, schedules=schedules, money=money)
 
 
 def _succeeded_read(
-    out: RunRead, snap: Snapshot, run: ClearingRun, res: ClearingOutcome, principal: Principal, *, schedules: bool
+    out: RunRead,
+    snap: Snapshot,
+    run: ClearingRun,
+    res: ClearingOutcome,
+    principal: Principal,
+    *,
+    schedules: bool,
+    money: RunMoney | None,
 ) -> RunRead:
     """:func:`run_read` of a succeeded run: ``out`` with its prices, intervals, money and schedules."""
     c = snap.inputs.community
     start = datetime.fromisoformat(c.start.replace("Z", "+00:00"))
     step = timedelta(minutes=c.interval_minutes)
     firm = run.firm_intervals
-    money = run_money(res, c.currency, firm=firm)
+    money = run_money(res, c.currency, firm=firm) if money is None else money
     admin = principal.role == "admin"
     g = res.grid
     out.intervals = []

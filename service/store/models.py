@@ -314,6 +314,9 @@ class ClearingRun(Base):
     snapshot: Mapped[dict[str, Any]]
     snapshot_hash: Mapped[str | None] = mapped_column(String(64))
     results: Mapped[dict[str, Any] | None]
+    #: a succeeded run's summary as the admin and as a member read it (``service.domain.runs.summary_document``),
+    #: so a summary reads neither the snapshot nor the results (None: not succeeded, or finished before 0022)
+    summary: Mapped[dict[str, Any] | None]
     #: max_t λ*_t of a succeeded run (currency/kWh), for listing runs without reading results
     max_price: Mapped[float | None]
     failure: Mapped[dict[str, Any] | None]

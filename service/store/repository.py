@@ -507,8 +507,10 @@ def add_run(session: Session, run: ClearingRun) -> ClearingRun:
 
 
 def get_run(session: Session, run_id: int, *, results: bool = True) -> ClearingRun | None:
-    """The run; without ``results`` its results document is left unread (:func:`run_results_text`)."""
-    return session.get(ClearingRun, run_id, options=() if results else (defer(ClearingRun.results),))
+    """The run; without ``results`` its results document (:func:`run_results_text`) and its
+    snapshot are left unread (the snapshot is loaded when first used)."""
+    unread = () if results else (defer(ClearingRun.results), defer(ClearingRun.snapshot))
+    return session.get(ClearingRun, run_id, options=unread)
 
 
 def run_results_text(session: Session, run_id: int) -> str | None:
@@ -541,8 +543,9 @@ class RunQuery:
 
 def list_runs(session: Session, community_id: int, query: RunQuery = RunQuery()) -> Sequence[ClearingRun]:
     """The community's runs, newest first, as ``query`` selects them (their results unread:
-    :func:`run_results_text`)."""
-    stmt = select(ClearingRun).options(defer(ClearingRun.results)).where(ClearingRun.community_id == community_id)
+    :func:`run_results_text`; their snapshots loaded when first used)."""
+    unread = (defer(ClearingRun.results), defer(ClearingRun.snapshot))
+    stmt = select(ClearingRun).options(*unread).where(ClearingRun.community_id == community_id)
     if query.before is not None:
         stmt = stmt.where(ClearingRun.id < query.before)
     if query.window_from is not None:
@@ -586,10 +589,11 @@ def succeeded_runs_span(session: Session, community_id: int) -> tuple[datetime, 
 
 
 def latest_succeeded_run(session: Session, community_id: int) -> ClearingRun | None:
-    """The community's latest succeeded run (its results unread: :func:`run_results_text`)."""
+    """The community's latest succeeded run (its results unread: :func:`run_results_text`; its
+    snapshot loaded when first used)."""
     return session.scalars(
         select(ClearingRun)
-        .options(defer(ClearingRun.results))
+        .options(defer(ClearingRun.results), defer(ClearingRun.snapshot))
         .where(ClearingRun.community_id == community_id, ClearingRun.status == JobStatus.SUCCEEDED)
         .order_by(ClearingRun.id.desc())
         .limit(1)
@@ -682,11 +686,13 @@ def finish_run(
     results: dict[str, Any] | EncodedJSON | None = None,
     max_price: float | None = None,
     failure: dict[str, Any] | None = None,
+    summary: dict[str, Any] | None = None,
 ) -> None:
-    """Record a run's outcome: its results (succeeded) or its problem (failed); the snapshot it
-    solved when it differs from the submitted one (a recomputed shaping cap)."""
+    """Record a run's outcome: its results and summary (succeeded) or its problem (failed); the
+    snapshot it solved when it differs from the submitted one (a recomputed shaping cap)."""
     run.status = status
     run.results = results  # type: ignore[assignment]  # EncodedJSON: stored as the JSON text it is
+    run.summary = summary
     run.max_price = max_price
     run.failure = failure
     run.finished_at = utcnow()

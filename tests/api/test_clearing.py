@@ -121,6 +121,15 @@ def test_agent_above_cap_is_cleared_at_the_cap_and_recorded(client: AppClient) -
     b1 = next(a for a in run["agents"] if a["name"] == "b1")
     assert b1["capped_by_shaping"] is True and b1["q_norm_solved"] == cap
     assert run["within_threshold"] is True and run["max_price"] <= 20.0 * (1 + 1e-4)
+    # the summary stored as the run finished is the full answer but for the schedules, for every reader
+    for token in (None, *c.tokens.values()):
+        reader = {} if token is None else {"token": token}
+        whole = client.get(f"/clearings/{run['id']}?include=schedules", **reader).json()
+        summary = client.get(f"/clearings/{run['id']}", **reader).json()
+        assert summary == {**whole, "agents": None}
+    mine = client.get(f"/clearings/{run['id']}", token=c.tokens["b1"]).json()["shaping_cap"]["capped_agents"]
+    assert [a["name"] for a in mine] == ["b1"]  # an agent sees itself capped, no other agent
+    assert client.get(f"/clearings/{run['id']}", token=c.tokens["b2"]).json()["shaping_cap"]["capped_agents"] == []
 
 
 def test_cap_is_recomputed_before_clearing_when_a_forecast_changes(client: AppClient) -> None:

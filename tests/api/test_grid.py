@@ -175,6 +175,13 @@ def test_grid_a_binding_import_limit_leaves_a_merchandising_surplus_and_the_budg
     # the community keeps the surplus, up to the rounding of the rows
     kept = Decimal(s["community_balance"])
     assert abs(kept - Decimal(s["grid"]["merchandising_surplus"])) <= Decimal("0.01") * 4 * 6
+    # the stored summary: the full answer but for the schedules; a member's without the community's money
+    summary = client.get(f"/clearings/{run['id']}").json()
+    assert summary == {**run, "agents": None}
+    member = client.get(f"/clearings/{run['id']}", token=c.tokens["b2"]).json()
+    whole = client.get(f"/clearings/{run['id']}?include=schedules", token=c.tokens["b2"]).json()
+    assert member == {**whole, "agents": None} and member["settlement"]["community_balance"] is None
+    assert all(iv["grid_cost"] is None and iv["import_kwh"] is not None for iv in member["intervals"])
 
 
 def test_grid_delta_max_is_not_needed_when_unlimited_import_bounds_every_price(client: AppClient) -> None:
