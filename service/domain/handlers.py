@@ -215,9 +215,10 @@ class PreparedClear:
 
 @dataclass(frozen=True)
 class ComputedClear:
-    """The snapshot solved (its cap recomputed when stale), and the outcome or the problem."""
+    """The snapshot solved when it is not the prepared one (its cap recomputed when stale; None:
+    the prepared snapshot, not sent back from the solve process), and the outcome or the problem."""
 
-    snapshot: Snapshot
+    snapshot: Snapshot | None
     recomputed_cap: ShapingOutcome | None
     outcome: ClearingOutcome | None
     problem: ProblemError | None
@@ -276,10 +277,11 @@ class ClearHandler:
         ctx.iterations(JobKind.CLEAR, result.solver.iterations)
         if not result.certificate.certified:  # never a succeeded run with prices that fail solver.certify
             return ComputedClear(snapshot, recomputed, None, problem_uncertified(result.certificate))
-        return ComputedClear(snapshot, recomputed, ClearingOutcome.from_result(result), None)
+        solved = snapshot if recomputed is not None else None
+        return ComputedClear(solved, recomputed, ClearingOutcome.from_result(result), None)
 
     def record(self, session: Session, job_id: int, prepared: PreparedClear, computed: ComputedClear) -> Finished:
-        snapshot = computed.snapshot
+        snapshot = prepared.snapshot if computed.snapshot is None else computed.snapshot
         if computed.recomputed_cap is not None:
             record_cap(session, job_id=job_id, outcome=computed.recomputed_cap, inputs=snapshot.inputs, apply=True)
         if computed.problem is not None:

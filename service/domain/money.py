@@ -17,6 +17,7 @@ exactly to totals.  Pure: no session, no ORM (the stored bridge models in, decim
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from decimal import MAX_EMAX, MIN_EMIN, ROUND_HALF_EVEN, Context, Decimal
 
@@ -39,6 +40,27 @@ def quantum(currency: str) -> Decimal:
 def amount(price: float, energy: float, unit: Decimal) -> Decimal:
     """price × energy (currency/kWh × kWh), exact, rounded once to ``unit`` (half to even)."""
     return EXACT.multiply(Decimal(price), Decimal(energy)).quantize(unit, rounding=ROUND_HALF_EVEN, context=EXACT)
+
+
+def price_ratio(price: float) -> tuple[int, int, bool]:
+    """``price`` as :func:`scaled_amount` takes it: its exact ratio a / b and its sign bit."""
+    a, b = price.as_integer_ratio()
+    return a, b, math.copysign(1.0, price) < 0
+
+
+def scaled_amount(price: tuple[int, int, bool], energy: float, digits: int) -> Decimal:
+    """:func:`amount` of the price :func:`price_ratio` gave, to ``digits`` decimals: the same Decimal
+    (value, exponent and the sign of a zero), computed in integers."""
+    a, b, negative = price
+    c, d = energy.as_integer_ratio()
+    q, r = divmod(a * c * 10**digits, b * d)  # floor: the fraction r / (b d) is in [0, 1)
+    twice = 2 * r
+    if twice > b * d or (twice == b * d and q & 1):  # half to even
+        q += 1
+    out = Decimal(q).scaleb(-digits)
+    if q == 0 and negative != (math.copysign(1.0, energy) < 0):
+        return out.copy_negate()  # Decimal's product of a negative and a positive rounds to -0
+    return out
 
 
 @dataclass(frozen=True)
@@ -112,9 +134,20 @@ def grid_money(outcome: ClearingOutcome, unit: Decimal) -> list[GridMoney] | Non
 def run_money(outcome: ClearingOutcome, currency: str, *, firm: int | None = None) -> RunMoney:
     """Each agent's payment λ*_t · e_i(t) per interval and the grid's money, rounded once; the
     totals over the first ``firm`` intervals (the delivery; None: all)."""
-    unit = quantum(currency)
-    payments = [[amount(p, e, unit) for p, e in zip(outcome.prices, a.trades, strict=True)] for a in outcome.agents]
+    unit, digits = quantum(currency), timegrid.minor_unit(currency)
+    ratios = [price_ratio(p) for p in outcome.prices]
+    payments = [[scaled_amount(r, e, digits) for r, e in zip(ratios, a.trades, strict=True)] for a in outcome.agents]
     return RunMoney(payments, grid_money(outcome, unit), ZERO.quantize(unit), firm)
 
 
-__all__ = ["ZERO", "GridMoney", "RunMoney", "amount", "grid_money", "quantum", "run_money"]
+__all__ = [
+    "ZERO",
+    "GridMoney",
+    "RunMoney",
+    "amount",
+    "grid_money",
+    "price_ratio",
+    "quantum",
+    "run_money",
+    "scaled_amount",
+]
