@@ -31,11 +31,16 @@ def _where(agent: str | None, name: str) -> str:
 
 
 def _has_bool(value: Any) -> bool:
-    if isinstance(value, (bool, np.bool_)):
-        return True
+    """Whether ``value`` is a boolean or a (nested) list or tuple holding one."""
     if isinstance(value, (list, tuple)):
-        return any(_has_bool(v) for v in value)
-    return False
+        for v in value:
+            kind = type(v)
+            if kind is float or kind is int:  # the common case, without a call per entry
+                continue
+            if _has_bool(v):
+                return True
+        return False
+    return isinstance(value, (bool, np.bool_))
 
 
 def as_array(value: Any, *, agent: str | None, name: str, ndim: int) -> FloatArray:
