@@ -9,10 +9,12 @@ community's prices and its own data.
 
 from __future__ import annotations
 
+import gzip
+import hashlib
 from functools import cache
 from pathlib import Path
 
-from fastapi import APIRouter, Response
+from fastapi import APIRouter, Request, Response
 from fastapi.responses import HTMLResponse
 
 import service.domain.dashboards as views
@@ -68,11 +70,61 @@ def dashboard_asset(name: str) -> Response:
     return Response(_static(name), media_type=ASSETS[name], headers={"Cache-Control": "no-cache"})
 
 
+#: bodies shorter than this are sent as they are (gzip's header costs more than it saves)
+GZIP_MIN_BYTES = 1024
+
+
+def _accepts_gzip(accept_encoding: str) -> bool:
+    """Whether an ``Accept-Encoding`` header accepts gzip (``gzip`` or ``*`` with a weight above 0)."""
+    for item in accept_encoding.lower().split(","):
+        coding, _, param = (part.strip() for part in item.partition(";"))
+        try:
+            weight = float(param.removeprefix("q=")) if param.startswith("q=") else 1.0
+        except ValueError:
+            weight = 1.0
+        if coding in ("gzip", "x-gzip", "*") and weight > 0:
+            return True
+    return False
+
+
+def _matches(if_none_match: str | None, tag: str) -> bool:
+    """Whether an ``If-None-Match`` header names ``tag`` (RFC 9110 §13.1.2: weak comparison; the
+    gzip representation's tag counts as the same data)."""
+    if if_none_match is None:
+        return False
+    if if_none_match.strip() == "*":
+        return True
+    opaque = tag.strip('"')
+    for candidate in if_none_match.split(","):
+        value = candidate.strip().removeprefix("W/").strip('"')
+        if value in (opaque, f"{opaque}-gzip"):
+            return True
+    return False
+
+
 @router.get(
     "/communities/{community_id}/dashboard/data",
     summary="What the dashboard shows (admin: everything; an agent: the prices and its own data)",
-    responses={403: PROBLEM, 404: PROBLEM},
+    response_model=DashboardRead,
+    responses={
+        200: {"description": "the data, with an ETag; gzip-compressed when the request accepts it"},
+        304: {"description": "If-None-Match names the current ETag: the data has not changed"},
+        403: PROBLEM,
+        404: PROBLEM,
+    },
     dependencies=[POLLED],
 )
-async def dashboard_data(community_id: int, caller: CallerDep) -> DashboardRead:
-    return await caller.read(lambda s, p: views.dashboard_data(s, p, community_id))
+async def dashboard_data(community_id: int, caller: CallerDep, request: Request) -> Response:
+    """The dashboard's data as the caller may see it, with a strong ETag (the SHA-256 of the JSON):
+    a poll that sends it back in ``If-None-Match`` gets 304 and no body while nothing changed."""
+    data = await caller.read(lambda s, p: views.dashboard_data(s, p, community_id))
+    body = data.model_dump_json().encode()
+    tag = f'"{hashlib.sha256(body).hexdigest()[:32]}"'
+    # the body depends on the caller's token and, compressed, on Accept-Encoding
+    headers = {"Cache-Control": "private, no-cache", "Vary": "Authorization, Accept-Encoding"}
+    if _matches(request.headers.get("if-none-match"), tag):
+        return Response(status_code=304, headers={**headers, "ETag": tag})
+    if len(body) >= GZIP_MIN_BYTES and _accepts_gzip(request.headers.get("accept-encoding", "")):
+        headers |= {"Content-Encoding": "gzip", "ETag": f'{tag[:-1]}-gzip"'}
+        return Response(gzip.compress(body, compresslevel=6), media_type="application/json", headers=headers)
+    return Response(body, media_type="application/json", headers={**headers, "ETag": tag})

@@ -4,7 +4,8 @@
 // no access log) or the sign-in form; kept in sessionStorage (this tab only) and sent as
 // `Authorization: Bearer …`.  The fragment is removed from the address bar at once.
 // Data: GET /communities/{cid}/dashboard/data every few seconds while the tab is visible (no
-// event stream tells of runs started elsewhere, so the page polls); the price plot is
+// event stream tells of runs started elsewhere, so the page polls; each poll revalidates the
+// browser's copy with its ETag, a 304 while nothing changed); the price plot is
 // GET /clearings/{id}/prices.svg in the community's time zone; a running job's progress
 // streams from GET /jobs/{id}/events (fetch + a stream reader: EventSource cannot send
 // an Authorization header).  Times are shown as "YYYY-MM-DD HH:MM" (24-hour clock, the
@@ -70,8 +71,8 @@
 
   async function api(path, options = {}) {
     const r = await fetch(path, {
-      ...options,
       cache: "no-store",
+      ...options,
       headers: { Authorization: `Bearer ${token}`, ...(options.headers || {}) },
     });
     if (!r.ok) {
@@ -402,7 +403,7 @@
     inflight += 1;
     $("board").setAttribute("aria-busy", "true");
     try {
-      const data = await (await api(`/communities/${cid}/dashboard/data`)).json();
+      const data = await (await api(`/communities/${cid}/dashboard/data`, { cache: "no-cache" })).json();
       if (mine !== session) return; // asked for before a sign-in or forget: not this viewer's
       showError("");
       render(data);
