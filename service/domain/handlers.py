@@ -208,20 +208,67 @@ def record_cap(
 
 
 @dataclass(frozen=True)
+class RunFrame:
+    """The columns of a run's row that its summary reads (:func:`service.domain.runs.summary_document`),
+    taken when the job is prepared: the solve process builds the summary without a session."""
+
+    id: int
+    community_id: int
+    created_at: datetime
+    window_start: datetime
+    window_end: datetime
+    window_intervals: int
+    delivery_intervals: int | None
+
+    @classmethod
+    def of(cls, run: ClearingRun) -> RunFrame:
+        return cls(
+            run.id,
+            run.community_id,
+            run.created_at,
+            run.window_start,
+            run.window_end,
+            run.window_intervals,
+            run.delivery_intervals,
+        )
+
+    def row(self) -> ClearingRun:
+        """A transient row with these columns, as the run will be once it succeeded."""
+        return ClearingRun(
+            id=self.id,
+            community_id=self.community_id,
+            status=JobStatus.SUCCEEDED,
+            created_at=self.created_at,
+            window_start=self.window_start,
+            window_end=self.window_end,
+            window_intervals=self.window_intervals,
+            delivery_intervals=self.delivery_intervals,
+        )
+
+
+@dataclass(frozen=True)
 class PreparedClear:
     run_id: int
     snapshot: Snapshot
+    #: the run's columns its summary needs (None: the summary is built when the outcome is recorded)
+    frame: RunFrame | None = None
 
 
 @dataclass(frozen=True)
 class ComputedClear:
     """The snapshot solved when it is not the prepared one (its cap recomputed when stale; None:
-    the prepared snapshot, not sent back from the solve process), and the outcome or the problem."""
+    the prepared snapshot, not sent back from the solve process), and the outcome or the problem.
+
+    From the solve process a succeeded clearing also brings its results document as JSON text and
+    its summary, so the worker's write only stores them; ``outcome`` then holds no agents (the
+    document has them), which is what recording it reads."""
 
     snapshot: Snapshot | None
     recomputed_cap: ShapingOutcome | None
     outcome: ClearingOutcome | None
     problem: ProblemError | None
+    results_json: str | None = None
+    summary: dict[str, Any] | None = None
 
 
 class ClearHandler:
@@ -243,7 +290,7 @@ class ClearHandler:
             current = shaping_cap(community) if community is not None else None
             if current is not None and not current.is_stale_for(snapshot.inputs):
                 snapshot = snapshot.with_cap(current)
-        return PreparedClear(run.id, snapshot)
+        return PreparedClear(run.id, snapshot, RunFrame.of(run))
 
     def memory(self, prepared: PreparedClear) -> int:
         return prepared.snapshot.inputs.cost().bytes
@@ -278,7 +325,13 @@ class ClearHandler:
         if not result.certificate.certified:  # never a succeeded run with prices that fail solver.certify
             return ComputedClear(snapshot, recomputed, None, problem_uncertified(result.certificate))
         solved = snapshot if recomputed is not None else None
-        return ComputedClear(solved, recomputed, ClearingOutcome.from_result(result), None)
+        outcome = ClearingOutcome.from_result(result)
+        if prepared.frame is None:
+            return ComputedClear(solved, recomputed, outcome, None)
+        # built here, in the solve process, so that the worker's write transaction only stores them
+        summary = runs.summary_document(prepared.frame.row(), snapshot, outcome)
+        light = outcome.model_copy(update={"agents": []})
+        return ComputedClear(solved, recomputed, light, None, outcome.model_dump_json(), summary)
 
     def record(self, session: Session, job_id: int, prepared: PreparedClear, computed: ComputedClear) -> Finished:
         snapshot = prepared.snapshot if computed.snapshot is None else computed.snapshot
@@ -290,7 +343,14 @@ class ClearHandler:
             alerts.for_failed_run(session, run, body)
             return Finished(JobStatus.FAILED, error=body)
         assert computed.outcome is not None
-        run = self._finish_run(session, prepared.run_id, snapshot, outcome=computed.outcome)
+        run = self._finish_run(
+            session,
+            prepared.run_id,
+            snapshot,
+            outcome=computed.outcome,
+            results_json=computed.results_json,
+            summary=computed.summary,
+        )
         community = repo.get_community(session, run.community_id)
         if community is not None:
             alerts.for_run(session, run, snapshot, computed.outcome, community)
@@ -313,7 +373,11 @@ class ClearHandler:
         *,
         outcome: ClearingOutcome | None = None,
         failure: dict[str, Any] | None = None,
+        results_json: str | None = None,
+        summary: dict[str, Any] | None = None,
     ) -> ClearingRun:
+        """Store the run's outcome (its results document, as ``results_json`` when the solve process
+        encoded it, and its ``summary``, built here when it did not) or its failure."""
         run = repo.get_run(session, run_id)
         if run is None:
             raise LookupError(f"clearing run {run_id} is gone")
@@ -327,10 +391,10 @@ class ClearHandler:
             status=JobStatus.SUCCEEDED if outcome is not None else JobStatus.FAILED,
             snapshot=snapshot.model_dump(mode="json") if changed else None,
             snapshot_hash=snapshot.sha256() if changed else None,
-            results=None if outcome is None else EncodedJSON(outcome.model_dump_json()),
+            results=None if outcome is None else EncodedJSON(results_json or outcome.model_dump_json()),
             max_price=None if outcome is None else outcome.max_price,
             failure=failure,
-            summary=None if outcome is None else runs.summary_document(run, snapshot, outcome),
+            summary=None if outcome is None else summary or runs.summary_document(run, snapshot, outcome),
         )
         community = repo.get_community(session, run.community_id)
         # its predicted states become the x(0) of a default window that starts inside it
