@@ -88,18 +88,19 @@ class AgentInput(Dynamics):
         if preference is None:
             preference = self.q if self.q is not None else self.Q
         assert self.forecast is not None, "to_solver needs a forecast (JobInputs.require_solvable)"
-        return solver.Agent(
-            name=self.name,
-            A=self.A,  # type: ignore[arg-type]
-            B=self.B,  # type: ignore[arg-type]
-            H=self.H,  # type: ignore[arg-type]
-            R=self.R,  # type: ignore[arg-type]
-            Q=preference,  # type: ignore[arg-type]
-            x0=self.x0,  # type: ignore[arg-type]
-            supply=self.forecast.supply_kwh,  # type: ignore[arg-type]
-            x_ref=None if self.tracking is None else self.tracking.x_ref,  # type: ignore[arg-type]
-            offset=None if self.tracking is None else self.tracking.offset,  # type: ignore[arg-type]
-        )
+        # nested lists, as stored: solver.Agent validates and converts them at its boundary
+        fields: dict[str, Any] = {
+            "A": self.A,
+            "B": self.B,
+            "H": self.H,
+            "R": self.R,
+            "Q": preference,
+            "x0": self.x0,
+            "supply": self.forecast.supply_kwh,
+            "x_ref": None if self.tracking is None else self.tracking.x_ref,
+            "offset": None if self.tracking is None else self.tracking.offset,
+        }
+        return solver.Agent(name=self.name, **fields)
 
 
 class CommunityInput(_Frozen):
@@ -150,12 +151,14 @@ class GridInput(_Frozen):
         return self.model_dump(exclude={"uploads"})
 
     def to_solver(self) -> solver.GridConnection:
-        return solver.GridConnection(
-            import_price=self.import_price,  # type: ignore[arg-type]
-            export_price=self.export_price,  # type: ignore[arg-type]
-            import_limit=_capacity(self.import_limit_kwh),  # type: ignore[arg-type]
-            export_limit=_capacity(self.export_limit_kwh),  # type: ignore[arg-type]
-        )
+        # lists, as stored: solver.GridConnection validates and converts them at its boundary
+        fields: dict[str, Any] = {
+            "import_price": self.import_price,
+            "export_price": self.export_price,
+            "import_limit": _capacity(self.import_limit_kwh),
+            "export_limit": _capacity(self.export_limit_kwh),
+        }
+        return solver.GridConnection(**fields)
 
 
 class JobInputs(_Frozen):
