@@ -20,7 +20,7 @@ STAMP := $(VENV)/.installed
 # microclear with its runtime dependencies only (make demo): no playwright, schemathesis, mypy
 DEMO_STAMP := $(VENV)/.installed-demo
 
-.PHONY: demo test test-fast lint typecheck pytest bench bench-closed-loop clean
+.PHONY: demo test test-fast lint typecheck pytest bench bench-service bench-closed-loop clean
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -58,6 +58,10 @@ test-fast: $(STAMP)
 
 bench: $(STAMP)
 	$(BIN)/python bench/run_all.py
+
+# the service around the solve: server CPU per clearing and δ_max against the solver's (bench/README.md)
+bench-service: $(STAMP)
+	$(BIN)/python bench/bench_service.py
 
 # the closed loop: a plant against the service's day-ahead schedule for 7 days (bench/README.md)
 bench-closed-loop: $(STAMP)
