@@ -123,7 +123,7 @@ def _screenshot(page: Any, name: str) -> Path:
 def test_dashboard_shows_the_run_and_updates_when_a_new_run_finishes(server: Server, browser: Any) -> None:
     with server.client(ADMIN) as c:
         cid, agents = _paper(c)
-        first = c.post("/clear", json={"community_id": cid}).json()
+        first = c.post("/clear?include=schedules", json={"community_id": cid}).json()
         assert first["status"] == "succeeded"
 
         page = browser.new_page(viewport={"width": 1200, "height": 1000})
