@@ -138,6 +138,13 @@ def test_dashboard_shows_the_run_and_updates_when_a_new_run_finishes(server: Ser
         _until(lambda: page.locator("#price-plot").evaluate("img => img.naturalWidth") > 0)
         assert page.locator("#agents-table tbody tr").count() == 3  # the admin sees every agent and forecast
         assert "signed in as admin" in page.locator("#summary").inner_text()
+        # the header names the run's own window, not the grid's origin; without a grid connection
+        # the exchange columns show a dash; each forecast is drawn small, never dumped
+        assert "latest run: 6 intervals of 60 min from" in page.locator("#summary").inner_text()
+        assert page.locator("#prices-table tbody td.import").all_inner_texts() == ["–"] * 6
+        series = page.locator("#agents-table tbody td.series")
+        assert series.count() == 3 and page.locator("#agents-table tbody td.series svg polyline").count() == 3
+        assert all(t.strip().startswith("6 values, ") and len(t) < 40 for t in series.all_inner_texts())
         # times in the community's zone, whatever the browser's: 00:00 UTC is 10:00 in Sydney
         assert page.locator("#tz").inner_text() == "Australia/Sydney"
         assert "10:00" in page.locator("#prices-table tbody tr").first.inner_text()
@@ -256,6 +263,11 @@ def test_dashboard_with_a_grid_connection_shows_its_exchange_and_a_cap_not_neede
     assert page.locator("#agents-table tbody tr").first.inner_text().count("not needed") == 1
     grid_line = page.locator("#money-run-grid").inner_text()
     assert "kWh imported" in grid_line and f"cost {run['settlement']['grid']['cost']} EUR" in grid_line
+    # the price table carries each interval's exchange with the grid, as the run does
+    imports = page.locator("#prices-table tbody td.import").all_inner_texts()
+    exports = page.locator("#prices-table tbody td.export").all_inner_texts()
+    assert [float(x) for x in imports] == pytest.approx([iv["import_kwh"] for iv in run["intervals"]], abs=5e-4)
+    assert [float(x) for x in exports] == pytest.approx([iv["export_kwh"] for iv in run["intervals"]], abs=5e-4)
     _until(lambda: page.locator("#price-plot").evaluate("img => img.naturalWidth") > 0)
     _screenshot(page, "dashboard-grid.png")
     assert problems == []

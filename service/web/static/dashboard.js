@@ -169,6 +169,9 @@
       cell(tr, fmt(iv.demand_kwh, 3));
       cell(tr, fmt(iv.supply_kwh, 3));
       cell(tr, iv.binding ? "yes" : "no");
+      // the exchange with the grid connection (a community without one shows a dash)
+      cell(tr, iv.import_kwh === null || iv.import_kwh === undefined ? "–" : fmt(iv.import_kwh, 3), "import");
+      cell(tr, iv.export_kwh === null || iv.export_kwh === undefined ? "–" : fmt(iv.export_kwh, 3), "export");
     });
     if (high) {
       $("above-note").textContent = `${high} of ${run.intervals.length} intervals priced above the threshold ${run.price_threshold} (highlighted).`;
@@ -236,6 +239,38 @@
       day.community_balance === null ? "" : `The community keeps ${day.community_balance} ${cur} today (what the members and the grid do not).`;
   }
 
+  // a series drawn small: its shape as a line, with its length and range beside it (never every value)
+  const SVG = "http://www.w3.org/2000/svg";
+  function sparkline(values) {
+    const span = document.createElement("span");
+    span.className = "spark";
+    const lo = Math.min(...values);
+    const hi = Math.max(...values);
+    const w = 120;
+    const h = 24;
+    const svg = document.createElementNS(SVG, "svg");
+    svg.setAttribute("width", String(w));
+    svg.setAttribute("height", String(h));
+    svg.setAttribute("viewBox", `0 0 ${w} ${h}`);
+    svg.setAttribute("role", "img");
+    const line = document.createElementNS(SVG, "polyline");
+    const x = (k) => (values.length > 1 ? (k * (w - 2)) / (values.length - 1) + 1 : w / 2);
+    const y = (v) => (hi > lo ? h - 2 - ((v - lo) * (h - 4)) / (hi - lo) : h / 2);
+    line.setAttribute("points", values.map((v, k) => `${x(k).toFixed(1)},${y(v).toFixed(1)}`).join(" "));
+    line.setAttribute("fill", "none");
+    line.setAttribute("stroke", "#1f77b4");
+    line.setAttribute("stroke-width", "1.2");
+    svg.appendChild(line);
+    const label = `${values.length} values, ${fmt(lo, 2)}–${fmt(hi, 2)} kWh`;
+    const title = document.createElementNS(SVG, "title");
+    title.textContent = label;
+    svg.appendChild(title);
+    span.appendChild(svg);
+    span.appendChild(document.createTextNode(` ${label}`));
+    span.dataset.count = String(values.length);
+    return span;
+  }
+
   function renderCap(data) {
     const cap = data.community.shaping_cap;
     const stale = cap && cap.stale ? "; stale: recomputed before the next clearing" : "";
@@ -267,7 +302,8 @@
       }
       const f = a.forecast;
       cell(tr, f ? `v${f.version}, recorded ${when(f.recorded_at)}` : "none");
-      cell(tr, f ? f.supply_kwh.map((x) => fmt(x, 2)).join(" ") : "–", "series");
+      const series = cell(tr, f ? "" : "–", "series");
+      if (f) series.appendChild(sparkline(f.supply_kwh));
     });
   }
 
@@ -349,7 +385,12 @@
     }
     $("community-name").textContent = `${c.name} (community ${c.id})`;
     const who = data.viewer.role === "admin" ? "admin" : `agent ${data.viewer.agent_id}`;
-    $("summary").textContent = `${c.horizon} intervals of ${c.interval_minutes} min from ${when(c.start)}; price threshold ${c.price_threshold} ${c.currency}/kWh; ${c.agent_count} members; signed in as ${who}.`;
+    // the latest run's own window (the community's start is only its grid's origin)
+    const w = data.latest_run && data.latest_run.window;
+    const span = w
+      ? `latest run: ${w.interval_count} intervals of ${c.interval_minutes} min from ${when(w.start)}`
+      : `windows of ${c.horizon} intervals of ${c.interval_minutes} min; no run yet`;
+    $("summary").textContent = `${span}; price threshold ${c.price_threshold} ${c.currency}/kWh; ${c.agent_count} members; signed in as ${who}.`;
     $("summary").title = `λ† = ${c.price_threshold}`;
     renderPrices(data.latest_run);
     renderMoney(data.money);
