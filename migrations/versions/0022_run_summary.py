@@ -7,7 +7,8 @@ Create Date: 2026-12-24 08:00:00
 ``POST /clear`` and ``GET /clearings/{id}`` answer a run's summary by default (prices,
 intervals, verdicts, money, the cap).  Built from the snapshot and the results document, it
 read megabytes for a large community; stored once as the worker finishes the run, a summary is
-a row read.  Runs finished before this revision have none and are summarised as before.
+a row read.  Runs finished before this revision have none: they are summarised as before until
+the worker's tick stores theirs (``service.domain.runs.backfill_summaries``).
 """
 
 from __future__ import annotations

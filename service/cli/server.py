@@ -274,6 +274,7 @@ def cmd_worker(args: argparse.Namespace) -> int:
     logs.configure(settings.log_format, logging.INFO)
     engine = make_engine(settings.database_url, busy_timeout_ms=settings.sqlite_busy_timeout_ms)
     import service.clock as clock
+    import service.domain.runs as runs
     import service.domain.schedules as schedules
     import service.domain.settlement as settlement
     import service.domain.webhooks as webhooks
@@ -289,6 +290,7 @@ def cmd_worker(args: argparse.Namespace) -> int:
             schedules.tick(factory, settings),
             webhooks.deliver_due(factory, hosts=settings.webhook_hosts),
             settlement.settle_all(factory),
+            runs.backfill_summaries(factory),
         ),
     )
     _freeze_heap()

@@ -55,6 +55,7 @@ from service.schemas import (
     RunWindow,
     ShapingCapApplied,
 )
+from service.store.db import SessionFactory, unit_of_work
 from service.store.models import ClearingRun, Community, utcnow
 
 
@@ -282,6 +283,30 @@ def summary_document(run: ClearingRun, snap: Snapshot, res: ClearingOutcome) -> 
         read = _read(run, snap, res, p, schedules=False, money=money)
         docs[name] = read.model_dump(mode="json", exclude=set(ROW_FIELDS))
     return docs
+
+
+#: summaries the worker's tick stores for runs that finished before migration 0022
+BACKFILL_PER_TICK = 2
+
+
+def backfill_summaries(factory: SessionFactory, *, limit: int = BACKFILL_PER_TICK) -> int:
+    """Store :func:`summary_document` for up to ``limit`` succeeded runs that finished before
+    migration 0022 stored it, newest first (the worker's tick: after an upgrade, a community's
+    summaries come to read one row too); each is read in one unit of work, summarised outside any,
+    and stored in another.  The number stored."""
+    with unit_of_work(factory) as session:
+        ids = repo.runs_without_summary(session, limit)
+    stored = 0
+    for run_id in ids:
+        with unit_of_work(factory) as session:
+            run = repo.get_run(session, run_id)  # its snapshot and results read, kept after the commit
+            res = None if run is None else outcome_of(session, run)
+        if run is None or res is None:
+            continue
+        summary = summary_document(run, Snapshot.model_validate(run.snapshot), res)
+        with unit_of_work(factory) as session:
+            stored += repo.store_summary(session, run_id, summary)
+    return stored
 
 
 def _stored_summary(run: ClearingRun, p: Principal) -> RunRead:

@@ -10,7 +10,7 @@ from dataclasses import dataclass
 from datetime import datetime, timedelta
 from typing import Any, Literal
 
-from sqlalchemy import Text, cast, delete, func, select, text, update
+from sqlalchemy import ColumnElement, Text, cast, delete, func, or_, select, text, update
 from sqlalchemy.orm import Session, defer
 
 from service.enums import JobStatus
@@ -511,6 +511,29 @@ def get_run(session: Session, run_id: int, *, results: bool = True) -> ClearingR
     snapshot are left unread (the snapshot is loaded when first used)."""
     unread = () if results else (defer(ClearingRun.results), defer(ClearingRun.snapshot))
     return session.get(ClearingRun, run_id, options=unread)
+
+
+def _no_summary() -> ColumnElement[bool]:
+    """The run has no summary: SQL NULL (a row from before migration 0022) or JSON null."""
+    return or_(ClearingRun.summary.is_(None), cast(ClearingRun.summary, Text) == "null")
+
+
+def runs_without_summary(session: Session, limit: int) -> list[int]:
+    """Up to ``limit`` succeeded runs stored without a summary (finished before migration 0022),
+    newest first."""
+    stmt = (
+        select(ClearingRun.id)
+        .where(ClearingRun.status == JobStatus.SUCCEEDED, _no_summary())
+        .order_by(ClearingRun.id.desc())
+        .limit(limit)
+    )
+    return list(session.scalars(stmt))
+
+
+def store_summary(session: Session, run_id: int, summary: dict[str, Any]) -> bool:
+    """Store a run's summary unless it has one; whether it was stored."""
+    stmt = update(ClearingRun).where(ClearingRun.id == run_id, _no_summary()).values(summary=summary)
+    return bool(session.execute(stmt).rowcount)  # type: ignore[attr-defined]
 
 
 def run_results_text(session: Session, run_id: int) -> str | None:

@@ -397,3 +397,36 @@ def test_a_repeated_clear_answers_its_run_as_the_repeat_asks(client: AppClient) 
     assert again.headers["idempotent-replayed"] == "true"
     assert first.json()["agents"] is None and [a["name"] for a in again.json()["agents"]] == ["b1", "b2", "b3"]
     assert {**again.json(), "agents": None} == first.json() == third.json()
+
+
+def test_a_run_stored_without_a_summary_gets_it_from_the_worker_tick(db_path: Path) -> None:
+    """A run that finished before migration 0022 has no stored summary: it is summarised from its
+    snapshot and results until the worker's tick stores the same summary, once."""
+    from sqlalchemy import null, update
+
+    import service.domain.runs as runs
+    import service.store.repository as repo
+    from service.store.db import unit_of_work
+    from service.store.models import ClearingRun
+
+    from .support import running_app
+
+    with running_app(db_path, schedule_tick_seconds=3600) as client:  # the test ticks, not the worker
+        c = paper_community(client)
+        aid = c.agents["b1"]
+        assert client.patch(f"/communities/{c.id}/agents/{aid}", json={"q": 0.05}).status_code == 200
+        client.post(f"/admin/communities/{c.id}/delta-max", json={})  # a cap that caps b1
+        run_id = client.post("/clear", json={"community_id": c.id}).json()["id"]
+        readers: list[dict[str, str]] = [{}, *({"token": t} for t in c.tokens.values())]
+        summaries = [client.get(f"/clearings/{run_id}", **r).json() for r in readers]
+        factory = client.app.state.runtime.factory
+        with unit_of_work(factory) as s:
+            s.execute(update(ClearingRun).where(ClearingRun.id == run_id).values(summary=null()))  # as 0022 left it
+        assert [client.get(f"/clearings/{run_id}", **r).json() for r in readers] == summaries
+        assert runs.backfill_summaries(factory) == 1
+        assert runs.backfill_summaries(factory) == 0  # stored once
+        with unit_of_work(factory) as s:
+            row = repo.get_run(s, run_id)
+            assert row is not None and row.summary is not None
+        assert [client.get(f"/clearings/{run_id}", **r).json() for r in readers] == summaries
+        assert summaries[0]["shaping_cap"]["capped_agents"][0]["name"] == "b1"

@@ -29,7 +29,9 @@ def test_postgres_migrations_upgrade_check_downgrade(pg_database: str) -> None:
 
 def test_postgres_clear_paper_community(pg_database: str) -> None:
     db.upgrade(pg_database)
-    app = create_app(Settings(database_url=pg_database, admin_token=SecretStr(ADMIN_TOKEN)))
+    # the test ticks the worker's periodic tasks itself (below), the worker does not
+    settings = Settings(database_url=pg_database, admin_token=SecretStr(ADMIN_TOKEN), schedule_tick_seconds=3600)
+    app = create_app(settings)
     with AppClient(app, token=ADMIN_TOKEN) as client:
         c = paper_community(client)
         r = client.post("/clear?include=schedules", json={"community_id": c.id})
@@ -39,6 +41,18 @@ def test_postgres_clear_paper_community(pg_database: str) -> None:
             a["name"]
             for a in client.get(f"/clearings/{r.json()['id']}?include=schedules", token=c.tokens["b1"]).json()["agents"]
         ] == ["b1"]
+        # a run from before migration 0022 (no summary) gets it from the worker's tick, on PostgreSQL too
+        from sqlalchemy import null, update
+
+        import service.domain.runs as runs
+        from service.store.models import ClearingRun
+
+        summary = client.get(f"/clearings/{r.json()['id']}").json()
+        factory = app.state.runtime.factory
+        with db.unit_of_work(factory) as s:
+            s.execute(update(ClearingRun).values(summary=null()))
+        assert runs.backfill_summaries(factory) == 1 and runs.backfill_summaries(factory) == 0
+        assert client.get(f"/clearings/{r.json()['id']}").json() == summary
 
 
 def test_postgres_concurrent_forecast_uploads_of_one_agent_get_consecutive_versions(pg_database: str) -> None:
