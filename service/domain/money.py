@@ -19,17 +19,12 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from decimal import MAX_EMAX, MIN_EMIN, ROUND_HALF_EVEN, Context, Decimal
+from decimal import Decimal
 
 import service.timegrid as timegrid
 from service.bridge import ClearingOutcome
 
 ZERO = Decimal(0)
-
-#: a context in which λ·e rounded to a minor unit is exact for any two finite binary floats: their
-#: product has at most 2 × 17 significant digits and a magnitude below 10⁶¹⁷, so 700 digits hold it
-#: to 10⁻³ (an upload's physical ranges keep real amounts far smaller: service.domain.series)
-EXACT = Context(prec=700, Emax=MAX_EMAX, Emin=MIN_EMIN, rounding=ROUND_HALF_EVEN)
 
 
 def quantum(currency: str) -> Decimal:
@@ -39,7 +34,7 @@ def quantum(currency: str) -> Decimal:
 
 def amount(price: float, energy: float, unit: Decimal) -> Decimal:
     """price × energy (currency/kWh × kWh), exact, rounded once to ``unit`` (half to even)."""
-    return EXACT.multiply(Decimal(price), Decimal(energy)).quantize(unit, rounding=ROUND_HALF_EVEN, context=EXACT)
+    return scaled_amount(price_ratio(price), energy, -int(unit.as_tuple().exponent))
 
 
 def price_ratio(price: float) -> tuple[int, int, bool]:
@@ -49,8 +44,8 @@ def price_ratio(price: float) -> tuple[int, int, bool]:
 
 
 def scaled_amount(price: tuple[int, int, bool], energy: float, digits: int) -> Decimal:
-    """:func:`amount` of the price :func:`price_ratio` gave, to ``digits`` decimals: the same Decimal
-    (value, exponent and the sign of a zero), computed in integers."""
+    """price × energy for the price :func:`price_ratio` gave, exact, rounded once to ``digits``
+    decimals (half to even) in integers; a zero keeps the product's sign, as Decimal's does."""
     a, b, negative = price
     c, d = energy.as_integer_ratio()
     q, r = divmod(a * c * 10**digits, b * d)  # floor: the fraction r / (b d) is in [0, 1)

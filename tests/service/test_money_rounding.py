@@ -7,7 +7,7 @@ from decimal import ROUND_HALF_EVEN, Context, Decimal
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from service.domain.money import price_ratio, scaled_amount
+from service.domain.money import amount, price_ratio, scaled_amount
 
 #: an independent reference: Decimal's own product of the two floats, exact, then quantized once
 WIDE = Context(prec=800, Emax=999_999, Emin=-999_999)
@@ -24,3 +24,4 @@ def test_scaled_amount_is_the_exact_product_rounded_once_half_to_even(price: flo
     expected = WIDE.multiply(Decimal(price), Decimal(energy)).quantize(unit, rounding=ROUND_HALF_EVEN, context=WIDE)
     got = scaled_amount(price_ratio(price), energy, digits)
     assert str(got) == str(expected)  # the value, its exponent and the sign of a zero
+    assert str(amount(price, energy, unit)) == str(expected)  # the statements' rounding is the same one
