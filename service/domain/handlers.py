@@ -250,25 +250,31 @@ class RunFrame:
 class PreparedClear:
     run_id: int
     snapshot: Snapshot
-    #: the run's columns its summary needs (None: the summary is built when the outcome is recorded)
-    frame: RunFrame | None = None
+    #: the run's columns its summary needs
+    frame: RunFrame
+
+
+@dataclass(frozen=True)
+class SolvedClear:
+    """A succeeded clearing as the solve process hands it to the worker's write, which only stores
+    it: the results document encoded, the run's summary, and the outcome without the agents'
+    schedules (the document has them), which is what recording it reads."""
+
+    outcome: ClearingOutcome
+    results_json: str
+    summary: dict[str, Any]
 
 
 @dataclass(frozen=True)
 class ComputedClear:
     """The snapshot solved when it is not the prepared one (its cap recomputed when stale; None:
-    the prepared snapshot, not sent back from the solve process), and the outcome or the problem.
-
-    From the solve process a succeeded clearing also brings its results document as JSON text and
-    its summary, so the worker's write only stores them; ``outcome`` then holds no agents (the
-    document has them), which is what recording it reads."""
+    the prepared snapshot, not sent back from the solve process), and the solved clearing or the
+    problem."""
 
     snapshot: Snapshot | None
     recomputed_cap: ShapingOutcome | None
-    outcome: ClearingOutcome | None
+    solved: SolvedClear | None
     problem: ProblemError | None
-    results_json: str | None = None
-    summary: dict[str, Any] | None = None
 
 
 class ClearHandler:
@@ -324,14 +330,14 @@ class ClearHandler:
         ctx.iterations(JobKind.CLEAR, result.solver.iterations)
         if not result.certificate.certified:  # never a succeeded run with prices that fail solver.certify
             return ComputedClear(snapshot, recomputed, None, problem_uncertified(result.certificate))
-        solved = snapshot if recomputed is not None else None
         outcome = ClearingOutcome.from_result(result)
-        if prepared.frame is None:
-            return ComputedClear(solved, recomputed, outcome, None)
         # built here, in the solve process, so that the worker's write transaction only stores them
-        summary = runs.summary_document(prepared.frame.row(), snapshot, outcome)
-        light = outcome.model_copy(update={"agents": []})
-        return ComputedClear(solved, recomputed, light, None, outcome.model_dump_json(), summary)
+        solved = SolvedClear(
+            outcome.model_copy(update={"agents": []}),
+            outcome.model_dump_json(),
+            runs.summary_document(prepared.frame.row(), snapshot, outcome),
+        )
+        return ComputedClear(snapshot if recomputed is not None else None, recomputed, solved, None)
 
     def record(self, session: Session, job_id: int, prepared: PreparedClear, computed: ComputedClear) -> Finished:
         snapshot = prepared.snapshot if computed.snapshot is None else computed.snapshot
@@ -342,19 +348,13 @@ class ClearHandler:
             run = self._finish_run(session, prepared.run_id, snapshot, failure=body)
             alerts.for_failed_run(session, run, body)
             return Finished(JobStatus.FAILED, error=body)
-        assert computed.outcome is not None
-        run = self._finish_run(
-            session,
-            prepared.run_id,
-            snapshot,
-            outcome=computed.outcome,
-            results_json=computed.results_json,
-            summary=computed.summary,
-        )
+        solved = computed.solved
+        assert solved is not None
+        run = self._finish_run(session, prepared.run_id, snapshot, solved=solved)
         community = repo.get_community(session, run.community_id)
         if community is not None:
-            alerts.for_run(session, run, snapshot, computed.outcome, community)
-        summary = f"run {prepared.run_id} cleared, max price {computed.outcome.max_price:.6g}"
+            alerts.for_run(session, run, snapshot, solved.outcome, community)
+        summary = f"run {prepared.run_id} cleared, max price {solved.outcome.max_price:.6g}"
         return Finished(JobStatus.SUCCEEDED, result={"clearing_run_id": prepared.run_id}, summary=summary)
 
     def record_failure(
@@ -371,13 +371,10 @@ class ClearHandler:
         run_id: int,
         snapshot: Snapshot,
         *,
-        outcome: ClearingOutcome | None = None,
+        solved: SolvedClear | None = None,
         failure: dict[str, Any] | None = None,
-        results_json: str | None = None,
-        summary: dict[str, Any] | None = None,
     ) -> ClearingRun:
-        """Store the run's outcome (its results document, as ``results_json`` when the solve process
-        encoded it, and its ``summary``, built here when it did not) or its failure."""
+        """Store the run's solved clearing (its results document and summary) or its failure."""
         run = repo.get_run(session, run_id)
         if run is None:
             raise LookupError(f"clearing run {run_id} is gone")
@@ -388,18 +385,18 @@ class ClearHandler:
         repo.finish_run(
             session,
             run,
-            status=JobStatus.SUCCEEDED if outcome is not None else JobStatus.FAILED,
+            status=JobStatus.SUCCEEDED if solved is not None else JobStatus.FAILED,
             snapshot=snapshot.model_dump(mode="json") if changed else None,
             snapshot_hash=snapshot.sha256() if changed else None,
-            results=None if outcome is None else EncodedJSON(results_json or outcome.model_dump_json()),
-            max_price=None if outcome is None else outcome.max_price,
+            results=None if solved is None else EncodedJSON(solved.results_json),
+            max_price=None if solved is None else solved.outcome.max_price,
             failure=failure,
-            summary=None if outcome is None else summary or runs.summary_document(run, snapshot, outcome),
+            summary=None if solved is None else solved.summary,
         )
         community = repo.get_community(session, run.community_id)
         # its predicted states become the x(0) of a default window that starts inside it
         inside = community is not None and run.window_start < default_start(community) <= run.window_end
-        if outcome is not None and community is not None and inside:
+        if solved is not None and community is not None and inside:
             repo.touch_inputs(session, community.id)
         return run
 

@@ -11,7 +11,7 @@ import pytest
 import solver
 from service import bridge, clock
 from service.domain import runs as jobs
-from service.domain.handlers import HANDLERS, PreparedClear
+from service.domain.handlers import HANDLERS, PreparedClear, RunFrame
 from service.enums import JobKind, JobStatus
 from service.store import db, queue
 from service.store import repository as repo
@@ -71,7 +71,7 @@ def test_queue_worker_that_lost_its_lease_writes_nothing(factory: db.SessionFact
         lease = Lease(job_id, job.lease_token)
         run = repo.get_run(s, run_id)
         assert run is not None
-        prepared = PreparedClear(run_id, bridge.Snapshot.model_validate(run.snapshot))
+        prepared = PreparedClear(run_id, bridge.Snapshot.model_validate(run.snapshot), RunFrame.of(run))
     with db.unit_of_work(factory) as s:  # another worker took it over meanwhile
         j = queue.get_job(s, job_id)
         assert j is not None
