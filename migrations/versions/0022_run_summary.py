@@ -24,11 +24,23 @@ branch_labels: str | Sequence[str] | None = None
 depends_on: str | Sequence[str] | None = None
 
 
+#: the succeeded runs the worker's tick still has to summarise (service.store.models.UNSUMMARISED)
+UNSUMMARISED = "summary IS NULL AND status = 'succeeded'"
+
+
 def upgrade() -> None:
     with op.batch_alter_table("clearing_run", schema=None) as batch_op:
-        batch_op.add_column(sa.Column("summary", sa.JSON(), nullable=True))
+        batch_op.add_column(sa.Column("summary", sa.JSON(none_as_null=True), nullable=True))
+    op.create_index(
+        "ix_clearing_run_unsummarised",
+        "clearing_run",
+        ["id"],
+        sqlite_where=sa.text(UNSUMMARISED),
+        postgresql_where=sa.text(UNSUMMARISED),
+    )
 
 
 def downgrade() -> None:
+    op.drop_index("ix_clearing_run_unsummarised", table_name="clearing_run")
     with op.batch_alter_table("clearing_run", schema=None) as batch_op:
         batch_op.drop_column("summary")

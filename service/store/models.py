@@ -10,7 +10,7 @@ from __future__ import annotations
 from datetime import UTC, datetime
 from typing import Any
 
-from sqlalchemy import JSON, DateTime, ForeignKey, Index, MetaData, String, Text, UniqueConstraint, false
+from sqlalchemy import JSON, DateTime, ForeignKey, Index, MetaData, String, Text, UniqueConstraint, false, text
 from sqlalchemy.engine import Dialect
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
 from sqlalchemy.types import TypeDecorator
@@ -288,6 +288,10 @@ class Job(Base):
     inputs_version: Mapped[int | None]
 
 
+#: a succeeded run without a stored summary, as SQL (the partial index's and its query's predicate)
+UNSUMMARISED = "summary IS NULL AND status = 'succeeded'"
+
+
 class ClearingRun(Base):
     """One clearing: the exact input it solves (``service.bridge.Snapshot``, from submission on),
     its results (``service.bridge.ClearingOutcome``) or its failure (a problem document)."""
@@ -296,6 +300,14 @@ class ClearingRun(Base):
     #: SQLite: AUTOINCREMENT (0009): a run's id is never handed out again
     __table_args__ = (
         Index("ix_clearing_run_community_window", "community_id", "window_start"),
+        # the succeeded runs still without a summary (from before 0022): the worker's tick finds them
+        # without reading every run's row (``repository.runs_without_summary``)
+        Index(
+            "ix_clearing_run_unsummarised",
+            "id",
+            sqlite_where=text(UNSUMMARISED),
+            postgresql_where=text(UNSUMMARISED),
+        ),
         {"sqlite_autoincrement": True},
     )
 
@@ -316,7 +328,7 @@ class ClearingRun(Base):
     results: Mapped[dict[str, Any] | None]
     #: a succeeded run's summary as the admin and as a member read it (``service.domain.runs.summary_document``),
     #: so a summary reads neither the snapshot nor the results (None: not succeeded, or finished before 0022)
-    summary: Mapped[dict[str, Any] | None]
+    summary: Mapped[dict[str, Any] | None] = mapped_column(JSON(none_as_null=True))
     #: max_t λ*_t of a succeeded run (currency/kWh), for listing runs without reading results
     max_price: Mapped[float | None]
     failure: Mapped[dict[str, Any] | None]

@@ -10,12 +10,13 @@ from dataclasses import dataclass
 from datetime import datetime, timedelta
 from typing import Any, Literal
 
-from sqlalchemy import ColumnElement, Text, cast, delete, func, or_, select, text, update
+from sqlalchemy import Text, cast, delete, func, select, text, update
 from sqlalchemy.orm import Session, defer
 
 from service.enums import JobStatus
 from service.store.db import EncodedJSON
 from service.store.models import (
+    UNSUMMARISED,
     Agent,
     AgentChange,
     AgentState,
@@ -513,26 +514,16 @@ def get_run(session: Session, run_id: int, *, results: bool = True) -> ClearingR
     return session.get(ClearingRun, run_id, options=unread)
 
 
-def _no_summary() -> ColumnElement[bool]:
-    """The run has no summary: SQL NULL (a row from before migration 0022) or JSON null."""
-    return or_(ClearingRun.summary.is_(None), cast(ClearingRun.summary, Text) == "null")
-
-
 def runs_without_summary(session: Session, limit: int) -> list[int]:
     """Up to ``limit`` succeeded runs stored without a summary (finished before migration 0022),
-    newest first."""
-    stmt = (
-        select(ClearingRun.id)
-        .where(ClearingRun.status == JobStatus.SUCCEEDED, _no_summary())
-        .order_by(ClearingRun.id.desc())
-        .limit(limit)
-    )
+    newest first: the predicate is the partial index's, as literal SQL, so both databases use it."""
+    stmt = select(ClearingRun.id).where(text(UNSUMMARISED)).order_by(ClearingRun.id.desc()).limit(limit)
     return list(session.scalars(stmt))
 
 
 def store_summary(session: Session, run_id: int, summary: dict[str, Any]) -> bool:
     """Store a run's summary unless it has one; whether it was stored."""
-    stmt = update(ClearingRun).where(ClearingRun.id == run_id, _no_summary()).values(summary=summary)
+    stmt = update(ClearingRun).where(ClearingRun.id == run_id, ClearingRun.summary.is_(None)).values(summary=summary)
     return bool(session.execute(stmt).rowcount)  # type: ignore[attr-defined]
 
 
