@@ -16,3 +16,14 @@ def database(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[Path | 
         yield tmp_path / "microclear.sqlite3"
     else:
         yield request.getfixturevalue("pg_database")
+
+
+@pytest.fixture(scope="module", params=["sqlite", "postgresql"])
+def module_database(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory) -> Iterator[Path | str]:
+    """A database shared by one module's tests on one pytest-xdist worker: for the black-box files
+    whose tests each make communities of their own, so that one real server serves them all."""
+    if request.param == "sqlite":
+        yield tmp_path_factory.mktemp("module-db") / "microclear.sqlite3"
+    else:
+        with request.getfixturevalue("postgres_server").database() as url:
+            yield url

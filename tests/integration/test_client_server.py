@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import asyncio
 import time
+import uuid
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -32,16 +33,25 @@ from .server import (
 ADMIN = "client-admin-token"
 
 
-@pytest.fixture
-def server(tmp_path: Path) -> Iterator[Server]:
-    with running_server(tmp_path / "client.sqlite3", admin_token=ADMIN, cwd=tmp_path) as s:
+@pytest.fixture(scope="module")
+def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Server]:
+    """One server for the module's black-box tests, each with communities of its own."""
+    tmp = tmp_path_factory.mktemp("client")
+    with running_server(tmp / "client.sqlite3", admin_token=ADMIN, cwd=tmp) as s:
         yield s
 
 
 def _paper(api: Client, name: str = "paper") -> tuple[int, dict[str, tuple[int, str]]]:
-    """The paper's community (N = 6, λ† = 20, q = 0.024) with its forecasts: id, name → (id, token)."""
+    """The paper's community (N = 6, λ† = 20, q = 0.024) with its forecasts, named ``name`` and a
+    suffix of its own (the module's tests share one server): id, name → (id, token)."""
     community = api.create_community(
-        {"name": name, "horizon": 6, "price_threshold": 20.0, "start": "2027-06-01T00:00:00Z", "terminal": "stage"}
+        {
+            "name": f"{name} {uuid.uuid4().hex[:8]}",
+            "horizon": 6,
+            "price_threshold": 20.0,
+            "start": "2027-06-01T00:00:00Z",
+            "terminal": "stage",
+        }
     )
     agents = enroll_paper_agents(api, community.id, community.enrollment_key)
     for a in PAPER_AGENTS:
@@ -244,7 +254,7 @@ def test_client_problem_documents_raise_microclear_error_with_their_fields(serve
         assert err.extensions["value"] == 0.03 and err.extensions["delta_max"] == cap.delta_max
         assert "422" in str(err)
         with pytest.raises(MicroclearError) as caught:
-            api.get_community(cid + 100)
+            api.get_community(cid + 10**6)
         assert caught.value.status == 404 and caught.value.slug == "not-found"
         with pytest.raises(MicroclearError) as caught:
             api.with_token(b1_token).list_agents(cid)
@@ -261,12 +271,12 @@ def test_client_problem_documents_raise_microclear_error_with_their_fields(serve
         with pytest.raises(KeyError, match="not a route"):
             api.call("GET", "/nowhere")
         # the OpenADR 3 subset: the community as a program, the run's firm prices as one PRICE event
-        assert [p.id for p in api.openadr_programs()] == [str(cid)] and api.openadr_program(cid).id == str(cid)
+        assert str(cid) in [p.id for p in api.openadr_programs()] and api.openadr_program(cid).id == str(cid)
         (event,) = api.openadr_events(cid)
         assert event.id == str(first.id) and api.openadr_event(first.id) == event
         assert [iv.payloads[0].values[0] for iv in event.intervals] == first.prices
         with pytest.raises(MicroclearError) as caught:
-            api.openadr_event(first.id + 100)
+            api.openadr_event(first.id + 10**6)
         assert caught.value.status == 404
     sleeps: list[float] = []  # no service at all: a read is retried once, then no answer (status None)
     with Client(f"http://127.0.0.1:{free_port()}", ADMIN, retry=RetryPolicy(attempts=2), sleep=sleeps.append) as api:

@@ -17,6 +17,7 @@ import os
 import re
 import shutil
 import time
+import uuid
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
@@ -50,14 +51,17 @@ pytestmark = [
 ]
 
 
-@pytest.fixture
-def server(tmp_path: Path) -> Iterator[Server]:
-    with running_server(tmp_path / "microclear.sqlite3", admin_token=ADMIN, cwd=tmp_path) as s:
+@pytest.fixture(scope="module")
+def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Server]:
+    """One server for the module's tests, each with communities of its own."""
+    tmp = tmp_path_factory.mktemp("dashboard")
+    with running_server(tmp / "microclear.sqlite3", admin_token=ADMIN, cwd=tmp) as s:
         yield s
 
 
-@pytest.fixture
+@pytest.fixture(scope="module")
 def browser() -> Iterator[Any]:
+    """One Chromium for the module's tests; each test opens its own pages (a context of its own)."""
     with sync_api.sync_playwright() as pw:
         b = pw.chromium.launch(executable_path=CHROMIUM, headless=True, args=FLAGS)
         try:
@@ -66,11 +70,20 @@ def browser() -> Iterator[Any]:
             b.close()
 
 
+@pytest.fixture(autouse=True)
+def _own_pages(browser: Any) -> Iterator[None]:
+    """Each test's pages are closed after it, so none polls the server during the next test."""
+    yield
+    for context in browser.contexts:
+        context.close()
+
+
 def _paper(c: httpx.Client, price_threshold: float = 20) -> tuple[int, dict[str, tuple[int, str]]]:
+    """The paper's community under a name of its own (the module's tests share one server)."""
     r = c.post(
         "/communities",
         json={
-            "name": "paper",
+            "name": f"paper {uuid.uuid4().hex[:8]}",
             "horizon": 6,
             "price_threshold": price_threshold,
             "start": "2027-06-01T00:00:00Z",  # ahead: the default window starts there

@@ -25,9 +25,10 @@ def _screenshot(page: Any, name: str) -> None:
     page.screenshot(path=str(ARTIFACTS / name))
 
 
-@pytest.fixture
-def server(tmp_path: Path) -> Iterator[Server]:
-    with running_server(tmp_path / "microclear.sqlite3", admin_token=ADMIN, cwd=tmp_path) as s:
+@pytest.fixture(scope="module")
+def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Server]:
+    tmp = tmp_path_factory.mktemp("docs")
+    with running_server(tmp / "microclear.sqlite3", admin_token=ADMIN, cwd=tmp) as s:
         yield s
 
 

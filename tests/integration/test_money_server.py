@@ -28,11 +28,13 @@ T0 = datetime(2027, 5, 3, 0, 0, tzinfo=UTC)  # the random markets' hourly grid (
 H = timedelta(hours=1)
 
 
-@pytest.fixture
-def server(tmp_path: Path, database: Path | str) -> Iterator[Server]:
+@pytest.fixture(scope="module")
+def server(tmp_path_factory: pytest.TempPathFactory, module_database: Path | str) -> Iterator[Server]:
+    """One server per database for the module's tests, each with communities of its own."""
     # many communities a second from one token: above the default rate limit, which is not under test
     limits = {"MICROCLEAR_RATE_LIMIT_PER_SECOND": "1000", "MICROCLEAR_RATE_LIMIT_BURST": "1000"}
-    with running_server(database, admin_token=ADMIN, cwd=tmp_path, **limits) as s:
+    tmp = tmp_path_factory.mktemp("money")
+    with running_server(module_database, admin_token=ADMIN, cwd=tmp, **limits) as s:
         yield s
 
 

@@ -104,7 +104,13 @@ def _build_and_install(tmp: Path) -> Path:
     (site / "_microclear_test_deps.pth").write_text("".join(f"{p}\n" for p in deps), encoding="utf-8")
     # the compiled kernels into the installed package's numba cache, as the image's build does
     # (Dockerfile): compiling them is ~27 s of CPU, which under make test's parallel workers could
-    # run a first `microclear clear` past its 60 s timeout; the tests load them from the cache
+    # run a first `microclear clear` past its 60 s timeout; the tests load them from the cache.
+    # The checkout's cache (make test's warm-up) is seeded first: numba keys an entry by its source
+    # file's content, which the wheel copies, and compiles anew whatever it finds missing or stale
+    cache = site / "solver" / "__pycache__"
+    cache.mkdir(exist_ok=True)
+    for entry in (ROOT / "solver" / "__pycache__").glob("*.nb[ic]"):
+        shutil.copy2(entry, cache / entry.name)
     warm = [str(venv / "bin" / "python"), "-c", "import solver; assert solver.warm_kernels()"]
     _ok(subprocess.run(warm, env=_outside_env(), cwd=tmp, capture_output=True, text=True, timeout=600))
     return venv
