@@ -127,7 +127,7 @@ def _warm_blas() -> None:
     calls exit(1) itself — a solve over its allowance must fail in numpy (MemoryError), not there."""
     import numpy as np
 
-    from solver.engine import one_blas_thread
+    from solver.kernels import one_blas_thread
 
     a = np.ones((256, 256)) / 256.0
     spd = a @ a.T + np.eye(256)

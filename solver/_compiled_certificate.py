@@ -7,7 +7,7 @@ form than the engine's (:mod:`solver._compiled`: S_t⁻¹ and P_t = Q + AᵀP_{t
 Cholesky factors L_t of S_t, forward and back substitution, the Joseph form of the update — the
 certificate's independence from the engine is the point.  The numpy code stays the reference
 (tests/solver/test_compiled_certificate.py compares the two); :mod:`solver.certificate` picks
-this kernel when :func:`solver.engine.compiled_kernels` is true.  Compiled once into numba's
+this kernel when :func:`solver.kernels.compiled_kernels` is true.  Compiled once into numba's
 persistent cache (``cache=True``) and loaded by :func:`warm`.  No fastmath: the sums keep their
 order, so the result differs from numpy's by rounding only.
 """

@@ -56,8 +56,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from .engine import compiled_kernels, einsum, kernel_array, lane_padding, soa, warm_engine_kernels
+from .engine import warm_engine_kernels
 from .errors import InvalidMarketError, NumericalError
+from .kernels import compiled_kernels, einsum, kernel_array, lane_padding, soa
 from .lq import Group, LQProblem, build, grid_flows, pad_groups
 from .model import FloatArray, Market
 from .result import CERT_TOL, PRICE_TOL, RULES, Certificate
@@ -147,7 +148,7 @@ def _respond_group(
     (the sums of ∂D_t/∂λ_t are zeros unless ``sensitivity``).
 
     By the compiled kernel (:mod:`solver._compiled_certificate`) when
-    :func:`solver.engine.compiled_kernels` is true, else by :func:`_respond_group_numpy`, the
+    :func:`solver.kernels.compiled_kernels` is true, else by :func:`_respond_group_numpy`, the
     reference: the same recursion either way.
     """
     if compiled_kernels():
@@ -163,7 +164,7 @@ CHUNK = 128
 
 
 def _with_lanes(M: FloatArray, eye: bool = False) -> FloatArray:
-    """A structure-of-arrays stack (..., k) extended by :func:`solver.engine.lane_padding` zero
+    """A structure-of-arrays stack (..., k) extended by :func:`solver.kernels.lane_padding` zero
     agents (identities if ``eye``), as the engine pads its compiled blocks: with A = B = Q = Q_T =
     H = 0 and R = I their response and D_t terms are exactly 0, and the compiled loops over the
     agents run at full vector width."""

@@ -38,9 +38,10 @@ from dataclasses import replace
 import numpy as np
 from numpy.typing import ArrayLike
 
-from .engine import one_blas_thread, solve_dual
+from .engine import solve_dual
 from .equilibrium import assemble
 from .errors import InvalidMarketError, NumericalError
+from .kernels import one_blas_thread
 from .lq import LQProblem
 from .model import FloatArray
 from .result import ClearingResult, SolverInfo

@@ -21,7 +21,7 @@ import numpy as np
 
 from .affordability import over_threshold
 from .certificate import certify_problem
-from .engine import compiled_kernels, kernel_array
+from .kernels import compiled_kernels, kernel_array
 from .lq import Group, LQProblem, grid_flows
 from .model import FloatArray
 from .result import AgentOutcome, ClearingResult, EquilibriumCheck, GridExchange, KKTResiduals, SolverInfo
@@ -55,7 +55,7 @@ def _stack(problem: LQProblem, per_agent: Sequence[FloatArray]) -> list[FloatArr
 
 def _adjoint_states(group: Group, X: FloatArray) -> FloatArray:
     """:func:`solver.riccati.adjoint_states`, by the compiled kernel
-    (:func:`solver._compiled_certificate.adjoint`) when :func:`solver.engine.compiled_kernels` is
+    (:func:`solver._compiled_certificate.adjoint`) when :func:`solver.kernels.compiled_kernels` is
     true: the one recursion over t of the stationarity check, a numpy call per interval otherwise."""
     if not compiled_kernels():
         return adjoint_states(group, X)

@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 
 import solver
+from solver.engine import newton
 from solver.errors import NumericalError
 from tests.solver.audit import CLASSES, audit_market
 
@@ -63,7 +64,7 @@ def test_an_algorithm_1_evaluation_falls_back_to_the_certified_reference_as_clea
     from tests.solver.markets import random_market
     from tests.solver.test_engine import force_newton_iteration_limit
 
-    monkeypatch.setattr(solver.engine, "FLOOR_FACTOR", 0.0)
+    monkeypatch.setattr(newton, "FLOOR_FACTOR", 0.0)
     market = audit_market("cond_r", 8)
     direct = solver.clear(market.with_uniform_q(0.5))
     assert direct.certificate.certified

@@ -18,6 +18,7 @@ import numpy as np
 import pytest
 
 import solver
+from solver import kernels
 from solver.certificate import _respond, certify_problem
 from solver.clearing import solve_lq
 from solver.lq import Group, LQProblem, build
@@ -170,9 +171,8 @@ def test_padding_small_groups_into_one_batch_changes_nothing(
     """Small groups run as one zero-padded batch of the largest shape; each group alone gives the same.
     (On the numpy kernels: the compiled certificate never pads.)"""
     import solver.certificate as certificate
-    import solver.engine
 
-    monkeypatch.setattr(solver.engine, "KERNELS", "numpy")
+    monkeypatch.setattr(kernels, "KERNELS", "numpy")
     lam = solve_lq(problem).prices
     padded, demand, sens = _respond(problem, lam)
     monkeypatch.setattr(certificate, "SMALL_GROUP", 0)

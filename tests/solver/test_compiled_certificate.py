@@ -17,7 +17,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from solver import certificate, engine
+from solver import certificate, engine, kernels
 from solver.certificate import certify_problem
 from solver.errors import NumericalError
 from solver.lq import LQProblem, build
@@ -106,7 +106,7 @@ def test_compiled_adjoint_matches_numpy(name: str, problem: LQProblem, monkeypat
     from solver import equilibrium
     from solver.riccati import adjoint_states
 
-    monkeypatch.setattr(engine, "KERNELS", "compiled")
+    monkeypatch.setattr(kernels, "KERNELS", "compiled")
     sol = engine.solve_dual(problem)
     assert sol.stacked is not None
     rng = np.random.default_rng(len(name))
@@ -133,9 +133,9 @@ def test_compiled_certificate_respond_matches_numpy(
 ) -> None:
     """The whole market: numpy pads the small groups together, compiled runs each alone; same answer."""
     lam = _prices(problem, 1)[1]
-    monkeypatch.setattr(engine, "KERNELS", "numpy")
+    monkeypatch.setattr(kernels, "KERNELS", "numpy")
     br, demand, sens = certificate._respond(problem, lam)
-    monkeypatch.setattr(engine, "KERNELS", "compiled")
+    monkeypatch.setattr(kernels, "KERNELS", "compiled")
     assert engine.compiled_kernels()
     brc, demandc, sensc = certificate._respond(problem, lam)
     for (X, U), (Xc, Uc) in zip(br, brc, strict=True):
@@ -146,15 +146,15 @@ def test_compiled_certificate_respond_matches_numpy(
     _close(sensc, sens)
 
 
-@pytest.mark.parametrize("kernels", ["numpy", "compiled"])
+@pytest.mark.parametrize("which", ["numpy", "compiled"])
 @pytest.mark.parametrize(("name", "problem"), CASES, ids=[n for n, _ in CASES])
 def test_certificate_respond_without_sensitivity_is_the_same_response(
-    name: str, problem: LQProblem, kernels: str, monkeypatch: pytest.MonkeyPatch
+    name: str, problem: LQProblem, which: str, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     """The exact complementarity test's evaluation (``sensitivity=False``, no ∂D_t/∂λ_t recursion)
     gives the same schedules and D_t as the full one, bit for bit, on either kernels."""
     lam = _prices(problem, 1)[1]
-    monkeypatch.setattr(engine, "KERNELS", kernels)
+    monkeypatch.setattr(kernels, "KERNELS", which)
     br, demand, _ = certificate._respond(problem, lam)
     lean, demand_lean, sens_lean = certificate._respond(problem, lam, sensitivity=False)
     for (X, U), (Xl, Ul) in zip(br, lean, strict=True):
@@ -183,9 +183,9 @@ def test_compiled_certificate_not_positive_definite_raises_on_both_paths(m: int)
 
 def _certify_both(problem: LQProblem, prices: np.ndarray, monkeypatch: pytest.MonkeyPatch) -> certificate.Certificate:
     """certify_problem on the numpy and the compiled path, compared; the compiled certificate."""
-    monkeypatch.setattr(engine, "KERNELS", "numpy")
+    monkeypatch.setattr(kernels, "KERNELS", "numpy")
     ref, _ = certify_problem(problem, prices)
-    monkeypatch.setattr(engine, "KERNELS", "compiled")
+    monkeypatch.setattr(kernels, "KERNELS", "compiled")
     got, _ = certify_problem(problem, prices)
     assert got.certified == ref.certified
     if ref.max_residual > 1e-9:  # where the largest residual is rounding, its place is too
@@ -241,7 +241,7 @@ def test_compiled_certificate_gives_the_same_verdict(
 
 def test_compiled_certificate_warm(monkeypatch: pytest.MonkeyPatch) -> None:
     """Compiled (or loaded from numba's cache) when the compiled kernels are on; nothing when they are off."""
-    monkeypatch.setattr(engine, "KERNELS", "compiled")
+    monkeypatch.setattr(kernels, "KERNELS", "compiled")
     assert certificate.warm_certificate_kernels() is True
-    monkeypatch.setattr(engine, "KERNELS", "numpy")
+    monkeypatch.setattr(kernels, "KERNELS", "numpy")
     assert certificate.warm_certificate_kernels() is False

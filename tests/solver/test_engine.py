@@ -12,6 +12,8 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 import solver
+import solver.engine.newton
+import solver.kernels
 from solver.clearing import solve_lq
 from solver.engine import KKT_TOL, _Dual, kkt_residual, solve_dual
 from solver.lq import LQProblem, build
@@ -343,7 +345,7 @@ def test_ill_conditioned_agents_clear_on_newton_down_to_their_rounding_floor(
 
     if kernels == "compiled":
         pytest.importorskip("numba")
-    monkeypatch.setattr(solver.engine, "KERNELS", "numpy" if kernels == "numpy" else "auto")
+    monkeypatch.setattr(solver.kernels, "KERNELS", "numpy" if kernels == "numpy" else "auto")
     # how many seeds stop at the floor depends on the CPU's rounding, so that is not asserted
     for seed in ILL_SEEDS:
         assert_certified_near_the_target(solver.clear(ill_conditioned_agent(seed)))
@@ -367,7 +369,7 @@ def test_the_audit_market_neither_engine_could_clear_is_cleared_at_its_rounding_
 
     if kernels == "compiled":
         pytest.importorskip("numba")
-    monkeypatch.setattr(solver.engine, "KERNELS", "numpy" if kernels == "numpy" else "auto")
+    monkeypatch.setattr(solver.kernels, "KERNELS", "numpy" if kernels == "numpy" else "auto")
     market = audit_market("cond_r", 3)
     r = solver.clear(market)
     assert_certified_near_the_target(r)
@@ -387,7 +389,7 @@ def test_more_audit_markets_neither_engine_could_clear_are_cleared_on_either_ker
 
     if kernels == "compiled":
         pytest.importorskip("numba")
-    monkeypatch.setattr(solver.engine, "KERNELS", "numpy" if kernels == "numpy" else "auto")
+    monkeypatch.setattr(solver.kernels, "KERNELS", "numpy" if kernels == "numpy" else "auto")
     assert_certified_near_the_target(solver.clear(audit_market("cond_r", seed)))
 
 
@@ -411,7 +413,7 @@ def test_a_rounding_floor_stop_the_certificate_refuses_falls_back_to_the_referen
         stalled(self, *args)
         return self.reached
 
-    monkeypatch.setattr(solver.engine, "FLOOR_FACTOR", 1e30)
+    monkeypatch.setattr(solver.engine.newton, "FLOOR_FACTOR", 1e30)
     monkeypatch.setattr(_Floor, "stalled", at_once)
     sol = solve_dual(build(market))
     assert sol.rounding_floor and sol.iterations == 0 and not np.any(sol.prices)
@@ -484,11 +486,11 @@ def test_without_its_residual_rule_the_engine_fails_or_is_right_never_wrong(monk
     :func:`solver.clear` falls back from, or returns the right prices."""
     import solver.engine
 
-    monkeypatch.setattr(solver.engine, "KERNELS", "numpy")
+    monkeypatch.setattr(solver.kernels, "KERNELS", "numpy")
     market = ill_conditioned_agent(5)
     newton = solver.clear(market)
-    monkeypatch.setattr(solver.engine, "VALUE_NOISE", 0.0)
-    monkeypatch.setattr(solver.engine, "FLOOR_FACTOR", 0.0)
+    monkeypatch.setattr(solver.engine.newton, "VALUE_NOISE", 0.0)
+    monkeypatch.setattr(solver.engine.newton, "FLOOR_FACTOR", 0.0)
     try:
         sol = solve_dual(build(market))
     except solver.NumericalError as exc:

@@ -8,7 +8,8 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from solver import engine, warm_kernels
+from solver import engine, kernels, warm_kernels
+from solver.engine import dual
 from solver.lq import Group, LQProblem, build
 from tests.solver import reference_kernels as ref
 from tests.solver.battery import battery_market
@@ -118,12 +119,12 @@ def test_engine_compiled_kernels_match_the_numpy_kernels(name: str, problem: LQP
 def test_engine_compiled_and_numpy_kernels_give_the_same_prices(kind: str, monkeypatch: pytest.MonkeyPatch) -> None:
     """solve_dual with either kernels: the same iterations and prices to 1e-12 (issue 15, point 7)."""
     pytest.importorskip("numba")
-    monkeypatch.setattr(engine, "KERNELS", "compiled")
+    monkeypatch.setattr(kernels, "KERNELS", "compiled")
     assert warm_kernels() is True
     problem = build(battery_market(kind, 5, n=12, N=30))
-    monkeypatch.setattr(engine, "KERNELS", "numpy")
+    monkeypatch.setattr(kernels, "KERNELS", "numpy")
     ref_sol = engine.solve_dual(problem)
-    monkeypatch.setattr(engine, "KERNELS", "compiled")
+    monkeypatch.setattr(kernels, "KERNELS", "compiled")
     sol = engine.solve_dual(problem)
     assert sol.iterations == ref_sol.iterations
     np.testing.assert_allclose(sol.prices, ref_sol.prices, rtol=0, atol=1e-12 * float(np.max(ref_sol.prices)))
@@ -148,14 +149,14 @@ def test_the_numpy_engine_pads_small_groups_together_and_the_answer_does_not_cha
     """On the numpy kernels, small groups of different shapes are solved as one zero-padded batch
     (numpy's cost is per call there); prices and every agent's schedule, cut back to its own
     (d, m), are those of solving each group on its own."""
-    monkeypatch.setattr(engine, "KERNELS", "numpy")
+    monkeypatch.setattr(kernels, "KERNELS", "numpy")
     shapes = ((3, 2), (2, 1), (1, 1), (4, 3), (3, 3), (2, 4))
     problem = build(random_market(5, n=18, N=20, shapes=shapes, supply_scale=0.3))
     batches = engine._merged(problem.groups)
     assert len(batches) < len(problem.groups)
     assert sorted(g.k for _, members in batches for g in members) == sorted(g.k for g in problem.groups)
     padded = engine.solve_dual(problem)
-    monkeypatch.setattr(engine, "_merged", lambda groups: [(g, [g]) for g in groups])
+    monkeypatch.setattr(dual, "_merged", lambda groups: [(g, [g]) for g in groups])
     alone = engine.solve_dual(problem)
     _assert_same_solution(padded, alone, prices=1e-10, schedules=1e-9)
     assert padded.stacked is not None
@@ -185,11 +186,11 @@ def test_the_compiled_kernels_divide_by_zero_as_numpy_does(shape: tuple[int, int
 
 
 def test_compiled_blocks_padded_to_whole_lanes_change_nothing(monkeypatch: pytest.MonkeyPatch) -> None:
-    """The compiled kernels' blocks of 37 agents run as 40 (engine.LANES): the 3 added agents have
+    """The compiled kernels' blocks of 37 agents run as 40 (kernels.LANES): the 3 added agents have
     exactly zero gains, states, inputs, value and resource use, and the prices, iterations and every
     real agent's schedule are those of the unpadded blocks (to rounding: sums run in another order)."""
     pytest.importorskip("numba")
-    monkeypatch.setattr(engine, "KERNELS", "compiled")
+    monkeypatch.setattr(kernels, "KERNELS", "compiled")
     assert warm_kernels() is True
     problem = build(random_market(8, n=111, N=30, shapes=((6, 4), (3, 2), (2, 1)), supply_scale=0.3))
     assert [g.k for g in problem.groups] == [37, 37, 37]
@@ -205,7 +206,7 @@ def test_compiled_blocks_padded_to_whole_lanes_change_nothing(monkeypatch: pytes
     for G, X, U, W in zip(pt.gains, pt.X, pt.U, pt.W, strict=True):
         for part in (G.K, G.kff, G.value, X, U, W):
             assert not np.any(part[..., 37:])
-    monkeypatch.setattr(engine, "LANES", 1)
+    monkeypatch.setattr(kernels, "LANES", 1)
     assert [D.group.k for D in engine._Dual(problem).data] == [37, 37, 37]
     alone = engine.solve_dual(problem)
     assert padded.iterations == alone.iterations
@@ -250,7 +251,7 @@ def test_no_clearing_compiles_a_kernel_signature_the_warm_up_did_not(monkeypatch
     from tests.solver.markets import ill_conditioned_agent
 
     pytest.importorskip("numba")
-    monkeypatch.setattr(engine, "KERNELS", "auto")
+    monkeypatch.setattr(kernels, "KERNELS", "auto")
     assert warm_kernels()
     warmed = _compiled_signatures()
     single = ill_conditioned_agent(0)  # one agent, m = 3
