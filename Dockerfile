@@ -32,12 +32,13 @@ ENV PYTHONDONTWRITEBYTECODE=1 \
 
 WORKDIR /app
 
-# dependencies first: this layer is rebuilt only when pyproject.toml changes
-COPY pyproject.toml README.md /tmp/deps/
+# dependencies first, at the versions the repository pins (requirements/constraints.txt): this
+# layer is rebuilt only when pyproject.toml or the pins change
+COPY pyproject.toml README.md requirements/constraints.txt /tmp/deps/
 RUN cd /tmp/deps \
     && mkdir -p solver service \
     && touch solver/__init__.py service/__init__.py \
-    && pip install '.[postgres,fast]' \
+    && pip install -c constraints.txt '.[postgres,fast]' \
     && pip uninstall -y microclear \
     && rm -rf /tmp/deps
 

@@ -19,20 +19,30 @@ SERIAL_FILES := $(shell grep -rl --include='test_*.py' 'mark\.serial' tests)
 STAMP := $(VENV)/.installed
 # microclear with its runtime dependencies only (make demo): no playwright, schemathesis, mypy
 DEMO_STAMP := $(VENV)/.installed-demo
+# every package's pinned version (pip constraints; `make lock` resolves them again)
+LOCK := requirements/constraints.txt
 
-.PHONY: demo test test-fast lint typecheck pytest bench bench-service bench-closed-loop clean
+.PHONY: demo test test-fast lint typecheck pytest bench bench-service bench-closed-loop lock clean
 
-$(STAMP): pyproject.toml
+$(STAMP): pyproject.toml $(LOCK)
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
-	$(BIN)/python -m pip install --quiet --no-compile -e '.[test]'
+	$(BIN)/python -m pip install --quiet --no-compile -c $(LOCK) -e '.[test]'
 	touch $(STAMP)
 
-$(DEMO_STAMP): pyproject.toml
+$(DEMO_STAMP): pyproject.toml $(LOCK)
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
-	$(BIN)/python -m pip install --quiet -e .
+	$(BIN)/python -m pip install --quiet -c $(LOCK) -e .
 	touch $(DEMO_STAMP)
+
+# the newest versions pyproject.toml's ranges allow, resolved in a fresh venv, written to $(LOCK)
+lock:
+	rm -rf .lock-venv && $(PYTHON) -m venv .lock-venv
+	.lock-venv/bin/python -m pip install --quiet --upgrade pip
+	.lock-venv/bin/python -m pip install --quiet '.[test,postgres,fast]'
+	{ sed -n '/^#/p' $(LOCK); .lock-venv/bin/python -m pip freeze --exclude microclear; } > $(LOCK).new
+	mv $(LOCK).new $(LOCK) && rm -rf .lock-venv
 
 # these write bytecode even where PYTHONDONTWRITEBYTECODE=1 (the warm-up's caches need it)
 test test-fast bench demo: export PYTHONDONTWRITEBYTECODE =
