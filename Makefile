@@ -22,7 +22,7 @@ DEMO_STAMP := $(VENV)/.installed-demo
 # every package's pinned version (pip constraints; `make lock` resolves them again)
 LOCK := requirements/constraints.txt
 
-.PHONY: demo test test-fast lint typecheck pytest bench bench-service bench-closed-loop lock clean
+.PHONY: demo test test-fast coverage lint typecheck pytest bench bench-service bench-closed-loop lock clean
 
 $(STAMP): pyproject.toml $(LOCK)
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -65,6 +65,11 @@ test-fast: $(STAMP)
 	($(WARM_UP)) & warming=$$!; $(BIN)/mypy solver service tests; typed=$$?; wait $$warming && exit $$typed
 	$(BIN)/python -m pytest -q -n $(PYTEST_WORKERS) --dist worksteal -m "not slow and not serial" --durations=20
 	$(BIN)/python -m pytest -q -m "serial and not slow" --durations=20 $(SERIAL_FILES)
+
+# line coverage of solver/ and service/ by the in-process tests, held to pyproject.toml's floor
+coverage: $(STAMP)
+	$(BIN)/python -m pytest -q -n $(PYTEST_WORKERS) --dist worksteal -m "not serial" --cov --cov-report=term \
+	    tests/solver tests/service tests/api
 
 bench: $(STAMP)
 	$(BIN)/python bench/run_all.py
