@@ -69,12 +69,9 @@ def main() -> None:
     parser.add_argument("--agents", type=int, default=300)
     parser.add_argument("--horizon", type=int, default=96)
     parser.add_argument("--submissions", type=int, default=40)
-    parser.add_argument("--solve-nice", type=int, default=None, help="MICROCLEAR_SOLVE_NICE (default: the service's)")
     args = parser.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         limits = {"MICROCLEAR_RATE_LIMIT_PER_SECOND": "100000", "MICROCLEAR_RATE_LIMIT_BURST": "100000"}
-        if args.solve_nice is not None:
-            limits["MICROCLEAR_SOLVE_NICE"] = str(args.solve_nice)
         procs, url = start_server(Path(tmp), TOKEN, limits)
         try:
             with httpx.Client(base_url=url, headers={"Authorization": f"Bearer {TOKEN}"}, timeout=600) as c:

@@ -96,9 +96,6 @@ class Settings(BaseSettings):
     #: CPU time one solve may use (RLIMIT_CPU, all its threads); past it the job fails
     #: ``resources-exceeded`` (cpu); None: no limit
     solve_cpu_seconds: float | None = Field(default=1200.0, gt=0)
-    #: steps of CPU priority (nice) a solve process runs below the API and worker: while solves
-    #: hold every core, requests are still served first; 0: the same priority
-    solve_nice: int = Field(default=10, ge=0, le=19)
     #: a solve still running solver_time_limit_seconds + this many seconds after it started is
     #: killed (the solver's own check runs only between evaluations): ``solver-failure`` time_limit
     solve_grace_seconds: float = Field(default=2.0, ge=0)

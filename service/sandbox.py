@@ -12,9 +12,6 @@ job and nothing else:
 * **CPU time** — each call may use ``cpu_seconds`` (``MICROCLEAR_SOLVE_CPU_SECONDS``) of CPU
   time (``RLIMIT_CPU``, reset per call); beyond, the kernel ends the child with SIGXCPU:
   :class:`ResourcesExceeded` (``resource = "cpu"``);
-* **CPU priority** — the child runs ``nice`` (``MICROCLEAR_SOLVE_NICE``) steps below the
-  process that started the pool, so that while solves hold every core the API's requests (an
-  enqueue, a read) are still scheduled first; on an otherwise idle machine a solve is as fast;
 * **wall time** — the parent kills the child at the call's deadline, whatever the solve
   is doing (the δ_max bisection checks its own time limit only between evaluations):
   :class:`WallTimeExceeded`.
@@ -101,12 +98,10 @@ class ChildFailed(SandboxError):
 
 @dataclass(frozen=True)
 class Limits:
-    """A child's allowances: bytes of address space beyond its start, CPU seconds per call, and
-    how many steps of CPU priority (``nice``) it runs below its parent."""
+    """A child's allowances: bytes of address space beyond its start, CPU seconds per call."""
 
     memory_bytes: int | None = None
     cpu_seconds: float | None = None
-    nice: int = 0
 
 
 # --- the child ---------------------------------------------------------------------------
@@ -146,8 +141,6 @@ def _child_main(conn: Connection, limits: Limits) -> None:
     ``("raised", exc)``, with ``("event", ...)`` messages while ``fn`` runs."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent decides when a child ends
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
-    if limits.nice > 0:
-        os.nice(limits.nice)  # lowering one's own priority needs no privilege
     # the compiled kernels (when numba is installed), loaded in the forkserver and inherited here:
     # before any call, and before the memory limit counts them
     import service.kernels  # noqa: F401
@@ -395,10 +388,7 @@ class SolvePool:
 
 def pool_for(settings: Settings, size: int) -> SolvePool:
     """A pool of ``size`` children with the settings' limits (``MICROCLEAR_SOLVE_*``)."""
-    limits = Limits(
-        memory_bytes=settings.solve_memory_bytes, cpu_seconds=settings.solve_cpu_seconds, nice=settings.solve_nice
-    )
-    return SolvePool(size, limits)
+    return SolvePool(size, Limits(memory_bytes=settings.solve_memory_bytes, cpu_seconds=settings.solve_cpu_seconds))
 
 
 def wall_seconds(settings: Settings) -> float | None:

@@ -36,12 +36,6 @@ def loaded(emit: Emit, names: list[str]) -> list[str]:
     return [name for name in names if name in sys.modules]
 
 
-def niceness(emit: Emit) -> int:
-    import os
-
-    return os.getpriority(os.PRIO_PROCESS, 0)
-
-
 def refuse(emit: Emit) -> None:
     raise ProblemError(422, "invalid-market", "agent 'b1': H is not SPD", rule="positive_definite", agent="b1")
 
@@ -65,20 +59,6 @@ def test_a_child_starts_with_the_solver_and_cvxpy_imported(pool: SolvePool) -> N
     pool's forkserver preloads it, so a job that falls back pays no import and the memory
     allowance is on top of it."""
     assert pool.run(loaded, ["solver", "solver.welfare", "cvxpy"]) == ["solver", "solver.welfare", "cvxpy"]
-
-
-def test_a_child_runs_its_nice_steps_below_the_parent() -> None:
-    """While solves hold every core, the API's requests are scheduled before them (finding 7 of
-    issue 31): a child runs ``Limits.nice`` steps of CPU priority below the process that started it."""
-    import os
-
-    parent = os.getpriority(os.PRIO_PROCESS, 0)
-    p = SolvePool(1, Limits(nice=7))
-    try:
-        assert p.run(niceness) == min(parent + 7, 19)
-    finally:
-        p.stop()
-    assert os.getpriority(os.PRIO_PROCESS, 0) == parent  # the parent's own priority is unchanged
 
 
 def test_a_problem_raised_in_the_child_is_raised_in_the_parent_whole(pool: SolvePool) -> None:
