@@ -27,3 +27,12 @@ def module_database(request: pytest.FixtureRequest, tmp_path_factory: pytest.Tem
     else:
         with request.getfixturevalue("postgres_server").database() as url:
             yield url
+
+
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    """Every test in this directory starts real servers or subprocesses: all are ``slow``, so
+    ``make test-fast`` (``-m "not slow"``) runs the in-process tests only."""
+    here = Path(__file__).parent
+    for item in items:
+        if item.path.is_relative_to(here):
+            item.add_marker(pytest.mark.slow)
