@@ -17,7 +17,7 @@ from pathlib import Path
 from fastapi import APIRouter, Request, Response
 from fastapi.responses import HTMLResponse
 
-import service.domain.dashboards as views
+import service.domain.dashboards as dashboards
 from service.problems import not_found
 from service.schemas import DashboardRead
 from service.web.deps import POLLED, CallerDep
@@ -117,7 +117,7 @@ def _matches(if_none_match: str | None, tag: str) -> bool:
 async def dashboard_data(community_id: int, caller: CallerDep, request: Request) -> Response:
     """The dashboard's data as the caller may see it, with a strong ETag (the SHA-256 of the JSON):
     a poll that sends it back in ``If-None-Match`` gets 304 and no body while nothing changed."""
-    data = await caller.read(lambda s, p: views.dashboard_data(s, p, community_id))
+    data = await caller.read(lambda s, p: dashboards.dashboard_data(s, p, community_id))
     body = data.model_dump_json().encode()
     tag = f'"{hashlib.sha256(body).hexdigest()[:32]}"'
     # the body depends on the caller's token and, compressed, on Accept-Encoding

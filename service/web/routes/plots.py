@@ -14,8 +14,8 @@ from typing import Annotated, Any
 from fastapi import APIRouter, Query, Response
 from sqlalchemy.orm import Session
 
-import service.domain.dashboards as views
-import service.domain.plot_formats as plots
+import service.domain.dashboards as dashboards
+import service.domain.plot_formats as plot_formats
 from service.domain.auth import Principal
 from service.schemas import TimeZoneName
 from service.web.deps import CallerDep
@@ -36,7 +36,7 @@ TimeZone = Annotated[
 
 def _image(fmt: str, *, description: str) -> dict[int | str, dict[str, Any]]:
     return {
-        200: {"content": {plots.media_type(fmt): {}}, "description": description},
+        200: {"content": {plot_formats.media_type(fmt): {}}, "description": description},
         403: PROBLEM,
         404: PROBLEM,
         409: {**PROBLEM, "description": "the run has not succeeded (no prices yet)"},
@@ -52,7 +52,7 @@ def _add_plot(name: str, fmt: str, plot: Plot, *, summary: str, description: str
 
     async def endpoint(run_id: int, caller: CallerDep, tz: TimeZone = None) -> Response:
         body = await caller.read(lambda s, p: plot(s, p, run_id, fmt, tz))
-        return Response(body, media_type=plots.media_type(fmt), headers=CACHE)
+        return Response(body, media_type=plot_formats.media_type(fmt), headers=CACHE)
 
     router.add_api_route(
         f"/clearings/{{run_id}}/{name}.{fmt}",
@@ -71,19 +71,23 @@ _PRICES = (
 )
 for _fmt in ("svg", "png"):
     _add_plot(
-        "prices", _fmt, views.prices_plot, summary=f"The run's price trajectory as {_fmt.upper()}", description=_PRICES
+        "prices",
+        _fmt,
+        dashboards.prices_plot,
+        summary=f"The run's price trajectory as {_fmt.upper()}",
+        description=_PRICES,
     )
 _add_plot(
     "schedule",
     "svg",
-    views.schedule_plot,
+    dashboards.schedule_plot,
     summary="Each agent's energy use and trade per interval as SVG (an agent sees only its own)",
     description="h_i(t) and e_i(t), kWh per interval, one line per visible agent",
 )
 _add_plot(
     "payments",
     "svg",
-    views.payments_plot,
+    dashboards.payments_plot,
     summary="Each building's payment per interval and its total as SVG (an agent sees only its own)",
     description="λ*_t·e_i(t) in the community's currency (> 0 paid to the building), one colour per building",
 )
