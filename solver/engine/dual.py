@@ -12,7 +12,6 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .. import kernels
-from ..kernels import compiled_kernels
 from ..lq import Group, LQProblem, pad_groups
 from ..model import FloatArray
 from .hessian import (
@@ -158,7 +157,7 @@ class _Dual:
         box = price_box(problem)
         self.lo = box[0] if lo is None else lo
         self.hi = box[1] if hi is None else hi
-        compiled = compiled_kernels()
+        compiled = kernels.compiled_kernels()
         # the numpy kernels pay per group and interval: small groups are padded together there
         self.batches = [(g, [g]) for g in problem.groups] if compiled else _merged(problem.groups)
         blocks = [c for g, _ in self.batches for c in _chunks(g, CHUNK)]
