@@ -45,10 +45,7 @@ FLAGS = [
     "--disable-dev-shm-usage",
 ]
 
-pytestmark = [
-    pytest.mark.skipif(shutil.which(CHROMIUM) is None, reason=f"no Chromium at {CHROMIUM}"),
-    pytest.mark.slow,
-]
+pytestmark = pytest.mark.skipif(shutil.which(CHROMIUM) is None, reason=f"no Chromium at {CHROMIUM}")
 
 
 @pytest.fixture(scope="module")

@@ -32,8 +32,6 @@ from solver.shaping import FLOOR_FRACTION
 from ..service.test_webhooks import SECRET, Receiver
 from .server import Clock, Server, running_server, until
 
-pytestmark = pytest.mark.slow  # three days of quarter-hours, on both databases
-
 ADMIN = "days-admin-token"
 Q = timedelta(minutes=15)
 D1 = datetime(2027, 6, 13, 22, 0, tzinfo=UTC)  # Monday 14 June 2027, 00:00 in Berlin (+02:00)

@@ -11,9 +11,6 @@ import pytest
 
 from .server import Process, free_port, microclear, service_env
 
-#: minutes of subprocesses and servers: left out of `make test-fast`
-pytestmark = pytest.mark.slow
-
 
 def _curl_request(line: str) -> tuple[str, dict[str, str], str]:
     """(url, headers, body) of the printed ``curl -s -X POST URL -H … -H … -d BODY``."""

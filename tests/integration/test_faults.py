@@ -30,9 +30,6 @@ from service.store.models import ClearingRun, Job, WorkerHeartbeat
 
 from .server import Process, Server, database_url, microclear, service_env
 
-#: minutes of subprocesses and servers: left out of `make test-fast`
-pytestmark = pytest.mark.slow
-
 ADMIN = "faults-admin-token-0123456789"
 ADMIN_P = Principal("admin")
 TINY_AGENT = {"name": "t1", "A": [[0.5]], "B": [[1.0]], "H": [[1.0]], "R": [[0.1]], "x0": [1.0], "q": 0.01}

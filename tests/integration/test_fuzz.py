@@ -38,8 +38,6 @@ from .server import ROOT, Server, microclear, service_env
 if TYPE_CHECKING:  # schemathesis names the Case of an OpenAPI operation for type checkers only
     from schemathesis.specs.openapi.schemas import OpenApiCase
 
-#: minutes of subprocesses and servers: left out of `make test-fast`
-pytestmark = pytest.mark.slow
 
 ADMIN = "fuzz-admin-token-0123456789abcdef"
 PAPER = json.loads((ROOT / "examples" / "paper_finite.json").read_text(encoding="utf-8"))

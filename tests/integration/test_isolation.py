@@ -20,7 +20,7 @@ from .server import PAPER_AGENTS, Server, running_server
 ADMIN = "isolation-admin-token"
 
 # wall-clock bounds (the time limit + 5 s, a bystander's p99 under 2 s): run alone (the serial marker)
-pytestmark = [pytest.mark.slow, pytest.mark.serial]
+pytestmark = pytest.mark.serial
 
 
 def _community(c: httpx.Client, name: str, agents: list[dict[str, Any]], horizon: int) -> int:

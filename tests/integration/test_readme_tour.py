@@ -23,9 +23,6 @@ from dateutil.parser import isoparse
 from .server import ROOT, Process, free_port, service_env
 from .test_demo import _serve_until_ready, _wait_for_curl
 
-#: minutes of subprocesses and servers: left out of `make test-fast`
-pytestmark = pytest.mark.slow
-
 ADMIN = "tour-admin-token"
 
 

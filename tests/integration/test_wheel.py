@@ -31,9 +31,6 @@ from tests.clocks import hour_start_offset
 
 from .server import free_port
 
-#: minutes of subprocesses and servers: left out of `make test-fast`
-pytestmark = pytest.mark.slow
-
 ROOT = Path(__file__).resolve().parents[2]
 PAPER = ROOT / "examples" / "paper_finite.json"
 PACKAGED_PAPER = ROOT / "service" / "cli" / "paper_finite.json"
