@@ -54,10 +54,15 @@ own interval's scale and is refused.
 
 from __future__ import annotations
 
-import numpy as np
+from collections.abc import Mapping, Sequence
 
+import numpy as np
+from numpy.typing import ArrayLike
+
+from .device_certificate import certify_devices
 from .engine import warm_engine_kernels
 from .errors import InvalidMarketError, NumericalError
+from .interior import BoundMultipliers
 from .kernels import compiled_kernels, einsum, kernel_array, lane_padding, soa
 from .lq import Group, LQProblem, build, grid_flows, pad_groups
 from .model import FloatArray, Market
@@ -475,8 +480,20 @@ def certify_problem(
     return cert, br
 
 
-def certify(market: Market, prices: FloatArray, *, tol: float = CERT_TOL) -> Certificate:
+def certify(
+    market: Market,
+    prices: FloatArray,
+    *,
+    tol: float = CERT_TOL,
+    schedules: Sequence[ArrayLike] | None = None,
+    multipliers: Sequence[Mapping[str, ArrayLike] | None] | None = None,
+) -> Certificate:
     """Certify prices λ for ``market``: Definition 1 checked per interval (module docstring).
+
+    A market with devices (bounds or a linear resource term, docs/devices.md) is certified
+    from its ``schedules`` (each agent's inputs u_i(t), (N, m_i), market order, as
+    ``AgentOutcome.inputs``) and their bound ``multipliers`` (``AgentOutcome.bound_multipliers``,
+    None for an agent without bounds) with the prices: :func:`solver.device_certificate.certify_devices`.
 
     ``prices`` has one value per interval: N for a finite market; for an infinite-horizon
     market any length T, checked on the truncation over T intervals with terminal cost
@@ -485,11 +502,78 @@ def certify(market: Market, prices: FloatArray, *, tol: float = CERT_TOL) -> Cer
     :class:`Certificate`; never raises for wrong prices, only for a wrong length.
     """
     lam = np.asarray(prices, dtype=np.float64).reshape(-1)
+    if market.has_devices:
+        return _certify_devices(market, lam, schedules, multipliers, tol=tol)
+    if schedules is not None or multipliers is not None:
+        raise InvalidMarketError(
+            "schedules and multipliers are for a market with devices; this one is certified from its prices alone",
+            field="schedules",
+            rule="devices_only",
+        )
     if market.infinite:
         problem = build(market, lam.size, terminal=[lqr_gain(a).P for a in market.agents])
     else:
         problem = build(market)
     return certify_problem(problem, lam, tol=tol)[0]
+
+
+def _certify_devices(
+    market: Market,
+    lam: FloatArray,
+    schedules: Sequence[ArrayLike] | None,
+    multipliers: Sequence[Mapping[str, ArrayLike] | None] | None,
+    *,
+    tol: float,
+) -> Certificate:
+    """:func:`certify` of a market with devices: the schedules and multipliers checked at the boundary, then
+    :func:`solver.device_certificate.certify_devices` in deviation variables."""
+    n = market.n
+    if schedules is None or multipliers is None:
+        raise InvalidMarketError(
+            "a market with devices is certified from its prices, schedules and bound multipliers: pass "
+            "schedules= (each agent's inputs) and multipliers= (each agent's bound_multipliers)",
+            field="schedules",
+            rule="required",
+        )
+    if len(schedules) != n or len(multipliers) != n:
+        raise InvalidMarketError(
+            f"one schedule and one multiplier set per agent ({n})", field="schedules", rule="length"
+        )
+    problem = build(market)
+    T = problem.T
+    inputs: list[FloatArray] = []
+    nus = []
+    for g in problem.groups:
+        U = np.zeros((g.k, T, g.m))
+        parts = {key: np.zeros((g.k, T, g.m if key[0] == "u" else g.d)) for key in ("u_lo", "u_hi", "x_lo", "x_hi")}
+        for j, i in enumerate(g.index.tolist()):
+            name = market.agents[i].name
+            u = np.asarray(schedules[i], dtype=np.float64)
+            if u.shape != (T, g.m) or not np.all(np.isfinite(u)):
+                raise InvalidMarketError(
+                    f"agent '{name}': its schedule must be {T}×{g.m} finite numbers",
+                    agent=name,
+                    field="schedules",
+                    rule="shape",
+                )
+            U[j] = u - g.ubar[j]
+            given = multipliers[i]
+            if given is None:
+                continue
+            for key, arr in parts.items():
+                if key in given:
+                    v = np.asarray(given[key], dtype=np.float64)
+                    if v.shape != arr.shape[1:] or not np.all(np.isfinite(v)):
+                        raise InvalidMarketError(
+                            f"agent '{name}': multipliers.{key} must be {arr.shape[1]}×{arr.shape[2]} finite numbers",
+                            agent=name,
+                            field=f"multipliers.{key}",
+                            rule="shape",
+                        )
+                    arr[j] = v
+        inputs.append(U)
+        nus.append(BoundMultipliers(**parts))
+    return certify_devices(problem, lam, inputs, nus, tol=tol)[0]
 
 
 __all__ = [

@@ -41,13 +41,16 @@ from numpy.typing import ArrayLike
 from .engine import solve_dual
 from .equilibrium import assemble
 from .errors import InvalidMarketError, NumericalError
+from .interior import solve_interior
 from .kernels import one_blas_thread
 from .lq import LQProblem
 from .model import FloatArray
 from .result import ClearingResult, SolverInfo
 
-ENGINES = ("newton", "cvxpy")
+ENGINES = ("newton", "cvxpy", "interior")
 DEFAULT_ENGINE = "newton"
+#: the engine of a market with devices (bounds or a linear resource term, docs/devices.md)
+DEVICE_ENGINE = "interior"
 #: the reference engine's attempts, in order, until one certifies: (Clarabel's gap and
 #: feasibility tolerances — its default is 1e-8 —, the problem scaled per interval or not)
 REFERENCE_LADDER: tuple[tuple[float | None, bool], ...] = (
@@ -76,13 +79,23 @@ def solve_lq(
     ``time_limit``: wall-time limit in seconds; exceeding it raises ``NumericalError`` with
     status ``"time_limit"``.
     """
-    engine = engine or DEFAULT_ENGINE
+    devices = problem.has_devices
+    engine = engine or (DEVICE_ENGINE if devices else DEFAULT_ENGINE)
     if engine not in ENGINES:
         raise InvalidMarketError(
             f"unknown engine '{engine}'; choose one of {', '.join(ENGINES)}", field="engine", rule="choice"
         )
+    if devices and engine == "newton":
+        raise InvalidMarketError(
+            "the newton engine does not model bounds or a linear resource term; a market with devices is cleared "
+            "by the interior engine (or the cvxpy reference), docs/devices.md",
+            field="engine",
+            rule="devices",
+        )
     t0 = time.perf_counter()
     grid = problem.grid
+    if engine == "interior":
+        return _interior(problem, price_threshold=price_threshold, time_limit=time_limit, t0=t0)
     if engine == "newton":
         try:
             dual = solve_dual(problem, warm_start=warm_start, time_limit=time_limit)
@@ -123,6 +136,41 @@ def solve_lq(
             return _fallback(problem, failure, price_threshold=price_threshold, time_limit=time_limit, t0=t0)
         return result
     return _reference(problem, price_threshold=price_threshold, time_limit=time_limit, t0=t0)
+
+
+def _interior(
+    problem: LQProblem, *, price_threshold: float | None, time_limit: float | None, t0: float
+) -> ClearingResult:
+    """The ``"interior"`` engine (:mod:`solver.interior`), certified on its prices, schedules and bound multipliers."""
+    sol = solve_interior(problem, time_limit=time_limit)
+    detail: dict[str, object] = {"residual": sol.residual}
+    flows = None
+    if problem.grid is not None:
+        detail["grid_method"] = "interior"
+        assert sol.import_energy is not None and sol.export_energy is not None
+        flows = (sol.import_energy, sol.export_energy)
+    info = SolverInfo(
+        engine="interior", status=sol.status, iterations=sol.iterations, seconds=time.perf_counter() - t0, detail=detail
+    )
+    result = assemble(
+        problem,
+        [],
+        [],
+        sol.prices,
+        info,
+        price_threshold=price_threshold,
+        flows=flows,
+        stacked=(sol.states, sol.inputs),
+        # without devices the verdict is the prices' own (solver.certify): the agents' best responses
+        # recomputed by Riccati, whatever engine found the prices
+        multipliers=sol.multipliers if problem.has_devices else None,
+    )
+    if not result.certificate.certified:
+        raise NumericalError(
+            f"the interior-point engine's prices are not certified: {result.certificate.summary()}",
+            status="not_certified",
+        )
+    return result
 
 
 def _fallback(
@@ -193,7 +241,14 @@ def _reference(
         # the certificate, not Clarabel's status, is the judge: certified prices are "optimal"
         info = SolverInfo(engine="cvxpy", status="optimal", iterations=sol.iterations, seconds=seconds, detail=detail)
         result = assemble(
-            problem, sol.states, sol.inputs, sol.prices, info, price_threshold=price_threshold, flows=flows
+            problem,
+            sol.states,
+            sol.inputs,
+            sol.prices,
+            info,
+            price_threshold=price_threshold,
+            flows=flows,
+            multipliers=sol.multipliers,
         )
         if result.certificate.certified:
             return result

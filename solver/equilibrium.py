@@ -15,12 +15,15 @@ Every engine ends here.
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import replace
 from typing import Any
 
 import numpy as np
 
 from .affordability import over_threshold
 from .certificate import certify_problem
+from .device_certificate import certify_devices
+from .interior import BoundMultipliers
 from .kernels import compiled_kernels, kernel_array
 from .lq import Group, LQProblem, grid_flows
 from .model import FloatArray
@@ -78,6 +81,7 @@ def assemble(
     infinite: dict[str, Any] | None = None,
     flows: tuple[FloatArray, FloatArray] | None = None,
     stacked: tuple[Sequence[FloatArray], Sequence[FloatArray]] | None = None,
+    multipliers: Sequence[BoundMultipliers] | None = None,
 ) -> ClearingResult:
     """Build the ClearingResult for (X*, U*) in deviation variables and prices λ*.
 
@@ -87,6 +91,10 @@ def assemble(
     engine).  ``solver.detail["grid_method"]`` names the method in the grid exchange.
     ``stacked``: the same states and inputs already stacked per group (agents first), as the
     Newton engine returns them (:attr:`solver.engine.NewtonSolution.stacked`).
+    ``multipliers``: the bound multipliers per group of a problem with devices (docs/devices.md);
+    the verdict is then :func:`solver.device_certificate.certify_devices` on (λ, U, ν), the
+    stationarity residual its own, and the best-response diagnostics are 0 by construction (the
+    schedules are the best responses whose KKT conditions the certificate checks).
     """
     T, n = problem.T, problem.n
     lam = np.asarray(prices, dtype=np.float64)
@@ -103,12 +111,15 @@ def assemble(
         hg = resource_use(g, U)
         stage = np.einsum("kti,kti->k", X[:, :T] @ g.Q, X[:, :T]) + np.einsum("kti,kti->k", U @ g.R, U)
         term = np.einsum("ki,kij,kj->k", X[:, T], g.QT, X[:, T]) + 2.0 * np.einsum("ki,ki->k", g.qT, X[:, T])
-        effort, price, adjoint = gradient_terms(g, U, lam_pos, _adjoint_states(g, X))
-        grad_max = max(grad_max, float(np.max(np.abs(effort + price + adjoint))))
-        grad_scale = max(
-            grad_scale, float(np.max(np.abs(effort))), float(np.max(np.abs(price))), float(np.max(np.abs(adjoint)))
-        )
+        if multipliers is None:
+            effort, price, adjoint = gradient_terms(g, U, lam_pos, _adjoint_states(g, X))
+            grad_max = max(grad_max, float(np.max(np.abs(effort + price + adjoint))))
+            grad_scale = max(
+                grad_scale, float(np.max(np.abs(effort))), float(np.max(np.abs(price))), float(np.max(np.abs(adjoint)))
+            )
         h[g.index] = hg
+        if g.cost is not None:  # a device's linear input cost r_iᵀu(t), in original variables
+            stage = stage + np.einsum("kti,ki->k", U + g.ubar, g.cost)
         util[g.index] = -(stage + term)
         Xo = X + g.xref[:, None, :]
         Uo = U + g.ubar
@@ -179,21 +190,27 @@ def assemble(
         dual=dual_res / lam_scale,
         complementarity=max(float(np.max(np.abs(lam_pos * net))) / (lam_scale * escale), grid_comp / (pscale * escale)),
     )
-    # the verdict (solver.certificate) and every agent's own optimum at λ* it was computed from
-    certificate, br = certify_problem(problem, lam)
-    umax = _unit(max(float(np.max(np.abs(U))) for U in Us))
     gap = 0.0
     payoff_gap = 0.0
-    costs: list[tuple[FloatArray, FloatArray]] = []
-    for g, X, U in zip(problem.groups, Xs, Us, strict=True):
-        Ub = np.array([br[i][1] for i in g.index.tolist()])
-        Xb = np.array([br[i][0] for i in g.index.tolist()])
-        gap = max(gap, float(np.max(np.abs(Ub - U))) / umax)
-        costs.append((_own_objective(g, X, U, lam_pos), _own_objective(g, Xb, Ub, lam_pos)))
-    # each agent's gap relative to its own cost, floored at 1e-12 of the largest (a cost of 0)
-    cost_floor = 1e-12 * _unit(max(float(np.max(np.abs(js))) for js, _ in costs))
-    for js, jb in costs:
-        payoff_gap = max(payoff_gap, float(np.max((js - jb) / np.maximum(cost_floor, np.abs(js)))))
+    if multipliers is not None:
+        # the verdict on (λ*, U*, ν*): each agent's KKT conditions with its bounds, and the balance
+        certificate, _ = certify_devices(problem, lam, Us, multipliers, states=Xs)
+        assert certificate.devices is not None
+        kkt = replace(kkt, stationarity=float(np.max(certificate.devices["stationarity"], initial=0.0)))
+    else:
+        # the verdict (solver.certificate) and every agent's own optimum at λ* it was computed from
+        certificate, br = certify_problem(problem, lam)
+        umax = _unit(max(float(np.max(np.abs(U))) for U in Us))
+        costs: list[tuple[FloatArray, FloatArray]] = []
+        for g, X, U in zip(problem.groups, Xs, Us, strict=True):
+            Ub = np.array([br[i][1] for i in g.index.tolist()])
+            Xb = np.array([br[i][0] for i in g.index.tolist()])
+            gap = max(gap, float(np.max(np.abs(Ub - U))) / umax)
+            costs.append((_own_objective(g, X, U, lam_pos), _own_objective(g, Xb, Ub, lam_pos)))
+        # each agent's gap relative to its own cost, floored at 1e-12 of the largest (a cost of 0)
+        cost_floor = 1e-12 * _unit(max(float(np.max(np.abs(js))) for js, _ in costs))
+        for js, jb in costs:
+            payoff_gap = max(payoff_gap, float(np.max((js - jb) / np.maximum(cost_floor, np.abs(js)))))
     positive = lam > POSITIVE_PRICE_TOL * lam_scale
     comp = float(np.max(np.abs(net[positive]))) / escale if np.any(positive) else 0.0
     binding = positive | (np.abs(net) <= 1e-6 * escale)
@@ -206,6 +223,13 @@ def assemble(
         balance_residual=float(np.max(balance_gap)),
         complementarity_residual=comp,
     )
+    nus: list[dict[str, FloatArray] | None] = [None] * n
+    if multipliers is not None:
+        for g, nu in zip(problem.groups, multipliers, strict=True):
+            if not g.bounded:
+                continue
+            for j, i in enumerate(g.index.tolist()):
+                nus[i] = {"u_lo": nu.u_lo[j], "u_hi": nu.u_hi[j], "x_lo": nu.x_lo[j], "x_hi": nu.x_hi[j]}
     agents = tuple(
         AgentOutcome(
             name=problem.names[i],
@@ -217,6 +241,7 @@ def assemble(
             utility=float(util[i]),
             payoff=float(payoff[i]),
             payments=payments[i],
+            bound_multipliers=nus[i],
         )
         for i in range(n)
     )

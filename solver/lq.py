@@ -50,7 +50,18 @@ class Group:
     g: FloatArray  # (k, T, m) linear resource term H ū(t)
     ubar: FloatArray  # (k, T, m) steady-state input ū(t)
     xref: FloatArray  # (k, d) reference x̄ (zeros without tracking)
-    c0: FloatArray  # (k, T) constant resource use ūᵀHū
+    c0: FloatArray  # (k, T) constant resource use ūᵀHū + g_iᵀū
+    #: (k, T, m) the agents' own linear resource term g_i(t) of h_i(u) = uᵀH_i u + g_i(t)ᵀu (None: 0 for
+    #: all); ``g`` above holds H ū(t) + g_i(t)/2
+    lin: FloatArray | None = None
+    #: (k, m) the agents' linear input cost r_i: the objective gains r_iᵀu_e(t) (None: 0 for all)
+    cost: FloatArray | None = None
+    #: the bounds in deviation variables, ±inf where none (None: no agent of the group has one):
+    #: u_lo ≤ u_e(t) ≤ u_hi (k, T, m) and x_lo ≤ x_e(t+1) ≤ x_hi (k, T, d)
+    u_lo: FloatArray | None = None
+    u_hi: FloatArray | None = None
+    x_lo: FloatArray | None = None
+    x_hi: FloatArray | None = None
 
     @property
     def k(self) -> int:
@@ -67,6 +78,21 @@ class Group:
     @property
     def has_linear(self) -> bool:
         return bool(np.any(self.g))
+
+    @property
+    def cost_rows(self) -> FloatArray:
+        """r_i as (k, m), zeros without a linear input cost."""
+        return np.zeros((self.k, self.m)) if self.cost is None else self.cost
+
+    @property
+    def bounded(self) -> bool:
+        """True when some agent of the group has a bound on its input or state."""
+        return self.u_lo is not None
+
+    @property
+    def device(self) -> bool:
+        """True when the group needs the interior-point engine: bounds or an own linear term g_i."""
+        return self.u_lo is not None or self.lin is not None or self.cost is not None
 
 
 @dataclass(frozen=True, eq=False)
@@ -87,6 +113,11 @@ class LQProblem:
     @property
     def n(self) -> int:
         return len(self.names)
+
+    @property
+    def has_devices(self) -> bool:
+        """True when some group has bounds or an own linear resource term (docs/devices.md)."""
+        return any(g.device for g in self.groups)
 
 
 def steady_input(agent: Agent, T: int) -> FloatArray:
@@ -162,7 +193,20 @@ def build(market: Market, T: int | None = None, terminal: Sequence[FloatArray] |
         H = np.array([a.H for a in ags])
         g = np.einsum("kij,ktj->kti", H, ubar)
         c0 = np.einsum("kti,kti->kt", ubar, g)
+        lin = cost = None
+        if any(a.g is not None for a in ags):
+            lin = np.array([a.resource_over(horizon) for a in ags])
+            g = g + 0.5 * lin
+            c0 = c0 + np.einsum("kti,kti->kt", lin, ubar)
+        if any(a.input_cost is not None for a in ags):
+            cost = np.array([a.input_cost if a.input_cost is not None else np.zeros(a.m) for a in ags])
         xref = np.array([a.x_ref if a.x_ref is not None else np.zeros(a.d) for a in ags])
+        bounds: dict[str, FloatArray] = {}
+        if any(a.bounded for a in ags):
+            per = [a.bounds_over(horizon) for a in ags]
+            shift = {"u": ubar, "x": xref[:, None, :]}
+            for j, key in enumerate(("u_lo", "u_hi", "x_lo", "x_hi")):
+                bounds[key] = np.array([b[j] for b in per]) - shift[key[0]]
         A, B, Q, R = (np.array([getattr(a, M) for a in ags]) for M in ("A", "B", "Q", "R"))
         qT = np.zeros((len(ags), A.shape[1]))
         if terminal is not None:
@@ -188,6 +232,9 @@ def build(market: Market, T: int | None = None, terminal: Sequence[FloatArray] |
                 ubar=ubar,
                 xref=xref,
                 c0=c0,
+                lin=lin,
+                cost=cost,
+                **bounds,
             )
         )
     S = market.supply_matrix(horizon)
@@ -238,6 +285,8 @@ def pad_groups(groups: Sequence[Group]) -> Group:
     the padded gains, states and inputs are exactly 0 and the real ones unchanged: the same
     best response, in one vectorised pass.
     """
+    if any(g.device for g in groups):
+        raise ValueError("pad_groups is for agents without bounds or linear resource terms")
     D = max(g.d for g in groups)
     M = max(g.m for g in groups)
     k = sum(g.k for g in groups)

@@ -94,6 +94,64 @@ def check_spd(M: FloatArray, *, agent: str | None, name: str) -> None:
         )
 
 
+def check_psd(M: FloatArray, *, agent: str | None, name: str) -> None:
+    """Raise unless M is symmetric positive semidefinite (λ_min ≥ −1e-12·max(1, ‖M‖))."""
+    scale = max(1.0, float(np.max(np.abs(M))))
+    if float(np.max(np.abs(M - M.T))) > SYMMETRY_TOL * scale:
+        raise InvalidMarketError(
+            f"{_where(agent, name)} must be symmetric (max |M - Mᵀ| = {float(np.max(np.abs(M - M.T))):.3g})",
+            agent=agent,
+            field=name,
+            rule="symmetric",
+        )
+    lam_min = float(np.linalg.eigvalsh(0.5 * (M + M.T))[0])
+    if lam_min < -1e-12 * scale:
+        raise InvalidMarketError(
+            f"{_where(agent, name)} must be symmetric positive semidefinite (smallest eigenvalue {lam_min:.6g})",
+            agent=agent,
+            field=name,
+            rule="positive_semidefinite",
+        )
+
+
+def _bound(value: Any, size: int, *, agent: str, name: str) -> FloatArray | None:
+    """A bound as a float array: a number (every entry), a ``size``-vector or one row per interval; NaN refused."""
+    if value is None:
+        return None
+    if _has_bool(value):
+        raise InvalidMarketError(
+            f"agent '{agent}': {name} must contain numbers, not booleans", agent=agent, field=name, rule="numeric"
+        )
+    try:
+        arr = np.array(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise InvalidMarketError(
+            f"agent '{agent}': {name} must be a number, a list of {size} numbers or one such list per interval",
+            agent=agent,
+            field=name,
+            rule="shape",
+        ) from None
+    if arr.ndim == 0:
+        arr = np.full(size, float(arr))
+    if not (arr.shape == (size,) or (arr.ndim == 2 and arr.shape[1] == size and arr.shape[0] > 0)):
+        raise InvalidMarketError(
+            f"agent '{agent}': {name} must be a number, a list of {size} numbers or one such list per interval, "
+            f"got shape {arr.shape}",
+            agent=agent,
+            field=name,
+            rule="shape",
+        )
+    if np.any(np.isnan(arr)):
+        raise InvalidMarketError(
+            f"agent '{agent}': {name} must be numbers or ±inf (no bound), not NaN",
+            agent=agent,
+            field=name,
+            rule="finite",
+        )
+    arr.setflags(write=False)
+    return arr
+
+
 def _square(value: Any, n: int, *, agent: str, name: str, dims: str) -> FloatArray:
     M = as_array(value, agent=agent, name=name, ndim=2)
     if M.shape != (n, n):
@@ -127,6 +185,18 @@ class Agent:
     supply: FloatArray
     x_ref: FloatArray | None = None
     offset: FloatArray | None = None
+    #: g_i of the resource use h_i(u) = uᵀH_i u + g_i(t)ᵀu (an m-vector or one per interval, N rows;
+    #: None: 0), docs/devices.md
+    g: FloatArray | None = None
+    #: r_i, a linear cost of the input: f_i gains −r_iᵀu(t) (an m-vector, currency per unit; None: 0),
+    #: e.g. a battery's wear per kWh cycled
+    input_cost: FloatArray | None = None
+    #: bounds u_min ≤ u_i(t) ≤ u_max and x_min ≤ x_i(t+1) ≤ x_max: each an m- (d-) vector or one
+    #: row per interval (N rows; row t bounds u(t) and x(t+1)); ±inf: no bound; None: none at all
+    u_min: FloatArray | None = None
+    u_max: FloatArray | None = None
+    x_min: FloatArray | None = None
+    x_max: FloatArray | None = None
     q: float | None = field(default=None, init=False)
 
     def __post_init__(self) -> None:
@@ -168,8 +238,60 @@ class Agent:
         else:
             Q = _square(self.Q, d, agent=name, name="Q", dims="d")
             check_spd(Q, agent=name, name="Q")
-        check_spd(H, agent=name, name="H")
+        device = (
+            self.g is not None
+            or self.input_cost is not None
+            or any(b is not None for b in (self.u_min, self.u_max, self.x_min, self.x_max))
+        )
+        if device:  # a device's electricity may be linear in its input: H ⪰ 0 (docs/devices.md)
+            check_psd(H, agent=name, name="H")
+        else:
+            check_spd(H, agent=name, name="H")
         check_spd(R, agent=name, name="R")
+        lin = None
+        if self.g is not None:
+            lin = as_array(self.g, agent=name, name="g", ndim=int(np.ndim(self.g)))
+            if not (lin.shape == (m,) or (lin.ndim == 2 and lin.shape[1] == m and lin.shape[0] > 0)):
+                raise InvalidMarketError(
+                    f"agent '{name}': g must be an m-vector (m = {m}) or one per interval, got shape {lin.shape}",
+                    agent=name,
+                    field="g",
+                    rule="shape",
+                )
+        cost = None
+        if self.input_cost is not None:
+            cost = as_array(self.input_cost, agent=name, name="input_cost", ndim=1)
+            if cost.shape != (m,):
+                raise InvalidMarketError(
+                    f"agent '{name}': input_cost must have m = {m} entries, got {cost.shape[0]}",
+                    agent=name,
+                    field="input_cost",
+                    rule="shape",
+                )
+        bounds = {
+            key: _bound(getattr(self, key), size, agent=name, name=key)
+            for key, size in (("u_min", m), ("u_max", m), ("x_min", d), ("x_max", d))
+        }
+        for lo_key, hi_key in (("u_min", "u_max"), ("x_min", "x_max")):
+            lo, hi = bounds[lo_key], bounds[hi_key]
+            if lo is not None and np.any(lo == np.inf):
+                raise InvalidMarketError(
+                    f"agent '{name}': {lo_key} must not be +inf", agent=name, field=lo_key, rule="range"
+                )
+            if hi is not None and np.any(hi == -np.inf):
+                raise InvalidMarketError(
+                    f"agent '{name}': {hi_key} must not be -inf", agent=name, field=hi_key, rule="range"
+                )
+            if lo is not None and hi is not None and lo.ndim == 1 and hi.ndim == 1:  # series: the market checks
+                crossed = np.flatnonzero(lo > hi)
+                if crossed.size:
+                    j = int(crossed[0])
+                    raise InvalidMarketError(
+                        f"agent '{name}': {lo_key} must not exceed {hi_key}; entry {j}: {lo[j]:.6g} > {hi[j]:.6g}",
+                        agent=name,
+                        field=lo_key,
+                        rule="bounds_crossed",
+                    )
         x0 = as_array(self.x0, agent=name, name="x0", ndim=1)
         if x0.shape != (d,):
             raise InvalidMarketError(
@@ -211,6 +333,10 @@ class Agent:
             object.__setattr__(self, attr, val)
         object.__setattr__(self, "x_ref", x_ref)
         object.__setattr__(self, "offset", offset)
+        object.__setattr__(self, "g", lin)
+        object.__setattr__(self, "input_cost", cost)
+        for key, value in bounds.items():
+            object.__setattr__(self, key, value)
         object.__setattr__(self, "q", q)
 
     @property
@@ -222,6 +348,38 @@ class Agent:
     def m(self) -> int:
         """Input dimension m_i."""
         return int(self.B.shape[1])
+
+    @property
+    def bounded(self) -> bool:
+        """True when the agent has a bound on its input or its state."""
+        return any(b is not None for b in (self.u_min, self.u_max, self.x_min, self.x_max))
+
+    @property
+    def device(self) -> bool:
+        """True for a device agent (docs/devices.md): bounds or a linear resource term g_i, cleared
+        by the interior-point engine."""
+        return self.bounded or self.g is not None or self.input_cost is not None
+
+    def resource_over(self, horizon: int) -> FloatArray:
+        """g_i(t) for t = 0..horizon−1 as a (horizon, m) array (zeros without one)."""
+        if self.g is None:
+            return np.zeros((horizon, self.m))
+        return np.array(np.broadcast_to(self.g, (horizon, self.m)) if self.g.ndim == 1 else self.g[:horizon])
+
+    def bounds_over(self, horizon: int) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+        """(u_min, u_max) as (horizon, m) and (x_min, x_max) as (horizon, d) arrays, ±inf where unbounded."""
+
+        def rows(value: FloatArray | None, size: int, fill: float) -> FloatArray:
+            if value is None:
+                return np.full((horizon, size), fill)
+            return np.array(np.broadcast_to(value, (horizon, size)) if value.ndim == 1 else value[:horizon])
+
+        return (
+            rows(self.u_min, self.m, -np.inf),
+            rows(self.u_max, self.m, np.inf),
+            rows(self.x_min, self.d, -np.inf),
+            rows(self.x_max, self.d, np.inf),
+        )
 
     @property
     def tracking(self) -> bool:
@@ -470,6 +628,28 @@ class Market:
                         field="offset",
                         rule="length",
                     )
+                for key in ("u_min", "u_max", "x_min", "x_max", "g"):
+                    bound = getattr(a, key)
+                    if bound is not None and bound.ndim == 2 and bound.shape[0] != N:
+                        raise InvalidMarketError(
+                            f"agent '{a.name}': {key} must have N = {N} rows (one per interval), got {bound.shape[0]}",
+                            agent=a.name,
+                            field=key,
+                            rule="length",
+                        )
+                if a.bounded:
+                    u_lo, u_hi, x_lo, x_hi = a.bounds_over(N)
+                    for lo_key, hi_key, lo, hi in (("u_min", "u_max", u_lo, u_hi), ("x_min", "x_max", x_lo, x_hi)):
+                        crossed = np.argwhere(lo > hi)
+                        if crossed.size:
+                            t, j = (int(v) for v in crossed[0])
+                            raise InvalidMarketError(
+                                f"agent '{a.name}': {lo_key} must not exceed {hi_key}; at interval {t}, entry {j}: "
+                                f"{lo[t, j]:.6g} > {hi[t, j]:.6g}",
+                                agent=a.name,
+                                field=lo_key,
+                                rule="bounds_crossed",
+                            )
             C = np.sum([a.supply for a in agents], axis=0)
             grid = self.grid
             if grid is None:
@@ -493,6 +673,14 @@ class Market:
                     rule="finite_horizon",
                 )
             for a in agents:
+                if a.device:
+                    raise InvalidMarketError(
+                        f"agent '{a.name}': bounds and a linear resource term g need a finite horizon (the "
+                        "infinite horizon's DARE does not model them, docs/devices.md)",
+                        agent=a.name,
+                        field="horizon",
+                        rule="finite_horizon",
+                    )
                 if a.offset is not None and a.offset.ndim != 1:
                     raise InvalidMarketError(
                         f"agent '{a.name}': an infinite-horizon offset must be one constant d-vector",
@@ -548,6 +736,11 @@ class Market:
     def infinite(self) -> bool:
         """True for the infinite-horizon market of Section V."""
         return self.horizon is None
+
+    @property
+    def has_devices(self) -> bool:
+        """True when some agent has bounds or a linear resource term (docs/devices.md)."""
+        return any(a.device for a in self.agents)
 
     def supply_matrix(self, horizon: int | None = None) -> FloatArray:
         """a_i(t) as an (n, T) array; T = N, or ``horizon`` for an infinite market."""

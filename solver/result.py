@@ -43,6 +43,8 @@ PRICE_TOL = 1e-6
 
 #: the rules, in the order they are reported
 RULES = ("primal", "complementarity", "sign", "price_bound")
+#: the rules added for a market with devices (:mod:`solver.device_certificate`)
+DEVICE_RULES = ("stationarity", "dynamics", "bound", "bound_sign", "bound_complementarity")
 
 
 def _json_list(a: FloatArray) -> list[float | None]:
@@ -79,9 +81,19 @@ class Certificate:
     tol: float = CERT_TOL
     price_tol: float = PRICE_TOL
     demand_at_zero: FloatArray | None = None
+    #: a market with devices: the per-interval residuals of :data:`DEVICE_RULES` (the agents' KKT
+    #: conditions with their bound multipliers, :mod:`solver.device_certificate`); None otherwise
+    devices: dict[str, FloatArray] | None = None
+
+    @property
+    def rules(self) -> tuple[str, ...]:
+        """The rules this verdict checked: :data:`RULES`, and :data:`DEVICE_RULES` for a market with devices."""
+        return RULES if self.devices is None else (*RULES, *DEVICE_RULES)
 
     def residual(self, rule: str) -> FloatArray:
         """The per-interval residual array of one rule."""
+        if rule in DEVICE_RULES and self.devices is not None:
+            return self.devices[rule]
         if rule not in RULES:
             raise KeyError(rule)
         out: FloatArray = getattr(self, rule)
@@ -104,7 +116,7 @@ class Certificate:
             "max_residual": float(self.max_residual) if np.isfinite(self.max_residual) else None,
             "tol": self.tol,
             "price_tol": self.price_tol,
-            "residuals": {rule: _json_list(self.residual(rule)) for rule in RULES},
+            "residuals": {rule: _json_list(self.residual(rule)) for rule in self.rules},
             "scale": _json_list(self.scale),
         }
 
@@ -205,6 +217,9 @@ class AgentOutcome:
     utility: float
     payoff: float
     payments: FloatArray
+    #: a device's bound multipliers ν ≥ 0 (currency per unit): ``u_lo``/``u_hi`` (N, m) of its input
+    #: bounds, ``x_lo``/``x_hi`` (N, d) of its state bounds on x(1..N); None for an agent without bounds
+    bound_multipliers: dict[str, FloatArray] | None = None
 
     @property
     def payment_total(self) -> float:
@@ -224,6 +239,11 @@ class AgentOutcome:
             "payoff": self.payoff,
             "payments": self.payments.tolist(),
             "payment_total": self.payment_total,
+            **(
+                {}
+                if self.bound_multipliers is None
+                else {"bound_multipliers": {k: v.tolist() for k, v in self.bound_multipliers.items()}}
+            ),
         }
 
 

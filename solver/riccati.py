@@ -107,9 +107,12 @@ def best_response(problem: LQProblem, lam: FloatArray) -> list[tuple[FloatArray,
 
 
 def resource_use(group: Group, U: FloatArray) -> FloatArray:
-    """h_i(t) = (u_e + ū)ᵀH(u_e + ū) for each agent of the group, shape (k, T)."""
+    """h_i(t) = (u_e + ū)ᵀH(u_e + ū) + g_iᵀ(u_e + ū) for each agent of the group, shape (k, T)."""
     Uo = U + group.ubar
-    return np.asarray(np.einsum("kti,kti->kt", Uo @ group.H, Uo))
+    use = np.einsum("kti,kti->kt", Uo @ group.H, Uo)
+    if group.lin is not None:
+        use = use + np.einsum("kti,kti->kt", Uo, group.lin)
+    return np.asarray(use)
 
 
 def adjoint_sources(group: Group, X: FloatArray) -> tuple[FloatArray, FloatArray]:

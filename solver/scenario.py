@@ -56,7 +56,25 @@ from .errors import InvalidMarketError, refuse_unknown
 from .microgrid import building_from_dict, renamed_supply
 from .model import Agent, FloatArray, GridConnection, Market
 
-AGENT_KEYS = {"name", "A", "B", "H", "R", "Q", "q", "x0", "supply", "supply_kwh", "x_ref", "offset", "building"}
+AGENT_KEYS = {
+    "name",
+    "A",
+    "B",
+    "H",
+    "R",
+    "Q",
+    "q",
+    "x0",
+    "supply",
+    "supply_kwh",
+    "x_ref",
+    "offset",
+    "building",
+    "g",
+    *("u_min", "u_max", "x_min", "x_max"),
+}
+#: a device's bounds (docs/devices.md); ``null`` in one of them means "no bound" there
+BOUND_KEYS = ("u_min", "u_max", "x_min", "x_max")
 MARKET_KEYS = {
     "horizon",
     "price_threshold",
@@ -540,7 +558,19 @@ def agent_from_dict(data: Any, index: int) -> Agent:
         supply=data["supply"],
         x_ref=data.get("x_ref"),
         offset=data.get("offset"),
+        g=data.get("g"),
+        **{key: _bound_value(data.get(key), lower=key.endswith("min")) for key in BOUND_KEYS},
     )
+
+
+def _bound_value(value: Any, *, lower: bool) -> Any:
+    """A bound as written, with each ``null`` the absent bound (−inf for a minimum, +inf for a maximum)."""
+    fill = -math.inf if lower else math.inf
+    if value is None:
+        return None
+    if isinstance(value, list):
+        return [fill if v is None else _bound_value(v, lower=lower) if isinstance(v, list) else v for v in value]
+    return value
 
 
 def market_from_dict(data: Any) -> Market:

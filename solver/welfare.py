@@ -25,8 +25,10 @@ from dataclasses import dataclass, replace
 
 import cvxpy as cp
 import numpy as np
+import scipy.sparse as sp
 
 from .errors import NumericalError, SolverError
+from .interior import BoundMultipliers
 from .lq import LQProblem, block_diagonal, stacked_rows
 from .model import FloatArray
 from .polish import polish as refine
@@ -48,6 +50,8 @@ class WelfareSolution:
     export_energy: FloatArray | None = None  # y_t (None without a grid)
     #: "accepted" when :func:`solver.polish.polish` refined this solution, else why not (None: not asked)
     polish: str | None = None
+    #: a problem with devices: the bound multipliers per group (the constraints' dual values)
+    multipliers: list[BoundMultipliers] | None = None
 
 
 def _scales(problem: LQProblem) -> tuple[float, FloatArray]:
@@ -104,11 +108,11 @@ def solve_welfare(
     LQ = block_diagonal(problem, "Q", chol=True)
     LQT = block_diagonal(problem, "QT", chol=True)
     LR = block_diagonal(problem, "R", chol=True)
-    LH = block_diagonal(problem, "H", chol=True)
+    LH = None if problem.has_devices else block_diagonal(problem, "H", chol=True)  # H ⪰ 0 for devices: below
     D, M = A.shape[0], B.shape[1]
     x0 = stacked_rows(problem, "x0")
     ubar = stacked_rows(problem, "ubar")  # (T, M)
-    W = ubar @ LH  # constant part of Lᵀ(u + ū), row form
+    W = None if LH is None else ubar @ LH  # constant part of Lᵀ(u + ū), row form
     X = cp.Variable((T + 1, D))
     U = cp.Variable((T, M))
     cons = [X[0] == x0, X[1:] == X[:-1] @ A.T + U @ B.T]
@@ -129,7 +133,22 @@ def solve_welfare(
         objective = objective + grid.import_price @ g_var - grid.export_price @ y_var
         available = [problem.supply[t] + g_var[t] - y_var[t] for t in range(T)]
     value_scale, energy = _scales(problem) if scaled else (1.0, np.ones(T))
-    balance = [cp.sum_squares(U[t] @ LH + W[t]) / energy[t] <= available[t] / energy[t] for t in range(T)]
+    bound_cons: dict[str, cp.Constraint] = {}
+    if problem.has_devices:
+        # h_i(t) = u_eᵀH u_e + 2g(t)ᵀu_e + c(t) with H ⪰ 0 factored as L Lᵀ (docs/devices.md)
+        LP = _psd_factors(problem)
+        Gs = stacked_rows(problem, "g")  # (T, M)
+        c0 = sum((g.c0.sum(axis=0) for g in problem.groups), np.zeros(T))
+        use = [cp.sum_squares(U[t] @ LP) + 2.0 * (Gs[t] @ U[t]) + c0[t] for t in range(T)]
+        bound_cons = _bound_constraints(problem, X, U)
+        cons += list(bound_cons.values())
+        if any(g.cost is not None for g in problem.groups):
+            cost = stacked_rows(problem, "cost_rows")
+            objective = objective + cp.sum(U @ cost)
+    else:
+        assert LH is not None and W is not None
+        use = [cp.sum_squares(U[t] @ LH + W[t]) for t in range(T)]
+    balance = [use[t] / energy[t] <= available[t] / energy[t] for t in range(T)]
     prob = cp.Problem(cp.Minimize(objective / value_scale), cons + balance)
     setup = time.perf_counter() - t0
     try:
@@ -166,7 +185,11 @@ def solve_welfare(
         inputs.append(Uv[:, uoff : uoff + g.m])
         xoff += g.d
         uoff += g.m
+    multipliers = None
+    if problem.has_devices:
+        multipliers = _bound_duals(problem, bound_cons, value_scale)
     solution = WelfareSolution(
+        multipliers=multipliers,
         states=states,
         inputs=inputs,
         prices=lam,
@@ -177,7 +200,84 @@ def solve_welfare(
         import_energy=None if g_var is None else np.asarray(g_var.value, dtype=np.float64),
         export_energy=None if y_var is None else np.asarray(y_var.value, dtype=np.float64),
     )
-    if not polish:
+    if not polish or problem.has_devices:  # the polish models no bounds
         return solution
     polished, why = refine(problem, solution)
     return replace(polished, polish=why or "accepted", seconds=time.perf_counter() - t0)
+
+
+def _psd_factors(problem: LQProblem) -> sp.csr_matrix:
+    """Block-diagonal L with L Lᵀ = H_i per agent for H_i ⪰ 0 (from its eigendecomposition; H = 0 gives L = 0)."""
+    mats: list[FloatArray] = [np.zeros((0, 0))] * problem.n
+    for g in problem.groups:
+        w, V = np.linalg.eigh(0.5 * (g.H + g.H.mT))
+        L = V * np.sqrt(np.maximum(w, 0.0))[:, None, :]
+        for j, i in enumerate(g.index):
+            mats[int(i)] = L[j]
+    return sp.block_diag(mats, format="csr")
+
+
+def _stacked_bounds(problem: LQProblem) -> dict[str, FloatArray]:
+    """u_lo, u_hi (T, M) and x_lo, x_hi (T, D) stacked over the agents in market order, ±inf where none."""
+    out: dict[str, list[FloatArray]] = {key: [np.zeros(0)] * problem.n for key in ("u_lo", "u_hi", "x_lo", "x_hi")}
+    T = problem.T
+    for g in problem.groups:
+        for key in out:
+            arr = getattr(g, key)
+            size = g.m if key[0] == "u" else g.d
+            if arr is None:
+                arr = np.full((g.k, T, size), -np.inf if key.endswith("lo") else np.inf)
+            for j, i in enumerate(g.index):
+                out[key][int(i)] = arr[j]
+    return {key: np.concatenate(parts, axis=1) for key, parts in out.items()}
+
+
+def _bound_constraints(problem: LQProblem, X: cp.Variable, U: cp.Variable) -> dict[str, cp.Constraint]:
+    """The written bounds: u_lo ≤ U ≤ u_hi (U = u_lo where they coincide) and x_lo ≤ X(1..T) ≤ x_hi."""
+    b = _stacked_bounds(problem)
+    cons: dict[str, cp.Constraint] = {}
+    fixed = (
+        np.isfinite(b["u_lo"])
+        & np.isfinite(b["u_hi"])
+        & (b["u_hi"] - b["u_lo"] <= 1e-12 * np.maximum(1.0, np.abs(b["u_lo"])))
+    )
+    if np.any(fixed):
+        cons["u_fixed"] = U[fixed] == b["u_lo"][fixed]
+    for key, expr in (("u_lo", U), ("u_hi", U), ("x_lo", X[1:]), ("x_hi", X[1:])):
+        mask = np.isfinite(b[key]) & ~fixed if key[0] == "u" else np.isfinite(b[key])
+        if np.any(mask):
+            cons[key] = expr[mask] >= b[key][mask] if key.endswith("lo") else expr[mask] <= b[key][mask]
+    return cons
+
+
+def _bound_duals(problem: LQProblem, cons: dict[str, cp.Constraint], value_scale: float) -> list[BoundMultipliers]:
+    """The bound constraints' dual values per group (k, T, ·), in the unscaled objective's units."""
+    b = _stacked_bounds(problem)
+    fixed = (
+        np.isfinite(b["u_lo"])
+        & np.isfinite(b["u_hi"])
+        & (b["u_hi"] - b["u_lo"] <= 1e-12 * np.maximum(1.0, np.abs(b["u_lo"])))
+    )
+    full: dict[str, FloatArray] = {}
+    for key in ("u_lo", "u_hi", "x_lo", "x_hi"):
+        arr = np.zeros(b[key].shape)
+        if key in cons:
+            mask = np.isfinite(b[key]) & ~fixed if key[0] == "u" else np.isfinite(b[key])
+            arr[mask] = np.asarray(cons[key].dual_value, dtype=np.float64).reshape(-1) * value_scale
+        full[key] = arr
+    offsets: dict[str, list[int]] = {"u": [0], "x": [0]}
+    sizes: list[tuple[int, int]] = [(0, 0)] * problem.n
+    for g in problem.groups:
+        for i in g.index:
+            sizes[int(i)] = (g.m, g.d)
+    for m, d in sizes:
+        offsets["u"].append(offsets["u"][-1] + m)
+        offsets["x"].append(offsets["x"][-1] + d)
+    out = []
+    for g in problem.groups:
+        parts = {}
+        for key, arr in full.items():
+            o = offsets[key[0]]
+            parts[key] = np.array([arr[:, o[int(i)] : o[int(i) + 1]] for i in g.index])
+        out.append(BoundMultipliers(**parts))
+    return out

@@ -543,7 +543,10 @@ def _print_rolling(result: solver.RollingResult, times: list[datetime] | None) -
 
 Command = Callable[[argparse.Namespace], int]
 
-ENGINE_HELP = "clearing engine (default: newton, the structured solver; cvxpy with Clarabel to cross-check)"
+ENGINE_HELP = (
+    "clearing engine (default: newton, the structured solver, or interior for a market with devices; "
+    "cvxpy with Clarabel to cross-check)"
+)
 
 
 def build_parser() -> argparse.ArgumentParser:

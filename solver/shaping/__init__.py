@@ -126,6 +126,14 @@ def delta_max(market: Market, method: str = "safe", **options: object) -> Shapin
         raise InvalidMarketError(
             f"unknown shaping method '{method}'; choose one of {', '.join(METHODS)}", field="method", rule="choice"
         )
+    if market.has_devices:
+        raise InvalidMarketError(
+            "δ_max is not stated for a market with devices (bounds or a linear resource term): Theorems 2 "
+            "and 3 need H_i ≻ 0 and the unbounded Riccati response, and the searches' price λ̄*(δ) is not "
+            "yet computed with bounds (docs/devices.md)",
+            field="agents",
+            rule="devices",
+        )
     if market.grid is not None:
         _require_finite(market, "bisection")
         verdict = grid_verdict(market, method)

@@ -29,9 +29,10 @@ def test_clear_random_market_satisfies_lemma1_prop2(seed: int, engine: str) -> N
     # feasibility: demand never exceeds supply
     assert np.all(r.demand <= C * (1 + 1e-6) + 1e-9)
     eq = r.equilibrium
-    # the balance of the physical trades (Σ e = 0 where λ > 0): exact for the engine, the
-    # reference's feasibility tolerance for Clarabel
-    assert eq.balance_residual < (1e-5 if engine == "cvxpy" else 1e-9) * float(np.max(C))
+    # the balance of the physical trades (Σ e = 0 where λ > 0): exact for the Newton engine, the
+    # interior point's stopping rule (1e-10 of each residual's scale) and Clarabel's feasibility tolerance
+    tol = {"newton": 1e-9, "interior": 1e-8, "cvxpy": 1e-5}[engine]
+    assert eq.balance_residual < tol * float(np.max(C))
     assert eq.complementarity_residual < 1e-5
     tol = 1e-5 if engine == "cvxpy" else 1e-8
     assert eq.payoff_gap < tol

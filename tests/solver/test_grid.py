@@ -224,7 +224,10 @@ def test_grid_surplus_positive_where_the_import_limit_binds(engine: str) -> None
     assert surplus > 0.0 and r.grid.total_merchandising_surplus > 0.0
     members = -sum(float(a.payments[0]) for a in r.agents)
     assert members == pytest.approx(r.grid.cost[0] + surplus, rel=1e-6)
-    assert r.solver.detail["grid_method"] == ("extended_dual" if engine == "newton" else "reference")
+    assert (
+        r.solver.detail["grid_method"]
+        == {"newton": "extended_dual", "cvxpy": "reference", "interior": "interior"}[engine]
+    )
     # (the engine's tolerance is relative to the demand at λ = 0, here 20 times the supply)
     assert_identities(market.with_grid(grid), r, 1e-8 if engine == "newton" else 1e-5)
 
