@@ -22,7 +22,7 @@ DEMO_STAMP := $(VENV)/.installed-demo
 # every package's pinned version (pip constraints; `make lock` resolves them again)
 LOCK := requirements/constraints.txt
 
-.PHONY: demo test test-fast coverage lint typecheck pytest bench bench-service bench-closed-loop lock clean
+.PHONY: demo test test-fast coverage lint typecheck pytest bench bench-service bench-closed-loop bench-devices lock clean
 
 $(STAMP): pyproject.toml $(LOCK)
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -81,6 +81,10 @@ bench-service: $(STAMP)
 # the closed loop: a plant against the service's day-ahead schedule for 7 days (bench/README.md)
 bench-closed-loop: $(STAMP)
 	$(BIN)/python bench/closed_loop.py
+
+# markets with devices: the interior engine against cvxpy + Clarabel (bench/README.md, "Devices")
+bench-devices: $(STAMP)
+	$(BIN)/python bench/bench_devices.py
 
 clean:
 	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache
