@@ -62,7 +62,7 @@ from numpy.typing import ArrayLike
 from .device_certificate import certify_devices
 from .engine import warm_engine_kernels
 from .errors import InvalidMarketError, NumericalError
-from .interior import BoundMultipliers
+from .interior import BoundMultipliers, warm_interior_kernels
 from .kernels import compiled_kernels, einsum, kernel_array, lane_padding, soa
 from .lq import Group, LQProblem, build, grid_flows, pad_groups
 from .model import FloatArray, Market
@@ -220,14 +220,15 @@ def _respond_group_compiled(
 
 def warm_kernels() -> bool:
     """Compile (or load from numba's persistent cache) the compiled kernels now, the engine's
-    (:func:`solver.engine.warm_engine_kernels`) and the certificate's
-    (:mod:`solver._compiled_certificate`); True if in use.
+    (:func:`solver.engine.warm_engine_kernels`), the certificate's (:mod:`solver._compiled_certificate`)
+    and the interior engine's (:mod:`solver._compiled_interior`); True if in use.
 
     Called when a worker starts, so that no request pays for the compilation.
     """
     if not warm_engine_kernels():
         return False
     warm_certificate_kernels()
+    warm_interior_kernels()
     return True
 
 

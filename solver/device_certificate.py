@@ -20,7 +20,7 @@ the maximum over the agents at each interval, next to the balance's rules of
 :mod:`solver.certificate` computed from the demand D_t = Σ_i h_i(u_i(t)) of the schedules:
 ``primal`` (D_t − S_t)⁺/s_t, ``complementarity`` min((S_t − D_t)⁺/s_t, λ_t/p) (unused supply
 only where the price is zero in effect), ``sign`` λ_t⁻/p and ``price_bound`` as there, with
-p = max(max |λ|, max π, max |2R u|/max |∂h/∂u|) the market's scale of value and
+p = max(max |λ|, max π, max(|2R u + r|, |Bᵀμ|, |ν|)/max |∂h/∂u|) the market's scale of value and
 the grid's flows the ones the prices imply (:func:`solver.lq.grid_flows`), and s_t floored at
 :data:`SCALE_FLOOR` of its largest value over the horizon (an interior point leaves ~1e-10 of the
 energy scale where the exact answer is 0: an empty interval is judged at the market's scale, so
@@ -81,7 +81,7 @@ def certify_devices(
     lam_pos = np.where(np.isfinite(lam), np.maximum(lam, 0.0), 0.0)
     per_rule = {rule: np.zeros(T) for rule in DEVICE_RULES}
     demand = np.zeros(T)
-    value_scale = 0.0  # currency per unit of resource: max |2R u| / max |∂h/∂u| over the groups
+    value_scale = 0.0  # currency per unit of resource: the marginal values over max |∂h/∂u|, per group
     judged: list[FloatArray] = []
     for grp, U, nu in zip(problem.groups, inputs, multipliers, strict=True):
         U = np.asarray(U, dtype=np.float64)
@@ -124,8 +124,9 @@ def certify_devices(
         adjoint = mus @ grp.B
         bound_terms = nu.u_hi - nu.u_lo
         jac = float(np.max(np.abs(2.0 * (U @ grp.H.mT + grp.g))))
-        if jac > 0.0:
-            value_scale = max(value_scale, float(np.max(np.abs(effort))) / jac)
+        if jac > 0.0:  # the marginal values the price is traded against: effort, dynamics, bounds
+            marginal = max(float(np.max(np.abs(t))) for t in (effort, adjoint, bound_terms))
+            value_scale = max(value_scale, marginal / jac)
         grad = np.where(fixed, 0.0, effort + price + adjoint + bound_terms)
         gscale = max(
             float(np.max(np.abs(effort))),

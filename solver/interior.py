@@ -35,7 +35,8 @@ import numpy as np
 import scipy.linalg as sla
 
 from .errors import NumericalError
-from .lq import Group, LQProblem
+from .kernels import compiled_kernels, kernel_array
+from .lq import Group, LQProblem, build
 from .model import FloatArray
 
 #: stopping tolerance: balance, bound and stationarity residuals relative to their scales,
@@ -215,6 +216,8 @@ class _Factor:
     L: FloatArray  # (k, T, m, d) = BᵀP_{t+1}A
     P: FloatArray  # (k, T, d, d) P_{t+1}, the value's Hessian after interval t
     Bf: FloatArray  # (k, T, d, m) B with the fixed inputs' columns zeroed
+    #: the compiled kernels' copies, agents last (:mod:`solver._compiled_interior`): A, Bf, Si, K, L, P
+    soa: tuple[FloatArray, ...] | None = None
 
 
 def _factor(b: _Block, lam: FloatArray) -> _Factor:
@@ -236,6 +239,8 @@ def _factor(b: _Block, lam: FloatArray) -> _Factor:
     Wx[:, T - 1] = 2.0 * g.QT
     Wx = Wx + Dx[..., None] * np.eye(d)
     Bf = g.B[:, None] * F[:, :, None, :]  # (k, T, d, m)
+    if compiled_kernels():
+        return _factor_compiled(g.A, Bf, Wu, Wx)
     S = np.empty((k, T, m, m))
     Si = np.empty((k, T, m, m))
     K = np.empty((k, T, m, d))
@@ -260,6 +265,40 @@ def _factor(b: _Block, lam: FloatArray) -> _Factor:
     return _Factor(Wu=Wu, Wx=Wx, S=S, Si=Si, K=K, L=L, P=Ps, Bf=Bf)
 
 
+def _agents_last(x: FloatArray) -> FloatArray:
+    """(k, …) → (…, k), contiguous: the compiled kernels' layout."""
+    return np.ascontiguousarray(np.moveaxis(x, 0, -1))
+
+
+def _agents_first(x: FloatArray) -> FloatArray:
+    return np.ascontiguousarray(np.moveaxis(x, -1, 0))
+
+
+def _factor_compiled(A: FloatArray, Bf: FloatArray, Wu: FloatArray, Wx: FloatArray) -> _Factor:
+    """:func:`_factor`'s recursion by :func:`solver._compiled_interior.factor`."""
+    from . import _compiled_interior as kernels
+
+    k, T, d, m = Bf.shape
+    A_s, Bf_s = _agents_last(A), _agents_last(Bf)
+    Si = np.empty((T, m, m, k))
+    K = np.empty((T, m, d, k))
+    L = np.empty((T, m, d, k))
+    P = np.empty((T, d, d, k))
+    if not kernels.factor(A_s, Bf_s, _agents_last(Wu), _agents_last(Wx), Si, K, L, P):
+        raise NumericalError("a Newton step's stage Hessian is not positive definite", status="singular_hessian")
+    return _Factor(
+        Wu=Wu,
+        Wx=Wx,
+        S=np.zeros((k, 0, m, m)),
+        Si=_agents_first(Si),
+        K=_agents_first(K),
+        L=_agents_first(L),
+        P=_agents_first(P),
+        Bf=Bf,
+        soa=(A_s, Bf_s, Si, K, L, P),
+    )
+
+
 def _solve(
     b: _Block, f: _Factor, rho_u: FloatArray, rho_x: FloatArray, c: FloatArray | None = None
 ) -> tuple[FloatArray, FloatArray]:
@@ -272,6 +311,15 @@ def _solve(
     g = b.grp
     T = rho_u.shape[1]
     multi = rho_u.ndim == 4
+    if f.soa is not None and not multi:
+        from . import _compiled_interior as kernels
+
+        A_s, Bf_s, Si, K, L, P = f.soa
+        du = np.empty((T, g.m, g.k))
+        dx = np.empty((T, g.d, g.k))
+        cc = _agents_last(c) if c is not None else np.zeros((T, g.d, g.k))
+        kernels.solve(A_s, Bf_s, Si, K, L, P, _agents_last(rho_u), _agents_last(rho_x), cc, c is not None, du, dx)
+        return _agents_first(du), _agents_first(dx)
     A = g.A
     p = rho_x[:, T - 1]
     kap = np.empty_like(rho_u)
@@ -299,6 +347,13 @@ def _solve(
 def _schur(b: _Block, f: _Factor, J: FloatArray) -> FloatArray:
     """Σ over the group's agents of −J_i(t)·Δu_i^{(τ)}(t), the response to a unit Δλ_τ: (T, T)."""
     k, T, m = J.shape
+    if f.soa is not None:
+        from . import _compiled_interior as kernels
+
+        A_s, Bf_s, Si, K, L, _ = f.soa
+        out = np.empty((T, T))
+        kernels.schur(A_s, Bf_s, Si, K, L, _agents_last(J), out)
+        return out
     rho_u = np.zeros((k, T, T, m))
     idx = np.arange(T)
     rho_u[:, idx, idx] = J  # right-hand side τ has J(τ) at t = τ
@@ -314,6 +369,13 @@ def _adjoint(b: _Block) -> FloatArray:
     zx = b.z_xhi * b.m_xhi - b.z_xlo * b.m_xlo  # (k, T, d) for x(1..T)
     mus = np.empty((g.k, T, g.d))
     mu = 2.0 * (np.einsum("kij,kj->ki", g.QT, b.X[:, T]) + g.qT) + zx[:, T - 1]
+    if compiled_kernels():  # the certificate's compiled adjoint, with the sources 2Q x(t) + ξ(t)
+        from . import _compiled_certificate as kernels
+
+        sources = np.zeros((g.k, T, g.d))
+        sources[:, 1:] = 2.0 * (b.X[:, 1:T] @ g.Q.mT) + zx[:, : T - 1]
+        kernels.adjoint(kernel_array(g.A), sources, kernel_array(mu), mus)
+        return mus
     for t in range(T - 1, -1, -1):
         mus[:, t] = mu
         if t > 0:
@@ -321,13 +383,20 @@ def _adjoint(b: _Block) -> FloatArray:
     return mus
 
 
-def _stationarity(b: _Block, lam: FloatArray) -> FloatArray:
-    """∂L/∂u(t) = 2Ru + λ_t J(t) − z_lo + z_hi + Bᵀμ_{t+1} on the free inputs (k, T, m)."""
+def _stationarity(b: _Block, lam: FloatArray) -> tuple[FloatArray, float]:
+    """∂L/∂u(t) = 2Ru + r + λ_t J(t) − z_lo + z_hi + Bᵀμ_{t+1} on the free inputs (k, T, m), and the
+    largest of its terms on them (its scale: at a bound every term but the multiplier's may vanish)."""
     g = b.grp
     J = 2.0 * (b.U @ g.H.mT + g.g)
-    grad = _gradients(b)[0] + lam[None, :, None] * J + _adjoint(b) @ g.B
-    grad = grad - b.z_ulo * b.m_ulo + b.z_uhi * b.m_uhi
-    return np.asarray(grad * b.free)
+    terms = (
+        _gradients(b)[0],
+        lam[None, :, None] * J,
+        _adjoint(b) @ g.B,
+        b.z_uhi * b.m_uhi - b.z_ulo * b.m_ulo,
+    )
+    grad = (terms[0] + terms[1] + terms[2] + terms[3]) * b.free
+    scale = max(float(np.max(np.abs(term * b.free))) for term in terms)
+    return np.asarray(grad), scale
 
 
 @dataclass(eq=False)
@@ -507,11 +576,9 @@ class _State:
         r_dyn = [_dynamics_residual(b) for b in blocks]
         grads = [_gradients(b) for b in blocks]
         Js = [_jacobian(b) for b in blocks]
-        gscale = max(
-            max(float(np.max(np.abs(gu))), float(np.max(np.abs(lam[None, :, None] * J))))
-            for (gu, _), J in zip(grads, Js, strict=True)
-        )
-        stat = max(float(np.max(np.abs(_stationarity(b, lam)))) for b in blocks) / max(gscale, 1e-300)
+        measured = [_stationarity(b, lam) for b in blocks]
+        gscale = max(scale for _, scale in measured)
+        stat = max(float(np.max(np.abs(grad))) for grad, _ in measured) / max(gscale, 1e-300)
         vscale = max([1.0] + [max(float(np.max(np.abs(b.X))), float(np.max(np.abs(b.U)))) for b in blocks])
         bound_res = max(max(float(np.max(np.abs(r))) for r in rs) for rs in r_bnd) / vscale
         bound_res = max(bound_res, max(float(np.max(np.abs(r))) for r in r_dyn) / vscale)
@@ -731,4 +798,29 @@ def solve_interior(problem: LQProblem, *, time_limit: float | None = None) -> In
     )
 
 
-__all__ = ["IPM_TOL", "BoundMultipliers", "InteriorSolution", "solve_interior"]
+def warm_interior_kernels() -> bool:
+    """Compile (or load from numba's persistent cache) the interior engine's kernels now, on a tiny
+    market of each input size m = 1, 2; True if in use."""
+    if not compiled_kernels():
+        return False
+    from .model import Agent, Market
+
+    for m in (1, 2):
+        agent = Agent(
+            name="warm",
+            A=np.array([[1.0]]),
+            B=np.ones((1, m)),
+            H=np.zeros((m, m)),
+            R=np.eye(m),
+            Q=np.array([[1.0]]),
+            x0=np.array([0.5]),
+            supply=np.ones(3),
+            g=np.ones(m),
+            u_min=np.zeros(m),
+            u_max=np.ones(m),
+        )
+        solve_interior(build(Market(agents=(agent,), horizon=3)))
+    return True
+
+
+__all__ = ["IPM_TOL", "BoundMultipliers", "InteriorSolution", "solve_interior", "warm_interior_kernels"]

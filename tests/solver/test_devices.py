@@ -452,3 +452,42 @@ def test_delta_max_says_it_is_not_stated_for_devices() -> None:
     with pytest.raises(InvalidMarketError) as err:
         solver.delta_max(market)
     assert err.value.rule == "devices" and "Theorems 2" in str(err.value)
+
+
+def test_a_device_resting_at_its_bound_in_a_market_without_price() -> None:
+    """Every input at its lower bound, supply left over: λ* = 0 and the bound multipliers carry the
+    whole gradient (2Q Σ x): the engine judges its stationarity against them, not against 2Ru + λJ,
+    which vanish there."""
+    agent = _agent(
+        name="rest",
+        A=[[1.0]],
+        B=[[1.0]],
+        H=[[0.0]],
+        R=[[1.0]],
+        Q=[[1.0]],
+        x0=[0.5],
+        supply=[1.0] * 3,
+        g=[1.0],
+        u_min=[0.0],
+        u_max=[1.0],
+    )
+    result = solver.clear(Market(agents=(agent,), horizon=3))
+    assert result.certificate.certified
+    assert np.max(result.prices) <= 1e-9
+    assert np.max(np.abs(result.agents[0].inputs)) <= 1e-9
+    nu = result.agents[0].bound_multipliers
+    assert nu is not None
+    # ν_lo(t) = 2Q Σ_{s>t} x(s) with x ≡ 0.5: 3, 2, 1 (terminal weight Q: 2·0.5 at N)
+    np.testing.assert_allclose(nu["u_lo"][:, 0], [3.0, 2.0, 1.0], rtol=1e-6)
+
+
+@pytest.mark.parametrize("grid", [False, True])
+def test_compiled_and_numpy_kernels_give_the_same_step(grid: bool, monkeypatch: pytest.MonkeyPatch) -> None:
+    import solver.kernels
+
+    market = _market(grid=grid, scale=0.6)
+    compiled = solver.clear(market)
+    monkeypatch.setattr(solver.kernels, "KERNELS", "numpy")
+    plain = solver.clear(market)
+    assert compiled.certificate.certified and plain.certificate.certified
+    assert np.max(np.abs(compiled.prices - plain.prices)) <= 1e-7 * float(np.max(plain.prices))
