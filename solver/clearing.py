@@ -144,13 +144,15 @@ def _interior(
     """The ``"interior"`` engine (:mod:`solver.interior`), certified on its prices, schedules and bound multipliers."""
     sol = solve_interior(problem, time_limit=time_limit)
     detail: dict[str, object] = {"residual": sol.residual}
+    if sol.status == "rounding_floor":  # stopped at rounding: certified below, or refused
+        detail["rounding_floor"] = True
     flows = None
     if problem.grid is not None:
         detail["grid_method"] = "interior"
         assert sol.import_energy is not None and sol.export_energy is not None
         flows = (sol.import_energy, sol.export_energy)
     info = SolverInfo(
-        engine="interior", status=sol.status, iterations=sol.iterations, seconds=time.perf_counter() - t0, detail=detail
+        engine="interior", status="optimal", iterations=sol.iterations, seconds=time.perf_counter() - t0, detail=detail
     )
     result = assemble(
         problem,

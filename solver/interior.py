@@ -28,6 +28,7 @@ objective; the result carries each agent's bound multipliers for the certificate
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass
 
@@ -45,6 +46,10 @@ IPM_TOL = 1e-10
 #: fraction of the way to the boundary a step may go
 STEP_FRACTION = 0.995
 MAX_ITERATIONS = 200
+#: where rounding keeps the residual above IPM_TOL: stop once it is below FLOOR_TOL and has not halved
+#: for FLOOR_ITERATIONS iterations (``status`` "rounding_floor"; the certificate is the judge)
+FLOOR_TOL = 1e-8
+FLOOR_ITERATIONS = 5
 #: a multiplier this many times the price scale, while the constraints stay unmet, means none can be
 INFEASIBLE_GROWTH = 1e12
 
@@ -240,7 +245,11 @@ def _factor(b: _Block, lam: FloatArray) -> _Factor:
     Wx = Wx + Dx[..., None] * np.eye(d)
     Bf = g.B[:, None] * F[:, :, None, :]  # (k, T, d, m)
     if compiled_kernels():
-        return _factor_compiled(g.A, Bf, Wu, Wx)
+        compiled = _factor_compiled(g.A, Bf, Wu, Wx)
+        if compiled is not None:
+            return compiled
+        # a Cholesky pivot lost to rounding (barrier weights of 1e14 next to effort weights of 1e-3):
+        # the numpy recursion's LU solves take the step
     S = np.empty((k, T, m, m))
     Si = np.empty((k, T, m, m))
     K = np.empty((k, T, m, d))
@@ -274,8 +283,9 @@ def _agents_first(x: FloatArray) -> FloatArray:
     return np.ascontiguousarray(np.moveaxis(x, -1, 0))
 
 
-def _factor_compiled(A: FloatArray, Bf: FloatArray, Wu: FloatArray, Wx: FloatArray) -> _Factor:
-    """:func:`_factor`'s recursion by :func:`solver._compiled_interior.factor`."""
+def _factor_compiled(A: FloatArray, Bf: FloatArray, Wu: FloatArray, Wx: FloatArray) -> _Factor | None:
+    """:func:`_factor`'s recursion by :func:`solver._compiled_interior.factor` (None where a stage's Cholesky
+    factor does not exist in floating point)."""
     from . import _compiled_interior as kernels
 
     k, T, d, m = Bf.shape
@@ -285,7 +295,7 @@ def _factor_compiled(A: FloatArray, Bf: FloatArray, Wu: FloatArray, Wx: FloatArr
     L = np.empty((T, m, d, k))
     P = np.empty((T, d, d, k))
     if not kernels.factor(A_s, Bf_s, _agents_last(Wu), _agents_last(Wx), Si, K, L, P):
-        raise NumericalError("a Newton step's stage Hessian is not positive definite", status="singular_hessian")
+        return None
     return _Factor(
         Wu=Wu,
         Wx=Wx,
@@ -733,9 +743,16 @@ def solve_interior(problem: LQProblem, *, time_limit: float | None = None) -> In
     status = "iteration_limit"
     point = state.measure()
     iterations = 0
+    best, stalled = math.inf, 0
     while iterations < MAX_ITERATIONS:
         if point.residual <= IPM_TOL:
             status = "optimal"
+            break
+        # the rounding floor: within FLOOR_TOL and no longer halving — the certificate judges the answer
+        stalled = 0 if point.residual < 0.5 * best else stalled + 1
+        best = min(best, point.residual)
+        if point.residual <= FLOOR_TOL and stalled >= FLOOR_ITERATIONS:
+            status = "rounding_floor"
             break
         if point.primal > 1e-6 and max(float(np.max(z * mk)) for _, z, mk in point.pairs) > INFEASIBLE_GROWTH * scale_z:
             break  # multipliers without bound while the constraints stay unmet: no point meets them
@@ -767,7 +784,7 @@ def solve_interior(problem: LQProblem, *, time_limit: float | None = None) -> In
         if not (all(np.all(np.isfinite(b.U)) for b in state.blocks) and np.all(np.isfinite(state.lam))):
             raise NumericalError("the interior-point iterates are not finite (overflow)", status="non_finite")
         point = state.measure()
-    if status != "optimal":
+    if status not in ("optimal", "rounding_floor"):
         if point.primal > 1e-6:
             raise NumericalError(
                 "no schedule meets the bounds and the balance together: the interior point stopped after "

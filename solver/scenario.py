@@ -52,6 +52,7 @@ from zoneinfo import ZoneInfo, ZoneInfoNotFoundError
 
 import numpy as np
 
+from .devices import DEVICE_KINDS, device_from_dict
 from .errors import InvalidMarketError, refuse_unknown
 from .microgrid import building_from_dict, renamed_supply
 from .model import Agent, FloatArray, GridConnection, Market
@@ -71,7 +72,9 @@ AGENT_KEYS = {
     "offset",
     "building",
     "g",
+    "input_cost",
     *("u_min", "u_max", "x_min", "x_max"),
+    *DEVICE_KINDS,
 }
 #: a device's bounds (docs/devices.md); ``null`` in one of them means "no bound" there
 BOUND_KEYS = ("u_min", "u_max", "x_min", "x_max")
@@ -513,8 +516,10 @@ def resolve_series(data: Any) -> dict[str, Any]:
     return out
 
 
-def agent_from_dict(data: Any, index: int) -> Agent:
-    """An Agent from its scenario dictionary; errors name the agent and the field."""
+def agent_from_dict(data: Any, index: int, *, horizon: int | None = None) -> Agent:
+    """An Agent from its scenario dictionary; errors name the agent and the field.  A device object
+    (``"battery"``, ``"ev_session"``, ``"heat_pump"``: :func:`solver.devices.device_from_dict`) needs the
+    market's finite ``horizon``."""
     if not isinstance(data, dict):
         raise InvalidMarketError(f"agents[{index}] must be an object", field=f"agents[{index}]", rule="type")
     name = data.get("name", f"agent{index}")
@@ -523,6 +528,24 @@ def agent_from_dict(data: Any, index: int) -> Agent:
             f"agents[{index}].name must be a non-empty string", field=f"agents[{index}].name", rule="required"
         )
     refuse_unknown(data, AGENT_KEYS, what="field", agent=name)
+    kinds = [kind for kind in DEVICE_KINDS if kind in data]
+    if kinds:
+        extra = sorted(set(data) - {"name", kinds[0]})
+        if extra:
+            raise InvalidMarketError(
+                f"agent '{name}': a {kinds[0]} agent takes only name and {kinds[0]}, not {', '.join(extra)}",
+                agent=name,
+                field=extra[0],
+                rule="unknown_field",
+            )
+        if horizon is None:
+            raise InvalidMarketError(
+                f"agent '{name}': a {kinds[0]} needs a finite horizon",
+                agent=name,
+                field="horizon",
+                rule="finite_horizon",
+            )
+        return device_from_dict(kinds[0], name, data[kinds[0]], horizon=horizon)
     if "building" in data:
         extra = sorted(set(data) - {"name", "building"})
         if extra:
@@ -559,6 +582,7 @@ def agent_from_dict(data: Any, index: int) -> Agent:
         x_ref=data.get("x_ref"),
         offset=data.get("offset"),
         g=data.get("g"),
+        input_cost=data.get("input_cost"),
         **{key: _bound_value(data.get(key), lower=key.endswith("min")) for key in BOUND_KEYS},
     )
 
@@ -594,7 +618,7 @@ def market_from_dict(data: Any) -> Market:
             f"terminal_price must be a number, got {lam_bar!r}", field="terminal_price", rule="numeric"
         )
     return Market(
-        agents=tuple(agent_from_dict(a, i) for i, a in enumerate(agents)),
+        agents=tuple(agent_from_dict(a, i, horizon=horizon) for i, a in enumerate(agents)),
         horizon=horizon,
         price_threshold=cap,
         grid=None if data.get("grid") is None else connection_from_dict(data["grid"]),

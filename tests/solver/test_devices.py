@@ -491,3 +491,76 @@ def test_compiled_and_numpy_kernels_give_the_same_step(grid: bool, monkeypatch: 
     plain = solver.clear(market)
     assert compiled.certificate.certified and plain.certificate.certified
     assert np.max(np.abs(compiled.prices - plain.prices)) <= 1e-7 * float(np.max(plain.prices))
+
+
+def test_the_devices_example_clears_as_the_docs_say(capsys: pytest.CaptureFixture[str]) -> None:
+    """docs/devices.md, "Try it": examples/devices.json through the CLI, as written."""
+    from service.cli.scenarios import main as cli_main
+
+    example = Path(__file__).resolve().parents[2] / "examples" / "devices.json"
+    assert cli_main(["clear", str(example), "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["certificate"]["certified"] and out["solver"]["engine"] == "interior"
+    prices = np.array(out["prices"])
+    # the night: the EV and the heat pumps import to the feeder's limit, priced at or just above the tariff
+    assert np.all(prices[:7] >= 0.27 - 1e-6) and np.all(prices[:7] <= 0.28)
+    assert np.all(prices <= out["price_threshold"])
+    agents = {a["name"]: a for a in out["agents"]}
+    # the EV leaves at 07:00 with its target, having charged only while plugged in
+    ev = agents["ev-b"]
+    assert ev["states"][7][0] >= 45.0 - 1e-6 and all(u[0] == 0.0 for u in ev["inputs"][7:])
+    # midday PV is more than the street uses: the price falls to the export price
+    assert np.min(prices[10:14]) == pytest.approx(0.08, abs=1e-6)
+    # nothing is imported at the 0.39 peak: the battery, charged from the midday PV, covers the houses
+    street = np.sum([a["resource_use"] for a in out["agents"]], axis=0)
+    assert np.max(np.abs(street[17:21])) <= 1e-6
+    assert np.all(np.array(agents["battery-a"]["resource_use"][17:21]) < -0.5)
+    assert np.all(np.array(agents["battery-a"]["resource_use"][10:15]) > 0.5)
+
+
+@pytest.mark.parametrize(
+    "device,field,rule",
+    [
+        ({"battery": {"capacity": 10.0}}, "capacity", "unknown_field"),
+        (
+            {"battery": {"capacity_kwh": 10.0, "max_charge_kw": 4.0, "max_discharge_kw": 4.0}},
+            "battery.initial_soc_kwh",
+            "required",
+        ),
+        (
+            {"battery": {"capacity_kwh": -1.0, "max_charge_kw": 4.0, "max_discharge_kw": 4.0, "initial_soc_kwh": 1.0}},
+            "capacity_kwh",
+            "range",
+        ),
+        (
+            {
+                "ev_session": {
+                    "capacity_kwh": 60,
+                    "max_charge_kw": 7.4,
+                    "arrival": 0,
+                    "departure": 2,
+                    "soc_at_arrival_kwh": 10,
+                    "target_soc_kwh": 40,
+                }
+            },
+            "sessions[0].target_soc_kwh",
+            "unreachable",
+        ),
+        ({"battery": {}, "A": [[1.0]]}, "A", "unknown_field"),
+    ],
+)
+def test_a_scenario_device_names_the_field_it_refuses(device: dict[str, Any], field: str, rule: str) -> None:
+    scenario = {"horizon": 4, "agents": [{"name": "dev", **device}]}
+    with pytest.raises(InvalidMarketError) as err:
+        solver.market_from_dict(scenario)
+    assert err.value.field == field and err.value.rule == rule and "'dev'" in str(err.value)
+
+
+def test_the_cli_refuses_a_bad_device_in_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from service.cli.scenarios import main as cli_main
+
+    path = tmp_path / "bad.json"
+    path.write_text(json.dumps({"horizon": 4, "agents": [{"name": "dev", "battery": {"capacity": 10}}]}))
+    assert cli_main(["clear", str(path)]) != 0
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "capacity" in err and "Traceback" not in err
