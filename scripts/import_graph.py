@@ -22,7 +22,9 @@ from dataclasses import dataclass
 from pathlib import Path
 
 #: solver modules a function may import lazily: each loads an optional dependency (numba, cvxpy)
-OPTIONAL = frozenset({"solver._compiled", "solver._compiled_certificate", "solver.welfare"})
+OPTIONAL = frozenset(
+    {"solver._compiled", "solver._compiled_certificate", "solver._compiled_interior", "solver.welfare"}
+)
 
 #: service's layers, lowest first: a module may import its own layer's and lower layers' modules
 LAYERS: tuple[tuple[str, ...], ...] = (

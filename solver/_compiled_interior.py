@@ -279,3 +279,22 @@ def schur(A, Bf, Si, K, L, J, out):  # type: ignore[no-untyped-def]
     for tau in range(T):
         for t in range(tau + 1, T):
             out[t, tau] = out[tau, t]
+
+
+def warm() -> None:
+    """Compile :func:`factor`, :func:`solve` and :func:`schur` (or load them from numba's persistent cache)
+    on a tiny problem: one agent, d = m = 1, T = 2."""
+    T, d, m, k = 2, 1, 1, 1
+    A = np.ones((d, d, k))
+    Bf = np.ones((T, d, m, k))
+    Wu = np.ones((T, m, m, k))
+    Wx = np.ones((T, d, d, k))
+    Si = np.empty((T, m, m, k))
+    K = np.empty((T, m, d, k))
+    L = np.empty((T, m, d, k))
+    P = np.empty((T, d, d, k))
+    factor(A, Bf, Wu, Wx, Si, K, L, P)
+    rho_u = np.ones((T, m, k))
+    rho_x = np.ones((T, d, k))
+    solve(A, Bf, Si, K, L, P, rho_u, rho_x, np.zeros((T, d, k)), True, np.empty((T, m, k)), np.empty((T, d, k)))
+    schur(A, Bf, Si, K, L, rho_u, np.empty((T, T)))

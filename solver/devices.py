@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from .errors import InvalidMarketError
+from .errors import InvalidMarketError, refuse_unknown
 from .model import Agent, FloatArray, as_array
 
 __all__ = ["battery_agent", "ev_session_agent", "heat_pump_agent"]
@@ -376,8 +376,6 @@ DEVICE_KINDS = tuple(_DEVICE_FIELDS)
 def device_from_dict(kind: str, name: str, data: Any, *, horizon: int) -> Agent:
     """An Agent from a scenario's ``"battery"``, ``"ev_session"`` or ``"heat_pump"`` object over N = ``horizon``
     intervals (the builders above; errors name the agent, the object and the field)."""
-    from .errors import refuse_unknown
-
     if not isinstance(data, dict):
         raise InvalidMarketError(f"agent '{name}': {kind} must be an object", agent=name, field=kind, rule="type")
     refuse_unknown(data, _DEVICE_FIELDS[kind], what=f"{kind} field", agent=name)

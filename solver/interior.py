@@ -37,7 +37,7 @@ import scipy.linalg as sla
 
 from .errors import NumericalError
 from .kernels import compiled_kernels, kernel_array
-from .lq import Group, LQProblem, build
+from .lq import Group, LQProblem
 from .model import FloatArray
 
 #: stopping tolerance: balance, bound and stationarity residuals relative to their scales,
@@ -816,27 +816,12 @@ def solve_interior(problem: LQProblem, *, time_limit: float | None = None) -> In
 
 
 def warm_interior_kernels() -> bool:
-    """Compile (or load from numba's persistent cache) the interior engine's kernels now, on a tiny
-    market of each input size m = 1, 2; True if in use."""
+    """Compile (or load from numba's persistent cache) the interior engine's kernels now; True if in use."""
     if not compiled_kernels():
         return False
-    from .model import Agent, Market
+    from . import _compiled_interior
 
-    for m in (1, 2):
-        agent = Agent(
-            name="warm",
-            A=np.array([[1.0]]),
-            B=np.ones((1, m)),
-            H=np.zeros((m, m)),
-            R=np.eye(m),
-            Q=np.array([[1.0]]),
-            x0=np.array([0.5]),
-            supply=np.ones(3),
-            g=np.ones(m),
-            u_min=np.zeros(m),
-            u_max=np.ones(m),
-        )
-        solve_interior(build(Market(agents=(agent,), horizon=3)))
+    _compiled_interior.warm()
     return True
 
 
