@@ -102,11 +102,7 @@ def certify_devices(
         dyn = np.maximum(dyn, np.abs(X[:, 0] - grp.x0)[:, None, :] * (np.arange(T) == 0)[None, :, None])
         demand += (np.einsum("kti,kti->kt", U @ grp.H.mT + 2.0 * grp.g, U) + grp.c0).sum(axis=0)
         inf = np.inf
-        ulo = grp.u_lo if grp.u_lo is not None else np.full((k, T, m), -inf)
-        uhi = grp.u_hi if grp.u_hi is not None else np.full((k, T, m), inf)
-        xlo = grp.x_lo if grp.x_lo is not None else np.full((k, T, d), -inf)
-        xhi = grp.x_hi if grp.x_hi is not None else np.full((k, T, d), inf)
-        fixed = np.isfinite(ulo) & np.isfinite(uhi) & (uhi - ulo <= 1e-12 * np.maximum(1.0, np.abs(ulo)))
+        ulo, uhi, xlo, xhi, fixed = grp.bound_arrays()
         # multipliers count only where their bound exists (a multiplier of an absent bound must be 0)
         zl = {"u_lo": nu.u_lo, "u_hi": nu.u_hi, "x_lo": nu.x_lo, "x_hi": nu.x_hi}
         xs = X[:, 1:]

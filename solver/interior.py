@@ -129,13 +129,7 @@ def _interior_start(lo: FloatArray, hi: FloatArray) -> FloatArray:
 
 
 def _block(grp: Group, T: int) -> _Block:
-    k, d, m = grp.k, grp.d, grp.m
-    inf = np.inf
-    ulo = grp.u_lo if grp.u_lo is not None else np.full((k, T, m), -inf)
-    uhi = grp.u_hi if grp.u_hi is not None else np.full((k, T, m), inf)
-    xlo = grp.x_lo if grp.x_lo is not None else np.full((k, T, d), -inf)
-    xhi = grp.x_hi if grp.x_hi is not None else np.full((k, T, d), inf)
-    fixed = np.isfinite(ulo) & np.isfinite(uhi) & (uhi - ulo <= 1e-12 * np.maximum(1.0, np.abs(ulo)))
+    ulo, uhi, xlo, xhi, fixed = grp.bound_arrays()
     free = (~fixed).astype(np.float64)
     m_ulo = (np.isfinite(ulo) & ~fixed).astype(np.float64)
     m_uhi = (np.isfinite(uhi) & ~fixed).astype(np.float64)

@@ -79,6 +79,17 @@ class Group:
     def has_linear(self) -> bool:
         return bool(np.any(self.g))
 
+    def bound_arrays(self) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, NDArray[np.bool_]]:
+        """u_lo, u_hi (k, T, m), x_lo, x_hi (k, T, d) with ±inf where there is no bound, and where an
+        input is fixed (u_lo = u_hi, to 1e-12 relative: an EV away from its charger)."""
+        k, T, d, m = self.k, self.g.shape[1], self.d, self.m
+        ulo = self.u_lo if self.u_lo is not None else np.full((k, T, m), -np.inf)
+        uhi = self.u_hi if self.u_hi is not None else np.full((k, T, m), np.inf)
+        xlo = self.x_lo if self.x_lo is not None else np.full((k, T, d), -np.inf)
+        xhi = self.x_hi if self.x_hi is not None else np.full((k, T, d), np.inf)
+        fixed = np.isfinite(ulo) & np.isfinite(uhi) & (uhi - ulo <= 1e-12 * np.maximum(1.0, np.abs(ulo)))
+        return ulo, uhi, xlo, xhi, fixed
+
     @property
     def cost_rows(self) -> FloatArray:
         """r_i as (k, m), zeros without a linear input cost."""

@@ -76,26 +76,15 @@ def as_array(value: Any, *, agent: str | None, name: str, ndim: int) -> FloatArr
 
 def check_spd(M: FloatArray, *, agent: str | None, name: str) -> None:
     """Raise unless M is symmetric positive definite; the message reports λ_min(M)."""
-    scale = max(1.0, float(np.max(np.abs(M))))
-    if float(np.max(np.abs(M - M.T))) > SYMMETRY_TOL * scale:
-        raise InvalidMarketError(
-            f"{_where(agent, name)} must be symmetric (max |M - Mᵀ| = {float(np.max(np.abs(M - M.T))):.3g})",
-            agent=agent,
-            field=name,
-            rule="symmetric",
-        )
-    lam_min = float(np.linalg.eigvalsh(0.5 * (M + M.T))[0])
-    if lam_min <= 0.0:
-        raise InvalidMarketError(
-            f"{_where(agent, name)} must be symmetric positive definite (smallest eigenvalue {lam_min:.6g})",
-            agent=agent,
-            field=name,
-            rule="positive_definite",
-        )
+    _check_definite(M, agent=agent, name=name, semidefinite=False)
 
 
 def check_psd(M: FloatArray, *, agent: str | None, name: str) -> None:
-    """Raise unless M is symmetric positive semidefinite (λ_min ≥ −1e-12·max(1, ‖M‖))."""
+    """Raise unless M is symmetric positive semidefinite (λ_min ≥ −1e-12·max(1, max |M|))."""
+    _check_definite(M, agent=agent, name=name, semidefinite=True)
+
+
+def _check_definite(M: FloatArray, *, agent: str | None, name: str, semidefinite: bool) -> None:
     scale = max(1.0, float(np.max(np.abs(M))))
     if float(np.max(np.abs(M - M.T))) > SYMMETRY_TOL * scale:
         raise InvalidMarketError(
@@ -105,12 +94,13 @@ def check_psd(M: FloatArray, *, agent: str | None, name: str) -> None:
             rule="symmetric",
         )
     lam_min = float(np.linalg.eigvalsh(0.5 * (M + M.T))[0])
-    if lam_min < -1e-12 * scale:
+    if (lam_min < -1e-12 * scale) if semidefinite else (lam_min <= 0.0):
+        kind = "semidefinite" if semidefinite else "definite"
         raise InvalidMarketError(
-            f"{_where(agent, name)} must be symmetric positive semidefinite (smallest eigenvalue {lam_min:.6g})",
+            f"{_where(agent, name)} must be symmetric positive {kind} (smallest eigenvalue {lam_min:.6g})",
             agent=agent,
             field=name,
-            rule="positive_semidefinite",
+            rule=f"positive_{kind}",
         )
 
 
@@ -149,6 +139,19 @@ def _bound(value: Any, size: int, *, agent: str, name: str) -> FloatArray | None
             rule="finite",
         )
     arr.setflags(write=False)
+    return arr
+
+
+def _sized(value: Any, size: int, *, agent: str, name: str, dim: str) -> FloatArray:
+    """``value`` as a vector of ``size`` (= ``dim``, d or m) entries, or an InvalidMarketError naming the field."""
+    arr = as_array(value, agent=agent, name=name, ndim=1)
+    if arr.shape != (size,):
+        raise InvalidMarketError(
+            f"agent '{agent}': {name} must have {dim} = {size} entries, got {arr.shape[0]}",
+            agent=agent,
+            field=name,
+            rule="shape",
+        )
     return arr
 
 
@@ -258,16 +261,7 @@ class Agent:
                     field="g",
                     rule="shape",
                 )
-        cost = None
-        if self.input_cost is not None:
-            cost = as_array(self.input_cost, agent=name, name="input_cost", ndim=1)
-            if cost.shape != (m,):
-                raise InvalidMarketError(
-                    f"agent '{name}': input_cost must have m = {m} entries, got {cost.shape[0]}",
-                    agent=name,
-                    field="input_cost",
-                    rule="shape",
-                )
+        cost = None if self.input_cost is None else _sized(self.input_cost, m, agent=name, name="input_cost", dim="m")
         bounds = {
             key: _bound(getattr(self, key), size, agent=name, name=key)
             for key, size in (("u_min", m), ("u_max", m), ("x_min", d), ("x_max", d))
@@ -292,14 +286,7 @@ class Agent:
                         field=lo_key,
                         rule="bounds_crossed",
                     )
-        x0 = as_array(self.x0, agent=name, name="x0", ndim=1)
-        if x0.shape != (d,):
-            raise InvalidMarketError(
-                f"agent '{name}': x0 must have d = {d} entries, got {x0.shape[0]}",
-                agent=name,
-                field="x0",
-                rule="shape",
-            )
+        x0 = _sized(self.x0, d, agent=name, name="x0", dim="d")
         supply = np.atleast_1d(as_array(self.supply, agent=name, name="supply", ndim=int(np.ndim(self.supply))))
         if supply.ndim != 1 or supply.size == 0:
             raise InvalidMarketError(
@@ -308,16 +295,7 @@ class Agent:
                 field="supply",
                 rule="shape",
             )
-        x_ref = None
-        if self.x_ref is not None:
-            x_ref = as_array(self.x_ref, agent=name, name="x_ref", ndim=1)
-            if x_ref.shape != (d,):
-                raise InvalidMarketError(
-                    f"agent '{name}': x_ref must have d = {d} entries, got {x_ref.shape[0]}",
-                    agent=name,
-                    field="x_ref",
-                    rule="shape",
-                )
+        x_ref = None if self.x_ref is None else _sized(self.x_ref, d, agent=name, name="x_ref", dim="d")
         offset = None
         if self.offset is not None:
             offset = as_array(self.offset, agent=name, name="offset", ndim=int(np.ndim(self.offset)))
