@@ -33,10 +33,19 @@ from service.bridge._common import (
     q_norm,
     sha256_of,
 )
-from service.bridge.agents import DerivedBuilding, derive_building, validate_agent
+from service.bridge.agents import DerivedBuilding, derive_battery, derive_building, validate_agent
 from service.bridge.budgets import Budget
 from service.bridge.errors import JobCancelledError, problem_from_solver_error
-from service.bridge.inputs import AgentInput, CommunityInput, Dynamics, ForecastUsed, GridInput, JobInputs, Tracking
+from service.bridge.inputs import (
+    AgentInput,
+    CommunityInput,
+    Dynamics,
+    ForecastUsed,
+    GridInput,
+    JobInputs,
+    Tracking,
+    battery_over,
+)
 from service.bridge.outcomes import (
     AgentResult,
     BisectionOptions,
@@ -85,7 +94,9 @@ __all__ = [
     "Tracking",
     "Unreachable",
     "VerifiedPoints",
+    "battery_over",
     "canonical_json",
+    "derive_battery",
     "derive_building",
     "package_versions",
     "problem_from_solver_error",

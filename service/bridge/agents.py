@@ -9,7 +9,7 @@ from pydantic import Field
 
 import solver
 from service.bridge.errors import problem_from_solver_error
-from service.bridge.inputs import Dynamics, Tracking
+from service.bridge.inputs import Dynamics, Tracking, battery_over
 
 
 def validate_agent(fields: dict[str, Any], *, horizon: int) -> float:
@@ -61,4 +61,24 @@ def derive_building(name: str, spec: dict[str, Any], *, horizon: int, interval_m
         x0=agent.x0.tolist(),
         q=float(agent.q),
         tracking=Tracking(x_ref=agent.x_ref.tolist(), offset=agent.offset.tolist()),
+    )
+
+
+class DerivedBattery(Dynamics):
+    """A battery's matrices and its state-of-charge weight q (Q = q·I, currency/kWh² per interval)."""
+
+    q: float = Field(description="the weight of the state of charge around its target, Q = q·I")
+
+
+def derive_battery(name: str, spec: dict[str, Any], *, horizon: int, interval_minutes: int) -> DerivedBattery:
+    """A battery's A, B, H, R, x(0) (its state of charge now) and q, as stored for the agent; its bounds and
+    linear terms are derived again for each window it is cleared in (:func:`battery_over`)."""
+    agent = battery_over(name, spec, horizon=horizon, interval_minutes=interval_minutes)
+    return DerivedBattery(
+        A=agent.A.tolist(),
+        B=agent.B.tolist(),
+        H=agent.H.tolist(),
+        R=agent.R.tolist(),
+        x0=agent.x0.tolist(),
+        q=agent.q_norm,
     )

@@ -15,6 +15,31 @@ from service.enums import ShapingMethod
 from service.problems import ProblemError
 
 
+def battery_over(
+    name: str,
+    spec: dict[str, Any],
+    *,
+    horizon: int,
+    interval_minutes: int,
+    soc_kwh: float | None = None,
+    supply: Any = 0.0,
+) -> solver.Agent:
+    """A battery agent over N = ``horizon`` intervals of ``interval_minutes`` (``solver.devices.battery_agent``),
+    from x(0) = ``soc_kwh`` when given (a carried or measured state) else the spec's initial state of
+    charge; a 422 names the field the solver refuses."""
+    fields = {k: v for k, v in spec.items() if v is not None}
+    if soc_kwh is not None:
+        # a state carried or measured past the limits is clipped into them: the window starts there
+        cap = float(fields.get("soc_max_kwh", fields["capacity_kwh"]))
+        fields["initial_soc_kwh"] = min(max(float(soc_kwh), 0.0), float(fields["capacity_kwh"]), max(cap, 0.0))
+    try:
+        return solver.battery_agent(
+            name, horizon=horizon, interval_minutes=float(interval_minutes), supply_kwh=supply, **fields
+        )
+    except solver.InvalidMarketError as exc:
+        raise problem_from_solver_error(exc) from None
+
+
 class ForecastUsed(_Frozen):
     """The PV excess a job uses, a_i(t) in kWh per interval of its window, and where it came from:
     ``id``/``version``/``created_at`` of the newest upload that contributed, ``uploads`` all of them."""
@@ -55,6 +80,11 @@ class AgentInput(Dynamics):
     Q: Matrix | None = Field(description="d×d preference matrix, or None when Q = q·I")
     forecast: ForecastUsed | None = Field(description="the latest forecast version, None when there is none")
     building: dict[str, Any] | None = Field(default=None, description="the physical description, building agents")
+    device: dict[str, Any] | None = Field(
+        default=None,
+        exclude_if=lambda v: v is None,  # snapshots without devices keep their shape and hash
+        description='a device agent\'s description, e.g. {"battery": {...}} (docs/devices.md)',
+    )
     tracking: Tracking | None = None
     x0_source: Literal["measurement", "measurement_predicted", "previous_run", "registration"] = Field(
         default="registration",
@@ -83,10 +113,25 @@ class AgentInput(Dynamics):
         """‖Q_i‖₂ as submitted."""
         return q_norm(self.q, self.Q)
 
-    def to_solver(self, preference: float | Matrix | None = None) -> solver.Agent:
-        """The ``solver.Agent`` with ``preference`` (default: the submitted q or Q)."""
+    def to_solver(
+        self, preference: float | Matrix | None = None, *, interval_minutes: int, horizon: int
+    ) -> solver.Agent:
+        """The ``solver.Agent`` with ``preference`` (default: the submitted q or Q) over the window's N =
+        ``horizon`` intervals of ``interval_minutes``; a device's bounds are derived for it here."""
         if preference is None:
             preference = self.q if self.q is not None else self.Q
+        if self.device is not None:
+            spec = dict(self.device["battery"])
+            if isinstance(preference, (int, float)):
+                spec["soc_weight"] = float(preference)
+            return battery_over(
+                self.name,
+                spec,
+                horizon=horizon,
+                interval_minutes=interval_minutes,
+                soc_kwh=float(self.x0[0]),
+                supply=0.0 if self.forecast is None else self.forecast.supply_kwh,
+            )
         assert self.forecast is not None, "to_solver needs a forecast (JobInputs.require_solvable)"
         # nested lists, as stored: solver.Agent validates and converts them at its boundary
         fields: dict[str, Any] = {
@@ -235,7 +280,10 @@ class JobInputs(_Frozen):
     def to_market(self) -> solver.Market:
         """The market with every agent's submitted preference (no cap applied)."""
         return solver.Market(
-            agents=tuple(a.to_solver() for a in self.agents),
+            agents=tuple(
+                a.to_solver(interval_minutes=self.community.interval_minutes, horizon=self.community.horizon)
+                for a in self.agents
+            ),
             horizon=self.community.horizon,
             price_threshold=self.community.price_threshold,
             grid=None if self.grid is None else self.grid.to_solver(),
@@ -247,7 +295,7 @@ class JobInputs(_Frozen):
         cid = self.community.id
         if not self.agents:
             raise ProblemError(409, "no-agents", f"community {cid} has no agents; register agents first")
-        missing = [a for a in self.agents if a.forecast is None]
+        missing = [a for a in self.agents if a.forecast is None and a.device is None]  # a battery needs no PV
         if missing:
             names = ", ".join(f"'{a.name}' (id {a.id})" for a in missing)
             verb = "agent {} has" if len(missing) == 1 else "agents {} have"

@@ -29,6 +29,12 @@ class AgentResult(_Frozen):
     supply_kwh: list[float] = Field(description="a_i(t), kWh")
     utility: float = Field(description="f_i, currency")
     payoff: float = Field(description="f_i + Σ_t λ*_t e_i(t), currency")
+    bound_multipliers: dict[str, list[list[float]]] | None = Field(
+        default=None,
+        exclude_if=lambda v: v is None,  # stored documents of markets without devices stay as they were
+        description="a device's bound multipliers ν ≥ 0, currency per unit: u_lo, u_hi (one m-vector per interval) "
+        "and x_lo, x_hi (one d-vector per interval, x(1…N)); null for an agent without bounds (docs/devices.md)",
+    )
 
 
 class GridOutcome(_Frozen):
@@ -167,6 +173,9 @@ class ClearingOutcome(_Frozen):
                     supply_kwh=np.asarray(a.supply, dtype=np.float64).tolist(),
                     utility=float(a.utility),
                     payoff=float(a.payoff),
+                    bound_multipliers=None
+                    if a.bound_multipliers is None
+                    else {k: np.asarray(v, dtype=np.float64).tolist() for k, v in a.bound_multipliers.items()},
                 )
                 for a in result.agents
             ],

@@ -113,7 +113,8 @@ class Snapshot(_Frozen):
             inputs=inputs,
             shaping_cap=cap,
             preferences=[SolvedPreference.of(a, cap) for a in inputs.agents],
-            engine=engine or solver.ENGINES[0],
+            # a battery's bounds need the interior engine; the paper's markets the Newton engine
+            engine=engine or ("interior" if any(a.device is not None for a in inputs.agents) else solver.ENGINES[0]),
             packages=package_versions(),
         )
 
@@ -131,8 +132,9 @@ class Snapshot(_Frozen):
 
     def to_market(self) -> solver.Market:
         """The market with the preferences solved with."""
+        c = self.inputs.community
         agents = tuple(
-            a.to_solver(p.q if p.q is not None else p.Q)
+            a.to_solver(p.q if p.q is not None else p.Q, interval_minutes=c.interval_minutes, horizon=c.horizon)
             for a, p in zip(self.inputs.agents, self.preferences, strict=True)
         )
         grid = self.inputs.grid

@@ -29,6 +29,7 @@ from service.schemas import (
     AgentCreated,
     AgentRead,
     AgentUpdate,
+    BatterySpec,
     BuildingSpec,
     TokenIssued,
 )
@@ -102,6 +103,7 @@ def agent_read(session: Session, a: Agent) -> AgentRead:
         q_norm=frozen.q_norm,
         forecast_version=f.version if f else None,
         building=None if frozen.building is None else BuildingSpec(**frozen.building),
+        battery=None if a.device is None else BatterySpec(**a.device["battery"]),
         created_at=a.created_at,
         updated_at=a.updated_at,
     )
@@ -149,23 +151,8 @@ def _register_building(session: Session, c: Community, body: AgentCreate) -> Age
     # the short forms (a list of N values) cover the default window as it is now
     start, minutes = default_start(c), c.interval_minutes
     tracking["offset_start"] = iso_utc(start)
-    enforce_cap(c, q=derived.q, Q=None)
-    _name_free(session, c.id, body.name)
-    token = new_token()
-    a = repo.add_agent(
-        session,
-        Agent(
-            community_id=c.id,
-            name=body.name,
-            a_matrix=derived.A,
-            b_matrix=derived.B,
-            h_matrix=derived.H,
-            r_matrix=derived.R,
-            x0=derived.x0,
-            q=derived.q,
-            building={"building": building_description(spec), **tracking},
-            token_hash=hash_token(token),
-        ),
+    a, token = _add_described(
+        session, c, body.name, derived, derived.q, building={"building": building_description(spec), **tracking}
     )
     if supply is not None:
         repo.add_forecast(session, a.id, supply, start_at=start, resolution_minutes=minutes)
@@ -174,6 +161,39 @@ def _register_building(session: Session, c: Community, body: AgentCreate) -> Age
             session, a.id, list(ambient), start_at=start, resolution_minutes=minutes, quantity=series.AMBIENT, unit="°C"
         )
     return AgentCreated(**agent_read(session, a).model_dump(), token=token)
+
+
+def _register_battery(session: Session, c: Community, body: AgentCreate) -> AgentCreated:
+    """A home battery from its description: its matrices now, its bounds for each window it is cleared in."""
+    assert body.battery is not None
+    spec = body.battery.model_dump()
+    derived = bridge.derive_battery(body.name, spec, horizon=c.horizon, interval_minutes=c.interval_minutes)
+    # the battery's Q = q·I is its state-of-charge preference
+    a, token = _add_described(session, c, body.name, derived, derived.q, device={"battery": spec})
+    return AgentCreated(**agent_read(session, a).model_dump(), token=token)
+
+
+def _add_described(
+    session: Session, c: Community, name: str, derived: bridge.Dynamics, q: float, **description: Any
+) -> tuple[Agent, str]:
+    """An agent registered from a description (``building=`` or ``device=``) with the matrices derived from it,
+    under the community's cap and a free name; the agent and its bearer token."""
+    enforce_cap(c, q=q, Q=None)
+    _name_free(session, c.id, name)
+    token = new_token()
+    agent = Agent(
+        community_id=c.id,
+        name=name,
+        a_matrix=derived.A,
+        b_matrix=derived.B,
+        h_matrix=derived.H,
+        r_matrix=derived.R,
+        x0=derived.x0,
+        q=q,
+        token_hash=hash_token(token),
+        **description,
+    )
+    return repo.add_agent(session, agent), token
 
 
 def register_agent(
@@ -193,6 +213,8 @@ def register_agent(
             )
     if body.building is not None:
         return _register_building(session, c, body)
+    if body.battery is not None:
+        return _register_battery(session, c, body)
     fields = body.model_dump()
     check_dimensions(fields, limits)
     bridge.validate_agent(fields, horizon=c.horizon)
@@ -261,6 +283,8 @@ def update_agent(
         )
     if building is not None:
         return _update_building(session, p, c, a, building, changes)
+    if a.device is not None:
+        return _update_device(session, c, a, changes)
     if "q" in changes:
         merged["Q"] = None
     if "Q" in changes:
@@ -279,6 +303,28 @@ def update_agent(
     repo.flush(session)
     if dynamics != (a.a_matrix, a.b_matrix, a.h_matrix, a.r_matrix, a.x0):  # δ_max ignores q, Q and the name
         repo.touch_inputs(session, community_id)
+    return agent_read(session, a)
+
+
+def _update_device(session: Session, c: Community, a: Agent, changes: dict[str, Any]) -> AgentRead:
+    """A battery may change its name and its q (the weight of its state of charge); its matrices are its
+    description's (a new description is a new agent)."""
+    fixed = sorted(set(changes) - {"name", "q"})
+    if fixed:
+        raise ProblemError(
+            422,
+            "validation",
+            f"agent '{a.name}' was registered as a battery: {', '.join(fixed)} cannot be changed; register the "
+            "battery again with its new description",
+            field=fixed[0],
+        )
+    if "q" in changes:
+        enforce_cap(c, q=changes["q"], Q=None)
+        a.q = changes["q"]
+    if "name" in changes:
+        _name_free(session, c.id, changes["name"], exclude_id=a.id)
+        a.name = changes["name"]
+    repo.flush(session)
     return agent_read(session, a)
 
 

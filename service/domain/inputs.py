@@ -192,6 +192,7 @@ def agent_input(agent: Agent) -> AgentInput:
         Q=agent.q_matrix,
         forecast=None,
         building=None if record is None else record["building"],
+        device=agent.device,
         tracking=None if record is None else Tracking(x_ref=record["x_ref"], offset=record["offset"]),
     )
 
@@ -361,7 +362,9 @@ def freeze_inputs(
         supply, filled, used = over_window(pv.get(a.id, []))
         gap = next((k for k, v in enumerate(supply) if v is None), None)
         forecast = None
-        if gap is not None:
+        if gap is not None and a.device is not None and not used:
+            pass  # a battery without PV of its own: a_i(t) = 0
+        elif gap is not None:
             missing.append({"id": a.id, "name": a.name, "quantity": PV, "first_missing": iso_utc(window.at(gap))})
         else:
             newest = max(used, key=lambda f: f.version)

@@ -15,6 +15,7 @@ from service.enums import JobStatus
 
 FiniteFloat = Annotated[float, Field(strict=True, allow_inf_nan=False)]
 PositiveFloat = Annotated[float, Field(strict=True, allow_inf_nan=False, gt=0)]
+NonNegativeFloat = Annotated[float, Field(strict=True, allow_inf_nan=False, ge=0)]
 StrictInt = Annotated[int, Field(strict=True)]
 Matrix = Annotated[list[list[FiniteFloat]], Field(min_length=1)]
 Vector = Annotated[list[FiniteFloat], Field(min_length=1)]

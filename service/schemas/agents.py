@@ -3,11 +3,11 @@
 from __future__ import annotations
 
 from datetime import datetime
-from typing import Any
+from typing import Annotated, Any
 
 from pydantic import AliasChoices, BaseModel, ConfigDict, Field, model_validator
 
-from service.schemas._common import FiniteFloat, Matrix, Name, PositiveFloat, Vector, _Request
+from service.schemas._common import FiniteFloat, Matrix, Name, NonNegativeFloat, PositiveFloat, Vector, _Request
 
 
 class BuildingSpec(_Request):
@@ -52,6 +52,29 @@ class BuildingSpec(_Request):
         if isinstance(data, dict) and "supply_kwh" in data and "pv_excess_kwh" in data:
             raise ValueError("give supply_kwh only (pv_excess_kwh is its old name)")
         return data
+
+
+Efficiency = Annotated[float, Field(strict=True, allow_inf_nan=False, gt=0, le=1)]
+
+
+class BatterySpec(_Request):
+    """A home battery (``solver.devices.battery_agent``, docs/devices.md): its state is the state of
+    charge (kWh), its input the energy charged and discharged per interval (kWh), its electricity
+    charge − discharge.  The service derives its matrices and, for each window, its bounds."""
+
+    capacity_kwh: PositiveFloat = Field(description="usable capacity, kWh")
+    max_charge_kw: NonNegativeFloat = Field(description="largest charging power, kW")
+    max_discharge_kw: NonNegativeFloat = Field(description="largest discharging power, kW")
+    initial_soc_kwh: NonNegativeFloat = Field(
+        description="the state of charge now, kWh (a measured state, PUT …/state, replaces it for later windows)"
+    )
+    charge_efficiency: Efficiency = Field(default=0.95, description="η_c in (0, 1]")
+    discharge_efficiency: Efficiency = Field(default=0.95, description="η_d in (0, 1]")
+    soc_min_kwh: NonNegativeFloat = Field(default=0.0, description="the lowest state of charge allowed, kWh")
+    soc_max_kwh: NonNegativeFloat | None = Field(default=None, description="the highest, kWh (default: the capacity)")
+    cycle_cost_per_kwh: NonNegativeFloat = Field(
+        default=0.0, description="wear per kWh through the battery (charged or discharged), currency/kWh"
+    )
 
 
 class BuildingUpdate(_Request):
@@ -102,17 +125,25 @@ class AgentCreate(_Request):
     q: PositiveFloat | None = Field(default=None, description="Q = q·I, currency per state unit² (the capped value)")
     Q: Matrix | None = Field(default=None, description="d×d SPD preference matrix (instead of q)")
     building: BuildingSpec | None = Field(default=None, description="a physical description instead of the matrices")
+    battery: BatterySpec | None = Field(
+        default=None, description="a home battery instead of the matrices (docs/devices.md)"
+    )
 
     @model_validator(mode="after")
     def _one_form(self) -> AgentCreate:
         matrices = [k for k in ("A", "B", "H", "R", "x0", "q", "Q") if getattr(self, k) is not None]
-        if self.building is not None:
-            if matrices:
-                raise ValueError(f"give either building or the matrices, not both (also got {', '.join(matrices)})")
-            return self
+        if self.building is not None and self.battery is not None:
+            raise ValueError("give one of building or battery, not both")
+        for form in ("building", "battery"):
+            if getattr(self, form) is not None:
+                if matrices:
+                    raise ValueError(f"give either {form} or the matrices, not both (also got {', '.join(matrices)})")
+                return self
         missing = [k for k in ("A", "B", "H", "R", "x0") if getattr(self, k) is None]
         if missing:
-            raise ValueError(f"give the matrices A, B, H, R, x0 (missing {', '.join(missing)}) or a building")
+            raise ValueError(
+                f"give the matrices A, B, H, R, x0 (missing {', '.join(missing)}) or a building or a battery"
+            )
         if (self.q is None) == (self.Q is None):
             raise ValueError("give exactly one of q (Q = q·I) or Q (a d×d matrix)")
         return self
@@ -177,6 +208,9 @@ class AgentRead(BaseModel):
     forecast_version: int | None = Field(description="the latest forecast's version (the one a clearing uses)")
     building: BuildingSpec | None = Field(
         default=None, description="the physical description the matrices were derived from (building agents)"
+    )
+    battery: BatterySpec | None = Field(
+        default=None, description="the battery the matrices and each window's bounds are derived from"
     )
     created_at: datetime
     updated_at: datetime

@@ -28,7 +28,6 @@ def _currency(value: str) -> str:
 
 
 Currency = Annotated[str, Field(description="ISO 4217 code, e.g. EUR, AUD, USD"), AfterValidator(_currency)]
-NonNegativeFloat = Annotated[float, Field(strict=True, allow_inf_nan=False, ge=0)]
 MissingData = Literal["refuse", "hold_last"]
 MISSING_DATA = (
     "an interval of a window without data: refuse the clearing (422 naming it), or hold_last: the agent's "

@@ -143,6 +143,8 @@ class Agent(Base):
     q_matrix: Mapped[list[Any] | None]
     #: a building agent's physical description and tracking terms {"building", "x_ref", "offset"}
     building: Mapped[dict[str, Any] | None]
+    #: a device agent's physical description, e.g. {"battery": {...}} (migration 0023, docs/devices.md)
+    device: Mapped[dict[str, Any] | None] = mapped_column(JSON(none_as_null=True))
     token_hash: Mapped[str] = mapped_column(String(64), unique=True)
     created_at: Mapped[datetime] = mapped_column(default=utcnow)
     updated_at: Mapped[datetime] = mapped_column(default=utcnow, onupdate=utcnow)

@@ -39,6 +39,17 @@ WINDOW = {
     "lookahead": "PT0S",
 }
 PRICES = [9.6408, 18.4011, 12.1172, 19.9874, 5.4817, 2.6755]
+BATTERY = {
+    "capacity_kwh": 10.0,
+    "max_charge_kw": 3.0,
+    "max_discharge_kw": 3.0,
+    "initial_soc_kwh": 5.0,
+    "charge_efficiency": 0.95,
+    "discharge_efficiency": 0.95,
+    "soc_min_kwh": 1.0,
+    "soc_max_kwh": None,
+    "cycle_cost_per_kwh": 0.01,
+}
 BUILDING = {
     "thermal_resistance_c_per_kw": 3.274,
     "thermal_capacitance_kwh_per_c": 14.396,
@@ -543,6 +554,7 @@ EXAMPLES: dict[str, Any] = {
     "CommunityRead": COMMUNITY,
     "CommunityCreated": {**COMMUNITY, "shaping_cap": None, "agent_count": 0, "enrollment_key": "kY3…shown-once"},
     "BuildingSpec": BUILDING,
+    "BatterySpec": BATTERY,
     "AgentCreate": MATRIX_AGENT,
     "TokenIssued": {"community_id": 1, "agent_id": 3, "token": "Qm2…shown-once"},
     "EnrollmentKeyIssued": {"community_id": 1, "enrollment_key": "Ew8…shown-once"},
@@ -718,6 +730,10 @@ NAMED_EXAMPLES: dict[str, dict[str, dict[str, Any]]] = {
         "building": {
             "summary": "a building described physically: the service derives the matrices",
             "value": {"name": "house-7", "building": BUILDING},
+        },
+        "battery": {
+            "summary": "a home battery: the service derives the matrices and each window's bounds",
+            "value": {"name": "battery-7", "battery": BATTERY},
         },
     },
 }

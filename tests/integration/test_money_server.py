@@ -202,3 +202,30 @@ def test_money_with_cheap_unlimited_import_delta_max_is_not_needed_and_no_price_
         assert run.shaping_cap.needed is False and run.shaping_cap.capped_agents == []
         assert all(p <= pi * (1 + 1e-9) for p, pi in zip(run.prices, tariff, strict=True))
         assert run.max_price < 20.0 and run.within_threshold is True
+
+
+def test_money_a_street_with_a_home_battery_clears_within_its_limits_and_settles_exactly(server: Server) -> None:
+    """docs/service.md, "A home battery": matrix agents with their PV and a battery registered from its
+    description, on a grid connection; the interior engine's run is certified, the battery's schedule
+    stays within its limits (checked here), and members + grid cost + community balance = 0 exactly."""
+    market = random_market(500, N=8)
+    grid = random_grid(500, 8, float(np.max(solver.clear(market).prices)) or 1.0, GRID_KINDS[-1])
+    battery = {"capacity_kwh": 4.0, "max_charge_kw": 1.0, "max_discharge_kw": 1.0, "initial_soc_kwh": 2.0}
+    with server.api(ADMIN) as c:
+        cid = _community_of(c, "street with a battery", market, grid)
+        created = c.register_agent(cid, {"name": "home-battery", "battery": battery})
+        assert created.battery is not None and created.battery.soc_max_kwh is None
+        run = c.clear(cid, schedules=True)
+        assert run.status == "succeeded", run
+        assert run.solver is not None and run.solver["engine"] == "interior"
+        assert run.certificate is not None and run.certificate["certified"]
+        assert run.agents is not None and run.settlement is not None
+        home = next(a for a in run.agents if a.name == "home-battery")
+        u, x = np.array(home.inputs), np.array(home.states)[:, 0]
+        assert np.all(u >= -1e-7) and np.all(u <= 1.0 + 1e-7)  # hourly: 1 kW moves 1 kWh
+        assert np.all(x >= -1e-7) and np.all(x <= 4.0 + 1e-7)
+        np.testing.assert_allclose(np.diff(x), 0.95 * u[:, 0] - u[:, 1] / 0.95, atol=1e-9)
+        s = run.settlement
+        assert s.members_total is not None and s.community_balance is not None
+        assert s.grid is not None and s.grid.cost is not None
+        assert Decimal(s.members_total) + Decimal(s.grid.cost) + Decimal(s.community_balance) == 0

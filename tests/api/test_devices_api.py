@@ -1,0 +1,146 @@
+"""A home battery registered over HTTP (docs/devices.md): its matrices derived, its bounds for each
+window, cleared by the interior engine next to the community's buildings, certified, and each
+schedule within the battery's limits (checked here, not by the service)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+import solver
+from service.bridge import Snapshot
+
+from .support import ROOT, AppClient, Community, assert_problem, create_community, row_counts
+
+MICROGRID = json.loads((ROOT / "examples" / "microgrid.json").read_text(encoding="utf-8"))
+BATTERY = {
+    "capacity_kwh": 10.0,
+    "max_charge_kw": 3.0,
+    "max_discharge_kw": 3.0,
+    "initial_soc_kwh": 5.0,
+    "charge_efficiency": 0.9,
+    "discharge_efficiency": 0.9,
+    "soc_min_kwh": 1.0,
+    "cycle_cost_per_kwh": 0.01,
+}
+
+
+def _street(client: AppClient) -> Community:
+    """The heatwave microgrid's three buildings and its grid supplier, as the building tests register them."""
+    c = create_community(
+        client, "street", horizon=24, price_threshold=MICROGRID["price_threshold"], start="2026-07-01T00:00:00Z"
+    )
+    for agent in MICROGRID["agents"]:
+        if "building" in agent:
+            body = {
+                "name": agent["name"],
+                "building": {k: v for k, v in agent["building"].items() if k != "interval_minutes"},
+            }
+        else:
+            body = {k: agent[k] for k in ("name", "A", "B", "H", "R", "x0", "q")}
+        r = client.post(f"/communities/{c.id}/agents", json=body, token=c.enrollment_key)
+        assert r.status_code == 201, r.text
+        c.agents[agent["name"]], c.tokens[agent["name"]] = r.json()["id"], r.json()["token"]
+        if "building" not in agent:
+            put = client.put(
+                f"/communities/{c.id}/agents/{c.agents[agent['name']]}/forecast",
+                json={"supply_kwh": agent["supply"]},
+                token=c.tokens[agent["name"]],
+            )
+            assert put.status_code == 200, put.text
+    return c
+
+
+def test_a_battery_registers_and_clears_within_its_limits(client: AppClient) -> None:
+    c = _street(client)
+    r = client.post(
+        f"/communities/{c.id}/agents", json={"name": "home-battery", "battery": BATTERY}, token=c.enrollment_key
+    )
+    assert r.status_code == 201, r.text
+    body = r.json()
+    assert body["battery"]["capacity_kwh"] == 10.0 and body["building"] is None
+    assert body["A"] == [[1.0]] and body["B"] == [[0.9, pytest.approx(-1 / 0.9)]] and body["x0"] == [5.0]
+    assert body["forecast_version"] is None  # no PV of its own: it clears without a forecast
+
+    r = client.post("/clear?include=schedules", json={"community_id": c.id})
+    assert r.status_code == 200, r.text
+    run = r.json()
+    assert run["status"] == "succeeded", run
+    assert run["solver"]["engine"] == "interior"
+    assert run["certificate"]["certified"]
+    battery = next(a for a in run["agents"] if a["name"] == "home-battery")
+    u = np.array(battery["inputs"])
+    x = np.array(battery["states"])[:, 0]
+    dt = 1.0  # the community's hourly intervals
+    assert np.all(u >= -1e-7) and np.all(u <= 3.0 * dt + 1e-7)
+    assert np.all(x[1:] >= 1.0 - 1e-7) and np.all(x[1:] <= 10.0 + 1e-7)
+    np.testing.assert_allclose(np.diff(x), 0.9 * u[:, 0] - u[:, 1] / 0.9, atol=1e-9)
+    np.testing.assert_allclose(battery["resource_use"], u[:, 0] - u[:, 1], atol=1e-9)
+    assert set(battery["bound_multipliers"]) == {"u_lo", "u_hi", "x_lo", "x_hi"}
+    # the run's own snapshot through the solver directly: the service solved what it says it solved
+    snapshot = client.get(f"/clearings/{run['id']}/snapshot")
+    assert snapshot.status_code == 200, snapshot.text
+    replay = solver.certify(
+        Snapshot.model_validate(snapshot.json()).to_market(),
+        np.array(run["prices"]),
+        schedules=[np.array(a["inputs"]) for a in run["agents"]],
+        multipliers=[_multipliers(a) for a in run["agents"]],
+    )
+    assert replay.certified, replay.summary()
+    again = client.get(f"/clearings/{run['id']}/replay")
+    assert again.status_code == 200, again.text
+    assert again.json()["same"], again.json()
+    # what a coordinator then reads: the dashboard, the statement (the battery its own line), the events
+    assert client.get(f"/communities/{c.id}/dashboard/data").status_code == 200
+    span = {"from": run["window"]["start"], "to": run["window"]["end"]}
+    statement = client.get(f"/communities/{c.id}/statements", params=span)
+    assert statement.status_code == 200, statement.text
+    assert "home-battery" in statement.text
+    aid = c.agents["home-battery"] if "home-battery" in c.agents else body["id"]
+    mine = client.get(f"/communities/{c.id}/agents/{aid}", token=body["token"])
+    assert mine.status_code == 200 and mine.json()["battery"]["soc_min_kwh"] == 1.0
+    assert client.get("/openadr3/3.0.1/events").status_code == 200
+
+
+def _multipliers(agent: dict[str, Any]) -> dict[str, np.ndarray] | None:
+    nu = agent.get("bound_multipliers")
+    return None if nu is None else {k: np.array(v) for k, v in nu.items()}
+
+
+def test_a_battery_refuses_what_it_cannot_be(client: AppClient, db_path: Path) -> None:
+    c = _street(client)
+    before = row_counts(db_path)
+    bad = {**BATTERY, "charge_efficiency": 1.5}
+    r = client.post(f"/communities/{c.id}/agents", json={"name": "b", "battery": bad}, token=c.enrollment_key)
+    assert_problem(r, 422, "validation")
+    assert "charge_efficiency" in r.text
+    bad = {**BATTERY, "soc_min_kwh": 11.0}
+    r = client.post(f"/communities/{c.id}/agents", json={"name": "b", "battery": bad}, token=c.enrollment_key)
+    assert r.status_code == 422 and "soc_min_kwh" in r.text
+    r = client.post(
+        f"/communities/{c.id}/agents", json={"name": "b", "battery": BATTERY, "A": [[1.0]]}, token=c.enrollment_key
+    )
+    assert r.status_code == 422
+    assert row_counts(db_path) == before
+    ok = client.post(f"/communities/{c.id}/agents", json={"name": "b", "battery": BATTERY}, token=c.enrollment_key)
+    assert ok.status_code == 201
+    aid, token = ok.json()["id"], ok.json()["token"]
+    r = client.patch(f"/communities/{c.id}/agents/{aid}", json={"A": [[0.5]]}, token=token)
+    assert r.status_code == 422 and "battery" in r.json()["detail"]
+    r = client.patch(f"/communities/{c.id}/agents/{aid}", json={"name": "b2"}, token=token)
+    assert r.status_code == 200 and r.json()["name"] == "b2"
+
+
+def test_delta_max_says_a_battery_community_is_not_covered(client: AppClient) -> None:
+    c = _street(client)
+    r = client.post(
+        f"/communities/{c.id}/agents", json={"name": "home-battery", "battery": BATTERY}, token=c.enrollment_key
+    )
+    assert r.status_code == 201
+    r = client.post(f"/admin/communities/{c.id}/delta-max", json={})
+    problem = assert_problem(r, 422, "invalid-market")
+    assert problem.get("rule") == "devices" and "Theorems 2" in problem["detail"]
