@@ -13,7 +13,8 @@ quadratic.  Their bounds make them device agents, cleared by the interior engine
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import inspect
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import numpy as np
@@ -308,69 +309,26 @@ def heat_pump_agent(
     )
 
 
-#: a scenario's device objects: the key, its builder and the builder's keyword fields (units in the names)
-_DEVICE_FIELDS: dict[str, tuple[str, ...]] = {
-    "battery": (
-        "capacity_kwh",
-        "max_charge_kw",
-        "max_discharge_kw",
-        "initial_soc_kwh",
-        "charge_efficiency",
-        "discharge_efficiency",
-        "soc_min_kwh",
-        "soc_max_kwh",
-        "cycle_cost_per_kwh",
-        "target_soc_kwh",
-        "soc_weight",
-        "effort_weight",
-        "supply_kwh",
-        "interval_minutes",
-    ),
-    "ev_session": (
-        "capacity_kwh",
-        "max_charge_kw",
-        "arrival",
-        "departure",
-        "soc_at_arrival_kwh",
-        "target_soc_kwh",
-        "charge_efficiency",
-        "max_discharge_kw",
-        "discharge_efficiency",
-        "effort_weight",
-        "soc_weight",
-        "interval_minutes",
-    ),
-    "heat_pump": (
-        "thermal_resistance_c_per_kw",
-        "thermal_capacitance_kwh_per_c",
-        "cop",
-        "rated_kw",
-        "setpoint_c",
-        "ambient_c",
-        "initial_c",
-        "comfort_weight",
-        "effort_weight",
-        "comfort_band_c",
-        "supply_kwh",
-        "interval_minutes",
-    ),
-}
-_DEVICE_REQUIRED: dict[str, tuple[str, ...]] = {
-    "battery": ("capacity_kwh", "max_charge_kw", "max_discharge_kw", "initial_soc_kwh"),
-    "ev_session": ("capacity_kwh", "max_charge_kw", "arrival", "departure", "soc_at_arrival_kwh", "target_soc_kwh"),
-    "heat_pump": (
-        "thermal_resistance_c_per_kw",
-        "thermal_capacitance_kwh_per_c",
-        "cop",
-        "rated_kw",
-        "setpoint_c",
-        "ambient_c",
-        "initial_c",
-        "comfort_weight",
-    ),
+#: a scenario's device objects: the key and its builder, whose keyword fields (units in the names) the
+#: object holds; those without a default are required
+_BUILDERS: dict[str, Callable[..., Agent]] = {
+    "battery": battery_agent,
+    "ev_session": ev_session_agent,
+    "heat_pump": heat_pump_agent,
 }
 #: the keys of a scenario agent that describe a device (docs/devices.md)
-DEVICE_KINDS = tuple(_DEVICE_FIELDS)
+DEVICE_KINDS = tuple(_BUILDERS)
+
+
+def _builder_fields(kind: str) -> tuple[list[str], list[str]]:
+    """(every field, the required ones) of a device object: its builder's keyword parameters but the
+    ones the scenario supplies itself (``name``, ``horizon``, ``session``)."""
+    params = [
+        p
+        for p in inspect.signature(_BUILDERS[kind]).parameters.values()
+        if p.kind is inspect.Parameter.KEYWORD_ONLY and p.name not in ("horizon", "session")
+    ]
+    return [p.name for p in params], [p.name for p in params if p.default is inspect.Parameter.empty]
 
 
 def device_from_dict(kind: str, name: str, data: Any, *, horizon: int) -> Agent:
@@ -378,11 +336,11 @@ def device_from_dict(kind: str, name: str, data: Any, *, horizon: int) -> Agent:
     intervals (the builders above; errors name the agent, the object and the field)."""
     if not isinstance(data, dict):
         raise InvalidMarketError(f"agent '{name}': {kind} must be an object", agent=name, field=kind, rule="type")
-    refuse_unknown(data, _DEVICE_FIELDS[kind], what=f"{kind} field", agent=name)
-    for key in _DEVICE_REQUIRED[kind]:
+    allowed, required = _builder_fields(kind)
+    refuse_unknown(data, allowed, what=f"{kind} field", agent=name)
+    for key in required:
         if key not in data:
             raise InvalidMarketError(
                 f"agent '{name}': {kind} is missing {key}", agent=name, field=f"{kind}.{key}", rule="required"
             )
-    builders: dict[str, Any] = {"battery": battery_agent, "ev_session": ev_session_agent, "heat_pump": heat_pump_agent}
-    return builders[kind](name, horizon=horizon, **data)  # type: ignore[no-any-return]
+    return _BUILDERS[kind](name, horizon=horizon, **data)

@@ -169,12 +169,6 @@ def _block(grp: Group, T: int) -> _Block:
     )
 
 
-def _slacks_u(b: _Block) -> tuple[FloatArray, FloatArray]:
-    """The slacks of u − u_lo ≥ 0 and u_hi − u ≥ 0 (1 where unbounded), kept as variables: their
-    difference from u − u_lo would round to 0 at an active bound."""
-    return b.s_ulo, b.s_uhi
-
-
 def _dynamics_residual(b: _Block) -> FloatArray:
     """A x(t) + B u(t) − x(t+1) for t < T, (k, T, d): zero but for rounding once a full step is taken."""
     g = b.grp
@@ -205,11 +199,8 @@ def _resource(b: _Block) -> FloatArray:
 
 @dataclass(eq=False)
 class _Factor:
-    """One group's Newton matrices: W_u(t), W_x(t) and the Riccati gains of the step's LQ."""
+    """One group's Riccati factor of the step's LQ (the weights W_u(t), W_x(t) of :func:`_factor`)."""
 
-    Wu: FloatArray  # (k, T, m, m)
-    Wx: FloatArray  # (k, T, d, d): weight of x(t+1)
-    S: FloatArray  # (k, T, m, m)
     Si: FloatArray  # (k, T, m, m) S_t⁻¹ (m × m per agent and interval, m ≤ a few)
     K: FloatArray  # (k, T, m, d)
     L: FloatArray  # (k, T, m, d) = BᵀP_{t+1}A
@@ -225,8 +216,7 @@ def _factor(b: _Block, lam: FloatArray) -> _Factor:
     g = b.grp
     k, d, m = g.k, g.d, g.m
     T = lam.shape[0]
-    su_lo, su_hi = _slacks_u(b)
-    Du = b.m_ulo * b.z_ulo / su_lo + b.m_uhi * b.z_uhi / su_hi  # (k, T, m)
+    Du = b.m_ulo * b.z_ulo / b.s_ulo + b.m_uhi * b.z_uhi / b.s_uhi  # (k, T, m)
     Dx = b.m_xlo * b.z_xlo / b.s_xlo + b.m_xhi * b.z_xhi / b.s_xhi  # (k, T, d)
     eye_m = np.eye(m)
     Wu = 2.0 * (g.R[:, None] + lam[None, :, None, None] * g.H[:, None]) + Du[..., None] * eye_m
@@ -244,7 +234,6 @@ def _factor(b: _Block, lam: FloatArray) -> _Factor:
             return compiled
         # a Cholesky pivot lost to rounding (barrier weights of 1e14 next to effort weights of 1e-3):
         # the numpy recursion's LU solves take the step
-    S = np.empty((k, T, m, m))
     Si = np.empty((k, T, m, m))
     K = np.empty((k, T, m, d))
     L = np.empty((k, T, m, d))
@@ -261,11 +250,11 @@ def _factor(b: _Block, lam: FloatArray) -> _Factor:
         Lt = BtP @ A
         sol = np.linalg.solve(St, np.concatenate([Lt, np.broadcast_to(np.eye(m), (k, m, m))], axis=2))
         Kt = sol[:, :, :d]
-        S[:, t], Si[:, t], K[:, t], L[:, t] = St, sol[:, :, d:], Kt, Lt
+        Si[:, t], K[:, t], L[:, t] = sol[:, :, d:], Kt, Lt
         if t > 0:
             Pn = Wx[:, t - 1] + At @ P @ A - Lt.mT @ Kt
             P = 0.5 * (Pn + Pn.mT)
-    return _Factor(Wu=Wu, Wx=Wx, S=S, Si=Si, K=K, L=L, P=Ps, Bf=Bf)
+    return _Factor(Si=Si, K=K, L=L, P=Ps, Bf=Bf)
 
 
 def _agents_last(x: FloatArray) -> FloatArray:
@@ -290,14 +279,12 @@ def _factor_compiled(A: FloatArray, Bf: FloatArray, Wu: FloatArray, Wx: FloatArr
     P = np.empty((T, d, d, k))
     if not kernels.factor(A_s, Bf_s, _agents_last(Wu), _agents_last(Wx), Si, K, L, P):
         return None
+    # the agents-first fields are views: the kernels read the copies in ``soa``
     return _Factor(
-        Wu=Wu,
-        Wx=Wx,
-        S=np.zeros((k, 0, m, m)),
-        Si=_agents_first(Si),
-        K=_agents_first(K),
-        L=_agents_first(L),
-        P=_agents_first(P),
+        Si=np.moveaxis(Si, -1, 0),
+        K=np.moveaxis(K, -1, 0),
+        L=np.moveaxis(L, -1, 0),
+        P=np.moveaxis(P, -1, 0),
         Bf=Bf,
         soa=(A_s, Bf_s, Si, K, L, P),
     )
@@ -387,13 +374,13 @@ def _adjoint(b: _Block) -> FloatArray:
     return mus
 
 
-def _stationarity(b: _Block, lam: FloatArray) -> tuple[FloatArray, float]:
+def _stationarity(b: _Block, lam: FloatArray, gu: FloatArray, J: FloatArray) -> tuple[FloatArray, float]:
     """∂L/∂u(t) = 2Ru + r + λ_t J(t) − z_lo + z_hi + Bᵀμ_{t+1} on the free inputs (k, T, m), and the
-    largest of its terms on them (its scale: at a bound every term but the multiplier's may vanish)."""
+    largest of its terms on them (its scale: at a bound every term but the multiplier's may vanish);
+    ``gu`` = 2Ru + r and ``J`` of :func:`_gradients` and :func:`_jacobian`."""
     g = b.grp
-    J = 2.0 * (b.U @ g.H.mT + g.g)
     terms = (
-        _gradients(b)[0],
+        gu,
         lam[None, :, None] * J,
         _adjoint(b) @ g.B,
         b.z_uhi * b.m_uhi - b.z_ulo * b.m_ulo,
@@ -580,7 +567,7 @@ class _State:
         r_dyn = [_dynamics_residual(b) for b in blocks]
         grads = [_gradients(b) for b in blocks]
         Js = [_jacobian(b) for b in blocks]
-        measured = [_stationarity(b, lam) for b in blocks]
+        measured = [_stationarity(b, lam, gu, J) for b, (gu, _), J in zip(blocks, grads, Js, strict=True)]
         gscale = max(scale for _, scale in measured)
         stat = max(float(np.max(np.abs(grad))) for grad, _ in measured) / max(gscale, 1e-300)
         vscale = max([1.0] + [max(float(np.max(np.abs(b.X))), float(np.max(np.abs(b.U)))) for b in blocks])

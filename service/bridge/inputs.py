@@ -30,8 +30,8 @@ def battery_over(
     fields = {k: v for k, v in spec.items() if v is not None}
     if soc_kwh is not None:
         # a state carried or measured past the limits is clipped into them: the window starts there
-        cap = float(fields.get("soc_max_kwh", fields["capacity_kwh"]))
-        fields["initial_soc_kwh"] = min(max(float(soc_kwh), 0.0), float(fields["capacity_kwh"]), max(cap, 0.0))
+        upper = float(fields.get("soc_max_kwh", fields["capacity_kwh"]))
+        fields["initial_soc_kwh"] = min(max(float(soc_kwh), 0.0), upper)
     try:
         return solver.battery_agent(
             name, horizon=horizon, interval_minutes=float(interval_minutes), supply_kwh=supply, **fields

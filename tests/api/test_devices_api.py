@@ -100,8 +100,7 @@ def test_a_battery_registers_and_clears_within_its_limits(client: AppClient) -> 
     statement = client.get(f"/communities/{c.id}/statements", params=span)
     assert statement.status_code == 200, statement.text
     assert "home-battery" in statement.text
-    aid = c.agents["home-battery"] if "home-battery" in c.agents else body["id"]
-    mine = client.get(f"/communities/{c.id}/agents/{aid}", token=body["token"])
+    mine = client.get(f"/communities/{c.id}/agents/{body['id']}", token=body["token"])
     assert mine.status_code == 200 and mine.json()["battery"]["soc_min_kwh"] == 1.0
     assert client.get("/openadr3/3.0.1/events").status_code == 200
 
