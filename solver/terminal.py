@@ -109,7 +109,10 @@ def cost_to_go(
     s = _scale(Q, Rl)[:, None, None]
     Qs, Rs = Q / s, Rl / s
     with np.errstate(all="ignore"):
-        P = _doubling(A, B, Qs, Rs)
+        try:
+            P = _doubling(A, B, Qs, Rs)
+        except np.linalg.LinAlgError:  # one agent's W singular stops the batch: each is then solved alone
+            P = np.full_like(Qs, np.nan)
         ok = np.all(np.isfinite(P), axis=(1, 2))
         rel = np.full(len(P), np.inf)
         rho = np.full(len(P), np.inf)

@@ -35,6 +35,16 @@ def test_cost_to_go_solves_the_priced_dare_for_every_agent(price: float) -> None
             np.testing.assert_allclose(P[j], P[j].T)
 
 
+def test_cost_to_go_whose_batched_doubling_breaks_down_solves_each_agent_alone_or_names_it() -> None:
+    """At λ̄ = 3·10¹⁸ the paper's agents' batched doubling meets a singular step (numpy's
+    LinAlgError): each agent is then tried alone, and one that no method solves accurately is a
+    NumericalError naming it, never an internal error."""
+    g = build(solver.load_market("examples/paper_finite.json")).groups[0]
+    with pytest.raises(solver.NumericalError) as info:
+        cost_to_go(g.A, g.B, g.Q, g.R, g.H, 3e18, names=tuple(f"b{j + 1}" for j in range(g.k)))
+    assert info.value.status in {"dare_failed", "dare_inaccurate"} and "agent 'b" in str(info.value)
+
+
 def test_cost_to_go_does_not_depend_on_the_unit_of_money() -> None:
     g = build(random_market(8, n=10, N=2)).groups[0]
     base = cost_to_go(g.A, g.B, g.Q, g.R, g.H, 0.3)
@@ -153,3 +163,4 @@ def test_terminal_price_is_checked_at_the_boundary_and_read_from_scenario_files(
     with pytest.raises(solver.InvalidMarketError) as info:
         solver.market_from_dict({**data, "terminal_price": "high"})
     assert info.value.field == "terminal_price"
+
