@@ -14,7 +14,8 @@ lookahead, from the state the previous window left, its delivery committed.  The
 * ``periodic`` — the cost-to-go of the previous delivery's prices repeated day after day (a
   periodic Riccati recursion to convergence, aligned to the time of day at the window's end),
 
-with λ̄ the previous delivery's mean price (0 for the first window).  Printed: the rms price
+with λ̄ the previous delivery's mean price (the first window's own price, ``solver.window_price``,
+for the first window, as the service does: docs/terminal-cost.md).  Printed: the rms price
 difference to the perfect-foresight optimum (relative to its rms), the ratio stage / variant,
 and the max price against the optimum's.  With the ``exact`` terminal the numbers are the
 service's own (bench/closed_loop.py) to the printed digits.
@@ -29,6 +30,7 @@ from dataclasses import replace
 import closed_loop as cl
 import numpy as np
 
+import solver
 from solver.clearing import solve_lq
 from solver.lq import LQProblem, build
 from solver.riccati import backward
@@ -38,11 +40,14 @@ PER_DAY = 96
 VARIANTS = ("quadratic", "exact", "periodic")
 
 
-def with_terminal(problem: LQProblem, variant: str, previous: np.ndarray | None, end: int) -> LQProblem:
-    """The problem with each agent's terminal cost of ``variant`` (module docstring)."""
+def with_terminal(
+    problem: LQProblem, variant: str, previous: np.ndarray | None, end: int, first: float = 0.0
+) -> LQProblem:
+    """The problem with each agent's terminal cost of ``variant`` (module docstring); ``first`` is
+    λ̄ where there is no previous delivery."""
     if variant == "stage":
         return problem
-    lam = 0.0 if previous is None else float(np.mean(previous))
+    lam = first if previous is None else float(np.mean(previous))
     groups = []
     for g in problem.groups:
         P = cost_to_go(g.A, g.B, g.Q, g.R, g.H, lam)
@@ -81,7 +86,8 @@ def loop(s: cl.Scenario, variant: str, lookahead: int) -> np.ndarray:
         lo = s.index(s.starts[day - 1])
         D = s.index(s.starts[day]) - lo
         market = cl.true_market(s, x, lo, lo + D + lookahead, forecast=True)  # = the truth: no disturbances
-        problem = with_terminal(build(market), variant, previous, D + lookahead)
+        first = solver.window_price(market).price if previous is None and variant != "stage" else 0.0
+        problem = with_terminal(build(market), variant, previous, D + lookahead, first)
         r = solve_lq(problem, price_threshold=cl.LAMBDA_DAGGER)
         assert r.certificate.certified, f"day {day}: not certified"
         previous = np.asarray(r.prices[:D])

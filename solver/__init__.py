@@ -39,6 +39,7 @@ from .riccati import best_response
 from .rolling import simulate_rolling
 from .scenario import ScenarioGrid, load_market, market_from_dict, resolve_series, scenario_grid
 from .shaping import BOX_SAMPLES, METHODS, SCAN_POINTS, check_cap, corner_check, delta_max, planned_clearings
+from .window_price import WindowPrice, window_price
 
 __all__ = [
     "BOX_SAMPLES",
@@ -71,6 +72,7 @@ __all__ = [
     "ThresholdUnreachableError",
     "Verification",
     "VerifiedOn",
+    "WindowPrice",
     "aligned_prices",
     "battery_agent",
     "best_response",
@@ -93,4 +95,5 @@ __all__ = [
     "simulate_rolling",
     "synthetic_days",
     "warm_kernels",
+    "window_price",
 ]

@@ -164,13 +164,25 @@ class CommunityInput(_Frozen):
         default=None, description="λ̄ of the cost-to-go terminal, currency/kWh (None with the stage terminal)"
     )
     terminal_run_id: int | None = Field(
-        default=None, description="the run whose mean firm price λ̄ is (None: no run before the window, λ̄ = 0)"
+        default=None, description="the run whose mean firm price λ̄ is (None: no run before the window)"
+    )
+    terminal_source: Literal["previous_run", "own_window"] | None = Field(
+        default=None,
+        exclude_if=lambda v: v is None,  # snapshots from before it keep their shape and hash
+        description="where λ̄ comes from: the previous run's mean firm price, or the window's own mean price "
+        "(solver.window_price: no run before the window; terminal_price is null until the solve process finds it); "
+        "None: stage, or a snapshot from before this field (λ̄ from terminal_run_id, else 0)",
     )
 
     @property
     def solver_terminal_price(self) -> float | None:
         """``Market.terminal_price``: λ̄ for the cost-to-go terminal, None for the stage weight."""
         return (self.terminal_price or 0.0) if self.terminal == "cost_to_go" else None
+
+    @property
+    def own_window_price(self) -> bool:
+        """λ̄ is the window's own mean price (:func:`solver.window_price`), whether found yet or not."""
+        return self.terminal == "cost_to_go" and self.terminal_source == "own_window"
 
 
 def _capacity(limit: list[float | None] | None) -> list[float] | None:
@@ -230,9 +242,17 @@ class JobInputs(_Frozen):
         each agent's A, B, H, R, x(0), tracking terms and forecast (not its preference: Algorithm 1
         sets every q_i = δ).  The window is part of it, so a cap computed for one window is never
         applied to another, nor one computed under another terminal cost: it is recomputed first.
-        (A stage terminal adds nothing, so caps computed before the terminal was hashed stay valid.)"""
+        (A stage terminal adds nothing, so caps computed before the terminal was hashed stay valid.)
+        A λ̄ that is the window's own mean price is hashed as that rule with the submitted preferences
+        it depends on, so the fingerprint is the same before and after the solve process finds λ̄."""
         terminal: dict[str, Any] = {}
-        if self.community.terminal != "stage":
+        if self.community.own_window_price:
+            terminal = {
+                "terminal": self.community.terminal,
+                "terminal_price": "own_window",
+                "preferences": [a.q if a.q is not None else a.Q for a in self.agents],
+            }
+        elif self.community.terminal != "stage":
             terminal = {"terminal": self.community.terminal, "terminal_price": self.community.solver_terminal_price}
         return sha256_of(
             {
@@ -289,6 +309,17 @@ class JobInputs(_Frozen):
             grid=None if self.grid is None else self.grid.to_solver(),
             terminal_price=self.community.solver_terminal_price,
         )
+
+    def with_window_price(self, *, engine: str | None, time_limit: float | None) -> JobInputs:
+        """These inputs with λ̄ found when it is the window's own mean price and not found yet:
+        :func:`solver.window_price` of the market with the submitted preferences (no cap: δ_max and
+        the clearings under its cap then price the window's end alike); else these inputs.
+        ``SolverError`` propagates."""
+        c = self.community
+        if not c.own_window_price or c.terminal_price is not None:
+            return self
+        found = solver.window_price(self.to_market(), engine=engine, time_limit=time_limit)
+        return self.model_copy(update={"community": c.model_copy(update={"terminal_price": found.price})})
 
     def require_solvable(self) -> None:
         """409 without agents; 422 with an agent lacking a forecast or for a market rule (e.g. C(t) ≤ 0)."""

@@ -150,10 +150,14 @@ class Snapshot(_Frozen):
         """Clear the market this snapshot describes, within ``time_limit`` seconds of wall time.
 
         Over the limit, or not optimal: ``solver.NumericalError`` with the status
-        (``time_limit``, ``iteration_limit``, …); nothing non-optimal becomes a price.
+        (``time_limit``, ``iteration_limit``, …); nothing non-optimal becomes a price.  A window
+        whose λ̄ is its own mean price and not found yet finds it first (:meth:`JobInputs.with_window_price`).
         """
         hint = self.inputs.initial_prices
         market = self.to_market()
+        if self.inputs.community.own_window_price and self.inputs.community.terminal_price is None:
+            priced = self.inputs.with_window_price(engine=self.engine, time_limit=time_limit)
+            market = market.with_terminal_price(priced.community.terminal_price)
         return require_optimal(solver.clear(market, engine=self.engine, time_limit=time_limit, initial_prices=hint))
 
 

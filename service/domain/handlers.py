@@ -142,8 +142,10 @@ def compute_cap(
     unreachable: Unreachable = "refuse",
 ) -> ShapingOutcome:
     """δ_max of ``inputs`` by ``method`` with the worker's settings, and the safe search's ``scan``
-    and ``box`` (None: the solver's defaults); SolverError propagates."""
+    and ``box`` (None: the solver's defaults), the window's own λ̄ found first where it needs one
+    (:meth:`JobInputs.with_window_price`); SolverError propagates."""
     s = ctx.settings
+    inputs = inputs.with_window_price(engine=s.solver_engine, time_limit=s.solver_time_limit_seconds)
     options = BisectionOptions(
         steps=steps or s.bisection_steps,
         initial_upper=s.bisection_initial_upper,
@@ -303,6 +305,16 @@ class ClearHandler:
 
     def compute(self, prepared: PreparedClear, ctx: JobContext) -> ComputedClear:
         snapshot, recomputed = prepared.snapshot, None
+        settings = ctx.settings
+        try:  # a first window's λ̄ is its own mean price: found here, then stored with the snapshot
+            priced = snapshot.inputs.with_window_price(
+                engine=settings.solver_engine, time_limit=settings.solver_time_limit_seconds
+            )
+        except solver.SolverError as exc:
+            problem = problem_from_solver_error(exc, context="finding the window's own terminal price λ̄")
+            return ComputedClear(snapshot, None, None, problem)
+        if priced is not snapshot.inputs:
+            snapshot = Snapshot.build(priced, snapshot.shaping_cap, engine=snapshot.engine)
         cap = snapshot.shaping_cap
         if cap is not None and cap.is_stale_for(snapshot.inputs):
             # the inputs δ_max was computed from changed: recompute it with the method last used
@@ -337,7 +349,7 @@ class ClearHandler:
             outcome.model_dump_json(),
             runs.summary_document(prepared.frame.row(), snapshot, outcome),
         )
-        return ComputedClear(snapshot if recomputed is not None else None, recomputed, solved, None)
+        return ComputedClear(snapshot if snapshot is not prepared.snapshot else None, recomputed, solved, None)
 
     def record(self, session: Session, job_id: int, prepared: PreparedClear, computed: ComputedClear) -> Finished:
         snapshot = prepared.snapshot if computed.snapshot is None else computed.snapshot
@@ -378,10 +390,11 @@ class ClearHandler:
         run = repo.get_run(session, run_id)
         if run is None:
             raise LookupError(f"clearing run {run_id} is gone")
-        # only the shaping cap (and the preferences it caps) can differ from the submitted snapshot:
-        # with the same cap the stored document and its hash are already the ones solved
+        # only the shaping cap (and the preferences it caps) and a first window's λ̄ can differ from
+        # the submitted snapshot: otherwise the stored document and its hash are already the ones solved
         cap = None if snapshot.shaping_cap is None else snapshot.shaping_cap.model_dump(mode="json")
-        changed = run.snapshot.get("shaping_cap") != cap
+        lam = run.snapshot["inputs"]["community"].get("terminal_price")
+        changed = run.snapshot.get("shaping_cap") != cap or lam != snapshot.inputs.community.terminal_price
         repo.finish_run(
             session,
             run,

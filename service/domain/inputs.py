@@ -246,7 +246,7 @@ class _FirmRuns:
     def expected_price(self) -> tuple[float, int | None]:
         """λ̄ for a cost-to-go terminal: the time-mean price of the latest run covering T (the run
         before the window) over its delivery (its lookahead is advisory), and its id; (0, None)
-        without one."""
+        without one (the window then prices its end itself, :func:`solver.window_price`)."""
         for run in self.runs:
             prices = self._of(run)[0][: run.firm_intervals]
             if prices:
@@ -406,7 +406,13 @@ def freeze_inputs(
     grid = grid_over(session, community, window, as_of=as_of)
     terminal: dict[str, Any] = {"terminal": community.terminal}
     if community.terminal == "cost_to_go":
-        terminal["terminal_price"], terminal["terminal_run_id"] = firm.expected_price()
+        price, run_id = firm.expected_price()
+        # without a run before the window, λ̄ is the window's own mean price, found in the solve process
+        terminal.update(
+            terminal_price=price if run_id is not None else None,
+            terminal_run_id=run_id,
+            terminal_source="previous_run" if run_id is not None else "own_window",
+        )
     return JobInputs(
         grid=grid,
         community=CommunityInput(

@@ -348,10 +348,13 @@ def _read(
         delivery_intervals=firm,
         lookahead=timegrid.format_duration((run.window_intervals - firm) * step),
     )
+    cost_to_go = c.terminal == "cost_to_go"
+    source = c.terminal_source or ("previous_run" if c.terminal_run_id is not None else None)
     out.terminal = RunTerminal(
         kind=c.terminal,
-        price=c.solver_terminal_price,
-        from_run=c.terminal_run_id if c.terminal == "cost_to_go" else None,
+        price=c.terminal_price if c.own_window_price else c.solver_terminal_price,
+        from_run=c.terminal_run_id if cost_to_go else None,
+        source=source if cost_to_go else None,
     )
     if res is None:
         return out

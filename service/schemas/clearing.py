@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from datetime import datetime
-from typing import Annotated, Any
+from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
@@ -165,8 +165,16 @@ class RunTerminal(BaseModel):
     """The terminal cost a run's window ended in (docs/terminal-cost.md)."""
 
     kind: Terminal
-    price: float | None = Field(description="λ̄ of the cost-to-go, currency/kWh (null: stage)")
-    from_run: int | None = Field(description="the run whose mean firm price λ̄ is (null: none, λ̄ = 0)")
+    price: float | None = Field(
+        description="λ̄ of the cost-to-go, currency/kWh (null: stage, or the window's own not found yet)"
+    )
+    from_run: int | None = Field(description="the run whose mean firm price λ̄ is (null: none)")
+    source: Literal["previous_run", "own_window"] | None = Field(
+        default=None,
+        description="previous_run: λ̄ is from_run's mean firm price; own_window: no run before the window, λ̄ is "
+        "the window's own mean price (the fixed point λ̄ = mean_t λ*_t(λ̄), docs/terminal-cost.md); null: stage, or "
+        "a run cleared before own-window prices with λ̄ = 0",
+    )
 
 
 class RunWindow(BaseModel):

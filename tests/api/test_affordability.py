@@ -9,7 +9,10 @@ from datetime import datetime, timedelta
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 import solver
+from service.bridge import Snapshot
 
 from .support import AppClient, assert_problem, create_community, register
 
@@ -116,3 +119,38 @@ def test_a_cap_computed_under_another_terminal_cost_is_recomputed_before_it_is_a
     assert latest["delta_max"] != stage_cap
     exempt = {o["t"] for o in latest["result"]["exempt"]}
     assert {o["t"] for o in again["over_threshold"]} <= exempt
+
+
+def test_a_first_windows_cap_is_computed_and_applied_at_the_windows_own_terminal_price(client: AppClient) -> None:
+    """A community's first window has no run before it: its cost-to-go is priced at the window's own
+    λ̄ = min(mean_t λ*_t(λ̄), λ†), found by δ_max and by the clearing alike from the submitted
+    preferences, so the cap δ_max computed there applies unchanged and keeps λ†; a building that
+    changes its q changes that λ̄, and the cap is recomputed before it applies."""
+    c = _short_microgrid(client, price_threshold=5.0)
+    assert client.patch(f"/communities/{c.id}", json={"terminal": "cost_to_go"}).status_code == 200
+    r = client.post(f"/admin/communities/{c.id}/delta-max", json={})
+    assert r.status_code == 200, r.text
+    assert r.json()["applied"] is True and r.json()["delta_max"] > 0
+    delta_max = r.json()["delta_max"]
+    run = client.post("/clear", json={"community_id": c.id}).json()
+    assert run["status"] == "succeeded", run
+    assert run["shaping_cap"]["recomputed"] is False
+    terminal = run["terminal"]
+    assert (terminal["source"], terminal["from_run"]) == ("own_window", None) and terminal["price"] > 0
+    assert max(run["prices"]) <= 5.0 * (1 + 1e-6)
+    # the stored λ̄ is a fixed point of the submitted market (no cap): cleared with the terminal at
+    # λ̄, its time-mean price is λ̄ again (or above λ†, where λ̄ = λ†)
+    stored = Snapshot.model_validate(client.get(f"/clearings/{run['id']}/snapshot").json())
+    lam = stored.inputs.community.terminal_price
+    assert lam is not None and lam == terminal["price"]
+    mean = float(np.mean(solver.clear(stored.inputs.to_market()).prices))
+    assert abs(mean - lam) <= 1e-5 * max(1.0, lam) or (lam == 5.0 and mean >= 5.0)
+    assert client.get(f"/clearings/{run['id']}/replay").json()["same"] is True
+    # the same window after a building lowered its preference: λ̄ moves, the cap is recomputed
+    building = next(a for a in client.get(f"/communities/{c.id}/agents").json() if a["building"] is not None)
+    lowered = client.patch(f"/communities/{c.id}/agents/{building['id']}", json={"q": delta_max / 2})
+    assert lowered.status_code == 200, lowered.text
+    again = client.post("/clear", json={"community_id": c.id}).json()
+    assert again["status"] == "succeeded" and again["shaping_cap"]["recomputed"] is True
+    assert again["terminal"]["source"] == "own_window" and again["terminal"]["price"] != terminal["price"]
+    assert max(again["prices"]) <= 5.0 * (1 + 1e-6)

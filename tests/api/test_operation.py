@@ -751,9 +751,10 @@ def test_operation_a_cap_is_computed_for_a_window_and_never_applied_to_another(c
 
 def test_operation_a_window_ends_in_its_cost_to_go_at_the_previous_runs_mean_price(client: AppClient) -> None:
     """``terminal: cost_to_go`` (issue 30): the first window has no run before it and ends in the
-    zero-price cost-to-go; the next ends in the cost-to-go at the time-mean firm price of the run
-    before it, recorded in the run and in its snapshot (the replay solves the same market).  A stage
-    community clears the same inputs to other prices."""
+    cost-to-go at its own price, λ̄ = min(mean_t λ*_t(λ̄), λ†) (solver.window_price), stored in its
+    snapshot (its replay solves the same market); the next ends in the cost-to-go at the time-mean
+    firm price of the run before it, recorded in the run and in its snapshot.  A stage community
+    clears the same inputs to other prices."""
     c = _berlin(client, terminal="cost_to_go")
     assert c["terminal"] == "cost_to_go"
     agents = _agents(client, c)
@@ -761,7 +762,12 @@ def test_operation_a_window_ends_in_its_cost_to_go_at_the_previous_runs_mean_pri
     first = client.post(
         "/clear?include=schedules", json={"community_id": c["id"], "start": BERLIN_DAY, "intervals": 8}
     ).json()
-    assert first["terminal"] == {"kind": "cost_to_go", "price": 0.0, "from_run": None}
+    own = first["terminal"]
+    assert own == {"kind": "cost_to_go", "price": own["price"], "from_run": None, "source": "own_window"}
+    assert own["price"] == pytest.approx(min(float(np.mean(first["prices"])), c["price_threshold"]), rel=1e-5)
+    assert client.get(f"/clearings/{first['id']}/replay").json()["same"] is True
+    stored = client.get(f"/clearings/{first['id']}/snapshot").json()["inputs"]["community"]
+    assert (stored["terminal_price"], stored["terminal_source"]) == (own["price"], "own_window")
     t2 = UTC0 + 2 * Q
     second = client.post(
         "/clear?include=schedules", json={"community_id": c["id"], "start": t2.isoformat(), "intervals": 8}
@@ -771,6 +777,7 @@ def test_operation_a_window_ends_in_its_cost_to_go_at_the_previous_runs_mean_pri
         "kind": "cost_to_go",
         "price": pytest.approx(lam_bar, rel=1e-12),
         "from_run": first["id"],
+        "source": "previous_run",
     }
     replay = client.get(f"/clearings/{second['id']}/replay").json()
     assert replay["same"] is True

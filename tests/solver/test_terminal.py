@@ -164,3 +164,40 @@ def test_terminal_price_is_checked_at_the_boundary_and_read_from_scenario_files(
         solver.market_from_dict({**data, "terminal_price": "high"})
     assert info.value.field == "terminal_price"
 
+
+@pytest.mark.parametrize("engine", ["newton", "cvxpy"])
+def test_a_windows_own_terminal_price_is_a_fixed_point_of_its_mean_price(engine: str) -> None:
+    """solver.window_price: cleared with its terminal at λ̄, the window's time-mean price is λ̄ again
+    (to the iteration's tolerance), λ̄ lies below λ†, and it is not the zero-price cost-to-go's mean."""
+    market = random_market(5, n=6, N=12, shapes=((3, 2), (2, 1)), supply_scale=0.1).with_price_threshold(50.0)
+    own = solver.window_price(market, engine=engine)
+    assert own.converged and not own.at_threshold and 0.0 < own.price < 50.0
+    mean = float(np.mean(solver.clear(market.with_terminal_price(own.price), engine=engine).prices))
+    assert mean == pytest.approx(own.price, rel=1e-5)
+    zero = float(np.mean(solver.clear(market.with_terminal_price(0.0)).prices))
+    assert abs(zero - own.price) > 1e-5 * own.price  # the terminal at λ̄ is in the problem solved
+    tracking = tracking_market(2, N=10, price_threshold=100.0)
+    found = solver.window_price(tracking, engine=engine)
+    assert found.converged
+    assert float(np.mean(solver.clear(tracking.with_terminal_price(found.price), engine=engine).prices)) == (
+        pytest.approx(found.price, rel=1e-5, abs=1e-9)
+    )
+
+
+def test_a_windows_own_terminal_price_stops_at_the_threshold_where_the_end_price_outgrows_it() -> None:
+    """The paper's b3 is unstable: stabilising it beyond a short window costs effort at λ̄, so the
+    window's mean price grows at least as fast as λ̄ and F(λ̄) = λ̄ has no root below λ†; λ̄ = λ†,
+    where the window's mean price is above λ†.  Without λ† the search is unbounded; on an infinite
+    horizon there is no window end; a zero time limit stops it."""
+    paper = solver.load_market("examples/paper_finite.json")
+    short = replace(paper, agents=tuple(replace(a, supply=a.supply[:4]) for a in paper.agents), horizon=4)
+    own = solver.window_price(short)
+    threshold = short.price_threshold
+    assert threshold is not None and own.at_threshold and own.converged and own.price == threshold
+    assert float(np.mean(solver.clear(short.with_terminal_price(threshold)).prices)) > threshold
+    with pytest.raises(solver.InvalidMarketError) as info:
+        solver.window_price(solver.load_market("examples/paper_infinite_s1.json"))
+    assert info.value.rule == "finite_horizon"
+    with pytest.raises(solver.NumericalError) as limit:
+        solver.window_price(short, time_limit=0.0)
+    assert limit.value.status == "time_limit"
