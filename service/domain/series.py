@@ -17,7 +17,7 @@ import math
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from datetime import datetime, timedelta
-from typing import Any, Generic, Protocol, TypeVar
+from typing import Any, Generic, Literal, Protocol, TypeVar
 
 from pydantic import ValidationError
 
@@ -77,30 +77,90 @@ def grid_of(community: Community) -> tuple[datetime, timedelta]:
 
 
 def check_series(
-    community: Community, *, start: datetime, resolution: str | None, field: str = "start"
+    community: Community,
+    *,
+    start: datetime,
+    resolution: str | None,
+    field: str = "start",
+    convertible: bool = False,
 ) -> tuple[datetime, timedelta]:
-    """The series' start in UTC, on the community's grid and at its resolution (else 422)."""
+    """The series' start in UTC, on the community's grid (else 422), and the series' own interval:
+    the community's, or with ``convertible`` a multiple or a divisor of it (:func:`to_grid` puts the
+    values on the grid); any other resolution is a 422 naming ``resolution``."""
     origin, step = grid_of(community)
-    if resolution is not None and timegrid.parse_resolution(resolution) != step:
+    own = step if resolution is None else timegrid.parse_resolution(resolution)
+    fits = own == step or (convertible and (own % step == timedelta(0) or step % own == timedelta(0)))
+    if not fits:
+        community_step = timegrid.format_resolution(step)
+        hint = (
+            f"upload at a multiple or a divisor of {community_step}"
+            if convertible
+            else "upload at the community's resolution"
+        )
         raise ProblemError(
             422,
             "validation",
-            f"resolution {resolution} is not the community's ({timegrid.format_resolution(step)}); "
-            "upload at the community's resolution",
+            f"resolution {resolution} is not the community's ({community_step}); {hint}",
             field="resolution",
+            rule="resolution",
         )
     try:
-        return timegrid.require_on_grid(start, origin, step, field=field), step
+        return timegrid.require_on_grid(start, origin, step, field=field), own
     except timegrid.GridError as exc:
         raise ProblemError(422, "off-grid", str(exc), field=field, rule=exc.rule) from None
 
 
-def parse_csv(raw: bytes, *, quantity: str, step: timedelta, units: Sequence[str] | None = None) -> dict[str, Any]:
+#: what an uploaded value is, for putting it on another grid: an amount per interval (energy), or
+#: a level over it (average power, a temperature)
+Kind = Literal["energy", "level"]
+
+
+def kind_of(unit: str) -> Kind:
+    """``energy`` for kWh and Wh (an amount per interval), ``level`` for kW, W and °C."""
+    return "energy" if unit in _ENERGY else "level"
+
+
+def to_grid(
+    values: Sequence[float], *, kind: Kind, own: timedelta, step: timedelta
+) -> tuple[list[float], dict[str, Any] | None]:
+    """``values`` at interval ``own`` as values at the community's ``step``, and the conversion
+    (None when ``own`` = ``step``).  Coarser (own = k·step): an amount is split into k equal parts
+    (``split``), a level is held for the k intervals (``hold``).  Finer (step = k·own): k
+    consecutive amounts are summed (``sum``), levels averaged (``average``); the series must cover
+    whole intervals of the grid (a length that is a multiple of k, else 422 naming ``values``)."""
+    if own == step:
+        return list(values), None
+    if own > step:
+        k = own // step
+        rule = "split" if kind == "energy" else "hold"
+        out = [v / k if kind == "energy" else v for v in values for _ in range(k)]
+    else:
+        k = step // own
+        if len(values) % k:
+            raise ProblemError(
+                422,
+                "validation",
+                f"{len(values)} values of {timegrid.format_resolution(own)} do not fill whole intervals of the "
+                f"community's {timegrid.format_resolution(step)} ({k} per interval): send a multiple of {k}",
+                field="values",
+                rule="incomplete-interval",
+            )
+        rule = "sum" if kind == "energy" else "average"
+        groups = [values[i : i + k] for i in range(0, len(values), k)]
+        out = [math.fsum(g) if kind == "energy" else math.fsum(g) / k for g in groups]
+    return out, {"resolution": timegrid.format_resolution(own), "values": len(values), "rule": rule}
+
+
+def parse_csv(
+    raw: bytes, *, quantity: str, step: timedelta, units: Sequence[str] | None = None, own_step: bool = False
+) -> dict[str, Any]:
     """A ``text/csv`` upload as the JSON body it stands for: a header ``start,<unit>`` then
     ``<ISO 8601 with offset>,<value>`` rows, one per interval of ``step`` (the community's), in order.
     ``units``: those the header may name (default: °C for ambient temperatures, else energy units).
+    With ``own_step`` the rows' interval is the spacing of the first two (``step`` for one row),
+    returned as ``resolution`` for :func:`check_series` to judge.
 
-    Returns ``{"start", "values", "unit"}``; 422 ``validation`` naming the row on any error.
+    Returns ``{"start", "values", "unit"}`` (and ``resolution``); 422 ``validation`` naming the row on any error.
     """
     try:
         text = raw.decode("utf-8-sig")
@@ -139,6 +199,8 @@ def parse_csv(raw: bytes, *, quantity: str, step: timedelta, units: Sequence[str
             raise ProblemError(422, "validation", f"row {n}: the value must be finite", row=n)
         starts.append(ts)
         values.append(value)
+    if own_step and len(starts) >= 2 and starts[1] > starts[0]:
+        step = starts[1] - starts[0]
     for n, (a, b) in enumerate(itertools.pairwise(starts), start=3):
         if b - a != step:
             raise ProblemError(
@@ -148,7 +210,10 @@ def parse_csv(raw: bytes, *, quantity: str, step: timedelta, units: Sequence[str
                 f"({timegrid.format_resolution(step)})",
                 row=n,
             )
-    return {"start": starts[0].isoformat(), "values": values, "unit": header[1]}
+    data: dict[str, Any] = {"start": starts[0].isoformat(), "values": values, "unit": header[1]}
+    if own_step:
+        data["resolution"] = timegrid.format_resolution(step)
+    return data
 
 
 def csv_text(header: Sequence[str], rows: Iterable[Sequence[object]]) -> str:
@@ -236,8 +301,10 @@ __all__ = [
     "check_series",
     "csv_text",
     "grid_of",
+    "kind_of",
     "parse_csv",
     "resolve",
+    "to_grid",
     "to_kwh",
     "validation_problem",
 ]

@@ -50,6 +50,7 @@ def series_read(f: Forecast) -> ForecastRead | AmbientRead | MeteredRead:
         "resolution": timegrid.format_resolution(timedelta(minutes=f.resolution_minutes)),
         "unit": f.unit,
         "recorded_at": f.recorded_at,
+        "converted_from": f.conversion,
     }
     if f.quantity == series.AMBIENT:
         return AmbientRead(**common, ambient_c=f.supply_kwh)
@@ -65,7 +66,7 @@ def forecast_read(f: Forecast) -> ForecastRead:
 
 
 def _from_csv(c: Community, model: type[M], raw: bytes, quantity: str) -> M:
-    data = series.parse_csv(raw, quantity=quantity, step=timedelta(minutes=c.interval_minutes))
+    data = series.parse_csv(raw, quantity=quantity, step=timedelta(minutes=c.interval_minutes), own_step=True)
     try:
         return model.model_validate(data)
     except ValidationError as exc:
@@ -126,15 +127,19 @@ def put_forecast(
                 field="supply_kwh",
                 agent=a.name,
             )
-        start, values, unit = default_start(c), list(body.supply_kwh), "kWh"
+        start, values, unit, conversion = default_start(c), list(body.supply_kwh), "kWh", None
     else:
         assert body.start is not None and body.values is not None
-        start, step = series.check_series(c, start=body.start, resolution=body.resolution)
-        values, unit = series.to_kwh(body.values, body.unit, step), body.unit
+        start, own = series.check_series(c, start=body.start, resolution=body.resolution, convertible=True)
+        step = timedelta(minutes=c.interval_minutes)
+        on_grid, conversion = series.to_grid(body.values, kind=series.kind_of(body.unit), own=own, step=step)
+        values, unit = series.to_kwh(on_grid, body.unit, step), body.unit
     field = "supply_kwh" if body.supply_kwh is not None else "values"
     series.require_within(values, series.MAX_BUILDING_KWH, what="a building's PV per interval", unit="kWh", field=field)
     require_series_room(session, a, values, limits)
-    f = repo.add_forecast(session, a.id, values, start_at=start, resolution_minutes=c.interval_minutes, unit=unit)
+    f = repo.add_forecast(
+        session, a.id, values, start_at=start, resolution_minutes=c.interval_minutes, unit=unit, conversion=conversion
+    )
     return forecast_read(f)
 
 
@@ -160,17 +165,20 @@ def put_ambient(
             f"agent '{a.name}' was registered with matrices: an ambient temperature applies to building agents",
             field="agent",
         )
-    start, _ = series.check_series(c, start=body.start, resolution=body.resolution)
+    start, own = series.check_series(c, start=body.start, resolution=body.resolution, convertible=True)
     series.require_within(body.values, series.MAX_AMBIENT_C, what="an ambient temperature", unit="°C")
-    require_series_room(session, a, list(body.values), limits)
+    step = timedelta(minutes=c.interval_minutes)
+    values, conversion = series.to_grid(body.values, kind="level", own=own, step=step)
+    require_series_room(session, a, values, limits)
     f = repo.add_forecast(
         session,
         a.id,
-        list(body.values),
+        values,
         start_at=start,
         resolution_minutes=c.interval_minutes,
         quantity=series.AMBIENT,
         unit="°C",
+        conversion=conversion,
     )
     out = series_read(f)
     assert isinstance(out, AmbientRead)
@@ -193,9 +201,11 @@ def put_metered(
     c = community_or_404(session, community_id)
     if isinstance(body, bytes):
         body = _from_csv(c, MeteredPut, body, series.METERED)
-    start, step = series.check_series(c, start=body.start, resolution=body.resolution)
+    start, own = series.check_series(c, start=body.start, resolution=body.resolution, convertible=True)
+    step = timedelta(minutes=c.interval_minutes)
+    on_grid, conversion = series.to_grid(body.values, kind=series.kind_of(body.unit), own=own, step=step)
     now = utcnow()
-    if start + step * len(body.values) > now:
+    if start + step * len(on_grid) > now:
         first = max(0, (now - start) // step)  # interval k ends at start + (k + 1)·step
         raise ProblemError(
             422,
@@ -217,7 +227,7 @@ def put_metered(
             field="start",
             rule="meter-window-closed",
         )
-    values = series.to_kwh(body.values, body.unit, step)
+    values = series.to_kwh(on_grid, body.unit, step)
     series.require_within(values, series.MAX_BUILDING_KWH, what="a building's metered energy per interval", unit="kWh")
     require_series_room(session, a, values, limits)
     f = repo.add_forecast(
@@ -228,6 +238,7 @@ def put_metered(
         resolution_minutes=c.interval_minutes,
         quantity=series.METERED,
         unit=body.unit,
+        conversion=conversion,
     )
     out = series_read(f)
     assert isinstance(out, MeteredRead)

@@ -17,8 +17,9 @@ class ForecastPut(_Request):
     for the default window (from the next interval boundary after now).
 
     Series: ``{"start": "2026-10-25T00:00:00+02:00", "resolution": "PT15M", "values": [...],
-    "unit": "kWh"}`` — ``start`` on the community's grid, ``resolution`` the community's; energy
-    per interval in kWh or Wh, or average power in kW or W (converted with the resolution).
+    "unit": "kWh"}`` — ``start`` on the community's grid, ``resolution`` the community's or a
+    multiple or divisor of it (``PT1H`` into a PT15M community: each kWh split in four, each kW
+    held); energy per interval in kWh or Wh, or average power in kW or W.
     Uploads may overlap and extend each other: for each interval the latest one recorded wins.
     """
 
@@ -26,7 +27,11 @@ class ForecastPut(_Request):
         default=None, description="the short form: N values, kWh per interval, for the default window"
     )
     start: Timestamp | None = Field(default=None, description="the first interval's start, ISO 8601 with offset")
-    resolution: Resolution | None = Field(default=None, description="the series' interval (the community's)")
+    resolution: Resolution | None = Field(
+        default=None,
+        description="the series' interval: the community's (the default), or a multiple or a divisor of it, "
+        "converted to it (energy split or summed, power and temperature held or averaged)",
+    )
     values: Vector | None = Field(default=None, description="one value per interval, in unit")
     unit: EnergyUnit = Field(default="kWh", description="kWh or Wh per interval, or kW or W average power")
 
@@ -45,7 +50,11 @@ class AmbientPut(_Request):
     """A building's ambient-temperature forecast θ_amb(t) as a series (°C), like ``ForecastPut``."""
 
     start: Timestamp = Field(description="the first interval's start, ISO 8601 with offset")
-    resolution: Resolution | None = Field(default=None, description="the series' interval (the community's)")
+    resolution: Resolution | None = Field(
+        default=None,
+        description="the series' interval: the community's (the default), or a multiple or a divisor of it, "
+        "converted to it (energy split or summed, power and temperature held or averaged)",
+    )
     values: Vector = Field(description="θ_amb(t), °C, one per interval")
     unit: Literal["°C", "degC"] = Field(default="°C", description="degrees Celsius")
 
@@ -60,9 +69,24 @@ class MeteredPut(_Request):
     """
 
     start: Timestamp = Field(description="the first interval's start, ISO 8601 with offset")
-    resolution: Resolution | None = Field(default=None, description="the series' interval (the community's)")
+    resolution: Resolution | None = Field(
+        default=None,
+        description="the series' interval: the community's (the default), or a multiple or a divisor of it, "
+        "converted to it (energy split or summed, power and temperature held or averaged)",
+    )
     values: Vector = Field(description="one value per interval, in unit; > 0 exported to the community")
     unit: EnergyUnit = Field(default="kWh", description="kWh or Wh per interval, or kW or W average power")
+
+
+class SeriesConversion(BaseModel):
+    """How an upload at another resolution was put on the community's grid (the stored values are on it)."""
+
+    resolution: str = Field(description="the upload's own interval, ISO 8601 duration")
+    values: int = Field(description="how many values it had")
+    rule: Literal["split", "hold", "sum", "average"] = Field(
+        description="split: an energy per coarse interval shared equally; hold: a power or temperature kept over "
+        "it; sum: fine energies added; average: fine powers or temperatures averaged"
+    )
 
 
 class SeriesRead(BaseModel):
@@ -75,6 +99,9 @@ class SeriesRead(BaseModel):
     resolution: str = Field(description="ISO 8601 duration of one interval")
     unit: str = Field(description="the unit it was uploaded in")
     recorded_at: datetime = Field(description="when the service received it (its belief time)")
+    converted_from: SeriesConversion | None = Field(
+        default=None, description="an upload at another resolution: how it was put on the community's grid"
+    )
 
 
 class ForecastRead(SeriesRead):

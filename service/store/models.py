@@ -180,6 +180,9 @@ class Forecast(Base):
     unit: Mapped[str] = mapped_column(String(10), default="kWh", server_default="kWh")
     supply_kwh: Mapped[list[Any]]
     recorded_at: Mapped[datetime] = mapped_column(default=utcnow)
+    #: an upload at another resolution: its own resolution, number of values and the rule that put
+    #: it on the community's grid (migration 0024, :func:`service.domain.series.to_grid`); None: none
+    conversion: Mapped[dict[str, Any] | None] = mapped_column(JSON(none_as_null=True))
 
     @property
     def values(self) -> list[Any]:

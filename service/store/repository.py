@@ -184,9 +184,11 @@ def add_forecast(
     resolution_minutes: int,
     quantity: str = "pv_excess_kwh",
     unit: str = "kWh",
+    conversion: dict[str, Any] | None = None,
 ) -> Forecast:
     """A new upload of the agent (the next version number, allocated under a row lock on the
-    agent on PostgreSQL; SQLite writers are serialised already)."""
+    agent on PostgreSQL; SQLite writers are serialised already); ``conversion``: how an upload at
+    another resolution was put on the grid."""
     forecast = Forecast(
         agent_id=agent_id,
         version=_next_version(session, Agent.id, agent_id, Forecast.version, Forecast.agent_id),
@@ -197,6 +199,7 @@ def add_forecast(
         unit=unit,
         supply_kwh=values,
         recorded_at=utcnow(),
+        conversion=conversion,
     )
     session.add(forecast)
     session.flush()

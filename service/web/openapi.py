@@ -581,6 +581,7 @@ EXAMPLES: dict[str, Any] = {
         "run_id": 7,
     },
     "RunTerminal": {"kind": "cost_to_go", "price": 0.29, "from_run": 40, "source": "previous_run"},
+    "SeriesConversion": {"resolution": "PT1H", "values": 24, "rule": "split"},
     "OverThresholdRead": {"t": 18, "start": "2025-06-01T18:00:00Z", "price": 0.39, "cause": "tariff"},
     "WebhookCreate": {"url": "https://coordinator.example/hooks/microclear", "secret": "a-long-shared-secret-1234"},
     "WebhookRead": {

@@ -188,12 +188,20 @@ BAD = [
         "2026-10-25T00:07:00+02:00",
     ),
     (
-        "other resolution",
+        "a resolution neither a multiple nor a divisor",
         "forecast",
-        {"start": BERLIN_DAY, "resolution": "PT1H", "values": [1.0]},
+        {"start": BERLIN_DAY, "resolution": "PT10M", "values": [1.0]},
         422,
         "validation",
-        "PT15M",
+        "multiple or a divisor of PT15M",
+    ),
+    (
+        "finer values that do not fill an interval",
+        "forecast",
+        {"start": BERLIN_DAY, "resolution": "PT5M", "values": [1.0, 1.0]},
+        422,
+        "validation",
+        "multiple of 3",
     ),
     ("unknown unit", "forecast", {"start": BERLIN_DAY, "values": [1.0], "unit": "kJ"}, 422, "validation", "unit"),
     ("no start", "forecast", {"values": [1.0]}, 422, "validation", "start"),
@@ -207,12 +215,12 @@ BAD = [
     ),
     ("csv header", "forecast", b"time,kWh\n2026-10-25T00:00:00+02:00,1\n", 422, "validation", "header"),
     (
-        "csv gap",
+        "csv rows unevenly spaced (the first two set the interval)",
         "forecast",
         b"start,kWh\n2026-10-25T00:00:00+02:00,1\n2026-10-25T00:30:00+02:00,1\n2026-10-25T00:45:00+02:00,1\n",
         422,
         "validation",
-        "row 3",
+        "row 4",
     ),
     ("csv naive", "forecast", b"start,kWh\n2026-10-25T00:00:00,1\n", 422, "validation", "row 2"),
     ("ambient of a matrix agent", "ambient", {"start": BERLIN_DAY, "values": [20.0]}, 422, "validation", "building"),
@@ -790,3 +798,58 @@ def test_operation_a_window_ends_in_its_cost_to_go_at_the_previous_runs_mean_pri
     r = client.patch(f"/communities/{c['id']}", json={"terminal": "stage"})
     assert r.status_code == 200 and r.json()["terminal"] == "stage"
     assert_problem(client.patch(f"/communities/{c['id']}", json={"terminal": "forever"}), 422, "validation")
+
+
+def test_operation_uploads_at_another_resolution_are_put_on_the_grid_by_their_declared_rule(
+    client: AppClient,
+) -> None:
+    """Issue 35: an hourly PV forecast into a PT15M community is split (kWh: a quarter each) or held
+    (kW: the same average power each quarter-hour), a CSV's rows say their own interval, a PT5M
+    metered series is summed in threes; each upload records its conversion, and the window clears
+    on the converted values as on the same energies uploaded at PT15M."""
+    c = _berlin(client)
+    agents = _agents(client, c)
+    cid = c["id"]
+    hourly = {n: [round(0.4 + 0.3 * k + 0.1 * j, 3) for k in range(2)] for j, n in enumerate(agents)}
+    (a1, t1), (a2, t2), (a3, t3) = agents["b1"], agents["b2"], agents["b3"]
+    split = client.put(
+        f"/communities/{cid}/agents/{a1}/forecast",
+        json={"start": BERLIN_DAY, "resolution": "PT1H", "values": hourly["b1"], "unit": "kWh"},
+        token=t1,
+    )
+    assert split.status_code == 200, split.text
+    assert split.json()["resolution"] == "PT15M" and split.json()["end"] == (UTC0 + 8 * Q).isoformat().replace(
+        "+00:00", "Z"
+    )
+    assert split.json()["converted_from"] == {"resolution": "PT1H", "values": 2, "rule": "split"}
+    np.testing.assert_allclose(split.json()["supply_kwh"], [v / 4 for v in hourly["b1"] for _ in range(4)])
+    rows = ["start,kW"] + [f"{(UTC0 + k * 4 * Q).isoformat()},{v}" for k, v in enumerate(hourly["b2"])]
+    held = client.put(
+        f"/communities/{cid}/agents/{a2}/forecast",
+        content=("\n".join(rows) + "\n").encode(),
+        headers={"Content-Type": "text/csv"},
+        token=t2,
+    )
+    assert held.status_code == 200, held.text
+    assert held.json()["converted_from"] == {"resolution": "PT1H", "values": 2, "rule": "hold"}
+    # v kW held for a quarter-hour is v/4 kWh: the same energy as the hourly v kWh split
+    np.testing.assert_allclose(held.json()["supply_kwh"], [v / 4 for v in hourly["b2"] for _ in range(4)])
+    same = [v / 4 for v in hourly["b3"] for _ in range(4)]
+    plain = client.put(f"/communities/{cid}/agents/{a3}/forecast", json={"start": BERLIN_DAY, "values": same}, token=t3)
+    assert plain.status_code == 200 and plain.json()["converted_from"] is None
+    run = client.post("/clear", json={"community_id": cid, "start": BERLIN_DAY, "intervals": 8}).json()
+    assert run["status"] == "succeeded", run
+    expected = {n: [v / 4 for v in hourly[n] for _ in range(4)] for n in agents}
+    np.testing.assert_allclose(run["prices"], _expected(expected), rtol=1e-9, atol=1e-12)
+    # a metered series at PT5M, in Wh: three values summed per quarter-hour
+    now = datetime.now(UTC)
+    start = now.replace(minute=0, second=0, microsecond=0) - timedelta(hours=2)
+    fine = [10.0 * (k + 1) for k in range(12)]
+    metered = client.put(
+        f"/communities/{cid}/agents/{a1}/metered",
+        json={"start": start.isoformat(), "resolution": "PT5M", "values": fine, "unit": "Wh"},
+        token=t1,
+    )
+    assert metered.status_code == 200, metered.text
+    assert metered.json()["converted_from"] == {"resolution": "PT5M", "values": 12, "rule": "sum"}
+    np.testing.assert_allclose(metered.json()["metered_kwh"], [sum(fine[i : i + 3]) / 1000 for i in range(0, 12, 3)])
