@@ -42,7 +42,8 @@ def battery_over(
 
 class ForecastUsed(_Frozen):
     """The PV excess a job uses, a_i(t) in kWh per interval of its window, and where it came from:
-    ``id``/``version``/``created_at`` of the newest upload that contributed, ``uploads`` all of them."""
+    ``id``/``version``/``created_at`` of the newest upload that contributed, ``uploads`` all of them;
+    with a base load, a_i(t) = PV_i(t) − base_i(t) and the base load is recorded beside it."""
 
     id: int
     version: int
@@ -51,6 +52,16 @@ class ForecastUsed(_Frozen):
     uploads: list[int] = Field(default_factory=list, description="versions of every upload that contributed")
     filled: list[int] = Field(
         default_factory=list, description="intervals without data, filled with the last value before (hold_last)"
+    )
+    base_load_kwh: list[float] | None = Field(
+        default=None,
+        exclude_if=lambda v: v is None,  # snapshots without a base load keep their shape and hash
+        description="the base load taken from the PV, kWh per interval (supply_kwh is PV minus it)",
+    )
+    base_load_uploads: list[int] | None = Field(
+        default=None,
+        exclude_if=lambda v: v is None,
+        description="versions of every base-load upload that contributed",
     )
 
 

@@ -275,6 +275,15 @@ class AsyncClient:
         building, oldest first."""
         return await self.send(self._calls.list_metered(community_id, agent_id))
 
+    async def put_base_load(self, community_id: int, agent_id: int, body: SeriesBody) -> api.BaseLoadRead:
+        """Upload an agent's base load (kWh per interval, ≥ 0), taken from its PV in every window it covers."""
+        return await self.send(self._calls.put_base_load(community_id, agent_id, body))
+
+    async def list_base_load(self, community_id: int, agent_id: int) -> list[api.BaseLoadRead]:
+        """``GET …/agents/{agent_id}/base-load`` (the agent itself or the admin): every base-load upload of
+        the agent, oldest first."""
+        return await self.send(self._calls.list_base_load(community_id, agent_id))
+
     async def put_state(self, community_id: int, agent_id: int, body: Body) -> api.StateRead:
         """Report a measured state x at a time (``{"at", "x"}`` or ``{"at", "indoor_c"}``)."""
         return await self.send(self._calls.put_state(community_id, agent_id, body))

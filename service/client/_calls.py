@@ -158,6 +158,14 @@ class Calls:
         p = {"community_id": community_id, "agent_id": agent_id}
         return build("GET", A + "/metered", model_list(api.MeteredRead), key=None, path=p)
 
+    def put_base_load(self, community_id: int, agent_id: int, body: SeriesBody) -> Call[api.BaseLoadRead]:
+        p = {"community_id": community_id, "agent_id": agent_id}
+        return build("PUT", A + "/base-load", model(api.BaseLoadRead), key=self.key, path=p, body=body)
+
+    def list_base_load(self, community_id: int, agent_id: int) -> Call[list[api.BaseLoadRead]]:
+        p = {"community_id": community_id, "agent_id": agent_id}
+        return build("GET", A + "/base-load", model_list(api.BaseLoadRead), key=None, path=p)
+
     def put_state(self, community_id: int, agent_id: int, body: Body) -> Call[api.StateRead]:
         p = {"community_id": community_id, "agent_id": agent_id}
         return build("PUT", A + "/state", model(api.StateRead), key=self.key, path=p, body=body)

@@ -45,7 +45,7 @@ from service.bridge import (
     Tracking,
 )
 from service.bulk import acyclic
-from service.domain.series import AMBIENT, PV, hold_last, resolve
+from service.domain.series import AMBIENT, BASE_LOAD, PV, hold_last, resolve
 from service.enums import ShapingMethod
 from service.problems import ProblemError
 from service.store.models import Agent, AgentState, ClearingRun, Community, Forecast, Tariff, utcnow
@@ -345,6 +345,8 @@ def freeze_inputs(
     first, n = window.start - lead * window.step, lead + window.intervals
     pv = repo.uploads_overlapping(session, community.id, PV, start=first, end=window.end, as_of=as_of)
     ambient = repo.uploads_overlapping(session, community.id, AMBIENT, start=first, end=window.end, as_of=as_of)
+    base = repo.uploads_overlapping(session, community.id, BASE_LOAD, start=first, end=window.end, as_of=as_of)
+    with_base = repo.agents_with_uploads(session, community.id, BASE_LOAD, as_of=as_of)
 
     def over_window(uploads: list[Forecast]) -> tuple[list[float | None], list[int], list[Forecast]]:
         resolved = resolve(uploads, start=first, intervals=n, step=window.step)
@@ -376,6 +378,23 @@ def freeze_inputs(
                 uploads=[f.version for f in used],
                 filled=filled,
             )
+        if forecast is not None and a.id in with_base:
+            # once an agent has a base load, every window needs one: a_i(t) = PV_i(t) − base_i(t)
+            load, _, load_used = over_window(base.get(a.id, []))
+            load_gap = next((k for k, v in enumerate(load) if v is None), None)
+            if load_gap is not None:
+                missing.append(
+                    {"id": a.id, "name": a.name, "quantity": BASE_LOAD, "first_missing": iso_utc(window.at(load_gap))}
+                )
+            else:
+                loads = [float(v) for v in load if v is not None]
+                forecast = forecast.model_copy(
+                    update={
+                        "supply_kwh": [s - b for s, b in zip(forecast.supply_kwh, loads, strict=True)],
+                        "base_load_kwh": loads,
+                        "base_load_uploads": [f.version for f in load_used],
+                    }
+                )
         tracking = None
         if a.building is not None:
             theta, _, _ = over_window(ambient.get(a.id, []))

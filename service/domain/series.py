@@ -29,6 +29,8 @@ PV = "pv_excess_kwh"
 AMBIENT = "ambient_c"
 #: a building's metered net energy per interval, kWh, > 0 exported (the sign of a trade)
 METERED = "metered_kwh"
+#: an agent's base load per interval, kWh ≥ 0, taken from its PV: a_i(t) = PV_i(t) − base_i(t)
+BASE_LOAD = "base_load_kwh"
 
 #: factor to kWh per interval of an uploaded unit, for an interval of ``hours``
 _ENERGY: dict[str, float] = {"kWh": 1.0, "Wh": 1e-3}

@@ -28,6 +28,8 @@ from service.problems import ProblemError, limit_exceeded
 from service.schemas import (
     AmbientPut,
     AmbientRead,
+    BaseLoadPut,
+    BaseLoadRead,
     ForecastPut,
     ForecastRead,
     MeteredPut,
@@ -40,7 +42,7 @@ from service.store.models import Agent, Community, Forecast, utcnow
 M = TypeVar("M", bound=BaseModel)
 
 
-def series_read(f: Forecast) -> ForecastRead | AmbientRead | MeteredRead:
+def series_read(f: Forecast) -> ForecastRead | AmbientRead | MeteredRead | BaseLoadRead:
     """An upload as its Read model (PV in kWh, ambient in °C)."""
     common = {
         "agent_id": f.agent_id,
@@ -56,6 +58,8 @@ def series_read(f: Forecast) -> ForecastRead | AmbientRead | MeteredRead:
         return AmbientRead(**common, ambient_c=f.supply_kwh)
     if f.quantity == series.METERED:
         return MeteredRead(**common, metered_kwh=f.supply_kwh)
+    if f.quantity == series.BASE_LOAD:
+        return BaseLoadRead(**common, base_load_kwh=f.supply_kwh)
     return ForecastRead(**common, supply_kwh=f.supply_kwh)
 
 
@@ -243,6 +247,68 @@ def put_metered(
     out = series_read(f)
     assert isinstance(out, MeteredRead)
     return out
+
+
+def put_base_load(
+    session: Session,
+    p: Principal,
+    community_id: int,
+    agent_id: int,
+    body: BaseLoadPut | bytes,
+    *,
+    limits: Settings | None = None,
+) -> BaseLoadRead:
+    """An agent's base load, energy per interval ≥ 0 (JSON or CSV, converted to kWh on the grid),
+    taken from its PV in every window it covers (:func:`service.domain.inputs.freeze_inputs`)."""
+    require_self(p, community_id, agent_id)
+    a = agent_or_404(session, community_id, agent_id)
+    c = community_or_404(session, community_id)
+    if a.device is not None:
+        raise ProblemError(
+            422,
+            "validation",
+            f"agent '{a.name}' is a device: its electricity is its schedule; upload the household's base load "
+            "on the agent whose PV it shares",
+            field="agent",
+        )
+    if isinstance(body, bytes):
+        body = _from_csv(c, BaseLoadPut, body, series.BASE_LOAD)
+    start, own = series.check_series(c, start=body.start, resolution=body.resolution, convertible=True)
+    step = timedelta(minutes=c.interval_minutes)
+    on_grid, conversion = series.to_grid(body.values, kind=series.kind_of(body.unit), own=own, step=step)
+    values = series.to_kwh(on_grid, body.unit, step)
+    negative = next((k for k, v in enumerate(body.values) if v < 0), None)
+    if negative is not None:
+        raise ProblemError(
+            422,
+            "validation",
+            f"values[{negative}] = {body.values[negative]:g} {body.unit}: a base load is ≥ 0 (PV is its own upload)",
+            field=f"values[{negative}]",
+            rule="range",
+        )
+    series.require_within(values, series.MAX_BUILDING_KWH, what="a base load per interval", unit="kWh")
+    require_series_room(session, a, values, limits)
+    f = repo.add_forecast(
+        session,
+        a.id,
+        values,
+        start_at=start,
+        resolution_minutes=c.interval_minutes,
+        quantity=series.BASE_LOAD,
+        unit=body.unit,
+        conversion=conversion,
+    )
+    out = series_read(f)
+    assert isinstance(out, BaseLoadRead)
+    return out
+
+
+def list_base_load(session: Session, p: Principal, community_id: int, agent_id: int) -> list[BaseLoadRead]:
+    """Every base-load upload of an agent, oldest first (itself or admin)."""
+    require_self(p, community_id, agent_id)
+    a = agent_or_404(session, community_id, agent_id)
+    reads = [series_read(f) for f in repo.list_forecasts(session, a.id, series.BASE_LOAD)]
+    return [r for r in reads if isinstance(r, BaseLoadRead)]
 
 
 def list_metered(session: Session, p: Principal, community_id: int, agent_id: int) -> list[MeteredRead]:

@@ -98,6 +98,8 @@ from service.schemas.dashboard import (
 from service.schemas.forecasts import (
     AmbientPut,
     AmbientRead,
+    BaseLoadPut,
+    BaseLoadRead,
     EnergyUnit,
     ForecastPut,
     ForecastRead,
@@ -158,6 +160,8 @@ __all__ = [
     "AlertRead",
     "AmbientPut",
     "AmbientRead",
+    "BaseLoadPut",
+    "BaseLoadRead",
     "BatterySpec",
     "BuildingMoney",
     "BuildingSpec",

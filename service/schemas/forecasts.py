@@ -59,6 +59,28 @@ class AmbientPut(_Request):
     unit: Literal["°C", "degC"] = Field(default="°C", description="degrees Celsius")
 
 
+class BaseLoadPut(_Request):
+    """An agent's base load: the electricity it uses whatever the price (lighting, cooking, a
+    fridge), energy per interval ≥ 0, as a series like ``ForecastPut``.  It is taken from the
+    agent's PV in every window it covers, a_i(t) = PV_i(t) − base_i(t), so it enters the
+    community's supply C(t) (docs/service.md).
+
+    ``{"start": "2026-10-25T00:00:00+02:00", "resolution": "PT1H", "values": [...], "unit": "kWh"}``
+    (or ``text/csv``).  Once an agent has uploaded a base load, every window needs one (else 422
+    ``missing-forecast`` naming ``base_load_kwh``, or the community's missing-data policy); an agent
+    that never uploaded one has none.  Uploads may overlap: for each interval the latest one wins.
+    """
+
+    start: Timestamp = Field(description="the first interval's start, ISO 8601 with offset")
+    resolution: Resolution | None = Field(
+        default=None,
+        description="the series' interval: the community's (the default), or a multiple or a divisor of it, "
+        "converted to it (energy split or summed, power held or averaged)",
+    )
+    values: Vector = Field(description="one value per interval, in unit, ≥ 0")
+    unit: EnergyUnit = Field(default="kWh", description="kWh or Wh per interval, or kW or W average power")
+
+
 class MeteredPut(_Request):
     """A building's metered net energy per interval, as a series like ``ForecastPut``: the energy it
     exported to the community (> 0, the sign of a trade e_i(t)) or drew from it (< 0).
@@ -146,6 +168,12 @@ class TariffRead(BaseModel):
     unit: str = Field(description="the unit it was uploaded in")
     values: list[float] = Field(description="per interval: currency/kWh (prices) or kWh per interval (limits)")
     recorded_at: datetime = Field(description="when the service received it (its belief time)")
+
+
+class BaseLoadRead(SeriesRead):
+    """One base-load upload of an agent."""
+
+    base_load_kwh: list[float] = Field(description="base load per interval, kWh (≥ 0), taken from its PV")
 
 
 class MeteredRead(SeriesRead):

@@ -847,13 +847,15 @@ def add_settled_day(session: Session, day: SettledDay) -> SettledDay:
     return day
 
 
-def agents_with_uploads(session: Session, community_id: int, quantity: str) -> set[int]:
-    """The ids of the community's agents that ever uploaded ``quantity`` (e.g. meters)."""
-    return set(
-        session.scalars(
-            select(Forecast.agent_id)
-            .join(Agent, Agent.id == Forecast.agent_id)
-            .where(Agent.community_id == community_id, Forecast.quantity == quantity)
-            .distinct()
-        ).all()
+def agents_with_uploads(
+    session: Session, community_id: int, quantity: str, *, as_of: datetime | None = None
+) -> set[int]:
+    """The ids of the community's agents that ever uploaded ``quantity`` (e.g. meters), or by ``as_of``."""
+    query = (
+        select(Forecast.agent_id)
+        .join(Agent, Agent.id == Forecast.agent_id)
+        .where(Agent.community_id == community_id, Forecast.quantity == quantity)
     )
+    if as_of is not None:
+        query = query.where(Forecast.recorded_at <= as_of)
+    return set(session.scalars(query.distinct()).all())

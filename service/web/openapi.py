@@ -24,7 +24,7 @@ from pydantic import BaseModel
 from service import bridge
 from service.enums import ShapingMethod
 from service.problems import MEDIA_TYPE, PROBLEM_BASE, TYPES
-from service.schemas import AmbientPut, ForecastPut, MeteredPut, TariffPut
+from service.schemas import AmbientPut, BaseLoadPut, ForecastPut, MeteredPut, TariffPut
 from service.store.db import head_revision
 
 T0 = "2025-06-01T00:00:00Z"
@@ -427,6 +427,14 @@ EXAMPLES: dict[str, Any] = {
     "AmbientRead": {**SERIES, "unit": "°C", "end": "2025-06-01T02:00:00Z", "ambient_c": [25.8, 24.8]},
     "MeteredPut": {"start": "2025-06-01T02:00:00+02:00", "resolution": "PT1H", "values": [150, -420], "unit": "Wh"},
     "MeteredRead": {**SERIES, "end": "2025-06-01T02:00:00Z", "unit": "Wh", "metered_kwh": [0.15, -0.42]},
+    "BaseLoadPut": {"start": "2025-06-01T00:00:00+02:00", "resolution": "PT1H", "values": [0.4, 0.3], "unit": "kWh"},
+    "BaseLoadRead": {
+        **SERIES,
+        "end": "2025-06-01T00:00:00Z",
+        "unit": "kWh",
+        "base_load_kwh": [0.1, 0.1, 0.1, 0.1, 0.075, 0.075, 0.075, 0.075],
+        "converted_from": {"resolution": "PT1H", "values": 2, "rule": "split"},
+    },
     "StatePut": {"at": "2025-06-01T02:00:00+02:00", "x": [25.0, 35.0, 75.0]},
     "StateRead": {"agent_id": 4, "at": T0, "x": [25.0, 35.0, 75.0], "recorded_at": CREATED},
     "CurvePoint": {"start": T0, "end": "2025-06-01T01:00:00Z", "price": 9.6408, "run_id": 7},
@@ -754,7 +762,7 @@ _SERVICE_ERRORS = {
 
 
 #: request bodies parsed by the route (``application/json`` or ``text/csv``), documented here
-BODIES_BY_HAND: tuple[type[BaseModel], ...] = (ForecastPut, AmbientPut, MeteredPut, TariffPut)
+BODIES_BY_HAND: tuple[type[BaseModel], ...] = (ForecastPut, AmbientPut, MeteredPut, BaseLoadPut, TariffPut)
 
 
 def _problem_content() -> dict[str, Any]:

@@ -853,3 +853,42 @@ def test_operation_uploads_at_another_resolution_are_put_on_the_grid_by_their_de
     assert metered.status_code == 200, metered.text
     assert metered.json()["converted_from"] == {"resolution": "PT5M", "values": 12, "rule": "sum"}
     np.testing.assert_allclose(metered.json()["metered_kwh"], [sum(fine[i : i + 3]) / 1000 for i in range(0, 12, 3)])
+
+
+def test_operation_a_base_load_is_taken_from_the_agents_pv_in_every_window_it_covers(client: AppClient) -> None:
+    """Issue 34: an agent's base load (here hourly, split into quarter-hours) is subtracted from its
+    PV, a_i(t) = PV_i(t) − base_i(t), so the window clears as the same market with that net supply;
+    the snapshot records both. Once uploaded, a window it does not cover is refused naming it, and a
+    negative base load is refused."""
+    c = _berlin(client)
+    agents = _agents(client, c)
+    supplies = _day_uploads(client, c, agents)
+    cid, (a1, t1) = c["id"], agents["b1"]
+    hourly = [0.2, 0.1]
+    r = client.put(
+        f"/communities/{cid}/agents/{a1}/base-load",
+        json={"start": BERLIN_DAY, "resolution": "PT1H", "values": hourly},
+        token=t1,
+    )
+    assert r.status_code == 200, r.text
+    base = [v / 4 for v in hourly for _ in range(4)]
+    assert r.json()["base_load_kwh"] == pytest.approx(base) and r.json()["converted_from"]["rule"] == "split"
+    assert [u["version"] for u in client.get(f"/communities/{cid}/agents/{a1}/base-load", token=t1).json()] == [
+        r.json()["version"]
+    ]
+    run = client.post("/clear", json={"community_id": cid, "start": BERLIN_DAY, "intervals": 8}).json()
+    assert run["status"] == "succeeded", run
+    net = {n: s[:8] for n, s in supplies.items()}
+    net["b1"] = [s - b for s, b in zip(supplies["b1"][:8], base, strict=True)]
+    np.testing.assert_allclose(run["prices"], _expected(net), rtol=1e-9, atol=1e-12)
+    used = client.get(f"/clearings/{run['id']}/snapshot").json()["inputs"]["agents"]
+    assert used[0]["forecast"]["base_load_kwh"] == pytest.approx(base)
+    assert used[0]["forecast"]["supply_kwh"] == pytest.approx(net["b1"])
+    assert "base_load_kwh" not in used[1]["forecast"]  # b2 has none: its snapshot entry is as before
+    later = client.post("/clear", json={"community_id": cid, "start": (UTC0 + 8 * Q).isoformat(), "intervals": 4})
+    problem = assert_problem(later, 422, "missing-forecast")
+    assert "base_load_kwh" in problem["detail"] and problem["agents"][0]["name"] == "b1"
+    negative = client.put(
+        f"/communities/{cid}/agents/{a1}/base-load", json={"start": BERLIN_DAY, "values": [0.1, -0.1]}, token=t1
+    )
+    assert assert_problem(negative, 422, "validation")["field"] == "values[1]"

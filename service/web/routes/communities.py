@@ -201,6 +201,7 @@ def _series_doc(model: type[BaseModel], unit: str) -> dict[str, Any]:
 ForecastBody = Annotated[api.ForecastPut | bytes, Depends(_series_body(api.ForecastPut))]
 AmbientBody = Annotated[api.AmbientPut | bytes, Depends(_series_body(api.AmbientPut))]
 MeteredBody = Annotated[api.MeteredPut | bytes, Depends(_series_body(api.MeteredPut))]
+BaseLoadBody = Annotated[api.BaseLoadPut | bytes, Depends(_series_body(api.BaseLoadPut))]
 
 
 @idempotent.put(
@@ -244,6 +245,22 @@ async def put_metered(community_id: int, agent_id: int, body: MeteredBody, calle
 @router.get("/{community_id}/agents/{agent_id}/metered", summary="Every metered upload of a building, oldest first")
 async def list_metered(community_id: int, agent_id: int, caller: CallerDep) -> list[api.MeteredRead]:
     return await caller.read(lambda s, p: uploads.list_metered(s, p, community_id, agent_id))
+
+
+@idempotent.put(
+    "/{community_id}/agents/{agent_id}/base-load",
+    summary="Upload an agent's base load (kWh per interval, taken from its PV): a time series, JSON or text/csv",
+    openapi_extra=_series_doc(api.BaseLoadPut, "kWh"),
+    dependencies=[RATE_LIMITED],
+)
+async def put_base_load(community_id: int, agent_id: int, body: BaseLoadBody, caller: CallerDep) -> api.BaseLoadRead:
+    limits = caller.runtime.settings
+    return await caller.write(lambda s, p: uploads.put_base_load(s, p, community_id, agent_id, body, limits=limits))
+
+
+@router.get("/{community_id}/agents/{agent_id}/base-load", summary="Every base-load upload of an agent, oldest first")
+async def list_base_load(community_id: int, agent_id: int, caller: CallerDep) -> list[api.BaseLoadRead]:
+    return await caller.read(lambda s, p: uploads.list_base_load(s, p, community_id, agent_id))
 
 
 @idempotent.put(
