@@ -95,7 +95,12 @@ def solve_lq(
     t0 = time.perf_counter()
     grid = problem.grid
     if engine == "interior":
-        return _interior(problem, price_threshold=price_threshold, time_limit=time_limit, t0=t0)
+        try:
+            return _interior(problem, price_threshold=price_threshold, time_limit=time_limit, t0=t0)
+        except NumericalError as exc:  # infeasibility is an answer, a time limit a limit: both raised
+            if exc.status not in FALLBACK_STATUSES:
+                raise
+            return _fallback(problem, exc, price_threshold=price_threshold, time_limit=time_limit, t0=t0, engine=engine)
     if engine == "newton":
         try:
             dual = solve_dual(problem, warm_start=warm_start, time_limit=time_limit)
@@ -182,11 +187,13 @@ def _fallback(
     price_threshold: float | None,
     time_limit: float | None,
     t0: float,
+    engine: str = "newton",
 ) -> ClearingResult:
-    """The reference engine's certified prices after the Newton engine failed with ``failure``.
+    """The reference engine's certified prices after the Newton (or interior) ``engine`` failed with
+    ``failure``.
 
-    The result says so in ``SolverInfo.detail["fallback"]`` (and ``"newton_status"``); if the
-    reference cannot certify its prices either, the Newton engine's error is raised, with the
+    The result says so in ``SolverInfo.detail["fallback"]`` (and ``"<engine>_status"``); if the
+    reference cannot certify its prices either, the engine's error is raised, with the
     reference's verdict added to its message.
     """
     try:
@@ -196,10 +203,10 @@ def _fallback(
             f"{failure} — and the reference engine, tried as a fallback, failed too: {exc}", status=failure.status
         ) from None
     note = (
-        f"the newton engine failed ({failure.status}: {failure}); these are the reference engine's prices, "
+        f"the {engine} engine failed ({failure.status}: {failure}); these are the reference engine's prices, "
         "certified by solver.certify"
     )
-    info = replace(result.solver, detail={**result.solver.detail, "fallback": note, "newton_status": failure.status})
+    info = replace(result.solver, detail={**result.solver.detail, "fallback": note, f"{engine}_status": failure.status})
     return replace(result, solver=info)
 
 

@@ -248,13 +248,31 @@ def _factor(b: _Block, lam: FloatArray) -> _Factor:
         St = Wu[:, t] + BtP @ Bt
         St = 0.5 * (St + St.mT)
         Lt = BtP @ A
-        sol = np.linalg.solve(St, np.concatenate([Lt, np.broadcast_to(np.eye(m), (k, m, m))], axis=2))
+        sol = _solve_guarded(St, np.concatenate([Lt, np.broadcast_to(np.eye(m), (k, m, m))], axis=2))
         Kt = sol[:, :, :d]
         Si[:, t], K[:, t], L[:, t] = sol[:, :, d:], Kt, Lt
         if t > 0:
             Pn = Wx[:, t - 1] + At @ P @ A - Lt.mT @ Kt
             P = 0.5 * (Pn + Pn.mT)
     return _Factor(Si=Si, K=K, L=L, P=Ps, Bf=Bf)
+
+
+#: the relative ridge a block the LU cannot solve gets (of its largest diagonal entry)
+RIDGE = 1e-13
+
+
+def _solve_guarded(S: FloatArray, rhs: FloatArray) -> FloatArray:
+    """S⁻¹ rhs for a stack of symmetric positive semi-definite blocks S (k, m, m).  Late in the
+    iteration barrier weights of 10¹⁴ next to effort weights of 10⁻³ can leave a block singular
+    to rounding (a battery charging and discharging at their bounds at once): that block is then
+    solved with a ridge of :data:`RIDGE` times its largest diagonal entry, which moves the step by
+    a relative 10⁻¹³, and the certificate still judges the answer."""
+    try:
+        return np.asarray(np.linalg.solve(S, rhs))
+    except np.linalg.LinAlgError:
+        scale = np.max(np.abs(np.diagonal(S, axis1=-2, axis2=-1)), axis=-1)
+        ridge = RIDGE * np.maximum(scale, np.finfo(float).tiny)
+        return np.asarray(np.linalg.solve(S + ridge[:, None, None] * np.eye(S.shape[-1]), rhs))
 
 
 def _agents_last(x: FloatArray) -> FloatArray:
@@ -651,6 +669,8 @@ class _Newton:
             # equilibrated: where λ_t → 0 the diagonal s_b/λ_t grows without bound, and the factor of the
             # unscaled matrix would lose the binding intervals' digits to it
             M = 0.5 * (Sm + Sm.T) + np.diag(diag)
+            if not np.all(np.diag(M) > 0.0):  # rounding has taken a diagonal entry: not positive definite
+                raise np.linalg.LinAlgError("a diagonal entry is not positive")
             self.scale = 1.0 / np.sqrt(np.diag(M))
             self.chol = sla.cho_factor(M * self.scale[:, None] * self.scale[None, :], lower=True)
         except (np.linalg.LinAlgError, ValueError):

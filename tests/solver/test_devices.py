@@ -564,3 +564,28 @@ def test_the_cli_refuses_a_bad_device_in_one_line(tmp_path: Path, capsys: pytest
     assert cli_main(["clear", str(path)]) != 0
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "capacity" in err and "Traceback" not in err
+
+
+@pytest.mark.parametrize("q", [1.0, 10.0])
+def test_batteries_with_a_strong_state_of_charge_weight_clear_certified_within_their_bounds(q: float) -> None:
+    """With every Q_i = q·I (what δ_max's search asks) the batteries hold their state of charge at
+    its lower bound with charge and discharge both at 0 — a degenerate corner. The market still
+    clears to certified prices inside every bound (by the interior engine, or by the reference it
+    falls back to when the interior iteration does not converge; which one is not asserted)."""
+    market = _market(grid=False, evs=0).with_uniform_q(q)
+    result = solver.clear(market)
+    assert result.certificate.certified
+    _check_bounds_any(market, result)
+
+
+def test_a_block_singular_to_rounding_is_solved_with_a_ridge() -> None:
+    from solver.interior import _solve_guarded
+
+    a = 5.47e14  # charge and discharge with the same barrier weight: an exactly singular block
+    S = np.array([[[a, -a], [-a, a]], [[2.0, 0.5], [0.5, 1.0]]])
+    rhs = np.array([[[1.0], [-1.0]], [[1.0], [2.0]]])
+    out = _solve_guarded(S, rhs)
+    assert np.all(np.isfinite(out))
+    ridge = 1e-13 * a
+    np.testing.assert_allclose((S[0] + ridge * np.eye(2)) @ out[0], rhs[0], rtol=1e-9)
+    np.testing.assert_allclose(out[1], np.linalg.solve(S[1], rhs[1]), rtol=1e-12, atol=1e-12)
