@@ -33,7 +33,13 @@ from service.bridge._common import (
     q_norm,
     sha256_of,
 )
-from service.bridge.agents import DerivedBuilding, derive_battery, derive_building, validate_agent
+from service.bridge.agents import (
+    DerivedBuilding,
+    derive_battery,
+    derive_building,
+    derive_heat_pump,
+    validate_agent,
+)
 from service.bridge.budgets import Budget
 from service.bridge.errors import JobCancelledError, problem_from_solver_error
 from service.bridge.inputs import (
@@ -45,6 +51,7 @@ from service.bridge.inputs import (
     JobInputs,
     Tracking,
     battery_over,
+    heat_pump_over,
 )
 from service.bridge.outcomes import (
     AgentResult,
@@ -98,6 +105,8 @@ __all__ = [
     "canonical_json",
     "derive_battery",
     "derive_building",
+    "derive_heat_pump",
+    "heat_pump_over",
     "package_versions",
     "problem_from_solver_error",
     "problem_uncertified",

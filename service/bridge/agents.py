@@ -9,7 +9,7 @@ from pydantic import Field
 
 import solver
 from service.bridge.errors import problem_from_solver_error
-from service.bridge.inputs import Dynamics, Tracking, battery_over
+from service.bridge.inputs import COP_RATED_AT_C, Dynamics, Tracking, battery_over, heat_pump_over
 
 
 def validate_agent(fields: dict[str, Any], *, horizon: int) -> float:
@@ -68,6 +68,21 @@ class DerivedBattery(Dynamics):
     """A battery's matrices and its state-of-charge weight q (Q = q·I, currency/kWh² per interval)."""
 
     q: float = Field(description="the weight of the state of charge around its target, Q = q·I")
+
+
+def derive_heat_pump(name: str, spec: dict[str, Any], *, horizon: int, interval_minutes: int) -> DerivedBattery:
+    """A heat pump's A, B, H, R, x(0) (the indoor temperature now) and q (its comfort weight), as stored
+    for the agent; its ambient, COP, bounds and offset are derived again for each window
+    (:func:`heat_pump_over`)."""
+    agent = heat_pump_over(name, spec, horizon=horizon, interval_minutes=interval_minutes, ambient_c=COP_RATED_AT_C)
+    return DerivedBattery(
+        A=agent.A.tolist(),
+        B=agent.B.tolist(),
+        H=agent.H.tolist(),
+        R=agent.R.tolist(),
+        x0=agent.x0.tolist(),
+        q=agent.q_norm,
+    )
 
 
 def derive_battery(name: str, spec: dict[str, Any], *, horizon: int, interval_minutes: int) -> DerivedBattery:

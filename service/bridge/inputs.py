@@ -6,6 +6,7 @@ import math
 from collections.abc import Callable
 from typing import Any, Literal
 
+import numpy as np
 from pydantic import Field
 
 import solver
@@ -35,6 +36,50 @@ def battery_over(
     try:
         return solver.battery_agent(
             name, horizon=horizon, interval_minutes=float(interval_minutes), supply_kwh=supply, **fields
+        )
+    except solver.InvalidMarketError as exc:
+        raise problem_from_solver_error(exc) from None
+
+
+#: the ambient temperature at which a heat pump's ``cop`` is rated, °C (EN 14511's A7)
+COP_RATED_AT_C = 7.0
+
+
+def heat_pump_cop(spec: dict[str, Any], ambient_c: Any) -> Any:
+    """COP(t) = max(1, cop + cop_per_c · (θ_amb(t) − 7 °C)) per interval of ``ambient_c``."""
+    theta = np.asarray(ambient_c, dtype=float)
+    return np.maximum(1.0, float(spec["cop"]) + float(spec.get("cop_per_c") or 0.0) * (theta - COP_RATED_AT_C))
+
+
+def heat_pump_over(
+    name: str,
+    spec: dict[str, Any],
+    *,
+    horizon: int,
+    interval_minutes: int,
+    ambient_c: Any,
+    indoor_c: float | None = None,
+    comfort_weight: float | None = None,
+    supply: Any = 0.0,
+) -> solver.Agent:
+    """A heat-pump building over N = ``horizon`` intervals of ``interval_minutes``
+    (``solver.devices.heat_pump_agent``) with the window's ambient θ_amb(t) and the COP it sets
+    (:func:`heat_pump_cop`), from x(0) = ``indoor_c`` when given (a carried or measured state) else the
+    spec's; ``comfort_weight`` the solved q (a cap's); a 422 names the field the solver refuses."""
+    fields = {k: v for k, v in spec.items() if v is not None and k not in ("cop", "cop_per_c")}
+    if indoor_c is not None:
+        fields["initial_c"] = float(indoor_c)
+    if comfort_weight is not None:
+        fields["comfort_weight"] = float(comfort_weight)
+    try:
+        return solver.heat_pump_agent(
+            name,
+            horizon=horizon,
+            interval_minutes=float(interval_minutes),
+            ambient_c=ambient_c,
+            cop=heat_pump_cop(spec, ambient_c),
+            supply_kwh=supply,
+            **fields,
         )
     except solver.InvalidMarketError as exc:
         raise problem_from_solver_error(exc) from None
@@ -131,6 +176,18 @@ class AgentInput(Dynamics):
         ``horizon`` intervals of ``interval_minutes``; a device's bounds are derived for it here."""
         if preference is None:
             preference = self.q if self.q is not None else self.Q
+        if self.device is not None and "heat_pump" in self.device:
+            # the window's ambient is frozen beside the description (service.domain.inputs.freeze_inputs)
+            return heat_pump_over(
+                self.name,
+                self.device["heat_pump"],
+                horizon=horizon,
+                interval_minutes=interval_minutes,
+                ambient_c=self.device["ambient_c"],
+                indoor_c=float(self.x0[0]),
+                comfort_weight=float(preference) if isinstance(preference, (int, float)) else None,
+                supply=0.0 if self.forecast is None else self.forecast.supply_kwh,
+            )
         if self.device is not None:
             spec = dict(self.device["battery"])
             if isinstance(preference, (int, float)):
@@ -329,7 +386,7 @@ class JobInputs(_Frozen):
         c = self.community
         if not c.own_window_price or c.terminal_price is not None:
             return self
-        found = solver.window_price(self.to_market(), engine=engine, time_limit=time_limit)
+        found = solver.window_price(self.to_market(), engine=self.engine_for(engine), time_limit=time_limit)
         return self.model_copy(update={"community": c.model_copy(update={"terminal_price": found.price})})
 
     def require_solvable(self) -> None:
@@ -400,9 +457,22 @@ class JobInputs(_Frozen):
             method=str(method),
             steps=steps,
             initial_upper=initial_upper,
-            engine=engine,
+            engine=self.engine_for(engine),
             progress=progress,
             time_limit=time_limit,
             unreachable=unreachable,
             **options,
         )
+
+    @property
+    def has_devices(self) -> bool:
+        """An agent of these inputs is a device (a battery, a heat pump): bounds the Newton engine does not take."""
+        return any(a.device is not None for a in self.agents)
+
+    def engine_for(self, configured: str | None) -> str | None:
+        """The engine that clears these inputs: the ``configured`` one (``MICROCLEAR_SOLVER_ENGINE``), except
+        that a market with devices is cleared by the interior engine where Newton's (which has no
+        bounds) was configured or none was."""
+        if self.has_devices and configured in (None, "newton"):
+            return "interior"
+        return configured

@@ -113,8 +113,8 @@ class Snapshot(_Frozen):
             inputs=inputs,
             shaping_cap=cap,
             preferences=[SolvedPreference.of(a, cap) for a in inputs.agents],
-            # a battery's bounds need the interior engine; the paper's markets the Newton engine
-            engine=engine or ("interior" if any(a.device is not None for a in inputs.agents) else solver.ENGINES[0]),
+            # a device's bounds need the interior engine; the paper's markets the Newton engine
+            engine=inputs.engine_for(engine) or solver.ENGINES[0],
             packages=package_versions(),
         )
 

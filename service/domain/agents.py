@@ -31,6 +31,7 @@ from service.schemas import (
     AgentUpdate,
     BatterySpec,
     BuildingSpec,
+    HeatPumpSpec,
     TokenIssued,
 )
 from service.store.models import Agent, Community
@@ -103,7 +104,8 @@ def agent_read(session: Session, a: Agent) -> AgentRead:
         q_norm=frozen.q_norm,
         forecast_version=f.version if f else None,
         building=None if frozen.building is None else BuildingSpec(**frozen.building),
-        battery=None if a.device is None else BatterySpec(**a.device["battery"]),
+        battery=None if a.device is None or "battery" not in a.device else BatterySpec(**a.device["battery"]),
+        heat_pump=None if a.device is None or "heat_pump" not in a.device else HeatPumpSpec(**a.device["heat_pump"]),
         created_at=a.created_at,
         updated_at=a.updated_at,
     )
@@ -173,6 +175,17 @@ def _register_battery(session: Session, c: Community, body: AgentCreate) -> Agen
     return AgentCreated(**agent_read(session, a).model_dump(), token=token)
 
 
+def _register_heat_pump(session: Session, c: Community, body: AgentCreate) -> AgentCreated:
+    """A heat-pump building from its description: its matrices now; its ambient, COP, bounds and offset for
+    each window it is cleared in (from its ambient uploads)."""
+    assert body.heat_pump is not None
+    spec = body.heat_pump.model_dump()
+    derived = bridge.derive_heat_pump(body.name, spec, horizon=c.horizon, interval_minutes=c.interval_minutes)
+    # its Q = q·I is its comfort weight around the setpoint
+    a, token = _add_described(session, c, body.name, derived, derived.q, device={"heat_pump": spec})
+    return AgentCreated(**agent_read(session, a).model_dump(), token=token)
+
+
 def _add_described(
     session: Session, c: Community, name: str, derived: bridge.Dynamics, q: float, **description: Any
 ) -> tuple[Agent, str]:
@@ -215,6 +228,8 @@ def register_agent(
         return _register_building(session, c, body)
     if body.battery is not None:
         return _register_battery(session, c, body)
+    if body.heat_pump is not None:
+        return _register_heat_pump(session, c, body)
     fields = body.model_dump()
     check_dimensions(fields, limits)
     bridge.validate_agent(fields, horizon=c.horizon)
@@ -307,15 +322,16 @@ def update_agent(
 
 
 def _update_device(session: Session, c: Community, a: Agent, changes: dict[str, Any]) -> AgentRead:
-    """A battery may change its name and its q (the weight of its state of charge); its matrices are its
-    description's (a new description is a new agent)."""
+    """A device may change its name and its q (a battery's weight of its state of charge, a heat pump's
+    comfort weight); its matrices are its description's (a new description is a new agent)."""
     fixed = sorted(set(changes) - {"name", "q"})
     if fixed:
+        kind = "a heat pump" if a.device is not None and "heat_pump" in a.device else "a battery"
         raise ProblemError(
             422,
             "validation",
-            f"agent '{a.name}' was registered as a battery: {', '.join(fixed)} cannot be changed; register the "
-            "battery again with its new description",
+            f"agent '{a.name}' was registered as {kind}: {', '.join(fixed)} cannot be changed; register it again "
+            "with its new description",
             field=fixed[0],
         )
     if "q" in changes:

@@ -23,6 +23,7 @@ the quantity and the first interval without it); nothing is invented.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from datetime import datetime, timedelta
@@ -396,7 +397,26 @@ def freeze_inputs(
                     }
                 )
         tracking = None
-        if a.building is not None:
+        device = a.device
+        if a.device is not None and "heat_pump" in a.device:
+            theta, _, _ = over_window(ambient.get(a.id, []))
+            ambient_gap = next((k for k, v in enumerate(theta) if v is None), None)
+            if ambient_gap is not None:
+                missing.append(
+                    {"id": a.id, "name": a.name, "quantity": AMBIENT, "first_missing": iso_utc(window.at(ambient_gap))}
+                )
+            else:
+                temps = [float(v) for v in theta if v is not None]
+                spec = a.device["heat_pump"]
+                # x(t+1) = a x + b u + (1 − a) θ_amb(t): its offset carries a measured state (carry)
+                decay = math.exp(
+                    -window.step.total_seconds()
+                    / 3600.0
+                    / (spec["thermal_resistance_c_per_kw"] * spec["thermal_capacitance_kwh_per_c"])
+                )
+                device = {**a.device, "ambient_c": temps}
+                tracking = Tracking(x_ref=[spec["setpoint_c"]], offset=[[(1.0 - decay) * v] for v in temps])
+        elif a.building is not None:
             theta, _, _ = over_window(ambient.get(a.id, []))
             offset, first_gap = _offset(a, community, window, theta)
             if offset is None:
@@ -409,6 +429,7 @@ def freeze_inputs(
         update = {
             "forecast": forecast,
             "tracking": tracking,
+            "device": device,
             **_x0(a, measured.get(a.id), community, window, firm, max_age),
         }
         frozen.append(AgentInput.model_validate({**agent_input(a).model_dump(), **update}))

@@ -162,11 +162,12 @@ def put_ambient(
     c = community_or_404(session, community_id)
     if isinstance(body, bytes):
         body = _from_csv(c, AmbientPut, body, series.AMBIENT)
-    if a.building is None:
+    if a.building is None and (a.device is None or "heat_pump" not in a.device):
         raise ProblemError(
             422,
             "validation",
-            f"agent '{a.name}' was registered with matrices: an ambient temperature applies to building agents",
+            f"agent '{a.name}' was registered with matrices: an ambient temperature applies to buildings and "
+            "heat pumps",
             field="agent",
         )
     start, own = series.check_series(c, start=body.start, resolution=body.resolution, convertible=True)

@@ -36,6 +36,7 @@ from service.schemas.agents import (
     BuildingSpec,
     BuildingUpdate,
     EnrollmentKeyIssued,
+    HeatPumpSpec,
     TokenIssued,
 )
 from service.schemas.alerts import AlertKind, AlertRead, DeliveryRead, WebhookCreate, WebhookRead
@@ -190,6 +191,7 @@ __all__ = [
     "GridRow",
     "GridSettings",
     "Health",
+    "HeatPumpSpec",
     "ImbalancePrice",
     "ImbalanceRow",
     "IntervalPrice",

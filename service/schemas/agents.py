@@ -77,6 +77,29 @@ class BatterySpec(_Request):
     )
 
 
+class HeatPumpSpec(_Request):
+    """A building heated by a heat pump (``solver.devices.heat_pump_agent``, docs/devices.md): its state
+    is the indoor temperature (°C), its input the heat delivered per interval (kWh), its electricity
+    that heat over the COP, between 0 and the rated electric power.  The ambient temperature comes
+    from its uploads (``PUT …/ambient``), as a building's does, and sets the COP of each interval:
+    COP(t) = max(1, cop + cop_per_c · (θ_amb(t) − 7 °C)), ``cop`` being the rating at 7 °C outside."""
+
+    thermal_resistance_c_per_kw: PositiveFloat = Field(description="R_th, °C/kW")
+    thermal_capacitance_kwh_per_c: PositiveFloat = Field(description="C_th, kWh/°C")
+    cop: PositiveFloat = Field(description="the COP at an ambient 7 °C (heat out per electricity in)")
+    cop_per_c: FiniteFloat = Field(default=0.0, description="the COP's change per °C of ambient, 1/°C")
+    rated_kw: PositiveFloat = Field(description="the largest electric power, kW")
+    setpoint_c: FiniteFloat = Field(description="x̄, the indoor setpoint, °C")
+    initial_c: FiniteFloat = Field(
+        description="the indoor temperature now, °C (a measured state, PUT …/state, replaces it for later windows)"
+    )
+    comfort_weight: PositiveFloat = Field(description="q, currency/°C² per interval")
+    effort_weight: PositiveFloat = Field(default=1e-3, description="w in −w (u − ū)², currency/kWh² of heat")
+    comfort_band_c: list[FiniteFloat] | None = Field(
+        default=None, min_length=2, max_length=2, description="[low, high]: hard bounds on the indoor temperature, °C"
+    )
+
+
 class BuildingUpdate(_Request):
     """A change of a building's physical description: any of its fields but its PV (a forecast).
     The service derives A, B, H, R, q and the tracking terms again; windows cleared after the change
@@ -128,13 +151,17 @@ class AgentCreate(_Request):
     battery: BatterySpec | None = Field(
         default=None, description="a home battery instead of the matrices (docs/devices.md)"
     )
+    heat_pump: HeatPumpSpec | None = Field(
+        default=None, description="a building heated by a heat pump instead of the matrices (docs/devices.md)"
+    )
 
     @model_validator(mode="after")
     def _one_form(self) -> AgentCreate:
         matrices = [k for k in ("A", "B", "H", "R", "x0", "q", "Q") if getattr(self, k) is not None]
-        if self.building is not None and self.battery is not None:
-            raise ValueError("give one of building or battery, not both")
-        for form in ("building", "battery"):
+        forms = [k for k in ("building", "battery", "heat_pump") if getattr(self, k) is not None]
+        if len(forms) > 1:
+            raise ValueError(f"give one of building, battery or heat_pump, not {' and '.join(forms)}")
+        for form in ("building", "battery", "heat_pump"):
             if getattr(self, form) is not None:
                 if matrices:
                     raise ValueError(f"give either {form} or the matrices, not both (also got {', '.join(matrices)})")
@@ -142,7 +169,8 @@ class AgentCreate(_Request):
         missing = [k for k in ("A", "B", "H", "R", "x0") if getattr(self, k) is None]
         if missing:
             raise ValueError(
-                f"give the matrices A, B, H, R, x0 (missing {', '.join(missing)}) or a building or a battery"
+                f"give the matrices A, B, H, R, x0 (missing {', '.join(missing)}) or a building, a battery or a "
+                "heat_pump"
             )
         if (self.q is None) == (self.Q is None):
             raise ValueError("give exactly one of q (Q = q·I) or Q (a d×d matrix)")
@@ -211,6 +239,9 @@ class AgentRead(BaseModel):
     )
     battery: BatterySpec | None = Field(
         default=None, description="the battery the matrices and each window's bounds are derived from"
+    )
+    heat_pump: HeatPumpSpec | None = Field(
+        default=None, description="the heat pump the matrices and each window's bounds are derived from"
     )
     created_at: datetime
     updated_at: datetime

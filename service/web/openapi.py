@@ -50,6 +50,18 @@ BATTERY = {
     "soc_max_kwh": None,
     "cycle_cost_per_kwh": 0.01,
 }
+HEAT_PUMP = {
+    "thermal_resistance_c_per_kw": 4.0,
+    "thermal_capacitance_kwh_per_c": 12.0,
+    "cop": 3.5,
+    "cop_per_c": 0.08,
+    "rated_kw": 3.0,
+    "setpoint_c": 21.0,
+    "initial_c": 20.0,
+    "comfort_weight": 0.05,
+    "effort_weight": 0.001,
+    "comfort_band_c": [19.0, 23.0],
+}
 BUILDING = {
     "thermal_resistance_c_per_kw": 3.274,
     "thermal_capacitance_kwh_per_c": 14.396,
@@ -563,6 +575,7 @@ EXAMPLES: dict[str, Any] = {
     "CommunityCreated": {**COMMUNITY, "shaping_cap": None, "agent_count": 0, "enrollment_key": "kY3…shown-once"},
     "BuildingSpec": BUILDING,
     "BatterySpec": BATTERY,
+    "HeatPumpSpec": HEAT_PUMP,
     "AgentCreate": MATRIX_AGENT,
     "TokenIssued": {"community_id": 1, "agent_id": 3, "token": "Qm2…shown-once"},
     "EnrollmentKeyIssued": {"community_id": 1, "enrollment_key": "Ew8…shown-once"},
@@ -743,6 +756,10 @@ NAMED_EXAMPLES: dict[str, dict[str, dict[str, Any]]] = {
         "battery": {
             "summary": "a home battery: the service derives the matrices and each window's bounds",
             "value": {"name": "battery-7", "battery": BATTERY},
+        },
+        "heat_pump": {
+            "summary": "a heat-pump building: the service derives the matrices, each window's COP and bounds",
+            "value": {"name": "house-8", "heat_pump": HEAT_PUMP},
         },
     },
 }

@@ -143,3 +143,96 @@ def test_delta_max_says_a_battery_community_is_not_covered(client: AppClient) ->
     r = client.post(f"/admin/communities/{c.id}/delta-max", json={})
     problem = assert_problem(r, 422, "invalid-market")
     assert problem.get("rule") == "devices" and "Theorems 2" in problem["detail"]
+
+
+HEAT_PUMP = {
+    "thermal_resistance_c_per_kw": 4.0,
+    "thermal_capacitance_kwh_per_c": 12.0,
+    "cop": 3.5,
+    "cop_per_c": 0.08,
+    "rated_kw": 2.5,
+    "setpoint_c": 21.0,
+    "initial_c": 20.0,
+    "comfort_weight": 0.05,
+    "comfort_band_c": [19.0, 23.0],
+}
+WINTER = [-3.0 + 6.0 * np.sin(np.pi * (t - 8) / 12) ** 2 for t in range(24)]
+
+
+def _winter(client: AppClient) -> tuple[Community, int, str]:
+    """A winter day, hourly: a heat-pump house with its own PV and a supplier of the rest."""
+    c = create_community(client, "winter", horizon=24, price_threshold=5.0, start="2027-01-20T00:00:00Z")
+    r = client.post(f"/communities/{c.id}/agents", json={"name": "hp", "heat_pump": HEAT_PUMP}, token=c.enrollment_key)
+    assert r.status_code == 201, r.text
+    aid, token = r.json()["id"], r.json()["token"]
+    assert r.json()["heat_pump"]["rated_kw"] == 2.5 and r.json()["H"] == [[0.0]] and r.json()["x0"] == [20.0]
+    ambient = client.put(
+        f"/communities/{c.id}/agents/{aid}/ambient",
+        json={"start": "2027-01-20T00:00:00Z", "values": [float(v) for v in WINTER] * 2},
+        token=token,
+    )
+    assert ambient.status_code == 200, ambient.text
+    supplier = {k: MICROGRID["agents"][-1][k] for k in ("A", "B", "H", "R", "x0", "q")}
+    r = client.post(f"/communities/{c.id}/agents", json={"name": "supplier", **supplier}, token=c.enrollment_key)
+    assert r.status_code == 201, r.text
+    series = {"start": "2027-01-20T00:00:00Z", "values": [1.5] * 48}
+    put = client.put(f"/communities/{c.id}/agents/{r.json()['id']}/forecast", json=series, token=r.json()["token"])
+    assert put.status_code == 200, put.text
+    return c, aid, token
+
+
+def test_a_heat_pump_registers_and_clears_within_its_rating_and_comfort_band(client: AppClient) -> None:
+    """Issue 34: a heat-pump building over HTTP. Its COP follows the ambient it uploaded, COP(t) =
+    max(1, cop + cop_per_c (θ(t) − 7)); its heat stays within 0 ≤ u ≤ COP(t)·P·Δt, its temperature in
+    its comfort band and on its thermal model, and its electricity is u/COP(t) (all checked here
+    from the spec); the run is certified and replays; the next window starts where it left."""
+    c, _, _ = _winter(client)
+    r = client.post("/clear?include=schedules", json={"community_id": c.id})
+    assert r.status_code == 200, r.text
+    run = r.json()
+    assert run["status"] == "succeeded", run
+    assert run["solver"]["engine"] == "interior" and run["certificate"]["certified"]
+    hp = next(a for a in run["agents"] if a["name"] == "hp")
+    u, x = np.array(hp["inputs"])[:, 0], np.array(hp["states"])[:, 0]
+    theta = np.array(WINTER)
+    cop = np.maximum(1.0, 3.5 + 0.08 * (theta - 7.0))
+    assert np.all(u >= -1e-7) and np.all(u <= cop * 2.5 + 1e-7)
+    assert np.all(x[1:] >= 19.0 - 1e-7) and np.all(x[1:] <= 23.0 + 1e-7)
+    a = np.exp(-1.0 / (4.0 * 12.0))
+    np.testing.assert_allclose(x[1:], a * x[:-1] + (1 - a) * (theta + 4.0 * u), atol=1e-8)
+    np.testing.assert_allclose(hp["resource_use"], u / cop, atol=1e-9)
+    assert float(np.sum(u)) > 1.0  # it heats: the winter day is far below the setpoint
+    snapshot = Snapshot.model_validate(client.get(f"/clearings/{run['id']}/snapshot").json())
+    replay = solver.certify(
+        snapshot.to_market(),
+        np.array(run["prices"]),
+        schedules=[np.array(s["inputs"]) for s in run["agents"]],
+        multipliers=[_multipliers(s) for s in run["agents"]],
+    )
+    assert replay.certified, replay.summary()
+    assert client.get(f"/clearings/{run['id']}/replay").json()["same"] is True
+    # a window six hours in starts from the state this run predicted there, along the ambient's drift
+    later = client.post("/clear?include=schedules", json={"community_id": c.id, "start": "2027-01-20T06:00:00Z"})
+    assert later.status_code == 200, later.text
+    frozen = Snapshot.model_validate(client.get(f"/clearings/{later.json()['id']}/snapshot").json())
+    mine = next(s for s in frozen.inputs.agents if s.name == "hp")
+    assert mine.x0_source == "previous_run" and mine.x0 == pytest.approx([x[6]], abs=1e-9)
+
+
+def test_a_heat_pump_refuses_what_it_cannot_be_and_needs_its_ambient(client: AppClient, db_path: Path) -> None:
+    c = create_community(client, "cold", horizon=24, price_threshold=5.0, start="2027-01-20T00:00:00Z")
+    before = row_counts(db_path)
+    for bad, field in (({"comfort_band_c": [23.0, 19.0]}, "comfort_band_c"), ({"rated_kw": 0.0}, "rated_kw")):
+        r = client.post(
+            f"/communities/{c.id}/agents",
+            json={"name": "hp", "heat_pump": {**HEAT_PUMP, **bad}},
+            token=c.enrollment_key,
+        )
+        assert r.status_code == 422 and field in r.text, r.text
+    assert row_counts(db_path) == before
+    r = client.post(f"/communities/{c.id}/agents", json={"name": "hp", "heat_pump": HEAT_PUMP}, token=c.enrollment_key)
+    assert r.status_code == 201, r.text
+    missing = assert_problem(client.post("/clear", json={"community_id": c.id}), 422, "missing-forecast")
+    assert "ambient_c" in missing["detail"] and missing["agents"][0]["name"] == "hp"
+    fixed = client.patch(f"/communities/{c.id}/agents/{r.json()['id']}", json={"A": [[0.5]]}, token=r.json()["token"])
+    assert fixed.status_code == 422 and "heat pump" in fixed.json()["detail"]

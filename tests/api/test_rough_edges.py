@@ -257,18 +257,19 @@ def test_the_admin_rotates_the_enrollment_key_and_the_old_one_stops_working(clie
     assert client.get(f"/communities/{c.id}", token=c.tokens["b1"]).status_code == 200  # agents keep their tokens
 
 
-def test_the_agent_create_example_shows_the_matrix_the_building_and_the_battery_form(client: AppClient) -> None:
+def test_the_agent_create_example_shows_every_form(client: AppClient) -> None:
     from service.schemas import AgentCreate
 
     doc = client.app.openapi()
     body = doc["paths"]["/communities/{community_id}/agents"]["post"]["requestBody"]["content"]["application/json"]
     named = body["examples"]
-    assert set(named) == {"matrices", "building", "battery"}
+    assert set(named) == {"matrices", "building", "battery", "heat_pump"}
     assert "A" in named["matrices"]["value"] and "building" in named["building"]["value"]
     assert "capacity_kwh" in named["battery"]["value"]["battery"]
+    assert "rated_kw" in named["heat_pump"]["value"]["heat_pump"]
     for example in named.values():
         AgentCreate.model_validate(example["value"])
-    assert len(doc["components"]["schemas"]["AgentCreate"]["examples"]) == 3
+    assert len(doc["components"]["schemas"]["AgentCreate"]["examples"]) == 4
 
 
 def test_a_taken_community_name_is_refused_with_409_naming_the_field(client: AppClient) -> None:
