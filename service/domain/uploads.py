@@ -348,9 +348,12 @@ def put_state(session: Session, p: Principal, community_id: int, agent_id: int, 
     a = agent_or_404(session, community_id, agent_id)
     d = len(a.x0)
     if body.indoor_c is not None:
-        if a.building is None:
+        if a.building is None and (a.device is None or "heat_pump" not in a.device):
             raise ProblemError(
-                422, "validation", f"agent '{a.name}' is not a building: give x ({d} values)", field="indoor_c"
+                422,
+                "validation",
+                f"agent '{a.name}' is not a building or a heat pump: give x ({d} values)",
+                field="indoor_c",
             )
         x = [float(body.indoor_c)]
     else:

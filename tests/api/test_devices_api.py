@@ -186,7 +186,7 @@ def test_a_heat_pump_registers_and_clears_within_its_rating_and_comfort_band(cli
     max(1, cop + cop_per_c (θ(t) − 7)); its heat stays within 0 ≤ u ≤ COP(t)·P·Δt, its temperature in
     its comfort band and on its thermal model, and its electricity is u/COP(t) (all checked here
     from the spec); the run is certified and replays; the next window starts where it left."""
-    c, _, _ = _winter(client)
+    c, aid, token = _winter(client)
     r = client.post("/clear?include=schedules", json={"community_id": c.id})
     assert r.status_code == 200, r.text
     run = r.json()
@@ -217,6 +217,28 @@ def test_a_heat_pump_registers_and_clears_within_its_rating_and_comfort_band(cli
     frozen = Snapshot.model_validate(client.get(f"/clearings/{later.json()['id']}/snapshot").json())
     mine = next(s for s in frozen.inputs.agents if s.name == "hp")
     assert mine.x0_source == "previous_run" and mine.x0 == pytest.approx([x[6]], abs=1e-9)
+    # a configured Newton engine, which has no bounds, does not clear a market with devices
+    assert frozen.engine == "interior" and frozen.inputs.engine_for("newton") == "interior"
+    assert frozen.inputs.engine_for("cvxpy") == "cvxpy"
+    # an indoor temperature measured at 08:00, half a degree off the plan, starts a window at 10:00:
+    # carried there along the heat of the latest run clearing 10:00 (the 06:00 one) and the ambient
+    measured = client.put(
+        f"/communities/{c.id}/agents/{aid}/state",
+        json={"at": "2027-01-20T08:00:00Z", "indoor_c": float(x[8]) + 0.5},
+        token=token,
+    )
+    assert measured.status_code == 200, measured.text
+    third = client.post("/clear", json={"community_id": c.id, "start": "2027-01-20T10:00:00Z"})
+    assert third.status_code == 200, third.text
+    carried = Snapshot.model_validate(client.get(f"/clearings/{third.json()['id']}/snapshot").json())
+    hp3 = next(s for s in carried.inputs.agents if s.name == "hp")
+    assert hp3.x0_source == "measurement_predicted"
+    firm = next(s for s in later.json()["agents"] if s["name"] == "hp")
+    u6 = np.array(firm["inputs"])[:, 0]  # the 06:00 run's heat: its interval k is 06:00 + k h
+    state = float(x[8]) + 0.5
+    for k in (2, 3):  # 08:00 and 09:00, to 10:00
+        state = a * state + (1 - a) * (theta[6 + k] + 4.0 * u6[k])
+    assert hp3.x0 == pytest.approx([state], abs=1e-9)
 
 
 def test_a_heat_pump_refuses_what_it_cannot_be_and_needs_its_ambient(client: AppClient, db_path: Path) -> None:
