@@ -229,3 +229,63 @@ def test_money_a_street_with_a_home_battery_clears_within_its_limits_and_settles
         assert s.members_total is not None and s.community_balance is not None
         assert s.grid is not None and s.grid.cost is not None
         assert Decimal(s.members_total) + Decimal(s.grid.cost) + Decimal(s.community_balance) == 0
+
+
+def test_money_a_street_with_a_heat_pump_a_battery_and_a_base_load_clears_and_settles_exactly(
+    server: Server,
+) -> None:
+    """Issue 34 over the real server, through the Python client: matrix agents with PV (one with an
+    hourly base load), a heat-pump house with its ambient and a battery, on a grid connection. The
+    run is certified; the heat pump's heat and temperature, and the battery's, stay within the
+    limits computed here from their specs; the snapshot solved PV − base load; members + grid cost +
+    community balance = 0 exactly."""
+    market = random_market(501, N=8)
+    grid = random_grid(501, 8, float(np.max(solver.clear(market).prices)) or 1.0, GRID_KINDS[-1])
+    heat_pump = {
+        "thermal_resistance_c_per_kw": 4.0,
+        "thermal_capacitance_kwh_per_c": 12.0,
+        "cop": 3.0,
+        "cop_per_c": 0.1,
+        "rated_kw": 1.5,
+        "setpoint_c": 21.0,
+        "initial_c": 20.0,
+        "comfort_weight": 0.05,
+        "comfort_band_c": [19.0, 23.0],
+    }
+    battery = {"capacity_kwh": 4.0, "max_charge_kw": 1.0, "max_discharge_kw": 1.0, "initial_soc_kwh": 2.0}
+    ambient = [2.0, 1.0, 0.0, -1.0, 0.0, 2.0, 4.0, 5.0]
+    with server.api(ADMIN) as c:
+        cid = _community_of(c, "street with a heat pump", market, grid)
+        first = market.agents[0].name
+        members = {a.name: a.id for a in c.list_agents(cid)}
+        loaded = c.put_base_load(
+            cid, members[first], {"start": T0.isoformat(), "resolution": "PT2H", "values": [0.2] * 4}
+        )
+        assert loaded.converted_from is not None and loaded.converted_from.rule == "split"
+        hp = c.register_agent(cid, {"name": "heat-pump", "heat_pump": heat_pump})
+        assert hp.heat_pump is not None and hp.heat_pump.rated_kw == 1.5
+        c.put_ambient(cid, hp.id, {"start": T0.isoformat(), "values": ambient})
+        c.register_agent(cid, {"name": "home-battery", "battery": battery})
+        run = c.clear(cid, schedules=True)
+        assert run.status == "succeeded", run
+        assert run.solver is not None and run.solver["engine"] in ("interior", "cvxpy")  # cvxpy: a fallback
+        assert run.certificate is not None and run.certificate["certified"]
+        assert run.agents is not None and run.settlement is not None
+        pump = next(a for a in run.agents if a.name == "heat-pump")
+        u, x = np.array(pump.inputs)[:, 0], np.array(pump.states)[:, 0]
+        cop = np.maximum(1.0, 3.0 + 0.1 * (np.array(ambient) - 7.0))
+        assert np.all(u >= -1e-7) and np.all(u <= cop * 1.5 + 1e-7)
+        assert np.all(x[1:] >= 19.0 - 1e-7) and np.all(x[1:] <= 23.0 + 1e-7)
+        a = np.exp(-1.0 / 48.0)
+        np.testing.assert_allclose(x[1:], a * x[:-1] + (1 - a) * (np.array(ambient) + 4.0 * u), atol=1e-7)
+        home = next(a for a in run.agents if a.name == "home-battery")
+        soc = np.array(home.states)[:, 0]
+        assert np.all(soc >= -1e-7) and np.all(soc <= 4.0 + 1e-7)
+        solved = c.snapshot(run.id)
+        mine = next(s for s in solved.inputs.agents if s.name == first)
+        assert mine.forecast is not None and mine.forecast.base_load_kwh == pytest.approx([0.1] * 8)
+        np.testing.assert_allclose(mine.forecast.supply_kwh, market.agents[0].supply - 0.1, atol=1e-12)
+        s = run.settlement
+        assert s.members_total is not None and s.community_balance is not None
+        assert s.grid is not None and s.grid.cost is not None
+        assert Decimal(s.members_total) + Decimal(s.grid.cost) + Decimal(s.community_balance) == 0
