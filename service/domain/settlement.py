@@ -207,10 +207,12 @@ def _intervals(session: Session, c: Community, span: Period, now: datetime) -> l
                 run_id=firm.run.id,
             )
             balance -= bought - sold
-        for pref, result in zip(snap.preferences, firm.outcome.agents, strict=True):
+        for pref, result, solved in zip(snap.preferences, firm.outcome.agents, snap.inputs.agents, strict=True):
             aid, trade = pref.agent_id, result.trades[firm.k]
             payment = amount(firm.price, trade, unit)
             balance -= payment
+            loads = None if solved.forecast is None else solved.forecast.base_load_kwh
+            base_kwh = None if loads is None else loads[firm.k]
             block.rows.append(
                 StatementRow(
                     start=t0,
@@ -221,6 +223,8 @@ def _intervals(session: Session, c: Community, span: Period, now: datetime) -> l
                     trade_kwh=trade,
                     payment=str(payment),
                     run_id=firm.run.id,
+                    base_load_kwh=base_kwh,
+                    base_load_payment=None if base_kwh is None else str(amount(firm.price, -base_kwh, unit)),
                 )
             )
             m = metered.get(aid, [None] * span.n)[k]

@@ -21,6 +21,18 @@ class StatementRow(BaseModel):
         description="λ*_t · e_i(t), currency, a decimal string at the minor unit; > 0 the community pays the member"
     )
     run_id: int = Field(description="the run whose price and trade these are")
+    base_load_kwh: float | None = Field(
+        default=None,
+        exclude_if=lambda v: v is None,
+        description="the member's base load in this interval, kWh (PUT …/base-load): part of trade_kwh, which is "
+        "PV − base load − the flexible use; absent without one",
+    )
+    base_load_payment: str | None = Field(
+        default=None,
+        exclude_if=lambda v: v is None,
+        description="what the base load cost at the firm price, −λ*_t · base, currency: the part of payment it "
+        "accounts for (already in payment, not an extra charge); absent without a base load",
+    )
 
 
 class ImbalanceRow(BaseModel):

@@ -8,7 +8,7 @@ from __future__ import annotations
 import itertools
 from collections.abc import Iterator
 from datetime import UTC, datetime, timedelta
-from decimal import Decimal
+from decimal import ROUND_HALF_EVEN, Decimal
 from pathlib import Path
 from typing import Any
 from zoneinfo import ZoneInfo
@@ -285,6 +285,14 @@ def test_money_a_street_with_a_heat_pump_a_battery_and_a_base_load_clears_and_se
         mine = next(s for s in solved.inputs.agents if s.name == first)
         assert mine.forecast is not None and mine.forecast.base_load_kwh == pytest.approx([0.1] * 8)
         np.testing.assert_allclose(mine.forecast.supply_kwh, market.agents[0].supply - 0.1, atol=1e-12)
+        # the statement says how much of each of its trades was base load, and what that cost
+        rows = [r for r in c.statement(cid, T0, T0 + 8 * H).rows if r.name == first]
+        assert [r.base_load_kwh for r in rows] == pytest.approx([0.1] * 8)
+        for r in rows:
+            assert r.base_load_payment is not None and r.base_load_kwh is not None
+            assert Decimal(r.base_load_payment) == (Decimal(r.price) * Decimal(-r.base_load_kwh)).quantize(
+                Decimal("0.01"), ROUND_HALF_EVEN
+            )
         s = run.settlement
         assert s.members_total is not None and s.community_balance is not None
         assert s.grid is not None and s.grid.cost is not None
