@@ -65,9 +65,10 @@ def derive_building(name: str, spec: dict[str, Any], *, horizon: int, interval_m
 
 
 class DerivedBattery(Dynamics):
-    """A battery's matrices and its state-of-charge weight q (Q = q·I, currency/kWh² per interval)."""
+    """A device's matrices and its weight q (Q = q·I): a battery's on its state of charge
+    (currency/kWh² per interval), a heat pump's on its comfort (currency/°C² per interval)."""
 
-    q: float = Field(description="the weight of the state of charge around its target, Q = q·I")
+    q: float = Field(description="the weight of the state around its target, Q = q·I")
 
 
 def derive_heat_pump(name: str, spec: dict[str, Any], *, horizon: int, interval_minutes: int) -> DerivedBattery:
@@ -75,20 +76,18 @@ def derive_heat_pump(name: str, spec: dict[str, Any], *, horizon: int, interval_
     for the agent; its ambient, COP, bounds and offset are derived again for each window
     (:func:`heat_pump_over`)."""
     agent = heat_pump_over(name, spec, horizon=horizon, interval_minutes=interval_minutes, ambient_c=COP_RATED_AT_C)
-    return DerivedBattery(
-        A=agent.A.tolist(),
-        B=agent.B.tolist(),
-        H=agent.H.tolist(),
-        R=agent.R.tolist(),
-        x0=agent.x0.tolist(),
-        q=agent.q_norm,
-    )
+    return _as_stored(agent)
 
 
 def derive_battery(name: str, spec: dict[str, Any], *, horizon: int, interval_minutes: int) -> DerivedBattery:
     """A battery's A, B, H, R, x(0) (its state of charge now) and q, as stored for the agent; its bounds and
     linear terms are derived again for each window it is cleared in (:func:`battery_over`)."""
     agent = battery_over(name, spec, horizon=horizon, interval_minutes=interval_minutes)
+    return _as_stored(agent)
+
+
+def _as_stored(agent: solver.Agent) -> DerivedBattery:
+    """A device agent's matrices, x(0) and q as an agent row stores them."""
     return DerivedBattery(
         A=agent.A.tolist(),
         B=agent.B.tolist(),

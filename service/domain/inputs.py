@@ -333,6 +333,16 @@ def _x0(
     return {"x0": list(agent.x0), "x0_source": "registration"}
 
 
+def _complete(
+    values: Sequence[float | None], a: Agent, quantity: str, window: Window, missing: list[dict[str, Any]]
+) -> bool:
+    """``values`` cover the window; else the agent's first gap in ``quantity`` is added to ``missing``."""
+    gap = next((k for k, v in enumerate(values) if v is None), None)
+    if gap is not None:
+        missing.append({"id": a.id, "name": a.name, "quantity": quantity, "first_missing": iso_utc(window.at(gap))})
+    return gap is None
+
+
 def freeze_inputs(
     session: Session, community: Community, window: Window | None = None, *, as_of: datetime | None = None
 ) -> JobInputs:
@@ -382,12 +392,7 @@ def freeze_inputs(
         if forecast is not None and a.id in with_base:
             # once an agent has a base load, every window needs one: a_i(t) = PV_i(t) − base_i(t)
             load, _, load_used = over_window(base.get(a.id, []))
-            load_gap = next((k for k, v in enumerate(load) if v is None), None)
-            if load_gap is not None:
-                missing.append(
-                    {"id": a.id, "name": a.name, "quantity": BASE_LOAD, "first_missing": iso_utc(window.at(load_gap))}
-                )
-            else:
+            if _complete(load, a, BASE_LOAD, window, missing):
                 loads = [float(v) for v in load if v is not None]
                 forecast = forecast.model_copy(
                     update={
@@ -400,12 +405,7 @@ def freeze_inputs(
         device = a.device
         if a.device is not None and "heat_pump" in a.device:
             theta, _, _ = over_window(ambient.get(a.id, []))
-            ambient_gap = next((k for k, v in enumerate(theta) if v is None), None)
-            if ambient_gap is not None:
-                missing.append(
-                    {"id": a.id, "name": a.name, "quantity": AMBIENT, "first_missing": iso_utc(window.at(ambient_gap))}
-                )
-            else:
+            if _complete(theta, a, AMBIENT, window, missing):
                 temps = [float(v) for v in theta if v is not None]
                 spec = a.device["heat_pump"]
                 # x(t+1) = a x + b u + (1 − a) θ_amb(t): its offset carries a measured state (carry)

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import json
 from datetime import UTC, datetime, timedelta
-from typing import TypeVar
+from typing import Any, TypeVar
 from zoneinfo import ZoneInfo
 
 from pydantic import BaseModel, ValidationError
@@ -40,6 +40,46 @@ from service.schemas import (
 from service.store.models import Agent, Community, Forecast, utcnow
 
 M = TypeVar("M", bound=BaseModel)
+
+
+def _energy_on_grid(
+    c: Community, *, start: datetime, resolution: str | None, values: list[float], unit: str
+) -> tuple[datetime, list[float], dict[str, Any] | None]:
+    """An energy series (kWh, Wh, or average kW, W) as kWh per interval of the community's grid: its
+    start in UTC, the values, and how an upload at another resolution was converted (None: it was not)."""
+    start_at, own = series.check_series(c, start=start, resolution=resolution, convertible=True)
+    step = timedelta(minutes=c.interval_minutes)
+    on_grid, conversion = series.to_grid(values, kind=series.kind_of(unit), own=own, step=step)
+    return start_at, series.to_kwh(on_grid, unit, step), conversion
+
+
+def _store_energy(
+    session: Session,
+    a: Agent,
+    c: Community,
+    values: list[float],
+    start: datetime,
+    quantity: str,
+    unit: str,
+    conversion: dict[str, Any] | None,
+    *,
+    what: str,
+    limits: Settings | None,
+) -> Forecast:
+    """A new upload of kWh per interval on the grid, within a building's physical range (422 naming
+    ``what``) and the agent's series budget."""
+    series.require_within(values, series.MAX_BUILDING_KWH, what=what, unit="kWh")
+    require_series_room(session, a, values, limits)
+    return repo.add_forecast(
+        session,
+        a.id,
+        values,
+        start_at=start,
+        resolution_minutes=c.interval_minutes,
+        quantity=quantity,
+        unit=unit,
+        conversion=conversion,
+    )
 
 
 def series_read(f: Forecast) -> ForecastRead | AmbientRead | MeteredRead | BaseLoadRead:
@@ -134,10 +174,10 @@ def put_forecast(
         start, values, unit, conversion = default_start(c), list(body.supply_kwh), "kWh", None
     else:
         assert body.start is not None and body.values is not None
-        start, own = series.check_series(c, start=body.start, resolution=body.resolution, convertible=True)
-        step = timedelta(minutes=c.interval_minutes)
-        on_grid, conversion = series.to_grid(body.values, kind=series.kind_of(body.unit), own=own, step=step)
-        values, unit = series.to_kwh(on_grid, body.unit, step), body.unit
+        start, values, conversion = _energy_on_grid(
+            c, start=body.start, resolution=body.resolution, values=body.values, unit=body.unit
+        )
+        unit = body.unit
     field = "supply_kwh" if body.supply_kwh is not None else "values"
     series.require_within(values, series.MAX_BUILDING_KWH, what="a building's PV per interval", unit="kWh", field=field)
     require_series_room(session, a, values, limits)
@@ -206,11 +246,12 @@ def put_metered(
     c = community_or_404(session, community_id)
     if isinstance(body, bytes):
         body = _from_csv(c, MeteredPut, body, series.METERED)
-    start, own = series.check_series(c, start=body.start, resolution=body.resolution, convertible=True)
+    start, values, conversion = _energy_on_grid(
+        c, start=body.start, resolution=body.resolution, values=body.values, unit=body.unit
+    )
     step = timedelta(minutes=c.interval_minutes)
-    on_grid, conversion = series.to_grid(body.values, kind=series.kind_of(body.unit), own=own, step=step)
     now = utcnow()
-    if start + step * len(on_grid) > now:
+    if start + step * len(values) > now:
         first = max(0, (now - start) // step)  # interval k ends at start + (k + 1)·step
         raise ProblemError(
             422,
@@ -232,19 +273,8 @@ def put_metered(
             field="start",
             rule="meter-window-closed",
         )
-    values = series.to_kwh(on_grid, body.unit, step)
-    series.require_within(values, series.MAX_BUILDING_KWH, what="a building's metered energy per interval", unit="kWh")
-    require_series_room(session, a, values, limits)
-    f = repo.add_forecast(
-        session,
-        a.id,
-        values,
-        start_at=start,
-        resolution_minutes=c.interval_minutes,
-        quantity=series.METERED,
-        unit=body.unit,
-        conversion=conversion,
-    )
+    what = "a building's metered energy per interval"
+    f = _store_energy(session, a, c, values, start, series.METERED, body.unit, conversion, what=what, limits=limits)
     out = series_read(f)
     assert isinstance(out, MeteredRead)
     return out
@@ -274,10 +304,6 @@ def put_base_load(
         )
     if isinstance(body, bytes):
         body = _from_csv(c, BaseLoadPut, body, series.BASE_LOAD)
-    start, own = series.check_series(c, start=body.start, resolution=body.resolution, convertible=True)
-    step = timedelta(minutes=c.interval_minutes)
-    on_grid, conversion = series.to_grid(body.values, kind=series.kind_of(body.unit), own=own, step=step)
-    values = series.to_kwh(on_grid, body.unit, step)
     negative = next((k for k, v in enumerate(body.values) if v < 0), None)
     if negative is not None:
         raise ProblemError(
@@ -287,18 +313,11 @@ def put_base_load(
             field=f"values[{negative}]",
             rule="range",
         )
-    series.require_within(values, series.MAX_BUILDING_KWH, what="a base load per interval", unit="kWh")
-    require_series_room(session, a, values, limits)
-    f = repo.add_forecast(
-        session,
-        a.id,
-        values,
-        start_at=start,
-        resolution_minutes=c.interval_minutes,
-        quantity=series.BASE_LOAD,
-        unit=body.unit,
-        conversion=conversion,
+    start, values, conversion = _energy_on_grid(
+        c, start=body.start, resolution=body.resolution, values=body.values, unit=body.unit
     )
+    what = "a base load per interval"
+    f = _store_energy(session, a, c, values, start, series.BASE_LOAD, body.unit, conversion, what=what, limits=limits)
     out = series_read(f)
     assert isinstance(out, BaseLoadRead)
     return out
