@@ -841,6 +841,16 @@ def test_operation_uploads_at_another_resolution_are_put_on_the_grid_by_their_de
     assert run["status"] == "succeeded", run
     expected = {n: [v / 4 for v in hourly[n] for _ in range(4)] for n in agents}
     np.testing.assert_allclose(run["prices"], _expected(expected), rtol=1e-9, atol=1e-12)
+    # the October change: 25 hourly values from local midnight are the day's 100 quarter-hours, the
+    # repeated hour's included, and end at the next local midnight
+    day = client.put(
+        f"/communities/{cid}/agents/{a3}/forecast",
+        json={"start": BERLIN_DAY, "resolution": "PT1H", "values": [0.4] * 25},
+        token=t3,
+    )
+    assert day.status_code == 200, day.text
+    assert len(day.json()["supply_kwh"]) == N_DAY and day.json()["supply_kwh"] == pytest.approx([0.1] * N_DAY)
+    assert datetime.fromisoformat(day.json()["end"].replace("Z", "+00:00")) == datetime.fromisoformat(NEXT_DAY)
     # a metered series at PT5M, in Wh: three values summed per quarter-hour
     now = datetime.now(UTC)
     start = now.replace(minute=0, second=0, microsecond=0) - timedelta(hours=2)
