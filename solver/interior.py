@@ -30,7 +30,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import scipy.linalg as sla
@@ -46,6 +46,10 @@ IPM_TOL = 1e-10
 #: fraction of the way to the boundary a step may go
 STEP_FRACTION = 0.995
 MAX_ITERATIONS = 200
+#: iterates with a residual at most KEEP_BELOW are kept; one DIVERGED_FACTOR times worse than the best
+#: kept ends the iteration there, at the best, for the certificate to judge
+KEEP_BELOW = 1e-5
+DIVERGED_FACTOR = 1e3
 #: where rounding keeps the residual above IPM_TOL: stop once it is below FLOOR_TOL and has not halved
 #: for FLOOR_ITERATIONS iterations (``status`` "rounding_floor"; the certificate is the judge)
 FLOOR_TOL = 1e-8
@@ -617,6 +621,11 @@ class _State:
             residual=residual,
         )
 
+    def kept(self) -> _State:
+        """A copy of this iterate that later steps leave as it is (they rebind every array but the states)."""
+        blocks = [replace(b, X=b.X.copy()) for b in self.blocks]
+        return replace(self, blocks=blocks, ex=None if self.ex is None else replace(self.ex))
+
     def advance(self, step: _Step, ap: float, ad: float) -> None:
         """Move the primal variables (inputs, states, slacks, g, y) by α_p times their step and the
         multipliers (bound multipliers, λ) by α_d times theirs."""
@@ -745,10 +754,20 @@ def solve_interior(problem: LQProblem, *, time_limit: float | None = None) -> In
     point = state.measure()
     iterations = 0
     best, stalled = math.inf, 0
+    kept: tuple[_State, _Point] | None = None
     while iterations < MAX_ITERATIONS:
         if point.residual <= IPM_TOL:
             status = "optimal"
             break
+        if kept is not None and point.residual > DIVERGED_FACTOR * kept[1].residual:
+            # the steps lost the digits they had (barrier weights far above the effort weights at a
+            # degenerate corner, e.g. a battery at a bound charging and discharging nothing): the
+            # best iterate is the answer, judged by the certificate as a rounding-floor stop is
+            state, point = kept
+            status = "rounding_floor"
+            break
+        if point.residual <= KEEP_BELOW and (kept is None or point.residual < kept[1].residual):
+            kept = (state.kept(), point)
         # the rounding floor: within FLOOR_TOL and no longer halving — the certificate judges the answer
         stalled = 0 if point.residual < 0.5 * best else stalled + 1
         best = min(best, point.residual)
