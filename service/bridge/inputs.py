@@ -355,7 +355,7 @@ class JobInputs(_Frozen):
     ) -> int:
         """:func:`solver.planned_clearings` of a δ_max of these inputs by ``method`` with ``steps``
         (and, for the safe search, ``scan`` and ``box``; None: the solver's defaults)."""
-        tracking = any(a.tracking is not None for a in self.agents)
+        tracking = any(a.tracking is not None for a in self.agents) or self.has_devices  # the box is checked
         return solver.planned_clearings(
             str(method),
             len(self.agents),

@@ -37,6 +37,7 @@ from dataclasses import replace
 import numpy as np
 
 from ..affordability import OverThreshold, over_threshold
+from ..clearing import DEVICE_ENGINE
 from ..dispatch import clear
 from ..errors import InvalidMarketError, ThresholdUnreachableError
 from ..lq import build
@@ -127,13 +128,23 @@ def delta_max(market: Market, method: str = "safe", **options: object) -> Shapin
             f"unknown shaping method '{method}'; choose one of {', '.join(METHODS)}", field="method", rule="choice"
         )
     if market.has_devices:
-        raise InvalidMarketError(
-            "δ_max is not stated for a market with devices (bounds or a linear resource term): Theorems 2 "
-            "and 3 need H_i ≻ 0 and the unbounded Riccati response, and the searches' price λ̄*(δ) is not "
-            "yet computed with bounds (docs/devices.md)",
-            field="agents",
-            rule="devices",
-        )
+        # no theorem covers bounds or a linear resource term: only the search that checks what it
+        # assumes (its scan from below and its box samples) is offered, on the interior engine
+        if method != "safe":
+            why = (
+                "Theorems 2 and 3 need H_i ≻ 0 and the unbounded Riccati response"
+                if method in ("theorem2", "theorem3")
+                else f"'{method}' assumes λ̄*(δ) non-decreasing, which no result states with bounds"
+            )
+            raise InvalidMarketError(
+                f"δ_max by '{method}' is not stated for a market with devices (bounds or a linear resource "
+                f"term): {why}; use the safe search (method 'safe'), which checks its scan and box samples "
+                "(docs/devices.md)",
+                field="method",
+                rule="devices",
+            )
+        if options.get("engine") is None:
+            options["engine"] = DEVICE_ENGINE
     if market.grid is not None:
         _require_finite(market, "bisection")
         verdict = grid_verdict(market, method)

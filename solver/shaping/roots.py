@@ -225,8 +225,9 @@ def safe_bisection(
     one exceeds λ†, δ_max is lowered by ``box_steps`` halvings of [0, δ_max] to the largest δ at
     which the corner and every box point were verified ≤ λ†.  ``box=None`` (the default) checks
     the box with B = 8 for markets with tracking agents — where λ̄* is not monotone and the
-    corner is not the worst case — and not for regulation markets (the corner was the worst in
-    every one measured; their speed is kept).  ``detail["box_check"]`` reports it.
+    corner is not the worst case — or with devices (bounds: no result says the corner is the worst
+    case), and not for regulation markets (the corner was the worst in every one measured; their
+    speed is kept).  ``detail["box_check"]`` reports it.
 
     ``verification`` counts the points at which λ† was checked: the scanned corner points
     δ ≤ δ_max with λ̄*(δ) ≤ λ†, the box points q = δ·u (δ ≤ δ_max) with max_t λ*_t ≤ λ†, and the
@@ -297,7 +298,8 @@ def safe_bisection(
             f"the safe search found no δ in (0, {d0:g}) with λ̄*(δ) ≤ λ† = {threshold:g} after {len(trace)} steps; "
             "increase steps"
         )
-    tracking = any(a.tracking for a in market.agents)
+    # devices too: no result says the corner is their worst case
+    tracking = any(a.tracking for a in market.agents) or market.has_devices
     samples = (BOX_SAMPLES if tracking else 0) if box is None else int(box)
     box_check: dict[str, object] | None = None
     box_ok, halvings = 0, 0

@@ -134,15 +134,31 @@ def test_a_battery_refuses_what_it_cannot_be(client: AppClient, db_path: Path) -
     assert r.status_code == 200 and r.json()["name"] == "b2"
 
 
-def test_delta_max_says_a_battery_community_is_not_covered(client: AppClient) -> None:
+def test_delta_max_of_a_battery_community_is_the_safe_search_and_its_cap_keeps_the_threshold(
+    client: AppClient,
+) -> None:
+    """δ_max on a community with a battery (issue 34): the safe search, its box sampled, applied as the
+    cap; the next clearing applies it unchanged and keeps λ†. The methods that rest on a theorem or on
+    monotonicity are refused naming the safe search."""
     c = _street(client)
     r = client.post(
         f"/communities/{c.id}/agents", json={"name": "home-battery", "battery": BATTERY}, token=c.enrollment_key
     )
     assert r.status_code == 201
-    r = client.post(f"/admin/communities/{c.id}/delta-max", json={})
-    problem = assert_problem(r, 422, "invalid-market")
-    assert problem.get("rule") == "devices" and "Theorems 2" in problem["detail"]
+    for method in ("theorem2", "bisection"):
+        r = client.post(f"/admin/communities/{c.id}/delta-max", json={"method": method})
+        problem = assert_problem(r, 422, "invalid-market")
+        assert problem.get("rule") == "devices" and "safe" in problem["detail"]
+    r = client.post(f"/admin/communities/{c.id}/delta-max", json={"box": 2})
+    assert r.status_code == 200, r.text
+    cap = r.json()
+    assert cap["applied"] is True and cap["delta_max"] is not None and cap["delta_max"] > 0
+    assert "box points" in cap["result"]["verification"]["statement"]
+    run = client.post("/clear", json={"community_id": c.id}).json()
+    assert run["status"] == "succeeded", run
+    assert run["shaping_cap"]["recomputed"] is False
+    threshold = MICROGRID["price_threshold"]
+    assert max(run["prices"]) <= threshold * (1 + 1e-6)
 
 
 HEAT_PUMP = {

@@ -5,6 +5,7 @@ prices, schedules and bound multipliers, and every bound checked here on the ret
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -447,11 +448,29 @@ def _check_bounds_any(market: Market, result: solver.ClearingResult) -> None:
         assert np.all(out.states[1:] >= x_lo - 1e-7) and np.all(out.states[1:] <= x_hi + 1e-7), agent.name
 
 
-def test_delta_max_says_it_is_not_stated_for_devices() -> None:
-    market = _market(grid=False).with_price_threshold(0.1)
-    with pytest.raises(InvalidMarketError) as err:
-        solver.delta_max(market)
-    assert err.value.rule == "devices" and "Theorems 2" in str(err.value)
+def test_delta_max_on_devices_is_the_safe_search_with_its_box_checked() -> None:
+    """No theorem states δ_max with bounds: the safe search is offered (on the interior engine), with
+    the box (0, δ_max]ⁿ sampled as for tracking markets, and it keeps its promise at the corner and
+    at other preferences below the cap; the methods that rest on a theorem or on monotonicity are
+    refused naming the safe search."""
+    market = _market(grid=False, buildings=2, batteries=1, evs=1).with_price_threshold(0.01)
+    result = solver.delta_max(market, box=2)
+    assert result.delta_max is not None and result.delta_max > 0
+    assert result.verification is not None and "box points" in result.verification.statement
+    assert solver.clear(market.with_uniform_q(result.delta_max)).max_price <= 0.01 * (1 + 1e-6)
+    rng = np.random.default_rng(3)
+    for _ in range(3):  # preferences of their own, each ≤ δ_max
+        qs = result.delta_max * rng.uniform(0.05, 1.0, len(market.agents))
+        capped = Market(
+            agents=tuple(replace(a, Q=q * np.eye(a.d)) for a, q in zip(market.agents, qs, strict=True)),
+            horizon=market.horizon,
+            price_threshold=market.price_threshold,
+        )
+        assert solver.clear(capped).max_price <= 0.01 * (1 + 1e-4)
+    for method in ("theorem2", "theorem3", "bisection", "regula-falsi"):
+        with pytest.raises(InvalidMarketError) as err:
+            solver.delta_max(market, method=method)
+        assert err.value.rule == "devices" and "safe" in str(err.value)
 
 
 def test_a_device_resting_at_its_bound_in_a_market_without_price() -> None:
