@@ -755,6 +755,7 @@ def solve_interior(problem: LQProblem, *, time_limit: float | None = None) -> In
     iterations = 0
     best, stalled = math.inf, 0
     kept: tuple[_State, _Point] | None = None
+    unbounded = False  # the multipliers' growth that shows infeasibility (not a mere iteration limit)
     while iterations < MAX_ITERATIONS:
         if point.residual <= IPM_TOL:
             status = "optimal"
@@ -775,6 +776,7 @@ def solve_interior(problem: LQProblem, *, time_limit: float | None = None) -> In
             status = "rounding_floor"
             break
         if point.primal > 1e-6 and max(float(np.max(z * mk)) for _, z, mk in point.pairs) > INFEASIBLE_GROWTH * scale_z:
+            unbounded = True
             break  # multipliers without bound while the constraints stay unmet: no point meets them
         if time_limit is not None and time.perf_counter() - t0 > time_limit:
             raise NumericalError(
@@ -805,7 +807,7 @@ def solve_interior(problem: LQProblem, *, time_limit: float | None = None) -> In
             raise NumericalError("the interior-point iterates are not finite (overflow)", status="non_finite")
         point = state.measure()
     if status not in ("optimal", "rounding_floor"):
-        if point.primal > 1e-6:
+        if unbounded:
             raise NumericalError(
                 "no schedule meets the bounds and the balance together: the interior point stopped after "
                 f"{iterations} iterations with a constraint residual of {point.primal:.3g} of its scale (a state "
