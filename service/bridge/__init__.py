@@ -52,6 +52,7 @@ from service.bridge.inputs import (
     Tracking,
     battery_over,
     heat_pump_over,
+    heat_pump_tracking,
 )
 from service.bridge.outcomes import (
     AgentResult,
@@ -107,6 +108,7 @@ __all__ = [
     "derive_building",
     "derive_heat_pump",
     "heat_pump_over",
+    "heat_pump_tracking",
     "package_versions",
     "problem_from_solver_error",
     "problem_uncertified",

@@ -85,6 +85,16 @@ def heat_pump_over(
         raise problem_from_solver_error(exc) from None
 
 
+def heat_pump_tracking(spec: dict[str, Any], ambient_c: list[float], *, interval_minutes: int) -> Tracking:
+    """A heat pump's tracking terms over the window, as its solver agent has them (:func:`heat_pump_over`):
+    x̄ its setpoint and c(t) = (1 − a) θ_amb(t), which carry a measured state along the run's heat."""
+    agent = heat_pump_over(
+        "heat pump", spec, horizon=len(ambient_c), interval_minutes=interval_minutes, ambient_c=ambient_c
+    )
+    assert agent.x_ref is not None and agent.offset is not None
+    return Tracking(x_ref=agent.x_ref.tolist(), offset=agent.offset.tolist())
+
+
 class ForecastUsed(_Frozen):
     """The PV excess a job uses, a_i(t) in kWh per interval of its window, and where it came from:
     ``id``/``version``/``created_at`` of the newest upload that contributed, ``uploads`` all of them;

@@ -23,7 +23,6 @@ the quantity and the first interval without it); nothing is invented.
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from datetime import datetime, timedelta
@@ -44,6 +43,7 @@ from service.bridge import (
     JobInputs,
     ShapingCap,
     Tracking,
+    heat_pump_tracking,
 )
 from service.bulk import acyclic
 from service.domain.series import AMBIENT, BASE_LOAD, PV, hold_last, resolve
@@ -407,15 +407,9 @@ def freeze_inputs(
             theta, _, _ = over_window(ambient.get(a.id, []))
             if _complete(theta, a, AMBIENT, window, missing):
                 temps = [float(v) for v in theta if v is not None]
-                spec = a.device["heat_pump"]
-                # x(t+1) = a x + b u + (1 − a) θ_amb(t): its offset carries a measured state (carry)
-                decay = math.exp(
-                    -window.step.total_seconds()
-                    / 3600.0
-                    / (spec["thermal_resistance_c_per_kw"] * spec["thermal_capacitance_kwh_per_c"])
-                )
                 device = {**a.device, "ambient_c": temps}
-                tracking = Tracking(x_ref=[spec["setpoint_c"]], offset=[[(1.0 - decay) * v] for v in temps])
+                minutes = community.interval_minutes
+                tracking = heat_pump_tracking(a.device["heat_pump"], temps, interval_minutes=minutes)
         elif a.building is not None:
             theta, _, _ = over_window(ambient.get(a.id, []))
             offset, first_gap = _offset(a, community, window, theta)
