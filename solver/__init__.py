@@ -15,7 +15,7 @@ from .allocator import retain_freed_memory
 from .certificate import certify, warm_kernels
 from .clearing import ENGINES, aligned_prices
 from .cost import CostEstimate, estimate_cost
-from .devices import battery_agent, ev_session_agent, heat_pump_agent
+from .devices import battery_agent, ev_agent, ev_session_agent, heat_pump_agent
 from .dispatch import clear
 from .errors import InfeasibleError, InvalidMarketError, NumericalError, SolverError, ThresholdUnreachableError
 from .microgrid import SyntheticDays, building_agent, building_from_dict, synthetic_days
@@ -84,6 +84,7 @@ __all__ = [
     "corner_check",
     "delta_max",
     "estimate_cost",
+    "ev_agent",
     "ev_session_agent",
     "heat_pump_agent",
     "load_market",

@@ -152,7 +152,7 @@ def certify_devices(
             viol = np.where(absent, 0.0, _pos(-gap)) / vscale
             sign = _pos(-z) / gscale
             stray = np.where(absent, np.abs(z), 0.0) / gscale  # a multiplier of no bound
-            comp = np.where(absent, 0.0, _pos(z) * _pos(gap)) / (gscale * vscale)
+            comp = np.where(absent, 0.0, (_pos(z) / gscale) * (_pos(gap) / vscale))  # each scaled: no underflow
             per_rule["bound"] = np.maximum(per_rule["bound"], np.max(viol, axis=(0, 2)))
             per_rule["bound_sign"] = np.maximum(per_rule["bound_sign"], np.max(np.maximum(sign, stray), axis=(0, 2)))
             per_rule["bound_complementarity"] = np.maximum(per_rule["bound_complementarity"], np.max(comp, axis=(0, 2)))

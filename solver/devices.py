@@ -14,7 +14,8 @@ quadratic.  Their bounds make them device agents, cleared by the interior engine
 from __future__ import annotations
 
 import inspect
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import replace
 from typing import Any
 
 import numpy as np
@@ -22,7 +23,7 @@ import numpy as np
 from .errors import InvalidMarketError, refuse_unknown
 from .model import Agent, FloatArray, as_array
 
-__all__ = ["battery_agent", "ev_session_agent", "heat_pump_agent"]
+__all__ = ["battery_agent", "ev_agent", "ev_session_agent", "heat_pump_agent"]
 
 #: the default quadratic weight (currency/kWh² per interval) that keeps a device's best response
 #: unique where its costs are otherwise linear; small against any price of energy
@@ -242,6 +243,116 @@ def ev_session_agent(
     )
 
 
+def ev_agent(
+    name: str,
+    *,
+    horizon: int,
+    capacity_kwh: float,
+    max_charge_kw: float,
+    sessions: Sequence[Mapping[str, Any]],
+    charge_efficiency: float = 0.9,
+    max_discharge_kw: float = 0.0,
+    discharge_efficiency: float = 0.9,
+    effort_weight: float = DEFAULT_EFFORT_WEIGHT,
+    soc_weight: float = 1e-4,
+    supply_kwh: Any = 0.0,
+    interval_minutes: float = 60.0,
+) -> Agent:
+    """An EV over the window with K charging ``sessions``, one car: the K sessions of
+    :func:`ev_session_agent` side by side in one agent (block-diagonal A = I_K, B, R, Q = q I_K, g
+    and bounds), so that state k is the state of charge during session k (x_k(0) its
+    ``soc_at_arrival_kwh``) and input k its charge (and discharge) energy, fixed at 0 outside it.
+
+    Each session is ``{"arrival", "departure", "soc_at_arrival_kwh", "target_soc_kwh"}`` (interval
+    indices as in :func:`ev_session_agent`; an optional ``"label"`` names it in errors, default
+    ``sessions[k]``), in time order, one at a time: session k + 1 arrives at or after session k
+    departs.  The electricity is h = Σ_k u_k (− V2G), at most one session drawing at a time.  With no
+    session, the car is away all window: one state, its input fixed at 0.
+    """
+    cap = _number(capacity_kwh, agent=name, name="capacity_kwh", positive=True)
+    common: dict[str, Any] = {
+        "horizon": horizon,
+        "capacity_kwh": capacity_kwh,
+        "max_charge_kw": max_charge_kw,
+        "charge_efficiency": charge_efficiency,
+        "max_discharge_kw": max_discharge_kw,
+        "discharge_efficiency": discharge_efficiency,
+        "effort_weight": effort_weight,
+        "soc_weight": soc_weight,
+        "interval_minutes": interval_minutes,
+    }
+    if not isinstance(sessions, Sequence) or isinstance(sessions, (str, bytes)):
+        raise InvalidMarketError(
+            f"agent '{name}': sessions must be a list of sessions", agent=name, field="sessions", rule="type"
+        )
+    blocks: list[Agent] = []
+    previous: tuple[str, int] | None = None
+    for k, data in enumerate(sessions):
+        label = str(data.get("label", f"sessions[{k}]")) if isinstance(data, Mapping) else f"sessions[{k}]"
+        if not isinstance(data, Mapping):
+            raise InvalidMarketError(f"agent '{name}': {label} must be an object", agent=name, field=label, rule="type")
+        refuse_unknown(
+            {key: v for key, v in data.items() if key != "label"},
+            ["arrival", "departure", "soc_at_arrival_kwh", "target_soc_kwh"],
+            what=f"{label} field",
+            agent=name,
+        )
+        for key in ("arrival", "departure", "soc_at_arrival_kwh", "target_soc_kwh"):
+            if key not in data:
+                raise InvalidMarketError(
+                    f"agent '{name}': {label} is missing {key}", agent=name, field=f"{label}.{key}", rule="required"
+                )
+        block = ev_session_agent(
+            name,
+            arrival=data["arrival"],
+            departure=data["departure"],
+            soc_at_arrival_kwh=data["soc_at_arrival_kwh"],
+            target_soc_kwh=data["target_soc_kwh"],
+            session=label,
+            **common,
+        )
+        if previous is not None and int(data["arrival"]) < previous[1]:
+            raise InvalidMarketError(
+                f"agent '{name}': {label} arrives at interval {int(data['arrival'])}, before {previous[0]} departs at "
+                f"{previous[1]}: one car charges one session at a time",
+                agent=name,
+                field=f"{label}.arrival",
+                rule="overlap",
+            )
+        previous = (label, int(data["departure"]))
+        blocks.append(block)
+    if not blocks:  # away all window: its input is fixed at 0
+        away = ev_session_agent(
+            name, arrival=0, departure=horizon + 1, soc_at_arrival_kwh=0.0, target_soc_kwh=0.0, **common
+        )
+        m = away.B.shape[1]
+        return replace(
+            away, supply=_per_interval(supply_kwh, horizon, agent=name, name="supply_kwh"), u_max=np.zeros((horizon, m))
+        )
+    K, m = len(blocks), blocks[0].B.shape[1]
+    B = np.zeros((K, K * m))
+    for k, b in enumerate(blocks):
+        B[k, k * m : (k + 1) * m] = b.B[0]
+    q = _number(soc_weight, agent=name, name="soc_weight", positive=True)
+    w = _number(effort_weight, agent=name, name="effort_weight", positive=True)
+    return Agent(
+        name=name,
+        A=np.eye(K),
+        B=B,
+        H=np.zeros((K * m, K * m)),
+        R=w * np.eye(K * m),
+        Q=q * np.eye(K),
+        x0=np.concatenate([b.x0 for b in blocks]),
+        supply=_per_interval(supply_kwh, horizon, agent=name, name="supply_kwh"),
+        x_ref=np.concatenate([b.x_ref for b in blocks if b.x_ref is not None]),
+        g=np.concatenate([b.g for b in blocks if b.g is not None]),
+        u_min=np.hstack([b.u_min for b in blocks if b.u_min is not None]),
+        u_max=np.hstack([b.u_max for b in blocks if b.u_max is not None]),
+        x_min=np.hstack([b.x_min for b in blocks if b.x_min is not None]),
+        x_max=np.full(K, cap),
+    )
+
+
 def heat_pump_agent(
     name: str,
     *,
@@ -314,6 +425,7 @@ def heat_pump_agent(
 _BUILDERS: dict[str, Callable[..., Agent]] = {
     "battery": battery_agent,
     "ev_session": ev_session_agent,
+    "ev": ev_agent,
     "heat_pump": heat_pump_agent,
 }
 #: the keys of a scenario agent that describe a device (docs/devices.md)

@@ -388,6 +388,61 @@ def test_an_ev_session_charges_only_while_plugged_in() -> None:
     assert np.all(u <= 7.4 + 1e-9)
 
 
+def test_an_ev_with_two_sessions_clears_as_its_two_sessions_side_by_side() -> None:
+    """solver.ev_agent: one car's sessions in one agent, one state of charge per session: the same
+    market as the sessions as separate agents (the same prices, to the certificate's tolerance),
+    each session charging only while plugged in and meeting its target at its departure."""
+    common: dict[str, Any] = {"horizon": N, "capacity_kwh": 60.0, "max_charge_kw": 7.4, "interval_minutes": 60.0}
+    sessions: list[dict[str, Any]] = [
+        {"arrival": -3, "departure": 7, "soc_at_arrival_kwh": 20.0, "target_soc_kwh": 40.0},
+        {"arrival": 18, "departure": 30, "soc_at_arrival_kwh": 25.0, "target_soc_kwh": 45.0},
+        {"arrival": 9, "departure": 14, "soc_at_arrival_kwh": 30.0, "target_soc_kwh": 38.0},
+    ]
+    ordered = [sessions[0], sessions[2], sessions[1]]
+    ev = solver.ev_agent("ev", sessions=ordered, **common)
+    assert ev.A.shape == (3, 3) and ev.B.shape == (3, 3) and list(ev.x0) == [20.0, 30.0, 25.0]
+    parts = [solver.ev_session_agent(f"ev{k}", **s, **common) for k, s in enumerate(ordered)]
+    buildings = tuple(_building(i, scale=6.0) for i in range(2))
+    one = solver.clear(Market(agents=(ev, *buildings), horizon=N), engine="interior")
+    apart = solver.clear(Market(agents=(*parts, *buildings), horizon=N), engine="interior")
+    assert one.certificate.certified and apart.certificate.certified
+    np.testing.assert_allclose(one.prices, apart.prices, rtol=1e-6, atol=1e-8)
+    u, x = one.agents[0].inputs, one.agents[0].states
+    for k, s in enumerate(ordered):
+        start, stop = max(0, s["arrival"]), min(N, s["departure"])
+        outside = np.ones(N, dtype=bool)
+        outside[start:stop] = False
+        assert np.all(u[outside, k] == 0.0)
+        if s["departure"] <= N:
+            assert x[s["departure"], k] >= s["target_soc_kwh"] - 1e-7
+    np.testing.assert_allclose(one.agents[0].resource_use, u.sum(axis=1), atol=1e-12)
+    # away all window: one state, nothing drawn
+    away = solver.ev_agent("ev", sessions=[], **common)
+    idle = solver.clear(Market(agents=(away, *buildings), horizon=N), engine="interior")
+    assert idle.certificate.certified and np.all(idle.agents[0].inputs == 0.0)
+
+
+def test_an_ev_refuses_two_sessions_at_once_naming_the_later() -> None:
+    common: dict[str, Any] = {"horizon": N, "capacity_kwh": 60.0, "max_charge_kw": 7.4, "interval_minutes": 60.0}
+    first: dict[str, Any] = {"arrival": 0, "departure": 8, "soc_at_arrival_kwh": 20.0, "target_soc_kwh": 40.0}
+    second: dict[str, Any] = {
+        "arrival": 6,
+        "departure": 12,
+        "soc_at_arrival_kwh": 20.0,
+        "target_soc_kwh": 30.0,
+        "label": "s-9",
+    }
+    with pytest.raises(InvalidMarketError) as err:
+        solver.ev_agent("ev", sessions=[first, second], **common)
+    assert err.value.field == "s-9.arrival" and err.value.rule == "overlap"
+    with pytest.raises(InvalidMarketError) as err:
+        solver.ev_agent("ev", sessions=[{**first, "kwh": 3.0}], **common)
+    assert err.value.rule == "unknown_field" and err.value.field == "kwh"
+    with pytest.raises(InvalidMarketError) as err:
+        solver.ev_agent("ev", sessions=[{"arrival": 0, "departure": 8, "soc_at_arrival_kwh": 2.0}], **common)
+    assert err.value.field == "sessions[0].target_soc_kwh" and err.value.rule == "required"
+
+
 def test_a_heat_pump_draws_its_heat_over_its_cop() -> None:
     from solver.devices import heat_pump_agent
 
