@@ -37,6 +37,7 @@ from service.bridge.agents import (
     DerivedBuilding,
     derive_battery,
     derive_building,
+    derive_ev,
     derive_heat_pump,
     validate_agent,
 )
@@ -106,6 +107,7 @@ __all__ = [
     "canonical_json",
     "derive_battery",
     "derive_building",
+    "derive_ev",
     "derive_heat_pump",
     "heat_pump_over",
     "heat_pump_tracking",

@@ -9,7 +9,7 @@ from pydantic import Field
 
 import solver
 from service.bridge.errors import problem_from_solver_error
-from service.bridge.inputs import COP_RATED_AT_C, Dynamics, Tracking, battery_over, heat_pump_over
+from service.bridge.inputs import COP_RATED_AT_C, Dynamics, Tracking, battery_over, ev_over, heat_pump_over
 
 
 def validate_agent(fields: dict[str, Any], *, horizon: int) -> float:
@@ -83,6 +83,14 @@ def derive_battery(name: str, spec: dict[str, Any], *, horizon: int, interval_mi
     """A battery's A, B, H, R, x(0) (its state of charge now) and q, as stored for the agent; its bounds and
     linear terms are derived again for each window it is cleared in (:func:`battery_over`)."""
     agent = battery_over(name, spec, horizon=horizon, interval_minutes=interval_minutes)
+    return _as_stored(agent)
+
+
+def derive_ev(name: str, spec: dict[str, Any], *, horizon: int, interval_minutes: int) -> DerivedBattery:
+    """An EV's A, B, H, R, x(0) and q (its weight of the state of charge) as stored for the agent: one
+    state, the car away; each window derives its matrices and bounds again from its sessions
+    (:func:`ev_over`)."""
+    agent = ev_over(name, spec, sessions=[], horizon=horizon, interval_minutes=interval_minutes)
     return _as_stored(agent)
 
 

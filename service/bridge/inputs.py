@@ -41,6 +41,49 @@ def battery_over(
         raise problem_from_solver_error(exc) from None
 
 
+def ev_over(
+    name: str,
+    spec: dict[str, Any],
+    *,
+    sessions: list[dict[str, Any]],
+    horizon: int,
+    interval_minutes: int,
+    soc_weight: float | None = None,
+    supply: Any = 0.0,
+) -> solver.Agent:
+    """An EV over N = ``horizon`` intervals of ``interval_minutes`` with the window's charging
+    ``sessions`` (``solver.devices.ev_agent``: one state of charge per session, in time order), each
+    ``{"arrival", "departure", "soc_at_arrival_kwh", "target_soc_kwh", "id"}`` in the window's interval
+    indices, its state of charge at arrival the carried or measured one for a session under way;
+    ``soc_weight`` the solved q (a cap's); a 422 names the session and the field the solver refuses."""
+    fields = {k: v for k, v in spec.items() if v is not None}
+    if soc_weight is not None:
+        fields["soc_weight"] = float(soc_weight)
+    upper = float(fields["capacity_kwh"])
+    blocks = [
+        {
+            "arrival": int(s["arrival"]),
+            "departure": int(s["departure"]),
+            # a state carried or measured past the battery's limits is clipped into them
+            "soc_at_arrival_kwh": min(max(float(s["soc_at_arrival_kwh"]), 0.0), upper),
+            "target_soc_kwh": float(s["target_soc_kwh"]),
+            "label": f"sessions[id={s['id']}]",
+        }
+        for s in sessions
+    ]
+    try:
+        return solver.ev_agent(
+            name,
+            horizon=horizon,
+            interval_minutes=float(interval_minutes),
+            sessions=blocks,
+            supply_kwh=supply,
+            **fields,
+        )
+    except solver.InvalidMarketError as exc:
+        raise problem_from_solver_error(exc) from None
+
+
 #: the ambient temperature at which a heat pump's ``cop`` is rated, °C (EN 14511's A7)
 COP_RATED_AT_C = 7.0
 
@@ -152,11 +195,12 @@ class AgentInput(Dynamics):
         description='a device agent\'s description, e.g. {"battery": {...}} (docs/devices.md)',
     )
     tracking: Tracking | None = None
-    x0_source: Literal["measurement", "measurement_predicted", "previous_run", "registration"] = Field(
+    x0_source: Literal["measurement", "measurement_predicted", "previous_run", "registration", "session"] = Field(
         default="registration",
         description="where x(0) came from: a measurement used as it is (taken at the window's start, or no firm "
         "schedule carries it there), a measurement carried to the window's start along the firm schedule, the state "
-        "a run that began after the newest measurement predicted for it, or the registration",
+        "a run that began after the newest measurement predicted for it, the registration, or (an EV) its first "
+        "session's state of charge at arrival (x0_from: the session's id)",
     )
     x0_from: str | None = Field(
         default=None, description="the measurement's time (ISO 8601) or the previous run's id, per x0_source"
@@ -196,6 +240,18 @@ class AgentInput(Dynamics):
                 ambient_c=self.device["ambient_c"],
                 indoor_c=float(self.x0[0]),
                 comfort_weight=float(preference) if isinstance(preference, (int, float)) else None,
+                supply=0.0 if self.forecast is None else self.forecast.supply_kwh,
+            )
+        if self.device is not None and "ev" in self.device:
+            # the window's sessions are frozen beside the description (service.domain.inputs.freeze_inputs)
+            sessions = self.device["sessions"]  # x(0): each session's state of charge at arrival, or carried
+            return ev_over(
+                self.name,
+                self.device["ev"],
+                sessions=[{**s, "soc_at_arrival_kwh": x} for s, x in zip(sessions, self.x0, strict=False)],
+                horizon=horizon,
+                interval_minutes=interval_minutes,
+                soc_weight=float(preference) if isinstance(preference, (int, float)) else None,
                 supply=0.0 if self.forecast is None else self.forecast.supply_kwh,
             )
         if self.device is not None:

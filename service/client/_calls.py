@@ -166,6 +166,14 @@ class Calls:
         p = {"community_id": community_id, "agent_id": agent_id}
         return build("GET", A + "/base-load", model_list(api.BaseLoadRead), key=None, path=p)
 
+    def put_sessions(self, community_id: int, agent_id: int, body: Body) -> Call[api.EvSessionsRead]:
+        p = {"community_id": community_id, "agent_id": agent_id}
+        return build("PUT", A + "/sessions", model(api.EvSessionsRead), key=self.key, path=p, body=body)
+
+    def list_sessions(self, community_id: int, agent_id: int) -> Call[api.EvSessionsRead]:
+        p = {"community_id": community_id, "agent_id": agent_id}
+        return build("GET", A + "/sessions", model(api.EvSessionsRead), key=None, path=p)
+
     def put_state(self, community_id: int, agent_id: int, body: Body) -> Call[api.StateRead]:
         p = {"community_id": community_id, "agent_id": agent_id}
         return build("PUT", A + "/state", model(api.StateRead), key=self.key, path=p, body=body)

@@ -76,6 +76,8 @@ ROUTES: dict[tuple[str, str], Route] = {
     ("GET", "/communities/{community_id}/agents/{agent_id}/metered"): Route("list_metered"),
     ("PUT", "/communities/{community_id}/agents/{agent_id}/base-load"): Route("put_base_load", idempotent=True),
     ("GET", "/communities/{community_id}/agents/{agent_id}/base-load"): Route("list_base_load"),
+    ("PUT", "/communities/{community_id}/agents/{agent_id}/sessions"): Route("put_sessions", idempotent=True),
+    ("GET", "/communities/{community_id}/agents/{agent_id}/sessions"): Route("list_sessions"),
     ("PUT", "/communities/{community_id}/agents/{agent_id}/state"): Route("put_state", idempotent=True),
     ("GET", "/communities/{community_id}/agents/{agent_id}/state"): Route("get_state"),
     ("PUT", "/communities/{community_id}/grid/series/{quantity}"): Route("put_tariff", idempotent=True),

@@ -283,8 +283,18 @@ class Client:
         the agent, oldest first."""
         return self.send(self._calls.list_base_load(community_id, agent_id))
 
+    def put_sessions(self, community_id: int, agent_id: int, body: Body) -> api.EvSessionsRead:
+        """``PUT …/agents/{agent_id}/sessions``: an EV's charging sessions (``{"sessions": [{"arrival",
+        "departure", "soc_at_arrival_kwh", "target_soc_kwh"}]}``, optionally ``from``/``to``), replacing the
+        ones known over that span; 422 names a session that overlaps another or cannot reach its target."""
+        return self.send(self._calls.put_sessions(community_id, agent_id, body))
+
+    def list_sessions(self, community_id: int, agent_id: int) -> api.EvSessionsRead:
+        """``GET …/agents/{agent_id}/sessions`` (the EV itself or the admin): its sessions not yet ended."""
+        return self.send(self._calls.list_sessions(community_id, agent_id))
+
     def put_state(self, community_id: int, agent_id: int, body: Body) -> api.StateRead:
-        """Report a measured state x at a time (``{"at", "x"}`` or ``{"at", "indoor_c"}``)."""
+        """Report a measured state x at a time (``{"at", "x"}``, ``{"at", "indoor_c"}`` or ``{"at", "soc_kwh"}``)."""
         return self.send(self._calls.put_state(community_id, agent_id, body))
 
     def get_state(self, community_id: int, agent_id: int) -> api.StateRead:

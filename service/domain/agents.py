@@ -31,6 +31,7 @@ from service.schemas import (
     AgentUpdate,
     BatterySpec,
     BuildingSpec,
+    EvSpec,
     HeatPumpSpec,
     TokenIssued,
 )
@@ -106,6 +107,7 @@ def agent_read(session: Session, a: Agent) -> AgentRead:
         building=None if frozen.building is None else BuildingSpec(**frozen.building),
         battery=None if a.device is None or "battery" not in a.device else BatterySpec(**a.device["battery"]),
         heat_pump=None if a.device is None or "heat_pump" not in a.device else HeatPumpSpec(**a.device["heat_pump"]),
+        ev=None if a.device is None or "ev" not in a.device else EvSpec(**a.device["ev"]),
         created_at=a.created_at,
         updated_at=a.updated_at,
     )
@@ -186,6 +188,17 @@ def _register_heat_pump(session: Session, c: Community, body: AgentCreate) -> Ag
     return AgentCreated(**agent_read(session, a).model_dump(), token=token)
 
 
+def _register_ev(session: Session, c: Community, body: AgentCreate) -> AgentCreated:
+    """An EV and its charger from their description: one state of charge while the car is away; each
+    window's matrices and bounds come from the sessions it uploads (``PUT …/sessions``)."""
+    assert body.ev is not None
+    spec = body.ev.model_dump()
+    derived = bridge.derive_ev(body.name, spec, horizon=c.horizon, interval_minutes=c.interval_minutes)
+    # its Q = q·I is its weight of the state of charge around each session's target
+    a, token = _add_described(session, c, body.name, derived, derived.q, device={"ev": spec})
+    return AgentCreated(**agent_read(session, a).model_dump(), token=token)
+
+
 def _add_described(
     session: Session, c: Community, name: str, derived: bridge.Dynamics, q: float, **description: Any
 ) -> tuple[Agent, str]:
@@ -230,6 +243,8 @@ def register_agent(
         return _register_battery(session, c, body)
     if body.heat_pump is not None:
         return _register_heat_pump(session, c, body)
+    if body.ev is not None:
+        return _register_ev(session, c, body)
     fields = body.model_dump()
     check_dimensions(fields, limits)
     bridge.validate_agent(fields, horizon=c.horizon)
@@ -326,7 +341,7 @@ def _update_device(session: Session, c: Community, a: Agent, changes: dict[str, 
     comfort weight); its matrices are its description's (a new description is a new agent)."""
     fixed = sorted(set(changes) - {"name", "q"})
     if fixed:
-        kind = "a heat pump" if a.device is not None and "heat_pump" in a.device else "a battery"
+        kind = {"heat_pump": "a heat pump", "ev": "an EV"}.get(next(iter(a.device or {"battery": {}})), "a battery")
         raise ProblemError(
             422,
             "validation",

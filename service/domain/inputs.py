@@ -23,7 +23,8 @@ the quantity and the first interval without it); nothing is invented.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import math
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from datetime import datetime, timedelta
 from typing import Any
@@ -49,7 +50,7 @@ from service.bulk import acyclic
 from service.domain.series import AMBIENT, BASE_LOAD, PV, hold_last, resolve
 from service.enums import ShapingMethod
 from service.problems import ProblemError
-from service.store.models import Agent, AgentState, ClearingRun, Community, Forecast, Tariff, utcnow
+from service.store.models import Agent, AgentState, ClearingRun, Community, EvSession, Forecast, Tariff, utcnow
 
 
 def iso_utc(dt: datetime) -> str:
@@ -209,6 +210,24 @@ class Solved:
     offset: list[Any] | None
     inputs: list[list[float]]
     states: list[list[float]]
+    device: dict[str, Any] | None = None
+
+    def session_state(self, arrival_at: str, soc_at_arrival_kwh: float) -> Solved | None:
+        """An EV's state of charge in the session that arrived at ``arrival_at`` with
+        ``soc_at_arrival_kwh`` as this run solved it (its component of the block state, carried by all
+        the inputs), or None when the run did not have that session."""
+        sessions = [] if self.device is None else self.device.get("sessions", [])
+        j = next(
+            (
+                j
+                for j, s in enumerate(sessions)
+                if s["arrival_at"] == arrival_at and s["soc_at_arrival_kwh"] == soc_at_arrival_kwh
+            ),
+            None,
+        )
+        if j is None:
+            return None
+        return Solved([[1.0]], [self.B[j]], None, self.inputs, [[x[j]] for x in self.states])
 
 
 class _FirmRuns:
@@ -236,7 +255,7 @@ class _FirmRuns:
                 for a, r in zip(snapshot["inputs"]["agents"], results["agents"], strict=True):
                     tracking = a.get("tracking")
                     offset = None if tracking is None else tracking["offset"]
-                    found[a["id"]] = Solved(a["A"], a["B"], offset, r["inputs"], r["states"])
+                    found[a["id"]] = Solved(a["A"], a["B"], offset, r["inputs"], r["states"], a.get("device"))
             self._read[run.id] = (prices, found)
         return self._read[run.id]
 
@@ -290,6 +309,9 @@ def _x0(
     window: Window,
     firm: _FirmRuns,
     max_age: timedelta,
+    *,
+    solved_of: Callable[[ClearingRun], Solved | None] | None = None,
+    registered: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     """x_i(0) at the window's start T and where it came from (``AgentInput``'s ``x0_*`` fields): the
     newest information, carried to T.
@@ -300,10 +322,11 @@ def _x0(
     schedule (``measurement_predicted``; at T itself it is used as it is); taken before, R's own
     prediction for T already started from it (``previous_run``).  With no such run, m is used as
     it is, marked stale when older than ``max_age`` (the community's ``max_state_age``); with no
-    measurement either, the registration's x0."""
+    measurement either, the registration's x0 (``registered``: what stands in for it).  ``solved_of``
+    (default: the agent in the run) gives the state a run solved, an EV's session's own."""
     start, step = window.start, window.step
     for run in firm.runs:
-        solved = firm.agent(run, agent.id)
+        solved = firm.agent(run, agent.id) if solved_of is None else solved_of(run)
         if solved is None:
             continue
         k_start = int((start - run.window_start) / step)
@@ -330,7 +353,78 @@ def _x0(
             "x0_age": timegrid.format_duration(start - measured.at),
             "x0_stale": start - measured.at > max_age,
         }
-    return {"x0": list(agent.x0), "x0_source": "registration"}
+    return registered or {"x0": list(agent.x0), "x0_source": "registration"}
+
+
+#: how far below the reachable state of charge an unreachable target is set, kWh (docs/service.md, "An EV")
+REACH_MARGIN_KWH = 1e-3
+
+
+def _ev_window(
+    agent: Agent,
+    rows: Sequence[EvSession],
+    measured: AgentState | None,
+    community: Community,
+    window: Window,
+    firm: _FirmRuns,
+    max_age: timedelta,
+) -> dict[str, Any]:
+    """An EV's sessions over the window (``device["sessions"]``, in its interval indices: it charges
+    in the intervals wholly inside a session) and x(0), one state of charge per session: its
+    ``soc_at_arrival_kwh``, except for a session under way at the window's start T, whose state is
+    the newest information since its arrival carried to T (:func:`_x0`; ``session`` when there is
+    none: nothing has charged it since)."""
+    step, start = window.step, window.start
+    sessions: list[dict[str, Any]] = []
+    for r in rows:
+        first = math.ceil((r.arrival - start) / step)
+        last = math.floor((r.departure - start) / step)
+        if last <= max(first, 0) or first >= window.intervals:
+            continue  # no whole interval of the window inside it
+        sessions.append(
+            {
+                "id": r.id,
+                "arrival": first,
+                "departure": last,
+                "soc_at_arrival_kwh": r.soc_at_arrival_kwh,
+                "target_soc_kwh": r.target_soc_kwh,
+                "arrival_at": iso_utc(r.arrival),
+                "departure_at": iso_utc(r.departure),
+            }
+        )
+    device = {**(agent.device or {}), "sessions": sessions}
+    if not sessions:
+        return {"device": device, "x0": list(agent.x0), "x0_source": "registration"}
+    first_session = sessions[0]
+    here = {"x0": [first_session["soc_at_arrival_kwh"]], "x0_source": "session", "x0_from": str(first_session["id"])}
+    if datetime.fromisoformat(first_session["arrival_at"]) < start:  # under way at T
+        arrived = datetime.fromisoformat(first_session["arrival_at"])
+        since = measured if measured is not None and measured.at >= arrived else None
+
+        def solved_of(run: ClearingRun) -> Solved | None:
+            solved = firm.agent(run, agent.id)
+            return (
+                None
+                if solved is None
+                else solved.session_state(first_session["arrival_at"], first_session["soc_at_arrival_kwh"])
+            )
+
+        here = _x0(agent, since, community, window, firm, max_age, solved_of=solved_of, registered=here)
+    x0 = [float(here["x0"][0])] + [float(s["soc_at_arrival_kwh"]) for s in sessions[1:]]
+    spec = (agent.device or {})["ev"]
+    if first_session["departure"] <= window.intervals:
+        # from a state carried or measured below the plan, the target may be out of reach by the
+        # departure: the session then charges at full power to what it can reach (1 Wh short of it,
+        # so that the bound keeps an interior), and the frozen session records what was asked
+        hours = first_session["departure"] * community.interval_minutes / 60.0
+        reach = x0[0] + float(spec["charge_efficiency"]) * float(spec["max_charge_kw"]) * hours
+        if first_session["target_soc_kwh"] > reach - REACH_MARGIN_KWH:
+            sessions[0] = {
+                **first_session,
+                "target_soc_kwh": max(reach - REACH_MARGIN_KWH, 0.0),
+                "target_requested_kwh": first_session["target_soc_kwh"],
+            }
+    return {**here, "x0": x0, "device": device}
 
 
 def _complete(
@@ -371,6 +465,8 @@ def freeze_inputs(
     firm = _FirmRuns(session, community.id, at=window.start, as_of=as_of)
     max_age = timegrid.parse_duration(community.max_state_age, field="max_state_age", at_most=timedelta.max)
     measured = repo.latest_states(session, [a.id for a in agents], at=window.start, as_of=as_of)
+    evs = [a.id for a in agents if a.device is not None and "ev" in a.device]
+    plugged = repo.sessions_overlapping(session, evs, start=window.start, end=window.end, as_of=as_of)
     for a in agents:
         supply, filled, used = over_window(pv.get(a.id, []))
         gap = next((k for k, v in enumerate(supply) if v is None), None)
@@ -403,7 +499,11 @@ def freeze_inputs(
                 )
         tracking = None
         device = a.device
-        if a.device is not None and "heat_pump" in a.device:
+        state = None
+        if a.device is not None and "ev" in a.device:
+            state = _ev_window(a, plugged.get(a.id, []), measured.get(a.id), community, window, firm, max_age)
+            device = state.pop("device")
+        elif a.device is not None and "heat_pump" in a.device:
             theta, _, _ = over_window(ambient.get(a.id, []))
             if _complete(theta, a, AMBIENT, window, missing):
                 temps = [float(v) for v in theta if v is not None]
@@ -424,9 +524,20 @@ def freeze_inputs(
             "forecast": forecast,
             "tracking": tracking,
             "device": device,
-            **_x0(a, measured.get(a.id), community, window, firm, max_age),
+            **(state or _x0(a, measured.get(a.id), community, window, firm, max_age)),
         }
-        frozen.append(AgentInput.model_validate({**agent_input(a).model_dump(), **update}))
+        agent = AgentInput.model_validate({**agent_input(a).model_dump(), **update})
+        if state is not None:  # an EV's matrices are its window's, one state per session
+            solved = agent.to_solver(interval_minutes=community.interval_minutes, horizon=window.intervals)
+            agent = agent.model_copy(
+                update={
+                    "A": solved.A.tolist(),
+                    "B": solved.B.tolist(),
+                    "H": solved.H.tolist(),
+                    "R": solved.R.tolist(),
+                }
+            )
+        frozen.append(agent)
     if missing:
         names = "; ".join(
             f"'{m['name']}' (id {m['id']}): no {m['quantity']} from {m['first_missing']}" for m in missing

@@ -30,6 +30,9 @@ from service.schemas import (
     AmbientRead,
     BaseLoadPut,
     BaseLoadRead,
+    EvSessionRead,
+    EvSessionsPut,
+    EvSessionsRead,
     ForecastPut,
     ForecastRead,
     MeteredPut,
@@ -366,7 +369,25 @@ def put_state(session: Session, p: Principal, community_id: int, agent_id: int, 
     require_self(p, community_id, agent_id)
     a = agent_or_404(session, community_id, agent_id)
     d = len(a.x0)
-    if body.indoor_c is not None:
+    if body.soc_kwh is not None:
+        if a.device is None or not ({"battery", "ev"} & set(a.device)):
+            raise ProblemError(
+                422,
+                "validation",
+                f"agent '{a.name}' is not a battery or an EV: give x ({d} values)",
+                field="soc_kwh",
+            )
+        spec = a.device.get("battery") or a.device["ev"]
+        if body.soc_kwh > float(spec["capacity_kwh"]):
+            raise ProblemError(
+                422,
+                "validation",
+                f"agent '{a.name}': soc_kwh {body.soc_kwh:g} exceeds its capacity_kwh {float(spec['capacity_kwh']):g}",
+                field="soc_kwh",
+                rule="range",
+            )
+        x = [float(body.soc_kwh)]
+    elif body.indoor_c is not None:
         if a.building is None and (a.device is None or "heat_pump" not in a.device):
             raise ProblemError(
                 422,
@@ -382,12 +403,131 @@ def put_state(session: Session, p: Principal, community_id: int, agent_id: int, 
             raise ProblemError(
                 422, "validation", f"agent '{a.name}': x must have d = {d} values, got {len(x)}", field="x"
             )
-    if body.indoor_c is not None:
+    if body.soc_kwh is not None:
+        pass  # within [0, capacity], checked above
+    elif body.indoor_c is not None:
         what = "an indoor temperature"
         series.require_within(x, series.MAX_AMBIENT_C, what=what, unit="°C", field="indoor_c")
     else:
         series.require_within(x, series.MAX_STATE, what="a state component", unit="(the state's units)", field="x")
     return StateRead.model_validate(repo.add_state(session, a.id, at=body.at.astimezone(UTC), x=x))
+
+
+def _ev_or_422(a: Agent) -> dict[str, Any]:
+    """The EV's description; a 422 for an agent that is not an EV."""
+    if a.device is None or "ev" not in a.device:
+        raise ProblemError(
+            422,
+            "validation",
+            f"agent '{a.name}' is not an EV: only an EV (registered with \"ev\") has charging sessions",
+            field="agent",
+        )
+    return dict(a.device["ev"])
+
+
+def _grid_intervals(c: Community, arrival: datetime, departure: datetime) -> int:
+    """The number of the community's intervals wholly inside [arrival, departure): the ones a session
+    can charge in."""
+    step = timedelta(minutes=c.interval_minutes)
+    first = timegrid.floor_to_grid(arrival, c.start_at, step)
+    if first < arrival:
+        first += step
+    last = timegrid.floor_to_grid(departure, c.start_at, step)
+    return max(0, int((last - first) / step))
+
+
+def put_sessions(
+    session: Session, p: Principal, community_id: int, agent_id: int, body: EvSessionsPut
+) -> EvSessionsRead:
+    """An EV's charging sessions over a span, replacing the ones known there (docs/service.md, "An EV"):
+    each after its arrival, within the battery's capacity, one at a time, and its target reachable by
+    charging at full power in the community's intervals it spans; a 422 names the session and the rule."""
+    require_self(p, community_id, agent_id)
+    a = agent_or_404(session, community_id, agent_id)
+    c = community_or_404(session, community_id)
+    spec = _ev_or_422(a)
+    cap = float(spec["capacity_kwh"])
+    ordered = sorted(enumerate(body.sessions), key=lambda item: item[1].arrival)
+    rows: list[dict[str, Any]] = []
+    previous: tuple[int, datetime] | None = None
+    for k, s in ordered:
+        arrival, departure = s.arrival.astimezone(UTC), s.departure.astimezone(UTC)
+        where = f"sessions[{k}]"
+        if departure <= arrival:
+            raise ProblemError(
+                422, "validation", f"{where}: departure must be after arrival", field=f"{where}.departure", rule="order"
+            )
+        if previous is not None and arrival < previous[1]:
+            raise ProblemError(
+                422,
+                "validation",
+                f"{where} arrives at {iso_utc(arrival)}, before sessions[{previous[0]}] departs at "
+                f"{iso_utc(previous[1])}: one car charges one session at a time",
+                field=f"{where}.arrival",
+                rule="overlap",
+            )
+        for name in ("soc_at_arrival_kwh", "target_soc_kwh"):
+            value = float(getattr(s, name))
+            if value > cap:
+                raise ProblemError(
+                    422,
+                    "validation",
+                    f"{where}.{name} {value:g} exceeds the EV's capacity_kwh {cap:g}",
+                    field=f"{where}.{name}",
+                    rule="range",
+                )
+        n = _grid_intervals(c, arrival, departure)
+        reach = s.soc_at_arrival_kwh + float(spec["charge_efficiency"]) * float(spec["max_charge_kw"]) * (
+            n * c.interval_minutes / 60.0
+        )
+        if reach < s.target_soc_kwh - 1e-9:
+            raise ProblemError(
+                422,
+                "validation",
+                f"{where} cannot reach its target: {s.soc_at_arrival_kwh:g} kWh at arrival + {n} intervals of "
+                f"{c.interval_minutes} min at {float(spec['max_charge_kw']):g} kW (efficiency "
+                f"{float(spec['charge_efficiency']):g}) gives {reach:.6g} kWh < target_soc_kwh {s.target_soc_kwh:g}",
+                field=f"{where}.target_soc_kwh",
+                rule="unreachable",
+            )
+        previous = (k, departure)
+        rows.append(
+            {
+                "arrival": arrival,
+                "departure": departure,
+                "soc_at_arrival_kwh": float(s.soc_at_arrival_kwh),
+                "target_soc_kwh": float(s.target_soc_kwh),
+            }
+        )
+    start = body.start.astimezone(UTC) if body.start is not None else (rows[0]["arrival"] if rows else None)
+    end = body.end.astimezone(UTC) if body.end is not None else (rows[-1]["departure"] if rows else None)
+    if start is None or end is None:
+        raise ProblemError(
+            422, "validation", "give from and to to cancel the sessions of a span with no session", field="from"
+        )
+    if end <= start:
+        raise ProblemError(422, "validation", "to must be after from", field="to", rule="order")
+    outside = next((i for i, r in enumerate(rows) if r["arrival"] < start or r["departure"] > end), None)
+    if outside is not None:
+        k = ordered[outside][0]
+        raise ProblemError(
+            422,
+            "validation",
+            f"sessions[{k}] lies outside the span {iso_utc(start)} – {iso_utc(end)} it replaces",
+            field=f"sessions[{k}].arrival",
+            rule="range",
+        )
+    stored, replaced = repo.replace_sessions(session, a.id, start=start, end=end, sessions=rows)
+    return EvSessionsRead(agent_id=a.id, sessions=[EvSessionRead.model_validate(r) for r in stored], replaced=replaced)
+
+
+def list_sessions(session: Session, p: Principal, community_id: int, agent_id: int) -> EvSessionsRead:
+    """An EV's sessions known now that have not yet ended, by arrival (the agent itself or the admin)."""
+    require_self(p, community_id, agent_id)
+    a = agent_or_404(session, community_id, agent_id)
+    _ev_or_422(a)
+    rows = repo.list_sessions(session, a.id, since=utcnow())
+    return EvSessionsRead(agent_id=a.id, sessions=[EvSessionRead.model_validate(r) for r in rows])
 
 
 def get_state(session: Session, p: Principal, community_id: int, agent_id: int) -> StateRead:

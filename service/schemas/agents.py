@@ -100,6 +100,27 @@ class HeatPumpSpec(_Request):
     )
 
 
+class EvSpec(_Request):
+    """An EV and its charger (``solver.devices.ev_agent``, docs/devices.md): it charges only while
+    plugged in, in the sessions its agent uploads (``PUT …/sessions``), each with its state of charge
+    at arrival and a target it must hold when it leaves.  Its state is the state of charge (kWh), its
+    input the energy charged (and, with ``max_discharge_kw`` > 0, discharged) per interval."""
+
+    capacity_kwh: PositiveFloat = Field(description="usable battery capacity, kWh")
+    max_charge_kw: PositiveFloat = Field(description="the charger's largest power, kW")
+    charge_efficiency: Efficiency = Field(default=0.9, description="η_c in (0, 1]: energy stored per kWh drawn")
+    max_discharge_kw: NonNegativeFloat = Field(
+        default=0.0, description="the largest power back to the community while plugged in (V2G), kW; 0: none"
+    )
+    discharge_efficiency: Efficiency = Field(default=0.9, description="η_d in (0, 1]")
+    soc_weight: PositiveFloat = Field(
+        default=1e-4,
+        description="q, currency/kWh² per interval: the weight of the state of charge around the target (Q = q·I, "
+        "the preference the shaping cap bounds)",
+    )
+    effort_weight: PositiveFloat = Field(default=1e-3, description="w in −w u², currency/kWh²")
+
+
 class BuildingUpdate(_Request):
     """A change of a building's physical description: any of its fields but its PV (a forecast).
     The service derives A, B, H, R, q and the tracking terms again; windows cleared after the change
@@ -125,6 +146,10 @@ class BuildingUpdate(_Request):
         if not self.model_fields_set:
             raise ValueError("nothing to update in building")
         return self
+
+
+#: the descriptions an agent may register with instead of its matrices
+DESCRIBED = ("building", "battery", "heat_pump", "ev")
 
 
 class AgentCreate(_Request):
@@ -154,14 +179,17 @@ class AgentCreate(_Request):
     heat_pump: HeatPumpSpec | None = Field(
         default=None, description="a building heated by a heat pump instead of the matrices (docs/devices.md)"
     )
+    ev: EvSpec | None = Field(
+        default=None, description="an EV and its charger instead of the matrices; its sessions: PUT …/sessions"
+    )
 
     @model_validator(mode="after")
     def _one_form(self) -> AgentCreate:
         matrices = [k for k in ("A", "B", "H", "R", "x0", "q", "Q") if getattr(self, k) is not None]
-        forms = [k for k in ("building", "battery", "heat_pump") if getattr(self, k) is not None]
+        forms = [k for k in DESCRIBED if getattr(self, k) is not None]
         if len(forms) > 1:
-            raise ValueError(f"give one of building, battery or heat_pump, not {' and '.join(forms)}")
-        for form in ("building", "battery", "heat_pump"):
+            raise ValueError(f"give one of building, battery, heat_pump or ev, not {' and '.join(forms)}")
+        for form in DESCRIBED:
             if getattr(self, form) is not None:
                 if matrices:
                     raise ValueError(f"give either {form} or the matrices, not both (also got {', '.join(matrices)})")
@@ -169,8 +197,8 @@ class AgentCreate(_Request):
         missing = [k for k in ("A", "B", "H", "R", "x0") if getattr(self, k) is None]
         if missing:
             raise ValueError(
-                f"give the matrices A, B, H, R, x0 (missing {', '.join(missing)}) or a building, a battery or a "
-                "heat_pump"
+                f"give the matrices A, B, H, R, x0 (missing {', '.join(missing)}) or a building, a battery, a "
+                "heat_pump or an ev"
             )
         if (self.q is None) == (self.Q is None):
             raise ValueError("give exactly one of q (Q = q·I) or Q (a d×d matrix)")
@@ -242,6 +270,9 @@ class AgentRead(BaseModel):
     )
     heat_pump: HeatPumpSpec | None = Field(
         default=None, description="the heat pump the matrices and each window's bounds are derived from"
+    )
+    ev: EvSpec | None = Field(
+        default=None, description="the EV each window's matrices and bounds are derived from, with its sessions"
     )
     created_at: datetime
     updated_at: datetime

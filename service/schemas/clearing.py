@@ -92,10 +92,10 @@ class AgentSchedule(AgentResult):
     x0_source: str = Field(
         description="where x(0) came from: measurement (taken at the window's start, or the newest there is when no "
         "firm schedule carries it), measurement_predicted (a measurement carried to the window's start along the "
-        "firm schedule), previous_run (the state a run that began after the newest measurement predicted) or "
-        "registration"
+        "firm schedule), previous_run (the state a run that began after the newest measurement predicted), "
+        "registration, or session (an EV: its first session's state of charge at arrival)"
     )
-    x0_from: str | None = Field(description="the measurement's time, or the previous run's id")
+    x0_from: str | None = Field(description="the measurement's time, the previous run's id, or the session's id")
     x0_carried_by: str | None = Field(
         default=None, description="measurement_predicted: the id of the run whose firm schedule carried it"
     )

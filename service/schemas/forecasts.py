@@ -7,7 +7,7 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from service.schemas._common import FiniteFloat, Resolution, Timestamp, Vector, _Request
+from service.schemas._common import FiniteFloat, NonNegativeFloat, Resolution, Timestamp, Vector, _Request
 
 EnergyUnit = Literal["kWh", "Wh", "kW", "W"]
 
@@ -190,12 +190,70 @@ class StatePut(_Request):
     at: Timestamp = Field(description="when it was measured, ISO 8601 with offset")
     x: Vector | None = Field(default=None, description="x_i, d values in the agent's state units")
     indoor_c: FiniteFloat | None = Field(default=None, description="a building's indoor temperature, °C")
+    soc_kwh: NonNegativeFloat | None = Field(
+        default=None, description="a battery's or a plugged-in EV's state of charge, kWh"
+    )
 
     @model_validator(mode="after")
     def _one_form(self) -> StatePut:
-        if (self.x is None) == (self.indoor_c is None):
-            raise ValueError("give exactly one of x (d values) or indoor_c (a building)")
+        if sum(v is not None for v in (self.x, self.indoor_c, self.soc_kwh)) != 1:
+            raise ValueError("give exactly one of x (d values), indoor_c (a building) or soc_kwh (a battery, an EV)")
         return self
+
+
+#: the most sessions one upload may hold (a year of daily sessions)
+MAX_SESSIONS = 400
+
+
+class EvSessionPut(_Request):
+    """One charging session: the EV is plugged in from ``arrival`` to ``departure`` and charges only
+    in the community's intervals wholly inside it."""
+
+    arrival: Timestamp = Field(description="when the car is plugged in, ISO 8601 with offset")
+    departure: Timestamp = Field(description="when it leaves, ISO 8601 with offset (after the arrival)")
+    soc_at_arrival_kwh: NonNegativeFloat = Field(
+        description="its state of charge when plugged in, kWh (expected; a measured state, PUT …/state, replaces it)"
+    )
+    target_soc_kwh: NonNegativeFloat = Field(
+        description="the state of charge it must have when it leaves, kWh: a hard bound, not a preference"
+    )
+
+
+class EvSessionsPut(_Request):
+    """An EV's sessions over a span: every session known before that overlaps [from, to) is replaced
+    by these (an empty list cancels them); the span defaults to the first arrival … the last departure."""
+
+    model_config = ConfigDict(populate_by_name=True)
+
+    start: Timestamp | None = Field(
+        default=None, alias="from", description="start of the span replaced, ISO 8601 (default: the first arrival)"
+    )
+    end: Timestamp | None = Field(
+        default=None, alias="to", description="its end, exclusive (default: the last departure)"
+    )
+    sessions: list[EvSessionPut] = Field(max_length=MAX_SESSIONS, description="the sessions, at most one at a time")
+
+
+class EvSessionRead(BaseModel):
+    """A charging session as stored."""
+
+    model_config = ConfigDict(from_attributes=True)
+
+    id: int
+    agent_id: int
+    arrival: datetime = Field(description="UTC")
+    departure: datetime = Field(description="UTC")
+    soc_at_arrival_kwh: float
+    target_soc_kwh: float
+    recorded_at: datetime = Field(description="when the service received it, UTC")
+
+
+class EvSessionsRead(BaseModel):
+    """An EV's sessions after an upload, or as known now: the sessions not yet over, by arrival."""
+
+    agent_id: int
+    sessions: list[EvSessionRead]
+    replaced: int = Field(default=0, description="how many sessions known before this upload it replaced")
 
 
 class StateRead(BaseModel):

@@ -230,6 +230,24 @@ class AgentState(Base):
     recorded_at: Mapped[datetime] = mapped_column(default=utcnow)
 
 
+class EvSession(Base):
+    """One charging session of an EV agent: plugged in from ``arrival`` to ``departure`` with
+    ``soc_at_arrival_kwh`` in its battery, to hold at least ``target_soc_kwh`` when it leaves;
+    recorded at ``recorded_at`` and, when a later upload covered it, ``replaced_at`` (migration 0025)."""
+
+    __tablename__ = "ev_session"
+    __table_args__ = (Index("ix_ev_session_agent_departure", "agent_id", "departure"),)
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    agent_id: Mapped[int] = mapped_column(ForeignKey("agent.id", ondelete="CASCADE"))
+    arrival: Mapped[datetime]
+    departure: Mapped[datetime]
+    soc_at_arrival_kwh: Mapped[float]
+    target_soc_kwh: Mapped[float]
+    recorded_at: Mapped[datetime] = mapped_column(default=utcnow)
+    replaced_at: Mapped[datetime | None]
+
+
 class CommunityChange(Base):
     """One change of a community's settings (λ†, the default window, …): kept as its history."""
 

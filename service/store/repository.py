@@ -10,7 +10,7 @@ from dataclasses import dataclass
 from datetime import datetime, timedelta
 from typing import Any, Literal
 
-from sqlalchemy import Text, cast, delete, func, select, text, update
+from sqlalchemy import Text, and_, cast, delete, func, or_, select, text, update
 from sqlalchemy.orm import Session, defer
 
 from service.enums import JobStatus
@@ -25,6 +25,7 @@ from service.store.models import (
     ClearingRun,
     Community,
     CommunityChange,
+    EvSession,
     Forecast,
     IdempotencyKey,
     Job,
@@ -357,6 +358,70 @@ def latest_states(
     )
     rows = session.scalars(select(AgentState).join(ranked, AgentState.id == ranked.c.id).where(ranked.c.rank == 1))
     return {row.agent_id: row for row in rows}
+
+
+# --- EV sessions -----------------------------------------------------------------------
+
+
+def _sessions_known(as_of: datetime) -> Any:
+    """The sessions an upload had recorded, and none had replaced, by ``as_of``."""
+    return and_(EvSession.recorded_at <= as_of, or_(EvSession.replaced_at.is_(None), EvSession.replaced_at > as_of))
+
+
+def replace_sessions(
+    session: Session, agent_id: int, *, start: datetime, end: datetime, sessions: Sequence[dict[str, Any]]
+) -> tuple[list[EvSession], int]:
+    """Store ``sessions`` as the agent's sessions over [start, end): the sessions known now that
+    overlap it are marked replaced; (the new rows, how many were replaced)."""
+    now = utcnow()
+    replaced = session.execute(
+        update(EvSession)
+        .where(
+            EvSession.agent_id == agent_id,
+            EvSession.replaced_at.is_(None),
+            EvSession.arrival < end,
+            EvSession.departure > start,
+        )
+        .values(replaced_at=now)
+        .execution_options(synchronize_session=False)
+    ).rowcount  # type: ignore[attr-defined]
+    rows = [EvSession(agent_id=agent_id, recorded_at=now, **s) for s in sessions]
+    session.add_all(rows)
+    session.flush()
+    community_id = session.scalar(select(Agent.community_id).where(Agent.id == agent_id))
+    if community_id is not None:
+        touch_inputs(session, community_id)
+    return rows, int(replaced or 0)
+
+
+def sessions_overlapping(
+    session: Session, agent_ids: Sequence[int], *, start: datetime, end: datetime, as_of: datetime
+) -> dict[int, list[EvSession]]:
+    """agent id → its sessions overlapping [start, end) as known at ``as_of``, by arrival."""
+    if not agent_ids:
+        return {}
+    rows = session.scalars(
+        select(EvSession)
+        .where(
+            EvSession.agent_id.in_(agent_ids),
+            EvSession.arrival < end,
+            EvSession.departure > start,
+            _sessions_known(as_of),
+        )
+        .order_by(EvSession.agent_id, EvSession.arrival)
+    ).all()
+    out: dict[int, list[EvSession]] = {}
+    for row in rows:
+        out.setdefault(row.agent_id, []).append(row)
+    return out
+
+
+def list_sessions(session: Session, agent_id: int, *, since: datetime | None = None) -> Sequence[EvSession]:
+    """The agent's sessions known now (none replaced) departing after ``since``, by arrival."""
+    query = select(EvSession).where(EvSession.agent_id == agent_id, EvSession.replaced_at.is_(None))
+    if since is not None:
+        query = query.where(EvSession.departure > since)
+    return session.scalars(query.order_by(EvSession.arrival)).all()
 
 
 def queued_runs(session: Session, community_id: int, limit: int = 100) -> Sequence[ClearingRun]:

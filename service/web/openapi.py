@@ -62,6 +62,30 @@ HEAT_PUMP = {
     "effort_weight": 0.001,
     "comfort_band_c": [19.0, 23.0],
 }
+EV = {
+    "capacity_kwh": 60.0,
+    "max_charge_kw": 7.4,
+    "charge_efficiency": 0.9,
+    "max_discharge_kw": 0.0,
+    "discharge_efficiency": 0.9,
+    "soc_weight": 0.0001,
+    "effort_weight": 0.001,
+}
+EV_SESSION = {
+    "arrival": "2025-06-01T18:00:00+02:00",
+    "departure": "2025-06-02T07:00:00+02:00",
+    "soc_at_arrival_kwh": 24.0,
+    "target_soc_kwh": 45.0,
+}
+EV_SESSION_READ = {
+    "id": 3,
+    "agent_id": 9,
+    "arrival": "2025-06-01T16:00:00Z",
+    "departure": "2025-06-02T05:00:00Z",
+    "soc_at_arrival_kwh": 24.0,
+    "target_soc_kwh": 45.0,
+    "recorded_at": CREATED,
+}
 BUILDING = {
     "thermal_resistance_c_per_kw": 3.274,
     "thermal_capacitance_kwh_per_c": 14.396,
@@ -576,6 +600,11 @@ EXAMPLES: dict[str, Any] = {
     "BuildingSpec": BUILDING,
     "BatterySpec": BATTERY,
     "HeatPumpSpec": HEAT_PUMP,
+    "EvSpec": EV,
+    "EvSessionPut": EV_SESSION,
+    "EvSessionsPut": {"sessions": [EV_SESSION]},
+    "EvSessionRead": EV_SESSION_READ,
+    "EvSessionsRead": {"agent_id": 9, "sessions": [EV_SESSION_READ], "replaced": 0},
     "AgentCreate": MATRIX_AGENT,
     "TokenIssued": {"community_id": 1, "agent_id": 3, "token": "Qm2…shown-once"},
     "EnrollmentKeyIssued": {"community_id": 1, "enrollment_key": "Ew8…shown-once"},
@@ -760,6 +789,10 @@ NAMED_EXAMPLES: dict[str, dict[str, dict[str, Any]]] = {
         "heat_pump": {
             "summary": "a heat-pump building: the service derives the matrices, each window's COP and bounds",
             "value": {"name": "house-8", "heat_pump": HEAT_PUMP},
+        },
+        "ev": {
+            "summary": "an EV and its charger: its sessions (PUT …/sessions) set each window's matrices and bounds",
+            "value": {"name": "ev-9", "ev": EV},
         },
     },
 }

@@ -12,11 +12,14 @@ from pathlib import Path
 from typing import Any
 
 import httpx
+import numpy as np
 from anyio.from_thread import BlockingPortal, start_blocking_portal
 from fastapi import FastAPI
 from pydantic import SecretStr
 
+import solver
 from service.app import create_app
+from service.bridge import Snapshot
 from service.config import Settings
 from service.store import db
 from service.store import repository as repo
@@ -186,3 +189,26 @@ def assert_problem(r: httpx.Response, status: int, slug: str) -> dict[str, Any]:
     assert body["status"] == status
     assert body["title"] and body["detail"]
     return body
+
+
+def assert_run_certifies(client: AppClient, run: dict[str, Any]) -> Snapshot:
+    """The run's own snapshot, solved by nobody but checked by ``solver.certify`` with the run's
+    prices, schedules and bound multipliers (the service solved what it says it solved), and its
+    replay the same; the snapshot."""
+    r = client.get(f"/clearings/{run['id']}/snapshot")
+    assert r.status_code == 200, r.text
+    snapshot = Snapshot.model_validate(r.json())
+    multipliers = [
+        None if a.get("bound_multipliers") is None else {k: np.array(v) for k, v in a["bound_multipliers"].items()}
+        for a in run["agents"]
+    ]
+    replay = solver.certify(
+        snapshot.to_market(),
+        np.array(run["prices"]),
+        schedules=[np.array(a["inputs"]) for a in run["agents"]],
+        multipliers=multipliers,
+    )
+    assert replay.certified, replay.summary()
+    again = client.get(f"/clearings/{run['id']}/replay")
+    assert again.status_code == 200 and again.json()["same"] is True, again.text
+    return snapshot

@@ -6,15 +6,13 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import pytest
 
-import solver
 from service.bridge import Snapshot
 
-from .support import ROOT, AppClient, Community, assert_problem, create_community, row_counts
+from .support import ROOT, AppClient, Community, assert_problem, assert_run_certifies, create_community, row_counts
 
 MICROGRID = json.loads((ROOT / "examples" / "microgrid.json").read_text(encoding="utf-8"))
 BATTERY = {
@@ -82,18 +80,7 @@ def test_a_battery_registers_and_clears_within_its_limits(client: AppClient) -> 
     np.testing.assert_allclose(battery["resource_use"], u[:, 0] - u[:, 1], atol=1e-9)
     assert set(battery["bound_multipliers"]) == {"u_lo", "u_hi", "x_lo", "x_hi"}
     # the run's own snapshot through the solver directly: the service solved what it says it solved
-    snapshot = client.get(f"/clearings/{run['id']}/snapshot")
-    assert snapshot.status_code == 200, snapshot.text
-    replay = solver.certify(
-        Snapshot.model_validate(snapshot.json()).to_market(),
-        np.array(run["prices"]),
-        schedules=[np.array(a["inputs"]) for a in run["agents"]],
-        multipliers=[_multipliers(a) for a in run["agents"]],
-    )
-    assert replay.certified, replay.summary()
-    again = client.get(f"/clearings/{run['id']}/replay")
-    assert again.status_code == 200, again.text
-    assert again.json()["same"], again.json()
+    assert_run_certifies(client, run)
     # what a coordinator then reads: the dashboard, the statement (the battery its own line), the events
     assert client.get(f"/communities/{c.id}/dashboard/data").status_code == 200
     span = {"from": run["window"]["start"], "to": run["window"]["end"]}
@@ -103,11 +90,6 @@ def test_a_battery_registers_and_clears_within_its_limits(client: AppClient) -> 
     mine = client.get(f"/communities/{c.id}/agents/{body['id']}", token=body["token"])
     assert mine.status_code == 200 and mine.json()["battery"]["soc_min_kwh"] == 1.0
     assert client.get("/openadr3/3.0.1/events").status_code == 200
-
-
-def _multipliers(agent: dict[str, Any]) -> dict[str, np.ndarray] | None:
-    nu = agent.get("bound_multipliers")
-    return None if nu is None else {k: np.array(v) for k, v in nu.items()}
 
 
 def test_a_battery_refuses_what_it_cannot_be(client: AppClient, db_path: Path) -> None:
@@ -218,15 +200,7 @@ def test_a_heat_pump_registers_and_clears_within_its_rating_and_comfort_band(cli
     np.testing.assert_allclose(x[1:], a * x[:-1] + (1 - a) * (theta + 4.0 * u), atol=1e-8)
     np.testing.assert_allclose(hp["resource_use"], u / cop, atol=1e-9)
     assert float(np.sum(u)) > 1.0  # it heats: the winter day is far below the setpoint
-    snapshot = Snapshot.model_validate(client.get(f"/clearings/{run['id']}/snapshot").json())
-    replay = solver.certify(
-        snapshot.to_market(),
-        np.array(run["prices"]),
-        schedules=[np.array(s["inputs"]) for s in run["agents"]],
-        multipliers=[_multipliers(s) for s in run["agents"]],
-    )
-    assert replay.certified, replay.summary()
-    assert client.get(f"/clearings/{run['id']}/replay").json()["same"] is True
+    assert_run_certifies(client, run)
     # a window six hours in starts from the state this run predicted there, along the ambient's drift
     later = client.post("/clear?include=schedules", json={"community_id": c.id, "start": "2027-01-20T06:00:00Z"})
     assert later.status_code == 200, later.text

@@ -35,6 +35,7 @@ RATE_LIMITED = {
     ("PUT", "/communities/{community_id}/agents/{agent_id}/state"),
     ("PUT", "/communities/{community_id}/agents/{agent_id}/metered"),
     ("PUT", "/communities/{community_id}/agents/{agent_id}/base-load"),
+    ("PUT", "/communities/{community_id}/agents/{agent_id}/sessions"),
     ("PUT", "/communities/{community_id}/grid/series/{quantity}"),
 }
 #: (method, path template) of every route on which a repeated Idempotency-Key replays the first answer
@@ -46,6 +47,7 @@ IDEMPOTENT = {
     ("PUT", "/communities/{community_id}/agents/{agent_id}/state"),
     ("PUT", "/communities/{community_id}/agents/{agent_id}/metered"),
     ("PUT", "/communities/{community_id}/agents/{agent_id}/base-load"),
+    ("PUT", "/communities/{community_id}/agents/{agent_id}/sessions"),
     ("PUT", "/communities/{community_id}/grid/series/{quantity}"),
 }
 

@@ -263,13 +263,14 @@ def test_the_agent_create_example_shows_every_form(client: AppClient) -> None:
     doc = client.app.openapi()
     body = doc["paths"]["/communities/{community_id}/agents"]["post"]["requestBody"]["content"]["application/json"]
     named = body["examples"]
-    assert set(named) == {"matrices", "building", "battery", "heat_pump"}
+    assert set(named) == {"matrices", "building", "battery", "heat_pump", "ev"}
     assert "A" in named["matrices"]["value"] and "building" in named["building"]["value"]
     assert "capacity_kwh" in named["battery"]["value"]["battery"]
     assert "rated_kw" in named["heat_pump"]["value"]["heat_pump"]
+    assert "max_charge_kw" in named["ev"]["value"]["ev"]
     for example in named.values():
         AgentCreate.model_validate(example["value"])
-    assert len(doc["components"]["schemas"]["AgentCreate"]["examples"]) == 4
+    assert len(doc["components"]["schemas"]["AgentCreate"]["examples"]) == 5
 
 
 def test_a_taken_community_name_is_refused_with_409_naming_the_field(client: AppClient) -> None:

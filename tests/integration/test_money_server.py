@@ -266,6 +266,15 @@ def test_money_a_street_with_a_heat_pump_a_battery_and_a_base_load_clears_and_se
         assert hp.heat_pump is not None and hp.heat_pump.rated_kw == 1.5
         c.put_ambient(cid, hp.id, {"start": T0.isoformat(), "values": ambient})
         c.register_agent(cid, {"name": "home-battery", "battery": battery})
+        ev = c.register_agent(cid, {"name": "ev", "ev": {"capacity_kwh": 30.0, "max_charge_kw": 3.0}})
+        assert ev.ev is not None and ev.ev.charge_efficiency == 0.9
+        session = {
+            "arrival": (T0 - H).isoformat(),
+            "departure": (T0 + 5 * H).isoformat(),
+            "soc_at_arrival_kwh": 10.0,
+            "target_soc_kwh": 11.0,
+        }
+        assert len(c.put_sessions(cid, ev.id, {"sessions": [session]}).sessions) == 1
         run = c.clear(cid, schedules=True)
         assert run.status == "succeeded", run
         assert run.solver is not None and run.solver["engine"] in ("interior", "cvxpy")  # cvxpy: a fallback
@@ -281,6 +290,10 @@ def test_money_a_street_with_a_heat_pump_a_battery_and_a_base_load_clears_and_se
         home = next(a for a in run.agents if a.name == "home-battery")
         soc = np.array(home.states)[:, 0]
         assert np.all(soc >= -1e-7) and np.all(soc <= 4.0 + 1e-7)
+        car = next(a for a in run.agents if a.name == "ev")
+        charge, charged = np.array(car.inputs)[:, 0], np.array(car.states)[:, 0]
+        assert np.all(np.abs(charge[5:]) <= 1e-7) and np.all(charge <= 3.0 + 1e-7)  # plugged in until T0 + 5 h
+        assert charged[5] >= 11.0 - 1e-6 and charged[0] == 10.0
         solved = c.snapshot(run.id)
         mine = next(s for s in solved.inputs.agents if s.name == first)
         assert mine.forecast is not None and mine.forecast.base_load_kwh == pytest.approx([0.1] * 8)
@@ -293,6 +306,8 @@ def test_money_a_street_with_a_heat_pump_a_battery_and_a_base_load_clears_and_se
             assert Decimal(r.base_load_payment) == (Decimal(r.price) * Decimal(-r.base_load_kwh)).quantize(
                 Decimal("0.01"), ROUND_HALF_EVEN
             )
+        drawn = [r.trade_kwh for r in c.statement(cid, T0, T0 + 8 * H).rows if r.name == "ev"]
+        np.testing.assert_allclose(drawn, -charge, atol=1e-6)  # its trade: the charger's kWh, drawn
         s = run.settlement
         assert s.members_total is not None and s.community_balance is not None
         assert s.grid is not None and s.grid.cost is not None

@@ -272,6 +272,22 @@ async def put_state(community_id: int, agent_id: int, body: api.StatePut, caller
     return await caller.write(lambda s, p: uploads.put_state(s, p, community_id, agent_id, body))
 
 
+@idempotent.put(
+    "/{community_id}/agents/{agent_id}/sessions",
+    summary="Upload an EV's charging sessions over a span (replacing the ones known there)",
+    dependencies=[RATE_LIMITED],
+)
+async def put_sessions(
+    community_id: int, agent_id: int, body: api.EvSessionsPut, caller: CallerDep
+) -> api.EvSessionsRead:
+    return await caller.write(lambda s, p: uploads.put_sessions(s, p, community_id, agent_id, body))
+
+
+@router.get("/{community_id}/agents/{agent_id}/sessions", summary="An EV's charging sessions not yet ended")
+async def list_sessions(community_id: int, agent_id: int, caller: CallerDep) -> api.EvSessionsRead:
+    return await caller.read(lambda s, p: uploads.list_sessions(s, p, community_id, agent_id))
+
+
 @router.get("/{community_id}/agents/{agent_id}/state", summary="The latest measured state")
 async def get_state(community_id: int, agent_id: int, caller: CallerDep) -> api.StateRead:
     return await caller.read(lambda s, p: uploads.get_state(s, p, community_id, agent_id))
