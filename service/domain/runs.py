@@ -53,6 +53,7 @@ from service.schemas import (
     RunSettlement,
     RunTerminal,
     RunWindow,
+    SessionOutcome,
     ShapingCapApplied,
 )
 from service.store.db import SessionFactory, unit_of_work
@@ -376,6 +377,36 @@ def _read(
         return _succeeded_read(out, snap, run, res, principal, schedules=schedules, money=money)
 
 
+#: how far below its target an EV's state of charge at departure may be and still meet it, kWh
+#: (an interior point's rounding; the target itself is a hard bound of the solve)
+MET_TOLERANCE_KWH = 1e-6
+
+
+def _sessions(device: dict[str, Any] | None, states: list[list[float]]) -> list[SessionOutcome] | None:
+    """An EV's sessions in the run's window, each with its state of charge at the departure and
+    whether that holds the requested target (None for other agents)."""
+    if device is None or "ev" not in device:
+        return None
+    out = []
+    for k, s in enumerate(device.get("sessions", [])):
+        at = s["departure"] if s["departure"] < len(states) else None
+        soc = None if at is None else float(states[at][k])
+        asked = float(s.get("target_requested_kwh", s["target_soc_kwh"]))
+        out.append(
+            SessionOutcome(
+                id=s["id"],
+                arrival=datetime.fromisoformat(s["arrival_at"]),
+                departure=datetime.fromisoformat(s["departure_at"]),
+                column=k,
+                target_soc_kwh=float(s["target_soc_kwh"]),
+                target_requested_kwh=s.get("target_requested_kwh"),
+                soc_at_departure_kwh=soc,
+                met=None if soc is None else soc >= asked - MET_TOLERANCE_KWH,
+            )
+        )
+    return out
+
+
 def _succeeded_read(
     out: RunRead,
     snap: Snapshot,
@@ -450,6 +481,7 @@ def _succeeded_read(
                     filled_intervals=agent.forecast.filled if agent.forecast else [],
                     payments=[str(x) for x in money.payments[i]],
                     payment_total=str(money.agent_total(i)),
+                    sessions=_sessions(agent.device, r.states),
                     **{name: getattr(r, name) for name in AgentResult.model_fields},
                 )
             )

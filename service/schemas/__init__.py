@@ -54,6 +54,7 @@ from service.schemas.clearing import (
     RunSettlement,
     RunTerminal,
     RunWindow,
+    SessionOutcome,
     ShapingCapApplied,
 )
 from service.schemas.communities import (
@@ -243,6 +244,7 @@ __all__ = [
     "ScheduleUpdate",
     "SeriesConversion",
     "SeriesRead",
+    "SessionOutcome",
     "SettleAfter",
     "ShapingCapApplied",
     "ShapingCapRead",

@@ -81,6 +81,25 @@ class IntervalPrice(BaseModel):
     )
 
 
+class SessionOutcome(BaseModel):
+    """One EV charging session of a run's window: its target and whether the schedule meets it."""
+
+    id: int = Field(description="the session's id (PUT …/sessions)")
+    arrival: datetime = Field(description="UTC")
+    departure: datetime = Field(description="UTC")
+    column: int = Field(description="the session's input and state column in the schedule")
+    target_soc_kwh: float = Field(description="the state of charge it must hold at its departure, kWh, as solved")
+    target_requested_kwh: float | None = Field(
+        default=None, description="the target asked for, where it was out of reach from the carried state (else null)"
+    )
+    soc_at_departure_kwh: float | None = Field(
+        description="the schedule's state of charge at the departure, kWh; null when it departs after the window"
+    )
+    met: bool | None = Field(
+        description="the requested target is held at the departure (null: it departs after the window)"
+    )
+
+
 class AgentSchedule(AgentResult):
     """One agent's schedule at the competitive equilibrium (a building: u is cooling kWh, x indoor °C)."""
 
@@ -118,6 +137,11 @@ class AgentSchedule(AgentResult):
         "minor unit; > 0 the community pays the building, < 0 the building pays"
     )
     payment_total: str = Field(description="Σ_t of payments, currency (decimal string): exactly the sum of them")
+    sessions: list[SessionOutcome] | None = Field(
+        default=None,
+        exclude_if=lambda v: v is None,
+        description="an EV: its charging sessions in the window, each met or missed (absent for other agents)",
+    )
 
 
 class CappedAgent(BaseModel):

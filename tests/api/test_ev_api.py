@@ -84,6 +84,10 @@ def test_an_ev_charges_only_while_plugged_in_and_reaches_each_target_by_its_depa
     assert x[7, 0] >= 40.0 - 1e-6  # the first session's target at its departure, 07:00
     assert np.all(x <= 60.0 + 1e-7)
     np.testing.assert_allclose(ev["resource_use"], u.sum(axis=1), atol=1e-9)  # the charger's kWh
+    first, evening = ev["sessions"]  # each session met or missed, as a coordinator reads the run
+    assert first["column"] == 0 and first["met"] is True and first["soc_at_departure_kwh"] == pytest.approx(x[7, 0])
+    assert evening["departure"] == "2026-07-02T06:00:00Z" and evening["met"] is None  # after the window
+    assert "sessions" not in next(a for a in run["agents"] if a["name"] == "supplier")
     snapshot = assert_run_certifies(client, run)
     mine = next(a for a in snapshot.inputs.agents if a.name == "ev")
     assert mine.x0_source == "session" and mine.x0 == [20.0, 25.0]
@@ -120,6 +124,9 @@ def test_an_ev_charges_only_while_plugged_in_and_reaches_each_target_by_its_depa
     assert latest.device is not None and latest.device["sessions"][0]["target_requested_kwh"] == 45.0
     u3 = np.array(_ev(third.json())["inputs"])[:, 0]
     np.testing.assert_allclose(u3[:2], 7.4, atol=2e-3)  # 1 Wh short of full
+    (missed,) = _ev(third.json())["sessions"]
+    assert missed["met"] is False and missed["target_requested_kwh"] == 45.0
+    assert missed["soc_at_departure_kwh"] == pytest.approx(missed["target_soc_kwh"], abs=1e-6)
     assert third.json()["certificate"]["certified"]
 
 
