@@ -9,7 +9,7 @@ worker thread (``Caller.read``), never on the event loop.
 
 from __future__ import annotations
 
-from datetime import datetime, timedelta, tzinfo
+from datetime import UTC, datetime, timedelta, tzinfo
 from zoneinfo import ZoneInfo
 
 from sqlalchemy.orm import Session
@@ -31,13 +31,18 @@ from service.schemas import (
     DashboardAgent,
     DashboardMoney,
     DashboardRead,
+    EvSessionRead,
     GridMoney,
     MoneyPeriod,
     RunRead,
     RunSummary,
     Viewer,
 )
+from service.schemas.agents import AgentKind
 from service.store.models import Community, utcnow
+
+#: an agent's device description's key → its kind on the dashboard
+KINDS: dict[str, AgentKind] = {"battery": "battery", "heat_pump": "heat_pump", "ev": "ev"}
 
 #: how many recent runs the dashboard lists
 RECENT_RUNS = 10
@@ -206,12 +211,18 @@ def dashboard_data(session: Session, p: Principal, community_id: int) -> Dashboa
     recent = runs.list_runs(session, p, community_id, repo.RunQuery(limit=RECENT_RUNS))
     latest = runs.latest_succeeded_run(session, p, community_id)
     forecasts = repo.latest_forecasts(session, community_id)
+    members = [a for a in repo.list_agents(session, community_id) if can_see_agent(p, a.id)]
+    now = utcnow()
+    evs = [a.id for a in members if a.device is not None and "ev" in a.device]
+    ever = datetime.max.replace(tzinfo=UTC)  # the sessions known now (none replaced), not yet ended
+    plugged = repo.sessions_overlapping(session, evs, start=now, end=ever, as_of=ever)
     agents = []
-    for a in repo.list_agents(session, community_id):
-        if not can_see_agent(p, a.id):
-            continue
+    for a in members:
         f = forecasts.get(a.id)
         norm = q_norm(a.q, a.q_matrix)
+        kind: AgentKind = (
+            "building" if a.building is not None else KINDS[next(iter(a.device))] if a.device else "matrices"
+        )
         agents.append(
             DashboardAgent(
                 id=a.id,
@@ -219,6 +230,8 @@ def dashboard_data(session: Session, p: Principal, community_id: int) -> Dashboa
                 q_norm=norm,
                 above_shaping_cap=c.cap_delta_max is not None and norm > c.cap_delta_max,
                 forecast=uploads.forecast_read(f) if f is not None else None,
+                kind=kind,
+                sessions=[EvSessionRead.model_validate(s) for s in plugged.get(a.id, [])] if a.id in evs else None,
             )
         )
     active = jobs.unfinished_jobs(session, p, community_id)

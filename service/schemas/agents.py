@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from datetime import datetime
-from typing import Annotated, Any
+from typing import Annotated, Any, Literal
 
 from pydantic import AliasChoices, BaseModel, ConfigDict, Field, model_validator
 
@@ -150,6 +150,8 @@ class BuildingUpdate(_Request):
 
 #: the descriptions an agent may register with instead of its matrices
 DESCRIBED = ("building", "battery", "heat_pump", "ev")
+#: how an agent registered: its matrices, or one of :data:`DESCRIBED`
+AgentKind = Literal["matrices", "building", "battery", "heat_pump", "ev"]
 
 
 class AgentCreate(_Request):

@@ -8,10 +8,11 @@ from typing import Literal
 from pydantic import BaseModel, Field
 
 from service.schemas._common import RunStatus
+from service.schemas.agents import AgentKind
 from service.schemas.alerts import AlertRead
 from service.schemas.clearing import RunRead
 from service.schemas.communities import CommunityRead
-from service.schemas.forecasts import ForecastRead
+from service.schemas.forecasts import EvSessionRead, ForecastRead
 from service.schemas.shaping import JobRead
 
 
@@ -30,6 +31,12 @@ class DashboardAgent(BaseModel):
     q_norm: float = Field(description="‖Q‖₂ (q for Q = q·I), the quantity the shaping cap δ_max bounds")
     above_shaping_cap: bool = Field(description="q_norm > δ_max: the agent is cleared at the shaping cap")
     forecast: ForecastRead | None = Field(description="the latest forecast version (the one in use), if any")
+    kind: AgentKind = Field(
+        default="matrices", description="how the agent registered: its matrices, a building, or a device"
+    )
+    sessions: list[EvSessionRead] | None = Field(
+        default=None, description="an EV: its charging sessions not yet ended, the next first (null for other agents)"
+    )
 
 
 class RunSummary(BaseModel):

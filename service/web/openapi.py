@@ -713,7 +713,15 @@ EXAMPLES: dict[str, Any] = {
     "JobProgress": PROGRESS,
     "JobRead": JOB,
     "Viewer": {"role": "agent", "agent_id": 4},
-    "DashboardAgent": {"id": 4, "name": "b1", "q_norm": 0.024, "above_shaping_cap": False, "forecast": FORECAST},
+    "DashboardAgent": {
+        "id": 4,
+        "name": "b1",
+        "q_norm": 0.024,
+        "above_shaping_cap": False,
+        "forecast": FORECAST,
+        "kind": "matrices",
+        "sessions": None,
+    },
     "RunSummary": {
         "id": 7,
         "status": "succeeded",

@@ -6,12 +6,14 @@ the sessions, not by the service), and a session under way carried from one wind
 from __future__ import annotations
 
 import json
+from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pytest
 
+from service import clock
 from service.bridge import Snapshot
 
 from .support import ROOT, AppClient, Community, assert_problem, assert_run_certifies, create_community, row_counts
@@ -196,3 +198,19 @@ def test_ev_sessions_refuse_what_one_car_cannot_do(client: AppClient, db_path: P
     assert row_counts(db_path) == before
     r = client.patch(f"/communities/{c.id}/agents/{aid}", json={"A": [[0.5]]}, token=token)
     assert r.status_code == 422 and "an EV" in r.json()["detail"]
+
+
+def test_the_dashboard_says_what_each_agent_is_and_an_evs_next_session(client: AppClient) -> None:
+    c, aid, token = _garage(client)
+    assert client.put(f"/communities/{c.id}/agents/{aid}/sessions", json={"sessions": SESSIONS}, token=token).is_success
+    noon = clock.ManualClock(datetime(2026, 7, 1, 12, 0, tzinfo=UTC))  # the morning session is over
+    previous = clock.use(noon)
+    try:
+        data = client.get(f"/communities/{c.id}/dashboard/data").json()
+    finally:
+        clock.use(previous)
+    kinds = {a["name"]: a["kind"] for a in data["agents"]}
+    assert kinds == {"ev": "ev", "supplier": "matrices"}
+    ev = next(a for a in data["agents"] if a["name"] == "ev")
+    assert [s["arrival"] for s in ev["sessions"]] == ["2026-07-01T18:00:00Z"]
+    assert next(a for a in data["agents"] if a["name"] == "supplier")["sessions"] is None

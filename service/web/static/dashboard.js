@@ -271,6 +271,17 @@
     return span;
   }
 
+  // a device's kind after its name; an EV's next charging session or "away"
+  function describeKind(a) {
+    const label = { battery: "battery", heat_pump: "heat pump", ev: "EV" }[a.kind];
+    if (!label) return "";
+    if (a.kind !== "ev") return ` (${label})`;
+    const next = a.sessions && a.sessions[0];
+    return next
+      ? ` (EV: plugged in ${when(next.arrival)} – ${when(next.departure)}, ${next.soc_at_arrival_kwh} → ${next.target_soc_kwh} kWh)`
+      : " (EV: no session ahead)";
+  }
+
   function renderCap(data) {
     const cap = data.community.shaping_cap;
     const stale = cap && cap.stale ? "; stale: recomputed before the next clearing" : "";
@@ -285,7 +296,8 @@
     const dmax = cap && cap.needed ? cap.delta_max : null;
     fill($("agents-table").tBodies[0], data.agents, (tr, a) => {
       tr.dataset.agent = a.name;
-      cell(tr, a.name);
+      tr.dataset.kind = a.kind;
+      cell(tr, a.name + describeKind(a));
       cell(tr, a.q_norm.toPrecision(4));
       const td = cell(tr, "");
       if (dmax) {
