@@ -5,7 +5,7 @@ from __future__ import annotations
 import functools
 import platform
 from importlib import metadata
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 from pydantic import Field
@@ -121,10 +121,14 @@ class Snapshot(_Frozen):
     def same_clearing(self) -> str:
         """SHA-256 of what the clearing solves, without when it was asked (``inputs.as_of``): two
         requests with equal keys would clear to the same prices, so the second joins the first."""
-        data = self.model_dump(mode="json")
-        data["inputs"].pop("as_of", None)
-        data["inputs"].pop("initial_prices", None)  # where the solve starts, not what it solves
-        return sha256_of(data)
+        return self.same_clearing_of(self.model_dump(mode="json"))
+
+    @staticmethod
+    def same_clearing_of(document: dict[str, Any]) -> str:
+        """:meth:`same_clearing` of a snapshot's JSON document (``model_dump(mode="json")``), which it
+        leaves unchanged."""
+        inputs = {k: v for k, v in document["inputs"].items() if k not in ("as_of", "initial_prices")}
+        return sha256_of({**document, "inputs": inputs})
 
     def with_cap(self, cap: ShapingCap) -> Snapshot:
         """The same inputs under another cap (a recomputed δ_max)."""

@@ -24,6 +24,8 @@ the quantity and the first interval without it); nothing is invented.
 from __future__ import annotations
 
 import math
+import threading
+from collections import OrderedDict
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from datetime import datetime, timedelta
@@ -179,24 +181,29 @@ def _offset(
     return values, None
 
 
+def _registered(agent: Agent) -> dict[str, Any]:
+    """An agent's fields as registered (its x0, no forecast), as :class:`AgentInput` takes them."""
+    record = agent.building
+    return {
+        "id": agent.id,
+        "name": agent.name,
+        "A": agent.a_matrix,
+        "B": agent.b_matrix,
+        "H": agent.h_matrix,
+        "R": agent.r_matrix,
+        "x0": agent.x0,
+        "q": agent.q,
+        "Q": agent.q_matrix,
+        "forecast": None,
+        "building": None if record is None else record["building"],
+        "device": agent.device,
+        "tracking": None if record is None else {"x_ref": record["x_ref"], "offset": record["offset"]},
+    }
+
+
 def agent_input(agent: Agent) -> AgentInput:
     """An agent as registered (its x0, no forecast): the window's values are filled in by freezing."""
-    record = agent.building
-    return AgentInput(
-        id=agent.id,
-        name=agent.name,
-        A=agent.a_matrix,
-        B=agent.b_matrix,
-        H=agent.h_matrix,
-        R=agent.r_matrix,
-        x0=agent.x0,
-        q=agent.q,
-        Q=agent.q_matrix,
-        forecast=None,
-        building=None if record is None else record["building"],
-        device=agent.device,
-        tracking=None if record is None else Tracking(x_ref=record["x_ref"], offset=record["offset"]),
-    )
+    return AgentInput.model_validate(_registered(agent))
 
 
 @dataclass(frozen=True)
@@ -230,6 +237,36 @@ class Solved:
         return Solved([[1.0]], [self.B[j]], None, self.inputs, [[x[j]] for x in self.states])
 
 
+class _SolvedRuns:
+    """The last few succeeded runs' prices and agents as solved (:meth:`_FirmRuns._of`), shared by
+    the windows frozen in this process: a succeeded run's documents never change, and every window
+    of a community after it reads the same one (megabytes of JSON for a large community).  Keyed by
+    the database, the run's id and when it finished, so another database never meets an entry."""
+
+    def __init__(self, size: int) -> None:
+        self.size = size
+        self._runs: OrderedDict[tuple[str, int, datetime | None], tuple[list[float], dict[int, Solved]]] = OrderedDict()
+        self._lock = threading.Lock()
+
+    def get(self, key: tuple[str, int, datetime | None]) -> tuple[list[float], dict[int, Solved]] | None:
+        with self._lock:
+            found = self._runs.get(key)
+            if found is not None:
+                self._runs.move_to_end(key)
+            return found
+
+    def put(self, key: tuple[str, int, datetime | None], value: tuple[list[float], dict[int, Solved]]) -> None:
+        with self._lock:
+            self._runs[key] = value
+            while len(self._runs) > self.size:
+                self._runs.popitem(last=False)
+
+
+#: how many succeeded runs' documents a process keeps parsed (the latest of a few large communities)
+SOLVED_RUNS_KEPT = 4
+_solved_runs = _SolvedRuns(SOLVED_RUNS_KEPT)
+
+
 class _FirmRuns:
     """The succeeded runs whose window began before T and reaches it (latest window first), each
     read once however many agents ask, and only when asked: a run's snapshot and outcome hold
@@ -244,6 +281,9 @@ class _FirmRuns:
 
     def _of(self, run: ClearingRun) -> tuple[list[float], dict[int, Solved]]:
         """The run's prices and, by agent id, each agent as solved with its schedule (read once)."""
+        key = (str(self._session.get_bind().engine.url), run.id, run.finished_at)
+        if run.id not in self._read and (cached := _solved_runs.get(key)) is not None:
+            self._read[run.id] = cached
         if run.id not in self._read:
             prices: list[float] = []
             found: dict[int, Solved] = {}
@@ -257,6 +297,8 @@ class _FirmRuns:
                     offset = None if tracking is None else tracking["offset"]
                     found[a["id"]] = Solved(a["A"], a["B"], offset, r["inputs"], r["states"], a.get("device"))
             self._read[run.id] = (prices, found)
+            if results_text is not None:
+                _solved_runs.put(key, (prices, found))
         return self._read[run.id]
 
     def agent(self, run: ClearingRun, agent_id: int) -> Solved | None:
@@ -526,7 +568,7 @@ def freeze_inputs(
             "device": device,
             **(state or _x0(a, measured.get(a.id), community, window, firm, max_age)),
         }
-        agent = AgentInput.model_validate({**agent_input(a).model_dump(), **update})
+        agent = AgentInput.model_validate({**_registered(a), **update})  # validated once
         if state is not None:  # an EV's matrices are its window's, one state per session
             solved = agent.to_solver(interval_minutes=community.interval_minutes, horizon=window.intervals)
             agent = agent.model_copy(

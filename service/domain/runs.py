@@ -8,6 +8,7 @@ solver's market rules) and queues a ``clear`` job; the worker
 
 from __future__ import annotations
 
+import hashlib
 from dataclasses import dataclass
 from datetime import UTC, datetime, timedelta
 from typing import Any
@@ -25,6 +26,7 @@ from service.bridge import (
     ClearingOutcome,
     ClearPayload,
     Snapshot,
+    canonical_json,
     problem_from_solver_error,
     sha256_of,
 )
@@ -56,7 +58,7 @@ from service.schemas import (
     SessionOutcome,
     ShapingCapApplied,
 )
-from service.store.db import SessionFactory, unit_of_work
+from service.store.db import EncodedJSON, SessionFactory, unit_of_work
 from service.store.models import ClearingRun, Community, utcnow
 
 
@@ -94,6 +96,9 @@ class ClearSubmission:
     inputs_version: int | None
     #: an identical clearing still queued when the snapshot was frozen (its run id): joined
     pending_run_id: int | None
+    #: the snapshot as stored (its canonical JSON text, encoded once) and its SHA-256
+    document: str
+    snapshot_hash: str
 
 
 def prepare_clear(
@@ -135,19 +140,23 @@ def prepare_clear(
     if budget is not None:
         budget.require(inputs.cost(), what="the clearing")
     snapshot = Snapshot.build(inputs, shaping_cap(c), engine=engine)
-    same = snapshot.same_clearing()
+    document = snapshot.model_dump(mode="json")  # once: the stored document, its hash and the joining key
+    same = Snapshot.same_clearing_of(document)
     pending_run_id = next(
         (
             r.id
             for r in repo.queued_runs(session, c.id)
             if r.job_id is not None
-            and r.delivery_intervals == w.delivery_intervals
+            # only a queued run of the same window can be the same clearing: its snapshot is read then
+            and (r.window_start, r.window_end, r.delivery_intervals) == (w.start, w.end, w.delivery_intervals)
             and Snapshot.model_validate(r.snapshot).same_clearing() == same
         ),
         None,
     )
     current = c.inputs_version if as_of is None else None  # as of earlier: not today's inputs
-    return ClearSubmission(c.id, w, snapshot, current, pending_run_id)
+    text = canonical_json(document)
+    digest = hashlib.sha256(text.encode("utf-8")).hexdigest()  # = snapshot.sha256()
+    return ClearSubmission(c.id, w, snapshot, current, pending_run_id, text, digest)
 
 
 def enqueue_clear(
@@ -175,7 +184,7 @@ def enqueue_clear(
     require_queue_room(session, max_queued)
     require_community_quota(session, c.id, max_queued_per_community)
     job = queue.enqueue(session, kind=JobKind.CLEAR, community_id=c.id, payload={}, inputs_version=sub.inputs_version)
-    w, snapshot = sub.window, sub.snapshot
+    w = sub.window
     run = repo.add_run(
         session,
         ClearingRun(
@@ -187,10 +196,11 @@ def enqueue_clear(
             window_end=w.end,
             window_intervals=w.intervals,
             delivery_intervals=w.delivery_intervals,
-            snapshot=snapshot.model_dump(mode="json"),
-            snapshot_hash=snapshot.sha256(),
+            snapshot=EncodedJSON(sub.document),
+            snapshot_hash=sub.snapshot_hash,
         ),
     )
+    repo.expire(session, run, "snapshot")  # read back as the document it stores, when used
     job.payload = ClearPayload(clearing_run_id=run.id).model_dump(mode="json")
     repo.flush(session)
     if idempotency is not None:

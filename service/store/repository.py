@@ -5,6 +5,8 @@ Functions take a Session, flush when they write, never commit.
 
 from __future__ import annotations
 
+import threading
+from collections import OrderedDict
 from collections.abc import Sequence
 from dataclasses import dataclass
 from datetime import datetime, timedelta
@@ -12,6 +14,7 @@ from typing import Any, Literal
 
 from sqlalchemy import Text, and_, cast, delete, func, or_, select, text, update
 from sqlalchemy.orm import Session, defer
+from sqlalchemy.orm.attributes import set_committed_value
 
 from service.enums import JobStatus
 from service.store.db import EncodedJSON
@@ -241,12 +244,63 @@ def list_forecasts(session: Session, agent_id: int, quantity: str = "pv_excess_k
     ).all()
 
 
+class _UploadValues:
+    """The decoded values of uploads, least recently used dropped past ``limit`` values in all.
+    An upload row is never changed (a new upload is a new row, and ids are never reused), so its
+    values read once serve every later window of its process: decoding them was most of what
+    freezing a large community's window held the interpreter for.  An entry is keyed by the
+    database and by the row's id, agent, version and recording time, so that another database
+    (a test's, say) never meets an entry of the first."""
+
+    def __init__(self, limit: int) -> None:
+        self.limit = limit
+        self._values: OrderedDict[tuple[Any, ...], list[Any]] = OrderedDict()
+        self._size = 0
+        self._lock = threading.Lock()
+
+    def fill(self, session: Session, rows: Sequence[Forecast]) -> list[Forecast]:
+        """Set each row's values (loaded deferred) from the cache, reading only the missing ones; the
+        rows with values (one deleted meanwhile has none)."""
+        where = str(session.get_bind().engine.url)
+        keys = {f.id: (where, f.id, f.agent_id, f.version, f.recorded_at) for f in rows}
+        known: dict[int, list[Any]] = {}
+        with self._lock:
+            for i, key in keys.items():
+                if key in self._values:
+                    known[i] = self._values[key]
+                    self._values.move_to_end(key)
+        missing = [i for i in keys if i not in known]
+        for chunk in range(0, len(missing), 500):
+            ids = missing[chunk : chunk + 500]
+            found = session.execute(select(Forecast.id, Forecast.supply_kwh).where(Forecast.id.in_(ids)))
+            known.update((i, values) for i, values in found)
+        with self._lock:
+            for i in missing:
+                if i in known and keys[i] not in self._values:
+                    self._values[keys[i]] = known[i]
+                    self._size += len(known[i])
+            while self._size > self.limit and self._values:
+                _, dropped = self._values.popitem(last=False)
+                self._size -= len(dropped)
+        kept = [f for f in rows if f.id in known]
+        for f in kept:
+            set_committed_value(f, "supply_kwh", known[f.id])
+        return kept
+
+
+#: at most this many values of uploads are kept decoded in a process (~ 50 MB)
+UPLOAD_VALUES_CACHED = 2_000_000
+_upload_values = _UploadValues(UPLOAD_VALUES_CACHED)
+
+
 def uploads_overlapping(
     session: Session, community_id: int, quantity: str, *, start: datetime, end: datetime, as_of: datetime
 ) -> dict[int, list[Forecast]]:
-    """agent id → the uploads of ``quantity`` that overlap [start, end) and were recorded by ``as_of``."""
+    """agent id → the uploads of ``quantity`` that overlap [start, end) and were recorded by ``as_of``
+    (their values shared, read-only, with every other caller in the process)."""
     rows = session.scalars(
         select(Forecast)
+        .options(defer(Forecast.supply_kwh))
         .join(Agent, Agent.id == Forecast.agent_id)
         .where(
             Agent.community_id == community_id,
@@ -258,7 +312,7 @@ def uploads_overlapping(
         .order_by(Forecast.agent_id, Forecast.version)
     ).all()
     out: dict[int, list[Forecast]] = {}
-    for f in rows:
+    for f in _upload_values.fill(session, rows):
         out.setdefault(f.agent_id, []).append(f)
     return out
 
@@ -567,6 +621,11 @@ def list_changes(session: Session, community_id: int) -> Sequence[CommunityChang
 
 
 # --- clearing runs and shaping results -------------------------------------------------
+
+
+def expire(session: Session, row: Any, *attributes: str) -> None:
+    """Forget the row's ``attributes``: the next use reads them from the database."""
+    session.expire(row, list(attributes))
 
 
 def add_run(session: Session, run: ClearingRun) -> ClearingRun:
