@@ -21,7 +21,7 @@ import solver
 from service.config import Settings
 from service.domain.auth import Principal, hash_token, new_token, require_admin, require_enroller, require_self
 from service.domain.communities import active_community_or_404, community_or_404
-from service.domain.inputs import agent_input, default_start, iso_utc
+from service.domain.inputs import agent_fields, agent_input, default_start, iso_utc
 from service.problems import ProblemError, limit_exceeded, not_found
 from service.schemas import (
     AgentChangeRead,
@@ -59,20 +59,6 @@ def enforce_cap(community: Community, *, q: float | None, Q: list[Any] | None) -
             delta_max=check.cap,
             method=community.cap_method,
         )
-
-
-def agent_fields(agent: Agent) -> dict[str, Any]:
-    """An agent row under the solver's field names."""
-    return {
-        "name": agent.name,
-        "A": agent.a_matrix,
-        "B": agent.b_matrix,
-        "H": agent.h_matrix,
-        "R": agent.r_matrix,
-        "x0": agent.x0,
-        "q": agent.q,
-        "Q": agent.q_matrix,
-    }
 
 
 def building_description(spec: dict[str, Any]) -> dict[str, Any]:

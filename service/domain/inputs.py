@@ -181,11 +181,9 @@ def _offset(
     return values, None
 
 
-def _registered(agent: Agent) -> dict[str, Any]:
-    """An agent's fields as registered (its x0, no forecast), as :class:`AgentInput` takes them."""
-    record = agent.building
+def agent_fields(agent: Agent) -> dict[str, Any]:
+    """An agent row under the solver's field names."""
     return {
-        "id": agent.id,
         "name": agent.name,
         "A": agent.a_matrix,
         "B": agent.b_matrix,
@@ -194,6 +192,15 @@ def _registered(agent: Agent) -> dict[str, Any]:
         "x0": agent.x0,
         "q": agent.q,
         "Q": agent.q_matrix,
+    }
+
+
+def _registered(agent: Agent) -> dict[str, Any]:
+    """An agent's fields as registered (its x0, no forecast), as :class:`AgentInput` takes them."""
+    record = agent.building
+    return {
+        "id": agent.id,
+        **agent_fields(agent),
         "forecast": None,
         "building": None if record is None else record["building"],
         "device": agent.device,
