@@ -416,6 +416,13 @@ def test_an_ev_with_two_sessions_clears_as_its_two_sessions_side_by_side() -> No
         if s["departure"] <= N:
             assert x[s["departure"], k] >= s["target_soc_kwh"] - 1e-7
     np.testing.assert_allclose(one.agents[0].resource_use, u.sum(axis=1), atol=1e-12)
+    # a scenario file's "ev" object is the same agent
+    from solver.devices import device_from_dict
+
+    described = {k: v for k, v in common.items() if k != "horizon"} | {"sessions": ordered}
+    same = device_from_dict("ev", "ev", described, horizon=N)
+    np.testing.assert_array_equal(same.B, ev.B)
+    np.testing.assert_array_equal(same.u_max, ev.u_max)
     # away all window: one state, nothing drawn
     away = solver.ev_agent("ev", sessions=[], **common)
     idle = solver.clear(Market(agents=(away, *buildings), horizon=N), engine="interior")
