@@ -317,10 +317,12 @@ class ClearHandler:
             snapshot = Snapshot.build(priced, snapshot.shaping_cap, engine=snapshot.engine)
         cap = snapshot.shaping_cap
         if cap is not None and cap.is_stale_for(snapshot.inputs):
-            # the inputs δ_max was computed from changed: recompute it with the method last used
+            # the inputs δ_max was computed from changed: recompute it with the method last used, or
+            # with the safe search where devices joined (the one method stated for their bounds)
+            method = cap.method if not snapshot.inputs.has_devices else ShapingMethod.SAFE
             try:
                 recomputed = compute_cap(
-                    snapshot.inputs, cap.method, ctx, steps=None, phase="recomputing cap", unreachable=cap.unreachable
+                    snapshot.inputs, method, ctx, steps=None, phase="recomputing cap", unreachable=cap.unreachable
                 )
             except solver.SolverError as exc:
                 window = (snapshot.inputs.community.start, snapshot.inputs.community.interval_minutes)

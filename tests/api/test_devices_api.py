@@ -12,7 +12,17 @@ import pytest
 
 from service.bridge import Snapshot
 
-from .support import ROOT, AppClient, Community, assert_problem, assert_run_certifies, create_community, row_counts
+from .support import (
+    PAPER,
+    ROOT,
+    AppClient,
+    Community,
+    assert_problem,
+    assert_run_certifies,
+    create_community,
+    paper_community,
+    row_counts,
+)
 
 MICROGRID = json.loads((ROOT / "examples" / "microgrid.json").read_text(encoding="utf-8"))
 BATTERY = {
@@ -141,6 +151,25 @@ def test_delta_max_of_a_battery_community_is_the_safe_search_and_its_cap_keeps_t
     assert run["shaping_cap"]["recomputed"] is False
     threshold = MICROGRID["price_threshold"]
     assert max(run["prices"]) <= threshold * (1 + 1e-6)
+
+
+def test_a_bisection_cap_is_found_again_by_the_safe_search_when_a_battery_joins(client: AppClient) -> None:
+    """A community's cap computed by bisection before any device: once a battery joins, the next
+    clearing recomputes the stale cap by the safe search (the one method stated for bounds) instead
+    of refusing to clear, says so in the run, and keeps λ†; the community's cap is the new one."""
+    c = paper_community(client)
+    r = client.post(f"/admin/communities/{c.id}/delta-max", json={"method": "bisection"})
+    assert r.status_code == 200 and r.json()["applied"] is True, r.text
+    r = client.post(f"/communities/{c.id}/agents", json={"name": "battery", "battery": BATTERY}, token=c.enrollment_key)
+    assert r.status_code == 201, r.text
+    run = client.post("/clear", json={"community_id": c.id}).json()
+    assert run["status"] == "succeeded", run
+    cap = run["shaping_cap"]
+    assert cap["recomputed"] is True and cap["method"] == "safe" and cap["delta_max"] is not None
+    assert max(run["prices"]) <= PAPER["price_threshold"] * (1 + 1e-6) and run["within_threshold"] is True
+    community = client.get(f"/communities/{c.id}").json()
+    assert community["shaping_cap"]["method"] == "safe"
+    assert community["shaping_cap"]["delta_max"] == pytest.approx(cap["delta_max"])
 
 
 HEAT_PUMP = {
