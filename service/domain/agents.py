@@ -153,35 +153,17 @@ def _register_building(session: Session, c: Community, body: AgentCreate) -> Age
     return AgentCreated(**agent_read(session, a).model_dump(), token=token)
 
 
-def _register_battery(session: Session, c: Community, body: AgentCreate) -> AgentCreated:
-    """A home battery from its description: its matrices now, its bounds for each window it is cleared in."""
-    assert body.battery is not None
-    spec = body.battery.model_dump()
-    derived = bridge.derive_battery(body.name, spec, horizon=c.horizon, interval_minutes=c.interval_minutes)
-    # the battery's Q = q·I is its state-of-charge preference
-    a, token = _add_described(session, c, body.name, derived, derived.q, device={"battery": spec})
-    return AgentCreated(**agent_read(session, a).model_dump(), token=token)
+#: a device's description → its matrices now and its q (Q = q·I: a battery's or an EV's weight of its
+#: state of charge, a heat pump's comfort weight); each window derives its bounds (a heat pump's COP
+#: from its ambient uploads, an EV's matrices from its sessions) again
+DERIVE = {"battery": bridge.derive_battery, "heat_pump": bridge.derive_heat_pump, "ev": bridge.derive_ev}
 
 
-def _register_heat_pump(session: Session, c: Community, body: AgentCreate) -> AgentCreated:
-    """A heat-pump building from its description: its matrices now; its ambient, COP, bounds and offset for
-    each window it is cleared in (from its ambient uploads)."""
-    assert body.heat_pump is not None
-    spec = body.heat_pump.model_dump()
-    derived = bridge.derive_heat_pump(body.name, spec, horizon=c.horizon, interval_minutes=c.interval_minutes)
-    # its Q = q·I is its comfort weight around the setpoint
-    a, token = _add_described(session, c, body.name, derived, derived.q, device={"heat_pump": spec})
-    return AgentCreated(**agent_read(session, a).model_dump(), token=token)
-
-
-def _register_ev(session: Session, c: Community, body: AgentCreate) -> AgentCreated:
-    """An EV and its charger from their description: one state of charge while the car is away; each
-    window's matrices and bounds come from the sessions it uploads (``PUT …/sessions``)."""
-    assert body.ev is not None
-    spec = body.ev.model_dump()
-    derived = bridge.derive_ev(body.name, spec, horizon=c.horizon, interval_minutes=c.interval_minutes)
-    # its Q = q·I is its weight of the state of charge around each session's target
-    a, token = _add_described(session, c, body.name, derived, derived.q, device={"ev": spec})
+def _register_device(session: Session, c: Community, body: AgentCreate, kind: str) -> AgentCreated:
+    """A device agent (``kind``: battery, heat_pump or ev) from its description."""
+    spec = getattr(body, kind).model_dump()
+    derived = DERIVE[kind](body.name, spec, horizon=c.horizon, interval_minutes=c.interval_minutes)
+    a, token = _add_described(session, c, body.name, derived, derived.q, device={kind: spec})
     return AgentCreated(**agent_read(session, a).model_dump(), token=token)
 
 
@@ -225,12 +207,9 @@ def register_agent(
             )
     if body.building is not None:
         return _register_building(session, c, body)
-    if body.battery is not None:
-        return _register_battery(session, c, body)
-    if body.heat_pump is not None:
-        return _register_heat_pump(session, c, body)
-    if body.ev is not None:
-        return _register_ev(session, c, body)
+    for kind in DERIVE:
+        if getattr(body, kind) is not None:
+            return _register_device(session, c, body, kind)
     fields = body.model_dump()
     check_dimensions(fields, limits)
     bridge.validate_agent(fields, horizon=c.horizon)

@@ -9,7 +9,7 @@ worker thread (``Caller.read``), never on the event loop.
 
 from __future__ import annotations
 
-from datetime import UTC, datetime, timedelta, tzinfo
+from datetime import datetime, timedelta, tzinfo
 from zoneinfo import ZoneInfo
 
 from sqlalchemy.orm import Session
@@ -214,8 +214,7 @@ def dashboard_data(session: Session, p: Principal, community_id: int) -> Dashboa
     members = [a for a in repo.list_agents(session, community_id) if can_see_agent(p, a.id)]
     now = utcnow()
     evs = [a.id for a in members if a.device is not None and "ev" in a.device]
-    ever = datetime.max.replace(tzinfo=UTC)  # the sessions known now (none replaced), not yet ended
-    plugged = repo.sessions_overlapping(session, evs, start=now, end=ever, as_of=ever)
+    plugged = repo.current_sessions(session, evs, since=now)
     agents = []
     for a in members:
         f = forecasts.get(a.id)

@@ -526,7 +526,7 @@ def list_sessions(session: Session, p: Principal, community_id: int, agent_id: i
     require_self(p, community_id, agent_id)
     a = agent_or_404(session, community_id, agent_id)
     _ev_or_422(a)
-    rows = repo.list_sessions(session, a.id, since=utcnow())
+    rows = repo.current_sessions(session, [a.id], since=utcnow()).get(a.id, [])
     return EvSessionsRead(agent_id=a.id, sessions=[EvSessionRead.model_validate(r) for r in rows])
 
 

@@ -470,12 +470,10 @@ def sessions_overlapping(
     return out
 
 
-def list_sessions(session: Session, agent_id: int, *, since: datetime | None = None) -> Sequence[EvSession]:
-    """The agent's sessions known now (none replaced) departing after ``since``, by arrival."""
-    query = select(EvSession).where(EvSession.agent_id == agent_id, EvSession.replaced_at.is_(None))
-    if since is not None:
-        query = query.where(EvSession.departure > since)
-    return session.scalars(query.order_by(EvSession.arrival)).all()
+def current_sessions(session: Session, agent_ids: Sequence[int], *, since: datetime) -> dict[int, list[EvSession]]:
+    """agent id → its sessions known now (none replaced) that end after ``since``, by arrival."""
+    ever = datetime.max.replace(tzinfo=since.tzinfo)
+    return sessions_overlapping(session, agent_ids, start=since, end=ever, as_of=ever)
 
 
 def queued_runs(session: Session, community_id: int, limit: int = 100) -> Sequence[ClearingRun]:
