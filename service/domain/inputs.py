@@ -446,8 +446,8 @@ def _ev_window(
         return {"device": device, "x0": list(agent.x0), "x0_source": "registration"}
     first_session = sessions[0]
     here = {"x0": [first_session["soc_at_arrival_kwh"]], "x0_source": "session", "x0_from": str(first_session["id"])}
-    if datetime.fromisoformat(first_session["arrival_at"]) < start:  # under way at T
-        arrived = datetime.fromisoformat(first_session["arrival_at"])
+    arrived = datetime.fromisoformat(first_session["arrival_at"])
+    if arrived < start:  # under way at T
         since = measured if measured is not None and measured.at >= arrived else None
 
         def solved_of(run: ClearingRun) -> Solved | None:
@@ -465,7 +465,8 @@ def _ev_window(
         # from a state carried or measured below the plan, the target may be out of reach by the
         # departure: the session then charges at full power to what it can reach (1 Wh short of it,
         # so that the bound keeps an interior), and the frozen session records what was asked
-        hours = first_session["departure"] * community.interval_minutes / 60.0
+        plugged = first_session["departure"] - max(first_session["arrival"], 0)
+        hours = plugged * community.interval_minutes / 60.0
         reach = x0[0] + float(spec["charge_efficiency"]) * float(spec["max_charge_kw"]) * hours
         if first_session["target_soc_kwh"] > reach - REACH_MARGIN_KWH:
             sessions[0] = {
