@@ -100,10 +100,12 @@ def _submit(factory: db.SessionFactory, community_id: int, n: int) -> list[int]:
         return out
 
 
-def _worker(database: Path | str, workdir: Path, name: str) -> Process:
+def _worker(database: Path | str, workdir: Path, name: str, *, solve_pool: bool = True) -> Process:
+    """``microclear worker --threads 1``; ``solve_pool=False``: its solves on its own thread."""
+    isolate = {} if solve_pool else {"MICROCLEAR_ISOLATE_SOLVES": "false"}
     return Process(
         ["worker", "--threads", "1"],
-        env=service_env(database, ADMIN, **WORKER_ENV),
+        env=service_env(database, ADMIN, **WORKER_ENV, **isolate),
         cwd=workdir,
         log=workdir / f"{name}.log",
     )
@@ -152,7 +154,9 @@ def test_faults_kill_9_workers_repeatedly_loses_and_duplicates_nothing(
     cid = _tiny_community(factory)
     rng = random.Random(6)
     names = [f"w{i}" for i in range(3)]
-    procs = {n: _worker(database, tmp_path, f"{n}-0") for n in names}
+    # the subject is the worker's leases, not its solve processes: these 27 workers solve on their own
+    # threads (a solve pool's forkserver doubles a start's CPU); the workers of the tests below have pools
+    procs = {n: _worker(database, tmp_path, f"{n}-0", solve_pool=False) for n in names}
     born = dict.fromkeys(names, time.monotonic())
     logs = [tmp_path / f"{n}-0.log" for n in names]
     job_ids: list[int] = []
@@ -169,7 +173,7 @@ def test_faults_kill_9_workers_repeatedly_loses_and_duplicates_nothing(
                 kills += 1
                 log = tmp_path / f"{victim}-{kills}.log"
                 logs.append(log)
-                procs[victim] = _worker(database, tmp_path, log.stem)
+                procs[victim] = _worker(database, tmp_path, log.stem, solve_pool=False)
                 born[victim] = time.monotonic()
             time.sleep(rng.uniform(0.05, 0.35))
         counts = _wait_done(factory, len(job_ids), timeout=120)

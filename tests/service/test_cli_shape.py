@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 from pathlib import Path
 from typing import Any
 
@@ -12,6 +10,7 @@ import pytest
 
 import solver
 from service.cli import main
+from tests.cli import run_cli
 from tests.conftest import EXAMPLES
 from tests.solver.audit import audit_market
 
@@ -60,12 +59,9 @@ def test_cli_shape_defaults_to_the_safe_search_and_its_cap_is_affordable(
     }
 
 
-@pytest.mark.slow  # a `microclear` subprocess
 def test_cli_shape_default_prints_one_verification_line() -> None:
     """The real command, as a user runs it: the safe cap, λ̄* and one line saying how it was verified."""
-    proc = subprocess.run(
-        [sys.executable, "-m", "service.cli", "shape", PAPER], capture_output=True, text=True, timeout=120
-    )
+    proc = run_cli("shape", PAPER)
     assert proc.returncode == 0, proc.stderr
     lines = proc.stdout.strip().splitlines()
     assert lines[0].startswith("δ_max = 0.0240151") and "by safe" in lines[0]

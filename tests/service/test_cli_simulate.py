@@ -3,21 +3,14 @@
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
 
+from tests.cli import run_cli
 from tests.conftest import EXAMPLES
 
 MICROGRID = str(EXAMPLES / "microgrid.json")
-
-
-def run_cli(*args: str) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(
-        [sys.executable, "-m", "service.cli", *args], capture_output=True, text=True, timeout=120, check=False
-    )
 
 
 def test_cli_simulate_json_stitches_one_committed_price_per_interval(tmp_path: Path) -> None:

@@ -4,15 +4,10 @@ from __future__ import annotations
 
 import csv
 import json
-import subprocess
-import sys
 from pathlib import Path
 
+from tests.cli import run_cli
 from tests.conftest import EXAMPLES
-
-
-def _cli(*args: str) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([sys.executable, "-m", "service.cli", *args], capture_output=True, text=True, timeout=120)
 
 
 def _scenario(tmp_path: Path, **extra: object) -> Path:
@@ -24,7 +19,7 @@ def _scenario(tmp_path: Path, **extra: object) -> Path:
 
 def test_clear_table_has_the_time_column_in_the_scenario_offset(tmp_path: Path) -> None:
     path = _scenario(tmp_path, start="2025-06-01T00:00:00+02:00", interval_minutes=30)
-    proc = _cli("clear", str(path), "--csv", str(tmp_path / "p.csv"))
+    proc = run_cli("clear", str(path), "--csv", str(tmp_path / "p.csv"))
     assert proc.returncode == 0, proc.stderr
     lines = proc.stdout.splitlines()
     assert lines[0].split() == ["interval", "time", "price", "demand", "supply", "binding"]
@@ -37,11 +32,11 @@ def test_clear_table_has_the_time_column_in_the_scenario_offset(tmp_path: Path) 
 
 
 def test_clear_table_without_start_has_no_time_column(tmp_path: Path) -> None:
-    proc = _cli("clear", str(EXAMPLES / "paper_finite.json"))
+    proc = run_cli("clear", str(EXAMPLES / "paper_finite.json"))
     assert proc.returncode == 0, proc.stderr
     assert proc.stdout.splitlines()[0].split() == ["interval", "price", "demand", "supply", "binding"]
 
 
 def test_clear_rejects_a_start_without_offset(tmp_path: Path) -> None:
-    proc = _cli("clear", str(_scenario(tmp_path, start="2025-06-01T00:00:00")))
+    proc = run_cli("clear", str(_scenario(tmp_path, start="2025-06-01T00:00:00")))
     assert proc.returncode == 2 and "UTC offset" in proc.stderr

@@ -6,8 +6,6 @@ import csv
 import itertools
 import json
 import re
-import subprocess
-import sys
 from collections.abc import Iterable
 from datetime import UTC, datetime, timedelta
 from pathlib import Path
@@ -21,6 +19,7 @@ from matplotlib.patches import Rectangle
 
 import solver
 from service.domain import charts as plots
+from tests.cli import run_cli
 from tests.conftest import EXAMPLES
 
 #: a line's colour as charts.agent_colours gives it (matplotlib types get_color() as any ColorType)
@@ -160,7 +159,7 @@ def test_cli_clear_of_an_infinite_horizon_shows_zero_after_and_certified(tmp_pat
     assert expected is not None and expected["certified"] is True
     k = expected["zero_after"]
     svg = tmp_path / "inf.svg"
-    proc = _cli("clear", str(EXAMPLES / "paper_infinite_s1.json"), "--plot", str(svg))
+    proc = run_cli("clear", str(EXAMPLES / "paper_infinite_s1.json"), "--plot", str(svg))
     assert proc.returncode == 0, proc.stderr
     summary = proc.stdout.splitlines()[-1]
     assert summary.startswith(f"infinite horizon: certified; zero_after = {k} (λ*(t) = 0 for t > {k}")
@@ -229,14 +228,9 @@ def test_shaping_figure_marks_delta_max() -> None:
     assert list(np.asarray(tr.get_xdata(), dtype=float)) == [0.25, 0.5]
 
 
-def _cli(*args: str) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([sys.executable, "-m", "service.cli", *args], capture_output=True, text=True, timeout=120)
-
-
-@pytest.mark.slow  # a `microclear` subprocess
 def test_cli_clear_writes_plot_and_csv(tmp_path: Path) -> None:
     png, csv_path = tmp_path / "prices.png", tmp_path / "prices.csv"
-    proc = _cli("clear", str(EXAMPLES / "paper_finite.json"), "--plot", str(png), "--csv", str(csv_path), "--json")
+    proc = run_cli("clear", str(EXAMPLES / "paper_finite.json"), "--plot", str(png), "--csv", str(csv_path), "--json")
     assert proc.returncode == 0, proc.stderr
     prices = json.loads(proc.stdout)["prices"]
     assert png.read_bytes()[:4] == b"\x89PNG"
@@ -246,17 +240,15 @@ def test_cli_clear_writes_plot_and_csv(tmp_path: Path) -> None:
     assert [int(r["t"]) for r in rows] == list(range(6))
 
 
-@pytest.mark.slow  # a `microclear` subprocess
 def test_cli_plot_rejects_unknown_extension(tmp_path: Path) -> None:
-    proc = _cli("clear", str(EXAMPLES / "paper_finite.json"), "--plot", str(tmp_path / "p.gif"))
+    proc = run_cli("clear", str(EXAMPLES / "paper_finite.json"), "--plot", str(tmp_path / "p.gif"))
     assert proc.returncode == 2 and ".png or .svg" in proc.stderr
     assert not (tmp_path / "p.gif").exists()
 
 
-@pytest.mark.slow  # a `microclear` subprocess
 def test_cli_shape_plot_and_no_progress_bar_off_terminal(tmp_path: Path) -> None:
     svg = tmp_path / "shape.svg"
-    proc = _cli(
+    proc = run_cli(
         "shape", str(EXAMPLES / "paper_finite.json"), "--method", "bisection", "--steps", "8", "--plot", str(svg)
     )
     assert proc.returncode == 0, proc.stderr

@@ -4,8 +4,6 @@ from __future__ import annotations
 
 import copy
 import json
-import subprocess
-import sys
 from pathlib import Path
 from typing import Any
 
@@ -13,6 +11,7 @@ import numpy as np
 import pytest
 
 import solver
+from tests.cli import run_cli
 from tests.conftest import EXAMPLES
 
 PAPER: dict[str, Any] = json.loads((EXAMPLES / "paper_finite.json").read_text(encoding="utf-8"))
@@ -145,9 +144,7 @@ def test_scenario_cli_clear_shows_the_local_time_of_a_timestamped_file(tmp_path:
     data = timestamped("W", 4000.0)
     data["horizon"] = 6
     path.write_text(json.dumps(data), encoding="utf-8")
-    proc = subprocess.run(
-        [sys.executable, "-m", "service.cli", "clear", str(path)], capture_output=True, text=True, timeout=120
-    )
+    proc = run_cli("clear", str(path))
     assert proc.returncode == 0, proc.stderr
     lines = proc.stdout.splitlines()
     assert lines[0].split()[:2] == ["interval", "time"]

@@ -8,14 +8,13 @@ The bisection after K steps leaves [b, d] with d − b = d_ϱ·2^{−K} around t
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
 
 import solver
 from solver.shaping import regula_falsi, safe_bisection
+from tests.cli import run_cli
 from tests.conftest import EXAMPLES
 from tests.solver.markets import random_market, tracking_market
 
@@ -153,31 +152,10 @@ def test_delta_max_lists_the_root_finder_among_its_methods() -> None:
 
 
 def test_cli_shape_regula_falsi(tmp_path: Path) -> None:
-    proc = subprocess.run(
-        [sys.executable, "-m", "service.cli", "shape", str(EXAMPLES / "paper_finite.json"), "--method", "regula-falsi"],
-        capture_output=True,
-        text=True,
-        timeout=120,
-        check=False,
-    )
+    proc = run_cli("shape", str(EXAMPLES / "paper_finite.json"), "--method", "regula-falsi")
     assert proc.returncode == 0, proc.stderr
     assert "by regula-falsi" in proc.stdout and "0.02401510" in proc.stdout
-    proc = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "service.cli",
-            "shape",
-            str(EXAMPLES / "paper_finite.json"),
-            "--method",
-            "regula-falsi",
-            "--json",
-        ],
-        capture_output=True,
-        text=True,
-        timeout=120,
-        check=False,
-    )
+    proc = run_cli("shape", str(EXAMPLES / "paper_finite.json"), "--method", "regula-falsi", "--json")
     out = json.loads(proc.stdout)
     assert out["method"] == "regula-falsi" and out["evaluations"] <= 12
     assert out["delta_max"] == pytest.approx(0.0240151040, abs=1e-9)

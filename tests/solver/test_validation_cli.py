@@ -8,22 +8,15 @@ from __future__ import annotations
 
 import copy
 import json
-import subprocess
-import sys
 from pathlib import Path
 from typing import Any
 
 import pytest
 
+from tests.cli import run_cli
 from tests.conftest import EXAMPLES
 
 BASE: dict[str, Any] = json.loads((EXAMPLES / "paper_finite.json").read_text())
-
-
-def run_cli(*args: str) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(
-        [sys.executable, "-m", "service.cli", *args], capture_output=True, text=True, timeout=120, check=False
-    )
 
 
 def scenario(tmp_path: Path, mutate: Any, raw: str | None = None) -> Path:
