@@ -1,4 +1,5 @@
-"""Issue 31, findings 4 and 8, against a real ``microclear serve`` (SQLite and PostgreSQL):
+"""Issue 31, findings 4 and 8, against a real ``microclear serve`` (the downtime on SQLite and
+PostgreSQL; the memory budget, which is the worker's and not the database's, on SQLite):
 
 * a long downtime does not make one slow tick: after seven months of a file clock's jump, an
   hourly rolling schedule's ~5000 missed slots are recorded at once with one alert, and the slot
@@ -101,9 +102,10 @@ def big() -> Iterator[tuple[list[dict[str, Any]], int, int]]:
 
 
 def test_two_jobs_that_do_not_fit_the_memory_budget_together_run_one_after_the_other(
-    tmp_path: Path, database: Path | str, big: tuple[list[dict[str, Any]], int, int]
+    tmp_path: Path, big: tuple[list[dict[str, Any]], int, int]
 ) -> None:
     agents, horizon, estimate = big
+    database = tmp_path / "microclear.sqlite3"
     env = {
         "MICROCLEAR_WORKER_THREADS": "2",
         "MICROCLEAR_MAX_RUNNING_JOB_MEMORY_BYTES": str(int(1.5 * estimate)),

@@ -1,5 +1,5 @@
 """``/dashboard/data`` revalidates: an ETag per body, 304 while nothing changed, gzip when accepted
-(issue 35), over a real server on SQLite and PostgreSQL."""
+(issue 35), over a real server (on SQLite: the subject is HTTP revalidation, not the database)."""
 
 from __future__ import annotations
 
@@ -12,9 +12,8 @@ from .server import PAPER_AGENTS, register_paper_agents, running_server
 ADMIN = "dashboard-etag-admin"
 
 
-def test_dashboard_data_answers_304_while_unchanged_and_gzip_when_accepted(
-    database: Path | str, tmp_path: Path
-) -> None:
+def test_dashboard_data_answers_304_while_unchanged_and_gzip_when_accepted(tmp_path: Path) -> None:
+    database = tmp_path / "microclear.sqlite3"
     with running_server(database, admin_token=ADMIN, cwd=tmp_path) as server, server.client(ADMIN) as c:
         created = c.post("/communities", json={"name": "etag", "horizon": 6, "price_threshold": 20.0})
         cid, key = created.json()["id"], created.json()["enrollment_key"]

@@ -1,6 +1,7 @@
 """The OpenADR 3 programs and PRICE events of a real server, read by an independent OpenADR 3
-client library (``openadr3`` from PyPI, not our code), on SQLite and PostgreSQL: its parsed
-prices, interval starts and durations are those of the runs read through our own API."""
+client library (``openadr3`` from PyPI, not our code): its parsed prices, interval starts and
+durations are those of the runs read through our own API.  On SQLite only: the subject is the
+protocol, and the runs' times on PostgreSQL are read back in tests/integration/test_operation_server.py."""
 
 from __future__ import annotations
 
@@ -59,8 +60,8 @@ EVENT_FIELDS = {
 
 
 @pytest.fixture
-def server(tmp_path: Path, database: Path | str) -> Iterator[Server]:
-    with running_server(database, admin_token=ADMIN, cwd=tmp_path) as s:
+def server(tmp_path: Path) -> Iterator[Server]:
+    with running_server(tmp_path / "microclear.sqlite3", admin_token=ADMIN, cwd=tmp_path) as s:
         yield s
 
 
