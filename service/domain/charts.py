@@ -283,23 +283,32 @@ def schedule_figure(
     agents: Mapping[str, Mapping[str, Sequence[float]]],
     *,
     times: Sequence[datetime] | None = None,
+    soc: Mapping[str, Sequence[float]] | None = None,
 ) -> Figure:
-    """Each agent's energy use h_i(t) (kWh) and trade e_i(t) (kWh, > 0 sells) per interval."""
+    """Each agent's energy use h_i(t) (kWh) and trade e_i(t) (kWh, > 0 sells) per interval; with
+    ``soc``, a third panel of each storage device's state of charge x_i(t) (kWh) at the interval
+    edges t = 0 … N (NaN where an EV is away: a gap)."""
+    soc = {name: values for name, values in (soc or {}).items() if name in agents}
     beside = _legend_room(len(agents))
-    fig = Figure(figsize=(8 + beside, 6))
-    ax_h, ax_e = fig.subplots(2, 1, sharex=True)
+    fig = Figure(figsize=(8 + beside, 8.5 if soc else 6))
+    axes = fig.subplots(3 if soc else 2, 1, sharex=True)
+    ax_h, ax_e = axes[0], axes[1]
     n = len(next(iter(agents.values()))["h"]) if agents else 0
     xs, xlabel = _x(times, n)
     for (name, data), colour in zip(agents.items(), agent_colours(len(agents)), strict=True):
         ax_h.step(xs, _steps(data["h"]), where="post", label=name, gid=f"h:{name}", color=colour)
         ax_e.step(xs, _steps(data["e"]), where="post", label=name, gid=f"e:{name}", color=colour)
+        if name in soc:
+            axes[2].plot(xs, [float(v) for v in soc[name]], label=name, gid=f"soc:{name}", color=colour, marker=".")
     ax_h.set_ylabel("energy use hᵢ(t) (kWh)")
     ax_e.set_ylabel("trade eᵢ(t) (kWh, + sells)")
     ax_e.axhline(0.0, color="black", linewidth=0.8)
-    ax_e.set_xlabel(xlabel)
-    _time_axis(ax_e, times)
+    if soc:
+        axes[2].set_ylabel("state of charge xᵢ(t) (kWh)")
+    axes[-1].set_xlabel(xlabel)
+    _time_axis(axes[-1], times)
     ax_h.set_title("Schedules at the competitive equilibrium")
-    for ax in (ax_h, ax_e):
+    for ax in axes:
         ax.grid(True, alpha=0.3)
     _legend(fig, ax_h, len(agents), beside)
     return fig

@@ -9,6 +9,7 @@ worker thread (``Caller.read``), never on the event loop.
 
 from __future__ import annotations
 
+import math
 from datetime import datetime, timedelta, tzinfo
 from zoneinfo import ZoneInfo
 
@@ -100,7 +101,32 @@ def schedule_plot(session: Session, p: Principal, run_id: int, fmt: str, tz: str
     run = _succeeded(runs.read_run(session, p, run_id))
     zone = ZoneInfo(tz) if tz is not None else _community_zone(session, run)  # tz: validated at the API
     data = {a.name: {"h": a.resource_use, "e": a.trades} for a in run.agents or []}
-    return charts.render(charts.schedule_figure(data, times=_times(run, zone)), fmt)
+    soc = _states_of_charge(session, run)
+    return charts.render(charts.schedule_figure(data, times=_times(run, zone), soc=soc), fmt)
+
+
+def _states_of_charge(session: Session, run: RunRead) -> dict[str, list[float]]:
+    """Each visible battery's and EV's state of charge x_i(t), kWh, at the window's interval edges
+    t = 0 … N: a battery's one state; an EV's state is the column of the session plugged in at
+    that edge (arrival ≤ edge ≤ departure), NaN while it is away (docs/devices.md, "An EV")."""
+    assert run.intervals is not None
+    edges = [i.start for i in run.intervals] + [run.intervals[-1].end] if run.intervals else []
+    devices = {a.id: a.device for a in repo.list_agents(session, run.community_id) if a.device}
+    out: dict[str, list[float]] = {}
+    for a in run.agents or []:
+        device = devices.get(a.agent_id)
+        if device is None or not {"battery", "ev"} & device.keys():
+            continue
+        if "battery" in device:
+            out[a.name] = [x[0] for x in a.states]
+            continue
+        soc = [math.nan] * len(a.states)
+        for s in a.sessions or []:
+            for t, edge in enumerate(edges[: len(a.states)]):
+                if s.arrival <= edge <= s.departure:
+                    soc[t] = a.states[t][s.column]
+        out[a.name] = soc
+    return out
 
 
 def payments_plot(session: Session, p: Principal, run_id: int, fmt: str, tz: str | None = None) -> bytes:

@@ -13,6 +13,7 @@ from typing import Any
 
 import httpx
 import numpy as np
+import pytest
 from anyio.from_thread import BlockingPortal, start_blocking_portal
 from fastapi import FastAPI
 from pydantic import SecretStr
@@ -212,3 +213,19 @@ def assert_run_certifies(client: AppClient, run: dict[str, Any]) -> Snapshot:
     again = client.get(f"/clearings/{run['id']}/replay")
     assert again.status_code == 200 and again.json()["same"] is True, again.text
     return snapshot
+
+
+def rendered_figures(monkeypatch: pytest.MonkeyPatch) -> list[Any]:
+    """Every matplotlib figure the service renders from now on (``charts.render`` still renders it),
+    so that a test reads the data behind a plot's bytes."""
+    import service.domain.charts as charts
+
+    seen: list[Any] = []
+    real = charts.render
+
+    def spy(fig: Any, fmt: str) -> bytes:
+        seen.append(fig)
+        return real(fig, fmt)
+
+    monkeypatch.setattr(charts, "render", spy)
+    return seen

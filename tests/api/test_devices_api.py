@@ -21,6 +21,7 @@ from .support import (
     assert_run_certifies,
     create_community,
     paper_community,
+    rendered_figures,
     row_counts,
 )
 
@@ -63,7 +64,7 @@ def _street(client: AppClient) -> Community:
     return c
 
 
-def test_a_battery_registers_and_clears_within_its_limits(client: AppClient) -> None:
+def test_a_battery_registers_and_clears_within_its_limits(client: AppClient, monkeypatch: pytest.MonkeyPatch) -> None:
     c = _street(client)
     r = client.post(
         f"/communities/{c.id}/agents", json={"name": "home-battery", "battery": BATTERY}, token=c.enrollment_key
@@ -91,6 +92,11 @@ def test_a_battery_registers_and_clears_within_its_limits(client: AppClient) -> 
     assert set(battery["bound_multipliers"]) == {"u_lo", "u_hi", "x_lo", "x_hi"}
     # the run's own snapshot through the solver directly: the service solved what it says it solved
     assert_run_certifies(client, run)
+    # its schedule plot draws its state of charge at every interval edge, in a panel of its own
+    seen = rendered_figures(monkeypatch)
+    assert client.get(f"/clearings/{run['id']}/schedule.svg").status_code == 200
+    (soc,) = [ln for ln in seen[0].axes[2].get_lines() if ln.get_gid() == "soc:home-battery"]
+    np.testing.assert_allclose(np.asarray(soc.get_ydata(), dtype=float), x)
     # what a coordinator then reads: the dashboard, the statement (the battery its own line), the events
     assert client.get(f"/communities/{c.id}/dashboard/data").status_code == 200
     span = {"from": run["window"]["start"], "to": run["window"]["end"]}

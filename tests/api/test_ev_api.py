@@ -16,7 +16,16 @@ import pytest
 from service import clock
 from service.bridge import Snapshot
 
-from .support import ROOT, AppClient, Community, assert_problem, assert_run_certifies, create_community, row_counts
+from .support import (
+    ROOT,
+    AppClient,
+    Community,
+    assert_problem,
+    assert_run_certifies,
+    create_community,
+    rendered_figures,
+    row_counts,
+)
 
 MICROGRID = json.loads((ROOT / "examples" / "microgrid.json").read_text(encoding="utf-8"))
 EV = {"capacity_kwh": 60.0, "max_charge_kw": 7.4, "charge_efficiency": 0.9}
@@ -214,3 +223,27 @@ def test_the_dashboard_says_what_each_agent_is_and_an_evs_next_session(client: A
     ev = next(a for a in data["agents"] if a["name"] == "ev")
     assert [s["arrival"] for s in ev["sessions"]] == ["2026-07-01T18:00:00Z"]
     assert next(a for a in data["agents"] if a["name"] == "supplier")["sessions"] is None
+
+
+def test_the_schedule_plot_draws_the_cars_state_of_charge_while_plugged_in(
+    client: AppClient, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The run's schedule.svg has a state-of-charge panel: the car's line is its session's column of
+    x(t) while that session is plugged in (arrival ≤ edge ≤ departure) and a gap while it is away."""
+    seen = rendered_figures(monkeypatch)
+    c, aid, token = _garage(client)
+    assert client.put(f"/communities/{c.id}/agents/{aid}/sessions", json={"sessions": SESSIONS}, token=token)
+    run = client.post("/clear?include=schedules", json={"community_id": c.id, "start": DAY}).json()
+    x = np.array(_ev(run)["states"])
+    r = client.get(f"/clearings/{run['id']}/schedule.svg")
+    assert r.status_code == 200, r.text
+    (fig,) = seen
+    assert len(fig.axes) == 3 and fig.axes[2].get_ylabel() == "state of charge xᵢ(t) (kWh)"
+    lines = {ln.get_gid(): ln for ln in fig.axes[2].get_lines()}
+    assert set(lines) == {"soc:ev"}  # the supplier stores nothing
+    soc = np.asarray(lines["soc:ev"].get_ydata(), dtype=float)
+    assert soc.shape == (25,)
+    np.testing.assert_allclose(soc[:8], x[:8, 0])  # 00:00 … 07:00, the first session's departure
+    assert np.all(np.isnan(soc[8:18]))  # away from 07:00 to 18:00
+    np.testing.assert_allclose(soc[18:], x[18:, 1])  # from 18:00 UTC, the evening's session
+    assert b"state of charge" in r.content

@@ -82,7 +82,8 @@ _add_plot(
     "svg",
     dashboards.schedule_plot,
     summary="Each agent's energy use and trade per interval as SVG (an agent sees only its own)",
-    description="h_i(t) and e_i(t), kWh per interval, one line per visible agent",
+    description="h_i(t) and e_i(t), kWh per interval, one line per visible agent; a battery's and an EV's state of "
+    "charge x_i(t), kWh at each interval edge, in a third panel (an EV's line has gaps while it is away)",
 )
 _add_plot(
     "payments",
