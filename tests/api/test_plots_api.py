@@ -12,23 +12,13 @@ import numpy as np
 import pytest
 from matplotlib.figure import Figure
 
-from service.domain import charts as plots
-
-from .support import AppClient, Community, assert_problem, paper_community, running_app
+from .support import AppClient, Community, assert_problem, paper_community, rendered_figures, running_app
 
 
 @pytest.fixture
 def figures(monkeypatch: pytest.MonkeyPatch) -> list[Figure]:
     """Every figure the service renders, so that the test reads the data behind the bytes."""
-    seen: list[Figure] = []
-    real = plots.render
-
-    def spy(fig: Figure, fmt: str) -> bytes:
-        seen.append(fig)
-        return real(fig, fmt)
-
-    monkeypatch.setattr(plots, "render", spy)
-    return seen
+    return rendered_figures(monkeypatch)
 
 
 def _cleared(client: AppClient, **extra: Any) -> tuple[Community, dict[str, Any]]:
