@@ -9,6 +9,7 @@ worker thread (``Caller.read``), never on the event loop.
 
 from __future__ import annotations
 
+import bisect
 import math
 from datetime import datetime, timedelta, tzinfo
 from zoneinfo import ZoneInfo
@@ -121,10 +122,10 @@ def _states_of_charge(session: Session, run: RunRead) -> dict[str, list[float]]:
             out[a.name] = [x[0] for x in a.states]
             continue
         soc = [math.nan] * len(a.states)
-        for s in a.sessions or []:
-            for t, edge in enumerate(edges[: len(a.states)]):
-                if s.arrival <= edge <= s.departure:
-                    soc[t] = a.states[t][s.column]
+        for s in a.sessions or []:  # the edges in [arrival, departure], found by bisection: one pass over them
+            first, last = bisect.bisect_left(edges, s.arrival), bisect.bisect_right(edges, s.departure)
+            for t in range(first, min(last, len(soc))):
+                soc[t] = a.states[t][s.column]
         out[a.name] = soc
     return out
 
