@@ -286,11 +286,11 @@ class ClearHandler:
 
     def prepare(self, session: Session, job: Job) -> PreparedClear:
         payload = ClearPayload.model_validate(job.payload)
-        run = repo.get_run(session, payload.clearing_run_id)
+        run = repo.get_run(session, payload.clearing_run_id, results=False)
         if run is None:
             raise ProblemError(409, "conflict", f"clearing run {payload.clearing_run_id} is gone")
         repo.mark_run(session, run, status=JobStatus.RUNNING, started_at=utcnow())
-        snapshot = Snapshot.model_validate(run.snapshot)
+        snapshot = runs.queued_snapshot(session, run)
         cap = snapshot.shaping_cap
         if cap is not None and cap.is_stale_for(snapshot.inputs):
             # a fresh cap may have been computed since submission (by another run, or the admin)

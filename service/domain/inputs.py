@@ -24,8 +24,6 @@ the quantity and the first interval without it); nothing is invented.
 from __future__ import annotations
 
 import math
-import threading
-from collections import OrderedDict
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from datetime import datetime, timedelta
@@ -49,6 +47,7 @@ from service.bridge import (
     heat_pump_tracking,
 )
 from service.bulk import acyclic
+from service.domain.recent import Recent
 from service.domain.series import AMBIENT, BASE_LOAD, PV, hold_last, resolve
 from service.enums import ShapingMethod
 from service.problems import ProblemError
@@ -244,34 +243,13 @@ class Solved:
         return Solved([[1.0]], [self.B[j]], None, self.inputs, [[x[j]] for x in self.states])
 
 
-class _SolvedRuns:
-    """The last few succeeded runs' prices and agents as solved (:meth:`_FirmRuns._of`), shared by
-    the windows frozen in this process: a succeeded run's documents never change, and every window
-    of a community after it reads the same one (megabytes of JSON for a large community).  Keyed by
-    the database, the run's id and when it finished, so another database never meets an entry."""
-
-    def __init__(self, size: int) -> None:
-        self.size = size
-        self._runs: OrderedDict[tuple[str, int, datetime | None], tuple[list[float], dict[int, Solved]]] = OrderedDict()
-        self._lock = threading.Lock()
-
-    def get(self, key: tuple[str, int, datetime | None]) -> tuple[list[float], dict[int, Solved]] | None:
-        with self._lock:
-            found = self._runs.get(key)
-            if found is not None:
-                self._runs.move_to_end(key)
-            return found
-
-    def put(self, key: tuple[str, int, datetime | None], value: tuple[list[float], dict[int, Solved]]) -> None:
-        with self._lock:
-            self._runs[key] = value
-            while len(self._runs) > self.size:
-                self._runs.popitem(last=False)
-
-
 #: how many succeeded runs' documents a process keeps parsed (the latest of a few large communities)
 SOLVED_RUNS_KEPT = 4
-_solved_runs = _SolvedRuns(SOLVED_RUNS_KEPT)
+#: the last few succeeded runs' prices and agents as solved (:meth:`_FirmRuns._of`), shared by the
+#: windows frozen in this process: a succeeded run's documents never change, and every window of a
+#: community after it reads the same one (megabytes of JSON for a large community).  Keyed by the
+#: database, the run's id and when it finished, so another database never meets an entry.
+_solved_runs: Recent[tuple[str, int, datetime | None], tuple[list[float], dict[int, Solved]]] = Recent(SOLVED_RUNS_KEPT)
 
 
 class _FirmRuns:

@@ -37,6 +37,7 @@ from service.domain.inputs import Window, clearing_window, freeze_inputs, iso_ut
 from service.domain.jobs import require_community_quota, require_queue_room
 from service.domain.money import RunMoney, run_money
 from service.domain.outcomes import outcome_of
+from service.domain.recent import Recent
 from service.domain.series import csv_text
 from service.enums import JobKind, JobStatus
 from service.problems import ProblemError, limit_exceeded, not_found
@@ -159,6 +160,27 @@ def prepare_clear(
     return ClearSubmission(c.id, w, snapshot, current, pending_run_id, text, digest)
 
 
+#: the snapshots this process queued last, parsed, by (database, run id, snapshot hash): the embedded
+#: worker that claims the run takes it from here instead of decoding and validating its stored JSON
+#: again (megabytes for a large community); a run whose row differs (another hash) is read as stored
+_queued_snapshots: Recent[tuple[str, int, str], Snapshot] = Recent(4)
+
+
+def _database(session: Session) -> str:
+    return str(session.get_bind().engine.url)
+
+
+def queued_snapshot(session: Session, run: ClearingRun) -> Snapshot:
+    """The snapshot a queued run stores: the one this process queued it with when it has it (the
+    same SHA-256 of its canonical JSON), else its stored document, validated."""
+    if run.snapshot_hash is not None:
+        found = _queued_snapshots.pop((_database(session), run.id, run.snapshot_hash))
+        if found is not None:
+            return found
+    stored: Snapshot = Snapshot.model_validate(run.snapshot)
+    return stored
+
+
 def enqueue_clear(
     session: Session,
     p: Principal,
@@ -167,12 +189,15 @@ def enqueue_clear(
     max_queued: int | None = None,
     idempotency: tuple[str, str] | None = None,
     max_queued_per_community: int | None = None,
+    keep_parsed: bool = False,
 ) -> tuple[int, int]:
     """Queue a prepared clearing, or join the identical one still queued; (run id, job id).
 
     A few small writes (the queue's limits, the job, the run): the write lock is held for
     them only.  ``idempotency``: the request's (scope, Idempotency-Key), bound to the run in
-    this unit of work, so a retry after this request's process died answers with this run."""
+    this unit of work, so a retry after this request's process died answers with this run.
+    ``keep_parsed``: a worker of this process will claim it, so keep the parsed snapshot for
+    :func:`queued_snapshot`."""
     require_member(p, sub.community_id)
     c = community_or_404(session, sub.community_id)
     if sub.pending_run_id is not None:  # an identical clearing still queued: join it
@@ -203,6 +228,8 @@ def enqueue_clear(
     repo.expire(session, run, "snapshot")  # read back as the document it stores, when used
     job.payload = ClearPayload(clearing_run_id=run.id).model_dump(mode="json")
     repo.flush(session)
+    if keep_parsed:
+        _queued_snapshots.put((_database(session), run.id, sub.snapshot_hash), sub.snapshot)
     if idempotency is not None:
         repo.bind_idempotency_key(session, scope=idempotency[0], key=idempotency[1], run_id=run.id)
     return run.id, job.id
@@ -220,6 +247,7 @@ def submit_clear(
     idempotency: tuple[str, str] | None = None,
     max_queued_per_community: int | None = None,
     budget: Budget | None = None,
+    keep_parsed: bool = False,
 ) -> tuple[int, int]:
     """:func:`prepare_clear` and :func:`enqueue_clear` in one unit of work (the scheduler, the CLI);
     ``POST /clear`` runs them in a read and a short write."""
@@ -233,6 +261,7 @@ def submit_clear(
         max_queued=max_queued,
         idempotency=idempotency,
         max_queued_per_community=max_queued_per_community,
+        keep_parsed=keep_parsed,
     )
 
 

@@ -271,6 +271,7 @@ def _decide(factory: SessionFactory, settings: Settings, schedule_id: int, decis
                     max_intervals=None,
                     engine=settings.solver_engine,
                     max_queued_per_community=settings.max_queued_per_community,
+                    keep_parsed=True,  # the schedules tick in a worker, which claims the run
                 )
         except ProblemError as exc:
             record.action = "failed"

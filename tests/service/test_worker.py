@@ -7,7 +7,7 @@ import threading
 
 import pytest
 
-from service.bridge import SCHEMA_VERSION, JobCancelledError, Snapshot
+from service.bridge import SCHEMA_VERSION, JobCancelledError, Snapshot, sha256_of
 from service.domain import runs as jobs
 from service.domain import shaping
 from service.enums import JobKind
@@ -79,7 +79,7 @@ def test_worker_records_a_solver_failure_as_the_runs_problem(factory: db.Session
         snap = copy.deepcopy(run.snapshot)
         for a in snap["inputs"]["agents"]:
             a["forecast"] = {**a["forecast"], "supply_kwh": [0.0] * 6}
-        run.snapshot = snap
+        run.snapshot, run.snapshot_hash = snap, sha256_of(snap)  # a run queued with these inputs
     Worker(factory, worker_settings()).run_once()
     with db.unit_of_work(factory) as s:
         got = jobs.read_run(s, ADMIN, run_id)
@@ -145,7 +145,7 @@ def test_worker_snapshot_of_a_queued_a_failed_and_a_succeeded_run_has_one_schema
         snap = copy.deepcopy(run.snapshot)  # make the frozen inputs unsolvable: C(t) = 0
         for a in snap["inputs"]["agents"]:
             a["forecast"]["supply_kwh"] = [0.0] * 5
-        run.snapshot = snap
+        run.snapshot, run.snapshot_hash = snap, sha256_of(snap)  # a run queued with these inputs
         queued_run, _ = jobs.submit_clear(s, ADMIN, cid, window=ClearRequest(community_id=cid, intervals=4))
         queued = jobs.run_snapshot(s, ADMIN, queued_run)
         frozen = jobs.run_snapshot(s, ADMIN, ok_run)
@@ -241,3 +241,26 @@ def test_worker_runs_two_jobs_that_do_not_fit_together_one_after_the_other(facto
     with db.unit_of_work(factory) as s:
         assert [queue.job_status(s, j) for j in ids] == ["succeeded", "succeeded"]
     assert worker.memory.peak == estimate and worker.memory.used == 0
+
+
+def test_a_claim_takes_the_snapshot_its_process_queued_which_is_the_stored_one(factory: db.SessionFactory) -> None:
+    """The embedded worker does not parse a run's stored snapshot again when its own process just
+    queued it: what it takes equals the stored document (and its hash), and only once, so a retry
+    of the job reads the row as stored."""
+    cid = paper_community(factory)
+    with db.unit_of_work(factory) as s:
+        queued = jobs.prepare_clear(s, ADMIN, cid)
+        run_id, _ = jobs.enqueue_clear(s, ADMIN, queued, keep_parsed=True)
+        other = jobs.prepare_clear(s, ADMIN, cid, window=ClearRequest(community_id=cid, intervals=4))
+        other_id, _ = jobs.enqueue_clear(s, ADMIN, other)  # as a process without a worker queues it
+    with db.unit_of_work(factory) as s:
+        run = repo.get_run(s, run_id, results=False)
+        assert run is not None
+        taken = jobs.queued_snapshot(s, run)
+        assert taken is queued.snapshot  # not parsed again
+        stored = Snapshot.model_validate(run.snapshot)
+        assert taken == stored and taken.sha256() == run.snapshot_hash
+        again = jobs.queued_snapshot(s, run)
+        assert again == stored and again is not taken  # taken once: a retry reads the row
+        row = repo.get_run(s, other_id, results=False)
+        assert row is not None and jobs.queued_snapshot(s, row) is not other.snapshot

@@ -86,6 +86,7 @@ async def clear(
             max_queued=settings.max_queued_jobs,
             idempotency=idempotency,
             max_queued_per_community=settings.max_queued_per_community,
+            keep_parsed=runtime.worker is not None,  # the embedded worker claims it in this process
         )
         return (p, *ids)
 
