@@ -266,7 +266,7 @@ class _FirmRuns:
 
     def _of(self, run: ClearingRun) -> tuple[list[float], dict[int, Solved]]:
         """The run's prices and, by agent id, each agent as solved with its schedule (read once)."""
-        key = (str(self._session.get_bind().engine.url), run.id, run.finished_at)
+        key = (repo.database_of(self._session), run.id, run.finished_at)
         if run.id not in self._read and (cached := _solved_runs.get(key)) is not None:
             self._read[run.id] = cached
         if run.id not in self._read:

@@ -166,15 +166,11 @@ def prepare_clear(
 _queued_snapshots: Recent[tuple[str, int, str], Snapshot] = Recent(4)
 
 
-def _database(session: Session) -> str:
-    return str(session.get_bind().engine.url)
-
-
 def queued_snapshot(session: Session, run: ClearingRun) -> Snapshot:
     """The snapshot a queued run stores: the one this process queued it with when it has it (the
     same SHA-256 of its canonical JSON), else its stored document, validated."""
     if run.snapshot_hash is not None:
-        found = _queued_snapshots.pop((_database(session), run.id, run.snapshot_hash))
+        found = _queued_snapshots.pop((repo.database_of(session), run.id, run.snapshot_hash))
         if found is not None:
             return found
     stored: Snapshot = Snapshot.model_validate(run.snapshot)
@@ -229,7 +225,7 @@ def enqueue_clear(
     job.payload = ClearPayload(clearing_run_id=run.id).model_dump(mode="json")
     repo.flush(session)
     if keep_parsed:
-        _queued_snapshots.put((_database(session), run.id, sub.snapshot_hash), sub.snapshot)
+        _queued_snapshots.put((repo.database_of(session), run.id, sub.snapshot_hash), sub.snapshot)
     if idempotency is not None:
         repo.bind_idempotency_key(session, scope=idempotency[0], key=idempotency[1], run_id=run.id)
     return run.id, job.id

@@ -244,6 +244,12 @@ def list_forecasts(session: Session, agent_id: int, quantity: str = "pv_excess_k
     ).all()
 
 
+def database_of(session: Session) -> str:
+    """The URL of the database ``session`` is bound to: what a process-wide cache of its rows keys on,
+    so that another database (a test's, say) never meets an entry of the first."""
+    return str(session.get_bind().engine.url)
+
+
 class _UploadValues:
     """The decoded values of uploads, least recently used dropped past ``limit`` values in all.
     An upload row is never changed (a new upload is a new row, and ids are never reused), so its
@@ -261,7 +267,7 @@ class _UploadValues:
     def fill(self, session: Session, rows: Sequence[Forecast]) -> list[Forecast]:
         """Set each row's values (loaded deferred) from the cache, reading only the missing ones; the
         rows with values (one deleted meanwhile has none)."""
-        where = str(session.get_bind().engine.url)
+        where = database_of(session)
         keys = {f.id: (where, f.id, f.agent_id, f.version, f.recorded_at) for f in rows}
         known: dict[int, list[Any]] = {}
         with self._lock:

@@ -17,7 +17,7 @@ import service.clock as clock
 from . import clocked
 from .clocked import T0, H
 from .clocked import cleared as _clear
-from .support import AppClient, assert_problem, paper_community, row_counts
+from .support import AppClient, assert_problem, paper_community, rendered_figures, row_counts
 
 now, client = clocked.now, clocked.client  # the shared clocked fixtures
 
@@ -271,18 +271,7 @@ def test_grid_statement_settles_the_grid_lines_and_the_imbalance_at_its_tariff(
 def test_grid_the_dashboard_shows_the_exchange_and_the_price_plot_the_tariff(
     client: AppClient, now: clock.ManualClock, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    from matplotlib.figure import Figure
-
-    from service.domain import charts
-
-    seen: list[Figure] = []
-    real = charts.render
-
-    def render(fig: Figure, fmt: str) -> bytes:
-        seen.append(fig)
-        return real(fig, fmt)
-
-    monkeypatch.setattr(charts, "render", render)
+    seen = rendered_figures(monkeypatch)
     c = paper_community(client, start=T0.isoformat(), grid={**GRID, "import_price": 5.0, "import_limit_kwh": 0.05})
     run = _clear(client, c.id)
     money = client.get(f"/communities/{c.id}/dashboard/data").json()["money"]

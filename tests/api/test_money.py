@@ -17,7 +17,7 @@ import service.clock as clock
 from . import clocked
 from .clocked import T0, H
 from .clocked import cleared as _clear
-from .support import AppClient, assert_problem, paper_community, row_counts
+from .support import AppClient, assert_problem, paper_community, rendered_figures, row_counts
 
 now, client = clocked.now, clocked.client  # the shared clocked fixtures
 
@@ -235,19 +235,9 @@ def test_money_the_dashboard_shows_the_last_run_and_todays_payments_per_building
 def test_money_payments_svg_plots_each_visible_buildings_payments(
     client: AppClient, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    from matplotlib.figure import Figure
     from matplotlib.patches import Rectangle
 
-    from service.domain import charts
-
-    seen: list[Figure] = []
-    real = charts.render
-
-    def render(fig: Figure, fmt: str) -> bytes:
-        seen.append(fig)
-        return real(fig, fmt)
-
-    monkeypatch.setattr(charts, "render", render)
+    seen = rendered_figures(monkeypatch)
     c = paper_community(client, start=T0.isoformat())
     run = _clear(client, c.id)
     r = client.get(f"/clearings/{run['id']}/payments.svg")
