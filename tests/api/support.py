@@ -55,6 +55,9 @@ def settings_for(path: Path, **overrides: Any) -> Settings:
     them 2.4× slower; the pool itself is tested in tests/service/test_sandbox.py and, behind real
     servers (where it is on, the default), in tests/integration (test_isolation.py among them)."""
     overrides.setdefault("isolate_solves", False)
+    # writers wait for SQLite's write lock as long as a loaded machine makes them (the default 5 s gave
+    # load-dependent 503s); the 503 after the busy timeout is checked with a short one in test_guard.py
+    overrides.setdefault("sqlite_busy_timeout_ms", 120_000)
     overrides.setdefault("webhook_hosts", "127.0.0.1,localhost,::1")  # webhooks to this machine only
     return Settings(database_url=sqlite_url(path), admin_token=SecretStr(ADMIN_TOKEN), **overrides)
 

@@ -188,9 +188,7 @@ def test_idempotency_same_key_same_body_replays_other_body_422(db_path: Path) ->
 
 
 def test_idempotency_50_parallel_identical_clears_make_one_job(db_path: Path) -> None:
-    # the 50 claims queue for SQLite's write lock one after another: on a loaded machine the last
-    # waited past the default busy timeout (5 s) and got the 503 that a test below checks
-    with running_app(db_path, embedded_worker=False, rate_limit_burst=100, sqlite_busy_timeout_ms=120_000) as client:
+    with running_app(db_path, embedded_worker=False, rate_limit_burst=100) as client:
         c = create_community(client, "parallel", horizon=2)
         register(client, c, TINY_AGENT, forecast=[1.0, 1.0])
         before = _jobs(db_path)

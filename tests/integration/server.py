@@ -104,22 +104,44 @@ class Server(Process):
         log_level: str = "warning",
         **env: str,
     ) -> None:
+        self._args, self._env, self._cwd = [*extra_args], service_env(db_path, admin_token, **env), cwd
+        self._log_level = log_level
+        self._start()
+
+    def _start(self) -> None:
         self.port = free_port()
         self.base_url = f"http://127.0.0.1:{self.port}"
         super().__init__(
-            ["serve", "--host", "127.0.0.1", "--port", str(self.port), "--log-level", log_level, *extra_args],
-            env=service_env(db_path, admin_token, **env),
-            cwd=cwd,
-            log=cwd / f"serve-{self.port}.log",
+            ["serve", "--host", "127.0.0.1", "--port", str(self.port), "--log-level", self._log_level, *self._args],
+            env=self._env,
+            cwd=self._cwd,
+            log=self._cwd / f"serve-{self.port}.log",
+        )
+
+    def _listens(self) -> bool:
+        """This process holds the listening socket on its port: the /healthz that answered is its own,
+        not another test's server that took the free port first (Linux: /proc/net/tcp and its fds)."""
+        try:
+            mine = {os.readlink(f"/proc/{self.proc.pid}/fd/{fd}") for fd in os.listdir(f"/proc/{self.proc.pid}/fd")}
+            rows = Path("/proc/net/tcp").read_text().splitlines()[1:]
+        except OSError:
+            return False
+        port = f"{self.port:04X}"
+        return any(
+            f[1].endswith(f":{port}") and f[3] == "0A" and f"socket:[{f[9]}]" in mine for f in (r.split() for r in rows)
         )
 
     def wait_ready(self, timeout: float = 60) -> None:
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
             if self.proc.poll() is not None:
+                if "address already in use" in self.output():  # another process took the free port: another
+                    self._log.close()
+                    self._start()
+                    continue
                 raise RuntimeError(f"microclear serve exited with {self.proc.returncode}:\n{self.output()}")
             try:
-                if httpx.get(self.base_url + "/healthz", timeout=1).status_code == 200:
+                if httpx.get(self.base_url + "/healthz", timeout=1).status_code == 200 and self._listens():
                     return
             except httpx.HTTPError:
                 pass
