@@ -128,6 +128,8 @@ class Settings(BaseSettings):
     #: open job event streams (GET /jobs/{id}/events) per caller, and in all, per API process
     max_event_streams_per_caller: int = Field(default=4, ge=1)
     max_event_streams: int = Field(default=200, ge=1)
+    #: how long an OpenADR 3 access token of the token endpoint is valid (OAuth 2.0 ``expires_in``)
+    ven_token_seconds: int = Field(default=3600, ge=60, le=86_400)
     #: an Idempotency-Key is remembered this long
     idempotency_ttl_seconds: float = Field(default=86_400.0, gt=0)
     #: a request holding a key this long without finishing (its process died) gives it up

@@ -239,6 +239,16 @@ class AsyncClient:
         """Issue the agent a new bearer token (admin), shown once; the old one stops working."""
         return await self.send(self._calls.rotate_agent_token(community_id, agent_id))
 
+    async def issue_ven_client(self, community_id: int, agent_id: int) -> api.VenClientIssued:
+        """``POST /communities/{id}/agents/{agent_id}/ven-client`` (the agent itself or the admin): OpenADR 3
+        VEN client credentials for the token endpoint, the secret shown once; a previous client stops working."""
+        return await self.send(self._calls.issue_ven_client(community_id, agent_id))
+
+    async def revoke_ven_client(self, community_id: int, agent_id: int) -> None:
+        """``DELETE /communities/{id}/agents/{agent_id}/ven-client``: the agent's VEN client and its access
+        tokens stop working (404 when it has none)."""
+        await self.send(self._calls.revoke_ven_client(community_id, agent_id))
+
     async def rotate_enrollment_key(self, community_id: int) -> api.EnrollmentKeyIssued:
         """Issue the community a new enrollment key (admin), shown once; agents keep their tokens."""
         return await self.send(self._calls.rotate_enrollment_key(community_id))
@@ -606,6 +616,16 @@ class AsyncClient:
         """``GET /openadr3/3.0.1/events/{eventID}``: one PRICE event (a run's share of its community's price
         curve); 404 ``not-found`` when the run has none, 403 ``forbidden`` for another community's run."""
         return await self.send(self._calls.openadr_event(str(event_id)))
+
+    async def openadr_auth_server(self) -> api.OpenADRAuthServer:
+        """``GET /openadr3/3.0.1/auth/server``: the token endpoint's URL (``tokenURL``)."""
+        return await self.send(self._calls.openadr_auth_server())
+
+    async def openadr_token(self, client_id: str, client_secret: str, scope: str | None = None) -> api.OAuthToken:
+        """``POST /openadr3/3.0.1/auth/token``: an access token for a VEN client's credentials (OAuth 2.0
+        client credentials, sent in the form body); a refusal raises :class:`MicroclearError` whose
+        ``extensions["error"]`` is RFC 6749's code (``invalid_client``, ``invalid_scope``, …)."""
+        return await self.send(self._calls.openadr_token(client_id, client_secret, scope))
 
     # --- the dashboard ------------------------------------------------------------------------
 

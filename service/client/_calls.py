@@ -9,8 +9,10 @@ table fails at once.
 from __future__ import annotations
 
 from collections.abc import Callable, Mapping
+from dataclasses import replace
 from datetime import datetime
 from typing import Any, Literal
+from urllib.parse import urlencode
 
 from pydantic import BaseModel
 
@@ -124,6 +126,14 @@ class Calls:
     def rotate_agent_token(self, community_id: int, agent_id: int) -> Call[api.TokenIssued]:
         p = {"community_id": community_id, "agent_id": agent_id}
         return build("POST", A + "/token", model(api.TokenIssued), key=self.key, path=p)
+
+    def issue_ven_client(self, community_id: int, agent_id: int) -> Call[api.VenClientIssued]:
+        p = {"community_id": community_id, "agent_id": agent_id}
+        return build("POST", A + "/ven-client", model(api.VenClientIssued), key=self.key, path=p)
+
+    def revoke_ven_client(self, community_id: int, agent_id: int) -> Call[None]:
+        p = {"community_id": community_id, "agent_id": agent_id}
+        return build("DELETE", A + "/ven-client", nothing, key=self.key, path=p)
 
     def rotate_enrollment_key(self, community_id: int) -> Call[api.EnrollmentKeyIssued]:
         p = {"community_id": community_id}
@@ -372,6 +382,17 @@ class Calls:
     def openadr_event(self, event_id: str) -> Call[api.OpenADREvent]:
         p = {"eventID": event_id}
         return build("GET", OPENADR + "/events/{eventID}", model(api.OpenADREvent), key=None, path=p)
+
+    def openadr_auth_server(self) -> Call[api.OpenADRAuthServer]:
+        return build("GET", OPENADR + "/auth/server", model(api.OpenADRAuthServer), key=None)
+
+    def openadr_token(self, client_id: str, client_secret: str, scope: str | None) -> Call[api.OAuthToken]:
+        form = {"grant_type": "client_credentials", "client_id": client_id, "client_secret": client_secret}
+        if scope is not None:
+            form["scope"] = scope
+        call = build("POST", OPENADR + "/auth/token", model(api.OAuthToken), key=None)
+        body = urlencode(form).encode("ascii")
+        return replace(call, content=body, headers={"Content-Type": "application/x-www-form-urlencoded"})
 
     # --- the dashboard ------------------------------------------------------------------------
 

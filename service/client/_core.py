@@ -67,6 +67,8 @@ ROUTES: dict[tuple[str, str], Route] = {
     ("GET", "/communities/{community_id}/agents/{agent_id}/history"): Route("agent_history"),
     ("POST", "/communities/{community_id}/agents/{agent_id}/token"): Route("rotate_agent_token"),
     ("POST", "/communities/{community_id}/enrollment-key"): Route("rotate_enrollment_key"),
+    ("POST", "/communities/{community_id}/agents/{agent_id}/ven-client"): Route("issue_ven_client"),
+    ("DELETE", "/communities/{community_id}/agents/{agent_id}/ven-client"): Route("revoke_ven_client"),
     ("PUT", "/communities/{community_id}/agents/{agent_id}/forecast"): Route("put_forecast", idempotent=True),
     ("GET", "/communities/{community_id}/agents/{agent_id}/forecast"): Route("get_forecast"),
     ("GET", "/communities/{community_id}/agents/{agent_id}/forecasts"): Route("list_forecasts"),
@@ -114,6 +116,8 @@ ROUTES: dict[tuple[str, str], Route] = {
     ("GET", "/openadr3/3.0.1/programs/{programID}"): Route("openadr_program"),
     ("GET", "/openadr3/3.0.1/events"): Route("openadr_events"),
     ("GET", "/openadr3/3.0.1/events/{eventID}"): Route("openadr_event"),
+    ("GET", "/openadr3/3.0.1/auth/server"): Route("openadr_auth_server"),
+    ("POST", "/openadr3/3.0.1/auth/token"): Route("openadr_token"),
 }
 
 #: the statuses after which a retryable call is sent again (after Retry-After, or a backoff)

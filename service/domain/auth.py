@@ -20,10 +20,14 @@ from typing import Literal
 
 from sqlalchemy.orm import Session
 
+import service.clock as clock
 import service.store.repository as repo
 from service.problems import ProblemError, forbidden
+from service.store.models import Agent, VenAccessToken
 
 Role = Literal["admin", "agent", "enrollment"]
+#: ``authenticate(..., scope=ANY_SCOPE)``: whoever a token names, an OpenADR 3 access token included
+ANY_SCOPE = ""
 
 
 def new_token() -> str:
@@ -43,14 +47,20 @@ class Principal:
     agent_id: int | None = None
     #: when the caller's agent registered: a run made before then solved another agent, whatever its id
     agent_created_at: datetime | None = None
+    #: an OpenADR 3 access token's granted scopes (``service.domain.oauth``); None: the service's own token
+    scopes: frozenset[str] | None = None
 
     @property
     def label(self) -> str:
         return "admin" if self.role == "admin" else f"{self.role}:{self.agent_id or self.community_id}"
 
 
-def authenticate(session: Session, token: str | None, admin_token: str) -> Principal:
-    """The principal of a bearer token, or a 401/403 problem."""
+def authenticate(session: Session, token: str | None, admin_token: str, *, scope: str | None = None) -> Principal:
+    """The principal of a bearer token, or a 401/403 problem.
+
+    ``scope``: the route is an OpenADR 3 route that an access token of the token endpoint
+    (:mod:`service.domain.oauth`) may call with that scope granted; None: a route of the service's
+    own, which such a token may not call (403)."""
     if not token:
         raise ProblemError(401, "unauthorized", "send `Authorization: Bearer <token>`")
     if hmac.compare_digest(token.encode("utf-8"), admin_token.encode("utf-8")):
@@ -62,11 +72,40 @@ def authenticate(session: Session, token: str | None, admin_token: str) -> Princ
     community = repo.community_by_enrollment_hash(session, digest)
     if community is not None and hmac.compare_digest(community.enrollment_key_hash, digest):
         return Principal("enrollment", community_id=community.id)
+    issued = repo.ven_access_token_by_hash(session, digest)
+    if issued is not None and hmac.compare_digest(issued[0].token_hash, digest):
+        return _ven_principal(*issued, scope)
     raise ProblemError(
         401,
         "unauthorized",
         "the bearer token is not valid: unknown, rotated, or of a removed agent (tokens are stored hashed and "
         "shown once; the admin can issue a new one)",
+    )
+
+
+def _ven_principal(issued: VenAccessToken, agent: Agent, scope: str | None) -> Principal:
+    """The agent an OpenADR 3 access token was issued to, if it is still valid for ``scope``."""
+    if issued.expires_at <= clock.now():
+        raise ProblemError(
+            401,
+            "unauthorized",
+            f"the access token expired at {issued.expires_at.isoformat()}: fetch a new one from the token "
+            "endpoint (POST /openadr3/3.0.1/auth/token)",
+        )
+    granted = frozenset(issued.scope.split())
+    if scope is None:
+        raise forbidden(
+            "an access token of the OpenADR 3 token endpoint is valid on the OpenADR 3 routes only "
+            "(/openadr3/3.0.1/…): call this route with the agent's own bearer token"
+        )
+    if scope != ANY_SCOPE and scope not in granted:
+        raise forbidden(f"this OpenADR 3 route needs scope `{scope}`; the token was granted `{issued.scope}`")
+    return Principal(
+        "agent",
+        community_id=agent.community_id,
+        agent_id=agent.id,
+        agent_created_at=agent.created_at,
+        scopes=granted,
     )
 
 
@@ -117,6 +156,7 @@ def can_see_solved(p: Principal, agent_id: int, solved_at: datetime) -> bool:
 
 
 __all__ = [
+    "ANY_SCOPE",
     "Principal",
     "ProblemError",
     "authenticate",

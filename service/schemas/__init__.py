@@ -121,12 +121,16 @@ from service.schemas.forecasts import (
     TariffRead,
 )
 from service.schemas.openadr import (
+    OAuthToken,
+    OAuthTokenError,
+    OpenADRAuthServer,
     OpenADREvent,
     OpenADRInterval,
     OpenADRIntervalPeriod,
     OpenADRPayloadDescriptor,
     OpenADRProgram,
     OpenADRValuesMap,
+    VenClientIssued,
 )
 from service.schemas.schedules import ScheduleCreate, ScheduleRead, ScheduleSlotRead, ScheduleUpdate
 from service.schemas.shaping import DeltaMaxRequest, JobProgress, JobRead, ShapingRead
@@ -218,6 +222,9 @@ __all__ = [
     "Name",
     "NonNegativeFloat",
     "NonNegativePrice",
+    "OAuthToken",
+    "OAuthTokenError",
+    "OpenADRAuthServer",
     "OpenADREvent",
     "OpenADRInterval",
     "OpenADRIntervalPeriod",
@@ -267,6 +274,7 @@ __all__ = [
     "Timestamp",
     "TokenIssued",
     "Vector",
+    "VenClientIssued",
     "Viewer",
     "WebhookCreate",
     "WebhookRead",

@@ -82,3 +82,41 @@ class OpenADREvent(_OpenADR):
         alias="intervalPeriod", description="the first interval's start and the resolution"
     )
     intervals: list[OpenADRInterval]
+
+
+class OpenADRAuthServer(_OpenADR):
+    """OpenADR 3 ``GET /auth/server``: where a VEN fetches its access tokens."""
+
+    token_url: str = Field(alias="tokenURL", description="the token endpoint (OAuth 2.0 client credentials)")
+
+
+class OAuthToken(BaseModel):
+    """RFC 6749 §5.1's answer to a client-credentials request (OpenADR 3 ``clientCredentialResponse``)."""
+
+    access_token: str = Field(description="the bearer token (valid on the OpenADR 3 routes only)")
+    token_type: Literal["Bearer"] = "Bearer"
+    expires_in: int = Field(description="seconds the token is valid (MICROCLEAR_VEN_TOKEN_SECONDS)")
+    scope: str = Field(description="the granted scopes, space-separated (RFC 6749 §3.3)")
+
+
+class VenClientIssued(BaseModel):
+    """An agent's new OpenADR 3 VEN client credentials (a previous client no longer works)."""
+
+    community_id: int
+    agent_id: int
+    client_id: str = Field(description="the VEN's OAuth 2.0 client id (public)")
+    client_secret: str = Field(description="shown once: the client secret (stored only as its SHA-256)")
+    scope: str = Field(description="the scopes the client's tokens may be granted, space-separated")
+    token_url: str = Field(description="the token endpoint to exchange them at (RFC 6749 §4.4)")
+
+
+class OAuthTokenError(BaseModel):
+    """RFC 6749 §5.2's refusal of a token request (``application/json``), with RFC 9457's members beside
+    its own so that problem readers understand it too."""
+
+    error: Literal["invalid_request", "invalid_client", "unsupported_grant_type", "invalid_scope"]
+    error_description: str
+    type: str = Field(description="https://microclear.dev/problems/oauth-<error>")
+    title: str
+    status: int
+    detail: str = Field(description="as error_description")

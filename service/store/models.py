@@ -489,6 +489,35 @@ class AlertDelivery(Base):
     created_at: Mapped[datetime] = mapped_column(default=utcnow)
 
 
+class VenClient(Base):
+    """An agent's OAuth 2.0 client for OpenADR 3 (migration 0026): ``client_id`` is public, the
+    secret is stored only as its SHA-256; ``scope`` is what its tokens may be granted."""
+
+    __tablename__ = "ven_client"
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    agent_id: Mapped[int] = mapped_column(ForeignKey("agent.id", ondelete="CASCADE"), unique=True)
+    client_id: Mapped[str] = mapped_column(String(64), unique=True)
+    secret_hash: Mapped[str] = mapped_column(String(64))
+    scope: Mapped[str] = mapped_column(String(200))
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)
+
+
+class VenAccessToken(Base):
+    """A bearer token the token endpoint issued to a VEN client: valid until ``expires_at`` for
+    ``scope`` (space-separated, RFC 6749 §3.3), stored only as its SHA-256."""
+
+    __tablename__ = "ven_access_token"
+    __table_args__ = (Index("ix_ven_access_token_client_expiry", "ven_client_id", "expires_at"),)
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    ven_client_id: Mapped[int] = mapped_column(ForeignKey("ven_client.id", ondelete="CASCADE"))
+    token_hash: Mapped[str] = mapped_column(String(64), unique=True)
+    scope: Mapped[str] = mapped_column(String(200))
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)
+    expires_at: Mapped[datetime]
+
+
 class IdempotencyKey(Base):
     """A request sent with ``Idempotency-Key``: the first one's response, replayed to repeats.
 

@@ -36,6 +36,8 @@ from service.store.models import (
     SettledDay,
     ShapingRecord,
     Tariff,
+    VenAccessToken,
+    VenClient,
     Webhook,
     utcnow,
 )
@@ -778,6 +780,60 @@ def set_agent_token_hash(session: Session, agent_id: int, token_hash: str) -> bo
     return True
 
 
+# --- OpenADR 3 VEN clients (OAuth 2.0 client credentials) ---------------------------------
+
+
+def replace_ven_client(session: Session, agent_id: int, client_id: str, secret_hash: str, scope: str) -> VenClient:
+    """The agent's VEN client, new: a previous one (and every token it was issued) is removed."""
+    session.execute(delete(VenClient).where(VenClient.agent_id == agent_id))
+    client = VenClient(agent_id=agent_id, client_id=client_id, secret_hash=secret_hash, scope=scope)
+    session.add(client)
+    session.flush()
+    return client
+
+
+def get_ven_client(session: Session, agent_id: int) -> VenClient | None:
+    return session.scalars(select(VenClient).where(VenClient.agent_id == agent_id)).first()
+
+
+def delete_ven_client(session: Session, agent_id: int) -> bool:
+    """Remove the agent's VEN client and its tokens; False if it had none."""
+    removed = session.execute(delete(VenClient).where(VenClient.agent_id == agent_id)).rowcount  # type: ignore[attr-defined]
+    session.flush()
+    return bool(removed)
+
+
+def ven_client_by_client_id(session: Session, client_id: str) -> VenClient | None:
+    return session.scalars(select(VenClient).where(VenClient.client_id == client_id)).first()
+
+
+def add_ven_access_token(
+    session: Session, ven_client_id: int, token_hash: str, scope: str, now: datetime, expires_at: datetime
+) -> None:
+    """Record an issued token; the client's expired ones are removed (a client holds at most the
+    tokens of one lifetime)."""
+    session.execute(
+        delete(VenAccessToken).where(VenAccessToken.ven_client_id == ven_client_id, VenAccessToken.expires_at <= now)
+    )
+    session.add(
+        VenAccessToken(
+            ven_client_id=ven_client_id, token_hash=token_hash, scope=scope, created_at=now, expires_at=expires_at
+        )
+    )
+    session.flush()
+
+
+def ven_access_token_by_hash(session: Session, token_hash: str) -> tuple[VenAccessToken, Agent] | None:
+    """The issued token with this hash and the agent whose client it was issued to."""
+    row = session.execute(
+        select(VenAccessToken, Agent)
+        .join(VenClient, VenClient.id == VenAccessToken.ven_client_id)
+        .join(Agent, Agent.id == VenClient.agent_id)
+        .where(VenAccessToken.token_hash == token_hash)
+    ).first()
+    return None if row is None else (row[0], row[1])
+
+
 def shaping_record_for(session: Session, community_id: int, fingerprint: str) -> ShapingRecord | None:
     """The latest applied δ_max of the community computed from inputs with this fingerprint."""
     return session.scalars(
@@ -809,7 +865,7 @@ def shaping_for_job(session: Session, job_id: int) -> ShapingRecord | None:
 def row_counts(session: Session) -> dict[str, int]:
     """Rows per table (tests assert a failed request wrote nothing)."""
     out: dict[str, int] = {}
-    for model in (Community, Agent, Forecast, Tariff, Job, ClearingRun, ShapingRecord):
+    for model in (Community, Agent, Forecast, Tariff, Job, ClearingRun, ShapingRecord, VenClient, VenAccessToken):
         out[model.__tablename__] = int(session.scalar(select(func.count()).select_from(model)) or 0)
     return out
 

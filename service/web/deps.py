@@ -51,9 +51,11 @@ class Caller:
 
     runtime: Runtime
     token: str | None
+    #: an OpenADR 3 route: the scope an access token of its token endpoint needs (None: no such token)
+    scope: str | None = None
 
     def principal(self, session: Session) -> Principal:
-        return authenticate(session, self.token, self.runtime.admin_token)
+        return authenticate(session, self.token, self.runtime.admin_token, scope=self.scope)
 
     async def read(self, fn: Callable[[Session, Principal], T]) -> T:
         """``fn(session, caller)`` in one read unit of work (on SQLite: no write lock)."""
@@ -79,6 +81,14 @@ async def get_caller(runtime: RuntimeDep, token: TokenDep) -> Caller:
 
 
 CallerDep = Annotated[Caller, Depends(get_caller)]
+
+
+async def get_openadr_caller(runtime: RuntimeDep, token: TokenDep) -> Caller:
+    return Caller(runtime, token, scope="read_all")
+
+
+#: the caller of an OpenADR 3 read: the service's own tokens, or an access token with ``read_all``
+OpenADRCallerDep = Annotated[Caller, Depends(get_openadr_caller)]
 
 
 def budget(settings: Settings) -> Budget:

@@ -67,6 +67,8 @@ ACCESS_LOG_LEVEL = "microclear.access_log_level"
 REQUEST_ID = re.compile(r"^[A-Za-z0-9._-]{1,128}$")
 #: never shed: the probes and metrics (they must answer under load) and event streams (they last)
 NEVER_SHED = re.compile(r"^/(healthz|readyz|metrics)$|/events$")
+#: routes whose callers authenticate in the body, not with a bearer token (OAuth 2.0's token endpoint)
+OWN_CREDENTIALS = re.compile(r"^/openadr3/3\.0\.1/auth/token$")
 
 
 def _header(scope: Scope, name: bytes) -> str | None:
@@ -210,7 +212,7 @@ class Authenticate(_Middleware):
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         runtime = _runtime(scope) if scope["type"] == "http" else None
-        if runtime is None or NEVER_SHED.search(scope["path"]):
+        if runtime is None or NEVER_SHED.search(scope["path"]) or OWN_CREDENTIALS.search(scope["path"]):
             await self.app(scope, receive, send)
             return
         token = _bearer_token(scope)
@@ -421,12 +423,16 @@ class RequireMediaType(_Middleware):
             return
         names = " or ".join(sorted(accepted))
         sent = "no Content-Type" if content_type is None else repr(_media_type(content_type))
+        hint = (
+            "send e.g. `-H 'Content-Type: application/json'` with curl (-d alone sends "
+            "application/x-www-form-urlencoded)"
+            if "application/json" in accepted
+            else f"send e.g. `-H 'Content-Type: {sorted(accepted)[0]}'` with curl"
+        )
         refusal = _refuse(
             415,
             "unsupported-media-type",
-            f"{scope['method']} {scope['path']} reads a body of Content-Type {names}, not {sent}; "
-            "send e.g. `-H 'Content-Type: application/json'` with curl "
-            "(-d alone sends application/x-www-form-urlencoded)",
+            f"{scope['method']} {scope['path']} reads a body of Content-Type {names}, not {sent}; {hint}",
             # Accept-Patch (RFC 5789) and Accept-Post (W3C LDP) name what the route reads; PUT has no such header
             {f"Accept-{scope['method'].capitalize()}": ", ".join(sorted(accepted))}
             if scope["method"] != "PUT"

@@ -618,6 +618,24 @@ EXAMPLES: dict[str, Any] = {
     "AgentCreate": MATRIX_AGENT,
     "TokenIssued": {"community_id": 1, "agent_id": 3, "token": "Qm2…shown-once"},
     "EnrollmentKeyIssued": {"community_id": 1, "enrollment_key": "Ew8…shown-once"},
+    "VenClientIssued": {
+        "community_id": 1,
+        "agent_id": 3,
+        "client_id": "ven-3-5f0c9a1e2b7d",
+        "client_secret": "Vq4…shown-once",
+        "scope": "read_all",
+        "token_url": "http://127.0.0.1:8137/openadr3/3.0.1/auth/token",
+    },
+    "OpenADRAuthServer": {"tokenURL": "http://127.0.0.1:8137/openadr3/3.0.1/auth/token"},
+    "OAuthToken": {"access_token": "Tk9…", "token_type": "Bearer", "expires_in": 3600, "scope": "read_all"},
+    "OAuthTokenError": {
+        "error": "invalid_client",
+        "error_description": "unknown client or wrong secret",
+        "type": "https://microclear.dev/problems/oauth-invalid-client",
+        "title": "invalid client",
+        "status": 401,
+        "detail": "unknown client or wrong secret",
+    },
     "AgentUpdate": {"q": 0.02},
     "AgentRead": AGENT,
     "AgentCreated": {**AGENT, "forecast_version": None, "token": "Zk9…shown-once"},
@@ -837,6 +855,12 @@ def _problem_content() -> dict[str, Any]:
     return {MEDIA_TYPE: {"schema": {"$ref": "#/components/schemas/Problem"}}}
 
 
+def _oauth_error(response: dict[str, Any]) -> bool:
+    """The response is OAuth 2.0's own error (the token endpoint's 400 / 401, RFC 6749 §5.2), not a problem."""
+    schema = response.get("content", {}).get("application/json", {}).get("schema", {})
+    return bool(schema.get("$ref", "").endswith("/OAuthTokenError"))
+
+
 def document(app: FastAPI) -> dict[str, Any]:
     """The app's OpenAPI document with examples and problem responses."""
     doc = get_openapi(
@@ -872,7 +896,7 @@ def document(app: FastAPI) -> dict[str, Any]:
             for status, why in _SERVICE_ERRORS.items():
                 responses.setdefault(str(status), {"description": why})
             for code, response in responses.items():
-                if code[0] in "45":
+                if code[0] in "45" and not _oauth_error(response):
                     response["content"] = _problem_content()
                     if response.get("description") in (None, "", "Validation Error", "Successful Response"):
                         response["description"] = "a problem (see the Problem schema and its type)"

@@ -21,7 +21,7 @@ from starlette.concurrency import run_in_threadpool
 import service.domain.jobs as jobs
 import service.sandbox as sandbox
 from service.config import Settings
-from service.domain.auth import Principal, authenticate
+from service.domain.auth import ANY_SCOPE, Principal, authenticate
 from service.problems import ProblemError
 from service.store.db import SessionFactory, unit_of_work
 from service.web.metrics import Metrics
@@ -137,7 +137,8 @@ class Runtime:
         if hmac.compare_digest(token.encode("utf-8"), self.admin_token.encode("utf-8")):
             return Principal("admin")
         try:
-            return self._in_read(lambda s: authenticate(s, token, self.admin_token))
+            # an OpenADR 3 access token names its agent here; the route decides whether it may call it
+            return self._in_read(lambda s: authenticate(s, token, self.admin_token, scope=ANY_SCOPE))
         except ProblemError:
             return None
 

@@ -107,12 +107,19 @@ def test_quantities_carry_units(doc: dict[str, Any]) -> None:
     assert prices == [], f"prices without currency/kWh: {prices}"
 
 
+#: the token endpoint's own refusals (OAuth 2.0 clients read `error`); its 413, 415, 429… are problems
+OAUTH_ERRORS = {("post", "/openadr3/3.0.1/auth/token", "400"), ("post", "/openadr3/3.0.1/auth/token", "401")}
+
+
 def test_errors_are_documented_as_problems(doc: dict[str, Any]) -> None:
     assert "HTTPValidationError" not in doc["components"]["schemas"]
     for path, item in doc["paths"].items():
         for method, op in item.items():
             for code, response in op["responses"].items():
-                if code[0] in "45":
+                if (method, path, code) in OAUTH_ERRORS:  # RFC 6749 §5.2 has its own body, with the problem's members
+                    assert list(response["content"]) == ["application/json"]
+                    assert response["content"]["application/json"]["schema"]["$ref"].endswith("/OAuthTokenError")
+                elif code[0] in "45":
                     content = response["content"]
                     assert list(content) == ["application/problem+json"], (method, path, code)
                     assert content["application/problem+json"]["schema"]["$ref"].endswith("/Problem")

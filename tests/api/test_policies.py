@@ -29,6 +29,9 @@ RATE_LIMITED = {
     # issuing a new secret (issue 16)
     ("POST", "/communities/{community_id}/agents/{agent_id}/token"),
     ("POST", "/communities/{community_id}/enrollment-key"),
+    ("POST", "/communities/{community_id}/agents/{agent_id}/ven-client"),
+    # OAuth 2.0's token endpoint checks a client secret: a guesser is held to the rate
+    ("POST", "/openadr3/3.0.1/auth/token"),
     # uploads (issue 14: one agent wrote 20 MB in 3.6 s)
     ("PUT", "/communities/{community_id}/agents/{agent_id}/forecast"),
     ("PUT", "/communities/{community_id}/agents/{agent_id}/ambient"),

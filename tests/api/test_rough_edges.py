@@ -186,19 +186,31 @@ def test_every_write_route_answers_415_for_a_body_of_a_type_it_does_not_read(cli
     writes = {
         (m.upper(), p) for p, ops in client.app.openapi()["paths"].items() for m in ops if m in ("post", "put", "patch")
     }
-    # every POST/PUT/PATCH reads a body except the two that issue a secret, an alert's
+    # every POST/PUT/PATCH reads a body except the three that issue a secret, an alert's
     # acknowledgement and a community's archiving (they read none)
     bodiless = {
         (m, p) for m, p in writes if not any(m == o[0] and re.sub(r"\{[^/]+\}", "1", p) == o[1] for o in operations)
     }
-    assert {p.rsplit("/", 1)[-1] for _m, p in bodiless} == {"token", "enrollment-key", "acknowledge", "archive"}
-    assert len(operations) == len(writes) - 4
+    assert {p.rsplit("/", 1)[-1] for _m, p in bodiless} == {
+        "token",
+        "enrollment-key",
+        "ven-client",
+        "acknowledge",
+        "archive",
+    }
+    assert len(operations) == len(writes) - 5
     # the middleware reads its table off the routes, not the document: the same operations and media types
     table = body_table(client.app.routes)
     assert len(table) == len(operations)
     for method, path, accepted in operations:
         assert [sorted(a) for m, pattern, a in table if m == method and pattern.match(path)][:1] == [accepted]
+    # the one route that reads a form is OAuth 2.0's token endpoint (its JSON body is a 415 in
+    # tests/api/test_openadr_oauth.py); every other refuses a form
+    forms = [(m, p) for m, p, accepted in operations if "application/x-www-form-urlencoded" in accepted]
+    assert forms == [("POST", "/openadr3/3.0.1/auth/token")]
     for method, path, accepted in operations:
+        if (method, path) in forms:
+            continue
         r = client.request(
             method, path, content=b"name=x", headers={"Content-Type": "application/x-www-form-urlencoded"}
         )

@@ -18,6 +18,7 @@ from pydantic import AwareDatetime, BaseModel, ValidationError
 import service.domain.agents as agents
 import service.domain.communities as communities
 import service.domain.grid as grid
+import service.domain.oauth as oauth
 import service.domain.runs as runs
 import service.domain.settlement as settlement
 import service.domain.uploads as uploads
@@ -146,6 +147,30 @@ async def agent_history(community_id: int, agent_id: int, caller: CallerDep) -> 
 )
 async def rotate_agent_token(community_id: int, agent_id: int, caller: CallerDep) -> api.TokenIssued:
     return await caller.write(lambda s, p: agents.rotate_agent_token(s, p, community_id, agent_id))
+
+
+@router.post(
+    "/{community_id}/agents/{agent_id}/ven-client",
+    status_code=201,
+    summary="Issue an agent OpenADR 3 VEN client credentials (itself or admin): a client id and a secret, shown "
+    "once, for the OAuth 2.0 token endpoint; a previous client stops working",
+    dependencies=[RATE_LIMITED],
+)
+async def issue_ven_client(
+    community_id: int, agent_id: int, caller: CallerDep, request: Request
+) -> api.VenClientIssued:
+    token_url = str(request.url_for("openadr_token"))
+    return await caller.write(lambda s, p: oauth.issue_ven_client(s, p, community_id, agent_id, token_url))
+
+
+@router.delete(
+    "/{community_id}/agents/{agent_id}/ven-client",
+    status_code=204,
+    summary="Remove an agent's OpenADR 3 VEN client (itself or admin): its access tokens stop working at once",
+)
+async def revoke_ven_client(community_id: int, agent_id: int, caller: CallerDep) -> Response:
+    await caller.write(lambda s, p: oauth.revoke_ven_client(s, p, community_id, agent_id))
+    return Response(status_code=204)
 
 
 @router.post(

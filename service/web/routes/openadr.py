@@ -1,19 +1,25 @@
 """The OpenADR 3 VTN subset, read-only, under :data:`BASE` (the specification's ``/programs`` and
 ``/events``): each community a program, its price curve PRICE events (``docs/openadr.md``).
 
-The bearer token is the service's own (admin, or an agent's: it sees its community only).
+The bearer token is the service's own (admin, or an agent's: it sees its community only), or an
+access token of the specification's OAuth 2.0 token endpoint (``/auth/token``), issued to an
+agent's VEN client with scope ``read_all`` (:mod:`service.domain.oauth`).
 """
 
 from __future__ import annotations
 
-from typing import Annotated
+from typing import Annotated, Any
 
-from fastapi import APIRouter, Path, Query
+from fastapi import APIRouter, Path, Query, Request
+from fastapi.responses import JSONResponse
 
+import service.clock as clock
+import service.domain.oauth as oauth
 import service.domain.openadr as openadr
-from service.schemas import OpenADREvent, OpenADRProgram
-from service.web.deps import CallerDep
+from service.schemas import OAuthToken, OAuthTokenError, OpenADRAuthServer, OpenADREvent, OpenADRProgram
+from service.web.deps import OpenADRCallerDep, RuntimeDep
 from service.web.errors import PROBLEM
+from service.web.ratelimit import RATE_LIMITED
 
 #: the VTN's base URL on this service (the specification's servers are ``…/openadr3/3.0.1``)
 BASE = "/openadr3/3.0.1"
@@ -37,7 +43,7 @@ ProgramID = Annotated[
     responses={422: PROBLEM},
 )
 async def search_all_programs(
-    caller: CallerDep, skip: Skip = 0, limit: Limit = openadr.MAX_LIMIT
+    caller: OpenADRCallerDep, skip: Skip = 0, limit: Limit = openadr.MAX_LIMIT
 ) -> list[OpenADRProgram]:
     return await caller.read(lambda s, p: openadr.list_programs(s, p, skip=skip, limit=limit))
 
@@ -49,7 +55,7 @@ async def search_all_programs(
     responses={404: PROBLEM},
 )
 async def search_program_by_program_id(
-    program_id: Annotated[str, Path(alias="programID", max_length=128)], caller: CallerDep
+    program_id: Annotated[str, Path(alias="programID", max_length=128)], caller: OpenADRCallerDep
 ) -> OpenADRProgram:
     return await caller.read(lambda s, p: openadr.get_program(s, p, program_id))
 
@@ -61,7 +67,7 @@ async def search_program_by_program_id(
     responses={422: PROBLEM},
 )
 async def search_all_events(
-    caller: CallerDep, program_id: ProgramID = None, skip: Skip = 0, limit: Limit = openadr.MAX_LIMIT
+    caller: OpenADRCallerDep, program_id: ProgramID = None, skip: Skip = 0, limit: Limit = openadr.MAX_LIMIT
 ) -> list[OpenADREvent]:
     """The events of ``programID`` (or of every program the caller may see), by program and run;
     their intervals are the firm prices of ``GET /communities/{id}/prices``."""
@@ -75,6 +81,66 @@ async def search_all_events(
     responses={404: PROBLEM},
 )
 async def search_events_by_id(
-    event_id: Annotated[str, Path(alias="eventID", max_length=128)], caller: CallerDep
+    event_id: Annotated[str, Path(alias="eventID", max_length=128)], caller: OpenADRCallerDep
 ) -> OpenADREvent:
     return await caller.read(lambda s, p: openadr.get_event(s, p, event_id))
+
+
+#: RFC 6749 §5.1: a token answer, and its refusals, are never cached
+NO_STORE = {"Cache-Control": "no-store", "Pragma": "no-cache"}
+_OAUTH_ERROR: dict[str, Any] = {
+    "model": OAuthTokenError,
+    "description": "RFC 6749 §5.2 (`application/json`): `error` and `error_description`, with the RFC 9457 members",
+}
+
+
+@router.get("/auth/server", summary="OpenADR 3: where a VEN fetches access tokens (no token needed)")
+async def get_auth_server(request: Request) -> OpenADRAuthServer:
+    return OpenADRAuthServer(token_url=str(request.url_for("openadr_token")))
+
+
+@router.post(
+    "/auth/token",
+    name="openadr_token",
+    response_model=OAuthToken,
+    summary="OpenADR 3 / OAuth 2.0: an access token for a VEN client's credentials (client_credentials grant)",
+    dependencies=[RATE_LIMITED],
+    responses={200: {"headers": {"Cache-Control": {"description": "no-store"}}}, 400: _OAUTH_ERROR, 401: _OAUTH_ERROR},
+    openapi_extra={
+        "requestBody": {
+            "required": True,
+            "content": {
+                "application/x-www-form-urlencoded": {
+                    "schema": {
+                        "type": "object",
+                        "required": ["grant_type"],
+                        "properties": {
+                            "grant_type": {"type": "string", "enum": ["client_credentials"]},
+                            "client_id": {"type": "string", "description": "or in HTTP Basic credentials"},
+                            "client_secret": {"type": "string", "description": "or in HTTP Basic credentials"},
+                            "scope": {"type": "string", "description": "space-separated; default read_all"},
+                        },
+                    }
+                }
+            },
+        }
+    },
+)
+async def openadr_token(request: Request, runtime: RuntimeDep) -> JSONResponse:
+    """RFC 6749 §4.4: the client authenticates with HTTP Basic (``client_secret_basic``) or with
+    ``client_id`` and ``client_secret`` in the form (``client_secret_post``); the answer is a
+    bearer token valid on the OpenADR 3 routes for ``expires_in`` seconds."""
+    try:
+        form = oauth.token_request(
+            request.headers.get("content-type"), await request.body(), request.headers.get("authorization")
+        )
+        lifetime = runtime.settings.ven_token_seconds
+        token: OAuthToken = await runtime.run(
+            lambda s: oauth.grant(s, form, now=clock.now(), lifetime_seconds=lifetime)
+        )
+    except oauth.OAuthError as exc:
+        headers = dict(NO_STORE)
+        if exc.status == 401:
+            headers["WWW-Authenticate"] = 'Basic realm="openadr3"'  # the scheme a client authenticates with
+        return JSONResponse(exc.body(), status_code=exc.status, headers=headers)
+    return JSONResponse(token.model_dump(mode="json"), headers=NO_STORE)

@@ -1,0 +1,211 @@
+"""VENs connect to a real server the way the OpenADR 3 specification says, with OAuth 2.0 client
+credentials, through independent libraries only: ``requests-oauthlib`` (RFC 6749's client, the one
+``openadr3-client`` uses) fetches the token and ``openadr3`` reads the events with it; then
+``openadr3-client`` itself (ElaadNL's VEN library, Python ≥ 3.12, run by a second interpreter in a
+venv of its own) connects through the token endpoint and reads the same prices."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import subprocess
+import sys
+from collections.abc import Iterator
+from datetime import UTC, datetime, timedelta
+from pathlib import Path
+from typing import Any
+
+import httpx
+import pytest
+from oauthlib.oauth2 import BackendApplicationClient, InvalidClientError, InvalidScopeError
+from openadr3 import OpenADRClient
+from requests_oauthlib import OAuth2Session
+
+from service.web.routes.openadr import BASE
+
+from .server import PAPER_AGENTS, ROOT, Server, register_paper_agents, running_server
+
+ADMIN = "openadr-oauth-admin-token"
+T0 = datetime(2027, 6, 1, tzinfo=UTC)  # ahead of the session's clock: every price is firm
+H = timedelta(hours=1)
+#: the pins of the second interpreter's venv (openadr3-client and what it needs)
+VEN_REQUIREMENTS = ROOT / "requirements" / "ven-py312.txt"
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Server]:
+    """One server for this file: each test makes its own community and reads through one of its
+    buildings' VEN client, which sees that community only."""
+    tmp = tmp_path_factory.mktemp("openadr-oauth")
+    with running_server(tmp / "microclear.sqlite3", admin_token=ADMIN, cwd=tmp) as s:
+        yield s
+
+
+def _ok(r: httpx.Response, status: int = 200) -> Any:
+    assert r.status_code == status, r.text
+    return r.json()
+
+
+def _cleared_community(c: httpx.Client, name: str) -> tuple[int, dict[str, Any], dict[str, Any]]:
+    """The paper's community on hourly intervals from T0, cleared once: its id, the run, and b1's
+    new VEN client credentials (issued with b1's own token)."""
+    body = {"name": name, "horizon": 6, "price_threshold": 20.0, "start": T0.isoformat(), "resolution": "PT1H"}
+    community = _ok(c.post("/communities", json=body), 201)
+    cid = community["id"]
+    agents = register_paper_agents(c, cid, community["enrollment_key"])
+    for a in PAPER_AGENTS:
+        aid, token = agents[a["name"]]
+        series = {"start": T0.isoformat(), "resolution": "PT1H", "unit": "kWh", "values": a["supply"] * 2}
+        own = {"Authorization": f"Bearer {token}"}
+        _ok(c.put(f"/communities/{cid}/agents/{aid}/forecast", json=series, headers=own))
+    window = {"start": T0.isoformat(), "end": (T0 + 6 * H).isoformat()}
+    run = _ok(c.post("/clear", json={"community_id": cid, **window}))
+    assert run["status"] == "succeeded"
+    aid, token = agents["b1"]
+    credentials = _ok(
+        c.post(f"/communities/{cid}/agents/{aid}/ven-client", headers={"Authorization": f"Bearer {token}"}), 201
+    )
+    return cid, _ok(c.get(f"/clearings/{run['id']}")), credentials
+
+
+def _prices(run: dict[str, Any]) -> list[tuple[str, float]]:
+    return [(datetime.fromisoformat(i["start"]).astimezone(UTC).isoformat(), i["price"]) for i in run["intervals"]]
+
+
+def test_an_oauth_client_fetches_a_ven_token_that_an_openadr3_client_reads_events_with(
+    server: Server, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # oauthlib refuses plain HTTP unless told: the test talks to the server over loopback
+    monkeypatch.setenv("OAUTHLIB_INSECURE_TRANSPORT", "1")
+    with server.client(ADMIN) as c:
+        cid, run, cred = _cleared_community(c, "Elm Street")
+    assert cred["token_url"] == server.base_url + BASE + "/auth/token"
+
+    # client_secret_basic, the library's default (RFC 6749 §2.3.1)
+    session = OAuth2Session(client=BackendApplicationClient(client_id=cred["client_id"], scope=["read_all"]))
+    token = session.fetch_token(cred["token_url"], client_secret=cred["client_secret"], timeout=30)
+    assert token["token_type"] == "Bearer" and token["scope"] == ["read_all"] and token["expires_in"] == 3600
+    # client_secret_post: the id and secret in the form body
+    posted = OAuth2Session(client=BackendApplicationClient(client_id=cred["client_id"])).fetch_token(
+        cred["token_url"], client_secret=cred["client_secret"], include_client_id=True, timeout=30
+    )
+    assert posted["access_token"] != token["access_token"]
+
+    with OpenADRClient(server.base_url + BASE, token=token["access_token"]) as vtn:
+        assert [p.id for p in vtn.programs()] == [str(cid)]
+        (event,) = vtn.events()
+        assert event.id == str(run["id"]) and event.program_id == str(cid)
+        prices = [
+            (i.interval_period.start.astimezone(UTC).isoformat(), float(i.payloads[0].values[0]))  # type: ignore[union-attr]
+            for i in event.resolved_intervals()
+        ]
+        assert prices == _prices(run)
+
+    # the library reads RFC 6749's errors as its own exceptions: a wrong secret, a scope not granted
+    with pytest.raises(InvalidClientError):
+        OAuth2Session(client=BackendApplicationClient(client_id=cred["client_id"])).fetch_token(
+            cred["token_url"], client_secret="not-the-secret", timeout=30
+        )
+    with pytest.raises(InvalidScopeError):
+        OAuth2Session(
+            client=BackendApplicationClient(client_id=cred["client_id"], scope=["write_reports"])
+        ).fetch_token(cred["token_url"], client_secret=cred["client_secret"], timeout=30)
+
+
+def _second_python() -> Path | None:
+    """An interpreter ≥ 3.12 on this machine besides the one running the tests (on PATH, or one
+    of pyenv's), or None."""
+    if sys.version_info >= (3, 12):
+        return Path(sys.executable)
+    pyenv = Path(os.environ.get("PYENV_ROOT", Path.home() / ".pyenv")) / "versions"
+    candidates = [Path(p) for name in ("python3.13", "python3.12") for p in _on_path(name)]
+    candidates += sorted(pyenv.glob("3.1[2-9]*/bin/python3"), reverse=True)
+    for python in candidates:
+        probe = subprocess.run(
+            [str(python), "-c", "import sys, venv; print(sys.version_info >= (3, 12))"],
+            capture_output=True,
+            text=True,
+            check=False,
+        )
+        if probe.returncode == 0 and probe.stdout.strip() == "True":
+            return python
+    return None
+
+
+def _on_path(name: str) -> list[str]:
+    return [str(Path(d) / name) for d in os.environ.get("PATH", "").split(os.pathsep) if (Path(d) / name).is_file()]
+
+
+def _ven_venv(python: Path) -> Path:
+    """A venv of ``python`` with :data:`VEN_REQUIREMENTS` installed (kept under .venv, made again
+    when the pins change): its interpreter."""
+    pins = VEN_REQUIREMENTS.read_bytes()
+    home = ROOT / ".venv" / "openadr3-client-py312"
+    stamp = home / "installed.sha256"
+    digest = hashlib.sha256(pins + str(python).encode()).hexdigest()
+    interpreter = home / "bin" / "python"
+    if stamp.exists() and stamp.read_text() == digest and interpreter.exists():
+        return interpreter
+    subprocess.run([str(python), "-m", "venv", "--clear", str(home)], check=True, capture_output=True)
+    installed = subprocess.run(
+        [str(interpreter), "-m", "pip", "install", "-q", "--disable-pip-version-check", "-r", str(VEN_REQUIREMENTS)],
+        capture_output=True,
+        text=True,
+        check=False,
+    )
+    assert installed.returncode == 0, installed.stderr[-2000:]
+    stamp.write_text(digest)
+    return interpreter
+
+
+#: run by the second interpreter: openadr3-client's VEN, through the token endpoint, reads the events
+VEN_SCRIPT = """
+import json, sys
+from openadr3_client.ven.http_factory import VirtualEndNodeHttpClientFactory
+from openadr3_client.version import OADRVersion
+
+base, client_id, secret, token_url = sys.argv[1:5]
+ven = VirtualEndNodeHttpClientFactory.create_http_ven_client(
+    vtn_base_url=base, client_id=client_id, client_secret=secret, token_url=token_url,
+    scopes=["read_all"], allow_insecure_http=True, version=OADRVersion.OADR_301,
+)
+events = ven.events.get_events(target=None, pagination=None, program_id=None)
+print(json.dumps([
+    {"id": e.id, "programID": e.program_id,
+     "intervals": [[str(i.interval_period.start), float(i.payloads[0].values[0])] for i in e.intervals]}
+    for e in events
+]))
+"""
+
+
+def test_openadr3_client_connects_with_client_credentials_and_reads_the_prices(server: Server) -> None:
+    python = _second_python()
+    if python is None:
+        pytest.skip("openadr3-client needs Python >= 3.12 and this machine has none besides " + sys.version.split()[0])
+    interpreter = _ven_venv(python)
+    with server.client(ADMIN) as c:
+        cid, run, cred = _cleared_community(c, "Oak Lane")
+    env = {**os.environ, "OAUTHLIB_INSECURE_TRANSPORT": "1"}  # loopback HTTP, as above
+    out = subprocess.run(
+        [
+            str(interpreter),
+            "-c",
+            VEN_SCRIPT,
+            server.base_url + BASE,
+            cred["client_id"],
+            cred["client_secret"],
+            cred["token_url"],
+        ],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=120,
+        check=False,
+    )
+    assert out.returncode == 0, out.stderr[-3000:]
+    (event,) = json.loads(out.stdout)
+    assert event["id"] == str(run["id"]) and event["programID"] == str(cid)
+    # the library resolves each interval's own start (the event's intervals carry them)
+    starts = [datetime.fromisoformat(s).astimezone(UTC).isoformat() for s, _ in event["intervals"]]
+    assert list(zip(starts, [p for _, p in event["intervals"]], strict=True)) == _prices(run)
