@@ -20,6 +20,7 @@ import service.clock as clock
 import service.domain.runs as clearing_runs
 import service.domain.schedules as scheduling
 import service.domain.settlement as settlement
+import service.domain.subscriptions as notifications
 import service.domain.webhooks as delivery
 import service.sandbox as sandbox
 import service.web.openapi as openapi
@@ -96,6 +97,7 @@ def create_app(settings: Settings | None = None, *, connections: Collector | Non
                     periodic=lambda: (
                         scheduling.tick(factory, settings),
                         delivery.deliver_due(factory, hosts=settings.webhook_hosts),
+                        notifications.deliver_due(factory, hosts=settings.webhook_hosts),
                         settlement.settle_all(factory),
                         clearing_runs.backfill_summaries(factory),
                     ),

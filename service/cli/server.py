@@ -277,6 +277,7 @@ def cmd_worker(args: argparse.Namespace) -> int:
     import service.domain.runs as runs
     import service.domain.schedules as schedules
     import service.domain.settlement as settlement
+    import service.domain.subscriptions as subscriptions
     import service.domain.webhooks as webhooks
 
     if settings.clock != "system":
@@ -289,6 +290,7 @@ def cmd_worker(args: argparse.Namespace) -> int:
         periodic=lambda: (
             schedules.tick(factory, settings),
             webhooks.deliver_due(factory, hosts=settings.webhook_hosts),
+            subscriptions.deliver_due(factory, hosts=settings.webhook_hosts),
             settlement.settle_all(factory),
             runs.backfill_summaries(factory),
         ),

@@ -617,6 +617,36 @@ class AsyncClient:
         curve); 404 ``not-found`` when the run has none, 403 ``forbidden`` for another community's run."""
         return await self.send(self._calls.openadr_event(str(event_id)))
 
+    async def openadr_subscriptions(
+        self,
+        program_id: str | int | None = None,
+        *,
+        client_name: str | None = None,
+        skip: int | None = None,
+        limit: int | None = None,
+    ) -> list[api.OpenADRSubscription]:
+        """``GET /openadr3/3.0.1/subscriptions``: the caller's subscriptions (the admin's: all)."""
+        program = None if program_id is None else str(program_id)
+        return await self.send(self._calls.openadr_subscriptions(program, client_name, skip, limit))
+
+    async def openadr_subscribe(self, body: Body) -> api.OpenADRSubscription:
+        """``POST /openadr3/3.0.1/subscriptions``: subscribe to a program's events (an
+        :class:`~service.schemas.OpenADRSubscriptionWrite` or its JSON); each new or changed event is
+        POSTed to the callbacks as an OpenADR 3 notification."""
+        return await self.send(self._calls.openadr_subscribe(body))
+
+    async def openadr_subscription(self, subscription_id: str | int) -> api.OpenADRSubscription:
+        """``GET /openadr3/3.0.1/subscriptions/{subscriptionID}``."""
+        return await self.send(self._calls.openadr_subscription(str(subscription_id)))
+
+    async def openadr_replace_subscription(self, subscription_id: str | int, body: Body) -> api.OpenADRSubscription:
+        """``PUT /openadr3/3.0.1/subscriptions/{subscriptionID}``: the subscription as sent."""
+        return await self.send(self._calls.openadr_replace_subscription(str(subscription_id), body))
+
+    async def openadr_unsubscribe(self, subscription_id: str | int) -> api.OpenADRSubscription:
+        """``DELETE /openadr3/3.0.1/subscriptions/{subscriptionID}``: the subscription as it was."""
+        return await self.send(self._calls.openadr_unsubscribe(str(subscription_id)))
+
     async def openadr_auth_server(self) -> api.OpenADRAuthServer:
         """``GET /openadr3/3.0.1/auth/server``: the token endpoint's URL (``tokenURL``)."""
         return await self.send(self._calls.openadr_auth_server())

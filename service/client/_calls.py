@@ -394,6 +394,30 @@ class Calls:
         body = urlencode(form).encode("ascii")
         return replace(call, content=body, headers={"Content-Type": "application/x-www-form-urlencoded"})
 
+    def openadr_subscriptions(
+        self, program_id: str | None, client_name: str | None, skip: int | None, limit: int | None
+    ) -> Call[list[api.OpenADRSubscription]]:
+        q = {"programID": program_id, "clientName": client_name, "skip": skip, "limit": limit}
+        return build("GET", OPENADR + "/subscriptions", model_list(api.OpenADRSubscription), key=None, params=q)
+
+    def openadr_subscribe(self, body: Body) -> Call[api.OpenADRSubscription]:
+        return build("POST", OPENADR + "/subscriptions", model(api.OpenADRSubscription), key=None, body=body)
+
+    def openadr_subscription(self, subscription_id: str) -> Call[api.OpenADRSubscription]:
+        p = {"subscriptionID": subscription_id}
+        path = OPENADR + "/subscriptions/{subscriptionID}"
+        return build("GET", path, model(api.OpenADRSubscription), key=None, path=p)
+
+    def openadr_replace_subscription(self, subscription_id: str, body: Body) -> Call[api.OpenADRSubscription]:
+        p = {"subscriptionID": subscription_id}
+        path = OPENADR + "/subscriptions/{subscriptionID}"
+        return build("PUT", path, model(api.OpenADRSubscription), key=None, path=p, body=body)
+
+    def openadr_unsubscribe(self, subscription_id: str) -> Call[api.OpenADRSubscription]:
+        p = {"subscriptionID": subscription_id}
+        path = OPENADR + "/subscriptions/{subscriptionID}"
+        return build("DELETE", path, model(api.OpenADRSubscription), key=None, path=p)
+
     # --- the dashboard ------------------------------------------------------------------------
 
     def dashboard_page(self, community_id: int) -> Call[str]:

@@ -118,6 +118,11 @@ ROUTES: dict[tuple[str, str], Route] = {
     ("GET", "/openadr3/3.0.1/events/{eventID}"): Route("openadr_event"),
     ("GET", "/openadr3/3.0.1/auth/server"): Route("openadr_auth_server"),
     ("POST", "/openadr3/3.0.1/auth/token"): Route("openadr_token"),
+    ("GET", "/openadr3/3.0.1/subscriptions"): Route("openadr_subscriptions"),
+    ("POST", "/openadr3/3.0.1/subscriptions"): Route("openadr_subscribe"),
+    ("GET", "/openadr3/3.0.1/subscriptions/{subscriptionID}"): Route("openadr_subscription"),
+    ("PUT", "/openadr3/3.0.1/subscriptions/{subscriptionID}"): Route("openadr_replace_subscription"),
+    ("DELETE", "/openadr3/3.0.1/subscriptions/{subscriptionID}"): Route("openadr_unsubscribe"),
 }
 
 #: the statuses after which a retryable call is sent again (after Retry-After, or a backoff)

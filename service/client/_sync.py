@@ -616,6 +616,36 @@ class Client:
         curve); 404 ``not-found`` when the run has none, 403 ``forbidden`` for another community's run."""
         return self.send(self._calls.openadr_event(str(event_id)))
 
+    def openadr_subscriptions(
+        self,
+        program_id: str | int | None = None,
+        *,
+        client_name: str | None = None,
+        skip: int | None = None,
+        limit: int | None = None,
+    ) -> list[api.OpenADRSubscription]:
+        """``GET /openadr3/3.0.1/subscriptions``: the caller's subscriptions (the admin's: all)."""
+        program = None if program_id is None else str(program_id)
+        return self.send(self._calls.openadr_subscriptions(program, client_name, skip, limit))
+
+    def openadr_subscribe(self, body: Body) -> api.OpenADRSubscription:
+        """``POST /openadr3/3.0.1/subscriptions``: subscribe to a program's events (an
+        :class:`~service.schemas.OpenADRSubscriptionWrite` or its JSON); each new or changed event is
+        POSTed to the callbacks as an OpenADR 3 notification."""
+        return self.send(self._calls.openadr_subscribe(body))
+
+    def openadr_subscription(self, subscription_id: str | int) -> api.OpenADRSubscription:
+        """``GET /openadr3/3.0.1/subscriptions/{subscriptionID}``."""
+        return self.send(self._calls.openadr_subscription(str(subscription_id)))
+
+    def openadr_replace_subscription(self, subscription_id: str | int, body: Body) -> api.OpenADRSubscription:
+        """``PUT /openadr3/3.0.1/subscriptions/{subscriptionID}``: the subscription as sent."""
+        return self.send(self._calls.openadr_replace_subscription(str(subscription_id), body))
+
+    def openadr_unsubscribe(self, subscription_id: str | int) -> api.OpenADRSubscription:
+        """``DELETE /openadr3/3.0.1/subscriptions/{subscriptionID}``: the subscription as it was."""
+        return self.send(self._calls.openadr_unsubscribe(str(subscription_id)))
+
     def openadr_auth_server(self) -> api.OpenADRAuthServer:
         """``GET /openadr3/3.0.1/auth/server``: the token endpoint's URL (``tokenURL``)."""
         return self.send(self._calls.openadr_auth_server())

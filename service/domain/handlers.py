@@ -41,7 +41,7 @@ from service.bridge import (
     problem_uncertified,
 )
 from service.config import Settings
-from service.domain import alerts, runs
+from service.domain import alerts, runs, subscriptions
 from service.domain.inputs import default_start, shaping_cap
 from service.enums import JobKind, JobStatus, ShapingMethod
 from service.problems import ProblemError
@@ -368,6 +368,7 @@ class ClearHandler:
         community = repo.get_community(session, run.community_id)
         if community is not None:
             alerts.for_run(session, run, snapshot, solved.outcome, community)
+            subscriptions.for_run(session, run, community)  # OpenADR 3 callbacks of the events it changed
         summary = f"run {prepared.run_id} cleared, max price {solved.outcome.max_price:.6g}"
         return Finished(JobStatus.SUCCEEDED, result={"clearing_run_id": prepared.run_id}, summary=summary)
 

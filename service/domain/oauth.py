@@ -29,14 +29,13 @@ from service.domain.auth import Principal, hash_token, new_token, require_self
 from service.problems import PROBLEM_BASE, ProblemError
 from service.schemas import OAuthToken, VenClientIssued
 
-#: the scopes this VTN grants (OpenADR 3.0.1's ``read_all``: read programs and events)
-OFFERED_SCOPES = frozenset({"read_all"})
-#: what a token request without ``scope`` is granted (RFC 6749 §3.3 lets the server choose)
-DEFAULT_SCOPE = "read_all"
+#: the scopes this VTN grants (OpenADR 3.0.1's ``read_all``: read programs, events and one's own
+#: subscriptions; ``write_subscriptions``: create, replace and delete them). A token request without
+#: ``scope`` is granted all of its client's (RFC 6749 §3.3 lets the server choose)
+OFFERED_SCOPES = frozenset({"read_all", "write_subscriptions"})
 #: the scopes of the specification this VTN does not grant yet, and why (an ``invalid_scope`` names them)
 NOT_OFFERED = {
     "write_reports": "reports are not implemented (upload metered values with PUT …/agents/{aid}/metered)",
-    "write_subscriptions": "subscriptions are not implemented (poll GET /openadr3/3.0.1/events)",
     "write_vens": "VEN objects are not implemented (a building registers as an agent)",
     "write_programs": "programs are the communities (POST /communities)",
     "write_events": "events are the cleared prices (POST /clear)",
@@ -164,18 +163,19 @@ def grant(session: Session, request: TokenRequest, *, now: datetime, lifetime_se
             "POST /communities/{cid}/agents/{aid}/ven-client)",
             basic=request.basic,
         )
-    granted = _scope(request.scope, frozenset(client.scope.split()))
+    granted = _scope(request.scope, client.scope)
     token = new_token()
     expires_at = now + timedelta(seconds=lifetime_seconds)
     repo.add_ven_access_token(session, client.id, hash_token(token), granted, now, expires_at)
     return OAuthToken(access_token=token, token_type="Bearer", expires_in=lifetime_seconds, scope=granted)
 
 
-def _scope(requested: str | None, allowed: frozenset[str]) -> str:
+def _scope(requested: str | None, client_scope: str) -> str:
     """The granted scope: the requested one (space-separated, RFC 6749 §3.3) if the client may
-    have all of it, else ``invalid_scope`` naming what it may not."""
+    have all of it, else ``invalid_scope`` naming what it may not; none requested: the client's."""
     if requested is None or not requested.strip():
-        return DEFAULT_SCOPE
+        return client_scope
+    allowed = frozenset(client_scope.split())
     names = requested.split()
     for name in names:
         if name in NOT_OFFERED:
@@ -184,7 +184,7 @@ def _scope(requested: str | None, allowed: frozenset[str]) -> str:
             raise OAuthError(
                 400,
                 "invalid_scope",
-                f"scope `{name[:64]}` is unknown; this VTN grants {', '.join(sorted(OFFERED_SCOPES))}",
+                f"scope `{name[:64]}` is not this client's; it may be granted {', '.join(sorted(allowed))}",
             )
     return " ".join(dict.fromkeys(names))
 
@@ -219,7 +219,6 @@ def revoke_ven_client(session: Session, p: Principal, community_id: int, agent_i
 
 
 __all__ = [
-    "DEFAULT_SCOPE",
     "OFFERED_SCOPES",
     "OAuthError",
     "TokenRequest",

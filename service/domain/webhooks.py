@@ -25,7 +25,8 @@ import json
 import logging
 import time
 from collections.abc import Callable
-from datetime import timedelta
+from datetime import datetime, timedelta
+from typing import NamedTuple, Protocol
 
 import httpx
 from sqlalchemy.orm import Session
@@ -70,9 +71,35 @@ def backoff(attempts: int) -> timedelta:
     return timedelta(seconds=min(MAX_BACKOFF_SECONDS, FIRST_RETRY_SECONDS * 2.0 ** max(attempts - 1, 0)))
 
 
-def _post(url: str, body: bytes, headers: dict[str, str]) -> int:
+def post(url: str, body: bytes, headers: dict[str, str]) -> int:
+    """POST ``body`` to ``url`` (no redirects, :data:`TIMEOUT_SECONDS`): the answer's status."""
     with httpx.Client(timeout=TIMEOUT_SECONDS, follow_redirects=False) as client:
         return client.post(url, content=body, headers=headers).status_code
+
+
+def claimed_until(now: datetime) -> datetime:
+    """When a delivery claimed at ``now`` is due again if its sender died (:data:`CLAIM_SECONDS`)."""
+    return now + timedelta(seconds=CLAIM_SECONDS)
+
+
+class Claimed(NamedTuple):
+    """A delivery claimed for sending: its row's id, where and what to POST."""
+
+    id: int
+    url: str
+    body: bytes
+    headers: dict[str, str]
+
+
+class _Outbox(Protocol):
+    """A delivery row (``alert_delivery``, ``notification_delivery``): its attempts and state."""
+
+    id: int
+    status: str
+    attempts: int
+    next_attempt_at: datetime
+    last_error: str | None
+    delivered_at: datetime | None
 
 
 def allowed(url: str, hosts: str | None) -> bool:
@@ -94,7 +121,7 @@ def deliver_due(
     factory: SessionFactory,
     *,
     hosts: str | None = None,
-    post: Post = _post,
+    post: Post = post,
     monotonic: Callable[[], float] = time.monotonic,
 ) -> int:
     """Send the due deliveries (at most :data:`BATCH`, for at most :data:`TICK_BUDGET_SECONDS` of
@@ -109,7 +136,7 @@ def deliver_due(
             alert, hook = session.get(Alert, d.alert_id), session.get(Webhook, d.webhook_id)
             if alert is None or hook is None:
                 continue
-            d.next_attempt_at = now + timedelta(seconds=CLAIM_SECONDS)
+            d.next_attempt_at = claimed_until(now)
             body = json.dumps(AlertRead.model_validate(alert).model_dump(mode="json"), separators=(",", ":")).encode()
             headers = {
                 "Content-Type": "application/json",
@@ -117,15 +144,31 @@ def deliver_due(
                 "X-Microclear-Delivery": str(d.id),
                 "X-Microclear-Event": alert.kind,
             }
-            claimed.append((d.id, hook.url, body, headers))
+            claimed.append(Claimed(d.id, hook.url, body, headers))
+    return send_claimed(factory, AlertDelivery, claimed, hosts=hosts, post=post, monotonic=monotonic, started=started)
+
+
+def send_claimed(
+    factory: SessionFactory,
+    model: type[_Outbox],
+    claimed: list[Claimed],
+    *,
+    hosts: str | None,
+    post: Post,
+    monotonic: Callable[[], float],
+    started: float,
+) -> int:
+    """POST each claimed delivery (rows of ``model``) once and record the attempt: delivered on a
+    2xx, else retried after :func:`backoff` until :data:`MAX_ATTEMPTS`; past the tick's budget the
+    rest is released, due at once.  How many were delivered."""
     delivered = 0
     for k, (delivery_id, url, body, headers) in enumerate(claimed):
         if monotonic() - started > TICK_BUDGET_SECONDS:
-            _release(factory, [c[0] for c in claimed[k:]])
+            _release(factory, model, [c.id for c in claimed[k:]])
             break
         error: str | None = None
         if not allowed(url, hosts):
-            error = "the webhook's host is not in MICROCLEAR_WEBHOOK_HOSTS"
+            error = "the callback's host is not in MICROCLEAR_WEBHOOK_HOSTS"
         else:
             try:
                 status = post(url, body, headers)
@@ -134,8 +177,8 @@ def deliver_due(
             except httpx.HTTPError as exc:
                 error = f"{type(exc).__name__}: {exc}"
         with unit_of_work(factory) as session:
-            sent = session.get(AlertDelivery, delivery_id)
-            if sent is None:  # the webhook was deleted meanwhile
+            sent = session.get(model, delivery_id)
+            if sent is None:  # its webhook or subscription was deleted meanwhile
                 continue
             sent.attempts += 1
             if error is None:
@@ -143,17 +186,17 @@ def deliver_due(
                 delivered += 1
             elif sent.attempts >= MAX_ATTEMPTS:
                 sent.status, sent.last_error = "failed", error
-                log.warning("delivery %d of alert %d failed for good: %s", sent.id, sent.alert_id, error)
+                log.warning("%s %d failed for good: %s", getattr(model, "__tablename__", "delivery"), sent.id, error)
             else:
                 sent.last_error, sent.next_attempt_at = error, utcnow() + backoff(sent.attempts)
     return delivered
 
 
-def _release(factory: SessionFactory, delivery_ids: list[int]) -> None:
+def _release(factory: SessionFactory, model: type[_Outbox], delivery_ids: list[int]) -> None:
     """Claimed deliveries not sent this tick: due again at once."""
     with unit_of_work(factory) as session:
         for delivery_id in delivery_ids:
-            d = session.get(AlertDelivery, delivery_id)
+            d = session.get(model, delivery_id)
             if d is not None and d.status == "pending":
                 d.next_attempt_at = utcnow()
 

@@ -120,3 +120,67 @@ class OAuthTokenError(BaseModel):
     title: str
     status: int
     detail: str = Field(description="as error_description")
+
+
+#: the objects and operations of OpenADR 3's ``objectOperations`` (this VTN notifies of EVENT ones)
+OpenADRObject = Literal["PROGRAM", "EVENT", "REPORT", "SUBSCRIPTION", "VEN", "RESOURCE"]
+OpenADROperation = Literal["GET", "POST", "PUT", "DELETE"]
+
+
+class OpenADRObjectOperation(_OpenADR):
+    """OpenADR 3 ``objectOperations`` item: which changes to notify of, and where."""
+
+    model_config = ConfigDict(populate_by_name=True, serialize_by_alias=True, extra="forbid")
+
+    objects: list[OpenADRObject] = Field(min_length=1, max_length=6, description="EVENT: the program's PRICE events")
+    operations: list[OpenADROperation] = Field(
+        min_length=1, max_length=4, description="POST: a new event; PUT: a changed one (a later run took over some)"
+    )
+    callback_url: str = Field(
+        alias="callbackUrl", min_length=1, max_length=2000, description="http(s) URL the notification is POSTed to"
+    )
+    bearer_token: str | None = Field(
+        default=None,
+        alias="bearerToken",
+        max_length=1000,
+        description="sent as `Authorization: Bearer …` with each notification, so the callback knows the VTN",
+    )
+
+
+class OpenADRSubscriptionWrite(_OpenADR):
+    """OpenADR 3 ``subscription`` as a VEN sends it (``POST`` / ``PUT``); ``id`` and the times are
+    the VTN's and, when sent back in a ``PUT``, ignored (``id`` must then be the path's)."""
+
+    model_config = ConfigDict(populate_by_name=True, serialize_by_alias=True, extra="forbid")
+
+    client_name: str = Field(alias="clientName", min_length=1, max_length=128)
+    program_id: str = Field(alias="programID", min_length=1, max_length=128, description="the community's id")
+    object_operations: list[OpenADRObjectOperation] = Field(alias="objectOperations", min_length=1, max_length=8)
+    targets: list[dict[str, object]] | None = Field(
+        default=None, max_length=0, description="targeting is not implemented: null or []"
+    )
+    id: str | None = Field(default=None, max_length=128)
+    object_type: Literal["SUBSCRIPTION"] | None = Field(default=None, alias="objectType")
+    created_date_time: datetime | None = Field(default=None, alias="createdDateTime")
+    modification_date_time: datetime | None = Field(default=None, alias="modificationDateTime")
+
+
+class OpenADRSubscription(_OpenADR):
+    """OpenADR 3 ``subscription``: a VEN's (or the admin's) callbacks for a program's events."""
+
+    id: str = Field(description="subscriptionID")
+    created_date_time: datetime = Field(alias="createdDateTime")
+    modification_date_time: datetime = Field(alias="modificationDateTime")
+    object_type: Literal["SUBSCRIPTION"] = Field(default="SUBSCRIPTION", alias="objectType")
+    client_name: str = Field(alias="clientName")
+    program_id: str = Field(alias="programID")
+    object_operations: list[OpenADRObjectOperation] = Field(alias="objectOperations")
+    targets: list[dict[str, object]] | None = None
+
+
+class OpenADRNotification(_OpenADR):
+    """OpenADR 3 ``notification``: POSTed to a subscription's callback when an event is new or changed."""
+
+    object_type: Literal["EVENT"] = Field(alias="objectType")
+    operation: Literal["POST", "PUT"]
+    object: OpenADREvent

@@ -518,6 +518,44 @@ class VenAccessToken(Base):
     expires_at: Mapped[datetime]
 
 
+class VenSubscription(Base):
+    """An OpenADR 3 subscription to a community's (program's) events (migration 0027): made by an
+    agent's VEN (``agent_id``) or by the admin (None); ``object_operations`` as the specification's
+    ``objectOperations`` (objects, operations, callbackUrl, bearerToken)."""
+
+    __tablename__ = "ven_subscription"
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    community_id: Mapped[int] = mapped_column(ForeignKey("community.id", ondelete="CASCADE"), index=True)
+    agent_id: Mapped[int | None] = mapped_column(ForeignKey("agent.id", ondelete="CASCADE"))
+    client_name: Mapped[str] = mapped_column(String(128))
+    object_operations: Mapped[list[Any]]
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)
+    modified_at: Mapped[datetime] = mapped_column(default=utcnow)
+
+
+class NotificationDelivery(Base):
+    """One OpenADR 3 notification (``body``) to one callback of a subscription, at least once:
+    ``pending`` (next try at ``next_attempt_at``), ``delivered`` (a 2xx answer) or ``failed``."""
+
+    __tablename__ = "notification_delivery"
+    __table_args__ = (Index("ix_notification_delivery_due", "status", "next_attempt_at"),)
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    subscription_id: Mapped[int] = mapped_column(ForeignKey("ven_subscription.id", ondelete="CASCADE"), index=True)
+    url: Mapped[str] = mapped_column(String(2000))
+    bearer_token: Mapped[str | None] = mapped_column(String(1000))
+    object_type: Mapped[str] = mapped_column(String(16))
+    operation: Mapped[str] = mapped_column(String(8))
+    body: Mapped[str] = mapped_column(Text)
+    status: Mapped[str] = mapped_column(String(16), default="pending")
+    attempts: Mapped[int] = mapped_column(default=0)
+    next_attempt_at: Mapped[datetime] = mapped_column(default=utcnow)
+    last_error: Mapped[str | None] = mapped_column(Text)
+    delivered_at: Mapped[datetime | None]
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)
+
+
 class IdempotencyKey(Base):
     """A request sent with ``Idempotency-Key``: the first one's response, replayed to repeats.
 

@@ -32,12 +32,14 @@ from service.store.models import (
     Forecast,
     IdempotencyKey,
     Job,
+    NotificationDelivery,
     Schedule,
     SettledDay,
     ShapingRecord,
     Tariff,
     VenAccessToken,
     VenClient,
+    VenSubscription,
     Webhook,
     utcnow,
 )
@@ -834,6 +836,72 @@ def ven_access_token_by_hash(session: Session, token_hash: str) -> tuple[VenAcce
     return None if row is None else (row[0], row[1])
 
 
+# --- OpenADR 3 subscriptions and their notifications -------------------------------------
+
+
+def add_subscription(session: Session, subscription: VenSubscription) -> VenSubscription:
+    session.add(subscription)
+    session.flush()
+    return subscription
+
+
+def get_subscription(session: Session, subscription_id: int) -> VenSubscription | None:
+    return session.get(VenSubscription, subscription_id)
+
+
+def list_subscriptions(
+    session: Session,
+    *,
+    community_id: int | None = None,
+    agent_id: int | None = None,
+    client_name: str | None = None,
+) -> Sequence[VenSubscription]:
+    """Subscriptions by id, of one community and / or made by one agent (None: any)."""
+    stmt = select(VenSubscription).order_by(VenSubscription.id)
+    if community_id is not None:
+        stmt = stmt.where(VenSubscription.community_id == community_id)
+    if agent_id is not None:
+        stmt = stmt.where(VenSubscription.agent_id == agent_id)
+    if client_name is not None:
+        stmt = stmt.where(VenSubscription.client_name == client_name)
+    return session.scalars(stmt).all()
+
+
+def has_subscriptions(session: Session, community_id: int) -> bool:
+    stmt = select(VenSubscription.id).where(VenSubscription.community_id == community_id).limit(1)
+    return session.scalars(stmt).first() is not None
+
+
+def delete_subscription(session: Session, subscription: VenSubscription) -> None:
+    session.delete(subscription)
+    session.flush()
+
+
+def add_notifications(session: Session, deliveries: Sequence[NotificationDelivery]) -> None:
+    session.add_all(deliveries)
+    session.flush()
+
+
+def due_notifications(session: Session, now: datetime, *, limit: int) -> Sequence[NotificationDelivery]:
+    """Pending notifications whose next attempt is due, oldest first."""
+    stmt = (
+        select(NotificationDelivery)
+        .where(NotificationDelivery.status == "pending", NotificationDelivery.next_attempt_at <= now)
+        .order_by(NotificationDelivery.next_attempt_at, NotificationDelivery.id)
+        .limit(limit)
+    )
+    return session.scalars(stmt).all()
+
+
+def list_notifications(session: Session, subscription_id: int) -> Sequence[NotificationDelivery]:
+    stmt = (
+        select(NotificationDelivery)
+        .where(NotificationDelivery.subscription_id == subscription_id)
+        .order_by(NotificationDelivery.id)
+    )
+    return session.scalars(stmt).all()
+
+
 def shaping_record_for(session: Session, community_id: int, fingerprint: str) -> ShapingRecord | None:
     """The latest applied δ_max of the community computed from inputs with this fingerprint."""
     return session.scalars(
@@ -865,7 +933,19 @@ def shaping_for_job(session: Session, job_id: int) -> ShapingRecord | None:
 def row_counts(session: Session) -> dict[str, int]:
     """Rows per table (tests assert a failed request wrote nothing)."""
     out: dict[str, int] = {}
-    for model in (Community, Agent, Forecast, Tariff, Job, ClearingRun, ShapingRecord, VenClient, VenAccessToken):
+    for model in (
+        Community,
+        Agent,
+        Forecast,
+        Tariff,
+        Job,
+        ClearingRun,
+        ShapingRecord,
+        VenClient,
+        VenAccessToken,
+        VenSubscription,
+        NotificationDelivery,
+    ):
         out[model.__tablename__] = int(session.scalar(select(func.count()).select_from(model)) or 0)
     return out
 

@@ -91,6 +91,14 @@ async def get_openadr_caller(runtime: RuntimeDep, token: TokenDep) -> Caller:
 OpenADRCallerDep = Annotated[Caller, Depends(get_openadr_caller)]
 
 
+async def get_subscriber(runtime: RuntimeDep, token: TokenDep) -> Caller:
+    return Caller(runtime, token, scope="write_subscriptions")
+
+
+#: the caller of an OpenADR 3 subscription write: its own tokens, or an access token with ``write_subscriptions``
+SubscriberDep = Annotated[Caller, Depends(get_subscriber)]
+
+
 def budget(settings: Settings) -> Budget:
     """The cost budget of one job (``MICROCLEAR_MAX_JOB_MEMORY_BYTES``, ``MICROCLEAR_MAX_JOB_FLOPS``)."""
     return Budget(max_bytes=settings.max_job_memory_bytes, max_flops=settings.max_job_flops)

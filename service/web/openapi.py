@@ -432,6 +432,14 @@ GRID_ROW = {
 COMMUNITY_SIDE = {"payments": "2.76", "imbalance": "-0.55", "grid_cost": "-0.01", "balance": "-2.20"}
 
 #: component schema name → one example (it must validate against the schema)
+#: a subscription's callback for new and changed PRICE events (docs/openadr.md)
+_EVENT_CALLBACK = {
+    "objects": ["EVENT"],
+    "operations": ["POST", "PUT"],
+    "callbackUrl": "https://ems.example.org/openadr/notifications",
+    "bearerToken": "a-token-the-callback-checks",
+}
+
 EXAMPLES: dict[str, Any] = {
     "CommunityCreate": {
         "name": "Elm Street",
@@ -627,6 +635,17 @@ EXAMPLES: dict[str, Any] = {
         "token_url": "http://127.0.0.1:8137/openadr3/3.0.1/auth/token",
     },
     "OpenADRAuthServer": {"tokenURL": "http://127.0.0.1:8137/openadr3/3.0.1/auth/token"},
+    "OpenADRObjectOperation": _EVENT_CALLBACK,
+    "OpenADRSubscriptionWrite": {"clientName": "b1-ems", "programID": "1", "objectOperations": [_EVENT_CALLBACK]},
+    "OpenADRSubscription": {
+        "id": "4",
+        "createdDateTime": "2026-12-25T08:00:00Z",
+        "modificationDateTime": "2026-12-25T08:00:00Z",
+        "objectType": "SUBSCRIPTION",
+        "clientName": "b1-ems",
+        "programID": "1",
+        "objectOperations": [_EVENT_CALLBACK],
+    },
     "OAuthToken": {"access_token": "Tk9…", "token_type": "Bearer", "expires_in": 3600, "scope": "read_all"},
     "OAuthTokenError": {
         "error": "invalid_client",

@@ -32,6 +32,9 @@ RATE_LIMITED = {
     ("POST", "/communities/{community_id}/agents/{agent_id}/ven-client"),
     # OAuth 2.0's token endpoint checks a client secret: a guesser is held to the rate
     ("POST", "/openadr3/3.0.1/auth/token"),
+    # a subscription makes the service send requests out, as a webhook does
+    ("POST", "/openadr3/3.0.1/subscriptions"),
+    ("PUT", "/openadr3/3.0.1/subscriptions/{subscriptionID}"),
     # uploads (issue 14: one agent wrote 20 MB in 3.6 s)
     ("PUT", "/communities/{community_id}/agents/{agent_id}/forecast"),
     ("PUT", "/communities/{community_id}/agents/{agent_id}/ambient"),

@@ -2,7 +2,8 @@
 credentials, through independent libraries only: ``requests-oauthlib`` (RFC 6749's client, the one
 ``openadr3-client`` uses) fetches the token and ``openadr3`` reads the events with it; then
 ``openadr3-client`` itself (ElaadNL's VEN library, Python ≥ 3.12, run by a second interpreter in a
-venv of its own) connects through the token endpoint and reads the same prices."""
+venv of its own) connects through the token endpoint and reads the same prices, and subscribes
+to its program with a callback it serves, which the server's worker POSTs the run's new event to."""
 
 from __future__ import annotations
 
@@ -38,7 +39,10 @@ def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Server]:
     """One server for this file: each test makes its own community and reads through one of its
     buildings' VEN client, which sees that community only."""
     tmp = tmp_path_factory.mktemp("openadr-oauth")
-    with running_server(tmp / "microclear.sqlite3", admin_token=ADMIN, cwd=tmp) as s:
+    # the worker's periodic task (which sends subscriptions' notifications) every half second
+    with running_server(
+        tmp / "microclear.sqlite3", admin_token=ADMIN, cwd=tmp, MICROCLEAR_SCHEDULE_TICK_SECONDS="0.5"
+    ) as s:
         yield s
 
 
@@ -47,9 +51,10 @@ def _ok(r: httpx.Response, status: int = 200) -> Any:
     return r.json()
 
 
-def _cleared_community(c: httpx.Client, name: str) -> tuple[int, dict[str, Any], dict[str, Any]]:
-    """The paper's community on hourly intervals from T0, cleared once: its id, the run, and b1's
-    new VEN client credentials (issued with b1's own token)."""
+def _cleared_community(c: httpx.Client, name: str, *, clear: bool = True) -> tuple[int, dict[str, Any], dict[str, Any]]:
+    """The paper's community on hourly intervals from T0, cleared once (unless not ``clear``): its
+    id, the run (empty when not cleared), and b1's new VEN client credentials (issued with b1's own
+    token)."""
     body = {"name": name, "horizon": 6, "price_threshold": 20.0, "start": T0.isoformat(), "resolution": "PT1H"}
     community = _ok(c.post("/communities", json=body), 201)
     cid = community["id"]
@@ -59,14 +64,20 @@ def _cleared_community(c: httpx.Client, name: str) -> tuple[int, dict[str, Any],
         series = {"start": T0.isoformat(), "resolution": "PT1H", "unit": "kWh", "values": a["supply"] * 2}
         own = {"Authorization": f"Bearer {token}"}
         _ok(c.put(f"/communities/{cid}/agents/{aid}/forecast", json=series, headers=own))
-    window = {"start": T0.isoformat(), "end": (T0 + 6 * H).isoformat()}
-    run = _ok(c.post("/clear", json={"community_id": cid, **window}))
-    assert run["status"] == "succeeded"
     aid, token = agents["b1"]
     credentials = _ok(
         c.post(f"/communities/{cid}/agents/{aid}/ven-client", headers={"Authorization": f"Bearer {token}"}), 201
     )
-    return cid, _ok(c.get(f"/clearings/{run['id']}")), credentials
+    return cid, _clear(c, cid) if clear else {}, credentials
+
+
+def _clear(c: httpx.Client, cid: int) -> dict[str, Any]:
+    """The community's first six hours cleared: the run as GET /clearings/{id} reads it."""
+    window = {"start": T0.isoformat(), "end": (T0 + 6 * H).isoformat()}
+    run = _ok(c.post("/clear", json={"community_id": cid, **window}))
+    assert run["status"] == "succeeded"
+    out: dict[str, Any] = _ok(c.get(f"/clearings/{run['id']}"))
+    return out
 
 
 def _prices(run: dict[str, Any]) -> list[tuple[str, float]]:
@@ -209,3 +220,88 @@ def test_openadr3_client_connects_with_client_credentials_and_reads_the_prices(s
     # the library resolves each interval's own start (the event's intervals carry them)
     starts = [datetime.fromisoformat(s).astimezone(UTC).isoformat() for s, _ in event["intervals"]]
     assert list(zip(starts, [p for _, p in event["intervals"]], strict=True)) == _prices(run)
+
+
+#: run by the second interpreter: openadr3-client's VEN subscribes to its program's events with a
+#: callback it serves itself, then waits for the notification and reads its event with the
+#: library's own model
+SUBSCRIBER_SCRIPT = """
+import json, sys, threading
+from http.server import BaseHTTPRequestHandler, HTTPServer
+from openadr3_client.ven.http_factory import VirtualEndNodeHttpClientFactory
+from openadr3_client.version import OADRVersion
+from openadr3_client.oadr301.models.event.event import ExistingEvent
+from openadr3_client.oadr301.models.subscriptions.subscription import (
+    NewSubscription, Object, ObjectOperation, Operation,
+)
+
+base, client_id, secret, token_url, program = sys.argv[1:6]
+received = []
+done = threading.Event()
+
+class Callback(BaseHTTPRequestHandler):
+    def do_POST(self):
+        body = json.loads(self.rfile.read(int(self.headers["Content-Length"])))
+        received.append((self.headers.get("Authorization"), body))
+        self.send_response(204)
+        self.end_headers()
+        done.set()
+    def log_message(self, *args):
+        pass
+
+server = HTTPServer(("127.0.0.1", 0), Callback)
+threading.Thread(target=server.serve_forever, daemon=True).start()
+ven = VirtualEndNodeHttpClientFactory.create_http_ven_client(
+    vtn_base_url=base, client_id=client_id, client_secret=secret, token_url=token_url,
+    scopes=["read_all", "write_subscriptions"], allow_insecure_http=True, version=OADRVersion.OADR_301,
+)
+callback = ObjectOperation(
+    objects=(Object.EVENT,), operations=(Operation.POST, Operation.PUT),
+    callback_url=f"http://127.0.0.1:{server.server_address[1]}/openadr", bearer_token="callback-secret",
+)
+created = ven.subscriptions.create_subscription(
+    NewSubscription(client_name="b1-ems", program_id=program, object_operations=(callback,))
+)
+print("subscribed", created.id, flush=True)
+if not done.wait(90):
+    sys.exit("no notification within 90 s")
+auth, note = received[0]
+event = ExistingEvent.model_validate(note["object"])
+listed = [s.id for s in ven.subscriptions.get_subscriptions(None, None, program, None, None)]
+print(json.dumps({
+    "authorization": auth, "objectType": note["objectType"], "operation": note["operation"],
+    "subscriptions": listed, "id": event.id, "programID": event.program_id,
+    "intervals": [[str(i.interval_period.start), float(i.payloads[0].values[0])] for i in event.intervals],
+}))
+"""
+
+
+def test_openadr3_client_subscribes_and_its_callback_gets_the_new_event(server: Server) -> None:
+    python = _second_python()
+    if python is None:
+        pytest.skip("openadr3-client needs Python >= 3.12 and this machine has none besides " + sys.version.split()[0])
+    interpreter = _ven_venv(python)
+    with server.client(ADMIN) as c:
+        cid, _, cred = _cleared_community(c, "Birch Row", clear=False)
+        env = {**os.environ, "OAUTHLIB_INSECURE_TRANSPORT": "1"}
+        args = [server.base_url + BASE, cred["client_id"], cred["client_secret"], cred["token_url"], str(cid)]
+        with subprocess.Popen(
+            [str(interpreter), "-c", SUBSCRIBER_SCRIPT, *args],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+            env=env,
+        ) as ven:
+            assert ven.stdout is not None and ven.stderr is not None
+            line = ven.stdout.readline()
+            assert line.startswith("subscribed "), line + ven.stderr.read()[-3000:]
+            run = _clear(c, cid)  # the run's event is new: a POST notification to the callback
+            out, err = ven.communicate(timeout=120)
+        assert ven.returncode == 0, err[-3000:]
+    note = json.loads(out)
+    assert note["authorization"] == "Bearer callback-secret"
+    assert (note["objectType"], note["operation"]) == ("EVENT", "POST")
+    assert note["subscriptions"] == [line.split()[1]]
+    assert (note["id"], note["programID"]) == (str(run["id"]), str(cid))
+    starts = [datetime.fromisoformat(s).astimezone(UTC).isoformat() for s, _ in note["intervals"]]
+    assert list(zip(starts, [p for _, p in note["intervals"]], strict=True)) == _prices(run)

@@ -16,8 +16,18 @@ from fastapi.responses import JSONResponse
 import service.clock as clock
 import service.domain.oauth as oauth
 import service.domain.openadr as openadr
-from service.schemas import OAuthToken, OAuthTokenError, OpenADRAuthServer, OpenADREvent, OpenADRProgram
-from service.web.deps import OpenADRCallerDep, RuntimeDep
+import service.domain.subscriptions as subscriptions
+from service.schemas import (
+    OAuthToken,
+    OAuthTokenError,
+    OpenADRAuthServer,
+    OpenADREvent,
+    OpenADRProgram,
+    OpenADRSubscription,
+    OpenADRSubscriptionWrite,
+)
+from service.schemas.openadr import OpenADRObject
+from service.web.deps import OpenADRCallerDep, RuntimeDep, SubscriberDep
 from service.web.errors import PROBLEM
 from service.web.ratelimit import RATE_LIMITED
 
@@ -144,3 +154,74 @@ async def openadr_token(request: Request, runtime: RuntimeDep) -> JSONResponse:
             headers["WWW-Authenticate"] = 'Basic realm="openadr3"'  # the scheme a client authenticates with
         return JSONResponse(exc.body(), status_code=exc.status, headers=headers)
     return JSONResponse(token.model_dump(mode="json"), headers=NO_STORE)
+
+
+SubscriptionID = Annotated[str, Path(alias="subscriptionID", max_length=128)]
+
+
+@router.get(
+    "/subscriptions",
+    summary="OpenADR 3: the caller's subscriptions (admin: all)",
+    response_model_exclude_none=True,
+    responses={422: PROBLEM},
+)
+async def search_subscriptions(
+    caller: OpenADRCallerDep,
+    program_id: ProgramID = None,
+    client_name: Annotated[str | None, Query(alias="clientName", max_length=128)] = None,
+    objects: Annotated[list[OpenADRObject] | None, Query(description="only those notifying of these objects")] = None,
+    skip: Skip = 0,
+    limit: Limit = openadr.MAX_LIMIT,
+) -> list[OpenADRSubscription]:
+    return await caller.read(
+        lambda s, p: subscriptions.list_subscriptions(
+            s, p, program_id=program_id, client_name=client_name, objects=objects or [], skip=skip, limit=limit
+        )
+    )
+
+
+@router.post(
+    "/subscriptions",
+    status_code=201,
+    summary="OpenADR 3: subscribe to a program's events (callbacks POSTed when an event is new or changed)",
+    response_model_exclude_none=True,
+    dependencies=[RATE_LIMITED],
+    responses={403: PROBLEM, 404: PROBLEM, 422: PROBLEM},
+)
+async def create_subscription(body: OpenADRSubscriptionWrite, caller: SubscriberDep) -> OpenADRSubscription:
+    hosts = caller.runtime.settings.webhook_hosts
+    return await caller.write(lambda s, p: subscriptions.create_subscription(s, p, body, hosts=hosts))
+
+
+@router.get(
+    "/subscriptions/{subscriptionID}",
+    summary="OpenADR 3: one subscription",
+    response_model_exclude_none=True,
+    responses={403: PROBLEM, 404: PROBLEM},
+)
+async def search_subscription_by_id(subscription_id: SubscriptionID, caller: OpenADRCallerDep) -> OpenADRSubscription:
+    return await caller.read(lambda s, p: subscriptions.get_subscription(s, p, subscription_id))
+
+
+@router.put(
+    "/subscriptions/{subscriptionID}",
+    summary="OpenADR 3: replace a subscription",
+    response_model_exclude_none=True,
+    dependencies=[RATE_LIMITED],
+    responses={403: PROBLEM, 404: PROBLEM, 422: PROBLEM},
+)
+async def update_subscription(
+    subscription_id: SubscriptionID, body: OpenADRSubscriptionWrite, caller: SubscriberDep
+) -> OpenADRSubscription:
+    hosts = caller.runtime.settings.webhook_hosts
+    return await caller.write(lambda s, p: subscriptions.replace_subscription(s, p, subscription_id, body, hosts=hosts))
+
+
+@router.delete(
+    "/subscriptions/{subscriptionID}",
+    summary="OpenADR 3: delete a subscription (the answer is the subscription as it was)",
+    response_model_exclude_none=True,
+    responses={403: PROBLEM, 404: PROBLEM},
+)
+async def delete_subscription(subscription_id: SubscriptionID, caller: SubscriberDep) -> OpenADRSubscription:
+    return await caller.write(lambda s, p: subscriptions.delete_subscription(s, p, subscription_id))
