@@ -86,6 +86,16 @@ def world_client(world: World, tmp_path: Path) -> Iterator[AppClient]:
         yield client
 
 
+@pytest.fixture(scope="module")
+def reading_client(world: World, tmp_path_factory: pytest.TempPathFactory) -> Iterator[AppClient]:
+    """One app on a copy of the world for the matrix's cases that change nothing: reads, and
+    writes that are refused before they touch anything (a fresh app per case cost 0.5 s, 180 times)."""
+    path = tmp_path_factory.mktemp("auth-reads") / "world.sqlite3"
+    shutil.copyfile(world.path, path)
+    with running_app(path, rate_limit_burst=100_000) as client:  # the cases are not a burst of one caller's
+        yield client
+
+
 NEW_AGENT = {**paper_agent("b3"), "name": "newcomer"}
 
 # (method, path template, json body, expected status per principal in PRINCIPALS order)
@@ -148,10 +158,20 @@ CASES = [
 
 @pytest.mark.parametrize(("method", "path", "body", "who", "status"), CASES)
 def test_auth_matrix_route_status(
-    world: World, world_client: AppClient, method: str, path: str, body: Any, who: str, status: int
+    world: World,
+    reading_client: AppClient,
+    request: pytest.FixtureRequest,
+    method: str,
+    path: str,
+    body: Any,
+    who: str,
+    status: int,
 ) -> None:
     kwargs: dict[str, Any] = {} if body is None else {"json": _fill(body, world)}
-    r = world_client.request(method, _fill(path, world), token=world.tokens[who], **kwargs)
+    # a write that succeeds changes the world: it gets a copy of its own
+    changes = method != "GET" and status < 400
+    client: AppClient = request.getfixturevalue("world_client") if changes else reading_client
+    r = client.request(method, _fill(path, world), token=world.tokens[who], **kwargs)
     if status == 401:
         assert_problem(r, 401, "unauthorized")
         assert r.headers["www-authenticate"] == "Bearer"

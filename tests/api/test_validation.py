@@ -68,6 +68,16 @@ def fresh(world: World, tmp_path: Path) -> Iterator[tuple[AppClient, Path]]:
         yield client, path
 
 
+@pytest.fixture(scope="module")
+def refusing(world: World, tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[AppClient, Path]]:
+    """One app on a copy of the world for the cases that must write nothing: each compares the
+    rows before and after its own request (a fresh app per case cost 0.5 s, 66 times)."""
+    path = tmp_path_factory.mktemp("validation-refusals") / "world.sqlite3"
+    shutil.copyfile(world.path, path)
+    with running_app(path, rate_limit_burst=100_000) as client:  # the cases are not a burst of one caller's
+        yield client, path
+
+
 def agent(**changes: Any) -> dict[str, Any]:
     body = {**paper_agent("b2"), "name": "new", **changes}
     return {k: v for k, v in body.items() if v is not None}
@@ -444,7 +454,7 @@ def _raw_agent(override: str) -> bytes:
 )
 def test_bad_input_is_a_problem_and_writes_nothing(
     world: World,
-    fresh: tuple[AppClient, Path],
+    refusing: tuple[AppClient, Path],
     method: str,
     path: str,
     body: Any,
@@ -452,7 +462,7 @@ def test_bad_input_is_a_problem_and_writes_nothing(
     slug: str,
     extra: dict[str, Any],
 ) -> None:
-    client, db_path = fresh
+    client, db_path = refusing
     kwargs: dict[str, Any] = {}
     if isinstance(body, bytes):
         raw = RAW[body]() if body in RAW else body

@@ -38,6 +38,15 @@ def database_url(db: Path | str) -> str:
 LOOPBACK_HOSTS = "127.0.0.1,localhost,::1"
 
 
+#: for a server or worker whose subject is not the solve pool: its solves on its own threads
+#: (``MICROCLEAR_ISOLATE_SOLVES=false``, a supported setting), as the in-process API tests do. A pool
+#: costs each process ~2.5 s of CPU at start (its forkserver's imports) and the suite is CPU-bound;
+#: the pool itself is tested behind real servers where it is the subject or on the user's path (the
+#: isolation, budget, fault, concurrency and hostile-input files, the paper flow and restarts, the
+#: standalone worker, the wheel, the demo and the tours), all with the default (a pool).
+THREAD_SOLVES = {"MICROCLEAR_ISOLATE_SOLVES": "false"}
+
+
 def service_env(db_path: Path | str, admin_token: str | None, **extra: str) -> dict[str, str]:
     env = {k: v for k, v in os.environ.items() if not k.startswith("MICROCLEAR_")}
     env["MICROCLEAR_DATABASE_URL"] = database_url(db_path)

@@ -21,6 +21,7 @@ from service.schemas import RunRead
 
 from .server import (
     PAPER_AGENTS,
+    THREAD_SOLVES,
     Process,
     Server,
     enroll_paper_agents,
@@ -37,7 +38,7 @@ ADMIN = "client-admin-token"
 def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Server]:
     """One server for the module's black-box tests, each with communities of its own."""
     tmp = tmp_path_factory.mktemp("client")
-    with running_server(tmp / "client.sqlite3", admin_token=ADMIN, cwd=tmp) as s:
+    with running_server(tmp / "client.sqlite3", admin_token=ADMIN, cwd=tmp, **THREAD_SOLVES) as s:
         yield s
 
 

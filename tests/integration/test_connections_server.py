@@ -14,7 +14,7 @@ from pathlib import Path
 import httpx
 import pytest
 
-from .server import Server, running_server
+from .server import THREAD_SOLVES, Server, running_server
 
 ADMIN = "connections-admin-token"
 IDLE = 300  # above the per-peer cap, and above the 256 file descriptors the finding ran with
@@ -25,6 +25,7 @@ RESET = b"<reset>"
 @pytest.fixture
 def server(tmp_path: Path) -> Iterator[Server]:
     env = {
+        **THREAD_SOLVES,
         "MICROCLEAR_HEAD_TIMEOUT_SECONDS": "1.5",
         "MICROCLEAR_MAX_CONNECTIONS_PER_PEER": str(PER_PEER),
         "MICROCLEAR_MAX_CONNECTIONS": "100",

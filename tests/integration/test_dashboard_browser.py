@@ -25,7 +25,7 @@ from typing import Any
 import httpx
 import pytest
 
-from .server import ROOT, Server, register_paper_agents, running_server
+from .server import ROOT, THREAD_SOLVES, Server, register_paper_agents, running_server
 
 sync_api = pytest.importorskip("playwright.sync_api")
 
@@ -52,7 +52,7 @@ pytestmark = pytest.mark.skipif(shutil.which(CHROMIUM) is None, reason=f"no Chro
 def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Server]:
     """One server for the module's tests, each with communities of its own."""
     tmp = tmp_path_factory.mktemp("dashboard")
-    with running_server(tmp / "microclear.sqlite3", admin_token=ADMIN, cwd=tmp) as s:
+    with running_server(tmp / "microclear.sqlite3", admin_token=ADMIN, cwd=tmp, **THREAD_SOLVES) as s:
         yield s
 
 

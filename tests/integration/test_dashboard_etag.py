@@ -7,14 +7,17 @@ import gzip
 import json
 from pathlib import Path
 
-from .server import PAPER_AGENTS, register_paper_agents, running_server
+from .server import PAPER_AGENTS, THREAD_SOLVES, register_paper_agents, running_server
 
 ADMIN = "dashboard-etag-admin"
 
 
 def test_dashboard_data_answers_304_while_unchanged_and_gzip_when_accepted(tmp_path: Path) -> None:
     database = tmp_path / "microclear.sqlite3"
-    with running_server(database, admin_token=ADMIN, cwd=tmp_path) as server, server.client(ADMIN) as c:
+    with (
+        running_server(database, admin_token=ADMIN, cwd=tmp_path, **THREAD_SOLVES) as server,
+        server.client(ADMIN) as c,
+    ):
         created = c.post("/communities", json={"name": "etag", "horizon": 6, "price_threshold": 20.0})
         cid, key = created.json()["id"], created.json()["enrollment_key"]
         agents = register_paper_agents(c, cid, key)

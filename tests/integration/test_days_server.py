@@ -30,7 +30,7 @@ from solver.lq import build
 from solver.shaping import FLOOR_FRACTION
 
 from ..service.test_webhooks import SECRET, Receiver
-from .server import Clock, Server, running_server, until
+from .server import THREAD_SOLVES, Clock, Server, running_server, until
 
 ADMIN = "days-admin-token"
 Q = timedelta(minutes=15)
@@ -54,7 +54,7 @@ def clock(tmp_path: Path) -> Clock:
 
 @pytest.fixture
 def server(tmp_path: Path, database: Path | str, clock: Clock) -> Iterator[Server]:
-    env = {"MICROCLEAR_CLOCK": f"file:{clock.path}", "MICROCLEAR_SCHEDULE_TICK_SECONDS": "0.05"}
+    env = {"MICROCLEAR_CLOCK": f"file:{clock.path}", "MICROCLEAR_SCHEDULE_TICK_SECONDS": "0.05", **THREAD_SOLVES}
     with running_server(database, admin_token=ADMIN, cwd=tmp_path, **env) as s:
         yield s
 

@@ -11,7 +11,7 @@ from urllib.parse import urlsplit
 
 import pytest
 
-from .server import Server, running_server
+from .server import THREAD_SOLVES, Server, running_server
 from .test_dashboard_browser import ARTIFACTS, CHROMIUM, FLAGS, _watch, sync_api
 
 ADMIN = "docs-admin-token"
@@ -28,7 +28,7 @@ def _screenshot(page: Any, name: str) -> None:
 @pytest.fixture(scope="module")
 def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Server]:
     tmp = tmp_path_factory.mktemp("docs")
-    with running_server(tmp / "microclear.sqlite3", admin_token=ADMIN, cwd=tmp) as s:
+    with running_server(tmp / "microclear.sqlite3", admin_token=ADMIN, cwd=tmp, **THREAD_SOLVES) as s:
         yield s
 
 

@@ -33,7 +33,7 @@ import schemathesis
 from hypothesis import HealthCheck, settings
 from schemathesis import checks
 
-from .server import ROOT, Server, microclear, service_env
+from .server import ROOT, THREAD_SOLVES, Server, microclear, service_env
 
 if TYPE_CHECKING:  # schemathesis names the Case of an OpenAPI operation for type checkers only
     from schemathesis.specs.openapi.schemas import OpenApiCase
@@ -51,9 +51,8 @@ def fuzz_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Server]:
     workdir = tmp_path_factory.mktemp("fuzz")
     db = workdir / "fuzz.sqlite3"
     assert microclear("db", "upgrade", env=service_env(db, None), cwd=workdir).returncode == 0
-    server = Server(
-        db, admin_token=ADMIN, cwd=workdir, MICROCLEAR_RATE_LIMIT_BURST="100000", MICROCLEAR_SOLVER_ENGINE="newton"
-    )
+    env = {"MICROCLEAR_RATE_LIMIT_BURST": "100000", "MICROCLEAR_SOLVER_ENGINE": "newton", **THREAD_SOLVES}
+    server = Server(db, admin_token=ADMIN, cwd=workdir, extra_args=(), **env)
     try:
         server.wait_ready()
         with server.client(ADMIN) as c:

@@ -14,7 +14,7 @@ import pytest
 import solver
 from service.schemas import RunRead
 
-from .server import ROOT, Server, microclear, running_server, service_env
+from .server import ROOT, THREAD_SOLVES, Server, microclear, running_server, service_env
 
 ADMIN = "import-admin-token"
 PAPER: dict[str, Any] = json.loads((ROOT / "examples" / "paper_finite.json").read_text(encoding="utf-8"))
@@ -24,7 +24,7 @@ BERLIN = "2026-10-25T00:00:00+02:00"
 @pytest.fixture(scope="session")  # once per pytest-xdist worker, however its tests interleave (test_fuzz.py)
 def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Server]:
     workdir = tmp_path_factory.mktemp("import")
-    with running_server(workdir / "microclear.sqlite3", admin_token=ADMIN, cwd=workdir) as s:
+    with running_server(workdir / "microclear.sqlite3", admin_token=ADMIN, cwd=workdir, **THREAD_SOLVES) as s:
         yield s
 
 

@@ -20,7 +20,7 @@ import solver
 from service.client import Client
 from tests.solver.markets import GRID_KINDS, random_grid, random_market
 
-from .server import Server, enroll_paper_agents, running_server
+from .server import THREAD_SOLVES, Server, enroll_paper_agents, running_server
 from .test_readme_tour import _two_days_settle_exactly
 
 ADMIN = "money-admin-token"
@@ -32,7 +32,7 @@ H = timedelta(hours=1)
 def server(tmp_path_factory: pytest.TempPathFactory, module_database: Path | str) -> Iterator[Server]:
     """One server per database for the module's tests, each with communities of its own."""
     # many communities a second from one token: above the default rate limit, which is not under test
-    limits = {"MICROCLEAR_RATE_LIMIT_PER_SECOND": "1000", "MICROCLEAR_RATE_LIMIT_BURST": "1000"}
+    limits = {"MICROCLEAR_RATE_LIMIT_PER_SECOND": "1000", "MICROCLEAR_RATE_LIMIT_BURST": "1000", **THREAD_SOLVES}
     tmp = tmp_path_factory.mktemp("money")
     with running_server(module_database, admin_token=ADMIN, cwd=tmp, **limits) as s:
         yield s

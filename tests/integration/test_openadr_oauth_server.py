@@ -25,7 +25,7 @@ from requests_oauthlib import OAuth2Session
 
 from service.web.routes.openadr import BASE
 
-from .server import PAPER_AGENTS, ROOT, Server, register_paper_agents, running_server
+from .server import PAPER_AGENTS, ROOT, THREAD_SOLVES, Server, register_paper_agents, running_server
 
 ADMIN = "openadr-oauth-admin-token"
 T0 = datetime(2027, 6, 1, tzinfo=UTC)  # ahead of the session's clock: every price is firm
@@ -41,7 +41,7 @@ def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Server]:
     tmp = tmp_path_factory.mktemp("openadr-oauth")
     # the worker's periodic task (which sends subscriptions' notifications) every half second
     with running_server(
-        tmp / "microclear.sqlite3", admin_token=ADMIN, cwd=tmp, MICROCLEAR_SCHEDULE_TICK_SECONDS="0.5"
+        tmp / "microclear.sqlite3", admin_token=ADMIN, cwd=tmp, MICROCLEAR_SCHEDULE_TICK_SECONDS="0.5", **THREAD_SOLVES
     ) as s:
         yield s
 

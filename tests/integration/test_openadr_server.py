@@ -17,7 +17,7 @@ from openadr3.entities.models import EventPayloadDescriptor, ReportPayloadDescri
 
 from service.web.routes.openadr import BASE
 
-from .server import PAPER_AGENTS, Server, running_server
+from .server import PAPER_AGENTS, THREAD_SOLVES, Server, running_server
 
 ADMIN = "openadr-admin-token"
 T0 = datetime(2027, 6, 1, tzinfo=UTC)  # ahead of the session's clock
@@ -61,7 +61,7 @@ EVENT_FIELDS = {
 
 @pytest.fixture
 def server(tmp_path: Path) -> Iterator[Server]:
-    with running_server(tmp_path / "microclear.sqlite3", admin_token=ADMIN, cwd=tmp_path) as s:
+    with running_server(tmp_path / "microclear.sqlite3", admin_token=ADMIN, cwd=tmp_path, **THREAD_SOLVES) as s:
         yield s
 
 

@@ -16,7 +16,7 @@ import pytest
 from service.client import Client, MicroclearError
 from service.schemas import RunRead
 
-from .server import ROOT, Clock, Process, Server, enroll_paper_agents, service_env, until
+from .server import ROOT, THREAD_SOLVES, Clock, Process, Server, enroll_paper_agents, service_env, until
 
 ADMIN = "operation-admin-token"
 PAPER = json.loads((ROOT / "examples" / "paper_finite.json").read_text(encoding="utf-8"))
@@ -30,7 +30,7 @@ def clock(tmp_path: Path) -> Clock:
 
 @pytest.fixture
 def operated(tmp_path: Path, database: Path | str, clock: Clock) -> Iterator[Server]:
-    env = {"MICROCLEAR_CLOCK": f"file:{clock.path}", "MICROCLEAR_SCHEDULE_TICK_SECONDS": "0.05"}
+    env = {"MICROCLEAR_CLOCK": f"file:{clock.path}", "MICROCLEAR_SCHEDULE_TICK_SECONDS": "0.05", **THREAD_SOLVES}
     server = Server(database, admin_token=ADMIN, cwd=tmp_path, extra_args=("--migrate",), **env)
     worker: Process | None = None
     try:
