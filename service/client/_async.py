@@ -647,6 +647,33 @@ class AsyncClient:
         """``DELETE /openadr3/3.0.1/subscriptions/{subscriptionID}``: the subscription as it was."""
         return await self.send(self._calls.openadr_unsubscribe(str(subscription_id)))
 
+    async def openadr_reports(
+        self,
+        program_id: str | int | None = None,
+        *,
+        event_id: str | int | None = None,
+        skip: int | None = None,
+        limit: int | None = None,
+    ) -> list[api.OpenADRReport]:
+        """``GET /openadr3/3.0.1/reports``: the caller's usage reports (the admin's: all)."""
+        program = None if program_id is None else str(program_id)
+        event = None if event_id is None else str(event_id)
+        return await self.send(self._calls.openadr_reports(program, event, skip, limit))
+
+    async def openadr_report_usage(self, body: Body) -> api.OpenADRReport:
+        """``POST /openadr3/3.0.1/reports``: a building's usage report (an
+        :class:`~service.schemas.OpenADRReportWrite` or its JSON); its USAGE per interval becomes the
+        building's metered energy, with the opposite sign."""
+        return await self.send(self._calls.openadr_report_usage(body))
+
+    async def openadr_report(self, report_id: str | int) -> api.OpenADRReport:
+        """``GET /openadr3/3.0.1/reports/{reportID}``."""
+        return await self.send(self._calls.openadr_report(str(report_id)))
+
+    async def openadr_replace_report(self, report_id: str | int, body: Body) -> api.OpenADRReport:
+        """``PUT /openadr3/3.0.1/reports/{reportID}``: a corrected report, uploaded again."""
+        return await self.send(self._calls.openadr_replace_report(str(report_id), body))
+
     async def openadr_auth_server(self) -> api.OpenADRAuthServer:
         """``GET /openadr3/3.0.1/auth/server``: the token endpoint's URL (``tokenURL``)."""
         return await self.send(self._calls.openadr_auth_server())

@@ -383,6 +383,23 @@ class Calls:
         p = {"eventID": event_id}
         return build("GET", OPENADR + "/events/{eventID}", model(api.OpenADREvent), key=None, path=p)
 
+    def openadr_reports(
+        self, program_id: str | None, event_id: str | None, skip: int | None, limit: int | None
+    ) -> Call[list[api.OpenADRReport]]:
+        q = {"programID": program_id, "eventID": event_id, "skip": skip, "limit": limit}
+        return build("GET", OPENADR + "/reports", model_list(api.OpenADRReport), key=None, params=q)
+
+    def openadr_report_usage(self, body: Body) -> Call[api.OpenADRReport]:
+        return build("POST", OPENADR + "/reports", model(api.OpenADRReport), key=None, body=body)
+
+    def openadr_report(self, report_id: str) -> Call[api.OpenADRReport]:
+        p = {"reportID": report_id}
+        return build("GET", OPENADR + "/reports/{reportID}", model(api.OpenADRReport), key=None, path=p)
+
+    def openadr_replace_report(self, report_id: str, body: Body) -> Call[api.OpenADRReport]:
+        p = {"reportID": report_id}
+        return build("PUT", OPENADR + "/reports/{reportID}", model(api.OpenADRReport), key=None, path=p, body=body)
+
     def openadr_auth_server(self) -> Call[api.OpenADRAuthServer]:
         return build("GET", OPENADR + "/auth/server", model(api.OpenADRAuthServer), key=None)
 

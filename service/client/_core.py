@@ -123,6 +123,10 @@ ROUTES: dict[tuple[str, str], Route] = {
     ("GET", "/openadr3/3.0.1/subscriptions/{subscriptionID}"): Route("openadr_subscription"),
     ("PUT", "/openadr3/3.0.1/subscriptions/{subscriptionID}"): Route("openadr_replace_subscription"),
     ("DELETE", "/openadr3/3.0.1/subscriptions/{subscriptionID}"): Route("openadr_unsubscribe"),
+    ("GET", "/openadr3/3.0.1/reports"): Route("openadr_reports"),
+    ("POST", "/openadr3/3.0.1/reports"): Route("openadr_report_usage"),
+    ("GET", "/openadr3/3.0.1/reports/{reportID}"): Route("openadr_report"),
+    ("PUT", "/openadr3/3.0.1/reports/{reportID}"): Route("openadr_replace_report"),
 }
 
 #: the statuses after which a retryable call is sent again (after Retry-After, or a backoff)

@@ -646,6 +646,33 @@ class Client:
         """``DELETE /openadr3/3.0.1/subscriptions/{subscriptionID}``: the subscription as it was."""
         return self.send(self._calls.openadr_unsubscribe(str(subscription_id)))
 
+    def openadr_reports(
+        self,
+        program_id: str | int | None = None,
+        *,
+        event_id: str | int | None = None,
+        skip: int | None = None,
+        limit: int | None = None,
+    ) -> list[api.OpenADRReport]:
+        """``GET /openadr3/3.0.1/reports``: the caller's usage reports (the admin's: all)."""
+        program = None if program_id is None else str(program_id)
+        event = None if event_id is None else str(event_id)
+        return self.send(self._calls.openadr_reports(program, event, skip, limit))
+
+    def openadr_report_usage(self, body: Body) -> api.OpenADRReport:
+        """``POST /openadr3/3.0.1/reports``: a building's usage report (an
+        :class:`~service.schemas.OpenADRReportWrite` or its JSON); its USAGE per interval becomes the
+        building's metered energy, with the opposite sign."""
+        return self.send(self._calls.openadr_report_usage(body))
+
+    def openadr_report(self, report_id: str | int) -> api.OpenADRReport:
+        """``GET /openadr3/3.0.1/reports/{reportID}``."""
+        return self.send(self._calls.openadr_report(str(report_id)))
+
+    def openadr_replace_report(self, report_id: str | int, body: Body) -> api.OpenADRReport:
+        """``PUT /openadr3/3.0.1/reports/{reportID}``: a corrected report, uploaded again."""
+        return self.send(self._calls.openadr_replace_report(str(report_id), body))
+
     def openadr_auth_server(self) -> api.OpenADRAuthServer:
         """``GET /openadr3/3.0.1/auth/server``: the token endpoint's URL (``tokenURL``)."""
         return self.send(self._calls.openadr_auth_server())

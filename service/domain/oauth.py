@@ -30,12 +30,11 @@ from service.problems import PROBLEM_BASE, ProblemError
 from service.schemas import OAuthToken, VenClientIssued
 
 #: the scopes this VTN grants (OpenADR 3.0.1's ``read_all``: read programs, events and one's own
-#: subscriptions; ``write_subscriptions``: create, replace and delete them). A token request without
-#: ``scope`` is granted all of its client's (RFC 6749 §3.3 lets the server choose)
-OFFERED_SCOPES = frozenset({"read_all", "write_subscriptions"})
+#: subscriptions and reports; ``write_subscriptions``, ``write_reports``: create and replace them). A
+#: token request without ``scope`` is granted all of its client's (RFC 6749 §3.3 lets the server choose)
+OFFERED_SCOPES = frozenset({"read_all", "write_reports", "write_subscriptions"})
 #: the scopes of the specification this VTN does not grant yet, and why (an ``invalid_scope`` names them)
 NOT_OFFERED = {
-    "write_reports": "reports are not implemented (upload metered values with PUT …/agents/{aid}/metered)",
     "write_vens": "VEN objects are not implemented (a building registers as an agent)",
     "write_programs": "programs are the communities (POST /communities)",
     "write_events": "events are the cleared prices (POST /clear)",

@@ -184,3 +184,84 @@ class OpenADRNotification(_OpenADR):
     object_type: Literal["EVENT"] = Field(alias="objectType")
     operation: Literal["POST", "PUT"]
     object: OpenADREvent
+
+
+class OpenADRReportValues(_OpenADR):
+    """OpenADR 3 ``valuesMap`` of a report: ``USAGE`` is the energy the resource used in the interval."""
+
+    model_config = ConfigDict(populate_by_name=True, serialize_by_alias=True, extra="forbid")
+
+    type: str = Field(min_length=1, max_length=64, description="USAGE (kWh used; other types are kept, not read)")
+    values: list[float | int | str | bool] = Field(
+        min_length=1, max_length=16, description="USAGE: [kWh used in the interval] (< 0: exported)"
+    )
+
+
+class OpenADRReportInterval(_OpenADR):
+    """OpenADR 3 ``interval`` of a report; a missing ``intervalPeriod`` (or part of it) is inherited
+    from the resource's, each interval starting where the one before ended."""
+
+    model_config = ConfigDict(populate_by_name=True, serialize_by_alias=True, extra="forbid")
+
+    id: int = Field(ge=0)
+    interval_period: OpenADRIntervalPeriod | None = Field(default=None, alias="intervalPeriod")
+    payloads: list[OpenADRReportValues] = Field(min_length=1, max_length=16)
+
+
+class OpenADRReportResource(_OpenADR):
+    """OpenADR 3 report ``resources`` item: one meter's (or device's) intervals."""
+
+    model_config = ConfigDict(populate_by_name=True, serialize_by_alias=True, extra="forbid")
+
+    resource_name: str = Field(alias="resourceName", min_length=1, max_length=128)
+    interval_period: OpenADRIntervalPeriod | None = Field(default=None, alias="intervalPeriod")
+    intervals: list[OpenADRReportInterval] = Field(
+        min_length=1, max_length=4096, description="at most 4096 (six weeks of quarter-hours) per report"
+    )
+
+
+class OpenADRReportPayloadDescriptor(_OpenADR):
+    """OpenADR 3 ``reportPayloadDescriptor``: this VTN reads ``USAGE`` in ``KWH`` (the default)."""
+
+    model_config = ConfigDict(populate_by_name=True, serialize_by_alias=True, extra="ignore")
+
+    object_type: str | None = Field(default=None, alias="objectType", max_length=64)
+    payload_type: str = Field(alias="payloadType", min_length=1, max_length=64)
+    reading_type: str | None = Field(default=None, alias="readingType", max_length=64)
+    units: str | None = Field(default=None, max_length=16)
+
+
+class OpenADRReportWrite(_OpenADR):
+    """OpenADR 3 ``report`` as a VEN sends it: its resources' ``USAGE`` per interval becomes the
+    building's metered energy (``PUT …/agents/{aid}/metered``, with the opposite sign: usage is energy
+    drawn, a meter reading > 0 is energy exported)."""
+
+    model_config = ConfigDict(populate_by_name=True, serialize_by_alias=True, extra="forbid")
+
+    program_id: str = Field(alias="programID", min_length=1, max_length=128, description="the community's id")
+    event_id: str = Field(alias="eventID", min_length=1, max_length=128, description="the event reported on")
+    client_name: str = Field(alias="clientName", min_length=1, max_length=128)
+    report_name: str | None = Field(default=None, alias="reportName", max_length=128)
+    payload_descriptors: list[OpenADRReportPayloadDescriptor] | None = Field(
+        default=None, alias="payloadDescriptors", max_length=16
+    )
+    resources: list[OpenADRReportResource] = Field(min_length=1, max_length=16)
+    id: str | None = Field(default=None, max_length=128)
+    object_type: Literal["REPORT"] | None = Field(default=None, alias="objectType")
+    created_date_time: datetime | None = Field(default=None, alias="createdDateTime")
+    modification_date_time: datetime | None = Field(default=None, alias="modificationDateTime")
+
+
+class OpenADRReport(_OpenADR):
+    """OpenADR 3 ``report``: a VEN's usage report, as stored (its USAGE is the building's metered energy)."""
+
+    id: str = Field(description="reportID")
+    created_date_time: datetime = Field(alias="createdDateTime")
+    modification_date_time: datetime = Field(alias="modificationDateTime")
+    object_type: Literal["REPORT"] = Field(default="REPORT", alias="objectType")
+    program_id: str = Field(alias="programID")
+    event_id: str = Field(alias="eventID")
+    client_name: str = Field(alias="clientName")
+    report_name: str | None = Field(default=None, alias="reportName")
+    payload_descriptors: list[OpenADRReportPayloadDescriptor] | None = Field(default=None, alias="payloadDescriptors")
+    resources: list[OpenADRReportResource]

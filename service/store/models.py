@@ -556,6 +556,24 @@ class NotificationDelivery(Base):
     created_at: Mapped[datetime] = mapped_column(default=utcnow)
 
 
+class VenReport(Base):
+    """An OpenADR 3 report of an agent's usage, as its VEN sent it (migration 0028); its USAGE
+    became the agent's metered energy (a ``metered_kwh`` upload)."""
+
+    __tablename__ = "ven_report"
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    community_id: Mapped[int] = mapped_column(ForeignKey("community.id", ondelete="CASCADE"))
+    agent_id: Mapped[int] = mapped_column(ForeignKey("agent.id", ondelete="CASCADE"), index=True)
+    event_id: Mapped[str] = mapped_column(String(128))
+    client_name: Mapped[str] = mapped_column(String(128))
+    report_name: Mapped[str | None] = mapped_column(String(128))
+    payload_descriptors: Mapped[list[Any] | None] = mapped_column(JSON(none_as_null=True))
+    resources: Mapped[list[Any]]
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)
+    modified_at: Mapped[datetime] = mapped_column(default=utcnow)
+
+
 class IdempotencyKey(Base):
     """A request sent with ``Idempotency-Key``: the first one's response, replayed to repeats.
 

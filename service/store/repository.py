@@ -39,6 +39,7 @@ from service.store.models import (
     Tariff,
     VenAccessToken,
     VenClient,
+    VenReport,
     VenSubscription,
     Webhook,
     utcnow,
@@ -899,6 +900,37 @@ def list_notifications(session: Session, subscription_id: int) -> Sequence[Notif
         .where(NotificationDelivery.subscription_id == subscription_id)
         .order_by(NotificationDelivery.id)
     )
+    return session.scalars(stmt).all()
+
+
+def add_report(session: Session, report: VenReport) -> VenReport:
+    session.add(report)
+    session.flush()
+    return report
+
+
+def get_report(session: Session, report_id: int) -> VenReport | None:
+    return session.get(VenReport, report_id)
+
+
+def list_reports(
+    session: Session,
+    *,
+    community_id: int | None = None,
+    agent_id: int | None = None,
+    event_id: str | None = None,
+    client_name: str | None = None,
+) -> Sequence[VenReport]:
+    """Reports by id, filtered by community, agent, event and client name (None: any)."""
+    stmt = select(VenReport).order_by(VenReport.id)
+    if community_id is not None:
+        stmt = stmt.where(VenReport.community_id == community_id)
+    if agent_id is not None:
+        stmt = stmt.where(VenReport.agent_id == agent_id)
+    if event_id is not None:
+        stmt = stmt.where(VenReport.event_id == event_id)
+    if client_name is not None:
+        stmt = stmt.where(VenReport.client_name == client_name)
     return session.scalars(stmt).all()
 
 

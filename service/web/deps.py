@@ -99,6 +99,14 @@ async def get_subscriber(runtime: RuntimeDep, token: TokenDep) -> Caller:
 SubscriberDep = Annotated[Caller, Depends(get_subscriber)]
 
 
+async def get_reporter(runtime: RuntimeDep, token: TokenDep) -> Caller:
+    return Caller(runtime, token, scope="write_reports")
+
+
+#: the caller of an OpenADR 3 report write: a building's own token, or an access token with ``write_reports``
+ReporterDep = Annotated[Caller, Depends(get_reporter)]
+
+
 def budget(settings: Settings) -> Budget:
     """The cost budget of one job (``MICROCLEAR_MAX_JOB_MEMORY_BYTES``, ``MICROCLEAR_MAX_JOB_FLOPS``)."""
     return Budget(max_bytes=settings.max_job_memory_bytes, max_flops=settings.max_job_flops)

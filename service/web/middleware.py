@@ -19,12 +19,14 @@ for each HTTP request:
    while reading) → 413 ``payload-too-large``; a body not whole within
    ``body_timeout_seconds`` → 408 ``request-timeout``.  It reads the body before
    :class:`ShedLoad` counts the request, so a client trickling a body holds no slot.
-5. :class:`RequireMediaType` — a body whose ``Content-Type`` the route does not read (by the
+5. :class:`OneValueQuery` — a query parameter that takes one value given more than once
+   (``?eventID=1&eventID=2``; FastAPI silently took the last) → 422 ``validation`` naming it.
+6. :class:`RequireMediaType` — a body whose ``Content-Type`` the route does not read (by the
    route's ``requestBody`` in the OpenAPI document: ``application/json``, and ``text/csv`` on
    series uploads) → 415 ``unsupported-media-type`` naming the types it accepts (and
    ``Accept-Post`` / ``Accept-Patch``) with a hint for curl; without it FastAPI answered 422 "Input should be
    a valid dictionary".  A body with no ``Content-Type`` is refused the same way.
-6. :class:`ShedLoad` — more than ``max_concurrent_requests`` authenticated requests in this
+7. :class:`ShedLoad` — more than ``max_concurrent_requests`` authenticated requests in this
    process → 503 ``overloaded`` + Retry-After.  Only requests :class:`Authenticate` found a
    principal for are counted: unauthenticated ones are cheap refusals or public pages and
    never take a caller's slot (probes, ``/metrics`` and event streams are never shed).
@@ -45,7 +47,9 @@ import threading
 import time
 import uuid
 from collections.abc import Sequence
-from typing import Any
+from types import UnionType
+from typing import Annotated, Any, Union, get_args, get_origin
+from urllib.parse import parse_qsl
 
 from fastapi.routing import APIRoute, iter_route_contexts
 from sqlalchemy.exc import SQLAlchemyError
@@ -372,6 +376,11 @@ def _accepts(accepted: frozenset[str], media_type: str) -> bool:
 _BodyTable = list[tuple[str, re.Pattern[str], frozenset[str]]]
 
 
+def _path_pattern(path_format: str) -> re.Pattern[str]:
+    """A route's path template (``/clearings/{run_id}``) as a pattern of the paths it serves."""
+    return re.compile("^" + re.sub(r"\\\{[^/]+?\\\}", "[^/]+", re.escape(path_format)) + "$")
+
+
 def body_table(routes: Sequence[BaseRoute]) -> _BodyTable:
     """The media types each documented route of the app's ``routes`` reads its body in, as its
     ``requestBody`` in the OpenAPI document names them (FastAPI's: the body parameter's media
@@ -388,10 +397,81 @@ def body_table(routes: Sequence[BaseRoute]) -> _BodyTable:
         extra = ((route.openapi_extra or {}).get("requestBody") or {}).get("content") or {}
         media.update(_media_type(k) for k in extra)
         if media and route.path_format:
-            pattern = re.compile("^" + re.sub(r"\\\{[^/]+?\\\}", "[^/]+", re.escape(route.path_format)) + "$")
+            pattern = _path_pattern(route.path_format)
             for method in sorted((route.methods or set()) & {"POST", "PUT", "PATCH"}):
                 table.append((method, pattern, frozenset(media)))
     return table
+
+
+#: (method, path pattern, the query parameters that take one value) of each route
+_QueryTable = list[tuple[str, "re.Pattern[str]", frozenset[str]]]
+
+
+def _takes_many(annotation: Any) -> bool:
+    """A parameter annotated as a list (``list[str] | None`` too) takes the query name repeated."""
+    origin = get_origin(annotation)
+    if origin is Annotated:
+        return _takes_many(get_args(annotation)[0])
+    if origin in (Union, UnionType):
+        return any(_takes_many(a) for a in get_args(annotation) if a is not type(None))
+    return origin in (list, tuple, set, frozenset) or annotation in (list, tuple, set, frozenset)
+
+
+def _one_value_params(dependant: Any) -> set[str]:
+    names = {f.alias for f in dependant.query_params if not _takes_many(f.field_info.annotation)}
+    for sub in dependant.dependencies:
+        names |= _one_value_params(sub)
+    return names
+
+
+def query_table(routes: Sequence[BaseRoute]) -> _QueryTable:
+    """The query parameters of each route that take one value (its own and its dependencies')."""
+    table: _QueryTable = []
+    for route in iter_route_contexts(routes):
+        if not isinstance(route.original_route, APIRoute) or not route.path_format:
+            continue
+        names = frozenset(_one_value_params(route.original_route.dependant))
+        if names:
+            pattern = _path_pattern(route.path_format)
+            for method in sorted(route.methods or ()):
+                table.append((method, pattern, names))
+    return table
+
+
+class OneValueQuery(_Middleware):
+    """422 ``validation`` for a query parameter that takes one value given more than once, naming it
+    (:func:`query_table`, built at the first request with a repeated name)."""
+
+    def __init__(self, app: ASGIApp) -> None:
+        super().__init__(app)
+        self._table: _QueryTable | None = None
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        query = scope.get("query_string", b"") if scope["type"] == "http" else b""
+        if b"&" not in query or "app" not in scope:
+            await self.app(scope, receive, send)
+            return
+        names = [name for name, _ in parse_qsl(query.decode("latin-1"), keep_blank_values=True)]
+        repeated = {n for n in names if names.count(n) > 1}
+        if repeated:
+            if self._table is None:
+                self._table = query_table(scope["app"].routes)
+            for method, pattern, once in self._table:
+                if method == scope["method"] and pattern.match(scope["path"]):
+                    wrong = sorted(repeated & once)
+                    if wrong:
+                        name = wrong[0]
+                        refusal = _refuse(
+                            422,
+                            "validation",
+                            f"query parameter `{name}` is given {names.count(name)} times; it takes one value",
+                            field=name,
+                            rule="one-value",
+                        )
+                        await refusal(scope, receive, send)
+                        return
+                    break
+        await self.app(scope, receive, send)
 
 
 class RequireMediaType(_Middleware):
@@ -446,13 +526,22 @@ class RequireMediaType(_Middleware):
 #: the middlewares, outermost first
 #: (the body is read before a slot is taken: a client trickling its body holds no slot)
 #: (the caller is known from the headers before the body is read: no token, no waiting for a body)
-STACK: tuple[type[_Middleware], ...] = (RequestId, RecordMetrics, Authenticate, LimitBody, RequireMediaType, ShedLoad)
+STACK: tuple[type[_Middleware], ...] = (
+    RequestId,
+    RecordMetrics,
+    Authenticate,
+    LimitBody,
+    OneValueQuery,
+    RequireMediaType,
+    ShedLoad,
+)
 
 __all__ = [
     "PRINCIPAL",
     "STACK",
     "Authenticate",
     "LimitBody",
+    "OneValueQuery",
     "RecordMetrics",
     "RequestId",
     "RequireMediaType",

@@ -440,6 +440,21 @@ _EVENT_CALLBACK = {
     "bearerToken": "a-token-the-callback-checks",
 }
 
+#: one quarter-hour of a building's usage, as an OpenADR 3 report carries it
+_REPORT_INTERVAL = {"id": 0, "payloads": [{"type": "USAGE", "values": [0.42]}]}
+_REPORT_RESOURCE = {
+    "resourceName": "main-meter",
+    "intervalPeriod": {"start": "2026-12-25T08:00:00Z", "duration": "PT15M"},
+    "intervals": [_REPORT_INTERVAL, {"id": 1, "payloads": [{"type": "USAGE", "values": [-0.1]}]}],
+}
+_REPORT_WRITE = {
+    "programID": "1",
+    "eventID": "7",
+    "clientName": "b1-ems",
+    "payloadDescriptors": [{"payloadType": "USAGE", "units": "KWH"}],
+    "resources": [_REPORT_RESOURCE],
+}
+
 EXAMPLES: dict[str, Any] = {
     "CommunityCreate": {
         "name": "Elm Street",
@@ -636,6 +651,18 @@ EXAMPLES: dict[str, Any] = {
     },
     "OpenADRAuthServer": {"tokenURL": "http://127.0.0.1:8137/openadr3/3.0.1/auth/token"},
     "OpenADRObjectOperation": _EVENT_CALLBACK,
+    "OpenADRReportValues": {"type": "USAGE", "values": [0.42]},
+    "OpenADRReportInterval": _REPORT_INTERVAL,
+    "OpenADRReportResource": _REPORT_RESOURCE,
+    "OpenADRReportPayloadDescriptor": {"payloadType": "USAGE", "units": "KWH"},
+    "OpenADRReportWrite": _REPORT_WRITE,
+    "OpenADRReport": {
+        "id": "3",
+        "createdDateTime": "2026-12-25T08:31:00Z",
+        "modificationDateTime": "2026-12-25T08:31:00Z",
+        "objectType": "REPORT",
+        **_REPORT_WRITE,
+    },
     "OpenADRSubscriptionWrite": {"clientName": "b1-ems", "programID": "1", "objectOperations": [_EVENT_CALLBACK]},
     "OpenADRSubscription": {
         "id": "4",

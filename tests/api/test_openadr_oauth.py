@@ -68,7 +68,10 @@ def test_a_ven_client_gets_a_token_that_reads_its_own_program_and_events_only(
     issued = client.post(ven, token=b1)
     assert issued.status_code == 201, issued.text
     cred = issued.json()
-    assert cred["scope"] == "read_all write_subscriptions" and cred["token_url"] == f"http://testserver{TOKEN}"
+    assert (
+        cred["scope"] == "read_all write_reports write_subscriptions"
+        and cred["token_url"] == f"http://testserver{TOKEN}"
+    )
     assert client.get(f"{BASE}/auth/server", token=None).json() == {"tokenURL": cred["token_url"]}
 
     # client_secret_basic (RFC 6749 §2.3.1), the grant of §4.4.2
@@ -83,7 +86,7 @@ def test_a_ven_client_gets_a_token_that_reads_its_own_program_and_events_only(
     token = r.json()
     # no scope asked for: all of the client's (RFC 6749 §3.3)
     assert token["token_type"] == "Bearer" and token["expires_in"] == 3600
-    assert token["scope"] == "read_all write_subscriptions"
+    assert token["scope"] == "read_all write_reports write_subscriptions"
     access = token["access_token"]
     assert [p["id"] for p in client.get(f"{BASE}/programs", token=access).json()] == [str(elm.id)]
     events = client.get(f"{BASE}/events", token=access).json()
@@ -174,10 +177,10 @@ def test_token_requests_that_break_rfc_6749_are_its_errors_naming_the_rule(clien
     assert "more than once" in _oauth_error(twice, 400, "invalid_request")["error_description"]
     # scopes: one of the specification this VTN does not grant names why; an unknown one the offer
     body = _oauth_error(
-        client.post(TOKEN, token=None, data={**good, "scope": "read_all write_reports"}), 400, "invalid_scope"
+        client.post(TOKEN, token=None, data={**good, "scope": "read_all write_vens"}), 400, "invalid_scope"
     )
-    assert "reports are not implemented" in body["error_description"]
+    assert "VEN objects are not implemented" in body["error_description"]
     body = _oauth_error(client.post(TOKEN, token=None, data={**good, "scope": "everything"}), 400, "invalid_scope")
-    assert "read_all, write_subscriptions" in body["error_description"]
+    assert "read_all, write_reports, write_subscriptions" in body["error_description"]
     # and the right request still works
     assert client.post(TOKEN, token=None, data=good).status_code == 200

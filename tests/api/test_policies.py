@@ -35,6 +35,9 @@ RATE_LIMITED = {
     # a subscription makes the service send requests out, as a webhook does
     ("POST", "/openadr3/3.0.1/subscriptions"),
     ("PUT", "/openadr3/3.0.1/subscriptions/{subscriptionID}"),
+    # a report is an upload of metered energy
+    ("POST", "/openadr3/3.0.1/reports"),
+    ("PUT", "/openadr3/3.0.1/reports/{reportID}"),
     # uploads (issue 14: one agent wrote 20 MB in 3.6 s)
     ("PUT", "/communities/{community_id}/agents/{agent_id}/forecast"),
     ("PUT", "/communities/{community_id}/agents/{agent_id}/ambient"),

@@ -306,3 +306,15 @@ def test_the_demo_database_and_its_wal_files_are_ignored_by_git(name: str) -> No
     if shutil.which("git") is None or not (root / ".git").exists():
         pytest.skip("not a git checkout")
     assert subprocess.run(["git", "check-ignore", "-q", name], cwd=root, timeout=30).returncode == 0
+
+
+def test_a_query_parameter_that_takes_one_value_given_twice_is_refused_naming_it(client: AppClient) -> None:
+    """FastAPI takes the last of ``?programID=1&programID=2`` silently; the service says which
+    parameter was repeated. One that takes a list still takes it repeated."""
+    p = assert_problem(client.get("/openadr3/3.0.1/events?programID=1&programID=2"), 422, "validation")
+    assert p["field"] == "programID" and "2 times" in p["detail"]
+    p = assert_problem(client.get("/communities?limit=1&after=0&limit=2"), 422, "validation")
+    assert p["field"] == "limit"
+    listed = client.get("/openadr3/3.0.1/subscriptions?objects=EVENT&objects=REPORT")
+    assert listed.status_code == 200, listed.text
+    assert client.get("/openadr3/3.0.1/events?programID=1&skip=0").status_code == 200  # distinct names

@@ -25,7 +25,7 @@ from requests_oauthlib import OAuth2Session
 
 from service.web.routes.openadr import BASE
 
-from .server import PAPER_AGENTS, ROOT, THREAD_SOLVES, Server, register_paper_agents, running_server
+from .server import PAPER_AGENTS, ROOT, THREAD_SOLVES, Clock, Server, register_paper_agents, running_server
 
 ADMIN = "openadr-oauth-admin-token"
 T0 = datetime(2027, 6, 1, tzinfo=UTC)  # ahead of the session's clock: every price is firm
@@ -35,14 +35,20 @@ VEN_REQUIREMENTS = ROOT / "requirements" / "ven-py312.txt"
 
 
 @pytest.fixture(scope="module")
-def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Server]:
+def clock(tmp_path_factory: pytest.TempPathFactory) -> Clock:
+    """The server's clock, two hours before T0 (every price cleared is firm) until a test reports
+    usage of intervals that have ended."""
+    return Clock(tmp_path_factory.mktemp("openadr-clock") / "now", T0 - 2 * H)
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory: pytest.TempPathFactory, clock: Clock) -> Iterator[Server]:
     """One server for this file: each test makes its own community and reads through one of its
     buildings' VEN client, which sees that community only."""
     tmp = tmp_path_factory.mktemp("openadr-oauth")
     # the worker's periodic task (which sends subscriptions' notifications) every half second
-    with running_server(
-        tmp / "microclear.sqlite3", admin_token=ADMIN, cwd=tmp, MICROCLEAR_SCHEDULE_TICK_SECONDS="0.5", **THREAD_SOLVES
-    ) as s:
+    env = {"MICROCLEAR_SCHEDULE_TICK_SECONDS": "0.5", "MICROCLEAR_CLOCK": f"file:{clock.path}", **THREAD_SOLVES}
+    with running_server(tmp / "microclear.sqlite3", admin_token=ADMIN, cwd=tmp, **env) as s:
         yield s
 
 
@@ -119,9 +125,9 @@ def test_an_oauth_client_fetches_a_ven_token_that_an_openadr3_client_reads_event
             cred["token_url"], client_secret="not-the-secret", timeout=30
         )
     with pytest.raises(InvalidScopeError):
-        OAuth2Session(
-            client=BackendApplicationClient(client_id=cred["client_id"], scope=["write_reports"])
-        ).fetch_token(cred["token_url"], client_secret=cred["client_secret"], timeout=30)
+        OAuth2Session(client=BackendApplicationClient(client_id=cred["client_id"], scope=["write_vens"])).fetch_token(
+            cred["token_url"], client_secret=cred["client_secret"], timeout=30
+        )
 
 
 def _second_python() -> Path | None:
@@ -305,3 +311,84 @@ def test_openadr3_client_subscribes_and_its_callback_gets_the_new_event(server: 
     assert (note["id"], note["programID"]) == (str(run["id"]), str(cid))
     starts = [datetime.fromisoformat(s).astimezone(UTC).isoformat() for s, _ in note["intervals"]]
     assert list(zip(starts, [p for _, p in note["intervals"]], strict=True)) == _prices(run)
+
+
+#: run by the second interpreter: openadr3-client's VEN reports its building's usage on an event
+REPORTER_SCRIPT = """
+import json, sys
+from datetime import datetime, timedelta
+from openadr3_client.ven.http_factory import VirtualEndNodeHttpClientFactory
+from openadr3_client.version import OADRVersion
+from openadr3_client._models.common.interval import Interval
+from openadr3_client._models.common.interval_period import IntervalPeriod
+from openadr3_client.oadr301.models.report.report import NewReport, ReportResource
+from openadr3_client.oadr301.models.report.report_payload import ReportPayload, ReportPayloadType
+
+base, client_id, secret, token_url, program, event, start = sys.argv[1:8]
+usage = json.loads(sys.argv[8])
+ven = VirtualEndNodeHttpClientFactory.create_http_ven_client(
+    vtn_base_url=base, client_id=client_id, client_secret=secret, token_url=token_url,
+    scopes=["read_all", "write_reports"], allow_insecure_http=True, version=OADRVersion.OADR_301,
+)
+resource = ReportResource(
+    resource_name="main-meter",
+    interval_period=IntervalPeriod(start=datetime.fromisoformat(start), duration=timedelta(hours=1)),
+    intervals=tuple(
+        Interval(id=k, payloads=(ReportPayload(type=ReportPayloadType.USAGE, values=(v,)),))
+        for k, v in enumerate(usage)
+    ),
+)
+created = ven.reports.create_report(
+    NewReport(program_id=program, event_id=event, client_name="b1-ems", resources=(resource,))
+)
+print(json.dumps({"id": created.id, "eventID": created.event_id}))
+"""
+
+
+def test_openadr3_client_reports_usage_that_becomes_the_buildings_meters(server: Server, clock: Clock) -> None:
+    python = _second_python()
+    if python is None:
+        pytest.skip("openadr3-client needs Python >= 3.12 and this machine has none besides " + sys.version.split()[0])
+    interpreter = _ven_venv(python)
+    usage = [0.5, 0.25, -0.125]  # kWh used in the first three hours (the last: exported)
+    with server.client(ADMIN) as c:
+        cid, run, cred = _cleared_community(c, "Aspen Court")
+        clock.set(T0 + 7 * H)  # the hours reported on have ended
+        try:
+            _report_with_openadr3_client(c, interpreter, server, cid, run, cred, usage)
+        finally:
+            clock.set(T0 - 2 * H)  # as the file's other tests expect it
+
+
+def _report_with_openadr3_client(
+    c: httpx.Client,
+    interpreter: Path,
+    server: Server,
+    cid: int,
+    run: dict[str, Any],
+    cred: dict[str, Any],
+    usage: list[float],
+) -> None:
+    """openadr3-client's VEN reports ``usage`` on the run's event; it becomes b1's meters and
+    the statement's imbalance lines."""
+    env = {**os.environ, "OAUTHLIB_INSECURE_TRANSPORT": "1"}
+    args = [server.base_url + BASE, cred["client_id"], cred["client_secret"], cred["token_url"], str(cid)]
+    out = subprocess.run(
+        [str(interpreter), "-c", REPORTER_SCRIPT, *args, str(run["id"]), T0.isoformat(), json.dumps(usage)],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=120,
+        check=False,
+    )
+    assert out.returncode == 0, out.stderr[-3000:]
+    created = json.loads(out.stdout)
+    assert created["eventID"] == str(run["id"])
+    aid = cred["agent_id"]
+    (meters,) = _ok(c.get(f"/communities/{cid}/agents/{aid}/metered"))
+    assert meters["metered_kwh"] == [-u for u in usage]  # a meter reading > 0 is energy exported
+    assert datetime.fromisoformat(meters["start"]) == T0
+    statement = _ok(
+        c.get(f"/communities/{cid}/statements", params={"from": T0.isoformat(), "to": (T0 + 6 * H).isoformat()})
+    )
+    assert [row["metered_kwh"] for row in statement["imbalance"]] == [-u for u in usage]

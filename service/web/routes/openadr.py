@@ -16,6 +16,7 @@ from fastapi.responses import JSONResponse
 import service.clock as clock
 import service.domain.oauth as oauth
 import service.domain.openadr as openadr
+import service.domain.reports as reports
 import service.domain.subscriptions as subscriptions
 from service.schemas import (
     OAuthToken,
@@ -23,11 +24,13 @@ from service.schemas import (
     OpenADRAuthServer,
     OpenADREvent,
     OpenADRProgram,
+    OpenADRReport,
+    OpenADRReportWrite,
     OpenADRSubscription,
     OpenADRSubscriptionWrite,
 )
 from service.schemas.openadr import OpenADRObject
-from service.web.deps import OpenADRCallerDep, RuntimeDep, SubscriberDep
+from service.web.deps import OpenADRCallerDep, ReporterDep, RuntimeDep, SubscriberDep
 from service.web.errors import PROBLEM
 from service.web.ratelimit import RATE_LIMITED
 
@@ -225,3 +228,62 @@ async def update_subscription(
 )
 async def delete_subscription(subscription_id: SubscriptionID, caller: SubscriberDep) -> OpenADRSubscription:
     return await caller.write(lambda s, p: subscriptions.delete_subscription(s, p, subscription_id))
+
+
+ReportID = Annotated[str, Path(alias="reportID", max_length=128)]
+
+
+@router.get(
+    "/reports",
+    summary="OpenADR 3: the caller's usage reports (admin: all)",
+    response_model_exclude_none=True,
+    responses={422: PROBLEM},
+)
+async def search_all_reports(
+    caller: OpenADRCallerDep,
+    program_id: ProgramID = None,
+    event_id: Annotated[str | None, Query(alias="eventID", max_length=128)] = None,
+    client_name: Annotated[str | None, Query(alias="clientName", max_length=128)] = None,
+    skip: Skip = 0,
+    limit: Limit = openadr.MAX_LIMIT,
+) -> list[OpenADRReport]:
+    return await caller.read(
+        lambda s, p: reports.list_reports(
+            s, p, program_id=program_id, event_id=event_id, client_name=client_name, skip=skip, limit=limit
+        )
+    )
+
+
+@router.post(
+    "/reports",
+    status_code=201,
+    summary="OpenADR 3: report a building's usage (its USAGE per interval becomes the building's metered energy)",
+    response_model_exclude_none=True,
+    dependencies=[RATE_LIMITED],
+    responses={403: PROBLEM, 404: PROBLEM, 409: PROBLEM, 422: PROBLEM},
+)
+async def create_report(body: OpenADRReportWrite, caller: ReporterDep) -> OpenADRReport:
+    limits = caller.runtime.settings
+    return await caller.write(lambda s, p: reports.create_report(s, p, body, limits=limits))
+
+
+@router.get(
+    "/reports/{reportID}",
+    summary="OpenADR 3: one usage report",
+    response_model_exclude_none=True,
+    responses={403: PROBLEM, 404: PROBLEM},
+)
+async def search_reports_by_report_id(report_id: ReportID, caller: OpenADRCallerDep) -> OpenADRReport:
+    return await caller.read(lambda s, p: reports.get_report(s, p, report_id))
+
+
+@router.put(
+    "/reports/{reportID}",
+    summary="OpenADR 3: correct a usage report (its usage is uploaded again; the latest upload wins)",
+    response_model_exclude_none=True,
+    dependencies=[RATE_LIMITED],
+    responses={403: PROBLEM, 404: PROBLEM, 409: PROBLEM, 422: PROBLEM},
+)
+async def update_report(report_id: ReportID, body: OpenADRReportWrite, caller: ReporterDep) -> OpenADRReport:
+    limits = caller.runtime.settings
+    return await caller.write(lambda s, p: reports.replace_report(s, p, report_id, body, limits=limits))
