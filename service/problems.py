@@ -49,6 +49,7 @@ TYPES: dict[str, str] = {
     "rate-limited": "Too many requests",
     "idempotency-key-reused": "Idempotency-Key reused with another request",
     "idempotency-in-flight": "A request with this Idempotency-Key is still in flight",
+    "not-implemented": "The feature needs an optional extra the server does not have",
     "internal": "Internal server error",
 }
 

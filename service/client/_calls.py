@@ -144,6 +144,10 @@ class Calls:
         p = {"community_id": community_id, "agent_id": agent_id}
         return build("PUT", A + "/forecast", model(api.ForecastRead), key=self.key, path=p, body=body)
 
+    def build_pv_forecast(self, community_id: int, agent_id: int, body: Body) -> Call[api.ForecastRead]:
+        p = {"community_id": community_id, "agent_id": agent_id}
+        return build("PUT", A + "/forecast/pv", model(api.ForecastRead), key=self.key, path=p, body=body)
+
     def get_forecast(self, community_id: int, agent_id: int) -> Call[api.ForecastRead]:
         p = {"community_id": community_id, "agent_id": agent_id}
         return build("GET", A + "/forecast", model(api.ForecastRead), key=None, path=p)

@@ -70,6 +70,7 @@ ROUTES: dict[tuple[str, str], Route] = {
     ("POST", "/communities/{community_id}/agents/{agent_id}/ven-client"): Route("issue_ven_client"),
     ("DELETE", "/communities/{community_id}/agents/{agent_id}/ven-client"): Route("revoke_ven_client"),
     ("PUT", "/communities/{community_id}/agents/{agent_id}/forecast"): Route("put_forecast", idempotent=True),
+    ("PUT", "/communities/{community_id}/agents/{agent_id}/forecast/pv"): Route("build_pv_forecast", idempotent=True),
     ("GET", "/communities/{community_id}/agents/{agent_id}/forecast"): Route("get_forecast"),
     ("GET", "/communities/{community_id}/agents/{agent_id}/forecasts"): Route("list_forecasts"),
     ("PUT", "/communities/{community_id}/agents/{agent_id}/ambient"): Route("put_ambient", idempotent=True),

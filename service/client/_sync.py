@@ -256,6 +256,12 @@ class Client:
         """Upload a PV forecast a_i(t): a series (JSON), ``{"supply_kwh": [...]}``, or CSV text; a new version."""
         return self.send(self._calls.put_forecast(community_id, agent_id, body))
 
+    def build_pv_forecast(self, community_id: int, agent_id: int, body: Body) -> api.ForecastRead:
+        """``PUT …/agents/{agent_id}/forecast/pv``: a PV forecast built by the server from the array and a
+        weather series (a :class:`~service.schemas.PVForecastBuild` or its JSON), stored as the agent's
+        upload; 501 ``not-implemented`` when the server lacks ``microclear[pv]``."""
+        return self.send(self._calls.build_pv_forecast(community_id, agent_id, body))
+
     def get_forecast(self, community_id: int, agent_id: int) -> api.ForecastRead:
         """``GET …/agents/{agent_id}/forecast`` (the agent itself or the admin): its latest PV forecast; 404
         ``not-found`` before its first upload."""

@@ -112,6 +112,8 @@ from service.schemas.forecasts import (
     ForecastRead,
     MeteredPut,
     MeteredRead,
+    PVForecastBuild,
+    PVSystem,
     SeriesConversion,
     SeriesRead,
     StatePut,
@@ -119,6 +121,7 @@ from service.schemas.forecasts import (
     TariffPut,
     TariffQuantity,
     TariffRead,
+    WeatherSeries,
 )
 from service.schemas.openadr import (
     OAuthToken,
@@ -252,6 +255,8 @@ __all__ = [
     "OpenADRSubscriptionWrite",
     "OpenADRValuesMap",
     "OverThresholdRead",
+    "PVForecastBuild",
+    "PVSystem",
     "PositiveFloat",
     "Price",
     "PriceCurveRead",
@@ -296,6 +301,7 @@ __all__ = [
     "Vector",
     "VenClientIssued",
     "Viewer",
+    "WeatherSeries",
     "WebhookCreate",
     "WebhookRead",
 ]

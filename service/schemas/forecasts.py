@@ -265,3 +265,68 @@ class StateRead(BaseModel):
     at: datetime = Field(description="when it was measured, UTC")
     x: list[float] = Field(description="x_i, d values (a building: indoor °C)")
     recorded_at: datetime = Field(description="when the service received it")
+
+
+class PVSystem(_Request):
+    """A building's PV array as the PV builder models it (pvlib, PVWatts): its DC rating, its plane
+    and where it stands."""
+
+    kwp: float = Field(gt=0, le=100_000, description="DC rating at standard test conditions, kWp")
+    tilt_deg: float = Field(ge=0, le=90, description="the modules' tilt from horizontal, degrees")
+    azimuth_deg: float = Field(ge=0, lt=360, description="where the modules face, degrees from north (180: south)")
+    latitude_deg: float = Field(ge=-90, le=90, description="site latitude, degrees north")
+    longitude_deg: float = Field(ge=-180, le=180, description="site longitude, degrees east")
+    altitude_m: float = Field(default=0.0, ge=-500, le=9000, description="site altitude, m")
+    losses_fraction: float = Field(
+        default=0.14, ge=0, lt=1, description="system losses (soiling, wiring, inverter…), a fraction: PVWatts' 14 %"
+    )
+    gamma_per_c: float = Field(
+        default=-0.004, ge=-0.02, le=0, description="the modules' power temperature coefficient, 1/°C"
+    )
+
+
+#: the physical range of each weather quantity (irradiance above the solar constant is an error)
+WEATHER_RANGES = {
+    "ghi_w_m2": (0.0, 1500.0),
+    "dni_w_m2": (0.0, 1500.0),
+    "dhi_w_m2": (0.0, 1500.0),
+    "temp_air_c": (-90.0, 60.0),
+    "wind_speed_m_s": (0.0, 100.0),
+}
+
+
+class WeatherSeries(_Request):
+    """Measured or forecast weather at the site, one value per interval (the interval's mean):
+    global horizontal irradiance, and optionally its direct and diffuse parts, air temperature and
+    wind speed."""
+
+    start: Timestamp = Field(description="the first interval's start, ISO 8601 with offset")
+    resolution: Resolution = Field(description="the series' interval, e.g. PT1H (converted to the community's)")
+    ghi_w_m2: Vector = Field(description="global horizontal irradiance, W/m²")
+    dni_w_m2: Vector | None = Field(default=None, description="direct normal irradiance, W/m² (else Erbs)")
+    dhi_w_m2: Vector | None = Field(default=None, description="diffuse horizontal irradiance, W/m² (else Erbs)")
+    temp_air_c: Vector | None = Field(default=None, description="air temperature, °C (else 20 °C)")
+    wind_speed_m_s: Vector | None = Field(default=None, description="wind speed, m/s (else 1 m/s)")
+
+    @model_validator(mode="after")
+    def _physical(self) -> WeatherSeries:
+        n = len(self.ghi_w_m2)
+        for name, (low, high) in WEATHER_RANGES.items():
+            values = getattr(self, name)
+            if values is None:
+                continue
+            if len(values) != n:
+                raise ValueError(f"{name} has {len(values)} values, ghi_w_m2 {n}: one per interval each")
+            for k, v in enumerate(values):
+                if not low <= v <= high:
+                    raise ValueError(f"{name}[{k}] = {v:g} is outside [{low:g}, {high:g}]")
+        return self
+
+
+class PVForecastBuild(_Request):
+    """``PUT …/agents/{aid}/forecast/pv``: a PV forecast built from the array and the weather
+    (pvlib: the sun's position, the plane-of-array irradiance, the cell temperature and PVWatts), stored
+    as the agent's PV upload."""
+
+    system: PVSystem
+    weather: WeatherSeries

@@ -455,6 +455,10 @@ _REPORT_WRITE = {
     "resources": [_REPORT_RESOURCE],
 }
 
+#: a 4 kWp south-facing array in Berlin (the PV builder)
+_PV_SYSTEM = {"kwp": 4.0, "tilt_deg": 35.0, "azimuth_deg": 180.0, "latitude_deg": 52.52, "longitude_deg": 13.40}
+_PV_WEATHER = {"start": "2027-06-21T10:00:00+02:00", "resolution": "PT1H", "ghi_w_m2": [540.0, 680.0, 790.0]}
+
 EXAMPLES: dict[str, Any] = {
     "CommunityCreate": {
         "name": "Elm Street",
@@ -651,6 +655,9 @@ EXAMPLES: dict[str, Any] = {
     },
     "OpenADRAuthServer": {"tokenURL": "http://127.0.0.1:8137/openadr3/3.0.1/auth/token"},
     "OpenADRObjectOperation": _EVENT_CALLBACK,
+    "PVSystem": _PV_SYSTEM,
+    "WeatherSeries": _PV_WEATHER,
+    "PVForecastBuild": {"system": _PV_SYSTEM, "weather": _PV_WEATHER},
     "OpenADRReportValues": {"type": "USAGE", "values": [0.42]},
     "OpenADRReportInterval": _REPORT_INTERVAL,
     "OpenADRReportResource": _REPORT_RESOURCE,

@@ -40,6 +40,7 @@ RATE_LIMITED = {
     ("PUT", "/openadr3/3.0.1/reports/{reportID}"),
     # uploads (issue 14: one agent wrote 20 MB in 3.6 s)
     ("PUT", "/communities/{community_id}/agents/{agent_id}/forecast"),
+    ("PUT", "/communities/{community_id}/agents/{agent_id}/forecast/pv"),
     ("PUT", "/communities/{community_id}/agents/{agent_id}/ambient"),
     ("PUT", "/communities/{community_id}/agents/{agent_id}/state"),
     ("PUT", "/communities/{community_id}/agents/{agent_id}/metered"),
@@ -52,6 +53,7 @@ IDEMPOTENT = {
     ("POST", "/clear"),
     ("POST", "/communities/{community_id}/agents"),
     ("PUT", "/communities/{community_id}/agents/{agent_id}/forecast"),
+    ("PUT", "/communities/{community_id}/agents/{agent_id}/forecast/pv"),
     ("PUT", "/communities/{community_id}/agents/{agent_id}/ambient"),
     ("PUT", "/communities/{community_id}/agents/{agent_id}/state"),
     ("PUT", "/communities/{community_id}/agents/{agent_id}/metered"),

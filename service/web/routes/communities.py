@@ -19,6 +19,7 @@ import service.domain.agents as agents
 import service.domain.communities as communities
 import service.domain.grid as grid
 import service.domain.oauth as oauth
+import service.domain.pv as pv
 import service.domain.runs as runs
 import service.domain.settlement as settlement
 import service.domain.uploads as uploads
@@ -238,6 +239,20 @@ BaseLoadBody = Annotated[api.BaseLoadPut | bytes, Depends(_series_body(api.BaseL
 async def put_forecast(community_id: int, agent_id: int, body: ForecastBody, caller: CallerDep) -> api.ForecastRead:
     limits = caller.runtime.settings
     return await caller.write(lambda s, p: uploads.put_forecast(s, p, community_id, agent_id, body, limits=limits))
+
+
+@idempotent.put(
+    "/{community_id}/agents/{agent_id}/forecast/pv",
+    summary="Build a PV forecast from the array (kWp, tilt, azimuth, site, losses) and a weather series "
+    "(irradiance; pvlib, PVWatts) and store it as the agent's PV upload (the optional extra microclear[pv])",
+    dependencies=[RATE_LIMITED],
+    responses={501: {"description": "pvlib is not installed on the server"}},
+)
+async def build_pv_forecast(
+    community_id: int, agent_id: int, body: api.PVForecastBuild, caller: CallerDep
+) -> api.ForecastRead:
+    limits = caller.runtime.settings
+    return await caller.write(lambda s, p: pv.build_forecast(s, p, community_id, agent_id, body, limits=limits))
 
 
 @idempotent.put(
