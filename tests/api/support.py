@@ -232,3 +232,14 @@ def rendered_figures(monkeypatch: pytest.MonkeyPatch) -> list[Any]:
 
     monkeypatch.setattr(charts, "render", spy)
     return seen
+
+
+def ven_token(client: AppClient, c: Community, agent: str, scope: str | None = None) -> str:
+    """An OpenADR 3 access token of ``agent``'s new VEN client (its scopes, or ``scope``), fetched
+    from the token endpoint with the client's id and secret in the form body."""
+    cred = client.post(f"/communities/{c.id}/agents/{c.agents[agent]}/ven-client", token=c.tokens[agent]).json()
+    form = {"grant_type": "client_credentials", "client_id": cred["client_id"], "client_secret": cred["client_secret"]}
+    r = client.post("/openadr3/3.0.1/auth/token", token=None, data=form | ({} if scope is None else {"scope": scope}))
+    assert r.status_code == 200, r.text
+    token: str = r.json()["access_token"]
+    return token

@@ -14,21 +14,11 @@ from service.web.routes.openadr import BASE
 from . import clocked
 from .clocked import T0, H
 from .clocked import cleared as _clear
-from .support import AppClient, Community, assert_problem, paper_community
+from .support import AppClient, Community, assert_problem, paper_community, ven_token
 
 now, client = clocked.now, clocked.client  # the shared clocked fixtures
 
-TOKEN = f"{BASE}/auth/token"
 REPORTS = f"{BASE}/reports"
-
-
-def _ven_token(client: AppClient, c: Community, agent: str, scope: str | None = None) -> str:
-    cred = client.post(f"/communities/{c.id}/agents/{c.agents[agent]}/ven-client", token=c.tokens[agent]).json()
-    form = {"grant_type": "client_credentials", "client_id": cred["client_id"], "client_secret": cred["client_secret"]}
-    r = client.post(TOKEN, token=None, data=form | ({} if scope is None else {"scope": scope}))
-    assert r.status_code == 200, r.text
-    token: str = r.json()["access_token"]
-    return token
 
 
 def _usage(values: list[float], *, name: str = "main-meter", **period: Any) -> dict[str, Any]:
@@ -57,7 +47,7 @@ def test_a_usage_report_settles_as_the_same_meters_do(client: AppClient, now: cl
     metered = paper_community(client, "metered", start=T0.isoformat())
     runs = {c.id: _clear(client, c.id) for c in (reported, metered)}
     now.current = T0 + 7 * H  # every interval has ended
-    ven = _ven_token(client, reported, "b1")
+    ven = ven_token(client, reported, "b1")
     # two resources (the house and its heat pump) add up; the second's intervals give their own periods
     pump = _usage([0.125, 0.125, 0.0, 0.25], name="heat-pump")  # binary fractions: sums are exact
     pump["intervals"] = [
@@ -105,7 +95,7 @@ def test_reports_that_cannot_be_meters_are_refused_naming_the_field(client: AppC
     other = paper_community(client, "other", start=T0.isoformat(), forecasts=False)
     event = str(_clear(client, c.id)["id"])
     now.current = T0 + 3 * H  # three hours have ended
-    ven = _ven_token(client, c, "b1")
+    ven = ven_token(client, c, "b1")
 
     def refused(body: dict[str, Any], status: int, slug: str, needle: str, token: str | None = ven) -> None:
         p = assert_problem(client.post(REPORTS, token=token, json=body), status, slug)
@@ -113,7 +103,7 @@ def test_reports_that_cannot_be_meters_are_refused_naming_the_field(client: AppC
 
     ok = _usage([0.1, 0.2])
     # a reader's token, the admin (a report is a building's), another program, an unknown event
-    reader = _ven_token(client, c, "b2", scope="read_all")
+    reader = ven_token(client, c, "b2", scope="read_all")
     refused(_report(c, event, ok), 403, "forbidden", "write_reports", token=reader)
     refused(_report(c, event, ok), 403, "forbidden", "a report is a building's", token="default")
     refused(_report(other, event, ok), 403, "forbidden", "own community")

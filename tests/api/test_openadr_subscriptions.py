@@ -22,9 +22,8 @@ from service.web.routes.openadr import BASE
 
 from ..service.test_webhooks import Receiver
 from .clocked import T0, H
-from .support import PAPER, AppClient, Community, assert_problem, paper_community, running_app, sqlite_url
+from .support import PAPER, AppClient, assert_problem, paper_community, running_app, sqlite_url, ven_token
 
-TOKEN = f"{BASE}/auth/token"
 SUBS = f"{BASE}/subscriptions"
 
 
@@ -49,15 +48,6 @@ def receiver() -> Iterator[Receiver]:
     r.stop()
 
 
-def _ven_token(client: AppClient, c: Community, agent: str, scope: str | None = None) -> str:
-    cred = client.post(f"/communities/{c.id}/agents/{c.agents[agent]}/ven-client", token=c.tokens[agent]).json()
-    form = {"grant_type": "client_credentials", "client_id": cred["client_id"], "client_secret": cred["client_secret"]}
-    r = client.post(TOKEN, token=None, data=form | ({} if scope is None else {"scope": scope}))
-    assert r.status_code == 200, r.text
-    token: str = r.json()["access_token"]
-    return token
-
-
 def _subscription(program: int, url: str, **op: Any) -> dict[str, Any]:
     callback = {"objects": ["EVENT"], "operations": ["POST", "PUT"], "callbackUrl": url, "bearerToken": "cb-secret"}
     return {"clientName": "b1-ems", "programID": str(program), "objectOperations": [callback | op]}
@@ -79,7 +69,7 @@ def test_a_ven_is_notified_of_a_new_and_a_changed_event_with_its_token_at_least_
         series = {"start": T0.isoformat(), "resolution": "PT1H", "unit": "kWh", "values": a["supply"] * 2}
         r = client.put(f"/communities/{elm.id}/agents/{elm.agents[a['name']]}/forecast", json=series)
         assert r.status_code == 200, r.text
-    ven = _ven_token(client, elm, "b1")
+    ven = ven_token(client, elm, "b1")
     created = client.post(SUBS, token=ven, json=_subscription(elm.id, receiver.url))
     assert created.status_code == 201, created.text
     sub = created.json()
@@ -131,10 +121,10 @@ def test_a_ven_is_notified_of_a_new_and_a_changed_event_with_its_token_at_least_
 def test_subscriptions_are_their_vens_own_and_refusals_name_the_field(client: AppClient, receiver: Receiver) -> None:
     elm = paper_community(client, "Elm Street", start=T0.isoformat(), forecasts=False)
     oak = paper_community(client, "Oak Lane", start=T0.isoformat(), forecasts=False)
-    b1 = _ven_token(client, elm, "b1")
+    b1 = ven_token(client, elm, "b1")
     body = _subscription(elm.id, receiver.url)
     # reading is not writing: a token granted read_all only may not subscribe
-    reader = _ven_token(client, elm, "b3", scope="read_all")
+    reader = ven_token(client, elm, "b3", scope="read_all")
     detail = assert_problem(client.post(SUBS, token=reader, json=body), 403, "forbidden")["detail"]
     assert "write_subscriptions" in detail
     # an agent subscribes to its own program only
