@@ -46,6 +46,7 @@ import re
 import threading
 import time
 import uuid
+from collections import Counter
 from collections.abc import Sequence
 from types import UnionType
 from typing import Annotated, Any, Union, get_args, get_origin
@@ -451,8 +452,8 @@ class OneValueQuery(_Middleware):
         if b"&" not in query or "app" not in scope:
             await self.app(scope, receive, send)
             return
-        names = [name for name, _ in parse_qsl(query.decode("latin-1"), keep_blank_values=True)]
-        repeated = {n for n in names if names.count(n) > 1}
+        counts = Counter(name for name, _ in parse_qsl(query.decode("latin-1"), keep_blank_values=True))
+        repeated = {n for n, k in counts.items() if k > 1}
         if repeated:
             if self._table is None:
                 self._table = query_table(scope["app"].routes)
@@ -464,7 +465,7 @@ class OneValueQuery(_Middleware):
                         refusal = _refuse(
                             422,
                             "validation",
-                            f"query parameter `{name}` is given {names.count(name)} times; it takes one value",
+                            f"query parameter `{name}` is given {counts[name]} times; it takes one value",
                             field=name,
                             rule="one-value",
                         )
