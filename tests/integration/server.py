@@ -42,8 +42,8 @@ LOOPBACK_HOSTS = "127.0.0.1,localhost,::1"
 #: (``MICROCLEAR_ISOLATE_SOLVES=false``, a supported setting), as the in-process API tests do. A pool
 #: costs each process ~2.5 s of CPU at start (its forkserver's imports) and the suite is CPU-bound;
 #: the pool itself is tested behind real servers where it is the subject or on the user's path (the
-#: isolation, budget, fault, concurrency and hostile-input files, the paper flow and restarts, the
-#: standalone worker, the wheel, the demo and the tours), all with the default (a pool).
+#: isolation, budget and fault files, the paper flow and restarts, the standalone worker, the
+#: wheel, the demo and the tours), all with the default (a pool).
 THREAD_SOLVES = {"MICROCLEAR_ISOLATE_SOLVES": "false"}
 
 

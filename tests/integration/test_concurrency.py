@@ -15,7 +15,7 @@ from pathlib import Path
 import httpx
 import pytest
 
-from .server import PAPER_AGENTS, Server, running_server
+from .server import PAPER_AGENTS, THREAD_SOLVES, Server, running_server
 
 ADMIN = "concurrency-admin-token"
 BOTH = pytest.mark.parametrize("database", ["sqlite", "postgresql"], indirect=True)
@@ -23,7 +23,7 @@ BOTH = pytest.mark.parametrize("database", ["sqlite", "postgresql"], indirect=Tr
 
 @pytest.fixture
 def server(database: Path | str, tmp_path: Path) -> Iterator[Server]:
-    limits = {"MICROCLEAR_MAX_AGENTS_PER_COMMUNITY": "5", "MICROCLEAR_MAX_QUEUED_JOBS": "3"}
+    limits = {"MICROCLEAR_MAX_AGENTS_PER_COMMUNITY": "5", "MICROCLEAR_MAX_QUEUED_JOBS": "3", **THREAD_SOLVES}
     with running_server(database, admin_token=ADMIN, cwd=tmp_path, MICROCLEAR_EMBEDDED_WORKER="false", **limits) as s:
         yield s
 
@@ -112,7 +112,7 @@ def test_slow_bodies_hold_no_slot_and_time_out_with_408(database: Path | str, tm
     16 request slots, leave a bystander's requests answered (all 200, p99 under a generous 2 s)
     and are refused with 408 once the body timeout passes — even with a valid token (without one
     they are refused at once: the next test)."""
-    env = {"MICROCLEAR_MAX_CONCURRENT_REQUESTS": "16", "MICROCLEAR_BODY_TIMEOUT_SECONDS": "3"}
+    env = {"MICROCLEAR_MAX_CONCURRENT_REQUESTS": "16", "MICROCLEAR_BODY_TIMEOUT_SECONDS": "3", **THREAD_SOLVES}
     with running_server(database, admin_token=ADMIN, cwd=tmp_path, **env) as server:
         host, port = "127.0.0.1", server.port
         head = (
@@ -153,7 +153,7 @@ def test_a_body_without_a_valid_token_is_refused_before_it_is_read(database: Pat
     """Authentication from the headers (issue 14, finding 1): 16 sockets that send a POST's
     headers with no token (or a wrong one) and never their body are answered 401 at
     once, not after the body timeout (30 s here); a bystander with a token gets every answer."""
-    env = {"MICROCLEAR_MAX_CONCURRENT_REQUESTS": "16", "MICROCLEAR_BODY_TIMEOUT_SECONDS": "30"}
+    env = {"MICROCLEAR_MAX_CONCURRENT_REQUESTS": "16", "MICROCLEAR_BODY_TIMEOUT_SECONDS": "30", **THREAD_SOLVES}
     with running_server(database, admin_token=ADMIN, cwd=tmp_path, **env) as server:
         host, port = "127.0.0.1", server.port
 
@@ -229,7 +229,9 @@ def test_freezing_a_large_community_does_not_hold_the_write_lock(database: Path,
     clearing holds it only to queue its run."""
     big, _ = _seed_community(database, "big", 400)
     small, agent = _seed_community(database, "small", 1)
-    with running_server(database, admin_token=ADMIN, cwd=tmp_path, MICROCLEAR_EMBEDDED_WORKER="false") as server:
+    with running_server(
+        database, admin_token=ADMIN, cwd=tmp_path, MICROCLEAR_EMBEDDED_WORKER="false", **THREAD_SOLVES
+    ) as server:
         latencies: list[float] = []
         codes: list[int] = []
         with server.client(ADMIN) as c:

@@ -13,7 +13,7 @@ from pathlib import Path
 import httpx
 import pytest
 
-from .server import Clock, Server, enroll_paper_agents, running_server
+from .server import THREAD_SOLVES, Clock, Server, enroll_paper_agents, running_server
 
 ADMIN = "hostile-admin-token"
 T0 = datetime(2027, 3, 1, 8, 0, tzinfo=UTC)
@@ -27,7 +27,8 @@ def clock(tmp_path: Path) -> Clock:
 
 @pytest.fixture
 def server(tmp_path: Path, database: Path | str, clock: Clock) -> Iterator[Server]:
-    with running_server(database, admin_token=ADMIN, cwd=tmp_path, MICROCLEAR_CLOCK=f"file:{clock.path}") as s:
+    env = {"MICROCLEAR_CLOCK": f"file:{clock.path}", **THREAD_SOLVES}
+    with running_server(database, admin_token=ADMIN, cwd=tmp_path, **env) as s:
         yield s
 
 
