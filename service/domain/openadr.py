@@ -39,15 +39,16 @@ from service.store.models import Community
 MAX_LIMIT = 50
 
 
-def _decimal_id(object_id: str) -> int | None:
-    """The row a programID or eventID names (None: not one of ours; our ids are decimal)."""
+def decimal_id(object_id: str) -> int | None:
+    """The row an OpenADR object id (programID, eventID, subscriptionID, reportID) names (None: not
+    one of ours; our ids are decimal)."""
     return int(object_id) if object_id.isascii() and object_id.isdigit() and len(object_id) <= 18 else None
 
 
 def _visible(session: Session, p: Principal, program_id: str) -> Community | None:
     """The program's community if the caller may see it (403 for an agent naming another; None
     for the admin naming none of ours)."""
-    cid = _decimal_id(program_id)
+    cid = decimal_id(program_id)
     if p.role != "admin":
         if cid is None or p.community_id != cid:
             raise forbidden(f"this needs the admin token or an agent token of program {program_id}")
@@ -172,7 +173,7 @@ def list_events(session: Session, p: Principal, *, program_id: str | None, skip:
 def get_event(session: Session, p: Principal, event_id: str) -> OpenADREvent:
     """Event ``event_id`` (a run's id) if the caller may see its program; 404 when the run has
     no share of the price curve (failed, unknown, or every interval taken over)."""
-    run_id = _decimal_id(event_id)
+    run_id = decimal_id(event_id)
     run = None if run_id is None else repo.get_run(session, run_id)
     if p.role != "admin" and (run is None or run.community_id != p.community_id):
         # an agent learns nothing of other communities' runs
@@ -185,4 +186,13 @@ def get_event(session: Session, p: Principal, event_id: str) -> OpenADREvent:
     raise not_found("event", event_id)
 
 
-__all__ = ["MAX_LIMIT", "get_event", "get_program", "list_events", "list_programs", "program", "program_events"]
+__all__ = [
+    "MAX_LIMIT",
+    "decimal_id",
+    "get_event",
+    "get_program",
+    "list_events",
+    "list_programs",
+    "program",
+    "program_events",
+]

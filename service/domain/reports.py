@@ -29,7 +29,7 @@ import service.timegrid as timegrid
 from service.config import Settings
 from service.domain import uploads
 from service.domain.auth import Principal
-from service.domain.openadr import get_event
+from service.domain.openadr import decimal_id, get_event
 from service.problems import ProblemError, forbidden, not_found
 from service.schemas import MeteredPut, OpenADRReport, OpenADRReportWrite
 from service.schemas.openadr import OpenADRReportResource
@@ -38,10 +38,6 @@ from service.store.models import VenReport, utcnow
 #: the payload type read, and the units it is read in (the only one, and the default)
 USAGE = "USAGE"
 UNITS = "KWH"
-
-
-def _decimal_id(object_id: str) -> int | None:
-    return int(object_id) if object_id.isascii() and object_id.isdigit() and len(object_id) <= 18 else None
 
 
 def _refuse(field: str, detail: str, rule: str) -> ProblemError:
@@ -147,7 +143,7 @@ def _reporter(session: Session, p: Principal, body: OpenADRReportWrite) -> tuple
     event it names is one of that program's (404 otherwise)."""
     if p.role != "agent" or p.agent_id is None or p.community_id is None:
         raise forbidden("a report is a building's: send it with its agent token or its VEN client's access token")
-    if _decimal_id(body.program_id) != p.community_id:
+    if decimal_id(body.program_id) != p.community_id:
         raise forbidden(f"an agent reports to its own community's program only, not {body.program_id[:128]!r}")
     try:
         event = get_event(session, p, body.event_id)
@@ -198,7 +194,7 @@ def create_report(
 
 
 def _visible(session: Session, p: Principal, report_id: str) -> VenReport:
-    rid = _decimal_id(report_id)
+    rid = decimal_id(report_id)
     report = None if rid is None else repo.get_report(session, rid)
     if p.role != "admin" and (report is None or report.agent_id != p.agent_id):
         raise forbidden(f"this needs the admin token or the token of report {report_id[:128]}'s building")
@@ -242,7 +238,7 @@ def list_reports(
         raise forbidden("this needs the admin token, an agent token or its VEN client's access token")
     cid = None
     if program_id is not None:
-        cid = _decimal_id(program_id)
+        cid = decimal_id(program_id)
         if cid is None:
             return []
     found: Sequence[VenReport] = repo.list_reports(

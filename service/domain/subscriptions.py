@@ -26,7 +26,7 @@ from sqlalchemy.orm import Session
 import service.store.repository as repo
 from service.domain import webhooks
 from service.domain.auth import Principal
-from service.domain.openadr import program_events
+from service.domain.openadr import decimal_id, program_events
 from service.problems import ProblemError, forbidden, not_found
 from service.schemas import OpenADREvent, OpenADRNotification, OpenADRSubscription, OpenADRSubscriptionWrite
 from service.store.db import SessionFactory, unit_of_work
@@ -36,10 +36,6 @@ from service.store.models import ClearingRun, Community, NotificationDelivery, V
 NOTIFIED = frozenset({"EVENT"})
 #: subscriptions one agent (or the admin, per program) may hold
 MAX_PER_OWNER = 20
-
-
-def _decimal_id(object_id: str) -> int | None:
-    return int(object_id) if object_id.isascii() and object_id.isdigit() and len(object_id) <= 18 else None
 
 
 def read(sub: VenSubscription) -> OpenADRSubscription:
@@ -62,7 +58,7 @@ def _writer(p: Principal) -> None:
 
 def _program(session: Session, p: Principal, program_id: str) -> Community:
     """The community a subscription names: the caller's own (an agent), or any (the admin)."""
-    cid = _decimal_id(program_id)
+    cid = decimal_id(program_id)
     if p.role != "admin" and (cid is None or cid != p.community_id):
         raise forbidden(f"an agent subscribes to its own community's program only, not {program_id[:128]!r}")
     community = None if cid is None else repo.get_community(session, cid)
@@ -99,7 +95,7 @@ def _callbacks(body: OpenADRSubscriptionWrite, hosts: str | None) -> list[dict[s
 
 
 def _visible(session: Session, p: Principal, subscription_id: str) -> VenSubscription:
-    sid = _decimal_id(subscription_id)
+    sid = decimal_id(subscription_id)
     sub = None if sid is None else repo.get_subscription(session, sid)
     if p.role != "admin" and (sub is None or sub.agent_id is None or sub.agent_id != p.agent_id):
         raise forbidden(f"this needs the admin token or the token of subscription {subscription_id[:128]}'s VEN")
@@ -122,7 +118,7 @@ def list_subscriptions(
     _writer(p)
     cid = None
     if program_id is not None:
-        cid = _decimal_id(program_id)
+        cid = decimal_id(program_id)
         if cid is None:
             return []
     subs = repo.list_subscriptions(

@@ -176,6 +176,33 @@ def _ven_venv(python: Path) -> Path:
     return interpreter
 
 
+def _ven_interpreter() -> Path:
+    """The interpreter of the openadr3-client venv; the test is skipped, saying why, without one."""
+    python = _second_python()
+    if python is None:
+        pytest.skip("openadr3-client needs Python >= 3.12 and this machine has none besides " + sys.version.split()[0])
+    return _ven_venv(python)
+
+
+def _ven_env() -> dict[str, str]:
+    """The environment of a VEN script: oauthlib refuses plain HTTP unless told (loopback only here)."""
+    return {**os.environ, "OAUTHLIB_INSECURE_TRANSPORT": "1"}
+
+
+def _run_ven(interpreter: Path, script: str, *args: str) -> str:
+    """``script`` run by the VEN's interpreter with ``args``: its standard output (it must succeed)."""
+    out = subprocess.run(
+        [str(interpreter), "-c", script, *args],
+        capture_output=True,
+        text=True,
+        env=_ven_env(),
+        timeout=120,
+        check=False,
+    )
+    assert out.returncode == 0, out.stderr[-3000:]
+    return out.stdout
+
+
 #: run by the second interpreter: openadr3-client's VEN, through the token endpoint, reads the events
 VEN_SCRIPT = """
 import json, sys
@@ -197,31 +224,12 @@ print(json.dumps([
 
 
 def test_openadr3_client_connects_with_client_credentials_and_reads_the_prices(server: Server) -> None:
-    python = _second_python()
-    if python is None:
-        pytest.skip("openadr3-client needs Python >= 3.12 and this machine has none besides " + sys.version.split()[0])
-    interpreter = _ven_venv(python)
+    interpreter = _ven_interpreter()
     with server.client(ADMIN) as c:
         cid, run, cred = _cleared_community(c, "Oak Lane")
-    env = {**os.environ, "OAUTHLIB_INSECURE_TRANSPORT": "1"}  # loopback HTTP, as above
-    out = subprocess.run(
-        [
-            str(interpreter),
-            "-c",
-            VEN_SCRIPT,
-            server.base_url + BASE,
-            cred["client_id"],
-            cred["client_secret"],
-            cred["token_url"],
-        ],
-        capture_output=True,
-        text=True,
-        env=env,
-        timeout=120,
-        check=False,
-    )
-    assert out.returncode == 0, out.stderr[-3000:]
-    (event,) = json.loads(out.stdout)
+    args = [server.base_url + BASE, cred["client_id"], cred["client_secret"], cred["token_url"]]
+    out = _run_ven(interpreter, VEN_SCRIPT, *args)
+    (event,) = json.loads(out)
     assert event["id"] == str(run["id"]) and event["programID"] == str(cid)
     # the library resolves each interval's own start (the event's intervals carry them)
     starts = [datetime.fromisoformat(s).astimezone(UTC).isoformat() for s, _ in event["intervals"]]
@@ -283,20 +291,16 @@ print(json.dumps({
 
 
 def test_openadr3_client_subscribes_and_its_callback_gets_the_new_event(server: Server) -> None:
-    python = _second_python()
-    if python is None:
-        pytest.skip("openadr3-client needs Python >= 3.12 and this machine has none besides " + sys.version.split()[0])
-    interpreter = _ven_venv(python)
+    interpreter = _ven_interpreter()
     with server.client(ADMIN) as c:
         cid, _, cred = _cleared_community(c, "Birch Row", clear=False)
-        env = {**os.environ, "OAUTHLIB_INSECURE_TRANSPORT": "1"}
         args = [server.base_url + BASE, cred["client_id"], cred["client_secret"], cred["token_url"], str(cid)]
         with subprocess.Popen(
             [str(interpreter), "-c", SUBSCRIBER_SCRIPT, *args],
             stdout=subprocess.PIPE,
             stderr=subprocess.PIPE,
             text=True,
-            env=env,
+            env=_ven_env(),
         ) as ven:
             assert ven.stdout is not None and ven.stderr is not None
             line = ven.stdout.readline()
@@ -346,10 +350,7 @@ print(json.dumps({"id": created.id, "eventID": created.event_id}))
 
 
 def test_openadr3_client_reports_usage_that_becomes_the_buildings_meters(server: Server, clock: Clock) -> None:
-    python = _second_python()
-    if python is None:
-        pytest.skip("openadr3-client needs Python >= 3.12 and this machine has none besides " + sys.version.split()[0])
-    interpreter = _ven_venv(python)
+    interpreter = _ven_interpreter()
     usage = [0.5, 0.25, -0.125]  # kWh used in the first three hours (the last: exported)
     with server.client(ADMIN) as c:
         cid, run, cred = _cleared_community(c, "Aspen Court")
@@ -371,18 +372,9 @@ def _report_with_openadr3_client(
 ) -> None:
     """openadr3-client's VEN reports ``usage`` on the run's event; it becomes b1's meters and
     the statement's imbalance lines."""
-    env = {**os.environ, "OAUTHLIB_INSECURE_TRANSPORT": "1"}
     args = [server.base_url + BASE, cred["client_id"], cred["client_secret"], cred["token_url"], str(cid)]
-    out = subprocess.run(
-        [str(interpreter), "-c", REPORTER_SCRIPT, *args, str(run["id"]), T0.isoformat(), json.dumps(usage)],
-        capture_output=True,
-        text=True,
-        env=env,
-        timeout=120,
-        check=False,
-    )
-    assert out.returncode == 0, out.stderr[-3000:]
-    created = json.loads(out.stdout)
+    out = _run_ven(interpreter, REPORTER_SCRIPT, *args, str(run["id"]), T0.isoformat(), json.dumps(usage))
+    created = json.loads(out)
     assert created["eventID"] == str(run["id"])
     aid = cred["agent_id"]
     (meters,) = _ok(c.get(f"/communities/{cid}/agents/{aid}/metered"))
