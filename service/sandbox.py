@@ -55,7 +55,7 @@ Emit = Callable[..., None]
 #: modules the forkserver imports once, so that no child (and no job) imports them
 # solver.welfare: cvxpy, which the solver imports only for the reference engine (a fallback
 # of any clearing), so that no job pays for it and the memory limit counts it as the start's
-PRELOAD = ["service.domain.handlers", "service.sandbox", "service.kernels", "solver.welfare"]
+PRELOAD = ["service.domain.compute", "service.sandbox", "service.kernels", "solver.welfare"]
 #: the exit status of a child whose allocation failed under its address-space limit
 EXIT_MEMORY = 86
 #: how often a waiting parent looks at its stop signal, seconds

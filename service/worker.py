@@ -38,7 +38,8 @@ import service.store.queue as queue
 import solver
 from service.bridge import JobCancelledError
 from service.config import Settings
-from service.domain.handlers import HANDLERS, Finished, JobContext, JobHandler, compute_in_child, forward_events
+from service.domain.compute import JobContext, compute_in_child, forward_events
+from service.domain.handlers import HANDLERS, Finished, JobHandler
 from service.enums import JobKind, JobStatus
 from service.problems import ProblemError
 from service.store.db import SessionFactory, unit_of_work
@@ -483,7 +484,7 @@ class Worker:
         try:
             return self.pool.run(
                 compute_in_child,
-                handler,
+                handler.compute,  # a module-level function of service.domain.compute: the child imports only that
                 prepared,
                 ctx.job_id,
                 self.settings,

@@ -14,18 +14,15 @@ from __future__ import annotations
 import hashlib
 import hmac
 import secrets
-from dataclasses import dataclass
-from datetime import datetime
-from typing import Literal
 
 from sqlalchemy.orm import Session
 
 import service.clock as clock
 import service.store.repository as repo
+from service.domain.principal import Principal, can_see_agent, can_see_solved
 from service.problems import ProblemError, forbidden
 from service.store.models import Agent, VenAccessToken
 
-Role = Literal["admin", "agent", "enrollment"]
 #: ``authenticate(..., scope=ANY_SCOPE)``: whoever a token names, an OpenADR 3 access token included
 ANY_SCOPE = ""
 
@@ -36,23 +33,6 @@ def new_token() -> str:
 
 def hash_token(token: str) -> str:
     return hashlib.sha256(token.encode("utf-8")).hexdigest()
-
-
-@dataclass(frozen=True)
-class Principal:
-    """The caller, as plain values: ``role`` and the community / agent the token belongs to."""
-
-    role: Role
-    community_id: int | None = None
-    agent_id: int | None = None
-    #: when the caller's agent registered: a run made before then solved another agent, whatever its id
-    agent_created_at: datetime | None = None
-    #: an OpenADR 3 access token's granted scopes (``service.domain.oauth``); None: the service's own token
-    scopes: frozenset[str] | None = None
-
-    @property
-    def label(self) -> str:
-        return "admin" if self.role == "admin" else f"{self.role}:{self.agent_id or self.community_id}"
 
 
 def authenticate(session: Session, token: str | None, admin_token: str, *, scope: str | None = None) -> Principal:
@@ -139,20 +119,6 @@ def require_self(p: Principal, community_id: int, agent_id: int) -> None:
     if p.role == "agent" and p.community_id == community_id and p.agent_id == agent_id:
         return
     raise forbidden(f"this needs the admin token or agent {agent_id}'s own token")
-
-
-def can_see_agent(p: Principal, agent_id: int) -> bool:
-    return p.role == "admin" or (p.role == "agent" and p.agent_id == agent_id)
-
-
-def can_see_solved(p: Principal, agent_id: int, solved_at: datetime) -> bool:
-    """Whether the caller may see agent ``agent_id``'s part of a run created at ``solved_at``: the
-    admin always; an agent its own only, and only if it existed then.  Ids are never reused
-    (migration 0009), but a run older than the caller's registration cannot have solved the
-    caller, so the number alone never decides (issue 14, finding 11)."""
-    if p.role == "admin":
-        return True
-    return can_see_agent(p, agent_id) and (p.agent_created_at is None or p.agent_created_at <= solved_at)
 
 
 __all__ = [

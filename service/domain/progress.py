@@ -1,6 +1,6 @@
 """Progress of long jobs: Algorithm 1's bisection steps written to ``job.progress``, throttled.
 
-The worker hands a :func:`bisection_recorder` to each job computation (:class:`service.domain.handlers.JobContext`);
+The worker hands a :func:`bisection_recorder` to each job computation (:class:`service.domain.compute.JobContext`);
 each step calls it with (k, K, b, d, L, λ̄*(L)).  It writes one small UPDATE at most every
 ``min_interval`` seconds (always the first and the last step), in its own short unit of
 work, so a fast bisection does not hammer the database and a slow one is visible at

@@ -19,45 +19,30 @@ from sqlalchemy.orm import Session
 import service.store.queue as queue
 import service.store.repository as repo
 import service.timegrid as timegrid
-import solver
 from service.bridge import (
-    AgentResult,
     Budget,
     ClearingOutcome,
     ClearPayload,
     Snapshot,
     canonical_json,
-    problem_from_solver_error,
     sha256_of,
 )
-from service.bulk import acyclic
+from service.domain import runread
 from service.domain.auth import Principal, can_see_solved, require_admin, require_member
 from service.domain.communities import active_community_or_404, community_or_404
 from service.domain.inputs import Window, clearing_window, freeze_inputs, iso_utc, on_grid, shaping_cap
 from service.domain.jobs import require_community_quota, require_queue_room
-from service.domain.money import RunMoney, run_money
 from service.domain.outcomes import outcome_of
 from service.domain.recent import Recent
 from service.domain.series import csv_text
 from service.enums import JobKind, JobStatus
 from service.problems import ProblemError, limit_exceeded, not_found
-from service.sandbox import Emit
 from service.schemas import (
-    AgentSchedule,
     CappedAgent,
     ClearRequest,
     CurvePoint,
-    IntervalPrice,
-    OverThresholdRead,
     PriceCurveRead,
-    ReplayRead,
-    RunGridSettlement,
     RunRead,
-    RunSettlement,
-    RunTerminal,
-    RunWindow,
-    SessionOutcome,
-    ShapingCapApplied,
 )
 from service.store.db import EncodedJSON, SessionFactory, unit_of_work
 from service.store.models import ClearingRun, Community, utcnow
@@ -290,13 +275,6 @@ def _run(session: Session, p: Principal, run_id: int) -> ClearingRun:
     return run
 
 
-#: RunRead's fields read from the run's row; the rest of a finished run's summary is stored (:func:`summary_document`)
-ROW_FIELDS = ("id", "community_id", "status", "created_at", "started_at", "finished_at", "snapshot_hash", "failure")
-#: the principal a member's summary is built for: an agent that sees no other agent's part
-_MEMBER = Principal(role="agent")
-_ADMIN = Principal(role="admin")
-
-
 def run_read(session: Session, run: ClearingRun, principal: Principal, *, schedules: bool = True) -> RunRead:
     """A run as the caller may see it: an agent sees its own schedule only, the admin all;
     ``schedules=False``: a summary, without the agents' schedules (``agents`` null; the applied
@@ -304,21 +282,7 @@ def run_read(session: Session, run: ClearingRun, principal: Principal, *, schedu
     if not schedules and run.summary is not None:
         return _stored_summary(run, principal)
     snap = Snapshot.model_validate(run.snapshot)
-    return _read(run, snap, outcome_of(session, run), principal, schedules=schedules)
-
-
-def summary_document(run: ClearingRun, snap: Snapshot, res: ClearingOutcome) -> dict[str, Any]:
-    """A succeeded run's summary (:func:`run_read` with ``schedules=False``) without the row's own
-    fields (:data:`ROW_FIELDS`), as the admin sees it (``admin``) and as a member does (``member``:
-    no admin-only money; its capped agents are the admin's, filtered per reader): computed once
-    when the run finishes, so a summary never reads the snapshot or the schedules again."""
-    c = snap.inputs.community
-    money = run_money(res, c.currency, firm=run.firm_intervals)
-    docs = {}
-    for name, p in (("admin", _ADMIN), ("member", _MEMBER)):
-        read = _read(run, snap, res, p, schedules=False, money=money)
-        docs[name] = read.model_dump(mode="json", exclude=set(ROW_FIELDS))
-    return docs
+    return runread.read(run, snap, outcome_of(session, run), principal, schedules=schedules)
 
 
 #: summaries the worker's tick stores for runs that finished before migration 0022
@@ -326,7 +290,7 @@ BACKFILL_PER_TICK = 2
 
 
 def backfill_summaries(factory: SessionFactory, *, limit: int = BACKFILL_PER_TICK) -> int:
-    """Store :func:`summary_document` for up to ``limit`` succeeded runs that finished before
+    """Store :func:`~service.domain.runread.summary_document` for up to ``limit`` succeeded runs that finished before
     migration 0022 stored it, newest first (the worker's tick: after an upgrade, a community's
     summaries come to read one row too); each is read in one unit of work, summarised outside any,
     and stored in another.  The number stored."""
@@ -339,209 +303,24 @@ def backfill_summaries(factory: SessionFactory, *, limit: int = BACKFILL_PER_TIC
             res = None if run is None else outcome_of(session, run)
         if run is None or res is None:
             continue
-        summary = summary_document(run, Snapshot.model_validate(run.snapshot), res)
+        summary = runread.summary_document(run, Snapshot.model_validate(run.snapshot), res)
         with unit_of_work(factory) as session:
             stored += repo.store_summary(session, run_id, summary)
     return stored
 
 
 def _stored_summary(run: ClearingRun, p: Principal) -> RunRead:
-    """:func:`run_read`'s summary from the run's stored :func:`summary_document`."""
+    """:func:`run_read`'s summary from the run's stored :func:`~service.domain.runread.summary_document`."""
     assert run.summary is not None
     admin = p.role == "admin"
     out = RunRead.model_validate(
-        {**{f: getattr(run, f) for f in ROW_FIELDS}, **run.summary["admin" if admin else "member"]}
+        {**{f: getattr(run, f) for f in runread.ROW_FIELDS}, **run.summary["admin" if admin else "member"]}
     )
     if not admin and out.shaping_cap is not None:
         capped = run.summary["admin"]["shaping_cap"]["capped_agents"]
         out.shaping_cap.capped_agents = [
             CappedAgent.model_validate(a) for a in capped if can_see_solved(p, a["agent_id"], run.created_at)
         ]
-    return out
-
-
-def _read(
-    run: ClearingRun,
-    snap: Snapshot,
-    res: ClearingOutcome | None,
-    principal: Principal,
-    *,
-    schedules: bool,
-    money: RunMoney | None = None,
-) -> RunRead:
-    """:func:`run_read` of ``run`` with its snapshot and outcome (None: not succeeded) read."""
-    out = RunRead.model_validate(run)  # status, times, hash, failure: the row's own columns
-    c = snap.inputs.community
-    start = datetime.fromisoformat(c.start.replace("Z", "+00:00"))
-    step = timedelta(minutes=c.interval_minutes)
-    firm = run.firm_intervals
-    out.window = RunWindow(
-        start=run.window_start,
-        end=run.window_end,
-        interval_count=run.window_intervals,
-        resolution=timegrid.format_resolution(step),
-        delivery_end=run.window_start + firm * step,
-        delivery_intervals=firm,
-        lookahead=timegrid.format_duration((run.window_intervals - firm) * step),
-    )
-    cost_to_go = c.terminal == "cost_to_go"
-    source = c.terminal_source or ("previous_run" if c.terminal_run_id is not None else None)
-    out.terminal = RunTerminal(
-        kind=c.terminal,
-        price=c.terminal_price if c.own_window_price else c.solver_terminal_price,
-        from_run=c.terminal_run_id if cost_to_go else None,
-        source=source if cost_to_go else None,
-    )
-    if res is None:
-        return out
-    out.prices = res.prices
-    out.max_price = res.max_price
-    out.argmax_t = res.argmax_t
-    out.price_threshold = res.price_threshold
-    out.within_threshold = res.within_threshold
-    if res.over_threshold is not None:
-        out.over_threshold = [
-            OverThresholdRead(t=o.t, start=start + o.t * step, price=o.price, cause=o.cause) for o in res.over_threshold
-        ]
-    out.welfare = res.welfare
-    out.equilibrium = res.equilibrium
-    out.kkt = res.kkt
-    out.certificate = None if res.certificate is None else res.certificate.model_dump()
-    out.solver = res.solver.model_dump()
-    with acyclic():
-        return _succeeded_read(out, snap, run, res, principal, schedules=schedules, money=money)
-
-
-#: how far below its target an EV's state of charge at departure may be and still meet it, kWh
-#: (an interior point's rounding; the target itself is a hard bound of the solve)
-MET_TOLERANCE_KWH = 1e-6
-
-
-def _sessions(device: dict[str, Any] | None, states: list[list[float]]) -> list[SessionOutcome] | None:
-    """An EV's sessions in the run's window, each with its state of charge at the departure and
-    whether that holds the requested target (None for other agents)."""
-    if device is None or "ev" not in device:
-        return None
-    out = []
-    for k, s in enumerate(device.get("sessions", [])):
-        at = s["departure"] if s["departure"] < len(states) else None
-        soc = None if at is None else float(states[at][k])
-        asked = float(s.get("target_requested_kwh", s["target_soc_kwh"]))
-        out.append(
-            SessionOutcome(
-                id=s["id"],
-                arrival=datetime.fromisoformat(s["arrival_at"]),
-                departure=datetime.fromisoformat(s["departure_at"]),
-                column=k,
-                target_soc_kwh=float(s["target_soc_kwh"]),
-                target_requested_kwh=s.get("target_requested_kwh"),
-                soc_at_departure_kwh=soc,
-                met=None if soc is None else soc >= asked - MET_TOLERANCE_KWH,
-            )
-        )
-    return out
-
-
-def _succeeded_read(
-    out: RunRead,
-    snap: Snapshot,
-    run: ClearingRun,
-    res: ClearingOutcome,
-    principal: Principal,
-    *,
-    schedules: bool,
-    money: RunMoney | None,
-) -> RunRead:
-    """:func:`run_read` of a succeeded run: ``out`` with its prices, intervals, money and schedules."""
-    c = snap.inputs.community
-    start = datetime.fromisoformat(c.start.replace("Z", "+00:00"))
-    step = timedelta(minutes=c.interval_minutes)
-    firm = run.firm_intervals
-    money = run_money(res, c.currency, firm=firm) if money is None else money
-    admin = principal.role == "admin"
-    g = res.grid
-    out.intervals = []
-    for t, (p, dm, sp, b) in enumerate(zip(res.prices, res.demand_kwh, res.supply_kwh, res.binding, strict=True)):
-        interval = IntervalPrice(
-            t=t,
-            start=start + t * step,
-            end=start + (t + 1) * step,
-            price=p,
-            demand_kwh=dm,
-            supply_kwh=sp,
-            binding=b,
-            advisory=t >= firm,
-        )
-        if admin:
-            interval.community_balance = str(money.balance(t))
-        if g is not None:
-            interval.import_kwh, interval.export_kwh = g.import_kwh[t], g.export_kwh[t]
-            interval.import_price, interval.export_price = g.import_price[t], g.export_price[t]
-            if admin:
-                interval.grid_cost = str(money.grid_cost(t))
-                interval.merchandising_surplus = g.merchandising_surplus[t]
-        out.intervals.append(interval)
-    out.settlement = RunSettlement(
-        currency=c.currency,
-        members_total=str(money.members_total) if admin else None,
-        grid=None
-        if g is None
-        else RunGridSettlement(
-            import_kwh=sum(g.import_kwh[:firm]),
-            export_kwh=sum(g.export_kwh[:firm]),
-            cost=str(money.grid_cost_total) if admin else None,
-            merchandising_surplus=sum(g.merchandising_surplus[:firm]) if admin else None,
-            method=g.method,
-        ),
-        community_balance=str(money.balance_total) if admin else None,
-    )
-    seen = []
-    for i, (pref, agent, r) in enumerate(zip(snap.preferences, snap.inputs.agents, res.agents, strict=True)):
-        if can_see_solved(principal, pref.agent_id, run.created_at):
-            # every field comes from validated models (the stored outcome and snapshot): built as
-            # they are, not validated a second time (a large run's schedules are megabytes)
-            seen.append(
-                AgentSchedule.model_construct(
-                    agent_id=pref.agent_id,
-                    name=pref.name,
-                    q_norm_submitted=pref.q_norm_submitted,
-                    q_norm_solved=pref.q_norm_solved,
-                    capped_by_shaping=pref.capped_by_shaping,
-                    x0_source=agent.x0_source,
-                    x0_from=agent.x0_from,
-                    x0_carried_by=agent.x0_carried_by,
-                    x0_age=agent.x0_age,
-                    x0_stale=agent.x0_stale,
-                    x0_deviation=agent.x0_deviation,
-                    filled_intervals=agent.forecast.filled if agent.forecast else [],
-                    payments=[str(x) for x in money.payments[i]],
-                    payment_total=str(money.agent_total(i)),
-                    sessions=_sessions(agent.device, r.states),
-                    **{name: getattr(r, name) for name in AgentResult.model_fields},
-                )
-            )
-    out.agents = seen if schedules else None
-    cap = snap.shaping_cap
-    if cap is not None:
-        out.shaping_cap = ShapingCapApplied(
-            delta_max=cap.delta_max,
-            needed=cap.delta_max is not None,
-            method=cap.method,
-            recomputed=cap.recomputed,
-            # the worker recomputes a cap whose inputs (window included) are not this run's
-            computed_for=None if cap.is_stale_for(snap.inputs) else out.window,
-            fingerprint=cap.fingerprint,
-            capped_agents=[
-                CappedAgent(
-                    agent_id=s.agent_id,
-                    name=s.name,
-                    q_norm_submitted=s.q_norm_submitted,
-                    q_norm_solved=s.q_norm_solved,
-                )
-                for s in seen
-                if s.capped_by_shaping
-            ],
-        )
     return out
 
 
@@ -596,34 +375,6 @@ def replay_run(
     if budget is not None:
         budget.require(snapshot.inputs.cost(), what="the replay")
     return run.id, run.snapshot_hash, snapshot, list(outcome.prices)
-
-
-def replay_read(
-    run_id: int, snapshot_hash: str, snapshot: Snapshot, recorded: list[float], *, time_limit: float | None = None
-) -> ReplayRead:
-    """Re-solve a snapshot and compare with the recorded prices (CPU work: call off the event loop,
-    in a solve process: :func:`replay_in_child`)."""
-    try:
-        result = snapshot.solve(time_limit=time_limit)
-    except solver.SolverError as exc:
-        raise problem_from_solver_error(exc, context="replay") from None
-    prices = result.prices.tolist()
-    diff = max((abs(a - b) for a, b in zip(prices, recorded, strict=True)), default=0.0)
-    return ReplayRead(
-        run_id=run_id,
-        snapshot_hash=snapshot_hash,
-        prices=prices,
-        recorded_prices=recorded,
-        max_abs_difference=diff,
-        same=diff <= 1e-9 * max(1.0, max(abs(x) for x in recorded)),
-    )
-
-
-def replay_in_child(
-    emit: Emit, run_id: int, snapshot_hash: str, snapshot: Snapshot, recorded: list[float], time_limit: float | None
-) -> ReplayRead:
-    """:func:`replay_read` as a :class:`service.sandbox.SolvePool` call (it reports no events)."""
-    return replay_read(run_id, snapshot_hash, snapshot, recorded, time_limit=time_limit)
 
 
 @dataclass(frozen=True)

@@ -11,7 +11,8 @@ import pytest
 import solver
 from service import bridge, clock
 from service.domain import runs as jobs
-from service.domain.handlers import HANDLERS, PreparedClear, RunFrame
+from service.domain.compute import PreparedClear, RunFrame
+from service.domain.handlers import HANDLERS
 from service.enums import JobKind, JobStatus
 from service.store import db, queue
 from service.store import repository as repo

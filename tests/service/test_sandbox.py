@@ -61,6 +61,13 @@ def test_a_child_starts_with_the_solver_and_cvxpy_imported(pool: SolvePool) -> N
     assert pool.run(loaded, ["solver", "solver.welfare", "cvxpy"]) == ["solver", "solver.welfare", "cvxpy"]
 
 
+def test_a_child_loads_no_database_layer_nor_web_framework(pool: SolvePool) -> None:
+    """A job's compute step takes plain values (service.domain.compute): the forkserver's preload
+    leaves out SQLAlchemy, the ORM and the web layer, which no child uses."""
+    heavy = ["sqlalchemy", "alembic", "fastapi", "uvicorn", "service.store.models", "service.domain.handlers"]
+    assert pool.run(loaded, ["service.domain.compute", *heavy]) == ["service.domain.compute"]
+
+
 def test_a_problem_raised_in_the_child_is_raised_in_the_parent_whole(pool: SolvePool) -> None:
     with pytest.raises(ProblemError) as caught:
         pool.run(refuse)

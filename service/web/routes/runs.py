@@ -11,6 +11,7 @@ from typing import Annotated, Literal
 from fastapi import APIRouter, Query, Request, Response
 from sqlalchemy.orm import Session
 
+import service.domain.compute as compute
 import service.domain.runs as runs
 from service.bridge import Snapshot
 from service.domain.auth import Principal
@@ -123,7 +124,7 @@ async def get_snapshot(run_id: int, caller: CallerDep) -> Snapshot:
 async def replay(run_id: int, caller: CallerDep) -> ReplayRead:
     runtime = caller.runtime
     values = await caller.read(lambda s, p: runs.replay_run(s, p, run_id, budget=budget(runtime.settings)))
-    return await runtime.isolated(runs.replay_in_child, *values, runtime.settings.solver_time_limit_seconds)
+    return await runtime.isolated(compute.replay_in_child, *values, runtime.settings.solver_time_limit_seconds)
 
 
 router.include_router(idempotent)

@@ -1,0 +1,337 @@
+"""The solve process's side of a job (:mod:`service.sandbox`): plain values in, plain values out,
+no session, no ORM and no database driver imported, so the solve pool's forkserver loads only
+the solver, the wire models and the compiled kernels.
+
+:func:`compute_clear` and :func:`compute_delta_max` are the ``compute`` step of the job handlers
+(:mod:`service.domain.handlers`); :func:`replay_read` re-solves a stored snapshot.  In a solve
+process each runs through :func:`compute_in_child` (or :func:`replay_in_child`).
+"""
+
+from __future__ import annotations
+
+import functools
+from collections.abc import Callable
+from dataclasses import dataclass
+from datetime import datetime
+from typing import TYPE_CHECKING, Any
+
+import service.clock as clock
+import solver
+from service.bridge import (
+    BisectionOptions,
+    ClearingOutcome,
+    DeltaMaxPayload,
+    JobInputs,
+    ProgressFn,
+    ShapingCap,
+    ShapingOutcome,
+    Snapshot,
+    Unreachable,
+    problem_from_solver_error,
+    problem_uncertified,
+)
+from service.config import Settings
+from service.domain import runread
+from service.enums import JobKind, JobStatus, ShapingMethod
+from service.problems import ProblemError
+from service.sandbox import Emit
+from service.schemas import ReplayRead
+
+if TYPE_CHECKING:
+    from service.store.models import ClearingRun
+
+#: a job's compute step: its prepared values and the worker's context in, its outcome out
+Compute = Callable[[Any, "JobContext"], Any]
+
+
+@dataclass(frozen=True)
+class JobContext:
+    """What the worker lends a computation: its settings, a stop signal and progress."""
+
+    job_id: int
+    settings: Settings
+    #: True when the worker is stopping or lost the job's lease (a bisection then stops)
+    should_stop: Callable[[], bool]
+    #: progress(phase, λ†) → a recorder of bisection steps into ``job.progress``
+    progress: Callable[[str, float | None], ProgressFn]
+    #: iterations(kind, n): solver iterations, for /metrics
+    iterations: Callable[[str, int], None]
+
+
+def compute_in_child(emit: Emit, compute: Compute, prepared: Any, job_id: int, settings: Settings) -> Any:
+    """``compute(prepared, ctx)`` in a solve process (:mod:`service.sandbox`): the
+    context's progress steps and solver iterations go back to the worker as events
+    (:func:`forward_events`); it never stops itself (the worker kills the process instead)."""
+    if settings.clock != "system":
+        clock.use(clock.from_setting(settings.clock))
+    ctx = JobContext(
+        job_id=job_id,
+        settings=settings,
+        should_stop=lambda: False,
+        progress=lambda phase, threshold: functools.partial(emit, "progress", phase, threshold),
+        iterations=lambda kind, n: emit("iterations", kind, n),
+    )
+    return compute(prepared, ctx)
+
+
+def forward_events(ctx: JobContext) -> Callable[[tuple[Any, ...]], None]:
+    """The worker's end of :func:`compute_in_child`: each event to ``ctx`` (one progress
+    recorder per phase, so its throttle holds across the steps)."""
+    recorders: dict[tuple[str, float | None], ProgressFn] = {}
+
+    def on_event(event: tuple[Any, ...]) -> None:
+        if event[0] == "progress":
+            _, phase, threshold, *step = event
+            key = (phase, threshold)
+            if key not in recorders:
+                recorders[key] = ctx.progress(phase, threshold)
+            recorders[key](*step)
+        elif event[0] == "iterations":
+            ctx.iterations(event[1], event[2])
+
+    return on_event
+
+
+# --- computing a shaping cap ------------------------------------------------------------
+
+
+def compute_cap(
+    inputs: JobInputs,
+    method: ShapingMethod,
+    ctx: JobContext,
+    *,
+    steps: int | None,
+    phase: str,
+    scan: int | None = None,
+    box: int | None = None,
+    unreachable: Unreachable = "refuse",
+) -> ShapingOutcome:
+    """δ_max of ``inputs`` by ``method`` with the worker's settings, and the safe search's ``scan``
+    and ``box`` (None: the solver's defaults), the window's own λ̄ found first where it needs one
+    (:meth:`JobInputs.with_window_price`); SolverError propagates."""
+    s = ctx.settings
+    inputs = inputs.with_window_price(engine=s.solver_engine, time_limit=s.solver_time_limit_seconds)
+    options = BisectionOptions(
+        steps=steps or s.bisection_steps,
+        initial_upper=s.bisection_initial_upper,
+        engine=s.solver_engine,
+        scan=scan,
+        box=box,
+        unreachable=unreachable,
+    )
+    result = inputs.delta_max(
+        method,
+        steps=options.steps,
+        initial_upper=options.initial_upper,
+        engine=options.engine,
+        should_stop=ctx.should_stop,
+        on_progress=ctx.progress(phase, inputs.community.price_threshold),
+        time_limit=s.solver_time_limit_seconds,
+        scan=scan,
+        box=box,
+        unreachable=unreachable,
+    )
+    ctx.iterations(JobKind.DELTA_MAX, result.iterations)
+    return ShapingOutcome.from_result(result, options, inputs)
+
+
+# --- clear -----------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class RunFrame:
+    """The columns of a run's row that its summary reads (:func:`service.domain.runread.summary_document`),
+    taken when the job is prepared: the solve process builds the summary without a session."""
+
+    id: int
+    community_id: int
+    created_at: datetime
+    window_start: datetime
+    window_end: datetime
+    window_intervals: int
+    delivery_intervals: int | None
+
+    @classmethod
+    def of(cls, run: ClearingRun) -> RunFrame:
+        return cls(
+            run.id,
+            run.community_id,
+            run.created_at,
+            run.window_start,
+            run.window_end,
+            run.window_intervals,
+            run.delivery_intervals,
+        )
+
+    # the row as it will be once the run succeeded (:class:`service.domain.runread.RunRow`)
+    status = JobStatus.SUCCEEDED
+    started_at: None = None
+    finished_at: None = None
+    snapshot_hash: None = None
+    failure: None = None
+
+    @property
+    def firm_intervals(self) -> int:
+        """The delivery's length (:attr:`service.store.models.ClearingRun.firm_intervals`)."""
+        return self.window_intervals if self.delivery_intervals is None else self.delivery_intervals
+
+
+@dataclass(frozen=True)
+class PreparedClear:
+    run_id: int
+    snapshot: Snapshot
+    #: the run's columns its summary needs
+    frame: RunFrame
+
+
+@dataclass(frozen=True)
+class SolvedClear:
+    """A succeeded clearing as the solve process hands it to the worker's write, which only stores
+    it: the results document encoded, the run's summary, and the outcome without the agents'
+    schedules (the document has them), which is what recording it reads."""
+
+    outcome: ClearingOutcome
+    results_json: str
+    summary: dict[str, Any]
+
+
+@dataclass(frozen=True)
+class ComputedClear:
+    """The snapshot solved when it is not the prepared one (its cap recomputed when stale; None:
+    the prepared snapshot, not sent back from the solve process), and the solved clearing or the
+    problem."""
+
+    snapshot: Snapshot | None
+    recomputed_cap: ShapingOutcome | None
+    solved: SolvedClear | None
+    problem: ProblemError | None
+
+
+def compute_clear(prepared: PreparedClear, ctx: JobContext) -> ComputedClear:
+    """The clearing of ``prepared``'s snapshot (Definition 1's λ*_t, :func:`solver.clear`): a first
+    window's λ̄ found first, a stale shaping cap recomputed, the result certified; its summary
+    built here so that the worker's write only stores it."""
+    snapshot, recomputed = prepared.snapshot, None
+    settings = ctx.settings
+    try:  # a first window's λ̄ is its own mean price: found here, then stored with the snapshot
+        priced = snapshot.inputs.with_window_price(
+            engine=settings.solver_engine, time_limit=settings.solver_time_limit_seconds
+        )
+    except solver.SolverError as exc:
+        problem = problem_from_solver_error(exc, context="finding the window's own terminal price λ̄")
+        return ComputedClear(snapshot, None, None, problem)
+    if priced is not snapshot.inputs:
+        snapshot = Snapshot.build(priced, snapshot.shaping_cap, engine=snapshot.engine)
+    cap = snapshot.shaping_cap
+    if cap is not None and cap.is_stale_for(snapshot.inputs):
+        # the inputs δ_max was computed from changed: recompute it with the method last used, or
+        # with the safe search where devices joined (the one method stated for their bounds)
+        method = cap.method if not snapshot.inputs.has_devices else ShapingMethod.SAFE
+        try:
+            recomputed = compute_cap(
+                snapshot.inputs, method, ctx, steps=None, phase="recomputing cap", unreachable=cap.unreachable
+            )
+        except solver.SolverError as exc:
+            window = (snapshot.inputs.community.start, snapshot.inputs.community.interval_minutes)
+            problem = problem_from_solver_error(exc, context="recomputing the shaping cap", window=window)
+            return ComputedClear(snapshot, None, None, problem)
+        snapshot = snapshot.with_cap(
+            ShapingCap(
+                delta_max=recomputed.delta_max,
+                method=recomputed.method,
+                fingerprint=snapshot.inputs.fingerprint(),
+                recomputed=True,
+                unreachable=cap.unreachable,
+            )
+        )
+    try:
+        result = snapshot.solve(time_limit=ctx.settings.solver_time_limit_seconds)
+    except solver.SolverError as exc:
+        return ComputedClear(snapshot, recomputed, None, problem_from_solver_error(exc))
+    ctx.iterations(JobKind.CLEAR, result.solver.iterations)
+    if not result.certificate.certified:  # never a succeeded run with prices that fail solver.certify
+        return ComputedClear(snapshot, recomputed, None, problem_uncertified(result.certificate))
+    outcome = ClearingOutcome.from_result(result)
+    # built here, in the solve process, so that the worker's write transaction only stores them
+    solved = SolvedClear(
+        outcome.model_copy(update={"agents": []}),
+        outcome.model_dump_json(),
+        runread.summary_document(prepared.frame, snapshot, outcome),
+    )
+    return ComputedClear(snapshot if snapshot is not prepared.snapshot else None, recomputed, solved, None)
+
+
+# --- delta_max -------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class ComputedShaping:
+    outcome: ShapingOutcome | None
+    problem: ProblemError | None
+
+
+def compute_delta_max(prepared: DeltaMaxPayload, ctx: JobContext) -> ComputedShaping:
+    """δ_max of the frozen inputs (Algorithm 1, or the Theorem 2 / 3 bound) by the job's method."""
+    try:
+        outcome = compute_cap(
+            prepared.inputs,
+            prepared.method,
+            ctx,
+            steps=prepared.steps,
+            phase="bisection",
+            scan=prepared.scan,
+            box=prepared.box,
+            unreachable=prepared.unreachable,
+        )
+    except solver.SolverError as exc:
+        window = (prepared.inputs.community.start, prepared.inputs.community.interval_minutes)
+        return ComputedShaping(None, problem_from_solver_error(exc, context="δ_max", window=window))
+    return ComputedShaping(outcome, None)
+
+
+# --- replay ----------------------------------------------------------------------------
+
+
+def replay_read(
+    run_id: int, snapshot_hash: str, snapshot: Snapshot, recorded: list[float], *, time_limit: float | None = None
+) -> ReplayRead:
+    """Re-solve a snapshot and compare with the recorded prices (CPU work: call off the event loop,
+    in a solve process: :func:`replay_in_child`)."""
+    try:
+        result = snapshot.solve(time_limit=time_limit)
+    except solver.SolverError as exc:
+        raise problem_from_solver_error(exc, context="replay") from None
+    prices = result.prices.tolist()
+    diff = max((abs(a - b) for a, b in zip(prices, recorded, strict=True)), default=0.0)
+    return ReplayRead(
+        run_id=run_id,
+        snapshot_hash=snapshot_hash,
+        prices=prices,
+        recorded_prices=recorded,
+        max_abs_difference=diff,
+        same=diff <= 1e-9 * max(1.0, max(abs(x) for x in recorded)),
+    )
+
+
+def replay_in_child(
+    emit: Emit, run_id: int, snapshot_hash: str, snapshot: Snapshot, recorded: list[float], time_limit: float | None
+) -> ReplayRead:
+    """:func:`replay_read` as a :class:`service.sandbox.SolvePool` call (it reports no events)."""
+    return replay_read(run_id, snapshot_hash, snapshot, recorded, time_limit=time_limit)
+
+
+__all__ = [
+    "ComputedClear",
+    "ComputedShaping",
+    "JobContext",
+    "PreparedClear",
+    "RunFrame",
+    "SolvedClear",
+    "compute_cap",
+    "compute_clear",
+    "compute_delta_max",
+    "compute_in_child",
+    "forward_events",
+    "replay_in_child",
+    "replay_read",
+]
