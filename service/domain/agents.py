@@ -94,6 +94,7 @@ def agent_read(session: Session, a: Agent) -> AgentRead:
         battery=None if a.device is None or "battery" not in a.device else BatterySpec(**a.device["battery"]),
         heat_pump=None if a.device is None or "heat_pump" not in a.device else HeatPumpSpec(**a.device["heat_pump"]),
         ev=None if a.device is None or "ev" not in a.device else EvSpec(**a.device["ev"]),
+        household=a.household,
         created_at=a.created_at,
         updated_at=a.updated_at,
     )
@@ -193,6 +194,20 @@ def _add_described(
 def register_agent(
     session: Session, p: Principal, community_id: int, body: AgentCreate, *, limits: Settings | None = None
 ) -> AgentCreated:
+    """A new agent of the community (by the admin or the enrollment key), in its household if it names one."""
+    created = _register(session, p, community_id, body, limits=limits)
+    if body.household is None:
+        return created
+    a = repo.get_agent(session, community_id, created.id)
+    assert a is not None
+    a.household = body.household
+    repo.flush(session)
+    return created.model_copy(update={"household": body.household, "updated_at": a.updated_at})
+
+
+def _register(
+    session: Session, p: Principal, community_id: int, body: AgentCreate, *, limits: Settings | None
+) -> AgentCreated:
     require_enroller(p, community_id)
     c = active_community_or_404(session, community_id)
     if limits is not None:
@@ -268,6 +283,11 @@ def update_agent(
     c = community_or_404(session, community_id)
     merged: dict[str, Any] = agent_fields(a)
     changes = body.model_dump(exclude_unset=True)
+    if "household" in changes:  # how it settles, not what it solves: any agent may change it
+        a.household = changes.pop("household")
+        repo.flush(session)
+        if not changes:
+            return agent_read(session, a)
     building = a.building
     if "building" in changes and building is None:
         raise ProblemError(

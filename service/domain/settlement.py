@@ -62,6 +62,7 @@ from service.domain.runs import Firm, Period, firm_runs, period
 from service.domain.series import METERED, csv_text, resolve
 from service.schemas import (
     GridRow,
+    HouseholdTotal,
     ImbalanceRow,
     ReturnRow,
     StatementCommunity,
@@ -147,7 +148,7 @@ class _Member:
     returned: Decimal = ZERO
     visible: bool = False
 
-    def total(self, agent_id: int) -> StatementTotal:
+    def total(self, agent_id: int, household: str | None) -> StatementTotal:
         return StatementTotal(
             agent_id=agent_id,
             name=self.name,
@@ -157,7 +158,34 @@ class _Member:
             imbalance=str(self.imbalance),
             returned=str(self.returned),
             total=str(self.payment + self.imbalance + self.returned),
+            household=household,
         )
+
+
+def households(totals: list[StatementTotal], zero: Decimal) -> list[HouseholdTotal]:
+    """One member per household label: the sums of its agents' totals (exact decimals), by label."""
+    groups: dict[str, list[StatementTotal]] = {}
+    for s in totals:
+        if s.household is not None:
+            groups.setdefault(s.household, []).append(s)
+    out = []
+    for label, members in sorted(groups.items()):
+        payment = sum((Decimal(s.payment) for s in members), zero)
+        imbalance = sum((Decimal(s.imbalance) for s in members), zero)
+        returned = sum((Decimal(s.returned) for s in members), zero)
+        out.append(
+            HouseholdTotal(
+                household=label,
+                agent_ids=[s.agent_id for s in members],
+                trade_kwh=math.fsum(s.trade_kwh for s in members),
+                payment=str(payment),
+                imbalance_kwh=math.fsum(s.imbalance_kwh for s in members),
+                imbalance=str(imbalance),
+                returned=str(returned),
+                total=str(payment + imbalance + returned),
+            )
+        )
+    return out
 
 
 def settle_after(c: Community) -> timedelta:
@@ -465,6 +493,8 @@ def statement(
         balance=str(-payments - imbalanced - grid_cost - returned),
     )
     admin = p.role == "admin"
+    label = repo.households(session, c.id)  # each agent's current household (a deleted one's: none)
+    totals = [m.total(aid, label.get(aid)) for aid, m in sorted(members.items()) if m.visible]
     return StatementRead(
         community_id=c.id,
         currency=c.currency,
@@ -479,7 +509,8 @@ def statement(
         rows=rows,
         imbalance=imbalance,
         grid=grid if admin else [],
-        totals=[m.total(aid) for aid, m in sorted(members.items()) if m.visible],
+        totals=totals,
+        households=households(totals, zero),
         returns=returns,
         community=community if admin else None,
     )
@@ -507,7 +538,9 @@ def statement_csv(s: StatementRead) -> str:
         f"amount_{cur}",
         "run_id",
         "local_start",
+        "household",
     ]
+    household: dict[object, str] = {s.agent_id: s.household or "" for s in s.totals}
     lines: list[tuple[datetime, datetime, int, list[object]]] = []
     for r in s.rows:
         fields = ["trade", r.agent_id, r.name, repr(r.price), repr(r.trade_kwh), r.payment, r.run_id]
@@ -533,7 +566,10 @@ def statement_csv(s: StatementRead) -> str:
     lines.sort(key=lambda x: (x[0], x[2]))  # stable: members in their order within an interval
     return csv_text(
         header,
-        ([iso_utc(t0), iso_utc(t1), *fields, t0.astimezone(zone).isoformat()] for t0, t1, _, fields in lines),
+        (
+            [iso_utc(t0), iso_utc(t1), *fields, t0.astimezone(zone).isoformat(), household.get(fields[1], "")]
+            for t0, t1, _, fields in lines
+        ),
     )
 
 

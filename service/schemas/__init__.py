@@ -149,6 +149,7 @@ from service.schemas.schedules import ScheduleCreate, ScheduleRead, ScheduleSlot
 from service.schemas.shaping import DeltaMaxRequest, JobProgress, JobRead, ShapingRead
 from service.schemas.statements import (
     GridRow,
+    HouseholdTotal,
     ImbalanceRow,
     ReplayRead,
     ReturnRow,
@@ -220,6 +221,7 @@ __all__ = [
     "GridSettings",
     "Health",
     "HeatPumpSpec",
+    "HouseholdTotal",
     "ImbalancePrice",
     "ImbalanceRow",
     "IntervalPrice",

@@ -184,6 +184,11 @@ class AgentCreate(_Request):
     ev: EvSpec | None = Field(
         default=None, description="an EV and its charger instead of the matrices; its sessions: PUT …/sessions"
     )
+    household: Name | None = Field(
+        default=None,
+        description="the household this agent belongs to (e.g. a building, its battery and its EV): agents with "
+        "the same label are one member of the statements, their lines summed in `households`; null: a member by itself",
+    )
 
     @model_validator(mode="after")
     def _one_form(self) -> AgentCreate:
@@ -221,10 +226,13 @@ class AgentUpdate(_Request):
     building: BuildingUpdate | None = Field(
         default=None, description="a building agent: a change of its physical description (kept in its history)"
     )
+    household: Name | None = Field(
+        default=None, description="the household it settles in (any agent, devices included); null: none"
+    )
 
     @model_validator(mode="after")
     def _no_nulls(self) -> AgentUpdate:
-        for name in self.model_fields_set:
+        for name in self.model_fields_set - {"household"}:
             if getattr(self, name) is None:
                 raise ValueError(f"{name} may not be null")
         if self.q is not None and self.Q is not None:
@@ -276,6 +284,7 @@ class AgentRead(BaseModel):
     ev: EvSpec | None = Field(
         default=None, description="the EV each window's matrices and bounds are derived from, with its sessions"
     )
+    household: str | None = Field(default=None, description="the household it settles in; null: a member by itself")
     created_at: datetime
     updated_at: datetime
 

@@ -86,6 +86,23 @@ class StatementTotal(BaseModel):
         default="0", description="Σ of its surplus-return lines, currency: exactly their sum (0 with surplus keep)"
     )
     total: str = Field(description="payment + imbalance + returned, currency; > 0 the community pays the member")
+    household: str | None = Field(
+        default=None, description="the household the agent settles in (its current label); null: a member by itself"
+    )
+
+
+class HouseholdTotal(BaseModel):
+    """A household's total over the period: the sums of the totals of its agents this statement shows
+    (a building, its battery, its EV, … registered with one ``household`` label)."""
+
+    household: str
+    agent_ids: list[int] = Field(description="its agents in this statement, each with its own total and lines")
+    trade_kwh: float = Field(description="Σ of its agents' trade_kwh, kWh; > 0: sold on balance")
+    payment: str = Field(description="Σ of its agents' payments, currency: exactly the sum of their totals")
+    imbalance_kwh: float = Field(description="Σ of its agents' deviations, kWh")
+    imbalance: str = Field(description="Σ of its agents' imbalance amounts, currency")
+    returned: str = Field(description="Σ of its agents' surplus returns, currency")
+    total: str = Field(description="payment + imbalance + returned, currency; > 0 the community pays the household")
 
 
 class StatementCommunity(BaseModel):
@@ -153,6 +170,11 @@ class StatementRead(BaseModel):
     imbalance: list[ImbalanceRow] = Field(description="one per member and interval with a metered value")
     grid: list[GridRow] = Field(description="one per interval cleared with a grid connection (admin; [] for an agent)")
     totals: list[StatementTotal]
+    households: list[HouseholdTotal] = Field(
+        default_factory=list,
+        description="one member per household: its agents' totals summed (agents without a household are members "
+        "by themselves and appear in totals only)",
+    )
     returns: list[ReturnRow] = Field(
         default_factory=list, description="the surplus returned to the members, per interval (surplus return_*)"
     )

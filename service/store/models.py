@@ -145,6 +145,8 @@ class Agent(Base):
     building: Mapped[dict[str, Any] | None]
     #: a device agent's physical description, e.g. {"battery": {...}} (migration 0023, docs/devices.md)
     device: Mapped[dict[str, Any] | None] = mapped_column(JSON(none_as_null=True))
+    #: the household it settles in: agents with one label are one member of a statement (migration 0029)
+    household: Mapped[str | None] = mapped_column(String(200))
     token_hash: Mapped[str] = mapped_column(String(64), unique=True)
     created_at: Mapped[datetime] = mapped_column(default=utcnow)
     updated_at: Mapped[datetime] = mapped_column(default=utcnow, onupdate=utcnow)

@@ -142,6 +142,12 @@ def agent_name_taken(session: Session, community_id: int, name: str, *, exclude_
     return session.scalars(stmt).first() is not None
 
 
+def households(session: Session, community_id: int) -> dict[int, str]:
+    """The household label of each of the community's agents that has one, by agent id."""
+    stmt = select(Agent.id, Agent.household).where(Agent.community_id == community_id, Agent.household.is_not(None))
+    return {aid: label for aid, label in session.execute(stmt) if label is not None}
+
+
 def list_agents(session: Session, community_id: int) -> Sequence[Agent]:
     return session.scalars(select(Agent).where(Agent.community_id == community_id).order_by(Agent.id)).all()
 

@@ -383,6 +383,18 @@ TOTAL = {
     "imbalance_kwh": -0.03,
     "imbalance": "-0.55",
     "total": "2.21",
+    "household": "Lindenstr. 4",
+}
+
+HOUSEHOLD = {
+    "household": "Lindenstr. 4",
+    "agent_ids": [4, 5],
+    "trade_kwh": 0.35,
+    "payment": "5.02",
+    "imbalance_kwh": -0.03,
+    "imbalance": "-0.55",
+    "returned": "0",
+    "total": "4.47",
 }
 
 BUILDING_MONEY = {
@@ -576,6 +588,7 @@ EXAMPLES: dict[str, Any] = {
     "ImbalanceRow": IMBALANCE_ROW,
     "ImbalancePrice": {"shortfall": 0.35, "surplus": "price"},
     "StatementTotal": TOTAL,
+    "HouseholdTotal": HOUSEHOLD,
     "StatementCommunity": COMMUNITY_SIDE,
     "GridRow": GRID_ROW,
     "GridSettings": GRID,
@@ -618,6 +631,7 @@ EXAMPLES: dict[str, Any] = {
         "imbalance": [IMBALANCE_ROW],
         "grid": [GRID_ROW],
         "totals": [TOTAL],
+        "households": [HOUSEHOLD],
         "community": COMMUNITY_SIDE,
     },
     "RunWindow": WINDOW,

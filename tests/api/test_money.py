@@ -303,3 +303,70 @@ def test_money_a_surplus_rule_returns_each_intervals_balance_so_the_community_ke
     kinds = [ln.split(",")[2] for ln in client.get(url, params={**params, "format": "csv"}).text.splitlines()[1:]]
     assert kinds.count("surplus_return") == len(s["returns"]) == 3 * 6
     assert_problem(client.patch(f"/communities/{c.id}", json={"surplus": "give_away"}), 422, "validation")
+
+
+def test_money_a_household_settles_as_one_member_with_its_agents_lines_beside(
+    client: AppClient, now: clock.ManualClock
+) -> None:
+    """Agents that name one household (a building and its battery, say) are one member of the
+    statement: its total is exactly the sum of theirs, and each keeps its own lines and total."""
+    c = paper_community(client, start=T0.isoformat())
+    battery = {"capacity_kwh": 10.0, "max_charge_kw": 3.0, "max_discharge_kw": 3.0, "initial_soc_kwh": 5.0}
+    r = client.post(
+        f"/communities/{c.id}/agents",
+        json={"name": "b1-battery", "battery": battery, "household": "Lindenstr. 4"},
+        token=c.enrollment_key,
+    )
+    assert r.status_code == 201, r.text
+    assert r.json()["household"] == "Lindenstr. 4"
+    battery_id, battery_token = r.json()["id"], r.json()["token"]
+    # the building joins it by PATCH (a device may change its household too), b3 stays a member by itself
+    r = client.patch(
+        f"/communities/{c.id}/agents/{c.agents['b1']}", json={"household": "Lindenstr. 4"}, token=c.tokens["b1"]
+    )
+    assert r.status_code == 200 and r.json()["household"] == "Lindenstr. 4", r.text
+    r = client.patch(f"/communities/{c.id}/agents/{c.agents['b2']}", json={"household": "Ring 9"})
+    assert r.status_code == 200, r.text
+    r = client.patch(f"/communities/{c.id}/agents/{c.agents['b2']}", json={"household": ""})
+    problem = assert_problem(r, 422, "validation")
+    assert problem["errors"][0]["loc"] == ["body", "household"], problem
+    run = _clear(client, c.id)
+    now.current = T0 + 6 * H
+    url = f"/communities/{c.id}/statements"
+    params = {"from": T0.isoformat(), "to": (T0 + 6 * H).isoformat()}
+    s = client.get(url, params=params).json()
+    by_id = {t["agent_id"]: t for t in s["totals"]}
+    assert {t["name"]: t["household"] for t in s["totals"]} == {
+        "b1": "Lindenstr. 4",
+        "b2": "Ring 9",
+        "b3": None,
+        "b1-battery": "Lindenstr. 4",
+    }
+    assert [h["household"] for h in s["households"]] == ["Lindenstr. 4", "Ring 9"]
+    home = s["households"][0]
+    assert sorted(home["agent_ids"]) == sorted([c.agents["b1"], battery_id])
+    for key in ("payment", "imbalance", "returned", "total"):
+        assert Decimal(home[key]) == sum(Decimal(by_id[a][key]) for a in home["agent_ids"]), key
+    assert home["trade_kwh"] == pytest.approx(sum(by_id[a]["trade_kwh"] for a in home["agent_ids"]), abs=1e-12)
+    # the trades the run scheduled are the household's: the battery's included
+    scheduled = {a["agent_id"]: sum(a["trades"][:6]) for a in run["agents"]}
+    assert home["trade_kwh"] == pytest.approx(scheduled[c.agents["b1"]] + scheduled[battery_id], abs=1e-9)
+    # each line of the CSV says its agent's household
+    lines = client.get(url, params={**params, "format": "csv"}).text.splitlines()
+    assert lines[0].endswith(",local_start,household")
+    for ln in lines[1:]:
+        cells = ln.split(",")
+        assert cells[-1] == (by_id[int(cells[3])]["household"] or "")
+    # an agent's statement sums what it may see: its own part of its household
+    own = client.get(url, params=params, token=battery_token).json()
+    assert [t["agent_id"] for t in own["totals"]] == [battery_id]
+    assert own["households"] == [
+        {**home, "agent_ids": [battery_id], **{k: by_id[battery_id][k] for k in ("payment", "imbalance", "total")}}
+        | {"trade_kwh": by_id[battery_id]["trade_kwh"], "imbalance_kwh": by_id[battery_id]["imbalance_kwh"]}
+        | {"returned": by_id[battery_id]["returned"]}
+    ]
+    # leaving the household (null) makes the building a member by itself again
+    r = client.patch(f"/communities/{c.id}/agents/{c.agents['b1']}", json={"household": None})
+    assert r.status_code == 200 and r.json()["household"] is None
+    s = client.get(url, params=params).json()
+    assert [h["agent_ids"] for h in s["households"] if h["household"] == "Lindenstr. 4"] == [[battery_id]]

@@ -691,7 +691,9 @@ def test_operation_a_two_day_statement_sums_exactly_at_the_firm_prices(client: A
     assert {r["agent_id"] for r in own["rows"]} == {b1} and own["community"] is None
     assert own["totals"] == [t for t in s["totals"] if t["agent_id"] == b1]
     text = client.get(f"/communities/{c['id']}/statements", params={**params, "format": "csv"}).text.splitlines()
-    assert text[0] == "start,end,line,agent_id,name,price_EUR_per_kWh,energy_kWh,amount_EUR,run_id,local_start"
+    assert text[0] == (
+        "start,end,line,agent_id,name,price_EUR_per_kWh,energy_kWh,amount_EUR,run_id,local_start,household"
+    )
     assert len(text) == 1 + 3 * 192 and text[1].split(",")[7] == s["rows"][0]["payment"]
 
 
