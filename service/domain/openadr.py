@@ -101,10 +101,22 @@ class _Stretch:
     points: list[tuple[int, datetime, float]] = field(default_factory=list)
 
 
-def program_events(session: Session, c: Community) -> list[OpenADREvent]:
+def program_events(
+    session: Session, c: Community, *, around: tuple[datetime, datetime] | None = None
+) -> list[OpenADREvent]:
     """The PRICE events of community ``c``, by run id: the price curve over the span of its
-    succeeded runs, each interval in the event of the run its firm price comes from."""
-    span = repo.succeeded_runs_span(session, c.id)
+    succeeded runs, each interval in the event of the run its firm price comes from.
+
+    ``around=(start, end)``: only the events of the runs whose window overlaps [start, end), each
+    whole and as the full list has it (the span computed is those runs' windows, which hold every
+    interval and every later run their events depend on), so its cost does not grow with history."""
+    keep: set[int] | None = None  # the runs whose events are asked for (None: all)
+    if around is None:
+        span = repo.succeeded_runs_span(session, c.id)
+    else:
+        near = repo.succeeded_runs_overlapping(session, c.id, start=around[0], end=around[1])
+        span = (min(r.window_start for r in near), max(r.window_end for r in near)) if near else None
+        keep = {r.id for r in near}
     if span is None:
         return []
     step = timedelta(minutes=c.interval_minutes)
@@ -147,6 +159,7 @@ def program_events(session: Session, c: Community) -> list[OpenADREvent]:
             ],
         )
         for s in sorted(stretches.values(), key=lambda s: s.run_id)
+        if keep is None or s.run_id in keep  # another run's stretch may lie in the span only in part
     ]
 
 

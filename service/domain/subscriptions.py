@@ -201,7 +201,8 @@ def changed_events(session: Session, community: Community, run: ClearingRun) -> 
     older event whose intervals it took over (``PUT``: its ``modificationDateTime`` is the run's
     finish)."""
     out: list[tuple[str, OpenADREvent]] = []
-    for event in program_events(session, community):
+    # what a run changes lies in its window: the events of the runs that overlap it, not the history
+    for event in program_events(session, community, around=(run.window_start, run.window_end)):
         if event.id == str(run.id):
             out.append(("POST", event))
         elif run.finished_at is not None and event.modification_date_time == run.finished_at:

@@ -14,8 +14,10 @@ from typing import Any
 
 import pytest
 
+import service.domain.openadr as openadr
 import service.domain.subscriptions as subscriptions
 import service.domain.webhooks as webhooks
+import service.store.repository as repo
 from service import clock
 from service.store import db
 from service.web.routes.openadr import BASE
@@ -167,3 +169,48 @@ def test_subscriptions_are_their_vens_own_and_refusals_name_the_field(client: Ap
     refused({"operations": ["PATCH"]}, "operations")
     refused({}, "targets", targets=[{"type": "GROUP", "values": ["a"]}])
     refused({}, "colour", colour="blue")
+
+
+def test_a_runs_changed_events_are_found_in_its_window_not_the_whole_history(
+    client: AppClient, now: clock.ManualClock, db_path: Path
+) -> None:
+    """openadr.program_events(around=…) gives the events of the runs overlapping a window, each
+    exactly as the whole list has it: what a run's notifications are computed from, so their cost
+    does not grow with the community's history."""
+    elm = paper_community(client, "Elm Street", start=T0.isoformat(), forecasts=False)
+    for a in PAPER["agents"]:
+        series = {"start": T0.isoformat(), "resolution": "PT1H", "unit": "kWh", "values": a["supply"] * 2}
+        r = client.put(f"/communities/{elm.id}/agents/{elm.agents[a['name']]}/forecast", json=series)
+        assert r.status_code == 200, r.text
+    windows = [(0, 4), (6, 12), (3, 9), (0, 6)]  # two apart, then two that take intervals from both
+    ids = []
+    for a, b in windows:
+        now.advance(timedelta(minutes=1))  # each run finishes at its own instant, all before T0
+        body = {"community_id": elm.id, "start": (T0 + a * H).isoformat(), "end": (T0 + b * H).isoformat()}
+        r = client.post("/clear", json=body)
+        assert r.status_code == 200 and r.json()["status"] == "succeeded", r.text
+        ids.append(r.json()["id"])
+    engine = db.make_engine(sqlite_url(db_path))
+    try:
+        with db.make_session_factory(engine)() as session:
+            community = repo.get_community(session, elm.id)
+            assert community is not None
+            every = {e.id: e for e in openadr.program_events(session, community)}
+            for (a, b), run_id in zip(windows, ids, strict=True):
+                near = openadr.program_events(session, community, around=(T0 + a * H, T0 + b * H))
+                overlapping = {str(i) for (c, d), i in zip(windows, ids, strict=True) if c < b and d > a}
+                assert {e.id for e in near} == overlapping & set(every), (a, b)
+                for e in near:
+                    assert e == every[e.id]
+                run = repo.get_run(session, run_id, results=False)
+                assert run is not None
+                # and what a run's notifications carry is the same found either way
+                changed = subscriptions.changed_events(session, community, run)
+                by_history = [
+                    ("POST", e) if e.id == str(run_id) else ("PUT", e)
+                    for e in every.values()
+                    if e.id == str(run_id) or e.modification_date_time == run.finished_at
+                ]
+                assert sorted((o, e.id) for o, e in changed) == sorted((o, e.id) for o, e in by_history)
+    finally:
+        engine.dispose()
