@@ -265,9 +265,10 @@ def test_money_a_street_with_a_heat_pump_a_battery_and_a_base_load_clears_and_se
         hp = c.register_agent(cid, {"name": "heat-pump", "heat_pump": heat_pump})
         assert hp.heat_pump is not None and hp.heat_pump.rated_kw == 1.5
         c.put_ambient(cid, hp.id, {"start": T0.isoformat(), "values": ambient})
-        c.register_agent(cid, {"name": "home-battery", "battery": battery})
+        c.register_agent(cid, {"name": "home-battery", "battery": battery, "household": "no. 7"})
         ev = c.register_agent(cid, {"name": "ev", "ev": {"capacity_kwh": 30.0, "max_charge_kw": 3.0}})
         assert ev.ev is not None and ev.ev.charge_efficiency == 0.9
+        assert c.update_agent(cid, hp.id, {"household": "no. 7"}).household == "no. 7"
         session = {
             "arrival": (T0 - H).isoformat(),
             "departure": (T0 + 5 * H).isoformat(),
@@ -306,8 +307,15 @@ def test_money_a_street_with_a_heat_pump_a_battery_and_a_base_load_clears_and_se
             assert Decimal(r.base_load_payment) == (Decimal(r.price) * Decimal(-r.base_load_kwh)).quantize(
                 Decimal("0.01"), ROUND_HALF_EVEN
             )
-        drawn = [r.trade_kwh for r in c.statement(cid, T0, T0 + 8 * H).rows if r.name == "ev"]
+        statement = c.statement(cid, T0, T0 + 8 * H)
+        drawn = [r.trade_kwh for r in statement.rows if r.name == "ev"]
         np.testing.assert_allclose(drawn, -charge, atol=1e-6)  # its trade: the charger's kWh, drawn
+        # the heat-pump house and its battery are one member: its total is exactly theirs summed
+        (house,) = statement.households
+        parts = [t for t in statement.totals if t.household == "no. 7"]
+        assert house.household == "no. 7" and {t.name for t in parts} == {"heat-pump", "home-battery"}
+        assert sorted(house.agent_ids) == sorted(t.agent_id for t in parts)
+        assert Decimal(house.total) == sum((Decimal(t.total) for t in parts), Decimal(0))
         s = run.settlement
         assert s.members_total is not None and s.community_balance is not None
         assert s.grid is not None and s.grid.cost is not None
