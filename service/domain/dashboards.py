@@ -157,7 +157,7 @@ def _today(c: Community) -> tuple[datetime, datetime]:
     return first, last if last == end else last + step
 
 
-def _last_run_money(run: RunRead) -> MoneyPeriod:
+def _last_run_money(run: RunRead, households: dict[int, str]) -> MoneyPeriod:
     assert run.window is not None and run.settlement is not None
     return MoneyPeriod(
         start=run.window.start,
@@ -172,6 +172,7 @@ def _last_run_money(run: RunRead) -> MoneyPeriod:
                 payment=a.payment_total,
                 imbalance=None,
                 total=a.payment_total,
+                household=households.get(a.agent_id),
             )
             for a in run.agents or []
         ],
@@ -190,7 +191,7 @@ def money_view(session: Session, p: Principal, c: Community, latest: RunRead | N
     day = settlement.statement(session, p, c.id, start=start, end=end, max_intervals=intervals)
     return DashboardMoney(
         currency=c.currency,
-        last_run=None if latest is None else _last_run_money(latest),
+        last_run=None if latest is None else _last_run_money(latest, repo.households(session, c.id)),
         today=MoneyPeriod(
             start=day.start,
             end=day.end,
@@ -204,6 +205,7 @@ def money_view(session: Session, p: Principal, c: Community, latest: RunRead | N
                     payment=t.payment,
                     imbalance=t.imbalance,
                     total=t.total,
+                    household=t.household,
                 )
                 for t in day.totals
             ],
@@ -258,6 +260,7 @@ def dashboard_data(session: Session, p: Principal, community_id: int) -> Dashboa
                 forecast=uploads.forecast_read(f) if f is not None else None,
                 kind=kind,
                 sessions=[EvSessionRead.model_validate(s) for s in plugged.get(a.id, [])] if a.id in evs else None,
+                household=a.household,
             )
         )
     active = jobs.unfinished_jobs(session, p, community_id)

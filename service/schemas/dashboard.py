@@ -37,6 +37,9 @@ class DashboardAgent(BaseModel):
     sessions: list[EvSessionRead] | None = Field(
         default=None, description="an EV: its charging sessions not yet ended, the next first (null for other agents)"
     )
+    household: str | None = Field(
+        default=None, description="the household it settles in (statements sum it with its housemates); null: none"
+    )
 
 
 class RunSummary(BaseModel):
@@ -63,6 +66,7 @@ class BuildingMoney(BaseModel):
         "schedule, metering is settled on statements)"
     )
     total: str = Field(description="payment + imbalance, currency")
+    household: str | None = Field(default=None, description="the household it settles in; null: none")
 
 
 class GridMoney(BaseModel):

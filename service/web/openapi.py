@@ -404,6 +404,7 @@ BUILDING_MONEY = {
     "payment": "5.69",
     "imbalance": None,
     "total": "5.69",
+    "household": "Lindenstr. 4",
 }
 GRID_MONEY = {"import_kwh": 1.8, "export_kwh": 0.4, "cost": "0.52"}
 MONEY_RUN = {
@@ -806,6 +807,7 @@ EXAMPLES: dict[str, Any] = {
         "forecast": FORECAST,
         "kind": "matrices",
         "sessions": None,
+        "household": "Lindenstr. 4",
     },
     "RunSummary": {
         "id": 7,

@@ -369,14 +369,15 @@ def test_dashboard_of_an_unknown_community_says_so_instead_of_loading_forever(se
 
 def test_dashboard_names_each_device_and_an_evs_next_session(server: Server, browser: Any) -> None:
     """Issue 34: a battery and an EV beside the paper's buildings; the agents' table names each
-    device after the agent and gives the EV's next charging session, its times in the community's
-    zone (Australia/Sydney, UTC+10 in June) and its target."""
+    device after the agent (and the battery's household) and gives the EV's next charging session,
+    its times in the community's zone (Australia/Sydney, UTC+10 in June) and its target."""
     with server.client(ADMIN) as c:
         cid, _ = _paper(c)
         key = c.post(f"/communities/{cid}/enrollment-key").json()["enrollment_key"]
         enrolled = {"Authorization": f"Bearer {key}"}
         battery = {"capacity_kwh": 5.0, "max_charge_kw": 2.0, "max_discharge_kw": 2.0, "initial_soc_kwh": 2.5}
-        r = c.post(f"/communities/{cid}/agents", json={"name": "battery", "battery": battery}, headers=enrolled)
+        body = {"name": "battery", "battery": battery, "household": "no. 3"}
+        r = c.post(f"/communities/{cid}/agents", json=body, headers=enrolled)
         assert r.status_code == 201, r.text
         r = c.post(
             f"/communities/{cid}/agents",
@@ -397,7 +398,11 @@ def test_dashboard_names_each_device_and_an_evs_next_session(server: Server, bro
     page.goto(f"{server.base_url}/communities/{cid}/dashboard#token={ADMIN}")
     page.wait_for_selector('#agents-table tr[data-agent="ev"]', timeout=20_000)
     assert page.locator('#agents-table tr[data-agent="battery"]').get_attribute("data-kind") == "battery"
-    assert "battery (battery)" in page.locator('#agents-table tr[data-agent="battery"] td').first.inner_text()
+    assert (
+        "battery (battery) · household no. 3"
+        in page.locator('#agents-table tr[data-agent="battery"] td').first.inner_text()
+    )
+    assert page.locator('#agents-table tr[data-agent="battery"]').get_attribute("data-household") == "no. 3"
     ev = page.locator('#agents-table tr[data-agent="ev"] td').first.inner_text()
     assert page.locator('#agents-table tr[data-agent="ev"]').get_attribute("data-kind") == "ev"
     assert "EV: plugged in 2027-06-01 18:00" in ev and "2027-06-02 06:00" in ev and "20 → 45 kWh" in ev, ev

@@ -216,7 +216,7 @@
       $("money-run").dataset.runId = String(last.run_id);
       fill($("money-run-table").tBodies[0], last.buildings, (tr, b) => {
         tr.dataset.agent = b.name;
-        cell(tr, b.name);
+        cell(tr, b.household ? `${b.name} (${b.household})` : b.name);
         cell(tr, fmt(b.trade_kwh, 3));
         cell(tr, `${b.payment} ${cur}`, "payment").dataset.payment = b.payment;
       });
@@ -229,7 +229,7 @@
     $("money-today").textContent = `${when(day.start)} – ${when(day.end)}${day.unsettled_intervals ? `; ${day.unsettled_intervals} intervals not cleared yet` : ""}`;
     fill($("money-today-table").tBodies[0], day.buildings, (tr, b) => {
       tr.dataset.agent = b.name;
-      cell(tr, b.name);
+      cell(tr, b.household ? `${b.name} (${b.household})` : b.name);
       cell(tr, fmt(b.trade_kwh, 3));
       cell(tr, `${b.payment} ${cur}`);
       cell(tr, `${b.imbalance} ${cur}`);
@@ -297,7 +297,8 @@
     fill($("agents-table").tBodies[0], data.agents, (tr, a) => {
       tr.dataset.agent = a.name;
       tr.dataset.kind = a.kind;
-      cell(tr, a.name + describeKind(a));
+      if (a.household) tr.dataset.household = a.household;
+      cell(tr, a.name + describeKind(a) + (a.household ? ` · household ${a.household}` : ""));
       cell(tr, a.q_norm.toPrecision(4));
       const td = cell(tr, "");
       if (dmax) {
