@@ -17,6 +17,7 @@ from prometheus_client.registry import Collector
 from starlette.middleware import Middleware
 
 import service.clock as clock
+import service.domain.oauth as oauth
 import service.domain.runs as clearing_runs
 import service.domain.schedules as scheduling
 import service.domain.settlement as settlement
@@ -98,6 +99,7 @@ def create_app(settings: Settings | None = None, *, connections: Collector | Non
                         scheduling.tick(factory, settings),
                         delivery.deliver_due(factory, hosts=settings.webhook_hosts),
                         notifications.deliver_due(factory, hosts=settings.webhook_hosts),
+                        oauth.purge_expired(factory),
                         settlement.settle_all(factory),
                         clearing_runs.backfill_summaries(factory),
                     ),

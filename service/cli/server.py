@@ -274,6 +274,7 @@ def cmd_worker(args: argparse.Namespace) -> int:
     logs.configure(settings.log_format, logging.INFO)
     engine = make_engine(settings.database_url, busy_timeout_ms=settings.sqlite_busy_timeout_ms)
     import service.clock as clock
+    import service.domain.oauth as oauth
     import service.domain.runs as runs
     import service.domain.schedules as schedules
     import service.domain.settlement as settlement
@@ -291,6 +292,7 @@ def cmd_worker(args: argparse.Namespace) -> int:
             schedules.tick(factory, settings),
             webhooks.deliver_due(factory, hosts=settings.webhook_hosts),
             subscriptions.deliver_due(factory, hosts=settings.webhook_hosts),
+            oauth.purge_expired(factory),
             settlement.settle_all(factory),
             runs.backfill_summaries(factory),
         ),

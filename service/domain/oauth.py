@@ -28,6 +28,8 @@ from service.domain.agents import agent_or_404
 from service.domain.auth import Principal, hash_token, new_token, require_self
 from service.problems import PROBLEM_BASE, ProblemError
 from service.schemas import OAuthToken, VenClientIssued
+from service.store.db import SessionFactory, unit_of_work
+from service.store.models import utcnow
 
 #: the scopes this VTN grants (OpenADR 3.0.1's ``read_all``: read programs, events and one's own
 #: subscriptions and reports; ``write_subscriptions``, ``write_reports``: create and replace them). A
@@ -167,6 +169,13 @@ def grant(session: Session, request: TokenRequest, *, now: datetime, lifetime_se
     expires_at = now + timedelta(seconds=lifetime_seconds)
     repo.add_ven_access_token(session, client.id, hash_token(token), granted, now, expires_at)
     return OAuthToken(access_token=token, token_type="Bearer", expires_in=lifetime_seconds, scope=granted)
+
+
+def purge_expired(factory: SessionFactory, *, now: datetime | None = None) -> int:
+    """Remove the access tokens that have expired, every client's (the worker's tick: a client that
+    never comes back does not keep its last tokens); how many."""
+    with unit_of_work(factory) as session:
+        return repo.delete_expired_ven_access_tokens(session, now or utcnow())
 
 
 def _scope(requested: str | None, client_scope: str) -> str:

@@ -832,6 +832,12 @@ def add_ven_access_token(
     session.flush()
 
 
+def delete_expired_ven_access_tokens(session: Session, now: datetime) -> int:
+    """Remove every VEN access token that expired at or before ``now``; how many."""
+    result = session.execute(delete(VenAccessToken).where(VenAccessToken.expires_at <= now))
+    return int(getattr(result, "rowcount", 0) or 0)
+
+
 def ven_access_token_by_hash(session: Session, token_hash: str) -> tuple[VenAccessToken, Agent] | None:
     """The issued token with this hash and the agent whose client it was issued to."""
     row = session.execute(

@@ -13,6 +13,7 @@ from typing import Any
 
 import httpx
 
+import service.domain.oauth as oauth
 from service import clock
 from service.store import db
 from service.store import repository as repo
@@ -184,3 +185,36 @@ def test_token_requests_that_break_rfc_6749_are_its_errors_naming_the_rule(clien
     assert "read_all, write_reports, write_subscriptions" in body["error_description"]
     # and the right request still works
     assert client.post(TOKEN, token=None, data=good).status_code == 200
+
+
+def test_the_workers_tick_removes_every_clients_expired_tokens_and_keeps_the_live_ones(
+    client: AppClient, now: clock.ManualClock, db_path: Path
+) -> None:
+    """A VEN that never asks for a new token does not keep its expired ones: the worker's periodic
+    task (oauth.purge_expired) removes them, whoever's they are, and nothing that still works."""
+    elm = paper_community(client, "Elm Street", start=T0.isoformat())
+    creds = [client.post(f"/communities/{elm.id}/agents/{elm.agents[b]}/ven-client").json() for b in ("b1", "b2")]
+
+    def token(cred: dict[str, Any]) -> str:
+        form = {
+            "grant_type": "client_credentials",
+            "client_id": cred["client_id"],
+            "client_secret": cred["client_secret"],
+        }
+        r = client.post(TOKEN, token=None, data=form)
+        assert r.status_code == 200, r.text
+        return str(r.json()["access_token"])
+
+    old = token(creds[0])
+    now.advance(timedelta(seconds=1800))
+    live = token(creds[1])
+    now.advance(timedelta(seconds=1800))  # the first has expired, the second has half its life left
+    engine = db.make_engine(sqlite_url(db_path))
+    try:
+        assert oauth.purge_expired(db.make_session_factory(engine)) == 1
+        assert oauth.purge_expired(db.make_session_factory(engine)) == 0
+    finally:
+        engine.dispose()
+    assert _rows(db_path, "ven_access_token") == 1
+    assert client.get(f"{BASE}/events", token=live).status_code == 200
+    assert_problem(client.get(f"{BASE}/events", token=old), 401, "unauthorized")
