@@ -38,14 +38,14 @@ COPY pyproject.toml README.md requirements/constraints.txt /tmp/deps/
 RUN cd /tmp/deps \
     && mkdir -p solver service \
     && touch solver/__init__.py service/__init__.py \
-    && pip install -c constraints.txt '.[postgres,fast]' \
+    && pip install -c constraints.txt '.[postgres,fast,pv]' \
     && pip uninstall -y microclear \
     && rm -rf /tmp/deps
 
-# then the wheel with the postgres and fast (numba) extras; --no-index: every dependency comes
-# from the layer above; the compiled kernels are compiled into NUMBA_CACHE_DIR here
+# then the wheel with the postgres, fast (numba) and pv (pvlib: the PV builder) extras; --no-index:
+# every dependency comes from the layer above; the compiled kernels are compiled into NUMBA_CACHE_DIR here
 COPY --from=build /dist /tmp/dist
-RUN pip install --no-index --find-links /tmp/dist 'microclear[postgres,fast]' \
+RUN pip install --no-index --find-links /tmp/dist 'microclear[postgres,fast,pv]' \
     && rm -rf /tmp/dist \
     && useradd --system --uid 10001 --home-dir /app --shell /usr/sbin/nologin microclear \
     && mkdir -p /data /var/cache/microclear/matplotlib /var/cache/microclear/numba \

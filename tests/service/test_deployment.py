@@ -156,7 +156,8 @@ def test_the_image_is_built_from_the_wheel_and_holds_no_source_tree() -> None:
     installs = [a for i, a in runtime if i == "RUN" and "--find-links /tmp/dist" in a]
     assert len(installs) == 1 and "--no-index" in installs[0]
     (extras,) = re.findall(r"microclear\[([a-z,]+)\]", installs[0])
-    assert {"postgres", "fast"} <= set(extras.split(",")), extras  # PostgreSQL and the compiled kernels
+    # PostgreSQL, the compiled kernels and the PV builder (without it PUT …/forecast/pv answers 501)
+    assert {"postgres", "fast", "pv"} <= set(extras.split(",")), extras
 
 
 def test_the_image_compiles_the_kernels_into_a_cache_its_user_can_read() -> None:
