@@ -439,6 +439,11 @@ class Calls:
         path = OPENADR + "/subscriptions/{subscriptionID}"
         return build("DELETE", path, model(api.OpenADRSubscription), key=None, path=p)
 
+    def openadr_notifications(self, subscription_id: str) -> Call[list[api.NotificationRead]]:
+        p = {"subscriptionID": subscription_id}
+        path = OPENADR + "/subscriptions/{subscriptionID}/notifications"
+        return build("GET", path, model_list(api.NotificationRead), key=None, path=p)
+
     # --- the dashboard ------------------------------------------------------------------------
 
     def dashboard_page(self, community_id: int) -> Call[str]:

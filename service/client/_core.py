@@ -124,6 +124,7 @@ ROUTES: dict[tuple[str, str], Route] = {
     ("GET", "/openadr3/3.0.1/subscriptions/{subscriptionID}"): Route("openadr_subscription"),
     ("PUT", "/openadr3/3.0.1/subscriptions/{subscriptionID}"): Route("openadr_replace_subscription"),
     ("DELETE", "/openadr3/3.0.1/subscriptions/{subscriptionID}"): Route("openadr_unsubscribe"),
+    ("GET", "/openadr3/3.0.1/subscriptions/{subscriptionID}/notifications"): Route("openadr_notifications"),
     ("GET", "/openadr3/3.0.1/reports"): Route("openadr_reports"),
     ("POST", "/openadr3/3.0.1/reports"): Route("openadr_report_usage"),
     ("GET", "/openadr3/3.0.1/reports/{reportID}"): Route("openadr_report"),

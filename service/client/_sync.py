@@ -652,6 +652,11 @@ class Client:
         """``DELETE /openadr3/3.0.1/subscriptions/{subscriptionID}``: the subscription as it was."""
         return self.send(self._calls.openadr_unsubscribe(str(subscription_id)))
 
+    def openadr_notifications(self, subscription_id: str | int) -> list[api.NotificationRead]:
+        """``GET /openadr3/3.0.1/subscriptions/{subscriptionID}/notifications``: what was sent to the
+        subscription's callbacks and how it went (pending, delivered, failed), newest first."""
+        return self.send(self._calls.openadr_notifications(str(subscription_id)))
+
     def openadr_reports(
         self,
         program_id: str | int | None = None,

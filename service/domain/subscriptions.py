@@ -28,7 +28,13 @@ from service.domain import webhooks
 from service.domain.auth import Principal
 from service.domain.openadr import decimal_id, program_events
 from service.problems import ProblemError, forbidden, not_found
-from service.schemas import OpenADREvent, OpenADRNotification, OpenADRSubscription, OpenADRSubscriptionWrite
+from service.schemas import (
+    NotificationRead,
+    OpenADREvent,
+    OpenADRNotification,
+    OpenADRSubscription,
+    OpenADRSubscriptionWrite,
+)
 from service.store.db import SessionFactory, unit_of_work
 from service.store.models import ClearingRun, Community, NotificationDelivery, VenSubscription, utcnow
 
@@ -36,6 +42,22 @@ from service.store.models import ClearingRun, Community, NotificationDelivery, V
 NOTIFIED = frozenset({"EVENT"})
 #: subscriptions one agent (or the admin, per program) may hold
 MAX_PER_OWNER = 20
+#: the notifications ``GET …/subscriptions/{id}/notifications`` lists, newest first
+NOTIFICATIONS_LISTED = 100
+#: a notification's columns that its read shows as they are (never its callback's bearer token)
+NOTIFICATION_FIELDS = (
+    "id",
+    "subscription_id",
+    "object_type",
+    "operation",
+    "url",
+    "status",
+    "attempts",
+    "next_attempt_at",
+    "last_error",
+    "delivered_at",
+    "created_at",
+)
 
 
 def read(sub: VenSubscription) -> OpenADRSubscription:
@@ -189,6 +211,25 @@ def delete_subscription(session: Session, p: Principal, subscription_id: str) ->
     gone = read(sub)
     repo.delete_subscription(session, sub)
     return gone
+
+
+def list_notifications(session: Session, p: Principal, subscription_id: str) -> list[NotificationRead]:
+    """What was sent to the subscription's callbacks and how it went, newest first (its VEN, or the
+    admin): the newest :data:`NOTIFICATIONS_LISTED`."""
+    sub = _visible(session, p, subscription_id)
+    out = []
+    for d in repo.list_notifications(session, sub.id, limit=NOTIFICATIONS_LISTED):
+        carried = json.loads(d.body).get("object")
+        object_id = carried.get("id") if isinstance(carried, dict) else None
+        out.append(
+            NotificationRead.model_validate(
+                {
+                    **{k: getattr(d, k) for k in NOTIFICATION_FIELDS},
+                    "object_id": None if object_id is None else str(object_id),
+                }
+            )
+        )
+    return out
 
 
 def _notification(operation: str, event: OpenADREvent) -> str:

@@ -124,6 +124,7 @@ from service.schemas.forecasts import (
     WeatherSeries,
 )
 from service.schemas.openadr import (
+    NotificationRead,
     OAuthToken,
     OAuthTokenError,
     OpenADRAuthServer,
@@ -237,6 +238,7 @@ __all__ = [
     "Name",
     "NonNegativeFloat",
     "NonNegativePrice",
+    "NotificationRead",
     "OAuthToken",
     "OAuthTokenError",
     "OpenADRAuthServer",

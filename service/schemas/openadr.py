@@ -165,6 +165,27 @@ class OpenADRSubscriptionWrite(_OpenADR):
     modification_date_time: datetime | None = Field(default=None, alias="modificationDateTime")
 
 
+class NotificationRead(BaseModel):
+    """One OpenADR 3 notification sent, or to be sent, to one callback of a subscription (microclear's
+    extension, not the specification's): ``pending`` (retried with backoff), ``delivered`` (a 2xx
+    answer) or ``failed`` (out of attempts). The callback's bearer token is never shown."""
+
+    model_config = ConfigDict(from_attributes=True)
+
+    id: int
+    subscription_id: int
+    object_type: str = Field(description="the object notified of: EVENT")
+    operation: str = Field(description="POST (a new event) or PUT (an event that changed)")
+    object_id: str | None = Field(description="the id of the object it carries (an event's: its run's id)")
+    url: str = Field(description="the callback it is sent to")
+    status: Literal["pending", "delivered", "failed"]
+    attempts: int = Field(description="attempts made so far")
+    next_attempt_at: datetime = Field(description="when a pending one is tried next, UTC")
+    last_error: str | None = Field(description="why the last attempt failed (an HTTP status, a connection error)")
+    delivered_at: datetime | None
+    created_at: datetime
+
+
 class OpenADRSubscription(_OpenADR):
     """OpenADR 3 ``subscription``: a VEN's (or the admin's) callbacks for a program's events."""
 

@@ -588,6 +588,12 @@ def get_webhook(session: Session, community_id: int, webhook_id: int) -> Webhook
     return hook if hook is not None and hook.community_id == community_id else None
 
 
+def list_notifications(session: Session, subscription_id: int, *, limit: int = 100) -> Sequence[NotificationDelivery]:
+    """A subscription's notifications, newest first."""
+    stmt = select(NotificationDelivery).where(NotificationDelivery.subscription_id == subscription_id)
+    return session.scalars(stmt.order_by(NotificationDelivery.id.desc()).limit(limit)).all()
+
+
 def list_deliveries(session: Session, webhook_id: int, *, limit: int = 100) -> Sequence[AlertDelivery]:
     """A webhook's deliveries, newest first."""
     stmt = select(AlertDelivery).where(AlertDelivery.webhook_id == webhook_id).order_by(AlertDelivery.id.desc())
@@ -902,15 +908,6 @@ def due_notifications(session: Session, now: datetime, *, limit: int) -> Sequenc
         .where(NotificationDelivery.status == "pending", NotificationDelivery.next_attempt_at <= now)
         .order_by(NotificationDelivery.next_attempt_at, NotificationDelivery.id)
         .limit(limit)
-    )
-    return session.scalars(stmt).all()
-
-
-def list_notifications(session: Session, subscription_id: int) -> Sequence[NotificationDelivery]:
-    stmt = (
-        select(NotificationDelivery)
-        .where(NotificationDelivery.subscription_id == subscription_id)
-        .order_by(NotificationDelivery.id)
     )
     return session.scalars(stmt).all()
 

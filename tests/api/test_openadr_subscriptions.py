@@ -82,10 +82,20 @@ def test_a_ven_is_notified_of_a_new_and_a_changed_event_with_its_token_at_least_
     first = client.post("/clear", json={"community_id": elm.id, **window}).json()
     receiver.stop()  # the callback is down when the notification is due
     assert _send(db_path) == 0
+    # what was sent and how it went, for the VEN (and the admin) to read: tried once, pending
+    notifications = f"{SUBS}/{sub['id']}/notifications"
+    (pending,) = client.get(notifications, token=ven).json()
+    assert pending["status"] == "pending" and pending["attempts"] == 1 and pending["last_error"]
+    assert (pending["operation"], pending["object_id"], pending["url"]) == ("POST", str(first["id"]), receiver.url)
+    assert "cb-secret" not in json.dumps(pending)  # the callback's bearer token is never shown
+    assert_problem(client.get(notifications, token=elm.tokens["b2"]), 403, "forbidden")
+    assert_problem(client.get(f"{SUBS}/999999/notifications"), 404, "not-found")
     receiver.start()
     assert _send(db_path) == 0  # not due until its backoff has passed
     now.advance(webhooks.backoff(1))
     assert _send(db_path) == 1
+    (done,) = client.get(notifications).json()
+    assert done["status"] == "delivered" and done["attempts"] == 2 and done["delivered_at"] is not None
     ((headers, body),) = receiver.seen
     assert headers["authorization"] == "Bearer cb-secret" and headers["content-type"] == "application/json"
     note = json.loads(body)

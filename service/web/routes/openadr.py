@@ -19,6 +19,7 @@ import service.domain.openadr as openadr
 import service.domain.reports as reports
 import service.domain.subscriptions as subscriptions
 from service.schemas import (
+    NotificationRead,
     OAuthToken,
     OAuthTokenError,
     OpenADRAuthServer,
@@ -218,6 +219,17 @@ async def update_subscription(
 ) -> OpenADRSubscription:
     hosts = caller.runtime.settings.webhook_hosts
     return await caller.write(lambda s, p: subscriptions.replace_subscription(s, p, subscription_id, body, hosts=hosts))
+
+
+@router.get(
+    "/subscriptions/{subscriptionID}/notifications",
+    summary="microclear's extension: what was sent to a subscription's callbacks and how it went, newest first",
+    responses={403: PROBLEM, 404: PROBLEM},
+)
+async def list_subscription_notifications(
+    subscription_id: SubscriptionID, caller: OpenADRCallerDep
+) -> list[NotificationRead]:
+    return await caller.read(lambda s, p: subscriptions.list_notifications(s, p, subscription_id))
 
 
 @router.delete(
