@@ -218,6 +218,16 @@ def parse_csv(
     return data
 
 
+#: a text cell that starts with one of these is a formula to a spreadsheet (OWASP, "CSV Injection")
+FORMULA_STARTS = ("=", "+", "-", "@")
+
+
+def spreadsheet_text(value: str) -> str:
+    """A text cell of a CSV answer (a name a member chose) as a spreadsheet shows it, never runs
+    it: one that starts like a formula gets a leading ``'`` (numbers are written as they are)."""
+    return "'" + value if value.startswith(FORMULA_STARTS) else value
+
+
 def csv_text(header: Sequence[str], rows: Iterable[Sequence[object]]) -> str:
     """Rows as ``text/csv`` (the service's CSV answers: the price curve, statements)."""
     out = io.StringIO()

@@ -59,7 +59,7 @@ from service.domain.communities import community_or_404
 from service.domain.inputs import iso_utc
 from service.domain.money import ZERO, amount, quantum
 from service.domain.runs import Firm, Period, firm_runs, period
-from service.domain.series import METERED, csv_text, resolve
+from service.domain.series import METERED, csv_text, resolve, spreadsheet_text
 from service.schemas import (
     GridRow,
     HouseholdTotal,
@@ -518,13 +518,15 @@ def statement(
 
 def statement_csv(s: StatementRead) -> str:
     """The statement's lines as CSV, interval by interval: ``start,end,line,agent_id,name,
-    price_<CUR>_per_kWh,energy_kWh,amount_<CUR>,run_id,local_start`` with ``line`` = ``trade``
+    price_<CUR>_per_kWh,energy_kWh,amount_<CUR>,run_id,local_start,household`` with ``line`` = ``trade``
     (energy: the trade) or ``imbalance`` (energy: metered − trade) or ``surplus_return`` (energy: its
     weight, kWh bought or 1); or (admin) ``grid_import`` / ``grid_export`` (energy: g_t / y_t).  One
     sign for every line, as the JSON's: an amount > 0 the community pays the line's party (the
     member; the grid: an import's amount is π_t g_t, its JSON ``import_cost``, an export's −ρ_t y_t),
     so the amounts sum to −balance.  ``local_start`` is the start in the community's time zone with
-    its UTC offset (two lines of a DST fold differ by it)."""
+    its UTC offset (two lines of a DST fold differ by it); ``household`` the agent's.  A name or a
+    household that starts like a spreadsheet formula (``=``, ``+``, ``-``, ``@``) is written with a
+    leading ``'`` (:func:`~service.domain.series.spreadsheet_text`)."""
     cur = s.currency
     zone = ZoneInfo(s.timezone)
     header = [
@@ -540,16 +542,32 @@ def statement_csv(s: StatementRead) -> str:
         "local_start",
         "household",
     ]
-    household: dict[object, str] = {s.agent_id: s.household or "" for s in s.totals}
+    household: dict[object, str] = {s.agent_id: spreadsheet_text(s.household or "") for s in s.totals}
     lines: list[tuple[datetime, datetime, int, list[object]]] = []
     for r in s.rows:
-        fields = ["trade", r.agent_id, r.name, repr(r.price), repr(r.trade_kwh), r.payment, r.run_id]
+        fields = ["trade", r.agent_id, spreadsheet_text(r.name), repr(r.price), repr(r.trade_kwh), r.payment, r.run_id]
         lines.append((r.start, r.end, 0, fields))
     for b in s.imbalance:
-        fields = ["imbalance", b.agent_id, b.name, repr(b.price), repr(b.deviation_kwh), b.amount, b.run_id]
+        fields = [
+            "imbalance",
+            b.agent_id,
+            spreadsheet_text(b.name),
+            repr(b.price),
+            repr(b.deviation_kwh),
+            b.amount,
+            b.run_id,
+        ]
         lines.append((b.start, b.end, 1, fields))
     for ret in s.returns:
-        fields = ["surplus_return", ret.agent_id, ret.name, "", repr(ret.weight), ret.amount, ret.run_id]
+        fields = [
+            "surplus_return",
+            ret.agent_id,
+            spreadsheet_text(ret.name),
+            "",
+            repr(ret.weight),
+            ret.amount,
+            ret.run_id,
+        ]
         lines.append((ret.start, ret.end, 2, fields))
     for g in s.grid:  # the grid's lines: amount > 0 the community pays the grid, as for a member
         bought = ["grid_import", "", "", repr(g.import_price), repr(g.import_kwh), g.import_cost, g.run_id]

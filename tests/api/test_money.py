@@ -4,6 +4,8 @@ the process clock is a manual one, so intervals end without waiting)."""
 
 from __future__ import annotations
 
+import csv
+import io
 from collections.abc import Iterable
 from datetime import timedelta
 from decimal import ROUND_HALF_EVEN, Decimal
@@ -370,3 +372,29 @@ def test_money_a_household_settles_as_one_member_with_its_agents_lines_beside(
     assert r.status_code == 200 and r.json()["household"] is None
     s = client.get(url, params=params).json()
     assert [h["agent_ids"] for h in s["households"] if h["household"] == "Lindenstr. 4"] == [[battery_id]]
+
+
+def test_money_a_name_that_looks_like_a_formula_is_text_in_the_statement_csv(
+    client: AppClient, now: clock.ManualClock
+) -> None:
+    """A member chooses its own name and household; a spreadsheet opening the admin's statement CSV
+    must show them, never evaluate them (OWASP's CSV injection): such a cell starts with ``'``,
+    the JSON keeps the name as registered, and the numbers (negative ones too) stay numbers."""
+    c = paper_community(client, start=T0.isoformat())
+    r = client.patch(
+        f"/communities/{c.id}/agents/{c.agents['b1']}",
+        json={"name": '=HYPERLINK("http://x.example","b1")', "household": "@SUM(A1:A9)"},
+    )
+    assert r.status_code == 200, r.text
+    _clear(client, c.id)
+    now.current = T0 + 6 * H
+    params = {"from": T0.isoformat(), "to": (T0 + 6 * H).isoformat()}
+    url = f"/communities/{c.id}/statements"
+    s = client.get(url, params=params).json()
+    assert '=HYPERLINK("http://x.example","b1")' in {t["name"] for t in s["totals"]}
+    rows = list(csv.DictReader(io.StringIO(client.get(url, params={**params, "format": "csv"}).text)))
+    mine = [r for r in rows if r["agent_id"] == str(c.agents["b1"])]
+    assert mine and {r["name"] for r in mine} == {'\'=HYPERLINK("http://x.example","b1")'}
+    assert {r["household"] for r in mine} == {"'@SUM(A1:A9)"}
+    assert any(r["amount_EUR"].startswith("-") for r in rows)  # amounts are written as they are
+    assert all(not r["name"].startswith(("=", "+", "-", "@")) for r in rows)
