@@ -143,7 +143,13 @@ def _register_building(session: Session, c: Community, body: AgentCreate) -> Age
     start, minutes = default_start(c), c.interval_minutes
     tracking["offset_start"] = iso_utc(start)
     a, token = _add_described(
-        session, c, body.name, derived, derived.q, building={"building": building_description(spec), **tracking}
+        session,
+        c,
+        body.name,
+        derived,
+        derived.q,
+        building={"building": building_description(spec), **tracking},
+        household=body.household,
     )
     if supply is not None:
         repo.add_forecast(session, a.id, supply, start_at=start, resolution_minutes=minutes)
@@ -164,15 +170,16 @@ def _register_device(session: Session, c: Community, body: AgentCreate, kind: st
     """A device agent (``kind``: battery, heat_pump or ev) from its description."""
     spec = getattr(body, kind).model_dump()
     derived = DERIVE[kind](body.name, spec, horizon=c.horizon, interval_minutes=c.interval_minutes)
-    a, token = _add_described(session, c, body.name, derived, derived.q, device={kind: spec})
+    a, token = _add_described(session, c, body.name, derived, derived.q, device={kind: spec}, household=body.household)
     return AgentCreated(**agent_read(session, a).model_dump(), token=token)
 
 
 def _add_described(
     session: Session, c: Community, name: str, derived: bridge.Dynamics, q: float, **description: Any
 ) -> tuple[Agent, str]:
-    """An agent registered from a description (``building=`` or ``device=``) with the matrices derived from it,
-    under the community's cap and a free name; the agent and its bearer token."""
+    """An agent registered from a description (``building=`` or ``device=``, and its ``household``)
+    with the matrices derived from it, under the community's cap and a free name; the agent and its
+    bearer token."""
     enforce_cap(c, q=q, Q=None)
     _name_free(session, c.id, name)
     token = new_token()
@@ -195,19 +202,6 @@ def register_agent(
     session: Session, p: Principal, community_id: int, body: AgentCreate, *, limits: Settings | None = None
 ) -> AgentCreated:
     """A new agent of the community (by the admin or the enrollment key), in its household if it names one."""
-    created = _register(session, p, community_id, body, limits=limits)
-    if body.household is None:
-        return created
-    a = repo.get_agent(session, community_id, created.id)
-    assert a is not None
-    a.household = body.household
-    repo.flush(session)
-    return created.model_copy(update={"household": body.household, "updated_at": a.updated_at})
-
-
-def _register(
-    session: Session, p: Principal, community_id: int, body: AgentCreate, *, limits: Settings | None
-) -> AgentCreated:
     require_enroller(p, community_id)
     c = active_community_or_404(session, community_id)
     if limits is not None:
@@ -243,6 +237,7 @@ def _register(
             x0=body.x0 or [],
             q=body.q,
             q_matrix=body.Q,
+            household=body.household,
             token_hash=hash_token(token),
         ),
     )
