@@ -107,6 +107,11 @@
   const above = (price, threshold) =>
     threshold !== null && threshold !== undefined && price > threshold * (1 + 1e-4) + 1e-9;
 
+  // a member's name in the money tables, with its household when it has one
+  function memberName(b) {
+    return b.household ? `${b.name} (${b.household})` : b.name;
+  }
+
   function cell(row, text, cls) {
     const td = document.createElement("td");
     td.textContent = text;
@@ -216,7 +221,7 @@
       $("money-run").dataset.runId = String(last.run_id);
       fill($("money-run-table").tBodies[0], last.buildings, (tr, b) => {
         tr.dataset.agent = b.name;
-        cell(tr, b.household ? `${b.name} (${b.household})` : b.name);
+        cell(tr, memberName(b));
         cell(tr, fmt(b.trade_kwh, 3));
         cell(tr, `${b.payment} ${cur}`, "payment").dataset.payment = b.payment;
       });
@@ -229,7 +234,7 @@
     $("money-today").textContent = `${when(day.start)} – ${when(day.end)}${day.unsettled_intervals ? `; ${day.unsettled_intervals} intervals not cleared yet` : ""}`;
     fill($("money-today-table").tBodies[0], day.buildings, (tr, b) => {
       tr.dataset.agent = b.name;
-      cell(tr, b.household ? `${b.name} (${b.household})` : b.name);
+      cell(tr, memberName(b));
       cell(tr, fmt(b.trade_kwh, 3));
       cell(tr, `${b.payment} ${cur}`);
       cell(tr, `${b.imbalance} ${cur}`);
