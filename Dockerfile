@@ -3,7 +3,8 @@
 #   docker run -p 8000:8000 -v microclear-data:/data -e MICROCLEAR_ADMIN_TOKEN=change-me microclear
 # On PostgreSQL with several API processes and workers: compose.yaml.
 
-# stage 1: the wheel (the migrations and the demo scenario are package data inside it)
+# stage 1: the wheels: microclear (the migrations and the demo scenario are package data inside
+# it) and microclear-client (the API's models), which it requires at its exact version
 FROM python:3.11-slim AS build
 
 ENV PIP_NO_CACHE_DIR=1 \
@@ -11,10 +12,11 @@ ENV PIP_NO_CACHE_DIR=1 \
 
 WORKDIR /src
 COPY pyproject.toml README.md ./
+COPY client ./client
 COPY solver ./solver
 COPY service ./service
 COPY migrations ./migrations
-RUN pip wheel --no-deps --wheel-dir /dist .
+RUN pip wheel --no-deps --wheel-dir /dist . ./client
 
 # stage 2: the service, installed from the wheel; no source tree in the image
 FROM python:3.11-slim
@@ -35,14 +37,15 @@ WORKDIR /app
 # dependencies first, at the versions the repository pins (requirements/constraints.txt): this
 # layer is rebuilt only when pyproject.toml or the pins change
 COPY pyproject.toml README.md requirements/constraints.txt /tmp/deps/
+COPY client/pyproject.toml client/README.md /tmp/deps/client/
 RUN cd /tmp/deps \
-    && mkdir -p solver service \
-    && touch solver/__init__.py service/__init__.py \
-    && pip install -c constraints.txt '.[postgres,fast,pv]' \
-    && pip uninstall -y microclear \
+    && mkdir -p solver service client/microclear_client \
+    && touch solver/__init__.py service/__init__.py client/microclear_client/__init__.py \
+    && pip install -c constraints.txt ./client '.[postgres,fast,pv]' \
+    && pip uninstall -y microclear microclear-client \
     && rm -rf /tmp/deps
 
-# then the wheel with the postgres, fast (numba) and pv (pvlib: the PV builder) extras; --no-index:
+# then the wheels (microclear-client found beside microclear's) with the postgres, fast (numba) and pv (pvlib: the PV builder) extras; --no-index:
 # every dependency comes from the layer above; the compiled kernels are compiled into NUMBA_CACHE_DIR here
 COPY --from=build /dist /tmp/dist
 RUN pip install --no-index --find-links /tmp/dist 'microclear[postgres,fast,pv]' \

@@ -9,7 +9,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 # before the tests, beside mypy: the bytecode, numba's kernel cache and one collection, which
 # every test process then loads instead of making its own (docs/testing.md)
-WARM_UP := $(BIN)/python -m compileall -q service solver migrations \
+WARM_UP := $(BIN)/python -m compileall -q service solver migrations client/microclear_client \
 	&& { $(BIN)/python -c "import solver; solver.warm_kernels()" & kernels=$$!; \
 	     $(BIN)/python -m pytest --collect-only -q >/dev/null; collected=$$?; wait $$kernels && exit $$collected; }
 # the files with tests marked serial (wall-clock bounds: run alone, after the parallel run)
@@ -24,24 +24,24 @@ LOCK := requirements/constraints.txt
 
 .PHONY: demo test test-fast coverage lint typecheck pytest bench bench-service bench-closed-loop bench-devices lock clean
 
-$(STAMP): pyproject.toml $(LOCK)
+$(STAMP): pyproject.toml client/pyproject.toml $(LOCK)
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
-	$(BIN)/python -m pip install --quiet --no-compile -c $(LOCK) -e '.[test]'
+	$(BIN)/python -m pip install --quiet --no-compile -c $(LOCK) -e ./client -e '.[test]'
 	touch $(STAMP)
 
-$(DEMO_STAMP): pyproject.toml $(LOCK)
+$(DEMO_STAMP): pyproject.toml client/pyproject.toml $(LOCK)
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
-	$(BIN)/python -m pip install --quiet -c $(LOCK) -e .
+	$(BIN)/python -m pip install --quiet -c $(LOCK) -e ./client -e .
 	touch $(DEMO_STAMP)
 
 # the newest versions pyproject.toml's ranges allow, resolved in a fresh venv, written to $(LOCK)
 lock:
 	rm -rf .lock-venv && $(PYTHON) -m venv .lock-venv
 	.lock-venv/bin/python -m pip install --quiet --upgrade pip
-	.lock-venv/bin/python -m pip install --quiet '.[test,postgres,fast]'
-	{ sed -n '/^#/p' $(LOCK); .lock-venv/bin/python -m pip freeze --exclude microclear; } > $(LOCK).new
+	.lock-venv/bin/python -m pip install --quiet ./client '.[test,postgres,fast]'
+	{ sed -n '/^#/p' $(LOCK); .lock-venv/bin/python -m pip freeze --exclude microclear --exclude microclear-client; } > $(LOCK).new
 	mv $(LOCK).new $(LOCK) && rm -rf .lock-venv
 
 # these write bytecode even where PYTHONDONTWRITEBYTECODE=1 (the warm-up's caches need it)
@@ -54,7 +54,7 @@ test: $(STAMP)
 	scripts/ensure-services.sh
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
-	($(WARM_UP)) & warming=$$!; $(BIN)/mypy solver service tests; typed=$$?; wait $$warming && exit $$typed
+	($(WARM_UP)) & warming=$$!; $(BIN)/mypy solver service client tests; typed=$$?; wait $$warming && exit $$typed
 	$(BIN)/python -m pytest -q -n $(PYTEST_WORKERS) --dist worksteal -m "not serial" --durations=20
 	$(BIN)/python -m pytest -q -m serial --durations=20 $(SERIAL_FILES)
 
@@ -62,7 +62,7 @@ test-fast: $(STAMP)
 	scripts/ensure-services.sh
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
-	($(WARM_UP)) & warming=$$!; $(BIN)/mypy solver service tests; typed=$$?; wait $$warming && exit $$typed
+	($(WARM_UP)) & warming=$$!; $(BIN)/mypy solver service client tests; typed=$$?; wait $$warming && exit $$typed
 	$(BIN)/python -m pytest -q -n $(PYTEST_WORKERS) --dist worksteal -m "not slow and not serial" --durations=20
 	$(BIN)/python -m pytest -q -m "serial and not slow" --durations=20 $(SERIAL_FILES)
 

@@ -41,9 +41,9 @@ from load import ROOT, start_server, stop_servers
 
 sys.path.insert(0, str(ROOT))
 
+from microclear_client.enums import ShapingMethod
 from service.bridge import Snapshot
 from service.config import Settings
-from service.enums import ShapingMethod
 
 TOKEN = "bench-service-admin"
 TICK = os.sysconf("SC_CLK_TCK")

@@ -1,4 +1,4 @@
-"""The import graph's rules: no circle in solver/, no upward import in service/.
+"""The import graph's rules: no circle in solver/, no upward import in service/, a client on its own.
 
     python scripts/import_graph.py [--root DIR]
 
@@ -9,7 +9,9 @@ checks, printing one line per breach and exiting 1 if there is any:
   and no function imports a solver module, except the ones that load an optional dependency
   on first use (:data:`OPTIONAL`: numba's kernels, the cvxpy reference);
 * service/: no module imports one of a higher layer (:data:`LAYERS`, lowest first; a module
-  may import its own layer and any lower one), at module level or inside a function.
+  may import its own layer and any lower one), at module level or inside a function;
+* client/microclear_client/ (its own distribution): its modules import the standard library,
+  :data:`CLIENT_DEPENDENCIES` and each other only (never ``service``, ``solver`` or numpy).
 """
 
 from __future__ import annotations
@@ -30,7 +32,6 @@ OPTIONAL = frozenset(
 LAYERS: tuple[tuple[str, ...], ...] = (
     (
         "service",
-        "service.enums",
         "service.problems",
         "service.clock",
         "service.bulk",
@@ -39,7 +40,6 @@ LAYERS: tuple[tuple[str, ...], ...] = (
         "service.config",
     ),
     ("service.bridge",),
-    ("service.schemas",),
     ("service.store", "service.sandbox", "service.kernels"),
     ("service.domain",),
     ("service.worker",),
@@ -47,6 +47,9 @@ LAYERS: tuple[tuple[str, ...], ...] = (
     ("service.app",),
     ("service.cli", "service.client"),
 )
+
+#: what the client distribution installs (client/pyproject.toml) and so may import
+CLIENT_DEPENDENCIES = frozenset({"httpx", "pydantic", "pydantic_core", "iso4217"})
 
 
 @dataclass(frozen=True)
@@ -173,7 +176,25 @@ def breaches(root: Path) -> list[str]:
             out.append(f"service: {imp.importer} is in no layer (scripts/import_graph.py LAYERS)")
         elif theirs is not None and theirs > mine:
             out.append(f"service: {imp.importer} imports {imp.target} from a higher layer (line {imp.line})")
+    out.extend(client_breaches(root))
     return sorted(set(out))
+
+
+def client_breaches(root: Path) -> Iterator[str]:
+    """Every import in client/microclear_client of a module its distribution does not install."""
+    allowed = CLIENT_DEPENDENCIES | sys.stdlib_module_names | {"microclear_client"}
+    for path in sorted((root / "client" / "microclear_client").rglob("*.py")):
+        name = ".".join(path.relative_to(root / "client").with_suffix("").parts)
+        for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"), filename=str(path))):
+            if isinstance(node, ast.Import):
+                tops = [a.name.split(".")[0] for a in node.names]
+            elif isinstance(node, ast.ImportFrom) and not node.level and node.module:
+                tops = [node.module.split(".")[0]]
+            else:
+                continue
+            for top in tops:
+                if top not in allowed and top != "__future__":
+                    yield f"client: {name} imports {top}, which microclear-client does not install (line {node.lineno})"
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -184,7 +205,7 @@ def main(argv: list[str] | None = None) -> int:
     for line in found:
         print(line)
     if not found:
-        print("import graph: no circle in solver/, no upward import in service/")
+        print("import graph: no circle in solver/, no upward import in service/, the client on its own")
     return 1 if found else 0
 
 

@@ -1,6 +1,6 @@
-"""Write the sync client, service/client/_sync.py, from the async one, service/client/_async.py.
+"""Write the sync client, client/microclear_client/_sync.py, from the async one, client/microclear_client/_async.py.
 
-    .venv/bin/python scripts/unasync.py            # write service/client/_sync.py
+    .venv/bin/python scripts/unasync.py            # write client/microclear_client/_sync.py
     .venv/bin/python scripts/unasync.py --check    # exit 1 if it is not what this script writes
 
 The two clients differ only mechanically (``async``/``await``, httpx's ``AsyncClient`` and its
@@ -20,8 +20,8 @@ import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
-SOURCE = ROOT / "service" / "client" / "_async.py"
-TARGET = ROOT / "service" / "client" / "_sync.py"
+SOURCE = ROOT / "client" / "microclear_client" / "_async.py"
+TARGET = ROOT / "client" / "microclear_client" / "_sync.py"
 
 HEADER = "# Generated from _async.py by scripts/unasync.py — do not edit\n"
 

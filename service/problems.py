@@ -11,8 +11,8 @@ from __future__ import annotations
 from collections.abc import Mapping
 from typing import Any
 
-PROBLEM_BASE = "https://microclear.dev/problems/"
-MEDIA_TYPE = "application/problem+json"
+from microclear_client.problems import MEDIA_TYPE as MEDIA_TYPE
+from microclear_client.problems import PROBLEM_BASE as PROBLEM_BASE
 
 #: slug → title.  The slugs are part of the API: a rename is a breaking change, listed in CHANGELOG.md.
 TYPES: dict[str, str] = {

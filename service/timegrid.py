@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import functools
 import re
-import zoneinfo
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
 from datetime import UTC, date, datetime, time, timedelta
@@ -25,7 +24,20 @@ from enum import StrEnum
 from typing import Protocol, TypeVar
 from zoneinfo import ZoneInfo
 
-import iso4217
+from microclear_client.units import (
+    DAY,
+    GridError,
+    check_currency,
+    check_timezone,
+    duration_text,
+    format_duration,
+    format_resolution,
+    minor_unit,
+    parse_duration,
+    parse_minutes,
+    parse_resolution,
+    positive_duration,
+)
 
 __all__ = [
     "Action",
@@ -57,41 +69,15 @@ __all__ = [
     "resolve_local",
 ]
 
-DAY = timedelta(days=1)
 _MINUTE = timedelta(minutes=1)
 _MICROSECOND = timedelta(microseconds=1)
 _T = TypeVar("_T")
-_DURATION = re.compile(r"PT(?:([0-9]{1,6})H)?(?:([0-9]{1,6})M)?", re.ASCII)
-#: Names zoneinfo finds that are not IANA zones to run a community in.
-_NOT_ZONES = frozenset({"localtime", "posixrules", "Factory"})
-
-
-class GridError(ValueError):
-    """A time, duration, currency, zone or schedule refused: ``rule`` is a slug, ``field`` the argument.
-
-    Rules: ``naive``, ``off_grid``, ``resolution``, ``range``, ``count``, ``currency``, ``timezone``,
-    ``schedule``.
-    """
-
-    def __init__(self, message: str, *, rule: str, field: str) -> None:
-        super().__init__(message)
-        self.rule = rule
-        self.field = field
 
 
 def _iso(value: datetime) -> str:
     """ISO 8601 as given, with ``Z`` for a zero offset."""
     text = value.isoformat()
     return text[:-6] + "Z" if text.endswith("+00:00") else text
-
-
-def _duration(td: timedelta) -> str:
-    """Any positive duration as ISO 8601 hours, minutes and seconds (for messages and formatting)."""
-    hours, rest = divmod(td, timedelta(hours=1))
-    minutes, rest = divmod(rest, _MINUTE)
-    seconds = f"{rest.total_seconds():g}S" if rest else ""
-    text = (f"{hours}H" if hours else "") + (f"{minutes}M" if minutes else "") + seconds
-    return "PT" + (text or "0S")
 
 
 def _utc(value: datetime, field: str) -> datetime:
@@ -105,136 +91,12 @@ def _utc(value: datetime, field: str) -> datetime:
     return value.astimezone(UTC)
 
 
-def _positive(td: timedelta, field: str) -> timedelta:
-    if td <= timedelta(0):
-        raise GridError(f"{field} = {td} must be a positive duration", rule="resolution", field=field)
-    return td
-
-
-# --- durations ---------------------------------------------------------------------------------
-
-
-def _parse_minutes(text: str, field: str, *, divides_day: bool) -> timedelta:
-    """A positive whole number of minutes written ``PTnH``, ``PTnM`` or ``PTnHnM``."""
-    match = _DURATION.fullmatch(text)
-    if match is None or match.groups() == (None, None):
-        raise GridError(
-            f"{field} = {text!r} is not an ISO 8601 duration in hours and minutes such as PT15M, PT1H or PT1H30M"
-            " (days and seconds are not accepted: a local day lasts 23 to 25 hours)",
-            rule="resolution",
-            field=field,
-        )
-    hours, minutes = (int(g or 0) for g in match.groups())
-    td = timedelta(hours=hours, minutes=minutes)
-    if not td:
-        raise GridError(
-            f"{field} = {text} is zero; give a positive duration such as PT15M", rule="resolution", field=field
-        )
-    if divides_day and DAY % td:
-        raise GridError(
-            f"{field} = {text} does not divide 24 hours into whole intervals; use e.g. PT5M, PT15M, PT30M or PT1H",
-            rule="resolution",
-            field=field,
-        )
-    return td
-
-
-def parse_resolution(text: str, *, field: str = "resolution") -> timedelta:
-    """The interval length written in ISO 8601 as ``PTnM``, ``PTnH`` or ``PTnHnM``.
-
-    It must be at least one minute, whole minutes, and divide 24 hours (PT7M does not). Day,
-    week and second designators, signs and fractions are refused.
-    """
-    return _parse_minutes(text, field, divides_day=True)
-
-
-def parse_duration(text: str, *, field: str, at_most: timedelta) -> timedelta:
-    """A positive duration written in ISO 8601 hours and minutes (``PT6H``, ``PT90M``, ``PT1H30M``),
-    at most ``at_most``; days, seconds, signs and fractions are refused, naming ``field``."""
-    td = _parse_minutes(text, field, divides_day=False)
-    if td > at_most:
-        raise GridError(
-            f"{field} = {text} is longer than {_duration(at_most)}, the most it may be", rule="range", field=field
-        )
-    return td
-
-
-def format_duration(td: timedelta) -> str:
-    """A non-negative duration as ISO 8601 hours, minutes and seconds (``PT18H``, ``PT45M``, ``PT0S``)."""
-    if td < timedelta(0):
-        raise GridError(f"duration {td} is negative", rule="range", field="duration")
-    return _duration(td)
-
-
-def format_resolution(td: timedelta) -> str:
-    """The canonical ISO 8601 text of a resolution (``PT15M``, ``PT1H``, ``PT1H30M``); inverse of `parse_resolution`."""
-    _positive(td, "resolution")
-    if td % _MINUTE or DAY % td:
-        raise GridError(
-            f"resolution = {_duration(td)} is not whole minutes dividing 24 hours",
-            rule="resolution",
-            field="resolution",
-        )
-    return _duration(td)
-
-
-# --- currencies and zones ----------------------------------------------------------------------
-
-
-def check_currency(code: str, *, field: str = "currency") -> str:
-    """``code`` if it is an active ISO 4217 alphabetic currency code in capitals that has a minor unit.
-
-    Fund, metal and testing codes (XAU, XDR, XTS, XXX...) have no minor unit and are refused.
-    """
-    shaped = len(code) == 3 and code.isascii() and code.isalpha()
-    try:
-        currency = iso4217.Currency(code.upper()) if shaped else None
-    except ValueError:
-        currency = None
-    if currency is None:
-        raise GridError(
-            f"{field} = {code!r} is not an ISO 4217 currency code; give three capital letters such as EUR, USD or JPY",
-            rule="currency",
-            field=field,
-        )
-    if code != currency.code:
-        raise GridError(f"{field} = {code!r}: write it in capitals, {currency.code!r}", rule="currency", field=field)
-    if currency.exponent is None:
-        raise GridError(
-            f"{field} = {code!r} ({currency.currency_name}) has no minor unit; it is not a currency to settle in",
-            rule="currency",
-            field=field,
-        )
-    return code
-
-
-def minor_unit(code: str) -> int:
-    """The number of decimals of ``code``'s minor unit (2 for EUR, 0 for JPY, 3 for KWD)."""
-    exponent = iso4217.Currency(check_currency(code)).exponent
-    assert exponent is not None  # check_currency refuses codes without one
-    return exponent
-
-
-@functools.cache
-def _zone_names() -> frozenset[str]:
-    return frozenset(zoneinfo.available_timezones()) - _NOT_ZONES
-
-
-def check_timezone(name: str, *, field: str = "timezone") -> ZoneInfo:
-    """The IANA zone ``name`` (such as ``Europe/Berlin``); unknown names are refused."""
-    if name not in _zone_names():
-        near = sorted(n for n in _zone_names() if n.lower() == name.lower())
-        hint = f"did you mean {near[0]!r}?" if near else "give an IANA name such as 'Europe/Berlin'"
-        raise GridError(f"{field} = {name!r} is not an IANA time zone; {hint}", rule="timezone", field=field)
-    return ZoneInfo(name)
-
-
 # --- grids -------------------------------------------------------------------------------------
 
 
 def floor_to_grid(ts: datetime, origin: datetime, resolution: timedelta) -> datetime:
     """The start (UTC) of the grid interval that contains ``ts``: the last grid time at or before it."""
-    start, step = _utc(origin, "origin"), _positive(resolution, "resolution")
+    start, step = _utc(origin, "origin"), positive_duration(resolution, "resolution")
     return start + (_utc(ts, "ts") - start) // step * step
 
 
@@ -250,7 +112,7 @@ def require_on_grid(ts: datetime, origin: datetime, resolution: timedelta, *, fi
     if below != utc:
         zone = ts.tzinfo
         raise GridError(
-            f"{field} = {_iso(ts)} is not on the grid of {_duration(resolution)} intervals from"
+            f"{field} = {_iso(ts)} is not on the grid of {duration_text(resolution)} intervals from"
             f" {_iso(origin)}; the nearest grid times are {_iso(below.astimezone(zone))}"
             f" and {_iso((below + resolution).astimezone(zone))}",
             rule="off_grid",
@@ -269,7 +131,7 @@ def first_off_grid(timestamps: Iterable[datetime], origin: datetime, resolution:
 
 def interval_starts(start: datetime, count: int, resolution: timedelta) -> list[datetime]:
     """The ``count`` interval starts ``start + k·resolution`` (k = 0 … count − 1), in UTC."""
-    first, step = _utc(start, "start"), _positive(resolution, "resolution")
+    first, step = _utc(start, "start"), positive_duration(resolution, "resolution")
     if count < 0:
         raise GridError(f"count = {count} must be zero or more", rule="count", field="count")
     return [first + k * step for k in range(count)]
@@ -326,11 +188,11 @@ def local_day_intervals(day: date, tz: ZoneInfo, resolution: timedelta) -> int:
     A day that is not a whole number of intervals (23 h 30 min on Lord Howe Island at PT1H) is refused.
     """
     start, end = local_day(day, tz)
-    count, rest = divmod(end - start, _positive(resolution, "resolution"))
+    count, rest = divmod(end - start, positive_duration(resolution, "resolution"))
     if rest:
         raise GridError(
-            f"the local day {day} in {tz.key} lasts {_duration(end - start)}, not a whole number of"
-            f" {_duration(resolution)} intervals",
+            f"the local day {day} in {tz.key} lasts {duration_text(end - start)}, not a whole number of"
+            f" {duration_text(resolution)} intervals",
             rule="resolution",
             field="resolution",
         )
@@ -424,7 +286,7 @@ class Rolling:
 
     def __post_init__(self) -> None:
         for name in ("every", "lead", "window"):
-            _positive(getattr(self, name), name)
+            positive_duration(getattr(self, name), name)
         object.__setattr__(self, "origin", _utc(self.origin, "origin"))
 
     @property
@@ -510,8 +372,8 @@ def parse_schedule(spec: Mapping[str, object], *, tz: ZoneInfo) -> DayAhead | Ro
     if kind == "rolling":
         return Rolling(
             every=_field(spec, "every", functools.partial(parse_resolution, field="every"), "a resolution"),
-            lead=_field(spec, "lead", lambda t: _parse_minutes(t, "lead", divides_day=False), "a duration"),
-            window=_field(spec, "window", lambda t: _parse_minutes(t, "window", divides_day=False), "a duration"),
+            lead=_field(spec, "lead", lambda t: parse_minutes(t, "lead", divides_day=False), "a duration"),
+            window=_field(spec, "window", lambda t: parse_minutes(t, "window", divides_day=False), "a duration"),
             origin=_field(
                 spec, "origin", datetime.fromisoformat, "an ISO 8601 datetime such as '2026-01-01T00:00:00Z'"
             ),

@@ -36,11 +36,11 @@ import service.domain.progress as progress
 import service.sandbox as sandbox
 import service.store.queue as queue
 import solver
+from microclear_client.enums import JobKind, JobStatus
 from service.bridge import JobCancelledError
 from service.config import Settings
 from service.domain.compute import JobContext, compute_in_child, forward_events
 from service.domain.handlers import HANDLERS, Finished, JobHandler
-from service.enums import JobKind, JobStatus
 from service.problems import ProblemError
 from service.store.db import SessionFactory, unit_of_work
 

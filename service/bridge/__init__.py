@@ -13,7 +13,10 @@ service values become ``solver`` objects (and solver errors become HTTP problems
   A run stores one from submission on (queued, running, failed or succeeded alike), so
   ``GET /clearings/{id}/snapshot`` has one schema; ``to_market()`` / ``solve()`` replay it.
 * :class:`ClearingOutcome` / :class:`ShapingOutcome` — what a job records, built from the
-  solver's ``ClearingResult`` / ``ShapingResult`` by ``from_result``.
+  solver's ``ClearingResult`` / ``ShapingResult`` by ``ClearingOutcome.from_result`` and
+  :func:`shaping_outcome`.  The models a client reads back (``AgentResult``,
+  ``ShapingOutcome`` and its parts) are the client's own (``microclear_client.models.results``),
+  so the wire models load without numpy.
 
 Names: ``price_threshold`` is λ† (currency/kWh); ``delta_max`` and ``shaping_cap`` are
 about δ_max (the units of q); ``q_norm_*`` is always ‖Q_i‖₂ (= q for Q = q·I).
@@ -22,17 +25,19 @@ Prices: ``ClearingOutcome.prices[t]`` is λ*_t ≥ 0, the multiplier of Σ_i h_i
 in currency per kWh (the solver's sign convention, unchanged).
 """
 
-from service.bridge._common import (
-    PACKAGES,
+from microclear_client.models.results import (
     SCHEMA_VERSION,
     UNREACHABLE,
-    Matrix,
-    ProgressFn,
+    AgentResult,
+    BisectionOptions,
+    ShapingOutcome,
+    ShapingVerification,
     Unreachable,
+    VerifiedPoints,
     canonical_json,
-    q_norm,
     sha256_of,
 )
+from service.bridge._common import PACKAGES, Matrix, ProgressFn, q_norm
 from service.bridge.agents import (
     DerivedBuilding,
     derive_battery,
@@ -56,17 +61,13 @@ from service.bridge.inputs import (
     heat_pump_tracking,
 )
 from service.bridge.outcomes import (
-    AgentResult,
-    BisectionOptions,
     CertificateVerdict,
     ClearingOutcome,
     GridOutcome,
     OverThresholdInterval,
-    ShapingOutcome,
-    ShapingVerification,
     SolverReport,
-    VerifiedPoints,
     problem_uncertified,
+    shaping_outcome,
 )
 from service.bridge.payloads import ClearPayload, DeltaMaxPayload
 from service.bridge.snapshot import ShapingCap, Snapshot, SolvedPreference, package_versions, require_optimal
@@ -117,5 +118,6 @@ __all__ = [
     "q_norm",
     "require_optimal",
     "sha256_of",
+    "shaping_outcome",
     "validate_agent",
 ]

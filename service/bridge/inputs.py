@@ -10,9 +10,11 @@ import numpy as np
 from pydantic import Field
 
 import solver
-from service.bridge._common import Matrix, ProgressFn, _Frozen, q_norm, sha256_of
+from microclear_client.enums import ShapingMethod
+from microclear_client.models.results import Frozen as _Frozen
+from microclear_client.models.results import sha256_of
+from service.bridge._common import Matrix, ProgressFn, q_norm
 from service.bridge.errors import JobCancelledError, problem_from_solver_error
-from service.enums import ShapingMethod
 from service.problems import ProblemError
 
 

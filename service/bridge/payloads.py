@@ -6,9 +6,10 @@ from typing import Literal
 
 from pydantic import Field
 
-from service.bridge._common import SCHEMA_VERSION, UNREACHABLE, Unreachable, _Frozen
+from microclear_client.enums import ShapingMethod
+from microclear_client.models.results import SCHEMA_VERSION, UNREACHABLE, Unreachable
+from microclear_client.models.results import Frozen as _Frozen
 from service.bridge.inputs import JobInputs
-from service.enums import ShapingMethod
 
 
 class ClearPayload(_Frozen):

@@ -11,18 +11,11 @@ import numpy as np
 from pydantic import Field
 
 import solver
-from service.bridge._common import (
-    PACKAGES,
-    SCHEMA_VERSION,
-    UNREACHABLE,
-    Matrix,
-    Unreachable,
-    _Frozen,
-    q_norm,
-    sha256_of,
-)
+from microclear_client.enums import ShapingMethod
+from microclear_client.models.results import SCHEMA_VERSION, UNREACHABLE, Unreachable, sha256_of
+from microclear_client.models.results import Frozen as _Frozen
+from service.bridge._common import PACKAGES, Matrix, q_norm
 from service.bridge.inputs import AgentInput, JobInputs
-from service.enums import ShapingMethod
 
 
 class ShapingCap(_Frozen):

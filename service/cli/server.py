@@ -350,8 +350,8 @@ def load_demo(settings: Settings, example: Traversable = EXAMPLE) -> tuple[int, 
     import service.domain.communities as communities
     import service.domain.uploads as uploads
     import service.store.repository as repo
+    from microclear_client.models import AgentCreate, CommunityCreate, ForecastPut
     from service.domain.auth import Principal
-    from service.schemas import AgentCreate, CommunityCreate, ForecastPut
     from service.store.db import make_engine, make_session_factory, unit_of_work
 
     scenario = json.loads(example.read_text(encoding="utf-8"))

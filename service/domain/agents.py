@@ -18,12 +18,7 @@ import service.bridge as bridge
 import service.domain.series as series
 import service.store.repository as repo
 import solver
-from service.config import Settings
-from service.domain.auth import Principal, hash_token, new_token, require_admin, require_enroller, require_self
-from service.domain.communities import active_community_or_404, community_or_404
-from service.domain.inputs import agent_fields, agent_input, default_start, iso_utc
-from service.problems import ProblemError, limit_exceeded, not_found
-from service.schemas import (
+from microclear_client.models import (
     AgentChangeRead,
     AgentCreate,
     AgentCreated,
@@ -35,6 +30,11 @@ from service.schemas import (
     HeatPumpSpec,
     TokenIssued,
 )
+from service.config import Settings
+from service.domain.auth import Principal, hash_token, new_token, require_admin, require_enroller, require_self
+from service.domain.communities import active_community_or_404, community_or_404
+from service.domain.inputs import agent_fields, agent_input, default_start, iso_utc
+from service.problems import ProblemError, limit_exceeded, not_found
 from service.store.models import Agent, Community
 
 # --- the shaping cap and agents' fields ------------------------------------------------

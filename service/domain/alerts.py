@@ -33,14 +33,14 @@ from typing import Any, get_args
 from sqlalchemy.orm import Session
 
 import service.store.repository as repo
+from microclear_client.models import AlertKind, AlertRead
 from service.bridge import ClearingOutcome, Snapshot
 from service.domain import webhooks
 from service.domain.auth import Principal, require_admin
 from service.problems import not_found
-from service.schemas import AlertKind, AlertRead
 from service.store.models import Alert, ClearingRun, Community, ScheduleSlot, utcnow
 
-#: every kind of alert, as the API names them (service.schemas.AlertKind)
+#: every kind of alert, as the API names them (microclear_client.models.AlertKind)
 KINDS: tuple[str, ...] = get_args(AlertKind)
 #: a limit counts as binding within this relative margin
 BINDING_RTOL = 1e-9

@@ -16,12 +16,8 @@ from sqlalchemy.orm import Session
 
 import service.store.repository as repo
 import service.timegrid as timegrid
-from service.config import Settings
-from service.domain.auth import Principal, hash_token, new_token, require_admin, require_member
-from service.domain.inputs import cap_is_stale, iso_utc, lookahead_intervals
-from service.enums import ShapingMethod
-from service.problems import ProblemError, limit_exceeded, not_found
-from service.schemas import (
+from microclear_client.enums import ShapingMethod
+from microclear_client.models import (
     CommunityChangeRead,
     CommunityCreate,
     CommunityCreated,
@@ -30,6 +26,10 @@ from service.schemas import (
     EnrollmentKeyIssued,
     ShapingCapRead,
 )
+from service.config import Settings
+from service.domain.auth import Principal, hash_token, new_token, require_admin, require_member
+from service.domain.inputs import cap_is_stale, iso_utc, lookahead_intervals
+from service.problems import ProblemError, limit_exceeded, not_found
 from service.store.models import Community, utcnow
 
 

@@ -17,6 +17,8 @@ from typing import TYPE_CHECKING, Any
 
 import service.clock as clock
 import solver
+from microclear_client.enums import JobKind, JobStatus, ShapingMethod
+from microclear_client.models import ReplayRead
 from service.bridge import (
     BisectionOptions,
     ClearingOutcome,
@@ -29,13 +31,12 @@ from service.bridge import (
     Unreachable,
     problem_from_solver_error,
     problem_uncertified,
+    shaping_outcome,
 )
 from service.config import Settings
 from service.domain import runread
-from service.enums import JobKind, JobStatus, ShapingMethod
 from service.problems import ProblemError
 from service.sandbox import Emit
-from service.schemas import ReplayRead
 
 if TYPE_CHECKING:
     from service.store.models import ClearingRun
@@ -132,7 +133,7 @@ def compute_cap(
         unreachable=unreachable,
     )
     ctx.iterations(JobKind.DELTA_MAX, result.iterations)
-    return ShapingOutcome.from_result(result, options, inputs)
+    return shaping_outcome(result, options, inputs)
 
 
 # --- clear -----------------------------------------------------------------------------

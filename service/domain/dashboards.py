@@ -24,11 +24,8 @@ import service.domain.settlement as settlement
 import service.domain.uploads as uploads
 import service.store.repository as repo
 import service.timegrid as timegrid
-from service.bridge import q_norm
-from service.domain.auth import Principal, can_see_agent, require_member
-from service.enums import JobStatus
-from service.problems import ProblemError
-from service.schemas import (
+from microclear_client.enums import JobStatus
+from microclear_client.models import (
     BuildingMoney,
     DashboardAgent,
     DashboardMoney,
@@ -40,7 +37,10 @@ from service.schemas import (
     RunSummary,
     Viewer,
 )
-from service.schemas.agents import AgentKind
+from microclear_client.models.agents import AgentKind
+from service.bridge import q_norm
+from service.domain.auth import Principal, can_see_agent, require_member
+from service.problems import ProblemError
 from service.store.models import Community, utcnow
 
 #: an agent's device description's key → its kind on the dashboard

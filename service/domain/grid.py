@@ -21,11 +21,11 @@ from sqlalchemy.orm import Session
 import service.domain.series as series
 import service.store.repository as repo
 import service.timegrid as timegrid
+from microclear_client.models import TariffPut, TariffQuantity, TariffRead
 from service.domain.auth import Principal, require_admin, require_member
 from service.domain.communities import community_or_404
 from service.domain.inputs import PRICES, export_above_import, first_export_above_import, tariff_over
 from service.problems import ProblemError
-from service.schemas import TariffPut, TariffQuantity, TariffRead
 from service.store.models import Tariff, utcnow
 
 QUANTITIES: tuple[str, ...] = get_args(TariffQuantity)

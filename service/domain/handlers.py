@@ -1,4 +1,4 @@
-"""The job handlers: one per :class:`~service.enums.JobKind`, each in three steps.
+"""The job handlers: one per :class:`~microclear_client.enums.JobKind`, each in three steps.
 
 ``prepare(session, job)``  in the transaction that claimed the job: read plain values (and
                            mark a clearing run running); no ORM object leaves it.
@@ -22,6 +22,7 @@ from sqlalchemy.orm import Session
 
 import service.store.queue as queue
 import service.store.repository as repo
+from microclear_client.enums import JobKind, JobStatus
 from service.bridge import (
     ClearPayload,
     DeltaMaxPayload,
@@ -44,7 +45,6 @@ from service.domain.compute import (
     forward_events,
 )
 from service.domain.inputs import default_start, shaping_cap
-from service.enums import JobKind, JobStatus
 from service.problems import ProblemError
 from service.store.db import EncodedJSON
 from service.store.models import ClearingRun, Job, ShapingRecord, utcnow

@@ -35,6 +35,7 @@ from sqlalchemy.orm import Session
 
 import service.store.repository as repo
 import solver
+from microclear_client.enums import ShapingMethod
 from service import timegrid
 from service.bridge import (
     AgentInput,
@@ -49,7 +50,6 @@ from service.bridge import (
 from service.bulk import acyclic
 from service.domain.recent import Recent
 from service.domain.series import AMBIENT, BASE_LOAD, PV, hold_last, resolve
-from service.enums import ShapingMethod
 from service.problems import ProblemError
 from service.store.models import Agent, AgentState, ClearingRun, Community, EvSession, Forecast, Tariff, utcnow
 

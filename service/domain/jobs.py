@@ -9,10 +9,10 @@ from sqlalchemy.orm import Session
 
 import service.store.queue as queue
 import service.store.repository as repo
+from microclear_client.enums import JobKind
+from microclear_client.models import JobRead
 from service.domain.auth import Principal, require_admin
-from service.enums import JobKind
 from service.problems import ProblemError, forbidden, not_found
-from service.schemas import JobRead
 from service.store.models import Job
 
 

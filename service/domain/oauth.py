@@ -24,10 +24,10 @@ from urllib.parse import parse_qsl, unquote_plus
 from sqlalchemy.orm import Session
 
 import service.store.repository as repo
+from microclear_client.models import OAuthToken, VenClientIssued
 from service.domain.agents import agent_or_404
 from service.domain.auth import Principal, hash_token, new_token, require_self
 from service.problems import PROBLEM_BASE, ProblemError
-from service.schemas import OAuthToken, VenClientIssued
 from service.store.db import SessionFactory, unit_of_work
 from service.store.models import utcnow
 

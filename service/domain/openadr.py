@@ -21,11 +21,7 @@ from sqlalchemy.orm import Session
 
 import service.store.repository as repo
 import service.timegrid as timegrid
-from service.domain.auth import Principal, require_member
-from service.domain.communities import community_or_404
-from service.domain.runs import Period, firm_runs
-from service.problems import forbidden, not_found
-from service.schemas import (
+from microclear_client.models import (
     OpenADREvent,
     OpenADRInterval,
     OpenADRIntervalPeriod,
@@ -33,6 +29,10 @@ from service.schemas import (
     OpenADRProgram,
     OpenADRValuesMap,
 )
+from service.domain.auth import Principal, require_member
+from service.domain.communities import community_or_404
+from service.domain.runs import Period, firm_runs
+from service.problems import forbidden, not_found
 from service.store.models import Community
 
 #: the specification's largest page (``limit`` ≤ 50)

@@ -13,9 +13,9 @@ from sqlalchemy import inspect
 from sqlalchemy.orm import Session
 
 import service.store.repository as repo
+from microclear_client.enums import JobStatus
 from service.bridge import ClearingOutcome
 from service.bulk import acyclic
-from service.enums import JobStatus
 from service.store.models import ClearingRun
 
 

@@ -22,11 +22,11 @@ import numpy as np
 from sqlalchemy.orm import Session
 
 import service.timegrid as timegrid
+from microclear_client.models import ForecastPut, ForecastRead, PVForecastBuild, PVSystem, WeatherSeries
 from service.config import Settings
 from service.domain import uploads
 from service.domain.auth import Principal
 from service.problems import ProblemError
-from service.schemas import ForecastPut, ForecastRead, PVForecastBuild, PVSystem, WeatherSeries
 
 #: the ground's reflectance seen by tilted modules (a common default: grass, concrete)
 ALBEDO = 0.2

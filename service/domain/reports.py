@@ -26,13 +26,13 @@ from sqlalchemy.orm import Session
 
 import service.store.repository as repo
 import service.timegrid as timegrid
+from microclear_client.models import MeteredPut, OpenADRReport, OpenADRReportWrite
+from microclear_client.models.openadr import OpenADRReportResource
 from service.config import Settings
 from service.domain import uploads
 from service.domain.auth import Principal
 from service.domain.openadr import decimal_id, get_event
 from service.problems import ProblemError, forbidden, not_found
-from service.schemas import MeteredPut, OpenADRReport, OpenADRReportWrite
-from service.schemas.openadr import OpenADRReportResource
 from service.store.models import VenReport, utcnow
 
 #: the payload type read, and the units it is read in (the only one, and the default)

@@ -1,4 +1,4 @@
-"""A clearing run as its readers see it (:class:`~service.schemas.RunRead`), from the run's row,
+"""A clearing run as its readers see it (:class:`~microclear_client.models.RunRead`), from the run's row,
 its snapshot and its outcome: plain values in, no session and no ORM, so that the solve process
 builds a finished run's summary (:func:`summary_document`) and the API reads the rest.
 
@@ -12,11 +12,7 @@ from datetime import datetime, timedelta
 from typing import Any, Protocol
 
 import service.timegrid as timegrid
-from service.bridge import AgentResult, ClearingOutcome, Snapshot
-from service.bulk import acyclic
-from service.domain.money import RunMoney, run_money
-from service.domain.principal import Principal, can_see_solved
-from service.schemas import (
+from microclear_client.models import (
     AgentSchedule,
     CappedAgent,
     IntervalPrice,
@@ -29,10 +25,14 @@ from service.schemas import (
     SessionOutcome,
     ShapingCapApplied,
 )
+from service.bridge import AgentResult, ClearingOutcome, Snapshot
+from service.bulk import acyclic
+from service.domain.money import RunMoney, run_money
+from service.domain.principal import Principal, can_see_solved
 
 
 class RunRow(Protocol):
-    """The columns of a run's row that :class:`~service.schemas.RunRead` reads (``from_attributes``)."""
+    """The columns of a run's row that :class:`~microclear_client.models.RunRead` reads (``from_attributes``)."""
 
     @property
     def id(self) -> int: ...

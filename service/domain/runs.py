@@ -19,6 +19,14 @@ from sqlalchemy.orm import Session
 import service.store.queue as queue
 import service.store.repository as repo
 import service.timegrid as timegrid
+from microclear_client.enums import JobKind, JobStatus
+from microclear_client.models import (
+    CappedAgent,
+    ClearRequest,
+    CurvePoint,
+    PriceCurveRead,
+    RunRead,
+)
 from service.bridge import (
     Budget,
     ClearingOutcome,
@@ -35,15 +43,7 @@ from service.domain.jobs import require_community_quota, require_queue_room
 from service.domain.outcomes import outcome_of
 from service.domain.recent import Recent
 from service.domain.series import csv_text
-from service.enums import JobKind, JobStatus
 from service.problems import ProblemError, limit_exceeded, not_found
-from service.schemas import (
-    CappedAgent,
-    ClearRequest,
-    CurvePoint,
-    PriceCurveRead,
-    RunRead,
-)
 from service.store.db import EncodedJSON, SessionFactory, unit_of_work
 from service.store.models import ClearingRun, Community, utcnow
 

@@ -26,6 +26,7 @@ from sqlalchemy.exc import IntegrityError, SQLAlchemyError
 from sqlalchemy.orm import Session
 
 import service.timegrid as timegrid
+from microclear_client.models import ClearRequest, ScheduleCreate, ScheduleRead, ScheduleSlotRead, ScheduleUpdate
 from service.config import Settings
 from service.domain import alerts
 from service.domain.auth import Principal, require_admin
@@ -33,7 +34,6 @@ from service.domain.communities import active_community_or_404, community_or_404
 from service.domain.inputs import lookahead_intervals
 from service.domain.runs import submit_clear
 from service.problems import ProblemError, limit_exceeded, not_found
-from service.schemas import ClearRequest, ScheduleCreate, ScheduleRead, ScheduleSlotRead, ScheduleUpdate
 from service.store.db import SessionFactory, unit_of_work
 from service.store.models import Community, Schedule, ScheduleSlot, utcnow
 

@@ -52,15 +52,7 @@ from sqlalchemy.orm import Session
 
 import service.store.repository as repo
 import service.timegrid as timegrid
-from service.bridge import Snapshot
-from service.domain import alerts
-from service.domain.auth import Principal, can_see_solved, require_member
-from service.domain.communities import community_or_404
-from service.domain.inputs import iso_utc
-from service.domain.money import ZERO, amount, quantum
-from service.domain.runs import Firm, Period, firm_runs, period
-from service.domain.series import METERED, csv_text, resolve, spreadsheet_text
-from service.schemas import (
+from microclear_client.models import (
     GridRow,
     HouseholdTotal,
     ImbalanceRow,
@@ -70,6 +62,14 @@ from service.schemas import (
     StatementRow,
     StatementTotal,
 )
+from service.bridge import Snapshot
+from service.domain import alerts
+from service.domain.auth import Principal, can_see_solved, require_member
+from service.domain.communities import community_or_404
+from service.domain.inputs import iso_utc
+from service.domain.money import ZERO, amount, quantum
+from service.domain.runs import Firm, Period, firm_runs, period
+from service.domain.series import METERED, csv_text, resolve, spreadsheet_text
 from service.store.db import SessionFactory, unit_of_work
 from service.store.models import Community, SettledDay, utcnow
 

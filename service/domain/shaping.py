@@ -13,14 +13,14 @@ from sqlalchemy.orm import Session
 
 import service.store.queue as queue
 import service.store.repository as repo
+from microclear_client.enums import JobKind, JobStatus, ShapingMethod
+from microclear_client.models import DeltaMaxRequest, ShapingRead
 from service.bridge import Budget, DeltaMaxPayload, ShapingOutcome
 from service.domain.auth import Principal, require_admin
 from service.domain.communities import active_community_or_404, community_or_404
 from service.domain.inputs import clearing_window, freeze_inputs
 from service.domain.jobs import require_community_quota, require_queue_room
-from service.enums import JobKind, JobStatus, ShapingMethod
 from service.problems import ProblemError, limit_exceeded, not_found
-from service.schemas import DeltaMaxRequest, ShapingRead
 from service.store.models import ShapingRecord
 
 

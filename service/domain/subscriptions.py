@@ -24,17 +24,17 @@ import httpx
 from sqlalchemy.orm import Session
 
 import service.store.repository as repo
-from service.domain import webhooks
-from service.domain.auth import Principal
-from service.domain.openadr import decimal_id, program_events
-from service.problems import ProblemError, forbidden, not_found
-from service.schemas import (
+from microclear_client.models import (
     NotificationRead,
     OpenADREvent,
     OpenADRNotification,
     OpenADRSubscription,
     OpenADRSubscriptionWrite,
 )
+from service.domain import webhooks
+from service.domain.auth import Principal
+from service.domain.openadr import decimal_id, program_events
+from service.problems import ProblemError, forbidden, not_found
 from service.store.db import SessionFactory, unit_of_work
 from service.store.models import ClearingRun, Community, NotificationDelivery, VenSubscription, utcnow
 

@@ -19,13 +19,7 @@ from sqlalchemy.orm import Session
 import service.domain.series as series
 import service.store.repository as repo
 import service.timegrid as timegrid
-from service.config import Settings
-from service.domain.agents import agent_or_404
-from service.domain.auth import Principal, require_self
-from service.domain.communities import community_or_404
-from service.domain.inputs import default_start, iso_utc
-from service.problems import ProblemError, limit_exceeded
-from service.schemas import (
+from microclear_client.models import (
     AmbientPut,
     AmbientRead,
     BaseLoadPut,
@@ -40,6 +34,12 @@ from service.schemas import (
     StatePut,
     StateRead,
 )
+from service.config import Settings
+from service.domain.agents import agent_or_404
+from service.domain.auth import Principal, require_self
+from service.domain.communities import community_or_404
+from service.domain.inputs import default_start, iso_utc
+from service.problems import ProblemError, limit_exceeded
 from service.store.models import Agent, Community, Forecast, utcnow
 
 M = TypeVar("M", bound=BaseModel)

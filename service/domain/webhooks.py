@@ -32,10 +32,10 @@ import httpx
 from sqlalchemy.orm import Session
 
 import service.store.repository as repo
+from microclear_client.models import AlertRead, DeliveryRead, WebhookCreate, WebhookRead
 from service.domain.auth import Principal, require_admin
 from service.domain.communities import community_or_404
 from service.problems import ProblemError, not_found
-from service.schemas import AlertRead, DeliveryRead, WebhookCreate, WebhookRead
 from service.store.db import SessionFactory, unit_of_work
 from service.store.models import Alert, AlertDelivery, Webhook, utcnow
 

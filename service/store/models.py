@@ -16,7 +16,7 @@ from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
 from sqlalchemy.types import TypeDecorator
 
 import service.clock as clock
-from service.enums import JobStatus
+from microclear_client.enums import JobStatus
 
 NAMING_CONVENTION = {
     "ix": "ix_%(column_0_label)s",

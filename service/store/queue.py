@@ -22,7 +22,7 @@ from typing import Any
 from sqlalchemy import and_, case, delete, func, or_, select, update
 from sqlalchemy.orm import Session, aliased
 
-from service.enums import JobKind, JobStatus
+from microclear_client.enums import JobKind, JobStatus
 from service.store.models import ClearingRun, Job, WorkerHeartbeat, utcnow
 
 

@@ -16,7 +16,7 @@ from sqlalchemy import Text, and_, cast, delete, func, or_, select, text, update
 from sqlalchemy.orm import Session, defer
 from sqlalchemy.orm.attributes import set_committed_value
 
-from service.enums import JobStatus
+from microclear_client.enums import JobStatus
 from service.store.db import EncodedJSON
 from service.store.models import (
     UNSUMMARISED,

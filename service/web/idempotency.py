@@ -54,10 +54,10 @@ from sqlalchemy.orm import Session
 
 import service.domain.runs as runs
 import service.store.repository as repo
+from microclear_client.enums import JobStatus
+from microclear_client.models import RunRead
 from service.domain.auth import authenticate, hash_token, new_token
-from service.enums import JobStatus
 from service.problems import ProblemError
-from service.schemas import RunRead
 from service.web.ratelimit import bearer_credentials, caller_key
 from service.web.runtime import Runtime
 

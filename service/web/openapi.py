@@ -21,10 +21,10 @@ from fastapi import FastAPI
 from fastapi.openapi.utils import get_openapi
 from pydantic import BaseModel
 
+from microclear_client.enums import ShapingMethod
+from microclear_client.models import AmbientPut, BaseLoadPut, ForecastPut, MeteredPut, TariffPut
 from service import bridge
-from service.enums import ShapingMethod
 from service.problems import MEDIA_TYPE, PROBLEM_BASE, TYPES
-from service.schemas import AmbientPut, BaseLoadPut, ForecastPut, MeteredPut, TariffPut
 from service.store.db import head_revision
 
 T0 = "2025-06-01T00:00:00Z"

@@ -150,7 +150,9 @@ def test_every_example_is_accepted_by_the_model_it_documents() -> None:
     built from them: a renamed or retyped field fails here."""
     from pydantic import BaseModel, TypeAdapter
 
-    from service import bridge, enums, schemas
+    import microclear_client.enums as enums
+    import microclear_client.models as schemas
+    from service import bridge
     from service.web.openapi import EXAMPLES
 
     unknown, rejected = [], {}

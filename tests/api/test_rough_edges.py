@@ -270,7 +270,7 @@ def test_the_admin_rotates_the_enrollment_key_and_the_old_one_stops_working(clie
 
 
 def test_the_agent_create_example_shows_every_form(client: AppClient) -> None:
-    from service.schemas import AgentCreate
+    from microclear_client.models import AgentCreate
 
     doc = client.app.openapi()
     body = doc["paths"]["/communities/{community_id}/agents"]["post"]["requestBody"]["content"]["application/json"]

@@ -17,7 +17,7 @@ from typing import IO, Any
 
 import httpx
 
-from service.client import Client
+from microclear_client import Client
 from tests.clocks import hour_start_offset
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -163,7 +163,7 @@ class Server(Process):
         return httpx.Client(base_url=self.base_url, headers=headers, timeout=120, **kw)
 
     def api(self, token: str | None = None, **kw: Any) -> Client:
-        """The Python client (``service.client``) as the caller ``token``: how a user drives the API."""
+        """The Python client (``microclear_client``) as the caller ``token``: how a user drives the API."""
         return Client(self.base_url, token, **kw)
 
 

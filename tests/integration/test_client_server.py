@@ -1,4 +1,4 @@
-"""``service.client`` against a real ``microclear serve`` over loopback: it follows 202 + Location
+"""``microclear_client`` against a real ``microclear serve`` over loopback: it follows 202 + Location
 to the finished run, retries refusals after Retry-After with one Idempotency-Key (one run, not
 two), turns problem documents into ``MicroclearError`` with their members, and the async client
 does the same.  Sleeps are injected: the client waits only as long as the test lets it."""
@@ -15,9 +15,9 @@ from typing import Any
 import httpx
 import pytest
 
-from service.client import AsyncClient, Client, MicroclearError, RetryPolicy
+from microclear_client import AsyncClient, Client, MicroclearError, RetryPolicy
+from microclear_client.models import RunRead
 from service.problems import PROBLEM_BASE
-from service.schemas import RunRead
 
 from .server import (
     PAPER_AGENTS,

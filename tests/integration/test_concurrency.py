@@ -195,10 +195,10 @@ def _seed_community(db_path: Path, name: str, agents: int) -> tuple[int, int]:
     """A community of ``agents`` copies of the paper's b1 (N = 6) with forecasts, written
     straight into the database (registering 400 agents over HTTP would dominate the test):
     (community id, one agent's id)."""
+    from microclear_client.models import AgentCreate, CommunityCreate, ForecastPut
     from service.domain import communities, uploads
     from service.domain.agents import register_agent
     from service.domain.auth import Principal
-    from service.schemas import AgentCreate, CommunityCreate, ForecastPut
     from service.store import db
 
     url = f"sqlite:///{db_path}"

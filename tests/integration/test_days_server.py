@@ -23,8 +23,9 @@ from pathlib import Path
 import pytest
 
 import solver
-from service.client import Client
-from service.schemas import RunRead
+from microclear_client import Client
+from microclear_client.models import RunRead
+from service import bridge
 from solver.affordability import over_threshold
 from solver.lq import build
 from solver.shaping import FLOOR_FRACTION
@@ -176,7 +177,7 @@ def test_three_days_on_schedule_keep_their_promise_and_say_why_when_they_cannot(
             assert run.prices is not None and run.over_threshold is not None
             above = {t for t, p in enumerate(run.prices[:96]) if p > LAMBDA * (1 + 1e-4) + 1e-9}
             assert above == {o.t for o in run.over_threshold if o.t < 96}
-            market = c.snapshot(run.id).to_market()
+            market = bridge.Snapshot.model_validate(c.snapshot(run.id).model_dump()).to_market()
             floor = solver.clear(market.with_uniform_q(FLOOR_FRACTION))
             unreachable = {o.t for o in over_threshold(build(market), floor.prices, LAMBDA)}
             assert above <= unreachable, (run.id, sorted(above - unreachable))

@@ -22,9 +22,9 @@ import httpx
 import pytest
 from sqlalchemy import Engine, func, select
 
+from microclear_client.models import AgentCreate, ClearRequest, CommunityCreate, ForecastPut
 from service.domain import agents, communities, runs, uploads
 from service.domain.auth import Principal
-from service.schemas import AgentCreate, ClearRequest, CommunityCreate, ForecastPut
 from service.store import db
 from service.store.models import ClearingRun, Job, WorkerHeartbeat
 

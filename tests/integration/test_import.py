@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 import solver
-from service.schemas import RunRead
+from microclear_client.models import RunRead
 
 from .server import ROOT, THREAD_SOLVES, Server, microclear, running_server, service_env
 

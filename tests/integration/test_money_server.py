@@ -1,7 +1,7 @@
 """Money through the real server over HTTP, on SQLite and PostgreSQL: docs/operating.md's community's
 two-day statement checked independently, budget balance on seeded random markets with and
 without grid connections and limits, and the grid-capped case where δ_max is not needed. Driven
-through the Python client (``service.client``); the statement check reads the JSON a user gets."""
+through the Python client (``microclear_client``); the statement check reads the JSON a user gets."""
 
 from __future__ import annotations
 
@@ -17,7 +17,8 @@ import numpy as np
 import pytest
 
 import solver
-from service.client import Client
+from microclear_client import Client
+from service import bridge
 from tests.solver.markets import GRID_KINDS, random_grid, random_market
 
 from .server import THREAD_SOLVES, Server, enroll_paper_agents, running_server
@@ -295,7 +296,7 @@ def test_money_a_street_with_a_heat_pump_a_battery_and_a_base_load_clears_and_se
         charge, charged = np.array(car.inputs)[:, 0], np.array(car.states)[:, 0]
         assert np.all(np.abs(charge[5:]) <= 1e-7) and np.all(charge <= 3.0 + 1e-7)  # plugged in until T0 + 5 h
         assert charged[5] >= 11.0 - 1e-6 and charged[0] == 10.0
-        solved = c.snapshot(run.id)
+        solved = bridge.Snapshot.model_validate(c.snapshot(run.id).model_dump())  # the service's own model
         mine = next(s for s in solved.inputs.agents if s.name == first)
         assert mine.forecast is not None and mine.forecast.base_load_kwh == pytest.approx([0.1] * 8)
         np.testing.assert_allclose(mine.forecast.supply_kwh, market.agents[0].supply - 0.1, atol=1e-12)

@@ -1,7 +1,7 @@
 """A community operated for days by real processes over HTTP: `microclear serve` and a second
 `microclear worker` on one database (SQLite and PostgreSQL), their clock a file the test
 advances (MICROCLEAR_CLOCK=file:…) — schedules fire without anyone waiting for the real day.
-Driven through the Python client (``service.client``), as an operator's script would."""
+Driven through the Python client (``microclear_client``), as an operator's script would."""
 
 from __future__ import annotations
 
@@ -13,8 +13,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from service.client import Client, MicroclearError
-from service.schemas import RunRead
+from microclear_client import Client, MicroclearError
+from microclear_client.models import RunRead
 
 from .server import ROOT, THREAD_SOLVES, Clock, Process, Server, enroll_paper_agents, service_env, until
 
@@ -141,7 +141,7 @@ def test_operation_server_overlapping_uploads_as_of_and_bad_series(operated: Ser
         cid, agents = _community(c, start, 16)
         first = c.clear(cid, start=start, intervals=8, schedules=True)
         assert first.status == "succeeded", first
-        as_of = c.snapshot(first.id).inputs.as_of
+        as_of = c.snapshot(first.id).inputs["as_of"]
         clock.set(datetime(2026, 10, 23, 8, 0, tzinfo=UTC))  # an hour later: a new upload overlaps b1's
         aid, token = agents["b1"]
         b1 = c.with_token(token)

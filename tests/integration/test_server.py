@@ -1,5 +1,5 @@
 """The service as a client sees it: ``microclear serve`` in a subprocess, driven over HTTP with the
-Python client (``service.client``)."""
+Python client (``microclear_client``)."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from service.client import Client, MicroclearError
+from microclear_client import Client, MicroclearError
 from service.store.db import head_revision as db_head_revision
 
 from .server import ROOT, Process, Server, enroll_paper_agents, microclear, service_env

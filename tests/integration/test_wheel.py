@@ -1,5 +1,5 @@
-"""``pip install .`` (not editable) gives a working service: the wheel carries the migrations
-and the demo scenario, and nothing is read from the checkout.
+"""``pip install ./client .`` (not editable) gives a working service: the wheel carries the migrations
+and the demo scenario, the client's wheel the API's models, and nothing is read from the checkout.
 
 The wheel is built from a copy of the tree (so no ``build/`` or ``*.egg-info`` is written into
 the checkout, and no stale ``build/lib`` leaks into the wheel) and installed with ``--no-deps``
@@ -91,11 +91,13 @@ def _build_and_install(tmp: Path) -> Path:
     src, dist, venv = tmp / "src", tmp / "dist", tmp / "venv"
     shutil.copytree(ROOT, src, ignore=shutil.ignore_patterns(*JUNK))
     pip = (sys.executable, "-m", "pip", "--disable-pip-version-check", "--quiet")
-    _run(*pip, "wheel", "--no-deps", "--no-build-isolation", "-w", dist, src)
-    (wheel,) = dist.glob("microclear-*.whl")
+    # the service's wheel and the client's (microclear-client, which it requires at its exact version)
+    _run(*pip, "wheel", "--no-deps", "--no-build-isolation", "-w", dist, src, src / "client")
+    wheels = sorted(dist.glob("microclear*.whl"))
+    assert [w.name.split("-")[0] for w in wheels] == ["microclear", "microclear_client"], wheels
     _run(sys.executable, "-m", "venv", "--without-pip", venv)
     # into the empty venv first: pip must not see this venv's (editable) microclear through the .pth
-    _run(*pip, "--python", venv / "bin" / "python", "install", "--no-deps", "--no-index", wheel)
+    _run(*pip, "--python", venv / "bin" / "python", "install", "--no-deps", "--no-index", *wheels)
     site = _site_packages(venv)
     deps = dict.fromkeys(sysconfig.get_paths()[k] for k in ("purelib", "platlib"))
     (site / "_microclear_test_deps.pth").write_text("".join(f"{p}\n" for p in deps), encoding="utf-8")
@@ -155,7 +157,7 @@ def test_wheel_demo_scenario_is_a_verbatim_copy_of_the_examples_file() -> None:
 def test_wheel_imports_from_the_venv_not_the_checkout(installed: Installed) -> None:
     code = (
         "import json, migrations, service, solver, service.cli.server as s, service.store.db as db, "
-        "service.client as client; "
+        "microclear_client as client; "
         "print(json.dumps({'service': service.__file__, 'solver': solver.__file__, 'client': client.__file__, "
         "'migrations': migrations.__file__, 'migrations_dir': str(db.MIGRATIONS_DIR), 'demo': str(s.EXAMPLE), "
         "'head': db.head_revision()}))"

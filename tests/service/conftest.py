@@ -10,10 +10,10 @@ import pytest
 from pydantic import SecretStr
 
 import service.clock as clock
+from microclear_client.models import AgentCreate, CommunityCreate, ForecastPut
 from service.config import Settings
 from service.domain import agents, communities, uploads
 from service.domain.auth import Principal
-from service.schemas import AgentCreate, CommunityCreate, ForecastPut
 from service.store import db
 
 from ..api.support import PAPER, paper_agent

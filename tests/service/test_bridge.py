@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 
 import solver
+from microclear_client.enums import ShapingMethod
 from service import bridge
 from service.bridge import JobInputs, ShapingCap, Snapshot
-from service.enums import ShapingMethod
 from service.problems import ProblemError
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -115,7 +115,7 @@ def test_outcomes_round_trip_the_solver_results() -> None:
     assert [a.payoff for a in again.agents] == [a.payoff for a in result.agents]
     shaped = inputs().delta_max(ShapingMethod.BISECTION, steps=12, initial_upper=1.0, engine=None)
     options = bridge.BisectionOptions(steps=12, initial_upper=1.0, engine=None)
-    s = bridge.ShapingOutcome.from_result(shaped, options)
+    s = bridge.shaping_outcome(shaped, options)
     assert s.delta_max == shaped.delta_max and s.steps == shaped.iterations and s.options == options
     assert bridge.ShapingOutcome.model_validate(json.loads(s.canonical_json())) == s
 
@@ -181,7 +181,7 @@ def test_a_shaping_outcome_carries_a_typed_verification_and_older_stored_values_
     with them None."""
     shaped = inputs().delta_max(ShapingMethod.SAFE, steps=12, initial_upper=1.0, engine=None, scan=48, box=2)
     options = bridge.BisectionOptions(steps=12, initial_upper=1.0, engine=None, scan=48, box=2)
-    s = bridge.ShapingOutcome.from_result(shaped, options)
+    s = bridge.shaping_outcome(shaped, options)
     assert "verification" in bridge.ShapingOutcome.model_fields and isinstance(
         s.verification, bridge.ShapingVerification
     )

@@ -1,4 +1,4 @@
-"""``service.client`` against the app's own route list: a call for every route of the OpenAPI
+"""``microclear_client`` against the app's own route list: a call for every route of the OpenAPI
 document, the same idempotency as the server declares, and the same calls sync and async.
 (Its behaviour over a real server is ``tests/integration/test_client_server.py``.)"""
 
@@ -7,7 +7,9 @@ from __future__ import annotations
 import inspect
 import subprocess
 import sys
+import tomllib
 from datetime import UTC, datetime
+from pathlib import Path
 from typing import Any
 
 import httpx
@@ -15,15 +17,15 @@ import pytest
 from fastapi.routing import APIRoute, iter_route_contexts
 from pydantic import SecretStr
 
-import service.client
+import microclear_client
+from microclear_client import ROUTES, AsyncClient, Client, MicroclearError, RetryPolicy
+from microclear_client._calls import Calls
+from microclear_client._core import retry_after_seconds, run_outcome, should_retry
+from microclear_client.enums import JobStatus
+from microclear_client.models import RunRead
 from service.app import create_app
-from service.client import ROUTES, AsyncClient, Client, MicroclearError, RetryPolicy
-from service.client._calls import Calls
-from service.client._core import retry_after_seconds, run_outcome, should_retry
 from service.config import Settings
-from service.enums import JobStatus
 from service.problems import PROBLEM_BASE
-from service.schemas import RunRead
 from service.web.idempotency import IdempotentRoute
 
 
@@ -41,7 +43,7 @@ def _operations(app: Any) -> set[tuple[str, str]]:
 def test_client_has_a_call_for_every_route_of_the_openapi_document(app: Any) -> None:
     operations = _operations(app)
     missing = sorted(operations - ROUTES.keys())
-    assert not missing, f"routes without a client call (add a line to service.client._core.ROUTES): {missing}"
+    assert not missing, f"routes without a client call (add a line to microclear_client._core.ROUTES): {missing}"
     gone = sorted(ROUTES.keys() - operations)
     assert not gone, f"client calls for routes the service does not have: {gone}"
     for (method, path), route in ROUTES.items():
@@ -83,14 +85,20 @@ def test_client_async_has_the_sync_clients_calls_with_the_same_parameters() -> N
 
 
 def test_client_exports_exactly_its_public_names() -> None:
-    public = {n for n in dir(service.client) if not n.startswith("_")} - {"annotations"}
-    assert set(service.client.__all__) == public - {n for n in public if inspect.ismodule(getattr(service.client, n))}
+    public = {n for n in dir(microclear_client) if not n.startswith("_")} - {"annotations"}
+    modules = {n for n in public if inspect.ismodule(getattr(microclear_client, n))}
+    assert set(microclear_client.__all__) == public - modules
 
 
-def test_client_imports_neither_the_web_nor_the_store_layer() -> None:
-    """A script that only talks to a service loads no FastAPI, SQLAlchemy or server layer."""
-    server_side = ["fastapi", "sqlalchemy", "uvicorn", "alembic", "service.web", "service.store", "service.app"]
-    code = f"import sys, service.client; print([m for m in {server_side!r} if m in sys.modules])"
+def test_client_imports_neither_the_server_nor_a_numerical_package() -> None:
+    """A script that only talks to a service (the client and every wire model) loads nothing of the
+    server and no numerical package: what its own distribution does not install."""
+    server_side = ["fastapi", "sqlalchemy", "uvicorn", "alembic", "service", "solver"]
+    numerical = ["numpy", "scipy", "cvxpy", "clarabel", "matplotlib", "numba", "pandas"]
+    code = (
+        "import sys, microclear_client, microclear_client.models, microclear_client.units; "
+        f"print([m for m in {server_side + numerical!r} if m in sys.modules])"
+    )
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert done.stdout.strip() == "[]", done.stdout
 
@@ -160,3 +168,27 @@ def test_client_a_failed_run_raises_its_stored_problem() -> None:
     err = caught.value
     assert (err.status, err.slug, err.title, err.detail) == (422, "uncertified", failure["title"], failure["detail"])
     assert err.extensions == {"interval": 3, "run_id": 9}
+
+
+def test_client_distribution_is_released_at_the_services_version() -> None:
+    """client/pyproject.toml's version is the service's, and the service requires exactly it
+    (docs/releasing.md): a release that bumps one of the three fails here."""
+    root = Path(__file__).resolve().parents[2]
+    service = tomllib.loads((root / "pyproject.toml").read_text(encoding="utf-8"))["project"]
+    client = tomllib.loads((root / "client" / "pyproject.toml").read_text(encoding="utf-8"))["project"]
+    assert client["name"] == "microclear-client" and client["version"] == service["version"]
+    assert f"microclear-client=={service['version']}" in service["dependencies"]
+    assert not [d for d in client["dependencies"] if d.split(">")[0].split("=")[0] in ("numpy", "scipy", "cvxpy")]
+
+
+def test_service_client_still_imports_for_a_release_with_a_deprecation_warning() -> None:
+    """Scripts written against 0.2.0 (``from service.client import Client``) keep working, warned."""
+    code = (
+        "import warnings; warnings.simplefilter('always'); "
+        "import microclear_client\n"
+        "with warnings.catch_warnings(record=True) as seen:\n"
+        "    import service.client as old\n"
+        "print(old.Client is microclear_client.Client, [str(w.category.__name__) for w in seen])"
+    )
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert done.stdout.split(" ", 1) == ["True", "['DeprecationWarning']\n"], done.stdout + done.stderr

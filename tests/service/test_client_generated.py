@@ -1,4 +1,4 @@
-"""``service/client/_sync.py`` is generated from ``_async.py`` by ``scripts/unasync.py``: it must be
+"""``client/microclear_client/_sync.py`` is generated from ``_async.py`` by ``scripts/unasync.py``: it must be
 exactly what the script writes, and every public method of both clients has a docstring."""
 
 from __future__ import annotations
@@ -12,7 +12,7 @@ from types import ModuleType
 
 import pytest
 
-from service.client import AsyncClient, Client
+from microclear_client import AsyncClient, Client
 
 SCRIPT = Path(__file__).resolve().parents[2] / "scripts" / "unasync.py"
 
@@ -66,7 +66,8 @@ def test_client_every_public_method_has_a_docstring(cls: type) -> None:
     public = {n: m for n, m in vars(cls).items() if callable(m) and not n.startswith("_")}
     assert len(public) > 50, sorted(public)
     missing = sorted(n for n, m in public.items() if not (m.__doc__ or "").strip())
-    assert not missing, f"{cls.__name__} methods without a docstring (write it in service/client/_async.py): {missing}"
+    where = "client/microclear_client/_async.py"
+    assert not missing, f"{cls.__name__} methods without a docstring (write it in {where}): {missing}"
 
 
 def test_client_unasync_script_runs_as_a_command() -> None:

@@ -149,7 +149,9 @@ def test_the_image_is_built_from_the_wheel_and_holds_no_source_tree() -> None:
     build, runtime = _stages()
     build_name = build[0][1].split()[-1]
     assert build[0][1].split()[-2].upper() == "AS"
-    assert any(i == "RUN" and "pip wheel" in a and "--wheel-dir /dist" in a for i, a in build)
+    (wheels,) = [a for i, a in build if i == "RUN" and "pip wheel" in a and "--wheel-dir /dist" in a]
+    # the service requires microclear-client at its exact version: its wheel is built beside it
+    assert wheels.split()[-2:] == [".", "./client"], wheels
     copies = [a for i, a in runtime if i == "COPY"]
     assert f"--from={build_name} /dist /tmp/dist" in copies
     assert not any(re.search(r"\b(solver|service|migrations)\b", a) for a in copies), copies

@@ -34,9 +34,11 @@ def test_the_check_finds_a_circle_a_lazy_import_and_an_upward_import(tmp_path: P
         "solver/welfare.py": "",
         "solver/ok.py": "def f():\n    from .welfare import solve\n",
         "service/__init__.py": "",
-        "service/schemas.py": "from service.domain import timegrid\n",
+        "service/bridge.py": "from service.domain import timegrid\n",
         "service/domain/__init__.py": "",
-        "service/domain/timegrid.py": "import service.schemas\n",
+        "service/domain/timegrid.py": "import service.bridge\n",
+        "client/microclear_client/__init__.py": "import httpx\nfrom microclear_client import models\n",
+        "client/microclear_client/models.py": "import json\n\nimport numpy as np\nfrom service import bridge\n",
     }
     for name, text in files.items():
         path = tmp_path / name
@@ -44,7 +46,9 @@ def test_the_check_finds_a_circle_a_lazy_import_and_an_upward_import(tmp_path: P
         path.write_text(text, encoding="utf-8")
     found = _script().breaches(tmp_path)
     assert found == [
-        "service: service.schemas imports service.domain.timegrid from a higher layer (line 1)",
+        "client: microclear_client.models imports numpy, which microclear-client does not install (line 3)",
+        "client: microclear_client.models imports service, which microclear-client does not install (line 4)",
+        "service: service.bridge imports service.domain.timegrid from a higher layer (line 1)",
         "solver: import circle among solver.a, solver.b, solver.c",
         "solver: solver.b imports solver.a inside a function (line 4)",
     ]

@@ -169,9 +169,9 @@ def test_migration_0006_rewrites_stored_json_to_one_snapshot_schema_and_back(tmp
 
     from sqlalchemy import text
 
+    from microclear_client.models import DeltaMaxRequest
     from service.bridge import SCHEMA_VERSION, ClearingOutcome, DeltaMaxPayload, ShapingOutcome, Snapshot, sha256_of
     from service.domain import runs, shaping
-    from service.schemas import DeltaMaxRequest
     from service.worker import Worker
 
     from .conftest import ADMIN, paper_community, worker_settings
@@ -271,9 +271,9 @@ def test_migration_0008_converts_stored_json_to_version_3_and_back_and_refuses_t
     import numpy as np
     from sqlalchemy import text
 
+    from microclear_client.models import CommunityUpdate, DeltaMaxRequest, GridSettings, MeteredPut
     from service.bridge import ClearingOutcome, Snapshot, sha256_of
     from service.domain import agents, communities, runs, shaping, uploads
-    from service.schemas import CommunityUpdate, DeltaMaxRequest, GridSettings, MeteredPut
     from service.worker import Worker
 
     from .conftest import ADMIN, paper_community, worker_settings

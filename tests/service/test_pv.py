@@ -14,8 +14,8 @@ import pytest
 
 pvlib = pytest.importorskip("pvlib")
 
+from microclear_client.models import PVSystem, WeatherSeries  # noqa: E402
 from service.domain import pv  # noqa: E402
-from service.schemas import PVSystem, WeatherSeries  # noqa: E402
 
 
 @cache

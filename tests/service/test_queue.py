@@ -9,11 +9,11 @@ from pathlib import Path
 import pytest
 
 import solver
+from microclear_client.enums import JobKind, JobStatus
 from service import bridge, clock
 from service.domain import runs as jobs
 from service.domain.compute import PreparedClear, RunFrame
 from service.domain.handlers import HANDLERS
-from service.enums import JobKind, JobStatus
 from service.store import db, queue
 from service.store import repository as repo
 from service.worker import Lease, Worker

@@ -12,9 +12,9 @@ import pytest
 
 import service.clock as clock
 import service.store.repository as repo
+from microclear_client.models import AgentCreate, CommunityCreate, ForecastPut, ScheduleCreate, ScheduleUpdate, StatePut
 from service.domain import agents, alerts, communities, runs, schedules, uploads
 from service.problems import ProblemError
-from service.schemas import AgentCreate, CommunityCreate, ForecastPut, ScheduleCreate, ScheduleUpdate, StatePut
 from service.store import db
 from service.store.models import Schedule
 from service.worker import Worker

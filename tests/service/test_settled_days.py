@@ -12,8 +12,8 @@ import pytest
 from sqlalchemy import func, select
 
 import service.clock as clock
+from microclear_client.models import AgentCreate, CommunityCreate, ForecastPut, MeteredPut
 from service.domain import agents, communities, runs, settlement, uploads
-from service.schemas import AgentCreate, CommunityCreate, ForecastPut, MeteredPut
 from service.store import db
 from service.store.models import Alert, SettledDay
 from service.worker import Worker

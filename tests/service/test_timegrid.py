@@ -8,6 +8,7 @@ import sys
 from collections.abc import Callable
 from datetime import UTC, date, datetime, time, timedelta, timezone
 from functools import partial
+from types import ModuleType
 from typing import Any
 from zoneinfo import ZoneInfo
 
@@ -18,6 +19,7 @@ from dateutil import tz as dtz
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+import microclear_client.units as units
 from service import timegrid
 from service.timegrid import (
     Action,
@@ -63,13 +65,20 @@ def refused(call: Callable[[], object], rule: str, field: str) -> GridError:
     return info.value
 
 
-def test_timegrid_all_matches_public_names() -> None:
-    public = {
-        n
-        for n, v in vars(timegrid).items()
-        if not n.startswith("_") and getattr(v, "__module__", "") == timegrid.__name__
+def _defined_here(module: ModuleType) -> set[str]:
+    return {
+        n for n, v in vars(module).items() if not n.startswith("_") and getattr(v, "__module__", "") == module.__name__
     }
-    assert set(timegrid.__all__) == public
+
+
+def test_timegrid_all_matches_public_names() -> None:
+    """timegrid's names are its own and the client's units it builds on (re-exported, the same objects)."""
+    own = _defined_here(timegrid)
+    assert own <= set(timegrid.__all__)
+    reexported = set(timegrid.__all__) - own
+    assert reexported <= set(units.__all__)
+    assert all(getattr(timegrid, n) is getattr(units, n) for n in reexported)
+    assert _defined_here(units) <= set(units.__all__)
 
 
 # --- durations ---------------------------------------------------------------------------------
@@ -238,7 +247,7 @@ def test_next_boundary_is_strictly_after() -> None:
 
 
 def test_timegrid_imports_no_database_web_or_numerics() -> None:
-    heavy = ["fastapi", "numpy", "pydantic", "sqlalchemy", "starlette"]
+    heavy = ["fastapi", "numpy", "sqlalchemy", "starlette", "solver"]
     code = f"import sys, service.timegrid; print([m for m in {heavy!r} if m in sys.modules])"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert out.strip() == "[]"

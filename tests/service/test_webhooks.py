@@ -17,8 +17,8 @@ import pytest
 
 import service.clock as clock
 import service.domain.webhooks as webhooks
+from microclear_client.models import ScheduleCreate, WebhookCreate
 from service.domain import alerts, schedules
-from service.schemas import ScheduleCreate, WebhookCreate
 from service.store import db
 from service.store import repository as repo
 

@@ -7,11 +7,11 @@ import threading
 
 import pytest
 
+from microclear_client.enums import JobKind
+from microclear_client.models import ClearRequest, DeltaMaxRequest
 from service.bridge import SCHEMA_VERSION, JobCancelledError, Snapshot, sha256_of
 from service.domain import runs as jobs
 from service.domain import shaping
-from service.enums import JobKind
-from service.schemas import ClearRequest, DeltaMaxRequest
 from service.store import db, queue
 from service.store import repository as repo
 from service.store.models import Community

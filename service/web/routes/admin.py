@@ -10,10 +10,10 @@ from sqlalchemy.orm import Session
 
 import service.domain.jobs as jobs
 import service.domain.shaping as shaping
+from microclear_client.models import DeltaMaxRequest, JobRead, ShapingRead
 from service.bridge import DeltaMaxPayload
 from service.domain.auth import Principal
 from service.problems import ProblemError
-from service.schemas import DeltaMaxRequest, JobRead, ShapingRead
 from service.web.deps import CallerDep, budget
 from service.web.errors import PROBLEM
 from service.web.ratelimit import RATE_LIMITED

@@ -8,7 +8,7 @@ from fastapi import APIRouter, Query
 from pydantic import AwareDatetime
 
 import service.domain.alerts as alerts
-from service.schemas import AlertKind, AlertRead
+from microclear_client.models import AlertKind, AlertRead
 from service.store.repository import AlertQuery
 from service.web.deps import CallerDep
 

@@ -15,6 +15,7 @@ from fastapi import APIRouter, Depends, Query, Request, Response
 from fastapi.exceptions import RequestValidationError
 from pydantic import AwareDatetime, BaseModel, ValidationError
 
+import microclear_client.models as api
 import service.domain.agents as agents
 import service.domain.communities as communities
 import service.domain.grid as grid
@@ -23,7 +24,6 @@ import service.domain.pv as pv
 import service.domain.runs as runs
 import service.domain.settlement as settlement
 import service.domain.uploads as uploads
-import service.schemas as api
 from service.store.repository import RunQuery
 from service.web.deps import CallerDep
 from service.web.idempotency import IdempotentRoute

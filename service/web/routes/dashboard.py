@@ -18,8 +18,8 @@ from fastapi import APIRouter, Request, Response
 from fastapi.responses import HTMLResponse
 
 import service.domain.dashboards as dashboards
+from microclear_client.models import DashboardRead
 from service.problems import not_found
-from service.schemas import DashboardRead
 from service.web.deps import POLLED, CallerDep
 from service.web.errors import PROBLEM
 

@@ -6,7 +6,7 @@ from fastapi import APIRouter
 from fastapi.responses import HTMLResponse
 from starlette.concurrency import run_in_threadpool
 
-from service.schemas import Health
+from microclear_client.models import Health
 from service.store.db import current_revision
 from service.web.deps import RuntimeDep
 

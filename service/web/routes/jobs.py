@@ -11,9 +11,9 @@ from fastapi import APIRouter, Depends, Request
 from fastapi.sse import EventSourceResponse, ServerSentEvent
 
 import service.domain.jobs as jobs
-from service.enums import JobStatus
+from microclear_client.enums import JobStatus
+from microclear_client.models import JobRead
 from service.problems import ProblemError
-from service.schemas import JobRead
 from service.web.deps import CallerDep, RuntimeDep
 from service.web.errors import PROBLEM
 from service.web.ratelimit import caller_key

@@ -18,7 +18,7 @@ import service.domain.oauth as oauth
 import service.domain.openadr as openadr
 import service.domain.reports as reports
 import service.domain.subscriptions as subscriptions
-from service.schemas import (
+from microclear_client.models import (
     NotificationRead,
     OAuthToken,
     OAuthTokenError,
@@ -30,7 +30,7 @@ from service.schemas import (
     OpenADRSubscription,
     OpenADRSubscriptionWrite,
 )
-from service.schemas.openadr import OpenADRObject
+from microclear_client.models.openadr import OpenADRObject
 from service.web.deps import OpenADRCallerDep, ReporterDep, RuntimeDep, SubscriberDep
 from service.web.errors import PROBLEM
 from service.web.ratelimit import RATE_LIMITED

@@ -16,8 +16,8 @@ from sqlalchemy.orm import Session
 
 import service.domain.dashboards as dashboards
 import service.domain.plot_formats as plot_formats
+from microclear_client.models import TimeZoneName
 from service.domain.auth import Principal
-from service.schemas import TimeZoneName
 from service.web.deps import CallerDep
 from service.web.errors import PROBLEM
 

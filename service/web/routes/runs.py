@@ -13,11 +13,11 @@ from sqlalchemy.orm import Session
 
 import service.domain.compute as compute
 import service.domain.runs as runs
+from microclear_client.enums import JobStatus
+from microclear_client.models import ClearRequest, ReplayRead, RunRead
 from service.bridge import Snapshot
 from service.domain.auth import Principal
-from service.enums import JobStatus
 from service.problems import ProblemError
-from service.schemas import ClearRequest, ReplayRead, RunRead
 from service.web.deps import CallerDep, budget
 from service.web.errors import PROBLEM
 from service.web.idempotency import IdempotentRoute, request_key

@@ -5,7 +5,7 @@ from __future__ import annotations
 from fastapi import APIRouter, Response
 
 import service.domain.schedules as schedules
-from service.schemas import ScheduleCreate, ScheduleRead, ScheduleSlotRead, ScheduleUpdate
+from microclear_client.models import ScheduleCreate, ScheduleRead, ScheduleSlotRead, ScheduleUpdate
 from service.web.deps import CallerDep
 from service.web.ratelimit import RATE_LIMITED
 

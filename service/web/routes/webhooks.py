@@ -5,7 +5,7 @@ from __future__ import annotations
 from fastapi import APIRouter, Response
 
 import service.domain.webhooks as webhooks
-from service.schemas import DeliveryRead, WebhookCreate, WebhookRead
+from microclear_client.models import DeliveryRead, WebhookCreate, WebhookRead
 from service.web.deps import CallerDep
 from service.web.ratelimit import RATE_LIMITED
 

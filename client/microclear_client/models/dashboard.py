@@ -7,13 +7,13 @@ from typing import Literal
 
 from pydantic import BaseModel, Field
 
-from service.schemas._common import RunStatus
-from service.schemas.agents import AgentKind
-from service.schemas.alerts import AlertRead
-from service.schemas.clearing import RunRead
-from service.schemas.communities import CommunityRead
-from service.schemas.forecasts import EvSessionRead, ForecastRead
-from service.schemas.shaping import JobRead
+from microclear_client.models._common import RunStatus
+from microclear_client.models.agents import AgentKind
+from microclear_client.models.alerts import AlertRead
+from microclear_client.models.clearing import RunRead
+from microclear_client.models.communities import CommunityRead
+from microclear_client.models.forecasts import EvSessionRead, ForecastRead
+from microclear_client.models.shaping import JobRead
 
 
 class Viewer(BaseModel):

@@ -7,9 +7,9 @@ from typing import Annotated, Any, ClassVar, Literal
 
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, model_validator
 
-import service.timegrid as timegrid
-from service.enums import ShapingMethod
-from service.schemas._common import (
+import microclear_client.units as timegrid
+from microclear_client.enums import ShapingMethod
+from microclear_client.models._common import (
     LOOKAHEAD,
     TERMINAL,
     Lookahead,

@@ -7,7 +7,7 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from service.schemas._common import FiniteFloat, NonNegativeFloat, Resolution, Timestamp, Vector, _Request
+from microclear_client.models._common import FiniteFloat, NonNegativeFloat, Resolution, Timestamp, Vector, _Request
 
 EnergyUnit = Literal["kWh", "Wh", "kW", "W"]
 

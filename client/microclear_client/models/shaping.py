@@ -7,9 +7,9 @@ from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validator, model_validator
 
-from service.bridge import ShapingOutcome
-from service.enums import JobKind, ShapingMethod
-from service.schemas._common import Lookahead, RunStatus, Timestamp, _Request
+from microclear_client.enums import JobKind, ShapingMethod
+from microclear_client.models._common import Lookahead, RunStatus, Timestamp, _Request
+from microclear_client.models.results import ShapingOutcome
 
 
 class DeltaMaxRequest(_Request):

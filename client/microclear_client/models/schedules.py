@@ -7,7 +7,7 @@ from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from service.schemas._common import LOOKAHEAD, Lookahead, Resolution, _Request
+from microclear_client.models._common import LOOKAHEAD, Lookahead, Resolution, _Request
 
 
 class ScheduleCreate(_Request):

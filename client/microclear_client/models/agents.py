@@ -7,7 +7,15 @@ from typing import Annotated, Any, Literal
 
 from pydantic import AliasChoices, BaseModel, ConfigDict, Field, model_validator
 
-from service.schemas._common import FiniteFloat, Matrix, Name, NonNegativeFloat, PositiveFloat, Vector, _Request
+from microclear_client.models._common import (
+    FiniteFloat,
+    Matrix,
+    Name,
+    NonNegativeFloat,
+    PositiveFloat,
+    Vector,
+    _Request,
+)
 
 
 class BuildingSpec(_Request):

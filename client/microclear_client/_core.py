@@ -3,8 +3,8 @@ how its answer is read, the retry policy and the error type.
 
 Nothing here does I/O: a :class:`Call` is a plain description of one request (method, path,
 query, body, whether it may be retried and with which ``Idempotency-Key``) and of how its
-response becomes a value.  :class:`~service.client.Client` and
-:class:`~service.client.AsyncClient` send it.
+response becomes a value.  :class:`~microclear_client.Client` and
+:class:`~microclear_client.AsyncClient` send it.
 """
 
 from __future__ import annotations
@@ -15,18 +15,19 @@ from dataclasses import dataclass, field
 from datetime import datetime
 from email.utils import parsedate_to_datetime
 from functools import cache
+from importlib.metadata import PackageNotFoundError, version
 from typing import Any, Generic, NamedTuple, TypeVar
 from urllib.parse import quote
 
 import httpx
 from pydantic import BaseModel, TypeAdapter
 
-from service.problems import MEDIA_TYPE, PROBLEM_BASE
-from service.schemas import JobRead, RunRead
+from microclear_client.models import JobRead, RunRead
+from microclear_client.problems import MEDIA_TYPE, PROBLEM_BASE
 
 T = TypeVar("T")
 
-#: a request body: a pydantic request model of :mod:`service.schemas` (its set fields are sent)
+#: a request body: a pydantic request model of :mod:`microclear_client.models` (its set fields are sent)
 #: or a plain mapping (sent as it is: the server validates it)
 Body = BaseModel | Mapping[str, Any]
 #: a series upload: JSON (a model or a mapping) or CSV text (``start,<unit>`` header)
@@ -312,7 +313,7 @@ def route(method: str, template: str) -> Route:
     try:
         return ROUTES[(method, template)]
     except KeyError:
-        raise KeyError(f"{method} {template} is not a route of service.client.ROUTES") from None
+        raise KeyError(f"{method} {template} is not a route of microclear_client.ROUTES") from None
 
 
 def build(
@@ -522,6 +523,9 @@ def transport_error(exc: httpx.TransportError, call: Call[Any]) -> MicroclearErr
 
 
 def user_agent() -> str:
-    from service import package_version
-
-    return f"microclear-client/{package_version()}"
+    """``microclear-client/<the installed distribution's version>``."""
+    try:
+        installed = version("microclear-client")
+    except PackageNotFoundError:
+        installed = "unknown"
+    return f"microclear-client/{installed}"

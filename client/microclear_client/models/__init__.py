@@ -2,11 +2,11 @@
 
 Requests forbid unknown fields and take numbers strictly: booleans and strings are not
 numbers, NaN and ±Inf are rejected.  Matrices are lists of rows.  Shape, symmetry and
-definiteness are the solver's rules and are checked by building a ``solver.Agent``
-(see :mod:`service.bridge`).
+definiteness are the solver's rules, checked by the service when a request arrives.  Pure
+pydantic: the client and the service share these models, and nothing here loads numpy.
 """
 
-from service.schemas._common import (
+from microclear_client.models._common import (
     EARLIEST,
     LATEST,
     LOOKAHEAD,
@@ -26,7 +26,7 @@ from service.schemas._common import (
     TimeZoneName,
     Vector,
 )
-from service.schemas.agents import (
+from microclear_client.models.agents import (
     AgentChangeRead,
     AgentCreate,
     AgentCreated,
@@ -40,8 +40,8 @@ from service.schemas.agents import (
     HeatPumpSpec,
     TokenIssued,
 )
-from service.schemas.alerts import AlertKind, AlertRead, DeliveryRead, WebhookCreate, WebhookRead
-from service.schemas.clearing import (
+from microclear_client.models.alerts import AlertKind, AlertRead, DeliveryRead, WebhookCreate, WebhookRead
+from microclear_client.models.clearing import (
     AgentSchedule,
     CappedAgent,
     ClearRequest,
@@ -57,7 +57,7 @@ from service.schemas.clearing import (
     SessionOutcome,
     ShapingCapApplied,
 )
-from service.schemas.communities import (
+from microclear_client.models.communities import (
     FEEDER_ALERT_SHARE,
     GRID,
     IMBALANCE,
@@ -87,7 +87,7 @@ from service.schemas.communities import (
     StateAge,
     Surplus,
 )
-from service.schemas.dashboard import (
+from microclear_client.models.dashboard import (
     BuildingMoney,
     DashboardAgent,
     DashboardMoney,
@@ -98,7 +98,7 @@ from service.schemas.dashboard import (
     RunSummary,
     Viewer,
 )
-from service.schemas.forecasts import (
+from microclear_client.models.forecasts import (
     AmbientPut,
     AmbientRead,
     BaseLoadPut,
@@ -123,7 +123,7 @@ from service.schemas.forecasts import (
     TariffRead,
     WeatherSeries,
 )
-from service.schemas.openadr import (
+from microclear_client.models.openadr import (
     NotificationRead,
     OAuthToken,
     OAuthTokenError,
@@ -146,9 +146,17 @@ from service.schemas.openadr import (
     OpenADRValuesMap,
     VenClientIssued,
 )
-from service.schemas.schedules import ScheduleCreate, ScheduleRead, ScheduleSlotRead, ScheduleUpdate
-from service.schemas.shaping import DeltaMaxRequest, JobProgress, JobRead, ShapingRead
-from service.schemas.statements import (
+from microclear_client.models.results import (
+    AgentResult,
+    BisectionOptions,
+    RunSnapshot,
+    ShapingOutcome,
+    ShapingVerification,
+    VerifiedPoints,
+)
+from microclear_client.models.schedules import ScheduleCreate, ScheduleRead, ScheduleSlotRead, ScheduleUpdate
+from microclear_client.models.shaping import DeltaMaxRequest, JobProgress, JobRead, ShapingRead
+from microclear_client.models.statements import (
     GridRow,
     HouseholdTotal,
     ImbalanceRow,
@@ -180,6 +188,7 @@ __all__ = [
     "AgentCreate",
     "AgentCreated",
     "AgentRead",
+    "AgentResult",
     "AgentSchedule",
     "AgentUpdate",
     "AlertKind",
@@ -189,6 +198,7 @@ __all__ = [
     "BaseLoadPut",
     "BaseLoadRead",
     "BatterySpec",
+    "BisectionOptions",
     "BuildingMoney",
     "BuildingSpec",
     "BuildingUpdate",
@@ -270,6 +280,7 @@ __all__ = [
     "RunGridSettlement",
     "RunRead",
     "RunSettlement",
+    "RunSnapshot",
     "RunStatus",
     "RunSummary",
     "RunTerminal",
@@ -284,7 +295,9 @@ __all__ = [
     "SettleAfter",
     "ShapingCapApplied",
     "ShapingCapRead",
+    "ShapingOutcome",
     "ShapingRead",
+    "ShapingVerification",
     "Share",
     "StateAge",
     "StatePut",
@@ -304,6 +317,7 @@ __all__ = [
     "TokenIssued",
     "Vector",
     "VenClientIssued",
+    "VerifiedPoints",
     "Viewer",
     "WeatherSeries",
     "WebhookCreate",

@@ -7,7 +7,7 @@ from typing import Annotated, Any, Literal
 
 from pydantic import AnyHttpUrl, BaseModel, ConfigDict, Field, UrlConstraints
 
-from service.schemas._common import _Request
+from microclear_client.models._common import _Request
 
 AlertKind = Literal[
     "price_above_threshold",

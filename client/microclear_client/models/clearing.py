@@ -7,9 +7,9 @@ from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from service.bridge import AgentResult
-from service.enums import ShapingMethod
-from service.schemas._common import LOOKAHEAD, Lookahead, RunStatus, StrictInt, Terminal, Timestamp, _Request
+from microclear_client.enums import ShapingMethod
+from microclear_client.models._common import LOOKAHEAD, Lookahead, RunStatus, StrictInt, Terminal, Timestamp, _Request
+from microclear_client.models.results import AgentResult
 
 
 class ClearRequest(_Request):

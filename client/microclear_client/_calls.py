@@ -1,8 +1,8 @@
 """The request of every call of the API, built once for the sync and the async client.
 
-Each method returns the :class:`~service.client._core.Call` its namesake on
-:class:`~service.client.Client` and :class:`~service.client.AsyncClient` sends; the route
-is looked up in :data:`~service.client._core.ROUTES`, so a call whose route is not in the
+Each method returns the :class:`~microclear_client._core.Call` its namesake on
+:class:`~microclear_client.Client` and :class:`~microclear_client.AsyncClient` sends; the route
+is looked up in :data:`~microclear_client._core.ROUTES`, so a call whose route is not in the
 table fails at once.
 """
 
@@ -16,9 +16,8 @@ from urllib.parse import urlencode
 
 from pydantic import BaseModel
 
-import service.schemas as api
-from service.bridge import Snapshot
-from service.client._core import (
+import microclear_client.models as api
+from microclear_client._core import (
     Body,
     Call,
     QueryValue,
@@ -32,6 +31,7 @@ from service.client._core import (
     nothing,
     text,
 )
+from microclear_client.models.results import RunSnapshot
 
 Plot = Literal["svg", "png"]
 A = "/communities/{community_id}/agents/{agent_id}"
@@ -53,7 +53,7 @@ class Calls:
         body: SeriesBody | None,
         returns: Any,
     ) -> Call[Any]:
-        """Any route of :data:`~service.client._core.ROUTES` by its method and OpenAPI path."""
+        """Any route of :data:`~microclear_client._core.ROUTES` by its method and OpenAPI path."""
         return build(method, template, answer(returns), key=self.key, path=path, params=params, body=body)
 
     # --- the service ------------------------------------------------------------------
@@ -240,8 +240,8 @@ class Calls:
         parse = model_list(api.RunRead)
         return build("GET", "/communities/{community_id}/clearings", parse, key=None, path=c, params=params)
 
-    def snapshot(self, run_id: int) -> Call[Snapshot]:
-        return build("GET", "/clearings/{run_id}/snapshot", model(Snapshot), key=None, path={"run_id": run_id})
+    def snapshot(self, run_id: int) -> Call[RunSnapshot]:
+        return build("GET", "/clearings/{run_id}/snapshot", model(RunSnapshot), key=None, path={"run_id": run_id})
 
     def replay(self, run_id: int) -> Call[api.ReplayRead]:
         return build("GET", "/clearings/{run_id}/replay", model(api.ReplayRead), key=None, path={"run_id": run_id})
