@@ -7,7 +7,7 @@ import asyncio
 import time
 import uuid
 from collections.abc import AsyncIterator, Awaitable, Callable, Mapping
-from datetime import datetime
+from datetime import date, datetime
 from types import TracebackType
 from typing import Any, Literal, TypeVar
 
@@ -434,7 +434,8 @@ class AsyncClient:
 
     async def price_curve_csv(self, community_id: int, start: datetime, end: datetime) -> str:
         """``GET /communities/{id}/prices?format=csv``: :meth:`price_curve` as CSV text
-        (``start,end,price_<CUR>_per_kWh,run_id``; price and run empty where no run cleared the interval)."""
+        (``start,end,price_<CUR>_per_kWh,run_id,local_start`` and the λ†, π and ρ the run cleared it
+        against; a cell empty where there is no value)."""
         return await self.send(self._calls.price_curve_csv(community_id, start, end))
 
     async def statement(self, community_id: int, start: datetime, end: datetime) -> api.StatementRead:
@@ -706,3 +707,11 @@ class AsyncClient:
         """``GET /communities/{id}/dashboard/data``: what the dashboard shows (admin: everything; an agent:
         the prices and its own data)."""
         return await self.send(self._calls.dashboard_data(community_id))
+
+    async def dashboard_history(
+        self, community_id: int, first: date | None = None, last: date | None = None
+    ) -> api.DashboardHistory:
+        """``GET /communities/{id}/dashboard/history``: the local days ``first`` … ``last`` (inclusive, at
+        most 31; default the week to tomorrow): the firm prices with the λ†, π and ρ they were cleared
+        against, each day's statement in brief and (admin) the alerts with the intervals they name."""
+        return await self.send(self._calls.dashboard_history(community_id, first, last))

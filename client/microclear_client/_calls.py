@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Mapping
 from dataclasses import replace
-from datetime import datetime
+from datetime import date, datetime
 from typing import Any, Literal
 from urllib.parse import urlencode
 
@@ -454,6 +454,11 @@ class Calls:
         c = {"community_id": community_id}
         parse = model(api.DashboardRead)
         return build("GET", "/communities/{community_id}/dashboard/data", parse, key=None, path=c)
+
+    def dashboard_history(self, community_id: int, first: date | None, last: date | None) -> Call[api.DashboardHistory]:
+        c, q = {"community_id": community_id}, {"from": first, "to": last}
+        parse = model(api.DashboardHistory)
+        return build("GET", "/communities/{community_id}/dashboard/history", parse, key=None, path=c, params=q)
 
 
 def plain_body(body: Body | None) -> dict[str, Any]:

@@ -12,7 +12,7 @@ from __future__ import annotations
 import json
 from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
-from datetime import datetime
+from datetime import date, datetime
 from email.utils import parsedate_to_datetime
 from functools import cache
 from importlib.metadata import PackageNotFoundError, version
@@ -33,7 +33,7 @@ Body = BaseModel | Mapping[str, Any]
 #: a series upload: JSON (a model or a mapping) or CSV text (``start,<unit>`` header)
 SeriesBody = BaseModel | Mapping[str, Any] | str | bytes
 #: a query value
-QueryValue = str | int | float | datetime | list[str]
+QueryValue = str | int | float | date | datetime | list[str]
 
 
 class Route(NamedTuple):
@@ -102,6 +102,7 @@ ROUTES: dict[tuple[str, str], Route] = {
     ("GET", "/communities/{community_id}/webhooks/{webhook_id}/deliveries"): Route("list_webhook_deliveries"),
     ("GET", "/communities/{community_id}/dashboard"): Route("dashboard_page"),
     ("GET", "/communities/{community_id}/dashboard/data"): Route("dashboard_data"),
+    ("GET", "/communities/{community_id}/dashboard/history"): Route("dashboard_history"),
     ("POST", "/clear"): Route("clear", idempotent=True),
     ("GET", "/clearings/{run_id}"): Route("get_run"),
     ("GET", "/clearings/{run_id}/snapshot"): Route("snapshot"),
@@ -359,10 +360,10 @@ def build(
 
 
 def _query(value: QueryValue) -> str | list[str]:
-    """A query value as sent: ISO 8601 for a datetime, a list repeated (``kind=a&kind=b``)."""
+    """A query value as sent: ISO 8601 for a date or datetime, a list repeated (``kind=a&kind=b``)."""
     if isinstance(value, list):
         return [str(v) for v in value]
-    return value.isoformat() if isinstance(value, datetime) else str(value)
+    return value.isoformat() if isinstance(value, date) else str(value)
 
 
 @cache

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import bisect
 import math
-from datetime import datetime, timedelta, tzinfo
+from datetime import date, datetime, timedelta, tzinfo
 from zoneinfo import ZoneInfo
 
 from sqlalchemy.orm import Session
@@ -26,12 +26,16 @@ import service.store.repository as repo
 import service.timegrid as timegrid
 from microclear_client.enums import JobStatus
 from microclear_client.models import (
+    AlertRead,
     BuildingMoney,
     DashboardAgent,
+    DashboardHistory,
     DashboardMoney,
     DashboardRead,
     EvSessionRead,
     GridMoney,
+    HistoryDay,
+    HistoryMark,
     MoneyPeriod,
     RunRead,
     RunSummary,
@@ -50,6 +54,9 @@ KINDS: dict[str, AgentKind] = {"battery": "battery", "heat_pump": "heat_pump", "
 RECENT_RUNS = 10
 #: the newest open alerts the dashboard shows
 DASHBOARD_ALERTS = 20
+#: the most local days one history answer covers, and the most alerts it lists
+HISTORY_DAYS = 31
+HISTORY_ALERTS = 200
 
 
 def _succeeded(run: RunRead) -> RunRead:
@@ -148,13 +155,23 @@ def payments_plot(session: Session, p: Principal, run_id: int, fmt: str, tz: str
 # --- the dashboard ---------------------------------------------------------------------
 
 
-def _today(c: Community) -> tuple[datetime, datetime]:
-    """The community's current local day (by the process's clock) widened to whole grid intervals."""
+def _local_day(c: Community, day: date) -> tuple[datetime, datetime]:
+    """The community's local ``day`` widened to whole grid intervals, UTC."""
     tz = ZoneInfo(c.timezone)
-    start, end = timegrid.local_day(utcnow().astimezone(tz).date(), tz)
+    start, end = timegrid.local_day(day, tz)
     origin, step = c.start_at, timedelta(minutes=c.interval_minutes)
     first, last = timegrid.floor_to_grid(start, origin, step), timegrid.floor_to_grid(end, origin, step)
     return first, last if last == end else last + step
+
+
+def _local_today(c: Community) -> date:
+    """The community's current local day, by the process's clock."""
+    return utcnow().astimezone(ZoneInfo(c.timezone)).date()
+
+
+def _today(c: Community) -> tuple[datetime, datetime]:
+    """The community's current local day (by the process's clock) widened to whole grid intervals."""
+    return _local_day(c, _local_today(c))
 
 
 def _last_run_money(run: RunRead, households: dict[int, str]) -> MoneyPeriod:
@@ -278,4 +295,90 @@ def dashboard_data(session: Session, p: Principal, community_id: int) -> Dashboa
         runs=[_run_summary(r) for r in recent],
         jobs=active,
         alerts=open_alerts,
+    )
+
+
+def _marks(alert: AlertRead, step: timedelta) -> list[HistoryMark]:
+    """The intervals ``alert`` names (``data.intervals``: ISO starts, or objects with a ``start``)."""
+    out = []
+    for item in alert.data.get("intervals") or []:
+        text = item["start"] if isinstance(item, dict) else item
+        start = datetime.fromisoformat(str(text))
+        cause = alert.data.get("cause")
+        out.append(
+            HistoryMark(
+                start=start,
+                end=start + step,
+                alert_id=alert.id,
+                kind=alert.kind,
+                cause=None if cause is None else str(cause),
+            )
+        )
+    return out
+
+
+def history(
+    session: Session, p: Principal, community_id: int, *, first: date | None, last: date | None
+) -> DashboardHistory:
+    """The dashboard's history over the community's local days ``first`` … ``last`` (default: the
+    six days before today, today and tomorrow, whose prices a day-ahead run has set): the firm price
+    curve with the λ†, π_t and ρ_t each interval was cleared against (:func:`runs.price_curve`), each
+    day's statement in brief (:func:`settlement.statement`, whose lines sum to it), and for the admin
+    the alerts whose interval falls in the days with the intervals they name.  At most
+    :data:`HISTORY_DAYS` days; the days run from local midnight to local midnight, so a DST day has
+    23 or 25 hours."""
+    require_member(p, community_id)
+    c = communities.community_or_404(session, community_id)
+    today = _local_today(c)
+    last = last if last is not None else (today + timedelta(days=1) if first is None else first + timedelta(days=7))
+    first = first if first is not None else last - timedelta(days=7)
+    if last < first:
+        raise ProblemError(
+            422, "validation", f"to = {last} is before from = {first}: give the days in order", field="to", rule="order"
+        )
+    if (last - first).days + 1 > HISTORY_DAYS:
+        raise ProblemError(
+            422,
+            "validation",
+            f"from = {first} to = {last} is {(last - first).days + 1} days; the history shows at most {HISTORY_DAYS}",
+            field="to",
+            rule="range",
+        )
+    step = timedelta(minutes=c.interval_minutes)
+    spans = [_local_day(c, first + timedelta(days=k)) for k in range((last - first).days + 1)]
+    start, end = spans[0][0], spans[-1][1]
+    total = int((end - start) / step)
+    curve = runs.price_curve(session, p, community_id, start=start, end=end, max_intervals=total)
+    days = []
+    for k, (a, b) in enumerate(spans):
+        n = int((b - a) / step)
+        statement = settlement.statement(session, p, community_id, start=a, end=b, max_intervals=n)
+        own = next((t for t in statement.totals if t.agent_id == p.agent_id), None) if p.role == "agent" else None
+        days.append(
+            HistoryDay(
+                day=first + timedelta(days=k),
+                start=a,
+                end=b,
+                intervals=n,
+                unsettled_intervals=statement.unsettled_intervals,
+                final_intervals=statement.final_intervals,
+                community=statement.community,
+                own=own,
+            )
+        )
+    listed: list[AlertRead] = []
+    if p.role == "admin":
+        query = repo.AlertQuery(since=start, until=end, limit=HISTORY_ALERTS)
+        listed = alerts.list_alerts(session, p, community_id, query)[::-1]  # oldest first
+    marks = sorted((m for a in listed for m in _marks(a, step)), key=lambda m: (m.start, m.alert_id))
+    return DashboardHistory(
+        community_id=c.id,
+        timezone=c.timezone,
+        currency=c.currency,
+        first_day=first,
+        last_day=last,
+        prices=curve,
+        alerts=listed,
+        marks=marks,
+        days=days,
     )

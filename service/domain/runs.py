@@ -453,25 +453,47 @@ def price_curve(
                 end=span.at(k + 1),
                 price=None if f is None else f.price,
                 run_id=None if f is None else f.run.id,
+                price_threshold=None if f is None else f.outcome.price_threshold,
+                import_price=None if f is None or f.outcome.grid is None else f.outcome.grid.import_price[f.k],
+                export_price=None if f is None or f.outcome.grid is None else f.outcome.grid.export_price[f.k],
             )
             for k, f in enumerate(firm_runs(session, community_id, span))
         ],
     )
 
 
+def _cell(x: float | None) -> str:
+    """A CSV cell of a number: its shortest round-tripping text, empty for none."""
+    return "" if x is None else repr(x)
+
+
 def price_curve_csv(curve: PriceCurveRead) -> str:
-    """The curve as CSV (``start,end,price_<CUR>_per_kWh,run_id,local_start``; empty price and run
-    where none; ``local_start`` the start in the community's time zone, with its UTC offset)."""
+    """The curve as CSV (``start,end,price_<CUR>_per_kWh,run_id,local_start,price_threshold_<CUR>_per_kWh,
+    import_price_<CUR>_per_kWh,export_price_<CUR>_per_kWh``; an empty cell where there is no value;
+    ``local_start`` the start in the community's time zone, with its UTC offset)."""
     zone = ZoneInfo(curve.timezone)
+    cur = curve.currency
     return csv_text(
-        ["start", "end", f"price_{curve.currency}_per_kWh", "run_id", "local_start"],
+        [
+            "start",
+            "end",
+            f"price_{cur}_per_kWh",
+            "run_id",
+            "local_start",
+            f"price_threshold_{cur}_per_kWh",
+            f"import_price_{cur}_per_kWh",
+            f"export_price_{cur}_per_kWh",
+        ],
         (
             [
                 iso_utc(i.start),
                 iso_utc(i.end),
-                "" if i.price is None else repr(i.price),
+                _cell(i.price),
                 i.run_id or "",
                 i.start.astimezone(zone).isoformat(),
+                _cell(i.price_threshold),
+                _cell(i.import_price),
+                _cell(i.export_price),
             ]
             for i in curve.intervals
         ),

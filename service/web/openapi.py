@@ -472,6 +472,70 @@ _REPORT_WRITE = {
 _PV_SYSTEM = {"kwp": 4.0, "tilt_deg": 35.0, "azimuth_deg": 180.0, "latitude_deg": 52.52, "longitude_deg": 13.40}
 _PV_WEATHER = {"start": "2027-06-21T10:00:00+02:00", "resolution": "PT1H", "ghi_w_m2": [540.0, 680.0, 790.0]}
 
+CURVE: dict[str, Any] = {
+    "community_id": 1,
+    "currency": "EUR",
+    "timezone": "Europe/Berlin",
+    "resolution": "PT1H",
+    "start": T0,
+    "end": "2025-06-01T02:00:00Z",
+    "intervals": [
+        {
+            "start": T0,
+            "end": "2025-06-01T01:00:00Z",
+            "price": 9.6408,
+            "run_id": 7,
+            "price_threshold": 20.0,
+            "import_price": 15.0,
+            "export_price": 2.0,
+        },
+        {
+            "start": "2025-06-01T01:00:00Z",
+            "end": "2025-06-01T02:00:00Z",
+            "price": None,
+            "run_id": None,
+            "price_threshold": None,
+            "import_price": None,
+            "export_price": None,
+        },
+    ],
+}
+ALERT = {
+    "id": 7,
+    "community_id": 1,
+    "kind": "price_above_threshold",
+    "at": "2025-06-01T18:00:00Z",
+    "detail": "run 41: 3 intervals above λ† = 0.35 from 2025-06-01T18:00:00Z (highest 0.39): the grid's tariff "
+    "sets the price (no cap lowers it while the community imports)",
+    "data": {
+        "cause": "tariff",
+        "price_threshold": 0.35,
+        "intervals": [{"t": 18, "start": "2025-06-01T18:00:00Z", "price": 0.39}],
+    },
+    "run_id": 41,
+    "created_at": "2025-05-31T12:00:03Z",
+    "acknowledged_at": None,
+    "acknowledged_by": None,
+}
+HISTORY_DAY = {
+    "day": "2025-06-01",
+    "start": "2025-05-31T22:00:00Z",
+    "end": "2025-06-01T22:00:00Z",
+    "intervals": 24,
+    "unsettled_intervals": 0,
+    "final_intervals": 24,
+    "community": COMMUNITY_SIDE,
+    "own": None,
+}
+HISTORY_MARK = {
+    "start": "2025-06-01T18:00:00Z",
+    "end": "2025-06-01T19:00:00Z",
+    "alert_id": 7,
+    "kind": "price_above_threshold",
+    "cause": "tariff",
+}
+
+
 EXAMPLES: dict[str, Any] = {
     "CommunityCreate": {
         "name": "Elm Street",
@@ -513,19 +577,8 @@ EXAMPLES: dict[str, Any] = {
     },
     "StatePut": {"at": "2025-06-01T02:00:00+02:00", "x": [25.0, 35.0, 75.0]},
     "StateRead": {"agent_id": 4, "at": T0, "x": [25.0, 35.0, 75.0], "recorded_at": CREATED},
-    "CurvePoint": {"start": T0, "end": "2025-06-01T01:00:00Z", "price": 9.6408, "run_id": 7},
-    "PriceCurveRead": {
-        "community_id": 1,
-        "currency": "EUR",
-        "timezone": "Europe/Berlin",
-        "resolution": "PT1H",
-        "start": T0,
-        "end": "2025-06-01T02:00:00Z",
-        "intervals": [
-            {"start": T0, "end": "2025-06-01T01:00:00Z", "price": 9.6408, "run_id": 7},
-            {"start": "2025-06-01T01:00:00Z", "end": "2025-06-01T02:00:00Z", "price": None, "run_id": None},
-        ],
-    },
+    "CurvePoint": CURVE["intervals"][0],
+    "PriceCurveRead": CURVE,
     "OpenADRIntervalPeriod": {"start": T0, "duration": "PT1H"},
     "OpenADRValuesMap": {"type": "PRICE", "values": [9.6408]},
     "OpenADRInterval": {
@@ -761,23 +814,7 @@ EXAMPLES: dict[str, Any] = {
         "delivered_at": None,
         "created_at": "2025-05-31T12:00:03Z",
     },
-    "AlertRead": {
-        "id": 7,
-        "community_id": 1,
-        "kind": "price_above_threshold",
-        "at": "2025-06-01T18:00:00Z",
-        "detail": "run 41: 3 intervals above λ† = 0.35 from 2025-06-01T18:00:00Z (highest 0.39): the grid's tariff "
-        "sets the price (no cap lowers it while the community imports)",
-        "data": {
-            "cause": "tariff",
-            "price_threshold": 0.35,
-            "intervals": [{"t": 18, "start": "2025-06-01T18:00:00Z", "price": 0.39}],
-        },
-        "run_id": 41,
-        "created_at": "2025-05-31T12:00:03Z",
-        "acknowledged_at": None,
-        "acknowledged_by": None,
-    },
+    "AlertRead": ALERT,
     "AgentSchedule": SCHEDULE,
     "CappedAgent": CAPPED,
     "ShapingCapApplied": CAP_APPLIED,
@@ -836,6 +873,19 @@ EXAMPLES: dict[str, Any] = {
     "GridMoney": GRID_MONEY,
     "MoneyPeriod": MONEY_RUN,
     "DashboardMoney": DASHBOARD_MONEY,
+    "HistoryDay": HISTORY_DAY,
+    "HistoryMark": HISTORY_MARK,
+    "DashboardHistory": {
+        "community_id": 1,
+        "timezone": "Europe/Berlin",
+        "currency": "EUR",
+        "first_day": "2025-06-01",
+        "last_day": "2025-06-01",
+        "prices": CURVE,
+        "alerts": [ALERT],
+        "marks": [HISTORY_MARK],
+        "days": [HISTORY_DAY],
+    },
     "DashboardRead": {
         "community": COMMUNITY,
         "viewer": {"role": "admin", "agent_id": None},

@@ -137,6 +137,7 @@ ROUTES: list[tuple[str, str, dict[str, Any] | None, tuple[int, int, int, int, in
     ("GET", "/clearings/{run}/prices.png", None, (401, 403, 200, 200, 200)),
     ("GET", "/clearings/{run}/schedule.svg", None, (401, 403, 200, 200, 200)),
     ("GET", "/communities/{c1}/dashboard/data", None, (401, 403, 200, 200, 200)),
+    ("GET", "/communities/{c1}/dashboard/history", None, (401, 403, 200, 200, 200)),
     # public by design: the page holds no data (it fetches /dashboard/data with the viewer's
     # token); readiness and metrics are for the proxy and the scraper (no ids, no tokens)
     ("GET", "/communities/{c1}/dashboard", None, (200, 200, 200, 200, 200)),

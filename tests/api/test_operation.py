@@ -132,7 +132,7 @@ def test_operation_a_dst_day_in_berlin_clears_100_quarter_hours_from_csv_and_jso
     csv = client.get(
         f"/communities/{c['id']}/prices", params={"from": BERLIN_DAY, "to": NEXT_DAY, "format": "csv"}
     ).text.splitlines()
-    assert csv[0] == "start,end,price_EUR_per_kWh,run_id,local_start" and len(csv) == 1 + N_DAY
+    assert csv[0].startswith("start,end,price_EUR_per_kWh,run_id,local_start,") and len(csv) == 1 + N_DAY
     rows = [line.split(",") for line in csv[1:]]
     local = [isoparse(row[4]) for row in rows]  # an independent ISO 8601 parser (python-dateutil)
     assert all(lt == isoparse(row[0]) for lt, row in zip(local, rows, strict=True))  # the same instants
@@ -581,8 +581,15 @@ def test_operation_the_price_curve_stitches_runs_and_never_changes_a_committed_p
     assert got[6][0] != a["prices"][6]  # B's new data changed a price that was not committed yet
     # the same as CSV, and an agent may read it
     text = client.get(url, params={**params, "format": "csv"}, token=c.tokens["b2"]).text.splitlines()
-    assert text[0] == "start,end,price_EUR_per_kWh,run_id,local_start" and len(text) == 15
+    assert text[0] == (
+        "start,end,price_EUR_per_kWh,run_id,local_start,"
+        "price_threshold_EUR_per_kWh,import_price_EUR_per_kWh,export_price_EUR_per_kWh"
+    )
+    assert len(text) == 15
+    # the price, its run, and the λ† it was cleared against (no grid connection: no π, ρ)
     assert text[7].split(",")[2:4] == [repr(b["prices"][0]), str(b["id"])]
+    assert text[7].split(",")[5:] == [repr(b["price_threshold"]), "", ""]
+    assert text[0 + 1].split(",")[5:] == ["", "", ""]  # no run priced it: nothing to say
     assert_problem(
         client.get(url, params={**params, "from": (origin + timedelta(minutes=5)).isoformat()}), 422, "off-grid"
     )

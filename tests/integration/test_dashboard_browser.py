@@ -19,6 +19,7 @@ import shutil
 import time
 import uuid
 from collections.abc import Callable, Iterator
+from datetime import UTC, datetime, timedelta
 from pathlib import Path
 from typing import Any
 
@@ -407,4 +408,106 @@ def test_dashboard_names_each_device_and_an_evs_next_session(server: Server, bro
     assert page.locator('#agents-table tr[data-agent="ev"]').get_attribute("data-kind") == "ev"
     assert "EV: plugged in 2027-06-01 18:00" in ev and "2027-06-02 06:00" in ev and "20 → 45 kWh" in ev, ev
     assert page.locator('#agents-table tr[data-agent="b1"]').get_attribute("data-kind") == "matrices"
+    assert problems == []
+
+
+def test_dashboard_history_draws_two_days_with_hover_zoom_alerts_and_statements(server: Server, browser: Any) -> None:
+    """Issue 35: the history over chosen local days, drawn in the browser from the JSON — the firm
+    prices with λ†, π and ρ, the alerts' intervals marked, a value under the pointer, zoom from the
+    days to an hour and back — with each day's statement and its CSV, at 1280 and 390 px."""
+    hour = timedelta(hours=1)
+    with server.client(ADMIN) as c:
+        cid, agents = _paper(c, price_threshold=12)
+        grid = {"import_price": 15.0, "export_price": 2.0, "import_limit_kwh": None, "export_limit_kwh": None}
+        assert c.patch(f"/communities/{cid}", json={"grid": grid}).status_code == 200
+        t0 = datetime(2027, 6, 1, tzinfo=UTC)  # 10:00 in Sydney: four windows of 6 h are a day from there
+        for k in range(4):
+            start = (t0 + 6 * k * hour).isoformat()
+            for a in PAPER["agents"]:
+                aid, token = agents[a["name"]]
+                put = c.put(
+                    f"/communities/{cid}/agents/{aid}/forecast",
+                    json={"start": start, "values": a["supply"]},
+                    headers={"Authorization": f"Bearer {token}"},
+                )
+                assert put.status_code == 200, put.text
+            assert c.post("/clear", json={"community_id": cid, "start": start}).json()["status"] == "succeeded"
+        h = c.get(f"/communities/{cid}/dashboard/history", params={"from": "2027-06-01", "to": "2027-06-02"}).json()
+        curve = h["prices"]["intervals"]
+        assert len(curve) == 48 and sum(p["price"] is not None for p in curve) == 24
+        assert h["marks"], "π = 15 is above λ† = 12: the alerts name intervals"
+        csv = c.get(
+            f"/communities/{cid}/statements",
+            params={"from": h["days"][0]["start"], "to": h["days"][0]["end"], "format": "csv"},
+        ).text
+
+    page = browser.new_page(viewport={"width": 1280, "height": 1000}, accept_downloads=True)
+    problems = _watch(page)
+    page.goto(f"{server.base_url}/communities/{cid}/dashboard#token={ADMIN}")
+    page.wait_for_selector("#history-chart svg[data-to]", state="attached", timeout=20_000)  # the default days
+    page.fill("#history-from", "2027-06-01")
+    page.fill("#history-to", "2027-06-02")
+    page.click("#history-form button[type=submit]")
+    page.wait_for_selector('#history-days tr[data-day="2027-06-02"]', timeout=20_000)
+    svg = page.locator("#history-chart svg")
+    _until(lambda: svg.get_attribute("data-to") == "48")
+    assert svg.get_attribute("data-from") == "0"
+    assert {page.locator(f"#history-chart path.{k}").count() for k in ("price", "threshold", "import", "export")} == {1}
+    assert page.locator("#history-chart rect.chart-mark").count() == len(h["marks"])
+    assert page.locator("#history-chart").get_attribute("data-marks") == str(len(h["marks"]))
+
+    def point_at(k: int, span: tuple[int, int]) -> None:
+        """The pointer over interval k of the intervals shown (chart.js's margins: 48 px left, 12 right)."""
+        box = svg.bounding_box()
+        assert box is not None
+        a, b = span
+        svg.hover(position={"x": 48 + (k - a + 0.5) * (box["width"] - 60) / (b - a), "y": 120})  # scrolled to it
+
+    # hover: the interval under the pointer, its price and the prices it was cleared against
+    first = next(k for k, p in enumerate(curve) if p["price"] is not None)
+    point_at(first + 2, (0, 48))
+    tip = page.locator("#history-tip")
+    _until(lambda: tip.get_attribute("data-t") == str(first + 2))
+    text = tip.inner_text()
+    p = curve[first + 2]
+    assert (
+        f"price {p['price']:.4f}" in text and "price threshold 12.0000" in text and "grid import price 15.0000" in text
+    )
+    assert "2027-06-01 " in text and f"run {p['run_id']}" in text
+    # zoom: drag across six intervals, then in to a single hour, then back to both days
+    svg.scroll_into_view_if_needed()
+    box = svg.bounding_box()
+    assert box is not None
+    step = (box["width"] - 60) / 48
+    page.mouse.move(box["x"] + 48 + (first + 0.5) * step, box["y"] + 120)
+    page.mouse.down()
+    page.mouse.move(box["x"] + 48 + (first + 6.5) * step, box["y"] + 120, steps=5)
+    page.mouse.up()
+    _until(lambda: (int(svg.get_attribute("data-to")) - int(svg.get_attribute("data-from"))) <= 8)
+    a, b = int(svg.get_attribute("data-from")), int(svg.get_attribute("data-to"))
+    assert a <= first + 1 and b >= first + 6, (a, b)
+    for _ in range(4):
+        page.click("#zoom-in")
+    _until(lambda: (int(svg.get_attribute("data-to")) - int(svg.get_attribute("data-from"))) == 1)  # an hour
+    assert page.locator("#history-view").inner_text().startswith("showing 2027-06-0")
+    page.click("#zoom-reset")
+    _until(lambda: (svg.get_attribute("data-from"), svg.get_attribute("data-to")) == ("0", "48"))
+    # the days: each its statement in brief, and its CSV as the API gives it
+    rows = page.locator("#history-days tbody tr")
+    assert rows.count() == 2
+    for k, d in enumerate(h["days"]):
+        assert rows.nth(k).locator("td.payments").inner_text() == f"{d['community']['payments']} EUR"
+    with page.expect_download() as caught:
+        rows.nth(0).locator("button.download").click()
+    download = caught.value
+    assert download.suggested_filename == f"statement-{cid}-2027-06-01.csv"
+    path = download.path()
+    assert path is not None and Path(path).read_text(encoding="utf-8") == csv
+    # the admin sees the alerts of these days
+    assert page.locator("#history-alerts li").count() == len(h["alerts"]) > 0
+    for width in (1280, 390):
+        page.set_viewport_size({"width": width, "height": 1000})
+        _until(lambda: float(svg.get_attribute("width") or 0) <= page.evaluate("window.innerWidth"))
+        _no_sideways_scroll(page)
+        _screenshot(page, f"dashboard-{width}px-history.png")
     assert problems == []

@@ -170,6 +170,8 @@ def test_docs_tours_run_as_written(tmp_path: Path) -> None:
     # local_start: the same instant in Sydney (+11:00 in December)
     assert all(isoparse(row.split(",")[4]) == isoparse(row.split(",")[0]) for row in curve)
     assert all(row.split(",")[4].endswith("+11:00") for row in curve)
+    # and the λ†, π (the day tariff at noon) and ρ each was cleared against
+    assert all(row.split(",")[5:] == ["0.3", "0.28", "0.05"] for row in curve), curve
     _two_days_settle_exactly(statement, day_runs)
     # why: an alert per run and cause — the tariff's 20 evening quarter-hours (16:00–21:00, π = 0.45 > λ†)
     # on both days, and the feeder's limit on the second; none for a lookahead's advisory prices

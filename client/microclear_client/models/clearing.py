@@ -298,6 +298,15 @@ class CurvePoint(BaseModel):
     end: datetime = Field(description="end of the interval, UTC")
     price: float | None = Field(description="λ*_t, currency/kWh; null when no run cleared it before it began")
     run_id: int | None = Field(description="the run whose price this is")
+    price_threshold: float | None = Field(
+        default=None, description="λ†, currency/kWh, as that run was cleared against it (null: no run)"
+    )
+    import_price: float | None = Field(
+        default=None, description="π_t, currency/kWh, the grid's import price that run cleared with (null: no grid)"
+    )
+    export_price: float | None = Field(
+        default=None, description="ρ_t, currency/kWh, the grid's export price that run cleared with (null: no grid)"
+    )
 
 
 class PriceCurveRead(BaseModel):

@@ -1,19 +1,20 @@
-"""The dashboard's view (agents, runs, money), and the health check."""
+"""The dashboard's view (agents, runs, money), its history over local days, and the health check."""
 
 from __future__ import annotations
 
-from datetime import datetime
+from datetime import date, datetime
 from typing import Literal
 
 from pydantic import BaseModel, Field
 
 from microclear_client.models._common import RunStatus
 from microclear_client.models.agents import AgentKind
-from microclear_client.models.alerts import AlertRead
-from microclear_client.models.clearing import RunRead
+from microclear_client.models.alerts import AlertKind, AlertRead
+from microclear_client.models.clearing import PriceCurveRead, RunRead
 from microclear_client.models.communities import CommunityRead
 from microclear_client.models.forecasts import EvSessionRead, ForecastRead
 from microclear_client.models.shaping import JobRead
+from microclear_client.models.statements import StatementCommunity, StatementTotal
 
 
 class Viewer(BaseModel):
@@ -116,6 +117,51 @@ class DashboardRead(BaseModel):
         description="the newest alerts not yet acknowledged (admin; [] for an agent): prices above λ† with their "
         "cause, stale or contradicted states, failed runs and schedule slots",
     )
+
+
+class HistoryDay(BaseModel):
+    """One local day of the dashboard's history: its statement in brief (the full one is
+    ``GET /communities/{cid}/statements`` over ``start`` … ``end``, as JSON or CSV)."""
+
+    day: date = Field(description="the local day, in the community's time zone")
+    start: datetime = Field(description="its first interval's start, UTC (local midnight, on the grid)")
+    end: datetime = Field(description="the next day's first interval's start, UTC")
+    intervals: int = Field(description="its intervals: 96 quarter-hours, 92 or 100 on a DST day")
+    unsettled_intervals: int = Field(description="intervals no run cleared before they began (no price)")
+    final_intervals: int = Field(description="intervals whose lines are final (the day metered and settled)")
+    community: StatementCommunity | None = Field(
+        description="admin: the members' payments and imbalance, the grid's cost and what the community keeps; "
+        "null for an agent"
+    )
+    own: StatementTotal | None = Field(description="an agent: its own total over the day; null for the admin")
+
+
+class HistoryMark(BaseModel):
+    """An interval an alert names, to mark on the price curve."""
+
+    start: datetime = Field(description="UTC")
+    end: datetime = Field(description="UTC")
+    alert_id: int
+    kind: AlertKind
+    cause: str | None = Field(description="price_above_threshold: tariff, feeder_limit, tracking or supply")
+
+
+class DashboardHistory(BaseModel):
+    """The dashboard's history over whole local days ``first_day`` … ``last_day``: the firm price
+    curve (each interval's λ*_t with the λ†, π_t and ρ_t it was cleared against), the alerts raised
+    for its intervals and the intervals they name, and each day's statement in brief."""
+
+    community_id: int
+    timezone: str = Field(description="the community's IANA time zone: the days are its local days")
+    currency: str = Field(description="ISO 4217 code of every price and amount")
+    first_day: date
+    last_day: date = Field(description="the last local day shown (inclusive)")
+    prices: PriceCurveRead = Field(description="the firm price curve over the days, currency/kWh (GET …/prices)")
+    alerts: list[AlertRead] = Field(
+        description="admin: the alerts whose interval falls in the days, oldest first (at most 200); [] for an agent"
+    )
+    marks: list[HistoryMark] = Field(description="every interval the alerts name, oldest first")
+    days: list[HistoryDay]
 
 
 class Health(BaseModel):

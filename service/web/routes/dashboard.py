@@ -11,14 +11,16 @@ from __future__ import annotations
 
 import gzip
 import hashlib
+from datetime import date
 from functools import cache
 from pathlib import Path
+from typing import Annotated, Any
 
-from fastapi import APIRouter, Request, Response
+from fastapi import APIRouter, Query, Request, Response
 from fastapi.responses import HTMLResponse
 
 import service.domain.dashboards as dashboards
-from microclear_client.models import DashboardRead
+from microclear_client.models import DashboardHistory, DashboardRead
 from service.problems import not_found
 from service.web.deps import POLLED, CallerDep
 from service.web.errors import PROBLEM
@@ -26,7 +28,7 @@ from service.web.errors import PROBLEM
 router = APIRouter(tags=["dashboard"])
 
 STATIC = Path(__file__).resolve().parent.parent / "static"
-ASSETS = {"dashboard.js": "text/javascript", "dashboard.css": "text/css"}
+ASSETS = {"dashboard.js": "text/javascript", "chart.js": "text/javascript", "dashboard.css": "text/css"}
 
 #: the page loads only its own script, style and the plots it fetches (blob: URLs)
 CSP = (
@@ -102,23 +104,9 @@ def _matches(if_none_match: str | None, tag: str) -> bool:
     return False
 
 
-@router.get(
-    "/communities/{community_id}/dashboard/data",
-    summary="What the dashboard shows (admin: everything; an agent: the prices and its own data)",
-    response_model=DashboardRead,
-    responses={
-        200: {"description": "the data, with an ETag; gzip-compressed when the request accepts it"},
-        304: {"description": "If-None-Match names the current ETag: the data has not changed"},
-        403: PROBLEM,
-        404: PROBLEM,
-    },
-    dependencies=[POLLED],
-)
-async def dashboard_data(community_id: int, caller: CallerDep, request: Request) -> Response:
-    """The dashboard's data as the caller may see it, with a strong ETag (the SHA-256 of the JSON):
-    a poll that sends it back in ``If-None-Match`` gets 304 and no body while nothing changed."""
-    data = await caller.read(lambda s, p: dashboards.dashboard_data(s, p, community_id))
-    body = data.model_dump_json().encode()
+def _revalidated(body: bytes, request: Request) -> Response:
+    """``body`` (JSON) with a strong ETag (the SHA-256 of the JSON): 304 and no body when
+    ``If-None-Match`` names it, gzip-compressed when the request accepts it and it is long enough."""
     tag = f'"{hashlib.sha256(body).hexdigest()[:32]}"'
     # the body depends on the caller's token and, compressed, on Accept-Encoding
     headers = {"Cache-Control": "private, no-cache", "Vary": "Authorization, Accept-Encoding"}
@@ -128,3 +116,52 @@ async def dashboard_data(community_id: int, caller: CallerDep, request: Request)
         headers |= {"Content-Encoding": "gzip", "ETag": f'{tag[:-1]}-gzip"'}
         return Response(gzip.compress(body, compresslevel=6), media_type="application/json", headers=headers)
     return Response(body, media_type="application/json", headers={**headers, "ETag": tag})
+
+
+REVALIDATED: dict[int | str, dict[str, Any]] = {
+    200: {"description": "the data, with an ETag; gzip-compressed when the request accepts it"},
+    304: {"description": "If-None-Match names the current ETag: the data has not changed"},
+    403: PROBLEM,
+    404: PROBLEM,
+}
+
+
+@router.get(
+    "/communities/{community_id}/dashboard/data",
+    summary="What the dashboard shows (admin: everything; an agent: the prices and its own data)",
+    response_model=DashboardRead,
+    responses=REVALIDATED,
+    dependencies=[POLLED],
+)
+async def dashboard_data(community_id: int, caller: CallerDep, request: Request) -> Response:
+    """The dashboard's data as the caller may see it, with a strong ETag (the SHA-256 of the JSON):
+    a poll that sends it back in ``If-None-Match`` gets 304 and no body while nothing changed."""
+    data = await caller.read(lambda s, p: dashboards.dashboard_data(s, p, community_id))
+    return _revalidated(data.model_dump_json().encode(), request)
+
+
+@router.get(
+    "/communities/{community_id}/dashboard/history",
+    summary="The dashboard's history over local days: the firm prices with λ†, π and ρ, alerts, daily statements",
+    response_model=DashboardHistory,
+    responses={**REVALIDATED, 422: PROBLEM},
+    dependencies=[POLLED],
+)
+async def dashboard_history(
+    community_id: int,
+    caller: CallerDep,
+    request: Request,
+    first: Annotated[
+        date | None, Query(alias="from", description="the first local day, YYYY-MM-DD (default: a week before `to`)")
+    ] = None,
+    last: Annotated[
+        date | None,
+        Query(alias="to", description="the last local day, inclusive (default: tomorrow, or a week after `from`)"),
+    ] = None,
+) -> Response:
+    """The community's local days ``from`` … ``to`` (at most 31): each interval's firm price and the
+    λ†, π_t and ρ_t it was cleared against, each day's statement in brief (the admin's community
+    side, an agent's own total), and for the admin the alerts raised for those days with the
+    intervals they name.  With an ETag, as ``…/dashboard/data``."""
+    data = await caller.read(lambda s, p: dashboards.history(s, p, community_id, first=first, last=last))
+    return _revalidated(data.model_dump_json().encode(), request)

@@ -6,7 +6,10 @@
 // Data: GET /communities/{cid}/dashboard/data every few seconds while the tab is visible (no
 // event stream tells of runs started elsewhere, so the page polls; each poll revalidates the
 // browser's copy with its ETag, a 304 while nothing changed); the price plot is
-// GET /clearings/{id}/prices.svg in the community's time zone; a running job's progress
+// GET /clearings/{id}/prices.svg in the community's time zone; the history (chosen local days:
+// the firm prices drawn by chart.js with hover and zoom, the alerts, each day's statement and its
+// CSV) is GET /communities/{cid}/dashboard/history, asked again, with its ETag, after each new
+// run; a running job's progress
 // streams from GET /jobs/{id}/events (fetch + a stream reader: EventSource cannot send
 // an Authorization header).  Times are shown as "YYYY-MM-DD HH:MM" (24-hour clock, the
 // community's zone), as the plots label them; the words are an operator's, the paper's
@@ -30,6 +33,8 @@
   let plotUrl = null;
   let shownPayments = null;
   let paymentsUrl = null;
+  let historyAfter = undefined; // the latest run id the history was loaded after (undefined: not loaded)
+  let admin = false; // the viewer is the admin (the history's alerts and community side are theirs)
   const streams = new Map(); // job id → AbortController
 
   // --- the token ------------------------------------------------------------------------
@@ -57,6 +62,7 @@
     token = null;
     shownRun = null;
     shownPayments = null;
+    historyAfter = undefined;
     showLogin("");
   }
 
@@ -415,8 +421,137 @@
     renderCap(data);
     renderRuns(data.runs);
     renderJobs(data.jobs);
-    renderAlerts(data.alerts, data.viewer.role === "admin");
+    admin = data.viewer.role === "admin";
+    renderAlerts(data.alerts, admin);
+    const after = data.latest_run ? data.latest_run.id : null;
+    if (historyAfter !== after) {
+      historyAfter = after; // a new run may have set prices in the days shown
+      loadHistory();
+    }
     document.body.dataset.loaded = "true";
+  }
+
+  // --- the history: chosen local days ----------------------------------------------------
+
+  // an alert's cause in words (the API's slugs are for programs)
+  const CAUSES = {
+    tariff: "the grid's tariff sets the price",
+    feeder_limit: "the feeder's limit binds",
+    supply: "the supply is short of the demand",
+    tracking: "the members' own use exceeds the supply",
+  };
+
+  function showHistoryError(message) {
+    $("history-error").textContent = message;
+    $("history-error").hidden = !message;
+  }
+
+  async function loadHistory() {
+    const q = new URLSearchParams();
+    if ($("history-from").value) q.set("from", $("history-from").value);
+    if ($("history-to").value) q.set("to", $("history-to").value);
+    const mine = session;
+    try {
+      // no-cache: the browser revalidates its copy with the ETag (a 304 while nothing changed)
+      const h = await (await api(`/communities/${cid}/dashboard/history?${q}`, { cache: "no-cache" })).json();
+      if (mine !== session) return;
+      showHistoryError("");
+      renderHistory(h);
+    } catch (e) {
+      if (mine === session) showHistoryError(`Could not load the history: ${e.message}`);
+    }
+  }
+
+  function renderHistory(h) {
+    $("history-from").value = h.first_day;
+    $("history-to").value = h.last_day;
+    const curve = h.prices.intervals;
+    const priced = curve.filter((i) => i.price !== null).length;
+    $("history-range").textContent = `${h.first_day} – ${h.last_day}: ${curve.length} intervals, ${priced} with a price`;
+    $("no-history").hidden = priced > 0;
+    const step = curve.length ? Date.parse(curve[0].end) - Date.parse(curve[0].start) : 3600e3;
+    const t0 = curve.length ? Date.parse(curve[0].start) : 0;
+    const marks = h.marks.map((m) => {
+      const k = Math.round((Date.parse(m.start) - t0) / step);
+      return { from: k, to: k + 1, label: `alert ${m.alert_id}: ${CAUSES[m.cause] || m.kind.replace(/_/g, " ")}`, cause: m.cause, kind: m.kind };
+    });
+    const markAt = new Map(marks.map((m) => [m.from, m]));
+    const series = [
+      { key: "price", label: "price", className: "price", values: curve.map((i) => i.price) },
+      { key: "threshold", label: "price threshold", className: "threshold", values: curve.map((i) => i.price_threshold) },
+      { key: "import", label: "grid import price", className: "import", values: curve.map((i) => i.import_price) },
+      { key: "export", label: "grid export price", className: "export", values: curve.map((i) => i.export_price) },
+    ].filter((s) => s.values.some((v) => v !== null));
+    const day = 86400e3;
+    $("history-chart").hidden = priced === 0;
+    window.MicroclearChart.create($("history-chart"), {
+      title: `prices from ${h.first_day} to ${h.last_day} against the price threshold and the grid's prices`,
+      starts: curve.map((i) => i.start),
+      end: h.prices.end,
+      series,
+      marks,
+      minIntervals: Math.max(1, Math.round(3600e3 / step)),
+      tip: $("history-tip"),
+      buttons: { zoomIn: $("zoom-in"), zoomOut: $("zoom-out"), reset: $("zoom-reset") },
+      label: (k, span) => (span * step > day ? when(curve[k].start).slice(5) : when(curve[k].start).slice(11)),
+      describe: (k) => {
+        const i = curve[k];
+        const parts = series.map((s) => `${s.label} ${fmt(s.values[k])}`).join(", ");
+        const m = markAt.get(k);
+        const run = i.run_id === null ? "no run cleared it before it began" : `run ${i.run_id}`;
+        return `${when(i.start)} – ${when(i.end).slice(11)}: ${parts} (${run})${m ? `; ${m.label}` : ""}`;
+      },
+      onView: (a, b) => {
+        $("history-view").textContent = curve.length ? `showing ${when(curve[a].start)} – ${when(curve[b - 1].end)}` : "";
+      },
+    });
+    $("history-chart").dataset.marks = String(marks.length);
+    const cur = h.currency;
+    const money = (x) => (x === null || x === undefined ? "–" : `${x} ${cur}`);
+    fill($("history-days").tBodies[0], h.days, (tr, d) => {
+      tr.dataset.day = d.day;
+      cell(tr, d.day);
+      cell(tr, String(d.intervals));
+      cell(tr, String(d.unsettled_intervals));
+      const side = d.community;
+      cell(tr, money(side ? side.payments : d.own && d.own.payment), "payments");
+      cell(tr, money(side ? side.imbalance : d.own && d.own.imbalance));
+      cell(tr, money(side && side.grid_cost));
+      cell(tr, money(side && side.balance));
+      const td = cell(tr, "");
+      const button = document.createElement("button");
+      button.type = "button";
+      button.className = "download";
+      button.textContent = "Download CSV";
+      button.title = `the statement of ${d.day}, line by line`;
+      button.addEventListener("click", () => download(d).catch((e) => showHistoryError(`statement of ${d.day}: ${e.message}`)));
+      td.appendChild(button);
+    });
+    $("history-alerts-part").hidden = !admin; // an agent sees no alerts
+    $("history-no-alerts").hidden = h.alerts.length > 0;
+    $("history-alerts").replaceChildren(
+      ...h.alerts.map((a) => {
+        const li = document.createElement("li");
+        li.dataset.alertId = String(a.id);
+        li.className = `alert-${a.kind}`;
+        li.textContent = `${when(a.at)}: ${a.detail}`;
+        return li;
+      }),
+    );
+  }
+
+  // a day's statement as CSV, fetched with the token (never in the address) and saved as a file
+  async function download(d) {
+    const q = new URLSearchParams({ from: d.start, to: d.end, format: "csv" });
+    const blob = await (await api(`/communities/${cid}/statements?${q}`)).blob();
+    const url = URL.createObjectURL(blob);
+    const a = document.createElement("a");
+    a.href = url;
+    a.download = `statement-${cid}-${d.day}.csv`;
+    document.body.appendChild(a);
+    a.click();
+    a.remove();
+    setTimeout(() => URL.revokeObjectURL(url), 1000);
   }
 
   // --- a job's progress as server-sent events -------------------------------------------
@@ -502,6 +637,10 @@
 
   $("tz").textContent = tz;
   $("forget").addEventListener("click", forget);
+  $("history-form").addEventListener("submit", (ev) => {
+    ev.preventDefault();
+    loadHistory();
+  });
   document.addEventListener("visibilitychange", () => {
     if (!document.hidden && timer !== null) refresh();
   });
