@@ -18,22 +18,19 @@ from .cost import CostEstimate, estimate_cost
 from .devices import battery_agent, ev_agent, ev_session_agent, heat_pump_agent
 from .dispatch import clear
 from .errors import InfeasibleError, InvalidMarketError, NumericalError, SolverError, ThresholdUnreachableError
+from .grid import GridConnection
 from .microgrid import SyntheticDays, building_agent, building_from_dict, synthetic_days
-from .model import Agent, GridConnection, Market
+from .model import Agent, Market
+from .outcomes import CapCheck, RollingResult, ShapingResult, Verification, VerifiedOn
 from .result import (
     CERT_TOL,
     AgentOutcome,
-    CapCheck,
     Certificate,
     ClearingResult,
     EquilibriumCheck,
     GridExchange,
     KKTResiduals,
-    RollingResult,
-    ShapingResult,
     SolverInfo,
-    Verification,
-    VerifiedOn,
 )
 from .riccati import best_response
 from .rolling import simulate_rolling

@@ -1,7 +1,7 @@
 """The interior engine's Riccati sweeps compiled with numba (the ``microclear[fast]`` extra).
 
-The same recursions as :func:`solver.interior._factor`, :func:`solver.interior._solve` and
-:func:`solver.interior._schur` on the structure-of-arrays layout of :mod:`solver._compiled`
+The same recursions as :func:`solver.interior_system.factor`, :func:`solver.interior_system.solve` and
+:func:`solver.interior_system.schur` on the structure-of-arrays layout of :mod:`solver._compiled`
 (every array has the k agents on its last, contiguous axis), written as explicit loops whose
 innermost runs over the agents.  The numpy functions stay the reference (tests compare the
 two); :mod:`solver.interior` picks these when :func:`solver.kernels.compiled_kernels` is true.
@@ -125,7 +125,7 @@ def factor(A, Bf, Wu, Wx, Si, K, L, P):  # type: ignore[no-untyped-def]
 
 @numba.njit(cache=True, error_model="numpy")
 def solve(A, Bf, Si, K, L, P, rho_u, rho_x, c, affine, du, dx):  # type: ignore[no-untyped-def]
-    """One right-hand side of the step's LQ (:func:`solver.interior._solve`): rho_u (T, m, k), rho_x (T, d, k),
+    """One right-hand side of the step's LQ (:func:`solver.interior_system.solve`): rho_u (T, m, k), rho_x (T, d, k),
     c (T, d, k) the dynamics' residual (used when ``affine``); out du (T, m, k), dx (T, d, k) = Δx(1..T)."""
     T, d, m, k = Bf.shape
     p = np.empty((d, k))
@@ -198,7 +198,7 @@ def solve(A, Bf, Si, K, L, P, rho_u, rho_x, c, affine, du, dx):  # type: ignore[
 @numba.njit(cache=True, error_model="numpy")
 def schur(A, Bf, Si, K, L, J, out):  # type: ignore[no-untyped-def]
     """out[t, τ] = −Σ_agents J(t)·Δu^{(τ)}(t), Δu^{(τ)} the step's response to J(τ) at t = τ alone
-    (:func:`solver.interior._schur`); J (T, m, k); out (T, T), overwritten.  The matrix is symmetric
+    (:func:`solver.interior_system.schur`); J (T, m, k); out (T, T), overwritten.  The matrix is symmetric
     (the step's LQ is), so each response is followed forward to t = τ only and mirrored."""
     T, d, m, k = Bf.shape
     p = np.empty((d, k))

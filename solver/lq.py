@@ -25,7 +25,8 @@ import scipy.sparse as sp
 from numpy.typing import NDArray
 
 from .errors import InvalidMarketError
-from .model import Agent, FloatArray, GridConnection, Market
+from .grid import GridConnection
+from .model import Agent, FloatArray, Market
 from .terminal import cost_to_go, linear_term
 
 IntArray = NDArray[np.int64]

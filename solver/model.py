@@ -5,7 +5,8 @@ f_i = -(x - x̄)ᵀQ_i(x - x̄) - (u - ū)ᵀR_i(u - ū), resource use h_i(u) = 
 supply a_i(t).  A market is a set of agents over a horizon N (``None`` for the infinite
 horizon of Section V) with an affordability threshold λ† (``price_threshold``).
 
-Everything is validated once, here, when the dataclasses are built; the numerical code
+Everything is validated once, when the dataclasses are built (the checks in
+:mod:`solver.validation`, the grid connection in :mod:`solver.grid`); the numerical code
 downstream may assume well-formed, finite, symmetric positive definite data.
 """
 
@@ -13,158 +14,15 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
-from typing import Any
 
 import numpy as np
-from numpy.typing import NDArray
 
 from .errors import InvalidMarketError
+from .grid import GridConnection, check_grid
+from .validation import FloatArray, as_array, bound_vector, check_psd, check_spd, sized, square
 
-FloatArray = NDArray[np.float64]
-
-#: relative tolerance of the symmetry check ‖M − Mᵀ‖ ≤ tol·max(1, ‖M‖)
-SYMMETRY_TOL = 1e-9
-
-
-def _where(agent: str | None, name: str) -> str:
-    return f"agent '{agent}': {name}" if agent is not None else name
-
-
-def _has_bool(value: Any) -> bool:
-    """Whether ``value`` is a boolean or a (nested) list or tuple holding one."""
-    if isinstance(value, (list, tuple)):
-        for v in value:
-            kind = type(v)
-            if kind is float or kind is int:  # the common case, without a call per entry
-                continue
-            if _has_bool(v):
-                return True
-        return False
-    return isinstance(value, (bool, np.bool_))
-
-
-def as_array(value: Any, *, agent: str | None, name: str, ndim: int) -> FloatArray:
-    """``value`` as a finite float array of dimension ``ndim``, or an InvalidMarketError."""
-    if _has_bool(value):
-        raise InvalidMarketError(
-            f"{_where(agent, name)} must contain numbers, not booleans", agent=agent, field=name, rule="numeric"
-        )
-    try:
-        arr = np.array(value, dtype=np.float64)
-    except (TypeError, ValueError):
-        raise InvalidMarketError(
-            f"{_where(agent, name)} must be a {'matrix (list of equal-length rows)' if ndim == 2 else 'list'} "
-            "of numbers",
-            agent=agent,
-            field=name,
-            rule="shape",
-        ) from None
-    if arr.ndim != ndim:
-        what = {0: "a number", 1: "a list of numbers", 2: "a matrix (list of equal-length rows)"}[ndim]
-        raise InvalidMarketError(
-            f"{_where(agent, name)} must be {what}, got an array of dimension {arr.ndim}",
-            agent=agent,
-            field=name,
-            rule="shape",
-        )
-    if not np.all(np.isfinite(arr)):
-        raise InvalidMarketError(
-            f"{_where(agent, name)} must be finite (no NaN or Inf)", agent=agent, field=name, rule="finite"
-        )
-    return arr
-
-
-def check_spd(M: FloatArray, *, agent: str | None, name: str) -> None:
-    """Raise unless M is symmetric positive definite; the message reports λ_min(M)."""
-    _check_definite(M, agent=agent, name=name, semidefinite=False)
-
-
-def check_psd(M: FloatArray, *, agent: str | None, name: str) -> None:
-    """Raise unless M is symmetric positive semidefinite (λ_min ≥ −1e-12·max(1, max |M|))."""
-    _check_definite(M, agent=agent, name=name, semidefinite=True)
-
-
-def _check_definite(M: FloatArray, *, agent: str | None, name: str, semidefinite: bool) -> None:
-    scale = max(1.0, float(np.max(np.abs(M))))
-    if float(np.max(np.abs(M - M.T))) > SYMMETRY_TOL * scale:
-        raise InvalidMarketError(
-            f"{_where(agent, name)} must be symmetric (max |M - Mᵀ| = {float(np.max(np.abs(M - M.T))):.3g})",
-            agent=agent,
-            field=name,
-            rule="symmetric",
-        )
-    lam_min = float(np.linalg.eigvalsh(0.5 * (M + M.T))[0])
-    if (lam_min < -1e-12 * scale) if semidefinite else (lam_min <= 0.0):
-        kind = "semidefinite" if semidefinite else "definite"
-        raise InvalidMarketError(
-            f"{_where(agent, name)} must be symmetric positive {kind} (smallest eigenvalue {lam_min:.6g})",
-            agent=agent,
-            field=name,
-            rule=f"positive_{kind}",
-        )
-
-
-def _bound(value: Any, size: int, *, agent: str, name: str) -> FloatArray | None:
-    """A bound as a float array: a number (every entry), a ``size``-vector or one row per interval; NaN refused."""
-    if value is None:
-        return None
-    if _has_bool(value):
-        raise InvalidMarketError(
-            f"agent '{agent}': {name} must contain numbers, not booleans", agent=agent, field=name, rule="numeric"
-        )
-    try:
-        arr = np.array(value, dtype=np.float64)
-    except (TypeError, ValueError):
-        raise InvalidMarketError(
-            f"agent '{agent}': {name} must be a number, a list of {size} numbers or one such list per interval",
-            agent=agent,
-            field=name,
-            rule="shape",
-        ) from None
-    if arr.ndim == 0:
-        arr = np.full(size, float(arr))
-    if not (arr.shape == (size,) or (arr.ndim == 2 and arr.shape[1] == size and arr.shape[0] > 0)):
-        raise InvalidMarketError(
-            f"agent '{agent}': {name} must be a number, a list of {size} numbers or one such list per interval, "
-            f"got shape {arr.shape}",
-            agent=agent,
-            field=name,
-            rule="shape",
-        )
-    if np.any(np.isnan(arr)):
-        raise InvalidMarketError(
-            f"agent '{agent}': {name} must be numbers or ±inf (no bound), not NaN",
-            agent=agent,
-            field=name,
-            rule="finite",
-        )
-    arr.setflags(write=False)
-    return arr
-
-
-def _sized(value: Any, size: int, *, agent: str, name: str, dim: str) -> FloatArray:
-    """``value`` as a vector of ``size`` (= ``dim``, d or m) entries, or an InvalidMarketError naming the field."""
-    arr = as_array(value, agent=agent, name=name, ndim=1)
-    if arr.shape != (size,):
-        raise InvalidMarketError(
-            f"agent '{agent}': {name} must have {dim} = {size} entries, got {arr.shape[0]}",
-            agent=agent,
-            field=name,
-            rule="shape",
-        )
-    return arr
-
-
-def _square(value: Any, n: int, *, agent: str, name: str, dims: str) -> FloatArray:
-    M = as_array(value, agent=agent, name=name, ndim=2)
-    if M.shape != (n, n):
-        raise InvalidMarketError(
-            f"agent '{agent}': {name} must be {dims}×{dims} = {n}×{n}, got {M.shape[0]}×{M.shape[1]}",
-            agent=agent,
-            field=name,
-            rule="shape",
-        )
-    return M
+# FloatArray, GridConnection and the checks keep their old home here for the modules that import them from it
+__all__ = ["Agent", "FloatArray", "GridConnection", "Market", "as_array", "check_psd", "check_spd"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -224,8 +82,8 @@ class Agent:
                 rule="shape",
             )
         m = B.shape[1]
-        H = _square(self.H, m, agent=name, name="H", dims="m")
-        R = _square(self.R, m, agent=name, name="R", dims="m")
+        H = square(self.H, m, agent=name, name="H", dims="m")
+        R = square(self.R, m, agent=name, name="R", dims="m")
         q: float | None = None
         if np.ndim(self.Q) == 0 and not isinstance(self.Q, (list, tuple)):
             qv = float(as_array(self.Q, agent=name, name="q", ndim=0))
@@ -239,7 +97,7 @@ class Agent:
             q = qv
             Q = qv * np.eye(d)
         else:
-            Q = _square(self.Q, d, agent=name, name="Q", dims="d")
+            Q = square(self.Q, d, agent=name, name="Q", dims="d")
             check_spd(Q, agent=name, name="Q")
         device = (
             self.g is not None
@@ -261,9 +119,9 @@ class Agent:
                     field="g",
                     rule="shape",
                 )
-        cost = None if self.input_cost is None else _sized(self.input_cost, m, agent=name, name="input_cost", dim="m")
+        cost = None if self.input_cost is None else sized(self.input_cost, m, agent=name, name="input_cost", dim="m")
         bounds = {
-            key: _bound(getattr(self, key), size, agent=name, name=key)
+            key: bound_vector(getattr(self, key), size, agent=name, name=key)
             for key, size in (("u_min", m), ("u_max", m), ("x_min", d), ("x_max", d))
         }
         for lo_key, hi_key in (("u_min", "u_max"), ("x_min", "x_max")):
@@ -286,7 +144,7 @@ class Agent:
                         field=lo_key,
                         rule="bounds_crossed",
                     )
-        x0 = _sized(self.x0, d, agent=name, name="x0", dim="d")
+        x0 = sized(self.x0, d, agent=name, name="x0", dim="d")
         supply = np.atleast_1d(as_array(self.supply, agent=name, name="supply", ndim=int(np.ndim(self.supply))))
         if supply.ndim != 1 or supply.size == 0:
             raise InvalidMarketError(
@@ -295,7 +153,7 @@ class Agent:
                 field="supply",
                 rule="shape",
             )
-        x_ref = None if self.x_ref is None else _sized(self.x_ref, d, agent=name, name="x_ref", dim="d")
+        x_ref = None if self.x_ref is None else sized(self.x_ref, d, agent=name, name="x_ref", dim="d")
         offset = None
         if self.offset is not None:
             offset = as_array(self.offset, agent=name, name="offset", ndim=int(np.ndim(self.offset)))
@@ -392,164 +250,6 @@ class Agent:
         return np.vstack([c, np.repeat(c[-1:], horizon - c.shape[0], axis=0)])
 
 
-def _grid_series(value: Any, name: str, *, limit: bool) -> FloatArray:
-    """One of a grid connection's per-interval series as a float array (N,); errors name ``grid.<name>``.
-
-    Prices must be finite; limits may hold ``np.inf`` (unlimited) but not NaN and are ≥ 0.
-    """
-    field_name = f"grid.{name}"
-    if _has_bool(value):
-        raise InvalidMarketError(f"{field_name} must contain numbers, not booleans", field=field_name, rule="numeric")
-    try:
-        arr = np.array(value, dtype=np.float64)
-    except (TypeError, ValueError):
-        raise InvalidMarketError(
-            f"{field_name} must be a list of numbers (one per interval)", field=field_name, rule="shape"
-        ) from None
-    if arr.ndim != 1 or arr.size == 0:
-        raise InvalidMarketError(
-            f"{field_name} must be a non-empty list of numbers (one per interval), got an array of dimension "
-            f"{arr.ndim}",
-            field=field_name,
-            rule="shape",
-        )
-    if limit:
-        if np.any(np.isnan(arr)):
-            raise InvalidMarketError(
-                f"{field_name} must be numbers or inf (unlimited), not NaN", field=field_name, rule="finite"
-            )
-        bad = np.flatnonzero(arr < 0.0)
-        if bad.size:
-            t = int(bad[0])
-            raise InvalidMarketError(
-                f"{field_name} must be ≥ 0 at every interval (inf = unlimited); {field_name}[{t}] = {arr[t]:.6g}",
-                field=field_name,
-                rule="negative",
-            )
-    elif not np.all(np.isfinite(arr)):
-        raise InvalidMarketError(f"{field_name} must be finite (no NaN or Inf)", field=field_name, rule="finite")
-    arr.setflags(write=False)
-    return arr
-
-
-@dataclass(frozen=True, eq=False)
-class GridConnection:
-    """The community's connection to the grid over the horizon (one value per interval t).
-
-    ``import_price`` π_t and ``export_price`` ρ_t ≤ π_t are in the currency of the agents'
-    utilities per unit of resource — the unit of the price λ_t (currency/kWh in the
-    community microgrid).  ``import_limit`` G_t ≥ 0 and ``export_limit`` E_t ≥ 0 bound the
-    energy imported g_t and exported y_t per interval; ``None`` or ``np.inf`` entries mean
-    unlimited.  With it the welfare problem is
-
-        minimise Σ_i J_i + Σ_t (π_t g_t − ρ_t y_t)
-        s.t.     Σ_i h_i(u_i(t)) ≤ C(t) + g_t − y_t,  0 ≤ g_t ≤ G_t,  0 ≤ y_t ≤ E_t
-
-    (docs/grid.md).  Checked here once: finite prices, ρ_t ≤ π_t, limits ≥ 0, equal lengths,
-    and π_t ≥ 0 where the import is unlimited (else importing without end would pay and the
-    problem would be unbounded).  The market checks the length against its horizon N.
-    """
-
-    import_price: FloatArray
-    export_price: FloatArray
-    import_limit: FloatArray | None = None
-    export_limit: FloatArray | None = None
-
-    def __post_init__(self) -> None:
-        pi = _grid_series(self.import_price, "import_price", limit=False)
-        rho = _grid_series(self.export_price, "export_price", limit=False)
-        limits = {
-            name: None if value is None else _grid_series(value, name, limit=True)
-            for name, value in (("import_limit", self.import_limit), ("export_limit", self.export_limit))
-        }
-        for name, arr in (("export_price", rho), *limits.items()):
-            if arr is not None and arr.size != pi.size:
-                raise InvalidMarketError(
-                    f"grid.{name} must have as many values as grid.import_price ({pi.size}), got {arr.size}",
-                    field=f"grid.{name}",
-                    rule="length",
-                )
-        above = np.flatnonzero(rho > pi)
-        if above.size:
-            t = int(above[0])
-            raise InvalidMarketError(
-                f"grid.export_price must not exceed grid.import_price (ρ_t ≤ π_t, else importing to export "
-                f"pays without end); at t = {t}: ρ = {rho[t]:.6g} > π = {pi[t]:.6g}",
-                field="grid.export_price",
-                rule="export_above_import",
-            )
-        G = limits["import_limit"]
-        unlimited = np.ones(pi.size, dtype=bool) if G is None else np.isinf(G)
-        negative = np.flatnonzero(unlimited & (pi < 0.0))
-        if negative.size:
-            t = int(negative[0])
-            raise InvalidMarketError(
-                f"grid.import_price must be ≥ 0 where the import is unlimited (else importing without end "
-                f"pays and the welfare problem is unbounded); at t = {t}: π = {pi[t]:.6g}",
-                field="grid.import_price",
-                rule="unbounded",
-            )
-        object.__setattr__(self, "import_price", pi)
-        object.__setattr__(self, "export_price", rho)
-        object.__setattr__(self, "import_limit", G)
-        object.__setattr__(self, "export_limit", limits["export_limit"])
-
-    @property
-    def horizon(self) -> int:
-        """The number of intervals the connection covers."""
-        return int(self.import_price.size)
-
-    @property
-    def import_capacity(self) -> FloatArray:
-        """G_t for every t, ``np.inf`` where unlimited."""
-        return np.full(self.horizon, np.inf) if self.import_limit is None else np.asarray(self.import_limit)
-
-    @property
-    def export_capacity(self) -> FloatArray:
-        """E_t for every t, ``np.inf`` where unlimited."""
-        return np.full(self.horizon, np.inf) if self.export_limit is None else np.asarray(self.export_limit)
-
-    @property
-    def unlimited_import(self) -> bool:
-        """True when G_t = ∞ at every interval (then λ*_t ≤ π_t everywhere)."""
-        return bool(np.all(np.isinf(self.import_capacity)))
-
-    @property
-    def unlimited_export(self) -> bool:
-        """True when E_t = ∞ at every interval (then λ*_t ≥ max(0, ρ_t) everywhere)."""
-        return bool(np.all(np.isinf(self.export_capacity)))
-
-    @property
-    def has_limits(self) -> bool:
-        """True when some G_t or E_t is finite (the dual gains piecewise-linear terms there)."""
-        return not (self.unlimited_import and self.unlimited_export)
-
-    @property
-    def box_dual(self) -> bool:
-        """True when every limit is 0 or ∞: the dual is then d(λ) on the box of :meth:`price_bounds`
-        (a zero limit removes its term), which the Newton engine solves; a limit strictly
-        between 0 and ∞ adds a non-smooth term −G_t (λ_t − π_t)⁺ or −E_t (ρ_t − λ_t)⁺."""
-        limits = np.concatenate([self.import_capacity, self.export_capacity])
-        return bool(np.all(np.isinf(limits) | (limits == 0.0)))
-
-    def price_bounds(self) -> tuple[FloatArray, FloatArray]:
-        """(lo, hi) of the dual box: lo_t = max(0, ρ_t) where E_t = ∞ else 0, hi_t = π_t where
-        G_t = ∞ else ∞ (lo ≤ hi by the checks above); the whole dual when :attr:`box_dual`."""
-        lo = np.where(np.isinf(self.export_capacity), np.maximum(self.export_price, 0.0), 0.0)
-        hi = np.where(np.isinf(self.import_capacity), self.import_price, np.inf)
-        return lo, hi
-
-    def window(self, start: int, stop: int) -> GridConnection:
-        """The connection over intervals start..stop−1 (a rolling window)."""
-        cut = slice(start, stop)
-        return GridConnection(
-            import_price=self.import_price[cut],
-            export_price=self.export_price[cut],
-            import_limit=None if self.import_limit is None else self.import_limit[cut],
-            export_limit=None if self.export_limit is None else self.export_limit[cut],
-        )
-
-
 @dataclass(frozen=True, eq=False)
 class Market:
     """A community market: agents, horizon N (``None`` = infinite), threshold λ†, grid connection and
@@ -641,7 +341,7 @@ class Market:
                         rule="assumption_1",
                     )
             else:
-                _check_grid(grid, N, C)
+                check_grid(grid, N, C)
         else:
             if self.grid is not None:
                 raise InvalidMarketError(
@@ -761,33 +461,3 @@ class Market:
     def with_terminal_price(self, price: float | None) -> Market:
         """The same market with every terminal weight the cost-to-go at λ̄ = ``price`` (None: Q_i)."""
         return replace(self, terminal_price=price)
-
-
-def _check_grid(grid: GridConnection, N: int, C: FloatArray) -> None:
-    """The grid covers the N intervals, and Assumption 1 with a grid: C(t) ≥ 0 and C(t) + G_t > 0."""
-    if not isinstance(grid, GridConnection):
-        raise InvalidMarketError("grid must be a solver.GridConnection", field="grid", rule="type")
-    if grid.horizon != N:
-        raise InvalidMarketError(
-            f"grid.import_price must have N = {N} values (one per interval), got {grid.horizon}",
-            field="grid.import_price",
-            rule="length",
-        )
-    negative = np.flatnonzero(C < 0.0)
-    if negative.size:
-        t = int(negative[0])
-        raise InvalidMarketError(
-            f"Assumption 1 fails: with a grid connection the total excess supply C(t) = Σ a_i(t) must be ≥ 0 "
-            f"at every interval; C({t}) = {C[t]:.6g}",
-            field="supply",
-            rule="assumption_1",
-        )
-    empty = np.flatnonzero(C + grid.import_capacity <= 0.0)
-    if empty.size:
-        t = int(empty[0])
-        raise InvalidMarketError(
-            f"Assumption 1 fails: with a grid connection C(t) + G_t must be > 0 at every interval (supply or "
-            f"import); at t = {t}: C = {C[t]:.6g}, import limit G = {grid.import_capacity[t]:.6g}",
-            field="supply",
-            rule="assumption_1",
-        )

@@ -34,8 +34,11 @@ import numpy as np
 from .clearing import DEFAULT_ENGINE, aligned_prices
 from .dispatch import clear
 from .errors import InvalidMarketError, NumericalError
-from .model import Agent, FloatArray, GridConnection, Market, as_array
-from .result import Certificate, RollingResult
+from .grid import GridConnection
+from .model import Agent, FloatArray, Market
+from .outcomes import RollingResult
+from .result import Certificate
+from .validation import as_array
 
 
 def _count(value: Any, name: str) -> int:

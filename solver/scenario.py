@@ -54,8 +54,9 @@ import numpy as np
 
 from .devices import DEVICE_KINDS, device_from_dict
 from .errors import InvalidMarketError, refuse_unknown
+from .grid import GridConnection
 from .microgrid import building_from_dict, renamed_supply
-from .model import Agent, FloatArray, GridConnection, Market
+from .model import Agent, FloatArray, Market
 
 AGENT_KEYS = {
     "name",

@@ -9,7 +9,7 @@
   and only its first crossing of λ† narrowed, the box checked in tracking markets — Algorithm 1
   assumes λ̄* non-decreasing, which tracking markets need not be.
 
-Every result says how δ_max was verified (:class:`~solver.result.Verification`): on which
+Every result says how δ_max was verified (:class:`~solver.outcomes.Verification`): on which
 points λ̄* ≤ λ† was evaluated, and whether it assumes λ̄* monotone.
 
 With a grid connection (docs/grid.md): unlimited import at π_t ≤ λ† at every interval
@@ -42,7 +42,8 @@ from ..dispatch import clear
 from ..errors import InvalidMarketError, ThresholdUnreachableError
 from ..lq import build
 from ..model import FloatArray, Market
-from ..result import CapCheck, ClearingResult, ShapingResult
+from ..outcomes import CapCheck, ShapingResult
+from ..result import ClearingResult
 from .bounds import _require_finite, grid_verdict, theorem2_bound, theorem3_bound
 from .box import box_points
 from .options import (

@@ -11,7 +11,7 @@ import numpy as np
 
 from ..errors import InfeasibleError, InvalidMarketError
 from ..model import FloatArray, Market
-from ..result import ShapingResult, Verification
+from ..outcomes import ShapingResult, Verification
 from .options import SEARCHES
 
 

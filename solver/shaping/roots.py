@@ -10,7 +10,7 @@ from collections.abc import Callable
 
 from ..errors import InvalidMarketError, SolverError
 from ..model import Market
-from ..result import ShapingResult, Verification, VerifiedOn
+from ..outcomes import ShapingResult, Verification, VerifiedOn
 from .bounds import _require_finite
 from .box import _box_safe
 from .options import BOX_SAMPLES, SCAN_POINTS, PriceFn

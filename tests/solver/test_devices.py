@@ -660,7 +660,7 @@ def test_batteries_with_a_strong_state_of_charge_weight_clear_certified_within_t
 
 
 def test_a_block_singular_to_rounding_is_solved_with_a_ridge() -> None:
-    from solver.interior import _solve_guarded
+    from solver.interior_system import _solve_guarded
 
     a = 5.47e14  # charge and discharge with the same barrier weight: an exactly singular block
     S = np.array([[[a, -a], [-a, a]], [[2.0, 0.5], [0.5, 1.0]]])
