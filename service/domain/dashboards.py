@@ -10,6 +10,7 @@ worker thread (``Caller.read``), never on the event loop.
 from __future__ import annotations
 
 import bisect
+import itertools
 import math
 from datetime import date, datetime, timedelta, tzinfo
 from zoneinfo import ZoneInfo
@@ -345,8 +346,15 @@ def history(
             rule="range",
         )
     step = timedelta(minutes=c.interval_minutes)
-    spans = [_local_day(c, first + timedelta(days=k)) for k in range((last - first).days + 1)]
-    start, end = spans[0][0], spans[-1][1]
+    # each day from its local midnight's interval to the next day's: the days partition the range
+    # even where a midnight is not on the grid (a zone at +05:30 on an hourly grid)
+    tz, origin = ZoneInfo(c.timezone), c.start_at
+    bounds = [
+        timegrid.floor_to_grid(timegrid.local_day(first + timedelta(days=k), tz)[0], origin, step)
+        for k in range((last - first).days + 2)
+    ]
+    spans = list(itertools.pairwise(bounds))
+    start, end = bounds[0], bounds[-1]
     total = int((end - start) / step)
     curve = runs.price_curve(session, p, community_id, start=start, end=end, max_intervals=total)
     days = []

@@ -4,6 +4,7 @@ equal to the statement itself, and the admin's alerts with the intervals they na
 
 from __future__ import annotations
 
+import itertools
 from datetime import UTC, date, datetime, timedelta
 from typing import Any
 from zoneinfo import ZoneInfo
@@ -140,6 +141,18 @@ def test_history_defaults_to_the_week_up_to_tomorrow_in_the_communitys_zone(clie
     assert len(h["days"]) == 8
     h = _history(client, c, **{"from": "2027-10-30"})
     assert (h["first_day"], h["last_day"]) == ("2027-10-30", "2027-11-06")
+
+
+def test_history_days_partition_the_range_where_midnight_is_off_the_grid(client: AppClient) -> None:
+    """Kolkata's midnight is 18:30Z, half-way through an hourly interval of a grid on whole UTC hours:
+    each day starts at the interval its midnight falls in, and the days still tile the range."""
+    c = paper_community(client, forecasts=False, timezone="Asia/Kolkata", start="2027-01-01T00:00:00Z")
+    h = _history(client, c, **{"from": "2027-01-02", "to": "2027-01-04"})
+    days = h["days"]
+    assert [d["intervals"] for d in days] == [24, 24, 24]
+    assert days[0]["start"] == "2027-01-01T18:00:00Z"
+    assert all(a["end"] == b["start"] for a, b in itertools.pairwise(days))
+    assert h["prices"]["start"] == days[0]["start"] and h["prices"]["end"] == days[-1]["end"]
 
 
 @pytest.mark.parametrize(
