@@ -156,15 +156,6 @@ def payments_plot(session: Session, p: Principal, run_id: int, fmt: str, tz: str
 # --- the dashboard ---------------------------------------------------------------------
 
 
-def _local_day(c: Community, day: date) -> tuple[datetime, datetime]:
-    """The community's local ``day`` widened to whole grid intervals, UTC."""
-    tz = ZoneInfo(c.timezone)
-    start, end = timegrid.local_day(day, tz)
-    origin, step = c.start_at, timedelta(minutes=c.interval_minutes)
-    first, last = timegrid.floor_to_grid(start, origin, step), timegrid.floor_to_grid(end, origin, step)
-    return first, last if last == end else last + step
-
-
 def _local_today(c: Community) -> date:
     """The community's current local day, by the process's clock."""
     return utcnow().astimezone(ZoneInfo(c.timezone)).date()
@@ -172,7 +163,11 @@ def _local_today(c: Community) -> date:
 
 def _today(c: Community) -> tuple[datetime, datetime]:
     """The community's current local day (by the process's clock) widened to whole grid intervals."""
-    return _local_day(c, _local_today(c))
+    tz = ZoneInfo(c.timezone)
+    start, end = timegrid.local_day(_local_today(c), tz)
+    origin, step = c.start_at, timedelta(minutes=c.interval_minutes)
+    first, last = timegrid.floor_to_grid(start, origin, step), timegrid.floor_to_grid(end, origin, step)
+    return first, last if last == end else last + step
 
 
 def _last_run_money(run: RunRead, households: dict[int, str]) -> MoneyPeriod:
