@@ -214,7 +214,9 @@ def _intervals(session: Session, c: Community, span: Period, now: datetime) -> l
         if firm is None:
             out.append(_Interval(start=t0, end=t1))
             continue
-        snap = snapshots.setdefault(firm.run.id, Snapshot.model_validate(firm.run.snapshot))
+        snap = snapshots.get(firm.run.id)
+        if snap is None:  # once per run, not per interval (a snapshot holds every agent)
+            snap = snapshots[firm.run.id] = Snapshot.model_validate(firm.run.snapshot)
         block = _Interval(start=t0, end=t1, run_id=firm.run.id, run_created_at=firm.run.created_at, surplus=c.surplus)
         g = firm.outcome.grid
         balance = ZERO.quantize(unit)  # b_t: what this interval leaves the community

@@ -103,6 +103,28 @@ def test_history_shows_local_days_firm_prices_with_their_bounds_and_daily_statem
     assert {a["run_id"] for a in h["alerts"] if a["kind"] == "price_above_threshold"} == {r["id"] for r in runs}
 
 
+def test_a_statement_validates_each_runs_snapshot_once_not_once_per_interval(
+    client: AppClient, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Each day's statement reads its run's snapshot (every agent) once: per interval it was
+    O(intervals × agents), and the history asks for one statement per day."""
+    from service.bridge import Snapshot
+
+    c, runs = _operated(client)
+    reads: list[int] = []
+    real = Snapshot.model_validate
+
+    def counting(obj: Any, *args: Any, **kwargs: Any) -> Any:
+        reads.append(1)
+        return real(obj, *args, **kwargs)
+
+    monkeypatch.setattr(Snapshot, "model_validate", counting)
+    period = {"from": _midnight(DAYS[0]).isoformat(), "to": _midnight(DAYS[2] + timedelta(days=1)).isoformat()}
+    s = client.get(f"/communities/{c.id}/statements", params=period).json()
+    assert len({r["run_id"] for r in s["rows"]}) == len(runs) == 3
+    assert len(reads) == len(runs)
+
+
 def test_history_answers_304_while_nothing_changed_and_200_after_a_run(client: AppClient) -> None:
     c, _ = _operated(client)
     url, params = f"/communities/{c.id}/dashboard/history", {"from": "2027-10-30", "to": "2027-11-01"}
