@@ -14,13 +14,13 @@ repos:
         language: system
         types: [python]
       - id: mypy
-        name: mypy solver service tests
-        entry: .venv/bin/mypy solver service tests
+        name: mypy solver service client tests
+        entry: .venv/bin/mypy solver service client/microclear_client tests
         language: system
         pass_filenames: false
         types: [python]
       - id: import-graph
-        name: import graph (no circle in solver/, no upward import in service/)
+        name: import graph (no circle in solver/, no upward import in service/, the client on its own)
         entry: .venv/bin/python scripts/import_graph.py
         language: system
         pass_filenames: false

@@ -54,7 +54,7 @@ test: $(STAMP)
 	scripts/ensure-services.sh
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
-	($(WARM_UP)) & warming=$$!; $(BIN)/mypy solver service client tests; typed=$$?; wait $$warming && exit $$typed
+	($(WARM_UP)) & warming=$$!; $(BIN)/mypy solver service client/microclear_client tests; typed=$$?; wait $$warming && exit $$typed
 	$(BIN)/python -m pytest -q -n $(PYTEST_WORKERS) --dist worksteal -m "not serial" --durations=20
 	$(BIN)/python -m pytest -q -m serial --durations=20 $(SERIAL_FILES)
 
@@ -62,7 +62,7 @@ test-fast: $(STAMP)
 	scripts/ensure-services.sh
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
-	($(WARM_UP)) & warming=$$!; $(BIN)/mypy solver service client tests; typed=$$?; wait $$warming && exit $$typed
+	($(WARM_UP)) & warming=$$!; $(BIN)/mypy solver service client/microclear_client tests; typed=$$?; wait $$warming && exit $$typed
 	$(BIN)/python -m pytest -q -n $(PYTEST_WORKERS) --dist worksteal -m "not slow and not serial" --durations=20
 	$(BIN)/python -m pytest -q -m "serial and not slow" --durations=20 $(SERIAL_FILES)
 
