@@ -12,11 +12,10 @@ check below, and one missing would fail the tour.
 
 from __future__ import annotations
 
-import os
+import json
 import re
 import shutil
 import subprocess
-import sys
 from importlib import metadata
 from pathlib import Path
 
@@ -25,6 +24,7 @@ from packaging.requirements import Requirement
 from packaging.utils import canonicalize_name
 
 from .server import ROOT, running_server
+from .venvs import install_wheels, outside_env, run, site_packages
 
 ADMIN = "python-tour-admin-token"
 #: what a building's EMS must not have to install to talk to the service
@@ -40,12 +40,6 @@ def _section() -> tuple[str, str]:
     blocks = re.findall(r"```python\n(.*?)```\n\n```\n(.*?)```", section, re.S)
     assert len(blocks) == 1, section
     return blocks[0][0], blocks[0][1]
-
-
-def _run(*args: str | Path, env: dict[str, str] | None = None, cwd: Path | None = None) -> str:
-    done = subprocess.run([str(a) for a in args], capture_output=True, text=True, timeout=300, env=env, cwd=cwd)
-    assert done.returncode == 0, f"{done.args} exited {done.returncode}:\n{done.stdout}\n{done.stderr}"
-    return done.stdout
 
 
 def _requirements(dist: metadata.Distribution) -> list[str]:
@@ -88,22 +82,13 @@ def client_venv(tmp_path_factory: pytest.TempPathFactory) -> Path:
     tmp = tmp_path_factory.mktemp("client-dist")
     src, dist, venv = tmp / "src", tmp / "dist", tmp / "venv"
     shutil.copytree(ROOT / "client", src, ignore=shutil.ignore_patterns("build", "*.egg-info", "__pycache__"))
-    pip = (sys.executable, "-m", "pip", "--disable-pip-version-check", "--quiet")
-    _run(*pip, "wheel", "--no-deps", "--no-build-isolation", "-w", dist, src)
-    (wheel,) = dist.glob("microclear_client-*.whl")
-    _run(sys.executable, "-m", "venv", "--without-pip", venv)
-    python = venv / "bin" / "python"
-    _run(*pip, "--python", python, "install", "--no-deps", "--no-index", wheel)
-    site = Path(_run(python, "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])").strip())
+    (wheel,) = install_wheels([src], dist, venv)
+    assert wheel.name.startswith("microclear_client-"), wheel
+    site = site_packages(venv)
     installed = metadata.Distribution.at(next(site.glob("microclear_client-*.dist-info")))
     for needed in _closure(installed).values():
         _link_installed(needed, site)
-    return python
-
-
-def _outside_env() -> dict[str, str]:
-    """This environment without its PYTHON settings (no PYTHONPATH into the checkout)."""
-    return {k: v for k, v in os.environ.items() if not k.startswith(("PYTHON", "MICROCLEAR_"))}
+    return venv / "bin" / "python"
 
 
 def test_client_distribution_installs_no_numerical_package(client_venv: Path, tmp_path: Path) -> None:
@@ -113,9 +98,7 @@ def test_client_distribution_installs_no_numerical_package(client_venv: Path, tm
         "'file': microclear_client.__file__, 'numpy': u.find_spec('numpy') is not None, "
         "'server': [n for n in ('service', 'solver') if u.find_spec(n) is not None]}))"
     )
-    import json
-
-    where = json.loads(_run(client_venv, "-c", code, env=_outside_env(), cwd=tmp_path))
+    where = json.loads(run(client_venv, "-c", code, env=outside_env(), cwd=tmp_path))
     assert "microclear-client" in where["installed"] and "httpx" in where["installed"], where
     assert "microclear" not in where["installed"], where
     assert not [n for n in where["installed"] if n in NUMERICAL], where["installed"]
@@ -131,7 +114,7 @@ def test_docs_python_tour_runs_as_written_on_the_client_alone_and_prints_what_it
     assert "from microclear_client import" in code
     with running_server(tmp_path / "python-tour.sqlite3", admin_token=ADMIN, cwd=tmp_path) as server:
         script = code.replace("http://127.0.0.1:8000", server.base_url)
-        env = {**_outside_env(), "MICROCLEAR_ADMIN_TOKEN": ADMIN}
+        env = {**outside_env(), "MICROCLEAR_ADMIN_TOKEN": ADMIN}
         done = subprocess.run(
             [str(client_venv), "-c", script], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300
         )

@@ -16,7 +16,6 @@ import json
 import os
 import shutil
 import subprocess
-import sys
 import sysconfig
 import time
 from collections.abc import Iterator
@@ -30,6 +29,7 @@ import solver
 from tests.clocks import hour_start_offset
 
 from .server import free_port
+from .venvs import install_wheels, ok, outside_env, run, site_packages
 
 ROOT = Path(__file__).resolve().parents[2]
 PAPER = ROOT / "examples" / "paper_finite.json"
@@ -67,38 +67,16 @@ class Installed:
         )
 
 
-def _run(*args: str | Path) -> str:
-    return _ok(subprocess.run([str(a) for a in args], capture_output=True, text=True, timeout=120))
-
-
-def _ok(proc: subprocess.CompletedProcess[str]) -> str:
-    assert proc.returncode == 0, f"{proc.args} exited {proc.returncode}:\n{proc.stdout}\n{proc.stderr}"
-    return proc.stdout
-
-
-def _site_packages(venv: Path) -> Path:
-    return venv / "lib" / f"python{sys.version_info[0]}.{sys.version_info[1]}" / "site-packages"
-
-
-def _outside_env() -> dict[str, str]:
-    """This process's environment without its MICROCLEAR_ and PYTHON settings."""
-    return {k: v for k, v in os.environ.items() if not k.startswith(("MICROCLEAR_", "PYTHON"))}
-
-
 def _build_and_install(tmp: Path) -> Path:
     """The wheel built from a copy of the tree, installed into a fresh venv ``tmp/venv`` and its
     compiled kernels put into its numba cache: the venv."""
     src, dist, venv = tmp / "src", tmp / "dist", tmp / "venv"
     shutil.copytree(ROOT, src, ignore=shutil.ignore_patterns(*JUNK))
-    pip = (sys.executable, "-m", "pip", "--disable-pip-version-check", "--quiet")
-    # the service's wheel and the client's (microclear-client, which it requires at its exact version)
-    _run(*pip, "wheel", "--no-deps", "--no-build-isolation", "-w", dist, src, src / "client")
-    wheels = sorted(dist.glob("microclear*.whl"))
+    # the service's wheel and the client's (microclear-client, which it requires at its exact version),
+    # into the empty venv before the .pth below: pip must not see this venv's (editable) microclear
+    wheels = install_wheels([src, src / "client"], dist, venv)
     assert [w.name.split("-")[0] for w in wheels] == ["microclear", "microclear_client"], wheels
-    _run(sys.executable, "-m", "venv", "--without-pip", venv)
-    # into the empty venv first: pip must not see this venv's (editable) microclear through the .pth
-    _run(*pip, "--python", venv / "bin" / "python", "install", "--no-deps", "--no-index", *wheels)
-    site = _site_packages(venv)
+    site = site_packages(venv)
     deps = dict.fromkeys(sysconfig.get_paths()[k] for k in ("purelib", "platlib"))
     (site / "_microclear_test_deps.pth").write_text("".join(f"{p}\n" for p in deps), encoding="utf-8")
     # the compiled kernels into the installed package's numba cache, as the image's build does
@@ -111,7 +89,7 @@ def _build_and_install(tmp: Path) -> Path:
     for entry in (ROOT / "solver" / "__pycache__").glob("*.nb[ic]"):
         shutil.copy2(entry, cache / entry.name)
     warm = [str(venv / "bin" / "python"), "-c", "import solver; assert solver.warm_kernels()"]
-    _ok(subprocess.run(warm, env=_outside_env(), cwd=tmp, capture_output=True, text=True, timeout=600))
+    run(*warm, env=outside_env(), cwd=tmp, timeout=600)
     return venv
 
 
@@ -134,12 +112,12 @@ def installed(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Installed]:
     else:
         venv = _build_and_install(tmp_path_factory.mktemp("wheel"))
     work = tmp_path_factory.mktemp("wheel-work")
-    env = _outside_env()
+    env = outside_env()
     env["MICROCLEAR_DATABASE_URL"] = f"sqlite:///{work / 'microclear.sqlite3'}"
     env["MICROCLEAR_ADMIN_TOKEN"] = "wheel-admin-token"
     # the session clock (one second into a whole hour), so the demo's window never straddles an hour
     env["MICROCLEAR_CLOCK"] = f"offset:{hour_start_offset():.6f}"
-    yield Installed(venv=venv, site=_site_packages(venv).resolve(), env=env, cwd=work)
+    yield Installed(venv=venv, site=site_packages(venv).resolve(), env=env, cwd=work)
 
 
 def _paper_prices() -> list[float]:
@@ -162,7 +140,7 @@ def test_wheel_imports_from_the_venv_not_the_checkout(installed: Installed) -> N
         "'migrations': migrations.__file__, 'migrations_dir': str(db.MIGRATIONS_DIR), 'demo': str(s.EXAMPLE), "
         "'head': db.head_revision()}))"
     )
-    where = json.loads(_ok(installed.run("python", "-c", code)))
+    where = json.loads(ok(installed.run("python", "-c", code)))
     head = where.pop("head")
     for name, path in where.items():
         assert Path(path).resolve().is_relative_to(installed.site), f"{name} imported from {path}"
@@ -173,16 +151,16 @@ def test_wheel_imports_from_the_venv_not_the_checkout(installed: Installed) -> N
 
 
 def test_wheel_db_upgrade_and_demo_help(installed: Installed) -> None:
-    _ok(installed.run("microclear", "db", "upgrade"))
+    ok(installed.run("microclear", "db", "upgrade"))
     from service.store.db import head_revision
 
-    assert f"revision {head_revision()} (head {head_revision()})" in _ok(installed.run("microclear", "db", "current"))
-    assert "demo" in _ok(installed.run("microclear", "demo", "--help"))
+    assert f"revision {head_revision()} (head {head_revision()})" in ok(installed.run("microclear", "db", "current"))
+    assert "demo" in ok(installed.run("microclear", "demo", "--help"))
 
 
 def test_wheel_clear_packaged_scenario_gives_the_paper_prices(installed: Installed) -> None:
-    path = _ok(installed.run("python", "-c", "import service.cli.server as s; print(s.EXAMPLE)")).strip()
-    out = json.loads(_ok(installed.run("microclear", "clear", path, "--json")))
+    path = ok(installed.run("python", "-c", "import service.cli.server as s; print(s.EXAMPLE)")).strip()
+    out = json.loads(ok(installed.run("microclear", "clear", path, "--json")))
     assert out["solver"]["status"] == "optimal"
     assert out["argmax_t"] == 3 and out["max_price"] == pytest.approx(20.0, abs=0.05)
     assert out["prices"] == pytest.approx(_paper_prices(), rel=1e-9, abs=1e-9)
