@@ -68,8 +68,11 @@ window.MicroclearChart = (() => {
       return { w, lo, hi, x, y, kAt };
     }
 
+    let current = null; // the scales of the view drawn last: what the pointer handlers read
+
     function draw() {
       const s = scales();
+      current = s;
       svg.setAttribute("width", String(s.w));
       svg.setAttribute("viewBox", `0 0 ${s.w} ${HEIGHT}`);
       svg.dataset.from = String(from);
@@ -136,7 +139,7 @@ window.MicroclearChart = (() => {
         cursor.setAttribute("visibility", "hidden");
         return;
       }
-      const s = scales();
+      const s = current;
       const mid = (s.x(k) + s.x(k + 1)) / 2;
       cursor.setAttribute("x1", String(mid));
       cursor.setAttribute("x2", String(mid));
@@ -149,7 +152,7 @@ window.MicroclearChart = (() => {
 
     const localX = (ev) => ev.clientX - svg.getBoundingClientRect().left;
     overlay.addEventListener("pointermove", (ev) => {
-      const s = scales();
+      const s = current;
       const k = Math.floor(s.kAt(localX(ev)));
       show(Math.min(to - 1, Math.max(from, k)));
       if (drag) {
@@ -169,7 +172,7 @@ window.MicroclearChart = (() => {
     });
     overlay.addEventListener("pointerup", (ev) => {
       if (!drag) return;
-      const s = scales();
+      const s = current;
       const [a, b] = [drag.x0, localX(ev)].sort((p, q) => p - q);
       drag = null;
       band.setAttribute("visibility", "hidden");
@@ -181,7 +184,7 @@ window.MicroclearChart = (() => {
       "wheel",
       (ev) => {
         ev.preventDefault();
-        zoom(ev.deltaY < 0 ? 0.8 : 1.25, scales().kAt(localX(ev)));
+        zoom(ev.deltaY < 0 ? 0.8 : 1.25, current.kAt(localX(ev)));
       },
       { passive: false },
     );
