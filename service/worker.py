@@ -442,6 +442,8 @@ class Worker:
                         self._finish(session, lease.job_id, finished)
                     if finished.summary:  # committed: said once, whatever the retries
                         log.info("job %d: %s", lease.job_id, finished.summary)
+                    if finished.after_commit is not None:
+                        finished.after_commit()
                     return finished.status
                 except SQLAlchemyError as exc:
                     if not transient(exc) or attempt == RECORD_ATTEMPTS - 1:

@@ -15,6 +15,8 @@ from dataclasses import dataclass
 from datetime import datetime
 from typing import TYPE_CHECKING, Any
 
+from pydantic_core import from_json
+
 import service.clock as clock
 import solver
 from microclear_client.enums import JobKind, JobStatus, ShapingMethod
@@ -33,8 +35,10 @@ from service.bridge import (
     problem_uncertified,
     shaping_outcome,
 )
+from service.bulk import acyclic
 from service.config import Settings
 from service.domain import runread
+from service.domain.solved import SolvedRun, solved_run
 from service.problems import ProblemError
 from service.sandbox import Emit
 
@@ -183,6 +187,17 @@ class PreparedClear:
     snapshot: Snapshot
     #: the run's columns its summary needs
     frame: RunFrame
+    #: the stored snapshot's shaping cap (as JSON) and λ̄: what the solved snapshot is compared
+    #: with to know whether it must be stored again (the stored document itself is not read)
+    stored_cap: dict[str, Any] | None
+    stored_terminal_price: float | None
+
+    @classmethod
+    def of(cls, run_id: int, stored: Snapshot, frame: RunFrame, *, solve: Snapshot | None = None) -> PreparedClear:
+        """The job of run ``run_id`` whose stored snapshot is ``stored``: solve ``solve`` (default:
+        ``stored``; e.g. with a fresher shaping cap)."""
+        cap = None if stored.shaping_cap is None else stored.shaping_cap.model_dump(mode="json")
+        return cls(run_id, stored if solve is None else solve, frame, cap, stored.inputs.community.terminal_price)
 
 
 @dataclass(frozen=True)
@@ -194,6 +209,9 @@ class SolvedClear:
     outcome: ClearingOutcome
     results_json: str
     summary: dict[str, Any]
+    #: the run as the next window reads it (its prices and agents' schedules): what decoding its
+    #: stored documents would give, built from the same JSON values
+    carried: SolvedRun
 
 
 @dataclass(frozen=True)
@@ -206,6 +224,10 @@ class ComputedClear:
     recomputed_cap: ShapingOutcome | None
     solved: SolvedClear | None
     problem: ProblemError | None
+
+
+#: the snapshot's fields of each agent the next window carries its state with (:mod:`service.domain.solved`)
+CARRIED: set[str] = {"id", "A", "B", "tracking", "device"}
 
 
 def compute_clear(prepared: PreparedClear, ctx: JobContext) -> ComputedClear:
@@ -254,10 +276,15 @@ def compute_clear(prepared: PreparedClear, ctx: JobContext) -> ComputedClear:
         return ComputedClear(snapshot, recomputed, None, problem_uncertified(result.certificate))
     outcome = ClearingOutcome.from_result(result)
     # built here, in the solve process, so that the worker's write transaction only stores them
+    results_json = outcome.model_dump_json()
+    with acyclic():
+        results = from_json(results_json)
+    agents = [a.model_dump(mode="json", include=CARRIED) for a in snapshot.inputs.agents]
     solved = SolvedClear(
         outcome.model_copy(update={"agents": []}),
-        outcome.model_dump_json(),
+        results_json,
         runread.summary_document(prepared.frame, snapshot, outcome),
+        solved_run(results["prices"], agents, results["agents"]),
     )
     return ComputedClear(snapshot if snapshot is not prepared.snapshot else None, recomputed, solved, None)
 

@@ -13,7 +13,9 @@ else of clearing or shaping).
 
 from __future__ import annotations
 
+import functools
 import logging
+from collections.abc import Callable
 from dataclasses import dataclass
 from datetime import datetime
 from typing import Any, Protocol
@@ -31,6 +33,7 @@ from service.bridge import (
     Snapshot,
 )
 from service.domain import alerts, runs, subscriptions
+from service.domain import solved as solved_runs
 from service.domain.compute import (
     ComputedClear,
     ComputedShaping,
@@ -61,6 +64,8 @@ class Finished:
     error: dict[str, Any] | None = None
     #: what the worker logs once the outcome is committed (never before: a write may be retried)
     summary: str = ""
+    #: what the worker calls once the outcome is committed (e.g. keep what it wrote in memory)
+    after_commit: Callable[[], None] | None = None
 
 
 class JobHandler(Protocol):
@@ -133,7 +138,7 @@ class ClearHandler:
         if run is None:
             raise ProblemError(409, "conflict", f"clearing run {payload.clearing_run_id} is gone")
         repo.mark_run(session, run, status=JobStatus.RUNNING, started_at=utcnow())
-        snapshot = runs.queued_snapshot(session, run)
+        stored = snapshot = runs.queued_snapshot(session, run)
         cap = snapshot.shaping_cap
         if cap is not None and cap.is_stale_for(snapshot.inputs):
             # a fresh cap may have been computed since submission (by another run, or the admin)
@@ -141,7 +146,7 @@ class ClearHandler:
             current = shaping_cap(community) if community is not None else None
             if current is not None and not current.is_stale_for(snapshot.inputs):
                 snapshot = snapshot.with_cap(current)
-        return PreparedClear(run.id, snapshot, RunFrame.of(run))
+        return PreparedClear.of(run.id, stored, RunFrame.of(run), solve=snapshot)
 
     def memory(self, prepared: PreparedClear) -> int:
         return prepared.snapshot.inputs.cost().bytes
@@ -152,18 +157,25 @@ class ClearHandler:
             record_cap(session, job_id=job_id, outcome=computed.recomputed_cap, inputs=snapshot.inputs, apply=True)
         if computed.problem is not None:
             body = computed.problem.to_dict()
-            run = self._finish_run(session, prepared.run_id, snapshot, failure=body)
+            run = self._finish_run(session, prepared, snapshot, failure=body)
             alerts.for_failed_run(session, run, body)
             return Finished(JobStatus.FAILED, error=body)
         solved = computed.solved
         assert solved is not None
-        run = self._finish_run(session, prepared.run_id, snapshot, solved=solved)
+        run = self._finish_run(session, prepared, snapshot, solved=solved)
         community = repo.get_community(session, run.community_id)
         if community is not None:
             alerts.for_run(session, run, snapshot, solved.outcome, community)
             subscriptions.for_run(session, run, community)  # OpenADR 3 callbacks of the events it changed
         summary = f"run {prepared.run_id} cleared, max price {solved.outcome.max_price:.6g}"
-        return Finished(JobStatus.SUCCEEDED, result={"clearing_run_id": prepared.run_id}, summary=summary)
+        # once committed, the next window frozen in this process reads the run from memory
+        key = (repo.database_of(session), run.id, run.finished_at)
+        return Finished(
+            JobStatus.SUCCEEDED,
+            result={"clearing_run_id": prepared.run_id},
+            summary=summary,
+            after_commit=functools.partial(solved_runs.remember, key, solved.carried),
+        )
 
     def record_failure(
         self, session: Session, job_id: int, prepared: PreparedClear | None, problem: dict[str, Any]
@@ -176,21 +188,21 @@ class ClearHandler:
     @staticmethod
     def _finish_run(
         session: Session,
-        run_id: int,
+        prepared: PreparedClear,
         snapshot: Snapshot,
         *,
         solved: SolvedClear | None = None,
         failure: dict[str, Any] | None = None,
     ) -> ClearingRun:
         """Store the run's solved clearing (its results document and summary) or its failure."""
-        run = repo.get_run(session, run_id)
+        run = repo.get_run(session, prepared.run_id, results=False)
         if run is None:
-            raise LookupError(f"clearing run {run_id} is gone")
+            raise LookupError(f"clearing run {prepared.run_id} is gone")
         # only the shaping cap (and the preferences it caps) and a first window's λ̄ can differ from
         # the submitted snapshot: otherwise the stored document and its hash are already the ones solved
         cap = None if snapshot.shaping_cap is None else snapshot.shaping_cap.model_dump(mode="json")
-        lam = run.snapshot["inputs"]["community"].get("terminal_price")
-        changed = run.snapshot.get("shaping_cap") != cap or lam != snapshot.inputs.community.terminal_price
+        lam = snapshot.inputs.community.terminal_price
+        changed = prepared.stored_cap != cap or prepared.stored_terminal_price != lam
         repo.finish_run(
             session,
             run,

@@ -48,8 +48,9 @@ from service.bridge import (
     heat_pump_tracking,
 )
 from service.bulk import acyclic
-from service.domain.recent import Recent
+from service.domain import solved as solved_runs
 from service.domain.series import AMBIENT, BASE_LOAD, PV, hold_last, resolve
+from service.domain.solved import Solved, SolvedRun
 from service.problems import ProblemError
 from service.store.models import Agent, AgentState, ClearingRun, Community, EvSession, Forecast, Tariff, utcnow
 
@@ -212,46 +213,6 @@ def agent_input(agent: Agent) -> AgentInput:
     return AgentInput.model_validate(_registered(agent))
 
 
-@dataclass(frozen=True)
-class Solved:
-    """One agent of a stored run: its A, B and tracking offset c(t) as solved (``AgentInput``) and
-    its schedule there (``AgentResult``'s inputs u(t) and states x(t)), read from the run's stored
-    documents as they are (they were validated when the run was stored)."""
-
-    A: list[list[float]]
-    B: list[list[float]]
-    offset: list[Any] | None
-    inputs: list[list[float]]
-    states: list[list[float]]
-    device: dict[str, Any] | None = None
-
-    def session_state(self, arrival_at: str, soc_at_arrival_kwh: float) -> Solved | None:
-        """An EV's state of charge in the session that arrived at ``arrival_at`` with
-        ``soc_at_arrival_kwh`` as this run solved it (its component of the block state, carried by all
-        the inputs), or None when the run did not have that session."""
-        sessions = [] if self.device is None else self.device.get("sessions", [])
-        j = next(
-            (
-                j
-                for j, s in enumerate(sessions)
-                if s["arrival_at"] == arrival_at and s["soc_at_arrival_kwh"] == soc_at_arrival_kwh
-            ),
-            None,
-        )
-        if j is None:
-            return None
-        return Solved([[1.0]], [self.B[j]], None, self.inputs, [[x[j]] for x in self.states])
-
-
-#: how many succeeded runs' documents a process keeps parsed (the latest of a few large communities)
-SOLVED_RUNS_KEPT = 4
-#: the last few succeeded runs' prices and agents as solved (:meth:`_FirmRuns._of`), shared by the
-#: windows frozen in this process: a succeeded run's documents never change, and every window of a
-#: community after it reads the same one (megabytes of JSON for a large community).  Keyed by the
-#: database, the run's id and when it finished, so another database never meets an entry.
-_solved_runs: Recent[tuple[str, int, datetime | None], tuple[list[float], dict[int, Solved]]] = Recent(SOLVED_RUNS_KEPT)
-
-
 class _FirmRuns:
     """The succeeded runs whose window began before T and reaches it (latest window first), each
     read once however many agents ask, and only when asked: a run's snapshot and outcome hold
@@ -262,40 +223,38 @@ class _FirmRuns:
     def __init__(self, session: Session, community_id: int, *, at: datetime, as_of: datetime) -> None:
         self._session = session
         self.runs = list(repo.runs_covering(session, community_id, at=at, as_of=as_of))
-        self._read: dict[int, tuple[list[float], dict[int, Solved]]] = {}
+        self._read: dict[int, SolvedRun] = {}
 
-    def _of(self, run: ClearingRun) -> tuple[list[float], dict[int, Solved]]:
-        """The run's prices and, by agent id, each agent as solved with its schedule (read once)."""
+    def _of(self, run: ClearingRun) -> SolvedRun:
+        """The run's prices and, by agent id, each agent as solved with its schedule (read once:
+        kept in this process, where the worker that recorded it may already have put it)."""
+        found = self._read.get(run.id)
+        if found is not None:
+            return found
         key = (repo.database_of(self._session), run.id, run.finished_at)
-        if run.id not in self._read and (cached := _solved_runs.get(key)) is not None:
-            self._read[run.id] = cached
-        if run.id not in self._read:
-            prices: list[float] = []
-            found: dict[int, Solved] = {}
+        found = solved_runs.recall(key)
+        if found is None:
             snapshot_text, results_text = repo.run_documents_text(self._session, run.id)
-            if results_text is not None:
+            if results_text is None:
+                found = solved_runs.EMPTY
+            else:
                 with acyclic():
                     snapshot, results = from_json(snapshot_text), from_json(results_text)
-                prices = results["prices"]
-                for a, r in zip(snapshot["inputs"]["agents"], results["agents"], strict=True):
-                    tracking = a.get("tracking")
-                    offset = None if tracking is None else tracking["offset"]
-                    found[a["id"]] = Solved(a["A"], a["B"], offset, r["inputs"], r["states"], a.get("device"))
-            self._read[run.id] = (prices, found)
-            if results_text is not None:
-                _solved_runs.put(key, (prices, found))
-        return self._read[run.id]
+                found = solved_runs.solved_run(results["prices"], snapshot["inputs"]["agents"], results["agents"])
+                solved_runs.remember(key, found)
+        self._read[run.id] = found
+        return found
 
     def agent(self, run: ClearingRun, agent_id: int) -> Solved | None:
         """The agent as the run solved it, with its schedule there, or None (not in that run)."""
-        return self._of(run)[1].get(agent_id)
+        return self._of(run).agents.get(agent_id)
 
     def expected_price(self) -> tuple[float, int | None]:
         """λ̄ for a cost-to-go terminal: the time-mean price of the latest run covering T (the run
         before the window) over its delivery (its lookahead is advisory), and its id; (0, None)
         without one (the window then prices its end itself, :func:`solver.window_price`)."""
         for run in self.runs:
-            prices = self._of(run)[0][: run.firm_intervals]
+            prices = self._of(run).prices[: run.firm_intervals]
             if prices:
                 return float(np.mean(prices)), run.id
         return 0.0, None
@@ -305,7 +264,7 @@ class _FirmRuns:
         of the same UTC intervals, its last price held beyond its end (:func:`solver.aligned_prices`);
         None without such a run or a run on another grid."""
         for run in self.runs:
-            prices = self._of(run)[0]
+            prices = self._of(run).prices
             if not prices:
                 continue
             shift, rest = divmod(window.start - run.window_start, window.step)
@@ -358,7 +317,8 @@ def _x0(
             continue
         k_start = int((start - run.window_start) / step)
         if measured is None or measured.at <= run.window_start:
-            return {"x0": list(solved.states[k_start]), "x0_source": "previous_run", "x0_from": str(run.id)}
+            x0 = [float(v) for v in solved.states[k_start]]
+            return {"x0": x0, "x0_source": "previous_run", "x0_from": str(run.id)}
         age = timegrid.format_duration(start - measured.at)
         k_measured = int((timegrid.floor_to_grid(measured.at, community.start_at, step) - run.window_start) / step)
         if k_measured == k_start:  # measured at T

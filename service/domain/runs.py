@@ -127,17 +127,17 @@ def prepare_clear(
         budget.require(inputs.cost(), what="the clearing")
     snapshot = Snapshot.build(inputs, shaping_cap(c), engine=engine)
     document = snapshot.model_dump(mode="json")  # once: the stored document, its hash and the joining key
-    same = Snapshot.same_clearing_of(document)
+    # only a queued run of the same window can be the same clearing: the joining key and that run's
+    # snapshot are read then
+    same_window = [
+        r
+        for r in repo.queued_runs(session, c.id)
+        if r.job_id is not None
+        and (r.window_start, r.window_end, r.delivery_intervals) == (w.start, w.end, w.delivery_intervals)
+    ]
+    same = Snapshot.same_clearing_of(document) if same_window else None
     pending_run_id = next(
-        (
-            r.id
-            for r in repo.queued_runs(session, c.id)
-            if r.job_id is not None
-            # only a queued run of the same window can be the same clearing: its snapshot is read then
-            and (r.window_start, r.window_end, r.delivery_intervals) == (w.start, w.end, w.delivery_intervals)
-            and Snapshot.model_validate(r.snapshot).same_clearing() == same
-        ),
-        None,
+        (r.id for r in same_window if Snapshot.model_validate(r.snapshot).same_clearing() == same), None
     )
     current = c.inputs_version if as_of is None else None  # as of earlier: not today's inputs
     text = canonical_json(document)

@@ -494,9 +494,12 @@ def current_sessions(session: Session, agent_ids: Sequence[int], *, since: datet
 
 
 def queued_runs(session: Session, community_id: int, limit: int = 100) -> Sequence[ClearingRun]:
-    """The community's clearing runs still waiting for a worker, oldest first."""
+    """The community's clearing runs still waiting for a worker, oldest first; their documents
+    (the snapshot: megabytes for a large community) are read only when used."""
+    documents = (ClearingRun.snapshot, ClearingRun.results, ClearingRun.summary, ClearingRun.failure)
     return session.scalars(
         select(ClearingRun)
+        .options(*(defer(column) for column in documents))
         .where(ClearingRun.community_id == community_id, ClearingRun.status == JobStatus.QUEUED)
         .order_by(ClearingRun.id)
         .limit(limit)
@@ -507,11 +510,13 @@ def runs_covering(
     session: Session, community_id: int, *, at: datetime, as_of: datetime, limit: int = 20
 ) -> Sequence[ClearingRun]:
     """The community's succeeded runs whose window began before ``at`` and reaches it, that
-    finished by ``as_of``, latest window first.  Their snapshots and results (megabytes each for
-    a large community) are read only when used: usually only the latest run's are."""
+    finished by ``as_of``, latest window first.  Their documents (the snapshot and results,
+    megabytes each for a large community; the summary and failure) are read only when used:
+    usually only the latest run's snapshot and results are."""
+    documents = (ClearingRun.snapshot, ClearingRun.results, ClearingRun.summary, ClearingRun.failure)
     return session.scalars(
         select(ClearingRun)
-        .options(defer(ClearingRun.snapshot), defer(ClearingRun.results))
+        .options(*(defer(column) for column in documents))
         .where(
             ClearingRun.community_id == community_id,
             ClearingRun.status == JobStatus.SUCCEEDED,

@@ -72,7 +72,7 @@ def test_queue_worker_that_lost_its_lease_writes_nothing(factory: db.SessionFact
         lease = Lease(job_id, job.lease_token)
         run = repo.get_run(s, run_id)
         assert run is not None
-        prepared = PreparedClear(run_id, bridge.Snapshot.model_validate(run.snapshot), RunFrame.of(run))
+        prepared = PreparedClear.of(run_id, bridge.Snapshot.model_validate(run.snapshot), RunFrame.of(run))
     with db.unit_of_work(factory) as s:  # another worker took it over meanwhile
         j = queue.get_job(s, job_id)
         assert j is not None

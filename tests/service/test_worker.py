@@ -4,14 +4,18 @@ from __future__ import annotations
 
 import copy
 import threading
+from datetime import timedelta
 
+import numpy as np
 import pytest
+from pydantic_core import from_json
 
 from microclear_client.enums import JobKind
 from microclear_client.models import ClearRequest, DeltaMaxRequest
 from service.bridge import SCHEMA_VERSION, JobCancelledError, Snapshot, sha256_of
+from service.domain import inputs, shaping, solved
 from service.domain import runs as jobs
-from service.domain import shaping
+from service.domain.recent import Recent
 from service.store import db, queue
 from service.store import repository as repo
 from service.store.models import Community
@@ -264,3 +268,49 @@ def test_a_claim_takes_the_snapshot_its_process_queued_which_is_the_stored_one(f
         assert again == stored and again is not taken  # taken once: a retry reads the row
         row = repo.get_run(s, other_id, results=False)
         assert row is not None and jobs.queued_snapshot(s, row) is not other.snapshot
+
+
+def test_a_recorded_run_is_kept_as_the_next_window_reads_it(
+    store: db.SessionFactory, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The worker keeps the run it recorded in memory exactly as the next window's freeze would
+    decode it from the stored documents (the same prices and schedules, value for value), so that
+    freeze reads neither document, and carries the same states x(0) as a process that decodes them
+    (on SQLite and PostgreSQL: the key holds the finish time as each database gives it back)."""
+    cid = paper_community(store)
+    with db.unit_of_work(store) as s:
+        run_id, _ = jobs.submit_clear(s, ADMIN, cid)
+    assert Worker(store, worker_settings()).run_once()
+    with db.unit_of_work(store) as s:
+        run = repo.get_run(s, run_id, results=False)
+        assert run is not None and run.status == "succeeded"
+        key = (repo.database_of(s), run.id, run.finished_at)
+        snapshot_text, results_text = repo.run_documents_text(s, run_id)
+        community = repo.get_community(s, cid)
+        assert community is not None and results_text is not None
+        later = inputs.clearing_window(community, start=run.window_start + timedelta(hours=1), intervals=5)
+    kept = solved.recall(key)
+    results = from_json(results_text)
+    stored = solved.solved_run(results["prices"], from_json(snapshot_text)["inputs"]["agents"], results["agents"])
+    assert kept is not None and kept.prices == stored.prices and kept.agents.keys() == stored.agents.keys()
+    for agent_id, a in kept.agents.items():
+        b = stored.agents[agent_id]
+        assert (a.A, a.B, a.offset, a.device) == (b.A, b.B, b.offset, b.device)
+        assert np.array_equal(a.inputs, b.inputs) and np.array_equal(a.states, b.states)
+
+    def unread(*args: object) -> None:
+        raise AssertionError("the run's documents were read again")
+
+    with db.unit_of_work(store) as s, monkeypatch.context() as m:
+        m.setattr(repo, "run_documents_text", unread)
+        community = repo.get_community(s, cid)
+        assert community is not None
+        from_memory = inputs.freeze_inputs(s, community, later)
+    monkeypatch.setattr(solved, "_kept", Recent(solved.SOLVED_RUNS_KEPT))  # a process that did not record it
+    with db.unit_of_work(store) as s:
+        community = repo.get_community(s, cid)
+        assert community is not None
+        decoded = inputs.freeze_inputs(s, community, later)
+    assert [a.x0_source for a in from_memory.agents] == ["previous_run"] * 3
+    assert [(a.x0, a.x0_from) for a in from_memory.agents] == [(a.x0, a.x0_from) for a in decoded.agents]
+    assert from_memory.initial_prices == decoded.initial_prices == results["prices"][1:]
