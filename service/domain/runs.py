@@ -35,6 +35,7 @@ from service.bridge import (
     canonical_json,
     sha256_of,
 )
+from service.bulk import acyclic
 from service.domain import runread
 from service.domain.auth import Principal, can_see_solved, require_admin, require_member
 from service.domain.communities import active_community_or_404, community_or_404
@@ -118,31 +119,33 @@ def prepare_clear(
         as_of = window.as_of.astimezone(UTC)
     else:
         require_not_begun(session, c, w)
-    try:
-        inputs = freeze_inputs(session, c, w, as_of=as_of)
-        inputs.require_solvable()
-    except ProblemError as exc:
-        raise for_caller(exc, p) from None
-    if budget is not None:
-        budget.require(inputs.cost(), what="the clearing")
-    snapshot = Snapshot.build(inputs, shaping_cap(c), engine=engine)
-    document = snapshot.model_dump(mode="json")  # once: the stored document, its hash and the joining key
-    # only a queued run of the same window can be the same clearing: the joining key and that run's
-    # snapshot are read then
-    same_window = [
-        r
-        for r in repo.queued_runs(session, c.id)
-        if r.job_id is not None
-        and (r.window_start, r.window_end, r.delivery_intervals) == (w.start, w.end, w.delivery_intervals)
-    ]
-    same = Snapshot.same_clearing_of(document) if same_window else None
-    pending_run_id = next(
-        (r.id for r in same_window if Snapshot.model_validate(r.snapshot).same_clearing() == same), None
-    )
-    current = c.inputs_version if as_of is None else None  # as of earlier: not today's inputs
-    text = canonical_json(document)
-    digest = hashlib.sha256(text.encode("utf-8")).hexdigest()  # = snapshot.sha256()
-    return ClearSubmission(c.id, w, snapshot, current, pending_run_id, text, digest)
+    # a large community's window is some 10⁵ objects, none in a cycle: no full collection amid them
+    with acyclic():
+        try:
+            inputs = freeze_inputs(session, c, w, as_of=as_of)
+            inputs.require_solvable()
+        except ProblemError as exc:
+            raise for_caller(exc, p) from None
+        if budget is not None:
+            budget.require(inputs.cost(), what="the clearing")
+        snapshot = Snapshot.build(inputs, shaping_cap(c), engine=engine)
+        document = snapshot.model_dump(mode="json")  # once: the stored document, its hash and the joining key
+        # only a queued run of the same window can be the same clearing: the joining key and that run's
+        # snapshot are read then
+        same_window = [
+            r
+            for r in repo.queued_runs(session, c.id)
+            if r.job_id is not None
+            and (r.window_start, r.window_end, r.delivery_intervals) == (w.start, w.end, w.delivery_intervals)
+        ]
+        same = Snapshot.same_clearing_of(document) if same_window else None
+        pending_run_id = next(
+            (r.id for r in same_window if Snapshot.model_validate(r.snapshot).same_clearing() == same), None
+        )
+        current = c.inputs_version if as_of is None else None  # as of earlier: not today's inputs
+        text = canonical_json(document)
+        digest = hashlib.sha256(text.encode("utf-8")).hexdigest()  # = snapshot.sha256()
+        return ClearSubmission(c.id, w, snapshot, current, pending_run_id, text, digest)
 
 
 #: the snapshots this process queued last, parsed, by (database, run id, snapshot hash): the embedded

@@ -297,9 +297,12 @@ def resolve(uploads: Sequence[U], *, start: datetime, intervals: int, step: time
     values: list[float | None] = [None] * intervals
     owner: list[U | None] = [None] * intervals
     for f in sorted(uploads, key=lambda u: (u.recorded_at, u.version)):
+        given = f.values
         first = int((f.start_at - start) / step)  # may be negative: the upload starts earlier
-        for k in range(max(first, 0), min(first + len(f.values), intervals)):
-            values[k], owner[k] = float(f.values[k - first]), f
+        lo, hi = max(first, 0), min(first + len(given), intervals)
+        if lo < hi:  # a later upload overwrites what it covers
+            values[lo:hi] = [float(v) for v in given[lo - first : hi - first]]
+            owner[lo:hi] = [f] * (hi - lo)
     winners = {f.id: f for f in owner if f is not None}
     return Resolved(values, sorted(winners.values(), key=lambda u: u.version))
 
