@@ -15,8 +15,6 @@ from dataclasses import dataclass
 from datetime import datetime
 from typing import TYPE_CHECKING, Any
 
-from pydantic_core import from_json
-
 import service.clock as clock
 import solver
 from microclear_client.enums import JobKind, JobStatus, ShapingMethod
@@ -35,7 +33,6 @@ from service.bridge import (
     problem_uncertified,
     shaping_outcome,
 )
-from service.bulk import acyclic
 from service.config import Settings
 from service.domain import runread
 from service.domain.solved import SolvedRun, solved_run
@@ -276,15 +273,15 @@ def compute_clear(prepared: PreparedClear, ctx: JobContext) -> ComputedClear:
         return ComputedClear(snapshot, recomputed, None, problem_uncertified(result.certificate))
     outcome = ClearingOutcome.from_result(result)
     # built here, in the solve process, so that the worker's write transaction only stores them
-    results_json = outcome.model_dump_json()
-    with acyclic():
-        results = from_json(results_json)
+    # the run as the next window reads it: the stored snapshot's JSON values and the results' floats
+    # (written exactly: a float's JSON text reads back as the same float)
     agents = [a.model_dump(mode="json", include=CARRIED) for a in snapshot.inputs.agents]
+    carried = solved_run(list(outcome.prices), agents, [(r.inputs, r.states) for r in outcome.agents])
     solved = SolvedClear(
         outcome.model_copy(update={"agents": []}),
-        results_json,
+        outcome.model_dump_json(),
         runread.summary_document(prepared.frame, snapshot, outcome),
-        solved_run(results["prices"], agents, results["agents"]),
+        carried,
     )
     return ComputedClear(snapshot if snapshot is not prepared.snapshot else None, recomputed, solved, None)
 

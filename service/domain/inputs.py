@@ -240,7 +240,8 @@ class _FirmRuns:
             else:
                 with acyclic():
                     snapshot, results = from_json(snapshot_text), from_json(results_text)
-                found = solved_runs.solved_run(results["prices"], snapshot["inputs"]["agents"], results["agents"])
+                schedules = [(r["inputs"], r["states"]) for r in results["agents"]]
+                found = solved_runs.solved_run(results["prices"], snapshot["inputs"]["agents"], schedules)
                 solved_runs.remember(key, found)
         self._read[run.id] = found
         return found

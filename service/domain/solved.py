@@ -66,16 +66,17 @@ EMPTY = SolvedRun([], {})
 
 
 def solved_run(
-    prices: list[float], snapshot_agents: Sequence[Mapping[str, Any]], result_agents: Sequence[Mapping[str, Any]]
+    prices: list[float], snapshot_agents: Sequence[Mapping[str, Any]], schedules: Sequence[tuple[Any, Any]]
 ) -> SolvedRun:
-    """The run from its stored documents as JSON values: the snapshot's ``inputs.agents`` and the
-    results' ``agents`` (the same agents in the same order); each schedule as one array, so that
-    the run is handed between processes and kept as a few objects per agent."""
+    """The run from its stored documents: the snapshot's ``inputs.agents`` as JSON values and each
+    agent's schedule (u(t), x(t)) from the results (the same agents in the same order); each
+    schedule as one array, so that the run is handed between processes and kept as a few objects
+    per agent."""
     found: dict[int, Solved] = {}
-    for a, r in zip(snapshot_agents, result_agents, strict=True):
+    for a, (u, x) in zip(snapshot_agents, schedules, strict=True):
         tracking = a.get("tracking")
         offset = None if tracking is None else tracking["offset"]
-        inputs, states = np.asarray(r["inputs"], dtype=float), np.asarray(r["states"], dtype=float)
+        inputs, states = np.asarray(u, dtype=float), np.asarray(x, dtype=float)
         found[a["id"]] = Solved(a["A"], a["B"], offset, inputs, states, a.get("device"))
     return SolvedRun(prices, found)
 

@@ -291,7 +291,8 @@ def test_a_recorded_run_is_kept_as_the_next_window_reads_it(
         later = inputs.clearing_window(community, start=run.window_start + timedelta(hours=1), intervals=5)
     kept = solved.recall(key)
     results = from_json(results_text)
-    stored = solved.solved_run(results["prices"], from_json(snapshot_text)["inputs"]["agents"], results["agents"])
+    schedules = [(r["inputs"], r["states"]) for r in results["agents"]]
+    stored = solved.solved_run(results["prices"], from_json(snapshot_text)["inputs"]["agents"], schedules)
     assert kept is not None and kept.prices == stored.prices and kept.agents.keys() == stored.agents.keys()
     for agent_id, a in kept.agents.items():
         b = stored.agents[agent_id]
