@@ -6,6 +6,7 @@ Symmetry and (semi)definiteness are checked here once, so the numerics downstrea
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import numpy as np
@@ -90,16 +91,33 @@ def check_psd(M: FloatArray, *, agent: str | None, name: str) -> None:
     _check_definite(M, agent=agent, name=name, semidefinite=True)
 
 
+def _smallest_eigenvalue(M: FloatArray) -> tuple[float, float, float]:
+    """(λ_min(½(M + Mᵀ)), max |M|, max |M − Mᵀ|) of a square M; for 1×1 and 2×2 in closed form
+    (λ_min = det / λ_max for 2×2, as backward stable as LAPACK's: an error of order ε·‖M‖)."""
+    n = M.shape[0]
+    if n == 1:
+        a = float(M[0, 0])
+        return a, abs(a), 0.0
+    if n == 2:
+        a, b, c, d = float(M[0, 0]), float(M[0, 1]), float(M[1, 0]), float(M[1, 1])
+        off = 0.5 * (b + c)
+        half, gap = 0.5 * (a + d), math.hypot(0.5 * (a - d), off)
+        big = half + gap if half >= 0.0 else half - gap  # the eigenvalue of larger magnitude
+        small = (a * d - off * off) / big if big != 0.0 else 0.0
+        return min(big, small), max(abs(a), abs(b), abs(c), abs(d)), abs(b - c)
+    return float(np.linalg.eigvalsh(0.5 * (M + M.T))[0]), float(np.max(np.abs(M))), float(np.max(np.abs(M - M.T)))
+
+
 def _check_definite(M: FloatArray, *, agent: str | None, name: str, semidefinite: bool) -> None:
-    scale = max(1.0, float(np.max(np.abs(M))))
-    if float(np.max(np.abs(M - M.T))) > SYMMETRY_TOL * scale:
+    lam_min, largest, asymmetry = _smallest_eigenvalue(M)
+    scale = max(1.0, largest)
+    if asymmetry > SYMMETRY_TOL * scale:
         raise InvalidMarketError(
-            f"{where(agent, name)} must be symmetric (max |M - Mᵀ| = {float(np.max(np.abs(M - M.T))):.3g})",
+            f"{where(agent, name)} must be symmetric (max |M - Mᵀ| = {asymmetry:.3g})",
             agent=agent,
             field=name,
             rule="symmetric",
         )
-    lam_min = float(np.linalg.eigvalsh(0.5 * (M + M.T))[0])
     if (lam_min < -1e-12 * scale) if semidefinite else (lam_min <= 0.0):
         kind = "semidefinite" if semidefinite else "definite"
         raise InvalidMarketError(
