@@ -74,7 +74,7 @@ def as_array(value: Any, *, agent: str | None, name: str, ndim: int) -> FloatArr
             field=name,
             rule="shape",
         )
-    if not np.all(np.isfinite(arr)):
+    if not np.isfinite(arr).all():
         raise InvalidMarketError(
             f"{where(agent, name)} must be finite (no NaN or Inf)", agent=agent, field=name, rule="finite"
         )
