@@ -303,7 +303,8 @@ def resolve(uploads: Sequence[U], *, start: datetime, intervals: int, step: time
         if lo < hi:  # a later upload overwrites what it covers
             values[lo:hi] = [float(v) for v in given[lo - first : hi - first]]
             owner[lo:hi] = [f] * (hi - lo)
-    winners = {f.id: f for f in owner if f is not None}
+    won = set(map(id, owner))  # the uploads that still own an interval
+    winners = {id(f): f for f in uploads if id(f) in won}
     return Resolved(values, sorted(winners.values(), key=lambda u: u.version))
 
 
