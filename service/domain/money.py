@@ -17,6 +17,7 @@ exactly to totals.  Pure: no session, no ORM (the stored bridge models in, decim
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 from decimal import Decimal
@@ -91,9 +92,15 @@ class RunMoney:
     def agent_total(self, i: int) -> Decimal:
         return sum(self.payments[i][: self.intervals], self.zero)
 
+    @functools.cached_property
+    def _members(self) -> list[Decimal]:
+        """Σ_i payment_i(t) for every interval, summed once (totals and balances all read them)."""
+        width = len(self.payments[0]) if self.payments else len(self.grid or [])
+        return [sum((p[t] for p in self.payments), self.zero) for t in range(width)]
+
     def members(self, t: int) -> Decimal:
         """Σ_i payment_i(t): > 0 the community pays its members on balance."""
-        return sum((p[t] for p in self.payments), self.zero)
+        return self._members[t]
 
     def grid_cost(self, t: int) -> Decimal:
         return self.zero if self.grid is None else self.grid[t].cost
