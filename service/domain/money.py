@@ -19,8 +19,11 @@ from __future__ import annotations
 
 import functools
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from decimal import Decimal
+
+import numpy as np
 
 import service.timegrid as timegrid
 from service.bridge import ClearingOutcome
@@ -56,6 +59,46 @@ def scaled_amount(price: tuple[int, int, bool], energy: float, digits: int) -> D
     out = Decimal(q).scaleb(-digits)
     if q == 0 and negative != (math.copysign(1.0, energy) < 0):
         return out.copy_negate()  # Decimal's product of a negative and a positive rounds to -0
+    return out
+
+
+#: x = fl(fl(e·λ)·10^d) is within 2u + u² (u = 2⁻⁵³) of e·λ·10^d relative to it (two roundings;
+#: 10^d is exact): where a half of the minor unit is farther from x than twice that, x's rounding
+#: is the exact product's (and past 2⁵², or near a half, :func:`scaled_amount` decides)
+_MARGIN = 4.5e-16
+_FLOAT_BELOW = 2.0**52
+
+
+def payments_of(prices: Sequence[float], trades: Sequence[Sequence[float]], digits: int) -> list[list[Decimal]]:
+    """λ_t · e_i(t) for each row of ``trades`` and interval t, each exactly as :func:`scaled_amount`
+    gives it (the exact product rounded once to ``digits`` decimals, half to even, a zero signed
+    as Decimal's product): in floating point where the rounding cannot be in doubt, else in integers."""
+    if not trades:
+        return []
+    lam = np.asarray(prices, dtype=np.float64)
+    e = np.asarray(trades, dtype=np.float64)
+    with np.errstate(over="ignore", under="ignore", invalid="ignore"):
+        x = e * lam * (10.0**digits)
+        near = np.abs(x - np.floor(x) - 0.5) <= np.abs(x) * _MARGIN + 1e-300
+        sure = (np.abs(x) < _FLOAT_BELOW) & ~near
+    rounded = np.where(sure, np.rint(x), 0.0).astype(np.int64).tolist()
+    negative_zero = (np.signbit(lam) != np.signbit(e)).tolist()
+    made: dict[int, Decimal] = {}
+    minus_zero = Decimal(0).scaleb(-digits).copy_negate()
+    out: list[list[Decimal]] = []
+    for energies, qs, sures, signs in zip(trades, rounded, sure.tolist(), negative_zero, strict=True):
+        line: list[Decimal] = []
+        for t, (q, ok, flip) in enumerate(zip(qs, sures, signs, strict=True)):
+            if not ok:
+                line.append(scaled_amount(price_ratio(float(prices[t])), float(energies[t]), digits))
+            elif q == 0 and flip:
+                line.append(minus_zero)
+            else:
+                found = made.get(q)
+                if found is None:
+                    found = made[q] = Decimal(q).scaleb(-digits)
+                line.append(found)
+        out.append(line)
     return out
 
 
@@ -137,8 +180,7 @@ def run_money(outcome: ClearingOutcome, currency: str, *, firm: int | None = Non
     """Each agent's payment λ*_t · e_i(t) per interval and the grid's money, rounded once; the
     totals over the first ``firm`` intervals (the delivery; None: all)."""
     unit, digits = quantum(currency), timegrid.minor_unit(currency)
-    ratios = [price_ratio(p) for p in outcome.prices]
-    payments = [[scaled_amount(r, e, digits) for r, e in zip(ratios, a.trades, strict=True)] for a in outcome.agents]
+    payments = payments_of(outcome.prices, [a.trades for a in outcome.agents], digits)
     return RunMoney(payments, grid_money(outcome, unit), ZERO.quantize(unit), firm)
 
 
@@ -148,6 +190,7 @@ __all__ = [
     "RunMoney",
     "amount",
     "grid_money",
+    "payments_of",
     "price_ratio",
     "quantum",
     "run_money",
