@@ -272,8 +272,8 @@ def compute_clear(prepared: PreparedClear, ctx: JobContext) -> ComputedClear:
     if not result.certificate.certified:  # never a succeeded run with prices that fail solver.certify
         return ComputedClear(snapshot, recomputed, None, problem_uncertified(result.certificate))
     outcome = ClearingOutcome.from_result(result)
-    # built here, in the solve process, so that the worker's write transaction only stores them
-    # the run as the next window reads it: the stored snapshot's JSON values and the results' floats
+    # built here, in the solve process, so that the worker's write transaction only stores them; the
+    # run as the next window reads it from the stored snapshot's JSON values and the results' floats
     # (written exactly: a float's JSON text reads back as the same float)
     agents = [a.model_dump(mode="json", include=CARRIED) for a in snapshot.inputs.agents]
     carried = solved_run(list(outcome.prices), agents, [(r.inputs, r.states) for r in outcome.agents])

@@ -493,13 +493,19 @@ def current_sessions(session: Session, agent_ids: Sequence[int], *, since: datet
     return sessions_overlapping(session, agent_ids, start=since, end=ever, as_of=ever)
 
 
+def _documents_unread() -> tuple[Any, ...]:
+    """Loader options that leave a run's documents (snapshot, results, summary, failure) unread
+    until used: megabytes for a large community, where a query needs only the run's columns."""
+    documents = (ClearingRun.snapshot, ClearingRun.results, ClearingRun.summary, ClearingRun.failure)
+    return tuple(defer(column) for column in documents)
+
+
 def queued_runs(session: Session, community_id: int, limit: int = 100) -> Sequence[ClearingRun]:
     """The community's clearing runs still waiting for a worker, oldest first; their documents
     (the snapshot: megabytes for a large community) are read only when used."""
-    documents = (ClearingRun.snapshot, ClearingRun.results, ClearingRun.summary, ClearingRun.failure)
     return session.scalars(
         select(ClearingRun)
-        .options(*(defer(column) for column in documents))
+        .options(*_documents_unread())
         .where(ClearingRun.community_id == community_id, ClearingRun.status == JobStatus.QUEUED)
         .order_by(ClearingRun.id)
         .limit(limit)
@@ -513,10 +519,9 @@ def runs_covering(
     finished by ``as_of``, latest window first.  Their documents (the snapshot and results,
     megabytes each for a large community; the summary and failure) are read only when used:
     usually only the latest run's snapshot and results are."""
-    documents = (ClearingRun.snapshot, ClearingRun.results, ClearingRun.summary, ClearingRun.failure)
     return session.scalars(
         select(ClearingRun)
-        .options(*(defer(column) for column in documents))
+        .options(*_documents_unread())
         .where(
             ClearingRun.community_id == community_id,
             ClearingRun.status == JobStatus.SUCCEEDED,
