@@ -6,7 +6,9 @@ run's result, a schedule's decision — so an alert exists exactly when its caus
 
 * ``price_above_threshold``: a succeeded run priced intervals above λ†; one alert per cause
   (:mod:`solver.affordability`: ``tariff``, ``feeder_limit``, ``tracking``, ``supply``) with its
-  intervals, ``at`` the first of them;
+  intervals, ``at`` the first of them.  An interval is said once per cause: a later run that prices
+  it above λ† for the same cause again (an intraday schedule re-clearing the day-ahead's delivery,
+  a rolling window overlapping the last) leaves it out and counts it in ``already_reported``;
 * ``feeder_binding``: a run's grid import is at its limit G_t in more than the community's
   ``feeder_alert_share`` of its intervals (``at`` the first);
 * ``stale_state``: a run started agents from measurements older than the community's
@@ -81,9 +83,16 @@ def for_run(
     start, step = _window(snapshot)
     _feeder(session, run, snapshot, outcome, community, start, step)
     _contradicted(session, run, snapshot, community, start)
+    above = [o for o in outcome.over_threshold or [] if o.t < run.firm_intervals]
+    said = _reported(session, run, start, step) if above else set()
     by_cause: dict[str, list[dict[str, Any]]] = {}
-    for o in (o for o in outcome.over_threshold or [] if o.t < run.firm_intervals):
-        by_cause.setdefault(o.cause, []).append({"t": o.t, "start": _iso(start + o.t * step), "price": o.price})
+    repeated: dict[str, int] = {}
+    for o in above:
+        at = _iso(start + o.t * step)
+        if (o.cause, at) in said:
+            repeated[o.cause] = repeated.get(o.cause, 0) + 1
+            continue
+        by_cause.setdefault(o.cause, []).append({"t": o.t, "start": at, "price": o.price})
     for cause, intervals in by_cause.items():
         first = intervals[0]
         highest = max(i["price"] for i in intervals)
@@ -94,7 +103,12 @@ def for_run(
             start + first["t"] * step,
             f"run {run.id}: {len(intervals)} interval{'s' if len(intervals) != 1 else ''} above λ† = "
             f"{outcome.price_threshold:g} from {first['start']} (highest {highest:.4g}): {CAUSE_TEXT[cause]}",
-            {"cause": cause, "price_threshold": outcome.price_threshold, "intervals": intervals},
+            {
+                "cause": cause,
+                "price_threshold": outcome.price_threshold,
+                "intervals": intervals,
+                "already_reported": repeated.get(cause, 0),
+            },
             run_id=run.id,
         )
     stale = [
@@ -113,6 +127,20 @@ def for_run(
             {"agents": stale},
             run_id=run.id,
         )
+
+
+def _reported(session: Session, run: ClearingRun, start: datetime, step: timedelta) -> set[tuple[str, str]]:
+    """(cause, interval start) of each interval of ``run``'s delivery that an earlier alert of its
+    community already reported above λ†: the alerts whose first interval lies within one delivery's
+    length before it or inside it (a longer earlier delivery's may be said again, never one less)."""
+    span = run.firm_intervals * step
+    rows = repo.alert_data(session, run.community_id, "price_above_threshold", start - span, start + span)
+    said: set[tuple[str, str]] = set()
+    for data in rows:
+        cause = data.get("cause")
+        for interval in data.get("intervals") or []:
+            said.add((str(cause), str(interval.get("start"))))
+    return said
 
 
 def _feeder(

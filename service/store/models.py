@@ -428,7 +428,10 @@ class Alert(Base):
     skipped or failed.  ``at`` is when it concerns (an interval's start, a window's start)."""
 
     __tablename__ = "alert"
-    __table_args__ = (Index("ix_alert_community_created", "community_id", "created_at"),)
+    __table_args__ = (
+        Index("ix_alert_community_created", "community_id", "created_at"),
+        Index("ix_alert_community_kind_at", "community_id", "kind", "at"),
+    )
 
     id: Mapped[int] = mapped_column(primary_key=True)
     community_id: Mapped[int] = mapped_column(ForeignKey("community.id", ondelete="CASCADE"))

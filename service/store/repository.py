@@ -556,6 +556,16 @@ def add_alert(session: Session, alert: Alert) -> Alert:
     return alert
 
 
+def alert_data(
+    session: Session, community_id: int, kind: str, since: datetime, until: datetime
+) -> list[dict[str, Any]]:
+    """The ``data`` of the community's alerts of ``kind`` with ``since <= at < until``."""
+    query = select(Alert.data).where(
+        Alert.community_id == community_id, Alert.kind == kind, Alert.at >= since, Alert.at < until
+    )
+    return list(session.scalars(query))
+
+
 def get_alert(session: Session, community_id: int, alert_id: int) -> Alert | None:
     alert = session.get(Alert, alert_id)
     return alert if alert is not None and alert.community_id == community_id else None

@@ -511,6 +511,7 @@ ALERT = {
         "cause": "tariff",
         "price_threshold": 0.35,
         "intervals": [{"t": 18, "start": "2025-06-01T18:00:00Z", "price": 0.39}],
+        "already_reported": 0,
     },
     "run_id": 41,
     "created_at": "2025-05-31T12:00:03Z",

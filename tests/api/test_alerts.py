@@ -38,6 +38,36 @@ def test_alerts_a_price_above_the_threshold_is_an_alert_per_cause_with_its_inter
     assert _alerts(client, c.id, until=min(a["at"] for a in said)) == []
 
 
+def test_alerts_say_an_interval_above_the_threshold_once_per_cause_across_overlapping_runs(
+    client: AppClient,
+) -> None:
+    c = _short_microgrid(client, price_threshold=0.01)
+    first = client.post("/clear", json={"community_id": c.id, "intervals": 12}).json()
+    later = first["intervals"][4]["start"]  # a window four intervals on, overlapping the first's and longer
+    second = client.post("/clear", json={"community_id": c.id, "start": later, "intervals": 20}).json()
+    again = client.post("/clear", json={"community_id": c.id, "start": later, "intervals": 20}).json()
+    runs = (first, second, again)
+    assert all(r["status"] == "succeeded" for r in runs)
+    above = [{(o["cause"], o["start"]) for o in r["over_threshold"]} for r in runs]
+    assert above[0] & above[1] and above[1] - above[0], "the windows must share and not share intervals above λ†"
+    said = _alerts(client, c.id, kind="price_above_threshold")
+    pairs = [(a["data"]["cause"], i["start"]) for a in said for i in a["data"]["intervals"]]
+    assert len(pairs) == len(set(pairs))  # each interval and cause once
+    assert set(pairs) == above[0] | above[1] | above[2]
+    by_run: dict[int, list[dict[str, Any]]] = {}
+    for a in said:
+        by_run.setdefault(a["run_id"], []).append(a)
+    assert again["id"] not in by_run  # the same window cleared again: nothing new to say
+    first_said = {(a["data"]["cause"], i["start"]) for a in by_run[first["id"]] for i in a["data"]["intervals"]}
+    assert first_said == above[0] and all(a["data"]["already_reported"] == 0 for a in by_run[first["id"]])
+    repeated = sum(a["data"]["already_reported"] for a in by_run.get(second["id"], []))
+    new = above[1] - above[0]
+    assert {
+        (a["data"]["cause"], i["start"]) for a in by_run.get(second["id"], []) for i in a["data"]["intervals"]
+    } == new
+    assert repeated == len(above[1] & above[0])  # what it left out, counted
+
+
 def test_alerts_are_acknowledged_once_by_the_admin_and_filtered_by_it(client: AppClient) -> None:
     c = _short_microgrid(client, price_threshold=0.01)
     client.post("/clear", json={"community_id": c.id})

@@ -25,8 +25,9 @@ AlertKind = Literal[
 
 class AlertRead(BaseModel):
     """Something the coordinator should know (``service.domain.alerts``): ``price_above_threshold``
-    (a run priced intervals above λ†; ``data.cause``: tariff, feeder_limit, tracking or supply, and
-    ``data.intervals``), ``feeder_binding`` (the import at its limit in more than feeder_alert_share
+    (a run priced intervals above λ†; ``data.cause``: tariff, feeder_limit, tracking or supply,
+    ``data.intervals``, each said once per cause, and ``data.already_reported``, how many of the
+    run's intervals an earlier alert said), ``feeder_binding`` (the import at its limit in more than feeder_alert_share
     of a run's intervals), ``stale_state`` (a run started from measurements older than max_state_age),
     ``state_contradiction`` (a measurement farther than max_state_deviation from the firm schedule),
     ``run_failed`` (``data.problem``), ``slot_late`` / ``slot_skipped`` / ``slot_failed`` (a
