@@ -300,12 +300,13 @@ class CommunityInput(_Frozen):
         default=None, description="λ̄ of the cost-to-go terminal, currency/kWh (None with the stage terminal)"
     )
     terminal_run_id: int | None = Field(
-        default=None, description="the run whose mean firm price λ̄ is (None: no run before the window)"
+        default=None, description="the latest run of the prices λ̄ is the mean of (None: no run before the window)"
     )
     terminal_source: Literal["previous_run", "own_window"] | None = Field(
         default=None,
         exclude_if=lambda v: v is None,  # snapshots from before it keep their shape and hash
-        description="where λ̄ comes from: the previous run's mean firm price, or the window's own mean price "
+        description="where λ̄ comes from: the prices runs delivered over the day before the window, or the window's "
+        "own mean price "
         "(solver.window_price: no run before the window; terminal_price is null until the solve process finds it); "
         "None: stage, or a snapshot from before this field (λ̄ from terminal_run_id, else 0)",
     )

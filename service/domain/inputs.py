@@ -14,8 +14,9 @@ For a window of N intervals from T (on the community's grid), as recorded by ``a
   after that run's window began; else the state that run predicted for T; else the latest
   measurement as it is (stale past the community's ``max_state_age``); else the registration's
   x0 — recorded as ``x0_source`` with the measurement's time and age;
-* with the community's ``terminal`` ``cost_to_go``, λ̄ = the time-mean firm price of that same
-  run (0 without one), recorded with its id (docs/terminal-cost.md).
+* with the community's ``terminal`` ``cost_to_go``, λ̄ = the time-mean of the prices delivered over
+  the local day before T (the firm price curve: after a day-ahead run, its delivery), recorded with
+  the latest run of them (none: the window's own price; docs/terminal-cost.md).
 
 A window that lacks data for some agent is refused (422 ``missing-forecast``, naming each agent,
 the quantity and the first interval without it); nothing is invented.
@@ -26,8 +27,9 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from datetime import datetime, timedelta
+from datetime import UTC, datetime, timedelta
 from typing import Any
+from zoneinfo import ZoneInfo
 
 import numpy as np
 from pydantic_core import from_json
@@ -222,6 +224,7 @@ class _FirmRuns:
 
     def __init__(self, session: Session, community_id: int, *, at: datetime, as_of: datetime) -> None:
         self._session = session
+        self._at, self._as_of = at, as_of
         self.runs = list(repo.runs_covering(session, community_id, at=at, as_of=as_of))
         self._read: dict[int, SolvedRun] = {}
 
@@ -250,15 +253,39 @@ class _FirmRuns:
         """The agent as the run solved it, with its schedule there, or None (not in that run)."""
         return self._of(run).agents.get(agent_id)
 
-    def expected_price(self) -> tuple[float, int | None]:
-        """λ̄ for a cost-to-go terminal: the time-mean price of the latest run covering T (the run
-        before the window) over its delivery (its lookahead is advisory), and its id; (0, None)
-        without one (the window then prices its end itself, :func:`solver.window_price`)."""
-        for run in self.runs:
-            prices = self._of(run).prices[: run.firm_intervals]
-            if prices:
-                return float(np.mean(prices)), run.id
-        return 0.0, None
+    def expected_price(self, community: Community) -> tuple[float, int | None]:
+        """λ̄ for a cost-to-go terminal: the time-mean of the prices delivered over the local day
+        before T — each interval's price that of the latest run finished by ``as_of`` that delivers
+        it (its lookahead never does), the firm price curve where runs finish before their intervals
+        begin — and the latest of those runs; (0, None) where no run delivers any interval of that
+        day (the window then prices its end itself, :func:`solver.window_price`).  After a day-ahead
+        run this is that run's delivery; beside an intraday schedule it is what the day's runs
+        delivered, not one run's forecast of its own window, which a run ending in storage valued at
+        λ̄ would feed back into the next."""
+        tz = ZoneInfo(community.timezone)
+        day_start = (self._at.astimezone(tz) - timedelta(days=1)).astimezone(UTC)
+        step = timedelta(minutes=community.interval_minutes)
+        n = int((self._at - day_start) / step)
+        price: list[float | None] = [None] * n
+        winner: list[int | None] = [None] * n
+        order: dict[int, int] = {}
+        for run in repo.succeeded_runs_overlapping(self._session, community.id, start=day_start, end=self._at):
+            finished = run.finished_at
+            if finished is None or finished > self._as_of:
+                continue
+            offset = int((run.window_start - day_start) / step)
+            ks = range(max(offset, 0), min(offset + run.firm_intervals, n))
+            if not ks:
+                continue
+            prices = _summary_prices(run) or self._of(run).prices
+            order[run.id] = len(order)
+            for k in ks:
+                if k - offset < len(prices):  # runs come oldest finish first: the latest wins
+                    price[k], winner[k] = float(prices[k - offset]), run.id
+        known = [p for p in price if p is not None]
+        if not known:
+            return 0.0, None
+        return float(np.mean(known)), max((w for w in winner if w is not None), key=order.__getitem__)
 
     def aligned_prices(self, window: Window) -> list[float] | None:
         """λ⁰ for the window: the latest run covering its start, its prices (delivery and lookahead)
@@ -273,6 +300,15 @@ class _FirmRuns:
                 return None
             return [float(v) for v in solver.aligned_prices(prices, int(shift), window.intervals)]
         return None
+
+
+def _summary_prices(run: ClearingRun) -> list[float] | None:
+    """The run's prices from its stored summary (None: a run stored before summaries)."""
+    summary = run.summary
+    if not summary:
+        return None
+    prices = summary.get("admin", {}).get("prices")
+    return None if prices is None else [float(v) for v in prices]
 
 
 def carry(agent: Solved, x: Sequence[float], first: int, last: int) -> list[float]:
@@ -540,7 +576,7 @@ def freeze_inputs(
     grid = grid_over(session, community, window, as_of=as_of)
     terminal: dict[str, Any] = {"terminal": community.terminal}
     if community.terminal == "cost_to_go":
-        price, run_id = firm.expected_price()
+        price, run_id = firm.expected_price(community)
         # without a run before the window, λ̄ is the window's own mean price, found in the solve process
         terminal.update(
             terminal_price=price if run_id is not None else None,

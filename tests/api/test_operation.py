@@ -770,8 +770,9 @@ def test_operation_a_window_ends_in_its_cost_to_go_at_the_previous_runs_mean_pri
     """``terminal: cost_to_go`` (issue 30): the first window has no run before it and ends in the
     cost-to-go at its own price, λ̄ = min(mean_t λ*_t(λ̄), λ†) (solver.window_price), stored in its
     snapshot (its replay solves the same market); the next ends in the cost-to-go at the time-mean
-    firm price of the run before it, recorded in the run and in its snapshot.  A stage community
-    clears the same inputs to other prices."""
+    of the prices delivered over the day before it (here the first run's two intervals before it
+    begins), recorded in the run and in its snapshot.  A stage community clears the same inputs to
+    other prices."""
     c = _berlin(client, terminal="cost_to_go")
     assert c["terminal"] == "cost_to_go"
     agents = _agents(client, c)
@@ -789,7 +790,7 @@ def test_operation_a_window_ends_in_its_cost_to_go_at_the_previous_runs_mean_pri
     second = client.post(
         "/clear?include=schedules", json={"community_id": c["id"], "start": t2.isoformat(), "intervals": 8}
     ).json()
-    lam_bar = float(np.mean(first["prices"]))
+    lam_bar = float(np.mean(first["prices"][:2]))  # the day before t2: the first run delivered two intervals of it
     assert second["terminal"] == {
         "kind": "cost_to_go",
         "price": pytest.approx(lam_bar, rel=1e-12),

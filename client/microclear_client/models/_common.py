@@ -103,8 +103,8 @@ Lookahead = Annotated[str, Field(max_length=16), AfterValidator(_lookahead)]
 Terminal = Literal["stage", "cost_to_go"]
 TERMINAL = (
     "a window's terminal cost: stage (φ_i = Q_i, the paper's finite horizon: the window ends the world) or "
-    "cost_to_go (each agent's infinite-horizon cost-to-go at λ̄, the mean firm price of the run before the "
-    "window, 0 without one; recorded in each run; docs/terminal-cost.md)"
+    "cost_to_go (each agent's infinite-horizon cost-to-go at λ̄, the mean of the prices delivered over the day "
+    "before the window, the window's own without one; recorded in each run; docs/terminal-cost.md)"
 )
 
 

@@ -192,10 +192,14 @@ class RunTerminal(BaseModel):
     price: float | None = Field(
         description="λ̄ of the cost-to-go, currency/kWh (null: stage, or the window's own not found yet)"
     )
-    from_run: int | None = Field(description="the run whose mean firm price λ̄ is (null: none)")
+    from_run: int | None = Field(
+        description="the latest of the runs whose delivered prices over the day before the window λ̄ is the "
+        "mean of (null: none)"
+    )
     source: Literal["previous_run", "own_window"] | None = Field(
         default=None,
-        description="previous_run: λ̄ is from_run's mean firm price; own_window: no run before the window, λ̄ is "
+        description="previous_run: λ̄ is the mean of the prices delivered over the local day before the window "
+        "(from_run the latest run of them); own_window: no run before the window, λ̄ is "
         "the window's own mean price (the fixed point λ̄ = mean_t λ*_t(λ̄), docs/terminal-cost.md); null: stage, or "
         "a run cleared before own-window prices with λ̄ = 0",
     )
