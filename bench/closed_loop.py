@@ -3,6 +3,7 @@
     .venv/bin/python bench/closed_loop.py                     # both communities, 7 days, seed 0
     .venv/bin/python bench/closed_loop.py --quick             # 2 days, fewer buildings: a smoke run
     .venv/bin/python bench/closed_loop.py --community a --lookahead PT12H,PT24H --days 7 --seed 0
+    .venv/bin/python bench/closed_loop.py --intraday none     # the day-ahead cases only
     .venv/bin/python bench/closed_loop.py --source /tmp/head  # the server from another tree
 
 For each case a real ``microclear serve`` (SQLite, its embedded worker) runs on a clock read from a
@@ -43,7 +44,12 @@ import limit of 5 kWh per quarter-hour, λ† = 0.35 EUR/kWh, without and with d
 buildings without a grid, supply-short (their PV and a shared 0.12 kWh per quarter-hour and building
 from storage), without disturbances.  Cases: ``before`` (terminal stage, no lookahead) and ``after``
 (terminal cost_to_go and each ``--lookahead``; PT0S: the cost-to-go alone).  The lookahead is sent
-only when it is not PT0S.  A benchmark: it reports every target met or not and never stops at one.
+only when it is not PT0S.  One more case, ``after … + intraday PT1H`` (``--intraday``): beside
+the day-ahead schedule a rolling one clears [h, h + 24 h) and the lookahead 5 minutes before each
+hour h; the plant reports the indoor temperature at each quarter-hour boundary before a slot fires
+(σ = 0.1 °C noise, drawn afresh) and applies each hour the latest run's inputs, and the 09:00
+forecasts reach two days and the lookahead past the next midnight.  A benchmark: it reports every
+target met or not and never stops at one.
 """
 
 from __future__ import annotations
@@ -89,6 +95,9 @@ SIGMA_AMBIENT, RHO_AMBIENT = 0.5, 0.97  # °C, per interval
 SIGMA_PV, RHO_PV = 0.10, 0.90  # relative, per interval
 SIGMA_MEASURED = 0.1  # °C
 B_SHARED_SUPPLY = 0.12  # kWh per quarter-hour and building, community (b)
+#: the devices' weights, as the service's builders default them (solver.devices)
+DEVICE_EFFORT, DEVICE_SOC_WEIGHT = 1e-3, 1e-4
+BATTERY_EFFICIENCY, EV_EFFICIENCY = 0.95, 0.9
 
 
 # --- the scenario: buildings, weather, tariff ---------------------------------------------------
@@ -126,6 +135,41 @@ class Plant:
         return np.asarray((1.0 - self.a) * (self.setpoint - ambient) / self.b)
 
 
+@dataclass(frozen=True)
+class BatteryUnit:
+    """A home battery (``"battery"`` registration): capacity, charge and discharge power, initial state."""
+
+    name: str
+    capacity: float  # kWh
+    power_kw: float
+    initial: float  # kWh, also the state-of-charge weight's target
+
+    def body(self) -> dict[str, Any]:
+        return {
+            "name": self.name,
+            "battery": {
+                "capacity_kwh": self.capacity,
+                "max_charge_kw": self.power_kw,
+                "max_discharge_kw": self.power_kw,
+                "initial_soc_kwh": self.initial,
+            },
+        }
+
+
+@dataclass(frozen=True)
+class EvUnit:
+    """An EV (``"ev"`` registration) and its charging sessions, (arrival, departure, state of charge at
+    arrival, target) with interval indices from the first delivery day's start."""
+
+    name: str
+    capacity: float  # kWh
+    power_kw: float
+    sessions: tuple[tuple[int, int, float, float], ...]
+
+    def body(self) -> dict[str, Any]:
+        return {"name": self.name, "ev": {"capacity_kwh": self.capacity, "max_charge_kw": self.power_kw}}
+
+
 @dataclass
 class Scenario:
     """A community's buildings and its true and forecast data from the first delivery day's start."""
@@ -140,9 +184,16 @@ class Scenario:
     ambient_true: FloatArray  # (T,)
     pv_forecast: FloatArray  # (n, T) a_i(t) as forecast
     pv_true: FloatArray  # (n, T)
-    measurement_noise: FloatArray  # (days + 2, n)
+    measurement_noise: FloatArray  # (days + 2, n): the 06:00 readings
+    hourly_noise: FloatArray  # (T, n): the readings at each interval's end, with an intraday schedule
     import_price: FloatArray | None  # (T,) or None without a grid
     feeder_limit: float | None
+    batteries: list[BatteryUnit] = field(default_factory=list)
+    evs: list[EvUnit] = field(default_factory=list)
+
+    @property
+    def label(self) -> str:
+        return self.community + ("+devices" if self.batteries or self.evs else "")
 
     @property
     def n(self) -> int:
@@ -203,9 +254,10 @@ def tariff(times: Sequence[datetime]) -> FloatArray:
     return out
 
 
-def make_scenario(community: str, n: int, days: int, seed: int, *, disturbed: bool) -> Scenario:
+def make_scenario(community: str, n: int, days: int, seed: int, *, disturbed: bool, devices: bool = False) -> Scenario:
     """The buildings and data of community ``a`` or ``b`` (the same buildings and forecasts for a
-    seed whether disturbed or not; disturbed, the truth differs from the forecasts)."""
+    seed whether disturbed or not; disturbed, the truth differs from the forecasts); with
+    ``devices``, two batteries and two EVs beside the same buildings (:func:`make_devices`)."""
     rng = np.random.default_rng([seed, ord(community)])
     total_days = days + EXTRA_DAYS + 2  # the lookahead of the last window and a margin
     starts = [_local(FIRST_DAY + timedelta(days=k)) for k in range(total_days + 1)]
@@ -248,6 +300,7 @@ def make_scenario(community: str, n: int, days: int, seed: int, *, disturbed: bo
     amb_error = _ar1(rng, T, SIGMA_AMBIENT, RHO_AMBIENT)
     pv_factor = 1.0 + _ar1(rng, T, SIGMA_PV, RHO_PV)
     noise = rng.normal(0.0, SIGMA_MEASURED, (days + 2, n))
+    hourly = np.random.default_rng([seed, ord(community), 1]).normal(0.0, SIGMA_MEASURED, (T, n))
     if community == "b":
         pv_true = np.maximum((pv - B_SHARED_SUPPLY) * pv_factor, 0.0) + B_SHARED_SUPPLY
     else:
@@ -267,9 +320,42 @@ def make_scenario(community: str, n: int, days: int, seed: int, *, disturbed: bo
         pv_forecast=pv,
         pv_true=pv_true if disturbed else pv.copy(),
         measurement_noise=noise if disturbed else np.zeros_like(noise),
+        hourly_noise=hourly if disturbed else np.zeros_like(hourly),
         import_price=tariff(times) if grid else None,
         feeder_limit=FEEDER_LIMIT_PER_20 * n / 20.0 if grid else None,
+        **(make_devices(community, seed, starts) if devices else {}),
     )
+
+
+def make_devices(community: str, seed: int, starts: list[datetime]) -> dict[str, Any]:
+    """Two batteries (8–13.5 kWh, 2.5 kW, starting at 3–6 kWh) and two EVs (60 kWh, 3.7 kW): one
+    plugged in every evening 18:00 → 07:00 (18–24 kWh at arrival, 10 kWh more at departure), one
+    every day 09:00 → 16:00 (25–30 kWh, 7 kWh more), local time, over every day of the scenario."""
+    rng = np.random.default_rng([seed, ord(community), 2])
+    batteries = [
+        BatteryUnit(
+            f"{community}-battery{k + 1}",
+            capacity=float(np.round(rng.uniform(8.0, 13.5), 1)),
+            power_kw=2.5,
+            initial=float(np.round(rng.uniform(3.0, 6.0), 1)),
+        )
+        for k in range(2)
+    ]
+    first = starts[0]
+    evening, daytime = [], []
+    for d in range(len(starts) - 2):
+        day = FIRST_DAY + timedelta(days=d)
+        soc = float(np.round(rng.uniform(18.0, 24.0), 1))
+        arrive, leave = _local(day, 18.0), _local(day + timedelta(days=1), 7.0)
+        evening.append((int((arrive - first) / STEP), int((leave - first) / STEP), soc, soc + 10.0))
+        soc = float(np.round(rng.uniform(25.0, 30.0), 1))
+        arrive, leave = _local(day, 9.0), _local(day, 16.0)
+        daytime.append((int((arrive - first) / STEP), int((leave - first) / STEP), soc, soc + 7.0))
+    evs = [
+        EvUnit(f"{community}-ev1", 60.0, 3.7, tuple(evening)),
+        EvUnit(f"{community}-ev2", 60.0, 3.7, tuple(daytime)),
+    ]
+    return {"batteries": batteries, "evs": evs}
 
 
 def plant_of(b: Building, ambient_c: float) -> Plant:
@@ -325,13 +411,21 @@ class Trajectory:
     prices: FloatArray  # (T,), NaN where no firm price
     surplus: float  # the community's kept surplus over the days compared, EUR
     seconds: float = 0.0
+    #: per device: a battery's (charge, discharge) (T, 2), an EV's charge (T,), kWh per interval
+    dev_u: dict[str, FloatArray] = field(default_factory=dict)
+    #: per battery its state of charge (T + 1,), kWh
+    dev_x: dict[str, FloatArray] = field(default_factory=dict)
 
 
-def true_market(s: Scenario, x0: FloatArray, lo: int, hi: int, *, forecast: bool = False) -> solver.Market:
+def true_market(
+    s: Scenario, x0: FloatArray, lo: int, hi: int, *, forecast: bool = False, dev_x0: dict[str, float] | None = None
+) -> solver.Market:
     """The market of the true data (the forecasts with ``forecast``) over the intervals lo … hi − 1
-    from the states x0, with the plants' own matrices (stage terminal)."""
+    from the states x0, with the plants' own matrices (stage terminal); the devices as the service
+    builds them (``solver.battery_agent``, ``solver.ev_agent``), each battery from ``dev_x0`` (default
+    its initial state; its target the initial state), an EV's session under way at lo from ``dev_x0``."""
     T = hi - lo
-    agents = []
+    agents = device_agents(s, lo, hi, dev_x0 or {})
     ambient = s.ambient_forecast if forecast else s.ambient_true
     for b, p, pv, start in zip(s.buildings, s.plants, s.pv_forecast if forecast else s.pv_true, x0, strict=True):
         agents.append(
@@ -358,17 +452,64 @@ def true_market(s: Scenario, x0: FloatArray, lo: int, hi: int, *, forecast: bool
     return solver.Market(agents=tuple(agents), horizon=T, price_threshold=LAMBDA_DAGGER, grid=grid)
 
 
-def clear_true(s: Scenario, x0: FloatArray, lo: int, hi: int, *, forecast: bool = False) -> Trajectory:
-    """One clearing of :func:`true_market`."""
-    market = true_market(s, x0, lo, hi, forecast=forecast)
+def device_agents(s: Scenario, lo: int, hi: int, dev_x0: dict[str, float]) -> list[solver.Agent]:
+    """The devices of :func:`true_market` over lo … hi − 1."""
+    T, minutes = hi - lo, STEP.total_seconds() / 60
+    out = [
+        solver.battery_agent(
+            b.name,
+            horizon=T,
+            capacity_kwh=b.capacity,
+            max_charge_kw=b.power_kw,
+            max_discharge_kw=b.power_kw,
+            initial_soc_kwh=dev_x0.get(b.name, b.initial),
+            target_soc_kwh=b.initial,
+            interval_minutes=minutes,
+        )
+        for b in s.batteries
+    ]
+    for ev in s.evs:
+        sessions = [
+            {
+                "arrival": a - lo,
+                "departure": d - lo,
+                "soc_at_arrival_kwh": dev_x0[ev.name] if a < lo and ev.name in dev_x0 else soc,
+                "target_soc_kwh": target,
+            }
+            for a, d, soc, target in ev.sessions
+            if d > lo and a < hi
+        ]
+        out.append(
+            solver.ev_agent(
+                ev.name,
+                horizon=T,
+                capacity_kwh=ev.capacity,
+                max_charge_kw=ev.power_kw,
+                sessions=sessions,
+                interval_minutes=minutes,
+            )
+        )
+    return out
+
+
+def clear_true(
+    s: Scenario, x0: FloatArray, lo: int, hi: int, *, forecast: bool = False, dev_x0: dict[str, float] | None = None
+) -> Trajectory:
+    """One clearing of :func:`true_market` (the devices' arrays over lo … hi − 1 only)."""
+    market = true_market(s, x0, lo, hi, forecast=forecast, dev_x0=dev_x0)
     t0 = time.perf_counter()
     result = solver.clear(market)
     seconds = time.perf_counter() - t0
-    u = np.array([o.inputs[:, 0] for o in result.agents])
-    x = np.array([o.states[:, 0] for o in result.agents])
+    by_name = {o.name: o for o in result.agents}
+    u = np.array([by_name[b.name].inputs[:, 0] for b in s.buildings])
+    x = np.array([by_name[b.name].states[:, 0] for b in s.buildings])
+    dev_u: dict[str, FloatArray] = {b.name: np.asarray(by_name[b.name].inputs) for b in s.batteries}
+    dev_u.update({ev.name: np.asarray(by_name[ev.name].resource_use) for ev in s.evs})
+    dev_x = {b.name: np.asarray(by_name[b.name].states[:, 0]) for b in s.batteries}
     compared = max(0, min(s.compared, hi) - lo)
     surplus = 0.0 if result.grid is None else float(np.sum(result.grid.merchandising_surplus[:compared]))
-    return Trajectory(u=u, x=x, prices=np.asarray(result.prices), surplus=surplus, seconds=seconds)
+    prices = np.asarray(result.prices)
+    return Trajectory(u=u, x=x, prices=prices, surplus=surplus, seconds=seconds, dev_u=dev_u, dev_x=dev_x)
 
 
 def optimum(s: Scenario) -> Trajectory:
@@ -387,12 +528,14 @@ class Case:
     terminal: str
     lookahead: str
     disturbed: bool
+    intraday: str = ""  # a rolling schedule's `every` beside the day-ahead one ("": none)
 
     @property
     def label(self) -> str:
-        if self.terminal == "stage" and self.lookahead == "PT0S":
+        if self.terminal == "stage" and self.lookahead == "PT0S" and not self.intraday:
             return "before"
-        return "after " + ("cost_to_go" if self.lookahead == "PT0S" else self.lookahead)
+        label = "after " + ("cost_to_go" if self.lookahead == "PT0S" else self.lookahead)
+        return label + (f" + intraday {self.intraday}" if self.intraday else "")
 
     @property
     def after(self) -> bool:
@@ -482,6 +625,9 @@ class RunInfo:
     day: int
     run_id: int | None
     status: str
+    start: int = -1  # the index of the window's first interval
+    measured: int | None = None  # the index of the measurement its x(0) was predicted from
+    noise: FloatArray | None = None  # (n,) that measurement's noise
     x0: FloatArray | None = None  # (n,)
     x0_sources: list[str] = field(default_factory=list)
     terminal_price: float | None = None
@@ -496,11 +642,12 @@ class Loop:
 
     case: Case
     trajectory: Trajectory | None
-    runs: list[RunInfo]
+    runs: list[RunInfo]  # the day-ahead runs
     notes: list[str]
     wall_seconds: float
     statement: dict[str, Any] | None = None
     alerts: dict[str, int] = field(default_factory=dict)
+    applied: list[RunInfo] = field(default_factory=list)  # the runs whose inputs the plant applied
 
 
 def _schedule_of(run: dict[str, Any], ids: list[int], n_day: int) -> FloatArray:
@@ -509,12 +656,113 @@ def _schedule_of(run: dict[str, Any], ids: list[int], n_day: int) -> FloatArray:
     return np.array([[u[0] for u in by_id[aid]["inputs"][:n_day]] for aid in ids])
 
 
+@dataclass
+class _Operated:
+    """What the plant holds while it operates one community: the server, the buildings' ids and
+    tokens, the true trajectory so far and the firm price of every interval it applied."""
+
+    s: Scenario
+    api: Api
+    clock: Clock
+    cid: int
+    sid: int
+    ids: list[int]
+    tokens: list[str]
+    ahead: int
+    notes: list[str]
+    u: FloatArray  # (n, T)
+    x: FloatArray  # (n, T + 1)
+    firm_run: NDArray[np.int64]  # (T,), −1 where no run was applied
+    firm_price: FloatArray  # (T,)
+    runs: list[RunInfo] = field(default_factory=list)
+    applied: list[RunInfo] = field(default_factory=list)
+    devices: dict[str, int] = field(default_factory=dict)  # a device's agent id by its name
+    dev_u: dict[str, FloatArray] = field(default_factory=dict)  # as Trajectory.dev_u
+    dev_x: dict[str, FloatArray] = field(default_factory=dict)  # as Trajectory.dev_x
+
+    def agent(self, i: int) -> str:
+        return f"/communities/{self.cid}/agents/{self.ids[i]}"
+
+    def put_meters(self, day: int) -> None:
+        """The meters of delivery day ``day`` (true PV − H u²), each building with its own token."""
+        s, sl = self.s, self.s.day_slice(day)
+        for i, p in enumerate(s.plants):
+            metered = s.pv_true[i, sl] - p.H * self.u[i, sl] ** 2
+            body = {"start": _iso(s.starts[day - 1]), "values": metered.tolist(), "unit": "kWh"}
+            self.api.call(
+                "PUT", f"/communities/{self.cid}/agents/{self.ids[i]}/metered", token=self.tokens[i], json=body
+            )
+
+    def put_state(self, k: int, noise: FloatArray) -> None:
+        """The indoor temperature measured at the start of interval ``k`` (the true x plus ``noise``)."""
+        at = self.s.starts[0] + k * STEP
+        measured = self.x[:, k] + noise
+        for i in range(self.s.n):
+            body = {"at": _iso(at), "indoor_c": float(measured[i])}
+            self.api.call("PUT", f"{self.agent(i)}/state", token=self.tokens[i], json=body)
+
+    def put_forecasts(self, lo: int, hi: int) -> None:
+        """The PV and ambient forecasts of the intervals lo … hi − 1."""
+        s, start = self.s, _iso(self.s.starts[0] + lo * STEP)
+        for i in range(s.n):
+            pv = {"start": start, "values": s.pv_forecast[i, lo:hi].tolist(), "unit": "kWh"}
+            self.api.call(
+                "PUT", f"/communities/{self.cid}/agents/{self.ids[i]}/forecast", token=self.tokens[i], json=pv
+            )
+            amb = {"start": start, "values": s.ambient_forecast[lo:hi].tolist()}
+            self.api.call(
+                "PUT", f"/communities/{self.cid}/agents/{self.ids[i]}/ambient", token=self.tokens[i], json=amb
+            )
+
+    def apply(self, info: RunInfo, lo: int, hi: int) -> None:
+        """Apply the firm inputs of ``info``'s run over lo … hi − 1 (from its window's start) to the
+        true dynamics; without a run the buildings hold their setpoints."""
+        s, n = self.s, hi - lo
+        sl = slice(lo, hi)
+        if info.status == "succeeded" and info.run_id is not None:
+            run = self.api.call("GET", f"/clearings/{info.run_id}?include=schedules")
+            self.u[:, sl] = _schedule_of(run, self.ids, n)
+            self.firm_run[sl] = info.run_id
+            self.firm_price[sl] = run["prices"][:n]
+            by_id = {r["agent_id"]: r for r in run["agents"]}
+            info.predicted = np.array([[v[0] for v in by_id[aid]["states"][: n + 1]] for aid in self.ids])
+            for bat in s.batteries:
+                self.dev_u[bat.name][sl] = np.array(by_id[self.devices[bat.name]]["inputs"][:n])
+            for ev in s.evs:
+                self.dev_u[ev.name][sl] = by_id[self.devices[ev.name]]["resource_use"][:n]
+            self.applied.append(info)
+        else:
+            self.notes.append(f"{_iso(s.starts[0] + lo * STEP)}: no firm schedule ({info.status}); setpoints held")
+            self.u[:, sl] = np.array([p.steady(s.ambient_forecast[sl]) for p in s.plants])
+            for arr in self.dev_u.values():  # the devices idle
+                arr[sl] = 0.0
+        for bat in s.batteries:  # x(t+1) = x(t) + η u_c − u_d / η
+            ub, xb = self.dev_u[bat.name], self.dev_x[bat.name]
+            for k in range(lo, hi):
+                xb[k + 1] = xb[k] + BATTERY_EFFICIENCY * ub[k, 0] - ub[k, 1] / BATTERY_EFFICIENCY
+        a = np.array([p.a for p in s.plants])
+        b = np.array([p.b for p in s.plants])
+        for k in range(lo, hi):
+            self.x[:, k + 1] = a * self.x[:, k] + b * self.u[:, k] + (1.0 - a) * s.ambient_true[k]
+
+    def gate(self, day: int) -> RunInfo:
+        """The day-ahead gate of delivery day ``day`` (12:00 the day before): its slot's run."""
+        self.clock.set(_local(FIRST_DAY + timedelta(days=day - 2), 12.0) + timedelta(seconds=5))
+        info = _await_slot(self.api, self.cid, self.sid, self.s, self.s.starts[day - 1], day, self.ids)
+        n_day = self.s.day_slice(day).stop - self.s.day_slice(day).start
+        if info.status == "succeeded" and info.interval_count != n_day + self.ahead:
+            self.notes.append(
+                f"day {day}: run {info.run_id} solved {info.interval_count} intervals, not {n_day + self.ahead}"
+            )
+        self.runs.append(info)
+        return info
+
+
 def closed_loop(s: Scenario, case: Case, workdir: Path, source: Path | None = None) -> Loop:
     """Operate the community for ``s.days`` days on a real server, the plant answering its schedules."""
     t_wall = time.perf_counter()
     ahead = lookahead_intervals(case.lookahead)
     notes: list[str] = []
-    runs: list[RunInfo] = []
     clock = Clock(workdir / "clock", _local(FIRST_DAY - timedelta(days=1), 8.0))
     env = {
         "MICROCLEAR_CLOCK": f"file:{clock.path}",
@@ -561,61 +809,50 @@ def closed_loop(s: Scenario, case: Case, workdir: Path, source: Path | None = No
             served = (created["A"][0][0], created["B"][0][0], created["H"][0][0])
             if not np.allclose(served, (p.a, p.b, p.H), rtol=1e-9, atol=0.0):
                 notes.append(f"{b.name}: the service's (A, B, H) = {served} differ from the plant's model")
+        devices: dict[str, int] = {}
+        units: list[BatteryUnit | EvUnit] = [*s.batteries, *s.evs]
+        for unit in units:
+            created = api.call("POST", f"/communities/{cid}/agents", json=unit.body())
+            devices[unit.name] = int(created["id"])
+            if isinstance(unit, EvUnit):  # its sessions, known ahead
+                when = [
+                    {
+                        "arrival": _iso(s.starts[0] + a * STEP),
+                        "departure": _iso(s.starts[0] + d * STEP),
+                        "soc_at_arrival_kwh": soc,
+                        "target_soc_kwh": target,
+                    }
+                    for a, d, soc, target in unit.sessions
+                ]
+                path = f"/communities/{cid}/agents/{devices[unit.name]}/sessions"
+                api.call("PUT", path, token=str(created["token"]), json={"sessions": when})
         sid = int(
             api.call("POST", f"/communities/{cid}/schedules", json={"kind": "day_ahead", "gate_closure": "12:00"})["id"]
         )
         T = s.ambient_true.size
-        a = np.array([p.a for p in s.plants])
-        bb = np.array([p.b for p in s.plants])
-        H = np.array([p.H for p in s.plants])
-        u = np.full((s.n, T), np.nan)
-        x = np.full((s.n, T + 1), np.nan)
-        x[:, 0] = [b.initial for b in s.buildings]
-        for d in range(s.days + 2):
-            local_day = FIRST_DAY + timedelta(days=d - 1)
-            if d >= 2:  # the meters of day d − 1, after its midnight
-                clock.set(_local(local_day, 0.5))
-                sl = s.day_slice(d - 1)
-                for i in range(s.n):
-                    metered = s.pv_true[i, sl] - H[i] * u[i, sl] ** 2
-                    body = {"start": _iso(s.starts[d - 2]), "values": metered.tolist(), "unit": "kWh"}
-                    api.call("PUT", f"/communities/{cid}/agents/{ids[i]}/metered", token=tokens[i], json=body)
-            if d == s.days + 1:
-                break
-            if d >= 1:  # the indoor temperature measured at 06:00
-                at = _local(local_day, 6.0)
-                clock.set(at + timedelta(seconds=5))
-                measured = x[:, s.index(at)] + s.measurement_noise[d]
-                for i in range(s.n):
-                    body = {"at": _iso(at), "indoor_c": float(measured[i])}
-                    api.call("PUT", f"/communities/{cid}/agents/{ids[i]}/state", token=tokens[i], json=body)
-            clock.set(_local(local_day, 9.0))  # the forecasts of the next day and its lookahead
-            k0 = s.index(s.starts[d])
-            k1 = s.index(s.starts[d + 1]) + ahead
-            for i in range(s.n):
-                pv = {"start": _iso(s.starts[d]), "values": s.pv_forecast[i, k0:k1].tolist(), "unit": "kWh"}
-                api.call("PUT", f"/communities/{cid}/agents/{ids[i]}/forecast", token=tokens[i], json=pv)
-                amb = {"start": _iso(s.starts[d]), "values": s.ambient_forecast[k0:k1].tolist()}
-                api.call("PUT", f"/communities/{cid}/agents/{ids[i]}/ambient", token=tokens[i], json=amb)
-            clock.set(_local(local_day, 12.0) + timedelta(seconds=5))  # the gate closes: the schedule fires
-            info = _await_day(api, cid, sid, s, d + 1, ids)
-            runs.append(info)
-            sl = s.day_slice(d + 1)
-            n_day = sl.stop - sl.start
-            if info.status == "succeeded" and info.run_id is not None:
-                run = api.call("GET", f"/clearings/{info.run_id}?include=schedules")
-                u[:, sl] = _schedule_of(run, ids, n_day)
-                by_id = {r["agent_id"]: r for r in run["agents"]}
-                info.predicted = np.array([[v[0] for v in by_id[aid]["states"][: n_day + 1]] for aid in ids])
-                if info.interval_count != n_day + ahead:
-                    notes.append(
-                        f"day {d + 1}: run {info.run_id} solved {info.interval_count} intervals, not {n_day + ahead}"
-                    )
-            else:
-                notes.append(f"day {d + 1}: no firm schedule ({info.status}); the buildings held their setpoints")
-                u[:, sl] = np.array([p.steady(s.ambient_forecast[sl]) for p in s.plants])
-            for k in range(sl.start, sl.stop):
-                x[:, k + 1] = a * x[:, k] + bb * u[:, k] + (1.0 - a) * s.ambient_true[k]
+        op = _Operated(
+            s=s,
+            api=api,
+            clock=clock,
+            cid=cid,
+            sid=sid,
+            ids=ids,
+            tokens=tokens,
+            ahead=ahead,
+            notes=notes,
+            u=np.full((s.n, T), np.nan),
+            x=np.full((s.n, T + 1), np.nan),
+            firm_run=np.full(T, -1, dtype=np.int64),
+            firm_price=np.full(T, np.nan),
+            devices=devices,
+            dev_u={b.name: np.zeros((T, 2)) for b in s.batteries} | {ev.name: np.zeros(T) for ev in s.evs},
+            dev_x={b.name: np.full(T + 1, b.initial) for b in s.batteries},
+        )
+        op.x[:, 0] = [b.initial for b in s.buildings]
+        if case.intraday:
+            _operate_intraday(op, case.intraday)
+        else:
+            _operate_day_ahead(op)
         span = {"from": _iso(s.starts[0]), "to": _iso(s.starts[s.days])}
         curve = api.call("GET", f"/communities/{cid}/prices", params=span)
         prices = np.array([np.nan if p["price"] is None else float(p["price"]) for p in curve["intervals"]])
@@ -623,21 +860,91 @@ def closed_loop(s: Scenario, case: Case, workdir: Path, source: Path | None = No
             notes.append(f"{int(np.isnan(prices).sum())} intervals without a firm price")
         statement = api.call("GET", f"/communities/{cid}/statements", params=span)
         balance = float(statement["community"]["balance"])
-        _check_firm(api, cid, s, runs, curve, notes)
+        _check_firm(op, curve)
         alerts: dict[str, int] = {}
         for alert in api.call("GET", f"/communities/{cid}/alerts", params={"limit": 1000}):
             alerts[alert["kind"]] = alerts.get(alert["kind"], 0) + 1
-        trajectory = Trajectory(u=u, x=x, prices=prices, surplus=balance)
+            if str(alert["kind"]).startswith("slot_"):
+                notes.append(f"alert {alert['kind']} at {alert['at']}: {alert['detail']}")
+        trajectory = Trajectory(u=op.u, x=op.x, prices=prices, surplus=balance, dev_u=op.dev_u, dev_x=op.dev_x)
         wall = time.perf_counter() - t_wall
-        return Loop(case, trajectory, runs, notes, wall, statement["community"], alerts)
+        return Loop(case, trajectory, op.runs, notes, wall, statement["community"], alerts, applied=op.applied)
     finally:
         api.close()
         stop_servers(procs)
 
 
-def _await_day(api: Api, cid: int, sid: int, s: Scenario, day: int, ids: list[int]) -> RunInfo:
-    """Wait for the schedule's slot of delivery day ``day`` and for its run to finish."""
-    start = s.starts[day - 1]
+def _operate_day_ahead(op: _Operated) -> None:
+    """Each day: 00:30 the meters of the day before, 06:00 the indoor temperature, 09:00 the next
+    day's forecasts and its lookahead, 12:00 the gate; the plant applies the run's delivery day."""
+    s = op.s
+    for d in range(s.days + 2):
+        local_day = FIRST_DAY + timedelta(days=d - 1)
+        if d >= 2:
+            op.clock.set(_local(local_day, 0.5))
+            op.put_meters(d - 1)
+        if d == s.days + 1:
+            break
+        if d >= 1:
+            at = _local(local_day, 6.0)
+            op.clock.set(at + timedelta(seconds=5))
+            op.put_state(s.index(at), s.measurement_noise[d])
+        op.clock.set(_local(local_day, 9.0))
+        op.put_forecasts(s.index(s.starts[d]), s.index(s.starts[d + 1]) + op.ahead)
+        info = op.gate(d + 1)
+        if d >= 1:
+            info.measured, info.noise = s.index(_local(local_day, 6.0)), s.measurement_noise[d]
+        sl = s.day_slice(d + 1)
+        op.apply(info, sl.start, sl.stop)
+
+
+def _operate_intraday(op: _Operated, every: str) -> None:
+    """The day-ahead schedule and, beside it, a rolling one that clears [h, h + 24 h) plus the
+    lookahead at every ``every`` boundary h, ``lead`` 5 minutes before it; the plant measures the
+    indoor temperature at each interval boundary before a slot fires and applies each rolling run's
+    first ``every`` (the latest run before an interval began is its firm one).  The forecasts
+    (09:00) then reach two days and the lookahead past the next midnight, as far as a rolling window
+    of the next morning looks; meters and gate as in the day-ahead loop."""
+    s, step = op.s, lookahead_intervals(every)
+    op.clock.set(_local(FIRST_DAY - timedelta(days=1), 9.0))
+    op.put_forecasts(0, s.index(s.starts[2]) + op.ahead)
+    op.gate(1)
+    op.clock.set(s.starts[0] - timedelta(hours=1))
+    spec = {"kind": "rolling", "every": every, "lead": "PT5M", "window": "PT24H"}
+    rid = int(op.api.call("POST", f"/communities/{op.cid}/schedules", json=spec)["id"])
+    gates = {s.index(_local(FIRST_DAY + timedelta(days=d - 1), 12.0)): d + 1 for d in range(1, s.days + 1)}
+    meters = {s.index(s.starts[d]) + 2: d for d in range(1, s.days)}  # 00:30 of the day after
+    forecasts = {s.index(_local(FIRST_DAY + timedelta(days=d - 1), 9.0)): d for d in range(1, s.days + 1)}
+    for k in range(0, s.compared, step):
+        for j in range(max(k - step, 0), k):  # the events since the last slot, in time order
+            if j in meters:
+                op.clock.set(s.starts[0] + j * STEP)
+                op.put_meters(meters[j])
+            if j in forecasts:
+                op.clock.set(s.starts[0] + j * STEP)
+                d = forecasts[j]
+                op.put_forecasts(s.index(s.starts[d]), s.index(s.starts[d + 2]) + op.ahead)
+            if j in gates:
+                op.gate(gates[j])
+        if k > 0:
+            op.clock.set(s.starts[0] + k * STEP - timedelta(minutes=14))
+            op.put_state(k - 1, s.hourly_noise[k - 1])
+        start = s.starts[0] + k * STEP
+        op.clock.set(start - timedelta(minutes=5) + timedelta(seconds=5))
+        day = 1 + next(d for d in range(s.days) if k < s.index(s.starts[d + 1]))
+        info = _await_slot(op.api, op.cid, rid, s, start, day, op.ids)
+        if k > 0:
+            info.measured, info.noise = k - 1, s.hourly_noise[k - 1]
+        op.apply(info, k, min(k + step, s.compared))
+    op.clock.set(s.starts[s.days] - timedelta(minutes=10))  # the operation ends: no slot is left unfired
+    op.api.call("PATCH", f"/communities/{op.cid}/schedules/{rid}", json={"paused": True})
+    op.clock.set(s.starts[s.days] + timedelta(minutes=30))
+    op.put_meters(s.days)
+
+
+def _await_slot(api: Api, cid: int, sid: int, s: Scenario, start: datetime, day: int, ids: list[int]) -> RunInfo:
+    """Wait for schedule ``sid``'s slot of the window starting at ``start`` (in delivery day
+    ``day``) and for its run to finish."""
 
     def slot() -> dict[str, Any] | None:
         for row in api.call("GET", f"/communities/{cid}/schedules/{sid}/slots"):
@@ -645,12 +952,13 @@ def _await_day(api: Api, cid: int, sid: int, s: Scenario, day: int, ids: list[in
                 return dict(row)
         return None
 
-    decided = _until(f"the slot of day {day}", slot)
+    k = s.index(start)
+    decided = _until(f"the slot of {_iso(start)}", slot)
     if decided is None:
-        return RunInfo(day, None, "no slot")
+        return RunInfo(day, None, "no slot", k)
     if decided["run_id"] is None:
         problem = decided.get("problem") or {}
-        return RunInfo(day, None, f"slot {decided['action']}: {problem.get('detail', '')[:200]}")
+        return RunInfo(day, None, f"slot {decided['action']}: {problem.get('detail', '')[:200]}", k)
     run_id = int(decided["run_id"])
 
     def finished() -> dict[str, Any] | None:
@@ -659,15 +967,16 @@ def _await_day(api: Api, cid: int, sid: int, s: Scenario, day: int, ids: list[in
 
     run = _until(f"run {run_id}", finished)
     if run is None:
-        return RunInfo(day, run_id, "unfinished")
+        return RunInfo(day, run_id, "unfinished", k)
     if run["status"] != "succeeded":
         detail = (run.get("failure") or {}).get("detail", "")
-        return RunInfo(day, run_id, f"failed: {str(detail)[:200]}")
+        return RunInfo(day, run_id, f"failed: {str(detail)[:200]}", k)
     by_id = {a["agent_id"]: a for a in run["agents"]}
     return RunInfo(
         day=day,
         run_id=run_id,
         status="succeeded",
+        start=k,
         x0=np.array([by_id[aid]["states"][0][0] for aid in ids]),
         x0_sources=[str(by_id[aid]["x0_source"]) for aid in ids],
         terminal_price=(run.get("terminal") or {}).get("price"),
@@ -676,19 +985,18 @@ def _await_day(api: Api, cid: int, sid: int, s: Scenario, day: int, ids: list[in
     )
 
 
-def _check_firm(api: Api, cid: int, s: Scenario, runs: list[RunInfo], curve: dict[str, Any], notes: list[str]) -> None:
-    """The price curve of each day is its run's delivery prices (none of a lookahead's)."""
+def _check_firm(op: _Operated, curve: dict[str, Any]) -> None:
+    """The price curve of every interval is the delivery price of the run the plant applied there
+    (none of a lookahead's)."""
     points = curve["intervals"]
-    for info in runs:
-        if info.day > s.days or info.run_id is None or info.status != "succeeded":
-            continue
-        sl = s.day_slice(info.day)
-        run = api.call("GET", f"/clearings/{info.run_id}?include=schedules")
-        day_points = points[sl]
-        if any(p["run_id"] != info.run_id for p in day_points):
-            notes.append(f"day {info.day}: the price curve is not all run {info.run_id}'s")
-        elif not np.allclose([p["price"] for p in day_points], run["prices"][: sl.stop - sl.start], rtol=0, atol=1e-12):
-            notes.append(f"day {info.day}: the price curve differs from run {info.run_id}'s delivery prices")
+    wrong_run = [k for k in range(op.s.compared) if op.firm_run[k] >= 0 and points[k]["run_id"] != op.firm_run[k]]
+    if wrong_run:
+        op.notes.append(
+            f"{len(wrong_run)} intervals of the price curve are not the applied run's, first {wrong_run[0]}"
+        )
+    ok = [k for k in range(op.s.compared) if op.firm_run[k] >= 0 and points[k]["run_id"] == op.firm_run[k]]
+    if not np.allclose([points[k]["price"] for k in ok], op.firm_price[ok], rtol=0, atol=1e-12):
+        op.notes.append("the price curve differs from the applied runs' delivery prices")
 
 
 # --- the metrics and the report -------------------------------------------------------------------
@@ -714,10 +1022,20 @@ def forecast_week_gap(s: Scenario, opt: Trajectory) -> float:
     return (w_opt - w) / abs(welfare(s, opt.u, opt.x))
 
 
-def costs(s: Scenario, u: FloatArray, x: FloatArray, lo: int = 0, hi: int | None = None) -> FloatArray:
-    """(Σ_i Σ_t q_i (x − x̄)², Σ_i Σ_t R_i (u − ū_true)², Σ_t π_t g_t − ρ_t y_t) over the intervals
-    lo … hi − 1 (default: the days compared) of a trajectory that starts at lo, g_t and y_t the import
-    and export of the realised net energy Σ_i (a_i,true(t) − H_i u_i(t)²)."""
+def costs(
+    s: Scenario,
+    u: FloatArray,
+    x: FloatArray,
+    lo: int = 0,
+    hi: int | None = None,
+    dev_u: dict[str, FloatArray] | None = None,
+    dev_x: dict[str, FloatArray] | None = None,
+) -> FloatArray:
+    """(Σ_i Σ_t q_i (x − x̄)², Σ_i Σ_t R_i (u − ū_true)², Σ_t π_t g_t − ρ_t y_t, the devices') over the
+    intervals lo … hi − 1 (default: the days compared) of a trajectory whose buildings' arrays start at
+    lo, g_t and y_t the import and export of the realised net energy Σ_i a_i,true(t) − H_i u_i(t)² − the
+    devices' use; the devices' arrays (:class:`Trajectory`) count from the first interval, their cost
+    is :func:`device_cost`."""
     hi = s.compared if hi is None else hi
     k = hi - lo
     comfort = effort = grid = 0.0
@@ -725,16 +1043,63 @@ def costs(s: Scenario, u: FloatArray, x: FloatArray, lo: int = 0, hi: int | None
         ubar = p.steady(s.ambient_true[lo:hi])
         comfort += float(np.sum(p.q * (x[i, :k] - p.setpoint) ** 2))
         effort += float(np.sum(p.R * (u[i, :k] - ubar) ** 2))
+    devices, use = 0.0, np.zeros(k)
+    if dev_u is not None and dev_x is not None:
+        devices, use = device_cost(s, dev_u, dev_x, lo, hi)
     if s.import_price is not None:
         H = np.array([p.H for p in s.plants])[:, None]
-        net = np.sum(s.pv_true[:, lo:hi] - H * u[:, :k] ** 2, axis=0)
+        net = np.sum(s.pv_true[:, lo:hi] - H * u[:, :k] ** 2, axis=0) - use
         grid = float(np.sum(s.import_price[lo:hi] * np.maximum(-net, 0.0) - EXPORT_PRICE * np.maximum(net, 0.0)))
-    return np.array([comfort, effort, grid])
+    return np.array([comfort, effort, grid, devices])
 
 
-def welfare(s: Scenario, u: FloatArray, x: FloatArray, lo: int = 0, hi: int | None = None) -> float:
-    """W = −(comfort + effort + grid cost) of :func:`costs`."""
-    return -float(np.sum(costs(s, u, x, lo, hi)))
+def ev_soc(ev: EvUnit, charge: FloatArray) -> FloatArray:
+    """The EV's state of charge at each interval edge 0 … len(charge) while plugged in (NaN while away):
+    each session from its state at arrival, x(t + 1) = x(t) + η_c u(t)."""
+    soc = np.full(charge.size + 1, np.nan)
+    for a, d, start, _ in ev.sessions:
+        if a >= charge.size:
+            break
+        stop = min(d, charge.size)
+        soc[a : stop + 1] = start + EV_EFFICIENCY * np.concatenate([[0.0], np.cumsum(charge[a:stop])])
+    return soc
+
+
+def device_cost(
+    s: Scenario, dev_u: dict[str, FloatArray], dev_x: dict[str, FloatArray], lo: int, hi: int
+) -> tuple[float, FloatArray]:
+    """The devices' cost over lo … hi − 1 and their electricity per interval, the arrays counted from the
+    first interval: a battery's w (u_c² + u_d²) + q (x − x₀)², an EV's w u² + q (x − x_ref)² while
+    plugged in (x_ref = max(target, state at arrival), as ``solver.devices`` sets it)."""
+    total, use = 0.0, np.zeros(hi - lo)
+    for b in s.batteries:
+        ub, xb = dev_u[b.name][lo:hi], dev_x[b.name][lo:hi]
+        total += float(np.sum(DEVICE_EFFORT * ub**2) + np.sum(DEVICE_SOC_WEIGHT * (xb - b.initial) ** 2))
+        use += ub[:, 0] - ub[:, 1]
+    for ev in s.evs:
+        charge = dev_u[ev.name]
+        soc = ev_soc(ev, charge[:hi])
+        for a, d, start, target in ev.sessions:
+            t0, t1 = max(a, lo), min(d, hi)
+            if t0 < t1:
+                ref = min(ev.capacity, max(target, start))
+                total += float(np.sum(DEVICE_EFFORT * charge[t0:t1] ** 2))
+                total += float(np.sum(DEVICE_SOC_WEIGHT * (soc[t0:t1] - ref) ** 2))
+        use += charge[lo:hi]
+    return total, use
+
+
+def welfare(
+    s: Scenario,
+    u: FloatArray,
+    x: FloatArray,
+    lo: int = 0,
+    hi: int | None = None,
+    dev_u: dict[str, FloatArray] | None = None,
+    dev_x: dict[str, FloatArray] | None = None,
+) -> float:
+    """W = −(comfort + effort + grid cost + the devices' cost) of :func:`costs`."""
+    return -float(np.sum(costs(s, u, x, lo, hi, dev_u, dev_x)))
 
 
 def prediction_sigma(p: Plant, k: int) -> float:
@@ -768,6 +1133,8 @@ class Metrics:
     surplus_optimum: float
     runs_ok: int
     runs: int
+    applied: int  # the runs whose inputs the plant applied
+    ev_sessions: tuple[int, int]  # the EV sessions that ended within the days at their target, of all that ended
     sources: dict[str, int]
     mean_terminal_price: float | None
     end_state: float  # mean over the buildings of x(T) closed loop − optimum at the last day's end, °C
@@ -784,10 +1151,18 @@ def metrics(s: Scenario, loop: Loop, opt: Trajectory) -> Metrics:
     assert cl is not None
     T = s.compared
     end = s.index(s.starts[s.days + EXTRA_DAYS])
-    w_cl, w_opt = welfare(s, cl.u, cl.x), welfare(s, opt.u, opt.x)
-    tail = clear_true(s, cl.x[:, T], T, end)
-    w_cl_valued = w_cl + welfare(s, tail.u, tail.x, T, end)
-    w_opt_valued = welfare(s, opt.u, opt.x, 0, end)
+    w_cl = welfare(s, cl.u, cl.x, dev_u=cl.dev_u, dev_x=cl.dev_x)
+    w_opt = welfare(s, opt.u, opt.x, dev_u=opt.dev_u, dev_x=opt.dev_x)
+    socs = {ev.name: ev_soc(ev, cl.dev_u[ev.name][:T]) for ev in s.evs}
+    at_end = {b.name: float(cl.dev_x[b.name][T]) for b in s.batteries}
+    at_end.update({name: float(soc[T]) for name, soc in socs.items() if not np.isnan(soc[T])})
+    tail = clear_true(s, cl.x[:, T], T, end, dev_x0=at_end)
+    stitched_u = {k: np.concatenate([v[:T], tail.dev_u[k]]) for k, v in cl.dev_u.items()}
+    stitched_x = {k: np.concatenate([v[:T], tail.dev_x[k]]) for k, v in cl.dev_x.items()}
+    w_cl_valued = w_cl + welfare(s, tail.u, tail.x, T, end, stitched_u, stitched_x)
+    w_opt_valued = welfare(s, opt.u, opt.x, 0, end, opt.dev_u, opt.dev_x)
+    sessions = [(ev, d, target) for ev in s.evs for _, d, _, target in ev.sessions if d <= T]
+    met = sum(bool(socs[ev.name][d] >= target - 1e-6) for ev, d, target in sessions)
     lam_cl, lam_opt = cl.prices[:T], opt.prices[:T]
     ok = ~np.isnan(lam_cl)
     rms = math.sqrt(float(np.mean((lam_cl[ok] - lam_opt[ok]) ** 2))) / math.sqrt(float(np.mean(lam_opt**2)))
@@ -803,46 +1178,50 @@ def metrics(s: Scenario, loop: Loop, opt: Trajectory) -> Metrics:
             worst, worst_day = dev, day
     k_max = int(np.nanargmax(lam_cl))
     max_day = next(day for day in range(1, s.days + 1) if s.day_slice(day).start <= k_max < s.day_slice(day).stop)
-    first, errors, ideals = [0.0], [], []
+    first, errors, ideals, lengths = [0.0], [], [], [0]
     sources: dict[str, int] = {}
-    for info in loop.runs:
-        if info.day > s.days or info.x0 is None:
+    for info in loop.applied:
+        if info.start >= T or info.x0 is None:
             continue
         for src in info.x0_sources:
             sources[src] = sources.get(src, 0) + 1
-        k_start = s.index(s.starts[info.day - 1])
+        k_start = info.start
         err = info.x0 - cl.x[:, k_start]
-        if info.day == 1:  # from the registration: the true x(0)
+        if info.measured is None:  # from the registration: the true x(0)
             first.append(float(np.max(np.abs(err))))
-        else:
-            m = s.index(_local(FIRST_DAY + timedelta(days=info.day - 2), 6.0))
-            ideal = np.array(
-                [
-                    p.a ** (k_start - m) * s.measurement_noise[info.day - 1, i]
-                    + sum(
-                        p.a ** (k_start - 1 - j) * (1 - p.a) * (s.ambient_forecast[j] - s.ambient_true[j])
-                        for j in range(m, k_start)
-                    )
-                    for i, p in enumerate(s.plants)
-                ]
-            )
-            errors.append(err)
-            ideals.append(ideal)
+            continue
+        m, noise = info.measured, info.noise
+        assert noise is not None
+        lengths.append(k_start - m)
+        ideal = np.array(
+            [
+                p.a ** (k_start - m) * noise[i]
+                + sum(
+                    p.a ** (k_start - 1 - j) * (1 - p.a) * (s.ambient_forecast[j] - s.ambient_true[j])
+                    for j in range(m, k_start)
+                )
+                for i, p in enumerate(s.plants)
+            ]
+        )
+        errors.append(err)
+        ideals.append(ideal)
     e = np.concatenate(errors) if errors else np.zeros(1)
     e_ideal = np.concatenate(ideals) if ideals else np.zeros(1)
-    k = 18 * 4  # 06:00 to midnight
+    k = max(lengths)  # the longest prediction from a measurement (06:00 → 24:00 day-ahead)
     sigma3 = 3.0 * max(prediction_sigma(p, k) for p in s.plants) if s.disturbed else 0.0
     done = [r for r in loop.runs if r.day <= s.days]
     prices = [r.terminal_price for r in done if r.terminal_price is not None]
     drift = [0.0]
-    for r in done:
-        if r.predicted is not None:
-            sl = s.day_slice(r.day)
-            drift.append(float(np.max(np.abs(r.predicted - cl.x[:, sl.start : sl.stop + 1]))))
+    for r in loop.applied:
+        if r.predicted is not None and r.start < T:
+            hi = min(r.start + r.predicted.shape[1], T + 1)
+            drift.append(float(np.max(np.abs(r.predicted[:, : hi - r.start] - cl.x[:, r.start : hi]))))
     return Metrics(
         welfare_gap=(w_opt_valued - w_cl_valued) / abs(w_opt),
         welfare_gap_days=(w_opt - w_cl) / abs(w_opt),
-        cost_difference=costs(s, cl.u, cl.x) - costs(s, opt.u, opt.x),
+        cost_difference=costs(s, cl.u, cl.x, dev_u=cl.dev_u, dev_x=cl.dev_x)
+        - costs(s, opt.u, opt.x, dev_u=opt.dev_u, dev_x=opt.dev_x),
+        ev_sessions=(met, len(sessions)),
         max_closed=float(np.nanmax(lam_cl)),
         max_optimum=float(np.max(lam_opt)),
         max_day=max_day,
@@ -860,6 +1239,7 @@ def metrics(s: Scenario, loop: Loop, opt: Trajectory) -> Metrics:
         surplus_optimum=opt.surplus,
         runs_ok=sum(r.status == "succeeded" for r in done),
         runs=s.days,
+        applied=len(loop.applied),
         sources=sources,
         mean_terminal_price=float(np.mean(prices)) if prices else None,
         end_state=float(np.mean(cl.x[:, T] - opt.x[:, T])),
@@ -897,7 +1277,11 @@ def targets_a(disturbed: bool) -> list[Target]:
 ROWS: list[tuple[str, str, Callable[[Metrics], str]]] = [
     ("welfare", "welfare gap vs optimum (end state valued)", lambda m: f"{100 * m.welfare_gap:+.2f} %"),
     ("", "  welfare gap over the days alone", lambda m: f"{100 * m.welfare_gap_days:+.2f} %"),
-    ("", "  Δ cost: comfort / effort / grid (EUR)", lambda m: " / ".join(f"{v:+.0f}" for v in m.cost_difference)),
+    (
+        "",
+        "  Δ cost: comfort / effort / grid / devices (EUR)",
+        lambda m: " / ".join(f"{v:+.0f}" for v in m.cost_difference),
+    ),
     ("max", "max price: closed loop − optimum", lambda m: f"{100 * m.max_gap:+.1f} %"),
     ("", "  max price closed loop / optimum", lambda m: f"{m.max_closed:.3f} / {m.max_optimum:.3f}"),
     ("", "  on the loop's max day: optimum's max", lambda m: f"d{m.max_day}: {m.max_day_optimum:.3f}"),
@@ -906,11 +1290,13 @@ ROWS: list[tuple[str, str, Callable[[Metrics], str]]] = [
     ("x0", "x(0) error, rms / max (°C)", lambda m: f"{m.x0_rms:.3f} / {m.x0_max:.3f}"),
     ("", "  an ideal prediction's error, rms / max", lambda m: f"{m.ideal_rms:.3f} / {m.ideal_max:.3f}"),
     ("", "  x(0) error − ideal prediction's, max", lambda m: f"{m.x0_vs_ideal:.1e} °C"),
-    ("", "  3σ of an ideal prediction (06:00 → 24:00)", lambda m: f"{m.x0_3sigma:.3f} °C"),
-    ("", "  the run's x vs the true x over its day, max", lambda m: f"{m.predicted_vs_true:.3f} °C"),
+    ("", "  3σ of an ideal prediction (its longest)", lambda m: f"{m.x0_3sigma:.3f} °C"),
+    ("", "  a run's x vs the true x where applied, max", lambda m: f"{m.predicted_vs_true:.3f} °C"),
     ("", "x at the last day's end − optimum's, mean", lambda m: f"{m.end_state:+.3f} °C"),
     ("", "kept surplus: statements / optimum", lambda m: f"{m.surplus_closed:.2f} / {m.surplus_optimum:.2f}"),
-    ("", "runs succeeded", lambda m: f"{m.runs_ok}/{m.runs}"),
+    ("", "day-ahead runs succeeded", lambda m: f"{m.runs_ok}/{m.runs}"),
+    ("", "runs the plant applied", lambda m: f"{m.applied}"),
+    ("", "EV sessions at their target when they left", lambda m: f"{m.ev_sessions[0]}/{m.ev_sessions[1]}"),
     ("", "wall time of the closed loop", lambda m: f"{m.wall_seconds:.0f} s"),
     (
         "",
@@ -981,11 +1367,22 @@ def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--days", type=int, default=7, help="delivery days operated (default 7)")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--community", choices=("a", "b", "both"), default="both")
+    p.add_argument(
+        "--community",
+        choices=("a", "b", "b+devices", "both", "all"),
+        default="all",
+        help="a, b, b+devices (b's buildings with two batteries and two EVs), both (a and b) or all (default)",
+    )
     p.add_argument(
         "--lookahead",
         default="PT12H,PT24H",
         help="the after cases' lookaheads, comma-separated (PT0S: the cost-to-go terminal alone); default PT12H,PT24H",
+    )
+    p.add_argument(
+        "--intraday",
+        default="PT1H",
+        help="add a case with the first lookahead other than PT0S and a rolling schedule every this often "
+        "beside the day-ahead one (default PT1H; none: no such case)",
     )
     p.add_argument("--quick", action="store_true", help="2 days, 6 and 3 buildings, the first lookahead only")
     p.add_argument(
@@ -1001,7 +1398,10 @@ def main() -> int:
     if args.quick:
         days, sizes, lookaheads = 2, {"a": 6, "b": 3}, lookaheads[:1]
     lookaheads = ["PT0S" if lookahead_intervals(t) == 0 else t for t in lookaheads]
-    communities = ["a", "b"] if args.community == "both" else [args.community]
+    intraday = "" if args.intraday.strip().lower() == "none" else args.intraday.strip().upper()
+    if intraday and (lookahead_intervals(intraday) == 0 or PER_DAY % lookahead_intervals(intraday)):
+        p.error(f"--intraday {args.intraday}: give a whole number of quarter-hours that divides a day, or none")
+    communities = {"both": ["a", "b"], "all": ["a", "b", "b+devices"]}.get(args.community, [args.community])
     started = datetime.now(UTC)
     print(
         f"closed loop (issue 30), {started:%Y-%m-%d %H:%M} UTC, {machine()}; {days} days from {FIRST_DAY}, "
@@ -1011,10 +1411,10 @@ def main() -> int:
     verdicts: list[tuple[str, bool]] = []
     t_all = time.perf_counter()
     for com in communities:
-        n = sizes[com]
+        n = sizes[com[0]]
         variants = [False, True] if com == "a" else [False]
         for disturbed in variants:
-            s = make_scenario(com, n, days, args.seed, disturbed=disturbed)
+            s = make_scenario(com[0], n, days, args.seed, disturbed=disturbed, devices=com == "b+devices")
             opt = optimum(s)
             what = "with disturbances" if disturbed else "without disturbances"
             print(
@@ -1024,6 +1424,9 @@ def main() -> int:
             cases = [Case(com, "stage", "PT0S", disturbed)] + [
                 Case(com, "cost_to_go", t, disturbed) for t in lookaheads
             ]
+            if intraday:  # with the first lookahead that is not PT0S
+                ahead = next((t for t in lookaheads if t != "PT0S"), "PT0S")
+                cases.append(Case(com, "cost_to_go", ahead, disturbed, intraday))
             results: dict[Case, Metrics | None] = {}
             notes: list[str] = []
             for case in cases:
@@ -1040,7 +1443,8 @@ def main() -> int:
                 alerts = ", ".join(f"{k} {v}" for k, v in sorted(loop.alerts.items())) or "none"
                 print(f"  {case.label}: {loop.wall_seconds:.0f} s{sources}; alerts: {alerts}", flush=True)
             grid = f"grid, feeder {s.feeder_limit:g} kWh/qh" if s.feeder_limit is not None else "no grid"
-            title = f"community ({com}): {n} buildings, {grid}, {what}"
+            units = f", {len(s.batteries)} batteries, {len(s.evs)} EVs" if s.batteries or s.evs else ""
+            title = f"community ({com}): {n} buildings{units}, {grid}, {what}"
             targets = targets_a(disturbed) if com == "a" else []
             report += ["", *table(title, cases, results, targets)]
             if disturbed:
@@ -1060,14 +1464,16 @@ def main() -> int:
                 else:
                     before = results[cases[0]]
                     if m is None or before is None:
-                        verdicts.append((f"(b) {case.label}: rms price difference 3× smaller", False))
+                        verdicts.append((f"({com}) {case.label}: rms price difference 3× smaller", False))
                         continue
                     ratio = before.rms_relative / m.rms_relative
                     report.append(
-                        f"  (b) rms price difference, before / {case.label}: {before.rms_relative:.3f} / "
+                        f"  ({com}) rms price difference, before / {case.label}: {before.rms_relative:.3f} / "
                         f"{m.rms_relative:.3f} = {ratio:.2f}× (target ≥ 3×) {'✓' if ratio >= 3 else '✗'}"
                     )
-                    verdicts.append((f"(b) {case.label}: rms price difference {ratio:.2f}× smaller, ≥ 3×", ratio >= 3))
+                    verdicts.append(
+                        (f"({com}) {case.label}: rms price difference {ratio:.2f}× smaller, ≥ 3×", ratio >= 3)
+                    )
     print("\n".join(report))
     print()
     print(f"total {time.perf_counter() - t_all:.0f} s")
