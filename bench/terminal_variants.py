@@ -101,7 +101,7 @@ def loop(s: cl.Scenario, variant: str, lookahead: int) -> np.ndarray:
 
 
 #: how λ̄ of the exact cost-to-go is chosen, for ``--lambda-rules`` (the first window: its own price)
-RULES = ("previous", "expanding", "window", "stationary", "stationary_day", "oracle")
+RULES = ("previous", "expanding", "window", "tail", "stationary", "stationary_day", "oracle")
 
 
 def stationary_price(s: cl.Scenario, lo: int, hi: int) -> float:
@@ -133,12 +133,13 @@ def stationary_price(s: cl.Scenario, lo: int, hi: int) -> float:
 def rule_loop(s: cl.Scenario, rule: str, lookahead: int, oracle: float) -> tuple[np.ndarray, float]:
     """The firm prices of the day-ahead loop with the exact cost-to-go at λ̄ chosen by ``rule``
     (:data:`RULES`: the previous delivery's mean price, the mean of every firm price so far, the mean
-    of the previous run's whole window, the stationary market of the window or of the previous day,
-    ``oracle`` every time), and the mean λ̄ used."""
+    of the previous run's whole window, the fixed point λ̄ = the mean of the window's own lookahead
+    prices at λ̄ (from the previous window's λ̄), the stationary market of the window or of the
+    previous day, ``oracle`` every time), and the mean λ̄ used."""
     x = np.array([b.initial for b in s.buildings], dtype=float)
     firm: list[np.ndarray] = []
     window = np.zeros(0)
-    used = []
+    used: list[float] = []
     for day in range(1, s.days + 1):
         lo = s.index(s.starts[day - 1])
         D = s.index(s.starts[day]) - lo
@@ -153,6 +154,14 @@ def rule_loop(s: cl.Scenario, rule: str, lookahead: int, oracle: float) -> tuple
             lam = float(np.mean(np.concatenate(firm)))
         elif rule == "window":
             lam = float(np.mean(window))
+        elif rule == "tail":
+            lam = used[-1]
+            for _ in range(30):
+                at = with_terminal(build(market), "exact", np.array([lam]), D + lookahead)
+                tail = solve_lq(at, price_threshold=cl.LAMBDA_DAGGER)
+                moved, lam = lam, float(np.mean(np.asarray(tail.prices)[D:]))
+                if abs(lam - moved) <= 1e-6 * max(1.0, moved):
+                    break
         elif rule == "stationary":
             lam = stationary_price(s, lo, lo + D + lookahead)
         else:
