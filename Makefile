@@ -78,7 +78,7 @@ bench: $(STAMP)
 bench-service: $(STAMP)
 	$(BIN)/python bench/bench_service.py
 
-# the closed loop: a plant against the service's day-ahead schedule for 7 days (bench/README.md)
+# the closed loop: a plant against the service's schedules for 7 days, intraday and devices too (bench/README.md)
 bench-closed-loop: $(STAMP)
 	$(BIN)/python bench/closed_loop.py
 
