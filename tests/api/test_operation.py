@@ -810,6 +810,27 @@ def test_operation_a_window_ends_in_its_cost_to_go_at_the_previous_runs_mean_pri
     assert_problem(client.patch(f"/communities/{c['id']}", json={"terminal": "forever"}), 422, "validation")
 
 
+def test_operation_a_windows_end_is_priced_at_the_local_day_delivered_before_it_across_dst(client: AppClient) -> None:
+    """λ̄ is the time-mean of the prices delivered over the local day before the window, each
+    interval's from the latest run that delivers it: after the October change's 25-hour day, all 100
+    of its quarter-hours; an hour later, 96 of them and the next run's first four."""
+    c = _berlin(client, terminal="cost_to_go")
+    agents = _agents(client, c)
+    for name, (aid, token) in agents.items():
+        body = {"start": BERLIN_DAY, "values": _supply(name, 2 * N_DAY), "unit": "kWh"}
+        assert client.put(f"/communities/{c['id']}/agents/{aid}/forecast", json=body, token=token).status_code == 200
+    day = client.post("/clear", json={"community_id": c["id"], "start": BERLIN_DAY, "end": NEXT_DAY}).json()
+    assert day["status"] == "succeeded" and len(day["prices"]) == N_DAY
+    after = client.post("/clear", json={"community_id": c["id"], "start": NEXT_DAY, "intervals": 8}).json()
+    assert after["terminal"]["source"] == "previous_run" and after["terminal"]["from_run"] == day["id"]
+    assert after["terminal"]["price"] == pytest.approx(float(np.mean(day["prices"])), rel=1e-12)
+    hour_on = (datetime.fromisoformat(NEXT_DAY) + timedelta(hours=1)).isoformat()
+    later = client.post("/clear", json={"community_id": c["id"], "start": hour_on, "intervals": 8}).json()
+    delivered = day["prices"][4:] + after["prices"][:4]  # 01:00 (+02:00) on the 25th to 01:00 (+01:00) on the 26th
+    assert later["terminal"]["from_run"] == after["id"]
+    assert later["terminal"]["price"] == pytest.approx(float(np.mean(delivered)), rel=1e-12)
+
+
 def test_operation_uploads_at_another_resolution_are_put_on_the_grid_by_their_declared_rule(
     client: AppClient,
 ) -> None:
