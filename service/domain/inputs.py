@@ -266,26 +266,27 @@ class _FirmRuns:
         day_start = (self._at.astimezone(tz) - timedelta(days=1)).astimezone(UTC)
         step = timedelta(minutes=community.interval_minutes)
         n = int((self._at - day_start) / step)
-        price: list[float | None] = [None] * n
-        winner: list[int | None] = [None] * n
-        order: dict[int, int] = {}
+        winner: list[ClearingRun | None] = [None] * n
         for run in repo.succeeded_runs_overlapping(self._session, community.id, start=day_start, end=self._at):
-            finished = run.finished_at
-            if finished is None or finished > self._as_of:
+            if run.finished_at is None or run.finished_at > self._as_of:
                 continue
             offset = int((run.window_start - day_start) / step)
-            ks = range(max(offset, 0), min(offset + run.firm_intervals, n))
-            if not ks:
+            for k in range(max(offset, 0), min(offset + run.firm_intervals, n)):
+                winner[k] = run  # runs come oldest finish first: the latest wins
+        prices: dict[int, list[float]] = {}  # read once per winning run, never for one superseded
+        known: list[float] = []
+        for k, held in enumerate(winner):
+            if held is None:
                 continue
-            prices = _summary_prices(run) or self._of(run).prices
-            order[run.id] = len(order)
-            for k in ks:
-                if k - offset < len(prices):  # runs come oldest finish first: the latest wins
-                    price[k], winner[k] = float(prices[k - offset]), run.id
-        known = [p for p in price if p is not None]
+            if held.id not in prices:
+                prices[held.id] = _summary_prices(held) or self._of(held).prices
+            j = k - int((held.window_start - day_start) / step)
+            if j < len(prices[held.id]):  # a run's prices cover its delivery
+                known.append(float(prices[held.id][j]))
         if not known:
             return 0.0, None
-        return float(np.mean(known)), max((w for w in winner if w is not None), key=order.__getitem__)
+        latest = max((r for r in winner if r is not None), key=lambda r: (r.finished_at, r.id))
+        return float(np.mean(known)), latest.id
 
     def aligned_prices(self, window: Window) -> list[float] | None:
         """λ⁰ for the window: the latest run covering its start, its prices (delivery and lookahead)

@@ -744,10 +744,10 @@ def succeeded_runs_overlapping(
     session: Session, community_id: int, *, start: datetime, end: datetime
 ) -> Sequence[ClearingRun]:
     """The community's succeeded runs whose window overlaps [start, end), oldest finish first (their
-    snapshots and results unread: :func:`run_results_text`)."""
+    documents unread until used: :func:`run_results_text`)."""
     return session.scalars(
         select(ClearingRun)
-        .options(defer(ClearingRun.snapshot), defer(ClearingRun.results))
+        .options(*_documents_unread())
         .where(
             ClearingRun.community_id == community_id,
             ClearingRun.status == JobStatus.SUCCEEDED,
