@@ -12,7 +12,7 @@ prints:
   and the CPU the server's processes spent on it (the serve process and its solve processes, read
   from /proc), beside the solver's own CPU for the same inputs (the run's snapshot solved in this
   process, best of three): the service's overhead is the server CPU less the solve's, and its ratio
-  to the solve;
+  to the solve; the median of ``--repeat`` such windows, each one interval after the one before;
 * a ``GET /clearings/{id}`` of the summary (median of 20) and the default answer's size;
 * ``POST …/delta-max`` (bisection) wall and server CPU, beside the solver's own CPU;
 * at the size ``--throughput-size``: clears per second with four clients clearing distinct windows.
@@ -108,7 +108,7 @@ def _solver_cpu(snapshot: dict[str, Any]) -> tuple[float, float]:
     return min(clears), min(caps)
 
 
-def _throughput(url: str, cid: int, start: datetime, horizon: int, clients: int, per_client: int) -> float:
+def _throughput(url: str, cid: int, start: datetime, horizon: int, clients: int, per_client: int, after: int) -> float:
     """Clears per second of ``clients`` threads, each clearing ``per_client`` windows of its own."""
     errors: list[BaseException] = []
 
@@ -116,7 +116,7 @@ def _throughput(url: str, cid: int, start: datetime, horizon: int, clients: int,
         try:
             with httpx.Client(base_url=url, headers={"Authorization": f"Bearer {TOKEN}"}, timeout=600) as c:
                 for j in range(per_client):
-                    _clear(c, cid, start + (2 + k * per_client + j) * Q, horizon)
+                    _clear(c, cid, start + (after + 1 + k * per_client + j) * Q, horizon)
         except BaseException as exc:
             errors.append(exc)
 
@@ -149,9 +149,10 @@ def main() -> None:
     parser.add_argument("--throughput-size", type=int, default=300)
     parser.add_argument("--clients", type=int, default=4)
     parser.add_argument("--per-client", type=int, default=3)
+    parser.add_argument("--repeat", type=int, default=5, help="second windows measured (their median)")
     args = parser.parse_args()
     sizes = [int(s) for s in args.sizes.split(",")]
-    windows = 2 + args.clients * args.per_client
+    windows = 1 + args.repeat + args.clients * args.per_client
     rows: list[dict[str, Any]] = []
     for backend in args.backends.split(","):
         with tempfile.TemporaryDirectory() as tmp, ExitStack() as stack:
@@ -166,18 +167,26 @@ def main() -> None:
                 for n in sizes:
                     cid, start = _community(c, n, args.horizon, "stage", windows)
                     _clear(c, cid, start, args.horizon)
-                    run, wall, cpu = _measured(pid, lambda: _clear(c, cid, start + Q, args.horizon))  # noqa: B023
+                    measured = []
+                    for k in range(1, args.repeat + 1):  # each window one interval after the last one's start
+                        window = start + k * Q
+                        run, wall, cpu = _measured(pid, lambda: _clear(c, cid, window, args.horizon))  # noqa: B023
+                        snapshot = c.get(f"/clearings/{run['id']}/snapshot").json()
+                        solve, bisection = _solver_cpu(snapshot)
+                        measured.append((cpu - solve, wall, cpu, solve, bisection, run))
+                    measured.sort(key=lambda m: m[0])
+                    _, wall, cpu, solve, bisection, run = measured[len(measured) // 2]
                     gets = []
                     for _ in range(20):
                         t0 = time.perf_counter()
                         got = c.get(f"/clearings/{run['id']}")
                         gets.append(time.perf_counter() - t0)
                     size = len(got.content)
-                    snapshot = c.get(f"/clearings/{run['id']}/snapshot").json()
-                    solve, bisection = _solver_cpu(snapshot)
                     throughput = None
                     if n == args.throughput_size:  # before δ_max, whose cap each later window would recompute
-                        throughput = _throughput(url, cid, start, args.horizon, args.clients, args.per_client)
+                        throughput = _throughput(
+                            url, cid, start, args.horizon, args.clients, args.per_client, args.repeat
+                        )
                     body = {"method": "bisection"}
                     path = f"/admin/communities/{cid}/delta-max"
                     _, cap_wall, cap_cpu = _measured(pid, lambda: c.post(path, json=body).raise_for_status())  # noqa: B023

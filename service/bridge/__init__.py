@@ -67,6 +67,7 @@ from service.bridge.outcomes import (
     OverThresholdInterval,
     SolverReport,
     problem_uncertified,
+    results_json,
     shaping_outcome,
 )
 from service.bridge.payloads import ClearPayload, DeltaMaxPayload
@@ -117,6 +118,7 @@ __all__ = [
     "problem_uncertified",
     "q_norm",
     "require_optimal",
+    "results_json",
     "sha256_of",
     "shaping_outcome",
     "validate_agent",

@@ -15,6 +15,8 @@ from dataclasses import dataclass
 from datetime import datetime
 from typing import TYPE_CHECKING, Any
 
+import numpy as np
+
 import service.clock as clock
 import solver
 from microclear_client.enums import JobKind, JobStatus, ShapingMethod
@@ -31,10 +33,12 @@ from service.bridge import (
     Unreachable,
     problem_from_solver_error,
     problem_uncertified,
+    results_json,
     shaping_outcome,
 )
 from service.config import Settings
 from service.domain import runread
+from service.domain.money import run_money
 from service.domain.solved import SolvedRun, solved_run
 from service.problems import ProblemError
 from service.sandbox import Emit
@@ -271,16 +275,19 @@ def compute_clear(prepared: PreparedClear, ctx: JobContext) -> ComputedClear:
     ctx.iterations(JobKind.CLEAR, result.solver.iterations)
     if not result.certificate.certified:  # never a succeeded run with prices that fail solver.certify
         return ComputedClear(snapshot, recomputed, None, problem_uncertified(result.certificate))
-    outcome = ClearingOutcome.from_result(result)
+    outcome = ClearingOutcome.from_result(result, agents=False)
     # built here, in the solve process, so that the worker's write transaction only stores them; the
     # run as the next window reads it from the stored snapshot's JSON values and the results' floats
     # (written exactly: a float's JSON text reads back as the same float)
     agents = [a.model_dump(mode="json", include=CARRIED) for a in snapshot.inputs.agents]
-    carried = solved_run(list(outcome.prices), agents, [(r.inputs, r.states) for r in outcome.agents])
+    carried = solved_run(list(outcome.prices), agents, [(a.inputs, a.states) for a in result.agents])
+    c = snapshot.inputs.community
+    trades = np.array([a.trades for a in result.agents], dtype=np.float64).reshape(len(result.agents), -1)
+    money = run_money(outcome, c.currency, firm=prepared.frame.firm_intervals, trades=trades)
     solved = SolvedClear(
-        outcome.model_copy(update={"agents": []}),
-        outcome.model_dump_json(),
-        runread.summary_document(prepared.frame, snapshot, outcome),
+        outcome,
+        results_json(outcome, result),
+        runread.summary_document(prepared.frame, snapshot, outcome, money=money),
         carried,
     )
     return ComputedClear(snapshot if snapshot is not prepared.snapshot else None, recomputed, solved, None)

@@ -69,37 +69,73 @@ _MARGIN = 4.5e-16
 _FLOAT_BELOW = 2.0**52
 
 
-def payments_of(prices: Sequence[float], trades: Sequence[Sequence[float]], digits: int) -> list[list[Decimal]]:
-    """λ_t · e_i(t) for each row of ``trades`` and interval t, each exactly as :func:`scaled_amount`
-    gives it (the exact product rounded once to ``digits`` decimals, half to even, a zero signed
-    as Decimal's product): in floating point where the rounding cannot be in doubt, else in integers."""
-    if not trades:
-        return []
+#: past this many minor units a row's sum could overflow int64: such payments are kept as Python ints
+_INT64_SAFE = 2**62
+
+
+@dataclass(frozen=True)
+class MinorPayments:
+    """payment_i(t) = λ_t · e_i(t) of each row i and interval t as :func:`scaled_amount` gives it,
+    held as an integer count of the minor unit (``units[i, t]``, exact) and the sign of each zero."""
+
+    #: the amounts in minor units (int64, or Python ints where one is past :data:`_INT64_SAFE`)
+    units: np.ndarray
+    #: True where the amount is a zero with Decimal's negative sign (the product of opposite signs)
+    negative_zero: np.ndarray
+    digits: int
+
+    def decimal(self, units: int) -> Decimal:
+        """``units`` minor units as a Decimal with the currency's exponent."""
+        return Decimal(int(units)).scaleb(-self.digits)
+
+    def row(self, i: int) -> list[Decimal]:
+        """Row ``i``'s amounts, each with the currency's exponent and a zero's sign."""
+        made: dict[int, Decimal] = {}
+        minus_zero = Decimal(0).scaleb(-self.digits).copy_negate()
+        line: list[Decimal] = []
+        for q, flip in zip(self.units[i].tolist(), self.negative_zero[i].tolist(), strict=True):
+            if q == 0 and flip:
+                line.append(minus_zero)
+                continue
+            found = made.get(q)
+            if found is None:
+                found = made[q] = Decimal(q).scaleb(-self.digits)
+            line.append(found)
+        return line
+
+
+def minor_payments(prices: Sequence[float], trades: object, digits: int) -> MinorPayments:
+    """λ_t · e_i(t) for each row of ``trades`` (rows × intervals) and interval t, each the exact
+    product rounded once to ``digits`` decimals (half to even, :func:`scaled_amount`): in floating
+    point where the rounding cannot be in doubt, else in integers."""
     lam = np.asarray(prices, dtype=np.float64)
-    e = np.asarray(trades, dtype=np.float64)
+    e = np.asarray(trades, dtype=np.float64).reshape(-1, lam.size)
     with np.errstate(over="ignore", under="ignore", invalid="ignore"):
         x = e * lam * (10.0**digits)
         near = np.abs(x - np.floor(x) - 0.5) <= np.abs(x) * _MARGIN + 1e-300
         sure = (np.abs(x) < _FLOAT_BELOW) & ~near
-    rounded = np.where(sure, np.rint(x), 0.0).astype(np.int64).tolist()
-    negative_zero = (np.signbit(lam) != np.signbit(e)).tolist()
-    made: dict[int, Decimal] = {}
-    minus_zero = Decimal(0).scaleb(-digits).copy_negate()
-    out: list[list[Decimal]] = []
-    for energies, qs, sures, signs in zip(trades, rounded, sure.tolist(), negative_zero, strict=True):
-        line: list[Decimal] = []
-        for t, (q, ok, flip) in enumerate(zip(qs, sures, signs, strict=True)):
-            if not ok:
-                line.append(scaled_amount(price_ratio(float(prices[t])), float(energies[t]), digits))
-            elif q == 0 and flip:
-                line.append(minus_zero)
-            else:
-                found = made.get(q)
-                if found is None:
-                    found = made[q] = Decimal(q).scaleb(-digits)
-                line.append(found)
-        out.append(line)
-    return out
+    units: np.ndarray = np.where(sure, np.rint(x), 0.0).astype(np.int64)
+    negative_zero = np.signbit(lam) != np.signbit(e)
+    doubtful = np.argwhere(~sure)
+    if doubtful.size:
+        exact = [scaled_amount(price_ratio(float(lam[t])), float(e[i, t]), digits) for i, t in doubtful.tolist()]
+        scaled = [int(d.scaleb(digits)) for d in exact]
+        if any(abs(q) >= _INT64_SAFE for q in scaled):
+            units = units.astype(object)
+        for (i, t), q, d in zip(doubtful.tolist(), scaled, exact, strict=True):
+            units[i, t] = q
+            negative_zero[i, t] = d.is_zero() and d.is_signed()
+    return MinorPayments(units, negative_zero & (units == 0), digits)
+
+
+def payments_of(prices: Sequence[float], trades: Sequence[Sequence[float]], digits: int) -> list[list[Decimal]]:
+    """λ_t · e_i(t) for each row of ``trades`` and interval t, each exactly as :func:`scaled_amount`
+    gives it (the exact product rounded once to ``digits`` decimals, half to even, a zero signed
+    as Decimal's product)."""
+    if not trades:
+        return []
+    paid = minor_payments(prices, trades, digits)
+    return [paid.row(i) for i in range(len(trades))]
 
 
 @dataclass(frozen=True)
@@ -117,10 +153,10 @@ class GridMoney:
 
 @dataclass(frozen=True)
 class RunMoney:
-    """A run's settlement: ``payments[i][t]`` per agent (in the snapshot's order) and interval,
-    and the grid's money per interval (None without a grid connection)."""
+    """A run's settlement: each agent's payment per interval (in the snapshot's order, in minor
+    units) and the grid's money per interval (None without a grid connection)."""
 
-    payments: list[list[Decimal]]
+    paid: MinorPayments
     grid: list[GridMoney] | None
     #: 0 at the currency's minor unit ("0.00"), where every sum starts
     zero: Decimal
@@ -128,18 +164,27 @@ class RunMoney:
     firm: int | None = None
 
     @property
+    def width(self) -> int:
+        """The run's intervals."""
+        return int(self.paid.units.shape[1])
+
+    @property
     def intervals(self) -> int:
-        every = len(self.payments[0]) if self.payments else len(self.grid or [])
-        return every if self.firm is None else min(self.firm, every)
+        return self.width if self.firm is None else min(self.firm, self.width)
+
+    def payments(self, i: int) -> list[Decimal]:
+        """payment_i(t) for every interval t, each a Decimal of the currency's minor unit."""
+        return self.paid.row(i)
 
     def agent_total(self, i: int) -> Decimal:
-        return sum(self.payments[i][: self.intervals], self.zero)
+        return self.paid.decimal(self.paid.units[i, : self.intervals].sum())
 
     @functools.cached_property
     def _members(self) -> list[Decimal]:
         """Σ_i payment_i(t) for every interval, summed once (totals and balances all read them)."""
-        width = len(self.payments[0]) if self.payments else len(self.grid or [])
-        return [sum((p[t] for p in self.payments), self.zero) for t in range(width)]
+        if not self.paid.units.shape[0]:
+            return [self.zero] * self.width
+        return [self.paid.decimal(q) for q in self.paid.units.sum(axis=0).tolist()]
 
     def members(self, t: int) -> Decimal:
         """Σ_i payment_i(t): > 0 the community pays its members on balance."""
@@ -176,20 +221,26 @@ def grid_money(outcome: ClearingOutcome, unit: Decimal) -> list[GridMoney] | Non
     ]
 
 
-def run_money(outcome: ClearingOutcome, currency: str, *, firm: int | None = None) -> RunMoney:
+def run_money(
+    outcome: ClearingOutcome, currency: str, *, firm: int | None = None, trades: object | None = None
+) -> RunMoney:
     """Each agent's payment λ*_t · e_i(t) per interval and the grid's money, rounded once; the
-    totals over the first ``firm`` intervals (the delivery; None: all)."""
+    totals over the first ``firm`` intervals (the delivery; None: all).  ``trades``: the agents'
+    e_i(t) as one array (agents × intervals) where ``outcome`` is without its agents."""
     unit, digits = quantum(currency), timegrid.minor_unit(currency)
-    payments = payments_of(outcome.prices, [a.trades for a in outcome.agents], digits)
-    return RunMoney(payments, grid_money(outcome, unit), ZERO.quantize(unit), firm)
+    rows = [a.trades for a in outcome.agents] if trades is None else trades
+    paid = minor_payments(outcome.prices, rows, digits)
+    return RunMoney(paid, grid_money(outcome, unit), ZERO.quantize(unit), firm)
 
 
 __all__ = [
     "ZERO",
     "GridMoney",
+    "MinorPayments",
     "RunMoney",
     "amount",
     "grid_money",
+    "minor_payments",
     "payments_of",
     "price_ratio",
     "quantum",

@@ -67,13 +67,15 @@ MEMBER = Principal(role="agent")
 ADMIN = Principal(role="admin")
 
 
-def summary_document(run: RunRow, snap: Snapshot, res: ClearingOutcome) -> dict[str, Any]:
+def summary_document(
+    run: RunRow, snap: Snapshot, res: ClearingOutcome, *, money: RunMoney | None = None
+) -> dict[str, Any]:
     """A succeeded run's summary (:func:`service.domain.runs.run_read` with ``schedules=False``) without the row's own
     fields (:data:`ROW_FIELDS`), as the admin sees it (``admin``) and as a member does (``member``:
     no admin-only money; its capped agents are the admin's, filtered per reader): computed once
     when the run finishes, so a summary never reads the snapshot or the schedules again."""
     c = snap.inputs.community
-    money = run_money(res, c.currency, firm=run.firm_intervals)
+    money = run_money(res, c.currency, firm=run.firm_intervals) if money is None else money
     docs = {}
     for name, p in (("admin", ADMIN), ("member", MEMBER)):
         doc = read(run, snap, res, p, schedules=False, money=money)
@@ -218,7 +220,8 @@ def succeeded_read(
         community_balance=str(money.balance_total) if admin else None,
     )
     seen = []
-    for i, (pref, agent, r) in enumerate(zip(snap.preferences, snap.inputs.agents, res.agents, strict=True)):
+    solved = zip(snap.preferences, snap.inputs.agents, res.agents, strict=True) if schedules else ()
+    for i, (pref, agent, r) in enumerate(solved):
         if can_see_solved(principal, pref.agent_id, run.created_at):
             # every field comes from validated models (the stored outcome and snapshot): built as
             # they are, not validated a second time (a large run's schedules are megabytes)
@@ -236,7 +239,7 @@ def succeeded_read(
                     x0_stale=agent.x0_stale,
                     x0_deviation=agent.x0_deviation,
                     filled_intervals=agent.forecast.filled if agent.forecast else [],
-                    payments=[str(x) for x in money.payments[i]],
+                    payments=[str(x) for x in money.payments(i)],
                     payment_total=str(money.agent_total(i)),
                     sessions=sessions(agent.device, r.states),
                     **{name: getattr(r, name) for name in AgentResult.model_fields},
@@ -260,8 +263,8 @@ def succeeded_read(
                     q_norm_submitted=s.q_norm_submitted,
                     q_norm_solved=s.q_norm_solved,
                 )
-                for s in seen
-                if s.capped_by_shaping
+                for s in snap.preferences
+                if s.capped_by_shaping and can_see_solved(principal, s.agent_id, run.created_at)
             ],
         )
     return out

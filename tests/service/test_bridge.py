@@ -120,6 +120,24 @@ def test_outcomes_round_trip_the_solver_results() -> None:
     assert bridge.ShapingOutcome.model_validate(json.loads(s.canonical_json())) == s
 
 
+@pytest.mark.parametrize("devices", [False, True])
+def test_the_results_document_encoded_from_the_arrays_is_the_outcome_with_its_agents(devices: bool) -> None:
+    """results_json (the stored document, written from the solver's float64 arrays) reads back as
+    the outcome built as models, to every float and field, bound multipliers included."""
+    from tests.solver.test_devices import _market
+
+    result = solver.clear(_market(grid=True, batteries=1, evs=1) if devices else inputs().to_market())
+    whole = bridge.ClearingOutcome.from_result(result)
+    text = bridge.results_json(bridge.ClearingOutcome.from_result(result, agents=False), result)
+    assert json.loads(text) == json.loads(whole.model_dump_json())
+    read = bridge.ClearingOutcome.model_validate_json(text)
+    assert read == whole and len(read.agents) == len(result.agents)
+    assert [a.bound_multipliers is not None for a in read.agents] == [
+        a.bound_multipliers is not None for a in result.agents
+    ]
+    assert any(a.bound_multipliers is not None for a in read.agents) == devices
+
+
 def test_a_capped_matrix_preference_is_solved_at_most_at_the_cap_never_an_ulp_above() -> None:
     rng = np.random.default_rng(7)
     above = 0
