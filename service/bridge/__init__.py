@@ -67,7 +67,6 @@ from service.bridge.outcomes import (
     OverThresholdInterval,
     SolverReport,
     problem_uncertified,
-    results_json,
     shaping_outcome,
 )
 from service.bridge.payloads import ClearPayload, DeltaMaxPayload
@@ -118,7 +117,6 @@ __all__ = [
     "problem_uncertified",
     "q_norm",
     "require_optimal",
-    "results_json",
     "sha256_of",
     "shaping_outcome",
     "validate_agent",

@@ -6,7 +6,6 @@ import math
 from typing import Any, Literal
 
 import numpy as np
-import orjson
 from pydantic import ConfigDict, Field
 
 import solver
@@ -131,7 +130,7 @@ class ClearingOutcome(_Frozen):
     def from_result(cls, result: SolverClearingResult, *, agents: bool = True) -> ClearingOutcome:
         """The solver's result as stored.  Each agent's arrays are the solver's own float64 arrays as
         lists, built without a second validation (megabytes for a large community); ``agents=False``:
-        without them (:func:`results_json` encodes them from the arrays)."""
+        without them (stored beside it as arrays, :mod:`service.bridge.arrays`)."""
         with acyclic():
             return cls._from_result(result, agents)
 
@@ -169,37 +168,6 @@ class ClearingOutcome(_Frozen):
             certificate=CertificateVerdict.from_certificate(result.certificate),
             over_threshold=[OverThresholdInterval(t=o.t, price=o.price, cause=o.cause) for o in result.over_threshold],
         )
-
-
-def results_json(outcome: ClearingOutcome, result: SolverClearingResult) -> str:
-    """The stored results document of ``result``: ``outcome`` (built with ``agents=False``) with
-    each agent's :class:`AgentResult` encoded from the solver's float64 arrays, without building
-    them as lists and models first.  Each float is written as its shortest round-trip text, so the
-    document reads back as :meth:`ClearingOutcome.from_result`'s values."""
-    document = outcome.model_dump(mode="json")
-    document["agents"] = [_agent_document(a) for a in result.agents]
-    return orjson.dumps(document, option=orjson.OPT_SERIALIZE_NUMPY).decode()
-
-
-def _agent_document(a: solver.AgentOutcome) -> dict[str, Any]:
-    """One agent's :class:`AgentResult` as a JSON object of arrays (its fields, in its order)."""
-    doc: dict[str, Any] = {
-        "inputs": _floats(a.inputs),
-        "states": _floats(a.states),
-        "resource_use": _floats(a.resource_use),
-        "trades": _floats(a.trades),
-        "supply_kwh": _floats(a.supply),
-        "utility": float(a.utility),
-        "payoff": float(a.payoff),
-    }
-    if a.bound_multipliers is not None:
-        doc["bound_multipliers"] = {k: _floats(v) for k, v in a.bound_multipliers.items()}
-    return doc
-
-
-def _floats(values: Any) -> np.ndarray:
-    """``values`` as a C-contiguous float64 array (what orjson encodes as nested lists)."""
-    return np.ascontiguousarray(values, dtype=np.float64)
 
 
 def shaping_outcome(

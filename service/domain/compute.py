@@ -33,9 +33,9 @@ from service.bridge import (
     Unreachable,
     problem_from_solver_error,
     problem_uncertified,
-    results_json,
     shaping_outcome,
 )
+from service.bridge.arrays import encode_agents
 from service.config import Settings
 from service.domain import runread
 from service.domain.money import run_money
@@ -208,7 +208,10 @@ class SolvedClear:
     schedules (the document has them), which is what recording it reads."""
 
     outcome: ClearingOutcome
+    #: the results document without its agents (``outcome`` as stored)
     results_json: str
+    #: the agents' results (:func:`service.bridge.arrays.encode_agents`)
+    agent_arrays: bytes
     summary: dict[str, Any]
     #: the run as the next window reads it (its prices and agents' schedules): what decoding its
     #: stored documents would give, built from the same JSON values
@@ -286,7 +289,8 @@ def compute_clear(prepared: PreparedClear, ctx: JobContext) -> ComputedClear:
     money = run_money(outcome, c.currency, firm=prepared.frame.firm_intervals, trades=trades)
     solved = SolvedClear(
         outcome,
-        results_json(outcome, result),
+        outcome.model_dump_json(),
+        encode_agents(result.agents),
         runread.summary_document(prepared.frame, snapshot, outcome, money=money),
         carried,
     )

@@ -210,6 +210,7 @@ class ClearHandler:
             snapshot=snapshot.model_dump(mode="json") if changed else None,
             snapshot_hash=snapshot.sha256() if changed else None,
             results=None if solved is None else EncodedJSON(solved.results_json),
+            agent_arrays=None if solved is None else solved.agent_arrays,
             max_price=None if solved is None else solved.outcome.max_price,
             failure=failure,
             summary=None if solved is None else solved.summary,

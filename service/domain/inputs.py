@@ -49,6 +49,7 @@ from service.bridge import (
     Tracking,
     heat_pump_tracking,
 )
+from service.bridge.arrays import decode_agents
 from service.bulk import acyclic
 from service.domain import solved as solved_runs
 from service.domain.series import AMBIENT, BASE_LOAD, PV, hold_last, resolve
@@ -237,13 +238,17 @@ class _FirmRuns:
         key = (repo.database_of(self._session), run.id, run.finished_at)
         found = solved_runs.recall(key)
         if found is None:
-            snapshot_text, results_text = repo.run_documents_text(self._session, run.id)
+            snapshot_text, results_text, blob = repo.run_documents_text(self._session, run.id)
             if results_text is None:
                 found = solved_runs.EMPTY
             else:
                 with acyclic():
                     snapshot, results = from_json(snapshot_text), from_json(results_text)
-                schedules = [(r["inputs"], r["states"]) for r in results["agents"]]
+                if blob is None:  # stored before 0031: the schedules are in the document
+                    schedules = [(r["inputs"], r["states"]) for r in results["agents"]]
+                else:
+                    arrays = decode_agents(bytes(blob))
+                    schedules = [(a.fields["inputs"].copy(), a.fields["states"].copy()) for a in arrays]
                 found = solved_runs.solved_run(results["prices"], snapshot["inputs"]["agents"], schedules)
                 solved_runs.remember(key, found)
         self._read[run.id] = found

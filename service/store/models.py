@@ -10,7 +10,19 @@ from __future__ import annotations
 from datetime import UTC, datetime
 from typing import Any
 
-from sqlalchemy import JSON, DateTime, ForeignKey, Index, MetaData, String, Text, UniqueConstraint, false, text
+from sqlalchemy import (
+    JSON,
+    DateTime,
+    ForeignKey,
+    Index,
+    LargeBinary,
+    MetaData,
+    String,
+    Text,
+    UniqueConstraint,
+    false,
+    text,
+)
 from sqlalchemy.engine import Dialect
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
 from sqlalchemy.types import TypeDecorator
@@ -351,6 +363,9 @@ class ClearingRun(Base):
     snapshot: Mapped[dict[str, Any]]
     snapshot_hash: Mapped[str | None] = mapped_column(String(64))
     results: Mapped[dict[str, Any] | None]
+    #: the agents' results of a succeeded run's ``results`` (whose ``agents`` is then empty) as one
+    #: columnar float64 blob (``service.bridge.arrays``; None: in ``results``, as before 0031)
+    agent_arrays: Mapped[bytes | None] = mapped_column(LargeBinary, deferred=True)
     #: a succeeded run's summary as the admin and as a member read it (``service.domain.runs.summary_document``),
     #: so a summary reads neither the snapshot nor the results (None: not succeeded, or finished before 0022)
     summary: Mapped[dict[str, Any] | None] = mapped_column(JSON(none_as_null=True))

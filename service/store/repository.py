@@ -695,17 +695,23 @@ def store_summary(session: Session, run_id: int, summary: dict[str, Any]) -> boo
     return bool(session.execute(stmt).rowcount)  # type: ignore[attr-defined]
 
 
-def run_results_text(session: Session, run_id: int) -> str | None:
-    """The run's stored results document as JSON text, unparsed (None: none stored)."""
-    return session.scalar(select(cast(ClearingRun.results, Text)).where(ClearingRun.id == run_id))
-
-
-def run_documents_text(session: Session, run_id: int) -> tuple[str, str | None]:
-    """The run's stored snapshot and results documents as JSON text, unparsed."""
+def run_results_text(session: Session, run_id: int) -> tuple[str | None, bytes | None]:
+    """The run's stored results document as JSON text, unparsed (None: none stored), and its
+    agents' arrays (None: in the document, as before 0031)."""
     row = session.execute(
-        select(cast(ClearingRun.snapshot, Text), cast(ClearingRun.results, Text)).where(ClearingRun.id == run_id)
+        select(cast(ClearingRun.results, Text), ClearingRun.agent_arrays).where(ClearingRun.id == run_id)
     ).one()
     return row[0], row[1]
+
+
+def run_documents_text(session: Session, run_id: int) -> tuple[str, str | None, bytes | None]:
+    """The run's stored snapshot and results documents as JSON text, unparsed, and its agents' arrays."""
+    row = session.execute(
+        select(cast(ClearingRun.snapshot, Text), cast(ClearingRun.results, Text), ClearingRun.agent_arrays).where(
+            ClearingRun.id == run_id
+        )
+    ).one()
+    return row[0], row[1], row[2]
 
 
 def run_for_job(session: Session, job_id: int) -> ClearingRun | None:
@@ -1026,6 +1032,7 @@ def finish_run(
     snapshot: dict[str, Any] | None = None,
     snapshot_hash: str | None = None,
     results: dict[str, Any] | EncodedJSON | None = None,
+    agent_arrays: bytes | None = None,
     max_price: float | None = None,
     failure: dict[str, Any] | None = None,
     summary: dict[str, Any] | None = None,
@@ -1034,6 +1041,7 @@ def finish_run(
     snapshot it solved when it differs from the submitted one (a recomputed shaping cap)."""
     run.status = status
     run.results = results  # type: ignore[assignment]  # EncodedJSON: stored as the JSON text it is
+    run.agent_arrays = agent_arrays
     run.summary = summary
     run.max_price = max_price
     run.failure = failure

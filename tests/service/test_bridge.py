@@ -13,6 +13,7 @@ import solver
 from microclear_client.enums import ShapingMethod
 from service import bridge
 from service.bridge import JobInputs, ShapingCap, Snapshot
+from service.bridge.arrays import ArraysError, decode_agents, encode_agents
 from service.problems import ProblemError
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -121,21 +122,24 @@ def test_outcomes_round_trip_the_solver_results() -> None:
 
 
 @pytest.mark.parametrize("devices", [False, True])
-def test_the_results_document_encoded_from_the_arrays_is_the_outcome_with_its_agents(devices: bool) -> None:
-    """results_json (the stored document, written from the solver's float64 arrays) reads back as
-    the outcome built as models, to every float and field, bound multipliers included."""
+def test_a_runs_agents_stored_as_arrays_read_back_as_the_outcome_built_as_models(devices: bool) -> None:
+    """encode_agents → decode_agents gives every agent's AgentResult exactly (each float64 bit for
+    bit, bound multipliers only where the agent has bounds), whatever the agents' shapes."""
     from tests.solver.test_devices import _market
 
     result = solver.clear(_market(grid=True, batteries=1, evs=1) if devices else inputs().to_market())
     whole = bridge.ClearingOutcome.from_result(result)
-    text = bridge.results_json(bridge.ClearingOutcome.from_result(result, agents=False), result)
-    assert json.loads(text) == json.loads(whole.model_dump_json())
-    read = bridge.ClearingOutcome.model_validate_json(text)
-    assert read == whole and len(read.agents) == len(result.agents)
-    assert [a.bound_multipliers is not None for a in read.agents] == [
-        a.bound_multipliers is not None for a in result.agents
+    blob = encode_agents(result.agents)
+    read = [a.result() for a in decode_agents(blob)]
+    assert read == whole.agents and json.loads(json.dumps([a.model_dump() for a in read])) == [
+        json.loads(a.model_dump_json()) for a in whole.agents
     ]
-    assert any(a.bound_multipliers is not None for a in read.agents) == devices
+    assert any(a.bound_multipliers is not None for a in read) == devices
+    assert len(blob) < len(json.dumps([a.model_dump() for a in whole.agents]))
+    with pytest.raises(ArraysError):
+        decode_agents(b"{}" + blob)
+    with pytest.raises(ArraysError):
+        decode_agents(blob[:-8])
 
 
 def test_a_capped_matrix_preference_is_solved_at_most_at_the_cap_never_an_ulp_above() -> None:

@@ -274,6 +274,8 @@ def test_migration_0008_converts_stored_json_to_version_3_and_back_and_refuses_t
     from microclear_client.models import CommunityUpdate, DeltaMaxRequest, GridSettings, MeteredPut
     from service.bridge import ClearingOutcome, Snapshot, sha256_of
     from service.domain import agents, communities, runs, shaping, uploads
+    from service.domain.outcomes import outcome_of
+    from service.store.models import ClearingRun
     from service.worker import Worker
 
     from .conftest import ADMIN, paper_community, worker_settings
@@ -336,7 +338,12 @@ def test_migration_0008_converts_stored_json_to_version_3_and_back_and_refuses_t
         # an old run reads through today's models, its payments from its prices and trades
         with db.unit_of_work(factory) as s:
             read = runs.read_run(s, ADMIN, run_id)
-        outcome = ClearingOutcome.model_validate(back["results"])
+            stored = s.get(ClearingRun, run_id)
+            assert stored is not None
+            outcome = outcome_of(s, stored)
+        # the document without its agents, which are in the run's arrays again (0031)
+        assert outcome is not None and back["results"]["agents"] == [] and len(outcome.agents) == 3
+        assert outcome.model_copy(update={"agents": []}) == ClearingOutcome.model_validate(back["results"])
         assert Snapshot.model_validate(back["snapshot"]).sha256() == back["hash"]
         assert read.agents is not None and read.settlement is not None
         for a, r in zip(read.agents, outcome.agents, strict=True):
@@ -350,7 +357,60 @@ def test_migration_0008_converts_stored_json_to_version_3_and_back_and_refuses_t
         with pytest.raises(RuntimeError, match=f"community {cid}"):
             db.downgrade(url, "0007")
         assert db.current_revision(engine) == "0008"
-        assert docs()["results"] == head["results"]
+        # the same results, the agents back in the document below 0031
+        assert ClearingOutcome.model_validate(docs()["results"]) == outcome
+    finally:
+        engine.dispose()
+
+
+def test_migration_0031_moves_a_runs_agents_to_its_arrays_and_back_exactly(tmp_path: Path) -> None:
+    """A run stored at head keeps its agents in the arrays blob and an empty ``agents`` in its
+    document; down to 0030 the document is again the whole outcome as stored before (the agents'
+    floats exactly), and up again the document and the blob are the same as before, byte for byte."""
+    import json
+
+    from sqlalchemy import text
+
+    from service.bridge import ClearingOutcome
+    from service.domain import runs
+    from service.domain.outcomes import outcome_of
+    from service.store.models import ClearingRun
+    from service.worker import Worker
+
+    from .conftest import ADMIN, paper_community, worker_settings
+
+    url = f"sqlite:///{tmp_path / 'm31.sqlite3'}"
+    db.upgrade(url)
+    engine = db.make_engine(url)
+    factory = db.make_session_factory(engine)
+    try:
+        cid = paper_community(factory)
+        with db.unit_of_work(factory) as s:
+            run_id, _ = runs.submit_clear(s, ADMIN, cid)
+        assert Worker(factory, worker_settings()).run_once()
+
+        def stored() -> tuple[dict[str, object], bytes | None]:
+            with engine.connect() as conn:
+                columns = {c["name"] for c in inspect(conn).get_columns("clearing_run")}
+                arrays = ", agent_arrays" if "agent_arrays" in columns else ""
+                row = conn.execute(text(f"SELECT results{arrays} FROM clearing_run WHERE id = {run_id}")).one()
+            return json.loads(row[0]), (bytes(row[1]) if arrays and row[1] is not None else None)
+
+        def outcome() -> ClearingOutcome | None:
+            with db.unit_of_work(factory) as s:
+                run = s.get(ClearingRun, run_id)
+                assert run is not None
+                return outcome_of(s, run)
+
+        head, blob = stored()
+        whole = outcome()
+        assert head["agents"] == [] and blob is not None and whole is not None and len(whole.agents) == 3
+        db.downgrade(url, "0030")
+        old, none = stored()
+        assert none is None and old == json.loads(whole.model_dump_json())
+        assert ClearingOutcome.model_validate(old) == whole  # the document alone, as read before 0031
+        db.upgrade(url)
+        assert stored() == (head, blob) and outcome() == whole
     finally:
         engine.dispose()
 

@@ -13,6 +13,7 @@ from pydantic_core import from_json
 from microclear_client.enums import JobKind
 from microclear_client.models import ClearRequest, DeltaMaxRequest
 from service.bridge import SCHEMA_VERSION, JobCancelledError, Snapshot, sha256_of
+from service.bridge.arrays import decode_agents
 from service.domain import inputs, shaping, solved
 from service.domain import runs as jobs
 from service.domain.recent import Recent
@@ -285,13 +286,14 @@ def test_a_recorded_run_is_kept_as_the_next_window_reads_it(
         run = repo.get_run(s, run_id, results=False)
         assert run is not None and run.status == "succeeded"
         key = (repo.database_of(s), run.id, run.finished_at)
-        snapshot_text, results_text = repo.run_documents_text(s, run_id)
+        snapshot_text, results_text, blob = repo.run_documents_text(s, run_id)
         community = repo.get_community(s, cid)
-        assert community is not None and results_text is not None
+        assert community is not None and results_text is not None and blob is not None
         later = inputs.clearing_window(community, start=run.window_start + timedelta(hours=1), intervals=5)
     kept = solved.recall(key)
     results = from_json(results_text)
-    schedules = [(r["inputs"], r["states"]) for r in results["agents"]]
+    assert results["agents"] == []  # in the arrays beside it
+    schedules = [(a.inputs, a.states) for a in (arrays.result() for arrays in decode_agents(blob))]
     stored = solved.solved_run(results["prices"], from_json(snapshot_text)["inputs"]["agents"], schedules)
     assert kept is not None and kept.prices == stored.prices and kept.agents.keys() == stored.agents.keys()
     for agent_id, a in kept.agents.items():
