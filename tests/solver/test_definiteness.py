@@ -1,4 +1,4 @@
-"""The boundary's definiteness check (solver.validation): the closed form for 1×1 and 2×2
+"""The boundary's checks (solver.validation): the closed form of definiteness for 1×1 and 2×2
 matrices agrees with LAPACK's eigvalsh to an error of order ε·‖M‖, and decides alike."""
 
 from __future__ import annotations
@@ -9,7 +9,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from solver.errors import InvalidMarketError
-from solver.validation import _smallest_eigenvalue, check_psd, check_spd
+from solver.validation import _smallest_eigenvalue, check_psd, check_spd, has_bool
 
 entries = st.floats(min_value=-1e6, max_value=1e6, allow_nan=False, allow_infinity=False)
 
@@ -52,3 +52,20 @@ def test_definite_and_semidefinite_are_decided_as_by_their_eigenvalues(
 def test_an_asymmetric_matrix_is_refused_by_its_asymmetry() -> None:
     with pytest.raises(InvalidMarketError, match=r"must be symmetric \(max \|M - Mᵀ\| = 0.5\)"):
         check_spd(np.array([[1.0, 0.5], [0.0, 1.0]]), agent="b1", name="R")
+
+
+def _holds_bool(value: object) -> bool:
+    """The reference: a walk of every entry, however deep."""
+    if isinstance(value, (list, tuple)):
+        return any(_holds_bool(v) for v in value)
+    return isinstance(value, (bool, np.bool_))
+
+
+_leaves = st.one_of(st.floats(allow_nan=False), st.integers(), st.booleans(), st.just(np.bool_(True)))
+
+
+@settings(max_examples=400, deadline=None)
+@given(value=st.recursive(_leaves, lambda inner: st.lists(inner, max_size=4) | st.tuples(inner, inner), max_leaves=12))
+def test_a_boolean_is_found_at_any_depth_of_a_nested_list(value: object) -> None:
+    """has_bool, which the boundary refuses booleans with (``numeric``), finds one wherever it is."""
+    assert has_bool(value) == _holds_bool(value)
