@@ -38,6 +38,7 @@ LAYERS: tuple[tuple[str, ...], ...] = (
         "service.logs",
         "service.timegrid",
         "service.config",
+        "service.recent",
     ),
     ("service.bridge",),
     ("service.store", "service.sandbox", "service.kernels"),

@@ -12,8 +12,10 @@ downstream may assume well-formed, finite, symmetric positive definite data.
 
 from __future__ import annotations
 
+import copy
 from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
+from typing import Any
 
 import numpy as np
 
@@ -144,36 +146,62 @@ class Agent:
                         field=lo_key,
                         rule="bounds_crossed",
                     )
-        x0 = sized(self.x0, d, agent=name, name="x0", dim="d")
-        supply = np.atleast_1d(as_array(self.supply, agent=name, name="supply", ndim=int(np.ndim(self.supply))))
-        if supply.ndim != 1 or supply.size == 0:
+        for attr, val in (("A", A), ("B", B), ("H", H), ("R", R), ("Q", Q)):
+            val.setflags(write=False)
+            object.__setattr__(self, attr, val)
+        self._set_window(self.x0, self.supply, self.x_ref, self.offset)
+        object.__setattr__(self, "g", lin)
+        object.__setattr__(self, "input_cost", cost)
+        for key, value in bounds.items():
+            object.__setattr__(self, key, value)
+        object.__setattr__(self, "q", q)
+
+    def _set_window(self, x0: Any, supply: Any, x_ref: Any, offset: Any) -> None:
+        """Validate and set the window's data: x_i(0), a_i(t), x̄_i and c_i(t) (A already set)."""
+        name, d = self.name, int(self.A.shape[0])
+        x0_ = sized(x0, d, agent=name, name="x0", dim="d")
+        supply_ = np.atleast_1d(as_array(supply, agent=name, name="supply", ndim=int(np.ndim(supply))))
+        if supply_.ndim != 1 or supply_.size == 0:
             raise InvalidMarketError(
                 f"agent '{name}': supply must be a number or a non-empty list of numbers",
                 agent=name,
                 field="supply",
                 rule="shape",
             )
-        x_ref = None if self.x_ref is None else sized(self.x_ref, d, agent=name, name="x_ref", dim="d")
-        offset = None
-        if self.offset is not None:
-            offset = as_array(self.offset, agent=name, name="offset", ndim=int(np.ndim(self.offset)))
-            if not (offset.shape == (d,) or (offset.ndim == 2 and offset.shape[1] == d)):
+        x_ref_ = None if x_ref is None else sized(x_ref, d, agent=name, name="x_ref", dim="d")
+        offset_ = None
+        if offset is not None:
+            offset_ = as_array(offset, agent=name, name="offset", ndim=int(np.ndim(offset)))
+            if not (offset_.shape == (d,) or (offset_.ndim == 2 and offset_.shape[1] == d)):
                 raise InvalidMarketError(
                     f"agent '{name}': offset must be a d-vector (d = {d}) or one d-vector per interval",
                     agent=name,
                     field="offset",
                     rule="shape",
                 )
-        for attr, val in (("A", A), ("B", B), ("H", H), ("R", R), ("Q", Q), ("x0", x0), ("supply", supply)):
-            val.setflags(write=False)
-            object.__setattr__(self, attr, val)
-        object.__setattr__(self, "x_ref", x_ref)
-        object.__setattr__(self, "offset", offset)
-        object.__setattr__(self, "g", lin)
-        object.__setattr__(self, "input_cost", cost)
-        for key, value in bounds.items():
-            object.__setattr__(self, key, value)
-        object.__setattr__(self, "q", q)
+        x0_.setflags(write=False)
+        supply_.setflags(write=False)
+        object.__setattr__(self, "x0", x0_)
+        object.__setattr__(self, "supply", supply_)
+        object.__setattr__(self, "x_ref", x_ref_)
+        object.__setattr__(self, "offset", offset_)
+
+    def over_window(self, *, x0: Any, supply: Any, x_ref: Any = None, offset: Any = None) -> Agent:
+        """This agent with another window's data — x_i(0), a_i(t) and the tracking terms x̄_i and
+        c_i(t), each validated as :class:`Agent` validates it — and this agent's dynamics, weights
+        and preference, already validated: an operated community's agent from one window to the next.
+        A device agent (bounds, g_i or r_i, which may vary by interval) is built anew instead
+        (``InvalidMarketError``, rule ``device``)."""
+        if self.device:
+            raise InvalidMarketError(
+                f"agent '{self.name}': a device agent's bounds are its window's: build it anew",
+                agent=self.name,
+                field="device",
+                rule="device",
+            )
+        new = copy.copy(self)  # the validated fields as they are; no __post_init__
+        new._set_window(x0, supply, x_ref, offset)
+        return new
 
     @property
     def d(self) -> int:

@@ -16,6 +16,7 @@ from microclear_client.models.results import sha256_of
 from service.bridge._common import Matrix, ProgressFn, q_norm
 from service.bridge.errors import JobCancelledError, problem_from_solver_error
 from service.problems import ProblemError
+from service.recent import Recent
 
 
 def battery_over(
@@ -269,19 +270,42 @@ class AgentInput(Dynamics):
                 supply=0.0 if self.forecast is None else self.forecast.supply_kwh,
             )
         assert self.forecast is not None, "to_solver needs a forecast (JobInputs.require_solvable)"
-        # nested lists, as stored: solver.Agent validates and converts them at its boundary
-        fields: dict[str, Any] = {
-            "A": self.A,
-            "B": self.B,
-            "H": self.H,
-            "R": self.R,
-            "Q": preference,
+        window: dict[str, Any] = {
             "x0": self.x0,
             "supply": self.forecast.supply_kwh,
             "x_ref": None if self.tracking is None else self.tracking.x_ref,
             "offset": None if self.tracking is None else self.tracking.offset,
         }
-        return solver.Agent(name=self.name, **fields)
+        # the same agent in an earlier window (its matrices as given, in this process): only the
+        # window's data is validated again; else nested lists, as stored, which solver.Agent
+        # validates and converts at its boundary
+        key = None if preference is None else _agent_key(self.name, self.A, self.B, self.H, self.R, preference)
+        built = None if key is None else _built_agents.get(key)
+        if built is not None:
+            return built.over_window(**window)
+        given: dict[str, Any] = {"A": self.A, "B": self.B, "H": self.H, "R": self.R, "Q": preference, **window}
+        agent = solver.Agent(name=self.name, **given)
+        if key is not None:
+            _built_agents.put(key, agent)
+        return agent
+
+
+#: the building agents built last in this process, by their name, matrices and preference: the
+#: next window's agent is built from one (:meth:`solver.Agent.over_window`) without checking the
+#: same matrices again (most of a large community's market build)
+_built_agents: Recent[tuple[Any, ...], solver.Agent] = Recent(5_000)
+
+
+def _agent_key(name: str, *matrices: float | Matrix) -> tuple[Any, ...] | None:
+    """What a building agent is built from besides its window's data, as a key: each number by
+    its exact bits (``float.hex``: −0.0 is not 0.0); None where an entry is not a float (built anew)."""
+    try:
+        return (
+            name,
+            *(m.hex() if isinstance(m, float) else tuple(tuple(map(float.hex, r)) for r in m) for m in matrices),
+        )
+    except TypeError:
+        return None
 
 
 class CommunityInput(_Frozen):

@@ -42,9 +42,9 @@ from service.domain.communities import active_community_or_404, community_or_404
 from service.domain.inputs import Window, clearing_window, freeze_inputs, iso_utc, on_grid, shaping_cap
 from service.domain.jobs import require_community_quota, require_queue_room
 from service.domain.outcomes import outcome_of
-from service.domain.recent import Recent
 from service.domain.series import csv_text
 from service.problems import ProblemError, limit_exceeded, not_found
+from service.recent import Recent
 from service.store.db import EncodedJSON, SessionFactory, unit_of_work
 from service.store.models import ClearingRun, Community, utcnow
 

@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from service.domain.recent import Recent
+from service.recent import Recent
 
 FloatArray = NDArray[np.float64]
 

@@ -142,6 +142,44 @@ def test_a_runs_agents_stored_as_arrays_read_back_as_the_outcome_built_as_models
         decode_agents(blob[:-8])
 
 
+def test_a_building_agents_next_window_is_built_from_its_last_and_is_the_agent_built_anew() -> None:
+    """The bridge keeps the building agents it built: the next window's agent (new x(0) and
+    forecast) takes its matrices from the last (the same arrays, checked once) and is the agent
+    solver.Agent builds from the same values; another matrix, even by a zero's sign, is built anew."""
+    first = inputs().to_market()
+    moved = inputs(**{a["name"]: {"x0": [x + 0.25 for x in a["x0"]]} for a in PAPER["agents"]})
+    again = moved.to_market()
+    for old, new, a in zip(first.agents, again.agents, moved.agents, strict=True):
+        assert new.A is old.A and new.R is old.R  # the validated arrays, carried
+        assert a.forecast is not None
+        anew = solver.Agent(name=a.name, A=a.A, B=a.B, H=a.H, R=a.R, Q=a.q, x0=a.x0, supply=a.forecast.supply_kwh)
+        for field in ("A", "B", "H", "R", "Q", "x0", "supply"):
+            assert np.asarray(getattr(new, field)).tobytes() == np.asarray(getattr(anew, field)).tobytes(), field
+        assert new.q == anew.q and new.x0.tolist() == a.x0
+    assert (
+        solver.clear(again).prices.tolist()
+        == solver.clear(
+            solver.Market(
+                agents=tuple(
+                    solver.Agent(name=a.name, A=a.A, B=a.B, H=a.H, R=a.R, Q=a.q, x0=a.x0, supply=a.forecast.supply_kwh)
+                    for a in moved.agents
+                    if a.forecast is not None
+                ),
+                horizon=6,
+                price_threshold=20.0,
+            )
+        ).prices.tolist()
+    )
+    name, A = PAPER["agents"][0]["name"], PAPER["agents"][0]["A"]
+    zero = [[0.0, *row[1:]] for row in A]
+    minus = [[-0.0, *row[1:]] for row in A]
+    with_zero = inputs(**{name: {"A": zero}}).to_market().agents[0]
+    with_minus = inputs(**{name: {"A": minus}}).to_market().agents[0]
+    assert with_minus.A is not with_zero.A
+    assert np.signbit(with_zero.A[:, 0]).tolist() == [False] * 3
+    assert np.signbit(with_minus.A[:, 0]).tolist() == [True] * 3
+
+
 def test_a_capped_matrix_preference_is_solved_at_most_at_the_cap_never_an_ulp_above() -> None:
     rng = np.random.default_rng(7)
     above = 0

@@ -16,7 +16,7 @@ from service.bridge import SCHEMA_VERSION, JobCancelledError, Snapshot, sha256_o
 from service.bridge.arrays import decode_agents
 from service.domain import inputs, shaping, solved
 from service.domain import runs as jobs
-from service.domain.recent import Recent
+from service.recent import Recent
 from service.store import db, queue
 from service.store import repository as repo
 from service.store.models import Community
