@@ -142,6 +142,21 @@ def test_a_runs_agents_stored_as_arrays_read_back_as_the_outcome_built_as_models
         decode_agents(blob[:-8])
 
 
+def _solver_agent(a: bridge.AgentInput) -> solver.Agent:
+    """The solver's agent built anew from an input's values (lists and numbers)."""
+    assert a.forecast is not None
+    given: dict[str, Any] = {
+        "A": a.A,
+        "B": a.B,
+        "H": a.H,
+        "R": a.R,
+        "Q": a.q,
+        "x0": a.x0,
+        "supply": a.forecast.supply_kwh,
+    }
+    return solver.Agent(name=a.name, **given)
+
+
 def test_a_building_agents_next_window_is_built_from_its_last_and_is_the_agent_built_anew() -> None:
     """The bridge keeps the building agents it built: the next window's agent (new x(0) and
     forecast) takes its matrices from the last (the same arrays, checked once) and is the agent
@@ -152,7 +167,7 @@ def test_a_building_agents_next_window_is_built_from_its_last_and_is_the_agent_b
     for old, new, a in zip(first.agents, again.agents, moved.agents, strict=True):
         assert new.A is old.A and new.R is old.R  # the validated arrays, carried
         assert a.forecast is not None
-        anew = solver.Agent(name=a.name, A=a.A, B=a.B, H=a.H, R=a.R, Q=a.q, x0=a.x0, supply=a.forecast.supply_kwh)
+        anew = _solver_agent(a)
         for field in ("A", "B", "H", "R", "Q", "x0", "supply"):
             assert np.asarray(getattr(new, field)).tobytes() == np.asarray(getattr(anew, field)).tobytes(), field
         assert new.q == anew.q and new.x0.tolist() == a.x0
@@ -160,11 +175,7 @@ def test_a_building_agents_next_window_is_built_from_its_last_and_is_the_agent_b
         solver.clear(again).prices.tolist()
         == solver.clear(
             solver.Market(
-                agents=tuple(
-                    solver.Agent(name=a.name, A=a.A, B=a.B, H=a.H, R=a.R, Q=a.q, x0=a.x0, supply=a.forecast.supply_kwh)
-                    for a in moved.agents
-                    if a.forecast is not None
-                ),
+                agents=tuple(_solver_agent(a) for a in moved.agents if a.forecast is not None),
                 horizon=6,
                 price_threshold=20.0,
             )

@@ -12,8 +12,13 @@ from hypothesis import strategies as st
 
 from solver import Agent, InvalidMarketError
 
-FIELDS = ("A", "B", "H", "R", "Q", "x0", "supply", "x_ref", "offset", "g", "input_cost")
+FIELDS: tuple[str, ...] = ("A", "B", "H", "R", "Q", "x0", "supply", "x_ref", "offset", "g", "input_cost")
 FIELDS += ("u_min", "u_max", "x_min", "x_max", "q")
+
+
+def _agent(**fields: Any) -> Agent:
+    """An Agent from lists and numbers, as a researcher writes it."""
+    return Agent(**fields)
 
 
 def _same(a: Agent, b: Agent) -> None:
@@ -61,8 +66,8 @@ def test_an_agent_over_another_window_is_the_agent_built_anew(
         return w
 
     first, second = window(), window()
-    agent = Agent(name="b", **matrices, **first)
-    _same(agent.over_window(**second), Agent(name="b", **matrices, **second))
+    agent = _agent(name="b", **matrices, **first)
+    _same(agent.over_window(**second), _agent(name="b", **matrices, **second))
     _same(agent.over_window(**first), agent)  # the agent itself again, and itself unchanged
 
 
@@ -78,17 +83,17 @@ def test_an_agent_over_another_window_is_the_agent_built_anew(
     ],
 )
 def test_the_new_windows_data_is_checked_as_agent_checks_it(window: dict[str, Any], field: str, rule: str) -> None:
-    agent = Agent(name="b", A=[[0.5]], B=[[1.0]], H=[[1.0]], R=[[0.3]], Q=0.7, x0=[0.0], supply=[1.0])
+    agent = _agent(name="b", A=[[0.5]], B=[[1.0]], H=[[1.0]], R=[[0.3]], Q=0.7, x0=[0.0], supply=[1.0])
     with pytest.raises(InvalidMarketError) as carried:
         agent.over_window(**window)
     with pytest.raises(InvalidMarketError) as anew:
-        Agent(name="b", A=[[0.5]], B=[[1.0]], H=[[1.0]], R=[[0.3]], Q=0.7, **window)
+        _agent(name="b", A=[[0.5]], B=[[1.0]], H=[[1.0]], R=[[0.3]], Q=0.7, **window)
     assert (carried.value.field, carried.value.rule) == (anew.value.field, anew.value.rule) == (field, rule)
     assert str(carried.value) == str(anew.value)
 
 
 def test_a_device_agent_is_built_anew_for_each_window() -> None:
-    battery = Agent(name="bat", A=[[1.0]], B=[[1.0]], H=[[1.0]], R=[[0.1]], Q=0.1, x0=[1.0], supply=[0.0], u_max=[2.0])
+    battery = _agent(name="bat", A=[[1.0]], B=[[1.0]], H=[[1.0]], R=[[0.1]], Q=0.1, x0=[1.0], supply=[0.0], u_max=[2.0])
     with pytest.raises(InvalidMarketError) as err:
         battery.over_window(x0=[2.0], supply=[0.0])
     assert (err.value.agent, err.value.rule) == ("bat", "device")
