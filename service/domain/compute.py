@@ -22,6 +22,7 @@ import solver
 from microclear_client.enums import JobKind, JobStatus, ShapingMethod
 from microclear_client.models import ReplayRead
 from service.bridge import (
+    AgentInput,
     BisectionOptions,
     ClearingOutcome,
     DeltaMaxPayload,
@@ -234,6 +235,15 @@ class ComputedClear:
 CARRIED: set[str] = {"id", "A", "B", "tracking", "device"}
 
 
+def _carried(a: AgentInput) -> dict[str, Any]:
+    """The agent's :data:`CARRIED` fields as the stored snapshot's JSON values: a building's lists
+    as they are (they are JSON already), a device's dumped."""
+    if a.device is not None:
+        return a.model_dump(mode="json", include=CARRIED)
+    tracking = None if a.tracking is None else {"x_ref": a.tracking.x_ref, "offset": a.tracking.offset}
+    return {"id": a.id, "A": a.A, "B": a.B, "tracking": tracking}  # a dump leaves out device=None
+
+
 def compute_clear(prepared: PreparedClear, ctx: JobContext) -> ComputedClear:
     """The clearing of ``prepared``'s snapshot (Definition 1's λ*_t, :func:`solver.clear`): a first
     window's λ̄ found first, a stale shaping cap recomputed, the result certified; its summary
@@ -282,7 +292,7 @@ def compute_clear(prepared: PreparedClear, ctx: JobContext) -> ComputedClear:
     # built here, in the solve process, so that the worker's write transaction only stores them; the
     # run as the next window reads it from the stored snapshot's JSON values and the results' floats
     # (written exactly: a float's JSON text reads back as the same float)
-    agents = [a.model_dump(mode="json", include=CARRIED) for a in snapshot.inputs.agents]
+    agents = [_carried(a) for a in snapshot.inputs.agents]
     carried = solved_run(list(outcome.prices), agents, [(a.inputs, a.states) for a in result.agents])
     c = snapshot.inputs.community
     trades = np.array([a.trades for a in result.agents], dtype=np.float64).reshape(len(result.agents), -1)

@@ -271,3 +271,14 @@ def test_a_shaping_outcome_carries_a_typed_verification_and_older_stored_values_
     # the plan counts a given scan and box: 2n + 2 box points on top of 48 scan points
     plain = inputs().planned_clearings(ShapingMethod.SAFE, 12)
     assert inputs().planned_clearings(ShapingMethod.SAFE, 12, scan=48, box=2) == plain + (48 - 24) + 2 * 3 + 2
+
+
+def test_what_the_next_window_carries_is_the_stored_snapshots_json_values() -> None:
+    """The solve process hands the worker each agent's A, B, tracking terms and device as the
+    stored snapshot's JSON holds them (service.domain.solved), a tracking building's included."""
+    from service.domain.compute import CARRIED, _carried
+
+    tracked = inputs(b1={"tracking": {"x_ref": [20.0, 21.0, 22.0], "offset": [[0.1, -0.2, 0.3]] * 6}})
+    assert any(a.tracking is not None for a in tracked.agents)
+    for a in tracked.agents:
+        assert _carried(a) == a.model_dump(mode="json", include=CARRIED)
