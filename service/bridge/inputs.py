@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import pickle
 from collections.abc import Callable
 from typing import Any, Literal
 
@@ -293,19 +294,14 @@ class AgentInput(Dynamics):
 #: the building agents built last in this process, by their name, matrices and preference: the
 #: next window's agent is built from one (:meth:`solver.Agent.over_window`) without checking the
 #: same matrices again (most of a large community's market build)
-_built_agents: Recent[tuple[Any, ...], solver.Agent] = Recent(5_000)
+_built_agents: Recent[bytes, solver.Agent] = Recent(5_000)
 
 
-def _agent_key(name: str, *matrices: float | Matrix) -> tuple[Any, ...] | None:
-    """What a building agent is built from besides its window's data, as a key: each number by
-    its exact bits (``float.hex``: −0.0 is not 0.0); None where an entry is not a float (built anew)."""
-    try:
-        return (
-            name,
-            *(m.hex() if isinstance(m, float) else tuple(tuple(map(float.hex, r)) for r in m) for m in matrices),
-        )
-    except TypeError:
-        return None
+def _agent_key(name: str, *matrices: float | Matrix) -> bytes:
+    """What a building agent is built from besides its window's data, as a key: its pickle, which
+    holds each number's type and exact bits (−0.0 is not 0.0, nor True 1.0) and each matrix's shape
+    (equal keys decode to equal values)."""
+    return pickle.dumps((name, matrices), protocol=5)
 
 
 class CommunityInput(_Frozen):
