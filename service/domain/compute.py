@@ -15,8 +15,6 @@ from dataclasses import dataclass
 from datetime import datetime
 from typing import TYPE_CHECKING, Any
 
-import numpy as np
-
 import service.clock as clock
 import solver
 from microclear_client.enums import JobKind, JobStatus, ShapingMethod
@@ -295,7 +293,7 @@ def compute_clear(prepared: PreparedClear, ctx: JobContext) -> ComputedClear:
     agents = [_carried(a) for a in snapshot.inputs.agents]
     carried = solved_run(list(outcome.prices), agents, [(a.inputs, a.states) for a in result.agents])
     c = snapshot.inputs.community
-    trades = np.array([a.trades for a in result.agents], dtype=np.float64).reshape(len(result.agents), -1)
+    trades = [a.trades for a in result.agents]
     money = run_money(outcome, c.currency, firm=prepared.frame.firm_intervals, trades=trades)
     solved = SolvedClear(
         outcome,
