@@ -191,13 +191,42 @@ class PreparedClear:
     #: with to know whether it must be stored again (the stored document itself is not read)
     stored_cap: dict[str, Any] | None
     stored_terminal_price: float | None
+    #: ``snapshot``'s JSON text when it is the stored one: what the solve process is sent and
+    #: validates, instead of a pickle of the parsed models (None: the models are pickled)
+    text: str | None = None
 
     @classmethod
-    def of(cls, run_id: int, stored: Snapshot, frame: RunFrame, *, solve: Snapshot | None = None) -> PreparedClear:
-        """The job of run ``run_id`` whose stored snapshot is ``stored``: solve ``solve`` (default:
-        ``stored``; e.g. with a fresher shaping cap)."""
+    def of(
+        cls,
+        run_id: int,
+        stored: Snapshot,
+        frame: RunFrame,
+        *,
+        solve: Snapshot | None = None,
+        text: str | None = None,
+    ) -> PreparedClear:
+        """The job of run ``run_id`` whose stored snapshot is ``stored`` (its JSON ``text``, when
+        given): solve ``solve`` (default: ``stored``; e.g. with a fresher shaping cap)."""
         cap = None if stored.shaping_cap is None else stored.shaping_cap.model_dump(mode="json")
-        return cls(run_id, stored if solve is None else solve, frame, cap, stored.inputs.community.terminal_price)
+        solved = stored if solve is None else solve
+        lam = stored.inputs.community.terminal_price
+        return cls(run_id, solved, frame, cap, lam, text if solved is stored else None)
+
+    def __reduce__(self) -> tuple[Any, ...]:
+        """Pickled (to the solve process) as the snapshot's JSON text where there is one."""
+        if self.text is None:
+            return (
+                PreparedClear,
+                (self.run_id, self.snapshot, self.frame, self.stored_cap, self.stored_terminal_price),
+            )
+        return (_prepared_from_text, (self.run_id, self.text, self.frame, self.stored_cap, self.stored_terminal_price))
+
+
+def _prepared_from_text(
+    run_id: int, text: str, frame: RunFrame, cap: dict[str, Any] | None, lam: float | None
+) -> PreparedClear:
+    """:class:`PreparedClear` as pickled with its snapshot's JSON text: the snapshot validated from it."""
+    return PreparedClear(run_id, Snapshot.model_validate_json(text), frame, cap, lam)
 
 
 @dataclass(frozen=True)

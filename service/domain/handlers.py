@@ -138,7 +138,8 @@ class ClearHandler:
         if run is None:
             raise ProblemError(409, "conflict", f"clearing run {payload.clearing_run_id} is gone")
         repo.mark_run(session, run, status=JobStatus.RUNNING, started_at=utcnow())
-        stored = snapshot = runs.queued_snapshot(session, run)
+        stored, text = runs.queued_document(session, run)
+        snapshot = stored
         cap = snapshot.shaping_cap
         if cap is not None and cap.is_stale_for(snapshot.inputs):
             # a fresh cap may have been computed since submission (by another run, or the admin)
@@ -146,7 +147,7 @@ class ClearHandler:
             current = shaping_cap(community) if community is not None else None
             if current is not None and not current.is_stale_for(snapshot.inputs):
                 snapshot = snapshot.with_cap(current)
-        return PreparedClear.of(run.id, stored, RunFrame.of(run), solve=snapshot)
+        return PreparedClear.of(run.id, stored, RunFrame.of(run), solve=snapshot, text=text)
 
     def memory(self, prepared: PreparedClear) -> int:
         return prepared.snapshot.inputs.cost().bytes

@@ -148,21 +148,27 @@ def prepare_clear(
         return ClearSubmission(c.id, w, snapshot, current, pending_run_id, text, digest)
 
 
-#: the snapshots this process queued last, parsed, by (database, run id, snapshot hash): the embedded
-#: worker that claims the run takes it from here instead of decoding and validating its stored JSON
-#: again (megabytes for a large community); a run whose row differs (another hash) is read as stored
-_queued_snapshots: Recent[tuple[str, int, str], Snapshot] = Recent(4)
+#: the snapshots this process queued last, parsed, with their stored JSON text, by (database, run
+#: id, snapshot hash): the embedded worker that claims the run takes it from here instead of
+#: decoding and validating its stored JSON again (megabytes for a large community); a run whose row
+#: differs (another hash) is read as stored
+_queued_snapshots: Recent[tuple[str, int, str], tuple[Snapshot, str]] = Recent(4)
 
 
-def queued_snapshot(session: Session, run: ClearingRun) -> Snapshot:
-    """The snapshot a queued run stores: the one this process queued it with when it has it (the
-    same SHA-256 of its canonical JSON), else its stored document, validated."""
+def queued_document(session: Session, run: ClearingRun) -> tuple[Snapshot, str]:
+    """The snapshot a queued run stores and its stored JSON text: the one this process queued it
+    with when it has it (the same SHA-256 of its canonical JSON), else its stored text, validated."""
     if run.snapshot_hash is not None:
         found = _queued_snapshots.pop((repo.database_of(session), run.id, run.snapshot_hash))
         if found is not None:
             return found
-    stored: Snapshot = Snapshot.model_validate(run.snapshot)
-    return stored
+    text = repo.run_snapshot_text(session, run.id)
+    return Snapshot.model_validate_json(text), text
+
+
+def queued_snapshot(session: Session, run: ClearingRun) -> Snapshot:
+    """The snapshot a queued run stores (:func:`queued_document`)."""
+    return queued_document(session, run)[0]
 
 
 def enqueue_clear(
@@ -213,7 +219,7 @@ def enqueue_clear(
     job.payload = ClearPayload(clearing_run_id=run.id).model_dump(mode="json")
     repo.flush(session)
     if keep_parsed:
-        _queued_snapshots.put((repo.database_of(session), run.id, sub.snapshot_hash), sub.snapshot)
+        _queued_snapshots.put((repo.database_of(session), run.id, sub.snapshot_hash), (sub.snapshot, sub.document))
     if idempotency is not None:
         repo.bind_idempotency_key(session, scope=idempotency[0], key=idempotency[1], run_id=run.id)
     return run.id, job.id

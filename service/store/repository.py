@@ -704,6 +704,12 @@ def run_results_text(session: Session, run_id: int) -> tuple[str | None, bytes |
     return row[0], row[1]
 
 
+def run_snapshot_text(session: Session, run_id: int) -> str:
+    """The run's stored snapshot document as JSON text, unparsed."""
+    text: str = session.execute(select(cast(ClearingRun.snapshot, Text)).where(ClearingRun.id == run_id)).scalar_one()
+    return text
+
+
 def run_documents_text(session: Session, run_id: int) -> tuple[str, str | None, bytes | None]:
     """The run's stored snapshot and results documents as JSON text, unparsed, and its agents' arrays."""
     row = session.execute(

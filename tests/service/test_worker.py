@@ -317,3 +317,28 @@ def test_a_recorded_run_is_kept_as_the_next_window_reads_it(
     assert [a.x0_source for a in from_memory.agents] == ["previous_run"] * 3
     assert [(a.x0, a.x0_from) for a in from_memory.agents] == [(a.x0, a.x0_from) for a in decoded.agents]
     assert from_memory.initial_prices == decoded.initial_prices == results["prices"][1:]
+
+
+def test_a_prepared_clear_crosses_to_the_solve_process_as_its_stored_text(factory: db.SessionFactory) -> None:
+    """The job sent to the solve process carries the snapshot as the JSON text the run stores (one
+    form, validated there), not a pickle of its models; a snapshot that is not the stored one (a
+    fresher cap) is sent as its models."""
+    import pickle
+
+    from service.domain.compute import PreparedClear, RunFrame
+
+    cid = paper_community(factory)
+    with db.unit_of_work(factory) as s:
+        run_id, _ = jobs.submit_clear(s, ADMIN, cid)
+    with db.unit_of_work(factory) as s:
+        run = repo.get_run(s, run_id, results=False)
+        assert run is not None
+        snapshot, text = jobs.queued_document(s, run)
+        assert text == repo.run_snapshot_text(s, run_id) and snapshot.sha256() == run.snapshot_hash
+        prepared = PreparedClear.of(run.id, snapshot, RunFrame.of(run), text=text)
+        other = PreparedClear.of(run.id, snapshot, RunFrame.of(run), solve=snapshot.model_copy(), text=text)
+    sent = pickle.dumps(prepared, protocol=5)
+    assert text.encode() in sent and len(sent) < len(text) + 4096  # the text, and little else
+    got = pickle.loads(sent)
+    assert got.snapshot == snapshot and got.frame == prepared.frame and got.stored_cap == prepared.stored_cap
+    assert other.text is None and pickle.loads(pickle.dumps(other, protocol=5)).snapshot == snapshot
