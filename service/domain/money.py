@@ -99,7 +99,7 @@ class MinorPayments:
                 continue
             found = made.get(q)
             if found is None:
-                found = made[q] = Decimal(q).scaleb(-self.digits)
+                found = made[q] = self.decimal(q)
             line.append(found)
         return line
 
@@ -182,8 +182,6 @@ class RunMoney:
     @functools.cached_property
     def _members(self) -> list[Decimal]:
         """Σ_i payment_i(t) for every interval, summed once (totals and balances all read them)."""
-        if not self.paid.units.shape[0]:
-            return [self.zero] * self.width
         return [self.paid.decimal(q) for q in self.paid.units.sum(axis=0).tolist()]
 
     def members(self, t: int) -> Decimal:

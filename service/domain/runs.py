@@ -166,11 +166,6 @@ def queued_document(session: Session, run: ClearingRun) -> tuple[Snapshot, str]:
     return Snapshot.model_validate_json(text), text
 
 
-def queued_snapshot(session: Session, run: ClearingRun) -> Snapshot:
-    """The snapshot a queued run stores (:func:`queued_document`)."""
-    return queued_document(session, run)[0]
-
-
 def enqueue_clear(
     session: Session,
     p: Principal,
@@ -187,7 +182,7 @@ def enqueue_clear(
     them only.  ``idempotency``: the request's (scope, Idempotency-Key), bound to the run in
     this unit of work, so a retry after this request's process died answers with this run.
     ``keep_parsed``: a worker of this process will claim it, so keep the parsed snapshot for
-    :func:`queued_snapshot`."""
+    :func:`queued_document`."""
     require_member(p, sub.community_id)
     c = community_or_404(session, sub.community_id)
     if sub.pending_run_id is not None:  # an identical clearing still queued: join it

@@ -261,14 +261,14 @@ def test_a_claim_takes_the_snapshot_its_process_queued_which_is_the_stored_one(f
     with db.unit_of_work(factory) as s:
         run = repo.get_run(s, run_id, results=False)
         assert run is not None
-        taken = jobs.queued_snapshot(s, run)
+        taken, _ = jobs.queued_document(s, run)
         assert taken is queued.snapshot  # not parsed again
         stored = Snapshot.model_validate(run.snapshot)
         assert taken == stored and taken.sha256() == run.snapshot_hash
-        again = jobs.queued_snapshot(s, run)
+        again, _ = jobs.queued_document(s, run)
         assert again == stored and again is not taken  # taken once: a retry reads the row
         row = repo.get_run(s, other_id, results=False)
-        assert row is not None and jobs.queued_snapshot(s, row) is not other.snapshot
+        assert row is not None and jobs.queued_document(s, row)[0] is not other.snapshot
 
 
 def test_a_recorded_run_is_kept_as_the_next_window_reads_it(
